@@ -1,0 +1,1 @@
+"""The built-in SLAM backend plugins of dynfilter."""

@@ -1,0 +1,38 @@
+"""Errors a user can fix. The CLI prints them without a traceback and exits with code 2."""
+
+from __future__ import annotations
+
+import difflib
+from pathlib import Path
+
+__all__ = ["UserError", "ConfigError", "InputError", "did_you_mean"]
+
+
+class UserError(Exception):
+    """Something the user can fix: a config, a file, a missing dependency or model."""
+
+
+class ConfigError(UserError):
+    """A pipeline config that does not validate. Names the file, the table and the key."""
+
+    def __init__(self, message: str, *, file: str | Path | None = None,
+                 table: str | None = None, key: str | None = None):
+        where = []
+        if file is not None:
+            where.append(str(file))
+        if table is not None:
+            where.append(f"[{table}]" if key is None else f"[{table}] {key}")
+        elif key is not None:
+            where.append(key)
+        super().__init__(f"{': '.join(where)}: {message}" if where else message)
+        self.file, self.table, self.key = file, table, key
+
+
+class InputError(UserError):
+    """An input file (scan, image, calibration, model, recording) that cannot be used."""
+
+
+def did_you_mean(word: str, choices) -> str:
+    """A ' (did you mean 'x'?)' suffix when ``word`` is close to one of ``choices``."""
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""

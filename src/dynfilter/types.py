@@ -1,0 +1,201 @@
+"""The data that flows through a pipeline: frames in, detections, removal, poses out.
+
+Conventions (frames, transforms, dtypes) are in :mod:`dynfilter.geometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+__all__ = [
+    "CameraIntrinsics",
+    "CameraView",
+    "GroundTruth",
+    "Frame",
+    "Detection",
+    "RemovalResult",
+    "FrameResult",
+    "RunContext",
+    "STATIC_ID",
+]
+
+#: Instance id of static (non-dynamic) points and pixels in ground truth.
+STATIC_ID = 0
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of an (undistorted, or rectified) image."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_matrix(cls, matrix, width: int, height: int) -> "CameraIntrinsics":
+        matrix = np.asarray(matrix, dtype=np.float64)
+        return cls(int(width), int(height), float(matrix[0, 0]), float(matrix[1, 1]),
+                   float(matrix[0, 2]), float(matrix[1, 2]))
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> "CameraIntrinsics":
+        """Square pixels, principal point at the image centre."""
+        focal = (width / 2.0) / np.tan(np.radians(horizontal_fov_deg) / 2.0)
+        return cls(int(width), int(height), float(focal), float(focal),
+                   (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+@dataclass
+class CameraView:
+    """One camera's data in a frame.
+
+    ``image`` is H x W x 3 uint8 RGB; ``depth`` (optional) H x W float32 metres
+    along the optical axis, registered to ``image`` (0 where there is no return).
+    ``T_camera_lidar`` maps LiDAR points into this camera's optical frame.
+    ``timestamp`` is when the image was taken (seconds, same clock as the frame).
+    ``gt_instance_ids`` (optional, ground truth) is H x W int32, ``STATIC_ID``
+    for background, otherwise the dynamic object's id in ``GroundTruth.instance_classes``.
+    """
+
+    name: str
+    image: np.ndarray
+    intrinsics: CameraIntrinsics
+    T_camera_lidar: np.ndarray
+    timestamp: float
+    depth: np.ndarray | None = None
+    gt_instance_ids: np.ndarray | None = None
+
+
+@dataclass
+class GroundTruth:
+    """What a sensor knows to be true, for evaluation and the ``ground-truth`` detector.
+
+    ``pose`` is ``T_map_lidar``; ``point_instance_ids`` is one int32 per LiDAR point
+    (``STATIC_ID`` for static points); ``instance_classes`` names each instance's
+    class (``{3: "person"}``); ``detections`` are labelled 2D boxes where a dataset
+    has them (otherwise the ``ground-truth`` detector derives boxes from
+    ``CameraView.gt_instance_ids``).
+    """
+
+    pose: np.ndarray | None = None
+    point_instance_ids: np.ndarray | None = None
+    instance_classes: dict[int, str] = field(default_factory=dict)
+    detections: list["Detection"] | None = None
+
+
+@dataclass
+class Frame:
+    """One LiDAR scan with what was captured around it.
+
+    ``points`` N x 3 float32 in the LiDAR frame; ``intensity`` (N float32),
+    ``ring`` (N uint16, laser index) and ``point_times`` (N float64 seconds
+    relative to ``timestamp``, for deskewing) are optional. ``odometry`` is the
+    wheel-odometry pose of the LiDAR, ``T_odom_lidar``, where the robot has one.
+    ``warnings`` carries what a sensor noticed but could survive (e.g. packet
+    loss); the pipeline reports them.
+    """
+
+    index: int
+    timestamp: float
+    points: np.ndarray
+    cameras: list[CameraView] = field(default_factory=list)
+    intensity: np.ndarray | None = None
+    ring: np.ndarray | None = None
+    point_times: np.ndarray | None = None
+    odometry: np.ndarray | None = None
+    ground_truth: GroundTruth | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def camera(self, name: str) -> CameraView:
+        for view in self.cameras:
+            if view.name == name:
+                return view
+        raise KeyError(f"frame {self.index} has no camera {name!r} "
+                       f"(it has {[view.name for view in self.cameras]})")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """An object found in one camera's image.
+
+    ``box`` is ``(x1, y1, x2, y2)`` in that image's pixels; ``mask`` (optional)
+    an H x W bool instance mask; ``instance_id`` links a ground-truth detection
+    to the instance it came from (None for a real detector).
+    """
+
+    camera: str
+    class_name: str
+    score: float
+    box: tuple[float, float, float, float]
+    mask: np.ndarray | None = None
+    instance_id: int | None = None
+
+
+@dataclass
+class RemovalResult:
+    """What removal decided for one frame.
+
+    ``removed`` holds sorted, unique int64 indices into the frame's *full input*
+    scan, whatever downsampling a strategy did inside. ``per_detection`` (optional)
+    maps the index of a detection in the detections list to the indices it removed;
+    ``extra`` carries strategy-specific data for observers (e.g. tracks).
+    """
+
+    removed: np.ndarray
+    per_detection: dict[int, np.ndarray] = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_mask(cls, mask: np.ndarray, **kwargs) -> "RemovalResult":
+        return cls(np.flatnonzero(mask).astype(np.int64), **kwargs)
+
+    @classmethod
+    def nothing(cls) -> "RemovalResult":
+        return cls(np.empty(0, dtype=np.int64))
+
+
+@dataclass
+class FrameResult:
+    """Everything the pipeline computed for one frame, as observers see it.
+
+    Arrays in it are read-only views: observers may read, never modify.
+    ``kept`` is a bool mask over the frame's input points (``~kept`` = removed);
+    ``pose`` is ``T_map_lidar``; ``timings_ms`` is per stage (read, detect,
+    remove, register, ...).
+    """
+
+    frame: Frame
+    detections: list[Detection]
+    removal: RemovalResult
+    kept: np.ndarray
+    pose: np.ndarray
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class RunContext:
+    """What observers know about the run they watch.
+
+    ``current_map`` returns the backend's map so far (M x 3 float32, map frame);
+    ``static_map`` is the sensor's ground-truth static map when it has one.
+    ``config`` is the resolved pipeline config (plain TOML-able dict);
+    ``plugins`` maps each stage to ``{"name", "distribution", "version"}``.
+    """
+
+    output_dir: Path
+    config: dict
+    plugins: dict[str, dict]
+    current_map: Callable[[], np.ndarray]
+    static_map: np.ndarray | None = None
+    first_frame: int = 0
