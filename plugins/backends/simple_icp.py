@@ -1,1 +1,225 @@
-"""(not yet written)"""
+"""Backend ``simple-icp``: the paper's ICP (§4), scan to scan, point to point.
+
+Each filtered scan (the source) is registered against the previous filtered scan
+(the target) by minimising eq. 1, ``sum_i ||R p_i + t - q_i||^2``:
+
+1. both scans are voxel-downsampled: the source to ``voxel_size`` (its size sets
+   the cost: one KD-tree query per source point per iteration), the target to
+   ``target_voxel_size`` (finer, for accuracy; it is built once per scan);
+2. the initial guess is the wheel-odometry motion prior ``T_prev_curr`` when the
+   pipeline gives one; without it, ``initial_guess`` chooses the constant-velocity
+   model (the last estimated motion, the default) or the identity;
+3. each iteration pairs every source point with its nearest target point
+   (``scipy.spatial.cKDTree``), drops pairs farther than
+   ``max_correspondence_distance`` and solves for the rigid update in closed form
+   (Kabsch/Umeyama SVD);
+4. it stops when the update is smaller than ``convergence_threshold`` (translation
+   in m plus rotation in rad) or after ``max_iterations``.
+
+``metric = "point-to-plane"`` swaps eq. 1 for the point-to-plane error (target
+normals from 10 neighbours, Gauss-Newton update) -- not the paper's method, but
+much less biased by the LiDAR's ring pattern on floors and walls, which drags
+point-to-point scan matching towards zero motion along a corridor.
+
+The pose is the previous pose times the estimated motion; the map accumulates every
+scan at its pose (:class:`~._common.AccumulatedMap`). When too few pairs are found
+(``min_correspondences``) the frame keeps its initial guess rather than trusting a
+degenerate solution.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.pointcloud import voxel_downsample_indices
+
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+
+__all__ = ["SimpleICP", "kabsch", "icp_point_to_point", "estimate_normals", "IcpResult"]
+
+NAME = "simple-icp"
+
+
+def kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rigid transform T (4 x 4) minimising ``sum ||R s_i + t - q_i||^2`` (closed form, SVD)."""
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    covariance = (source - source_mean).T @ (target - target_mean)
+    u, _, vt = np.linalg.svd(covariance)
+    # The sign correction keeps R a rotation (det +1) rather than a reflection.
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = target_mean - rotation @ source_mean
+    return transform
+
+
+class IcpResult:
+    """The outcome of one ICP run: ``transform`` (T_target_source), ``iterations``, ``inliers``, ``rmse``."""
+
+    __slots__ = ("transform", "iterations", "inliers", "rmse", "converged")
+
+    def __init__(self, transform, iterations, inliers, rmse, converged):
+        self.transform, self.iterations, self.inliers = transform, iterations, inliers
+        self.rmse, self.converged = rmse, converged
+
+
+def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10,
+                     min_planarity: float = 0.0) -> np.ndarray:
+    """Unit normals (N x 3) from the covariance of each point's nearest neighbours.
+
+    Points whose neighbourhood is a line rather than a patch (middle eigenvalue
+    below ``min_planarity`` times the largest) get a zero normal: a LiDAR ring seen
+    alone has no defined normal, and a guessed one pulls the scan along the ring.
+    """
+    k = min(neighbours, len(points))
+    _, index = tree.query(points, k=k)
+    neighbourhood = points[index]                              # N x k x 3
+    centred = neighbourhood - neighbourhood.mean(axis=1, keepdims=True)
+    covariance = np.einsum("nki,nkj->nij", centred, centred)
+    values, vectors = np.linalg.eigh(covariance)                # ascending eigenvalues
+    normals = vectors[:, :, 0]
+    if min_planarity > 0:
+        normals[values[:, 1] < min_planarity * values[:, 2]] = 0.0
+    return normals
+
+
+def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """One Gauss-Newton update minimising ``sum ((R p + t - q) . n)^2`` (linearised in the rotation)."""
+    residual = np.einsum("ni,ni->n", moved - target, normals)
+    jacobian = np.hstack([np.cross(moved, normals), normals])  # d r / d (omega, t)
+    hessian = jacobian.T @ jacobian
+    # A little damping keeps directions the scene does not constrain from blowing up.
+    hessian += np.eye(6) * (1e-9 + 1e-6 * np.trace(hessian) / 6.0)
+    delta = -np.linalg.solve(hessian, jacobian.T @ residual)
+    update = np.eye(4)
+    update[:3, :3] = Rotation.from_rotvec(delta[:3]).as_matrix()
+    update[:3, 3] = delta[3:]
+    return update
+
+
+def icp_point_to_point(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
+                       max_correspondence_distance: float, max_iterations: int,
+                       convergence_threshold: float, min_correspondences: int = 10,
+                       target_normals: np.ndarray | None = None, workers: int = 1) -> IcpResult:
+    """ICP of ``source`` (N x 3) against the points of ``target_tree``; returns T_target_source.
+
+    Point to point (eq. 1, closed-form Kabsch update) unless ``target_normals`` are
+    given, then point to plane (Gauss-Newton update). ``initial`` is the starting estimate.
+    """
+    target = target_tree.data
+    source = np.asarray(source, dtype=np.float64)
+    transform = np.array(initial, dtype=np.float64)
+    inliers, rmse, converged, iteration = 0, float("nan"), False, 0
+    for iteration in range(1, max_iterations + 1):
+        moved = source @ transform[:3, :3].T + transform[:3, 3]
+        distance, index = target_tree.query(moved, k=1, distance_upper_bound=max_correspondence_distance,
+                                            workers=workers)
+        paired = np.isfinite(distance)
+        inliers = int(paired.sum())
+        if inliers < min_correspondences:
+            break
+        rmse = float(np.sqrt(np.mean(distance[paired] ** 2)))
+        if target_normals is None:
+            update = kabsch(moved[paired], target[index[paired]])
+        else:
+            update = point_to_plane_step(moved[paired], target[index[paired]], target_normals[index[paired]])
+        transform = update @ transform
+        angle = np.arccos(np.clip((np.trace(update[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+        if np.linalg.norm(update[:3, 3]) + angle < convergence_threshold:
+            converged = True
+            break
+    return IcpResult(transform, iteration, inliers, rmse, converged)
+
+
+class SimpleICP:
+    """Scan-to-scan point-to-point ICP with an odometry (or constant-velocity) initial guess."""
+
+    def __init__(self, *, voxel_size: float = 0.1, target_voxel_size: float = 0.05,
+                 max_correspondence_distance: float = 0.5,
+                 max_iterations: int = 30, convergence_threshold: float = 1e-4,
+                 min_correspondences: int = 50, initial_guess: str = "constant-velocity",
+                 metric: str = "point-to-point",
+                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+        self.voxel_size = voxel_size
+        self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
+        self.max_correspondence_distance = max_correspondence_distance
+        self.max_iterations = max_iterations
+        self.convergence_threshold = convergence_threshold
+        self.min_correspondences = min_correspondences
+        self.initial_guess = initial_guess
+        self.metric = metric
+        self._target_normals: np.ndarray | None = None
+        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._pose: np.ndarray | None = None
+        self._last_motion = np.eye(4)
+        self._target_tree: cKDTree | None = None
+        #: The last ICP result (for diagnostics and tests).
+        self.last_result: IcpResult | None = None
+
+    def _guess(self, prior: np.ndarray | None) -> np.ndarray:
+        if prior is not None:
+            return prior
+        return self._last_motion if self.initial_guess == "constant-velocity" else np.eye(4)
+
+    def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
+        points = check_scan(points, NAME)
+        prior = check_prior(motion_prior, NAME)
+        source = points[voxel_downsample_indices(points, self.voxel_size)].astype(np.float64)
+        if self._pose is None:  # the first scan defines the map frame
+            self._pose = np.eye(4)
+        else:
+            motion = self._guess(prior)
+            if self._target_tree is not None and len(source) >= self.min_correspondences:
+                result = icp_point_to_point(
+                    source, self._target_tree, motion,
+                    max_correspondence_distance=self.max_correspondence_distance,
+                    max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,
+                    min_correspondences=self.min_correspondences, target_normals=self._target_normals)
+                self.last_result = result
+                if result.inliers >= self.min_correspondences:
+                    motion = result.transform
+            self._last_motion = motion
+            self._pose = self._pose @ motion
+        # This scan becomes the next target: one KD-tree per scan. An empty scan
+        # (everything removed) keeps the previous target.
+        if len(source) >= self.min_correspondences:
+            target = (source if self.target_voxel_size == self.voxel_size else
+                      points[voxel_downsample_indices(points, self.target_voxel_size)].astype(np.float64))
+            self._target_tree = cKDTree(target)
+            if self.metric == "point-to-plane":
+                self._target_normals = estimate_normals(target, self._target_tree, neighbours=20,
+                                                        min_planarity=0.3)
+        self._map.add(points, self._pose)
+        return self._pose.copy()
+
+    def map_points(self) -> np.ndarray:
+        return self._map.points()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "backend", NAME, SimpleICP,
+        "the paper's ICP: point-to-point, scan to scan, odometry as initial guess (KD-tree + SVD)",
+        (Option("voxel_size", float, 0.1, "voxel size the scan (the source) is downsampled to before ICP, m",
+                min=0.0),
+         Option("target_voxel_size", float, 0.05,
+                "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
+                min=0.0),
+         Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m", min=0.0),
+         Option("max_iterations", int, 30, "ICP iteration limit", min=1),
+         Option("convergence_threshold", float, 1e-4,
+                "stop when an update moves less than this (translation m + rotation rad)", min=0.0),
+         Option("min_correspondences", int, 50,
+                "fewer pairs than this: keep the initial guess for the frame", min=3),
+         Option("initial_guess", str, "constant-velocity",
+                "initial guess when there is no odometry prior", choices=("constant-velocity", "identity")),
+         Option("metric", str, "point-to-point",
+                "error minimised: point-to-point (the paper's eq. 1, SVD update) or point-to-plane",
+                choices=("point-to-point", "point-to-plane")))
+        + MAP_OPTIONS,
+    )]

@@ -1,1 +1,356 @@
-"""(not yet written)"""
+"""Detector ``yolo``: YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX models on onnxruntime.
+
+The model's family is read from its input and output shapes (see
+:mod:`.yolo_decoding`), its input size from its input. Each camera image is
+letterboxed the way the family was trained (YOLOX: BGR, top-left, pad 114, raw
+0-255; Ultralytics: RGB, centred, pad 114, 0-1), decoded, filtered by score and
+class, NMS'd, and returned in the original image's pixels, clipped to the image.
+With ``tiles`` the model also runs on overlapping tiles, merged by :mod:`.tiling`.
+"""
+
+from __future__ import annotations
+
+import ast
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import InputError, UserError, did_you_mean
+from dynfilter.types import Detection, Frame
+
+from .model_store import resolve_model
+from .tiling import TiledBoxes, merge_tiled, parse_tiles, tile_rects
+from .yolo_decoding import COCO_CLASSES, FAMILIES, Layout, LayoutError, decode, nms, resolve_layout
+
+__all__ = ["YoloDetector", "letterbox", "dynfilter_providers"]
+
+PAD_VALUE = 114
+#: Input size used for a model whose input height/width are dynamic (Ultralytics' default).
+DEFAULT_DYNAMIC_SIZE = 640
+#: Most images one inference call gets on a model with a dynamic batch dimension.
+MAX_BATCH = 8
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """Where an image went in the model input: ``input = image * (scale_x, scale_y) + (dx, dy)``."""
+
+    scale_x: float
+    scale_y: float
+    dx: float
+    dy: float
+
+
+def letterbox(image: np.ndarray, height: int, width: int, *, centred: bool,
+              pad_value: int = PAD_VALUE) -> tuple[np.ndarray, Letterbox]:
+    """Resize ``image`` (H x W x 3) to fit ``height`` x ``width``, keeping its aspect, padded."""
+    h, w = image.shape[:2]
+    scale = min(height / h, width / w)
+    new_w, new_h = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
+    # Bilinear, as the models were trained (YOLOX's and Ultralytics' pre-processing).
+    resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    canvas = np.full((height, width, 3), pad_value, dtype=np.uint8)
+    dx = (width - new_w) // 2 if centred else 0
+    dy = (height - new_h) // 2 if centred else 0
+    canvas[dy:dy + new_h, dx:dx + new_w] = resized
+    # Boxes map back through the scale actually applied on each axis (rounding).
+    return canvas, Letterbox(new_w / w, new_h / h, float(dx), float(dy))
+
+
+@dataclass
+class _View:
+    """One model input: a camera image or a tile of it, and where its boxes go."""
+
+    camera_index: int
+    rect: tuple[int, int, int, int]  # x0 y0 x1 y1 in the camera image
+    tensor: np.ndarray  # 3 x H x W float32
+    box: Letterbox
+
+
+class YoloDetector:
+    """YOLO detector on onnxruntime; ``detect(frame)`` runs on every camera of the frame."""
+
+    def __init__(self, *, model: str = "yolox-nano", family: str = "auto",
+                 providers: list[str] | None = None, intra_op_threads: int = 0,
+                 score_threshold: float = 0.3, nms_iou: float = 0.45,
+                 classes: list[str] | None = None, tiles: str = "none", tile_overlap: float = 0.2,
+                 input_size: int = 0, max_detections: int = 100):
+        import onnxruntime as ort
+
+        self.model_path = resolve_model(model)
+        self.score_threshold = float(score_threshold)
+        self.nms_iou = float(nms_iou)
+        self.max_detections = int(max_detections)
+        try:
+            grid = parse_tiles(tiles)
+        except ValueError as error:
+            raise UserError(f"detector yolo: {error}") from None
+        self.tile_grid = None if grid is None else type(grid)(grid.cols, grid.rows, float(tile_overlap))
+        self.providers = _usable_providers(list(providers or ["CPUExecutionProvider"]), ort)
+
+        options = ort.SessionOptions()
+        if intra_op_threads:
+            options.intra_op_num_threads = int(intra_op_threads)
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.model_path), options, providers=self.providers)
+        except Exception as error:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
+            raise InputError(f"model {self.model_path}: onnxruntime cannot load it as an ONNX model "
+                             f"({type(error).__name__}: {str(error).strip()[:300]})") from None
+
+        model_input = self.session.get_inputs()[0]
+        self.input_name = model_input.name
+        self.input_height, self.input_width, self.batch_size = _input_geometry(
+            self.model_path, model_input.shape, int(input_size))
+        output = _detection_output(self.session, self.model_path)
+        self.output_name = output.name
+        names = _metadata_class_names(self.session)
+        try:
+            self.layout: Layout = resolve_layout(
+                (1, 3, self.input_height, self.input_width), output.shape, family,
+                num_classes=len(names) if names else None, probe=self._probe)
+        except LayoutError as error:
+            raise InputError(f"model {self.model_path}: {error}") from None
+        self.class_names = _class_names(names, self.layout.num_classes)
+        wanted = list(classes) if classes is not None else ["person"]
+        self.class_ids = _class_ids(wanted, self.class_names)
+        self.last_timings_ms: dict[str, float] = {}
+
+    # -- public API ---------------------------------------------------------------
+    def detect(self, frame: Frame) -> list[Detection]:
+        """Detections in every camera image of ``frame`` (``Detection.camera`` = the view's name)."""
+        names = [view.name for view in frame.cameras]
+        per_image = self.detect_images([view.image for view in frame.cameras], names)
+        return [detection for detections in per_image for detection in detections]
+
+    def detect_images(self, images: list[np.ndarray], names: list[str] | None = None
+                      ) -> list[list[Detection]]:
+        """Detections per image (H x W x 3 uint8 RGB each); ``names`` label ``Detection.camera``."""
+        names = names or [f"image{i}" for i in range(len(images))]
+        started = time.perf_counter()
+        views = []
+        for index, (image, name) in enumerate(zip(images, names)):
+            _check_image(image, name)
+            views.extend(self._views(index, image))
+        prepared = time.perf_counter()
+        outputs = self._infer(np.stack([view.tensor for view in views]) if views else None)
+        inferred = time.perf_counter()
+        found: list[list] = [[] for _ in images]
+        for view, output in zip(views, outputs):
+            found[view.camera_index].append((view, *self._candidates(output, view)))
+        results = [self._finish(images[i], names[i], found[i]) for i in range(len(images))]
+        self.last_timings_ms = {"preprocess": (prepared - started) * 1e3,
+                                "inference": (inferred - prepared) * 1e3,
+                                "postprocess": (time.perf_counter() - inferred) * 1e3,
+                                "views": float(len(views))}
+        return results
+
+    def describe(self) -> str:
+        tiles = "none" if self.tile_grid is None else f"{self.tile_grid.cols}x{self.tile_grid.rows}"
+        return (f"{self.model_path.name}: {self.layout.describe()}, input {self.input_height}x"
+                f"{self.input_width}, providers {self.providers}, tiles {tiles}")
+
+    # -- steps ----------------------------------------------------------------------
+    def _views(self, camera_index: int, image: np.ndarray) -> list[_View]:
+        height, width = image.shape[:2]
+        rects = [(0, 0, width, height)]
+        if self.tile_grid is not None:
+            rects += tile_rects(width, height, self.tile_grid)
+        views = []
+        for rect in rects:
+            x0, y0, x1, y1 = rect
+            canvas, box = letterbox(image[y0:y1, x0:x1], self.input_height, self.input_width,
+                                    centred=self.layout.centred)
+            if self.layout.bgr:
+                canvas = canvas[:, :, ::-1]
+            tensor = canvas.transpose(2, 0, 1).astype(np.float32)
+            if self.layout.scale != 1.0:
+                tensor *= np.float32(self.layout.scale)
+            views.append(_View(camera_index, rect, tensor, box))
+        return views
+
+    def _infer(self, batch: np.ndarray | None) -> list[np.ndarray]:
+        """Per-view outputs; batched when the model's batch dim allows, else one by one."""
+        if batch is None:
+            return []
+        step = self.batch_size or MAX_BATCH
+        outputs = []
+        for start in range(0, len(batch), step):
+            chunk = batch[start:start + step]
+            count = len(chunk)
+            if self.batch_size and count < self.batch_size:  # fixed batch > 1: pad
+                chunk = np.concatenate([chunk, np.zeros((self.batch_size - count, *chunk.shape[1:]),
+                                                        dtype=chunk.dtype)])
+            result = self.session.run([self.output_name], {self.input_name: chunk})[0]
+            outputs.extend(result[:count])
+        return outputs
+
+    def _candidates(self, output: np.ndarray, view: _View):
+        """Boxes (image pixels, clipped to the view), scores and class ids above threshold."""
+        boxes, class_scores = decode(output, self.layout, self.input_height, self.input_width)
+        class_ids = np.argmax(class_scores, axis=1)
+        scores = class_scores[np.arange(len(class_ids)), class_ids]
+        keep = (scores >= self.score_threshold) & np.isin(class_ids, self.class_ids)
+        boxes, scores, class_ids = boxes[keep], scores[keep], class_ids[keep]
+        box = view.box
+        boxes = ((boxes - np.array([box.dx, box.dy, box.dx, box.dy], dtype=np.float32))
+                 / np.array([box.scale_x, box.scale_y, box.scale_x, box.scale_y], dtype=np.float32))
+        x0, y0, x1, y1 = view.rect
+        boxes += np.array([x0, y0, x0, y0], dtype=np.float32)
+        boxes = np.clip(boxes, [x0, y0, x0, y0], [x1, y1, x1, y1]).astype(np.float32)
+        valid = (boxes[:, 2] - boxes[:, 0] >= 1.0) & (boxes[:, 3] - boxes[:, 1] >= 1.0)
+        return boxes[valid], scores[valid], class_ids[valid]
+
+    def _finish(self, image: np.ndarray, name: str, found: list) -> list[Detection]:
+        height, width = image.shape[:2]
+        if not found:
+            return []
+        boxes = np.concatenate([f[1] for f in found])
+        scores = np.concatenate([f[2] for f in found])
+        class_ids = np.concatenate([f[3] for f in found])
+        if len(found) == 1:
+            keep = nms(boxes, scores, self.nms_iou, class_ids)
+            boxes, scores, class_ids = boxes[keep], scores[keep], class_ids[keep]
+        else:
+            # Per-view NMS first, so each tile's own duplicates are gone before merging.
+            parts = []
+            for view, b, s, c in found:
+                k = nms(b, s, self.nms_iou, c)
+                parts.append(TiledBoxes(b[k], s[k], c[k], np.tile(np.array(view.rect), (len(k), 1))))
+            merged = merge_tiled(TiledBoxes(*(np.concatenate([getattr(p, f) for p in parts])
+                                              for f in ("boxes", "scores", "class_ids", "rects"))),
+                                 width, height, self.nms_iou)
+            boxes, scores, class_ids = merged.boxes, merged.scores, merged.class_ids
+        order = np.argsort(-scores, kind="stable")[: self.max_detections]
+        return [Detection(camera=name, class_name=self.class_names[int(class_ids[i])],
+                          score=float(scores[i]), box=tuple(float(v) for v in boxes[i]))
+                for i in order]
+
+    def _probe(self) -> np.ndarray:
+        """One inference on a plain grey input (also a warm-up); the first image's output rows."""
+        shape = (self.batch_size or 1, 3, self.input_height, self.input_width)
+        grey = np.full(shape, PAD_VALUE, dtype=np.float32)
+        output = self.session.run([self.output_name], {self.input_name: grey})[0]
+        return output[0]
+
+
+# -- helpers ---------------------------------------------------------------------------
+def _usable_providers(requested: list[str], ort) -> list[str]:
+    available = ort.get_available_providers()
+    known = ort.get_all_providers()
+    usable = []
+    for name in requested:
+        if name not in known:
+            raise UserError(f"detector yolo: unknown onnxruntime execution provider {name!r}"
+                            f"{did_you_mean(name, known)}; available here: {', '.join(available)}")
+        if name in available:
+            usable.append(name)
+        else:
+            warnings.warn(f"onnxruntime execution provider {name} is not available here "
+                          f"(available: {', '.join(available)}); using the CPU instead", stacklevel=3)
+    if "CPUExecutionProvider" not in usable:
+        usable.append("CPUExecutionProvider")
+    return usable
+
+
+def _input_geometry(path: Path, shape, input_size: int) -> tuple[int, int, int | None]:
+    """Model input height, width and batch size (None: dynamic batch)."""
+    if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
+        raise InputError(f"model {path}: expected an image input of shape 1x3xHxW, found {list(shape)}")
+
+    def fixed(dim):
+        return dim if isinstance(dim, int) and dim > 0 else None
+
+    batch, height, width = fixed(shape[0]), fixed(shape[2]), fixed(shape[3])
+    if height and width:
+        if input_size and (input_size, input_size) != (height, width):
+            raise UserError(f"detector yolo: model {path} has a fixed {height}x{width} input; "
+                            f"input_size = {input_size} cannot be used (set it to 0)")
+    else:
+        height = width = input_size or DEFAULT_DYNAMIC_SIZE
+    return height, width, batch
+
+
+def _detection_output(session, path: Path):
+    for output in session.get_outputs():
+        if len(output.shape) == 3:
+            return output
+    shapes = {o.name: list(o.shape) for o in session.get_outputs()}
+    raise InputError(f"model {path}: no output of rank 3 (found {shapes}); known layouts are "
+                     f"1xNx(5+C) (YOLOX, YOLOv5) and 1x(4+C)xN (YOLOv8/YOLO11)")
+
+
+def _metadata_class_names(session) -> list[str] | None:
+    """Class names from Ultralytics' ``names`` metadata ({0: 'person', ...}), if present."""
+    text = session.get_modelmeta().custom_metadata_map.get("names")
+    if not text:
+        return None
+    try:
+        names = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return None
+    if isinstance(names, dict):
+        return [str(names[k]) for k in sorted(names)]
+    return [str(n) for n in names] if isinstance(names, (list, tuple)) else None
+
+
+def _class_names(names: list[str] | None, num_classes: int) -> list[str]:
+    if names and len(names) == num_classes:
+        return names
+    if num_classes == len(COCO_CLASSES):
+        return list(COCO_CLASSES)
+    return [f"class_{i}" for i in range(num_classes)]
+
+
+def _class_ids(wanted: list[str], names: list[str]) -> np.ndarray:
+    ids = []
+    for name in wanted:
+        if name not in names:
+            raise UserError(f"detector yolo: unknown class {name!r}{did_you_mean(name, names)}; "
+                            f"the model's classes are {', '.join(names)}")
+        ids.append(names.index(name))
+    return np.asarray(ids, dtype=np.int64)
+
+
+def _check_image(image, name: str) -> None:
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"camera {name!r}: image is a {type(image).__name__}, expected an "
+                         f"H x W x 3 uint8 RGB array")
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 2 or image.shape[1] < 2:
+        raise InputError(f"camera {name!r}: image has shape {image.shape}, expected H x W x 3 (RGB)")
+    if image.dtype != np.uint8:
+        raise InputError(f"camera {name!r}: image has dtype {image.dtype}, expected uint8 (RGB 0-255)")
+
+
+@hookimpl
+def dynfilter_providers() -> list[Provider]:
+    return [Provider(
+        "detector", "yolo", YoloDetector,
+        "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people",
+        (
+            Option("model", str, "yolox-nano",
+                   "a known model name (yolox-nano: cached, downloaded once) or the path of an .onnx file"),
+            Option("family", str, "auto", "output layout: auto (from the model's shapes and a probe), "
+                   "yolox (raw grid), yolov5 (decoded, objectness), yolov8 (decoded, 1x(4+C)xN)",
+                   choices=FAMILIES),
+            Option("providers", list[str], ["CPUExecutionProvider"],
+                   "onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider); "
+                   "unavailable ones fall back to the CPU with a warning"),
+            Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
+            Option("score_threshold", float, 0.3, "least score (objectness x class) of a kept box",
+                   min=0.0, max=1.0),
+            Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
+            Option("classes", list[str], ["person"], "COCO class names to keep"),
+            Option("tiles", str, "none", "also run on overlapping tiles: none, or COLSxROWS such as 2x2, 3x2"),
+            Option("tile_overlap", float, 0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0,
+                   max=0.9),
+            Option("input_size", int, 0, "model input size for models with a dynamic input (0: from the "
+                   f"model; {DEFAULT_DYNAMIC_SIZE} if dynamic)", min=0),
+            Option("max_detections", int, 100, "most detections kept per image", min=1),
+        ),
+    )]

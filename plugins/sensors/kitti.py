@@ -1,1 +1,343 @@
-"""(not yet written)"""
+"""Sensor ``kitti``: KITTI-style folders (odometry, object, tracking-style calibration, raw).
+
+Layouts recognised under ``path``:
+
+* object / odometry: ``velodyne/NNNNNN.bin``, ``image_2/NNNNNN.png``, optional
+  ``depth_2/NNNNNN.png`` (16-bit, millimetres along the optical axis, registered to
+  ``image_2``), calibration as one ``calib.txt`` (odometry: ``P0``-``P3``, ``Tr``;
+  tracking: ``P2``, ``R0_rect``, ``Tr_velo_to_cam``) or per frame ``calib/NNNNNN.txt``,
+  optional ``label_2/NNNNNN.txt``, ``times.txt``, ``poses.txt``, ``odometry.txt``;
+* raw: ``velodyne_points/data/*.bin``, ``image_02/data/*.png``, ``calib.txt`` (or the
+  raw ``calib_cam_to_cam.txt`` + ``calib_velo_to_cam.txt``, here or one folder up),
+  optional ``velodyne_points/timestamps.txt``.
+
+``poses.txt`` and ``odometry.txt`` follow the KITTI odometry convention (camera 0 in
+camera 0 of the first frame); they become ``T_map_lidar`` ground truth and the
+``T_odom_lidar`` wheel odometry through ``Tr``, with the LiDAR of frame 0 as origin.
+Person labels (``Pedestrian``, ``Person_sitting``, ``Cyclist``, any case) give per-point
+ground truth by points-in-box and, where their 2D box is not degenerate, ground-truth
+detections.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import InputError
+from dynfilter.geometry import transform_points
+from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
+
+from .kitti_formats import (
+    PERSON_CLASSES,
+    KittiCalibration,
+    ObjectLabel,
+    lidar_poses_from_camera_poses,
+    points_in_box_mask,
+    read_calibration,
+    read_key_value_file,
+    read_object_labels,
+    read_poses,
+    read_raw_timestamps,
+    read_times,
+    read_velodyne_bin,
+)
+
+__all__ = ["KittiSensor", "KittiLayout", "find_layout", "open_kitti_path"]
+
+log = logging.getLogger("dynfilter.sensors")
+
+
+@dataclass(frozen=True)
+class KittiLayout:
+    """Where the parts of one KITTI folder are (None where a part is absent)."""
+
+    root: Path
+    scans: Path
+    images: Path | None
+    depth: Path | None
+    labels: Path | None
+    calib_file: Path | None
+    calib_folder: Path | None
+    times: Path | None
+    raw_timestamps: Path | None
+    poses: Path | None
+    odometry: Path | None
+    style: str  # "object" or "raw"
+
+
+def _optional_dir(path: Path) -> Path | None:
+    return path if path.is_dir() else None
+
+
+def _optional_file(path: Path) -> Path | None:
+    return path if path.is_file() else None
+
+
+def find_layout(root: Path) -> KittiLayout | None:
+    """The layout of a KITTI folder, or None when ``root`` is not one (no scans folder)."""
+    root = Path(root)
+    if (root / "velodyne").is_dir():
+        return KittiLayout(
+            root=root, scans=root / "velodyne", images=_optional_dir(root / "image_2"),
+            depth=_optional_dir(root / "depth_2"), labels=_optional_dir(root / "label_2"),
+            calib_file=_optional_file(root / "calib.txt"), calib_folder=_optional_dir(root / "calib"),
+            times=_optional_file(root / "times.txt"), raw_timestamps=None,
+            poses=_optional_file(root / "poses.txt"), odometry=_optional_file(root / "odometry.txt"),
+            style="object")
+    if (root / "velodyne_points" / "data").is_dir():
+        return KittiLayout(
+            root=root, scans=root / "velodyne_points" / "data",
+            images=_optional_dir(root / "image_02" / "data"), depth=_optional_dir(root / "depth_02" / "data"),
+            labels=None, calib_file=_optional_file(root / "calib.txt"), calib_folder=None,
+            times=_optional_file(root / "times.txt"),
+            raw_timestamps=_optional_file(root / "velodyne_points" / "timestamps.txt"),
+            poses=_optional_file(root / "poses.txt"), odometry=_optional_file(root / "odometry.txt"),
+            style="raw")
+    return None
+
+
+def _read_raw_calibration(root: Path) -> KittiCalibration | None:
+    """The KITTI raw pair ``calib_cam_to_cam.txt`` + ``calib_velo_to_cam.txt`` (here or one up)."""
+    for folder in (root, root.parent):
+        cam, velo = folder / "calib_cam_to_cam.txt", folder / "calib_velo_to_cam.txt"
+        if cam.is_file() and velo.is_file():
+            cam_values, velo_values = read_key_value_file(cam), read_key_value_file(velo)
+            for key, values, size, source in (("P_rect_02", cam_values, 12, cam), ("R_rect_00", cam_values, 9, cam),
+                                              ("R", velo_values, 9, velo), ("T", velo_values, 3, velo)):
+                if key not in values or values[key].size != size:
+                    raise InputError(f"{source}: calibration {key!r} missing or without {size} values")
+            Tr = np.eye(4)
+            Tr[:3, :3] = velo_values["R"].reshape(3, 3)
+            Tr[:3, 3] = velo_values["T"]
+            return KittiCalibration(cam_values["P_rect_02"].reshape(3, 4), cam_values["R_rect_00"].reshape(3, 3),
+                                    Tr, source=f"{cam} + {velo}")
+    return None
+
+
+def _stems(folder: Path, suffix: str) -> list[str]:
+    return sorted(p.stem for p in folder.iterdir() if p.suffix.lower() == suffix and p.is_file())
+
+
+def _describe_difference(expected: list[str], found: list[str]) -> str:
+    missing = sorted(set(expected) - set(found))
+    extra = sorted(set(found) - set(expected))
+    parts = []
+    if missing:
+        parts.append(f"missing {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
+    if extra:
+        parts.append(f"without a scan: {', '.join(extra[:5])}{' ...' if len(extra) > 5 else ''}")
+    return "; ".join(parts)
+
+
+class KittiSensor:
+    """Frames from a KITTI-style folder, read lazily one frame at a time.
+
+    ``skipped`` lists ``(frame index, reason)`` of corrupt frames that were not yielded.
+    """
+
+    def __init__(self, *, path: Path, camera_name: str = "front", frame_period: float = 0.1,
+                 images: bool = True, depth_scale: float = 0.001,
+                 person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
+                 on_corrupt_frame: str = "skip"):
+        root = Path(path)
+        if not root.is_dir():
+            raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
+        layout = find_layout(root)
+        if layout is None:
+            raise InputError(f"{root}: not a KITTI folder with LiDAR scans: expected velodyne/NNNNNN.bin or "
+                             f"velodyne_points/data/*.bin (found: "
+                             f"{', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})")
+        self.layout = layout
+        self.camera_name = camera_name
+        self.depth_scale = float(depth_scale)
+        self.person_classes = tuple(person_classes)
+        self.on_corrupt_frame = on_corrupt_frame
+        self.skipped: list[tuple[int, str]] = []
+
+        self.stems = _stems(layout.scans, ".bin")
+        if not self.stems:
+            raise InputError(f"{layout.scans}: no .bin scans (expected float32 x y z intensity records)")
+        count = len(self.stems)
+
+        self.image_paths: list[Path] | None = None
+        if images and layout.images is not None:
+            self.image_paths = self._matching_files(layout.images, (".png", ".jpg"), "image")
+        self.depth_paths: list[Path | None] | None = None
+        if self.image_paths is not None and layout.depth is not None:
+            self.depth_paths = [layout.depth / f"{stem}.png" for stem in self.stems]
+            self.depth_paths = [p if p.is_file() else None for p in self.depth_paths]
+
+        self.calibrations = self._read_calibrations()
+        self.timestamps = self._read_timestamps(frame_period)
+        T_cam0_velo = self.calibrations[0].T_cam0_velo
+        self.poses = self._read_pose_file(layout.poses, T_cam0_velo)
+        self.odometry = self._read_pose_file(layout.odometry, T_cam0_velo)
+
+    # -- construction-time checks: everything that would fail for every frame fails here ------
+
+    def _matching_files(self, folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
+        files = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes and p.is_file()}
+        if sorted(files) != self.stems:
+            raise InputError(f"{folder}: {len(files)} {what} files for {len(self.stems)} scans in "
+                             f"{self.layout.scans} ({_describe_difference(self.stems, sorted(files))}); "
+                             f"expected one {what} per scan with the same number")
+        return [files[stem] for stem in self.stems]
+
+    def _read_calibrations(self) -> list[KittiCalibration]:
+        layout = self.layout
+        if layout.calib_folder is not None and layout.calib_file is None:
+            paths = [layout.calib_folder / f"{stem}.txt" for stem in self.stems]
+            missing = [p.name for p in paths if not p.is_file()]
+            if missing:
+                raise InputError(f"{layout.calib_folder}: no calibration for {len(missing)} scans "
+                                 f"({', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}); "
+                                 f"expected calib/NNNNNN.txt per scan or one calib.txt")
+            return [read_calibration(p) for p in paths]
+        if layout.calib_file is not None:
+            calibration = read_calibration(layout.calib_file)
+        else:
+            calibration = _read_raw_calibration(layout.root)
+            if calibration is None:
+                raise InputError(f"{layout.root}: no calibration: expected calib.txt (P2 and Tr or "
+                                 f"Tr_velo_to_cam), calib/NNNNNN.txt, or calib_cam_to_cam.txt + "
+                                 f"calib_velo_to_cam.txt")
+        return [calibration] * len(self.stems)
+
+    def _read_timestamps(self, frame_period: float) -> np.ndarray:
+        for path, reader in ((self.layout.times, read_times), (self.layout.raw_timestamps, read_raw_timestamps)):
+            if path is not None:
+                times = reader(path)
+                if len(times) != len(self.stems):
+                    raise InputError(f"{path}: {len(times)} timestamps for {len(self.stems)} scans; "
+                                     f"expected one per scan")
+                return times
+        return np.arange(len(self.stems), dtype=np.float64) * float(frame_period)
+
+    def _read_pose_file(self, path: Path | None, T_cam0_velo: np.ndarray) -> np.ndarray | None:
+        if path is None:
+            return None
+        camera_poses = read_poses(path)
+        if len(camera_poses) != len(self.stems):
+            raise InputError(f"{path}: {len(camera_poses)} poses for {len(self.stems)} scans; "
+                             f"expected one 3 x 4 pose per scan")
+        return lidar_poses_from_camera_poses(camera_poses, T_cam0_velo)
+
+    # -- the Sensor interface ------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def frames(self) -> Iterator[Frame]:
+        for index in range(len(self.stems)):
+            try:
+                frame = self.read_frame(index)
+            except InputError as error:
+                if self.on_corrupt_frame == "error":
+                    raise
+                reason = str(error)
+                log.warning("kitti: skipping frame %d: %s", index, reason)
+                self.skipped.append((index, reason))
+                continue
+            yield frame
+        if self.skipped and len(self.skipped) == len(self.stems):
+            raise InputError(f"{self.layout.root}: every frame is corrupt; first: {self.skipped[0][1]}")
+
+    def read_frame(self, index: int) -> Frame:
+        """Frame ``index`` (position in the sorted scan list); raises InputError when it is corrupt."""
+        stem = self.stems[index]
+        points, intensity = read_velodyne_bin(self.layout.scans / f"{stem}.bin")
+        calibration = self.calibrations[index]
+        timestamp = float(self.timestamps[index])
+        cameras = []
+        if self.image_paths is not None:
+            cameras.append(self._camera_view(index, calibration, timestamp))
+        frame = Frame(index=index, timestamp=timestamp, points=points, cameras=cameras, intensity=intensity,
+                      odometry=None if self.odometry is None else self.odometry[index].copy())
+        frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
+        return frame
+
+    def _camera_view(self, index: int, calibration: KittiCalibration, timestamp: float) -> CameraView:
+        path = self.image_paths[index]
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
+        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        height, width = image.shape[:2]
+        depth = None
+        if self.depth_paths is not None and self.depth_paths[index] is not None:
+            depth_path = self.depth_paths[index]
+            raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+                raise InputError(f"{depth_path}: expected a single-channel 16-bit PNG (depth in millimetres)")
+            if raw.shape != (height, width):
+                raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its image "
+                                 f"{path.name} is {width}x{height}; expected the same size")
+            depth = raw.astype(np.float32) * np.float32(self.depth_scale)
+        intrinsics = CameraIntrinsics(width, height, calibration.fx, calibration.fy, calibration.cx, calibration.cy)
+        return CameraView(name=self.camera_name, image=image, intrinsics=intrinsics,
+                          T_camera_lidar=calibration.T_camera_lidar.copy(), timestamp=timestamp, depth=depth)
+
+    def _ground_truth(self, index: int, stem: str, points: np.ndarray, calibration: KittiCalibration,
+                      cameras: list[CameraView]) -> GroundTruth | None:
+        labels_path = None if self.layout.labels is None else self.layout.labels / f"{stem}.txt"
+        pose = None if self.poses is None else self.poses[index].copy()
+        if pose is None and (labels_path is None or not labels_path.is_file()):
+            return None
+        truth = GroundTruth(pose=pose)
+        if labels_path is None or not labels_path.is_file():
+            return truth
+        people = [label for label in read_object_labels(labels_path) if label.is_person(self.person_classes)]
+        ids = np.full(len(points), STATIC_ID, dtype=np.int32)
+        points_rect = transform_points(calibration.T_cam0_velo, points)
+        detections: list[Detection] = []
+        for instance_id, label in enumerate(people, start=1):
+            truth.instance_classes[instance_id] = "person"
+            if label.has_valid_box_3d:
+                # A point in two overlapping boxes keeps the first box's id.
+                ids[points_in_box_mask(points_rect, label) & (ids == STATIC_ID)] = instance_id
+            if cameras and label.has_valid_box_2d:
+                detections.append(_clipped_detection(cameras[0], label, instance_id))
+        truth.point_instance_ids = ids
+        truth.detections = detections if cameras else None
+        return truth
+
+
+def _clipped_detection(view: CameraView, label: ObjectLabel, instance_id: int) -> Detection:
+    x1, y1, x2, y2 = label.box_2d
+    width, height = view.intrinsics.width, view.intrinsics.height
+    box = (float(np.clip(x1, 0, width)), float(np.clip(y1, 0, height)),
+           float(np.clip(x2, 0, width)), float(np.clip(y2, 0, height)))
+    return Detection(camera=view.name, class_name="person", score=1.0, box=box, instance_id=instance_id)
+
+
+def open_kitti_path(path: Path) -> dict | None:
+    """``{"path": ...}`` when ``path`` is a KITTI folder with scans, otherwise None."""
+    path = Path(path)
+    if path.is_dir() and find_layout(path) is not None:
+        return {"path": str(path)}
+    return None
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "sensor", "kitti", KittiSensor,
+        "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
+        (Option("path", Path, None, "the KITTI folder (with velodyne/ or velodyne_points/data/)",
+                required=True, must_exist=True),
+         Option("camera_name", str, "front", "name given to the image_2 camera in frames and detections"),
+         Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
+         Option("images", bool, True, "load image_2 (and depth_2) with each scan"),
+         Option("depth_scale", float, 0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0),
+         Option("person_classes", list[str], list(PERSON_CLASSES),
+                "label classes that are people (case-insensitive)"),
+         Option("on_corrupt_frame", str, "skip", "a corrupt frame mid-sequence: skip it (logged) or stop",
+                choices=("skip", "error"))),
+        open_path=open_kitti_path)]

@@ -21,7 +21,7 @@ __all__ = ["Registered", "Registry", "load_registry", "plugin_manager"]
 
 #: Core modules that are plugins of their own (they live in the core, so they
 #: are registered directly rather than through an entry point).
-CORE_PLUGIN_MODULES = ("dynfilter.removal",)
+CORE_PLUGIN_MODULES = ("dynfilter.baselines", "dynfilter.removal")
 
 
 @dataclass(frozen=True)

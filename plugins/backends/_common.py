@@ -1,0 +1,108 @@
+"""What every built-in backend shares: input checks, the accumulated map and its options.
+
+Every backend builds the same kind of map: each registered scan, placed at its
+estimated pose, inserted into a :class:`dynfilter.pointcloud.VoxelMap` (one point
+per voxel), so maps are comparable across backends and memory stays bounded by
+the mapped volume however long the run is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynfilter import Option
+from dynfilter.errors import InputError
+from dynfilter.geometry import as_points, as_transform, transform_points
+from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
+
+__all__ = ["MAP_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times"]
+
+#: Options of the accumulated map, shared by every backend.
+MAP_OPTIONS = (
+    Option("map_voxel_size", float, 0.05, "voxel size of the accumulated map (one point per voxel), m",
+           min=0.001),
+    Option("map_max_points", int, 0,
+           "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)",
+           min=0),
+)
+
+
+def check_scan(points, backend: str) -> np.ndarray:
+    """The scan as N x 3 float32 with only finite points; InputError naming the backend otherwise."""
+    try:
+        points = as_points(points)
+    except ValueError as error:
+        raise InputError(f"backend {backend!r}: register(points): {error}") from None
+    finite = np.isfinite(points).all(axis=1)
+    return points if finite.all() else points[finite]
+
+
+def check_prior(motion_prior, backend: str) -> np.ndarray | None:
+    """The motion prior as a 4 x 4 float64 transform (or None)."""
+    if motion_prior is None:
+        return None
+    try:
+        return as_transform(motion_prior)
+    except ValueError as error:
+        raise InputError(f"backend {backend!r}: register(motion_prior=...): {error}") from None
+
+
+def check_times(point_times, n_points: int, backend: str) -> np.ndarray | None:
+    """Per-point times as float64 of length N (or None)."""
+    if point_times is None:
+        return None
+    times = np.asarray(point_times, dtype=np.float64).ravel()
+    if len(times) != n_points:
+        raise InputError(f"backend {backend!r}: register(point_times=...): {len(times)} times "
+                         f"for {n_points} points (expected one per point)")
+    return times
+
+
+class AccumulatedMap:
+    """Scans placed at their poses, merged into a bounded voxel map.
+
+    Insertion into the voxel map costs a sort of the whole map, so scans are
+    buffered (already voxel-downsampled, in the map frame) and merged in batches
+    of ``flush_points``; the buffer is part of the memory bound.
+    """
+
+    def __init__(self, voxel_size: float, max_points: int = 0, flush_points: int = 100_000):
+        self.voxel_size = float(voxel_size)
+        self._map = VoxelMap(self.voxel_size, max_points=max_points or None)
+        self._flush_points = int(flush_points)
+        self._pending: list[np.ndarray] = []
+        self._pending_count = 0
+        self._origin = np.zeros(3)
+
+    def add(self, points_lidar: np.ndarray, T_map_lidar: np.ndarray) -> None:
+        """Insert a scan (LiDAR frame) seen from pose ``T_map_lidar``."""
+        if len(points_lidar) == 0:
+            return
+        keep = voxel_downsample_indices(points_lidar, self.voxel_size)
+        self.add_map_points(transform_points(T_map_lidar, points_lidar[keep]), T_map_lidar[:3, 3])
+
+    def add_map_points(self, points_map: np.ndarray, origin: np.ndarray) -> None:
+        """Insert points already in the map frame, seen from ``origin``."""
+        self._pending.append(np.asarray(points_map, dtype=np.float32))
+        self._pending_count += len(points_map)
+        self._origin = np.asarray(origin, dtype=np.float64)
+        if self._pending_count >= self._flush_points:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            self._map.insert(np.concatenate(self._pending), origin=self._origin)
+        self._pending, self._pending_count = [], 0
+
+    def clear(self) -> None:
+        self._map = VoxelMap(self.voxel_size, max_points=self._map.max_points)
+        self._pending, self._pending_count = [], 0
+
+    def __len__(self) -> int:
+        self._flush()
+        return len(self._map)
+
+    def points(self) -> np.ndarray:
+        """The map so far, M x 3 float32 (map frame)."""
+        self._flush()
+        return self._map.points()

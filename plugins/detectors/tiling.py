@@ -1,0 +1,178 @@
+"""Tiled detection for small, distant people: overlapping tiles plus the whole image, merged.
+
+A fixed-size model (YOLOX-Nano: 416 x 416) shrinks a 1242-pixel-wide street image
+by 3x, and a distant pedestrian 20 pixels tall becomes 7 -- below what the model
+finds. Running it on overlapping tiles as well as on the whole image magnifies the
+small ones; the price is one more inference per tile.
+
+Merging: a person cut by a tile's inner edge is seen as a partial box in that tile,
+another partial in the neighbouring tile (the tiles overlap) and often a whole box
+in the full image. :func:`merge_tiled` joins a box that touches an inner tile edge
+with the box (same class) that continues it across that edge -- it reaches past the
+edge line and overlaps it strongly along the edge -- into their union, and then
+runs NMS, also dropping cut boxes that lie mostly inside a kept box of the same class.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from .yolo_decoding import nms
+
+__all__ = ["TileGrid", "parse_tiles", "tile_rects", "TiledBoxes", "merge_tiled"]
+
+#: A box side within this many pixels of a tile's inner edge counts as cut by it.
+EDGE_TOLERANCE_PX = 4.0
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """``cols`` x ``rows`` tiles overlapping by ``overlap`` (a fraction of a tile's size)."""
+
+    cols: int
+    rows: int
+    overlap: float = 0.2
+
+    @property
+    def count(self) -> int:
+        return self.cols * self.rows
+
+
+def parse_tiles(spec: str) -> TileGrid | None:
+    """``"none"`` -> None; ``"COLSxROWS"`` (e.g. ``"2x2"``, ``"3x2"``: 3 across, 2 down) -> a grid."""
+    text = str(spec).strip().lower()
+    if text in ("", "none", "off", "1x1"):
+        return None
+    match = re.fullmatch(r"(\d+)\s*x\s*(\d+)", text)
+    if not match or int(match.group(1)) < 1 or int(match.group(2)) < 1:
+        raise ValueError(f"tiles must be 'none' or COLSxROWS such as '2x2' or '3x2', got {spec!r}")
+    return TileGrid(int(match.group(1)), int(match.group(2)))
+
+
+def tile_rects(width: int, height: int, grid: TileGrid) -> list[tuple[int, int, int, int]]:
+    """Integer ``(x0, y0, x1, y1)`` tiles covering the image, evenly spaced, overlapping."""
+
+    def spans(length: int, count: int) -> list[tuple[int, int]]:
+        if count == 1:
+            return [(0, length)]
+        size = length / (count - (count - 1) * grid.overlap)
+        step = size * (1.0 - grid.overlap)
+        return [(int(round(i * step)), min(length, int(round(i * step + size)))) for i in range(count)]
+
+    return [(x0, y0, x1, y1) for y0, y1 in spans(height, grid.rows) for x0, x1 in spans(width, grid.cols)]
+
+
+@dataclass
+class TiledBoxes:
+    """Detections of every view (whole image and tiles) in full-image pixels.
+
+    ``boxes`` K x 4, ``scores`` K, ``class_ids`` K, ``rects`` K x 4: the view
+    (tile, or the whole image) each box was found in.
+    """
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    class_ids: np.ndarray
+    rects: np.ndarray
+
+
+def _cut_lines(boxes: np.ndarray, rects: np.ndarray, width: int, height: int) -> np.ndarray:
+    """K x 4 (left, top, right, bottom): the inner tile edge cutting each side, NaN if none."""
+    cuts = np.full(boxes.shape, np.nan)
+    inner = np.stack([rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1)
+    near = np.stack([boxes[:, 0] <= rects[:, 0] + EDGE_TOLERANCE_PX,
+                     boxes[:, 1] <= rects[:, 1] + EDGE_TOLERANCE_PX,
+                     boxes[:, 2] >= rects[:, 2] - EDGE_TOLERANCE_PX,
+                     boxes[:, 3] >= rects[:, 3] - EDGE_TOLERANCE_PX], axis=1)
+    cut = inner & near
+    cuts[cut] = rects[cut]
+    return cuts
+
+
+def _interval_iou(a0, a1, b0, b1) -> np.ndarray:
+    inter = np.clip(np.minimum(a1, b1) - np.maximum(a0, b0), 0, None)
+    return inter / np.maximum(np.maximum(a1, b1) - np.minimum(a0, b0), 1e-9)
+
+
+def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap: float) -> int | None:
+    """The box continuing box ``i`` across its cut ``side`` (0 left, 1 top, 2 right, 3 bottom)."""
+    line = cuts[i, side]
+    axis = side % 2  # 0: the cut is a vertical line (x), 1: horizontal (y)
+    lo, hi = boxes[:, axis], boxes[:, axis + 2]
+    # Across the edge: the partner reaches past the line, away from the box's own side.
+    beyond = (hi > line + EDGE_TOLERANCE_PX) if side >= 2 else (lo < line - EDGE_TOLERANCE_PX)
+    # ...and it overlaps the box on this side of the line (it is the same object).
+    touching = (lo < boxes[i, axis + 2]) & (hi > boxes[i, axis])
+    other = 1 - axis
+    along = _interval_iou(boxes[i, other], boxes[i, other + 2], boxes[:, other], boxes[:, other + 2])
+    candidates = alive & beyond & touching & (class_ids == class_ids[i]) & (along >= min_overlap)
+    candidates[i] = False
+    if not candidates.any():
+        return None
+    scored = np.where(candidates, along, -1.0)
+    return int(np.argmax(scored))
+
+
+def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float,
+                min_overlap: float = 0.5, containment: float = 0.8) -> TiledBoxes:
+    """Join boxes cut by inner tile edges, then NMS; returns the merged detections.
+
+    ``min_overlap`` is the least IoU of two boxes' extents along the cut edge for
+    them to be one object; ``containment`` the share of a still-cut box's area inside
+    a kept box of the same class above which it is dropped as a fragment.
+    """
+    boxes = tiled.boxes.astype(np.float64).copy()
+    scores = tiled.scores.astype(np.float64).copy()
+    class_ids = tiled.class_ids.copy()
+    cuts = _cut_lines(boxes, tiled.rects.astype(np.float64), width, height)
+    alive = np.ones(len(boxes), dtype=bool)
+    for _ in range(8):  # each pass joins across one more edge; a box has at most 4
+        merged_any = False
+        for i in np.argsort(-scores, kind="stable"):
+            for side in range(4):
+                if not alive[i] or np.isnan(cuts[i, side]):
+                    continue
+                j = _continuation(i, side, boxes, cuts, class_ids, alive, min_overlap)
+                if j is None:
+                    continue
+                union = np.concatenate([np.minimum(boxes[i, :2], boxes[j, :2]),
+                                        np.maximum(boxes[i, 2:], boxes[j, 2:])])
+                # A side of the union stays cut only if no contributor reaches it uncut.
+                new_cuts = np.full(4, np.nan)
+                for s in range(4):
+                    reaching = [k for k in (i, j) if abs(boxes[k, s] - union[s]) <= EDGE_TOLERANCE_PX]
+                    if all(not np.isnan(cuts[k, s]) for k in reaching):
+                        new_cuts[s] = cuts[reaching[0], s]
+                boxes[i], cuts[i], scores[i] = union, new_cuts, max(scores[i], scores[j])
+                alive[j] = False
+                merged_any = True
+        if not merged_any:
+            break
+    index = np.flatnonzero(alive)
+    boxes, scores, class_ids, cuts = boxes[index], scores[index], class_ids[index], cuts[index]
+    rects = tiled.rects[index]
+    keep = nms(boxes, scores, iou_threshold, class_ids)
+    keep = _drop_fragments(keep, boxes, class_ids, cuts, containment)
+    return TiledBoxes(boxes[keep].astype(np.float32), scores[keep].astype(np.float32),
+                      class_ids[keep], rects[keep])
+
+
+def _drop_fragments(keep: np.ndarray, boxes, class_ids, cuts, containment: float) -> np.ndarray:
+    """Drop kept boxes that are still cut and lie mostly inside another kept box of their class."""
+    result = []
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    for k in keep:
+        if np.isnan(cuts[k]).all():
+            result.append(k)
+            continue
+        others = keep[(keep != k) & (class_ids[keep] == class_ids[k]) & (areas[keep] > areas[k])]
+        if len(others):
+            ix = np.clip(np.minimum(boxes[k, 2], boxes[others, 2]) - np.maximum(boxes[k, 0], boxes[others, 0]), 0, None)
+            iy = np.clip(np.minimum(boxes[k, 3], boxes[others, 3]) - np.maximum(boxes[k, 1], boxes[others, 1]), 0, None)
+            if (ix * iy / max(areas[k], 1e-9)).max() >= containment:
+                continue
+        result.append(k)
+    return np.asarray(result, dtype=np.int64)

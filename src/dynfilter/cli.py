@@ -1,0 +1,196 @@
+"""The ``dynfilter`` command line: parse, then delegate.
+
+User errors (a bad config, a missing file, a model that cannot be found) print a
+one-line message and exit with code 2; bugs print a traceback and exit with 1;
+Ctrl-C exits with 130 after the outputs so far are written. ``--debug`` shows
+tracebacks for user errors too.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from .errors import UserError
+
+EXIT_USER_ERROR = 2
+EXIT_BUG = 1
+EXIT_INTERRUPTED = 130
+
+
+class _Group(click.Group):
+    def main(self, *args, **kwargs):
+        kwargs.setdefault("standalone_mode", False)
+        debug = "--debug" in sys.argv
+        try:
+            return super().main(*args, **kwargs)
+        except click.exceptions.Exit as exit_:
+            sys.exit(exit_.exit_code)
+        except click.ClickException as error:
+            error.show()
+            sys.exit(EXIT_USER_ERROR)
+        except click.exceptions.Abort:
+            click.echo("aborted", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except KeyboardInterrupt:
+            click.echo("interrupted: outputs cover the frames processed so far", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except UserError as error:
+            if debug:
+                raise
+            click.echo(f"error: {error}", err=True)
+            sys.exit(EXIT_USER_ERROR)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show debug logs and tracebacks for user errors too.")
+@click.version_option(package_name="dynfilter")
+def main(debug: bool) -> None:
+    """dynfilter: remove people (and other dynamic objects) from LiDAR scans before SLAM."""
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+_set_option = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",
+                           help="Override a config value (TOML syntax), e.g. --set backend.voxel_size=0.2.")
+
+
+@main.command()
+@click.argument("config", required=False, type=click.Path(path_type=Path))
+@click.option("--input", "input_path", type=click.Path(path_type=Path),
+              help="Run the default pipeline on a recording; the sensor is guessed from what PATH is.")
+@_set_option
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
+@click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
+@click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
+@click.option("--resume", "resume_dir", type=click.Path(path_type=Path),
+              help="Continue an interrupted run in RUN_DIR (recorded inputs).")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, no_progress):
+    """Run a pipeline: dynfilter run pipeline.toml."""
+    from .evaluation import format_metrics
+    from .pipeline import run_pipeline, resume_run
+    from .sensor_guess import config_for_input
+
+    if resume_dir is not None:
+        summary = resume_run(resume_dir, max_frames=max_frames, progress=not no_progress)
+    else:
+        if (config is None) == (input_path is None):
+            raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH, not both or neither")
+        source = config if config is not None else config_for_input(input_path)
+        summary = run_pipeline(source, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
+                               progress=not no_progress, spawn=spawn or None)
+    _print_run(summary)
+    if "metrics" in summary:
+        click.echo(format_metrics(summary["metrics"]))
+
+
+def _print_run(summary: dict) -> None:
+    click.echo(f"{summary['frames']} frames, {summary['points_removed']} of {summary['points_in']} points removed"
+               f"{'' if summary['complete'] else ' (incomplete: ' + str(summary['interrupted']) + ')'}")
+    if summary["skipped_frames"]:
+        click.echo(f"skipped {len(summary['skipped_frames'])} frames: " + "; ".join(
+            f"{s['frame']}: {s['reason']}" for s in summary["skipped_frames"][:5]))
+    click.echo(f"outputs in {summary['output_dir']}")
+
+
+@main.command()
+@click.option("--kind", type=click.Choice(["sensor", "detector", "removal", "backend"]), help="Only this kind.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def plugins(kind, as_json):
+    """List every provider: kind, name, distribution, version, description and options."""
+    from .plugins import load_registry
+
+    entries = [e for e in load_registry().all() if kind is None or e.kind == kind]
+    if as_json:
+        click.echo(json.dumps([{
+            "kind": e.kind, "name": e.name, "distribution": e.distribution, "version": e.version,
+            "description": e.provider.description,
+            "options": [{"name": o.name, "type": o.type_name, "default": _plain(o.default), "help": o.help}
+                        for o in e.provider.options]} for e in entries], indent=2))
+        return
+    for e in entries:
+        click.echo(f"{e.kind:<9} {e.name:<20} {e.distribution} {e.version}  {e.provider.description}")
+        for o in e.provider.options:
+            click.echo(f"{'':<11}{o.name} ({o.type_name}, default {_plain(o.default)!r}): {o.help}")
+
+
+def _plain(value):
+    return str(value) if isinstance(value, Path) else value
+
+
+@main.command("eval")
+@click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def eval_(run_dir):
+    """Score RUN_DIR against its sensor's ground truth; writes metrics.json."""
+    from .evaluation import evaluate_run, format_metrics
+
+    click.echo(format_metrics(evaluate_run(run_dir)))
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def view(run_dir):
+    """Open RUN_DIR's recording.rrd in the rerun viewer."""
+    import subprocess
+
+    from .outputs import RECORDING_FILE
+
+    recording = Path(run_dir) / RECORDING_FILE
+    if not recording.is_file():
+        raise UserError(f"no {RECORDING_FILE} in {run_dir} (was the run made with [rerun] enabled = false?)")
+    raise SystemExit(subprocess.call([sys.executable, "-m", "rerun", str(recording)]))
+
+
+@main.command()
+@click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, dir_okay=False))
+@click.option("--config", "config_path", type=click.Path(path_type=Path), help="Use the [detector] of this pipeline.toml.")
+@_set_option
+@click.option("--json", "json_out", type=click.Path(path_type=Path), help="Write the detections as JSON.")
+@click.option("--draw", "draw_dir", type=click.Path(path_type=Path), help="Save annotated images in DIR.")
+def detect(images, config_path, overrides, json_out, draw_dir):
+    """Run the configured detector (default yolo) on image files and print the detections."""
+    from .config import apply_overrides, load_detector_config
+    from .image_detection import detect_images
+
+    detector = load_detector_config(config_path, overrides).build()
+    rows = detect_images(detector, list(images), json_out=json_out, draw_dir=draw_dir)
+    for row in rows:
+        x1, y1, x2, y2 = row["box"]
+        click.echo(f"{row['file']}\t{row['class']}\t{row['score']:.3f}\t{x1:.1f} {y1:.1f} {x2:.1f} {y2:.1f}")
+
+
+@main.command()
+@click.argument("config", type=click.Path(path_type=Path))
+@_set_option
+@click.option("--max-frames", type=click.IntRange(min=1), default=100, show_default=True)
+@click.option("--output", "output_dir", type=click.Path(path_type=Path))
+def bench(config, overrides, max_frames, output_dir):
+    """Time a pipeline: frames/s and the per-stage table (median and p95 ms)."""
+    import tempfile
+
+    from .pipeline import run_pipeline
+
+    overrides = list(overrides) + ["rerun.enabled=false"] if not any(o.startswith("rerun.enabled") for o in overrides) else list(overrides)
+    with tempfile.TemporaryDirectory() as scratch:
+        summary = run_pipeline(config, output_dir=output_dir or Path(scratch) / "bench", max_frames=max_frames,
+                               overrides=overrides, progress=True)
+    click.echo(format_timings(summary))
+
+
+def format_timings(summary: dict) -> str:
+    timings = summary["timings_ms"]
+    total = sum(t["median"] for t in timings.values())
+    lines = [f"{'stage':<10}{'median ms':>11}{'p95 ms':>9}"]
+    for stage, t in timings.items():
+        lines.append(f"{stage:<10}{t['median']:>11.2f}{t['p95']:>9.2f}")
+    lines.append(f"{'sum':<10}{total:>11.2f}   ({1000.0 / total if total else float('inf'):.1f} frames/s at the median)")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

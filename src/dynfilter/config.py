@@ -1,0 +1,341 @@
+"""Pipeline configs: ``pipeline.toml`` loading, ``--set`` overrides and validation.
+
+A config has one table per stage. The plugin tables (``[sensor]``, ``[detector]``,
+``[removal]``, ``[backend]``) name their provider with ``name = "..."`` and hold
+that provider's declared options; ``[output]``, ``[rerun]`` and ``[pipeline]``
+hold the core's own options, declared below the same way. Every error names the
+file, the table, the key, what was expected and what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError, UserError, did_you_mean
+from .plugins import Registered, Registry
+from .providers import Option
+
+__all__ = [
+    "PLUGIN_TABLES",
+    "CORE_TABLES",
+    "StageConfig",
+    "PipelineConfig",
+    "load_config",
+    "parse_override",
+    "apply_overrides",
+    "validate_config",
+    "validate_options",
+    "load_detector_config",
+]
+
+#: Plugin tables: table name -> (provider kind, default provider name or None if required).
+PLUGIN_TABLES: dict[str, tuple[str, str | None]] = {
+    "sensor": ("sensor", None),
+    "detector": ("detector", "none"),
+    "removal": ("removal", "none"),
+    "backend": ("backend", "simple-icp"),
+}
+
+OUTPUT_OPTIONS = (
+    Option("dir", Path, None, "output folder (default: runs/<timestamp>/ in the working directory)"),
+    Option("flush_every", int, 10, "rewrite map, trajectory and removed indices every N frames (0: only at the end)", min=0),
+    Option("map_format", str, "ply", "file format of the map", choices=("ply", "pcd")),
+    Option("evaluate", bool, True, "write metrics.json when the sensor has ground truth"),
+)
+RERUN_OPTIONS = (
+    Option("enabled", bool, True, "log the run to recording.rrd in the output folder"),
+    Option("spawn", bool, False, "also open the rerun viewer and stream to it live"),
+    Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
+    Option("images", bool, True, "log camera and depth images"),
+)
+PIPELINE_OPTIONS = (
+    Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),
+)
+
+
+def _removal_stage_tables() -> dict[str, tuple[Option, ...]]:
+    """The removal stage's own sub-tables ([removal.tracking], [removal.moving])."""
+    tables: dict[str, tuple[Option, ...]] = {}
+    try:
+        from .removal.tracking import TRACKING_OPTIONS
+        tables["tracking"] = (Option("enabled", bool, False, "follow detected objects as LiDAR tracks out of the camera's view"),) + tuple(TRACKING_OPTIONS)
+    except ImportError:
+        pass
+    try:
+        from .removal.moving_objects import MOVING_OPTIONS
+        tables["moving"] = (Option("enabled", bool, False, "remove moving LiDAR clusters that no camera saw"),) + tuple(MOVING_OPTIONS)
+    except ImportError:
+        pass
+    return tables
+
+
+CORE_TABLES: dict[str, tuple[Option, ...]] = {
+    "output": OUTPUT_OPTIONS,
+    "rerun": RERUN_OPTIONS,
+    "pipeline": PIPELINE_OPTIONS,
+}
+
+
+@dataclass
+class StageConfig:
+    """One plugin table, validated: the provider and its complete options."""
+
+    entry: Registered
+    options: dict[str, Any]
+    subtables: dict[str, dict[str, Any]]
+
+    def build(self):
+        """Instantiate the provider with its options."""
+        try:
+            return self.entry.provider.factory(**self.options)
+        except UserError:
+            raise
+        except TypeError as error:
+            raise UserError(f"{self.entry.kind} {self.entry.name!r} (from {self.entry.distribution}) "
+                            f"could not be created with options {sorted(self.options)}: {error}") from error
+
+
+@dataclass
+class PipelineConfig:
+    """A validated pipeline config."""
+
+    source: str  # the file it came from, or "<dict>"
+    stages: dict[str, StageConfig]
+    output: dict[str, Any]
+    rerun: dict[str, Any]
+    pipeline: dict[str, Any]
+
+    def resolved(self) -> dict:
+        """The complete config (every default filled in) as plain TOML-able data."""
+        tables: dict[str, dict] = {}
+        for table, stage in self.stages.items():
+            tables[table] = {"name": stage.entry.name, **stage.options, **stage.subtables}
+        tables["output"] = dict(self.output)
+        tables["rerun"] = dict(self.rerun)
+        tables["pipeline"] = dict(self.pipeline)
+        return _plain(tables)
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items() if item is not None}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def load_config(path: str | Path, overrides: typing.Sequence[str] = (), *,
+                registry: Registry | None = None) -> PipelineConfig:
+    """Read, override and validate a ``pipeline.toml``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found (expected a pipeline TOML file at {path.resolve()})", file=path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ConfigError(f"not valid TOML: {error}", file=path) from None
+    raw = apply_overrides(raw, overrides, source=path)
+    return validate_config(raw, source=path, base_dir=path.parent, registry=registry)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``table.key=value`` -> (["table", "key"], value); the value is read as TOML, else as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected table.key=value (e.g. --set backend.voxel_size=0.2)")
+    dotted, _, value_text = text.partition("=")
+    keys = [part.strip() for part in dotted.strip().split(".")]
+    if len(keys) < 2 or not all(keys):
+        raise ConfigError(f"--set {text!r}: expected table.key=value (e.g. --set backend.voxel_size=0.2)")
+    try:
+        value = tomllib.loads(f"value = {value_text.strip()}")["value"]
+    except tomllib.TOMLDecodeError:
+        value = value_text.strip()
+    return keys, value
+
+
+def apply_overrides(raw: dict, overrides: typing.Sequence[str], *, source: str | Path = "<dict>") -> dict:
+    """A copy of ``raw`` with each ``table.key=value`` override applied."""
+    raw = copy.deepcopy(raw)
+    for text in overrides:
+        keys, value = parse_override(text)
+        table = raw
+        for key in keys[:-1]:
+            table = table.setdefault(key, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"--set {text!r}: {key!r} is a value, not a table", file=source)
+        table[keys[-1]] = value
+    return raw
+
+
+def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path | None = None,
+                    registry: Registry | None = None) -> PipelineConfig:
+    """Validate a config given as a dict of tables."""
+    if registry is None:
+        from .plugins import load_registry
+        registry = load_registry()
+    base_dir = Path.cwd() if base_dir is None else base_dir
+    known_tables = list(PLUGIN_TABLES) + list(CORE_TABLES)
+    for table in raw:
+        if table not in known_tables:
+            raise ConfigError(f"unknown table [{table}]{did_you_mean(table, known_tables)}; "
+                              f"allowed tables: {', '.join(f'[{t}]' for t in known_tables)}", file=source)
+        if not isinstance(raw[table], dict):
+            raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}", file=source)
+
+    stages: dict[str, StageConfig] = {}
+    for table, (kind, default_name) in PLUGIN_TABLES.items():
+        values = dict(raw.get(table, {}))
+        name = values.pop("name", default_name)
+        if name is None:
+            raise ConfigError(f"missing key 'name' (which {kind} to use); available: "
+                              f"{', '.join(registry.names(kind))}", file=source, table=table, key="name")
+        if not isinstance(name, str):
+            raise ConfigError(f"expected a string (the {kind}'s name), got {_describe(name)}",
+                              file=source, table=table, key="name")
+        try:
+            entry = registry.get(kind, name)
+        except UserError as error:
+            raise ConfigError(str(error), file=source, table=table, key="name") from None
+        extra_tables = _removal_stage_tables() if table == "removal" else {}
+        subtables: dict[str, dict[str, Any]] = {}
+        for sub, sub_options in extra_tables.items():
+            sub_values = values.pop(sub, {})
+            if not isinstance(sub_values, dict):
+                raise ConfigError(f"expected a table [{table}.{sub}], got {_describe(sub_values)}",
+                                  file=source, table=table, key=sub)
+            subtables[sub] = validate_options(sub_options, sub_values, source=source,
+                                              table=f"{table}.{sub}", base_dir=base_dir)
+        allowed_extra = ["name", *extra_tables]
+        options = validate_options(entry.provider.options, values, source=source, table=table,
+                                   base_dir=base_dir, owner=f"{kind} {name!r}", extra_keys=allowed_extra)
+        stages[table] = StageConfig(entry, options, subtables)
+
+    core = {table: validate_options(options, dict(raw.get(table, {})), source=source, table=table,
+                                    base_dir=base_dir)
+            for table, options in CORE_TABLES.items()}
+    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"])
+
+
+def validate_options(declared: typing.Sequence[Option], values: dict, *, source: str | Path,
+                     table: str, base_dir: Path, owner: str | None = None,
+                     extra_keys: typing.Sequence[str] = ()) -> dict[str, Any]:
+    """Check ``values`` against ``declared`` options; return every option with defaults filled in."""
+    by_name = {option.name: option for option in declared}
+    for key in values:
+        if key not in by_name:
+            allowed = [*extra_keys, *by_name]
+            whose = f" for {owner}" if owner else ""
+            raise ConfigError(f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: "
+                              f"{', '.join(allowed) or '(none)'}", file=source, table=table, key=key)
+    result: dict[str, Any] = {}
+    for option in declared:
+        if option.name in values:
+            result[option.name] = _check_value(option, values[option.name], source=source,
+                                               table=table, base_dir=base_dir)
+        elif option.required:
+            raise ConfigError(f"missing key (expected a {option.type_name}: {option.help})",
+                              file=source, table=table, key=option.name)
+        else:
+            result[option.name] = copy.deepcopy(option.default)
+    return result
+
+
+def _describe(value) -> str:
+    kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "a list", dict: "a table"}.get(type(value), type(value).__name__)
+    return f"{kind} ({value!r})" if not isinstance(value, (dict, list)) else kind
+
+
+def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
+    def fail(expected: str):
+        raise ConfigError(f"expected {expected}, got {_describe(value)}", file=source, table=table, key=option.name)
+
+    origin = typing.get_origin(option.type)
+    if origin is list:
+        (inner,) = typing.get_args(option.type)
+        if not isinstance(value, list):
+            fail(f"a list of {Option('', inner, None, '').type_name}")
+        item_option = Option(option.name, inner, None, option.help, option.choices,
+                             must_exist=option.must_exist, min=option.min, max=option.max)
+        return [_check_value(item_option, item, source=source, table=table, base_dir=base_dir) for item in value]
+    if option.type is bool:
+        if not isinstance(value, bool):
+            fail("a boolean (true or false)")
+    elif option.type is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("an integer")
+    elif option.type is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail("a number")
+        value = float(value)
+        if not math.isfinite(value):
+            fail("a finite number")
+    elif option.type is str:
+        if not isinstance(value, str):
+            fail("a string")
+    elif option.type is Path:
+        if not isinstance(value, str):
+            fail("a path (a string)")
+        path = Path(value).expanduser()
+        value = path if path.is_absolute() else (base_dir / path)
+        if option.must_exist and not value.exists():
+            raise ConfigError(f"path does not exist: {value} (expected {option.help})",
+                              file=source, table=table, key=option.name)
+    elif option.type is dict:
+        if not isinstance(value, dict):
+            fail("a table")
+    else:
+        raise TypeError(f"option {option.name!r} has an unsupported type {option.type!r}")
+    if option.choices is not None and value not in option.choices:
+        raise ConfigError(f"expected one of {', '.join(map(repr, option.choices))}, got {value!r}"
+                          f"{did_you_mean(str(value), map(str, option.choices))}",
+                          file=source, table=table, key=option.name)
+    if option.min is not None and value < option.min:
+        raise ConfigError(f"expected a value >= {option.min}, got {value!r}", file=source, table=table, key=option.name)
+    if option.max is not None and value > option.max:
+        raise ConfigError(f"expected a value <= {option.max}, got {value!r}", file=source, table=table, key=option.name)
+    return value
+
+
+def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str] = (), *,
+                         registry: Registry | None = None) -> StageConfig:
+    """The ``[detector]`` table alone (of a pipeline.toml, or ``yolo`` by default), validated.
+
+    For tools that only detect (``dynfilter detect``); ``overrides`` are ``detector.key=value``.
+    """
+    if registry is None:
+        from .plugins import load_registry
+        registry = load_registry()
+    source: str | Path = "<command line>"
+    base_dir = Path.cwd()
+    table: dict = {"name": "yolo"}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file not found (expected a pipeline TOML file at {path.resolve()})", file=path)
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8")).get("detector", table)
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError(f"not valid TOML: {error}", file=path) from None
+        source, base_dir = path, path.parent
+    for text in overrides:
+        keys, _ = parse_override(text)
+        if keys[0] != "detector":
+            raise ConfigError(f"--set {text!r}: only detector.* keys apply here")
+    raw = apply_overrides({"detector": table}, overrides, source=source)["detector"]
+    name = raw.pop("name", "yolo")
+    try:
+        entry = registry.get("detector", name)
+    except UserError as error:
+        raise ConfigError(str(error), file=source, table="detector", key="name") from None
+    options = validate_options(entry.provider.options, raw, source=source, table="detector",
+                               base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
+    return StageConfig(entry, options, {})

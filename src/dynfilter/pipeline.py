@@ -1,0 +1,404 @@
+"""The pipeline loop: sensor -> detector -> removal -> backend, watched by observers.
+
+Reads top to bottom: build the stages from a validated config, then for each
+frame read it, detect, remove, register the kept points, and tell the observers
+(output writer, metrics, rerun logger, any plugin's). Observers see read-only
+data, so a run computes the same result whoever watches it.
+
+With ``[pipeline] overlap = true`` reading and detection of frame k+1 run in a
+worker thread while frame k is removed and registered (onnxruntime and the C++
+backends release the GIL); removal and registration stay in frame order, so the
+results are identical to a sequential run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+from datetime import datetime
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from . import __version__
+from .config import PipelineConfig, apply_overrides, load_config, validate_config
+from .errors import UserError
+from .geometry import invert
+from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
+from .plugins import load_registry
+from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
+
+__all__ = ["run_pipeline", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
+
+log = logging.getLogger("dynfilter.pipeline")
+
+#: The timed stages, in order.
+STAGES = ("read", "detect", "remove", "register", "observe")
+
+
+def default_output_dir() -> Path:
+    return Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+class RemovalStage:
+    """The camera strategy, then (optionally) LiDAR tracks and moving-object removal."""
+
+    def __init__(self, strategy, tracker=None, moving=None):
+        self.strategy, self.tracker, self.moving = strategy, tracker, moving
+
+    @classmethod
+    def from_config(cls, config: PipelineConfig) -> "RemovalStage":
+        stage = config.stages["removal"]
+        tracker = moving = None
+        tracking = stage.subtables.get("tracking", {})
+        if tracking.get("enabled"):
+            from .removal.tracking import DetectionSeededTracker
+            tracker = DetectionSeededTracker(**{k: v for k, v in tracking.items() if k != "enabled"})
+        moving_options = stage.subtables.get("moving", {})
+        if moving_options.get("enabled"):
+            from .removal.moving_objects import MovingObjectFilter
+            moving = MovingObjectFilter(**{k: v for k, v in moving_options.items() if k != "enabled"})
+        return cls(stage.build(), tracker, moving)
+
+    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        finite = np.isfinite(frame.points).all(axis=1)
+        if finite.all():
+            return self._remove(frame, detections)
+        # Strategies see only finite points; their indices are mapped back onto the full scan.
+        frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
+        original = np.flatnonzero(finite)
+        result = self._remove(_subset(frame, finite), detections)
+        return RemovalResult(original[result.removed],
+                             {k: original[v] for k, v in result.per_detection.items()}, result.extra)
+
+    def _remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        result = self.strategy.remove(frame, detections)
+        if self.tracker is not None:
+            result = self.tracker.update(frame, detections, result)
+        if self.moving is not None:
+            result = self.moving.update(frame, result)
+        return result
+
+
+def _subset(frame: Frame, mask: np.ndarray) -> Frame:
+    """The frame with only the points selected by ``mask`` (per-point arrays sliced alike)."""
+    def pick(values):
+        return None if values is None else values[mask]
+
+    truth = frame.ground_truth
+    if truth is not None:
+        truth = replace(truth, point_instance_ids=pick(truth.point_instance_ids))
+    return replace(frame, points=frame.points[mask], intensity=pick(frame.intensity), ring=pick(frame.ring),
+                   point_times=pick(frame.point_times), ground_truth=truth)
+
+
+@dataclass
+class _Prepared:
+    """A frame read and detected (possibly ahead, in the worker thread)."""
+
+    frame: Frame
+    detections: list[Detection]
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class RunStats:
+    frames: int = 0
+    points_in: int = 0
+    points_removed: int = 0
+    skipped: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    timings_ms: dict = field(default_factory=lambda: defaultdict(list))
+
+    def timing_summary(self) -> dict:
+        table = {}
+        for stage, values in self.timings_ms.items():
+            values = np.asarray(values)
+            table[stage] = {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
+                            "mean": float(values.mean())}
+        return table
+
+
+class Pipeline:
+    """A configured pipeline, ready to run once."""
+
+    def __init__(self, config: PipelineConfig, output_dir: Path | None = None, *, progress: bool = False,
+                 max_frames: int | None = None, spawn: bool | None = None):
+        self.config = config
+        self.output_dir = Path(output_dir or config.output.get("dir") or default_output_dir())
+        self.progress = progress
+        self.max_frames = max_frames
+        self.spawn = config.rerun["spawn"] if spawn is None else spawn
+        self.registry = load_registry()
+        self.sensor = config.stages["sensor"].build()
+        self.detector = config.stages["detector"].build()
+        self.removal = RemovalStage.from_config(config)
+        self.backend = config.stages["backend"].build()
+        self.stats = RunStats()
+
+    # -- the loop -----------------------------------------------------------------
+    def run(self) -> dict:
+        self._prepare_output_dir()
+        run = RunContext(
+            output_dir=self.output_dir,
+            config=self.config.resolved(),
+            plugins={table: stage.entry.describe() for table, stage in self.config.stages.items()},
+            current_map=self.backend.map_points,
+            static_map=self._static_map(),
+        )
+        observers = self._observers()
+        manager = self.registry.manager
+        for observer in observers:
+            manager.register(observer)
+        interrupted: str | None = None
+        try:
+            manager.hook.dynfilter_run_started(run=run)
+            previous: Frame | None = None
+            for prepared in self._prepared_frames():
+                frame = prepared.frame
+                problem = _frame_problem(frame, previous)
+                if problem is not None:
+                    self._skip(frame.index, problem)
+                    continue
+                result = self._process(prepared, previous)
+                previous = frame
+                start = time.perf_counter()
+                manager.hook.dynfilter_frame_done(run=run, result=result)
+                self.stats.timings_ms["observe"].append((time.perf_counter() - start) * 1000.0)
+                self._progress_update()
+        except KeyboardInterrupt:
+            interrupted = "interrupted by the user (Ctrl-C)"
+            raise
+        except BaseException as error:
+            interrupted = f"stopped by an error: {error}"
+            raise
+        finally:
+            self._progress_close()
+            summary = self._summary(interrupted)
+            try:
+                manager.hook.dynfilter_run_finished(run=run, summary=summary, interrupted=interrupted is not None)
+            finally:
+                for observer in observers:
+                    manager.unregister(observer)
+                metrics_path = self.output_dir / METRICS_FILE
+                if metrics_path.is_file():
+                    summary["metrics"] = json.loads(metrics_path.read_text(encoding="utf-8"))
+                write_json(self.output_dir / SUMMARY_FILE, summary)
+                getattr(self.sensor, "close", lambda: None)()
+            if interrupted:
+                log.warning("run %s after %d frames; outputs in %s cover frames processed so far",
+                            interrupted, self.stats.frames, self.output_dir)
+        return summary
+
+    def _process(self, prepared: _Prepared, previous: Frame | None) -> FrameResult:
+        frame, detections, timings = prepared.frame, prepared.detections, dict(prepared.timings_ms)
+        start = time.perf_counter()
+        removal = self.removal.remove(frame, detections)
+        removal.removed = _checked_indices(removal.removed, len(frame.points), frame.index)
+        kept = np.ones(len(frame.points), dtype=bool)
+        kept[removal.removed] = False
+        kept &= np.isfinite(frame.points).all(axis=1)
+        timings["remove"] = (time.perf_counter() - start) * 1000.0
+
+        start = time.perf_counter()
+        motion_prior = None
+        if previous is not None and previous.odometry is not None and frame.odometry is not None:
+            motion_prior = invert(previous.odometry) @ frame.odometry
+        point_times = None if frame.point_times is None else frame.point_times[kept]
+        pose = np.asarray(self.backend.register(frame.points[kept], point_times=point_times,
+                                                motion_prior=motion_prior), dtype=np.float64)
+        timings["register"] = (time.perf_counter() - start) * 1000.0
+
+        for stage, value in timings.items():
+            self.stats.timings_ms[stage].append(value)
+        self.stats.frames += 1
+        self.stats.points_in += len(frame.points)
+        self.stats.points_removed += len(removal.removed)
+        for warning in frame.warnings:
+            self.stats.warnings.append({"frame": frame.index, "warning": warning})
+        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings)
+
+    def _prepared_frames(self) -> Iterator[_Prepared]:
+        """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
+        frames = self._limited(self.sensor.frames())
+        if not self.config.pipeline["overlap"]:
+            yield from (_prepare(frames_next, self.detector, read_ms) for frames_next, read_ms in frames)
+            return
+        ahead: queue.Queue = queue.Queue(maxsize=2)
+        stop = threading.Event()
+        done = object()
+
+        def work():
+            try:
+                for frame, read_ms in frames:
+                    if stop.is_set():
+                        return
+                    ahead.put(_prepare(frame, self.detector, read_ms))
+                ahead.put(done)
+            except BaseException as error:  # handed to the main thread, raised there
+                ahead.put(error)
+
+        worker = threading.Thread(target=work, name="dynfilter-read-detect", daemon=True)
+        worker.start()
+        try:
+            while True:
+                item = ahead.get()
+                if item is done:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            while worker.is_alive():  # unblock a worker waiting on a full queue
+                try:
+                    ahead.get(timeout=0.05)
+                except queue.Empty:
+                    pass
+
+    def _limited(self, frames: Iterator[Frame]) -> Iterator[tuple[Frame, float]]:
+        count = 0
+        while self.max_frames is None or count < self.max_frames:
+            start = time.perf_counter()
+            try:
+                frame = next(frames)
+            except StopIteration:
+                return
+            count += 1
+            yield frame, (time.perf_counter() - start) * 1000.0
+
+    # -- helpers ------------------------------------------------------------------
+    def _observers(self) -> list:
+        from .evaluation import MetricsObserver
+        from .outputs import OutputWriter
+
+        observers = [OutputWriter(self.output_dir, self.config.output)]
+        if self.config.output["evaluate"]:
+            observers.append(MetricsObserver())
+        if self.config.rerun["enabled"] or self.spawn:
+            from .rerun_logger import RerunLogger
+            observers.append(RerunLogger(self.output_dir, self.config.rerun, spawn=self.spawn))
+        return observers
+
+    def _prepare_output_dir(self) -> None:
+        try:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+            probe = self.output_dir / ".write-test"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as error:
+            raise UserError(f"output folder {self.output_dir} is not writable: {error.strerror or error}") from None
+
+    def _static_map(self):
+        static_map = getattr(self.sensor, "static_map", None)
+        return None if static_map is None else static_map()
+
+    def _skip(self, index: int, reason: str) -> None:
+        log.warning("frame %d skipped: %s", index, reason)
+        self.stats.skipped.append({"frame": index, "reason": reason})
+
+    def _summary(self, interrupted: str | None) -> dict:
+        skipped = list(self.stats.skipped)
+        for index, reason in getattr(self.sensor, "skipped", []) or []:
+            skipped.append({"frame": index, "reason": reason})
+        return {
+            "dynfilter_version": __version__,
+            "complete": interrupted is None,
+            "interrupted": interrupted,
+            "frames": self.stats.frames,
+            "points_in": self.stats.points_in,
+            "points_removed": self.stats.points_removed,
+            "skipped_frames": skipped,
+            "warnings": self.stats.warnings,
+            "timings_ms": self.stats.timing_summary(),
+            "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
+            "config": self.config.resolved(),
+            "output_dir": str(self.output_dir),
+        }
+
+    def _progress_update(self) -> None:
+        if not self.progress:
+            return
+        if not hasattr(self, "_bar"):
+            from tqdm import tqdm
+            total = len(self.sensor) if hasattr(self.sensor, "__len__") else None
+            if self.max_frames is not None:
+                total = self.max_frames if total is None else min(total, self.max_frames)
+            self._bar = tqdm(total=total, unit="frame", desc="dynfilter run", dynamic_ncols=True)
+        self._bar.update(1)
+
+    def _progress_close(self) -> None:
+        if hasattr(self, "_bar"):
+            self._bar.close()
+
+
+def _prepare(frame: Frame, detector, read_ms: float) -> _Prepared:
+    start = time.perf_counter()
+    detections = list(detector.detect(frame)) if frame.cameras else []
+    return _Prepared(frame, detections, {"read": read_ms, "detect": (time.perf_counter() - start) * 1000.0})
+
+
+def _frame_problem(frame: Frame, previous: Frame | None) -> str | None:
+    """Why a frame cannot be used (then it is skipped and reported), or None."""
+    points = frame.points
+    if points.ndim != 2 or points.shape[1] != 3:
+        return f"scan has shape {points.shape}, expected N x 3"
+    if not np.isfinite(points).all(axis=1).any():
+        return "empty scan (no finite points)"
+    if previous is not None and not frame.timestamp > previous.timestamp:
+        return (f"timestamp {frame.timestamp:.6f} s is not after the previous frame's "
+                f"({previous.timestamp:.6f} s, frame {previous.index})")
+    return None
+
+
+def _checked_indices(indices, count: int, frame_index: int) -> np.ndarray:
+    indices = np.unique(np.asarray(indices, dtype=np.int64))
+    if len(indices) and (indices[0] < 0 or indices[-1] >= count):
+        raise RuntimeError(f"frame {frame_index}: removal returned indices outside the scan "
+                           f"(0..{count - 1}): min {indices[0]}, max {indices[-1]}")
+    return indices
+
+
+def _freeze(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.setflags(write=False)
+    return view
+
+
+def _read_only(frame: Frame) -> Frame:
+    """A view of the frame whose arrays cannot be written (observers only read)."""
+    def frozen(value):
+        return _freeze(value) if isinstance(value, np.ndarray) else value
+
+    cameras = [replace(view, image=frozen(view.image), depth=frozen(view.depth),
+                       gt_instance_ids=frozen(view.gt_instance_ids)) for view in frame.cameras]
+    truth = frame.ground_truth
+    if truth is not None:
+        truth = GroundTruth(frozen(truth.pose), frozen(truth.point_instance_ids),
+                            dict(truth.instance_classes), truth.detections)
+    return replace(frame, points=frozen(frame.points), intensity=frozen(frame.intensity),
+                   ring=frozen(frame.ring), point_times=frozen(frame.point_times),
+                   odometry=frozen(frame.odometry), cameras=cameras, ground_truth=truth)
+
+
+def run_pipeline(config, output_dir: Path | str | None = None, max_frames: int | None = None,
+                 overrides=(), progress: bool = False, spawn: bool | None = None) -> dict:
+    """Run a pipeline from a config file path or a dict of tables; returns the summary.
+
+    When the sensor has ground truth, ``summary["metrics"]`` holds the evaluation.
+    """
+    if isinstance(config, PipelineConfig):
+        validated = config
+    elif isinstance(config, dict):
+        validated = validate_config(apply_overrides(config, overrides))
+    else:
+        validated = load_config(config, overrides)
+    pipeline = Pipeline(validated, None if output_dir is None else Path(output_dir),
+                        progress=progress, max_frames=max_frames, spawn=spawn)
+    return pipeline.run()

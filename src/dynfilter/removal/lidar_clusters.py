@@ -1,0 +1,268 @@
+"""Ground removal and Euclidean clustering of one LiDAR scan, shared by the tracking stages.
+
+A scan is cut into objects in four vectorised steps:
+
+1. **Crop** to ``min_range < r_xy < max_range`` (drops the robot's own body and far,
+   sparse returns that cost time and are never tracked reliably).
+2. **Ground**: a plane ``z = a x + b y + c`` fitted to the lowest surface within
+   ``ground_radius`` (:func:`fit_ground_plane`, trimmed least squares). Points less than ``ground_tolerance`` above it are ground;
+   points more than ``max_height`` above it (ceiling, lamps) are left out as well.
+3. **Clustering in the ground plane**: the remaining points are binned into
+   ``voxel_size`` cells in x/y, and cells closer than ``cluster_tolerance`` are linked
+   (cKDTree pairs + connected components), i.e. single-linkage Euclidean clustering
+   of the voxel-downsampled scan in the ground plane. Clustering in x/y rather than
+   3-D is deliberate: a VLP-16's rings are 2 degrees apart (35 cm at 10 m), so a
+   3-D tolerance small enough to keep a person apart from a wall would cut the
+   person into one piece per ring; in the ground plane all rings of a person fall
+   onto one footprint.
+4. **Labels back to every input point**: each point takes its cell's cluster; points
+   of the ground band that are close above the floor (feet, shoes: between
+   ``floor_clearance`` and ``ground_tolerance``) join the cluster whose cells they
+   are within one voxel of, so a removed person keeps their feet.
+
+The result, :class:`ScanClusters`, carries per-point labels and per-cluster
+statistics (centroid, axis-aligned extent in the LiDAR frame, point counts).
+:func:`cluster_scan` keeps the last result, so the tracker and the moving-object
+filter cluster each scan only once when they share parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ..providers import Option
+
+__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "fit_ground_plane"]
+
+#: Options of the clustering, declared by both the tracker and the moving-object filter.
+CLUSTER_OPTIONS: tuple[Option, ...] = (
+    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the scan is clustered on, m",
+           min=0.01),
+    Option("cluster_tolerance", float, 0.25,
+           "cells closer than this belong to one cluster (single linkage), m", min=0.01),
+    Option("min_range", float, 0.4, "points closer than this (x/y) to the sensor are ignored (robot body), m",
+           min=0.0),
+    Option("max_range", float, 25.0, "points farther than this (x/y) are not clustered, m", min=0.5),
+    Option("fit_ground", bool, True, "fit the floor plane to every scan (false: a flat floor at ground_height)"),
+    Option("ground_height", float, -0.5, "height of the floor in the LiDAR frame when fit_ground is false, m"),
+    Option("ground_radius", float, 10.0, "the floor plane is fitted to the points within this radius, m",
+           min=1.0),
+    Option("ground_tolerance", float, 0.15, "points less than this above the floor are ground, m", min=0.0),
+    Option("floor_clearance", float, 0.04,
+           "low points (feet) above this join the cluster right above them, m", min=0.0),
+    Option("max_height", float, 2.3, "points more than this above the floor (ceiling) are left out, m",
+           min=0.1),
+)
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    """Parameters of :func:`cluster_scan` (see :data:`CLUSTER_OPTIONS`)."""
+
+    voxel_size: float = 0.1
+    cluster_tolerance: float = 0.25
+    min_range: float = 0.4
+    max_range: float = 25.0
+    fit_ground: bool = True
+    ground_height: float = -0.5
+    ground_radius: float = 10.0
+    ground_tolerance: float = 0.15
+    floor_clearance: float = 0.04
+    max_height: float = 2.3
+
+    @classmethod
+    def from_options(cls, options: dict) -> "ClusterParams":
+        """The clustering parameters out of a stage's option dict (other keys are ignored)."""
+        names = cls.__dataclass_fields__.keys()
+        return cls(**{name: (bool(options[name]) if name == "fit_ground" else float(options[name]))
+                      for name in names if name in options})
+
+
+@dataclass
+class ScanClusters:
+    """The clusters of one scan.
+
+    ``labels`` is one int32 per input point: the cluster index, or -1 (ground, out of
+    range, above ``max_height``). Per cluster k: ``centroid[k]`` (mean of its points,
+    LiDAR frame), ``minimum[k]``/``maximum[k]`` (axis-aligned bounds), ``counts[k]``
+    (points). ``height_above_ground`` is N float32 (nan outside the crop).
+    ``ground`` is the fitted plane ``(a, b, c)`` with ``z = a x + b y + c``.
+    """
+
+    labels: np.ndarray
+    centroid: np.ndarray
+    minimum: np.ndarray
+    maximum: np.ndarray
+    counts: np.ndarray
+    height_above_ground: np.ndarray
+    ground: tuple[float, float, float]
+    _order: np.ndarray | None = None
+    _starts: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    @property
+    def extent(self) -> np.ndarray:
+        """K x 3 size of each cluster's axis-aligned box, m."""
+        return self.maximum - self.minimum
+
+    @property
+    def footprint(self) -> np.ndarray:
+        """K: the larger horizontal side of each cluster's box, m."""
+        extent = self.extent
+        return np.maximum(extent[:, 0], extent[:, 1])
+
+    @property
+    def top(self) -> np.ndarray:
+        """K: height of each cluster's highest point above the floor, m."""
+        a, b, c = self.ground
+        return self.maximum[:, 2] - (a * self.centroid[:, 0] + b * self.centroid[:, 1] + c)
+
+    def members(self, cluster: int) -> np.ndarray:
+        """Sorted int64 indices (into the full scan) of the points of one cluster."""
+        if self._order is None:
+            labelled = np.flatnonzero(self.labels >= 0)
+            order = labelled[np.argsort(self.labels[labelled], kind="stable")]
+            starts = np.searchsorted(self.labels[order], np.arange(len(self) + 1))
+            self._order, self._starts = order.astype(np.int64), starts
+        return self._order[self._starts[cluster]:self._starts[cluster + 1]]
+
+    def members_of(self, clusters) -> np.ndarray:
+        """Sorted unique int64 indices of the points of several clusters."""
+        clusters = list(clusters)
+        if not clusters:
+            return np.empty(0, dtype=np.int64)
+        return np.sort(np.concatenate([self.members(k) for k in clusters]))
+
+
+def fit_ground_plane(points: np.ndarray, *, radius: float = 10.0, band: float = 0.3,
+                     tolerance: float = 0.06) -> tuple[float, float, float]:
+    """Fit the floor ``z = a x + b y + c`` (LiDAR frame) to the lowest surface near the sensor.
+
+    The floor is the lowest large surface: among the points within ``radius`` that
+    are less than ``band`` above the 2nd height percentile (robust to a few returns
+    below the floor), the most populated 2 cm height bin is a first, flat guess; a
+    least-squares plane is then fitted twice to the points within ``tolerance`` of the
+    current plane (walls and people standing on the floor drop out). Falls back to a flat floor at the low
+    percentile when there are too few points.
+    """
+    r2 = points[:, 0] ** 2 + points[:, 1] ** 2
+    near = points[r2 < radius ** 2]
+    if len(near) < 10:
+        near = points
+    if len(near) == 0:
+        return 0.0, 0.0, 0.0
+    z = near[:, 2]
+    low = float(np.percentile(z, 2.0))
+    # First guess: a flat floor at the most populated height among the lowest points
+    # (the floor is a dense horizontal surface; walls spread over all heights).
+    candidates = z[z < low + band]
+    if len(candidates) < 10:
+        return 0.0, 0.0, low
+    counts, edges = np.histogram(candidates, bins=max(1, int(np.ceil(band / 0.02))), range=(low, low + band))
+    peak = int(np.argmax(counts))
+    plane = np.array([0.0, 0.0, 0.5 * (edges[peak] + edges[peak + 1])])
+    for _ in range(2):
+        residual = np.abs(near[:, 0] * plane[0] + near[:, 1] * plane[1] + plane[2] - z)
+        inliers = near[residual < tolerance]
+        if len(inliers) < 10:
+            break
+        plane = _lstsq_plane(inliers)
+    return float(plane[0]), float(plane[1]), float(plane[2])
+
+
+def _lstsq_plane(points: np.ndarray) -> np.ndarray:
+    """Least-squares ``(a, b, c)`` of ``z = a x + b y + c`` through N x 3 points."""
+    points = points.astype(np.float64)
+    design = np.column_stack([points[:, :2], np.ones(len(points))])
+    solution, *_ = np.linalg.lstsq(design, points[:, 2], rcond=None)
+    return solution
+
+
+_cache: dict = {"points": None, "params": None, "result": None}
+
+
+def cluster_scan(points: np.ndarray, params: ClusterParams) -> ScanClusters:
+    """Cluster one scan (N x 3, LiDAR frame); see the module docstring for the steps.
+
+    The last result is kept: calling again with the same array object and the same
+    parameters returns it without recomputing (the tracker and the moving-object
+    filter share one clustering per scan). The cache holds a reference to the array,
+    so an identical id always means the identical scan.
+    """
+    if _cache["points"] is points and _cache["params"] == params:
+        return _cache["result"]
+    result = _cluster(np.asarray(points, dtype=np.float32), params)
+    _cache.update(points=points, params=params, result=result)
+    return result
+
+
+def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
+    n = len(points)
+    labels = np.full(n, -1, dtype=np.int32)
+    height = np.full(n, np.nan, dtype=np.float32)
+    r2 = points[:, 0] ** 2 + points[:, 1] ** 2
+    crop = np.flatnonzero((r2 > p.min_range ** 2) & (r2 < p.max_range ** 2) & np.isfinite(points).all(axis=1))
+    cropped = points[crop]
+    if not p.fit_ground:
+        ground = (0.0, 0.0, float(p.ground_height))
+    else:
+        # Every fourth point is plenty for the column minima and four times cheaper.
+        ground = fit_ground_plane(cropped[::4], radius=p.ground_radius)
+    a, b, c = ground
+    h = cropped[:, 2] - (a * cropped[:, 0] + b * cropped[:, 1] + c)
+    height[crop] = h
+    band = (h > p.ground_tolerance) & (h < p.max_height)
+    band_index = crop[band]
+    empty = ScanClusters(labels, np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)),
+                         np.empty(0, dtype=np.int64), height, ground)
+    if len(band_index) == 0:
+        return empty
+
+    # Ground-plane cells of the band points (one sort gives cells and their statistics).
+    band_points = points[band_index]
+    cells = np.floor(band_points[:, :2] / p.voxel_size).astype(np.int64)
+    keys = cells[:, 0] * 1_000_003 + cells[:, 1]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    is_first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+    starts = np.flatnonzero(is_first)
+    cell_of_sorted = np.cumsum(is_first) - 1
+    ordered = band_points[order]
+    cell_min = np.minimum.reduceat(ordered, starts, axis=0)
+    cell_max = np.maximum.reduceat(ordered, starts, axis=0)
+    cell_sum = np.add.reduceat(ordered.astype(np.float64), starts, axis=0)
+    cell_count = np.diff(np.r_[starts, len(ordered)])
+
+    # Cells closer than the tolerance are linked; clusters are the connected components.
+    cell_xy = (cells[order[starts]] + 0.5) * p.voxel_size
+    tree = cKDTree(cell_xy)
+    pairs = tree.query_pairs(p.cluster_tolerance, output_type="ndarray")
+    n_cells = len(starts)
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
+                       shape=(n_cells, n_cells))
+    n_clusters, cell_label = connected_components(graph, directed=False)
+    labels[band_index[order]] = cell_label[cell_of_sorted]
+
+    # Per-cluster statistics from the cells' (feet joined below do not move boxes).
+    counts = np.bincount(cell_label, cell_count, minlength=n_clusters).astype(np.int64)
+    centroid = np.stack([np.bincount(cell_label, cell_sum[:, axis], minlength=n_clusters)
+                         for axis in range(3)], axis=1) / np.maximum(counts, 1)[:, None]
+    minimum = np.full((n_clusters, 3), np.inf)
+    maximum = np.full((n_clusters, 3), -np.inf)
+    np.minimum.at(minimum, cell_label, cell_min)
+    np.maximum.at(maximum, cell_label, cell_max)
+
+    # Feet and shoes: low points right below a cluster's cells join it.
+    low = crop[(h > p.floor_clearance) & (h <= p.ground_tolerance)]
+    if len(low):
+        distance, nearest = tree.query(points[low, :2], distance_upper_bound=p.voxel_size)
+        near = np.isfinite(distance)
+        labels[low[near]] = cell_label[nearest[near]]
+    return ScanClusters(labels, centroid, minimum, maximum, counts, height, ground)

@@ -1,0 +1,275 @@
+"""Sensor ``kitti``: real shared KITTI/Argoverse data and synthetic folders for the rest."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dynfilter.errors import InputError
+from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
+from dynfilter.plugins import load_registry
+from dynfilter.projection import project_points
+from dynfilter_sensors import kitti_formats
+from dynfilter_sensors.kitti import KittiSensor
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def shared_data() -> Path:
+    root = Path(os.environ.get("DYNFILTER_SHARED", REPO.parent / "shared")) / "data"
+    if not root.is_dir():
+        pytest.skip(f"shared data not found at {root}")
+    return root
+
+
+def make_sensor(**options):
+    entry = load_registry().get("sensor", "kitti")
+    defaults = {o.name: o.default for o in entry.provider.options}
+    return entry.provider.factory(**{**defaults, **options})
+
+
+# -- real data -----------------------------------------------------------------------------------
+
+def test_argoverse_pedestrian_ground_truth_counts(shared_data):
+    sensor = make_sensor(path=shared_data / "argoverse_kitti_peds")
+    assert len(sensor) == 3
+    frame = next(iter(sensor.frames()))
+    truth = frame.ground_truth
+    assert frame.points.dtype == np.float32 and frame.points.shape == (86185, 3)
+    assert len(truth.instance_classes) == 47 and set(truth.instance_classes.values()) == {"person"}
+    ids = truth.point_instance_ids
+    assert ids.shape == (len(frame.points),)
+    assert len(set(np.unique(ids)) - {0}) == 44
+    assert int((ids > 0).sum()) == 715
+    view = frame.camera("front")
+    assert (view.intrinsics.width, view.intrinsics.height) == (616, 514)
+    in_image = project_points(frame.points, view.T_camera_lidar, view.intrinsics).in_image
+    assert int(((ids > 0) & in_image).sum()) == 244
+    # The degenerate Argoverse 2D boxes ("615 y1 615 y2") are not turned into detections.
+    assert 0 < len(truth.detections) < 47
+    for detection in truth.detections:
+        x1, y1, x2, y2 = detection.box
+        assert x2 - x1 >= 1 and y2 - y1 >= 1 and detection.class_name == "person"
+        assert truth.instance_classes[detection.instance_id] == "person"
+
+
+def test_argoverse_person_points_project_into_their_2d_boxes(shared_data):
+    frame = next(iter(make_sensor(path=shared_data / "argoverse_kitti_peds").frames()))
+    view, truth = frame.camera("front"), frame.ground_truth
+    projection = project_points(frame.points, view.T_camera_lidar, view.intrinsics)
+    inside_own_box = total = 0
+    for detection in truth.detections:
+        mask = (truth.point_instance_ids == detection.instance_id) & projection.in_image
+        u, v = projection.uv[mask].T
+        x1, y1, x2, y2 = detection.box
+        inside_own_box += int(((u >= x1 - 3) & (u <= x2 + 3) & (v >= y1 - 3) & (v <= y2 + 3)).sum())
+        total += int(mask.sum())
+    assert total > 50 and inside_own_box / total > 0.9
+
+
+@pytest.mark.parametrize("folder", ["argoverse_kitti_peds", "kitti_raw_traffic"])
+def test_projection_matches_kitti_p2_chain_exactly(shared_data, folder):
+    """dynfilter's pinhole projection of T_camera_lidar equals KITTI's P2 · R0_rect · Tr_velo_to_cam."""
+    sensor = make_sensor(path=shared_data / folder)
+    frame = next(iter(sensor.frames()))
+    calibration = sensor.calibrations[0]
+    view = frame.cameras[0]
+    projection = project_points(frame.points, view.T_camera_lidar, view.intrinsics)
+    homogeneous = np.c_[frame.points.astype(np.float64), np.ones(len(frame.points))]
+    image_points = homogeneous @ (calibration.P2 @ calibration.T_cam0_velo).T
+    in_front = image_points[:, 2] > 1.0
+    uv_kitti = image_points[in_front, :2] / image_points[in_front, 2:] + 0.5  # centre -> edge convention
+    in_image = projection.in_image[in_front]
+    assert in_image.sum() > 1000
+    # float32 points: agreement to a thousandth of a pixel inside the image.
+    assert np.abs(uv_kitti[in_image] - projection.uv[in_front][in_image]).max() < 2e-3
+
+
+def test_kitti_raw_layout(shared_data):
+    sensor = make_sensor(path=shared_data / "kitti_raw_traffic")
+    assert len(sensor) == 20
+    # P2 has a translation column: t = K^-1 P2[:, 3], about 6 cm along rectified x.
+    tz = 2.745884e-03
+    assert sensor.calibrations[0].T_cam2_cam0[:3, 3] == pytest.approx(
+        [(44.85728 - 609.5593 * tz) / 721.5377, (0.2163791 - 172.854 * tz) / 721.5377, tz], abs=1e-12)
+    frames = list(sensor.frames())
+    assert [f.index for f in frames] == list(range(20))
+    assert all(f.ground_truth is None for f in frames)
+    assert frames[0].cameras[0].image.shape == (375, 1242, 3)
+    assert np.allclose(np.diff([f.timestamp for f in frames]), 0.1)
+    assert all(len(f.points) > 70000 and f.intensity.shape == (len(f.points),) for f in frames)
+
+
+def test_open_path_recognises_kitti_folders(shared_data):
+    provider = load_registry().get("sensor", "kitti").provider
+    assert provider.open_path(shared_data / "argoverse_kitti_peds") == {"path": str(shared_data / "argoverse_kitti_peds")}
+    assert provider.open_path(shared_data / "kitti_raw_traffic") is not None
+    assert provider.open_path(shared_data / "kitti_tracking_mini") is None
+    assert provider.open_path(shared_data / "coco_person") is None
+
+
+def test_folder_without_lidar_is_a_clear_error(shared_data):
+    with pytest.raises(InputError, match="velodyne"):
+        make_sensor(path=shared_data / "kitti_tracking_mini")
+
+
+def test_tracking_labels_of_the_shared_sequence(shared_data):
+    labels = kitti_formats.read_tracking_labels(shared_data / "kitti_tracking_mini" / "label_02" / "0016.txt")
+    pedestrians = [label for label in labels[2] if label.is_person(("pedestrian",))]
+    assert len(pedestrians) == 8 and all(label.has_valid_box_2d for label in pedestrians)
+    assert len([label for label in labels[2] if label.is_person()]) == 9  # and one cyclist
+    calibration = kitti_formats.read_calibration(shared_data / "kitti_tracking_mini" / "calib" / "0016.txt")
+    assert calibration.fx == pytest.approx(707.0493)  # 0016 has its own calibration
+
+
+# -- synthetic folders ---------------------------------------------------------------------------
+
+TR = make_transform(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), [0.1, -0.2, -0.3])
+P2 = np.array([[500.0, 0.0, 320.0, 30.0], [0.0, 500.0, 240.0, 0.5], [0.0, 0.0, 1.0, 0.002]])
+
+
+def _row(matrix) -> str:
+    return " ".join(f"{v:.12e}" for v in np.asarray(matrix).ravel())
+
+
+def write_kitti_folder(root: Path, count: int = 4, *, style: str = "odometry", images: bool = True,
+                       depth: bool = False, labels: bool = False) -> list[np.ndarray]:
+    """A small KITTI folder; returns the scans written."""
+    rng = np.random.default_rng(3)
+    (root / "velodyne").mkdir(parents=True)
+    scans = []
+    for index in range(count):
+        points = rng.uniform([2, -5, -1], [20, 5, 2], size=(500 + index, 3)).astype(np.float32)
+        records = np.c_[points, rng.uniform(0, 1, len(points))].astype(np.float32)
+        records.tofile(root / "velodyne" / f"{index:06d}.bin")
+        scans.append(points)
+        if images:
+            (root / "image_2").mkdir(exist_ok=True)
+            image = np.full((480, 640, 3), (10 * index, 50, 200), dtype=np.uint8)  # RGB
+            cv2.imwrite(str(root / "image_2" / f"{index:06d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        if depth:
+            (root / "depth_2").mkdir(exist_ok=True)
+            depth_mm = np.full((480, 640), 1000 + index, dtype=np.uint16)
+            cv2.imwrite(str(root / "depth_2" / f"{index:06d}.png"), depth_mm)
+        if labels:
+            (root / "label_2").mkdir(exist_ok=True)
+            # A pedestrian 10 m in front of the LiDAR: velo (10, 0, 0) -> cam0 via TR.
+            x, y, z = transform_points(TR, np.array([[10.0, 0.0, -1.0]]))[0]
+            (root / "label_2" / f"{index:06d}.txt").write_text(
+                f"pedestrian 0 0 0 300 200 340 300 1.8 0.6 0.6 {x} {y} {z} 0\n"
+                f"Car 0 0 0 0 0 50 50 1.5 1.6 4.0 {x} {y} {z + 5} 0\n"
+                f"Cyclist 0 0 0 0 200 0 300 1.7 0.6 1.8 {x + 3} {y} {z} 0\n")
+    if style == "odometry":
+        (root / "calib.txt").write_text("".join(f"P{i}: {_row(P2)}\n" for i in range(4)) + f"Tr: {_row(TR[:3])}\n")
+    else:
+        (root / "calib.txt").write_text(f"P2: {_row(P2)}\nR0_rect: {_row(np.eye(3))}\nTr_velo_to_cam: {_row(TR[:3])}\n")
+    return scans
+
+
+def test_poses_odometry_times_and_depth(tmp_path):
+    count = 4
+    scans = write_kitti_folder(tmp_path, count, depth=True)
+    # Ground-truth LiDAR motion: 1 m forward and 0.1 rad left per frame, starting off the origin.
+    lidar_poses = [yaw_transform(1.0 * k, 0.2 * k, 0.1 * k) for k in range(count)]
+    start = yaw_transform(5.0, -3.0, 0.7)
+    camera_poses = [TR @ start @ pose @ invert(TR) for pose in lidar_poses]
+    (tmp_path / "poses.txt").write_text("".join(_row(p[:3]) + "\n" for p in camera_poses))
+    odometry_poses = [yaw_transform(1.05 * k, 0.2 * k, 0.1 * k) for k in range(count)]
+    (tmp_path / "odometry.txt").write_text("".join(_row((TR @ p @ invert(TR))[:3]) + "\n" for p in odometry_poses))
+    (tmp_path / "times.txt").write_text("".join(f"{0.5 + 0.1037 * k:.6f}\n" for k in range(count)))
+
+    sensor = make_sensor(path=tmp_path)
+    frames = list(sensor.frames())
+    assert len(frames) == len(sensor) == count
+    for k, frame in enumerate(frames):
+        assert np.allclose(frame.ground_truth.pose, lidar_poses[k], atol=1e-9)
+        assert np.allclose(frame.odometry, odometry_poses[k], atol=1e-9)
+        assert frame.timestamp == pytest.approx(0.5 + 0.1037 * k)
+        assert np.array_equal(frame.points, scans[k])
+        view = frame.camera("front")
+        assert view.image[0, 0].tolist() == [10 * k, 50, 200]  # RGB, not BGR
+        assert view.depth.dtype == np.float32 and view.depth[5, 5] == pytest.approx((1000 + k) / 1000)
+        assert (view.intrinsics.fx, view.intrinsics.cx, view.intrinsics.width) == (500.0, 320.0, 640)
+    assert np.allclose(frames[0].ground_truth.pose, np.eye(4))
+
+
+def test_synthetic_labels_points_in_box_and_detections(tmp_path):
+    write_kitti_folder(tmp_path, 1, style="tracking", labels=True)
+    points = np.array([[10.0, 0.0, -0.5], [10.0, 0.2, 0.5], [10.0, 0.0, 1.5], [10.0, -3.5, -0.5],
+                       [10.0, 1.0, 0.0], [5.0, 0.0, 0.0]], dtype=np.float32)
+    np.c_[points, np.zeros(len(points))].astype(np.float32).tofile(tmp_path / "velodyne" / "000000.bin")
+    frame = next(iter(make_sensor(path=tmp_path).frames()))
+    truth = frame.ground_truth
+    # pedestrian = id 1 (box 1.8 m tall from z=-1), cyclist = id 2 (3 m to the right); the car is not a person.
+    assert truth.instance_classes == {1: "person", 2: "person"}
+    assert truth.point_instance_ids.tolist() == [1, 1, 0, 2, 0, 0]
+    # The cyclist's 2D box "0 200 0 300" is degenerate: only the pedestrian's becomes a detection.
+    assert [(d.instance_id, d.box) for d in truth.detections] == [(1, (300.0, 200.0, 340.0, 300.0))]
+
+
+def test_corrupt_frame_mid_sequence_is_skipped_and_logged(tmp_path, caplog):
+    write_kitti_folder(tmp_path, 4)
+    bad = tmp_path / "velodyne" / "000002.bin"
+    bad.write_bytes(bad.read_bytes()[:-6])
+    sensor = make_sensor(path=tmp_path)
+    with caplog.at_level(logging.WARNING, logger="dynfilter.sensors"):
+        indices = [frame.index for frame in sensor.frames()]
+    assert indices == [0, 1, 3]
+    assert len(sensor.skipped) == 1 and sensor.skipped[0][0] == 2
+    assert "000002.bin" in sensor.skipped[0][1] and "truncated" in sensor.skipped[0][1]
+    assert "000002.bin" in caplog.text
+    strict = make_sensor(path=tmp_path, on_corrupt_frame="error")
+    with pytest.raises(InputError, match="truncated"):
+        list(strict.frames())
+
+
+def test_single_truncated_scan_is_an_error(tmp_path):
+    write_kitti_folder(tmp_path, 1)
+    bad = tmp_path / "velodyne" / "000000.bin"
+    bad.write_bytes(bad.read_bytes()[:-3])
+    with pytest.raises(InputError, match=r"000000\.bin.*truncated"):
+        list(make_sensor(path=tmp_path).frames())
+
+
+@pytest.mark.parametrize("calib_text, message", [
+    ("P2: {p2}\nR0_rect: {r0}\n", "missing 'Tr_velo_to_cam'"),
+    ("P2: {p2}\nR0_rect: {r0}\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1\n", "'Tr_velo_to_cam' has 11 values, expected 12"),
+    ("P2: 1 2 3\nTr: {tr}\n", "'P2' has 3 values, expected 12"),
+    ("R0_rect: {r0}\nTr: {tr}\n", "missing 'P2'"),
+])
+def test_bad_calibration_is_a_clear_error(tmp_path, calib_text, message):
+    write_kitti_folder(tmp_path, 2)
+    (tmp_path / "calib.txt").write_text(calib_text.format(p2=_row(P2), r0=_row(np.eye(3)), tr=_row(TR[:3])))
+    with pytest.raises(InputError, match=message) as error:
+        make_sensor(path=tmp_path)
+    assert "calib.txt" in str(error.value)
+
+
+def test_image_and_scan_counts_that_differ(tmp_path):
+    write_kitti_folder(tmp_path, 3)
+    (tmp_path / "image_2" / "000001.png").unlink()
+    with pytest.raises(InputError, match=r"2 image files for 3 scans.*missing 000001"):
+        make_sensor(path=tmp_path)
+
+
+def test_pose_count_must_match(tmp_path):
+    write_kitti_folder(tmp_path, 3)
+    (tmp_path / "poses.txt").write_text(_row(np.eye(4)[:3]) + "\n")
+    with pytest.raises(InputError, match=r"poses.txt: 1 poses for 3 scans"):
+        make_sensor(path=tmp_path)
+
+
+def test_per_frame_calibration_folder_must_cover_every_scan(tmp_path):
+    write_kitti_folder(tmp_path, 2)
+    (tmp_path / "calib.txt").unlink()
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "calib" / "000000.txt").write_text(f"P2: {_row(P2)}\nR0_rect: {_row(np.eye(3))}\n"
+                                                   f"Tr_velo_to_cam: {_row(TR[:3])}\n")
+    with pytest.raises(InputError, match="no calibration for 1 scans.*000001.txt"):
+        make_sensor(path=tmp_path)
