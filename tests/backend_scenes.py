@@ -56,6 +56,19 @@ def corridor_mesh() -> o3d.geometry.TriangleMesh:
     for x, y, sx, sy, sz in ((3.3, 0.9, 0.3, 0.3, 2.6), (8.6, -0.95, 0.25, 0.25, 2.6), (13.2, 0.8, 0.6, 0.4, 0.8),
                              (16.7, -0.9, 0.3, 0.3, 2.6), (20.4, 0.7, 0.5, 0.5, 1.1), (25.5, -0.8, 0.4, 0.4, 0.6)):
         parts.append(_box(x, y - sy / 2, z0, x + sx, y + sy / 2, z0 + sz))
+    # Clutter against the walls (cabinets, bins, radiators) and beams across the
+    # ceiling: the edges that fix the position along the corridor.
+    rng = np.random.default_rng(7)
+    x = -2.0
+    while x < 28.5:
+        side = rng.choice([-1.0, 1.0])
+        depth, length, tall = rng.uniform(0.15, 0.45), rng.uniform(0.2, 0.8), rng.uniform(0.3, 1.9)
+        y_wall = side * half
+        parts.append(_box(x, min(y_wall, y_wall - side * depth), z0, x + length,
+                          max(y_wall, y_wall - side * depth), z0 + tall))
+        x += rng.uniform(0.6, 1.6)
+    for beam in (1.5, 4.8, 7.1, 10.9, 13.4, 17.2, 19.5, 23.3, 26.1):
+        parts.append(_box(beam, -half, z0 + height - 0.35, beam + 0.25, half, z0 + height))
     mesh = o3d.geometry.TriangleMesh()
     for part in parts:
         mesh += part

@@ -1,1 +1,149 @@
-"""(not yet written)"""
+"""Backend ``kiss-icp``: KISS-ICP 1.x (Vizzo et al. 2023) on the ``kiss-icp`` package.
+
+What runs is KISS-ICP's own pipeline pieces (``kiss_icp.preprocess``, ``.voxelization``,
+``.threshold``, ``.registration``, ``.mapping``, configured through
+``kiss_icp.config.KISSConfig``) in the order of ``kiss_icp.kiss_icp.KissICP.register_frame``,
+with one change: the prediction.
+
+Odometry prior
+    ``KissICP.register_frame`` predicts the pose with its constant-velocity model
+    (``last_pose @ last_delta``) and exposes no way to pass another guess. This
+    backend therefore repeats that method's five steps itself and, when the pipeline
+    gives a motion prior ``T_prev_curr``, uses it instead of ``last_delta`` both as
+    the initial guess (``last_pose @ T_prev_curr``) and as the motion deskewing uses.
+    Without a prior (``use_prior = false`` or no odometry) it is exactly KISS-ICP's
+    constant-velocity model. The adaptive threshold is fed the deviation of the
+    result from whichever prediction was used, as in KISS-ICP.
+
+Per-point times
+    ``point_times`` (seconds relative to the scan's timestamp) go to KISS-ICP's
+    deskewing unchanged: the library normalises them itself to [0, 1] with the
+    scan's min and max, and deskews every point to the time of the *latest* point,
+    assuming the sweep spans the motion since the previous scan. The returned pose
+    is therefore the LiDAR pose at the end of the sweep. Without times (or with
+    ``deskew = false``) nothing is deskewed.
+
+Map
+    KISS-ICP's local map only keeps points within ``max_range`` of the robot (it is
+    a registration target, not a map), so by default (``map_source =
+    "accumulated"``) ``map_points`` is our bounded :class:`~._common.AccumulatedMap`
+    of every deskewed, range-filtered scan at its KISS-ICP pose -- a map of the
+    whole run, comparable to the other backends'. ``map_source = "local"`` exports
+    KISS-ICP's local map instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import UserError
+from dynfilter.geometry import invert
+
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times
+
+__all__ = ["KissICPBackend"]
+
+NAME = "kiss-icp"
+
+
+class KissICPBackend:
+    """KISS-ICP scan-to-local-map odometry, with the wheel odometry as its prediction."""
+
+    def __init__(self, *, voxel_size: float = 0.25, max_range: float = 30.0, min_range: float = 0.3,
+                 deskew: bool = True, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
+                 max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
+                 num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
+                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+        try:
+            from kiss_icp.config import KISSConfig
+            from kiss_icp.mapping import get_voxel_hash_map
+            from kiss_icp.preprocess import get_preprocessor
+            from kiss_icp.registration import get_registration
+            from kiss_icp.threshold import get_threshold_estimator
+            from kiss_icp.voxelization import voxel_down_sample
+        except ImportError as error:  # pragma: no cover - kiss-icp is a dependency
+            raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})")
+        config = KISSConfig()
+        config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
+        config.mapping.voxel_size = voxel_size
+        config.mapping.max_points_per_voxel = max_points_per_voxel
+        config.registration.max_num_iterations = max_num_iterations
+        config.registration.convergence_criterion = convergence_criterion
+        config.registration.max_num_threads = num_threads
+        config.adaptive_threshold.initial_threshold = initial_threshold
+        config.adaptive_threshold.min_motion_th = min_motion_th
+        config.adaptive_threshold.fixed_threshold = fixed_threshold if fixed_threshold > 0 else None
+        self.config = config
+        self._voxel_down_sample = voxel_down_sample
+        self._preprocessor = get_preprocessor(config)
+        self._threshold = get_threshold_estimator(config)
+        self._registration = get_registration(config)
+        self.local_map = get_voxel_hash_map(config)
+        self._use_prior = use_prior
+        self._map_source = map_source
+        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._last_pose = np.eye(4)
+        self._last_delta = np.eye(4)
+        self._first = True
+
+    def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
+        points = check_scan(points, NAME)
+        times = check_times(point_times, len(points), NAME)
+        prior = check_prior(motion_prior, NAME) if self._use_prior else None
+        # The first scan defines the map frame: no motion since "before".
+        delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
+        frame = self._preprocessor.preprocess(points.astype(np.float64),
+                                              np.empty(0) if times is None else times, delta)
+        voxel_size = self.config.mapping.voxel_size
+        frame_downsample = self._voxel_down_sample(frame, voxel_size * 0.5)
+        source = self._voxel_down_sample(frame_downsample, voxel_size * 1.5)
+        sigma = self._threshold.get_threshold()
+        initial_guess = self._last_pose @ delta
+        if self._first or self.local_map.empty():
+            new_pose = initial_guess  # nothing to register against yet
+        else:
+            new_pose = self._registration.align_points_to_map(
+                points=source, voxel_map=self.local_map, initial_guess=initial_guess,
+                max_correspondance_distance=3 * sigma, kernel=sigma)
+            self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
+        self.local_map.update(frame_downsample, new_pose)
+        self._last_delta = invert(self._last_pose) @ new_pose
+        self._last_pose = np.asarray(new_pose, dtype=np.float64)
+        self._first = False
+        if self._map_source == "accumulated":
+            self._map.add(frame.astype(np.float32), self._last_pose)
+        return self._last_pose.copy()
+
+    def map_points(self) -> np.ndarray:
+        if self._map_source == "local":
+            return np.asarray(self.local_map.point_cloud(), dtype=np.float32).reshape(-1, 3)
+        return self._map.points()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "backend", NAME, KissICPBackend,
+        "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction",
+        (Option("voxel_size", float, 0.25, "KISS-ICP voxel size (local map and downsampling), m", min=0.01),
+         Option("max_range", float, 30.0, "points farther away are dropped; also the local map's radius, m",
+                min=0.1),
+         Option("min_range", float, 0.3, "points closer are dropped (the robot itself), m", min=0.0),
+         Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
+         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
+         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the adaptive threshold, m",
+                min=0.0),
+         Option("fixed_threshold", float, 0.0, "a fixed correspondence threshold instead of the adaptive one, m "
+                "(0: adaptive)", min=0.0),
+         Option("max_points_per_voxel", int, 20, "points per voxel of KISS-ICP's local map", min=1),
+         Option("max_num_iterations", int, 500, "ICP iteration limit", min=1),
+         Option("convergence_criterion", float, 1e-4, "ICP stops when an update is smaller than this", min=0.0),
+         Option("num_threads", int, 1, "threads for registration (0: automatic)", min=0),
+         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
+         Option("map_source", str, "accumulated",
+                "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
+                choices=("accumulated", "local")))
+        + MAP_OPTIONS,
+    )]

@@ -1,1 +1,287 @@
-"""(not yet written)"""
+"""Backend ``open3d``: Open3D registration, scan to local map, with optional pose-graph loop closure.
+
+Front end (odometry)
+    Each scan is registered against a voxelized local map (``local_map_voxel_size``,
+    only points within ``local_map_radius`` of the robot are kept, so it is
+    bounded) with Open3D's point-to-plane ICP or generalized ICP (``method``),
+    coarse to fine over ``voxel_sizes`` (each level: scan and local map downsampled
+    to that voxel, correspondences up to ``correspondence_factor`` voxels). The
+    initial guess is the previous pose times the odometry prior, or times the last
+    estimated motion (constant velocity) without a prior.
+
+Back end (``loop_closure = true``)
+    A keyframe is made every ``keyframe_distance`` metres (or ``keyframe_angle_deg``)
+    and becomes a node of an ``o3d.pipelines.registration.PoseGraph``; consecutive
+    keyframes are joined by odometry edges, each with the information matrix of its
+    two clouds. The scans between two keyframes are merged into the earlier
+    keyframe's submap. When a keyframe is made, old keyframes (at least
+    ``loop_min_gap`` keyframes back) within ``loop_search_radius`` are loop
+    candidates; a candidate is verified by ICP of the two submaps and accepted when
+    its fitness reaches ``loop_min_fitness``. Accepted loops trigger
+    ``global_optimization`` (Levenberg-Marquardt, edge pruning); the front end is
+    then moved onto the optimised graph, so poses returned by ``register`` are the
+    optimised ones at that time, and ``map_points`` rebuilds the map from the
+    submaps at their optimised keyframe poses.
+
+Without loop closure the map is every scan at its front-end pose
+(:class:`~._common.AccumulatedMap`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import UserError
+from dynfilter.geometry import invert, rotation_angle_deg, transform_points
+from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
+
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+
+__all__ = ["Open3DBackend"]
+
+NAME = "open3d"
+reg = o3d.pipelines.registration
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+
+
+class _Keyframe:
+    """A pose-graph node: its pose, its submap (keyframe frame) and a cloud for loop checks."""
+
+    __slots__ = ("pose", "submap", "_check_cloud")
+
+    def __init__(self, pose: np.ndarray, voxel_size: float):
+        self.pose = pose
+        self.submap = VoxelMap(voxel_size)
+        self._check_cloud = None
+
+    def check_cloud(self, voxel_size: float) -> o3d.geometry.PointCloud:
+        if self._check_cloud is None:
+            cloud = _cloud(self.submap.points()).voxel_down_sample(voxel_size)
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 3, max_nn=20))
+            self._check_cloud = cloud
+        return self._check_cloud
+
+
+class Open3DBackend:
+    """Scan-to-local-map ICP/GICP (multi-scale) with an optional pose graph."""
+
+    def __init__(self, *, method: str = "point-to-plane", voxel_sizes: list[float] | None = None,
+                 correspondence_factor: float = 3.0, max_iterations: int = 20,
+                 local_map_voxel_size: float = 0.1, local_map_radius: float = 25.0,
+                 max_range: float = 30.0, min_range: float = 0.3,
+                 loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
+                 loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
+                 loop_voxel_size: float = 0.2,
+                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+        self.method = method
+        self.voxel_sizes = sorted(voxel_sizes or [0.4, 0.2, 0.1], reverse=True)  # coarse to fine
+        if any(v <= 0 for v in self.voxel_sizes):
+            raise UserError(f"backend {NAME!r}: voxel_sizes must be positive, got {self.voxel_sizes}")
+        self.correspondence_factor = correspondence_factor
+        self.max_iterations = max_iterations
+        self.local_map_voxel_size = local_map_voxel_size
+        self.local_map_radius = local_map_radius
+        self.max_range, self.min_range = max_range, min_range
+        self.loop_closure = loop_closure
+        self.keyframe_distance, self.keyframe_angle_deg = keyframe_distance, keyframe_angle_deg
+        self.loop_search_radius, self.loop_min_gap = loop_search_radius, loop_min_gap
+        self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
+        self.map_voxel_size = map_voxel_size
+        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._map_stale = False
+        self._local = np.empty((0, 3), dtype=np.float32)  # map frame
+        self._pose: np.ndarray | None = None
+        self._last_motion = np.eye(4)
+        self._keyframes: list[_Keyframe] = []
+        self._graph = reg.PoseGraph()
+        #: Accepted loop closures as (old keyframe, new keyframe) indices.
+        self.loops: list[tuple[int, int]] = []
+        self.last_fitness = float("nan")
+
+    # ---- front end -------------------------------------------------------------------
+
+    def _estimation(self):
+        if self.method == "gicp":
+            return reg.TransformationEstimationForGeneralizedICP()
+        return reg.TransformationEstimationPointToPlane()
+
+    def _prepare(self, points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+        cloud = _cloud(points).voxel_down_sample(voxel)
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=20)
+        if self.method == "gicp":
+            cloud.estimate_covariances(search)
+        else:
+            cloud.estimate_normals(search)
+        return cloud
+
+    def _register_to_local_map(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        transform = guess
+        criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                              max_iteration=self.max_iterations)
+        for voxel in self.voxel_sizes:
+            source = self._prepare(points, voxel)
+            target = self._prepare(self._local, max(voxel, self.local_map_voxel_size))
+            if len(source.points) < 10 or len(target.points) < 10:
+                continue
+            distance = self.correspondence_factor * voxel
+            if self.method == "gicp":
+                result = reg.registration_generalized_icp(source, target, distance, transform,
+                                                          self._estimation(), criteria)
+            else:
+                result = reg.registration_icp(source, target, distance, transform, self._estimation(), criteria)
+            if result.fitness > 0:
+                transform, self.last_fitness = result.transformation, result.fitness
+        return np.asarray(transform, dtype=np.float64)
+
+    def _update_local_map(self, points: np.ndarray, pose: np.ndarray) -> None:
+        new = transform_points(pose, points[voxel_downsample_indices(points, self.local_map_voxel_size)])
+        merged = np.concatenate([self._local, new])
+        merged = merged[voxel_downsample_indices(merged, self.local_map_voxel_size)]
+        near = np.linalg.norm(merged - pose[:3, 3].astype(np.float32), axis=1) <= self.local_map_radius
+        self._local = merged[near]
+
+    # ---- back end --------------------------------------------------------------------
+
+    def _needs_keyframe(self, pose: np.ndarray) -> bool:
+        if not self._keyframes:
+            return True
+        relative = invert(self._keyframes[-1].pose) @ pose
+        return (np.linalg.norm(relative[:3, 3]) >= self.keyframe_distance
+                or rotation_angle_deg(relative) >= self.keyframe_angle_deg)
+
+    def _add_keyframe(self, pose: np.ndarray) -> None:
+        keyframe = _Keyframe(pose.copy(), self.map_voxel_size)
+        self._graph.nodes.append(reg.PoseGraphNode(pose.copy()))
+        if self._keyframes:
+            previous = self._keyframes[-1]
+            index = len(self._keyframes)
+            edge = invert(pose) @ previous.pose  # T_new_previous: previous node -> new node
+            self._graph.edges.append(reg.PoseGraphEdge(index - 1, index, edge, self._odometry_information(previous),
+                                                       uncertain=False))
+        self._keyframes.append(keyframe)
+
+    def _odometry_information(self, keyframe: _Keyframe) -> np.ndarray:
+        cloud = keyframe.check_cloud(self.loop_voxel_size)
+        if len(cloud.points) < 10:
+            return np.eye(6)
+        return reg.get_information_matrix_from_point_clouds(cloud, cloud, self.loop_voxel_size * 1.5, np.eye(4))
+
+    def _close_loops(self) -> bool:
+        """Look for loops from the newest completed keyframe; optimise the graph when one is found."""
+        if len(self._keyframes) < self.loop_min_gap + 2:
+            return False
+        new_index = len(self._keyframes) - 2  # its submap is complete
+        new = self._keyframes[new_index]
+        positions = np.array([k.pose[:3, 3] for k in self._keyframes[: new_index - self.loop_min_gap + 1]])
+        if len(positions) == 0:
+            return False
+        distance = np.linalg.norm(positions - new.pose[:3, 3], axis=1)
+        found = False
+        source = new.check_cloud(self.loop_voxel_size)
+        for old_index in np.argsort(distance)[:3]:
+            if distance[old_index] > self.loop_search_radius:
+                break
+            old = self._keyframes[old_index]
+            target = old.check_cloud(self.loop_voxel_size)
+            guess = invert(old.pose) @ new.pose  # T_old_new
+            result = reg.registration_icp(source, target, self.loop_voxel_size * 3, guess,
+                                          reg.TransformationEstimationPointToPlane(),
+                                          reg.ICPConvergenceCriteria(max_iteration=50))
+            result = reg.registration_icp(source, target, self.loop_voxel_size * 1.5, result.transformation,
+                                          reg.TransformationEstimationPointToPlane(),
+                                          reg.ICPConvergenceCriteria(max_iteration=30))
+            if result.fitness < self.loop_min_fitness:
+                continue
+            information = reg.get_information_matrix_from_point_clouds(
+                source, target, self.loop_voxel_size * 1.5, result.transformation)
+            self._graph.edges.append(reg.PoseGraphEdge(int(new_index), int(old_index), result.transformation,
+                                                       information, uncertain=True))
+            self.loops.append((int(old_index), int(new_index)))
+            found = True
+        if found:
+            self._optimise()
+        return found
+
+    def _optimise(self) -> None:
+        option = reg.GlobalOptimizationOption(max_correspondence_distance=self.loop_voxel_size * 1.5,
+                                              edge_prune_threshold=0.25, preference_loop_closure=1.0,
+                                              reference_node=0)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            reg.global_optimization(self._graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                                    reg.GlobalOptimizationConvergenceCriteria(), option)
+        latest = self._keyframes[-1]
+        optimised_latest = np.asarray(self._graph.nodes[-1].pose)
+        correction = optimised_latest @ invert(latest.pose)  # moves the front end onto the graph
+        for keyframe, node in zip(self._keyframes, self._graph.nodes):
+            keyframe.pose = np.asarray(node.pose).copy()
+        self._pose = correction @ self._pose
+        self._local = transform_points(correction, self._local)
+        self._map_stale = True
+
+    # ---- Backend interface -------------------------------------------------------------
+
+    def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
+        points = check_scan(points, NAME)
+        prior = check_prior(motion_prior, NAME)
+        distance = np.linalg.norm(points, axis=1)
+        points = points[(distance >= self.min_range) & (distance <= self.max_range)]
+        if self._pose is None:
+            pose = np.eye(4)
+        else:
+            guess = self._pose @ (prior if prior is not None else self._last_motion)
+            pose = self._register_to_local_map(points, guess) if len(points) >= 10 else guess
+            self._last_motion = invert(self._pose) @ pose
+        self._pose = pose
+        self._update_local_map(points, pose)
+        if self.loop_closure:
+            if self._needs_keyframe(pose):
+                self._add_keyframe(pose)
+                self._close_loops()
+            keyframe = self._keyframes[-1]
+            keyframe.submap.insert(transform_points(invert(keyframe.pose) @ self._pose, points))
+            keyframe._check_cloud = None
+        if not self._map_stale:
+            self._map.add(points, self._pose)
+        return self._pose.copy()
+
+    def map_points(self) -> np.ndarray:
+        if self._map_stale:  # loops moved the keyframes: rebuild from the submaps
+            self._map.clear()
+            for keyframe in self._keyframes:
+                self._map.add_map_points(transform_points(keyframe.pose, keyframe.submap.points()),
+                                         keyframe.pose[:3, 3])
+            self._map_stale = False
+        return self._map.points()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "backend", NAME, Open3DBackend,
+        "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
+        (Option("method", str, "point-to-plane", "registration error", choices=("point-to-plane", "gicp")),
+         Option("voxel_sizes", list[float], [0.4, 0.2, 0.1], "voxel sizes of the multi-scale registration, m "
+                "(coarse to fine)"),
+         Option("correspondence_factor", float, 3.0, "max correspondence distance, in voxels of the level",
+                min=0.1),
+         Option("max_iterations", int, 20, "ICP iterations per level", min=1),
+         Option("local_map_voxel_size", float, 0.1, "voxel size of the local map, m", min=0.01),
+         Option("local_map_radius", float, 25.0, "local map keeps points within this radius of the robot, m",
+                min=1.0),
+         Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
+         Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
+         Option("loop_closure", bool, False, "keyframe pose graph with loop closure (SLAM, not only odometry)"),
+         Option("keyframe_distance", float, 1.0, "a keyframe every this many metres", min=0.01),
+         Option("keyframe_angle_deg", float, 15.0, "... or every this many degrees of rotation", min=0.1),
+         Option("loop_search_radius", float, 3.0, "old keyframes within this distance are loop candidates, m",
+                min=0.0),
+         Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
+         Option("loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0),
+         Option("loop_voxel_size", float, 0.2, "voxel size of the clouds loops are verified with, m", min=0.01))
+        + MAP_OPTIONS,
+    )]

@@ -1,1 +1,129 @@
-"""(not yet written)"""
+"""Backend ``small-gicp``: scan-to-local-map VGICP or GICP on the ``small_gicp`` package (Koide 2024).
+
+Each scan is downsampled and its per-point covariances estimated
+(``small_gicp.preprocess_points``), then aligned to a local map that lives in the
+map frame:
+
+``method = "vgicp"`` (default)
+    the local map is a ``small_gicp.GaussianVoxelMap`` (one Gaussian per
+    ``voxel_resolution`` voxel), aligned with voxelized GICP; voxels not seen for
+    ``lru_horizon`` scans are dropped (small_gicp's LRU), which bounds it.
+``method = "gicp"``
+    the local map is a ``small_gicp.IncrementalVoxelMap`` of points (same LRU);
+    every scan its points get a KD-tree and covariances and are aligned with GICP.
+
+The initial guess is the previous pose times the odometry prior, or times the last
+estimated motion (constant velocity) when there is no prior. The map we export
+accumulates every scan at its pose (:class:`~._common.AccumulatedMap`): the local
+map forgets what is out of sight, a whole-run map should not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import UserError
+from dynfilter.geometry import invert
+
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+
+__all__ = ["SmallGICPBackend"]
+
+NAME = "small-gicp"
+
+
+class SmallGICPBackend:
+    """Scan-to-local-map (V)GICP odometry with the odometry prior as initial guess."""
+
+    def __init__(self, *, method: str = "vgicp", downsampling_resolution: float = 0.1,
+                 voxel_resolution: float = 0.5, max_correspondence_distance: float = 1.0,
+                 num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
+                 min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
+                 num_threads: int = 1, min_inliers: int = 50,
+                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+        try:
+            import small_gicp
+        except ImportError as error:  # pragma: no cover - optional dependency
+            raise UserError(f"backend {NAME!r} needs the small_gicp package: "
+                            f"pip install small_gicp (or dynfilter[extra-backends]) ({error})")
+        self._sg = small_gicp
+        self.method = method
+        self.downsampling_resolution = downsampling_resolution
+        self.max_correspondence_distance = max_correspondence_distance
+        self.num_neighbors = num_neighbors
+        self.max_iterations = max_iterations
+        self.max_range, self.min_range = max_range, min_range
+        self.num_threads = num_threads
+        self.min_inliers = min_inliers
+        if method == "vgicp":
+            self._target = small_gicp.GaussianVoxelMap(voxel_resolution)
+        else:
+            self._target = small_gicp.IncrementalVoxelMap(downsampling_resolution)
+        self._target.set_lru(horizon=lru_horizon, clear_cycle=lru_clear_cycle)
+        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._pose: np.ndarray | None = None
+        self._last_motion = np.eye(4)
+        #: The last small_gicp.RegistrationResult (diagnostics).
+        self.last_result = None
+
+    def _align(self, source, guess: np.ndarray):
+        sg = self._sg
+        common = dict(init_T_target_source=guess, max_correspondence_distance=self.max_correspondence_distance,
+                      num_threads=self.num_threads, max_iterations=self.max_iterations)
+        if self.method == "vgicp":
+            return sg.align(self._target, source, **common)
+        target = sg.PointCloud(np.asarray(self._target.voxel_points())[:, :3])
+        tree = sg.KdTree(target, num_threads=self.num_threads)
+        sg.estimate_covariances(target, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+        return sg.align(target, source, tree, registration_type="GICP", **common)
+
+    def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
+        points = check_scan(points, NAME)
+        prior = check_prior(motion_prior, NAME)
+        distance = np.linalg.norm(points, axis=1)
+        in_range = points[(distance >= self.min_range) & (distance <= self.max_range)]
+        source = None
+        if len(in_range) >= self.num_neighbors:
+            source, _ = self._sg.preprocess_points(in_range.astype(np.float64), self.downsampling_resolution,
+                                                   num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+        if self._pose is None:
+            pose = np.eye(4)
+        else:
+            pose = self._pose @ (prior if prior is not None else self._last_motion)
+            if source is not None and source.size() >= self.min_inliers and self._target.size() > 0:
+                result = self._align(source, pose)
+                self.last_result = result
+                if result.num_inliers >= self.min_inliers:
+                    pose = np.asarray(result.T_target_source, dtype=np.float64)
+            self._last_motion = invert(self._pose) @ pose
+        self._pose = pose
+        if source is not None:
+            self._target.insert(source, pose)
+        self._map.add(in_range, pose)
+        return pose.copy()
+
+    def map_points(self) -> np.ndarray:
+        return self._map.points()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "backend", NAME, SmallGICPBackend,
+        "small_gicp: scan-to-local-map VGICP (or GICP), odometry as initial guess",
+        (Option("method", str, "vgicp", "registration: voxelized GICP on a Gaussian voxel map, or GICP",
+                choices=("vgicp", "gicp")),
+         Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
+         Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
+         Option("max_correspondence_distance", float, 1.0, "pairs farther apart are ignored, m", min=0.0),
+         Option("num_neighbors", int, 10, "neighbours for the covariance of each point", min=3),
+         Option("max_iterations", int, 20, "optimisation iteration limit", min=1),
+         Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
+         Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
+         Option("lru_horizon", int, 100, "local-map voxels unseen for this many scans are dropped", min=1),
+         Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
+         Option("num_threads", int, 1, "threads", min=1),
+         Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1))
+        + MAP_OPTIONS,
+    )]

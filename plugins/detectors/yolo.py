@@ -42,8 +42,8 @@ class Letterbox:
 
     scale_x: float
     scale_y: float
-    dx: float
-    dy: float
+    dx: int
+    dy: int
 
 
 def letterbox(image: np.ndarray, height: int, width: int, *, centred: bool,
@@ -59,7 +59,7 @@ def letterbox(image: np.ndarray, height: int, width: int, *, centred: bool,
     dy = (height - new_h) // 2 if centred else 0
     canvas[dy:dy + new_h, dx:dx + new_w] = resized
     # Boxes map back through the scale actually applied on each axis (rounding).
-    return canvas, Letterbox(new_w / w, new_h / h, float(dx), float(dy))
+    return canvas, Letterbox(new_w / w, new_h / h, dx, dy)
 
 
 @dataclass
@@ -311,8 +311,9 @@ def _class_ids(wanted: list[str], names: list[str]) -> np.ndarray:
     ids = []
     for name in wanted:
         if name not in names:
+            shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
             raise UserError(f"detector yolo: unknown class {name!r}{did_you_mean(name, names)}; "
-                            f"the model's classes are {', '.join(names)}")
+                            f"the model's classes are {shown}")
         ids.append(names.index(name))
     return np.asarray(ids, dtype=np.int64)
 

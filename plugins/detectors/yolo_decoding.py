@@ -144,8 +144,8 @@ def resolve_layout(input_shape: Sequence[int], output_shape: Sequence, family: s
     classes = num_classes or 80
 
     if family == "yolov8" or (family == "auto" and d1 == 4 + classes and (d2 is None or d2 > d1)):
-        if d1 is None or d1 < 5:
-            raise LayoutError(f"family yolov8 expects output 1x(4+C)xN, found {found}")
+        if d1 is None or d1 < 5 or (d2 is not None and d2 <= d1):
+            raise LayoutError(f"family yolov8 expects output 1x(4+C)xN (N > 4+C), found {found}")
         return _yolov8(d1 - 4)
     if family in ("yolox", "yolov5") or (family == "auto" and d2 == 5 + classes):
         if d2 is None or d2 < 6:

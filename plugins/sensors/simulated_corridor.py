@@ -1,1 +1,181 @@
-"""(not yet written)"""
+"""Sensor ``simulated-corridor``: the paper's corridor experiment (§5) with ground truth.
+
+A VLP-16 and an L515-like RGB-D camera (or a rig of four cameras) on a robot that
+drives stop-and-go or continuously through an indoor corridor with people (and
+optionally carts). Frames are generated lazily, seeded and deterministic: the
+same options give bit-identical frames. Each frame carries the wheel odometry
+(with drift) and the ground truth: the LiDAR pose in the map (the LiDAR frame of
+frame 0), the instance id of every LiDAR point and of every camera pixel.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import UserError
+from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
+from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+
+from .simulator.camera import RgbdCamera, optical_rotation
+from .simulator.lidar import Vlp16
+from .simulator.odometry import WheelOdometry
+from .simulator.people import Actor, Cart, Person, random_appearance, snapshot
+from .simulator.presets import LIDAR_HEIGHT, PRESETS, Preset
+from .simulator.raycast import DynamicScene
+from .simulator.scene import StaticScene
+
+__all__ = ["SimulatedCorridor", "camera_mounts"]
+
+#: Rig cameras: name -> (yaw of the optical axis in the LiDAR frame, mount offset in the LiDAR frame).
+_RIG = {"front": (0.0, (0.10, 0.0, -0.18)), "left": (np.pi / 2, (0.0, 0.10, -0.18)),
+        "back": (np.pi, (-0.10, 0.0, -0.18)), "right": (-np.pi / 2, (0.0, -0.10, -0.18))}
+# A few tenths of a degree of mounting error, as a real calibration has.
+_MOUNT_ERROR_DEG = {"front": (0.3, -0.4, 0.2), "left": (-0.2, 0.3, 0.4),
+                    "back": (0.25, 0.2, -0.3), "right": (-0.3, -0.25, 0.15)}
+
+
+def camera_mounts(names) -> dict[str, np.ndarray]:
+    """``T_lidar_camera`` (optical frame) of each named rig camera."""
+    mounts = {}
+    for name in names:
+        yaw, offset = _RIG[name]
+        error = Rotation.from_euler("xyz", _MOUNT_ERROR_DEG[name], degrees=True).as_matrix()
+        mounts[name] = make_transform(optical_rotation(yaw, pitch=0.0) @ error, offset)
+    return mounts
+
+
+class SimulatedCorridor:
+    """The simulated corridor sensor. ``frames()`` yields lazily; ``static_map()`` is cached."""
+
+    def __init__(self, *, preset: str = "experiment-1", frames: int = 0, cameras: int = 1,
+                 camera_time_offset_ms: float = 0.0, carts: int = 0, seed: int = 0,
+                 lidar_noise_m: float = 0.015, depth_noise: float = 0.005, odometry_drift: float = 1.0,
+                 render_images: bool = True, scan_skew: bool = True, camera_fov_deg: float = 70.0,
+                 rig_fov_deg: float = 100.0, image_width: int = 640, image_height: int = 480,
+                 static_map_spacing: float = 0.03):
+        if preset not in PRESETS:
+            raise UserError(f"simulated-corridor: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+        if cameras not in (1, 4):
+            raise UserError(f"simulated-corridor: cameras must be 1 (front) or 4 (rig), got {cameras}")
+        self.preset: Preset = PRESETS[preset]()
+        limit = self.preset.max_frames()
+        count = int(frames) if frames else self.preset.default_frames
+        if limit is not None and count > limit:
+            raise UserError(f"simulated-corridor: preset {preset!r} has {limit} frames (stop-and-go stops); "
+                            f"frames = {frames} asks for more")
+        self.frame_count = count
+        self.seed = int(seed)
+        self.camera_time_offset = float(camera_time_offset_ms) / 1000.0
+        self.render_images = bool(render_images)
+        self.scan_skew = bool(scan_skew)
+        self.odometry_drift = float(odometry_drift)
+        self.static_map_spacing = float(static_map_spacing)
+        self.scene = StaticScene(self.preset.layout())
+        self.lidar = Vlp16(noise_m=float(lidar_noise_m))
+        self.lidar_height = LIDAR_HEIGHT
+        names = ["front"] if cameras == 1 else ["front", "left", "back", "right"]
+        fov = camera_fov_deg if cameras == 1 else rig_fov_deg
+        intrinsics = CameraIntrinsics.from_fov(int(image_width), int(image_height), float(fov))
+        self.cameras = [RgbdCamera(name, intrinsics, T, depth_noise=float(depth_noise), noise_seed=self.seed + i)
+                        for i, (name, T) in enumerate(camera_mounts(names).items())]
+        rng = np.random.default_rng([self.seed, 0xA11])
+        self.actors: list[Actor] = []
+        for spec in self.preset.people:
+            self.actors.append(Person(len(self.actors) + 1, random_appearance(rng), path=spec.path,
+                                      pose=spec.pose or (0.0, 0.0, 0.0)))
+        for path in self.preset.cart_paths(int(carts)):
+            self.actors.append(Cart(len(self.actors) + 1, path=path))
+        self.instance_classes = {actor.instance_id: actor.class_name for actor in self.actors}
+        self._T_map_world = invert(self._world_lidar(self.preset.frame_time(0)))
+        self._static_map: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return self.frame_count
+
+    def _world_lidar(self, time: float) -> np.ndarray:
+        x, y, yaw = self.preset.robot.pose(time)[0]
+        return yaw_transform(x, y, yaw, self.lidar_height)
+
+    def pose_at(self, time: float) -> np.ndarray:
+        """Ground-truth ``T_map_lidar`` at any time."""
+        return self._T_map_world @ self._world_lidar(time)
+
+    def static_map(self) -> np.ndarray:
+        """The static scene's surfaces seen from the corridor, every ~3 cm, N x 3 float32 (map frame)."""
+        if self._static_map is None:
+            world = self.scene.sample_surfaces(self.static_map_spacing)
+            self._static_map = transform_points(self._T_map_world, world)
+        return self._static_map
+
+    def frames(self) -> Iterator[Frame]:
+        """Yield the frames in order, generating each one when asked for."""
+        first_time = self.preset.frame_time(0)
+        odometry = WheelOdometry(self.preset.robot, first_time, self.seed, self.odometry_drift)
+        for index in range(self.frame_count):
+            time = self.preset.frame_time(index)
+            yield self._frame(index, time, odometry.advance(time))
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` alone (its odometry integrated from frame 0)."""
+        odometry = WheelOdometry(self.preset.robot, self.preset.frame_time(0), self.seed, self.odometry_drift)
+        time = self.preset.frame_time(index)
+        return self._frame(index, time, odometry.advance(time))
+
+    def _frame(self, index: int, time: float, odometry: np.ndarray) -> Frame:
+        rng = np.random.default_rng([self.seed, index, 0x5CA])
+        lidar_dynamic = DynamicScene(snapshot(self.actors, time))
+        if self.scan_skew:
+            column_poses = self.preset.robot.pose(time + self.lidar.column_times)
+        else:
+            column_poses = np.repeat(self.preset.robot.pose(time), self.lidar.columns, axis=0)
+        scan = self.lidar.scan(self.scene, lidar_dynamic, column_poses, self.lidar_height, rng)
+        views = []
+        camera_time = time - self.camera_time_offset
+        camera_dynamic = lidar_dynamic if camera_time == time else DynamicScene(snapshot(self.actors, camera_time))
+        T_world_lidar_camera_time = self._world_lidar(camera_time)
+        for camera in self.cameras:
+            T_world_camera = T_world_lidar_camera_time @ camera.T_lidar_camera
+            render = camera.render(self.scene, camera_dynamic, T_world_camera, rng, colour=self.render_images)
+            views.append(CameraView(camera.name, render.image, camera.intrinsics, camera.T_camera_lidar.copy(),
+                                    camera_time, depth=render.depth, gt_instance_ids=render.instance))
+        truth = GroundTruth(pose=self.pose_at(time), point_instance_ids=scan.instance.astype(np.int32),
+                            instance_classes=dict(self.instance_classes))
+        return Frame(index=index, timestamp=float(time), points=scan.points, cameras=views,
+                     intensity=scan.intensity, ring=scan.ring, point_times=scan.point_times,
+                     odometry=odometry, ground_truth=truth)
+
+
+@hookimpl
+def dynfilter_providers():
+    options = (
+        Option("preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive",
+               choices=tuple(PRESETS)),
+        Option("frames", int, 0, "number of frames (0 = the preset's length)", min=0),
+        Option("cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg",
+               choices=(1, 4)),
+        Option("camera_time_offset_ms", float, 0.0,
+               "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"),
+        Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor",
+               min=0),
+        Option("seed", int, 0, "random seed (people's looks, noise, odometry drift)"),
+        Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
+        Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
+        Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
+        Option("render_images", bool, True, "render colour images (false: black images, faster LiDAR-only runs)"),
+        Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
+        Option("camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg",
+               min=10.0, max=170.0),
+        Option("rig_fov_deg", float, 100.0, "horizontal field of view of each rig camera (cameras = 4), deg",
+               min=90.0, max=170.0),
+        Option("image_width", int, 640, "camera image width, pixels", min=16),
+        Option("image_height", int, 480, "camera image height, pixels", min=16),
+        Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m",
+               min=0.005),
+    )
+    return [Provider("sensor", "simulated-corridor", SimulatedCorridor,
+                     "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",
+                     options)]

@@ -17,7 +17,8 @@ Laser ``k`` of firing sequence ``s`` fires at ``s * 55.296 + k * 2.304`` microse
 the decoder interpolates the azimuth of every laser from the block azimuths, so the
 encoder simulates each return at exactly that azimuth. Azimuth is measured
 clockwise (seen from above) from the LiDAR's x axis: ``x = r cos(w) cos(a)``,
-``y = -r cos(w) sin(a)``, ``z = r sin(w)``.
+``y = -r cos(w) sin(a)``, ``z = r sin(w) + dz_k``, where ``dz_k`` is laser k's
+vertical offset (its beam starts that far above the sensor origin).
 
 Run ``python -m dynfilter_sensors.velodyne_packets --port 2368 --seconds 5`` to send a
 simulated room to 127.0.0.1, e.g. for ``dynfilter run`` with the ``vlp16`` sensor.
@@ -35,6 +36,7 @@ import numpy as np
 
 __all__ = [
     "VLP16_ELEVATIONS_DEG",
+    "VLP16_VERTICAL_OFFSETS_M",
     "PACKET_SIZE",
     "FIRING_PERIOD_US",
     "LASER_PERIOD_US",
@@ -49,6 +51,10 @@ __all__ = [
 
 #: Elevation of each of the 16 lasers in firing order (degrees).
 VLP16_ELEVATIONS_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], dtype=np.float64)
+#: Height of each laser's beam origin above the sensor origin (metres): the VLP-16's
+#: "vertical correction" (user manual, Table 9-1), which velodyne-decoder applies to z.
+VLP16_VERTICAL_OFFSETS_M = np.array([11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1,
+                                     5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2]) * 1e-3
 PACKET_SIZE = 1206
 BLOCKS_PER_PACKET = 12
 FIRINGS_PER_BLOCK = 2
@@ -81,26 +87,28 @@ class SimulatedFirings:
         return len(self.ranges)
 
 
-def room_ranges(directions: np.ndarray, half_size=(6.0, 4.0), floor: float = -0.8, ceiling: float = 1.7,
+def room_ranges(origins: np.ndarray, directions: np.ndarray, half_size=(6.0, 4.0), floor: float = -0.8, ceiling: float = 1.7,
                 pillars: tuple[tuple[float, float, float], ...] = ((2.5, 1.5, 0.3), (-3.0, -2.0, 0.4))) -> np.ndarray:
-    """Range (m) along unit ``directions`` (N x 3, from the sensor) to a box room with round pillars.
+    """Range (m) from ``origins`` along unit ``directions`` (N x 3 each) to a box room with round pillars.
 
     The room spans ``+-half_size`` in x and y around the sensor, ``floor`` to ``ceiling``
     in z; each pillar is ``(x, y, radius)``, floor to ceiling.
     """
+    origins = np.asarray(origins, dtype=np.float64)
     directions = np.asarray(directions, dtype=np.float64)
     bounds_high = np.array([half_size[0], half_size[1], ceiling])
     bounds_low = np.array([-half_size[0], -half_size[1], floor])
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_high = np.where(directions > 0, bounds_high / directions, np.inf)
-        t_low = np.where(directions < 0, bounds_low / directions, np.inf)
+        t_high = np.where(directions > 0, (bounds_high - origins) / directions, np.inf)
+        t_low = np.where(directions < 0, (bounds_low - origins) / directions, np.inf)
     ranges = np.minimum(t_high, t_low).min(axis=1)
     for px, py, radius in pillars:
-        # |o + t d - c|^2 = r^2 in the horizontal plane (o = 0).
+        # |o + t d - c|^2 = r^2 in the horizontal plane.
         dx, dy = directions[:, 0], directions[:, 1]
+        ox, oy = origins[:, 0] - px, origins[:, 1] - py
         a = dx * dx + dy * dy
-        b = -2.0 * (dx * px + dy * py)
-        c = px * px + py * py - radius * radius
+        b = 2.0 * (dx * ox + dy * oy)
+        c = ox * ox + oy * oy - radius * radius
         disc = b * b - 4 * a * c
         with np.errstate(invalid="ignore", divide="ignore"):
             t = (-b - np.sqrt(disc)) / (2 * a)
@@ -113,7 +121,8 @@ def simulate_rotation(start_azimuth_deg: float = 0.0, rpm: float = 600.0, firing
                       ranges_of=room_ranges, max_range: float = 100.0) -> SimulatedFirings:
     """One rotation (or ``firings`` firing sequences) of a VLP-16 in a simulated scene.
 
-    ``ranges_of`` maps unit directions (N x 3, LiDAR frame) to ranges in metres.
+    ``ranges_of(origins, directions)`` maps beam origins and unit directions (N x 3 each,
+    LiDAR frame) to ranges in metres.
     """
     degrees_per_us = rpm * 360.0 / 60e6
     if firings is None:
@@ -122,8 +131,9 @@ def simulate_rotation(start_azimuth_deg: float = 0.0, rpm: float = 600.0, firing
     firings = int(np.ceil(firings / FIRINGS_PER_PACKET) * FIRINGS_PER_PACKET)
     times_us = (np.arange(firings)[:, None] * FIRING_PERIOD_US + np.arange(LASERS)[None, :] * LASER_PERIOD_US)
     azimuth = (start_azimuth_deg + degrees_per_us * times_us) % 360.0
-    directions = firing_points(azimuth, np.ones_like(azimuth))
-    ranges = ranges_of(directions.reshape(-1, 3)).reshape(firings, LASERS)
+    origins = firing_points(azimuth, np.zeros_like(azimuth))
+    directions = firing_points(azimuth, np.ones_like(azimuth)) - origins
+    ranges = ranges_of(origins.reshape(-1, 3), directions.reshape(-1, 3)).reshape(firings, LASERS)
     ranges = np.where(np.isfinite(ranges) & (ranges < max_range), ranges, 0.0)
     reflectivity = (40 + (np.arange(LASERS)[None, :] * 7 + np.arange(firings)[:, None]) % 200).astype(np.uint8)
     return SimulatedFirings(azimuth, ranges, reflectivity, times_us, float(start_azimuth_deg))
@@ -135,7 +145,7 @@ def firing_points(azimuth_deg: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     elevation = np.radians(VLP16_ELEVATIONS_DEG)[None, :]
     horizontal = ranges * np.cos(elevation)
     return np.stack([horizontal * np.cos(azimuth), -horizontal * np.sin(azimuth),
-                     ranges * np.sin(elevation)], axis=-1)
+                     ranges * np.sin(elevation) + VLP16_VERTICAL_OFFSETS_M[None, :]], axis=-1)
 
 
 def encode_packets(firings: SimulatedFirings, start_time_us: float = 0.0) -> list[tuple[float, bytes]]:

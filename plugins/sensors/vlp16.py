@@ -1,1 +1,260 @@
-"""(not yet written)"""
+"""Sensor ``vlp16``: a Velodyne VLP-16, live over UDP or played back from a ``.pcap``.
+
+Packets are decoded and assembled into full rotations by ``velodyne-decoder``
+(``StreamDecoder``, model VLP-16, scans cut at ``cut_angle``). Points come in the
+LiDAR frame (x forward, y left, z up) with intensity, ring (0 = lowest laser) and
+per-point times relative to the frame's timestamp (the time of the scan's first packet).
+
+Lost packets are found from the gaps in the packets' own microsecond timestamps
+(a VLP-16 sends one data packet every 1327.104 us whatever its rpm); a scan with
+missing packets is still yielded, with a ``packet loss`` note in ``frame.warnings``.
+
+Live: the reader binds ``address:port`` (default 0.0.0.0:2368, the sensor's
+broadcast), waits at most ``start_timeout`` seconds for the first packet and stops
+on its own after ``idle_timeout`` seconds without one (or after ``max_scans``).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import InputError, UserError
+from dynfilter.types import Frame
+
+__all__ = ["VLP16Sensor", "iter_pcap_payloads", "vlp16_packets_in_pcap", "open_vlp16_path", "PACKET_PERIOD_US"]
+
+log = logging.getLogger("dynfilter.sensors")
+
+PACKET_SIZE = 1206
+PACKET_PERIOD_US = 24 * 55.296  # 24 firing sequences per data packet
+PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray",
+               0xA1: "VLS-128"}
+_HOUR_US = 3_600_000_000
+
+
+def _velodyne_decoder():
+    try:
+        import velodyne_decoder
+    except ImportError as error:  # an optional dependency ("hardware" extra)
+        raise UserError("the vlp16 sensor needs velodyne-decoder: pip install 'dynfilter[hardware]'") from error
+    return velodyne_decoder
+
+
+def iter_pcap_payloads(path: Path) -> Iterator[tuple[float, bytes]]:
+    """``(capture time s, UDP payload)`` of every packet in a pcap, via dpkt."""
+    import dpkt
+
+    path = Path(path)
+    with path.open("rb") as handle:
+        try:
+            reader = dpkt.pcap.Reader(handle)
+        except (ValueError, dpkt.dpkt.NeedData) as error:
+            raise InputError(f"{path}: not a pcap capture ({error})") from error
+        try:
+            for stamp, buffer in reader:
+                try:
+                    layer = dpkt.ethernet.Ethernet(buffer)
+                except dpkt.dpkt.UnpackError:
+                    continue
+                # Innermost layer: Ethernet -> IP -> UDP -> Velodyne payload.
+                while hasattr(layer, "data") and not isinstance(layer, (bytes, bytearray)):
+                    layer = layer.data
+                if isinstance(layer, (bytes, bytearray)):
+                    yield float(stamp), bytes(layer)
+        except dpkt.dpkt.NeedData:
+            log.warning("vlp16: %s ends in a truncated packet; stopping there", path)
+
+
+def _is_data_packet(payload: bytes) -> bool:
+    return len(payload) == PACKET_SIZE and payload[0:2] == b"\xff\xee"
+
+
+def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
+    """How many of the first data packets of a pcap are VLP-16 ones (up to ``limit``); raises
+    InputError when the capture has Velodyne packets of another model or none at all."""
+    path = Path(path)
+    found, others = 0, {}
+    for _, payload in iter_pcap_payloads(path):
+        if not _is_data_packet(payload):
+            continue
+        product = payload[-1]
+        if product == 0x22:
+            found += 1
+            if found >= limit:
+                break
+        else:
+            others[product] = others.get(product, 0) + 1
+    if found == 0:
+        if others:
+            names = ", ".join(f"{PRODUCT_IDS.get(p, 'unknown')} (0x{p:02x}): {n}" for p, n in others.items())
+            raise InputError(f"{path}: Velodyne data packets of another model ({names}); expected a VLP-16 "
+                             f"(product id 0x22)")
+        raise InputError(f"{path}: no VLP-16 data packets (expected 1206-byte UDP payloads that start with "
+                         f"0xFFEE and end in product id 0x22)")
+    return found
+
+
+class VLP16Sensor:
+    """VLP-16 scans from UDP (live) or from a pcap (``path``)."""
+
+    def __init__(self, *, path: Path | None = None, address: str = "0.0.0.0", port: int = 2368,
+                 start_timeout: float = 10.0, idle_timeout: float = 2.0, max_scans: int = 0,
+                 cut_angle: float = 0.0, min_range: float = 0.3, max_range: float = 100.0,
+                 clock: str = "host"):
+        self.vd = _velodyne_decoder()
+        self.path = Path(path) if path not in (None, "") else None
+        if self.path is not None:
+            if not self.path.is_file():
+                raise InputError(f"{self.path}: no such pcap file")
+            vlp16_packets_in_pcap(self.path)
+        self.address, self.port = address, int(port)
+        self.start_timeout, self.idle_timeout = float(start_timeout), float(idle_timeout)
+        self.max_scans = int(max_scans)
+        self.cut_angle, self.min_range, self.max_range = float(cut_angle), float(min_range), float(max_range)
+        self.clock = clock
+        self.skipped: list[tuple[int, str]] = []
+        self.packets_received = 0
+        self.packets_lost = 0
+        self._socket: socket.socket | None = None
+
+    def _config(self):
+        config = self.vd.Config(model=self.vd.Model.VLP16, timestamp_first_packet=True)
+        config.cut_angle = float(np.radians(self.cut_angle))
+        config.min_range, config.max_range = self.min_range, self.max_range
+        return config
+
+    # -- packet sources -------------------------------------------------------------------------
+
+    def _pcap_packets(self) -> Iterator[tuple[float, bytes]]:
+        for stamp, payload in iter_pcap_payloads(self.path):
+            if _is_data_packet(payload) and payload[-1] == 0x22:
+                yield stamp, payload
+
+    def _udp_packets(self) -> Iterator[tuple[float, bytes]]:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._socket = sock
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+            try:
+                sock.bind((self.address, self.port))
+            except OSError as error:
+                raise UserError(f"vlp16: cannot listen on {self.address}:{self.port} ({error})") from error
+            # Short receive timeouts so the idle limit is checked often; every wait is bounded.
+            sock.settimeout(min(0.25, max(self.idle_timeout, 0.01)))
+            started = last = time.monotonic()
+            received_any = False
+            while True:
+                try:
+                    payload, _ = sock.recvfrom(2048)
+                except socket.timeout:
+                    now = time.monotonic()
+                    if not received_any and now - started > self.start_timeout:
+                        raise InputError(f"vlp16: no packet on {self.address}:{self.port} within "
+                                         f"{self.start_timeout:g} s (is the LiDAR connected and sending there?)")
+                    if received_any and now - last > self.idle_timeout:
+                        log.info("vlp16: no packet for %.1f s; stopping", self.idle_timeout)
+                        return
+                    continue
+                except OSError:  # closed by close()
+                    return
+                last = time.monotonic()
+                if _is_data_packet(payload) and payload[-1] == 0x22:
+                    received_any = True
+                    yield time.time(), payload
+        finally:
+            sock.close()
+            self._socket = None
+
+    # -- the Sensor interface -------------------------------------------------------------------
+
+    def frames(self) -> Iterator[Frame]:
+        packets = self._pcap_packets() if self.path is not None else self._udp_packets()
+        decoder = self.vd.StreamDecoder(self._config())
+        index = 0
+        received = lost = 0  # since the last scan
+        previous_device_us = None
+        for host_stamp, payload in packets:
+            device_us = int.from_bytes(payload[1200:1204], "little")
+            if previous_device_us is not None:
+                gap = (device_us - previous_device_us) % _HOUR_US
+                if gap > 1.5 * PACKET_PERIOD_US:
+                    lost += int(round(gap / PACKET_PERIOD_US)) - 1
+            previous_device_us = device_us
+            received += 1
+            self.packets_received += 1
+            try:
+                result = decoder.decode(host_stamp, payload, False)
+            except Exception as error:  # a malformed packet must not end a live run
+                log.warning("vlp16: cannot decode a packet (%s); dropped", error)
+                lost += 1
+                continue
+            if result is not None:
+                yield self._frame(index, result, received, lost)
+                index += 1
+                received = lost = 0
+                if self.max_scans and index >= self.max_scans:
+                    return
+        result = decoder.finish(False)
+        if result is not None and (not self.max_scans or index < self.max_scans):
+            yield self._frame(index, result, received, lost)
+
+    def _frame(self, index: int, result, received: int, lost: int) -> Frame:
+        stamps, cloud = result
+        fields = self.vd.PointField
+        timestamp = float(stamps.host if self.clock == "host" else stamps.device)
+        frame = Frame(index=index, timestamp=timestamp,
+                      points=np.ascontiguousarray(cloud[:, [fields.x, fields.y, fields.z]], dtype=np.float32),
+                      intensity=np.ascontiguousarray(cloud[:, fields.intensity], dtype=np.float32),
+                      ring=cloud[:, fields.ring].astype(np.uint16),
+                      point_times=cloud[:, fields.time].astype(np.float64))
+        if lost:
+            self.packets_lost += lost
+            share = 100.0 * lost / (lost + received)
+            frame.warnings.append(f"packet loss: {lost} of {lost + received} VLP-16 packets missing "
+                                  f"({share:.1f} %) in this scan")
+            log.warning("vlp16: scan %d: %d packets lost", index, lost)
+        return frame
+
+    def close(self) -> None:
+        if self._socket is not None:
+            self._socket.close()
+
+
+def open_vlp16_path(path: Path) -> dict | None:
+    """``{"path": ...}`` for a ``.pcap`` with VLP-16 packets, otherwise None."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() in (".pcap", ".pcapng"):
+        try:
+            vlp16_packets_in_pcap(path, limit=1)
+        except InputError:
+            return None
+        return {"path": str(path)}
+    return None
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "sensor", "vlp16", VLP16Sensor,
+        "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder",
+        (Option("path", Path, None, "a .pcap to play back; leave unset for the live sensor", must_exist=True),
+         Option("address", str, "0.0.0.0", "live: local address to listen on"),
+         Option("port", int, 2368, "live: UDP port of the data packets", min=1, max=65535),
+         Option("start_timeout", float, 10.0, "live: seconds to wait for the first packet", min=0.0),
+         Option("idle_timeout", float, 2.0, "live: stop after this many seconds without a packet", min=0.0),
+         Option("max_scans", int, 0, "stop after this many scans (0 = no limit)", min=0),
+         Option("cut_angle", float, 0.0, "azimuth (degrees) where one scan ends and the next begins",
+                min=0.0, max=360.0),
+         Option("min_range", float, 0.3, "drop returns closer than this, m", min=0.0),
+         Option("max_range", float, 100.0, "drop returns farther than this, m", min=0.0),
+         Option("clock", str, "host", "frame timestamps from the receive/capture clock or the LiDAR's own "
+                "(microseconds past the hour)", choices=("host", "device"))),
+        open_path=open_vlp16_path)]

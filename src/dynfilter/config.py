@@ -110,6 +110,7 @@ class PipelineConfig:
     output: dict[str, Any]
     rerun: dict[str, Any]
     pipeline: dict[str, Any]
+    registry: Registry
 
     def resolved(self) -> dict:
         """The complete config (every default filled in) as plain TOML-able data."""
@@ -221,7 +222,7 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
     core = {table: validate_options(options, dict(raw.get(table, {})), source=source, table=table,
                                     base_dir=base_dir)
             for table, options in CORE_TABLES.items()}
-    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"])
+    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
 
 
 def validate_options(declared: typing.Sequence[Option], values: dict, *, source: str | Path,

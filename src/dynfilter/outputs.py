@@ -67,7 +67,10 @@ def frame_key(index: int) -> str:
 def atomic_path(path: Path):
     """Yield a temporary path beside ``path`` (same suffix); rename it into place on success."""
     path = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    try:
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    except OSError as error:
+        raise UserError(f"could not write {path}: {error.strerror or error}") from error
     os.close(handle)
     temporary = Path(temporary)
     try:
@@ -211,6 +214,8 @@ class OutputWriter:
         self.timestamps.append(float(result.frame.timestamp))
         self.poses.append(np.array(result.pose))
         self.removed.add(result.frame.index, result.removal.removed)
+        if result.removal.extra.get("replayed"):
+            return  # resuming: the files on disk already cover this frame; flush once past them
         self._since_flush += 1
         if self.flush_every and self._since_flush >= self.flush_every:
             self.flush(run)

@@ -31,10 +31,9 @@ from .config import PipelineConfig, apply_overrides, load_config, validate_confi
 from .errors import UserError
 from .geometry import invert
 from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
-from .plugins import load_registry
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
 
-__all__ = ["run_pipeline", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
+__all__ = ["run_pipeline", "resume_run", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
 
 log = logging.getLogger("dynfilter.pipeline")
 
@@ -129,13 +128,17 @@ class Pipeline:
     """A configured pipeline, ready to run once."""
 
     def __init__(self, config: PipelineConfig, output_dir: Path | None = None, *, progress: bool = False,
-                 max_frames: int | None = None, spawn: bool | None = None):
+                 max_frames: int | None = None, spawn: bool | None = None,
+                 replay: dict[int, np.ndarray] | None = None):
         self.config = config
+        # Frames already processed by an interrupted run: their removed indices are
+        # taken from it (no detection, no removal) and re-registered to rebuild the backend.
+        self.replay = replay or {}
         self.output_dir = Path(output_dir or config.output.get("dir") or default_output_dir())
         self.progress = progress
         self.max_frames = max_frames
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
-        self.registry = load_registry()
+        self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
         self.detector = config.stages["detector"].build()
         self.removal = RemovalStage.from_config(config)
@@ -157,6 +160,9 @@ class Pipeline:
         for observer in observers:
             manager.register(observer)
         interrupted: str | None = None
+        # Written now and at every flush, so a killed run can still be resumed and read.
+        write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
+        flush_every = self.config.output["flush_every"]
         try:
             manager.hook.dynfilter_run_started(run=run)
             previous: Frame | None = None
@@ -171,6 +177,8 @@ class Pipeline:
                 start = time.perf_counter()
                 manager.hook.dynfilter_frame_done(run=run, result=result)
                 self.stats.timings_ms["observe"].append((time.perf_counter() - start) * 1000.0)
+                if flush_every and self.stats.frames % flush_every == 0:
+                    write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
                 self._progress_update()
         except KeyboardInterrupt:
             interrupted = "interrupted by the user (Ctrl-C)"
@@ -199,7 +207,10 @@ class Pipeline:
     def _process(self, prepared: _Prepared, previous: Frame | None) -> FrameResult:
         frame, detections, timings = prepared.frame, prepared.detections, dict(prepared.timings_ms)
         start = time.perf_counter()
-        removal = self.removal.remove(frame, detections)
+        if frame.index in self.replay:
+            removal = RemovalResult(self.replay[frame.index], extra={"replayed": True})
+        else:
+            removal = self.removal.remove(frame, detections)
         removal.removed = _checked_indices(removal.removed, len(frame.points), frame.index)
         kept = np.ones(len(frame.points), dtype=bool)
         kept[removal.removed] = False
@@ -227,8 +238,9 @@ class Pipeline:
     def _prepared_frames(self) -> Iterator[_Prepared]:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
         frames = self._limited(self.sensor.frames())
+        detector = _ReplayAwareDetector(self.detector, self.replay)
         if not self.config.pipeline["overlap"]:
-            yield from (_prepare(frames_next, self.detector, read_ms) for frames_next, read_ms in frames)
+            yield from (_prepare(frame, detector, read_ms) for frame, read_ms in frames)
             return
         ahead: queue.Queue = queue.Queue(maxsize=2)
         stop = threading.Event()
@@ -239,7 +251,7 @@ class Pipeline:
                 for frame, read_ms in frames:
                     if stop.is_set():
                         return
-                    ahead.put(_prepare(frame, self.detector, read_ms))
+                    ahead.put(_prepare(frame, detector, read_ms))
                 ahead.put(done)
             except BaseException as error:  # handed to the main thread, raised there
                 ahead.put(error)
@@ -303,15 +315,17 @@ class Pipeline:
         log.warning("frame %d skipped: %s", index, reason)
         self.stats.skipped.append({"frame": index, "reason": reason})
 
-    def _summary(self, interrupted: str | None) -> dict:
+    def _summary(self, interrupted: str | None, running: bool = False) -> dict:
         skipped = list(self.stats.skipped)
         for index, reason in getattr(self.sensor, "skipped", []) or []:
             skipped.append({"frame": index, "reason": reason})
         return {
             "dynfilter_version": __version__,
-            "complete": interrupted is None,
+            "status": "running" if running else ("complete" if interrupted is None else "interrupted"),
+            "complete": interrupted is None and not running,
             "interrupted": interrupted,
             "frames": self.stats.frames,
+            "resumed_frames": len(self.replay),
             "points_in": self.stats.points_in,
             "points_removed": self.stats.points_removed,
             "skipped_frames": skipped,
@@ -336,6 +350,16 @@ class Pipeline:
     def _progress_close(self) -> None:
         if hasattr(self, "_bar"):
             self._bar.close()
+
+
+class _ReplayAwareDetector:
+    """Skips detection on frames whose removal is replayed from an earlier run."""
+
+    def __init__(self, detector, replay: dict):
+        self.detector, self.replay = detector, replay
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        return [] if frame.index in self.replay else self.detector.detect(frame)
 
 
 def _prepare(frame: Frame, detector, read_ms: float) -> _Prepared:
@@ -385,6 +409,33 @@ def _read_only(frame: Frame) -> Frame:
     return replace(frame, points=frozen(frame.points), intensity=frozen(frame.intensity),
                    ring=frozen(frame.ring), point_times=frozen(frame.point_times),
                    odometry=frozen(frame.odometry), cameras=cameras, ground_truth=truth)
+
+
+def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: bool = False) -> dict:
+    """Continue an interrupted run in its folder (recorded inputs only).
+
+    The frames it had flushed (those both in ``trajectory.tum`` and ``removed.npz``)
+    are re-read and re-registered with their saved removal, without detection, so
+    the backend's map and state are rebuilt; then the run goes on from there. A
+    stateful removal (tracks) starts afresh at the first new frame.
+    """
+    from .errors import InputError
+    from .outputs import REMOVED_FILE, TRAJECTORY_FILE, read_removed, read_trajectory
+
+    run_dir = Path(run_dir)
+    summary_path = run_dir / SUMMARY_FILE
+    if not summary_path.is_file():
+        raise InputError(f"--resume {run_dir}: not a dynfilter run folder (no {SUMMARY_FILE})")
+    previous = json.loads(summary_path.read_text(encoding="utf-8"))
+    if previous.get("complete"):
+        raise UserError(f"--resume {run_dir}: that run is complete ({previous['frames']} frames); nothing to resume")
+    removed = read_removed(run_dir / REMOVED_FILE) if (run_dir / REMOVED_FILE).is_file() else {}
+    poses = read_trajectory(run_dir / TRAJECTORY_FILE)[1] if (run_dir / TRAJECTORY_FILE).is_file() else []
+    done = sorted(removed)[: len(poses)]  # a flush writes the trajectory first: keep what both have
+    config = validate_config(previous["config"])
+    pipeline = Pipeline(config, run_dir, progress=progress, max_frames=max_frames,
+                        replay={index: removed[index] for index in done})
+    return pipeline.run()
 
 
 def run_pipeline(config, output_dir: Path | str | None = None, max_frames: int | None = None,

@@ -2,15 +2,31 @@
 
 This package is a core plugin: its ``dynfilter_providers`` hook offers the
 built-in strategies, the same way a third party would add one.
+
+``none``
+    removes nothing (the baseline).
+``frustum``
+    the LiDAR points projecting into a detection's box or mask within the object's
+    depth range (from the depth image, or from the LiDAR points themselves).
+``rgbd-cluster-nn``
+    the paper's method: cluster the RGB-D points in the box, keep the object's
+    cluster, match it to the LiDAR by nearest-neighbour search.
+
+Both camera-driven strategies can complete partly matched objects by region
+growing and compensate the camera-to-LiDAR time offset (options ``grow``,
+``compensate_motion``; see :mod:`.detection_removal`).
 """
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..hookspecs import hookimpl
 from ..providers import Provider
 from ..types import Detection, Frame, RemovalResult
+from .detection_removal import COMMON_OPTIONS
+from .frustum import FRUSTUM_OPTIONS, FrustumRemoval
+from .rgbd_cluster import RGBD_OPTIONS, RgbdClusterRemoval
+
+__all__ = ["NoRemoval", "FrustumRemoval", "RgbdClusterRemoval"]
 
 
 class NoRemoval:
@@ -24,4 +40,11 @@ class NoRemoval:
 def dynfilter_providers() -> list[Provider]:
     return [
         Provider("removal", "none", NoRemoval, "remove nothing (the baseline: SLAM on raw scans)"),
+        Provider("removal", "frustum", FrustumRemoval,
+                 "LiDAR points in each detection's box/mask and depth range (depth image or LiDAR-derived)",
+                 FRUSTUM_OPTIONS + COMMON_OPTIONS),
+        Provider("removal", "rgbd-cluster-nn", RgbdClusterRemoval,
+                 "the paper's method: cluster the RGB-D points in each box, match the object's cluster to "
+                 "the LiDAR by nearest-neighbour search",
+                 RGBD_OPTIONS + COMMON_OPTIONS),
     ]

@@ -185,84 +185,89 @@ def _lstsq_plane(points: np.ndarray) -> np.ndarray:
     return solution
 
 
-_cache: dict = {"points": None, "params": None, "result": None}
+_CACHE_SIZE = 2
+_cache: list[tuple[np.ndarray, ClusterParams, "ScanClusters"]] = []
 
 
 def cluster_scan(points: np.ndarray, params: ClusterParams) -> ScanClusters:
     """Cluster one scan (N x 3, LiDAR frame); see the module docstring for the steps.
 
-    The last result is kept: calling again with the same array object and the same
-    parameters returns it without recomputing (the tracker and the moving-object
-    filter share one clustering per scan). The cache holds a reference to the array,
-    so an identical id always means the identical scan.
+    The last results are kept: calling again with the same array object and the
+    same parameters returns the result without recomputing (the tracker and the
+    moving-object filter share one clustering per scan). The cache holds a
+    reference to the array, so an identical object always means the identical scan.
     """
-    if _cache["points"] is points and _cache["params"] == params:
-        return _cache["result"]
+    for cached_points, cached_params, result in _cache:
+        if cached_points is points and cached_params == params:
+            return result
     result = _cluster(np.asarray(points, dtype=np.float32), params)
-    _cache.update(points=points, params=params, result=result)
+    _cache.insert(0, (points, params, result))
+    del _cache[_CACHE_SIZE:]
     return result
 
 
 def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
+    # Column views and whole-scan element-wise arithmetic: cheaper than gathering
+    # the cropped points into new arrays first.
     n = len(points)
-    labels = np.full(n, -1, dtype=np.int32)
-    height = np.full(n, np.nan, dtype=np.float32)
-    r2 = points[:, 0] ** 2 + points[:, 1] ** 2
-    crop = np.flatnonzero((r2 > p.min_range ** 2) & (r2 < p.max_range ** 2) & np.isfinite(points).all(axis=1))
-    cropped = points[crop]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    r2 = x * x + y * y
     if not p.fit_ground:
         ground = (0.0, 0.0, float(p.ground_height))
     else:
-        # Every fourth point is plenty for the column minima and four times cheaper.
-        ground = fit_ground_plane(cropped[::4], radius=p.ground_radius)
+        # Every fourth point is plenty for the floor fit and four times cheaper.
+        ground = fit_ground_plane(points[::4], radius=min(p.ground_radius, p.max_range))
     a, b, c = ground
-    h = cropped[:, 2] - (a * cropped[:, 0] + b * cropped[:, 1] + c)
-    height[crop] = h
-    band = (h > p.ground_tolerance) & (h < p.max_height)
-    band_index = crop[band]
-    empty = ScanClusters(labels, np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)),
-                         np.empty(0, dtype=np.int64), height, ground)
+    height = (z - (a * x + b * y + c)).astype(np.float32)
+    crop = (r2 > p.min_range ** 2) & (r2 < p.max_range ** 2)  # NaN points fail both
+    height[~crop] = np.nan
+    labels = np.full(n, -1, dtype=np.int32)
+    band_index = np.flatnonzero(crop & (height > p.ground_tolerance) & (height < p.max_height))
     if len(band_index) == 0:
-        return empty
+        return ScanClusters(labels, np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)),
+                            np.empty(0, dtype=np.int64), height, ground)
 
-    # Ground-plane cells of the band points (one sort gives cells and their statistics).
-    band_points = points[band_index]
-    cells = np.floor(band_points[:, :2] / p.voxel_size).astype(np.int64)
-    keys = cells[:, 0] * 1_000_003 + cells[:, 1]
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    is_first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
-    starts = np.flatnonzero(is_first)
-    cell_of_sorted = np.cumsum(is_first) - 1
-    ordered = band_points[order]
-    cell_min = np.minimum.reduceat(ordered, starts, axis=0)
-    cell_max = np.maximum.reduceat(ordered, starts, axis=0)
-    cell_sum = np.add.reduceat(ordered.astype(np.float64), starts, axis=0)
-    cell_count = np.diff(np.r_[starts, len(ordered)])
+    # Ground-plane cells on a dense grid over the crop: a lookup table instead of a sort.
+    inverse = 1.0 / p.voxel_size
+    width = int(np.ceil(2.0 * p.max_range * inverse)) + 2
+    bx, by, bz = x[band_index], y[band_index], z[band_index]
+    keys = ((bx + p.max_range) * inverse).astype(np.int64) * width + ((by + p.max_range) * inverse).astype(np.int64)
+    occupied = np.zeros(width * width, dtype=bool)
+    occupied[keys] = True
+    cell_keys = np.flatnonzero(occupied)
+    lookup = np.empty(width * width, dtype=np.int32)
+    lookup[cell_keys] = np.arange(len(cell_keys), dtype=np.int32)
+    cell_of_point = lookup[keys]
 
     # Cells closer than the tolerance are linked; clusters are the connected components.
-    cell_xy = (cells[order[starts]] + 0.5) * p.voxel_size
+    cell_xy = (np.stack([cell_keys // width, cell_keys % width], axis=1) + 0.5) * p.voxel_size - p.max_range
     tree = cKDTree(cell_xy)
     pairs = tree.query_pairs(p.cluster_tolerance, output_type="ndarray")
-    n_cells = len(starts)
+    n_cells = len(cell_keys)
     graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
                        shape=(n_cells, n_cells))
     n_clusters, cell_label = connected_components(graph, directed=False)
-    labels[band_index[order]] = cell_label[cell_of_sorted]
+    point_label = cell_label[cell_of_point].astype(np.int32)
+    labels[band_index] = point_label
 
-    # Per-cluster statistics from the cells' (feet joined below do not move boxes).
-    counts = np.bincount(cell_label, cell_count, minlength=n_clusters).astype(np.int64)
-    centroid = np.stack([np.bincount(cell_label, cell_sum[:, axis], minlength=n_clusters)
-                         for axis in range(3)], axis=1) / np.maximum(counts, 1)[:, None]
-    minimum = np.full((n_clusters, 3), np.inf)
-    maximum = np.full((n_clusters, 3), -np.inf)
-    np.minimum.at(minimum, cell_label, cell_min)
-    np.maximum.at(maximum, cell_label, cell_max)
+    # Per-cluster statistics of the band points (feet joined below do not move boxes).
+    counts = np.bincount(point_label, minlength=n_clusters).astype(np.int64)
+    columns = (bx, by, bz)
+    centroid = np.stack([np.bincount(point_label, column, minlength=n_clusters) for column in columns],
+                        axis=1) / np.maximum(counts, 1)[:, None]
+    minimum = np.full((n_clusters, 3), np.inf, dtype=np.float32)
+    maximum = np.full((n_clusters, 3), -np.inf, dtype=np.float32)
+    for axis, column in enumerate(columns):
+        low_bound, high_bound = minimum[:, axis].copy(), maximum[:, axis].copy()
+        np.minimum.at(low_bound, point_label, column)
+        np.maximum.at(high_bound, point_label, column)
+        minimum[:, axis], maximum[:, axis] = low_bound, high_bound
 
     # Feet and shoes: low points right below a cluster's cells join it.
-    low = crop[(h > p.floor_clearance) & (h <= p.ground_tolerance)]
+    low = np.flatnonzero(crop & (height > p.floor_clearance) & (height <= p.ground_tolerance))
     if len(low):
         distance, nearest = tree.query(points[low, :2], distance_upper_bound=p.voxel_size)
         near = np.isfinite(distance)
         labels[low[near]] = cell_label[nearest[near]]
-    return ScanClusters(labels, centroid, minimum, maximum, counts, height, ground)
+    return ScanClusters(labels, centroid, minimum.astype(np.float64), maximum.astype(np.float64),
+                        counts, height, ground)

@@ -1,0 +1,1 @@
+"""Example dynfilter plugins (a detector and a backend) living in their own distribution."""

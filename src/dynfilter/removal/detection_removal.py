@@ -1,0 +1,155 @@
+"""What every camera-driven removal strategy does around its own matching step.
+
+Per frame: check each detection's camera, clip its box, ask the strategy for the
+*seed* points (its own matching of camera evidence to LiDAR points), then, the
+same way for every strategy:
+
+1. drop seeds on the floor (below the local floor + ``floor_clearance``);
+2. with ``grow``, complete the object by bounded region growing
+   (:mod:`.region_growing`);
+3. report the union over detections and cameras (a point seen by two cameras
+   counts once) as sorted unique indices into the full input scan;
+4. with ``compensate_motion``, feed each object's LiDAR centroid to the tracker
+   whose velocities the strategies use to move camera evidence by
+   ``v * (t_lidar - t_camera)``; the ego-motion over that offset is folded into
+   the camera-to-LiDAR transform (:mod:`.motion_compensation`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import invert, transform_points
+from ..providers import Option
+from ..types import CameraView, Detection, Frame, RemovalResult
+from .camera_inputs import CameraProjections, PixelRegion, detection_region
+from .class_sizes import ClassSizes, ObjectSize
+from .floor import local_floor_height
+from .motion_compensation import EgoMotion, ObjectTracker
+from .region_growing import grow_region
+
+__all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
+
+#: Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py).
+COMMON_OPTIONS: tuple[Option, ...] = (
+    Option("class_sizes", list[str], ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
+           "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) bounding what is removed per detected class"),
+    Option("default_size", str, "1.0x1.0x2.0", "size prior (WxLxH, m) of classes not in class_sizes"),
+    Option("grow", bool, True, "complete matched objects by region growing over their LiDAR cluster"),
+    Option("grow_radius", float, 0.3, "region growing links LiDAR points closer than this, m", min=0.01),
+    Option("grow_margin", float, 0.15, "growth stays within the class-sized cylinder widened by this, m",
+           min=0.0),
+    Option("floor_clearance", float, 0.08, "points less than this above the local floor are never removed, m",
+           min=0.0),
+    Option("compensate_motion", bool, True,
+           "move camera evidence by the robot's and the object's motion over t_lidar - t_camera"),
+    Option("track_gate", float, 1.0, "an object continues a track within this distance of its prediction, m",
+           min=0.05),
+    Option("max_speed", float, 3.0, "object speeds are clipped to this, m/s", min=0.0),
+)
+
+
+@dataclass
+class DetectionItem:
+    """One detection with what the common part worked out for it."""
+
+    index: int
+    detection: Detection
+    view: CameraView
+    region: PixelRegion
+    size: ObjectSize
+
+
+class DetectionRemoval:
+    """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
+
+    def __init__(self, *, class_sizes: list[str], default_size: str, grow: bool, grow_radius: float,
+                 grow_margin: float, floor_clearance: float, compensate_motion: bool, track_gate: float,
+                 max_speed: float):
+        self.sizes = ClassSizes(list(class_sizes), default_size)
+        self.grow, self.grow_radius, self.grow_margin = bool(grow), float(grow_radius), float(grow_margin)
+        self.floor_clearance = float(floor_clearance)
+        self.compensate_motion = bool(compensate_motion)
+        self.ego = EgoMotion()
+        self.tracker = ObjectTracker(gate=track_gate, max_speed=max_speed)
+        self.frame: Frame | None = None
+        self.cameras: CameraProjections | None = None
+
+    # -- what a subclass provides ---------------------------------------------------------------------
+    def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
+        """Indices (into the full scan) matched to each detection, by detection index."""
+        raise NotImplementedError
+
+    # -- the common part ------------------------------------------------------------------------------
+    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        self.frame = frame
+        self.ego.update(frame)
+        self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
+        items = []
+        for index, detection in enumerate(detections):
+            view = self.cameras.view(detection.camera)
+            region = detection_region(detection, view, frame.index)
+            if region is not None:
+                items.append(DetectionItem(index, detection, view, region, self.sizes[detection.class_name]))
+        seeds = self.seeds(items) if items else {}
+        per_detection: dict[int, np.ndarray] = {}
+        observations = []
+        for item in items:
+            chosen = self._complete(np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))), item.size)
+            per_detection[item.index] = chosen
+            if len(chosen):
+                observations.append((item.detection.class_name, self._odometry_xy(chosen)))
+        if self.compensate_motion:
+            self.tracker.update(frame.timestamp, observations)
+        parts = [v for v in per_detection.values() if len(v)]
+        removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
+        return RemovalResult(removed, per_detection,
+                             {"tracks": [(t.track_id, t.class_name, t.position.tolist(), t.velocity.tolist())
+                                         for t in self.tracker.tracks]})
+
+    def _complete(self, seeds: np.ndarray, size: ObjectSize) -> np.ndarray:
+        """Floor cut and (optionally) region growing of one detection's seeds."""
+        if len(seeds) == 0:
+            return seeds.astype(np.int64)
+        points = self.frame.points
+        seed_points = points[seeds]
+        centre = np.median(seed_points[:, :2], axis=0)
+        floor = local_floor_height(points, centre, inner_radius=size.horizontal_radius,
+                                   ceiling=float(seed_points[:, 2].min()) + 0.1)
+        if floor is not None:
+            seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
+        if self.grow and len(seeds):
+            seeds = grow_region(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
+                                floor_z=floor, floor_clearance=self.floor_clearance)
+        return seeds.astype(np.int64)
+
+    # -- motion -------------------------------------------------------------------------------------------
+    def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:
+        """Camera at its own time <- LiDAR at the scan's time (ego-motion over the offset folded in)."""
+        dt = float(view.timestamp) - float(self.frame.timestamp)
+        return T_camera_lidar @ invert(self.ego.T_now_then(dt))
+
+    def _odometry_xy(self, indices: np.ndarray) -> np.ndarray:
+        centre = np.median(self.frame.points[indices], axis=0, keepdims=True)
+        if self.ego.odometry is not None:
+            centre = transform_points(self.ego.odometry, centre)
+        return centre[0, :2].astype(np.float64)
+
+    def object_displacement(self, view: CameraView, class_name: str, centre_lidar: np.ndarray) -> np.ndarray:
+        """How far (LiDAR frame, m) the object moved from the camera's time to the scan's: ``v * dt``."""
+        if not self.compensate_motion:
+            return np.zeros(3)
+        dt = float(self.frame.timestamp) - float(view.timestamp)
+        if dt == 0:
+            return np.zeros(3)
+        centre = np.asarray(centre_lidar, dtype=np.float64).reshape(1, 3)
+        if self.ego.odometry is not None:
+            centre_odom = transform_points(self.ego.odometry, centre)[0]
+            velocity = self.tracker.velocity_near(class_name, centre_odom, self.frame.timestamp)
+            velocity_lidar = self.ego.odometry[:3, :3].T @ np.array([velocity[0], velocity[1], 0.0])
+        else:
+            velocity = self.tracker.velocity_near(class_name, centre[0], self.frame.timestamp)
+            velocity_lidar = np.array([velocity[0], velocity[1], 0.0])
+        return velocity_lidar * dt

@@ -1,0 +1,155 @@
+"""Strategy ``frustum``: the LiDAR points inside a detection's box (or mask) and its depth range.
+
+The scan is projected into the detection's camera once per frame; the points
+landing in the box (the instance mask when there is one) are candidates. Of
+those, the object's are the ones within its *depth range* along the optical axis:
+
+* **with a depth image** the range comes from the depth pixels of the box's
+  central (torso) region -- the nearest dominant group of depths there
+  (:mod:`.depth_range`), free of floor and mostly of background -- widened by
+  ``depth_margin``;
+* **without one** (real street data: LiDAR and a colour camera) from the LiDAR
+  points in the box themselves: the nearest dominant group of their depths, first
+  among the points of the central region, weighted by a size prior (a person of
+  typical height ``0.85 * class height`` with a box ``h`` px tall is about
+  ``fy * H / h`` m away), which guards against occluders in front (a car roof) and
+  the background behind.
+
+The range never exceeds the class's horizontal extent. With motion compensation
+a tracked object's box is moved in the image by the projection of its
+displacement ``v * (t_lidar - t_camera)`` (and the depth range along with it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..providers import Option
+from .depth_range import DepthGroup, object_depth_group
+from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
+
+__all__ = ["FRUSTUM_OPTIONS", "FrustumParams", "FrustumRemoval", "frustum_seeds"]
+
+FRUSTUM_OPTIONS: tuple[Option, ...] = (
+    Option("depth_margin", float, 0.25, "the object's depth range is widened by this on both sides, m", min=0.0),
+    Option("use_depth_image", bool, True, "take the depth range from the depth image when a camera has one"),
+    Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is read", min=1),
+    Option("lidar_gap", float, 0.3, "LiDAR depths farther apart than this (+2% of the depth) are separate "
+           "objects, m", min=0.01),
+    Option("size_prior", bool, True, "prefer the depth at which the class's typical height fits the box"),
+)
+
+#: Depth-image depths farther apart than this (+1% of the depth) belong to separate surfaces, m.
+DEPTH_IMAGE_GAP = 0.1
+#: The object's group must hold at least this fraction of the samples in the region.
+MIN_GROUP_FRACTION = 0.2
+#: A box edge this close to the image border is cut off: its height says nothing about distance.
+BORDER_PIXELS = 2
+
+
+@dataclass(frozen=True)
+class FrustumParams:
+    depth_margin: float = 0.25
+    use_depth_image: bool = True
+    depth_stride: int = 4
+    lidar_gap: float = 0.3
+    size_prior: bool = True
+
+
+class FrustumRemoval(DetectionRemoval):
+    """Removes the LiDAR points in each detection's box and depth range."""
+
+    def __init__(self, *, depth_margin: float, use_depth_image: bool, depth_stride: int, lidar_gap: float,
+                 size_prior: bool, **common):
+        super().__init__(**common)
+        self.params = FrustumParams(depth_margin, use_depth_image, depth_stride, lidar_gap, size_prior)
+
+    def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
+        return {item.index: frustum_seeds(self, item, self.params) for item in items}
+
+
+def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: FrustumParams) -> np.ndarray:
+    """The scan indices in the detection's frustum and depth range (motion-compensated when tracked)."""
+    image_group = _depth_image_group(item, params) if params.use_depth_image else None
+    seeds = _match(strategy, item, item.region, image_group, 0.0, params)
+    if len(seeds) == 0 or not strategy.compensate_motion:
+        return seeds
+    centre = np.median(strategy.frame.points[seeds], axis=0)
+    displacement = strategy.object_displacement(item.view, item.detection.class_name, centre)
+    if np.linalg.norm(displacement) < 0.02:
+        return seeds
+    cameras = strategy.cameras
+    view = item.view
+    from ..projection import project_points
+
+    ends = project_points(np.stack([centre, centre + displacement]).astype(np.float32),
+                          cameras.extrinsic(view), view.intrinsics)
+    if not ends.in_image.all():
+        return seeds
+    d_col, d_row = np.rint(ends.uv[1] - ends.uv[0]).astype(int)
+    region = item.region.shifted(int(d_col), int(d_row), view.intrinsics.width, view.intrinsics.height)
+    if region is None:
+        return seeds
+    return _match(strategy, item, region, image_group, float(ends.depth[1] - ends.depth[0]), params)
+
+
+def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group: DepthGroup | None,
+           depth_shift: float, params: FrustumParams) -> np.ndarray:
+    cameras = strategy.cameras
+    candidates = cameras.points_in(item.view, region)
+    if len(candidates) == 0:
+        return candidates
+    depth = cameras.projection(item.view).depth[candidates]
+    group = image_group
+    if group is None:
+        group = _lidar_group(item, region, candidates, depth, cameras.projection(item.view).pixels[candidates],
+                             params)
+        depth_shift = 0.0  # the LiDAR already shows the object where it is now
+    if group is None:
+        return candidates[:0]
+    extent = 2.0 * item.size.horizontal_radius
+    near = group.near + depth_shift - params.depth_margin
+    far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
+    return candidates[(depth >= near) & (depth <= far)]
+
+
+def expected_depth(item: DetectionItem) -> float | None:
+    """Distance at which the class's typical height fills the box; None when the box is cut by the image edge."""
+    region, intrinsics = item.region, item.view.intrinsics
+    if region.r0 <= BORDER_PIXELS or region.r1 >= intrinsics.height - BORDER_PIXELS:
+        return None
+    return intrinsics.fy * 0.85 * item.size.height / max(region.height, 1)
+
+
+def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup | None:
+    depth_image = item.view.depth
+    if depth_image is None:
+        return None
+    for region in (item.region.central(), item.region):
+        s = params.depth_stride
+        values = depth_image[region.r0:region.r1:s, region.c0:region.c1:s]
+        if region.mask is not None:
+            values = values[region.mask[::s, ::s]]
+        values = values[np.isfinite(values) & (values > 0)]
+        group = object_depth_group(values, gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
+                                   min_fraction=MIN_GROUP_FRACTION, min_count=3,
+                                   expected_depth=expected_depth(item) if params.size_prior else None)
+        if group is not None:
+            return group
+    return None
+
+
+def _lidar_group(item: DetectionItem, region, candidates: np.ndarray, depth: np.ndarray, pixels: np.ndarray,
+                 params: FrustumParams) -> DepthGroup | None:
+    prior = expected_depth(item) if params.size_prior else None
+    central = region.central().contains(pixels)
+    for values in (depth[central], depth):
+        if len(values) < 3:
+            continue
+        group = object_depth_group(values, gap=params.lidar_gap, relative_gap=0.02,
+                                   min_fraction=MIN_GROUP_FRACTION, min_count=2, expected_depth=prior)
+        if group is not None:
+            return group
+    return None

@@ -1,0 +1,242 @@
+"""Moving clusters no camera saw: people walking beside or behind the robot.
+
+:class:`MovingObjectFilter` runs after the camera strategy (and the tracker) and
+removes person-sized LiDAR clusters that *move*, whether or not a detector ever
+saw them. Two independent pieces of evidence must agree, so that parked, static
+things (a cabinet, a pillar, a person standing still) are never removed:
+
+* **Motion of the cluster.** Every person-sized cluster is tracked
+  (:class:`~.tracking.ClusterTracker`: constant-velocity Kalman filter in the
+  odometry frame, Hungarian association); a track counts as moving once it has
+  been followed for ``min_track_scans`` scans, has moved at least
+  ``min_displacement`` from where it started and its speed is between
+  ``min_speed`` and ``max_speed``. A static object's centroid wanders a little as
+  the robot's viewpoint changes, never by half a metre in a consistent direction.
+* **Points in free space.** The previous scan is kept as a range image
+  (azimuth x elevation bins, nearest return per bin, then a 3 x 3 minimum filter so
+  that only bins whose whole neighbourhood was seen farther count). A point of the
+  current scan, moved into the previous scan's frame by the odometry increment,
+  lies in free space when the previous scan saw *past* it there (by ``free_margin``
+  plus 2 % of the range). A walking person keeps putting points where the scan
+  before saw floor or wall behind; a static object never does. A track needs
+  ``min_free_scans`` scans with at least ``min_free_fraction`` of its cluster in
+  free space. Wall fragments that slide along a wall with the robot (far rings
+  at grazing angles) do move in the odometry frame -- and fail this test.
+
+Once a track is moving it stays flagged while it is held (a walker who stops is
+still removed until the track is lost). ``extra["moving_clusters"]`` lists the
+flagged tracks like the tracker's ``extra["tracks"]`` (plus ``free_fraction``).
+Ego-motion as in :mod:`.tracking` (``frame.odometry``, or a scan-to-scan alignment
+without it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import minimum_filter
+
+from ..geometry import invert, transform_points
+from ..providers import Option
+from ..types import Frame, RemovalResult
+from .lidar_clusters import CLUSTER_OPTIONS, ClusterParams, ScanClusters, cluster_scan
+from .tracking import (PERSON_SIZE_OPTIONS, ClusterTracker, EgoMotion, merge_removed, person_sized,
+                       track_record)
+
+__all__ = ["MOVING_OPTIONS", "MovingObjectFilter", "RangeImage"]
+
+
+#: Options of :class:`MovingObjectFilter` (config table ``[removal.moving]``).
+MOVING_OPTIONS: tuple[Option, ...] = (
+    Option("enabled", bool, False, "remove person-sized clusters that move, also ones no camera saw"),
+    Option("min_speed", float, 0.3, "slower tracks are not moving, m/s", min=0.0),
+    Option("max_speed", float, 3.0, "faster tracks are not people (association errors), m/s", min=0.0),
+    Option("min_displacement", float, 0.5, "a track must have moved this far from where it started, m", min=0.0),
+    Option("min_track_scans", int, 3, "a track must have been followed for this many scans", min=1),
+    Option("min_free_fraction", float, 0.08,
+           "fraction of a cluster's points in the previous scan's free space that counts as evidence",
+           min=0.0, max=1.0),
+    Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving",
+           min=0),
+    Option("free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m",
+           min=0.0),
+    Option("azimuth_resolution", float, 0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05),
+    Option("elevation_resolution", float, 1.0, "elevation bin of the previous scan's range image, degrees",
+           min=0.05),
+    Option("gate_distance", float, 0.8,
+           "a cluster farther than this from a track's predicted position is not its object, m", min=0.01),
+    Option("size_gate", float, 0.6,
+           "a cluster whose footprint differs from the track's by more than this is not its object, m", min=0.0),
+    Option("max_missed", int, 5, "a track is dropped after this many scans without a cluster", min=0),
+    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2",
+           min=0.0),
+    Option("measurement_noise", float, 0.12, "noise of a cluster's centroid (std), m", min=0.001),
+    *PERSON_SIZE_OPTIONS,
+    *CLUSTER_OPTIONS,
+)
+
+
+class RangeImage:
+    """A scan as a spherical range image: nearest range per (elevation, azimuth) bin.
+
+    ``free(points)`` tells, for points in this scan's LiDAR frame, whether this
+    scan saw past them -- conservatively: the nearest return of the 3 x 3 bin
+    neighbourhood must be farther than the point by the margin; bins without a
+    return are unknown, not free.
+    """
+
+    ELEVATION_LIMIT = 45.0  # degrees either side; returns beyond are ignored
+
+    def __init__(self, points: np.ndarray, azimuth_resolution: float, elevation_resolution: float):
+        self.azimuth_step = np.radians(azimuth_resolution)
+        self.elevation_step = np.radians(elevation_resolution)
+        self.columns = int(np.ceil(2 * np.pi / self.azimuth_step))
+        self.rows = int(np.ceil(2 * np.radians(self.ELEVATION_LIMIT) / self.elevation_step))
+        image = np.full(self.rows * self.columns, np.inf, dtype=np.float32)
+        bins, ranges = self._bins(points)
+        valid = bins >= 0
+        np.minimum.at(image, bins[valid], ranges[valid])
+        image = image.reshape(self.rows, self.columns)
+        # Azimuth wraps around: pad one column each side before filtering.
+        padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
+        self.nearest = minimum_filter(padded, size=3, mode="nearest")[:, 1:-1].ravel()
+
+    def _bins(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x, y, z = points[:, 0], points[:, 1], points[:, 2]
+        horizontal = np.hypot(x, y)
+        ranges = np.hypot(horizontal, z).astype(np.float32)
+        column = ((np.arctan2(y, x) + np.pi) / self.azimuth_step).astype(np.int64) % self.columns
+        row = ((np.arctan2(z, horizontal) + np.radians(self.ELEVATION_LIMIT)) / self.elevation_step).astype(np.int64)
+        valid = (row >= 0) & (row < self.rows) & np.isfinite(ranges)
+        bins = np.where(valid, row * self.columns + column, -1)
+        return bins, ranges
+
+    def free(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """N bool: this scan saw past each point (it lies in what was free space)."""
+        bins, ranges = self._bins(points)
+        seen = np.full(len(points), np.inf, dtype=np.float32)
+        valid = bins >= 0
+        seen[valid] = self.nearest[bins[valid]]
+        return np.isfinite(seen) & (seen > ranges + margin + 0.02 * ranges)
+
+
+class MovingObjectFilter:
+    """Remove person-sized clusters that move (free-space evidence and consistent motion).
+
+    ``update(frame, result)`` returns a new :class:`~dynfilter.types.RemovalResult`
+    whose ``removed`` adds the points of every moving cluster; ``extra["moving_clusters"]``
+    lists them (id, class_name "moving", centroid, extent, velocity -- current LiDAR
+    frame --, points, age, missed, seeded_by_camera False, free_fraction).
+    Options: :data:`MOVING_OPTIONS` (every one but ``enabled``).
+    """
+
+    def __init__(self, *, min_speed: float = 0.3, max_speed: float = 3.0, min_displacement: float = 0.5,
+                 min_track_scans: int = 3, min_free_fraction: float = 0.08, min_free_scans: int = 2,
+                 free_margin: float = 0.3, azimuth_resolution: float = 0.4, elevation_resolution: float = 1.0,
+                 gate_distance: float = 0.8, size_gate: float = 0.6, max_missed: int = 5,
+                 process_noise: float = 1.5, measurement_noise: float = 0.12, min_cluster_points: int = 8,
+                 max_cluster_points: int = 4000, max_footprint: float = 1.3, min_top: float = 0.5,
+                 **cluster_options):
+        self.min_speed = min_speed
+        self.max_speed = max_speed
+        self.min_displacement = min_displacement
+        self.min_track_scans = min_track_scans
+        self.min_free_fraction = min_free_fraction
+        self.min_free_scans = min_free_scans
+        self.free_margin = free_margin
+        self.azimuth_resolution = azimuth_resolution
+        self.elevation_resolution = elevation_resolution
+        self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
+                         max_footprint=max_footprint, min_top=min_top)
+        defaults = {option.name: option.default for option in MOVING_OPTIONS if option.name in
+                    {o.name for o in CLUSTER_OPTIONS}}
+        unknown = set(cluster_options) - set(defaults)
+        if unknown:
+            raise TypeError(f"unknown moving-object options: {sorted(unknown)}")
+        self.params = ClusterParams.from_options({**defaults, **cluster_options})
+        # Association must not clamp speeds: a fast "track" is an association error, not a walker.
+        self.tracker = ClusterTracker(gate_distance=gate_distance, size_gate=size_gate, max_missed=max_missed,
+                                      process_noise=process_noise, measurement_noise=measurement_noise,
+                                      max_speed=0.0, max_range=self.params.max_range)
+        self.ego_motion = EgoMotion()
+        self._previous_image: RangeImage | None = None
+        self._previous_pose: np.ndarray | None = None
+        self._last_time: float | None = None
+
+    @property
+    def tracks(self):
+        return self.tracker.tracks
+
+    def update(self, frame: Frame, result: RemovalResult) -> RemovalResult:
+        """Extend ``result`` with the points of every moving person-sized cluster."""
+        clusters = cluster_scan(frame.points, self.params)
+        T_odom_lidar = self.ego_motion.pose(frame, clusters)
+        dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))
+        self._last_time = frame.timestamp
+
+        candidates = person_sized(clusters, **self.size)
+        centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
+        extents = clusters.extent[candidates]
+        free_fraction = self._free_fractions(frame.points, clusters, candidates, T_odom_lidar)
+
+        self.tracker.predict(dt)
+        matches = self.tracker.associate(centroids, clusters.footprint[candidates])
+        self.tracker.apply(matches, centroids, extents)
+        matched = set(matches.values())
+        for local in range(len(candidates)):
+            if local not in matched:
+                track = self.tracker.start(centroids[local], extents[local], local, class_name="moving")
+                track.flags.update(free_scans=0, moving=False)
+
+        flagged = []
+        for track in self.tracker.tracks:
+            if track.cluster < 0:
+                continue
+            fraction = float(free_fraction[track.cluster])
+            track.flags["free_fraction"] = fraction
+            if fraction >= self.min_free_fraction:
+                track.flags["free_scans"] = track.flags.get("free_scans", 0) + 1
+            if not track.flags.get("moving") and self._is_moving(track):
+                track.flags["moving"] = True
+            if track.flags.get("moving"):
+                flagged.append(track)
+
+        self.tracker.drop_lost(T_odom_lidar[:2, 3])
+        for track in self.tracker.tracks:
+            if track.cluster >= 0:
+                track.cluster = int(candidates[track.cluster])
+        flagged = [track for track in flagged if track in self.tracker.tracks]
+        removed = merge_removed(result.removed, clusters.members_of(track.cluster for track in flagged))
+        T_lidar_odom = invert(T_odom_lidar)
+        records = []
+        for track in flagged:
+            record = track_record(track, T_lidar_odom, clusters)
+            record["free_fraction"] = track.flags.get("free_fraction", 0.0)
+            records.append(record)
+
+        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution)
+        self._previous_pose = T_odom_lidar
+        return RemovalResult(removed, dict(result.per_detection), {**result.extra, "moving_clusters": records})
+
+    def _is_moving(self, track) -> bool:
+        speed = float(np.hypot(*track.velocity))
+        return (track.hits >= self.min_track_scans
+                and track.max_displacement >= self.min_displacement
+                and self.min_speed <= speed <= self.max_speed
+                and track.flags.get("free_scans", 0) >= self.min_free_scans)
+
+    def _free_fractions(self, points: np.ndarray, clusters: ScanClusters, candidates: np.ndarray,
+                        T_odom_lidar: np.ndarray) -> np.ndarray:
+        """Per candidate cluster: the fraction of its points in the previous scan's free space."""
+        fractions = np.zeros(len(candidates))
+        if self._previous_image is None or len(candidates) == 0:
+            return fractions
+        local_of_cluster = np.full(len(clusters), -1, dtype=np.int64)
+        local_of_cluster[candidates] = np.arange(len(candidates))
+        local = local_of_cluster[np.maximum(clusters.labels, 0)]
+        local[clusters.labels < 0] = -1
+        members = np.flatnonzero(local >= 0)
+        T_previous_current = invert(self._previous_pose) @ T_odom_lidar
+        moved = transform_points(T_previous_current, points[members])
+        free = self._previous_image.free(moved, self.free_margin)
+        total = np.bincount(local[members], minlength=len(candidates))
+        return np.bincount(local[members], free.astype(np.float64), minlength=len(candidates)) / np.maximum(total, 1)

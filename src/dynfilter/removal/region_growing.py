@@ -1,0 +1,67 @@
+"""Completing a partly matched object: Euclidean region growing over the LiDAR scan.
+
+Camera-to-LiDAR matching finds only part of a person when the two sensors see
+them at different times (a walking person moves ~0.1 m in 100 ms) or from
+different places. The rest of the person is whatever is *connected* to the
+matched points in the LiDAR scan: points within ``radius`` of each other are
+linked (cKDTree pairs, connected components), and every component holding matched
+(seed) points is taken. Growth is bounded so that it cannot run along a wall or
+the floor: only points inside a class-sized upright cylinder around the seeds'
+centre and above the local floor (plus a clearance) can be added.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .class_sizes import ObjectSize
+
+__all__ = ["growth_bound", "grow_region"]
+
+
+def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, margin: float,
+                 floor_z: float | None, floor_clearance: float) -> np.ndarray:
+    """Indices of the scan's points inside the class-sized cylinder around the seeds.
+
+    The cylinder is centred on the seeds' median x/y, has radius
+    ``size.horizontal_radius + margin`` and spans from ``floor_clearance`` above
+    the floor (or the lowest seed when no floor is known) to ``size.height +
+    margin`` above it.
+    """
+    seed_points = points[seeds]
+    centre = np.median(seed_points[:, :2], axis=0)
+    base = floor_z + floor_clearance if floor_z is not None else float(seed_points[:, 2].min())
+    top = (floor_z if floor_z is not None else base) + size.height + margin
+    radius = size.horizontal_radius + margin
+    dx = points[:, 0] - np.float32(centre[0])
+    dy = points[:, 1] - np.float32(centre[1])
+    inside = (dx * dx + dy * dy <= radius * radius) & (points[:, 2] >= base) & (points[:, 2] <= top)
+    return np.flatnonzero(inside)
+
+
+def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
+                floor_z: float | None, floor_clearance: float, min_seed_fraction: float = 0.2) -> np.ndarray:
+    """Seeds plus the points connected to them within the growth bound (sorted int64 indices).
+
+    A component is taken when it holds at least ``min_seed_fraction`` of the seeds
+    of the best-seeded component: a few stray seeds on a nearby wall do not pull
+    that wall in.
+    """
+    seeds = np.unique(np.asarray(seeds, dtype=np.int64))
+    if len(seeds) == 0:
+        return seeds
+    bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance)
+    nodes = np.union1d(bound, seeds)
+    if len(nodes) == len(seeds):
+        return seeds
+    pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(nodes), len(nodes)))
+    _, labels = connected_components(graph, directed=False)
+    is_seed = np.isin(nodes, seeds, assume_unique=True)
+    seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
+    taken = seeds_per_component >= max(1.0, min_seed_fraction * seeds_per_component.max())
+    return np.union1d(seeds, nodes[taken[labels]])

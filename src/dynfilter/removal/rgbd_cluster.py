@@ -1,0 +1,192 @@
+"""Strategy ``rgbd-cluster-nn``: the paper's method (Akiba et al., section 3).
+
+For each detection:
+
+1. **RGB-D points in the box**: the depth image inside the box (or instance
+   mask) is read every ``depth_stride`` pixels and back-projected with
+   :func:`dynfilter.projection.depth_to_points` (a cropped, strided image with
+   matching intrinsics, so only the box is touched), then moved into the LiDAR
+   frame through ``inv(T_camera_lidar)`` (motion-compensated, see below) and
+   voxel-downsampled to ``camera_voxel_size`` (dense).
+2. **Floor out**: points less than ``floor_clearance`` above the local floor
+   (estimated from the LiDAR around the object) are dropped -- otherwise the floor
+   links the person's feet to the wall behind.
+3. **Clustering**: Open3D's DBSCAN (``cluster_eps``, ``cluster_min_points``).
+   **Rule for the person's cluster**: clusters smaller than ``min_cluster_fraction``
+   of the largest are background crumbs and dropped; of the rest, the one with the
+   most points in the box's central (torso) region is the object (ties: the
+   nearer); background walls only fill the box around the person.
+4. **Motion**: the cluster is moved by the tracked object's ``v * (t_lidar - t_camera)``.
+5. **Matching**: one cKDTree per frame over the candidate LiDAR points (those near
+   any detection's cluster), voxel-downsampled to ``lidar_voxel_size`` (sparse; the
+   voxels' centroids are the tree's points, so the result does not depend on the
+   points' order); every LiDAR voxel within ``match_radius`` of a cluster point is
+   matched, and **every input point of a matched voxel** is reported. The indices
+   are therefore always into the full input scan, and a voxel size below the
+   point spacing gives exactly the undownsampled result.
+
+A camera without a depth image (a colour-only camera) cannot give RGB-D points:
+its detections fall back to the ``frustum`` method with its LiDAR-derived depth
+range (logged once per camera).
+"""
+
+from __future__ import annotations
+
+import logging
+from itertools import chain
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from ..geometry import invert, transform_points
+from ..pointcloud import voxel_downsample_indices, voxel_keys
+from ..projection import depth_to_points
+from ..providers import Option
+from ..types import CameraIntrinsics
+from .depth_range import object_depth_group
+from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
+from .floor import local_floor_height
+from .frustum import DEPTH_IMAGE_GAP, FrustumParams, expected_depth, frustum_seeds
+
+__all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
+
+log = logging.getLogger(__name__)
+
+RGBD_OPTIONS: tuple[Option, ...] = (
+    Option("camera_voxel_size", float, 0.04, "voxel size of the (dense) camera point cloud, m", min=0.0),
+    Option("lidar_voxel_size", float, 0.1, "voxel size of the (sparse) LiDAR cloud matched against, m",
+           min=0.0),
+    Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m",
+           min=0.0),
+    Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is back-projected", min=1),
+    Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",
+           min=0.1),
+    Option("cluster_eps", float, 0.12, "DBSCAN neighbourhood radius of the camera cluster, m", min=0.01),
+    Option("cluster_min_points", int, 4, "DBSCAN minimum neighbours of a core point", min=1),
+    Option("min_cluster_fraction", float, 0.1, "clusters smaller than this fraction of the largest are dropped",
+           min=0.0, max=1.0),
+)
+
+
+class RgbdClusterRemoval(DetectionRemoval):
+    """Cluster the RGB-D points in each box, keep the object's cluster, match it to the LiDAR by NN search."""
+
+    def __init__(self, *, camera_voxel_size: float, lidar_voxel_size: float, match_radius: float,
+                 depth_stride: int, max_depth: float, cluster_eps: float, cluster_min_points: int,
+                 min_cluster_fraction: float, **common):
+        super().__init__(**common)
+        self.camera_voxel_size, self.lidar_voxel_size = float(camera_voxel_size), float(lidar_voxel_size)
+        self.match_radius, self.depth_stride, self.max_depth = float(match_radius), int(depth_stride), max_depth
+        self.cluster_eps, self.cluster_min_points = float(cluster_eps), int(cluster_min_points)
+        self.min_cluster_fraction = float(min_cluster_fraction)
+        self.fallback = FrustumParams(depth_stride=depth_stride)
+        self._warned_no_depth: set[str] = set()
+
+    def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
+        seeds: dict[int, np.ndarray] = {}
+        clusters: dict[int, np.ndarray] = {}
+        for item in items:
+            if item.view.depth is None:
+                if item.view.name not in self._warned_no_depth:
+                    self._warned_no_depth.add(item.view.name)
+                    log.warning("camera %r has no depth image: its detections are removed by the frustum "
+                                "method (depth range from the LiDAR points in the box)", item.view.name)
+                seeds[item.index] = frustum_seeds(self, item, self.fallback)
+                continue
+            cluster = self.camera_cluster(item)
+            if len(cluster):
+                clusters[item.index] = cluster
+        seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
+                                    voxel_size=self.lidar_voxel_size))
+        return seeds
+
+    def camera_cluster(self, item: DetectionItem) -> np.ndarray:
+        """The object's RGB-D points in the LiDAR frame (motion-compensated), M x 3 float32."""
+        view, region, s = item.view, item.region, self.depth_stride
+        intrinsics = view.intrinsics
+        crop = np.asarray(view.depth)[region.r0:region.r1:s, region.c0:region.c1:s]
+        mask = None if region.mask is None else region.mask[::s, ::s]
+        if self.max_depth:
+            crop_mask = (crop <= self.max_depth) if mask is None else mask & (crop <= self.max_depth)
+        else:
+            crop_mask = mask
+        # Intrinsics of the cropped, strided image: column c' is column c0 + s * c' of the full one.
+        strided = CameraIntrinsics(crop.shape[1], crop.shape[0], intrinsics.fx / s, intrinsics.fy / s,
+                                   (intrinsics.cx - region.c0) / s, (intrinsics.cy - region.r0) / s)
+        points_camera, pixels = depth_to_points(crop, strided, crop_mask)
+        if len(points_camera) == 0:
+            return points_camera
+        pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
+        keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
+        points_camera, pixels = points_camera[keep], pixels[keep]
+        points = transform_points(invert(self.cameras.extrinsic(view)), points_camera)
+        central = region.central().contains(pixels)
+
+        # The floor, located under the torso's depth group, must go before clustering.
+        prior = expected_depth(item)
+        torso = object_depth_group(points_camera[central, 2], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
+                                   min_fraction=0.2, min_count=3, expected_depth=prior)
+        if torso is not None:
+            on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
+            rough = np.median(points[on_torso], axis=0)
+            floor = local_floor_height(self.frame.points, rough[:2], inner_radius=item.size.horizontal_radius,
+                                       ceiling=float(rough[2]))
+            if floor is not None:
+                above = points[:, 2] >= floor + self.floor_clearance
+                points, points_camera, central = points[above], points_camera[above], central[above]
+        if len(points) < self.cluster_min_points:
+            return points[:0]
+
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+        labels = np.asarray(cloud.cluster_dbscan(self.cluster_eps, self.cluster_min_points, False))
+        if labels.max(initial=-1) < 0:
+            return points[:0]
+        clustered = labels >= 0
+        sizes = np.bincount(labels[clustered])
+        in_centre = np.bincount(labels[clustered & central], minlength=len(sizes))
+        median_depth = np.array([np.median(points_camera[labels == k, 2]) if sizes[k] else np.inf
+                                 for k in range(len(sizes))])
+        eligible = sizes >= self.min_cluster_fraction * sizes.max()
+        # Most torso-region points first, then nearer (lexsort: last key is primary).
+        order = np.lexsort((median_depth, -in_centre, ~eligible))
+        best = order[0]
+        cluster = points[labels == best]
+        displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
+        return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+
+
+def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float,
+                   voxel_size: float) -> dict[int, np.ndarray]:
+    """Scan indices within ``radius`` of each cluster (by key), through one KD-tree over the scan's voxels.
+
+    Only the scan's points near some cluster (its bounding box widened by the
+    radius and a voxel) enter the tree. With ``voxel_size > 0`` the tree holds the
+    centroids of those points' voxels and every point of a matched voxel is
+    reported; with 0, the points themselves.
+    """
+    if not clusters:
+        return {}
+    near = np.zeros(len(points), dtype=bool)
+    pad = radius + voxel_size
+    for cluster in clusters.values():
+        low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
+        near |= np.all((points >= low) & (points <= high), axis=1)
+    candidates = np.flatnonzero(near)
+    if len(candidates) == 0:
+        return {key: candidates for key in clusters}
+    candidate_points = points[candidates].astype(np.float64)
+    if voxel_size > 0:
+        _, voxel_of, counts = np.unique(voxel_keys(candidate_points, voxel_size), return_inverse=True,
+                                        return_counts=True)
+        centroids = np.stack([np.bincount(voxel_of, weights=candidate_points[:, axis]) for axis in range(3)],
+                             axis=1) / counts[:, None]
+    else:
+        voxel_of, centroids = np.arange(len(candidates)), candidate_points
+    tree = cKDTree(centroids)
+    matched: dict[int, np.ndarray] = {}
+    for key, cluster in clusters.items():
+        hits = tree.query_ball_point(cluster, radius, return_sorted=False)
+        voxels = np.unique(np.fromiter(chain.from_iterable(hits), dtype=np.int64))
+        matched[key] = candidates[np.isin(voxel_of, voxels)] if len(voxels) else candidates[:0]
+    return matched

@@ -1,0 +1,133 @@
+"""Config validation: every error names the file, the table, the key and what is allowed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from dynfilter.config import apply_overrides, load_config, parse_override, validate_config
+from dynfilter.errors import ConfigError
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "pipeline.toml"
+    path.write_text(text)
+    return path
+
+
+BASE = '[sensor]\nname = "simulated-corridor"\n'
+
+
+def test_defaults_fill_every_table(tmp_path):
+    config = load_config(write(tmp_path, BASE))
+    resolved = config.resolved()
+    assert resolved["sensor"]["name"] == "simulated-corridor"
+    assert resolved["detector"]["name"] == "none"
+    assert resolved["removal"]["name"] == "none"
+    assert resolved["backend"]["name"] == "simple-icp"
+    assert resolved["output"]["flush_every"] == 10
+    assert resolved["rerun"]["enabled"] is True
+
+
+def test_unknown_key_names_file_table_key_and_suggestion(tmp_path):
+    path = write(tmp_path, BASE + '[backend]\nname = "simple-icp"\nvoxel_sise = 0.2\n')
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    message = str(error.value)
+    assert str(path) in message and "[backend] voxel_sise" in message
+    assert "did you mean 'voxel_size'" in message and "allowed keys:" in message
+
+
+def test_wrong_type(tmp_path):
+    path = write(tmp_path, BASE + '[backend]\nname = "simple-icp"\nvoxel_size = "big"\n')
+    with pytest.raises(ConfigError, match=r"\[backend\] voxel_size: expected a number, got a string \('big'\)"):
+        load_config(path)
+
+
+def test_bool_is_not_an_int(tmp_path):
+    path = write(tmp_path, BASE + '[output]\nflush_every = true\n')
+    with pytest.raises(ConfigError, match=r"\[output\] flush_every: expected an integer"):
+        load_config(path)
+
+
+def test_unknown_plugin_lists_alternatives(tmp_path):
+    path = write(tmp_path, BASE + '[backend]\nname = "simple-icpp"\n')
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    message = str(error.value)
+    assert "[backend] name" in message and "did you mean 'simple-icp'" in message and "odometry" in message
+
+
+def test_unknown_table(tmp_path):
+    with pytest.raises(ConfigError, match=r"unknown table \[detecter\] \(did you mean 'detector'\?\)"):
+        load_config(write(tmp_path, BASE + '[detecter]\nname = "none"\n'))
+
+
+def test_missing_sensor_name(tmp_path):
+    with pytest.raises(ConfigError, match=r"\[sensor\] name: missing key"):
+        load_config(write(tmp_path, '[sensor]\npreset = "experiment-1"\n'))
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_invalid_toml(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[sensor\nname=1"))
+
+
+def test_choices_are_checked(tmp_path):
+    with pytest.raises(ConfigError, match=r"\[output\] map_format: expected one of 'ply', 'pcd', got 'plyy'"):
+        load_config(write(tmp_path, BASE + '[output]\nmap_format = "plyy"\n'))
+
+
+def test_minimum_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match=r"\[rerun\] map_every: expected a value >= 1"):
+        load_config(write(tmp_path, BASE + '[rerun]\nmap_every = 0\n'))
+
+
+def test_paths_resolve_against_the_config_folder(tmp_path):
+    config = load_config(write(tmp_path, BASE + '[output]\ndir = "out/run1"\n'))
+    assert config.output["dir"] == tmp_path / "out" / "run1"
+
+
+def test_missing_input_path_is_named(tmp_path):
+    path = write(tmp_path, '[sensor]\nname = "kitti"\npath = "no/such/folder"\n')
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    assert "[sensor] path" in str(error.value) and "no/such/folder" in str(error.value)
+
+
+@pytest.mark.parametrize("text, keys, value", [
+    ("backend.voxel_size=0.2", ["backend", "voxel_size"], 0.2),
+    ("sensor.preset=experiment-2", ["sensor", "preset"], "experiment-2"),
+    ('sensor.preset="experiment-2"', ["sensor", "preset"], "experiment-2"),
+    ("rerun.enabled=false", ["rerun", "enabled"], False),
+    ("detector.classes=['person', 'cart']", ["detector", "classes"], ["person", "cart"]),
+    ("removal.tracking.enabled=true", ["removal", "tracking", "enabled"], True),
+])
+def test_overrides_parse_toml_values(text, keys, value):
+    assert parse_override(text) == (keys, value)
+
+
+@pytest.mark.parametrize("bad", ["backend", "backend.=1", "voxel_size=0.2"])
+def test_bad_override(bad):
+    with pytest.raises(ConfigError, match="expected table.key=value"):
+        parse_override(bad)
+
+
+def test_overrides_apply_and_validate(tmp_path):
+    config = load_config(write(tmp_path, BASE), ["backend.name=odometry", "output.flush_every=3"])
+    assert config.stages["backend"].entry.name == "odometry"
+    assert config.output["flush_every"] == 3
+    raw = {"sensor": {"name": "simulated-corridor"}}
+    assert apply_overrides(raw, ["sensor.frames=3"]) == {"sensor": {"name": "simulated-corridor", "frames": 3}}
+    assert raw == {"sensor": {"name": "simulated-corridor"}}  # not modified
+
+
+def test_dict_config_validates_like_a_file():
+    with pytest.raises(ConfigError, match=r"<dict>: \[sensor\] name"):
+        validate_config({"sensor": {}})

@@ -1,0 +1,113 @@
+"""The pipeline loop end to end on the simulated corridor."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dynfilter.config import validate_config
+from dynfilter.outputs import read_map, read_removed, read_trajectory
+from dynfilter.pipeline import Pipeline, run_pipeline
+
+from pipeline_helpers import TamperingObserver, registry_with_test_plugins, removed_equal
+
+EXPERIMENT_1 = {
+    "sensor": {"name": "simulated-corridor", "preset": "experiment-1"},
+    "detector": {"name": "ground-truth"},
+    "removal": {"name": "frustum"},
+    "backend": {"name": "simple-icp"},
+    "rerun": {"enabled": False},
+}
+CONTINUOUS = {
+    "sensor": {"name": "simulated-corridor", "preset": "continuous", "frames": 12},
+    "detector": {"name": "ground-truth"},
+    "removal": {"name": "frustum"},
+    "backend": {"name": "simple-icp"},
+    "output": {"flush_every": 4},
+    "rerun": {"enabled": False},
+}
+
+
+def test_experiment_1_removes_people_and_writes_outputs(tmp_path):
+    summary = run_pipeline(EXPERIMENT_1, output_dir=tmp_path)
+    assert summary["complete"] and summary["frames"] == 7
+    for name in ("map.ply", "trajectory.tum", "removed.npz", "summary.json", "metrics.json"):
+        assert (tmp_path / name).is_file(), name
+    removal = summary["metrics"]["removal"]["in_view"]
+    assert removal["recall"] >= 0.95 and removal["static_preservation"] >= 0.99
+    assert set(summary["timings_ms"]) >= {"read", "detect", "remove", "register", "observe"}
+    removed = read_removed(tmp_path / "removed.npz")
+    assert sorted(removed) == list(range(7))
+    assert sum(len(v) for v in removed.values()) == summary["points_removed"]
+    assert len(read_trajectory(tmp_path / "trajectory.tum")[1]) == 7
+    assert len(read_map(tmp_path / "map.ply")) > 1000
+
+
+def test_baseline_removes_nothing(tmp_path):
+    summary = run_pipeline({**EXPERIMENT_1, "detector": {"name": "none"}, "removal": {"name": "none"}},
+                           output_dir=tmp_path)
+    assert summary["points_removed"] == 0
+    assert summary["metrics"]["removal"]["overall"]["recall"] == 0.0
+
+
+def test_rerun_and_overlap_do_not_change_results(tmp_path):
+    plain = tmp_path / "plain"
+    run_pipeline(CONTINUOUS, output_dir=plain)
+    variants = {
+        "rerun": {**CONTINUOUS, "rerun": {"enabled": True, "map_every": 2}},
+        "overlap": {**CONTINUOUS, "pipeline": {"overlap": True}},
+    }
+    for name, config in variants.items():
+        run_pipeline(config, output_dir=tmp_path / name)
+        assert removed_equal(read_removed(plain / "removed.npz"), read_removed(tmp_path / name / "removed.npz")), name
+        _, a = read_trajectory(plain / "trajectory.tum")
+        _, b = read_trajectory(tmp_path / name / "trajectory.tum")
+        assert np.array_equal(np.stack(a), np.stack(b)), name
+    assert (tmp_path / "rerun" / "recording.rrd").stat().st_size > 10_000
+
+
+def test_observers_cannot_modify_the_data(tmp_path):
+    config = validate_config(CONTINUOUS | {"sensor": {**CONTINUOUS["sensor"], "frames": 2}})
+    observer = TamperingObserver()
+    config.registry.manager.register(observer)
+    try:
+        Pipeline(config, tmp_path).run()
+    finally:
+        config.registry.manager.unregister(observer)
+    assert len(observer.errors) == 6 and all("read-only" in e for e in observer.errors)
+
+
+@pytest.mark.parametrize("error", ["interrupt", "exception"])
+def test_an_interrupted_run_keeps_valid_outputs(tmp_path, error):
+    registry = registry_with_test_plugins()
+    config = validate_config({**CONTINUOUS, "sensor": {"name": "interrupting-corridor", "fail_at": 6,
+                                                      "error": error}}, registry=registry)
+    expected = KeyboardInterrupt if error == "interrupt" else RuntimeError
+    with pytest.raises(expected):
+        Pipeline(config, tmp_path).run()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] is False and summary["frames"] == 6
+    assert sorted(read_removed(tmp_path / "removed.npz")) == list(range(6))
+    assert len(read_trajectory(tmp_path / "trajectory.tum")[1]) == 6
+    assert len(read_map(tmp_path / "map.ply")) > 0
+
+
+def test_non_finite_points_are_ignored_and_indices_stay_full_scan(tmp_path):
+    from dynfilter.pipeline import RemovalStage
+    from dynfilter.removal import NoRemoval
+
+    config = validate_config(EXPERIMENT_1)
+    sensor = config.stages["sensor"].build()
+    frame = next(iter(sensor.frames()))
+    detections = config.stages["detector"].build().detect(frame)
+    stage = RemovalStage(config.stages["removal"].build())
+    clean = stage.remove(frame, detections).removed
+    frame.points = frame.points.copy()
+    frame.points[::50] = np.nan  # every 50th point corrupt
+    dirty = stage.remove(frame, detections).removed
+    assert not np.isin(np.arange(0, len(frame.points), 50), dirty).any()
+    assert set(dirty) <= set(clean) and len(dirty) >= 0.9 * len(clean)
+    assert "non-finite" in frame.warnings[-1]
+    assert len(RemovalStage(NoRemoval()).remove(frame, detections).removed) == 0

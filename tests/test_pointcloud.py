@@ -1,0 +1,28 @@
+import numpy as np
+
+from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices, voxel_keys
+
+
+def test_downsample_indices_refer_to_the_input():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-5, 5, (5000, 3)).astype(np.float32)
+    indices = voxel_downsample_indices(points, 1.0)
+    assert np.all(np.diff(indices) > 0) and indices.max() < len(points)
+    keys = voxel_keys(points, 1.0)
+    assert len(np.unique(keys[indices])) == len(indices) == len(np.unique(keys))
+
+
+def test_voxel_map_is_bounded_by_the_volume():
+    rng = np.random.default_rng(1)
+    voxel_map = VoxelMap(0.5)
+    for _ in range(20):  # the same 4 m cube seen again and again
+        voxel_map.insert(rng.uniform(0, 4, (2000, 3)).astype(np.float32))
+    assert len(voxel_map) <= 8 ** 3
+    assert len(voxel_map.points()) == len(voxel_map)
+
+
+def test_voxel_map_cap_keeps_the_nearest():
+    voxel_map = VoxelMap(1.0, max_points=10)
+    line = np.stack([np.arange(100.0), np.zeros(100), np.zeros(100)], axis=1).astype(np.float32)
+    voxel_map.insert(line, origin=np.zeros(3))
+    assert len(voxel_map) == 10 and voxel_map.points()[:, 0].max() < 10
