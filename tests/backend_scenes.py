@@ -105,6 +105,52 @@ def raycast_scan(T_map_lidar: np.ndarray, rng: np.random.Generator | None = None
     return (directions[hit] * ranges[:, None]).astype(np.float32)
 
 
+def raycast_skewed_scan(T_world_mid: np.ndarray, T_prev_curr: np.ndarray, rng: np.random.Generator,
+                        sweep: float = 0.1, range_noise: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """A scan with motion skew: each column is cast from the pose at its firing time.
+
+    The sweep turns clockwise from behind (azimuth +180 deg, t = -sweep/2) through the left and
+    the front (t = 0, the scan's timestamp, pose ``T_world_mid``) to the right (t -> +sweep/2). The motion
+    during the sweep is ``T_prev_curr`` spread uniformly (planar: yaw and translation).
+    Returns points (each in the LiDAR frame at its own time) and their times.
+    """
+    directions = vlp16_directions()
+    azimuth = np.arctan2(directions[:, 1], directions[:, 0])
+    times = np.mod(np.pi - azimuth, 2 * np.pi) / (2 * np.pi) * sweep - sweep / 2
+    fraction = times / sweep
+    yaw = np.arctan2(T_prev_curr[1, 0], T_prev_curr[0, 0]) * fraction
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.zeros((len(yaw), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    offsets = T_prev_curr[:3, 3][None, :] * fraction[:, None]
+    # Pose of each ray: T_world_mid @ [rot, offset].
+    world_rot = np.einsum("ij,njk->nik", T_world_mid[:3, :3], rot)
+    origins = offsets @ T_world_mid[:3, :3].T + T_world_mid[:3, 3]
+    world_dirs = np.einsum("nij,nj->ni", world_rot, directions)
+    rays = o3d.core.Tensor(np.hstack([origins, world_dirs]).astype(np.float32))
+    t_hit = _scene().cast_rays(rays)["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit) & (t_hit > 0.3) & (t_hit < 60.0)
+    ranges = t_hit[hit] + rng.normal(0.0, range_noise, hit.sum())
+    return (directions[hit] * ranges[:, None]).astype(np.float32), times[hit]
+
+
+@lru_cache(maxsize=2)
+def skewed_sequence(n_frames: int = 30, seed: int = 0) -> tuple[Sequence, list[np.ndarray]]:
+    """:func:`corridor_sequence`'s trajectory scanned with motion skew; also returns the point times.
+
+    The robot starts from standstill: the first scan has no skew (nothing could deskew it).
+    """
+    rng = np.random.default_rng(seed)
+    poses, world = corridor_trajectory(n_frames, 0.08)
+    true_deltas = [np.eye(4)] + [invert(poses[k - 1]) @ poses[k] for k in range(1, n_frames)]
+    scans, times = [], []
+    for k in range(n_frames):
+        points, point_times = raycast_skewed_scan(world[k], true_deltas[k], rng)
+        scans.append(points)
+        times.append(point_times)
+    return Sequence(scans, poses, true_deltas, true_deltas), times
+
+
 def surface_cloud(n_points: int, seed: int) -> np.ndarray:
     """Points sampled uniformly on the corridor's surfaces (map frame)."""
     o3d.utility.random.seed(seed)
@@ -120,11 +166,15 @@ class Sequence:
     true_deltas: list[np.ndarray]
 
 
-def corridor_trajectory(n_frames: int, step: float = 0.08, start_x: float = 1.0) -> list[np.ndarray]:
-    """A robot driving down the corridor with a gentle weave (map = first LiDAR pose)."""
+def corridor_trajectory(n_frames: int, step: float = 0.08, start_x: float = 1.0,
+                        out_and_back: bool = False) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """A robot driving down the corridor with a gentle weave (and back again, reversing, with
+    ``out_and_back``); returns (poses in the map = first LiDAR pose, poses in the mesh's frame)."""
     world = []
+    half = n_frames // 2
     for k in range(n_frames):
-        x = start_x + step * k
+        travelled = k if not out_and_back or k < half else 2 * half - k
+        x = start_x + step * travelled
         y = 0.15 * np.sin(0.35 * k)
         yaw = 0.12 * np.cos(0.35 * k)
         world.append(yaw_transform(x, y, yaw))
@@ -134,10 +184,11 @@ def corridor_trajectory(n_frames: int, step: float = 0.08, start_x: float = 1.0)
 
 @lru_cache(maxsize=4)
 def corridor_sequence(n_frames: int = 30, seed: int = 0, step: float = 0.08,
-                      odometry_scale: float = 1.04, odometry_yaw_bias_deg: float = 0.4) -> Sequence:
+                      odometry_scale: float = 1.04, odometry_yaw_bias_deg: float = 0.4,
+                      out_and_back: bool = False) -> Sequence:
     """Raycast scans along :func:`corridor_trajectory` with a biased wheel odometry."""
     rng = np.random.default_rng(seed)
-    poses, world = corridor_trajectory(n_frames, step)
+    poses, world = corridor_trajectory(n_frames, step, out_and_back=out_and_back)
     scans = [raycast_scan(pose_w, rng) for pose_w in world]
     true_deltas = [np.eye(4)] + [invert(poses[k - 1]) @ poses[k] for k in range(1, n_frames)]
     odometry = [np.eye(4)]
@@ -177,6 +228,34 @@ def make_backend(name: str, **options):
     entry = load_registry().get("backend", name)
     defaults = {option.name: option.default for option in entry.provider.options}
     return entry.provider.factory(**{**defaults, **options})
+
+
+@dataclass
+class SimFrame:
+    points: np.ndarray
+    point_times: np.ndarray | None
+    odometry: np.ndarray | None
+    pose: np.ndarray
+    instance_ids: np.ndarray | None
+
+
+@lru_cache(maxsize=2)
+def simulated_frames(preset: str = "continuous", frames: int = 30) -> list[SimFrame] | None:
+    """Frames of the ``simulated-corridor`` sensor (no images), cached for the session; None if unavailable."""
+    sensor = simulator(preset, frames, render_images=False)
+    if sensor is None:
+        return None
+    return [SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
+            for f in sensor.frames()]
+
+
+def run_backend_on_sim(backend, frames: list[SimFrame]) -> list[np.ndarray]:
+    """Feed simulated frames (all points, point times, odometry delta) to a backend; returns its poses."""
+    estimated = []
+    for k, frame in enumerate(frames):
+        prior = invert(frames[k - 1].odometry) @ frame.odometry if k else None
+        estimated.append(backend.register(frame.points, point_times=frame.point_times, motion_prior=prior))
+    return estimated
 
 
 def simulator(preset: str, frames: int, **options):

@@ -40,6 +40,9 @@ def test_demo_writes_every_output(tmp_path):
     assert summary["config"]["sensor"]["preset"] == "experiment-2"
     assert summary["plugins"]["backend"]["name"] == "simple-icp"
     assert {"median", "p95"} <= set(summary["timings_ms"]["remove"])
+    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(run / "recording.rrd")],
+                            capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
 
 
 def test_eval_reproduces_the_live_metrics(tmp_path):

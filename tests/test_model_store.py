@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import http.server
-import os
 import socket
 import threading
 from pathlib import Path
@@ -13,18 +12,9 @@ from pathlib import Path
 import pytest
 
 from dynfilter.errors import InputError, UserError
-from dynfilter_detectors import model_store
 from dynfilter_detectors.model_store import KNOWN_MODELS, model_dir, resolve_model, sha256_of
 
 SHARED_SHA256 = "695e750a5d5754bb5a8d5325643b59282191a7e7a564e435a415fd3c578eab14"
-
-
-@pytest.fixture
-def shared_dir() -> Path:
-    path = Path(os.environ.get("DYNFILTER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-    if not (path / "models" / "yolox_nano.onnx").is_file():
-        pytest.skip(f"shared model not found under {path} (set DYNFILTER_SHARED)")
-    return path
 
 
 @pytest.fixture
@@ -116,4 +106,3 @@ def test_paths_and_unknown_names(tmp_path):
         resolve_model(str(tmp_path / "missing.onnx"))
     with pytest.raises(UserError, match="did you mean 'yolox-nano'"):
         resolve_model("yolox-nan")
-    assert model_store.resolve_model is resolve_model

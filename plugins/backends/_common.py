@@ -9,13 +9,14 @@ the mapped volume however long the run is.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from dynfilter import Option
 from dynfilter.errors import InputError
 from dynfilter.geometry import as_points, as_transform, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times"]
+__all__ = ["MAP_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times", "deskew"]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
@@ -56,6 +57,26 @@ def check_times(point_times, n_points: int, backend: str) -> np.ndarray | None:
         raise InputError(f"backend {backend!r}: register(point_times=...): {len(times)} times "
                          f"for {n_points} points (expected one per point)")
     return times
+
+
+def deskew(points: np.ndarray, times: np.ndarray | None, motion: np.ndarray) -> np.ndarray:
+    """Undo motion skew: every point moved into the LiDAR frame at the scan's timestamp (t = 0).
+
+    ``motion`` (T_prev_curr) is taken to be spread uniformly over the sweep, which
+    spans the times' range (KISS-ICP's model); a point taken at time t was seen
+    from ``T_0_t = motion ** (t / (t_max - t_min))`` (rotation vector and translation
+    scaled). Without times, or a sweep of zero length, points are returned as given.
+    """
+    if times is None or len(times) == 0:
+        return points
+    span = float(times.max() - times.min())
+    if span <= 0:
+        return points
+    fraction = times / span
+    rotvec = Rotation.from_matrix(motion[:3, :3]).as_rotvec()
+    rotations = Rotation.from_rotvec(fraction[:, None] * rotvec[None, :])
+    moved = rotations.apply(points.astype(np.float64)) + fraction[:, None] * motion[:3, 3][None, :]
+    return moved.astype(np.float32)
 
 
 class AccumulatedMap:

@@ -19,9 +19,12 @@ Per-point times
     ``point_times`` (seconds relative to the scan's timestamp) go to KISS-ICP's
     deskewing unchanged: the library normalises them itself to [0, 1] with the
     scan's min and max, and deskews every point to the time of the *latest* point,
-    assuming the sweep spans the motion since the previous scan. The returned pose
-    is therefore the LiDAR pose at the end of the sweep. Without times (or with
-    ``deskew = false``) nothing is deskewed.
+    assuming the sweep spans the motion since the previous scan. KISS-ICP's poses
+    (its state, its local map, our map) are therefore end-of-sweep poses. The pose
+    ``register`` returns is moved back to the scan's timestamp (time 0, e.g. the
+    middle of the sweep) along the same motion model, so that it is the pose of the
+    scan's timestamp as for every other backend. Without times (or with
+    ``deskew = false``) nothing is deskewed and the pose is returned as registered.
 
 Map
     KISS-ICP's local map only keeps points within ``max_range`` of the robot (it is
@@ -35,6 +38,7 @@ Map
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
@@ -42,9 +46,21 @@ from dynfilter.geometry import invert
 
 from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times
 
-__all__ = ["KissICPBackend"]
+__all__ = ["KissICPBackend", "interpolate_motion"]
 
 NAME = "kiss-icp"
+
+
+def interpolate_motion(delta: np.ndarray, fraction: float) -> np.ndarray:
+    """``delta`` scaled to ``fraction`` of itself (rotation vector and translation scaled).
+
+    The decoupled form of KISS-ICP's ``exp(fraction * log(delta))``; for one scan's
+    motion the two differ by far less than a millimetre.
+    """
+    scaled = np.eye(4)
+    scaled[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(delta[:3, :3]).as_rotvec() * fraction).as_matrix()
+    scaled[:3, 3] = delta[:3, 3] * fraction
+    return scaled
 
 
 class KissICPBackend:
@@ -114,6 +130,10 @@ class KissICPBackend:
         self._first = False
         if self._map_source == "accumulated":
             self._map.add(frame.astype(np.float32), self._last_pose)
+        if times is not None and self.config.data.deskew and len(times) and times.max() > times.min():
+            # Back from the end of the sweep to the scan's timestamp (t = 0).
+            fraction = (0.0 - times.min()) / (times.max() - times.min())
+            return self._last_pose @ interpolate_motion(delta, fraction - 1.0)
         return self._last_pose.copy()
 
     def map_points(self) -> np.ndarray:

@@ -9,6 +9,11 @@ Front end (odometry)
     initial guess is the previous pose times the odometry prior, or times the last
     estimated motion (constant velocity) without a prior.
 
+Deskewing
+    With ``point_times`` each scan is first moved to the LiDAR frame at the scan's
+    timestamp (:func:`~._common.deskew`), the motion during the sweep being the
+    odometry prior or, without one, the last estimated motion.
+
 Back end (``loop_closure = true``)
     A keyframe is made every ``keyframe_distance`` metres (or ``keyframe_angle_deg``)
     and becomes a node of an ``o3d.pipelines.registration.PoseGraph``; consecutive
@@ -37,7 +42,7 @@ from dynfilter.errors import UserError
 from dynfilter.geometry import invert, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, deskew
 
 __all__ = ["Open3DBackend"]
 
@@ -73,25 +78,29 @@ class Open3DBackend:
     def __init__(self, *, method: str = "point-to-plane", voxel_sizes: list[float] | None = None,
                  correspondence_factor: float = 3.0, max_iterations: int = 20,
                  local_map_voxel_size: float = 0.1, local_map_radius: float = 25.0,
+                 target_refresh_distance: float = 0.3, covariance_radius: float = 1.0,
                  max_range: float = 30.0, min_range: float = 0.3,
                  loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
                  loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
-                 loop_voxel_size: float = 0.2,
+                 loop_voxel_size: float = 0.1, deskew: bool = True,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         self.method = method
-        self.voxel_sizes = sorted(voxel_sizes or [0.4, 0.2, 0.1], reverse=True)  # coarse to fine
+        self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
         if any(v <= 0 for v in self.voxel_sizes):
             raise UserError(f"backend {NAME!r}: voxel_sizes must be positive, got {self.voxel_sizes}")
         self.correspondence_factor = correspondence_factor
         self.max_iterations = max_iterations
         self.local_map_voxel_size = local_map_voxel_size
         self.local_map_radius = local_map_radius
+        self.target_refresh_distance = target_refresh_distance
+        self.covariance_radius = covariance_radius
         self.max_range, self.min_range = max_range, min_range
         self.loop_closure = loop_closure
         self.keyframe_distance, self.keyframe_angle_deg = keyframe_distance, keyframe_angle_deg
         self.loop_search_radius, self.loop_min_gap = loop_search_radius, loop_min_gap
         self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
         self.map_voxel_size = map_voxel_size
+        self.deskew = deskew
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._map_stale = False
         self._local = np.empty((0, 3), dtype=np.float32)  # map frame
@@ -101,6 +110,9 @@ class Open3DBackend:
         self._graph = reg.PoseGraph()
         #: Accepted loop closures as (old keyframe, new keyframe) indices.
         self.loops: list[tuple[int, int]] = []
+        self._target_cache: list[o3d.geometry.PointCloud] = []
+        self._target_origin: np.ndarray | None = None
+        self._frames_since_target = 0
         self.last_fitness = float("nan")
 
     # ---- front end -------------------------------------------------------------------
@@ -112,20 +124,39 @@ class Open3DBackend:
 
     def _prepare(self, points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
         cloud = _cloud(points).voxel_down_sample(voxel)
-        search = o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=20)
         if self.method == "gicp":
-            cloud.estimate_covariances(search)
+            # A single scan's neighbourhoods are LiDAR rings (lines); GICP needs them
+            # wide enough to span several rings or its plane model slides along them.
+            cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(
+                radius=max(voxel * 2.5, self.covariance_radius), max_nn=40))
         else:
-            cloud.estimate_normals(search)
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=20))
         return cloud
+
+    def _targets(self, pose: np.ndarray) -> list[o3d.geometry.PointCloud]:
+        """The local map prepared for each level, rebuilt after the robot moved ``target_refresh_distance``.
+
+        Preparing the local map (downsampling, normals) costs more than aligning to
+        it, and for point-to-plane a target a few scans old is as good a reference.
+        GICP is not (measured: 5 cm instead of 1 cm ATE on the test corridor), so with
+        ``method = "gicp"`` the target is prepared afresh for every scan.
+        """
+        self._frames_since_target += 1
+        moved = (np.inf if self._target_origin is None
+                 else np.linalg.norm(pose[:3, 3] - self._target_origin))
+        refresh = 0.0 if self.method == "gicp" else self.target_refresh_distance
+        if moved >= refresh or self._frames_since_target >= 10 or not self._target_cache:
+            self._target_cache = [self._prepare(self._local, max(v, self.local_map_voxel_size))
+                                  for v in self.voxel_sizes]
+            self._target_origin, self._frames_since_target = pose[:3, 3].copy(), 0
+        return self._target_cache
 
     def _register_to_local_map(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray:
         transform = guess
         criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                               max_iteration=self.max_iterations)
-        for voxel in self.voxel_sizes:
+        for voxel, target in zip(self.voxel_sizes, self._targets(guess)):
             source = self._prepare(points, voxel)
-            target = self._prepare(self._local, max(voxel, self.local_map_voxel_size))
             if len(source.points) < 10 or len(target.points) < 10:
                 continue
             distance = self.correspondence_factor * voxel
@@ -221,6 +252,7 @@ class Open3DBackend:
             keyframe.pose = np.asarray(node.pose).copy()
         self._pose = correction @ self._pose
         self._local = transform_points(correction, self._local)
+        self._target_cache = []
         self._map_stale = True
 
     # ---- Backend interface -------------------------------------------------------------
@@ -228,6 +260,9 @@ class Open3DBackend:
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
+        times = check_times(point_times, len(points), NAME)
+        if self.deskew and times is not None and self._pose is not None:
+            points = deskew(points, times, prior if prior is not None else self._last_motion)
         distance = np.linalg.norm(points, axis=1)
         points = points[(distance >= self.min_range) & (distance <= self.max_range)]
         if self._pose is None:
@@ -265,7 +300,7 @@ def dynfilter_providers():
         "backend", NAME, Open3DBackend,
         "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
         (Option("method", str, "point-to-plane", "registration error", choices=("point-to-plane", "gicp")),
-         Option("voxel_sizes", list[float], [0.4, 0.2, 0.1], "voxel sizes of the multi-scale registration, m "
+         Option("voxel_sizes", list[float], [0.3, 0.1], "voxel sizes of the multi-scale registration, m "
                 "(coarse to fine)"),
          Option("correspondence_factor", float, 3.0, "max correspondence distance, in voxels of the level",
                 min=0.1),
@@ -273,6 +308,11 @@ def dynfilter_providers():
          Option("local_map_voxel_size", float, 0.1, "voxel size of the local map, m", min=0.01),
          Option("local_map_radius", float, 25.0, "local map keeps points within this radius of the robot, m",
                 min=1.0),
+         Option("target_refresh_distance", float, 0.3,
+                "point-to-plane: the target is re-prepared from the local map after moving this far, m "
+                "(gicp: every scan)", min=0.0),
+         Option("covariance_radius", float, 1.0, "gicp: neighbourhood radius of the point covariances, m",
+                min=0.01),
          Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
          Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
          Option("loop_closure", bool, False, "keyframe pose graph with loop closure (SLAM, not only odometry)"),
@@ -282,6 +322,7 @@ def dynfilter_providers():
                 min=0.0),
          Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
          Option("loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0),
-         Option("loop_voxel_size", float, 0.2, "voxel size of the clouds loops are verified with, m", min=0.01))
+         Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
+         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
         + MAP_OPTIONS,
     )]

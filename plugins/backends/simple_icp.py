@@ -138,9 +138,9 @@ def icp_point_to_point(source: np.ndarray, target_tree: cKDTree, initial: np.nda
 class SimpleICP:
     """Scan-to-scan point-to-point ICP with an odometry (or constant-velocity) initial guess."""
 
-    def __init__(self, *, voxel_size: float = 0.1, target_voxel_size: float = 0.05,
+    def __init__(self, *, voxel_size: float = 0.15, target_voxel_size: float = 0.0,
                  max_correspondence_distance: float = 0.5,
-                 max_iterations: int = 30, convergence_threshold: float = 1e-4,
+                 max_iterations: int = 30, convergence_threshold: float = 1e-3,
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
                  metric: str = "point-to-point",
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
@@ -205,14 +205,14 @@ def dynfilter_providers():
     return [Provider(
         "backend", NAME, SimpleICP,
         "the paper's ICP: point-to-point, scan to scan, odometry as initial guess (KD-tree + SVD)",
-        (Option("voxel_size", float, 0.1, "voxel size the scan (the source) is downsampled to before ICP, m",
+        (Option("voxel_size", float, 0.15, "voxel size the scan (the source) is downsampled to before ICP, m",
                 min=0.0),
-         Option("target_voxel_size", float, 0.05,
+         Option("target_voxel_size", float, 0.0,
                 "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
                 min=0.0),
          Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m", min=0.0),
          Option("max_iterations", int, 30, "ICP iteration limit", min=1),
-         Option("convergence_threshold", float, 1e-4,
+         Option("convergence_threshold", float, 1e-3,
                 "stop when an update moves less than this (translation m + rotation rad)", min=0.0),
          Option("min_correspondences", int, 50,
                 "fewer pairs than this: keep the initial guess for the frame", min=3),

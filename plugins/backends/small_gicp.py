@@ -12,6 +12,8 @@ map frame:
     the local map is a ``small_gicp.IncrementalVoxelMap`` of points (same LRU);
     every scan its points get a KD-tree and covariances and are aligned with GICP.
 
+With ``point_times``, scans are first deskewed to the scan's timestamp
+(:func:`~._common.deskew`, the motion being the prior or the last estimate).
 The initial guess is the previous pose times the odometry prior, or times the last
 estimated motion (constant velocity) when there is no prior. The map we export
 accumulates every scan at its pose (:class:`~._common.AccumulatedMap`): the local
@@ -26,7 +28,7 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, deskew
 
 __all__ = ["SmallGICPBackend"]
 
@@ -40,7 +42,7 @@ class SmallGICPBackend:
                  voxel_resolution: float = 0.5, max_correspondence_distance: float = 1.0,
                  num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
                  min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
-                 num_threads: int = 1, min_inliers: int = 50,
+                 num_threads: int = 1, min_inliers: int = 50, deskew: bool = True,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             import small_gicp
@@ -56,6 +58,7 @@ class SmallGICPBackend:
         self.max_range, self.min_range = max_range, min_range
         self.num_threads = num_threads
         self.min_inliers = min_inliers
+        self.deskew = deskew
         if method == "vgicp":
             self._target = small_gicp.GaussianVoxelMap(voxel_resolution)
         else:
@@ -81,6 +84,9 @@ class SmallGICPBackend:
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
+        times = check_times(point_times, len(points), NAME)
+        if self.deskew and times is not None and self._pose is not None:
+            points = deskew(points, times, prior if prior is not None else self._last_motion)
         distance = np.linalg.norm(points, axis=1)
         in_range = points[(distance >= self.min_range) & (distance <= self.max_range)]
         source = None
@@ -124,6 +130,7 @@ def dynfilter_providers():
          Option("lru_horizon", int, 100, "local-map voxels unseen for this many scans are dropped", min=1),
          Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
          Option("num_threads", int, 1, "threads", min=1),
-         Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1))
+         Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
+         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
         + MAP_OPTIONS,
     )]

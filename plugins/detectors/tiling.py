@@ -8,9 +8,10 @@ small ones; the price is one more inference per tile.
 Merging: a person cut by a tile's inner edge is seen as a partial box in that tile,
 another partial in the neighbouring tile (the tiles overlap) and often a whole box
 in the full image. :func:`merge_tiled` joins a box that touches an inner tile edge
-with the box (same class) that continues it across that edge -- it reaches past the
-edge line and overlaps it strongly along the edge -- into their union, and then
-runs NMS, also dropping cut boxes that lie mostly inside a kept box of the same class.
+with the fragment (same class) that continues it across that edge -- cut by its own
+tile's opposite edge, reaching past the line and overlapping it strongly along the
+edge -- into their union. Then it drops fragments that lie wholly inside another
+tile (which saw the whole object) or mostly inside a kept whole box, and runs NMS.
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ from .yolo_decoding import nms
 
 __all__ = ["TileGrid", "parse_tiles", "tile_rects", "TiledBoxes", "merge_tiled"]
 
-#: A box side within this many pixels of a tile's inner edge counts as cut by it.
+#: A box side within this many pixels of a tile's inner edge counts as cut by it...
 EDGE_TOLERANCE_PX = 4.0
+#: ...or within this share of the tile's size (a large object's box stops short of the edge).
+EDGE_TOLERANCE_SHARE = 0.03
 
 
 @dataclass(frozen=True)
@@ -83,18 +86,25 @@ def _cut_lines(boxes: np.ndarray, rects: np.ndarray, width: int, height: int) ->
     """K x 4 (left, top, right, bottom): the inner tile edge cutting each side, NaN if none."""
     cuts = np.full(boxes.shape, np.nan)
     inner = np.stack([rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1)
-    near = np.stack([boxes[:, 0] <= rects[:, 0] + EDGE_TOLERANCE_PX,
-                     boxes[:, 1] <= rects[:, 1] + EDGE_TOLERANCE_PX,
-                     boxes[:, 2] >= rects[:, 2] - EDGE_TOLERANCE_PX,
-                     boxes[:, 3] >= rects[:, 3] - EDGE_TOLERANCE_PX], axis=1)
+    tol_x = np.maximum(EDGE_TOLERANCE_PX, EDGE_TOLERANCE_SHARE * (rects[:, 2] - rects[:, 0]))
+    tol_y = np.maximum(EDGE_TOLERANCE_PX, EDGE_TOLERANCE_SHARE * (rects[:, 3] - rects[:, 1]))
+    near = np.stack([boxes[:, 0] <= rects[:, 0] + tol_x,
+                     boxes[:, 1] <= rects[:, 1] + tol_y,
+                     boxes[:, 2] >= rects[:, 2] - tol_x,
+                     boxes[:, 3] >= rects[:, 3] - tol_y], axis=1)
     cut = inner & near
     cuts[cut] = rects[cut]
     return cuts
 
 
-def _interval_iou(a0, a1, b0, b1) -> np.ndarray:
+def _interval_overlap(a0, a1, b0, b1) -> np.ndarray:
+    """Overlap of intervals [a0, a1] and [b0, b1] as a share of the shorter one.
+
+    The shorter one, because a fragment is often narrower than the whole object
+    (head and shoulders above a tile edge, legs spread below it).
+    """
     inter = np.clip(np.minimum(a1, b1) - np.maximum(a0, b0), 0, None)
-    return inter / np.maximum(np.maximum(a1, b1) - np.minimum(a0, b0), 1e-9)
+    return inter / np.maximum(np.minimum(a1 - a0, b1 - b0), 1e-9)
 
 
 def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap: float) -> int | None:
@@ -107,8 +117,14 @@ def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap:
     # ...and it overlaps the box on this side of the line (it is the same object).
     touching = (lo < boxes[i, axis + 2]) & (hi > boxes[i, axis])
     other = 1 - axis
-    along = _interval_iou(boxes[i, other], boxes[i, other + 2], boxes[:, other], boxes[:, other + 2])
-    candidates = alive & beyond & touching & (class_ids == class_ids[i]) & (along >= min_overlap)
+    along = _interval_overlap(boxes[i, other], boxes[i, other + 2], boxes[:, other], boxes[:, other + 2])
+    # ...and it is itself a fragment, cut on the opposite side by its own tile's edge: only two
+    # fragments are joined. A whole box beyond the line (full image, or a tile that saw
+    # all of the object) absorbs the fragment by containment instead (_drop_fragments), so a
+    # fragment of one person in a crowd never stretches another person's box.
+    opposite = ~np.isnan(cuts[:, (side + 2) % 4])
+    candidates = (alive & beyond & touching & opposite & (class_ids == class_ids[i])
+                  & (along >= min_overlap))
     candidates[i] = False
     if not candidates.any():
         return None
@@ -117,18 +133,24 @@ def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap:
 
 
 def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float,
-                min_overlap: float = 0.5, containment: float = 0.8) -> TiledBoxes:
+                min_overlap: float = 0.7, containment: float = 0.7,
+                tiles: np.ndarray | None = None) -> TiledBoxes:
     """Join boxes cut by inner tile edges, then NMS; returns the merged detections.
 
-    ``min_overlap`` is the least IoU of two boxes' extents along the cut edge for
-    them to be one object; ``containment`` the share of a still-cut box's area inside
-    a kept box of the same class above which it is dropped as a fragment.
+    ``min_overlap`` is the least overlap of two boxes' extents along the cut edge
+    (a share of the shorter extent) for them to be one object; ``containment`` the share of a still-cut box's area inside
+    a kept box of the same class above which it is dropped as a fragment. ``tiles``
+    (T x 4, the tile rects without the whole image): a box still cut after joining
+    that lies wholly inside another tile is dropped -- that tile saw the whole
+    object at the same magnification, so the cut view adds only a guess from a
+    fragment (chair backs cut at a tile edge look like shoulders).
     """
     boxes = tiled.boxes.astype(np.float64).copy()
     scores = tiled.scores.astype(np.float64).copy()
     class_ids = tiled.class_ids.copy()
     cuts = _cut_lines(boxes, tiled.rects.astype(np.float64), width, height)
     alive = np.ones(len(boxes), dtype=bool)
+    joined = np.zeros(len(boxes), dtype=bool)
     for _ in range(8):  # each pass joins across one more edge; a box has at most 4
         merged_any = False
         for i in np.argsort(-scores, kind="stable"):
@@ -140,24 +162,74 @@ def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float
                     continue
                 union = np.concatenate([np.minimum(boxes[i, :2], boxes[j, :2]),
                                         np.maximum(boxes[i, 2:], boxes[j, 2:])])
-                # A side of the union stays cut only if no contributor reaches it uncut.
+                # A side of the union is cut where a contributor reaching it was cut there.
                 new_cuts = np.full(4, np.nan)
                 for s in range(4):
-                    reaching = [k for k in (i, j) if abs(boxes[k, s] - union[s]) <= EDGE_TOLERANCE_PX]
-                    if all(not np.isnan(cuts[k, s]) for k in reaching):
-                        new_cuts[s] = cuts[reaching[0], s]
+                    for k in (i, j):
+                        if abs(boxes[k, s] - union[s]) <= EDGE_TOLERANCE_PX and not np.isnan(cuts[k, s]):
+                            new_cuts[s] = cuts[k, s]
                 boxes[i], cuts[i], scores[i] = union, new_cuts, max(scores[i], scores[j])
-                alive[j] = False
+                alive[j], joined[i] = False, True
                 merged_any = True
         if not merged_any:
             break
+    if tiles is not None and len(tiles):
+        _drop_fragments_seen_whole(boxes, scores, cuts, tiled.rects, np.asarray(tiles, np.float64),
+                                   alive, joined)
     index = np.flatnonzero(alive)
     boxes, scores, class_ids, cuts = boxes[index], scores[index], class_ids[index], cuts[index]
-    rects = tiled.rects[index]
-    keep = nms(boxes, scores, iou_threshold, class_ids)
+    rects, joined = tiled.rects[index], joined[index]
+    # For objects as large as half a tile, NMS prefers a box one view saw whole over one
+    # joined from fragments, whatever their scores: the whole image resolves them well, and
+    # joining is a reconstruction that may have joined two people. Small objects (what tiles
+    # are for) are left to the scores: their whole-image boxes are the unreliable ones.
+    whole = ~joined & np.isnan(cuts).all(axis=1)
+    if tiles is not None and len(tiles):
+        tile_w = float(np.median(tiles[:, 2] - tiles[:, 0]))
+        tile_h = float(np.median(tiles[:, 3] - tiles[:, 1]))
+        large = ((boxes[:, 2] - boxes[:, 0]) >= 0.5 * tile_w) | ((boxes[:, 3] - boxes[:, 1]) >= 0.5 * tile_h)
+        whole &= large
+    else:
+        whole[:] = False
+    keep = nms(boxes, scores + 2.0 * whole, iou_threshold, class_ids)
     keep = _drop_fragments(keep, boxes, class_ids, cuts, containment)
     return TiledBoxes(boxes[keep].astype(np.float32), scores[keep].astype(np.float32),
                       class_ids[keep], rects[keep])
+
+
+def _drop_fragments_seen_whole(boxes, scores, cuts, rects, tiles, alive, joined) -> None:
+    """Drop (in ``alive``) fragments that lie wholly inside another tile.
+
+    That tile saw the whole object at the same magnification: either it found it
+    (its box stands for the object) or it did not (the fragment is a guess from a
+    part -- chair backs cut at a tile edge look like shoulders). One exception: two
+    fragments that each lie inside the other's tile (an object filling the overlap)
+    stand for each other; the higher-scoring one stays.
+    """
+    rects = np.asarray(rects, dtype=np.float64)
+    fragment = alive & ~joined & ~np.isnan(cuts).all(axis=1)  # joined boxes came from two views
+
+    def inside(k, rect) -> bool:
+        return bool(rect[0] <= boxes[k, 0] and rect[1] <= boxes[k, 1]
+                    and rect[2] >= boxes[k, 2] and rect[3] >= boxes[k, 3])
+
+    for i in np.argsort(-scores, kind="stable"):
+        if not fragment[i] or not alive[i]:
+            continue
+        for tile in tiles:
+            if (tile == rects[i]).all() or not inside(i, tile):
+                continue
+            from_tile = np.flatnonzero(alive & (rects == tile).all(axis=1))
+            overlapping = [k for k in from_tile if _overlaps(boxes[i], boxes[k])]
+            mutual = all(fragment[k] and inside(k, rects[i]) and scores[k] <= scores[i]
+                         for k in overlapping)
+            if not overlapping or not mutual:
+                alive[i] = False
+                break
+
+
+def _overlaps(a, b) -> bool:
+    return bool(min(a[2], b[2]) > max(a[0], b[0]) and min(a[3], b[3]) > max(a[1], b[1]))
 
 
 def _drop_fragments(keep: np.ndarray, boxes, class_ids, cuts, containment: float) -> np.ndarray:

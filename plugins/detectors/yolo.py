@@ -224,7 +224,8 @@ class YoloDetector:
                 parts.append(TiledBoxes(b[k], s[k], c[k], np.tile(np.array(view.rect), (len(k), 1))))
             merged = merge_tiled(TiledBoxes(*(np.concatenate([getattr(p, f) for p in parts])
                                               for f in ("boxes", "scores", "class_ids", "rects"))),
-                                 width, height, self.nms_iou)
+                                 width, height, self.nms_iou,
+                                 tiles=np.array([view.rect for view, *_ in found[1:]]))
             boxes, scores, class_ids = merged.boxes, merged.scores, merged.class_ids
         order = np.argsort(-scores, kind="stable")[: self.max_detections]
         return [Detection(camera=name, class_name=self.class_names[int(class_ids[i])],

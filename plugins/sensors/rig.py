@@ -1,1 +1,281 @@
-"""(not yet written)"""
+"""Sensor ``rig``: a LiDAR, one or more cameras and wheel odometry combined into frames.
+
+The rig builds its parts from other sensor plugins (through the registry, validated
+with the same rules as a ``[sensor]`` table) and pairs them in time::
+
+    [sensor]
+    name = "rig"
+    base_dir = "."            # relative paths in the sub-tables are relative to this
+    pair_tolerance = 0.05     # s: a camera frame farther than this from a scan is not used
+
+    [sensor.lidar]            # any sensor; its frames give the points
+    name = "vlp16"
+    path = "run/vlp16.pcap"
+    time_offset = 0.0         # s, added to this source's timestamps (clock alignment)
+
+    [[sensor.cameras]]        # any sensor whose frames carry camera views (l515, tum-rgbd, ...)
+    name = "l515"
+    path = "run/l515.db3"
+    camera_name = "front"
+    camera_xyz_rpy = [0.1, 0.0, 0.2, -1.5708, 0.0, -1.5708]  # or T_camera_lidar = [16 numbers]
+    time_offset = 0.0
+
+    [sensor.odometry]         # wheel odometry, T_odom_base, interpolated at each scan
+    path = "run/odometry.txt" # TUM format: t x y z qx qy qz qw (or a ROS bag: format = "rosbag", topic)
+    lidar_in_base_xyz_rpy = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
+
+Extrinsics: ``camera_xyz_rpy`` is the camera's optical frame in the rig's LiDAR frame
+(x y z metres, roll pitch yaw radians), ``T_camera_lidar`` the 16 numbers of the LiDAR
+-> camera transform. They replace whatever the camera sensor assumed (an RGB-D camera
+on its own treats itself as the LiDAR). Each scan gets, per camera, the camera frame
+nearest in time within ``pair_tolerance``; a scan without one carries a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.config import validate_options
+from dynfilter.errors import ConfigError, InputError, UserError
+from dynfilter.geometry import as_transform, invert
+from dynfilter.types import CameraView, Frame
+
+from .rosbag import transform_from_xyz_rpy
+from .tum_rgbd import interpolate_pose, read_trajectory
+
+__all__ = ["RigSensor", "WheelOdometry", "build_sub_sensor"]
+
+log = logging.getLogger("dynfilter.sensors")
+
+#: Keys of a sub-table that belong to the rig, not to the sub-sensor.
+_RIG_KEYS = ("name", "time_offset", "T_camera_lidar", "camera_xyz_rpy")
+_ODOMETRY_OPTIONS = (
+    Option("path", Path, None, "wheel odometry: a TUM trajectory file (t x y z qx qy qz qw) or a ROS bag",
+           required=True, must_exist=True),
+    Option("format", str, "tum", "the file's format", choices=("tum", "rosbag")),
+    Option("topic", str, "/odom", "rosbag: the nav_msgs/Odometry topic"),
+    Option("lidar_in_base_xyz_rpy", list[float], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+           "the LiDAR in the odometry's base frame: x y z (m) roll pitch yaw (rad)"),
+    Option("max_gap", float, 0.2, "no odometry for a scan farther than this from any sample, s", min=0.0),
+    Option("time_offset", float, 0.0, "added to the odometry's timestamps, s"),
+)
+
+
+def _table(kind: str) -> str:
+    return f"sensor.{kind}"
+
+
+def build_sub_sensor(values: dict, *, table: str, base_dir: Path):
+    """Build one sensor from its sub-table (``name`` + that sensor's options), validated."""
+    from dynfilter.plugins import load_registry
+
+    if not isinstance(values, dict):
+        raise ConfigError(f"expected a table, got {type(values).__name__}", table=table)
+    name = values.get("name")
+    if not isinstance(name, str):
+        raise ConfigError("missing key 'name' (which sensor to use)", table=table, key="name")
+    if name == "rig":
+        raise ConfigError("a rig cannot contain a rig", table=table, key="name")
+    try:
+        entry = load_registry().get("sensor", name)
+    except UserError as error:
+        raise ConfigError(str(error), table=table, key="name") from None
+    own = {key: value for key, value in values.items() if key not in _RIG_KEYS}
+    options = validate_options(entry.provider.options, own, source="rig", table=table, base_dir=base_dir,
+                               owner=f"sensor {name!r}", extra_keys=_RIG_KEYS)
+    return entry.provider.factory(**options)
+
+
+def _extrinsics(values: dict, table: str) -> np.ndarray | None:
+    """``T_camera_lidar`` of a camera sub-table, or None when neither key is set."""
+    if "T_camera_lidar" in values and "camera_xyz_rpy" in values:
+        raise ConfigError("set T_camera_lidar or camera_xyz_rpy, not both", table=table, key="T_camera_lidar")
+    try:
+        if "T_camera_lidar" in values:
+            numbers = [float(v) for v in values["T_camera_lidar"]]
+            if len(numbers) != 16:
+                raise ValueError(f"expected 16 numbers (row-major 4 x 4), got {len(numbers)}")
+            return as_transform(np.reshape(numbers, (4, 4)))
+        if "camera_xyz_rpy" in values:
+            numbers = [float(v) for v in values["camera_xyz_rpy"]]
+            if len(numbers) != 6:
+                raise ValueError(f"expected 6 numbers (x y z roll pitch yaw), got {len(numbers)}")
+            return invert(transform_from_xyz_rpy(numbers))
+    except (TypeError, ValueError) as error:
+        key = "T_camera_lidar" if "T_camera_lidar" in values else "camera_xyz_rpy"
+        raise ConfigError(str(error), table=table, key=key) from None
+    return None
+
+
+def _offset(values: dict, table: str) -> float:
+    offset = values.get("time_offset", 0.0)
+    if isinstance(offset, bool) or not isinstance(offset, (int, float)):
+        raise ConfigError(f"expected a number (seconds), got {offset!r}", table=table, key="time_offset")
+    return float(offset)
+
+
+class WheelOdometry:
+    """Wheel odometry ``T_odom_base`` samples, interpolated at any time and moved to the LiDAR."""
+
+    def __init__(self, *, path: Path, format: str = "tum", topic: str = "/odom",
+                 lidar_in_base_xyz_rpy=(0, 0, 0, 0, 0, 0), max_gap: float = 0.2, time_offset: float = 0.0):
+        path = Path(path)
+        if format == "tum":
+            times, poses = read_trajectory(path)
+        else:
+            times, poses = self._read_bag(path, topic)
+        if not len(times):
+            raise InputError(f"{path}: no odometry samples")
+        order = np.argsort(times)
+        self.times, self.poses = times[order] + float(time_offset), poses[order]
+        self.T_base_lidar = transform_from_xyz_rpy(lidar_in_base_xyz_rpy)
+        self.max_gap = float(max_gap)
+
+    @staticmethod
+    def _read_bag(path: Path, topic: str):
+        from .ros_messages import pose_matrix, stamp_seconds
+        from .rosbag import _open_reader, bag_topics
+
+        topics = bag_topics(path)
+        if topic not in topics:
+            raise InputError(f"{path}: no topic {topic!r}; the bag has: "
+                             f"{', '.join(f'{t} ({k})' for t, (k, _) in sorted(topics.items()))}")
+        times, poses = [], []
+        with _open_reader(path) as reader:
+            connections = [c for c in reader.connections if c.topic == topic]
+            for connection, _, raw in reader.messages(connections=connections):
+                message = reader.deserialize(raw, connection.msgtype)
+                times.append(stamp_seconds(message.header.stamp))
+                poses.append(pose_matrix(message.pose.pose))
+        return np.array(times), np.array(poses).reshape(-1, 4, 4)
+
+    def at(self, t: float) -> np.ndarray | None:
+        """``T_odom_lidar`` at time ``t``, or None outside the samples."""
+        pose = interpolate_pose(self.times, self.poses, t, self.max_gap)
+        return None if pose is None else pose @ self.T_base_lidar
+
+
+class _CameraSource:
+    """One camera sensor's frames, read ahead just far enough to pair each scan."""
+
+    def __init__(self, sensor, table: str, T_camera_lidar: np.ndarray | None, offset: float):
+        self.sensor, self.table = sensor, table
+        self.T_camera_lidar, self.offset = T_camera_lidar, offset
+        self.frames = iter(sensor.frames())
+        self.buffer: deque[tuple[float, list[CameraView]]] = deque()
+        self.exhausted = False
+
+    def _read(self) -> bool:
+        for frame in self.frames:
+            if frame.cameras:
+                self.buffer.append((frame.timestamp + self.offset, frame.cameras))
+                return True
+        self.exhausted = True
+        return False
+
+    def nearest(self, t: float, tolerance: float) -> tuple[float, list[CameraView]] | None:
+        while self.buffer and self.buffer[0][0] < t - tolerance:
+            self.buffer.popleft()  # too old for this scan and every later one
+        while (not self.buffer or self.buffer[-1][0] <= t + tolerance) and not self.exhausted:
+            self._read()
+            while self.buffer and self.buffer[0][0] < t - tolerance:
+                self.buffer.popleft()
+        candidates = [item for item in self.buffer if abs(item[0] - t) <= tolerance]
+        return min(candidates, key=lambda item: abs(item[0] - t)) if candidates else None
+
+    def views(self, found: tuple[float, list[CameraView]]) -> list[CameraView]:
+        stamp, views = found
+        result = []
+        for view in views:
+            result.append(CameraView(
+                name=view.name, image=view.image, intrinsics=view.intrinsics,
+                T_camera_lidar=(view.T_camera_lidar if self.T_camera_lidar is None else self.T_camera_lidar).copy(),
+                timestamp=view.timestamp + self.offset, depth=view.depth, gt_instance_ids=view.gt_instance_ids))
+        return result
+
+
+class RigSensor:
+    """A LiDAR, cameras and odometry in one frame stream (see the module docstring)."""
+
+    def __init__(self, *, lidar: dict, cameras: list[dict] = (), odometry: dict | None = None,
+                 base_dir: Path | None = None, pair_tolerance: float = 0.05):
+        self.base_dir = Path(base_dir) if base_dir not in (None, "") else Path.cwd()
+        if not lidar:
+            raise ConfigError("missing table [sensor.lidar] (the sensor whose frames give the points)",
+                              table="sensor", key="lidar")
+        self.lidar = build_sub_sensor(lidar, table=_table("lidar"), base_dir=self.base_dir)
+        self.lidar_offset = _offset(lidar, _table("lidar"))
+        self.camera_specs = []
+        for number, values in enumerate(cameras or ()):
+            table = f"sensor.cameras[{number}]"
+            sensor = build_sub_sensor(values, table=table, base_dir=self.base_dir)
+            T_camera_lidar = _extrinsics(values, table)
+            if T_camera_lidar is None:
+                raise ConfigError("a rig camera needs its extrinsics to the LiDAR: camera_xyz_rpy = [x, y, z, "
+                                  "roll, pitch, yaw] or T_camera_lidar = [16 numbers]", table=table,
+                                  key="camera_xyz_rpy")
+            self.camera_specs.append((sensor, table, T_camera_lidar, _offset(values, table)))
+        self.odometry = None
+        if odometry:
+            if not isinstance(odometry, dict):
+                raise ConfigError("expected a table", table=_table("odometry"))
+            options = validate_options(_ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"),
+                                       base_dir=self.base_dir)
+            self.odometry = WheelOdometry(**options)
+        self.pair_tolerance = float(pair_tolerance)
+
+    @property
+    def skipped(self) -> list[tuple[int, str]]:
+        """Corrupt LiDAR frames the LiDAR sensor skipped."""
+        return getattr(self.lidar, "skipped", [])
+
+    def __len__(self) -> int:
+        return len(self.lidar)
+
+    def frames(self) -> Iterator[Frame]:
+        sources = [_CameraSource(*spec) for spec in self.camera_specs]
+        for scan in self.lidar.frames():
+            t = scan.timestamp + self.lidar_offset
+            frame = Frame(index=scan.index, timestamp=t, points=scan.points, cameras=list(scan.cameras),
+                          intensity=scan.intensity, ring=scan.ring, point_times=scan.point_times,
+                          odometry=scan.odometry, ground_truth=scan.ground_truth, warnings=list(scan.warnings))
+            for source in sources:
+                found = source.nearest(t, self.pair_tolerance)
+                if found is None:
+                    frame.warnings.append(f"no frame of {source.table} within {self.pair_tolerance:g} s of the scan")
+                else:
+                    frame.cameras.extend(source.views(found))
+            if self.odometry is not None:
+                frame.odometry = self.odometry.at(t)
+                if frame.odometry is None:
+                    frame.warnings.append(f"no wheel odometry within {self.odometry.max_gap:g} s of the scan")
+            yield frame
+
+    def close(self) -> None:
+        for sensor in [self.lidar] + [spec[0] for spec in self.camera_specs]:
+            close = getattr(sensor, "close", None)
+            if close is not None:
+                close()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "sensor", "rig", RigSensor,
+        "a LiDAR + cameras + wheel odometry from other sensors, with extrinsics and time pairing "
+        "(the paper's VLP-16 + L515 robot)",
+        (Option("lidar", dict, {}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True),
+         Option("cameras", list[dict], [], "[[sensor.cameras]]: name = a sensor, its options, "
+                "camera_xyz_rpy or T_camera_lidar, time_offset"),
+         Option("odometry", dict, {}, "[sensor.odometry]: path (TUM file or ROS bag), format, topic, "
+                "lidar_in_base_xyz_rpy, max_gap, time_offset"),
+         Option("base_dir", Path, None, "folder the sub-tables' relative paths start from (\".\" = the "
+                "config file's folder; default: the working directory)"),
+         Option("pair_tolerance", float, 0.05, "max time between a scan and a camera frame, s", min=0.0))),
+    ]

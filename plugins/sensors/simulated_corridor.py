@@ -17,10 +17,11 @@ from scipy.spatial.transform import Rotation
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
+from dynfilter.geometry import invert, make_transform, yaw_transform
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
 from .simulator.camera import RgbdCamera, optical_rotation
+from .simulator.fastmath import transform
 from .simulator.lidar import Vlp16
 from .simulator.odometry import WheelOdometry
 from .simulator.people import Actor, Cart, Person, random_appearance, snapshot
@@ -56,7 +57,7 @@ class SimulatedCorridor:
                  lidar_noise_m: float = 0.015, depth_noise: float = 0.005, odometry_drift: float = 1.0,
                  render_images: bool = True, scan_skew: bool = True, camera_fov_deg: float = 70.0,
                  rig_fov_deg: float = 100.0, image_width: int = 640, image_height: int = 480,
-                 static_map_spacing: float = 0.03):
+                 static_map_spacing: float = 0.03, people: bool = True):
         if preset not in PRESETS:
             raise UserError(f"simulated-corridor: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
         if cameras not in (1, 4):
@@ -84,7 +85,7 @@ class SimulatedCorridor:
                         for i, (name, T) in enumerate(camera_mounts(names).items())]
         rng = np.random.default_rng([self.seed, 0xA11])
         self.actors: list[Actor] = []
-        for spec in self.preset.people:
+        for spec in (self.preset.people if people else ()):
             self.actors.append(Person(len(self.actors) + 1, random_appearance(rng), path=spec.path,
                                       pose=spec.pose or (0.0, 0.0, 0.0)))
         for path in self.preset.cart_paths(int(carts)):
@@ -108,7 +109,7 @@ class SimulatedCorridor:
         """The static scene's surfaces seen from the corridor, every ~3 cm, N x 3 float32 (map frame)."""
         if self._static_map is None:
             world = self.scene.sample_surfaces(self.static_map_spacing)
-            self._static_map = transform_points(self._T_map_world, world)
+            self._static_map = transform(self._T_map_world, world)
         return self._static_map
 
     def frames(self) -> Iterator[Frame]:
@@ -138,8 +139,8 @@ class SimulatedCorridor:
         camera_dynamic = lidar_dynamic if camera_time == time else DynamicScene(snapshot(self.actors, camera_time))
         T_world_lidar_camera_time = self._world_lidar(camera_time)
         for camera in self.cameras:
-            T_world_camera = T_world_lidar_camera_time @ camera.T_lidar_camera
-            render = camera.render(self.scene, camera_dynamic, T_world_camera, rng, colour=self.render_images)
+            render = camera.render(self.scene, camera_dynamic, T_world_lidar_camera_time, rng,
+                                   colour=self.render_images)
             views.append(CameraView(camera.name, render.image, camera.intrinsics, camera.T_camera_lidar.copy(),
                                     camera_time, depth=render.depth, gt_instance_ids=render.instance))
         truth = GroundTruth(pose=self.pose_at(time), point_instance_ids=scan.instance.astype(np.int32),
@@ -175,6 +176,7 @@ def dynfilter_providers():
         Option("image_height", int, 480, "camera image height, pixels", min=16),
         Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m",
                min=0.005),
+        Option("people", bool, True, "false: leave the preset's people out (an empty corridor; carts still come)"),
     )
     return [Provider("sensor", "simulated-corridor", SimulatedCorridor,
                      "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",

@@ -1,1 +1,249 @@
-"""(not yet written)"""
+"""Sensor ``tum-rgbd``: TUM RGB-D benchmark sequences (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``).
+
+Colour and depth images are associated by nearest timestamp (within
+``max_difference``, as the benchmark's ``associate.py`` does); each depth image
+(16-bit PNG, ``depth_factor`` = 5000 units per metre, registered to the colour
+image) becomes the frame's point cloud. **The camera is the "LiDAR"**: points are
+the depth points rotated into the LiDAR axis convention (x forward = optical z,
+y left = -x, z up = -y), and ``CameraView.T_camera_lidar`` is that rotation.
+
+``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, the colour camera's optical
+frame in the motion-capture frame) is interpolated at each frame's time and given as
+``GroundTruth.pose`` = ``T_map_lidar`` with the map = the frame-0 "LiDAR";
+:meth:`TumRgbdSensor.ground_truth_trajectory` returns the whole trajectory for evaluation.
+Intrinsics: ``intrinsics`` if set, else the benchmark's calibrated values for
+freiburg1/2/3 when the folder name says which, else the ROS default (525, 525, 319.5, 239.5).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import InputError, UserError
+from dynfilter.geometry import invert, make_transform, transform_points
+from dynfilter.projection import depth_to_points
+from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+
+__all__ = ["TumRgbdSensor", "read_file_list", "associate", "read_trajectory", "interpolate_pose", "open_tum_path",
+           "T_LIDAR_CAMERA_AXES", "TUM_INTRINSICS"]
+
+log = logging.getLogger("dynfilter.sensors")
+
+#: Camera optical axes -> LiDAR axes (x forward, y left, z up).
+T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+#: fx fy cx cy of the benchmark's cameras (its "intrinsic camera calibration" page).
+TUM_INTRINSICS = {"freiburg1": (517.3, 516.5, 318.6, 255.3), "freiburg2": (520.9, 521.0, 325.1, 249.7),
+                  "freiburg3": (535.4, 539.2, 320.1, 247.6), "default": (525.0, 525.0, 319.5, 239.5)}
+
+
+def read_file_list(path: Path) -> list[tuple[float, list[str]]]:
+    """A TUM list file: ``timestamp value...`` per line, ``#`` comments; sorted by time."""
+    path = Path(path)
+    entries = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.replace(",", " ").strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.split()
+        try:
+            entries.append((float(fields[0]), fields[1:]))
+        except ValueError:
+            raise InputError(f"{path}:{number}: expected 'timestamp ...', got {line!r}") from None
+    return sorted(entries, key=lambda entry: entry[0])
+
+
+def associate(first: list[float], second: list[float], max_difference: float) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)`` of nearest timestamps, each used once, closest pairs first (TUM's associate.py)."""
+    first_t, second_t = np.asarray(first), np.asarray(second)
+    if not len(first_t) or not len(second_t):
+        return []
+    # Candidate pairs within the limit, taken greedily by time difference.
+    order = np.argsort(second_t)
+    candidates = []
+    for i, t in enumerate(first_t):
+        position = np.searchsorted(second_t[order], t)
+        for k in range(max(0, position - 2), min(len(order), position + 2)):
+            j = order[k]
+            difference = abs(t - second_t[j])
+            if difference <= max_difference:
+                candidates.append((difference, i, j))
+    used_first, used_second, pairs = set(), set(), []
+    for _, i, j in sorted(candidates):
+        if i not in used_first and j not in used_second:
+            used_first.add(i)
+            used_second.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``groundtruth.txt`` -> (K timestamps, K x 4 x 4 poses)."""
+    path = Path(path)
+    entries = read_file_list(path)
+    times, poses = [], []
+    for stamp, values in entries:
+        if len(values) != 7:
+            raise InputError(f"{path}: expected 'timestamp tx ty tz qx qy qz qw', got {len(values) + 1} values")
+        numbers = np.array([float(v) for v in values])
+        times.append(stamp)
+        poses.append(make_transform(Rotation.from_quat(numbers[3:7]).as_matrix(), numbers[:3]))
+    return np.array(times), np.array(poses).reshape(-1, 4, 4)
+
+
+def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float, max_gap: float) -> np.ndarray | None:
+    """The pose at ``t``: interpolated between the two samples around it (at most ``max_gap`` apart
+    from ``t``), or None when the trajectory does not cover ``t``."""
+    if not len(times):
+        return None
+    after = int(np.searchsorted(times, t))
+    if after < len(times) and abs(times[after] - t) < 1e-9:
+        return poses[after]
+    if after == 0 or after == len(times):
+        nearest = 0 if after == 0 else len(times) - 1
+        return poses[nearest] if abs(times[nearest] - t) <= max_gap else None
+    t0, t1 = times[after - 1], times[after]
+    if t - t0 > max_gap or t1 - t > max_gap:
+        return None
+    share = (t - t0) / (t1 - t0)
+    rotation = Slerp([0.0, 1.0], Rotation.from_matrix(poses[after - 1:after + 1, :3, :3]))([share]).as_matrix()[0]
+    translation = (1 - share) * poses[after - 1][:3, 3] + share * poses[after][:3, 3]
+    return make_transform(rotation, translation)
+
+
+class TumRgbdSensor:
+    """Frames of a TUM RGB-D sequence; ``skipped`` lists ``(index, reason)`` of corrupt frames."""
+
+    def __init__(self, *, path: Path, depth_factor: float = 5000.0, max_difference: float = 0.02,
+                 intrinsics: list[float] = (), camera_name: str = "front", point_stride: int = 2,
+                 max_depth: float = 0.0, ground_truth: bool = True, on_corrupt_frame: str = "skip"):
+        self.root = Path(path)
+        for name in ("rgb.txt", "depth.txt"):
+            if not (self.root / name).is_file():
+                raise InputError(f"{self.root}: not a TUM RGB-D sequence: {name} is missing "
+                                 f"(expected rgb.txt, depth.txt and optionally groundtruth.txt)")
+        rgb, depth = read_file_list(self.root / "rgb.txt"), read_file_list(self.root / "depth.txt")
+        pairs = associate([t for t, _ in rgb], [t for t, _ in depth], float(max_difference))
+        if not pairs:
+            raise InputError(f"{self.root}: no colour and depth images within {max_difference:g} s of each other "
+                             f"({len(rgb)} in rgb.txt, {len(depth)} in depth.txt)")
+        self.entries = [(depth[j][0], self.root / depth[j][1][0], rgb[i][0], self.root / rgb[i][1][0])
+                        for i, j in pairs]
+        self.depth_factor = float(depth_factor)
+        self.camera_name = camera_name
+        self.point_stride = max(1, int(point_stride))
+        self.max_depth = float(max_depth)
+        self.on_corrupt_frame = on_corrupt_frame
+        self.max_difference = float(max_difference)
+        self.skipped: list[tuple[int, str]] = []
+        self.T_camera_lidar = invert(T_LIDAR_CAMERA_AXES)
+        self.fx_fy_cx_cy = self._intrinsics(list(intrinsics))
+        self.trajectory_times = np.empty(0)
+        self.trajectory = np.empty((0, 4, 4))
+        self._map_from_world: np.ndarray | None = None
+        if ground_truth and (self.root / "groundtruth.txt").is_file():
+            self.trajectory_times, camera_poses = read_trajectory(self.root / "groundtruth.txt")
+            # Poses of the "LiDAR" (the camera, in LiDAR axes) in the motion-capture frame.
+            self.trajectory = camera_poses @ self.T_camera_lidar
+            first = interpolate_pose(self.trajectory_times, self.trajectory, self.entries[0][0], self.max_difference)
+            first = self.trajectory[0] if first is None else first
+            self._map_from_world = invert(first)
+
+    def _intrinsics(self, configured: list[float]) -> tuple[float, float, float, float]:
+        if configured:
+            if len(configured) != 4:
+                raise UserError(f"[sensor] intrinsics: expected fx fy cx cy, got {len(configured)} numbers")
+            return tuple(float(v) for v in configured)
+        name = str(self.root.resolve()).lower()
+        for camera in ("freiburg1", "freiburg2", "freiburg3"):
+            if camera in name:
+                return TUM_INTRINSICS[camera]
+        return TUM_INTRINSICS["default"]
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def ground_truth_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(timestamps, ``T_map_lidar`` poses) of the whole ground truth, map = frame-0 "LiDAR"."""
+        if self._map_from_world is None:
+            return np.empty(0), np.empty((0, 4, 4))
+        return self.trajectory_times.copy(), self._map_from_world @ self.trajectory
+
+    def frames(self) -> Iterator[Frame]:
+        for index in range(len(self.entries)):
+            try:
+                frame = self.read_frame(index)
+            except InputError as error:
+                if self.on_corrupt_frame == "error":
+                    raise
+                log.warning("tum-rgbd: skipping frame %d: %s", index, error)
+                self.skipped.append((index, str(error)))
+                continue
+            yield frame
+
+    def read_frame(self, index: int) -> Frame:
+        depth_time, depth_path, rgb_time, rgb_path = self.entries[index]
+        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"{rgb_path}: cannot read the colour image")
+        raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+            raise InputError(f"{depth_path}: expected a 16-bit single-channel depth PNG")
+        if raw.shape != bgr.shape[:2]:
+            raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its colour image "
+                             f"{bgr.shape[1]}x{bgr.shape[0]}")
+        depth = raw.astype(np.float32) / np.float32(self.depth_factor)
+        if self.max_depth > 0:
+            depth[depth > self.max_depth] = 0.0
+        height, width = depth.shape
+        intrinsics = CameraIntrinsics(width, height, *self.fx_fy_cx_cy)
+        mask = None
+        if self.point_stride > 1:
+            mask = np.zeros(depth.shape, dtype=bool)
+            mask[::self.point_stride, ::self.point_stride] = True
+        points_camera, _ = depth_to_points(depth, intrinsics, mask)
+        view = CameraView(name=self.camera_name, image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), intrinsics=intrinsics,
+                          T_camera_lidar=self.T_camera_lidar.copy(), timestamp=rgb_time, depth=depth)
+        frame = Frame(index=index, timestamp=depth_time, points=transform_points(T_LIDAR_CAMERA_AXES, points_camera),
+                      cameras=[view])
+        if self._map_from_world is not None:
+            pose = interpolate_pose(self.trajectory_times, self.trajectory, depth_time, self.max_difference)
+            if pose is None:
+                frame.warnings.append(f"no ground truth within {self.max_difference:g} s of the frame")
+            else:
+                frame.ground_truth = GroundTruth(pose=self._map_from_world @ pose)
+        return frame
+
+
+def open_tum_path(path: Path) -> dict | None:
+    """``{"path": ...}`` for a folder with ``rgb.txt`` and ``depth.txt``, otherwise None."""
+    path = Path(path)
+    if path.is_dir() and (path / "rgb.txt").is_file() and (path / "depth.txt").is_file():
+        return {"path": str(path)}
+    return None
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "sensor", "tum-rgbd", TumRgbdSensor,
+        "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation",
+        (Option("path", Path, None, "the sequence folder (with rgb.txt and depth.txt)", required=True,
+                must_exist=True),
+         Option("depth_factor", float, 5000.0, "depth PNG units per metre", min=0.0),
+         Option("max_difference", float, 0.02, "max time between associated colour, depth and ground truth, s",
+                min=0.0),
+         Option("intrinsics", list[float], [], "fx fy cx cy (default: by freiburg1/2/3 in the folder name)"),
+         Option("camera_name", str, "front", "name of the camera in frames and detections"),
+         Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
+         Option("max_depth", float, 0.0, "depth beyond this is dropped, m (0 = keep all)", min=0.0),
+         Option("ground_truth", bool, True, "read groundtruth.txt when present"),
+         Option("on_corrupt_frame", str, "skip", "a corrupt frame: skip it (logged) or stop",
+                choices=("skip", "error"))),
+        open_path=open_tum_path)]

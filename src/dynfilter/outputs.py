@@ -59,6 +59,10 @@ METRICS_FILE = "metrics.json"
 RECORDING_FILE = "recording.rrd"
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def frame_key(index: int) -> str:
     return f"{index:06d}"
 
@@ -73,6 +77,7 @@ def atomic_path(path: Path):
         raise UserError(f"could not write {path}: {error.strerror or error}") from error
     os.close(handle)
     temporary = Path(temporary)
+    os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
     try:
         yield temporary
         with open(temporary, "rb+") as stream:
@@ -131,10 +136,22 @@ def write_map(path: Path, points: np.ndarray) -> None:
     """The map as PLY or PCD (by the file's suffix), written with Open3D."""
     import open3d as o3d
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     with atomic_path(path) as temporary:
+        if len(points) == 0:  # Open3D refuses to write an empty cloud; an empty map is still a valid file
+            temporary.write_text(_EMPTY_CLOUD[Path(path).suffix.lower()], encoding="ascii")
+            return
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         if not o3d.io.write_point_cloud(str(temporary), cloud, write_ascii=False):
             raise UserError(f"could not write {path}")
+
+
+_EMPTY_CLOUD = {
+    ".ply": "ply\nformat ascii 1.0\nelement vertex 0\nproperty double x\nproperty double y\n"
+            "property double z\nend_header\n",
+    ".pcd": "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 0\nHEIGHT 1\n"
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n",
+}
 
 
 def read_map(path: Path) -> np.ndarray:

@@ -191,6 +191,11 @@ class Pipeline:
             summary = self._summary(interrupted)
             try:
                 manager.hook.dynfilter_run_finished(run=run, summary=summary, interrupted=interrupted is not None)
+            except Exception:
+                if interrupted is None:
+                    raise
+                # The run already failed: report that error, not this follow-on one.
+                log.exception("while finishing the outputs of the failed run")
             finally:
                 for observer in observers:
                     manager.unregister(observer)

@@ -107,8 +107,8 @@ class RerunLogger:
     def _log_tracks(self, extra: dict) -> None:
         rr = self.rr
         for key in ("tracks", "moving_clusters"):
-            items = extra.get(key)
-            if items is None:
+            items = [t for t in extra.get(key) or [] if isinstance(t, dict) and "centroid" in t]
+            if not items:
                 continue
             centres = np.array([t["centroid"] for t in items], dtype=np.float32).reshape(-1, 3)
             sizes = np.array([t.get("extent", (0.5, 0.5, 1.8)) for t in items], dtype=np.float32).reshape(-1, 3)

@@ -16,6 +16,7 @@ import numpy as np
 
 from dynfilter.types import CameraIntrinsics
 
+from .fastmath import rotate
 from .raycast import DynamicScene, cast_dynamic, cast_static
 from .scene import StaticScene
 
@@ -54,84 +55,105 @@ class RgbdCamera:
         k = intrinsics
         cols, rows = np.meshgrid(np.arange(k.width), np.arange(k.height))
         # Rays through pixel centres (OpenCV: centre of pixel c is at u = c), z = 1 so that the
-        # hit distance is the depth along the optical axis.
-        self._rays_optical = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)],
-                                      axis=-1).reshape(-1, 3).astype(np.float32)
-        self._ray_length = np.linalg.norm(self._rays_optical, axis=1).astype(np.float32)
-        noise = np.random.default_rng([noise_seed, 0xCA4]).normal(0.0, 2.5, (k.height, k.width, 1))
-        self._grain = noise.astype(np.float32)
+        # hit distance is the depth along the optical axis; kept in the LiDAR frame, so that a
+        # frame only turns them by the robot's yaw.
+        optical = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)],
+                           axis=-1).reshape(-1, 3)
+        self._ray_length = np.linalg.norm(optical, axis=1).astype(np.float32)
+        self._rays_lidar = (optical @ T_lidar_camera[:3, :3].T).astype(np.float32)
+        self._rays = np.empty((len(optical), 6), dtype=np.float32)  # reused buffer
+        noise_rng = np.random.default_rng([noise_seed, 0xCA4])
+        self._grain = noise_rng.normal(0.0, 2.5, (k.height, k.width, 1)).astype(np.float32)
+        # A depth-noise field twice the image; each frame takes a random window of it (cheap,
+        # and as random as a fresh draw for anything that looks at one frame).
+        self._depth_noise_field = noise_rng.standard_normal((2 * k.height, 2 * k.width)).astype(np.float32)
 
-    def render(self, scene: StaticScene, dynamic: DynamicScene, T_world_camera: np.ndarray,
+    def render(self, scene: StaticScene, dynamic: DynamicScene, T_world_lidar: np.ndarray,
                rng: np.random.Generator, colour: bool = True) -> CameraRender:
-        """Render the view from ``T_world_camera`` (4 x 4, optical frame)."""
+        """Render the view of the camera when the LiDAR is at ``T_world_lidar``."""
         k = self.intrinsics
-        rotation = T_world_camera[:3, :3]
-        origin = T_world_camera[:3, 3].astype(np.float32)
-        directions = self._rays_optical @ rotation.T.astype(np.float32)
-        hits = cast_static(scene, origin, directions)
+        T_world_camera = T_world_lidar @ self.T_lidar_camera
+        rays = self._rays
+        rays[:, :3] = T_world_camera[:3, 3]
+        rotation = T_world_lidar[:3, :3]
+        directions = rays[:, 3:]
+        if abs(rotation[2, 2] - 1.0) < 1e-12:  # the robot only yaws: a 2D rotation is enough
+            c, s = np.float32(rotation[0, 0]), np.float32(rotation[1, 0])
+            x, y = self._rays_lidar[:, 0], self._rays_lidar[:, 1]
+            np.multiply(x, c, out=directions[:, 0])
+            directions[:, 0] -= s * y
+            np.multiply(x, s, out=directions[:, 1])
+            directions[:, 1] += c * y
+            directions[:, 2] = self._rays_lidar[:, 2]
+        else:
+            directions[:] = rotate(self._rays_lidar, rotation)
+        hits = cast_static(scene, rays, albedo=colour)
         if not dynamic.empty:
-            rows = self._pixels_near(dynamic, T_world_camera)
-            cast_dynamic(hits, dynamic, rows, origin, directions[rows])
+            cast_dynamic(hits, dynamic, self._pixels_near(dynamic, T_world_camera), rays)
         depth = hits.distance.reshape(k.height, k.width)
         instance = hits.instance.reshape(k.height, k.width)
-        valid = np.isfinite(depth) & (depth >= self.min_range) & (depth <= self.max_range)
-        measured = np.where(valid, depth, 0.0).astype(np.float32)
+        valid = (depth >= self.min_range) & (depth <= self.max_range)  # False for inf (no hit)
+        measured = np.where(valid, depth, np.float32(0.0))
         # L515-like: the noise grows linearly with range (depth_noise is its std at 1 m).
-        noise = rng.standard_normal(depth.shape, dtype=np.float32) * np.float32(self.depth_noise)
-        depth_image = measured + noise * measured
-        image = self._shade(hits, directions, origin, instance) if colour else \
+        dy, dx = int(rng.integers(k.height)), int(rng.integers(k.width))
+        noise = self._depth_noise_field[dy:dy + k.height, dx:dx + k.width]
+        depth_image = measured * (np.float32(1.0) + np.float32(self.depth_noise) * noise)
+        image = self._shade(hits, directions, instance) if colour else \
             np.zeros((k.height, k.width, 3), dtype=np.uint8)
-        return CameraRender(image, depth_image, instance.astype(np.int32))
+        return CameraRender(image, depth_image, instance)
 
     def _pixels_near(self, dynamic: DynamicScene, T_world_camera: np.ndarray) -> np.ndarray:
-        """Flat pixel indices of the image rectangle covering every dynamic object's projection."""
+        """Flat pixel indices inside the image rectangles covering the dynamic objects' projections."""
         k = self.intrinsics
         T_camera_world = np.linalg.inv(T_world_camera)
-        u0, v0, u1, v1 = k.width, k.height, -1, -1
+        mask = np.zeros((k.height, k.width), dtype=bool)
         for lo, hi in dynamic.snapshot.bounds.values():
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             camera = corners @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
             if np.all(camera[:, 2] <= 0.01):
                 continue
             if np.any(camera[:, 2] <= 0.01):  # straddles the image plane: could be anywhere
-                u0, v0, u1, v1 = 0, 0, k.width - 1, k.height - 1
+                mask[:] = True
                 break
             u = k.fx * camera[:, 0] / camera[:, 2] + k.cx
             v = k.fy * camera[:, 1] / camera[:, 2] + k.cy
-            u0, u1 = min(u0, int(np.floor(u.min())) - 1), max(u1, int(np.ceil(u.max())) + 1)
-            v0, v1 = min(v0, int(np.floor(v.min())) - 1), max(v1, int(np.ceil(v.max())) + 1)
-        u0, v0 = max(u0, 0), max(v0, 0)
-        u1, v1 = min(u1, k.width - 1), min(v1, k.height - 1)
-        if u1 < u0 or v1 < v0:
-            return np.empty(0, dtype=np.int64)
-        rows, cols = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-        return (rows * k.width + cols).ravel()
+            u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 1, k.width - 1)
+            v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 1, k.height - 1)
+            if u1 >= u0 and v1 >= v0:
+                mask[v0:v1 + 1, u0:u1 + 1] = True
+        return np.flatnonzero(mask)
 
-    def _shade(self, hits, directions: np.ndarray, origin: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    def _shade(self, hits, directions: np.ndarray, instance: np.ndarray) -> np.ndarray:
+        """Lambertian under a hemispherical light from above, a fill from the camera, fall-off."""
         k = self.intrinsics
-        hit = np.isfinite(hits.distance)
-        length = self._ray_length
-        view = directions / length[:, None]
         normal = hits.normal
-        # Face the normal towards the camera (winding does not matter for shading).
-        facing = np.einsum("ij,ij->i", normal, view)
+        # cos of the angle between the ray and the surface, and the normal's z facing the camera
+        # (winding does not matter for shading).
+        facing = np.einsum("ij,ij->i", normal, directions) / self._ray_length
         up = np.where(facing > 0, -normal[:, 2], normal[:, 2])
-        light = 0.42 + 0.38 * up + 0.28 * np.abs(facing)
-        distance = np.where(hit, hits.distance * length, np.float32(0.0))
-        # Light pools under the ceiling lamps (every 4 m), a gentle fall-off with distance.
-        points_xy = origin[:2] + view[:, :2] * distance[:, None]
-        pools = 0.88 + 0.12 * np.cos(2 * np.pi * (points_xy[:, 0] + points_xy[:, 1] - 2.0) / 4.0)
-        light = light * pools / (1.0 + 0.025 * distance)
+        light = np.abs(facing)
+        light *= np.float32(0.25 * 255)
+        light += np.float32(0.30 * 255) * up
+        light += np.float32(0.50 * 255)
+        distance = np.where(np.isfinite(hits.distance), hits.distance * self._ray_length, np.float32(0.0))
+        light /= np.float32(1.0) + np.float32(0.025) * distance
         rgb = hits.albedo * light[:, None]
         rgb = rgb.reshape(k.height, k.width, 3)
         # A dark outline where a dynamic object meets anything else.
         dynamic = instance > 0
-        if np.any(dynamic):
-            edge = np.zeros_like(dynamic)
-            edge[1:, :] |= instance[1:, :] != instance[:-1, :]
-            edge[:-1, :] |= instance[:-1, :] != instance[1:, :]
-            edge[:, 1:] |= instance[:, 1:] != instance[:, :-1]
-            edge[:, :-1] |= instance[:, :-1] != instance[:, 1:]
-            rgb[edge & dynamic] *= 0.45
-        image = rgb * 255.0 + self._grain
-        return np.clip(image, 0, 255).astype(np.uint8)
+        rows = np.flatnonzero(dynamic.any(axis=1))
+        if len(rows):
+            cols = np.flatnonzero(dynamic.any(axis=0))
+            r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, k.height)
+            c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, k.width)
+            ids = instance[r0:r1, c0:c1]
+            edge = np.zeros(ids.shape, dtype=bool)
+            edge[1:, :] |= ids[1:, :] != ids[:-1, :]
+            edge[:-1, :] |= ids[:-1, :] != ids[1:, :]
+            edge[:, 1:] |= ids[:, 1:] != ids[:, :-1]
+            edge[:, :-1] |= ids[:, :-1] != ids[:, 1:]
+            window = rgb[r0:r1, c0:c1]
+            window[edge & (ids > 0)] *= np.float32(0.45)
+        rgb += self._grain
+        np.clip(rgb, 0, 255, out=rgb)
+        return rgb.astype(np.uint8)

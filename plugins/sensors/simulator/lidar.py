@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .raycast import DynamicScene, cast_dynamic, cast_static
+from .raycast import DynamicScene, cast_dynamic, cast_static, make_rays
 from .scene import StaticScene
 
 __all__ = ["Vlp16", "LidarScan"]
@@ -64,10 +64,10 @@ class Vlp16:
         world[:, 1] = sin * local[:, 0] + cos * local[:, 1]
         world[:, 2] = local[:, 2]
         origins = np.stack([poses[:, 0], poses[:, 1], np.full(len(poses), height)], axis=1).astype(np.float32)
-        hits = cast_static(scene, origins, world)
+        rays = make_rays(origins, world)
+        hits = cast_static(scene, rays, albedo=False)
         if not dynamic.empty:
-            rows = self._rays_near(dynamic, origins, world)
-            cast_dynamic(hits, dynamic, rows, origins[rows], world[rows])
+            cast_dynamic(hits, dynamic, self._rays_near(dynamic, origins, world), rays)
         distance = hits.distance + rng.standard_normal(len(hits.distance)).astype(np.float32) * self.noise_m
         keep = np.isfinite(hits.distance) & (distance >= self.min_range) & (distance <= self.max_range)
         incidence = np.abs(np.sum(hits.normal * world, axis=1))

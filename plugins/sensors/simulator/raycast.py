@@ -17,45 +17,49 @@ from .materials import REFLECTIVITY, static_albedo
 from .people import MeshSnapshot
 from .scene import StaticScene
 
-__all__ = ["Hits", "DynamicScene", "cast_static", "cast_dynamic"]
+__all__ = ["Hits", "DynamicScene", "make_rays", "cast_static", "cast_dynamic"]
 
 
 @dataclass
 class Hits:
     """First hits of N rays: distance (in ray-direction units; inf = none), unit normal,
-    albedo, reflectivity and instance id (0 = static)."""
+    albedo (None when not asked for), reflectivity and instance id (0 = static)."""
 
-    distance: np.ndarray      # N float32
-    normal: np.ndarray        # N x 3 float32
-    albedo: np.ndarray        # N x 3 float32
-    reflectivity: np.ndarray  # N float32
-    instance: np.ndarray      # N int32
+    distance: np.ndarray              # N float32
+    normal: np.ndarray                # N x 3 float32
+    albedo: np.ndarray | None         # N x 3 float32
+    reflectivity: np.ndarray          # N float32
+    instance: np.ndarray              # N int32
 
 
-def _rays(origins: np.ndarray, directions: np.ndarray) -> o3d.core.Tensor:
+def make_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """N x 6 float32 rays ``[ox, oy, oz, dx, dy, dz]`` (``origins`` one or N)."""
     rays = np.empty((len(directions), 6), dtype=np.float32)
     rays[:, :3] = origins
     rays[:, 3:] = directions
-    return o3d.core.Tensor.from_numpy(rays)
+    return rays
 
 
-def cast_static(scene: StaticScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
-    """Cast rays against the static corridor; albedo from the procedural materials."""
-    result = scene.raycasting.cast_rays(_rays(origins, directions))
-    # Copies: the hits are overwritten in place by nearer dynamic hits later.
-    distance = result["t_hit"].numpy().copy()
+def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True) -> Hits:
+    """Cast N x 6 ``rays`` against the static corridor; albedo from the materials' textures."""
+    result = scene.raycasting.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
+    # Writable views that keep Open3D's buffers alive (their base holds them); nearer dynamic
+    # hits overwrite them in place later.
+    distance = result["t_hit"].numpy()
     primitive = result["primitive_ids"].numpy()
-    normal = result["primitive_normals"].numpy().copy()
+    normal = result["primitive_normals"].numpy()
     hit = np.isfinite(distance)
     everything = bool(hit.all())  # the usual case indoors: skip the masking
-    safe_primitive = primitive if everything else np.where(hit, primitive, 0)
-    material = scene.triangle_material[safe_primitive]
+    material = scene.triangle_material[primitive if everything else np.where(hit, primitive, 0)]
     if not everything:
         material[~hit] = 0
-    safe_distance = distance if everything else np.where(hit, distance, 0.0).astype(np.float32)
-    points = origins + directions * safe_distance[:, None]
-    albedo = static_albedo(material, points)
-    return Hits(distance, normal, albedo, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32))
+    colour = None
+    if albedo:
+        safe_distance = distance if everything else np.where(hit, distance, np.float32(0.0))
+        points = rays[:, 3:] * safe_distance[:, None]
+        points += rays[:, :3]
+        colour = static_albedo(material, points)
+    return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32))
 
 
 class DynamicScene:
@@ -72,25 +76,21 @@ class DynamicScene:
     def empty(self) -> bool:
         return self._scene is None
 
-    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(distance N, normal N x 3, primitive id N) of rays against the dynamic objects."""
-        if self._scene is None or len(directions) == 0:
-            return (np.full(len(directions), np.inf, dtype=np.float32), np.zeros((len(directions), 3), np.float32),
-                    np.zeros(len(directions), dtype=np.int64))
-        result = self._scene.cast_rays(_rays(origins, directions))
+    def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance N, normal N x 3, primitive id N) of N x 6 rays against the dynamic objects."""
+        if self._scene is None or len(rays) == 0:
+            return (np.full(len(rays), np.inf, dtype=np.float32), np.zeros((len(rays), 3), np.float32),
+                    np.zeros(len(rays), dtype=np.int64))
+        result = self._scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
         return (result["t_hit"].numpy(), result["primitive_normals"].numpy(),
                 result["primitive_ids"].numpy().astype(np.int64))
 
 
-def cast_dynamic(hits: Hits, dynamic: DynamicScene, rows: np.ndarray, origins: np.ndarray,
-                 directions: np.ndarray) -> None:
-    """Cast the rays ``rows`` of ``hits`` against ``dynamic``; where nearer, overwrite ``hits`` in place.
-
-    ``origins`` is one origin (3) or one per row (len(rows) x 3); ``directions`` one per row.
-    """
+def cast_dynamic(hits: Hits, dynamic: DynamicScene, rows: np.ndarray, rays: np.ndarray) -> None:
+    """Cast ``rays[rows]`` against ``dynamic``; where nearer, overwrite those ``hits`` in place."""
     if dynamic.empty or len(rows) == 0:
         return
-    distance, normal, primitive = dynamic.cast(origins, directions)
+    distance, normal, primitive = dynamic.cast(rays[rows])
     nearer = np.isfinite(distance) & (distance < hits.distance[rows])
     if not np.any(nearer):
         return
@@ -99,6 +99,7 @@ def cast_dynamic(hits: Hits, dynamic: DynamicScene, rows: np.ndarray, origins: n
     snap = dynamic.snapshot
     hits.distance[target] = distance[nearer]
     hits.normal[target] = normal[nearer]
-    hits.albedo[target] = snap.albedo[triangle]
+    if hits.albedo is not None:
+        hits.albedo[target] = snap.albedo[triangle]
     hits.reflectivity[target] = snap.reflectivity[triangle]
     hits.instance[target] = snap.instance[triangle]

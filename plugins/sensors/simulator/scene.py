@@ -153,15 +153,28 @@ class StaticScene:
     def is_free(self, points: np.ndarray, margin: float = 1e-4) -> np.ndarray:
         """N bool: the point lies in the corridor's free space (inside, not in a solid)."""
         points = np.asarray(points, dtype=np.float64)
+        if len(points) > 8192:
+            # Spatially compact chunks, so that each is tested against the few boxes near it.
+            axis = int(np.argmax(np.ptp(points, axis=0)))
+            order = np.argsort(points[:, axis], kind="stable")
+            result = np.empty(len(points), dtype=bool)
+            for chunk in np.array_split(order, int(np.ceil(len(points) / 4096))):
+                result[chunk] = self._is_free(points[chunk], margin)
+            return result
+        return self._is_free(points, margin)
+
+    def _is_free(self, points: np.ndarray, margin: float) -> np.ndarray:
+        if len(points) == 0:
+            return np.zeros(0, dtype=bool)
+        lo_all, hi_all = points.min(axis=0), points.max(axis=0)
         inside = np.zeros(len(points), dtype=bool)
-        for lo, hi in zip(self._interior_lo, self._interior_hi):
+        # Only the boxes that overlap these points' bounding box matter.
+        near_interior = np.all((self._interior_hi + margin >= lo_all) & (self._interior_lo - margin <= hi_all), axis=1)
+        for lo, hi in zip(self._interior_lo[near_interior], self._interior_hi[near_interior]):
             inside |= np.all((points > lo - margin) & (points < hi + margin), axis=1)
-        for lo, hi in zip(self._lo, self._hi):
-            candidates = np.flatnonzero(inside)
-            if len(candidates) == 0:
-                break
-            within = np.all((points[candidates] > lo + margin) & (points[candidates] < hi - margin), axis=1)
-            inside[candidates[within]] = False
+        near_solid = np.all((self._hi >= lo_all) & (self._lo <= hi_all), axis=1)
+        for lo, hi in zip(self._lo[near_solid], self._hi[near_solid]):
+            inside &= ~np.all((points > lo + margin) & (points < hi - margin), axis=1)
         return inside
 
     def sample_surfaces(self, spacing: float) -> np.ndarray:

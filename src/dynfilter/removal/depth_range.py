@@ -17,7 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DepthGroup", "depth_groups", "object_depth_group"]
+__all__ = ["DepthGroup", "depth_groups", "object_depth_group", "PRIOR_SIGMA"]
+
+#: Spread (natural log) of the size prior: people's heights and detectors' boxes vary by ~30%.
+PRIOR_SIGMA = 0.3
+#: A group less likely than this under the size prior (about 2.4 sigma, a factor 2 in distance) is not the object.
+MIN_PRIOR = 0.05
 
 
 @dataclass(frozen=True)
@@ -43,12 +48,13 @@ def depth_groups(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0) -
 
 def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0,
                        min_fraction: float = 0.25, min_count: int = 1,
-                       expected_depth: float | None = None, prior_sigma: float = 0.5) -> DepthGroup | None:
+                       expected_depth: float | None = None, prior_sigma: float = PRIOR_SIGMA) -> DepthGroup | None:
     """The object's group of depths, or None when no group has enough samples.
 
     Without ``expected_depth``: the nearest group with at least ``min_fraction`` of
     the samples (and ``min_count``). With it, among those groups the one with the
-    most samples weighted by ``exp(-0.5 (ln(median / expected) / prior_sigma)^2)``.
+    most samples weighted by ``exp(-0.5 (ln(median / expected) / prior_sigma)^2)``,
+    and None when even that one's weight is below ``MIN_PRIOR``.
     """
     groups = depth_groups(depths, gap=gap, relative_gap=relative_gap)
     total = sum(group.count for group in groups)
@@ -57,6 +63,9 @@ def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 
         return None
     if expected_depth is None or not np.isfinite(expected_depth) or expected_depth <= 0:
         return significant[0]  # groups are in depth order: the nearest dominant one
-    weights = [g.count * np.exp(-0.5 * (np.log(max(g.median, 1e-3) / expected_depth) / prior_sigma) ** 2)
-               for g in significant]
-    return significant[int(np.argmax(weights))]
+    priors = np.array([np.exp(-0.5 * (np.log(max(g.median, 1e-3) / expected_depth) / prior_sigma) ** 2)
+                       for g in significant])
+    best = int(np.argmax(priors * [g.count for g in significant]))
+    # Nothing near where an object of that size would be: the object itself was not seen (hidden, or
+    # too far for the sensor), and what the box holds is something else.
+    return significant[best] if priors[best] >= MIN_PRIOR else None

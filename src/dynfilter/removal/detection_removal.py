@@ -38,10 +38,13 @@ COMMON_OPTIONS: tuple[Option, ...] = (
            "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) bounding what is removed per detected class"),
     Option("default_size", str, "1.0x1.0x2.0", "size prior (WxLxH, m) of classes not in class_sizes"),
     Option("grow", bool, True, "complete matched objects by region growing over their LiDAR cluster"),
-    Option("grow_radius", float, 0.3, "region growing links LiDAR points closer than this, m", min=0.01),
-    Option("grow_margin", float, 0.15, "growth stays within the class-sized cylinder widened by this, m",
+    Option("grow_radius", float, 0.15, "region growing links LiDAR points closer than this horizontally "
+           "(vertically: twice this, or the ring spacing at the object's range), m", min=0.01),
+    Option("grow_margin", float, 0.1, "growth stays within the class-sized cylinder widened by this, m",
            min=0.0),
-    Option("floor_clearance", float, 0.08, "points less than this above the local floor are never removed, m",
+    Option("ring_spacing_deg", float, 2.0, "vertical angle between the LiDAR's rings (VLP-16: 2); region "
+           "growing links rings this far apart", min=0.0, max=30.0),
+    Option("floor_clearance", float, 0.04, "points less than this above the local floor are never removed, m",
            min=0.0),
     Option("compensate_motion", bool, True,
            "move camera evidence by the robot's and the object's motion over t_lidar - t_camera"),
@@ -49,6 +52,12 @@ COMMON_OPTIONS: tuple[Option, ...] = (
            min=0.05),
     Option("max_speed", float, 3.0, "object speeds are clipped to this, m/s", min=0.0),
 )
+
+
+#: Scan points in a box this far (m) behind or in front of the object's depth range are not the object.
+BARRIER_GAP = 0.3
+#: Radius (x/y, m) of an object's neighbourhood: its floor annulus and anything it can grow into.
+NEIGHBOURHOOD_RADIUS = 2.0
 
 
 @dataclass
@@ -66,16 +75,17 @@ class DetectionRemoval:
     """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
 
     def __init__(self, *, class_sizes: list[str], default_size: str, grow: bool, grow_radius: float,
-                 grow_margin: float, floor_clearance: float, compensate_motion: bool, track_gate: float,
+                 grow_margin: float, ring_spacing_deg: float, floor_clearance: float, compensate_motion: bool, track_gate: float,
                  max_speed: float):
         self.sizes = ClassSizes(list(class_sizes), default_size)
         self.grow, self.grow_radius, self.grow_margin = bool(grow), float(grow_radius), float(grow_margin)
-        self.floor_clearance = float(floor_clearance)
+        self.floor_clearance, self.ring_spacing_deg = float(floor_clearance), float(ring_spacing_deg)
         self.compensate_motion = bool(compensate_motion)
         self.ego = EgoMotion()
         self.tracker = ObjectTracker(gate=track_gate, max_speed=max_speed)
         self.frame: Frame | None = None
         self.cameras: CameraProjections | None = None
+        self._columns: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
@@ -85,6 +95,7 @@ class DetectionRemoval:
     # -- the common part ------------------------------------------------------------------------------
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         self.frame = frame
+        self._columns = None
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
         items = []
@@ -97,7 +108,7 @@ class DetectionRemoval:
         per_detection: dict[int, np.ndarray] = {}
         observations = []
         for item in items:
-            chosen = self._complete(np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))), item.size)
+            chosen = self._complete(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
             per_detection[item.index] = chosen
             if len(chosen):
                 observations.append((item.detection.class_name, self._odometry_xy(chosen)))
@@ -109,20 +120,52 @@ class DetectionRemoval:
                              {"tracks": [(t.track_id, t.class_name, t.position.tolist(), t.velocity.tolist())
                                          for t in self.tracker.tracks]})
 
-    def _complete(self, seeds: np.ndarray, size: ObjectSize) -> np.ndarray:
+    def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
+        """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy``: one pass over the scan,
+        after which the floor, the growth bound and the matching look at a few hundred points only."""
+        if self._columns is None:
+            points = self.frame.points
+            self._columns = (np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1]))
+        x, y = self._columns
+        dx, dy = x - np.float32(centre_xy[0]), y - np.float32(centre_xy[1])
+        return np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius))
+
+    def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
+        """The local floor height around an object, from its neighbourhood's points."""
+        return local_floor_height(self.frame.points[near], centre_xy, inner_radius=size.horizontal_radius,
+                                  outer_radius=NEIGHBOURHOOD_RADIUS, ceiling=ceiling)
+
+    def barrier(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
+        """Scan points in the detection's box that the camera saw *past* or *in front of* the object.
+
+        They project into the box but lie more than ``BARRIER_GAP`` behind the
+        seeds' farthest or before their nearest depth: background (the wall behind)
+        or occluders. Region growing must not take them or pass through them.
+        """
+        projection = self.cameras.projection(item.view)
+        inside = self.cameras.points_in(item.view, item.region)
+        depth = projection.depth[seeds]
+        near, far = float(depth.min()) - BARRIER_GAP, float(depth.max()) + BARRIER_GAP
+        inside_depth = projection.depth[inside]
+        return inside[(inside_depth < near) | (inside_depth > far)]
+
+    def _complete(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
         """Floor cut and (optionally) region growing of one detection's seeds."""
+        size = item.size
         if len(seeds) == 0:
             return seeds.astype(np.int64)
         points = self.frame.points
         seed_points = points[seeds]
         centre = np.median(seed_points[:, :2], axis=0)
-        floor = local_floor_height(points, centre, inner_radius=size.horizontal_radius,
-                                   ceiling=float(seed_points[:, 2].min()) + 0.1)
+        near = self.neighbourhood(centre)
+        floor = self.floor_under(near, centre, size, ceiling=float(seed_points[:, 2].min()) + 0.1)
         if floor is not None:
             seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
         if self.grow and len(seeds):
             seeds = grow_region(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
-                                floor_z=floor, floor_clearance=self.floor_clearance)
+                                floor_z=floor, floor_clearance=self.floor_clearance,
+                                ring_spacing_deg=self.ring_spacing_deg, candidates=near,
+                                barrier=self.barrier(item, seeds))
         return seeds.astype(np.int64)
 
     # -- motion -------------------------------------------------------------------------------------------

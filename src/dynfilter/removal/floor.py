@@ -5,8 +5,8 @@ their depth in the image, and region growing would otherwise spread from the
 feet across the whole floor. The floor is found locally (a street is not flat,
 a robot's LiDAR is not level) as the lowest *dense* height in a horizontal
 annulus around the object: the lowest z with at least ``min_points`` points
-within ``band`` above it. Isolated points below the floor (noise, multipath)
-are thereby skipped.
+within ``band`` above it (its upper quartile: the top of the ground band).
+Isolated points below the floor (noise, multipath) are thereby skipped.
 """
 
 from __future__ import annotations
@@ -40,7 +40,9 @@ def local_floor_height(points: np.ndarray, centre_xy, *, inner_radius: float, ou
     if len(dense) == 0:
         return None
     first = dense[0]
-    floor = float(np.median(z[first:first + within_band[first]]))
+    # The floor's top: on a rough or sloping street the ground band is a few cm thick, and a clearance
+    # above its middle would leave its upper half to be removed with the object.
+    floor = float(np.percentile(z[first:first + within_band[first]], 75))
     if ceiling is not None and floor > ceiling:
         return None
     return floor

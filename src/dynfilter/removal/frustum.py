@@ -112,7 +112,15 @@ def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group:
     extent = 2.0 * item.size.horizontal_radius
     near = group.near + depth_shift - params.depth_margin
     far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
-    return candidates[(depth >= near) & (depth <= far)]
+    seeds = candidates[(depth >= near) & (depth <= far)]
+    if len(seeds) < 3:
+        return seeds
+    # Sideways, too, the object is no wider than its class: a car door beside a person at the same
+    # depth stays (the box of a person stepping out of a car holds both).
+    points = strategy.frame.points[seeds]
+    offset = points[:, :2] - np.median(points[:, :2], axis=0)
+    reach = item.size.horizontal_radius + strategy.grow_margin
+    return seeds[np.einsum("ij,ij->i", offset, offset) <= reach * reach]
 
 
 def expected_depth(item: DetectionItem) -> float | None:

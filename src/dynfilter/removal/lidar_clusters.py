@@ -89,9 +89,13 @@ class ScanClusters:
 
     ``labels`` is one int32 per input point: the cluster index, or -1 (ground, out of
     range, above ``max_height``). Per cluster k: ``centroid[k]`` (mean of its points,
-    LiDAR frame), ``minimum[k]``/``maximum[k]`` (axis-aligned bounds), ``counts[k]``
-    (points). ``height_above_ground`` is N float32 (nan outside the crop).
+    LiDAR frame), ``minimum[k]``/``maximum[k]`` (axis-aligned bounds; for clusters
+    wider than :data:`EXACT_BOUNDS_BELOW` x/y at cell resolution and z nan),
+    ``counts[k]`` (points). ``height_above_ground`` is N float32 (nan outside the crop).
     ``ground`` is the fitted plane ``(a, b, c)`` with ``z = a x + b y + c``.
+    The ground-plane grid: ``cell_xy`` (C x 2, cell centres), ``cell_label`` (C, the
+    cluster of each cell) and ``cell_of_point`` (N int32, -1 for points not in a cell:
+    ground, feet, out of range).
     """
 
     labels: np.ndarray
@@ -101,6 +105,9 @@ class ScanClusters:
     counts: np.ndarray
     height_above_ground: np.ndarray
     ground: tuple[float, float, float]
+    cell_of_point: np.ndarray | None = None
+    cell_xy: np.ndarray | None = None
+    cell_label: np.ndarray | None = None
     _order: np.ndarray | None = None
     _starts: np.ndarray | None = None
 
@@ -185,6 +192,10 @@ def _lstsq_plane(points: np.ndarray) -> np.ndarray:
     return solution
 
 
+#: Clusters whose ground-plane box is larger than this (m) get only cell-resolution x/y
+#: bounds and no z bounds (nan): they are walls, not objects anyone tracks.
+EXACT_BOUNDS_BELOW = 3.0
+
 _CACHE_SIZE = 2
 _cache: list[tuple[np.ndarray, ClusterParams, "ScanClusters"]] = []
 
@@ -215,8 +226,8 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     if not p.fit_ground:
         ground = (0.0, 0.0, float(p.ground_height))
     else:
-        # Every fourth point is plenty for the floor fit and four times cheaper.
-        ground = fit_ground_plane(points[::4], radius=min(p.ground_radius, p.max_range))
+        # Every eighth point is plenty for the floor fit and eight times cheaper.
+        ground = fit_ground_plane(points[::8], radius=min(p.ground_radius, p.max_range))
     a, b, c = ground
     height = (z - (a * x + b * y + c)).astype(np.float32)
     crop = (r2 > p.min_range ** 2) & (r2 < p.max_range ** 2)  # NaN points fail both
@@ -225,7 +236,8 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     band_index = np.flatnonzero(crop & (height > p.ground_tolerance) & (height < p.max_height))
     if len(band_index) == 0:
         return ScanClusters(labels, np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)),
-                            np.empty(0, dtype=np.int64), height, ground)
+                            np.empty(0, dtype=np.int64), height, ground, np.full(n, -1, dtype=np.int32),
+                            np.empty((0, 2)), np.empty(0, dtype=np.int32))
 
     # Ground-plane cells on a dense grid over the crop: a lookup table instead of a sort.
     inverse = 1.0 / p.voxel_size
@@ -249,19 +261,37 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     n_clusters, cell_label = connected_components(graph, directed=False)
     point_label = cell_label[cell_of_point].astype(np.int32)
     labels[band_index] = point_label
+    cell_of_all = np.full(n, -1, dtype=np.int32)
+    cell_of_all[band_index] = cell_of_point
 
     # Per-cluster statistics of the band points (feet joined below do not move boxes).
     counts = np.bincount(point_label, minlength=n_clusters).astype(np.int64)
     columns = (bx, by, bz)
     centroid = np.stack([np.bincount(point_label, column, minlength=n_clusters) for column in columns],
                         axis=1) / np.maximum(counts, 1)[:, None]
-    minimum = np.full((n_clusters, 3), np.inf, dtype=np.float32)
-    maximum = np.full((n_clusters, 3), -np.inf, dtype=np.float32)
-    for axis, column in enumerate(columns):
-        low_bound, high_bound = minimum[:, axis].copy(), maximum[:, axis].copy()
-        np.minimum.at(low_bound, point_label, column)
-        np.maximum.at(high_bound, point_label, column)
-        minimum[:, axis], maximum[:, axis] = low_bound, high_bound
+    # Bounds: from the cells for every cluster (cheap: a few thousand cells), exact from
+    # the points only for clusters small enough to be an object of interest -- walls
+    # and floors-to-ceiling structures are most of the points and need no exact box.
+    # (Sorting and reducing segments: np.minimum.at is erratic, up to 100x slower on
+    # real scans than on random data.)
+    half = 0.5 * p.voxel_size
+    cell_order = np.argsort(cell_label, kind="stable")
+    cell_starts = np.searchsorted(cell_label[cell_order], np.arange(n_clusters))
+    minimum = np.full((n_clusters, 3), np.nan)
+    maximum = np.full((n_clusters, 3), np.nan)
+    minimum[:, :2] = np.minimum.reduceat(cell_xy[cell_order], cell_starts, axis=0) - half
+    maximum[:, :2] = np.maximum.reduceat(cell_xy[cell_order], cell_starts, axis=0) + half
+    small = np.flatnonzero(np.max(maximum[:, :2] - minimum[:, :2], axis=1) <= EXACT_BOUNDS_BELOW)
+    if len(small):
+        local = np.full(n_clusters, -1, dtype=np.int64)
+        local[small] = np.arange(len(small))
+        point_local = local[point_label]
+        chosen = np.flatnonzero(point_local >= 0)
+        order = chosen[np.argsort(point_local[chosen], kind="stable")]
+        starts = np.searchsorted(point_local[order], np.arange(len(small)))
+        ordered = points[band_index[order]]
+        minimum[small] = np.minimum.reduceat(ordered, starts, axis=0)
+        maximum[small] = np.maximum.reduceat(ordered, starts, axis=0)
 
     # Feet and shoes: low points right below a cluster's cells join it.
     low = np.flatnonzero(crop & (height > p.floor_clearance) & (height <= p.ground_tolerance))
@@ -269,5 +299,5 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
         distance, nearest = tree.query(points[low, :2], distance_upper_bound=p.voxel_size)
         near = np.isfinite(distance)
         labels[low[near]] = cell_label[nearest[near]]
-    return ScanClusters(labels, centroid, minimum.astype(np.float64), maximum.astype(np.float64),
-                        counts, height, ground)
+    return ScanClusters(labels, centroid, minimum, maximum, counts, height, ground,
+                        cell_of_all, cell_xy, cell_label.astype(np.int32))

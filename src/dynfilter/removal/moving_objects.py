@@ -33,7 +33,6 @@ without it).
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import minimum_filter
 
 from ..geometry import invert, transform_points
 from ..providers import Option
@@ -81,42 +80,54 @@ class RangeImage:
     ``free(points)`` tells, for points in this scan's LiDAR frame, whether this
     scan saw past them -- conservatively: the nearest return of the 3 x 3 bin
     neighbourhood must be farther than the point by the margin; bins without a
-    return are unknown, not free.
+    return (and elevations the scan does not cover) are unknown, not free.
     """
 
-    ELEVATION_LIMIT = 45.0  # degrees either side; returns beyond are ignored
-
     def __init__(self, points: np.ndarray, azimuth_resolution: float, elevation_resolution: float):
-        self.azimuth_step = np.radians(azimuth_resolution)
-        self.elevation_step = np.radians(elevation_resolution)
+        self.azimuth_step = np.float32(np.radians(azimuth_resolution))
+        self.elevation_step = np.float32(np.radians(elevation_resolution))
         self.columns = int(np.ceil(2 * np.pi / self.azimuth_step))
-        self.rows = int(np.ceil(2 * np.radians(self.ELEVATION_LIMIT) / self.elevation_step))
+        column, elevation, ranges = self._spherical(points)
+        finite = np.isfinite(elevation)
+        if not finite.any():
+            self.lowest, self.rows = np.float32(0.0), 0
+            self.nearest = np.full(0, np.inf, dtype=np.float32)
+            return
+        # Rows only over the elevations the scanner covers (a VLP-16: +-15 degrees).
+        self.lowest = np.float32(elevation[finite].min())
+        row = ((elevation - self.lowest) / self.elevation_step).astype(np.int64)
+        self.rows = int(row[finite].max()) + 1
         image = np.full(self.rows * self.columns, np.inf, dtype=np.float32)
-        bins, ranges = self._bins(points)
-        valid = bins >= 0
-        np.minimum.at(image, bins[valid], ranges[valid])
-        image = image.reshape(self.rows, self.columns)
-        # Azimuth wraps around: pad one column each side before filtering.
-        padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
-        self.nearest = minimum_filter(padded, size=3, mode="nearest")[:, 1:-1].ravel()
+        np.minimum.at(image, (row * self.columns + column)[finite], ranges[finite])
+        self.nearest = _minimum_3x3(image.reshape(self.rows, self.columns)).ravel()
 
-    def _bins(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x, y, z = points[:, 0], points[:, 1], points[:, 2]
-        horizontal = np.hypot(x, y)
-        ranges = np.hypot(horizontal, z).astype(np.float32)
-        column = ((np.arctan2(y, x) + np.pi) / self.azimuth_step).astype(np.int64) % self.columns
-        row = ((np.arctan2(z, horizontal) + np.radians(self.ELEVATION_LIMIT)) / self.elevation_step).astype(np.int64)
-        valid = (row >= 0) & (row < self.rows) & np.isfinite(ranges)
-        bins = np.where(valid, row * self.columns + column, -1)
-        return bins, ranges
+    def _spherical(self, points: np.ndarray):
+        x, y, z = (np.asarray(points[:, axis], dtype=np.float32) for axis in range(3))
+        horizontal = np.sqrt(x * x + y * y)
+        ranges = np.sqrt(horizontal * horizontal + z * z)
+        column = ((np.arctan2(y, x) + np.float32(np.pi)) / self.azimuth_step).astype(np.int64) % self.columns
+        elevation = np.arctan2(z, horizontal)
+        return column, elevation, ranges
 
     def free(self, points: np.ndarray, margin: float) -> np.ndarray:
         """N bool: this scan saw past each point (it lies in what was free space)."""
-        bins, ranges = self._bins(points)
+        if self.rows == 0 or len(points) == 0:
+            return np.zeros(len(points), dtype=bool)
+        column, elevation, ranges = self._spherical(points)
+        row = np.floor((elevation - self.lowest) / self.elevation_step)
+        inside = np.isfinite(row) & (row >= 0) & (row < self.rows)
         seen = np.full(len(points), np.inf, dtype=np.float32)
-        valid = bins >= 0
-        seen[valid] = self.nearest[bins[valid]]
-        return np.isfinite(seen) & (seen > ranges + margin + 0.02 * ranges)
+        seen[inside] = self.nearest[row[inside].astype(np.int64) * self.columns + column[inside]]
+        return np.isfinite(seen) & (seen > ranges * np.float32(1.02) + np.float32(margin))
+
+
+def _minimum_3x3(image: np.ndarray) -> np.ndarray:
+    """3 x 3 minimum filter, wrapping around in azimuth (columns), clamped in elevation (rows)."""
+    across = np.minimum(np.minimum(image, np.roll(image, 1, axis=1)), np.roll(image, -1, axis=1))
+    result = across.copy()
+    result[1:] = np.minimum(result[1:], across[:-1])
+    result[:-1] = np.minimum(result[:-1], across[1:])
+    return result
 
 
 class MovingObjectFilter:
@@ -209,7 +220,7 @@ class MovingObjectFilter:
         T_lidar_odom = invert(T_odom_lidar)
         records = []
         for track in flagged:
-            record = track_record(track, T_lidar_odom, clusters)
+            record = track_record(track, T_lidar_odom)
             record["free_fraction"] = track.flags.get("free_fraction", 0.0)
             records.append(record)
 

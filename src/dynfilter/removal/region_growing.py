@@ -17,13 +17,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from ..pointcloud import voxel_keys
 from .class_sizes import ObjectSize
 
 __all__ = ["growth_bound", "grow_region"]
 
 
 def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, margin: float,
-                 floor_z: float | None, floor_clearance: float) -> np.ndarray:
+                 floor_z: float | None, floor_clearance: float,
+                 candidates: np.ndarray | None = None) -> np.ndarray:
     """Indices of the scan's points inside the class-sized cylinder around the seeds.
 
     The cylinder is centred on the seeds' median x/y, has radius
@@ -36,31 +38,54 @@ def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, mar
     base = floor_z + floor_clearance if floor_z is not None else float(seed_points[:, 2].min())
     top = (floor_z if floor_z is not None else base) + size.height + margin
     radius = size.horizontal_radius + margin
-    dx = points[:, 0] - np.float32(centre[0])
-    dy = points[:, 1] - np.float32(centre[1])
-    inside = (dx * dx + dy * dy <= radius * radius) & (points[:, 2] >= base) & (points[:, 2] <= top)
-    return np.flatnonzero(inside)
+    subset = points if candidates is None else points[candidates]
+    dx = subset[:, 0] - np.float32(centre[0])
+    dy = subset[:, 1] - np.float32(centre[1])
+    inside = np.flatnonzero((dx * dx + dy * dy <= radius * radius) & (subset[:, 2] >= base) & (subset[:, 2] <= top))
+    return inside if candidates is None else candidates[inside]
 
 
 def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
-                floor_z: float | None, floor_clearance: float, min_seed_fraction: float = 0.2) -> np.ndarray:
+                floor_z: float | None, floor_clearance: float, ring_spacing_deg: float = 0.0,
+                min_seed_fraction: float = 0.2, candidates: np.ndarray | None = None,
+                barrier: np.ndarray | None = None) -> np.ndarray:
     """Seeds plus the points connected to them within the growth bound (sorted int64 indices).
 
-    A component is taken when it holds at least ``min_seed_fraction`` of the seeds
-    of the best-seeded component: a few stray seeds on a nearby wall do not pull
-    that wall in.
+    Linking runs on the centroids of ``radius / 2`` voxels of the bounded points
+    (a close person has thousands of points; their voxels are a few hundred), and
+    every point of a linked voxel is taken. A spinning LiDAR's rings are
+    ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
+    the object: vertical links may be that long (times 1.25) so that a person at
+    10 m is not cut into one piece per ring. A component is taken when it holds at
+    least ``min_seed_fraction`` of the seeds of the best-seeded component: a few
+    stray seeds on a nearby wall do not pull that wall in. ``barrier`` points are
+    known not to be the object (the camera saw past them or in front of them, see
+    :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
     """
     seeds = np.unique(np.asarray(seeds, dtype=np.int64))
     if len(seeds) == 0:
         return seeds
-    bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance)
+    bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance,
+                         candidates=candidates)
+    if barrier is not None and len(barrier):
+        bound = bound[~np.isin(bound, barrier)]
     nodes = np.union1d(bound, seeds)
     if len(nodes) == len(seeds):
         return seeds
-    pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
+    node_points = points[nodes].astype(np.float64)
+    distance = float(np.linalg.norm(np.median(node_points[:, :2], axis=0)))
+    vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
+    node_points[:, 2] *= radius / vertical  # vertical links of length `vertical` become `radius`
+    _, voxel_of = np.unique(voxel_keys(node_points, radius / 2.0), return_inverse=True)
+    voxel_of = voxel_of.ravel()
+    counts = np.bincount(voxel_of)
+    centroids = np.stack([np.bincount(voxel_of, weights=node_points[:, k]) for k in range(3)], axis=1)
+    centroids /= counts[:, None]
+    pairs = cKDTree(centroids).query_pairs(radius, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
-                       shape=(len(nodes), len(nodes)))
-    _, labels = connected_components(graph, directed=False)
+                       shape=(len(centroids), len(centroids)))
+    _, voxel_labels = connected_components(graph, directed=False)
+    labels = voxel_labels[voxel_of]
     is_seed = np.isin(nodes, seeds, assume_unique=True)
     seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
     taken = seeds_per_component >= max(1.0, min_seed_fraction * seeds_per_component.max())

@@ -33,7 +33,6 @@ range (logged once per camera).
 from __future__ import annotations
 
 import logging
-from itertools import chain
 
 import numpy as np
 import open3d as o3d
@@ -53,18 +52,24 @@ __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
 
 log = logging.getLogger(__name__)
 
+#: Fewer valid depth pixels than this fraction of the box: no RGB-D evidence, use the LiDAR alone.
+MIN_VALID_DEPTH_FRACTION = 0.05
+
 RGBD_OPTIONS: tuple[Option, ...] = (
-    Option("camera_voxel_size", float, 0.04, "voxel size of the (dense) camera point cloud, m", min=0.0),
+    Option("camera_voxel_size", float, 0.05, "voxel size of the (dense) camera point cloud, m", min=0.0),
     Option("lidar_voxel_size", float, 0.1, "voxel size of the (sparse) LiDAR cloud matched against, m",
            min=0.0),
     Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m",
            min=0.0),
-    Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is back-projected", min=1),
+    Option("depth_samples", int, 800, "about this many depth pixels of a box are back-projected (a pixel "
+           "stride, so small far boxes are read densely)", min=16),
+    Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
     Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",
            min=0.1),
     Option("cluster_eps", float, 0.12, "DBSCAN neighbourhood radius of the camera cluster, m", min=0.01),
     Option("cluster_min_points", int, 4, "DBSCAN minimum neighbours of a core point", min=1),
-    Option("min_cluster_fraction", float, 0.1, "clusters smaller than this fraction of the largest are dropped",
+    Option("min_cluster_fraction", float, 0.3, "clusters smaller than this fraction of the largest are "
+           "background crumbs; the nearest other cluster is the object",
            min=0.0, max=1.0),
 )
 
@@ -73,19 +78,21 @@ class RgbdClusterRemoval(DetectionRemoval):
     """Cluster the RGB-D points in each box, keep the object's cluster, match it to the LiDAR by NN search."""
 
     def __init__(self, *, camera_voxel_size: float, lidar_voxel_size: float, match_radius: float,
-                 depth_stride: int, max_depth: float, cluster_eps: float, cluster_min_points: int,
+                 depth_samples: int, depth_stride: int, max_depth: float, cluster_eps: float, cluster_min_points: int,
                  min_cluster_fraction: float, **common):
         super().__init__(**common)
         self.camera_voxel_size, self.lidar_voxel_size = float(camera_voxel_size), float(lidar_voxel_size)
         self.match_radius, self.depth_stride, self.max_depth = float(match_radius), int(depth_stride), max_depth
         self.cluster_eps, self.cluster_min_points = float(cluster_eps), int(cluster_min_points)
         self.min_cluster_fraction = float(min_cluster_fraction)
+        self.depth_samples = int(depth_samples)
         self.fallback = FrustumParams(depth_stride=depth_stride)
         self._warned_no_depth: set[str] = set()
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
+        self._near: list[np.ndarray] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -95,84 +102,106 @@ class RgbdClusterRemoval(DetectionRemoval):
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
             cluster = self.camera_cluster(item)
-            if len(cluster):
+            if cluster is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
+                seeds[item.index] = frustum_seeds(self, item, self.fallback)
+            elif len(cluster):
                 clusters[item.index] = cluster
+        # The objects' neighbourhoods hold every LiDAR point a cluster can match.
+        candidates = np.unique(np.concatenate(self._near)) if self._near else None
         seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
-                                    voxel_size=self.lidar_voxel_size))
+                                    voxel_size=self.lidar_voxel_size, candidates=candidates))
         return seeds
 
-    def camera_cluster(self, item: DetectionItem) -> np.ndarray:
-        """The object's RGB-D points in the LiDAR frame (motion-compensated), M x 3 float32."""
-        view, region, s = item.view, item.region, self.depth_stride
+    def stride_for(self, region) -> int:
+        """Pixel stride reading about ``depth_samples`` pixels of the box (at least ``depth_stride``... 1)."""
+        area = region.width * region.height
+        return int(max(1, min(self.depth_stride, np.floor(np.sqrt(area / self.depth_samples)))))
+
+    def camera_cluster(self, item: DetectionItem) -> np.ndarray | None:
+        """The object's RGB-D points in the LiDAR frame (motion-compensated), M x 3 float32.
+
+        None when the box holds (almost) no valid depth, e.g. an object beyond the
+        depth camera's range: the caller falls back to the LiDAR-only frustum.
+        """
+        view, region = item.view, item.region
+        s = self.stride_for(region)
         intrinsics = view.intrinsics
         crop = np.asarray(view.depth)[region.r0:region.r1:s, region.c0:region.c1:s]
         mask = None if region.mask is None else region.mask[::s, ::s]
-        if self.max_depth:
-            crop_mask = (crop <= self.max_depth) if mask is None else mask & (crop <= self.max_depth)
-        else:
-            crop_mask = mask
+        crop_mask = crop <= self.max_depth
+        if mask is not None:
+            crop_mask &= mask
         # Intrinsics of the cropped, strided image: column c' is column c0 + s * c' of the full one.
         strided = CameraIntrinsics(crop.shape[1], crop.shape[0], intrinsics.fx / s, intrinsics.fy / s,
                                    (intrinsics.cx - region.c0) / s, (intrinsics.cy - region.r0) / s)
         points_camera, pixels = depth_to_points(crop, strided, crop_mask)
-        if len(points_camera) == 0:
-            return points_camera
+        if len(points_camera) < max(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * crop_mask.sum()):
+            return None
         pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
         keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
         points_camera, pixels = points_camera[keep], pixels[keep]
         points = transform_points(invert(self.cameras.extrinsic(view)), points_camera)
         central = region.central().contains(pixels)
 
-        # The floor, located under the torso's depth group, must go before clustering.
-        prior = expected_depth(item)
+        # The torso's depth group says where the object is: the floor under it must go before clustering
+        # (it links the feet to the wall behind), and nothing beyond the class's extent from it can be it.
         torso = object_depth_group(points_camera[central, 2], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                   min_fraction=0.2, min_count=3, expected_depth=prior)
+                                   min_fraction=0.2, min_count=3, expected_depth=expected_depth(item))
+        spacing = 0.0
         if torso is not None:
             on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
             rough = np.median(points[on_torso], axis=0)
-            floor = local_floor_height(self.frame.points, rough[:2], inner_radius=item.size.horizontal_radius,
-                                       ceiling=float(rough[2]))
+            near = self.neighbourhood(rough[:2])
+            self._near.append(near)
+            floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
+            reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
+            keep = (points_camera[:, 2] >= torso.near - reach) & (points_camera[:, 2] <= torso.far + reach)
             if floor is not None:
-                above = points[:, 2] >= floor + self.floor_clearance
-                points, points_camera, central = points[above], points_camera[above], central[above]
+                keep &= points[:, 2] >= floor + self.floor_clearance
+            points, points_camera = points[keep], points_camera[keep]
+            spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
         if len(points) < self.cluster_min_points:
             return points[:0]
 
+        # Far objects are sampled sparsely: the neighbourhood must span a few samples.
+        eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-        labels = np.asarray(cloud.cluster_dbscan(self.cluster_eps, self.cluster_min_points, False))
+        labels = np.asarray(cloud.cluster_dbscan(eps, self.cluster_min_points, False))
         if labels.max(initial=-1) < 0:
             return points[:0]
         clustered = labels >= 0
         sizes = np.bincount(labels[clustered])
-        in_centre = np.bincount(labels[clustered & central], minlength=len(sizes))
-        median_depth = np.array([np.median(points_camera[labels == k, 2]) if sizes[k] else np.inf
-                                 for k in range(len(sizes))])
-        eligible = sizes >= self.min_cluster_fraction * sizes.max()
-        # Most torso-region points first, then nearer (lexsort: last key is primary).
-        order = np.lexsort((median_depth, -in_centre, ~eligible))
-        best = order[0]
+        depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
+        mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
+        # The object is the nearest cluster that is not a crumb (background is behind it).
+        mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
+        best = int(np.argmin(mean_depth))
         cluster = points[labels == best]
         displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
 
 
-def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float,
-                   voxel_size: float) -> dict[int, np.ndarray]:
-    """Scan indices within ``radius`` of each cluster (by key), through one KD-tree over the scan's voxels.
+def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
+                   candidates: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
 
-    Only the scan's points near some cluster (its bounding box widened by the
-    radius and a voxel) enter the tree. With ``voxel_size > 0`` the tree holds the
-    centroids of those points' voxels and every point of a matched voxel is
-    reported; with 0, the points themselves.
+    The scan's points near some cluster (inside its bounding box widened by the
+    radius and a voxel; ``candidates``, when given, are the only points looked at)
+    are voxel-downsampled once per frame: with ``voxel_size > 0`` they are
+    represented by their voxels' centroids and every point of a matched voxel is
+    reported; with 0, by themselves. Each LiDAR voxel is matched when its nearest
+    cluster point (cKDTree) is within ``radius``.
     """
     if not clusters:
         return {}
-    near = np.zeros(len(points), dtype=bool)
+    pool = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    pool_points = points[pool]
+    near = np.zeros(len(pool), dtype=bool)
     pad = radius + voxel_size
     for cluster in clusters.values():
         low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
-        near |= np.all((points >= low) & (points <= high), axis=1)
-    candidates = np.flatnonzero(near)
+        near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
+    candidates = pool[near]
     if len(candidates) == 0:
         return {key: candidates for key in clusters}
     candidate_points = points[candidates].astype(np.float64)
@@ -183,10 +212,18 @@ def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radiu
                              axis=1) / counts[:, None]
     else:
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
-    tree = cKDTree(centroids)
     matched: dict[int, np.ndarray] = {}
     for key, cluster in clusters.items():
-        hits = tree.query_ball_point(cluster, radius, return_sorted=False)
-        voxels = np.unique(np.fromiter(chain.from_iterable(hits), dtype=np.int64))
-        matched[key] = candidates[np.isin(voxel_of, voxels)] if len(voxels) else candidates[:0]
+        # The radius search runs from the LiDAR voxels near this cluster into a KD-tree of the cluster
+        # (a few hundred points): the same pairs as searching the scan's tree from every cluster point,
+        # without a Python list per query point.
+        low, high = cluster.min(axis=0) - radius, cluster.max(axis=0) + radius
+        near_cluster = np.flatnonzero(np.all((centroids >= low) & (centroids <= high), axis=1))
+        if len(near_cluster) == 0:
+            matched[key] = candidates[:0]
+            continue
+        distance, _ = cKDTree(cluster).query(centroids[near_cluster], k=1, distance_upper_bound=radius)
+        hit = np.zeros(len(centroids), dtype=bool)
+        hit[near_cluster[np.isfinite(distance)]] = True
+        matched[key] = candidates[hit[voxel_of]]
     return matched

@@ -35,6 +35,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from ..geometry import invert, transform_points
+from ..projection import in_view_mask
 from ..providers import Option
 from ..types import Detection, Frame, RemovalResult
 from .lidar_clusters import CLUSTER_OPTIONS, ClusterParams, ScanClusters, cluster_scan
@@ -46,6 +47,7 @@ __all__ = [
     "ClusterTracker",
     "Track",
     "EgoMotion",
+    "StaticEvidence",
     "person_sized",
     "merge_removed",
 ]
@@ -81,6 +83,12 @@ TRACKING_OPTIONS: tuple[Option, ...] = (
     Option("seed_min_overlap", float, 0.5,
            "a person-sized cluster with at least this fraction of its points removed by the camera "
            "strategy starts a track", min=0.0, max=1.0),
+    Option("local_radius", float, 0.45,
+           "a track whose person merged into a larger cluster takes that cluster's points within this "
+           "distance of its prediction, m", min=0.05),
+    Option("static_evidence_range", float, 8.0,
+           "cells the cameras saw within this range and the camera strategy kept are known static and "
+           "never removed by a track, m", min=0.0),
     *KALMAN_OPTIONS,
     *PERSON_SIZE_OPTIONS,
     *CLUSTER_OPTIONS,
@@ -205,6 +213,7 @@ class Track:
     first_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
     max_displacement: float = 0.0
     flags: dict = field(default_factory=dict)
+    points: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
 
     @property
     def position(self) -> np.ndarray:
@@ -254,6 +263,7 @@ class ClusterTracker:
             track.covariance = f @ track.covariance @ f.T + noise
             track.age += 1
             track.cluster = -1
+            track.points = np.empty(0, dtype=np.int64)
 
     def _update(self, track: Track, measurement: np.ndarray) -> None:
         h = np.zeros((2, 4))
@@ -292,14 +302,18 @@ class ClusterTracker:
             if cluster is None:
                 track.missed += 1
                 continue
-            self._update(track, centroids_odom[cluster, :2])
-            track.height = 0.7 * track.height + 0.3 * float(centroids_odom[cluster, 2])
-            track.extent = 0.7 * track.extent + 0.3 * extents[cluster]
-            track.missed = 0
-            track.hits += 1
+            self.correct(track, centroids_odom[cluster], extents[cluster])
             track.cluster = cluster
-            track.max_displacement = max(track.max_displacement,
-                                         float(np.linalg.norm(track.position - track.first_position)))
+
+    def correct(self, track: Track, centroid_odom: np.ndarray, extent: np.ndarray) -> None:
+        """Kalman-update one track with a measured centroid (odometry frame) and box size."""
+        self._update(track, np.asarray(centroid_odom[:2], dtype=np.float64))
+        track.height = 0.7 * track.height + 0.3 * float(centroid_odom[2])
+        track.extent = 0.7 * track.extent + 0.3 * np.asarray(extent, dtype=np.float64)
+        track.missed = 0
+        track.hits += 1
+        track.max_displacement = max(track.max_displacement,
+                                     float(np.linalg.norm(track.position - track.first_position)))
 
     def start(self, centroid_odom: np.ndarray, extent: np.ndarray, cluster: int, **attributes) -> Track:
         """A new track at a cluster, at rest, with an uncertain velocity."""
@@ -331,22 +345,112 @@ class ClusterTracker:
         self.tracks = unique
 
 
-def track_record(track: Track, T_lidar_odom: np.ndarray, clusters: ScanClusters) -> dict:
+def track_record(track: Track, T_lidar_odom: np.ndarray) -> dict:
     """What observers log of a track: centroid, extent and velocity in the current LiDAR frame."""
     centroid = transform_points(T_lidar_odom, np.array([[*track.position, track.height]]))[0]
     velocity = T_lidar_odom[:3, :3] @ np.array([*track.velocity, 0.0])
-    points = clusters.members(track.cluster) if track.cluster >= 0 else np.empty(0, dtype=np.int64)
     return {
         "id": track.id,
         "class_name": track.class_name,
         "centroid": centroid.astype(np.float64),
         "extent": np.asarray(track.extent, dtype=np.float64).copy(),
         "velocity": velocity.astype(np.float64),
-        "points": points,
+        "points": track.points,
         "age": track.age,
         "missed": track.missed,
         "seeded_by_camera": track.seeded_by_camera,
     }
+
+
+# ------------------------------------------------------------------ camera evidence
+
+class StaticEvidence:
+    """Ground-plane cells (odometry frame) the cameras saw as static, and as people.
+
+    Every scan, each occupied ground-plane cell of the clustering that projects into
+    a camera image and lies within ``max_range`` gets a vote: *person* when most of
+    its points were removed by the camera strategy, *static* when almost none were.
+    A cell is known static once it has ``min_votes`` static votes and no more person
+    votes than static ones (a cabinet right behind a person is often inside the
+    person's removed frustum: ambiguous cells count as static). The tracker never removes points in known-static
+    cells: a person standing against a cabinet merges with it into one LiDAR
+    cluster, but the cabinet, seen by the camera and not removed, is kept.
+    Cells farther than ``forget_radius`` from the robot are forgotten.
+    """
+
+    _OFFSET = 1 << 30
+
+    def __init__(self, cell: float, *, max_range: float = 8.0, min_votes: int = 2, forget_radius: float = 40.0):
+        self.cell = float(cell)
+        self.max_range = float(max_range)
+        self.min_votes = int(min_votes)
+        self.forget_radius = float(forget_radius)
+        self.keys = np.empty(0, dtype=np.int64)      # sorted
+        self.static = np.empty(0, dtype=np.int32)
+        self.person = np.empty(0, dtype=np.int32)
+        self._scans = 0
+
+    def _keys(self, xy_odom: np.ndarray) -> np.ndarray:
+        cells = np.floor(np.asarray(xy_odom, dtype=np.float64) / self.cell).astype(np.int64) + self._OFFSET
+        return (cells[:, 0] << 31) | cells[:, 1]
+
+    def update(self, frame: Frame, clusters: ScanClusters, removed: np.ndarray, T_odom_lidar: np.ndarray) -> None:
+        """Vote with this scan's cells in the cameras' view."""
+        self._scans += 1
+        if not frame.cameras or clusters.cell_xy is None or len(clusters.cell_xy) == 0:
+            return
+        cell_xy = clusters.cell_xy
+        near = np.flatnonzero(np.hypot(cell_xy[:, 0], cell_xy[:, 1]) <= self.max_range)
+        if len(near) == 0:
+            return
+        a, b, c = clusters.ground
+        # A cell is in view if a point 1 m above the floor at its centre projects into an image.
+        probe = np.column_stack([cell_xy[near], a * cell_xy[near, 0] + b * cell_xy[near, 1] + c + 1.0])
+        in_view = in_view_mask(probe.astype(np.float32), frame.cameras)
+        near = near[in_view]
+        if len(near) == 0:
+            return
+        n_cells = len(cell_xy)
+        band = clusters.cell_of_point >= 0
+        total = np.bincount(clusters.cell_of_point[band], minlength=n_cells)
+        removed_cells = clusters.cell_of_point[np.asarray(removed, dtype=np.int64)]
+        hit = np.bincount(removed_cells[removed_cells >= 0], minlength=n_cells)
+        fraction = hit[near] / np.maximum(total[near], 1)
+        person_vote, static_vote = fraction >= 0.5, fraction <= 0.1
+        voted = person_vote | static_vote
+        xy_odom = transform_points(T_odom_lidar, np.column_stack([cell_xy[near[voted]], np.zeros(voted.sum())]))
+        self._add(self._keys(xy_odom[:, :2]), static_vote[voted], person_vote[voted])
+        if self._scans % 50 == 0:
+            self._forget(T_odom_lidar[:2, 3])
+
+    def _add(self, keys: np.ndarray, static_vote: np.ndarray, person_vote: np.ndarray) -> None:
+        keys, inverse = np.unique(keys, return_inverse=True)
+        static_new = np.bincount(inverse, static_vote, minlength=len(keys)) > 0
+        person_new = np.bincount(inverse, person_vote, minlength=len(keys)) > 0
+        merged = np.union1d(self.keys, keys)
+        static = np.zeros(len(merged), dtype=np.int32)
+        person = np.zeros(len(merged), dtype=np.int32)
+        old = np.searchsorted(merged, self.keys)
+        static[old], person[old] = self.static, self.person
+        new = np.searchsorted(merged, keys)
+        static[new] += static_new
+        person[new] += person_new
+        self.keys, self.static, self.person = merged, static, person
+
+    def _forget(self, robot_xy: np.ndarray) -> None:
+        cells = np.stack([(self.keys >> 31) - self._OFFSET, (self.keys & ((1 << 31) - 1)) - self._OFFSET], axis=1)
+        keep = np.hypot(*((cells + 0.5) * self.cell - robot_xy).T) <= self.forget_radius
+        self.keys, self.static, self.person = self.keys[keep], self.static[keep], self.person[keep]
+
+    def is_static(self, xy_odom: np.ndarray) -> np.ndarray:
+        """N bool: the point's cell is known static."""
+        if len(self.keys) == 0 or len(xy_odom) == 0:
+            return np.zeros(len(xy_odom), dtype=bool)
+        keys = self._keys(xy_odom)
+        index = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        found = self.keys[index] == keys
+        static, person = self.static[index], self.person[index]
+        return found & (static >= self.min_votes) & (person <= static)
 
 
 # ------------------------------------------------------------------ the stage
@@ -356,17 +460,27 @@ class DetectionSeededTracker:
 
     ``update(frame, detections, result)`` takes the camera strategy's
     :class:`~dynfilter.types.RemovalResult` and returns a new one whose ``removed``
-    adds every point of the clusters held by a track; ``extra["tracks"]`` lists the
-    tracks (id, class_name, centroid, extent, velocity -- current LiDAR frame --,
-    points, age, missed, seeded_by_camera). Options: :data:`TRACKING_OPTIONS`
+    adds the points of every tracked person; ``extra["tracks"]`` lists the tracks
+    (id, class_name, centroid, extent, velocity -- current LiDAR frame --, points,
+    age, missed, seeded_by_camera). The camera strategy's own ``extra["tracks"]``,
+    if any, moves to ``extra["camera_tracks"]``. Options: :data:`TRACKING_OPTIONS`
     (every one but ``enabled``).
+
+    Per scan: person-sized clusters are associated to the tracks (Hungarian);
+    a track left without one (its person merged with a cabinet, a pillar or another
+    person into a larger cluster) is measured locally -- the clustered points within
+    ``local_radius`` of its prediction that are not in camera-known static cells
+    (:class:`StaticEvidence`). New tracks start on person-sized clusters mostly
+    removed by the camera strategy, or on the camera-removed part of a larger cluster.
     """
 
-    def __init__(self, *, seed_min_overlap: float = 0.5, gate_distance: float = 0.8, size_gate: float = 0.6,
+    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.45,
+                 static_evidence_range: float = 8.0, gate_distance: float = 0.8, size_gate: float = 0.6,
                  max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
                  max_speed: float = 3.0, min_cluster_points: int = 8, max_cluster_points: int = 4000,
                  max_footprint: float = 1.3, min_top: float = 0.5, **cluster_options):
         self.seed_min_overlap = seed_min_overlap
+        self.local_radius = local_radius
         self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
                          max_footprint=max_footprint, min_top=min_top)
         defaults = {option.name: option.default for option in CLUSTER_OPTIONS}
@@ -377,6 +491,7 @@ class DetectionSeededTracker:
         self.tracker = ClusterTracker(gate_distance=gate_distance, size_gate=size_gate, max_missed=max_missed,
                                       process_noise=process_noise, measurement_noise=measurement_noise,
                                       max_speed=max_speed, max_range=self.params.max_range)
+        self.evidence = StaticEvidence(0.05, max_range=static_evidence_range)
         self.ego_motion = EgoMotion()
         self._last_time: float | None = None
 
@@ -386,67 +501,145 @@ class DetectionSeededTracker:
 
     def update(self, frame: Frame, detections: list[Detection], result: RemovalResult) -> RemovalResult:
         """Extend ``result`` (the camera strategy's) with the points of every tracked person."""
-        clusters = cluster_scan(frame.points, self.params)
+        points = frame.points
+        clusters = cluster_scan(points, self.params)
         T_odom_lidar = self.ego_motion.pose(frame, clusters)
+        T_lidar_odom = invert(T_odom_lidar)
         dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))
         self._last_time = frame.timestamp
+        camera_removed = np.asarray(result.removed, dtype=np.int64)
+        self.evidence.update(frame, clusters, camera_removed, T_odom_lidar)
 
         candidates = person_sized(clusters, **self.size)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
-        footprints = clusters.footprint[candidates]
 
+        # 1. Person-sized clusters continue the tracks.
         self.tracker.predict(dt)
-        matches = self.tracker.associate(centroids, footprints)
+        matches = self.tracker.associate(centroids, clusters.footprint[candidates])
         self.tracker.apply(matches, centroids, extents)
-        matched_candidates = set(matches.values())
-
-        # The camera's share of each candidate cluster; clusters mostly removed by it are people.
-        overlap = self._camera_overlap(clusters, result.removed)[candidates] if len(candidates) else np.empty(0)
-        for track in self.tracker.tracks:
-            if track.cluster >= 0 and overlap[track.cluster] >= self.seed_min_overlap:
-                track.seeded_by_camera = True
-        positions = np.array([track.position for track in self.tracker.tracks]).reshape(-1, 2)
-        for local in np.flatnonzero(overlap >= self.seed_min_overlap):
-            if int(local) in matched_candidates:
-                continue
-            # A piece of a person already tracked (their cluster split for a scan) starts nothing.
-            if len(positions) and np.min(np.linalg.norm(positions - centroids[local, :2], axis=1)) \
-                    < 0.75 * self.tracker.gate_distance:
-                continue
-            class_name = self._class_of(clusters.members(candidates[local]), result, detections)
-            self.tracker.start(centroids[local], extents[local], int(local), class_name=class_name,
-                               seeded_by_camera=True)
-
-        self.tracker.drop_lost(T_odom_lidar[:2, 3])
-        # Track clusters are candidate-local indices until here; report scan cluster ids.
         for track in self.tracker.tracks:
             if track.cluster >= 0:
                 track.cluster = int(candidates[track.cluster])
-        held = [track.cluster for track in self.tracker.tracks if track.cluster >= 0]
-        removed = merge_removed(result.removed, clusters.members_of(held))
-        T_lidar_odom = invert(T_odom_lidar)
-        records = [track_record(track, T_lidar_odom, clusters) for track in self.tracker.tracks]
-        return RemovalResult(removed, dict(result.per_detection), {**result.extra, "tracks": records})
+                track.points = self._not_static(clusters.members(track.cluster), points, T_odom_lidar)
 
-    @staticmethod
-    def _camera_overlap(clusters: ScanClusters, removed: np.ndarray) -> np.ndarray:
-        """Per cluster: the fraction of its points in ``removed``."""
-        k = len(clusters)
-        labelled = clusters.labels[clusters.labels >= 0]
-        total = np.bincount(labelled, minlength=k)
-        if len(removed) == 0:
-            return np.zeros(k)
-        hit = clusters.labels[np.asarray(removed, dtype=np.int64)]
-        hit = hit[hit >= 0]
-        return np.bincount(hit, minlength=k) / np.maximum(total, 1)
+        # 2. Tracks without one: measured locally inside a larger cluster.
+        claimed = {track.cluster for track in self.tracker.tracks if track.cluster >= 0}
+        for track in self.tracker.tracks:
+            if track.cluster < 0 and track.missed > 0:
+                self._measure_locally(track, clusters, points, T_odom_lidar, T_lidar_odom, claimed)
 
-    @staticmethod
-    def _class_of(members: np.ndarray, result: RemovalResult, detections: list[Detection]) -> str:
-        """The class of the detection that removed most of a cluster's points ("person" if unknown)."""
-        best, best_count = "person", 0
-        for index, indices in result.per_detection.items():
-            count = int(np.isin(members, indices, assume_unique=False).sum())
-            if count > best_count and 0 <= index < len(detections):
-                best, best_count = detections[index].class_name, count
-        return best
+        # 3. New tracks where the camera strategy removed a person.
+        self._seed(clusters, candidates, centroids, extents, points, camera_removed, result, detections,
+                   T_odom_lidar)
+
+        self.tracker.drop_lost(T_odom_lidar[:2, 3])
+        held = [track.points for track in self.tracker.tracks if len(track.points)]
+        removed = merge_removed(camera_removed, *held)
+        records = [track_record(track, T_lidar_odom) for track in self.tracker.tracks]
+        extra = dict(result.extra)
+        if "tracks" in extra:
+            # The camera strategy's own (motion-compensation) tracks stay available under another key.
+            extra["camera_tracks"] = extra.pop("tracks")
+        extra["tracks"] = records
+        return RemovalResult(removed, dict(result.per_detection), extra)
+
+    # -- pieces --------------------------------------------------------------
+    def _not_static(self, indices: np.ndarray, points: np.ndarray, T_odom_lidar: np.ndarray) -> np.ndarray:
+        """The indices whose points are not in camera-known static cells."""
+        if len(indices) == 0:
+            return indices
+        xy = transform_points(T_odom_lidar, points[indices])[:, :2]
+        return indices[~self.evidence.is_static(xy)]
+
+    def _measure_locally(self, track: Track, clusters: ScanClusters, points: np.ndarray,
+                         T_odom_lidar: np.ndarray, T_lidar_odom: np.ndarray, claimed: set) -> None:
+        """Find a missed track's person inside a larger cluster: non-static points near its prediction."""
+        centre = transform_points(T_lidar_odom, np.array([[*track.position, track.height]]))[0]
+        radius = self.local_radius
+        near = np.flatnonzero((clusters.minimum[:, 0] - radius <= centre[0]) & (centre[0] <= clusters.maximum[:, 0] + radius)
+                              & (clusters.minimum[:, 1] - radius <= centre[1]) & (centre[1] <= clusters.maximum[:, 1] + radius))
+        near = [int(k) for k in near if k not in claimed]
+        if not near:
+            return
+        indices = clusters.members_of(near)
+        offset = points[indices, :2] - centre[:2]
+        indices = indices[np.einsum("ij,ij->i", offset, offset) <= radius * radius]
+        indices = self._not_static(indices, points, T_odom_lidar)
+        if len(indices) < self.size["min_cluster_points"]:
+            return
+        height = clusters.height_above_ground[indices]
+        if np.nanmax(height) < self.size["min_top"]:
+            return
+        selected = points[indices].astype(np.float64)
+        centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0]
+        if np.linalg.norm(centroid[:2] - track.position) > self.tracker.gate_distance:
+            return
+        self.tracker.correct(track, centroid, selected.max(axis=0) - selected.min(axis=0))
+        track.points = indices
+
+    def _seed(self, clusters: ScanClusters, candidates: np.ndarray, centroids: np.ndarray, extents: np.ndarray,
+              points: np.ndarray, camera_removed: np.ndarray, result: RemovalResult,
+              detections: list[Detection], T_odom_lidar: np.ndarray) -> None:
+        """Start tracks on what the camera strategy removed and no track holds yet.
+
+        Per detection (``result.per_detection``): the cluster holding most of its
+        removed points is its object. A person-sized cluster mostly removed by the
+        camera strategy becomes a track; in a larger cluster (a person against a
+        cabinet) the detection's own points do. Without per-detection indices, every
+        person-sized cluster mostly removed is a seed.
+        """
+        if len(camera_removed) == 0:
+            return
+        labels_removed = clusters.labels[camera_removed]
+        removed_per_cluster = np.bincount(labels_removed[labels_removed >= 0], minlength=len(clusters))
+        total = np.bincount(clusters.labels[clusters.labels >= 0], minlength=len(clusters))
+        overlap = removed_per_cluster / np.maximum(total, 1)
+        local_of = {int(k): i for i, k in enumerate(candidates)}
+        for track in self.tracker.tracks:
+            if track.cluster >= 0 and overlap[track.cluster] >= self.seed_min_overlap:
+                track.seeded_by_camera = True
+
+        seeds: list[tuple[int, np.ndarray, str]] = []  # (cluster, the detection's points in it, class)
+        if result.per_detection:
+            for index, indices in result.per_detection.items():
+                indices = np.asarray(indices, dtype=np.int64)
+                labels = clusters.labels[indices]
+                labelled = labels[labels >= 0]
+                if len(labelled) < self.size["min_cluster_points"]:
+                    continue
+                k = int(np.bincount(labelled).argmax())
+                if np.count_nonzero(labelled == k) < 0.5 * len(labelled):
+                    continue  # the detection's points are spread over several clusters: no object
+                class_name = detections[index].class_name if 0 <= index < len(detections) else "person"
+                seeds.append((k, indices[labels == k], class_name))
+        else:
+            seeds = [(int(k), clusters.members(int(k)), "person") for k in candidates
+                     if overlap[k] >= self.seed_min_overlap]
+
+        held = {track.cluster for track in self.tracker.tracks if track.cluster >= 0}
+        for k, own, class_name in seeds:
+            if k in held:
+                continue
+            if k in local_of:
+                if overlap[k] < self.seed_min_overlap:
+                    continue
+                centroid, extent, members = centroids[local_of[k]], extents[local_of[k]], clusters.members(k)
+            else:
+                # The detection's part of a larger cluster (a person against a cabinet).
+                selected = points[own].astype(np.float64)
+                extent = selected.max(axis=0) - selected.min(axis=0)
+                if max(extent[0], extent[1]) > self.size["max_footprint"]:
+                    continue
+                centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0].astype(np.float64)
+                members = own
+            if self._near_a_track(centroid):
+                continue
+            track = self.tracker.start(centroid, extent, k, class_name=class_name, seeded_by_camera=True)
+            track.points = self._not_static(members, points, T_odom_lidar)
+            held.add(k)
+
+    def _near_a_track(self, centroid_odom: np.ndarray) -> bool:
+        """A piece of a person already tracked (their cluster split for a scan) starts nothing."""
+        return any(np.linalg.norm(track.position - centroid_odom[:2]) < 0.75 * self.tracker.gate_distance
+                   for track in self.tracker.tracks)

@@ -1,0 +1,271 @@
+"""Real-data checks of the ``yolo`` detector and of person removal with it.
+
+* COCO person images (``coco_person``): 2D box recall at IoU 0.5 at the score
+  threshold that keeps precision >= 0.8, with and without tiling.
+* KITTI tracking images (``kitti_tracking_mini``, sequence 0016: 8 pedestrians per
+  frame): the same 2D check; cyclists and DontCare regions are not counted against
+  the detector (a cyclist is a person to a COCO model).
+* Argoverse street frames in KITTI layout (``argoverse_kitti_peds``): the full
+  pipeline (``run_pipeline``: kitti sensor -> yolo -> removal -> backend), scored per
+  LiDAR point against the points inside the dataset's 3D pedestrian boxes, for the
+  people within ``max_range`` metres in the camera's view; plus a per-person table.
+
+Run: ``python examples/eval_real_data.py [--out bench_results/real_data.json]``.
+The shared data is found through ``$DYNFILTER_SHARED`` (default ``../shared``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from dynfilter.image_detection import (
+    load_coco_boxes, load_image, load_kitti_tracking_boxes, match_boxes, recall_at_precision)
+from dynfilter.plugins import load_registry
+from dynfilter.projection import project_points
+from dynfilter.types import STATIC_ID
+
+REPO = Path(__file__).resolve().parents[1]
+MIN_PRECISION = 0.8
+#: Low threshold the detectors run at, so that any higher threshold can be chosen afterwards.
+SWEEP_THRESHOLD = 0.05
+#: The person classes the KITTI sensor labels (instance_classes values).
+PERSON = "person"
+
+
+def shared_dir() -> Path:
+    return Path(os.environ.get("DYNFILTER_SHARED", REPO.parent / "shared")).resolve()
+
+
+def build(kind: str, name: str, **options):
+    """A provider built the way the pipeline builds it: declared defaults, then ``options``."""
+    entry = load_registry().get(kind, name)
+    values = {o.name: o.default for o in entry.provider.options}
+    unknown = set(options) - set(values)
+    if unknown:
+        raise KeyError(f"{kind} {name} has no options {sorted(unknown)}")
+    return entry.provider.factory(**{**values, **options})
+
+
+def _ensure_model_dir() -> None:
+    os.environ.setdefault("DYNFILTER_MODEL_DIR", str(shared_dir() / "models"))
+
+
+# -- 2D checks -------------------------------------------------------------------------
+def coco_items(root: Path | None = None) -> list[tuple]:
+    """``(name, image, gt_boxes, ignore_boxes)`` for the 20 COCO person images."""
+    root = root or shared_dir() / "data" / "coco_person"
+    truth = {}
+    for name in ("coco_train.json", "coco_validation.json"):
+        truth.update(load_coco_boxes(root / "annotations" / name))
+    return [(name, load_image(root / "images" / name), boxes, np.empty((0, 4)))
+            for name, boxes in sorted(truth.items())]
+
+
+def kitti_tracking_items(sequence: str = "0016", root: Path | None = None) -> list[tuple]:
+    """``(name, image, pedestrian boxes, cyclist + DontCare boxes)`` of one KITTI tracking sequence."""
+    root = root or shared_dir() / "data" / "kitti_tracking_mini"
+    files = sorted((root / "image_02" / sequence).glob("*.png"))
+    frames = [int(f.stem) for f in files]
+    label = root / "label_02" / f"{sequence}.txt"
+    people = load_kitti_tracking_boxes(label, frames)
+    ignore = load_kitti_tracking_boxes(label, frames, types=("Cyclist", "DontCare"))
+    return [(f"{sequence}/{f.name}", load_image(f), people[int(f.stem)], ignore[int(f.stem)]) for f in files]
+
+
+def box_check(items: list[tuple], tiles: str, *, model: str = "yolox-nano",
+              at_threshold: float = 0.3, min_precision: float = MIN_PRECISION) -> dict:
+    """Recall/precision of one detector setting on ``items``; the best threshold and a fixed one."""
+    _ensure_model_dir()
+    detector = build("detector", "yolo", model=model, tiles=tiles, score_threshold=SWEEP_THRESHOLD)
+    per_image, views = [], 0
+    for _, image, truth, ignore in items:
+        found = detector.detect_images([image])[0]
+        views += int(detector.last_timings_ms["views"])
+        boxes = np.array([d.box for d in found], dtype=np.float64).reshape(-1, 4)
+        per_image.append((boxes, np.array([d.score for d in found]), truth, ignore))
+    matched = match_boxes(per_image)
+    best = recall_at_precision(matched, min_precision)
+    recall, precision, count = matched.at(at_threshold)
+    return {"tiles": tiles, "images": len(items), "ground_truth": matched.ground_truth,
+            "views_per_image": views / max(len(items), 1),
+            "threshold_for_precision": best["threshold"], "recall_at_precision": best["recall"],
+            "precision_at_that": best["precision"],
+            f"recall_at_{at_threshold}": recall, f"precision_at_{at_threshold}": precision,
+            f"detections_at_{at_threshold}": count}
+
+
+# -- per-point removal on real street data -----------------------------------------------
+def argoverse_config(detector: dict, removal: dict, output_dir: Path, data: Path | None = None) -> dict:
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
+    return {"sensor": {"name": "kitti", "path": str(data)},
+            "detector": detector, "removal": removal,
+            "backend": {"name": "simple-icp"},
+            "output": {"dir": str(output_dir), "evaluate": True},
+            "rerun": {"enabled": False}}
+
+
+def person_rows(frame, removed: np.ndarray, detections, max_range: float) -> tuple[list[dict], dict]:
+    """Per-person rows and the frame's point counts, for the people within ``max_range`` in view.
+
+    A point is *evaluated* when it projects into the camera and lies within
+    ``max_range`` (horizontal range from the LiDAR); a person is *evaluated* when the
+    median range of its points is within ``max_range``. ``removed`` is a bool mask.
+    """
+    truth = frame.ground_truth
+    ids = np.asarray(truth.point_instance_ids)
+    view = frame.cameras[0]
+    projection = project_points(frame.points, view.T_camera_lidar, view.intrinsics)
+    in_view = projection.in_image
+    ranges = np.linalg.norm(frame.points[:, :2], axis=1)
+    evaluated = in_view & (ranges <= max_range)
+    people = [i for i, c in truth.instance_classes.items() if c == PERSON]
+    person_point = np.isin(ids, people)
+    rows, counted_people = [], np.zeros(len(ids), dtype=bool)
+    for instance in people:
+        mine = ids == instance
+        if not mine.any():
+            continue
+        distance = float(np.median(ranges[mine]))
+        visible = mine & in_view
+        pixels = projection.uv[visible]
+        detected = False
+        for d in detections:
+            x1, y1, x2, y2 = d.box
+            if len(pixels) and np.mean((pixels[:, 0] >= x1) & (pixels[:, 0] < x2)
+                                       & (pixels[:, 1] >= y1) & (pixels[:, 1] < y2)) >= 0.5:
+                detected = True
+                break
+        within = distance <= max_range
+        if within:
+            counted_people |= visible
+        rows.append({"frame": frame.index, "id": int(instance), "distance_m": round(distance, 1),
+                     "points_in_box": int(mine.sum()), "in_view_points": int(visible.sum()),
+                     "evaluated": bool(within and visible.any()), "detected": detected,
+                     "removed_points": int((visible & removed).sum()),
+                     "recall": (float((visible & removed).sum() / visible.sum()) if visible.any() else None)})
+    counts = {"person_points": int(counted_people.sum()),
+              "person_removed": int((counted_people & removed).sum()),
+              "removed": int((evaluated & removed).sum()),
+              "removed_person": int((evaluated & removed & person_point).sum()),
+              "static_points": int((evaluated & (ids == STATIC_ID)).sum())}
+    return rows, counts
+
+
+def argoverse_check(detector: dict, removal: dict, *, max_range: float = 40.0,
+                    data: Path | None = None, keep_dir: Path | None = None) -> dict:
+    """Run the pipeline on the Argoverse frames and score person removal per point and per person."""
+    from dynfilter.pipeline import run_pipeline
+
+    _ensure_model_dir()
+    with tempfile.TemporaryDirectory() as scratch:
+        output_dir = keep_dir or Path(scratch) / "run"
+        summary = run_pipeline(argoverse_config(detector, removal, output_dir, data), output_dir=output_dir)
+        with np.load(output_dir / "removed.npz") as saved:
+            removed_by_frame = {int(key): saved[key] for key in saved.files}
+    # The same detector again, for the per-person "detected?" column (deterministic).
+    options = {k: v for k, v in detector.items() if k != "name"}
+    detect = build("detector", detector["name"], **options)
+    sensor = build("sensor", "kitti", path=Path(data or shared_dir() / "data" / "argoverse_kitti_peds"))
+    rows, totals = [], {}
+    for frame in sensor.frames():
+        removed = np.zeros(len(frame.points), dtype=bool)
+        removed[removed_by_frame.get(frame.index, np.empty(0, np.int64))] = True
+        frame_rows, counts = person_rows(frame, removed, detect.detect(frame), max_range)
+        rows.extend(frame_rows)
+        for key, value in counts.items():
+            totals[key] = totals.get(key, 0) + value
+    recall = totals["person_removed"] / max(totals["person_points"], 1)
+    precision = totals["removed_person"] / totals["removed"] if totals["removed"] else 1.0
+    evaluated = [r for r in rows if r["evaluated"]]
+    return {"detector": detector, "removal": removal, "max_range_m": max_range,
+            "recall": recall, "precision": precision, **totals,
+            "people_evaluated": len(evaluated), "people_detected": sum(r["detected"] for r in evaluated),
+            "pipeline_metrics_in_view": (summary.get("metrics") or {}).get("removal", {}).get("in_view"),
+            "per_person": rows}
+
+
+# -- printing ------------------------------------------------------------------------------------
+def format_rows(rows: list[dict], columns: list[str]) -> str:
+    def cell(value):
+        if isinstance(value, float):
+            return f"{value:.3f}"
+        return "-" if value is None else str(value)
+
+    table = [[cell(r.get(c)) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(t[i]) for t in table)) if table else len(c) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
+    lines += ["  ".join(v.rjust(w) for v, w in zip(t, widths)) for t in table]
+    return "\n".join(lines)
+
+
+BOX_COLUMNS = ["tiles", "ground_truth", "views_per_image", "threshold_for_precision", "recall_at_precision",
+               "precision_at_that", "recall_at_0.3", "precision_at_0.3"]
+REMOVAL_COLUMNS = ["setting", "recall", "precision", "person_points", "person_removed", "removed",
+                   "people_evaluated", "people_detected"]
+PERSON_COLUMNS = ["frame", "id", "distance_m", "points_in_box", "in_view_points", "detected",
+                  "removed_points", "recall"]
+
+#: Settings compared on the Argoverse frames: (label, detector table, removal table).
+REMOVAL_SETTINGS = [
+    ("yolox-nano + frustum", {"name": "yolo"}, {"name": "frustum"}),
+    ("yolox-nano 2x1 + frustum", {"name": "yolo", "tiles": "2x1"}, {"name": "frustum"}),
+    ("yolox-nano 2x2 + frustum", {"name": "yolo", "tiles": "2x2"}, {"name": "frustum"}),
+    ("yolox-nano + rgbd-cluster-nn", {"name": "yolo"}, {"name": "rgbd-cluster-nn"}),
+    ("ground-truth boxes + frustum", {"name": "ground-truth"}, {"name": "frustum"}),
+]
+
+
+def run_all(tiles=("none", "2x1", "2x2", "3x2"), removal_settings=REMOVAL_SETTINGS, per_person_for: int = 0) -> dict:
+    coco = coco_items()
+    kitti = kitti_tracking_items("0016")
+    results = {"coco": [box_check(coco, t) for t in tiles],
+               "kitti_tracking_0016": [box_check(kitti, t) for t in tiles],
+               "argoverse": []}
+    for label, detector, removal in removal_settings:
+        try:
+            outcome = argoverse_check(detector, removal)
+        except Exception as error:  # a strategy still being written: report, go on
+            outcome = {"error": f"{type(error).__name__}: {error}"}
+        results["argoverse"].append({"setting": label, **outcome})
+    return results
+
+
+def print_results(results: dict, per_person_for: int = 0) -> None:
+    print(f"COCO person (20 images): recall at IoU 0.5, threshold chosen for precision >= {MIN_PRECISION}")
+    print(format_rows(results["coco"], BOX_COLUMNS))
+    print("\nKITTI tracking 0016 (3 frames, 8 pedestrians each; cyclists/DontCare not counted)")
+    print(format_rows(results["kitti_tracking_0016"], BOX_COLUMNS))
+    print("\nArgoverse (3 frames): per-point person removal, people within 40 m in the camera's view")
+    ok = [r for r in results["argoverse"] if "error" not in r]
+    print(format_rows(ok, REMOVAL_COLUMNS))
+    for r in results["argoverse"]:
+        if "error" in r:
+            print(f"  {r['setting']}: {r['error']}")
+    if ok and per_person_for < len(ok):
+        chosen = ok[per_person_for]
+        print(f"\nPer person ({chosen['setting']}; evaluated people, nearest first)")
+        rows = sorted((r for r in chosen["per_person"] if r["evaluated"]), key=lambda r: (r["frame"], r["distance_m"]))
+        print(format_rows(rows, PERSON_COLUMNS))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("bench_results/real_data.json"))
+    args = parser.parse_args(argv)
+    results = run_all()
+    print_results(results)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2, default=float))
+    print(f"\nwritten: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

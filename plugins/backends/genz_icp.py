@@ -1,0 +1,158 @@
+"""Backend ``genz-icp``: GenZ-ICP (Lee et al. 2024) on the ``genz-icp`` package (0.3).
+
+GenZ-ICP is KISS-ICP with a generalizable registration: per correspondence it
+decides from the local map's planarity whether to use point-to-plane or
+point-to-point and weighs the two adaptively, which is what keeps it from sliding
+in corridors. The package's own ``genz_icp.genz_icp.GenZICP`` runs the whole
+odometry in C++ with a constant-velocity prediction and offers no way to pass
+another initial guess. This backend therefore runs the package's pieces
+(``genz_icp.preprocess``, ``.voxelization``, ``.threshold``, ``.registration``,
+``.mapping``, configured through ``genz_icp.config.GenZConfig``) in the order of the
+upstream C++ ``GenZICP::RegisterFrame``:
+
+1. range filter (and deskew, below);
+2. adaptive voxel size (LOCUS 2.0 style): the voxel scales so that the scan keeps
+   about ``desired_num_voxelized_points`` points (clamped to 0.02 .. 2 m);
+3. map points at half that voxel, registration points at the voxel;
+4. GenZ registration against the planarity-aware voxel map with max correspondence
+   distance 3 sigma and kernel sigma / 3 (sigma: the adaptive threshold);
+5. threshold update with the deviation from the prediction, map update.
+
+Prediction: the odometry prior ``T_prev_curr`` when given (and ``use_prior``),
+otherwise GenZ's constant-velocity model (the last estimated motion).
+
+Deskewing: GenZ deskews to normalised time 0.5 without normalising itself, so
+``point_times`` (seconds relative to the scan's timestamp) are passed as
+``t / (t_max - t_min) + 0.5``: points end up in the LiDAR frame at the scan's
+timestamp, and the pose is that of the timestamp. The motion used is the
+prediction's.
+
+Map: our bounded :class:`~._common.AccumulatedMap` of the deskewed scans at GenZ's
+poses (GenZ's own map is a local registration map, cleaned beyond
+``map_cleanup_radius``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.errors import UserError
+from dynfilter.geometry import invert
+
+from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times
+
+__all__ = ["GenZICPBackend"]
+
+NAME = "genz-icp"
+
+
+class GenZICPBackend:
+    """GenZ-ICP odometry with the wheel odometry as its prediction."""
+
+    def __init__(self, *, voxel_size: float = 0.3, desired_num_voxelized_points: int = 2000,
+                 planarity_threshold: float = 0.2, max_points_per_voxel: int = 1,
+                 map_cleanup_radius: float = 30.0, max_range: float = 30.0, min_range: float = 0.3,
+                 deskew: bool = True, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 max_num_iterations: int = 100, convergence_criterion: float = 1e-4,
+                 num_threads: int = 1, use_prior: bool = True,
+                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+        try:
+            from genz_icp.config import GenZConfig
+            from genz_icp.mapping import get_voxel_hash_map
+            from genz_icp.preprocess import get_preprocessor
+            from genz_icp.registration import get_registration
+            from genz_icp.threshold import get_threshold_estimator
+            from genz_icp.voxelization import voxel_down_sample
+        except ImportError as error:
+            raise UserError(f"backend {NAME!r} needs the genz-icp package: pip install genz-icp "
+                            f"(or dynfilter[extra-backends]) ({error})")
+        config = GenZConfig()
+        config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
+        config.mapping.voxel_size = voxel_size
+        config.mapping.desired_num_voxelized_points = desired_num_voxelized_points
+        config.mapping.planarity_threshold = planarity_threshold
+        config.mapping.max_points_per_voxel = max_points_per_voxel
+        config.mapping.map_cleanup_radius = map_cleanup_radius
+        config.registration.max_num_iterations = max_num_iterations
+        config.registration.convergence_criterion = convergence_criterion
+        config.registration.max_num_threads = num_threads
+        config.adaptive_threshold.initial_threshold = initial_threshold
+        config.adaptive_threshold.min_motion_th = min_motion_th
+        self.config = config
+        self._voxel_down_sample = voxel_down_sample
+        self._preprocessor = get_preprocessor(config)
+        self._threshold = get_threshold_estimator(config)
+        self._registration = get_registration(config)
+        self.local_map = get_voxel_hash_map(config)
+        self._voxel_size = voxel_size  # adapted every scan
+        self._use_prior = use_prior
+        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._last_pose = np.eye(4)
+        self._last_delta = np.eye(4)
+        self._first = True
+
+    def _genz_times(self, times: np.ndarray | None) -> np.ndarray:
+        if times is None or len(times) == 0 or times.max() <= times.min():
+            return np.empty(0)
+        return times / (times.max() - times.min()) + 0.5
+
+    def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
+        points = check_scan(points, NAME)
+        times = check_times(point_times, len(points), NAME)
+        prior = check_prior(motion_prior, NAME) if self._use_prior else None
+        delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
+        frame = self._preprocessor.preprocess(points.astype(np.float64), self._genz_times(times), delta)
+        if len(frame) == 0:  # nothing left to register: keep the prediction
+            new_pose = self._last_pose @ delta
+        else:
+            # Adaptive voxel size (LOCUS 2.0), as GenZ-ICP's pipeline does.
+            count = len(self._voxel_down_sample(frame, self._voxel_size))
+            desired = self.config.mapping.desired_num_voxelized_points
+            self._voxel_size = float(np.clip(self._voxel_size * count / desired, 0.02, 2.0))
+            frame_downsample = self._voxel_down_sample(frame, max(self._voxel_size * 0.5, 0.02))
+            source = self._voxel_down_sample(frame_downsample, self._voxel_size)
+            sigma = self._threshold.get_threshold()
+            initial_guess = self._last_pose @ delta
+            if self._first or self.local_map.empty():
+                new_pose = initial_guess
+            else:
+                new_pose = np.asarray(self._registration.align_points_to_map(
+                    points=source, voxel_map=self.local_map, initial_guess=initial_guess,
+                    max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0), dtype=np.float64)
+                self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
+            self.local_map.update(frame_downsample, new_pose)
+        self._last_delta = invert(self._last_pose) @ new_pose
+        self._last_pose = np.asarray(new_pose, dtype=np.float64)
+        self._first = False
+        self._map.add(np.asarray(frame, dtype=np.float32).reshape(-1, 3), self._last_pose)
+        return self._last_pose.copy()
+
+    def map_points(self) -> np.ndarray:
+        return self._map.points()
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider(
+        "backend", NAME, GenZICPBackend,
+        "GenZ-ICP: adaptive point-to-plane/point-to-point scan-to-map ICP (corridor-robust), odometry as prediction",
+        (Option("voxel_size", float, 0.3, "initial voxel size (adapted to desired_num_voxelized_points), m",
+                min=0.02),
+         Option("desired_num_voxelized_points", int, 2000, "points per scan the adaptive voxel size aims at",
+                min=10),
+         Option("planarity_threshold", float, 0.2, "local-map planarity below which a match is point-to-plane",
+                min=0.0),
+         Option("max_points_per_voxel", int, 1, "points per voxel of GenZ's local map", min=1),
+         Option("map_cleanup_radius", float, 30.0, "GenZ's local map drops voxels farther than this, m", min=1.0),
+         Option("max_range", float, 30.0, "points farther away are dropped, m", min=0.1),
+         Option("min_range", float, 0.3, "points closer are dropped, m", min=0.0),
+         Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
+         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
+         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the threshold, m", min=0.0),
+         Option("max_num_iterations", int, 100, "registration iteration limit", min=1),
+         Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
+         Option("num_threads", int, 1, "threads (0: automatic)", min=0),
+         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"))
+        + MAP_OPTIONS,
+    )]

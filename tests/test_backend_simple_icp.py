@@ -1,0 +1,90 @@
+"""Backend ``simple-icp``: the paper's scan-to-scan point-to-point ICP."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
+                            simulated_frames, surface_cloud)
+from dynfilter.geometry import invert, rotation_angle_deg, transform_points, yaw_transform
+from dynfilter.pointcloud import voxel_downsample_indices
+from dynfilter_backends.simple_icp import icp_point_to_point, kabsch
+from scipy.spatial.transform import Rotation
+
+
+def test_kabsch_is_exact_on_noise_free_pairs():
+    rng = np.random.default_rng(0)
+    source = rng.normal(size=(100, 3))
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    truth[:3, 3] = [1.0, -2.0, 0.5]
+    target = source @ truth[:3, :3].T + truth[:3, 3]
+    np.testing.assert_allclose(kabsch(source, target), truth, atol=1e-10)
+
+
+def test_icp_recovers_a_known_transform_on_a_corridor_cloud():
+    # Two independent samplings of the corridor's surfaces (10 m around the robot),
+    # the source moved by a known transform: the sampling differs, as between scans.
+    target = surface_cloud(150_000, seed=1)
+    source = surface_cloud(150_000, seed=2)
+    target, source = (c[np.linalg.norm(c, axis=1) < 8.0] for c in (target, source))
+    truth = yaw_transform(0.12, -0.05, np.radians(3.0), z=0.01)
+    source = transform_points(invert(truth), source[voxel_downsample_indices(source, 0.1)])
+    target = target[voxel_downsample_indices(target, 0.05)].astype(np.float64)
+    result = icp_point_to_point(source, cKDTree(target), np.eye(4), max_correspondence_distance=0.5,
+                                max_iterations=100, convergence_threshold=1e-6)
+    error = invert(truth) @ result.transform
+    assert rotation_angle_deg(error) < 0.1
+    assert np.linalg.norm(error[:3, 3]) < 0.01
+
+
+def test_first_pose_identity_and_map_bounded():
+    sequence = corridor_sequence(30)
+    backend = make_backend("simple-icp")
+    poses = run_backend(backend, sequence)
+    assert np.array_equal(poses[0], np.eye(4))
+    map_points = backend.map_points()
+    assert map_points.dtype == np.float32 and map_points.shape[1] == 3
+    # At most one point per 5 cm voxel.
+    assert len(voxel_downsample_indices(map_points, 0.05)) == len(map_points)
+    assert len(map_points) < sum(len(scan) for scan in sequence.scans) / 4
+
+
+def test_corrects_the_odometry_heading_on_a_synthetic_corridor():
+    # The odometry has a 0.4 deg/frame yaw bias (11.6 deg after 30 frames) and a 4 % scale error.
+    sequence = corridor_sequence(30)
+    poses = run_backend(make_backend("simple-icp"), sequence)
+    assert rotation_angle_deg(invert(poses[-1]) @ sequence.poses[-1]) < 3.0
+    # Point to point, scan to scan, is pulled towards zero motion along a corridor by the
+    # LiDAR's rings on floor and walls (about half the 8 cm steps are lost); point to plane is not.
+    assert ate_rmse(poses, sequence.poses) < 1.0
+    plane = run_backend(make_backend("simple-icp", metric="point-to-plane"), sequence)
+    assert ate_rmse(plane, sequence.poses) < 0.2
+    assert rotation_angle_deg(invert(plane[-1]) @ sequence.poses[-1]) < 3.0
+
+
+def test_without_prior_constant_velocity_and_identity_guesses_run():
+    sequence = corridor_sequence(30)
+    for guess in ("constant-velocity", "identity"):
+        poses = run_backend(make_backend("simple-icp", initial_guess=guess), sequence, use_prior=False)
+        assert rotation_angle_deg(invert(poses[-1]) @ sequence.poses[-1]) < 3.0
+
+
+def test_empty_scan_keeps_the_initial_guess():
+    sequence = corridor_sequence(30)
+    backend = make_backend("simple-icp")
+    backend.register(sequence.scans[0])
+    pose = backend.register(np.empty((0, 3), np.float32), motion_prior=sequence.odometry_deltas[1])
+    np.testing.assert_allclose(pose, sequence.odometry_deltas[1])
+
+
+def test_simulated_corridor_trajectory():
+    frames = simulated_frames("continuous", 30)
+    if frames is None:
+        pytest.skip("simulated-corridor sensor not available")
+    truth = [f.pose for f in frames]
+    poses = run_backend_on_sim(make_backend("simple-icp"), frames)
+    assert rotation_angle_deg(invert(poses[-1]) @ truth[-1]) < 0.5
+    assert ate_rmse(poses, truth) < 0.6  # measured 0.39 m: the along-corridor bias above
+    plane = run_backend_on_sim(make_backend("simple-icp", metric="point-to-plane"), frames)
+    assert ate_rmse(plane, truth) < 0.25  # measured 0.11-0.14 m

@@ -1,0 +1,89 @@
+"""Strategy ``frustum``: box (or mask) x depth range, with and without a depth image."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dynfilter.removal.depth_range import depth_groups, object_depth_group
+from dynfilter.removal.floor import local_floor_height
+
+from removal_scenes import (SceneSpec, in_view_scores, make_frame, registry_factory, scores, simulated_frames,
+                            truth_detections)
+
+
+def frustum(**options):
+    return registry_factory("removal", "frustum", **options)
+
+
+def without_depth(frames):
+    """The same frames with the depth images taken away (a colour-only camera, as on KITTI/Argoverse)."""
+    return tuple((dataclasses.replace(f, cameras=[dataclasses.replace(v, depth=None) for v in f.cameras]), d)
+                 for f, d in frames)
+
+
+@pytest.mark.parametrize("use_depth", [True, False])
+def test_experiment_1_people_removed_static_kept(use_depth):
+    frames = simulated_frames("experiment-1")
+    if not use_depth:
+        frames = without_depth(frames)
+    view = in_view_scores(frames, frustum())["in_view"]
+    assert view["recall"] >= 0.95
+    assert view["static_preservation"] >= 0.99
+    assert view["precision"] >= 0.95
+
+
+def test_experiment_2_walking_person_with_100ms_offset_meets_the_acceptance():
+    view = in_view_scores(simulated_frames("experiment-2", 100.0), frustum())["in_view"]
+    assert view["recall"] >= 0.97
+    assert view["static_preservation"] >= 0.995
+
+
+def test_lidar_only_depth_range_ignores_an_occluder_in_front_and_the_wall_behind():
+    frame = make_frame(SceneSpec(occluder=True), with_depth=False)
+    recall, kept = scores(frame, frustum(grow=False).remove(frame, truth_detections(frame)).removed)
+    assert recall >= 0.9
+    assert kept >= 0.999  # neither the low box in front of the legs nor the wall 3 m behind
+
+
+def test_growing_does_not_run_into_a_wall_beside_the_person():
+    # The person stands 0.2 m from a side wall.
+    frame = make_frame(SceneSpec(people=[(3.0, 0.0)], side_wall_y=0.42))
+    detections = truth_detections(frame)
+    recall, kept = scores(frame, frustum(grow=True).remove(frame, detections).removed)
+    assert recall >= 0.97
+    ids = frame.ground_truth.point_instance_ids
+    removed = frustum(grow=True).remove(frame, detections).removed
+    wall = (frame.points[:, 1] > 0.41) & (ids == 0)
+    assert np.isin(np.flatnonzero(wall), removed).sum() <= 3
+
+
+def test_depth_groups_split_at_gaps_and_choose_the_nearest_dominant():
+    rng = np.random.default_rng(1)
+    person = 3.0 + rng.normal(0, 0.05, 200)
+    wall = 6.0 + rng.normal(0, 0.01, 300)
+    crumbs = np.array([1.0, 1.02])  # a few samples in front (below min_fraction)
+    groups = depth_groups(np.concatenate([person, wall, crumbs]), gap=0.3)
+    assert len(groups) == 3
+    chosen = object_depth_group(np.concatenate([person, wall, crumbs]), gap=0.3, min_fraction=0.2)
+    assert 2.8 < chosen.median < 3.2
+    # The size prior tells a thin person from the wall behind even when the wall has more samples.
+    thin = object_depth_group(np.concatenate([person[:40], wall]), gap=0.3, min_fraction=0.05,
+                              expected_depth=3.2)
+    assert 2.8 < thin.median < 3.2
+    # Nothing near the expected depth: no group is the object.
+    assert object_depth_group(wall, gap=0.3, expected_depth=2.5) is None
+
+
+def test_local_floor_is_the_top_of_the_lowest_dense_band():
+    rng = np.random.default_rng(2)
+    floor = np.c_[rng.uniform(-2, 2, (500, 2)), rng.normal(-0.95, 0.01, 500)]
+    person = np.c_[rng.normal(0, 0.1, (200, 2)), rng.uniform(-0.95, 0.8, 200)]
+    outlier = np.array([[1.0, 1.0, -1.5]])
+    points = np.concatenate([floor, person, outlier]).astype(np.float32)
+    height = local_floor_height(points, (0.0, 0.0), inner_radius=0.4)
+    assert -0.96 < height < -0.93
+    # No floor in view around the object: no estimate (rather than the object's own lowest points).
+    assert local_floor_height(person.astype(np.float32), (0.0, 0.0), inner_radius=0.4) is None

@@ -1,0 +1,202 @@
+"""Sensor ``rosbag``: real ROS 1 and ROS 2 (sqlite3, mcap) bags written with rosbags' writers."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from dynfilter.errors import InputError, UserError
+from dynfilter.geometry import invert, make_transform, yaw_transform
+from dynfilter.plugins import load_registry
+from dynfilter.types import CameraIntrinsics
+from dynfilter_sensors import ros_messages as rm
+from dynfilter_sensors.rosbag import transform_from_xyz_rpy
+
+SCANS = 5
+K = CameraIntrinsics(64, 48, 50.0, 51.0, 31.5, 23.5)
+# Camera optical frame in the LiDAR frame: 10 cm up, looking along LiDAR x.
+T_LIDAR_CAMERA = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.05, 0.0, 0.1])
+T_BASE_LIDAR = make_transform(translation=[0.2, 0.0, 0.4])
+ODOMETRY_TIMES = 99.953 + 0.02 * np.arange(int(SCANS * 0.1 * 50) + 5)  # 50 Hz, 3 ms off the 10 ms grid
+
+
+def make_sensor(**options):
+    entry = load_registry().get("sensor", "rosbag")
+    defaults = {o.name: o.default for o in entry.provider.options}
+    return entry.provider.factory(**{**defaults, **options})
+
+
+def scan(k: int):
+    rng = np.random.default_rng(k)
+    points = rng.uniform(-10, 10, (300 + k, 3)).astype(np.float32)
+    return points, rng.uniform(0, 255, len(points)).astype(np.float32), \
+        rng.integers(0, 16, len(points)).astype(np.uint16), np.linspace(0, 0.1, len(points)).astype(np.float32)
+
+
+def colour(k: int) -> np.ndarray:
+    return np.random.default_rng(100 + k).integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+
+
+def depth_mm(k: int) -> np.ndarray:
+    return np.full((K.height, K.width), 1500 + 10 * k, dtype=np.uint16)
+
+
+def odometry_pose(t: float) -> np.ndarray:
+    return yaw_transform(0.5 * t, 0.0, 0.1 * t)
+
+
+def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float = 0.01, tf: bool = True):
+    """SCANS scans at 10 Hz from t=100 s, images ``image_offset`` later, odometry at 50 Hz."""
+    typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+    if kind == "ros1":
+        if "tf2_msgs/msg/TFMessage" not in typestore.fielddefs:  # not in rosbags' noetic store
+            typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                                  "tf2_msgs/msg/TFMessage"))
+        writer = Writer1(path)
+        serialize = typestore.serialize_ros1
+    else:
+        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer2(path, version=9, storage_plugin=plugin)
+        serialize = typestore.serialize_cdr
+    image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    with writer:
+        topics = {"/velodyne_points": "sensor_msgs/msg/PointCloud2", "/camera/color/image_raw": image_type,
+                  "/camera/aligned_depth_to_color/image_raw": "sensor_msgs/msg/Image",
+                  "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo", "/odom": "nav_msgs/msg/Odometry",
+                  "/tf_static": "tf2_msgs/msg/TFMessage"}
+        connections = {topic: writer.add_connection(topic, kind_, typestore=typestore) for topic, kind_ in topics.items()}
+        messages = []
+        if tf:
+            messages.append((99.0, "/tf_static", rm.make_tf_message(typestore, 99.0, [
+                ("base_link", "velodyne", T_BASE_LIDAR),
+                ("velodyne", "camera_color_optical_frame", T_LIDAR_CAMERA)])))
+        for k in range(SCANS):
+            t = 100.0 + 0.1 * k
+            points, intensity, ring, times = scan(k)
+            messages.append((t, "/velodyne_points", rm.make_pointcloud2(typestore, t, "velodyne", points,
+                                                                        intensity, ring, times)))
+            ti = t + image_offset
+            bgr = cv2.cvtColor(colour(k), cv2.COLOR_RGB2BGR)
+            image = rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", bgr) if compressed \
+                else rm.make_image(typestore, ti, "camera_color_optical_frame", bgr, "bgr8")
+            messages.append((ti, "/camera/color/image_raw", image))
+            messages.append((ti, "/camera/aligned_depth_to_color/image_raw",
+                             rm.make_image(typestore, ti, "camera_color_optical_frame", depth_mm(k), "16UC1")))
+            messages.append((ti, "/camera/color/camera_info",
+                             rm.make_camera_info(typestore, ti, "camera_color_optical_frame", K)))
+        for j in range(len(ODOMETRY_TIMES)):
+            t = ODOMETRY_TIMES[j]
+            messages.append((t, "/odom", rm.make_odometry(typestore, t, "odom", "base_link", odometry_pose(t))))
+        for t, topic, message in sorted(messages, key=lambda m: m[0]):
+            writer.write(connections[topic], int(round(t * 1e9)), serialize(message, topics[topic]))
+    return path
+
+
+TOPICS = dict(lidar_topic="/velodyne_points", image_topic="/camera/color/image_raw",
+              depth_topic="/camera/aligned_depth_to_color/image_raw",
+              camera_info_topic="/camera/color/camera_info", odometry_topic="/odom")
+
+
+@pytest.mark.parametrize("kind, name", [("ros1", "run.bag"), ("sqlite3", "run_db3"), ("mcap", "run_mcap")])
+def test_bags_read_back(tmp_path, kind, name):
+    bag = write_bag(tmp_path / name, kind)
+    sensor = make_sensor(path=bag, **TOPICS)
+    assert len(sensor) == SCANS
+    frames = list(sensor.frames())
+    assert [f.index for f in frames] == list(range(SCANS))
+    for k, frame in enumerate(frames):
+        points, intensity, ring, times = scan(k)
+        assert frame.timestamp == pytest.approx(100.0 + 0.1 * k)
+        assert np.array_equal(frame.points, points)
+        assert np.array_equal(frame.intensity, intensity) and np.array_equal(frame.ring, ring)
+        assert np.allclose(frame.point_times, times)
+        view = frame.camera("front")
+        assert np.array_equal(view.image, colour(k))
+        assert view.intrinsics == K
+        assert view.timestamp == pytest.approx(100.01 + 0.1 * k)
+        assert view.depth[0, 0] == pytest.approx(1.5 + 0.01 * k)
+        # From /tf_static: camera <- velodyne.
+        assert np.allclose(view.T_camera_lidar, invert(T_LIDAR_CAMERA), atol=1e-9)
+        # Nearest odometry (50 Hz) through base_link -> velodyne.
+        nearest_t = ODOMETRY_TIMES[np.argmin(np.abs(ODOMETRY_TIMES - frame.timestamp))]
+        assert np.allclose(frame.odometry, odometry_pose(nearest_t) @ T_BASE_LIDAR, atol=1e-6)
+        assert not frame.warnings
+
+
+def test_compressed_images_and_configured_extrinsics(tmp_path):
+    bag = write_bag(tmp_path / "compressed.bag", "ros1", compressed=True, tf=False)
+    configured = make_transform(translation=[0.0, 0.0, 0.3])
+    sensor = make_sensor(path=bag, **TOPICS, T_camera_lidar=configured.ravel().tolist())
+    frames = list(sensor.frames())
+    assert len(frames) == SCANS
+    assert np.array_equal(frames[2].cameras[0].image, colour(2))  # PNG: lossless
+    assert np.allclose(frames[0].cameras[0].T_camera_lidar, configured)
+    # Without /tf_static the odometry is taken as the LiDAR's own.
+    nearest_t = ODOMETRY_TIMES[np.argmin(np.abs(ODOMETRY_TIMES - 100.0))]
+    assert np.allclose(frames[0].odometry, odometry_pose(nearest_t), atol=1e-6)
+    xyz_rpy = [0.05, 0.0, 0.1, -np.pi / 2, 0.0, -np.pi / 2]
+    assert np.allclose(transform_from_xyz_rpy(xyz_rpy), T_LIDAR_CAMERA, atol=1e-9)
+    sensor = make_sensor(path=bag, **TOPICS, camera_xyz_rpy=xyz_rpy)
+    assert np.allclose(next(iter(sensor.frames())).cameras[0].T_camera_lidar, invert(T_LIDAR_CAMERA), atol=1e-9)
+
+
+def test_missing_extrinsics_is_a_clear_error(tmp_path):
+    bag = write_bag(tmp_path / "no_tf.bag", "ros1", tf=False)
+    with pytest.raises(UserError, match="T_camera_lidar"):
+        list(make_sensor(path=bag, **TOPICS).frames())
+
+
+def test_images_out_of_tolerance_are_flagged(tmp_path):
+    bag = write_bag(tmp_path / "late", "sqlite3", image_offset=0.08)
+    frames = list(make_sensor(path=bag, **TOPICS, pair_tolerance=0.015).frames())
+    assert len(frames) == SCANS
+    assert all(not f.cameras and any("no image" in w for w in f.warnings) for f in frames)
+    # With a wider tolerance each scan gets its own image (80 ms later, the next scan's is 20 ms earlier).
+    frames = list(make_sensor(path=bag, **TOPICS, pair_tolerance=0.09).frames())
+    assert [f.cameras[0].timestamp for f in frames[1:]] == pytest.approx([100.0 + 0.1 * k - 0.02 for k in range(1, SCANS)])
+
+
+def test_missing_topic_lists_the_topics_the_bag_has(tmp_path):
+    bag = write_bag(tmp_path / "run.bag", "ros1")
+    with pytest.raises(InputError, match=r"no topic '/points'.*/velodyne_points \(sensor_msgs/msg/PointCloud2, 5\)"):
+        make_sensor(path=bag, lidar_topic="/points")
+    with pytest.raises(InputError, match="is sensor_msgs/msg/Image, expected"):
+        make_sensor(path=bag, lidar_topic="/camera/color/image_raw")
+
+
+def test_open_path_guesses_topics(tmp_path):
+    provider = load_registry().get("sensor", "rosbag").provider
+    bag1 = write_bag(tmp_path / "run.bag", "ros1")
+    assert provider.open_path(bag1) == {"path": str(bag1), **TOPICS}
+    bag2 = write_bag(tmp_path / "run_mcap", "mcap")
+    assert provider.open_path(bag2)["path"] == str(bag2)
+    mcap_file = next(bag2.glob("*.mcap"))
+    assert provider.open_path(mcap_file)["path"] == str(bag2)
+    sensor = make_sensor(**provider.open_path(bag2))
+    assert len(list(sensor.frames())) == SCANS
+    assert provider.open_path(tmp_path) is None
+    not_a_bag = tmp_path / "x.bag"
+    not_a_bag.write_text("nope")
+    assert provider.open_path(not_a_bag) is None
+    with pytest.raises(InputError, match="not a readable ROS bag"):
+        make_sensor(path=not_a_bag)
+
+
+def test_corrupt_scan_is_skipped(tmp_path):
+    """A scan whose PointCloud2 lacks z is skipped (logged), the others come through."""
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    path = tmp_path / "corrupt"
+    with Writer2(path, version=9) as writer:
+        connection = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=typestore)
+        for k in range(3):
+            message = rm.make_pointcloud2(typestore, 1.0 + k, "lidar", scan(k)[0])
+            if k == 1:
+                message.fields = message.fields[:2]
+            writer.write(connection, int((1.0 + k) * 1e9), typestore.serialize_cdr(message, connection.msgtype))
+    sensor = make_sensor(path=path)
+    assert [f.index for f in sensor.frames()] == [0, 2]
+    assert sensor.skipped[0][0] == 1 and "without field(s) z" in sensor.skipped[0][1]
