@@ -37,6 +37,10 @@ MIN_PRECISION = 0.8
 SWEEP_THRESHOLD = 0.05
 #: The person classes the KITTI sensor labels (instance_classes values).
 PERSON = "person"
+#: A person counts as detected when a detection box holds this share of its in-view points.
+DETECTED_SHARE = 0.3
+#: ...and its label is suspect when, detected, less than this share lies in the best box.
+SUSPECT_SHARE = 0.5
 
 
 def shared_dir() -> Path:
@@ -135,19 +139,24 @@ def person_rows(frame, removed: np.ndarray, detections, max_range: float) -> tup
         distance = float(np.median(ranges[mine]))
         visible = mine & in_view
         pixels = projection.uv[visible]
-        detected = False
+        # The share of the person's in-view points inside the detection box holding most of them.
+        share = 0.0
         for d in detections:
             x1, y1, x2, y2 = d.box
-            if len(pixels) and np.mean((pixels[:, 0] >= x1) & (pixels[:, 0] < x2)
-                                       & (pixels[:, 1] >= y1) & (pixels[:, 1] < y2)) >= 0.5:
-                detected = True
-                break
+            if len(pixels):
+                share = max(share, float(np.mean((pixels[:, 0] >= x1) & (pixels[:, 0] < x2)
+                                                 & (pixels[:, 1] >= y1) & (pixels[:, 1] < y2))))
+        detected = share >= DETECTED_SHARE
         within = distance <= max_range
         if within:
             counted_people |= visible
         rows.append({"frame": frame.index, "id": int(instance), "distance_m": round(distance, 1),
                      "points_in_box": int(mine.sum()), "in_view_points": int(visible.sum()),
                      "evaluated": bool(within and visible.any()), "detected": detected,
+                     "share_in_detection": round(share, 2),
+                     # Detected, yet most labelled points lie outside the person's box: the
+                     # 3D label holds something else too (e.g. an open car door).
+                     "label_suspect": bool(detected and share < SUSPECT_SHARE and visible.sum() >= 30),
                      "removed_points": int((visible & removed).sum()),
                      "recall": (float((visible & removed).sum() / visible.sum()) if visible.any() else None)})
     counts = {"person_points": int(counted_people.sum()),
@@ -181,11 +190,20 @@ def argoverse_check(detector: dict, removal: dict, *, max_range: float = 40.0,
         rows.extend(frame_rows)
         for key, value in counts.items():
             totals[key] = totals.get(key, 0) + value
-    recall = totals["person_removed"] / max(totals["person_points"], 1)
+    recall = totals["person_points"] and totals["person_removed"] / totals["person_points"]
     precision = totals["removed_person"] / totals["removed"] if totals["removed"] else 1.0
     evaluated = [r for r in rows if r["evaluated"]]
+    # The same without the people whose label is suspect: their points count neither way.
+    suspect = [r for r in evaluated if r["label_suspect"]]
+    points = totals["person_points"] - sum(r["in_view_points"] for r in suspect)
+    removed_suspect = sum(r["removed_points"] for r in suspect)
+    recall_clean = (totals["person_removed"] - removed_suspect) / points if points else None
+    removed = totals["removed"] - removed_suspect
+    precision_clean = (totals["removed_person"] - removed_suspect) / removed if removed else 1.0
     return {"detector": detector, "removal": removal, "max_range_m": max_range,
-            "recall": recall, "precision": precision, **totals,
+            "recall": recall, "precision": precision,
+            "recall_without_suspect_labels": recall_clean, "precision_without_suspect_labels": precision_clean,
+            "suspect_labels": [(r["frame"], r["id"]) for r in suspect], **totals,
             "people_evaluated": len(evaluated), "people_detected": sum(r["detected"] for r in evaluated),
             "pipeline_metrics_in_view": (summary.get("metrics") or {}).get("removal", {}).get("in_view"),
             "per_person": rows}
@@ -208,21 +226,23 @@ def format_rows(rows: list[dict], columns: list[str]) -> str:
 BOX_COLUMNS = ["tiles", "ground_truth", "views_per_image", "threshold_for_precision", "recall_at_precision",
                "precision_at_that", "recall_at_0.3", "precision_at_0.3"]
 REMOVAL_COLUMNS = ["setting", "recall", "precision", "person_points", "person_removed", "removed",
-                   "people_evaluated", "people_detected"]
+                   "people_evaluated", "people_detected", "recall_without_suspect_labels",
+                   "precision_without_suspect_labels"]
 PERSON_COLUMNS = ["frame", "id", "distance_m", "points_in_box", "in_view_points", "detected",
-                  "removed_points", "recall"]
+                  "share_in_detection", "label_suspect", "removed_points", "recall"]
 
 #: Settings compared on the Argoverse frames: (label, detector table, removal table).
 REMOVAL_SETTINGS = [
     ("yolox-nano + frustum", {"name": "yolo"}, {"name": "frustum"}),
     ("yolox-nano 2x1 + frustum", {"name": "yolo", "tiles": "2x1"}, {"name": "frustum"}),
     ("yolox-nano 2x2 + frustum", {"name": "yolo", "tiles": "2x2"}, {"name": "frustum"}),
-    ("yolox-nano + rgbd-cluster-nn", {"name": "yolo"}, {"name": "rgbd-cluster-nn"}),
+    ("yolox-nano 3x2 + frustum", {"name": "yolo", "tiles": "3x2"}, {"name": "frustum"}),
+    ("yolox-nano 2x2 + rgbd-cluster-nn", {"name": "yolo", "tiles": "2x2"}, {"name": "rgbd-cluster-nn"}),
     ("ground-truth boxes + frustum", {"name": "ground-truth"}, {"name": "frustum"}),
 ]
 
 
-def run_all(tiles=("none", "2x1", "2x2", "3x2"), removal_settings=REMOVAL_SETTINGS, per_person_for: int = 0) -> dict:
+def run_all(tiles=("none", "2x1", "2x2", "3x2"), removal_settings=REMOVAL_SETTINGS) -> dict:
     coco = coco_items()
     kitti = kitti_tracking_items("0016")
     results = {"coco": [box_check(coco, t) for t in tiles],
@@ -237,7 +257,7 @@ def run_all(tiles=("none", "2x1", "2x2", "3x2"), removal_settings=REMOVAL_SETTIN
     return results
 
 
-def print_results(results: dict, per_person_for: int = 0) -> None:
+def print_results(results: dict, per_person_for: str = "yolox-nano 2x2 + frustum") -> None:
     print(f"COCO person (20 images): recall at IoU 0.5, threshold chosen for precision >= {MIN_PRECISION}")
     print(format_rows(results["coco"], BOX_COLUMNS))
     print("\nKITTI tracking 0016 (3 frames, 8 pedestrians each; cyclists/DontCare not counted)")
@@ -248,8 +268,8 @@ def print_results(results: dict, per_person_for: int = 0) -> None:
     for r in results["argoverse"]:
         if "error" in r:
             print(f"  {r['setting']}: {r['error']}")
-    if ok and per_person_for < len(ok):
-        chosen = ok[per_person_for]
+    chosen = next((r for r in ok if r["setting"] == per_person_for), ok[0] if ok else None)
+    if chosen is not None:
         print(f"\nPer person ({chosen['setting']}; evaluated people, nearest first)")
         rows = sorted((r for r in chosen["per_person"] if r["evaluated"]), key=lambda r: (r["frame"], r["distance_m"]))
         print(format_rows(rows, PERSON_COLUMNS))

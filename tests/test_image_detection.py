@@ -43,7 +43,7 @@ def test_any_detector_runs_on_one_camera_frames(tmp_path):
     assert view.image[0, 0].tolist() == [255, 0, 0]  # loaded as RGB
     assert (view.intrinsics.width, view.intrinsics.height) == (80, 60)
     assert rows == [{"file": str(tmp_path / "red.png"), "camera": "image", "class": "person", "score": 0.5,
-                     "x1": 20.0, "y1": 15.0, "x2": 60.0, "y2": 45.0}]
+                     "box": [20.0, 15.0, 60.0, 45.0]}]
 
 
 def test_yolo_rows_json_and_drawings(shared_dir, tmp_path):

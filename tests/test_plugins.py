@@ -45,14 +45,14 @@ def test_unknown_provider_suggests():
 
 def test_external_package_is_discovered(example_installed):
     registry = Registry(plugin_manager())
-    hog = registry.get("detector", "hog-person")
+    hivis = registry.get("detector", "hi-vis")
     plane = registry.get("backend", "point-to-plane")
-    assert hog.distribution == plane.distribution == "dynfilter-example-plugins"
-    assert hog.version == "0.1.0"
+    assert hivis.distribution == plane.distribution == "dynfilter-example-plugins"
+    assert hivis.version == "0.1.0"
     listing = subprocess.run([sys.executable, "-m", "dynfilter.cli", "plugins", "--json"],
                              capture_output=True, text=True, check=True)
     names = {(p["kind"], p["name"], p["distribution"]) for p in json.loads(listing.stdout)}
-    assert ("detector", "hog-person", "dynfilter-example-plugins") in names
+    assert ("detector", "hi-vis", "dynfilter-example-plugins") in names
     assert ("backend", "point-to-plane", "dynfilter-example-plugins") in names
     assert ("backend", "simple-icp", "dynfilter") in names
 
@@ -62,7 +62,7 @@ def test_pipeline_runs_through_the_external_plugins(example_installed, tmp_path)
 
     summary = run_pipeline({
         "sensor": {"name": "simulated-corridor", "preset": "experiment-1", "frames": 3},
-        "detector": {"name": "hog-person"},
+        "detector": {"name": "hi-vis"},
         "removal": {"name": "frustum"},
         "backend": {"name": "point-to-plane"},
         "rerun": {"enabled": False},
@@ -80,7 +80,7 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         "from dynfilter import hookimpl, Provider\n"
         "class Nothing:\n    def detect(self, frame):\n        return []\n"
         "@hookimpl\ndef dynfilter_providers():\n"
-        "    return [Provider('detector', 'hog-person', Nothing, 'a clash')]\n")
+        "    return [Provider('detector', 'hi-vis', Nothing, 'a clash')]\n")
     (clash / "pyproject.toml").write_text(
         '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
         '[project]\nname = "dynfilter-clash"\nversion = "9.9"\n'
@@ -90,7 +90,7 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         with pytest.raises(UserError) as error:
             Registry(plugin_manager())
         message = str(error.value)
-        assert "two detector providers are named 'hog-person'" in message
+        assert "two detector providers are named 'hi-vis'" in message
         assert "dynfilter-example-plugins" in message and "dynfilter-clash" in message
     finally:
         pip("uninstall", "-y", "dynfilter-clash")

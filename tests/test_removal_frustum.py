@@ -43,9 +43,13 @@ def test_experiment_2_walking_person_with_100ms_offset_meets_the_acceptance():
 
 def test_lidar_only_depth_range_ignores_an_occluder_in_front_and_the_wall_behind():
     frame = make_frame(SceneSpec(occluder=True), with_depth=False)
-    recall, kept = scores(frame, frustum(grow=False).remove(frame, truth_detections(frame)).removed)
-    assert recall >= 0.9
+    detections = truth_detections(frame)
+    recall, kept = scores(frame, frustum(grow=False).remove(frame, detections).removed)
+    # The LiDAR, higher than the camera, sees more of the legs than the box holds: growing adds them.
+    assert recall >= 0.85
     assert kept >= 0.999  # neither the low box in front of the legs nor the wall 3 m behind
+    recall, kept = scores(frame, frustum(grow=True).remove(frame, detections).removed)
+    assert recall >= 0.97 and kept >= 0.999
 
 
 def test_growing_does_not_run_into_a_wall_beside_the_person():
@@ -71,10 +75,10 @@ def test_depth_groups_split_at_gaps_and_choose_the_nearest_dominant():
     assert 2.8 < chosen.median < 3.2
     # The size prior tells a thin person from the wall behind even when the wall has more samples.
     thin = object_depth_group(np.concatenate([person[:40], wall]), gap=0.3, min_fraction=0.05,
-                              expected_depth=3.2)
+                              max_depth=4.0, expected_depth=3.2)
     assert 2.8 < thin.median < 3.2
-    # Nothing near the expected depth: no group is the object.
-    assert object_depth_group(wall, gap=0.3, expected_depth=2.5) is None
+    # Beyond the farthest an object of the class can be with that box: background, not the object.
+    assert object_depth_group(wall, gap=0.3, max_depth=4.0, expected_depth=3.2) is None
 
 
 def test_local_floor_is_the_top_of_the_lowest_dense_band():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -15,17 +14,11 @@ from dynfilter.geometry import invert, make_transform, transform_points, yaw_tra
 from dynfilter.plugins import load_registry
 from dynfilter.projection import project_points
 from dynfilter_sensors import kitti_formats
-from dynfilter_sensors.kitti import KittiSensor
-
-REPO = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
-def shared_data() -> Path:
-    root = Path(os.environ.get("DYNFILTER_SHARED", REPO.parent / "shared")) / "data"
-    if not root.is_dir():
-        pytest.skip(f"shared data not found at {root}")
-    return root
+def shared_data(shared_dir) -> Path:
+    """The shared real datasets (the lead's ``shared_dir`` fixture: $DYNFILTER_SHARED or ../shared)."""
+    return shared_dir / "data"
 
 
 def make_sensor(**options):
@@ -117,6 +110,8 @@ def test_open_path_recognises_kitti_folders(shared_data):
 def test_folder_without_lidar_is_a_clear_error(shared_data):
     with pytest.raises(InputError, match="velodyne"):
         make_sensor(path=shared_data / "kitti_tracking_mini")
+    with pytest.raises(InputError, match=r"no LiDAR scans for sequence '0016'.*velodyne/0016/"):
+        make_sensor(path=shared_data / "kitti_tracking_mini", sequence="0016")
 
 
 def test_tracking_labels_of_the_shared_sequence(shared_data):
@@ -273,3 +268,28 @@ def test_per_frame_calibration_folder_must_cover_every_scan(tmp_path):
                                                    f"Tr_velo_to_cam: {_row(TR[:3])}\n")
     with pytest.raises(InputError, match="no calibration for 1 scans.*000001.txt"):
         make_sensor(path=tmp_path)
+
+
+def test_tracking_layout_keeps_track_ids(tmp_path):
+    """velodyne/0003/, image_02/0003/, calib/0003.txt (devkit keys without colons), label_02/0003.txt."""
+    sequence = tmp_path / "seq"
+    write_kitti_folder(sequence, 2, labels=False)
+    for part, target in (("velodyne", "velodyne"), ("image_2", "image_02")):
+        (tmp_path / target).mkdir(exist_ok=True)
+        (sequence / part).rename(tmp_path / target / "0003")
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "calib" / "0003.txt").write_text(f"P2: {_row(P2)}\nR_rect {_row(np.eye(3))}\nTr_velo_cam {_row(TR[:3])}\n")
+    x, y, z = transform_points(TR, np.array([[10.0, 0.0, -1.0]]))[0]
+    (tmp_path / "label_02").mkdir()
+    (tmp_path / "label_02" / "0003.txt").write_text("".join(
+        f"{frame} 7 Pedestrian 0 0 0 300 200 340 300 1.8 0.6 0.6 {x} {y} {z} 0\n"
+        f"{frame} -1 DontCare -1 -1 -10 0 0 10 10 -1000 -1000 -1000 -10 -1 -1 -1\n" for frame in (0, 1)))
+    points = np.array([[10.0, 0.0, -0.5], [3.0, 3.0, 0.0]], dtype=np.float32)
+    for k in range(2):
+        np.c_[points, np.zeros(2)].astype(np.float32).tofile(tmp_path / "velodyne" / "0003" / f"{k:06d}.bin")
+    frames = list(make_sensor(path=tmp_path, sequence="0003").frames())
+    assert len(frames) == 2
+    for frame in frames:
+        assert frame.ground_truth.instance_classes == {8: "person"}
+        assert frame.ground_truth.point_instance_ids.tolist() == [8, 0]
+        assert [d.instance_id for d in frame.ground_truth.detections] == [8]

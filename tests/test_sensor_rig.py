@@ -116,3 +116,20 @@ def test_example_robot_config_validates(run_folder, tmp_path):
     frame = next(iter(sensor.frames()))
     assert frame.camera("front").image.shape == (K.height, K.width, 3)
     assert frame.odometry is not None
+
+
+def test_frame_count_is_the_lidars_when_known(run_folder, tmp_path):
+    # A pcap's scan count is not known ahead: no __len__ (the progress bar shows no total).
+    assert not hasattr(build(rig_config(run_folder)), "__len__")
+    kitti = write_small_kitti(tmp_path)
+    config = {"sensor": {"name": "rig", "lidar": {"name": "kitti", "path": str(kitti), "images": False}}}
+    assert len(build(config)) == 2
+
+
+def write_small_kitti(root: Path) -> Path:
+    (root / "velodyne").mkdir(parents=True)
+    for k in range(2):
+        np.zeros((10, 4), np.float32).tofile(root / "velodyne" / f"{k:06d}.bin")
+    row = " ".join(["1", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1", "0"])
+    (root / "calib.txt").write_text(f"P2: 100 0 50 0 0 100 50 0 0 0 1 0\nTr: {row}\n")
+    return root

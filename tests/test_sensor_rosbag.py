@@ -65,7 +65,7 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
     image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     with writer:
         topics = {"/velodyne_points": "sensor_msgs/msg/PointCloud2", "/camera/color/image_raw": image_type,
-                  "/camera/aligned_depth_to_color/image_raw": "sensor_msgs/msg/Image",
+                  "/camera/aligned_depth_to_color/image_raw": image_type,
                   "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo", "/odom": "nav_msgs/msg/Odometry",
                   "/tf_static": "tf2_msgs/msg/TFMessage"}
         connections = {topic: writer.add_connection(topic, kind_, typestore=typestore) for topic, kind_ in topics.items()}
@@ -84,8 +84,13 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
             image = rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", bgr) if compressed \
                 else rm.make_image(typestore, ti, "camera_color_optical_frame", bgr, "bgr8")
             messages.append((ti, "/camera/color/image_raw", image))
-            messages.append((ti, "/camera/aligned_depth_to_color/image_raw",
-                             rm.make_image(typestore, ti, "camera_color_optical_frame", depth_mm(k), "16UC1")))
+            if compressed:  # compressed_depth_image_transport: a 12-byte config header, then a PNG
+                depth = rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", depth_mm(k))
+                depth.format = "16UC1; compressedDepth png"
+                depth.data = np.concatenate([np.zeros(12, np.uint8), depth.data])
+            else:
+                depth = rm.make_image(typestore, ti, "camera_color_optical_frame", depth_mm(k), "16UC1")
+            messages.append((ti, "/camera/aligned_depth_to_color/image_raw", depth))
             messages.append((ti, "/camera/color/camera_info",
                              rm.make_camera_info(typestore, ti, "camera_color_optical_frame", K)))
         for j in range(len(ODOMETRY_TIMES)):
@@ -134,6 +139,7 @@ def test_compressed_images_and_configured_extrinsics(tmp_path):
     frames = list(sensor.frames())
     assert len(frames) == SCANS
     assert np.array_equal(frames[2].cameras[0].image, colour(2))  # PNG: lossless
+    assert frames[2].cameras[0].depth[3, 3] == pytest.approx(1.52)  # compressedDepth PNG
     assert np.allclose(frames[0].cameras[0].T_camera_lidar, configured)
     # Without /tf_static the odometry is taken as the LiDAR's own.
     nearest_t = ODOMETRY_TIMES[np.argmin(np.abs(ODOMETRY_TIMES - 100.0))]
@@ -200,3 +206,39 @@ def test_corrupt_scan_is_skipped(tmp_path):
     sensor = make_sensor(path=path)
     assert [f.index for f in sensor.frames()] == [0, 2]
     assert sensor.skipped[0][0] == 1 and "without field(s) z" in sensor.skipped[0][1]
+
+
+@pytest.mark.parametrize("store", [Stores.ROS1_NOETIC, Stores.ROS2_HUMBLE])
+def test_message_decoding_round_trips(store):
+    """Encodings and PointCloud2 layouts, through real serialization and deserialization."""
+    typestore = get_typestore(store)
+    serialize = typestore.serialize_ros1 if store == Stores.ROS1_NOETIC else typestore.serialize_cdr
+    deserialize = typestore.deserialize_ros1 if store == Stores.ROS1_NOETIC else typestore.deserialize_cdr
+
+    def round_trip(message):
+        return deserialize(serialize(message, message.__msgtype__), message.__msgtype__)
+
+    rng = np.random.default_rng(1)
+    for array, encoding in [(rng.integers(0, 256, (5, 7, 3), dtype=np.uint8), "rgb8"),
+                            (rng.integers(0, 65535, (5, 7), dtype=np.uint16), "mono16"),
+                            (rng.uniform(0, 9, (5, 7)).astype(np.float32), "32FC1"),
+                            (rng.integers(0, 256, (5, 7, 4), dtype=np.uint8), "bgra8")]:
+        decoded, found = rm.image_array(round_trip(rm.make_image(typestore, 1.0, "cam", array, encoding)))
+        assert found == encoding and decoded.dtype == array.dtype and np.array_equal(decoded, array)
+    # An Ouster-style cloud: uint32 nanosecond offsets in "t", "reflectivity", NaN points dropped.
+    PointField = typestore.types["sensor_msgs/msg/PointField"]
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "<f4"), ("t", "<u4"),
+                      ("reflectivity", "<u2"), ("ring", "<u1"), ("pad2", "u1")])
+    cloud = np.zeros(4, dtype=dtype)
+    cloud["x"], cloud["y"], cloud["z"] = [1, 2, np.nan, 4], [0, 1, 0, 1], [0, 0, 0, 2]
+    cloud["t"], cloud["reflectivity"], cloud["ring"] = [0, 1000, 2000, 50_000_000], [5, 6, 7, 8], [0, 1, 2, 3]
+    fields = [PointField(name=n, offset=dtype.fields[n][1], datatype=c, count=1)
+              for n, c in (("x", 7), ("y", 7), ("z", 7), ("t", 6), ("reflectivity", 4), ("ring", 2))]
+    message = typestore.types["sensor_msgs/msg/PointCloud2"](
+        header=rm.make_header(typestore, 5.0, "os_lidar"), height=1, width=4, fields=fields, is_bigendian=False,
+        point_step=dtype.itemsize, row_step=4 * dtype.itemsize,
+        data=np.frombuffer(cloud.tobytes(), np.uint8), is_dense=False)
+    arrays = rm.pointcloud2_arrays(round_trip(message))
+    assert arrays["points"].tolist() == [[1, 0, 0], [2, 1, 0], [4, 1, 2]]
+    assert arrays["point_times"].tolist() == pytest.approx([0.0, 1e-6, 0.05])
+    assert arrays["intensity"].tolist() == [5, 6, 8] and arrays["ring"].tolist() == [0, 1, 3]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dynfilter.errors import InputError
-from dynfilter.geometry import invert, make_transform, pose_to_tum, transform_points, yaw_transform
+from dynfilter.geometry import invert, pose_to_tum, transform_points, yaw_transform
 from dynfilter.plugins import load_registry
 from dynfilter_sensors.tum_rgbd import T_LIDAR_CAMERA_AXES, associate
 

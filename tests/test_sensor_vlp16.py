@@ -5,7 +5,6 @@ from __future__ import annotations
 import socket
 import struct
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -91,10 +90,7 @@ def test_live_udp_loopback(simulated):
 
     reader = threading.Thread(target=consume, daemon=True)
     reader.start()
-    deadline = time.monotonic() + 5.0
-    while sensor._socket is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert sensor._socket is not None, "the live reader did not bind its port"
+    assert sensor.listening.wait(timeout=5.0), "the live reader did not bind its port"
     vp.send_packets(packets, port, speed=4.0)
     reader.join(timeout=10.0)
     assert not reader.is_alive(), "the live reader did not stop after its idle timeout"
@@ -153,3 +149,27 @@ def test_open_path(tmp_path, simulated):
     other = vp.write_pcap(tmp_path / "other.pcap", [(1.0, bytes(100))])
     assert provider.open_path(other) is None
     assert provider.open_path(tmp_path) is None
+
+
+def test_pcapng_and_linux_cooked_captures(tmp_path, simulated):
+    import dpkt
+
+    _, packets, source = simulated
+    path = tmp_path / "room.pcapng"
+    with path.open("wb") as handle:
+        writer = dpkt.pcapng.Writer(handle)
+        for stamp, payload in packets:
+            writer.writepkt(vp.udp_frame(payload), ts=stamp)
+    frames = list(make_sensor(path=path).frames())
+    assert sum(len(f.points) for f in frames) == len(source)
+    # tcpdump -i any: Linux cooked capture (SLL) headers instead of Ethernet.
+    path = tmp_path / "any.pcap"
+    with path.open("wb") as handle:
+        writer = dpkt.pcap.Writer(handle, linktype=dpkt.pcap.DLT_LINUX_SLL)
+        for stamp, payload in packets:
+            ip_and_udp = vp.udp_frame(payload)[14:]
+            sll = dpkt.sll.SLL(type=0, hrd=1, hlen=6, hdr=b"\x60\x76\x20\x88\x1d\xc5\x00\x00", ethtype=0x0800,
+                               data=ip_and_udp)
+            writer.writepkt(bytes(sll), ts=stamp)
+    frames = list(make_sensor(path=path).frames())
+    assert sum(len(f.points) for f in frames) == len(source)

@@ -239,8 +239,7 @@ def test_camera_time_offset_renders_the_walker_at_the_camera_time():
 
 
 def test_walkers_puts_people_outside_the_front_view():
-    sensor = make_sensor(preset="walkers", frames=300, render_images=False, image_width=64, image_height=48,
-                         camera_fov_deg=70.0)
+    sensor = make_sensor(preset="walkers", frames=300, image_width=64, image_height=48, camera_fov_deg=70.0)
     # Intrinsics scale with the image: the field of view stays 70 degrees.
     person = in_view = 0
     for index in range(0, len(sensor), 10):
@@ -272,8 +271,9 @@ def test_empty_corridor_has_no_dynamic_ground_truth():
 
 @pytest.mark.parametrize("preset", ["continuous", "l-corridor", "long"])
 def test_other_presets_generate_frames(preset):
-    sensor = make_sensor(preset=preset, frames=3, render_images=False, image_width=64, image_height=48)
+    sensor = make_sensor(preset=preset, frames=3, image_width=64, image_height=48)
     frames = list(sensor.frames())
+    assert all(f.cameras[0].image.shape == (48, 64, 3) for f in frames)
     assert len(frames) == 3 and all(len(f.points) > 10000 for f in frames)
     assert np.allclose(np.diff([f.timestamp for f in frames]), 0.1)
 
@@ -286,9 +286,9 @@ def test_l_corridor_turns_the_robot_by_90_degrees():
 
 
 def test_long_runs_far_beyond_its_schedule():
-    sensor = make_sensor(preset="long", frames=10000, render_images=False, image_width=64, image_height=48)
+    sensor = make_sensor(preset="long", frames=10000, render_images=False)
     frame = sensor.frame(9999)
-    assert frame.index == 9999 and len(frame.points) > 10000
+    assert frame.index == 9999 and len(frame.points) > 10000 and frame.cameras == []
     assert frame.timestamp == pytest.approx(sensor.preset.frame_time(9999))
 
 

@@ -160,3 +160,28 @@ def test_bad_images_name_the_camera_and_what_was_found(yolox):
         yolox.detect_images([np.zeros((100, 100), np.uint8)], ["side"])
     with pytest.raises(InputError, match=r"image has shape \(100, 100, 4\)"):
         yolox.detect_images([np.zeros((100, 100, 4), np.uint8)])
+
+
+def test_yolox_nano_finds_the_simulated_corridor_people():
+    """The simulator's rendered people are people to YOLOX-Nano (ground-truth boxes as reference)."""
+    registry = load_registry()
+
+    def build(kind, name, **options):
+        entry = registry.get(kind, name)
+        return entry.provider.factory(**{**{o.name: o.default for o in entry.provider.options}, **options})
+
+    sensor = build("sensor", "simulated-corridor", preset="experiment-1", frames=3)
+    truth_detector = build("detector", "ground-truth")
+    yolox = YoloDetector(score_threshold=0.3)
+    hits = found_count = truth_count = 0
+    for frame in sensor.frames():
+        found = yolox.detect(frame)
+        truth = [d for d in truth_detector.detect(frame) if d.box[2] - d.box[0] >= 15]  # not edge slivers
+        found_count += len(found)
+        truth_count += len(truth)
+        hits += sum(max((iou(t.box, d.box) for d in found if d.camera == t.camera), default=0) >= 0.5
+                    for t in truth)
+    # Measured: 6 of 8 people 15+ px wide found; 6 of the 7 detections match one.
+    assert truth_count >= 6
+    assert hits / truth_count >= 0.6
+    assert hits / max(found_count, 1) >= 0.8

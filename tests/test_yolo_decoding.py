@@ -214,3 +214,17 @@ def test_letterbox_places_the_image_per_contract():
     assert (top_left[:208] == 0).all() and (top_left[208:] == 114).all()
     centred, box = letterbox(image, 416, 416, centred=True)
     assert box.dy == (416 - 208) // 2 and (centred[:box.dy] == 114).all()
+
+
+def test_dynamic_input_takes_the_metadata_size_and_class_names(tmp_path):
+    """An Ultralytics-style export: dynamic H x W, ``imgsz`` and ``names`` in the metadata."""
+    out = yolov8_output([(160, 120, 50, 100, 1, 0.7)], n=GRID)[:, :6]  # 2 classes: 4 + 2 rows
+    path = make_constant_model(tmp_path / "custom.onnx", out, size="S",
+                               metadata={"imgsz": "[320, 320]", "names": "{0: 'forklift', 1: 'worker'}"})
+    detector = YoloDetector(model=str(path), classes=["worker"])
+    assert (detector.input_height, detector.layout.family, detector.class_names) == (320, "yolov8", ["forklift", "worker"])
+    (found,) = run(detector)
+    assert found.class_name == "worker"
+    np.testing.assert_allclose(found.box, to_image_box(160, 120, 50, 100, 640, 480, centred=True), atol=0.5)
+    with pytest.raises(Exception, match="did you mean 'worker'"):
+        YoloDetector(model=str(path), classes=["workers"])

@@ -16,7 +16,8 @@ from dynfilter.errors import InputError
 from dynfilter.geometry import as_points, as_transform, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times", "deskew"]
+__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times",
+           "deskew", "sweep_motion"]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
@@ -26,6 +27,38 @@ MAP_OPTIONS = (
            "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)",
            min=0),
 )
+
+
+#: Options of the plausibility check of deskewing, shared by the backends that deskew.
+DESKEW_OPTIONS = (
+    Option("deskew_max_speed", float, 3.0,
+           "no deskewing when the motion since the previous scan, spread over one sweep, is faster "
+           "than this (m/s): the scans are then not consecutive sweeps (stop-and-go, skipped frames)", min=0.0),
+    Option("deskew_max_turn_rate_deg", float, 180.0, "... or turns faster than this (deg/s)", min=0.0),
+)
+
+
+def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed: float,
+                 max_turn_rate_deg: float) -> np.ndarray | None:
+    """The motion to deskew a sweep with, or None when deskewing would do harm.
+
+    Deskewing (KISS-ICP's model, used by every backend here) takes the motion since
+    the previous scan to have happened *during* this sweep. That holds for
+    consecutive sweeps of a spinning LiDAR, not for a robot that stopped to scan
+    (stop-and-go) or for skipped frames: a 4.5 m step spread over a 0.1 s sweep
+    smears the scan by metres. So the motion is refused when, spread over the
+    sweep's duration (the times' range), it is faster than a robot moves.
+    """
+    if motion is None or times is None or len(times) == 0:
+        return None
+    span = float(times.max() - times.min())
+    if span <= 0:
+        return None
+    speed = np.linalg.norm(motion[:3, 3]) / span
+    turn_rate = np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))) / span
+    if speed > max_speed or turn_rate > max_turn_rate_deg:
+        return None
+    return motion
 
 
 def check_scan(points, backend: str) -> np.ndarray:

@@ -25,7 +25,12 @@ Deskewing: GenZ deskews to normalised time 0.5 without normalising itself, so
 ``point_times`` (seconds relative to the scan's timestamp) are passed as
 ``t / (t_max - t_min) + 0.5``: points end up in the LiDAR frame at the scan's
 timestamp, and the pose is that of the timestamp. The motion used is the
-prediction's.
+prediction's, and only when it fits in one sweep (``deskew_max_speed``,
+``deskew_max_turn_rate_deg``; see ``_common.sweep_motion``).
+
+Console: GenZ's registration prints a status panel to standard output on every
+scan (only the full C++ pipeline can switch it off), so file descriptor 1 is
+pointed at /dev/null for the duration of each registration call.
 
 Map: our bounded :class:`~._common.AccumulatedMap` of the deskewed scans at GenZ's
 poses (GenZ's own map is a local registration map, cleaned beyond
@@ -34,17 +39,35 @@ poses (GenZ's own map is a local registration map, cleaned beyond
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+
 import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times
+from ._common import DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, sweep_motion
 
 __all__ = ["GenZICPBackend"]
 
 NAME = "genz-icp"
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C++ writes to file descriptor 1 (Python's own stdout is flushed first)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 class GenZICPBackend:
@@ -53,8 +76,8 @@ class GenZICPBackend:
     def __init__(self, *, voxel_size: float = 0.3, desired_num_voxelized_points: int = 2000,
                  planarity_threshold: float = 0.2, max_points_per_voxel: int = 1,
                  map_cleanup_radius: float = 30.0, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
-                 max_num_iterations: int = 100, convergence_criterion: float = 1e-4,
+                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
@@ -87,6 +110,7 @@ class GenZICPBackend:
         self.local_map = get_voxel_hash_map(config)
         self._voxel_size = voxel_size  # adapted every scan
         self._use_prior = use_prior
+        self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._last_pose = np.eye(4)
         self._last_delta = np.eye(4)
@@ -102,7 +126,11 @@ class GenZICPBackend:
         times = check_times(point_times, len(points), NAME)
         prior = check_prior(motion_prior, NAME) if self._use_prior else None
         delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
-        frame = self._preprocessor.preprocess(points.astype(np.float64), self._genz_times(times), delta)
+        # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
+        deskewed = (self.config.data.deskew and not self._first
+                    and sweep_motion(delta, times, *self._deskew_limits) is not None)
+        frame = self._preprocessor.preprocess(points.astype(np.float64),
+                                              self._genz_times(times if deskewed else None), delta)
         if len(frame) == 0:  # nothing left to register: keep the prediction
             new_pose = self._last_pose @ delta
         else:
@@ -117,9 +145,10 @@ class GenZICPBackend:
             if self._first or self.local_map.empty():
                 new_pose = initial_guess
             else:
-                new_pose = np.asarray(self._registration.align_points_to_map(
-                    points=source, voxel_map=self.local_map, initial_guess=initial_guess,
-                    max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0), dtype=np.float64)
+                with _quiet_stdout():
+                    new_pose = np.asarray(self._registration.align_points_to_map(
+                        points=source, voxel_map=self.local_map, initial_guess=initial_guess,
+                        max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0), dtype=np.float64)
                 self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
             self.local_map.update(frame_downsample, new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
@@ -150,9 +179,10 @@ def dynfilter_providers():
          Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
          Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
          Option("min_motion_th", float, 0.1, "motions smaller than this do not update the threshold, m", min=0.0),
-         Option("max_num_iterations", int, 100, "registration iteration limit", min=1),
+         Option("max_num_iterations", int, 30,
+                "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)", min=1),
          Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
          Option("num_threads", int, 1, "threads (0: automatic)", min=0),
          Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"))
-        + MAP_OPTIONS,
+        + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

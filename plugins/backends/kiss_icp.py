@@ -25,6 +25,10 @@ Per-point times
     middle of the sweep) along the same motion model, so that it is the pose of the
     scan's timestamp as for every other backend. Without times (or with
     ``deskew = false``) nothing is deskewed and the pose is returned as registered.
+    Nor is a scan deskewed when the motion since the previous scan is too fast to
+    have happened during one sweep (``deskew_max_speed``, ``deskew_max_turn_rate_deg``):
+    KISS-ICP's model assumes consecutive sweeps, and a stop-and-go robot's 4.5 m step
+    spread over a 0.1 s sweep would smear the scan by metres.
 
 Map
     KISS-ICP's local map only keeps points within ``max_range`` of the robot (it is
@@ -44,7 +48,7 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times
+from ._common import DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, sweep_motion
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -67,7 +71,7 @@ class KissICPBackend:
     """KISS-ICP scan-to-local-map odometry, with the wheel odometry as its prediction."""
 
     def __init__(self, *, voxel_size: float = 0.25, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
@@ -98,6 +102,7 @@ class KissICPBackend:
         self._registration = get_registration(config)
         self.local_map = get_voxel_hash_map(config)
         self._use_prior = use_prior
+        self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map_source = map_source
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._last_pose = np.eye(4)
@@ -110,8 +115,11 @@ class KissICPBackend:
         prior = check_prior(motion_prior, NAME) if self._use_prior else None
         # The first scan defines the map frame: no motion since "before".
         delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
+        # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
+        deskewed = (self.config.data.deskew and not self._first
+                    and sweep_motion(delta, times, *self._deskew_limits) is not None)
         frame = self._preprocessor.preprocess(points.astype(np.float64),
-                                              np.empty(0) if times is None else times, delta)
+                                              times if deskewed else np.empty(0), delta)
         voxel_size = self.config.mapping.voxel_size
         frame_downsample = self._voxel_down_sample(frame, voxel_size * 0.5)
         source = self._voxel_down_sample(frame_downsample, voxel_size * 1.5)
@@ -130,7 +138,7 @@ class KissICPBackend:
         self._first = False
         if self._map_source == "accumulated":
             self._map.add(frame.astype(np.float32), self._last_pose)
-        if times is not None and self.config.data.deskew and len(times) and times.max() > times.min():
+        if deskewed:
             # Back from the end of the sweep to the scan's timestamp (t = 0).
             fraction = (0.0 - times.min()) / (times.max() - times.min())
             return self._last_pose @ interpolate_motion(delta, fraction - 1.0)
@@ -165,5 +173,5 @@ def dynfilter_providers():
          Option("map_source", str, "accumulated",
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
                 choices=("accumulated", "local")))
-        + MAP_OPTIONS,
+        + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

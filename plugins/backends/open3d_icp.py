@@ -42,7 +42,8 @@ from dynfilter.errors import UserError
 from dynfilter.geometry import invert, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, deskew
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
+                      deskew, sweep_motion)
 
 __all__ = ["Open3DBackend"]
 
@@ -82,7 +83,8 @@ class Open3DBackend:
                  max_range: float = 30.0, min_range: float = 0.3,
                  loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
                  loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
-                 loop_voxel_size: float = 0.1, deskew: bool = True,
+                 loop_voxel_size: float = 0.1, deskew: bool = True, deskew_max_speed: float = 3.0,
+                 deskew_max_turn_rate_deg: float = 180.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         self.method = method
         self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
@@ -101,6 +103,7 @@ class Open3DBackend:
         self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
         self.map_voxel_size = map_voxel_size
         self.deskew = deskew
+        self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._map_stale = False
         self._local = np.empty((0, 3), dtype=np.float32)  # map frame
@@ -122,8 +125,10 @@ class Open3DBackend:
             return reg.TransformationEstimationForGeneralizedICP()
         return reg.TransformationEstimationPointToPlane()
 
-    def _prepare(self, points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+    def _prepare(self, points: np.ndarray, voxel: float, target: bool = True) -> o3d.geometry.PointCloud:
         cloud = _cloud(points).voxel_down_sample(voxel)
+        if self.method != "gicp" and not target:
+            return cloud  # point to plane needs the target's normals only
         if self.method == "gicp":
             # A single scan's neighbourhoods are LiDAR rings (lines); GICP needs them
             # wide enough to span several rings or its plane model slides along them.
@@ -156,7 +161,7 @@ class Open3DBackend:
         criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                               max_iteration=self.max_iterations)
         for voxel, target in zip(self.voxel_sizes, self._targets(guess)):
-            source = self._prepare(points, voxel)
+            source = self._prepare(points, voxel, target=False)
             if len(source.points) < 10 or len(target.points) < 10:
                 continue
             distance = self.correspondence_factor * voxel
@@ -261,8 +266,11 @@ class Open3DBackend:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
         times = check_times(point_times, len(points), NAME)
-        if self.deskew and times is not None and self._pose is not None:
-            points = deskew(points, times, prior if prior is not None else self._last_motion)
+        if self.deskew and self._pose is not None:
+            motion = sweep_motion(prior if prior is not None else self._last_motion, times,
+                                  self.deskew_max_speed, self.deskew_max_turn_rate_deg)
+            if motion is not None:
+                points = deskew(points, times, motion)
         distance = np.linalg.norm(points, axis=1)
         points = points[(distance >= self.min_range) & (distance <= self.max_range)]
         if self._pose is None:
@@ -324,5 +332,5 @@ def dynfilter_providers():
          Option("loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0),
          Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
          Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
-        + MAP_OPTIONS,
+        + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

@@ -28,7 +28,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, deskew
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
+                      deskew, sweep_motion)
 
 __all__ = ["SmallGICPBackend"]
 
@@ -42,7 +43,8 @@ class SmallGICPBackend:
                  voxel_resolution: float = 0.5, max_correspondence_distance: float = 1.0,
                  num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
                  min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
-                 num_threads: int = 1, min_inliers: int = 50, deskew: bool = True,
+                 num_threads: int = 1, min_inliers: int = 50, deskew: bool = True, deskew_max_speed: float = 3.0,
+                 deskew_max_turn_rate_deg: float = 180.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             import small_gicp
@@ -59,6 +61,7 @@ class SmallGICPBackend:
         self.num_threads = num_threads
         self.min_inliers = min_inliers
         self.deskew = deskew
+        self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
         if method == "vgicp":
             self._target = small_gicp.GaussianVoxelMap(voxel_resolution)
         else:
@@ -85,8 +88,11 @@ class SmallGICPBackend:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
         times = check_times(point_times, len(points), NAME)
-        if self.deskew and times is not None and self._pose is not None:
-            points = deskew(points, times, prior if prior is not None else self._last_motion)
+        if self.deskew and self._pose is not None:
+            motion = sweep_motion(prior if prior is not None else self._last_motion, times,
+                                  self.deskew_max_speed, self.deskew_max_turn_rate_deg)
+            if motion is not None:
+                points = deskew(points, times, motion)
         distance = np.linalg.norm(points, axis=1)
         in_range = points[(distance >= self.min_range) & (distance <= self.max_range)]
         source = None
@@ -132,5 +138,5 @@ def dynfilter_providers():
          Option("num_threads", int, 1, "threads", min=1),
          Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
          Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
-        + MAP_OPTIONS,
+        + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

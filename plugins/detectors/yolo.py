@@ -106,7 +106,7 @@ class YoloDetector:
         model_input = self.session.get_inputs()[0]
         self.input_name = model_input.name
         self.input_height, self.input_width, self.batch_size = _input_geometry(
-            self.model_path, model_input.shape, int(input_size))
+            self.model_path, model_input.shape, int(input_size), _metadata_image_size(self.session))
         output = _detection_output(self.session, self.model_path)
         self.output_name = output.name
         names = _metadata_class_names(self.session)
@@ -259,8 +259,12 @@ def _usable_providers(requested: list[str], ort) -> list[str]:
     return usable
 
 
-def _input_geometry(path: Path, shape, input_size: int) -> tuple[int, int, int | None]:
-    """Model input height, width and batch size (None: dynamic batch)."""
+def _input_geometry(path: Path, shape, input_size: int, trained_size: int = 0) -> tuple[int, int, int | None]:
+    """Model input height, width and batch size (None: dynamic batch).
+
+    A dynamic input gets ``input_size``, else the size the model was trained at
+    (``trained_size``, from metadata), else :data:`DEFAULT_DYNAMIC_SIZE`.
+    """
     if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
         raise InputError(f"model {path}: expected an image input of shape 1x3xHxW, found {list(shape)}")
 
@@ -273,7 +277,7 @@ def _input_geometry(path: Path, shape, input_size: int) -> tuple[int, int, int |
             raise UserError(f"detector yolo: model {path} has a fixed {height}x{width} input; "
                             f"input_size = {input_size} cannot be used (set it to 0)")
     else:
-        height = width = input_size or DEFAULT_DYNAMIC_SIZE
+        height = width = input_size or trained_size or DEFAULT_DYNAMIC_SIZE
     return height, width, batch
 
 
@@ -298,6 +302,18 @@ def _metadata_class_names(session) -> list[str] | None:
     if isinstance(names, dict):
         return [str(names[k]) for k in sorted(names)]
     return [str(n) for n in names] if isinstance(names, (list, tuple)) else None
+
+
+def _metadata_image_size(session) -> int:
+    """The training size of an Ultralytics export (``imgsz`` metadata, e.g. ``[640, 640]``), else 0."""
+    text = session.get_modelmeta().custom_metadata_map.get("imgsz")
+    try:
+        size = ast.literal_eval(text) if text else 0
+    except (ValueError, SyntaxError):
+        return 0
+    if isinstance(size, (list, tuple)) and size:
+        size = size[0]
+    return int(size) if isinstance(size, int) and size > 0 else 0
 
 
 def _class_names(names: list[str] | None, num_classes: int) -> list[str]:

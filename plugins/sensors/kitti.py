@@ -9,7 +9,9 @@ Layouts recognised under ``path``:
   optional ``label_2/NNNNNN.txt``, ``times.txt``, ``poses.txt``, ``odometry.txt``;
 * raw: ``velodyne_points/data/*.bin``, ``image_02/data/*.png``, ``calib.txt`` (or the
   raw ``calib_cam_to_cam.txt`` + ``calib_velo_to_cam.txt``, here or one folder up),
-  optional ``velodyne_points/timestamps.txt``.
+  optional ``velodyne_points/timestamps.txt``;
+* tracking (with ``sequence = "SSSS"``): ``velodyne/SSSS/``, ``image_02/SSSS/``,
+  ``calib/SSSS.txt``, ``label_02/SSSS.txt`` (instance id = track id + 1, stable over frames).
 
 ``poses.txt`` and ``odometry.txt`` follow the KITTI odometry convention (camera 0 in
 camera 0 of the first frame); they become ``T_map_lidar`` ground truth and the
@@ -46,6 +48,7 @@ from .kitti_formats import (
     read_poses,
     read_raw_timestamps,
     read_times,
+    read_tracking_labels,
     read_velodyne_bin,
 )
 
@@ -69,7 +72,8 @@ class KittiLayout:
     raw_timestamps: Path | None
     poses: Path | None
     odometry: Path | None
-    style: str  # "object" or "raw"
+    style: str  # "object", "raw" or "tracking"
+    tracking_labels: Path | None = None
 
 
 def _optional_dir(path: Path) -> Path | None:
@@ -80,9 +84,24 @@ def _optional_file(path: Path) -> Path | None:
     return path if path.is_file() else None
 
 
-def find_layout(root: Path) -> KittiLayout | None:
-    """The layout of a KITTI folder, or None when ``root`` is not one (no scans folder)."""
+def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:
+    """The layout of a KITTI folder, or None when ``root`` is not one (no scans folder).
+
+    With ``sequence`` (e.g. ``"0016"``), the tracking layout: ``velodyne/SSSS/``,
+    ``image_02/SSSS/``, ``calib/SSSS.txt``, ``label_02/SSSS.txt``.
+    """
     root = Path(root)
+    if sequence:
+        if not (root / "velodyne" / sequence).is_dir():
+            return None
+        return KittiLayout(
+            root=root, scans=root / "velodyne" / sequence, images=_optional_dir(root / "image_02" / sequence),
+            depth=_optional_dir(root / "depth_02" / sequence), labels=None,
+            calib_file=_optional_file(root / "calib" / f"{sequence}.txt"), calib_folder=None,
+            times=_optional_file(root / "times" / f"{sequence}.txt"), raw_timestamps=None,
+            poses=_optional_file(root / "poses" / f"{sequence}.txt"),
+            odometry=_optional_file(root / "odometry" / f"{sequence}.txt"), style="tracking",
+            tracking_labels=_optional_file(root / "label_02" / f"{sequence}.txt"))
     if (root / "velodyne").is_dir():
         return KittiLayout(
             root=root, scans=root / "velodyne", images=_optional_dir(root / "image_2"),
@@ -145,11 +164,14 @@ class KittiSensor:
     def __init__(self, *, path: Path, camera_name: str = "front", frame_period: float = 0.1,
                  images: bool = True, depth_scale: float = 0.001,
                  person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
-                 on_corrupt_frame: str = "skip"):
+                 on_corrupt_frame: str = "skip", sequence: str = ""):
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
-        layout = find_layout(root)
+        layout = find_layout(root, sequence)
+        if layout is None and sequence:
+            raise InputError(f"{root}: no LiDAR scans for sequence {sequence!r}: expected velodyne/{sequence}/"
+                             f"NNNNNN.bin (found: {', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})")
         if layout is None:
             raise InputError(f"{root}: not a KITTI folder with LiDAR scans: expected velodyne/NNNNNN.bin or "
                              f"velodyne_points/data/*.bin (found: "
@@ -179,6 +201,8 @@ class KittiSensor:
         T_cam0_velo = self.calibrations[0].T_cam0_velo
         self.poses = self._read_pose_file(layout.poses, T_cam0_velo)
         self.odometry = self._read_pose_file(layout.odometry, T_cam0_velo)
+        # Tracking labels: one file for the sequence, track ids stable across frames.
+        self.tracking_labels = None if layout.tracking_labels is None else read_tracking_labels(layout.tracking_labels)
 
     # -- construction-time checks: everything that would fail for every frame fails here ------
 
@@ -287,17 +311,25 @@ class KittiSensor:
     def _ground_truth(self, index: int, stem: str, points: np.ndarray, calibration: KittiCalibration,
                       cameras: list[CameraView]) -> GroundTruth | None:
         labels_path = None if self.layout.labels is None else self.layout.labels / f"{stem}.txt"
+        has_labels = (labels_path is not None and labels_path.is_file()) or self.tracking_labels is not None
         pose = None if self.poses is None else self.poses[index].copy()
-        if pose is None and (labels_path is None or not labels_path.is_file()):
+        if pose is None and not has_labels:
             return None
         truth = GroundTruth(pose=pose)
-        if labels_path is None or not labels_path.is_file():
+        if not has_labels:
             return truth
-        people = [label for label in read_object_labels(labels_path) if label.is_person(self.person_classes)]
+        if self.tracking_labels is not None:
+            labels = self.tracking_labels.get(int(stem), [])
+        else:
+            labels = read_object_labels(labels_path)
+        people = [label for label in labels if label.is_person(self.person_classes)]
+        # Instance ids: the track id + 1 for tracking labels (stable over frames), else the label's rank.
+        numbered = [((label.track_id + 1) if label.track_id is not None and label.track_id >= 0 else rank, label)
+                    for rank, label in enumerate(people, start=1)]
         ids = np.full(len(points), STATIC_ID, dtype=np.int32)
         points_rect = transform_points(calibration.T_cam0_velo, points)
         detections: list[Detection] = []
-        for instance_id, label in enumerate(people, start=1):
+        for instance_id, label in numbered:
             truth.instance_classes[instance_id] = "person"
             if label.has_valid_box_3d:
                 # A point in two overlapping boxes keeps the first box's id.
@@ -339,5 +371,7 @@ def dynfilter_providers():
          Option("person_classes", list[str], list(PERSON_CLASSES),
                 "label classes that are people (case-insensitive)"),
          Option("on_corrupt_frame", str, "skip", "a corrupt frame mid-sequence: skip it (logged) or stop",
-                choices=("skip", "error"))),
+                choices=("skip", "error")),
+         Option("sequence", str, "", "tracking layout: the sequence (e.g. \"0016\") under velodyne/, image_02/, "
+                "calib/, label_02/")),
         open_path=open_kitti_path)]

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import time
 from pathlib import Path
 from typing import Iterator
 
@@ -36,7 +35,8 @@ from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
 from .realsense_recording import import_pyrealsense2, is_realsense_recording
 
-__all__ = ["L515Sensor", "T_LIDAR_CAMERA_AXES", "open_l515_path"]
+__all__ = ["L515Sensor", "L515Recording", "open_l515", "recording_frame_count", "T_LIDAR_CAMERA_AXES",
+           "open_l515_path"]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -82,26 +82,6 @@ class L515Sensor:
         self.T_camera_lidar = invert(T_LIDAR_CAMERA_AXES)
         self.depth_scale: float | None = None
         self.intrinsics: CameraIntrinsics | None = None
-        self._count = self._recording_frame_count() if self.path is not None else None
-
-    # -- recordings -----------------------------------------------------------------------------
-
-    def _recording_frame_count(self) -> int | None:
-        """Depth frames in a ``.db3`` recording (counted in its sqlite index), None if unknown."""
-        if self.path.suffix.lower() != ".db3":
-            return None
-        import sqlite3
-
-        with sqlite3.connect(f"file:{self.path}?mode=ro", uri=True) as connection:
-            rows = connection.execute(
-                "SELECT t.name, COUNT(*) FROM messages m JOIN topics t ON m.topic_id = t.id "
-                "WHERE t.name LIKE '/device_0/sensor_%/Depth_0/image/data%' GROUP BY t.name").fetchall()
-        return int(rows[0][1]) if len(rows) == 1 else None
-
-    def __len__(self) -> int:
-        if self._count is None:
-            raise TypeError("the frame count of a live camera (or a .bag recording) is not known")
-        return self._count if not self.max_frames else min(self._count, self.max_frames)
 
     def frames(self) -> Iterator[Frame]:
         source = self._playback_framesets() if self.path is not None else self._live_framesets()
@@ -289,6 +269,40 @@ class L515Sensor:
         return transform_points(T_LIDAR_CAMERA_AXES, points_camera)
 
 
+class L515Recording(L515Sensor):
+    """An L515 recording whose frame count is known (a ``.db3``): the same sensor with ``__len__``."""
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        self.frame_count = recording_frame_count(self.path)
+
+    def __len__(self) -> int:
+        return self.frame_count if not self.max_frames else min(self.frame_count, self.max_frames)
+
+
+def recording_frame_count(path: Path | None) -> int | None:
+    """Depth frames in a ``.db3`` recording (counted in its sqlite index), None if unknown."""
+    if path in (None, "") or Path(path).suffix.lower() != ".db3" or not Path(path).is_file():
+        return None
+    import sqlite3
+
+    try:
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as connection:
+            rows = connection.execute(
+                "SELECT t.name, COUNT(*) FROM messages m JOIN topics t ON m.topic_id = t.id "
+                "WHERE t.name LIKE '/device_0/sensor_%/Depth_0/image/data%' GROUP BY t.name").fetchall()
+    except sqlite3.Error:
+        return None
+    return int(rows[0][1]) if len(rows) == 1 else None
+
+
+def open_l515(**options) -> L515Sensor:
+    """The provider's factory: an :class:`L515Recording` (with ``__len__``) when the count is known."""
+    if recording_frame_count(options.get("path")) is not None:
+        return L515Recording(**options)
+    return L515Sensor(**options)
+
+
 def open_l515_path(path: Path) -> dict | None:
     """``{"path": ...}`` for a RealSense recording (``.db3``/``.bag``), otherwise None."""
     return {"path": str(path)} if is_realsense_recording(Path(path)) else None
@@ -297,7 +311,7 @@ def open_l515_path(path: Path) -> dict | None:
 @hookimpl
 def dynfilter_providers():
     return [Provider(
-        "sensor", "l515", L515Sensor,
+        "sensor", "l515", open_l515,
         "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; depth is the point cloud",
         (Option("path", Path, None, "a RealSense recording (.db3, or an older .bag) to play back; unset = live",
                 must_exist=True),

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -49,7 +50,7 @@ from dynfilter.types import CameraView, Frame
 from .rosbag import transform_from_xyz_rpy
 from .tum_rgbd import interpolate_pose, read_trajectory
 
-__all__ = ["RigSensor", "WheelOdometry", "build_sub_sensor"]
+__all__ = ["RigSensor", "CountedRigSensor", "RigCamera", "WheelOdometry", "open_rig", "build_sub_sensor"]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -200,34 +201,29 @@ class _CameraSource:
         return result
 
 
-class RigSensor:
-    """A LiDAR, cameras and odometry in one frame stream (see the module docstring)."""
+@dataclass
+class RigCamera:
+    """One camera of a rig: its sensor, its extrinsics to the rig's LiDAR and its clock offset."""
 
-    def __init__(self, *, lidar: dict, cameras: list[dict] = (), odometry: dict | None = None,
-                 base_dir: Path | None = None, pair_tolerance: float = 0.05):
-        self.base_dir = Path(base_dir) if base_dir not in (None, "") else Path.cwd()
-        if not lidar:
-            raise ConfigError("missing table [sensor.lidar] (the sensor whose frames give the points)",
-                              table="sensor", key="lidar")
-        self.lidar = build_sub_sensor(lidar, table=_table("lidar"), base_dir=self.base_dir)
-        self.lidar_offset = _offset(lidar, _table("lidar"))
-        self.camera_specs = []
-        for number, values in enumerate(cameras or ()):
-            table = f"sensor.cameras[{number}]"
-            sensor = build_sub_sensor(values, table=table, base_dir=self.base_dir)
-            T_camera_lidar = _extrinsics(values, table)
-            if T_camera_lidar is None:
-                raise ConfigError("a rig camera needs its extrinsics to the LiDAR: camera_xyz_rpy = [x, y, z, "
-                                  "roll, pitch, yaw] or T_camera_lidar = [16 numbers]", table=table,
-                                  key="camera_xyz_rpy")
-            self.camera_specs.append((sensor, table, T_camera_lidar, _offset(values, table)))
-        self.odometry = None
-        if odometry:
-            if not isinstance(odometry, dict):
-                raise ConfigError("expected a table", table=_table("odometry"))
-            options = validate_options(_ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"),
-                                       base_dir=self.base_dir)
-            self.odometry = WheelOdometry(**options)
+    sensor: object
+    T_camera_lidar: np.ndarray
+    time_offset: float = 0.0
+    label: str = "camera"
+
+
+class RigSensor:
+    """A LiDAR, cameras and odometry in one frame stream (see the module docstring).
+
+    Built from sensor objects (``open_rig`` builds them from a config); frames are the
+    LiDAR's, with each camera's nearest frame and the odometry at the scan's time.
+    """
+
+    def __init__(self, *, lidar, cameras: list[RigCamera] = (), odometry: WheelOdometry | None = None,
+                 lidar_time_offset: float = 0.0, pair_tolerance: float = 0.05):
+        self.lidar = lidar
+        self.cameras = list(cameras)
+        self.odometry = odometry
+        self.lidar_offset = float(lidar_time_offset)
         self.pair_tolerance = float(pair_tolerance)
 
     @property
@@ -235,11 +231,9 @@ class RigSensor:
         """Corrupt LiDAR frames the LiDAR sensor skipped."""
         return getattr(self.lidar, "skipped", [])
 
-    def __len__(self) -> int:
-        return len(self.lidar)
-
     def frames(self) -> Iterator[Frame]:
-        sources = [_CameraSource(*spec) for spec in self.camera_specs]
+        sources = [_CameraSource(camera.sensor, camera.label, camera.T_camera_lidar, camera.time_offset)
+                   for camera in self.cameras]
         for scan in self.lidar.frames():
             t = scan.timestamp + self.lidar_offset
             frame = Frame(index=scan.index, timestamp=t, points=scan.points, cameras=list(scan.cameras),
@@ -258,16 +252,53 @@ class RigSensor:
             yield frame
 
     def close(self) -> None:
-        for sensor in [self.lidar] + [spec[0] for spec in self.camera_specs]:
+        for sensor in [self.lidar] + [camera.sensor for camera in self.cameras]:
             close = getattr(sensor, "close", None)
             if close is not None:
                 close()
 
 
+class CountedRigSensor(RigSensor):
+    """A rig whose LiDAR knows its frame count: the same sensor with ``__len__``."""
+
+    def __len__(self) -> int:
+        return len(self.lidar)
+
+
+def open_rig(*, lidar: dict, cameras: list[dict] = (), odometry: dict | None = None,
+             base_dir: Path | None = None, pair_tolerance: float = 0.05) -> RigSensor:
+    """The provider's factory: build the parts from their sub-tables, validated like ``[sensor]`` tables."""
+    base_dir = Path(base_dir) if base_dir not in (None, "") else Path.cwd()
+    if not lidar:
+        raise ConfigError("missing table [sensor.lidar] (the sensor whose frames give the points)",
+                          table="sensor", key="lidar")
+    lidar_sensor = build_sub_sensor(lidar, table=_table("lidar"), base_dir=base_dir)
+    rig_cameras = []
+    for number, values in enumerate(cameras or ()):
+        table = f"sensor.cameras[{number}]"
+        sensor = build_sub_sensor(values, table=table, base_dir=base_dir)
+        T_camera_lidar = _extrinsics(values, table)
+        if T_camera_lidar is None:
+            raise ConfigError("a rig camera needs its extrinsics to the LiDAR: camera_xyz_rpy = [x, y, z, "
+                              "roll, pitch, yaw] or T_camera_lidar = [16 numbers]", table=table,
+                              key="camera_xyz_rpy")
+        rig_cameras.append(RigCamera(sensor, T_camera_lidar, _offset(values, table), table))
+    wheel_odometry = None
+    if odometry:
+        if not isinstance(odometry, dict):
+            raise ConfigError("expected a table", table=_table("odometry"))
+        options = validate_options(_ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"),
+                                   base_dir=base_dir)
+        wheel_odometry = WheelOdometry(**options)
+    kind = CountedRigSensor if hasattr(lidar_sensor, "__len__") else RigSensor
+    return kind(lidar=lidar_sensor, cameras=rig_cameras, odometry=wheel_odometry,
+                lidar_time_offset=_offset(lidar, _table("lidar")), pair_tolerance=pair_tolerance)
+
+
 @hookimpl
 def dynfilter_providers():
     return [Provider(
-        "sensor", "rig", RigSensor,
+        "sensor", "rig", open_rig,
         "a LiDAR + cameras + wheel odometry from other sensors, with extrinsics and time pairing "
         "(the paper's VLP-16 + L515 robot)",
         (Option("lidar", dict, {}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True),

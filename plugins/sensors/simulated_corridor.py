@@ -136,11 +136,11 @@ class SimulatedCorridor:
         scan = self.lidar.scan(self.scene, lidar_dynamic, column_poses, self.lidar_height, rng)
         views = []
         camera_time = time - self.camera_time_offset
-        camera_dynamic = lidar_dynamic if camera_time == time else DynamicScene(snapshot(self.actors, camera_time))
+        camera_dynamic = lidar_dynamic if camera_time == time or not self.render_images else \
+            DynamicScene(snapshot(self.actors, camera_time))
         T_world_lidar_camera_time = self._world_lidar(camera_time)
-        for camera in self.cameras:
-            render = camera.render(self.scene, camera_dynamic, T_world_lidar_camera_time, rng,
-                                   colour=self.render_images)
+        for camera in (self.cameras if self.render_images else ()):
+            render = camera.render(self.scene, camera_dynamic, T_world_lidar_camera_time, rng)
             views.append(CameraView(camera.name, render.image, camera.intrinsics, camera.T_camera_lidar.copy(),
                                     camera_time, depth=render.depth, gt_instance_ids=render.instance))
         truth = GroundTruth(pose=self.pose_at(time), point_instance_ids=scan.instance.astype(np.int32),
@@ -166,7 +166,7 @@ def dynfilter_providers():
         Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
         Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
         Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
-        Option("render_images", bool, True, "render colour images (false: black images, faster LiDAR-only runs)"),
+        Option("render_images", bool, True, "render the camera views (false: LiDAR-only frames, no cameras; fast)"),
         Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
         Option("camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg",
                min=10.0, max=170.0),

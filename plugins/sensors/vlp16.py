@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Iterator
@@ -47,27 +48,49 @@ def _velodyne_decoder():
     return velodyne_decoder
 
 
+def _pcap_reader(path: Path, handle):
+    """A dpkt reader for a classic pcap or a pcapng capture."""
+    import dpkt
+
+    try:
+        return dpkt.pcap.Reader(handle)
+    except (ValueError, dpkt.dpkt.NeedData):
+        handle.seek(0)
+    try:
+        return dpkt.pcapng.Reader(handle)
+    except (ValueError, dpkt.dpkt.NeedData, dpkt.dpkt.UnpackError) as error:
+        raise InputError(f"{path}: not a pcap capture (neither pcap nor pcapng: {error})") from error
+
+
 def iter_pcap_payloads(path: Path) -> Iterator[tuple[float, bytes]]:
-    """``(capture time s, UDP payload)`` of every packet in a pcap, via dpkt."""
+    """``(capture time s, UDP payload)`` of every UDP packet in a pcap/pcapng, via dpkt.
+
+    Link layers: Ethernet (what Wireshark on the LiDAR's interface writes), Linux cooked
+    capture (``tcpdump -i any``) and raw IP.
+    """
     import dpkt
 
     path = Path(path)
     with path.open("rb") as handle:
-        try:
-            reader = dpkt.pcap.Reader(handle)
-        except (ValueError, dpkt.dpkt.NeedData) as error:
-            raise InputError(f"{path}: not a pcap capture ({error})") from error
+        reader = _pcap_reader(path, handle)
+        link = reader.datalink()
+        decode = {dpkt.pcap.DLT_EN10MB: dpkt.ethernet.Ethernet, dpkt.pcap.DLT_LINUX_SLL: dpkt.sll.SLL,
+                  dpkt.pcap.DLT_RAW: dpkt.ip.IP, 101: dpkt.ip.IP}.get(link)
+        if decode is None:
+            raise InputError(f"{path}: unsupported pcap link type {link} (expected Ethernet, Linux cooked "
+                             f"capture or raw IP)")
         try:
             for stamp, buffer in reader:
                 try:
-                    layer = dpkt.ethernet.Ethernet(buffer)
-                except dpkt.dpkt.UnpackError:
+                    layer = decode(buffer)
+                except (dpkt.dpkt.UnpackError, dpkt.dpkt.NeedData):
                     continue
-                # Innermost layer: Ethernet -> IP -> UDP -> Velodyne payload.
-                while hasattr(layer, "data") and not isinstance(layer, (bytes, bytearray)):
+                # Innermost layer: [link ->] IP -> UDP -> Velodyne payload.
+                while not isinstance(layer, (bytes, bytearray)) and hasattr(layer, "data"):
+                    if isinstance(layer, dpkt.udp.UDP):
+                        yield float(stamp), bytes(layer.data)
+                        break
                     layer = layer.data
-                if isinstance(layer, (bytes, bytearray)):
-                    yield float(stamp), bytes(layer)
         except dpkt.dpkt.NeedData:
             log.warning("vlp16: %s ends in a truncated packet; stopping there", path)
 
@@ -123,6 +146,8 @@ class VLP16Sensor:
         self.packets_received = 0
         self.packets_lost = 0
         self._socket: socket.socket | None = None
+        #: Set once the live reader listens on its port (for senders that must not start earlier).
+        self.listening = threading.Event()
 
     def _config(self):
         config = self.vd.Config(model=self.vd.Model.VLP16, timestamp_first_packet=True)
@@ -149,6 +174,7 @@ class VLP16Sensor:
                 raise UserError(f"vlp16: cannot listen on {self.address}:{self.port} ({error})") from error
             # Short receive timeouts so the idle limit is checked often; every wait is bounded.
             sock.settimeout(min(0.25, max(self.idle_timeout, 0.01)))
+            self.listening.set()
             started = last = time.monotonic()
             received_any = False
             while True:
@@ -172,6 +198,7 @@ class VLP16Sensor:
         finally:
             sock.close()
             self._socket = None
+            self.listening.clear()
 
     # -- the Sensor interface -------------------------------------------------------------------
 

@@ -101,11 +101,15 @@ def _print_run(summary: dict) -> None:
 @main.command()
 @click.option("--kind", type=click.Choice(["sensor", "detector", "removal", "backend"]), help="Only this kind.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def plugins(kind, as_json):
+@click.option("--markdown", is_flag=True, help="A Markdown options reference (as in the README).")
+def plugins(kind, as_json, markdown):
     """List every provider: kind, name, distribution, version, description and options."""
     from .plugins import load_registry
 
     entries = [e for e in load_registry().all() if kind is None or e.kind == kind]
+    if markdown:
+        click.echo(_markdown_reference(entries))
+        return
     if as_json:
         click.echo(json.dumps([{
             "kind": e.kind, "name": e.name, "distribution": e.distribution, "version": e.version,
@@ -121,6 +125,27 @@ def plugins(kind, as_json):
 
 def _plain(value):
     return str(value) if isinstance(value, Path) else value
+
+
+def _markdown_reference(entries) -> str:
+    from .config import CORE_TABLES, _removal_stage_tables
+
+    def table(options) -> list[str]:
+        rows = ["| key | type | default | meaning |", "|---|---|---|---|"]
+        for o in options:
+            default = "(required)" if o.required else f"`{_plain(o.default)!r}`"
+            choices = f" One of {', '.join(f'`{c}`' for c in o.choices)}." if o.choices else ""
+            rows.append(f"| `{o.name}` | {o.type_name} | {default} | {o.help}.{choices} |".replace("..", "."))
+        return rows
+
+    lines = []
+    for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in _removal_stage_tables().items())]:
+        lines += [f"#### `[{name}]`", "", *table(options), ""]
+    for e in entries:
+        lines += [f"#### {e.kind} `{e.name}` ({e.distribution} {e.version})", "", e.provider.description + ".", ""]
+        if e.provider.options:
+            lines += [*table(e.provider.options), ""]
+    return "\n".join(lines)
 
 
 @main.command("eval")

@@ -64,15 +64,23 @@ def _removal_stage_tables() -> dict[str, tuple[Option, ...]]:
     tables: dict[str, tuple[Option, ...]] = {}
     try:
         from .removal.tracking import TRACKING_OPTIONS
-        tables["tracking"] = (Option("enabled", bool, False, "follow detected objects as LiDAR tracks out of the camera's view"),) + tuple(TRACKING_OPTIONS)
+        tables["tracking"] = _with_enabled(TRACKING_OPTIONS, "follow detected objects as LiDAR tracks out of the camera's view")
     except ImportError:
         pass
     try:
         from .removal.moving_objects import MOVING_OPTIONS
-        tables["moving"] = (Option("enabled", bool, False, "remove moving LiDAR clusters that no camera saw"),) + tuple(MOVING_OPTIONS)
+        tables["moving"] = _with_enabled(MOVING_OPTIONS, "remove moving LiDAR clusters that no camera saw")
     except ImportError:
         pass
     return tables
+
+
+def _with_enabled(options, help_text: str) -> tuple[Option, ...]:
+    """A sub-stage's options, led by the ``enabled`` switch (declared here unless the stage has one)."""
+    options = tuple(options)
+    if any(option.name == "enabled" for option in options):
+        return options
+    return (Option("enabled", bool, False, help_text),) + options
 
 
 CORE_TABLES: dict[str, tuple[Option, ...]] = {

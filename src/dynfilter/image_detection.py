@@ -2,7 +2,7 @@
 
 Each image becomes a one-camera :class:`~dynfilter.types.Frame` (camera ``"image"``,
 no LiDAR points, nominal intrinsics from the image size), so every detector plugin
-works unchanged. Results are rows ``file, camera, class, score, x1, y1, x2, y2``
+works unchanged. Results are rows ``{file, camera, class, score, box: [x1, y1, x2, y2]}``
 (box in the image's pixels), optionally written as JSON and drawn on PNG copies.
 """
 
@@ -71,14 +71,16 @@ def _expand(image_paths: Iterable[str | Path]) -> list[Path]:
 
 
 def _row(path: Path, detection: Detection) -> dict:
-    x1, y1, x2, y2 = (round(float(v), 2) for v in detection.box)
     return {"file": str(path), "camera": detection.camera, "class": detection.class_name,
-            "score": round(float(detection.score), 4), "x1": x1, "y1": y1, "x2": x2, "y2": y2}
+            "score": round(float(detection.score), 4),
+            "box": [round(float(v), 2) for v in detection.box]}
 
 
 def detect_images(detector: Detector, image_paths: Iterable[str | Path], json_out: str | Path | None = None,
                   draw_dir: str | Path | None = None) -> list[dict]:
-    """Run ``detector`` on image files; one row per detection (box in the image's pixels).
+    """Run ``detector`` on image files; one row ``{file, camera, class, score, box}`` per detection.
+
+    ``box`` is ``[x1, y1, x2, y2]`` in the image's pixels.
 
     ``json_out`` gets ``{"images": [{file, width, height, detections}], "detections": rows}``;
     ``draw_dir`` gets one PNG per image with the boxes drawn (``<name>.png``).
@@ -134,8 +136,8 @@ def draw_detections(image: np.ndarray, detections: list[Detection], out_path: st
 def format_table(rows: list[dict]) -> str:
     """The rows as an aligned text table (for the CLI to print)."""
     header = ("file", "class", "score", "x1", "y1", "x2", "y2")
-    lines = [[Path(r["file"]).name, r["class"], f"{r['score']:.3f}",
-              *(f"{r[k]:.1f}" for k in ("x1", "y1", "x2", "y2"))] for r in rows]
+    lines = [[Path(r["file"]).name, r["class"], f"{r['score']:.3f}", *(f"{v:.1f}" for v in r["box"])]
+             for r in rows]
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h)
               for i, h in enumerate(header)]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]

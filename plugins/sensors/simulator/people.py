@@ -56,11 +56,13 @@ def _numpy(mesh: o3d.geometry.TriangleMesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cylinder(radius: float, z0: float, z1: float, resolution: int = 14,
-              scale=(1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+              scale=(1.0, 1.0), taper=(1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A closed cylinder along z from ``z0`` to ``z1``; ``taper`` scales its radius at the two ends."""
     vertices, triangles = _numpy(o3d.geometry.TriangleMesh.create_cylinder(radius, z1 - z0, resolution, 1))
     vertices[:, 2] += (z0 + z1) / 2
-    vertices[:, 0] *= scale[0]
-    vertices[:, 1] *= scale[1]
+    factor = np.interp(vertices[:, 2], [z0, z1], taper)
+    vertices[:, 0] *= scale[0] * factor
+    vertices[:, 1] *= scale[1] * factor
     return vertices, triangles
 
 
@@ -85,35 +87,45 @@ class _Part:
 
 
 _HIP_Z = 0.90
+_KNEE_Z = 0.48
 _SHOULDER_Z = 1.42
+_ELBOW_DROP = 0.30
+_LEG_Y = 0.095
+_ARM_Y = 0.225
 
 
 def _person_parts(long_sleeves: bool) -> list[_Part]:
-    """The body of a 1.72 m person (scaled per person)."""
+    """The body of a 1.72 m person (scaled per person), limbs named for their joints."""
     parts: list[_Part] = []
     for side, limb in ((1, "left"), (-1, "right")):
-        y = 0.10 * side
-        thigh = _cylinder(0.080, 0.47, _HIP_Z + 0.02)
-        shin = _cylinder(0.060, 0.07, 0.49)
-        for vertices, triangles in (thigh, shin):
-            parts.append(_Part(vertices + [0, y, 0], triangles, "trousers", f"{limb}_leg"))
-        shoe = _box((-0.07, y - 0.05, 0.0), (0.20, y + 0.05, 0.08))
-        parts.append(_Part(*shoe, "shoes", f"{limb}_leg"))
-        ya = 0.235 * side
-        upper = _cylinder(0.052, _SHOULDER_Z - 0.31, _SHOULDER_Z + 0.02)
+        y = _LEG_Y * side
+        thigh = _cylinder(0.088, _KNEE_Z - 0.02, _HIP_Z + 0.03, 14, taper=(0.78, 1.0))
+        parts.append(_Part(thigh[0] + [0, y, 0], thigh[1], "trousers", f"{limb}_leg"))
+        shin = _cylinder(0.068, 0.07, _KNEE_Z + 0.02, 14, taper=(0.75, 1.0))
+        parts.append(_Part(shin[0] + [0, y, 0], shin[1], "trousers", f"{limb}_shin"))
+        shoe = _box((-0.06, y - 0.045, 0.0), (0.19, y + 0.045, 0.075))
+        parts.append(_Part(*shoe, "shoes", f"{limb}_shin"))
+        ya = _ARM_Y * side
+        upper = _cylinder(0.055, _SHOULDER_Z - _ELBOW_DROP - 0.02, _SHOULDER_Z + 0.02, 12, taper=(0.85, 1.0))
         parts.append(_Part(upper[0] + [0, ya, 0], upper[1], "shirt", f"{limb}_arm"))
-        fore = _cylinder(0.043, _SHOULDER_Z - 0.60, _SHOULDER_Z - 0.29)
-        parts.append(_Part(fore[0] + [0, ya, 0], fore[1], "shirt" if long_sleeves else "skin", f"{limb}_arm"))
-        hand = _sphere(0.048, (0.0, ya, _SHOULDER_Z - 0.64), 8, (0.8, 0.6, 1.2))
-        parts.append(_Part(*hand, "skin", f"{limb}_arm"))
-        shoulder = _sphere(0.075, (0.0, 0.19 * side, _SHOULDER_Z - 0.01), 8)
+        fore = _cylinder(0.045, _SHOULDER_Z - 0.57, _SHOULDER_Z - _ELBOW_DROP + 0.01, 12, taper=(0.8, 1.0))
+        parts.append(_Part(fore[0] + [0, ya, 0], fore[1], "shirt" if long_sleeves else "skin", f"{limb}_forearm"))
+        hand = _sphere(0.045, (0.0, ya, _SHOULDER_Z - 0.615), 8, (0.75, 0.55, 1.3))
+        parts.append(_Part(*hand, "skin", f"{limb}_forearm"))
+        shoulder = _sphere(0.065, (0.0, 0.185 * side, _SHOULDER_Z - 0.03), 8, (1.0, 1.0, 0.9))
         parts.append(_Part(*shoulder, "shirt"))
-    parts.append(_Part(*_cylinder(0.19, 0.80, 0.98, 16, (0.65, 1.0)), "trousers"))
-    parts.append(_Part(*_cylinder(0.20, 0.96, _SHOULDER_Z + 0.02, 16, (0.62, 1.0)), "shirt"))
-    parts.append(_Part(*_cylinder(0.050, _SHOULDER_Z, 1.56), "skin"))
-    parts.append(_Part(*_sphere(0.102, (0.01, 0.0, 1.62), 12, (1.0, 0.9, 1.15)), "skin"))
+        eye = _sphere(0.013, (0.088, 0.036 * side, 1.615), 6)
+        parts.append(_Part(*eye, "eyes"))
+    parts.append(_Part(*_cylinder(0.19, 0.80, 0.99, 16, (0.64, 1.0)), "trousers"))
+    torso, torso_triangles = _cylinder(0.20, 0.96, _SHOULDER_Z + 0.02, 16, (0.60, 1.0))
+    # Narrower at the waist than at the chest, as a body is.
+    taper = np.interp(torso[:, 2], [0.96, 1.25, _SHOULDER_Z + 0.02], [0.86, 1.0, 0.92])
+    torso[:, :2] *= taper[:, None]
+    parts.append(_Part(torso, torso_triangles, "shirt"))
+    parts.append(_Part(*_cylinder(0.048, _SHOULDER_Z - 0.02, 1.53), "skin"))
+    parts.append(_Part(*_sphere(0.100, (0.01, 0.0, 1.605), 14, (1.0, 0.86, 1.15)), "skin"))
     # Hair: a slightly larger cap shifted back and up, so the face stays skin-coloured.
-    parts.append(_Part(*_sphere(0.106, (-0.015, 0.0, 1.645), 12, (1.0, 0.93, 1.08)), "hair"))
+    parts.append(_Part(*_sphere(0.104, (-0.028, 0.0, 1.635), 14, (1.0, 0.9, 1.06)), "hair"))
     return parts
 
 
@@ -186,8 +198,8 @@ class Actor:
         state = self.path.state(time)
         return state.xy, state.heading, state.walked, state.speed
 
-    def limb_rotation(self, limb: str, walked: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
-        """(rotation, pivot) of a limb in the body frame; identity for a rigid body."""
+    def limb_transform(self, limb: str, walked: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) moving a limb's body-frame vertices: ``v' = v @ R.T + t``; identity for a rigid body."""
         return np.eye(3), np.zeros(3)
 
     def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -196,14 +208,12 @@ class Actor:
         rotation = _rot_z(heading)
         translation = np.array([xy[0], xy[1], 0.0])
         posed = []
-        cache: dict[str | None, tuple[np.ndarray, np.ndarray]] = {}
+        cache: dict[str | None, tuple[np.ndarray, np.ndarray]] = {None: (np.eye(3), np.zeros(3))}
         for part in self._parts:
             if part.limb not in cache:
-                cache[part.limb] = self.limb_rotation(part.limb, walked, speed) if part.limb else \
-                    (np.eye(3), np.zeros(3))
-            limb_rot, pivot = cache[part.limb]
-            local = (part.vertices - pivot) @ limb_rot.T + pivot
-            posed.append(local)
+                cache[part.limb] = self.limb_transform(part.limb, walked, speed)
+            limb_rot, limb_shift = cache[part.limb]
+            posed.append(part.vertices @ limb_rot.T + limb_shift)
         vertices = np.concatenate(posed) * self._scale
         vertices = vertices @ rotation.T + translation
         return vertices.astype(np.float32), self._triangles, self._albedo, self._reflectivity
@@ -217,30 +227,50 @@ class Person(Actor):
     def __init__(self, instance_id: int, appearance: Appearance, path: PolylinePath | None = None,
                  pose: tuple[float, float, float] = (0.0, 0.0, 0.0)):
         colours = {"skin": appearance.skin, "shirt": appearance.shirt, "trousers": appearance.trousers,
-                   "hair": appearance.hair, "shoes": appearance.shoes}
+                   "hair": appearance.hair, "shoes": appearance.shoes, "eyes": (0.08, 0.06, 0.05)}
         # Velodyne-like reflectivity: clothing and skin are moderately reflective.
-        reflectivity = {"skin": 0.45, "shirt": 0.5, "trousers": 0.35, "hair": 0.2, "shoes": 0.3}
+        reflectivity = {"skin": 0.45, "shirt": 0.5, "trousers": 0.35, "hair": 0.2, "shoes": 0.3, "eyes": 0.2}
         super().__init__(instance_id, _person_parts(appearance.long_sleeves), colours, reflectivity,
                          path, pose, appearance.height / 1.72)
         self.appearance = appearance
 
-    def limb_rotation(self, limb, walked, speed):
-        if speed <= 0:
-            # Standing: arms hang slightly away from the body, legs straight.
-            if limb.endswith("arm"):
-                side = 1.0 if limb.startswith("left") else -1.0
-                return _rot_x(side * 0.08), np.array([0.0, 0.235 * side, _SHOULDER_Z])
-            return np.eye(3), np.array([0.0, 0.0, _HIP_Z])
-        # Gait: one cycle (two steps) per `cycle` metres; legs swing ~25 degrees, arms opposite.
-        cycle = 0.8 + 0.5 * speed
-        phase = 2 * np.pi * walked / cycle
+    def limb_transform(self, limb, walked, speed):
         side = 1.0 if limb.startswith("left") else -1.0
-        swing = np.sin(phase) * side
-        if limb.endswith("leg"):
-            amplitude = min(0.50, 0.25 + 0.2 * speed)
-            return _rot_y(-amplitude * swing), np.array([0.0, 0.0, _HIP_Z])
-        amplitude = min(0.45, 0.2 + 0.2 * speed)
-        return _rot_y(amplitude * swing) @ _rot_x(side * 0.08), np.array([0.0, 0.235 * side, _SHOULDER_Z])
+        if speed > 0:
+            # Gait: one cycle (two steps) per `cycle` metres; legs swing ~25 degrees with the
+            # knee bending on the back swing, arms swing opposite to the legs.
+            cycle = 0.8 + 0.5 * speed
+            phase = 2 * np.pi * walked / cycle
+            swing = np.sin(phase) * side
+            hip = min(0.50, 0.25 + 0.2 * speed) * swing
+            knee = 0.15 + 0.45 * max(0.0, -np.cos(phase) * side) * min(1.0, speed)
+            shoulder = -min(0.45, 0.2 + 0.2 * speed) * swing
+            elbow = 0.35 + 0.15 * max(0.0, -swing)
+        else:
+            hip, knee, shoulder, elbow = 0.0, 0.0, 0.0, 0.25
+        hip_joint = np.array([0.0, _LEG_Y * side, _HIP_Z])
+        knee_joint = np.array([0.0, _LEG_Y * side, _KNEE_Z])
+        shoulder_joint = np.array([0.0, _ARM_Y * side, _SHOULDER_Z])
+        elbow_joint = np.array([0.0, _ARM_Y * side, _SHOULDER_Z - _ELBOW_DROP])
+        # A positive angle about -y swings a hanging limb forward (+x).
+        if limb.endswith("_leg"):
+            return _about(_rot_y(-hip), hip_joint)
+        if limb.endswith("_shin"):
+            return _compose(_about(_rot_y(-hip), hip_joint), _about(_rot_y(knee), knee_joint))
+        arm = _about(_rot_y(-shoulder) @ _rot_x(side * 0.08), shoulder_joint)
+        if limb.endswith("_arm"):
+            return arm
+        return _compose(arm, _about(_rot_y(-elbow), elbow_joint))
+
+
+def _about(rotation: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of a rotation about ``pivot``."""
+    return rotation, pivot - rotation @ pivot
+
+
+def _compose(outer, inner):
+    """(R, t) of applying ``inner`` first, then ``outer``."""
+    return outer[0] @ inner[0], outer[0] @ inner[1] + outer[1]
 
 
 def _rot_x(angle: float) -> np.ndarray:

@@ -5,10 +5,14 @@ a car roof) or behind it (wall, street). Along the optical axis these form
 separate groups of depths: the values are sorted and cut wherever two neighbours
 are farther apart than a gap (1-D single-linkage clustering). The object's group
 is the *nearest dominant* one -- the nearest group holding at least
-``min_fraction`` of the samples -- optionally weighted by a size prior: an object
-of typical height ``H`` whose box is ``h`` pixels tall stands at about
-``fy * H / h`` metres, which tells a person from a small occluder in front of it
-or from the background behind.
+``min_fraction`` of the samples -- among the groups that are not too far for the
+box: an object no taller than its class (``H`` metres) whose box is ``h`` pixels
+tall is at most ``fy * H / h`` metres away (a box cut short by an occluder only
+makes it look farther, never nearer), so farther groups are background; and
+with a typical height (0.85 ``H``) it is most likely near ``fy * 0.85 H / h``,
+which weighs the groups' sample counts (the near side more leniently). Callers
+look at the box's central (torso) region first, where an occluder in front of
+the legs (a car bonnet) does not reach.
 """
 
 from __future__ import annotations
@@ -17,12 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DepthGroup", "depth_groups", "object_depth_group", "PRIOR_SIGMA"]
+__all__ = ["DepthGroup", "depth_groups", "object_depth_group", "size_prior_weight"]
 
-#: Spread (natural log) of the size prior: people's heights and detectors' boxes vary by ~30%.
-PRIOR_SIGMA = 0.3
-#: A group less likely than this under the size prior (about 2.4 sigma, a factor 2 in distance) is not the object.
-MIN_PRIOR = 0.05
+#: Spread (natural log) of the size prior beyond / before the expected distance.
+PRIOR_SIGMA_FAR, PRIOR_SIGMA_NEAR = 0.25, 0.6
 
 
 @dataclass(frozen=True)
@@ -46,26 +48,32 @@ def depth_groups(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0) -
             for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0,
-                       min_fraction: float = 0.25, min_count: int = 1,
-                       expected_depth: float | None = None, prior_sigma: float = PRIOR_SIGMA) -> DepthGroup | None:
-    """The object's group of depths, or None when no group has enough samples.
+def size_prior_weight(depth: float, expected: float) -> float:
+    """How plausible an object at ``depth`` is when its size says ``expected``: log-normal, wider on
+    the near side (a box cut short by an occluder makes the object look farther than it is)."""
+    ratio = np.log(max(depth, 1e-3) / expected)
+    sigma = PRIOR_SIGMA_NEAR if ratio < 0 else PRIOR_SIGMA_FAR
+    return float(np.exp(-0.5 * (ratio / sigma) ** 2))
 
-    Without ``expected_depth``: the nearest group with at least ``min_fraction`` of
-    the samples (and ``min_count``). With it, among those groups the one with the
-    most samples weighted by ``exp(-0.5 (ln(median / expected) / prior_sigma)^2)``,
-    and None when even that one's weight is below ``MIN_PRIOR``.
+
+def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0,
+                       min_fraction: float = 0.25, min_count: int = 1, max_depth: float | None = None,
+                       expected_depth: float | None = None) -> DepthGroup | None:
+    """The object's group of depths, or None when no group qualifies.
+
+    Groups whose near end is beyond ``max_depth`` are background. Of the rest,
+    those with at least ``min_fraction`` of the samples (and ``min_count``) are
+    candidates: without ``expected_depth`` the nearest one, with it the one with
+    the most samples weighted by :func:`size_prior_weight`.
     """
     groups = depth_groups(depths, gap=gap, relative_gap=relative_gap)
+    if max_depth is not None and np.isfinite(max_depth):
+        groups = [g for g in groups if g.near <= max_depth]
     total = sum(group.count for group in groups)
-    significant = [g for g in groups if g.count >= max(min_count, min_fraction * total)]
-    if not significant:
+    candidates = [g for g in groups if g.count >= max(min_count, min_fraction * total)]
+    if not candidates:
         return None
-    if expected_depth is None or not np.isfinite(expected_depth) or expected_depth <= 0:
-        return significant[0]  # groups are in depth order: the nearest dominant one
-    priors = np.array([np.exp(-0.5 * (np.log(max(g.median, 1e-3) / expected_depth) / prior_sigma) ** 2)
-                       for g in significant])
-    best = int(np.argmax(priors * [g.count for g in significant]))
-    # Nothing near where an object of that size would be: the object itself was not seen (hidden, or
-    # too far for the sensor), and what the box holds is something else.
-    return significant[best] if priors[best] >= MIN_PRIOR else None
+    if expected_depth is None:
+        return candidates[0]  # in depth order: the nearest dominant group
+    scores = [g.count * size_prior_weight(g.median, expected_depth) for g in candidates]
+    return candidates[int(np.argmax(scores))]

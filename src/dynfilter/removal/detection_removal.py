@@ -17,6 +17,7 @@ same way for every strategy:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,7 @@ from .floor import local_floor_height
 from .motion_compensation import EgoMotion, ObjectTracker
 from .region_growing import grow_region
 
-__all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
+__all__ = ["COMMON_OPTIONS", "common_options", "DetectionItem", "DetectionRemoval"]
 
 #: Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py).
 COMMON_OPTIONS: tuple[Option, ...] = (
@@ -60,6 +61,12 @@ BARRIER_GAP = 0.3
 NEIGHBOURHOOD_RADIUS = 2.0
 
 
+def common_options(**defaults) -> tuple[Option, ...]:
+    """The common options with some defaults changed (each strategy's benchmark-chosen defaults)."""
+    return tuple(dataclasses.replace(o, default=defaults[o.name]) if o.name in defaults else o
+                 for o in COMMON_OPTIONS)
+
+
 @dataclass
 class DetectionItem:
     """One detection with what the common part worked out for it."""
@@ -85,7 +92,7 @@ class DetectionRemoval:
         self.tracker = ObjectTracker(gate=track_gate, max_speed=max_speed)
         self.frame: Frame | None = None
         self.cameras: CameraProjections | None = None
-        self._columns: tuple[np.ndarray, np.ndarray] | None = None
+        self._columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
@@ -123,12 +130,26 @@ class DetectionRemoval:
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
         """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy``: one pass over the scan,
         after which the floor, the growth bound and the matching look at a few hundred points only."""
+        x, y, _ = self.columns()
+        cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
+        # A cheap band in x first, the circle only on what is left.
+        band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
+        dx, dy = x[band] - cx, y[band] - cy
+        return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+
+    def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
         if self._columns is None:
             points = self.frame.points
-            self._columns = (np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1]))
-        x, y = self._columns
-        dx, dy = x - np.float32(centre_xy[0]), y - np.float32(centre_xy[1])
-        return np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius))
+            self._columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
+        return self._columns
+
+    def points_in_box(self, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+        """Indices of the scan's points inside an axis-aligned box (LiDAR frame)."""
+        x, y, z = self.columns()
+        inside = np.flatnonzero((x >= low[0]) & (x <= high[0]))
+        inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
+        return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
 
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points."""

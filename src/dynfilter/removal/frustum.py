@@ -10,10 +10,9 @@ those, the object's are the ones within its *depth range* along the optical axis
   ``depth_margin``;
 * **without one** (real street data: LiDAR and a colour camera) from the LiDAR
   points in the box themselves: the nearest dominant group of their depths, first
-  among the points of the central region, weighted by a size prior (a person of
-  typical height ``0.85 * class height`` with a box ``h`` px tall is about
-  ``fy * H / h`` m away), which guards against occluders in front (a car roof) and
-  the background behind.
+  among the points of the box's central region (where an occluder in front of
+  the legs, a car roof, does not reach), ignoring groups farther than an object of
+  the class's height can be with this box height (the background behind).
 
 The range never exceeds the class's horizontal extent. With motion compensation
 a tracked object's box is moved in the image by the projection of its
@@ -38,13 +37,21 @@ FRUSTUM_OPTIONS: tuple[Option, ...] = (
     Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is read", min=1),
     Option("lidar_gap", float, 0.3, "LiDAR depths farther apart than this (+2% of the depth) are separate "
            "objects, m", min=0.01),
-    Option("size_prior", bool, True, "prefer the depth at which the class's typical height fits the box"),
+    Option("size_prior", bool, True, "depths farther than an object of the class's height can be with "
+           "this box height are background"),
 )
 
 #: Depth-image depths farther apart than this (+1% of the depth) belong to separate surfaces, m.
 DEPTH_IMAGE_GAP = 0.1
-#: The object's group must hold at least this fraction of the samples in the region.
+#: The object's group must hold at least this fraction of the (LiDAR) samples in the region.
 MIN_GROUP_FRACTION = 0.2
+#: Depth images are dense: a group of this many samples (and 5% of them) is a surface, not noise --
+#: a person passing close by may fill only a corner of their (image-edge-cut) box.
+MIN_IMAGE_GROUP_FRACTION, MIN_IMAGE_GROUP_COUNT = 0.05, 8
+#: Slack on the size prior's farthest distance (boxes are a few pixels loose or tight).
+SIZE_TOLERANCE = 1.25
+#: Typical height of an object as a fraction of its class's (maximum) height.
+TYPICAL_HEIGHT = 0.85
 #: A box edge this close to the image border is cut off: its height says nothing about distance.
 BORDER_PIXELS = 2
 
@@ -123,12 +130,21 @@ def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group:
     return seeds[np.einsum("ij,ij->i", offset, offset) <= reach * reach]
 
 
-def expected_depth(item: DetectionItem) -> float | None:
-    """Distance at which the class's typical height fills the box; None when the box is cut by the image edge."""
+def farthest_depth(item: DetectionItem) -> float | None:
+    """How far an object no taller than its class can be with a box this tall (None: the box is cut by
+    the image edge, or the size prior is off)."""
     region, intrinsics = item.region, item.view.intrinsics
     if region.r0 <= BORDER_PIXELS or region.r1 >= intrinsics.height - BORDER_PIXELS:
         return None
-    return intrinsics.fy * 0.85 * item.size.height / max(region.height, 1)
+    return SIZE_TOLERANCE * intrinsics.fy * item.size.height / max(region.height, 1)
+
+
+def size_prior(item: DetectionItem, enabled: bool = True) -> dict:
+    """The size-prior arguments of :func:`object_depth_group` for this detection."""
+    farthest = farthest_depth(item) if enabled else None
+    if farthest is None:
+        return {}
+    return {"max_depth": farthest, "expected_depth": farthest * TYPICAL_HEIGHT / SIZE_TOLERANCE}
 
 
 def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup | None:
@@ -142,8 +158,8 @@ def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup
             values = values[region.mask[::s, ::s]]
         values = values[np.isfinite(values) & (values > 0)]
         group = object_depth_group(values, gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                   min_fraction=MIN_GROUP_FRACTION, min_count=3,
-                                   expected_depth=expected_depth(item) if params.size_prior else None)
+                                   min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT,
+                                   **size_prior(item, params.size_prior))
         if group is not None:
             return group
     return None
@@ -151,13 +167,13 @@ def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup
 
 def _lidar_group(item: DetectionItem, region, candidates: np.ndarray, depth: np.ndarray, pixels: np.ndarray,
                  params: FrustumParams) -> DepthGroup | None:
-    prior = expected_depth(item) if params.size_prior else None
     central = region.central().contains(pixels)
     for values in (depth[central], depth):
         if len(values) < 3:
             continue
         group = object_depth_group(values, gap=params.lidar_gap, relative_gap=0.02,
-                                   min_fraction=MIN_GROUP_FRACTION, min_count=2, expected_depth=prior)
+                                   min_fraction=MIN_GROUP_FRACTION, min_count=2,
+                                   **size_prior(item, params.size_prior))
         if group is not None:
             return group
     return None

@@ -56,6 +56,11 @@ MOVING_OPTIONS: tuple[Option, ...] = (
            min=0.0, max=1.0),
     Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving",
            min=0),
+    Option("sustained_scans", int, 20,
+           "without free-space evidence (a person following the robot), a track must have been followed "
+           "for this many scans ...", min=1),
+    Option("sustained_displacement", float, 1.5, "... and have moved this far, m", min=0.0),
+    Option("sustained_points", int, 30, "... with at least this many points in its cluster", min=1),
     Option("free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m",
            min=0.0),
     Option("azimuth_resolution", float, 0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05),
@@ -142,22 +147,26 @@ class MovingObjectFilter:
 
     def __init__(self, *, min_speed: float = 0.3, max_speed: float = 3.0, min_displacement: float = 0.5,
                  min_track_scans: int = 3, min_free_fraction: float = 0.08, min_free_scans: int = 2,
+                 sustained_scans: int = 20, sustained_displacement: float = 1.5, sustained_points: int = 30,
                  free_margin: float = 0.3, azimuth_resolution: float = 0.4, elevation_resolution: float = 1.0,
                  gate_distance: float = 0.8, size_gate: float = 0.6, max_missed: int = 5,
                  process_noise: float = 1.5, measurement_noise: float = 0.12, min_cluster_points: int = 8,
-                 max_cluster_points: int = 4000, max_footprint: float = 1.3, min_top: float = 0.5,
-                 **cluster_options):
+                 max_cluster_points: int = 4000, max_footprint: float = 1.0, min_top: float = 0.5,
+                 min_thickness: float = 0.025, **cluster_options):
         self.min_speed = min_speed
         self.max_speed = max_speed
         self.min_displacement = min_displacement
         self.min_track_scans = min_track_scans
         self.min_free_fraction = min_free_fraction
         self.min_free_scans = min_free_scans
+        self.sustained_scans = sustained_scans
+        self.sustained_displacement = sustained_displacement
+        self.sustained_points = sustained_points
         self.free_margin = free_margin
         self.azimuth_resolution = azimuth_resolution
         self.elevation_resolution = elevation_resolution
         self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
-                         max_footprint=max_footprint, min_top=min_top)
+                         max_footprint=max_footprint, min_top=min_top, min_thickness=min_thickness)
         defaults = {option.name: option.default for option in MOVING_OPTIONS if option.name in
                     {o.name for o in CLUSTER_OPTIONS}}
         unknown = set(cluster_options) - set(defaults)
@@ -184,7 +193,7 @@ class MovingObjectFilter:
         dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))
         self._last_time = frame.timestamp
 
-        candidates = person_sized(clusters, **self.size)
+        candidates = person_sized(clusters, frame.points, **self.size)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
         free_fraction = self._free_fractions(frame.points, clusters, candidates, T_odom_lidar)
@@ -204,11 +213,16 @@ class MovingObjectFilter:
                 continue
             fraction = float(free_fraction[track.cluster])
             track.flags["free_fraction"] = fraction
+            track.flags["points"] = int(clusters.counts[candidates[track.cluster]])
             if fraction >= self.min_free_fraction:
                 track.flags["free_scans"] = track.flags.get("free_scans", 0) + 1
-            if not track.flags.get("moving") and self._is_moving(track):
-                track.flags["moving"] = True
+            speed = float(np.hypot(*track.velocity))
             if track.flags.get("moving"):
+                # Hysteresis: a walker slowing down stays flagged; one who stopped is static again.
+                track.flags["moving"] = speed >= 0.5 * self.min_speed
+            else:
+                track.flags["moving"] = self._is_moving(track, speed)
+            if track.flags["moving"]:
                 flagged.append(track)
 
         self.tracker.drop_lost(T_odom_lidar[:2, 3])
@@ -228,12 +242,19 @@ class MovingObjectFilter:
         self._previous_pose = T_odom_lidar
         return RemovalResult(removed, dict(result.per_detection), {**result.extra, "moving_clusters": records})
 
-    def _is_moving(self, track) -> bool:
-        speed = float(np.hypot(*track.velocity))
-        return (track.hits >= self.min_track_scans
-                and track.max_displacement >= self.min_displacement
-                and self.min_speed <= speed <= self.max_speed
-                and track.flags.get("free_scans", 0) >= self.min_free_scans)
+    def _is_moving(self, track, speed: float) -> bool:
+        """Moving at walking speed, consistently, with free-space evidence -- or for long without it."""
+        if not self.min_speed <= speed <= self.max_speed:
+            return False
+        net = float(np.linalg.norm(track.position - track.first_position))
+        if (track.hits >= self.min_track_scans and track.max_displacement >= self.min_displacement
+                and track.flags.get("free_scans", 0) >= self.min_free_scans):
+            return True
+        # A person following the robot never enters space the scan before saw free: only a long,
+        # straight, solid track counts then (wall pieces sliding with the robot are small).
+        return (track.hits >= self.sustained_scans and net >= self.sustained_displacement
+                and net >= 0.8 * track.max_displacement
+                and track.flags.get("points", 0) >= self.sustained_points)
 
     def _free_fractions(self, points: np.ndarray, clusters: ScanClusters, candidates: np.ndarray,
                         T_odom_lidar: np.ndarray) -> np.ndarray:

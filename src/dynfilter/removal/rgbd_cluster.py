@@ -11,11 +11,15 @@ For each detection:
 2. **Floor out**: points less than ``floor_clearance`` above the local floor
    (estimated from the LiDAR around the object) are dropped -- otherwise the floor
    links the person's feet to the wall behind.
-3. **Clustering**: Open3D's DBSCAN (``cluster_eps``, ``cluster_min_points``).
-   **Rule for the person's cluster**: clusters smaller than ``min_cluster_fraction``
-   of the largest are background crumbs and dropped; of the rest, the one with the
-   most points in the box's central (torso) region is the object (ties: the
-   nearer); background walls only fill the box around the person.
+3. **Clustering**: Open3D's DBSCAN (``cluster_eps``, widened for sparse far
+   samples; ``cluster_min_points``). **Rule for the person's cluster**: the torso's
+   depth group -- the nearest dominant group of depths in the box's central region
+   (:mod:`.depth_range`, with the size prior when the box is not cut by the image
+   edge) -- says where the object is; the cluster holding most of that group's
+   points is the object. Without a torso group: the nearest cluster not smaller
+   than ``min_cluster_fraction`` of the largest (smaller ones are crumbs; the
+   background is behind the object). Points more than the class's extent in front
+   of or behind the torso group are dropped before clustering.
 4. **Motion**: the cluster is moved by the tracked object's ``v * (t_lidar - t_camera)``.
 5. **Matching**: one cKDTree per frame over the candidate LiDAR points (those near
    any detection's cluster), voxel-downsampled to ``lidar_voxel_size`` (sparse; the
@@ -46,7 +50,8 @@ from ..types import CameraIntrinsics
 from .depth_range import object_depth_group
 from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
 from .floor import local_floor_height
-from .frustum import DEPTH_IMAGE_GAP, FrustumParams, expected_depth, frustum_seeds
+from .frustum import (DEPTH_IMAGE_GAP, MIN_IMAGE_GROUP_COUNT, MIN_IMAGE_GROUP_FRACTION, FrustumParams,
+                      frustum_seeds, size_prior)
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
 
@@ -92,7 +97,6 @@ class RgbdClusterRemoval(DetectionRemoval):
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
-        self._near: list[np.ndarray] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -106,8 +110,11 @@ class RgbdClusterRemoval(DetectionRemoval):
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
             elif len(cluster):
                 clusters[item.index] = cluster
-        # The objects' neighbourhoods hold every LiDAR point a cluster can match.
-        candidates = np.unique(np.concatenate(self._near)) if self._near else None
+        # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
+        # voxel, so that whole voxels are seen).
+        pad = self.match_radius + self.lidar_voxel_size
+        boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
+        candidates = np.unique(np.concatenate(boxes)) if boxes else None
         seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
                                     voxel_size=self.lidar_voxel_size, candidates=candidates))
         return seeds
@@ -138,27 +145,34 @@ class RgbdClusterRemoval(DetectionRemoval):
         if len(points_camera) < max(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * crop_mask.sum()):
             return None
         pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
-        keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
-        points_camera, pixels = points_camera[keep], pixels[keep]
-        points = transform_points(invert(self.cameras.extrinsic(view)), points_camera)
+        # The torso's depth group is found on every sample (a close person would shrink to a few
+        # voxels), the cloud is voxel-downsampled afterwards.
         central = region.central().contains(pixels)
+        torso = object_depth_group(points_camera[central, 2], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
+                                   min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT,
+                                   **size_prior(item))
+        T_lidar_camera = invert(self.cameras.extrinsic(view))
+        rough = None
+        if torso is not None:
+            on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
+            rough = np.median(transform_points(T_lidar_camera, points_camera[on_torso]), axis=0)
+        keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
+        points_camera, pixels, central = points_camera[keep], pixels[keep], central[keep]
+        points = transform_points(T_lidar_camera, points_camera)
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
         # (it links the feet to the wall behind), and nothing beyond the class's extent from it can be it.
-        torso = object_depth_group(points_camera[central, 2], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                   min_fraction=0.2, min_count=3, expected_depth=expected_depth(item))
         spacing = 0.0
+        on_torso = np.zeros(len(points), dtype=bool)
         if torso is not None:
             on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            rough = np.median(points[on_torso], axis=0)
             near = self.neighbourhood(rough[:2])
-            self._near.append(near)
             floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
             keep = (points_camera[:, 2] >= torso.near - reach) & (points_camera[:, 2] <= torso.far + reach)
             if floor is not None:
                 keep &= points[:, 2] >= floor + self.floor_clearance
-            points, points_camera = points[keep], points_camera[keep]
+            points, points_camera, on_torso = points[keep], points_camera[keep], on_torso[keep]
             spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
         if len(points) < self.cluster_min_points:
             return points[:0]
@@ -171,11 +185,16 @@ class RgbdClusterRemoval(DetectionRemoval):
             return points[:0]
         clustered = labels >= 0
         sizes = np.bincount(labels[clustered])
-        depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
-        mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
-        # The object is the nearest cluster that is not a crumb (background is behind it).
-        mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
-        best = int(np.argmin(mean_depth))
+        torso_hits = np.bincount(labels[clustered & on_torso], minlength=len(sizes))
+        if torso_hits.max(initial=0) > 0:
+            # The cluster holding most of the torso's depth group is the object.
+            best = int(np.argmax(torso_hits))
+        else:
+            depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
+            mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
+            # Otherwise the nearest cluster that is not a crumb (background is behind the object).
+            mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
+            best = int(np.argmin(mean_depth))
         cluster = points[labels == best]
         displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster

@@ -52,14 +52,21 @@ __all__ = [
     "merge_removed",
 ]
 
+#: A local measurement (a person inside a larger cluster) may show at most this many
+#: times more (or fewer) points than the track's person did on their own (log ratio).
+LOCAL_LOG_DENSITY_RATIO = float(np.log(2.5))
+
 #: Options that say which clusters can be a person (shared with the moving-object filter).
 PERSON_SIZE_OPTIONS: tuple[Option, ...] = (
     Option("min_cluster_points", int, 8, "clusters with fewer points are never tracked", min=1),
     Option("max_cluster_points", int, 4000, "clusters with more points are never tracked", min=1),
-    Option("max_footprint", float, 1.3, "clusters wider than this (larger horizontal side) are not people, m",
+    Option("max_footprint", float, 1.0, "clusters wider than this (larger horizontal side) are not people, m",
            min=0.05),
     Option("min_top", float, 0.5, "clusters whose top is lower than this above the floor are not people, m",
            min=0.0),
+    Option("min_thickness", float, 0.025,
+           "clusters thinner than this across (std. dev. along their narrow horizontal axis) are wall "
+           "pieces, not people, m", min=0.0),
 )
 
 #: Options of the Kalman filter and the association (shared with the moving-object filter).
@@ -83,7 +90,7 @@ TRACKING_OPTIONS: tuple[Option, ...] = (
     Option("seed_min_overlap", float, 0.5,
            "a person-sized cluster with at least this fraction of its points removed by the camera "
            "strategy starts a track", min=0.0, max=1.0),
-    Option("local_radius", float, 0.45,
+    Option("local_radius", float, 0.3,
            "a track whose person merged into a larger cluster takes that cluster's points within this "
            "distance of its prediction, m", min=0.05),
     Option("static_evidence_range", float, 8.0,
@@ -101,14 +108,37 @@ def merge_removed(removed: np.ndarray, *more: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate(arrays)) if len(arrays) > 1 else arrays[0]
 
 
-def person_sized(clusters: ScanClusters, *, min_cluster_points: int, max_cluster_points: int,
-                 max_footprint: float, min_top: float) -> np.ndarray:
-    """Indices of the clusters that can be a person (point count, footprint, height)."""
+def person_sized(clusters: ScanClusters, points: np.ndarray, *, min_cluster_points: int,
+                 max_cluster_points: int, max_footprint: float, min_top: float,
+                 min_thickness: float) -> np.ndarray:
+    """Indices of the clusters that can be a person (point count, footprint, height, thickness)."""
     if len(clusters) == 0:
         return np.empty(0, dtype=np.int64)
-    ok = ((clusters.counts >= min_cluster_points) & (clusters.counts <= max_cluster_points)
-          & (clusters.footprint <= max_footprint) & (clusters.top >= min_top))
-    return np.flatnonzero(ok)
+    with np.errstate(invalid="ignore"):
+        ok = ((clusters.counts >= min_cluster_points) & (clusters.counts <= max_cluster_points)
+              & (clusters.footprint <= max_footprint) & (clusters.top >= min_top))
+    chosen = np.flatnonzero(ok)
+    if min_thickness > 0:
+        chosen = np.array([k for k in chosen if thickness(points[clusters.members(k), :2]) >= min_thickness],
+                          dtype=np.int64)
+    return chosen
+
+
+def log_density(count, xy_lidar: np.ndarray) -> np.ndarray:
+    """log(points x range^2): about constant for one object as the robot moves (a LiDAR's
+    returns on an object fall off with the square of its range); ranges below 1.5 m
+    count as 1.5 m, where the rings no longer cover a whole person."""
+    ranges = np.maximum(np.hypot(xy_lidar[..., 0], xy_lidar[..., 1]), 1.5)
+    return np.log(np.maximum(np.asarray(count, dtype=np.float64), 1.0) * ranges ** 2)
+
+
+def thickness(xy: np.ndarray) -> float:
+    """Spread of points across their narrow horizontal axis (std. dev., m): ~0 for a wall piece."""
+    if len(xy) < 3:
+        return 0.0
+    centred = xy.astype(np.float64) - xy.mean(axis=0)
+    covariance = centred.T @ centred / len(xy)
+    return float(np.sqrt(max(np.linalg.eigvalsh(covariance)[0], 0.0)))
 
 
 # ------------------------------------------------------------------ ego-motion
@@ -214,6 +244,7 @@ class Track:
     max_displacement: float = 0.0
     flags: dict = field(default_factory=dict)
     points: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    log_density: float = float("nan")
 
     @property
     def position(self) -> np.ndarray:
@@ -236,7 +267,7 @@ class ClusterTracker:
     """
 
     def __init__(self, *, gate_distance: float, size_gate: float, max_missed: int, process_noise: float,
-                 measurement_noise: float, max_speed: float, max_range: float):
+                 measurement_noise: float, max_speed: float, max_range: float, max_density_ratio: float = 4.0):
         self.gate_distance = gate_distance
         self.size_gate = size_gate
         self.max_missed = max_missed
@@ -244,6 +275,7 @@ class ClusterTracker:
         self.measurement_noise = measurement_noise
         self.max_speed = max_speed
         self.max_range = max_range
+        self.max_log_density_ratio = float(np.log(max_density_ratio))
         self.tracks: list[Track] = []
         self._next_id = 1
 
@@ -265,11 +297,11 @@ class ClusterTracker:
             track.cluster = -1
             track.points = np.empty(0, dtype=np.int64)
 
-    def _update(self, track: Track, measurement: np.ndarray) -> None:
+    def _update(self, track: Track, measurement: np.ndarray, noise_scale: float = 1.0) -> None:
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
         innovation = measurement - h @ track.state
-        s = h @ track.covariance @ h.T + np.eye(2) * self.measurement_noise ** 2
+        s = h @ track.covariance @ h.T + np.eye(2) * (noise_scale * self.measurement_noise) ** 2
         gain = track.covariance @ h.T @ np.linalg.inv(s)
         track.state = track.state + gain @ innovation
         track.covariance = (np.eye(4) - gain @ h) @ track.covariance
@@ -278,8 +310,14 @@ class ClusterTracker:
             track.state[2:] *= self.max_speed / speed
 
     # -- one scan ------------------------------------------------------------
-    def associate(self, centroids_odom: np.ndarray, footprints: np.ndarray) -> dict[int, int]:
-        """Hungarian assignment of clusters to tracks, gated by distance and size: {track index: cluster}."""
+    def associate(self, centroids_odom: np.ndarray, footprints: np.ndarray,
+                  log_densities: np.ndarray | None = None) -> dict[int, int]:
+        """Hungarian assignment of clusters to tracks, gated by distance, size and point density.
+
+        Returns {track index: cluster index}. ``log_densities`` (see :func:`log_density`)
+        keeps a track from jumping onto a cluster with far more or fewer points than
+        its object shows at that range (a cabinet face beside the robot).
+        """
         if not self.tracks or len(centroids_odom) == 0:
             return {}
         predicted = np.array([track.position for track in self.tracks])
@@ -289,25 +327,35 @@ class ClusterTracker:
         gate = np.minimum(self.gate_distance + 2.0 * sigma, 2.0 * self.gate_distance)
         size_difference = np.abs(np.array([track.footprint for track in self.tracks])[:, None] - footprints[None, :])
         allowed = (distance <= gate[:, None]) & (size_difference <= self.size_gate)
+        if log_densities is not None:
+            track_density = np.array([track.log_density for track in self.tracks])
+            difference = np.abs(track_density[:, None] - log_densities[None, :])
+            allowed &= ~(difference > self.max_log_density_ratio)  # nan (unknown) passes
         if not allowed.any():
             return {}
         cost = np.where(allowed, distance, 1e6)
         rows, cols = linear_sum_assignment(cost)
         return {int(r): int(c) for r, c in zip(rows, cols) if allowed[r, c]}
 
-    def apply(self, matches: dict[int, int], centroids_odom: np.ndarray, extents: np.ndarray) -> None:
+    def apply(self, matches: dict[int, int], centroids_odom: np.ndarray, extents: np.ndarray,
+              log_densities: np.ndarray | None = None) -> None:
         """Kalman-update the matched tracks, count misses for the others."""
         for index, track in enumerate(self.tracks):
             cluster = matches.get(index)
             if cluster is None:
                 track.missed += 1
                 continue
-            self.correct(track, centroids_odom[cluster], extents[cluster])
+            density = None if log_densities is None else float(log_densities[cluster])
+            self.correct(track, centroids_odom[cluster], extents[cluster], density)
             track.cluster = cluster
 
-    def correct(self, track: Track, centroid_odom: np.ndarray, extent: np.ndarray) -> None:
-        """Kalman-update one track with a measured centroid (odometry frame) and box size."""
-        self._update(track, np.asarray(centroid_odom[:2], dtype=np.float64))
+    def correct(self, track: Track, centroid_odom: np.ndarray, extent: np.ndarray,
+                log_density_value: float | None = None, noise_scale: float = 1.0) -> None:
+        """Kalman-update one track with a measured centroid (odometry frame), box size and density."""
+        if log_density_value is not None:
+            track.log_density = (log_density_value if np.isnan(track.log_density)
+                                 else 0.8 * track.log_density + 0.2 * log_density_value)
+        self._update(track, np.asarray(centroid_odom[:2], dtype=np.float64), noise_scale)
         track.height = 0.7 * track.height + 0.3 * float(centroid_odom[2])
         track.extent = 0.7 * track.extent + 0.3 * np.asarray(extent, dtype=np.float64)
         track.missed = 0
@@ -474,15 +522,16 @@ class DetectionSeededTracker:
     removed by the camera strategy, or on the camera-removed part of a larger cluster.
     """
 
-    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.45,
+    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.3,
                  static_evidence_range: float = 8.0, gate_distance: float = 0.8, size_gate: float = 0.6,
                  max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
                  max_speed: float = 3.0, min_cluster_points: int = 8, max_cluster_points: int = 4000,
-                 max_footprint: float = 1.3, min_top: float = 0.5, **cluster_options):
+                 max_footprint: float = 1.0, min_top: float = 0.5, min_thickness: float = 0.025,
+                 **cluster_options):
         self.seed_min_overlap = seed_min_overlap
         self.local_radius = local_radius
         self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
-                         max_footprint=max_footprint, min_top=min_top)
+                         max_footprint=max_footprint, min_top=min_top, min_thickness=min_thickness)
         defaults = {option.name: option.default for option in CLUSTER_OPTIONS}
         unknown = set(cluster_options) - set(defaults)
         if unknown:
@@ -494,6 +543,7 @@ class DetectionSeededTracker:
         self.evidence = StaticEvidence(0.05, max_range=static_evidence_range)
         self.ego_motion = EgoMotion()
         self._last_time: float | None = None
+        self._pending: list[np.ndarray] = []  # last scan's seed positions (odometry x/y)
 
     @property
     def tracks(self) -> list[Track]:
@@ -510,14 +560,16 @@ class DetectionSeededTracker:
         camera_removed = np.asarray(result.removed, dtype=np.int64)
         self.evidence.update(frame, clusters, camera_removed, T_odom_lidar)
 
-        candidates = person_sized(clusters, **self.size)
+        candidates = person_sized(clusters, points, **self.size)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
 
+        densities = log_density(clusters.counts[candidates], clusters.centroid[candidates, :2])
+
         # 1. Person-sized clusters continue the tracks.
         self.tracker.predict(dt)
-        matches = self.tracker.associate(centroids, clusters.footprint[candidates])
-        self.tracker.apply(matches, centroids, extents)
+        matches = self.tracker.associate(centroids, clusters.footprint[candidates], densities)
+        self.tracker.apply(matches, centroids, extents, densities)
         for track in self.tracker.tracks:
             if track.cluster >= 0:
                 track.cluster = int(candidates[track.cluster])
@@ -568,14 +620,21 @@ class DetectionSeededTracker:
         indices = self._not_static(indices, points, T_odom_lidar)
         if len(indices) < self.size["min_cluster_points"]:
             return
-        height = clusters.height_above_ground[indices]
-        if np.nanmax(height) < self.size["min_top"]:
+        if not self._person_like(indices, points, clusters):
             return
         selected = points[indices].astype(np.float64)
-        centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0]
+        centroid_lidar = selected.mean(axis=0)
+        centroid = transform_points(T_odom_lidar, centroid_lidar[None])[0]
         if np.linalg.norm(centroid[:2] - track.position) > self.tracker.gate_distance:
             return
-        self.tracker.correct(track, centroid, selected.max(axis=0) - selected.min(axis=0))
+        # Far more points than the person showed on their own: a surface they stand against
+        # is creeping in. Only person-sized clusters and camera seeds set the expected density.
+        density = float(log_density(np.count_nonzero(clusters.cell_of_point[indices] >= 0), centroid_lidar[:2]))
+        if not abs(density - track.log_density) <= LOCAL_LOG_DENSITY_RATIO:
+            return
+        # A local measurement is biased towards the surface behind the person: it moves
+        # the track only as much as a noisy measurement may.
+        self.tracker.correct(track, centroid, track.extent, None, noise_scale=3.0)
         track.points = indices
 
     def _seed(self, clusters: ScanClusters, candidates: np.ndarray, centroids: np.ndarray, extents: np.ndarray,
@@ -590,6 +649,7 @@ class DetectionSeededTracker:
         person-sized cluster mostly removed is a seed.
         """
         if len(camera_removed) == 0:
+            self._pending = []
             return
         labels_removed = clusters.labels[camera_removed]
         removed_per_cluster = np.bincount(labels_removed[labels_removed >= 0], minlength=len(clusters))
@@ -618,6 +678,7 @@ class DetectionSeededTracker:
                      if overlap[k] >= self.seed_min_overlap]
 
         held = {track.cluster for track in self.tracker.tracks if track.cluster >= 0}
+        pending: list[np.ndarray] = []
         for k, own, class_name in seeds:
             if k in held:
                 continue
@@ -627,17 +688,43 @@ class DetectionSeededTracker:
                 centroid, extent, members = centroids[local_of[k]], extents[local_of[k]], clusters.members(k)
             else:
                 # The detection's part of a larger cluster (a person against a cabinet).
+                own = self._not_static(own, points, T_odom_lidar)
+                if not self._person_like(own, points, clusters):
+                    continue
                 selected = points[own].astype(np.float64)
                 extent = selected.max(axis=0) - selected.min(axis=0)
-                if max(extent[0], extent[1]) > self.size["max_footprint"]:
-                    continue
                 centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0].astype(np.float64)
                 members = own
             if self._near_a_track(centroid):
                 continue
+            # Mostly where the cameras saw static things: the camera strategy overreached.
+            if len(members) and len(self._not_static(members, points, T_odom_lidar)) < 0.5 * len(members):
+                continue
+            # A person is removed scan after scan; a one-off removal (a wall behind a person at the
+            # image border) is not. Seeds must repeat in consecutive scans.
+            pending.append(centroid[:2])
+            if not any(np.linalg.norm(centroid[:2] - previous) < self.tracker.gate_distance
+                       for previous in self._pending):
+                continue
             track = self.tracker.start(centroid, extent, k, class_name=class_name, seeded_by_camera=True)
             track.points = self._not_static(members, points, T_odom_lidar)
+            lidar_xy = points[track.points, :2].mean(axis=0) if len(track.points) else np.zeros(2)
+            track.log_density = float(log_density(
+                np.count_nonzero(clusters.cell_of_point[track.points] >= 0), lidar_xy))
             held.add(k)
+        self._pending = pending
+
+    def _person_like(self, indices: np.ndarray, points: np.ndarray, clusters: ScanClusters) -> bool:
+        """Points that can be a person on their own: enough of them, tall, narrow, not a flat wall piece."""
+        if len(indices) < self.size["min_cluster_points"]:
+            return False
+        if np.nanmax(clusters.height_above_ground[indices]) < self.size["min_top"]:
+            return False
+        xy = points[indices, :2]
+        extent = xy.max(axis=0) - xy.min(axis=0)
+        if max(extent[0], extent[1]) > self.size["max_footprint"]:
+            return False
+        return thickness(xy) >= self.size["min_thickness"]
 
     def _near_a_track(self, centroid_odom: np.ndarray) -> bool:
         """A piece of a person already tracked (their cluster split for a scan) starts nothing."""

@@ -1,0 +1,54 @@
+"""Detector ``hi-vis``: people in high-visibility vests, by colour (example third-party plugin).
+
+Factories and airports often require hi-vis clothing; fluorescent yellow and
+orange are rare elsewhere, so a colour threshold in HSV finds vests without a
+model. Each vest blob becomes a person box, extended to a person's proportions
+(a vest covers the torso: about 0.3 of a standing person's height, starting at
+about 0.2 of it below the top of the head).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.types import Detection, Frame
+
+
+class HiVisDetector:
+    def __init__(self, *, hue_ranges: list[float], min_saturation: int, min_value: int, min_pixels: int):
+        if len(hue_ranges) % 2:
+            raise ValueError("hue_ranges needs pairs of (low, high) OpenCV hues (0-180)")
+        self.hue_ranges = list(zip(hue_ranges[::2], hue_ranges[1::2]))
+        self.min_saturation, self.min_value, self.min_pixels = min_saturation, min_value, min_pixels
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        detections = []
+        for view in frame.cameras:
+            hsv = cv2.cvtColor(np.ascontiguousarray(view.image), cv2.COLOR_RGB2HSV)
+            mask = np.zeros(hsv.shape[:2], dtype=np.uint8)
+            for low, high in self.hue_ranges:
+                mask |= cv2.inRange(hsv, (int(low), self.min_saturation, self.min_value), (int(high), 255, 255))
+            count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+            height, width = mask.shape
+            for x, y, w, h, area in stats[1:count]:
+                if area < self.min_pixels:
+                    continue
+                person_height = h / 0.3
+                top = max(0.0, y - 0.2 * person_height)
+                bottom = min(float(height), top + person_height)
+                box = (max(0.0, x - 0.2 * w), top, min(float(width), x + 1.2 * w), bottom)
+                detections.append(Detection(view.name, "person", float(min(1.0, area / (w * h))), box))
+        return detections
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider("detector", "hi-vis", HiVisDetector,
+                     "people in high-visibility vests, by colour (example third-party plugin)",
+                     (Option("hue_ranges", list[float], [20.0, 40.0, 5.0, 15.0],
+                             "pairs of OpenCV hue bounds (0-180): fluorescent yellow, orange"),
+                      Option("min_saturation", int, 150, "least saturation (0-255)", min=0, max=255),
+                      Option("min_value", int, 150, "least brightness (0-255)", min=0, max=255),
+                      Option("min_pixels", int, 80, "least blob area, pixels", min=1)))]
