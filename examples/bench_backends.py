@@ -11,8 +11,9 @@ point-to-plane variant, ``kiss-icp``, ``open3d`` with and without loop closure,
   (``dynfilter.evaluation.map_errors``);
 * people points left in the map: map voxels (``map_voxel_size``) holding a person's
   LiDAR point that reached the backend, placed at the backend's own pose;
-* milliseconds per frame of ``register`` (median), on this machine, with every
-  backend of the sweep running one after the other.
+* milliseconds per frame of ``register`` (median): wall-clock, and CPU time of the
+  process (``time.process_time``, all its threads), which other processes on a
+  shared machine inflate far less. Backends run one after the other, never at once.
 
 How it runs: for each preset the real pipeline (``dynfilter.pipeline.run_pipeline``)
 runs once with removal and the ``odometry`` backend; its ``removed.npz`` gives the
@@ -100,11 +101,13 @@ class Tracker:
         self.backend = build("backend", name, **options)
         self.poses: list[np.ndarray] = []
         self.times_ms: list[float] = []
+        self.cpu_ms: list[float] = []
         self.people_keys: list[np.ndarray] = []
 
     def step(self, points, point_times, prior, people_points) -> None:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         pose = np.asarray(self.backend.register(points, point_times=point_times, motion_prior=prior))
+        self.cpu_ms.append((time.process_time() - cpu_start) * 1000.0)
         self.times_ms.append((time.perf_counter() - start) * 1000.0)
         self.poses.append(pose)
         if len(people_points):
@@ -121,6 +124,7 @@ class Tracker:
             "people_points_in_map": people_in_map,
             "ms_per_frame_median": float(np.median(self.times_ms)),
             "ms_per_frame_mean": float(np.mean(self.times_ms)),
+            "cpu_ms_per_frame_median": float(np.median(self.cpu_ms)),
             "xy": [pose[:2, 3].tolist() for pose in self.poses],
         }
 
@@ -152,14 +156,15 @@ def lockstep_pass(preset: str, frames: int | None, cameras: int, removed: dict, 
 
 def print_table(results: dict) -> None:
     header = (f"{'preset':<13} {'backend':<19} {'mode':<8} {'ATE m':>7} {'map err m':>9} "
-              f"{'people in map':>13} {'ms/frame':>8}")
+              f"{'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
     print(header)
     print("-" * len(header))
     for preset, data in results["presets"].items():
         for run in data["runs"]:
             print(f"{preset:<13} {run['backend']:<19} {run['mode']:<8} "
                   f"{run['trajectory']['ate_rmse_m']:>7.3f} {run['map']['map_error_mean_m']:>9.3f} "
-                  f"{run['people_points_in_map']:>13d} {run['ms_per_frame_median']:>8.1f}")
+                  f"{run['people_points_in_map']:>13d} {run['ms_per_frame_median']:>8.1f} "
+                  f"{run['cpu_ms_per_frame_median']:>7.1f}")
         check = data["pipeline_check"]
         print(f"{preset:<13} (pipeline odometry+removal: ATE {check['pipeline_ate_m']:.3f}, "
               f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "

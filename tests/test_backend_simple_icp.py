@@ -8,7 +8,7 @@ from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backe
                             simulated_frames, surface_cloud)
 from dynfilter.geometry import invert, rotation_angle_deg, transform_points, yaw_transform
 from dynfilter.pointcloud import voxel_downsample_indices
-from dynfilter_backends.simple_icp import icp_point_to_point, kabsch
+from dynfilter_backends.simple_icp import icp, kabsch
 from scipy.spatial.transform import Rotation
 
 
@@ -31,7 +31,7 @@ def test_icp_recovers_a_known_transform_on_a_corridor_cloud():
     truth = yaw_transform(0.12, -0.05, np.radians(3.0), z=0.01)
     source = transform_points(invert(truth), source[voxel_downsample_indices(source, 0.1)])
     target = target[voxel_downsample_indices(target, 0.05)].astype(np.float64)
-    result = icp_point_to_point(source, cKDTree(target), np.eye(4), max_correspondence_distance=0.5,
+    result = icp(source, cKDTree(target), np.eye(4), max_correspondence_distance=0.5,
                                 max_iterations=100, convergence_threshold=1e-6)
     error = invert(truth) @ result.transform
     assert rotation_angle_deg(error) < 0.1

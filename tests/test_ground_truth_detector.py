@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from dynfilter.plugins import load_registry
 from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame, GroundTruth

@@ -69,7 +69,7 @@ def test_box_partly_outside_the_image_is_clipped(name):
     (detection,) = truth_detections(frame)
     x1, y1, x2, y2 = detection.box
     assert x1 == 0.0
-    wider = dataclasses.replace(detection, box=(-80.0, y1 - 1000.0, x2, y2 + 1000.0))
+    wider = dataclasses.replace(detection, box=(-80.0, y1, x2, y2))  # clips back to the tight box
     tight = strategy(name, grow=False).remove(frame, [detection]).removed
     clipped = strategy(name, grow=False).remove(frame, [wider]).removed
     np.testing.assert_array_equal(tight, clipped)

@@ -101,6 +101,14 @@ def test_same_options_give_identical_frames():
     assert not np.array_equal(other.points, first.points)
 
 
+def test_a_single_frame_equals_the_same_frame_of_the_sequence(experiment_1):
+    sensor, frames = experiment_1
+    alone = sensor.frame(5)
+    np.testing.assert_array_equal(alone.points, frames[5].points)
+    np.testing.assert_array_equal(alone.odometry, frames[5].odometry)
+    np.testing.assert_array_equal(alone.cameras[0].image, frames[5].cameras[0].image)
+
+
 def test_vlp16_ring_geometry(experiment_1):
     _, frames = experiment_1
     frame = frames[0]

@@ -49,7 +49,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, sweep_motion
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
+                      sweep_motion)
 
 __all__ = ["GenZICPBackend"]
 
@@ -76,7 +77,8 @@ class GenZICPBackend:
     def __init__(self, *, voxel_size: float = 0.3, desired_num_voxelized_points: int = 2000,
                  planarity_threshold: float = 0.2, max_points_per_voxel: int = 1,
                  map_cleanup_radius: float = 30.0, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
+                 initial_threshold: float = 2.0, min_motion_th: float = 0.1,
                  max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):

@@ -48,7 +48,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times, sweep_motion
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
+                      sweep_motion)
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -71,7 +72,8 @@ class KissICPBackend:
     """KISS-ICP scan-to-local-map odometry, with the wheel odometry as its prediction."""
 
     def __init__(self, *, voxel_size: float = 0.25, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0, initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
+                 initial_threshold: float = 2.0, min_motion_th: float = 0.1,
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",

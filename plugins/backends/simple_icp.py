@@ -3,9 +3,9 @@
 Each filtered scan (the source) is registered against the previous filtered scan
 (the target) by minimising eq. 1, ``sum_i ||R p_i + t - q_i||^2``:
 
-1. both scans are voxel-downsampled: the source to ``voxel_size`` (its size sets
-   the cost: one KD-tree query per source point per iteration), the target to
-   ``target_voxel_size`` (finer, for accuracy; it is built once per scan);
+1. both scans are voxel-downsampled to ``voxel_size`` (its size sets the cost: one
+   KD-tree query per source point per iteration); ``target_voxel_size`` can make
+   the target finer (it is built once per scan);
 2. the initial guess is the wheel-odometry motion prior ``T_prev_curr`` when the
    pipeline gives one; without it, ``initial_guess`` chooses the constant-velocity
    model (the last estimated motion, the default) or the identity;
@@ -17,7 +17,8 @@ Each filtered scan (the source) is registered against the previous filtered scan
    in m plus rotation in rad) or after ``max_iterations``.
 
 ``metric = "point-to-plane"`` swaps eq. 1 for the point-to-plane error (target
-normals from 10 neighbours, Gauss-Newton update) -- not the paper's method, but
+normals from 20 neighbours, none where the neighbourhood is a line; Gauss-Newton
+update) -- not the paper's method, but
 much less biased by the LiDAR's ring pattern on floors and walls, which drags
 point-to-point scan matching towards zero motion along a corridor.
 
@@ -38,7 +39,7 @@ from dynfilter.pointcloud import voxel_downsample_indices
 
 from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
 
-__all__ = ["SimpleICP", "kabsch", "icp_point_to_point", "estimate_normals", "IcpResult"]
+__all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
 NAME = "simple-icp"
 
@@ -101,7 +102,7 @@ def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarr
     return update
 
 
-def icp_point_to_point(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
+def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
                        max_correspondence_distance: float, max_iterations: int,
                        convergence_threshold: float, min_correspondences: int = 10,
                        target_normals: np.ndarray | None = None, workers: int = 1) -> IcpResult:
@@ -174,7 +175,7 @@ class SimpleICP:
         else:
             motion = self._guess(prior)
             if self._target_tree is not None and len(source) >= self.min_correspondences:
-                result = icp_point_to_point(
+                result = icp(
                     source, self._target_tree, motion,
                     max_correspondence_distance=self.max_correspondence_distance,
                     max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,

@@ -16,7 +16,10 @@ from dynfilter.types import STATIC_ID, Detection, Frame
 __all__ = ["GroundTruthDetector", "boxes_from_instance_image"]
 
 
-def boxes_from_instance_image(ids: np.ndarray, min_pixels: int = 1) -> dict[int, tuple[tuple[float, float, float, float], int]]:
+Box = tuple[float, float, float, float]
+
+
+def boxes_from_instance_image(ids: np.ndarray, min_pixels: int = 1) -> dict[int, tuple[Box, int]]:
     """``{instance: ((x1, y1, x2, y2), pixel count)}`` of every instance in an H x W id image.
 
     Boxes are in pixel-edge coordinates (pixel c spans [c, c + 1)), so the box of a

@@ -26,6 +26,7 @@ therefore decoded like YOLOv5 but pre-processed like YOLOX. See :func:`resolve_l
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Sequence
 
 import numpy as np
@@ -176,9 +177,9 @@ def _yolov5_or_decoded_yolox(num_classes: int, rows: int | None, grid: int) -> L
     return _yolov5(num_classes)
 
 
-def decode_yolox_raw(output: np.ndarray, input_height: int, input_width: int,
-                     strides: Sequence[int] = YOLOX_STRIDES) -> np.ndarray:
-    """Grid-decode a raw YOLOX ``N x (5 + C)`` output into ``cx cy w h`` input pixels (a copy)."""
+@lru_cache(maxsize=8)
+def _yolox_grid(input_height: int, input_width: int, strides: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Cell offsets (N x 2) and strides (N x 1) of a YOLOX output, in its row order (cached)."""
     grids, expanded = [], []
     for stride in strides:
         rows, cols = input_height // stride, input_width // stride
@@ -187,13 +188,21 @@ def decode_yolox_raw(output: np.ndarray, input_height: int, input_width: int,
         expanded.append(np.full((rows * cols, 1), stride))
     grid = np.concatenate(grids).astype(np.float32)
     stride_column = np.concatenate(expanded).astype(np.float32)
+    grid.flags.writeable = stride_column.flags.writeable = False
+    return grid, stride_column
+
+
+def decode_yolox_raw(output: np.ndarray, input_height: int, input_width: int,
+                     strides: Sequence[int] = YOLOX_STRIDES) -> np.ndarray:
+    """Grid-decode a raw YOLOX ``N x (5 + C)`` output into ``cx cy w h`` input pixels (N x 4)."""
+    grid, stride_column = _yolox_grid(int(input_height), int(input_width), tuple(strides))
     if len(grid) != len(output):
         raise LayoutError(f"YOLOX output has {len(output)} rows, the grid of a "
                           f"{input_height}x{input_width} input has {len(grid)}")
-    decoded = np.array(output, dtype=np.float32, copy=True)
-    decoded[:, :2] = (decoded[:, :2] + grid) * stride_column
-    decoded[:, 2:4] = np.exp(np.clip(decoded[:, 2:4], -20.0, 20.0)) * stride_column
-    return decoded
+    raw = np.asarray(output[:, :4], dtype=np.float32)
+    xy = (raw[:, :2] + grid) * stride_column
+    wh = np.exp(np.clip(raw[:, 2:4], -20.0, 20.0)) * stride_column
+    return np.concatenate([xy, wh], axis=1)
 
 
 def decode(output: np.ndarray, layout: Layout, input_height: int, input_width: int
@@ -204,11 +213,9 @@ def decode(output: np.ndarray, layout: Layout, input_height: int, input_width: i
     float32 ``x1 y1 x2 y2`` in the model's input pixels and ``class_scores`` N x C
     float32 (objectness folded in where the layout has it).
     """
-    rows = output.T if layout.channels_first else output
-    if layout.raw_grid:
-        rows = decode_yolox_raw(rows, input_height, input_width)
-    rows = np.asarray(rows, dtype=np.float32)
-    centre, size = rows[:, 0:2], rows[:, 2:4]
+    rows = np.asarray(output.T if layout.channels_first else output, dtype=np.float32)
+    geometry = decode_yolox_raw(rows, input_height, input_width) if layout.raw_grid else rows[:, :4]
+    centre, size = geometry[:, 0:2], geometry[:, 2:4]
     boxes = np.concatenate([centre - size / 2.0, centre + size / 2.0], axis=1)
     if layout.objectness:
         scores = rows[:, 5:] * rows[:, 4:5]

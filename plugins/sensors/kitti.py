@@ -197,6 +197,11 @@ class KittiSensor:
             self.depth_paths = [p if p.is_file() else None for p in self.depth_paths]
 
         self.calibrations = self._read_calibrations()
+        # One calibration for the whole sequence is for one image size: that of the first image.
+        self.image_size: tuple[int, int] | None = None
+        if self.image_paths is not None:
+            self.image_size = _image_size(self.image_paths[0])
+            self._check_principal_point(self.calibrations[0], self.image_size, self.image_paths[0])
         self.timestamps = self._read_timestamps(frame_period)
         T_cam0_velo = self.calibrations[0].T_cam0_velo
         self.poses = self._read_pose_file(layout.poses, T_cam0_velo)
@@ -233,6 +238,15 @@ class KittiSensor:
                                  f"Tr_velo_to_cam), calib/NNNNNN.txt, or calib_cam_to_cam.txt + "
                                  f"calib_velo_to_cam.txt")
         return [calibration] * len(self.stems)
+
+    @staticmethod
+    def _check_principal_point(calibration: KittiCalibration, size: tuple[int, int], image: Path) -> None:
+        """P2's principal point must lie in the image: else the calibration is for another image size."""
+        width, height = size
+        if not (0.0 <= calibration.cx <= width and 0.0 <= calibration.cy <= height):
+            raise InputError(f"{calibration.source}: calibration 'P2' has its principal point at "
+                             f"({calibration.cx:g}, {calibration.cy:g}), outside the {width}x{height} image "
+                             f"{image}; expected the intrinsics of this image size")
 
     def _read_timestamps(self, frame_period: float) -> np.ndarray:
         for path, reader in ((self.layout.times, read_times), (self.layout.raw_timestamps, read_raw_timestamps)):
@@ -294,6 +308,12 @@ class KittiSensor:
             raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
         image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         height, width = image.shape[:2]
+        shared_calibration = self.layout.calib_folder is None or self.layout.calib_file is not None
+        if shared_calibration and (width, height) != self.image_size:
+            first_width, first_height = self.image_size
+            raise InputError(f"{path}: image is {width}x{height}, expected {first_width}x{first_height} like "
+                             f"{self.image_paths[0].name} (the calibration's P2 is for one image size)")
+        self._check_principal_point(calibration, (width, height), path)
         depth = None
         if self.depth_paths is not None and self.depth_paths[index] is not None:
             depth_path = self.depth_paths[index]
@@ -339,6 +359,14 @@ class KittiSensor:
         truth.point_instance_ids = ids
         truth.detections = detections if cameras else None
         return truth
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file; InputError when it cannot be decoded."""
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
+    return image.shape[1], image.shape[0]
 
 
 def _clipped_detection(view: CameraView, label: ObjectLabel, instance_id: int) -> Detection:

@@ -48,7 +48,10 @@ PERSON_CLASSES = ("Pedestrian", "Person_sitting", "Cyclist")
 # -- scans --------------------------------------------------------------------------------------
 
 def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A KITTI ``.bin`` scan: float32 records ``x y z intensity``; returns ``(points, intensity)``."""
+    """A KITTI ``.bin`` scan: float32 records ``x y z intensity``; returns ``(points, intensity)``.
+
+    Records with NaN or infinite coordinates are returned as they are (see above).
+    """
     path = Path(path)
     try:
         raw = np.fromfile(path, dtype=np.float32)
@@ -58,8 +61,8 @@ def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: truncated scan: {path.stat().st_size} bytes is not a whole number "
                          f"of 16-byte records (float32 x y z intensity)")
     records = raw.reshape(-1, 4)
-    if not np.all(np.isfinite(records[:, :3])):
-        raise InputError(f"{path}: scan has non-finite coordinates (expected float32 x y z intensity)")
+    # Non-finite points are kept: removed indices must stay indices into the file's records,
+    # and the pipeline ignores such points (with a warning), or skips a scan that has no finite one.
     return np.ascontiguousarray(records[:, :3]), np.ascontiguousarray(records[:, 3])
 
 

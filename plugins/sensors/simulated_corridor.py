@@ -121,7 +121,9 @@ class SimulatedCorridor:
             yield self._frame(index, time, odometry.advance(time))
 
     def frame(self, index: int) -> Frame:
-        """Frame ``index`` alone (its odometry integrated from frame 0)."""
+        """Frame ``index`` alone (its odometry integrated from frame 0); equal to the index-th of frames()."""
+        if not 0 <= index < self.frame_count:
+            raise IndexError(f"frame {index} out of range (the sensor has {self.frame_count} frames)")
         odometry = WheelOdometry(self.preset.robot, self.preset.frame_time(0), self.seed, self.odometry_drift)
         time = self.preset.frame_time(index)
         return self._frame(index, time, odometry.advance(time))
@@ -162,7 +164,7 @@ def dynfilter_providers():
                "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"),
         Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor",
                min=0),
-        Option("seed", int, 0, "random seed (people's looks, noise, odometry drift)"),
+        Option("seed", int, 0, "random seed (people's looks, noise, odometry drift)", min=0),
         Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
         Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
         Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),

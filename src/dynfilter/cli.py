@@ -25,7 +25,9 @@ EXIT_INTERRUPTED = 130
 class _Group(click.Group):
     def main(self, *args, **kwargs):
         kwargs.setdefault("standalone_mode", False)
-        debug = "--debug" in sys.argv
+        # The arguments given (in-process callers, click's CliRunner), else the command line.
+        argv = kwargs.get("args", args[0] if args else None)
+        debug = "--debug" in (sys.argv[1:] if argv is None else list(argv))
         try:
             return super().main(*args, **kwargs)
         except click.exceptions.Exit as exit_:

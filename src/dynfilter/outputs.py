@@ -183,6 +183,7 @@ class RemovedWriter:
     def flush(self) -> None:
         if not self._pending and self.path.exists():
             return
+        added: list[str] = []
         with atomic_path(self.path) as temporary:
             if self.path.exists():
                 shutil.copyfile(self.path, temporary)
@@ -195,7 +196,9 @@ class RemovedWriter:
                         continue
                     with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
                         np.lib.format.write_array(member, array, allow_pickle=False)
-                    self._written.add(key)
+                    added.append(key)
+        # Only once the archive is in place: a flush that failed (disk full, Ctrl-C) is retried whole.
+        self._written.update(added)
         self._pending.clear()
 
 

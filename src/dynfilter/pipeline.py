@@ -191,19 +191,26 @@ class Pipeline:
             summary = self._summary(interrupted)
             try:
                 manager.hook.dynfilter_run_finished(run=run, summary=summary, interrupted=interrupted is not None)
-            except Exception:
+            except Exception as error:
                 if interrupted is None:
                     raise
                 # The run already failed: report that error, not this follow-on one.
-                log.exception("while finishing the outputs of the failed run")
+                _log_follow_on("while finishing the outputs of the failed run", error)
             finally:
                 for observer in observers:
                     manager.unregister(observer)
-                metrics_path = self.output_dir / METRICS_FILE
-                if metrics_path.is_file():
-                    summary["metrics"] = json.loads(metrics_path.read_text(encoding="utf-8"))
-                write_json(self.output_dir / SUMMARY_FILE, summary)
-                getattr(self.sensor, "close", lambda: None)()
+                try:
+                    metrics_path = self.output_dir / METRICS_FILE
+                    if metrics_path.is_file():
+                        summary["metrics"] = json.loads(metrics_path.read_text(encoding="utf-8"))
+                    write_json(self.output_dir / SUMMARY_FILE, summary)
+                except Exception as error:
+                    if interrupted is None:
+                        raise
+                    # E.g. the disk that stopped the run is still full: the earlier summary stays.
+                    _log_follow_on("while writing the summary of the failed run", error)
+                finally:
+                    getattr(self.sensor, "close", lambda: None)()
             if interrupted:
                 log.warning("run %s after %d frames; outputs in %s cover frames processed so far",
                             interrupted, self.stats.frames, self.output_dir)
@@ -355,6 +362,12 @@ class Pipeline:
     def _progress_close(self) -> None:
         if hasattr(self, "_bar"):
             self._bar.close()
+
+
+def _log_follow_on(what: str, error: Exception) -> None:
+    """Log an error that followed the one that stopped the run (a traceback only for bugs or --debug)."""
+    bug = not isinstance(error, UserError)
+    log.error("%s: %s", what, error, exc_info=bug or log.isEnabledFor(logging.DEBUG))
 
 
 class _ReplayAwareDetector:

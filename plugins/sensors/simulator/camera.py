@@ -60,7 +60,9 @@ class RgbdCamera:
         optical = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)],
                            axis=-1).reshape(-1, 3)
         self._ray_length = np.linalg.norm(optical, axis=1).astype(np.float32)
-        self._rays_lidar = (optical @ T_lidar_camera[:3, :3].T).astype(np.float32)
+        rays_lidar = (optical @ T_lidar_camera[:3, :3].T).astype(np.float32)
+        # Kept as three contiguous arrays: strided columns of an N x 6 buffer are slow to work on.
+        self._lidar_dx, self._lidar_dy, self._lidar_dz = (np.ascontiguousarray(rays_lidar[:, i]) for i in range(3))
         self._rays = np.empty((len(optical), 6), dtype=np.float32)  # reused buffer
         noise_rng = np.random.default_rng([noise_seed, 0xCA4])
         self._grain = noise_rng.normal(0.0, 2.5, (k.height, k.width, 1)).astype(np.float32)
@@ -73,21 +75,22 @@ class RgbdCamera:
         """Render the view of the camera when the LiDAR is at ``T_world_lidar``."""
         k = self.intrinsics
         T_world_camera = T_world_lidar @ self.T_lidar_camera
-        rays = self._rays
-        rays[:, :3] = T_world_camera[:3, 3]
         rotation = T_world_lidar[:3, :3]
-        directions = rays[:, 3:]
         if abs(rotation[2, 2] - 1.0) < 1e-12:  # the robot only yaws: a 2D rotation is enough
             c, s = np.float32(rotation[0, 0]), np.float32(rotation[1, 0])
-            x, y = self._rays_lidar[:, 0], self._rays_lidar[:, 1]
-            np.multiply(x, c, out=directions[:, 0])
-            directions[:, 0] -= s * y
-            np.multiply(x, s, out=directions[:, 1])
-            directions[:, 1] += c * y
-            directions[:, 2] = self._rays_lidar[:, 2]
+            x, y = self._lidar_dx, self._lidar_dy
+            dx, dy, dz = x * c, x * s, self._lidar_dz
+            dx -= s * y
+            dy += c * y
         else:
-            directions[:] = rotate(self._rays_lidar, rotation)
-        hits = cast_static(scene, rays, albedo=colour)
+            local = np.stack([self._lidar_dx, self._lidar_dy, self._lidar_dz], axis=1)
+            world = rotate(local, rotation)
+            dx, dy, dz = (np.ascontiguousarray(world[:, i]) for i in range(3))
+        origin = T_world_camera[:3, 3]
+        rays = self._rays
+        rays[:, :3] = origin
+        rays[:, 3], rays[:, 4], rays[:, 5] = dx, dy, dz
+        hits = cast_static(scene, rays, albedo=colour, components=(origin, dx, dy, dz))
         if not dynamic.empty:
             cast_dynamic(hits, dynamic, self._pixels_near(dynamic, T_world_camera), rays)
         depth = hits.distance.reshape(k.height, k.width)
@@ -95,10 +98,10 @@ class RgbdCamera:
         valid = (depth >= self.min_range) & (depth <= self.max_range)  # False for inf (no hit)
         measured = np.where(valid, depth, np.float32(0.0))
         # L515-like: the noise grows linearly with range (depth_noise is its std at 1 m).
-        dy, dx = int(rng.integers(k.height)), int(rng.integers(k.width))
-        noise = self._depth_noise_field[dy:dy + k.height, dx:dx + k.width]
+        row, col = int(rng.integers(k.height)), int(rng.integers(k.width))
+        noise = self._depth_noise_field[row:row + k.height, col:col + k.width]
         depth_image = measured * (np.float32(1.0) + np.float32(self.depth_noise) * noise)
-        image = self._shade(hits, directions, instance) if colour else \
+        image = self._shade(hits, (dx, dy, dz), instance) if colour else \
             np.zeros((k.height, k.width, 3), dtype=np.uint8)
         return CameraRender(image, depth_image, instance)
 
@@ -123,14 +126,19 @@ class RgbdCamera:
                 mask[v0:v1 + 1, u0:u1 + 1] = True
         return np.flatnonzero(mask)
 
-    def _shade(self, hits, directions: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    def _shade(self, hits, directions, instance: np.ndarray) -> np.ndarray:
         """Lambertian under a hemispherical light from above, a fill from the camera, fall-off."""
         k = self.intrinsics
         normal = hits.normal
         # cos of the angle between the ray and the surface, and the normal's z facing the camera
         # (winding does not matter for shading).
-        facing = np.einsum("ij,ij->i", normal, directions) / self._ray_length
-        up = np.where(facing > 0, -normal[:, 2], normal[:, 2])
+        dx, dy, dz = directions
+        nz = np.ascontiguousarray(normal[:, 2])
+        facing = normal[:, 0] * dx
+        facing += normal[:, 1] * dy
+        facing += nz * dz
+        facing /= self._ray_length
+        up = np.where(facing > 0, -nz, nz)
         light = np.abs(facing)
         light *= np.float32(0.25 * 255)
         light += np.float32(0.30 * 255) * up

@@ -83,9 +83,8 @@ def _bake() -> np.ndarray:
 _TILES = _bake().reshape(-1, 3)  # rows: (material * texels + v) * texels + u
 
 
-def static_albedo(material: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """N x 3 float32 albedo of static hits of ``material`` (N int) at world ``points`` (N x 3)."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+def static_albedo(material: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """N x 3 float32 albedo of static hits of ``material`` (N int) at world points (x, y, z)."""
     horizontal = _HORIZONTAL[material]
     u = np.where(horizontal, x, x + y)  # along any axis-aligned wall, x + y runs along it
     v = np.where(horizontal, y, z)

@@ -36,34 +36,50 @@ class WheelOdometry:
         self._walk_sigma = drift * np.radians(0.05)  # rad per sqrt(m)
         self._rng = rng
         self._path = path
-        self._time = start_time
+        self._start = start_time
+        self._step = 0  # integrated up to the grid time start + step * _STEP
         self._true = path.pose(start_time)[0]
         self._estimate = np.zeros(3)  # x, y, yaw in the odometry frame
 
     def advance(self, time: float) -> np.ndarray:
-        """The odometry pose ``T_odom_lidar`` (4 x 4) at ``time`` (>= the previous call's)."""
-        if time > self._time:
-            steps = max(1, int(np.ceil((time - self._time) / _STEP)))
-            times = np.linspace(self._time, time, steps + 1)[1:]
+        """The odometry pose ``T_odom_lidar`` (4 x 4) at ``time`` (not before the previous call's grid step).
+
+        Integration runs on a fixed time grid, so the result depends only on ``time``,
+        not on which times were asked for before (frame(i) equals the i-th of frames()).
+        """
+        target = int(np.floor((time - self._start) / _STEP + 1e-9))
+        if target > self._step:
+            times = self._start + np.arange(self._step + 1, target + 1) * _STEP
             truth = self._path.pose(times)
-            previous = np.vstack([self._true, truth[:-1]])
-            # The true motion of each step in the robot's own frame.
-            delta = truth[:, :2] - previous[:, :2]
-            cos, sin = np.cos(previous[:, 2]), np.sin(previous[:, 2])
-            forward = cos * delta[:, 0] + sin * delta[:, 1]
-            lateral = -sin * delta[:, 0] + cos * delta[:, 1]
-            turned = (truth[:, 2] - previous[:, 2] + np.pi) % (2 * np.pi) - np.pi
-            distance = np.abs(forward)
-            noise = self._rng.standard_normal(steps) * self._walk_sigma * np.sqrt(distance)
-            forward = forward * (1.0 + self.scale_error)
-            turned = turned * (1.0 + self.turn_scale_error) + self.yaw_drift_per_m * distance + noise
-            x, y, yaw = self._estimate
-            for step in range(steps):
-                mid = yaw + turned[step] / 2
-                x += forward[step] * np.cos(mid) - lateral[step] * np.sin(mid)
-                y += forward[step] * np.sin(mid) + lateral[step] * np.cos(mid)
-                yaw += turned[step]
-            self._estimate = np.array([x, y, yaw])
+            noise = self._rng.standard_normal(len(times))
+            self._estimate = self._integrate(self._estimate, self._true, truth, noise)
             self._true = truth[-1]
-            self._time = time
-        return yaw_transform(*self._estimate)
+            self._step = target
+        grid_time = self._start + self._step * _STEP
+        if time - grid_time > 1e-12:  # the part-step to `time`, without committing it
+            estimate = self._integrate(self._estimate, self._true, self._path.pose(time), np.zeros(1))
+        else:
+            estimate = self._estimate
+        return yaw_transform(*estimate)
+
+    def _integrate(self, estimate: np.ndarray, start: np.ndarray, truth: np.ndarray,
+                   noise: np.ndarray) -> np.ndarray:
+        """Dead-reckon the true poses ``truth`` (M x 3, after ``start``) with the odometry errors."""
+        previous = np.vstack([start, truth[:-1]])
+        # The true motion of each step in the robot's own frame.
+        delta = truth[:, :2] - previous[:, :2]
+        cos, sin = np.cos(previous[:, 2]), np.sin(previous[:, 2])
+        forward = cos * delta[:, 0] + sin * delta[:, 1]
+        lateral = -sin * delta[:, 0] + cos * delta[:, 1]
+        turned = (truth[:, 2] - previous[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        distance = np.abs(forward)
+        forward = forward * (1.0 + self.scale_error)
+        turned = (turned * (1.0 + self.turn_scale_error) + self.yaw_drift_per_m * distance
+                  + noise * self._walk_sigma * np.sqrt(distance))
+        x, y, yaw = estimate
+        for step in range(len(truth)):
+            mid = yaw + turned[step] / 2
+            x += forward[step] * np.cos(mid) - lateral[step] * np.sin(mid)
+            y += forward[step] * np.sin(mid) + lateral[step] * np.cos(mid)
+            yaw += turned[step]
+        return np.array([x, y, yaw])

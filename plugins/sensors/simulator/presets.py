@@ -9,7 +9,7 @@ are 10 Hz continuous drives for longer and harder runs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np

@@ -40,8 +40,13 @@ def make_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return rays
 
 
-def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True) -> Hits:
-    """Cast N x 6 ``rays`` against the static corridor; albedo from the materials' textures."""
+def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True,
+                components: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> Hits:
+    """Cast N x 6 ``rays`` against the static corridor; albedo from the materials' textures.
+
+    ``components`` (optional, for speed): ``(origin, dx, dy, dz)``, one origin and the
+    rays' directions as three contiguous arrays, when every ray starts at ``origin``.
+    """
     result = scene.raycasting.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
     # Writable views that keep Open3D's buffers alive (their base holds them); nearer dynamic
     # hits overwrite them in place later.
@@ -55,10 +60,17 @@ def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True) -> Hi
         material[~hit] = 0
     colour = None
     if albedo:
-        safe_distance = distance if everything else np.where(hit, distance, np.float32(0.0))
-        points = rays[:, 3:] * safe_distance[:, None]
-        points += rays[:, :3]
-        colour = static_albedo(material, points)
+        safe = distance if everything else np.where(hit, distance, np.float32(0.0))
+        if components is None:
+            origin, dx, dy, dz = rays[:, :3], rays[:, 3], rays[:, 4], rays[:, 5]
+            x, y, z = origin[:, 0] + dx * safe, origin[:, 1] + dy * safe, origin[:, 2] + dz * safe
+        else:
+            origin, dx, dy, dz = components
+            x, y, z = dx * safe, dy * safe, dz * safe
+            x += np.float32(origin[0])
+            y += np.float32(origin[1])
+            z += np.float32(origin[2])
+        colour = static_albedo(material, x, y, z)
     return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32))
 
 

@@ -12,7 +12,7 @@ corridor is not degenerate), pillars and cabinets.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..providers import Option
-from .depth_range import DepthGroup, object_depth_group
+from .depth_range import DepthGroup, depth_groups, object_depth_group
 from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
 
 __all__ = ["FRUSTUM_OPTIONS", "FrustumParams", "FrustumRemoval", "frustum_seeds"]
@@ -48,8 +48,12 @@ MIN_GROUP_FRACTION = 0.2
 #: Depth images are dense: a group of this many samples (and 5% of them) is a surface, not noise --
 #: a person passing close by may fill only a corner of their (image-edge-cut) box.
 MIN_IMAGE_GROUP_FRACTION, MIN_IMAGE_GROUP_COUNT = 0.05, 8
+#: A group in front of the torso's holding this fraction of the box's depth samples may be the object.
+CLOSE_OBJECT_FRACTION = 0.15
 #: Slack on the size prior's farthest distance (boxes are a few pixels loose or tight).
 SIZE_TOLERANCE = 1.25
+#: Boxes of walking people are wider than they are thick; a person stepping out of a car has the door in the box.
+WIDTH_TOLERANCE = 1.5
 #: Typical height of an object as a fraction of its class's (maximum) height.
 TYPICAL_HEIGHT = 0.85
 #: A box edge this close to the image border is cut off: its height says nothing about distance.
@@ -130,39 +134,74 @@ def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group:
     return seeds[np.einsum("ij,ij->i", offset, offset) <= reach * reach]
 
 
-def farthest_depth(item: DetectionItem) -> float | None:
-    """How far an object no taller than its class can be with a box this tall (None: the box is cut by
-    the image edge, or the size prior is off)."""
+def farthest_depth(item: DetectionItem) -> float:
+    """How far an object no bigger than its class can be with a box this tall and wide.
+
+    A box cut by the image edge or by an occluder is smaller than the object, which
+    only makes this bound looser: it holds for every box.
+    """
+    region, intrinsics = item.region, item.view.intrinsics
+    by_height = SIZE_TOLERANCE * intrinsics.fy * item.size.height / max(region.height, 1)
+    by_width = WIDTH_TOLERANCE * intrinsics.fx * 2.0 * item.size.horizontal_radius / max(region.width, 1)
+    return min(by_height, by_width)
+
+
+def expected_depth(item: DetectionItem) -> float | None:
+    """Where an object of the class's typical height most likely is (None: box cut by the image edge)."""
     region, intrinsics = item.region, item.view.intrinsics
     if region.r0 <= BORDER_PIXELS or region.r1 >= intrinsics.height - BORDER_PIXELS:
         return None
-    return SIZE_TOLERANCE * intrinsics.fy * item.size.height / max(region.height, 1)
+    return intrinsics.fy * TYPICAL_HEIGHT * item.size.height / max(region.height, 1)
 
 
 def size_prior(item: DetectionItem, enabled: bool = True) -> dict:
     """The size-prior arguments of :func:`object_depth_group` for this detection."""
-    farthest = farthest_depth(item) if enabled else None
-    if farthest is None:
+    if not enabled:
         return {}
-    return {"max_depth": farthest, "expected_depth": farthest * TYPICAL_HEIGHT / SIZE_TOLERANCE}
+    return {"max_depth": farthest_depth(item), "expected_depth": expected_depth(item)}
+
+
+def image_object_group(depths: np.ndarray, pixels: np.ndarray, item: DetectionItem,
+                       use_prior: bool = True) -> DepthGroup | None:
+    """The object's group of depth-image depths sampled in the detection's box (``pixels``: column, row).
+
+    First the torso: the nearest dominant group of the box's central region (free
+    of floor, which would bridge the object to the wall behind, and of occluders
+    in front of the legs). But a person passing close by, cut by the image edge,
+    may miss the central region: a group wholly in front of the torso's that
+    holds ``CLOSE_OBJECT_FRACTION`` of the box's samples and reaches into its top
+    quarter (an occluder in front of the legs never does) is the object instead.
+    """
+    region = item.region
+    prior = size_prior(item, use_prior)
+    central = region.central().contains(pixels)
+    torso = object_depth_group(depths[central], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
+                               min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT, **prior)
+    if torso is None:
+        return object_depth_group(depths, gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
+                                  min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT, **prior)
+    top = pixels[:, 1] < region.r0 + 0.25 * region.height
+    for group in depth_groups(depths, gap=DEPTH_IMAGE_GAP, relative_gap=0.01):
+        if group.far >= torso.near:
+            break
+        members = (depths >= group.near) & (depths <= group.far)
+        if group.count >= CLOSE_OBJECT_FRACTION * len(depths) and (members & top).sum() >= MIN_IMAGE_GROUP_COUNT:
+            return group
+    return torso
 
 
 def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup | None:
     depth_image = item.view.depth
     if depth_image is None:
         return None
-    for region in (item.region.central(), item.region):
-        s = params.depth_stride
-        values = depth_image[region.r0:region.r1:s, region.c0:region.c1:s]
-        if region.mask is not None:
-            values = values[region.mask[::s, ::s]]
-        values = values[np.isfinite(values) & (values > 0)]
-        group = object_depth_group(values, gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                   min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT,
-                                   **size_prior(item, params.size_prior))
-        if group is not None:
-            return group
-    return None
+    region, s = item.region, params.depth_stride
+    values = depth_image[region.r0:region.r1:s, region.c0:region.c1:s]
+    rows, cols = np.mgrid[region.r0:region.r1:s, region.c0:region.c1:s]
+    valid = np.isfinite(values) & (values > 0)
+    if region.mask is not None:
+        valid &= region.mask[::s, ::s]
+    pixels = np.stack([cols[valid], rows[valid]], axis=1)
+    return image_object_group(values[valid], pixels, item, params.size_prior)
 
 
 def _lidar_group(item: DetectionItem, region, candidates: np.ndarray, depth: np.ndarray, pixels: np.ndarray,

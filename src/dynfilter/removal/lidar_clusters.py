@@ -28,7 +28,7 @@ filter cluster each scan only once when they share parameters.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -108,6 +108,7 @@ class ScanClusters:
     cell_of_point: np.ndarray | None = None
     cell_xy: np.ndarray | None = None
     cell_label: np.ndarray | None = None
+    memo: dict = field(default_factory=dict)  # derived per-scan results shared by the stages
     _order: np.ndarray | None = None
     _starts: np.ndarray | None = None
 

@@ -62,9 +62,10 @@ class EgoMotion:
         self._previous = None if self.odometry is None else (frame.timestamp, self.odometry)
 
     def T_now_then(self, dt: float) -> np.ndarray:
-        """``T_lidar(t)_lidar(t + dt)``... inverted: the LiDAR pose at ``t_frame + dt`` in the current LiDAR frame.
+        """The LiDAR's pose at ``t_frame + dt`` in the current LiDAR frame (``T_lidar(t)_lidar(t + dt)``).
 
-        Identity when the motion is unknown (first frame, no odometry).
+        Constant velocity over the last frame interval; identity when the motion is
+        unknown (first frame, no odometry, a gap longer than ``max_gap``).
         """
         if self._twist is None or dt == 0:
             return np.eye(4)

@@ -13,7 +13,7 @@ things (a cabinet, a pillar, a person standing still) are never removed:
   ``min_speed`` and ``max_speed``. A static object's centroid wanders a little as
   the robot's viewpoint changes, never by half a metre in a consistent direction.
 * **Points in free space.** The previous scan is kept as a range image
-  (azimuth x elevation bins, nearest return per bin, then a 3 x 3 minimum filter so
+  (azimuth x ring -- or elevation -- bins, nearest return per bin, then a 3 x 3 minimum filter so
   that only bins whose whole neighbourhood was seen farther count). A point of the
   current scan, moved into the previous scan's frame by the odometry increment,
   lies in free space when the previous scan saw *past* it there (by ``free_margin``
@@ -56,10 +56,10 @@ MOVING_OPTIONS: tuple[Option, ...] = (
            min=0.0, max=1.0),
     Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving",
            min=0),
-    Option("sustained_scans", int, 20,
+    Option("sustained_scans", int, 10,
            "without free-space evidence (a person following the robot), a track must have been followed "
            "for this many scans ...", min=1),
-    Option("sustained_displacement", float, 1.5, "... and have moved this far, m", min=0.0),
+    Option("sustained_displacement", float, 0.8, "... and have moved this far, m", min=0.0),
     Option("sustained_points", int, 30, "... with at least this many points in its cluster", min=1),
     Option("free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m",
            min=0.0),
@@ -82,47 +82,64 @@ MOVING_OPTIONS: tuple[Option, ...] = (
 class RangeImage:
     """A scan as a spherical range image: nearest range per (elevation, azimuth) bin.
 
-    ``free(points)`` tells, for points in this scan's LiDAR frame, whether this
-    scan saw past them -- conservatively: the nearest return of the 3 x 3 bin
-    neighbourhood must be farther than the point by the margin; bins without a
-    return (and elevations the scan does not cover) are unknown, not free.
+    Rows are the laser rings when the scan has them (``rings``), otherwise elevation
+    bins of ``elevation_resolution`` degrees over the elevations the scan covers.
+    ``free(points)`` tells, for points in this scan's LiDAR frame, whether this scan
+    saw past them -- conservatively: the nearest return of the 3 x 3 bin neighbourhood
+    must be farther than the point by the margin; bins without a return (and
+    elevations the scan does not cover) are unknown, not free.
     """
 
-    def __init__(self, points: np.ndarray, azimuth_resolution: float, elevation_resolution: float):
+    def __init__(self, points: np.ndarray, azimuth_resolution: float, elevation_resolution: float,
+                 rings: np.ndarray | None = None):
         self.azimuth_step = np.float32(np.radians(azimuth_resolution))
         self.elevation_step = np.float32(np.radians(elevation_resolution))
         self.columns = int(np.ceil(2 * np.pi / self.azimuth_step))
-        column, elevation, ranges = self._spherical(points)
-        finite = np.isfinite(elevation)
-        if not finite.any():
-            self.lowest, self.rows = np.float32(0.0), 0
-            self.nearest = np.full(0, np.inf, dtype=np.float32)
+        self.by_ring = rings is not None and len(rings) == len(points)
+        self.lowest, self.rows = np.float32(0.0), 0
+        self.nearest = np.full(0, np.inf, dtype=np.float32)
+        if len(points) == 0:
             return
-        # Rows only over the elevations the scanner covers (a VLP-16: +-15 degrees).
-        self.lowest = np.float32(elevation[finite].min())
-        row = ((elevation - self.lowest) / self.elevation_step).astype(np.int64)
-        self.rows = int(row[finite].max()) + 1
+        column, ranges = self._column_range(points)
+        if self.by_ring:
+            row = rings.astype(np.int64)
+        else:
+            elevation = self._elevation(points)
+            self.lowest = np.float32(elevation.min())
+            row = ((elevation - self.lowest) / self.elevation_step).astype(np.int64)
+        self.rows = int(row.max()) + 1
         image = np.full(self.rows * self.columns, np.inf, dtype=np.float32)
-        np.minimum.at(image, (row * self.columns + column)[finite], ranges[finite])
+        np.minimum.at(image, row * self.columns + column, ranges)
         self.nearest = _minimum_3x3(image.reshape(self.rows, self.columns)).ravel()
 
-    def _spherical(self, points: np.ndarray):
+    def _column_range(self, points: np.ndarray):
         x, y, z = (np.asarray(points[:, axis], dtype=np.float32) for axis in range(3))
-        horizontal = np.sqrt(x * x + y * y)
-        ranges = np.sqrt(horizontal * horizontal + z * z)
+        ranges = np.sqrt(x * x + y * y + z * z)
         column = ((np.arctan2(y, x) + np.float32(np.pi)) / self.azimuth_step).astype(np.int64) % self.columns
-        elevation = np.arctan2(z, horizontal)
-        return column, elevation, ranges
+        return column, ranges
 
-    def free(self, points: np.ndarray, margin: float) -> np.ndarray:
-        """N bool: this scan saw past each point (it lies in what was free space)."""
+    @staticmethod
+    def _elevation(points: np.ndarray) -> np.ndarray:
+        x, y, z = (np.asarray(points[:, axis], dtype=np.float32) for axis in range(3))
+        return np.arctan2(z, np.sqrt(x * x + y * y))
+
+    def free(self, points: np.ndarray, margin: float, rings: np.ndarray | None = None) -> np.ndarray:
+        """N bool: this scan saw past each point (it lies in what was free space).
+
+        ``rings`` (the points' laser rings) is needed when the image was built by ring.
+        """
         if self.rows == 0 or len(points) == 0:
             return np.zeros(len(points), dtype=bool)
-        column, elevation, ranges = self._spherical(points)
-        row = np.floor((elevation - self.lowest) / self.elevation_step)
-        inside = np.isfinite(row) & (row >= 0) & (row < self.rows)
+        column, ranges = self._column_range(points)
+        if self.by_ring:
+            if rings is None:
+                raise ValueError("this range image is indexed by ring: pass the points' rings")
+            row = rings.astype(np.int64)
+        else:
+            row = np.floor((self._elevation(points) - self.lowest) / self.elevation_step).astype(np.int64)
+        inside = (row >= 0) & (row < self.rows)
         seen = np.full(len(points), np.inf, dtype=np.float32)
-        seen[inside] = self.nearest[row[inside].astype(np.int64) * self.columns + column[inside]]
+        seen[inside] = self.nearest[row[inside] * self.columns + column[inside]]
         return np.isfinite(seen) & (seen > ranges * np.float32(1.02) + np.float32(margin))
 
 
@@ -147,7 +164,7 @@ class MovingObjectFilter:
 
     def __init__(self, *, min_speed: float = 0.3, max_speed: float = 3.0, min_displacement: float = 0.5,
                  min_track_scans: int = 3, min_free_fraction: float = 0.08, min_free_scans: int = 2,
-                 sustained_scans: int = 20, sustained_displacement: float = 1.5, sustained_points: int = 30,
+                 sustained_scans: int = 10, sustained_displacement: float = 0.8, sustained_points: int = 30,
                  free_margin: float = 0.3, azimuth_resolution: float = 0.4, elevation_resolution: float = 1.0,
                  gate_distance: float = 0.8, size_gate: float = 0.6, max_missed: int = 5,
                  process_noise: float = 1.5, measurement_noise: float = 0.12, min_cluster_points: int = 8,
@@ -196,7 +213,7 @@ class MovingObjectFilter:
         candidates = person_sized(clusters, frame.points, **self.size)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
-        free_fraction = self._free_fractions(frame.points, clusters, candidates, T_odom_lidar)
+        free_fraction = self._free_fractions(frame, clusters, candidates, T_odom_lidar)
 
         self.tracker.predict(dt)
         matches = self.tracker.associate(centroids, clusters.footprint[candidates])
@@ -238,7 +255,8 @@ class MovingObjectFilter:
             record["free_fraction"] = track.flags.get("free_fraction", 0.0)
             records.append(record)
 
-        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution)
+        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution,
+                                          frame.ring)
         self._previous_pose = T_odom_lidar
         return RemovalResult(removed, dict(result.per_detection), {**result.extra, "moving_clusters": records})
 
@@ -256,11 +274,13 @@ class MovingObjectFilter:
                 and net >= 0.8 * track.max_displacement
                 and track.flags.get("points", 0) >= self.sustained_points)
 
-    def _free_fractions(self, points: np.ndarray, clusters: ScanClusters, candidates: np.ndarray,
+    def _free_fractions(self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray,
                         T_odom_lidar: np.ndarray) -> np.ndarray:
         """Per candidate cluster: the fraction of its points in the previous scan's free space."""
         fractions = np.zeros(len(candidates))
         if self._previous_image is None or len(candidates) == 0:
+            return fractions
+        if self._previous_image.by_ring and frame.ring is None:
             return fractions
         local_of_cluster = np.full(len(clusters), -1, dtype=np.int64)
         local_of_cluster[candidates] = np.arange(len(candidates))
@@ -268,7 +288,8 @@ class MovingObjectFilter:
         local[clusters.labels < 0] = -1
         members = np.flatnonzero(local >= 0)
         T_previous_current = invert(self._previous_pose) @ T_odom_lidar
-        moved = transform_points(T_previous_current, points[members])
-        free = self._previous_image.free(moved, self.free_margin)
+        moved = transform_points(T_previous_current, frame.points[members])
+        rings = frame.ring[members] if self._previous_image.by_ring else None
+        free = self._previous_image.free(moved, self.free_margin, rings)
         total = np.bincount(local[members], minlength=len(candidates))
         return np.bincount(local[members], free.astype(np.float64), minlength=len(candidates)) / np.maximum(total, 1)

@@ -3,9 +3,11 @@
 Camera-to-LiDAR matching finds only part of a person when the two sensors see
 them at different times (a walking person moves ~0.1 m in 100 ms) or from
 different places. The rest of the person is whatever is *connected* to the
-matched points in the LiDAR scan: points within ``radius`` of each other are
-linked (cKDTree pairs, connected components), and every component holding matched
-(seed) points is taken. Growth is bounded so that it cannot run along a wall or
+matched points in the LiDAR scan: points within about ``radius`` of each other
+are linked (connected components of the occupancy grid of the bounded points,
+``scipy.ndimage.label`` -- Euclidean clustering on a voxel grid, far cheaper than
+KD-tree pairs plus a sparse graph), and every component holding matched (seed)
+points is taken. Growth is bounded so that it cannot run along a wall or
 the floor: only points inside a class-sized upright cylinder around the seeds'
 centre and above the local floor (plus a clearance) can be added.
 """
@@ -13,11 +15,8 @@ centre and above the local floor (plus a clearance) can be added.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy import ndimage
 
-from ..pointcloud import voxel_keys
 from .class_sizes import ObjectSize
 
 __all__ = ["growth_bound", "grow_region"]
@@ -45,15 +44,27 @@ def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, mar
     return inside if candidates is None else candidates[inside]
 
 
+def grid_components(points: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """Connected components of points on a grid of ``cell`` (x, y, z) sized voxels, 26-neighbourhood.
+
+    Points in touching voxels are linked: single linkage at one to two cells per
+    axis (``scipy.ndimage.label`` on the occupancy grid of the bounded points).
+    """
+    cells = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
+    grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    return components[cells[:, 0], cells[:, 1], cells[:, 2]] - 1
+
+
 def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
                 floor_z: float | None, floor_clearance: float, ring_spacing_deg: float = 0.0,
                 min_seed_fraction: float = 0.2, candidates: np.ndarray | None = None,
                 barrier: np.ndarray | None = None) -> np.ndarray:
     """Seeds plus the points connected to them within the growth bound (sorted int64 indices).
 
-    Linking runs on the centroids of ``radius / 2`` voxels of the bounded points
-    (a close person has thousands of points; their voxels are a few hundred), and
-    every point of a linked voxel is taken. A spinning LiDAR's rings are
+    Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
+    points: points in touching cells are linked. A spinning LiDAR's rings are
     ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
     the object: vertical links may be that long (times 1.25) so that a person at
     10 m is not cut into one piece per ring. A component is taken when it holds at
@@ -72,20 +83,10 @@ def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radi
     nodes = np.union1d(bound, seeds)
     if len(nodes) == len(seeds):
         return seeds
-    node_points = points[nodes].astype(np.float64)
+    node_points = points[nodes]
     distance = float(np.linalg.norm(np.median(node_points[:, :2], axis=0)))
     vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
-    node_points[:, 2] *= radius / vertical  # vertical links of length `vertical` become `radius`
-    _, voxel_of = np.unique(voxel_keys(node_points, radius / 2.0), return_inverse=True)
-    voxel_of = voxel_of.ravel()
-    counts = np.bincount(voxel_of)
-    centroids = np.stack([np.bincount(voxel_of, weights=node_points[:, k]) for k in range(3)], axis=1)
-    centroids /= counts[:, None]
-    pairs = cKDTree(centroids).query_pairs(radius, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
-                       shape=(len(centroids), len(centroids)))
-    _, voxel_labels = connected_components(graph, directed=False)
-    labels = voxel_labels[voxel_of]
+    labels = grid_components(node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]))
     is_seed = np.isin(nodes, seeds, assume_unique=True)
     seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
     taken = seeds_per_component >= max(1.0, min_seed_fraction * seeds_per_component.max())

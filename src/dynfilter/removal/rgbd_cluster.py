@@ -3,7 +3,8 @@
 For each detection:
 
 1. **RGB-D points in the box**: the depth image inside the box (or instance
-   mask) is read every ``depth_stride`` pixels and back-projected with
+   mask) is read with a pixel stride giving about ``depth_samples`` pixels (at
+   most ``depth_stride``; small far boxes are read densely) and back-projected with
    :func:`dynfilter.projection.depth_to_points` (a cropped, strided image with
    matching intrinsics, so only the box is touched), then moved into the LiDAR
    frame through ``inv(T_camera_lidar)`` (motion-compensated, see below) and
@@ -11,8 +12,11 @@ For each detection:
 2. **Floor out**: points less than ``floor_clearance`` above the local floor
    (estimated from the LiDAR around the object) are dropped -- otherwise the floor
    links the person's feet to the wall behind.
-3. **Clustering**: Open3D's DBSCAN (``cluster_eps``, widened for sparse far
-   samples; ``cluster_min_points``). **Rule for the person's cluster**: the torso's
+3. **Clustering** (``clustering``): by default connected components of a voxel
+   grid of ``cluster_eps / 2`` cells (``scipy.ndimage.label``, 26-neighbourhood:
+   single linkage at about ``cluster_eps``), or Open3D's DBSCAN (``cluster_eps``,
+   ``cluster_min_points``) -- the same clusters here at ~8x the cost; ``eps`` is
+   widened for sparsely sampled far objects. **Rule for the person's cluster**: the torso's
    depth group -- the nearest dominant group of depths in the box's central region
    (:mod:`.depth_range`, with the size prior when the box is not cut by the image
    edge) -- says where the object is; the cluster holding most of that group's
@@ -21,17 +25,19 @@ For each detection:
    background is behind the object). Points more than the class's extent in front
    of or behind the torso group are dropped before clustering.
 4. **Motion**: the cluster is moved by the tracked object's ``v * (t_lidar - t_camera)``.
-5. **Matching**: one cKDTree per frame over the candidate LiDAR points (those near
-   any detection's cluster), voxel-downsampled to ``lidar_voxel_size`` (sparse; the
-   voxels' centroids are the tree's points, so the result does not depend on the
-   points' order); every LiDAR voxel within ``match_radius`` of a cluster point is
-   matched, and **every input point of a matched voxel** is reported. The indices
-   are therefore always into the full input scan, and a voxel size below the
-   point spacing gives exactly the undownsampled result.
+5. **Matching** (:func:`match_clusters`): the LiDAR points near any detection's
+   cluster (its bounding box widened by the radius) are voxel-downsampled once per
+   frame to ``lidar_voxel_size`` (sparse; represented by their voxels' centroids, so
+   the result does not depend on the points' order); a LiDAR voxel is matched when
+   its nearest cluster point (cKDTree radius search) is within ``match_radius``,
+   and **every input point of a matched voxel** is reported. The indices are
+   therefore always into the full input scan, and a voxel size below the point
+   spacing gives exactly the undownsampled result.
 
 A camera without a depth image (a colour-only camera) cannot give RGB-D points:
 its detections fall back to the ``frustum`` method with its LiDAR-derived depth
-range (logged once per camera).
+range (logged once per camera). So do boxes with (almost) no valid depth, e.g. a
+person beyond the depth camera's range (``max_depth``; the L515 sees ~9 m).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ import logging
 
 import numpy as np
 import open3d as o3d
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..geometry import invert, transform_points
@@ -50,8 +57,7 @@ from ..types import CameraIntrinsics
 from .depth_range import object_depth_group
 from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
 from .floor import local_floor_height
-from .frustum import (DEPTH_IMAGE_GAP, MIN_IMAGE_GROUP_COUNT, MIN_IMAGE_GROUP_FRACTION, FrustumParams,
-                      frustum_seeds, size_prior)
+from .frustum import FrustumParams, frustum_seeds, image_object_group
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
 
@@ -71,8 +77,12 @@ RGBD_OPTIONS: tuple[Option, ...] = (
     Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
     Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",
            min=0.1),
-    Option("cluster_eps", float, 0.12, "DBSCAN neighbourhood radius of the camera cluster, m", min=0.01),
-    Option("cluster_min_points", int, 4, "DBSCAN minimum neighbours of a core point", min=1),
+    Option("clustering", str, "voxel-grid", "clustering of the camera points: connected components of a "
+           "voxel grid (scipy.ndimage.label, fast) or Open3D's DBSCAN", choices=("voxel-grid", "dbscan")),
+    Option("cluster_eps", float, 0.12, "clustering distance (DBSCAN eps; the voxel grid uses eps / 2 voxels), m",
+           min=0.01),
+    Option("cluster_min_points", int, 4, "DBSCAN minimum neighbours of a core point; the voxel grid's smallest "
+           "cluster", min=1),
     Option("min_cluster_fraction", float, 0.3, "clusters smaller than this fraction of the largest are "
            "background crumbs; the nearest other cluster is the object",
            min=0.0, max=1.0),
@@ -83,7 +93,8 @@ class RgbdClusterRemoval(DetectionRemoval):
     """Cluster the RGB-D points in each box, keep the object's cluster, match it to the LiDAR by NN search."""
 
     def __init__(self, *, camera_voxel_size: float, lidar_voxel_size: float, match_radius: float,
-                 depth_samples: int, depth_stride: int, max_depth: float, cluster_eps: float, cluster_min_points: int,
+                 depth_samples: int, depth_stride: int, max_depth: float, clustering: str, cluster_eps: float,
+                 cluster_min_points: int,
                  min_cluster_fraction: float, **common):
         super().__init__(**common)
         self.camera_voxel_size, self.lidar_voxel_size = float(camera_voxel_size), float(lidar_voxel_size)
@@ -91,6 +102,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         self.cluster_eps, self.cluster_min_points = float(cluster_eps), int(cluster_min_points)
         self.min_cluster_fraction = float(min_cluster_fraction)
         self.depth_samples = int(depth_samples)
+        self.clustering = clustering
         self.fallback = FrustumParams(depth_stride=depth_stride)
         self._warned_no_depth: set[str] = set()
 
@@ -119,8 +131,15 @@ class RgbdClusterRemoval(DetectionRemoval):
                                     voxel_size=self.lidar_voxel_size, candidates=candidates))
         return seeds
 
+    def cluster(self, points: np.ndarray, eps: float) -> np.ndarray:
+        """Cluster labels of the camera points (-1: noise), by the configured method."""
+        if self.clustering == "dbscan":
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+            return np.asarray(cloud.cluster_dbscan(eps, self.cluster_min_points, False))
+        return voxel_grid_clusters(points, eps / 2.0, self.cluster_min_points)
+
     def stride_for(self, region) -> int:
-        """Pixel stride reading about ``depth_samples`` pixels of the box (at least ``depth_stride``... 1)."""
+        """Pixel stride reading about ``depth_samples`` pixels of the box (between 1 and ``depth_stride``)."""
         area = region.width * region.height
         return int(max(1, min(self.depth_stride, np.floor(np.sqrt(area / self.depth_samples)))))
 
@@ -148,13 +167,11 @@ class RgbdClusterRemoval(DetectionRemoval):
         # The torso's depth group is found on every sample (a close person would shrink to a few
         # voxels), the cloud is voxel-downsampled afterwards.
         central = region.central().contains(pixels)
-        torso = object_depth_group(points_camera[central, 2], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                   min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT,
-                                   **size_prior(item))
+        torso = image_object_group(points_camera[:, 2], pixels, item)
         T_lidar_camera = invert(self.cameras.extrinsic(view))
         rough = None
         if torso is not None:
-            on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
+            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
             rough = np.median(transform_points(T_lidar_camera, points_camera[on_torso]), axis=0)
         keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
         points_camera, pixels, central = points_camera[keep], pixels[keep], central[keep]
@@ -165,7 +182,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         spacing = 0.0
         on_torso = np.zeros(len(points), dtype=bool)
         if torso is not None:
-            on_torso = central & (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
+            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
             near = self.neighbourhood(rough[:2])
             floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
@@ -179,8 +196,7 @@ class RgbdClusterRemoval(DetectionRemoval):
 
         # Far objects are sampled sparsely: the neighbourhood must span a few samples.
         eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-        labels = np.asarray(cloud.cluster_dbscan(eps, self.cluster_min_points, False))
+        labels = self.cluster(points, eps)
         if labels.max(initial=-1) < 0:
             return points[:0]
         clustered = labels >= 0
@@ -198,6 +214,33 @@ class RgbdClusterRemoval(DetectionRemoval):
         cluster = points[labels == best]
         displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+
+
+def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
+                        max_cells: int = 4_000_000) -> np.ndarray:
+    """Connected components of the occupied voxels (26-neighbourhood, ``scipy.ndimage.label``).
+
+    Points in touching voxels are linked, i.e. single-linkage clustering at about
+    one to two voxel sizes -- DBSCAN with ``eps = 2 * voxel_size`` and one core
+    point, at a tenth of the cost. Components with fewer than ``min_points``
+    points are noise (-1). The grid is coarsened if it would exceed ``max_cells``.
+    """
+    if len(points) == 0:
+        return np.empty(0, dtype=np.int64)
+    low = points.min(axis=0)
+    extent = points.max(axis=0) - low
+    while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
+        voxel_size *= 1.5
+    cells = np.floor((points - low) / voxel_size).astype(np.int64)
+    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
+    grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    labels = components[cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.int64) - 1
+    counts = np.bincount(labels)
+    labels[counts[labels] < min_points] = -1
+    # Renumber 0..k-1 so that bincounts stay short.
+    kept, labels[labels >= 0] = np.unique(labels[labels >= 0], return_inverse=True)
+    return labels
 
 
 def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,

@@ -93,6 +93,9 @@ TRACKING_OPTIONS: tuple[Option, ...] = (
     Option("local_radius", float, 0.3,
            "a track whose person merged into a larger cluster takes that cluster's points within this "
            "distance of its prediction, m", min=0.05),
+    Option("camera_veto_range", float, 15.0,
+           "a cluster a camera sees within this range and the camera strategy did not remove is never "
+           "taken by a track, m (0: off)", min=0.0),
     Option("static_evidence_range", float, 8.0,
            "cells the cameras saw within this range and the camera strategy kept are known static and "
            "never removed by a track, m", min=0.0),
@@ -111,17 +114,44 @@ def merge_removed(removed: np.ndarray, *more: np.ndarray) -> np.ndarray:
 def person_sized(clusters: ScanClusters, points: np.ndarray, *, min_cluster_points: int,
                  max_cluster_points: int, max_footprint: float, min_top: float,
                  min_thickness: float) -> np.ndarray:
-    """Indices of the clusters that can be a person (point count, footprint, height, thickness)."""
+    """Indices of the clusters that can be a person (point count, footprint, height, thickness).
+
+    Kept on the clusters object per set of limits: the tracker and the moving-object
+    filter ask the same question of the same scan.
+    """
+    key = ("person_sized", min_cluster_points, max_cluster_points, max_footprint, min_top, min_thickness)
+    if key in clusters.memo:
+        return clusters.memo[key]
     if len(clusters) == 0:
         return np.empty(0, dtype=np.int64)
     with np.errstate(invalid="ignore"):
         ok = ((clusters.counts >= min_cluster_points) & (clusters.counts <= max_cluster_points)
               & (clusters.footprint <= max_footprint) & (clusters.top >= min_top))
     chosen = np.flatnonzero(ok)
-    if min_thickness > 0:
-        chosen = np.array([k for k in chosen if thickness(points[clusters.members(k), :2]) >= min_thickness],
-                          dtype=np.int64)
+    if min_thickness > 0 and len(chosen):
+        chosen = chosen[cluster_thickness(clusters, points, chosen) >= min_thickness]
+    clusters.memo[key] = chosen
     return chosen
+
+
+def cluster_thickness(clusters: ScanClusters, points: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Per chosen cluster: the spread of its points across their narrow horizontal axis (m)."""
+    local = np.full(len(clusters), -1, dtype=np.int64)
+    local[chosen] = np.arange(len(chosen))
+    point_local = local[np.maximum(clusters.labels, 0)]
+    point_local[clusters.labels < 0] = -1
+    members = np.flatnonzero(point_local >= 0)
+    group = point_local[members]
+    x = points[members, 0].astype(np.float64)
+    y = points[members, 1].astype(np.float64)
+    count = np.maximum(np.bincount(group, minlength=len(chosen)), 1)
+    mean_x, mean_y = np.bincount(group, x, len(chosen)) / count, np.bincount(group, y, len(chosen)) / count
+    dx, dy = x - mean_x[group], y - mean_y[group]
+    xx = np.bincount(group, dx * dx, len(chosen)) / count
+    yy = np.bincount(group, dy * dy, len(chosen)) / count
+    xy = np.bincount(group, dx * dy, len(chosen)) / count
+    smallest = 0.5 * (xx + yy) - np.sqrt((0.5 * (xx - yy)) ** 2 + xy ** 2)
+    return np.sqrt(np.maximum(smallest, 0.0))
 
 
 def log_density(count, xy_lidar: np.ndarray) -> np.ndarray:
@@ -523,13 +553,14 @@ class DetectionSeededTracker:
     """
 
     def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.3,
-                 static_evidence_range: float = 8.0, gate_distance: float = 0.8, size_gate: float = 0.6,
+                 camera_veto_range: float = 15.0, static_evidence_range: float = 8.0, gate_distance: float = 0.8, size_gate: float = 0.6,
                  max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
                  max_speed: float = 3.0, min_cluster_points: int = 8, max_cluster_points: int = 4000,
                  max_footprint: float = 1.0, min_top: float = 0.5, min_thickness: float = 0.025,
                  **cluster_options):
         self.seed_min_overlap = seed_min_overlap
         self.local_radius = local_radius
+        self.camera_veto_range = camera_veto_range
         self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
                          max_footprint=max_footprint, min_top=min_top, min_thickness=min_thickness)
         defaults = {option.name: option.default for option in CLUSTER_OPTIONS}
@@ -561,9 +592,9 @@ class DetectionSeededTracker:
         self.evidence.update(frame, clusters, camera_removed, T_odom_lidar)
 
         candidates = person_sized(clusters, points, **self.size)
+        candidates = self._not_vetoed(frame, clusters, candidates, camera_removed)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
-
         densities = log_density(clusters.counts[candidates], clusters.centroid[candidates, :2])
 
         # 1. Person-sized clusters continue the tracks.
@@ -597,6 +628,28 @@ class DetectionSeededTracker:
         return RemovalResult(removed, dict(result.per_detection), extra)
 
     # -- pieces --------------------------------------------------------------
+    def _not_vetoed(self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray,
+                    camera_removed: np.ndarray) -> np.ndarray:
+        """Drop the candidates a camera sees (within ``camera_veto_range``) whose points it did not remove.
+
+        The camera strategy is the authority on what is a person while it sees it: a
+        cabinet corner next to a tracked person is not the person, whatever its size.
+        """
+        if not frame.cameras or len(candidates) == 0 or self.camera_veto_range <= 0:
+            return candidates
+        centroid = clusters.centroid[candidates]
+        near = np.hypot(centroid[:, 0], centroid[:, 1]) <= self.camera_veto_range
+        if not near.any():
+            return candidates
+        seen = np.zeros(len(candidates), dtype=bool)
+        seen[near] = in_view_mask(centroid[near].astype(np.float32), frame.cameras)
+        if not seen.any():
+            return candidates
+        removed_labels = clusters.labels[camera_removed]
+        removed_count = np.bincount(removed_labels[removed_labels >= 0], minlength=len(clusters))[candidates]
+        untouched = removed_count < 0.1 * clusters.counts[candidates]
+        return candidates[~(seen & untouched)]
+
     def _not_static(self, indices: np.ndarray, points: np.ndarray, T_odom_lidar: np.ndarray) -> np.ndarray:
         """The indices whose points are not in camera-known static cells."""
         if len(indices) == 0:
