@@ -9,9 +9,9 @@ with the four-camera rig, on ``experiment-1``, ``experiment-2`` and the longer
   recall over all LiDAR points, static preservation (fraction of static points
   kept) inside and outside the view, people points left in the kept scans;
 * the removal stage's time per frame (median, p95) as run in the sweep, and in a
-  separate timing pass (VLP-16 scan + one 640 x 480 RGB-D image, default
-  settings, each frame timed as the best of ``--repeats`` runs so that other
-  processes on the machine do not count).
+  separate timing pass (VLP-16 scan + one 640 x 480 RGB-D image, each frame
+  timed as the best of ``--repeats`` runs, wall clock and CPU time, so that other
+  processes on a shared machine count as little as possible).
 
 Prints a table, writes JSON (``--out``, default ``bench_results/removal.json``)
 and a PNG plot next to it. ``--quick`` runs fewer frames of the long sequence.
@@ -107,18 +107,22 @@ def timing_pass(preset: str, frames: int, repeats: int, offset_ms: float, config
     result = {}
     for label, (name, options) in configs.items():
         remover = build("removal", name, **options)
-        best = []
+        best, best_cpu = [], []
         for frame, detections in cached:
-            runs = []
+            runs, cpu = [], []
             for _ in range(repeats):
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 remover.remove(frame, detections)
                 runs.append((time.perf_counter() - start) * 1000.0)
+                cpu.append((time.process_time() - start_cpu) * 1000.0)
             best.append(min(runs))
+            best_cpu.append(min(cpu))
         result[label] = {"preset": preset, "frames": len(cached), "repeats": repeats,
                          "detections_per_frame": float(np.mean([len(d) for _, d in cached])),
                          "points_per_scan": float(np.mean([len(f.points) for f, _ in cached])),
-                         "ms_median": float(np.median(best)), "ms_p95": float(np.percentile(best, 95))}
+                         "ms_median": float(np.median(best)), "ms_p95": float(np.percentile(best, 95)),
+                         "cpu_ms_median": float(np.median(best_cpu)),
+                         "cpu_ms_p95": float(np.percentile(best_cpu, 95))}
     return result
 
 
@@ -207,7 +211,8 @@ def main() -> None:
         for name, table in (("experiment-2", timing), ("walkers", timing_walkers)):
             for label, t in table.items():
                 print(f"  {name:13s} {label:34s} median {t['ms_median']:.2f} ms  p95 {t['ms_p95']:.2f} ms  "
-                      f"({t['detections_per_frame']:.1f} detections/frame, {t['points_per_scan']:.0f} points)")
+                      f"(CPU {t['cpu_ms_median']:.2f} / {t['cpu_ms_p95']:.2f} ms; "
+                      f"{t['detections_per_frame']:.1f} detections/frame, {t['points_per_scan']:.0f} points)")
         timing = {"experiment-2": timing, "walkers": timing_walkers}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     report = {"rows": rows, "timing": timing, "detector": args.detector, "quick": args.quick,

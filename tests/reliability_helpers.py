@@ -1,17 +1,15 @@
 """Helpers shared by the reliability tests (bad input, properties, long runs).
 
 A small KITTI-style folder of a static room seen from a LiDAR driving through it
-(so ICP has something to register), the ``dynfilter`` command line as a
-subprocess, and a VLP-16 loopback sender with packet loss and pauses.
+(so ICP has something to register), the ``dynfilter`` command line in a
+subprocess or in this process, and (from ``examples/long_run.py``) the VLP-16
+loopback sender with packet loss and pauses.
 """
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -104,78 +102,23 @@ def dynfilter(*args, env=None, timeout: float = 300, **kwargs) -> subprocess.Com
                           text=True, cwd=kwargs.pop("cwd", REPO), env=env, timeout=timeout, **kwargs)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+def load_long_run():
+    """``examples/long_run.py`` as a module (the long runs' code, run CI-sized by the tests)."""
+    import importlib.util
+
+    if "dynfilter_long_run" in sys.modules:
+        return sys.modules["dynfilter_long_run"]
+    spec = importlib.util.spec_from_file_location("dynfilter_long_run", REPO / "examples" / "long_run.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["dynfilter_long_run"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
-def wait_until_bound(port: int, timeout: float = 60.0) -> bool:
-    """Wait until someone listens on UDP ``127.0.0.1:port`` (our own bind attempt then fails)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                return True
-        time.sleep(0.05)
-    return False
-
-
-class LossyLoopbackSender(threading.Thread):
-    """Streams simulated VLP-16 rotations to 127.0.0.1 with random packet loss and a pause.
-
-    ``seconds`` of LiDAR time at 600 rpm (10 scans/s), sent at ``speed`` x real time;
-    ``loss`` of the packets are dropped at random; from ``pause_after`` seconds on the
-    link is silent for ``pause`` seconds (the LiDAR keeps spinning: the packets of that
-    window are never sent, so the packets' own timestamps jump), then the stream goes
-    on. Waits until the port is bound before sending.
-    """
-
-    def __init__(self, port: int, seconds: float, loss: float = 0.07, pause_after: float | None = None,
-                 pause: float = 3.0, seed: int = 0, speed: float = 1.0):
-        super().__init__(name="vlp16-loopback-sender", daemon=True)
-        self.port, self.seconds, self.loss = port, seconds, loss
-        self.pause_after, self.pause, self.speed = pause_after, pause, speed
-        self.rng = np.random.default_rng(seed)
-        self.sent = self.dropped = self.paused_packets = 0
-        self.error: BaseException | None = None
-
-    def _packets(self):
-        """``(time s, payload)`` of every packet of the stream, 10 rotations at a time."""
-        from dynfilter_sensors import velodyne_packets as vp
-
-        rotations = max(1, int(round(self.seconds * 10)))
-        for start in range(0, rotations, 10):
-            yield from vp.simulated_packets(min(10, rotations - start), 600.0,
-                                            start_time_us=1_000_000.0 + start * 100_000.0)
-
-    def run(self) -> None:
-        from dynfilter_sensors import velodyne_packets as vp
-
-        try:
-            if not wait_until_bound(self.port):
-                raise RuntimeError(f"nobody listened on 127.0.0.1:{self.port}")
-            packets = list(self._packets())
-            first = packets[0][0]
-            if self.pause_after is None:
-                bursts = [packets]
-            else:
-                start, end = first + self.pause_after, first + self.pause_after + self.pause
-                bursts = [[p for p in packets if p[0] < start], [p for p in packets if p[0] >= end]]
-                self.paused_packets = len(packets) - len(bursts[0]) - len(bursts[1])
-            for number, burst in enumerate(bursts):
-                if not burst:
-                    continue
-                if number == 1:
-                    time.sleep(self.pause / self.speed if self.speed > 0 else self.pause)
-                keep = self.rng.random(len(burst)) >= self.loss
-                keep[0] = True
-                self.dropped += int((~keep).sum())
-                self.sent += vp.send_packets([p for p, k in zip(burst, keep) if k], self.port, speed=self.speed)
-        except BaseException as error:  # reported by the test
-            self.error = error
+_long_run = load_long_run()
+free_udp_port = _long_run.free_udp_port
+wait_until_bound = _long_run.wait_until_bound
+LossyLoopbackSender = _long_run.LossyLoopbackSender
 
 
 class Invocation:

@@ -38,6 +38,22 @@ def lidar_only(steps):
     return [moving.update(step.frame, RemovalResult.nothing()) for step in steps]
 
 
+def test_options_are_the_constructor_keywords():
+    """The lead builds the stage from ``[removal.moving]`` with every option but ``enabled``."""
+    import inspect
+
+    names = [o.name for o in MOVING_OPTIONS]
+    assert names[0] == "enabled" and MOVING_OPTIONS[0].default is False and len(set(names)) == len(names)
+    signature = inspect.signature(MovingObjectFilter)
+    for option in MOVING_OPTIONS[1:]:
+        assert isinstance(option.default, option.type), option.name
+        if option.name in signature.parameters:
+            assert signature.parameters[option.name].default == option.default, option.name
+    MovingObjectFilter(**moving_options())
+    with pytest.raises(TypeError):
+        MovingObjectFilter(**moving_options(no_such_option=1))
+
+
 def test_result_contract(steps, lidar_only):
     keys = {"id", "class_name", "centroid", "extent", "velocity", "points", "age", "missed", "seeded_by_camera",
             "free_fraction"}

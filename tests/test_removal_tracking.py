@@ -91,6 +91,24 @@ def tracked(steps):
     return [tracker.update(step.frame, step.detections, step.camera) for step in steps]
 
 
+def test_options_are_the_constructor_keywords():
+    """The lead builds the stage from ``[removal.tracking]`` with every option but ``enabled``."""
+    import inspect
+
+    names = [o.name for o in TRACKING_OPTIONS]
+    assert names[0] == "enabled" and len(set(names)) == len(names)
+    enabled = TRACKING_OPTIONS[0]
+    assert enabled.type is bool and enabled.default is False
+    signature = inspect.signature(DetectionSeededTracker)
+    for option in TRACKING_OPTIONS[1:]:
+        assert isinstance(option.default, option.type), option.name
+        if option.name in signature.parameters:
+            assert signature.parameters[option.name].default == option.default, option.name
+    DetectionSeededTracker(**tracker_options())
+    with pytest.raises(TypeError):
+        DetectionSeededTracker(**tracker_options(no_such_option=1))
+
+
 def test_result_contract(steps, tracked):
     """A new result, a sorted unique superset of the camera's, with the tracks for observers."""
     keys = {"id", "class_name", "centroid", "extent", "velocity", "points", "age", "missed", "seeded_by_camera"}

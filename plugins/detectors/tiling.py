@@ -137,13 +137,13 @@ def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float
                 tiles: np.ndarray | None = None) -> TiledBoxes:
     """Join boxes cut by inner tile edges, then NMS; returns the merged detections.
 
-    ``min_overlap`` is the least overlap of two boxes' extents along the cut edge
-    (a share of the shorter extent) for them to be one object; ``containment`` the share of a still-cut box's area inside
-    a kept box of the same class above which it is dropped as a fragment. ``tiles``
-    (T x 4, the tile rects without the whole image): a box still cut after joining
-    that lies wholly inside another tile is dropped -- that tile saw the whole
-    object at the same magnification, so the cut view adds only a guess from a
-    fragment (chair backs cut at a tile edge look like shoulders).
+    ``min_overlap`` is the least overlap of two fragments' extents along the cut
+    edge (a share of the shorter extent) for them to be one object; ``containment``
+    the share of a still-cut box's area inside a kept box of the same class above
+    which it is dropped as a fragment. ``tiles`` (T x 4, the tile rects without the
+    whole image): a box still cut after joining that lies wholly inside another tile
+    is dropped (see :func:`_drop_fragments_seen_whole`). In NMS, for objects at
+    least half a tile in size, a box one view saw whole wins over a joined one.
     """
     boxes = tiled.boxes.astype(np.float64).copy()
     scores = tiled.scores.astype(np.float64).copy()

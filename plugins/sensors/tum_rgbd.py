@@ -91,7 +91,14 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     for stamp, values in entries:
         if len(values) != 7:
             raise InputError(f"{path}: expected 'timestamp tx ty tz qx qy qz qw', got {len(values) + 1} values")
-        numbers = np.array([float(v) for v in values])
+        try:
+            numbers = np.array([float(v) for v in values])
+        except ValueError:
+            raise InputError(f"{path}: at {stamp}: expected numbers 'tx ty tz qx qy qz qw', "
+                             f"got {' '.join(values)!r}") from None
+        if not np.isfinite(numbers).all() or not np.isfinite(stamp) or np.linalg.norm(numbers[3:7]) < 1e-9:
+            raise InputError(f"{path}: at {stamp}: expected finite numbers and a non-zero quaternion, "
+                             f"got {' '.join(values)!r}")
         times.append(stamp)
         poses.append(make_transform(Rotation.from_quat(numbers[3:7]).as_matrix(), numbers[:3]))
     return np.array(times), np.array(poses).reshape(-1, 4, 4)

@@ -21,6 +21,7 @@ frames up to the last flush.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -125,9 +126,13 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
         if len(values) != 8:
             raise InputError(f"{path}:{number}: expected 8 values (timestamp tx ty tz qx qy qz qw), got {len(values)}")
         try:
-            rows.append([float(v) for v in values])
+            row = [float(v) for v in values]
         except ValueError:
             raise InputError(f"{path}:{number}: expected numbers, got {line!r}") from None
+        if not all(map(math.isfinite, row)) or math.hypot(*row[4:8]) < 1e-9:
+            raise InputError(f"{path}:{number}: expected finite numbers and a non-zero quaternion "
+                             f"(qx qy qz qw), got {line!r}")
+        rows.append(row)
     array = np.array(rows, dtype=np.float64).reshape(-1, 8)
     return array[:, 0], [tum_to_pose(row[1:]) for row in array]
 

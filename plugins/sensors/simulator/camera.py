@@ -140,12 +140,14 @@ class RgbdCamera:
         facing /= self._ray_length
         up = np.where(facing > 0, -nz, nz)
         light = np.abs(facing)
-        light *= np.float32(0.25 * 255)
-        light += np.float32(0.30 * 255) * up
-        light += np.float32(0.50 * 255)
-        distance = np.where(np.isfinite(hits.distance), hits.distance * self._ray_length, np.float32(0.0))
+        light *= np.float32(0.25)
+        light += np.float32(0.30) * up
+        light += np.float32(0.50)
+        distance = hits.distance * self._ray_length
+        if not hits.all_hit:
+            distance[~np.isfinite(distance)] = 0.0
         light /= np.float32(1.0) + np.float32(0.025) * distance
-        rgb = hits.albedo * light[:, None]
+        rgb = hits.albedo * light[:, None]  # albedo is 0..255
         rgb = rgb.reshape(k.height, k.width, 3)
         # A dark outline where a dynamic object meets anything else.
         dynamic = instance > 0

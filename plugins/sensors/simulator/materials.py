@@ -80,11 +80,12 @@ def _bake() -> np.ndarray:
     return tiles
 
 
-_TILES = _bake().reshape(-1, 3)  # rows: (material * texels + v) * texels + u
+# uint8 (3.4 MB rather than 13 MB): the per-pixel gather is bound by memory traffic.
+_TILES = np.round(_bake() * 255.0).astype(np.uint8).reshape(-1, 3)  # rows: (material * texels + v) * texels + u
 
 
 def static_albedo(material: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """N x 3 float32 albedo of static hits of ``material`` (N int) at world points (x, y, z)."""
+    """N x 3 uint8 albedo (0..255) of static hits of ``material`` (N int) at world points (x, y, z)."""
     horizontal = _HORIZONTAL[material]
     u = np.where(horizontal, x, x + y)  # along any axis-aligned wall, x + y runs along it
     v = np.where(horizontal, y, z)

@@ -150,7 +150,7 @@ class MeshSnapshot:
 
     vertices: np.ndarray       # V x 3 float32
     triangles: np.ndarray      # T x 3 uint32
-    albedo: np.ndarray         # T x 3 float32
+    albedo: np.ndarray         # T x 3 uint8 (0..255)
     reflectivity: np.ndarray   # T float32
     instance: np.ndarray       # T int32
     bounds: dict[int, tuple[np.ndarray, np.ndarray]]  # instance -> (lo, hi) world AABB
@@ -184,8 +184,8 @@ class Actor:
         self._parts = parts
         self._scale = scale
         counts = [len(p.triangles) for p in parts]
-        self._albedo = np.concatenate([np.tile(colours[p.colour], (n, 1)) for p, n in zip(parts, counts)]
-                                      ).astype(np.float32)
+        albedo = np.concatenate([np.tile(colours[p.colour], (n, 1)) for p, n in zip(parts, counts)])
+        self._albedo = np.round(albedo * 255.0).astype(np.uint8)  # 0..255, as the static textures
         self._reflectivity = np.concatenate([np.full(n, reflectivity[p.colour]) for p, n in zip(parts, counts)]
                                             ).astype(np.float32)
         offsets = np.cumsum([0] + [len(p.vertices) for p in parts])[:-1]
@@ -306,6 +306,6 @@ def snapshot(actors: list[Actor], time: float) -> MeshSnapshot:
         offset += len(v)
     if not actors:
         return MeshSnapshot(np.empty((0, 3), np.float32), np.empty((0, 3), np.uint32),
-                            np.empty((0, 3), np.float32), np.empty(0, np.float32), np.empty(0, np.int32), {})
+                            np.empty((0, 3), np.uint8), np.empty(0, np.float32), np.empty(0, np.int32), {})
     return MeshSnapshot(np.concatenate(vertices), np.concatenate(triangles), np.concatenate(albedo),
                         np.concatenate(reflectivity), np.concatenate(instance), bounds)

@@ -108,8 +108,8 @@ def _walkers() -> Preset:
               PersonSpec(path=PolylinePath(((-3.0, -0.55), (33.0, -0.55)), 1.2, start_time=0.5)),
               # comes towards the robot on its left and ends up behind it
               PersonSpec(path=PolylinePath(((30.0, 0.55), (-3.5, 0.55)), 1.1)),
-              # follows the robot a few metres behind
-              PersonSpec(path=PolylinePath(((-3.0, 0.15), (30.0, 0.15)), 0.5, start_time=1.2)))
+              # follows the robot a few metres behind (and stops short of where the robot stops)
+              PersonSpec(path=PolylinePath(((-3.0, 0.15), (14.5, 0.15)), 0.5, start_time=1.2)))
     return Preset("walkers", "10 Hz drive past standing people with walkers overtaking, meeting and following",
                   straight_corridor, robot, "continuous", 300, people)
 

@@ -27,9 +27,10 @@ class Hits:
 
     distance: np.ndarray              # N float32
     normal: np.ndarray                # N x 3 float32
-    albedo: np.ndarray | None         # N x 3 float32
+    albedo: np.ndarray | None         # N x 3 uint8 (0..255)
     reflectivity: np.ndarray          # N float32
     instance: np.ndarray              # N int32
+    all_hit: bool = False             # every ray hit something (indoors, the usual case)
 
 
 def make_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -71,7 +72,8 @@ def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True,
             y += np.float32(origin[1])
             z += np.float32(origin[2])
         colour = static_albedo(material, x, y, z)
-    return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32))
+    return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32),
+                everything)
 
 
 class DynamicScene:

@@ -22,7 +22,7 @@ from __future__ import annotations
 from ..hookspecs import hookimpl
 from ..providers import Provider
 from ..types import Detection, Frame, RemovalResult
-from .detection_removal import COMMON_OPTIONS, common_options
+from .detection_removal import COMMON_OPTIONS
 from .frustum import FRUSTUM_OPTIONS, FrustumRemoval
 from .rgbd_cluster import RGBD_OPTIONS, RgbdClusterRemoval
 
@@ -46,5 +46,5 @@ def dynfilter_providers() -> list[Provider]:
         Provider("removal", "rgbd-cluster-nn", RgbdClusterRemoval,
                  "the paper's method: cluster the RGB-D points in each box, match the object's cluster to "
                  "the LiDAR by nearest-neighbour search",
-                 RGBD_OPTIONS + common_options(compensate_motion=False)),
+                 RGBD_OPTIONS + COMMON_OPTIONS),
     ]

@@ -47,8 +47,9 @@ COMMON_OPTIONS: tuple[Option, ...] = (
            "growing links rings this far apart", min=0.0, max=30.0),
     Option("floor_clearance", float, 0.04, "points less than this above the local floor are never removed, m",
            min=0.0),
-    Option("compensate_motion", bool, True,
-           "move camera evidence by the robot's and the object's motion over t_lidar - t_camera"),
+    Option("compensate_motion", bool, False,
+           "move camera evidence by the robot's and the object's motion over t_lidar - t_camera (off: region "
+           "growing recovers what the offset costs, see examples/bench_removal.py)"),
     Option("track_gate", float, 1.0, "an object continues a track within this distance of its prediction, m",
            min=0.05),
     Option("max_speed", float, 3.0, "object speeds are clipped to this, m/s", min=0.0),
@@ -59,6 +60,8 @@ COMMON_OPTIONS: tuple[Option, ...] = (
 BARRIER_GAP = 0.3
 #: Radius (x/y, m) of an object's neighbourhood: its floor annulus and anything it can grow into.
 NEIGHBOURHOOD_RADIUS = 2.0
+#: Radius (x/y, m) searched for the floor when the neighbourhood holds none.
+FAR_FLOOR_RADIUS = 5.0
 
 
 def common_options(**defaults) -> tuple[Option, ...]:
@@ -152,9 +155,18 @@ class DetectionRemoval:
         return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
 
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
-        """The local floor height around an object, from its neighbourhood's points."""
-        return local_floor_height(self.frame.points[near], centre_xy, inner_radius=size.horizontal_radius,
-                                  outer_radius=NEIGHBOURHOOD_RADIUS, ceiling=ceiling)
+        """The local floor height around an object, from its neighbourhood's points.
+
+        Far away a spinning LiDAR's rings hit the ground metres apart: when the
+        neighbourhood holds no floor, a ``FAR_FLOOR_RADIUS`` one is tried.
+        """
+        floor = local_floor_height(self.frame.points[near], centre_xy, inner_radius=size.horizontal_radius,
+                                   outer_radius=NEIGHBOURHOOD_RADIUS, ceiling=ceiling)
+        if floor is None:
+            wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
+            floor = local_floor_height(self.frame.points[wide], centre_xy, inner_radius=size.horizontal_radius,
+                                       outer_radius=FAR_FLOOR_RADIUS, ceiling=ceiling)
+        return floor
 
     def barrier(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
         """Scan points in the detection's box that the camera saw *past* or *in front of* the object.

@@ -133,13 +133,26 @@ class ScanClusters:
         return self.maximum[:, 2] - (a * self.centroid[:, 0] + b * self.centroid[:, 1] + c)
 
     def members(self, cluster: int) -> np.ndarray:
-        """Sorted int64 indices (into the full scan) of the points of one cluster."""
+        """Sorted int64 indices (into the full scan) of the points of one cluster (feet included)."""
         if self._order is None:
-            labelled = np.flatnonzero(self.labels >= 0)
-            order = labelled[np.argsort(self.labels[labelled], kind="stable")]
+            # One sort over the points of the small clusters (the ones anyone asks about);
+            # walls and other big clusters are found by a scan of the labels when asked.
+            small = np.flatnonzero(self.counts <= SMALL_CLUSTER_POINTS)
+            is_small = np.zeros(len(self) + 1, dtype=bool)
+            is_small[small] = True
+            chosen = np.flatnonzero(is_small[self.labels])  # labels of -1 index the False sentinel
+            order = chosen[np.argsort(self.labels[chosen], kind="stable")]
             starts = np.searchsorted(self.labels[order], np.arange(len(self) + 1))
             self._order, self._starts = order.astype(np.int64), starts
+        if self.counts[cluster] > SMALL_CLUSTER_POINTS:
+            return np.flatnonzero(self.labels == cluster).astype(np.int64)
         return self._order[self._starts[cluster]:self._starts[cluster + 1]]
+
+    def labelled_counts(self) -> np.ndarray:
+        """K: points per cluster including the feet joined below it (``counts`` has the band only)."""
+        if "labelled_counts" not in self.memo:
+            self.memo["labelled_counts"] = np.bincount(self.labels[self.labels >= 0], minlength=len(self))
+        return self.memo["labelled_counts"]
 
     def members_of(self, clusters) -> np.ndarray:
         """Sorted unique int64 indices of the points of several clusters."""
@@ -196,6 +209,9 @@ def _lstsq_plane(points: np.ndarray) -> np.ndarray:
 #: Clusters whose ground-plane box is larger than this (m) get only cell-resolution x/y
 #: bounds and no z bounds (nan): they are walls, not objects anyone tracks.
 EXACT_BOUNDS_BELOW = 3.0
+
+#: Clusters with at most this many points are indexed for :meth:`ScanClusters.members`.
+SMALL_CLUSTER_POINTS = 5000
 
 _CACHE_SIZE = 2
 _cache: list[tuple[np.ndarray, ClusterParams, "ScanClusters"]] = []

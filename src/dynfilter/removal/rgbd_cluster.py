@@ -72,7 +72,7 @@ RGBD_OPTIONS: tuple[Option, ...] = (
            min=0.0),
     Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m",
            min=0.0),
-    Option("depth_samples", int, 800, "about this many depth pixels of a box are back-projected (a pixel "
+    Option("depth_samples", int, 600, "about this many depth pixels of a box are back-projected (a pixel "
            "stride, so small far boxes are read densely)", min=16),
     Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
     Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",

@@ -52,6 +52,9 @@ __all__ = [
     "merge_removed",
 ]
 
+#: The smallest association gate, m (see ClusterTracker.associate).
+MIN_GATE = 0.35
+
 #: A local measurement (a person inside a larger cluster) may show at most this many
 #: times more (or fewer) points than the track's person did on their own (log ratio).
 LOCAL_LOG_DENSITY_RATIO = float(np.log(2.5))
@@ -71,8 +74,9 @@ PERSON_SIZE_OPTIONS: tuple[Option, ...] = (
 
 #: Options of the Kalman filter and the association (shared with the moving-object filter).
 KALMAN_OPTIONS: tuple[Option, ...] = (
-    Option("gate_distance", float, 0.8,
-           "a cluster farther than this from a track's predicted position is not its person, m", min=0.01),
+    Option("gate_distance", float, 1.0,
+           "a cluster farther than this from a track's predicted position is never its person (the gate is "
+           "3 std. dev. of the prediction, at least 0.35 m, at most this), m", min=0.01),
     Option("size_gate", float, 0.6,
            "a cluster whose footprint differs from the track's by more than this is not its person, m",
            min=0.0),
@@ -352,9 +356,11 @@ class ClusterTracker:
             return {}
         predicted = np.array([track.position for track in self.tracks])
         distance = np.linalg.norm(predicted[:, None, :] - centroids_odom[None, :, :2], axis=2)
-        # The gate widens with the track's position uncertainty (missed scans), up to twice the base gate.
-        sigma = np.sqrt(np.array([max(track.covariance[0, 0], track.covariance[1, 1]) for track in self.tracks]))
-        gate = np.minimum(self.gate_distance + 2.0 * sigma, 2.0 * self.gate_distance)
+        # Three standard deviations of the innovation (the prediction's uncertainty plus the
+        # centroid's noise), between MIN_GATE and gate_distance: a standing person cannot
+        # jump to a pillar a metre away, a walker missed for a few scans can be far off.
+        variance = np.array([max(track.covariance[0, 0], track.covariance[1, 1]) for track in self.tracks])
+        gate = np.clip(3.0 * np.sqrt(variance + self.measurement_noise ** 2), MIN_GATE, self.gate_distance)
         size_difference = np.abs(np.array([track.footprint for track in self.tracks])[:, None] - footprints[None, :])
         allowed = (distance <= gate[:, None]) & (size_difference <= self.size_gate)
         if log_densities is not None:
@@ -553,7 +559,8 @@ class DetectionSeededTracker:
     """
 
     def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.3,
-                 camera_veto_range: float = 15.0, static_evidence_range: float = 8.0, gate_distance: float = 0.8, size_gate: float = 0.6,
+                 camera_veto_range: float = 15.0, static_evidence_range: float = 8.0,
+                 gate_distance: float = 1.0, size_gate: float = 0.6,
                  max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
                  max_speed: float = 3.0, min_cluster_points: int = 8, max_cluster_points: int = 4000,
                  max_footprint: float = 1.0, min_top: float = 0.5, min_thickness: float = 0.025,
@@ -706,7 +713,7 @@ class DetectionSeededTracker:
             return
         labels_removed = clusters.labels[camera_removed]
         removed_per_cluster = np.bincount(labels_removed[labels_removed >= 0], minlength=len(clusters))
-        total = np.bincount(clusters.labels[clusters.labels >= 0], minlength=len(clusters))
+        total = clusters.labelled_counts()
         overlap = removed_per_cluster / np.maximum(total, 1)
         local_of = {int(k): i for i, k in enumerate(candidates)}
         for track in self.tracker.tracks:
