@@ -34,12 +34,14 @@ from dynfilter.geometry import transform_points
 from dynfilter.plugins import load_registry
 from dynfilter.pointcloud import voxel_keys
 from dynfilter.projection import in_view_mask
+from dynfilter.removal.lidar_clusters import clear_cache, fit_ground_plane
 from dynfilter.removal.moving_objects import MOVING_OPTIONS, MovingObjectFilter
 from dynfilter.removal.tracking import TRACKING_OPTIONS, DetectionSeededTracker
 from dynfilter.types import STATIC_ID
 
 VARIANTS = ("camera", "camera+tracking", "camera+moving", "camera+tracking+moving")
 MAP_VOXEL = 0.1
+FLOOR_BAND = 0.1
 
 
 def make(kind: str, name: str, **options):
@@ -64,16 +66,19 @@ class Tally:
     static: int = 0
     static_kept: int = 0
     person_voxels: set = field(default_factory=set)
+    person_voxels_above_floor: set = field(default_factory=set)
     ms: list = field(default_factory=list)
 
-    def add(self, removed_mask, person, static, out_of_view, person_keys):
+    def add(self, removed_mask, person, static, out_of_view, person_keys, above_floor):
         self.person += int(person.sum())
         self.person_removed += int((removed_mask & person).sum())
         self.person_out += int((person & out_of_view).sum())
         self.person_out_removed += int((removed_mask & person & out_of_view).sum())
         self.static += int(static.sum())
         self.static_kept += int((~removed_mask & static).sum())
-        self.person_voxels.update(np.unique(person_keys[~removed_mask[person]]).tolist())
+        left = ~removed_mask[person]
+        self.person_voxels.update(np.unique(person_keys[left]).tolist())
+        self.person_voxels_above_floor.update(np.unique(person_keys[left & above_floor]).tolist())
 
     def summary(self) -> dict:
         return {
@@ -82,6 +87,7 @@ class Tally:
             "static_preservation": self.static_kept / max(self.static, 1),
             "person_points_left": self.person - self.person_removed,
             "person_voxels_in_map": len(self.person_voxels),
+            "person_voxels_in_map_above_floor": len(self.person_voxels_above_floor),
             "person_points": self.person,
             "person_points_out_of_view": self.person_out,
             "ms_per_frame_median": float(np.median(self.ms)) if self.ms else 0.0,
@@ -94,9 +100,11 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
     sensor = make("sensor", "simulated-corridor", preset=preset, frames=frames, cameras=cameras, seed=seed)
     detector = make("detector", "ground-truth")
     strategy = make("removal", strategy_name)
-    stages = {variant: (DetectionSeededTracker(**stage_options(TRACKING_OPTIONS)) if "tracking" in variant else None,
-                        MovingObjectFilter(**stage_options(MOVING_OPTIONS)) if "moving" in variant else None)
-              for variant in VARIANTS}
+    stages = {}
+    for variant in VARIANTS:
+        tracker = DetectionSeededTracker(**stage_options(TRACKING_OPTIONS)) if "tracking" in variant else None
+        moving = MovingObjectFilter(**stage_options(MOVING_OPTIONS)) if "moving" in variant else None
+        stages[variant] = (tracker, moving)
     tallies = {variant: Tally() for variant in VARIANTS}
     max_tracks = 0
     started = time.perf_counter()
@@ -109,10 +117,16 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
         static = ids == STATIC_ID
         out_of_view = ~in_view_mask(frame.points, frame.cameras)
         person_keys = voxel_keys(transform_points(truth.pose, frame.points[person]), MAP_VOXEL)
+        # Shoe soles are floor to any LiDAR: the "above floor" map count leaves out what is
+        # less than FLOOR_BAND above the floor plane fitted to the scan.
+        a, b, c = fit_ground_plane(frame.points[::8])
+        person_points = frame.points[person]
+        above_floor = person_points[:, 2] - (a * person_points[:, 0] + b * person_points[:, 1] + c) > FLOOR_BAND
         detections = detector.detect(frame)
         camera = strategy.remove(frame, detections)
         for variant, (tracker, moving) in stages.items():
             result = camera
+            clear_cache()  # every variant pays for its own clustering
             t0 = time.thread_time()
             if tracker is not None:
                 result = tracker.update(frame, detections, result)
@@ -125,27 +139,36 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
                 max_tracks = max(max_tracks, len(result.extra["tracks"]))
             removed = np.zeros(len(frame.points), dtype=bool)
             removed[result.removed] = True
-            tallies[variant].add(removed, person, static, out_of_view, person_keys)
+            tallies[variant].add(removed, person, static, out_of_view, person_keys, above_floor)
     results = {variant: tally.summary() for variant, tally in tallies.items()}
     base = results["camera"]
     for variant, summary in results.items():
-        summary["map_people_reduction"] = 1.0 - summary["person_voxels_in_map"] / max(base["person_voxels_in_map"], 1)
+        summary["map_people_reduction"] = 1.0 - (summary["person_voxels_in_map"]
+                                                 / max(base["person_voxels_in_map"], 1))
+        summary["map_people_above_floor_reduction"] = 1.0 - (summary["person_voxels_in_map_above_floor"]
+                                                             / max(base["person_voxels_in_map_above_floor"], 1))
         summary["scan_people_reduction"] = 1.0 - summary["person_points_left"] / max(base["person_points_left"], 1)
     return {"preset": preset, "cameras": cameras, "frames": count, "strategy": strategy_name,
             "seconds": time.perf_counter() - started, "max_tracks": max_tracks, "variants": results}
 
 
 def print_table(runs: list[dict]) -> None:
-    header = (f"{'sequence':<14}{'cams':>5}{'variant':>26}{'recall':>8}{'out-of-view':>12}{'static':>8}"
-              f"{'pts left':>9}{'map vox':>8}{'map -%':>8}{'ms med':>8}")
+    header = (f"{'sequence':<12}{'cams':>5}{'variant':>25}{'recall':>8}{'out-view':>9}{'static':>8}"
+              f"{'pts left':>9}{'pts -%':>7}{'map vox':>8}{'vox -%':>7}{'>10cm':>6}{'-%':>6}{'ms med':>7}")
     print(header)
     print("-" * len(header))
+    legend = ("recall: removed person points / person points; out-view: the same outside every camera's "
+              "image; static: kept static / static points; pts left: person points kept in the scans (-% vs "
+              "camera only); map vox: 0.1 m map voxels with a kept person point at the true pose (>10cm: "
+              "leaving out the shoe soles on the floor); ms med: median CPU ms per frame of the added stages")
     for run in runs:
         for variant, s in run["variants"].items():
-            print(f"{run['preset']:<14}{run['cameras']:>5}{variant:>26}{s['recall']:>8.3f}"
-                  f"{s['recall_out_of_view']:>12.3f}{s['static_preservation']:>8.4f}{s['person_points_left']:>9d}"
-                  f"{s['person_voxels_in_map']:>8d}{100 * s['map_people_reduction']:>8.1f}"
-                  f"{s['ms_per_frame_median']:>8.2f}")
+            print(f"{run['preset']:<12}{run['cameras']:>5}{variant:>25}{s['recall']:>8.3f}"
+                  f"{s['recall_out_of_view']:>9.3f}{s['static_preservation']:>8.4f}{s['person_points_left']:>9d}"
+                  f"{100 * s['scan_people_reduction']:>7.1f}{s['person_voxels_in_map']:>8d}"
+                  f"{100 * s['map_people_reduction']:>7.1f}{s['person_voxels_in_map_above_floor']:>6d}"
+                  f"{100 * s['map_people_above_floor_reduction']:>6.1f}{s['ms_per_frame_median']:>7.2f}")
+    print(legend)
 
 
 def plot(runs: list[dict], path: Path) -> None:
@@ -158,7 +181,8 @@ def plot(runs: list[dict], path: Path) -> None:
     x = np.arange(len(runs))
     width = 0.8 / len(VARIANTS)
     metrics = [("recall", "person-point recall"), ("recall_out_of_view", "recall outside the cameras' view"),
-               ("static_preservation", "static preservation"), ("person_voxels_in_map", "people voxels left in map")]
+               ("static_preservation", "static preservation"),
+               ("person_voxels_in_map_above_floor", "people voxels left in the map (> 10 cm up)")]
     for axis, (key, title) in zip(axes, metrics):
         for k, variant in enumerate(VARIANTS):
             values = [run["variants"][variant][key] for run in runs]
@@ -166,7 +190,8 @@ def plot(runs: list[dict], path: Path) -> None:
         axis.set_xticks(x, labels)
         axis.set_title(title)
         if key == "static_preservation":
-            axis.set_ylim(0.98, 1.0)
+            lowest = min(run["variants"][variant][key] for run in runs for variant in VARIANTS)
+            axis.set_ylim(min(0.99, lowest - 0.002), 1.0)
     axes[0].legend(fontsize=8)
     fig.suptitle("dynfilter: people outside the camera's view (ground-truth detector)")
     fig.tight_layout()
@@ -188,7 +213,8 @@ def main() -> None:
         preset, _, cameras = item.partition(":")
         run = run_sequence(preset, int(cameras or 1), args.frames, args.strategy, args.seed)
         runs.append(run)
-        print(f"{preset} ({run['cameras']} camera(s)): {run['frames']} frames in {run['seconds']:.0f} s", flush=True)
+        print(f"{preset} ({run['cameras']} camera(s)): {run['frames']} frames in {run['seconds']:.0f} s",
+              flush=True)
     print()
     print_table(runs)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -88,8 +88,9 @@ def peak_rss_mb() -> float:
 class MemorySampler:
     """Observer: RSS (psutil) every ``every`` frames, written to ``path`` as JSON as it goes."""
 
-    def __init__(self, path: Path, every: int, meta: dict):
+    def __init__(self, path: Path, every: int, meta: dict, flat_after: int = 1000):
         self.path, self.every, self.meta = Path(path), int(every), dict(meta)
+        self.flat_after = int(flat_after)
         self.process = psutil.Process()
         self.samples: list[dict] = []
         self.frames = 0
@@ -97,9 +98,10 @@ class MemorySampler:
         self.flagged = 0
         self._sample(frame=0)
 
-    def _sample(self, frame: int) -> None:
+    def _sample(self, frame: int, after_run: bool = False) -> None:
         self.samples.append({"frame": frame, "rss_mb": self.process.memory_info().rss / 2**20,
-                             "peak_rss_mb": peak_rss_mb(), "elapsed_s": time.perf_counter() - self.start})
+                             "peak_rss_mb": peak_rss_mb(), "elapsed_s": time.perf_counter() - self.start,
+                             "after_run": after_run})
 
     @hookimpl
     def dynfilter_frame_done(self, run, result) -> None:
@@ -113,7 +115,7 @@ class MemorySampler:
     def write(self, status: str, **extra) -> dict:
         report = {**self.meta, "status": status, "frames": self.frames, "flagged_frames": self.flagged,
                   "elapsed_s": time.perf_counter() - self.start, "peak_rss_mb": peak_rss_mb(),
-                  **flatness(self.samples), **extra, "samples": self.samples}
+                  **flatness(self.samples, self.flat_after), **extra, "samples": self.samples}
         temporary = self.path.with_suffix(".json.part")
         temporary.write_text(json.dumps(report, indent=1) + "\n")
         os.replace(temporary, self.path)
@@ -122,7 +124,7 @@ class MemorySampler:
 
 def flatness(samples: list[dict], after: int = 1000) -> dict:
     """RSS growth after frame ``after``: slope of a least-squares line (MB per 1,000 frames) and the range."""
-    later = [s for s in samples if s["frame"] >= after]
+    later = [s for s in samples if s["frame"] >= after and not s.get("after_run")]
     if len(later) < 3:
         return {"rss_flat_after": after, "rss_slope_mb_per_1000_frames": None, "rss_range_after_mb": None,
                 "rss_flat": None}
@@ -151,7 +153,8 @@ def plot(report_path: Path) -> Path:
     axis.set_ylabel("MB")
     slope = report.get("rss_slope_mb_per_1000_frames")
     axis.set_title(f"{report['run']}: {report['frames']} frames, peak {report['peak_rss_mb']:.0f} MB"
-                   + ("" if slope is None else f", slope after 1000: {slope:+.2f} MB/1000 frames"))
+                   + ("" if slope is None else f", slope after frame {report['rss_flat_after']}: "
+                      f"{slope:+.2f} MB/1000 frames"))
     axis.set_ylim(bottom=0)
     axis.grid(alpha=0.3)
     axis.legend()
@@ -171,9 +174,9 @@ def _registry(*extra) -> Registry:
 
 
 def _run(config: dict, output_dir: Path, report_path: Path, every: int, meta: dict,
-         sampler_cls=MemorySampler) -> tuple[dict, dict, Pipeline]:
+         flat_after: int = 1000) -> tuple[dict, dict, Pipeline]:
     registry = _registry()
-    sampler = sampler_cls(report_path, every, meta)
+    sampler = MemorySampler(report_path, every, meta, flat_after)
     registry.manager.register(sampler)
     validated = validate_config(config, registry=registry)
     pipeline = Pipeline(validated, output_dir)
@@ -185,7 +188,7 @@ def _run(config: dict, output_dir: Path, report_path: Path, every: int, meta: di
         summary = json.loads((Path(output_dir) / "summary.json").read_text())
     finally:
         registry.manager.unregister(sampler)
-    sampler._sample(sampler.frames)
+    sampler._sample(sampler.frames, after_run=True)  # once the run has let go of its sensor and backend
     report = sampler.write(status=status, skipped_frames=len(summary["skipped_frames"]),
                            skipped=summary["skipped_frames"][:20], summary_frames=summary["frames"],
                            timings_ms=summary["timings_ms"])
@@ -313,7 +316,9 @@ def run_loopback(seconds: float, output_dir: Path, report_path: Path, *, loss: f
     meta = {"run": "loopback", "seconds": seconds, "loss": loss, "pause_after_s": pause_after, "pause_s": pause,
             "idle_timeout_s": idle, "backend": backend, "sample_every": every, "speed": speed}
     started = time.perf_counter()
-    report, summary, pipeline = _run(loopback_config(port, idle, backend), output_dir, report_path, every, meta)
+    # 10 scans/s: a minute is ~600 scans, so "flat" is judged after scan 100.
+    report, summary, pipeline = _run(loopback_config(port, idle, backend), output_dir, report_path, every, meta,
+                                     flat_after=100)
     sender.join(timeout=30)
     sensor = pipeline.sensor
     loss_warnings = [w for w in summary["warnings"] if w["warning"].startswith("packet loss")]

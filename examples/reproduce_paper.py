@@ -44,14 +44,18 @@ def plot(preset: str, runs: dict[str, Path], static_map: np.ndarray | None, path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def horizontal_slice(points: np.ndarray) -> np.ndarray:
+        # From 0.3 m to 2.1 m above the floor (the LiDAR is about 0.95 m up): walls, people, no floor or ceiling.
+        return points[(points[:, 2] > -0.65) & (points[:, 2] < 1.15)]
+
     figure, axes = plt.subplots(len(runs), 1, figsize=(12, 3.2 * len(runs)), sharex=True, sharey=True)
     for axis, (row, run_dir) in zip(np.atleast_1d(axes), runs.items()):
         if static_map is not None:
-            step = max(1, len(static_map) // 60000)
-            axis.scatter(static_map[::step, 0], static_map[::step, 1], s=0.2, c="0.85", label="true static map")
-        points = read_map(run_dir / "map.ply")
-        points = points[(points[:, 2] > 0.2 - 1.0) & (points[:, 2] < 1.5)]  # a horizontal slice
-        axis.scatter(points[:, 0], points[:, 1], s=0.3, c=points[:, 2], cmap="viridis", label="map")
+            truth = horizontal_slice(static_map)
+            step = max(1, len(truth) // 60000)
+            axis.scatter(truth[::step, 0], truth[::step, 1], s=0.2, c="0.8", label="true static map")
+        points = horizontal_slice(read_map(run_dir / "map.ply"))
+        axis.scatter(points[:, 0], points[:, 1], s=0.3, c="tab:blue", label="map")
         _, poses = read_trajectory(run_dir / "trajectory.tum")
         xy = np.array([p[:2, 3] for p in poses])
         axis.plot(xy[:, 0], xy[:, 1], "r.-", label="trajectory")

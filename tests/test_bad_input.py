@@ -378,6 +378,29 @@ def test_full_disk_without_tmpfs_via_a_failing_rename(tmp_path, kitti, monkeypat
     _check_earlier_outputs(output, 4)
 
 
+def test_a_failed_flush_of_removed_npz_is_retried_whole(tmp_path, monkeypatch):
+    """A flush that failed (disk full, Ctrl-C during the write) must not forget the frames it was writing."""
+    import dynfilter.outputs as outputs
+    from dynfilter.outputs import RemovedWriter
+
+    writer = RemovedWriter(tmp_path / "removed.npz")
+    writer.add(0, np.array([1, 2]))
+    writer.flush()
+    writer.add(1, np.array([3]))
+    writer.add(2, np.array([], dtype=np.int64))
+
+    def full(source, target):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(target))
+
+    with monkeypatch.context() as patch:
+        patch.setattr(outputs.os, "replace", full)
+        with pytest.raises(UserError, match=r"removed\.npz: No space left on device"):
+            writer.flush()
+    assert sorted(read_removed(tmp_path / "removed.npz")) == [0]  # the previous archive is intact
+    writer.flush()  # the disk has room again
+    assert {k: v.tolist() for k, v in read_removed(tmp_path / "removed.npz").items()} == {0: [1, 2], 1: [3], 2: []}
+
+
 def test_full_disk_through_the_cli_exits_2_naming_the_file(tmpfs, tmp_path, kitti):
     """A run into a tmpfs too small for its outputs: exit 2, the file named, the first error kept."""
     (tmpfs / "filler").write_bytes(b"\0" * (4 * 1024 * 1024 - 40 * 1024))  # leaves ~40 kB

@@ -144,7 +144,10 @@ def test_label_lines_round_trip(kind, numbers, occluded, score, track):
     assert label.is_person() == (kind.lower() in {"pedestrian", "person_sitting", "cyclist"})
 
 
-@given(fields=st.lists(tokens.filter(lambda t: t.strip() and not any(c.isspace() for c in t)), max_size=20),
+field_tokens = tokens.filter(lambda t: t.strip() and not any(c.isspace() for c in t))
+
+
+@given(fields=st.lists(field_tokens, max_size=20) | st.lists(field_tokens, min_size=15, max_size=18),
        tracking=st.booleans())
 @SETTINGS
 def test_label_parser_never_crashes(fields, tracking):
@@ -232,7 +235,7 @@ def toml_value(value) -> str:
     if isinstance(value, float):
         return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
     if isinstance(value, str):
-        return json.dumps(value).replace("\x7f", "\\u007f")  # TOML basic strings escape DEL too
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")  # TOML escapes DEL too
     if isinstance(value, list):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, dict):

@@ -63,7 +63,7 @@ def test_result_contract(steps, lidar_only):
         for cluster in result.extra["moving_clusters"]:
             flagged += 1
             assert keys <= set(cluster)
-            assert np.all(np.isin(cluster["points"], result.removed))
+            assert len(cluster["points"]) > 0 and np.all(np.isin(cluster["points"], result.removed))
     assert flagged > 0
 
 

@@ -163,6 +163,8 @@ def _matrix(values: dict[str, np.ndarray], keys: tuple[str, ...], size: int, sha
     for key in keys:
         if key in values:
             found = values[key]
+            if not np.isfinite(found).all():
+                raise InputError(f"{path}: calibration {key!r} has non-finite values (expected {size} numbers)")
             if found.size != size:
                 raise InputError(f"{path}: calibration {key!r} has {found.size} values, expected {size} "
                                  f"(a row-major {shape[0]} x {shape[1]} matrix)")
@@ -299,7 +301,12 @@ def parse_label_line(fields: list[str], where: str, *, tracking: bool = False) -
         if len(fields) not in (17, 18):
             raise InputError(f"{where}: expected 17 or 18 columns (frame track_id type ... rot_y [score]), "
                              f"got {len(fields)}")
-        frame, track_id, fields = int(fields[0]), int(fields[1]), fields[2:]
+        try:
+            frame, track_id = int(fields[0]), int(fields[1])
+        except ValueError:
+            raise InputError(f"{where}: the frame and track id columns must be integers, "
+                             f"got {fields[0]!r} {fields[1]!r}") from None
+        fields = fields[2:]
     if len(fields) not in (15, 16):
         raise InputError(f"{where}: expected 15 or 16 columns (type truncated occluded alpha x1 y1 x2 y2 "
                          f"h w l x y z rot_y [score]), got {len(fields)}")
@@ -307,6 +314,8 @@ def parse_label_line(fields: list[str], where: str, *, tracking: bool = False) -
         numbers = [float(v) for v in fields[1:]]
     except ValueError:
         raise InputError(f"{where}: label columns after the type must be numbers: {' '.join(fields)!r}") from None
+    if not numbers[1].is_integer():
+        raise InputError(f"{where}: the 'occluded' column must be an integer (0-3), got {fields[2]!r}")
     return ObjectLabel(
         type=fields[0], truncated=numbers[0], occluded=int(numbers[1]), alpha=numbers[2],
         box_2d=tuple(numbers[3:7]), dimensions=tuple(numbers[7:10]), location=tuple(numbers[10:13]),

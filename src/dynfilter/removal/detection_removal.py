@@ -17,7 +17,6 @@ same way for every strategy:
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +30,7 @@ from .floor import local_floor_height
 from .motion_compensation import EgoMotion, ObjectTracker
 from .region_growing import grow_region
 
-__all__ = ["COMMON_OPTIONS", "common_options", "DetectionItem", "DetectionRemoval"]
+__all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
 
 #: Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py).
 COMMON_OPTIONS: tuple[Option, ...] = (
@@ -62,12 +61,6 @@ BARRIER_GAP = 0.3
 NEIGHBOURHOOD_RADIUS = 2.0
 #: Radius (x/y, m) searched for the floor when the neighbourhood holds none.
 FAR_FLOOR_RADIUS = 5.0
-
-
-def common_options(**defaults) -> tuple[Option, ...]:
-    """The common options with some defaults changed (each strategy's benchmark-chosen defaults)."""
-    return tuple(dataclasses.replace(o, default=defaults[o.name]) if o.name in defaults else o
-                 for o in COMMON_OPTIONS)
 
 
 @dataclass

@@ -6,15 +6,21 @@ those, the object's are the ones within its *depth range* along the optical axis
 
 * **with a depth image** the range comes from the depth pixels of the box's
   central (torso) region -- the nearest dominant group of depths there
-  (:mod:`.depth_range`), free of floor and mostly of background -- widened by
-  ``depth_margin``;
+  (:mod:`.depth_range`), free of floor and mostly of background; or a group
+  wholly in front of it that fills much of the box up to its top (a person
+  passing close by, cut by the image edge) -- widened by ``depth_margin``;
 * **without one** (real street data: LiDAR and a colour camera) from the LiDAR
-  points in the box themselves: the nearest dominant group of their depths, first
+  points in the box themselves: the dominant group of their depths, first
   among the points of the box's central region (where an occluder in front of
-  the legs, a car roof, does not reach), ignoring groups farther than an object of
-  the class's height can be with this box height (the background behind).
+  the legs, a car roof, does not reach).
 
-The range never exceeds the class's horizontal extent. With motion compensation
+Both use the size prior (``size_prior``): groups farther than an object of the
+class's size can be with this box are background, and the groups' sample counts
+are weighted by how well the class's typical height fits the box at their depth.
+
+The range never exceeds the class's horizontal extent, and sideways the points
+are kept within the class's radius of their median (a car door beside a person
+stepping out of the car stays). With motion compensation
 a tracked object's box is moved in the image by the projection of its
 displacement ``v * (t_lidar - t_camera)`` (and the depth range along with it).
 """
@@ -25,9 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..projection import project_points
 from ..providers import Option
 from .depth_range import DepthGroup, depth_groups, object_depth_group
-from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
+from .detection_removal import DetectionItem, DetectionRemoval
 
 __all__ = ["FRUSTUM_OPTIONS", "FrustumParams", "FrustumRemoval", "frustum_seeds"]
 
@@ -93,8 +100,6 @@ def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: Frust
         return seeds
     cameras = strategy.cameras
     view = item.view
-    from ..projection import project_points
-
     ends = project_points(np.stack([centre, centre + displacement]).astype(np.float32),
                           cameras.extrinsic(view), view.intrinsics)
     if not ends.in_image.all():

@@ -5,7 +5,8 @@ A scan is cut into objects in four vectorised steps:
 1. **Crop** to ``min_range < r_xy < max_range`` (drops the robot's own body and far,
    sparse returns that cost time and are never tracked reliably).
 2. **Ground**: a plane ``z = a x + b y + c`` fitted to the lowest surface within
-   ``ground_radius`` (:func:`fit_ground_plane`, trimmed least squares). Points less than ``ground_tolerance`` above it are ground;
+   ``ground_radius`` (:func:`fit_ground_plane`, trimmed least squares). Points less
+   than ``ground_tolerance`` above it are ground;
    points more than ``max_height`` above it (ceiling, lamps) are left out as well.
 3. **Clustering in the ground plane**: the remaining points are binned into
    ``voxel_size`` cells in x/y, and cells closer than ``cluster_tolerance`` are linked
@@ -37,7 +38,8 @@ from scipy.spatial import cKDTree
 
 from ..providers import Option
 
-__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "fit_ground_plane"]
+__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "clear_cache",
+           "fit_ground_plane"]
 
 #: Options of the clustering, declared by both the tracker and the moving-object filter.
 CLUSTER_OPTIONS: tuple[Option, ...] = (
@@ -217,6 +219,11 @@ _CACHE_SIZE = 2
 _cache: list[tuple[np.ndarray, ClusterParams, "ScanClusters"]] = []
 
 
+def clear_cache() -> None:
+    """Forget the kept clusterings (benchmarks timing each stage from scratch)."""
+    _cache.clear()
+
+
 def cluster_scan(points: np.ndarray, params: ClusterParams) -> ScanClusters:
     """Cluster one scan (N x 3, LiDAR frame); see the module docstring for the steps.
 
@@ -260,7 +267,8 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     inverse = 1.0 / p.voxel_size
     width = int(np.ceil(2.0 * p.max_range * inverse)) + 2
     bx, by, bz = x[band_index], y[band_index], z[band_index]
-    keys = ((bx + p.max_range) * inverse).astype(np.int64) * width + ((by + p.max_range) * inverse).astype(np.int64)
+    column = ((bx + p.max_range) * inverse).astype(np.int64)
+    keys = column * width + ((by + p.max_range) * inverse).astype(np.int64)
     occupied = np.zeros(width * width, dtype=bool)
     occupied[keys] = True
     cell_keys = np.flatnonzero(occupied)

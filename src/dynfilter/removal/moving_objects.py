@@ -13,21 +13,27 @@ things (a cabinet, a pillar, a person standing still) are never removed:
   ``min_speed`` and ``max_speed``. A static object's centroid wanders a little as
   the robot's viewpoint changes, never by half a metre in a consistent direction.
 * **Points in free space.** The previous scan is kept as a range image
-  (azimuth x ring -- or elevation -- bins, nearest return per bin, then a 3 x 3 minimum filter so
-  that only bins whose whole neighbourhood was seen farther count). A point of the
-  current scan, moved into the previous scan's frame by the odometry increment,
-  lies in free space when the previous scan saw *past* it there (by ``free_margin``
-  plus 2 % of the range). A walking person keeps putting points where the scan
-  before saw floor or wall behind; a static object never does. A track needs
-  ``min_free_scans`` scans with at least ``min_free_fraction`` of its cluster in
-  free space. Wall fragments that slide along a wall with the robot (far rings
-  at grazing angles) do move in the odometry frame -- and fail this test.
+  (azimuth x ring -- or elevation -- bins, nearest return per bin, then a 3 x 3
+  minimum filter so that only bins whose whole neighbourhood was seen farther
+  count). A point of the current scan, moved into the previous scan's frame by the
+  odometry increment, lies in free space when the previous scan saw *past* it there
+  (by ``free_margin`` plus 2 % of the range). A walking person keeps putting points
+  where the scan before saw floor or wall behind; a static object never does. A
+  track needs ``min_free_scans`` scans with at least ``min_free_fraction`` of its
+  cluster in free space. Wall fragments that slide along a wall with the robot (far
+  rings at grazing angles) do move in the odometry frame -- and fail this test.
 
-Once a track is moving it stays flagged while it is held (a walker who stops is
-still removed until the track is lost). ``extra["moving_clusters"]`` lists the
-flagged tracks like the tracker's ``extra["tracks"]`` (plus ``free_fraction``).
-Ego-motion as in :mod:`.tracking` (``frame.odometry``, or a scan-to-scan alignment
-without it).
+A person *following* the robot only ever shows surfaces moving away from it, so
+never enters free space; a long, straight, solid track is enough there:
+``sustained_scans`` scans, ``sustained_displacement`` metres net (at least 80 % of
+the farthest it got from its start) and ``sustained_points`` points -- the wall
+fragments above are small.
+
+A moving track stays flagged while its speed is above half of ``min_speed``
+(hysteresis); a walker who stops is static in the scene again.
+``extra["moving_clusters"]`` lists the flagged tracks like the tracker's
+``extra["tracks"]`` (plus ``free_fraction``). Ego-motion as in :mod:`.tracking`
+(``frame.odometry``, or a scan-to-scan alignment without it).
 """
 
 from __future__ import annotations
@@ -247,7 +253,9 @@ class MovingObjectFilter:
             if track.cluster >= 0:
                 track.cluster = int(candidates[track.cluster])
         flagged = [track for track in flagged if track in self.tracker.tracks]
-        removed = merge_removed(result.removed, clusters.members_of(track.cluster for track in flagged))
+        for track in flagged:
+            track.points = clusters.members(track.cluster)
+        removed = merge_removed(result.removed, *(track.points for track in flagged))
         T_lidar_odom = invert(T_odom_lidar)
         records = []
         for track in flagged:
@@ -292,4 +300,5 @@ class MovingObjectFilter:
         rings = frame.ring[members] if self._previous_image.by_ring else None
         free = self._previous_image.free(moved, self.free_margin, rings)
         total = np.bincount(local[members], minlength=len(candidates))
-        return np.bincount(local[members], free.astype(np.float64), minlength=len(candidates)) / np.maximum(total, 1)
+        in_free_space = np.bincount(local[members], free.astype(np.float64), minlength=len(candidates))
+        return in_free_space / np.maximum(total, 1)

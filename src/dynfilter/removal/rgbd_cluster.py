@@ -54,9 +54,7 @@ from ..pointcloud import voxel_downsample_indices, voxel_keys
 from ..projection import depth_to_points
 from ..providers import Option
 from ..types import CameraIntrinsics
-from .depth_range import object_depth_group
-from .detection_removal import COMMON_OPTIONS, DetectionItem, DetectionRemoval
-from .floor import local_floor_height
+from .detection_removal import DetectionItem, DetectionRemoval
 from .frustum import FrustumParams, frustum_seeds, image_object_group
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]

@@ -3,18 +3,32 @@
 The camera-based strategy only removes a person while a camera sees them; on a
 robot with one forward camera most of the LiDAR points on people come from people
 beside or behind it. :class:`DetectionSeededTracker` runs after the camera
-strategy and extends its removal in time and space:
+strategy and extends its removal in time and space. Per scan:
 
-* Every scan is cut into clusters (:mod:`.lidar_clusters`: ground removal and
-  Euclidean clustering in the ground plane). A person-sized cluster most of whose
-  points the camera strategy removed (``seed_min_overlap``) starts a track.
-* Tracks are followed by a constant-velocity Kalman filter on the ground plane of
-  the odometry frame (x, y, vx, vy), associated to the person-sized clusters of
-  each later scan by Hungarian assignment (:func:`scipy.optimize.linear_sum_assignment`)
-  gated by distance and by size. Standing people are tracks with zero velocity.
-* Every point of an associated cluster is removed, in view or not, until the track
-  is lost: ``max_missed`` scans without association, or its predicted position
-  leaves the clustered range.
+1. **Clusters.** The scan is cut into clusters (:mod:`.lidar_clusters`: ground
+   removal, Euclidean clustering in the ground plane). Person-sized ones (point
+   count, footprint, height, not a flat wall piece) are the candidates -- except
+   those a camera sees (within ``camera_veto_range``) and the camera strategy did
+   not touch: while it sees something, the camera is the authority on what is a
+   person.
+2. **Association.** Tracks are constant-velocity Kalman filters on the ground plane
+   of the odometry frame (x, y, vx, vy); candidates are assigned to them by the
+   Hungarian method (:func:`scipy.optimize.linear_sum_assignment`), gated by
+   distance (3 sigma of the prediction), footprint and point density (points x
+   range^2). Standing people are tracks with zero velocity.
+3. **Local measurement.** A track left without a candidate -- its person merged with
+   a cabinet, a pillar or another person into one larger cluster -- takes the
+   clustered points within ``local_radius`` of its prediction, minus the flat
+   structure fitted just outside that radius (walls, cabinet fronts: a small RANSAC
+   of vertical planes) and minus cells the cameras saw as static
+   (:class:`StaticEvidence`), if what is left still looks like their person.
+4. **Seeds.** The cluster holding most of a detection's removed points starts a track
+   when the camera strategy removed most of it (``seed_min_overlap``), or -- in a
+   larger cluster -- the detection's own points do; seeds must repeat in two
+   consecutive scans (a one-off removal of a wall behind a person starts nothing).
+5. **Removal.** Every point of a held track is removed, in view or not, until the
+   track is lost: ``max_missed`` scans without a measurement, or its position leaves
+   the clustered range. Points in camera-known static cells never are.
 
 Ego-motion comes from ``frame.odometry`` (``T_odom_lidar``, wheel odometry) when the
 frame has it. Without it, :class:`EgoMotion` aligns the scan's ground-plane cells
@@ -55,6 +69,11 @@ __all__ = [
 #: The smallest association gate, m (see ClusterTracker.associate).
 MIN_GATE = 0.35
 
+#: Width of the ring around a local measurement's cylinder whose points model the
+#: structure a person stands against, m; points within PLANE_TOLERANCE of it are not theirs.
+STRUCTURE_RING = 0.5
+PLANE_TOLERANCE = 0.07
+
 #: A local measurement (a person inside a larger cluster) may show at most this many
 #: times more (or fewer) points than the track's person did on their own (log ratio).
 LOCAL_LOG_DENSITY_RATIO = float(np.log(2.5))
@@ -94,7 +113,7 @@ TRACKING_OPTIONS: tuple[Option, ...] = (
     Option("seed_min_overlap", float, 0.5,
            "a person-sized cluster with at least this fraction of its points removed by the camera "
            "strategy starts a track", min=0.0, max=1.0),
-    Option("local_radius", float, 0.3,
+    Option("local_radius", float, 0.25,
            "a track whose person merged into a larger cluster takes that cluster's points within this "
            "distance of its prediction, m", min=0.05),
     Option("camera_veto_range", float, 15.0,
@@ -112,7 +131,7 @@ TRACKING_OPTIONS: tuple[Option, ...] = (
 def merge_removed(removed: np.ndarray, *more: np.ndarray) -> np.ndarray:
     """Sorted unique int64 union of index arrays."""
     arrays = [np.asarray(removed, dtype=np.int64)] + [np.asarray(m, dtype=np.int64) for m in more if len(m)]
-    return np.unique(np.concatenate(arrays)) if len(arrays) > 1 else arrays[0]
+    return np.unique(np.concatenate(arrays)) if len(arrays) > 1 else arrays[0].copy()
 
 
 def person_sized(clusters: ScanClusters, points: np.ndarray, *, min_cluster_points: int,
@@ -156,6 +175,49 @@ def cluster_thickness(clusters: ScanClusters, points: np.ndarray, chosen: np.nda
     xy = np.bincount(group, dx * dy, len(chosen)) / count
     smallest = 0.5 * (xx + yy) - np.sqrt((0.5 * (xx - yy)) ** 2 + xy ** 2)
     return np.sqrt(np.maximum(smallest, 0.0))
+
+
+def _off_planes(inside: np.ndarray, ring: np.ndarray, points: np.ndarray, planes: int = 3) -> np.ndarray:
+    """The ``inside`` indices not on the vertical planes (lines in x/y) that the ``ring`` points lie on.
+
+    Each plane is found by a small deterministic RANSAC on the ring points (lines
+    through 32 pairs of them, the one with most points within PLANE_TOLERANCE wins,
+    refitted by total least squares) and must hold at least 10 points -- a wall, a
+    cabinet front, a pillar face. Its points inside are dropped; the next plane is
+    searched among the ring points left.
+    """
+    rng = np.random.default_rng(0)
+    for _ in range(planes):
+        if len(ring) < 10 or len(inside) == 0:
+            break
+        xy = points[ring, :2].astype(np.float64)
+        pairs = rng.integers(0, len(xy), size=(32, 2))
+        direction = xy[pairs[:, 1]] - xy[pairs[:, 0]]
+        length = np.linalg.norm(direction, axis=1)
+        valid = length > 0.05
+        if not valid.any():
+            break
+        normal = np.stack([-direction[valid, 1], direction[valid, 0]], axis=1) / length[valid, None]
+        origin = xy[pairs[valid, 0]]
+        residual = np.abs(np.einsum("lnk,lk->ln", xy[None, :, :] - origin[:, None, :], normal))
+        best = int(np.argmax((residual < PLANE_TOLERANCE).sum(axis=1)))
+        on_plane = residual[best] < PLANE_TOLERANCE
+        if on_plane.sum() < 10:
+            break
+        plane_xy = xy[on_plane]
+        mean = plane_xy.mean(axis=0)
+        _, _, vt = np.linalg.svd(plane_xy - mean, full_matrices=False)
+        normal = vt[-1]
+        inside = inside[np.abs((points[inside, :2] - mean) @ normal) >= PLANE_TOLERANCE]
+        ring = ring[np.abs((xy - mean) @ normal) >= PLANE_TOLERANCE]
+    return inside
+
+
+def _clusters_near(clusters: ScanClusters, centre_xy: np.ndarray, radius: float) -> np.ndarray:
+    """The clusters whose ground-plane box comes within ``radius`` of a point (box test)."""
+    x, y = centre_xy[0], centre_xy[1]
+    return np.flatnonzero((clusters.minimum[:, 0] - radius <= x) & (x <= clusters.maximum[:, 0] + radius)
+                          & (clusters.minimum[:, 1] - radius <= y) & (y <= clusters.maximum[:, 1] + radius))
 
 
 def log_density(count, xy_lidar: np.ndarray) -> np.ndarray:
@@ -361,7 +423,8 @@ class ClusterTracker:
         # jump to a pillar a metre away, a walker missed for a few scans can be far off.
         variance = np.array([max(track.covariance[0, 0], track.covariance[1, 1]) for track in self.tracks])
         gate = np.clip(3.0 * np.sqrt(variance + self.measurement_noise ** 2), MIN_GATE, self.gate_distance)
-        size_difference = np.abs(np.array([track.footprint for track in self.tracks])[:, None] - footprints[None, :])
+        track_footprints = np.array([track.footprint for track in self.tracks])
+        size_difference = np.abs(track_footprints[:, None] - footprints[None, :])
         allowed = (distance <= gate[:, None]) & (size_difference <= self.size_gate)
         if log_densities is not None:
             track_density = np.array([track.log_density for track in self.tracks])
@@ -558,7 +621,7 @@ class DetectionSeededTracker:
     removed by the camera strategy, or on the camera-removed part of a larger cluster.
     """
 
-    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.3,
+    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.25,
                  camera_veto_range: float = 15.0, static_evidence_range: float = 8.0,
                  gate_distance: float = 1.0, size_gate: float = 0.6,
                  max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
@@ -664,19 +727,39 @@ class DetectionSeededTracker:
         xy = transform_points(T_odom_lidar, points[indices])[:, :2]
         return indices[~self.evidence.is_static(xy)]
 
+    def _off_structure(self, indices: np.ndarray, centre_xy: np.ndarray, clusters: ScanClusters,
+                       points: np.ndarray) -> np.ndarray:
+        """A track's points without the flat structure it stands against.
+
+        The wall, cabinet front or pillar face a person touches continues beyond
+        them: up to two vertical planes are fitted to the clustered points in a ring
+        just outside the track's ``local_radius`` and their points are dropped.
+        """
+        if len(indices) == 0:
+            return indices
+        outer = self.local_radius + STRUCTURE_RING
+        near = _clusters_near(clusters, centre_xy, outer)
+        if len(near) == 0:
+            return indices
+        around = clusters.members_of(near)
+        offset = points[around, :2] - centre_xy
+        distance2 = np.einsum("ij,ij->i", offset, offset)
+        ring = around[(distance2 > self.local_radius ** 2) & (distance2 <= outer ** 2)]
+        ring = ring[~np.isin(ring, indices, assume_unique=True)]
+        return _off_planes(indices, ring, points)
+
     def _measure_locally(self, track: Track, clusters: ScanClusters, points: np.ndarray,
                          T_odom_lidar: np.ndarray, T_lidar_odom: np.ndarray, claimed: set) -> None:
         """Find a missed track's person inside a larger cluster: non-static points near its prediction."""
         centre = transform_points(T_lidar_odom, np.array([[*track.position, track.height]]))[0]
         radius = self.local_radius
-        near = np.flatnonzero((clusters.minimum[:, 0] - radius <= centre[0]) & (centre[0] <= clusters.maximum[:, 0] + radius)
-                              & (clusters.minimum[:, 1] - radius <= centre[1]) & (centre[1] <= clusters.maximum[:, 1] + radius))
-        near = [int(k) for k in near if k not in claimed]
+        near = [int(k) for k in _clusters_near(clusters, centre[:2], radius) if k not in claimed]
         if not near:
             return
         indices = clusters.members_of(near)
         offset = points[indices, :2] - centre[:2]
         indices = indices[np.einsum("ij,ij->i", offset, offset) <= radius * radius]
+        indices = self._off_structure(indices, centre[:2], clusters, points)
         indices = self._not_static(indices, points, T_odom_lidar)
         if len(indices) < self.size["min_cluster_points"]:
             return
@@ -753,7 +836,8 @@ class DetectionSeededTracker:
                     continue
                 selected = points[own].astype(np.float64)
                 extent = selected.max(axis=0) - selected.min(axis=0)
-                centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0].astype(np.float64)
+                centroid = transform_points(T_odom_lidar, selected.mean(axis=0, keepdims=True))[0]
+                centroid = centroid.astype(np.float64)
                 members = own
             if self._near_a_track(centroid):
                 continue
