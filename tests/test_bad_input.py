@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import pytest
 
+from dynfilter import hookimpl
 from dynfilter.config import validate_config
 from dynfilter.errors import UserError
 from dynfilter.outputs import read_map, read_removed, read_trajectory
@@ -301,9 +302,7 @@ class _AfterFrame:
     def __init__(self, index: int, action):
         self.index, self.action = index, action
 
-    from dynfilter.hookspecs import hookimpl as _hookimpl
-
-    @_hookimpl(tryfirst=True)
+    @hookimpl(tryfirst=True)
     def dynfilter_frame_done(self, run, result):
         if result.frame.index == self.index:
             self.action()
@@ -467,9 +466,9 @@ def test_ctrl_c_exits_130_and_keeps_the_outputs(tmp_path):
     finally:
         process.kill()
     assert process.returncode == 130, stderr
-    # click turns Ctrl-C into its Abort ("aborted"); the pipeline logs what the outputs cover.
-    assert "run interrupted by the user (Ctrl-C)" in stderr and "cover frames processed so far" in stderr
-    assert stderr.strip().endswith("aborted") and "Traceback" not in stderr
+    assert "run interrupted by the user (Ctrl-C)" in stderr  # logged by the pipeline
+    assert stderr.strip().endswith("interrupted: outputs cover the frames processed so far")
+    assert "Traceback" not in stderr
     summary = summary_of(run)
     assert summary["status"] == "interrupted" and "Ctrl-C" in summary["interrupted"]
     assert 2 <= summary["frames"] < 200

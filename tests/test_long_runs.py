@@ -60,6 +60,30 @@ def test_live_vlp16_over_the_loopback_with_loss_and_a_pause(tmp_path):
     assert report["skipped_frames"] == 0
 
 
+def test_a_slow_pipeline_loses_no_live_packets_and_keeps_arrival_times(tmp_path):
+    """While the pipeline is busy with a scan the LiDAR keeps sending: nothing may be lost, and
+    each scan keeps the time its packets arrived, not the time the pipeline got round to them."""
+    from dynfilter.plugins import load_registry
+
+    entry = load_registry().get("sensor", "vlp16")
+    options = {o.name: o.default for o in entry.provider.options}
+    port = helpers.free_udp_port()
+    sensor = entry.provider.factory(**{**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0,
+                                       "idle_timeout": 1.0})
+    sender = helpers.LossyLoopbackSender(port, seconds=1.5, loss=0.0)
+    sender.start()
+    frames = []
+    for frame in sensor.frames():
+        frames.append(frame)
+        time.sleep(0.25)  # a pipeline 2.5 times slower than the LiDAR
+    sender.join(timeout=30)
+    assert sender.error is None and sender.sent > 1100
+    assert sensor.packets_received == sender.sent and sensor.packets_lost == 0
+    assert not any(f.warnings for f in frames) and len(frames) >= 14
+    spacing = np.diff([f.timestamp for f in frames[1:-1]])
+    assert np.allclose(spacing, 0.1, atol=0.03), spacing
+
+
 def _flushed(run) -> int:
     trajectory = run / "trajectory.tum"
     return len(trajectory.read_text().splitlines()) if trajectory.is_file() else 0

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import tempfile
-import typing
 from pathlib import Path
 
 import numpy as np
@@ -42,9 +41,12 @@ tokens = st.one_of(finite.map(repr), any_float.map(str), st.sampled_from(["P2:",
 messy_text = st.lists(st.lists(tokens, max_size=14).map(" ".join), max_size=8).map("\n".join)
 
 
+# One scratch folder for the module (removed at exit); each example overwrites its file.
+_SCRATCH = tempfile.TemporaryDirectory(prefix="dynfilter-properties-")
+
+
 def scratch_file(text: str, name: str) -> Path:
-    folder = Path(tempfile.mkdtemp(prefix="dynfilter-props-"))
-    path = folder / name
+    path = Path(_SCRATCH.name) / name
     path.write_text(text, encoding="utf-8", errors="surrogatepass")
     return path
 

@@ -98,6 +98,17 @@ def test_standing_people_and_static_things_are_never_removed(steps, lidar_only):
     assert static_removed / static_total < 0.0005
 
 
+def test_without_odometry_it_does_nothing_unless_asked(steps):
+    """Scan alignment alone cannot tell walkers from walls in a corridor: no odometry, no removal."""
+    from dataclasses import replace
+
+    moving = MovingObjectFilter(**moving_options())
+    camera = RemovalResult(np.array([3, 5], dtype=np.int64))
+    for step in steps[:15]:
+        result = moving.update(replace(step.frame, odometry=None), camera)
+        assert result.removed.tolist() == [3, 5] and result.extra["moving_clusters"] == []
+
+
 def test_range_image_free_space():
     """A point lies in free space where the previous scan saw farther, not where it saw the same."""
     azimuth = np.radians(np.arange(0, 360, 0.4))

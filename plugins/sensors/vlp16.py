@@ -17,6 +17,7 @@ on its own after ``idle_timeout`` seconds without one (or after ``max_scans``).
 from __future__ import annotations
 
 import logging
+import queue
 import socket
 import threading
 import time
@@ -38,6 +39,9 @@ PACKET_PERIOD_US = 24 * 55.296  # 24 firing sequences per data packet
 PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray",
                0xA1: "VLS-128"}
 _HOUR_US = 3_600_000_000
+#: Live: how far (seconds of packets) the pipeline may fall behind before packets are dropped.
+_QUEUE_SECONDS = 30.0
+_END = object()  # the receiver's "no more packets"
 
 
 def _velodyne_decoder():
@@ -145,6 +149,7 @@ class VLP16Sensor:
         self.skipped: list[tuple[int, str]] = []
         self.packets_received = 0
         self.packets_lost = 0
+        self.packets_overflowed = 0  # live: dropped because the pipeline fell too far behind
         self._socket: socket.socket | None = None
         #: Set once the live reader listens on its port (for senders that must not start earlier).
         self.listening = threading.Event()
@@ -163,8 +168,20 @@ class VLP16Sensor:
                 yield stamp, payload
 
     def _udp_packets(self) -> Iterator[tuple[float, bytes]]:
+        """Packets from the socket, received by a thread of their own.
+
+        The pipeline reads the next scan only when it is done with the previous one; while
+        it registers or flushes, a LiDAR keeps sending ~750 packets/s, more than the
+        kernel's default receive buffer (~200 kB) holds for long. The receiver thread
+        empties the socket at once and stamps each packet with its arrival time (not the
+        time the pipeline got round to it); packets it must drop because the pipeline has
+        fallen ``_QUEUE_SECONDS`` behind show up as lost packets in the scans.
+        """
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._socket = sock
+        received: queue.Queue = queue.Queue(maxsize=int(_QUEUE_SECONDS * 1e6 / PACKET_PERIOD_US))
+        stop = threading.Event()
+        receiver = None
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
@@ -174,31 +191,71 @@ class VLP16Sensor:
                 raise UserError(f"vlp16: cannot listen on {self.address}:{self.port} ({error})") from error
             # Short receive timeouts so the idle limit is checked often; every wait is bounded.
             sock.settimeout(min(0.25, max(self.idle_timeout, 0.01)))
+            receiver = threading.Thread(target=self._receive, args=(sock, received, stop),
+                                        name="vlp16-receiver", daemon=True)
+            receiver.start()
             self.listening.set()
-            started = last = time.monotonic()
-            received_any = False
             while True:
-                try:
-                    payload, _ = sock.recvfrom(2048)
-                except socket.timeout:
-                    now = time.monotonic()
-                    if not received_any and now - started > self.start_timeout:
-                        raise InputError(f"vlp16: no packet on {self.address}:{self.port} within "
-                                         f"{self.start_timeout:g} s (is the LiDAR connected and sending there?)")
-                    if received_any and now - last > self.idle_timeout:
-                        log.info("vlp16: no packet for %.1f s; stopping", self.idle_timeout)
-                        return
-                    continue
-                except OSError:  # closed by close()
+                item = received.get()
+                if item is _END:
                     return
-                last = time.monotonic()
-                if _is_data_packet(payload) and payload[-1] == 0x22:
-                    received_any = True
-                    yield time.time(), payload
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
         finally:
+            stop.set()
             sock.close()
+            if receiver is not None:
+                receiver.join(timeout=2.0)
             self._socket = None
             self.listening.clear()
+
+    def _receive(self, sock: socket.socket, received: queue.Queue, stop: threading.Event) -> None:
+        """The receiver thread: packets (or the error / the end) into ``received``."""
+        try:
+            self._receive_packets(sock, received, stop)
+        except BaseException as error:  # never leave the reading side waiting for ever
+            self._hand_over(received, stop, error)
+
+    @staticmethod
+    def _hand_over(received: queue.Queue, stop: threading.Event, item) -> None:
+        while not stop.is_set():
+            try:
+                received.put(item, timeout=0.25)
+                return
+            except queue.Full:
+                continue
+
+    def _receive_packets(self, sock: socket.socket, received: queue.Queue, stop: threading.Event) -> None:
+        def hand_over(item) -> None:
+            self._hand_over(received, stop, item)
+
+        started = last = time.monotonic()
+        received_any = False
+        while not stop.is_set():
+            try:
+                payload, _ = sock.recvfrom(2048)
+            except socket.timeout:
+                now = time.monotonic()
+                if not received_any and now - started > self.start_timeout:
+                    hand_over(InputError(f"vlp16: no packet on {self.address}:{self.port} within "
+                                         f"{self.start_timeout:g} s (is the LiDAR connected and sending there?)"))
+                    return
+                if received_any and now - last > self.idle_timeout:
+                    log.info("vlp16: no packet for %.1f s; stopping", self.idle_timeout)
+                    hand_over(_END)
+                    return
+                continue
+            except OSError:  # closed by close()
+                hand_over(_END)
+                return
+            last = time.monotonic()
+            if _is_data_packet(payload) and payload[-1] == 0x22:
+                received_any = True
+                try:
+                    received.put_nowait((time.time(), payload))
+                except queue.Full:  # the pipeline is far behind: drop it (counted as lost in its scan)
+                    self.packets_overflowed += 1
 
     # -- the Sensor interface -------------------------------------------------------------------
 

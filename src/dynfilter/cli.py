@@ -36,7 +36,8 @@ class _Group(click.Group):
             error.show()
             sys.exit(EXIT_USER_ERROR)
         except click.exceptions.Abort:
-            click.echo("aborted", err=True)
+            # click turns Ctrl-C (KeyboardInterrupt) into Abort before it gets here; dynfilter never prompts.
+            click.echo("interrupted: outputs cover the frames processed so far", err=True)
             sys.exit(EXIT_INTERRUPTED)
         except KeyboardInterrupt:
             click.echo("interrupted: outputs cover the frames processed so far", err=True)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import invert, transform_points
+from ..projection import project_points
 from ..providers import Option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region
@@ -88,6 +89,8 @@ class DetectionRemoval:
         self.tracker = ObjectTracker(gate=track_gate, max_speed=max_speed)
         self.frame: Frame | None = None
         self.cameras: CameraProjections | None = None
+        #: Per detection index: (centre x/y, neighbourhood indices, floor height) a strategy already found.
+        self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self._columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
@@ -99,6 +102,7 @@ class DetectionRemoval:
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         self.frame = frame
         self._columns = None
+        self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
         items = []
@@ -113,7 +117,7 @@ class DetectionRemoval:
         for item in items:
             chosen = self._complete(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
             per_detection[item.index] = chosen
-            if len(chosen):
+            if len(chosen) and self.compensate_motion:
                 observations.append((item.detection.class_name, self._odometry_xy(chosen)))
         if self.compensate_motion:
             self.tracker.update(frame.timestamp, observations)
@@ -161,19 +165,21 @@ class DetectionRemoval:
                                        outer_radius=FAR_FLOOR_RADIUS, ceiling=ceiling)
         return floor
 
-    def barrier(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
-        """Scan points in the detection's box that the camera saw *past* or *in front of* the object.
+    def barrier(self, item: DetectionItem, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+        """Of ``candidates``, the scan points the camera saw *past* or *in front of* the object.
 
-        They project into the box but lie more than ``BARRIER_GAP`` behind the
-        seeds' farthest or before their nearest depth: background (the wall behind)
-        or occluders. Region growing must not take them or pass through them.
+        They project into the detection's box but lie more than ``BARRIER_GAP``
+        behind the seeds' farthest or before their nearest depth: background (the
+        wall behind) or occluders. Region growing must not take them or pass through
+        them. Only the candidates (the object's neighbourhood) are projected.
         """
-        projection = self.cameras.projection(item.view)
-        inside = self.cameras.points_in(item.view, item.region)
-        depth = projection.depth[seeds]
-        near, far = float(depth.min()) - BARRIER_GAP, float(depth.max()) + BARRIER_GAP
-        inside_depth = projection.depth[inside]
-        return inside[(inside_depth < near) | (inside_depth > far)]
+        view = item.view
+        T = self.cameras.extrinsic(view)
+        seed_depth = project_points(self.frame.points[seeds], T, view.intrinsics).depth
+        projection = project_points(self.frame.points[candidates], T, view.intrinsics)
+        inside = projection.in_image & item.region.contains(projection.pixels)
+        near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
+        return candidates[inside & ((projection.depth < near) | (projection.depth > far))]
 
     def _complete(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
         """Floor cut and (optionally) region growing of one detection's seeds."""
@@ -183,15 +189,20 @@ class DetectionRemoval:
         points = self.frame.points
         seed_points = points[seeds]
         centre = np.median(seed_points[:, :2], axis=0)
-        near = self.neighbourhood(centre)
-        floor = self.floor_under(near, centre, size, ceiling=float(seed_points[:, 2].min()) + 0.1)
+        ceiling = float(seed_points[:, 2].min()) + 0.1
+        hint = self.floor_hints.get(item.index)
+        if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
+            _, near, floor = hint  # the strategy looked at this neighbourhood already
+        else:
+            near = self.neighbourhood(centre)
+            floor = self.floor_under(near, centre, size, ceiling=ceiling)
         if floor is not None:
             seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
         if self.grow and len(seeds):
             seeds = grow_region(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
                                 floor_z=floor, floor_clearance=self.floor_clearance,
                                 ring_spacing_deg=self.ring_spacing_deg, candidates=near,
-                                barrier=self.barrier(item, seeds))
+                                barrier=self.barrier(item, seeds, near))
         return seeds.astype(np.int64)
 
     # -- motion -------------------------------------------------------------------------------------------

@@ -32,8 +32,9 @@ fragments above are small.
 A moving track stays flagged while its speed is above half of ``min_speed``
 (hysteresis); a walker who stops is static in the scene again.
 ``extra["moving_clusters"]`` lists the flagged tracks like the tracker's
-``extra["tracks"]`` (plus ``free_fraction``). Ego-motion as in :mod:`.tracking`
-(``frame.odometry``, or a scan-to-scan alignment without it).
+``extra["tracks"]`` (plus ``free_fraction``). Ego-motion is ``frame.odometry``; without it the filter does nothing
+(``require_odometry``), or -- if asked -- uses the tracker's scan-to-scan
+alignment (:class:`~.tracking.EgoMotion`), which in a corridor is weak along it.
 """
 
 from __future__ import annotations
@@ -67,6 +68,9 @@ MOVING_OPTIONS: tuple[Option, ...] = (
            "for this many scans ...", min=1),
     Option("sustained_displacement", float, 0.8, "... and have moved this far, m", min=0.0),
     Option("sustained_points", int, 30, "... with at least this many points in its cluster", min=1),
+    Option("require_odometry", bool, True,
+           "without wheel odometry do nothing (true) or align scans instead (false: in a corridor the "
+           "alignment is weak along it, and walls start to look like walkers)"),
     Option("free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m",
            min=0.0),
     Option("azimuth_resolution", float, 0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05),
@@ -171,7 +175,8 @@ class MovingObjectFilter:
     def __init__(self, *, min_speed: float = 0.3, max_speed: float = 3.0, min_displacement: float = 0.5,
                  min_track_scans: int = 3, min_free_fraction: float = 0.08, min_free_scans: int = 2,
                  sustained_scans: int = 10, sustained_displacement: float = 0.8, sustained_points: int = 30,
-                 free_margin: float = 0.3, azimuth_resolution: float = 0.4, elevation_resolution: float = 1.0,
+                 require_odometry: bool = True, free_margin: float = 0.3, azimuth_resolution: float = 0.4,
+                 elevation_resolution: float = 1.0,
                  gate_distance: float = 0.8, size_gate: float = 0.6, max_missed: int = 5,
                  process_noise: float = 1.5, measurement_noise: float = 0.12, min_cluster_points: int = 8,
                  max_cluster_points: int = 4000, max_footprint: float = 1.0, min_top: float = 0.5,
@@ -185,6 +190,7 @@ class MovingObjectFilter:
         self.sustained_scans = sustained_scans
         self.sustained_displacement = sustained_displacement
         self.sustained_points = sustained_points
+        self.require_odometry = require_odometry
         self.free_margin = free_margin
         self.azimuth_resolution = azimuth_resolution
         self.elevation_resolution = elevation_resolution
@@ -211,6 +217,10 @@ class MovingObjectFilter:
 
     def update(self, frame: Frame, result: RemovalResult) -> RemovalResult:
         """Extend ``result`` with the points of every moving person-sized cluster."""
+        if frame.odometry is None and self.require_odometry:
+            # Telling a walker from a wall needs the robot's own motion to a few centimetres.
+            return RemovalResult(np.asarray(result.removed, dtype=np.int64).copy(), dict(result.per_detection),
+                                 {**result.extra, "moving_clusters": []})
         clusters = cluster_scan(frame.points, self.params)
         T_odom_lidar = self.ego_motion.pose(frame, clusters)
         dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))

@@ -70,7 +70,7 @@ RGBD_OPTIONS: tuple[Option, ...] = (
            min=0.0),
     Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m",
            min=0.0),
-    Option("depth_samples", int, 600, "about this many depth pixels of a box are back-projected (a pixel "
+    Option("depth_samples", int, 500, "about this many depth pixels of a box are back-projected (a pixel "
            "stride, so small far boxes are read densely)", min=16),
     Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
     Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",
@@ -183,6 +183,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
             near = self.neighbourhood(rough[:2])
             floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
+            self.floor_hints[item.index] = (np.asarray(rough[:2], dtype=np.float64), near, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
             keep = (points_camera[:, 2] >= torso.near - reach) & (points_camera[:, 2] <= torso.far + reach)
             if floor is not None:

@@ -274,12 +274,13 @@ class EgoMotion:
         return self._pose.copy()
 
     def _cells(self, points: np.ndarray, clusters: ScanClusters) -> np.ndarray:
-        """One x/y point per occupied ``icp_cell`` cell of the clustered (non-ground) points."""
-        xy = points[clusters.labels >= 0, :2]
-        if len(xy) == 0:
+        """One x/y point per occupied ``icp_cell`` cell of the clustering's ground-plane grid."""
+        if clusters.cell_xy is None or len(clusters.cell_xy) == 0:
             return np.empty((0, 2))
-        cells = np.unique(np.floor(xy / self.icp_cell).astype(np.int64), axis=0)
-        return (cells + 0.5) * self.icp_cell
+        cells = np.floor(clusters.cell_xy / self.icp_cell).astype(np.int64)
+        keys = (cells[:, 0] << 32) + cells[:, 1]
+        _, first = np.unique(keys, return_index=True)
+        return (cells[first] + 0.5) * self.icp_cell
 
     def _icp(self, cells: np.ndarray, guess: np.ndarray) -> np.ndarray:
         """3 x 3 planar ``T_previous_current`` aligning ``cells`` onto the previous scan's."""
