@@ -90,11 +90,16 @@ def main() -> None:
 
     off = {"rerun": {"enabled": False}, "output": {"flush_every": 0}}
     full = {"detector": {"name": "yolo"}, "removal": {"name": args.removal}, "backend": {"name": "kiss-icp"}}
+    pinned = {"detector": {"name": "yolo", "intra_op_threads": 1}, "removal": {"name": args.removal},
+              "backend": {"name": "kiss-icp", "num_threads": 1}}
     variants = {
         "backend only": {"backend": {"name": "kiss-icp"}, **off},
         "full, sequential": {**full, **off},
         "full, overlapped": {**full, **off, "pipeline": {"overlap": True}},
-        "full + rerun": {**full, "output": {"flush_every": 0}, "pipeline": {"overlap": True},
+        # On 2 cores, overlapping pays only when the two threads do not fight for both cores:
+        # one intra-op thread for the detector, one for the backend.
+        "full, overlapped, 1+1 threads": {**pinned, **off, "pipeline": {"overlap": True}},
+        "full + rerun": {**pinned, "output": {"flush_every": 0}, "pipeline": {"overlap": True},
                          "rerun": {"enabled": True, "map_every": 10}},
     }
     results: dict[str, dict] = {}
@@ -106,19 +111,20 @@ def main() -> None:
                     results[name] = result
 
     stages = ["read", "detect", "remove", "register", "observe"]
-    print(f"\n{'variant':<19}{'wall ms/frame':>14}{'frames/s':>10}" + "".join(f"{s + ' med/p95':>18}" for s in stages))
+    print(f"\n{'variant':<31}{'wall ms/frame':>14}{'frames/s':>10}" + "".join(f"{s + ' med/p95':>18}" for s in stages))
     for name, r in results.items():
         cells = "".join(f"{r['stages_ms'][s]['median']:>10.1f}/{r['stages_ms'][s]['p95']:<7.1f}" if s in r["stages_ms"]
                         else f"{'-':>18}" for s in stages)
-        print(f"{name:<19}{r['wall_ms_per_frame']:>14.1f}{r['frames_per_s']:>10.1f}{cells}")
+        print(f"{name:<31}{r['wall_ms_per_frame']:>14.1f}{r['frames_per_s']:>10.1f}{cells}")
     base = results["backend only"]["wall_ms_per_frame"]
-    for name in ("full, sequential", "full, overlapped"):
+    for name in ("full, sequential", "full, overlapped", "full, overlapped, 1+1 threads"):
         print(f"{name}: {results[name]['wall_ms_per_frame'] / base:.2f} x the backend alone")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"frames": args.frames, "preset": args.preset, "removal": args.removal,
                                     "results": results,
                                     "ratio_full_sequential": results["full, sequential"]["wall_ms_per_frame"] / base,
-                                    "ratio_full_overlapped": results["full, overlapped"]["wall_ms_per_frame"] / base},
+                                    "ratio_full_overlapped": results["full, overlapped"]["wall_ms_per_frame"] / base,
+                                    "ratio_full_overlapped_1_1": results["full, overlapped, 1+1 threads"]["wall_ms_per_frame"] / base},
                                    indent=2))
     print(f"JSON: {args.out}")
 
