@@ -208,10 +208,14 @@ def main() -> None:
     parser.add_argument("--presets", nargs="*", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--backends", nargs="*", default=list(BACKENDS), choices=list(BACKENDS))
     parser.add_argument("--cameras", type=int, default=1, choices=(1, 4), help="1 camera (the paper) or the rig")
+    parser.add_argument("--out-of-view", action="store_true",
+                        help="removal also with [removal.tracking] and [removal.moving] (people outside the view)")
     args = parser.parse_args()
+    if args.out_of_view:
+        MODES["removal"]["removal"] = {"name": "frustum", "tracking": {"enabled": True}, "moving": {"enabled": True}}
     labels = list(dict.fromkeys(["odometry", *args.backends]))  # odometry: the pipeline check
 
-    results = {"quick": args.quick, "cameras": args.cameras, "presets": {}}
+    results = {"quick": args.quick, "cameras": args.cameras, "out_of_view": args.out_of_view, "presets": {}}
     with tempfile.TemporaryDirectory(prefix="bench_backends_") as workdir:
         for preset in args.presets:
             frames = PRESETS[preset][1 if args.quick else 0]

@@ -23,9 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.config import validate_config
 from dynfilter.pipeline import Pipeline
 from dynfilter.plugins import Registry, plugin_manager

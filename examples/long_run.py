@@ -325,7 +325,7 @@ def run_loopback(seconds: float, output_dir: Path, report_path: Path, *, loss: f
     extra = {"wall_s": time.perf_counter() - started, "packets_sent": sender.sent,
              "packets_dropped_by_sender": sender.dropped, "packets_in_pause": sender.paused_packets,
              "packets_received": sensor.packets_received, "packets_lost_counted": sensor.packets_lost,
-             "flagged_frames": len(loss_warnings), "flagged": loss_warnings[:20],
+             "flagged": loss_warnings[:20],  # examples; the count is the sampler's flagged_frames
              "sender_error": None if sender.error is None else repr(sender.error),
              "complete": summary["complete"]}
     report = {**report, **extra}

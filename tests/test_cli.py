@@ -133,3 +133,14 @@ def test_sigkill_keeps_flushed_outputs_and_resume_finishes(tmp_path):
     assert np.allclose(np.stack(resumed_poses), np.stack(reference_poses), atol=1e-6)
     a, b = read_removed(run / "removed.npz"), read_removed(reference / "removed.npz")
     assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_input_guesses_the_sensor_and_runs_the_default_pipeline(tmp_path, shared_dir):
+    result = dynfilter("run", "--input", shared_dir / "data" / "argoverse_kitti_peds", "--max-frames", "2",
+                       "--output", tmp_path / "run", "--no-progress", "--set", "rerun.enabled=false")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["config"]["sensor"]["name"] == "kitti"
+    assert summary["plugins"]["detector"]["name"] == "yolo"
+    assert summary["plugins"]["backend"]["name"] == "kiss-icp"
+    assert summary["frames"] == 2 and summary["points_removed"] > 50
+    assert "in_view" in result.stdout

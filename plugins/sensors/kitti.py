@@ -186,7 +186,6 @@ class KittiSensor:
         self.stems = _stems(layout.scans, ".bin")
         if not self.stems:
             raise InputError(f"{layout.scans}: no .bin scans (expected float32 x y z intensity records)")
-        count = len(self.stems)
 
         self.image_paths: list[Path] | None = None
         if images and layout.images is not None:

@@ -232,7 +232,6 @@ class L515Sensor:
     # -- frames ---------------------------------------------------------------------------------
 
     def _frame(self, index: int, frameset) -> Frame:
-        rs = self.rs
         depth_frame, color_frame = frameset.get_depth_frame(), frameset.get_color_frame()
         if not depth_frame:
             raise InputError("frameset without a depth frame")

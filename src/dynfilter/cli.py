@@ -182,7 +182,7 @@ def view(run_dir):
 @click.option("--draw", "draw_dir", type=click.Path(path_type=Path), help="Save annotated images in DIR.")
 def detect(images, config_path, overrides, json_out, draw_dir):
     """Run the configured detector (default yolo) on image files and print the detections."""
-    from .config import apply_overrides, load_detector_config
+    from .config import load_detector_config
     from .image_detection import detect_images
 
     detector = load_detector_config(config_path, overrides).build()
@@ -203,7 +203,9 @@ def bench(config, overrides, max_frames, output_dir):
 
     from .pipeline import run_pipeline
 
-    overrides = list(overrides) + ["rerun.enabled=false"] if not any(o.startswith("rerun.enabled") for o in overrides) else list(overrides)
+    overrides = list(overrides)
+    if not any(o.startswith("rerun.") for o in overrides):
+        overrides.append("rerun.enabled=false")  # timing the pipeline, not the logger, unless asked
     with tempfile.TemporaryDirectory() as scratch:
         summary = run_pipeline(config, output_dir=output_dir or Path(scratch) / "bench", max_frames=max_frames,
                                overrides=overrides, progress=True)

@@ -37,6 +37,9 @@ __all__ = ["run_pipeline", "resume_run", "Pipeline", "RemovalStage", "default_ou
 
 log = logging.getLogger("dynfilter.pipeline")
 
+#: summary.json lists the first this many frame warnings (a lossy live link warns every scan); all are counted.
+MAX_REPORTED_WARNINGS = 200
+
 #: The timed stages, in order.
 STAGES = ("read", "detect", "remove", "register", "observe")
 
@@ -113,6 +116,7 @@ class RunStats:
     points_removed: int = 0
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    warnings_total: int = 0
     timings_ms: dict = field(default_factory=lambda: defaultdict(list))
 
     def timing_summary(self) -> dict:
@@ -244,7 +248,9 @@ class Pipeline:
         self.stats.points_in += len(frame.points)
         self.stats.points_removed += len(removal.removed)
         for warning in frame.warnings:
-            self.stats.warnings.append({"frame": frame.index, "warning": warning})
+            self.stats.warnings_total += 1
+            if len(self.stats.warnings) < MAX_REPORTED_WARNINGS:
+                self.stats.warnings.append({"frame": frame.index, "warning": warning})
         return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings)
 
     def _prepared_frames(self) -> Iterator[_Prepared]:
@@ -342,6 +348,7 @@ class Pipeline:
             "points_removed": self.stats.points_removed,
             "skipped_frames": skipped,
             "warnings": self.stats.warnings,
+            "warnings_total": self.stats.warnings_total,
             "timings_ms": self.stats.timing_summary(),
             "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
             "config": self.config.resolved(),
