@@ -18,8 +18,8 @@ import click
 from .errors import UserError
 
 EXIT_USER_ERROR = 2
-EXIT_BUG = 1
 EXIT_INTERRUPTED = 130
+# A bug is not caught: Python prints its traceback and exits with 1.
 
 
 class _Group(click.Group):

@@ -61,18 +61,13 @@ PIPELINE_OPTIONS = (
 
 def _removal_stage_tables() -> dict[str, tuple[Option, ...]]:
     """The removal stage's own sub-tables ([removal.tracking], [removal.moving])."""
-    tables: dict[str, tuple[Option, ...]] = {}
-    try:
-        from .removal.tracking import TRACKING_OPTIONS
-        tables["tracking"] = _with_enabled(TRACKING_OPTIONS, "follow detected objects as LiDAR tracks out of the camera's view")
-    except ImportError:
-        pass
-    try:
-        from .removal.moving_objects import MOVING_OPTIONS
-        tables["moving"] = _with_enabled(MOVING_OPTIONS, "remove moving LiDAR clusters that no camera saw")
-    except ImportError:
-        pass
-    return tables
+    from .removal.moving_objects import MOVING_OPTIONS
+    from .removal.tracking import TRACKING_OPTIONS
+
+    return {
+        "tracking": _with_enabled(TRACKING_OPTIONS, "follow detected objects as LiDAR tracks out of the camera's view"),
+        "moving": _with_enabled(MOVING_OPTIONS, "remove moving LiDAR clusters that no camera saw"),
+    }
 
 
 def _with_enabled(options, help_text: str) -> tuple[Option, ...]:
