@@ -44,8 +44,8 @@ from dynfilter.evaluation import map_errors, trajectory_errors
 from dynfilter.geometry import invert, transform_points
 from dynfilter.outputs import read_removed
 from dynfilter.pipeline import run_pipeline
-from dynfilter.plugins import load_registry
 from dynfilter.pointcloud import voxel_keys
+from dynfilter.config import build_provider as build
 
 BACKENDS: dict[str, tuple[str, dict]] = {
     "odometry": ("odometry", {}),
@@ -65,15 +65,6 @@ MODES = {
     "none": {"detector": {"name": "none"}, "removal": {"name": "none"}},
 }
 MAP_VOXEL = 0.05
-
-
-def build(kind: str, name: str, **options):
-    entry = load_registry().get(kind, name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    unknown = set(options) - set(defaults)
-    if unknown:
-        raise SystemExit(f"{kind} {name!r} has no options {sorted(unknown)}")
-    return entry.provider.factory(**{**defaults, **options})
 
 
 def sensor_table(preset: str, frames: int | None, cameras: int, **extra) -> dict:

@@ -30,20 +30,11 @@ from pathlib import Path
 import numpy as np
 
 from dynfilter.evaluation import RemovalCounts
-from dynfilter.plugins import load_registry
+from dynfilter.config import build_provider as build
 
 STRATEGIES = ("frustum", "rgbd-cluster-nn")
 OFFSETS_MS = (0.0, 50.0, 100.0)
 PRESETS = ("experiment-1", "experiment-2", "walkers")
-
-
-def build(kind: str, name: str, **options):
-    entry = load_registry().get(kind, name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    unknown = set(options) - set(defaults)
-    if unknown:
-        raise SystemExit(f"{kind} {name!r} has no options {sorted(unknown)}")
-    return entry.provider.factory(**{**defaults, **options})
 
 
 def variants(extra: list[dict]) -> dict[str, tuple[str, dict]]:

@@ -27,9 +27,9 @@ import numpy as np
 
 from dynfilter.image_detection import (
     load_coco_boxes, load_image, load_kitti_tracking_boxes, match_boxes, recall_at_precision)
-from dynfilter.plugins import load_registry
 from dynfilter.projection import project_points
 from dynfilter.types import STATIC_ID
+from dynfilter.config import build_provider as build
 
 REPO = Path(__file__).resolve().parents[1]
 MIN_PRECISION = 0.8
@@ -45,16 +45,6 @@ SUSPECT_SHARE = 0.5
 
 def shared_dir() -> Path:
     return Path(os.environ.get("DYNFILTER_SHARED", REPO.parent / "shared")).resolve()
-
-
-def build(kind: str, name: str, **options):
-    """A provider built the way the pipeline builds it: declared defaults, then ``options``."""
-    entry = load_registry().get(kind, name)
-    values = {o.name: o.default for o in entry.provider.options}
-    unknown = set(options) - set(values)
-    if unknown:
-        raise KeyError(f"{kind} {name} has no options {sorted(unknown)}")
-    return entry.provider.factory(**{**values, **options})
 
 
 def _ensure_model_dir() -> None:

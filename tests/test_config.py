@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dynfilter.config import apply_overrides, load_config, parse_override, validate_config
@@ -131,3 +132,12 @@ def test_overrides_apply_and_validate(tmp_path):
 def test_dict_config_validates_like_a_file():
     with pytest.raises(ConfigError, match=r"<dict>: \[sensor\] name"):
         validate_config({"sensor": {}})
+
+
+def test_build_provider_validates_options_like_a_table():
+    from dynfilter.config import build_provider
+
+    backend = build_provider("backend", "odometry", map_voxel_size=0.2)
+    assert backend.register(np.zeros((10, 3), np.float32)).shape == (4, 4)
+    with pytest.raises(ConfigError, match=r"\[backend\] map_voxel_sise: unknown key .*did you mean 'map_voxel_size'"):
+        build_provider("backend", "odometry", map_voxel_sise=0.2)

@@ -12,6 +12,7 @@ from dynfilter.image_detection import load_coco_boxes, load_image
 from dynfilter.plugins import load_registry
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 from dynfilter_detectors.yolo import YoloDetector
+from dynfilter.config import build_provider
 
 from test_yolo_decoding import make_constant_model, yolov5_output
 
@@ -164,14 +165,8 @@ def test_bad_images_name_the_camera_and_what_was_found(yolox):
 
 def test_yolox_nano_finds_the_simulated_corridor_people():
     """The simulator's rendered people are people to YOLOX-Nano (ground-truth boxes as reference)."""
-    registry = load_registry()
-
-    def build(kind, name, **options):
-        entry = registry.get(kind, name)
-        return entry.provider.factory(**{**{o.name: o.default for o in entry.provider.options}, **options})
-
-    sensor = build("sensor", "simulated-corridor", preset="experiment-1", frames=3)
-    truth_detector = build("detector", "ground-truth")
+    sensor = build_provider("sensor", "simulated-corridor", preset="experiment-1", frames=3)
+    truth_detector = build_provider("detector", "ground-truth")
     yolox = YoloDetector(score_threshold=0.3)
     hits = found_count = truth_count = 0
     for frame in sensor.frames():

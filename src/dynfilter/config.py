@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ __all__ = [
     "validate_config",
     "validate_options",
     "load_detector_config",
+    "build_provider",
 ]
 
 #: Plugin tables: table name -> (provider kind, default provider name or None if required).
@@ -286,7 +288,7 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
         if not isinstance(value, str):
             fail("a string")
     elif option.type is Path:
-        if not isinstance(value, str):
+        if not isinstance(value, (str, os.PathLike)):
             fail("a path (a string)")
         path = Path(value).expanduser()
         value = path if path.is_absolute() else (base_dir / path)
@@ -343,3 +345,18 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
     options = validate_options(entry.provider.options, raw, source=source, table="detector",
                                base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
     return StageConfig(entry, options, {})
+
+
+def build_provider(kind: str, name: str, *, registry: Registry | None = None, **options):
+    """Build one provider from code, its options validated as a config table would be.
+
+    ``build_provider("backend", "kiss-icp", voxel_size=0.5)``: declared defaults fill
+    what is not given; an unknown option or a wrong type is a :class:`ConfigError`.
+    """
+    if registry is None:
+        from .plugins import load_registry
+        registry = load_registry()
+    entry = registry.get(kind, name)
+    values = validate_options(entry.provider.options, options, source="<code>", table=kind,
+                              base_dir=Path.cwd(), owner=f"{kind} {name!r}")
+    return StageConfig(entry, values, {}).build()
