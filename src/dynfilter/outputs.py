@@ -171,7 +171,9 @@ class RemovedWriter:
     """``removed.npz``, appended to at every flush.
 
     Each flush copies the current file, appends the new frames' arrays to the copy
-    and renames it into place: the file on disk is always a complete archive.
+    and renames it into place: the file on disk is always a complete archive. The
+    members are deflated (as ``np.savez_compressed`` does): sorted indices shrink
+    several-fold, and so does the copy each flush makes.
     """
 
     def __init__(self, path: Path):
@@ -195,7 +197,7 @@ class RemovedWriter:
                 mode = "a"
             else:
                 mode = "w"
-            with zipfile.ZipFile(temporary, mode, compression=zipfile.ZIP_STORED) as archive:
+            with zipfile.ZipFile(temporary, mode, compression=zipfile.ZIP_DEFLATED) as archive:
                 for key, array in self._pending.items():
                     if key in self._written:
                         continue
