@@ -12,7 +12,7 @@ rendered once and kept in memory, so that the simulator's own cost is not counte
 Prints ms per frame (wall, median and p95 of the per-frame sum, per stage) and
 frames/s, and the ratio full / backend-only; writes JSON.
 
-    python examples/bench_pipeline.py [--frames 100] [--removal rgbd-cluster-nn] [--out bench_results/pipeline.json]
+    DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py [--frames 100] [--removal rgbd-cluster-nn] [--out bench_results/pipeline.json]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 
 
 from dynfilter import Provider, hookimpl
-from dynfilter.config import validate_config
+from dynfilter.config import build_provider, validate_config
 from dynfilter.pipeline import Pipeline
 from dynfilter.plugins import Registry, plugin_manager
 
@@ -52,8 +52,7 @@ class _BenchPlugin:
 
 
 def render_frames(preset: str, count: int) -> list:
-    sensor = validate_config({"sensor": {"name": "simulated-corridor", "preset": preset,
-                                         "frames": count}}).stages["sensor"].build()
+    sensor = build_provider("sensor", "simulated-corridor", preset=preset, frames=count)
     return list(sensor.frames())
 
 

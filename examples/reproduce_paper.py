@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynfilter.config import build_provider
 from dynfilter.outputs import read_map, read_trajectory
 from dynfilter.pipeline import run_pipeline
 
@@ -80,7 +81,6 @@ def main() -> None:
     for preset in PAPER:
         results[preset] = {}
         runs = {}
-        static_map = None
         for row, config in configs(preset, args.detector, args.removal).items():
             run_dir = args.out / preset / row.replace("+", "_")
             summary = run_pipeline(config, output_dir=run_dir)
@@ -96,9 +96,7 @@ def main() -> None:
                 "ms_per_frame": sum(t["median"] for t in summary["timings_ms"].values()),
             }
             runs[row] = run_dir
-        from dynfilter.config import validate_config
-        sensor = validate_config({"sensor": {"name": "simulated-corridor", "preset": preset}}).stages["sensor"].build()
-        static_map = sensor.static_map()
+        static_map = build_provider("sensor", "simulated-corridor", preset=preset).static_map()
         errors = {row: results[preset][row]["map_error_m"] for row in ROWS}
         plot(preset, runs, static_map, args.out / f"{preset}.png", errors)
 

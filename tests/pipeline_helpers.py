@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
-from dynfilter.config import validate_config
+from dynfilter.config import build_provider
 from dynfilter.plugins import Registry, plugin_manager
 
 
@@ -13,8 +13,7 @@ class InterruptingSensor:
     """The simulated corridor, raising ``error`` when frame ``fail_at`` is requested."""
 
     def __init__(self, *, fail_at: int, error: str, preset: str):
-        base = validate_config({"sensor": {"name": "simulated-corridor", "preset": preset}}).stages["sensor"]
-        self.inner = base.build()
+        self.inner = build_provider("sensor", "simulated-corridor", preset=preset)
         self.fail_at, self.error = fail_at, error
 
     def __len__(self):
