@@ -13,11 +13,11 @@ from scipy.spatial.transform import Rotation
 
 from dynfilter import Option
 from dynfilter.errors import InputError
-from dynfilter.geometry import as_points, as_transform, transform_points
+from dynfilter.geometry import as_points, as_transform, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
 __all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times",
-           "deskew", "sweep_motion"]
+           "deskew", "sweep_motion", "deskewed_in_range"]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
@@ -55,7 +55,7 @@ def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed:
     if span <= 0:
         return None
     speed = np.linalg.norm(motion[:3, 3]) / span
-    turn_rate = np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))) / span
+    turn_rate = rotation_angle_deg(motion) / span
     if speed > max_speed or turn_rate > max_turn_rate_deg:
         return None
     return motion
@@ -160,3 +160,15 @@ class AccumulatedMap:
         """The map so far, M x 3 float32 (map frame)."""
         self._flush()
         return self._map.points()
+
+
+def deskewed_in_range(points: np.ndarray, times: np.ndarray | None, motion: np.ndarray | None, *,
+                      max_speed: float, max_turn_rate_deg: float, min_range: float,
+                      max_range: float) -> np.ndarray:
+    """The scan deskewed with ``motion`` where that is plausible (:func:`sweep_motion`; None:
+    no deskewing), then cropped to ``min_range``..``max_range`` from the sensor."""
+    sweep = sweep_motion(motion, times, max_speed, max_turn_rate_deg)
+    if sweep is not None:
+        points = deskew(points, times, sweep)
+    distance = np.linalg.norm(points, axis=1)
+    return points[(distance >= min_range) & (distance <= max_range)]

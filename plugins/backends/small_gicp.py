@@ -29,7 +29,7 @@ from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
 from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
-                      deskew, sweep_motion)
+                      deskewed_in_range)
 
 __all__ = ["SmallGICPBackend"]
 
@@ -88,13 +88,12 @@ class SmallGICPBackend:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
         times = check_times(point_times, len(points), NAME)
-        if self.deskew and self._pose is not None:
-            motion = sweep_motion(prior if prior is not None else self._last_motion, times,
-                                  self.deskew_max_speed, self.deskew_max_turn_rate_deg)
-            if motion is not None:
-                points = deskew(points, times, motion)
-        distance = np.linalg.norm(points, axis=1)
-        in_range = points[(distance >= self.min_range) & (distance <= self.max_range)]
+        # Deskew with the motion since the previous scan (none yet for the first one).
+        motion = None if not self.deskew or self._pose is None else (
+            prior if prior is not None else self._last_motion)
+        in_range = deskewed_in_range(points, times, motion, max_speed=self.deskew_max_speed,
+                                  max_turn_rate_deg=self.deskew_max_turn_rate_deg,
+                                  min_range=self.min_range, max_range=self.max_range)
         source = None
         if len(in_range) >= self.num_neighbors:
             source, _ = self._sg.preprocess_points(in_range.astype(np.float64), self.downsampling_resolution,
