@@ -131,7 +131,7 @@ def _plain(value):
 
 
 def _markdown_reference(entries) -> str:
-    from .config import CORE_TABLES, _removal_stage_tables
+    from .config import CORE_TABLES, removal_stage_tables
 
     def table(options) -> list[str]:
         rows = ["| key | type | default | meaning |", "|---|---|---|---|"]
@@ -142,7 +142,7 @@ def _markdown_reference(entries) -> str:
         return rows
 
     lines = []
-    for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in _removal_stage_tables().items())]:
+    for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in removal_stage_tables().items())]:
         lines += [f"#### `[{name}]`", "", *table(options), ""]
     for e in entries:
         lines += [f"#### {e.kind} `{e.name}` ({e.distribution} {e.version})", "", e.provider.description + ".", ""]

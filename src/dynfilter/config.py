@@ -34,6 +34,7 @@ __all__ = [
     "validate_options",
     "load_detector_config",
     "build_provider",
+    "removal_stage_tables",
 ]
 
 #: Plugin tables: table name -> (provider kind, default provider name or None if required).
@@ -61,7 +62,7 @@ PIPELINE_OPTIONS = (
 )
 
 
-def _removal_stage_tables() -> dict[str, tuple[Option, ...]]:
+def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
     """The removal stage's own sub-tables ([removal.tracking], [removal.moving])."""
     from .removal.moving_objects import MOVING_OPTIONS
     from .removal.tracking import TRACKING_OPTIONS
@@ -206,11 +207,8 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
         if not isinstance(name, str):
             raise ConfigError(f"expected a string (the {kind}'s name), got {_describe(name)}",
                               file=source, table=table, key="name")
-        try:
-            entry = registry.get(kind, name)
-        except UserError as error:
-            raise ConfigError(str(error), file=source, table=table, key="name") from None
-        extra_tables = _removal_stage_tables() if table == "removal" else {}
+        entry = _provider_entry(registry, kind, name, source=source, table=table)
+        extra_tables = removal_stage_tables() if table == "removal" else {}
         subtables: dict[str, dict[str, Any]] = {}
         for sub, sub_options in extra_tables.items():
             sub_values = values.pop(sub, {})
@@ -228,6 +226,14 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
                                     base_dir=base_dir)
             for table, options in CORE_TABLES.items()}
     return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+
+
+def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: str) -> Registered:
+    """The registered provider, or a ConfigError at ``[table] name`` listing the alternatives."""
+    try:
+        return registry.get(kind, name)
+    except UserError as error:
+        raise ConfigError(str(error), file=source, table=table, key="name") from None
 
 
 def validate_options(declared: typing.Sequence[Option], values: dict, *, source: str | Path,
@@ -338,10 +344,7 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
             raise ConfigError(f"--set {text!r}: only detector.* keys apply here")
     raw = apply_overrides({"detector": table}, overrides, source=source)["detector"]
     name = raw.pop("name", "yolo")
-    try:
-        entry = registry.get("detector", name)
-    except UserError as error:
-        raise ConfigError(str(error), file=source, table="detector", key="name") from None
+    entry = _provider_entry(registry, "detector", name, source=source, table="detector")
     options = validate_options(entry.provider.options, raw, source=source, table="detector",
                                base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
     return StageConfig(entry, options, {})
@@ -356,7 +359,7 @@ def build_provider(kind: str, name: str, *, registry: Registry | None = None, **
     if registry is None:
         from .plugins import load_registry
         registry = load_registry()
-    entry = registry.get(kind, name)
+    entry = _provider_entry(registry, kind, name, source="<code>", table=kind)
     values = validate_options(entry.provider.options, options, source="<code>", table=kind,
                               base_dir=Path.cwd(), owner=f"{kind} {name!r}")
     return StageConfig(entry, values, {}).build()
