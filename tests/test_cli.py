@@ -119,7 +119,8 @@ def test_sigkill_keeps_flushed_outputs_and_resume_finishes(tmp_path):
     _, poses = read_trajectory(run / "trajectory.tum")
     removed = read_removed(run / "removed.npz")
     assert 6 <= len(poses) < 30
-    assert len(removed) >= len(poses) - 2 and sorted(removed)[: len(poses)] == list(range(len(poses)))
+    # the trajectory is written last at each flush: every frame it lists is in removed.npz
+    assert sorted(removed)[: len(poses)] == list(range(len(poses)))
     assert len(o3d.io.read_point_cloud(str(run / "map.ply")).points) > 0
 
     dynfilter("run", "--resume", run, "--no-progress")

@@ -15,7 +15,8 @@ In the run folder:
 
 Every file is written to a temporary name beside it and renamed into place, and
 rewritten every ``flush_every`` frames, so a killed run leaves valid files for all
-frames up to the last flush.
+frames up to the last flush. ``trajectory.tum`` is written last at each flush, so the
+frames it lists are always covered by ``removed.npz`` and the map.
 """
 
 from __future__ import annotations
@@ -231,9 +232,11 @@ class OutputWriter:
         self._since_flush = 0
 
     def flush(self, run) -> None:
-        write_trajectory(self.output_dir / TRAJECTORY_FILE, self.timestamps, self.poses)
+        # The trajectory goes last: it is the commit marker. A trajectory of N poses on
+        # disk means removed.npz and the map already cover those N frames (or more).
         self.removed.flush()
         write_map(self.map_path, run.current_map())
+        write_trajectory(self.output_dir / TRAJECTORY_FILE, self.timestamps, self.poses)
         self._since_flush = 0
 
     @hookimpl

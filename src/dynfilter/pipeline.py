@@ -456,7 +456,7 @@ def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: 
         raise UserError(f"--resume {run_dir}: that run is complete ({previous['frames']} frames); nothing to resume")
     removed = read_removed(run_dir / REMOVED_FILE) if (run_dir / REMOVED_FILE).is_file() else {}
     poses = read_trajectory(run_dir / TRAJECTORY_FILE)[1] if (run_dir / TRAJECTORY_FILE).is_file() else []
-    done = sorted(removed)[: len(poses)]  # a flush writes the trajectory first: keep what both have
+    done = sorted(removed)[: len(poses)]  # a flush writes the trajectory last: it may lag removed.npz
     config = validate_config(previous["config"])
     pipeline = Pipeline(config, run_dir, progress=progress, max_frames=max_frames,
                         replay={index: removed[index] for index in done})
