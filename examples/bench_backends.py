@@ -1,10 +1,24 @@
 """Benchmark of the SLAM backends on the simulated corridor, with and without people removal.
 
 For every backend (``odometry``, ``simple-icp`` -- the paper's ICP -- and its
-point-to-plane variant, ``kiss-icp``, ``open3d`` with and without loop closure,
-``small-gicp``, ``genz-icp``), with removal (detector ``ground-truth``, removal
-``frustum``) and without (detector and removal ``none``), on the simulator's
-``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``:
+point-to-plane variant, ``kiss-icp`` as it comes and with the floor and ceiling
+left out of registration, ``open3d`` with and without loop closure, ``small-gicp``,
+``genz-icp``) in four modes, on the simulator's ``experiment-1``, ``experiment-2``,
+``long`` and ``l-corridor``:
+
+``none``
+    no removal (detector and removal ``none``);
+``camera``
+    the paper's removal: detector ``ground-truth``, removal ``frustum``, the one camera;
+``out-of-view``
+    ``camera`` plus ``[removal.tracking]`` and ``[removal.moving]`` (people beside and
+    behind the robot too);
+``perfect``
+    every LiDAR point of a person removed, from the simulator's per-point labels: not a
+    method, the bound any removal can reach, which separates what removal misses from
+    what removing people does to a backend.
+
+Measured for each:
 
 * ATE RMSE of the LiDAR poses against the ground truth (``dynfilter.evaluation.trajectory_errors``);
 * the paper's map error: mean distance of the map's points to the true static map
@@ -15,19 +29,27 @@ point-to-plane variant, ``kiss-icp``, ``open3d`` with and without loop closure,
   process (``time.process_time``, all its threads), which other processes on a
   shared machine inflate far less. Backends run one after the other, never at once.
 
-How it runs: for each preset the real pipeline (``dynfilter.pipeline.run_pipeline``)
-runs once with removal and the ``odometry`` backend; its ``removed.npz`` gives the
-removed indices of every frame. Then the sensor is replayed once more (no images:
-its LiDAR scans are bit-identical) and each frame's kept points (all points
-without removal) go to every backend in lockstep, with the same motion prior and
-point times the pipeline passes. The odometry backend's figures from both paths are
-compared as a check that the lockstep loop feeds backends what the pipeline does.
+How it runs: for each preset and each removal mode the real pipeline
+(``dynfilter.pipeline.run_pipeline``) runs once with the ``odometry`` backend; its
+``removed.npz`` gives the removed indices of every frame. Then the sensor is
+replayed once more (no images: its LiDAR scans are bit-identical) and each frame's
+kept points go to every backend in every mode in lockstep, with the same motion
+prior and point times the pipeline passes. The odometry backend's figures from both
+paths are compared as a check that the lockstep loop feeds backends what the
+pipeline does.
+
+``--seeds N`` repeats each preset with simulator seeds 0..N-1 (other looks of the
+people, other LiDAR noise and odometry drift): a 7-frame experiment's ATE moves by
+centimetres from seed to seed, so the summary gives the mean over seeds and in how
+many seeds each mode beat ``none``. ``--seeds-long`` sets the seeds of ``long`` and
+``l-corridor`` apart (they take far longer).
 
 Prints a table, writes JSON (``--out``, default ``bench_results/backends.json``) and
-a PNG of the trajectories seen from above next to it. ``--quick`` runs 150 frames
-of the long sequences instead of 600 / 500.
+a PNG of the trajectories (seed 0) seen from above next to it. ``--quick`` runs 150
+frames of the long sequences instead of 600 / 500.
 
     python examples/bench_backends.py --quick
+    python examples/bench_backends.py --presets experiment-1 experiment-2 --seeds 5
 """
 
 from __future__ import annotations
@@ -52,6 +74,8 @@ BACKENDS: dict[str, tuple[str, dict]] = {
     "simple-icp": ("simple-icp", {}),
     "simple-icp p2plane": ("simple-icp", {"metric": "point-to-plane"}),
     "kiss-icp": ("kiss-icp", {}),
+    # The floor and ceiling rings (LiDAR 0.95 m above the floor, ceiling at 2.6 m) left out.
+    "kiss-icp z-band": ("kiss-icp", {"registration_z_range": [-0.8, 1.5]}),
     "open3d": ("open3d", {}),
     "open3d +loops": ("open3d", {"loop_closure": True}),
     "small-gicp": ("small-gicp", {}),
@@ -60,25 +84,29 @@ BACKENDS: dict[str, tuple[str, dict]] = {
 #: preset -> frames (None: the preset's own count), full and --quick.
 PRESETS = {"experiment-1": (None, None), "experiment-2": (None, None), "long": (600, 150),
            "l-corridor": (500, 150)}
-MODES = {
-    "removal": {"detector": {"name": "ground-truth"}, "removal": {"name": "frustum"}},
-    "none": {"detector": {"name": "none"}, "removal": {"name": "none"}},
+#: Modes that run the pipeline's removal: their detector and removal tables.
+PIPELINE_MODES = {
+    "camera": {"detector": {"name": "ground-truth"}, "removal": {"name": "frustum"}},
+    "out-of-view": {"detector": {"name": "ground-truth"},
+                    "removal": {"name": "frustum", "tracking": {"enabled": True}, "moving": {"enabled": True}}},
 }
+MODES = ("none", *PIPELINE_MODES, "perfect")
 MAP_VOXEL = 0.05
 
 
-def sensor_table(preset: str, frames: int | None, cameras: int, **extra) -> dict:
-    table = {"name": "simulated-corridor", "preset": preset, "cameras": cameras, **extra}
+def sensor_table(preset: str, frames: int | None, cameras: int, seed: int, **extra) -> dict:
+    table = {"name": "simulated-corridor", "preset": preset, "cameras": cameras, "seed": seed, **extra}
     if frames:
         table["frames"] = frames
     return table
 
 
-def removal_pass(preset: str, frames: int | None, cameras: int, workdir: Path) -> tuple[dict, dict]:
-    """The real pipeline with removal and the odometry backend: removed indices and its summary."""
-    config = {"sensor": sensor_table(preset, frames, cameras), **MODES["removal"],
+def removal_pass(preset: str, frames: int | None, cameras: int, seed: int, mode: str,
+                 workdir: Path) -> tuple[dict, dict]:
+    """The real pipeline with one mode's removal and the odometry backend: removed indices and its summary."""
+    config = {"sensor": sensor_table(preset, frames, cameras, seed), **PIPELINE_MODES[mode],
               "backend": {"name": "odometry"}, "rerun": {"enabled": False}}
-    output = workdir / f"{preset}-removal-odometry"
+    output = workdir / f"{preset}-{seed}-{mode}-odometry"
     summary = run_pipeline(config, output_dir=output)
     return read_removed(output / "removed.npz"), summary
 
@@ -120,17 +148,20 @@ class Tracker:
         }
 
 
-def lockstep_pass(preset: str, frames: int | None, cameras: int, removed: dict, labels: list[str]) -> dict:
-    """Every backend, both modes, fed frame by frame from one replay of the sensor."""
+def lockstep_pass(preset: str, frames: int | None, cameras: int, seed: int, removed: dict[str, dict],
+                  labels: list[str], modes: tuple[str, ...]) -> dict:
+    """Every backend, every mode, fed frame by frame from one replay of the sensor."""
     sensor = build("sensor", "simulated-corridor", **{k: v for k, v in sensor_table(
-        preset, frames, cameras, render_images=False).items() if k != "name"})
-    trackers = [Tracker(label, mode) for label in labels for mode in MODES]
+        preset, frames, cameras, seed, render_images=False).items() if k != "name"})
+    trackers = [Tracker(label, mode) for label in labels for mode in modes]
     truth, previous = [], None
     for frame in sensor.frames():
         finite = np.isfinite(frame.points).all(axis=1)
-        kept_by_mode = {"none": finite.copy(), "removal": finite.copy()}
-        kept_by_mode["removal"][removed.get(frame.index, np.empty(0, np.int64))] = False
         people = frame.ground_truth.point_instance_ids != 0
+        kept_by_mode = {"none": finite, "perfect": finite & ~people}
+        for mode, removed_by_frame in removed.items():
+            kept_by_mode[mode] = finite.copy()
+            kept_by_mode[mode][removed_by_frame.get(frame.index, np.empty(0, np.int64))] = False
         prior = None
         if previous is not None and previous.odometry is not None and frame.odometry is not None:
             prior = invert(previous.odometry) @ frame.odometry
@@ -145,21 +176,50 @@ def lockstep_pass(preset: str, frames: int | None, cameras: int, removed: dict, 
             "runs": [tracker.result(truth, static_map) for tracker in trackers]}
 
 
+def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
+    """Per backend and mode: ATE and map error averaged over seeds, and seeds that beat ``none``."""
+    rows = []
+    labels = list(dict.fromkeys(run["backend"] for run in seed_runs[0]["runs"]))
+    for label in labels:
+        by_mode = {mode: [next(r for r in data["runs"] if r["backend"] == label and r["mode"] == mode)
+                          for data in seed_runs] for mode in modes}
+        ate = {mode: [r["trajectory"]["ate_rmse_m"] for r in runs] for mode, runs in by_mode.items()}
+        error = {mode: [r["map"]["map_error_mean_m"] for r in runs] for mode, runs in by_mode.items()}
+        for mode in modes:
+            rows.append({
+                "backend": label, "mode": mode, "seeds": len(seed_runs),
+                "ate_rmse_m_mean": float(np.mean(ate[mode])), "map_error_m_mean": float(np.mean(error[mode])),
+                "ate_lower_than_none_in": int(np.sum(np.array(ate[mode]) < np.array(ate["none"]))),
+                "map_error_lower_than_none_in": int(np.sum(np.array(error[mode]) < np.array(error["none"]))),
+                "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
+                "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
+                "cpu_ms_per_frame_median": float(np.median([r["cpu_ms_per_frame_median"] for r in by_mode[mode]])),
+            })
+    return rows
+
+
 def print_table(results: dict) -> None:
-    header = (f"{'preset':<13} {'backend':<19} {'mode':<8} {'ATE m':>7} {'map err m':>9} "
-              f"{'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
+    header = (f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'map err m':>9} "
+              f"{'vs none':>8} {'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
     print(header)
     print("-" * len(header))
     for preset, data in results["presets"].items():
-        for run in data["runs"]:
-            print(f"{preset:<13} {run['backend']:<19} {run['mode']:<8} "
-                  f"{run['trajectory']['ate_rmse_m']:>7.3f} {run['map']['map_error_mean_m']:>9.3f} "
-                  f"{run['people_points_in_map']:>13d} {run['ms_per_frame_median']:>8.1f} "
-                  f"{run['cpu_ms_per_frame_median']:>7.1f}")
-        check = data["pipeline_check"]
-        print(f"{preset:<13} (pipeline odometry+removal: ATE {check['pipeline_ate_m']:.3f}, "
-              f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "
-              f"{check['lockstep_map_error_m']:.3f})")
+        rows = data["summary"]
+        for row in rows:
+            none = next(r for r in rows if r["backend"] == row["backend"] and r["mode"] == "none")
+            change = lambda key: ("" if row["mode"] == "none" else  # noqa: E731
+                                  f"{100.0 * (row[key] / none[key] - 1.0):+.0f}%")
+            seeds = "" if row["seeds"] == 1 or row["mode"] == "none" else \
+                f" ({row['ate_lower_than_none_in']}/{row['seeds']}, {row['map_error_lower_than_none_in']}/{row['seeds']})"
+            print(f"{preset:<13} {row['backend']:<19} {row['mode']:<12} {row['ate_rmse_m_mean']:>7.3f} "
+                  f"{change('ate_rmse_m_mean'):>8} {row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
+                  f"{row['people_points_in_map_mean']:>13.0f} {row['ms_per_frame_median']:>8.1f} "
+                  f"{row['cpu_ms_per_frame_median']:>7.1f}{seeds}")
+        for check in data["pipeline_checks"]:
+            print(f"{preset:<13} seed {check['seed']} (pipeline odometry+{check['mode']} removal: ATE {check['pipeline_ate_m']:.3f}, "
+                  f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "
+                  f"{check['lockstep_map_error_m']:.3f})")
+    print("(k/n, m/n): seeds in which the mode's ATE, map error was lower than without removal")
 
 
 def plot(results: dict, path: Path) -> None:
@@ -172,16 +232,18 @@ def plot(results: dict, path: Path) -> None:
     figure, axes = plt.subplots(1, len(presets), figsize=(6 * len(presets), 5), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for axis, preset in zip(axes[0], presets):
-        data = results["presets"][preset]
+        data = results["presets"][preset]["seed_runs"][0]
         truth = np.array(data["truth_xy"])
         axis.plot(truth[:, 0], truth[:, 1], "k-", linewidth=2.5, label="ground truth")
         labels = list(dict.fromkeys(run["backend"] for run in data["runs"]))
         for run in data["runs"]:
             xy = np.array(run["xy"])
             colour = colours[labels.index(run["backend"]) % len(colours)]
-            axis.plot(xy[:, 0], xy[:, 1], "-" if run["mode"] == "removal" else ":", color=colour,
+            if run["mode"] not in ("none", "out-of-view"):
+                continue  # the plot shows the product's best removal against none
+            axis.plot(xy[:, 0], xy[:, 1], "-" if run["mode"] == "out-of-view" else ":", color=colour,
                       label=f"{run['backend']} ({run['mode']})", linewidth=1.2)
-        axis.set_title(f"{preset} (solid: with removal, dotted: without)")
+        axis.set_title(f"{preset}, seed 0 (solid: out-of-view removal, dotted: none)")
         axis.set_xlabel("x (m, map frame)")
         axis.set_ylabel("y (m)")
         axis.axis("equal")
@@ -199,33 +261,42 @@ def main() -> None:
     parser.add_argument("--presets", nargs="*", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--backends", nargs="*", default=list(BACKENDS), choices=list(BACKENDS))
     parser.add_argument("--cameras", type=int, default=1, choices=(1, 4), help="1 camera (the paper) or the rig")
-    parser.add_argument("--out-of-view", action="store_true",
-                        help="removal also with [removal.tracking] and [removal.moving] (people outside the view)")
+    parser.add_argument("--seeds", type=int, default=1, help="simulator seeds 0..N-1 of the experiments")
+    parser.add_argument("--seeds-long", type=int, default=1, help="seeds of long and l-corridor")
+    parser.add_argument("--modes", nargs="*", default=list(MODES), choices=list(MODES),
+                        help="the modes to run (none always runs: it is what the others are compared with)")
     args = parser.parse_args()
-    if args.out_of_view:
-        MODES["removal"]["removal"] = {"name": "frustum", "tracking": {"enabled": True}, "moving": {"enabled": True}}
+    modes = tuple(mode for mode in MODES if mode == "none" or mode in args.modes)
     labels = list(dict.fromkeys(["odometry", *args.backends]))  # odometry: the pipeline check
 
-    results = {"quick": args.quick, "cameras": args.cameras, "out_of_view": args.out_of_view, "presets": {}}
+    results = {"quick": args.quick, "cameras": args.cameras, "modes": list(modes), "presets": {}}
     with tempfile.TemporaryDirectory(prefix="bench_backends_") as workdir:
         for preset in args.presets:
             frames = PRESETS[preset][1 if args.quick else 0]
+            seeds = args.seeds if preset.startswith("experiment") else args.seeds_long
             start = time.perf_counter()
-            removed, summary = removal_pass(preset, frames, args.cameras, Path(workdir))
-            data = lockstep_pass(preset, frames, args.cameras, removed, labels)
-            pipeline_metrics = summary.get("metrics", {})
-            odometry = next(r for r in data["runs"] if r["backend"] == "odometry" and r["mode"] == "removal")
-            data["pipeline_check"] = {
-                "pipeline_ate_m": pipeline_metrics["trajectory"]["ate_rmse_m"],
-                "pipeline_map_error_m": pipeline_metrics["map"]["map_error_mean_m"],
-                "lockstep_ate_m": odometry["trajectory"]["ate_rmse_m"],
-                "lockstep_map_error_m": odometry["map"]["map_error_mean_m"],
-                "removal": pipeline_metrics.get("removal"),
-            }
-            data["frames"] = len(data["truth_xy"])
-            data["seconds"] = time.perf_counter() - start
-            results["presets"][preset] = data
-            print(f"{preset}: {data['frames']} frames in {data['seconds']:.0f} s", flush=True)
+            seed_runs, checks = [], []
+            for seed in range(seeds):
+                passes = {mode: removal_pass(preset, frames, args.cameras, seed, mode, Path(workdir))
+                          for mode in PIPELINE_MODES if mode in modes}
+                data = lockstep_pass(preset, frames, args.cameras, seed,
+                                     {mode: removed for mode, (removed, _) in passes.items()}, labels, modes)
+                for checked, (_, summary) in passes.items():  # the odometry run of each pipeline mode
+                    odometry = next(r for r in data["runs"] if r["backend"] == "odometry" and r["mode"] == checked)
+                    checks.append({
+                        "seed": seed, "mode": checked,
+                        "pipeline_ate_m": summary["metrics"]["trajectory"]["ate_rmse_m"],
+                        "pipeline_map_error_m": summary["metrics"]["map"]["map_error_mean_m"],
+                        "lockstep_ate_m": odometry["trajectory"]["ate_rmse_m"],
+                        "lockstep_map_error_m": odometry["map"]["map_error_mean_m"],
+                        "removal": summary["metrics"].get("removal"),
+                    })
+                seed_runs.append(data)
+                print(f"{preset} seed {seed}: {len(data['truth_xy'])} frames, "
+                      f"{time.perf_counter() - start:.0f} s so far", flush=True)
+            results["presets"][preset] = {"frames": len(seed_runs[0]["truth_xy"]), "seeds": seeds,
+                                          "seconds": time.perf_counter() - start, "summary": summarise(seed_runs, modes),
+                                          "pipeline_checks": checks, "seed_runs": seed_runs}
     print_table(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))

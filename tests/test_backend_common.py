@@ -1,10 +1,14 @@
-"""What the built-in backends share (plugins/backends/_common.py): bounded map, deskewing."""
+"""What the built-in backends share (plugins/backends/_common.py): bounded map, deskewing, height band."""
 
 import numpy as np
+import pytest
 
+from backend_scenes import make_backend
+from dynfilter.errors import UserError
 from dynfilter.geometry import transform_points, yaw_transform
 from dynfilter.pointcloud import voxel_downsample_indices
-from dynfilter_backends._common import AccumulatedMap, deskew, sweep_motion
+from dynfilter_backends._common import (AccumulatedMap, check_height_band, deskew, in_height_band,
+                                        sweep_motion)
 
 
 def test_map_is_bounded_by_the_volume_however_many_scans():
@@ -64,3 +68,16 @@ def test_sweep_motion_refuses_steps_no_sweep_can_hold():
     assert sweep_motion(stop_and_go, times, 3.0, 180.0) is None
     assert sweep_motion(yaw_transform(0, 0, 0.5), times, 3.0, 180.0) is None  # 286 deg/s
     assert sweep_motion(walking, None, 3.0, 180.0) is None
+
+
+@pytest.mark.parametrize("backend", ["kiss-icp", "simple-icp"])
+@pytest.mark.parametrize("band", [[1.0, 0.5], [0.0], [-1.0, 0.0, 1.0], [float("nan"), 1.0]])
+def test_a_malformed_height_band_names_the_option(backend, band):
+    with pytest.raises(UserError, match=r"registration_z_range = .*expected \[low, high\]"):
+        make_backend(backend, registration_z_range=band)
+
+
+def test_height_band_keeps_only_the_band():
+    points = np.array([[0, 0, -1.0], [0, 0, 0.0], [0, 0, 1.4], [0, 0, 2.0]], dtype=np.float32)
+    assert np.array_equal(in_height_band(points, check_height_band([-0.8, 1.5], "test")), points[1:3])
+    assert in_height_band(points, check_height_band([], "test")) is points

@@ -85,3 +85,17 @@ def test_simulated_corridor_trajectory():
     poses = run_backend_on_sim(make_backend("kiss-icp"), frames)
     assert rotation_angle_deg(invert(poses[-1]) @ truth[-1]) < 0.5  # measured 0.1 deg
     assert ate_rmse(poses, truth) < 0.6  # measured 0.42 m: point to point in a plain corridor
+
+
+def test_height_band_stops_the_floor_and_ceiling_rings_pulling_towards_zero_motion():
+    frames = simulated_frames("continuous", 30)
+    if frames is None:
+        pytest.skip("simulated-corridor sensor not available")
+    truth = [f.pose for f in frames]
+    plain = ate_rmse(run_backend_on_sim(make_backend("kiss-icp"), frames), truth)
+    banded_backend = make_backend("kiss-icp", registration_z_range=[-0.8, 1.5])
+    banded = ate_rmse(run_backend_on_sim(banded_backend, frames), truth)
+    # Measured 0.42 m without the band (the rings hold the scan back), 0.19 m with it.
+    assert banded < 0.25 and banded < 0.6 * plain
+    # The band is for registration only: the map still has the floor (LiDAR 0.95 m above it).
+    assert (banded_backend.map_points()[:, 2] < -0.85).sum() > 1000

@@ -338,7 +338,7 @@ def test_folder_turning_read_only_mid_run_keeps_earlier_files(tmpfs, kitti):
     remount = lambda: subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)  # noqa: E731
     error = _run_with(_kitti_dict(kitti), output, _AfterFrame(2, remount))
     assert "Read-only file system" in str(error)
-    assert f"could not write {output / 'trajectory.tum'}" in str(error)  # the first file that failed
+    assert f"could not write {output / 'removed.npz'}" in str(error)  # a flush's first file
     _check_earlier_outputs(output, 2)
 
 
@@ -355,7 +355,7 @@ def test_full_disk_while_writing_keeps_earlier_files(tmpfs, kitti):
                 assert error.errno == errno.ENOSPC
 
     error = _run_with(_kitti_dict(kitti), output, _AfterFrame(2, fill_the_disk))
-    assert "No space left on device" in str(error) and str(output / "trajectory.tum") in str(error)
+    assert "No space left on device" in str(error) and str(output / "removed.npz") in str(error)
     _check_earlier_outputs(output, 2)
 
 
@@ -373,7 +373,7 @@ def test_full_disk_without_tmpfs_via_a_failing_rename(tmp_path, kitti, monkeypat
 
     error = _run_with(_kitti_dict(kitti), output, _AfterFrame(4, break_the_disk))
     monkeypatch.setattr(outputs.os, "replace", real_replace)
-    assert "No space left on device" in str(error) and str(output / "trajectory.tum") in str(error)
+    assert "No space left on device" in str(error) and str(output / "removed.npz") in str(error)
     _check_earlier_outputs(output, 4)
 
 

@@ -113,14 +113,14 @@ def test_sigkill_keeps_flushed_outputs_and_resume_finishes_a_kitti_run(tmp_path,
     _, poses = read_trajectory(run / "trajectory.tum")
     removed = read_removed(run / "removed.npz")
     assert 6 <= len(poses) < 18 and len(poses) % 3 == 0
-    # A flush writes the trajectory, then removed.npz, then the map: removed may lag by one flush.
-    assert len(poses) - 3 <= len(removed) <= len(poses) and sorted(removed) == list(range(len(removed)))
+    # A flush writes removed.npz, then the map, then the trajectory: removed may lead by one flush.
+    assert len(poses) <= len(removed) <= len(poses) + 3 and sorted(removed) == list(range(len(removed)))
     assert len(o3d.io.read_point_cloud(str(run / "map.ply")).points) > 1000
 
     result = invoke("run", "--resume", run, "--no-progress")
     assert result.returncode == 0, result.stderr
     resumed = json.loads((run / "summary.json").read_text())
-    assert resumed["complete"] and resumed["frames"] == 18 and resumed["resumed_frames"] == len(removed)
+    assert resumed["complete"] and resumed["frames"] == 18 and resumed["resumed_frames"] == len(poses)
 
     reference = tmp_path / "reference"
     run_pipeline(config, output_dir=reference)

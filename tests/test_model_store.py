@@ -69,6 +69,24 @@ def test_offline_download_says_where_to_put_the_file(monkeypatch, tmp_path):
     assert list((tmp_path / "cache").iterdir()) == []  # no partial file left behind
 
 
+def test_offline_switch_never_downloads_and_names_the_path(monkeypatch, tmp_path):
+    import urllib.request
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("DYNFILTER_OFFLINE is set: nothing may be downloaded")
+
+    monkeypatch.setattr(urllib.request, "urlopen", no_network)
+    monkeypatch.setenv("DYNFILTER_MODEL_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("DYNFILTER_OFFLINE", "1")
+    with pytest.raises(UserError, match="DYNFILTER_OFFLINE is set") as error:
+        resolve_model("yolox-nano")
+    assert str(tmp_path / "cache" / "yolox_nano.onnx") in str(error.value)
+    assert KNOWN_MODELS["yolox-nano"].url in str(error.value)
+    monkeypatch.setenv("DYNFILTER_OFFLINE", "0")  # "0" is not offline: the download is tried
+    with pytest.raises(AssertionError, match="nothing may be downloaded"):
+        resolve_model("yolox-nano")
+
+
 def test_download_is_checked_and_renamed_into_place(monkeypatch, tmp_path, serve, shared_dir):
     folder, url = serve
     (folder / "yolox_nano.onnx").write_bytes((shared_dir / "models" / "yolox_nano.onnx").read_bytes())

@@ -12,12 +12,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dynfilter import Option
-from dynfilter.errors import InputError
+from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_points, as_transform, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "AccumulatedMap", "check_scan", "check_prior", "check_times",
-           "deskew", "sweep_motion", "deskewed_in_range"]
+__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "AccumulatedMap", "check_scan", "check_prior",
+           "check_times", "check_height_band", "in_height_band", "deskew", "sweep_motion", "deskewed_in_range"]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
@@ -36,6 +36,33 @@ DESKEW_OPTIONS = (
            "than this (m/s): the scans are then not consecutive sweeps (stop-and-go, skipped frames)", min=0.0),
     Option("deskew_max_turn_rate_deg", float, 180.0, "... or turns faster than this (deg/s)", min=0.0),
 )
+
+
+#: The height band of the points a point-to-point backend registers (the map still gets all).
+HEIGHT_BAND_OPTION = Option(
+    "registration_z_range", list[float], [],
+    "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
+    "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
+    "zero motion along a corridor. [] = every point")
+
+
+def check_height_band(z_range, backend: str) -> tuple[float, float] | None:
+    """``registration_z_range`` as (low, high), or None for "every point"; UserError when malformed."""
+    values = [] if z_range is None else list(z_range)
+    if not values:
+        return None
+    if len(values) != 2 or not all(np.isfinite(values)) or not values[0] < values[1]:
+        raise UserError(f"backend {backend!r}: registration_z_range = {values}: expected [low, high] "
+                        f"with low < high (LiDAR-frame z, m), or [] for every point")
+    return float(values[0]), float(values[1])
+
+
+def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.ndarray:
+    """The points inside the height band (all of them when ``band`` is None)."""
+    if band is None:
+        return points
+    z = points[:, 2]
+    return points[(z >= band[0]) & (z <= band[1])]
 
 
 def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed: float,

@@ -48,8 +48,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
-                      sweep_motion)
+from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, AccumulatedMap, check_height_band,
+                      check_prior, check_scan, check_times, in_height_band, sweep_motion)
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -77,6 +77,7 @@ class KissICPBackend:
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
+                 registration_z_range: list[float] = (),
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             from kiss_icp.config import KISSConfig
@@ -104,6 +105,7 @@ class KissICPBackend:
         self._registration = get_registration(config)
         self.local_map = get_voxel_hash_map(config)
         self._use_prior = use_prior
+        self._band = check_height_band(registration_z_range, NAME)
         self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map_source = map_source
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
@@ -123,18 +125,20 @@ class KissICPBackend:
         frame = self._preprocessor.preprocess(points.astype(np.float64),
                                               times if deskewed else np.empty(0), delta)
         voxel_size = self.config.mapping.voxel_size
-        frame_downsample = self._voxel_down_sample(frame, voxel_size * 0.5)
+        # The band applies to what KISS-ICP registers and keeps as its local map, not to our map.
+        frame_downsample = self._voxel_down_sample(in_height_band(frame, self._band), voxel_size * 0.5)
         source = self._voxel_down_sample(frame_downsample, voxel_size * 1.5)
         sigma = self._threshold.get_threshold()
         initial_guess = self._last_pose @ delta
-        if self._first or self.local_map.empty():
-            new_pose = initial_guess  # nothing to register against yet
+        if self._first or self.local_map.empty() or len(source) == 0:
+            new_pose = initial_guess  # nothing to register (against) yet
         else:
             new_pose = self._registration.align_points_to_map(
                 points=source, voxel_map=self.local_map, initial_guess=initial_guess,
                 max_correspondance_distance=3 * sigma, kernel=sigma)
             self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-        self.local_map.update(frame_downsample, new_pose)
+        if len(frame_downsample):
+            self.local_map.update(frame_downsample, new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
         self._last_pose = np.asarray(new_pose, dtype=np.float64)
         self._first = False
@@ -174,6 +178,7 @@ def dynfilter_providers():
          Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
          Option("map_source", str, "accumulated",
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
-                choices=("accumulated", "local")))
+                choices=("accumulated", "local")),
+         HEIGHT_BAND_OPTION)
         + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

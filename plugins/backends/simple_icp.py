@@ -37,7 +37,8 @@ from scipy.spatial.transform import Rotation
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.pointcloud import voxel_downsample_indices
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, AccumulatedMap, check_height_band, check_prior, check_scan,
+                      in_height_band)
 
 __all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
@@ -143,7 +144,7 @@ class SimpleICP:
                  max_correspondence_distance: float = 0.5,
                  max_iterations: int = 30, convergence_threshold: float = 1e-3,
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
-                 metric: str = "point-to-point",
+                 metric: str = "point-to-point", registration_z_range: list[float] = (),
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         self.voxel_size = voxel_size
         self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
@@ -153,6 +154,7 @@ class SimpleICP:
         self.min_correspondences = min_correspondences
         self.initial_guess = initial_guess
         self.metric = metric
+        self.height_band = check_height_band(registration_z_range, NAME)
         self._target_normals: np.ndarray | None = None
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._pose: np.ndarray | None = None
@@ -169,7 +171,8 @@ class SimpleICP:
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
         points = check_scan(points, NAME)
         prior = check_prior(motion_prior, NAME)
-        source = points[voxel_downsample_indices(points, self.voxel_size)].astype(np.float64)
+        registered = in_height_band(points, self.height_band)  # the map below still gets every point
+        source = registered[voxel_downsample_indices(registered, self.voxel_size)].astype(np.float64)
         if self._pose is None:  # the first scan defines the map frame
             self._pose = np.eye(4)
         else:
@@ -189,7 +192,7 @@ class SimpleICP:
         # (everything removed) keeps the previous target.
         if len(source) >= self.min_correspondences:
             target = (source if self.target_voxel_size == self.voxel_size else
-                      points[voxel_downsample_indices(points, self.target_voxel_size)].astype(np.float64))
+                      registered[voxel_downsample_indices(registered, self.target_voxel_size)].astype(np.float64))
             self._target_tree = cKDTree(target)
             if self.metric == "point-to-plane":
                 self._target_normals = estimate_normals(target, self._target_tree, neighbours=20,
@@ -221,6 +224,7 @@ def dynfilter_providers():
                 "initial guess when there is no odometry prior", choices=("constant-velocity", "identity")),
          Option("metric", str, "point-to-point",
                 "error minimised: point-to-point (the paper's eq. 1, SVD update) or point-to-plane",
-                choices=("point-to-point", "point-to-plane")))
+                choices=("point-to-point", "point-to-plane")),
+         HEIGHT_BAND_OPTION)
         + MAP_OPTIONS,
     )]

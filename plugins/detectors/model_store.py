@@ -3,7 +3,9 @@
 The cache folder is ``$DYNFILTER_MODEL_DIR`` when set, else the user cache dir
 (platformdirs) ``/dynfilter/models``. A download goes to a temporary file in that
 folder, is checked against the known SHA-256 digests and only then renamed into
-place, so an interrupted or corrupt download never looks like a model.
+place, so an interrupted or corrupt download never looks like a model. With
+``DYNFILTER_OFFLINE=1`` nothing is downloaded: a model missing from the cache is an
+error naming the path to put it at.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 from dynfilter.errors import InputError, UserError, did_you_mean
 
-__all__ = ["KnownModel", "KNOWN_MODELS", "model_dir", "resolve_model", "sha256_of", "download"]
+__all__ = ["KnownModel", "KNOWN_MODELS", "model_dir", "offline", "resolve_model", "sha256_of", "download"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,11 @@ def model_dir() -> Path:
     return Path(platformdirs.user_cache_dir("dynfilter")) / "models"
 
 
+def offline() -> bool:
+    """True when ``$DYNFILTER_OFFLINE`` forbids downloads (any value but "", "0", "false", "no")."""
+    return os.environ.get("DYNFILTER_OFFLINE", "").strip().lower() not in ("", "0", "false", "no")
+
+
 def sha256_of(path: Path, chunk_size: int = 1 << 20) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
@@ -96,8 +103,10 @@ def _cached(known: KnownModel, allow_download: bool) -> Path:
                 f"{' or '.join(known.sha256)}; delete it (it will be downloaded again) or replace it "
                 f"with the file from {known.url}")
         return target
-    if not allow_download:
-        raise UserError(f"model {known.name} is not in the cache: put {known.url} at {target}")
+    if not allow_download or offline():
+        why = "DYNFILTER_OFFLINE is set" if offline() else "downloads are off"
+        raise UserError(f"model {known.name} is not in the cache and {why}: download {known.url} "
+                        f"({known.size_hint}) and put it at {target}")
     download(known.url, target, known.sha256, label=known.name)
     return target
 
