@@ -2,9 +2,9 @@
 
 For every backend (``odometry``, ``simple-icp`` -- the paper's ICP -- and its
 point-to-plane variant, ``kiss-icp`` as it comes and with the floor and ceiling
-left out of registration, ``open3d`` with and without loop closure, ``small-gicp``,
-``genz-icp``) in four modes, on the simulator's ``experiment-1``, ``experiment-2``,
-``long`` and ``l-corridor``:
+left out of registration, ``open3d`` with and without loop closure, ``small-gicp``
+with VGICP (its default) and with GICP, ``genz-icp``) in four modes, on the
+simulator's ``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``:
 
 ``none``
     no removal (detector and removal ``none``);
@@ -79,6 +79,7 @@ BACKENDS: dict[str, tuple[str, dict]] = {
     "open3d": ("open3d", {}),
     "open3d +loops": ("open3d", {"loop_closure": True}),
     "small-gicp": ("small-gicp", {}),
+    "small-gicp gicp": ("small-gicp", {"method": "gicp"}),
     "genz-icp": ("genz-icp", {}),
 }
 #: preset -> frames (None: the preset's own count), full and --quick.

@@ -43,6 +43,10 @@ def test_demo_writes_every_output(tmp_path):
     verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(run / "recording.rrd")],
                             capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(run / "recording.rrd")],
+                             capture_output=True, text=True, check=True).stdout
+    for stage in ("read", "detect", "remove", "register", "map", "log"):
+        assert f"/timing/{stage}" in printed, stage  # every stage's time is in the recording
 
 
 def test_eval_reproduces_the_live_metrics(tmp_path):

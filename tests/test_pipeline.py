@@ -37,12 +37,23 @@ def test_experiment_1_removes_people_and_writes_outputs(tmp_path):
         assert (tmp_path / name).is_file(), name
     removal = summary["metrics"]["removal"]["in_view"]
     assert removal["recall"] >= 0.95 and removal["static_preservation"] >= 0.99
-    assert set(summary["timings_ms"]) >= {"read", "detect", "remove", "register", "observe"}
+    assert set(summary["timings_ms"]) >= {"read", "detect", "remove", "register", "map", "observe"}
     removed = read_removed(tmp_path / "removed.npz")
     assert sorted(removed) == list(range(7))
     assert sum(len(v) for v in removed.values()) == summary["points_removed"]
     assert len(read_trajectory(tmp_path / "trajectory.tum")[1]) == 7
     assert len(read_map(tmp_path / "map.ply")) > 1000
+
+
+def test_map_stage_is_the_time_observers_spend_getting_the_map(tmp_path):
+    lidar_only = {**CONTINUOUS, "sensor": {**CONTINUOUS["sensor"], "render_images": False},
+                  "detector": {"name": "none"}, "removal": {"name": "none"}}
+    # flush_every = 4: the output writer takes the map every 4th frame, and only then.
+    summary = run_pipeline(lidar_only, output_dir=tmp_path / "every4")
+    pipeline_map = summary["timings_ms"]["map"]
+    assert pipeline_map["median"] == 0.0 and pipeline_map["mean"] > 0.0
+    never = run_pipeline({**lidar_only, "output": {"flush_every": 0}}, output_dir=tmp_path / "never")
+    assert never["timings_ms"]["map"]["mean"] == 0.0
 
 
 def test_baseline_removes_nothing(tmp_path):

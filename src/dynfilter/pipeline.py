@@ -40,8 +40,10 @@ log = logging.getLogger("dynfilter.pipeline")
 #: summary.json lists the first this many frame warnings (a lossy live link warns every scan); all are counted.
 MAX_REPORTED_WARNINGS = 200
 
-#: The timed stages, in order.
-STAGES = ("read", "detect", "remove", "register", "observe")
+#: The timed stages, in order. "register" includes the backend's own map update;
+#: "map" is getting the map out of the backend for the observers (outputs, rerun), and
+#: "observe" the rest of what the observers do (writing files, logging).
+STAGES = ("read", "detect", "remove", "register", "map", "observe")
 
 
 def default_output_dir() -> Path:
@@ -148,6 +150,7 @@ class Pipeline:
         self.removal = RemovalStage.from_config(config)
         self.backend = config.stages["backend"].build()
         self.stats = RunStats()
+        self._map_ms = 0.0  # the current frame's time in backend.map_points(), see _timed_map
 
     # -- the loop -----------------------------------------------------------------
     def run(self) -> dict:
@@ -156,7 +159,7 @@ class Pipeline:
             output_dir=self.output_dir,
             config=self.config.resolved(),
             plugins={table: stage.entry.describe() for table, stage in self.config.stages.items()},
-            current_map=self.backend.map_points,
+            current_map=self._timed_map,
             static_map=self._static_map(),
         )
         observers = self._observers()
@@ -178,9 +181,12 @@ class Pipeline:
                     continue
                 result = self._process(prepared, previous)
                 previous = frame
+                self._map_ms = 0.0
                 start = time.perf_counter()
                 manager.hook.dynfilter_frame_done(run=run, result=result)
-                self.stats.timings_ms["observe"].append((time.perf_counter() - start) * 1000.0)
+                observed_ms = (time.perf_counter() - start) * 1000.0
+                self.stats.timings_ms["map"].append(self._map_ms)
+                self.stats.timings_ms["observe"].append(observed_ms - self._map_ms)
                 if flush_every and self.stats.frames % flush_every == 0:
                     write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
                 self._progress_update()
@@ -304,6 +310,14 @@ class Pipeline:
             yield frame, (time.perf_counter() - start) * 1000.0
 
     # -- helpers ------------------------------------------------------------------
+    def _timed_map(self) -> np.ndarray:
+        """The backend's map, its cost added to this frame's "map" stage."""
+        start = time.perf_counter()
+        try:
+            return self.backend.map_points()
+        finally:
+            self._map_ms += (time.perf_counter() - start) * 1000.0
+
     def _observers(self) -> list:
         from .evaluation import MetricsObserver
         from .outputs import OutputWriter

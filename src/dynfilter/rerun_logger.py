@@ -11,13 +11,15 @@ Entities (the 3D view is the map frame, z up)::
     world/lidar/<camera>/depth       depth image
     world/map                        the map (every ``map_every`` frames)
     world/trajectory                 the trajectory so far
-    timing/<stage>                   milliseconds per stage
+    timing/<stage>                   milliseconds per stage: read, detect, remove, register,
+                                     map (getting the map from the backend), log (this logger)
 
 ``recording.rrd`` is written in the run folder; with ``spawn`` the viewer opens live too.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +51,7 @@ class RerunLogger:
         self.recording.set_sinks(*sinks)
         self.positions: list[np.ndarray] = []
         self.frames = 0
+        self._map_ms = 0.0  # this frame's time getting the map out of the backend
 
     def _log(self, path: str, entity, static: bool = False) -> None:
         self.rr.log(path, entity, static=static, recording=self.recording)
@@ -65,6 +68,8 @@ class RerunLogger:
     @hookimpl
     def dynfilter_frame_done(self, run, result) -> None:
         rr = self.rr
+        start = time.perf_counter()
+        self._map_ms = 0.0
         frame = result.frame
         rr.set_time("frame", sequence=frame.index, recording=self.recording)
         rr.set_time("sensor_time", duration=float(frame.timestamp), recording=self.recording)
@@ -83,6 +88,10 @@ class RerunLogger:
             self._log_map(run)
         for stage, milliseconds in result.timings_ms.items():
             self._log(f"timing/{stage}", rr.Scalars(milliseconds))
+        # The stages after registration, as this logger saw them: getting the map out of
+        # the backend, and its own logging of this frame (the map's share excluded).
+        self._log("timing/map", rr.Scalars(self._map_ms))
+        self._log("timing/log", rr.Scalars((time.perf_counter() - start) * 1000.0 - self._map_ms))
         self.frames += 1
 
     def _log_camera(self, view, detections) -> None:
@@ -118,7 +127,9 @@ class RerunLogger:
             self._log(f"world/lidar/{key}/velocity", rr.Arrows3D(origins=centres, vectors=velocity))
 
     def _log_map(self, run) -> None:
+        start = time.perf_counter()
         points = run.current_map()
+        self._map_ms = (time.perf_counter() - start) * 1000.0
         self._log("world/map", self.rr.Points3D(points, colors=MAP_COLOUR, radii=0.02))
 
     @hookimpl
