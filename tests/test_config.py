@@ -46,6 +46,15 @@ def test_wrong_type(tmp_path):
         load_config(path)
 
 
+def test_an_option_check_names_the_file_table_and_key(tmp_path):
+    path = write(tmp_path, BASE + '[backend]\nname = "kiss-icp"\nregistration_z_range = [1.5, -0.8]\n')
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    message = str(error.value)
+    assert str(path) in message and "[backend] registration_z_range: expected [low, high] with low < high" in message
+    assert "got [1.5, -0.8]" in message
+
+
 def test_bool_is_not_an_int(tmp_path):
     path = write(tmp_path, BASE + '[output]\nflush_every = true\n')
     with pytest.raises(ConfigError, match=r"\[output\] flush_every: expected an integer"):

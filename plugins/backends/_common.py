@@ -38,23 +38,29 @@ DESKEW_OPTIONS = (
 )
 
 
+def height_band_problem(z_range) -> str | None:
+    """What is wrong with a ``registration_z_range`` value (None: nothing)."""
+    values = list(z_range or [])
+    if not values or (len(values) == 2 and all(np.isfinite(values)) and values[0] < values[1]):
+        return None
+    return "expected [low, high] with low < high (LiDAR-frame z, m), or [] for every point"
+
+
 #: The height band of the points a point-to-point backend registers (the map still gets all).
 HEIGHT_BAND_OPTION = Option(
     "registration_z_range", list[float], [],
     "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
     "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
-    "zero motion along a corridor. [] = every point")
+    "zero motion along a corridor. [] = every point", check=height_band_problem)
 
 
 def check_height_band(z_range, backend: str) -> tuple[float, float] | None:
     """``registration_z_range`` as (low, high), or None for "every point"; UserError when malformed."""
-    values = [] if z_range is None else list(z_range)
-    if not values:
-        return None
-    if len(values) != 2 or not all(np.isfinite(values)) or not values[0] < values[1]:
-        raise UserError(f"backend {backend!r}: registration_z_range = {values}: expected [low, high] "
-                        f"with low < high (LiDAR-frame z, m), or [] for every point")
-    return float(values[0]), float(values[1])
+    problem = height_band_problem(z_range)
+    if problem:
+        raise UserError(f"backend {backend!r}: registration_z_range = {list(z_range)}: {problem}")
+    values = list(z_range or [])
+    return (float(values[0]), float(values[1])) if values else None
 
 
 def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.ndarray:

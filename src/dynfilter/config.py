@@ -277,7 +277,8 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
             fail(f"a list of {Option('', inner, None, '').type_name}")
         item_option = Option(option.name, inner, None, option.help, option.choices,
                              must_exist=option.must_exist, min=option.min, max=option.max)
-        return [_check_value(item_option, item, source=source, table=table, base_dir=base_dir) for item in value]
+        items = [_check_value(item_option, item, source=source, table=table, base_dir=base_dir) for item in value]
+        return _checked(option, items, source=source, table=table)
     if option.type is bool:
         if not isinstance(value, bool):
             fail("a boolean (true or false)")
@@ -314,6 +315,14 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
         raise ConfigError(f"expected a value >= {option.min}, got {value!r}", file=source, table=table, key=option.name)
     if option.max is not None and value > option.max:
         raise ConfigError(f"expected a value <= {option.max}, got {value!r}", file=source, table=table, key=option.name)
+    return _checked(option, value, source=source, table=table)
+
+
+def _checked(option: Option, value, *, source, table: str):
+    """``value`` once the option's own ``check`` (if any) accepts it."""
+    problem = option.check(value) if option.check is not None else None
+    if problem:
+        raise ConfigError(f"{problem}, got {value!r}", file=source, table=table, key=option.name)
     return value
 
 

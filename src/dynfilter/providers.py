@@ -47,6 +47,9 @@ class Option:
     A ``Path`` option is resolved relative to the config file's folder; with
     ``must_exist`` the validator checks it. ``default=None`` with
     ``required=True`` makes the option mandatory. ``choices`` restricts values.
+    ``check``, for what the other fields cannot say, is called with the validated
+    value and returns None when it is fine, else what was expected ("expected ...");
+    the config error then names the file, the table and the key.
     """
 
     name: str
@@ -58,6 +61,7 @@ class Option:
     must_exist: bool = False
     min: float | None = None
     max: float | None = None
+    check: Callable[[Any], str | None] | None = None
 
     @property
     def type_name(self) -> str:
