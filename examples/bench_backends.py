@@ -20,7 +20,8 @@ simulator's ``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``:
 
 Measured for each:
 
-* ATE RMSE of the LiDAR poses against the ground truth (``dynfilter.evaluation.trajectory_errors``);
+* ATE RMSE of the LiDAR poses against the ground truth (``dynfilter.evaluation.trajectory_errors``),
+  and its part in the floor's plane (x-y: a ground robot's vertical drift left out);
 * the paper's map error: mean distance of the map's points to the true static map
   (``dynfilter.evaluation.map_errors``);
 * people points left in the map: map voxels (``map_voxel_size``) holding a person's
@@ -185,12 +186,15 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
         by_mode = {mode: [next(r for r in data["runs"] if r["backend"] == label and r["mode"] == mode)
                           for data in seed_runs] for mode in modes}
         ate = {mode: [r["trajectory"]["ate_rmse_m"] for r in runs] for mode, runs in by_mode.items()}
+        planar = {mode: [r["trajectory"]["ate_xy_rmse_m"] for r in runs] for mode, runs in by_mode.items()}
         error = {mode: [r["map"]["map_error_mean_m"] for r in runs] for mode, runs in by_mode.items()}
         for mode in modes:
             rows.append({
                 "backend": label, "mode": mode, "seeds": len(seed_runs),
                 "ate_rmse_m_mean": float(np.mean(ate[mode])), "map_error_m_mean": float(np.mean(error[mode])),
+                "ate_xy_rmse_m_mean": float(np.mean(planar[mode])),
                 "ate_lower_than_none_in": int(np.sum(np.array(ate[mode]) < np.array(ate["none"]))),
+                "ate_xy_lower_than_none_in": int(np.sum(np.array(planar[mode]) < np.array(planar["none"]))),
                 "map_error_lower_than_none_in": int(np.sum(np.array(error[mode]) < np.array(error["none"]))),
                 "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
                 "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
@@ -200,8 +204,8 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
 
 
 def print_table(results: dict) -> None:
-    header = (f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'map err m':>9} "
-              f"{'vs none':>8} {'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
+    header = (f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'ATE x-y':>7} "
+              f"{'vs none':>8} {'map err m':>9} {'vs none':>8} {'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
     print(header)
     print("-" * len(header))
     for preset, data in results["presets"].items():
@@ -211,47 +215,58 @@ def print_table(results: dict) -> None:
             change = lambda key: ("" if row["mode"] == "none" else  # noqa: E731
                                   f"{100.0 * (row[key] / none[key] - 1.0):+.0f}%")
             seeds = "" if row["seeds"] == 1 or row["mode"] == "none" else \
-                f" ({row['ate_lower_than_none_in']}/{row['seeds']}, {row['map_error_lower_than_none_in']}/{row['seeds']})"
+                (f" ({row['ate_lower_than_none_in']}/{row['seeds']}, {row['ate_xy_lower_than_none_in']}/{row['seeds']}, "
+                 f"{row['map_error_lower_than_none_in']}/{row['seeds']})")
             print(f"{preset:<13} {row['backend']:<19} {row['mode']:<12} {row['ate_rmse_m_mean']:>7.3f} "
-                  f"{change('ate_rmse_m_mean'):>8} {row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
+                  f"{change('ate_rmse_m_mean'):>8} {row['ate_xy_rmse_m_mean']:>7.3f} {change('ate_xy_rmse_m_mean'):>8} "
+                  f"{row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
                   f"{row['people_points_in_map_mean']:>13.0f} {row['ms_per_frame_median']:>8.1f} "
                   f"{row['cpu_ms_per_frame_median']:>7.1f}{seeds}")
         for check in data["pipeline_checks"]:
             print(f"{preset:<13} seed {check['seed']} (pipeline odometry+{check['mode']} removal: ATE {check['pipeline_ate_m']:.3f}, "
                   f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "
                   f"{check['lockstep_map_error_m']:.3f})")
-    print("(k/n, m/n): seeds in which the mode's ATE, map error was lower than without removal")
+    print("(a/n, b/n, c/n): seeds in which the mode's ATE, x-y ATE, map error was lower than without removal")
 
 
 def plot(results: dict, path: Path) -> None:
+    """Seed 0 of each preset: the trajectories from above, and each one's position error over the run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     presets = list(results["presets"])
-    figure, axes = plt.subplots(1, len(presets), figsize=(6 * len(presets), 5), squeeze=False)
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for axis, preset in zip(axes[0], presets):
+    figure, axes = plt.subplots(2, len(presets), figsize=(6.5 * len(presets) + 2.5, 9), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"] + ["#444444", "#bcbd22", "#17becf"]
+    shown = ("none", "out-of-view") if "out-of-view" in results["modes"] else ("none", results["modes"][-1])
+    for column, preset in enumerate(presets):
         data = results["presets"][preset]["seed_runs"][0]
         truth = np.array(data["truth_xy"])
-        axis.plot(truth[:, 0], truth[:, 1], "k-", linewidth=2.5, label="ground truth")
+        above, error = axes[0][column], axes[1][column]
+        above.plot(truth[:, 0], truth[:, 1], "k-", linewidth=2.5, label="ground truth")
         labels = list(dict.fromkeys(run["backend"] for run in data["runs"]))
         for run in data["runs"]:
+            if run["mode"] not in shown:
+                continue
             xy = np.array(run["xy"])
-            colour = colours[labels.index(run["backend"]) % len(colours)]
-            if run["mode"] not in ("none", "out-of-view"):
-                continue  # the plot shows the product's best removal against none
-            axis.plot(xy[:, 0], xy[:, 1], "-" if run["mode"] == "out-of-view" else ":", color=colour,
-                      label=f"{run['backend']} ({run['mode']})", linewidth=1.2)
-        axis.set_title(f"{preset}, seed 0 (solid: out-of-view removal, dotted: none)")
-        axis.set_xlabel("x (m, map frame)")
-        axis.set_ylabel("y (m)")
-        axis.axis("equal")
-        axis.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="best")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
+            style = dict(color=colours[labels.index(run["backend"]) % len(colours)], linewidth=1.2,
+                         linestyle="-" if run["mode"] == shown[1] else ":")
+            above.plot(xy[:, 0], xy[:, 1], label=f"{run['backend']} ({run['mode']})", **style)
+            error.plot(np.linalg.norm(xy - truth, axis=1), **style)
+        above.set_title(f"{preset}, seed 0 (solid: {shown[1]} removal, dotted: {shown[0]})")
+        above.set_xlabel("x (m, map frame)")
+        above.set_ylabel("y (m)")
+        above.axis("equal")
+        above.grid(alpha=0.3)
+        error.set_yscale("log")
+        error.set_xlabel("frame")
+        error.set_ylabel("position error (m, log)")
+        error.grid(alpha=0.3, which="both")
+    handles, names = axes[0][0].get_legend_handles_labels()
+    figure.legend(handles, names, loc="center right", fontsize=8)
+    figure.tight_layout(rect=(0, 0, 1 - 2.5 / (6.5 * len(presets) + 2.5), 1))
+    figure.savefig(path, dpi=100)
     plt.close(figure)
 
 

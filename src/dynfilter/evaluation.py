@@ -115,6 +115,8 @@ def trajectory_errors(estimated: list[np.ndarray], truth: list[np.ndarray]) -> d
     est = np.stack(estimated)
     gt = np.stack(truth)
     translation_errors = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    # The map frame is the first LiDAR pose, level on a ground robot: x-y is the floor's plane.
+    planar_errors = np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1)
     rotation_errors = [rotation_angle_deg(invert(g) @ e) for e, g in zip(est, gt)]
     rpe_t, rpe_r = [], []
     for k in range(1, len(est)):
@@ -125,6 +127,8 @@ def trajectory_errors(estimated: list[np.ndarray], truth: list[np.ndarray]) -> d
         rpe_r.append(rotation_angle_deg(error))
     return {
         "ate_rmse_m": float(np.sqrt(np.mean(translation_errors ** 2))),
+        "ate_xy_rmse_m": float(np.sqrt(np.mean(planar_errors ** 2))),
+        "ate_z_rmse_m": float(np.sqrt(np.mean((est[:, 2, 3] - gt[:, 2, 3]) ** 2))),
         "ate_max_m": float(translation_errors.max()),
         "ate_rotation_mean_deg": float(np.mean(rotation_errors)),
         "rpe_translation_rmse_m": float(np.sqrt(np.mean(np.square(rpe_t)))) if rpe_t else 0.0,
@@ -248,7 +252,8 @@ def format_metrics(metrics: dict) -> str:
                          f"{number(scores['static_preservation'], 4):>13}{scores['dynamic_points']:>10}")
     trajectory = metrics.get("trajectory")
     if trajectory:
-        lines.append(f"trajectory    ATE RMSE {number(trajectory['ate_rmse_m'])} m, "
+        lines.append(f"trajectory    ATE RMSE {number(trajectory['ate_rmse_m'])} m "
+                     f"(x-y {number(trajectory.get('ate_xy_rmse_m'))}, z {number(trajectory.get('ate_z_rmse_m'))}), "
                      f"RPE {number(trajectory['rpe_translation_rmse_m'])} m / "
                      f"{number(trajectory['rpe_rotation_mean_deg'], 2)} deg per frame")
     map_metrics = metrics.get("map")
