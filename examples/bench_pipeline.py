@@ -26,7 +26,7 @@ from pathlib import Path
 
 from dynfilter import Provider, hookimpl
 from dynfilter.config import build_provider, validate_config
-from dynfilter.pipeline import Pipeline
+from dynfilter.pipeline import STAGES, Pipeline
 from dynfilter.plugins import Registry, plugin_manager
 
 _FRAMES: list = []
@@ -108,7 +108,7 @@ def main() -> None:
                 if name not in results or result["wall_ms_per_frame"] < results[name]["wall_ms_per_frame"]:
                     results[name] = result
 
-    stages = ["read", "detect", "remove", "register", "observe"]
+    stages = list(STAGES)
     print(f"\n{'variant':<31}{'wall ms/frame':>14}{'frames/s':>10}" + "".join(f"{s + ' med/p95':>18}" for s in stages))
     for name, r in results.items():
         cells = "".join(f"{r['stages_ms'][s]['median']:>10.1f}/{r['stages_ms'][s]['p95']:<7.1f}" if s in r["stages_ms"]
