@@ -30,6 +30,13 @@ Per-point times
     KISS-ICP's model assumes consecutive sweeps, and a stop-and-go robot's 4.5 m step
     spread over a 0.1 s sweep would smear the scan by metres.
 
+Height band
+    KISS-ICP matches point to point, and a multi-beam LiDAR's rings on a flat floor
+    and ceiling look the same wherever the robot is: in a plain corridor they pull
+    the registration towards zero motion. ``registration_z_range = [low, high]``
+    keeps only the points in that LiDAR-frame height band for registration and the
+    local map; our map still gets every point.
+
 Map
     KISS-ICP's local map only keeps points within ``max_range`` of the robot (it is
     a registration target, not a map), so by default (``map_source =

@@ -22,6 +22,9 @@ update) -- not the paper's method, but
 much less biased by the LiDAR's ring pattern on floors and walls, which drags
 point-to-point scan matching towards zero motion along a corridor.
 
+``registration_z_range = [low, high]`` registers only the points in that LiDAR-frame
+height band (e.g. leaving out the floor and the ceiling); the map still gets all.
+
 The pose is the previous pose times the estimated motion; the map accumulates every
 scan at its pose (:class:`~._common.AccumulatedMap`). When too few pairs are found
 (``min_correspondences``) the frame keeps its initial guess rather than trusting a
