@@ -17,6 +17,13 @@ def write(tmp_path: Path, text: str) -> Path:
     return path
 
 
+def config_error(path: Path) -> str:
+    """The message of the ConfigError that loading ``path`` must raise."""
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    return str(error.value)
+
+
 BASE = '[sensor]\nname = "simulated-corridor"\n'
 
 
@@ -33,9 +40,7 @@ def test_defaults_fill_every_table(tmp_path):
 
 def test_unknown_key_names_file_table_key_and_suggestion(tmp_path):
     path = write(tmp_path, BASE + '[backend]\nname = "simple-icp"\nvoxel_sise = 0.2\n')
-    with pytest.raises(ConfigError) as error:
-        load_config(path)
-    message = str(error.value)
+    message = config_error(path)
     assert str(path) in message and "[backend] voxel_sise" in message
     assert "did you mean 'voxel_size'" in message and "allowed keys:" in message
 
@@ -48,9 +53,7 @@ def test_wrong_type(tmp_path):
 
 def test_an_option_check_names_the_file_table_and_key(tmp_path):
     path = write(tmp_path, BASE + '[backend]\nname = "kiss-icp"\nregistration_z_range = [1.5, -0.8]\n')
-    with pytest.raises(ConfigError) as error:
-        load_config(path)
-    message = str(error.value)
+    message = config_error(path)
     assert str(path) in message and "[backend] registration_z_range: expected [low, high] with low < high" in message
     assert "got [1.5, -0.8]" in message
 
@@ -63,9 +66,7 @@ def test_bool_is_not_an_int(tmp_path):
 
 def test_unknown_plugin_lists_alternatives(tmp_path):
     path = write(tmp_path, BASE + '[backend]\nname = "simple-icpp"\n')
-    with pytest.raises(ConfigError) as error:
-        load_config(path)
-    message = str(error.value)
+    message = config_error(path)
     assert "[backend] name" in message and "did you mean 'simple-icp'" in message and "odometry" in message
 
 
@@ -106,9 +107,8 @@ def test_paths_resolve_against_the_config_folder(tmp_path):
 
 def test_missing_input_path_is_named(tmp_path):
     path = write(tmp_path, '[sensor]\nname = "kitti"\npath = "no/such/folder"\n')
-    with pytest.raises(ConfigError) as error:
-        load_config(path)
-    assert "[sensor] path" in str(error.value) and "no/such/folder" in str(error.value)
+    message = config_error(path)
+    assert "[sensor] path" in message and "no/such/folder" in message
 
 
 @pytest.mark.parametrize("text, keys, value", [
