@@ -74,7 +74,7 @@ def sha256_of(path: Path, chunk_size: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def resolve_model(model: str | Path, *, allow_download: bool = True) -> Path:
+def resolve_model(model: str | Path) -> Path:
     """The local path of ``model``: a known name (cached, downloaded if absent) or an ``.onnx`` path.
 
     Raises :class:`~dynfilter.errors.UserError` when the file is missing, the
@@ -83,7 +83,7 @@ def resolve_model(model: str | Path, *, allow_download: bool = True) -> Path:
     """
     text = str(model)
     if text in KNOWN_MODELS:
-        return _cached(KNOWN_MODELS[text], allow_download)
+        return _cached(KNOWN_MODELS[text])
     path = Path(text).expanduser()
     if path.suffix.lower() == ".onnx" or path.exists() or os.sep in text or "/" in text:
         if not path.is_file():
@@ -93,7 +93,7 @@ def resolve_model(model: str | Path, *, allow_download: bool = True) -> Path:
                     f"({', '.join(KNOWN_MODELS)}) or the path of an .onnx file")
 
 
-def _cached(known: KnownModel, allow_download: bool) -> Path:
+def _cached(known: KnownModel) -> Path:
     target = model_dir() / known.filename
     if target.is_file():
         digest = sha256_of(target)
@@ -103,10 +103,9 @@ def _cached(known: KnownModel, allow_download: bool) -> Path:
                 f"{' or '.join(known.sha256)}; delete it (it will be downloaded again) or replace it "
                 f"with the file from {known.url}")
         return target
-    if not allow_download or offline():
-        why = "DYNFILTER_OFFLINE is set" if offline() else "downloads are off"
-        raise UserError(f"model {known.name} is not in the cache and {why}: download {known.url} "
-                        f"({known.size_hint}) and put it at {target}")
+    if offline():
+        raise UserError(f"model {known.name} is not in the cache and DYNFILTER_OFFLINE is set: download "
+                        f"{known.url} ({known.size_hint}) and put it at {target}")
     download(known.url, target, known.sha256, label=known.name)
     return target
 
