@@ -178,6 +178,15 @@ def lockstep_pass(preset: str, frames: int | None, cameras: int, seed: int, remo
             "runs": [tracker.result(truth, static_map) for tracker in trackers]}
 
 
+#: What the summary averages over seeds: its key, the key counting seeds that beat ``none``,
+#: and where the figure is in one run's result.
+SUMMARISED = (
+    ("ate_rmse_m_mean", "ate_lower_than_none_in", ("trajectory", "ate_rmse_m")),
+    ("ate_xy_rmse_m_mean", "ate_xy_lower_than_none_in", ("trajectory", "ate_xy_rmse_m")),
+    ("map_error_m_mean", "map_error_lower_than_none_in", ("map", "map_error_mean_m")),
+)
+
+
 def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
     """Per backend and mode: ATE and map error averaged over seeds, and seeds that beat ``none``."""
     rows = []
@@ -185,21 +194,18 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
     for label in labels:
         by_mode = {mode: [next(r for r in data["runs"] if r["backend"] == label and r["mode"] == mode)
                           for data in seed_runs] for mode in modes}
-        ate = {mode: [r["trajectory"]["ate_rmse_m"] for r in runs] for mode, runs in by_mode.items()}
-        planar = {mode: [r["trajectory"]["ate_xy_rmse_m"] for r in runs] for mode, runs in by_mode.items()}
-        error = {mode: [r["map"]["map_error_mean_m"] for r in runs] for mode, runs in by_mode.items()}
         for mode in modes:
-            rows.append({
-                "backend": label, "mode": mode, "seeds": len(seed_runs),
-                "ate_rmse_m_mean": float(np.mean(ate[mode])), "map_error_m_mean": float(np.mean(error[mode])),
-                "ate_xy_rmse_m_mean": float(np.mean(planar[mode])),
-                "ate_lower_than_none_in": int(np.sum(np.array(ate[mode]) < np.array(ate["none"]))),
-                "ate_xy_lower_than_none_in": int(np.sum(np.array(planar[mode]) < np.array(planar["none"]))),
-                "map_error_lower_than_none_in": int(np.sum(np.array(error[mode]) < np.array(error["none"]))),
+            row = {"backend": label, "mode": mode, "seeds": len(seed_runs)}
+            for mean_key, wins_key, (group, key) in SUMMARISED:
+                values = np.array([r[group][key] for r in by_mode[mode]])
+                row[mean_key] = float(values.mean())
+                row[wins_key] = int(np.sum(values < np.array([r[group][key] for r in by_mode["none"]])))
+            row.update({
                 "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
                 "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
                 "cpu_ms_per_frame_median": float(np.median([r["cpu_ms_per_frame_median"] for r in by_mode[mode]])),
             })
+            rows.append(row)
     return rows
 
 
