@@ -1,14 +1,17 @@
-"""What the built-in backends share (plugins/backends/_common.py): bounded map, deskewing, height band."""
+"""What the built-in backends share (plugins/backends/_common.py): bounded map, deskewing, height band,
+the planar constraint and the target-update gate."""
 
 import numpy as np
 import pytest
 
-from backend_scenes import make_backend
+from scipy.spatial.transform import Rotation
+
+from backend_scenes import ate_rmse, make_backend, run_backend_on_sim, simulated_frames
 from dynfilter.errors import UserError
-from dynfilter.geometry import transform_points, yaw_transform
+from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
 from dynfilter.pointcloud import voxel_downsample_indices
-from dynfilter_backends._common import (AccumulatedMap, check_height_band, deskew, in_height_band,
-                                        sweep_motion)
+from dynfilter_backends._common import (AccumulatedMap, TargetUpdateGate, check_height_band, deskew,
+                                        in_height_band, planar_pose, sweep_motion)
 
 
 def test_map_is_bounded_by_the_volume_however_many_scans():
@@ -81,3 +84,59 @@ def test_height_band_keeps_only_the_band():
     points = np.array([[0, 0, -1.0], [0, 0, 0.0], [0, 0, 1.4], [0, 0, 2.0]], dtype=np.float32)
     assert np.array_equal(in_height_band(points, check_height_band([-0.8, 1.5], "test")), points[1:3])
     assert in_height_band(points, check_height_band([], "test")) is points
+
+
+def test_planar_pose_keeps_only_the_in_plane_correction():
+    predicted = yaw_transform(2.0, 0.5, 0.3)
+    # Scan matching moved the pose 4 cm forward, 1 cm left, 0.5 deg of yaw -- and 3 cm up
+    # with 0.4 deg of pitch and 0.2 deg of roll, which a robot on one floor cannot do.
+    tilt = Rotation.from_euler("ZYX", [0.5, 0.4, 0.2], degrees=True).as_matrix()
+    estimated = predicted @ make_transform(tilt, [0.04, 0.01, 0.03])
+    flat = planar_pose(predicted, estimated)
+    correction = invert(predicted) @ flat
+    np.testing.assert_allclose(correction[:2, 3], [0.04, 0.01], atol=1e-12)
+    assert correction[2, 3] == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(correction[:3, 2], [0, 0, 1], atol=1e-12)  # still level
+    yaw = np.degrees(np.arctan2(correction[1, 0], correction[0, 0]))
+    assert yaw == pytest.approx(0.5, abs=0.01)
+    # An in-plane estimate passes unchanged.
+    np.testing.assert_allclose(planar_pose(predicted, yaw_transform(2.1, 0.4, 0.35)),
+                               yaw_transform(2.1, 0.4, 0.35), atol=1e-12)
+
+
+def gate_decisions(gate: TargetUpdateGate, poses) -> list[bool]:
+    decisions = []
+    for pose in poses:
+        decisions.append(gate.due(pose))
+        if decisions[-1]:
+            gate.take(pose)
+    return decisions
+
+
+def test_target_update_gate_takes_a_scan_per_distance_or_turn():
+    forward = [yaw_transform(0.1 * k, 0.0, 0.0) for k in range(12)]
+    assert gate_decisions(TargetUpdateGate(0.5, 10.0), forward) == [True] + ([False] * 4 + [True]) * 2 + [False]
+    turning = [yaw_transform(0, 0, np.radians(4 * k)) for k in range(4)]
+    assert gate_decisions(TargetUpdateGate(0.5, 10.0), turning) == [True, False, False, True]
+    assert all(gate_decisions(TargetUpdateGate(0.0, 0.0), [np.eye(4)] * 5))
+
+
+SCAN_MATCHERS = ["simple-icp", "kiss-icp", "open3d", "small-gicp", "genz-icp"]
+
+
+@pytest.mark.parametrize("backend", SCAN_MATCHERS)
+def test_planar_backends_stay_on_the_floor(backend):
+    frames = simulated_frames("continuous", 30)
+    if frames is None:
+        pytest.skip("simulated-corridor sensor not available")
+    truth = [f.pose for f in frames]
+    free = run_backend_on_sim(make_backend(backend), frames)
+    planar = run_backend_on_sim(make_backend(backend, planar=True), frames)
+    # The wheel odometry is planar, so with the constraint the LiDAR stays at its height and level.
+    assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(planar, truth)) < 1e-9
+    assert max(np.linalg.norm(p[:3, 2] - [0, 0, 1]) for p in planar) < 1e-9
+    # ... which scan matching alone does not quite do (measured 0.5 to 5 cm, 0.2 to 0.5 deg of tilt).
+    assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(free, truth)) > 0.003
+    # And x, y, yaw are still scan matched: the planar ATE is no worse than 1.5 x the free one
+    # (measured: lower for all but genz-icp, 0.011 -> 0.014 m).
+    assert ate_rmse(planar, truth) < 1.5 * ate_rmse(free, truth) + 0.005

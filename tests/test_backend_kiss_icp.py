@@ -17,13 +17,8 @@ def test_recovers_the_synthetic_trajectory():
     poses = run_backend(backend, sequence)
     assert np.array_equal(poses[0], np.eye(4))
     assert rotation_angle_deg(invert(poses[-1]) @ sequence.poses[-1]) < 1.5  # measured 0.7 deg
-    # KISS-ICP is point to point: while its local map holds few scans the LiDAR rings pull it
-    # towards zero motion along the corridor (measured ATE 0.20 m over 2.3 m), then it holds.
-    assert ate_rmse(poses, sequence.poses) < 0.3
-    late = [invert(poses[k - 1]) @ poses[k] for k in range(15, 30)]
-    true = [sequence.true_deltas[k] for k in range(15, 30)]
-    step_errors = [np.linalg.norm(e[:3, 3] - t[:3, 3]) for e, t in zip(late, true)]
-    assert np.mean(step_errors) < 0.01  # per-frame motion within 1 cm once the local map is built
+    # Measured ATE 0.026 m over 2.3 m (0.20 m when every scan goes into the local map).
+    assert ate_rmse(poses, sequence.poses) < 0.06
 
 
 def test_prior_replaces_constant_velocity():
@@ -83,8 +78,23 @@ def test_simulated_corridor_trajectory():
         pytest.skip("simulated-corridor sensor not available")
     truth = [f.pose for f in frames]
     poses = run_backend_on_sim(make_backend("kiss-icp"), frames)
-    assert rotation_angle_deg(invert(poses[-1]) @ truth[-1]) < 0.5  # measured 0.1 deg
-    assert ate_rmse(poses, truth) < 0.6  # measured 0.42 m: point to point in a plain corridor
+    # Measured 0.5 deg, nearly all pitch: a keyframed local map holds fewer floor scans
+    # (``planar = true`` removes it, test_backend_common).
+    assert rotation_angle_deg(invert(poses[-1]) @ truth[-1]) < 1.0
+    assert ate_rmse(poses, truth) < 0.15  # measured 0.096 m
+
+
+def test_keyframed_local_map_stops_the_rings_piling_up():
+    frames = simulated_frames("continuous", 30)
+    if frames is None:
+        pytest.skip("simulated-corridor sensor not available")
+    truth = [f.pose for f in frames]
+    every_scan = ate_rmse(run_backend_on_sim(make_backend("kiss-icp", target_update_distance=0.0,
+                                                          target_update_angle_deg=0.0), frames), truth)
+    keyframed = ate_rmse(run_backend_on_sim(make_backend("kiss-icp"), frames), truth)
+    # Measured 0.415 m with every scan in the local map (the robot starts standing: ten copies
+    # of one ring pattern), 0.096 m with a scan every 0.5 m or 10 deg.
+    assert keyframed < 0.4 * every_scan
 
 
 def test_height_band_stops_the_floor_and_ceiling_rings_pulling_towards_zero_motion():
@@ -95,7 +105,7 @@ def test_height_band_stops_the_floor_and_ceiling_rings_pulling_towards_zero_moti
     plain = ate_rmse(run_backend_on_sim(make_backend("kiss-icp"), frames), truth)
     banded_backend = make_backend("kiss-icp", registration_z_range=[-0.8, 1.5])
     banded = ate_rmse(run_backend_on_sim(banded_backend, frames), truth)
-    # Measured 0.42 m without the band (the rings hold the scan back), 0.19 m with it.
+    # Measured 0.096 m without the band (the rings hold the scan back), 0.037 m with it.
     assert banded < 0.25 and banded < 0.6 * plain
     # The band is for registration only: the map still has the floor (LiDAR 0.95 m above it).
     assert (banded_backend.map_points()[:, 2] < -0.85).sum() > 1000

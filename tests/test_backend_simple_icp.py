@@ -1,4 +1,4 @@
-"""Backend ``simple-icp``: the paper's scan-to-scan point-to-point ICP."""
+"""Backend ``simple-icp``: the paper's ICP, scan to (key)scan, point to plane or point to point."""
 
 import numpy as np
 import pytest
@@ -53,14 +53,15 @@ def test_first_pose_identity_and_map_bounded():
 def test_corrects_the_odometry_heading_on_a_synthetic_corridor():
     # The odometry has a 0.4 deg/frame yaw bias (11.6 deg after 30 frames) and a 4 % scale error.
     sequence = corridor_sequence(30)
-    poses = run_backend(make_backend("simple-icp"), sequence)
-    assert rotation_angle_deg(invert(poses[-1]) @ sequence.poses[-1]) < 3.0
-    # Point to point, scan to scan, is pulled towards zero motion along a corridor by the
-    # LiDAR's rings on floor and walls (about half the 8 cm steps are lost); point to plane is not.
-    assert ate_rmse(poses, sequence.poses) < 1.0
-    plane = run_backend(make_backend("simple-icp", metric="point-to-plane"), sequence)
-    assert ate_rmse(plane, sequence.poses) < 0.2
-    assert rotation_angle_deg(invert(plane[-1]) @ sequence.poses[-1]) < 3.0
+    plane = run_backend(make_backend("simple-icp"), sequence)  # point to plane
+    assert rotation_angle_deg(invert(plane[-1]) @ sequence.poses[-1]) < 3.0  # measured 1.7 deg
+    assert ate_rmse(plane, sequence.poses) < 0.06  # measured 0.021 m
+    # Point to point is pulled towards zero motion along a corridor by the LiDAR's rings on
+    # floor and walls: measured 0.18 m, keyframed.
+    point = run_backend(make_backend("simple-icp", metric="point-to-point"), sequence)
+    assert rotation_angle_deg(invert(point[-1]) @ sequence.poses[-1]) < 3.0
+    assert ate_rmse(point, sequence.poses) < 1.0
+    assert ate_rmse(plane, sequence.poses) < 0.5 * ate_rmse(point, sequence.poses)
 
 
 def test_without_prior_constant_velocity_and_identity_guesses_run():
@@ -83,8 +84,13 @@ def test_simulated_corridor_trajectory():
     if frames is None:
         pytest.skip("simulated-corridor sensor not available")
     truth = [f.pose for f in frames]
-    poses = run_backend_on_sim(make_backend("simple-icp"), frames)
-    assert rotation_angle_deg(invert(poses[-1]) @ truth[-1]) < 0.5
-    assert ate_rmse(poses, truth) < 0.6  # measured 0.39 m: the along-corridor bias above
-    plane = run_backend_on_sim(make_backend("simple-icp", metric="point-to-plane"), frames)
-    assert ate_rmse(plane, truth) < 0.25  # measured 0.11-0.14 m
+    plane = run_backend_on_sim(make_backend("simple-icp"), frames)
+    assert rotation_angle_deg(invert(plane[-1]) @ truth[-1]) < 0.6  # measured 0.27 deg
+    assert ate_rmse(plane, truth) < 0.08  # measured 0.037 m
+    # Point to point, keyframed (measured 0.106 m) and strictly scan to scan as in the paper
+    # (0.42 m): the LiDAR rings of two scans 5 cm apart pull the match towards zero motion.
+    point = make_backend("simple-icp", metric="point-to-point")
+    keyframed = ate_rmse(run_backend_on_sim(point, frames), truth)
+    scan_to_scan = run_backend_on_sim(make_backend("simple-icp", metric="point-to-point",
+                                                   target_update_distance=0.0, target_update_angle_deg=0.0), frames)
+    assert keyframed < 0.2 and keyframed < 0.5 * ate_rmse(scan_to_scan, truth)

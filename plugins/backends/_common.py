@@ -1,4 +1,5 @@
-"""What every built-in backend shares: input checks, the accumulated map and its options.
+"""What every built-in backend shares: input checks, the accumulated map, the planar constraint,
+the target-update gate and their options.
 
 Every backend builds the same kind of map: each registered scan, placed at its
 estimated pose, inserted into a :class:`dynfilter.pointcloud.VoxelMap` (one point
@@ -13,11 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from dynfilter import Option
 from dynfilter.errors import InputError, UserError
-from dynfilter.geometry import as_points, as_transform, rotation_angle_deg, transform_points
+from dynfilter.geometry import as_points, as_transform, invert, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "AccumulatedMap", "check_scan", "check_prior",
-           "check_times", "check_height_band", "in_height_band", "deskew", "sweep_motion", "deskewed_in_range"]
+__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION", "TARGET_UPDATE_OPTIONS",
+           "AccumulatedMap", "TargetUpdateGate", "target_update_options", "check_scan", "check_prior",
+           "check_times", "check_height_band", "in_height_band", "planar_pose", "deskew", "sweep_motion",
+           "deskewed_in_range"]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
@@ -69,6 +72,79 @@ def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.n
         return points
     z = points[:, 2]
     return points[(z >= band[0]) & (z <= band[1])]
+
+
+#: The ground-robot constraint, shared by every scan-matching backend.
+PLANAR_OPTION = Option(
+    "planar", bool, False,
+    "ground robot on one floor, LiDAR mounted level: scan matching corrects only x, y and yaw of the "
+    "prediction; z, roll and pitch stay the prediction's (wheel odometry measures none of them, and on "
+    "one floor they do not change)")
+
+
+def planar_pose(predicted: np.ndarray, estimated: np.ndarray) -> np.ndarray:
+    """``estimated`` with only the in-plane part of its correction of ``predicted`` kept.
+
+    The correction ``predicted^-1 @ estimated`` (in the LiDAR frame of the
+    prediction) is reduced to its x, y translation and its rotation about z, and
+    applied to the prediction. Scan matching cannot then tilt or lift a robot that
+    drives on one floor: with a 16-beam LiDAR the floor and the ceiling are all that
+    constrain pitch and height, and errors of a few tenths of a degree there
+    integrate into decimetres of height drift over a corridor.
+    """
+    correction = invert(predicted) @ estimated
+    yaw = np.arctan2(correction[1, 0], correction[0, 0])
+    flat = np.eye(4)
+    flat[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    flat[:2, 3] = correction[:2, 3]
+    return predicted @ flat
+
+
+def target_update_options(distance: float = 0.5, angle_deg: float = 10.0) -> tuple[Option, Option]:
+    """The options of :class:`TargetUpdateGate`, with a backend's defaults."""
+    return (
+        Option("target_update_distance", float, distance,
+               "the registration target (previous scan or local map) takes a scan only when it was taken at "
+               "least this far from the last scan it took, m (0: every scan)", min=0.0),
+        Option("target_update_angle_deg", float, angle_deg,
+               "... or turned at least this much since, deg (0: every scan)", min=0.0),
+    )
+
+
+#: The target-update options with the defaults of the backends whose targets pile up points.
+TARGET_UPDATE_OPTIONS = target_update_options()
+
+
+class TargetUpdateGate:
+    """Whether a scan at a pose goes into the registration target: keyframes by distance and angle.
+
+    A multi-beam LiDAR's rings on floors and walls move with the sensor. Every
+    scan of a robot that stands or creeps adds another copy of nearly the same
+    ring pattern to the target, and point-to-point matching against that pile
+    prefers the pose the copies were taken from: it is pulled towards zero motion.
+    Taking a scan only every ``distance`` metres or ``angle_deg`` degrees keeps the
+    target a sampling of the surfaces rather than of one viewpoint.
+
+    Distances are measured between estimated poses. (Measuring them by the chained
+    wheel odometry instead renews the target sooner when registration underestimates
+    the motion; on 600 frames of ``long`` that raised point-to-plane ``simple-icp``'s
+    ATE from 0.15 to 0.65 m.)
+    """
+
+    def __init__(self, distance: float, angle_deg: float):
+        self.distance, self.angle_deg = float(distance), float(angle_deg)
+        self._last: np.ndarray | None = None
+
+    def due(self, pose: np.ndarray) -> bool:
+        """Whether the target should take the scan at ``pose`` (then call :meth:`take` if it did)."""
+        if self._last is None:
+            return True
+        motion = invert(self._last) @ pose
+        return bool(np.linalg.norm(motion[:3, 3]) >= self.distance or rotation_angle_deg(motion) >= self.angle_deg)
+
+    def take(self, pose: np.ndarray) -> None:
+        """The target took the scan at ``pose``: distances are measured from here on."""
+        self._last = np.asarray(pose, dtype=np.float64).copy()
 
 
 def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed: float,

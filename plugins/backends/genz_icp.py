@@ -32,6 +32,13 @@ Console: GenZ's registration prints a status panel to standard output on every
 scan (only the full C++ pipeline can switch it off), so file descriptor 1 is
 pointed at /dev/null for the duration of each registration call.
 
+Planar: ``planar = true`` keeps only the x, y and yaw of the registration's
+correction of the prediction (:func:`~._common.planar_pose`), before the threshold
+and the local map see the pose. The local map takes every scan by default
+(``target_update_distance = 0``): GenZ keeps one point per voxel, so scans do not
+pile up, and keyframing measured worse (ATE 0.015 against 0.009 m on 150 frames of
+``long``).
+
 Map: our bounded :class:`~._common.AccumulatedMap` of the deskewed scans at GenZ's
 poses (GenZ's own map is a local registration map, cleaned beyond
 ``map_cleanup_radius``).
@@ -49,8 +56,9 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
-                      sweep_motion)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_prior, check_scan, check_times, planar_pose, sweep_motion,
+                      target_update_options)
 
 __all__ = ["GenZICPBackend"]
 
@@ -80,7 +88,8 @@ class GenZICPBackend:
                  deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
                  initial_threshold: float = 2.0, min_motion_th: float = 0.1,
                  max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
-                 num_threads: int = 1, use_prior: bool = True,
+                 num_threads: int = 1, use_prior: bool = True, planar: bool = False,
+                 target_update_distance: float = 0.0, target_update_angle_deg: float = 0.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             from genz_icp.config import GenZConfig
@@ -112,6 +121,8 @@ class GenZICPBackend:
         self.local_map = get_voxel_hash_map(config)
         self._voxel_size = voxel_size  # adapted every scan
         self._use_prior = use_prior
+        self._planar = planar
+        self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._last_pose = np.eye(4)
@@ -151,8 +162,12 @@ class GenZICPBackend:
                     new_pose = np.asarray(self._registration.align_points_to_map(
                         points=source, voxel_map=self.local_map, initial_guess=initial_guess,
                         max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0), dtype=np.float64)
+                if self._planar:
+                    new_pose = planar_pose(initial_guess, new_pose)
                 self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-            self.local_map.update(frame_downsample, new_pose)
+            if self._map_gate.due(new_pose):
+                self.local_map.update(frame_downsample, new_pose)
+                self._map_gate.take(new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
         self._last_pose = np.asarray(new_pose, dtype=np.float64)
         self._first = False
@@ -185,6 +200,8 @@ def dynfilter_providers():
                 "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)", min=1),
          Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
          Option("num_threads", int, 1, "threads (0: automatic)", min=0),
-         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"))
-        + DESKEW_OPTIONS + MAP_OPTIONS,
+         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
+         PLANAR_OPTION)
+        # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
+        + target_update_options(distance=0.0, angle_deg=0.0) + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

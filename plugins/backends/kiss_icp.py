@@ -37,6 +37,21 @@ Height band
     keeps only the points in that LiDAR-frame height band for registration and the
     local map; our map still gets every point.
 
+Keyframed local map
+    KISS-ICP adds every scan to its local map, up to ``max_points_per_voxel`` points
+    per voxel. A robot that stands or creeps fills the voxels with copies of one
+    ring pattern, and point-to-point matching against them is pulled back towards
+    the pose they were taken from. Here the local map takes a scan only every
+    ``target_update_distance`` (0.5 m) or ``target_update_angle_deg`` (10 deg);
+    both 0 is KISS-ICP's every-scan update. Measured on 30 frames of the simulated
+    corridor (the robot starts standing): ATE 0.415 m every scan, 0.096 m keyframed;
+    on the first 150 frames of ``long``, 1.47 m and 0.08 m.
+
+Planar
+    ``planar = true`` (a ground robot on one floor) keeps only the x, y and yaw of the
+    registration's correction of the prediction, before the threshold and the local
+    map see the pose (:func:`~._common.planar_pose`).
+
 Map
     KISS-ICP's local map only keeps points within ``max_range`` of the robot (it is
     a registration target, not a map), so by default (``map_source =
@@ -55,8 +70,9 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, AccumulatedMap, check_height_band,
-                      check_prior, check_scan, check_times, in_height_band, sweep_motion)
+from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS,
+                      AccumulatedMap, TargetUpdateGate, check_height_band, check_prior, check_scan, check_times,
+                      in_height_band, planar_pose, sweep_motion)
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -84,7 +100,8 @@ class KissICPBackend:
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
-                 registration_z_range: list[float] = (),
+                 registration_z_range: list[float] = (), planar: bool = False,
+                 target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             from kiss_icp.config import KISSConfig
@@ -113,6 +130,8 @@ class KissICPBackend:
         self.local_map = get_voxel_hash_map(config)
         self._use_prior = use_prior
         self._band = check_height_band(registration_z_range, NAME)
+        self._planar = planar
+        self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map_source = map_source
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
@@ -143,9 +162,12 @@ class KissICPBackend:
             new_pose = self._registration.align_points_to_map(
                 points=source, voxel_map=self.local_map, initial_guess=initial_guess,
                 max_correspondance_distance=3 * sigma, kernel=sigma)
+            if self._planar:
+                new_pose = planar_pose(initial_guess, new_pose)
             self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-        if len(frame_downsample):
+        if self._map_gate.due(new_pose) and len(frame_downsample):
             self.local_map.update(frame_downsample, new_pose)
+            self._map_gate.take(new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
         self._last_pose = np.asarray(new_pose, dtype=np.float64)
         self._first = False
@@ -186,6 +208,6 @@ def dynfilter_providers():
          Option("map_source", str, "accumulated",
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
                 choices=("accumulated", "local")),
-         HEIGHT_BAND_OPTION)
-        + DESKEW_OPTIONS + MAP_OPTIONS,
+         HEIGHT_BAND_OPTION, PLANAR_OPTION)
+        + TARGET_UPDATE_OPTIONS + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

@@ -28,6 +28,9 @@ Back end (``loop_closure = true``)
     optimised ones at that time, and ``map_points`` rebuilds the map from the
     submaps at their optimised keyframe poses.
 
+``planar = true`` keeps only the x, y and yaw of the front end's correction of the
+prediction (:func:`~._common.planar_pose`); the pose graph is not constrained.
+
 Without loop closure the map is every scan at its front-end pose
 (:class:`~._common.AccumulatedMap`).
 """
@@ -42,8 +45,8 @@ from dynfilter.errors import UserError
 from dynfilter.geometry import invert, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
-                      deskewed_in_range)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap, check_prior, check_scan,
+                      check_times, deskewed_in_range, planar_pose)
 
 __all__ = ["Open3DBackend"]
 
@@ -84,7 +87,7 @@ class Open3DBackend:
                  loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
                  loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
                  loop_voxel_size: float = 0.1, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0,
+                 deskew_max_turn_rate_deg: float = 180.0, planar: bool = False,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         self.method = method
         self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
@@ -103,6 +106,7 @@ class Open3DBackend:
         self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
         self.map_voxel_size = map_voxel_size
         self.deskew = deskew
+        self.planar = planar
         self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._map_stale = False
@@ -277,6 +281,8 @@ class Open3DBackend:
         else:
             guess = self._pose @ (prior if prior is not None else self._last_motion)
             pose = self._register_to_local_map(points, guess) if len(points) >= 10 else guess
+            if self.planar:
+                pose = planar_pose(guess, pose)
             self._last_motion = invert(self._pose) @ pose
         self._pose = pose
         self._update_local_map(points, pose)
@@ -330,6 +336,7 @@ def dynfilter_providers():
          Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
          Option("loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0),
          Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
-         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
+         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
+         PLANAR_OPTION)
         + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

@@ -1,31 +1,49 @@
-"""Backend ``simple-icp``: the paper's ICP (§4), scan to scan, point to point.
+"""Backend ``simple-icp``: the paper's ICP (§4), scan to (key)scan, with the odometry prior.
 
-Each filtered scan (the source) is registered against the previous filtered scan
-(the target) by minimising eq. 1, ``sum_i ||R p_i + t - q_i||^2``:
+Each filtered scan (the source) is registered against a previous filtered scan
+(the target). The error minimised (``metric``) is:
+
+``"point-to-plane"`` (the default)
+    ``sum_i ((R p_i + t - q_i) . n_i)^2``, target normals from 20 neighbours (none
+    where the neighbourhood is a line: a ring seen alone has no normal),
+    Gauss-Newton update.
+``"point-to-point"``
+    the paper's eq. 1, ``sum_i ||R p_i + t - q_i||^2``, closed-form Kabsch/Umeyama
+    SVD update. ``examples/reproduce_paper.py`` and ``examples/corridor.toml`` use it.
+
+Why point to plane by default: a multi-beam LiDAR's rings on floor and walls
+move with the sensor, and point-to-point matching of two scans with nearly the
+same ring pattern is pulled towards zero motion. In the backend benchmark
+(``examples/bench_backends.py``, ``planar = true``) point to point had an ATE of
+0.087 against 0.024 m (point to plane) on ``experiment-1``, and on 600 frames of
+``long`` it locked onto one target and lost 9 m against 0.15 m.
+
+The target is the last scan taken at least ``target_update_distance`` (0.5 m) or
+``target_update_angle_deg`` (10 deg) from the one before it
+(:class:`~._common.TargetUpdateGate`); with both 0 it is the previous scan, the
+paper's strict scan to scan. Against a target half a metre back the rings no
+longer coincide (30 frames of the simulated corridor, point to point: ATE 0.42 m
+scan to scan, 0.20 m keyframed). A stop-and-go robot (the paper's experiments)
+moves metres between scans, so there every scan is a target.
 
 1. both scans are voxel-downsampled to ``voxel_size`` (its size sets the cost: one
    KD-tree query per source point per iteration); ``target_voxel_size`` can make
-   the target finer (it is built once per scan);
+   the target finer (it is built once per target);
 2. the initial guess is the wheel-odometry motion prior ``T_prev_curr`` when the
    pipeline gives one; without it, ``initial_guess`` chooses the constant-velocity
    model (the last estimated motion, the default) or the identity;
 3. each iteration pairs every source point with its nearest target point
    (``scipy.spatial.cKDTree``), drops pairs farther than
-   ``max_correspondence_distance`` and solves for the rigid update in closed form
-   (Kabsch/Umeyama SVD);
+   ``max_correspondence_distance`` and solves for the rigid update;
 4. it stops when the update is smaller than ``convergence_threshold`` (translation
    in m plus rotation in rad) or after ``max_iterations``.
 
-``metric = "point-to-plane"`` swaps eq. 1 for the point-to-plane error (target
-normals from 20 neighbours, none where the neighbourhood is a line; Gauss-Newton
-update) -- not the paper's method, but
-much less biased by the LiDAR's ring pattern on floors and walls, which drags
-point-to-point scan matching towards zero motion along a corridor.
-
 ``registration_z_range = [low, high]`` registers only the points in that LiDAR-frame
 height band (e.g. leaving out the floor and the ceiling); the map still gets all.
+``planar = true`` keeps only the x, y and yaw of ICP's correction of the
+prediction (:func:`~._common.planar_pose`), for a robot on one floor.
 
-The pose is the previous pose times the estimated motion; the map accumulates every
+The pose is the target's pose times the estimated transform; the map accumulates every
 scan at its pose (:class:`~._common.AccumulatedMap`). When too few pairs are found
 (``min_correspondences``) the frame keeps its initial guess rather than trusting a
 degenerate solution.
@@ -38,10 +56,11 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from dynfilter import Option, Provider, hookimpl
+from dynfilter.geometry import invert
 from dynfilter.pointcloud import voxel_downsample_indices
 
-from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, AccumulatedMap, check_height_band, check_prior, check_scan,
-                      in_height_band)
+from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS, AccumulatedMap,
+                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_pose)
 
 __all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
@@ -141,13 +160,14 @@ def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
 
 
 class SimpleICP:
-    """Scan-to-scan point-to-point ICP with an odometry (or constant-velocity) initial guess."""
+    """Scan-to-(key)scan ICP with an odometry (or constant-velocity) initial guess."""
 
     def __init__(self, *, voxel_size: float = 0.15, target_voxel_size: float = 0.0,
                  max_correspondence_distance: float = 0.5,
                  max_iterations: int = 30, convergence_threshold: float = 1e-3,
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
-                 metric: str = "point-to-point", registration_z_range: list[float] = (),
+                 metric: str = "point-to-plane", registration_z_range: list[float] = (),
+                 planar: bool = False, target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         self.voxel_size = voxel_size
         self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
@@ -158,6 +178,9 @@ class SimpleICP:
         self.initial_guess = initial_guess
         self.metric = metric
         self.height_band = check_height_band(registration_z_range, NAME)
+        self.planar = planar
+        self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
+        self._target_pose = np.eye(4)
         self._target_normals: np.ndarray | None = None
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._pose: np.ndarray | None = None
@@ -179,24 +202,29 @@ class SimpleICP:
         if self._pose is None:  # the first scan defines the map frame
             self._pose = np.eye(4)
         else:
-            motion = self._guess(prior)
+            predicted = self._pose @ self._guess(prior)
+            pose = predicted
             if self._target_tree is not None and len(source) >= self.min_correspondences:
+                # The target is the last scan the gate let in (the previous one when it lets in every scan).
                 result = icp(
-                    source, self._target_tree, motion,
+                    source, self._target_tree, invert(self._target_pose) @ predicted,
                     max_correspondence_distance=self.max_correspondence_distance,
                     max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,
                     min_correspondences=self.min_correspondences, target_normals=self._target_normals)
                 self.last_result = result
                 if result.inliers >= self.min_correspondences:
-                    motion = result.transform
-            self._last_motion = motion
-            self._pose = self._pose @ motion
-        # This scan becomes the next target: one KD-tree per scan. An empty scan
-        # (everything removed) keeps the previous target.
-        if len(source) >= self.min_correspondences:
+                    pose = self._target_pose @ result.transform
+                    if self.planar:
+                        pose = planar_pose(predicted, pose)
+            self._last_motion = invert(self._pose) @ pose
+            self._pose = pose
+        # An empty scan (everything removed) keeps the previous target.
+        if self._target_gate.due(self._pose) and len(source) >= self.min_correspondences:
+            self._target_gate.take(self._pose)
             target = (source if self.target_voxel_size == self.voxel_size else
                       registered[voxel_downsample_indices(registered, self.target_voxel_size)].astype(np.float64))
             self._target_tree = cKDTree(target)
+            self._target_pose = self._pose.copy()
             if self.metric == "point-to-plane":
                 self._target_normals = estimate_normals(target, self._target_tree, neighbours=20,
                                                         min_planarity=0.3)
@@ -211,7 +239,7 @@ class SimpleICP:
 def dynfilter_providers():
     return [Provider(
         "backend", NAME, SimpleICP,
-        "the paper's ICP: point-to-point, scan to scan, odometry as initial guess (KD-tree + SVD)",
+        "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)",
         (Option("voxel_size", float, 0.15, "voxel size the scan (the source) is downsampled to before ICP, m",
                 min=0.0),
          Option("target_voxel_size", float, 0.0,
@@ -225,9 +253,10 @@ def dynfilter_providers():
                 "fewer pairs than this: keep the initial guess for the frame", min=3),
          Option("initial_guess", str, "constant-velocity",
                 "initial guess when there is no odometry prior", choices=("constant-velocity", "identity")),
-         Option("metric", str, "point-to-point",
-                "error minimised: point-to-point (the paper's eq. 1, SVD update) or point-to-plane",
+         Option("metric", str, "point-to-plane",
+                "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
+                "update; pulled towards zero motion by the LiDAR rings along a corridor)",
                 choices=("point-to-point", "point-to-plane")),
-         HEIGHT_BAND_OPTION)
-        + MAP_OPTIONS,
+         HEIGHT_BAND_OPTION, PLANAR_OPTION)
+        + TARGET_UPDATE_OPTIONS + MAP_OPTIONS,
     )]

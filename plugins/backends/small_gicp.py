@@ -4,13 +4,23 @@ Each scan is downsampled and its per-point covariances estimated
 (``small_gicp.preprocess_points``), then aligned to a local map that lives in the
 map frame:
 
-``method = "vgicp"`` (default)
+``method = "gicp"`` (default)
+    the local map is a ``small_gicp.IncrementalVoxelMap`` of points; voxels not
+    updated for ``lru_horizon`` insertions are dropped (small_gicp's LRU), which
+    bounds it. Every scan its points get a KD-tree and covariances and are aligned
+    with GICP.
+``method = "vgicp"``
     the local map is a ``small_gicp.GaussianVoxelMap`` (one Gaussian per
-    ``voxel_resolution`` voxel), aligned with voxelized GICP; voxels not seen for
-    ``lru_horizon`` scans are dropped (small_gicp's LRU), which bounds it.
-``method = "gicp"``
-    the local map is a ``small_gicp.IncrementalVoxelMap`` of points (same LRU);
-    every scan its points get a KD-tree and covariances and are aligned with GICP.
+    ``voxel_resolution`` voxel, same LRU), aligned with voxelized GICP: 2-4x faster,
+    but much less accurate here. In the backend benchmark (``planar = true``) VGICP's
+    ATE was 0.049 m against GICP's 0.015 m on ``experiment-1``, and 1.5 m against
+    0.017 m on 600 frames of ``long``; GICP took 45-90 ms per frame, VGICP 20.
+
+The local map takes a scan only every ``target_update_distance`` (0.5 m) or
+``target_update_angle_deg`` (10 deg) (:class:`~._common.TargetUpdateGate`): on 150
+frames of ``long`` with every scan, VGICP's ATE was 0.046 m and rose to 0.072 m
+with the people removed; keyframed, 0.038 m and 0.034 m. ``planar = true`` keeps
+only the x, y and yaw of the registration's correction (:func:`~._common.planar_pose`).
 
 With ``point_times``, scans are first deskewed to the scan's timestamp
 (:func:`~._common.deskew`, the motion being the prior or the last estimate).
@@ -28,8 +38,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, AccumulatedMap, check_prior, check_scan, check_times,
-                      deskewed_in_range)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS, AccumulatedMap,
+                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, planar_pose)
 
 __all__ = ["SmallGICPBackend"]
 
@@ -39,12 +49,13 @@ NAME = "small-gicp"
 class SmallGICPBackend:
     """Scan-to-local-map (V)GICP odometry with the odometry prior as initial guess."""
 
-    def __init__(self, *, method: str = "vgicp", downsampling_resolution: float = 0.1,
+    def __init__(self, *, method: str = "gicp", downsampling_resolution: float = 0.1,
                  voxel_resolution: float = 0.5, max_correspondence_distance: float = 1.0,
                  num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
                  min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
                  num_threads: int = 1, min_inliers: int = 50, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0,
+                 deskew_max_turn_rate_deg: float = 180.0, planar: bool = False,
+                 target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0):
         try:
             import small_gicp
@@ -67,6 +78,8 @@ class SmallGICPBackend:
         else:
             self._target = small_gicp.IncrementalVoxelMap(downsampling_resolution)
         self._target.set_lru(horizon=lru_horizon, clear_cycle=lru_clear_cycle)
+        self.planar = planar
+        self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._pose: np.ndarray | None = None
         self._last_motion = np.eye(4)
@@ -101,16 +114,20 @@ class SmallGICPBackend:
         if self._pose is None:
             pose = np.eye(4)
         else:
-            pose = self._pose @ (prior if prior is not None else self._last_motion)
+            predicted = self._pose @ (prior if prior is not None else self._last_motion)
+            pose = predicted
             if source is not None and source.size() >= self.min_inliers and self._target.size() > 0:
-                result = self._align(source, pose)
+                result = self._align(source, predicted)
                 self.last_result = result
                 if result.num_inliers >= self.min_inliers:
                     pose = np.asarray(result.T_target_source, dtype=np.float64)
+                    if self.planar:
+                        pose = planar_pose(predicted, pose)
             self._last_motion = invert(self._pose) @ pose
         self._pose = pose
-        if source is not None:
+        if self._target_gate.due(pose) and source is not None:
             self._target.insert(source, pose)
+            self._target_gate.take(pose)
         self._map.add(in_range, pose)
         return pose.copy()
 
@@ -122,9 +139,9 @@ class SmallGICPBackend:
 def dynfilter_providers():
     return [Provider(
         "backend", NAME, SmallGICPBackend,
-        "small_gicp: scan-to-local-map VGICP (or GICP), odometry as initial guess",
-        (Option("method", str, "vgicp", "registration: voxelized GICP on a Gaussian voxel map, or GICP",
-                choices=("vgicp", "gicp")),
+        "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess",
+        (Option("method", str, "gicp", "registration: GICP on a local map of points, or voxelized GICP on a "
+                "Gaussian voxel map (faster, less accurate)", choices=("gicp", "vgicp")),
          Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
          Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
          Option("max_correspondence_distance", float, 1.0, "pairs farther apart are ignored, m", min=0.0),
@@ -136,6 +153,7 @@ def dynfilter_providers():
          Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
          Option("num_threads", int, 1, "threads", min=1),
          Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
-         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"))
-        + DESKEW_OPTIONS + MAP_OPTIONS,
+         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
+         PLANAR_OPTION)
+        + TARGET_UPDATE_OPTIONS + DESKEW_OPTIONS + MAP_OPTIONS,
     )]
