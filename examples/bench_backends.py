@@ -1,10 +1,13 @@
 """Benchmark of the SLAM backends on the simulated corridor, with and without people removal.
 
-For every backend (``odometry``, ``simple-icp`` -- the paper's ICP -- and its
-point-to-plane variant, ``kiss-icp`` as it comes and with the floor and ceiling
-left out of registration, ``open3d`` with and without loop closure, ``small-gicp``
-with VGICP (its default) and with GICP, ``genz-icp``) in four modes, on the
-simulator's ``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``:
+For every backend (``odometry``, ``simple-icp`` point to plane (its default) and
+point to point (the paper's eq. 1), ``kiss-icp`` as it comes and with the floor and
+ceiling left out of registration, ``open3d`` with and without loop closure,
+``small-gicp`` with GICP (its default) and VGICP, ``genz-icp``) in four modes, on the
+simulator's ``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``. The
+simulated robot drives on one floor with wheel odometry, so every scan-matching
+backend runs with ``planar = true`` (``GROUND_ROBOT``), as its users would set it up;
+everything else is each backend's default. The modes:
 
 ``none``
     no removal (detector and removal ``none``);
@@ -70,18 +73,21 @@ from dynfilter.pipeline import run_pipeline
 from dynfilter.pointcloud import voxel_keys
 from dynfilter.config import build_provider as build
 
+#: The simulated robot is a wheeled ground robot on one floor with wheel odometry (the paper's
+#: setting), so every scan-matching backend runs as its users would set it up: ``planar = true``.
+GROUND_ROBOT = {"planar": True}
 BACKENDS: dict[str, tuple[str, dict]] = {
     "odometry": ("odometry", {}),
-    "simple-icp": ("simple-icp", {}),
-    "simple-icp p2plane": ("simple-icp", {"metric": "point-to-plane"}),
-    "kiss-icp": ("kiss-icp", {}),
+    "simple-icp": ("simple-icp", GROUND_ROBOT),
+    "simple-icp p2p": ("simple-icp", {**GROUND_ROBOT, "metric": "point-to-point"}),
+    "kiss-icp": ("kiss-icp", GROUND_ROBOT),
     # The floor and ceiling rings (LiDAR 0.95 m above the floor, ceiling at 2.6 m) left out.
-    "kiss-icp z-band": ("kiss-icp", {"registration_z_range": [-0.8, 1.5]}),
-    "open3d": ("open3d", {}),
-    "open3d +loops": ("open3d", {"loop_closure": True}),
-    "small-gicp": ("small-gicp", {}),
-    "small-gicp gicp": ("small-gicp", {"method": "gicp"}),
-    "genz-icp": ("genz-icp", {}),
+    "kiss-icp z-band": ("kiss-icp", {**GROUND_ROBOT, "registration_z_range": [-0.8, 1.5]}),
+    "open3d": ("open3d", GROUND_ROBOT),
+    "open3d +loops": ("open3d", {**GROUND_ROBOT, "loop_closure": True}),
+    "small-gicp": ("small-gicp", GROUND_ROBOT),
+    "small-gicp vgicp": ("small-gicp", {**GROUND_ROBOT, "method": "vgicp"}),
+    "genz-icp": ("genz-icp", GROUND_ROBOT),
 }
 #: preset -> frames (None: the preset's own count), full and --quick.
 PRESETS = {"experiment-1": (None, None), "experiment-2": (None, None), "long": (600, 150),

@@ -29,14 +29,19 @@ ROWS = ("odometry", "icp", "icp+removal")
 LABELS = {"odometry": "odometry only", "icp": "ICP without removal", "icp+removal": "ICP with removal"}
 
 
+#: The paper's ICP: point to point (eq. 1), wheel odometry as the initial guess; scan to scan, since the
+#: stop-and-go robot moves 4.5 m between scans (more than the keyframe distance).
+PAPER_ICP = {"name": "simple-icp", "metric": "point-to-point"}
+
+
 def configs(preset: str, detector: str, removal: str) -> dict[str, dict]:
     sensor = {"name": "simulated-corridor", "preset": preset}
     off = {"rerun": {"enabled": False}}
     return {
         "odometry": {"sensor": sensor, "backend": {"name": "odometry"}, **off},
-        "icp": {"sensor": sensor, "backend": {"name": "simple-icp"}, **off},
+        "icp": {"sensor": sensor, "backend": PAPER_ICP, **off},
         "icp+removal": {"sensor": sensor, "detector": {"name": detector}, "removal": {"name": removal},
-                        "backend": {"name": "simple-icp"}, **off},
+                        "backend": PAPER_ICP, **off},
     }
 
 
