@@ -7,8 +7,8 @@ map frame:
 ``method = "gicp"`` (default)
     the local map is a ``small_gicp.IncrementalVoxelMap`` of points; voxels not
     updated for ``lru_horizon`` insertions are dropped (small_gicp's LRU), which
-    bounds it. Every scan its points get a KD-tree and covariances and are aligned
-    with GICP.
+    bounds it. Its points get a KD-tree and covariances each time it takes a scan
+    (below), and each scan is aligned to them with GICP.
 ``method = "vgicp"``
     the local map is a ``small_gicp.GaussianVoxelMap`` (one Gaussian per
     ``voxel_resolution`` voxel, same LRU), aligned with voxelized GICP: 2-4x faster,
@@ -85,6 +85,8 @@ class SmallGICPBackend:
         self._last_motion = np.eye(4)
         #: The last small_gicp.RegistrationResult (diagnostics).
         self.last_result = None
+        #: GICP: the local map's points with their KD-tree and covariances, until the next insertion.
+        self._gicp_target = None
 
     def _align(self, source, guess: np.ndarray):
         sg = self._sg
@@ -92,9 +94,12 @@ class SmallGICPBackend:
                       num_threads=self.num_threads, max_iterations=self.max_iterations)
         if self.method == "vgicp":
             return sg.align(self._target, source, **common)
-        target = sg.PointCloud(np.asarray(self._target.voxel_points())[:, :3])
-        tree = sg.KdTree(target, num_threads=self.num_threads)
-        sg.estimate_covariances(target, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+        if self._gicp_target is None:  # the local map changed: new points, KD-tree and covariances
+            target = sg.PointCloud(np.asarray(self._target.voxel_points())[:, :3])
+            tree = sg.KdTree(target, num_threads=self.num_threads)
+            sg.estimate_covariances(target, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+            self._gicp_target = (target, tree)
+        target, tree = self._gicp_target
         return sg.align(target, source, tree, registration_type="GICP", **common)
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
@@ -128,6 +133,7 @@ class SmallGICPBackend:
         if self._target_gate.due(pose) and source is not None:
             self._target.insert(source, pose)
             self._target_gate.take(pose)
+            self._gicp_target = None
         self._map.add(in_range, pose)
         return pose.copy()
 
