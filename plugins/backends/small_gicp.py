@@ -14,7 +14,8 @@ map frame:
     ``voxel_resolution`` voxel, same LRU), aligned with voxelized GICP: 2-4x faster,
     but much less accurate here. In the backend benchmark (``planar = true``) VGICP's
     ATE was 0.049 m against GICP's 0.015 m on ``experiment-1``, and 1.5 m against
-    0.017 m on 600 frames of ``long``; GICP took 45-90 ms per frame, VGICP 20.
+    0.017 m on 600 frames of ``long``. GICP took 22-25 ms per frame at 10 Hz and
+    about 45 ms when every scan is taken into the local map (stop-and-go); VGICP 20.
 
 The local map takes a scan only every ``target_update_distance`` (0.5 m) or
 ``target_update_angle_deg`` (10 deg) (:class:`~._common.TargetUpdateGate`): on 150
