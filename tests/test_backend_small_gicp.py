@@ -1,4 +1,4 @@
-"""Backend ``small-gicp``: scan-to-local-map VGICP / GICP on small_gicp."""
+"""Backend ``small-gicp``: scan-to-local-map GICP / VGICP on small_gicp."""
 
 import numpy as np
 import pytest
@@ -46,3 +46,20 @@ def test_simulated_corridor_trajectory():
     truth = [f.pose for f in frames]
     poses = run_backend_on_sim(make_backend("small-gicp"), frames)
     assert ate_rmse(poses, truth) < 0.06  # measured 0.03 m (people not removed)
+
+
+def test_gicp_target_kept_between_local_map_updates_changes_nothing():
+    frames = simulated_frames("continuous", 30)
+    if frames is None:
+        pytest.skip("simulated-corridor sensor not available")
+    kept = make_backend("small-gicp", method="gicp")
+    rebuilt = make_backend("small-gicp", method="gicp")
+    align = rebuilt._align
+
+    def align_on_a_fresh_target(source, guess):
+        rebuilt._gicp_target = None  # rebuild points, KD-tree and covariances for every scan
+        return align(source, guess)
+
+    rebuilt._align = align_on_a_fresh_target
+    for a, b in zip(run_backend_on_sim(kept, frames), run_backend_on_sim(rebuilt, frames)):
+        np.testing.assert_array_equal(a, b)
