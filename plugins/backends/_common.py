@@ -17,7 +17,7 @@ from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_points, as_transform, invert, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION", "TARGET_UPDATE_OPTIONS",
+__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION",
            "AccumulatedMap", "TargetUpdateGate", "target_update_options", "check_scan", "check_prior",
            "check_times", "check_height_band", "in_height_band", "planar_pose", "deskew", "sweep_motion",
            "deskewed_in_range"]
@@ -101,7 +101,8 @@ def planar_pose(predicted: np.ndarray, estimated: np.ndarray) -> np.ndarray:
 
 
 def target_update_options(distance: float = 0.5, angle_deg: float = 10.0) -> tuple[Option, Option]:
-    """The options of :class:`TargetUpdateGate`, with a backend's defaults."""
+    """The options of :class:`TargetUpdateGate`, with a backend's defaults (0.5 m / 10 deg for the
+    backends whose targets pile up points)."""
     return (
         Option("target_update_distance", float, distance,
                "the registration target (previous scan or local map) takes a scan only when it was taken at "
@@ -109,10 +110,6 @@ def target_update_options(distance: float = 0.5, angle_deg: float = 10.0) -> tup
         Option("target_update_angle_deg", float, angle_deg,
                "... or turned at least this much since, deg (0: every scan)", min=0.0),
     )
-
-
-#: The target-update options with the defaults of the backends whose targets pile up points.
-TARGET_UPDATE_OPTIONS = target_update_options()
 
 
 class TargetUpdateGate:

@@ -70,9 +70,9 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS,
-                      AccumulatedMap, TargetUpdateGate, check_height_band, check_prior, check_scan, check_times,
-                      in_height_band, planar_pose, sweep_motion)
+from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_height_band, check_prior, check_scan, check_times, in_height_band,
+                      planar_pose, sweep_motion, target_update_options)
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -209,5 +209,5 @@ def dynfilter_providers():
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
                 choices=("accumulated", "local")),
          HEIGHT_BAND_OPTION, PLANAR_OPTION)
-        + TARGET_UPDATE_OPTIONS + DESKEW_OPTIONS + MAP_OPTIONS,
+        + target_update_options() + DESKEW_OPTIONS + MAP_OPTIONS,
     )]

@@ -23,7 +23,7 @@ The target is the last scan taken at least ``target_update_distance`` (0.5 m) or
 (:class:`~._common.TargetUpdateGate`); with both 0 it is the previous scan, the
 paper's strict scan to scan. Against a target half a metre back the rings no
 longer coincide (30 frames of the simulated corridor, point to point: ATE 0.42 m
-scan to scan, 0.20 m keyframed). A stop-and-go robot (the paper's experiments)
+scan to scan, 0.11 m keyframed). A stop-and-go robot (the paper's experiments)
 moves metres between scans, so there every scan is a target.
 
 1. both scans are voxel-downsampled to ``voxel_size`` (its size sets the cost: one
@@ -59,8 +59,9 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.geometry import invert
 from dynfilter.pointcloud import voxel_downsample_indices
 
-from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS, AccumulatedMap,
-                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_pose)
+from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_pose,
+                      target_update_options)
 
 __all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
@@ -258,5 +259,5 @@ def dynfilter_providers():
                 "update; pulled towards zero motion by the LiDAR rings along a corridor)",
                 choices=("point-to-point", "point-to-plane")),
          HEIGHT_BAND_OPTION, PLANAR_OPTION)
-        + TARGET_UPDATE_OPTIONS + MAP_OPTIONS,
+        + target_update_options() + MAP_OPTIONS,
     )]

@@ -39,8 +39,9 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, TARGET_UPDATE_OPTIONS, AccumulatedMap,
-                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, planar_pose)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, planar_pose,
+                      target_update_options)
 
 __all__ = ["SmallGICPBackend"]
 
@@ -162,5 +163,5 @@ def dynfilter_providers():
          Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
          Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
          PLANAR_OPTION)
-        + TARGET_UPDATE_OPTIONS + DESKEW_OPTIONS + MAP_OPTIONS,
+        + target_update_options() + DESKEW_OPTIONS + MAP_OPTIONS,
     )]
