@@ -15,6 +15,7 @@ import open3d as o3d
 import pytest
 
 from dynfilter.outputs import read_removed, read_trajectory
+from dynfilter.pipeline import STAGES
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,7 +46,7 @@ def test_demo_writes_every_output(tmp_path):
     assert verify.returncode == 0, verify.stderr
     printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(run / "recording.rrd")],
                              capture_output=True, text=True, check=True).stdout
-    for stage in ("read", "detect", "remove", "register", "map", "log"):
+    for stage in STAGES:
         assert f"/timing/{stage}" in printed, stage  # every stage's time is in the recording
 
 

@@ -56,6 +56,20 @@ def test_map_stage_is_the_time_observers_spend_getting_the_map(tmp_path):
     assert never["timings_ms"]["map"]["mean"] == 0.0
 
 
+def test_the_map_is_fetched_once_per_frame_however_many_observers_want_it(tmp_path):
+    # Every frame both the output writer (flush_every = 1) and rerun (map_every = 1) take
+    # the map, and the end of the run takes it twice more.
+    config = validate_config({**CONTINUOUS, "output": {"flush_every": 1},
+                              "rerun": {"enabled": True, "map_every": 1}})
+    pipeline = Pipeline(config, tmp_path)
+    fetches = []
+    backend_map = pipeline.backend.map_points
+    pipeline.backend.map_points = lambda: fetches.append(1) or backend_map()
+    summary = pipeline.run()
+    assert summary["frames"] == 12 and len(fetches) == 12
+    assert len(read_map(tmp_path / "map.ply")) == len(backend_map())
+
+
 def test_baseline_removes_nothing(tmp_path):
     summary = run_pipeline({**EXPERIMENT_1, "detector": {"name": "none"}, "removal": {"name": "none"}},
                            output_dir=tmp_path)

@@ -130,6 +130,29 @@ class RunStats:
         return table
 
 
+class _FrameMap:
+    """The backend's map for the observers: fetched at most once per frame, and timed.
+
+    The outputs' flush and rerun's map update may fall on the same frame; both get the
+    one (read-only) array, and ``fetch_ms`` is the frame's "map" stage.
+    """
+
+    def __init__(self, backend):
+        self._backend = backend
+        self._points: np.ndarray | None = None
+        self.fetch_ms = 0.0
+
+    def new_frame(self) -> None:
+        self._points, self.fetch_ms = None, 0.0
+
+    def __call__(self) -> np.ndarray:
+        if self._points is None:
+            start = time.perf_counter()
+            self._points = _freeze(np.asarray(self._backend.map_points()))
+            self.fetch_ms = (time.perf_counter() - start) * 1000.0
+        return self._points
+
+
 class Pipeline:
     """A configured pipeline, ready to run once."""
 
@@ -150,7 +173,7 @@ class Pipeline:
         self.removal = RemovalStage.from_config(config)
         self.backend = config.stages["backend"].build()
         self.stats = RunStats()
-        self._map_ms = 0.0  # the current frame's time in backend.map_points(), see _timed_map
+        self._frame_map = _FrameMap(self.backend)
 
     # -- the loop -----------------------------------------------------------------
     def run(self) -> dict:
@@ -159,8 +182,9 @@ class Pipeline:
             output_dir=self.output_dir,
             config=self.config.resolved(),
             plugins={table: stage.entry.describe() for table, stage in self.config.stages.items()},
-            current_map=self._timed_map,
+            current_map=self._frame_map,
             static_map=self._static_map(),
+            timings_ms=self.stats.timings_ms,
         )
         observers = self._observers()
         manager = self.registry.manager
@@ -181,12 +205,12 @@ class Pipeline:
                     continue
                 result = self._process(prepared, previous)
                 previous = frame
-                self._map_ms = 0.0
+                self._frame_map.new_frame()
                 start = time.perf_counter()
                 manager.hook.dynfilter_frame_done(run=run, result=result)
                 observed_ms = (time.perf_counter() - start) * 1000.0
-                self.stats.timings_ms["map"].append(self._map_ms)
-                self.stats.timings_ms["observe"].append(observed_ms - self._map_ms)
+                self.stats.timings_ms["map"].append(self._frame_map.fetch_ms)
+                self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms)
                 if flush_every and self.stats.frames % flush_every == 0:
                     write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
                 self._progress_update()
@@ -310,14 +334,6 @@ class Pipeline:
             yield frame, (time.perf_counter() - start) * 1000.0
 
     # -- helpers ------------------------------------------------------------------
-    def _timed_map(self) -> np.ndarray:
-        """The backend's map, its cost added to this frame's "map" stage."""
-        start = time.perf_counter()
-        try:
-            return self.backend.map_points()
-        finally:
-            self._map_ms += (time.perf_counter() - start) * 1000.0
-
     def _observers(self) -> list:
         from .evaluation import MetricsObserver
         from .outputs import OutputWriter

@@ -11,15 +11,16 @@ Entities (the 3D view is the map frame, z up)::
     world/lidar/<camera>/depth       depth image
     world/map                        the map (every ``map_every`` frames)
     world/trajectory                 the trajectory so far
-    timing/<stage>                   milliseconds per stage: read, detect, remove, register,
-                                     map (getting the map from the backend), log (this logger)
+    timing/<stage>                   milliseconds per stage, as in summary.json: read, detect,
+                                     remove, register, map (getting the map out of the backend)
+                                     and observe (the observers: files, metrics, this logging);
+                                     map and observe are logged once the frame's observers are done
 
 ``recording.rrd`` is written in the run folder; with ``spawn`` the viewer opens live too.
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +52,7 @@ class RerunLogger:
         self.recording.set_sinks(*sinks)
         self.positions: list[np.ndarray] = []
         self.frames = 0
-        self._map_ms = 0.0  # this frame's time getting the map out of the backend
+        self._previous_index: int | None = None  # its map and observe times are not logged yet
 
     def _log(self, path: str, entity, static: bool = False) -> None:
         self.rr.log(path, entity, static=static, recording=self.recording)
@@ -68,9 +69,8 @@ class RerunLogger:
     @hookimpl
     def dynfilter_frame_done(self, run, result) -> None:
         rr = self.rr
-        start = time.perf_counter()
-        self._map_ms = 0.0
         frame = result.frame
+        self._log_observer_timings(run)
         rr.set_time("frame", sequence=frame.index, recording=self.recording)
         rr.set_time("sensor_time", duration=float(frame.timestamp), recording=self.recording)
         pose = result.pose
@@ -88,11 +88,20 @@ class RerunLogger:
             self._log_map(run)
         for stage, milliseconds in result.timings_ms.items():
             self._log(f"timing/{stage}", rr.Scalars(milliseconds))
-        # The stages after registration, as this logger saw them: getting the map out of
-        # the backend, and its own logging of this frame (the map's share excluded).
-        self._log("timing/map", rr.Scalars(self._map_ms))
-        self._log("timing/log", rr.Scalars((time.perf_counter() - start) * 1000.0 - self._map_ms))
+        self._previous_index = frame.index
         self.frames += 1
+
+    def _log_observer_timings(self, run) -> None:
+        """The previous frame's "map" and "observe" times: the pipeline measures them
+        around all observers, this one included, so they are known one frame late."""
+        if self._previous_index is None:
+            return
+        self.rr.set_time("frame", sequence=self._previous_index, recording=self.recording)
+        for stage in ("map", "observe"):
+            values = run.timings_ms.get(stage) or ()
+            if len(values) >= self.frames:  # not when the previous frame's observers failed
+                self._log(f"timing/{stage}", self.rr.Scalars(values[self.frames - 1]))
+        self._previous_index = None
 
     def _log_camera(self, view, detections) -> None:
         rr = self.rr
@@ -127,14 +136,12 @@ class RerunLogger:
             self._log(f"world/lidar/{key}/velocity", rr.Arrows3D(origins=centres, vectors=velocity))
 
     def _log_map(self, run) -> None:
-        start = time.perf_counter()
-        points = run.current_map()
-        self._map_ms = (time.perf_counter() - start) * 1000.0
-        self._log("world/map", self.rr.Points3D(points, colors=MAP_COLOUR, radii=0.02))
+        self._log("world/map", self.rr.Points3D(run.current_map(), colors=MAP_COLOUR, radii=0.02))
 
     @hookimpl
     def dynfilter_run_finished(self, run, summary, interrupted) -> None:
         try:
+            self._log_observer_timings(run)
             self._log_map(run)
         finally:
             self.recording.flush()

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -187,8 +187,12 @@ class FrameResult:
 class RunContext:
     """What observers know about the run they watch.
 
-    ``current_map`` returns the backend's map so far (M x 3 float32, map frame);
+    ``current_map`` returns the backend's map so far (M x 3 float32, map frame, read
+    only; fetched from the backend at most once per frame, however many observers ask);
     ``static_map`` is the sensor's ground-truth static map when it has one.
+    ``timings_ms`` maps each of the pipeline's stages to its milliseconds per frame so
+    far (read only: the pipeline appends a frame's "map" and "observe" once every
+    observer has seen it).
     ``config`` is the resolved pipeline config (plain TOML-able dict);
     ``plugins`` maps each stage to ``{"name", "distribution", "version"}``.
     """
@@ -198,4 +202,4 @@ class RunContext:
     plugins: dict[str, dict]
     current_map: Callable[[], np.ndarray]
     static_map: np.ndarray | None = None
-    first_frame: int = 0
+    timings_ms: Mapping[str, Sequence[float]] = field(default_factory=dict)
