@@ -149,6 +149,8 @@ class Tracker:
             "trajectory": trajectory_errors(self.poses, truth),
             "map": map_errors(map_points, static_map),
             "people_points_in_map": people_in_map,
+            # Pose-graph backends (open3d with loop_closure) list the loops they accepted.
+            "loops_closed": len(getattr(self.backend, "loops", ())),
             "ms_per_frame_median": float(np.median(self.times_ms)),
             "ms_per_frame_mean": float(np.mean(self.times_ms)),
             "cpu_ms_per_frame_median": float(np.median(self.cpu_ms)),
