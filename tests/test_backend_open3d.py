@@ -25,23 +25,38 @@ def test_recovers_the_synthetic_trajectory(method, tolerance):
 
 
 def test_loop_closure_on_an_out_and_back_run():
-    # Out 2.9 m and back (reversing) with a deliberately weak front end (one coarse level,
-    # three iterations) so that drift exists; revisiting keyframes closes loops.
-    sequence = corridor_sequence(60, step=0.1, out_and_back=True)
-    weak = dict(voxel_sizes=[0.4], max_iterations=3)
+    # Out 12 m and back (reversing) with a deliberately weak front end (one coarse level,
+    # three iterations) and a 10 m local map, so that drift exists and the start has left
+    # the local map when the robot comes back: revisiting its keyframes closes loops.
+    sequence = corridor_sequence(160, step=0.15, out_and_back=True)
+    weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=10.0)
     open_loop = run_backend(make_backend("open3d", **weak), sequence)
-    backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.3, loop_min_gap=4,
+    backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4,
                            loop_search_radius=1.0, **weak)
     closed = run_backend(backend, sequence)
-    assert len(backend.loops) >= 5
+    assert len(backend.loops) >= 5  # measured 9
     end_open = np.linalg.norm(open_loop[-1][:3, 3] - sequence.poses[-1][:3, 3])
     end_closed = np.linalg.norm(closed[-1][:3, 3] - sequence.poses[-1][:3, 3])
-    assert end_closed < 0.6 * end_open  # measured 0.020 vs 0.061 m
-    assert ate_rmse(closed, sequence.poses) < ate_rmse(open_loop, sequence.poses)
+    assert end_closed < 0.4 * end_open  # measured 0.057 vs 0.364 m
+    assert ate_rmse(closed, sequence.poses) < ate_rmse(open_loop, sequence.poses)  # 0.135 vs 0.161 m
     # The map is rebuilt from the optimised keyframes: it is a bounded voxel map around the truth.
     map_points = backend.map_points()
     assert len(voxel_downsample_indices(map_points, 0.05)) == len(map_points)
     assert len(map_points) > 10_000
+
+
+def test_a_revisit_the_local_map_still_holds_is_not_a_loop():
+    # The same run with a 12 m local map: the start never leaves it, the front end tracks
+    # the revisit against it, and no loop edge (with its own error) is added.
+    sequence = corridor_sequence(160, step=0.15, out_and_back=True)
+    weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=12.0)
+    open_loop = run_backend(make_backend("open3d", **weak), sequence)
+    backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4,
+                           loop_search_radius=1.0, **weak)
+    closed = run_backend(backend, sequence)
+    assert backend.loops == []
+    # The same poses (Open3D's threaded ICP differs between runs in the last bits only).
+    assert all(np.allclose(a, b, rtol=0, atol=1e-9) for a, b in zip(open_loop, closed))
 
 
 def test_deskewing_with_point_times_helps_on_skewed_scans():

@@ -21,15 +21,22 @@ Back end (``loop_closure = true``)
     two clouds. The scans between two keyframes are merged into the earlier
     keyframe's submap. When a keyframe is made, old keyframes (at least
     ``loop_min_gap`` keyframes back) within ``loop_search_radius`` are loop
-    candidates; a candidate is verified by ICP of the two submaps and accepted when
+    candidates, once the robot has been farther from them than ``local_map_radius``.
+    Until then their points are still in the front end's local map, so a revisit is
+    tracked already, and a loop edge would add only the loop check's own error
+    (measured on ``long`` driven out and back, 1,300 frames: 81 such edges, each off
+    by up to 4 cm along the corridor, pulled the graph 9 cm off, and in the final
+    turn the front end lost its yaw; ATE 0.37 m against 0.004 without loops). A candidate is verified by ICP of the two submaps and accepted when
     its fitness reaches ``loop_min_fitness``. Accepted loops trigger
     ``global_optimization`` (Levenberg-Marquardt, edge pruning); the front end is
-    then moved onto the optimised graph, so poses returned by ``register`` are the
+    then moved onto the optimised graph (its local map is rebuilt from the submaps
+    near it, at their optimised poses), so poses returned by ``register`` are the
     optimised ones at that time, and ``map_points`` rebuilds the map from the
     submaps at their optimised keyframe poses.
 
 ``planar = true`` keeps only the x, y and yaw of the front end's correction of the
-prediction (:func:`~._common.planar_pose`); the pose graph is not constrained.
+prediction (:func:`~._common.planar_pose`), and of each loop edge's correction of
+its guess, so the optimised graph stays level too.
 
 Without loop closure the map is every scan at its front-end pose
 (:class:`~._common.AccumulatedMap`).
@@ -61,11 +68,13 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
 class _Keyframe:
     """A pose-graph node: its pose, its submap (keyframe frame) and a cloud for loop checks."""
 
-    __slots__ = ("pose", "submap", "_check_cloud")
+    __slots__ = ("pose", "submap", "left_local_map", "_check_cloud")
 
     def __init__(self, pose: np.ndarray, voxel_size: float):
         self.pose = pose
         self.submap = VoxelMap(voxel_size)
+        #: The robot has since been farther from it than the local map reaches.
+        self.left_local_map = False
         self._check_cloud = None
 
     def check_cloud(self, voxel_size: float) -> o3d.geometry.PointCloud:
@@ -111,6 +120,7 @@ class Open3DBackend:
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._map_stale = False
         self._local = np.empty((0, 3), dtype=np.float32)  # map frame
+        self._local_stale = False  # loops moved the keyframes: rebuild _local from their submaps
         self._pose: np.ndarray | None = None
         self._last_motion = np.eye(4)
         self._keyframes: list[_Keyframe] = []
@@ -195,6 +205,9 @@ class Open3DBackend:
                 or rotation_angle_deg(relative) >= self.keyframe_angle_deg)
 
     def _add_keyframe(self, pose: np.ndarray) -> None:
+        for old in self._keyframes:
+            if not old.left_local_map and np.linalg.norm(old.pose[:3, 3] - pose[:3, 3]) > self.local_map_radius:
+                old.left_local_map = True
         keyframe = _Keyframe(pose.copy(), self.map_voxel_size)
         self._graph.nodes.append(reg.PoseGraphNode(pose.copy()))
         if self._keyframes:
@@ -217,7 +230,10 @@ class Open3DBackend:
             return False
         new_index = len(self._keyframes) - 2  # its submap is complete
         new = self._keyframes[new_index]
-        positions = np.array([k.pose[:3, 3] for k in self._keyframes[: new_index - self.loop_min_gap + 1]])
+        # Only keyframes the local map has lost: while their points are in it, the front
+        # end registers against them already, and a loop edge adds only its own error.
+        positions = np.array([k.pose[:3, 3] if k.left_local_map else np.full(3, np.inf)
+                              for k in self._keyframes[: new_index - self.loop_min_gap + 1]])
         if len(positions) == 0:
             return False
         distance = np.linalg.norm(positions - new.pose[:3, 3], axis=1)
@@ -237,9 +253,12 @@ class Open3DBackend:
                                           reg.ICPConvergenceCriteria(max_iteration=30))
             if result.fitness < self.loop_min_fitness:
                 continue
+            # A planar front end keeps its nodes level; a loop edge that tilted them would
+            # hand the tilt back to the front end, which then holds it (planar_pose).
+            loop = planar_pose(guess, result.transformation) if self.planar else result.transformation
             information = reg.get_information_matrix_from_point_clouds(
-                source, target, self.loop_voxel_size * 1.5, result.transformation)
-            self._graph.edges.append(reg.PoseGraphEdge(int(new_index), int(old_index), result.transformation,
+                source, target, self.loop_voxel_size * 1.5, loop)
+            self._graph.edges.append(reg.PoseGraphEdge(int(new_index), int(old_index), loop,
                                                        information, uncertain=True))
             self.loops.append((int(old_index), int(new_index)))
             found = True
@@ -260,9 +279,25 @@ class Open3DBackend:
         for keyframe, node in zip(self._keyframes, self._graph.nodes):
             keyframe.pose = np.asarray(node.pose).copy()
         self._pose = correction @ self._pose
-        self._local = transform_points(correction, self._local)
+        self._local_stale = True  # rebuilt from the submaps once this scan is in its keyframe
         self._target_cache = []
         self._map_stale = True
+
+    def _local_map_from_keyframes(self) -> np.ndarray:
+        """The front end's local map rebuilt from the keyframes' submaps at their optimised poses.
+
+        Moving the old local map by the newest keyframe's correction would leave its
+        older part where the loop showed it is not: on an out-and-back corridor run the
+        front end then registered against two copies of the walls (measured: 1 m off
+        within 100 frames of the loop).
+        """
+        centre = self._pose[:3, 3]
+        reach = self.local_map_radius + self.max_range  # a submap holds points up to max_range from its keyframe
+        parts = [transform_points(k.pose, k.submap.points()) for k in self._keyframes
+                 if np.linalg.norm(k.pose[:3, 3] - centre) <= reach]
+        merged = np.concatenate(parts).astype(np.float32) if parts else np.empty((0, 3), np.float32)
+        merged = merged[voxel_downsample_indices(merged, self.local_map_voxel_size)]
+        return merged[np.linalg.norm(merged - centre.astype(np.float32), axis=1) <= self.local_map_radius]
 
     # ---- Backend interface -------------------------------------------------------------
 
@@ -293,6 +328,8 @@ class Open3DBackend:
             keyframe = self._keyframes[-1]
             keyframe.submap.insert(transform_points(invert(keyframe.pose) @ self._pose, points))
             keyframe._check_cloud = None
+            if self._local_stale:
+                self._local, self._local_stale = self._local_map_from_keyframes(), False
         if not self._map_stale:
             self._map.add(points, self._pose)
         return self._pose.copy()
