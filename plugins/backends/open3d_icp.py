@@ -26,8 +26,9 @@ Back end (``loop_closure = true``)
     tracked already, and a loop edge would add only the loop check's own error
     (measured on ``long`` driven out and back, 1,300 frames: 81 such edges, each off
     by up to 4 cm along the corridor, pulled the graph 9 cm off, and in the final
-    turn the front end lost its yaw; ATE 0.37 m against 0.004 without loops). A candidate is verified by ICP of the two submaps and accepted when
-    its fitness reaches ``loop_min_fitness``. Accepted loops trigger
+    turn the front end lost its yaw; ATE 0.37 m against 0.004 without loops). A
+    candidate is verified by ICP of the two submaps and accepted when its fitness
+    reaches ``loop_min_fitness``. Accepted loops trigger
     ``global_optimization`` (Levenberg-Marquardt, edge pruning); the front end is
     then moved onto the optimised graph (its local map is rebuilt from the submaps
     near it, at their optimised poses), so poses returned by ``register`` are the
@@ -286,10 +287,8 @@ class Open3DBackend:
     def _local_map_from_keyframes(self) -> np.ndarray:
         """The front end's local map rebuilt from the keyframes' submaps at their optimised poses.
 
-        Moving the old local map by the newest keyframe's correction would leave its
-        older part where the loop showed it is not: on an out-and-back corridor run the
-        front end then registered against two copies of the walls (measured: 1 m off
-        within 100 frames of the loop).
+        Moving the old local map as a whole by the newest keyframe's correction would
+        leave its older part where the optimised graph says it is not.
         """
         centre = self._pose[:3, 3]
         reach = self.local_map_radius + self.max_range  # a submap holds points up to max_range from its keyframe
