@@ -50,10 +50,14 @@ many seeds each mode beat ``none``. ``--seeds-long`` sets the seeds of ``long`` 
 
 Prints a table, writes JSON (``--out``, default ``bench_results/backends.json``) and
 a PNG of the trajectories (seed 0) seen from above next to it. ``--quick`` runs 150
-frames of the long sequences instead of 600 / 500.
+frames of the long sequences instead of 600 / 500, ``--frames N`` any number (1,300
+frames of ``long`` drive out and back, which is where ``open3d +loops`` has loops to
+close).
 
     python examples/bench_backends.py --quick
     python examples/bench_backends.py --presets experiment-1 experiment-2 --seeds 5
+    python examples/bench_backends.py --presets long --frames 1300 --backends open3d "open3d +loops" \
+        --modes out-of-view perfect --out bench_results/backends_long_out_and_back.json
 """
 
 from __future__ import annotations
@@ -210,6 +214,7 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
                 row[wins_key] = int(np.sum(values < np.array([r[group][key] for r in by_mode["none"]])))
             row.update({
                 "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
+                "loops_closed_mean": float(np.mean([r["loops_closed"] for r in by_mode[mode]])),
                 "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
                 "cpu_ms_per_frame_median": float(np.median([r["cpu_ms_per_frame_median"] for r in by_mode[mode]])),
             })
@@ -219,7 +224,8 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
 
 def print_table(results: dict) -> None:
     header = (f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'ATE x-y':>7} "
-              f"{'vs none':>8} {'map err m':>9} {'vs none':>8} {'people in map':>13} {'ms/frame':>8} {'cpu ms':>7}")
+              f"{'vs none':>8} {'map err m':>9} {'vs none':>8} {'people in map':>13} {'loops':>5} {'ms/frame':>8} "
+              f"{'cpu ms':>7}")
     print(header)
     print("-" * len(header))
     for preset, data in results["presets"].items():
@@ -234,7 +240,8 @@ def print_table(results: dict) -> None:
             print(f"{preset:<13} {row['backend']:<19} {row['mode']:<12} {row['ate_rmse_m_mean']:>7.3f} "
                   f"{change('ate_rmse_m_mean'):>8} {row['ate_xy_rmse_m_mean']:>7.3f} {change('ate_xy_rmse_m_mean'):>8} "
                   f"{row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
-                  f"{row['people_points_in_map_mean']:>13.0f} {row['ms_per_frame_median']:>8.1f} "
+                  f"{row['people_points_in_map_mean']:>13.0f} {row['loops_closed_mean']:>5.0f} "
+                  f"{row['ms_per_frame_median']:>8.1f} "
                   f"{row['cpu_ms_per_frame_median']:>7.1f}{seeds}")
         for check in data["pipeline_checks"]:
             print(f"{preset:<13} seed {check['seed']} (pipeline odometry+{check['mode']} removal: ATE {check['pipeline_ate_m']:.3f}, "
@@ -287,6 +294,8 @@ def plot(results: dict, path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="150 frames of the long sequences")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames of the long sequences instead (e.g. 1300: long out and back)")
     parser.add_argument("--out", type=Path, default=Path("bench_results/backends.json"))
     parser.add_argument("--presets", nargs="*", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--backends", nargs="*", default=list(BACKENDS), choices=list(BACKENDS))
@@ -303,6 +312,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_backends_") as workdir:
         for preset in args.presets:
             frames = PRESETS[preset][1 if args.quick else 0]
+            if args.frames and frames is not None:
+                frames = args.frames
             seeds = args.seeds if preset.startswith("experiment") else args.seeds_long
             start = time.perf_counter()
             seed_runs, checks = [], []
