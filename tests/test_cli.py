@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -46,8 +47,10 @@ def test_demo_writes_every_output(tmp_path):
     assert verify.returncode == 0, verify.stderr
     printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(run / "recording.rrd")],
                              capture_output=True, text=True, check=True).stdout
-    for stage in STAGES:
-        assert f"/timing/{stage}" in printed, stage  # every stage's time is in the recording
+    rows = {stage: 0 for stage in STAGES}
+    for count, stage in re.findall(r"with (\d+) rows .*? - /timing/(\w+) ", printed):
+        rows[stage] += int(count)
+    assert rows == {stage: 3 for stage in STAGES}  # every stage's time, for every frame
 
 
 def test_eval_reproduces_the_live_metrics(tmp_path):
