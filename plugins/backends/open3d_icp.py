@@ -24,8 +24,8 @@ Back end (``loop_closure = true``)
     candidates, once the robot has been farther from them than ``local_map_radius``.
     Until then their points are still in the front end's local map, so a revisit is
     tracked already, and a loop edge would add only the loop check's own error
-    (measured on ``long`` driven out and back, 1,300 frames: 81 such edges, each off
-    by up to 4 cm along the corridor, pulled the graph 9 cm off, and in the final
+    (measured on ``long`` driven out and back, 1,300 frames: 81 such edges, off by
+    up to 4.5 cm along the corridor, pulled the graph 9 cm off, and in the final
     turn the front end lost its yaw; ATE 0.37 m against 0.004 without loops). A
     candidate is verified by ICP of the two submaps and accepted when its fitness
     reaches ``loop_min_fitness``. Accepted loops trigger
