@@ -24,21 +24,27 @@ def test_recovers_the_synthetic_trajectory(method, tolerance):
     assert np.linalg.norm(backend._local - poses[-1][:3, 3], axis=1).max() <= 25.0 + 1e-3
 
 
-def test_loop_closure_on_an_out_and_back_run():
-    # Out 12 m and back (reversing) with a deliberately weak front end (one coarse level,
-    # three iterations) and a 10 m local map, so that drift exists and the start has left
-    # the local map when the robot comes back: revisiting its keyframes closes loops.
+def _out_and_back(local_map_radius: float):
+    """12 m out and back (reversing) with a deliberately weak front end (one coarse level,
+    three iterations), so that drift exists: (truth, poses without and with loop closure,
+    the loop-closing backend)."""
     sequence = corridor_sequence(160, step=0.15, out_and_back=True)
-    weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=10.0)
+    weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=local_map_radius)
     open_loop = run_backend(make_backend("open3d", **weak), sequence)
     backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4,
                            loop_search_radius=1.0, **weak)
-    closed = run_backend(backend, sequence)
+    return sequence.poses, open_loop, run_backend(backend, sequence), backend
+
+
+def test_loop_closure_on_an_out_and_back_run():
+    # A 10 m local map: the start has left it when the robot comes back, so revisiting
+    # its keyframes closes loops.
+    truth, open_loop, closed, backend = _out_and_back(local_map_radius=10.0)
     assert len(backend.loops) >= 5  # measured 9
-    end_open = np.linalg.norm(open_loop[-1][:3, 3] - sequence.poses[-1][:3, 3])
-    end_closed = np.linalg.norm(closed[-1][:3, 3] - sequence.poses[-1][:3, 3])
+    end_open = np.linalg.norm(open_loop[-1][:3, 3] - truth[-1][:3, 3])
+    end_closed = np.linalg.norm(closed[-1][:3, 3] - truth[-1][:3, 3])
     assert end_closed < 0.4 * end_open  # measured 0.057 vs 0.364 m
-    assert ate_rmse(closed, sequence.poses) < ate_rmse(open_loop, sequence.poses)  # 0.135 vs 0.161 m
+    assert ate_rmse(closed, truth) < ate_rmse(open_loop, truth)  # 0.135 vs 0.161 m
     # The map is rebuilt from the optimised keyframes: it is a bounded voxel map around the truth.
     map_points = backend.map_points()
     assert len(voxel_downsample_indices(map_points, 0.05)) == len(map_points)
@@ -46,14 +52,9 @@ def test_loop_closure_on_an_out_and_back_run():
 
 
 def test_a_revisit_the_local_map_still_holds_is_not_a_loop():
-    # The same run with a 12 m local map: the start never leaves it, the front end tracks
-    # the revisit against it, and no loop edge (with its own error) is added.
-    sequence = corridor_sequence(160, step=0.15, out_and_back=True)
-    weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=12.0)
-    open_loop = run_backend(make_backend("open3d", **weak), sequence)
-    backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4,
-                           loop_search_radius=1.0, **weak)
-    closed = run_backend(backend, sequence)
+    # A 12 m local map: the start never leaves it, the front end tracks the revisit
+    # against it, and no loop edge (with its own error) is added.
+    _, open_loop, closed, backend = _out_and_back(local_map_radius=12.0)
     assert backend.loops == []
     # The same poses (Open3D's threaded ICP differs between runs in the last bits only).
     assert all(np.allclose(a, b, rtol=0, atol=1e-9) for a, b in zip(open_loop, closed))
