@@ -143,6 +143,11 @@ class TargetUpdateGate:
         """The target took the scan at ``pose``: distances are measured from here on."""
         self._last = np.asarray(pose, dtype=np.float64).copy()
 
+    @property
+    def last(self) -> np.ndarray | None:
+        """The pose of the last scan the target took (None before the first)."""
+        return self._last
+
 
 def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed: float,
                  max_turn_rate_deg: float) -> np.ndarray | None:

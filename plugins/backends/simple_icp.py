@@ -181,7 +181,6 @@ class SimpleICP:
         self.height_band = check_height_band(registration_z_range, NAME)
         self.planar = planar
         self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
-        self._target_pose = np.eye(4)
         self._target_normals: np.ndarray | None = None
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._pose: np.ndarray | None = None
@@ -208,13 +207,13 @@ class SimpleICP:
             if self._target_tree is not None and len(source) >= self.min_correspondences:
                 # The target is the last scan the gate let in (the previous one when it lets in every scan).
                 result = icp(
-                    source, self._target_tree, invert(self._target_pose) @ predicted,
+                    source, self._target_tree, invert(self._target_gate.last) @ predicted,
                     max_correspondence_distance=self.max_correspondence_distance,
                     max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,
                     min_correspondences=self.min_correspondences, target_normals=self._target_normals)
                 self.last_result = result
                 if result.inliers >= self.min_correspondences:
-                    pose = self._target_pose @ result.transform
+                    pose = self._target_gate.last @ result.transform
                     if self.planar:
                         pose = planar_pose(predicted, pose)
             self._last_motion = invert(self._pose) @ pose
@@ -225,7 +224,6 @@ class SimpleICP:
             target = (source if self.target_voxel_size == self.voxel_size else
                       registered[voxel_downsample_indices(registered, self.target_voxel_size)].astype(np.float64))
             self._target_tree = cKDTree(target)
-            self._target_pose = self._pose.copy()
             if self.metric == "point-to-plane":
                 self._target_normals = estimate_normals(target, self._target_tree, neighbours=20,
                                                         min_planarity=0.3)
