@@ -3,7 +3,8 @@
 For every backend (``odometry``, ``simple-icp`` point to plane (its default) and
 point to point (the paper's eq. 1), ``kiss-icp`` as it comes and with the floor and
 ceiling left out of registration, ``open3d`` with and without loop closure,
-``small-gicp`` with GICP (its default) and VGICP, ``genz-icp``) in four modes, on the
+``small-gicp`` with GICP (its default) and VGICP, ``genz-icp`` with its fixed (our default)
+and adaptive correspondence threshold) in four modes, on the
 simulator's ``experiment-1``, ``experiment-2``, ``long`` and ``l-corridor``. The
 simulated robot drives on one floor with wheel odometry, so every scan-matching
 backend runs with ``planar = true`` (``GROUND_ROBOT``), as its users would set it up;
@@ -92,6 +93,8 @@ BACKENDS: dict[str, tuple[str, dict]] = {
     "small-gicp": ("small-gicp", GROUND_ROBOT),
     "small-gicp vgicp": ("small-gicp", {**GROUND_ROBOT, "method": "vgicp"}),
     "genz-icp": ("genz-icp", GROUND_ROBOT),
+    # GenZ-ICP's own adaptive correspondence threshold instead of our fixed 0.1 m default.
+    "genz-icp adaptive": ("genz-icp", {**GROUND_ROBOT, "fixed_threshold": 0.0}),
 }
 #: preset -> frames (None: the preset's own count), full and --quick.
 PRESETS = {"experiment-1": (None, None), "experiment-2": (None, None), "long": (600, 150),

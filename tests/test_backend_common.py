@@ -138,5 +138,5 @@ def test_planar_backends_stay_on_the_floor(backend):
     # ... which scan matching alone does not quite do (measured 0.5 to 5 cm, 0.2 to 0.5 deg of tilt).
     assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(free, truth)) > 0.003
     # And x, y, yaw are still scan matched: the planar ATE is no worse than 1.5 x the free one
-    # (measured: lower for all but genz-icp, 0.011 -> 0.014 m).
+    # (measured: lower for every backend; genz-icp 0.012 -> 0.008 m).
     assert ate_rmse(planar, truth) < 1.5 * ate_rmse(free, truth) + 0.005

@@ -32,6 +32,27 @@ Console: GenZ's registration prints a status panel to standard output on every
 scan (only the full C++ pipeline can switch it off), so file descriptor 1 is
 pointed at /dev/null for the duration of each registration call.
 
+Correspondence threshold: a fixed ``fixed_threshold = 0.1`` m by default (sigma:
+correspondences up to 0.3 m, kernel 0.033 m), not GenZ's adaptive one. The adaptive
+threshold (``fixed_threshold = 0``) starts at ``initial_threshold`` (2 m) and learns
+from each registration's deviation from the prediction, counting only deviations
+above ``min_motion_th`` (translation plus 2 ``max_range`` sin(angle / 2)). With the
+wheel odometry as the prediction, the 10 Hz drive of ``long`` never deviates that
+much, so sigma stays at 2 m for the whole run (correspondences up to 6 m); stop-and-go, 4.5 m
+between scans, it settles near 0.45 m. Matched that loosely, the surfaces a scan sees
+for the first time pull it along the corridor: registered at its true pose against
+the previous scans, a scan without its people moved 1-2.4 cm forward with sigma
+0.3 m and under 1 cm with 0.1 m; against the whole static map the forward pull was
+gone. While
+they stand in the scans, the people hold it. A fixed 0.1 m measured lower ATE on
+every simulated sequence, with and without removal (12 seeds of ``experiment-1``:
+0.0138 -> 0.0127 m without removal, 0.0192 -> 0.0114 m with perfect removal;
+``long``: 0.040 -> 0.022 and 0.016 -> 0.014 m). Without odometry (``use_prior =
+false``, constant velocity) or on a fast vehicle, the prediction can be off by more
+than 0.3 m: use the adaptive threshold there. ``kiss-icp``, point to point, keeps
+its adaptive default: with a fixed 0.1 m its ATE rose on ``experiment-1`` (0.036 ->
+0.061 m) and it lost track on ``long`` with removal.
+
 Planar: ``planar = true`` keeps only the x, y and yaw of the registration's
 correction of the prediction (:func:`~._common.planar_pose`), before the threshold
 and the local map see the pose. The local map takes every scan by default
@@ -86,7 +107,7 @@ class GenZICPBackend:
                  planarity_threshold: float = 0.2, max_points_per_voxel: int = 1,
                  map_cleanup_radius: float = 30.0, max_range: float = 30.0, min_range: float = 0.3,
                  deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
-                 initial_threshold: float = 2.0, min_motion_th: float = 0.1,
+                 initial_threshold: float = 2.0, min_motion_th: float = 0.1, fixed_threshold: float = 0.1,
                  max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, planar: bool = False,
                  target_update_distance: float = 0.0, target_update_angle_deg: float = 0.0,
@@ -113,6 +134,7 @@ class GenZICPBackend:
         config.registration.max_num_threads = num_threads
         config.adaptive_threshold.initial_threshold = initial_threshold
         config.adaptive_threshold.min_motion_th = min_motion_th
+        config.adaptive_threshold.fixed_threshold = fixed_threshold if fixed_threshold > 0 else None
         self.config = config
         self._voxel_down_sample = voxel_down_sample
         self._preprocessor = get_preprocessor(config)
@@ -182,7 +204,8 @@ class GenZICPBackend:
 def dynfilter_providers():
     return [Provider(
         "backend", NAME, GenZICPBackend,
-        "GenZ-ICP: adaptive point-to-plane/point-to-point scan-to-map ICP (corridor-robust), odometry as prediction",
+        "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
+        "odometry as prediction",
         (Option("voxel_size", float, 0.3, "initial voxel size (adapted to desired_num_voxelized_points), m",
                 min=0.02),
          Option("desired_num_voxelized_points", int, 2000, "points per scan the adaptive voxel size aims at",
@@ -194,8 +217,12 @@ def dynfilter_providers():
          Option("max_range", float, 30.0, "points farther away are dropped, m", min=0.1),
          Option("min_range", float, 0.3, "points closer are dropped, m", min=0.0),
          Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
-         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
-         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the threshold, m", min=0.0),
+         Option("fixed_threshold", float, 0.1, "correspondence threshold sigma (matches up to 3 sigma), m; "
+                "0: GenZ's adaptive threshold (no odometry, fast vehicles)", min=0.0),
+         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m "
+                "(fixed_threshold = 0 only)", min=0.0),
+         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the adaptive threshold, m "
+                "(fixed_threshold = 0 only)", min=0.0),
          Option("max_num_iterations", int, 30,
                 "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)", min=1),
          Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
