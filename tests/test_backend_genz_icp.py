@@ -47,9 +47,9 @@ def test_simulated_corridor_trajectory():
 
 def test_removing_standing_people_lowers_the_ate_with_the_fixed_threshold():
     # experiment-1 (7 stops 4.5 m apart, four people standing), 4 seeds, people removed by the
-    # simulator's labels. GenZ's adaptive threshold (sigma near 0.3 m here) matched loosely enough
-    # that removing the people raised the ATE (measured 0.0138 -> 0.0192 m over 12 seeds); the
-    # default fixed 0.1 m does not (0.0127 -> 0.0114 m).
+    # simulator's labels. GenZ's adaptive threshold (sigma near 0.45 m here) matched so loosely
+    # that removing the people raised the ATE (measured 0.0138 -> 0.0192 m over 12 seeds); with the
+    # default fixed 0.1 m it falls (0.0127 -> 0.0114 m).
     errors = {}
     for seed in range(4):
         sensor = simulator("experiment-1", 7, seed=seed, render_images=False)

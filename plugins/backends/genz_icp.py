@@ -38,14 +38,14 @@ threshold (``fixed_threshold = 0``) starts at ``initial_threshold`` (2 m) and le
 from each registration's deviation from the prediction, counting only deviations
 above ``min_motion_th`` (translation plus 2 ``max_range`` sin(angle / 2)). With the
 wheel odometry as the prediction, the 10 Hz drive of ``long`` never deviates that
-much, so sigma stays at 2 m for the whole run (correspondences up to 6 m); stop-and-go, 4.5 m
-between scans, it settles near 0.45 m. Matched that loosely, the surfaces a scan sees
-for the first time pull it along the corridor: registered at its true pose against
-the previous scans, a scan without its people moved 1-2.4 cm forward with sigma
-0.3 m and under 1 cm with 0.1 m; against the whole static map the forward pull was
-gone. While
-they stand in the scans, the people hold it. A fixed 0.1 m measured lower ATE on
-every simulated sequence, with and without removal (12 seeds of ``experiment-1``:
+much, so sigma stays at 2 m for the whole run (correspondences up to 6 m);
+stop-and-go, 4.5 m between scans, it settles near 0.45 m. Matched that loosely, the
+surfaces a scan sees for the first time pull it along the corridor. Registered at
+its true pose against the previous scans of ``experiment-1``, a scan without its
+people moved forward by up to 2.4 cm with sigma 0.3 m and 3.2 cm with 0.6 m, but
+under 1 cm with 0.1 m; against the whole static map it did not move forward at all.
+While the people stand in the scans, they hold it. A fixed 0.1 m measured lower ATE
+on every simulated sequence, with and without removal (12 seeds of ``experiment-1``:
 0.0138 -> 0.0127 m without removal, 0.0192 -> 0.0114 m with perfect removal;
 ``long``: 0.040 -> 0.022 and 0.016 -> 0.014 m). Without odometry (``use_prior =
 false``, constant velocity) or on a fast vehicle, the prediction can be off by more
