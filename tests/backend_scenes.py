@@ -239,22 +239,28 @@ class SimFrame:
     instance_ids: np.ndarray | None
 
 
-@lru_cache(maxsize=2)
-def simulated_frames(preset: str = "continuous", frames: int = 30) -> list[SimFrame] | None:
+@lru_cache(maxsize=8)
+def simulated_frames(preset: str = "continuous", frames: int = 30, seed: int = 0) -> list[SimFrame] | None:
     """Frames of the ``simulated-corridor`` sensor (no images), cached for the session; None if unavailable."""
-    sensor = simulator(preset, frames, render_images=False)
+    sensor = simulator(preset, frames, seed=seed, render_images=False)
     if sensor is None:
         return None
     return [SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
             for f in sensor.frames()]
 
 
-def run_backend_on_sim(backend, frames: list[SimFrame]) -> list[np.ndarray]:
-    """Feed simulated frames (all points, point times, odometry delta) to a backend; returns its poses."""
+def run_backend_on_sim(backend, frames: list[SimFrame], without_people: bool = False) -> list[np.ndarray]:
+    """Feed simulated frames (all points, point times, odometry delta) to a backend; returns its poses.
+
+    ``without_people`` drops every point the simulator labels as a person (perfect removal)."""
     estimated = []
     for k, frame in enumerate(frames):
         prior = invert(frames[k - 1].odometry) @ frame.odometry if k else None
-        estimated.append(backend.register(frame.points, point_times=frame.point_times, motion_prior=prior))
+        points, times = frame.points, frame.point_times
+        if without_people:
+            kept = frame.instance_ids == 0
+            points, times = points[kept], (None if times is None else times[kept])
+        estimated.append(backend.register(points, point_times=times, motion_prior=prior))
     return estimated
 
 

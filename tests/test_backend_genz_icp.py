@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
-                            simulated_frames, simulator, skewed_sequence)
+                            simulated_frames, skewed_sequence)
 from dynfilter.geometry import invert, rotation_angle_deg
 from dynfilter.pointcloud import voxel_downsample_indices
 
@@ -52,23 +52,14 @@ def test_removing_standing_people_lowers_the_ate_with_the_fixed_threshold():
     # default fixed 0.1 m it falls (0.0127 -> 0.0114 m).
     errors = {}
     for seed in range(4):
-        sensor = simulator("experiment-1", 7, seed=seed, render_images=False)
-        if sensor is None:
+        frames = simulated_frames("experiment-1", 7, seed)
+        if frames is None:
             pytest.skip("simulated-corridor sensor not available")
-        frames = list(sensor.frames())
-        truth = [f.ground_truth.pose for f in frames]
+        truth = [f.pose for f in frames]
         for removed in (False, True):
             for threshold in (0.1, 0.0):
                 backend = make_backend("genz-icp", planar=True, fixed_threshold=threshold)
-                poses, previous = [], None
-                for frame in frames:
-                    kept = np.isfinite(frame.points).all(axis=1)
-                    if removed:
-                        kept &= frame.ground_truth.point_instance_ids == 0
-                    prior = None if previous is None else invert(previous.odometry) @ frame.odometry
-                    poses.append(backend.register(frame.points[kept], point_times=frame.point_times[kept],
-                                                  motion_prior=prior))
-                    previous = frame
+                poses = run_backend_on_sim(backend, frames, without_people=removed)
                 errors.setdefault((removed, threshold), []).append(ate_rmse(poses, truth))
     mean = {key: float(np.mean(values)) for key, values in errors.items()}
     assert mean[(True, 0.1)] < mean[(False, 0.1)]  # measured 0.0114 < 0.0135 m
