@@ -50,12 +50,26 @@ OUTPUT_OPTIONS = (
     Option("flush_every", int, 10, "rewrite map, trajectory and removed indices every N frames (0: only at the end)", min=0),
     Option("map_format", str, "ply", "file format of the map", choices=("ply", "pcd")),
     Option("evaluate", bool, True, "write metrics.json when the sensor has ground truth"),
+    Option("overview", bool, True, "draw overview.png (the map from above with the trajectories and the removed "
+           "points) in the output folder"),
 )
 RERUN_OPTIONS = (
     Option("enabled", bool, True, "log the run to recording.rrd in the output folder"),
     Option("spawn", bool, False, "also open the rerun viewer and stream to it live"),
+    Option("viewer_bind", str, "127.0.0.1", "address the spawned viewer listens on (0.0.0.0: every interface)"),
+    Option("viewer_port", int, 9876, "gRPC port of the spawned viewer", min=1, max=65535),
     Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
+    Option("map_voxel_size", float, 0.1, "thin the logged map (and true static map) to one point per voxel "
+           "of this size, m (0: every point)", min=0.0),
+    Option("scan_voxel_size", float, 0.05, "thin the logged kept points to one per voxel of this size, m "
+           "(0: every point; removed points are always all logged)", min=0.0),
     Option("images", bool, True, "log camera and depth images"),
+    Option("image_format", str, "jpeg", "how colour images are logged", choices=("jpeg", "raw")),
+    Option("jpeg_quality", int, 75, "JPEG quality of the logged colour images", min=1, max=100),
+    Option("depth", str, "png", "how depth images are logged: 16-bit PNG, raw float32, or not at all",
+           choices=("png", "raw", "off")),
+    Option("depth_stride", int, 2, "log every N-th depth pixel in each direction (1: full resolution)", min=1, max=16),
+    Option("depth_step_mm", int, 10, "depth resolution of the PNG depth images, mm", min=1, max=1000),
 )
 PIPELINE_OPTIONS = (
     Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),

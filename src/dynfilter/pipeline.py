@@ -337,8 +337,10 @@ class Pipeline:
     def _observers(self) -> list:
         from .evaluation import MetricsObserver
         from .outputs import OutputWriter
+        from .overview import OverviewObserver
 
         observers = [OutputWriter(self.output_dir, self.config.output)]
+        observers.append(OverviewObserver(self.output_dir, self.config.output))  # overview.png, gt.tum
         if self.config.output["evaluate"]:
             observers.append(MetricsObserver())
         if self.config.rerun["enabled"] or self.spawn:

@@ -1,0 +1,136 @@
+"""Observer leaving something to look at after every run, without a viewer.
+
+In the run folder, at the end of the run (also an interrupted one):
+
+``overview.png``
+    The map from above (grey), the estimated trajectory (green), the ground-truth
+    trajectory when the sensor knows it (black, dashed) and the removed points of every
+    frame in the map frame, coloured by ground-truth object where the sensor knows
+    which object a point belongs to (red otherwise). ``[output] overview = false``
+    switches it off.
+``gt.tum``
+    When the sensor has ground-truth poses: the true ``T_map_lidar`` of the same frames,
+    with the same timestamps as ``trajectory.tum``, so ``evo_ape tum gt.tum trajectory.tum``
+    gives the ATE RMSE that ``metrics.json`` holds (unaligned, both in the map frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .hookspecs import hookimpl
+from .outputs import atomic_path, write_trajectory
+
+__all__ = ["OverviewObserver", "OVERVIEW_FILE", "GT_TRAJECTORY_FILE", "draw_overview"]
+
+OVERVIEW_FILE = "overview.png"
+GT_TRAJECTORY_FILE = "gt.tum"
+
+#: Removed points kept for the picture (every frame's, thinned evenly once there are more).
+MAX_REMOVED_POINTS = 200_000
+#: Map points drawn (thinned evenly beyond).
+MAX_MAP_POINTS = 400_000
+OBJECT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+class OverviewObserver:
+    def __init__(self, output_dir: Path, options: dict):
+        self.output_dir = Path(output_dir)
+        self.draw = bool(options.get("overview", True))
+        self.timestamps: list[float] = []
+        self.positions: list[np.ndarray] = []
+        self.truth_timestamps: list[float] = []
+        self.truth_poses: list[np.ndarray] = []
+        self._removed: list[np.ndarray] = []  # map-frame points
+        self._removed_ids: list[np.ndarray] = []  # their ground-truth object ids (-1: not known)
+        self._removed_count = 0
+        self._keep_every = 1  # every k-th removed point is kept, k doubling as they pile up
+
+    @hookimpl
+    def dynfilter_frame_done(self, run, result) -> None:
+        frame, pose = result.frame, np.asarray(result.pose)
+        self.timestamps.append(float(frame.timestamp))
+        self.positions.append(pose[:3, 3].copy())
+        truth = frame.ground_truth
+        if truth is not None and truth.pose is not None:
+            self.truth_timestamps.append(float(frame.timestamp))
+            self.truth_poses.append(np.array(truth.pose, dtype=np.float64))
+        if self.draw:
+            self._add_removed(frame, result.removal.removed, pose)
+
+    def _add_removed(self, frame, removed: np.ndarray, pose: np.ndarray) -> None:
+        removed = removed[::self._keep_every]
+        if not len(removed):
+            return
+        points = frame.points[removed].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+        ids = np.full(len(removed), -1, dtype=np.int64)
+        truth = frame.ground_truth
+        if truth is not None and truth.point_instance_ids is not None:
+            ids = np.asarray(truth.point_instance_ids)[removed].astype(np.int64)
+        self._removed.append(points.astype(np.float32))
+        self._removed_ids.append(ids)
+        self._removed_count += len(points)
+        if self._removed_count > MAX_REMOVED_POINTS:  # halve what is kept, and keep half as many from now on
+            self._removed = [p[::2] for p in self._removed]
+            self._removed_ids = [i[::2] for i in self._removed_ids]
+            self._removed_count = sum(len(p) for p in self._removed)
+            self._keep_every *= 2
+
+    @hookimpl
+    def dynfilter_run_finished(self, run, summary, interrupted) -> None:
+        if self.truth_poses:
+            write_trajectory(self.output_dir / GT_TRAJECTORY_FILE, self.truth_timestamps, self.truth_poses)
+        if not self.draw or not self.positions:
+            return
+        removed = np.concatenate(self._removed) if self._removed else np.empty((0, 3), np.float32)
+        ids = np.concatenate(self._removed_ids) if self._removed_ids else np.empty(0, np.int64)
+        truth = np.array([pose[:3, 3] for pose in self.truth_poses]).reshape(-1, 3)
+        draw_overview(self.output_dir / OVERVIEW_FILE, np.asarray(run.current_map()), np.array(self.positions),
+                      truth, removed, ids, title=_title(summary))
+
+
+def _title(summary: dict) -> str:
+    sensor = summary.get("plugins", {}).get("sensor", {}).get("name", "")
+    return (f"{sensor}: {summary['frames']} frames, {summary['points_removed']} points removed"
+            f"{'' if summary.get('complete', True) else ' (interrupted)'}")
+
+
+def draw_overview(path: Path, map_points: np.ndarray, estimated: np.ndarray, truth: np.ndarray,
+                  removed: np.ndarray, removed_ids: np.ndarray, *, title: str = "") -> None:
+    """The top view (x right, y up, metres, equal axes) as a PNG at ``path``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(10, 7), dpi=120)
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    if len(map_points):
+        shown = map_points[:: max(1, len(map_points) // MAX_MAP_POINTS)]
+        axes.scatter(shown[:, 0], shown[:, 1], s=0.2, c="0.6", linewidths=0, rasterized=True, label="map")
+    if len(removed):
+        objects = removed_ids > 0  # a ground-truth dynamic object (STATIC_ID is 0; -1: not known)
+        if objects.any():
+            # One colour per object, cycling through tab10 without its green, red and grey (taken above).
+            colours = np.array(OBJECT_COLOURS)[removed_ids[objects] % len(OBJECT_COLOURS)]
+            axes.scatter(removed[objects, 0], removed[objects, 1], s=1.0, c=colours, linewidths=0,
+                         rasterized=True, label="removed, by true object")
+        others = ~objects
+        if others.any():
+            label = "removed, truly static" if (removed_ids[others] == 0).all() else "removed"
+            axes.scatter(removed[others, 0], removed[others, 1], s=1.0, c="tab:red", linewidths=0,
+                         rasterized=True, label=label)
+    if len(truth):
+        axes.plot(truth[:, 0], truth[:, 1], "--", color="black", linewidth=1.2, label="ground truth")
+    axes.plot(estimated[:, 0], estimated[:, 1], "-", color="tab:green", linewidth=1.6, label="estimated")
+    axes.plot(estimated[:1, 0], estimated[:1, 1], "o", color="tab:green", markersize=5)
+    axes.set_aspect("equal", adjustable="datalim")
+    axes.set_xlabel("x (m, map frame)")
+    axes.set_ylabel("y (m)")
+    axes.set_title(title, fontsize=10)
+    axes.legend(loc="best", fontsize=8, markerscale=6)
+    axes.grid(True, linewidth=0.3)
+    figure.tight_layout()
+    with atomic_path(Path(path)) as temporary:
+        figure.savefig(temporary, format="png")
