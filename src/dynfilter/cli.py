@@ -82,6 +82,9 @@ def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir
     if resume_dir is not None:
         summary = resume_run(resume_dir, max_frames=max_frames, progress=not no_progress)
     else:
+        if config is None and input_path is None:
+            raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH (a recording); "
+                            "to try dynfilter without either, run: dynfilter demo")
         if (config is None) == (input_path is None):
             raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH, not both or neither")
         source = config if config is not None else config_for_input(input_path)
@@ -162,16 +165,71 @@ def eval_(run_dir):
 
 @main.command()
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
-def view(run_dir):
-    """Open RUN_DIR's recording.rrd in the rerun viewer."""
+@click.option("--web", is_flag=True, help="Serve the web viewer even where a display is available.")
+@click.option("--bind", default="127.0.0.1", show_default=True,
+              help="Address the viewer listens on (0.0.0.0: every interface).")
+@click.option("--port", type=click.IntRange(1, 65535), default=9090, show_default=True,
+              help="HTTP port of the web viewer.")
+@click.option("--grpc-port", type=click.IntRange(1, 65535), default=9876, show_default=True,
+              help="Port of the viewer's gRPC server (the web viewer reads the recording from it).")
+def view(run_dir, web, bind, port, grpc_port):
+    """Open RUN_DIR's recording.rrd in the rerun viewer.
+
+    Without a display (DISPLAY and WAYLAND_DISPLAY unset) rerun's web viewer is served
+    on 127.0.0.1 instead and its URL printed: open it in a browser (through an SSH
+    tunnel from another machine: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 HOST).
+    """
     import subprocess
 
     from .outputs import RECORDING_FILE
+    from .viewer import has_display, viewer_command, web_viewer_command, web_viewer_url
 
     recording = Path(run_dir) / RECORDING_FILE
     if not recording.is_file():
         raise UserError(f"no {RECORDING_FILE} in {run_dir} (was the run made with [rerun] enabled = false?)")
-    raise SystemExit(subprocess.call([sys.executable, "-m", "rerun", str(recording)]))
+    if has_display() and not web:
+        raise SystemExit(subprocess.call(viewer_command(recording, bind=bind, port=grpc_port)))
+    if not web:
+        click.echo("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", err=True)
+    click.echo(f"open {web_viewer_url(bind, port, grpc_port)} in a browser (Ctrl-C stops the viewer)")
+    try:
+        code = subprocess.call(web_viewer_command(recording, bind=bind, web_port=port, grpc_port=grpc_port),
+                               stdin=subprocess.DEVNULL)
+    except KeyboardInterrupt:
+        code = 0
+    raise SystemExit(code)
+
+
+@main.command()
+@_set_option
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
+@click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
+@click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--print-config", is_flag=True, help="Print the demo's pipeline.toml and exit (a start for your own).")
+def demo(overrides, max_frames, output_dir, spawn, no_progress, print_config):
+    """Run the built-in demo: people in the simulated corridor, removed before ICP (no downloads).
+
+    Writes the usual outputs (map, trajectory, removed points, recording.rrd) and
+    overview.png, gt.tum and metrics.json into the output folder.
+    """
+    from importlib import resources
+
+    from .evaluation import format_metrics
+    from .pipeline import run_pipeline
+
+    demo_config = resources.files("dynfilter").joinpath("demo.toml")
+    if print_config:
+        click.echo(demo_config.read_text(encoding="utf-8"), nl=False)
+        return
+    with resources.as_file(demo_config) as config_path:
+        summary = run_pipeline(config_path, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
+                               progress=not no_progress, spawn=spawn or None)
+    _print_run(summary)
+    if "metrics" in summary:
+        click.echo(format_metrics(summary["metrics"]))
+    click.echo(f"look at it: {Path(summary['output_dir']) / 'overview.png'}, "
+               f"or dynfilter view {summary['output_dir']}")
 
 
 @main.command()

@@ -75,7 +75,9 @@ def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registratio
     world = rrb.Spatial3DView(
         name="3D: map, scan (kept / removed), tracks, trajectory", origin=WORLD,
         contents=[f"+ {WORLD}/**", *excluded],
-        overrides={path: _from_start_to_cursor() for path in ALWAYS_SHOWN})
+        overrides={**{path: _from_start_to_cursor() for path in ALWAYS_SHOWN},
+                   # the true static map is there to compare with, not to look through: one click shows it
+                   GT_STATIC_MAP: rrb.EntityBehavior(visible=False)})
     images = []
     for name in cameras:
         images.append(rrb.Spatial2DView(name=f"{name}: detections, rejected, removed points",
@@ -93,4 +95,5 @@ def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registratio
     right.append(rrb.Horizontal(*plots))
     layout = rrb.Horizontal(world, rrb.Vertical(*right, row_shares=[3, 2] if images else None),
                             column_shares=[3, 2])
-    return rrb.Blueprint(layout, rrb.SelectionPanel(state="collapsed"), auto_views=False)
+    return rrb.Blueprint(layout, rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(timeline="frame"),
+                         auto_views=False)

@@ -100,6 +100,7 @@ class RerunLogger:
         self._previous_truth: np.ndarray | None = None
         self._static_cameras: dict[str, np.ndarray] = {}  # camera -> T_camera_lidar logged as static
         self._blueprint_sent = False
+        self._shown_tracks: set[str] = set()
 
     def _log(self, path: str, entity, static: bool = False) -> None:
         self.rr.log(path, entity, static=static, recording=self.recording)
@@ -241,8 +242,12 @@ class RerunLogger:
         for key, path in (("tracks", paths.TRACKS), ("moving_clusters", paths.MOVING)):
             items = [t for t in extra.get(key) or [] if isinstance(t, dict) and "centroid" in t]
             if not items:
-                self._log(path, rr.Clear(recursive=True))
+                if path in self._shown_tracks:  # last frame's boxes are gone now
+                    self._log(path, rr.Clear(recursive=False))
+                    self._log(f"{path}/velocity", rr.Clear(recursive=False))
+                    self._shown_tracks.discard(path)
                 continue
+            self._shown_tracks.add(path)
             centres = np.array([t["centroid"] for t in items], dtype=np.float32).reshape(-1, 3)
             sizes = np.array([t.get("extent", (0.5, 0.5, 1.8)) for t in items], dtype=np.float32).reshape(-1, 3)
             velocity = np.array([t.get("velocity", (0, 0, 0)) for t in items], dtype=np.float32).reshape(-1, 3)
