@@ -103,7 +103,13 @@ def draw_overview(path: Path, map_points: np.ndarray, estimated: np.ndarray, tru
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(10, 7), dpi=120)
+    shown_xy = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, 3)[:, :2]
+                               for a in (map_points, estimated, truth, removed)])
+    shown_xy = shown_xy[np.isfinite(shown_xy).all(axis=1)]
+    span = np.ptp(shown_xy, axis=0) if len(shown_xy) else np.ones(2)
+    # The figure takes the map's shape (a corridor is long and thin), within sensible bounds.
+    height = float(np.clip(9.0 * (span[1] + 1.0) / (span[0] + 1.0) + 1.5, 3.5, 10.0))
+    figure = Figure(figsize=(10, height), dpi=120)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
     if len(map_points):

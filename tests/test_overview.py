@@ -1,0 +1,75 @@
+"""overview.png and gt.tum after a run, checked with software we did not write (evo, matplotlib)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dynfilter.outputs import METRICS_FILE, TRAJECTORY_FILE, read_trajectory
+from dynfilter.overview import GT_TRAJECTORY_FILE, OVERVIEW_FILE
+from dynfilter.pipeline import run_pipeline
+
+CORRIDOR = {"sensor": {"name": "simulated-corridor", "preset": "experiment-2"}, "detector": {"name": "ground-truth"},
+            "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "simple-icp"},
+            "rerun": {"enabled": False}}
+
+
+def evo_ape_rmse(folder: Path) -> float:
+    """``evo_ape tum gt.tum trajectory.tum`` run in the run folder, as a user would; its RMSE."""
+    evo_ape = shutil.which("evo_ape")
+    assert evo_ape, "evo is not installed (pip install evo; it is in the test extra)"
+    printed = subprocess.run([evo_ape, "tum", GT_TRAJECTORY_FILE, TRAJECTORY_FILE], cwd=folder, capture_output=True,
+                             text=True, check=True, timeout=300).stdout
+    return float(re.search(r"^\s*rmse\s+([\d.eE+-]+)", printed, re.M).group(1))
+
+
+@pytest.fixture(scope="module")
+def corridor_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("corridor")
+    run_pipeline(CORRIDOR, output_dir=folder, max_frames=12)
+    return folder
+
+
+def test_evo_ape_on_gt_tum_gives_the_ate_in_metrics(corridor_run):
+    ate = json.loads((corridor_run / METRICS_FILE).read_text())["trajectory"]["ate_rmse_m"]
+    assert ate > 0.001  # a real error, not two copies of one trajectory
+    assert evo_ape_rmse(corridor_run) == pytest.approx(ate, rel=1e-4, abs=1e-6)
+
+
+def test_gt_tum_has_the_trajectory_timestamps(corridor_run):
+    times, _ = read_trajectory(corridor_run / TRAJECTORY_FILE)
+    gt_times, gt_poses = read_trajectory(corridor_run / GT_TRAJECTORY_FILE)
+    assert len(times) == len(gt_poses) >= 5 and np.array_equal(times, gt_times)
+
+
+def test_overview_shows_map_trajectory_and_removed_points_in_colour(corridor_run):
+    from matplotlib.image import imread
+
+    image = imread(corridor_run / OVERVIEW_FILE)[..., :3]
+    assert image.shape[0] > 300 and image.shape[1] > 1000
+    # red-dominant pixels: removed points that are truly static, or colour per true object (tab colours)
+    saturated = (image.max(axis=2) - image.min(axis=2)) > 0.3
+    assert saturated.mean() > 0.001
+    grey = (np.abs(image - 0.6).max(axis=2) < 0.05)  # the map's points
+    assert grey.mean() > 0.005
+
+
+def test_overview_can_be_switched_off_and_gt_tum_stays(tmp_path):
+    config = {**CORRIDOR, "output": {"overview": False}}
+    run_pipeline(config, output_dir=tmp_path, max_frames=3)
+    assert not (tmp_path / OVERVIEW_FILE).exists()
+    assert (tmp_path / GT_TRAJECTORY_FILE).is_file()
+
+
+def test_no_gt_tum_without_ground_truth(tmp_path, shared_dir):
+    config = {"sensor": {"name": "kitti", "path": str(shared_dir / "data" / "kitti_raw_traffic"), "images": False},
+              "rerun": {"enabled": False}}
+    run_pipeline(config, output_dir=tmp_path, max_frames=2)
+    assert (tmp_path / OVERVIEW_FILE).is_file()
+    assert not (tmp_path / GT_TRAJECTORY_FILE).exists()
