@@ -339,8 +339,7 @@ class Pipeline:
         from .outputs import OutputWriter
         from .overview import OverviewObserver
 
-        observers = [OutputWriter(self.output_dir, self.config.output)]
-        observers.append(OverviewObserver(self.output_dir, self.config.output))  # overview.png, gt.tum
+        observers = [OutputWriter(self.output_dir, self.config.output), OverviewObserver(self.output_dir, self.config.output)]
         if self.config.output["evaluate"]:
             observers.append(MetricsObserver())
         if self.config.rerun["enabled"] or self.spawn:
