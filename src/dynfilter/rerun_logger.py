@@ -194,31 +194,31 @@ class RerunLogger:
 
     def _log_camera_geometry(self, base: str, view) -> None:
         """Extrinsics on ``<camera>``, the pinholes of the image and of the (subsampled)
-        depth image on its children: static, once per camera; again (on the timeline) only
-        if a camera's calibration changes."""
+        depth image on its children: static, once per camera, and again only if a camera's
+        calibration changes (static data shadows the timeline in rerun: the newest holds)."""
         rr = self.rr
         intrinsics = view.intrinsics
-        calibration = (np.array(view.T_camera_lidar), intrinsics)
+        with_depth = view.depth is not None and self._depth_on
+        calibration = (np.array(view.T_camera_lidar), intrinsics, with_depth)
         logged = self._static_cameras.get(view.name)
-        if logged is not None and np.array_equal(logged[0], calibration[0]) and logged[1] == intrinsics:
+        if logged is not None and np.array_equal(logged[0], calibration[0]) and logged[1:] == calibration[1:]:
             return
-        static = logged is None
         T_lidar_camera = invert(view.T_camera_lidar)
         self._log(base, rr.Transform3D(translation=T_lidar_camera[:3, 3], mat3x3=T_lidar_camera[:3, :3]),
-                  static=static)
+                  static=True)
         self._log(f"{base}/image", rr.Pinhole(image_from_camera=intrinsics.matrix,
                                               resolution=[intrinsics.width, intrinsics.height],
                                               camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5),
-                  static=static)
-        if view.depth is not None and self._depth_on:
+                  static=True)
+        if with_depth:
             stride = self.options["depth_stride"]
             depth_from_image = np.diag([1.0 / stride, 1.0 / stride, 1.0])
             height, width = np.asarray(view.depth)[::stride, ::stride].shape
             # Depth pixel j is image pixel stride * j, in the same pixel convention as the image's.
             self._log(f"{base}/depth", rr.Pinhole(image_from_camera=depth_from_image @ intrinsics.matrix,
                                                   resolution=[width, height], camera_xyz=rr.ViewCoordinates.RDF,
-                                                  image_plane_distance=0.5), static=static)
-        self._static_cameras.setdefault(view.name, calibration)
+                                                  image_plane_distance=0.5), static=True)
+        self._static_cameras[view.name] = calibration
 
     def _log_depth(self, base: str, view) -> None:
         rr = self.rr
