@@ -6,8 +6,9 @@
 
 Each case is a real ``dynfilter run`` (the same engine, rerun on, its default options
 unless the case sets some); the rerun logger's ``dynfilter_frame_done`` is timed per
-frame. "flat" compares the median of the last 200 frames with that of frames 100-300
-(the acceptance: within 20 %). Results go to ``bench_results/rerun.json`` (merged by label).
+frame, in wall time and in the CPU time of the calling thread (robust to a busy machine;
+rerun writes the file in its own thread). "late/early" is the CPU median of the last 200
+frames over that of frames 100-300 (the acceptance: within 20 %). Results go to ``bench_results/rerun.json`` (merged by label).
 """
 
 from __future__ import annotations
@@ -49,10 +50,11 @@ class _TimedPipeline(Pipeline):
     """A pipeline whose rerun logger's per-frame hook is timed (the observer's own cost)."""
 
     logger_ms: list[float]
+    logger_cpu_ms: list[float]
 
     def _observers(self):
         observers = super()._observers()
-        self.logger_ms = []
+        self.logger_ms, self.logger_cpu_ms = [], []
         for observer in observers:
             if type(observer).__name__ == "RerunLogger":
                 observer.dynfilter_frame_done = self._timed(observer.dynfilter_frame_done)
@@ -61,9 +63,11 @@ class _TimedPipeline(Pipeline):
     def _timed(self, hook):
         @functools.wraps(hook)  # keeps pluggy's hookimpl marker
         def timed(*args, **kwargs):
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.thread_time()
             hook(*args, **kwargs)
             self.logger_ms.append((time.perf_counter() - start) * 1000.0)
+            # CPU time of this thread: what the logger costs, whatever else the machine runs
+            self.logger_cpu_ms.append((time.thread_time() - cpu_start) * 1000.0)
         return timed
 
 
@@ -74,13 +78,15 @@ def run_case(name: str, rerun_options: dict) -> dict:
         pipeline = _TimedPipeline(validate_config(raw), Path(scratch) / name, max_frames=frames)
         summary = pipeline.run()
         size = (Path(scratch) / name / RECORDING_FILE).stat().st_size
-    ms = np.asarray(pipeline.logger_ms)
+    ms, cpu = np.asarray(pipeline.logger_ms), np.asarray(pipeline.logger_cpu_ms)
     row = {"frames": summary["frames"], "mb_per_frame": round(size / 1e6 / summary["frames"], 4),
            "recording_mb": round(size / 1e6, 2), "logger_ms_median": round(float(np.median(ms)), 2),
-           "logger_ms_p95": round(float(np.percentile(ms, 95)), 2)}
-    if len(ms) >= 600:
-        early, late = float(np.median(ms[100:300])), float(np.median(ms[-200:]))
-        row.update(logger_ms_frames_100_300=round(early, 2), logger_ms_last_200=round(late, 2),
+           "logger_ms_p95": round(float(np.percentile(ms, 95)), 2),
+           "logger_cpu_ms_median": round(float(np.median(cpu)), 2),
+           "logger_cpu_ms_p95": round(float(np.percentile(cpu, 95)), 2), "load_average_1min": os.getloadavg()[0]}
+    if len(cpu) >= 600:
+        early, late = float(np.median(cpu[100:300])), float(np.median(cpu[-200:]))
+        row.update(logger_cpu_ms_frames_100_300=round(early, 2), logger_cpu_ms_last_200=round(late, 2),
                    late_over_early=round(late / early, 3))
     return row
 
@@ -97,10 +103,12 @@ def main() -> None:
         key, _, value = text.partition("=")
         options[key] = json.loads(value) if value[:1] in "0123456789tf[{-" else value
     rows = {name: run_case(name, options) for name in args.cases}
-    print(f"{'case':<11}{'frames':>7}{'MB/frame':>10}{'rrd MB':>9}{'ms median':>11}{'ms p95':>8}{'late/early':>12}")
+    print(f"{'case':<11}{'frames':>7}{'MB/frame':>10}{'rrd MB':>9}{'cpu ms med':>11}{'cpu p95':>8}"
+          f"{'wall med':>9}{'late/early':>12}")
     for name, row in rows.items():
         print(f"{name:<11}{row['frames']:>7}{row['mb_per_frame']:>10.3f}{row['recording_mb']:>9.1f}"
-              f"{row['logger_ms_median']:>11.2f}{row['logger_ms_p95']:>8.2f}{row.get('late_over_early', ''):>12}")
+              f"{row['logger_cpu_ms_median']:>11.2f}{row['logger_cpu_ms_p95']:>8.2f}{row['logger_ms_median']:>9.2f}"
+              f"{row.get('late_over_early', ''):>12}")
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     results.setdefault(args.label, {}).update(rows)
     if options:

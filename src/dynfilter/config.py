@@ -59,6 +59,9 @@ RERUN_OPTIONS = (
     Option("viewer_bind", str, "127.0.0.1", "address the spawned viewer listens on (0.0.0.0: every interface)"),
     Option("viewer_port", int, 9876, "gRPC port of the spawned viewer", min=1, max=65535),
     Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
+    Option("map_mode", str, "delta", "log the map's new voxels only (delta: the recording holds the mapped area "
+           "once) or the whole map each time (full: shows points the backend dropped as gone)",
+           choices=("delta", "full")),
     Option("map_voxel_size", float, 0.1, "thin the logged map (and true static map) to one point per voxel "
            "of this size, m (0: every point)", min=0.0),
     Option("scan_voxel_size", float, 0.05, "thin the logged kept points to one per voxel of this size, m "

@@ -4,7 +4,9 @@ One place names every entity the logger writes, so the blueprint, the logger, th
 docs (``docs/viewing.md``) and the tests agree. The 3D view is the map frame, z up.
 
     world                                   view coordinates (static)
-    world/map                               the backend's map, every ``map_every`` frames
+    world/map                               the backend's map, every ``map_every`` frames: its new
+                                            voxels (``map_mode = "delta"``, shown from the start up
+                                            to the cursor) or all of it (``"full"``)
     world/trajectory                        the estimated trajectory: one segment per frame,
                                             shown from the start up to the time cursor
     world/ground_truth/trajectory           the true trajectory, the same way (when known)
@@ -67,7 +69,8 @@ def _from_start_to_cursor() -> rrb.VisibleTimeRanges:
         "frame", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()))
 
 
-def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registration: bool = False) -> rrb.Blueprint:
+def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registration: bool = False,
+                    map_delta: bool = True) -> rrb.Blueprint:
     """The layout for debugging removal: a large 3D view on the left; on the right each
     camera's image (boxes, rejected boxes, projected removed points) and depth, over the
     per-stage timings and the points removed per frame."""
@@ -75,7 +78,7 @@ def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registratio
     world = rrb.Spatial3DView(
         name="3D: map, scan (kept / removed), tracks, trajectory", origin=WORLD,
         contents=[f"+ {WORLD}/**", *excluded],
-        overrides={**{path: _from_start_to_cursor() for path in ALWAYS_SHOWN},
+        overrides={**{path: _from_start_to_cursor() for path in ALWAYS_SHOWN + ((MAP,) if map_delta else ())},
                    # the true static map is there to compare with, not to look through: one click shows it
                    GT_STATIC_MAP: rrb.EntityBehavior(visible=False)})
     images = []

@@ -6,7 +6,7 @@ what does not change is logged once as static (view coordinates, each camera's
 extrinsics and intrinsics, the true static map); the trajectory is one segment per
 frame (the layout shows every segment up to the cursor), never the whole path again;
 images are JPEG, depth a 16-bit PNG in ``depth_step_mm`` steps; the map is logged every
-``map_every`` frames, voxel-thinned to ``map_voxel_size``.
+``map_every`` frames, voxel-thinned to ``map_voxel_size``, only its new voxels (``map_mode``).
 
 ``recording.rrd`` is written in the run folder; with ``spawn`` a viewer listening on
 127.0.0.1 (``viewer_bind``) opens and gets the recording live, or the run warns and goes on.
@@ -77,6 +77,13 @@ def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
+def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One int64 per voxel on a fixed grid (21 bits per axis: +-1,048,576 voxels from the origin)."""
+    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64) + (1 << 20)
+    cells = np.clip(cells, 0, (1 << 21) - 1)
+    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+
+
 class RerunLogger:
     def __init__(self, output_dir: Path, options: dict, *, spawn: bool = False):
         import rerun as rr
@@ -101,6 +108,7 @@ class RerunLogger:
         self._static_cameras: dict[str, np.ndarray] = {}  # camera -> T_camera_lidar logged as static
         self._blueprint_sent = False
         self._shown_tracks: set[str] = set()
+        self._logged_voxels = np.empty(0, dtype=np.int64)  # map voxels already in the recording (delta mode)
 
     def _log(self, path: str, entity, static: bool = False) -> None:
         self.rr.log(path, entity, static=static, recording=self.recording)
@@ -153,7 +161,8 @@ class RerunLogger:
         depth = [view.name for view in result.frame.cameras if view.depth is not None and self._depth_on]
         if not self.options["images"]:
             cameras, depth = [], []
-        blueprint = debug_blueprint(cameras, depth, registration=bool(_registration_diagnostics(result)))
+        blueprint = debug_blueprint(cameras, depth, registration=bool(_registration_diagnostics(result)),
+                                    map_delta=self.options["map_mode"] == "delta" and self.options["map_voxel_size"] > 0)
         self.rr.send_blueprint(blueprint, recording=self.recording)
         self._blueprint_sent = True
 
@@ -287,6 +296,13 @@ class RerunLogger:
 
     def _log_map(self, run) -> None:
         points = voxel_thin(np.asarray(run.current_map()), self.options["map_voxel_size"])
+        if self.options["map_mode"] == "delta" and self.options["map_voxel_size"] > 0:
+            # Only voxels not logged before: the layout shows every delta up to the cursor, so the
+            # recording holds the mapped area once, however often it is logged.
+            keys = _voxel_keys(points, self.options["map_voxel_size"])
+            new = ~np.isin(keys, self._logged_voxels)
+            points = points[new]
+            self._logged_voxels = np.union1d(self._logged_voxels, keys[new])
         self._log(paths.MAP, self.rr.Points3D(points, colors=MAP_COLOUR, radii=0.02))
 
     @hookimpl
