@@ -177,3 +177,19 @@ def test_spawn_without_a_usable_viewer_warns_and_the_run_completes(tmp_path, dis
     assert completed.returncode == 0, completed.stderr
     assert "--spawn:" in completed.stderr and "the run goes on" in completed.stderr
     assert (out / METRICS_FILE).is_file() and (out / RECORDING_FILE).is_file()
+
+
+def test_the_map_is_logged_as_its_new_voxels_only(tmp_path):
+    grown = {"map": np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]], np.float32)}
+    run = RunContext(tmp_path, {}, {}, current_map=lambda: grown["map"])
+    logger = RerunLogger(tmp_path, _options(map_every=1, map_voxel_size=0.5))
+    logger.dynfilter_run_started(run=run)
+    logger._log_map(run)
+    # the same voxels again (one point moved within its voxel) and two new ones
+    grown["map"] = np.array([[0.1, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0], [4.0, 1, 0]], np.float32)
+    logger._log_map(run)
+    logger.recording.flush()
+    chunks = chunks_of(read_chunks(tmp_path / RECORDING_FILE, "-vvv"), "/world/map", "Points3D:positions")
+    rows = [line for c in chunks for line in c.text.splitlines() if "│ row_" in line]
+    vertices = [len(re.findall(r"\[-?[\d.e+-]+, -?[\d.e+-]+, -?[\d.e+-]+\]", row)) for row in rows]
+    assert vertices == [3, 2]
