@@ -104,14 +104,24 @@ def _print_run(summary: dict) -> None:
 @main.command()
 @click.option("--kind", type=click.Choice(["sensor", "detector", "removal", "backend"]), help="Only this kind.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@click.option("--markdown", is_flag=True, help="A Markdown options reference (as in the README).")
-def plugins(kind, as_json, markdown):
+@click.option("--distribution", help="Only the providers of this distribution (dynfilter: the built-in ones).")
+@click.option("--markdown", is_flag=True, help="A Markdown options reference (docs/options.md is this output).")
+@click.option("--write", "write_path", type=click.Path(path_type=Path, dir_okay=False),
+              help="With --markdown: write the reference, under its generated-file header, to this file.")
+def plugins(kind, distribution, as_json, markdown, write_path):
     """List every provider: kind, name, distribution, version, description and options."""
     from .plugins import load_registry
 
-    entries = [e for e in load_registry().all() if kind is None or e.kind == kind]
+    entries = [e for e in load_registry().all()
+               if (kind is None or e.kind == kind) and (distribution is None or e.distribution == distribution)]
+    if write_path is not None and not markdown:
+        raise UserError("--write PATH: only with --markdown (it writes the options reference)")
     if markdown:
-        click.echo(_markdown_reference(entries))
+        reference = _markdown_reference(entries)
+        if write_path is None:
+            click.echo(reference)
+        else:
+            write_path.write_text(OPTIONS_REFERENCE_HEADER + reference + "\n", encoding="utf-8")
         return
     if as_json:
         click.echo(json.dumps([{
@@ -130,6 +140,13 @@ def _plain(value):
     return str(value) if isinstance(value, Path) else value
 
 
+#: What ``--write`` puts above the reference: docs/options.md is this header plus ``--markdown``'s output.
+OPTIONS_REFERENCE_HEADER = (
+    "# Options reference\n\n"
+    "<!-- Generated: `dynfilter plugins --markdown --distribution dynfilter --write docs/options.md`. "
+    "Do not edit; tests/test_docs.py fails when this file is stale. -->\n\n")
+
+
 def _markdown_reference(entries) -> str:
     from .config import CORE_TABLES, removal_stage_tables
 
@@ -143,9 +160,10 @@ def _markdown_reference(entries) -> str:
 
     lines = []
     for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in removal_stage_tables().items())]:
-        lines += [f"#### `[{name}]`", "", *table(options), ""]
+        lines += [f"## `[{name}]`", "", *table(options), ""]
     for e in entries:
-        lines += [f"#### {e.kind} `{e.name}` ({e.distribution} {e.version})", "", e.provider.description + ".", ""]
+        # The distribution without its version: a release must not make the committed reference stale.
+        lines += [f"## {e.kind} `{e.name}` ({e.distribution})", "", e.provider.description + ".", ""]
         if e.provider.options:
             lines += [*table(e.provider.options), ""]
     return "\n".join(lines)
