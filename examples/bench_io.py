@@ -6,8 +6,8 @@ reads them) and per-run scalars, never per-frame or per-pose arrays. Such arrays
 (trajectories for a plot, say) are taken out by key with :func:`split_arrays` and
 either dropped or written beside the JSON as a compressed ``.npz`` of float32.
 
-The JSON is laid out one leaf object or list a line (a row of a table reads as one
-line), so a summary of a hundred rows is a few hundred lines, and a re-run changes
+The JSON is laid out one row a line (an object of scalars, or of scalars and small
+objects and lists of scalars), so a summary of a hundred rows is a few hundred lines, and a re-run changes
 the lines whose figures changed. A list longer than :data:`MAX_LIST_ITEMS` is
 refused, naming where it is: that is a per-frame dump creeping back in.
 """
@@ -50,6 +50,20 @@ def split_arrays(summary, keys: set[str] | frozenset[str]) -> tuple[object, dict
     return walk(summary, ""), arrays
 
 
+def join_arrays(summary, arrays: dict[str, np.ndarray]):
+    """The inverse of :func:`split_arrays`: ``summary`` with each array put back (as a list) at its path.
+
+    ``join_arrays(read_summary(p), read_arrays(p))`` gives a benchmark's plot what it drew from.
+    """
+    for name, array in arrays.items():
+        *parents, last = name.split("/")
+        node = summary
+        for part in parents:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        node[last] = array.tolist()
+    return summary
+
+
 def check_summary(node, path: str = "") -> None:
     """Raise ``ValueError`` naming the first list longer than :data:`MAX_LIST_ITEMS` in ``node``."""
     if isinstance(node, dict):
@@ -80,10 +94,19 @@ def _plain(value):
     return value
 
 
+def _is_scalar(node) -> bool:
+    return not isinstance(node, (dict, list)) or not node
+
+
 def _is_leaf(node) -> bool:
-    """A container of scalars only: it goes on one line."""
-    items = node.values() if isinstance(node, dict) else node
-    return all(not isinstance(item, (dict, list)) or not item for item in items)
+    """What goes on one line: a list of scalars, or an object (a row) of scalars and such lists or objects.
+
+    A list of objects is a table: one object a line.
+    """
+    if isinstance(node, list):
+        return all(_is_scalar(item) for item in node)
+    return all(_is_scalar(value) or (isinstance(value, list) and _is_leaf(value))
+               or (isinstance(value, dict) and all(_is_scalar(v) for v in value.values())) for value in node.values())
 
 
 def compact_json(node, indent: int = 0) -> str:
