@@ -16,7 +16,6 @@ Run: ``python examples/bench_detector.py [--out bench_results/detector.json]``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -27,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_real_data  # noqa: E402  (beside this script)
+from bench_io import write_summary  # noqa: E402  (the one way results are written)
 
 from dynfilter.image_detection import image_frame, load_image  # noqa: E402
 from dynfilter.types import Frame  # noqa: E402
@@ -120,8 +120,7 @@ def main(argv=None) -> int:
         print()
         eval_real_data.print_results(quality)
         results["quality"] = quality
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2, default=float))
+    write_summary(args.out, results)
     print(f"\nwritten: {args.out}")
     return 0
 

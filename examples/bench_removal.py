@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -31,6 +32,9 @@ import numpy as np
 
 from dynfilter.evaluation import RemovalCounts
 from dynfilter.config import build_provider as build
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_io import write_summary  # noqa: E402  (beside this script: the one way results are written)
 
 STRATEGIES = ("frustum", "rgbd-cluster-nn")
 OFFSETS_MS = (0.0, 50.0, 100.0)
@@ -205,10 +209,9 @@ def main() -> None:
                       f"(CPU {t['cpu_ms_median']:.2f} / {t['cpu_ms_p95']:.2f} ms; "
                       f"{t['detections_per_frame']:.1f} detections/frame, {t['points_per_scan']:.0f} points)")
         timing = {"experiment-2": timing, "walkers": timing_walkers}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     report = {"rows": rows, "timing": timing, "detector": args.detector, "quick": args.quick,
               "load_average": os.getloadavg(), "cpu_count": os.cpu_count()}
-    args.out.write_text(json.dumps(report, indent=2))
+    write_summary(args.out, report)
     plot(rows, args.out.with_suffix(".png"))
     print(f"\nwrote {args.out} and {args.out.with_suffix('.png')}")
 

@@ -23,7 +23,7 @@ to stdout, JSON (``--out``) and a PNG plot beside it.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +38,9 @@ from dynfilter.removal.lidar_clusters import clear_cache, fit_ground_plane
 from dynfilter.removal.moving_objects import MOVING_OPTIONS, MovingObjectFilter
 from dynfilter.removal.tracking import TRACKING_OPTIONS, DetectionSeededTracker
 from dynfilter.types import STATIC_ID
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_io import write_summary  # noqa: E402  (beside this script: the one way results are written)
 
 VARIANTS = ("camera", "camera+tracking", "camera+moving", "camera+tracking+moving")
 MAP_VOXEL = 0.1
@@ -217,8 +220,7 @@ def main() -> None:
               flush=True)
     print()
     print_table(runs)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"runs": runs}, indent=2))
+    write_summary(args.out, {"runs": runs})
     plot(runs, args.out.with_suffix(".png"))
     print(f"\nwrote {args.out} and {args.out.with_suffix('.png')}")
 

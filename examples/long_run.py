@@ -35,9 +35,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -51,6 +51,9 @@ from dynfilter.config import validate_config
 from dynfilter.pipeline import Pipeline
 from dynfilter.plugins import Registry, plugin_manager
 from dynfilter.types import STATIC_ID, RemovalResult
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_io import write_summary  # noqa: E402  (beside this script: the one way results are written)
 
 RESULTS = Path(__file__).resolve().parents[1] / "bench_results"
 
@@ -116,9 +119,7 @@ class MemorySampler:
         report = {**self.meta, "status": status, "frames": self.frames, "flagged_frames": self.flagged,
                   "elapsed_s": time.perf_counter() - self.start, "peak_rss_mb": peak_rss_mb(),
                   **flatness(self.samples, self.flat_after), **extra, "samples": self.samples}
-        temporary = self.path.with_suffix(".json.part")
-        temporary.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(temporary, self.path)
+        write_summary(self.path, report)  # through a temporary file: a killed run leaves a whole report
         return report
 
 
@@ -329,7 +330,7 @@ def run_loopback(seconds: float, output_dir: Path, report_path: Path, *, loss: f
              "sender_error": None if sender.error is None else repr(sender.error),
              "complete": summary["complete"]}
     report = {**report, **extra}
-    Path(report_path).write_text(json.dumps(report, indent=1) + "\n")
+    write_summary(report_path, report)
     plot(report_path)
     return report
 

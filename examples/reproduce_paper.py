@@ -11,7 +11,7 @@ saves a PNG per experiment with the three maps and trajectories seen from above.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,9 @@ import numpy as np
 from dynfilter.config import build_provider
 from dynfilter.outputs import read_map, read_trajectory
 from dynfilter.pipeline import run_pipeline
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_io import write_summary  # noqa: E402  (beside this script: the one way results are written)
 
 #: Mean map error (m) in the paper: odometry, ICP without removal, ICP with removal.
 PAPER = {
@@ -118,9 +121,8 @@ def main() -> None:
                   f"{r['map_outlier_fraction']:>8.3f}{r['ate_rmse_m']:>8.3f}{recall:>16}{static:>13}"
                   f"{r['ms_per_frame']:>10.1f}")
         print(f"plot: {args.out / f'{preset}.png'}")
-    (args.out / "paper_tables.json").write_text(json.dumps({"paper": PAPER, "ours": results,
-                                                           "detector": args.detector,
-                                                           "removal": args.removal}, indent=2))
+    write_summary(args.out / "paper_tables.json",
+                  {"paper": PAPER, "ours": results, "detector": args.detector, "removal": args.removal})
     print(f"\nJSON: {args.out / 'paper_tables.json'}")
 
 
