@@ -20,9 +20,9 @@ __all__ = ["Projection", "project_points", "depth_to_points", "in_view_mask"]
 class Projection:
     """LiDAR points projected into one camera.
 
-    ``uv`` N x 2 float32 pixel-edge coordinates (x right, y down; pixel c spans [c, c+1), as boxes do), ``depth`` N float32
-    metres along the optical axis, ``in_image`` N bool: in front of the camera
-    and inside the image bounds. ``pixels`` N x 2 int32 (column, row), valid where
+    ``uv`` N x 2 float32 pixel-edge coordinates (x right, y down; pixel c spans
+    [c, c+1), as boxes do), ``depth`` N float32 metres along the optical axis,
+    ``in_image`` N bool: in front of the camera and inside the image bounds. ``pixels`` N x 2 int32 (column, row), valid where
     ``in_image``.
     """
 
