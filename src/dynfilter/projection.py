@@ -22,8 +22,8 @@ class Projection:
 
     ``uv`` N x 2 float32 pixel-edge coordinates (x right, y down; pixel c spans
     [c, c+1), as boxes do), ``depth`` N float32 metres along the optical axis,
-    ``in_image`` N bool: in front of the camera and inside the image bounds. ``pixels`` N x 2 int32 (column, row), valid where
-    ``in_image``.
+    ``in_image`` N bool: in front of the camera and inside the image bounds.
+    ``pixels`` N x 2 int32 (column, row), valid where ``in_image``.
     """
 
     uv: np.ndarray
