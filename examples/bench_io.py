@@ -71,8 +71,10 @@ def check_summary(node, path: str = "") -> None:
             check_summary(value, f"{path}/{key}" if path else str(key))
     elif isinstance(node, (list, tuple)):
         if len(node) > MAX_LIST_ITEMS:
-            raise ValueError(f"{path or 'the summary'}: a list of {len(node)} items (at most {MAX_LIST_ITEMS} in "
-                             f"a summary); take per-frame arrays out with bench_io.split_arrays")
+            raise ValueError(
+                f"{path or 'the summary'}: a list of {len(node)} items (at most {MAX_LIST_ITEMS} in "
+                f"a summary); take per-frame arrays out with bench_io.split_arrays"
+            )
         for index, value in enumerate(node):
             check_summary(value, f"{path}/{index}" if path else str(index))
 
@@ -105,8 +107,12 @@ def _is_leaf(node) -> bool:
     """
     if isinstance(node, list):
         return all(_is_scalar(item) for item in node)
-    return all(_is_scalar(value) or (isinstance(value, list) and _is_leaf(value))
-               or (isinstance(value, dict) and all(_is_scalar(v) for v in value.values())) for value in node.values())
+    return all(
+        _is_scalar(value)
+        or (isinstance(value, list) and _is_leaf(value))
+        or (isinstance(value, dict) and all(_is_scalar(v) for v in value.values()))
+        for value in node.values()
+    )
 
 
 def compact_json(node, indent: int = 0) -> str:
@@ -115,8 +121,10 @@ def compact_json(node, indent: int = 0) -> str:
         return json.dumps(node, ensure_ascii=False)
     inner = " " * (indent + 1)
     if isinstance(node, dict):
-        parts = [f"{inner}{json.dumps(key, ensure_ascii=False)}: {compact_json(value, indent + 1)}"
-                 for key, value in node.items()]
+        parts = [
+            f"{inner}{json.dumps(key, ensure_ascii=False)}: {compact_json(value, indent + 1)}"
+            for key, value in node.items()
+        ]
         return "{\n" + ",\n".join(parts) + "\n" + " " * indent + "}"
     parts = [f"{inner}{compact_json(value, indent + 1)}" for value in node]
     return "[\n" + ",\n".join(parts) + "\n" + " " * indent + "]"
@@ -142,9 +150,11 @@ def write_summary(path: str | Path, summary: dict, *, arrays: dict[str, np.ndarr
     text = compact_json(summary) + "\n"
     _replace(path, lambda temporary: temporary.write_text(text, encoding="utf-8"))
     if arrays:
+
         def save(temporary: Path) -> None:
             with temporary.open("wb") as stream:
                 np.savez_compressed(stream, **{name: np.asarray(a, dtype=np.float32) for name, a in arrays.items()})
+
         _replace(path.with_suffix(".npz"), save)
     return path
 

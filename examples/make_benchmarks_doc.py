@@ -28,10 +28,20 @@ EXPERIMENTS = (("1: four standing", "experiment-1"), ("2: one walking", "experim
 METHODS = (("odometry only", "odometry"), ("ICP without removal", "icp"), ("ICP with removal", "icp+removal"))
 
 #: The removal table's rows (preset, cameras, camera offset in ms) and columns (strategy, label).
-REMOVAL_ROWS = (("experiment-1", 1, 0), ("experiment-2", 1, 100), ("experiment-2", 4, 100),
-                ("walkers", 1, 100), ("walkers", 4, 0), ("walkers", 4, 100))
-REMOVAL_COLUMNS = (("frustum", "`frustum`"), ("frustum +grow", "`frustum` + grow"),
-                   ("rgbd-cluster-nn", "`rgbd-cluster-nn`"), ("rgbd-cluster-nn +grow", "`rgbd-cluster-nn` + grow"))
+REMOVAL_ROWS = (
+    ("experiment-1", 1, 0),
+    ("experiment-2", 1, 100),
+    ("experiment-2", 4, 100),
+    ("walkers", 1, 100),
+    ("walkers", 4, 0),
+    ("walkers", 4, 100),
+)
+REMOVAL_COLUMNS = (
+    ("frustum", "`frustum`"),
+    ("frustum +grow", "`frustum` + grow"),
+    ("rgbd-cluster-nn", "`rgbd-cluster-nn`"),
+    ("rgbd-cluster-nn +grow", "`rgbd-cluster-nn` + grow"),
+)
 
 #: The backend table's files, in the order of its rows.
 BACKEND_FILES = ("backends_experiments.json", "backends_long.json", "backends_l_corridor.json")
@@ -51,23 +61,35 @@ def _row(*cells: str) -> str:
 
 def headline_table(paper: dict) -> str:
     """The README's one short table: the paper's map error and ours, and the people removed in view."""
-    rows = ["| experiment | method | map error m, paper | map error m, ours | person recall in view |",
-            "|---|---|---|---|---|"]
+    rows = [
+        "| experiment | method | map error m, paper | map error m, ours | person recall in view |",
+        "|---|---|---|---|---|",
+    ]
     for experiment, key in EXPERIMENTS:
         for method, method_key in METHODS:
             ours = paper["ours"][key][method_key]
             error = f"{ours['map_error_m']:.3f}"
             recall = "-" if method_key != "icp+removal" else f"{ours['recall_in_view']:.3f}"
-            rows.append(_row(experiment, method, f"{paper['paper'][key][method_key]:.3f}",
-                             f"**{error}**" if method_key == "icp+removal" else error, recall))
+            rows.append(
+                _row(
+                    experiment,
+                    method,
+                    f"{paper['paper'][key][method_key]:.3f}",
+                    f"**{error}**" if method_key == "icp+removal" else error,
+                    recall,
+                )
+            )
             experiment = ""
     return "\n".join(rows)
 
 
 def paper_table(paper: dict) -> str:
     """The paper's Tables 1 and 2 beside ours (``reproduce_paper.py``)."""
-    rows = ["| experiment | method | paper | ours | map points > 0.2 m | ATE m | person recall in view "
-            "| static kept in view |", "|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| experiment | method | paper | ours | map points > 0.2 m | ATE m | person recall in view "
+        "| static kept in view |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for experiment, key in EXPERIMENTS:
         for method, method_key in METHODS:
             ours = paper["ours"][key][method_key]
@@ -77,8 +99,18 @@ def paper_table(paper: dict) -> str:
                 recall, static = f"{ours['recall_in_view']:.3f}", f"{ours['static_preservation_in_view']:.4f}"
             else:
                 recall = static = "-"
-            rows.append(_row(experiment, method, f"{paper['paper'][key][method_key]:.3f}", error,
-                             f"{ours['map_outlier_fraction']:.3f}", f"{ours['ate_rmse_m']:.3f}", recall, static))
+            rows.append(
+                _row(
+                    experiment,
+                    method,
+                    f"{paper['paper'][key][method_key]:.3f}",
+                    error,
+                    f"{ours['map_outlier_fraction']:.3f}",
+                    f"{ours['ate_rmse_m']:.3f}",
+                    recall,
+                    static,
+                )
+            )
             experiment = ""
     return "\n".join(rows)
 
@@ -86,14 +118,18 @@ def paper_table(paper: dict) -> str:
 def removal_table(removal: dict) -> str:
     """In-view recall / in-view static kept / recall over all points, per strategy (``bench_removal.py``)."""
     by_key = {(r["preset"], r["cameras"], r["offset_ms"], r["strategy"]): r for r in removal["rows"]}
-    rows = ["| preset | cameras | offset ms | " + " | ".join(label for _, label in REMOVAL_COLUMNS) + " |",
-            "|---|---|---|" + "---|" * len(REMOVAL_COLUMNS)]
+    rows = [
+        "| preset | cameras | offset ms | " + " | ".join(label for _, label in REMOVAL_COLUMNS) + " |",
+        "|---|---|---|" + "---|" * len(REMOVAL_COLUMNS),
+    ]
     for preset, cameras, offset in REMOVAL_ROWS:
         cells = []
         for strategy, _ in REMOVAL_COLUMNS:
             row = by_key[(preset, cameras, float(offset), strategy)]
-            cells.append(f"{_fraction(row['recall_in_view'])} / {_fraction(row['static_preservation_in_view'], 4)} / "
-                         f"{_fraction(row['recall_all'])}")
+            cells.append(
+                f"{_fraction(row['recall_in_view'])} / {_fraction(row['static_preservation_in_view'], 4)} / "
+                f"{_fraction(row['recall_all'])}"
+            )
         rows.append(f"| {preset} | {cameras} | {offset} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -102,15 +138,43 @@ def tracking_paragraph(tracking: dict) -> str:
     """People outside the camera's view: ``walkers``, one camera, camera only against tracking + moving."""
     run = next(r for r in tracking["runs"] if r["preset"] == "walkers" and r["cameras"] == 1)
     camera, both = run["variants"]["camera"], run["variants"]["camera+tracking+moving"]
-    return (f"**People outside the camera's view** (`bench_tracking.py`, `{run['preset']}`, one forward\n"
-            f"camera, `{run['strategy']}`): camera only recall {camera['recall']:.3f} "
-            f"({camera['recall_out_of_view']:.3f} out of view); with\n"
-            f"`[removal.tracking]` and `[removal.moving]` {both['recall']:.3f} "
-            f"({both['recall_out_of_view']:.3f} out of view), static kept\n"
-            f"{both['static_preservation']:.4f}, person points passed to SLAM "
-            f"−{100 * both['scan_people_reduction']:.0f} %, person voxels in the map "
-            f"−{100 * both['map_people_reduction']:.1f} %, {both['ms_per_frame_median']:.1f} ms\n"
-            f"per frame for both stages.")
+    return (
+        f"**People outside the camera's view** (`bench_tracking.py`, `{run['preset']}`, one forward\n"
+        f"camera, `{run['strategy']}`): camera only recall {camera['recall']:.3f} "
+        f"({camera['recall_out_of_view']:.3f} out of view); with\n"
+        f"`[removal.tracking]` and `[removal.moving]` {both['recall']:.3f} "
+        f"({both['recall_out_of_view']:.3f} out of view), static kept\n"
+        f"{both['static_preservation']:.4f}, person points passed to SLAM "
+        f"−{100 * both['scan_people_reduction']:.0f} %, person voxels in the map "
+        f"−{100 * both['map_people_reduction']:.1f} %, {both['ms_per_frame_median']:.1f} ms\n"
+        f"per frame for both stages."
+    )
+
+
+def pipeline_sentences(pipeline: dict) -> tuple[str, str]:
+    """End to end (``bench_pipeline.py``): the backend alone against the whole pipeline, and the map stage."""
+    runs = pipeline["results"]
+    alone, sequential = runs["backend only"], runs["full, sequential"]
+    overlapped, rerun = runs["full, overlapped, 1+1 threads"], runs["full + rerun"]
+    stage = sequential["stages_ms"]
+    speed = (
+        f"backend alone {alone['wall_ms_per_frame']:.1f} ms per frame; the whole pipeline "
+        f"{sequential['wall_ms_per_frame']:.1f} ms sequential ({sequential['frames_per_s']:.1f} Hz) and\n"
+        f"**{overlapped['wall_ms_per_frame']:.1f} ms overlapped with one thread each for the detector and the "
+        f"backend ({overlapped['frames_per_s']:.1f} Hz,\n"
+        f"{pipeline['ratio_full_overlapped_1_1']:.2f}× the backend alone)**. In the sequential run, detection "
+        f"takes {stage['detect']['median']:.1f} ms median\n"
+        f"(p95 {stage['detect']['p95']:.1f}), removal {stage['remove']['median']:.1f} "
+        f"({stage['remove']['p95']:.1f}) and registration {stage['register']['median']:.1f} "
+        f"({stage['register']['p95']:.1f})."
+    )
+    map_stage = (
+        f"fetched for the outputs, every `flush_every` frames) has a median of "
+        f"{sequential['stages_ms']['map']['median']:.0f} ms. With rerun\n"
+        f"logging the map every 10 frames, its p95 is {rerun['stages_ms']['map']['p95']:.1f} ms, and the "
+        f"observers (files and\nrerun) take {rerun['stages_ms']['observe']['median']:.1f} ms (median)."
+    )
+    return speed, map_stage
 
 
 def _backend_cell(none: float, removal: float, perfect: float | None) -> str:
@@ -126,38 +190,86 @@ def backends_table(results: list[dict]) -> str:
             for backend in dict.fromkeys(r["backend"] for r in data["summary"]):
                 none, removal = summary[(backend, "none")], summary[(backend, "out-of-view")]
                 perfect = summary.get((backend, "perfect"))
-                ate = _backend_cell(none["ate_rmse_m_mean"], removal["ate_rmse_m_mean"],
-                                    None if perfect is None else perfect["ate_rmse_m_mean"])
-                error = _backend_cell(none["map_error_m_mean"], removal["map_error_m_mean"],
-                                      None if perfect is None else perfect["map_error_m_mean"])
-                rows.append(f"| {preset} ({data['frames']} × {data['seeds']}) | {backend} | {ate} | {error} | "
-                            f"{removal['ms_per_frame_median']:.0f} |")
+                ate = _backend_cell(
+                    none["ate_rmse_m_mean"],
+                    removal["ate_rmse_m_mean"],
+                    None if perfect is None else perfect["ate_rmse_m_mean"],
+                )
+                error = _backend_cell(
+                    none["map_error_m_mean"],
+                    removal["map_error_m_mean"],
+                    None if perfect is None else perfect["map_error_m_mean"],
+                )
+                rows.append(
+                    f"| {preset} ({data['frames']} × {data['seeds']}) | {backend} | {ate} | {error} | "
+                    f"{removal['ms_per_frame_median']:.0f} |"
+                )
     return "\n".join(rows)
+
+
+def backend_speed_list(results: list[dict]) -> str:
+    """The range of each default backend's ms per frame (``register``, with removal) over the presets."""
+
+    def ms(backend: str, stop_and_go: bool | None = None) -> str:
+        values = [
+            round(row["ms_per_frame_median"])
+            for result in results
+            for preset, data in result["presets"].items()
+            if stop_and_go is None or preset.startswith("experiment") == stop_and_go
+            for row in data["summary"]
+            if row["backend"] == backend and row["mode"] == "out-of-view"
+        ]
+        return f"{min(values)}–{max(values)}"
+
+    return (
+        f"  - `kiss-icp`: {ms('kiss-icp')};\n"
+        f"  - `genz-icp`: {ms('genz-icp')};\n"
+        f"  - `simple-icp` (point to plane): {ms('simple-icp')};\n"
+        f"  - `open3d`: {ms('open3d')};\n"
+        f"  - `small-gicp` GICP: {ms('small-gicp', stop_and_go=False)} at 10 Hz, where its target (KD-tree and "
+        f"covariances) is\n    rebuilt only when the local map takes a scan, and "
+        f"{ms('small-gicp', stop_and_go=True)} stop-and-go, where every\n"
+        f"    scan is taken. Its VGICP takes {ms('small-gicp vgicp')}, but is far less accurate here."
+    )
 
 
 def long_runs_list(simulated: dict, loopback: dict) -> str:
     """The 10,000-frame simulated run and the live VLP-16 over loopback (``long_run.py``)."""
-    skipped = "no frame skipped" if simulated["skipped_frames"] == 0 else f"{simulated['skipped_frames']} frames skipped"
+    skipped = (
+        "no frame skipped" if simulated["skipped_frames"] == 0 else f"{simulated['skipped_frames']} frames skipped"
+    )
     lost = "none lost" if loopback["skipped_frames"] == 0 else f"{loopback['skipped_frames']} lost"
     end = "clean end" if loopback["status"] == "complete" else f"ended {loopback['status']}"
-    return (f"- {simulated['frames']:,} simulated frames with `{simulated['backend']}`: peak RSS "
-            f"{simulated['peak_rss_mb']:.0f} MB, flat after frame {simulated['rss_flat_after']:,}\n"
-            f"  ({simulated['rss_slope_mb_per_1000_frames']:+.1f} MB per 1,000 frames), {skipped}, "
-            f"{simulated['elapsed_s']:,.0f} s;\n"
-            f"- a live VLP-16 over loopback with {100 * loopback['loss']:.0f} % packet loss and a "
-            f"{loopback['pause_s']:.0f} s silence: {loopback['frames']} scans, {loopback['flagged_frames']}\n"
-            f"  flagged, {lost}, {end}.")
+    return (
+        f"- {simulated['frames']:,} simulated frames with `{simulated['backend']}`: peak RSS "
+        f"{simulated['peak_rss_mb']:.0f} MB, flat after frame {simulated['rss_flat_after']:,}\n"
+        f"  ({simulated['rss_slope_mb_per_1000_frames']:+.1f} MB per 1,000 frames), {skipped}, "
+        f"{simulated['elapsed_s']:,.0f} s;\n"
+        f"- a live VLP-16 over loopback with {100 * loopback['loss']:.0f} % packet loss and a "
+        f"{loopback['pause_s']:.0f} s silence: {loopback['frames']} scans, {loopback['flagged_frames']}\n"
+        f"  flagged, {lost}, {end}."
+    )
 
 
 def render(results_dir: Path = RESULTS) -> str:
     """The whole of ``docs/benchmarks.md``: the prose below with its tables filled in from ``results_dir``."""
+    backends = [read_summary(results_dir / name) for name in BACKEND_FILES]
     tables = {
         "paper_table": paper_table(read_summary(results_dir / "paper" / "paper_tables.json")),
         "removal_table": removal_table(read_summary(results_dir / "removal.json")),
         "tracking": tracking_paragraph(read_summary(results_dir / "tracking.json")),
-        "backends_table": backends_table([read_summary(results_dir / name) for name in BACKEND_FILES]),
-        "long_runs": long_runs_list(read_summary(results_dir / "long_run_simulated.json"),
-                                    read_summary(results_dir / "long_run_loopback.json")),
+        **dict(
+            zip(
+                ("pipeline", "pipeline_map"),
+                pipeline_sentences(read_summary(results_dir / "pipeline.json")),
+                strict=True,
+            )
+        ),
+        "backends_table": backends_table(backends),
+        "backend_speed": backend_speed_list(backends),
+        "long_runs": long_runs_list(
+            read_summary(results_dir / "long_run_simulated.json"), read_summary(results_dir / "long_run_loopback.json")
+        ),
     }
     text = TEMPLATE
     for name, table in tables.items():
@@ -235,17 +347,12 @@ tiles), 0.815 (2×1). Detector: 16.4 ms median per 416×416 image with one threa
 
 **End to end** (`bench_pipeline.py`, `walkers` frames in memory: VLP-16 + one 640×480
 RGB-D image; YOLOX-Nano, `rgbd-cluster-nn`, `kiss-icp`; medians, p95 in the JSON):
-backend alone 25.8 ms per frame; the whole pipeline 42.5 ms sequential (23.5 Hz) and
-**33.0 ms overlapped with one thread each for the detector and the backend (30.3 Hz,
-1.28× the backend alone)**. In the sequential run, detection takes 12.8 ms median
-(p95 16.0), removal 6.4 (8.7) and registration 18.4 (32.9). A run just before on the
+{{pipeline}} A run just before on the
 same machine measured 28.6 / 48.0 / 33.7 ms (1.18×); one on the previous machine
 23.0 / 40.2 / 28.7 ms (1.25×). Earlier runs, before
 `kiss-icp`'s local map was keyframed, measured 31.4 / 51.6 / 39.9 ms. On two cores,
 set `[detector] intra_op_threads = 1` with `[pipeline] overlap = true`. The `map` stage (the map
-fetched for the outputs, every `flush_every` frames) has a median of 0 ms. With rerun
-logging the map every 10 frames, its p95 is 3.2 ms, and the observers (files and
-rerun) take 8.3 ms (median).
+{{pipeline_map}}
 
 **Backends** (`bench_backends.py`; JSON and plots in `bench_results/backends_experiments`,
 `backends_long`, `backends_l_corridor`). Every scan-matching backend runs with
@@ -327,13 +434,7 @@ What the table says:
   were closed as well, 77 loop edges (81 with perfect removal), most within 1 cm but
   up to 4.5 cm off along the corridor, took that ATE to 0.88 m (0.37).
 - **Speed** (ms per frame of `register`, with removal):
-  - `kiss-icp`: 17–32;
-  - `genz-icp`: 19–25;
-  - `simple-icp` (point to plane): 11–28;
-  - `open3d`: 42–51;
-  - `small-gicp` GICP: 25–26 at 10 Hz, where its target (KD-tree and covariances) is
-    rebuilt only when the local map takes a scan, and 37–38 stop-and-go, where every
-    scan is taken. Its VGICP takes 16–22, but is far less accurate here.
+{{backend_speed}}
 
 **Long runs** (`long_run.py`):
 {{long_runs}}

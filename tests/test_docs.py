@@ -28,8 +28,7 @@ import make_benchmarks_doc  # noqa: E402
 
 #: Pages that index.md links to and that are written on other branches of the same renovation;
 #: a link to one of them may dangle until they are merged (then this set can go).
-WRITTEN_ELSEWHERE = {"backends.md", "detectors.md", "reliability.md", "viewing.md", "speed.md",
-                     "benchmarks-heldout.md"}
+WRITTEN_ELSEWHERE = {"backends.md", "detectors.md", "reliability.md", "viewing.md", "speed.md", "benchmarks-heldout.md"}
 
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 
@@ -54,7 +53,8 @@ def test_options_reference_is_the_generated_one():
     assert result.exit_code == 0, result.output
     committed = (DOCS / "options.md").read_text(encoding="utf-8")
     assert committed == OPTIONS_REFERENCE_HEADER + result.output, (
-        "docs/options.md is stale: run dynfilter plugins --markdown --distribution dynfilter --write docs/options.md")
+        "docs/options.md is stale: run dynfilter plugins --markdown --distribution dynfilter --write docs/options.md"
+    )
 
 
 def test_write_puts_the_header_above_the_reference(tmp_path):
@@ -73,13 +73,15 @@ def test_write_puts_the_header_above_the_reference(tmp_path):
 def test_benchmarks_page_is_generated_from_bench_results():
     committed = (DOCS / "benchmarks.md").read_text(encoding="utf-8")
     assert committed == make_benchmarks_doc.render(), (
-        "docs/benchmarks.md is stale: run python examples/make_benchmarks_doc.py")
+        "docs/benchmarks.md is stale: run python examples/make_benchmarks_doc.py"
+    )
 
 
 def test_readme_headline_table_is_generated_from_the_paper_run():
     table = make_benchmarks_doc.headline_table(bench_io.read_summary(REPO / "bench_results/paper/paper_tables.json"))
     assert table in (REPO / "README.md").read_text(encoding="utf-8"), (
-        "README.md's headline table differs from make_benchmarks_doc.headline_table(): paste its output")
+        "README.md's headline table differs from make_benchmarks_doc.headline_table(): paste its output"
+    )
 
 
 def test_readme_is_short_and_keeps_the_ci_test_command():
@@ -138,4 +140,4 @@ def test_compact_backend_results_still_hold_the_plotted_trajectories():
     # the odometry run's x-y ATE, recomputed from the kept trajectory, is the figure the summary holds
     odometry = next(r for r in seed0["runs"] if r["backend"] == "odometry" and r["mode"] == "none")
     error = np.linalg.norm(np.array(odometry["xy"]) - truth, axis=1)
-    assert np.sqrt(np.mean(error ** 2)) == pytest.approx(odometry["trajectory"]["ate_xy_rmse_m"], rel=1e-3)
+    assert np.sqrt(np.mean(error**2)) == pytest.approx(odometry["trajectory"]["ate_xy_rmse_m"], rel=1e-3)
