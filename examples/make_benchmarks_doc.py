@@ -59,27 +59,27 @@ def _row(*cells: str) -> str:
     return "|" + "|".join(f" {cell} " if cell else " " for cell in cells) + "|"
 
 
+def _paper_cells(paper: dict):
+    """Per row of the paper's tables: the first cells (experiment shown once, method, the paper's map error,
+    ours in bold with removal), our figures and whether it is the removal row."""
+    for experiment, key in EXPERIMENTS:
+        for method, method_key in METHODS:
+            ours = paper["ours"][key][method_key]
+            removal = method_key == "icp+removal"
+            error = f"{ours['map_error_m']:.3f}"
+            first = [experiment, method, f"{paper['paper'][key][method_key]:.3f}", f"**{error}**" if removal else error]
+            yield first, ours, removal
+            experiment = ""
+
+
 def headline_table(paper: dict) -> str:
     """The README's one short table: the paper's map error and ours, and the people removed in view."""
     rows = [
         "| experiment | method | map error m, paper | map error m, ours | person recall in view |",
         "|---|---|---|---|---|",
     ]
-    for experiment, key in EXPERIMENTS:
-        for method, method_key in METHODS:
-            ours = paper["ours"][key][method_key]
-            error = f"{ours['map_error_m']:.3f}"
-            recall = "-" if method_key != "icp+removal" else f"{ours['recall_in_view']:.3f}"
-            rows.append(
-                _row(
-                    experiment,
-                    method,
-                    f"{paper['paper'][key][method_key]:.3f}",
-                    f"**{error}**" if method_key == "icp+removal" else error,
-                    recall,
-                )
-            )
-            experiment = ""
+    for first, ours, removal in _paper_cells(paper):
+        rows.append(_row(*first, f"{ours['recall_in_view']:.3f}" if removal else "-"))
     return "\n".join(rows)
 
 
@@ -90,28 +90,10 @@ def paper_table(paper: dict) -> str:
         "| static kept in view |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for experiment, key in EXPERIMENTS:
-        for method, method_key in METHODS:
-            ours = paper["ours"][key][method_key]
-            error = f"{ours['map_error_m']:.3f}"
-            if method_key == "icp+removal":
-                error = f"**{error}**"
-                recall, static = f"{ours['recall_in_view']:.3f}", f"{ours['static_preservation_in_view']:.4f}"
-            else:
-                recall = static = "-"
-            rows.append(
-                _row(
-                    experiment,
-                    method,
-                    f"{paper['paper'][key][method_key]:.3f}",
-                    error,
-                    f"{ours['map_outlier_fraction']:.3f}",
-                    f"{ours['ate_rmse_m']:.3f}",
-                    recall,
-                    static,
-                )
-            )
-            experiment = ""
+    for first, ours, removal in _paper_cells(paper):
+        recall = f"{ours['recall_in_view']:.3f}" if removal else "-"
+        static = f"{ours['static_preservation_in_view']:.4f}" if removal else "-"
+        rows.append(_row(*first, f"{ours['map_outlier_fraction']:.3f}", f"{ours['ate_rmse_m']:.3f}", recall, static))
     return "\n".join(rows)
 
 
