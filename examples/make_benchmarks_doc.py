@@ -215,6 +215,74 @@ def backend_speed_list(results: list[dict]) -> str:
     )
 
 
+#: The backends in their default configuration, in the order the prose names them.
+DEFAULT_BACKENDS = ("simple-icp", "kiss-icp", "open3d", "small-gicp", "genz-icp")
+
+
+def _summary_rows(result: dict, preset: str) -> dict:
+    return {(r["backend"], r["mode"]): r for r in result["presets"][preset]["summary"]}
+
+
+def _change(rows: dict, backend: str, mode: str, key: str = "ate_rmse_m_mean") -> float:
+    """Percent change of ``key`` from no removal to ``mode``."""
+    return 100.0 * (rows[(backend, mode)][key] / rows[(backend, "none")][key] - 1.0)
+
+
+def _percent(value: float) -> str:
+    return f"{value:.0f} %".replace("-", "−")
+
+
+def _names(backends: list[str]) -> str:
+    quoted = [f"`{b}`" for b in backends]
+    return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " and " + quoted[-1]
+
+
+def long_map_fall(long: dict) -> str:
+    """The range of the map error's fall with removal over every scan-matching backend on ``long``."""
+    rows = _summary_rows(long, "long")
+    falls = [
+        -_change(rows, b, "out-of-view", "map_error_m_mean")
+        for b, mode in rows
+        if mode == "out-of-view" and b != "odometry"
+    ]
+    return f"{min(falls):.0f}–{max(falls):.0f} %"
+
+
+def long_trajectory_bullet(long: dict, seeds: dict) -> str:
+    """Removal's effect on the ATE on ``long``: one seed of every default backend, then three seeds."""
+    one, three = _summary_rows(long, "long"), _summary_rows(seeds, "long")
+    n = seeds["presets"]["long"]["seeds"]
+    changes = [f"`{b}` {_percent(_change(one, b, 'out-of-view'))}" for b in DEFAULT_BACKENDS]
+    falls = [f"{-_change(three, b, 'out-of-view'):.0f} %" for b in DEFAULT_BACKENDS]
+    wins = {b: three[(b, "out-of-view")]["ate_lower_than_none_in"] for b in DEFAULT_BACKENDS}
+    every = [b for b in DEFAULT_BACKENDS if wins[b] == n]
+    some = [b for b in DEFAULT_BACKENDS if wins[b] < n]
+    counts = sorted({wins[b] for b in some})
+    kiss_perfect = f"{-_change(one, 'kiss-icp', 'perfect'):.0f} %"
+    simple_perfect = "raises" if _change(one, "simple-icp", "perfect") > 0 else "lowers"
+    return (
+        "- **The trajectory on `long`** (three standing people, three walkers). Removal lowers\n"
+        f"  the ATE of every backend in its default configuration: {changes[0]},\n"
+        f"  {', '.join(changes[1:-1])}, {changes[-1]}. Perfect\n"
+        f"  removal lowers `kiss-icp`'s by {kiss_perfect}. Over {n} seeds (`--seeds-long {n}`, the default\n"
+        f"  backends only; `bench_results/backends_long_seeds3`) the means fall by {', '.join(falls[:2])},\n"
+        f"  {', '.join(falls[2:-1])} and {falls[-1]}. {_names(every)} fall in every seed,\n"
+        f"  {_names(some)} in {' or '.join(str(c) for c in counts)} of {n}. Perfect removal {simple_perfect} "
+        "`simple-icp`'s ATE,\n"
+        "  so for it the walkers removed are worth about as much as the standing people lost\n"
+        f"  (who are landmarks); it lowers `kiss-icp`'s by {kiss_perfect}, so the people that the\n"
+        "  out-of-view removal misses still cost `kiss-icp`."
+    )
+
+
+def experiment_1_changes(experiments: dict) -> str:
+    """Removal's effect on each default backend's mean ATE on ``experiment-1``."""
+    rows = _summary_rows(experiments, "experiment-1")
+    changes = [f"`{b}` {_percent(_change(rows, b, 'out-of-view'))}" for b in DEFAULT_BACKENDS]
+    before, after = (rows[("genz-icp", mode)]["ate_rmse_m_mean"] for mode in ("none", "out-of-view"))
+    return f"{', '.join(changes[:3])},\n    {', '.join(changes[3:])} ({before:.4f} → {after:.4f} m)"
+
+
 def long_runs_list(simulated: dict, loopback: dict) -> str:
     """The 10,000-frame simulated run and the live VLP-16 over loopback (``long_run.py``)."""
     skipped = (
@@ -249,6 +317,9 @@ def render(results_dir: Path = RESULTS) -> str:
         ),
         "backends_table": backends_table(backends),
         "backend_speed": backend_speed_list(backends),
+        "long_map_fall": long_map_fall(backends[1]),
+        "long_trajectory": long_trajectory_bullet(backends[1], read_summary(results_dir / "backends_long_seeds3.json")),
+        "experiment_1_changes": experiment_1_changes(backends[0]),
         "long_runs": long_runs_list(
             read_summary(results_dir / "long_run_simulated.json"), read_summary(results_dir / "long_run_loopback.json")
         ),
@@ -356,23 +427,13 @@ the JSON and the printed table.
 What the table says:
 - **The map.** Removal lowers the map error of every backend on every sequence, in
   every seed of the experiments. The one exception is point-to-point `simple-icp` on
-  `l-corridor`, which loses track. On `long` the fall is 43–78 %. That is the paper's
+  `l-corridor`, which loses track. On `long` the fall is {{long_map_fall}}. That is the paper's
   result, and more: the people beside and behind the robot are removed too.
-- **The trajectory on `long`** (three standing people, three walkers). Removal lowers
-  the ATE of every backend in its default configuration: `simple-icp` −4 %,
-  `kiss-icp` −6 %, `open3d` −19 %, `small-gicp` −51 %, `genz-icp` −20 %. Perfect
-  removal lowers `kiss-icp`'s by 62 %. Over 3 seeds (`--seeds-long 3`, the default
-  backends only; `bench_results/backends_long_seeds3`) the means fall by 1 %, 5 %,
-  18 %, 54 % and 23 %. `open3d`, `small-gicp` and `genz-icp` fall in every seed,
-  `simple-icp` and `kiss-icp` in 2 of 3. Perfect removal raises `simple-icp`'s ATE,
-  so for it the walkers removed are worth about as much as the standing people lost
-  (who are landmarks); it lowers `kiss-icp`'s by 62 %, so the people that the
-  out-of-view removal misses still cost `kiss-icp`.
+{{long_trajectory}}
 - **The trajectory on the 7-frame experiments**, where people stand still: by
   millimetres.
   - On `experiment-1`, removal lowers the ATE of every backend in its default
-    configuration: `simple-icp` −3 %, `kiss-icp` −18 %, `open3d` −8 %, `small-gicp`
-    −10 %, `genz-icp` −13 % (0.0132 → 0.0115 m). On `experiment-2` it lowers
+    configuration: {{experiment_1_changes}}. On `experiment-2` it lowers
     `simple-icp`'s, `kiss-icp`'s and `genz-icp`'s, and raises `open3d`'s (+1 mm) and
     `small-gicp`'s (+3 mm).
   - People who stand still for the whole run are rigid, static objects, so they are
