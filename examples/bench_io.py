@@ -171,3 +171,43 @@ def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
         return {}
     with np.load(arrays_path) as archive:
         return {name: archive[name] for name in archive.files}
+
+
+def compact(path: str | Path, array_keys: set[str], keep_arrays_under: str | None = None) -> Path:
+    """Rewrite the result JSON at ``path`` as a summary: ``array_keys`` taken out, and kept in the ``.npz``
+    only where their path contains ``keep_arrays_under`` (all of them when it is None)."""
+    summary, arrays = split_arrays(read_summary(path), array_keys)
+    if keep_arrays_under is not None:
+        arrays = {name: a for name, a in arrays.items() if f"/{keep_arrays_under}/" in f"/{name}/"}
+    return write_summary(path, summary, arrays=arrays)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        description="Rewrite benchmark JSONs written another way as compact summaries (in place)."
+    )
+    parser.add_argument("files", nargs="+", type=Path)
+    parser.add_argument(
+        "--arrays",
+        nargs="*",
+        default=["xy", "truth_xy"],
+        help="keys of per-frame arrays to take out (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--keep-arrays-under",
+        default="seed_runs/0",
+        help="keep the taken-out arrays in the .npz only under this path ('' keeps all; default: %(default)s, "
+        "the seed bench_backends.py plots)",
+    )
+    args = parser.parse_args(argv)
+    for path in args.files:
+        before = len(path.read_text(encoding="utf-8").splitlines())
+        compact(path, set(args.arrays), args.keep_arrays_under or None)
+        print(f"{path}: {before} -> {len(path.read_text(encoding='utf-8').splitlines())} lines")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -9,6 +9,7 @@ command that regenerates it.
 
 from __future__ import annotations
 
+import json
 import re
 import sys
 from pathlib import Path
@@ -141,3 +142,32 @@ def test_compact_backend_results_still_hold_the_plotted_trajectories():
     odometry = next(r for r in seed0["runs"] if r["backend"] == "odometry" and r["mode"] == "none")
     error = np.linalg.norm(np.array(odometry["xy"]) - truth, axis=1)
     assert np.sqrt(np.mean(error**2)) == pytest.approx(odometry["trajectory"]["ate_xy_rmse_m"], rel=1e-3)
+
+
+def test_compact_rewrites_an_old_style_result_in_place(tmp_path):
+    """What the lead runs on a result written before bench_io: same figures, arrays of seed 0 apart."""
+    path = tmp_path / "backends.json"
+    old = {
+        "presets": {
+            "long": {
+                "frames": 1200,
+                "summary": [{"backend": "odometry", "mode": "none", "ate_rmse_m_mean": 0.54}],
+                "seed_runs": [
+                    {
+                        "truth_xy": [[0.1 * i, 0.0] for i in range(1200)],
+                        "runs": [{"ate": 0.54, "xy": [[0.0, 0.0]] * 1200}],
+                    }
+                    for _ in range(2)
+                ],
+            }
+        }
+    }
+    path.write_text(json.dumps(old, indent=2), encoding="utf-8")
+    assert bench_io.main([str(path)]) == 0
+    summary = bench_io.read_summary(path)
+    assert summary["presets"]["long"]["summary"] == old["presets"]["long"]["summary"]
+    assert summary["presets"]["long"]["seed_runs"][1] == {"runs": [{"ate": 0.54}]}
+    assert sorted(bench_io.read_arrays(path)) == [
+        "presets/long/seed_runs/0/runs/0/xy",
+        "presets/long/seed_runs/0/truth_xy",
+    ]
