@@ -171,3 +171,10 @@ def test_compact_rewrites_an_old_style_result_in_place(tmp_path):
         "presets/long/seed_runs/0/runs/0/xy",
         "presets/long/seed_runs/0/truth_xy",
     ]
+
+
+def test_the_index_maps_every_page():
+    index = (DOCS / "index.md").read_text(encoding="utf-8")
+    linked = {m.group(1) for m in re.finditer(r"\]\(([\w.-]+\.md)\)", index)}
+    pages = {p.name for p in DOCS.glob("*.md")} - {"index.md"}
+    assert pages <= linked, f"docs/index.md does not link {sorted(pages - linked)}"
