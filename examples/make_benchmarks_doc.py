@@ -481,6 +481,23 @@ What the table says:
 
 **Long runs** (`long_run.py`):
 {{long_runs}}
+
+## Figures quoted from earlier runs
+
+These were measured once, for a design decision, and are not re-measured by a
+benchmark script; the other pages link here.
+
+### The simulator
+
+YOLOX-Nano finds 0.78 (`experiment-1`) and 0.82 (`experiment-2`) of the rendered
+people (IoU 0.5), 0.85 / 0.88 of those not cut by the image border.
+`render_images = false` gives LiDAR-only frames: 27 ms per frame instead of ~90 ms CPU.
+
+### Target updates
+
+`target_update_distance` / `target_update_angle_deg` (0.5 m / 10°, on by default):
+on the first 150 frames of `long`, `kiss-icp`'s ATE went from 1.47 m to 0.08 m, and
+point-to-point `simple-icp`'s from 2.9 m (strictly scan to scan) to 0.11 m.
 """
 
 
