@@ -30,6 +30,7 @@ from dynfilter.config import validate_config
 from dynfilter.errors import UserError
 from dynfilter.outputs import read_map, read_removed, read_trajectory
 from dynfilter.pipeline import Pipeline, run_pipeline
+from dynfilter.run_folder import LOCK_FILE
 
 from reliability_helpers import (LossyLoopbackSender, dynfilter, free_udp_port, invoke, kitti_config, row,
                                  write_kitti_folder)
@@ -325,7 +326,8 @@ def _check_earlier_outputs(output: Path, frames: int):
     assert sorted(read_removed(output / "removed.npz")) == list(range(frames))
     assert len(read_map(output / "map.ply")) > 1000
     assert summary_of(output)["frames"] == frames
-    assert not [p.name for p in output.iterdir() if p.name.startswith(".")], "temporary files left behind"
+    left = [p.name for p in output.iterdir() if p.name.startswith(".") and p.name != LOCK_FILE]
+    assert not left, "temporary files left behind"
 
 
 def _kitti_dict(folder: Path) -> dict:

@@ -46,7 +46,7 @@ Without loop closure the map is every scan at its front-end pose
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
+from dynfilter.open3d_loader import o3d
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
@@ -59,7 +59,7 @@ from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap
 __all__ = ["Open3DBackend"]
 
 NAME = "open3d"
-reg = o3d.pipelines.registration
+reg = o3d.lazy("pipelines.registration")
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

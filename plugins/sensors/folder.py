@@ -98,7 +98,9 @@ def check_point_file(path: Path) -> None:
 
 def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(points N x 3 float32, intensity N float32 or None)`` of a PLY or PCD file, via Open3D."""
-    import open3d as o3d
+    from dynfilter.open3d_loader import load_open3d
+
+    o3d = load_open3d()
 
     path = Path(path)
     check_point_file(path)

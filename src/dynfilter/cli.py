@@ -1,25 +1,44 @@
 """The ``dynfilter`` command line: parse, then delegate.
 
-User errors (a bad config, a missing file, a model that cannot be found) print a
-one-line message and exit with code 2; bugs print a traceback and exit with 1;
-Ctrl-C exits with 130 after the outputs so far are written. ``--debug`` shows
-tracebacks for user errors too.
+Exit codes:
+
+=====  ======================================================================
+0      the run is complete
+1      a bug in dynfilter: Python's traceback is printed
+2      a user error (a bad config, a missing or unreadable file, a folder in use,
+       no frame readable) or a plugin that returned unusable data: one line, the
+       file / plugin named; ``--debug`` adds the traceback and still exits with 2
+3      the run is complete but skipped more than ``[pipeline] max_skipped_share``
+       of its frames
+130    Ctrl-C (SIGINT), also during start-up: outputs cover the frames processed so far
+143    SIGTERM (systemd, docker stop): handled as Ctrl-C, outputs flushed
+=====  ======================================================================
 """
 
 from __future__ import annotations
 
-import json
-import logging
 import sys
-from pathlib import Path
 
-import click
+try:  # a Ctrl-C while the command line itself is being imported ends cleanly too
+    import json
+    import logging
+    import signal
+    from pathlib import Path
 
-from .errors import UserError
+    import click
+
+    from .errors import RunTerminated, UserError
+except KeyboardInterrupt:
+    sys.stderr.write("interrupted during start-up\n")
+    raise SystemExit(130) from None
 
 EXIT_USER_ERROR = 2
+EXIT_TOO_MANY_SKIPPED = 3
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 128 + 15
 # A bug is not caught: Python prints its traceback and exits with 1.
+
+_INTERRUPTED = "interrupted: outputs cover the frames processed so far"
 
 
 class _Group(click.Group):
@@ -35,16 +54,22 @@ class _Group(click.Group):
         except click.ClickException as error:
             error.show()
             sys.exit(EXIT_USER_ERROR)
-        except click.exceptions.Abort:
+        except click.exceptions.Abort as abort:
             # click turns Ctrl-C (KeyboardInterrupt) into Abort before it gets here; dynfilter never prompts.
-            click.echo("interrupted: outputs cover the frames processed so far", err=True)
-            sys.exit(EXIT_INTERRUPTED)
+            terminated = isinstance(abort.__cause__, RunTerminated)
+            click.echo("terminated (SIGTERM): outputs cover the frames processed so far" if terminated
+                       else _INTERRUPTED, err=True)
+            sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
+        except RunTerminated:
+            click.echo("terminated (SIGTERM): outputs cover the frames processed so far", err=True)
+            sys.exit(EXIT_TERMINATED)
         except KeyboardInterrupt:
-            click.echo("interrupted: outputs cover the frames processed so far", err=True)
+            click.echo(_INTERRUPTED, err=True)
             sys.exit(EXIT_INTERRUPTED)
         except UserError as error:
             if debug:
-                raise
+                import traceback
+                traceback.print_exc()
             click.echo(f"error: {error}", err=True)
             sys.exit(EXIT_USER_ERROR)
 
@@ -71,25 +96,57 @@ _set_option = click.option("--set", "overrides", multiple=True, metavar="TABLE.K
 @click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
 @click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
 @click.option("--resume", "resume_dir", type=click.Path(path_type=Path),
-              help="Continue an interrupted run in RUN_DIR (recorded inputs).")
+              help="Continue an interrupted run in RUN_DIR (recorded inputs) with its own config; "
+                   "--max-frames is a total over the whole run (default: the first part's).")
+@click.option("--overwrite", is_flag=True,
+              help="Replace another run's outputs in the output folder (only dynfilter's own files).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, no_progress):
-    """Run a pipeline: dynfilter run pipeline.toml."""
+def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
+    """Run a pipeline: dynfilter run pipeline.toml.
+
+    Exit codes: 0 complete; 2 user error (or a plugin's unusable data); 3 complete but
+    more than [pipeline] max_skipped_share of the frames skipped; 130 Ctrl-C;
+    143 SIGTERM; 1 a bug.
+    """
+    # SIGTERM is handled as Ctrl-C: the run stops, flushes its outputs and says "interrupted".
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
     from .evaluation import format_metrics
     from .pipeline import run_pipeline, resume_run
     from .sensor_guess import config_for_input
 
     if resume_dir is not None:
+        given = [name for name, value in (("a config argument", config), ("--input", input_path),
+                                          ("--set", overrides), ("--output", output_dir),
+                                          ("--overwrite", overwrite)) if value]
+        if given:
+            raise UserError(f"--resume {resume_dir} continues that run with its own config and folder; "
+                            f"it takes no {', '.join(given)} (only --max-frames and --no-progress)")
         summary = resume_run(resume_dir, max_frames=max_frames, progress=not no_progress)
     else:
         if (config is None) == (input_path is None):
             raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH, not both or neither")
         source = config if config is not None else config_for_input(input_path)
         summary = run_pipeline(source, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
-                               progress=not no_progress, spawn=spawn or None)
+                               progress=not no_progress, spawn=spawn or None, overwrite=overwrite)
     _print_run(summary)
     if "metrics" in summary:
         click.echo(format_metrics(summary["metrics"]))
+    if summary.get("too_many_skipped"):
+        click.echo(f"error: {len(summary['skipped_frames'])} of "
+                   f"{len(summary['skipped_frames']) + summary['frames']} frames skipped, more than "
+                   f"[pipeline] max_skipped_share = {summary['config']['pipeline']['max_skipped_share']:g}", err=True)
+        sys.exit(EXIT_TOO_MANY_SKIPPED)
+
+
+def _raise_terminated(signum, frame):
+    raise RunTerminated()
 
 
 def _print_run(summary: dict) -> None:

@@ -14,11 +14,12 @@ import math
 import os
 import tomllib
 import typing
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, UserError, did_you_mean
+from .errors import ConfigError, ConfigErrors, UserError, did_you_mean
 from .plugins import Registered, Registry
 from .providers import Option
 
@@ -59,7 +60,15 @@ RERUN_OPTIONS = (
 )
 PIPELINE_OPTIONS = (
     Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),
+    # 0.5: a recording that loses more frames than it keeps is not a usable run, while a few
+    # corrupt scans (a dropped USB frame, a truncated last file) are normal and only reported.
+    Option("max_skipped_share", float, 0.5, "a run that skipped more than this share of its frames ends with "
+           "exit code 3 (its outputs are written)", min=0.0, max=1.0),
 )
+
+#: String options that name a file or a known name: a relative file path in them resolves from
+#: the config's folder like every Path option (the detector's model: "yolox-nano" or "models/x.onnx").
+_FILE_OR_NAME_OPTIONS = {("detector", "model")}
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
@@ -150,7 +159,8 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = (), *,
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"not valid TOML: {error}", file=path) from None
     raw = apply_overrides(raw, overrides, source=path)
-    return validate_config(raw, source=path, base_dir=path.parent, registry=registry)
+    return validate_config(raw, source=path, base_dir=path.absolute().parent, registry=registry,
+                           overrides=overrides)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -182,50 +192,133 @@ def apply_overrides(raw: dict, overrides: typing.Sequence[str], *, source: str |
     return raw
 
 
+class _Collected:
+    """The ConfigErrors of one config, gathered so that all of them are reported at once."""
+
+    def __init__(self):
+        self.errors: list[ConfigError] = []
+
+    @contextmanager
+    def collect(self):
+        try:
+            yield
+        except ConfigErrors as error:
+            self.errors.extend(error.errors)
+        except ConfigError as error:
+            self.errors.append(error)
+
+    def raise_any(self) -> None:
+        if self.errors:
+            raise ConfigErrors(self.errors)
+
+
+def _override_sources(overrides: typing.Sequence[str]) -> dict[tuple[str, str], str]:
+    """(table, key) -> the ``--set`` text that set it (``removal.tracking.x`` -> ("removal.tracking", "x"))."""
+    sources = {}
+    for text in overrides:
+        keys, _ = parse_override(text)
+        sources[(".".join(keys[:-1]), keys[-1])] = text
+    return sources
+
+
+def _blame_overrides(errors: list[ConfigError], overrides: typing.Sequence[str]) -> list[ConfigError]:
+    """Errors in a value given by ``--set`` name that ``--set``, not the config file."""
+    sources = _override_sources(overrides)
+    blamed = []
+    for error in errors:
+        text = sources.get((error.table, error.key))
+        blamed.append(error if text is None else
+                      ConfigError(error.detail, file=f"--set {text}", table=error.table, key=error.key))
+    return blamed
+
+
 def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path | None = None,
-                    registry: Registry | None = None) -> PipelineConfig:
-    """Validate a config given as a dict of tables."""
+                    registry: Registry | None = None, overrides: typing.Sequence[str] = ()) -> PipelineConfig:
+    """Validate a config given as a dict of tables; every error found is reported at once.
+
+    ``overrides`` are the ``--set`` texts already applied to ``raw``: an error in a value
+    they set names them instead of ``source``.
+    """
+    try:
+        return _validate_config(raw, source=source, base_dir=base_dir, registry=registry)
+    except ConfigErrors as error:
+        if not overrides:
+            raise
+        raise ConfigErrors(_blame_overrides(error.errors, overrides)) from None
+
+
+def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig:
     if registry is None:
         from .plugins import load_registry
         registry = load_registry()
-    base_dir = Path.cwd() if base_dir is None else base_dir
+    base_dir = Path.cwd() if base_dir is None else Path(base_dir).absolute()
     known_tables = list(PLUGIN_TABLES) + list(CORE_TABLES)
+    found = _Collected()
+    usable: set[str] = set()
     for table in raw:
-        if table not in known_tables:
-            raise ConfigError(f"unknown table [{table}]{did_you_mean(table, known_tables)}; "
-                              f"allowed tables: {', '.join(f'[{t}]' for t in known_tables)}", file=source)
-        if not isinstance(raw[table], dict):
-            raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}", file=source)
+        with found.collect():
+            if table not in known_tables:
+                raise ConfigError(f"unknown table [{table}]{did_you_mean(table, known_tables)}; "
+                                  f"allowed tables: {', '.join(f'[{t}]' for t in known_tables)}", file=source)
+            if not isinstance(raw[table], dict):
+                raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}",
+                                  file=source)
+            usable.add(table)
 
     stages: dict[str, StageConfig] = {}
     for table, (kind, default_name) in PLUGIN_TABLES.items():
-        values = dict(raw.get(table, {}))
-        name = values.pop("name", default_name)
-        if name is None:
-            raise ConfigError(f"missing key 'name' (which {kind} to use); available: "
-                              f"{', '.join(registry.names(kind))}", file=source, table=table, key="name")
-        if not isinstance(name, str):
-            raise ConfigError(f"expected a string (the {kind}'s name), got {_describe(name)}",
-                              file=source, table=table, key="name")
-        entry = _provider_entry(registry, kind, name, source=source, table=table)
-        extra_tables = removal_stage_tables() if table == "removal" else {}
-        subtables: dict[str, dict[str, Any]] = {}
-        for sub, sub_options in extra_tables.items():
-            sub_values = values.pop(sub, {})
+        with found.collect():
+            stages[table] = _stage(raw.get(table, {}) if table in usable else {}, table, kind, default_name,
+                                   registry=registry, source=source, base_dir=base_dir)
+    core = {}
+    for table, options in CORE_TABLES.items():
+        with found.collect():
+            core[table] = validate_options(options, dict(raw.get(table, {})) if table in usable else {},
+                                           source=source, table=table, base_dir=base_dir)
+    found.raise_any()
+    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+
+
+def _stage(raw_table: dict, table: str, kind: str, default_name: str | None, *, registry, source,
+           base_dir: Path) -> StageConfig:
+    values = dict(raw_table)
+    name = values.pop("name", default_name)
+    if name is None:
+        raise ConfigError(f"missing key 'name' (which {kind} to use); available: "
+                          f"{', '.join(registry.names(kind))}", file=source, table=table, key="name")
+    if not isinstance(name, str):
+        raise ConfigError(f"expected a string (the {kind}'s name), got {_describe(name)}",
+                          file=source, table=table, key="name")
+    entry = _provider_entry(registry, kind, name, source=source, table=table)
+    extra_tables = removal_stage_tables() if table == "removal" else {}
+    found = _Collected()
+    subtables: dict[str, dict[str, Any]] = {}
+    for sub, sub_options in extra_tables.items():
+        sub_values = values.pop(sub, {})
+        with found.collect():
             if not isinstance(sub_values, dict):
                 raise ConfigError(f"expected a table [{table}.{sub}], got {_describe(sub_values)}",
                                   file=source, table=table, key=sub)
             subtables[sub] = validate_options(sub_options, sub_values, source=source,
                                               table=f"{table}.{sub}", base_dir=base_dir)
-        allowed_extra = ["name", *extra_tables]
+    allowed_extra = ["name", *extra_tables]
+    with found.collect():
         options = validate_options(entry.provider.options, values, source=source, table=table,
                                    base_dir=base_dir, owner=f"{kind} {name!r}", extra_keys=allowed_extra)
-        stages[table] = StageConfig(entry, options, subtables)
+        for key in [k for t, k in _FILE_OR_NAME_OPTIONS if t == table and k in values]:
+            options[key] = _file_or_name(options[key], base_dir)
+    found.raise_any()
+    return StageConfig(entry, options, subtables)
 
-    core = {table: validate_options(options, dict(raw.get(table, {})), source=source, table=table,
-                                    base_dir=base_dir)
-            for table, options in CORE_TABLES.items()}
-    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+
+def _file_or_name(value, base_dir: Path):
+    """A relative file path resolved from ``base_dir``; a bare name (no folder, no suffix) unchanged."""
+    if not isinstance(value, str):
+        return value
+    path = Path(value).expanduser()
+    if path.is_absolute() or (os.sep not in value and "/" not in value and not path.suffix):
+        return value
+    return str(base_dir / path)
 
 
 def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: str) -> Registered:
@@ -241,22 +334,25 @@ def validate_options(declared: typing.Sequence[Option], values: dict, *, source:
                      extra_keys: typing.Sequence[str] = ()) -> dict[str, Any]:
     """Check ``values`` against ``declared`` options; return every option with defaults filled in."""
     by_name = {option.name: option for option in declared}
+    found = _Collected()
     for key in values:
         if key not in by_name:
             allowed = [*extra_keys, *by_name]
             whose = f" for {owner}" if owner else ""
-            raise ConfigError(f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: "
-                              f"{', '.join(allowed) or '(none)'}", file=source, table=table, key=key)
+            found.errors.append(ConfigError(f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: "
+                                            f"{', '.join(allowed) or '(none)'}", file=source, table=table, key=key))
     result: dict[str, Any] = {}
     for option in declared:
-        if option.name in values:
-            result[option.name] = _check_value(option, values[option.name], source=source,
-                                               table=table, base_dir=base_dir)
-        elif option.required:
-            raise ConfigError(f"missing key (expected a {option.type_name}: {option.help})",
-                              file=source, table=table, key=option.name)
-        else:
-            result[option.name] = copy.deepcopy(option.default)
+        with found.collect():
+            if option.name in values:
+                result[option.name] = _check_value(option, values[option.name], source=source,
+                                                   table=table, base_dir=base_dir)
+            elif option.required:
+                raise ConfigError(f"missing key (expected a {option.type_name}: {option.help})",
+                                  file=source, table=table, key=option.name)
+            else:
+                result[option.name] = copy.deepcopy(option.default)
+    found.raise_any()
     return result
 
 
@@ -356,6 +452,8 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
     entry = _provider_entry(registry, "detector", name, source=source, table="detector")
     options = validate_options(entry.provider.options, raw, source=source, table="detector",
                                base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
+    if "model" in raw and path is not None:
+        options["model"] = _file_or_name(options["model"], Path(path).absolute().parent)
     return StageConfig(entry, options, {})
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import difflib
 from pathlib import Path
 
-__all__ = ["UserError", "ConfigError", "InputError", "did_you_mean"]
+__all__ = ["UserError", "ConfigError", "ConfigErrors", "InputError", "PluginError", "RunTerminated", "did_you_mean"]
 
 
 class UserError(Exception):
@@ -26,13 +26,41 @@ class ConfigError(UserError):
             where.append(key)
         super().__init__(f"{': '.join(where)}: {message}" if where else message)
         self.file, self.table, self.key = file, table, key
+        self.detail = message  # the message without the location
+
+
+class ConfigErrors(ConfigError):
+    """Every error found in one config, reported at once (one line each)."""
+
+    def __init__(self, errors: list[ConfigError]):
+        self.errors = list(errors)
+        if len(self.errors) == 1:
+            only = self.errors[0]
+            super().__init__(only.detail, file=only.file, table=only.table, key=only.key)
+            return
+        UserError.__init__(self, f"{len(self.errors)} errors in the config:\n" +
+                           "\n".join(f"  {error}" for error in self.errors))
+        self.file, self.table, self.key, self.detail = self.errors[0].file, None, None, str(self)
 
 
 class InputError(UserError):
     """An input file (scan, image, calibration, model, recording) that cannot be used."""
 
 
+class PluginError(UserError):
+    """A plugin returned something unusable (a NaN or non-rigid pose, a non-finite map).
+
+    Not a user's mistake, nor a bug of the core: the message names the plugin and its
+    distribution, whose authors can fix it; the CLI exits with code 2 as for a user error.
+    """
+
+
+
 def did_you_mean(word: str, choices) -> str:
     """A ' (did you mean 'x'?)' suffix when ``word`` is close to one of ``choices``."""
     close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+class RunTerminated(KeyboardInterrupt):
+    """SIGTERM (systemd, docker stop, kill): the run stops as after Ctrl-C, flushing its outputs."""

@@ -13,10 +13,12 @@ In the run folder:
 ``summary.json``
     Frames, points in and removed, per-stage milliseconds, plugins, the resolved config.
 
-Every file is written to a temporary name beside it and renamed into place, and
-rewritten every ``flush_every`` frames, so a killed run leaves valid files for all
-frames up to the last flush. ``trajectory.tum`` is written last at each flush, so the
-frames it lists are always covered by ``removed.npz`` and the map.
+Every file is written to a temporary name beside it, checked (the writer said it
+succeeded and the file is as long as its header promises), fsynced and renamed into
+place, and rewritten every ``flush_every`` frames, so a killed run or a full disk
+leaves valid files for all frames up to the last good flush. ``trajectory.tum`` is
+written last at each flush, so the frames it lists are always covered by
+``removed.npz`` and the map. No output is ever opened through a symbolic link.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
+import pickle
+import re
 import tempfile
 import zipfile
 from contextlib import contextmanager
@@ -52,6 +55,11 @@ __all__ = [
     "SUMMARY_FILE",
     "METRICS_FILE",
     "RECORDING_FILE",
+    "REMOVAL_STATE_FILE",
+    "OUTPUT_FILES",
+    "open_no_follow",
+    "is_output_temporary",
+    "read_removal_state",
 ]
 
 TRAJECTORY_FILE = "trajectory.tum"
@@ -59,6 +67,14 @@ REMOVED_FILE = "removed.npz"
 SUMMARY_FILE = "summary.json"
 METRICS_FILE = "metrics.json"
 RECORDING_FILE = "recording.rrd"
+#: The removal stage's state (tracks, moving clusters) at the last flushes, for a resume.
+REMOVAL_STATE_FILE = "removal-state.pkl"
+#: Every file a run writes into its folder (``--overwrite`` removes these and nothing else).
+OUTPUT_FILES = ("map.ply", "map.pcd", TRAJECTORY_FILE, REMOVED_FILE, SUMMARY_FILE, METRICS_FILE,
+                RECORDING_FILE, REMOVAL_STATE_FILE)
+#: atomic_path's temporary names (``.map.k3j2_x.ply``): left behind only by a killed run.
+_TEMPORARY = re.compile(r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state)\.[A-Za-z0-9_]+"
+                        r"\.(ply|pcd|tum|npz|json|rrd|pkl)$")
 
 
 _UMASK = os.umask(0)
@@ -69,10 +85,32 @@ def frame_key(index: int) -> str:
     return f"{index:06d}"
 
 
+def is_output_temporary(name: str) -> bool:
+    """Whether ``name`` is one of :func:`atomic_path`'s temporary files."""
+    return _TEMPORARY.match(name) is not None
+
+
+def open_no_follow(path: Path, flags: int = os.O_RDONLY):
+    """A binary file object of ``path`` opened without following a symbolic link (ELOOP otherwise)."""
+    descriptor = os.open(path, flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0))
+    return os.fdopen(descriptor, "rb" if flags == os.O_RDONLY else "rb+")
+
+
+def _refuse_link(path: Path) -> None:
+    if path.is_symlink():
+        raise UserError(f"could not write {path}: it is a symbolic link (dynfilter never writes through one; "
+                        f"remove it)")
+
+
 @contextmanager
-def atomic_path(path: Path):
-    """Yield a temporary path beside ``path`` (same suffix); rename it into place on success."""
+def atomic_path(path: Path, check=None):
+    """Yield a temporary path beside ``path`` (same suffix); rename it into place on success.
+
+    ``check(temporary)`` (if given) raises when the written file is not whole; the file
+    is then removed and the one at ``path`` (the last good one) stays.
+    """
     path = Path(path)
+    _refuse_link(path)
     try:
         handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     except OSError as error:
@@ -82,7 +120,9 @@ def atomic_path(path: Path):
     os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
     try:
         yield temporary
-        with open(temporary, "rb+") as stream:
+        if check is not None:
+            check(temporary)
+        with open_no_follow(temporary, os.O_RDWR) as stream:
             os.fsync(stream.fileno())
         os.replace(temporary, path)
     except OSError as error:
@@ -140,16 +180,73 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
 
 def write_map(path: Path, points: np.ndarray) -> None:
     """The map as PLY or PCD (by the file's suffix), written with Open3D."""
-    import open3d as o3d
+    from .open3d_loader import load_open3d
+
+    o3d = load_open3d()
 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    with atomic_path(path) as temporary:
+
+    def whole(temporary: Path) -> None:
+        # Open3D reports a failed write (disk full, file size limit) by returning False or,
+        # for a short write, not at all: the file must be as long as its header promises.
+        problem = _cloud_file_problem(temporary, len(points))
+        if problem:
+            raise UserError(f"could not write {path}: {problem} ({_short_write_cause(temporary)}); "
+                            f"the previous {Path(path).name} is kept")
+
+    with atomic_path(path, check=whole) as temporary:
         if len(points) == 0:  # Open3D refuses to write an empty cloud; an empty map is still a valid file
             temporary.write_text(_EMPTY_CLOUD[Path(path).suffix.lower()], encoding="ascii")
             return
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         if not o3d.io.write_point_cloud(str(temporary), cloud, write_ascii=False):
-            raise UserError(f"could not write {path}")
+            raise UserError(f"could not write {path}: Open3D's writer failed (disk full or file size limit?); "
+                            f"the previous {Path(path).name} is kept")
+
+
+def _short_write_cause(path: Path) -> str:
+    """Why a writer that reported no error may have written a short file: the disk or the size limit."""
+    import resource
+
+    free = os.statvfs(path.parent)
+    if free.f_bavail * free.f_frsize < 1 << 20:
+        return f"No space left on device: {free.f_bavail * free.f_frsize} bytes free"
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        return f"File too large: the file size limit (ulimit -f) is {limit} bytes"
+    return "a short write"
+
+
+_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+               "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _cloud_file_problem(path: Path, points: int) -> str | None:
+    """Why the PLY/PCD file at ``path`` is not a whole cloud of ``points`` points, or None."""
+    with open_no_follow(path) as stream:
+        head = stream.read(4096)
+        size = os.fstat(stream.fileno()).st_size
+    is_ply = Path(path).suffix.lower() == ".ply"
+    marker = b"end_header\n" if is_ply else b"\nDATA "
+    position = head.find(marker)
+    if position < 0:
+        return f"no complete header ({size} bytes written)"
+    header_end = position + len(marker) if is_ply else head.index(b"\n", position + 1) + 1
+    lines = head[:header_end].decode("ascii", errors="replace").splitlines()
+    if is_ply:
+        count = next((int(line.split()[2]) for line in lines if line.startswith("element vertex ")), -1)
+        binary = any(line.startswith("format binary") for line in lines)
+        record = sum(_TYPE_BYTES.get(line.split()[1], 0) for line in lines if line.startswith("property "))
+    else:
+        fields = {line.split()[0]: line.split()[1:] for line in lines if line.split()}
+        count = int(fields.get("POINTS", ["-1"])[0])
+        binary = fields.get("DATA", ["ascii"])[0] == "binary"
+        record = sum(int(s) * int(c) for s, c in zip(fields.get("SIZE", []), fields.get("COUNT", [])))
+    if count != points:
+        return f"its header says {count} points, expected {points}"
+    if binary and size != header_end + count * record:
+        return f"{size} bytes, expected {header_end + count * record} for {count} points"
+    return None
 
 
 _EMPTY_CLOUD = {
@@ -161,10 +258,15 @@ _EMPTY_CLOUD = {
 
 
 def read_map(path: Path) -> np.ndarray:
-    import open3d as o3d
+    from .open3d_loader import load_open3d
+
+    o3d = load_open3d()
 
     if not Path(path).is_file():
         raise InputError(f"no map at {path}")
+    problem = _cloud_file_problem(Path(path), -1) if Path(path).suffix.lower() in (".ply", ".pcd") else None
+    if problem and "expected -1" not in problem:
+        raise InputError(f"{path}: not a whole point cloud: {problem}")
     return np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float32)
 
 
@@ -181,9 +283,8 @@ class RemovedWriter:
         self.path = Path(path)
         self._pending: dict[str, np.ndarray] = {}
         self._written: set[str] = set()
-        if self.path.exists():  # resuming: keep what is there
-            with np.load(self.path) as archive:
-                self._written = set(archive.files)
+        if os.path.lexists(self.path):  # resuming: keep what is there
+            self._written = {frame_key(index) for index in _read_removed_archive(self.path, arrays=False)}
 
     def add(self, index: int, removed: np.ndarray) -> None:
         self._pending[frame_key(index)] = np.asarray(removed, dtype=np.int64)
@@ -193,8 +294,10 @@ class RemovedWriter:
             return
         added: list[str] = []
         with atomic_path(self.path) as temporary:
-            if self.path.exists():
-                shutil.copyfile(self.path, temporary)
+            if os.path.lexists(self.path):
+                with open_no_follow(self.path) as source, open(temporary, "wb") as target:
+                    while chunk := source.read(1 << 20):
+                        target.write(chunk)
                 mode = "a"
             else:
                 mode = "w"
@@ -213,17 +316,41 @@ class RemovedWriter:
 def read_removed(path: Path) -> dict[int, np.ndarray]:
     """``removed.npz`` as {frame index: removed indices}."""
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise InputError(f"no removed-points file at {path}")
-    with np.load(path) as archive:
-        return {int(key): archive[key] for key in archive.files}
+    return _read_removed_archive(path)
+
+
+def _read_removed_archive(path: Path, arrays: bool = True) -> dict:
+    """{frame index: indices (or None without ``arrays``)}, read without following a link."""
+    try:
+        with open_no_follow(path) as stream, zipfile.ZipFile(stream) as archive:
+            result = {}
+            for name in archive.namelist():
+                if not name.endswith(".npy") or not name[:-4].isdigit():
+                    raise ValueError(f"unexpected member {name!r}")
+                if not arrays:
+                    result[int(name[:-4])] = None
+                    continue
+                with archive.open(name) as member:
+                    result[int(name[:-4])] = np.lib.format.read_array(member, allow_pickle=False)
+            return result
+    except OSError as error:
+        reason = "it is a symbolic link (never followed)" if os.path.islink(path) else (error.strerror or error)
+        raise InputError(f"{path}: cannot read it: {reason}") from None
+    except (zipfile.BadZipFile, ValueError, EOFError, KeyError) as error:
+        raise InputError(f"{path}: not a readable removed.npz archive ({error}); expected frame keys "
+                         f"'NNNNNN' holding int64 index arrays") from None
 
 
 class OutputWriter:
     """Observer writing the run's map, trajectory and removed indices (flushed every N frames)."""
 
-    def __init__(self, output_dir: Path, options: dict):
+    def __init__(self, output_dir: Path, options: dict, removal_state=None):
         self.output_dir = Path(output_dir)
+        #: A callable giving the removal stage's state as bytes (None: a stateless removal).
+        self.removal_state = removal_state
+        self._states: dict[int, bytes] = {}
         self.flush_every = int(options["flush_every"])
         self.map_path = self.output_dir / f"map.{options['map_format']}"
         self.removed = RemovedWriter(self.output_dir / REMOVED_FILE)
@@ -236,8 +363,24 @@ class OutputWriter:
         # disk means removed.npz and the map already cover those N frames (or more).
         self.removed.flush()
         write_map(self.map_path, run.current_map())
+        if self.removal_state is not None:
+            self._write_removal_state()
         write_trajectory(self.output_dir / TRAJECTORY_FILE, self.timestamps, self.poses)
         self._since_flush = 0
+
+    def _write_removal_state(self) -> None:
+        """The removal's state after the last frame, keyed by the number of frames it has seen.
+
+        The previous flush's state is kept too: a run killed after this file but before the
+        trajectory (the commit marker) resumes from the previous flush, and finds its state.
+        """
+        frames = len(self.poses)
+        self._states = {key: value for key, value in self._states.items() if key != frames}
+        self._states = dict(list(self._states.items())[-1:])
+        self._states[frames] = self.removal_state()
+        with atomic_path(self.output_dir / REMOVAL_STATE_FILE) as temporary:
+            with open(temporary, "wb") as stream:
+                pickle.dump(self._states, stream, protocol=pickle.HIGHEST_PROTOCOL)
 
     @hookimpl
     def dynfilter_frame_done(self, run, result) -> None:
@@ -254,3 +397,20 @@ class OutputWriter:
     def dynfilter_run_finished(self, run, summary, interrupted) -> None:
         self.flush(run)
 
+
+
+def read_removal_state(path: Path, frames: int) -> bytes | None:
+    """The removal state saved after ``frames`` frames, or None when the file has none for that count."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return None
+    try:
+        with open_no_follow(path) as stream:
+            states = pickle.load(stream)
+    except OSError as error:
+        raise InputError(f"{path}: cannot read it: {error.strerror or error}") from None
+    except Exception as error:  # noqa: BLE001 - any unpickling failure is a corrupt file
+        raise InputError(f"{path}: not a readable removal-state file ({type(error).__name__}: {error})") from None
+    if not isinstance(states, dict):
+        raise InputError(f"{path}: not a removal-state file (expected a table of states by frame count)")
+    return states.get(frames)

@@ -28,9 +28,13 @@ import numpy as np
 
 from . import __version__
 from .config import PipelineConfig, apply_overrides, load_config, validate_config
-from .errors import UserError
+from .errors import InputError, PluginError, RunTerminated, UserError
 from .geometry import invert
-from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
+from .outputs import METRICS_FILE, SUMMARY_FILE, open_no_follow, write_json
+from .frame_map import FrameMap
+from .plugin_checks import checked_pose
+from .removal_stage import RemovalStage
+from .run_folder import RunFolder
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
 
 __all__ = ["run_pipeline", "resume_run", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
@@ -46,60 +50,13 @@ MAX_REPORTED_WARNINGS = 200
 STAGES = ("read", "detect", "remove", "register", "map", "observe")
 
 
+#: How long an interrupted run waits for the read-and-detect worker to finish its frame (seconds);
+#: a slower detector is left to finish in its (daemon) thread while the run ends.
+WORKER_STOP_WAIT_S = 0.2
+
+
 def default_output_dir() -> Path:
     return Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
-
-
-class RemovalStage:
-    """The camera strategy, then (optionally) LiDAR tracks and moving-object removal."""
-
-    def __init__(self, strategy, tracker=None, moving=None):
-        self.strategy, self.tracker, self.moving = strategy, tracker, moving
-
-    @classmethod
-    def from_config(cls, config: PipelineConfig) -> "RemovalStage":
-        stage = config.stages["removal"]
-        tracker = moving = None
-        tracking = stage.subtables.get("tracking", {})
-        if tracking.get("enabled"):
-            from .removal.tracking import DetectionSeededTracker
-            tracker = DetectionSeededTracker(**{k: v for k, v in tracking.items() if k != "enabled"})
-        moving_options = stage.subtables.get("moving", {})
-        if moving_options.get("enabled"):
-            from .removal.moving_objects import MovingObjectFilter
-            moving = MovingObjectFilter(**{k: v for k, v in moving_options.items() if k != "enabled"})
-        return cls(stage.build(), tracker, moving)
-
-    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
-        finite = np.isfinite(frame.points).all(axis=1)
-        if finite.all():
-            return self._remove(frame, detections)
-        # Strategies see only finite points; their indices are mapped back onto the full scan.
-        frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
-        original = np.flatnonzero(finite)
-        result = self._remove(_subset(frame, finite), detections)
-        return RemovalResult(original[result.removed],
-                             {k: original[v] for k, v in result.per_detection.items()}, result.extra)
-
-    def _remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
-        result = self.strategy.remove(frame, detections)
-        if self.tracker is not None:
-            result = self.tracker.update(frame, detections, result)
-        if self.moving is not None:
-            result = self.moving.update(frame, result)
-        return result
-
-
-def _subset(frame: Frame, mask: np.ndarray) -> Frame:
-    """The frame with only the points selected by ``mask`` (per-point arrays sliced alike)."""
-    def pick(values):
-        return None if values is None else values[mask]
-
-    truth = frame.ground_truth
-    if truth is not None:
-        truth = replace(truth, point_instance_ids=pick(truth.point_instance_ids))
-    return replace(frame, points=frame.points[mask], intensity=pick(frame.intensity), ring=pick(frame.ring),
-                   point_times=pick(frame.point_times), ground_truth=truth)
 
 
 @dataclass
@@ -130,40 +87,19 @@ class RunStats:
         return table
 
 
-class _FrameMap:
-    """The backend's map for the observers: fetched at most once per frame, and timed.
-
-    The outputs' flush and rerun's map update may fall on the same frame; both get the
-    one (read-only) array, and ``fetch_ms`` is the frame's "map" stage.
-    """
-
-    def __init__(self, backend):
-        self._backend = backend
-        self._points: np.ndarray | None = None
-        self.fetch_ms = 0.0
-
-    def new_frame(self) -> None:
-        self._points, self.fetch_ms = None, 0.0
-
-    def __call__(self) -> np.ndarray:
-        if self._points is None:
-            start = time.perf_counter()
-            self._points = _freeze(np.asarray(self._backend.map_points()))
-            self.fetch_ms = (time.perf_counter() - start) * 1000.0
-        return self._points
-
-
 class Pipeline:
     """A configured pipeline, ready to run once."""
 
     def __init__(self, config: PipelineConfig, output_dir: Path | None = None, *, progress: bool = False,
                  max_frames: int | None = None, spawn: bool | None = None,
-                 replay: dict[int, np.ndarray] | None = None):
+                 replay: dict[int, np.ndarray] | None = None, overwrite: bool = False,
+                 resuming: bool = False, removal_state: bytes | None = None):
         self.config = config
         # Frames already processed by an interrupted run: their removed indices are
         # taken from it (no detection, no removal) and re-registered to rebuild the backend.
         self.replay = replay or {}
-        self.output_dir = Path(output_dir or config.output.get("dir") or default_output_dir())
+        self.output_dir = Path(output_dir or config.output.get("dir") or default_output_dir()).absolute()
+        self.overwrite, self.resuming = overwrite, resuming
         self.progress = progress
         self.max_frames = max_frames
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
@@ -171,13 +107,22 @@ class Pipeline:
         self.sensor = config.stages["sensor"].build()
         self.detector = config.stages["detector"].build()
         self.removal = RemovalStage.from_config(config)
+        if removal_state is not None:
+            self.removal.restore(removal_state)
         self.backend = config.stages["backend"].build()
         self.stats = RunStats()
-        self._frame_map = _FrameMap(self.backend)
+        self._frame_map = FrameMap(self.backend, config.stages["backend"].entry)
+        self._folder = RunFolder(self.output_dir)
 
     # -- the loop -----------------------------------------------------------------
     def run(self) -> dict:
-        self._prepare_output_dir()
+        self._folder.acquire(overwrite=self.overwrite, resume=self.resuming)
+        try:
+            return self._run()
+        finally:
+            self._folder.release()
+
+    def _run(self) -> dict:
         run = RunContext(
             output_dir=self.output_dir,
             config=self.config.resolved(),
@@ -204,6 +149,11 @@ class Pipeline:
                     self._skip(frame.index, problem)
                     continue
                 result = self._process(prepared, previous)
+                try:
+                    checked_pose(result.pose, self.config.stages["backend"].entry, frame.index)
+                except PluginError as error:
+                    self._frame_map.poison(str(error))
+                    raise
                 previous = frame
                 self._frame_map.new_frame()
                 start = time.perf_counter()
@@ -214,8 +164,12 @@ class Pipeline:
                 if flush_every and self.stats.frames % flush_every == 0:
                     write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
                 self._progress_update()
-        except KeyboardInterrupt:
-            interrupted = "interrupted by the user (Ctrl-C)"
+            if self.stats.frames == 0:
+                raise InputError(f"no frame could be read from {self._input_name()}"
+                                 f"{self._skips_text()}; nothing was processed")
+        except KeyboardInterrupt as error:
+            interrupted = ("terminated (SIGTERM)" if isinstance(error, RunTerminated)
+                           else "interrupted by the user (Ctrl-C)")
             raise
         except BaseException as error:
             interrupted = f"stopped by an error: {error}"
@@ -235,8 +189,9 @@ class Pipeline:
                     manager.unregister(observer)
                 try:
                     metrics_path = self.output_dir / METRICS_FILE
-                    if metrics_path.is_file():
-                        summary["metrics"] = json.loads(metrics_path.read_text(encoding="utf-8"))
+                    if metrics_path.is_file() and not metrics_path.is_symlink():
+                        with open_no_follow(metrics_path) as stream:
+                            summary["metrics"] = json.loads(stream.read().decode("utf-8"))
                     write_json(self.output_dir / SUMMARY_FILE, summary)
                 except Exception as error:
                     if interrupted is None:
@@ -248,6 +203,10 @@ class Pipeline:
             if interrupted:
                 log.warning("run %s after %d frames; outputs in %s cover frames processed so far",
                             interrupted, self.stats.frames, self.output_dir)
+            elif summary["too_many_skipped"]:
+                log.warning("%d of %d frames skipped (%.0f %%), more than [pipeline] max_skipped_share = %g",
+                            len(summary["skipped_frames"]), len(summary["skipped_frames"]) + summary["frames"],
+                            100 * summary["skipped_share"], self.config.pipeline["max_skipped_share"])
         return summary
 
     def _process(self, prepared: _Prepared, previous: Frame | None) -> FrameResult:
@@ -316,11 +275,19 @@ class Pipeline:
                 yield item
         finally:
             stop.set()
-            while worker.is_alive():  # unblock a worker waiting on a full queue
+            # Unblock a worker waiting on a full queue, but never wait for a busy detector:
+            # an interrupted run ends now; the daemon worker ends with its frame or the process.
+            deadline = time.monotonic() + WORKER_STOP_WAIT_S
+            while worker.is_alive() and time.monotonic() < deadline:
                 try:
                     ahead.get(timeout=0.05)
                 except queue.Empty:
                     pass
+            while True:
+                try:
+                    ahead.get_nowait()
+                except queue.Empty:
+                    break
 
     def _limited(self, frames: Iterator[Frame]) -> Iterator[tuple[Frame, float]]:
         count = 0
@@ -338,7 +305,8 @@ class Pipeline:
         from .evaluation import MetricsObserver
         from .outputs import OutputWriter
 
-        observers = [OutputWriter(self.output_dir, self.config.output)]
+        state = self.removal.state if self.removal.stateful else None
+        observers = [OutputWriter(self.output_dir, self.config.output, removal_state=state)]
         if self.config.output["evaluate"]:
             observers.append(MetricsObserver())
         if self.config.rerun["enabled"] or self.spawn:
@@ -346,14 +314,23 @@ class Pipeline:
             observers.append(RerunLogger(self.output_dir, self.config.rerun, spawn=self.spawn))
         return observers
 
-    def _prepare_output_dir(self) -> None:
-        try:
-            self.output_dir.mkdir(parents=True, exist_ok=True)
-            probe = self.output_dir / ".write-test"
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as error:
-            raise UserError(f"output folder {self.output_dir} is not writable: {error.strerror or error}") from None
+    def _input_name(self) -> str:
+        stage = self.config.stages["sensor"]
+        path = stage.options.get("path")
+        return f"sensor {stage.entry.name!r}" + (f" at {path}" if path else "")
+
+    def _skips_text(self) -> str:
+        skipped = self._skipped()
+        if not skipped:
+            return ""
+        first = skipped[0]
+        return f" ({len(skipped)} frames skipped; frame {first['frame']}: {first['reason']})"
+
+    def _skipped(self) -> list[dict]:
+        skipped = list(self.stats.skipped)
+        for index, reason in getattr(self.sensor, "skipped", []) or []:
+            skipped.append({"frame": index, "reason": reason})
+        return skipped
 
     def _static_map(self):
         static_map = getattr(self.sensor, "static_map", None)
@@ -364,9 +341,9 @@ class Pipeline:
         self.stats.skipped.append({"frame": index, "reason": reason})
 
     def _summary(self, interrupted: str | None, running: bool = False) -> dict:
-        skipped = list(self.stats.skipped)
-        for index, reason in getattr(self.sensor, "skipped", []) or []:
-            skipped.append({"frame": index, "reason": reason})
+        skipped = self._skipped()
+        seen = len(skipped) + self.stats.frames
+        share = len(skipped) / seen if seen else 0.0
         return {
             "dynfilter_version": __version__,
             "status": "running" if running else ("complete" if interrupted is None else "interrupted"),
@@ -377,6 +354,9 @@ class Pipeline:
             "points_in": self.stats.points_in,
             "points_removed": self.stats.points_removed,
             "skipped_frames": skipped,
+            "skipped_share": share,
+            "too_many_skipped": share > self.config.pipeline["max_skipped_share"],
+            "max_frames": self.max_frames,
             "warnings": self.stats.warnings,
             "warnings_total": self.stats.warnings_total,
             "timings_ms": self.stats.timing_summary(),
@@ -467,44 +447,27 @@ def _read_only(frame: Frame) -> Frame:
 
 
 def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: bool = False) -> dict:
-    """Continue an interrupted run in its folder (recorded inputs only).
+    """Continue an interrupted run in its folder (see :mod:`dynfilter.resume`)."""
+    from .resume import resume_run as resume
 
-    The frames it had flushed (those both in ``trajectory.tum`` and ``removed.npz``)
-    are re-read and re-registered with their saved removal, without detection, so
-    the backend's map and state are rebuilt; then the run goes on from there. A
-    stateful removal (tracks) starts afresh at the first new frame.
-    """
-    from .errors import InputError
-    from .outputs import REMOVED_FILE, TRAJECTORY_FILE, read_removed, read_trajectory
-
-    run_dir = Path(run_dir)
-    summary_path = run_dir / SUMMARY_FILE
-    if not summary_path.is_file():
-        raise InputError(f"--resume {run_dir}: not a dynfilter run folder (no {SUMMARY_FILE})")
-    previous = json.loads(summary_path.read_text(encoding="utf-8"))
-    if previous.get("complete"):
-        raise UserError(f"--resume {run_dir}: that run is complete ({previous['frames']} frames); nothing to resume")
-    removed = read_removed(run_dir / REMOVED_FILE) if (run_dir / REMOVED_FILE).is_file() else {}
-    poses = read_trajectory(run_dir / TRAJECTORY_FILE)[1] if (run_dir / TRAJECTORY_FILE).is_file() else []
-    done = sorted(removed)[: len(poses)]  # a flush writes the trajectory last: it may lag removed.npz
-    config = validate_config(previous["config"])
-    pipeline = Pipeline(config, run_dir, progress=progress, max_frames=max_frames,
-                        replay={index: removed[index] for index in done})
-    return pipeline.run()
+    return resume(run_dir, max_frames=max_frames, progress=progress)
 
 
 def run_pipeline(config, output_dir: Path | str | None = None, max_frames: int | None = None,
-                 overrides=(), progress: bool = False, spawn: bool | None = None) -> dict:
+                 overrides=(), progress: bool = False, spawn: bool | None = None, *,
+                 overwrite: bool = False) -> dict:
     """Run a pipeline from a config file path or a dict of tables; returns the summary.
 
-    When the sensor has ground truth, ``summary["metrics"]`` holds the evaluation.
+    When the sensor has ground truth, ``summary["metrics"]`` holds the evaluation. An
+    output folder holding another run's outputs is refused unless ``overwrite`` (which
+    removes dynfilter's output files there, and nothing else).
     """
     if isinstance(config, PipelineConfig):
         validated = config
     elif isinstance(config, dict):
-        validated = validate_config(apply_overrides(config, overrides))
+        validated = validate_config(apply_overrides(config, overrides), overrides=overrides)
     else:
         validated = load_config(config, overrides)
     pipeline = Pipeline(validated, None if output_dir is None else Path(output_dir),
-                        progress=progress, max_frames=max_frames, spawn=spawn)
+                        progress=progress, max_frames=max_frames, spawn=spawn, overwrite=overwrite)
     return pipeline.run()

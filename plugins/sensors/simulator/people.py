@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from dynfilter.open3d_loader import o3d
 
 from .paths import PolylinePath
 

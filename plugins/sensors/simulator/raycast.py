@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from dynfilter.open3d_loader import o3d
 
 from .materials import REFLECTIVITY, static_albedo
 from .people import MeshSnapshot

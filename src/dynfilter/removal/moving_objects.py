@@ -215,6 +215,13 @@ class MovingObjectFilter:
     def tracks(self):
         return self.tracker.tracks
 
+    def get_state(self) -> dict:
+        """Everything carried between scans (picklable), for a resumed run to continue exactly."""
+        return dict(self.__dict__)
+
+    def set_state(self, state: dict) -> None:
+        self.__dict__.update(state)
+
     def update(self, frame: Frame, result: RemovalResult) -> RemovalResult:
         """Extend ``result`` with the points of every moving person-sized cluster."""
         if frame.odometry is None and self.require_odometry:

@@ -45,7 +45,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import open3d as o3d
+from dynfilter.open3d_loader import o3d
 from scipy import ndimage
 from scipy.spatial import cKDTree
 

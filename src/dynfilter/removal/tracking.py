@@ -651,6 +651,13 @@ class DetectionSeededTracker:
     def tracks(self) -> list[Track]:
         return self.tracker.tracks
 
+    def get_state(self) -> dict:
+        """Everything carried between scans (picklable), for a resumed run to continue exactly."""
+        return dict(self.__dict__)
+
+    def set_state(self, state: dict) -> None:
+        self.__dict__.update(state)
+
     def update(self, frame: Frame, detections: list[Detection], result: RemovalResult) -> RemovalResult:
         """Extend ``result`` (the camera strategy's) with the points of every tracked person."""
         points = frame.points
