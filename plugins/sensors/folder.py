@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -176,6 +177,9 @@ class FolderSensor:
                                  f"([camera] intrinsics and T_camera_lidar)")
             self.camera = read_folder_calibration(calibration)
         times_path = self.root / "times.txt"
+        if os.path.lexists(times_path) and not times_path.is_file():
+            raise InputError(f"{times_path}: exists but is not a readable file; expected one number (seconds) "
+                             f"per line")
         if times_path.is_file():
             try:
                 self.times = np.array([float(v) for v in times_path.read_text().split()])
@@ -190,6 +194,8 @@ class FolderSensor:
 
     def _matching(self, folder: Path, stems: list[str], what: str) -> list[Path] | None:
         if not folder.is_dir():
+            if os.path.lexists(folder):  # present but unusable: never silently without images
+                raise InputError(f"{folder}: exists but is not a readable folder; expected one {what} per scan")
             return None
         files = {p.stem: p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
         missing = [stem for stem in stems if stem not in files]

@@ -24,6 +24,7 @@ detections.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -77,11 +78,29 @@ class KittiLayout:
 
 
 def _optional_dir(path: Path) -> Path | None:
-    return path if path.is_dir() else None
+    """``path`` if it is a folder, None if nothing is there; an InputError if it is there but unusable."""
+    if path.is_dir():
+        return path
+    if os.path.lexists(path):  # a file of that name, a broken link: present, never silently ignored
+        raise InputError(f"{path}: exists but is not a readable folder ({_what_is(path)}); expected a folder "
+                         f"of one file per scan, or nothing at that name")
+    return None
 
 
 def _optional_file(path: Path) -> Path | None:
-    return path if path.is_file() else None
+    """``path`` if it is a file, None if nothing is there; an InputError if it is there but unusable."""
+    if path.is_file():
+        return path
+    if os.path.lexists(path):
+        raise InputError(f"{path}: exists but is not a readable file ({_what_is(path)}); expected a text file, "
+                         f"or nothing at that name")
+    return None
+
+
+def _what_is(path: Path) -> str:
+    if path.is_symlink() and not path.exists():
+        return f"a broken symbolic link to {os.readlink(path)}"
+    return "a folder" if path.is_dir() else "a file" if path.is_file() else "not a file or folder"
 
 
 def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:

@@ -9,9 +9,16 @@ Lost packets are found from the gaps in the packets' own microsecond timestamps
 (a VLP-16 sends one data packet every 1327.104 us whatever its rpm); a scan with
 missing packets is still yielded, with a ``packet loss`` note in ``frame.warnings``.
 
-Live: the reader binds ``address:port`` (default 0.0.0.0:2368, the sensor's
-broadcast), waits at most ``start_timeout`` seconds for the first packet and stops
-on its own after ``idle_timeout`` seconds without one (or after ``max_scans``).
+Live: the reader binds ``address:port`` (default 0.0.0.0:2368: every interface,
+the port the sensor sends to, as the Velodyne ROS driver ``velodyne_driver`` binds
+its ``InputSocket``), waits at most ``start_timeout`` seconds for the first packet and
+stops on its own after ``idle_timeout`` seconds without one (or after ``max_scans``).
+With ``sensor_ip`` set (like the ROS driver's ``device_ip``) only packets from that
+address are taken; unset (the ROS driver's default too) any sender's are, so on a
+shared network set it. Every packet is also sanity-checked
+(:mod:`dynfilter_sensors.velodyne_checks`: block flags, azimuth order, timestamps);
+rejected packets (and packets from another sender) are counted in the scan's
+``frame.warnings`` and so in ``summary.json``.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ import numpy as np
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError
 from dynfilter.types import Frame
+
+from .velodyne_checks import PacketCheck
 
 __all__ = ["VLP16Sensor", "iter_pcap_payloads", "vlp16_packets_in_pcap", "open_vlp16_path", "PACKET_PERIOD_US"]
 
@@ -66,15 +75,22 @@ def _pcap_reader(path: Path, handle):
         raise InputError(f"{path}: not a pcap capture (neither pcap nor pcapng: {error})") from error
 
 
-def iter_pcap_payloads(path: Path) -> Iterator[tuple[float, bytes]]:
+def iter_pcap_payloads(path: Path, counts: dict | None = None) -> Iterator[tuple[float, bytes]]:
     """``(capture time s, UDP payload)`` of every UDP packet in a pcap/pcapng, via dpkt.
 
     Link layers: Ethernet (what Wireshark on the LiDAR's interface writes), Linux cooked
-    capture (``tcpdump -i any``) and raw IP.
+    capture (``tcpdump -i any``) and raw IP. A record longer than the capture's snap
+    length means the file is corrupt from there on (a pcap has no resync marker): an
+    InputError naming the record and its byte offset. Records that do not decode are
+    counted in ``counts["undecodable"]`` and a truncated last record in
+    ``counts["truncated_end"]`` (both logged).
     """
     import dpkt
 
     path = Path(path)
+    counts = {} if counts is None else counts
+    counts.setdefault("undecodable", 0)
+    counts.setdefault("truncated_end", 0)
     with path.open("rb") as handle:
         reader = _pcap_reader(path, handle)
         link = reader.datalink()
@@ -83,11 +99,19 @@ def iter_pcap_payloads(path: Path) -> Iterator[tuple[float, bytes]]:
         if decode is None:
             raise InputError(f"{path}: unsupported pcap link type {link} (expected Ethernet, Linux cooked "
                              f"capture or raw IP)")
+        snap_length = max(int(getattr(reader, "snaplen", 0) or 0), 65535)
         try:
-            for stamp, buffer in reader:
+            for number, (stamp, buffer) in enumerate(reader, start=1):
+                if len(buffer) > snap_length:
+                    raise InputError(f"{path}: packet record {number} (ending at byte {handle.tell()}) is corrupt: "
+                                     f"{len(buffer)} bytes, more than the capture's snap length {snap_length}; "
+                                     f"the capture cannot be read past packet {number - 1}")
                 try:
                     layer = decode(buffer)
                 except (dpkt.dpkt.UnpackError, dpkt.dpkt.NeedData):
+                    counts["undecodable"] += 1
+                    log.warning("vlp16: %s: packet record %d does not decode as %s; skipped", path, number,
+                                decode.__name__)
                     continue
                 # Innermost layer: [link ->] IP -> UDP -> Velodyne payload.
                 while not isinstance(layer, (bytes, bytearray)) and hasattr(layer, "data"):
@@ -96,6 +120,7 @@ def iter_pcap_payloads(path: Path) -> Iterator[tuple[float, bytes]]:
                         break
                     layer = layer.data
         except dpkt.dpkt.NeedData:
+            counts["truncated_end"] += 1
             log.warning("vlp16: %s ends in a truncated packet; stopping there", path)
 
 
@@ -134,7 +159,7 @@ class VLP16Sensor:
     def __init__(self, *, path: Path | None = None, address: str = "0.0.0.0", port: int = 2368,
                  start_timeout: float = 10.0, idle_timeout: float = 2.0, max_scans: int = 0,
                  cut_angle: float = 0.0, min_range: float = 0.3, max_range: float = 100.0,
-                 clock: str = "host"):
+                 clock: str = "host", sensor_ip: str = ""):
         self.vd = _velodyne_decoder()
         self.path = Path(path) if path not in (None, "") else None
         if self.path is not None:
@@ -146,7 +171,16 @@ class VLP16Sensor:
         self.max_scans = int(max_scans)
         self.cut_angle, self.min_range, self.max_range = float(cut_angle), float(min_range), float(max_range)
         self.clock = clock
+        self.sensor_ip = sensor_ip.strip()
+        if self.sensor_ip:
+            try:
+                socket.inet_aton(self.sensor_ip)
+            except OSError:
+                raise UserError(f"vlp16: sensor_ip {self.sensor_ip!r} is not an IPv4 address") from None
         self.skipped: list[tuple[int, str]] = []
+        self.check = PacketCheck()
+        self.packets_from_others = 0  # live: from another address than sensor_ip
+        self.pcap_counts: dict = {}
         self.packets_received = 0
         self.packets_lost = 0
         self.packets_overflowed = 0  # live: dropped because the pipeline fell too far behind
@@ -163,8 +197,8 @@ class VLP16Sensor:
     # -- packet sources -------------------------------------------------------------------------
 
     def _pcap_packets(self) -> Iterator[tuple[float, bytes]]:
-        for stamp, payload in iter_pcap_payloads(self.path):
-            if _is_data_packet(payload) and payload[-1] == 0x22:
+        for stamp, payload in iter_pcap_payloads(self.path, self.pcap_counts):
+            if len(payload) == PACKET_SIZE:  # other UDP traffic in the capture is not the LiDAR's
                 yield stamp, payload
 
     def _udp_packets(self) -> Iterator[tuple[float, bytes]]:
@@ -234,7 +268,7 @@ class VLP16Sensor:
         received_any = False
         while not stop.is_set():
             try:
-                payload, _ = sock.recvfrom(2048)
+                payload, (sender, _) = sock.recvfrom(2048)
             except socket.timeout:
                 now = time.monotonic()
                 if not received_any and now - started > self.start_timeout:
@@ -249,9 +283,12 @@ class VLP16Sensor:
             except OSError:  # closed by close()
                 hand_over(_END)
                 return
+            if self.sensor_ip and sender != self.sensor_ip:
+                self.packets_from_others += 1
+                continue
             last = time.monotonic()
-            if _is_data_packet(payload) and payload[-1] == 0x22:
-                received_any = True
+            if len(payload) == PACKET_SIZE:  # checked in frames(): a bad one is counted there
+                received_any = received_any or _is_data_packet(payload)
                 try:
                     received.put_nowait((time.time(), payload))
                 except queue.Full:  # the pipeline is far behind: drop it (counted as lost in its scan)
@@ -265,7 +302,10 @@ class VLP16Sensor:
         index = 0
         received = lost = 0  # since the last scan
         previous_device_us = None
+        counted = {"rejected": 0, "others": 0, "undecodable": 0}  # totals already reported in a scan
         for host_stamp, payload in packets:
+            if not self.check.accept(payload):
+                continue
             device_us = int.from_bytes(payload[1200:1204], "little")
             if previous_device_us is not None:
                 gap = (device_us - previous_device_us) % _HOUR_US
@@ -281,14 +321,40 @@ class VLP16Sensor:
                 lost += 1
                 continue
             if result is not None:
-                yield self._frame(index, result, received, lost)
+                frame = self._frame(index, result, received, lost)
+                self._note_rejections(frame, counted)
+                yield frame
                 index += 1
                 received = lost = 0
                 if self.max_scans and index >= self.max_scans:
                     return
         result = decoder.finish(False)
         if result is not None and (not self.max_scans or index < self.max_scans):
-            yield self._frame(index, result, received, lost)
+            frame = self._frame(index, result, received, lost)
+            self._note_rejections(frame, counted)
+            yield frame
+        elif self.check.rejected_total + self.packets_from_others > counted["rejected"] + counted["others"]:
+            log.warning("vlp16: %d packets rejected after the last scan (%s)",
+                        self.check.rejected_total - counted["rejected"], self._reasons())
+
+    def _reasons(self) -> str:
+        return ", ".join(f"{count} {reason}" for reason, count in self.check.rejected.items())
+
+    def _note_rejections(self, frame: Frame, counted: dict) -> None:
+        """Packets rejected since the last scan: a warning on this one (so counted in the summary)."""
+        totals = {"rejected": self.check.rejected_total, "others": self.packets_from_others,
+                  "undecodable": self.pcap_counts.get("undecodable", 0)}
+        rejected, others, undecodable = (totals[key] - counted[key] for key in ("rejected", "others", "undecodable"))
+        counted.update(totals)
+        if rejected:
+            frame.warnings.append(f"{rejected} VLP-16 packets rejected since the last scan (in all: "
+                                  f"{self._reasons()})")
+        if others:
+            frame.warnings.append(f"{others} packets from another address than sensor_ip {self.sensor_ip} ignored")
+        if undecodable:
+            frame.warnings.append(f"{undecodable} capture records that do not decode skipped")
+        if rejected or others:
+            log.warning("vlp16: scan %d: %d packets rejected, %d from other senders", frame.index, rejected, others)
 
     def _frame(self, index: int, result, received: int, lost: int) -> Frame:
         stamps, cloud = result
@@ -340,5 +406,7 @@ def dynfilter_providers():
          Option("min_range", float, 0.3, "drop returns closer than this, m", min=0.0),
          Option("max_range", float, 100.0, "drop returns farther than this, m", min=0.0),
          Option("clock", str, "host", "frame timestamps from the receive/capture clock or the LiDAR's own "
-                "(microseconds past the hour)", choices=("host", "device"))),
+                "(microseconds past the hour)", choices=("host", "device")),
+         Option("sensor_ip", str, "", "live: accept packets only from this IPv4 address (the LiDAR's; factory "
+                "setting 192.168.1.201); empty: from any sender, as the ROS driver's device_ip default")),
         open_path=open_vlp16_path)]
