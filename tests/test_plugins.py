@@ -1,8 +1,19 @@
-"""Plugin discovery through entry points, with the example third-party package installed."""
+"""Plugin discovery through entry points, with the example third-party package installed.
+
+The example is installed as a user would (pip), but into a throwaway folder under the
+test's temporary directory, built from a copy of its sources there: the environment
+the tests run in is left as it was (no distribution added, no ``build/`` or
+``egg-info`` in ``examples/``). Where the example is already installed, it is used
+as it is.
+"""
 
 from __future__ import annotations
 
+import importlib
+import importlib.metadata
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,12 +31,48 @@ def pip(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "pip", "--disable-pip-version-check", "-q", *args], check=True)
 
 
+def install_into(source: Path, scratch: Path) -> Path:
+    """``pip install`` a copy of ``source`` into ``scratch/site`` (built in ``scratch``); returns that folder."""
+    copy = scratch / source.name
+    shutil.copytree(source, copy, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    target = scratch / "site"
+    pip("install", "--no-deps", "--no-build-isolation", "--target", str(target), str(copy))
+    return target
+
+
+class _OnPath:
+    """A folder on this process's sys.path and on PYTHONPATH (for subprocesses), until undone."""
+
+    def __init__(self, folder: Path):
+        self.folder = str(folder)
+        self.previous = os.environ.get("PYTHONPATH")
+        sys.path.insert(0, self.folder)
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [self.folder, self.previous]))
+        importlib.invalidate_caches()
+        load_registry.cache_clear()
+
+    def undo(self) -> None:
+        sys.path.remove(self.folder)
+        if self.previous is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = self.previous
+        importlib.invalidate_caches()
+        load_registry.cache_clear()
+
+
 @pytest.fixture(scope="module")
-def example_installed():
-    """Install examples/third_party_plugin into this environment, as a user would."""
-    pip("install", "--no-deps", "--no-build-isolation", str(EXAMPLE))
+def example_installed(tmp_path_factory):
+    """examples/third_party_plugin installed with pip into a throwaway folder (or already installed)."""
+    try:
+        importlib.metadata.distribution("dynfilter-example-plugins")
+        on_path = None  # installed in this environment already: discovered as it is
+    except importlib.metadata.PackageNotFoundError:
+        on_path = _OnPath(install_into(EXAMPLE, tmp_path_factory.mktemp("example-plugin")))
     load_registry.cache_clear()
     yield
+    if on_path is not None:
+        on_path.undo()
     load_registry.cache_clear()
 
 
@@ -85,7 +132,7 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
         '[project]\nname = "dynfilter-clash"\nversion = "9.9"\n'
         '[project.entry-points.dynfilter]\nclash = "dynfilter_clash"\n')
-    pip("install", "--no-deps", "--no-build-isolation", str(clash))
+    on_path = _OnPath(install_into(clash, tmp_path / "clash-install"))
     try:
         with pytest.raises(UserError) as error:
             Registry(plugin_manager())
@@ -93,4 +140,4 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         assert "two detector providers are named 'hi-vis'" in message
         assert "dynfilter-example-plugins" in message and "dynfilter-clash" in message
     finally:
-        pip("uninstall", "-y", "dynfilter-clash")
+        on_path.undo()
