@@ -218,14 +218,18 @@ def write_pcap(path: Path, packets: list[tuple[float, bytes]], *, wrap_udp: bool
 
 
 def send_packets(packets: list[tuple[float, bytes]], port: int, address: str = "127.0.0.1",
-                 speed: float = 1.0) -> int:
+                 speed: float = 1.0, source: str | None = None) -> int:
     """Send packets over UDP at their recorded pace (``speed`` x real time; 0 = as fast as possible).
 
-    Only for the loopback: the address must be on this machine. Returns the number sent.
+    Only for the loopback: the address must be on this machine. ``source`` binds the
+    sending socket to that (loopback) address, e.g. 127.0.0.2 for a second sender.
+    Returns the number sent.
     """
     if not address.startswith("127.") and address not in ("localhost", "::1"):
         raise ValueError(f"send_packets is for the loopback only, not {address!r}")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        if source is not None:
+            sender.bind((source, 0))
         start_wall = time.monotonic()
         first_stamp = packets[0][0] if packets else 0.0
         for stamp, payload in packets:
