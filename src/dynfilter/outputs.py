@@ -125,12 +125,21 @@ def atomic_path(path: Path, check=None):
         with open_no_follow(temporary, os.O_RDWR) as stream:
             os.fsync(stream.fileno())
         os.replace(temporary, path)
+        _fsync_folder(path.parent)  # the rename itself survives a power cut
     except OSError as error:
         temporary.unlink(missing_ok=True)
         raise UserError(f"could not write {path}: {error.strerror or error}") from error
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def _fsync_folder(folder: Path) -> None:
+    descriptor = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
 
 
 def write_json(path: Path, data: dict) -> None:

@@ -56,7 +56,13 @@ WORKER_STOP_WAIT_S = 0.2
 
 
 def default_output_dir() -> Path:
-    return Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    """``runs/<timestamp>``, or ``runs/<timestamp>-2`` ... when a run started in the same second."""
+    base = Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    candidate, number = base, 1
+    while candidate.exists():
+        number += 1
+        candidate = base.with_name(f"{base.name}-{number}")
+    return candidate
 
 
 @dataclass
