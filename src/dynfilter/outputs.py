@@ -56,6 +56,8 @@ __all__ = [
     "METRICS_FILE",
     "RECORDING_FILE",
     "REMOVAL_STATE_FILE",
+    "OVERVIEW_FILE",
+    "GT_TRAJECTORY_FILE",
     "OUTPUT_FILES",
     "open_no_follow",
     "is_output_temporary",
@@ -69,12 +71,15 @@ METRICS_FILE = "metrics.json"
 RECORDING_FILE = "recording.rrd"
 #: The removal stage's state (tracks, moving clusters) at the last flushes, for a resume.
 REMOVAL_STATE_FILE = "removal-state.pkl"
+#: The pictures and the ground-truth trajectory written after a run (:mod:`dynfilter.overview`).
+OVERVIEW_FILE = "overview.png"
+GT_TRAJECTORY_FILE = "gt.tum"
 #: Every file a run writes into its folder (``--overwrite`` removes these and nothing else).
 OUTPUT_FILES = ("map.ply", "map.pcd", TRAJECTORY_FILE, REMOVED_FILE, SUMMARY_FILE, METRICS_FILE,
-                RECORDING_FILE, REMOVAL_STATE_FILE)
+                RECORDING_FILE, REMOVAL_STATE_FILE, OVERVIEW_FILE, GT_TRAJECTORY_FILE)
 #: atomic_path's temporary names (``.map.k3j2_x.ply``): left behind only by a killed run.
-_TEMPORARY = re.compile(r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state)\.[A-Za-z0-9_]+"
-                        r"\.(ply|pcd|tum|npz|json|rrd|pkl)$")
+_TEMPORARY = re.compile(r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state|overview|gt)"
+                        r"\.[A-Za-z0-9_]+\.(ply|pcd|tum|npz|json|rrd|pkl|png)$")
 
 
 _UMASK = os.umask(0)

@@ -310,9 +310,11 @@ class Pipeline:
     def _observers(self) -> list:
         from .evaluation import MetricsObserver
         from .outputs import OutputWriter
+        from .overview import OverviewObserver
 
         state = self.removal.state if self.removal.stateful else None
         observers = [OutputWriter(self.output_dir, self.config.output, removal_state=state)]
+        observers.append(OverviewObserver(self.output_dir, self.config.output))  # overview.png, gt.tum
         if self.config.output["evaluate"]:
             observers.append(MetricsObserver())
         if self.config.rerun["enabled"] or self.spawn:
