@@ -38,6 +38,8 @@ from dynfilter.errors import InputError
 from dynfilter.geometry import as_transform
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
+from .prefetch import read_ahead
+
 __all__ = ["FolderSensor", "read_point_file", "check_point_file", "read_folder_calibration", "open_folder_path"]
 
 log = logging.getLogger("dynfilter.sensors")
@@ -200,6 +202,7 @@ class FolderSensor:
     def __len__(self) -> int:
         return len(self.scan_paths)
 
+    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
         for index in range(len(self.scan_paths)):
             try:

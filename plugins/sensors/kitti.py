@@ -36,12 +36,13 @@ from dynfilter.errors import InputError
 from dynfilter.geometry import transform_points
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
+from .prefetch import read_ahead
 from .kitti_formats import (
     PERSON_CLASSES,
     KittiCalibration,
     ObjectLabel,
     lidar_poses_from_camera_poses,
-    points_in_box_mask,
+    label_points_in_boxes,
     read_calibration,
     read_key_value_file,
     read_object_labels,
@@ -271,6 +272,7 @@ class KittiSensor:
     def __len__(self) -> int:
         return len(self.stems)
 
+    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
         for index in range(len(self.stems)):
             try:
@@ -302,10 +304,9 @@ class KittiSensor:
 
     def _camera_view(self, index: int, calibration: KittiCalibration, timestamp: float) -> CameraView:
         path = self.image_paths[index]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
+        image = _read_rgb(path)
+        if image is None:
             raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
-        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         height, width = image.shape[:2]
         shared_calibration = self.layout.calib_folder is None or self.layout.calib_file is not None
         if shared_calibration and (width, height) != self.image_size:
@@ -345,19 +346,29 @@ class KittiSensor:
         # Instance ids: the track id + 1 for tracking labels (stable over frames), else the label's rank.
         numbered = [((label.track_id + 1) if label.track_id is not None and label.track_id >= 0 else rank, label)
                     for rank, label in enumerate(people, start=1)]
-        ids = np.full(len(points), STATIC_ID, dtype=np.int32)
-        points_rect = transform_points(calibration.T_cam0_velo, points)
         detections: list[Detection] = []
         for instance_id, label in numbered:
             truth.instance_classes[instance_id] = "person"
-            if label.has_valid_box_3d:
-                # A point in two overlapping boxes keeps the first box's id.
-                ids[points_in_box_mask(points_rect, label) & (ids == STATIC_ID)] = instance_id
             if cameras and label.has_valid_box_2d:
                 detections.append(_clipped_detection(cameras[0], label, instance_id))
-        truth.point_instance_ids = ids
+        # All boxes at once; a point in two overlapping boxes keeps the first box's id.
+        boxes = [(instance_id, label) for instance_id, label in numbered if label.has_valid_box_3d]
+        points_rect = transform_points(calibration.T_cam0_velo, points) if boxes else points[:0]
+        truth.point_instance_ids = label_points_in_boxes(points_rect, boxes, STATIC_ID) if boxes else \
+            np.full(len(points), STATIC_ID, dtype=np.int32)
         truth.detections = detections if cameras else None
         return truth
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    """H x W x 3 uint8 RGB, decoded straight to RGB where OpenCV can (no BGR copy to convert)."""
+    if _IMREAD_RGB is not None:
+        return cv2.imread(str(path), _IMREAD_RGB)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10
 
 
 def _image_size(path: Path) -> tuple[int, int]:

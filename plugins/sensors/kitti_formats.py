@@ -36,6 +36,7 @@ __all__ = [
     "read_tracking_labels",
     "parse_label_line",
     "points_in_box_mask",
+    "label_points_in_boxes",
     "box_corners_rect",
     "lidar_poses_from_camera_poses",
     "PERSON_CLASSES",
@@ -361,6 +362,51 @@ def points_in_box_mask(points_rect: np.ndarray, label: ObjectLabel, margin: floa
     local = (np.asarray(points_rect, dtype=np.float64) - np.asarray(label.location)) @ _rotation_y(label.rotation_y)
     return ((np.abs(local[:, 0]) <= l / 2 + margin) & (np.abs(local[:, 2]) <= w / 2 + margin)
             & (local[:, 1] <= margin) & (local[:, 1] >= -h - margin))
+
+
+#: Cell (m) of the horizontal grid that hands each box only the points near it (about a car's length).
+BOX_GRID_CELL = 4.0
+
+
+def label_points_in_boxes(points_rect: np.ndarray, boxes: list[tuple[int, ObjectLabel]],
+                          background: int) -> np.ndarray:
+    """N int32 instance ids: each point inside a box gets that box's id, others ``background``.
+
+    ``boxes`` are ``(instance id, label)`` pairs; a point in two overlapping boxes keeps
+    the first box's id. The same test as :func:`points_in_box_mask`, but each box only
+    looks at the points of the grid cells (x/z of the rectified camera, the ground
+    plane) its footprint touches: one sort of the scan for all boxes instead of a pass
+    over the whole scan per box (46 boxes on an 86k-point Argoverse scan: ~0.4 s -> ms).
+    """
+    points_rect = np.asarray(points_rect, dtype=np.float64)
+    ids = np.full(len(points_rect), background, dtype=np.int32)
+    if not boxes or len(points_rect) == 0:
+        return ids
+    # Footprint of each box: its centre and the radius of the circle round its l x w rectangle.
+    centres = np.array([(label.location[0], label.location[2]) for _, label in boxes], dtype=np.float64)
+    radii = np.array([np.hypot(label.dimensions[2], label.dimensions[1]) / 2 for _, label in boxes]) + 1e-6
+    low, high = (centres - radii[:, None]).min(axis=0), (centres + radii[:, None]).max(axis=0)
+    x, z = points_rect[:, 0], points_rect[:, 2]
+    near = np.flatnonzero((x >= low[0]) & (x <= high[0]) & (z >= low[1]) & (z <= high[1]))
+    shape = np.floor((high - low) / BOX_GRID_CELL).astype(np.int64) + 1
+    cells = np.floor((points_rect[near][:, [0, 2]] - low) / BOX_GRID_CELL).astype(np.int64)
+    keys = np.minimum(cells[:, 0], shape[0] - 1) * shape[1] + np.minimum(cells[:, 1], shape[1] - 1)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys, sorted_points = keys[order], near[order]
+    for (instance_id, label), centre, radius in zip(boxes, centres, radii):
+        first = np.floor((centre - radius - low) / BOX_GRID_CELL).astype(np.int64).clip(0, shape - 1)
+        last = np.floor((centre + radius - low) / BOX_GRID_CELL).astype(np.int64).clip(0, shape - 1)
+        rows = np.arange(first[0], last[0] + 1) * shape[1]
+        starts = np.searchsorted(sorted_keys, rows + first[1], side="left")
+        ends = np.searchsorted(sorted_keys, rows + last[1], side="right")
+        candidates = np.concatenate([sorted_points[a:b] for a, b in zip(starts, ends)])
+        if len(candidates) == 0:
+            continue
+        candidates.sort()  # scan order, as a pass over the whole scan would see them
+        inside = candidates[points_in_box_mask(points_rect[candidates], label)]
+        inside = inside[ids[inside] == background]
+        ids[inside] = instance_id
+    return ids
 
 
 def box_corners_rect(label: ObjectLabel) -> np.ndarray:

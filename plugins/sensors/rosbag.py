@@ -32,6 +32,7 @@ from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_transform, invert, make_transform
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
+from .prefetch import read_ahead
 from .realsense_recording import is_realsense_recording
 from .ros_messages import (
     StaticTransforms,
@@ -236,6 +237,7 @@ class RosbagSensor:
 
     # -- frames ---------------------------------------------------------------------------------
 
+    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
         streams = {name: _Stream(topic) for name, topic in
                    (("image", self.image_topic), ("depth", self.depth_topic), ("odometry", self.odometry_topic))

@@ -31,6 +31,8 @@ from dynfilter.geometry import invert, make_transform, transform_points
 from dynfilter.projection import depth_to_points
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
+from .prefetch import read_ahead
+
 __all__ = ["TumRgbdSensor", "read_file_list", "associate", "read_trajectory", "interpolate_pose", "open_tum_path",
            "T_LIDAR_CAMERA_AXES", "TUM_INTRINSICS"]
 
@@ -182,6 +184,7 @@ class TumRgbdSensor:
             return np.empty(0), np.empty((0, 4, 4))
         return self.trajectory_times.copy(), self._map_from_world @ self.trajectory
 
+    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
         for index in range(len(self.entries)):
             try:
