@@ -79,10 +79,11 @@ def test_baseline_removes_nothing(tmp_path):
 
 def test_rerun_and_overlap_do_not_change_results(tmp_path):
     plain = tmp_path / "plain"
-    run_pipeline(CONTINUOUS, output_dir=plain)
+    run_pipeline({**CONTINUOUS, "pipeline": {"overlap": False}}, output_dir=plain)
     variants = {
-        "rerun": {**CONTINUOUS, "rerun": {"enabled": True, "map_every": 2}},
+        "rerun": {**CONTINUOUS, "rerun": {"enabled": True, "map_every": 2}, "pipeline": {"overlap": False}},
         "overlap": {**CONTINUOUS, "pipeline": {"overlap": True}},
+        "default": CONTINUOUS,  # overlapped when the machine has 2+ cores
     }
     for name, config in variants.items():
         run_pipeline(config, output_dir=tmp_path / name)
@@ -136,3 +137,33 @@ def test_non_finite_points_are_ignored_and_indices_stay_full_scan(tmp_path):
     assert set(dirty) <= set(clean) and len(dirty) >= 0.9 * len(clean)
     assert "non-finite" in frame.warnings[-1]
     assert len(RemovalStage(NoRemoval()).remove(frame, detections).removed) == 0
+
+
+def test_the_default_thread_plan_follows_the_cores():
+    from dynfilter.thread_plan import available_cores, thread_plan
+
+    yolo = validate_config({**CONTINUOUS, "detector": {"name": "yolo"}, "backend": {"name": "kiss-icp"}})
+    # Two cores, overlapped: one for the backend's registration, the other for the detector.
+    plan = thread_plan(yolo, cores=2)
+    assert plan.overlap
+    assert plan.detector_threads == 1
+    assert thread_plan(yolo, cores=8).detector_threads == 7
+    # One core: nothing to overlap with, and onnxruntime keeps its own thread choice.
+    single = thread_plan(yolo, cores=1)
+    assert not single.overlap and single.detector_threads is None
+    # What the config says is kept: overlap off, or the detector's threads set.
+    off = validate_config({**CONTINUOUS, "detector": {"name": "yolo"}, "pipeline": {"overlap": False}})
+    assert not thread_plan(off, cores=2).overlap
+    pinned = validate_config({**CONTINUOUS, "detector": {"name": "yolo", "intra_op_threads": 2}})
+    assert thread_plan(pinned, cores=2).overlap and thread_plan(pinned, cores=2).detector_threads is None
+    # A detector without the option (ground truth) is overlapped all the same.
+    assert thread_plan(validate_config(CONTINUOUS), cores=2).detector_threads is None
+    assert available_cores() >= 1
+
+
+def test_a_default_run_reports_its_thread_plan(tmp_path):
+    from dynfilter.thread_plan import available_cores
+
+    summary = run_pipeline({**CONTINUOUS, "sensor": {**CONTINUOUS["sensor"], "frames": 3}}, output_dir=tmp_path)
+    assert summary["threads"]["overlap"] == (available_cores() >= 2)
+    assert summary["threads"]["cores"] == available_cores()

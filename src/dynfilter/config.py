@@ -58,7 +58,9 @@ RERUN_OPTIONS = (
     Option("images", bool, True, "log camera and depth images"),
 )
 PIPELINE_OPTIONS = (
-    Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),
+    Option("overlap", bool, True, "read and detect frame k+1 while the backend registers frame k when the machine "
+           "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
+           "leaves, unless its intra_op_threads is set); false: one stage after another"),
 )
 
 

@@ -5,10 +5,11 @@ frame read it, detect, remove, register the kept points, and tell the observers
 (output writer, metrics, rerun logger, any plugin's). Observers see read-only
 data, so a run computes the same result whoever watches it.
 
-With ``[pipeline] overlap = true`` reading and detection of frame k+1 run in a
-worker thread while frame k is removed and registered (onnxruntime and the C++
-backends release the GIL); removal and registration stay in frame order, so the
-results are identical to a sequential run.
+With ``[pipeline] overlap = true`` (the default) and two or more cores, reading and
+detection of frame k+1 run in a worker thread while frame k is removed and
+registered (onnxruntime and the C++ backends release the GIL); removal and
+registration stay in frame order, so the results are identical to a sequential
+run. The two threads are given cores that do not overlap (:mod:`.thread_plan`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .config import PipelineConfig, apply_overrides, load_config, validate_confi
 from .errors import UserError
 from .geometry import invert
 from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
+from .thread_plan import thread_plan
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
 
 __all__ = ["run_pipeline", "resume_run", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
@@ -169,7 +171,12 @@ class Pipeline:
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
-        self.detector = config.stages["detector"].build()
+        self.threads = thread_plan(config)
+        detector_stage = config.stages["detector"]
+        if self.threads.detector_threads is not None:
+            detector_stage = replace(detector_stage, options={**detector_stage.options,
+                                                              "intra_op_threads": self.threads.detector_threads})
+        self.detector = detector_stage.build()
         self.removal = RemovalStage.from_config(config)
         self.backend = config.stages["backend"].build()
         self.stats = RunStats()
@@ -287,7 +294,7 @@ class Pipeline:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
         frames = self._limited(self.sensor.frames())
         detector = _ReplayAwareDetector(self.detector, self.replay)
-        if not self.config.pipeline["overlap"]:
+        if not self.threads.overlap:
             yield from (_prepare(frame, detector, read_ms) for frame, read_ms in frames)
             return
         ahead: queue.Queue = queue.Queue(maxsize=2)
@@ -380,6 +387,8 @@ class Pipeline:
             "warnings": self.stats.warnings,
             "warnings_total": self.stats.warnings_total,
             "timings_ms": self.stats.timing_summary(),
+            "threads": {"overlap": self.threads.overlap, "detector_threads": self.threads.detector_threads,
+                        "cores": self.threads.cores},
             "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
             "config": self.config.resolved(),
             "output_dir": str(self.output_dir),
