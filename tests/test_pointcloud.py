@@ -26,3 +26,23 @@ def test_voxel_map_cap_keeps_the_nearest():
     line = np.stack([np.arange(100.0), np.zeros(100), np.zeros(100)], axis=1).astype(np.float32)
     voxel_map.insert(line, origin=np.zeros(3))
     assert len(voxel_map) == 10 and voxel_map.points()[:, 0].max() < 10
+
+
+def test_the_voxel_map_in_runs_equals_one_sorted_insertion():
+    """Inserting batch by batch (recent and main runs) gives exactly the points of a map built by
+    sorting everything at once: the first point of each voxel, in voxel-key order."""
+    from dynfilter.pointcloud import VoxelMap, unique_keys_first, voxel_keys
+
+    rng = np.random.default_rng(3)
+    batches = [rng.uniform(-5, 5, (4000, 3)).astype(np.float32) + np.float32(0.7 * k) for k in range(30)]
+    voxel_map = VoxelMap(0.2)
+    for batch in batches:
+        voxel_map.insert(batch)
+    everything = np.concatenate(batches)
+    keys, first = np.unique(voxel_keys(everything, 0.2), return_index=True)
+    assert np.array_equal(voxel_map.points(), everything[first])
+    assert len(voxel_map) == len(keys)
+    # The fast first-occurrence search agrees with np.unique's, repeated keys and all.
+    repeated = rng.integers(0, 50, 2000)
+    assert all(np.array_equal(a, b) for a, b in zip(unique_keys_first(repeated),
+                                                    np.unique(repeated, return_index=True)))

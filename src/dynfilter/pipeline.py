@@ -32,7 +32,7 @@ from .config import PipelineConfig, apply_overrides, load_config, validate_confi
 from .errors import UserError
 from .geometry import invert
 from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
-from .thread_plan import thread_plan
+from .thread_plan import limit_blas_threads, thread_plan
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
 
 __all__ = ["run_pipeline", "resume_run", "Pipeline", "RemovalStage", "default_output_dir", "STAGES"]
@@ -172,6 +172,7 @@ class Pipeline:
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
         self.threads = thread_plan(config)
+        limit_blas_threads()
         detector_stage = config.stages["detector"]
         if self.threads.detector_threads is not None:
             detector_stage = replace(detector_stage, options={**detector_stage.options,

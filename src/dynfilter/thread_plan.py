@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-__all__ = ["ThreadPlan", "thread_plan", "available_cores"]
+__all__ = ["ThreadPlan", "thread_plan", "available_cores", "limit_blas_threads"]
 
 
 @dataclass(frozen=True)
@@ -43,3 +43,15 @@ def thread_plan(config, cores: int | None = None) -> ThreadPlan:
         return ThreadPlan(overlap, None, cores)
     backend_threads = config.stages["backend"].options.get("num_threads", 1) or cores  # 0: all of them
     return ThreadPlan(overlap, max(1, cores - int(backend_threads)), cores)
+
+
+def limit_blas_threads() -> None:
+    """NumPy's BLAS on one thread for the rest of the process.
+
+    The pipeline's products are N x 3 by 3 x 3 (transforms of scans): too small for
+    BLAS threads to pay, and on a busy machine OpenBLAS's threads wait for each other
+    (docs/speed.md has the measured cost). Per-element results are the same: the threads split the rows.
+    """
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
