@@ -13,12 +13,33 @@ Prints ms per frame (wall, median and p95 of the per-frame sum, per stage) and
 frames/s, and the ratio full / backend-only; writes JSON.
 
     DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py [--frames 100] [--removal rgbd-cluster-nn] [--out bench_results/pipeline.json]
+
+``--recorded``: the same question on files read from disk. The simulated run (with
+depth) is written once as a KITTI odometry-style folder (``velodyne/*.bin``,
+``image_2`` and 16-bit ``depth_2`` PNGs) and as a ROS 2 bag (PointCloud2, rgb8 and
+16UC1 images, CameraInfo); on each, and on the shared KITTI raw HDL-64 frames, these
+run interleaved (``--repeats`` rounds, medians over the rounds):
+
+* ``kiss-icp API``  -- ``kiss_icp.kiss_icp.KissICP`` itself on the same scans (read
+  as KISS-ICP's KITTI loader reads them, or from the bag), with the voxel size, range
+  and threads of dynfilter's ``kiss-icp`` defaults: the reference;
+* ``dynfilter kiss-icp, no detection``;
+* ``dynfilter full (defaults)`` -- YOLOX-Nano, ``rgbd-cluster-nn``, ``kiss-icp``, every
+  option at its default (so overlapped where there are 2+ cores);
+* ``dynfilter full, overlap = false``.
+
+Wall and CPU (``time.process_time``) ms per frame, per-stage medians and p95 (the
+pipeline's own timings; ``read`` is the time the main loop waits for a frame), the
+ratio to the reference; writes ``bench_results/pipeline_recorded.json``.
+
+    DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py --recorded [--frames 120] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +48,7 @@ from pathlib import Path
 from dynfilter import Provider, hookimpl
 from dynfilter.config import build_provider, validate_config
 from dynfilter.pipeline import STAGES, Pipeline
-from dynfilter.plugins import Registry, plugin_manager
+from dynfilter.plugins import Registry, load_registry, plugin_manager
 
 _FRAMES: list = []
 
@@ -71,14 +92,262 @@ def run(registry: Registry, tables: dict, scratch: Path, name: str) -> dict:
     }
 
 
+# ---------------------------------------------------------------------------------------------------
+# Recorded mode: the same comparison on files read from disk, against KISS-ICP's own API.
+# ---------------------------------------------------------------------------------------------------
+
+RECORDED_VARIANTS = ("kiss-icp API", "dynfilter kiss-icp, no detection", "dynfilter full (defaults)",
+                     "dynfilter full, overlap = false")
+#: The full pipeline of the issue: YOLOX-Nano, the paper's removal, KISS-ICP, each with its defaults.
+FULL_TABLES = {"detector": {"name": "yolo"}, "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "kiss-icp"}}
+QUIET_TABLES = {"rerun": {"enabled": False}, "output": {"flush_every": 0}}
+
+
+def write_kitti_recording(frames: list, root: Path) -> Path:
+    """A KITTI odometry-style folder of simulated frames: velodyne/*.bin, image_2 + 16-bit depth_2 PNGs,
+    calib.txt (P2 = K [I | 0], Tr = T_camera_lidar) and times.txt."""
+    import cv2
+    import numpy as np
+
+    for folder in ("velodyne", "image_2", "depth_2"):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+    for k, frame in enumerate(frames):
+        intensity = frame.intensity if frame.intensity is not None else np.zeros(len(frame.points), np.float32)
+        np.c_[frame.points, intensity].astype(np.float32).tofile(root / "velodyne" / f"{k:06d}.bin")
+        view = frame.cameras[0]
+        cv2.imwrite(str(root / "image_2" / f"{k:06d}.png"), cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "depth_2" / f"{k:06d}.png"), depth_millimetres(view.depth))
+    view = frames[0].cameras[0]
+    P2 = np.hstack([view.intrinsics.matrix, np.zeros((3, 1))])
+    row = lambda m: " ".join(f"{v:.12e}" for v in np.asarray(m).ravel())  # noqa: E731
+    (root / "calib.txt").write_text("".join(f"P{i}: {row(P2)}\n" for i in range(4))
+                                    + f"Tr: {row(view.T_camera_lidar[:3])}\n")
+    t0 = frames[0].timestamp
+    (root / "times.txt").write_text("".join(f"{f.timestamp - t0:.6f}\n" for f in frames))
+    return root
+
+
+def depth_millimetres(depth):
+    import numpy as np
+
+    valid = np.isfinite(depth) & (depth > 0)
+    return np.where(valid, np.clip(np.round(depth * 1000.0), 0, 65535), 0).astype(np.uint16)
+
+
+def write_ros2_bag(frames: list, path: Path) -> Path:
+    """A ROS 2 bag (sqlite3) of the same frames: PointCloud2 (x y z intensity), rgb8 Image, 16UC1 depth,
+    CameraInfo; the extrinsics go to the sensor's ``T_camera_lidar`` option."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from dynfilter_sensors import ros_messages as rm
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    topics = {"/points": "sensor_msgs/msg/PointCloud2", "/color": "sensor_msgs/msg/Image",
+              "/depth": "sensor_msgs/msg/Image", "/camera_info": "sensor_msgs/msg/CameraInfo"}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as writer:
+        connections = {t: writer.add_connection(t, kind, typestore=typestore) for t, kind in topics.items()}
+        for frame in frames:
+            t = 100.0 + frame.timestamp
+            view = frame.cameras[0]
+            messages = [("/points", rm.make_pointcloud2(typestore, t, "lidar", frame.points, frame.intensity)),
+                        ("/color", rm.make_image(typestore, t, "camera", view.image, "rgb8")),
+                        ("/depth", rm.make_image(typestore, t, "camera", depth_millimetres(view.depth), "16UC1")),
+                        ("/camera_info", rm.make_camera_info(typestore, t, "camera", view.intrinsics))]
+            for topic, message in messages:
+                writer.write(connections[topic], int(round(t * 1e9)), typestore.serialize_cdr(message, topics[topic]))
+    return path
+
+
+def bag_sensor_table(path: Path, T_camera_lidar) -> dict:
+    return {"name": "rosbag", "path": str(path), "lidar_topic": "/points", "image_topic": "/color",
+            "depth_topic": "/depth", "camera_info_topic": "/camera_info",
+            "T_camera_lidar": [float(v) for v in T_camera_lidar.ravel()]}
+
+
+def kitti_scans(root: Path):
+    """The reference's reader: KITTI .bin scans as KISS-ICP's own KITTI dataloader reads them."""
+    import numpy as np
+
+    for path in sorted((root / "velodyne").glob("*.bin")) or sorted((root / "velodyne_points" / "data").glob("*.bin")):
+        yield np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+
+
+def bag_scans(path: Path):
+    """The reference's reader for the bag: the PointCloud2 messages, x y z."""
+    import numpy as np
+    from rosbags.highlevel import AnyReader
+
+    from dynfilter_sensors.ros_messages import pointcloud2_arrays
+
+    with AnyReader([Path(path)]) as reader:
+        connections = [c for c in reader.connections if c.msgtype == "sensor_msgs/msg/PointCloud2"]
+        for connection, _, raw in reader.messages(connections=connections):
+            yield pointcloud2_arrays(reader.deserialize(raw, connection.msgtype))["points"].astype(np.float64)
+
+
+def run_kiss_icp_api(scans, backend_options: dict) -> dict:
+    """KISS-ICP's own pipeline object on the scans: the same voxel size, range and threads as the
+    dynfilter backend's defaults; read and register timed per frame, wall and CPU."""
+    import numpy as np
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    config = KISSConfig()
+    config.data.max_range, config.data.min_range = backend_options["max_range"], backend_options["min_range"]
+    config.data.deskew = False  # the .bin scans have no point times
+    config.mapping.voxel_size = backend_options["voxel_size"]
+    config.registration.max_num_threads = backend_options["num_threads"]
+    odometry = KissICP(config)
+    timings = {"read": [], "register": []}
+    frames = 0
+    wall, cpu = time.perf_counter(), time.process_time()
+    iterator = iter(scans)
+    while True:
+        start = time.perf_counter()
+        try:
+            points = next(iterator)
+        except StopIteration:
+            break
+        timings["read"].append((time.perf_counter() - start) * 1000.0)
+        start = time.perf_counter()
+        odometry.register_frame(points, np.empty(0))
+        timings["register"].append((time.perf_counter() - start) * 1000.0)
+        frames += 1
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return _recorded_result(frames, wall, cpu, timings)
+
+
+def _recorded_result(frames: int, wall: float, cpu: float, timings: dict) -> dict:
+    import numpy as np
+
+    return {"frames": frames, "wall_ms_per_frame": 1000.0 * wall / frames, "cpu_ms_per_frame": 1000.0 * cpu / frames,
+            "frames_per_s": frames / wall,
+            "stages_ms": {stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+                          for stage, v in timings.items() if len(v)}}
+
+
+def run_dynfilter(tables: dict, scratch: Path) -> dict:
+    """One pipeline run (built first, so that loading the model is not counted); wall and CPU per frame."""
+    config = validate_config({**QUIET_TABLES, **tables})
+    pipeline = Pipeline(config, scratch)
+    wall, cpu = time.perf_counter(), time.process_time()
+    summary = pipeline.run()
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    result = _recorded_result(summary["frames"], wall, cpu, {})
+    result["stages_ms"] = {stage: {"median": t["median"], "p95": t["p95"]} for stage, t in summary["timings_ms"].items()}
+    result["threads"] = summary["threads"]
+    result["points_removed"] = summary["points_removed"]
+    return result
+
+
+def recorded_variants(sensor: dict, reference_scans, backend_options: dict) -> dict:
+    """Variant name -> a function running it once."""
+    return {
+        "kiss-icp API": lambda scratch: run_kiss_icp_api(reference_scans(), backend_options),
+        "dynfilter kiss-icp, no detection": lambda scratch: run_dynfilter(
+            {"sensor": sensor, "backend": {"name": "kiss-icp"}}, scratch),
+        "dynfilter full (defaults)": lambda scratch: run_dynfilter({"sensor": sensor, **FULL_TABLES}, scratch),
+        "dynfilter full, overlap = false": lambda scratch: run_dynfilter(
+            {"sensor": sensor, **FULL_TABLES, "pipeline": {"overlap": False}}, scratch),
+    }
+
+
+def interleaved(variants: dict, repeats: int, scratch: Path) -> dict:
+    """Every variant ``repeats`` times, alternating; per variant the median over repeats of each figure."""
+    import numpy as np
+
+    runs: dict[str, list[dict]] = {name: [] for name in variants}
+    for repeat in range(repeats):
+        for name, run_once in variants.items():
+            folder = scratch / f"{name}-{repeat}".replace(" ", "_").replace(",", "").replace("=", "")
+            runs[name].append(run_once(folder))
+            print(f"  {name:<34} repeat {repeat + 1}: {runs[name][-1]['wall_ms_per_frame']:7.1f} ms/frame wall, "
+                  f"{runs[name][-1]['cpu_ms_per_frame']:7.1f} CPU", flush=True)
+    table = {}
+    for name, results in runs.items():
+        median = lambda key: float(np.median([r[key] for r in results]))  # noqa: E731
+        stages = {stage: {q: float(np.median([r["stages_ms"][stage][q] for r in results])) for q in ("median", "p95")}
+                  for stage in results[0]["stages_ms"]}
+        table[name] = {"frames": results[0]["frames"], "repeats": len(results),
+                       "wall_ms_per_frame": median("wall_ms_per_frame"), "cpu_ms_per_frame": median("cpu_ms_per_frame"),
+                       "frames_per_s": median("frames_per_s"),
+                       "wall_ms_per_frame_runs": [round(r["wall_ms_per_frame"], 2) for r in results],
+                       "stages_ms": stages, **({"threads": results[0]["threads"]} if "threads" in results[0] else {})}
+    reference = table["kiss-icp API"]["wall_ms_per_frame"]
+    for row in table.values():
+        row["ratio_to_kiss_icp_api"] = row["wall_ms_per_frame"] / reference
+    return table
+
+
+def print_recorded(title: str, table: dict) -> None:
+    stages = list(STAGES)
+    print(f"\n{title}\n{'variant':<34}{'wall ms':>9}{'CPU ms':>8}{'ratio':>7}{'Hz':>6}"
+          + "".join(f"{s + ' med/p95':>16}" for s in stages))
+    for name, r in table.items():
+        cells = "".join(f"{r['stages_ms'][s]['median']:>8.1f}/{r['stages_ms'][s]['p95']:<7.1f}" if s in r["stages_ms"]
+                        else f"{'-':>16}" for s in stages)
+        print(f"{name:<34}{r['wall_ms_per_frame']:>9.1f}{r['cpu_ms_per_frame']:>8.1f}"
+              f"{r['ratio_to_kiss_icp_api']:>7.2f}{r['frames_per_s']:>6.1f}{cells}")
+
+
+def main_recorded(args) -> None:
+    """Write the walkers run as a KITTI folder and a ROS 2 bag, then compare on those and on KITTI raw."""
+    import os
+
+    from dynfilter.thread_plan import limit_blas_threads
+
+    limit_blas_threads()  # as the pipeline does; the reference gets it too
+    backend_options = {option.name: option.default for option in load_registry().get(
+        "backend", "kiss-icp").provider.options}
+    results: dict = {"preset": args.preset, "frames": args.frames, "repeats": args.repeats,
+                     "cores": os.cpu_count(), "load_average_at_start": os.getloadavg(), "datasets": {}}
+    with tempfile.TemporaryDirectory() as scratch_name:
+        scratch = Path(scratch_name)
+        print(f"rendering {args.frames} frames of {args.preset} (with depth) and writing them to disk ...", flush=True)
+        frames = render_frames(args.preset, args.frames)
+        kitti = write_kitti_recording(frames, scratch / "kitti")
+        bag = write_ros2_bag(frames, scratch / "bag")
+        T_camera_lidar = frames[0].cameras[0].T_camera_lidar
+        del frames
+        datasets = {
+            "walkers KITTI folder (VLP-16 + 640x480 RGB-D PNGs)": (
+                {"name": "kitti", "path": str(kitti)}, lambda: kitti_scans(kitti)),
+            "walkers ROS 2 bag (same frames)": (bag_sensor_table(bag, T_camera_lidar), lambda: bag_scans(bag)),
+        }
+        if args.kitti_raw.is_dir():
+            datasets["KITTI raw HDL-64 (shared, colour only)"] = (
+                {"name": "kitti", "path": str(args.kitti_raw)}, lambda: kitti_scans(args.kitti_raw))
+        for title, (sensor, reference) in datasets.items():
+            print(f"\n{title}", flush=True)
+            table = interleaved(recorded_variants(sensor, reference, backend_options), args.repeats, scratch / "runs")
+            print_recorded(title, table)
+            results["datasets"][title] = table
+        results["load_average_at_end"] = os.getloadavg()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"JSON: {args.out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--frames", type=int, default=None, help="frames (default: 100; --recorded: 120)")
     parser.add_argument("--preset", default="walkers")
     parser.add_argument("--removal", default="rgbd-cluster-nn")
-    parser.add_argument("--repeats", type=int, default=2, help="alternate the variants this many times; best kept")
-    parser.add_argument("--out", type=Path, default=Path("bench_results/pipeline.json"))
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="alternate the variants this many times (default 2, best kept; --recorded: 3, medians)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="JSON (default bench_results/pipeline.json; --recorded: pipeline_recorded.json)")
+    parser.add_argument("--recorded", action="store_true", help="read the frames from files written to disk")
+    parser.add_argument("--kitti-raw", type=Path, default=Path(os.environ.get("DYNFILTER_SHARED", "../shared"))
+                        / "data" / "kitti_raw_traffic", help="--recorded: the KITTI raw folder (skipped if absent)")
     args = parser.parse_args()
+    if args.recorded:
+        args.frames, args.repeats = args.frames or 120, args.repeats or 3
+        args.out = args.out or Path("bench_results/pipeline_recorded.json")
+        return main_recorded(args)
+    args.frames, args.repeats = args.frames or 100, args.repeats or 2
+    args.out = args.out or Path("bench_results/pipeline.json")
 
     print(f"rendering {args.frames} frames of {args.preset} ...", flush=True)
     _FRAMES.extend(render_frames(args.preset, args.frames))
