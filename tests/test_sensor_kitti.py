@@ -293,3 +293,69 @@ def test_tracking_layout_keeps_track_ids(tmp_path):
         assert frame.ground_truth.instance_classes == {8: "person"}
         assert frame.ground_truth.point_instance_ids.tolist() == [8, 0]
         assert [d.instance_id for d in frame.ground_truth.detections] == [8]
+
+
+# -- speed paths: all boxes at once, reading ahead ----------------------------------------------------
+
+def _box_by_box(points_rect, boxes, background=0):
+    """The reference: one pass over the scan per box, first box wins."""
+    ids = np.full(len(points_rect), background, dtype=np.int32)
+    for instance_id, label in boxes:
+        ids[kitti_formats.points_in_box_mask(points_rect, label) & (ids == background)] = instance_id
+    return ids
+
+
+def test_all_boxes_at_once_label_like_box_by_box_on_argoverse(shared_data):
+    """Every label of the Argoverse frames (people and cars, overlapping boxes) gives the same ids."""
+    sensor = make_sensor(path=shared_data / "argoverse_kitti_peds")
+    for index, stem in enumerate(sensor.stems):
+        points, _ = kitti_formats.read_velodyne_bin(sensor.layout.scans / f"{stem}.bin")
+        labels = kitti_formats.read_object_labels(sensor.layout.labels / f"{stem}.txt")
+        boxes = [(k, label) for k, label in enumerate(labels, start=1) if label.has_valid_box_3d]
+        points_rect = transform_points(sensor.calibrations[index].T_cam0_velo, points)
+        fast = kitti_formats.label_points_in_boxes(points_rect, boxes, 0)
+        assert np.array_equal(fast, _box_by_box(points_rect, boxes))
+        assert len(np.unique(fast)) > 40  # most boxes hold points: the test compares something
+
+
+def test_all_boxes_at_once_on_rotated_overlapping_boxes():
+    rng = np.random.default_rng(5)
+    points = rng.uniform([-30, -3, 0], [30, 2, 60], (40_000, 3))
+    points[:5] = np.nan  # non-finite points are in no box
+    boxes = []
+    for k in range(1, 31):
+        x, z = rng.uniform(-25, 25), rng.uniform(2, 55)
+        h, w, l = rng.uniform(1.0, 3.0), rng.uniform(0.5, 3.0), rng.uniform(0.5, 9.0)
+        boxes.append((k, kitti_formats.ObjectLabel("Car", 0, 0, 0, (0, 0, 1, 1), (h, w, l), (x, 1.5, z),
+                                                   rng.uniform(-np.pi, np.pi))))
+    boxes.append((31, boxes[0][1]))  # the same box twice: the first keeps its points
+    fast = kitti_formats.label_points_in_boxes(points, boxes, -1)
+    assert np.array_equal(fast, _box_by_box(points, boxes, -1))
+    assert (fast == 31).sum() == 0 and (fast >= 0).sum() > 1000
+
+
+def test_read_ahead_gives_the_same_frames_and_raises_in_place(tmp_path, monkeypatch):
+    import threading
+
+    write_kitti_folder(tmp_path, 5, depth=True)
+    bad = tmp_path / "velodyne" / "000003.bin"
+    bad.write_bytes(bad.read_bytes()[:-6])
+    ahead = list(make_sensor(path=tmp_path).frames())
+    monkeypatch.setenv("DYNFILTER_READ_AHEAD", "0")
+    inline = list(make_sensor(path=tmp_path).frames())
+    assert [f.index for f in ahead] == [f.index for f in inline] == [0, 1, 2, 4]
+    for a, b in zip(ahead, inline):
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.cameras[0].image, b.cameras[0].image)
+        assert np.array_equal(a.cameras[0].depth, b.cameras[0].depth)
+    monkeypatch.delenv("DYNFILTER_READ_AHEAD")
+    # on_corrupt_frame = "error": the frames before the corrupt one come out, then its error.
+    seen = []
+    with pytest.raises(InputError, match="000003.bin"):
+        for frame in make_sensor(path=tmp_path, on_corrupt_frame="error").frames():
+            seen.append(frame.index)
+    assert seen == [0, 1, 2]
+    # A consumer that stops early stops the reading thread.
+    frames = make_sensor(path=tmp_path).frames()
+    next(frames)
+    frames.close()
+    assert not [t for t in threading.enumerate() if t.name.startswith("dynfilter-read-")]
