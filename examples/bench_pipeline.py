@@ -33,6 +33,14 @@ pipeline's own timings; ``read`` is the time the main loop waits for a frame), t
 ratio to the reference; writes ``bench_results/pipeline_recorded.json``.
 
     DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py --recorded [--frames 120] [--repeats 3]
+
+``--components``: the parts alone, added to that JSON under ``components``: the kitti
+reader on a VLP-16 + 640x480 RGB-D folder (decoding in the caller, and the wait of a
+consumer busy 30 ms per frame with reading ahead), ground-truth labelling of the
+Argoverse frame's pedestrian boxes (all at once, box by box), and the default removal
+of 0..8 people (ground-truth boxes, ``tests/removal_scenes.py``).
+
+    python examples/bench_pipeline.py --components
 """
 
 from __future__ import annotations
@@ -329,6 +337,117 @@ def main_recorded(args) -> None:
     print(f"JSON: {args.out}")
 
 
+# ---------------------------------------------------------------------------------------------------
+# --components: the issue's per-part targets, each timed alone (wall and CPU, medians of repeats).
+# ---------------------------------------------------------------------------------------------------
+
+def _timed(function, repeats: int) -> dict:
+    import numpy as np
+
+    wall, cpu = [], []
+    for _ in range(repeats):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        function()
+        wall.append((time.perf_counter() - start) * 1000.0)
+        cpu.append((time.process_time() - start_cpu) * 1000.0)
+    return {"wall_ms_median": float(np.median(wall)), "cpu_ms_median": float(np.median(cpu)),
+            "wall_ms_p95": float(np.percentile(wall, 95))}
+
+
+def read_timings(root: Path, frames: int) -> dict:
+    """The kitti reader on a VLP-16 + 640x480 RGB-D folder: decoding a frame in the caller's thread,
+    and what a consumer busy ~30 ms per frame (a pipeline's detection and registration) waits with
+    reading ahead -- the pipeline's ``read`` stage."""
+    import numpy as np
+
+    from dynfilter.config import build_provider
+
+    sensor = build_provider("sensor", "kitti", path=str(root))
+    inline = _timed(lambda: [sensor.read_frame(k) for k in range(min(frames, len(sensor)))], 1)
+    inline = {key: value / min(frames, len(sensor)) for key, value in inline.items()}
+    waits = []
+    iterator = sensor.frames()
+    while True:
+        start = time.perf_counter()
+        try:
+            next(iterator)
+        except StopIteration:
+            break
+        waits.append((time.perf_counter() - start) * 1000.0)
+        busy_until = time.perf_counter() + 0.03
+        while time.perf_counter() < busy_until:  # the consumer's work (holding the GIL, like Python code)
+            pass
+    return {"decode_in_caller_ms_per_frame": inline,
+            "read_ahead_wait_ms": {"median": float(np.median(waits)), "p95": float(np.percentile(waits, 95))},
+            "frames": len(waits)}
+
+
+def labelling_timings(argoverse: Path, repeats: int) -> dict:
+    """Ground-truth point labels of the Argoverse frame 000000's pedestrian boxes: all at once and box by box."""
+    from dynfilter.geometry import transform_points
+    from dynfilter_sensors import kitti_formats as kf
+
+    points, _ = kf.read_velodyne_bin(argoverse / "velodyne" / "000000.bin")
+    labels = kf.read_object_labels(argoverse / "label_2" / "000000.txt")
+    people = [label for label in labels if label.is_person()]
+    boxes = [(k, label) for k, label in enumerate(people, start=1) if label.has_valid_box_3d]
+    calibration = kf.read_calibration(argoverse / "calib" / "000000.txt")
+    points_rect = transform_points(calibration.T_cam0_velo, points)
+
+    def box_by_box():
+        import numpy as np
+        ids = np.zeros(len(points_rect), dtype=np.int32)
+        for instance_id, label in boxes:
+            ids[kf.points_in_box_mask(points_rect, label) & (ids == 0)] = instance_id
+
+    return {"points": len(points), "boxes": len(boxes),
+            "all_at_once": _timed(lambda: kf.label_points_in_boxes(points_rect, boxes, 0), repeats),
+            "box_by_box": _timed(box_by_box, max(1, repeats // 5))}
+
+
+def removal_timings(repeats: int) -> dict:
+    """Default removal (``rgbd-cluster-nn``) of 0..8 people, ground-truth boxes, on one synthetic frame
+    (tests/removal_scenes.py: eight people in two rows in front of a wall, VLP-16-like scan, 640x480 RGB-D)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from removal_scenes import SceneSpec, make_frame, registry_factory, truth_detections
+
+    people = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
+    frame = make_frame(SceneSpec(people=people, wall_x=9.0))
+    detections = truth_detections(frame)
+    strategy = registry_factory("removal", "rgbd-cluster-nn")
+    table = {}
+    for count in (0, 1, 2, 4, 8):
+        table[str(count)] = _timed(lambda: strategy.remove(frame, detections[:count]), repeats)
+    eight, none = table["8"]["cpu_ms_median"], table["0"]["cpu_ms_median"]
+    return {"scan_points": len(frame.points), "by_people": table, "cpu_ms_per_additional_person": (eight - none) / 8}
+
+
+def main_components(args) -> None:
+    import os
+
+    from dynfilter.thread_plan import limit_blas_threads
+
+    limit_blas_threads()
+    shared = Path(os.environ.get("DYNFILTER_SHARED", "../shared")) / "data"
+    components: dict = {"load_average_at_start": os.getloadavg()}
+    with tempfile.TemporaryDirectory() as scratch:
+        frames = render_frames(args.preset, 30)
+        root = write_kitti_recording(frames, Path(scratch) / "kitti")
+        del frames
+        components["read_vlp16_rgbd"] = read_timings(root, 30)
+    components["gt_labelling_argoverse"] = labelling_timings(shared / "argoverse_kitti_peds", 20)
+    components["removal_8_people"] = removal_timings(15)
+    components["load_average_at_end"] = os.getloadavg()
+    print(json.dumps(components, indent=1))
+    existing = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    existing["components"] = components
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(existing, indent=1))
+    print(f"JSON: {args.out} (components)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=None, help="frames (default: 100; --recorded: 120)")
@@ -339,9 +458,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON (default bench_results/pipeline.json; --recorded: pipeline_recorded.json)")
     parser.add_argument("--recorded", action="store_true", help="read the frames from files written to disk")
+    parser.add_argument("--components", action="store_true",
+                        help="time the reader, GT labelling and removal alone; added to the --recorded JSON")
     parser.add_argument("--kitti-raw", type=Path, default=Path(os.environ.get("DYNFILTER_SHARED", "../shared"))
                         / "data" / "kitti_raw_traffic", help="--recorded: the KITTI raw folder (skipped if absent)")
     args = parser.parse_args()
+    if args.components:
+        args.out = args.out or Path("bench_results/pipeline_recorded.json")
+        return main_components(args)
     if args.recorded:
         args.frames, args.repeats = args.frames or 120, args.repeats or 3
         args.out = args.out or Path("bench_results/pipeline_recorded.json")
