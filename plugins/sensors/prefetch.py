@@ -21,6 +21,8 @@ import queue
 import threading
 from typing import Callable, Iterator
 
+from dynfilter.errors import UserError
+
 __all__ = ["read_ahead", "prefetched", "READ_AHEAD_FRAMES", "READ_AHEAD_ENV"]
 
 #: Frames decoded ahead of the consumer: one in hand, one being decoded is enough to hide decoding
@@ -89,7 +91,11 @@ def read_ahead(method: Callable[..., Iterator]) -> Callable[..., Iterator]:
 
     @functools.wraps(method)
     def frames(self, *args, **kwargs):
-        depth = int(os.environ.get(READ_AHEAD_ENV, READ_AHEAD_FRAMES))
+        setting = os.environ.get(READ_AHEAD_ENV, "").strip()
+        if setting and not setting.isdigit():
+            raise UserError(f"environment variable {READ_AHEAD_ENV}={setting!r}: expected a whole number of "
+                            f"frames to read ahead (0: read in the caller's thread)")
+        depth = int(setting) if setting else READ_AHEAD_FRAMES
         return prefetched(method(self, *args, **kwargs), depth, name=f"dynfilter-read-{type(self).__name__}")
 
     return frames
