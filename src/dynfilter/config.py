@@ -73,7 +73,9 @@ RERUN_OPTIONS = (
     Option("depth_step_mm", int, 10, "depth resolution of the PNG depth images, mm", min=1, max=1000),
 )
 PIPELINE_OPTIONS = (
-    Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),
+    Option("overlap", bool, True, "read and detect frame k+1 while the backend registers frame k when the machine "
+           "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
+           "leaves, unless its intra_op_threads is set); false: one stage after another"),
     # 0.5: a recording that loses more frames than it keeps is not a usable run, while a few
     # corrupt scans (a dropped USB frame, a truncated last file) are normal and only reported.
     Option("max_skipped_share", float, 0.5, "a run that skipped more than this share of its frames ends with "
