@@ -77,7 +77,9 @@ def test_bad_config_exits_2_without_traceback(setting, expected):
     result = dynfilter("run", "examples/corridor.toml", "--set", setting, check=False)
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
-    assert "examples/corridor.toml" in result.stderr
+    # A bad value given by --set names that --set; a key missing from the file names the file (issue 15, 19).
+    source = "examples/corridor.toml" if setting.startswith("sensor.") else f"--set {setting}"
+    assert source in result.stderr
     for text in expected:
         assert text in result.stderr, (text, result.stderr)
 
