@@ -7,10 +7,11 @@ A packet is rejected (and counted) when it is not what a VLP-16 sends:
 - block azimuths outside 0..35999, or not in firing order: each block's azimuth is
   0.00 to ``MAX_BLOCK_STEP`` degrees past the previous one (modulo 360; equal pairs
   only in dual-return mode, where each firing fills two blocks);
-- a timestamp (microseconds past the hour) that goes back or jumps more than
-  ``MAX_TIME_JUMP_US`` ahead of the last accepted packet's. After
+- a timestamp (microseconds past the hour) that repeats or goes back, or jumps more
+  than ``max_time_jump_us`` ahead of the last accepted packet's (live: the idle
+  timeout, since a longer silence ends the run anyway; a pcap: half an hour). After
   ``RESYNC_AFTER`` such rejections in a row the new time base is taken (the LiDAR was
-  restarted, or the hour wrapped while no packet came).
+  restarted).
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ _BLOCK_BYTES = 100
 _HOUR_US = 3_600_000_000
 #: 2 degrees: a block holds two firings (110.6 us); at 1200 rpm, the VLP-16's fastest, that is 0.8 deg.
 MAX_BLOCK_STEP_CENTIDEG = 200
-#: One second of packets (a pause this long ends a live run anyway: idle_timeout).
-MAX_TIME_JUMP_US = 1_000_000
+#: The default forward jump accepted: half an hour (modulo the hour, anything more is a step back).
+MAX_TIME_JUMP_US = _HOUR_US // 2
 RESYNC_AFTER = 50
 _AZIMUTHS = struct.Struct("<" + "2xH96x" * _BLOCKS)
 
@@ -37,7 +38,8 @@ _AZIMUTHS = struct.Struct("<" + "2xH96x" * _BLOCKS)
 class PacketCheck:
     """Checks packets in arrival order; ``rejected`` counts them by reason."""
 
-    def __init__(self):
+    def __init__(self, max_time_jump_us: float = MAX_TIME_JUMP_US):
+        self.max_time_jump_us = min(float(max_time_jump_us), MAX_TIME_JUMP_US)
         self.rejected: dict[str, int] = {}
         self._last_us: int | None = None
         self._out_of_time = 0
@@ -74,7 +76,7 @@ class PacketCheck:
             return "timestamp past the hour"
         if self._last_us is not None:
             step = (device_us - self._last_us) % _HOUR_US
-            if step == 0 or step > MAX_TIME_JUMP_US:
+            if step == 0 or step > self.max_time_jump_us:
                 self._out_of_time += 1
                 if self._out_of_time < RESYNC_AFTER:
                     return "timestamp not after the previous packet's"

@@ -178,7 +178,10 @@ class VLP16Sensor:
             except OSError:
                 raise UserError(f"vlp16: sensor_ip {self.sensor_ip!r} is not an IPv4 address") from None
         self.skipped: list[tuple[int, str]] = []
-        self.check = PacketCheck()
+        # Live, a silence longer than idle_timeout ends the run: a longer jump in the packets' own
+        # clock is not the LiDAR's. A capture may pause for longer (PacketCheck's default).
+        self.check = PacketCheck() if self.path is not None else PacketCheck(
+            max_time_jump_us=max(self.idle_timeout, 1.0) * 1e6 + 1e5)
         self.packets_from_others = 0  # live: from another address than sensor_ip
         self.pcap_counts: dict = {}
         self.packets_received = 0
