@@ -140,12 +140,15 @@ class _BadPoseBackend:
         if self.frames - 1 == self.bad_frame:
             if self.bad_pose == "nan":
                 pose[0, 3] = np.nan
-            else:  # a scale-2.5 shear: finite, but no rigid transform
+            elif self.bad_pose == "shear":  # a scale-2.5 shear: finite, but no rigid transform
                 pose[:3, :3] = pose[:3, :3] @ np.array([[2.5, 0.4, 0.0], [0.0, 2.5, 0.0], [0.0, 0.0, 2.5]])
         return pose
 
     def map_points(self):
-        return self.inner.map_points()
+        points = np.array(self.inner.map_points())
+        if self.bad_pose == "nan-map" and self.frames > self.bad_frame:
+            points[::50] = np.nan
+        return points
 
 
 class _BadPosePlugin:
@@ -153,7 +156,7 @@ class _BadPosePlugin:
     def dynfilter_providers(self):
         from dynfilter import Option
         return [Provider("backend", "bad-pose", _BadPoseBackend, "simple-icp with one bad pose",
-                         (Option("bad_pose", str, "nan", "nan or shear", choices=("nan", "shear")),
+                         (Option("bad_pose", str, "nan", "nan, shear or nan-map", choices=("nan", "shear", "nan-map")),
                           Option("bad_frame", int, 3, "the frame whose pose is bad")))]
 
 
@@ -180,6 +183,21 @@ def test_a_backends_bad_pose_is_a_plugin_error_and_never_written(tmp_path, kitti
     assert np.array_equal(points, np.asarray(o3d.io.read_point_cloud(str(reference / "map.ply")).points))
     summary = summary_of(run)
     assert summary["status"] == "interrupted" and expected in summary["interrupted"]
+
+
+def test_a_backends_non_finite_map_is_a_plugin_error_and_never_written(tmp_path, kitti):
+    manager = plugin_manager()
+    manager.register(_BadPosePlugin(), name="bad-pose-test-plugin")
+    config = validate_config({"sensor": {"name": "kitti", "path": str(kitti)},
+                              "backend": {"name": "bad-pose", "bad_pose": "nan-map", "bad_frame": 1},
+                              "output": {"flush_every": 2}, "rerun": {"enabled": False}},
+                             registry=Registry(manager))
+    run = tmp_path / "run"
+    with pytest.raises(PluginError, match=r"backend 'bad-pose' \(from dynfilter .*\) returned a map with \d+ "
+                                          r"non-finite points"):
+        Pipeline(config, run).run()
+    assert not (run / "map.ply").exists() and not (run / "trajectory.tum").exists()  # the first flush's map was bad
+    assert summary_of(run)["status"] == "interrupted"
 
 
 # -- 5. nothing readable; too much skipped --------------------------------------------------------

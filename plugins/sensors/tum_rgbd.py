@@ -18,6 +18,7 @@ freiburg1/2/3 when the folder name says which, else the ROS default (525, 525, 3
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Iterator
 
@@ -154,7 +155,11 @@ class TumRgbdSensor:
         self.trajectory_times = np.empty(0)
         self.trajectory = np.empty((0, 4, 4))
         self._map_from_world: np.ndarray | None = None
-        if ground_truth and (self.root / "groundtruth.txt").is_file():
+        truth_path = self.root / "groundtruth.txt"
+        if ground_truth and os.path.lexists(truth_path) and not truth_path.is_file():
+            raise InputError(f"{truth_path}: exists but is not a readable file; expected the motion-capture "
+                             f"trajectory (timestamp tx ty tz qx qy qz qw per line), or nothing at that name")
+        if ground_truth and truth_path.is_file():
             self.trajectory_times, camera_poses = read_trajectory(self.root / "groundtruth.txt")
             # Poses of the "LiDAR" (the camera, in LiDAR axes) in the motion-capture frame.
             self.trajectory = camera_poses @ self.T_camera_lidar
