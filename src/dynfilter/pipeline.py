@@ -99,7 +99,7 @@ class Pipeline:
     def __init__(self, config: PipelineConfig, output_dir: Path | None = None, *, progress: bool = False,
                  max_frames: int | None = None, spawn: bool | None = None,
                  replay: dict[int, np.ndarray] | None = None, overwrite: bool = False,
-                 resuming: bool = False, removal_state: bytes | None = None):
+                 resuming: bool = False):
         self.config = config
         # Frames already processed by an interrupted run: their removed indices are
         # taken from it (no detection, no removal) and re-registered to rebuild the backend.
@@ -113,8 +113,6 @@ class Pipeline:
         self.sensor = config.stages["sensor"].build()
         self.detector = config.stages["detector"].build()
         self.removal = RemovalStage.from_config(config)
-        if removal_state is not None:
-            self.removal.restore(removal_state)
         self.backend = config.stages["backend"].build()
         self.stats = RunStats()
         self._frame_map = FrameMap(self.backend, config.stages["backend"].entry)
