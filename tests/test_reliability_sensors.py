@@ -12,7 +12,6 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-import pytest
 
 from dynfilter.pipeline import run_pipeline
 
