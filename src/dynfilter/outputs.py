@@ -124,22 +124,15 @@ def atomic_path(path: Path, check=None):
             check(temporary)
         with open_no_follow(temporary, os.O_RDWR) as stream:
             os.fsync(stream.fileno())
+        # No fsync of the folder after the rename (4.4 ms each here): a rename lost to a power
+        # cut leaves the previous file, whole, in place: consistent, one flush older.
         os.replace(temporary, path)
-        _fsync_folder(path.parent)  # the rename itself survives a power cut
     except OSError as error:
         temporary.unlink(missing_ok=True)
         raise UserError(f"could not write {path}: {error.strerror or error}") from error
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
-
-
-def _fsync_folder(folder: Path) -> None:
-    descriptor = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
 
 
 def write_json(path: Path, data: dict) -> None:
