@@ -199,6 +199,187 @@ def argoverse_check(detector: dict, removal: dict, *, max_range: float = 40.0,
             "per_person": rows}
 
 
+# -- the issue-16 benchmark: per distance band, people-free frames, 0016 boxes, detector time ---------
+#: Distance bands (horizontal range from the LiDAR, m) of the per-band tables.
+BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, float("inf")))
+#: A person counts in the "half removed" acceptance figure when they have this many in-view points.
+MIN_PERSON_POINTS = 5
+
+
+def band_name(band) -> str:
+    low, high = band
+    return f"{low:g}-{high:g}m" if np.isfinite(high) else f"{low:g}m+"
+
+
+def run_removed(config: dict, output_dir: Path) -> dict[int, np.ndarray]:
+    """Run the pipeline (the engine itself) and return its removed indices per frame."""
+    from dynfilter.pipeline import run_pipeline
+
+    run_pipeline(config, output_dir=output_dir)
+    with np.load(output_dir / "removed.npz") as saved:
+        return {int(key): saved[key] for key in saved.files}
+
+
+def street_config(sensor_path: Path, detector: dict, removal: dict, output_dir: Path, pipeline=None) -> dict:
+    config = {"sensor": {"name": "kitti", "path": str(sensor_path)}, "detector": detector, "removal": removal,
+              "backend": {"name": "simple-icp"}, "output": {"dir": str(output_dir), "evaluate": False},
+              "rerun": {"enabled": False}}
+    if pipeline:
+        config["pipeline"] = dict(pipeline)
+    return config
+
+
+def argoverse_bands(detector: dict, removal: dict, data: Path | None = None, pipeline=None) -> dict:
+    """Per distance band: person-point recall/precision and the people with >= 50 % / >= 90 % removed.
+
+    Only points projecting into the camera count. A person's points count in the
+    band of the person's median range; a removed point counts (for precision) in
+    the band of its own range.
+    """
+    _ensure_model_dir()
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
+    with tempfile.TemporaryDirectory() as scratch:
+        removed_by_frame = run_removed(street_config(data, detector, removal, Path(scratch) / "run", pipeline),
+                                       Path(scratch) / "run")
+    sensor = build("sensor", "kitti", path=data)
+    tally = {band_name(b): {"person_points": 0, "person_removed": 0, "removed": 0, "removed_person": 0,
+                            "people": 0, "people_5_points": 0, "half_removed": 0, "half_removed_5_points": 0,
+                            "ninety_removed": 0} for b in BANDS}
+    residual = []
+    for frame in sensor.frames():
+        removed = np.zeros(len(frame.points), dtype=bool)
+        removed[removed_by_frame.get(frame.index, np.empty(0, np.int64))] = True
+        ids = np.asarray(frame.ground_truth.point_instance_ids)
+        view = frame.cameras[0]
+        in_view = project_points(frame.points, view.T_camera_lidar, view.intrinsics).in_image
+        ranges = np.linalg.norm(frame.points[:, :2], axis=1)
+        people = [i for i, c in frame.ground_truth.instance_classes.items() if c == PERSON]
+        person_point = np.isin(ids, people)
+        for band in BANDS:
+            row = tally[band_name(band)]
+            here = in_view & (ranges >= band[0]) & (ranges < band[1]) & removed
+            row["removed"] += int(here.sum())
+            row["removed_person"] += int((here & person_point).sum())
+        for instance in people:
+            mine = (ids == instance) & in_view
+            if not mine.any():
+                continue
+            distance = float(np.median(ranges[ids == instance]))
+            band = next(b for b in BANDS if b[0] <= distance < b[1])
+            row = tally[band_name(band)]
+            taken = int((mine & removed).sum())
+            share = taken / int(mine.sum())
+            row["people"] += 1
+            row["person_points"] += int(mine.sum())
+            row["person_removed"] += taken
+            row["half_removed"] += share >= 0.5
+            row["ninety_removed"] += share >= 0.9
+            if mine.sum() >= MIN_PERSON_POINTS:
+                row["people_5_points"] += 1
+                row["half_removed_5_points"] += share >= 0.5
+            residual.append({"frame": frame.index, "id": int(instance), "distance_m": round(distance, 1),
+                             "in_view_points": int(mine.sum()), "left": int(mine.sum()) - taken})
+    for row in tally.values():
+        row["recall"] = row["person_removed"] / row["person_points"] if row["person_points"] else None
+        row["precision"] = row["removed_person"] / row["removed"] if row["removed"] else None
+    within = [tally[band_name(b)] for b in BANDS if b[1] <= 40.0]
+    summed = {k: sum(r[k] for r in within) for k in within[0] if not isinstance(within[0][k], float)
+              and k not in ("recall", "precision")}
+    summed["recall"] = summed["person_removed"] / max(summed["person_points"], 1)
+    summed["precision"] = summed["removed_person"] / summed["removed"] if summed["removed"] else None
+    summed["share_half_removed_5_points"] = summed["half_removed_5_points"] / max(summed["people_5_points"], 1)
+    near = [r for r in residual if r["distance_m"] < 40.0 and r["in_view_points"] >= MIN_PERSON_POINTS]
+    return {"bands": tally, "within_40m": summed,
+            "median_share_left_within_40m": (float(np.median([r["left"] / r["in_view_points"] for r in near]))
+                                             if near else None)}
+
+
+def kitti_raw_false_points(detector: dict, removal: dict, data: Path | None = None, pipeline=None) -> dict:
+    """Points removed on the 20 people-free KITTI raw frames: every one is a false removal."""
+    _ensure_model_dir()
+    data = data or shared_dir() / "data" / "kitti_raw_traffic"
+    with tempfile.TemporaryDirectory() as scratch:
+        removed = run_removed(street_config(data, detector, removal, Path(scratch) / "run", pipeline),
+                              Path(scratch) / "run")
+    per_frame = [len(v) for _, v in sorted(removed.items())]
+    return {"frames": len(per_frame), "false_points": int(sum(per_frame)),
+            "frames_with_removal": int(sum(n > 0 for n in per_frame)), "most_in_one_frame": max(per_frame, default=0)}
+
+
+def tracking_boxes_found(detector: dict, sequence: str = "0016") -> dict:
+    """KITTI tracking pedestrian boxes matched at IoU 0.5 by the detector at its own settings."""
+    _ensure_model_dir()
+    options = {k: v for k, v in detector.items() if k != "name"}
+    detect = build("detector", detector["name"], **options)
+    per_image = []
+    for _, image, truth, ignore in kitti_tracking_items(sequence):
+        from dynfilter.image_detection import image_frame
+
+        found = detect.detect(image_frame(image))
+        boxes = np.array([d.box for d in found], dtype=np.float64).reshape(-1, 4)
+        per_image.append((boxes, np.array([d.score for d in found]), truth, ignore))
+    matched = match_boxes(per_image)
+    hits = int(matched.true_positive.sum())
+    return {"sequence": sequence, "ground_truth": matched.ground_truth, "found": hits,
+            "false_boxes": int(len(matched.scores) - hits)}
+
+
+def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) -> dict:
+    """Median detector ms per KITTI raw frame (1242x375, with its LiDAR scan) and the ratio to one
+    full-image 416x416 inference of the same model, both measured here, interleaved."""
+    import time
+
+    _ensure_model_dir()
+    data = data or shared_dir() / "data" / "kitti_raw_traffic"
+    options = {k: v for k, v in detector.items() if k != "name"}
+    detect = build("detector", detector["name"], **options)
+    reference = build("detector", "yolo")
+    frames = list(build("sensor", "kitti", path=data).frames())
+    one = np.stack([v.tensor for v in reference._views(0, frames[0].cameras[0].image)])
+    reference._infer(one)
+    detect.detect(frames[0])  # warm-up
+    stage, single = [], []
+    for _ in range(repeats):
+        for frame in frames:
+            started = time.perf_counter()
+            reference._infer(one)
+            single.append((time.perf_counter() - started) * 1e3)
+            started = time.perf_counter()
+            detect.detect(frame)
+            stage.append((time.perf_counter() - started) * 1e3)
+    return {"frames": len(stage), "detector_ms_median": float(np.median(stage)),
+            "full_image_inference_ms_median": float(np.median(single)),
+            "ratio": float(np.median(stage) / np.median(single))}
+
+
+def benchmark_setting(label: str, detector: dict, removal: dict, *, gt_removal: dict | None = None,
+                      pipeline=None) -> dict:
+    """Every figure of the issue-16 table for one (detector, removal) setting."""
+    result = {"setting": label, "detector": detector, "removal": removal}
+    result["argoverse"] = argoverse_bands(detector, removal, pipeline=pipeline)
+    result["argoverse_ground_truth_boxes"] = argoverse_bands({"name": "ground-truth"}, gt_removal or removal,
+                                                             pipeline=pipeline)
+    result["kitti_raw"] = kitti_raw_false_points(detector, removal, pipeline=pipeline)
+    result["kitti_tracking_0016"] = tracking_boxes_found(detector)
+    result["kitti_tracking_0001"] = tracking_boxes_found(detector, "0001")
+    result["timing"] = detector_time(detector)
+    return result
+
+
+def print_setting(result: dict) -> None:
+    print(f"\n== {result['setting']}")
+    for key in ("argoverse", "argoverse_ground_truth_boxes"):
+        print(f"  {key}:")
+        rows = [{"band": name, **row} for name, row in result[key]["bands"].items()]
+        rows.append({"band": "<=40m", **result[key]["within_40m"]})
+        print("    " + format_rows(rows, ["band", "people", "person_points", "recall", "precision",
+                                           "half_removed", "ninety_removed", "people_5_points",
+                                           "half_removed_5_points"]).replace("\n", "\n    "))
+    print(f"  kitti raw: {result['kitti_raw']}")
+    print(f"  kitti tracking 0016: {result['kitti_tracking_0016']}  0001: {result['kitti_tracking_0001']}")
+    print(f"  timing: {result['timing']}")
+
+
 # -- printing ------------------------------------------------------------------------------------
 def format_rows(rows: list[dict], columns: list[str]) -> str:
     def cell(value):
@@ -265,14 +446,33 @@ def print_results(results: dict, per_person_for: str = "yolox-nano 2x2 + frustum
         print(format_rows(rows, PERSON_COLUMNS))
 
 
+#: The issue-16 settings: label -> (detector table, removal table, pipeline table or None).
+ISSUE16_SETTINGS = {
+    "defaults": ({"name": "yolo"}, {"name": "frustum"}, None),
+}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench_results/real_data.json"))
+    parser.add_argument("--legacy", action="store_true", help="also the older COCO/tiles/Argoverse tables")
+    parser.add_argument("--settings", default=",".join(ISSUE16_SETTINGS),
+                        help="comma-separated issue-16 settings to measure")
+    parser.add_argument("--label", default="", help="store the results under this label (e.g. before)")
     args = parser.parse_args(argv)
-    results = run_all()
-    print_results(results)
+    stored = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if args.legacy:
+        results = run_all()
+        print_results(results)
+        stored["legacy"] = results
+    measured = stored.setdefault("issue16", {})
+    for name in filter(None, args.settings.split(",")):
+        detector, removal, pipeline = ISSUE16_SETTINGS[name]
+        result = benchmark_setting(name, detector, removal, pipeline=pipeline)
+        print_setting(result)
+        measured[f"{args.label}:{name}" if args.label else name] = result
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2, default=float))
+    args.out.write_text(json.dumps(stored, indent=1, default=float))
     print(f"\nwritten: {args.out}")
     return 0
 
