@@ -20,7 +20,11 @@ from pathlib import Path
 
 from dynfilter.errors import InputError, UserError, did_you_mean
 
-__all__ = ["KnownModel", "KNOWN_MODELS", "model_dir", "offline", "resolve_model", "sha256_of", "download"]
+__all__ = ["KnownModel", "KNOWN_MODELS", "model_dir", "derived_dir", "offline", "resolve_model", "sha256_of",
+           "download", "dynamic_model", "SOURCE_SHA256_KEY"]
+
+#: Metadata key of a derived model holding the SHA-256 of the file it was made from.
+SOURCE_SHA256_KEY = "dynfilter.source_sha256"
 
 
 @dataclass(frozen=True)
@@ -153,3 +157,68 @@ def download(url: str, target: Path, sha256: tuple[str, ...], *, label: str = ""
         return target
     finally:
         temporary.unlink(missing_ok=True)
+
+
+def derived_dir() -> Path:
+    """Where models derived from a source model (e.g. with a dynamic batch) are cached: never beside the
+    source, which may be read-only or shared. ``$DYNFILTER_DERIVED_DIR``, else the user cache dir."""
+    configured = os.environ.get("DYNFILTER_DERIVED_DIR")
+    if configured:
+        return Path(configured).expanduser()
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("dynfilter")) / "derived-models"
+
+
+def dynamic_model(source: Path) -> Path:
+    """A copy of the YOLO model ``source`` with dynamic batch, height and width (made once, cached).
+
+    The source file is never modified. The copy's input and output dimensions become
+    symbolic, and Reshape nodes whose target shape starts with a fixed batch of 1
+    (YOLOX's head: ``[1, 85, -1]``) copy the batch instead (``0``). The copy's
+    metadata holds the source's SHA-256 (:data:`SOURCE_SHA256_KEY`); the cached file is
+    named after that digest, so a changed source makes a new copy.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    digest = sha256_of(source)
+    target = derived_dir() / f"{source.stem}.dynamic-{digest[:16]}.onnx"
+    if target.is_file():
+        return target
+    try:
+        model = onnx.load(str(source))
+    except Exception as error:  # protobuf's DecodeError and friends
+        raise InputError(f"model {source}: not a readable ONNX file ({type(error).__name__}: {error})") from None
+    graph = model.graph
+    names = (("batch", "height", "width"), ("batch", "boxes"))
+    for values, symbols in ((graph.input, names[0]), (graph.output, names[1])):
+        for value in values:
+            dims = value.type.tensor_type.shape.dim
+            if len(dims) == 4 and symbols is names[0]:
+                for index, symbol in zip((0, 2, 3), symbols):
+                    dims[index].dim_param = symbol
+            elif len(dims) == 3:
+                dims[0].dim_param, dims[1].dim_param = symbols
+    initializers = {tensor.name: tensor for tensor in graph.initializer}
+    for node in graph.node:
+        if node.op_type != "Reshape" or len(node.input) < 2 or node.input[1] not in initializers:
+            continue
+        shape = numpy_helper.to_array(initializers[node.input[1]]).copy()
+        if shape.ndim == 1 and len(shape) >= 2 and shape[0] == 1:
+            shape[0] = 0  # 0: take the dimension from the input (the batch)
+            initializers[node.input[1]].CopyFrom(numpy_helper.from_array(shape, node.input[1]))
+    del graph.value_info[:]  # stale fixed shapes; onnxruntime infers them again
+    entry = model.metadata_props.add()
+    entry.key, entry.value = SOURCE_SHA256_KEY, digest
+    onnx.checker.check_model(model)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle = tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.", suffix=".part", delete=False)
+    handle.close()
+    temporary = Path(handle.name)
+    try:
+        onnx.save(model, str(temporary))
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return target

@@ -63,11 +63,13 @@ PIPELINE_OPTIONS = (
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
-    """The removal stage's own sub-tables ([removal.tracking], [removal.moving])."""
+    """The removal stage's own sub-tables ([removal.verify], [removal.tracking], [removal.moving])."""
     from .removal.moving_objects import MOVING_OPTIONS
+    from .removal.person_verification import VERIFY_OPTIONS
     from .removal.tracking import TRACKING_OPTIONS
 
     return {
+        "verify": _with_enabled(VERIFY_OPTIONS, "verify every detection's LiDAR cluster"),
         "tracking": _with_enabled(TRACKING_OPTIONS, "follow detected objects as LiDAR tracks out of the camera's view"),
         "moving": _with_enabled(MOVING_OPTIONS, "remove moving LiDAR clusters that no camera saw"),
     }

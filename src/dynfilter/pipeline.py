@@ -53,8 +53,9 @@ def default_output_dir() -> Path:
 class RemovalStage:
     """The camera strategy, then (optionally) LiDAR tracks and moving-object removal."""
 
-    def __init__(self, strategy, tracker=None, moving=None):
+    def __init__(self, strategy, tracker=None, moving=None, verifier=None):
         self.strategy, self.tracker, self.moving = strategy, tracker, moving
+        self.verifier = verifier
 
     @classmethod
     def from_config(cls, config: PipelineConfig) -> "RemovalStage":
@@ -68,7 +69,14 @@ class RemovalStage:
         if moving_options.get("enabled"):
             from .removal.moving_objects import MovingObjectFilter
             moving = MovingObjectFilter(**{k: v for k, v in moving_options.items() if k != "enabled"})
-        return cls(stage.build(), tracker, moving)
+        strategy = stage.build()
+        verifier = None
+        verify = stage.subtables.get("verify", {})
+        if verify.get("enabled"):
+            from .removal.person_verification import PersonVerifier
+            # The strategy's size priors when it has them: one table of sizes per run.
+            verifier = PersonVerifier(**verify, sizes=getattr(strategy, "sizes", None))
+        return cls(strategy, tracker, moving, verifier)
 
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         finite = np.isfinite(frame.points).all(axis=1)
@@ -79,14 +87,20 @@ class RemovalStage:
         original = np.flatnonzero(finite)
         result = self._remove(_subset(frame, finite), detections)
         return RemovalResult(original[result.removed],
-                             {k: original[v] for k, v in result.per_detection.items()}, result.extra)
+                             {k: original[v] for k, v in result.per_detection.items()}, result.extra,
+                             result.rejected)
 
     def _remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         result = self.strategy.remove(frame, detections)
+        if self.verifier is not None:  # LiDAR verification (and whole-object growth) before tracks start
+            result = self.verifier.apply(frame, detections, result)
+        rejected = result.rejected
         if self.tracker is not None:
             result = self.tracker.update(frame, detections, result)
         if self.moving is not None:
             result = self.moving.update(frame, result)
+        if rejected and not result.rejected:  # the later stages build new results: keep the record
+            result.rejected = list(rejected)
         return result
 
 

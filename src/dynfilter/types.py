@@ -18,6 +18,7 @@ __all__ = [
     "Frame",
     "Detection",
     "RemovalResult",
+    "Rejection",
     "FrameResult",
     "RunContext",
     "STATIC_ID",
@@ -142,6 +143,20 @@ class Detection:
     instance_id: int | None = None
 
 
+@dataclass(frozen=True)
+class Rejection:
+    """A detection whose points were *not* removed, and why (e.g. its LiDAR cluster is not person-shaped).
+
+    ``index`` is the detection's index in the frame's detections list; ``points``
+    how many points the strategy had matched to it.
+    """
+
+    index: int
+    detection: Detection
+    reason: str
+    points: int = 0
+
+
 @dataclass
 class RemovalResult:
     """What removal decided for one frame.
@@ -149,12 +164,15 @@ class RemovalResult:
     ``removed`` holds sorted, unique int64 indices into the frame's *full input*
     scan, whatever downsampling a strategy did inside. ``per_detection`` (optional)
     maps the index of a detection in the detections list to the indices it removed;
-    ``extra`` carries strategy-specific data for observers (e.g. tracks).
+    ``extra`` carries strategy-specific data for observers (e.g. tracks);
+    ``rejected`` the detections whose points were left in the scan, with the reason
+    (:class:`Rejection`; filled by the LiDAR verification, ``[removal.verify]``).
     """
 
     removed: np.ndarray
     per_detection: dict[int, np.ndarray] = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    rejected: list[Rejection] = field(default_factory=list)
 
     @classmethod
     def from_mask(cls, mask: np.ndarray, **kwargs) -> "RemovalResult":

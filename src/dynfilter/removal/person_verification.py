@@ -1,0 +1,269 @@
+"""LiDAR verification of every detection: removed only if its LiDAR cluster has the class's shape.
+
+A camera detector scores a truck's red side or a parked bicycle as a person now
+and then; the strategy (``frustum``) then removes the points in the box's depth
+range, bounded by the class's size but never questioned. This step, run after
+the strategy, looks at the LiDAR object the strategy's points belong to:
+
+1. **the object**: the scan's points within ``NEIGHBOURHOOD_RADIUS`` (x/y) of the
+   strategy's points, above the local floor (:mod:`.floor`) by ``ground_band``,
+   are clustered in the ground plane (single linkage over ``voxel_size`` cells
+   ``cluster_tolerance`` apart, as :mod:`.lidar_clusters` does for the whole scan);
+   the cluster holding most of the strategy's points is the object. When that
+   cluster is wider than the class (two people side by side, a person at a car
+   door), it is split once more at ``split_tolerance``;
+2. **its shape** against the class's size prior (:mod:`.class_sizes`): the
+   height of its top above the floor (``min_height_share``..``max_height_share``
+   of the class's height), its footprint (largest horizontal extent along its
+   principal axis, at most ``footprint_tolerance`` x the class's larger side) and
+   its point spread (RMS horizontal distance from its centre, at most the class's
+   radius).
+
+A detection that fails is *rejected*: its points are not removed (unless another,
+verified detection removes them) and it is recorded in ``RemovalResult.rejected``
+with the reason. One exception: an object wider than its class but no taller,
+under a detection scoring at least ``confident_score`` (a person stepping out of
+a car, the door in their cluster), keeps the strategy's points, ungrown. A verified detection hands its cluster to :mod:`.person_extent`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ..providers import Option
+from ..types import Detection, Frame, Rejection, RemovalResult
+from .class_sizes import ClassSizes, ObjectSize
+from .floor import local_floor_height
+
+__all__ = ["VERIFY_OPTIONS", "VerifyParams", "ObjectCluster", "object_cluster", "shape_problem",
+           "PersonVerifier"]
+
+VERIFY_OPTIONS: tuple[Option, ...] = (
+    Option("enabled", bool, True, "remove a detection's points only if its LiDAR cluster has the class's "
+           "shape (height above the floor, footprint, spread); rejected detections are recorded with the reason"),
+    Option("whole_object", bool, False, "grow each verified detection to its whole LiDAR cluster (feet to "
+           "head, arms beyond the box, points outside the image), bounded by the class's size"),
+    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the object is clustered on, m", min=0.01),
+    Option("cluster_tolerance", float, 0.25, "cells closer than this belong to one object, m", min=0.01),
+    Option("split_tolerance", float, 0.12, "an object wider than its class is split again at this, m", min=0.01),
+    Option("ground_band", float, 0.15, "points less than this above the local floor are left out of the "
+           "object (the ground band of a street), m", min=0.0),
+    Option("floor_clearance", float, 0.04, "points of a verified object less than this above its local "
+           "floor are left in the scan, m", min=0.0),
+    Option("min_height_share", float, 0.25, "the object's top must be at least this share of the class's "
+           "height above the floor", min=0.0, max=1.0),
+    Option("max_height_share", float, 1.2, "... and at most this share", min=0.5),
+    Option("footprint_tolerance", float, 1.75, "the object's footprint may be at most this many times the "
+           "class's larger horizontal side", min=0.5),
+    Option("spread_tolerance", float, 1.25, "the RMS horizontal distance of its points from its centre may be "
+           "at most this many times the class's radius", min=0.1),
+    Option("confident_score", float, 0.5, "a detection this confident whose object is wider than its class "
+           "but not taller (a person at a car door) keeps the strategy's points, without growth",
+           min=0.0, max=1.0),
+    Option("class_sizes", list[str], ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
+           "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)"),
+    Option("default_size", str, "1.0x1.0x2.0", "size prior of classes not in class_sizes"),
+)
+
+#: Radius (x/y, m) around a detection's points where its object is looked for.
+NEIGHBOURHOOD_RADIUS = 2.5
+#: Radius (x/y, m) searched for the floor when the neighbourhood holds none (far, sparse rings).
+FAR_FLOOR_RADIUS = 5.0
+#: Points of one object are never more than this apart in height (LiDAR rings at 40 m: ~0.3 m), m.
+VERTICAL_GAP = 0.6
+#: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
+OBJECT_CEILING = 4.0
+
+
+@dataclass(frozen=True)
+class VerifyParams:
+    voxel_size: float = 0.1
+    cluster_tolerance: float = 0.25
+    split_tolerance: float = 0.12
+    ground_band: float = 0.15
+    floor_clearance: float = 0.04
+    min_height_share: float = 0.25
+    max_height_share: float = 1.2
+    footprint_tolerance: float = 1.75
+    spread_tolerance: float = 1.25
+    confident_score: float = 0.5
+
+
+@dataclass
+class ObjectCluster:
+    """The LiDAR object a detection's points belong to.
+
+    ``indices``: sorted int64 scan indices of its points (above the ground band);
+    ``floor``: local floor height (LiDAR z); ``top``: its highest point above the
+    floor; ``footprint``: its extent along its principal horizontal axis;
+    ``spread``: RMS horizontal distance of its points from its centre (all m).
+    ``neighbourhood``: the scan indices it was cut from.
+    """
+
+    indices: np.ndarray
+    floor: float
+    centre: np.ndarray
+    top: float
+    footprint: float
+    spread: float
+    neighbourhood: np.ndarray
+
+
+def _components(xy: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
+    """Single-linkage clusters of points in the ground plane (via occupied cells); a label per point."""
+    cells, cell_of_point = np.unique(np.floor(xy / voxel).astype(np.int64), axis=0, return_inverse=True)
+    cell_of_point = cell_of_point.reshape(-1)
+    centres = (cells + 0.5) * voxel
+    pairs = cKDTree(centres).query_pairs(tolerance + 1e-6, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(cells), len(cells)))
+    _, labels = connected_components(graph, directed=False)
+    return labels[cell_of_point]
+
+
+def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Centre (x/y), footprint along the principal axis, RMS horizontal spread of N x 3 points."""
+    xy = points[:, :2].astype(np.float64)
+    centre = xy.mean(axis=0)
+    offset = xy - centre
+    spread = float(np.sqrt(np.mean(np.einsum("ij,ij->i", offset, offset))))
+    if len(xy) < 3:
+        return centre, float(np.ptp(xy, axis=0).max()), spread
+    _, vectors = np.linalg.eigh(offset.T @ offset)
+    along = offset @ vectors
+    return centre, float(np.ptp(along, axis=0).max()), spread
+
+
+def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, params: VerifyParams,
+                   columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> ObjectCluster | None:
+    """The object (see the module docstring) holding most of ``seeds``; None when none is above the floor."""
+    if len(seeds) == 0:
+        return None
+    x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    seed_points = points[seeds]
+    centre = np.median(seed_points[:, :2], axis=0)
+    reach = NEIGHBOURHOOD_RADIUS + float(np.max(np.linalg.norm(seed_points[:, :2] - centre, axis=1)))
+    band = np.flatnonzero(np.abs(x - np.float32(centre[0])) <= reach)
+    dx, dy = x[band] - np.float32(centre[0]), y[band] - np.float32(centre[1])
+    near = band[dx * dx + dy * dy <= np.float32(reach * reach)]
+    ceiling = float(seed_points[:, 2].min()) + 0.1
+    floor = local_floor_height(points[near], centre, inner_radius=size.horizontal_radius,
+                               outer_radius=reach, ceiling=ceiling)
+    if floor is None:
+        floor = local_floor_height(points, centre, inner_radius=size.horizontal_radius,
+                                   outer_radius=FAR_FLOOR_RADIUS + reach, ceiling=ceiling)
+    if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
+        floor = float(seed_points[:, 2].min()) - params.ground_band
+    height = z[near] - np.float32(floor)
+    candidates = near[(height > params.ground_band) & (height < OBJECT_CEILING)]
+    is_seed = np.isin(candidates, seeds)
+    if not is_seed.any():
+        return None
+    chosen = _cluster_of_seeds(points[candidates, :2], is_seed, params.voxel_size, params.cluster_tolerance)
+    limit = params.footprint_tolerance * max(size.width, size.length)
+    members = candidates[chosen]
+    _, footprint, _ = _shape(points[members])
+    if footprint > limit:
+        split = _cluster_of_seeds(points[members, :2], np.isin(members, seeds), min(params.voxel_size, 0.05),
+                                  params.split_tolerance)
+        members = members[split]
+    members = _vertically_connected(members, points[members, 2], float(np.median(seed_points[:, 2])))
+    member_points = points[members]
+    middle, footprint, spread = _shape(member_points)
+    return ObjectCluster(np.sort(members).astype(np.int64), float(floor), middle,
+                         float(member_points[:, 2].max() - floor), footprint, spread, near)
+
+
+def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
+    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
+    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
+    order = np.argsort(z)
+    heights = z[order]
+    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks + 1, [len(heights)]])
+    run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
+    return members[order[starts[run]:ends[run]]]
+
+
+def _cluster_of_seeds(xy: np.ndarray, is_seed: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
+    """Bool mask of the points in the cluster holding most of the seed points."""
+    labels = _components(xy, voxel, tolerance)
+    best = int(np.argmax(np.bincount(labels[is_seed])))
+    return labels == best
+
+
+def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: VerifyParams
+                  ) -> tuple[str, str] | None:
+    """Why ``cluster`` is not an object of ``size``: ``(kind, message)``, kind one of "empty", "tall",
+    "low", "wide", "spread"; None when it has the class's shape."""
+    if cluster is None:
+        return "empty", "no LiDAR points above the floor"
+    if cluster.top > params.max_height_share * size.height:
+        return "tall", (f"top {cluster.top:.2f} m above the floor, taller than "
+                        f"{params.max_height_share * size.height:.2f}")
+    if cluster.top < params.min_height_share * size.height:
+        return "low", (f"top {cluster.top:.2f} m above the floor, lower than "
+                       f"{params.min_height_share * size.height:.2f}")
+    limit = params.footprint_tolerance * max(size.width, size.length)
+    if cluster.footprint > limit:
+        return "wide", f"footprint {cluster.footprint:.2f} m, wider than {limit:.2f}"
+    if cluster.spread > params.spread_tolerance * size.horizontal_radius:
+        return "spread", (f"point spread {cluster.spread:.2f} m, more than "
+                          f"{params.spread_tolerance * size.horizontal_radius:.2f}")
+    return None
+
+
+class PersonVerifier:
+    """The step after the strategy: verify every detection's LiDAR object, optionally grow it whole."""
+
+    def __init__(self, *, enabled: bool = True, whole_object: bool = False, class_sizes: list[str] | None = None,
+                 default_size: str = "1.0x1.0x2.0", sizes: ClassSizes | None = None, **params):
+        self.enabled = bool(enabled)
+        self.whole_object = bool(whole_object)
+        self.sizes = sizes or ClassSizes(list(class_sizes or ["person=0.8x0.8x2.0"]), default_size)
+        self.params = VerifyParams(**{k: float(v) for k, v in params.items()})
+
+    def apply(self, frame: Frame, detections: list[Detection], result: RemovalResult) -> RemovalResult:
+        """``result`` with the rejected detections' points taken out (and verified ones grown whole)."""
+        from .person_extent import whole_object
+
+        if not self.enabled or not result.per_detection:
+            return result
+        points = frame.points
+        columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
+        kept: dict[int, np.ndarray] = {}
+        rejected: list[Rejection] = list(result.rejected)
+        for index, indices in result.per_detection.items():
+            if len(indices) == 0:
+                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+                continue
+            detection = detections[index]
+            size = self.sizes[detection.class_name]
+            cluster = object_cluster(points, indices, size, self.params, columns)
+            problem = shape_problem(cluster, size, self.params)
+            if problem is not None and problem[0] == "wide" and detection.score >= self.params.confident_score:
+                # Wider than the class yet no taller: a confident detection against a lower object (a
+                # person at a car door) keeps what the strategy matched; growing would take the car.
+                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+                continue
+            if problem is not None:
+                rejected.append(Rejection(index, detection, problem[1], len(indices)))
+                kept[index] = np.empty(0, dtype=np.int64)
+                continue
+            if self.whole_object:
+                kept[index] = whole_object(points, indices, cluster, size, floor_clearance=self.params.floor_clearance,
+                                           ground_band=self.params.ground_band)
+            else:
+                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+        parts = [v for v in kept.values() if len(v)]
+        removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
+        # Points the strategy removed without any detection (none today) are kept as they were.
+        unattributed = np.setdiff1d(result.removed, np.concatenate(list(result.per_detection.values())))
+        removed = np.union1d(removed, unattributed).astype(np.int64)
+        return RemovalResult(removed, kept, result.extra, rejected)
