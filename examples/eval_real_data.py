@@ -448,6 +448,7 @@ def print_results(results: dict, per_person_for: str = "yolox-nano 2x2 + frustum
 
 #: The issue-16 settings: label -> (detector table, removal table, pipeline table or None).
 ISSUE16_SETTINGS = {
+    "lidar-guided": ({"name": "lidar-guided"}, {"name": "frustum"}, None),
     "no verification": ({"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}}, None),
     "verify-no-growth": ({"name": "yolo"}, {"name": "frustum", "verify": {"whole_object": False}}, None),
     "defaults": ({"name": "yolo"}, {"name": "frustum"}, None),

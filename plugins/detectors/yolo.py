@@ -192,7 +192,8 @@ class YoloDetector:
 
     def _candidates(self, output: np.ndarray, view: _View):
         """Boxes (image pixels, clipped to the view), scores and class ids above threshold."""
-        boxes, class_scores = decode(output, self.layout, self.input_height, self.input_width)
+        # The view's own input size: crops may run smaller than the full image (dynamic-size models).
+        boxes, class_scores = decode(output, self.layout, view.tensor.shape[1], view.tensor.shape[2])
         class_ids = np.argmax(class_scores, axis=1)
         scores = class_scores[np.arange(len(class_ids)), class_ids]
         keep = (scores >= self.score_threshold) & np.isin(class_ids, self.class_ids)

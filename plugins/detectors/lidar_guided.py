@@ -1,0 +1,195 @@
+"""Detector ``lidar-guided``: YOLO on the whole image plus crops where the LiDAR sees person-sized objects.
+
+A fixed-size model shrinks a street image so much that a person 30 m away is 15-20
+model pixels tall, below what YOLOX-Nano finds; uniform tiles magnify everything,
+mostly sky and road. The LiDAR says where people *can* be:
+
+1. the scan's points in the camera's view are clustered (:mod:`dynfilter.removal.lidar_clusters`);
+   clusters of person size (footprint at most ``max_footprint``, vertical extent
+   ``min_extent``..``max_extent``, top at most ``max_top`` above the fitted ground,
+   at least ``min_points``) are *proposals*;
+2. a proposal whose person (``person_height`` tall at its range) would be at least
+   ``full_pass_pixels`` tall in the full-image model input is left to the full-image
+   pass; every other one gets a square crop around its projection, sized so that the
+   person fills ``person_fill`` of it (never smaller than ``min_crop`` image pixels);
+   proposals inside an earlier crop share it; nearest first, at most ``max_crops``;
+3. all crops go to the model in **one** inference call at ``crop_input`` x
+   ``crop_input`` (the model is given a dynamic batch and input size once, cached:
+   :func:`.model_store.dynamic_model`; the source file stays untouched);
+4. crop and full-image detections are merged as tiles are (:func:`.tiling.merge_tiled`:
+   fragments cut by a crop's inner edge are joined or dropped, then NMS across).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.projection import project_points
+from dynfilter.removal.lidar_clusters import ClusterParams, cluster_scan
+from dynfilter.types import CameraView, Detection, Frame
+
+from .model_store import dynamic_model, resolve_model
+from .yolo import YoloDetector, _check_image, _View, letterbox
+
+__all__ = ["LidarGuidedDetector", "CropParams", "person_proposals", "crop_rects", "dynfilter_providers"]
+
+
+@dataclass(frozen=True)
+class CropParams:
+    person_height: float = 1.7
+    person_fill: float = 0.5
+    min_crop: int = 64
+    full_pass_pixels: float = 48.0
+    max_crops: int = 6
+    min_range: float = 3.0
+    max_range: float = 60.0
+    max_footprint: float = 1.2
+    min_extent: float = 0.3
+    max_extent: float = 2.2
+    max_top: float = 2.5
+    min_points: int = 3
+
+
+def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.ndarray:
+    """K x 3 (LiDAR frame) centres of person-sized clusters in the camera's view, nearest first.
+
+    The centre is at the cluster's x/y and the middle of its vertical extent.
+    """
+    points = frame.points
+    projection = project_points(points, view.T_camera_lidar, view.intrinsics)
+    subset = points[projection.in_image]
+    if len(subset) == 0:
+        return np.empty((0, 3))
+    clusters = cluster_scan(subset, ClusterParams(min_range=params.min_range, max_range=params.max_range,
+                                                  ground_radius=15.0, max_height=params.max_top + 0.5))
+    if len(clusters) == 0:
+        return np.empty((0, 3))
+    extent = clusters.extent
+    person = ((clusters.counts >= params.min_points) & (clusters.footprint <= params.max_footprint)
+              & (extent[:, 2] >= params.min_extent) & (extent[:, 2] <= params.max_extent)
+              & (clusters.top <= params.max_top))
+    centres = clusters.centroid[person].copy()
+    centres[:, 2] = 0.5 * (clusters.minimum[person, 2] + clusters.maximum[person, 2])
+    return centres[np.argsort(np.linalg.norm(centres[:, :2], axis=1))]
+
+
+def crop_rects(view: CameraView, centres: np.ndarray, params: CropParams, full_scale: float
+               ) -> list[tuple[int, int, int, int]]:
+    """Square crops (x0 y0 x1 y1, image pixels) for the proposals the full-image pass would miss.
+
+    ``full_scale``: model input pixels per image pixel in the full-image pass.
+    """
+    if len(centres) == 0:
+        return []
+    intrinsics = view.intrinsics
+    projection = project_points(centres.astype(np.float32), view.T_camera_lidar, intrinsics)
+    width, height = intrinsics.width, intrinsics.height
+    rects: list[tuple[int, int, int, int]] = []
+    for k in np.flatnonzero(projection.in_image):
+        depth = float(projection.depth[k])
+        person_px = intrinsics.fy * params.person_height / depth
+        if person_px * full_scale >= params.full_pass_pixels:
+            continue
+        u, v = projection.uv[k]
+        if any(x0 <= u < x1 and y0 <= v < y1 for x0, y0, x1, y1 in rects):
+            continue  # an earlier crop already holds this proposal
+        side = int(min(max(params.min_crop, person_px / params.person_fill), width, height))
+        x0 = int(np.clip(round(u - side / 2), 0, width - side))
+        y0 = int(np.clip(round(v - side / 2), 0, height - side))
+        rects.append((x0, y0, x0 + side, y0 + side))
+        if len(rects) >= params.max_crops:
+            break
+    return rects
+
+
+class LidarGuidedDetector(YoloDetector):
+    """:class:`YoloDetector` on the whole image plus LiDAR-proposed crops, batched in one call."""
+
+    def __init__(self, *, model: str = "yolox-nano", crop_input: int = 224, person_height: float = 1.7,
+                 person_fill: float = 0.5, min_crop: int = 64, full_pass_pixels: float = 48.0,
+                 max_crops: int = 6, min_range: float = 3.0, max_range: float = 60.0,
+                 max_footprint: float = 1.2, min_points: int = 3, **yolo_options):
+        source = resolve_model(model)
+        self.source_model = source
+        path = dynamic_model(source)
+        super().__init__(model=str(path), **yolo_options)
+        if self.batch_size is not None:
+            raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
+        self.crop_input = int(crop_input)
+        self.crops = CropParams(person_height=float(person_height), person_fill=float(person_fill),
+                                min_crop=int(min_crop), full_pass_pixels=float(full_pass_pixels),
+                                max_crops=int(max_crops), min_range=float(min_range), max_range=float(max_range),
+                                max_footprint=float(max_footprint), min_points=int(min_points))
+        self.source_sha256 = self.session.get_modelmeta().custom_metadata_map.get("dynfilter.source_sha256")
+        self.last_crops: dict[str, list[tuple[int, int, int, int]]] = {}
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        started = time.perf_counter()
+        full_views, crop_views, crops = [], [], {}
+        for index, view in enumerate(frame.cameras):
+            _check_image(view.image, view.name)
+            full_views.extend(self._views(index, view.image))
+            height, width = view.image.shape[:2]
+            scale = min(self.input_height / height, self.input_width / width)
+            rects = crop_rects(view, person_proposals(frame, view, self.crops), self.crops, scale)
+            crops[view.name] = rects
+            crop_views.extend(self._crop_view(index, view.image, rect) for rect in rects)
+        proposed = time.perf_counter()
+        outputs = self._infer(np.stack([v.tensor for v in full_views]) if full_views else None)
+        crop_outputs = self._infer(np.stack([v.tensor for v in crop_views]) if crop_views else None)
+        inferred = time.perf_counter()
+        found: list[list] = [[] for _ in frame.cameras]
+        for view, output in zip(full_views + crop_views, outputs + crop_outputs):
+            found[view.camera_index].append((view, *self._candidates(output, view)))
+        results = [d for i, view in enumerate(frame.cameras) for d in self._finish(view.image, view.name, found[i])]
+        self.last_crops = crops
+        self.last_timings_ms = {"proposals": (proposed - started) * 1e3, "inference": (inferred - proposed) * 1e3,
+                                "postprocess": (time.perf_counter() - inferred) * 1e3,
+                                "views": float(len(full_views) + len(crop_views)), "crops": float(len(crop_views))}
+        return results
+
+    def _crop_view(self, camera_index: int, image: np.ndarray, rect) -> _View:
+        x0, y0, x1, y1 = rect
+        canvas, box = letterbox(image[y0:y1, x0:x1], self.crop_input, self.crop_input, centred=self.layout.centred)
+        if self.layout.bgr:
+            canvas = canvas[:, :, ::-1]
+        tensor = canvas.transpose(2, 0, 1).astype(np.float32)
+        if self.layout.scale != 1.0:
+            tensor *= np.float32(self.layout.scale)
+        return _View(camera_index, rect, tensor, box)
+
+    def describe(self) -> str:
+        return (f"{super().describe()}; LiDAR-proposed crops at {self.crop_input}x{self.crop_input}, at most "
+                f"{self.crops.max_crops}; source {self.source_model} (SHA-256 {self.source_sha256})")
+
+
+@hookimpl
+def dynfilter_providers() -> list[Provider]:
+    return [Provider(
+        "detector", "lidar-guided", LidarGuidedDetector,
+        "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call",
+        (
+            Option("model", str, "yolox-nano", "a known model name or an .onnx path (given a dynamic batch and "
+                   "input size once, cached; the file itself is never changed)"),
+            Option("score_threshold", float, 0.3, "least score of a kept box", min=0.0, max=1.0),
+            Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
+            Option("classes", list[str], ["person"], "COCO class names to keep"),
+            Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
+            Option("input_size", int, 416, "full-image model input size", min=32),
+            Option("crop_input", int, 224, "model input size of each crop (multiple of 32)", min=32),
+            Option("person_height", float, 1.7, "height of the person a crop is sized for, m", min=0.5),
+            Option("person_fill", float, 0.5, "share of the crop's side the person fills", min=0.1, max=1.0),
+            Option("min_crop", int, 64, "smallest crop side, image pixels (limits the magnification)", min=16),
+            Option("full_pass_pixels", float, 48.0, "proposals whose person is at least this tall in the "
+                   "full-image model input get no crop (the full pass finds them), pixels", min=0.0),
+            Option("max_crops", int, 6, "most crops per image (nearest proposals first)", min=0),
+            Option("min_range", float, 3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0),
+            Option("max_range", float, 60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0),
+            Option("max_footprint", float, 1.2, "largest horizontal extent of a proposal cluster, m", min=0.1),
+            Option("min_points", int, 3, "fewest points of a proposal cluster", min=1),
+        ),
+    )]

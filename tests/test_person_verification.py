@@ -1,0 +1,96 @@
+"""LiDAR verification of detections (removal/person_verification.py) on raycast frames and point sets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynfilter.config import validate_config
+from dynfilter.errors import ConfigError
+from dynfilter.pipeline import RemovalStage
+from dynfilter.removal.class_sizes import ObjectSize
+from dynfilter.removal.person_verification import (ObjectCluster, PersonVerifier, VerifyParams, object_cluster,
+                                                   shape_problem)
+from dynfilter.types import Detection, Rejection
+
+from removal_scenes import SceneSpec, make_frame, registry_factory, scores, truth_detections
+
+PERSON = ObjectSize(0.8, 0.8, 2.0)
+
+
+def _frustum():
+    return registry_factory("removal", "frustum")
+
+
+def test_a_person_is_verified_and_a_box_on_the_wall_is_rejected_with_the_reason():
+    frame = make_frame(SceneSpec(people=[(3.0, 0.0)], wall_x=6.0), with_depth=False)
+    person = truth_detections(frame)
+    # A false "person" on the 3 m tall wall, left of the real one (what YOLO did to a truck's side).
+    wall = Detection("front", "person", 0.6, (60.0, 150.0, 140.0, 330.0))
+    detections = person + [wall]
+    strategy = _frustum()
+    plain = strategy.remove(frame, detections)
+    assert len(plain.per_detection[1]) > 20  # the strategy alone takes the wall's points
+    stage = RemovalStage(strategy, verifier=PersonVerifier(sizes=strategy.sizes))
+    result = stage.remove(frame, detections)
+    assert [r.index for r in result.rejected] == [1]
+    rejection = result.rejected[0]
+    assert isinstance(rejection, Rejection) and rejection.detection is wall
+    assert "taller than 2.40" in rejection.reason and rejection.points == len(plain.per_detection[1])
+    ids = frame.ground_truth.point_instance_ids
+    assert (ids[result.removed] != 0).all()  # nothing of the wall is removed
+    recall, _ = scores(frame, result.removed)
+    recall_plain, _ = scores(frame, np.setdiff1d(plain.removed, plain.per_detection[1]))
+    assert recall == pytest.approx(recall_plain)  # the person loses nothing
+
+
+def test_two_people_side_by_side_are_split_and_both_verified():
+    frame = make_frame(SceneSpec(people=[(3.0, -0.35), (3.0, 0.35)], wall_x=6.0), with_depth=False)
+    detections = truth_detections(frame)
+    strategy = _frustum()
+    result = RemovalStage(strategy, verifier=PersonVerifier(sizes=strategy.sizes)).remove(frame, detections)
+    assert result.rejected == []
+    recall, kept = scores(frame, result.removed)
+    assert recall >= 0.9 and kept >= 0.995
+
+
+def test_object_cluster_measures_a_person_cylinder_on_a_sloping_floor():
+    rng = np.random.default_rng(3)
+    floor_xy = rng.uniform(-3.0, 3.0, (4000, 2))
+    floor = np.column_stack([floor_xy + [20.0, 0.0], 0.05 * floor_xy[:, 0] - 1.7])
+    angle = rng.uniform(0, 2 * np.pi, 600)
+    height = rng.uniform(0.0, 1.75, 600)
+    person = np.column_stack([20.0 + 0.2 * np.cos(angle), 0.2 * np.sin(angle), -1.7 + height])
+    points = np.vstack([floor, person]).astype(np.float32)
+    seeds = np.arange(len(floor), len(points))[height > 0.8]  # the camera saw the upper body only
+    cluster = object_cluster(points, seeds, PERSON, VerifyParams())
+    assert cluster.floor == pytest.approx(-1.7, abs=0.1)
+    assert cluster.top == pytest.approx(1.75, abs=0.12)
+    assert 0.3 <= cluster.footprint <= 0.5 and cluster.spread < 0.25
+    assert shape_problem(cluster, PERSON, VerifyParams()) is None
+    # The whole person above the ground band is in the cluster, not only the seeds.
+    assert len(cluster.indices) >= 0.85 * len(person)
+
+
+def _cluster(top=1.7, footprint=0.5, spread=0.2):
+    return ObjectCluster(np.arange(10), 0.0, np.zeros(2), top, footprint, spread, np.arange(10))
+
+
+@pytest.mark.parametrize("cluster, kind", [
+    (_cluster(top=3.5), "tall"), (_cluster(top=0.3), "low"), (_cluster(footprint=2.5), "wide"),
+    (_cluster(spread=0.8), "spread"), (None, "empty")])
+def test_each_shape_problem_is_named(cluster, kind):
+    assert shape_problem(cluster, PERSON, VerifyParams())[0] == kind
+    assert shape_problem(_cluster(), PERSON, VerifyParams()) is None
+
+
+def test_verify_table_is_on_by_default_and_can_be_switched_off():
+    config = validate_config({"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum"}})
+    assert config.stages["removal"].subtables["verify"]["enabled"] is True
+    assert RemovalStage.from_config(config).verifier is not None
+    off = validate_config({"sensor": {"name": "simulated-corridor"},
+                           "removal": {"name": "frustum", "verify": {"enabled": False}}})
+    assert RemovalStage.from_config(off).verifier is None
+    with pytest.raises(ConfigError, match="footprint_tolerance"):
+        validate_config({"sensor": {"name": "simulated-corridor"},
+                         "removal": {"name": "frustum", "verify": {"footprint_tolerance": 0.1}}})
