@@ -23,7 +23,7 @@ import numpy as np
 
 from .yolo_decoding import nms
 
-__all__ = ["TileGrid", "parse_tiles", "tile_rects", "TiledBoxes", "merge_tiled"]
+__all__ = ["TileGrid", "parse_tiles", "tile_rects", "BandTiles", "band_tiles", "TiledBoxes", "merge_tiled"]
 
 #: A box side within this many pixels of a tile's inner edge counts as cut by it...
 EDGE_TOLERANCE_PX = 4.0
@@ -44,14 +44,17 @@ class TileGrid:
         return self.cols * self.rows
 
 
-def parse_tiles(spec: str) -> TileGrid | None:
-    """``"none"`` -> None; ``"COLSxROWS"`` (e.g. ``"2x2"``, ``"3x2"``: 3 across, 2 down) -> a grid."""
+def parse_tiles(spec: str) -> TileGrid | str | None:
+    """``"none"`` -> None; ``"band"`` -> "band" (:func:`band_tiles`); ``"COLSxROWS"`` (e.g. ``"2x2"``,
+    ``"3x2"``: 3 across, 2 down) -> a grid."""
     text = str(spec).strip().lower()
     if text in ("", "none", "off", "1x1"):
         return None
+    if text == "band":
+        return "band"
     match = re.fullmatch(r"(\d+)\s*x\s*(\d+)", text)
     if not match or int(match.group(1)) < 1 or int(match.group(2)) < 1:
-        raise ValueError(f"tiles must be 'none' or COLSxROWS such as '2x2' or '3x2', got {spec!r}")
+        raise ValueError(f"tiles must be 'none', 'band' or COLSxROWS such as '2x2' or '3x2', got {spec!r}")
     return TileGrid(int(match.group(1)), int(match.group(2)))
 
 
@@ -66,6 +69,34 @@ def tile_rects(width: int, height: int, grid: TileGrid) -> list[tuple[int, int, 
         return [(int(round(i * step)), min(length, int(round(i * step + size)))) for i in range(count)]
 
     return [(x0, y0, x1, y1) for y0, y1 in spans(height, grid.rows) for x0, x1 in spans(width, grid.cols)]
+
+
+@dataclass(frozen=True)
+class BandTiles:
+    """Square tiles along the image's horizon band and the model input size they run at."""
+
+    rects: list[tuple[int, int, int, int]]
+    input_size: int
+
+
+def band_tiles(width: int, height: int, model_input: int, *, band: tuple[float, float] = (0.25, 0.85),
+               overlap: float = 0.2, budget: float = 1.5, stride: int = 32) -> BandTiles:
+    """Tiles only where people can be: the band of rows ``band`` (shares of the height) around the horizon.
+
+    A street camera sees standing people between the horizon and the road in front
+    (KITTI tracking 0016: rows 153-297 of 375), never in the sky or on the bonnet. The
+    rule: square tiles as tall as the band (no letterbox padding is wasted), as many as
+    cover the width with ``overlap``; they all run in one call at the largest input
+    size (a multiple of ``stride``, at most ``model_input``) whose pixel count over all
+    tiles stays within ``budget`` full-image inferences (CPU time grows with pixels).
+    """
+    top, bottom = int(round(band[0] * height)), int(round(band[1] * height))
+    side = max(1, min(bottom - top, width))
+    count = 1 if side >= width else int(np.ceil((width - overlap * side) / (side * (1.0 - overlap))))
+    step = (width - side) / (count - 1) if count > 1 else 0.0
+    rects = [(int(round(i * step)), top, int(round(i * step)) + side, top + side) for i in range(count)]
+    size = int(model_input * np.sqrt(budget / count) // stride * stride)
+    return BandTiles(rects, int(np.clip(size, stride, model_input)))
 
 
 @dataclass

@@ -23,8 +23,8 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError, did_you_mean
 from dynfilter.types import Detection, Frame
 
-from .model_store import resolve_model
-from .tiling import TiledBoxes, merge_tiled, parse_tiles, tile_rects
+from .model_store import dynamic_model, resolve_model
+from .tiling import TiledBoxes, band_tiles, merge_tiled, parse_tiles, tile_rects
 from .yolo_decoding import COCO_CLASSES, FAMILIES, Layout, LayoutError, decode, nms, resolve_layout
 
 __all__ = ["YoloDetector", "letterbox", "dynfilter_providers"]
@@ -79,10 +79,12 @@ class YoloDetector:
                  providers: list[str] | None = None, intra_op_threads: int = 0,
                  score_threshold: float = 0.3, nms_iou: float = 0.45,
                  classes: list[str] | None = None, tiles: str = "none", tile_overlap: float = 0.2,
-                 input_size: int = 0, max_detections: int = 100):
+                 input_size: int = 0, max_detections: int = 100, band_top: float = 0.25,
+                 band_bottom: float = 0.85, tile_budget: float = 1.5):
         import onnxruntime as ort
 
         self.model_path = resolve_model(model)
+        self.source_model = self.model_path
         self.score_threshold = float(score_threshold)
         self.nms_iou = float(nms_iou)
         self.max_detections = int(max_detections)
@@ -90,7 +92,15 @@ class YoloDetector:
             grid = parse_tiles(tiles)
         except ValueError as error:
             raise UserError(f"detector yolo: {error}") from None
-        self.tile_grid = None if grid is None else type(grid)(grid.cols, grid.rows, float(tile_overlap))
+        self.band = grid == "band"
+        self.tile_overlap, self.tile_budget = float(tile_overlap), float(tile_budget)
+        self.tile_band = (float(band_top), float(band_bottom))
+        if self.band and not self.tile_band[0] < self.tile_band[1]:
+            raise UserError(f"detector yolo: band_top ({band_top}) must be above band_bottom ({band_bottom})")
+        self.tile_grid = None if grid is None or self.band else type(grid)(grid.cols, grid.rows, float(tile_overlap))
+        if self.band:  # band tiles run batched at their own size: a dynamic copy of the model (cached)
+            self.model_path = dynamic_model(self.model_path)
+            input_size = input_size or _fixed_size(self.source_model)
         self.providers = _usable_providers(list(providers or ["CPUExecutionProvider"]), ort)
 
         options = ort.SessionOptions()
@@ -138,7 +148,7 @@ class YoloDetector:
             _check_image(image, name)
             views.extend(self._views(index, image))
         prepared = time.perf_counter()
-        outputs = self._infer(np.stack([view.tensor for view in views]) if views else None)
+        outputs = self._infer_views(views)
         inferred = time.perf_counter()
         found: list[list] = [[] for _ in images]
         for view, output in zip(views, outputs):
@@ -152,6 +162,7 @@ class YoloDetector:
 
     def describe(self) -> str:
         tiles = "none" if self.tile_grid is None else f"{self.tile_grid.cols}x{self.tile_grid.rows}"
+        tiles = "band" if self.band else tiles
         return (f"{self.model_path.name}: {self.layout.describe()}, input {self.input_height}x"
                 f"{self.input_width}, providers {self.providers}, tiles {tiles}")
 
@@ -159,12 +170,19 @@ class YoloDetector:
     def _views(self, camera_index: int, image: np.ndarray) -> list[_View]:
         height, width = image.shape[:2]
         rects = [(0, 0, width, height)]
+        sizes = [(self.input_height, self.input_width)]
         if self.tile_grid is not None:
             rects += tile_rects(width, height, self.tile_grid)
+            sizes += [sizes[0]] * (len(rects) - 1)
+        elif self.band:
+            tiles = band_tiles(width, height, min(self.input_height, self.input_width), band=self.tile_band,
+                               overlap=self.tile_overlap, budget=self.tile_budget)
+            rects += tiles.rects
+            sizes += [(tiles.input_size, tiles.input_size)] * len(tiles.rects)
         views = []
-        for rect in rects:
+        for rect, (input_height, input_width) in zip(rects, sizes):
             x0, y0, x1, y1 = rect
-            canvas, box = letterbox(image[y0:y1, x0:x1], self.input_height, self.input_width,
+            canvas, box = letterbox(image[y0:y1, x0:x1], input_height, input_width,
                                     centred=self.layout.centred)
             if self.layout.bgr:
                 canvas = canvas[:, :, ::-1]
@@ -173,6 +191,15 @@ class YoloDetector:
                 tensor *= np.float32(self.layout.scale)
             views.append(_View(camera_index, rect, tensor, box))
         return views
+
+    def _infer_views(self, views: list[_View]) -> list[np.ndarray]:
+        """Outputs of every view: one batched call per input size (full image, band tiles)."""
+        outputs: list = [None] * len(views)
+        for shape in dict.fromkeys(view.tensor.shape for view in views):
+            chosen = [i for i, view in enumerate(views) if view.tensor.shape == shape]
+            for i, output in zip(chosen, self._infer(np.stack([views[i].tensor for i in chosen]))):
+                outputs[i] = output
+        return outputs
 
     def _infer(self, batch: np.ndarray | None) -> list[np.ndarray]:
         """Per-view outputs; batched when the model's batch dim allows, else one by one."""
@@ -282,6 +309,14 @@ def _input_geometry(path: Path, shape, input_size: int, trained_size: int = 0) -
     return height, width, batch
 
 
+def _fixed_size(path: Path) -> int:
+    """The input size a model was exported at (the source of a dynamic copy), else 0."""
+    import onnx
+
+    dims = onnx.load(str(path), load_external_data=False).graph.input[0].type.tensor_type.shape.dim
+    return int(dims[2].dim_value) if len(dims) == 4 and dims[2].dim_value else 0
+
+
 def _detection_output(session, path: Path):
     for output in session.get_outputs():
         if len(output.shape) == 3:
@@ -365,7 +400,13 @@ def dynfilter_providers() -> list[Provider]:
                    min=0.0, max=1.0),
             Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
             Option("classes", list[str], ["person"], "COCO class names to keep"),
-            Option("tiles", str, "none", "also run on overlapping tiles: none, or COLSxROWS such as 2x2, 3x2"),
+            Option("tiles", str, "none", "also run on overlapping tiles: none, band (square tiles along the "
+                   "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2"),
+            Option("band_top", float, 0.25, "tiles = band: the band starts this share of the height from the top",
+                   min=0.0, max=1.0),
+            Option("band_bottom", float, 0.85, "tiles = band: ... and ends at this share", min=0.0, max=1.0),
+            Option("tile_budget", float, 1.5, "tiles = band: the tiles cost at most this many full-image "
+                   "inferences (their input size follows)", min=0.1),
             Option("tile_overlap", float, 0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0,
                    max=0.9),
             Option("input_size", int, 0, "model input size for models with a dynamic input (0: from the "
