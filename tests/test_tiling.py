@@ -74,3 +74,20 @@ def test_an_object_filling_the_overlap_stays_one_box():
     boxes = merged(rows, [left, right])
     assert len(boxes) == 1
     np.testing.assert_allclose(boxes[0], (446, 100, 556, 300))
+
+
+def test_band_tiles_cover_the_horizon_band_within_the_budget():
+    from dynfilter_detectors.tiling import band_tiles
+
+    tiles = band_tiles(1242, 375, 416)
+    top, bottom = round(0.25 * 375), round(0.85 * 375)
+    side = bottom - top
+    assert all(r[1] == top and r[3] == bottom and r[2] - r[0] == side for r in tiles.rects)
+    assert tiles.rects[0][0] == 0 and tiles.rects[-1][2] == 1242
+    gaps = [b[0] - a[2] for a, b in zip(tiles.rects, tiles.rects[1:])]
+    assert max(gaps) <= -0.19 * side  # neighbours overlap by about 20 %
+    assert len(tiles.rects) == 7 and tiles.input_size % 32 == 0
+    assert len(tiles.rects) * (tiles.input_size / 416) ** 2 <= 1.5
+    # A portrait image whose band is taller than it is wide: one tile as wide as the image.
+    portrait = band_tiles(300, 600, 416)
+    assert portrait.rects == [(0, 150, 300, 450)] and portrait.input_size == 416  # never above the model's

@@ -1,0 +1,101 @@
+"""The dynamic-batch model copy (model_store.dynamic_model) and the lidar-guided detector's crops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynfilter.geometry import invert, make_transform
+from dynfilter.types import CameraIntrinsics, CameraView
+from dynfilter_detectors.lidar_guided import CropParams, crop_rects
+from dynfilter_detectors.model_store import SOURCE_SHA256_KEY, dynamic_model, sha256_of
+
+ort = pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(scope="module")
+def source(shared_dir):
+    return shared_dir / "models" / "yolox_nano.onnx"
+
+
+@pytest.fixture(scope="module")
+def copy(source, tmp_path_factory):
+    import os
+
+    folder = tmp_path_factory.mktemp("derived")
+    previous = os.environ.get("DYNFILTER_DERIVED_DIR")
+    os.environ["DYNFILTER_DERIVED_DIR"] = str(folder)
+    try:
+        before = sha256_of(source)
+        path = dynamic_model(source)
+        assert sha256_of(source) == before  # the source file is never touched
+        assert path.parent == folder and dynamic_model(source) == path  # cached
+        return path
+    finally:
+        if previous is None:
+            os.environ.pop("DYNFILTER_DERIVED_DIR", None)
+        else:
+            os.environ["DYNFILTER_DERIVED_DIR"] = previous
+
+
+def _session(path):
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def test_the_copy_records_the_source_digest_and_has_dynamic_dims(source, copy):
+    session = _session(copy)
+    assert session.get_modelmeta().custom_metadata_map[SOURCE_SHA256_KEY] == sha256_of(source)
+    shape = session.get_inputs()[0].shape
+    assert isinstance(shape[0], str) and isinstance(shape[2], str) and isinstance(shape[3], str)
+
+
+def test_the_copy_computes_what_the_source_does_one_by_one_and_batched(source, copy):
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 255, (3, 3, 416, 416)).astype(np.float32)
+    original, dynamic = _session(source), _session(copy)
+    single = [original.run(None, {"images": images[i:i + 1]})[0][0] for i in range(3)]
+    batched = dynamic.run(None, {"images": images})[0]
+    assert batched.shape == (3, 3549, 85)
+    for i in range(3):
+        np.testing.assert_allclose(batched[i], single[i], rtol=1e-4, atol=1e-4)
+    small = dynamic.run(None, {"images": images[:2, :, :224, :224]})[0]
+    assert small.shape == (2, (28 * 28 + 14 * 14 + 7 * 7), 85)
+
+
+def _view():
+    # KITTI-like camera 1.65 m above the floor looking along the LiDAR's x axis.
+    rotation = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    T_camera_lidar = make_transform(rotation, (0.0, 0.0, 0.0))
+    intrinsics = CameraIntrinsics(1242, 375, 721.5, 721.5, 609.6, 172.9)
+    return CameraView("front", np.zeros((375, 1242, 3), np.uint8), intrinsics, T_camera_lidar, 0.0)
+
+
+def test_crops_are_sized_so_the_person_fills_them_and_near_people_are_left_to_the_full_pass():
+    view, params = _view(), CropParams()
+    full_scale = 416 / 1242
+    centres = np.array([[6.0, 0.0, -0.8], [30.0, 2.0, -0.8], [30.0, 2.1, -0.8], [45.0, -4.0, -0.8]])
+    rects = crop_rects(view, centres, params, full_scale)
+    # 6 m: a 204 px person, 68 px in the model input: no crop. 30 m: one crop for both proposals.
+    assert len(rects) == 2
+    person_30 = 721.5 * params.person_height / 30.0
+    side = rects[0][2] - rects[0][0]
+    assert side == pytest.approx(max(params.min_crop, person_30 / params.person_fill), abs=1)
+    u = 609.6 - 721.5 * 2.0 / 30.0
+    assert rects[0][0] <= u < rects[0][2]
+    assert all(0 <= r[0] < r[2] <= 1242 and 0 <= r[1] < r[3] <= 375 for r in rects)
+    assert rects[1][2] - rects[1][0] == params.min_crop  # 45 m: small person, the smallest crop
+    capped = crop_rects(view, centres, CropParams(max_crops=1), full_scale)
+    assert capped == rects[:1]
+
+
+def test_on_argoverse_the_crops_find_people_the_full_image_pass_misses(shared_dir):
+    from dynfilter.config import build_provider as build
+
+    sensor = build("sensor", "kitti", path=shared_dir / "data" / "argoverse_kitti_peds")
+    frame = sensor.read_frame(1)
+    plain = build("detector", "yolo").detect(frame)
+    guided_detector = build("detector", "lidar-guided")
+    guided = guided_detector.detect(frame)
+    assert guided_detector.last_timings_ms["crops"] >= 3
+    # Measured: 2 people without crops, 5 with them (the group 30 m away on the right-hand sidewalk).
+    assert len(plain) <= 2 and len(guided) >= 5
