@@ -94,3 +94,14 @@ def test_verify_table_is_on_by_default_and_can_be_switched_off():
     with pytest.raises(ConfigError, match="footprint_tolerance"):
         validate_config({"sensor": {"name": "simulated-corridor"},
                          "removal": {"name": "frustum", "verify": {"footprint_tolerance": 0.1}}})
+
+
+def test_a_detection_without_points_comes_first_and_nothing_breaks():
+    frame = make_frame(SceneSpec(people=[(3.0, 0.0)], wall_x=6.0), with_depth=False)
+    sky = Detection("front", "person", 0.9, (0.0, 0.0, 20.0, 10.0))  # above everything: no LiDAR points
+    detections = [sky] + truth_detections(frame)
+    strategy = _frustum()
+    result = RemovalStage(strategy, verifier=PersonVerifier(sizes=strategy.sizes)).remove(frame, detections)
+    assert len(result.per_detection[0]) == 0 and result.rejected == []
+    recall, _ = scores(frame, result.removed)
+    assert recall >= 0.9

@@ -241,7 +241,7 @@ class PersonVerifier:
         rejected: list[Rejection] = list(result.rejected)
         for index, indices in result.per_detection.items():
             if len(indices) == 0:
-                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+                kept[index] = indices
                 continue
             detection = detections[index]
             size = self.sizes[detection.class_name]
