@@ -448,10 +448,15 @@ def print_results(results: dict, per_person_for: str = "yolox-nano 2x2 + frustum
 
 #: The issue-16 settings: label -> (detector table, removal table, pipeline table or None).
 ISSUE16_SETTINGS = {
-    "lidar-guided": ({"name": "lidar-guided"}, {"name": "frustum"}, None),
-    "no verification": ({"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}}, None),
-    "verify-no-growth": ({"name": "yolo"}, {"name": "frustum", "verify": {"whole_object": False}}, None),
+    # Today's defaults (yolo, frustum, and since issue 16 the LiDAR verification).
     "defaults": ({"name": "yolo"}, {"name": "frustum"}, None),
+    "defaults without verification": ({"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}}, None),
+    "uniform tiles 2x1": ({"name": "yolo", "tiles": "2x1"}, {"name": "frustum"}, None),
+    "band tiles": ({"name": "yolo", "tiles": "band"}, {"name": "frustum"}, None),
+    "lidar-guided": ({"name": "lidar-guided"}, {"name": "frustum"}, None),
+    # The street profile's values: LiDAR-guided crops, nothing within 0.2 m of the street's floor removed.
+    "street": ({"name": "lidar-guided"}, {"name": "frustum", "floor_clearance": 0.2,
+                                          "verify": {"floor_clearance": 0.2}}, None),
 }
 
 
@@ -459,8 +464,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench_results/real_data.json"))
     parser.add_argument("--legacy", action="store_true", help="also the older COCO/tiles/Argoverse tables")
-    parser.add_argument("--settings", default=",".join(ISSUE16_SETTINGS),
-                        help="comma-separated issue-16 settings to measure")
+    parser.add_argument("--settings", default=";".join(ISSUE16_SETTINGS),
+                        help="semicolon-separated issue-16 settings to measure")
     parser.add_argument("--label", default="", help="store the results under this label (e.g. before)")
     args = parser.parse_args(argv)
     stored = json.loads(args.out.read_text()) if args.out.is_file() else {}
@@ -469,7 +474,7 @@ def main(argv=None) -> int:
         print_results(results)
         stored["legacy"] = results
     measured = stored.setdefault("issue16", {})
-    for name in filter(None, args.settings.split(",")):
+    for name in filter(None, args.settings.split(";")):
         detector, removal, pipeline = ISSUE16_SETTINGS[name]
         result = benchmark_setting(name, detector, removal, pipeline=pipeline)
         print_setting(result)

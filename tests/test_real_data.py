@@ -80,3 +80,36 @@ def test_argoverse_label_of_the_person_behind_a_car_door_holds_the_door(argovers
     others = [r for key, r in rows.items() if r["detected"] and r["in_view_points"] >= 20 and r["id"] not in (39, 42)]
     assert len(others) >= 4
     assert all(r["share_in_detection"] >= 0.7 for r in others)
+
+
+# -- issue 16: verification, LiDAR-guided crops, band tiles (figures from examples/eval_real_data.py) --------
+def test_kitti_raw_people_free_frames_lose_at_most_50_points_with_verification(shared_dir):
+    data = shared_dir / "data" / "kitti_raw_traffic"
+    verified = evaluation.kitti_raw_false_points({"name": "yolo"}, {"name": "frustum"}, data=data)
+    unverified = evaluation.kitti_raw_false_points({"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}},
+                                                   data=data)
+    assert verified["frames"] == unverified["frames"] == 20
+    # Measured: 884 points of a red truck's side over 8 frames without verification, 0 with it.
+    assert unverified["false_points"] >= 500
+    assert verified["false_points"] <= 50
+
+
+def test_argoverse_lidar_guided_crops_find_the_people_20_to_40_m_away(shared_dir):
+    data = shared_dir / "data" / "argoverse_kitti_peds"
+    guided = evaluation.argoverse_bands({"name": "lidar-guided"}, {"name": "frustum"}, data=data)
+    band = guided["bands"]["20-40m"]
+    within = guided["within_40m"]
+    # Measured: 20-40 m recall 0.66 at precision 0.83 (full image only: 0.39 / 0.75); <= 40 m 0.51 / 0.77,
+    # 10 of the 19 people with >= 5 points half removed (full image only: 5).
+    assert band["recall"] >= 0.6 and band["precision"] >= 0.8
+    assert within["recall"] >= 0.5 and within["precision"] >= 0.75
+    assert within["half_removed_5_points"] >= 9
+
+
+def test_kitti_tracking_0016_band_tiles_find_20_of_24_pedestrians():
+    found = evaluation.tracking_boxes_found({"name": "yolo", "tiles": "band"})
+    plain = evaluation.tracking_boxes_found({"name": "yolo"})
+    # Measured: 20 of 24 at IoU 0.5 with 7 band tiles at 192 px (1.5 inferences' pixels); 12 without tiles.
+    assert found["ground_truth"] == 24
+    assert found["found"] >= 20 and found["false_boxes"] <= 5
+    assert plain["found"] <= 13

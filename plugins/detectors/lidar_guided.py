@@ -60,8 +60,7 @@ def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.n
     The centre is at the cluster's x/y and the middle of its vertical extent.
     """
     points = frame.points
-    projection = project_points(points, view.T_camera_lidar, view.intrinsics)
-    subset = points[projection.in_image]
+    subset = points[_in_view(points, view, params.max_range)]
     if len(subset) == 0:
         return np.empty((0, 3))
     clusters = cluster_scan(subset, ClusterParams(min_range=params.min_range, max_range=params.max_range,
@@ -75,6 +74,24 @@ def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.n
     centres = clusters.centroid[person].copy()
     centres[:, 2] = 0.5 * (clusters.minimum[person, 2] + clusters.maximum[person, 2])
     return centres[np.argsort(np.linalg.norm(centres[:, :2], axis=1))]
+
+
+def _in_view(points: np.ndarray, view: CameraView, max_range: float) -> np.ndarray:
+    """Bool mask of the points projecting into the image within ``max_range`` of the camera.
+
+    In float32 on the points in front of the camera only: the whole scan's full projection
+    (float64, every pixel kept) costs more than an inference on a 2-core machine.
+    """
+    T = np.asarray(view.T_camera_lidar, dtype=np.float32)
+    depth = points @ T[2, :3] + T[2, 3]
+    front = np.flatnonzero((depth > 0.5) & (depth < max_range))
+    camera = points[front] @ T[:3, :3].T + T[:3, 3]
+    k = view.intrinsics
+    u = k.fx * camera[:, 0] / camera[:, 2] + k.cx
+    v = k.fy * camera[:, 1] / camera[:, 2] + k.cy
+    mask = np.zeros(len(points), dtype=bool)
+    mask[front[(u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)]] = True
+    return mask
 
 
 def crop_rects(view: CameraView, centres: np.ndarray, params: CropParams, full_scale: float
@@ -109,7 +126,7 @@ def crop_rects(view: CameraView, centres: np.ndarray, params: CropParams, full_s
 class LidarGuidedDetector(YoloDetector):
     """:class:`YoloDetector` on the whole image plus LiDAR-proposed crops, batched in one call."""
 
-    def __init__(self, *, model: str = "yolox-nano", crop_input: int = 224, person_height: float = 1.7,
+    def __init__(self, *, model: str = "yolox-nano", crop_input: int = 192, person_height: float = 1.7,
                  person_fill: float = 0.5, min_crop: int = 64, full_pass_pixels: float = 48.0,
                  max_crops: int = 6, min_range: float = 3.0, max_range: float = 60.0,
                  max_footprint: float = 1.2, min_points: int = 3, **yolo_options):
@@ -180,7 +197,7 @@ def dynfilter_providers() -> list[Provider]:
             Option("classes", list[str], ["person"], "COCO class names to keep"),
             Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
             Option("input_size", int, 416, "full-image model input size", min=32),
-            Option("crop_input", int, 224, "model input size of each crop (multiple of 32)", min=32),
+            Option("crop_input", int, 192, "model input size of each crop (multiple of 32)", min=32),
             Option("person_height", float, 1.7, "height of the person a crop is sized for, m", min=0.5),
             Option("person_fill", float, 0.5, "share of the crop's side the person fills", min=0.1, max=1.0),
             Option("min_crop", int, 64, "smallest crop side, image pixels (limits the magnification)", min=16),

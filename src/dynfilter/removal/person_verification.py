@@ -9,11 +9,14 @@ the strategy, looks at the LiDAR object the strategy's points belong to:
    strategy's points, above the local floor (:mod:`.floor`) by ``ground_band``,
    are clustered in the ground plane (single linkage over ``voxel_size`` cells
    ``cluster_tolerance`` apart, as :mod:`.lidar_clusters` does for the whole scan);
-   the cluster holding most of the strategy's points is the object. When that
-   cluster is wider than the class (two people side by side, a person at a car
-   door), it is split once more at ``split_tolerance``;
+   the cluster holding most of the strategy's points is the object. Only points
+   at the object's range from the sensor take part (a wall behind, a car in front
+   are left out). When that cluster is wider or taller than the class (two people
+   side by side, a person at a car door or by a wall), it is split once more at
+   ``split_tolerance``, and the part holding most seeds is kept, within one
+   vertical run (no gap over ``VERTICAL_GAP``: an awning above is not the person);
 2. **its shape** against the class's size prior (:mod:`.class_sizes`): the
-   height of its top above the floor (``min_height_share``..``max_height_share``
+   height of its top above the floor (right above the strategy's points) (``min_height_share``..``max_height_share``
    of the class's height), its footprint (largest horizontal extent along its
    principal axis, at most ``footprint_tolerance`` x the class's larger side) and
    its point spread (RMS horizontal distance from its centre, at most the class's
@@ -31,9 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy import ndimage
 
 from ..providers import Option
 from ..types import Detection, Frame, Rejection, RemovalResult
@@ -76,6 +77,11 @@ NEIGHBOURHOOD_RADIUS = 2.5
 FAR_FLOOR_RADIUS = 5.0
 #: Points of one object are never more than this apart in height (LiDAR rings at 40 m: ~0.3 m), m.
 VERTICAL_GAP = 0.6
+#: Points farther from the sensor than the seeds' median range plus the class's radius and this are
+#: behind the object; points nearer than its nearest seed by this are in front of it, m.
+BEHIND_GAP, FRONT_GAP = 0.1, 0.3
+#: The object's top is measured within this share of the class's radius around the seeds' centre.
+TOP_RADIUS_SHARE = 0.5
 #: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
 OBJECT_CEILING = 4.0
 
@@ -115,15 +121,20 @@ class ObjectCluster:
 
 
 def _components(xy: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
-    """Single-linkage clusters of points in the ground plane (via occupied cells); a label per point."""
-    cells, cell_of_point = np.unique(np.floor(xy / voxel).astype(np.int64), axis=0, return_inverse=True)
-    cell_of_point = cell_of_point.reshape(-1)
-    centres = (cells + 0.5) * voxel
-    pairs = cKDTree(centres).query_pairs(tolerance + 1e-6, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
-                       shape=(len(cells), len(cells)))
-    _, labels = connected_components(graph, directed=False)
-    return labels[cell_of_point]
+    """Single-linkage clusters of points in the ground plane; a label per point.
+
+    On an occupancy grid of ``voxel`` cells dilated by half the tolerance (cells up
+    to ``tolerance`` apart then touch), labelled by ``scipy.ndimage.label``: for the
+    few thousand points around one object far cheaper than KD-tree pairs.
+    """
+    cells = np.floor((xy - xy.min(axis=0)) / voxel).astype(np.int64)
+    shape = tuple(cells.max(axis=0) + 3)
+    grid = np.zeros(shape, dtype=bool)
+    grid[cells[:, 0] + 1, cells[:, 1] + 1] = True
+    reach = max(1, int(round(0.5 * tolerance / voxel)))
+    structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
+    labels, _ = ndimage.label(ndimage.binary_dilation(grid, structure), structure=np.ones((3, 3), dtype=bool))
+    return labels[cells[:, 0] + 1, cells[:, 1] + 1]
 
 
 def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -160,7 +171,13 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
         floor = float(seed_points[:, 2].min()) - params.ground_band
     height = z[near] - np.float32(floor)
-    candidates = near[(height > params.ground_band) & (height < OBJECT_CEILING)]
+    # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
+    # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
+    seed_range = np.hypot(seed_points[:, 0], seed_points[:, 1])
+    near_range = np.hypot(x[near], y[near])
+    at_range = ((near_range <= float(np.median(seed_range)) + size.horizontal_radius + BEHIND_GAP)
+                & (near_range >= seed_range.min() - FRONT_GAP))
+    candidates = near[(height > params.ground_band) & (height < OBJECT_CEILING) & at_range]
     is_seed = np.isin(candidates, seeds)
     if not is_seed.any():
         return None
@@ -168,7 +185,8 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     limit = params.footprint_tolerance * max(size.width, size.length)
     members = candidates[chosen]
     _, footprint, _ = _shape(points[members])
-    if footprint > limit:
+    too_tall = float(points[members, 2].max()) - floor > params.max_height_share * size.height
+    if footprint > limit or too_tall:  # a wall or a car beside the person may be joined to them: split
         split = _cluster_of_seeds(points[members, :2], np.isin(members, seeds), min(params.voxel_size, 0.05),
                                   params.split_tolerance)
         members = members[split]
@@ -176,7 +194,17 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     member_points = points[members]
     middle, footprint, spread = _shape(member_points)
     return ObjectCluster(np.sort(members).astype(np.int64), float(floor), middle,
-                         float(member_points[:, 2].max() - floor), footprint, spread, near)
+                         _column_top(member_points, centre, size) - floor, footprint, spread, near)
+
+
+def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
+    """The highest point right above the seeds' centre (within ``TOP_RADIUS_SHARE`` of the class's radius):
+    a truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
+    them. The whole object's top when nothing is that close."""
+    offset = points[:, :2] - np.asarray(centre_xy, dtype=np.float32)
+    radius = TOP_RADIUS_SHARE * size.horizontal_radius
+    above = np.einsum("ij,ij->i", offset, offset) <= radius * radius
+    return float(points[above, 2].max() if above.any() else points[:, 2].max())
 
 
 def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
