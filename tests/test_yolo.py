@@ -150,7 +150,7 @@ def test_bad_model_files(tmp_path):
         YoloDetector(model=str(not_onnx))
     with pytest.raises(InputError, match="missing.onnx does not exist"):
         YoloDetector(model=str(tmp_path / "missing.onnx"))
-    with pytest.raises(UserError, match="tiles must be 'none' or COLSxROWS"):
+    with pytest.raises(UserError, match="tiles must be 'none', 'band' or COLSxROWS"):
         YoloDetector(tiles="four")
 
 
