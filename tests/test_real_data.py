@@ -99,8 +99,8 @@ def test_argoverse_lidar_guided_crops_find_the_people_20_to_40_m_away(shared_dir
     guided = evaluation.argoverse_bands({"name": "lidar-guided"}, {"name": "frustum"}, data=data)
     band = guided["bands"]["20-40m"]
     within = guided["within_40m"]
-    # Measured: 20-40 m recall 0.66 at precision 0.83 (full image only: 0.39 / 0.75); <= 40 m 0.51 / 0.77,
-    # 10 of the 19 people with >= 5 points half removed (full image only: 5).
+    # Measured: 20-40 m recall 0.77 at precision 0.85 (full image only: 0.39 / 0.82); <= 40 m 0.56 / 0.79,
+    # 11 of the 19 people with >= 5 points half removed (full image only: 5).
     assert band["recall"] >= 0.6 and band["precision"] >= 0.8
     assert within["recall"] >= 0.5 and within["precision"] >= 0.75
     assert within["half_removed_5_points"] >= 9
