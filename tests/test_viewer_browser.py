@@ -91,13 +91,14 @@ def _rendered(image: np.ndarray) -> dict:
         "3d_map_blue": _near(view_3d, (90, 140, 220)),  # the map's colour
         "camera_std": float(camera[..., :3].std()),
         "camera_red_boxes": _near(camera, (230, 40, 40), 50),  # detection boxes and removed points
+        "camera_image": float((camera[..., :3].max(axis=2) < 180).mean()),  # the corridor's image itself
         "depth_std": float(depth[..., :3].std()),
     }
 
 
 def _looks_rendered(found: dict) -> bool:
     return (found["3d_std"] > 8 and found["3d_map_blue"] > 0.002 and found["camera_std"] > 15
-            and found["camera_red_boxes"] > 0.001 and found["depth_std"] > 15)
+            and found["camera_red_boxes"] > 0.001 and found["camera_image"] > 0.1 and found["depth_std"] > 15)
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ freiburg1/2/3 when the folder name says which, else the ROS default (525, 525, 3
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Iterator
 
@@ -30,6 +31,8 @@ from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import invert, make_transform, transform_points
 from dynfilter.projection import depth_to_points
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+
+from .prefetch import read_ahead
 
 __all__ = ["TumRgbdSensor", "read_file_list", "associate", "read_trajectory", "interpolate_pose", "open_tum_path",
            "T_LIDAR_CAMERA_AXES", "TUM_INTRINSICS"]
@@ -154,7 +157,11 @@ class TumRgbdSensor:
         self.trajectory_times = np.empty(0)
         self.trajectory = np.empty((0, 4, 4))
         self._map_from_world: np.ndarray | None = None
-        if ground_truth and (self.root / "groundtruth.txt").is_file():
+        truth_path = self.root / "groundtruth.txt"
+        if ground_truth and os.path.lexists(truth_path) and not truth_path.is_file():
+            raise InputError(f"{truth_path}: exists but is not a readable file; expected the motion-capture "
+                             f"trajectory (timestamp tx ty tz qx qy qz qw per line), or nothing at that name")
+        if ground_truth and truth_path.is_file():
             self.trajectory_times, camera_poses = read_trajectory(self.root / "groundtruth.txt")
             # Poses of the "LiDAR" (the camera, in LiDAR axes) in the motion-capture frame.
             self.trajectory = camera_poses @ self.T_camera_lidar
@@ -182,6 +189,7 @@ class TumRgbdSensor:
             return np.empty(0), np.empty((0, 4, 4))
         return self.trajectory_times.copy(), self._map_from_world @ self.trajectory
 
+    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
         for index in range(len(self.entries)):
             try:

@@ -1,25 +1,44 @@
 """The ``dynfilter`` command line: parse, then delegate.
 
-User errors (a bad config, a missing file, a model that cannot be found) print a
-one-line message and exit with code 2; bugs print a traceback and exit with 1;
-Ctrl-C exits with 130 after the outputs so far are written. ``--debug`` shows
-tracebacks for user errors too.
+Exit codes:
+
+=====  ======================================================================
+0      the run is complete
+1      a bug in dynfilter: Python's traceback is printed
+2      a user error (a bad config, a missing or unreadable file, a folder in use,
+       no frame readable) or a plugin that returned unusable data: one line, the
+       file / plugin named; ``--debug`` adds the traceback and still exits with 2
+3      the run is complete but skipped more than ``[pipeline] max_skipped_share``
+       of its frames
+130    Ctrl-C (SIGINT), also during start-up: outputs cover the frames processed so far
+143    SIGTERM (systemd, docker stop): handled as Ctrl-C, outputs flushed
+=====  ======================================================================
 """
 
 from __future__ import annotations
 
-import json
-import logging
 import sys
-from pathlib import Path
 
-import click
+try:  # a Ctrl-C while the command line itself is being imported ends cleanly too
+    import json
+    import logging
+    import signal
+    from pathlib import Path
 
-from .errors import UserError
+    import click
+
+    from .errors import RunTerminated, UserError
+except KeyboardInterrupt:
+    sys.stderr.write("interrupted during start-up\n")
+    raise SystemExit(130) from None
 
 EXIT_USER_ERROR = 2
+EXIT_TOO_MANY_SKIPPED = 3
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 128 + 15
 # A bug is not caught: Python prints its traceback and exits with 1.
+
+_INTERRUPTED = "interrupted: outputs cover the frames processed so far"
 
 
 class _Group(click.Group):
@@ -35,16 +54,22 @@ class _Group(click.Group):
         except click.ClickException as error:
             error.show()
             sys.exit(EXIT_USER_ERROR)
-        except click.exceptions.Abort:
+        except click.exceptions.Abort as abort:
             # click turns Ctrl-C (KeyboardInterrupt) into Abort before it gets here; dynfilter never prompts.
-            click.echo("interrupted: outputs cover the frames processed so far", err=True)
-            sys.exit(EXIT_INTERRUPTED)
+            terminated = isinstance(abort.__cause__, RunTerminated)
+            click.echo("terminated (SIGTERM): outputs cover the frames processed so far" if terminated
+                       else _INTERRUPTED, err=True)
+            sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
+        except RunTerminated:
+            click.echo("terminated (SIGTERM): outputs cover the frames processed so far", err=True)
+            sys.exit(EXIT_TERMINATED)
         except KeyboardInterrupt:
-            click.echo("interrupted: outputs cover the frames processed so far", err=True)
+            click.echo(_INTERRUPTED, err=True)
             sys.exit(EXIT_INTERRUPTED)
         except UserError as error:
             if debug:
-                raise
+                import traceback
+                traceback.print_exc()
             click.echo(f"error: {error}", err=True)
             sys.exit(EXIT_USER_ERROR)
 
@@ -71,15 +96,38 @@ _set_option = click.option("--set", "overrides", multiple=True, metavar="TABLE.K
 @click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
 @click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
 @click.option("--resume", "resume_dir", type=click.Path(path_type=Path),
-              help="Continue an interrupted run in RUN_DIR (recorded inputs).")
+              help="Continue an interrupted run in RUN_DIR (recorded inputs) with its own config; "
+                   "--max-frames is a total over the whole run (default: the first part's).")
+@click.option("--overwrite", is_flag=True,
+              help="Replace another run's outputs in the output folder (only dynfilter's own files).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, no_progress):
-    """Run a pipeline: dynfilter run pipeline.toml."""
+def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
+    """Run a pipeline: dynfilter run pipeline.toml.
+
+    Exit codes: 0 complete; 2 user error (or a plugin's unusable data); 3 complete but
+    more than [pipeline] max_skipped_share of the frames skipped; 130 Ctrl-C;
+    143 SIGTERM; 1 a bug.
+    """
+    # SIGTERM is handled as Ctrl-C: the run stops, flushes its outputs and says "interrupted".
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
     from .evaluation import format_metrics
     from .pipeline import run_pipeline, resume_run
     from .sensor_guess import config_for_input
 
     if resume_dir is not None:
+        given = [name for name, value in (("a config argument", config), ("--input", input_path),
+                                          ("--set", overrides), ("--output", output_dir),
+                                          ("--overwrite", overwrite)) if value]
+        if given:
+            raise UserError(f"--resume {resume_dir} continues that run with its own config and folder; "
+                            f"it takes no {', '.join(given)} (only --max-frames and --no-progress)")
         summary = resume_run(resume_dir, max_frames=max_frames, progress=not no_progress)
     else:
         if config is None and input_path is None:
@@ -89,10 +137,19 @@ def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir
             raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH, not both or neither")
         source = config if config is not None else config_for_input(input_path)
         summary = run_pipeline(source, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
-                               progress=not no_progress, spawn=spawn or None)
+                               progress=not no_progress, spawn=spawn or None, overwrite=overwrite)
     _print_run(summary)
     if "metrics" in summary:
         click.echo(format_metrics(summary["metrics"]))
+    if summary.get("too_many_skipped"):
+        click.echo(f"error: {len(summary['skipped_frames'])} of "
+                   f"{len(summary['skipped_frames']) + summary['frames']} frames skipped, more than "
+                   f"[pipeline] max_skipped_share = {summary['config']['pipeline']['max_skipped_share']:g}", err=True)
+        sys.exit(EXIT_TOO_MANY_SKIPPED)
+
+
+def _raise_terminated(signum, frame):
+    raise RunTerminated()
 
 
 def _print_run(summary: dict) -> None:
@@ -107,14 +164,24 @@ def _print_run(summary: dict) -> None:
 @main.command()
 @click.option("--kind", type=click.Choice(["sensor", "detector", "removal", "backend"]), help="Only this kind.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@click.option("--markdown", is_flag=True, help="A Markdown options reference (as in the README).")
-def plugins(kind, as_json, markdown):
+@click.option("--distribution", help="Only the providers of this distribution (dynfilter: the built-in ones).")
+@click.option("--markdown", is_flag=True, help="A Markdown options reference (docs/options.md is this output).")
+@click.option("--write", "write_path", type=click.Path(path_type=Path, dir_okay=False),
+              help="With --markdown: write the reference, under its generated-file header, to this file.")
+def plugins(kind, distribution, as_json, markdown, write_path):
     """List every provider: kind, name, distribution, version, description and options."""
     from .plugins import load_registry
 
-    entries = [e for e in load_registry().all() if kind is None or e.kind == kind]
+    entries = [e for e in load_registry().all()
+               if (kind is None or e.kind == kind) and (distribution is None or e.distribution == distribution)]
+    if write_path is not None and not markdown:
+        raise UserError("--write PATH: only with --markdown (it writes the options reference)")
     if markdown:
-        click.echo(_markdown_reference(entries))
+        reference = _markdown_reference(entries)
+        if write_path is None:
+            click.echo(reference)
+        else:
+            write_path.write_text(OPTIONS_REFERENCE_HEADER + reference + "\n", encoding="utf-8")
         return
     if as_json:
         click.echo(json.dumps([{
@@ -133,6 +200,13 @@ def _plain(value):
     return str(value) if isinstance(value, Path) else value
 
 
+#: What ``--write`` puts above the reference: docs/options.md is this header plus ``--markdown``'s output.
+OPTIONS_REFERENCE_HEADER = (
+    "# Options reference\n\n"
+    "<!-- Generated: `dynfilter plugins --markdown --distribution dynfilter --write docs/options.md`. "
+    "Do not edit; tests/test_docs.py fails when this file is stale. -->\n\n")
+
+
 def _markdown_reference(entries) -> str:
     from .config import CORE_TABLES, removal_stage_tables
 
@@ -146,9 +220,10 @@ def _markdown_reference(entries) -> str:
 
     lines = []
     for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in removal_stage_tables().items())]:
-        lines += [f"#### `[{name}]`", "", *table(options), ""]
+        lines += [f"## `[{name}]`", "", *table(options), ""]
     for e in entries:
-        lines += [f"#### {e.kind} `{e.name}` ({e.distribution} {e.version})", "", e.provider.description + ".", ""]
+        # The distribution without its version: a release must not make the committed reference stale.
+        lines += [f"## {e.kind} `{e.name}` ({e.distribution})", "", e.provider.description + ".", ""]
         if e.provider.options:
             lines += [*table(e.provider.options), ""]
     return "\n".join(lines)

@@ -21,12 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from .hookspecs import hookimpl
-from .outputs import atomic_path, write_trajectory
+from .outputs import GT_TRAJECTORY_FILE, OVERVIEW_FILE, atomic_path, write_trajectory
 
 __all__ = ["OverviewObserver", "OVERVIEW_FILE", "GT_TRAJECTORY_FILE", "draw_overview"]
-
-OVERVIEW_FILE = "overview.png"
-GT_TRAJECTORY_FILE = "gt.tum"
 
 #: Removed points kept for the picture (every frame's, thinned evenly once there are more).
 MAX_REMOVED_POINTS = 200_000
