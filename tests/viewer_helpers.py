@@ -30,5 +30,8 @@ def listening_addresses(pid: int) -> list[str]:
     """The local addresses ``pid`` listens on (TCP), e.g. ["127.0.0.1:9090"]."""
     import psutil
 
-    return sorted(f"{c.laddr.ip}:{c.laddr.port}" for c in psutil.Process(pid).net_connections(kind="tcp")
-                  if c.status == psutil.CONN_LISTEN)
+    try:
+        connections = psutil.Process(pid).net_connections(kind="tcp")
+    except psutil.NoSuchProcess:  # a short-lived helper process that has already exited
+        return []
+    return sorted(f"{c.laddr.ip}:{c.laddr.port}" for c in connections if c.status == psutil.CONN_LISTEN)
