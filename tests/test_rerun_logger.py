@@ -24,6 +24,7 @@ from dynfilter.config import RERUN_OPTIONS
 from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame, FrameResult, RemovalResult, RunContext
 
 from rrd_reading import chunks_of, read_chunks
+from viewer_helpers import free_port
 
 WALKERS = {"sensor": {"name": "simulated-corridor", "preset": "walkers"}, "detector": {"name": "ground-truth"},
            "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "simple-icp"}}  # rerun's defaults
@@ -172,10 +173,10 @@ def _cli(*args, env_changes: dict, cwd: Path) -> subprocess.CompletedProcess:
 def test_spawn_without_a_usable_viewer_warns_and_the_run_completes(tmp_path, display):
     out = tmp_path / "run"
     completed = _cli("demo", "--max-frames", "3", "--output", str(out), "--spawn", "--no-progress",
-                     "--set", "rerun.viewer_port=19871",
+                     "--set", f"rerun.viewer_port={free_port()}",
                      env_changes={} if display is None else {"DISPLAY": display}, cwd=tmp_path)
     assert completed.returncode == 0, completed.stderr
-    assert "--spawn:" in completed.stderr and "the run goes on" in completed.stderr
+    assert "--spawn:" in completed.stderr, completed.stderr and "the run goes on" in completed.stderr
     assert (out / METRICS_FILE).is_file() and (out / RECORDING_FILE).is_file()
 
 

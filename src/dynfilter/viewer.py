@@ -97,6 +97,7 @@ def spawn_viewer(*, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s
                         process.returncode, f": {stderr[-1]}" if stderr else "")
             return None
         time.sleep(0.2)
+    process.terminate()  # ours, and of no use now
     log.warning("--spawn: the rerun viewer did not listen on %s:%d within %.0f s; the run goes on without it",
                 host, port, wait_s)
     return None
