@@ -101,7 +101,10 @@ def main() -> None:
     options = {}
     for text in args.overrides:
         key, _, value = text.partition("=")
-        options[key] = json.loads(value) if value[:1] in "0123456789tf[{-" else value
+        try:
+            options[key] = json.loads(value)  # numbers, true/false
+        except json.JSONDecodeError:
+            options[key] = value  # a string such as full
     rows = {name: run_case(name, options) for name in args.cases}
     print(f"{'case':<11}{'frames':>7}{'MB/frame':>10}{'rrd MB':>9}{'cpu ms med':>11}{'cpu p95':>8}"
           f"{'wall med':>9}{'late/early':>12}")
