@@ -9,7 +9,6 @@ import os
 import re
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,8 @@ from dynfilter.pipeline import run_pipeline
 from dynfilter.rerun_blueprint import debug_blueprint
 from dynfilter.rerun_logger import RerunLogger, encode_depth_png, voxel_thin
 from dynfilter.config import RERUN_OPTIONS
-from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame, FrameResult, RemovalResult, RunContext
+from dynfilter.types import (CameraIntrinsics, CameraView, Detection, Frame, FrameResult, Rejection, RemovalResult,
+                             RunContext)
 
 from rrd_reading import chunks_of, read_chunks
 from viewer_helpers import free_port
@@ -140,10 +140,9 @@ def test_rejected_detections_and_registration_diagnostics_are_logged_where_repor
     view = CameraView("front", np.zeros((48, 64, 3), np.uint8), intrinsics, T_camera_lidar, 0.0)
     points = np.array([[3.0, 0.0, 0.0], [3.0, 0.2, 0.1], [5.0, -4.0, 0.0]], np.float32)
     frame = Frame(0, 0.0, points, cameras=[view])
-    result = FrameResult(frame, [Detection("front", "person", 0.9, (10, 10, 40, 40))],
-                         RemovalResult(np.array([0, 1])), np.array([False, False, True]), np.eye(4),
-                         {"read": 1.0})
-    result.rejected_detections = [replace(Detection("front", "person", 0.3, (1, 1, 5, 5)))]
+    used, rejected = Detection("front", "person", 0.9, (10, 10, 40, 40)), Detection("front", "person", 0.3, (1, 1, 5, 5))
+    removal = RemovalResult(np.array([0, 1]), rejected=[Rejection(1, rejected, "not person-shaped", 12)])
+    result = FrameResult(frame, [used, rejected], removal, np.array([False, False, True]), np.eye(4), {"read": 1.0})
     result.registration = {"gate_fired": True, "fitness": 0.8}
     run = RunContext(tmp_path, {}, {}, current_map=lambda: points)
     logger = RerunLogger(tmp_path, _options())
@@ -152,6 +151,11 @@ def test_rejected_detections_and_registration_diagnostics_are_logged_where_repor
     logger.dynfilter_run_finished(run=run, summary={}, interrupted=False)
     chunks = read_chunks(tmp_path / RECORDING_FILE)
     assert sum(c.rows for c in chunks_of(chunks, "/world/lidar/front/image/rejected", "Boxes2D:half_sizes")) == 1
+    printed = read_chunks(tmp_path / RECORDING_FILE, "-vvv")
+    (boxes,) = chunks_of(printed, "/world/lidar/front/image/rejected", "Boxes2D:labels")
+    assert "not person-shaped" in boxes.text
+    (used_boxes,) = chunks_of(printed, "/world/lidar/front/image/detections", "Boxes2D:labels")
+    assert "person 0.90" in used_boxes.text and "0.30" not in used_boxes.text
     assert chunks_of(chunks, "/registration/gate_fired", "Scalars:scalars")
     assert chunks_of(chunks, "/registration/fitness", "Scalars:scalars")
     assert chunks_of(chunks, "/world/gate", "Points3D:positions")

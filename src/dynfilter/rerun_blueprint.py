@@ -21,8 +21,8 @@ docs (``docs/viewing.md``) and the tests agree. The 3D view is the map frame, z 
     world/lidar/moving_clusters             moving clusters no camera saw (same form)
     world/lidar/<camera>                    the camera's extrinsics (static, logged once)
     world/lidar/<camera>/image              its pinhole (static) and colour image (JPEG)
-    world/lidar/<camera>/image/detections   detection boxes that removal used
-    world/lidar/<camera>/image/rejected     detections a detector rejected (grey), with the reason
+    world/lidar/<camera>/image/detections   detection boxes that removal used (not the rejected)
+    world/lidar/<camera>/image/rejected     RemovalResult.rejected (grey), with the reason
     world/lidar/<camera>/image/removed_points   removed LiDAR points projected into the image
     world/lidar/<camera>/depth              the depth image's pinhole (static, scaled to
                                             ``depth_stride``) and the depth image (16-bit PNG)

@@ -137,9 +137,11 @@ class RerunLogger:
                                           colors=KEPT_COLOUR, radii=0.02))
         self._log(paths.REMOVED, rr.Points3D(frame.points[removed], colors=REMOVED_COLOUR, radii=0.04))
         rejected = _rejected_detections(result)
+        rejected_indices = {r.index for r in getattr(result.removal, "rejected", None) or []}
+        used = [d for i, d in enumerate(result.detections) if i not in rejected_indices]
         for view in frame.cameras:
-            self._log_camera(view, [d for d in result.detections if d.camera == view.name],
-                             [d for d in rejected if getattr(d, "camera", None) == view.name],
+            self._log_camera(view, [(d, None) for d in used if d.camera == view.name],
+                             [(d, why) for d, why in rejected if getattr(d, "camera", None) == view.name],
                              frame.points[removed])
         self._log_tracks(result.removal.extra)
         self._log_trajectory(pose, frame.ground_truth)
@@ -241,8 +243,9 @@ class RerunLogger:
         self._log(f"{base}/depth", entity)
 
     def _log_boxes(self, path: str, detections, colour) -> None:
-        boxes = np.array([d.box for d in detections], dtype=np.float32).reshape(-1, 4)
-        labels = [_box_label(d) for d in detections]
+        """``detections``: (detection, reason or None) pairs."""
+        boxes = np.array([d.box for d, _ in detections], dtype=np.float32).reshape(-1, 4)
+        labels = [_box_label(d, why) for d, why in detections]
         self._log(path, self.rr.Boxes2D(array=boxes, array_format=self.rr.Box2DFormat.XYXY, labels=labels,
                                         colors=colour))
 
@@ -320,20 +323,22 @@ class RerunLogger:
                 log.warning("rerun: streaming to the viewer failed at the end (%s); %s is complete", error, self.path)
 
 
-def _box_label(detection) -> str:
-    reason = getattr(detection, "reason", None)
+def _box_label(detection, reason: str | None = None) -> str:
     label = f"{detection.class_name} {detection.score:.2f}"
     return f"{label} ({reason})" if reason else label
 
 
-def _rejected_detections(result) -> list:
-    """Detections a detector rejected, where it reports them (``FrameResult.rejected_detections``,
-    or ``removal.extra["rejected_detections"]``): objects with ``camera``, ``class_name``,
-    ``score``, ``box`` and optionally ``reason``."""
-    rejected = getattr(result, "rejected_detections", None)
-    if rejected is None:
-        rejected = result.removal.extra.get("rejected_detections")
-    return list(rejected or [])
+def _rejected_detections(result) -> list[tuple]:
+    """(detection, reason) for each detection whose points were left in the scan: the removal's
+    ``RemovalResult.rejected`` (``Rejection``: ``index``, ``detection``, ``reason``), and, where a
+    stage reports them so, ``FrameResult.rejected_detections`` or ``removal.extra["rejected_detections"]``
+    (detections, optionally with a ``reason``)."""
+    found = [(r.detection, getattr(r, "reason", None)) for r in getattr(result.removal, "rejected", None) or []]
+    reported = getattr(result, "rejected_detections", None)
+    if reported is None:
+        reported = result.removal.extra.get("rejected_detections")
+    found += [(d, getattr(d, "reason", None)) for d in reported or []]
+    return found
 
 
 def _registration_diagnostics(result) -> dict:
