@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import invert, transform_points
-from ..projection import project_points
 from ..providers import Option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region
@@ -62,6 +61,8 @@ BARRIER_GAP = 0.3
 NEIGHBOURHOOD_RADIUS = 2.0
 #: Radius (x/y, m) searched for the floor when the neighbourhood holds none.
 FAR_FLOOR_RADIUS = 5.0
+#: The x band of a neighbourhood search is this much (m) wider than its radius; the exact test follows.
+BAND_SLACK = 0.01
 
 
 @dataclass
@@ -92,6 +93,10 @@ class DetectionRemoval:
         #: Per detection index: (centre x/y, neighbourhood indices, floor height) a strategy already found.
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self._columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        #: The scan's point indices sorted by x, and x in that order (per frame): neighbourhoods and
+        #: boxes by binary search.
+        self._x_order: np.ndarray | None = None
+        self._x_sorted: np.ndarray | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
@@ -101,7 +106,7 @@ class DetectionRemoval:
     # -- the common part ------------------------------------------------------------------------------
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         self.frame = frame
-        self._columns = None
+        self._columns = self._x_order = self._x_sorted = None
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
@@ -128,14 +133,22 @@ class DetectionRemoval:
                                          for t in self.tracker.tracks]})
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
-        """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy``: one pass over the scan,
-        after which the floor, the growth bound and the matching look at a few hundred points only."""
+        """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which
+        the floor, the growth bound and the matching look at a few hundred points only.
+
+        The band in x comes from the frame's x-sorted order (a binary search, not a pass over the scan);
+        the exact tests run on that band only, so the indices are those of a full pass.
+        """
         x, y, _ = self.columns()
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
-        # A cheap band in x first, the circle only on what is left.
-        band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
+        r = np.float32(radius)
+        # A band a little wider than the radius (float32 rounding of x - cx), the exact tests on it.
+        band = self._x_band(float(cx) - radius - BAND_SLACK, float(cx) + radius + BAND_SLACK)
+        band = band[np.abs(y[band] - cy) <= r + np.float32(BAND_SLACK)]
+        dx = x[band] - cx
+        band = band[np.abs(dx) <= r]
         dx, dy = x[band] - cx, y[band] - cy
-        return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+        return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
 
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
@@ -144,12 +157,23 @@ class DetectionRemoval:
             self._columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
         return self._columns
 
+    def _x_band(self, low: float, high: float, *, right_closed: bool = True) -> np.ndarray:
+        """Indices (unordered) of the scan's points with ``low <= x <= high``: binary search in the
+        frame's x-sorted order, made once per frame and shared by every detection."""
+        if self._x_order is None:
+            x = self.columns()[0]
+            self._x_order = np.argsort(x, kind="stable")
+            self._x_sorted = x[self._x_order]
+        a = np.searchsorted(self._x_sorted, np.float32(low), side="left")
+        b = np.searchsorted(self._x_sorted, np.float32(high), side="right" if right_closed else "left")
+        return self._x_order[a:b]
+
     def points_in_box(self, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-        """Indices of the scan's points inside an axis-aligned box (LiDAR frame)."""
+        """Indices (ascending) of the scan's points inside an axis-aligned box (LiDAR frame)."""
         x, y, z = self.columns()
-        inside = np.flatnonzero((x >= low[0]) & (x <= high[0]))
+        inside = self._x_band(low[0], high[0])
         inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
-        return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
+        return np.sort(inside[(z[inside] >= low[2]) & (z[inside] <= high[2])])
 
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points.
@@ -173,13 +197,15 @@ class DetectionRemoval:
         wall behind) or occluders. Region growing must not take them or pass through
         them. Only the candidates (the object's neighbourhood) are projected.
         """
-        view = item.view
-        T = self.cameras.extrinsic(view)
-        seed_depth = project_points(self.frame.points[seeds], T, view.intrinsics).depth
-        projection = project_points(self.frame.points[candidates], T, view.intrinsics)
-        inside = projection.in_image & item.region.contains(projection.pixels)
+        # The frame's projection into this camera (made once per frame and camera), indexed.
+        projection = self.cameras.projection(item.view)
+        seed_depth = projection.depth[seeds]
+        depth = projection.depth[candidates]
+        inside = projection.in_image[candidates]
+        hit = np.flatnonzero(inside)
+        inside[hit] = item.region.contains(np.floor(projection.uv[candidates[hit]]).astype(np.int32))
         near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
-        return candidates[inside & ((projection.depth < near) | (projection.depth > far))]
+        return candidates[inside & ((depth < near) | (depth > far))]
 
     def _complete(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
         """Floor cut and (optionally) region growing of one detection's seeds."""

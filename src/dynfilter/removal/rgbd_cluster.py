@@ -126,7 +126,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
         candidates = np.unique(np.concatenate(boxes)) if boxes else None
         seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
-                                    voxel_size=self.lidar_voxel_size, candidates=candidates))
+                                    voxel_size=self.lidar_voxel_size, candidates=candidates, bounded=True))
         return seeds
 
     def cluster(self, points: np.ndarray, eps: float) -> np.ndarray:
@@ -243,7 +243,7 @@ def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
 
 
 def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
-                   candidates: np.ndarray | None = None) -> dict[int, np.ndarray]:
+                   candidates: np.ndarray | None = None, bounded: bool = False) -> dict[int, np.ndarray]:
     """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
 
     The scan's points near some cluster (inside its bounding box widened by the
@@ -251,18 +251,23 @@ def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radiu
     are voxel-downsampled once per frame: with ``voxel_size > 0`` they are
     represented by their voxels' centroids and every point of a matched voxel is
     reported; with 0, by themselves. Each LiDAR voxel is matched when its nearest
-    cluster point (cKDTree) is within ``radius``.
+    cluster point (cKDTree) is within ``radius``. ``bounded``: the candidates are
+    already exactly the points in some cluster's widened bounding box (the caller
+    found them per frame), so that test is not repeated.
     """
     if not clusters:
         return {}
     pool = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
-    pool_points = points[pool]
-    near = np.zeros(len(pool), dtype=bool)
-    pad = radius + voxel_size
-    for cluster in clusters.values():
-        low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
-        near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
-    candidates = pool[near]
+    if bounded:
+        candidates = pool
+    else:
+        pool_points = points[pool]
+        near = np.zeros(len(pool), dtype=bool)
+        pad = radius + voxel_size
+        for cluster in clusters.values():
+            low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
+            near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
+        candidates = pool[near]
     if len(candidates) == 0:
         return {key: candidates for key in clusters}
     candidate_points = points[candidates].astype(np.float64)
