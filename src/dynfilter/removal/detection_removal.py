@@ -61,8 +61,10 @@ BARRIER_GAP = 0.3
 NEIGHBOURHOOD_RADIUS = 2.0
 #: Radius (x/y, m) searched for the floor when the neighbourhood holds none.
 FAR_FLOOR_RADIUS = 5.0
-#: The x band of a neighbourhood search is this much (m) wider than its radius; the exact test follows.
+#: The square searched for a neighbourhood is this much (m) wider than its radius; the exact test follows.
 BAND_SLACK = 0.01
+#: Cell (m) of the per-frame x/y grid of the scan through which neighbourhoods and boxes are found.
+GRID_CELL = 1.0
 
 
 @dataclass
@@ -93,10 +95,8 @@ class DetectionRemoval:
         #: Per detection index: (centre x/y, neighbourhood indices, floor height) a strategy already found.
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self._columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        #: The scan's point indices sorted by x, and x in that order (per frame): neighbourhoods and
-        #: boxes by binary search.
-        self._x_order: np.ndarray | None = None
-        self._x_sorted: np.ndarray | None = None
+        #: Per frame: the scan's points sorted by x/y grid cell (see :meth:`_in_square`).
+        self._grid: tuple | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
@@ -106,7 +106,7 @@ class DetectionRemoval:
     # -- the common part ------------------------------------------------------------------------------
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         self.frame = frame
-        self._columns = self._x_order = self._x_sorted = None
+        self._columns = self._grid = None
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
@@ -136,17 +136,15 @@ class DetectionRemoval:
         """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which
         the floor, the growth bound and the matching look at a few hundred points only.
 
-        The band in x comes from the frame's x-sorted order (a binary search, not a pass over the scan);
-        the exact tests run on that band only, so the indices are those of a full pass.
+        The candidates come from the frame's x/y grid (:meth:`_in_square`, a few binary searches, not a
+        pass over the scan); the exact tests run on them only, so the indices are those of a full pass.
         """
         x, y, _ = self.columns()
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
-        r = np.float32(radius)
-        # A band a little wider than the radius (float32 rounding of x - cx), the exact tests on it.
-        band = self._x_band(float(cx) - radius - BAND_SLACK, float(cx) + radius + BAND_SLACK)
-        band = band[np.abs(y[band] - cy) <= r + np.float32(BAND_SLACK)]
+        slack = radius + BAND_SLACK  # a little wider than the radius (float32 rounding of x - cx)
+        band = self._in_square(float(cx) - slack, float(cx) + slack, float(cy) - slack, float(cy) + slack)
         dx = x[band] - cx
-        band = band[np.abs(dx) <= r]
+        band = band[np.abs(dx) <= np.float32(radius)]
         dx, dy = x[band] - cx, y[band] - cy
         return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
 
@@ -157,21 +155,39 @@ class DetectionRemoval:
             self._columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
         return self._columns
 
-    def _x_band(self, low: float, high: float, *, right_closed: bool = True) -> np.ndarray:
-        """Indices (unordered) of the scan's points with ``low <= x <= high``: binary search in the
-        frame's x-sorted order, made once per frame and shared by every detection."""
-        if self._x_order is None:
-            x = self.columns()[0]
-            self._x_order = np.argsort(x, kind="stable")
-            self._x_sorted = x[self._x_order]
-        a = np.searchsorted(self._x_sorted, np.float32(low), side="left")
-        b = np.searchsorted(self._x_sorted, np.float32(high), side="right" if right_closed else "left")
-        return self._x_order[a:b]
+    def _in_square(self, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        """Indices (unordered) of a superset of the scan's points with x in [x0, x1] and y in [y0, y1].
+
+        The frame's points are sorted once by their ``GRID_CELL`` x/y cell (column-major runs: each
+        column of cells is one contiguous run); a query takes, per column, the run of its rows by binary
+        search. Every detection of the frame shares the grid.
+        """
+        if self._grid is None:
+            x, y, _ = self.columns()
+            ix = np.floor(x.astype(np.float64) / GRID_CELL).astype(np.int64)
+            iy = np.floor(y.astype(np.float64) / GRID_CELL).astype(np.int64)
+            origin = (int(ix.min(initial=0)), int(iy.min(initial=0)))
+            rows = int(iy.max(initial=0)) - origin[1] + 1
+            keys = (ix - origin[0]) * rows + (iy - origin[1])
+            order = np.argsort(keys, kind="stable")
+            self._grid = (origin, rows, int(ix.max(initial=0)) - origin[0] + 1, order, keys[order])
+        (ox, oy), rows, columns, order, keys = self._grid
+        c0 = max(int(np.floor(x0 / GRID_CELL)) - ox, 0)
+        c1 = min(int(np.floor(x1 / GRID_CELL)) - ox, columns - 1)
+        r0 = max(int(np.floor(y0 / GRID_CELL)) - oy, 0)
+        r1 = min(int(np.floor(y1 / GRID_CELL)) - oy, rows - 1)
+        if c1 < c0 or r1 < r0:
+            return order[:0]
+        column_keys = np.arange(c0, c1 + 1, dtype=np.int64) * rows
+        starts = np.searchsorted(keys, column_keys + r0, side="left")
+        ends = np.searchsorted(keys, column_keys + r1, side="right")
+        return np.concatenate([order[a:b] for a, b in zip(starts.tolist(), ends.tolist())])
 
     def points_in_box(self, low: np.ndarray, high: np.ndarray) -> np.ndarray:
         """Indices (ascending) of the scan's points inside an axis-aligned box (LiDAR frame)."""
         x, y, z = self.columns()
-        inside = self._x_band(low[0], high[0])
+        inside = self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))
+        inside = inside[(x[inside] >= low[0]) & (x[inside] <= high[0])]
         inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
         return np.sort(inside[(z[inside] >= low[2]) & (z[inside] <= high[2])])
 
