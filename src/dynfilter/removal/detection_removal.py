@@ -29,6 +29,7 @@ from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 from .motion_compensation import EgoMotion, ObjectTracker
 from .region_growing import grow_region
+from .small_stats import column_medians
 
 __all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
 
@@ -230,7 +231,7 @@ class DetectionRemoval:
             return seeds.astype(np.int64)
         points = self.frame.points
         seed_points = points[seeds]
-        centre = np.median(seed_points[:, :2], axis=0)
+        centre = column_medians(seed_points[:, :2])
         ceiling = float(seed_points[:, 2].min()) + 0.1
         hint = self.floor_hints.get(item.index)
         if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):

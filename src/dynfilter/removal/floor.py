@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .small_stats import sorted_percentile
+
 __all__ = ["local_floor_height"]
 
 
@@ -42,7 +44,7 @@ def local_floor_height(points: np.ndarray, centre_xy, *, inner_radius: float, ou
     first = dense[0]
     # The floor's top: on a rough or sloping street the ground band is a few cm thick, and a clearance
     # above its middle would leave its upper half to be removed with the object.
-    floor = float(np.percentile(z[first:first + within_band[first]], 75))
+    floor = sorted_percentile(z[first:first + within_band[first]], 75)
     if ceiling is not None and floor > ceiling:
         return None
     return floor

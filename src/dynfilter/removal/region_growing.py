@@ -18,6 +18,7 @@ import numpy as np
 from scipy import ndimage
 
 from .class_sizes import ObjectSize
+from .small_stats import column_medians
 
 __all__ = ["growth_bound", "grow_region"]
 
@@ -33,7 +34,7 @@ def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, mar
     margin`` above it.
     """
     seed_points = points[seeds]
-    centre = np.median(seed_points[:, :2], axis=0)
+    centre = column_medians(seed_points[:, :2])
     base = floor_z + floor_clearance if floor_z is not None else float(seed_points[:, 2].min())
     top = (floor_z if floor_z is not None else base) + size.height + margin
     radius = size.horizontal_radius + margin
@@ -79,15 +80,36 @@ def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radi
     bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance,
                          candidates=candidates)
     if barrier is not None and len(barrier):
-        bound = bound[~np.isin(bound, barrier)]
-    nodes = np.union1d(bound, seeds)
+        bound = bound[~sorted_member(bound, np.sort(barrier))]
+    nodes = sorted_union(bound, seeds)
     if len(nodes) == len(seeds):
         return seeds
     node_points = points[nodes]
-    distance = float(np.linalg.norm(np.median(node_points[:, :2], axis=0)))
+    distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
     vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
     labels = grid_components(node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]))
-    is_seed = np.isin(nodes, seeds, assume_unique=True)
+    is_seed = np.zeros(len(nodes), dtype=bool)
+    is_seed[np.searchsorted(nodes, seeds)] = True  # the seeds are among the nodes
     seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
     taken = seeds_per_component >= max(1.0, min_seed_fraction * seeds_per_component.max())
-    return np.union1d(seeds, nodes[taken[labels]])
+    return sorted_union(seeds, nodes[taken[labels]])
+
+
+def sorted_member(values: np.ndarray, ascending: np.ndarray) -> np.ndarray:
+    """``np.isin(values, ascending)`` for a sorted ``ascending``: a binary search per value."""
+    if len(ascending) == 0:
+        return np.zeros(len(values), dtype=bool)
+    at = np.minimum(np.searchsorted(ascending, values), len(ascending) - 1)
+    return ascending[at] == values
+
+
+def sorted_union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.union1d(a, b)`` of two integer index arrays: sorted, unique."""
+    both = np.concatenate([a, b])
+    both.sort()
+    if len(both) < 2:
+        return both
+    keep = np.empty(len(both), dtype=bool)
+    keep[0] = True
+    np.not_equal(both[1:], both[:-1], out=keep[1:])
+    return both[keep]

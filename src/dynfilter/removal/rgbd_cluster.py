@@ -55,6 +55,7 @@ from ..projection import depth_to_points
 from ..providers import Option
 from ..types import CameraIntrinsics
 from .detection_removal import DetectionItem, DetectionRemoval
+from .small_stats import column_medians
 from .frustum import FrustumParams, frustum_seeds, image_object_group
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
@@ -170,7 +171,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         rough = None
         if torso is not None:
             on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            rough = np.median(transform_points(T_lidar_camera, points_camera[on_torso]), axis=0)
+            rough = column_medians(transform_points(T_lidar_camera, points_camera[on_torso]))
         keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
         points_camera, pixels, central = points_camera[keep], pixels[keep], central[keep]
         points = transform_points(T_lidar_camera, points_camera)
@@ -211,7 +212,9 @@ class RgbdClusterRemoval(DetectionRemoval):
             mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
             best = int(np.argmin(mean_depth))
         cluster = points[labels == best]
-        displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
+        if not self.compensate_motion:
+            return cluster
+        displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
 
 
