@@ -23,6 +23,7 @@ detections.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ from dynfilter.errors import InputError
 from dynfilter.geometry import transform_points
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
+from .lazy_images import DecodeDemand, LazyCameraView, png_size
 from .prefetch import read_ahead
 from .kitti_formats import (
     PERSON_CLASSES,
@@ -165,7 +167,7 @@ class KittiSensor:
     def __init__(self, *, path: Path, camera_name: str = "front", frame_period: float = 0.1,
                  images: bool = True, depth_scale: float = 0.001,
                  person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
-                 on_corrupt_frame: str = "skip", sequence: str = ""):
+                 on_corrupt_frame: str = "skip", sequence: str = "", decode_images: str = "on-demand"):
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
@@ -182,6 +184,9 @@ class KittiSensor:
         self.depth_scale = float(depth_scale)
         self.person_classes = tuple(person_classes)
         self.on_corrupt_frame = on_corrupt_frame
+        self.decode_images = decode_images
+        #: Set when any frame's image or depth has been used: from then on frames are decoded when read.
+        self._decode_demand = DecodeDemand()
         self.skipped: list[tuple[int, str]] = []
 
         self.stems = _stems(layout.scans, ".bin")
@@ -304,16 +309,41 @@ class KittiSensor:
 
     def _camera_view(self, index: int, calibration: KittiCalibration, timestamp: float) -> CameraView:
         path = self.image_paths[index]
-        image = _read_rgb(path)
-        if image is None:
-            raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
-        height, width = image.shape[:2]
+        size = None
+        if self.decode_images == "on-demand" and not self._decode_demand.wanted:
+            size = png_size(path)  # None: not a PNG, decoded now
+            depth_path = None if self.depth_paths is None else self.depth_paths[index]
+            if depth_path is not None and png_size(depth_path) is None:
+                size = None
+        image = depth = None
+        if size is None:
+            image, depth = self._decode_camera(index)
+            size = image.shape[1], image.shape[0]
+        width, height = size
         shared_calibration = self.layout.calib_folder is None or self.layout.calib_file is not None
         if shared_calibration and (width, height) != self.image_size:
             first_width, first_height = self.image_size
             raise InputError(f"{path}: image is {width}x{height}, expected {first_width}x{first_height} like "
                              f"{self.image_paths[0].name} (the calibration's P2 is for one image size)")
         self._check_principal_point(calibration, (width, height), path)
+        intrinsics = CameraIntrinsics(width, height, calibration.fx, calibration.fy, calibration.cx, calibration.cy)
+        fields = dict(name=self.camera_name, intrinsics=intrinsics, T_camera_lidar=calibration.T_camera_lidar.copy(),
+                      timestamp=timestamp)
+        if image is None:  # nothing has used an image yet: decode when something does
+            return LazyCameraView(**fields, decode=functools.partial(self._decode_camera, index, (width, height)),
+                                  demand=self._decode_demand)
+        return CameraView(image=image, depth=depth, **fields)
+
+    def _decode_camera(self, index: int, expected_size: tuple[int, int] | None = None):
+        """(RGB image, depth in metres or None) of frame ``index``; InputError naming a bad file."""
+        path = self.image_paths[index]
+        image = _read_rgb(path)
+        if image is None:
+            raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
+        height, width = image.shape[:2]
+        if expected_size is not None and (width, height) != expected_size:
+            raise InputError(f"{path}: decodes to {width}x{height}, its header says "
+                             f"{expected_size[0]}x{expected_size[1]} (corrupt PNG)")
         depth = None
         if self.depth_paths is not None and self.depth_paths[index] is not None:
             depth_path = self.depth_paths[index]
@@ -324,9 +354,7 @@ class KittiSensor:
                 raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its image "
                                  f"{path.name} is {width}x{height}; expected the same size")
             depth = raw.astype(np.float32) * np.float32(self.depth_scale)
-        intrinsics = CameraIntrinsics(width, height, calibration.fx, calibration.fy, calibration.cx, calibration.cy)
-        return CameraView(name=self.camera_name, image=image, intrinsics=intrinsics,
-                          T_camera_lidar=calibration.T_camera_lidar.copy(), timestamp=timestamp, depth=depth)
+        return image, depth
 
     def _ground_truth(self, index: int, stem: str, points: np.ndarray, calibration: KittiCalibration,
                       cameras: list[CameraView]) -> GroundTruth | None:
@@ -411,5 +439,8 @@ def dynfilter_providers():
          Option("on_corrupt_frame", str, "skip", "a corrupt frame mid-sequence: skip it (logged) or stop",
                 choices=("skip", "error")),
          Option("sequence", str, "", "tracking layout: the sequence (e.g. \"0016\") under velodyne/, image_02/, "
-                "calib/, label_02/")),
+                "calib/, label_02/"),
+         Option("decode_images", str, "on-demand", "PNGs: decoded when first used (on-demand; once any frame's "
+                "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
+                choices=("on-demand", "eager"))),
         open_path=open_kitti_path)]

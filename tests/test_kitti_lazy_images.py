@@ -1,0 +1,48 @@
+"""The kitti reader decodes its PNGs only when something uses them (``decode_images = "on-demand"``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dynfilter.errors import InputError
+from dynfilter.types import CameraView
+from test_sensor_kitti import make_sensor, write_kitti_folder
+
+
+def test_images_decoded_on_first_use_then_with_each_frame(tmp_path):
+    write_kitti_folder(tmp_path, 3, depth=True)
+    eager = make_sensor(path=tmp_path, decode_images="eager")
+    lazy = make_sensor(path=tmp_path)
+    first = lazy.read_frame(0).cameras[0]
+    assert isinstance(first, CameraView) and not first.decoded  # read without decoding
+    reference = eager.read_frame(0).cameras[0]
+    assert (first.intrinsics, first.timestamp) == (reference.intrinsics, reference.timestamp)
+    assert not first.decoded  # intrinsics come from the PNG header
+    assert np.array_equal(first.image, reference.image) and np.array_equal(first.depth, reference.depth)
+    assert first.decoded and first.image[0, 0].tolist() == [0, 50, 200]
+    # Something used an image: the next frames are decoded when read (in the read-ahead thread).
+    second = lazy.read_frame(1).cameras[0]
+    assert getattr(second, "decoded", True)
+    assert np.array_equal(second.image, eager.read_frame(1).cameras[0].image)
+
+
+def test_unused_images_are_never_decoded_and_replace_keeps_them_lazy_until_read(tmp_path):
+    write_kitti_folder(tmp_path, 3, depth=True)
+    frames = list(make_sensor(path=tmp_path).frames())
+    assert [frame.cameras[0].decoded for frame in frames] == [False, False, False]
+    copy = dataclasses.replace(frames[2].cameras[0], gt_instance_ids=None)  # reads image and depth
+    assert copy.depth[5, 5] == pytest.approx(1.002) and frames[2].cameras[0].decoded
+
+
+def test_corrupt_png_behind_a_valid_header_is_an_input_error_naming_it_when_used(tmp_path):
+    write_kitti_folder(tmp_path, 2)
+    bad = tmp_path / "image_2" / "000001.png"
+    bad.write_bytes(bad.read_bytes()[:40])  # the header survives, the image data does not
+    view = make_sensor(path=tmp_path).read_frame(1).cameras[0]
+    with pytest.raises(InputError, match="000001.png"):
+        view.image
+    with pytest.raises(InputError, match="000001.png"):  # eagerly: when the frame is read
+        make_sensor(path=tmp_path, decode_images="eager").read_frame(1)
