@@ -66,13 +66,23 @@ def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 
     candidates: without ``expected_depth`` the nearest one, with it the one with
     the most samples weighted by :func:`size_prior_weight`.
     """
-    groups = depth_groups(depths, gap=gap, relative_gap=relative_gap)
-    if max_depth is not None and np.isfinite(max_depth):
-        groups = [g for g in groups if g.near <= max_depth]
-    total = sum(group.count for group in groups)
-    candidates = [g for g in groups if g.count >= max(min_count, min_fraction * total)]
-    if not candidates:
+    # The groups as arrays (a box's samples may make dozens of groups; only the candidates become objects).
+    values = np.sort(np.asarray(depths, dtype=np.float64))
+    if len(values) == 0:
         return None
+    cuts = np.flatnonzero(np.diff(values) > gap + relative_gap * values[:-1]) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [len(values)]])
+    if max_depth is not None and np.isfinite(max_depth):
+        near_enough = values[starts] <= max_depth
+        starts, ends = starts[near_enough], ends[near_enough]
+    counts = ends - starts
+    total = int(counts.sum())
+    chosen = np.flatnonzero(counts >= max(min_count, min_fraction * total))
+    if len(chosen) == 0:
+        return None
+    candidates = [DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), int(b - a))
+                  for a, b in zip(starts[chosen].tolist(), ends[chosen].tolist())]
     if expected_depth is None:
         return candidates[0]  # in depth order: the nearest dominant group
     scores = [g.count * size_prior_weight(g.median, expected_depth) for g in candidates]

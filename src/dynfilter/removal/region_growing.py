@@ -74,7 +74,9 @@ def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radi
     known not to be the object (the camera saw past them or in front of them, see
     :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
     """
-    seeds = np.unique(np.asarray(seeds, dtype=np.int64))
+    seeds = np.asarray(seeds, dtype=np.int64)
+    if len(seeds) > 1 and not np.all(seeds[1:] > seeds[:-1]):  # the callers' seeds are sorted and unique
+        seeds = np.unique(seeds)
     if len(seeds) == 0:
         return seeds
     bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance,

@@ -239,10 +239,10 @@ def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
     components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
     labels = components[cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.int64) - 1
     counts = np.bincount(labels)
-    labels[counts[labels] < min_points] = -1
-    # Renumber 0..k-1 so that bincounts stay short.
-    kept, labels[labels >= 0] = np.unique(labels[labels >= 0], return_inverse=True)
-    return labels
+    # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
+    kept = counts >= min_points
+    renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
+    return renumbered[labels]
 
 
 def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
