@@ -28,7 +28,7 @@ from .camera_inputs import CameraProjections, PixelRegion, detection_region
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 from .motion_compensation import EgoMotion, ObjectTracker
-from .region_growing import grow_region
+from .region_growing import Growth, grow_regions, growth_problem
 from .small_stats import column_medians
 
 __all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
@@ -120,8 +120,11 @@ class DetectionRemoval:
         seeds = self.seeds(items) if items else {}
         per_detection: dict[int, np.ndarray] = {}
         observations = []
-        for item in items:
-            chosen = self._complete(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
+        # Floor cut and growth bound per detection, then one connected-components pass for all of them.
+        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
+                   for item in items]
+        for item, chosen in zip(items, grow_regions(growths)):
+            chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
             if len(chosen) and self.compensate_motion:
                 observations.append((item.detection.class_name, self._odometry_xy(chosen)))
@@ -224,11 +227,11 @@ class DetectionRemoval:
         near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
         return candidates[inside & ((depth < near) | (depth > far))]
 
-    def _complete(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
-        """Floor cut and (optionally) region growing of one detection's seeds."""
+    def _growth(self, item: DetectionItem, seeds: np.ndarray) -> Growth:
+        """Floor cut of one detection's seeds and (optionally) its region growing problem."""
         size = item.size
         if len(seeds) == 0:
-            return seeds.astype(np.int64)
+            return Growth(seeds.astype(np.int64))
         points = self.frame.points
         seed_points = points[seeds]
         centre = column_medians(seed_points[:, :2])
@@ -241,12 +244,12 @@ class DetectionRemoval:
             floor = self.floor_under(near, centre, size, ceiling=ceiling)
         if floor is not None:
             seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
-        if self.grow and len(seeds):
-            seeds = grow_region(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
-                                floor_z=floor, floor_clearance=self.floor_clearance,
-                                ring_spacing_deg=self.ring_spacing_deg, candidates=near,
-                                barrier=self.barrier(item, seeds, near))
-        return seeds.astype(np.int64)
+        if not (self.grow and len(seeds)):
+            return Growth(seeds.astype(np.int64))
+        return growth_problem(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
+                              floor_z=floor, floor_clearance=self.floor_clearance,
+                              ring_spacing_deg=self.ring_spacing_deg, candidates=near,
+                              barrier=self.barrier(item, seeds, near))
 
     # -- motion -------------------------------------------------------------------------------------------
     def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:

@@ -14,13 +14,15 @@ centre and above the local floor (plus a clearance) can be added.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 
 from .class_sizes import ObjectSize
 from .small_stats import column_medians
 
-__all__ = ["growth_bound", "grow_region"]
+__all__ = ["growth_bound", "grow_region", "growth_problem", "grow_regions", "Growth"]
 
 
 def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, margin: float,
@@ -51,11 +53,44 @@ def grid_components(points: np.ndarray, cell: np.ndarray) -> np.ndarray:
     Points in touching voxels are linked: single linkage at one to two cells per
     axis (``scipy.ndimage.label`` on the occupancy grid of the bounded points).
     """
-    cells = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
-    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
-    grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    return batched_grid_components([(points, cell)])[0]
+
+
+def batched_grid_components(problems: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """:func:`grid_components` of several point sets (each with its own cell) in one labelling pass.
+
+    Each set's occupancy grid is placed in its own slab of one grid, slabs stacked
+    along x with an empty layer between them, and ``scipy.ndimage.label`` runs once.
+    A slab's components are numbered in the same raster order as on its own grid
+    (consecutively, after those of the slabs before it), so subtracting the slab's
+    first label gives exactly the labels of labelling the set alone.
+    """
+    if not problems:
+        return []
+    cells = [np.floor((points - points.min(axis=0)) / cell).astype(np.int64) for points, cell in problems]
+    shapes = np.array([c.max(axis=0) + 1 for c in cells])
+    offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] + 1)[:-1]])
+    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())),
+                    dtype=bool)
+    for c, offset in zip(cells, offsets.tolist()):
+        grid[c[:, 0] + offset, c[:, 1], c[:, 2]] = True
     components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    return components[cells[:, 0], cells[:, 1], cells[:, 2]] - 1
+    labels = []
+    for c, offset in zip(cells, offsets.tolist()):
+        found = components[c[:, 0] + offset, c[:, 1], c[:, 2]]
+        labels.append(found - found.min())
+    return labels
+
+
+@dataclass
+class Growth:
+    """One object's region growing, between :func:`growth_problem` and :func:`finish_growth`."""
+
+    seeds: np.ndarray
+    nodes: np.ndarray | None = None  # None: nothing to grow into, the result is the seeds
+    node_points: np.ndarray | None = None
+    cell: np.ndarray | None = None
+    min_seed_fraction: float = 0.2
 
 
 def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
@@ -73,27 +108,53 @@ def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radi
     stray seeds on a nearby wall do not pull that wall in. ``barrier`` points are
     known not to be the object (the camera saw past them or in front of them, see
     :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
+
+    Several objects of a frame: :func:`grow_regions` (one labelling pass for all).
     """
+    growth = growth_problem(points, seeds, size, radius=radius, margin=margin, floor_z=floor_z,
+                            floor_clearance=floor_clearance, ring_spacing_deg=ring_spacing_deg,
+                            min_seed_fraction=min_seed_fraction, candidates=candidates, barrier=barrier)
+    return grow_regions([growth])[0]
+
+
+def growth_problem(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
+                   floor_z: float | None, floor_clearance: float, ring_spacing_deg: float = 0.0,
+                   min_seed_fraction: float = 0.2, candidates: np.ndarray | None = None,
+                   barrier: np.ndarray | None = None) -> Growth:
+    """The first half of :func:`grow_region` (same arguments): the points growth may link, and their cell."""
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) > 1 and not np.all(seeds[1:] > seeds[:-1]):  # the callers' seeds are sorted and unique
         seeds = np.unique(seeds)
     if len(seeds) == 0:
-        return seeds
+        return Growth(seeds)
     bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance,
                          candidates=candidates)
     if barrier is not None and len(barrier):
         bound = bound[~sorted_member(bound, np.sort(barrier))]
     nodes = sorted_union(bound, seeds)
     if len(nodes) == len(seeds):
-        return seeds
+        return Growth(seeds)
     node_points = points[nodes]
     distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
     vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
-    labels = grid_components(node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]))
+    return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]),
+                  min_seed_fraction)
+
+
+def grow_regions(growths: list[Growth]) -> list[np.ndarray]:
+    """Finish several :func:`growth_problem` results: one connected-components pass for all of them."""
+    pending = [g for g in growths if g.nodes is not None]
+    labels = dict(zip(map(id, pending), batched_grid_components([(g.node_points, g.cell) for g in pending])))
+    return [g.seeds if g.nodes is None else finish_growth(g, labels[id(g)]) for g in growths]
+
+
+def finish_growth(growth: Growth, labels: np.ndarray) -> np.ndarray:
+    """The seeds plus the nodes of every component holding enough of them."""
+    seeds, nodes = growth.seeds, growth.nodes
     is_seed = np.zeros(len(nodes), dtype=bool)
     is_seed[np.searchsorted(nodes, seeds)] = True  # the seeds are among the nodes
     seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
-    taken = seeds_per_component >= max(1.0, min_seed_fraction * seeds_per_component.max())
+    taken = seeds_per_component >= max(1.0, growth.min_seed_fraction * seeds_per_component.max())
     return sorted_union(seeds, nodes[taken[labels]])
 
 
