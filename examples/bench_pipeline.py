@@ -362,9 +362,17 @@ def read_timings(root: Path, frames: int) -> dict:
 
     from dynfilter.config import build_provider
 
-    sensor = build_provider("sensor", "kitti", path=str(root))
-    inline = _timed(lambda: [sensor.read_frame(k) for k in range(min(frames, len(sensor)))], 1)
-    inline = {key: value / min(frames, len(sensor)) for key, value in inline.items()}
+    count = min(frames, len(build_provider("sensor", "kitti", path=str(root))))
+
+    def per_frame(timing: dict) -> dict:
+        return {key: value / count for key, value in timing.items()}
+
+    # Images unused (no detector, no rerun images): with decode_images = on-demand the PNGs are never
+    # decoded; "eager" decodes them with each frame (what a run that uses the images pays).
+    lazy = build_provider("sensor", "kitti", path=str(root))
+    unused = per_frame(_timed(lambda: [lazy.read_frame(k) for k in range(count)], 1))
+    sensor = build_provider("sensor", "kitti", path=str(root), decode_images="eager")
+    inline = per_frame(_timed(lambda: [sensor.read_frame(k) for k in range(count)], 1))
     waits = []
     iterator = sensor.frames()
     while True:
@@ -377,7 +385,7 @@ def read_timings(root: Path, frames: int) -> dict:
         busy_until = time.perf_counter() + 0.03
         while time.perf_counter() < busy_until:  # the consumer's work (holding the GIL, like Python code)
             pass
-    return {"decode_in_caller_ms_per_frame": inline,
+    return {"decode_in_caller_ms_per_frame": inline, "images_unused_on_demand_ms_per_frame": unused,
             "read_ahead_wait_ms": {"median": float(np.median(waits)), "p95": float(np.percentile(waits, 95))},
             "frames": len(waits)}
 
@@ -420,8 +428,9 @@ def removal_timings(repeats: int) -> dict:
     table = {}
     for count in (0, 1, 2, 4, 8):
         table[str(count)] = _timed(lambda: strategy.remove(frame, detections[:count]), repeats)
-    eight, none = table["8"]["cpu_ms_median"], table["0"]["cpu_ms_median"]
-    return {"scan_points": len(frame.points), "by_people": table, "cpu_ms_per_additional_person": (eight - none) / 8}
+    eight, one, none = (table[k]["cpu_ms_median"] for k in ("8", "1", "0"))
+    return {"scan_points": len(frame.points), "by_people": table, "cpu_ms_per_additional_person": (eight - none) / 8,
+            "cpu_ms_per_additional_person_1_to_8": (eight - one) / 7}
 
 
 def main_components(args) -> None:

@@ -104,6 +104,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         self.clustering = clustering
         self.fallback = FrustumParams(depth_stride=depth_stride)
         self._warned_no_depth: set[str] = set()
+        self._inverted_for, self._inverted = None, {}  # per frame (its CameraProjections): inverted extrinsics
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds: dict[int, np.ndarray] = {}
@@ -137,6 +138,14 @@ class RgbdClusterRemoval(DetectionRemoval):
             return np.asarray(cloud.cluster_dbscan(eps, self.cluster_min_points, False))
         return voxel_grid_clusters(points, eps / 2.0, self.cluster_min_points)
 
+    def lidar_from_camera(self, view) -> np.ndarray:
+        """``inv(T_camera_lidar)`` of the view (motion-compensated when set), once per frame and camera."""
+        if self._inverted_for is not self.cameras:
+            self._inverted_for, self._inverted = self.cameras, {}
+        if view.name not in self._inverted:
+            self._inverted[view.name] = invert(self.cameras.extrinsic(view))
+        return self._inverted[view.name]
+
     def stride_for(self, region) -> int:
         """Pixel stride reading about ``depth_samples`` pixels of the box (between 1 and ``depth_stride``)."""
         area = region.width * region.height
@@ -165,15 +174,14 @@ class RgbdClusterRemoval(DetectionRemoval):
         pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
         # The torso's depth group is found on every sample (a close person would shrink to a few
         # voxels), the cloud is voxel-downsampled afterwards.
-        central = region.central().contains(pixels)
         torso = image_object_group(points_camera[:, 2], pixels, item)
-        T_lidar_camera = invert(self.cameras.extrinsic(view))
+        T_lidar_camera = self.lidar_from_camera(view)
         rough = None
         if torso is not None:
             on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
             rough = column_medians(transform_points(T_lidar_camera, points_camera[on_torso]))
         keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
-        points_camera, pixels, central = points_camera[keep], pixels[keep], central[keep]
+        points_camera = points_camera[keep]
         points = transform_points(T_lidar_camera, points_camera)
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
