@@ -34,3 +34,29 @@ def test_same_points_removed_as_per_detection_code(reference, name):
     assert len(reference[f"{name}/removed"]) > 1000  # the scenes do have people to remove
     for key in ("removed_offsets", "removed", "detection_offsets", "per_detection"):
         np.testing.assert_array_equal(outputs[key], reference[f"{name}/{key}"], err_msg=f"{name}: {key}")
+
+
+def test_grid_neighbourhoods_and_boxes_equal_a_pass_over_a_large_scan():
+    """Scans of GRID_MIN_POINTS or more are searched through the per-frame x/y grid: the same indices."""
+    from removal_scenes import registry_factory
+
+    from dynfilter.removal import detection_removal as dr
+    from dynfilter.types import Frame
+
+    rng = np.random.default_rng(5)
+    points = rng.uniform([-30, -30, -2], [30, 30, 3], (dr.GRID_MIN_POINTS + 90_000, 3)).astype(np.float32)
+    points[:5000, :2] = np.round(points[:5000, :2])  # points on cell edges
+    strategy = registry_factory("removal", "rgbd-cluster-nn")
+    strategy.frame, strategy._columns, strategy._grid = Frame(0, 0.0, points, []), None, None
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    for cx, cy, radius in [(0.0, 0.0, 2.0), (3.0, -1.0, 5.0), (29.5, 29.5, 2.0), (-45.0, 0.0, 2.0), (7.3, 2.2, 0.4)]:
+        c = np.float32([cx, cy])
+        band = np.flatnonzero(np.abs(x - c[0]) <= np.float32(radius))
+        dx, dy = x[band] - c[0], y[band] - c[1]
+        expected = band[dx * dx + dy * dy <= np.float32(radius * radius)]
+        found = strategy.neighbourhood((cx, cy), radius)
+        np.testing.assert_array_equal(found, expected)
+        low, high = np.float32([cx - 1, cy - 0.5, -1]), np.float32([cx + 0.7, cy + 1, 1])
+        inside = np.flatnonzero(np.all((points >= low) & (points <= high), axis=1))
+        np.testing.assert_array_equal(strategy.points_in_box(low, high), inside)
+    assert len(expected) > 0 and len(inside) > 0

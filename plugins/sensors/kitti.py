@@ -19,6 +19,10 @@ camera 0 of the first frame); they become ``T_map_lidar`` ground truth and the
 Person labels (``Pedestrian``, ``Person_sitting``, ``Cyclist``, any case) give per-point
 ground truth by points-in-box and, where their 2D box is not degenerate, ground-truth
 detections.
+
+PNG images are decoded when first used (``decode_images = "on-demand"``, see
+``lazy_images.py``): a run that never looks at them does not decode them; once any
+frame's image is used, frames are decoded as they are read (in the read-ahead thread).
 """
 
 from __future__ import annotations
