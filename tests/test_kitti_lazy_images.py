@@ -46,3 +46,13 @@ def test_corrupt_png_behind_a_valid_header_is_an_input_error_naming_it_when_used
         view.image
     with pytest.raises(InputError, match="000001.png"):  # eagerly: when the frame is read
         make_sensor(path=tmp_path, decode_images="eager").read_frame(1)
+
+
+def test_a_depth_png_of_the_wrong_kind_is_found_when_the_frame_is_read(tmp_path):
+    import cv2
+
+    write_kitti_folder(tmp_path, 3, depth=True)
+    cv2.imwrite(str(tmp_path / "depth_2" / "000001.png"), np.full((480, 640), 40, dtype=np.uint8))
+    sensor = make_sensor(path=tmp_path)
+    assert [frame.index for frame in sensor.frames()] == [0, 2]  # skipped at reading, as when eager
+    assert "000001.png" in sensor.skipped[0][1] and "16-bit" in sensor.skipped[0][1]

@@ -41,7 +41,7 @@ from dynfilter.errors import InputError
 from dynfilter.geometry import transform_points
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
-from .lazy_images import DecodeDemand, LazyCameraView, png_size
+from .lazy_images import PNG_GREYSCALE, DecodeDemand, LazyCameraView, png_header, png_size
 from .prefetch import read_ahead
 from .kitti_formats import (
     PERSON_CLASSES,
@@ -317,8 +317,12 @@ class KittiSensor:
         if self.decode_images == "on-demand" and not self._decode_demand.wanted:
             size = png_size(path)  # None: not a PNG, decoded now
             depth_path = None if self.depth_paths is None else self.depth_paths[index]
-            if depth_path is not None and png_size(depth_path) is None:
-                size = None
+            if size is not None and depth_path is not None:
+                # What decoding would check about the depth PNG, from its header (a bad one: decoded now,
+                # so that the frame is reported as corrupt when it is read).
+                header = png_header(depth_path)
+                if header is None or header[2:] != (16, PNG_GREYSCALE) or header[:2] != size:
+                    size = None
         image = depth = None
         if size is None:
             image, depth = self._decode_camera(index)

@@ -26,22 +26,34 @@ import numpy as np
 
 from dynfilter.types import CameraIntrinsics, CameraView
 
-__all__ = ["DecodeDemand", "LazyCameraView", "png_size"]
+__all__ = ["DecodeDemand", "LazyCameraView", "PNG_GREYSCALE", "png_header", "png_size"]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG file's header, or None when it is not a PNG with an IHDR chunk first."""
+def png_header(path: Path) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, colour type) from a PNG file's IHDR chunk, or None when it is not a PNG."""
     try:
         with open(path, "rb") as handle:
-            head = handle.read(24)
+            head = handle.read(26)
     except OSError:
         return None
-    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+    if len(head) < 26 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
         return None
     width, height = struct.unpack(">II", head[16:24])
-    return (int(width), int(height)) if width > 0 and height > 0 else None
+    if width == 0 or height == 0:
+        return None
+    return int(width), int(height), head[24], head[25]
+
+
+def png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG file's header, or None when it is not a PNG with an IHDR chunk first."""
+    header = png_header(path)
+    return None if header is None else header[:2]
+
+
+#: PNG colour type of a single-channel (greyscale) image.
+PNG_GREYSCALE = 0
 
 
 class DecodeDemand:
