@@ -22,6 +22,9 @@ from scipy import ndimage
 from .class_sizes import ObjectSize
 from .small_stats import column_medians
 
+#: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
+MAX_SLAB_CELLS = 8_000_000
+
 __all__ = ["growth_bound", "grow_region", "growth_problem", "grow_regions", "Growth"]
 
 
@@ -67,8 +70,19 @@ def batched_grid_components(problems: list[tuple[np.ndarray, np.ndarray]]) -> li
     """
     if not problems:
         return []
-    cells = [np.floor((points - points.min(axis=0)) / cell).astype(np.int64) for points, cell in problems]
+    return slab_components([np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+                            for points, cell in problems])
+
+
+def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
+    """0-based connected components (26-neighbourhood) of several sets of occupied integer cells
+    (each N x 3, >= 0), each labelled as if alone, in one ``scipy.ndimage.label`` pass over slabs."""
+    if not cells:
+        return []
     shapes = np.array([c.max(axis=0) + 1 for c in cells])
+    if len(cells) > 1 and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) \
+            > MAX_SLAB_CELLS:  # one large set would pad every slab to its size: label them one by one
+        return [slab_components([c])[0] for c in cells]
     offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] + 1)[:-1]])
     grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())),
                     dtype=bool)

@@ -43,10 +43,10 @@ person beyond the depth camera's range (``max_depth``; the L515 sees ~9 m).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..geometry import invert, transform_points
@@ -55,6 +55,7 @@ from ..projection import depth_to_points
 from ..providers import Option
 from ..types import CameraIntrinsics
 from .detection_removal import DetectionItem, DetectionRemoval
+from .region_growing import slab_components
 from .small_stats import column_medians
 from .frustum import FrustumParams, frustum_seeds, image_object_group
 
@@ -109,6 +110,7 @@ class RgbdClusterRemoval(DetectionRemoval):
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
+        jobs: list[ClusterJob] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -117,11 +119,16 @@ class RgbdClusterRemoval(DetectionRemoval):
                                 "method (depth range from the LiDAR points in the box)", item.view.name)
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
-            cluster = self.camera_cluster(item)
-            if cluster is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
+            job = self.camera_points(item)
+            if job is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
-            elif len(cluster):
-                clusters[item.index] = cluster
+            elif job.points is not None:
+                jobs.append(job)
+        # The clustering of every box of the frame in one labelling pass (voxel grid), then each box's object.
+        for job, labels in zip(jobs, self.cluster_all(jobs)):
+            cluster = self.object_cluster(job, labels)
+            if len(cluster):
+                clusters[job.item.index] = cluster
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
         # voxel, so that whole voxels are seen).
         pad = self.match_radius + self.lidar_voxel_size
@@ -130,6 +137,12 @@ class RgbdClusterRemoval(DetectionRemoval):
         seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
                                     voxel_size=self.lidar_voxel_size, candidates=candidates, bounded=True))
         return seeds
+
+    def cluster_all(self, jobs: list["ClusterJob"]) -> list[np.ndarray]:
+        """Cluster labels of every job's points: the voxel grids of all in one labelling pass."""
+        if self.clustering == "dbscan":
+            return [self.cluster(job.points, job.eps) for job in jobs]
+        return batched_voxel_grid_clusters([(job.points, job.eps / 2.0) for job in jobs], self.cluster_min_points)
 
     def cluster(self, points: np.ndarray, eps: float) -> np.ndarray:
         """Cluster labels of the camera points (-1: noise), by the configured method."""
@@ -156,6 +169,17 @@ class RgbdClusterRemoval(DetectionRemoval):
 
         None when the box holds (almost) no valid depth, e.g. an object beyond the
         depth camera's range: the caller falls back to the LiDAR-only frustum.
+        (:meth:`seeds` runs its two halves for all boxes at once.)
+        """
+        job = self.camera_points(item)
+        if job is None or job.points is None:
+            return None if job is None else np.empty((0, 3), dtype=np.float32)
+        return self.object_cluster(job, self.cluster_all([job])[0])
+
+    def camera_points(self, item: DetectionItem) -> "ClusterJob | None":
+        """The first half of :meth:`camera_cluster`: the box's RGB-D points to cluster, and the eps.
+
+        None: no depth in the box; a job without points: nothing left to cluster.
         """
         view, region = item.view, item.region
         s = self.stride_for(region)
@@ -200,11 +224,16 @@ class RgbdClusterRemoval(DetectionRemoval):
             points, points_camera, on_torso = points[keep], points_camera[keep], on_torso[keep]
             spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
         if len(points) < self.cluster_min_points:
-            return points[:0]
+            return ClusterJob(item)
 
         # Far objects are sampled sparsely: the neighbourhood must span a few samples.
         eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
-        labels = self.cluster(points, eps)
+        return ClusterJob(item, points, points_camera, on_torso, eps)
+
+    def object_cluster(self, job: "ClusterJob", labels: np.ndarray) -> np.ndarray:
+        """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
+        points, points_camera, on_torso, view = job.points, job.points_camera, job.on_torso, job.item.view
+        item = job.item
         if labels.max(initial=-1) < 0:
             return points[:0]
         clustered = labels >= 0
@@ -226,6 +255,42 @@ class RgbdClusterRemoval(DetectionRemoval):
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
 
 
+@dataclass
+class ClusterJob:
+    """One box's RGB-D points (LiDAR frame, and camera frame), which are on the torso, and the eps."""
+
+    item: DetectionItem
+    points: np.ndarray | None = None  # None: nothing left to cluster
+    points_camera: np.ndarray | None = None
+    on_torso: np.ndarray | None = None
+    eps: float = 0.0
+
+
+def batched_voxel_grid_clusters(problems: list[tuple[np.ndarray, float]], min_points: int,
+                                max_cells: int = 4_000_000) -> list[np.ndarray]:
+    """:func:`voxel_grid_clusters` of several point sets (each with its voxel size), one labelling pass.
+
+    Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
+    set's labels are exactly those of clustering it alone.
+    """
+    cells, sizes = [], []
+    for points, voxel_size in problems:
+        low = points.min(axis=0)
+        extent = points.max(axis=0) - low
+        while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
+            voxel_size *= 1.5
+        cells.append(np.floor((points - low) / voxel_size).astype(np.int64))
+    results = []
+    for raw in slab_components(cells):
+        labels = raw.astype(np.int64)
+        counts = np.bincount(labels)
+        # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
+        kept = counts >= min_points
+        renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
+        results.append(renumbered[labels])
+    return results
+
+
 def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
                         max_cells: int = 4_000_000) -> np.ndarray:
     """Connected components of the occupied voxels (26-neighbourhood, ``scipy.ndimage.label``).
@@ -237,20 +302,7 @@ def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
     """
     if len(points) == 0:
         return np.empty(0, dtype=np.int64)
-    low = points.min(axis=0)
-    extent = points.max(axis=0) - low
-    while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
-        voxel_size *= 1.5
-    cells = np.floor((points - low) / voxel_size).astype(np.int64)
-    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
-    grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
-    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    labels = components[cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.int64) - 1
-    counts = np.bincount(labels)
-    # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
-    kept = counts >= min_points
-    renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
-    return renumbered[labels]
+    return batched_voxel_grid_clusters([(points, voxel_size)], min_points, max_cells)[0]
 
 
 def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
