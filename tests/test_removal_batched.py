@@ -48,7 +48,7 @@ def test_grid_neighbourhoods_and_boxes_equal_a_pass_over_a_large_scan():
     points[:5000, :2] = np.round(points[:5000, :2])  # points on cell edges
     strategy = registry_factory("removal", "rgbd-cluster-nn")
     strategy.frame, strategy._columns, strategy._grid = Frame(0, 0.0, points, []), None, None
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    x, y = points[:, 0], points[:, 1]
     for cx, cy, radius in [(0.0, 0.0, 2.0), (3.0, -1.0, 5.0), (29.5, 29.5, 2.0), (-45.0, 0.0, 2.0), (7.3, 2.2, 0.4)]:
         c = np.float32([cx, cy])
         band = np.flatnonzero(np.abs(x - c[0]) <= np.float32(radius))

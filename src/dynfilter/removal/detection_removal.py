@@ -6,13 +6,19 @@ same way for every strategy:
 
 1. drop seeds on the floor (below the local floor + ``floor_clearance``);
 2. with ``grow``, complete the object by bounded region growing
-   (:mod:`.region_growing`);
+   (:mod:`.region_growing`), for all detections of the frame in one
+   connected-components pass;
 3. report the union over detections and cameras (a point seen by two cameras
    counts once) as sorted unique indices into the full input scan;
 4. with ``compensate_motion``, feed each object's LiDAR centroid to the tracker
    whose velocities the strategies use to move camera evidence by
    ``v * (t_lidar - t_camera)``; the ego-motion over that offset is folded into
    the camera-to-LiDAR transform (:mod:`.motion_compensation`).
+
+What every detection needs of the scan is made once per frame and shared: the scan's
+projection into each camera (:class:`.camera_inputs.CameraProjections`, also for the
+growth barrier), its x/y columns and, for scans of ``GRID_MIN_POINTS`` or more, an x/y
+grid through which neighbourhoods and boxes are found without a pass over the scan.
 """
 
 from __future__ import annotations

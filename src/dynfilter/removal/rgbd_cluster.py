@@ -34,6 +34,12 @@ For each detection:
    therefore always into the full input scan, and a voxel size below the point
    spacing gives exactly the undownsampled result.
 
+Per frame, not per box: steps 1-2 run box by box (:meth:`RgbdClusterRemoval.camera_points`), the
+clustering of step 3 runs for all boxes of the frame in one labelling pass
+(:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
+alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
+matching of step 5 looks at one union of candidate points for all clusters.
+
 A camera without a depth image (a colour-only camera) cannot give RGB-D points:
 its detections fall back to the ``frustum`` method with its LiDAR-derived depth
 range (logged once per camera). So do boxes with (almost) no valid depth, e.g. a
@@ -273,7 +279,7 @@ def batched_voxel_grid_clusters(problems: list[tuple[np.ndarray, float]], min_po
     Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
     set's labels are exactly those of clustering it alone.
     """
-    cells, sizes = [], []
+    cells = []
     for points, voxel_size in problems:
         low = points.min(axis=0)
         extent = points.max(axis=0) - low
