@@ -6,13 +6,19 @@ same way for every strategy:
 
 1. drop seeds on the floor (below the local floor + ``floor_clearance``);
 2. with ``grow``, complete the object by bounded region growing
-   (:mod:`.region_growing`);
+   (:mod:`.region_growing`), for all detections of the frame in one
+   connected-components pass;
 3. report the union over detections and cameras (a point seen by two cameras
    counts once) as sorted unique indices into the full input scan;
 4. with ``compensate_motion``, feed each object's LiDAR centroid to the tracker
    whose velocities the strategies use to move camera evidence by
    ``v * (t_lidar - t_camera)``; the ego-motion over that offset is folded into
    the camera-to-LiDAR transform (:mod:`.motion_compensation`).
+
+What every detection needs of the scan is made once per frame and shared: the scan's
+projection into each camera (:class:`.camera_inputs.CameraProjections`, also for the
+growth barrier), its x/y columns and, for scans of ``GRID_MIN_POINTS`` or more, an x/y
+grid through which neighbourhoods and boxes are found without a pass over the scan.
 """
 
 from __future__ import annotations
@@ -22,14 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import invert, transform_points
-from ..projection import project_points
 from ..providers import Option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 from .motion_compensation import EgoMotion, ObjectTracker
-from .region_growing import grow_region
+from .region_growing import Growth, grow_regions, growth_problem
+from .small_stats import column_medians
 
 __all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
 
@@ -62,6 +68,13 @@ BARRIER_GAP = 0.3
 NEIGHBOURHOOD_RADIUS = 2.0
 #: Radius (x/y, m) searched for the floor when the neighbourhood holds none.
 FAR_FLOOR_RADIUS = 5.0
+#: The square searched for a neighbourhood is this much (m) wider than its radius; the exact test follows.
+BAND_SLACK = 0.01
+#: Cell (m) of the per-frame x/y grid of the scan through which neighbourhoods and boxes are found.
+GRID_CELL = 1.0
+#: Scans with fewer points are searched by one pass (measured: 0.04 vs 0.08 ms per neighbourhood on a
+#: 14k-point scan, 0.18 vs 0.04 ms on 120k points).
+GRID_MIN_POINTS = 30_000
 
 
 @dataclass
@@ -92,6 +105,8 @@ class DetectionRemoval:
         #: Per detection index: (centre x/y, neighbourhood indices, floor height) a strategy already found.
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self._columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        #: Per frame: the scan's points sorted by x/y grid cell (see :meth:`_in_square`).
+        self._grid: tuple | None = None
 
     # -- what a subclass provides ---------------------------------------------------------------------
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
@@ -101,7 +116,7 @@ class DetectionRemoval:
     # -- the common part ------------------------------------------------------------------------------
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
         self.frame = frame
-        self._columns = None
+        self._columns = self._grid = None
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
@@ -114,8 +129,11 @@ class DetectionRemoval:
         seeds = self.seeds(items) if items else {}
         per_detection: dict[int, np.ndarray] = {}
         observations = []
-        for item in items:
-            chosen = self._complete(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
+        # Floor cut and growth bound per detection, then one connected-components pass for all of them.
+        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
+                   for item in items]
+        for item, chosen in zip(items, grow_regions(growths)):
+            chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
             if len(chosen) and self.compensate_motion:
                 observations.append((item.detection.class_name, self._odometry_xy(chosen)))
@@ -128,14 +146,24 @@ class DetectionRemoval:
                                          for t in self.tracker.tracks]})
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
-        """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy``: one pass over the scan,
-        after which the floor, the growth bound and the matching look at a few hundred points only."""
+        """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which
+        the floor, the growth bound and the matching look at a few hundred points only.
+
+        The candidates come from the frame's x/y grid (:meth:`_in_square`, a few binary searches, not a
+        pass over the scan); the exact tests run on them only, so the indices are those of a full pass.
+        """
         x, y, _ = self.columns()
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
-        # A cheap band in x first, the circle only on what is left.
-        band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
+        if len(x) < GRID_MIN_POINTS:  # a small scan: one pass over it costs less than the grid's gathering
+            band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
+            dx, dy = x[band] - cx, y[band] - cy
+            return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+        slack = radius + BAND_SLACK  # a little wider than the radius (float32 rounding of x - cx)
+        band = self._in_square(float(cx) - slack, float(cx) + slack, float(cy) - slack, float(cy) + slack)
+        dx = x[band] - cx
+        band = band[np.abs(dx) <= np.float32(radius)]
         dx, dy = x[band] - cx, y[band] - cy
-        return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+        return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
 
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
@@ -144,12 +172,45 @@ class DetectionRemoval:
             self._columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
         return self._columns
 
+    def _in_square(self, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        """Indices (unordered) of a superset of the scan's points with x in [x0, x1] and y in [y0, y1].
+
+        The frame's points are sorted once by their ``GRID_CELL`` x/y cell (column-major runs: each
+        column of cells is one contiguous run); a query takes, per column, the run of its rows by binary
+        search. Every detection of the frame shares the grid.
+        """
+        if self._grid is None:
+            x, y, _ = self.columns()
+            ix = np.floor(x.astype(np.float64) / GRID_CELL).astype(np.int64)
+            iy = np.floor(y.astype(np.float64) / GRID_CELL).astype(np.int64)
+            origin = (int(ix.min(initial=0)), int(iy.min(initial=0)))
+            rows = int(iy.max(initial=0)) - origin[1] + 1
+            keys = (ix - origin[0]) * rows + (iy - origin[1])
+            order = np.argsort(keys, kind="stable")
+            self._grid = (origin, rows, int(ix.max(initial=0)) - origin[0] + 1, order, keys[order])
+        (ox, oy), rows, columns, order, keys = self._grid
+        c0 = max(int(np.floor(x0 / GRID_CELL)) - ox, 0)
+        c1 = min(int(np.floor(x1 / GRID_CELL)) - ox, columns - 1)
+        r0 = max(int(np.floor(y0 / GRID_CELL)) - oy, 0)
+        r1 = min(int(np.floor(y1 / GRID_CELL)) - oy, rows - 1)
+        if c1 < c0 or r1 < r0:
+            return order[:0]
+        column_keys = np.arange(c0, c1 + 1, dtype=np.int64) * rows
+        starts = np.searchsorted(keys, column_keys + r0, side="left")
+        ends = np.searchsorted(keys, column_keys + r1, side="right")
+        return np.concatenate([order[a:b] for a, b in zip(starts.tolist(), ends.tolist())])
+
     def points_in_box(self, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-        """Indices of the scan's points inside an axis-aligned box (LiDAR frame)."""
+        """Indices (ascending) of the scan's points inside an axis-aligned box (LiDAR frame)."""
         x, y, z = self.columns()
-        inside = np.flatnonzero((x >= low[0]) & (x <= high[0]))
+        if len(x) < GRID_MIN_POINTS:
+            inside = np.flatnonzero((x >= low[0]) & (x <= high[0]))
+            inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
+            return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
+        inside = self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))
+        inside = inside[(x[inside] >= low[0]) & (x[inside] <= high[0])]
         inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
-        return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
+        return np.sort(inside[(z[inside] >= low[2]) & (z[inside] <= high[2])])
 
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points.
@@ -173,22 +234,24 @@ class DetectionRemoval:
         wall behind) or occluders. Region growing must not take them or pass through
         them. Only the candidates (the object's neighbourhood) are projected.
         """
-        view = item.view
-        T = self.cameras.extrinsic(view)
-        seed_depth = project_points(self.frame.points[seeds], T, view.intrinsics).depth
-        projection = project_points(self.frame.points[candidates], T, view.intrinsics)
-        inside = projection.in_image & item.region.contains(projection.pixels)
+        # The frame's projection into this camera (made once per frame and camera), indexed.
+        projection = self.cameras.projection(item.view)
+        seed_depth = projection.depth[seeds]
+        depth = projection.depth[candidates]
+        inside = projection.in_image[candidates]
+        hit = np.flatnonzero(inside)
+        inside[hit] = item.region.contains(np.floor(projection.uv[candidates[hit]]).astype(np.int32))
         near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
-        return candidates[inside & ((projection.depth < near) | (projection.depth > far))]
+        return candidates[inside & ((depth < near) | (depth > far))]
 
-    def _complete(self, item: DetectionItem, seeds: np.ndarray) -> np.ndarray:
-        """Floor cut and (optionally) region growing of one detection's seeds."""
+    def _growth(self, item: DetectionItem, seeds: np.ndarray) -> Growth:
+        """Floor cut of one detection's seeds and (optionally) its region growing problem."""
         size = item.size
         if len(seeds) == 0:
-            return seeds.astype(np.int64)
+            return Growth(seeds.astype(np.int64))
         points = self.frame.points
         seed_points = points[seeds]
-        centre = np.median(seed_points[:, :2], axis=0)
+        centre = column_medians(seed_points[:, :2])
         ceiling = float(seed_points[:, 2].min()) + 0.1
         hint = self.floor_hints.get(item.index)
         if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
@@ -198,12 +261,12 @@ class DetectionRemoval:
             floor = self.floor_under(near, centre, size, ceiling=ceiling)
         if floor is not None:
             seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
-        if self.grow and len(seeds):
-            seeds = grow_region(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
-                                floor_z=floor, floor_clearance=self.floor_clearance,
-                                ring_spacing_deg=self.ring_spacing_deg, candidates=near,
-                                barrier=self.barrier(item, seeds, near))
-        return seeds.astype(np.int64)
+        if not (self.grow and len(seeds)):
+            return Growth(seeds.astype(np.int64))
+        return growth_problem(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
+                              floor_z=floor, floor_clearance=self.floor_clearance,
+                              ring_spacing_deg=self.ring_spacing_deg, candidates=near,
+                              barrier=self.barrier(item, seeds, near))
 
     # -- motion -------------------------------------------------------------------------------------------
     def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:
