@@ -451,8 +451,15 @@ def _read_only(frame: Frame) -> Frame:
     def frozen(value):
         return _freeze(value) if isinstance(value, np.ndarray) else value
 
-    cameras = [replace(view, image=frozen(view.image), depth=frozen(view.depth),
-                       gt_instance_ids=frozen(view.gt_instance_ids)) for view in frame.cameras]
+    def frozen_view(view):
+        # A view whose images were never decoded (no stage needed them) stays undecoded: freezing
+        # it would decode both PNGs of every frame for nothing.
+        if not getattr(view, "decoded", True):
+            return view
+        return replace(view, image=frozen(view.image), depth=frozen(view.depth),
+                       gt_instance_ids=frozen(view.gt_instance_ids))
+
+    cameras = [frozen_view(view) for view in frame.cameras]
     truth = frame.ground_truth
     if truth is not None:
         truth = GroundTruth(frozen(truth.pose), frozen(truth.point_instance_ids),

@@ -34,6 +34,12 @@ For each detection:
    therefore always into the full input scan, and a voxel size below the point
    spacing gives exactly the undownsampled result.
 
+Per frame, not per box: steps 1-2 run box by box (:meth:`RgbdClusterRemoval.camera_points`), the
+clustering of step 3 runs for all boxes of the frame in one labelling pass
+(:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
+alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
+matching of step 5 looks at one union of candidate points for all clusters.
+
 A camera without a depth image (a colour-only camera) cannot give RGB-D points:
 its detections fall back to the ``frustum`` method with its LiDAR-derived depth
 range (logged once per camera). So do boxes with (almost) no valid depth, e.g. a
@@ -43,6 +49,7 @@ person beyond the depth camera's range (``max_depth``; the L515 sees ~9 m).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 from dynfilter.open3d_loader import o3d
@@ -55,6 +62,8 @@ from ..projection import depth_to_points
 from ..providers import Option
 from ..types import CameraIntrinsics
 from .detection_removal import DetectionItem, DetectionRemoval
+from .region_growing import slab_components
+from .small_stats import column_medians
 from .frustum import FrustumParams, frustum_seeds, image_object_group
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
@@ -103,10 +112,12 @@ class RgbdClusterRemoval(DetectionRemoval):
         self.clustering = clustering
         self.fallback = FrustumParams(depth_stride=depth_stride)
         self._warned_no_depth: set[str] = set()
+        self._inverted_for, self._inverted = None, {}  # per frame (its CameraProjections): inverted extrinsics
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
+        jobs: list[ClusterJob] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -115,19 +126,30 @@ class RgbdClusterRemoval(DetectionRemoval):
                                 "method (depth range from the LiDAR points in the box)", item.view.name)
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
-            cluster = self.camera_cluster(item)
-            if cluster is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
+            job = self.camera_points(item)
+            if job is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
-            elif len(cluster):
-                clusters[item.index] = cluster
+            elif job.points is not None:
+                jobs.append(job)
+        # The clustering of every box of the frame in one labelling pass (voxel grid), then each box's object.
+        for job, labels in zip(jobs, self.cluster_all(jobs)):
+            cluster = self.object_cluster(job, labels)
+            if len(cluster):
+                clusters[job.item.index] = cluster
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
         # voxel, so that whole voxels are seen).
         pad = self.match_radius + self.lidar_voxel_size
         boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
         candidates = np.unique(np.concatenate(boxes)) if boxes else None
         seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
-                                    voxel_size=self.lidar_voxel_size, candidates=candidates))
+                                    voxel_size=self.lidar_voxel_size, candidates=candidates, bounded=True))
         return seeds
+
+    def cluster_all(self, jobs: list["ClusterJob"]) -> list[np.ndarray]:
+        """Cluster labels of every job's points: the voxel grids of all in one labelling pass."""
+        if self.clustering == "dbscan":
+            return [self.cluster(job.points, job.eps) for job in jobs]
+        return batched_voxel_grid_clusters([(job.points, job.eps / 2.0) for job in jobs], self.cluster_min_points)
 
     def cluster(self, points: np.ndarray, eps: float) -> np.ndarray:
         """Cluster labels of the camera points (-1: noise), by the configured method."""
@@ -135,6 +157,14 @@ class RgbdClusterRemoval(DetectionRemoval):
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
             return np.asarray(cloud.cluster_dbscan(eps, self.cluster_min_points, False))
         return voxel_grid_clusters(points, eps / 2.0, self.cluster_min_points)
+
+    def lidar_from_camera(self, view) -> np.ndarray:
+        """``inv(T_camera_lidar)`` of the view (motion-compensated when set), once per frame and camera."""
+        if self._inverted_for is not self.cameras:
+            self._inverted_for, self._inverted = self.cameras, {}
+        if view.name not in self._inverted:
+            self._inverted[view.name] = invert(self.cameras.extrinsic(view))
+        return self._inverted[view.name]
 
     def stride_for(self, region) -> int:
         """Pixel stride reading about ``depth_samples`` pixels of the box (between 1 and ``depth_stride``)."""
@@ -146,6 +176,17 @@ class RgbdClusterRemoval(DetectionRemoval):
 
         None when the box holds (almost) no valid depth, e.g. an object beyond the
         depth camera's range: the caller falls back to the LiDAR-only frustum.
+        (:meth:`seeds` runs its two halves for all boxes at once.)
+        """
+        job = self.camera_points(item)
+        if job is None or job.points is None:
+            return None if job is None else np.empty((0, 3), dtype=np.float32)
+        return self.object_cluster(job, self.cluster_all([job])[0])
+
+    def camera_points(self, item: DetectionItem) -> "ClusterJob | None":
+        """The first half of :meth:`camera_cluster`: the box's RGB-D points to cluster, and the eps.
+
+        None: no depth in the box; a job without points: nothing left to cluster.
         """
         view, region = item.view, item.region
         s = self.stride_for(region)
@@ -164,15 +205,14 @@ class RgbdClusterRemoval(DetectionRemoval):
         pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
         # The torso's depth group is found on every sample (a close person would shrink to a few
         # voxels), the cloud is voxel-downsampled afterwards.
-        central = region.central().contains(pixels)
         torso = image_object_group(points_camera[:, 2], pixels, item)
-        T_lidar_camera = invert(self.cameras.extrinsic(view))
+        T_lidar_camera = self.lidar_from_camera(view)
         rough = None
         if torso is not None:
             on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            rough = np.median(transform_points(T_lidar_camera, points_camera[on_torso]), axis=0)
+            rough = column_medians(transform_points(T_lidar_camera, points_camera[on_torso]))
         keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
-        points_camera, pixels, central = points_camera[keep], pixels[keep], central[keep]
+        points_camera = points_camera[keep]
         points = transform_points(T_lidar_camera, points_camera)
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
@@ -191,11 +231,16 @@ class RgbdClusterRemoval(DetectionRemoval):
             points, points_camera, on_torso = points[keep], points_camera[keep], on_torso[keep]
             spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
         if len(points) < self.cluster_min_points:
-            return points[:0]
+            return ClusterJob(item)
 
         # Far objects are sampled sparsely: the neighbourhood must span a few samples.
         eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
-        labels = self.cluster(points, eps)
+        return ClusterJob(item, points, points_camera, on_torso, eps)
+
+    def object_cluster(self, job: "ClusterJob", labels: np.ndarray) -> np.ndarray:
+        """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
+        points, points_camera, on_torso, view = job.points, job.points_camera, job.on_torso, job.item.view
+        item = job.item
         if labels.max(initial=-1) < 0:
             return points[:0]
         clustered = labels >= 0
@@ -211,8 +256,46 @@ class RgbdClusterRemoval(DetectionRemoval):
             mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
             best = int(np.argmin(mean_depth))
         cluster = points[labels == best]
-        displacement = self.object_displacement(view, item.detection.class_name, np.median(cluster, axis=0))
+        if not self.compensate_motion:
+            return cluster
+        displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
         return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+
+
+@dataclass
+class ClusterJob:
+    """One box's RGB-D points (LiDAR frame, and camera frame), which are on the torso, and the eps."""
+
+    item: DetectionItem
+    points: np.ndarray | None = None  # None: nothing left to cluster
+    points_camera: np.ndarray | None = None
+    on_torso: np.ndarray | None = None
+    eps: float = 0.0
+
+
+def batched_voxel_grid_clusters(problems: list[tuple[np.ndarray, float]], min_points: int,
+                                max_cells: int = 4_000_000) -> list[np.ndarray]:
+    """:func:`voxel_grid_clusters` of several point sets (each with its voxel size), one labelling pass.
+
+    Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
+    set's labels are exactly those of clustering it alone.
+    """
+    cells = []
+    for points, voxel_size in problems:
+        low = points.min(axis=0)
+        extent = points.max(axis=0) - low
+        while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
+            voxel_size *= 1.5
+        cells.append(np.floor((points - low) / voxel_size).astype(np.int64))
+    results = []
+    for raw in slab_components(cells):
+        labels = raw.astype(np.int64)
+        counts = np.bincount(labels)
+        # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
+        kept = counts >= min_points
+        renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
+        results.append(renumbered[labels])
+    return results
 
 
 def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
@@ -226,24 +309,11 @@ def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
     """
     if len(points) == 0:
         return np.empty(0, dtype=np.int64)
-    low = points.min(axis=0)
-    extent = points.max(axis=0) - low
-    while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
-        voxel_size *= 1.5
-    cells = np.floor((points - low) / voxel_size).astype(np.int64)
-    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
-    grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
-    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    labels = components[cells[:, 0], cells[:, 1], cells[:, 2]].astype(np.int64) - 1
-    counts = np.bincount(labels)
-    labels[counts[labels] < min_points] = -1
-    # Renumber 0..k-1 so that bincounts stay short.
-    kept, labels[labels >= 0] = np.unique(labels[labels >= 0], return_inverse=True)
-    return labels
+    return batched_voxel_grid_clusters([(points, voxel_size)], min_points, max_cells)[0]
 
 
 def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
-                   candidates: np.ndarray | None = None) -> dict[int, np.ndarray]:
+                   candidates: np.ndarray | None = None, bounded: bool = False) -> dict[int, np.ndarray]:
     """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
 
     The scan's points near some cluster (inside its bounding box widened by the
@@ -251,18 +321,23 @@ def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radiu
     are voxel-downsampled once per frame: with ``voxel_size > 0`` they are
     represented by their voxels' centroids and every point of a matched voxel is
     reported; with 0, by themselves. Each LiDAR voxel is matched when its nearest
-    cluster point (cKDTree) is within ``radius``.
+    cluster point (cKDTree) is within ``radius``. ``bounded``: the candidates are
+    already exactly the points in some cluster's widened bounding box (the caller
+    found them per frame), so that test is not repeated.
     """
     if not clusters:
         return {}
     pool = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
-    pool_points = points[pool]
-    near = np.zeros(len(pool), dtype=bool)
-    pad = radius + voxel_size
-    for cluster in clusters.values():
-        low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
-        near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
-    candidates = pool[near]
+    if bounded:
+        candidates = pool
+    else:
+        pool_points = points[pool]
+        near = np.zeros(len(pool), dtype=bool)
+        pad = radius + voxel_size
+        for cluster in clusters.values():
+            low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
+            near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
+        candidates = pool[near]
     if len(candidates) == 0:
         return {key: candidates for key in clusters}
     candidate_points = points[candidates].astype(np.float64)
