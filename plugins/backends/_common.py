@@ -14,12 +14,12 @@ from scipy.spatial.transform import Rotation
 
 from dynfilter import Option
 from dynfilter.errors import InputError, UserError
-from dynfilter.geometry import as_points, as_transform, invert, rotation_angle_deg, transform_points
+from dynfilter.geometry import as_points, invert, rigid_transform, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION",
+__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION", "PLANAR_AUTO", "planar_enabled",
            "AccumulatedMap", "TargetUpdateGate", "target_update_options", "check_scan", "check_prior",
-           "check_times", "check_height_band", "in_height_band", "planar_pose", "deskew", "sweep_motion",
+           "check_times", "native_pose", "native_times", "check_height_band", "in_height_band", "planar_pose", "deskew", "sweep_motion",
            "deskewed_in_range"]
 
 #: Options of the accumulated map, shared by every backend.
@@ -74,12 +74,24 @@ def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.n
     return points[(z >= band[0]) & (z <= band[1])]
 
 
+#: ``planar``'s default: resolved from the sensor's platform when the pipeline is built
+#: (:func:`dynfilter.config.resolve_planar`): on for a ground robot, off otherwise.
+PLANAR_AUTO = "auto"
+
 #: The ground-robot constraint, shared by every scan-matching backend.
 PLANAR_OPTION = Option(
-    "planar", bool, False,
+    "planar", bool, PLANAR_AUTO,
     "ground robot on one floor, LiDAR mounted level: scan matching corrects only x, y and yaw of the "
     "prediction; z, roll and pitch stay the prediction's (wheel odometry measures none of them, and on "
-    "one floor they do not change)")
+    "one floor they do not change). Unset: \"auto\", on when the sensor's platform is a ground robot "
+    "(rig, l515, vlp16, the simulator, KITTI-style folders with odometry.txt), off otherwise; "
+    "summary.json records the value used")
+
+
+def planar_enabled(planar) -> bool:
+    """``planar`` as a flag: True or False as set; "auto" left unresolved (a backend built outside a
+    pipeline, which knows no sensor) is off."""
+    return planar is True
 
 
 def planar_pose(predicted: np.ndarray, estimated: np.ndarray) -> np.ndarray:
@@ -183,13 +195,32 @@ def check_scan(points, backend: str) -> np.ndarray:
 
 
 def check_prior(motion_prior, backend: str) -> np.ndarray | None:
-    """The motion prior as a 4 x 4 float64 transform (or None)."""
+    """The motion prior as an exactly rigid 4 x 4 float64 transform (or None).
+
+    Rounding (pose text, quaternions) is re-orthonormalised away
+    (:func:`dynfilter.geometry.rigid_transform`): native libraries abort on a rotation
+    off by 1e-10. A matrix far from rigid, or non-finite, is an InputError.
+    """
     if motion_prior is None:
         return None
     try:
-        return as_transform(motion_prior)
+        return rigid_transform(motion_prior)
     except ValueError as error:
         raise InputError(f"backend {backend!r}: register(motion_prior=...): {error}") from None
+
+
+def native_times(times: np.ndarray) -> np.ndarray:
+    """Per-point times as the contiguous float64 vector native deskewing takes."""
+    return np.ascontiguousarray(times, dtype=np.float64).ravel()
+
+
+def native_pose(pose: np.ndarray) -> np.ndarray:
+    """A pose about to be handed to native code (an initial guess, a map insertion pose), exactly rigid.
+
+    Our own poses are products of rigid transforms and of the libraries' results, so
+    rounding is all that can be wrong with them; it is removed before Sophus sees it.
+    """
+    return rigid_transform(pose)
 
 
 def check_times(point_times, n_points: int, backend: str) -> np.ndarray | None:

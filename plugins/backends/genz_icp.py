@@ -75,11 +75,12 @@ import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert
+from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_prior, check_scan, check_times, planar_pose, sweep_motion,
-                      target_update_options)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_prior, check_scan, check_times, native_pose, planar_enabled,
+                      planar_pose, sweep_motion, target_update_options)
+from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["GenZICPBackend"]
 
@@ -109,9 +110,9 @@ class GenZICPBackend:
                  deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
                  initial_threshold: float = 2.0, min_motion_th: float = 0.1, fixed_threshold: float = 0.1,
                  max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
-                 num_threads: int = 1, use_prior: bool = True, planar: bool = False,
+                 num_threads: int = 1, use_prior: bool = True, planar: bool | str = PLANAR_AUTO,
                  target_update_distance: float = 0.0, target_update_angle_deg: float = 0.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         try:
             from genz_icp.config import GenZConfig
             from genz_icp.mapping import get_voxel_hash_map
@@ -143,7 +144,10 @@ class GenZICPBackend:
         self.local_map = get_voxel_hash_map(config)
         self._voxel_size = voxel_size  # adapted every scan
         self._use_prior = use_prior
-        self._planar = planar
+        self._planar = planar_enabled(planar)
+        self._gate = ConsistencyGate(**gate)
+        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
+        self.last_registration = None
         self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
@@ -154,41 +158,46 @@ class GenZICPBackend:
     def _genz_times(self, times: np.ndarray | None) -> np.ndarray:
         if times is None or len(times) == 0 or times.max() <= times.min():
             return np.empty(0)
-        return times / (times.max() - times.min()) + 0.5
+        return np.ascontiguousarray(times / (times.max() - times.min()) + 0.5, dtype=np.float64)
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
         points = check_scan(points, NAME)
         times = check_times(point_times, len(points), NAME)
         prior = check_prior(motion_prior, NAME) if self._use_prior else None
-        delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
+        delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
         # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
         deskewed = (self.config.data.deskew and not self._first
                     and sweep_motion(delta, times, *self._deskew_limits) is not None)
-        frame = self._preprocessor.preprocess(points.astype(np.float64),
+        frame = self._preprocessor.preprocess(native_points(points),
                                               self._genz_times(times if deskewed else None), delta)
+        frame = native_points(frame)
         if len(frame) == 0:  # nothing left to register: keep the prediction
             new_pose = self._last_pose @ delta
+            self.last_registration = predicted_report()
         else:
             # Adaptive voxel size (LOCUS 2.0), as GenZ-ICP's pipeline does.
             count = len(self._voxel_down_sample(frame, self._voxel_size))
             desired = self.config.mapping.desired_num_voxelized_points
             self._voxel_size = float(np.clip(self._voxel_size * count / desired, 0.02, 2.0))
-            frame_downsample = self._voxel_down_sample(frame, max(self._voxel_size * 0.5, 0.02))
-            source = self._voxel_down_sample(frame_downsample, self._voxel_size)
+            frame_downsample = native_points(self._voxel_down_sample(frame, max(self._voxel_size * 0.5, 0.02)))
+            source = native_points(self._voxel_down_sample(frame_downsample, self._voxel_size))
             sigma = self._threshold.get_threshold()
-            initial_guess = self._last_pose @ delta
-            if self._first or self.local_map.empty():
+            initial_guess = native_pose(self._last_pose @ delta)
+            if self._first or self.local_map.empty() or len(source) == 0:
                 new_pose = initial_guess
+                self.last_registration = predicted_report()
             else:
                 with _quiet_stdout():
-                    new_pose = np.asarray(self._registration.align_points_to_map(
+                    registered = native_pose(self._registration.align_points_to_map(
                         points=source, voxel_map=self.local_map, initial_guess=initial_guess,
-                        max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0), dtype=np.float64)
+                        max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0))
                 if self._planar:
-                    new_pose = planar_pose(initial_guess, new_pose)
-                self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-            if self._map_gate.due(new_pose):
-                self.local_map.update(frame_downsample, new_pose)
+                    registered = planar_pose(initial_guess, registered)
+                new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
+                if self.last_registration.status == "registered":  # a rejected one teaches the threshold nothing
+                    self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
+            if self._map_gate.due(new_pose) and len(frame_downsample):
+                self.local_map.update(frame_downsample, native_pose(new_pose))
                 self._map_gate.take(new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
         self._last_pose = np.asarray(new_pose, dtype=np.float64)
@@ -230,5 +239,5 @@ def dynfilter_providers():
          Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
          PLANAR_OPTION)
         # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
-        + target_update_options(distance=0.0, angle_deg=0.0) + DESKEW_OPTIONS + MAP_OPTIONS,
+        + target_update_options(distance=0.0, angle_deg=0.0) + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
     )]

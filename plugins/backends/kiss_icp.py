@@ -68,11 +68,12 @@ from scipy.spatial.transform import Rotation
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert
+from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
+from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
                       TargetUpdateGate, check_height_band, check_prior, check_scan, check_times, in_height_band,
-                      planar_pose, sweep_motion, target_update_options)
+                      native_pose, native_times, planar_enabled, planar_pose, sweep_motion, target_update_options)
+from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
@@ -100,9 +101,9 @@ class KissICPBackend:
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
-                 registration_z_range: list[float] = (), planar: bool = False,
+                 registration_z_range: list[float] = (), planar: bool | str = PLANAR_AUTO,
                  target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         try:
             from kiss_icp.config import KISSConfig
             from kiss_icp.mapping import get_voxel_hash_map
@@ -130,7 +131,10 @@ class KissICPBackend:
         self.local_map = get_voxel_hash_map(config)
         self._use_prior = use_prior
         self._band = check_height_band(registration_z_range, NAME)
-        self._planar = planar
+        self._planar = planar_enabled(planar)
+        self._gate = ConsistencyGate(**gate)
+        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
+        self.last_registration = None
         self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
         self._map_source = map_source
@@ -144,29 +148,33 @@ class KissICPBackend:
         times = check_times(point_times, len(points), NAME)
         prior = check_prior(motion_prior, NAME) if self._use_prior else None
         # The first scan defines the map frame: no motion since "before".
-        delta = np.eye(4) if self._first else (prior if prior is not None else self._last_delta)
+        delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
         # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
         deskewed = (self.config.data.deskew and not self._first
                     and sweep_motion(delta, times, *self._deskew_limits) is not None)
-        frame = self._preprocessor.preprocess(points.astype(np.float64),
-                                              times if deskewed else np.empty(0), delta)
+        frame = self._preprocessor.preprocess(native_points(points),
+                                              native_times(times) if deskewed else np.empty(0), delta)
         voxel_size = self.config.mapping.voxel_size
         # The band applies to what KISS-ICP registers and keeps as its local map, not to our map.
-        frame_downsample = self._voxel_down_sample(in_height_band(frame, self._band), voxel_size * 0.5)
-        source = self._voxel_down_sample(frame_downsample, voxel_size * 1.5)
+        frame_downsample = self._voxel_down_sample(native_points(in_height_band(frame, self._band)),
+                                                   voxel_size * 0.5)
+        source = self._voxel_down_sample(native_points(frame_downsample), voxel_size * 1.5)
         sigma = self._threshold.get_threshold()
-        initial_guess = self._last_pose @ delta
+        initial_guess = native_pose(self._last_pose @ delta)
         if self._first or self.local_map.empty() or len(source) == 0:
             new_pose = initial_guess  # nothing to register (against) yet
+            self.last_registration = predicted_report()
         else:
-            new_pose = self._registration.align_points_to_map(
-                points=source, voxel_map=self.local_map, initial_guess=initial_guess,
-                max_correspondance_distance=3 * sigma, kernel=sigma)
+            registered = native_pose(self._registration.align_points_to_map(
+                points=native_points(source), voxel_map=self.local_map, initial_guess=initial_guess,
+                max_correspondance_distance=3 * sigma, kernel=sigma))
             if self._planar:
-                new_pose = planar_pose(initial_guess, new_pose)
-            self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
+                registered = planar_pose(initial_guess, registered)
+            new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
+            if self.last_registration.status == "registered":  # a rejected one teaches the threshold nothing
+                self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
         if self._map_gate.due(new_pose) and len(frame_downsample):
-            self.local_map.update(frame_downsample, new_pose)
+            self.local_map.update(native_points(frame_downsample), native_pose(new_pose))
             self._map_gate.take(new_pose)
         self._last_delta = invert(self._last_pose) @ new_pose
         self._last_pose = np.asarray(new_pose, dtype=np.float64)
@@ -209,5 +217,5 @@ def dynfilter_providers():
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
                 choices=("accumulated", "local")),
          HEIGHT_BAND_OPTION, PLANAR_OPTION)
-        + target_update_options() + DESKEW_OPTIONS + MAP_OPTIONS,
+        + target_update_options() + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
     )]

@@ -50,11 +50,12 @@ import open3d as o3d
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert, rotation_angle_deg, transform_points
+from dynfilter.geometry import invert, native_points, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap, check_prior, check_scan,
-                      check_times, deskewed_in_range, planar_pose)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap, check_prior,
+                      check_scan, check_times, deskewed_in_range, native_pose, planar_enabled, planar_pose)
+from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["Open3DBackend"]
 
@@ -63,7 +64,7 @@ reg = o3d.pipelines.registration
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(native_points(points)))
 
 
 class _Keyframe:
@@ -97,8 +98,8 @@ class Open3DBackend:
                  loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
                  loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
                  loop_voxel_size: float = 0.1, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0, planar: bool = False,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+                 deskew_max_turn_rate_deg: float = 180.0, planar: bool | str = PLANAR_AUTO,
+                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         self.method = method
         self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
         if any(v <= 0 for v in self.voxel_sizes):
@@ -116,7 +117,10 @@ class Open3DBackend:
         self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
         self.map_voxel_size = map_voxel_size
         self.deskew = deskew
-        self.planar = planar
+        self.planar = planar_enabled(planar)
+        self._gate = ConsistencyGate(**gate)
+        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
+        self.last_registration = None
         self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._map_stale = False
@@ -172,7 +176,7 @@ class Open3DBackend:
         return self._target_cache
 
     def _register_to_local_map(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray:
-        transform = guess
+        transform = native_pose(guess)
         criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                               max_iteration=self.max_iterations)
         for voxel, target in zip(self.voxel_sizes, self._targets(guess)):
@@ -186,7 +190,7 @@ class Open3DBackend:
             else:
                 result = reg.registration_icp(source, target, distance, transform, self._estimation(), criteria)
             if result.fitness > 0:
-                transform, self.last_fitness = result.transformation, result.fitness
+                transform, self.last_fitness = native_pose(result.transformation), result.fitness
         return np.asarray(transform, dtype=np.float64)
 
     def _update_local_map(self, points: np.ndarray, pose: np.ndarray) -> None:
@@ -313,10 +317,14 @@ class Open3DBackend:
         if self._pose is None:
             pose = np.eye(4)
         else:
-            guess = self._pose @ (prior if prior is not None else self._last_motion)
-            pose = self._register_to_local_map(points, guess) if len(points) >= 10 else guess
-            if self.planar:
-                pose = planar_pose(guess, pose)
+            guess = native_pose(self._pose @ (prior if prior is not None else self._last_motion))
+            if len(points) >= 10 and len(self._local) >= 10:
+                registered = self._register_to_local_map(points, guess)
+                if self.planar:
+                    registered = planar_pose(guess, registered)
+                pose, self.last_registration = self._gate.judge(guess, registered, prior)
+            else:
+                pose, self.last_registration = guess, predicted_report()
             self._last_motion = invert(self._pose) @ pose
         self._pose = pose
         self._update_local_map(points, pose)
@@ -374,5 +382,5 @@ def dynfilter_providers():
          Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
          Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
          PLANAR_OPTION)
-        + DESKEW_OPTIONS + MAP_OPTIONS,
+        + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
     )]

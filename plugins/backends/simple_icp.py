@@ -59,9 +59,10 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.geometry import invert
 from dynfilter.pointcloud import voxel_downsample_indices
 
-from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_pose,
-                      target_update_options)
+from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_enabled,
+                      planar_pose, target_update_options)
+from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
@@ -85,11 +86,13 @@ def kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 class IcpResult:
     """The outcome of one ICP run: ``transform`` (T_target_source), ``iterations``, ``inliers``, ``rmse``."""
 
-    __slots__ = ("transform", "iterations", "inliers", "rmse", "converged")
+    __slots__ = ("transform", "iterations", "inliers", "rmse", "converged", "degenerate")
 
-    def __init__(self, transform, iterations, inliers, rmse, converged):
+    def __init__(self, transform, iterations, inliers, rmse, converged, degenerate=0):
         self.transform, self.iterations, self.inliers = transform, iterations, inliers
         self.rmse, self.converged = rmse, converged
+        #: Directions left at the initial guess as degenerate, in the last iteration (point to plane).
+        self.degenerate = degenerate
 
 
 def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10,
@@ -112,33 +115,65 @@ def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10,
     return normals
 
 
-def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """One Gauss-Newton update minimising ``sum ((R p + t - q) . n)^2`` (linearised in the rotation)."""
+def constrained_basis(hessian: np.ndarray, ratio: float) -> np.ndarray:
+    """An orthonormal basis (6 x k) of the update directions the scene constrains.
+
+    Degeneracy detection after Zhang, Kaess and Singh ("On degeneracy of
+    optimization-based state estimation problems", 2016), per block as in X-ICP:
+    the eigenvectors of the rotation block and of the translation block of ``J^T J``
+    whose eigenvalue is below ``ratio`` times the block's largest are degenerate (a
+    corridor's axis, seen only through floor, ceiling and walls). The update is
+    solved in the other directions only, so along the degenerate ones the pose stays
+    the prediction's (the odometry prior), where ICP would slide freely.
+    ``ratio = 0`` keeps all six.
+    """
+    columns = []
+    for block in (slice(0, 3), slice(3, 6)):
+        values, vectors = np.linalg.eigh(hessian[block, block])
+        keep = values > max(ratio * values.max(), 1e-12)
+        for vector in vectors[:, keep].T:
+            column = np.zeros(6)
+            column[block] = vector
+            columns.append(column)
+    return np.array(columns).T.reshape(6, len(columns))
+
+
+def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarray,
+                        degeneracy_ratio: float = 0.0) -> tuple[np.ndarray, int]:
+    """One Gauss-Newton update minimising ``sum ((R p + t - q) . n)^2`` (linearised in the rotation),
+    restricted to the directions the scene constrains (:func:`constrained_basis`); returns the
+    update and how many of the six directions were left out as degenerate."""
     residual = np.einsum("ni,ni->n", moved - target, normals)
     jacobian = np.hstack([np.cross(moved, normals), normals])  # d r / d (omega, t)
     hessian = jacobian.T @ jacobian
-    # A little damping keeps directions the scene does not constrain from blowing up.
-    hessian += np.eye(6) * (1e-9 + 1e-6 * np.trace(hessian) / 6.0)
-    delta = -np.linalg.solve(hessian, jacobian.T @ residual)
+    basis = constrained_basis(hessian, degeneracy_ratio) if degeneracy_ratio > 0 else np.eye(6)
     update = np.eye(4)
+    if basis.shape[1] == 0:
+        return update, 6
+    reduced = basis.T @ hessian @ basis
+    # A little damping keeps directions the scene hardly constrains from blowing up.
+    reduced += np.eye(len(reduced)) * (1e-9 + 1e-6 * np.trace(reduced) / len(reduced))
+    delta = -basis @ np.linalg.solve(reduced, basis.T @ (jacobian.T @ residual))
     update[:3, :3] = Rotation.from_rotvec(delta[:3]).as_matrix()
     update[:3, 3] = delta[3:]
-    return update
+    return update, 6 - basis.shape[1]
 
 
 def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
                        max_correspondence_distance: float, max_iterations: int,
                        convergence_threshold: float, min_correspondences: int = 10,
-                       target_normals: np.ndarray | None = None, workers: int = 1) -> IcpResult:
+                       target_normals: np.ndarray | None = None, workers: int = 1,
+                       degeneracy_ratio: float = 0.0) -> IcpResult:
     """ICP of ``source`` (N x 3) against the points of ``target_tree``; returns T_target_source.
 
     Point to point (eq. 1, closed-form Kabsch update) unless ``target_normals`` are
-    given, then point to plane (Gauss-Newton update). ``initial`` is the starting estimate.
+    given, then point to plane (Gauss-Newton update, with ``degeneracy_ratio`` the degenerate
+    directions kept at ``initial``: :func:`constrained_basis`). ``initial`` is the starting estimate.
     """
     target = target_tree.data
     source = np.asarray(source, dtype=np.float64)
     transform = np.array(initial, dtype=np.float64)
-    inliers, rmse, converged, iteration = 0, float("nan"), False, 0
+    inliers, rmse, converged, iteration, degenerate = 0, float("nan"), False, 0, 0
     for iteration in range(1, max_iterations + 1):
         moved = source @ transform[:3, :3].T + transform[:3, 3]
         distance, index = target_tree.query(moved, k=1, distance_upper_bound=max_correspondence_distance,
@@ -151,13 +186,14 @@ def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
         if target_normals is None:
             update = kabsch(moved[paired], target[index[paired]])
         else:
-            update = point_to_plane_step(moved[paired], target[index[paired]], target_normals[index[paired]])
+            update, degenerate = point_to_plane_step(moved[paired], target[index[paired]],
+                                                     target_normals[index[paired]], degeneracy_ratio)
         transform = update @ transform
         angle = np.arccos(np.clip((np.trace(update[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
         if np.linalg.norm(update[:3, 3]) + angle < convergence_threshold:
             converged = True
             break
-    return IcpResult(transform, iteration, inliers, rmse, converged)
+    return IcpResult(transform, iteration, inliers, rmse, converged, degenerate)
 
 
 class SimpleICP:
@@ -168,8 +204,9 @@ class SimpleICP:
                  max_iterations: int = 30, convergence_threshold: float = 1e-3,
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
                  metric: str = "point-to-plane", registration_z_range: list[float] = (),
-                 planar: bool = False, target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+                 planar: bool | str = PLANAR_AUTO, target_update_distance: float = 0.5,
+                 target_update_angle_deg: float = 10.0, degeneracy_ratio: float = 0.0,
+                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         self.voxel_size = voxel_size
         self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
         self.max_correspondence_distance = max_correspondence_distance
@@ -179,7 +216,11 @@ class SimpleICP:
         self.initial_guess = initial_guess
         self.metric = metric
         self.height_band = check_height_band(registration_z_range, NAME)
-        self.planar = planar
+        self.planar = planar_enabled(planar)
+        self.degeneracy_ratio = degeneracy_ratio
+        self._gate = ConsistencyGate(**gate)
+        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
+        self.last_registration = None
         self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._target_normals: np.ndarray | None = None
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
@@ -204,18 +245,21 @@ class SimpleICP:
         else:
             predicted = self._pose @ self._guess(prior)
             pose = predicted
+            self.last_registration = predicted_report()
             if self._target_tree is not None and len(source) >= self.min_correspondences:
                 # The target is the last scan the gate let in (the previous one when it lets in every scan).
                 result = icp(
                     source, self._target_tree, invert(self._target_gate.last) @ predicted,
                     max_correspondence_distance=self.max_correspondence_distance,
                     max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,
-                    min_correspondences=self.min_correspondences, target_normals=self._target_normals)
+                    min_correspondences=self.min_correspondences, target_normals=self._target_normals,
+                    degeneracy_ratio=self.degeneracy_ratio)
                 self.last_result = result
                 if result.inliers >= self.min_correspondences:
-                    pose = self._target_gate.last @ result.transform
+                    registered = self._target_gate.last @ result.transform
                     if self.planar:
-                        pose = planar_pose(predicted, pose)
+                        registered = planar_pose(predicted, registered)
+                    pose, self.last_registration = self._gate.judge(predicted, registered, prior, result.degenerate)
             self._last_motion = invert(self._pose) @ pose
             self._pose = pose
         # An empty scan (everything removed) keeps the previous target.
@@ -256,6 +300,9 @@ def dynfilter_providers():
                 "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
                 "update; pulled towards zero motion by the LiDAR rings along a corridor)",
                 choices=("point-to-point", "point-to-plane")),
+         Option("degeneracy_ratio", float, 0.0,
+                "point to plane: directions whose Hessian eigenvalue is below this fraction of the largest (per "
+                "rotation / translation block) are degenerate and stay at the prediction (0: off)", min=0.0, max=1.0),
          HEIGHT_BAND_OPTION, PLANAR_OPTION)
-        + target_update_options() + MAP_OPTIONS,
+        + target_update_options() + GATE_OPTIONS + MAP_OPTIONS,
     )]

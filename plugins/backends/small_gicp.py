@@ -37,11 +37,12 @@ import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert
+from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, planar_pose,
-                      target_update_options)
+from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
+                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, native_pose,
+                      planar_enabled, planar_pose, target_update_options)
+from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["SmallGICPBackend"]
 
@@ -56,9 +57,9 @@ class SmallGICPBackend:
                  num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
                  min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
                  num_threads: int = 1, min_inliers: int = 50, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0, planar: bool = False,
+                 deskew_max_turn_rate_deg: float = 180.0, planar: bool | str = PLANAR_AUTO,
                  target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0):
+                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         try:
             import small_gicp
         except ImportError as error:  # pragma: no cover - optional dependency
@@ -80,7 +81,10 @@ class SmallGICPBackend:
         else:
             self._target = small_gicp.IncrementalVoxelMap(downsampling_resolution)
         self._target.set_lru(horizon=lru_horizon, clear_cycle=lru_clear_cycle)
-        self.planar = planar
+        self.planar = planar_enabled(planar)
+        self._gate = ConsistencyGate(**gate)
+        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
+        self.last_registration = None
         self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
         self._map = AccumulatedMap(map_voxel_size, map_max_points)
         self._pose: np.ndarray | None = None
@@ -92,12 +96,12 @@ class SmallGICPBackend:
 
     def _align(self, source, guess: np.ndarray):
         sg = self._sg
-        common = dict(init_T_target_source=guess, max_correspondence_distance=self.max_correspondence_distance,
+        common = dict(init_T_target_source=native_pose(guess), max_correspondence_distance=self.max_correspondence_distance,
                       num_threads=self.num_threads, max_iterations=self.max_iterations)
         if self.method == "vgicp":
             return sg.align(self._target, source, **common)
         if self._gicp_target is None:  # the local map changed: new points, KD-tree and covariances
-            target = sg.PointCloud(np.asarray(self._target.voxel_points())[:, :3])
+            target = sg.PointCloud(native_points(np.asarray(self._target.voxel_points())[:, :3]))
             tree = sg.KdTree(target, num_threads=self.num_threads)
             sg.estimate_covariances(target, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
             self._gicp_target = (target, tree)
@@ -116,24 +120,26 @@ class SmallGICPBackend:
                                   min_range=self.min_range, max_range=self.max_range)
         source = None
         if len(in_range) >= self.num_neighbors:
-            source, _ = self._sg.preprocess_points(in_range.astype(np.float64), self.downsampling_resolution,
+            source, _ = self._sg.preprocess_points(native_points(in_range), self.downsampling_resolution,
                                                    num_neighbors=self.num_neighbors, num_threads=self.num_threads)
         if self._pose is None:
             pose = np.eye(4)
         else:
-            predicted = self._pose @ (prior if prior is not None else self._last_motion)
+            predicted = native_pose(self._pose @ (prior if prior is not None else self._last_motion))
             pose = predicted
+            self.last_registration = predicted_report()
             if source is not None and source.size() >= self.min_inliers and self._target.size() > 0:
                 result = self._align(source, predicted)
                 self.last_result = result
                 if result.num_inliers >= self.min_inliers:
-                    pose = np.asarray(result.T_target_source, dtype=np.float64)
+                    registered = native_pose(result.T_target_source)
                     if self.planar:
-                        pose = planar_pose(predicted, pose)
+                        registered = planar_pose(predicted, registered)
+                    pose, self.last_registration = self._gate.judge(predicted, registered, prior)
             self._last_motion = invert(self._pose) @ pose
         self._pose = pose
         if self._target_gate.due(pose) and source is not None:
-            self._target.insert(source, pose)
+            self._target.insert(source, native_pose(pose))
             self._target_gate.take(pose)
             self._gicp_target = None
         self._map.add(in_range, pose)
@@ -163,5 +169,5 @@ def dynfilter_providers():
          Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
          Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
          PLANAR_OPTION)
-        + target_update_options() + DESKEW_OPTIONS + MAP_OPTIONS,
+        + target_update_options() + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
     )]

@@ -24,6 +24,10 @@ from scipy.spatial.transform import Rotation
 __all__ = [
     "as_points",
     "as_transform",
+    "RIGID_TOLERANCE",
+    "rigidity_error",
+    "rigid_transform",
+    "native_points",
     "invert",
     "make_transform",
     "transform_points",
@@ -52,6 +56,56 @@ def as_transform(matrix) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise ValueError("transform has non-finite entries")
     return array
+
+
+#: How far from a rotation the 3 x 3 part of a transform may be (max |R^T R - I|, and
+#: |det R - 1|) to count as one with rounding error: KITTI pose text at 6 significant
+#: digits is off by about 1e-6 (composed through ``Tr``), quaternions normalised to
+#: 1e-6 by about 2e-6; a 0.1 % scale error is 2e-3 and is not a rotation any more.
+RIGID_TOLERANCE = 1e-3
+
+
+def rigidity_error(matrix: np.ndarray) -> float:
+    """How far the 3 x 3 part of ``matrix`` is from a rotation: max of |R^T R - I| and |det R - 1|."""
+    rotation = np.asarray(matrix, dtype=np.float64)[:3, :3]
+    orthogonality = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    return max(orthogonality, abs(float(np.linalg.det(rotation)) - 1.0))
+
+
+def rigid_transform(matrix, tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
+    """``matrix`` as an exactly rigid, contiguous 4 x 4 float64 transform, or ValueError.
+
+    Native libraries check rotations far more strictly than any file or message
+    carries them (Sophus, in KISS-ICP and GenZ-ICP, aborts the process when
+    ``R R^T`` is off the identity by more than 1e-10). A rotation within
+    ``tolerance`` (:data:`RIGID_TOLERANCE`) is re-orthonormalised to the nearest
+    rotation (SVD, det +1) and the bottom row set to 0 0 0 1; one farther off (a
+    scale, a shear, a reflection) is refused, since fixing it would hide an input
+    error. Non-finite entries are refused too.
+    """
+    array = as_transform(matrix)
+    bottom = np.abs(array[3] - [0.0, 0.0, 0.0, 1.0]).max()
+    error = rigidity_error(array)
+    if error > tolerance or bottom > tolerance:
+        what = (f"its bottom row is {array[3].tolist()}, expected [0, 0, 0, 1]" if bottom > tolerance else
+                f"its rotation part is {error:.3g} from a rotation (max |R^T R - I|, |det R - 1|; "
+                f"at most {tolerance:g} is rounding)")
+        raise ValueError(f"not a rigid transform: {what}")
+    u, _, vt = np.linalg.svd(array[:3, :3])
+    rotation = u @ vt
+    if np.linalg.det(rotation) < 0:  # unreachable within tolerance, kept for safety
+        rotation = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    rigid = np.eye(4)
+    rigid[:3, :3] = rotation
+    rigid[:3, 3] = array[:3, 3]
+    return rigid
+
+
+def native_points(points, dtype=np.float64) -> np.ndarray:
+    """N x 3 points as a C-contiguous array of ``dtype`` (what native libraries take), finite only."""
+    array = np.ascontiguousarray(np.asarray(points, dtype=dtype).reshape(-1, 3))
+    finite = np.isfinite(array).all(axis=1)
+    return array if finite.all() else np.ascontiguousarray(array[finite])
 
 
 def make_transform(rotation=None, translation=None) -> np.ndarray:

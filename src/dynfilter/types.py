@@ -19,6 +19,7 @@ __all__ = [
     "Detection",
     "RemovalResult",
     "FrameResult",
+    "RegistrationReport",
     "RunContext",
     "STATIC_ID",
 ]
@@ -165,6 +166,31 @@ class RemovalResult:
         return cls(np.empty(0, dtype=np.int64))
 
 
+@dataclass(frozen=True)
+class RegistrationReport:
+    """What a backend's scan matching did with one frame (for observers and ``summary.json``).
+
+    ``status``: ``"registered"`` (the registration's pose was taken), ``"gate-rejected"``
+    (it disagreed with the odometry prior by more than the odometry's plausible error
+    over the step: the frame kept the prior-propagated pose), ``"predicted"`` (nothing
+    to register against yet, or too few points: the prediction was kept), ``"fallback"``
+    (the backend raised; the pipeline kept the previous pose times the prior).
+    ``correction_m`` / ``correction_deg``: the registration's correction of the
+    prediction (its disagreement with the prior), before the gate;
+    ``bound_m`` / ``bound_deg``: the gate's bounds for this step (NaN without a prior);
+    ``degenerate_directions``: how many of the six pose directions the scene left
+    unconstrained (kept at the prediction); ``message``: why, for a fallback.
+    """
+
+    status: str
+    correction_m: float = float("nan")
+    correction_deg: float = float("nan")
+    bound_m: float = float("nan")
+    bound_deg: float = float("nan")
+    degenerate_directions: int = 0
+    message: str = ""
+
+
 @dataclass
 class FrameResult:
     """Everything the pipeline computed for one frame, as observers see it.
@@ -172,7 +198,8 @@ class FrameResult:
     Arrays in it are read-only views: observers may read, never modify.
     ``kept`` is a bool mask over the frame's input points (``~kept`` = removed);
     ``pose`` is ``T_map_lidar``; ``timings_ms`` is per stage (read, detect,
-    remove, register, ...).
+    remove, register, ...). ``registration`` is what the backend's scan matching did
+    (None when the backend does not report it, e.g. ``odometry``).
     """
 
     frame: Frame
@@ -181,6 +208,7 @@ class FrameResult:
     kept: np.ndarray
     pose: np.ndarray
     timings_ms: dict[str, float]
+    registration: RegistrationReport | None = None
 
 
 @dataclass

@@ -1,0 +1,92 @@
+"""The consistency gate: a registration may not disagree with the odometry by more than
+the odometry can plausibly be wrong over that step.
+
+Scan matching is better than wheel odometry where the scene constrains it and
+arbitrarily worse where it does not (a corridor along its axis, a scan that is mostly
+people, a local map that slid). The odometry's own error over one step is small and
+grows with the step: a few per cent of the distance (scale), a few degrees per 10 m
+(heading drift). A registration whose motion ``T_prev_curr`` differs from the prior's
+by more than that bound is rejected: the frame keeps the prior-propagated pose, and
+the backend's state follows (its local map or target takes the scan at the accepted
+pose), so a wrong registration is neither reported nor built upon.
+
+The bounds, per step with the prior moving ``d`` metres and turning ``a`` degrees:
+
+* translation: ``gate_translation_m + gate_translation_fraction * d``;
+* rotation: ``gate_rotation_deg + gate_rotation_fraction * a + gate_rotation_deg_per_m * d``.
+
+Without a prior (no odometry) there is nothing to compare with and the gate is open.
+Options are declared once here (:data:`GATE_OPTIONS`) and shared by every
+scan-matching backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynfilter import Option
+from dynfilter.geometry import invert, rotation_angle_deg
+from dynfilter.types import RegistrationReport
+
+__all__ = ["GATE_OPTIONS", "ConsistencyGate", "predicted_report"]
+
+GATE_OPTIONS = (
+    Option("gate", bool, True,
+           "reject a registration whose motion disagrees with the odometry prior by more than the odometry's "
+           "plausible error over that step (bounds below): the frame keeps the prior's pose and the backend's "
+           "map takes the scan there; counted in summary.json (gate_rejections)"),
+    Option("gate_translation_m", float, 0.05,
+           "gate: plausible odometry translation error over one step: this (m) ...", min=0.0),
+    Option("gate_translation_fraction", float, 0.25, "... plus this fraction of the step's distance", min=0.0),
+    Option("gate_rotation_deg", float, 1.0,
+           "gate: plausible odometry rotation error over one step: this (deg) ...", min=0.0),
+    Option("gate_rotation_fraction", float, 0.25, "... plus this fraction of the step's rotation ...", min=0.0),
+    Option("gate_rotation_deg_per_m", float, 2.0, "... plus this many degrees per metre of the step", min=0.0),
+)
+
+#: The names of the gate's options (what a backend's factory passes to :class:`ConsistencyGate`).
+GATE_OPTION_NAMES = tuple(option.name for option in GATE_OPTIONS)
+
+
+def predicted_report() -> RegistrationReport:
+    """The report of a frame that had nothing to register (against): the prediction was kept."""
+    return RegistrationReport("predicted")
+
+
+class ConsistencyGate:
+    """Accepts or rejects one registration against the odometry prior (see the module)."""
+
+    def __init__(self, gate: bool = True, gate_translation_m: float = 0.05,
+                 gate_translation_fraction: float = 0.25, gate_rotation_deg: float = 1.0,
+                 gate_rotation_fraction: float = 0.25, gate_rotation_deg_per_m: float = 2.0):
+        self.enabled = bool(gate)
+        self.translation_m, self.translation_fraction = float(gate_translation_m), float(gate_translation_fraction)
+        self.rotation_deg, self.rotation_fraction = float(gate_rotation_deg), float(gate_rotation_fraction)
+        self.rotation_deg_per_m = float(gate_rotation_deg_per_m)
+        #: Frames the gate rejected so far (count).
+        self.rejections = 0
+
+    def bounds(self, prior: np.ndarray) -> tuple[float, float]:
+        """The plausible odometry error over the step ``prior``: (translation m, rotation deg)."""
+        distance = float(np.linalg.norm(prior[:3, 3]))
+        turn = rotation_angle_deg(prior)
+        return (self.translation_m + self.translation_fraction * distance,
+                self.rotation_deg + self.rotation_fraction * turn + self.rotation_deg_per_m * distance)
+
+    def judge(self, predicted: np.ndarray, registered: np.ndarray, prior: np.ndarray | None,
+              degenerate_directions: int = 0) -> tuple[np.ndarray, RegistrationReport]:
+        """The pose to keep for the frame and the report: ``registered``, or ``predicted`` when the
+        gate rejects it. ``predicted`` is the previous pose times ``prior`` (when there is one)."""
+        correction = invert(predicted) @ registered
+        shift, turn = float(np.linalg.norm(correction[:3, 3])), rotation_angle_deg(correction)
+        if prior is None:
+            return registered, RegistrationReport("registered", shift, turn,
+                                                  degenerate_directions=degenerate_directions)
+        bound_m, bound_deg = self.bounds(prior)
+        rejected = self.enabled and (shift > bound_m or turn > bound_deg)
+        report = RegistrationReport("gate-rejected" if rejected else "registered", shift, turn, bound_m, bound_deg,
+                                    degenerate_directions)
+        if rejected:
+            self.rejections += 1
+            return np.array(predicted, dtype=np.float64), report
+        return registered, report
