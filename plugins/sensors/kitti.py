@@ -34,6 +34,7 @@ import numpy as np
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError
 from dynfilter.geometry import transform_points
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
 from .kitti_formats import (
@@ -205,6 +206,7 @@ class KittiSensor:
         T_cam0_velo = self.calibrations[0].T_cam0_velo
         self.poses = self._read_pose_file(layout.poses, T_cam0_velo)
         self.odometry = self._read_pose_file(layout.odometry, T_cam0_velo)
+        self.platform = GROUND_ROBOT if self.odometry is not None else None  # wheel odometry: a ground robot
         # Tracking labels: one file for the sequence, track ids stable across frames.
         self.tracking_labels = None if layout.tracking_labels is None else read_tracking_labels(layout.tracking_labels)
 

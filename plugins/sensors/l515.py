@@ -31,6 +31,7 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import invert, make_transform, transform_points
 from dynfilter.projection import depth_to_points
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
 from .realsense_recording import import_pyrealsense2, is_realsense_recording
@@ -55,6 +56,8 @@ def _intrinsics(profile) -> CameraIntrinsics:
 
 class L515Sensor:
     """RGB-D frames from a RealSense camera (live) or a RealSense recording (``path``)."""
+
+    platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(self, *, path: Path | None = None, serial: str = "", depth_width: int = 640,
                  depth_height: int = 480, color_width: int = 1280, color_height: int = 720, fps: int = 30,

@@ -45,6 +45,7 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.config import validate_options
 from dynfilter.errors import ConfigError, InputError, UserError
 from dynfilter.geometry import as_transform, invert
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import CameraView, Frame
 
 from .rosbag import transform_from_xyz_rpy
@@ -217,6 +218,8 @@ class RigSensor:
     Built from sensor objects (``open_rig`` builds them from a config); frames are the
     LiDAR's, with each camera's nearest frame and the odometry at the scan's time.
     """
+
+    platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(self, *, lidar, cameras: list[RigCamera] = (), odometry: WheelOdometry | None = None,
                  lidar_time_offset: float = 0.0, pair_tolerance: float = 0.05):

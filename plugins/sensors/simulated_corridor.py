@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, make_transform, yaw_transform
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
 from .simulator.camera import RgbdCamera, optical_rotation
@@ -51,6 +52,8 @@ def camera_mounts(names) -> dict[str, np.ndarray]:
 
 class SimulatedCorridor:
     """The simulated corridor sensor. ``frames()`` yields lazily; ``static_map()`` is cached."""
+
+    platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(self, *, preset: str = "experiment-1", frames: int = 0, cameras: int = 1,
                  camera_time_offset_ms: float = 0.0, carts: int = 0, seed: int = 0,

@@ -28,6 +28,7 @@ import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import Frame
 
 __all__ = ["VLP16Sensor", "iter_pcap_payloads", "vlp16_packets_in_pcap", "open_vlp16_path", "PACKET_PERIOD_US"]
@@ -130,6 +131,8 @@ def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
 
 class VLP16Sensor:
     """VLP-16 scans from UDP (live) or from a pcap (``path``)."""
+
+    platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(self, *, path: Path | None = None, address: str = "0.0.0.0", port: int = 2368,
                  start_timeout: float = 10.0, idle_timeout: float = 2.0, max_scans: int = 0,

@@ -34,6 +34,7 @@ __all__ = [
     "validate_options",
     "load_detector_config",
     "build_provider",
+    "resolve_planar",
     "removal_stage_tables",
 ]
 
@@ -357,6 +358,23 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
     options = validate_options(entry.provider.options, raw, source=source, table="detector",
                                base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
     return StageConfig(entry, options, {})
+
+
+def resolve_planar(config: PipelineConfig, platform: str | None) -> bool | None:
+    """Resolve the backend's ``planar = "auto"`` (its default) from the sensor's platform, in place.
+
+    On when the sensor declares a ground robot (:data:`dynfilter.providers.GROUND_ROBOT`),
+    off otherwise. Returns the value the backend gets (None: it has no ``planar``), which
+    the resolved config and ``summary.json`` then record.
+    """
+    from .providers import GROUND_ROBOT
+
+    options = config.stages["backend"].options
+    if "planar" not in options:
+        return None
+    if options["planar"] == "auto":
+        options["planar"] = platform == GROUND_ROBOT
+    return bool(options["planar"])
 
 
 def build_provider(kind: str, name: str, *, registry: Registry | None = None, **options):

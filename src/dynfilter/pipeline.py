@@ -27,9 +27,9 @@ from typing import Iterator
 import numpy as np
 
 from . import __version__
-from .config import PipelineConfig, apply_overrides, load_config, validate_config
+from .backend_guard import GuardedBackend, checked_motion_prior, sensor_label
+from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .errors import UserError
-from .geometry import invert
 from .outputs import METRICS_FILE, SUMMARY_FILE, write_json
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
 
@@ -171,7 +171,9 @@ class Pipeline:
         self.sensor = config.stages["sensor"].build()
         self.detector = config.stages["detector"].build()
         self.removal = RemovalStage.from_config(config)
+        self.planar = resolve_planar(config, getattr(self.sensor, "platform", None))
         self.backend = config.stages["backend"].build()
+        self._guarded = GuardedBackend(self.backend)
         self.stats = RunStats()
         self._frame_map = _FrameMap(self.backend)
 
@@ -264,12 +266,9 @@ class Pipeline:
         timings["remove"] = (time.perf_counter() - start) * 1000.0
 
         start = time.perf_counter()
-        motion_prior = None
-        if previous is not None and previous.odometry is not None and frame.odometry is not None:
-            motion_prior = invert(previous.odometry) @ frame.odometry
+        motion_prior = checked_motion_prior(previous, frame, sensor_label(self.config.stages["sensor"]))
         point_times = None if frame.point_times is None else frame.point_times[kept]
-        pose = np.asarray(self.backend.register(frame.points[kept], point_times=point_times,
-                                                motion_prior=motion_prior), dtype=np.float64)
+        pose, registration = self._guarded.register(frame, frame.points[kept], point_times, motion_prior)
         timings["register"] = (time.perf_counter() - start) * 1000.0
 
         for stage, value in timings.items():
@@ -281,7 +280,8 @@ class Pipeline:
             self.stats.warnings_total += 1
             if len(self.stats.warnings) < MAX_REPORTED_WARNINGS:
                 self.stats.warnings.append({"frame": frame.index, "warning": warning})
-        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings)
+        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings,
+                           registration)
 
     def _prepared_frames(self) -> Iterator[_Prepared]:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
@@ -380,6 +380,7 @@ class Pipeline:
             "warnings": self.stats.warnings,
             "warnings_total": self.stats.warnings_total,
             "timings_ms": self.stats.timing_summary(),
+            "planar": self.planar, **self._guarded.summary(),
             "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
             "config": self.config.resolved(),
             "output_dir": str(self.output_dir),

@@ -33,7 +33,13 @@ __all__ = [
     "Detector",
     "RemovalStrategy",
     "Backend",
+    "GROUND_ROBOT",
 ]
+
+#: A sensor's ``platform`` when it is carried by a wheeled robot on one floor with the
+#: LiDAR mounted level: backends then constrain scan matching to x, y and yaw by default
+#: (their ``planar = "auto"``, see :func:`dynfilter.config.resolve_planar`).
+GROUND_ROBOT = "ground-robot"
 
 Kind = Literal["sensor", "detector", "removal", "backend"]
 KINDS: tuple[str, ...] = typing.get_args(Kind)
@@ -100,7 +106,9 @@ class Sensor(Protocol):
     """Yields frames in time order.
 
     Optional: ``__len__`` (frames, for the progress bar and resume), ``static_map()``
-    (ground-truth static map, N x 3, map frame) for evaluation, ``close()``.
+    (ground-truth static map, N x 3, map frame) for evaluation, ``close()``, and a
+    ``platform`` attribute: :data:`GROUND_ROBOT` for a wheeled robot on one floor
+    (backends default to ``planar`` then), None or absent when unknown.
     """
 
     def frames(self) -> Iterator[Frame]: ...
