@@ -1,4 +1,5 @@
-"""Sensor ``simulated-corridor``: the paper's corridor experiment (§5) with ground truth.
+"""Sensors ``simulated-corridor`` (the paper's corridor experiment, §5) and ``simulated-world``
+(seeded held-out worlds, :mod:`.simulator.procedural`), with ground truth.
 
 A VLP-16 and an L515-like RGB-D camera (or a rig of four cameras) on a robot that
 drives stop-and-go or continuously through an indoor corridor with people (and
@@ -26,10 +27,14 @@ from .simulator.lidar import Vlp16
 from .simulator.odometry import WheelOdometry
 from .simulator.people import Actor, Cart, Person, random_appearance, snapshot
 from .simulator.presets import LIDAR_HEIGHT, PRESETS, Preset
+from .simulator.procedural import ProceduralPreset, procedural_preset
 from .simulator.raycast import DynamicScene
 from .simulator.scene import StaticScene
 
-__all__ = ["SimulatedCorridor", "camera_mounts"]
+__all__ = ["SimulatedCorridor", "SimulatedWorld", "camera_mounts", "PROCEDURAL"]
+
+#: The preset name of the seeded procedural worlds (sensor ``simulated-world``; ``seed`` picks the world).
+PROCEDURAL = "procedural"
 
 #: Rig cameras: name -> (yaw of the optical axis in the LiDAR frame, mount offset in the LiDAR frame).
 _RIG = {"front": (0.0, (0.10, 0.0, -0.18)), "left": (np.pi / 2, (0.0, 0.10, -0.18)),
@@ -58,11 +63,11 @@ class SimulatedCorridor:
                  render_images: bool = True, scan_skew: bool = True, camera_fov_deg: float = 70.0,
                  rig_fov_deg: float = 100.0, image_width: int = 640, image_height: int = 480,
                  static_map_spacing: float = 0.03, people: bool = True):
-        if preset not in PRESETS:
+        if preset != PROCEDURAL and preset not in PRESETS:
             raise UserError(f"simulated-corridor: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
         if cameras not in (1, 4):
             raise UserError(f"simulated-corridor: cameras must be 1 (front) or 4 (rig), got {cameras}")
-        self.preset: Preset = PRESETS[preset]()
+        self.preset: Preset = procedural_preset(seed) if preset == PROCEDURAL else PRESETS[preset]()
         limit = self.preset.max_frames()
         count = int(frames) if frames else self.preset.default_frames
         if limit is not None and count > limit:
@@ -75,8 +80,12 @@ class SimulatedCorridor:
         self.scan_skew = bool(scan_skew)
         self.odometry_drift = float(odometry_drift)
         self.static_map_spacing = float(static_map_spacing)
-        self.scene = StaticScene(self.preset.layout())
-        self.lidar = Vlp16(noise_m=float(lidar_noise_m))
+        if isinstance(self.preset, ProceduralPreset):  # its own scene (glass rooms, hall pillars) and glass
+            self.scene = self.preset.scene()
+            self.lidar = self.preset.lidar(float(lidar_noise_m))
+        else:
+            self.scene = StaticScene(self.preset.layout())
+            self.lidar = Vlp16(noise_m=float(lidar_noise_m))
         self.lidar_height = LIDAR_HEIGHT
         names = ["front"] if cameras == 1 else ["front", "left", "back", "right"]
         fov = camera_fov_deg if cameras == 1 else rig_fov_deg
@@ -152,34 +161,49 @@ class SimulatedCorridor:
                      odometry=odometry, ground_truth=truth)
 
 
+class SimulatedWorld(SimulatedCorridor):
+    """A held-out procedural world (``seed`` picks the layout, people, robot and noise)."""
+
+    def __init__(self, **options):
+        super().__init__(preset=PROCEDURAL, **options)
+        self.world = self.preset.spec
+
+
+_PRESET_OPTION = Option("preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive",
+                        choices=tuple(PRESETS))
+# The options both simulated sensors share (simulated-world has no preset: its seed is the world).
+_SHARED_OPTIONS = (
+    Option("frames", int, 0, "number of frames (0 = the preset's or world's length)", min=0),
+    Option("cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg",
+           choices=(1, 4)),
+    Option("camera_time_offset_ms", float, 0.0,
+           "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"),
+    Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor",
+           min=0),
+    Option("seed", int, 0, "random seed (people's looks, noise, odometry drift; for simulated-world also "
+           "the world itself)", min=0),
+    Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
+    Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
+    Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
+    Option("render_images", bool, True, "render the camera views (false: LiDAR-only frames, no cameras; fast)"),
+    Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
+    Option("camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg",
+           min=10.0, max=170.0),
+    Option("rig_fov_deg", float, 100.0, "horizontal field of view of each rig camera (cameras = 4), deg",
+           min=90.0, max=170.0),
+    Option("image_width", int, 640, "camera image width, pixels", min=16),
+    Option("image_height", int, 480, "camera image height, pixels", min=16),
+    Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m",
+           min=0.005),
+    Option("people", bool, True, "false: leave the people out (an empty scene; carts still come)"),
+)
+
+
 @hookimpl
 def dynfilter_providers():
-    options = (
-        Option("preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive",
-               choices=tuple(PRESETS)),
-        Option("frames", int, 0, "number of frames (0 = the preset's length)", min=0),
-        Option("cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg",
-               choices=(1, 4)),
-        Option("camera_time_offset_ms", float, 0.0,
-               "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"),
-        Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor",
-               min=0),
-        Option("seed", int, 0, "random seed (people's looks, noise, odometry drift)", min=0),
-        Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
-        Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
-        Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
-        Option("render_images", bool, True, "render the camera views (false: LiDAR-only frames, no cameras; fast)"),
-        Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
-        Option("camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg",
-               min=10.0, max=170.0),
-        Option("rig_fov_deg", float, 100.0, "horizontal field of view of each rig camera (cameras = 4), deg",
-               min=90.0, max=170.0),
-        Option("image_width", int, 640, "camera image width, pixels", min=16),
-        Option("image_height", int, 480, "camera image height, pixels", min=16),
-        Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m",
-               min=0.005),
-        Option("people", bool, True, "false: leave the preset's people out (an empty corridor; carts still come)"),
-    )
     return [Provider("sensor", "simulated-corridor", SimulatedCorridor,
                      "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",
-                     options)]
+                     (_PRESET_OPTION,) + _SHARED_OPTIONS),
+            Provider("sensor", "simulated-world", SimulatedWorld,
+                     "seeded held-out indoor world (corridors, junctions, hall, glass): VLP-16 + RGB-D, "
+                     "people, odometry, ground truth", _SHARED_OPTIONS)]
