@@ -276,3 +276,21 @@ def simulator(preset: str, frames: int, **options):
         return None
 
 
+
+
+def kiss_icp_own_poses(scans, point_times=None, max_range: float = 100.0) -> list[np.ndarray]:
+    """KISS-ICP's own API on the scans: ``kiss_icp.kiss_icp.KissICP`` with ``KISSConfig`` defaults
+    (voxel size max_range / 100, as its own pipeline sets it), constant-velocity prediction."""
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    config = KISSConfig()
+    config.data.max_range = max_range
+    config.mapping.voxel_size = max_range / 100.0
+    odometry = KissICP(config)
+    poses = []
+    for k, scan in enumerate(scans):
+        times = np.empty(0) if point_times is None else np.ascontiguousarray(point_times[k], dtype=np.float64)
+        odometry.register_frame(np.ascontiguousarray(scan, dtype=np.float64), times)
+        poses.append(odometry.last_pose.copy())
+    return poses

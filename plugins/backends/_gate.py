@@ -15,6 +15,12 @@ The bounds, per step with the prior moving ``d`` metres and turning ``a`` degree
 * translation: ``gate_translation_m + gate_translation_fraction * d``;
 * rotation: ``gate_rotation_deg + gate_rotation_fraction * a + gate_rotation_deg_per_m * d``.
 
+After a rejection the frame's pose is the odometry's, so the next registration is
+compared with odometry chained over two steps: the bounds of consecutive rejected
+steps add up (the odometry's error over the steps since the last accepted
+registration). A registration that was right all along, and was rejected for a
+moment of doubt, is so taken back within a few frames instead of being locked out.
+
 Without a prior (no odometry) there is nothing to compare with and the gate is open.
 Options are declared once here (:data:`GATE_OPTIONS`) and shared by every
 scan-matching backend.
@@ -65,6 +71,8 @@ class ConsistencyGate:
         self.rotation_deg_per_m = float(gate_rotation_deg_per_m)
         #: Frames the gate rejected so far (count).
         self.rejections = 0
+        #: The summed bounds of the rejected steps since the last accepted registration.
+        self._carried = (0.0, 0.0)
 
     def bounds(self, prior: np.ndarray) -> tuple[float, float]:
         """The plausible odometry error over the step ``prior``: (translation m, rotation deg)."""
@@ -82,11 +90,14 @@ class ConsistencyGate:
         if prior is None:
             return registered, RegistrationReport("registered", shift, turn,
                                                   degenerate_directions=degenerate_directions)
-        bound_m, bound_deg = self.bounds(prior)
+        step_m, step_deg = self.bounds(prior)
+        bound_m, bound_deg = step_m + self._carried[0], step_deg + self._carried[1]
         rejected = self.enabled and (shift > bound_m or turn > bound_deg)
         report = RegistrationReport("gate-rejected" if rejected else "registered", shift, turn, bound_m, bound_deg,
                                     degenerate_directions)
         if rejected:
             self.rejections += 1
+            self._carried = (bound_m, bound_deg)
             return np.array(predicted, dtype=np.float64), report
+        self._carried = (0.0, 0.0)
         return registered, report
