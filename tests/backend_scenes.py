@@ -294,3 +294,17 @@ def kiss_icp_own_poses(scans, point_times=None, max_range: float = 100.0) -> lis
         odometry.register_frame(np.ascontiguousarray(scan, dtype=np.float64), times)
         poses.append(odometry.last_pose.copy())
     return poses
+
+
+@lru_cache(maxsize=2)
+def held_out_world_frames(seed: int, frames: int) -> list[SimFrame] | None:
+    """LiDAR frames of the procedural world ``seed`` (sensor ``simulated-world``); None if unavailable.
+    Tests use tuning seeds (0-11) only: the report seeds (12-23) are not looked at while tuning."""
+    try:
+        from dynfilter.config import build_provider
+
+        sensor = build_provider("sensor", "simulated-world", seed=seed, frames=frames, render_images=False)
+    except Exception:  # the generator is not installed
+        return None
+    return [SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
+            for f in sensor.frames()]

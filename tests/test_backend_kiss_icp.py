@@ -109,3 +109,19 @@ def test_height_band_stops_the_floor_and_ceiling_rings_pulling_towards_zero_moti
     assert banded < 0.25 and banded < 0.6 * plain
     # The band is for registration only: the map still has the floor (LiDAR 0.95 m above it).
     assert (banded_backend.map_points()[:, 2] < -0.85).sum() > 1000
+
+
+@pytest.mark.parametrize("use_prior", [False, True])
+def test_never_worse_than_kiss_icps_own_api_on_a_held_out_world(use_prior):
+    """Our wrapper against ``kiss_icp.kiss_icp.KissICP`` with ``KISSConfig`` defaults on the same scans
+    (issue 14: 3.7 m against 2.0 m on a straight corridor). Tuning world 1, an L-shaped corridor."""
+    from backend_scenes import held_out_world_frames, kiss_icp_own_poses
+
+    frames = held_out_world_frames(1, 120)
+    if frames is None:
+        pytest.skip("simulated-world is not available")
+    truth = [frame.pose for frame in frames]
+    theirs = ate_rmse(kiss_icp_own_poses([f.points for f in frames], [f.point_times for f in frames]), truth)
+    backend = make_backend("kiss-icp", use_prior=use_prior, planar=True)
+    ours = ate_rmse(run_backend_on_sim(backend, frames), truth)
+    assert ours <= theirs * 1.05 + 0.01, (ours, theirs)

@@ -41,10 +41,10 @@ GATE_OPTIONS = (
            "reject a registration whose motion disagrees with the odometry prior by more than the odometry's "
            "plausible error over that step (bounds below): the frame keeps the prior's pose and the backend's "
            "map takes the scan there; counted in summary.json (gate_rejections)"),
-    Option("gate_translation_m", float, 0.05,
+    Option("gate_translation_m", float, 0.25,
            "gate: plausible odometry translation error over one step: this (m) ...", min=0.0),
     Option("gate_translation_fraction", float, 0.25, "... plus this fraction of the step's distance", min=0.0),
-    Option("gate_rotation_deg", float, 1.0,
+    Option("gate_rotation_deg", float, 2.5,
            "gate: plausible odometry rotation error over one step: this (deg) ...", min=0.0),
     Option("gate_rotation_fraction", float, 0.25, "... plus this fraction of the step's rotation ...", min=0.0),
     Option("gate_rotation_deg_per_m", float, 2.0, "... plus this many degrees per metre of the step", min=0.0),
@@ -62,8 +62,8 @@ def predicted_report() -> RegistrationReport:
 class ConsistencyGate:
     """Accepts or rejects one registration against the odometry prior (see the module)."""
 
-    def __init__(self, gate: bool = True, gate_translation_m: float = 0.05,
-                 gate_translation_fraction: float = 0.25, gate_rotation_deg: float = 1.0,
+    def __init__(self, gate: bool = True, gate_translation_m: float = 0.25,
+                 gate_translation_fraction: float = 0.25, gate_rotation_deg: float = 2.5,
                  gate_rotation_fraction: float = 0.25, gate_rotation_deg_per_m: float = 2.0):
         self.enabled = bool(gate)
         self.translation_m, self.translation_fraction = float(gate_translation_m), float(gate_translation_fraction)
