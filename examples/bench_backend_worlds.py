@@ -97,7 +97,8 @@ def run(config: str, world: dict, perfect: bool) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(12)))
-    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--frames", type=int, default=300, help="frames simulated (and cached) per world")
+    parser.add_argument("--first", type=int, default=0, help="register only the first N of them (0: all)")
     parser.add_argument("--configs", nargs="+", required=True)
     parser.add_argument("--perfect", action="store_true", help="remove every person point (perfect removal)")
     parser.add_argument("--cache", type=Path, default=CACHE)
@@ -106,6 +107,8 @@ def main() -> None:
     table: dict[str, dict] = {config: {} for config in args.configs}
     for seed in args.seeds:
         world = world_frames(seed, args.frames, args.cache)
+        if args.first:
+            world = {key: value[: args.first] if isinstance(value, list) else value for key, value in world.items()}
         for config in args.configs:
             result = run(config, world, args.perfect)
             table[config][seed] = result
@@ -129,7 +132,8 @@ def main() -> None:
               f"worse than odometry on {summary[config]['seeds_worse_than_odometry']}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"seeds": args.seeds, "frames": args.frames, "perfect_removal": args.perfect,
+        args.out.write_text(json.dumps({"seeds": args.seeds, "frames": args.first or args.frames,
+                                        "perfect_removal": args.perfect,
                                         "summary": summary, "per_seed": table}, indent=1) + "\n")
 
 

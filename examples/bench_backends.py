@@ -49,8 +49,9 @@ centimetres from seed to seed, so the summary gives the mean over seeds and in h
 many seeds each mode beat ``none``. ``--seeds-long`` sets the seeds of ``long`` and
 ``l-corridor`` apart (they take far longer).
 
-Prints a table, writes JSON (``--out``, default ``bench_results/backends.json``) and
-a PNG of the trajectories (seed 0) seen from above next to it. ``--quick`` runs 150
+Prints a table, writes compact JSON (``--out``, default ``bench_results/backends.json``:
+figures per run and summaries, no trajectories) and a PNG of the trajectories (seed 0)
+seen from above next to it. ``--quick`` runs 150
 frames of the long sequences instead of 600 / 500, ``--frames N`` any number (1,300
 frames of ``long`` drive out and back, which is where ``open3d +loops`` has loops to
 close).
@@ -137,6 +138,7 @@ class Tracker:
         self.times_ms: list[float] = []
         self.cpu_ms: list[float] = []
         self.people_keys: list[np.ndarray] = []
+        self.gate_rejections = 0
 
     def step(self, points, point_times, prior, people_points) -> None:
         start, cpu_start = time.perf_counter(), time.process_time()
@@ -144,6 +146,8 @@ class Tracker:
         self.cpu_ms.append((time.process_time() - cpu_start) * 1000.0)
         self.times_ms.append((time.perf_counter() - start) * 1000.0)
         self.poses.append(pose)
+        report = getattr(self.backend, "last_registration", None)
+        self.gate_rejections += int(report is not None and report.status == "gate-rejected")
         if len(people_points):
             self.people_keys.append(np.unique(voxel_keys(transform_points(pose, people_points), MAP_VOXEL)))
 
@@ -158,6 +162,7 @@ class Tracker:
             "people_points_in_map": people_in_map,
             # Pose-graph backends (open3d with loop_closure) list the loops they accepted.
             "loops_closed": len(getattr(self.backend, "loops", ())),
+            "gate_rejections": self.gate_rejections,
             "ms_per_frame_median": float(np.median(self.times_ms)),
             "ms_per_frame_mean": float(np.mean(self.times_ms)),
             "cpu_ms_per_frame_median": float(np.median(self.cpu_ms)),
@@ -294,6 +299,16 @@ def plot(results: dict, path: Path) -> None:
     plt.close(figure)
 
 
+def compact(results: dict) -> dict:
+    """The results without the per-run trajectories (they are in the PNG): a summary, not a dump."""
+    for preset in results["presets"].values():
+        for data in preset["seed_runs"]:
+            data.pop("truth_xy", None)
+            for run in data["runs"]:
+                run.pop("xy", None)
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="150 frames of the long sequences")
@@ -343,8 +358,8 @@ def main() -> None:
                                           "pipeline_checks": checks, "seed_runs": seed_runs}
     print_table(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
     plot(results, args.out.with_suffix(".png"))
+    args.out.write_text(json.dumps(compact(results), indent=1))
     print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
 
 

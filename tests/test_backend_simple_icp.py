@@ -94,3 +94,28 @@ def test_simulated_corridor_trajectory():
     scan_to_scan = run_backend_on_sim(make_backend("simple-icp", metric="point-to-point",
                                                    target_update_distance=0.0, target_update_angle_deg=0.0), frames)
     assert keyframed < 0.2 and keyframed < 0.5 * ate_rmse(scan_to_scan, truth)
+
+
+def test_degenerate_directions_keep_the_prediction():
+    """A corridor seen through its walls, floor and ceiling: the few points with a normal along the
+    axis (x) are all that constrain it. Their pull moves an unconstrained update along x; the
+    degeneracy-aware update (Zhang et al. 2016) leaves x at the prediction and still solves y and z."""
+    from dynfilter_backends.simple_icp import constrained_basis, point_to_plane_step
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    normals = np.zeros((n, 3))
+    normals[: n // 2, 1] = np.where(rng.random(n // 2) < 0.5, 1.0, -1.0)   # walls
+    normals[n // 2:, 2] = np.where(rng.random(n - n // 2) < 0.5, 1.0, -1.0)  # floor, ceiling
+    normals[:8] = [1.0, 0.0, 0.0]  # a door jamb's few points, 8 of 4000: a ratio of 0.004
+    target = rng.uniform([-10, -1.2, -0.6], [10, 1.2, 2.0], (n, 3))
+    offset = np.array([0.0, 0.03, -0.02])  # the scan is off by 3 cm in y and 2 cm in z ...
+    moved = target + offset
+    moved[:8, 0] += 0.5  # ... and the jamb's points are mismatched by 0.5 m along x
+    free, cut = point_to_plane_step(moved, target, normals, 0.0)
+    constrained, degenerate = point_to_plane_step(moved, target, normals, 0.02)
+    assert cut == 0 and degenerate == 1
+    assert abs(free[0, 3]) > 0.3                     # the unconstrained update slides along the axis
+    assert abs(constrained[0, 3]) < 1e-9             # the constrained one keeps the prediction there
+    assert np.allclose(constrained[1:3, 3], -offset[1:], atol=2e-3)  # and corrects y and z
+    assert constrained_basis(np.diag([1.0, 1.0, 1.0, 5.0, 2000.0, 2000.0]), 0.02).shape == (6, 5)

@@ -119,16 +119,20 @@ def constrained_basis(hessian: np.ndarray, ratio: float) -> np.ndarray:
     """An orthonormal basis (6 x k) of the update directions the scene constrains.
 
     Degeneracy detection after Zhang, Kaess and Singh ("On degeneracy of
-    optimization-based state estimation problems", 2016), per block as in X-ICP:
-    the eigenvectors of the rotation block and of the translation block of ``J^T J``
-    whose eigenvalue is below ``ratio`` times the block's largest are degenerate (a
-    corridor's axis, seen only through floor, ceiling and walls). The update is
-    solved in the other directions only, so along the degenerate ones the pose stays
-    the prediction's (the odometry prior), where ICP would slide freely.
-    ``ratio = 0`` keeps all six.
+    optimization-based state estimation problems", 2016), on the translation block
+    of ``J^T J`` as in X-ICP's split of rotation and translation: its eigenvectors
+    whose eigenvalue is below ``ratio`` times the largest are degenerate (a
+    corridor's axis, seen only through floor, ceiling and walls: the eigenvalue is the
+    sum of the squared normal components along it). The update is solved in the
+    other directions only, so along the degenerate ones the pose stays the
+    prediction's (the odometry prior), where ICP would slide freely. Rotations are
+    not cut: their eigenvalues scale with the squared ranges of the points, and in a
+    corridor the walls, floor and ceiling constrain all three (measured on tuning
+    world 0: the translation block's smallest/largest ratio is 0.09-0.14, the
+    rotation block's 0.014-0.017 while well constrained). ``ratio = 0`` keeps all six.
     """
-    columns = []
-    for block in (slice(0, 3), slice(3, 6)):
+    columns = [np.eye(6)[:, i] for i in range(3)]
+    for block in (slice(3, 6),):
         values, vectors = np.linalg.eigh(hessian[block, block])
         keep = values > max(ratio * values.max(), 1e-12)
         for vector in vectors[:, keep].T:
@@ -205,7 +209,7 @@ class SimpleICP:
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
                  metric: str = "point-to-plane", registration_z_range: list[float] = (),
                  planar: bool | str = PLANAR_AUTO, target_update_distance: float = 0.5,
-                 target_update_angle_deg: float = 10.0, degeneracy_ratio: float = 0.0,
+                 target_update_angle_deg: float = 10.0, degeneracy_ratio: float = 0.02,
                  map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         self.voxel_size = voxel_size
         self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
@@ -300,9 +304,9 @@ def dynfilter_providers():
                 "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
                 "update; pulled towards zero motion by the LiDAR rings along a corridor)",
                 choices=("point-to-point", "point-to-plane")),
-         Option("degeneracy_ratio", float, 0.0,
-                "point to plane: directions whose Hessian eigenvalue is below this fraction of the largest (per "
-                "rotation / translation block) are degenerate and stay at the prediction (0: off)", min=0.0, max=1.0),
+         Option("degeneracy_ratio", float, 0.02,
+                "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
+                "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)", min=0.0, max=1.0),
          HEIGHT_BAND_OPTION, PLANAR_OPTION)
         + target_update_options() + GATE_OPTIONS + MAP_OPTIONS,
     )]
