@@ -51,8 +51,10 @@ def world_frames(seed: int, frames: int, cache: Path) -> dict[str, list]:
             arrays["truth"].append(frame.ground_truth.pose)
             arrays["person"].append(frame.ground_truth.point_instance_ids != 0)
         ragged = {key: np.array(arrays[key], dtype=object) for key in ("points", "times", "person")}
-        np.savez_compressed(path, **ragged, odometry=np.array(arrays["odometry"], dtype=np.float64),
+        partial = path.with_suffix(".partial.npz")  # renamed when complete: another run may read the cache
+        np.savez_compressed(partial, **ragged, odometry=np.array(arrays["odometry"], dtype=np.float64),
                             truth=np.array(arrays["truth"], dtype=np.float64), world=json.dumps(sensor.world.__dict__))
+        partial.rename(path)
     data = np.load(path, allow_pickle=True)
     frames = {key: [np.asarray(item) for item in data[key]] for key in ("points", "times", "person")}
     frames["points"] = [np.asarray(p, dtype=np.float32) for p in frames["points"]]
