@@ -23,6 +23,11 @@ frames of ``long`` with every scan, VGICP's ATE was 0.046 m and rose to 0.072 m
 with the people removed; keyframed, 0.038 m and 0.034 m. ``planar = true`` keeps
 only the x, y and yaw of the registration's correction (:func:`~._common.planar_pose`).
 
+Correspondences are cut at ``max_correspondence_distance = 0.5`` m (was 1.0): on the
+held-out tuning worlds 0-2 (200 frames each) the ATE was 0.095 / 0.0066 / 0.017 m with
+0.5 against 0.036 / 0.0105 / 0.351 m with 1.0; with 1.0 the wide T junction of world 2
+slid to more than twice the odometry's error (0.155 m).
+
 With ``point_times``, scans are first deskewed to the scan's timestamp
 (:func:`~._common.deskew`, the motion being the prior or the last estimate).
 The initial guess is the previous pose times the odometry prior, or times the last
@@ -53,7 +58,7 @@ class SmallGICPBackend:
     """Scan-to-local-map (V)GICP odometry with the odometry prior as initial guess."""
 
     def __init__(self, *, method: str = "gicp", downsampling_resolution: float = 0.1,
-                 voxel_resolution: float = 0.5, max_correspondence_distance: float = 1.0,
+                 voxel_resolution: float = 0.5, max_correspondence_distance: float = 0.5,
                  num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
                  min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
                  num_threads: int = 1, min_inliers: int = 50, deskew: bool = True, deskew_max_speed: float = 3.0,
@@ -158,7 +163,9 @@ def dynfilter_providers():
                 "Gaussian voxel map (faster, less accurate)", choices=("gicp", "vgicp")),
          Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
          Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
-         Option("max_correspondence_distance", float, 1.0, "pairs farther apart are ignored, m", min=0.0),
+         Option("max_correspondence_distance", float, 0.5,
+                "pairs farther apart are ignored, m (1.0 let tuning world 2, a 5.5 m wide T junction, slide to "
+                "0.35 m ATE against the odometry's 0.15; 0.5: 0.017)", min=0.0),
          Option("num_neighbors", int, 10, "neighbours for the covariance of each point", min=3),
          Option("max_iterations", int, 20, "optimisation iteration limit", min=1),
          Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
