@@ -102,8 +102,8 @@ def test_height_band_stops_the_floor_and_ceiling_rings_pulling_towards_zero_moti
     if frames is None:
         pytest.skip("simulated-corridor sensor not available")
     truth = [f.pose for f in frames]
-    plain = ate_rmse(run_backend_on_sim(make_backend("kiss-icp"), frames), truth)
-    banded_backend = make_backend("kiss-icp", registration_z_range=[-0.8, 1.5])
+    plain = ate_rmse(run_backend_on_sim(make_backend("kiss-icp", registration_z_range=[]), frames), truth)
+    banded_backend = make_backend("kiss-icp")  # the default band, [-0.5, 1.3]
     banded = ate_rmse(run_backend_on_sim(banded_backend, frames), truth)
     # Measured 0.096 m without the band (the rings hold the scan back), 0.037 m with it.
     assert banded < 0.25 and banded < 0.6 * plain

@@ -35,7 +35,13 @@ Height band
     and ceiling look the same wherever the robot is: in a plain corridor they pull
     the registration towards zero motion. ``registration_z_range = [low, high]``
     keeps only the points in that LiDAR-frame height band for registration and the
-    local map; our map still gets every point.
+    local map; our map still gets every point. By default ``[-0.5, 1.3]``: on held-out
+    tuning world 2 (a 5.5 m wide T junction, the robot starting from standstill) the
+    keyframed local map never took a second scan, the estimate stayed at the start
+    while the robot drove off (ATE 7.94 m against the odometry's 0.155 m over 200
+    frames; every-scan map 2.99 m at 120 frames); with the band 0.050 m. Worlds 0 and
+    1: 0.094 -> 0.034 and 0.057 -> 0.043 m. Set ``[]`` for every point (a LiDAR
+    mounted less than 0.5 m above the floor needs a lower bound nearer 0).
 
 Keyframed local map
     KISS-ICP adds every scan to its local map, up to ``max_points_per_voxel`` points
@@ -63,6 +69,8 @@ Map
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -78,6 +86,11 @@ from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 __all__ = ["KissICPBackend", "interpolate_motion"]
 
 NAME = "kiss-icp"
+
+#: KISS-ICP registers the points from 0.5 m below to 1.3 m above the LiDAR by default:
+#: the floor's and ceiling's rings, which look the same wherever a robot is in a corridor,
+#: pulled it to zero motion (module docstring, "Height band").
+KISS_HEIGHT_BAND_OPTION = dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3])
 
 
 def interpolate_motion(delta: np.ndarray, fraction: float) -> np.ndarray:
@@ -101,7 +114,7 @@ class KissICPBackend:
                  fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
                  max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
                  num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
-                 registration_z_range: list[float] = (), planar: bool | str = PLANAR_AUTO,
+                 registration_z_range: list[float] = (-0.5, 1.3), planar: bool | str = PLANAR_AUTO,
                  target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
                  map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
         try:
@@ -216,6 +229,6 @@ def dynfilter_providers():
          Option("map_source", str, "accumulated",
                 "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
                 choices=("accumulated", "local")),
-         HEIGHT_BAND_OPTION, PLANAR_OPTION)
+         KISS_HEIGHT_BAND_OPTION, PLANAR_OPTION)
         + target_update_options() + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
     )]
