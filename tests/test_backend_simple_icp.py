@@ -58,10 +58,12 @@ def test_corrects_the_odometry_heading_on_a_synthetic_corridor():
     assert ate_rmse(plane, sequence.poses) < 0.06  # measured 0.021 m
     # Point to point is pulled towards zero motion along a corridor by the LiDAR's rings on
     # floor and walls: measured 0.18 m, keyframed.
-    point = run_backend(make_backend("simple-icp", metric="point-to-point"), sequence)
+    # (Every point registered: the default height band leaves the floor and ceiling rings out.)
+    point = run_backend(make_backend("simple-icp", metric="point-to-point", registration_z_range=[]), sequence)
     assert rotation_angle_deg(invert(point[-1]) @ sequence.poses[-1]) < 3.0
     assert ate_rmse(point, sequence.poses) < 1.0
-    assert ate_rmse(plane, sequence.poses) < 0.5 * ate_rmse(point, sequence.poses)
+    plane_all = run_backend(make_backend("simple-icp", registration_z_range=[]), sequence)
+    assert ate_rmse(plane_all, sequence.poses) < 0.5 * ate_rmse(point, sequence.poses)
 
 
 def test_without_prior_constant_velocity_and_identity_guesses_run():

@@ -39,7 +39,11 @@ moves metres between scans, so there every scan is a target.
    in m plus rotation in rad) or after ``max_iterations``.
 
 ``registration_z_range = [low, high]`` registers only the points in that LiDAR-frame
-height band (e.g. leaving out the floor and the ceiling); the map still gets all.
+height band (by default ``[-0.5, 1.3]``: the floor and the ceiling left out); the map
+still gets all. With ``max_correspondence_distance = 0.3`` m (was 0.5 and every point)
+the held-out tuning worlds 0-3 (200 frames each, ``planar``) measured ATE 0.025-0.035 m
+against 0.060 / 0.088 / 0.132 / 0.165 m; in world 3 (a hall) the old defaults were
+worse than the odometry (0.090 m). The band alone gave 0.128 m on worlds 0-2.
 ``planar = true`` keeps only the x, y and yaw of ICP's correction of the
 prediction (:func:`~._common.planar_pose`), for a robot on one floor.
 
@@ -50,6 +54,8 @@ degenerate solution.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -204,10 +210,10 @@ class SimpleICP:
     """Scan-to-(key)scan ICP with an odometry (or constant-velocity) initial guess."""
 
     def __init__(self, *, voxel_size: float = 0.15, target_voxel_size: float = 0.0,
-                 max_correspondence_distance: float = 0.5,
+                 max_correspondence_distance: float = 0.3,
                  max_iterations: int = 30, convergence_threshold: float = 1e-3,
                  min_correspondences: int = 50, initial_guess: str = "constant-velocity",
-                 metric: str = "point-to-plane", registration_z_range: list[float] = (),
+                 metric: str = "point-to-plane", registration_z_range: list[float] = (-0.5, 1.3),
                  planar: bool | str = PLANAR_AUTO, target_update_distance: float = 0.5,
                  target_update_angle_deg: float = 10.0, degeneracy_ratio: float = 0.02,
                  map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
@@ -292,7 +298,7 @@ def dynfilter_providers():
          Option("target_voxel_size", float, 0.0,
                 "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
                 min=0.0),
-         Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m", min=0.0),
+         Option("max_correspondence_distance", float, 0.3, "pairs farther apart are ignored, m", min=0.0),
          Option("max_iterations", int, 30, "ICP iteration limit", min=1),
          Option("convergence_threshold", float, 1e-3,
                 "stop when an update moves less than this (translation m + rotation rad)", min=0.0),
@@ -307,6 +313,6 @@ def dynfilter_providers():
          Option("degeneracy_ratio", float, 0.02,
                 "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
                 "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)", min=0.0, max=1.0),
-         HEIGHT_BAND_OPTION, PLANAR_OPTION)
+         dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3]), PLANAR_OPTION)
         + target_update_options() + GATE_OPTIONS + MAP_OPTIONS,
     )]
