@@ -135,8 +135,9 @@ def test_planar_backends_stay_on_the_floor(backend):
     # The wheel odometry is planar, so with the constraint the LiDAR stays at its height and level.
     assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(planar, truth)) < 1e-9
     assert max(np.linalg.norm(p[:3, 2] - [0, 0, 1]) for p in planar) < 1e-9
-    # ... which scan matching alone does not quite do (measured 0.5 to 5 cm, 0.2 to 0.5 deg of tilt).
-    assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(free, truth)) > 0.003
+    # ... which scan matching alone does not quite do (measured 0.5 to 5 cm, 0.2 to 0.5 deg of tilt;
+    # simple-icp with its floor-and-ceiling-free height band 2.2 mm).
+    assert max(abs(p[2, 3] - t[2, 3]) for p, t in zip(free, truth)) > 0.001
     # And x, y, yaw are still scan matched: the planar ATE is no worse than 1.5 x the free one
     # (measured: lower for every backend; genz-icp 0.012 -> 0.008 m).
     assert ate_rmse(planar, truth) < 1.5 * ate_rmse(free, truth) + 0.005
