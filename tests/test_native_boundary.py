@@ -178,7 +178,7 @@ try:
     summary = run_pipeline({"sensor": {"name": "kitti", "path": sys.argv[1], "images": False},
                             "backend": {"name": sys.argv[2]}, "rerun": {"enabled": False}},
                            output_dir=sys.argv[3])
-    print("ran", summary["frames"], summary["planar"])
+    print("ran", summary["frames"], summary["planar"], summary["gate_rejections"], summary["backend_fallbacks"])
 except InputError as error:
     print("InputError:", error)
 """
@@ -193,8 +193,9 @@ def _run_pipeline(folder: Path, backend: str, out: Path) -> str:
 
 def test_pipeline_runs_a_10_digit_kitti_folder_with_the_default_backend(tmp_path):
     folder = write_kitti_folder(tmp_path / "corridor", 10)
-    # KITTI-style folder with odometry.txt: a ground robot, so planar resolves to true.
-    assert _run_pipeline(folder, "kiss-icp", tmp_path / "run") == f"ran {FRAMES} True"
+    # KITTI-style folder with odometry.txt: a ground robot, so planar resolves to true; summary.json
+    # counts the gate's rejections and the backend's fallbacks (none here).
+    assert _run_pipeline(folder, "kiss-icp", tmp_path / "run") == f"ran {FRAMES} True 0 0"
 
 
 def test_non_rigid_odometry_is_an_input_error_naming_frame_and_file(tmp_path):

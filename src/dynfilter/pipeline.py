@@ -268,7 +268,7 @@ class Pipeline:
         start = time.perf_counter()
         motion_prior = checked_motion_prior(previous, frame, sensor_label(self.config.stages["sensor"]))
         point_times = None if frame.point_times is None else frame.point_times[kept]
-        pose, registration = self._guarded.register(frame, frame.points[kept], point_times, motion_prior)
+        pose, report = self._guarded.register(frame, frame.points[kept], point_times, motion_prior)
         timings["register"] = (time.perf_counter() - start) * 1000.0
 
         for stage, value in timings.items():
@@ -280,8 +280,7 @@ class Pipeline:
             self.stats.warnings_total += 1
             if len(self.stats.warnings) < MAX_REPORTED_WARNINGS:
                 self.stats.warnings.append({"frame": frame.index, "warning": warning})
-        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings,
-                           registration)
+        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings, report)
 
     def _prepared_frames(self) -> Iterator[_Prepared]:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
