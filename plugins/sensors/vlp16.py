@@ -35,6 +35,7 @@ import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError
+from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import Frame
 
 from .velodyne_checks import PacketCheck
@@ -155,6 +156,8 @@ def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
 
 class VLP16Sensor:
     """VLP-16 scans from UDP (live) or from a pcap (``path``)."""
+
+    platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(self, *, path: Path | None = None, address: str = "0.0.0.0", port: int = 2368,
                  start_timeout: float = 10.0, idle_timeout: float = 2.0, max_scans: int = 0,

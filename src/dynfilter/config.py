@@ -35,6 +35,7 @@ __all__ = [
     "validate_options",
     "load_detector_config",
     "build_provider",
+    "resolve_planar",
     "removal_stage_tables",
 ]
 
@@ -476,6 +477,23 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
     if "model" in raw and path is not None:
         options["model"] = _file_or_name(options["model"], Path(path).absolute().parent)
     return StageConfig(entry, options, {})
+
+
+def resolve_planar(config: PipelineConfig, platform: str | None) -> bool | None:
+    """Resolve the backend's ``planar = "auto"`` (its default) from the sensor's platform, in place.
+
+    On when the sensor declares a ground robot (:data:`dynfilter.providers.GROUND_ROBOT`),
+    off otherwise. Returns the value the backend gets (None: it has no ``planar``), which
+    the resolved config and ``summary.json`` then record.
+    """
+    from .providers import GROUND_ROBOT
+
+    options = config.stages["backend"].options
+    if "planar" not in options:
+        return None
+    if options["planar"] == "auto":
+        options["planar"] = platform == GROUND_ROBOT
+    return bool(options["planar"])
 
 
 def build_provider(kind: str, name: str, *, registry: Registry | None = None, **options):

@@ -28,12 +28,11 @@ from typing import Iterator
 import numpy as np
 
 from . import __version__
-from .config import PipelineConfig, apply_overrides, load_config, validate_config
+from .backend_guard import GuardedBackend, checked_motion_prior, sensor_label
+from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .errors import InputError, PluginError, RunTerminated, UserError
-from .geometry import invert
-from .outputs import METRICS_FILE, SUMMARY_FILE, open_no_follow, write_json
 from .frame_map import FrameMap
-from .plugin_checks import checked_pose
+from .outputs import METRICS_FILE, SUMMARY_FILE, open_no_follow, write_json
 from .removal_stage import RemovalStage
 from .run_folder import RunFolder
 from .thread_plan import limit_blas_threads, thread_plan
@@ -121,7 +120,9 @@ class Pipeline:
                                                               "intra_op_threads": self.threads.detector_threads})
         self.detector = detector_stage.build()
         self.removal = RemovalStage.from_config(config)
+        self.planar = resolve_planar(config, getattr(self.sensor, "platform", None))
         self.backend = config.stages["backend"].build()
+        self._guarded = GuardedBackend(self.backend, config.stages["backend"].entry)
         self.stats = RunStats()
         self._frame_map = FrameMap(self.backend, config.stages["backend"].entry)
         self._folder = RunFolder(self.output_dir)
@@ -160,10 +161,9 @@ class Pipeline:
                 if problem is not None:
                     self._skip(frame.index, problem)
                     continue
-                result = self._process(prepared, previous)
                 try:
-                    checked_pose(result.pose, self.config.stages["backend"].entry, frame.index)
-                except PluginError as error:
+                    result = self._process(prepared, previous)
+                except PluginError as error:  # a backend's garbage pose: its map is not fetched again
                     self._frame_map.poison(str(error))
                     raise
                 previous = frame
@@ -235,12 +235,9 @@ class Pipeline:
         timings["remove"] = (time.perf_counter() - start) * 1000.0
 
         start = time.perf_counter()
-        motion_prior = None
-        if previous is not None and previous.odometry is not None and frame.odometry is not None:
-            motion_prior = invert(previous.odometry) @ frame.odometry
+        motion_prior = checked_motion_prior(previous, frame, sensor_label(self.config.stages["sensor"]))
         point_times = None if frame.point_times is None else frame.point_times[kept]
-        pose = np.asarray(self.backend.register(frame.points[kept], point_times=point_times,
-                                                motion_prior=motion_prior), dtype=np.float64)
+        pose, report = self._guarded.register(frame, frame.points[kept], point_times, motion_prior)
         timings["register"] = (time.perf_counter() - start) * 1000.0
 
         for stage, value in timings.items():
@@ -252,7 +249,7 @@ class Pipeline:
             self.stats.warnings_total += 1
             if len(self.stats.warnings) < MAX_REPORTED_WARNINGS:
                 self.stats.warnings.append({"frame": frame.index, "warning": warning})
-        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings)
+        return FrameResult(_read_only(frame), detections, removal, _freeze(kept), _freeze(pose), timings, report)
 
     def _prepared_frames(self) -> Iterator[_Prepared]:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
@@ -376,6 +373,7 @@ class Pipeline:
             "timings_ms": self.stats.timing_summary(),
             "threads": {"overlap": self.threads.overlap, "detector_threads": self.threads.detector_threads,
                         "cores": self.threads.cores},
+            "planar": self.planar, **self._guarded.summary(),
             "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
             "config": self.config.resolved(),
             "output_dir": str(self.output_dir),

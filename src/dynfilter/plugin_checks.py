@@ -1,7 +1,7 @@
 """What the core checks in every value a backend plugin returns, before anything sees it.
 
-A pose must be a finite 4 x 4 rigid transform (a rotation within ``RIGID_TOLERANCE``,
-determinant +1, last row 0 0 0 1); a map must be N x 3 finite points. A value that is
+A pose must be a finite 4 x 4 rigid transform (a rotation within
+:data:`dynfilter.geometry.RIGID_TOLERANCE`, determinant +1, last row 0 0 0 1); a map must be N x 3 finite points. A value that is
 not is a :class:`~dynfilter.errors.PluginError` naming the plugin and its
 distribution; it is never written to the outputs.
 """
@@ -11,12 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import PluginError
+from .geometry import RIGID_TOLERANCE, rigid_transform, rigidity_error
 
-__all__ = ["checked_pose", "checked_map", "RIGID_TOLERANCE"]
-
-#: Largest |R^T R - I| entry and |det R - 1| accepted (float64 backends stay below 1e-9;
-#: a float32 pipeline's accumulated rounding below 1e-5).
-RIGID_TOLERANCE = 1e-4
+__all__ = ["checked_pose", "checked_map"]
 
 
 def _who(entry) -> str:
@@ -24,7 +21,8 @@ def _who(entry) -> str:
 
 
 def checked_pose(pose, entry, frame_index: int) -> np.ndarray:
-    """``pose`` as float64 4 x 4 when it is a finite rigid transform, else a PluginError."""
+    """``pose`` as an exactly rigid float64 4 x 4 (rounding removed) when it is a finite rigid
+    transform, else a PluginError."""
     array = np.asarray(pose, dtype=np.float64)
     problem = None
     if array.shape != (4, 4):
@@ -33,17 +31,13 @@ def checked_pose(pose, entry, frame_index: int) -> np.ndarray:
         problem = "a pose with non-finite values (NaN or infinity)"
     elif not np.allclose(array[3], (0.0, 0.0, 0.0, 1.0), atol=RIGID_TOLERANCE):
         problem = f"a pose whose last row is {array[3].tolist()}, expected [0, 0, 0, 1]"
-    else:
-        rotation = array[:3, :3]
-        error = np.abs(rotation.T @ rotation - np.eye(3)).max()
-        determinant = np.linalg.det(rotation)
-        if error > RIGID_TOLERANCE or abs(determinant - 1.0) > RIGID_TOLERANCE:
-            problem = (f"a pose that is not rigid (|R^T R - I| = {error:.3g}, det R = {determinant:.6g}; "
-                       f"tolerance {RIGID_TOLERANCE:g})")
+    elif rigidity_error(array) > RIGID_TOLERANCE:
+        problem = (f"a pose that is not rigid (|R^T R - I|, |det R - 1| up to {rigidity_error(array):.3g}; "
+                   f"tolerance {RIGID_TOLERANCE:g})")
     if problem is not None:
         raise PluginError(f"{_who(entry)} returned {problem} for frame {frame_index}; nothing of that frame is "
                           f"written (the outputs cover the frames before it)")
-    return array
+    return rigid_transform(array)
 
 
 def checked_map(points, entry) -> np.ndarray:
