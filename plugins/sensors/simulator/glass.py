@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from dynfilter.open3d_loader import o3d
 
 from .lidar import LidarScan, Vlp16
 from .scene import Box, CorridorLayout, StaticScene, _boxes_to_mesh
