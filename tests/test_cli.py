@@ -153,3 +153,25 @@ def test_input_guesses_the_sensor_and_runs_the_default_pipeline(tmp_path, shared
     assert summary["plugins"]["backend"]["name"] == "kiss-icp"
     assert summary["frames"] == 2 and summary["points_removed"] > 50
     assert "in_view" in result.stdout
+
+
+def test_input_on_scans_without_images_runs_offline_with_no_model(tmp_path):
+    from dynfilter.config import build_provider
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    sensor = build_provider("sensor", "simulated-world", seed=1, frames=4, render_images=False)
+    for frame in sensor.frames():
+        cloud = o3d.t.geometry.PointCloud()
+        cloud.point.positions = o3d.core.Tensor(frame.points)
+        assert o3d.t.io.write_point_cloud(str(scans / f"{frame.index:06d}.ply"), cloud)
+    empty_models = tmp_path / "no-models"
+    empty_models.mkdir()
+    env = {**os.environ, "DYNFILTER_OFFLINE": "1", "DYNFILTER_MODEL_DIR": str(empty_models)}
+    dynfilter("run", "--input", tmp_path, "--output", tmp_path / "run", "--no-progress",
+              "--set", "rerun.enabled=false", env=env)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["config"]["sensor"]["name"] == "folder"
+    assert summary["plugins"]["detector"]["name"] == "none" and summary["config"]["removal"]["name"] == "none"
+    assert summary["complete"] and summary["frames"] == 4
+    assert not any(empty_models.iterdir())  # nothing was downloaded

@@ -150,3 +150,58 @@ def test_build_provider_validates_options_like_a_table():
     assert backend.register(np.zeros((10, 3), np.float32)).shape == (4, 4)
     with pytest.raises(ConfigError, match=r"\[backend\] map_voxel_sise: unknown key .*did you mean 'map_voxel_size'"):
         build_provider("backend", "odometry", map_voxel_sise=0.2)
+
+
+# -- defaults that depend on other tables (config.apply_defaults) ---------------------------------
+
+def test_naming_a_detector_without_removal_gives_the_recommended_removal():
+    from dynfilter.config import RECOMMENDED_REMOVAL_STAGES
+
+    resolved = validate_config({"sensor": {"name": "simulated-corridor"},
+                                "detector": {"name": "ground-truth"}}).resolved()
+    assert resolved["removal"]["name"] == "rgbd-cluster-nn"
+    for stage in ("tracking", "moving"):
+        expected = RECOMMENDED_REMOVAL_STAGES.get(stage, {}).get("enabled", False)
+        assert resolved["removal"][stage]["enabled"] is expected
+
+
+def test_explicit_removal_none_stays_the_baseline_and_no_detector_removes_nothing():
+    explicit = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"},
+                                "removal": {"name": "none"}}).resolved()
+    assert explicit["removal"]["name"] == "none"
+    assert validate_config({"sensor": {"name": "simulated-corridor"}}).resolved()["removal"]["name"] == "none"
+    explicit_stage = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"},
+                                      "removal": {"name": "frustum"}}).resolved()
+    assert explicit_stage["removal"]["name"] == "frustum"
+
+
+def test_detector_without_removal_removes_people_on_walkers(tmp_path):
+    from dynfilter.pipeline import run_pipeline
+
+    summary = run_pipeline({"sensor": {"name": "simulated-corridor", "preset": "walkers", "frames": 60},
+                            "detector": {"name": "ground-truth"}, "backend": {"name": "odometry"},
+                            "rerun": {"enabled": False}}, tmp_path / "run")
+    assert summary["config"]["removal"]["name"] == "rgbd-cluster-nn"
+    assert summary["metrics"]["removal"]["in_view"]["recall"] >= 0.95
+
+
+def test_profile_sets_its_group_and_explicit_keys_win():
+    yolo = {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "yolo"}}
+    indoor = validate_config(yolo).resolved()
+    assert indoor["pipeline"]["profile"] == "indoor-robot" and indoor["detector"]["tiles"] == "none"
+    street = validate_config({**yolo, "pipeline": {"profile": "street"}}).resolved()
+    assert street["pipeline"]["profile"] == "street" and street["detector"]["tiles"] == "2x1"
+    explicit = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "yolo", "tiles": "3x2"},
+                                "pipeline": {"profile": "street"}}).resolved()
+    assert explicit["detector"]["tiles"] == "3x2"
+    # A detector without the option is left alone.
+    assert "tiles" not in validate_config({"sensor": {"name": "simulated-corridor"},
+                                           "detector": {"name": "ground-truth"},
+                                           "pipeline": {"profile": "street"}}).resolved()["detector"]
+
+
+def test_unknown_profile_names_the_key_and_the_choices(tmp_path):
+    with pytest.raises(ConfigError) as error:
+        load_config(write(tmp_path, BASE + '[pipeline]\nprofile = "outdoor"\n'))
+    message = str(error.value)
+    assert "profile" in message and "indoor-robot" in message and "street" in message

@@ -35,6 +35,9 @@ __all__ = [
     "load_detector_config",
     "build_provider",
     "removal_stage_tables",
+    "apply_defaults",
+    "PROFILES",
+    "RECOMMENDED_REMOVALS",
 ]
 
 #: Plugin tables: table name -> (provider kind, default provider name or None if required).
@@ -57,9 +60,26 @@ RERUN_OPTIONS = (
     Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
     Option("images", bool, True, "log camera and depth images"),
 )
+#: ``[pipeline] profile``: the defaults where one value cannot suit an indoor robot and a street
+#: car (table -> key -> value; only given to a provider that declares the key, never over a key
+#: the config sets). Street: YOLO on 2x1 tiles, which found 0.88 of KITTI tracking 0016's
+#: pedestrians against 0.50 untiled (bench_results/detector.json); indoors, people are near
+#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "indoor-robot": {"detector": {"tiles": "none"}},
+    "street": {"detector": {"tiles": "2x1"}},
+}
+
 PIPELINE_OPTIONS = (
     Option("overlap", bool, False, "detect frame k+1 while the backend registers frame k (same results, less wall time)"),
+    Option("profile", str, "indoor-robot", "a group of defaults for the platform: indoor-robot or street "
+           "(street: the detector runs on 2x1 tiles); keys the config sets win", choices=tuple(PROFILES)),
 )
+
+#: What naming a detector without a ``[removal]`` table gives: the first registered of these
+#: strategies, with these sub-stages (docs/benchmarks-heldout.md has the measurement).
+RECOMMENDED_REMOVALS = ("rgbd-cluster-nn", "frustum")
+RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {}
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
@@ -188,6 +208,7 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
     if registry is None:
         from .plugins import load_registry
         registry = load_registry()
+    raw = apply_defaults(raw, registry)
     base_dir = Path.cwd() if base_dir is None else base_dir
     known_tables = list(PLUGIN_TABLES) + list(CORE_TABLES)
     for table in raw:
@@ -226,6 +247,40 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
                                     base_dir=base_dir)
             for table, options in CORE_TABLES.items()}
     return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+
+
+def apply_defaults(raw: dict, registry: Registry) -> dict:
+    """``raw`` with the defaults that depend on other tables filled in (a new dict; keys it sets win).
+
+    * a ``[detector]`` other than ``none`` without a ``[removal]`` table gets the recommended
+      removal (:data:`RECOMMENDED_REMOVALS`): naming a detector means "remove what it finds";
+      ``[removal] name = "none"`` stays the explicit baseline;
+    * ``[pipeline] profile`` (:data:`PROFILES`) fills its group of option defaults.
+
+    Anything malformed is left as it is, for validation to report.
+    """
+    raw = copy.deepcopy(raw)
+    detector = raw.get("detector")
+    if isinstance(detector, dict) and detector.get("name", "none") != "none" and "removal" not in raw:
+        available = registry.names("removal")
+        name = next((n for n in RECOMMENDED_REMOVALS if n in available), None)
+        if name is not None:
+            raw["removal"] = {"name": name, **copy.deepcopy(RECOMMENDED_REMOVAL_STAGES)}
+    pipeline = raw.get("pipeline", {})
+    profile = pipeline.get("profile", "indoor-robot") if isinstance(pipeline, dict) else None
+    for table, values in PROFILES.get(profile, {}).items():
+        current = raw.get(table, {})
+        kind, default_name = PLUGIN_TABLES[table]
+        if not isinstance(current, dict):
+            continue
+        try:
+            declared = {option.name for option in registry.get(kind, current.get("name", default_name)).provider.options}
+        except (UserError, TypeError):
+            continue
+        for key, value in values.items():
+            if key in declared and key not in current:
+                raw.setdefault(table, {})[key] = value
+    return raw
 
 
 def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: str) -> Registered:

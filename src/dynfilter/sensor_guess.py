@@ -2,16 +2,22 @@
 
 Each sensor provider may declare ``open_path`` (see :class:`~dynfilter.providers.Provider`);
 the first that recognises PATH wins, so a third-party format plugs in the same way.
+A recording without cameras (e.g. a folder of PLY scans and nothing else) runs with no
+detector and no removal: there is nothing to detect people in, and no model is needed.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import logging
+
 from .errors import InputError
 from .plugins import load_registry
 
-__all__ = ["config_for_input", "DEFAULT_PIPELINE"]
+__all__ = ["config_for_input", "DEFAULT_PIPELINE", "has_cameras"]
+
+log = logging.getLogger(__name__)
 
 #: The pipeline used with --input: YOLO people, the paper's removal, KISS-ICP.
 DEFAULT_PIPELINE = {
@@ -35,7 +41,30 @@ def config_for_input(path: Path) -> dict:
             if "rgbd-cluster-nn" in registry.names("removal"):
                 config["removal"] = {"name": "rgbd-cluster-nn"}
             config["sensor"] = {"name": entry.name, **options}
+            if not has_cameras(config["sensor"], registry):
+                log.info("--input %s has no camera images: running without a detector", path)
+                config["detector"] = {"name": "none"}
+                config["removal"] = {"name": "none"}
             return config
     known = [e.name for e in registry.all() if e.kind == "sensor" and e.provider.open_path is not None]
     raise InputError(f"--input {path}: not a format any sensor recognises (tried: {', '.join(known) or 'none'}); "
                      f"write a pipeline.toml with a [sensor] table instead")
+
+
+def has_cameras(sensor_table: dict, registry=None) -> bool:
+    """Whether the sensor's first frame carries camera views (True when that cannot be told:
+    a recording that fails to open is left for the run to report, with its own error)."""
+    from .config import build_provider
+
+    options = {key: value for key, value in sensor_table.items() if key != "name"}
+    try:
+        sensor = build_provider("sensor", sensor_table["name"], registry=registry, **options)
+    except Exception:  # noqa: BLE001 -- the run itself reports why the recording does not open
+        return True
+    try:
+        frame = next(iter(sensor.frames()), None)
+    except Exception:  # noqa: BLE001
+        return True
+    finally:
+        getattr(sensor, "close", lambda: None)()
+    return frame is None or bool(frame.cameras)

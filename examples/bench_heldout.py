@@ -1,0 +1,343 @@
+"""Held-out benchmark: every backend in its default configuration on worlds it was not designed on.
+
+The worlds are the seeded procedural scenes of the ``simulated-world`` sensor
+(``plugins/sensors/simulator/procedural.py``: straight corridors, L and T junctions,
+a hall; repetitive doors, featureless stretches, glass, 2-5 walkers and 3-7 standers,
+robot 0.3-1.0 m/s). ``seed % 4`` picks the kind, so each half holds three of each.
+
+SEED SPLIT (decided once, before any figure was seen; also in docs/benchmarks-heldout.md):
+
+    tuning seeds  0-11   tune defaults and backends on these only
+    report seeds 12-23   report only; nobody tunes on them
+
+For each seed and each backend (``odometry``, ``simple-icp``, ``kiss-icp``, ``open3d``,
+``small-gicp``, ``genz-icp``, each with no option set) the real pipeline runs
+(``dynfilter.pipeline.run_pipeline`` on a config dict, rerun off) with detector
+``ground-truth`` (perfect camera detections) and no ``[removal]`` table, i.e. the
+default removal a user gets by naming a detector. Measured per run, by the pipeline's
+own evaluation (``dynfilter.evaluation``: ``trajectory_errors``, ``map_errors``):
+ATE RMSE, the paper's map error (mean distance of the map's points to the true
+static map), the consistency gate's firings (``summary["gate_rejections"]`` where the
+backend reports them, else 0) and the backend's ``register`` milliseconds per frame.
+
+Rendering a world's frame (VLP-16 + RGB-D camera) costs more than any backend, so
+each seed's frames are rendered once into a frame cache (``--cache``; one .npz per
+frame) and replayed to every backend through the ``world-replay`` sensor below: the
+same arrays the simulator gives, through the same pipeline. ``--render-only`` fills
+the cache and stops. The camera renders at 320 x 240 (``IMAGE_SIZE``; the sensor's
+default is 640 x 480): the camera's rays are most of a frame's cost, and the
+ground-truth detector and the default removal read only instance ids and depth in
+the boxes, which this resolution still resolves for every person in range.
+
+    python examples/bench_heldout.py --split tuning --frames 300
+    python examples/bench_heldout.py --split report --seeds 12 13 --backends odometry kiss-icp
+    python examples/bench_heldout.py --split report --render-only
+
+Prints a table per backend (mean and worst ATE, mean map error, gate firings as % of
+frames, ms/frame, on how many seeds it beat the odometry) and writes compact JSON
+(``--out``, default ``bench_results/heldout.json``; summaries only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dynfilter import Option, Provider, hookimpl
+from dynfilter.config import apply_overrides, build_provider, validate_config
+from dynfilter.pipeline import run_pipeline
+from dynfilter.plugins import Registry, plugin_manager
+from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+
+SEED_SPLIT = {"tuning": tuple(range(0, 12)), "report": tuple(range(12, 24))}
+BACKENDS = ("odometry", "simple-icp", "kiss-icp", "open3d", "small-gicp", "genz-icp")
+REPO = Path(__file__).resolve().parents[1]
+IMAGE_SIZE = (320, 240)
+
+
+# ------------------------------------------------------------------ the frame cache
+
+def _frame_arrays(frame: Frame) -> dict[str, np.ndarray]:
+    arrays = {"index": np.int64(frame.index), "timestamp": np.float64(frame.timestamp), "points": frame.points,
+              "intensity": frame.intensity, "ring": frame.ring, "point_times": frame.point_times,
+              "odometry": frame.odometry, "gt_pose": frame.ground_truth.pose,
+              "gt_ids": frame.ground_truth.point_instance_ids.astype(np.int16)}
+    for k, view in enumerate(frame.cameras):
+        i = view.intrinsics
+        arrays.update({f"cam{k}_name": np.str_(view.name), f"cam{k}_image": view.image, f"cam{k}_depth": view.depth,
+                       f"cam{k}_ids": view.gt_instance_ids.astype(np.int16), f"cam{k}_T": view.T_camera_lidar,
+                       f"cam{k}_time": np.float64(view.timestamp),
+                       f"cam{k}_intrinsics": np.array([i.width, i.height, i.fx, i.fy, i.cx, i.cy])})
+    return arrays
+
+
+def _frame_from(arrays, instance_classes: dict[int, str]) -> Frame:
+    views = []
+    k = 0
+    while f"cam{k}_name" in arrays:
+        w, h, fx, fy, cx, cy = arrays[f"cam{k}_intrinsics"]
+        views.append(CameraView(str(arrays[f"cam{k}_name"]), arrays[f"cam{k}_image"],
+                                CameraIntrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy)),
+                                arrays[f"cam{k}_T"], float(arrays[f"cam{k}_time"]), depth=arrays[f"cam{k}_depth"],
+                                gt_instance_ids=arrays[f"cam{k}_ids"].astype(np.int32)))
+        k += 1
+    truth = GroundTruth(pose=arrays["gt_pose"], point_instance_ids=arrays["gt_ids"].astype(np.int32),
+                        instance_classes=dict(instance_classes))
+    return Frame(index=int(arrays["index"]), timestamp=float(arrays["timestamp"]), points=arrays["points"],
+                 cameras=views, intensity=arrays["intensity"], ring=arrays["ring"],
+                 point_times=arrays["point_times"], odometry=arrays["odometry"], ground_truth=truth)
+
+
+def cache_folder(root: Path, seed: int, frames: int) -> Path:
+    return root / f"world-{seed:03d}-{frames}-{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}"
+
+
+def render(seed: int, frames: int, folder: Path) -> float:
+    """Render world ``seed``'s first ``frames`` frames into ``folder``; ms per frame (0 if cached)."""
+    if (folder / "meta.json").is_file():
+        return 0.0
+    folder.mkdir(parents=True, exist_ok=True)
+    sensor = build_provider("sensor", "simulated-world", seed=seed, frames=frames,
+                            image_width=IMAGE_SIZE[0], image_height=IMAGE_SIZE[1])
+    start = time.perf_counter()
+    for frame in sensor.frames():
+        np.savez(folder / f"{frame.index:05d}.npz", **_frame_arrays(frame))
+    elapsed = (time.perf_counter() - start) * 1000.0 / frames
+    np.save(folder / "static_map.npy", sensor.static_map())
+    meta = {"seed": seed, "frames": frames, "world": sensor.world.__dict__, "render_ms_per_frame": elapsed,
+            "image_size": list(IMAGE_SIZE),
+            "instance_classes": {str(k): v for k, v in sensor.instance_classes.items()}}
+    (folder / "meta.json").write_text(json.dumps(meta, indent=1))  # written last: the cache is complete
+    return elapsed
+
+
+class WorldReplay:
+    """Sensor ``world-replay``: a rendered world's frames from the frame cache, as the simulator gave them."""
+
+    def __init__(self, folder: str, frames: int = 0):
+        self.folder = Path(folder)
+        meta = json.loads((self.folder / "meta.json").read_text())
+        self.world = meta["world"]
+        self.instance_classes = {int(k): v for k, v in meta["instance_classes"].items()}
+        self.frame_count = min(frames, meta["frames"]) if frames else meta["frames"]
+
+    def __len__(self) -> int:
+        return self.frame_count
+
+    def static_map(self) -> np.ndarray:
+        return np.load(self.folder / "static_map.npy")
+
+    def frames(self):
+        for index in range(self.frame_count):
+            with np.load(self.folder / f"{index:05d}.npz") as arrays:
+                yield _frame_from({key: arrays[key] for key in arrays.files}, self.instance_classes)
+
+
+@hookimpl
+def dynfilter_providers():
+    return [Provider("sensor", "world-replay", WorldReplay, "a held-out world replayed from the frame cache",
+                     (Option("folder", str, "", "the cached world's folder"),
+                      Option("frames", int, 0, "frames to replay (0: all)", min=0)))]
+
+
+def replay_registry() -> Registry:
+    """The installed plugins plus this module's ``world-replay`` sensor."""
+    manager = plugin_manager()
+    manager.register(sys.modules[__name__], name="bench_heldout")
+    return Registry(manager)
+
+
+# ------------------------------------------------------------------ runs
+
+def _gate_firings(summary: dict) -> int:
+    gate = summary.get("gate_rejections", 0)
+    if isinstance(gate, dict):
+        gate = gate.get("count", gate.get("total", 0))
+    if isinstance(gate, (list, tuple)):
+        gate = len(gate)
+    return int(gate or 0)
+
+
+def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrides, work: Path) -> dict:
+    raw = {"sensor": {"name": "world-replay", "folder": str(folder), "frames": frames},
+           "detector": {"name": "ground-truth"},
+           "backend": {"name": backend},
+           "rerun": {"enabled": False},
+           "output": {"dir": str(work), "flush_every": 0}}
+    config = validate_config(apply_overrides(raw, overrides), registry=registry)
+    start = time.perf_counter()
+    summary = run_pipeline(config)
+    wall_ms = (time.perf_counter() - start) * 1000.0 / max(summary["frames"], 1)
+    metrics = summary.get("metrics", {})
+    trajectory, mapping = metrics.get("trajectory", {}), metrics.get("map", {})
+    removal = metrics.get("removal", {})
+    return {
+        "frames": summary["frames"],
+        "ate_rmse_m": trajectory.get("ate_rmse_m"),
+        "ate_max_m": trajectory.get("ate_max_m"),
+        "final_error_m": trajectory.get("final_translation_error_m"),
+        "map_error_m": mapping.get("map_error_mean_m"),
+        "map_outliers": mapping.get("map_outlier_fraction"),
+        "gate_firings": _gate_firings(summary),
+        "register_ms": summary["timings_ms"].get("register", {}).get("mean"),
+        "pipeline_ms": wall_ms,
+        "in_view_recall": removal.get("in_view", {}).get("recall"),
+        "recall": removal.get("overall", {}).get("recall"),
+        "static_preservation": removal.get("overall", {}).get("static_preservation"),
+        "removal": summary["config"].get("removal", {}).get("name"),
+        "skipped": len(summary["skipped_frames"]),
+    }
+
+
+def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> dict:
+    seeds = sorted(per_seed)
+    ate = np.array([per_seed[s]["ate_rmse_m"] for s in seeds])
+    frames = sum(per_seed[s]["frames"] for s in seeds)
+    gates = sum(per_seed[s]["gate_firings"] for s in seeds)
+    worst = seeds[int(np.argmax(ate))]
+    summary = {
+        "seeds": len(seeds),
+        "ate_mean_m": float(ate.mean()),
+        "ate_worst_m": float(ate.max()),
+        "worst_seed": worst,
+        "map_error_mean_m": float(np.mean([per_seed[s]["map_error_m"] for s in seeds])),
+        "gate_firings_pct": 100.0 * gates / max(frames, 1),
+        "register_ms": float(np.mean([per_seed[s]["register_ms"] for s in seeds])),
+        "pipeline_ms": float(np.mean([per_seed[s]["pipeline_ms"] for s in seeds])),
+        "in_view_recall": float(np.mean([per_seed[s]["in_view_recall"] or 0.0 for s in seeds])),
+        "recall": float(np.mean([per_seed[s]["recall"] or 0.0 for s in seeds])),
+        "static_preservation": float(np.mean([per_seed[s]["static_preservation"] or 0.0 for s in seeds])),
+    }
+    if odometry:
+        common = [s for s in seeds if s in odometry]
+        odo = np.array([odometry[s]["ate_rmse_m"] for s in common])
+        mine = np.array([per_seed[s]["ate_rmse_m"] for s in common])
+        summary["beats_odometry_seeds"] = int(np.sum(mine < odo))
+        summary["ate_over_odometry"] = float(mine.mean() / odo.mean()) if len(common) else None
+        # The acceptance: below the odometry on every seed, mean <= 0.5x, gate <= 2 % of frames.
+        summary["accepted"] = bool(len(common) == len(seeds) and np.all(mine < odo)
+                                   and mine.mean() <= 0.5 * odo.mean() and summary["gate_firings_pct"] <= 2.0)
+    return summary
+
+
+def print_table(results: dict) -> None:
+    header = (f"{'backend':<12} {'mean ATE':>9} {'worst ATE':>10} {'(seed)':>6} {'map err':>8} "
+              f"{'gate %':>7} {'reg ms':>7} {'beats odo':>9} {'x odo':>6} {'accepted':>8}")
+    print(header)
+    print("-" * len(header))
+    for backend, entry in results.items():
+        s = entry["summary"]
+        beats = f"{s.get('beats_odometry_seeds', '-')}/{s['seeds']}" if backend != "odometry" else "-"
+        ratio = f"{s['ate_over_odometry']:.2f}" if s.get("ate_over_odometry") is not None and backend != "odometry" \
+            else "-"
+        accepted = ("yes" if s.get("accepted") else "no") if backend != "odometry" else "-"
+        print(f"{backend:<12} {s['ate_mean_m']:>9.3f} {s['ate_worst_m']:>10.3f} {s['worst_seed']:>6} "
+              f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s['register_ms']:>7.1f} "
+              f"{beats:>9} {ratio:>6} {accepted:>8}")
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--split", choices=tuple(SEED_SPLIT), default="tuning")
+    parser.add_argument("--seeds", type=int, nargs="+", help="seeds of the split to run (default: all of it)")
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        help="config override for every run, e.g. removal.tracking.enabled=true")
+    parser.add_argument("--cache", type=Path,
+                        default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "dynfilter-heldout-cache")
+    parser.add_argument("--results", type=Path, help="folder of per-seed results (default: in the cache, one per "
+                        "commit and overrides); a seed already there is not run again, so several processes can "
+                        "share the seeds and an interrupted run goes on where it stopped")
+    parser.add_argument("--render-only", action="store_true", help="fill the frame cache and stop")
+    parser.add_argument("--summarise-only", action="store_true",
+                        help="run nothing: tabulate the per-seed results already in --results")
+    parser.add_argument("--out", type=Path, default=REPO / "bench_results" / "heldout.json")
+    args = parser.parse_args(argv)
+    seeds = args.seeds or list(SEED_SPLIT[args.split])
+    outside = [s for s in seeds if s not in SEED_SPLIT[args.split]]
+    if outside:
+        parser.error(f"seeds {outside} are not in the {args.split} half {SEED_SPLIT[args.split]}")
+    if "odometry" not in args.backends:
+        args.backends = ["odometry", *args.backends]   # the reference every backend is held to
+    # Results of one code state and one set of overrides only: a new commit starts afresh.
+    key = "-".join([args.split, str(args.frames), _git_commit(), *sorted(args.overrides)]).replace("/", "_")
+    results_dir = args.results or args.cache / "results" / key
+    registry = replay_registry()
+    for seed in ([] if args.summarise_only else seeds):
+        folder = cache_folder(args.cache, seed, args.frames)
+        render(seed, args.frames, folder)
+        meta = json.loads((folder / "meta.json").read_text())
+        print(f"seed {seed}: {meta['world']['kind']}, rendered at {meta['render_ms_per_frame']:.0f} ms/frame",
+              flush=True)
+        seed_file = results_dir / f"seed-{seed:03d}.json"
+        if args.render_only or seed_file.is_file():
+            continue
+        rows = {}
+        for backend in args.backends:
+            work = Path(tempfile.mkdtemp(prefix=f"heldout-{seed}-{backend}-"))
+            try:
+                rows[backend] = run_one(registry, folder, args.frames, backend, args.overrides, work)
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+            row = rows[backend]
+            print(f"  {backend:<11} ATE {row['ate_rmse_m']:.3f} m  map {row['map_error_m']:.3f} m  "
+                  f"gate {row['gate_firings']}  register {row['register_ms']:.1f} ms  "
+                  f"recall {row['in_view_recall'] or 0:.3f}", flush=True)
+        results_dir.mkdir(parents=True, exist_ok=True)
+        seed_file.write_text(json.dumps({"seed": seed, "world": meta["world"], "overrides": args.overrides,
+                                         "commit": _git_commit(), "render_ms_per_frame": meta["render_ms_per_frame"],
+                                         "backends": rows}, indent=1) + "\n")
+    if args.render_only:
+        return 0
+    done = {}
+    for seed in seeds:
+        seed_file = results_dir / f"seed-{seed:03d}.json"
+        if seed_file.is_file():
+            done[seed] = json.loads(seed_file.read_text())
+    missing = [s for s in seeds if s not in done]
+    if not done:
+        print(f"no results in {results_dir}")
+        return 1
+    backends = [b for b in args.backends if all(b in done[s]["backends"] for s in done)]
+    results = {b: {"per_seed": {s: done[s]["backends"][b] for s in done}} for b in backends}
+    odometry = results["odometry"]["per_seed"]
+    for backend, entry in results.items():
+        entry["summary"] = summarise(entry["per_seed"], odometry)
+    print(f"\n{args.split} seeds {sorted(done)}, {args.frames} frames each, default configurations"
+          + (f", overrides {args.overrides}" if args.overrides else "")
+          + (f"; NOT RUN: seeds {missing}" if missing else ""))
+    print_table(results)
+    report = {"benchmark": "held-out worlds (examples/bench_heldout.py)", "seed_split": SEED_SPLIT,
+              "split": args.split, "seeds": sorted(done), "seeds_not_run": missing, "frames": args.frames,
+              "overrides": sorted({o for s in done.values() for o in s["overrides"]}),
+              "commits": sorted({s["commit"] for s in done.values()}), "cores": os.cpu_count(),
+              "worlds": {str(s): done[s]["world"] for s in done},
+              "render_ms_per_frame": {str(s): round(done[s]["render_ms_per_frame"], 1) for s in done},
+              "backends": {b: {"summary": e["summary"], "per_seed": {str(s): r for s, r in e["per_seed"].items()}}
+                           for b, e in results.items()}}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    print(f"\nwritten {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
