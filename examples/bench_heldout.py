@@ -19,6 +19,10 @@ own evaluation (``dynfilter.evaluation``: ``trajectory_errors``, ``map_errors``)
 ATE RMSE, the paper's map error (mean distance of the map's points to the true
 static map), the consistency gate's firings (``summary["gate_rejections"]`` where the
 backend reports them, else 0) and the backend's ``register`` milliseconds per frame.
+Removal does not depend on the backend (it sees the frame and its detections only), so
+the first run's removed indices are replayed to the other backends through the
+pipeline's own replay (as ``dynfilter run --resume`` does; ``--no-reuse`` runs detection
+and removal every time): the removal figures are the first run's, identical for all.
 
 Rendering a world's frame (VLP-16 + RGB-D camera) costs more than any backend, so
 each seed's frames are rendered once into a frame cache (``--cache``; one .npz per
@@ -54,7 +58,8 @@ import numpy as np
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.config import apply_overrides, build_provider, validate_config
-from dynfilter.pipeline import run_pipeline
+from dynfilter.outputs import read_removed
+from dynfilter.pipeline import Pipeline, run_pipeline
 from dynfilter.plugins import Registry, plugin_manager
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
@@ -167,16 +172,21 @@ def _gate_firings(summary: dict) -> int:
     return int(gate or 0)
 
 
-def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrides, work: Path) -> dict:
+def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrides, work: Path,
+            replay: dict[int, np.ndarray] | None = None) -> dict:
+    """One pipeline run; with ``replay`` (a previous run's removed indices of the same frames)
+    detection and removal are taken from that run, as ``dynfilter run --resume`` does."""
     raw = {"sensor": {"name": "world-replay", "folder": str(folder), "frames": frames},
            "detector": {"name": "ground-truth"},
            "backend": {"name": backend},
            "rerun": {"enabled": False},
            "output": {"dir": str(work), "flush_every": 0}}
     config = validate_config(apply_overrides(raw, overrides), registry=registry)
-    start = time.perf_counter()
-    summary = run_pipeline(config)
+    start, cpu = time.perf_counter(), time.process_time()
+    summary = run_pipeline(config) if replay is None else Pipeline(config, work, replay=replay).run()
     wall_ms = (time.perf_counter() - start) * 1000.0 / max(summary["frames"], 1)
+    cpu_ms = (time.process_time() - cpu) * 1000.0 / max(summary["frames"], 1)
+    timings = summary["timings_ms"]
     metrics = summary.get("metrics", {})
     trajectory, mapping = metrics.get("trajectory", {}), metrics.get("map", {})
     removal = metrics.get("removal", {})
@@ -188,8 +198,10 @@ def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrid
         "map_error_m": mapping.get("map_error_mean_m"),
         "map_outliers": mapping.get("map_outlier_fraction"),
         "gate_firings": _gate_firings(summary),
-        "register_ms": summary["timings_ms"].get("register", {}).get("mean"),
+        "register_ms": timings.get("register", {}).get("mean"),
+        "remove_ms": timings.get("remove", {}).get("mean") if replay is None else None,
         "pipeline_ms": wall_ms,
+        "cpu_ms": cpu_ms,
         "in_view_recall": removal.get("in_view", {}).get("recall"),
         "recall": removal.get("overall", {}).get("recall"),
         "static_preservation": removal.get("overall", {}).get("static_preservation"),
@@ -267,6 +279,9 @@ def main(argv=None) -> int:
                         "commit and overrides); a seed already there is not run again, so several processes can "
                         "share the seeds and an interrupted run goes on where it stopped")
     parser.add_argument("--render-only", action="store_true", help="fill the frame cache and stop")
+    parser.add_argument("--no-reuse", action="store_true",
+                        help="detect and remove in every run (default: the first run's removal is replayed to "
+                             "the other backends; removal does not depend on the backend)")
     parser.add_argument("--summarise-only", action="store_true",
                         help="run nothing: tabulate the per-seed results already in --results")
     parser.add_argument("--out", type=Path, default=REPO / "bench_results" / "heldout.json")
@@ -275,8 +290,8 @@ def main(argv=None) -> int:
     outside = [s for s in seeds if s not in SEED_SPLIT[args.split]]
     if outside:
         parser.error(f"seeds {outside} are not in the {args.split} half {SEED_SPLIT[args.split]}")
-    if "odometry" not in args.backends:
-        args.backends = ["odometry", *args.backends]   # the reference every backend is held to
+    # The odometry is the reference every backend is held to, and runs first.
+    args.backends = ["odometry", *[b for b in args.backends if b != "odometry"]]
     # Results of one code state and one set of overrides only: a new commit starts afresh.
     key = "-".join([args.split, str(args.frames), _git_commit(), *sorted(args.overrides)]).replace("/", "_")
     results_dir = args.results or args.cache / "results" / key
@@ -290,11 +305,14 @@ def main(argv=None) -> int:
         seed_file = results_dir / f"seed-{seed:03d}.json"
         if args.render_only or seed_file.is_file():
             continue
-        rows = {}
-        for backend in args.backends:
+        rows, removed = {}, None
+        for backend in args.backends:   # odometry first: its removal is replayed to the others
             work = Path(tempfile.mkdtemp(prefix=f"heldout-{seed}-{backend}-"))
             try:
-                rows[backend] = run_one(registry, folder, args.frames, backend, args.overrides, work)
+                rows[backend] = run_one(registry, folder, args.frames, backend, args.overrides, work,
+                                        None if args.no_reuse else removed)
+                if removed is None and not args.no_reuse:
+                    removed = read_removed(work / "removed.npz")
             finally:
                 shutil.rmtree(work, ignore_errors=True)
             row = rows[backend]
