@@ -211,6 +211,11 @@ def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrid
 
 
 def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> dict:
+    """Over the seeds the backend finished (a failed run counts against it in ``failed_seeds``)."""
+    failed = sorted(s for s, row in per_seed.items() if "failed" in row)
+    per_seed = {s: row for s, row in per_seed.items() if "failed" not in row}
+    if not per_seed:
+        return {"seeds": 0, "failed_seeds": failed, "accepted": False}
     seeds = sorted(per_seed)
     ate = np.array([per_seed[s]["ate_rmse_m"] for s in seeds])
     frames = sum(per_seed[s]["frames"] for s in seeds)
@@ -218,6 +223,7 @@ def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> di
     worst = seeds[int(np.argmax(ate))]
     summary = {
         "seeds": len(seeds),
+        "failed_seeds": failed,
         "ate_mean_m": float(ate.mean()),
         "ate_worst_m": float(ate.max()),
         "worst_seed": worst,
@@ -230,13 +236,13 @@ def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> di
         "static_preservation": float(np.mean([per_seed[s]["static_preservation"] or 0.0 for s in seeds])),
     }
     if odometry:
-        common = [s for s in seeds if s in odometry]
+        common = [s for s in seeds if s in odometry and "failed" not in odometry[s]]
         odo = np.array([odometry[s]["ate_rmse_m"] for s in common])
         mine = np.array([per_seed[s]["ate_rmse_m"] for s in common])
         summary["beats_odometry_seeds"] = int(np.sum(mine < odo))
         summary["ate_over_odometry"] = float(mine.mean() / odo.mean()) if len(common) else None
         # The acceptance: below the odometry on every seed, mean <= 0.5x, gate <= 2 % of frames.
-        summary["accepted"] = bool(len(common) == len(seeds) and np.all(mine < odo)
+        summary["accepted"] = bool(not failed and len(common) == len(seeds) and np.all(mine < odo)
                                    and mine.mean() <= 0.5 * odo.mean() and summary["gate_firings_pct"] <= 2.0)
     return summary
 
@@ -248,13 +254,16 @@ def print_table(results: dict) -> None:
     print("-" * len(header))
     for backend, entry in results.items():
         s = entry["summary"]
+        if not s["seeds"]:
+            print(f"{backend:<12} failed on every seed ({s['failed_seeds']})")
+            continue
         beats = f"{s.get('beats_odometry_seeds', '-')}/{s['seeds']}" if backend != "odometry" else "-"
         ratio = f"{s['ate_over_odometry']:.2f}" if s.get("ate_over_odometry") is not None and backend != "odometry" \
             else "-"
         accepted = ("yes" if s.get("accepted") else "no") if backend != "odometry" else "-"
         print(f"{backend:<12} {s['ate_mean_m']:>9.3f} {s['ate_worst_m']:>10.3f} {s['worst_seed']:>6} "
               f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s['register_ms']:>7.1f} "
-              f"{beats:>9} {ratio:>6} {accepted:>8}")
+              f"{beats:>9} {ratio:>6} {accepted:>8}" + (f"  FAILED on seeds {s['failed_seeds']}" if s["failed_seeds"] else ""))
 
 
 def _git_commit() -> str:
@@ -313,6 +322,10 @@ def main(argv=None) -> int:
                                         None if args.no_reuse else removed)
                 if removed is None and not args.no_reuse:
                     removed = read_removed(work / "removed.npz")
+            except Exception as error:  # noqa: BLE001 -- a run that dies is a result, not the end of the benchmark
+                rows[backend] = {"failed": f"{type(error).__name__}: {error}"[:300]}
+                print(f"  {backend:<11} FAILED: {rows[backend]['failed']}", flush=True)
+                continue
             finally:
                 shutil.rmtree(work, ignore_errors=True)
             row = rows[backend]
