@@ -128,6 +128,8 @@ def render(seed: int, frames: int, folder: Path) -> float:
 class WorldReplay:
     """Sensor ``world-replay``: a rendered world's frames from the frame cache, as the simulator gave them."""
 
+    platform = "ground-robot"  # as the simulator declares (dynfilter.providers.GROUND_ROBOT): a wheeled robot
+
     def __init__(self, folder: str, frames: int = 0):
         self.folder = Path(folder)
         meta = json.loads((self.folder / "meta.json").read_text())
@@ -274,6 +276,60 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def run_items(registry: Registry, args, seeds, results_dir: Path) -> None:
+    """Run every (seed, backend) whose result is not in ``results_dir`` yet, odometry first per seed.
+
+    A claim file marks an item a process is running, so several processes can share the work;
+    a backend waits for its seed's odometry run when it is to replay that run's removal.
+    """
+    pending = [(seed, backend) for seed in seeds for backend in args.backends]
+    while pending:
+        progressed = False
+        for seed, backend in list(pending):
+            seed_dir = results_dir / f"seed-{seed:03d}"
+            seed_dir.mkdir(parents=True, exist_ok=True)
+            result, removed_file = seed_dir / f"{backend}.json", seed_dir / "removed.npz"
+            if result.is_file():
+                pending.remove((seed, backend))
+                continue
+            reuse = backend != "odometry" and not args.no_reuse
+            if reuse and not removed_file.is_file():
+                if (seed_dir / "odometry.json").is_file():
+                    reuse = False   # the odometry run failed: this run removes for itself
+                else:
+                    continue        # the odometry run (another process's, maybe) is not done yet
+            claim = seed_dir / f"{backend}.claim"
+            try:
+                os.close(os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            except FileExistsError:
+                continue
+            pending.remove((seed, backend))
+            progressed = True
+            work = Path(tempfile.mkdtemp(prefix=f"heldout-{seed}-{backend}-"))
+            try:
+                row = run_one(registry, cache_folder(args.cache, seed, args.frames), args.frames, backend,
+                              args.overrides, work, read_removed(removed_file) if reuse else None)
+                if backend == "odometry" and (work / "removed.npz").is_file():
+                    shutil.copyfile(work / "removed.npz", removed_file)
+                print(f"seed {seed:>2} {backend:<11} ATE {row['ate_rmse_m']:.3f} m  map {row['map_error_m']:.3f} m  "
+                      f"gate {row['gate_firings']}  register {row['register_ms']:.1f} ms  cpu {row['cpu_ms']:.0f} ms"
+                      f"  recall {row['in_view_recall'] or 0:.3f}", flush=True)
+            except Exception as error:  # noqa: BLE001 -- a run that dies is a result, not the end of the benchmark
+                row = {"failed": f"{type(error).__name__}: {error}"[:300]}
+                print(f"seed {seed:>2} {backend:<11} FAILED: {row['failed']}", flush=True)
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+                claim.unlink(missing_ok=True)
+            row.update(commit=_git_commit(), overrides=args.overrides)
+            result.write_text(json.dumps(row, indent=1) + "\n")
+        if pending and not progressed:
+            if all((results_dir / f"seed-{s:03d}" / f"{b}.claim").is_file() or
+                   (results_dir / f"seed-{s:03d}" / "odometry.claim").is_file() for s, b in pending):
+                time.sleep(10.0)   # the rest is other processes' work (or waits on it)
+            else:
+                break
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--split", choices=tuple(SEED_SPLIT), default="tuning")
@@ -305,63 +361,42 @@ def main(argv=None) -> int:
     key = "-".join([args.split, str(args.frames), _git_commit(), *sorted(args.overrides)]).replace("/", "_")
     results_dir = args.results or args.cache / "results" / key
     registry = replay_registry()
-    for seed in ([] if args.summarise_only else seeds):
+    for seed in seeds:
         folder = cache_folder(args.cache, seed, args.frames)
-        render(seed, args.frames, folder)
-        meta = json.loads((folder / "meta.json").read_text())
-        print(f"seed {seed}: {meta['world']['kind']}, rendered at {meta['render_ms_per_frame']:.0f} ms/frame",
-              flush=True)
-        seed_file = results_dir / f"seed-{seed:03d}.json"
-        if args.render_only or seed_file.is_file():
-            continue
-        rows, removed = {}, None
-        for backend in args.backends:   # odometry first: its removal is replayed to the others
-            work = Path(tempfile.mkdtemp(prefix=f"heldout-{seed}-{backend}-"))
-            try:
-                rows[backend] = run_one(registry, folder, args.frames, backend, args.overrides, work,
-                                        None if args.no_reuse else removed)
-                if removed is None and not args.no_reuse:
-                    removed = read_removed(work / "removed.npz")
-            except Exception as error:  # noqa: BLE001 -- a run that dies is a result, not the end of the benchmark
-                rows[backend] = {"failed": f"{type(error).__name__}: {error}"[:300]}
-                print(f"  {backend:<11} FAILED: {rows[backend]['failed']}", flush=True)
-                continue
-            finally:
-                shutil.rmtree(work, ignore_errors=True)
-            row = rows[backend]
-            print(f"  {backend:<11} ATE {row['ate_rmse_m']:.3f} m  map {row['map_error_m']:.3f} m  "
-                  f"gate {row['gate_firings']}  register {row['register_ms']:.1f} ms  "
-                  f"recall {row['in_view_recall'] or 0:.3f}", flush=True)
-        results_dir.mkdir(parents=True, exist_ok=True)
-        seed_file.write_text(json.dumps({"seed": seed, "world": meta["world"], "overrides": args.overrides,
-                                         "commit": _git_commit(), "render_ms_per_frame": meta["render_ms_per_frame"],
-                                         "backends": rows}, indent=1) + "\n")
+        if not args.summarise_only:
+            render(seed, args.frames, folder)
     if args.render_only:
         return 0
+    if not args.summarise_only:
+        run_items(registry, args, seeds, results_dir)
     done = {}
     for seed in seeds:
-        seed_file = results_dir / f"seed-{seed:03d}.json"
-        if seed_file.is_file():
-            done[seed] = json.loads(seed_file.read_text())
-    missing = [s for s in seeds if s not in done]
+        rows = {b: json.loads((results_dir / f"seed-{seed:03d}" / f"{b}.json").read_text())
+                for b in args.backends if (results_dir / f"seed-{seed:03d}" / f"{b}.json").is_file()}
+        if "odometry" in rows:
+            done[seed] = rows
+    missing = {b: [s for s in seeds if s not in done or b not in done[s]] for b in args.backends}
     if not done:
         print(f"no results in {results_dir}")
         return 1
-    backends = [b for b in args.backends if all(b in done[s]["backends"] for s in done)]
-    results = {b: {"per_seed": {s: done[s]["backends"][b] for s in done}} for b in backends}
+    results = {b: {"per_seed": {s: done[s][b] for s in done if b in done[s]}} for b in args.backends}
+    results = {b: e for b, e in results.items() if e["per_seed"]}
     odometry = results["odometry"]["per_seed"]
     for backend, entry in results.items():
         entry["summary"] = summarise(entry["per_seed"], odometry)
+    not_run = {b: m for b, m in missing.items() if m}
     print(f"\n{args.split} seeds {sorted(done)}, {args.frames} frames each, default configurations"
           + (f", overrides {args.overrides}" if args.overrides else "")
-          + (f"; NOT RUN: seeds {missing}" if missing else ""))
+          + (f"; NOT RUN: {not_run}" if not_run else ""))
     print_table(results)
+    metas = {s: json.loads((cache_folder(args.cache, s, args.frames) / "meta.json").read_text()) for s in done}
     report = {"benchmark": "held-out worlds (examples/bench_heldout.py)", "seed_split": SEED_SPLIT,
-              "split": args.split, "seeds": sorted(done), "seeds_not_run": missing, "frames": args.frames,
-              "overrides": sorted({o for s in done.values() for o in s["overrides"]}),
-              "commits": sorted({s["commit"] for s in done.values()}), "cores": os.cpu_count(),
-              "worlds": {str(s): done[s]["world"] for s in done},
-              "render_ms_per_frame": {str(s): round(done[s]["render_ms_per_frame"], 1) for s in done},
+              "split": args.split, "seeds": sorted(done), "not_run": not_run, "frames": args.frames,
+              "overrides": args.overrides, "image_size": list(IMAGE_SIZE),
+              "commits": {b: sorted({r.get("commit", "?") for r in e["per_seed"].values()}) for b, e in results.items()},
+              "cores": os.cpu_count(),
+              "worlds": {str(s): metas[s]["world"] for s in done},
+              "render_ms_per_frame": {str(s): round(metas[s]["render_ms_per_frame"], 1) for s in done},
               "backends": {b: {"summary": e["summary"], "per_seed": {str(s): r for s, r in e["per_seed"].items()}}
                            for b, e in results.items()}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
