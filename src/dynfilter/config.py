@@ -77,9 +77,11 @@ PIPELINE_OPTIONS = (
 )
 
 #: What naming a detector without a ``[removal]`` table gives: the first registered of these
-#: strategies, with these sub-stages (docs/benchmarks-heldout.md has the measurement).
+#: strategies, with these sub-stages. Tracking and moving clusters on: on held-out tuning
+#: world 0 (odometry backend, ground-truth detections) they took the map error from 0.207 to
+#: 0.158 m and the in-view recall from 0.944 to 0.966 (docs/benchmarks-heldout.md).
 RECOMMENDED_REMOVALS = ("rgbd-cluster-nn", "frustum")
-RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {}
+RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {"tracking": {"enabled": True}, "moving": {"enabled": True}}
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
