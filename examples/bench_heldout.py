@@ -200,6 +200,8 @@ def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrid
         "map_error_m": mapping.get("map_error_mean_m"),
         "map_outliers": mapping.get("map_outlier_fraction"),
         "gate_firings": _gate_firings(summary),
+        "fallbacks": int(summary.get("backend_fallbacks", 0) or 0),
+        "planar": summary.get("planar"),
         "register_ms": timings.get("register", {}).get("mean"),
         "remove_ms": timings.get("remove", {}).get("mean") if replay is None else None,
         "pipeline_ms": wall_ms,
@@ -231,6 +233,7 @@ def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> di
         "worst_seed": worst,
         "map_error_mean_m": float(np.mean([per_seed[s]["map_error_m"] for s in seeds])),
         "gate_firings_pct": 100.0 * gates / max(frames, 1),
+        "fallbacks_pct": 100.0 * sum(per_seed[s].get("fallbacks", 0) for s in seeds) / max(frames, 1),
         "register_ms": float(np.mean([per_seed[s]["register_ms"] for s in seeds])),
         "pipeline_ms": float(np.mean([per_seed[s]["pipeline_ms"] for s in seeds])),
         "in_view_recall": float(np.mean([per_seed[s]["in_view_recall"] or 0.0 for s in seeds])),
@@ -251,7 +254,7 @@ def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> di
 
 def print_table(results: dict) -> None:
     header = (f"{'backend':<12} {'mean ATE':>9} {'worst ATE':>10} {'(seed)':>6} {'map err':>8} "
-              f"{'gate %':>7} {'reg ms':>7} {'beats odo':>9} {'x odo':>6} {'accepted':>8}")
+              f"{'gate %':>7} {'fallb %':>7} {'reg ms':>7} {'beats odo':>9} {'x odo':>6} {'accepted':>8}")
     print(header)
     print("-" * len(header))
     for backend, entry in results.items():
@@ -264,7 +267,8 @@ def print_table(results: dict) -> None:
             else "-"
         accepted = ("yes" if s.get("accepted") else "no") if backend != "odometry" else "-"
         print(f"{backend:<12} {s['ate_mean_m']:>9.3f} {s['ate_worst_m']:>10.3f} {s['worst_seed']:>6} "
-              f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s['register_ms']:>7.1f} "
+              f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s.get('fallbacks_pct', 0.0):>7.2f} "
+              f"{s['register_ms']:>7.1f} "
               f"{beats:>9} {ratio:>6} {accepted:>8}" + (f"  FAILED on seeds {s['failed_seeds']}" if s["failed_seeds"] else ""))
 
 
