@@ -175,3 +175,15 @@ def test_input_on_scans_without_images_runs_offline_with_no_model(tmp_path):
     assert summary["plugins"]["detector"]["name"] == "none" and summary["config"]["removal"]["name"] == "none"
     assert summary["complete"] and summary["frames"] == 4
     assert not any(empty_models.iterdir())  # nothing was downloaded
+
+
+def test_input_with_cameras_gets_the_recommended_removal(tmp_path, shared_dir):
+    from dynfilter.config import RECOMMENDED_REMOVAL_STAGES, validate_config
+    from dynfilter.sensor_guess import config_for_input
+
+    config = config_for_input(shared_dir / "data" / "argoverse_kitti_peds")
+    assert config["detector"]["name"] == "yolo"
+    resolved = validate_config(config).resolved()
+    assert resolved["removal"]["name"] == "rgbd-cluster-nn"
+    for stage, values in RECOMMENDED_REMOVAL_STAGES.items():
+        assert resolved["removal"][stage]["enabled"] is values["enabled"]

@@ -19,10 +19,10 @@ __all__ = ["config_for_input", "DEFAULT_PIPELINE", "has_cameras"]
 
 log = logging.getLogger(__name__)
 
-#: The pipeline used with --input: YOLO people, the paper's removal, KISS-ICP.
+#: The pipeline used with --input: YOLO people, KISS-ICP. No [removal] table: naming a detector
+#: gives the recommended removal (:func:`dynfilter.config.apply_defaults`).
 DEFAULT_PIPELINE = {
     "detector": {"name": "yolo"},
-    "removal": {"name": "frustum"},
     "backend": {"name": "kiss-icp"},
 }
 
@@ -38,8 +38,6 @@ def config_for_input(path: Path) -> dict:
         options = entry.provider.open_path(path)
         if options is not None:
             config = {table: dict(values) for table, values in DEFAULT_PIPELINE.items()}
-            if "rgbd-cluster-nn" in registry.names("removal"):
-                config["removal"] = {"name": "rgbd-cluster-nn"}
             config["sensor"] = {"name": entry.name, **options}
             if not has_cameras(config["sensor"], registry):
                 log.info("--input %s has no camera images: running without a detector", path)
