@@ -273,9 +273,13 @@ def print_table(results: dict) -> None:
 
 
 def _git_commit() -> str:
+    """HEAD's short hash, with "+dirty" when tracked files differ from it."""
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                               text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -324,7 +328,7 @@ def run_items(registry: Registry, args, seeds, results_dir: Path) -> None:
             finally:
                 shutil.rmtree(work, ignore_errors=True)
                 claim.unlink(missing_ok=True)
-            row.update(commit=_git_commit(), overrides=args.overrides)
+            row.update(commit=args.commit, overrides=args.overrides)
             result.write_text(json.dumps(row, indent=1) + "\n")
         if pending and not progressed:
             if all((results_dir / f"seed-{s:03d}" / f"{b}.claim").is_file() or
@@ -355,6 +359,7 @@ def main(argv=None) -> int:
                         help="run nothing: tabulate the per-seed results already in --results")
     parser.add_argument("--out", type=Path, default=REPO / "bench_results" / "heldout.json")
     args = parser.parse_args(argv)
+    args.commit = _git_commit()   # the code this process loaded (later commits do not change it)
     seeds = args.seeds or list(SEED_SPLIT[args.split])
     outside = [s for s in seeds if s not in SEED_SPLIT[args.split]]
     if outside:
@@ -362,7 +367,7 @@ def main(argv=None) -> int:
     # The odometry is the reference every backend is held to, and runs first.
     args.backends = ["odometry", *[b for b in args.backends if b != "odometry"]]
     # Results of one code state and one set of overrides only: a new commit starts afresh.
-    key = "-".join([args.split, str(args.frames), _git_commit(), *sorted(args.overrides)]).replace("/", "_")
+    key = "-".join([args.split, str(args.frames), args.commit, *sorted(args.overrides)]).replace("/", "_")
     results_dir = args.results or args.cache / "results" / key
     registry = replay_registry()
     for seed in seeds:
