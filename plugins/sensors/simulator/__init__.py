@@ -13,5 +13,7 @@ Modules, one job each:
 ``lidar``      the Velodyne VLP-16 model
 ``camera``     the RGB-D camera model (colour shading, depth, instance ids)
 ``presets``    the scenarios (experiment-1/2, continuous, walkers, l-corridor, long)
+``procedural`` seeded held-out worlds unlike the presets (sensor ``simulated-world``)
+``glass``      glass fronts (the LiDAR loses most returns through them) and extra solid boxes
 ``fastmath``   rotations of tall arrays without BLAS
 """
