@@ -37,6 +37,9 @@ __all__ = [
     "build_provider",
     "resolve_planar",
     "removal_stage_tables",
+    "apply_defaults",
+    "PROFILES",
+    "RECOMMENDED_REMOVALS",
 ]
 
 #: Plugin tables: table name -> (provider kind, default provider name or None if required).
@@ -76,6 +79,16 @@ RERUN_OPTIONS = (
     Option("depth_stride", int, 2, "log every N-th depth pixel in each direction (1: full resolution)", min=1, max=16),
     Option("depth_step_mm", int, 10, "depth resolution of the PNG depth images, mm", min=1, max=1000),
 )
+#: ``[pipeline] profile``: the defaults where one value cannot suit an indoor robot and a street
+#: car (table -> key -> value; only given to a provider that declares the key, never over a key
+#: the config sets). Street: YOLO on 2x1 tiles, which found 0.88 of KITTI tracking 0016's
+#: pedestrians against 0.50 untiled (bench_results/detector.json); indoors, people are near
+#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "indoor-robot": {"detector": {"tiles": "none"}},
+    "street": {"detector": {"tiles": "2x1"}},
+}
+
 PIPELINE_OPTIONS = (
     Option("overlap", bool, True, "read and detect frame k+1 while the backend registers frame k when the machine "
            "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
@@ -84,11 +97,20 @@ PIPELINE_OPTIONS = (
     # corrupt scans (a dropped USB frame, a truncated last file) are normal and only reported.
     Option("max_skipped_share", float, 0.5, "a run that skipped more than this share of its frames ends with "
            "exit code 3 (its outputs are written)", min=0.0, max=1.0),
+    Option("profile", str, "indoor-robot", "a group of defaults for the platform: indoor-robot or street "
+           "(street: the detector runs on 2x1 tiles); keys the config sets win", choices=tuple(PROFILES)),
 )
 
 #: String options that name a file or a known name: a relative file path in them resolves from
 #: the config's folder like every Path option (the detector's model: "yolox-nano" or "models/x.onnx").
 _FILE_OR_NAME_OPTIONS = {("detector", "model")}
+
+#: What naming a detector without a ``[removal]`` table gives: the first registered of these
+#: strategies, with these sub-stages. Tracking and moving clusters on: on held-out tuning
+#: world 0 (odometry backend, ground-truth detections) they took the map error from 0.207 to
+#: 0.158 m and the in-view recall from 0.944 to 0.966 (docs/benchmarks-heldout.md).
+RECOMMENDED_REMOVALS = ("rgbd-cluster-nn", "frustum")
+RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {"tracking": {"enabled": True}, "moving": {"enabled": True}}
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
@@ -273,6 +295,7 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
     if registry is None:
         from .plugins import load_registry
         registry = load_registry()
+    raw = apply_defaults(raw, registry)
     base_dir = Path.cwd() if base_dir is None else Path(base_dir).absolute()
     known_tables = list(PLUGIN_TABLES) + list(CORE_TABLES)
     found = _Collected()
@@ -341,6 +364,40 @@ def _file_or_name(value, base_dir: Path):
     if path.is_absolute() or (os.sep not in value and "/" not in value and not path.suffix):
         return value
     return str(base_dir / path)
+
+
+def apply_defaults(raw: dict, registry: Registry) -> dict:
+    """``raw`` with the defaults that depend on other tables filled in (a new dict; keys it sets win).
+
+    * a ``[detector]`` other than ``none`` without a ``[removal]`` table gets the recommended
+      removal (:data:`RECOMMENDED_REMOVALS`): naming a detector means "remove what it finds";
+      ``[removal] name = "none"`` stays the explicit baseline;
+    * ``[pipeline] profile`` (:data:`PROFILES`) fills its group of option defaults.
+
+    Anything malformed is left as it is, for validation to report.
+    """
+    raw = copy.deepcopy(raw)
+    detector = raw.get("detector")
+    if isinstance(detector, dict) and detector.get("name", "none") != "none" and "removal" not in raw:
+        available = registry.names("removal")
+        name = next((n for n in RECOMMENDED_REMOVALS if n in available), None)
+        if name is not None:
+            raw["removal"] = {"name": name, **copy.deepcopy(RECOMMENDED_REMOVAL_STAGES)}
+    pipeline = raw.get("pipeline", {})
+    profile = pipeline.get("profile", "indoor-robot") if isinstance(pipeline, dict) else None
+    for table, values in PROFILES.get(profile, {}).items():
+        current = raw.get(table, {})
+        kind, default_name = PLUGIN_TABLES[table]
+        if not isinstance(current, dict):
+            continue
+        try:
+            declared = {option.name for option in registry.get(kind, current.get("name", default_name)).provider.options}
+        except (UserError, TypeError):
+            continue
+        for key, value in values.items():
+            if key in declared and key not in current:
+                raw.setdefault(table, {})[key] = value
+    return raw
 
 
 def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: str) -> Registered:
