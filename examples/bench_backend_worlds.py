@@ -52,16 +52,24 @@ def world_frames(seed: int, frames: int, cache: Path) -> dict[str, list]:
             arrays["person"].append(frame.ground_truth.point_instance_ids != 0)
         ragged = {key: np.array(arrays[key], dtype=object) for key in ("points", "times", "person")}
         partial = path.with_suffix(".partial.npz")  # renamed when complete: another run may read the cache
-        np.savez_compressed(partial, **ragged, odometry=np.array(arrays["odometry"], dtype=np.float64),
-                            truth=np.array(arrays["truth"], dtype=np.float64), world=json.dumps(sensor.world.__dict__))
+        np.savez_compressed(
+            partial,
+            **ragged,
+            odometry=np.array(arrays["odometry"], dtype=np.float64),
+            truth=np.array(arrays["truth"], dtype=np.float64),
+            world=json.dumps(sensor.world.__dict__),
+        )
         partial.rename(path)
     data = np.load(path, allow_pickle=True)
     frames = {key: [np.asarray(item) for item in data[key]] for key in ("points", "times", "person")}
     frames["points"] = [np.asarray(p, dtype=np.float32) for p in frames["points"]]
     frames["times"] = [np.asarray(t, dtype=np.float64) for t in frames["times"]]
     frames["person"] = [np.asarray(m, dtype=bool) for m in frames["person"]]
-    return frames | {"odometry": list(data["odometry"].astype(np.float64)), "truth": list(data["truth"].astype(np.float64)),
-        "world": json.loads(str(data["world"]))}
+    return frames | {
+        "odometry": list(data["odometry"].astype(np.float64)),
+        "truth": list(data["truth"].astype(np.float64)),
+        "world": json.loads(str(data["world"])),
+    }
 
 
 def parse_config(text: str) -> tuple[str, dict]:
@@ -92,8 +100,13 @@ def run(config: str, world: dict, perfect: bool) -> dict:
         report = getattr(backend, "last_registration", None)
         rejected += int(report is not None and report.status == "gate-rejected")
     errors = trajectory_errors(poses, world["truth"])
-    return {"ate_m": round(errors["ate_rmse_m"], 4), "worst_m": round(errors["ate_max_m"], 4),
-            "gate_rejections": rejected, "frames": len(poses), "ms_per_frame": round(float(np.median(milliseconds)), 1)}
+    return {
+        "ate_m": round(errors["ate_rmse_m"], 4),
+        "worst_m": round(errors["ate_max_m"], 4),
+        "gate_rejections": rejected,
+        "frames": len(poses),
+        "ms_per_frame": round(float(np.median(milliseconds)), 1),
+    }
 
 
 def main() -> None:
@@ -114,29 +127,47 @@ def main() -> None:
         for config in args.configs:
             result = run(config, world, args.perfect)
             table[config][seed] = result
-            print(f"seed {seed:2d} {world['world']['kind']:10s} {config:45s} ATE {result['ate_m']:.4f} "
-                  f"worst {result['worst_m']:.3f} gate {result['gate_rejections']:3d} "
-                  f"{result['ms_per_frame']:.1f} ms", flush=True)
+            print(
+                f"seed {seed:2d} {world['world']['kind']:10s} {config:45s} ATE {result['ate_m']:.4f} "
+                f"worst {result['worst_m']:.3f} gate {result['gate_rejections']:3d} "
+                f"{result['ms_per_frame']:.1f} ms",
+                flush=True,
+            )
     summary = {}
     odometry = table.get("odometry")
     for config, runs in table.items():
         ates = [r["ate_m"] for r in runs.values()]
         frames = sum(r["frames"] for r in runs.values())
         summary[config] = {
-            "mean_ate_m": round(float(np.mean(ates)), 4), "worst_ate_m": round(float(np.max(ates)), 4),
+            "mean_ate_m": round(float(np.mean(ates)), 4),
+            "worst_ate_m": round(float(np.max(ates)), 4),
             "gate_rejections": sum(r["gate_rejections"] for r in runs.values()),
             "gate_rejection_rate": round(sum(r["gate_rejections"] for r in runs.values()) / frames, 4),
             "ms_per_frame": round(float(np.median([r["ms_per_frame"] for r in runs.values()])), 1),
-            "seeds_worse_than_odometry": (None if odometry is None else
-                                          [s for s, r in runs.items() if r["ate_m"] >= odometry[s]["ate_m"]])}
-        print(f"{config:45s} mean ATE {summary[config]['mean_ate_m']:.4f}  worst {summary[config]['worst_ate_m']:.4f}"
-              f"  gate {summary[config]['gate_rejections']}  {summary[config]['ms_per_frame']} ms  "
-              f"worse than odometry on {summary[config]['seeds_worse_than_odometry']}")
+            "seeds_worse_than_odometry": (
+                None if odometry is None else [s for s, r in runs.items() if r["ate_m"] >= odometry[s]["ate_m"]]
+            ),
+        }
+        print(
+            f"{config:45s} mean ATE {summary[config]['mean_ate_m']:.4f}  worst {summary[config]['worst_ate_m']:.4f}"
+            f"  gate {summary[config]['gate_rejections']}  {summary[config]['ms_per_frame']} ms  "
+            f"worse than odometry on {summary[config]['seeds_worse_than_odometry']}"
+        )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"seeds": args.seeds, "frames": args.first or args.frames,
-                                        "perfect_removal": args.perfect,
-                                        "summary": summary, "per_seed": table}, indent=1) + "\n")
+        args.out.write_text(
+            json.dumps(
+                {
+                    "seeds": args.seeds,
+                    "frames": args.first or args.frames,
+                    "perfect_removal": args.perfect,
+                    "summary": summary,
+                    "per_seed": table,
+                },
+                indent=1,
+            )
+            + "\n"
+        )
 
 
 if __name__ == "__main__":

@@ -72,12 +72,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dynfilter.config import build_provider as build
 from dynfilter.evaluation import map_errors, trajectory_errors
 from dynfilter.geometry import invert, transform_points
 from dynfilter.outputs import read_removed
 from dynfilter.pipeline import run_pipeline
 from dynfilter.pointcloud import voxel_keys
-from dynfilter.config import build_provider as build
 
 #: The simulated robot is a wheeled ground robot on one floor with wheel odometry (the paper's
 #: setting), so every scan-matching backend runs as its users would set it up: ``planar = true``.
@@ -98,13 +98,14 @@ BACKENDS: dict[str, tuple[str, dict]] = {
     "genz-icp adaptive": ("genz-icp", {**GROUND_ROBOT, "fixed_threshold": 0.0}),
 }
 #: preset -> frames (None: the preset's own count), full and --quick.
-PRESETS = {"experiment-1": (None, None), "experiment-2": (None, None), "long": (600, 150),
-           "l-corridor": (500, 150)}
+PRESETS = {"experiment-1": (None, None), "experiment-2": (None, None), "long": (600, 150), "l-corridor": (500, 150)}
 #: Modes that run the pipeline's removal: their detector and removal tables.
 PIPELINE_MODES = {
     "camera": {"detector": {"name": "ground-truth"}, "removal": {"name": "frustum"}},
-    "out-of-view": {"detector": {"name": "ground-truth"},
-                    "removal": {"name": "frustum", "tracking": {"enabled": True}, "moving": {"enabled": True}}},
+    "out-of-view": {
+        "detector": {"name": "ground-truth"},
+        "removal": {"name": "frustum", "tracking": {"enabled": True}, "moving": {"enabled": True}},
+    },
 }
 MODES = ("none", *PIPELINE_MODES, "perfect")
 MAP_VOXEL = 0.05
@@ -117,11 +118,16 @@ def sensor_table(preset: str, frames: int | None, cameras: int, seed: int, **ext
     return table
 
 
-def removal_pass(preset: str, frames: int | None, cameras: int, seed: int, mode: str,
-                 workdir: Path) -> tuple[dict, dict]:
+def removal_pass(
+    preset: str, frames: int | None, cameras: int, seed: int, mode: str, workdir: Path
+) -> tuple[dict, dict]:
     """The real pipeline with one mode's removal and the odometry backend: removed indices and its summary."""
-    config = {"sensor": sensor_table(preset, frames, cameras, seed), **PIPELINE_MODES[mode],
-              "backend": {"name": "odometry"}, "rerun": {"enabled": False}}
+    config = {
+        "sensor": sensor_table(preset, frames, cameras, seed),
+        **PIPELINE_MODES[mode],
+        "backend": {"name": "odometry"},
+        "rerun": {"enabled": False},
+    }
     output = workdir / f"{preset}-{seed}-{mode}-odometry"
     summary = run_pipeline(config, output_dir=output)
     return read_removed(output / "removed.npz"), summary
@@ -156,7 +162,8 @@ class Tracker:
         people = np.unique(np.concatenate(self.people_keys)) if self.people_keys else np.empty(0, np.int64)
         people_in_map = int(np.isin(voxel_keys(map_points, MAP_VOXEL), people).sum()) if len(map_points) else 0
         return {
-            "backend": self.label, "mode": self.mode,
+            "backend": self.label,
+            "mode": self.mode,
             "trajectory": trajectory_errors(self.poses, truth),
             "map": map_errors(map_points, static_map),
             "people_points_in_map": people_in_map,
@@ -170,11 +177,21 @@ class Tracker:
         }
 
 
-def lockstep_pass(preset: str, frames: int | None, cameras: int, seed: int, removed: dict[str, dict],
-                  labels: list[str], modes: tuple[str, ...]) -> dict:
+def lockstep_pass(
+    preset: str,
+    frames: int | None,
+    cameras: int,
+    seed: int,
+    removed: dict[str, dict],
+    labels: list[str],
+    modes: tuple[str, ...],
+) -> dict:
     """Every backend, every mode, fed frame by frame from one replay of the sensor."""
-    sensor = build("sensor", "simulated-corridor", **{k: v for k, v in sensor_table(
-        preset, frames, cameras, seed, render_images=False).items() if k != "name"})
+    sensor = build(
+        "sensor",
+        "simulated-corridor",
+        **{k: v for k, v in sensor_table(preset, frames, cameras, seed, render_images=False).items() if k != "name"},
+    )
     trackers = [Tracker(label, mode) for label in labels for mode in modes]
     truth, previous = [], None
     for frame in sensor.frames():
@@ -194,8 +211,10 @@ def lockstep_pass(preset: str, frames: int | None, cameras: int, seed: int, remo
         truth.append(frame.ground_truth.pose)
         previous = frame
     static_map = sensor.static_map()
-    return {"truth_xy": [pose[:2, 3].tolist() for pose in truth],
-            "runs": [tracker.result(truth, static_map) for tracker in trackers]}
+    return {
+        "truth_xy": [pose[:2, 3].tolist() for pose in truth],
+        "runs": [tracker.result(truth, static_map) for tracker in trackers],
+    }
 
 
 #: What the summary averages over seeds: its key, the key counting seeds that beat ``none``,
@@ -212,49 +231,68 @@ def summarise(seed_runs: list[dict], modes: tuple[str, ...]) -> list[dict]:
     rows = []
     labels = list(dict.fromkeys(run["backend"] for run in seed_runs[0]["runs"]))
     for label in labels:
-        by_mode = {mode: [next(r for r in data["runs"] if r["backend"] == label and r["mode"] == mode)
-                          for data in seed_runs] for mode in modes}
+        by_mode = {
+            mode: [next(r for r in data["runs"] if r["backend"] == label and r["mode"] == mode) for data in seed_runs]
+            for mode in modes
+        }
         for mode in modes:
             row = {"backend": label, "mode": mode, "seeds": len(seed_runs)}
             for mean_key, wins_key, (group, key) in SUMMARISED:
                 values = np.array([r[group][key] for r in by_mode[mode]])
                 row[mean_key] = float(values.mean())
                 row[wins_key] = int(np.sum(values < np.array([r[group][key] for r in by_mode["none"]])))
-            row.update({
-                "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
-                "loops_closed_mean": float(np.mean([r["loops_closed"] for r in by_mode[mode]])),
-                "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
-                "cpu_ms_per_frame_median": float(np.median([r["cpu_ms_per_frame_median"] for r in by_mode[mode]])),
-            })
+            row.update(
+                {
+                    "people_points_in_map_mean": float(np.mean([r["people_points_in_map"] for r in by_mode[mode]])),
+                    "loops_closed_mean": float(np.mean([r["loops_closed"] for r in by_mode[mode]])),
+                    "ms_per_frame_median": float(np.median([r["ms_per_frame_median"] for r in by_mode[mode]])),
+                    "cpu_ms_per_frame_median": float(np.median([r["cpu_ms_per_frame_median"] for r in by_mode[mode]])),
+                }
+            )
             rows.append(row)
     return rows
 
 
 def print_table(results: dict) -> None:
-    header = (f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'ATE x-y':>7} "
-              f"{'vs none':>8} {'map err m':>9} {'vs none':>8} {'people in map':>13} {'loops':>5} {'ms/frame':>8} "
-              f"{'cpu ms':>7}")
+    header = (
+        f"{'preset':<13} {'backend':<19} {'mode':<12} {'ATE m':>7} {'vs none':>8} {'ATE x-y':>7} "
+        f"{'vs none':>8} {'map err m':>9} {'vs none':>8} {'people in map':>13} {'loops':>5} {'ms/frame':>8} "
+        f"{'cpu ms':>7}"
+    )
     print(header)
     print("-" * len(header))
     for preset, data in results["presets"].items():
         rows = data["summary"]
         for row in rows:
             none = next(r for r in rows if r["backend"] == row["backend"] and r["mode"] == "none")
-            change = lambda key: ("" if row["mode"] == "none" else  # noqa: E731
-                                  f"{100.0 * (row[key] / none[key] - 1.0):+.0f}%")
-            seeds = "" if row["seeds"] == 1 or row["mode"] == "none" else \
-                (f" ({row['ate_lower_than_none_in']}/{row['seeds']}, {row['ate_xy_lower_than_none_in']}/{row['seeds']}, "
-                 f"{row['map_error_lower_than_none_in']}/{row['seeds']})")
-            print(f"{preset:<13} {row['backend']:<19} {row['mode']:<12} {row['ate_rmse_m_mean']:>7.3f} "
-                  f"{change('ate_rmse_m_mean'):>8} {row['ate_xy_rmse_m_mean']:>7.3f} {change('ate_xy_rmse_m_mean'):>8} "
-                  f"{row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
-                  f"{row['people_points_in_map_mean']:>13.0f} {row['loops_closed_mean']:>5.0f} "
-                  f"{row['ms_per_frame_median']:>8.1f} "
-                  f"{row['cpu_ms_per_frame_median']:>7.1f}{seeds}")
+
+            def change(key, row=row, none=none):
+                return "" if row["mode"] == "none" else f"{100.0 * (row[key] / none[key] - 1.0):+.0f}%"
+
+            seeds = (
+                ""
+                if row["seeds"] == 1 or row["mode"] == "none"
+                else (
+                    f" ({row['ate_lower_than_none_in']}/{row['seeds']}, "
+                    f"{row['ate_xy_lower_than_none_in']}/{row['seeds']}, "
+                    f"{row['map_error_lower_than_none_in']}/{row['seeds']})"
+                )
+            )
+            print(
+                f"{preset:<13} {row['backend']:<19} {row['mode']:<12} {row['ate_rmse_m_mean']:>7.3f} "
+                f"{change('ate_rmse_m_mean'):>8} {row['ate_xy_rmse_m_mean']:>7.3f} {change('ate_xy_rmse_m_mean'):>8} "
+                f"{row['map_error_m_mean']:>9.3f} {change('map_error_m_mean'):>8} "
+                f"{row['people_points_in_map_mean']:>13.0f} {row['loops_closed_mean']:>5.0f} "
+                f"{row['ms_per_frame_median']:>8.1f} "
+                f"{row['cpu_ms_per_frame_median']:>7.1f}{seeds}"
+            )
         for check in data["pipeline_checks"]:
-            print(f"{preset:<13} seed {check['seed']} (pipeline odometry+{check['mode']} removal: ATE {check['pipeline_ate_m']:.3f}, "
-                  f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "
-                  f"{check['lockstep_map_error_m']:.3f})")
+            print(
+                f"{preset:<13} seed {check['seed']} (pipeline odometry+{check['mode']} removal: "
+                f"ATE {check['pipeline_ate_m']:.3f}, "
+                f"map err {check['pipeline_map_error_m']:.3f}; lockstep: {check['lockstep_ate_m']:.3f}, "
+                f"{check['lockstep_map_error_m']:.3f})"
+            )
     print("(a/n, b/n, c/n): seeds in which the mode's ATE, x-y ATE, map error was lower than without removal")
 
 
@@ -279,8 +317,11 @@ def plot(results: dict, path: Path) -> None:
             if run["mode"] not in shown:
                 continue
             xy = np.array(run["xy"])
-            style = dict(color=colours[labels.index(run["backend"]) % len(colours)], linewidth=1.2,
-                         linestyle="-" if run["mode"] == shown[1] else ":")
+            style = dict(
+                color=colours[labels.index(run["backend"]) % len(colours)],
+                linewidth=1.2,
+                linestyle="-" if run["mode"] == shown[1] else ":",
+            )
             above.plot(xy[:, 0], xy[:, 1], label=f"{run['backend']} ({run['mode']})", **style)
             error.plot(np.linalg.norm(xy - truth, axis=1), **style)
         above.set_title(f"{preset}, seed 0 (solid: {shown[1]} removal, dotted: {shown[0]})")
@@ -312,16 +353,22 @@ def compact(results: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="150 frames of the long sequences")
-    parser.add_argument("--frames", type=int, default=None,
-                        help="frames of the long sequences instead (e.g. 1300: long out and back)")
+    parser.add_argument(
+        "--frames", type=int, default=None, help="frames of the long sequences instead (e.g. 1300: long out and back)"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_results/backends.json"))
     parser.add_argument("--presets", nargs="*", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--backends", nargs="*", default=list(BACKENDS), choices=list(BACKENDS))
     parser.add_argument("--cameras", type=int, default=1, choices=(1, 4), help="1 camera (the paper) or the rig")
     parser.add_argument("--seeds", type=int, default=1, help="simulator seeds 0..N-1 of the experiments")
     parser.add_argument("--seeds-long", type=int, default=1, help="seeds of long and l-corridor")
-    parser.add_argument("--modes", nargs="*", default=list(MODES), choices=list(MODES),
-                        help="the modes to run (none always runs: it is what the others are compared with)")
+    parser.add_argument(
+        "--modes",
+        nargs="*",
+        default=list(MODES),
+        choices=list(MODES),
+        help="the modes to run (none always runs: it is what the others are compared with)",
+    )
     args = parser.parse_args()
     modes = tuple(mode for mode in MODES if mode == "none" or mode in args.modes)
     labels = list(dict.fromkeys(["odometry", *args.backends]))  # odometry: the pipeline check
@@ -336,26 +383,46 @@ def main() -> None:
             start = time.perf_counter()
             seed_runs, checks = [], []
             for seed in range(seeds):
-                passes = {mode: removal_pass(preset, frames, args.cameras, seed, mode, Path(workdir))
-                          for mode in PIPELINE_MODES if mode in modes}
-                data = lockstep_pass(preset, frames, args.cameras, seed,
-                                     {mode: removed for mode, (removed, _) in passes.items()}, labels, modes)
+                passes = {
+                    mode: removal_pass(preset, frames, args.cameras, seed, mode, Path(workdir))
+                    for mode in PIPELINE_MODES
+                    if mode in modes
+                }
+                data = lockstep_pass(
+                    preset,
+                    frames,
+                    args.cameras,
+                    seed,
+                    {mode: removed for mode, (removed, _) in passes.items()},
+                    labels,
+                    modes,
+                )
                 for checked, (_, summary) in passes.items():  # the odometry run of each pipeline mode
                     odometry = next(r for r in data["runs"] if r["backend"] == "odometry" and r["mode"] == checked)
-                    checks.append({
-                        "seed": seed, "mode": checked,
-                        "pipeline_ate_m": summary["metrics"]["trajectory"]["ate_rmse_m"],
-                        "pipeline_map_error_m": summary["metrics"]["map"]["map_error_mean_m"],
-                        "lockstep_ate_m": odometry["trajectory"]["ate_rmse_m"],
-                        "lockstep_map_error_m": odometry["map"]["map_error_mean_m"],
-                        "removal": summary["metrics"].get("removal"),
-                    })
+                    checks.append(
+                        {
+                            "seed": seed,
+                            "mode": checked,
+                            "pipeline_ate_m": summary["metrics"]["trajectory"]["ate_rmse_m"],
+                            "pipeline_map_error_m": summary["metrics"]["map"]["map_error_mean_m"],
+                            "lockstep_ate_m": odometry["trajectory"]["ate_rmse_m"],
+                            "lockstep_map_error_m": odometry["map"]["map_error_mean_m"],
+                            "removal": summary["metrics"].get("removal"),
+                        }
+                    )
                 seed_runs.append(data)
-                print(f"{preset} seed {seed}: {len(data['truth_xy'])} frames, "
-                      f"{time.perf_counter() - start:.0f} s so far", flush=True)
-            results["presets"][preset] = {"frames": len(seed_runs[0]["truth_xy"]), "seeds": seeds,
-                                          "seconds": time.perf_counter() - start, "summary": summarise(seed_runs, modes),
-                                          "pipeline_checks": checks, "seed_runs": seed_runs}
+                print(
+                    f"{preset} seed {seed}: {len(data['truth_xy'])} frames, {time.perf_counter() - start:.0f} s so far",
+                    flush=True,
+                )
+            results["presets"][preset] = {
+                "frames": len(seed_runs[0]["truth_xy"]),
+                "seeds": seeds,
+                "seconds": time.perf_counter() - start,
+                "summary": summarise(seed_runs, modes),
+                "pipeline_checks": checks,
+                "seed_runs": seed_runs,
+            }
     print_table(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     plot(results, args.out.with_suffix(".png"))

@@ -48,8 +48,12 @@ def timed(call, repeats: int, warmup: int = 3) -> dict:
         call()
         samples.append((time.perf_counter() - start) * 1e3)
         cpu.append((time.process_time() - start_cpu) * 1e3)
-    return {"median_ms": float(np.median(samples)), "p95_ms": float(np.percentile(samples, 95)),
-            "cpu_median_ms": float(np.median(cpu)), "runs": repeats}
+    return {
+        "median_ms": float(np.median(samples)),
+        "p95_ms": float(np.percentile(samples, 95)),
+        "cpu_median_ms": float(np.median(cpu)),
+        "runs": repeats,
+    }
 
 
 def four_camera_frame(images: list[np.ndarray]) -> Frame:
@@ -73,22 +77,44 @@ def speed(repeats: int) -> list[dict]:
         square = np.ascontiguousarray(load_image(coco[0])[: size[0], : size[1]])
         square = np.pad(square, ((0, size[0] - square.shape[0]), (0, size[1] - square.shape[1]), (0, 0)))
         tensor = np.zeros((1, 3, *size), np.float32)
-        rows.append({"case": f"{size[0]}x{size[1]} image, detect()", "threads": threads, "images": 1,
-                     **timed(lambda: detector.detect(image_frame(square)), repeats)})
-        rows.append({"case": f"{size[0]}x{size[1]} inference only", "threads": threads, "images": 1,
-                     **timed(lambda: detector.session.run(None, {detector.input_name: tensor}), repeats)})
+        rows.append(
+            {
+                "case": f"{size[0]}x{size[1]} image, detect()",
+                "threads": threads,
+                "images": 1,
+                **timed(lambda: detector.detect(image_frame(square)), repeats),
+            }
+        )
+        rows.append(
+            {
+                "case": f"{size[0]}x{size[1]} inference only",
+                "threads": threads,
+                "images": 1,
+                **timed(lambda: detector.session.run(None, {detector.input_name: tensor}), repeats),
+            }
+        )
     detector = eval_real_data.build("detector", "yolo", intra_op_threads=2)
     batch = [load_image(path)[:480, :640] for path in coco[:4]]
     frame = four_camera_frame(batch)
-    row = {"case": "4 cameras (<=640x480), one frame", "threads": 2, "images": 4,
-           **timed(lambda: detector.detect(frame), max(5, repeats // 2))}
+    row = {
+        "case": "4 cameras (<=640x480), one frame",
+        "threads": 2,
+        "images": 4,
+        **timed(lambda: detector.detect(frame), max(5, repeats // 2)),
+    }
     row["per_image_median_ms"] = row["median_ms"] / 4
     rows.append(row)
     for tiles in ("none", "2x1", "2x2", "3x2"):
         tiled = eval_real_data.build("detector", "yolo", intra_op_threads=2, tiles=tiles)
-        rows.append({"case": f"616x514 street image, tiles {tiles}", "threads": 2, "images": 1,
-                     "views": 1 + (0 if tiled.tile_grid is None else tiled.tile_grid.count),
-                     **timed(lambda: tiled.detect(image_frame(street)), max(5, repeats // 2))})
+        rows.append(
+            {
+                "case": f"616x514 street image, tiles {tiles}",
+                "threads": 2,
+                "images": 1,
+                "views": 1 + (0 if tiled.tile_grid is None else tiled.tile_grid.count),
+                **timed(lambda: tiled.detect(image_frame(street)), max(5, repeats // 2)),
+            }
+        )
     return rows
 
 
@@ -107,14 +133,24 @@ def main(argv=None) -> int:
     print(eval_real_data.format_rows(timings, SPEED_COLUMNS))
     single = next(r for r in timings if r["threads"] == 2 and "detect()" in r["case"])
     verdict = "meets" if single["median_ms"] <= TARGET_MS else "MISSES"
-    print(f"median {single['median_ms']:.1f} ms per model-size image with 2 threads: {verdict} the "
-          f"{TARGET_MS:.0f} ms target")
+    print(
+        f"median {single['median_ms']:.1f} ms per model-size image with 2 threads: {verdict} the "
+        f"{TARGET_MS:.0f} ms target"
+    )
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     if load is not None:
         print(f"(load average {load:.1f} on {os.cpu_count()} cores while measuring)")
-    results = {"machine": {"python": platform.python_version(), "processor": platform.processor(),
-                           "cpus": os.cpu_count(), "load_average_1min": load},
-               "speed": timings, "target_ms": TARGET_MS, "meets_target": single["median_ms"] <= TARGET_MS}
+    results = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "load_average_1min": load,
+        },
+        "speed": timings,
+        "target_ms": TARGET_MS,
+        "meets_target": single["median_ms"] <= TARGET_MS,
+    }
     if not args.no_quality:
         quality = eval_real_data.run_all()
         print()

@@ -71,17 +71,32 @@ IMAGE_SIZE = (320, 240)
 
 # ------------------------------------------------------------------ the frame cache
 
+
 def _frame_arrays(frame: Frame) -> dict[str, np.ndarray]:
-    arrays = {"index": np.int64(frame.index), "timestamp": np.float64(frame.timestamp), "points": frame.points,
-              "intensity": frame.intensity, "ring": frame.ring, "point_times": frame.point_times,
-              "odometry": frame.odometry, "gt_pose": frame.ground_truth.pose,
-              "gt_ids": frame.ground_truth.point_instance_ids.astype(np.int16)}
+    arrays = {
+        "index": np.int64(frame.index),
+        "timestamp": np.float64(frame.timestamp),
+        "points": frame.points,
+        "intensity": frame.intensity,
+        "ring": frame.ring,
+        "point_times": frame.point_times,
+        "odometry": frame.odometry,
+        "gt_pose": frame.ground_truth.pose,
+        "gt_ids": frame.ground_truth.point_instance_ids.astype(np.int16),
+    }
     for k, view in enumerate(frame.cameras):
         i = view.intrinsics
-        arrays.update({f"cam{k}_name": np.str_(view.name), f"cam{k}_image": view.image, f"cam{k}_depth": view.depth,
-                       f"cam{k}_ids": view.gt_instance_ids.astype(np.int16), f"cam{k}_T": view.T_camera_lidar,
-                       f"cam{k}_time": np.float64(view.timestamp),
-                       f"cam{k}_intrinsics": np.array([i.width, i.height, i.fx, i.fy, i.cx, i.cy])})
+        arrays.update(
+            {
+                f"cam{k}_name": np.str_(view.name),
+                f"cam{k}_image": view.image,
+                f"cam{k}_depth": view.depth,
+                f"cam{k}_ids": view.gt_instance_ids.astype(np.int16),
+                f"cam{k}_T": view.T_camera_lidar,
+                f"cam{k}_time": np.float64(view.timestamp),
+                f"cam{k}_intrinsics": np.array([i.width, i.height, i.fx, i.fy, i.cx, i.cy]),
+            }
+        )
     return arrays
 
 
@@ -90,16 +105,34 @@ def _frame_from(arrays, instance_classes: dict[int, str]) -> Frame:
     k = 0
     while f"cam{k}_name" in arrays:
         w, h, fx, fy, cx, cy = arrays[f"cam{k}_intrinsics"]
-        views.append(CameraView(str(arrays[f"cam{k}_name"]), arrays[f"cam{k}_image"],
-                                CameraIntrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy)),
-                                arrays[f"cam{k}_T"], float(arrays[f"cam{k}_time"]), depth=arrays[f"cam{k}_depth"],
-                                gt_instance_ids=arrays[f"cam{k}_ids"].astype(np.int32)))
+        views.append(
+            CameraView(
+                str(arrays[f"cam{k}_name"]),
+                arrays[f"cam{k}_image"],
+                CameraIntrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy)),
+                arrays[f"cam{k}_T"],
+                float(arrays[f"cam{k}_time"]),
+                depth=arrays[f"cam{k}_depth"],
+                gt_instance_ids=arrays[f"cam{k}_ids"].astype(np.int32),
+            )
+        )
         k += 1
-    truth = GroundTruth(pose=arrays["gt_pose"], point_instance_ids=arrays["gt_ids"].astype(np.int32),
-                        instance_classes=dict(instance_classes))
-    return Frame(index=int(arrays["index"]), timestamp=float(arrays["timestamp"]), points=arrays["points"],
-                 cameras=views, intensity=arrays["intensity"], ring=arrays["ring"],
-                 point_times=arrays["point_times"], odometry=arrays["odometry"], ground_truth=truth)
+    truth = GroundTruth(
+        pose=arrays["gt_pose"],
+        point_instance_ids=arrays["gt_ids"].astype(np.int32),
+        instance_classes=dict(instance_classes),
+    )
+    return Frame(
+        index=int(arrays["index"]),
+        timestamp=float(arrays["timestamp"]),
+        points=arrays["points"],
+        cameras=views,
+        intensity=arrays["intensity"],
+        ring=arrays["ring"],
+        point_times=arrays["point_times"],
+        odometry=arrays["odometry"],
+        ground_truth=truth,
+    )
 
 
 def cache_folder(root: Path, seed: int, frames: int) -> Path:
@@ -111,16 +144,22 @@ def render(seed: int, frames: int, folder: Path) -> float:
     if (folder / "meta.json").is_file():
         return 0.0
     folder.mkdir(parents=True, exist_ok=True)
-    sensor = build_provider("sensor", "simulated-world", seed=seed, frames=frames,
-                            image_width=IMAGE_SIZE[0], image_height=IMAGE_SIZE[1])
+    sensor = build_provider(
+        "sensor", "simulated-world", seed=seed, frames=frames, image_width=IMAGE_SIZE[0], image_height=IMAGE_SIZE[1]
+    )
     start = time.perf_counter()
     for frame in sensor.frames():
         np.savez(folder / f"{frame.index:05d}.npz", **_frame_arrays(frame))
     elapsed = (time.perf_counter() - start) * 1000.0 / frames
     np.save(folder / "static_map.npy", sensor.static_map())
-    meta = {"seed": seed, "frames": frames, "world": sensor.world.__dict__, "render_ms_per_frame": elapsed,
-            "image_size": list(IMAGE_SIZE),
-            "instance_classes": {str(k): v for k, v in sensor.instance_classes.items()}}
+    meta = {
+        "seed": seed,
+        "frames": frames,
+        "world": sensor.world.__dict__,
+        "render_ms_per_frame": elapsed,
+        "image_size": list(IMAGE_SIZE),
+        "instance_classes": {str(k): v for k, v in sensor.instance_classes.items()},
+    }
     (folder / "meta.json").write_text(json.dumps(meta, indent=1))  # written last: the cache is complete
     return elapsed
 
@@ -151,9 +190,18 @@ class WorldReplay:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider("sensor", "world-replay", WorldReplay, "a held-out world replayed from the frame cache",
-                     (Option("folder", str, "", "the cached world's folder"),
-                      Option("frames", int, 0, "frames to replay (0: all)", min=0)))]
+    return [
+        Provider(
+            "sensor",
+            "world-replay",
+            WorldReplay,
+            "a held-out world replayed from the frame cache",
+            (
+                Option("folder", str, "", "the cached world's folder"),
+                Option("frames", int, 0, "frames to replay (0: all)", min=0),
+            ),
+        )
+    ]
 
 
 def replay_registry() -> Registry:
@@ -165,6 +213,7 @@ def replay_registry() -> Registry:
 
 # ------------------------------------------------------------------ runs
 
+
 def _gate_firings(summary: dict) -> int:
     gate = summary.get("gate_rejections", 0)
     if isinstance(gate, dict):
@@ -174,15 +223,24 @@ def _gate_firings(summary: dict) -> int:
     return int(gate or 0)
 
 
-def run_one(registry: Registry, folder: Path, frames: int, backend: str, overrides, work: Path,
-            replay: dict[int, np.ndarray] | None = None) -> dict:
+def run_one(
+    registry: Registry,
+    folder: Path,
+    frames: int,
+    backend: str,
+    overrides,
+    work: Path,
+    replay: dict[int, np.ndarray] | None = None,
+) -> dict:
     """One pipeline run; with ``replay`` (a previous run's removed indices of the same frames)
     detection and removal are taken from that run, as ``dynfilter run --resume`` does."""
-    raw = {"sensor": {"name": "world-replay", "folder": str(folder), "frames": frames},
-           "detector": {"name": "ground-truth"},
-           "backend": {"name": backend},
-           "rerun": {"enabled": False},
-           "output": {"dir": str(work), "flush_every": 0}}
+    raw = {
+        "sensor": {"name": "world-replay", "folder": str(folder), "frames": frames},
+        "detector": {"name": "ground-truth"},
+        "backend": {"name": backend},
+        "rerun": {"enabled": False},
+        "output": {"dir": str(work), "flush_every": 0},
+    }
     config = validate_config(apply_overrides(raw, overrides), registry=registry)
     start, cpu = time.perf_counter(), time.process_time()
     summary = run_pipeline(config) if replay is None else Pipeline(config, work, replay=replay).run()
@@ -247,14 +305,21 @@ def summarise(per_seed: dict[int, dict], odometry: dict[int, dict] | None) -> di
         summary["beats_odometry_seeds"] = int(np.sum(mine < odo))
         summary["ate_over_odometry"] = float(mine.mean() / odo.mean()) if len(common) else None
         # The acceptance: below the odometry on every seed, mean <= 0.5x, gate <= 2 % of frames.
-        summary["accepted"] = bool(not failed and len(common) == len(seeds) and np.all(mine < odo)
-                                   and mine.mean() <= 0.5 * odo.mean() and summary["gate_firings_pct"] <= 2.0)
+        summary["accepted"] = bool(
+            not failed
+            and len(common) == len(seeds)
+            and np.all(mine < odo)
+            and mine.mean() <= 0.5 * odo.mean()
+            and summary["gate_firings_pct"] <= 2.0
+        )
     return summary
 
 
 def print_table(results: dict) -> None:
-    header = (f"{'backend':<12} {'mean ATE':>9} {'worst ATE':>10} {'(seed)':>6} {'map err':>8} "
-              f"{'gate %':>7} {'fallb %':>7} {'reg ms':>7} {'beats odo':>9} {'x odo':>6} {'accepted':>8}")
+    header = (
+        f"{'backend':<12} {'mean ATE':>9} {'worst ATE':>10} {'(seed)':>6} {'map err':>8} "
+        f"{'gate %':>7} {'fallb %':>7} {'reg ms':>7} {'beats odo':>9} {'x odo':>6} {'accepted':>8}"
+    )
     print(header)
     print("-" * len(header))
     for backend, entry in results.items():
@@ -263,22 +328,32 @@ def print_table(results: dict) -> None:
             print(f"{backend:<12} failed on every seed ({s['failed_seeds']})")
             continue
         beats = f"{s.get('beats_odometry_seeds', '-')}/{s['seeds']}" if backend != "odometry" else "-"
-        ratio = f"{s['ate_over_odometry']:.2f}" if s.get("ate_over_odometry") is not None and backend != "odometry" \
-            else "-"
+        ratio = (
+            f"{s['ate_over_odometry']:.2f}" if s.get("ate_over_odometry") is not None and backend != "odometry" else "-"
+        )
         accepted = ("yes" if s.get("accepted") else "no") if backend != "odometry" else "-"
-        print(f"{backend:<12} {s['ate_mean_m']:>9.3f} {s['ate_worst_m']:>10.3f} {s['worst_seed']:>6} "
-              f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s.get('fallbacks_pct', 0.0):>7.2f} "
-              f"{s['register_ms']:>7.1f} "
-              f"{beats:>9} {ratio:>6} {accepted:>8}" + (f"  FAILED on seeds {s['failed_seeds']}" if s["failed_seeds"] else ""))
+        print(
+            f"{backend:<12} {s['ate_mean_m']:>9.3f} {s['ate_worst_m']:>10.3f} {s['worst_seed']:>6} "
+            f"{s['map_error_mean_m']:>8.3f} {s['gate_firings_pct']:>7.2f} {s.get('fallbacks_pct', 0.0):>7.2f} "
+            f"{s['register_ms']:>7.1f} "
+            f"{beats:>9} {ratio:>6} {accepted:>8}"
+            + (f"  FAILED on seeds {s['failed_seeds']}" if s["failed_seeds"] else "")
+        )
 
 
 def _git_commit() -> str:
     """HEAD's short hash, with "+dirty" when tracked files differ from it."""
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -303,9 +378,9 @@ def run_items(registry: Registry, args, seeds, results_dir: Path) -> None:
             reuse = backend != "odometry" and not args.no_reuse
             if reuse and not removed_file.is_file():
                 if (seed_dir / "odometry.json").is_file():
-                    reuse = False   # the odometry run failed: this run removes for itself
+                    reuse = False  # the odometry run failed: this run removes for itself
                 else:
-                    continue        # the odometry run (another process's, maybe) is not done yet
+                    continue  # the odometry run (another process's, maybe) is not done yet
             claim = seed_dir / f"{backend}.claim"
             try:
                 os.close(os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
@@ -315,13 +390,23 @@ def run_items(registry: Registry, args, seeds, results_dir: Path) -> None:
             progressed = True
             work = Path(tempfile.mkdtemp(prefix=f"heldout-{seed}-{backend}-"))
             try:
-                row = run_one(registry, cache_folder(args.cache, seed, args.frames), args.frames, backend,
-                              args.overrides, work, read_removed(removed_file) if reuse else None)
+                row = run_one(
+                    registry,
+                    cache_folder(args.cache, seed, args.frames),
+                    args.frames,
+                    backend,
+                    args.overrides,
+                    work,
+                    read_removed(removed_file) if reuse else None,
+                )
                 if backend == "odometry" and (work / "removed.npz").is_file():
                     shutil.copyfile(work / "removed.npz", removed_file)
-                print(f"seed {seed:>2} {backend:<11} ATE {row['ate_rmse_m']:.3f} m  map {row['map_error_m']:.3f} m  "
-                      f"gate {row['gate_firings']}  register {row['register_ms']:.1f} ms  cpu {row['cpu_ms']:.0f} ms"
-                      f"  recall {row['in_view_recall'] or 0:.3f}", flush=True)
+                print(
+                    f"seed {seed:>2} {backend:<11} ATE {row['ate_rmse_m']:.3f} m  map {row['map_error_m']:.3f} m  "
+                    f"gate {row['gate_firings']}  register {row['register_ms']:.1f} ms  cpu {row['cpu_ms']:.0f} ms"
+                    f"  recall {row['in_view_recall'] or 0:.3f}",
+                    flush=True,
+                )
             except Exception as error:  # noqa: BLE001 -- a run that dies is a result, not the end of the benchmark
                 row = {"failed": f"{type(error).__name__}: {error}"[:300]}
                 print(f"seed {seed:>2} {backend:<11} FAILED: {row['failed']}", flush=True)
@@ -331,9 +416,12 @@ def run_items(registry: Registry, args, seeds, results_dir: Path) -> None:
             row.update(commit=args.commit, overrides=args.overrides)
             result.write_text(json.dumps(row, indent=1) + "\n")
         if pending and not progressed:
-            if all((results_dir / f"seed-{s:03d}" / f"{b}.claim").is_file() or
-                   (results_dir / f"seed-{s:03d}" / "odometry.claim").is_file() for s, b in pending):
-                time.sleep(10.0)   # the rest is other processes' work (or waits on it)
+            if all(
+                (results_dir / f"seed-{s:03d}" / f"{b}.claim").is_file()
+                or (results_dir / f"seed-{s:03d}" / "odometry.claim").is_file()
+                for s, b in pending
+            ):
+                time.sleep(10.0)  # the rest is other processes' work (or waits on it)
             else:
                 break
 
@@ -344,22 +432,36 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", help="seeds of the split to run (default: all of it)")
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        help="config override for every run, e.g. removal.tracking.enabled=true")
-    parser.add_argument("--cache", type=Path,
-                        default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "dynfilter-heldout-cache")
-    parser.add_argument("--results", type=Path, help="folder of per-seed results (default: in the cache, one per "
-                        "commit and overrides); a seed already there is not run again, so several processes can "
-                        "share the seeds and an interrupted run goes on where it stopped")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        help="config override for every run, e.g. removal.tracking.enabled=true",
+    )
+    parser.add_argument(
+        "--cache", type=Path, default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "dynfilter-heldout-cache"
+    )
+    parser.add_argument(
+        "--results",
+        type=Path,
+        help="folder of per-seed results (default: in the cache, one per "
+        "commit and overrides); a seed already there is not run again, so several processes can "
+        "share the seeds and an interrupted run goes on where it stopped",
+    )
     parser.add_argument("--render-only", action="store_true", help="fill the frame cache and stop")
-    parser.add_argument("--no-reuse", action="store_true",
-                        help="detect and remove in every run (default: the first run's removal is replayed to "
-                             "the other backends; removal does not depend on the backend)")
-    parser.add_argument("--summarise-only", action="store_true",
-                        help="run nothing: tabulate the per-seed results already in --results")
+    parser.add_argument(
+        "--no-reuse",
+        action="store_true",
+        help="detect and remove in every run (default: the first run's removal is replayed to "
+        "the other backends; removal does not depend on the backend)",
+    )
+    parser.add_argument(
+        "--summarise-only", action="store_true", help="run nothing: tabulate the per-seed results already in --results"
+    )
     parser.add_argument("--out", type=Path, default=REPO / "bench_results" / "heldout.json")
     args = parser.parse_args(argv)
-    args.commit = _git_commit()   # the code this process loaded (later commits do not change it)
+    args.commit = _git_commit()  # the code this process loaded (later commits do not change it)
     seeds = args.seeds or list(SEED_SPLIT[args.split])
     outside = [s for s in seeds if s not in SEED_SPLIT[args.split]]
     if outside:
@@ -380,8 +482,11 @@ def main(argv=None) -> int:
         run_items(registry, args, seeds, results_dir)
     done = {}
     for seed in seeds:
-        rows = {b: json.loads((results_dir / f"seed-{seed:03d}" / f"{b}.json").read_text())
-                for b in args.backends if (results_dir / f"seed-{seed:03d}" / f"{b}.json").is_file()}
+        rows = {
+            b: json.loads((results_dir / f"seed-{seed:03d}" / f"{b}.json").read_text())
+            for b in args.backends
+            if (results_dir / f"seed-{seed:03d}" / f"{b}.json").is_file()
+        }
         if "odometry" in rows:
             done[seed] = rows
     missing = {b: [s for s in seeds if s not in done or b not in done[s]] for b in args.backends}
@@ -391,23 +496,34 @@ def main(argv=None) -> int:
     results = {b: {"per_seed": {s: done[s][b] for s in done if b in done[s]}} for b in args.backends}
     results = {b: e for b, e in results.items() if e["per_seed"]}
     odometry = results["odometry"]["per_seed"]
-    for backend, entry in results.items():
+    for entry in results.values():
         entry["summary"] = summarise(entry["per_seed"], odometry)
     not_run = {b: m for b, m in missing.items() if m}
-    print(f"\n{args.split} seeds {sorted(done)}, {args.frames} frames each, default configurations"
-          + (f", overrides {args.overrides}" if args.overrides else "")
-          + (f"; NOT RUN: {not_run}" if not_run else ""))
+    print(
+        f"\n{args.split} seeds {sorted(done)}, {args.frames} frames each, default configurations"
+        + (f", overrides {args.overrides}" if args.overrides else "")
+        + (f"; NOT RUN: {not_run}" if not_run else "")
+    )
     print_table(results)
     metas = {s: json.loads((cache_folder(args.cache, s, args.frames) / "meta.json").read_text()) for s in done}
-    report = {"benchmark": "held-out worlds (examples/bench_heldout.py)", "seed_split": SEED_SPLIT,
-              "split": args.split, "seeds": sorted(done), "not_run": not_run, "frames": args.frames,
-              "overrides": args.overrides, "image_size": list(IMAGE_SIZE),
-              "commits": {b: sorted({r.get("commit", "?") for r in e["per_seed"].values()}) for b, e in results.items()},
-              "cores": os.cpu_count(),
-              "worlds": {str(s): metas[s]["world"] for s in done},
-              "render_ms_per_frame": {str(s): round(metas[s]["render_ms_per_frame"], 1) for s in done},
-              "backends": {b: {"summary": e["summary"], "per_seed": {str(s): r for s, r in e["per_seed"].items()}}
-                           for b, e in results.items()}}
+    report = {
+        "benchmark": "held-out worlds (examples/bench_heldout.py)",
+        "seed_split": SEED_SPLIT,
+        "split": args.split,
+        "seeds": sorted(done),
+        "not_run": not_run,
+        "frames": args.frames,
+        "overrides": args.overrides,
+        "image_size": list(IMAGE_SIZE),
+        "commits": {b: sorted({r.get("commit", "?") for r in e["per_seed"].values()}) for b, e in results.items()},
+        "cores": os.cpu_count(),
+        "worlds": {str(s): metas[s]["world"] for s in done},
+        "render_ms_per_frame": {str(s): round(metas[s]["render_ms_per_frame"], 1) for s in done},
+        "backends": {
+            b: {"summary": e["summary"], "per_seed": {str(s): r for s, r in e["per_seed"].items()}}
+            for b, e in results.items()
+        },
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"\nwritten {args.out}")

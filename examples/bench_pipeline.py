@@ -12,7 +12,8 @@ rendered once and kept in memory, so that the simulator's own cost is not counte
 Prints ms per frame (wall, median and p95 of the per-frame sum, per stage) and
 frames/s, and the ratio full / backend-only; writes JSON.
 
-    DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py [--frames 100] [--removal rgbd-cluster-nn] [--out bench_results/pipeline.json]
+    DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py [--frames 100] \
+        [--removal rgbd-cluster-nn] [--out bench_results/pipeline.json]
 
 ``--recorded``: the same question on files read from disk. The simulated run (with
 depth) is written once as a KITTI odometry-style folder (``velodyne/*.bin``,
@@ -51,7 +52,6 @@ import os
 import tempfile
 import time
 from pathlib import Path
-
 
 from dynfilter import Provider, hookimpl
 from dynfilter.config import build_provider, validate_config
@@ -104,8 +104,12 @@ def run(registry: Registry, tables: dict, scratch: Path, name: str) -> dict:
 # Recorded mode: the same comparison on files read from disk, against KISS-ICP's own API.
 # ---------------------------------------------------------------------------------------------------
 
-RECORDED_VARIANTS = ("kiss-icp API", "dynfilter kiss-icp, no detection", "dynfilter full (defaults)",
-                     "dynfilter full, overlap = false")
+RECORDED_VARIANTS = (
+    "kiss-icp API",
+    "dynfilter kiss-icp, no detection",
+    "dynfilter full (defaults)",
+    "dynfilter full, overlap = false",
+)
 #: The full pipeline of the issue: YOLOX-Nano, the paper's removal, KISS-ICP, each with its defaults.
 FULL_TABLES = {"detector": {"name": "yolo"}, "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "kiss-icp"}}
 QUIET_TABLES = {"rerun": {"enabled": False}, "output": {"flush_every": 0}}
@@ -128,8 +132,9 @@ def write_kitti_recording(frames: list, root: Path) -> Path:
     view = frames[0].cameras[0]
     P2 = np.hstack([view.intrinsics.matrix, np.zeros((3, 1))])
     row = lambda m: " ".join(f"{v:.12e}" for v in np.asarray(m).ravel())  # noqa: E731
-    (root / "calib.txt").write_text("".join(f"P{i}: {row(P2)}\n" for i in range(4))
-                                    + f"Tr: {row(view.T_camera_lidar[:3])}\n")
+    (root / "calib.txt").write_text(
+        "".join(f"P{i}: {row(P2)}\n" for i in range(4)) + f"Tr: {row(view.T_camera_lidar[:3])}\n"
+    )
     t0 = frames[0].timestamp
     (root / "times.txt").write_text("".join(f"{f.timestamp - t0:.6f}\n" for f in frames))
     return root
@@ -151,26 +156,38 @@ def write_ros2_bag(frames: list, path: Path) -> Path:
     from dynfilter_sensors import ros_messages as rm
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
-    topics = {"/points": "sensor_msgs/msg/PointCloud2", "/color": "sensor_msgs/msg/Image",
-              "/depth": "sensor_msgs/msg/Image", "/camera_info": "sensor_msgs/msg/CameraInfo"}
+    topics = {
+        "/points": "sensor_msgs/msg/PointCloud2",
+        "/color": "sensor_msgs/msg/Image",
+        "/depth": "sensor_msgs/msg/Image",
+        "/camera_info": "sensor_msgs/msg/CameraInfo",
+    }
     with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as writer:
         connections = {t: writer.add_connection(t, kind, typestore=typestore) for t, kind in topics.items()}
         for frame in frames:
             t = 100.0 + frame.timestamp
             view = frame.cameras[0]
-            messages = [("/points", rm.make_pointcloud2(typestore, t, "lidar", frame.points, frame.intensity)),
-                        ("/color", rm.make_image(typestore, t, "camera", view.image, "rgb8")),
-                        ("/depth", rm.make_image(typestore, t, "camera", depth_millimetres(view.depth), "16UC1")),
-                        ("/camera_info", rm.make_camera_info(typestore, t, "camera", view.intrinsics))]
+            messages = [
+                ("/points", rm.make_pointcloud2(typestore, t, "lidar", frame.points, frame.intensity)),
+                ("/color", rm.make_image(typestore, t, "camera", view.image, "rgb8")),
+                ("/depth", rm.make_image(typestore, t, "camera", depth_millimetres(view.depth), "16UC1")),
+                ("/camera_info", rm.make_camera_info(typestore, t, "camera", view.intrinsics)),
+            ]
             for topic, message in messages:
                 writer.write(connections[topic], int(round(t * 1e9)), typestore.serialize_cdr(message, topics[topic]))
     return path
 
 
 def bag_sensor_table(path: Path, T_camera_lidar) -> dict:
-    return {"name": "rosbag", "path": str(path), "lidar_topic": "/points", "image_topic": "/color",
-            "depth_topic": "/depth", "camera_info_topic": "/camera_info",
-            "T_camera_lidar": [float(v) for v in T_camera_lidar.ravel()]}
+    return {
+        "name": "rosbag",
+        "path": str(path),
+        "lidar_topic": "/points",
+        "image_topic": "/color",
+        "depth_topic": "/depth",
+        "camera_info_topic": "/camera_info",
+        "T_camera_lidar": [float(v) for v in T_camera_lidar.ravel()],
+    }
 
 
 def kitti_scans(root: Path):
@@ -229,10 +246,17 @@ def run_kiss_icp_api(scans, backend_options: dict) -> dict:
 def _recorded_result(frames: int, wall: float, cpu: float, timings: dict) -> dict:
     import numpy as np
 
-    return {"frames": frames, "wall_ms_per_frame": 1000.0 * wall / frames, "cpu_ms_per_frame": 1000.0 * cpu / frames,
-            "frames_per_s": frames / wall,
-            "stages_ms": {stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
-                          for stage, v in timings.items() if len(v)}}
+    return {
+        "frames": frames,
+        "wall_ms_per_frame": 1000.0 * wall / frames,
+        "cpu_ms_per_frame": 1000.0 * cpu / frames,
+        "frames_per_s": frames / wall,
+        "stages_ms": {
+            stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+            for stage, v in timings.items()
+            if len(v)
+        },
+    }
 
 
 def run_dynfilter(tables: dict, scratch: Path) -> dict:
@@ -243,7 +267,9 @@ def run_dynfilter(tables: dict, scratch: Path) -> dict:
     summary = pipeline.run()
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     result = _recorded_result(summary["frames"], wall, cpu, {})
-    result["stages_ms"] = {stage: {"median": t["median"], "p95": t["p95"]} for stage, t in summary["timings_ms"].items()}
+    result["stages_ms"] = {
+        stage: {"median": t["median"], "p95": t["p95"]} for stage, t in summary["timings_ms"].items()
+    }
     result["threads"] = summary["threads"]
     result["points_removed"] = summary["points_removed"]
     return result
@@ -254,10 +280,12 @@ def recorded_variants(sensor: dict, reference_scans, backend_options: dict) -> d
     return {
         "kiss-icp API": lambda scratch: run_kiss_icp_api(reference_scans(), backend_options),
         "dynfilter kiss-icp, no detection": lambda scratch: run_dynfilter(
-            {"sensor": sensor, "backend": {"name": "kiss-icp"}}, scratch),
+            {"sensor": sensor, "backend": {"name": "kiss-icp"}}, scratch
+        ),
         "dynfilter full (defaults)": lambda scratch: run_dynfilter({"sensor": sensor, **FULL_TABLES}, scratch),
         "dynfilter full, overlap = false": lambda scratch: run_dynfilter(
-            {"sensor": sensor, **FULL_TABLES, "pipeline": {"overlap": False}}, scratch),
+            {"sensor": sensor, **FULL_TABLES, "pipeline": {"overlap": False}}, scratch
+        ),
     }
 
 
@@ -270,18 +298,28 @@ def interleaved(variants: dict, repeats: int, scratch: Path) -> dict:
         for name, run_once in variants.items():
             folder = scratch / f"{name}-{repeat}".replace(" ", "_").replace(",", "").replace("=", "")
             runs[name].append(run_once(folder))
-            print(f"  {name:<34} repeat {repeat + 1}: {runs[name][-1]['wall_ms_per_frame']:7.1f} ms/frame wall, "
-                  f"{runs[name][-1]['cpu_ms_per_frame']:7.1f} CPU", flush=True)
+            print(
+                f"  {name:<34} repeat {repeat + 1}: {runs[name][-1]['wall_ms_per_frame']:7.1f} ms/frame wall, "
+                f"{runs[name][-1]['cpu_ms_per_frame']:7.1f} CPU",
+                flush=True,
+            )
     table = {}
     for name, results in runs.items():
         median = lambda key: float(np.median([r[key] for r in results]))  # noqa: E731
-        stages = {stage: {q: float(np.median([r["stages_ms"][stage][q] for r in results])) for q in ("median", "p95")}
-                  for stage in results[0]["stages_ms"]}
-        table[name] = {"frames": results[0]["frames"], "repeats": len(results),
-                       "wall_ms_per_frame": median("wall_ms_per_frame"), "cpu_ms_per_frame": median("cpu_ms_per_frame"),
-                       "frames_per_s": median("frames_per_s"),
-                       "wall_ms_per_frame_runs": [round(r["wall_ms_per_frame"], 2) for r in results],
-                       "stages_ms": stages, **({"threads": results[0]["threads"]} if "threads" in results[0] else {})}
+        stages = {
+            stage: {q: float(np.median([r["stages_ms"][stage][q] for r in results])) for q in ("median", "p95")}
+            for stage in results[0]["stages_ms"]
+        }
+        table[name] = {
+            "frames": results[0]["frames"],
+            "repeats": len(results),
+            "wall_ms_per_frame": median("wall_ms_per_frame"),
+            "cpu_ms_per_frame": median("cpu_ms_per_frame"),
+            "frames_per_s": median("frames_per_s"),
+            "wall_ms_per_frame_runs": [round(r["wall_ms_per_frame"], 2) for r in results],
+            "stages_ms": stages,
+            **({"threads": results[0]["threads"]} if "threads" in results[0] else {}),
+        }
     reference = table["kiss-icp API"]["wall_ms_per_frame"]
     for row in table.values():
         row["ratio_to_kiss_icp_api"] = row["wall_ms_per_frame"] / reference
@@ -290,13 +328,21 @@ def interleaved(variants: dict, repeats: int, scratch: Path) -> dict:
 
 def print_recorded(title: str, table: dict) -> None:
     stages = list(STAGES)
-    print(f"\n{title}\n{'variant':<34}{'wall ms':>9}{'CPU ms':>8}{'ratio':>7}{'Hz':>6}"
-          + "".join(f"{s + ' med/p95':>16}" for s in stages))
+    print(
+        f"\n{title}\n{'variant':<34}{'wall ms':>9}{'CPU ms':>8}{'ratio':>7}{'Hz':>6}"
+        + "".join(f"{s + ' med/p95':>16}" for s in stages)
+    )
     for name, r in table.items():
-        cells = "".join(f"{r['stages_ms'][s]['median']:>8.1f}/{r['stages_ms'][s]['p95']:<7.1f}" if s in r["stages_ms"]
-                        else f"{'-':>16}" for s in stages)
-        print(f"{name:<34}{r['wall_ms_per_frame']:>9.1f}{r['cpu_ms_per_frame']:>8.1f}"
-              f"{r['ratio_to_kiss_icp_api']:>7.2f}{r['frames_per_s']:>6.1f}{cells}")
+        cells = "".join(
+            f"{r['stages_ms'][s]['median']:>8.1f}/{r['stages_ms'][s]['p95']:<7.1f}"
+            if s in r["stages_ms"]
+            else f"{'-':>16}"
+            for s in stages
+        )
+        print(
+            f"{name:<34}{r['wall_ms_per_frame']:>9.1f}{r['cpu_ms_per_frame']:>8.1f}"
+            f"{r['ratio_to_kiss_icp_api']:>7.2f}{r['frames_per_s']:>6.1f}{cells}"
+        )
 
 
 def main_recorded(args) -> None:
@@ -306,10 +352,17 @@ def main_recorded(args) -> None:
     from dynfilter.thread_plan import limit_blas_threads
 
     limit_blas_threads()  # as the pipeline does; the reference gets it too
-    backend_options = {option.name: option.default for option in load_registry().get(
-        "backend", "kiss-icp").provider.options}
-    results: dict = {"preset": args.preset, "frames": args.frames, "repeats": args.repeats,
-                     "cores": os.cpu_count(), "load_average_at_start": os.getloadavg(), "datasets": {}}
+    backend_options = {
+        option.name: option.default for option in load_registry().get("backend", "kiss-icp").provider.options
+    }
+    results: dict = {
+        "preset": args.preset,
+        "frames": args.frames,
+        "repeats": args.repeats,
+        "cores": os.cpu_count(),
+        "load_average_at_start": os.getloadavg(),
+        "datasets": {},
+    }
     with tempfile.TemporaryDirectory() as scratch_name:
         scratch = Path(scratch_name)
         print(f"rendering {args.frames} frames of {args.preset} (with depth) and writing them to disk ...", flush=True)
@@ -320,12 +373,16 @@ def main_recorded(args) -> None:
         del frames
         datasets = {
             "walkers KITTI folder (VLP-16 + 640x480 RGB-D PNGs)": (
-                {"name": "kitti", "path": str(kitti)}, lambda: kitti_scans(kitti)),
+                {"name": "kitti", "path": str(kitti)},
+                lambda: kitti_scans(kitti),
+            ),
             "walkers ROS 2 bag (same frames)": (bag_sensor_table(bag, T_camera_lidar), lambda: bag_scans(bag)),
         }
         if args.kitti_raw.is_dir():
             datasets["KITTI raw HDL-64 (shared, colour only)"] = (
-                {"name": "kitti", "path": str(args.kitti_raw)}, lambda: kitti_scans(args.kitti_raw))
+                {"name": "kitti", "path": str(args.kitti_raw)},
+                lambda: kitti_scans(args.kitti_raw),
+            )
         for title, (sensor, reference) in datasets.items():
             print(f"\n{title}", flush=True)
             table = interleaved(recorded_variants(sensor, reference, backend_options), args.repeats, scratch / "runs")
@@ -341,6 +398,7 @@ def main_recorded(args) -> None:
 # --components: the issue's per-part targets, each timed alone (wall and CPU, medians of repeats).
 # ---------------------------------------------------------------------------------------------------
 
+
 def _timed(function, repeats: int) -> dict:
     import numpy as np
 
@@ -350,8 +408,11 @@ def _timed(function, repeats: int) -> dict:
         function()
         wall.append((time.perf_counter() - start) * 1000.0)
         cpu.append((time.process_time() - start_cpu) * 1000.0)
-    return {"wall_ms_median": float(np.median(wall)), "cpu_ms_median": float(np.median(cpu)),
-            "wall_ms_p95": float(np.percentile(wall, 95))}
+    return {
+        "wall_ms_median": float(np.median(wall)),
+        "cpu_ms_median": float(np.median(cpu)),
+        "wall_ms_p95": float(np.percentile(wall, 95)),
+    }
 
 
 def read_timings(root: Path, frames: int) -> dict:
@@ -385,9 +446,12 @@ def read_timings(root: Path, frames: int) -> dict:
         busy_until = time.perf_counter() + 0.03
         while time.perf_counter() < busy_until:  # the consumer's work (holding the GIL, like Python code)
             pass
-    return {"decode_in_caller_ms_per_frame": inline, "images_unused_on_demand_ms_per_frame": unused,
-            "read_ahead_wait_ms": {"median": float(np.median(waits)), "p95": float(np.percentile(waits, 95))},
-            "frames": len(waits)}
+    return {
+        "decode_in_caller_ms_per_frame": inline,
+        "images_unused_on_demand_ms_per_frame": unused,
+        "read_ahead_wait_ms": {"median": float(np.median(waits)), "p95": float(np.percentile(waits, 95))},
+        "frames": len(waits),
+    }
 
 
 def labelling_timings(argoverse: Path, repeats: int) -> dict:
@@ -404,13 +468,17 @@ def labelling_timings(argoverse: Path, repeats: int) -> dict:
 
     def box_by_box():
         import numpy as np
+
         ids = np.zeros(len(points_rect), dtype=np.int32)
         for instance_id, label in boxes:
             ids[kf.points_in_box_mask(points_rect, label) & (ids == 0)] = instance_id
 
-    return {"points": len(points), "boxes": len(boxes),
-            "all_at_once": _timed(lambda: kf.label_points_in_boxes(points_rect, boxes, 0), repeats),
-            "box_by_box": _timed(box_by_box, max(1, repeats // 5))}
+    return {
+        "points": len(points),
+        "boxes": len(boxes),
+        "all_at_once": _timed(lambda: kf.label_points_in_boxes(points_rect, boxes, 0), repeats),
+        "box_by_box": _timed(box_by_box, max(1, repeats // 5)),
+    }
 
 
 def removal_timings(repeats: int) -> dict:
@@ -429,8 +497,12 @@ def removal_timings(repeats: int) -> dict:
     for count in (0, 1, 2, 4, 8):
         table[str(count)] = _timed(lambda: strategy.remove(frame, detections[:count]), repeats)
     eight, one, none = (table[k]["cpu_ms_median"] for k in ("8", "1", "0"))
-    return {"scan_points": len(frame.points), "by_people": table, "cpu_ms_per_additional_person": (eight - none) / 8,
-            "cpu_ms_per_additional_person_1_to_8": (eight - one) / 7}
+    return {
+        "scan_points": len(frame.points),
+        "by_people": table,
+        "cpu_ms_per_additional_person": (eight - none) / 8,
+        "cpu_ms_per_additional_person_1_to_8": (eight - one) / 7,
+    }
 
 
 def main_components(args) -> None:
@@ -462,15 +534,30 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=None, help="frames (default: 100; --recorded: 120)")
     parser.add_argument("--preset", default="walkers")
     parser.add_argument("--removal", default="rgbd-cluster-nn")
-    parser.add_argument("--repeats", type=int, default=None,
-                        help="alternate the variants this many times (default 2, best kept; --recorded: 3, medians)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="JSON (default bench_results/pipeline.json; --recorded: pipeline_recorded.json)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="alternate the variants this many times (default 2, best kept; --recorded: 3, medians)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="JSON (default bench_results/pipeline.json; --recorded: pipeline_recorded.json)",
+    )
     parser.add_argument("--recorded", action="store_true", help="read the frames from files written to disk")
-    parser.add_argument("--components", action="store_true",
-                        help="time the reader, GT labelling and removal alone; added to the --recorded JSON")
-    parser.add_argument("--kitti-raw", type=Path, default=Path(os.environ.get("DYNFILTER_SHARED", "../shared"))
-                        / "data" / "kitti_raw_traffic", help="--recorded: the KITTI raw folder (skipped if absent)")
+    parser.add_argument(
+        "--components",
+        action="store_true",
+        help="time the reader, GT labelling and removal alone; added to the --recorded JSON",
+    )
+    parser.add_argument(
+        "--kitti-raw",
+        type=Path,
+        default=Path(os.environ.get("DYNFILTER_SHARED", "../shared")) / "data" / "kitti_raw_traffic",
+        help="--recorded: the KITTI raw folder (skipped if absent)",
+    )
     args = parser.parse_args()
     if args.components:
         args.out = args.out or Path("bench_results/pipeline_recorded.json")
@@ -490,8 +577,11 @@ def main() -> None:
 
     off = {"rerun": {"enabled": False}, "output": {"flush_every": 0}}
     full = {"detector": {"name": "yolo"}, "removal": {"name": args.removal}, "backend": {"name": "kiss-icp"}}
-    pinned = {"detector": {"name": "yolo", "intra_op_threads": 1}, "removal": {"name": args.removal},
-              "backend": {"name": "kiss-icp", "num_threads": 1}}
+    pinned = {
+        "detector": {"name": "yolo", "intra_op_threads": 1},
+        "removal": {"name": args.removal},
+        "backend": {"name": "kiss-icp", "num_threads": 1},
+    }
     variants = {
         "backend only": {"backend": {"name": "kiss-icp"}, **off},
         "full, sequential": {**full, **off},
@@ -499,8 +589,12 @@ def main() -> None:
         # On 2 cores, overlapping pays only when the two threads do not fight for both cores:
         # one intra-op thread for the detector, one for the backend.
         "full, overlapped, 1+1 threads": {**pinned, **off, "pipeline": {"overlap": True}},
-        "full + rerun": {**pinned, "output": {"flush_every": 0}, "pipeline": {"overlap": True},
-                         "rerun": {"enabled": True, "map_every": 10}},
+        "full + rerun": {
+            **pinned,
+            "output": {"flush_every": 0},
+            "pipeline": {"overlap": True},
+            "rerun": {"enabled": True, "map_every": 10},
+        },
     }
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as scratch:
@@ -513,19 +607,31 @@ def main() -> None:
     stages = list(STAGES)
     print(f"\n{'variant':<31}{'wall ms/frame':>14}{'frames/s':>10}" + "".join(f"{s + ' med/p95':>18}" for s in stages))
     for name, r in results.items():
-        cells = "".join(f"{r['stages_ms'][s]['median']:>10.1f}/{r['stages_ms'][s]['p95']:<7.1f}" if s in r["stages_ms"]
-                        else f"{'-':>18}" for s in stages)
+        cells = "".join(
+            f"{r['stages_ms'][s]['median']:>10.1f}/{r['stages_ms'][s]['p95']:<7.1f}"
+            if s in r["stages_ms"]
+            else f"{'-':>18}"
+            for s in stages
+        )
         print(f"{name:<31}{r['wall_ms_per_frame']:>14.1f}{r['frames_per_s']:>10.1f}{cells}")
     base = results["backend only"]["wall_ms_per_frame"]
     for name in ("full, sequential", "full, overlapped", "full, overlapped, 1+1 threads"):
         print(f"{name}: {results[name]['wall_ms_per_frame'] / base:.2f} x the backend alone")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"frames": args.frames, "preset": args.preset, "removal": args.removal,
-                                    "results": results,
-                                    "ratio_full_sequential": results["full, sequential"]["wall_ms_per_frame"] / base,
-                                    "ratio_full_overlapped": results["full, overlapped"]["wall_ms_per_frame"] / base,
-                                    "ratio_full_overlapped_1_1": results["full, overlapped, 1+1 threads"]["wall_ms_per_frame"] / base},
-                                   indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "frames": args.frames,
+                "preset": args.preset,
+                "removal": args.removal,
+                "results": results,
+                "ratio_full_sequential": results["full, sequential"]["wall_ms_per_frame"] / base,
+                "ratio_full_overlapped": results["full, overlapped"]["wall_ms_per_frame"] / base,
+                "ratio_full_overlapped_1_1": results["full, overlapped, 1+1 threads"]["wall_ms_per_frame"] / base,
+            },
+            indent=2,
+        )
+    )
     print(f"JSON: {args.out}")
 
 

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.evaluation import RemovalCounts
 from dynfilter.config import build_provider as build
+from dynfilter.evaluation import RemovalCounts
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_io import write_summary  # noqa: E402  (beside this script: the one way results are written)
@@ -55,11 +55,19 @@ def variants(extra: list[dict]) -> dict[str, tuple[str, dict]]:
     return result
 
 
-def run_sequence(preset: str, cameras: int, offset_ms: float, frames: int, configs: dict, detector_name: str,
-                 seed: int) -> dict:
+def run_sequence(
+    preset: str, cameras: int, offset_ms: float, frames: int, configs: dict, detector_name: str, seed: int
+) -> dict:
     """Stream one simulated run through every configured strategy; scores and timings per strategy."""
-    sensor = build("sensor", "simulated-corridor", preset=preset, cameras=cameras,
-                   camera_time_offset_ms=offset_ms, frames=frames, seed=seed)
+    sensor = build(
+        "sensor",
+        "simulated-corridor",
+        preset=preset,
+        cameras=cameras,
+        camera_time_offset_ms=offset_ms,
+        frames=frames,
+        seed=seed,
+    )
     detector = build("detector", detector_name)
     removers = {label: build("removal", name, **options) for label, (name, options) in configs.items()}
     counts = {label: RemovalCounts() for label in configs}
@@ -77,7 +85,10 @@ def run_sequence(preset: str, cameras: int, offset_ms: float, frames: int, confi
     for label in configs:
         scores = counts[label].scores()
         rows[label] = {
-            "preset": preset, "cameras": cameras, "offset_ms": offset_ms, "strategy": label,
+            "preset": preset,
+            "cameras": cameras,
+            "offset_ms": offset_ms,
+            "strategy": label,
             "frames": scores["frames"],
             "recall_in_view": scores["in_view"]["recall"],
             "precision_in_view": scores["in_view"]["precision"],
@@ -87,7 +98,8 @@ def run_sequence(preset: str, cameras: int, offset_ms: float, frames: int, confi
             "static_preservation_out_of_view": scores["out_of_view"]["static_preservation"],
             "people_points_kept": scores["dynamic_points_kept"],
             "people_points": scores["overall"]["dynamic_points"],
-            "ms_median": float(np.median(times[label])), "ms_p95": float(np.percentile(times[label], 95)),
+            "ms_median": float(np.median(times[label])),
+            "ms_p95": float(np.percentile(times[label], 95)),
             "points_per_scan": float(np.mean(points)),
         }
     return rows
@@ -95,8 +107,9 @@ def run_sequence(preset: str, cameras: int, offset_ms: float, frames: int, confi
 
 def timing_pass(preset: str, frames: int, repeats: int, offset_ms: float, configs: dict) -> dict:
     """Removal time per frame, best of ``repeats`` runs per frame (one camera, VLP-16)."""
-    sensor = build("sensor", "simulated-corridor", preset=preset, cameras=1, camera_time_offset_ms=offset_ms,
-                   frames=frames)
+    sensor = build(
+        "sensor", "simulated-corridor", preset=preset, cameras=1, camera_time_offset_ms=offset_ms, frames=frames
+    )
     detector = build("detector", "ground-truth")
     cached = [(frame, detector.detect(frame)) for frame in sensor.frames()]
     result = {}
@@ -112,12 +125,17 @@ def timing_pass(preset: str, frames: int, repeats: int, offset_ms: float, config
                 cpu.append((time.process_time() - start_cpu) * 1000.0)
             best.append(min(runs))
             best_cpu.append(min(cpu))
-        result[label] = {"preset": preset, "frames": len(cached), "repeats": repeats,
-                         "detections_per_frame": float(np.mean([len(d) for _, d in cached])),
-                         "points_per_scan": float(np.mean([len(f.points) for f, _ in cached])),
-                         "ms_median": float(np.median(best)), "ms_p95": float(np.percentile(best, 95)),
-                         "cpu_ms_median": float(np.median(best_cpu)),
-                         "cpu_ms_p95": float(np.percentile(best_cpu, 95))}
+        result[label] = {
+            "preset": preset,
+            "frames": len(cached),
+            "repeats": repeats,
+            "detections_per_frame": float(np.mean([len(d) for _, d in cached])),
+            "points_per_scan": float(np.mean([len(f.points) for f, _ in cached])),
+            "ms_median": float(np.median(best)),
+            "ms_p95": float(np.percentile(best, 95)),
+            "cpu_ms_median": float(np.median(best_cpu)),
+            "cpu_ms_p95": float(np.percentile(best_cpu, 95)),
+        }
     return result
 
 
@@ -126,16 +144,20 @@ def _fmt(value, digits=3) -> str:
 
 
 def print_table(rows: list[dict]) -> None:
-    header = (f"{'preset':13s} {'cam':>3s} {'off':>4s} {'strategy':34s} {'R_view':>6s} {'P_view':>6s} "
-              f"{'R_all':>6s} {'SP_view':>7s} {'SP_out':>7s} {'kept':>6s} {'ms_med':>6s} {'ms_p95':>6s}")
+    header = (
+        f"{'preset':13s} {'cam':>3s} {'off':>4s} {'strategy':34s} {'R_view':>6s} {'P_view':>6s} "
+        f"{'R_all':>6s} {'SP_view':>7s} {'SP_out':>7s} {'kept':>6s} {'ms_med':>6s} {'ms_p95':>6s}"
+    )
     print(header)
     print("-" * len(header))
     for row in rows:
-        print(f"{row['preset']:13s} {row['cameras']:3d} {row['offset_ms']:4.0f} {row['strategy']:34s} "
-              f"{_fmt(row['recall_in_view']):>6s} {_fmt(row['precision_in_view']):>6s} "
-              f"{_fmt(row['recall_all']):>6s} {_fmt(row['static_preservation_in_view'], 4):>7s} "
-              f"{_fmt(row['static_preservation_out_of_view'], 4):>7s} {row['people_points_kept']:6d} "
-              f"{row['ms_median']:6.2f} {row['ms_p95']:6.2f}")
+        print(
+            f"{row['preset']:13s} {row['cameras']:3d} {row['offset_ms']:4.0f} {row['strategy']:34s} "
+            f"{_fmt(row['recall_in_view']):>6s} {_fmt(row['precision_in_view']):>6s} "
+            f"{_fmt(row['recall_all']):>6s} {_fmt(row['static_preservation_in_view'], 4):>7s} "
+            f"{_fmt(row['static_preservation_out_of_view'], 4):>7s} {row['people_points_kept']:6d} "
+            f"{row['ms_median']:6.2f} {row['ms_p95']:6.2f}"
+        )
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -148,12 +170,19 @@ def plot(rows: list[dict], path: Path) -> None:
     groups = sorted({(row["preset"], row["cameras"]) for row in rows})
     fig, axes = plt.subplots(len(groups), 2, figsize=(12, 2.6 * len(groups)), squeeze=False)
     for g, (preset, cameras) in enumerate(groups):
-        for col, (metric, title) in enumerate((("recall_in_view", "person recall in view"),
-                                               ("recall_all", "person recall, all points"))):
+        for col, (metric, title) in enumerate(
+            (("recall_in_view", "person recall in view"), ("recall_all", "person recall, all points"))
+        ):
             ax = axes[g][col]
             for label in labels:
-                pts = sorted((r["offset_ms"], r[metric]) for r in rows if r["strategy"] == label
-                             and r["preset"] == preset and r["cameras"] == cameras and r[metric] is not None)
+                pts = sorted(
+                    (r["offset_ms"], r[metric])
+                    for r in rows
+                    if r["strategy"] == label
+                    and r["preset"] == preset
+                    and r["cameras"] == cameras
+                    and r[metric] is not None
+                )
                 if pts:
                     ax.plot(*zip(*pts), marker="o", label=label)
             ax.set_title(f"{preset}, {cameras} camera(s): {title}", fontsize=9)
@@ -171,11 +200,15 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=list(PRESETS))
     parser.add_argument("--cameras", nargs="+", type=int, default=[1, 4])
     parser.add_argument("--offsets", nargs="+", type=float, default=list(OFFSETS_MS))
-    parser.add_argument("--frames", type=int, default=None,
-                        help="frames of the continuous presets (default 150, --quick 30)")
+    parser.add_argument(
+        "--frames", type=int, default=None, help="frames of the continuous presets (default 150, --quick 30)"
+    )
     parser.add_argument("--detector", default="ground-truth")
-    parser.add_argument("--extra", default="[]",
-                        help='JSON list of extra variants, e.g. \'[{"strategy": "frustum", "compensate_motion": false}]\'')
+    parser.add_argument(
+        "--extra",
+        default="[]",
+        help='JSON list of extra variants, e.g. \'[{"strategy": "frustum", "compensate_motion": false}]\'',
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timing pass: runs per frame (best counts)")
     parser.add_argument("--no-timing", action="store_true", help="skip the separate timing pass")
     parser.add_argument("--seed", type=int, default=0)
@@ -192,8 +225,10 @@ def main() -> None:
                 start = time.perf_counter()
                 results = run_sequence(preset, cameras, offset, frames, configs, args.detector, args.seed)
                 rows += results.values()
-                print(f"# {preset} cameras={cameras} offset={offset:.0f} ms: "
-                      f"{time.perf_counter() - start:.0f} s", flush=True)
+                print(
+                    f"# {preset} cameras={cameras} offset={offset:.0f} ms: {time.perf_counter() - start:.0f} s",
+                    flush=True,
+                )
     print()
     print_table(rows)
     timing = {}
@@ -201,16 +236,23 @@ def main() -> None:
         defaults = {label: c for label, c in configs.items() if label in STRATEGIES or "+grow" in label}
         timing = timing_pass("experiment-2", 0, args.repeats, 100.0, defaults)
         timing_walkers = timing_pass("walkers", 20 if args.quick else 40, args.repeats, 100.0, defaults)
-        print("\nremoval time per frame, one 640x480 RGB-D camera + VLP-16, best of "
-              f"{args.repeats} runs per frame:")
+        print(f"\nremoval time per frame, one 640x480 RGB-D camera + VLP-16, best of {args.repeats} runs per frame:")
         for name, table in (("experiment-2", timing), ("walkers", timing_walkers)):
             for label, t in table.items():
-                print(f"  {name:13s} {label:34s} median {t['ms_median']:.2f} ms  p95 {t['ms_p95']:.2f} ms  "
-                      f"(CPU {t['cpu_ms_median']:.2f} / {t['cpu_ms_p95']:.2f} ms; "
-                      f"{t['detections_per_frame']:.1f} detections/frame, {t['points_per_scan']:.0f} points)")
+                print(
+                    f"  {name:13s} {label:34s} median {t['ms_median']:.2f} ms  p95 {t['ms_p95']:.2f} ms  "
+                    f"(CPU {t['cpu_ms_median']:.2f} / {t['cpu_ms_p95']:.2f} ms; "
+                    f"{t['detections_per_frame']:.1f} detections/frame, {t['points_per_scan']:.0f} points)"
+                )
         timing = {"experiment-2": timing, "walkers": timing_walkers}
-    report = {"rows": rows, "timing": timing, "detector": args.detector, "quick": args.quick,
-              "load_average": os.getloadavg(), "cpu_count": os.cpu_count()}
+    report = {
+        "rows": rows,
+        "timing": timing,
+        "detector": args.detector,
+        "quick": args.quick,
+        "load_average": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
+    }
     write_summary(args.out, report)
     plot(rows, args.out.with_suffix(".png"))
     print(f"\nwrote {args.out} and {args.out.with_suffix('.png')}")

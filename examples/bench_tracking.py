@@ -145,37 +145,51 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
             tallies[variant].add(removed, person, static, out_of_view, person_keys, above_floor)
     results = {variant: tally.summary() for variant, tally in tallies.items()}
     base = results["camera"]
-    for variant, summary in results.items():
-        summary["map_people_reduction"] = 1.0 - (summary["person_voxels_in_map"]
-                                                 / max(base["person_voxels_in_map"], 1))
-        summary["map_people_above_floor_reduction"] = 1.0 - (summary["person_voxels_in_map_above_floor"]
-                                                             / max(base["person_voxels_in_map_above_floor"], 1))
+    for summary in results.values():
+        summary["map_people_reduction"] = 1.0 - (summary["person_voxels_in_map"] / max(base["person_voxels_in_map"], 1))
+        summary["map_people_above_floor_reduction"] = 1.0 - (
+            summary["person_voxels_in_map_above_floor"] / max(base["person_voxels_in_map_above_floor"], 1)
+        )
         summary["scan_people_reduction"] = 1.0 - summary["person_points_left"] / max(base["person_points_left"], 1)
-    return {"preset": preset, "cameras": cameras, "frames": count, "strategy": strategy_name,
-            "seconds": time.perf_counter() - started, "max_tracks": max_tracks, "variants": results}
+    return {
+        "preset": preset,
+        "cameras": cameras,
+        "frames": count,
+        "strategy": strategy_name,
+        "seconds": time.perf_counter() - started,
+        "max_tracks": max_tracks,
+        "variants": results,
+    }
 
 
 def print_table(runs: list[dict]) -> None:
-    header = (f"{'sequence':<12}{'cams':>5}{'variant':>25}{'recall':>8}{'out-view':>9}{'static':>8}"
-              f"{'pts left':>9}{'pts -%':>7}{'map vox':>8}{'vox -%':>7}{'>10cm':>6}{'-%':>6}{'ms med':>7}")
+    header = (
+        f"{'sequence':<12}{'cams':>5}{'variant':>25}{'recall':>8}{'out-view':>9}{'static':>8}"
+        f"{'pts left':>9}{'pts -%':>7}{'map vox':>8}{'vox -%':>7}{'>10cm':>6}{'-%':>6}{'ms med':>7}"
+    )
     print(header)
     print("-" * len(header))
-    legend = ("recall: removed person points / person points; out-view: the same outside every camera's "
-              "image; static: kept static / static points; pts left: person points kept in the scans (-% vs "
-              "camera only); map vox: 0.1 m map voxels with a kept person point at the true pose (>10cm: "
-              "leaving out the shoe soles on the floor); ms med: median CPU ms per frame of the added stages")
+    legend = (
+        "recall: removed person points / person points; out-view: the same outside every camera's "
+        "image; static: kept static / static points; pts left: person points kept in the scans (-% vs "
+        "camera only); map vox: 0.1 m map voxels with a kept person point at the true pose (>10cm: "
+        "leaving out the shoe soles on the floor); ms med: median CPU ms per frame of the added stages"
+    )
     for run in runs:
         for variant, s in run["variants"].items():
-            print(f"{run['preset']:<12}{run['cameras']:>5}{variant:>25}{s['recall']:>8.3f}"
-                  f"{s['recall_out_of_view']:>9.3f}{s['static_preservation']:>8.4f}{s['person_points_left']:>9d}"
-                  f"{100 * s['scan_people_reduction']:>7.1f}{s['person_voxels_in_map']:>8d}"
-                  f"{100 * s['map_people_reduction']:>7.1f}{s['person_voxels_in_map_above_floor']:>6d}"
-                  f"{100 * s['map_people_above_floor_reduction']:>6.1f}{s['ms_per_frame_median']:>7.2f}")
+            print(
+                f"{run['preset']:<12}{run['cameras']:>5}{variant:>25}{s['recall']:>8.3f}"
+                f"{s['recall_out_of_view']:>9.3f}{s['static_preservation']:>8.4f}{s['person_points_left']:>9d}"
+                f"{100 * s['scan_people_reduction']:>7.1f}{s['person_voxels_in_map']:>8d}"
+                f"{100 * s['map_people_reduction']:>7.1f}{s['person_voxels_in_map_above_floor']:>6d}"
+                f"{100 * s['map_people_above_floor_reduction']:>6.1f}{s['ms_per_frame_median']:>7.2f}"
+            )
     print(legend)
 
 
 def plot(runs: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -183,9 +197,12 @@ def plot(runs: list[dict], path: Path) -> None:
     labels = [f"{run['preset']}\n{run['cameras']} cam" for run in runs]
     x = np.arange(len(runs))
     width = 0.8 / len(VARIANTS)
-    metrics = [("recall", "person-point recall"), ("recall_out_of_view", "recall outside the cameras' view"),
-               ("static_preservation", "static preservation"),
-               ("person_voxels_in_map_above_floor", "people voxels left in the map (> 10 cm up)")]
+    metrics = [
+        ("recall", "person-point recall"),
+        ("recall_out_of_view", "recall outside the cameras' view"),
+        ("static_preservation", "static preservation"),
+        ("person_voxels_in_map_above_floor", "people voxels left in the map (> 10 cm up)"),
+    ]
     for axis, (key, title) in zip(axes, metrics):
         for k, variant in enumerate(VARIANTS):
             values = [run["variants"][variant][key] for run in runs]
@@ -203,8 +220,9 @@ def plot(runs: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sequences", nargs="+", default=["walkers:1", "continuous:1", "walkers:4"],
-                        help="PRESET:CAMERAS pairs")
+    parser.add_argument(
+        "--sequences", nargs="+", default=["walkers:1", "continuous:1", "walkers:4"], help="PRESET:CAMERAS pairs"
+    )
     parser.add_argument("--frames", type=int, default=0, help="frames per sequence (0: the preset's length)")
     parser.add_argument("--strategy", default="frustum", help="camera removal strategy (frustum, rgbd-cluster-nn)")
     parser.add_argument("--seed", type=int, default=0)
@@ -216,8 +234,7 @@ def main() -> None:
         preset, _, cameras = item.partition(":")
         run = run_sequence(preset, int(cameras or 1), args.frames, args.strategy, args.seed)
         runs.append(run)
-        print(f"{preset} ({run['cameras']} camera(s)): {run['frames']} frames in {run['seconds']:.0f} s",
-              flush=True)
+        print(f"{preset} ({run['cameras']} camera(s)): {run['frames']} frames in {run['seconds']:.0f} s", flush=True)
     print()
     print_table(runs)
     write_summary(args.out, {"runs": runs})

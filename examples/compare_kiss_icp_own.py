@@ -31,9 +31,14 @@ from bench_backend_worlds import CACHE, world_frames  # noqa: E402
 def ours(world: dict, use_prior: bool) -> list:
     backend = build_provider("backend", "kiss-icp", planar=True, use_prior=use_prior)
     odometry = world["odometry"]
-    return [backend.register(points, point_times=world["times"][k],
-                             motion_prior=None if k == 0 else invert(odometry[k - 1]) @ odometry[k])
-            for k, points in enumerate(world["points"])]
+    return [
+        backend.register(
+            points,
+            point_times=world["times"][k],
+            motion_prior=None if k == 0 else invert(odometry[k - 1]) @ odometry[k],
+        )
+        for k, points in enumerate(world["points"])
+    ]
 
 
 def main() -> None:
@@ -49,11 +54,14 @@ def main() -> None:
         world = world_frames(seed, args.frames, args.cache)
         world = {key: value[: args.first] if isinstance(value, list) else value for key, value in world.items()}
         truth = world["truth"]
-        row = {"kind": world["world"]["kind"],
-               "kiss_icp_own_ate_m": trajectory_errors(kiss_icp_own_poses(world["points"], world["times"]),
-                                                       truth)["ate_rmse_m"],
-               "ours_without_prior_ate_m": trajectory_errors(ours(world, False), truth)["ate_rmse_m"],
-               "ours_default_ate_m": trajectory_errors(ours(world, True), truth)["ate_rmse_m"]}
+        row = {
+            "kind": world["world"]["kind"],
+            "kiss_icp_own_ate_m": trajectory_errors(kiss_icp_own_poses(world["points"], world["times"]), truth)[
+                "ate_rmse_m"
+            ],
+            "ours_without_prior_ate_m": trajectory_errors(ours(world, False), truth)["ate_rmse_m"],
+            "ours_default_ate_m": trajectory_errors(ours(world, True), truth)["ate_rmse_m"],
+        }
         rows[seed] = {key: round(value, 4) if isinstance(value, float) else value for key, value in row.items()}
         print(seed, rows[seed], flush=True)
     if args.out:

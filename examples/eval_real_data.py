@@ -25,11 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
+from dynfilter.config import build_provider as build
 from dynfilter.image_detection import (
-    load_coco_boxes, load_image, load_kitti_tracking_boxes, match_boxes, recall_at_precision)
+    load_coco_boxes,
+    load_image,
+    load_kitti_tracking_boxes,
+    match_boxes,
+    recall_at_precision,
+)
 from dynfilter.projection import project_points
 from dynfilter.types import STATIC_ID
-from dynfilter.config import build_provider as build
 
 REPO = Path(__file__).resolve().parents[1]
 MIN_PRECISION = 0.8
@@ -58,8 +63,9 @@ def coco_items(root: Path | None = None) -> list[tuple]:
     truth = {}
     for name in ("coco_train.json", "coco_validation.json"):
         truth.update(load_coco_boxes(root / "annotations" / name))
-    return [(name, load_image(root / "images" / name), boxes, np.empty((0, 4)))
-            for name, boxes in sorted(truth.items())]
+    return [
+        (name, load_image(root / "images" / name), boxes, np.empty((0, 4))) for name, boxes in sorted(truth.items())
+    ]
 
 
 def kitti_tracking_items(sequence: str = "0016", root: Path | None = None) -> list[tuple]:
@@ -73,8 +79,14 @@ def kitti_tracking_items(sequence: str = "0016", root: Path | None = None) -> li
     return [(f"{sequence}/{f.name}", load_image(f), people[int(f.stem)], ignore[int(f.stem)]) for f in files]
 
 
-def box_check(items: list[tuple], tiles: str, *, model: str = "yolox-nano",
-              at_threshold: float = 0.3, min_precision: float = MIN_PRECISION) -> dict:
+def box_check(
+    items: list[tuple],
+    tiles: str,
+    *,
+    model: str = "yolox-nano",
+    at_threshold: float = 0.3,
+    min_precision: float = MIN_PRECISION,
+) -> dict:
     """Recall/precision of one detector setting on ``items``; the best threshold and a fixed one."""
     _ensure_model_dir()
     detector = build("detector", "yolo", model=model, tiles=tiles, score_threshold=SWEEP_THRESHOLD)
@@ -87,22 +99,31 @@ def box_check(items: list[tuple], tiles: str, *, model: str = "yolox-nano",
     matched = match_boxes(per_image)
     best = recall_at_precision(matched, min_precision)
     recall, precision, count = matched.at(at_threshold)
-    return {"tiles": tiles, "images": len(items), "ground_truth": matched.ground_truth,
-            "views_per_image": views / max(len(items), 1),
-            "threshold_for_precision": best["threshold"], "recall_at_precision": best["recall"],
-            "precision_at_that": best["precision"],
-            f"recall_at_{at_threshold}": recall, f"precision_at_{at_threshold}": precision,
-            f"detections_at_{at_threshold}": count}
+    return {
+        "tiles": tiles,
+        "images": len(items),
+        "ground_truth": matched.ground_truth,
+        "views_per_image": views / max(len(items), 1),
+        "threshold_for_precision": best["threshold"],
+        "recall_at_precision": best["recall"],
+        "precision_at_that": best["precision"],
+        f"recall_at_{at_threshold}": recall,
+        f"precision_at_{at_threshold}": precision,
+        f"detections_at_{at_threshold}": count,
+    }
 
 
 # -- per-point removal on real street data -----------------------------------------------
 def argoverse_config(detector: dict, removal: dict, output_dir: Path, data: Path | None = None) -> dict:
     data = data or shared_dir() / "data" / "argoverse_kitti_peds"
-    return {"sensor": {"name": "kitti", "path": str(data)},
-            "detector": detector, "removal": removal,
-            "backend": {"name": "simple-icp"},
-            "output": {"dir": str(output_dir), "evaluate": True},
-            "rerun": {"enabled": False}}
+    return {
+        "sensor": {"name": "kitti", "path": str(data)},
+        "detector": detector,
+        "removal": removal,
+        "backend": {"name": "simple-icp"},
+        "output": {"dir": str(output_dir), "evaluate": True},
+        "rerun": {"enabled": False},
+    }
 
 
 def person_rows(frame, removed: np.ndarray, detections, max_range: float) -> tuple[list[dict], dict]:
@@ -134,31 +155,46 @@ def person_rows(frame, removed: np.ndarray, detections, max_range: float) -> tup
         for d in detections:
             x1, y1, x2, y2 = d.box
             if len(pixels):
-                share = max(share, float(np.mean((pixels[:, 0] >= x1) & (pixels[:, 0] < x2)
-                                                 & (pixels[:, 1] >= y1) & (pixels[:, 1] < y2))))
+                share = max(
+                    share,
+                    float(
+                        np.mean((pixels[:, 0] >= x1) & (pixels[:, 0] < x2) & (pixels[:, 1] >= y1) & (pixels[:, 1] < y2))
+                    ),
+                )
         detected = share >= DETECTED_SHARE
         within = distance <= max_range
         if within:
             counted_people |= visible
-        rows.append({"frame": frame.index, "id": int(instance), "distance_m": round(distance, 1),
-                     "points_in_box": int(mine.sum()), "in_view_points": int(visible.sum()),
-                     "evaluated": bool(within and visible.any()), "detected": detected,
-                     "share_in_detection": round(share, 2),
-                     # Detected, yet most labelled points lie outside the person's box: the
-                     # 3D label holds something else too (e.g. an open car door).
-                     "label_suspect": bool(detected and share < SUSPECT_SHARE and visible.sum() >= 30),
-                     "removed_points": int((visible & removed).sum()),
-                     "recall": (float((visible & removed).sum() / visible.sum()) if visible.any() else None)})
-    counts = {"person_points": int(counted_people.sum()),
-              "person_removed": int((counted_people & removed).sum()),
-              "removed": int((evaluated & removed).sum()),
-              "removed_person": int((evaluated & removed & person_point).sum()),
-              "static_points": int((evaluated & (ids == STATIC_ID)).sum())}
+        rows.append(
+            {
+                "frame": frame.index,
+                "id": int(instance),
+                "distance_m": round(distance, 1),
+                "points_in_box": int(mine.sum()),
+                "in_view_points": int(visible.sum()),
+                "evaluated": bool(within and visible.any()),
+                "detected": detected,
+                "share_in_detection": round(share, 2),
+                # Detected, yet most labelled points lie outside the person's box: the
+                # 3D label holds something else too (e.g. an open car door).
+                "label_suspect": bool(detected and share < SUSPECT_SHARE and visible.sum() >= 30),
+                "removed_points": int((visible & removed).sum()),
+                "recall": (float((visible & removed).sum() / visible.sum()) if visible.any() else None),
+            }
+        )
+    counts = {
+        "person_points": int(counted_people.sum()),
+        "person_removed": int((counted_people & removed).sum()),
+        "removed": int((evaluated & removed).sum()),
+        "removed_person": int((evaluated & removed & person_point).sum()),
+        "static_points": int((evaluated & (ids == STATIC_ID)).sum()),
+    }
     return rows, counts
 
 
-def argoverse_check(detector: dict, removal: dict, *, max_range: float = 40.0,
-                    data: Path | None = None, keep_dir: Path | None = None) -> dict:
+def argoverse_check(
+    detector: dict, removal: dict, *, max_range: float = 40.0, data: Path | None = None, keep_dir: Path | None = None
+) -> dict:
     """Run the pipeline on the Argoverse frames and score person removal per point and per person."""
     from dynfilter.pipeline import run_pipeline
 
@@ -190,13 +226,21 @@ def argoverse_check(detector: dict, removal: dict, *, max_range: float = 40.0,
     recall_clean = (totals["person_removed"] - removed_suspect) / points if points else None
     removed = totals["removed"] - removed_suspect
     precision_clean = (totals["removed_person"] - removed_suspect) / removed if removed else 1.0
-    return {"detector": detector, "removal": removal, "max_range_m": max_range,
-            "recall": recall, "precision": precision,
-            "recall_without_suspect_labels": recall_clean, "precision_without_suspect_labels": precision_clean,
-            "suspect_labels": [(r["frame"], r["id"]) for r in suspect], **totals,
-            "people_evaluated": len(evaluated), "people_detected": sum(r["detected"] for r in evaluated),
-            "pipeline_metrics_in_view": (summary.get("metrics") or {}).get("removal", {}).get("in_view"),
-            "per_person": rows}
+    return {
+        "detector": detector,
+        "removal": removal,
+        "max_range_m": max_range,
+        "recall": recall,
+        "precision": precision,
+        "recall_without_suspect_labels": recall_clean,
+        "precision_without_suspect_labels": precision_clean,
+        "suspect_labels": [(r["frame"], r["id"]) for r in suspect],
+        **totals,
+        "people_evaluated": len(evaluated),
+        "people_detected": sum(r["detected"] for r in evaluated),
+        "pipeline_metrics_in_view": (summary.get("metrics") or {}).get("removal", {}).get("in_view"),
+        "per_person": rows,
+    }
 
 
 # -- the issue-16 benchmark: per distance band, people-free frames, 0016 boxes, detector time ---------
@@ -221,9 +265,14 @@ def run_removed(config: dict, output_dir: Path) -> dict[int, np.ndarray]:
 
 
 def street_config(sensor_path: Path, detector: dict, removal: dict, output_dir: Path, pipeline=None) -> dict:
-    config = {"sensor": {"name": "kitti", "path": str(sensor_path)}, "detector": detector, "removal": removal,
-              "backend": {"name": "simple-icp"}, "output": {"dir": str(output_dir), "evaluate": False},
-              "rerun": {"enabled": False}}
+    config = {
+        "sensor": {"name": "kitti", "path": str(sensor_path)},
+        "detector": detector,
+        "removal": removal,
+        "backend": {"name": "simple-icp"},
+        "output": {"dir": str(output_dir), "evaluate": False},
+        "rerun": {"enabled": False},
+    }
     if pipeline:
         config["pipeline"] = dict(pipeline)
     return config
@@ -239,12 +288,24 @@ def argoverse_bands(detector: dict, removal: dict, data: Path | None = None, pip
     _ensure_model_dir()
     data = data or shared_dir() / "data" / "argoverse_kitti_peds"
     with tempfile.TemporaryDirectory() as scratch:
-        removed_by_frame = run_removed(street_config(data, detector, removal, Path(scratch) / "run", pipeline),
-                                       Path(scratch) / "run")
+        removed_by_frame = run_removed(
+            street_config(data, detector, removal, Path(scratch) / "run", pipeline), Path(scratch) / "run"
+        )
     sensor = build("sensor", "kitti", path=data)
-    tally = {band_name(b): {"person_points": 0, "person_removed": 0, "removed": 0, "removed_person": 0,
-                            "people": 0, "people_5_points": 0, "half_removed": 0, "half_removed_5_points": 0,
-                            "ninety_removed": 0} for b in BANDS}
+    tally = {
+        band_name(b): {
+            "person_points": 0,
+            "person_removed": 0,
+            "removed": 0,
+            "removed_person": 0,
+            "people": 0,
+            "people_5_points": 0,
+            "half_removed": 0,
+            "half_removed_5_points": 0,
+            "ninety_removed": 0,
+        }
+        for b in BANDS
+    }
     residual = []
     for frame in sensor.frames():
         removed = np.zeros(len(frame.points), dtype=bool)
@@ -277,21 +338,35 @@ def argoverse_bands(detector: dict, removal: dict, data: Path | None = None, pip
             if mine.sum() >= MIN_PERSON_POINTS:
                 row["people_5_points"] += 1
                 row["half_removed_5_points"] += share >= 0.5
-            residual.append({"frame": frame.index, "id": int(instance), "distance_m": round(distance, 1),
-                             "in_view_points": int(mine.sum()), "left": int(mine.sum()) - taken})
+            residual.append(
+                {
+                    "frame": frame.index,
+                    "id": int(instance),
+                    "distance_m": round(distance, 1),
+                    "in_view_points": int(mine.sum()),
+                    "left": int(mine.sum()) - taken,
+                }
+            )
     for row in tally.values():
         row["recall"] = row["person_removed"] / row["person_points"] if row["person_points"] else None
         row["precision"] = row["removed_person"] / row["removed"] if row["removed"] else None
     within = [tally[band_name(b)] for b in BANDS if b[1] <= 40.0]
-    summed = {k: sum(r[k] for r in within) for k in within[0] if not isinstance(within[0][k], float)
-              and k not in ("recall", "precision")}
+    summed = {
+        k: sum(r[k] for r in within)
+        for k in within[0]
+        if not isinstance(within[0][k], float) and k not in ("recall", "precision")
+    }
     summed["recall"] = summed["person_removed"] / max(summed["person_points"], 1)
     summed["precision"] = summed["removed_person"] / summed["removed"] if summed["removed"] else None
     summed["share_half_removed_5_points"] = summed["half_removed_5_points"] / max(summed["people_5_points"], 1)
     near = [r for r in residual if r["distance_m"] < 40.0 and r["in_view_points"] >= MIN_PERSON_POINTS]
-    return {"bands": tally, "within_40m": summed,
-            "median_share_left_within_40m": (float(np.median([r["left"] / r["in_view_points"] for r in near]))
-                                             if near else None)}
+    return {
+        "bands": tally,
+        "within_40m": summed,
+        "median_share_left_within_40m": (
+            float(np.median([r["left"] / r["in_view_points"] for r in near])) if near else None
+        ),
+    }
 
 
 def kitti_raw_false_points(detector: dict, removal: dict, data: Path | None = None, pipeline=None) -> dict:
@@ -299,11 +374,16 @@ def kitti_raw_false_points(detector: dict, removal: dict, data: Path | None = No
     _ensure_model_dir()
     data = data or shared_dir() / "data" / "kitti_raw_traffic"
     with tempfile.TemporaryDirectory() as scratch:
-        removed = run_removed(street_config(data, detector, removal, Path(scratch) / "run", pipeline),
-                              Path(scratch) / "run")
+        removed = run_removed(
+            street_config(data, detector, removal, Path(scratch) / "run", pipeline), Path(scratch) / "run"
+        )
     per_frame = [len(v) for _, v in sorted(removed.items())]
-    return {"frames": len(per_frame), "false_points": int(sum(per_frame)),
-            "frames_with_removal": int(sum(n > 0 for n in per_frame)), "most_in_one_frame": max(per_frame, default=0)}
+    return {
+        "frames": len(per_frame),
+        "false_points": int(sum(per_frame)),
+        "frames_with_removal": int(sum(n > 0 for n in per_frame)),
+        "most_in_one_frame": max(per_frame, default=0),
+    }
 
 
 def tracking_boxes_found(detector: dict, sequence: str = "0016") -> dict:
@@ -320,8 +400,12 @@ def tracking_boxes_found(detector: dict, sequence: str = "0016") -> dict:
         per_image.append((boxes, np.array([d.score for d in found]), truth, ignore))
     matched = match_boxes(per_image)
     hits = int(matched.true_positive.sum())
-    return {"sequence": sequence, "ground_truth": matched.ground_truth, "found": hits,
-            "false_boxes": int(len(matched.scores) - hits)}
+    return {
+        "sequence": sequence,
+        "ground_truth": matched.ground_truth,
+        "found": hits,
+        "false_boxes": int(len(matched.scores) - hits),
+    }
 
 
 def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) -> dict:
@@ -347,18 +431,23 @@ def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) ->
             started = time.perf_counter()
             detect.detect(frame)
             stage.append((time.perf_counter() - started) * 1e3)
-    return {"frames": len(stage), "detector_ms_median": float(np.median(stage)),
-            "full_image_inference_ms_median": float(np.median(single)),
-            "ratio": float(np.median(stage) / np.median(single))}
+    return {
+        "frames": len(stage),
+        "detector_ms_median": float(np.median(stage)),
+        "full_image_inference_ms_median": float(np.median(single)),
+        "ratio": float(np.median(stage) / np.median(single)),
+    }
 
 
-def benchmark_setting(label: str, detector: dict, removal: dict, *, gt_removal: dict | None = None,
-                      pipeline=None) -> dict:
+def benchmark_setting(
+    label: str, detector: dict, removal: dict, *, gt_removal: dict | None = None, pipeline=None
+) -> dict:
     """Every figure of the issue-16 table for one (detector, removal) setting."""
     result = {"setting": label, "detector": detector, "removal": removal}
     result["argoverse"] = argoverse_bands(detector, removal, pipeline=pipeline)
-    result["argoverse_ground_truth_boxes"] = argoverse_bands({"name": "ground-truth"}, gt_removal or removal,
-                                                             pipeline=pipeline)
+    result["argoverse_ground_truth_boxes"] = argoverse_bands(
+        {"name": "ground-truth"}, gt_removal or removal, pipeline=pipeline
+    )
     result["kitti_raw"] = kitti_raw_false_points(detector, removal, pipeline=pipeline)
     result["kitti_tracking_0016"] = tracking_boxes_found(detector)
     result["kitti_tracking_0001"] = tracking_boxes_found(detector, "0001")
@@ -372,9 +461,23 @@ def print_setting(result: dict) -> None:
         print(f"  {key}:")
         rows = [{"band": name, **row} for name, row in result[key]["bands"].items()]
         rows.append({"band": "<=40m", **result[key]["within_40m"]})
-        print("    " + format_rows(rows, ["band", "people", "person_points", "recall", "precision",
-                                           "half_removed", "ninety_removed", "people_5_points",
-                                           "half_removed_5_points"]).replace("\n", "\n    "))
+        print(
+            "    "
+            + format_rows(
+                rows,
+                [
+                    "band",
+                    "people",
+                    "person_points",
+                    "recall",
+                    "precision",
+                    "half_removed",
+                    "ninety_removed",
+                    "people_5_points",
+                    "half_removed_5_points",
+                ],
+            ).replace("\n", "\n    ")
+        )
     print(f"  kitti raw: {result['kitti_raw']}")
     print(f"  kitti tracking 0016: {result['kitti_tracking_0016']}  0001: {result['kitti_tracking_0001']}")
     print(f"  timing: {result['timing']}")
@@ -394,13 +497,40 @@ def format_rows(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
-BOX_COLUMNS = ["tiles", "ground_truth", "views_per_image", "threshold_for_precision", "recall_at_precision",
-               "precision_at_that", "recall_at_0.3", "precision_at_0.3"]
-REMOVAL_COLUMNS = ["setting", "recall", "precision", "person_points", "person_removed", "removed",
-                   "people_evaluated", "people_detected", "recall_without_suspect_labels",
-                   "precision_without_suspect_labels"]
-PERSON_COLUMNS = ["frame", "id", "distance_m", "points_in_box", "in_view_points", "detected",
-                  "share_in_detection", "label_suspect", "removed_points", "recall"]
+BOX_COLUMNS = [
+    "tiles",
+    "ground_truth",
+    "views_per_image",
+    "threshold_for_precision",
+    "recall_at_precision",
+    "precision_at_that",
+    "recall_at_0.3",
+    "precision_at_0.3",
+]
+REMOVAL_COLUMNS = [
+    "setting",
+    "recall",
+    "precision",
+    "person_points",
+    "person_removed",
+    "removed",
+    "people_evaluated",
+    "people_detected",
+    "recall_without_suspect_labels",
+    "precision_without_suspect_labels",
+]
+PERSON_COLUMNS = [
+    "frame",
+    "id",
+    "distance_m",
+    "points_in_box",
+    "in_view_points",
+    "detected",
+    "share_in_detection",
+    "label_suspect",
+    "removed_points",
+    "recall",
+]
 
 #: Settings compared on the Argoverse frames: (label, detector table, removal table).
 REMOVAL_SETTINGS = [
@@ -416,9 +546,11 @@ REMOVAL_SETTINGS = [
 def run_all(tiles=("none", "2x1", "2x2", "3x2"), removal_settings=REMOVAL_SETTINGS) -> dict:
     coco = coco_items()
     kitti = kitti_tracking_items("0016")
-    results = {"coco": [box_check(coco, t) for t in tiles],
-               "kitti_tracking_0016": [box_check(kitti, t) for t in tiles],
-               "argoverse": []}
+    results = {
+        "coco": [box_check(coco, t) for t in tiles],
+        "kitti_tracking_0016": [box_check(kitti, t) for t in tiles],
+        "argoverse": [],
+    }
     for label, detector, removal in removal_settings:
         try:
             outcome = argoverse_check(detector, removal)
@@ -455,8 +587,11 @@ ISSUE16_SETTINGS = {
     "band tiles": ({"name": "yolo", "tiles": "band"}, {"name": "frustum"}, None),
     "lidar-guided": ({"name": "lidar-guided"}, {"name": "frustum"}, None),
     # The street profile's values: LiDAR-guided crops, nothing within 0.2 m of the street's floor removed.
-    "street": ({"name": "lidar-guided"}, {"name": "frustum", "floor_clearance": 0.2,
-                                          "verify": {"floor_clearance": 0.2}}, None),
+    "street": (
+        {"name": "lidar-guided"},
+        {"name": "frustum", "floor_clearance": 0.2, "verify": {"floor_clearance": 0.2}},
+        None,
+    ),
 }
 
 
@@ -464,8 +599,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench_results/real_data.json"))
     parser.add_argument("--legacy", action="store_true", help="also the older COCO/tiles/Argoverse tables")
-    parser.add_argument("--settings", default=";".join(ISSUE16_SETTINGS),
-                        help="semicolon-separated issue-16 settings to measure")
+    parser.add_argument(
+        "--settings", default=";".join(ISSUE16_SETTINGS), help="semicolon-separated issue-16 settings to measure"
+    )
     parser.add_argument("--label", default="", help="store the results under this label (e.g. before)")
     args = parser.parse_args(argv)
     stored = json.loads(args.out.read_text()) if args.out.is_file() else {}

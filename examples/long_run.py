@@ -60,6 +60,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "bench_results"
 
 # -- the oracle removal (LiDAR-only simulated frames) --------------------------------------------
 
+
 class GroundTruthIdRemoval:
     """Removes the points whose ground-truth instance is one of ``classes`` (an oracle for benchmarks)."""
 
@@ -77,11 +78,18 @@ class GroundTruthIdRemoval:
 class _OraclePlugin:
     @hookimpl
     def dynfilter_providers(self):
-        return [Provider("removal", "ground-truth-ids", GroundTruthIdRemoval,
-                         "oracle: remove the points of ground-truth people (benchmarks only)")]
+        return [
+            Provider(
+                "removal",
+                "ground-truth-ids",
+                GroundTruthIdRemoval,
+                "oracle: remove the points of ground-truth people (benchmarks only)",
+            )
+        ]
 
 
 # -- memory sampling ------------------------------------------------------------------------------
+
 
 def peak_rss_mb() -> float:
     """Peak resident set size of this process so far, MB (getrusage: kB on Linux)."""
@@ -102,9 +110,15 @@ class MemorySampler:
         self._sample(frame=0)
 
     def _sample(self, frame: int, after_run: bool = False) -> None:
-        self.samples.append({"frame": frame, "rss_mb": self.process.memory_info().rss / 2**20,
-                             "peak_rss_mb": peak_rss_mb(), "elapsed_s": time.perf_counter() - self.start,
-                             "after_run": after_run})
+        self.samples.append(
+            {
+                "frame": frame,
+                "rss_mb": self.process.memory_info().rss / 2**20,
+                "peak_rss_mb": peak_rss_mb(),
+                "elapsed_s": time.perf_counter() - self.start,
+                "after_run": after_run,
+            }
+        )
 
     @hookimpl
     def dynfilter_frame_done(self, run, result) -> None:
@@ -116,9 +130,17 @@ class MemorySampler:
             self.write(status="running")
 
     def write(self, status: str, **extra) -> dict:
-        report = {**self.meta, "status": status, "frames": self.frames, "flagged_frames": self.flagged,
-                  "elapsed_s": time.perf_counter() - self.start, "peak_rss_mb": peak_rss_mb(),
-                  **flatness(self.samples, self.flat_after), **extra, "samples": self.samples}
+        report = {
+            **self.meta,
+            "status": status,
+            "frames": self.frames,
+            "flagged_frames": self.flagged,
+            "elapsed_s": time.perf_counter() - self.start,
+            "peak_rss_mb": peak_rss_mb(),
+            **flatness(self.samples, self.flat_after),
+            **extra,
+            "samples": self.samples,
+        }
         write_summary(self.path, report)  # through a temporary file: a killed run leaves a whole report
         return report
 
@@ -127,20 +149,29 @@ def flatness(samples: list[dict], after: int = 1000) -> dict:
     """RSS growth after frame ``after``: slope of a least-squares line (MB per 1,000 frames) and the range."""
     later = [s for s in samples if s["frame"] >= after and not s.get("after_run")]
     if len(later) < 3:
-        return {"rss_flat_after": after, "rss_slope_mb_per_1000_frames": None, "rss_range_after_mb": None,
-                "rss_flat": None}
+        return {
+            "rss_flat_after": after,
+            "rss_slope_mb_per_1000_frames": None,
+            "rss_range_after_mb": None,
+            "rss_flat": None,
+        }
     frames = np.array([s["frame"] for s in later], dtype=float)
     rss = np.array([s["rss_mb"] for s in later])
     slope = float(np.polyfit(frames, rss, 1)[0] * 1000.0)
     spread = float(rss.max() - rss.min())
     # Flat: less than 5 MB per 1,000 frames (50 MB over 10,000 frames, on a process of ~1 GB).
-    return {"rss_flat_after": after, "rss_slope_mb_per_1000_frames": slope, "rss_range_after_mb": spread,
-            "rss_flat": bool(abs(slope) < 5.0)}
+    return {
+        "rss_flat_after": after,
+        "rss_slope_mb_per_1000_frames": slope,
+        "rss_range_after_mb": spread,
+        "rss_flat": bool(abs(slope) < 5.0),
+    }
 
 
 def plot(report_path: Path) -> Path:
     """A PNG beside the JSON: RSS over frames (and the peak)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -153,9 +184,10 @@ def plot(report_path: Path) -> Path:
     axis.set_xlabel("frame")
     axis.set_ylabel("MB")
     slope = report.get("rss_slope_mb_per_1000_frames")
-    axis.set_title(f"{report['run']}: {report['frames']} frames, peak {report['peak_rss_mb']:.0f} MB"
-                   + ("" if slope is None else f", slope after frame {report['rss_flat_after']}: "
-                      f"{slope:+.2f} MB/1000 frames"))
+    axis.set_title(
+        f"{report['run']}: {report['frames']} frames, peak {report['peak_rss_mb']:.0f} MB"
+        + ("" if slope is None else f", slope after frame {report['rss_flat_after']}: {slope:+.2f} MB/1000 frames")
+    )
     axis.set_ylim(bottom=0)
     axis.grid(alpha=0.3)
     axis.legend()
@@ -174,8 +206,9 @@ def _registry(*extra) -> Registry:
     return Registry(manager)
 
 
-def _run(config: dict, output_dir: Path, report_path: Path, every: int, meta: dict,
-         flat_after: int = 1000) -> tuple[dict, dict, Pipeline]:
+def _run(
+    config: dict, output_dir: Path, report_path: Path, every: int, meta: dict, flat_after: int = 1000
+) -> tuple[dict, dict, Pipeline]:
     registry = _registry()
     sampler = MemorySampler(report_path, every, meta, flat_after)
     registry.manager.register(sampler)
@@ -190,38 +223,67 @@ def _run(config: dict, output_dir: Path, report_path: Path, every: int, meta: di
     finally:
         registry.manager.unregister(sampler)
     sampler._sample(sampler.frames, after_run=True)  # once the run has let go of its sensor and backend
-    report = sampler.write(status=status, skipped_frames=len(summary["skipped_frames"]),
-                           skipped=summary["skipped_frames"][:20], summary_frames=summary["frames"],
-                           timings_ms=summary["timings_ms"])
+    report = sampler.write(
+        status=status,
+        skipped_frames=len(summary["skipped_frames"]),
+        skipped=summary["skipped_frames"][:20],
+        summary_frames=summary["frames"],
+        timings_ms=summary["timings_ms"],
+    )
     plot(report_path)
     return report, summary, pipeline
 
 
 # -- (a) the long simulated run -------------------------------------------------------------------
 
-def simulated_config(frames: int, backend: str = "kiss-icp", render_images: bool = False,
-                     flush_every: int = 10) -> dict:
+
+def simulated_config(
+    frames: int, backend: str = "kiss-icp", render_images: bool = False, flush_every: int = 10
+) -> dict:
     """The long simulated run's config (see the module docstring for the two removal set-ups)."""
     if render_images:
         detector, removal = {"name": "ground-truth"}, {"name": "frustum"}
     else:
         detector, removal = {"name": "none"}, {"name": "ground-truth-ids"}
-    return {"sensor": {"name": "simulated-corridor", "preset": "long", "frames": int(frames),
-                       "render_images": bool(render_images)},
-            "detector": detector, "removal": removal, "backend": {"name": backend},
-            "output": {"flush_every": flush_every}, "rerun": {"enabled": False}}
+    return {
+        "sensor": {
+            "name": "simulated-corridor",
+            "preset": "long",
+            "frames": int(frames),
+            "render_images": bool(render_images),
+        },
+        "detector": detector,
+        "removal": removal,
+        "backend": {"name": backend},
+        "output": {"flush_every": flush_every},
+        "rerun": {"enabled": False},
+    }
 
 
-def run_simulated(frames: int, output_dir: Path, report_path: Path, *, backend: str = "kiss-icp",
-                  render_images: bool = False, every: int = 100) -> dict:
+def run_simulated(
+    frames: int,
+    output_dir: Path,
+    report_path: Path,
+    *,
+    backend: str = "kiss-icp",
+    render_images: bool = False,
+    every: int = 100,
+) -> dict:
     config = simulated_config(frames, backend, render_images)
-    meta = {"run": "simulated", "requested_frames": frames, "backend": backend, "render_images": render_images,
-            "removal": config["removal"]["name"], "sample_every": every}
+    meta = {
+        "run": "simulated",
+        "requested_frames": frames,
+        "backend": backend,
+        "render_images": render_images,
+        "removal": config["removal"]["name"],
+        "sample_every": every,
+    }
     report, _, _ = _run(config, output_dir, report_path, every, meta)
     return report
 
 
 # -- (b) the live VLP-16 over the loopback --------------------------------------------------------
+
 
 def wait_until_bound(port: int, timeout: float = 60.0) -> bool:
     """Wait until someone listens on UDP ``127.0.0.1:port`` (then our own bind attempt fails)."""
@@ -252,8 +314,16 @@ class LossyLoopbackSender(threading.Thread):
     goes on. Waits until the port is bound before sending.
     """
 
-    def __init__(self, port: int, seconds: float, loss: float = 0.07, pause_after: float | None = None,
-                 pause: float = 3.0, seed: int = 0, speed: float = 1.0):
+    def __init__(
+        self,
+        port: int,
+        seconds: float,
+        loss: float = 0.07,
+        pause_after: float | None = None,
+        pause: float = 3.0,
+        seed: int = 0,
+        speed: float = 1.0,
+    ):
         super().__init__(name="vlp16-loopback-sender", daemon=True)
         self.port, self.seconds, self.loss = port, seconds, loss
         self.pause_after, self.pause, self.speed = pause_after, pause, speed
@@ -268,8 +338,9 @@ class LossyLoopbackSender(threading.Thread):
         rotations = max(1, int(round(self.seconds * 10)))
         packets = []
         for start in range(0, rotations, 10):
-            packets += vp.simulated_packets(min(10, rotations - start), 600.0,
-                                            start_time_us=1_000_000.0 + start * 100_000.0)
+            packets += vp.simulated_packets(
+                min(10, rotations - start), 600.0, start_time_us=1_000_000.0 + start * 100_000.0
+            )
         return packets
 
     def run(self) -> None:
@@ -300,35 +371,71 @@ class LossyLoopbackSender(threading.Thread):
 
 
 def loopback_config(port: int, idle_timeout: float, backend: str = "kiss-icp") -> dict:
-    return {"sensor": {"name": "vlp16", "address": "127.0.0.1", "port": port, "start_timeout": 60.0,
-                       "idle_timeout": idle_timeout},
-            "detector": {"name": "none"}, "removal": {"name": "none"}, "backend": {"name": backend},
-            "output": {"flush_every": 10}, "rerun": {"enabled": False}}
+    return {
+        "sensor": {
+            "name": "vlp16",
+            "address": "127.0.0.1",
+            "port": port,
+            "start_timeout": 60.0,
+            "idle_timeout": idle_timeout,
+        },
+        "detector": {"name": "none"},
+        "removal": {"name": "none"},
+        "backend": {"name": backend},
+        "output": {"flush_every": 10},
+        "rerun": {"enabled": False},
+    }
 
 
-def run_loopback(seconds: float, output_dir: Path, report_path: Path, *, loss: float = 0.07,
-                 pause_after: float | None = None, pause: float = 3.0, idle_timeout: float | None = None,
-                 backend: str = "kiss-icp", every: int = 50, speed: float = 1.0, seed: int = 0) -> dict:
+def run_loopback(
+    seconds: float,
+    output_dir: Path,
+    report_path: Path,
+    *,
+    loss: float = 0.07,
+    pause_after: float | None = None,
+    pause: float = 3.0,
+    idle_timeout: float | None = None,
+    backend: str = "kiss-icp",
+    every: int = 50,
+    speed: float = 1.0,
+    seed: int = 0,
+) -> dict:
     """The live-LiDAR run; ``idle_timeout`` defaults to the pause + 2 s, so the run rides out the pause."""
     port = free_udp_port()
     idle = idle_timeout if idle_timeout is not None else (pause / max(speed, 1e-9) + 2.0 if pause_after else 2.0)
     sender = LossyLoopbackSender(port, seconds, loss, pause_after, pause, seed, speed)
     sender.start()
-    meta = {"run": "loopback", "seconds": seconds, "loss": loss, "pause_after_s": pause_after, "pause_s": pause,
-            "idle_timeout_s": idle, "backend": backend, "sample_every": every, "speed": speed}
+    meta = {
+        "run": "loopback",
+        "seconds": seconds,
+        "loss": loss,
+        "pause_after_s": pause_after,
+        "pause_s": pause,
+        "idle_timeout_s": idle,
+        "backend": backend,
+        "sample_every": every,
+        "speed": speed,
+    }
     started = time.perf_counter()
     # 10 scans/s: a minute is ~600 scans, so "flat" is judged after scan 100.
-    report, summary, pipeline = _run(loopback_config(port, idle, backend), output_dir, report_path, every, meta,
-                                     flat_after=100)
+    report, summary, pipeline = _run(
+        loopback_config(port, idle, backend), output_dir, report_path, every, meta, flat_after=100
+    )
     sender.join(timeout=30)
     sensor = pipeline.sensor
     loss_warnings = [w for w in summary["warnings"] if w["warning"].startswith("packet loss")]
-    extra = {"wall_s": time.perf_counter() - started, "packets_sent": sender.sent,
-             "packets_dropped_by_sender": sender.dropped, "packets_in_pause": sender.paused_packets,
-             "packets_received": sensor.packets_received, "packets_lost_counted": sensor.packets_lost,
-             "flagged": loss_warnings[:20],  # examples; the count is the sampler's flagged_frames
-             "sender_error": None if sender.error is None else repr(sender.error),
-             "complete": summary["complete"]}
+    extra = {
+        "wall_s": time.perf_counter() - started,
+        "packets_sent": sender.sent,
+        "packets_dropped_by_sender": sender.dropped,
+        "packets_in_pause": sender.paused_packets,
+        "packets_received": sensor.packets_received,
+        "packets_lost_counted": sensor.packets_lost,
+        "flagged": loss_warnings[:20],  # examples; the count is the sampler's flagged_frames
+        "sender_error": None if sender.error is None else repr(sender.error),
+        "complete": summary["complete"],
+    }
     report = {**report, **extra}
     write_summary(report_path, report)
     plot(report_path)
@@ -336,9 +443,23 @@ def run_loopback(seconds: float, output_dir: Path, report_path: Path, *, loss: f
 
 
 def _print(report: dict) -> None:
-    keys = ("run", "status", "frames", "skipped_frames", "flagged_frames", "peak_rss_mb", "elapsed_s",
-            "rss_slope_mb_per_1000_frames", "rss_range_after_mb", "rss_flat", "packets_sent",
-            "packets_dropped_by_sender", "packets_in_pause", "packets_received", "packets_lost_counted")
+    keys = (
+        "run",
+        "status",
+        "frames",
+        "skipped_frames",
+        "flagged_frames",
+        "peak_rss_mb",
+        "elapsed_s",
+        "rss_slope_mb_per_1000_frames",
+        "rss_range_after_mb",
+        "rss_flat",
+        "packets_sent",
+        "packets_dropped_by_sender",
+        "packets_in_pause",
+        "packets_received",
+        "packets_lost_counted",
+    )
     for key in keys:
         if key in report:
             value = report[key]
@@ -351,8 +472,9 @@ def main(argv=None) -> None:
     simulated = commands.add_parser("simulated", help="the long simulated run")
     simulated.add_argument("--frames", type=int, default=10000)
     simulated.add_argument("--backend", default="kiss-icp", choices=("kiss-icp", "simple-icp"))
-    simulated.add_argument("--render-images", action="store_true",
-                           help="render the camera; ground-truth detector + frustum removal (slow)")
+    simulated.add_argument(
+        "--render-images", action="store_true", help="render the camera; ground-truth detector + frustum removal (slow)"
+    )
     simulated.add_argument("--sample-every", type=int, default=100)
     loopback = commands.add_parser("loopback", help="the live VLP-16 over the loopback")
     loopback.add_argument("--seconds", type=float, default=60.0, help="LiDAR time streamed")
@@ -376,11 +498,25 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="dynfilter-long-run-") as scratch:
         output_dir = args.output_dir or Path(scratch) / "run"
         if args.command == "simulated":
-            report = run_simulated(args.frames, output_dir, out, backend=args.backend,
-                                   render_images=args.render_images, every=args.sample_every)
+            report = run_simulated(
+                args.frames,
+                output_dir,
+                out,
+                backend=args.backend,
+                render_images=args.render_images,
+                every=args.sample_every,
+            )
         else:
-            report = run_loopback(args.seconds, output_dir, out, loss=args.loss, pause_after=args.pause_after,
-                                  pause=args.pause, backend=args.backend, every=args.sample_every)
+            report = run_loopback(
+                args.seconds,
+                output_dir,
+                out,
+                loss=args.loss,
+                pause_after=args.pause_after,
+                pause=args.pause,
+                backend=args.backend,
+                every=args.sample_every,
+            )
     _print(report)
     print(f"report: {out} and {out.with_suffix('.png')}")
 

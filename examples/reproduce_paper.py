@@ -43,13 +43,19 @@ def configs(preset: str, detector: str, removal: str) -> dict[str, dict]:
     return {
         "odometry": {"sensor": sensor, "backend": {"name": "odometry"}, **off},
         "icp": {"sensor": sensor, "backend": PAPER_ICP, **off},
-        "icp+removal": {"sensor": sensor, "detector": {"name": detector}, "removal": {"name": removal},
-                        "backend": PAPER_ICP, **off},
+        "icp+removal": {
+            "sensor": sensor,
+            "detector": {"name": detector},
+            "removal": {"name": removal},
+            "backend": PAPER_ICP,
+            **off,
+        },
     }
 
 
 def plot(preset: str, runs: dict[str, Path], static_map: np.ndarray | None, path: Path, errors: dict) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -109,20 +115,28 @@ def main() -> None:
         plot(preset, runs, static_map, args.out / f"{preset}.png", errors)
 
     for number, preset in enumerate(PAPER, start=1):
-        print(f"\nTable {number}: {preset} -- mean map error (m); removal rows: detector {args.detector}, "
-              f"removal {args.removal}")
-        print(f"{'method':<22}{'paper':>8}{'ours':>8}{'>0.2 m':>8}{'ATE m':>8}{'recall in view':>16}"
-              f"{'static kept':>13}{'ms/frame':>10}")
+        print(
+            f"\nTable {number}: {preset} -- mean map error (m); removal rows: detector {args.detector}, "
+            f"removal {args.removal}"
+        )
+        print(
+            f"{'method':<22}{'paper':>8}{'ours':>8}{'>0.2 m':>8}{'ATE m':>8}{'recall in view':>16}"
+            f"{'static kept':>13}{'ms/frame':>10}"
+        )
         for row in ROWS:
             r = results[preset][row]
             recall = "-" if row != "icp+removal" else f"{r['recall_in_view']:.3f}"
             static = "-" if row != "icp+removal" else f"{r['static_preservation_in_view']:.4f}"
-            print(f"{LABELS[row]:<22}{PAPER[preset][row]:>8.3f}{r['map_error_m']:>8.3f}"
-                  f"{r['map_outlier_fraction']:>8.3f}{r['ate_rmse_m']:>8.3f}{recall:>16}{static:>13}"
-                  f"{r['ms_per_frame']:>10.1f}")
+            print(
+                f"{LABELS[row]:<22}{PAPER[preset][row]:>8.3f}{r['map_error_m']:>8.3f}"
+                f"{r['map_outlier_fraction']:>8.3f}{r['ate_rmse_m']:>8.3f}{recall:>16}{static:>13}"
+                f"{r['ms_per_frame']:>10.1f}"
+            )
         print(f"plot: {args.out / f'{preset}.png'}")
-    write_summary(args.out / "paper_tables.json",
-                  {"paper": PAPER, "ours": results, "detector": args.detector, "removal": args.removal})
+    write_summary(
+        args.out / "paper_tables.json",
+        {"paper": PAPER, "ours": results, "detector": args.detector, "removal": args.removal},
+    )
     print(f"\nJSON: {args.out / 'paper_tables.json'}")
 
 

@@ -32,10 +32,10 @@ def corridor_mesh() -> o3d.geometry.TriangleMesh:
     half, height, wall = 1.2, 2.6, 0.2
     z0 = -LIDAR_HEIGHT
     parts = [
-        _box(-3, -half - wall, z0 - wall, 30, half + wall, z0),                 # floor
+        _box(-3, -half - wall, z0 - wall, 30, half + wall, z0),  # floor
         _box(-3, -half - wall, z0 + height, 30, half + wall, z0 + height + wall),  # ceiling
-        _box(-3, -half - wall, z0, -2.8, half + wall, z0 + height),            # back wall
-        _box(29.8, -half - wall, z0, 30, half + wall, z0 + height),            # end wall
+        _box(-3, -half - wall, z0, -2.8, half + wall, z0 + height),  # back wall
+        _box(29.8, -half - wall, z0, 30, half + wall, z0 + height),  # end wall
     ]
     # Side walls broken by door recesses (0.9 m wide, 0.3 m deep) at irregular places.
     for side, doors in ((+1, (2.1, 7.4, 11.0, 18.3, 24.6)), (-1, (4.2, 9.7, 15.1, 21.0, 26.9))):
@@ -53,8 +53,14 @@ def corridor_mesh() -> o3d.geometry.TriangleMesh:
             parts.append(_box(door - 0.05, min(y_in, y_back[0]), z0, door, max(y_out, y_back[1]), z0 + height))
             parts.append(_box(door + 0.9, min(y_in, y_back[0]), z0, door + 0.95, max(y_out, y_back[1]), z0 + height))
     # Pillars and boxes standing in the corridor.
-    for x, y, sx, sy, sz in ((3.3, 0.9, 0.3, 0.3, 2.6), (8.6, -0.95, 0.25, 0.25, 2.6), (13.2, 0.8, 0.6, 0.4, 0.8),
-                             (16.7, -0.9, 0.3, 0.3, 2.6), (20.4, 0.7, 0.5, 0.5, 1.1), (25.5, -0.8, 0.4, 0.4, 0.6)):
+    for x, y, sx, sy, sz in (
+        (3.3, 0.9, 0.3, 0.3, 2.6),
+        (8.6, -0.95, 0.25, 0.25, 2.6),
+        (13.2, 0.8, 0.6, 0.4, 0.8),
+        (16.7, -0.9, 0.3, 0.3, 2.6),
+        (20.4, 0.7, 0.5, 0.5, 1.1),
+        (25.5, -0.8, 0.4, 0.4, 0.6),
+    ):
         parts.append(_box(x, y - sy / 2, z0, x + sx, y + sy / 2, z0 + sz))
     # Clutter against the walls (cabinets, bins, radiators) and beams across the
     # ceiling: the edges that fix the position along the corridor.
@@ -64,8 +70,9 @@ def corridor_mesh() -> o3d.geometry.TriangleMesh:
         side = rng.choice([-1.0, 1.0])
         depth, length, tall = rng.uniform(0.15, 0.45), rng.uniform(0.2, 0.8), rng.uniform(0.3, 1.9)
         y_wall = side * half
-        parts.append(_box(x, min(y_wall, y_wall - side * depth), z0, x + length,
-                          max(y_wall, y_wall - side * depth), z0 + tall))
+        parts.append(
+            _box(x, min(y_wall, y_wall - side * depth), z0, x + length, max(y_wall, y_wall - side * depth), z0 + tall)
+        )
         x += rng.uniform(0.6, 1.6)
     for beam in (1.5, 4.8, 7.1, 10.9, 13.4, 17.2, 19.5, 23.3, 26.1):
         parts.append(_box(beam, -half, z0 + height - 0.35, beam + 0.25, half, z0 + height))
@@ -90,8 +97,9 @@ def vlp16_directions(azimuth_step_deg: float = 0.4) -> np.ndarray:
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
 
 
-def raycast_scan(T_map_lidar: np.ndarray, rng: np.random.Generator | None = None,
-                 range_noise: float = 0.005, max_range: float = 60.0) -> np.ndarray:
+def raycast_scan(
+    T_map_lidar: np.ndarray, rng: np.random.Generator | None = None, range_noise: float = 0.005, max_range: float = 60.0
+) -> np.ndarray:
     """A VLP-16 scan (LiDAR frame, N x 3 float32) of the corridor from pose ``T_map_lidar``."""
     directions = vlp16_directions()
     world = directions @ T_map_lidar[:3, :3].T
@@ -105,8 +113,13 @@ def raycast_scan(T_map_lidar: np.ndarray, rng: np.random.Generator | None = None
     return (directions[hit] * ranges[:, None]).astype(np.float32)
 
 
-def raycast_skewed_scan(T_world_mid: np.ndarray, T_prev_curr: np.ndarray, rng: np.random.Generator,
-                        sweep: float = 0.1, range_noise: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+def raycast_skewed_scan(
+    T_world_mid: np.ndarray,
+    T_prev_curr: np.ndarray,
+    rng: np.random.Generator,
+    sweep: float = 0.1,
+    range_noise: float = 0.005,
+) -> tuple[np.ndarray, np.ndarray]:
     """A scan with motion skew: each column is cast from the pose at its firing time.
 
     The sweep turns clockwise from behind (azimuth +180 deg, t = -sweep/2) through the left and
@@ -161,13 +174,14 @@ def surface_cloud(n_points: int, seed: int) -> np.ndarray:
 @dataclass
 class Sequence:
     scans: list[np.ndarray]
-    poses: list[np.ndarray]          # ground truth T_map_lidar, first = identity
+    poses: list[np.ndarray]  # ground truth T_map_lidar, first = identity
     odometry_deltas: list[np.ndarray]  # noisy T_prev_curr; deltas[0] = identity (no previous scan)
     true_deltas: list[np.ndarray]
 
 
-def corridor_trajectory(n_frames: int, step: float = 0.08, start_x: float = 1.0,
-                        out_and_back: bool = False) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def corridor_trajectory(
+    n_frames: int, step: float = 0.08, start_x: float = 1.0, out_and_back: bool = False
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """A robot driving down the corridor with a gentle weave (and back again, reversing, with
     ``out_and_back``); returns (poses in the map = first LiDAR pose, poses in the mesh's frame)."""
     world = []
@@ -183,9 +197,14 @@ def corridor_trajectory(n_frames: int, step: float = 0.08, start_x: float = 1.0,
 
 
 @lru_cache(maxsize=4)
-def corridor_sequence(n_frames: int = 30, seed: int = 0, step: float = 0.08,
-                      odometry_scale: float = 1.04, odometry_yaw_bias_deg: float = 0.4,
-                      out_and_back: bool = False) -> Sequence:
+def corridor_sequence(
+    n_frames: int = 30,
+    seed: int = 0,
+    step: float = 0.08,
+    odometry_scale: float = 1.04,
+    odometry_yaw_bias_deg: float = 0.4,
+    out_and_back: bool = False,
+) -> Sequence:
     """Raycast scans along :func:`corridor_trajectory` with a biased wheel odometry."""
     rng = np.random.default_rng(seed)
     poses, world = corridor_trajectory(n_frames, step, out_and_back=out_and_back)
@@ -210,7 +229,7 @@ def run_backend(backend, sequence: Sequence, use_prior: bool = True) -> list[np.
 def ate_rmse(estimated: list[np.ndarray], truth: list[np.ndarray]) -> float:
     """Translation RMSE between two pose lists expressed in the same map frame (no alignment)."""
     error = np.array([e[:3, 3] - t[:3, 3] for e, t in zip(estimated, truth)])
-    return float(np.sqrt(np.mean(np.sum(error ** 2, axis=1))))
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
 
 
 def map_error(map_points: np.ndarray, truth_cloud: np.ndarray) -> float:
@@ -245,8 +264,10 @@ def simulated_frames(preset: str = "continuous", frames: int = 30, seed: int = 0
     sensor = simulator(preset, frames, seed=seed, render_images=False)
     if sensor is None:
         return None
-    return [SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
-            for f in sensor.frames()]
+    return [
+        SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
+        for f in sensor.frames()
+    ]
 
 
 def run_backend_on_sim(backend, frames: list[SimFrame], without_people: bool = False) -> list[np.ndarray]:
@@ -274,8 +295,6 @@ def simulator(preset: str, frames: int, **options):
         return entry.provider.factory(**{**defaults, "preset": preset, "frames": frames, **options})
     except Exception:  # not written yet, or not importable: the caller skips
         return None
-
-
 
 
 def kiss_icp_own_poses(scans, point_times=None, max_range: float = 100.0) -> list[np.ndarray]:
@@ -306,5 +325,7 @@ def held_out_world_frames(seed: int, frames: int) -> list[SimFrame] | None:
         sensor = build_provider("sensor", "simulated-world", seed=seed, frames=frames, render_images=False)
     except Exception:  # the generator is not installed
         return None
-    return [SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
-            for f in sensor.frames()]
+    return [
+        SimFrame(f.points, f.point_times, f.odometry, f.ground_truth.pose, f.ground_truth.point_instance_ids)
+        for f in sensor.frames()
+    ]

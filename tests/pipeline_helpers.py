@@ -47,10 +47,19 @@ class TamperingObserver:
 class _TestPlugin:
     @hookimpl
     def dynfilter_providers(self):
-        return [Provider("sensor", "interrupting-corridor", InterruptingSensor, "test only",
-                         (Option("fail_at", int, 3, "frame index to fail at"),
-                          Option("error", str, "interrupt", "interrupt or exception"),
-                          Option("preset", str, "continuous", "simulator preset")))]
+        return [
+            Provider(
+                "sensor",
+                "interrupting-corridor",
+                InterruptingSensor,
+                "test only",
+                (
+                    Option("fail_at", int, 3, "frame index to fail at"),
+                    Option("error", str, "interrupt", "interrupt or exception"),
+                    Option("preset", str, "continuous", "simulator preset"),
+                ),
+            )
+        ]
 
 
 def registry_with_test_plugins() -> Registry:

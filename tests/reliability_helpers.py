@@ -41,15 +41,17 @@ def room_scan(position_x: float, rng: np.random.Generator, count: int = 3000) ->
     walls.append(np.c_[rng.uniform(-10, 20, per), rng.uniform(-4, 4, per), np.full(per, -1.0)])
     angle = rng.uniform(0, 2 * np.pi, per)
     centres = np.array([[5.0, 1.5], [12.0, -2.0]])[rng.integers(0, 2, per)]
-    walls.append(np.c_[centres[:, 0] + 0.4 * np.cos(angle), centres[:, 1] + 0.4 * np.sin(angle),
-                       rng.uniform(-1, 2, per)])
+    walls.append(
+        np.c_[centres[:, 0] + 0.4 * np.cos(angle), centres[:, 1] + 0.4 * np.sin(angle), rng.uniform(-1, 2, per)]
+    )
     points = np.concatenate(walls)
     points[:, 0] -= position_x
     return points.astype(np.float32)
 
 
-def write_kitti_folder(root: Path, count: int = 6, *, images: bool = True, depth: bool = False,
-                       step: float = 0.2, seed: int = 0) -> Path:
+def write_kitti_folder(
+    root: Path, count: int = 6, *, images: bool = True, depth: bool = False, step: float = 0.2, seed: int = 0
+) -> Path:
     """A KITTI odometry-style folder: ``velodyne/``, ``image_2/`` (+ ``depth_2/``), ``calib.txt``, ``times.txt``."""
     rng = np.random.default_rng(seed)
     root = Path(root)
@@ -72,9 +74,14 @@ def write_kitti_folder(root: Path, count: int = 6, *, images: bool = True, depth
 
 def kitti_config(folder: Path, path: Path, **tables) -> Path:
     """A pipeline.toml for the ``kitti`` sensor on ``folder`` (plain TOML tables from ``tables``)."""
-    base = {"sensor": {"name": "kitti", "path": str(folder)}, "detector": {"name": "none"},
-            "removal": {"name": "none"}, "backend": {"name": "simple-icp"},
-            "output": {"flush_every": 2}, "rerun": {"enabled": False}}
+    base = {
+        "sensor": {"name": "kitti", "path": str(folder)},
+        "detector": {"name": "none"},
+        "removal": {"name": "none"},
+        "backend": {"name": "simple-icp"},
+        "output": {"flush_every": 2},
+        "rerun": {"enabled": False},
+    }
     for table, values in tables.items():
         base[table] = {**base.get(table, {}), **values}
     lines = []
@@ -98,8 +105,15 @@ def _toml(value) -> str:
 
 def dynfilter(*args, env=None, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
     """``python -m dynfilter.cli ARGS`` in the repository; never raises on a non-zero exit."""
-    return subprocess.run([sys.executable, "-m", "dynfilter.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=kwargs.pop("cwd", REPO), env=env, timeout=timeout, **kwargs)
+    return subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=kwargs.pop("cwd", REPO),
+        env=env,
+        timeout=timeout,
+        **kwargs,
+    )
 
 
 def load_long_run():
@@ -142,6 +156,7 @@ def invoke(*args) -> Invocation:
     result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=True)
     if result.exception is not None and not isinstance(result.exception, SystemExit):
         import traceback
+
         stack = "".join(traceback.format_exception(result.exception))
         return Invocation(1, result.stdout, result.stderr + stack)
     return Invocation(result.exit_code, result.stdout, result.stderr)

@@ -19,8 +19,7 @@ from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame, Grou
 
 LIDAR_HEIGHT = 0.95
 #: LiDAR -> camera optical frame (x right, y down, z forward), camera 0.1 m ahead, 0.15 m below the LiDAR.
-T_LIDAR_CAMERA = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
-                                (0.1, 0.0, -0.15))
+T_LIDAR_CAMERA = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), (0.1, 0.0, -0.15))
 INTRINSICS = CameraIntrinsics.from_fov(640, 480, 70.0)
 
 
@@ -50,8 +49,10 @@ def _mesh(thing: Thing) -> o3d.t.geometry.TriangleMesh:
 
 def scene_things(spec: SceneSpec) -> list[Thing]:
     floor = -LIDAR_HEIGHT
-    things = [Thing((-10, -10, floor - 0.1), (20, 10, floor)),            # floor
-              Thing((spec.wall_x, -10, floor), (spec.wall_x + 0.2, 10, floor + 3.0))]  # wall behind
+    things = [
+        Thing((-10, -10, floor - 0.1), (20, 10, floor)),  # floor
+        Thing((spec.wall_x, -10, floor), (spec.wall_x + 0.2, 10, floor + 3.0)),
+    ]  # wall behind
     if spec.side_wall_y is not None:
         things.append(Thing((-10, spec.side_wall_y, floor), (20, spec.side_wall_y + 0.2, floor + 3.0)))
     for k, (x, y) in enumerate(spec.people):
@@ -77,8 +78,9 @@ def _cast(things: list[Thing], origins: np.ndarray, directions: np.ndarray):
     return t_hit, ids, valid
 
 
-def make_frame(spec: SceneSpec | None = None, *, index: int = 0, seed: int = 0, with_depth: bool = True,
-               noise: float = 0.01) -> Frame:
+def make_frame(
+    spec: SceneSpec | None = None, *, index: int = 0, seed: int = 0, with_depth: bool = True, noise: float = 0.01
+) -> Frame:
     """One synthetic frame (LiDAR at the origin looking along +x)."""
     spec = spec or SceneSpec()
     things = scene_things(spec)
@@ -95,16 +97,18 @@ def make_frame(spec: SceneSpec | None = None, *, index: int = 0, seed: int = 0, 
     T_camera_lidar = invert(T_LIDAR_CAMERA)
     k = INTRINSICS
     cols, rows = np.meshgrid(np.arange(k.width), np.arange(k.height))
-    rays_camera = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)],
-                           axis=-1).reshape(-1, 3)
+    rays_camera = np.stack(
+        [(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)], axis=-1
+    ).reshape(-1, 3)
     directions_lidar = rays_camera @ T_LIDAR_CAMERA[:3, :3].T
     norms = np.linalg.norm(directions_lidar, axis=1, keepdims=True)
     origins = np.repeat(T_LIDAR_CAMERA[:3, 3][None], len(directions_lidar), axis=0)
     t_cam, pixel_ids, pixel_valid = _cast(things, origins, directions_lidar / norms)
     depth = np.where(pixel_valid, t_cam / norms[:, 0], 0.0).reshape(k.height, k.width).astype(np.float32)
     image = np.zeros((k.height, k.width, 3), dtype=np.uint8)
-    view = CameraView("front", image, k, T_camera_lidar, 0.0, depth if with_depth else None,
-                      pixel_ids.reshape(k.height, k.width))
+    view = CameraView(
+        "front", image, k, T_camera_lidar, 0.0, depth if with_depth else None, pixel_ids.reshape(k.height, k.width)
+    )
     classes = {i + 1: "person" for i in range(len(spec.people))}
     return Frame(index, 0.0, points, [view], ground_truth=GroundTruth(np.eye(4), point_ids, classes))
 
@@ -116,10 +120,16 @@ def truth_detections(frame: Frame, *, masks: bool = False, class_name: str = "pe
         ids = view.gt_instance_ids
         for instance in np.unique(ids[ids > 0]):
             rows, cols = np.nonzero(ids == instance)
-            detections.append(Detection(view.name, class_name, 1.0,
-                                        (float(cols.min()), float(rows.min()), float(cols.max() + 1),
-                                         float(rows.max() + 1)),
-                                        (ids == instance) if masks else None, int(instance)))
+            detections.append(
+                Detection(
+                    view.name,
+                    class_name,
+                    1.0,
+                    (float(cols.min()), float(rows.min()), float(cols.max() + 1), float(rows.max() + 1)),
+                    (ids == instance) if masks else None,
+                    int(instance),
+                )
+            )
     return detections
 
 
@@ -134,6 +144,7 @@ def scores(frame: Frame, removed: np.ndarray) -> tuple[float, float]:
 
 # -- the simulated corridor, shared by the removal test modules (frames are cached per process) --------
 
+
 def registry_factory(kind: str, name: str, **options):
     """Build a provider from the registry with its declared defaults and ``options`` on top."""
     from dynfilter.plugins import load_registry
@@ -146,8 +157,9 @@ def registry_factory(kind: str, name: str, **options):
 @lru_cache(maxsize=8)
 def simulated_frames(preset: str, offset_ms: float = 0.0, cameras: int = 1, frames: int = 0) -> tuple:
     """The frames of a simulated-corridor run with their ground-truth detections: ((frame, detections), ...)."""
-    sensor = registry_factory("sensor", "simulated-corridor", preset=preset, camera_time_offset_ms=offset_ms,
-                              cameras=cameras, frames=frames)
+    sensor = registry_factory(
+        "sensor", "simulated-corridor", preset=preset, camera_time_offset_ms=offset_ms, cameras=cameras, frames=frames
+    )
     detector = registry_factory("detector", "ground-truth")
     return tuple((frame, detector.detect(frame)) for frame in sensor.frames())
 

@@ -19,8 +19,12 @@ class Chunk:
 
 
 def read_chunks(path: Path, verbosity: str = "-vv") -> list[Chunk]:
-    printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", verbosity, str(path)],
-                             capture_output=True, text=True, check=True).stdout
+    printed = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "print", verbosity, str(path)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     chunks = []
     for block in re.split(r"(?m)^(?=Chunk\()", printed):
         header = re.match(r"Chunk\(\S+\) with (\d+) rows \([^)]*\) - (\S+)", block)

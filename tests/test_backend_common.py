@@ -3,15 +3,21 @@ the planar constraint and the target-update gate."""
 
 import numpy as np
 import pytest
-
+from backend_scenes import ate_rmse, make_backend, run_backend_on_sim, simulated_frames
 from scipy.spatial.transform import Rotation
 
-from backend_scenes import ate_rmse, make_backend, run_backend_on_sim, simulated_frames
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
 from dynfilter.pointcloud import voxel_downsample_indices
-from dynfilter_backends._common import (AccumulatedMap, TargetUpdateGate, check_height_band, deskew,
-                                        in_height_band, planar_pose, sweep_motion)
+from dynfilter_backends._common import (
+    AccumulatedMap,
+    TargetUpdateGate,
+    check_height_band,
+    deskew,
+    in_height_band,
+    planar_pose,
+    sweep_motion,
+)
 
 
 def test_map_is_bounded_by_the_volume_however_many_scans():
@@ -52,6 +58,7 @@ def test_deskew_undoes_a_uniform_motion():
     motion = yaw_transform(0.3, 0.05, 0.2)  # during the 0.1 s sweep
     # Each point seen from the pose at its time: T_0_t = motion ** (t / 0.1).
     from scipy.spatial.transform import Rotation
+
     skewed = []
     for point, t in zip(world, times):
         f = t / 0.1
@@ -100,8 +107,9 @@ def test_planar_pose_keeps_only_the_in_plane_correction():
     yaw = np.degrees(np.arctan2(correction[1, 0], correction[0, 0]))
     assert yaw == pytest.approx(0.5, abs=0.01)
     # An in-plane estimate passes unchanged.
-    np.testing.assert_allclose(planar_pose(predicted, yaw_transform(2.1, 0.4, 0.35)),
-                               yaw_transform(2.1, 0.4, 0.35), atol=1e-12)
+    np.testing.assert_allclose(
+        planar_pose(predicted, yaw_transform(2.1, 0.4, 0.35)), yaw_transform(2.1, 0.4, 0.35), atol=1e-12
+    )
 
 
 def gate_decisions(gate: TargetUpdateGate, poses) -> list[bool]:

@@ -3,9 +3,9 @@ prior by more than the odometry can be wrong is rejected, and the backend carrie
 
 import numpy as np
 import pytest
-
 from backend_scenes import ate_rmse, corridor_sequence, make_backend
-from dynfilter.geometry import invert, make_transform, transform_points
+
+from dynfilter.geometry import make_transform, transform_points
 from dynfilter_backends._gate import ConsistencyGate
 
 SCAN_MATCHERS = ("simple-icp", "kiss-icp", "open3d", "small-gicp", "genz-icp")
@@ -44,8 +44,13 @@ def test_gate_rejects_a_registration_the_odometry_contradicts(name):
 
 
 def test_bounds_grow_with_the_step_and_over_consecutive_rejections():
-    gate = ConsistencyGate(gate_translation_m=0.1, gate_translation_fraction=0.2, gate_rotation_deg=1.0,
-                           gate_rotation_fraction=0.1, gate_rotation_deg_per_m=2.0)
+    gate = ConsistencyGate(
+        gate_translation_m=0.1,
+        gate_translation_fraction=0.2,
+        gate_rotation_deg=1.0,
+        gate_rotation_fraction=0.1,
+        gate_rotation_deg_per_m=2.0,
+    )
     step = make_transform(None, [2.0, 0.0, 0.0])
     assert gate.bounds(step) == pytest.approx((0.1 + 0.4, 1.0 + 4.0))
     predicted = np.eye(4)

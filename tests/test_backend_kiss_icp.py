@@ -2,9 +2,16 @@
 
 import numpy as np
 import pytest
+from backend_scenes import (
+    ate_rmse,
+    corridor_sequence,
+    make_backend,
+    run_backend,
+    run_backend_on_sim,
+    simulated_frames,
+    skewed_sequence,
+)
 
-from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
-                            simulated_frames, skewed_sequence)
 from dynfilter.errors import InputError
 from dynfilter.geometry import invert, rotation_angle_deg, yaw_transform
 from dynfilter_backends.kiss_icp import interpolate_motion
@@ -60,8 +67,10 @@ def test_deskewing_with_point_times_helps_on_skewed_scans():
     errors = {}
     for deskew in (True, False):
         backend = make_backend("kiss-icp", deskew=deskew)
-        poses = [backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
-                 for k, (scan, t) in enumerate(zip(sequence.scans, times))]
+        poses = [
+            backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
+            for k, (scan, t) in enumerate(zip(sequence.scans, times))
+        ]
         errors[deskew] = ate_rmse(poses, sequence.poses)
     assert errors[True] < errors[False]
 
@@ -89,8 +98,10 @@ def test_keyframed_local_map_stops_the_rings_piling_up():
     if frames is None:
         pytest.skip("simulated-corridor sensor not available")
     truth = [f.pose for f in frames]
-    every_scan = ate_rmse(run_backend_on_sim(make_backend("kiss-icp", target_update_distance=0.0,
-                                                          target_update_angle_deg=0.0), frames), truth)
+    every_scan = ate_rmse(
+        run_backend_on_sim(make_backend("kiss-icp", target_update_distance=0.0, target_update_angle_deg=0.0), frames),
+        truth,
+    )
     keyframed = ate_rmse(run_backend_on_sim(make_backend("kiss-icp"), frames), truth)
     # Measured 0.415 m with every scan in the local map (the robot starts standing: ten copies
     # of one ring pattern), 0.096 m with a scan every 0.5 m or 10 deg.

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from backend_scenes import ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim, simulated_frames
+
 from dynfilter.errors import InputError
 from dynfilter.geometry import yaw_transform
 

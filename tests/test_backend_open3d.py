@@ -2,9 +2,16 @@
 
 import numpy as np
 import pytest
+from backend_scenes import (
+    ate_rmse,
+    corridor_sequence,
+    make_backend,
+    run_backend,
+    run_backend_on_sim,
+    simulated_frames,
+    skewed_sequence,
+)
 
-from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
-                            simulated_frames, skewed_sequence)
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, rotation_angle_deg
 from dynfilter.pointcloud import voxel_downsample_indices
@@ -31,8 +38,9 @@ def _out_and_back(local_map_radius: float):
     sequence = corridor_sequence(160, step=0.15, out_and_back=True)
     weak = dict(voxel_sizes=[0.4], max_iterations=3, local_map_radius=local_map_radius)
     open_loop = run_backend(make_backend("open3d", **weak), sequence)
-    backend = make_backend("open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4,
-                           loop_search_radius=1.0, **weak)
+    backend = make_backend(
+        "open3d", loop_closure=True, keyframe_distance=0.5, loop_min_gap=4, loop_search_radius=1.0, **weak
+    )
     return sequence.poses, open_loop, run_backend(backend, sequence), backend
 
 
@@ -65,8 +73,10 @@ def test_deskewing_with_point_times_helps_on_skewed_scans():
     errors = {}
     for deskew in (True, False):
         backend = make_backend("open3d", deskew=deskew)
-        poses = [backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
-                 for k, (scan, t) in enumerate(zip(sequence.scans, times))]
+        poses = [
+            backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
+            for k, (scan, t) in enumerate(zip(sequence.scans, times))
+        ]
         errors[deskew] = ate_rmse(poses, sequence.poses)
     assert errors[True] < errors[False]
 

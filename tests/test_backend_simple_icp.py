@@ -2,14 +2,21 @@
 
 import numpy as np
 import pytest
+from backend_scenes import (
+    ate_rmse,
+    corridor_sequence,
+    make_backend,
+    run_backend,
+    run_backend_on_sim,
+    simulated_frames,
+    surface_cloud,
+)
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
-                            simulated_frames, surface_cloud)
 from dynfilter.geometry import invert, rotation_angle_deg, transform_points, yaw_transform
 from dynfilter.pointcloud import voxel_downsample_indices
 from dynfilter_backends.simple_icp import icp, kabsch
-from scipy.spatial.transform import Rotation
 
 
 def test_kabsch_is_exact_on_noise_free_pairs():
@@ -31,8 +38,14 @@ def test_icp_recovers_a_known_transform_on_a_corridor_cloud():
     truth = yaw_transform(0.12, -0.05, np.radians(3.0), z=0.01)
     source = transform_points(invert(truth), source[voxel_downsample_indices(source, 0.1)])
     target = target[voxel_downsample_indices(target, 0.05)].astype(np.float64)
-    result = icp(source, cKDTree(target), np.eye(4), max_correspondence_distance=0.5,
-                                max_iterations=100, convergence_threshold=1e-6)
+    result = icp(
+        source,
+        cKDTree(target),
+        np.eye(4),
+        max_correspondence_distance=0.5,
+        max_iterations=100,
+        convergence_threshold=1e-6,
+    )
     error = invert(truth) @ result.transform
     assert rotation_angle_deg(error) < 0.1
     assert np.linalg.norm(error[:3, 3]) < 0.01
@@ -93,8 +106,10 @@ def test_simulated_corridor_trajectory():
     # (0.42 m): the LiDAR rings of two scans 5 cm apart pull the match towards zero motion.
     point = make_backend("simple-icp", metric="point-to-point")
     keyframed = ate_rmse(run_backend_on_sim(point, frames), truth)
-    scan_to_scan = run_backend_on_sim(make_backend("simple-icp", metric="point-to-point",
-                                                   target_update_distance=0.0, target_update_angle_deg=0.0), frames)
+    scan_to_scan = run_backend_on_sim(
+        make_backend("simple-icp", metric="point-to-point", target_update_distance=0.0, target_update_angle_deg=0.0),
+        frames,
+    )
     assert keyframed < 0.2 and keyframed < 0.5 * ate_rmse(scan_to_scan, truth)
 
 
@@ -107,8 +122,8 @@ def test_degenerate_directions_keep_the_prediction():
     rng = np.random.default_rng(0)
     n = 4000
     normals = np.zeros((n, 3))
-    normals[: n // 2, 1] = np.where(rng.random(n // 2) < 0.5, 1.0, -1.0)   # walls
-    normals[n // 2:, 2] = np.where(rng.random(n - n // 2) < 0.5, 1.0, -1.0)  # floor, ceiling
+    normals[: n // 2, 1] = np.where(rng.random(n // 2) < 0.5, 1.0, -1.0)  # walls
+    normals[n // 2 :, 2] = np.where(rng.random(n - n // 2) < 0.5, 1.0, -1.0)  # floor, ceiling
     normals[:8] = [1.0, 0.0, 0.0]  # a door jamb's few points, 8 of 4000: a ratio of 0.004
     target = rng.uniform([-10, -1.2, -0.6], [10, 1.2, 2.0], (n, 3))
     offset = np.array([0.0, 0.03, -0.02])  # the scan is off by 3 cm in y and 2 cm in z ...
@@ -117,7 +132,7 @@ def test_degenerate_directions_keep_the_prediction():
     free, cut = point_to_plane_step(moved, target, normals, 0.0)
     constrained, degenerate = point_to_plane_step(moved, target, normals, 0.02)
     assert cut == 0 and degenerate == 1
-    assert abs(free[0, 3]) > 0.3                     # the unconstrained update slides along the axis
-    assert abs(constrained[0, 3]) < 1e-9             # the constrained one keeps the prediction there
+    assert abs(free[0, 3]) > 0.3  # the unconstrained update slides along the axis
+    assert abs(constrained[0, 3]) < 1e-9  # the constrained one keeps the prediction there
     assert np.allclose(constrained[1:3, 3], -offset[1:], atol=2e-3)  # and corrects y and z
     assert constrained_basis(np.diag([1.0, 1.0, 1.0, 5.0, 2000.0, 2000.0]), 0.02).shape == (6, 5)

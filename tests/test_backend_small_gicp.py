@@ -2,9 +2,16 @@
 
 import numpy as np
 import pytest
+from backend_scenes import (
+    ate_rmse,
+    corridor_sequence,
+    make_backend,
+    run_backend,
+    run_backend_on_sim,
+    simulated_frames,
+    skewed_sequence,
+)
 
-from backend_scenes import (ate_rmse, corridor_sequence, make_backend, run_backend, run_backend_on_sim,
-                            simulated_frames, skewed_sequence)
 from dynfilter.geometry import invert, rotation_angle_deg
 from dynfilter.pointcloud import voxel_downsample_indices
 
@@ -33,8 +40,10 @@ def test_deskewing_with_point_times_helps_on_skewed_scans():
     errors = {}
     for deskew in (True, False):
         backend = make_backend("small-gicp", deskew=deskew)
-        poses = [backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
-                 for k, (scan, t) in enumerate(zip(sequence.scans, times))]
+        poses = [
+            backend.register(scan, point_times=t, motion_prior=sequence.odometry_deltas[k] if k else None)
+            for k, (scan, t) in enumerate(zip(sequence.scans, times))
+        ]
         errors[deskew] = ate_rmse(poses, sequence.poses)
     assert errors[True] < errors[False]
 

@@ -24,6 +24,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from reliability_helpers import (
+    LossyLoopbackSender,
+    dynfilter,
+    free_udp_port,
+    invoke,
+    kitti_config,
+    row,
+    write_kitti_folder,
+)
 
 from dynfilter import hookimpl
 from dynfilter.config import validate_config
@@ -31,9 +40,6 @@ from dynfilter.errors import UserError
 from dynfilter.outputs import read_map, read_removed, read_trajectory
 from dynfilter.pipeline import Pipeline, run_pipeline
 from dynfilter.run_folder import LOCK_FILE
-
-from reliability_helpers import (LossyLoopbackSender, dynfilter, free_udp_port, invoke, kitti_config, row,
-                                 write_kitti_folder)
 
 
 def summary_of(run: Path) -> dict:
@@ -62,6 +68,7 @@ def run_kitti(tmp_path, folder, *args, **tables):
 
 # -- config -------------------------------------------------------------------------------------
 
+
 def test_unknown_config_key(tmp_path, kitti):
     result, _ = run_kitti(tmp_path, kitti, backend={"voxel_sise": 0.2})
     assert_user_error(result, "pipeline.toml", "[backend] voxel_sise", "did you mean 'voxel_size'", "allowed keys")
@@ -85,6 +92,7 @@ def test_missing_input_path(tmp_path):
 
 
 # -- scans --------------------------------------------------------------------------------------
+
 
 def test_empty_scan_is_skipped(tmp_path, kitti, caplog):
     (kitti / "velodyne" / "000002.bin").write_bytes(b"")
@@ -139,11 +147,15 @@ def test_truncated_bin_everywhere_is_an_error(tmp_path):
 
 # -- calibration and images ---------------------------------------------------------------------
 
-@pytest.mark.parametrize("calib, expected", [
-    (f"P2: {row(np.eye(3, 4))}\n", ["calib.txt", "missing 'Tr_velo_to_cam' / 'Tr_velo_cam' / 'Tr'"]),
-    (f"P2: 1 2 3 4 5\nTr: {row(np.eye(3, 4))}\n", ["calib.txt", "'P2' has 5 values, expected 12", "3 x 4"]),
-    (f"P2: {row(np.eye(3, 4))}\nTr: 1 0 0 0 0 1 0 0 0 0 1\n", ["calib.txt", "'Tr' has 11 values, expected 12"]),
-])
+
+@pytest.mark.parametrize(
+    "calib, expected",
+    [
+        (f"P2: {row(np.eye(3, 4))}\n", ["calib.txt", "missing 'Tr_velo_to_cam' / 'Tr_velo_cam' / 'Tr'"]),
+        (f"P2: 1 2 3 4 5\nTr: {row(np.eye(3, 4))}\n", ["calib.txt", "'P2' has 5 values, expected 12", "3 x 4"]),
+        (f"P2: {row(np.eye(3, 4))}\nTr: 1 0 0 0 0 1 0 0 0 0 1\n", ["calib.txt", "'Tr' has 11 values, expected 12"]),
+    ],
+)
 def test_calibration_missing_a_matrix_or_with_the_wrong_number_of_values(tmp_path, kitti, calib, expected):
     (kitti / "calib.txt").write_text(calib)
     result, _ = run_kitti(tmp_path, kitti)
@@ -177,8 +189,7 @@ def test_depth_image_of_the_wrong_dtype(tmp_path):
 def test_scan_and_image_counts_that_differ(tmp_path, kitti):
     (kitti / "image_2" / "000004.png").unlink()
     result, _ = run_kitti(tmp_path, kitti)
-    assert_user_error(result, "image_2", "5 image files for 6 scans", "missing 000004",
-                      "expected one image per scan")
+    assert_user_error(result, "image_2", "5 image files for 6 scans", "missing 000004", "expected one image per scan")
 
 
 def test_non_monotonic_timestamps_are_skipped(tmp_path, kitti):
@@ -193,6 +204,7 @@ def test_non_monotonic_timestamps_are_skipped(tmp_path, kitti):
 
 
 # -- detector models ----------------------------------------------------------------------------
+
 
 def test_model_file_that_is_not_onnx(tmp_path, kitti):
     model = tmp_path / "models" / "file.onnx"
@@ -215,16 +227,27 @@ def test_missing_model_offline_fails_fast(tmp_path, kitti):
     empty.mkdir()
     closed = free_udp_port()  # nothing listens on this TCP port either
     env = {k: v for k, v in os.environ.items() if k.lower() not in ("no_proxy",)}
-    env.update(DYNFILTER_MODEL_DIR=str(empty), https_proxy=f"http://127.0.0.1:{closed}",
-               HTTPS_PROXY=f"http://127.0.0.1:{closed}", http_proxy=f"http://127.0.0.1:{closed}")
+    env.update(
+        DYNFILTER_MODEL_DIR=str(empty),
+        https_proxy=f"http://127.0.0.1:{closed}",
+        HTTPS_PROXY=f"http://127.0.0.1:{closed}",
+        http_proxy=f"http://127.0.0.1:{closed}",
+    )
     config = kitti_config(kitti, tmp_path / "pipeline.toml", detector={"name": "yolo"})
     result = dynfilter("run", config, "--output", tmp_path / "run", "--no-progress", env=env, timeout=60)
-    assert_user_error(result, "model yolox-nano", "download from https://", "failed",
-                      f"put it at {empty / 'yolox_nano.onnx'}", "DYNFILTER_MODEL_DIR")
+    assert_user_error(
+        result,
+        "model yolox-nano",
+        "download from https://",
+        "failed",
+        f"put it at {empty / 'yolox_nano.onnx'}",
+        "DYNFILTER_MODEL_DIR",
+    )
     assert list(empty.iterdir()) == []  # no partial download left behind
 
 
 # -- recordings ---------------------------------------------------------------------------------
+
 
 def test_corrupt_bag(tmp_path):
     bag = tmp_path / "run.bag"
@@ -249,10 +272,20 @@ def test_udp_packet_loss_on_the_live_lidar_is_flagged(tmp_path):
     port = free_udp_port()
     sender = LossyLoopbackSender(port, seconds=1.5, loss=0.08, seed=3, speed=2.0)
     sender.start()
-    summary = run_pipeline({"sensor": {"name": "vlp16", "address": "127.0.0.1", "port": port,
-                                       "start_timeout": 30.0, "idle_timeout": 1.0},
-                            "backend": {"name": "simple-icp"}, "rerun": {"enabled": False}},
-                           output_dir=tmp_path / "run")
+    summary = run_pipeline(
+        {
+            "sensor": {
+                "name": "vlp16",
+                "address": "127.0.0.1",
+                "port": port,
+                "start_timeout": 30.0,
+                "idle_timeout": 1.0,
+            },
+            "backend": {"name": "simple-icp"},
+            "rerun": {"enabled": False},
+        },
+        output_dir=tmp_path / "run",
+    )
     sender.join(timeout=30)
     assert sender.error is None and sender.dropped > 0
     assert summary["complete"] and summary["frames"] >= 10
@@ -262,6 +295,7 @@ def test_udp_packet_loss_on_the_live_lidar_is_flagged(tmp_path):
 
 
 # -- the output folder --------------------------------------------------------------------------
+
 
 def test_output_folder_that_is_not_writable(tmp_path, kitti):
     """Root ignores permission bits, so the folder is made impossible: a path under a regular file."""
@@ -276,8 +310,9 @@ def _mount_tmpfs(path: Path, options: str) -> bool:
     path.mkdir(parents=True, exist_ok=True)
     if os.geteuid() != 0 or shutil.which("mount") is None:
         return False
-    return subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
-                          capture_output=True).returncode == 0
+    return (
+        subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True).returncode == 0
+    )
 
 
 @pytest.fixture
@@ -331,8 +366,12 @@ def _check_earlier_outputs(output: Path, frames: int):
 
 
 def _kitti_dict(folder: Path) -> dict:
-    return {"sensor": {"name": "kitti", "path": str(folder)}, "backend": {"name": "simple-icp"},
-            "output": {"flush_every": 2}, "rerun": {"enabled": False}}
+    return {
+        "sensor": {"name": "kitti", "path": str(folder)},
+        "backend": {"name": "simple-icp"},
+        "output": {"flush_every": 2},
+        "rerun": {"enabled": False},
+    }
 
 
 def test_folder_turning_read_only_mid_run_keeps_earlier_files(tmpfs, kitti):
@@ -371,6 +410,7 @@ def test_full_disk_without_tmpfs_via_a_failing_rename(tmp_path, kitti, monkeypat
     def break_the_disk():
         def full(source, target):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(target))
+
         monkeypatch.setattr(outputs.os, "replace", full)
 
     error = _run_with(_kitti_dict(kitti), output, _AfterFrame(4, break_the_disk))
@@ -412,6 +452,7 @@ def test_full_disk_through_the_cli_exits_2_naming_the_file(tmpfs, tmp_path, kitt
 
 # -- clean failure: user errors, bugs, --debug, Ctrl-C ----------------------------------------
 
+
 def test_user_error_exits_2_with_one_line_and_debug_shows_the_traceback(tmp_path, kitti):
     config = kitti_config(kitti, tmp_path / "pipeline.toml", backend={"voxel_sise": 0.2})
     plain = dynfilter("run", config, "--output", tmp_path / "run")
@@ -436,9 +477,14 @@ def test_a_bug_exits_1_with_a_traceback(tmp_path, kitti):
         "pipeline._frame_problem = broken\n"
         "from dynfilter.cli import main\n"
         "sys.argv = ['dynfilter', *sys.argv[1:]]\n"
-        "main()\n")
-    result = subprocess.run([sys.executable, str(script), "run", str(config), "--output", str(tmp_path / "run"),
-                             "--no-progress"], capture_output=True, text=True, timeout=300)
+        "main()\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script), "run", str(config), "--output", str(tmp_path / "run"), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 1, result.stderr
     assert "Traceback (most recent call last)" in result.stderr and "ZeroDivisionError: injected bug" in result.stderr
     summary = summary_of(tmp_path / "run")
@@ -451,11 +497,35 @@ def test_ctrl_c_exits_130_and_keeps_the_outputs(tmp_path):
 
     run = tmp_path / "run"
     process = subprocess.Popen(
-        [sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml", "--output", str(run),
-         "--no-progress", "--set", "sensor.preset=continuous", "--set", "sensor.frames=200",
-         "--set", "sensor.render_images=false", "--set", "removal.name=none", "--set", "detector.name=none",
-         "--set", "output.flush_every=2", "--set", "rerun.enabled=false"],
-        cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            "--set",
+            "sensor.preset=continuous",
+            "--set",
+            "sensor.frames=200",
+            "--set",
+            "sensor.render_images=false",
+            "--set",
+            "removal.name=none",
+            "--set",
+            "detector.name=none",
+            "--set",
+            "output.flush_every=2",
+            "--set",
+            "rerun.enabled=false",
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:

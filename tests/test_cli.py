@@ -22,16 +22,22 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def dynfilter(*args, check=True, **kwargs) -> subprocess.CompletedProcess:
-    result = subprocess.run([sys.executable, "-m", "dynfilter.cli", *map(str, args)], capture_output=True,
-                            text=True, cwd=kwargs.pop("cwd", REPO), **kwargs)
+    result = subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=kwargs.pop("cwd", REPO),
+        **kwargs,
+    )
     if check and result.returncode != 0:
         raise AssertionError(f"exit {result.returncode}\n{result.stdout}\n{result.stderr}")
     return result
 
 
 def test_demo_writes_every_output(tmp_path):
-    result = dynfilter("run", "examples/corridor.toml", "--max-frames", "3", "--output", tmp_path / "run",
-                       "--no-progress")
+    result = dynfilter(
+        "run", "examples/corridor.toml", "--max-frames", "3", "--output", tmp_path / "run", "--no-progress"
+    )
     run = tmp_path / "run"
     for name in ("map.ply", "trajectory.tum", "removed.npz", "summary.json", "recording.rrd", "metrics.json"):
         assert (run / name).is_file(), name
@@ -42,11 +48,16 @@ def test_demo_writes_every_output(tmp_path):
     assert summary["config"]["sensor"]["preset"] == "experiment-2"
     assert summary["plugins"]["backend"]["name"] == "simple-icp"
     assert {"median", "p95"} <= set(summary["timings_ms"]["remove"])
-    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(run / "recording.rrd")],
-                            capture_output=True, text=True)
+    verify = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(run / "recording.rrd")], capture_output=True, text=True
+    )
     assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(run / "recording.rrd")],
-                             capture_output=True, text=True, check=True).stdout
+    printed = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "print", str(run / "recording.rrd")],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     rows = {stage: 0 for stage in STAGES}
     for count, stage in re.findall(r"with (\d+) rows .*? - /timing/(\w+) ", printed):
         rows[stage] += int(count)
@@ -55,8 +66,17 @@ def test_demo_writes_every_output(tmp_path):
 
 def test_eval_reproduces_the_live_metrics(tmp_path):
     run = tmp_path / "run"
-    dynfilter("run", "examples/corridor.toml", "--max-frames", "3", "--output", run, "--no-progress",
-              "--set", "rerun.enabled=false")
+    dynfilter(
+        "run",
+        "examples/corridor.toml",
+        "--max-frames",
+        "3",
+        "--output",
+        run,
+        "--no-progress",
+        "--set",
+        "rerun.enabled=false",
+    )
     live = json.loads((run / "metrics.json").read_text())
     (run / "metrics.json").unlink()
     result = dynfilter("eval", run)
@@ -67,12 +87,15 @@ def test_eval_reproduces_the_live_metrics(tmp_path):
     assert "in_view" in result.stdout
 
 
-@pytest.mark.parametrize("setting, expected", [
-    ("backend.voxel_sise=0.2", ["[backend] voxel_sise", "did you mean 'voxel_size'", "allowed keys"]),
-    ("backend.voxel_size=big", ["[backend] voxel_size", "expected a number"]),
-    ("backend.name=kiss", ["[backend] name", "unknown backend 'kiss'", "simple-icp"]),
-    ("sensor.name=kitti", ["[sensor]", "path"]),
-])
+@pytest.mark.parametrize(
+    "setting, expected",
+    [
+        ("backend.voxel_sise=0.2", ["[backend] voxel_sise", "did you mean 'voxel_size'", "allowed keys"]),
+        ("backend.voxel_size=big", ["[backend] voxel_size", "expected a number"]),
+        ("backend.name=kiss", ["[backend] name", "unknown backend 'kiss'", "simple-icp"]),
+        ("sensor.name=kitti", ["[sensor]", "path"]),
+    ],
+)
 def test_bad_config_exits_2_without_traceback(setting, expected):
     result = dynfilter("run", "examples/corridor.toml", "--set", setting, check=False)
     assert result.returncode == 2, result.stderr
@@ -109,11 +132,34 @@ def test_bench_prints_the_stage_table():
 
 def test_sigkill_keeps_flushed_outputs_and_resume_finishes(tmp_path):
     run = tmp_path / "run"
-    config = ["--set", "sensor.preset=continuous", "--set", "sensor.frames=30", "--set", "output.flush_every=2",
-              "--set", "rerun.enabled=false", "--set", "removal.name=frustum"]
-    process = subprocess.Popen([sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml",
-                                "--output", str(run), "--no-progress", *config], cwd=REPO,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    config = [
+        "--set",
+        "sensor.preset=continuous",
+        "--set",
+        "sensor.frames=30",
+        "--set",
+        "output.flush_every=2",
+        "--set",
+        "rerun.enabled=false",
+        "--set",
+        "removal.name=frustum",
+    ]
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            *config,
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 300
     try:
         while time.monotonic() < deadline:
@@ -147,8 +193,18 @@ def test_sigkill_keeps_flushed_outputs_and_resume_finishes(tmp_path):
 
 
 def test_input_guesses_the_sensor_and_runs_the_default_pipeline(tmp_path, shared_dir):
-    result = dynfilter("run", "--input", shared_dir / "data" / "argoverse_kitti_peds", "--max-frames", "2",
-                       "--output", tmp_path / "run", "--no-progress", "--set", "rerun.enabled=false")
+    result = dynfilter(
+        "run",
+        "--input",
+        shared_dir / "data" / "argoverse_kitti_peds",
+        "--max-frames",
+        "2",
+        "--output",
+        tmp_path / "run",
+        "--no-progress",
+        "--set",
+        "rerun.enabled=false",
+    )
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["config"]["sensor"]["name"] == "kitti"
     assert summary["plugins"]["detector"]["name"] == "yolo"
@@ -170,8 +226,17 @@ def test_input_on_scans_without_images_runs_offline_with_no_model(tmp_path):
     empty_models = tmp_path / "no-models"
     empty_models.mkdir()
     env = {**os.environ, "DYNFILTER_OFFLINE": "1", "DYNFILTER_MODEL_DIR": str(empty_models)}
-    dynfilter("run", "--input", tmp_path, "--output", tmp_path / "run", "--no-progress",
-              "--set", "rerun.enabled=false", env=env)
+    dynfilter(
+        "run",
+        "--input",
+        tmp_path,
+        "--output",
+        tmp_path / "run",
+        "--no-progress",
+        "--set",
+        "rerun.enabled=false",
+        env=env,
+    )
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["config"]["sensor"]["name"] == "folder"
     assert summary["plugins"]["detector"]["name"] == "none" and summary["config"]["removal"]["name"] == "none"

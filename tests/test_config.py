@@ -59,7 +59,7 @@ def test_an_option_check_names_the_file_table_and_key(tmp_path):
 
 
 def test_bool_is_not_an_int(tmp_path):
-    path = write(tmp_path, BASE + '[output]\nflush_every = true\n')
+    path = write(tmp_path, BASE + "[output]\nflush_every = true\n")
     with pytest.raises(ConfigError, match=r"\[output\] flush_every: expected an integer"):
         load_config(path)
 
@@ -97,7 +97,7 @@ def test_choices_are_checked(tmp_path):
 
 def test_minimum_is_checked(tmp_path):
     with pytest.raises(ConfigError, match=r"\[rerun\] map_every: expected a value >= 1"):
-        load_config(write(tmp_path, BASE + '[rerun]\nmap_every = 0\n'))
+        load_config(write(tmp_path, BASE + "[rerun]\nmap_every = 0\n"))
 
 
 def test_paths_resolve_against_the_config_folder(tmp_path):
@@ -111,14 +111,17 @@ def test_missing_input_path_is_named(tmp_path):
     assert "[sensor] path" in message and "no/such/folder" in message
 
 
-@pytest.mark.parametrize("text, keys, value", [
-    ("backend.voxel_size=0.2", ["backend", "voxel_size"], 0.2),
-    ("sensor.preset=experiment-2", ["sensor", "preset"], "experiment-2"),
-    ('sensor.preset="experiment-2"', ["sensor", "preset"], "experiment-2"),
-    ("rerun.enabled=false", ["rerun", "enabled"], False),
-    ("detector.classes=['person', 'cart']", ["detector", "classes"], ["person", "cart"]),
-    ("removal.tracking.enabled=true", ["removal", "tracking", "enabled"], True),
-])
+@pytest.mark.parametrize(
+    "text, keys, value",
+    [
+        ("backend.voxel_size=0.2", ["backend", "voxel_size"], 0.2),
+        ("sensor.preset=experiment-2", ["sensor", "preset"], "experiment-2"),
+        ('sensor.preset="experiment-2"', ["sensor", "preset"], "experiment-2"),
+        ("rerun.enabled=false", ["rerun", "enabled"], False),
+        ("detector.classes=['person', 'cart']", ["detector", "classes"], ["person", "cart"]),
+        ("removal.tracking.enabled=true", ["removal", "tracking", "enabled"], True),
+    ],
+)
 def test_overrides_parse_toml_values(text, keys, value):
     assert parse_override(text) == (keys, value)
 
@@ -154,11 +157,13 @@ def test_build_provider_validates_options_like_a_table():
 
 # -- defaults that depend on other tables (config.apply_defaults) ---------------------------------
 
+
 def test_naming_a_detector_without_removal_gives_the_recommended_removal():
     from dynfilter.config import RECOMMENDED_REMOVAL_STAGES
 
-    resolved = validate_config({"sensor": {"name": "simulated-corridor"},
-                                "detector": {"name": "ground-truth"}}).resolved()
+    resolved = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}}
+    ).resolved()
     assert resolved["removal"]["name"] == "rgbd-cluster-nn"
     for stage in ("tracking", "moving"):
         expected = RECOMMENDED_REMOVAL_STAGES.get(stage, {}).get("enabled", False)
@@ -166,21 +171,29 @@ def test_naming_a_detector_without_removal_gives_the_recommended_removal():
 
 
 def test_explicit_removal_none_stays_the_baseline_and_no_detector_removes_nothing():
-    explicit = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"},
-                                "removal": {"name": "none"}}).resolved()
+    explicit = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}, "removal": {"name": "none"}}
+    ).resolved()
     assert explicit["removal"]["name"] == "none"
     assert validate_config({"sensor": {"name": "simulated-corridor"}}).resolved()["removal"]["name"] == "none"
-    explicit_stage = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"},
-                                      "removal": {"name": "frustum"}}).resolved()
+    explicit_stage = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}, "removal": {"name": "frustum"}}
+    ).resolved()
     assert explicit_stage["removal"]["name"] == "frustum"
 
 
 def test_detector_without_removal_removes_people_on_walkers(tmp_path):
     from dynfilter.pipeline import run_pipeline
 
-    summary = run_pipeline({"sensor": {"name": "simulated-corridor", "preset": "walkers", "frames": 60},
-                            "detector": {"name": "ground-truth"}, "backend": {"name": "odometry"},
-                            "rerun": {"enabled": False}}, tmp_path / "run")
+    summary = run_pipeline(
+        {
+            "sensor": {"name": "simulated-corridor", "preset": "walkers", "frames": 60},
+            "detector": {"name": "ground-truth"},
+            "backend": {"name": "odometry"},
+            "rerun": {"enabled": False},
+        },
+        tmp_path / "run",
+    )
     assert summary["config"]["removal"]["name"] == "rgbd-cluster-nn"
     assert summary["metrics"]["removal"]["in_view"]["recall"] >= 0.95
 
@@ -191,13 +204,25 @@ def test_profile_sets_its_group_and_explicit_keys_win():
     assert indoor["pipeline"]["profile"] == "indoor-robot" and indoor["detector"]["tiles"] == "none"
     street = validate_config({**yolo, "pipeline": {"profile": "street"}}).resolved()
     assert street["pipeline"]["profile"] == "street" and street["detector"]["tiles"] == "2x1"
-    explicit = validate_config({"sensor": {"name": "simulated-corridor"}, "detector": {"name": "yolo", "tiles": "3x2"},
-                                "pipeline": {"profile": "street"}}).resolved()
+    explicit = validate_config(
+        {
+            "sensor": {"name": "simulated-corridor"},
+            "detector": {"name": "yolo", "tiles": "3x2"},
+            "pipeline": {"profile": "street"},
+        }
+    ).resolved()
     assert explicit["detector"]["tiles"] == "3x2"
     # A detector without the option is left alone.
-    assert "tiles" not in validate_config({"sensor": {"name": "simulated-corridor"},
-                                           "detector": {"name": "ground-truth"},
-                                           "pipeline": {"profile": "street"}}).resolved()["detector"]
+    assert (
+        "tiles"
+        not in validate_config(
+            {
+                "sensor": {"name": "simulated-corridor"},
+                "detector": {"name": "ground-truth"},
+                "pipeline": {"profile": "street"},
+            }
+        ).resolved()["detector"]
+    )
 
 
 def test_unknown_profile_names_the_key_and_the_choices(tmp_path):

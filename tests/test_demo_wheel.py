@@ -11,7 +11,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from test_overview import evo_ape_rmse
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,8 +23,9 @@ def test_demo_config_mirrors_examples_corridor():
 
 
 def test_run_without_config_or_input_points_to_the_demo(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "dynfilter.cli", "run"], capture_output=True, text=True,
-                            cwd=tmp_path)
+    result = subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", "run"], capture_output=True, text=True, cwd=tmp_path
+    )
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "dynfilter demo" in result.stderr and "--input" in result.stderr
 
@@ -34,14 +34,32 @@ def test_run_without_config_or_input_points_to_the_demo(tmp_path):
 def installed_wheel(tmp_path_factory):
     """A wheel of this checkout installed into a throwaway venv (dependencies from the system's)."""
     root = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q",  # isolated, as a user builds it
-                    "-w", str(root / "dist"), str(REPO)], check=True, capture_output=True, timeout=600)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "-q",  # isolated, as a user builds it
+            "-w",
+            str(root / "dist"),
+            str(REPO),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
     (wheel,) = (root / "dist").glob("dynfilter-*.whl")
     venv = root / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=300)
     python = venv / "bin" / "python"
-    subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True,
-                   capture_output=True, timeout=600)
+    subprocess.run(
+        [str(python), "-m", "pip", "install", "--no-deps", "-q", str(wheel)],
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
     return wheel, venv
 
 
@@ -49,9 +67,14 @@ def test_wheel_holds_the_plugins_and_the_demo_config(installed_wheel):
     wheel, _ = installed_wheel
     names = zipfile.ZipFile(wheel).namelist()
     assert "dynfilter/demo.toml" in names
-    for module in ("dynfilter_sensors/simulated_corridor.py", "dynfilter_sensors/simulator/__init__.py",
-                   "dynfilter_detectors/ground_truth.py", "dynfilter_backends/simple_icp.py",
-                   "dynfilter/removal/__init__.py", "dynfilter/overview.py"):
+    for module in (
+        "dynfilter_sensors/simulated_corridor.py",
+        "dynfilter_sensors/simulator/__init__.py",
+        "dynfilter_detectors/ground_truth.py",
+        "dynfilter_backends/simple_icp.py",
+        "dynfilter/removal/__init__.py",
+        "dynfilter/overview.py",
+    ):
         assert module in names, module
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
@@ -64,11 +87,23 @@ def test_demo_from_the_installed_wheel_outside_the_repository(installed_wheel, t
     elsewhere.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "DISPLAY", "WAYLAND_DISPLAY")}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import dynfilter; print(dynfilter.__file__)"],
-                           capture_output=True, text=True, cwd=elsewhere, env=env, check=True).stdout
+    where = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", "import dynfilter; print(dynfilter.__file__)"],
+        capture_output=True,
+        text=True,
+        cwd=elsewhere,
+        env=env,
+        check=True,
+    ).stdout
     assert Path(where.strip()).is_relative_to(venv), where  # the wheel's copy, not a checkout's
-    result = subprocess.run([str(venv / "bin" / "dynfilter"), "demo", "--max-frames", "5", "--output", "X",
-                             "--no-progress"], capture_output=True, text=True, cwd=elsewhere, env=env, timeout=900)
+    result = subprocess.run(
+        [str(venv / "bin" / "dynfilter"), "demo", "--max-frames", "5", "--output", "X", "--no-progress"],
+        capture_output=True,
+        text=True,
+        cwd=elsewhere,
+        env=env,
+        timeout=900,
+    )
     assert result.returncode == 0, result.stderr
     run = elsewhere / "X"
     for name in ("overview.png", "gt.tum", "metrics.json", "trajectory.tum", "map.ply", "recording.rrd"):

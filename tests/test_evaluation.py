@@ -24,9 +24,9 @@ def test_trajectory_errors_need_matching_poses():
 
 def test_map_error_is_the_mean_distance_to_the_static_map():
     grid = np.stack(np.meshgrid(np.arange(0, 5, 0.01), np.arange(0, 5, 0.01), indexing="ij"), -1).reshape(-1, 2)
-    static = np.column_stack([grid, np.zeros(len(grid))])              # a floor
+    static = np.column_stack([grid, np.zeros(len(grid))])  # a floor
     near = np.array([[1.0, 1.0, 0.05], [2.0, 2.0, 0.05], [3.0, 3.0, 0.05]])
-    far = np.array([[4.0, 4.0, 1.05]])                                 # a person's point left in the map
+    far = np.array([[4.0, 4.0, 1.05]])  # a person's point left in the map
     result = map_errors(np.vstack([near, far]), static)
     assert result["map_error_mean_m"] == pytest.approx((3 * 0.05 + 1.05) / 4)
     assert result["map_outlier_fraction"] == pytest.approx(0.25)

@@ -1,9 +1,17 @@
 import numpy as np
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from dynfilter.geometry import (as_transform, invert, pose_to_tum, rotation_angle_deg, transform_points,
-                                tum_to_pose, yaw_transform)
+from dynfilter.geometry import (
+    as_transform,
+    invert,
+    pose_to_tum,
+    rotation_angle_deg,
+    transform_points,
+    tum_to_pose,
+    yaw_transform,
+)
 
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
 coords = st.floats(-100, 100, allow_nan=False)

@@ -17,10 +17,17 @@ def make_detector(**options):
 def frame_with(ids: np.ndarray, classes: dict[int, str], detections=None, cameras=("front",)) -> Frame:
     h, w = ids.shape
     intrinsics = CameraIntrinsics.from_fov(w, h, 70.0)
-    views = [CameraView(name, np.zeros((h, w, 3), np.uint8), intrinsics, np.eye(4), 0.0,
-                        gt_instance_ids=ids) for name in cameras]
-    return Frame(0, 0.0, np.zeros((0, 3), np.float32), cameras=views,
-                 ground_truth=GroundTruth(instance_classes=classes, detections=detections))
+    views = [
+        CameraView(name, np.zeros((h, w, 3), np.uint8), intrinsics, np.eye(4), 0.0, gt_instance_ids=ids)
+        for name in cameras
+    ]
+    return Frame(
+        0,
+        0.0,
+        np.zeros((0, 3), np.float32),
+        cameras=views,
+        ground_truth=GroundTruth(instance_classes=classes, detections=detections),
+    )
 
 
 def test_one_tight_box_per_instance():
@@ -39,7 +46,7 @@ def test_one_tight_box_per_instance():
 
 def test_classes_min_pixels_and_masks():
     ids = np.zeros((20, 20), np.int32)
-    ids[2:4, 2:4] = 1     # 4 pixels
+    ids[2:4, 2:4] = 1  # 4 pixels
     ids[10:20, 5:15] = 2  # 100 pixels
     frame = frame_with(ids, {1: "person", 2: "cart"})
     assert make_detector(min_pixels=10).detect(frame) == []
@@ -50,8 +57,11 @@ def test_classes_min_pixels_and_masks():
 
 
 def test_labelled_detections_are_used_when_present():
-    labelled = [Detection("front", "person", 1.0, (1, 2, 3, 4)), Detection("left", "person", 1.0, (5, 6, 7, 8)),
-                Detection("front", "car", 1.0, (0, 0, 1, 1))]
+    labelled = [
+        Detection("front", "person", 1.0, (1, 2, 3, 4)),
+        Detection("left", "person", 1.0, (5, 6, 7, 8)),
+        Detection("front", "car", 1.0, (0, 0, 1, 1)),
+    ]
     ids = np.ones((10, 10), np.int32)  # ignored: labels win
     detections = make_detector().detect(frame_with(ids, {1: "person"}, detections=labelled))
     assert detections == [labelled[0]]
@@ -66,8 +76,9 @@ def test_empty_frames_give_no_detections():
 def test_boxes_cover_every_instance_pixel_on_the_simulator():
     entry = load_registry().get("sensor", "simulated-corridor")
     defaults = {option.name: option.default for option in entry.provider.options}
-    sensor = entry.provider.factory(**{**defaults, "preset": "experiment-2", "frames": 2, "cameras": 4,
-                                       "image_width": 320, "image_height": 240})
+    sensor = entry.provider.factory(
+        **{**defaults, "preset": "experiment-2", "frames": 2, "cameras": 4, "image_width": 320, "image_height": 240}
+    )
     detector = make_detector(min_pixels=1, masks=True)
     found = 0
     for frame in sensor.frames():

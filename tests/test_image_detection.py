@@ -10,8 +10,16 @@ import pytest
 
 from dynfilter.errors import InputError
 from dynfilter.image_detection import (
-    IMAGE_CAMERA, detect_images, format_table, image_frame, load_coco_boxes, load_image,
-    load_kitti_tracking_boxes, match_boxes, recall_at_precision)
+    IMAGE_CAMERA,
+    detect_images,
+    format_table,
+    image_frame,
+    load_coco_boxes,
+    load_image,
+    load_kitti_tracking_boxes,
+    match_boxes,
+    recall_at_precision,
+)
 from dynfilter.types import Detection
 from dynfilter_detectors.yolo import YoloDetector
 
@@ -42,15 +50,23 @@ def test_any_detector_runs_on_one_camera_frames(tmp_path):
     assert view.name == IMAGE_CAMERA and frame.points.shape == (0, 3) and frame.points.dtype == np.float32
     assert view.image[0, 0].tolist() == [255, 0, 0]  # loaded as RGB
     assert (view.intrinsics.width, view.intrinsics.height) == (80, 60)
-    assert rows == [{"file": str(tmp_path / "red.png"), "camera": "image", "class": "person", "score": 0.5,
-                     "box": [20.0, 15.0, 60.0, 45.0]}]
+    assert rows == [
+        {
+            "file": str(tmp_path / "red.png"),
+            "camera": "image",
+            "class": "person",
+            "score": 0.5,
+            "box": [20.0, 15.0, 60.0, 45.0],
+        }
+    ]
 
 
 def test_yolo_rows_json_and_drawings(shared_dir, tmp_path):
     images = shared_dir / "data" / "coco_person" / "images"
     paths = [images / "000000000328.jpg", images / "000000000969.jpg"]
-    rows = detect_images(YoloDetector(score_threshold=0.3), paths, json_out=tmp_path / "out" / "d.json",
-                         draw_dir=tmp_path / "drawn")
+    rows = detect_images(
+        YoloDetector(score_threshold=0.3), paths, json_out=tmp_path / "out" / "d.json", draw_dir=tmp_path / "drawn"
+    )
     assert {r["file"] for r in rows} == {str(p) for p in paths}
     assert sum(r["file"].endswith("969.jpg") for r in rows) == 2
     written = json.loads((tmp_path / "out" / "d.json").read_text())

@@ -6,10 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_sensor_kitti import make_sensor, write_kitti_folder
 
 from dynfilter.errors import InputError
 from dynfilter.types import CameraView
-from test_sensor_kitti import make_sensor, write_kitti_folder
 
 
 def test_images_decoded_on_first_use_then_with_each_frame(tmp_path):
@@ -43,7 +43,7 @@ def test_corrupt_png_behind_a_valid_header_is_an_input_error_naming_it_when_used
     bad.write_bytes(bad.read_bytes()[:40])  # the header survives, the image data does not
     view = make_sensor(path=tmp_path).read_frame(1).cameras[0]
     with pytest.raises(InputError, match="000001.png"):
-        view.image
+        _ = view.image  # decoding on first use raises
     with pytest.raises(InputError, match="000001.png"):  # eagerly: when the frame is read
         make_sensor(path=tmp_path, decode_images="eager").read_frame(1)
 

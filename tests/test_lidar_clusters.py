@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from dynfilter.plugins import load_registry
-from dynfilter.removal.lidar_clusters import (CLUSTER_OPTIONS, ClusterParams, cluster_scan,
-                                              fit_ground_plane)
+from dynfilter.removal.lidar_clusters import CLUSTER_OPTIONS, ClusterParams, cluster_scan, fit_ground_plane
 
 FLOOR = -0.9  # LiDAR 0.9 m above the floor
 
@@ -26,15 +25,20 @@ def _cylinder(rng, centre, radius=0.2, height=1.7, n=600):
 
 
 def _wall(rng, y, x0=-8.0, x1=8.0, n=3000):
-    return np.column_stack([rng.uniform(x0, x1, n), np.full(n, y) + rng.normal(0, 0.01, n),
-                            FLOOR + rng.uniform(0.0, 2.6, n)])
+    return np.column_stack(
+        [rng.uniform(x0, x1, n), np.full(n, y) + rng.normal(0, 0.01, n), FLOOR + rng.uniform(0.0, 2.6, n)]
+    )
 
 
 def _scene(seed=0):
     """Floor, a wall at y = 2, a ceiling-high clutter-free corridor, two people."""
     rng = np.random.default_rng(seed)
-    parts = {"floor": _floor(rng), "wall": _wall(rng, 2.0), "a": _cylinder(rng, (3.0, 0.5)),
-             "b": _cylinder(rng, (-2.0, -1.0))}
+    parts = {
+        "floor": _floor(rng),
+        "wall": _wall(rng, 2.0),
+        "a": _cylinder(rng, (3.0, 0.5)),
+        "b": _cylinder(rng, (-2.0, -1.0)),
+    }
     labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts.values())])
     points = np.concatenate(list(parts.values())).astype(np.float32)
     return points, labels, list(parts)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dynfilter.geometry import invert, make_transform
+from dynfilter.geometry import make_transform
 from dynfilter.types import CameraIntrinsics, CameraView
 from dynfilter_detectors.lidar_guided import CropParams, crop_rects
 from dynfilter_detectors.model_store import SOURCE_SHA256_KEY, dynamic_model, sha256_of
@@ -53,7 +53,7 @@ def test_the_copy_computes_what_the_source_does_one_by_one_and_batched(source, c
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 255, (3, 3, 416, 416)).astype(np.float32)
     original, dynamic = _session(source), _session(copy)
-    single = [original.run(None, {"images": images[i:i + 1]})[0][0] for i in range(3)]
+    single = [original.run(None, {"images": images[i : i + 1]})[0][0] for i in range(3)]
     batched = dynamic.run(None, {"images": images})[0]
     assert batched.shape == (3, 3549, 85)
     for i in range(3):

@@ -20,12 +20,11 @@ import time
 import numpy as np
 import open3d as o3d
 import pytest
+import reliability_helpers as helpers
+from reliability_helpers import REPO, invoke, kitti_config, load_long_run, write_kitti_folder
 
 from dynfilter.outputs import read_removed, read_trajectory
 from dynfilter.pipeline import run_pipeline
-
-import reliability_helpers as helpers
-from reliability_helpers import REPO, invoke, kitti_config, load_long_run, write_kitti_folder
 
 long_run = load_long_run()
 
@@ -46,8 +45,17 @@ def test_simulated_run_memory_stays_bounded(tmp_path):
 
 
 def test_live_vlp16_over_the_loopback_with_loss_and_a_pause(tmp_path):
-    report = long_run.run_loopback(6.0, tmp_path / "run", tmp_path / "report.json", loss=0.07, pause_after=2.5,
-                                   pause=2.0, idle_timeout=3.0, backend="kiss-icp", every=10)
+    report = long_run.run_loopback(
+        6.0,
+        tmp_path / "run",
+        tmp_path / "report.json",
+        loss=0.07,
+        pause_after=2.5,
+        pause=2.0,
+        idle_timeout=3.0,
+        backend="kiss-icp",
+        every=10,
+    )
     assert report["sender_error"] is None
     assert report["complete"] and report["status"] == "complete"  # ended on the idle timeout, not an error
     assert report["packets_in_pause"] > 1000 and report["packets_dropped_by_sender"] > 100
@@ -68,8 +76,9 @@ def test_a_slow_pipeline_loses_no_live_packets_and_keeps_arrival_times(tmp_path)
     entry = load_registry().get("sensor", "vlp16")
     options = {o.name: o.default for o in entry.provider.options}
     port = helpers.free_udp_port()
-    sensor = entry.provider.factory(**{**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0,
-                                       "idle_timeout": 1.0})
+    sensor = entry.provider.factory(
+        **{**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0, "idle_timeout": 1.0}
+    )
     sender = helpers.LossyLoopbackSender(port, seconds=1.5, loss=0.0)
     sender.start()
     frames = []
@@ -95,8 +104,12 @@ def test_sigkill_keeps_flushed_outputs_and_resume_finishes_a_kitti_run(tmp_path,
     folder = write_kitti_folder(tmp_path / "kitti", 18, images=False)
     config = kitti_config(folder, tmp_path / "pipeline.toml", output={"flush_every": 3})
     run = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run),
-                                "--no-progress"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run), "--no-progress"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 120
         while _flushed(run) < 6 and time.monotonic() < deadline and process.poll() is None:
@@ -154,12 +167,21 @@ def test_outputs_are_flushed_every_n_frames(tmp_path, flush_every):
     class Watcher:
         @hookimpl(trylast=True)  # after the output writer has seen the frame
         def dynfilter_frame_done(self, run, result):
-            seen.append((result.frame.index, len(read_trajectory(output / "trajectory.tum")[1])
-                         if (output / "trajectory.tum").is_file() else 0,
-                         len(read_removed(output / "removed.npz")) if (output / "removed.npz").is_file() else 0))
+            seen.append(
+                (
+                    result.frame.index,
+                    len(read_trajectory(output / "trajectory.tum")[1]) if (output / "trajectory.tum").is_file() else 0,
+                    len(read_removed(output / "removed.npz")) if (output / "removed.npz").is_file() else 0,
+                )
+            )
 
-    config = validate_config({"sensor": {"name": "kitti", "path": str(folder)}, "rerun": {"enabled": False},
-                              "output": {"flush_every": flush_every}})
+    config = validate_config(
+        {
+            "sensor": {"name": "kitti", "path": str(folder)},
+            "rerun": {"enabled": False},
+            "output": {"flush_every": flush_every},
+        }
+    )
     watcher = Watcher()
     config.registry.manager.register(watcher)
     try:

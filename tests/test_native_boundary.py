@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from backend_scenes import corridor_sequence
 
 from dynfilter.backend_guard import GuardedBackend
@@ -56,8 +55,9 @@ def write_kitti_folder(root: Path, digits: int, odometry_scale_frame: int | None
         intensity = np.zeros((len(scan), 1), dtype=np.float32)
         np.hstack([scan, intensity]).astype(np.float32).tofile(root / "velodyne" / f"{k:06d}.bin")
     Tr = _mounting()
-    (root / "calib.txt").write_text(f"P2: 718.856 0 607.1928 45.38225 0 718.856 185.2157 -0.1130887 0 0 1 "
-                                    f"0.003779761\nTr: {_text(Tr, digits)}\n")
+    (root / "calib.txt").write_text(
+        f"P2: 718.856 0 607.1928 45.38225 0 718.856 185.2157 -0.1130887 0 0 1 0.003779761\nTr: {_text(Tr, digits)}\n"
+    )
     odometry, truth, pose = [], [], np.eye(4)
     for k in range(FRAMES):
         pose = pose @ sequence.odometry_deltas[k]
@@ -76,9 +76,13 @@ def quaternion_rotation(q: np.ndarray) -> np.ndarray:
     """The quaternion (x, y, z, w) as a matrix in the homogeneous form, as a reader that trusts its
     input's normalisation computes it: off a rotation by about twice the norm's error."""
     x, y, z, w = q
-    return np.array([[w * w + x * x - y * y - z * z, 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), w * w - x * x + y * y - z * z, 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), w * w - x * x - y * y + z * z]])
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), w * w - x * x + y * y - z * z, 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), w * w - x * x - y * y + z * z],
+        ]
+    )
 
 
 def quaternion_priors() -> list[np.ndarray]:
@@ -136,8 +140,12 @@ def prior_sources(tmp_path_factory) -> tuple[list[Path], Path]:
     folders = [write_kitti_folder(root / f"kitti-{digits}", digits) for digits in (6, 10)]
     sequence = corridor_sequence(FRAMES)
     quaternion = root / "quaternion.npz"
-    np.savez(quaternion, scans=np.array(sequence.scans, dtype=object), priors=np.array(quaternion_priors()),
-             truth=np.array(sequence.poses))
+    np.savez(
+        quaternion,
+        scans=np.array(sequence.scans, dtype=object),
+        priors=np.array(quaternion_priors()),
+        truth=np.array(sequence.poses),
+    )
     return folders, quaternion
 
 
@@ -158,10 +166,15 @@ def test_real_priors_never_abort_a_backend(backend, prior_sources):
     folders, quaternion = prior_sources
     child = subprocess.run(
         [sys.executable, "-c", _CHILD, backend, ",".join(map(str, folders)), str(quaternion)],
-        capture_output=True, text=True, timeout=600, cwd=TESTS)
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=TESTS,
+    )
     assert child.returncode == 0, (
         f"{backend}: exit {child.returncode} (134: SIGABRT, a native assertion); last output:\n"
-        + "\n".join(child.stderr.splitlines()[-6:]))
+        + "\n".join(child.stderr.splitlines()[-6:])
+    )
     results = json.loads(child.stdout.splitlines()[-1])
     # Conditioned, not thrown away: each registration tracks the corridor (odometry alone: 1.4 cm).
     for source in [str(f) for f in folders] + ["quaternion"]:
@@ -185,8 +198,12 @@ except InputError as error:
 
 
 def _run_pipeline(folder: Path, backend: str, out: Path) -> str:
-    child = subprocess.run([sys.executable, "-c", _PIPELINE_CHILD, str(folder), backend, str(out)],
-                           capture_output=True, text=True, timeout=600)
+    child = subprocess.run(
+        [sys.executable, "-c", _PIPELINE_CHILD, str(folder), backend, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert child.returncode == 0, f"exit {child.returncode}:\n" + "\n".join(child.stderr.splitlines()[-6:])
     return child.stdout.strip().splitlines()[-1]
 
@@ -228,8 +245,10 @@ def test_a_backend_failing_on_one_frame_falls_back_to_the_prior_and_the_run_goes
     sequence = corridor_sequence(FRAMES)
     from dynfilter.plugins import load_registry
 
-    guarded = GuardedBackend(_FailingOnFrame(make_backend("small-gicp", planar=True), failing_call=3),
-                             load_registry().get("backend", "small-gicp"))
+    guarded = GuardedBackend(
+        _FailingOnFrame(make_backend("small-gicp", planar=True), failing_call=3),
+        load_registry().get("backend", "small-gicp"),
+    )
     poses, reports = [], []
     for k, scan in enumerate(sequence.scans):
         frame = Frame(k, 0.1 * k, scan)
@@ -248,11 +267,20 @@ def test_a_backend_failing_on_one_frame_falls_back_to_the_prior_and_the_run_goes
 
 
 def test_rigid_transform_tolerance():
-    rotation = rigid_transform(np.vstack([np.hstack([quaternion_rotation(np.array([0.1, 0.2, 0.3, 0.927362])
-                                                                         * (1 + 1e-6)), np.zeros((3, 1))]),
-                                          [0, 0, 0, 1]]))
+    rotation = rigid_transform(
+        np.vstack(
+            [
+                np.hstack([quaternion_rotation(np.array([0.1, 0.2, 0.3, 0.927362]) * (1 + 1e-6)), np.zeros((3, 1))]),
+                [0, 0, 0, 1],
+            ]
+        )
+    )
     assert rigidity_error(rotation) < 1e-12
-    for bad in (np.diag([2.5, 2.5, 2.5, 1.0]), np.array([[1, 0.1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]),
-                np.diag([1.0, 1.0, -1.0, 1.0]), np.full((4, 4), np.nan)):
+    for bad in (
+        np.diag([2.5, 2.5, 2.5, 1.0]),
+        np.array([[1, 0.1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]),
+        np.diag([1.0, 1.0, -1.0, 1.0]),
+        np.full((4, 4), np.nan),
+    ):
         with pytest.raises(ValueError):
             rigid_transform(bad)

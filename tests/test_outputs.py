@@ -8,8 +8,7 @@ import pytest
 
 from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import yaw_transform
-from dynfilter.outputs import (RemovedWriter, atomic_path, read_removed, read_trajectory, write_map,
-                               write_trajectory)
+from dynfilter.outputs import RemovedWriter, atomic_path, read_removed, read_trajectory, write_map, write_trajectory
 
 
 def test_trajectory_is_tum_and_round_trips(tmp_path):

@@ -15,17 +15,27 @@ from dynfilter.outputs import METRICS_FILE, TRAJECTORY_FILE, read_trajectory
 from dynfilter.overview import GT_TRAJECTORY_FILE, OVERVIEW_FILE
 from dynfilter.pipeline import run_pipeline
 
-CORRIDOR = {"sensor": {"name": "simulated-corridor", "preset": "experiment-2"}, "detector": {"name": "ground-truth"},
-            "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "simple-icp"},
-            "rerun": {"enabled": False}}
+CORRIDOR = {
+    "sensor": {"name": "simulated-corridor", "preset": "experiment-2"},
+    "detector": {"name": "ground-truth"},
+    "removal": {"name": "rgbd-cluster-nn"},
+    "backend": {"name": "simple-icp"},
+    "rerun": {"enabled": False},
+}
 
 
 def evo_ape_rmse(folder: Path) -> float:
     """``evo_ape tum gt.tum trajectory.tum`` run in the run folder, as a user would; its RMSE."""
     evo_ape = shutil.which("evo_ape")
     assert evo_ape, "evo is not installed (pip install evo; it is in the test extra)"
-    printed = subprocess.run([evo_ape, "tum", GT_TRAJECTORY_FILE, TRAJECTORY_FILE], cwd=folder, capture_output=True,
-                             text=True, check=True, timeout=300).stdout
+    printed = subprocess.run(
+        [evo_ape, "tum", GT_TRAJECTORY_FILE, TRAJECTORY_FILE],
+        cwd=folder,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
     return float(re.search(r"^\s*rmse\s+([\d.eE+-]+)", printed, re.M).group(1))
 
 
@@ -56,7 +66,7 @@ def test_overview_shows_map_trajectory_and_removed_points_in_colour(corridor_run
     # red-dominant pixels: removed points that are truly static, or colour per true object (tab colours)
     saturated = (image.max(axis=2) - image.min(axis=2)) > 0.3
     assert saturated.mean() > 0.001
-    grey = (np.abs(image - 0.6).max(axis=2) < 0.05)  # the map's points
+    grey = np.abs(image - 0.6).max(axis=2) < 0.05  # the map's points
     assert grey.mean() > 0.005
 
 
@@ -68,8 +78,10 @@ def test_overview_can_be_switched_off_and_gt_tum_stays(tmp_path):
 
 
 def test_no_gt_tum_without_ground_truth(tmp_path, shared_dir):
-    config = {"sensor": {"name": "kitti", "path": str(shared_dir / "data" / "kitti_raw_traffic"), "images": False},
-              "rerun": {"enabled": False}}
+    config = {
+        "sensor": {"name": "kitti", "path": str(shared_dir / "data" / "kitti_raw_traffic"), "images": False},
+        "rerun": {"enabled": False},
+    }
     run_pipeline(config, output_dir=tmp_path, max_frames=2)
     assert (tmp_path / OVERVIEW_FILE).is_file()
     assert not (tmp_path / GT_TRAJECTORY_FILE).exists()

@@ -29,7 +29,7 @@ def _scene(seed=0):
 
 def test_the_whole_person_is_taken_from_seeds_on_the_torso_alone():
     points, person, height = _scene()
-    body = person[:len(height)]
+    body = person[: len(height)]
     seeds = body[(height > 0.9) & (height < 1.4)]  # a box on the torso, arms and feet outside it
     cluster = object_cluster(points, seeds, PERSON, VerifyParams())
     grown = whole_object(points, seeds, cluster, PERSON, floor_clearance=0.04, ground_band=0.15)
@@ -41,7 +41,7 @@ def test_the_whole_person_is_taken_from_seeds_on_the_torso_alone():
 
 def test_nothing_below_the_floor_clearance_is_taken():
     points, person, height = _scene(1)
-    seeds = person[:len(height)][height > 1.0]
+    seeds = person[: len(height)][height > 1.0]
     cluster = object_cluster(points, seeds, PERSON, VerifyParams())
     grown = whole_object(points, seeds, cluster, PERSON, floor_clearance=0.2, ground_band=0.25)
     assert (points[grown, 2] > -1.7 + 0.2).all()

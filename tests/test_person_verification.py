@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from removal_scenes import SceneSpec, make_frame, registry_factory, scores, truth_detections
 
 from dynfilter.config import validate_config
 from dynfilter.errors import ConfigError
 from dynfilter.pipeline import RemovalStage
 from dynfilter.removal.class_sizes import ObjectSize
-from dynfilter.removal.person_verification import (ObjectCluster, PersonVerifier, VerifyParams, object_cluster,
-                                                   shape_problem)
+from dynfilter.removal.person_verification import (
+    ObjectCluster,
+    PersonVerifier,
+    VerifyParams,
+    object_cluster,
+    shape_problem,
+)
 from dynfilter.types import Detection, Rejection
-
-from removal_scenes import SceneSpec, make_frame, registry_factory, scores, truth_detections
 
 PERSON = ObjectSize(0.8, 0.8, 2.0)
 
@@ -76,9 +80,16 @@ def _cluster(top=1.7, footprint=0.5, spread=0.2):
     return ObjectCluster(np.arange(10), 0.0, np.zeros(2), top, footprint, spread, np.arange(10))
 
 
-@pytest.mark.parametrize("cluster, kind", [
-    (_cluster(top=3.5), "tall"), (_cluster(top=0.3), "low"), (_cluster(footprint=2.5), "wide"),
-    (_cluster(spread=0.8), "spread"), (None, "empty")])
+@pytest.mark.parametrize(
+    "cluster, kind",
+    [
+        (_cluster(top=3.5), "tall"),
+        (_cluster(top=0.3), "low"),
+        (_cluster(footprint=2.5), "wide"),
+        (_cluster(spread=0.8), "spread"),
+        (None, "empty"),
+    ],
+)
 def test_each_shape_problem_is_named(cluster, kind):
     assert shape_problem(cluster, PERSON, VerifyParams())[0] == kind
     assert shape_problem(_cluster(), PERSON, VerifyParams()) is None
@@ -88,12 +99,17 @@ def test_verify_table_is_on_by_default_and_can_be_switched_off():
     config = validate_config({"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum"}})
     assert config.stages["removal"].subtables["verify"]["enabled"] is True
     assert RemovalStage.from_config(config).verifier is not None
-    off = validate_config({"sensor": {"name": "simulated-corridor"},
-                           "removal": {"name": "frustum", "verify": {"enabled": False}}})
+    off = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": {"enabled": False}}}
+    )
     assert RemovalStage.from_config(off).verifier is None
     with pytest.raises(ConfigError, match="footprint_tolerance"):
-        validate_config({"sensor": {"name": "simulated-corridor"},
-                         "removal": {"name": "frustum", "verify": {"footprint_tolerance": 0.1}}})
+        validate_config(
+            {
+                "sensor": {"name": "simulated-corridor"},
+                "removal": {"name": "frustum", "verify": {"footprint_tolerance": 0.1}},
+            }
+        )
 
 
 def test_a_detection_without_points_comes_first_and_nothing_breaks():

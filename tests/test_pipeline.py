@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from pipeline_helpers import TamperingObserver, registry_with_test_plugins, removed_equal
 
 from dynfilter.config import validate_config
 from dynfilter.outputs import read_map, read_removed, read_trajectory
 from dynfilter.pipeline import Pipeline, run_pipeline
-
-from pipeline_helpers import TamperingObserver, registry_with_test_plugins, removed_equal
 
 EXPERIMENT_1 = {
     "sensor": {"name": "simulated-corridor", "preset": "experiment-1"},
@@ -46,8 +45,12 @@ def test_experiment_1_removes_people_and_writes_outputs(tmp_path):
 
 
 def test_map_stage_is_the_time_observers_spend_getting_the_map(tmp_path):
-    lidar_only = {**CONTINUOUS, "sensor": {**CONTINUOUS["sensor"], "render_images": False},
-                  "detector": {"name": "none"}, "removal": {"name": "none"}}
+    lidar_only = {
+        **CONTINUOUS,
+        "sensor": {**CONTINUOUS["sensor"], "render_images": False},
+        "detector": {"name": "none"},
+        "removal": {"name": "none"},
+    }
     # flush_every = 4: the output writer takes the map every 4th frame, and only then.
     summary = run_pipeline(lidar_only, output_dir=tmp_path / "every4")
     pipeline_map = summary["timings_ms"]["map"]
@@ -59,8 +62,7 @@ def test_map_stage_is_the_time_observers_spend_getting_the_map(tmp_path):
 def test_the_map_is_fetched_once_per_frame_however_many_observers_want_it(tmp_path):
     # Every frame both the output writer (flush_every = 1) and rerun (map_every = 1) take
     # the map, and the end of the run takes it twice more.
-    config = validate_config({**CONTINUOUS, "output": {"flush_every": 1},
-                              "rerun": {"enabled": True, "map_every": 1}})
+    config = validate_config({**CONTINUOUS, "output": {"flush_every": 1}, "rerun": {"enabled": True, "map_every": 1}})
     pipeline = Pipeline(config, tmp_path)
     fetches = []
     backend_map = pipeline.backend.map_points
@@ -71,8 +73,9 @@ def test_the_map_is_fetched_once_per_frame_however_many_observers_want_it(tmp_pa
 
 
 def test_baseline_removes_nothing(tmp_path):
-    summary = run_pipeline({**EXPERIMENT_1, "detector": {"name": "none"}, "removal": {"name": "none"}},
-                           output_dir=tmp_path)
+    summary = run_pipeline(
+        {**EXPERIMENT_1, "detector": {"name": "none"}, "removal": {"name": "none"}}, output_dir=tmp_path
+    )
     assert summary["points_removed"] == 0
     assert summary["metrics"]["removal"]["overall"]["recall"] == 0.0
 
@@ -108,8 +111,9 @@ def test_observers_cannot_modify_the_data(tmp_path):
 @pytest.mark.parametrize("error", ["interrupt", "exception"])
 def test_an_interrupted_run_keeps_valid_outputs(tmp_path, error):
     registry = registry_with_test_plugins()
-    config = validate_config({**CONTINUOUS, "sensor": {"name": "interrupting-corridor", "fail_at": 6,
-                                                      "error": error}}, registry=registry)
+    config = validate_config(
+        {**CONTINUOUS, "sensor": {"name": "interrupting-corridor", "fail_at": 6, "error": error}}, registry=registry
+    )
     expected = KeyboardInterrupt if error == "interrupt" else RuntimeError
     with pytest.raises(expected):
         Pipeline(config, tmp_path).run()

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from dynfilter.errors import UserError
-from dynfilter.plugins import load_registry, plugin_manager, Registry
+from dynfilter.plugins import Registry, load_registry, plugin_manager
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "third_party_plugin"
@@ -78,8 +78,14 @@ def example_installed(tmp_path_factory):
 
 def test_builtins_come_from_the_dynfilter_distribution():
     registry = load_registry()
-    for kind, name in [("sensor", "simulated-corridor"), ("detector", "ground-truth"), ("detector", "yolo"),
-                       ("removal", "frustum"), ("backend", "simple-icp"), ("backend", "kiss-icp")]:
+    for kind, name in [
+        ("sensor", "simulated-corridor"),
+        ("detector", "ground-truth"),
+        ("detector", "yolo"),
+        ("removal", "frustum"),
+        ("backend", "simple-icp"),
+        ("backend", "kiss-icp"),
+    ]:
         entry = registry.get(kind, name)
         assert entry.distribution == "dynfilter"
         assert entry.provider.description
@@ -96,8 +102,9 @@ def test_external_package_is_discovered(example_installed):
     plane = registry.get("backend", "point-to-plane")
     assert hivis.distribution == plane.distribution == "dynfilter-example-plugins"
     assert hivis.version == "0.1.0"
-    listing = subprocess.run([sys.executable, "-m", "dynfilter.cli", "plugins", "--json"],
-                             capture_output=True, text=True, check=True)
+    listing = subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", "plugins", "--json"], capture_output=True, text=True, check=True
+    )
     names = {(p["kind"], p["name"], p["distribution"]) for p in json.loads(listing.stdout)}
     assert ("detector", "hi-vis", "dynfilter-example-plugins") in names
     assert ("backend", "point-to-plane", "dynfilter-example-plugins") in names
@@ -107,16 +114,22 @@ def test_external_package_is_discovered(example_installed):
 def test_pipeline_runs_through_the_external_plugins(example_installed, tmp_path):
     from dynfilter.pipeline import run_pipeline
 
-    summary = run_pipeline({
-        "sensor": {"name": "simulated-corridor", "preset": "experiment-1", "frames": 3},
-        "detector": {"name": "hi-vis"},
-        "removal": {"name": "frustum"},
-        "backend": {"name": "point-to-plane"},
-        "rerun": {"enabled": False},
-    }, output_dir=tmp_path / "run")
+    summary = run_pipeline(
+        {
+            "sensor": {"name": "simulated-corridor", "preset": "experiment-1", "frames": 3},
+            "detector": {"name": "hi-vis"},
+            "removal": {"name": "frustum"},
+            "backend": {"name": "point-to-plane"},
+            "rerun": {"enabled": False},
+        },
+        output_dir=tmp_path / "run",
+    )
     assert summary["frames"] == 3 and summary["complete"]
-    assert summary["plugins"]["backend"] == {"name": "point-to-plane", "distribution": "dynfilter-example-plugins",
-                                             "version": "0.1.0"}
+    assert summary["plugins"]["backend"] == {
+        "name": "point-to-plane",
+        "distribution": "dynfilter-example-plugins",
+        "version": "0.1.0",
+    }
     assert summary["metrics"]["trajectory"]["ate_rmse_m"] < 0.5
 
 
@@ -127,11 +140,13 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         "from dynfilter import hookimpl, Provider\n"
         "class Nothing:\n    def detect(self, frame):\n        return []\n"
         "@hookimpl\ndef dynfilter_providers():\n"
-        "    return [Provider('detector', 'hi-vis', Nothing, 'a clash')]\n")
+        "    return [Provider('detector', 'hi-vis', Nothing, 'a clash')]\n"
+    )
     (clash / "pyproject.toml").write_text(
         '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
         '[project]\nname = "dynfilter-clash"\nversion = "9.9"\n'
-        '[project.entry-points.dynfilter]\nclash = "dynfilter_clash"\n')
+        '[project.entry-points.dynfilter]\nclash = "dynfilter_clash"\n'
+    )
     on_path = _OnPath(install_into(clash, tmp_path / "clash-install"))
     try:
         with pytest.raises(UserError) as error:

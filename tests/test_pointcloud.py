@@ -17,7 +17,7 @@ def test_voxel_map_is_bounded_by_the_volume():
     voxel_map = VoxelMap(0.5)
     for _ in range(20):  # the same 4 m cube seen again and again
         voxel_map.insert(rng.uniform(0, 4, (2000, 3)).astype(np.float32))
-    assert len(voxel_map) <= 8 ** 3
+    assert len(voxel_map) <= 8**3
     assert len(voxel_map.points()) == len(voxel_map)
 
 
@@ -44,5 +44,6 @@ def test_the_voxel_map_in_runs_equals_one_sorted_insertion():
     assert len(voxel_map) == len(keys)
     # The fast first-occurrence search agrees with np.unique's, repeated keys and all.
     repeated = rng.integers(0, 50, 2000)
-    assert all(np.array_equal(a, b) for a, b in zip(unique_keys_first(repeated),
-                                                    np.unique(repeated, return_index=True)))
+    assert all(
+        np.array_equal(a, b) for a, b in zip(unique_keys_first(repeated), np.unique(repeated, return_index=True))
+    )

@@ -9,9 +9,9 @@ from dynfilter.config import validate_config
 from dynfilter.pipeline import run_pipeline
 from dynfilter.plugins import load_registry
 from dynfilter_sensors.simulator.glass import GlassVlp16, crosses_panes
+from dynfilter_sensors.simulator.people import snapshot
 from dynfilter_sensors.simulator.procedural import KINDS, procedural_preset
 from dynfilter_sensors.simulator.raycast import DynamicScene
-from dynfilter_sensors.simulator.people import snapshot
 
 SEEDS = range(12)
 
@@ -76,8 +76,9 @@ def test_robot_and_people_stay_in_free_space(presets):
             else:
                 for time in np.arange(0.0, preset.robot.duration, 1.0):
                     xy = person.path.state(time).xy
-                    assert np.all(scene.is_free(_ring(xy, 0.2, (0.3, 1.0)))), \
+                    assert np.all(scene.is_free(_ring(xy, 0.2, (0.3, 1.0)))), (
                         f"seed {seed}: a walker leaves free space at {xy} (t = {time})"
+                    )
 
 
 def test_people_counts_and_lengths(presets):
@@ -117,8 +118,14 @@ def test_glass_drops_the_returns_through_it(presets):
         yaw = nearest[2]
         c, s = np.cos(yaw), np.sin(yaw)
         local = scan.points.astype(np.float64)
-        ends = np.stack([nearest[0] + c * local[:, 0] - s * local[:, 1],
-                         nearest[1] + s * local[:, 0] + c * local[:, 1], 0.95 + local[:, 2]], axis=1)
+        ends = np.stack(
+            [
+                nearest[0] + c * local[:, 0] - s * local[:, 1],
+                nearest[1] + s * local[:, 0] + c * local[:, 1],
+                0.95 + local[:, 2],
+            ],
+            axis=1,
+        )
         origins = np.tile([nearest[0], nearest[1], 0.95], (len(ends), 1))
         return int(crosses_panes(origins, ends, preset.panes).sum())
 
@@ -129,8 +136,11 @@ def test_glass_drops_the_returns_through_it(presets):
 
 
 def test_selectable_from_a_config_and_runs_through_the_pipeline(tmp_path):
-    config = {"sensor": {"name": "simulated-world", "seed": 3, "frames": 4, "render_images": False},
-              "backend": {"name": "odometry"}, "rerun": {"enabled": False}}
+    config = {
+        "sensor": {"name": "simulated-world", "seed": 3, "frames": 4, "render_images": False},
+        "backend": {"name": "odometry"},
+        "rerun": {"enabled": False},
+    }
     assert validate_config(config).stages["sensor"].entry.name == "simulated-world"
     summary = run_pipeline(config, tmp_path / "run")
     assert summary["complete"] and summary["frames"] == 4

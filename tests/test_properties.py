@@ -35,9 +35,12 @@ FEW = settings(max_examples=30, deadline=None, suppress_health_check=[HealthChec
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 any_float = st.floats(allow_nan=True, allow_infinity=True)
 # Lines of "almost" well-formed files: numbers, words, separators and odd characters.
-tokens = st.one_of(finite.map(repr), any_float.map(str), st.sampled_from(["P2:", "Tr:", "R0_rect:", ":", ",", "#",
-                                                                         "nan", "inf", "-", "1e999", "0x10"]),
-                   st.text(st.characters(blacklist_categories=("Cs",)), max_size=6))
+tokens = st.one_of(
+    finite.map(repr),
+    any_float.map(str),
+    st.sampled_from(["P2:", "Tr:", "R0_rect:", ":", ",", "#", "nan", "inf", "-", "1e999", "0x10"]),
+    st.text(st.characters(blacklist_categories=("Cs",)), max_size=6),
+)
 messy_text = st.lists(st.lists(tokens, max_size=14).map(" ".join), max_size=8).map("\n".join)
 
 
@@ -66,13 +69,19 @@ def poses(draw) -> np.ndarray:
 
 # -- KITTI calibration --------------------------------------------------------------------------
 
+
 def _format(values, style: str) -> str:
     return " ".join(repr(float(v)) if style == "repr" else f"{v:.17e}" for v in np.ravel(values))
 
 
-@given(P2=st.tuples(st.floats(10, 2000), st.floats(10, 2000), finite, finite, finite, finite, finite),
-       R0=rotations(), Tr=poses(), layout=st.sampled_from(["odometry", "tracking", "devkit"]),
-       style=st.sampled_from(["repr", "exp"]), extra=st.booleans())
+@given(
+    P2=st.tuples(st.floats(10, 2000), st.floats(10, 2000), finite, finite, finite, finite, finite),
+    R0=rotations(),
+    Tr=poses(),
+    layout=st.sampled_from(["odometry", "tracking", "devkit"]),
+    style=st.sampled_from(["repr", "exp"]),
+    extra=st.booleans(),
+)
 @SETTINGS
 def test_calibration_round_trips(P2, R0, Tr, layout, style, extra):
     fx, fy, cx, cy, tx, ty, tz = P2
@@ -80,7 +89,9 @@ def test_calibration_round_trips(P2, R0, Tr, layout, style, extra):
     if layout == "odometry":
         text = "".join(f"P{i}: {_format(matrix, style)}\n" for i in range(4)) + f"Tr: {_format(Tr[:3], style)}\n"
     elif layout == "tracking":
-        text = f"P2: {_format(matrix, style)}\nR0_rect: {_format(R0, style)}\nTr_velo_to_cam: {_format(Tr[:3], style)}\n"
+        text = (
+            f"P2: {_format(matrix, style)}\nR0_rect: {_format(R0, style)}\nTr_velo_to_cam: {_format(Tr[:3], style)}\n"
+        )
     else:  # the tracking devkit writes keys without the colon
         text = f"P2 {_format(matrix, style)}\nR_rect {_format(R0, style)}\nTr_velo_cam {_format(Tr[:3], style)}\n"
     if extra:
@@ -128,8 +139,13 @@ def test_calibration_parser_never_crashes(text):
 label_types = st.sampled_from(["Pedestrian", "Person_sitting", "Cyclist", "Car", "DontCare", "pedestrian"])
 
 
-@given(kind=label_types, numbers=st.lists(finite, min_size=13, max_size=13), occluded=st.integers(0, 3),
-       score=st.none() | finite, track=st.none() | st.tuples(st.integers(0, 10**6), st.integers(-1, 10**4)))
+@given(
+    kind=label_types,
+    numbers=st.lists(finite, min_size=13, max_size=13),
+    occluded=st.integers(0, 3),
+    score=st.none() | finite,
+    track=st.none() | st.tuples(st.integers(0, 10**6), st.integers(-1, 10**4)),
+)
 @SETTINGS
 def test_label_lines_round_trip(kind, numbers, occluded, score, track):
     truncated, alpha, *rest = numbers
@@ -149,8 +165,10 @@ def test_label_lines_round_trip(kind, numbers, occluded, score, track):
 field_tokens = tokens.filter(lambda t: t.strip() and not any(c.isspace() for c in t))
 
 
-@given(fields=st.lists(field_tokens, max_size=20) | st.lists(field_tokens, min_size=15, max_size=18),
-       tracking=st.booleans())
+@given(
+    fields=st.lists(field_tokens, max_size=20) | st.lists(field_tokens, min_size=15, max_size=18),
+    tracking=st.booleans(),
+)
 @SETTINGS
 def test_label_parser_never_crashes(fields, tracking):
     try:
@@ -162,8 +180,10 @@ def test_label_parser_never_crashes(fields, tracking):
 @given(text=messy_text)
 @FEW
 def test_label_files_never_crash(text):
-    for reader, name in ((kitti_formats.read_object_labels, "000000.txt"),
-                         (kitti_formats.read_tracking_labels, "0001.txt")):
+    for reader, name in (
+        (kitti_formats.read_object_labels, "000000.txt"),
+        (kitti_formats.read_tracking_labels, "0001.txt"),
+    ):
         path = scratch_file(text, name)
         try:
             reader(path)
@@ -172,6 +192,7 @@ def test_label_files_never_crash(text):
 
 
 # -- TUM trajectories and list files ------------------------------------------------------------
+
 
 @given(samples=st.lists(st.tuples(st.floats(0, 2e9, allow_nan=False), poses()), max_size=12))
 @SETTINGS
@@ -202,10 +223,24 @@ def test_tum_trajectory_readers_never_crash(text):
         assert all(np.allclose(p[:3, :3] @ p[:3, :3].T, np.eye(3), atol=1e-6) for p in read)
 
 
-@given(entries=st.lists(st.tuples(st.floats(0, 1e9, allow_nan=False),
-                                  st.lists(st.from_regex(r"[a-z0-9_./]{1,12}", fullmatch=True), max_size=3)),
-                        max_size=15),
-       comments=st.lists(st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"), max_size=20), max_size=3))
+@given(
+    entries=st.lists(
+        st.tuples(
+            st.floats(0, 1e9, allow_nan=False),
+            st.lists(st.from_regex(r"[a-z0-9_./]{1,12}", fullmatch=True), max_size=3),
+        ),
+        max_size=15,
+    ),
+    comments=st.lists(
+        st.text(
+            st.characters(
+                blacklist_categories=("Cs",), blacklist_characters="\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
+            ),
+            max_size=20,
+        ),
+        max_size=3,
+    ),
+)
 @SETTINGS
 def test_tum_list_files_round_trip_sorted(entries, comments):
     lines = [f"# {c}" for c in comments] + [f"{t!r} {' '.join(v)}" for t, v in entries]
@@ -228,6 +263,7 @@ def test_tum_list_parser_never_crashes(text):
 
 # -- config values ------------------------------------------------------------------------------
 
+
 def toml_value(value) -> str:
     """``value`` in TOML syntax (tomllib only reads; the strategies below only make what this writes)."""
     if isinstance(value, bool):
@@ -245,11 +281,19 @@ def toml_value(value) -> str:
     raise TypeError(type(value))
 
 
-toml_scalars = st.one_of(st.booleans(), st.integers(-2**63, 2**63 - 1), any_float,
-                         st.text(st.characters(blacklist_categories=("Cs",)), max_size=12))
-toml_values = st.recursive(toml_scalars, lambda inner: st.lists(inner, max_size=4)
-                           | st.dictionaries(st.from_regex(r"[a-z_]{1,6}", fullmatch=True), inner, max_size=3),
-                           max_leaves=8)
+toml_scalars = st.one_of(
+    st.booleans(),
+    st.integers(-(2**63), 2**63 - 1),
+    any_float,
+    st.text(st.characters(blacklist_categories=("Cs",)), max_size=12),
+)
+toml_values = st.recursive(
+    toml_scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.from_regex(r"[a-z_]{1,6}", fullmatch=True), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
 
 
 def same(a, b) -> bool:
@@ -262,8 +306,11 @@ def same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
-@given(value=toml_values, table=st.sampled_from(["backend", "sensor", "removal.tracking"]),
-       key=st.from_regex(r"[a-z_]{1,10}", fullmatch=True))
+@given(
+    value=toml_values,
+    table=st.sampled_from(["backend", "sensor", "removal.tracking"]),
+    key=st.from_regex(r"[a-z_]{1,10}", fullmatch=True),
+)
 @SETTINGS
 def test_override_values_round_trip(value, table, key):
     keys, parsed = parse_override(f"{table}.{key}={toml_value(value)}")
@@ -290,8 +337,18 @@ DECLARED = (
     Option("numbers", list[float], [], "numbers", min=-1.0, max=1.0),
     Option("table", dict, {}, "a table"),
 )
-TYPES = {"flag": bool, "count": int, "size": float, "mode": str, "label": str, "where": Path, "must": Path,
-         "names": list, "numbers": list, "table": dict}
+TYPES = {
+    "flag": bool,
+    "count": int,
+    "size": float,
+    "mode": str,
+    "label": str,
+    "where": Path,
+    "must": Path,
+    "names": list,
+    "numbers": list,
+    "table": dict,
+}
 
 
 @given(name=st.sampled_from([o.name for o in DECLARED]), value=toml_values)
@@ -319,6 +376,7 @@ def test_unknown_keys_are_config_errors(key):
 
 
 # -- removal invariants -------------------------------------------------------------------------
+
 
 def frustum():
     entry = load_registry().get("removal", "frustum")
@@ -348,9 +406,11 @@ def scenes(draw):
         points.append(centre + rng.normal(0, [0.2, 0.2, 0.5], size=(draw(st.integers(1, 150)), 3)))
     points = np.concatenate(points).astype(np.float32)
     box = st.tuples(st.floats(-20, 170), st.floats(-20, 130), st.floats(1, 120), st.floats(1, 120)).map(
-        lambda b: (b[0], b[1], b[0] + b[2], b[1] + b[3]))
-    detections = {name: [Detection(name, "person", 0.9, b) for b in draw(st.lists(box, max_size=3))]
-                  for name in ("front", "left")}
+        lambda b: (b[0], b[1], b[0] + b[2], b[1] + b[3])
+    )
+    detections = {
+        name: [Detection(name, "person", 0.9, b) for b in draw(st.lists(box, max_size=3))] for name in ("front", "left")
+    }
     return points, detections
 
 

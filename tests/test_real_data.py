@@ -54,8 +54,9 @@ def test_kitti_tracking_pedestrians_need_tiles(kitti):
 
 @pytest.fixture(scope="module")
 def argoverse(shared_dir):
-    return evaluation.argoverse_check({"name": "yolo", "tiles": "2x2"}, {"name": "frustum"},
-                                      data=shared_dir / "data" / "argoverse_kitti_peds")
+    return evaluation.argoverse_check(
+        {"name": "yolo", "tiles": "2x2"}, {"name": "frustum"}, data=shared_dir / "data" / "argoverse_kitti_peds"
+    )
 
 
 def test_argoverse_person_removal_meets_the_target(argoverse):
@@ -86,8 +87,9 @@ def test_argoverse_label_of_the_person_behind_a_car_door_holds_the_door(argovers
 def test_kitti_raw_people_free_frames_lose_at_most_50_points_with_verification(shared_dir):
     data = shared_dir / "data" / "kitti_raw_traffic"
     verified = evaluation.kitti_raw_false_points({"name": "yolo"}, {"name": "frustum"}, data=data)
-    unverified = evaluation.kitti_raw_false_points({"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}},
-                                                   data=data)
+    unverified = evaluation.kitti_raw_false_points(
+        {"name": "yolo"}, {"name": "frustum", "verify": {"enabled": False}}, data=data
+    )
     assert verified["frames"] == unverified["frames"] == 20
     # Measured: 884 points of a red truck's side over 8 frames without verification, 0 with it.
     assert unverified["false_points"] >= 500

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from reliability_helpers import REPO, invoke, kitti_config, write_kitti_folder
+from test_bad_input import assert_user_error, summary_of
 
 from dynfilter import Provider, hookimpl
 from dynfilter.config import validate_config
@@ -26,9 +28,6 @@ from dynfilter.errors import PluginError
 from dynfilter.outputs import read_removed, read_trajectory
 from dynfilter.pipeline import Pipeline
 from dynfilter.plugins import Registry, plugin_manager
-
-from reliability_helpers import REPO, invoke, kitti_config, write_kitti_folder
-from test_bad_input import assert_user_error, summary_of
 
 
 @pytest.fixture
@@ -47,6 +46,7 @@ def ply_is_whole(path: Path) -> tuple[int, int]:
 
 # -- 1. a full disk (file size limit) during a flush ----------------------------------------------
 
+
 def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_path, kitti):
     config = kitti_config(kitti, tmp_path / "pipeline.toml", output={"flush_every": 1})
     reference = invoke("run", config, "--output", tmp_path / "reference", "--no-progress")
@@ -58,9 +58,14 @@ def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     run = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run),
-                             "--no-progress"], cwd=REPO, capture_output=True, text=True, timeout=300,
-                            preexec_fn=limited)
+    result = subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run), "--no-progress"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limited,
+    )
     assert result.returncode == 2, (result.returncode, result.stderr)
     assert f"could not write {run / 'map.ply'}" in result.stderr and "file size limit" in result.stderr
     assert "Traceback" not in result.stderr
@@ -76,17 +81,24 @@ def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_
 
 # -- 2. another run's outputs in the folder -------------------------------------------------------
 
+
 def test_a_run_into_another_runs_folder_is_refused_unless_overwrite(tmp_path, kitti):
     run = tmp_path / "run"
-    first = invoke("run", kitti_config(kitti, tmp_path / "first.toml", removal={"name": "frustum"},
-                                       detector={"name": "ground-truth"}), "--output", run, "--no-progress")
+    first = invoke(
+        "run",
+        kitti_config(kitti, tmp_path / "first.toml", removal={"name": "frustum"}, detector={"name": "ground-truth"}),
+        "--output",
+        run,
+        "--no-progress",
+    )
     assert first.returncode == 0, first.stderr
     (run / "map.pcd").write_text("a stale map of an older run")
     (run / "notes.txt").write_text("the user's own file")
     config = kitti_config(kitti, tmp_path / "second.toml", output={"flush_every": 2})
     refused = invoke("run", config, "--output", run, "--max-frames", "3", "--no-progress")
-    assert_user_error(refused, f"output folder {run} holds another run's outputs", "map.pcd", "removed.npz",
-                      "--overwrite", "--resume")
+    assert_user_error(
+        refused, f"output folder {run} holds another run's outputs", "map.pcd", "removed.npz", "--overwrite", "--resume"
+    )
     assert summary_of(run)["frames"] == 6  # untouched
 
     replaced = invoke("run", config, "--output", run, "--max-frames", "3", "--overwrite", "--no-progress")
@@ -99,22 +111,61 @@ def test_a_run_into_another_runs_folder_is_refused_unless_overwrite(tmp_path, ki
 
 # -- 3. two runs into one folder at once ----------------------------------------------------------
 
+
 def test_a_second_run_into_a_folder_in_use_exits_2_naming_the_holder(tmp_path):
     run = tmp_path / "run"
     first = subprocess.Popen(
-        [sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml", "--output", str(run),
-         "--no-progress", "--set", "sensor.preset=continuous", "--set", "sensor.frames=400",
-         "--set", "sensor.render_images=false", "--set", "removal.name=none", "--set", "detector.name=none",
-         "--set", "rerun.enabled=false"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            "--set",
+            "sensor.preset=continuous",
+            "--set",
+            "sensor.frames=400",
+            "--set",
+            "sensor.render_images=false",
+            "--set",
+            "removal.name=none",
+            "--set",
+            "detector.name=none",
+            "--set",
+            "rerun.enabled=false",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 120
         while not (run / "summary.json").is_file() and time.monotonic() < deadline:
             time.sleep(0.05)
         assert first.poll() is None, "the first run ended before the second started"
-        second = subprocess.run([sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml",
-                                 "--output", str(run), "--no-progress", "--max-frames", "3",
-                                 "--set", "rerun.enabled=false"],
-                                cwd=REPO, capture_output=True, text=True, timeout=300)
+        second = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "dynfilter.cli",
+                "run",
+                "examples/corridor.toml",
+                "--output",
+                str(run),
+                "--no-progress",
+                "--max-frames",
+                "3",
+                "--set",
+                "rerun.enabled=false",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     finally:
         first.kill()
         first.wait()
@@ -124,6 +175,7 @@ def test_a_second_run_into_a_folder_in_use_exits_2_naming_the_holder(tmp_path):
 
 
 # -- 4. a backend's NaN or non-rigid pose ---------------------------------------------------------
+
 
 class _BadPoseBackend:
     """simple-icp, whose pose for frame ``bad_frame`` is replaced by ``bad_pose``."""
@@ -155,19 +207,34 @@ class _BadPosePlugin:
     @hookimpl
     def dynfilter_providers(self):
         from dynfilter import Option
-        return [Provider("backend", "bad-pose", _BadPoseBackend, "simple-icp with one bad pose",
-                         (Option("bad_pose", str, "nan", "nan, shear or nan-map", choices=("nan", "shear", "nan-map")),
-                          Option("bad_frame", int, 3, "the frame whose pose is bad")))]
+
+        return [
+            Provider(
+                "backend",
+                "bad-pose",
+                _BadPoseBackend,
+                "simple-icp with one bad pose",
+                (
+                    Option("bad_pose", str, "nan", "nan, shear or nan-map", choices=("nan", "shear", "nan-map")),
+                    Option("bad_frame", int, 3, "the frame whose pose is bad"),
+                ),
+            )
+        ]
 
 
 @pytest.mark.parametrize("bad_pose, expected", [("nan", "non-finite values"), ("shear", "not rigid")])
 def test_a_backends_bad_pose_is_a_plugin_error_and_never_written(tmp_path, kitti, bad_pose, expected):
     manager = plugin_manager()
     manager.register(_BadPosePlugin(), name="bad-pose-test-plugin")
-    config = validate_config({"sensor": {"name": "kitti", "path": str(kitti)},
-                              "backend": {"name": "bad-pose", "bad_pose": bad_pose},
-                              "output": {"flush_every": 2}, "rerun": {"enabled": False}},
-                             registry=Registry(manager))
+    config = validate_config(
+        {
+            "sensor": {"name": "kitti", "path": str(kitti)},
+            "backend": {"name": "bad-pose", "bad_pose": bad_pose},
+            "output": {"flush_every": 2},
+            "rerun": {"enabled": False},
+        },
+        registry=Registry(manager),
+    )
     run = tmp_path / "run"
     with pytest.raises(PluginError) as error:
         Pipeline(config, run).run()
@@ -178,8 +245,9 @@ def test_a_backends_bad_pose_is_a_plugin_error_and_never_written(tmp_path, kitti
     points = np.asarray(o3d.io.read_point_cloud(str(run / "map.ply")).points)
     assert len(points) > 1000 and np.isfinite(points).all()
     reference = tmp_path / "reference"
-    invoke("run", kitti_config(kitti, tmp_path / "ref.toml"), "--output", reference, "--max-frames", "2",
-           "--no-progress")
+    invoke(
+        "run", kitti_config(kitti, tmp_path / "ref.toml"), "--output", reference, "--max-frames", "2", "--no-progress"
+    )
     assert np.array_equal(points, np.asarray(o3d.io.read_point_cloud(str(reference / "map.ply")).points))
     summary = summary_of(run)
     assert summary["status"] == "interrupted" and expected in summary["interrupted"]
@@ -188,13 +256,21 @@ def test_a_backends_bad_pose_is_a_plugin_error_and_never_written(tmp_path, kitti
 def test_a_backends_non_finite_map_is_a_plugin_error_and_never_written(tmp_path, kitti):
     manager = plugin_manager()
     manager.register(_BadPosePlugin(), name="bad-pose-test-plugin")
-    config = validate_config({"sensor": {"name": "kitti", "path": str(kitti)},
-                              "backend": {"name": "bad-pose", "bad_pose": "nan-map", "bad_frame": 1},
-                              "output": {"flush_every": 2}, "rerun": {"enabled": False}},
-                             registry=Registry(manager))
+    config = validate_config(
+        {
+            "sensor": {"name": "kitti", "path": str(kitti)},
+            "backend": {"name": "bad-pose", "bad_pose": "nan-map", "bad_frame": 1},
+            "output": {"flush_every": 2},
+            "rerun": {"enabled": False},
+        },
+        registry=Registry(manager),
+    )
     run = tmp_path / "run"
-    with pytest.raises(PluginError, match=r"backend 'bad-pose' \(from dynfilter .*\) returned a map with \d+ "
-                                          r"non-finite points"):
+    with pytest.raises(
+        PluginError,
+        match=r"backend 'bad-pose' \(from dynfilter .*\) returned a map with \d+ "
+        r"non-finite points",
+    ):
         Pipeline(config, run).run()
     assert not (run / "map.ply").exists() and not (run / "trajectory.tum").exists()  # the first flush's map was bad
     assert summary_of(run)["status"] == "interrupted"
@@ -202,13 +278,16 @@ def test_a_backends_non_finite_map_is_a_plugin_error_and_never_written(tmp_path,
 
 # -- 5. nothing readable; too much skipped --------------------------------------------------------
 
+
 def test_a_run_where_no_frame_could_be_read_exits_2_naming_the_input(tmp_path, kitti):
     for scan in (kitti / "velodyne").iterdir():
         scan.write_bytes(b"")
-    result = invoke("run", kitti_config(kitti, tmp_path / "pipeline.toml"), "--output", tmp_path / "run",
-                    "--no-progress")
-    assert_user_error(result, f"no frame could be read from sensor 'kitti' at {kitti}", "6 frames skipped",
-                      "empty scan")
+    result = invoke(
+        "run", kitti_config(kitti, tmp_path / "pipeline.toml"), "--output", tmp_path / "run", "--no-progress"
+    )
+    assert_user_error(
+        result, f"no frame could be read from sensor 'kitti' at {kitti}", "6 frames skipped", "empty scan"
+    )
     assert summary_of(tmp_path / "run")["status"] == "interrupted"
 
 
@@ -221,12 +300,14 @@ def test_skipping_more_than_max_skipped_share_exits_3(tmp_path, kitti):
     assert "4 of 6 frames skipped, more than [pipeline] max_skipped_share = 0.5" in result.stderr
     summary = summary_of(tmp_path / "run")
     assert summary["complete"] and summary["too_many_skipped"] and summary["skipped_share"] == pytest.approx(4 / 6)
-    tolerant = invoke("run", config, "--output", tmp_path / "run2", "--no-progress",
-                      "--set", "pipeline.max_skipped_share=0.7")
+    tolerant = invoke(
+        "run", config, "--output", tmp_path / "run2", "--no-progress", "--set", "pipeline.max_skipped_share=0.7"
+    )
     assert tolerant.returncode == 0, tolerant.stderr
 
 
 # -- 7. symbolic links planted in the output folder -----------------------------------------------
+
 
 def test_a_write_test_symlink_is_never_followed(tmp_path, kitti):
     victim = tmp_path / "precious.txt"

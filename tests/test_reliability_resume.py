@@ -18,21 +18,32 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from dynfilter.outputs import read_removed, read_trajectory
-
 from reliability_helpers import REPO, dynfilter, invoke, kitti_config, write_kitti_folder
 from test_bad_input import assert_user_error, summary_of
 
+from dynfilter.outputs import read_removed, read_trajectory
 
-def interrupted_kitti_run(tmp_path: Path, kitti: Path, *args, cwd: Path | None = None,
-                          config_name: str = "pipeline.toml", bad: int = 3, **tables) -> Path:
+
+def interrupted_kitti_run(
+    tmp_path: Path,
+    kitti: Path,
+    *args,
+    cwd: Path | None = None,
+    config_name: str = "pipeline.toml",
+    bad: int = 3,
+    **tables,
+) -> Path:
     """A KITTI run stopped by a corrupt scan at frame ``bad`` (outputs for the frames before), scan repaired."""
     scan = kitti / "velodyne" / f"{bad:06d}.bin"
     good = scan.read_bytes()
     scan.write_bytes(good[:-6])
-    config = kitti_config(kitti, (cwd or tmp_path) / config_name,
-                          sensor={"on_corrupt_frame": "error"}, output={"flush_every": 1}, **tables)
+    config = kitti_config(
+        kitti,
+        (cwd or tmp_path) / config_name,
+        sensor={"on_corrupt_frame": "error"},
+        output={"flush_every": 1},
+        **tables,
+    )
     run = tmp_path / "run"
     if cwd is None:
         result = invoke("run", config, "--output", run, "--no-progress", *args)
@@ -69,19 +80,49 @@ def _wait_for_flushed(run: Path, frames: int, process: subprocess.Popen, timeout
 
 # -- 10. resume with tracking and moving clusters ------------------------------------------------
 
-TRACKING_RUN = ["--set", "sensor.preset=walkers", "--set", "sensor.frames=120", "--set", "sensor.cameras=1",
-                "--set", "sensor.image_width=320", "--set", "sensor.image_height=240",
-                "--set", "removal.name=frustum", "--set", "removal.tracking.enabled=true",
-                "--set", "removal.moving.enabled=true", "--set", "output.flush_every=5",
-                "--set", "rerun.enabled=false"]
+TRACKING_RUN = [
+    "--set",
+    "sensor.preset=walkers",
+    "--set",
+    "sensor.frames=120",
+    "--set",
+    "sensor.cameras=1",
+    "--set",
+    "sensor.image_width=320",
+    "--set",
+    "sensor.image_height=240",
+    "--set",
+    "removal.name=frustum",
+    "--set",
+    "removal.tracking.enabled=true",
+    "--set",
+    "removal.moving.enabled=true",
+    "--set",
+    "output.flush_every=5",
+    "--set",
+    "rerun.enabled=false",
+]
 
 
 @pytest.mark.slow
 def test_resume_with_tracking_and_moving_clusters_is_bit_identical(tmp_path):
     run = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml",
-                                "--output", str(run), "--no-progress", *TRACKING_RUN], cwd=REPO,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            *TRACKING_RUN,
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         _wait_for_flushed(run, 50, process)
     finally:
@@ -102,16 +143,43 @@ def test_resume_with_tracking_and_moving_clusters_is_bit_identical(tmp_path):
 
 # -- 11. SIGTERM ----------------------------------------------------------------------------------
 
-CORRIDOR_RUN = ["--set", "sensor.preset=continuous", "--set", "sensor.frames=400", "--set", "sensor.render_images=false",
-                "--set", "removal.name=none", "--set", "detector.name=none", "--set", "output.flush_every=2",
-                "--set", "rerun.enabled=false"]
+CORRIDOR_RUN = [
+    "--set",
+    "sensor.preset=continuous",
+    "--set",
+    "sensor.frames=400",
+    "--set",
+    "sensor.render_images=false",
+    "--set",
+    "removal.name=none",
+    "--set",
+    "detector.name=none",
+    "--set",
+    "output.flush_every=2",
+    "--set",
+    "rerun.enabled=false",
+]
 
 
 def test_sigterm_flushes_the_outputs_and_exits_143(tmp_path):
     run = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "dynfilter.cli", "run", "examples/corridor.toml",
-                                "--output", str(run), "--no-progress", *CORRIDOR_RUN], cwd=REPO,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            *CORRIDOR_RUN,
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         _wait_for_flushed(run, 2, process)
         process.send_signal(signal.SIGTERM)
@@ -153,14 +221,14 @@ SLOW_DETECTOR = textwrap.dedent('''
         return [Provider("detector", "slow", Slow, "an hour per frame from the fourth on")]
 ''')
 
-RUN_WITH_SLOW_DETECTOR = textwrap.dedent('''
+RUN_WITH_SLOW_DETECTOR = textwrap.dedent("""
     import sys
     import dynfilter.plugins as plugins
     plugins.CORE_PLUGIN_MODULES = (*plugins.CORE_PLUGIN_MODULES, "slow_detector")
     from dynfilter.cli import main
     sys.argv = ["dynfilter", *sys.argv[1:]]
     main()
-''')
+""")
 
 
 def test_ctrl_c_with_overlap_and_a_slow_detector_stops_at_once(tmp_path):
@@ -169,11 +237,35 @@ def test_ctrl_c_with_overlap_and_a_slow_detector_stops_at_once(tmp_path):
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")]))}
     process = subprocess.Popen(
-        [sys.executable, str(tmp_path / "run_slow.py"), "run", "examples/corridor.toml", "--output", str(run),
-         "--no-progress", "--set", "sensor.preset=continuous", "--set", "sensor.frames=50",
-         "--set", "detector.name=slow", "--set", "removal.name=none", "--set", "pipeline.overlap=true",
-         "--set", "output.flush_every=1", "--set", "rerun.enabled=false"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            str(tmp_path / "run_slow.py"),
+            "run",
+            "examples/corridor.toml",
+            "--output",
+            str(run),
+            "--no-progress",
+            "--set",
+            "sensor.preset=continuous",
+            "--set",
+            "sensor.frames=50",
+            "--set",
+            "detector.name=slow",
+            "--set",
+            "removal.name=none",
+            "--set",
+            "pipeline.overlap=true",
+            "--set",
+            "output.flush_every=1",
+            "--set",
+            "rerun.enabled=false",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         _wait_for_flushed(run, 2, process)
         time.sleep(0.5)  # the worker is now inside detect() of frame 3 (1 hour)
@@ -216,19 +308,32 @@ CTRL_C_AT_IMPORT = textwrap.dedent('''
 def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path, module):
     (tmp_path / "sitecustomize.py").write_text(CTRL_C_AT_IMPORT.format(module=module))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")]))}
-    result = dynfilter("run", "examples/corridor.toml", "--output", tmp_path / "run", "--no-progress",
-                       "--set", "rerun.enabled=false", env=env, timeout=120)
+    result = dynfilter(
+        "run",
+        "examples/corridor.toml",
+        "--output",
+        tmp_path / "run",
+        "--no-progress",
+        "--set",
+        "rerun.enabled=false",
+        env=env,
+        timeout=120,
+    )
     assert result.returncode == 130, (result.returncode, result.stderr)
     assert "Traceback" not in result.stderr and "interrupted" in result.stderr
 
 
 # -- 14. --resume and the other options -----------------------------------------------------------
 
+
 def test_resume_honours_max_frames_as_a_total_and_refuses_other_options(tmp_path):
     kitti = write_kitti_folder(tmp_path / "kitti", 10)
     run = interrupted_kitti_run(tmp_path, kitti, "--max-frames", "6")
-    for extra, named in ((["--set", "backend.voxel_size=0.5"], "--set"), (["--output", tmp_path / "x"], "--output"),
-                         ([tmp_path / "pipeline.toml"], "a config argument")):
+    for extra, named in (
+        (["--set", "backend.voxel_size=0.5"], "--set"),
+        (["--output", tmp_path / "x"], "--output"),
+        ([tmp_path / "pipeline.toml"], "a config argument"),
+    ):
         refused = invoke("run", "--resume", run, *extra, "--no-progress")
         assert_user_error(refused, f"--resume {run}", f"it takes no {named}")
     resumed = invoke("run", "--resume", run, "--no-progress")
@@ -239,6 +344,7 @@ def test_resume_honours_max_frames_as_a_total_and_refuses_other_options(tmp_path
 
 
 # -- 15. resume from another working directory ----------------------------------------------------
+
 
 def test_resume_from_another_working_directory_with_relative_paths(tmp_path):
     here = tmp_path / "project"
@@ -263,8 +369,11 @@ def test_resume_from_another_working_directory_with_relative_paths(tmp_path):
 
 # -- 16. corrupt run files; a killed flush's temporary files --------------------------------------
 
-@pytest.mark.parametrize("name, expected", [("removed.npz", "not a readable removed.npz archive"),
-                                            ("summary.json", "not a readable run summary")])
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [("removed.npz", "not a readable removed.npz archive"), ("summary.json", "not a readable run summary")],
+)
 def test_resume_with_a_corrupt_run_file_exits_2_naming_it(tmp_path, name, expected):
     run = interrupted_kitti_run(tmp_path, write_kitti_folder(tmp_path / "kitti", 6))
     path = run / name

@@ -12,11 +12,10 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-
-from dynfilter.pipeline import run_pipeline
-
 from reliability_helpers import free_udp_port, invoke, kitti_config, wait_until_bound, write_kitti_folder
 from test_bad_input import assert_user_error
+
+from dynfilter.pipeline import run_pipeline
 
 
 def run_kitti(tmp_path, folder, **tables):
@@ -26,11 +25,16 @@ def run_kitti(tmp_path, folder, **tables):
 
 # -- 6. present but unreadable --------------------------------------------------------------------
 
+
 def test_a_camera_folder_that_is_a_broken_link_is_an_error(tmp_path):
     kitti = write_kitti_folder(tmp_path / "kitti", 4, images=False)
     (kitti / "image_2").symlink_to(tmp_path / "unmounted-disk" / "image_2")
-    assert_user_error(run_kitti(tmp_path, kitti), str(kitti / "image_2"), "exists but is not a readable folder",
-                      "broken symbolic link")
+    assert_user_error(
+        run_kitti(tmp_path, kitti),
+        str(kitti / "image_2"),
+        "exists but is not a readable folder",
+        "broken symbolic link",
+    )
 
 
 def test_a_times_file_that_cannot_be_read_is_an_error(tmp_path):
@@ -46,7 +50,8 @@ def test_folder_sensor_images_that_cannot_be_read_are_an_error(tmp_path):
     for index in range(3):
         (folder / f"{index:06d}.pcd").write_text(
             "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
-            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n")
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n"
+        )
     (folder / "images").write_text("not a folder")
     config = tmp_path / "pipeline.toml"
     config.write_text(f'[sensor]\nname = "folder"\npath = "{folder}"\n[rerun]\nenabled = false\n')
@@ -62,7 +67,7 @@ def test_a_pcap_corrupt_from_some_packet_on_is_an_error(tmp_path):
     data = bytearray(pcap.read_bytes())
     record = 16 + 42 + 1206  # pcap record header + Ethernet/IP/UDP headers + payload
     start = 24 + 80 * record
-    data[start:start + 16] = np.random.default_rng(0).integers(0, 256, 16, dtype=np.uint8).tobytes()
+    data[start : start + 16] = np.random.default_rng(0).integers(0, 256, 16, dtype=np.uint8).tobytes()
     pcap.write_bytes(bytes(data))
     config = tmp_path / "pipeline.toml"
     config.write_text(f'[sensor]\nname = "vlp16"\npath = "{pcap}"\n[rerun]\nenabled = false\n')
@@ -72,15 +77,27 @@ def test_a_pcap_corrupt_from_some_packet_on_is_an_error(tmp_path):
 
 # -- 8. forged packets on the live sensor --------------------------------------------------------
 
+
 def _live_run(tmp_path, port: int, senders, **options) -> dict:
     """Run the live vlp16 sensor on ``port`` while ``senders`` (threads, started here) send."""
     for sender in senders:
         sender.start()
     try:
-        return run_pipeline({"sensor": {"name": "vlp16", "address": "127.0.0.1", "port": port,
-                                        "start_timeout": 30.0, "idle_timeout": 1.5, **options},
-                             "backend": {"name": "simple-icp"}, "rerun": {"enabled": False}},
-                            output_dir=tmp_path / f"run-{port}")
+        return run_pipeline(
+            {
+                "sensor": {
+                    "name": "vlp16",
+                    "address": "127.0.0.1",
+                    "port": port,
+                    "start_timeout": 30.0,
+                    "idle_timeout": 1.5,
+                    **options,
+                },
+                "backend": {"name": "simple-icp"},
+                "rerun": {"enabled": False},
+            },
+            output_dir=tmp_path / f"run-{port}",
+        )
     finally:
         for sender in senders:
             sender.join(timeout=60)
@@ -123,18 +140,22 @@ def test_forged_packets_are_rejected_counted_and_change_no_scan(tmp_path):
     other_room, malformed = _forgeries(real)
     # The reference: the same real packets, alone.
     port = free_udp_port()
-    clean = _live_run(tmp_path, port, [_sender(real, port, "127.0.0.1", threading.Barrier(1))],
-                      sensor_ip="127.0.0.1")
+    clean = _live_run(tmp_path, port, [_sender(real, port, "127.0.0.1", threading.Barrier(1))], sensor_ip="127.0.0.1")
     # Interleaved with the real ones: the other room from 127.0.0.2 (spread over the same second),
     # malformed copies of real packets from the sensor's own address.
     spread = real[0][0] + (real[-1][0] - real[0][0]) * np.linspace(0.05, 0.95, len(other_room))
     forged_other = [(float(t), payload) for t, (_, payload) in zip(spread, other_room)]
     port = free_udp_port()
     together = threading.Barrier(2)
-    attacked = _live_run(tmp_path, port,
-                         [_sender(sorted(real + malformed, key=lambda p: p[0]), port, "127.0.0.1", together),
-                          _sender(forged_other, port, "127.0.0.2", together)],
-                         sensor_ip="127.0.0.1")
+    attacked = _live_run(
+        tmp_path,
+        port,
+        [
+            _sender(sorted(real + malformed, key=lambda p: p[0]), port, "127.0.0.1", together),
+            _sender(forged_other, port, "127.0.0.2", together),
+        ],
+        sensor_ip="127.0.0.1",
+    )
     assert clean["frames"] >= 9 and attacked["frames"] == clean["frames"]
     assert attacked["points_in"] == clean["points_in"]
     warnings = [w["warning"] for w in attacked["warnings"]]

@@ -71,8 +71,10 @@ def test_one_labelling_pass_gives_each_set_its_own_labels(monkeypatch, max_cells
     if max_cells is not None:  # sets too large to stack: labelled one by one, the same labels
         monkeypatch.setattr(region_growing, "MAX_SLAB_CELLS", max_cells)
     rng = np.random.default_rng(11)
-    sets = [(rng.normal(size=(n, 3)).astype(np.float32) * scale, voxel)
-            for n, scale, voxel in [(300, 0.5, 0.06), (40, 2.0, 0.2), (1, 1.0, 0.06), (800, 0.3, 0.03)]]
+    sets = [
+        (rng.normal(size=(n, 3)).astype(np.float32) * scale, voxel)
+        for n, scale, voxel in [(300, 0.5, 0.06), (40, 2.0, 0.2), (1, 1.0, 0.06), (800, 0.3, 0.03)]
+    ]
     batched = batched_voxel_grid_clusters(sets, 4)
     for (points, voxel), labels in zip(sets, batched):
         alone = voxel_grid_clusters(points, voxel, 4)
@@ -80,4 +82,6 @@ def test_one_labelling_pass_gives_each_set_its_own_labels(monkeypatch, max_cells
     assert sum(int(labels.max(initial=-1)) + 1 for labels in batched) > 3  # several clusters, some noise
     grids = region_growing.batched_grid_components([(p, np.array([v, v, 2 * v])) for p, v in sets])
     for (points, voxel), labels in zip(sets, grids):
-        np.testing.assert_array_equal(labels, region_growing.grid_components(points, np.array([voxel, voxel, 2 * voxel])))
+        np.testing.assert_array_equal(
+            labels, region_growing.grid_components(points, np.array([voxel, voxel, 2 * voxel]))
+        )

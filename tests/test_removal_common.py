@@ -6,12 +6,18 @@ import dataclasses
 
 import numpy as np
 import pytest
+from removal_scenes import (
+    INTRINSICS,
+    SceneSpec,
+    make_frame,
+    registry_factory,
+    scores,
+    simulated_frames,
+    truth_detections,
+)
 
 from dynfilter.errors import ConfigError, InputError
 from dynfilter.types import Detection
-
-from removal_scenes import (INTRINSICS, SceneSpec, make_frame, registry_factory, scores, simulated_frames,
-                            truth_detections)
 
 STRATEGIES = ("frustum", "rgbd-cluster-nn")
 
@@ -126,7 +132,7 @@ def test_instance_mask_replaces_the_box(name, scene):
     x1, y1, x2, y2 = (int(v) for v in detection.box)
     # Only the left half of the person's mask: points projecting into the right half are not matched.
     half = np.zeros((INTRINSICS.height, INTRINSICS.width), dtype=bool)
-    half[y1:y2, x1:(x1 + x2) // 2] = True
+    half[y1:y2, x1 : (x1 + x2) // 2] = True
     masked = dataclasses.replace(detection, mask=half & (frame.cameras[0].gt_instance_ids == detection.instance_id))
     from dynfilter.projection import project_points
 
@@ -164,8 +170,12 @@ def test_four_cameras_remove_the_union_counting_shared_points_once(name):
     frames = simulated_frames("walkers", 0.0, 4, 6)
     for frame, detections in frames[-2:]:
         all_cameras = strategy(name, compensate_motion=False).remove(frame, detections).removed
-        per_camera = [strategy(name, compensate_motion=False).remove(
-            frame, [d for d in detections if d.camera == view.name]).removed for view in frame.cameras]
+        per_camera = [
+            strategy(name, compensate_motion=False)
+            .remove(frame, [d for d in detections if d.camera == view.name])
+            .removed
+            for view in frame.cameras
+        ]
         np.testing.assert_array_equal(all_cameras, np.unique(np.concatenate(per_camera)))
         assert len({d.camera for d in detections}) >= 2
 

@@ -6,12 +6,18 @@ import dataclasses
 
 import numpy as np
 import pytest
+from removal_scenes import (
+    SceneSpec,
+    in_view_scores,
+    make_frame,
+    registry_factory,
+    scores,
+    simulated_frames,
+    truth_detections,
+)
 
 from dynfilter.removal.depth_range import depth_groups, object_depth_group
 from dynfilter.removal.floor import local_floor_height
-
-from removal_scenes import (SceneSpec, in_view_scores, make_frame, registry_factory, scores, simulated_frames,
-                            truth_detections)
 
 
 def frustum(**options):
@@ -20,8 +26,9 @@ def frustum(**options):
 
 def without_depth(frames):
     """The same frames with the depth images taken away (a colour-only camera, as on KITTI/Argoverse)."""
-    return tuple((dataclasses.replace(f, cameras=[dataclasses.replace(v, depth=None) for v in f.cameras]), d)
-                 for f, d in frames)
+    return tuple(
+        (dataclasses.replace(f, cameras=[dataclasses.replace(v, depth=None) for v in f.cameras]), d) for f, d in frames
+    )
 
 
 @pytest.mark.parametrize("use_depth", [True, False])
@@ -74,8 +81,9 @@ def test_depth_groups_split_at_gaps_and_choose_the_nearest_dominant():
     chosen = object_depth_group(np.concatenate([person, wall, crumbs]), gap=0.3, min_fraction=0.2)
     assert 2.8 < chosen.median < 3.2
     # The size prior tells a thin person from the wall behind even when the wall has more samples.
-    thin = object_depth_group(np.concatenate([person[:40], wall]), gap=0.3, min_fraction=0.05,
-                              max_depth=4.0, expected_depth=3.2)
+    thin = object_depth_group(
+        np.concatenate([person[:40], wall]), gap=0.3, min_fraction=0.05, max_depth=4.0, expected_depth=3.2
+    )
     assert 2.8 < thin.median < 3.2
     # Beyond the farthest an object of the class can be with that box: background, not the object.
     assert object_depth_group(wall, gap=0.3, max_depth=4.0, expected_depth=3.2) is None

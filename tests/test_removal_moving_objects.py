@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_removal_tracking import removed_mask, simulated_steps
 
 from dynfilter.geometry import yaw_transform
 from dynfilter.removal.moving_objects import MOVING_OPTIONS, MovingObjectFilter, RangeImage
 from dynfilter.types import STATIC_ID, Frame, GroundTruth, RemovalResult
-
-from test_removal_tracking import removed_mask, simulated_steps
 
 #: Instances of the ``walkers`` preset: three standing, an overtaker (from behind, right),
 #: one meeting the robot (from ahead, left) and one following a few metres behind.
@@ -55,10 +54,20 @@ def test_options_are_the_constructor_keywords():
 
 
 def test_result_contract(steps, lidar_only):
-    keys = {"id", "class_name", "centroid", "extent", "velocity", "points", "age", "missed", "seeded_by_camera",
-            "free_fraction"}
+    keys = {
+        "id",
+        "class_name",
+        "centroid",
+        "extent",
+        "velocity",
+        "points",
+        "age",
+        "missed",
+        "seeded_by_camera",
+        "free_fraction",
+    }
     flagged = 0
-    for step, result in zip(steps, lidar_only):
+    for _step, result in zip(steps, lidar_only):
         assert result.removed.dtype == np.int64 and np.all(np.diff(result.removed) > 0)
         for cluster in result.extra["moving_clusters"]:
             flagged += 1
@@ -129,8 +138,9 @@ def test_a_box_moving_across_an_empty_room_is_removed_and_a_still_one_is_not():
     floor = np.column_stack([rng.uniform(-10, 10, 6000), rng.uniform(-10, 10, 6000), np.full(6000, -0.95)])
 
     def box(x, y, n=300):
-        return np.column_stack([x + rng.uniform(-0.2, 0.2, n), y + rng.uniform(-0.15, 0.15, n),
-                                rng.uniform(-0.9, 0.75, n)])
+        return np.column_stack(
+            [x + rng.uniform(-0.2, 0.2, n), y + rng.uniform(-0.15, 0.15, n), rng.uniform(-0.9, 0.75, n)]
+        )
 
     walker_removed = still_removed = 0
     for index in range(30):
@@ -138,8 +148,13 @@ def test_a_box_moving_across_an_empty_room_is_removed_and_a_still_one_is_not():
         still = box(3.0, -2.0)
         points = np.concatenate([floor, walker, still]).astype(np.float32)
         ids = np.concatenate([np.zeros(len(floor)), np.ones(len(walker)), np.full(len(still), 2)])
-        frame = Frame(index, 0.1 * index, points, odometry=yaw_transform(0.0, 0.0, 0.0),
-                      ground_truth=GroundTruth(point_instance_ids=ids.astype(np.int32)))
+        frame = Frame(
+            index,
+            0.1 * index,
+            points,
+            odometry=yaw_transform(0.0, 0.0, 0.0),
+            ground_truth=GroundTruth(point_instance_ids=ids.astype(np.int32)),
+        )
         result = moving.update(frame, RemovalResult.nothing())
         mask = removed_mask(result, len(points))
         if index >= 15:

@@ -7,11 +7,17 @@ import logging
 
 import numpy as np
 import pytest
+from removal_scenes import (
+    SceneSpec,
+    in_view_scores,
+    make_frame,
+    registry_factory,
+    scores,
+    simulated_frames,
+    truth_detections,
+)
 
 from dynfilter.removal.rgbd_cluster import match_clusters
-
-from removal_scenes import SceneSpec, in_view_scores, make_frame, registry_factory, scores, simulated_frames, \
-    truth_detections
 
 
 def rgbd(**options):
@@ -48,8 +54,13 @@ def test_reported_indices_follow_the_input_order_whatever_the_downsampling():
     frame = make_frame(SceneSpec(people=[(3.0, 0.0)]))
     detections = truth_detections(frame)
     order = np.random.default_rng(3).permutation(len(frame.points))
-    shuffled = dataclasses.replace(frame, points=frame.points[order], ground_truth=dataclasses.replace(
-        frame.ground_truth, point_instance_ids=frame.ground_truth.point_instance_ids[order]))
+    shuffled = dataclasses.replace(
+        frame,
+        points=frame.points[order],
+        ground_truth=dataclasses.replace(
+            frame.ground_truth, point_instance_ids=frame.ground_truth.point_instance_ids[order]
+        ),
+    )
     for voxel in (0.0, 0.1, 0.3):
         removed = rgbd(lidar_voxel_size=voxel).remove(frame, detections).removed
         removed_shuffled = rgbd(lidar_voxel_size=voxel).remove(shuffled, detections).removed

@@ -49,8 +49,9 @@ def simulated_steps(preset: str = "walkers", frames: int = 120, cameras: int = 1
     the camera stage (the tracker needs only the cameras' geometry). Shared with
     test_removal_moving_objects.
     """
-    sensor = make("sensor", "simulated-corridor", preset=preset, frames=frames, cameras=cameras,
-                  image_width=320, image_height=240)
+    sensor = make(
+        "sensor", "simulated-corridor", preset=preset, frames=frames, cameras=cameras, image_width=320, image_height=240
+    )
     detector = make("detector", "ground-truth")
     strategy = make("removal", "frustum")
     steps = []
@@ -58,8 +59,9 @@ def simulated_steps(preset: str = "walkers", frames: int = 120, cameras: int = 1
         detections = detector.detect(frame)
         camera = strategy.remove(frame, detections)
         in_view = in_view_mask(frame.points, frame.cameras)
-        frame.cameras = [replace(view, image=view.image[:1, :1], depth=None, gt_instance_ids=None)
-                         for view in frame.cameras]
+        frame.cameras = [
+            replace(view, image=view.image[:1, :1], depth=None, gt_instance_ids=None) for view in frame.cameras
+        ]
         steps.append(Step(frame, [replace(d, mask=None) for d in detections], camera, in_view))
     return tuple(steps)
 
@@ -131,8 +133,11 @@ def test_person_leaving_the_view_keeps_being_removed(steps, tracked):
     """The person the robot drives past stays removed beside and behind it while the track is held."""
     held_frames = out_frames = 0
     removed = total = camera_removed = 0
-    first_seen = min(step.frame.index for step in steps
-                     if step.in_view[step.frame.ground_truth.point_instance_ids == STANDING_NEAR].sum() >= 20)
+    first_seen = min(
+        step.frame.index
+        for step in steps
+        if step.in_view[step.frame.ground_truth.point_instance_ids == STANDING_NEAR].sum() >= 20
+    )
     for step, result in zip(steps, tracked):
         ids = step.frame.ground_truth.point_instance_ids
         mine = ids == STANDING_NEAR
@@ -175,14 +180,22 @@ def _without_instance(step: Step, instance: int) -> Step:
     keep = ids != instance
     new_index = np.cumsum(keep) - 1
     truth = replace(step.frame.ground_truth, point_instance_ids=ids[keep])
-    frame = replace(step.frame, points=step.frame.points[keep], ground_truth=truth,
-                    intensity=None if step.frame.intensity is None else step.frame.intensity[keep],
-                    ring=None if step.frame.ring is None else step.frame.ring[keep],
-                    point_times=None if step.frame.point_times is None else step.frame.point_times[keep])
+    frame = replace(
+        step.frame,
+        points=step.frame.points[keep],
+        ground_truth=truth,
+        intensity=None if step.frame.intensity is None else step.frame.intensity[keep],
+        ring=None if step.frame.ring is None else step.frame.ring[keep],
+        point_times=None if step.frame.point_times is None else step.frame.point_times[keep],
+    )
     camera_removed = step.camera.removed[keep[step.camera.removed]]
     per_detection = {k: new_index[v[keep[v]]] for k, v in step.camera.per_detection.items()}
-    return Step(frame, step.detections, RemovalResult(new_index[camera_removed].astype(np.int64), per_detection),
-                step.in_view[keep])
+    return Step(
+        frame,
+        step.detections,
+        RemovalResult(new_index[camera_removed].astype(np.int64), per_detection),
+        step.in_view[keep],
+    )
 
 
 def test_tracks_are_dropped_when_their_person_leaves_the_scan(steps):
@@ -229,7 +242,6 @@ def test_no_camera_removal_means_no_tracks():
     floor = np.column_stack([rng.uniform(-8, 8, 4000), rng.uniform(-8, 8, 4000), np.full(4000, -0.95)])
     points = np.concatenate([pillar, floor]).astype(np.float32)
     for index in range(5):
-        frame = Frame(index, 0.1 * index, points, odometry=yaw_transform(0.0, 0.0, 0.0),
-                      ground_truth=GroundTruth())
+        frame = Frame(index, 0.1 * index, points, odometry=yaw_transform(0.0, 0.0, 0.0), ground_truth=GroundTruth())
         result = tracker.update(frame, [], RemovalResult.nothing())
         assert len(result.removed) == 0 and result.extra["tracks"] == []

@@ -14,20 +14,31 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.blueprint as rrb
+from rrd_reading import chunks_of, read_chunks
+from viewer_helpers import free_port
 
+from dynfilter.config import RERUN_OPTIONS
 from dynfilter.outputs import METRICS_FILE, RECORDING_FILE
 from dynfilter.pipeline import run_pipeline
 from dynfilter.rerun_blueprint import debug_blueprint
 from dynfilter.rerun_logger import RerunLogger, encode_depth_png, voxel_thin
-from dynfilter.config import RERUN_OPTIONS
-from dynfilter.types import (CameraIntrinsics, CameraView, Detection, Frame, FrameResult, Rejection, RemovalResult,
-                             RunContext)
+from dynfilter.types import (
+    CameraIntrinsics,
+    CameraView,
+    Detection,
+    Frame,
+    FrameResult,
+    Rejection,
+    RemovalResult,
+    RunContext,
+)
 
-from rrd_reading import chunks_of, read_chunks
-from viewer_helpers import free_port
-
-WALKERS = {"sensor": {"name": "simulated-corridor", "preset": "walkers"}, "detector": {"name": "ground-truth"},
-           "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "simple-icp"}}  # rerun's defaults
+WALKERS = {
+    "sensor": {"name": "simulated-corridor", "preset": "walkers"},
+    "detector": {"name": "ground-truth"},
+    "removal": {"name": "rgbd-cluster-nn"},
+    "backend": {"name": "simple-icp"},
+}  # rerun's defaults
 SHORT, LONG = 6, 14
 
 
@@ -73,13 +84,16 @@ def test_recording_carries_the_blueprint(walkers_runs):
     assert any("VisibleTimeRanges:ranges" in c.columns and "/overrides/world/trajectory" in c.entity for c in chunks)
 
 
-@pytest.mark.parametrize("entity, column", [
-    ("/world", "ViewCoordinates:xyz"),
-    ("/world/lidar/front", "Transform3D:translation"),
-    ("/world/lidar/front/image", "Pinhole:image_from_camera"),
-    ("/world/lidar/front/depth", "Pinhole:image_from_camera"),
-    ("/world/ground_truth/static_map", "Points3D:positions"),
-])
+@pytest.mark.parametrize(
+    "entity, column",
+    [
+        ("/world", "ViewCoordinates:xyz"),
+        ("/world/lidar/front", "Transform3D:translation"),
+        ("/world/lidar/front/image", "Pinhole:image_from_camera"),
+        ("/world/lidar/front/depth", "Pinhole:image_from_camera"),
+        ("/world/ground_truth/static_map", "Points3D:positions"),
+    ],
+)
 def test_what_does_not_change_is_logged_once_as_static(walkers_runs, entity, column):
     chunks = chunks_of(read_chunks(walkers_runs[LONG] / RECORDING_FILE), entity, column)
     assert len(chunks) == 1 and chunks[0].rows == 1 and chunks[0].static, [(c.rows, c.static) for c in chunks]
@@ -87,11 +101,14 @@ def test_what_does_not_change_is_logged_once_as_static(walkers_runs, entity, col
 
 def test_per_frame_entities_are_on_the_timeline_once_per_frame(walkers_runs):
     chunks = read_chunks(walkers_runs[LONG] / RECORDING_FILE)
-    for entity, column in [("/world/lidar", "Transform3D:translation"), ("/world/lidar/scan/kept", "Points3D:positions"),
-                           ("/world/lidar/front/image", "EncodedImage:blob"),
-                           ("/world/lidar/front/depth", "EncodedDepthImage:blob"),
-                           ("/world/lidar/front/image/removed_points", "Points2D:positions"),
-                           ("/counts/removed_points", "Scalars:scalars")]:
+    for entity, column in [
+        ("/world/lidar", "Transform3D:translation"),
+        ("/world/lidar/scan/kept", "Points3D:positions"),
+        ("/world/lidar/front/image", "EncodedImage:blob"),
+        ("/world/lidar/front/depth", "EncodedDepthImage:blob"),
+        ("/world/lidar/front/image/removed_points", "Points2D:positions"),
+        ("/counts/removed_points", "Scalars:scalars"),
+    ]:
         found = chunks_of(chunks, entity, column)
         assert sum(c.rows for c in found) == LONG and not any(c.static for c in found), entity
     # the map every map_every (10) frames, and once more at the end
@@ -99,8 +116,9 @@ def test_per_frame_entities_are_on_the_timeline_once_per_frame(walkers_runs):
 
 
 def test_trajectory_is_one_segment_per_frame_never_the_whole_path(walkers_runs):
-    chunks = chunks_of(read_chunks(walkers_runs[LONG] / RECORDING_FILE, "-vvv"), "/world/trajectory",
-                       "LineStrips3D:strips")
+    chunks = chunks_of(
+        read_chunks(walkers_runs[LONG] / RECORDING_FILE, "-vvv"), "/world/trajectory", "LineStrips3D:strips"
+    )
     rows = [line for c in chunks for line in c.text.splitlines() if "│ row_" in line]
     assert len(rows) == LONG
     # each row's strip cell is [[[x, y, z], [x, y, z]]]: two vertices, however long the run
@@ -140,7 +158,10 @@ def test_rejected_detections_and_registration_diagnostics_are_logged_where_repor
     view = CameraView("front", np.zeros((48, 64, 3), np.uint8), intrinsics, T_camera_lidar, 0.0)
     points = np.array([[3.0, 0.0, 0.0], [3.0, 0.2, 0.1], [5.0, -4.0, 0.0]], np.float32)
     frame = Frame(0, 0.0, points, cameras=[view])
-    used, rejected = Detection("front", "person", 0.9, (10, 10, 40, 40)), Detection("front", "person", 0.3, (1, 1, 5, 5))
+    used, rejected = (
+        Detection("front", "person", 0.9, (10, 10, 40, 40)),
+        Detection("front", "person", 0.3, (1, 1, 5, 5)),
+    )
     removal = RemovalResult(np.array([0, 1]), rejected=[Rejection(1, rejected, "not person-shaped", 12)])
     result = FrameResult(frame, [used, rejected], removal, np.array([False, False, True]), np.eye(4), {"read": 1.0})
     result.registration = {"gate_fired": True, "fitness": 0.8}
@@ -161,24 +182,36 @@ def test_rejected_detections_and_registration_diagnostics_are_logged_where_repor
     assert chunks_of(chunks, "/world/gate", "Points3D:positions")
     assert any("/overrides/world/gate" in c.entity for c in chunks)
     # both removed points lie in front of the camera: projected into its image
-    projected = chunks_of(read_chunks(tmp_path / RECORDING_FILE, "-vvv"), "/world/lidar/front/image/removed_points",
-                          "Points2D:positions")
+    projected = chunks_of(
+        read_chunks(tmp_path / RECORDING_FILE, "-vvv"), "/world/lidar/front/image/removed_points", "Points2D:positions"
+    )
     assert projected and projected[0].text.count("], [") + 1 >= 2
 
 
 def _cli(*args, env_changes: dict, cwd: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env.update(env_changes)
-    return subprocess.run([sys.executable, "-m", "dynfilter.cli", *args], capture_output=True, text=True,
-                          env=env, cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600
+    )
 
 
 @pytest.mark.parametrize("display", [None, ":97"], ids=["no display", "display without a server"])
 def test_spawn_without_a_usable_viewer_warns_and_the_run_completes(tmp_path, display):
     out = tmp_path / "run"
-    completed = _cli("demo", "--max-frames", "3", "--output", str(out), "--spawn", "--no-progress",
-                     "--set", f"rerun.viewer_port={free_port()}",
-                     env_changes={} if display is None else {"DISPLAY": display}, cwd=tmp_path)
+    completed = _cli(
+        "demo",
+        "--max-frames",
+        "3",
+        "--output",
+        str(out),
+        "--spawn",
+        "--no-progress",
+        "--set",
+        f"rerun.viewer_port={free_port()}",
+        env_changes={} if display is None else {"DISPLAY": display},
+        cwd=tmp_path,
+    )
     assert completed.returncode == 0, completed.stderr
     assert "--spawn:" in completed.stderr, completed.stderr and "the run goes on" in completed.stderr
     assert (out / METRICS_FILE).is_file() and (out / RECORDING_FILE).is_file()

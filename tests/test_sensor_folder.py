@@ -47,7 +47,8 @@ def write_folder(root, frames: int = 4, suffix: str = ".pcd", images: bool = Tru
     values = {"name": "cam", "intrinsics": [40.0, 41.0, 19.5, 14.5], "T_camera_lidar": T.ravel().tolist()}
     if calibration == "toml":
         (root / "calibration.toml").write_text(
-            "[camera]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in values.items()) + "\n")
+            "[camera]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in values.items()) + "\n"
+        )
     elif calibration == "json":
         (root / "calibration.json").write_text(json.dumps({"camera": values}))
     (root / "times.txt").write_text("".join(f"{10 + 0.1 * k:.3f}\n" for k in range(frames)))
@@ -65,7 +66,12 @@ def test_folder_reads_clouds_images_and_calibration(tmp_path, suffix, calibratio
         assert frame.timestamp == pytest.approx(10 + 0.1 * k)
         view = frame.camera("cam")
         assert view.image[0, 0].tolist() == [10 * k, 0, 0]
-        assert (view.intrinsics.fx, view.intrinsics.fy, view.intrinsics.width, view.intrinsics.height) == (40, 41, 40, 30)
+        assert (view.intrinsics.fx, view.intrinsics.fy, view.intrinsics.width, view.intrinsics.height) == (
+            40,
+            41,
+            40,
+            30,
+        )
         assert np.allclose(view.T_camera_lidar, T)
         assert view.depth[3, 3] == pytest.approx((2000 + k) / 1000)
 
@@ -108,6 +114,6 @@ def test_bad_folders(tmp_path):
     with pytest.raises(InputError, match=r"3 images for 4 scans \(missing 000002\)"):
         make_sensor(path=root)
     root = write_folder(tmp_path / "c")
-    (root / "calibration.toml").write_text('[camera]\nintrinsics = [1, 2, 3, 4]\nT_camera_lidar = [1, 0, 0]\n')
+    (root / "calibration.toml").write_text("[camera]\nintrinsics = [1, 2, 3, 4]\nT_camera_lidar = [1, 0, 0]\n")
     with pytest.raises(InputError, match="T_camera_lidar must be 16 numbers"):
         make_sensor(path=root)

@@ -15,6 +15,7 @@ from dynfilter.plugins import load_registry
 from dynfilter.projection import project_points
 from dynfilter_sensors import kitti_formats
 
+
 @pytest.fixture(scope="module")
 def shared_data(shared_dir) -> Path:
     """The shared real datasets (the lead's ``shared_dir`` fixture: $DYNFILTER_SHARED or ../shared)."""
@@ -28,6 +29,7 @@ def make_sensor(**options):
 
 
 # -- real data -----------------------------------------------------------------------------------
+
 
 def test_argoverse_pedestrian_ground_truth_counts(shared_data):
     sensor = make_sensor(path=shared_data / "argoverse_kitti_peds")
@@ -90,7 +92,8 @@ def test_kitti_raw_layout(shared_data):
     # P2 has a translation column: t = K^-1 P2[:, 3], about 6 cm along rectified x.
     tz = 2.745884e-03
     assert sensor.calibrations[0].T_cam2_cam0[:3, 3] == pytest.approx(
-        [(44.85728 - 609.5593 * tz) / 721.5377, (0.2163791 - 172.854 * tz) / 721.5377, tz], abs=1e-12)
+        [(44.85728 - 609.5593 * tz) / 721.5377, (0.2163791 - 172.854 * tz) / 721.5377, tz], abs=1e-12
+    )
     frames = list(sensor.frames())
     assert [f.index for f in frames] == list(range(20))
     assert all(f.ground_truth is None for f in frames)
@@ -101,7 +104,9 @@ def test_kitti_raw_layout(shared_data):
 
 def test_open_path_recognises_kitti_folders(shared_data):
     provider = load_registry().get("sensor", "kitti").provider
-    assert provider.open_path(shared_data / "argoverse_kitti_peds") == {"path": str(shared_data / "argoverse_kitti_peds")}
+    assert provider.open_path(shared_data / "argoverse_kitti_peds") == {
+        "path": str(shared_data / "argoverse_kitti_peds")
+    }
     assert provider.open_path(shared_data / "kitti_raw_traffic") is not None
     assert provider.open_path(shared_data / "kitti_tracking_mini") is None
     assert provider.open_path(shared_data / "coco_person") is None
@@ -133,8 +138,15 @@ def _row(matrix) -> str:
     return " ".join(f"{v:.12e}" for v in np.asarray(matrix).ravel())
 
 
-def write_kitti_folder(root: Path, count: int = 4, *, style: str = "odometry", images: bool = True,
-                       depth: bool = False, labels: bool = False) -> list[np.ndarray]:
+def write_kitti_folder(
+    root: Path,
+    count: int = 4,
+    *,
+    style: str = "odometry",
+    images: bool = True,
+    depth: bool = False,
+    labels: bool = False,
+) -> list[np.ndarray]:
     """A small KITTI folder; returns the scans written."""
     rng = np.random.default_rng(3)
     (root / "velodyne").mkdir(parents=True)
@@ -159,7 +171,8 @@ def write_kitti_folder(root: Path, count: int = 4, *, style: str = "odometry", i
             (root / "label_2" / f"{index:06d}.txt").write_text(
                 f"pedestrian 0 0 0 300 200 340 300 1.8 0.6 0.6 {x} {y} {z} 0\n"
                 f"Car 0 0 0 0 0 50 50 1.5 1.6 4.0 {x} {y} {z + 5} 0\n"
-                f"Cyclist 0 0 0 0 200 0 300 1.7 0.6 1.8 {x + 3} {y} {z} 0\n")
+                f"Cyclist 0 0 0 0 200 0 300 1.7 0.6 1.8 {x + 3} {y} {z} 0\n"
+            )
     if style == "odometry":
         (root / "calib.txt").write_text("".join(f"P{i}: {_row(P2)}\n" for i in range(4)) + f"Tr: {_row(TR[:3])}\n")
     else:
@@ -196,8 +209,10 @@ def test_poses_odometry_times_and_depth(tmp_path):
 
 def test_synthetic_labels_points_in_box_and_detections(tmp_path):
     write_kitti_folder(tmp_path, 1, style="tracking", labels=True)
-    points = np.array([[10.0, 0.0, -0.5], [10.0, 0.2, 0.5], [10.0, 0.0, 1.5], [10.0, -3.5, -0.5],
-                       [10.0, 1.0, 0.0], [5.0, 0.0, 0.0]], dtype=np.float32)
+    points = np.array(
+        [[10.0, 0.0, -0.5], [10.0, 0.2, 0.5], [10.0, 0.0, 1.5], [10.0, -3.5, -0.5], [10.0, 1.0, 0.0], [5.0, 0.0, 0.0]],
+        dtype=np.float32,
+    )
     np.c_[points, np.zeros(len(points))].astype(np.float32).tofile(tmp_path / "velodyne" / "000000.bin")
     frame = next(iter(make_sensor(path=tmp_path).frames()))
     truth = frame.ground_truth
@@ -232,12 +247,18 @@ def test_single_truncated_scan_is_an_error(tmp_path):
         list(make_sensor(path=tmp_path).frames())
 
 
-@pytest.mark.parametrize("calib_text, message", [
-    ("P2: {p2}\nR0_rect: {r0}\n", "missing 'Tr_velo_to_cam'"),
-    ("P2: {p2}\nR0_rect: {r0}\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1\n", "'Tr_velo_to_cam' has 11 values, expected 12"),
-    ("P2: 1 2 3\nTr: {tr}\n", "'P2' has 3 values, expected 12"),
-    ("R0_rect: {r0}\nTr: {tr}\n", "missing 'P2'"),
-])
+@pytest.mark.parametrize(
+    "calib_text, message",
+    [
+        ("P2: {p2}\nR0_rect: {r0}\n", "missing 'Tr_velo_to_cam'"),
+        (
+            "P2: {p2}\nR0_rect: {r0}\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1\n",
+            "'Tr_velo_to_cam' has 11 values, expected 12",
+        ),
+        ("P2: 1 2 3\nTr: {tr}\n", "'P2' has 3 values, expected 12"),
+        ("R0_rect: {r0}\nTr: {tr}\n", "missing 'P2'"),
+    ],
+)
 def test_bad_calibration_is_a_clear_error(tmp_path, calib_text, message):
     write_kitti_folder(tmp_path, 2)
     (tmp_path / "calib.txt").write_text(calib_text.format(p2=_row(P2), r0=_row(np.eye(3)), tr=_row(TR[:3])))
@@ -264,8 +285,9 @@ def test_per_frame_calibration_folder_must_cover_every_scan(tmp_path):
     write_kitti_folder(tmp_path, 2)
     (tmp_path / "calib.txt").unlink()
     (tmp_path / "calib").mkdir()
-    (tmp_path / "calib" / "000000.txt").write_text(f"P2: {_row(P2)}\nR0_rect: {_row(np.eye(3))}\n"
-                                                   f"Tr_velo_to_cam: {_row(TR[:3])}\n")
+    (tmp_path / "calib" / "000000.txt").write_text(
+        f"P2: {_row(P2)}\nR0_rect: {_row(np.eye(3))}\nTr_velo_to_cam: {_row(TR[:3])}\n"
+    )
     with pytest.raises(InputError, match="no calibration for 1 scans.*000001.txt"):
         make_sensor(path=tmp_path)
 
@@ -278,12 +300,18 @@ def test_tracking_layout_keeps_track_ids(tmp_path):
         (tmp_path / target).mkdir(exist_ok=True)
         (sequence / part).rename(tmp_path / target / "0003")
     (tmp_path / "calib").mkdir()
-    (tmp_path / "calib" / "0003.txt").write_text(f"P2: {_row(P2)}\nR_rect {_row(np.eye(3))}\nTr_velo_cam {_row(TR[:3])}\n")
+    (tmp_path / "calib" / "0003.txt").write_text(
+        f"P2: {_row(P2)}\nR_rect {_row(np.eye(3))}\nTr_velo_cam {_row(TR[:3])}\n"
+    )
     x, y, z = transform_points(TR, np.array([[10.0, 0.0, -1.0]]))[0]
     (tmp_path / "label_02").mkdir()
-    (tmp_path / "label_02" / "0003.txt").write_text("".join(
-        f"{frame} 7 Pedestrian 0 0 0 300 200 340 300 1.8 0.6 0.6 {x} {y} {z} 0\n"
-        f"{frame} -1 DontCare -1 -1 -10 0 0 10 10 -1000 -1000 -1000 -10 -1 -1 -1\n" for frame in (0, 1)))
+    (tmp_path / "label_02" / "0003.txt").write_text(
+        "".join(
+            f"{frame} 7 Pedestrian 0 0 0 300 200 340 300 1.8 0.6 0.6 {x} {y} {z} 0\n"
+            f"{frame} -1 DontCare -1 -1 -10 0 0 10 10 -1000 -1000 -1000 -10 -1 -1 -1\n"
+            for frame in (0, 1)
+        )
+    )
     points = np.array([[10.0, 0.0, -0.5], [3.0, 3.0, 0.0]], dtype=np.float32)
     for k in range(2):
         np.c_[points, np.zeros(2)].astype(np.float32).tofile(tmp_path / "velodyne" / "0003" / f"{k:06d}.bin")
@@ -296,6 +324,7 @@ def test_tracking_layout_keeps_track_ids(tmp_path):
 
 
 # -- speed paths: all boxes at once, reading ahead ----------------------------------------------------
+
 
 def _box_by_box(points_rect, boxes, background=0):
     """The reference: one pass over the scan per box, first box wins."""
@@ -326,8 +355,14 @@ def test_all_boxes_at_once_on_rotated_overlapping_boxes():
     for k in range(1, 31):
         x, z = rng.uniform(-25, 25), rng.uniform(2, 55)
         h, w, l = rng.uniform(1.0, 3.0), rng.uniform(0.5, 3.0), rng.uniform(0.5, 9.0)
-        boxes.append((k, kitti_formats.ObjectLabel("Car", 0, 0, 0, (0, 0, 1, 1), (h, w, l), (x, 1.5, z),
-                                                   rng.uniform(-np.pi, np.pi))))
+        boxes.append(
+            (
+                k,
+                kitti_formats.ObjectLabel(
+                    "Car", 0, 0, 0, (0, 0, 1, 1), (h, w, l), (x, 1.5, z), rng.uniform(-np.pi, np.pi)
+                ),
+            )
+        )
     boxes.append((31, boxes[0][1]))  # the same box twice: the first keeps its points
     fast = kitti_formats.label_points_in_boxes(points, boxes, -1)
     assert np.array_equal(fast, _box_by_box(points, boxes, -1))

@@ -36,12 +36,19 @@ def scene(k: int):
 def recordings(tmp_path_factory):
     folder = tmp_path_factory.mktemp("realsense")
     depths, colors = zip(*(scene(k) for k in range(FRAMES)))
-    same = record_software_device(folder / "same.db3", list(depths), list(colors), depth_intrinsics=K,
-                                  color_intrinsics=K, depth_scale=DEPTH_SCALE)
+    same = record_software_device(
+        folder / "same.db3", list(depths), list(colors), depth_intrinsics=K, color_intrinsics=K, depth_scale=DEPTH_SCALE
+    )
     # Colour camera 5 cm to the right of the depth camera: alignment must shift the depth edge.
-    shifted = record_software_device(folder / "shifted.db3", list(depths), list(colors), depth_intrinsics=K,
-                                     color_intrinsics=K, depth_scale=DEPTH_SCALE,
-                                     T_color_depth=make_transform(translation=[-0.05, 0.0, 0.0]))
+    shifted = record_software_device(
+        folder / "shifted.db3",
+        list(depths),
+        list(colors),
+        depth_intrinsics=K,
+        color_intrinsics=K,
+        depth_scale=DEPTH_SCALE,
+        T_color_depth=make_transform(translation=[-0.05, 0.0, 0.0]),
+    )
     return {"same": same, "shifted": shifted, "colors": colors}
 
 
@@ -72,6 +79,7 @@ def test_depth_is_the_point_cloud_in_lidar_axes(recordings):
     assert points[near, 1].min() > 0  # the near half is on the image's left = the LiDAR's +y side
     view = frame.cameras[0]
     from dynfilter.projection import project_points
+
     projection = project_points(points, view.T_camera_lidar, view.intrinsics)
     assert projection.in_image.all()
     coarse = make_sensor(path=recordings["same"], point_stride=2)

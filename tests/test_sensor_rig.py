@@ -36,21 +36,36 @@ def run_folder(tmp_path_factory):
     vp.write_pcap(folder / "vlp16.pcap", packets)
     depths = [np.full((K.height, K.width), 8000 + 400 * k, np.uint16) for k in range(CAMERA_FRAMES)]
     colours = [np.full((K.height, K.width, 3), (30 * k, 60, 90), np.uint8) for k in range(CAMERA_FRAMES)]
-    record_software_device(folder / "l515.db3", depths, colours, depth_intrinsics=K, color_intrinsics=K,
-                           fps=10, start_ms=1000.0)
+    record_software_device(
+        folder / "l515.db3", depths, colours, depth_intrinsics=K, color_intrinsics=K, fps=10, start_ms=1000.0
+    )
     times = 0.9 + 0.02 * np.arange(40)
-    (folder / "odometry.txt").write_text("".join(
-        f"{t:.6f} " + " ".join(f"{v:.12f}" for v in pose_to_tum(base_pose(t))) + "\n" for t in times))
+    (folder / "odometry.txt").write_text(
+        "".join(f"{t:.6f} " + " ".join(f"{v:.12f}" for v in pose_to_tum(base_pose(t))) + "\n" for t in times)
+    )
     return folder
 
 
 def rig_config(folder: Path, **camera_extra) -> dict:
-    return {"sensor": {
-        "name": "rig", "base_dir": str(folder), "pair_tolerance": 0.02,
-        "lidar": {"name": "vlp16", "path": "vlp16.pcap"},
-        "cameras": [{"name": "l515", "path": "l515.db3", "camera_name": "front", "point_stride": 1,
-                     "camera_xyz_rpy": CAMERA_XYZ_RPY, **camera_extra}],
-        "odometry": {"path": "odometry.txt", "lidar_in_base_xyz_rpy": LIDAR_IN_BASE}}}
+    return {
+        "sensor": {
+            "name": "rig",
+            "base_dir": str(folder),
+            "pair_tolerance": 0.02,
+            "lidar": {"name": "vlp16", "path": "vlp16.pcap"},
+            "cameras": [
+                {
+                    "name": "l515",
+                    "path": "l515.db3",
+                    "camera_name": "front",
+                    "point_stride": 1,
+                    "camera_xyz_rpy": CAMERA_XYZ_RPY,
+                    **camera_extra,
+                }
+            ],
+            "odometry": {"path": "odometry.txt", "lidar_in_base_xyz_rpy": LIDAR_IN_BASE},
+        }
+    }
 
 
 def build(config: dict):

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from dynfilter.errors import InputError, UserError
@@ -33,8 +34,12 @@ def make_sensor(**options):
 def scan(k: int):
     rng = np.random.default_rng(k)
     points = rng.uniform(-10, 10, (300 + k, 3)).astype(np.float32)
-    return points, rng.uniform(0, 255, len(points)).astype(np.float32), \
-        rng.integers(0, 16, len(points)).astype(np.uint16), np.linspace(0, 0.1, len(points)).astype(np.float32)
+    return (
+        points,
+        rng.uniform(0, 255, len(points)).astype(np.float32),
+        rng.integers(0, 16, len(points)).astype(np.uint16),
+        np.linspace(0, 0.1, len(points)).astype(np.float32),
+    )
 
 
 def colour(k: int) -> np.ndarray:
@@ -54,8 +59,9 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
     typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     if kind == "ros1":
         if "tf2_msgs/msg/TFMessage" not in typestore.fielddefs:  # not in rosbags' noetic store
-            typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                                  "tf2_msgs/msg/TFMessage"))
+            typestore.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         writer = Writer1(path)
         serialize = typestore.serialize_ros1
     else:
@@ -64,25 +70,46 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
         serialize = typestore.serialize_cdr
     image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     with writer:
-        topics = {"/velodyne_points": "sensor_msgs/msg/PointCloud2", "/camera/color/image_raw": image_type,
-                  "/camera/aligned_depth_to_color/image_raw": image_type,
-                  "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo", "/odom": "nav_msgs/msg/Odometry",
-                  "/tf_static": "tf2_msgs/msg/TFMessage"}
-        connections = {topic: writer.add_connection(topic, kind_, typestore=typestore) for topic, kind_ in topics.items()}
+        topics = {
+            "/velodyne_points": "sensor_msgs/msg/PointCloud2",
+            "/camera/color/image_raw": image_type,
+            "/camera/aligned_depth_to_color/image_raw": image_type,
+            "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo",
+            "/odom": "nav_msgs/msg/Odometry",
+            "/tf_static": "tf2_msgs/msg/TFMessage",
+        }
+        connections = {
+            topic: writer.add_connection(topic, kind_, typestore=typestore) for topic, kind_ in topics.items()
+        }
         messages = []
         if tf:
-            messages.append((99.0, "/tf_static", rm.make_tf_message(typestore, 99.0, [
-                ("base_link", "velodyne", T_BASE_LIDAR),
-                ("velodyne", "camera_color_optical_frame", T_LIDAR_CAMERA)])))
+            messages.append(
+                (
+                    99.0,
+                    "/tf_static",
+                    rm.make_tf_message(
+                        typestore,
+                        99.0,
+                        [
+                            ("base_link", "velodyne", T_BASE_LIDAR),
+                            ("velodyne", "camera_color_optical_frame", T_LIDAR_CAMERA),
+                        ],
+                    ),
+                )
+            )
         for k in range(SCANS):
             t = 100.0 + 0.1 * k
             points, intensity, ring, times = scan(k)
-            messages.append((t, "/velodyne_points", rm.make_pointcloud2(typestore, t, "velodyne", points,
-                                                                        intensity, ring, times)))
+            messages.append(
+                (t, "/velodyne_points", rm.make_pointcloud2(typestore, t, "velodyne", points, intensity, ring, times))
+            )
             ti = t + image_offset
             bgr = cv2.cvtColor(colour(k), cv2.COLOR_RGB2BGR)
-            image = rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", bgr) if compressed \
+            image = (
+                rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", bgr)
+                if compressed
                 else rm.make_image(typestore, ti, "camera_color_optical_frame", bgr, "bgr8")
+            )
             messages.append((ti, "/camera/color/image_raw", image))
             if compressed:  # compressed_depth_image_transport: a 12-byte config header, then a PNG
                 depth = rm.make_compressed_image(typestore, ti, "camera_color_optical_frame", depth_mm(k))
@@ -91,8 +118,9 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
             else:
                 depth = rm.make_image(typestore, ti, "camera_color_optical_frame", depth_mm(k), "16UC1")
             messages.append((ti, "/camera/aligned_depth_to_color/image_raw", depth))
-            messages.append((ti, "/camera/color/camera_info",
-                             rm.make_camera_info(typestore, ti, "camera_color_optical_frame", K)))
+            messages.append(
+                (ti, "/camera/color/camera_info", rm.make_camera_info(typestore, ti, "camera_color_optical_frame", K))
+            )
         for j in range(len(ODOMETRY_TIMES)):
             t = ODOMETRY_TIMES[j]
             messages.append((t, "/odom", rm.make_odometry(typestore, t, "odom", "base_link", odometry_pose(t))))
@@ -101,9 +129,13 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
     return path
 
 
-TOPICS = dict(lidar_topic="/velodyne_points", image_topic="/camera/color/image_raw",
-              depth_topic="/camera/aligned_depth_to_color/image_raw",
-              camera_info_topic="/camera/color/camera_info", odometry_topic="/odom")
+TOPICS = dict(
+    lidar_topic="/velodyne_points",
+    image_topic="/camera/color/image_raw",
+    depth_topic="/camera/aligned_depth_to_color/image_raw",
+    camera_info_topic="/camera/color/camera_info",
+    odometry_topic="/odom",
+)
 
 
 @pytest.mark.parametrize("kind, name", [("ros1", "run.bag"), ("sqlite3", "run_db3"), ("mcap", "run_mcap")])
@@ -163,7 +195,9 @@ def test_images_out_of_tolerance_are_flagged(tmp_path):
     assert all(not f.cameras and any("no image" in w for w in f.warnings) for f in frames)
     # With a wider tolerance each scan gets its own image (80 ms later, the next scan's is 20 ms earlier).
     frames = list(make_sensor(path=bag, **TOPICS, pair_tolerance=0.09).frames())
-    assert [f.cameras[0].timestamp for f in frames[1:]] == pytest.approx([100.0 + 0.1 * k - 0.02 for k in range(1, SCANS)])
+    assert [f.cameras[0].timestamp for f in frames[1:]] == pytest.approx(
+        [100.0 + 0.1 * k - 0.02 for k in range(1, SCANS)]
+    )
 
 
 def test_missing_topic_lists_the_topics_the_bag_has(tmp_path):
@@ -219,25 +253,46 @@ def test_message_decoding_round_trips(store):
         return deserialize(serialize(message, message.__msgtype__), message.__msgtype__)
 
     rng = np.random.default_rng(1)
-    for array, encoding in [(rng.integers(0, 256, (5, 7, 3), dtype=np.uint8), "rgb8"),
-                            (rng.integers(0, 65535, (5, 7), dtype=np.uint16), "mono16"),
-                            (rng.uniform(0, 9, (5, 7)).astype(np.float32), "32FC1"),
-                            (rng.integers(0, 256, (5, 7, 4), dtype=np.uint8), "bgra8")]:
+    for array, encoding in [
+        (rng.integers(0, 256, (5, 7, 3), dtype=np.uint8), "rgb8"),
+        (rng.integers(0, 65535, (5, 7), dtype=np.uint16), "mono16"),
+        (rng.uniform(0, 9, (5, 7)).astype(np.float32), "32FC1"),
+        (rng.integers(0, 256, (5, 7, 4), dtype=np.uint8), "bgra8"),
+    ]:
         decoded, found = rm.image_array(round_trip(rm.make_image(typestore, 1.0, "cam", array, encoding)))
         assert found == encoding and decoded.dtype == array.dtype and np.array_equal(decoded, array)
     # An Ouster-style cloud: uint32 nanosecond offsets in "t", "reflectivity", NaN points dropped.
     PointField = typestore.types["sensor_msgs/msg/PointField"]
-    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "<f4"), ("t", "<u4"),
-                      ("reflectivity", "<u2"), ("ring", "<u1"), ("pad2", "u1")])
+    dtype = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("pad", "<f4"),
+            ("t", "<u4"),
+            ("reflectivity", "<u2"),
+            ("ring", "<u1"),
+            ("pad2", "u1"),
+        ]
+    )
     cloud = np.zeros(4, dtype=dtype)
     cloud["x"], cloud["y"], cloud["z"] = [1, 2, np.nan, 4], [0, 1, 0, 1], [0, 0, 0, 2]
     cloud["t"], cloud["reflectivity"], cloud["ring"] = [0, 1000, 2000, 50_000_000], [5, 6, 7, 8], [0, 1, 2, 3]
-    fields = [PointField(name=n, offset=dtype.fields[n][1], datatype=c, count=1)
-              for n, c in (("x", 7), ("y", 7), ("z", 7), ("t", 6), ("reflectivity", 4), ("ring", 2))]
+    fields = [
+        PointField(name=n, offset=dtype.fields[n][1], datatype=c, count=1)
+        for n, c in (("x", 7), ("y", 7), ("z", 7), ("t", 6), ("reflectivity", 4), ("ring", 2))
+    ]
     message = typestore.types["sensor_msgs/msg/PointCloud2"](
-        header=rm.make_header(typestore, 5.0, "os_lidar"), height=1, width=4, fields=fields, is_bigendian=False,
-        point_step=dtype.itemsize, row_step=4 * dtype.itemsize,
-        data=np.frombuffer(cloud.tobytes(), np.uint8), is_dense=False)
+        header=rm.make_header(typestore, 5.0, "os_lidar"),
+        height=1,
+        width=4,
+        fields=fields,
+        is_bigendian=False,
+        point_step=dtype.itemsize,
+        row_step=4 * dtype.itemsize,
+        data=np.frombuffer(cloud.tobytes(), np.uint8),
+        is_dense=False,
+    )
     arrays = rm.pointcloud2_arrays(round_trip(message))
     assert arrays["points"].tolist() == [[1, 0, 0], [2, 1, 0], [4, 1, 2]]
     assert arrays["point_times"].tolist() == pytest.approx([0.0, 1e-6, 0.05])

@@ -45,8 +45,9 @@ def write_sequence(root, frames: int = FRAMES):
         depth_lines.append(f"{t_depth:.6f} depth/{t_depth:.6f}.png")
     for j in range(frames * 4 + 4):  # 120 Hz mocap, starting before the first image
         offset = round(-0.01 + j / 120, 6)
-        truth_lines.append(f"{1305031102.0 + offset:.6f} "
-                           + " ".join(f"{v:.12f}" for v in pose_to_tum(camera_pose(offset))))
+        truth_lines.append(
+            f"{1305031102.0 + offset:.6f} " + " ".join(f"{v:.12f}" for v in pose_to_tum(camera_pose(offset)))
+        )
     (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (root / "groundtruth.txt").write_text("\n".join(truth_lines) + "\n")

@@ -50,7 +50,7 @@ def test_packets_have_the_documented_layout(simulated):
     _, packets, _ = simulated
     stamp, payload = packets[0]
     assert len(payload) == 1206
-    assert all(payload[100 * b:100 * b + 2] == b"\xff\xee" for b in range(12))
+    assert all(payload[100 * b : 100 * b + 2] == b"\xff\xee" for b in range(12))
     assert payload[-2:] == b"\x37\x22"
     assert struct.unpack("<I", payload[1200:1204])[0] == 5_000_000
     assert packets[1][0] - stamp == pytest.approx(1327.104e-6)
@@ -126,8 +126,7 @@ def test_pcap_without_vlp16_packets_is_a_clear_error(tmp_path):
     other = [(1.0 + i * 0.01, bytes(512)) for i in range(20)]  # e.g. position packets
     with pytest.raises(InputError, match="no VLP-16 data packets"):
         make_sensor(path=vp.write_pcap(tmp_path / "other.pcap", other))
-    hdl32 = [(stamp, payload[:-1] + b"\x21") for stamp, payload in
-             vp.encode_packets(vp.simulate_rotation(firings=48))]
+    hdl32 = [(stamp, payload[:-1] + b"\x21") for stamp, payload in vp.encode_packets(vp.simulate_rotation(firings=48))]
     with pytest.raises(InputError, match=r"HDL-32E \(0x21\)"):
         make_sensor(path=vp.write_pcap(tmp_path / "hdl32.pcap", hdl32))
     not_pcap = tmp_path / "scan.pcap"
@@ -168,8 +167,9 @@ def test_pcapng_and_linux_cooked_captures(tmp_path, simulated):
         writer = dpkt.pcap.Writer(handle, linktype=dpkt.pcap.DLT_LINUX_SLL)
         for stamp, payload in packets:
             ip_and_udp = vp.udp_frame(payload)[14:]
-            sll = dpkt.sll.SLL(type=0, hrd=1, hlen=6, hdr=b"\x60\x76\x20\x88\x1d\xc5\x00\x00", ethtype=0x0800,
-                               data=ip_and_udp)
+            sll = dpkt.sll.SLL(
+                type=0, hrd=1, hlen=6, hdr=b"\x60\x76\x20\x88\x1d\xc5\x00\x00", ethtype=0x0800, data=ip_and_udp
+            )
             writer.writepkt(bytes(sll), ts=stamp)
     frames = list(make_sensor(path=path).frames())
     assert sum(len(f.points) for f in frames) == len(source)

@@ -43,11 +43,27 @@ def actor_bounds(sensor, instance, time, margin):
 def test_options_are_declared_with_help():
     entry = load_registry().get("sensor", "simulated-corridor")
     names = {option.name for option in entry.provider.options}
-    assert {"preset", "frames", "cameras", "camera_time_offset_ms", "carts", "seed", "lidar_noise_m",
-            "depth_noise", "odometry_drift", "render_images"} <= names
+    assert {
+        "preset",
+        "frames",
+        "cameras",
+        "camera_time_offset_ms",
+        "carts",
+        "seed",
+        "lidar_noise_m",
+        "depth_noise",
+        "odometry_drift",
+        "render_images",
+    } <= names
     assert all(option.help for option in entry.provider.options)
     assert set(entry.provider.option("preset").choices) == {
-        "experiment-1", "experiment-2", "continuous", "walkers", "l-corridor", "long"}
+        "experiment-1",
+        "experiment-2",
+        "continuous",
+        "walkers",
+        "l-corridor",
+        "long",
+    }
 
 
 def test_lengths_of_presets():
@@ -302,6 +318,7 @@ def test_long_runs_far_beyond_its_schedule():
 
 def test_bad_options_are_user_errors():
     from dynfilter.errors import UserError
+
     with pytest.raises(UserError):
         make_sensor(preset="experiment-1", frames=8)
     with pytest.raises(UserError):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dynfilter_detectors.tiling import TileGrid, TiledBoxes, merge_tiled, parse_tiles, tile_rects
+from dynfilter_detectors.tiling import TiledBoxes, TileGrid, merge_tiled, parse_tiles, tile_rects
 
 WIDTH, HEIGHT = 1000, 400
 FULL = (0, 0, WIDTH, HEIGHT)
@@ -25,8 +25,7 @@ def test_parse_tiles_and_grid():
 def merged(rows, tiles):
     """rows: (box, score, rect) -> merged boxes, sorted by x1."""
     boxes = np.array([r[0] for r in rows], float)
-    tiled = TiledBoxes(boxes, np.array([r[1] for r in rows]), np.zeros(len(rows), int),
-                       np.array([r[2] for r in rows]))
+    tiled = TiledBoxes(boxes, np.array([r[1] for r in rows]), np.zeros(len(rows), int), np.array([r[2] for r in rows]))
     result = merge_tiled(tiled, WIDTH, HEIGHT, 0.45, tiles=np.array(tiles))
     return result.boxes[np.argsort(result.boxes[:, 0])]
 
@@ -34,8 +33,10 @@ def merged(rows, tiles):
 def test_two_fragments_across_a_tile_edge_become_one_box():
     left, right = (0, 0, 556, 400), (444, 0, 1000, 400)
     # A person from x 420 to 640: the left tile sees x 420-556, the right tile 444-640.
-    rows = [((420, 100, 556, 380), 0.7, left),    # cut by the left tile's right edge
-            ((444, 105, 640, 378), 0.6, right)]   # cut by the right tile's left edge
+    rows = [
+        ((420, 100, 556, 380), 0.7, left),  # cut by the left tile's right edge
+        ((444, 105, 640, 378), 0.6, right),
+    ]  # cut by the right tile's left edge
     boxes = merged(rows, [left, right])
     assert len(boxes) == 1
     np.testing.assert_allclose(boxes[0], (420, 100, 640, 380))
@@ -43,11 +44,13 @@ def test_two_fragments_across_a_tile_edge_become_one_box():
 
 def test_fragment_inside_a_whole_box_is_dropped_and_neighbours_stay_apart():
     left, right = (0, 0, 556, 400), (444, 0, 1000, 400)
-    rows = [((400, 90, 700, 390), 0.8, FULL),     # the whole person, seen in the full image
-            ((444, 95, 690, 385), 0.9, right),    # the right tile's fragment (cut at x 444)
-            ((560, 120, 600, 250), 0.5, right),   # a small person beside, inside the right tile
-            ((100, 100, 140, 200), 0.6, left),    # a small person far from any edge
-            ((520, 200, 556, 260), 0.4, left)]    # cut by the left tile's edge, wholly inside
+    rows = [
+        ((400, 90, 700, 390), 0.8, FULL),  # the whole person, seen in the full image
+        ((444, 95, 690, 385), 0.9, right),  # the right tile's fragment (cut at x 444)
+        ((560, 120, 600, 250), 0.5, right),  # a small person beside, inside the right tile
+        ((100, 100, 140, 200), 0.6, left),  # a small person far from any edge
+        ((520, 200, 556, 260), 0.4, left),
+    ]  # cut by the left tile's edge, wholly inside
     # the right tile, which saw that area whole and found nothing there: dropped.
     boxes = merged(rows, [left, right])
     assert len(boxes) == 3
@@ -58,9 +61,11 @@ def test_fragment_inside_a_whole_box_is_dropped_and_neighbours_stay_apart():
 
 def test_side_by_side_people_cut_by_an_edge_are_not_joined():
     left, right = (0, 0, 556, 400), (444, 0, 1000, 400)
-    rows = [((400, 100, 556, 300), 0.7, left),    # person A (x 400-600) cut at the left tile's edge
-            ((444, 102, 600, 300), 0.7, right),   # A again, cut by the right tile's edge
-            ((606, 100, 680, 300), 0.7, right)]   # person B right beside A, not cut
+    rows = [
+        ((400, 100, 556, 300), 0.7, left),  # person A (x 400-600) cut at the left tile's edge
+        ((444, 102, 600, 300), 0.7, right),  # A again, cut by the right tile's edge
+        ((606, 100, 680, 300), 0.7, right),
+    ]  # person B right beside A, not cut
     boxes = merged(rows, [left, right])
     assert len(boxes) == 2
     np.testing.assert_allclose(boxes[0], (400, 100, 600, 300))
@@ -69,8 +74,10 @@ def test_side_by_side_people_cut_by_an_edge_are_not_joined():
 
 def test_an_object_filling_the_overlap_stays_one_box():
     left, right = (0, 0, 556, 400), (444, 0, 1000, 400)
-    rows = [((446, 100, 556, 300), 0.7, left),    # touches the left tile's edge
-            ((444, 100, 554, 300), 0.6, right)]   # touches the right tile's edge
+    rows = [
+        ((446, 100, 556, 300), 0.7, left),  # touches the left tile's edge
+        ((444, 100, 554, 300), 0.6, right),
+    ]  # touches the right tile's edge
     boxes = merged(rows, [left, right])
     assert len(boxes) == 1
     np.testing.assert_allclose(boxes[0], (446, 100, 556, 300))

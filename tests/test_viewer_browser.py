@@ -18,20 +18,30 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from dynfilter.outputs import RECORDING_FILE
-from dynfilter.pipeline import run_pipeline
-
 from viewer_helpers import free_port, listening_addresses, wait_listening
 
+from dynfilter.pipeline import run_pipeline
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--disable-gpu-sandbox",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--use-gl=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--no-sandbox",
+    "--disable-gpu-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 WIDTH, HEIGHT = 1600, 900
 DOCS_SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "images" / "viewer.png"
 
-DEMO = {"sensor": {"name": "simulated-corridor", "preset": "experiment-2"}, "detector": {"name": "ground-truth"},
-        "removal": {"name": "rgbd-cluster-nn"}, "backend": {"name": "simple-icp"}}
+DEMO = {
+    "sensor": {"name": "simulated-corridor", "preset": "experiment-2"},
+    "detector": {"name": "ground-truth"},
+    "removal": {"name": "rgbd-cluster-nn"},
+    "backend": {"name": "simple-icp"},
+}
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +51,24 @@ def served_run(tmp_path_factory):
     run_pipeline(DEMO, output_dir=run, max_frames=5)
     web_port, grpc_port = free_port(), free_port()
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    viewer = subprocess.Popen([sys.executable, "-m", "dynfilter.cli", "view", str(run), "--port", str(web_port),
-                               "--grpc-port", str(grpc_port)], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, start_new_session=True)
+    viewer = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dynfilter.cli",
+            "view",
+            str(run),
+            "--port",
+            str(web_port),
+            "--grpc-port",
+            str(grpc_port),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         url_line = viewer.stdout.readline()
         wait_listening(web_port, viewer)
@@ -73,7 +98,7 @@ def test_view_without_display_prints_the_url_and_listens_on_localhost_only(serve
 
 def _region(image: np.ndarray, left: float, top: float, right: float, bottom: float) -> np.ndarray:
     height, width = image.shape[:2]
-    return image[int(top * height):int(bottom * height), int(left * width):int(right * width)]
+    return image[int(top * height) : int(bottom * height), int(left * width) : int(right * width)]
 
 
 def _near(region: np.ndarray, colour, tolerance: int = 40) -> float:
@@ -97,8 +122,14 @@ def _rendered(image: np.ndarray) -> dict:
 
 
 def _looks_rendered(found: dict) -> bool:
-    return (found["3d_std"] > 8 and found["3d_map_blue"] > 0.002 and found["camera_std"] > 15
-            and found["camera_red_boxes"] > 0.001 and found["camera_image"] > 0.1 and found["depth_std"] > 15)
+    return (
+        found["3d_std"] > 8
+        and found["3d_map_blue"] > 0.002
+        and found["camera_std"] > 15
+        and found["camera_red_boxes"] > 0.001
+        and found["camera_image"] > 0.1
+        and found["depth_std"] > 15
+    )
 
 
 @pytest.mark.slow

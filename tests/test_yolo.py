@@ -6,15 +6,14 @@ import warnings
 
 import numpy as np
 import pytest
+from test_yolo_decoding import make_constant_model, yolov5_output
 
+from dynfilter.config import build_provider
 from dynfilter.errors import InputError, UserError
 from dynfilter.image_detection import load_coco_boxes, load_image
 from dynfilter.plugins import load_registry
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 from dynfilter_detectors.yolo import YoloDetector
-from dynfilter.config import build_provider
-
-from test_yolo_decoding import make_constant_model, yolov5_output
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +39,10 @@ def iou(a, b):
 
 def frame_of(*images, names=None):
     names = names or [f"cam{i}" for i in range(len(images))]
-    views = [CameraView(name, image, CameraIntrinsics.from_fov(image.shape[1], image.shape[0], 60.0),
-                        np.eye(4), 0.0) for name, image in zip(names, images)]
+    views = [
+        CameraView(name, image, CameraIntrinsics.from_fov(image.shape[1], image.shape[0], 60.0), np.eye(4), 0.0)
+        for name, image in zip(names, images)
+    ]
     return Frame(index=0, timestamp=0.0, points=np.empty((0, 3), np.float32), cameras=views)
 
 
@@ -174,8 +175,7 @@ def test_yolox_nano_finds_the_simulated_corridor_people():
         truth = [d for d in truth_detector.detect(frame) if d.box[2] - d.box[0] >= 15]  # not edge slivers
         found_count += len(found)
         truth_count += len(truth)
-        hits += sum(max((iou(t.box, d.box) for d in found if d.camera == t.camera), default=0) >= 0.5
-                    for t in truth)
+        hits += sum(max((iou(t.box, d.box) for d in found if d.camera == t.camera), default=0) >= 0.5 for t in truth)
     # Measured: 6 of 8 people 15+ px wide found; 6 of the 7 detections match one.
     assert truth_count >= 6
     assert hits / truth_count >= 0.6

@@ -10,35 +10,45 @@ from onnx import TensorProto, helper, numpy_helper
 from dynfilter.errors import InputError
 from dynfilter_detectors.yolo import YoloDetector, letterbox
 from dynfilter_detectors.yolo_decoding import (
-    LayoutError, decode, decode_yolox_raw, nms, resolve_layout, yolox_grid_count)
+    LayoutError,
+    decode,
+    decode_yolox_raw,
+    nms,
+    resolve_layout,
+    yolox_grid_count,
+)
 
 SIZE = 320  # model input of the synthetic models
 GRID = yolox_grid_count(SIZE, SIZE)  # 2100
 PERSON, CAR = 0, 2
 
 
-def make_constant_model(path, output: np.ndarray, *, batch="N", size: int = SIZE,
-                        metadata: dict | None = None):
+def make_constant_model(path, output: np.ndarray, *, batch="N", size: int = SIZE, metadata: dict | None = None):
     """An ONNX model whose output is ``output`` (1 x ...) broadcast over the batch.
 
     The input is used through a cheap ReduceMean * 0 so the graph is a real one
     with a real input; the result does not depend on the image.
     """
     nodes = [
-        helper.make_node("Constant", [], ["constant"],
-                         value=numpy_helper.from_array(output.astype(np.float32), "value")),
+        helper.make_node(
+            "Constant", [], ["constant"], value=numpy_helper.from_array(output.astype(np.float32), "value")
+        ),
         helper.make_node("ReduceMean", ["images"], ["mean"], axes=[1, 2, 3], keepdims=0),
         helper.make_node("Reshape", ["mean", "shape"], ["mean3"]),
         helper.make_node("Mul", ["mean3", "zero"], ["nothing"]),
         helper.make_node("Add", ["constant", "nothing"], ["output"]),
     ]
-    initializers = [numpy_helper.from_array(np.zeros(1, np.float32), "zero"),
-                    numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "shape")]
+    initializers = [
+        numpy_helper.from_array(np.zeros(1, np.float32), "zero"),
+        numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "shape"),
+    ]
     graph = helper.make_graph(
-        nodes, "constant-yolo",
+        nodes,
+        "constant-yolo",
         [helper.make_tensor_value_info("images", TensorProto.FLOAT, [batch, 3, size, size])],
         [helper.make_tensor_value_info("output", TensorProto.FLOAT, [batch, *output.shape[1:]])],
-        initializer=initializers)
+        initializer=initializers,
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
     for key, value in (metadata or {}).items():
@@ -73,8 +83,9 @@ def to_image_box(cx, cy, w, h, image_w, image_h, *, centred: bool):
     scale = min(SIZE / image_w, SIZE / image_h)
     dx = (SIZE - round(image_w * scale)) // 2 if centred else 0
     dy = (SIZE - round(image_h * scale)) // 2 if centred else 0
-    return np.array([(cx - w / 2 - dx) / scale, (cy - h / 2 - dy) / scale,
-                     (cx + w / 2 - dx) / scale, (cy + h / 2 - dy) / scale])
+    return np.array(
+        [(cx - w / 2 - dx) / scale, (cy - h / 2 - dy) / scale, (cx + w / 2 - dx) / scale, (cy + h / 2 - dy) / scale]
+    )
 
 
 def run(detector, image_w=640, image_h=480):
@@ -83,10 +94,12 @@ def run(detector, image_w=640, image_h=480):
 
 
 def test_yolov5_layout_decodes_known_boxes(tmp_path):
-    rows = [(100, 150, 40, 80, 0.9, PERSON, 0.95),   # person, score 0.855
-            (102, 151, 40, 80, 0.9, PERSON, 0.80),   # its duplicate: NMS drops it
-            (250, 200, 60, 50, 0.9, CAR, 0.90),      # a car: not a kept class
-            (50, 60, 20, 30, 0.2, PERSON, 0.9)]      # score 0.18, below the threshold
+    rows = [
+        (100, 150, 40, 80, 0.9, PERSON, 0.95),  # person, score 0.855
+        (102, 151, 40, 80, 0.9, PERSON, 0.80),  # its duplicate: NMS drops it
+        (250, 200, 60, 50, 0.9, CAR, 0.90),  # a car: not a kept class
+        (50, 60, 20, 30, 0.2, PERSON, 0.9),
+    ]  # score 0.18, below the threshold
     path = make_constant_model(tmp_path / "v5.onnx", yolov5_output(rows))
     detector = YoloDetector(model=str(path), score_threshold=0.3)
     assert detector.layout.family == "yolov5" and not detector.layout.raw_grid
@@ -213,16 +226,24 @@ def test_letterbox_places_the_image_per_contract():
     assert box.scale_x == pytest.approx(416 / 200) and (box.dx, box.dy) == (0, 0)
     assert (top_left[:208] == 0).all() and (top_left[208:] == 114).all()
     centred, box = letterbox(image, 416, 416, centred=True)
-    assert box.dy == (416 - 208) // 2 and (centred[:box.dy] == 114).all()
+    assert box.dy == (416 - 208) // 2 and (centred[: box.dy] == 114).all()
 
 
 def test_dynamic_input_takes_the_metadata_size_and_class_names(tmp_path):
     """An Ultralytics-style export: dynamic H x W, ``imgsz`` and ``names`` in the metadata."""
     out = yolov8_output([(160, 120, 50, 100, 1, 0.7)], n=GRID)[:, :6]  # 2 classes: 4 + 2 rows
-    path = make_constant_model(tmp_path / "custom.onnx", out, size="S",
-                               metadata={"imgsz": "[320, 320]", "names": "{0: 'forklift', 1: 'worker'}"})
+    path = make_constant_model(
+        tmp_path / "custom.onnx",
+        out,
+        size="S",
+        metadata={"imgsz": "[320, 320]", "names": "{0: 'forklift', 1: 'worker'}"},
+    )
     detector = YoloDetector(model=str(path), classes=["worker"])
-    assert (detector.input_height, detector.layout.family, detector.class_names) == (320, "yolov8", ["forklift", "worker"])
+    assert (detector.input_height, detector.layout.family, detector.class_names) == (
+        320,
+        "yolov8",
+        ["forklift", "worker"],
+    )
     (found,) = run(detector)
     assert found.class_name == "worker"
     np.testing.assert_allclose(found.box, to_image_box(160, 120, 50, 100, 640, 480, centred=True), atol=0.5)

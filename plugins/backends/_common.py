@@ -17,26 +17,52 @@ from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_points, invert, rigid_transform, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-__all__ = ["MAP_OPTIONS", "DESKEW_OPTIONS", "HEIGHT_BAND_OPTION", "PLANAR_OPTION", "PLANAR_AUTO", "planar_enabled",
-           "AccumulatedMap", "TargetUpdateGate", "target_update_options", "check_scan", "check_prior",
-           "check_times", "native_pose", "native_times", "check_height_band", "in_height_band", "planar_pose", "deskew", "sweep_motion",
-           "deskewed_in_range"]
+__all__ = [
+    "MAP_OPTIONS",
+    "DESKEW_OPTIONS",
+    "HEIGHT_BAND_OPTION",
+    "PLANAR_OPTION",
+    "PLANAR_AUTO",
+    "planar_enabled",
+    "AccumulatedMap",
+    "TargetUpdateGate",
+    "target_update_options",
+    "check_scan",
+    "check_prior",
+    "check_times",
+    "native_pose",
+    "native_times",
+    "check_height_band",
+    "in_height_band",
+    "planar_pose",
+    "deskew",
+    "sweep_motion",
+    "deskewed_in_range",
+]
 
 #: Options of the accumulated map, shared by every backend.
 MAP_OPTIONS = (
-    Option("map_voxel_size", float, 0.05, "voxel size of the accumulated map (one point per voxel), m",
-           min=0.001),
-    Option("map_max_points", int, 0,
-           "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)",
-           min=0),
+    Option("map_voxel_size", float, 0.05, "voxel size of the accumulated map (one point per voxel), m", min=0.001),
+    Option(
+        "map_max_points",
+        int,
+        0,
+        "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)",
+        min=0,
+    ),
 )
 
 
 #: Options of the plausibility check of deskewing, shared by the backends that deskew.
 DESKEW_OPTIONS = (
-    Option("deskew_max_speed", float, 3.0,
-           "no deskewing when the motion since the previous scan, spread over one sweep, is faster "
-           "than this (m/s): the scans are then not consecutive sweeps (stop-and-go, skipped frames)", min=0.0),
+    Option(
+        "deskew_max_speed",
+        float,
+        3.0,
+        "no deskewing when the motion since the previous scan, spread over one sweep, is faster "
+        "than this (m/s): the scans are then not consecutive sweeps (stop-and-go, skipped frames)",
+        min=0.0,
+    ),
     Option("deskew_max_turn_rate_deg", float, 180.0, "... or turns faster than this (deg/s)", min=0.0),
 )
 
@@ -51,10 +77,14 @@ def height_band_problem(z_range) -> str | None:
 
 #: The height band of the points a point-to-point backend registers (the map still gets all).
 HEIGHT_BAND_OPTION = Option(
-    "registration_z_range", list[float], [],
+    "registration_z_range",
+    list[float],
+    [],
     "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
     "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
-    "zero motion along a corridor. [] = every point", check=height_band_problem)
+    "zero motion along a corridor. [] = every point",
+    check=height_band_problem,
+)
 
 
 def check_height_band(z_range, backend: str) -> tuple[float, float] | None:
@@ -80,12 +110,15 @@ PLANAR_AUTO = "auto"
 
 #: The ground-robot constraint, shared by every scan-matching backend.
 PLANAR_OPTION = Option(
-    "planar", bool, PLANAR_AUTO,
+    "planar",
+    bool,
+    PLANAR_AUTO,
     "ground robot on one floor, LiDAR mounted level: scan matching corrects only x, y and yaw of the "
     "prediction; z, roll and pitch stay the prediction's (wheel odometry measures none of them, and on "
-    "one floor they do not change). Unset: \"auto\", on when the sensor's platform is a ground robot "
+    'one floor they do not change). Unset: "auto", on when the sensor\'s platform is a ground robot '
     "(rig, l515, vlp16, the simulator, KITTI-style folders with odometry.txt), off otherwise; "
-    "summary.json records the value used")
+    "summary.json records the value used",
+)
 
 
 def planar_enabled(planar) -> bool:
@@ -116,11 +149,21 @@ def target_update_options(distance: float = 0.5, angle_deg: float = 10.0) -> tup
     """The options of :class:`TargetUpdateGate`, with a backend's defaults (0.5 m / 10 deg for the
     backends whose targets pile up points)."""
     return (
-        Option("target_update_distance", float, distance,
-               "the registration target (previous scan or local map) takes a scan only when it was taken at "
-               "least this far from the last scan it took, m (0: every scan)", min=0.0),
-        Option("target_update_angle_deg", float, angle_deg,
-               "... or turned at least this much since, deg (0: every scan)", min=0.0),
+        Option(
+            "target_update_distance",
+            float,
+            distance,
+            "the registration target (previous scan or local map) takes a scan only when it was taken at "
+            "least this far from the last scan it took, m (0: every scan)",
+            min=0.0,
+        ),
+        Option(
+            "target_update_angle_deg",
+            float,
+            angle_deg,
+            "... or turned at least this much since, deg (0: every scan)",
+            min=0.0,
+        ),
     )
 
 
@@ -161,8 +204,9 @@ class TargetUpdateGate:
         return self._last
 
 
-def sweep_motion(motion: np.ndarray | None, times: np.ndarray | None, max_speed: float,
-                 max_turn_rate_deg: float) -> np.ndarray | None:
+def sweep_motion(
+    motion: np.ndarray | None, times: np.ndarray | None, max_speed: float, max_turn_rate_deg: float
+) -> np.ndarray | None:
     """The motion to deskew a sweep with, or None when deskewing would do harm.
 
     Deskewing (KISS-ICP's model, used by every backend here) takes the motion since
@@ -229,8 +273,10 @@ def check_times(point_times, n_points: int, backend: str) -> np.ndarray | None:
         return None
     times = np.asarray(point_times, dtype=np.float64).ravel()
     if len(times) != n_points:
-        raise InputError(f"backend {backend!r}: register(point_times=...): {len(times)} times "
-                         f"for {n_points} points (expected one per point)")
+        raise InputError(
+            f"backend {backend!r}: register(point_times=...): {len(times)} times "
+            f"for {n_points} points (expected one per point)"
+        )
     return times
 
 
@@ -304,9 +350,16 @@ class AccumulatedMap:
         return self._map.points()
 
 
-def deskewed_in_range(points: np.ndarray, times: np.ndarray | None, motion: np.ndarray | None, *,
-                      max_speed: float, max_turn_rate_deg: float, min_range: float,
-                      max_range: float) -> np.ndarray:
+def deskewed_in_range(
+    points: np.ndarray,
+    times: np.ndarray | None,
+    motion: np.ndarray | None,
+    *,
+    max_speed: float,
+    max_turn_rate_deg: float,
+    min_range: float,
+    max_range: float,
+) -> np.ndarray:
     """The scan deskewed with ``motion`` where that is plausible (:func:`sweep_motion`; None:
     no deskewing), then cropped to ``min_range``..``max_range`` from the sensor."""
     sweep = sweep_motion(motion, times, max_speed, max_turn_rate_deg)

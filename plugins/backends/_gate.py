@@ -37,15 +37,29 @@ from dynfilter.types import RegistrationReport
 __all__ = ["GATE_OPTIONS", "ConsistencyGate", "predicted_report"]
 
 GATE_OPTIONS = (
-    Option("gate", bool, True,
-           "reject a registration whose motion disagrees with the odometry prior by more than the odometry's "
-           "plausible error over that step (bounds below): the frame keeps the prior's pose and the backend's "
-           "map takes the scan there; counted in summary.json (gate_rejections)"),
-    Option("gate_translation_m", float, 0.25,
-           "gate: plausible odometry translation error over one step: this (m) ...", min=0.0),
+    Option(
+        "gate",
+        bool,
+        True,
+        "reject a registration whose motion disagrees with the odometry prior by more than the odometry's "
+        "plausible error over that step (bounds below): the frame keeps the prior's pose and the backend's "
+        "map takes the scan there; counted in summary.json (gate_rejections)",
+    ),
+    Option(
+        "gate_translation_m",
+        float,
+        0.25,
+        "gate: plausible odometry translation error over one step: this (m) ...",
+        min=0.0,
+    ),
     Option("gate_translation_fraction", float, 0.25, "... plus this fraction of the step's distance", min=0.0),
-    Option("gate_rotation_deg", float, 2.5,
-           "gate: plausible odometry rotation error over one step: this (deg) ...", min=0.0),
+    Option(
+        "gate_rotation_deg",
+        float,
+        2.5,
+        "gate: plausible odometry rotation error over one step: this (deg) ...",
+        min=0.0,
+    ),
     Option("gate_rotation_fraction", float, 0.25, "... plus this fraction of the step's rotation ...", min=0.0),
     Option("gate_rotation_deg_per_m", float, 2.0, "... plus this many degrees per metre of the step", min=0.0),
 )
@@ -62,9 +76,15 @@ def predicted_report() -> RegistrationReport:
 class ConsistencyGate:
     """Accepts or rejects one registration against the odometry prior (see the module)."""
 
-    def __init__(self, gate: bool = True, gate_translation_m: float = 0.25,
-                 gate_translation_fraction: float = 0.25, gate_rotation_deg: float = 2.5,
-                 gate_rotation_fraction: float = 0.25, gate_rotation_deg_per_m: float = 2.0):
+    def __init__(
+        self,
+        gate: bool = True,
+        gate_translation_m: float = 0.25,
+        gate_translation_fraction: float = 0.25,
+        gate_rotation_deg: float = 2.5,
+        gate_rotation_fraction: float = 0.25,
+        gate_rotation_deg_per_m: float = 2.0,
+    ):
         self.enabled = bool(gate)
         self.translation_m, self.translation_fraction = float(gate_translation_m), float(gate_translation_fraction)
         self.rotation_deg, self.rotation_fraction = float(gate_rotation_deg), float(gate_rotation_fraction)
@@ -78,23 +98,28 @@ class ConsistencyGate:
         """The plausible odometry error over the step ``prior``: (translation m, rotation deg)."""
         distance = float(np.linalg.norm(prior[:3, 3]))
         turn = rotation_angle_deg(prior)
-        return (self.translation_m + self.translation_fraction * distance,
-                self.rotation_deg + self.rotation_fraction * turn + self.rotation_deg_per_m * distance)
+        return (
+            self.translation_m + self.translation_fraction * distance,
+            self.rotation_deg + self.rotation_fraction * turn + self.rotation_deg_per_m * distance,
+        )
 
-    def judge(self, predicted: np.ndarray, registered: np.ndarray, prior: np.ndarray | None,
-              degenerate_directions: int = 0) -> tuple[np.ndarray, RegistrationReport]:
+    def judge(
+        self, predicted: np.ndarray, registered: np.ndarray, prior: np.ndarray | None, degenerate_directions: int = 0
+    ) -> tuple[np.ndarray, RegistrationReport]:
         """The pose to keep for the frame and the report: ``registered``, or ``predicted`` when the
         gate rejects it. ``predicted`` is the previous pose times ``prior`` (when there is one)."""
         correction = invert(predicted) @ registered
         shift, turn = float(np.linalg.norm(correction[:3, 3])), rotation_angle_deg(correction)
         if prior is None:
-            return registered, RegistrationReport("registered", shift, turn,
-                                                  degenerate_directions=degenerate_directions)
+            return registered, RegistrationReport(
+                "registered", shift, turn, degenerate_directions=degenerate_directions
+            )
         step_m, step_deg = self.bounds(prior)
         bound_m, bound_deg = step_m + self._carried[0], step_deg + self._carried[1]
         rejected = self.enabled and (shift > bound_m or turn > bound_deg)
-        report = RegistrationReport("gate-rejected" if rejected else "registered", shift, turn, bound_m, bound_deg,
-                                    degenerate_directions)
+        report = RegistrationReport(
+            "gate-rejected" if rejected else "registered", shift, turn, bound_m, bound_deg, degenerate_directions
+        )
         if rejected:
             self.rejections += 1
             self._carried = (bound_m, bound_deg)

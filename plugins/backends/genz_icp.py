@@ -77,9 +77,22 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_prior, check_scan, check_times, native_pose, planar_enabled,
-                      planar_pose, sweep_motion, target_update_options)
+from ._common import (
+    DESKEW_OPTIONS,
+    MAP_OPTIONS,
+    PLANAR_AUTO,
+    PLANAR_OPTION,
+    AccumulatedMap,
+    TargetUpdateGate,
+    check_prior,
+    check_scan,
+    check_times,
+    native_pose,
+    planar_enabled,
+    planar_pose,
+    sweep_motion,
+    target_update_options,
+)
 from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["GenZICPBackend"]
@@ -104,15 +117,33 @@ def _quiet_stdout():
 class GenZICPBackend:
     """GenZ-ICP odometry with the wheel odometry as its prediction."""
 
-    def __init__(self, *, voxel_size: float = 0.3, desired_num_voxelized_points: int = 2000,
-                 planarity_threshold: float = 0.2, max_points_per_voxel: int = 1,
-                 map_cleanup_radius: float = 30.0, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
-                 initial_threshold: float = 2.0, min_motion_th: float = 0.1, fixed_threshold: float = 0.1,
-                 max_num_iterations: int = 30, convergence_criterion: float = 1e-4,
-                 num_threads: int = 1, use_prior: bool = True, planar: bool | str = PLANAR_AUTO,
-                 target_update_distance: float = 0.0, target_update_angle_deg: float = 0.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
+    def __init__(
+        self,
+        *,
+        voxel_size: float = 0.3,
+        desired_num_voxelized_points: int = 2000,
+        planarity_threshold: float = 0.2,
+        max_points_per_voxel: int = 1,
+        map_cleanup_radius: float = 30.0,
+        max_range: float = 30.0,
+        min_range: float = 0.3,
+        deskew: bool = True,
+        deskew_max_speed: float = 3.0,
+        deskew_max_turn_rate_deg: float = 180.0,
+        initial_threshold: float = 2.0,
+        min_motion_th: float = 0.1,
+        fixed_threshold: float = 0.1,
+        max_num_iterations: int = 30,
+        convergence_criterion: float = 1e-4,
+        num_threads: int = 1,
+        use_prior: bool = True,
+        planar: bool | str = PLANAR_AUTO,
+        target_update_distance: float = 0.0,
+        target_update_angle_deg: float = 0.0,
+        map_voxel_size: float = 0.05,
+        map_max_points: int = 0,
+        **gate,
+    ):
         try:
             from genz_icp.config import GenZConfig
             from genz_icp.mapping import get_voxel_hash_map
@@ -121,8 +152,10 @@ class GenZICPBackend:
             from genz_icp.threshold import get_threshold_estimator
             from genz_icp.voxelization import voxel_down_sample
         except ImportError as error:
-            raise UserError(f"backend {NAME!r} needs the genz-icp package: pip install genz-icp "
-                            f"(or dynfilter[extra-backends]) ({error})")
+            raise UserError(
+                f"backend {NAME!r} needs the genz-icp package: pip install genz-icp "
+                f"(or dynfilter[extra-backends]) ({error})"
+            ) from error
         config = GenZConfig()
         config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
         config.mapping.voxel_size = voxel_size
@@ -166,10 +199,12 @@ class GenZICPBackend:
         prior = check_prior(motion_prior, NAME) if self._use_prior else None
         delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
         # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
-        deskewed = (self.config.data.deskew and not self._first
-                    and sweep_motion(delta, times, *self._deskew_limits) is not None)
-        frame = self._preprocessor.preprocess(native_points(points),
-                                              self._genz_times(times if deskewed else None), delta)
+        deskewed = (
+            self.config.data.deskew and not self._first and sweep_motion(delta, times, *self._deskew_limits) is not None
+        )
+        frame = self._preprocessor.preprocess(
+            native_points(points), self._genz_times(times if deskewed else None), delta
+        )
         frame = native_points(frame)
         if len(frame) == 0:  # nothing left to register: keep the prediction
             new_pose = self._last_pose @ delta
@@ -188,9 +223,15 @@ class GenZICPBackend:
                 self.last_registration = predicted_report()
             else:
                 with _quiet_stdout():
-                    registered = native_pose(self._registration.align_points_to_map(
-                        points=source, voxel_map=self.local_map, initial_guess=initial_guess,
-                        max_correspondance_distance=3.0 * sigma, kernel=sigma / 3.0))
+                    registered = native_pose(
+                        self._registration.align_points_to_map(
+                            points=source,
+                            voxel_map=self.local_map,
+                            initial_guess=initial_guess,
+                            max_correspondance_distance=3.0 * sigma,
+                            kernel=sigma / 3.0,
+                        )
+                    )
                 if self._planar:
                     registered = planar_pose(initial_guess, registered)
                 new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
@@ -211,33 +252,76 @@ class GenZICPBackend:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, GenZICPBackend,
-        "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
-        "odometry as prediction",
-        (Option("voxel_size", float, 0.3, "initial voxel size (adapted to desired_num_voxelized_points), m",
-                min=0.02),
-         Option("desired_num_voxelized_points", int, 2000, "points per scan the adaptive voxel size aims at",
-                min=10),
-         Option("planarity_threshold", float, 0.2, "local-map planarity below which a match is point-to-plane",
-                min=0.0),
-         Option("max_points_per_voxel", int, 1, "points per voxel of GenZ's local map", min=1),
-         Option("map_cleanup_radius", float, 30.0, "GenZ's local map drops voxels farther than this, m", min=1.0),
-         Option("max_range", float, 30.0, "points farther away are dropped, m", min=0.1),
-         Option("min_range", float, 0.3, "points closer are dropped, m", min=0.0),
-         Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
-         Option("fixed_threshold", float, 0.1, "correspondence threshold sigma (matches up to 3 sigma), m; "
-                "0: GenZ's adaptive threshold (no odometry, fast vehicles)", min=0.0),
-         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m "
-                "(fixed_threshold = 0 only)", min=0.0),
-         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the adaptive threshold, m "
-                "(fixed_threshold = 0 only)", min=0.0),
-         Option("max_num_iterations", int, 30,
-                "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)", min=1),
-         Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
-         Option("num_threads", int, 1, "threads (0: automatic)", min=0),
-         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
-         PLANAR_OPTION)
-        # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
-        + target_update_options(distance=0.0, angle_deg=0.0) + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            GenZICPBackend,
+            "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
+            "odometry as prediction",
+            (
+                Option(
+                    "voxel_size",
+                    float,
+                    0.3,
+                    "initial voxel size (adapted to desired_num_voxelized_points), m",
+                    min=0.02,
+                ),
+                Option(
+                    "desired_num_voxelized_points", int, 2000, "points per scan the adaptive voxel size aims at", min=10
+                ),
+                Option(
+                    "planarity_threshold",
+                    float,
+                    0.2,
+                    "local-map planarity below which a match is point-to-plane",
+                    min=0.0,
+                ),
+                Option("max_points_per_voxel", int, 1, "points per voxel of GenZ's local map", min=1),
+                Option(
+                    "map_cleanup_radius", float, 30.0, "GenZ's local map drops voxels farther than this, m", min=1.0
+                ),
+                Option("max_range", float, 30.0, "points farther away are dropped, m", min=0.1),
+                Option("min_range", float, 0.3, "points closer are dropped, m", min=0.0),
+                Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
+                Option(
+                    "fixed_threshold",
+                    float,
+                    0.1,
+                    "correspondence threshold sigma (matches up to 3 sigma), m; "
+                    "0: GenZ's adaptive threshold (no odometry, fast vehicles)",
+                    min=0.0,
+                ),
+                Option(
+                    "initial_threshold",
+                    float,
+                    2.0,
+                    "adaptive threshold before any motion was seen, m (fixed_threshold = 0 only)",
+                    min=0.0,
+                ),
+                Option(
+                    "min_motion_th",
+                    float,
+                    0.1,
+                    "motions smaller than this do not update the adaptive threshold, m (fixed_threshold = 0 only)",
+                    min=0.0,
+                ),
+                Option(
+                    "max_num_iterations",
+                    int,
+                    30,
+                    "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)",
+                    min=1,
+                ),
+                Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
+                Option("num_threads", int, 1, "threads (0: automatic)", min=0),
+                Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
+                PLANAR_OPTION,
+            )
+            # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
+            + target_update_options(distance=0.0, angle_deg=0.0)
+            + DESKEW_OPTIONS
+            + GATE_OPTIONS
+            + MAP_OPTIONS,
+        )
+    ]

@@ -78,9 +78,26 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_height_band, check_prior, check_scan, check_times, in_height_band,
-                      native_pose, native_times, planar_enabled, planar_pose, sweep_motion, target_update_options)
+from ._common import (
+    DESKEW_OPTIONS,
+    HEIGHT_BAND_OPTION,
+    MAP_OPTIONS,
+    PLANAR_AUTO,
+    PLANAR_OPTION,
+    AccumulatedMap,
+    TargetUpdateGate,
+    check_height_band,
+    check_prior,
+    check_scan,
+    check_times,
+    in_height_band,
+    native_pose,
+    native_times,
+    planar_enabled,
+    planar_pose,
+    sweep_motion,
+    target_update_options,
+)
 from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["KissICPBackend", "interpolate_motion"]
@@ -108,15 +125,32 @@ def interpolate_motion(delta: np.ndarray, fraction: float) -> np.ndarray:
 class KissICPBackend:
     """KISS-ICP scan-to-local-map odometry, with the wheel odometry as its prediction."""
 
-    def __init__(self, *, voxel_size: float = 0.25, max_range: float = 30.0, min_range: float = 0.3,
-                 deskew: bool = True, deskew_max_speed: float = 3.0, deskew_max_turn_rate_deg: float = 180.0,
-                 initial_threshold: float = 2.0, min_motion_th: float = 0.1,
-                 fixed_threshold: float = 0.0, max_points_per_voxel: int = 20,
-                 max_num_iterations: int = 500, convergence_criterion: float = 1e-4,
-                 num_threads: int = 1, use_prior: bool = True, map_source: str = "accumulated",
-                 registration_z_range: list[float] = (-0.5, 1.3), planar: bool | str = PLANAR_AUTO,
-                 target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
+    def __init__(
+        self,
+        *,
+        voxel_size: float = 0.25,
+        max_range: float = 30.0,
+        min_range: float = 0.3,
+        deskew: bool = True,
+        deskew_max_speed: float = 3.0,
+        deskew_max_turn_rate_deg: float = 180.0,
+        initial_threshold: float = 2.0,
+        min_motion_th: float = 0.1,
+        fixed_threshold: float = 0.0,
+        max_points_per_voxel: int = 20,
+        max_num_iterations: int = 500,
+        convergence_criterion: float = 1e-4,
+        num_threads: int = 1,
+        use_prior: bool = True,
+        map_source: str = "accumulated",
+        registration_z_range: list[float] = (-0.5, 1.3),
+        planar: bool | str = PLANAR_AUTO,
+        target_update_distance: float = 0.5,
+        target_update_angle_deg: float = 10.0,
+        map_voxel_size: float = 0.05,
+        map_max_points: int = 0,
+        **gate,
+    ):
         try:
             from kiss_icp.config import KISSConfig
             from kiss_icp.mapping import get_voxel_hash_map
@@ -125,7 +159,7 @@ class KissICPBackend:
             from kiss_icp.threshold import get_threshold_estimator
             from kiss_icp.voxelization import voxel_down_sample
         except ImportError as error:  # pragma: no cover - kiss-icp is a dependency
-            raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})")
+            raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})") from error
         config = KISSConfig()
         config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
         config.mapping.voxel_size = voxel_size
@@ -163,14 +197,15 @@ class KissICPBackend:
         # The first scan defines the map frame: no motion since "before".
         delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
         # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
-        deskewed = (self.config.data.deskew and not self._first
-                    and sweep_motion(delta, times, *self._deskew_limits) is not None)
-        frame = self._preprocessor.preprocess(native_points(points),
-                                              native_times(times) if deskewed else np.empty(0), delta)
+        deskewed = (
+            self.config.data.deskew and not self._first and sweep_motion(delta, times, *self._deskew_limits) is not None
+        )
+        frame = self._preprocessor.preprocess(
+            native_points(points), native_times(times) if deskewed else np.empty(0), delta
+        )
         voxel_size = self.config.mapping.voxel_size
         # The band applies to what KISS-ICP registers and keeps as its local map, not to our map.
-        frame_downsample = self._voxel_down_sample(native_points(in_height_band(frame, self._band)),
-                                                   voxel_size * 0.5)
+        frame_downsample = self._voxel_down_sample(native_points(in_height_band(frame, self._band)), voxel_size * 0.5)
         source = self._voxel_down_sample(native_points(frame_downsample), voxel_size * 1.5)
         sigma = self._threshold.get_threshold()
         initial_guess = native_pose(self._last_pose @ delta)
@@ -178,9 +213,15 @@ class KissICPBackend:
             new_pose = initial_guess  # nothing to register (against) yet
             self.last_registration = predicted_report()
         else:
-            registered = native_pose(self._registration.align_points_to_map(
-                points=native_points(source), voxel_map=self.local_map, initial_guess=initial_guess,
-                max_correspondance_distance=3 * sigma, kernel=sigma))
+            registered = native_pose(
+                self._registration.align_points_to_map(
+                    points=native_points(source),
+                    voxel_map=self.local_map,
+                    initial_guess=initial_guess,
+                    max_correspondance_distance=3 * sigma,
+                    kernel=sigma,
+                )
+            )
             if self._planar:
                 registered = planar_pose(initial_guess, registered)
             new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
@@ -208,27 +249,52 @@ class KissICPBackend:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, KissICPBackend,
-        "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction",
-        (Option("voxel_size", float, 0.25, "KISS-ICP voxel size (local map and downsampling), m", min=0.01),
-         Option("max_range", float, 30.0, "points farther away are dropped; also the local map's radius, m",
-                min=0.1),
-         Option("min_range", float, 0.3, "points closer are dropped (the robot itself), m", min=0.0),
-         Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
-         Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
-         Option("min_motion_th", float, 0.1, "motions smaller than this do not update the adaptive threshold, m",
-                min=0.0),
-         Option("fixed_threshold", float, 0.0, "a fixed correspondence threshold instead of the adaptive one, m "
-                "(0: adaptive)", min=0.0),
-         Option("max_points_per_voxel", int, 20, "points per voxel of KISS-ICP's local map", min=1),
-         Option("max_num_iterations", int, 500, "ICP iteration limit", min=1),
-         Option("convergence_criterion", float, 1e-4, "ICP stops when an update is smaller than this", min=0.0),
-         Option("num_threads", int, 1, "threads for registration (0: automatic)", min=0),
-         Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
-         Option("map_source", str, "accumulated",
-                "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
-                choices=("accumulated", "local")),
-         KISS_HEIGHT_BAND_OPTION, PLANAR_OPTION)
-        + target_update_options() + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            KissICPBackend,
+            "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction",
+            (
+                Option("voxel_size", float, 0.25, "KISS-ICP voxel size (local map and downsampling), m", min=0.01),
+                Option(
+                    "max_range", float, 30.0, "points farther away are dropped; also the local map's radius, m", min=0.1
+                ),
+                Option("min_range", float, 0.3, "points closer are dropped (the robot itself), m", min=0.0),
+                Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
+                Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
+                Option(
+                    "min_motion_th",
+                    float,
+                    0.1,
+                    "motions smaller than this do not update the adaptive threshold, m",
+                    min=0.0,
+                ),
+                Option(
+                    "fixed_threshold",
+                    float,
+                    0.0,
+                    "a fixed correspondence threshold instead of the adaptive one, m (0: adaptive)",
+                    min=0.0,
+                ),
+                Option("max_points_per_voxel", int, 20, "points per voxel of KISS-ICP's local map", min=1),
+                Option("max_num_iterations", int, 500, "ICP iteration limit", min=1),
+                Option("convergence_criterion", float, 1e-4, "ICP stops when an update is smaller than this", min=0.0),
+                Option("num_threads", int, 1, "threads for registration (0: automatic)", min=0),
+                Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
+                Option(
+                    "map_source",
+                    str,
+                    "accumulated",
+                    "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
+                    choices=("accumulated", "local"),
+                ),
+                KISS_HEIGHT_BAND_OPTION,
+                PLANAR_OPTION,
+            )
+            + target_update_options()
+            + DESKEW_OPTIONS
+            + GATE_OPTIONS
+            + MAP_OPTIONS,
+        )
+    ]

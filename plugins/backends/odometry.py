@@ -45,8 +45,12 @@ class OdometryBackend:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, OdometryBackend,
-        "wheel odometry only: chains the motion priors, no registration (the paper's baseline)",
-        MAP_OPTIONS + (Option("build_map", bool, True, "accumulate the map (off: poses only)"),),
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            OdometryBackend,
+            "wheel odometry only: chains the motion priors, no registration (the paper's baseline)",
+            MAP_OPTIONS + (Option("build_map", bool, True, "accumulate the map (off: poses only)"),),
+        )
+    ]

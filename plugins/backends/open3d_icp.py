@@ -46,15 +46,27 @@ Without loop closure the map is every scan at its front-end pose
 from __future__ import annotations
 
 import numpy as np
-from dynfilter.open3d_loader import o3d
 
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points, rotation_angle_deg, transform_points
+from dynfilter.open3d_loader import o3d
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap, check_prior,
-                      check_scan, check_times, deskewed_in_range, native_pose, planar_enabled, planar_pose)
+from ._common import (
+    DESKEW_OPTIONS,
+    MAP_OPTIONS,
+    PLANAR_AUTO,
+    PLANAR_OPTION,
+    AccumulatedMap,
+    check_prior,
+    check_scan,
+    check_times,
+    deskewed_in_range,
+    native_pose,
+    planar_enabled,
+    planar_pose,
+)
 from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["Open3DBackend"]
@@ -90,16 +102,34 @@ class _Keyframe:
 class Open3DBackend:
     """Scan-to-local-map ICP/GICP (multi-scale) with an optional pose graph."""
 
-    def __init__(self, *, method: str = "point-to-plane", voxel_sizes: list[float] | None = None,
-                 correspondence_factor: float = 3.0, max_iterations: int = 20,
-                 local_map_voxel_size: float = 0.1, local_map_radius: float = 25.0,
-                 target_refresh_distance: float = 0.3, covariance_radius: float = 1.0,
-                 max_range: float = 30.0, min_range: float = 0.3,
-                 loop_closure: bool = False, keyframe_distance: float = 1.0, keyframe_angle_deg: float = 15.0,
-                 loop_search_radius: float = 3.0, loop_min_gap: int = 10, loop_min_fitness: float = 0.6,
-                 loop_voxel_size: float = 0.1, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0, planar: bool | str = PLANAR_AUTO,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
+    def __init__(
+        self,
+        *,
+        method: str = "point-to-plane",
+        voxel_sizes: list[float] | None = None,
+        correspondence_factor: float = 3.0,
+        max_iterations: int = 20,
+        local_map_voxel_size: float = 0.1,
+        local_map_radius: float = 25.0,
+        target_refresh_distance: float = 0.3,
+        covariance_radius: float = 1.0,
+        max_range: float = 30.0,
+        min_range: float = 0.3,
+        loop_closure: bool = False,
+        keyframe_distance: float = 1.0,
+        keyframe_angle_deg: float = 15.0,
+        loop_search_radius: float = 3.0,
+        loop_min_gap: int = 10,
+        loop_min_fitness: float = 0.6,
+        loop_voxel_size: float = 0.1,
+        deskew: bool = True,
+        deskew_max_speed: float = 3.0,
+        deskew_max_turn_rate_deg: float = 180.0,
+        planar: bool | str = PLANAR_AUTO,
+        map_voxel_size: float = 0.05,
+        map_max_points: int = 0,
+        **gate,
+    ):
         self.method = method
         self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
         if any(v <= 0 for v in self.voxel_sizes):
@@ -151,8 +181,9 @@ class Open3DBackend:
         if self.method == "gicp":
             # A single scan's neighbourhoods are LiDAR rings (lines); GICP needs them
             # wide enough to span several rings or its plane model slides along them.
-            cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(
-                radius=max(voxel * 2.5, self.covariance_radius), max_nn=40))
+            cloud.estimate_covariances(
+                o3d.geometry.KDTreeSearchParamHybrid(radius=max(voxel * 2.5, self.covariance_radius), max_nn=40)
+            )
         else:
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=20))
         return cloud
@@ -166,27 +197,29 @@ class Open3DBackend:
         ``method = "gicp"`` the target is prepared afresh for every scan.
         """
         self._frames_since_target += 1
-        moved = (np.inf if self._target_origin is None
-                 else np.linalg.norm(pose[:3, 3] - self._target_origin))
+        moved = np.inf if self._target_origin is None else np.linalg.norm(pose[:3, 3] - self._target_origin)
         refresh = 0.0 if self.method == "gicp" else self.target_refresh_distance
         if moved >= refresh or self._frames_since_target >= 10 or not self._target_cache:
-            self._target_cache = [self._prepare(self._local, max(v, self.local_map_voxel_size))
-                                  for v in self.voxel_sizes]
+            self._target_cache = [
+                self._prepare(self._local, max(v, self.local_map_voxel_size)) for v in self.voxel_sizes
+            ]
             self._target_origin, self._frames_since_target = pose[:3, 3].copy(), 0
         return self._target_cache
 
     def _register_to_local_map(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray:
         transform = native_pose(guess)
-        criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                              max_iteration=self.max_iterations)
+        criteria = reg.ICPConvergenceCriteria(
+            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.max_iterations
+        )
         for voxel, target in zip(self.voxel_sizes, self._targets(guess)):
             source = self._prepare(points, voxel, target=False)
             if len(source.points) < 10 or len(target.points) < 10:
                 continue
             distance = self.correspondence_factor * voxel
             if self.method == "gicp":
-                result = reg.registration_generalized_icp(source, target, distance, transform,
-                                                          self._estimation(), criteria)
+                result = reg.registration_generalized_icp(
+                    source, target, distance, transform, self._estimation(), criteria
+                )
             else:
                 result = reg.registration_icp(source, target, distance, transform, self._estimation(), criteria)
             if result.fitness > 0:
@@ -206,8 +239,10 @@ class Open3DBackend:
         if not self._keyframes:
             return True
         relative = invert(self._keyframes[-1].pose) @ pose
-        return (np.linalg.norm(relative[:3, 3]) >= self.keyframe_distance
-                or rotation_angle_deg(relative) >= self.keyframe_angle_deg)
+        return (
+            np.linalg.norm(relative[:3, 3]) >= self.keyframe_distance
+            or rotation_angle_deg(relative) >= self.keyframe_angle_deg
+        )
 
     def _add_keyframe(self, pose: np.ndarray) -> None:
         for old in self._keyframes:
@@ -219,8 +254,9 @@ class Open3DBackend:
             previous = self._keyframes[-1]
             index = len(self._keyframes)
             edge = invert(pose) @ previous.pose  # T_new_previous: previous node -> new node
-            self._graph.edges.append(reg.PoseGraphEdge(index - 1, index, edge, self._odometry_information(previous),
-                                                       uncertain=False))
+            self._graph.edges.append(
+                reg.PoseGraphEdge(index - 1, index, edge, self._odometry_information(previous), uncertain=False)
+            )
         self._keyframes.append(keyframe)
 
     def _odometry_information(self, keyframe: _Keyframe) -> np.ndarray:
@@ -237,8 +273,12 @@ class Open3DBackend:
         new = self._keyframes[new_index]
         # Only keyframes the local map has lost: while their points are in it, the front
         # end registers against them already, and a loop edge adds only its own error.
-        positions = np.array([k.pose[:3, 3] if k.left_local_map else np.full(3, np.inf)
-                              for k in self._keyframes[: new_index - self.loop_min_gap + 1]])
+        positions = np.array(
+            [
+                k.pose[:3, 3] if k.left_local_map else np.full(3, np.inf)
+                for k in self._keyframes[: new_index - self.loop_min_gap + 1]
+            ]
+        )
         if len(positions) == 0:
             return False
         distance = np.linalg.norm(positions - new.pose[:3, 3], axis=1)
@@ -250,21 +290,31 @@ class Open3DBackend:
             old = self._keyframes[old_index]
             target = old.check_cloud(self.loop_voxel_size)
             guess = invert(old.pose) @ new.pose  # T_old_new
-            result = reg.registration_icp(source, target, self.loop_voxel_size * 3, guess,
-                                          reg.TransformationEstimationPointToPlane(),
-                                          reg.ICPConvergenceCriteria(max_iteration=50))
-            result = reg.registration_icp(source, target, self.loop_voxel_size * 1.5, result.transformation,
-                                          reg.TransformationEstimationPointToPlane(),
-                                          reg.ICPConvergenceCriteria(max_iteration=30))
+            result = reg.registration_icp(
+                source,
+                target,
+                self.loop_voxel_size * 3,
+                guess,
+                reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=50),
+            )
+            result = reg.registration_icp(
+                source,
+                target,
+                self.loop_voxel_size * 1.5,
+                result.transformation,
+                reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            )
             if result.fitness < self.loop_min_fitness:
                 continue
             # A planar front end keeps its nodes level; a loop edge that tilted them would
             # hand the tilt back to the front end, which then holds it (planar_pose).
             loop = planar_pose(guess, result.transformation) if self.planar else result.transformation
-            information = reg.get_information_matrix_from_point_clouds(
-                source, target, self.loop_voxel_size * 1.5, loop)
-            self._graph.edges.append(reg.PoseGraphEdge(int(new_index), int(old_index), loop,
-                                                       information, uncertain=True))
+            information = reg.get_information_matrix_from_point_clouds(source, target, self.loop_voxel_size * 1.5, loop)
+            self._graph.edges.append(
+                reg.PoseGraphEdge(int(new_index), int(old_index), loop, information, uncertain=True)
+            )
             self.loops.append((int(old_index), int(new_index)))
             found = True
         if found:
@@ -272,12 +322,19 @@ class Open3DBackend:
         return found
 
     def _optimise(self) -> None:
-        option = reg.GlobalOptimizationOption(max_correspondence_distance=self.loop_voxel_size * 1.5,
-                                              edge_prune_threshold=0.25, preference_loop_closure=1.0,
-                                              reference_node=0)
+        option = reg.GlobalOptimizationOption(
+            max_correspondence_distance=self.loop_voxel_size * 1.5,
+            edge_prune_threshold=0.25,
+            preference_loop_closure=1.0,
+            reference_node=0,
+        )
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            reg.global_optimization(self._graph, reg.GlobalOptimizationLevenbergMarquardt(),
-                                    reg.GlobalOptimizationConvergenceCriteria(), option)
+            reg.global_optimization(
+                self._graph,
+                reg.GlobalOptimizationLevenbergMarquardt(),
+                reg.GlobalOptimizationConvergenceCriteria(),
+                option,
+            )
         latest = self._keyframes[-1]
         optimised_latest = np.asarray(self._graph.nodes[-1].pose)
         correction = optimised_latest @ invert(latest.pose)  # moves the front end onto the graph
@@ -296,8 +353,11 @@ class Open3DBackend:
         """
         centre = self._pose[:3, 3]
         reach = self.local_map_radius + self.max_range  # a submap holds points up to max_range from its keyframe
-        parts = [transform_points(k.pose, k.submap.points()) for k in self._keyframes
-                 if np.linalg.norm(k.pose[:3, 3] - centre) <= reach]
+        parts = [
+            transform_points(k.pose, k.submap.points())
+            for k in self._keyframes
+            if np.linalg.norm(k.pose[:3, 3] - centre) <= reach
+        ]
         merged = np.concatenate(parts).astype(np.float32) if parts else np.empty((0, 3), np.float32)
         merged = merged[voxel_downsample_indices(merged, self.local_map_voxel_size)]
         return merged[np.linalg.norm(merged - centre.astype(np.float32), axis=1) <= self.local_map_radius]
@@ -309,11 +369,16 @@ class Open3DBackend:
         prior = check_prior(motion_prior, NAME)
         times = check_times(point_times, len(points), NAME)
         # Deskew with the motion since the previous scan (none yet for the first one).
-        motion = None if not self.deskew or self._pose is None else (
-            prior if prior is not None else self._last_motion)
-        points = deskewed_in_range(points, times, motion, max_speed=self.deskew_max_speed,
-                                  max_turn_rate_deg=self.deskew_max_turn_rate_deg,
-                                  min_range=self.min_range, max_range=self.max_range)
+        motion = None if not self.deskew or self._pose is None else (prior if prior is not None else self._last_motion)
+        points = deskewed_in_range(
+            points,
+            times,
+            motion,
+            max_speed=self.deskew_max_speed,
+            max_turn_rate_deg=self.deskew_max_turn_rate_deg,
+            min_range=self.min_range,
+            max_range=self.max_range,
+        )
         if self._pose is None:
             pose = np.eye(4)
         else:
@@ -345,42 +410,74 @@ class Open3DBackend:
         if self._map_stale:  # loops moved the keyframes: rebuild from the submaps
             self._map.clear()
             for keyframe in self._keyframes:
-                self._map.add_map_points(transform_points(keyframe.pose, keyframe.submap.points()),
-                                         keyframe.pose[:3, 3])
+                self._map.add_map_points(
+                    transform_points(keyframe.pose, keyframe.submap.points()), keyframe.pose[:3, 3]
+                )
             self._map_stale = False
         return self._map.points()
 
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, Open3DBackend,
-        "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
-        (Option("method", str, "point-to-plane", "registration error", choices=("point-to-plane", "gicp")),
-         Option("voxel_sizes", list[float], [0.3, 0.1], "voxel sizes of the multi-scale registration, m "
-                "(coarse to fine)"),
-         Option("correspondence_factor", float, 3.0, "max correspondence distance, in voxels of the level",
-                min=0.1),
-         Option("max_iterations", int, 20, "ICP iterations per level", min=1),
-         Option("local_map_voxel_size", float, 0.1, "voxel size of the local map, m", min=0.01),
-         Option("local_map_radius", float, 25.0, "local map keeps points within this radius of the robot, m",
-                min=1.0),
-         Option("target_refresh_distance", float, 0.3,
-                "point-to-plane: the target is re-prepared from the local map after moving this far, m "
-                "(gicp: every scan)", min=0.0),
-         Option("covariance_radius", float, 1.0, "gicp: neighbourhood radius of the point covariances, m",
-                min=0.01),
-         Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
-         Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
-         Option("loop_closure", bool, False, "keyframe pose graph with loop closure (SLAM, not only odometry)"),
-         Option("keyframe_distance", float, 1.0, "a keyframe every this many metres", min=0.01),
-         Option("keyframe_angle_deg", float, 15.0, "... or every this many degrees of rotation", min=0.1),
-         Option("loop_search_radius", float, 3.0, "old keyframes within this distance are loop candidates, m",
-                min=0.0),
-         Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
-         Option("loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0),
-         Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
-         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
-         PLANAR_OPTION)
-        + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            Open3DBackend,
+            "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
+            (
+                Option("method", str, "point-to-plane", "registration error", choices=("point-to-plane", "gicp")),
+                Option(
+                    "voxel_sizes",
+                    list[float],
+                    [0.3, 0.1],
+                    "voxel sizes of the multi-scale registration, m (coarse to fine)",
+                ),
+                Option(
+                    "correspondence_factor", float, 3.0, "max correspondence distance, in voxels of the level", min=0.1
+                ),
+                Option("max_iterations", int, 20, "ICP iterations per level", min=1),
+                Option("local_map_voxel_size", float, 0.1, "voxel size of the local map, m", min=0.01),
+                Option(
+                    "local_map_radius",
+                    float,
+                    25.0,
+                    "local map keeps points within this radius of the robot, m",
+                    min=1.0,
+                ),
+                Option(
+                    "target_refresh_distance",
+                    float,
+                    0.3,
+                    "point-to-plane: the target is re-prepared from the local map after moving this far, m "
+                    "(gicp: every scan)",
+                    min=0.0,
+                ),
+                Option(
+                    "covariance_radius", float, 1.0, "gicp: neighbourhood radius of the point covariances, m", min=0.01
+                ),
+                Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
+                Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
+                Option("loop_closure", bool, False, "keyframe pose graph with loop closure (SLAM, not only odometry)"),
+                Option("keyframe_distance", float, 1.0, "a keyframe every this many metres", min=0.01),
+                Option("keyframe_angle_deg", float, 15.0, "... or every this many degrees of rotation", min=0.1),
+                Option(
+                    "loop_search_radius",
+                    float,
+                    3.0,
+                    "old keyframes within this distance are loop candidates, m",
+                    min=0.0,
+                ),
+                Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
+                Option(
+                    "loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0
+                ),
+                Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
+                Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
+                PLANAR_OPTION,
+            )
+            + DESKEW_OPTIONS
+            + GATE_OPTIONS
+            + MAP_OPTIONS,
+        )
+    ]

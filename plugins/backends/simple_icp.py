@@ -65,9 +65,21 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.geometry import invert
 from dynfilter.pointcloud import voxel_downsample_indices
 
-from ._common import (HEIGHT_BAND_OPTION, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_height_band, check_prior, check_scan, in_height_band, planar_enabled,
-                      planar_pose, target_update_options)
+from ._common import (
+    HEIGHT_BAND_OPTION,
+    MAP_OPTIONS,
+    PLANAR_AUTO,
+    PLANAR_OPTION,
+    AccumulatedMap,
+    TargetUpdateGate,
+    check_height_band,
+    check_prior,
+    check_scan,
+    in_height_band,
+    planar_enabled,
+    planar_pose,
+    target_update_options,
+)
 from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
@@ -101,8 +113,7 @@ class IcpResult:
         self.degenerate = degenerate
 
 
-def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10,
-                     min_planarity: float = 0.0) -> np.ndarray:
+def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10, min_planarity: float = 0.0) -> np.ndarray:
     """Unit normals (N x 3) from the covariance of each point's nearest neighbours.
 
     Points whose neighbourhood is a line rather than a patch (middle eigenvalue
@@ -111,10 +122,10 @@ def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 10,
     """
     k = min(neighbours, len(points))
     _, index = tree.query(points, k=k)
-    neighbourhood = points[index]                              # N x k x 3
+    neighbourhood = points[index]  # N x k x 3
     centred = neighbourhood - neighbourhood.mean(axis=1, keepdims=True)
     covariance = np.einsum("nki,nkj->nij", centred, centred)
-    values, vectors = np.linalg.eigh(covariance)                # ascending eigenvalues
+    values, vectors = np.linalg.eigh(covariance)  # ascending eigenvalues
     normals = vectors[:, :, 0]
     if min_planarity > 0:
         normals[values[:, 1] < min_planarity * values[:, 2]] = 0.0
@@ -148,8 +159,9 @@ def constrained_basis(hessian: np.ndarray, ratio: float) -> np.ndarray:
     return np.array(columns).T.reshape(6, len(columns))
 
 
-def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarray,
-                        degeneracy_ratio: float = 0.0) -> tuple[np.ndarray, int]:
+def point_to_plane_step(
+    moved: np.ndarray, target: np.ndarray, normals: np.ndarray, degeneracy_ratio: float = 0.0
+) -> tuple[np.ndarray, int]:
     """One Gauss-Newton update minimising ``sum ((R p + t - q) . n)^2`` (linearised in the rotation),
     restricted to the directions the scene constrains (:func:`constrained_basis`); returns the
     update and how many of the six directions were left out as degenerate."""
@@ -169,11 +181,19 @@ def point_to_plane_step(moved: np.ndarray, target: np.ndarray, normals: np.ndarr
     return update, 6 - basis.shape[1]
 
 
-def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
-                       max_correspondence_distance: float, max_iterations: int,
-                       convergence_threshold: float, min_correspondences: int = 10,
-                       target_normals: np.ndarray | None = None, workers: int = 1,
-                       degeneracy_ratio: float = 0.0) -> IcpResult:
+def icp(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    initial: np.ndarray,
+    *,
+    max_correspondence_distance: float,
+    max_iterations: int,
+    convergence_threshold: float,
+    min_correspondences: int = 10,
+    target_normals: np.ndarray | None = None,
+    workers: int = 1,
+    degeneracy_ratio: float = 0.0,
+) -> IcpResult:
     """ICP of ``source`` (N x 3) against the points of ``target_tree``; returns T_target_source.
 
     Point to point (eq. 1, closed-form Kabsch update) unless ``target_normals`` are
@@ -184,10 +204,11 @@ def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
     source = np.asarray(source, dtype=np.float64)
     transform = np.array(initial, dtype=np.float64)
     inliers, rmse, converged, iteration, degenerate = 0, float("nan"), False, 0, 0
-    for iteration in range(1, max_iterations + 1):
+    for iteration in range(1, max_iterations + 1):  # noqa: B007 (the count is returned)
         moved = source @ transform[:3, :3].T + transform[:3, 3]
-        distance, index = target_tree.query(moved, k=1, distance_upper_bound=max_correspondence_distance,
-                                            workers=workers)
+        distance, index = target_tree.query(
+            moved, k=1, distance_upper_bound=max_correspondence_distance, workers=workers
+        )
         paired = np.isfinite(distance)
         inliers = int(paired.sum())
         if inliers < min_correspondences:
@@ -196,8 +217,9 @@ def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
         if target_normals is None:
             update = kabsch(moved[paired], target[index[paired]])
         else:
-            update, degenerate = point_to_plane_step(moved[paired], target[index[paired]],
-                                                     target_normals[index[paired]], degeneracy_ratio)
+            update, degenerate = point_to_plane_step(
+                moved[paired], target[index[paired]], target_normals[index[paired]], degeneracy_ratio
+            )
         transform = update @ transform
         angle = np.arccos(np.clip((np.trace(update[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
         if np.linalg.norm(update[:3, 3]) + angle < convergence_threshold:
@@ -209,14 +231,26 @@ def icp(source: np.ndarray, target_tree: cKDTree, initial: np.ndarray, *,
 class SimpleICP:
     """Scan-to-(key)scan ICP with an odometry (or constant-velocity) initial guess."""
 
-    def __init__(self, *, voxel_size: float = 0.15, target_voxel_size: float = 0.0,
-                 max_correspondence_distance: float = 0.3,
-                 max_iterations: int = 30, convergence_threshold: float = 1e-3,
-                 min_correspondences: int = 50, initial_guess: str = "constant-velocity",
-                 metric: str = "point-to-plane", registration_z_range: list[float] = (-0.5, 1.3),
-                 planar: bool | str = PLANAR_AUTO, target_update_distance: float = 0.5,
-                 target_update_angle_deg: float = 10.0, degeneracy_ratio: float = 0.02,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
+    def __init__(
+        self,
+        *,
+        voxel_size: float = 0.15,
+        target_voxel_size: float = 0.0,
+        max_correspondence_distance: float = 0.3,
+        max_iterations: int = 30,
+        convergence_threshold: float = 1e-3,
+        min_correspondences: int = 50,
+        initial_guess: str = "constant-velocity",
+        metric: str = "point-to-plane",
+        registration_z_range: list[float] = (-0.5, 1.3),
+        planar: bool | str = PLANAR_AUTO,
+        target_update_distance: float = 0.5,
+        target_update_angle_deg: float = 10.0,
+        degeneracy_ratio: float = 0.02,
+        map_voxel_size: float = 0.05,
+        map_max_points: int = 0,
+        **gate,
+    ):
         self.voxel_size = voxel_size
         self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
         self.max_correspondence_distance = max_correspondence_distance
@@ -259,11 +293,16 @@ class SimpleICP:
             if self._target_tree is not None and len(source) >= self.min_correspondences:
                 # The target is the last scan the gate let in (the previous one when it lets in every scan).
                 result = icp(
-                    source, self._target_tree, invert(self._target_gate.last) @ predicted,
+                    source,
+                    self._target_tree,
+                    invert(self._target_gate.last) @ predicted,
                     max_correspondence_distance=self.max_correspondence_distance,
-                    max_iterations=self.max_iterations, convergence_threshold=self.convergence_threshold,
-                    min_correspondences=self.min_correspondences, target_normals=self._target_normals,
-                    degeneracy_ratio=self.degeneracy_ratio)
+                    max_iterations=self.max_iterations,
+                    convergence_threshold=self.convergence_threshold,
+                    min_correspondences=self.min_correspondences,
+                    target_normals=self._target_normals,
+                    degeneracy_ratio=self.degeneracy_ratio,
+                )
                 self.last_result = result
                 if result.inliers >= self.min_correspondences:
                     registered = self._target_gate.last @ result.transform
@@ -275,12 +314,14 @@ class SimpleICP:
         # An empty scan (everything removed) keeps the previous target.
         if self._target_gate.due(self._pose) and len(source) >= self.min_correspondences:
             self._target_gate.take(self._pose)
-            target = (source if self.target_voxel_size == self.voxel_size else
-                      registered[voxel_downsample_indices(registered, self.target_voxel_size)].astype(np.float64))
+            target = (
+                source
+                if self.target_voxel_size == self.voxel_size
+                else registered[voxel_downsample_indices(registered, self.target_voxel_size)].astype(np.float64)
+            )
             self._target_tree = cKDTree(target)
             if self.metric == "point-to-plane":
-                self._target_normals = estimate_normals(target, self._target_tree, neighbours=20,
-                                                        min_planarity=0.3)
+                self._target_normals = estimate_normals(target, self._target_tree, neighbours=20, min_planarity=0.3)
         self._map.add(points, self._pose)
         return self._pose.copy()
 
@@ -290,29 +331,68 @@ class SimpleICP:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, SimpleICP,
-        "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)",
-        (Option("voxel_size", float, 0.15, "voxel size the scan (the source) is downsampled to before ICP, m",
-                min=0.0),
-         Option("target_voxel_size", float, 0.0,
-                "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
-                min=0.0),
-         Option("max_correspondence_distance", float, 0.3, "pairs farther apart are ignored, m", min=0.0),
-         Option("max_iterations", int, 30, "ICP iteration limit", min=1),
-         Option("convergence_threshold", float, 1e-3,
-                "stop when an update moves less than this (translation m + rotation rad)", min=0.0),
-         Option("min_correspondences", int, 50,
-                "fewer pairs than this: keep the initial guess for the frame", min=3),
-         Option("initial_guess", str, "constant-velocity",
-                "initial guess when there is no odometry prior", choices=("constant-velocity", "identity")),
-         Option("metric", str, "point-to-plane",
-                "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
-                "update; pulled towards zero motion by the LiDAR rings along a corridor)",
-                choices=("point-to-point", "point-to-plane")),
-         Option("degeneracy_ratio", float, 0.02,
-                "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
-                "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)", min=0.0, max=1.0),
-         dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3]), PLANAR_OPTION)
-        + target_update_options() + GATE_OPTIONS + MAP_OPTIONS,
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            SimpleICP,
+            "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)",
+            (
+                Option(
+                    "voxel_size",
+                    float,
+                    0.15,
+                    "voxel size the scan (the source) is downsampled to before ICP, m",
+                    min=0.0,
+                ),
+                Option(
+                    "target_voxel_size",
+                    float,
+                    0.0,
+                    "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
+                    min=0.0,
+                ),
+                Option("max_correspondence_distance", float, 0.3, "pairs farther apart are ignored, m", min=0.0),
+                Option("max_iterations", int, 30, "ICP iteration limit", min=1),
+                Option(
+                    "convergence_threshold",
+                    float,
+                    1e-3,
+                    "stop when an update moves less than this (translation m + rotation rad)",
+                    min=0.0,
+                ),
+                Option(
+                    "min_correspondences", int, 50, "fewer pairs than this: keep the initial guess for the frame", min=3
+                ),
+                Option(
+                    "initial_guess",
+                    str,
+                    "constant-velocity",
+                    "initial guess when there is no odometry prior",
+                    choices=("constant-velocity", "identity"),
+                ),
+                Option(
+                    "metric",
+                    str,
+                    "point-to-plane",
+                    "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
+                    "update; pulled towards zero motion by the LiDAR rings along a corridor)",
+                    choices=("point-to-point", "point-to-plane"),
+                ),
+                Option(
+                    "degeneracy_ratio",
+                    float,
+                    0.02,
+                    "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
+                    "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)",
+                    min=0.0,
+                    max=1.0,
+                ),
+                dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3]),
+                PLANAR_OPTION,
+            )
+            + target_update_options()
+            + GATE_OPTIONS
+            + MAP_OPTIONS,
+        )
+    ]

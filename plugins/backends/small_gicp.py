@@ -44,9 +44,22 @@ from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
 
-from ._common import (DESKEW_OPTIONS, MAP_OPTIONS, PLANAR_AUTO, PLANAR_OPTION, AccumulatedMap,
-                      TargetUpdateGate, check_prior, check_scan, check_times, deskewed_in_range, native_pose,
-                      planar_enabled, planar_pose, target_update_options)
+from ._common import (
+    DESKEW_OPTIONS,
+    MAP_OPTIONS,
+    PLANAR_AUTO,
+    PLANAR_OPTION,
+    AccumulatedMap,
+    TargetUpdateGate,
+    check_prior,
+    check_scan,
+    check_times,
+    deskewed_in_range,
+    native_pose,
+    planar_enabled,
+    planar_pose,
+    target_update_options,
+)
 from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
 
 __all__ = ["SmallGICPBackend"]
@@ -57,19 +70,38 @@ NAME = "small-gicp"
 class SmallGICPBackend:
     """Scan-to-local-map (V)GICP odometry with the odometry prior as initial guess."""
 
-    def __init__(self, *, method: str = "gicp", downsampling_resolution: float = 0.1,
-                 voxel_resolution: float = 0.5, max_correspondence_distance: float = 0.5,
-                 num_neighbors: int = 10, max_iterations: int = 20, max_range: float = 30.0,
-                 min_range: float = 0.3, lru_horizon: int = 100, lru_clear_cycle: int = 10,
-                 num_threads: int = 1, min_inliers: int = 50, deskew: bool = True, deskew_max_speed: float = 3.0,
-                 deskew_max_turn_rate_deg: float = 180.0, planar: bool | str = PLANAR_AUTO,
-                 target_update_distance: float = 0.5, target_update_angle_deg: float = 10.0,
-                 map_voxel_size: float = 0.05, map_max_points: int = 0, **gate):
+    def __init__(
+        self,
+        *,
+        method: str = "gicp",
+        downsampling_resolution: float = 0.1,
+        voxel_resolution: float = 0.5,
+        max_correspondence_distance: float = 0.5,
+        num_neighbors: int = 10,
+        max_iterations: int = 20,
+        max_range: float = 30.0,
+        min_range: float = 0.3,
+        lru_horizon: int = 100,
+        lru_clear_cycle: int = 10,
+        num_threads: int = 1,
+        min_inliers: int = 50,
+        deskew: bool = True,
+        deskew_max_speed: float = 3.0,
+        deskew_max_turn_rate_deg: float = 180.0,
+        planar: bool | str = PLANAR_AUTO,
+        target_update_distance: float = 0.5,
+        target_update_angle_deg: float = 10.0,
+        map_voxel_size: float = 0.05,
+        map_max_points: int = 0,
+        **gate,
+    ):
         try:
             import small_gicp
         except ImportError as error:  # pragma: no cover - optional dependency
-            raise UserError(f"backend {NAME!r} needs the small_gicp package: "
-                            f"pip install small_gicp (or dynfilter[extra-backends]) ({error})")
+            raise UserError(
+                f"backend {NAME!r} needs the small_gicp package: "
+                f"pip install small_gicp (or dynfilter[extra-backends]) ({error})"
+            ) from error
         self._sg = small_gicp
         self.method = method
         self.downsampling_resolution = downsampling_resolution
@@ -101,8 +133,12 @@ class SmallGICPBackend:
 
     def _align(self, source, guess: np.ndarray):
         sg = self._sg
-        common = dict(init_T_target_source=native_pose(guess), max_correspondence_distance=self.max_correspondence_distance,
-                      num_threads=self.num_threads, max_iterations=self.max_iterations)
+        common = dict(
+            init_T_target_source=native_pose(guess),
+            max_correspondence_distance=self.max_correspondence_distance,
+            num_threads=self.num_threads,
+            max_iterations=self.max_iterations,
+        )
         if self.method == "vgicp":
             return sg.align(self._target, source, **common)
         if self._gicp_target is None:  # the local map changed: new points, KD-tree and covariances
@@ -118,15 +154,24 @@ class SmallGICPBackend:
         prior = check_prior(motion_prior, NAME)
         times = check_times(point_times, len(points), NAME)
         # Deskew with the motion since the previous scan (none yet for the first one).
-        motion = None if not self.deskew or self._pose is None else (
-            prior if prior is not None else self._last_motion)
-        in_range = deskewed_in_range(points, times, motion, max_speed=self.deskew_max_speed,
-                                  max_turn_rate_deg=self.deskew_max_turn_rate_deg,
-                                  min_range=self.min_range, max_range=self.max_range)
+        motion = None if not self.deskew or self._pose is None else (prior if prior is not None else self._last_motion)
+        in_range = deskewed_in_range(
+            points,
+            times,
+            motion,
+            max_speed=self.deskew_max_speed,
+            max_turn_rate_deg=self.deskew_max_turn_rate_deg,
+            min_range=self.min_range,
+            max_range=self.max_range,
+        )
         source = None
         if len(in_range) >= self.num_neighbors:
-            source, _ = self._sg.preprocess_points(native_points(in_range), self.downsampling_resolution,
-                                                   num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+            source, _ = self._sg.preprocess_points(
+                native_points(in_range),
+                self.downsampling_resolution,
+                num_neighbors=self.num_neighbors,
+                num_threads=self.num_threads,
+            )
         if self._pose is None:
             pose = np.eye(4)
         else:
@@ -156,25 +201,45 @@ class SmallGICPBackend:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "backend", NAME, SmallGICPBackend,
-        "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess",
-        (Option("method", str, "gicp", "registration: GICP on a local map of points, or voxelized GICP on a "
-                "Gaussian voxel map (faster, less accurate)", choices=("gicp", "vgicp")),
-         Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
-         Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
-         Option("max_correspondence_distance", float, 0.5,
-                "pairs farther apart are ignored, m (1.0 let tuning world 2, a 5.5 m wide T junction, slide to "
-                "0.35 m ATE against the odometry's 0.15; 0.5: 0.017)", min=0.0),
-         Option("num_neighbors", int, 10, "neighbours for the covariance of each point", min=3),
-         Option("max_iterations", int, 20, "optimisation iteration limit", min=1),
-         Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
-         Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
-         Option("lru_horizon", int, 100, "local-map voxels unseen for this many scans are dropped", min=1),
-         Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
-         Option("num_threads", int, 1, "threads", min=1),
-         Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
-         Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
-         PLANAR_OPTION)
-        + target_update_options() + DESKEW_OPTIONS + GATE_OPTIONS + MAP_OPTIONS,
-    )]
+    return [
+        Provider(
+            "backend",
+            NAME,
+            SmallGICPBackend,
+            "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess",
+            (
+                Option(
+                    "method",
+                    str,
+                    "gicp",
+                    "registration: GICP on a local map of points, or voxelized GICP on a "
+                    "Gaussian voxel map (faster, less accurate)",
+                    choices=("gicp", "vgicp"),
+                ),
+                Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
+                Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
+                Option(
+                    "max_correspondence_distance",
+                    float,
+                    0.5,
+                    "pairs farther apart are ignored, m (1.0 let tuning world 2, a 5.5 m wide T junction, slide to "
+                    "0.35 m ATE against the odometry's 0.15; 0.5: 0.017)",
+                    min=0.0,
+                ),
+                Option("num_neighbors", int, 10, "neighbours for the covariance of each point", min=3),
+                Option("max_iterations", int, 20, "optimisation iteration limit", min=1),
+                Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
+                Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
+                Option("lru_horizon", int, 100, "local-map voxels unseen for this many scans are dropped", min=1),
+                Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
+                Option("num_threads", int, 1, "threads", min=1),
+                Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
+                Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
+                PLANAR_OPTION,
+            )
+            + target_update_options()
+            + DESKEW_OPTIONS
+            + GATE_OPTIONS
+            + MAP_OPTIONS,
+        )
+    ]

@@ -37,7 +37,7 @@ def boxes_from_instance_image(ids: np.ndarray, min_pixels: int = 1) -> dict[int,
     for instance, start, count in zip(instances, starts, counts):
         if count < min_pixels:
             continue
-        r, c = rows[start:start + count], cols[start:start + count]
+        r, c = rows[start : start + count], cols[start : start + count]
         result[int(instance)] = ((float(c.min()), float(r.min()), float(c.max() + 1), float(r.max() + 1)), int(count))
     return result
 
@@ -74,8 +74,16 @@ class GroundTruthDetector:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider("detector", "ground-truth", GroundTruthDetector,
-                     "boxes (and masks) from the sensor's ground truth: removal measured apart from detection",
-                     (Option("classes", list[str], ["person"], "class names to report"),
-                      Option("min_pixels", int, 50, "least visible pixels of an instance to report it", min=1),
-                      Option("masks", bool, False, "attach each instance's pixel mask to its detection")))]
+    return [
+        Provider(
+            "detector",
+            "ground-truth",
+            GroundTruthDetector,
+            "boxes (and masks) from the sensor's ground truth: removal measured apart from detection",
+            (
+                Option("classes", list[str], ["person"], "class names to report"),
+                Option("min_pixels", int, 50, "least visible pixels of an instance to report it", min=1),
+                Option("masks", bool, False, "attach each instance's pixel mask to its detection"),
+            ),
+        )
+    ]

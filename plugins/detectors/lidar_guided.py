@@ -63,14 +63,22 @@ def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.n
     subset = points[_in_view(points, view, params.max_range)]
     if len(subset) == 0:
         return np.empty((0, 3))
-    clusters = cluster_scan(subset, ClusterParams(min_range=params.min_range, max_range=params.max_range,
-                                                  ground_radius=15.0, max_height=params.max_top + 0.5))
+    clusters = cluster_scan(
+        subset,
+        ClusterParams(
+            min_range=params.min_range, max_range=params.max_range, ground_radius=15.0, max_height=params.max_top + 0.5
+        ),
+    )
     if len(clusters) == 0:
         return np.empty((0, 3))
     extent = clusters.extent
-    person = ((clusters.counts >= params.min_points) & (clusters.footprint <= params.max_footprint)
-              & (extent[:, 2] >= params.min_extent) & (extent[:, 2] <= params.max_extent)
-              & (clusters.top <= params.max_top))
+    person = (
+        (clusters.counts >= params.min_points)
+        & (clusters.footprint <= params.max_footprint)
+        & (extent[:, 2] >= params.min_extent)
+        & (extent[:, 2] <= params.max_extent)
+        & (clusters.top <= params.max_top)
+    )
     centres = clusters.centroid[person].copy()
     centres[:, 2] = 0.5 * (clusters.minimum[person, 2] + clusters.maximum[person, 2])
     return centres[np.argsort(np.linalg.norm(centres[:, :2], axis=1))]
@@ -94,8 +102,9 @@ def _in_view(points: np.ndarray, view: CameraView, max_range: float) -> np.ndarr
     return mask
 
 
-def crop_rects(view: CameraView, centres: np.ndarray, params: CropParams, full_scale: float
-               ) -> list[tuple[int, int, int, int]]:
+def crop_rects(
+    view: CameraView, centres: np.ndarray, params: CropParams, full_scale: float
+) -> list[tuple[int, int, int, int]]:
     """Square crops (x0 y0 x1 y1, image pixels) for the proposals the full-image pass would miss.
 
     ``full_scale``: model input pixels per image pixel in the full-image pass.
@@ -126,10 +135,22 @@ def crop_rects(view: CameraView, centres: np.ndarray, params: CropParams, full_s
 class LidarGuidedDetector(YoloDetector):
     """:class:`YoloDetector` on the whole image plus LiDAR-proposed crops, batched in one call."""
 
-    def __init__(self, *, model: str = "yolox-nano", crop_input: int = 192, person_height: float = 1.7,
-                 person_fill: float = 0.5, min_crop: int = 64, full_pass_pixels: float = 48.0,
-                 max_crops: int = 6, min_range: float = 3.0, max_range: float = 60.0,
-                 max_footprint: float = 1.2, min_points: int = 3, **yolo_options):
+    def __init__(
+        self,
+        *,
+        model: str = "yolox-nano",
+        crop_input: int = 192,
+        person_height: float = 1.7,
+        person_fill: float = 0.5,
+        min_crop: int = 64,
+        full_pass_pixels: float = 48.0,
+        max_crops: int = 6,
+        min_range: float = 3.0,
+        max_range: float = 60.0,
+        max_footprint: float = 1.2,
+        min_points: int = 3,
+        **yolo_options,
+    ):
         source = resolve_model(model)
         self.source_model = source
         path = dynamic_model(source)
@@ -137,10 +158,17 @@ class LidarGuidedDetector(YoloDetector):
         if self.batch_size is not None:
             raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
         self.crop_input = int(crop_input)
-        self.crops = CropParams(person_height=float(person_height), person_fill=float(person_fill),
-                                min_crop=int(min_crop), full_pass_pixels=float(full_pass_pixels),
-                                max_crops=int(max_crops), min_range=float(min_range), max_range=float(max_range),
-                                max_footprint=float(max_footprint), min_points=int(min_points))
+        self.crops = CropParams(
+            person_height=float(person_height),
+            person_fill=float(person_fill),
+            min_crop=int(min_crop),
+            full_pass_pixels=float(full_pass_pixels),
+            max_crops=int(max_crops),
+            min_range=float(min_range),
+            max_range=float(max_range),
+            max_footprint=float(max_footprint),
+            min_points=int(min_points),
+        )
         self.source_sha256 = self.session.get_modelmeta().custom_metadata_map.get("dynfilter.source_sha256")
         self.last_crops: dict[str, list[tuple[int, int, int, int]]] = {}
 
@@ -164,9 +192,13 @@ class LidarGuidedDetector(YoloDetector):
             found[view.camera_index].append((view, *self._candidates(output, view)))
         results = [d for i, view in enumerate(frame.cameras) for d in self._finish(view.image, view.name, found[i])]
         self.last_crops = crops
-        self.last_timings_ms = {"proposals": (proposed - started) * 1e3, "inference": (inferred - proposed) * 1e3,
-                                "postprocess": (time.perf_counter() - inferred) * 1e3,
-                                "views": float(len(full_views) + len(crop_views)), "crops": float(len(crop_views))}
+        self.last_timings_ms = {
+            "proposals": (proposed - started) * 1e3,
+            "inference": (inferred - proposed) * 1e3,
+            "postprocess": (time.perf_counter() - inferred) * 1e3,
+            "views": float(len(full_views) + len(crop_views)),
+            "crops": float(len(crop_views)),
+        }
         return results
 
     def _crop_view(self, camera_index: int, image: np.ndarray, rect) -> _View:
@@ -180,33 +212,50 @@ class LidarGuidedDetector(YoloDetector):
         return _View(camera_index, rect, tensor, box)
 
     def describe(self) -> str:
-        return (f"{super().describe()}; LiDAR-proposed crops at {self.crop_input}x{self.crop_input}, at most "
-                f"{self.crops.max_crops}; source {self.source_model} (SHA-256 {self.source_sha256})")
+        return (
+            f"{super().describe()}; LiDAR-proposed crops at {self.crop_input}x{self.crop_input}, at most "
+            f"{self.crops.max_crops}; source {self.source_model} (SHA-256 {self.source_sha256})"
+        )
 
 
 @hookimpl
 def dynfilter_providers() -> list[Provider]:
-    return [Provider(
-        "detector", "lidar-guided", LidarGuidedDetector,
-        "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call",
-        (
-            Option("model", str, "yolox-nano", "a known model name or an .onnx path (given a dynamic batch and "
-                   "input size once, cached; the file itself is never changed)"),
-            Option("score_threshold", float, 0.3, "least score of a kept box", min=0.0, max=1.0),
-            Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
-            Option("classes", list[str], ["person"], "COCO class names to keep"),
-            Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
-            Option("input_size", int, 416, "full-image model input size", min=32),
-            Option("crop_input", int, 192, "model input size of each crop (multiple of 32)", min=32),
-            Option("person_height", float, 1.7, "height of the person a crop is sized for, m", min=0.5),
-            Option("person_fill", float, 0.5, "share of the crop's side the person fills", min=0.1, max=1.0),
-            Option("min_crop", int, 64, "smallest crop side, image pixels (limits the magnification)", min=16),
-            Option("full_pass_pixels", float, 48.0, "proposals whose person is at least this tall in the "
-                   "full-image model input get no crop (the full pass finds them), pixels", min=0.0),
-            Option("max_crops", int, 6, "most crops per image (nearest proposals first)", min=0),
-            Option("min_range", float, 3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0),
-            Option("max_range", float, 60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0),
-            Option("max_footprint", float, 1.2, "largest horizontal extent of a proposal cluster, m", min=0.1),
-            Option("min_points", int, 3, "fewest points of a proposal cluster", min=1),
-        ),
-    )]
+    return [
+        Provider(
+            "detector",
+            "lidar-guided",
+            LidarGuidedDetector,
+            "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call",
+            (
+                Option(
+                    "model",
+                    str,
+                    "yolox-nano",
+                    "a known model name or an .onnx path (given a dynamic batch and "
+                    "input size once, cached; the file itself is never changed)",
+                ),
+                Option("score_threshold", float, 0.3, "least score of a kept box", min=0.0, max=1.0),
+                Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
+                Option("classes", list[str], ["person"], "COCO class names to keep"),
+                Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
+                Option("input_size", int, 416, "full-image model input size", min=32),
+                Option("crop_input", int, 192, "model input size of each crop (multiple of 32)", min=32),
+                Option("person_height", float, 1.7, "height of the person a crop is sized for, m", min=0.5),
+                Option("person_fill", float, 0.5, "share of the crop's side the person fills", min=0.1, max=1.0),
+                Option("min_crop", int, 64, "smallest crop side, image pixels (limits the magnification)", min=16),
+                Option(
+                    "full_pass_pixels",
+                    float,
+                    48.0,
+                    "proposals whose person is at least this tall in the "
+                    "full-image model input get no crop (the full pass finds them), pixels",
+                    min=0.0,
+                ),
+                Option("max_crops", int, 6, "most crops per image (nearest proposals first)", min=0),
+                Option("min_range", float, 3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0),
+                Option("max_range", float, 60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0),
+                Option("max_footprint", float, 1.2, "largest horizontal extent of a proposal cluster, m", min=0.1),
+                Option("min_points", int, 3, "fewest points of a proposal cluster", min=1),
+            ),
+        )
+    ]

@@ -20,8 +20,18 @@ from pathlib import Path
 
 from dynfilter.errors import InputError, UserError, did_you_mean
 
-__all__ = ["KnownModel", "KNOWN_MODELS", "model_dir", "derived_dir", "offline", "resolve_model", "sha256_of",
-           "download", "dynamic_model", "SOURCE_SHA256_KEY"]
+__all__ = [
+    "KnownModel",
+    "KNOWN_MODELS",
+    "model_dir",
+    "derived_dir",
+    "offline",
+    "resolve_model",
+    "sha256_of",
+    "download",
+    "dynamic_model",
+    "SOURCE_SHA256_KEY",
+]
 
 #: Metadata key of a derived model holding the SHA-256 of the file it was made from.
 SOURCE_SHA256_KEY = "dynfilter.source_sha256"
@@ -93,8 +103,10 @@ def resolve_model(model: str | Path) -> Path:
         if not path.is_file():
             raise InputError(f"model file {path} does not exist (or is not a file)")
         return path
-    raise UserError(f"unknown model {text!r}{did_you_mean(text, KNOWN_MODELS)}: give a known name "
-                    f"({', '.join(KNOWN_MODELS)}) or the path of an .onnx file")
+    raise UserError(
+        f"unknown model {text!r}{did_you_mean(text, KNOWN_MODELS)}: give a known name "
+        f"({', '.join(KNOWN_MODELS)}) or the path of an .onnx file"
+    )
 
 
 def _cached(known: KnownModel) -> Path:
@@ -105,17 +117,19 @@ def _cached(known: KnownModel) -> Path:
             raise UserError(
                 f"model {known.name}: {target} has SHA-256 {digest}, expected "
                 f"{' or '.join(known.sha256)}; delete it (it will be downloaded again) or replace it "
-                f"with the file from {known.url}")
+                f"with the file from {known.url}"
+            )
         return target
     if offline():
-        raise UserError(f"model {known.name} is not in the cache and DYNFILTER_OFFLINE is set: download "
-                        f"{known.url} ({known.size_hint}) and put it at {target}")
+        raise UserError(
+            f"model {known.name} is not in the cache and DYNFILTER_OFFLINE is set: download "
+            f"{known.url} ({known.size_hint}) and put it at {target}"
+        )
     download(known.url, target, known.sha256, label=known.name)
     return target
 
 
-def download(url: str, target: Path, sha256: tuple[str, ...], *, label: str = "",
-             timeout: float = 30.0) -> Path:
+def download(url: str, target: Path, sha256: tuple[str, ...], *, label: str = "", timeout: float = 30.0) -> Path:
     """Download ``url`` to ``target`` with a progress bar, checked against ``sha256``.
 
     Writes to a temporary file beside ``target`` and renames it when the digest
@@ -125,23 +139,23 @@ def download(url: str, target: Path, sha256: tuple[str, ...], *, label: str = ""
     from tqdm import tqdm
 
     label = label or target.name
-    how_to_fix = (f"download {url} on a machine with internet and put it at {target} "
-                  f"(or set DYNFILTER_MODEL_DIR to a folder holding {target.name}, or set the "
-                  f"detector's `model` option to the path of an .onnx file)")
+    how_to_fix = (
+        f"download {url} on a machine with internet and put it at {target} "
+        f"(or set DYNFILTER_MODEL_DIR to a folder holding {target.name}, or set the "
+        f"detector's `model` option to the path of an .onnx file)"
+    )
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise UserError(f"model {label}: cannot create the model folder {target.parent}: {error}") from error
-    handle = tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.", suffix=".part",
-                                         delete=False)
+    handle = tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.", suffix=".part", delete=False)
     temporary = Path(handle.name)
     try:
         digest = hashlib.sha256()
         try:
             with handle, urllib.request.urlopen(url, timeout=timeout) as response:
                 total = int(response.headers.get("Content-Length") or 0) or None
-                with tqdm(total=total, unit="B", unit_scale=True, desc=f"downloading {label}",
-                          leave=False) as progress:
+                with tqdm(total=total, unit="B", unit_scale=True, desc=f"downloading {label}", leave=False) as progress:
                     for chunk in iter(lambda: response.read(1 << 16), b""):
                         handle.write(chunk)
                         digest.update(chunk)
@@ -151,8 +165,10 @@ def download(url: str, target: Path, sha256: tuple[str, ...], *, label: str = ""
             raise UserError(f"model {label}: download from {url} failed ({reason}); {how_to_fix}") from error
         found = digest.hexdigest()
         if found not in sha256:
-            raise UserError(f"model {label}: the file downloaded from {url} has SHA-256 {found}, "
-                            f"expected {' or '.join(sha256)}; {how_to_fix}")
+            raise UserError(
+                f"model {label}: the file downloaded from {url} has SHA-256 {found}, "
+                f"expected {' or '.join(sha256)}; {how_to_fix}"
+            )
         os.replace(temporary, target)
         return target
     finally:

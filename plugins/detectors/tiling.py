@@ -79,8 +79,16 @@ class BandTiles:
     input_size: int
 
 
-def band_tiles(width: int, height: int, model_input: int, *, band: tuple[float, float] = (0.25, 0.85),
-               overlap: float = 0.2, budget: float = 1.5, stride: int = 32) -> BandTiles:
+def band_tiles(
+    width: int,
+    height: int,
+    model_input: int,
+    *,
+    band: tuple[float, float] = (0.25, 0.85),
+    overlap: float = 0.2,
+    budget: float = 1.5,
+    stride: int = 32,
+) -> BandTiles:
     """Tiles only where people can be: the band of rows ``band`` (shares of the height) around the horizon.
 
     A street camera sees standing people between the horizon and the road in front
@@ -119,10 +127,15 @@ def _cut_lines(boxes: np.ndarray, rects: np.ndarray, width: int, height: int) ->
     inner = np.stack([rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1)
     tol_x = np.maximum(EDGE_TOLERANCE_PX, EDGE_TOLERANCE_SHARE * (rects[:, 2] - rects[:, 0]))
     tol_y = np.maximum(EDGE_TOLERANCE_PX, EDGE_TOLERANCE_SHARE * (rects[:, 3] - rects[:, 1]))
-    near = np.stack([boxes[:, 0] <= rects[:, 0] + tol_x,
-                     boxes[:, 1] <= rects[:, 1] + tol_y,
-                     boxes[:, 2] >= rects[:, 2] - tol_x,
-                     boxes[:, 3] >= rects[:, 3] - tol_y], axis=1)
+    near = np.stack(
+        [
+            boxes[:, 0] <= rects[:, 0] + tol_x,
+            boxes[:, 1] <= rects[:, 1] + tol_y,
+            boxes[:, 2] >= rects[:, 2] - tol_x,
+            boxes[:, 3] >= rects[:, 3] - tol_y,
+        ],
+        axis=1,
+    )
     cut = inner & near
     cuts[cut] = rects[cut]
     return cuts
@@ -154,8 +167,7 @@ def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap:
     # all of the object) absorbs the fragment by containment instead (_drop_fragments), so a
     # fragment of one person in a crowd never stretches another person's box.
     opposite = ~np.isnan(cuts[:, (side + 2) % 4])
-    candidates = (alive & beyond & touching & opposite & (class_ids == class_ids[i])
-                  & (along >= min_overlap))
+    candidates = alive & beyond & touching & opposite & (class_ids == class_ids[i]) & (along >= min_overlap)
     candidates[i] = False
     if not candidates.any():
         return None
@@ -163,9 +175,15 @@ def _continuation(i: int, side: int, boxes, cuts, class_ids, alive, min_overlap:
     return int(np.argmax(scored))
 
 
-def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float,
-                min_overlap: float = 0.7, containment: float = 0.7,
-                tiles: np.ndarray | None = None) -> TiledBoxes:
+def merge_tiled(
+    tiled: TiledBoxes,
+    width: int,
+    height: int,
+    iou_threshold: float,
+    min_overlap: float = 0.7,
+    containment: float = 0.7,
+    tiles: np.ndarray | None = None,
+) -> TiledBoxes:
     """Join boxes cut by inner tile edges, then NMS; returns the merged detections.
 
     ``min_overlap`` is the least overlap of two fragments' extents along the cut
@@ -191,8 +209,7 @@ def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float
                 j = _continuation(i, side, boxes, cuts, class_ids, alive, min_overlap)
                 if j is None:
                     continue
-                union = np.concatenate([np.minimum(boxes[i, :2], boxes[j, :2]),
-                                        np.maximum(boxes[i, 2:], boxes[j, 2:])])
+                union = np.concatenate([np.minimum(boxes[i, :2], boxes[j, :2]), np.maximum(boxes[i, 2:], boxes[j, 2:])])
                 # A side of the union is cut where a contributor reaching it was cut there.
                 new_cuts = np.full(4, np.nan)
                 for s in range(4):
@@ -205,8 +222,7 @@ def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float
         if not merged_any:
             break
     if tiles is not None and len(tiles):
-        _drop_fragments_seen_whole(boxes, scores, cuts, tiled.rects, np.asarray(tiles, np.float64),
-                                   alive, joined)
+        _drop_fragments_seen_whole(boxes, scores, cuts, tiled.rects, np.asarray(tiles, np.float64), alive, joined)
     index = np.flatnonzero(alive)
     boxes, scores, class_ids, cuts = boxes[index], scores[index], class_ids[index], cuts[index]
     rects, joined = tiled.rects[index], joined[index]
@@ -224,8 +240,7 @@ def merge_tiled(tiled: TiledBoxes, width: int, height: int, iou_threshold: float
         whole[:] = False
     keep = nms(boxes, scores + 2.0 * whole, iou_threshold, class_ids)
     keep = _drop_fragments(keep, boxes, class_ids, cuts, containment)
-    return TiledBoxes(boxes[keep].astype(np.float32), scores[keep].astype(np.float32),
-                      class_ids[keep], rects[keep])
+    return TiledBoxes(boxes[keep].astype(np.float32), scores[keep].astype(np.float32), class_ids[keep], rects[keep])
 
 
 def _drop_fragments_seen_whole(boxes, scores, cuts, rects, tiles, alive, joined) -> None:
@@ -241,8 +256,9 @@ def _drop_fragments_seen_whole(boxes, scores, cuts, rects, tiles, alive, joined)
     fragment = alive & ~joined & ~np.isnan(cuts).all(axis=1)  # joined boxes came from two views
 
     def inside(k, rect) -> bool:
-        return bool(rect[0] <= boxes[k, 0] and rect[1] <= boxes[k, 1]
-                    and rect[2] >= boxes[k, 2] and rect[3] >= boxes[k, 3])
+        return bool(
+            rect[0] <= boxes[k, 0] and rect[1] <= boxes[k, 1] and rect[2] >= boxes[k, 2] and rect[3] >= boxes[k, 3]
+        )
 
     for i in np.argsort(-scores, kind="stable"):
         if not fragment[i] or not alive[i]:
@@ -252,8 +268,7 @@ def _drop_fragments_seen_whole(boxes, scores, cuts, rects, tiles, alive, joined)
                 continue
             from_tile = np.flatnonzero(alive & (rects == tile).all(axis=1))
             overlapping = [k for k in from_tile if _overlaps(boxes[i], boxes[k])]
-            mutual = all(fragment[k] and inside(k, rects[i]) and scores[k] <= scores[i]
-                         for k in overlapping)
+            mutual = all(fragment[k] and inside(k, rects[i]) and scores[k] <= scores[i] for k in overlapping)
             if not overlapping or not mutual:
                 alive[i] = False
                 break

@@ -46,8 +46,9 @@ class Letterbox:
     dy: int
 
 
-def letterbox(image: np.ndarray, height: int, width: int, *, centred: bool,
-              pad_value: int = PAD_VALUE) -> tuple[np.ndarray, Letterbox]:
+def letterbox(
+    image: np.ndarray, height: int, width: int, *, centred: bool, pad_value: int = PAD_VALUE
+) -> tuple[np.ndarray, Letterbox]:
     """Resize ``image`` (H x W x 3) to fit ``height`` x ``width``, keeping its aspect, padded."""
     h, w = image.shape[:2]
     scale = min(height / h, width / w)
@@ -57,7 +58,7 @@ def letterbox(image: np.ndarray, height: int, width: int, *, centred: bool,
     canvas = np.full((height, width, 3), pad_value, dtype=np.uint8)
     dx = (width - new_w) // 2 if centred else 0
     dy = (height - new_h) // 2 if centred else 0
-    canvas[dy:dy + new_h, dx:dx + new_w] = resized
+    canvas[dy : dy + new_h, dx : dx + new_w] = resized
     # Boxes map back through the scale actually applied on each axis (rounding).
     return canvas, Letterbox(new_w / w, new_h / h, dx, dy)
 
@@ -75,12 +76,24 @@ class _View:
 class YoloDetector:
     """YOLO detector on onnxruntime; ``detect(frame)`` runs on every camera of the frame."""
 
-    def __init__(self, *, model: str = "yolox-nano", family: str = "auto",
-                 providers: list[str] | None = None, intra_op_threads: int = 0,
-                 score_threshold: float = 0.3, nms_iou: float = 0.45,
-                 classes: list[str] | None = None, tiles: str = "none", tile_overlap: float = 0.2,
-                 input_size: int = 0, max_detections: int = 100, band_top: float = 0.25,
-                 band_bottom: float = 0.85, tile_budget: float = 1.5):
+    def __init__(
+        self,
+        *,
+        model: str = "yolox-nano",
+        family: str = "auto",
+        providers: list[str] | None = None,
+        intra_op_threads: int = 0,
+        score_threshold: float = 0.3,
+        nms_iou: float = 0.45,
+        classes: list[str] | None = None,
+        tiles: str = "none",
+        tile_overlap: float = 0.2,
+        input_size: int = 0,
+        max_detections: int = 100,
+        band_top: float = 0.25,
+        band_bottom: float = 0.85,
+        tile_budget: float = 1.5,
+    ):
         import onnxruntime as ort
 
         self.model_path = resolve_model(model)
@@ -110,20 +123,27 @@ class YoloDetector:
         try:
             self.session = ort.InferenceSession(str(self.model_path), options, providers=self.providers)
         except Exception as error:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
-            raise InputError(f"model {self.model_path}: onnxruntime cannot load it as an ONNX model "
-                             f"({type(error).__name__}: {str(error).strip()[:300]})") from None
+            raise InputError(
+                f"model {self.model_path}: onnxruntime cannot load it as an ONNX model "
+                f"({type(error).__name__}: {str(error).strip()[:300]})"
+            ) from None
 
         model_input = self.session.get_inputs()[0]
         self.input_name = model_input.name
         self.input_height, self.input_width, self.batch_size = _input_geometry(
-            self.model_path, model_input.shape, int(input_size), _metadata_image_size(self.session))
+            self.model_path, model_input.shape, int(input_size), _metadata_image_size(self.session)
+        )
         output = _detection_output(self.session, self.model_path)
         self.output_name = output.name
         names = _metadata_class_names(self.session)
         try:
             self.layout: Layout = resolve_layout(
-                (1, 3, self.input_height, self.input_width), output.shape, family,
-                num_classes=len(names) if names else None, probe=self._probe)
+                (1, 3, self.input_height, self.input_width),
+                output.shape,
+                family,
+                num_classes=len(names) if names else None,
+                probe=self._probe,
+            )
         except LayoutError as error:
             raise InputError(f"model {self.model_path}: {error}") from None
         self.class_names = _class_names(names, self.layout.num_classes)
@@ -138,8 +158,7 @@ class YoloDetector:
         per_image = self.detect_images([view.image for view in frame.cameras], names)
         return [detection for detections in per_image for detection in detections]
 
-    def detect_images(self, images: list[np.ndarray], names: list[str] | None = None
-                      ) -> list[list[Detection]]:
+    def detect_images(self, images: list[np.ndarray], names: list[str] | None = None) -> list[list[Detection]]:
         """Detections per image (H x W x 3 uint8 RGB each); ``names`` label ``Detection.camera``."""
         names = names or [f"image{i}" for i in range(len(images))]
         started = time.perf_counter()
@@ -154,17 +173,21 @@ class YoloDetector:
         for view, output in zip(views, outputs):
             found[view.camera_index].append((view, *self._candidates(output, view)))
         results = [self._finish(images[i], names[i], found[i]) for i in range(len(images))]
-        self.last_timings_ms = {"preprocess": (prepared - started) * 1e3,
-                                "inference": (inferred - prepared) * 1e3,
-                                "postprocess": (time.perf_counter() - inferred) * 1e3,
-                                "views": float(len(views))}
+        self.last_timings_ms = {
+            "preprocess": (prepared - started) * 1e3,
+            "inference": (inferred - prepared) * 1e3,
+            "postprocess": (time.perf_counter() - inferred) * 1e3,
+            "views": float(len(views)),
+        }
         return results
 
     def describe(self) -> str:
         tiles = "none" if self.tile_grid is None else f"{self.tile_grid.cols}x{self.tile_grid.rows}"
         tiles = "band" if self.band else tiles
-        return (f"{self.model_path.name}: {self.layout.describe()}, input {self.input_height}x"
-                f"{self.input_width}, providers {self.providers}, tiles {tiles}")
+        return (
+            f"{self.model_path.name}: {self.layout.describe()}, input {self.input_height}x"
+            f"{self.input_width}, providers {self.providers}, tiles {tiles}"
+        )
 
     # -- steps ----------------------------------------------------------------------
     def _views(self, camera_index: int, image: np.ndarray) -> list[_View]:
@@ -175,15 +198,20 @@ class YoloDetector:
             rects += tile_rects(width, height, self.tile_grid)
             sizes += [sizes[0]] * (len(rects) - 1)
         elif self.band:
-            tiles = band_tiles(width, height, min(self.input_height, self.input_width), band=self.tile_band,
-                               overlap=self.tile_overlap, budget=self.tile_budget)
+            tiles = band_tiles(
+                width,
+                height,
+                min(self.input_height, self.input_width),
+                band=self.tile_band,
+                overlap=self.tile_overlap,
+                budget=self.tile_budget,
+            )
             rects += tiles.rects
             sizes += [(tiles.input_size, tiles.input_size)] * len(tiles.rects)
         views = []
         for rect, (input_height, input_width) in zip(rects, sizes):
             x0, y0, x1, y1 = rect
-            canvas, box = letterbox(image[y0:y1, x0:x1], input_height, input_width,
-                                    centred=self.layout.centred)
+            canvas, box = letterbox(image[y0:y1, x0:x1], input_height, input_width, centred=self.layout.centred)
             if self.layout.bgr:
                 canvas = canvas[:, :, ::-1]
             tensor = canvas.transpose(2, 0, 1).astype(np.float32)
@@ -208,11 +236,12 @@ class YoloDetector:
         step = self.batch_size or MAX_BATCH
         outputs = []
         for start in range(0, len(batch), step):
-            chunk = batch[start:start + step]
+            chunk = batch[start : start + step]
             count = len(chunk)
             if self.batch_size and count < self.batch_size:  # fixed batch > 1: pad
-                chunk = np.concatenate([chunk, np.zeros((self.batch_size - count, *chunk.shape[1:]),
-                                                        dtype=chunk.dtype)])
+                chunk = np.concatenate(
+                    [chunk, np.zeros((self.batch_size - count, *chunk.shape[1:]), dtype=chunk.dtype)]
+                )
             result = self.session.run([self.output_name], {self.input_name: chunk})[0]
             outputs.extend(result[:count])
         return outputs
@@ -226,8 +255,9 @@ class YoloDetector:
         keep = (scores >= self.score_threshold) & np.isin(class_ids, self.class_ids)
         boxes, scores, class_ids = boxes[keep], scores[keep], class_ids[keep]
         box = view.box
-        boxes = ((boxes - np.array([box.dx, box.dy, box.dx, box.dy], dtype=np.float32))
-                 / np.array([box.scale_x, box.scale_y, box.scale_x, box.scale_y], dtype=np.float32))
+        boxes = (boxes - np.array([box.dx, box.dy, box.dx, box.dy], dtype=np.float32)) / np.array(
+            [box.scale_x, box.scale_y, box.scale_x, box.scale_y], dtype=np.float32
+        )
         x0, y0, x1, y1 = view.rect
         boxes += np.array([x0, y0, x0, y0], dtype=np.float32)
         boxes = np.clip(boxes, [x0, y0, x0, y0], [x1, y1, x1, y1]).astype(np.float32)
@@ -250,15 +280,26 @@ class YoloDetector:
             for view, b, s, c in found:
                 k = nms(b, s, self.nms_iou, c)
                 parts.append(TiledBoxes(b[k], s[k], c[k], np.tile(np.array(view.rect), (len(k), 1))))
-            merged = merge_tiled(TiledBoxes(*(np.concatenate([getattr(p, f) for p in parts])
-                                              for f in ("boxes", "scores", "class_ids", "rects"))),
-                                 width, height, self.nms_iou,
-                                 tiles=np.array([view.rect for view, *_ in found[1:]]))
+            merged = merge_tiled(
+                TiledBoxes(
+                    *(np.concatenate([getattr(p, f) for p in parts]) for f in ("boxes", "scores", "class_ids", "rects"))
+                ),
+                width,
+                height,
+                self.nms_iou,
+                tiles=np.array([view.rect for view, *_ in found[1:]]),
+            )
             boxes, scores, class_ids = merged.boxes, merged.scores, merged.class_ids
         order = np.argsort(-scores, kind="stable")[: self.max_detections]
-        return [Detection(camera=name, class_name=self.class_names[int(class_ids[i])],
-                          score=float(scores[i]), box=tuple(float(v) for v in boxes[i]))
-                for i in order]
+        return [
+            Detection(
+                camera=name,
+                class_name=self.class_names[int(class_ids[i])],
+                score=float(scores[i]),
+                box=tuple(float(v) for v in boxes[i]),
+            )
+            for i in order
+        ]
 
     def _probe(self) -> np.ndarray:
         """One inference on a plain grey input (also a warm-up); the first image's output rows."""
@@ -275,13 +316,18 @@ def _usable_providers(requested: list[str], ort) -> list[str]:
     usable = []
     for name in requested:
         if name not in known:
-            raise UserError(f"detector yolo: unknown onnxruntime execution provider {name!r}"
-                            f"{did_you_mean(name, known)}; available here: {', '.join(available)}")
+            raise UserError(
+                f"detector yolo: unknown onnxruntime execution provider {name!r}"
+                f"{did_you_mean(name, known)}; available here: {', '.join(available)}"
+            )
         if name in available:
             usable.append(name)
         else:
-            warnings.warn(f"onnxruntime execution provider {name} is not available here "
-                          f"(available: {', '.join(available)}); using the CPU instead", stacklevel=3)
+            warnings.warn(
+                f"onnxruntime execution provider {name} is not available here "
+                f"(available: {', '.join(available)}); using the CPU instead",
+                stacklevel=3,
+            )
     if "CPUExecutionProvider" not in usable:
         usable.append("CPUExecutionProvider")
     return usable
@@ -302,8 +348,10 @@ def _input_geometry(path: Path, shape, input_size: int, trained_size: int = 0) -
     batch, height, width = fixed(shape[0]), fixed(shape[2]), fixed(shape[3])
     if height and width:
         if input_size and (input_size, input_size) != (height, width):
-            raise UserError(f"detector yolo: model {path} has a fixed {height}x{width} input; "
-                            f"input_size = {input_size} cannot be used (set it to 0)")
+            raise UserError(
+                f"detector yolo: model {path} has a fixed {height}x{width} input; "
+                f"input_size = {input_size} cannot be used (set it to 0)"
+            )
     else:
         height = width = input_size or trained_size or DEFAULT_DYNAMIC_SIZE
     return height, width, batch
@@ -322,8 +370,10 @@ def _detection_output(session, path: Path):
         if len(output.shape) == 3:
             return output
     shapes = {o.name: list(o.shape) for o in session.get_outputs()}
-    raise InputError(f"model {path}: no output of rank 3 (found {shapes}); known layouts are "
-                     f"1xNx(5+C) (YOLOX, YOLOv5) and 1x(4+C)xN (YOLOv8/YOLO11)")
+    raise InputError(
+        f"model {path}: no output of rank 3 (found {shapes}); known layouts are "
+        f"1xNx(5+C) (YOLOX, YOLOv5) and 1x(4+C)xN (YOLOv8/YOLO11)"
+    )
 
 
 def _metadata_class_names(session) -> list[str] | None:
@@ -365,16 +415,16 @@ def _class_ids(wanted: list[str], names: list[str]) -> np.ndarray:
     for name in wanted:
         if name not in names:
             shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
-            raise UserError(f"detector yolo: unknown class {name!r}{did_you_mean(name, names)}; "
-                            f"the model's classes are {shown}")
+            raise UserError(
+                f"detector yolo: unknown class {name!r}{did_you_mean(name, names)}; the model's classes are {shown}"
+            )
         ids.append(names.index(name))
     return np.asarray(ids, dtype=np.int64)
 
 
 def _check_image(image, name: str) -> None:
     if not isinstance(image, np.ndarray):
-        raise InputError(f"camera {name!r}: image is a {type(image).__name__}, expected an "
-                         f"H x W x 3 uint8 RGB array")
+        raise InputError(f"camera {name!r}: image is a {type(image).__name__}, expected an H x W x 3 uint8 RGB array")
     if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 2 or image.shape[1] < 2:
         raise InputError(f"camera {name!r}: image has shape {image.shape}, expected H x W x 3 (RGB)")
     if image.dtype != np.uint8:
@@ -383,34 +433,75 @@ def _check_image(image, name: str) -> None:
 
 @hookimpl
 def dynfilter_providers() -> list[Provider]:
-    return [Provider(
-        "detector", "yolo", YoloDetector,
-        "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people",
-        (
-            Option("model", str, "yolox-nano",
-                   "a known model name (yolox-nano: cached, downloaded once) or the path of an .onnx file"),
-            Option("family", str, "auto", "output layout: auto (from the model's shapes and a probe), "
-                   "yolox (raw grid), yolov5 (decoded, objectness), yolov8 (decoded, 1x(4+C)xN)",
-                   choices=FAMILIES),
-            Option("providers", list[str], ["CPUExecutionProvider"],
-                   "onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider); "
-                   "unavailable ones fall back to the CPU with a warning"),
-            Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
-            Option("score_threshold", float, 0.3, "least score (objectness x class) of a kept box",
-                   min=0.0, max=1.0),
-            Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
-            Option("classes", list[str], ["person"], "COCO class names to keep"),
-            Option("tiles", str, "none", "also run on overlapping tiles: none, band (square tiles along the "
-                   "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2"),
-            Option("band_top", float, 0.25, "tiles = band: the band starts this share of the height from the top",
-                   min=0.0, max=1.0),
-            Option("band_bottom", float, 0.85, "tiles = band: ... and ends at this share", min=0.0, max=1.0),
-            Option("tile_budget", float, 1.5, "tiles = band: the tiles cost at most this many full-image "
-                   "inferences (their input size follows)", min=0.1),
-            Option("tile_overlap", float, 0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0,
-                   max=0.9),
-            Option("input_size", int, 0, "model input size for models with a dynamic input (0: from the "
-                   f"model; {DEFAULT_DYNAMIC_SIZE} if dynamic)", min=0),
-            Option("max_detections", int, 100, "most detections kept per image", min=1),
-        ),
-    )]
+    return [
+        Provider(
+            "detector",
+            "yolo",
+            YoloDetector,
+            "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people",
+            (
+                Option(
+                    "model",
+                    str,
+                    "yolox-nano",
+                    "a known model name (yolox-nano: cached, downloaded once) or the path of an .onnx file",
+                ),
+                Option(
+                    "family",
+                    str,
+                    "auto",
+                    "output layout: auto (from the model's shapes and a probe), "
+                    "yolox (raw grid), yolov5 (decoded, objectness), yolov8 (decoded, 1x(4+C)xN)",
+                    choices=FAMILIES,
+                ),
+                Option(
+                    "providers",
+                    list[str],
+                    ["CPUExecutionProvider"],
+                    "onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider); "
+                    "unavailable ones fall back to the CPU with a warning",
+                ),
+                Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
+                Option(
+                    "score_threshold", float, 0.3, "least score (objectness x class) of a kept box", min=0.0, max=1.0
+                ),
+                Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
+                Option("classes", list[str], ["person"], "COCO class names to keep"),
+                Option(
+                    "tiles",
+                    str,
+                    "none",
+                    "also run on overlapping tiles: none, band (square tiles along the "
+                    "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2",
+                ),
+                Option(
+                    "band_top",
+                    float,
+                    0.25,
+                    "tiles = band: the band starts this share of the height from the top",
+                    min=0.0,
+                    max=1.0,
+                ),
+                Option("band_bottom", float, 0.85, "tiles = band: ... and ends at this share", min=0.0, max=1.0),
+                Option(
+                    "tile_budget",
+                    float,
+                    1.5,
+                    "tiles = band: the tiles cost at most this many full-image inferences (their input size follows)",
+                    min=0.1,
+                ),
+                Option(
+                    "tile_overlap", float, 0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0, max=0.9
+                ),
+                Option(
+                    "input_size",
+                    int,
+                    0,
+                    "model input size for models with a dynamic input (0: from the "
+                    f"model; {DEFAULT_DYNAMIC_SIZE} if dynamic)",
+                    min=0,
+                ),
+                Option("max_detections", int, 100, "most detections kept per image", min=1),
+            ),
+        )
+    ]

@@ -25,9 +25,9 @@ therefore decoded like YOLOv5 but pre-processed like YOLOX. See :func:`resolve_l
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -47,16 +47,86 @@ __all__ = [
 
 #: The 80 COCO class names in the order of the models' class outputs.
 COCO_CLASSES: tuple[str, ...] = (
-    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat",
-    "traffic light", "fire hydrant", "stop sign", "parking meter", "bench", "bird", "cat", "dog",
-    "horse", "sheep", "cow", "elephant", "bear", "zebra", "giraffe", "backpack", "umbrella",
-    "handbag", "tie", "suitcase", "frisbee", "skis", "snowboard", "sports ball", "kite",
-    "baseball bat", "baseball glove", "skateboard", "surfboard", "tennis racket", "bottle",
-    "wine glass", "cup", "fork", "knife", "spoon", "bowl", "banana", "apple", "sandwich", "orange",
-    "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch", "potted plant",
-    "bed", "dining table", "toilet", "tv", "laptop", "mouse", "remote", "keyboard", "cell phone",
-    "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors",
-    "teddy bear", "hair drier", "toothbrush",
+    "person",
+    "bicycle",
+    "car",
+    "motorcycle",
+    "airplane",
+    "bus",
+    "train",
+    "truck",
+    "boat",
+    "traffic light",
+    "fire hydrant",
+    "stop sign",
+    "parking meter",
+    "bench",
+    "bird",
+    "cat",
+    "dog",
+    "horse",
+    "sheep",
+    "cow",
+    "elephant",
+    "bear",
+    "zebra",
+    "giraffe",
+    "backpack",
+    "umbrella",
+    "handbag",
+    "tie",
+    "suitcase",
+    "frisbee",
+    "skis",
+    "snowboard",
+    "sports ball",
+    "kite",
+    "baseball bat",
+    "baseball glove",
+    "skateboard",
+    "surfboard",
+    "tennis racket",
+    "bottle",
+    "wine glass",
+    "cup",
+    "fork",
+    "knife",
+    "spoon",
+    "bowl",
+    "banana",
+    "apple",
+    "sandwich",
+    "orange",
+    "broccoli",
+    "carrot",
+    "hot dog",
+    "pizza",
+    "donut",
+    "cake",
+    "chair",
+    "couch",
+    "potted plant",
+    "bed",
+    "dining table",
+    "toilet",
+    "tv",
+    "laptop",
+    "mouse",
+    "remote",
+    "keyboard",
+    "cell phone",
+    "microwave",
+    "oven",
+    "toaster",
+    "sink",
+    "refrigerator",
+    "book",
+    "clock",
+    "vase",
+    "scissors",
+    "teddy bear",
+    "hair drier",
+    "toothbrush",
 )
 
 FAMILIES = ("auto", "yolox", "yolov5", "yolov8")
@@ -98,18 +168,35 @@ def yolox_grid_count(input_height: int, input_width: int, strides: Sequence[int]
 
 
 def _yolox(num_classes: int, raw: bool) -> Layout:
-    return Layout("yolox", num_classes, raw_grid=raw, objectness=True, channels_first=False,
-                  bgr=True, centred=False, scale=1.0)
+    return Layout(
+        "yolox", num_classes, raw_grid=raw, objectness=True, channels_first=False, bgr=True, centred=False, scale=1.0
+    )
 
 
 def _yolov5(num_classes: int) -> Layout:
-    return Layout("yolov5", num_classes, raw_grid=False, objectness=True, channels_first=False,
-                  bgr=False, centred=True, scale=1.0 / 255.0)
+    return Layout(
+        "yolov5",
+        num_classes,
+        raw_grid=False,
+        objectness=True,
+        channels_first=False,
+        bgr=False,
+        centred=True,
+        scale=1.0 / 255.0,
+    )
 
 
 def _yolov8(num_classes: int) -> Layout:
-    return Layout("yolov8", num_classes, raw_grid=False, objectness=False, channels_first=True,
-                  bgr=False, centred=True, scale=1.0 / 255.0)
+    return Layout(
+        "yolov8",
+        num_classes,
+        raw_grid=False,
+        objectness=False,
+        channels_first=True,
+        bgr=False,
+        centred=True,
+        scale=1.0 / 255.0,
+    )
 
 
 def looks_raw(output: np.ndarray, input_size: int) -> bool:
@@ -122,9 +209,13 @@ def looks_raw(output: np.ndarray, input_size: int) -> bool:
     return bool(np.percentile(centres, 95) < max(8.0, 0.05 * input_size))
 
 
-def resolve_layout(input_shape: Sequence[int], output_shape: Sequence, family: str = "auto",
-                   num_classes: int | None = None,
-                   probe: Callable[[], np.ndarray] | None = None) -> Layout:
+def resolve_layout(
+    input_shape: Sequence[int],
+    output_shape: Sequence,
+    family: str = "auto",
+    num_classes: int | None = None,
+    probe: Callable[[], np.ndarray] | None = None,
+) -> Layout:
     """The layout of a model from its input (``1 x 3 x H x W``) and output shapes.
 
     ``output_shape`` may hold None/str for dynamic dims. ``num_classes`` (known
@@ -138,8 +229,10 @@ def resolve_layout(input_shape: Sequence[int], output_shape: Sequence, family: s
     shape = tuple(output_shape)
     found = f"input {list(input_shape)}, output {list(shape)}"
     if len(shape) != 3:
-        raise LayoutError(f"model output has {len(shape)} dims ({found}); known layouts are "
-                          f"1xNx(5+C) (YOLOX, YOLOv5) and 1x(4+C)xN (YOLOv8/YOLO11)")
+        raise LayoutError(
+            f"model output has {len(shape)} dims ({found}); known layouts are "
+            f"1xNx(5+C) (YOLOX, YOLOv5) and 1x(4+C)xN (YOLOv8/YOLO11)"
+        )
     _, d1, d2 = (d if isinstance(d, int) and d > 0 else None for d in shape)
     grid = yolox_grid_count(height, width)
     classes = num_classes or 80
@@ -155,8 +248,10 @@ def resolve_layout(input_shape: Sequence[int], output_shape: Sequence, family: s
             return _yolov5(d2 - 5)
         if d1 is not None and d1 != grid:
             if family == "yolox":
-                raise LayoutError(f"family yolox expects N = {grid} rows for a {height}x{width} input "
-                                  f"(strides 8, 16, 32), found {found}")
+                raise LayoutError(
+                    f"family yolox expects N = {grid} rows for a {height}x{width} input "
+                    f"(strides 8, 16, 32), found {found}"
+                )
             return _yolov5(d2 - 5)
         # N equals the YOLOX grid count (or is dynamic): raw or decoded YOLOX, or a YOLOv5 oddity.
         raw = looks_raw(probe(), max(height, width)) if probe is not None else True
@@ -166,7 +261,8 @@ def resolve_layout(input_shape: Sequence[int], output_shape: Sequence, family: s
     raise LayoutError(
         f"unknown YOLO output layout ({found}); known: YOLOX 1xNx{5 + classes} with N = {grid} "
         f"(raw, before grid decoding), YOLOv5 1xNx{5 + classes} (decoded), YOLOv8/YOLO11 "
-        f"1x{4 + classes}xN (decoded). Set the detector's `family` option if the model is one of these")
+        f"1x{4 + classes}xN (decoded). Set the detector's `family` option if the model is one of these"
+    )
 
 
 def _yolov5_or_decoded_yolox(num_classes: int, rows: int | None, grid: int) -> Layout:
@@ -192,21 +288,22 @@ def _yolox_grid(input_height: int, input_width: int, strides: tuple[int, ...]) -
     return grid, stride_column
 
 
-def decode_yolox_raw(output: np.ndarray, input_height: int, input_width: int,
-                     strides: Sequence[int] = YOLOX_STRIDES) -> np.ndarray:
+def decode_yolox_raw(
+    output: np.ndarray, input_height: int, input_width: int, strides: Sequence[int] = YOLOX_STRIDES
+) -> np.ndarray:
     """Grid-decode a raw YOLOX ``N x (5 + C)`` output into ``cx cy w h`` input pixels (N x 4)."""
     grid, stride_column = _yolox_grid(int(input_height), int(input_width), tuple(strides))
     if len(grid) != len(output):
-        raise LayoutError(f"YOLOX output has {len(output)} rows, the grid of a "
-                          f"{input_height}x{input_width} input has {len(grid)}")
+        raise LayoutError(
+            f"YOLOX output has {len(output)} rows, the grid of a {input_height}x{input_width} input has {len(grid)}"
+        )
     raw = np.asarray(output[:, :4], dtype=np.float32)
     xy = (raw[:, :2] + grid) * stride_column
     wh = np.exp(np.clip(raw[:, 2:4], -20.0, 20.0)) * stride_column
     return np.concatenate([xy, wh], axis=1)
 
 
-def decode(output: np.ndarray, layout: Layout, input_height: int, input_width: int
-           ) -> tuple[np.ndarray, np.ndarray]:
+def decode(output: np.ndarray, layout: Layout, input_height: int, input_width: int) -> tuple[np.ndarray, np.ndarray]:
     """One image's model output as ``(boxes, class_scores)``.
 
     ``output`` is the per-image array (batch dim removed). Returns ``boxes`` N x 4
@@ -236,8 +333,7 @@ def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area + areas - inter, 1e-9)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
-        class_ids: np.ndarray | None = None) -> np.ndarray:
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, class_ids: np.ndarray | None = None) -> np.ndarray:
     """Greedy non-maximum suppression, per class; returns the kept indices, best first.
 
     Classes are kept apart by offsetting each class's boxes far from the others

@@ -28,8 +28,8 @@ import logging
 import os
 import re
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -47,8 +47,24 @@ log = logging.getLogger("dynfilter.sensors")
 
 POINT_SUFFIXES = (".ply", ".pcd")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def _header(path: Path, end: bytes, limit: int = 65536) -> tuple[list[str], int]:
@@ -134,14 +150,20 @@ def read_folder_calibration(path: Path) -> dict:
         raise InputError(f"{path}: [camera] intrinsics must be [fx, fy, cx, cy], got {intrinsics!r}")
     values = camera.get("T_camera_lidar")
     if not isinstance(values, list) or len(values) != 16:
-        raise InputError(f"{path}: [camera] T_camera_lidar must be 16 numbers (row-major 4 x 4), got "
-                         f"{len(values) if isinstance(values, list) else values!r}")
+        raise InputError(
+            f"{path}: [camera] T_camera_lidar must be 16 numbers (row-major 4 x 4), got "
+            f"{len(values) if isinstance(values, list) else values!r}"
+        )
     try:
         transform = as_transform(np.asarray(values, dtype=np.float64).reshape(4, 4))
     except ValueError as error:
         raise InputError(f"{path}: [camera] T_camera_lidar: {error}") from None
-    return {"name": str(camera.get("name", "front")), "intrinsics": [float(v) for v in intrinsics],
-            "T_camera_lidar": transform, "depth_scale": float(camera.get("depth_scale", 0.001))}
+    return {
+        "name": str(camera.get("name", "front")),
+        "intrinsics": [float(v) for v in intrinsics],
+        "T_camera_lidar": transform,
+        "depth_scale": float(camera.get("depth_scale", 0.001)),
+    }
 
 
 def _scan_folder(root: Path) -> Path | None:
@@ -158,8 +180,9 @@ def _natural_key(path: Path):
 class FolderSensor:
     """Frames from a folder of PLY/PCD files; ``skipped`` lists ``(index, reason)`` of bad files."""
 
-    def __init__(self, *, path: Path, calibration: Path | None = None, frame_period: float = 0.1,
-                 on_corrupt_frame: str = "skip"):
+    def __init__(
+        self, *, path: Path, calibration: Path | None = None, frame_period: float = 0.1, on_corrupt_frame: str = "skip"
+    ):
         self.root = Path(path)
         folder = _scan_folder(self.root)
         if folder is None:
@@ -172,16 +195,22 @@ class FolderSensor:
             raise InputError(f"{self.root / 'depth'}: depth images need their colour images in images/")
         self.camera = None
         if self.image_paths is not None:
-            calibration = Path(calibration) if calibration not in (None, "") else next(
-                (p for p in (self.root / "calibration.toml", self.root / "calibration.json") if p.is_file()), None)
+            calibration = (
+                Path(calibration)
+                if calibration not in (None, "")
+                else next(
+                    (p for p in (self.root / "calibration.toml", self.root / "calibration.json") if p.is_file()), None
+                )
+            )
             if calibration is None:
-                raise InputError(f"{self.root}: images/ needs a calibration.toml or calibration.json "
-                                 f"([camera] intrinsics and T_camera_lidar)")
+                raise InputError(
+                    f"{self.root}: images/ needs a calibration.toml or calibration.json "
+                    f"([camera] intrinsics and T_camera_lidar)"
+                )
             self.camera = read_folder_calibration(calibration)
         times_path = self.root / "times.txt"
         if os.path.lexists(times_path) and not times_path.is_file():
-            raise InputError(f"{times_path}: exists but is not a readable file; expected one number (seconds) "
-                             f"per line")
+            raise InputError(f"{times_path}: exists but is not a readable file; expected one number (seconds) per line")
         if times_path.is_file():
             try:
                 self.times = np.array([float(v) for v in times_path.read_text().split()])
@@ -202,9 +231,11 @@ class FolderSensor:
         files = {p.stem: p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
         missing = [stem for stem in stems if stem not in files]
         if missing or len(files) != len(stems):
-            raise InputError(f"{folder}: {len(files)} {what}s for {len(stems)} scans"
-                             f"{' (missing ' + ', '.join(missing[:5]) + ')' if missing else ''}; "
-                             f"expected one per scan with the same name")
+            raise InputError(
+                f"{folder}: {len(files)} {what}s for {len(stems)} scans"
+                f"{' (missing ' + ', '.join(missing[:5]) + ')' if missing else ''}; "
+                f"expected one per scan with the same name"
+            )
         return [files[stem] for stem in stems]
 
     def __len__(self) -> int:
@@ -238,10 +269,16 @@ class FolderSensor:
                     raise InputError(f"{self.depth_paths[index]}: expected a 16-bit PNG of {width}x{height}")
                 depth = raw.astype(np.float32) * np.float32(self.camera["depth_scale"])
             fx, fy, cx, cy = self.camera["intrinsics"]
-            frame.cameras.append(CameraView(
-                name=self.camera["name"], image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                intrinsics=CameraIntrinsics(width, height, fx, fy, cx, cy),
-                T_camera_lidar=self.camera["T_camera_lidar"].copy(), timestamp=frame.timestamp, depth=depth))
+            frame.cameras.append(
+                CameraView(
+                    name=self.camera["name"],
+                    image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                    intrinsics=CameraIntrinsics(width, height, fx, fy, cx, cy),
+                    T_camera_lidar=self.camera["T_camera_lidar"].copy(),
+                    timestamp=frame.timestamp,
+                    depth=depth,
+                )
+            )
         return frame
 
 
@@ -253,13 +290,32 @@ def open_folder_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "folder", FolderSensor,
-        "a folder of PLY/PCD scans (Open3D), optional images/ and depth/, calibration.toml or .json",
-        (Option("path", Path, None, "the folder (point files in it or in scans/)", required=True, must_exist=True),
-         Option("calibration", Path, None, "calibration TOML/JSON (default: calibration.toml/.json in the folder)",
-                must_exist=True),
-         Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
-         Option("on_corrupt_frame", str, "skip", "a corrupt file: skip it (logged) or stop",
-                choices=("skip", "error"))),
-        open_path=open_folder_path)]
+    return [
+        Provider(
+            "sensor",
+            "folder",
+            FolderSensor,
+            "a folder of PLY/PCD scans (Open3D), optional images/ and depth/, calibration.toml or .json",
+            (
+                Option(
+                    "path", Path, None, "the folder (point files in it or in scans/)", required=True, must_exist=True
+                ),
+                Option(
+                    "calibration",
+                    Path,
+                    None,
+                    "calibration TOML/JSON (default: calibration.toml/.json in the folder)",
+                    must_exist=True,
+                ),
+                Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
+                Option(
+                    "on_corrupt_frame",
+                    str,
+                    "skip",
+                    "a corrupt file: skip it (logged) or stop",
+                    choices=("skip", "error"),
+                ),
+            ),
+            open_path=open_folder_path,
+        )
+    ]

@@ -30,9 +30,9 @@ from __future__ import annotations
 import functools
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -43,14 +43,12 @@ from dynfilter.geometry import transform_points
 from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
-from .lazy_images import PNG_GREYSCALE, DecodeDemand, LazyCameraView, png_header, png_size
-from .prefetch import read_ahead
 from .kitti_formats import (
     PERSON_CLASSES,
     KittiCalibration,
     ObjectLabel,
-    lidar_poses_from_camera_poses,
     label_points_in_boxes,
+    lidar_poses_from_camera_poses,
     read_calibration,
     read_key_value_file,
     read_object_labels,
@@ -60,6 +58,8 @@ from .kitti_formats import (
     read_tracking_labels,
     read_velodyne_bin,
 )
+from .lazy_images import PNG_GREYSCALE, DecodeDemand, LazyCameraView, png_header, png_size
+from .prefetch import read_ahead
 
 __all__ = ["KittiSensor", "KittiLayout", "find_layout", "open_kitti_path"]
 
@@ -90,8 +90,10 @@ def _optional_dir(path: Path) -> Path | None:
     if path.is_dir():
         return path
     if os.path.lexists(path):  # a file of that name, a broken link: present, never silently ignored
-        raise InputError(f"{path}: exists but is not a readable folder ({_what_is(path)}); expected a folder "
-                         f"of one file per scan, or nothing at that name")
+        raise InputError(
+            f"{path}: exists but is not a readable folder ({_what_is(path)}); expected a folder "
+            f"of one file per scan, or nothing at that name"
+        )
     return None
 
 
@@ -100,8 +102,10 @@ def _optional_file(path: Path) -> Path | None:
     if path.is_file():
         return path
     if os.path.lexists(path):
-        raise InputError(f"{path}: exists but is not a readable file ({_what_is(path)}); expected a text file, "
-                         f"or nothing at that name")
+        raise InputError(
+            f"{path}: exists but is not a readable file ({_what_is(path)}); expected a text file, "
+            f"or nothing at that name"
+        )
     return None
 
 
@@ -122,30 +126,50 @@ def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:
         if not (root / "velodyne" / sequence).is_dir():
             return None
         return KittiLayout(
-            root=root, scans=root / "velodyne" / sequence, images=_optional_dir(root / "image_02" / sequence),
-            depth=_optional_dir(root / "depth_02" / sequence), labels=None,
-            calib_file=_optional_file(root / "calib" / f"{sequence}.txt"), calib_folder=None,
-            times=_optional_file(root / "times" / f"{sequence}.txt"), raw_timestamps=None,
+            root=root,
+            scans=root / "velodyne" / sequence,
+            images=_optional_dir(root / "image_02" / sequence),
+            depth=_optional_dir(root / "depth_02" / sequence),
+            labels=None,
+            calib_file=_optional_file(root / "calib" / f"{sequence}.txt"),
+            calib_folder=None,
+            times=_optional_file(root / "times" / f"{sequence}.txt"),
+            raw_timestamps=None,
             poses=_optional_file(root / "poses" / f"{sequence}.txt"),
-            odometry=_optional_file(root / "odometry" / f"{sequence}.txt"), style="tracking",
-            tracking_labels=_optional_file(root / "label_02" / f"{sequence}.txt"))
+            odometry=_optional_file(root / "odometry" / f"{sequence}.txt"),
+            style="tracking",
+            tracking_labels=_optional_file(root / "label_02" / f"{sequence}.txt"),
+        )
     if (root / "velodyne").is_dir():
         return KittiLayout(
-            root=root, scans=root / "velodyne", images=_optional_dir(root / "image_2"),
-            depth=_optional_dir(root / "depth_2"), labels=_optional_dir(root / "label_2"),
-            calib_file=_optional_file(root / "calib.txt"), calib_folder=_optional_dir(root / "calib"),
-            times=_optional_file(root / "times.txt"), raw_timestamps=None,
-            poses=_optional_file(root / "poses.txt"), odometry=_optional_file(root / "odometry.txt"),
-            style="object")
+            root=root,
+            scans=root / "velodyne",
+            images=_optional_dir(root / "image_2"),
+            depth=_optional_dir(root / "depth_2"),
+            labels=_optional_dir(root / "label_2"),
+            calib_file=_optional_file(root / "calib.txt"),
+            calib_folder=_optional_dir(root / "calib"),
+            times=_optional_file(root / "times.txt"),
+            raw_timestamps=None,
+            poses=_optional_file(root / "poses.txt"),
+            odometry=_optional_file(root / "odometry.txt"),
+            style="object",
+        )
     if (root / "velodyne_points" / "data").is_dir():
         return KittiLayout(
-            root=root, scans=root / "velodyne_points" / "data",
-            images=_optional_dir(root / "image_02" / "data"), depth=_optional_dir(root / "depth_02" / "data"),
-            labels=None, calib_file=_optional_file(root / "calib.txt"), calib_folder=None,
+            root=root,
+            scans=root / "velodyne_points" / "data",
+            images=_optional_dir(root / "image_02" / "data"),
+            depth=_optional_dir(root / "depth_02" / "data"),
+            labels=None,
+            calib_file=_optional_file(root / "calib.txt"),
+            calib_folder=None,
             times=_optional_file(root / "times.txt"),
             raw_timestamps=_optional_file(root / "velodyne_points" / "timestamps.txt"),
-            poses=_optional_file(root / "poses.txt"), odometry=_optional_file(root / "odometry.txt"),
-            style="raw")
+            poses=_optional_file(root / "poses.txt"),
+            odometry=_optional_file(root / "odometry.txt"),
+            style="raw",
+        )
     return None
 
 
@@ -155,15 +179,23 @@ def _read_raw_calibration(root: Path) -> KittiCalibration | None:
         cam, velo = folder / "calib_cam_to_cam.txt", folder / "calib_velo_to_cam.txt"
         if cam.is_file() and velo.is_file():
             cam_values, velo_values = read_key_value_file(cam), read_key_value_file(velo)
-            for key, values, size, source in (("P_rect_02", cam_values, 12, cam), ("R_rect_00", cam_values, 9, cam),
-                                              ("R", velo_values, 9, velo), ("T", velo_values, 3, velo)):
+            for key, values, size, source in (
+                ("P_rect_02", cam_values, 12, cam),
+                ("R_rect_00", cam_values, 9, cam),
+                ("R", velo_values, 9, velo),
+                ("T", velo_values, 3, velo),
+            ):
                 if key not in values or values[key].size != size:
                     raise InputError(f"{source}: calibration {key!r} missing or without {size} values")
             Tr = np.eye(4)
             Tr[:3, :3] = velo_values["R"].reshape(3, 3)
             Tr[:3, 3] = velo_values["T"]
-            return KittiCalibration(cam_values["P_rect_02"].reshape(3, 4), cam_values["R_rect_00"].reshape(3, 3),
-                                    Tr, source=f"{cam} + {velo}")
+            return KittiCalibration(
+                cam_values["P_rect_02"].reshape(3, 4),
+                cam_values["R_rect_00"].reshape(3, 3),
+                Tr,
+                source=f"{cam} + {velo}",
+            )
     return None
 
 
@@ -188,21 +220,34 @@ class KittiSensor:
     ``skipped`` lists ``(frame index, reason)`` of corrupt frames that were not yielded.
     """
 
-    def __init__(self, *, path: Path, camera_name: str = "front", frame_period: float = 0.1,
-                 images: bool = True, depth_scale: float = 0.001,
-                 person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
-                 on_corrupt_frame: str = "skip", sequence: str = "", decode_images: str = "on-demand"):
+    def __init__(
+        self,
+        *,
+        path: Path,
+        camera_name: str = "front",
+        frame_period: float = 0.1,
+        images: bool = True,
+        depth_scale: float = 0.001,
+        person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
+        on_corrupt_frame: str = "skip",
+        sequence: str = "",
+        decode_images: str = "on-demand",
+    ):
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
         layout = find_layout(root, sequence)
         if layout is None and sequence:
-            raise InputError(f"{root}: no LiDAR scans for sequence {sequence!r}: expected velodyne/{sequence}/"
-                             f"NNNNNN.bin (found: {', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})")
+            raise InputError(
+                f"{root}: no LiDAR scans for sequence {sequence!r}: expected velodyne/{sequence}/"
+                f"NNNNNN.bin (found: {', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})"
+            )
         if layout is None:
-            raise InputError(f"{root}: not a KITTI folder with LiDAR scans: expected velodyne/NNNNNN.bin or "
-                             f"velodyne_points/data/*.bin (found: "
-                             f"{', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})")
+            raise InputError(
+                f"{root}: not a KITTI folder with LiDAR scans: expected velodyne/NNNNNN.bin or "
+                f"velodyne_points/data/*.bin (found: "
+                f"{', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})"
+            )
         self.layout = layout
         self.camera_name = camera_name
         self.depth_scale = float(depth_scale)
@@ -244,9 +289,11 @@ class KittiSensor:
     def _matching_files(self, folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
         files = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes and p.is_file()}
         if sorted(files) != self.stems:
-            raise InputError(f"{folder}: {len(files)} {what} files for {len(self.stems)} scans in "
-                             f"{self.layout.scans} ({_describe_difference(self.stems, sorted(files))}); "
-                             f"expected one {what} per scan with the same number")
+            raise InputError(
+                f"{folder}: {len(files)} {what} files for {len(self.stems)} scans in "
+                f"{self.layout.scans} ({_describe_difference(self.stems, sorted(files))}); "
+                f"expected one {what} per scan with the same number"
+            )
         return [files[stem] for stem in self.stems]
 
     def _read_calibrations(self) -> list[KittiCalibration]:
@@ -255,18 +302,22 @@ class KittiSensor:
             paths = [layout.calib_folder / f"{stem}.txt" for stem in self.stems]
             missing = [p.name for p in paths if not p.is_file()]
             if missing:
-                raise InputError(f"{layout.calib_folder}: no calibration for {len(missing)} scans "
-                                 f"({', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}); "
-                                 f"expected calib/NNNNNN.txt per scan or one calib.txt")
+                raise InputError(
+                    f"{layout.calib_folder}: no calibration for {len(missing)} scans "
+                    f"({', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}); "
+                    f"expected calib/NNNNNN.txt per scan or one calib.txt"
+                )
             return [read_calibration(p) for p in paths]
         if layout.calib_file is not None:
             calibration = read_calibration(layout.calib_file)
         else:
             calibration = _read_raw_calibration(layout.root)
             if calibration is None:
-                raise InputError(f"{layout.root}: no calibration: expected calib.txt (P2 and Tr or "
-                                 f"Tr_velo_to_cam), calib/NNNNNN.txt, or calib_cam_to_cam.txt + "
-                                 f"calib_velo_to_cam.txt")
+                raise InputError(
+                    f"{layout.root}: no calibration: expected calib.txt (P2 and Tr or "
+                    f"Tr_velo_to_cam), calib/NNNNNN.txt, or calib_cam_to_cam.txt + "
+                    f"calib_velo_to_cam.txt"
+                )
         return [calibration] * len(self.stems)
 
     @staticmethod
@@ -274,17 +325,20 @@ class KittiSensor:
         """P2's principal point must lie in the image: else the calibration is for another image size."""
         width, height = size
         if not (0.0 <= calibration.cx <= width and 0.0 <= calibration.cy <= height):
-            raise InputError(f"{calibration.source}: calibration 'P2' has its principal point at "
-                             f"({calibration.cx:g}, {calibration.cy:g}), outside the {width}x{height} image "
-                             f"{image}; expected the intrinsics of this image size")
+            raise InputError(
+                f"{calibration.source}: calibration 'P2' has its principal point at "
+                f"({calibration.cx:g}, {calibration.cy:g}), outside the {width}x{height} image "
+                f"{image}; expected the intrinsics of this image size"
+            )
 
     def _read_timestamps(self, frame_period: float) -> np.ndarray:
         for path, reader in ((self.layout.times, read_times), (self.layout.raw_timestamps, read_raw_timestamps)):
             if path is not None:
                 times = reader(path)
                 if len(times) != len(self.stems):
-                    raise InputError(f"{path}: {len(times)} timestamps for {len(self.stems)} scans; "
-                                     f"expected one per scan")
+                    raise InputError(
+                        f"{path}: {len(times)} timestamps for {len(self.stems)} scans; expected one per scan"
+                    )
                 return times
         return np.arange(len(self.stems), dtype=np.float64) * float(frame_period)
 
@@ -293,8 +347,9 @@ class KittiSensor:
             return None
         camera_poses = read_poses(path)
         if len(camera_poses) != len(self.stems):
-            raise InputError(f"{path}: {len(camera_poses)} poses for {len(self.stems)} scans; "
-                             f"expected one 3 x 4 pose per scan")
+            raise InputError(
+                f"{path}: {len(camera_poses)} poses for {len(self.stems)} scans; expected one 3 x 4 pose per scan"
+            )
         return lidar_poses_from_camera_poses(camera_poses, T_cam0_velo)
 
     # -- the Sensor interface ------------------------------------------------------------------
@@ -327,8 +382,14 @@ class KittiSensor:
         cameras = []
         if self.image_paths is not None:
             cameras.append(self._camera_view(index, calibration, timestamp))
-        frame = Frame(index=index, timestamp=timestamp, points=points, cameras=cameras, intensity=intensity,
-                      odometry=None if self.odometry is None else self.odometry[index].copy())
+        frame = Frame(
+            index=index,
+            timestamp=timestamp,
+            points=points,
+            cameras=cameras,
+            intensity=intensity,
+            odometry=None if self.odometry is None else self.odometry[index].copy(),
+        )
         frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
         return frame
 
@@ -352,15 +413,24 @@ class KittiSensor:
         shared_calibration = self.layout.calib_folder is None or self.layout.calib_file is not None
         if shared_calibration and (width, height) != self.image_size:
             first_width, first_height = self.image_size
-            raise InputError(f"{path}: image is {width}x{height}, expected {first_width}x{first_height} like "
-                             f"{self.image_paths[0].name} (the calibration's P2 is for one image size)")
+            raise InputError(
+                f"{path}: image is {width}x{height}, expected {first_width}x{first_height} like "
+                f"{self.image_paths[0].name} (the calibration's P2 is for one image size)"
+            )
         self._check_principal_point(calibration, (width, height), path)
         intrinsics = CameraIntrinsics(width, height, calibration.fx, calibration.fy, calibration.cx, calibration.cy)
-        fields = dict(name=self.camera_name, intrinsics=intrinsics, T_camera_lidar=calibration.T_camera_lidar.copy(),
-                      timestamp=timestamp)
+        fields = dict(
+            name=self.camera_name,
+            intrinsics=intrinsics,
+            T_camera_lidar=calibration.T_camera_lidar.copy(),
+            timestamp=timestamp,
+        )
         if image is None:  # nothing has used an image yet: decode when something does
-            return LazyCameraView(**fields, decode=functools.partial(self._decode_camera, index, (width, height)),
-                                  demand=self._decode_demand)
+            return LazyCameraView(
+                **fields,
+                decode=functools.partial(self._decode_camera, index, (width, height)),
+                demand=self._decode_demand,
+            )
         return CameraView(image=image, depth=depth, **fields)
 
     def _decode_camera(self, index: int, expected_size: tuple[int, int] | None = None):
@@ -371,8 +441,10 @@ class KittiSensor:
             raise InputError(f"{path}: cannot decode the image (expected a PNG or JPEG)")
         height, width = image.shape[:2]
         if expected_size is not None and (width, height) != expected_size:
-            raise InputError(f"{path}: decodes to {width}x{height}, its header says "
-                             f"{expected_size[0]}x{expected_size[1]} (corrupt PNG)")
+            raise InputError(
+                f"{path}: decodes to {width}x{height}, its header says "
+                f"{expected_size[0]}x{expected_size[1]} (corrupt PNG)"
+            )
         depth = None
         if self.depth_paths is not None and self.depth_paths[index] is not None:
             depth_path = self.depth_paths[index]
@@ -380,13 +452,16 @@ class KittiSensor:
             if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
                 raise InputError(f"{depth_path}: expected a single-channel 16-bit PNG (depth in millimetres)")
             if raw.shape != (height, width):
-                raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its image "
-                                 f"{path.name} is {width}x{height}; expected the same size")
+                raise InputError(
+                    f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its image "
+                    f"{path.name} is {width}x{height}; expected the same size"
+                )
             depth = raw.astype(np.float32) * np.float32(self.depth_scale)
         return image, depth
 
-    def _ground_truth(self, index: int, stem: str, points: np.ndarray, calibration: KittiCalibration,
-                      cameras: list[CameraView]) -> GroundTruth | None:
+    def _ground_truth(
+        self, index: int, stem: str, points: np.ndarray, calibration: KittiCalibration, cameras: list[CameraView]
+    ) -> GroundTruth | None:
         labels_path = None if self.layout.labels is None else self.layout.labels / f"{stem}.txt"
         has_labels = (labels_path is not None and labels_path.is_file()) or self.tracking_labels is not None
         pose = None if self.poses is None else self.poses[index].copy()
@@ -401,8 +476,10 @@ class KittiSensor:
             labels = read_object_labels(labels_path)
         people = [label for label in labels if label.is_person(self.person_classes)]
         # Instance ids: the track id + 1 for tracking labels (stable over frames), else the label's rank.
-        numbered = [((label.track_id + 1) if label.track_id is not None and label.track_id >= 0 else rank, label)
-                    for rank, label in enumerate(people, start=1)]
+        numbered = [
+            ((label.track_id + 1) if label.track_id is not None and label.track_id >= 0 else rank, label)
+            for rank, label in enumerate(people, start=1)
+        ]
         detections: list[Detection] = []
         for instance_id, label in numbered:
             truth.instance_classes[instance_id] = "person"
@@ -411,8 +488,11 @@ class KittiSensor:
         # All boxes at once; a point in two overlapping boxes keeps the first box's id.
         boxes = [(instance_id, label) for instance_id, label in numbered if label.has_valid_box_3d]
         points_rect = transform_points(calibration.T_cam0_velo, points) if boxes else points[:0]
-        truth.point_instance_ids = label_points_in_boxes(points_rect, boxes, STATIC_ID) if boxes else \
-            np.full(len(points), STATIC_ID, dtype=np.int32)
+        truth.point_instance_ids = (
+            label_points_in_boxes(points_rect, boxes, STATIC_ID)
+            if boxes
+            else np.full(len(points), STATIC_ID, dtype=np.int32)
+        )
         truth.detections = detections if cameras else None
         return truth
 
@@ -439,8 +519,12 @@ def _image_size(path: Path) -> tuple[int, int]:
 def _clipped_detection(view: CameraView, label: ObjectLabel, instance_id: int) -> Detection:
     x1, y1, x2, y2 = label.box_2d
     width, height = view.intrinsics.width, view.intrinsics.height
-    box = (float(np.clip(x1, 0, width)), float(np.clip(y1, 0, height)),
-           float(np.clip(x2, 0, width)), float(np.clip(y2, 0, height)))
+    box = (
+        float(np.clip(x1, 0, width)),
+        float(np.clip(y1, 0, height)),
+        float(np.clip(x2, 0, width)),
+        float(np.clip(y2, 0, height)),
+    )
     return Detection(camera=view.name, class_name="person", score=1.0, box=box, instance_id=instance_id)
 
 
@@ -454,22 +538,53 @@ def open_kitti_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "kitti", KittiSensor,
-        "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
-        (Option("path", Path, None, "the KITTI folder (with velodyne/ or velodyne_points/data/)",
-                required=True, must_exist=True),
-         Option("camera_name", str, "front", "name given to the image_2 camera in frames and detections"),
-         Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
-         Option("images", bool, True, "load image_2 (and depth_2) with each scan"),
-         Option("depth_scale", float, 0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0),
-         Option("person_classes", list[str], list(PERSON_CLASSES),
-                "label classes that are people (case-insensitive)"),
-         Option("on_corrupt_frame", str, "skip", "a corrupt frame mid-sequence: skip it (logged) or stop",
-                choices=("skip", "error")),
-         Option("sequence", str, "", "tracking layout: the sequence (e.g. \"0016\") under velodyne/, image_02/, "
-                "calib/, label_02/"),
-         Option("decode_images", str, "on-demand", "PNGs: decoded when first used (on-demand; once any frame's "
-                "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
-                choices=("on-demand", "eager"))),
-        open_path=open_kitti_path)]
+    return [
+        Provider(
+            "sensor",
+            "kitti",
+            KittiSensor,
+            "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
+            (
+                Option(
+                    "path",
+                    Path,
+                    None,
+                    "the KITTI folder (with velodyne/ or velodyne_points/data/)",
+                    required=True,
+                    must_exist=True,
+                ),
+                Option("camera_name", str, "front", "name given to the image_2 camera in frames and detections"),
+                Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
+                Option("images", bool, True, "load image_2 (and depth_2) with each scan"),
+                Option("depth_scale", float, 0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0),
+                Option(
+                    "person_classes",
+                    list[str],
+                    list(PERSON_CLASSES),
+                    "label classes that are people (case-insensitive)",
+                ),
+                Option(
+                    "on_corrupt_frame",
+                    str,
+                    "skip",
+                    "a corrupt frame mid-sequence: skip it (logged) or stop",
+                    choices=("skip", "error"),
+                ),
+                Option(
+                    "sequence",
+                    str,
+                    "",
+                    'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/',
+                ),
+                Option(
+                    "decode_images",
+                    str,
+                    "on-demand",
+                    "PNGs: decoded when first used (on-demand; once any frame's "
+                    "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
+                    choices=("on-demand", "eager"),
+                ),
+            ),
+            open_path=open_kitti_path,
+        )
+    ]

@@ -48,6 +48,7 @@ PERSON_CLASSES = ("Pedestrian", "Person_sitting", "Cyclist")
 
 # -- scans --------------------------------------------------------------------------------------
 
+
 def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A KITTI ``.bin`` scan: float32 records ``x y z intensity``; returns ``(points, intensity)``.
 
@@ -59,8 +60,10 @@ def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
     except OSError as error:
         raise InputError(f"{path}: cannot read the scan ({error})") from error
     if raw.size % 4:
-        raise InputError(f"{path}: truncated scan: {path.stat().st_size} bytes is not a whole number "
-                         f"of 16-byte records (float32 x y z intensity)")
+        raise InputError(
+            f"{path}: truncated scan: {path.stat().st_size} bytes is not a whole number "
+            f"of 16-byte records (float32 x y z intensity)"
+        )
     records = raw.reshape(-1, 4)
     # Non-finite points are kept: removed indices must stay indices into the file's records,
     # and the pipeline ignores such points (with a warning), or skips a scan that has no finite one.
@@ -68,6 +71,7 @@ def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 # -- calibration --------------------------------------------------------------------------------
+
 
 def read_key_value_file(path: Path) -> dict[str, np.ndarray]:
     """A KITTI calibration file: lines ``KEY: v1 v2 ...`` (or ``KEY v1 v2 ...``) -> float arrays.
@@ -159,20 +163,31 @@ class KittiCalibration:
         return float(self.P2[1, 2])
 
 
-def _matrix(values: dict[str, np.ndarray], keys: tuple[str, ...], size: int, shape: tuple[int, int],
-            path: Path, *, required: bool = True) -> np.ndarray | None:
+def _matrix(
+    values: dict[str, np.ndarray],
+    keys: tuple[str, ...],
+    size: int,
+    shape: tuple[int, int],
+    path: Path,
+    *,
+    required: bool = True,
+) -> np.ndarray | None:
     for key in keys:
         if key in values:
             found = values[key]
             if not np.isfinite(found).all():
                 raise InputError(f"{path}: calibration {key!r} has non-finite values (expected {size} numbers)")
             if found.size != size:
-                raise InputError(f"{path}: calibration {key!r} has {found.size} values, expected {size} "
-                                 f"(a row-major {shape[0]} x {shape[1]} matrix)")
+                raise InputError(
+                    f"{path}: calibration {key!r} has {found.size} values, expected {size} "
+                    f"(a row-major {shape[0]} x {shape[1]} matrix)"
+                )
             return found.reshape(shape)
     if required:
-        raise InputError(f"{path}: calibration is missing {' / '.join(repr(k) for k in keys)} "
-                         f"(found: {', '.join(sorted(values)) or 'nothing'})")
+        raise InputError(
+            f"{path}: calibration is missing {' / '.join(repr(k) for k in keys)} "
+            f"(found: {', '.join(sorted(values)) or 'nothing'})"
+        )
     return None
 
 
@@ -191,12 +206,14 @@ def read_calibration(path: Path) -> KittiCalibration:
     Tr = _matrix(values, _TR_KEYS, 12, (3, 4), path)
     Tr4 = np.vstack([Tr, [0.0, 0.0, 0.0, 1.0]])
     if not np.allclose(Tr4[:3, :3] @ Tr4[:3, :3].T, np.eye(3), atol=1e-3):
-        raise InputError(f"{path}: calibration Tr_velo_to_cam/Tr is not a rigid transform "
-                         f"(its rotation part is not orthonormal)")
+        raise InputError(
+            f"{path}: calibration Tr_velo_to_cam/Tr is not a rigid transform (its rotation part is not orthonormal)"
+        )
     return KittiCalibration(P2, np.eye(3) if R0 is None else R0, Tr4, source=str(path))
 
 
 # -- poses and times ----------------------------------------------------------------------------
+
 
 def read_poses(path: Path) -> np.ndarray:
     """A KITTI pose file: one row-major 3 x 4 matrix (12 numbers) per line -> K x 4 x 4."""
@@ -258,6 +275,7 @@ def read_raw_timestamps(path: Path) -> np.ndarray:
 
 # -- labels and boxes ---------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class ObjectLabel:
     """One KITTI object label.
@@ -300,17 +318,21 @@ def parse_label_line(fields: list[str], where: str, *, tracking: bool = False) -
     frame = track_id = None
     if tracking:
         if len(fields) not in (17, 18):
-            raise InputError(f"{where}: expected 17 or 18 columns (frame track_id type ... rot_y [score]), "
-                             f"got {len(fields)}")
+            raise InputError(
+                f"{where}: expected 17 or 18 columns (frame track_id type ... rot_y [score]), got {len(fields)}"
+            )
         try:
             frame, track_id = int(fields[0]), int(fields[1])
         except ValueError:
-            raise InputError(f"{where}: the frame and track id columns must be integers, "
-                             f"got {fields[0]!r} {fields[1]!r}") from None
+            raise InputError(
+                f"{where}: the frame and track id columns must be integers, got {fields[0]!r} {fields[1]!r}"
+            ) from None
         fields = fields[2:]
     if len(fields) not in (15, 16):
-        raise InputError(f"{where}: expected 15 or 16 columns (type truncated occluded alpha x1 y1 x2 y2 "
-                         f"h w l x y z rot_y [score]), got {len(fields)}")
+        raise InputError(
+            f"{where}: expected 15 or 16 columns (type truncated occluded alpha x1 y1 x2 y2 "
+            f"h w l x y z rot_y [score]), got {len(fields)}"
+        )
     try:
         numbers = [float(v) for v in fields[1:]]
     except ValueError:
@@ -318,10 +340,18 @@ def parse_label_line(fields: list[str], where: str, *, tracking: bool = False) -
     if not numbers[1].is_integer():
         raise InputError(f"{where}: the 'occluded' column must be an integer (0-3), got {fields[2]!r}")
     return ObjectLabel(
-        type=fields[0], truncated=numbers[0], occluded=int(numbers[1]), alpha=numbers[2],
-        box_2d=tuple(numbers[3:7]), dimensions=tuple(numbers[7:10]), location=tuple(numbers[10:13]),
-        rotation_y=numbers[13], score=numbers[14] if len(numbers) > 14 else None,
-        frame=frame, track_id=track_id)
+        type=fields[0],
+        truncated=numbers[0],
+        occluded=int(numbers[1]),
+        alpha=numbers[2],
+        box_2d=tuple(numbers[3:7]),
+        dimensions=tuple(numbers[7:10]),
+        location=tuple(numbers[10:13]),
+        rotation_y=numbers[13],
+        score=numbers[14] if len(numbers) > 14 else None,
+        frame=frame,
+        track_id=track_id,
+    )
 
 
 def read_object_labels(path: Path) -> list[ObjectLabel]:
@@ -360,16 +390,19 @@ def points_in_box_mask(points_rect: np.ndarray, label: ObjectLabel, margin: floa
     """
     h, w, l = label.dimensions
     local = (np.asarray(points_rect, dtype=np.float64) - np.asarray(label.location)) @ _rotation_y(label.rotation_y)
-    return ((np.abs(local[:, 0]) <= l / 2 + margin) & (np.abs(local[:, 2]) <= w / 2 + margin)
-            & (local[:, 1] <= margin) & (local[:, 1] >= -h - margin))
+    return (
+        (np.abs(local[:, 0]) <= l / 2 + margin)
+        & (np.abs(local[:, 2]) <= w / 2 + margin)
+        & (local[:, 1] <= margin)
+        & (local[:, 1] >= -h - margin)
+    )
 
 
 #: Cell (m) of the horizontal grid that hands each box only the points near it (about a car's length).
 BOX_GRID_CELL = 4.0
 
 
-def label_points_in_boxes(points_rect: np.ndarray, boxes: list[tuple[int, ObjectLabel]],
-                          background: int) -> np.ndarray:
+def label_points_in_boxes(points_rect: np.ndarray, boxes: list[tuple[int, ObjectLabel]], background: int) -> np.ndarray:
     """N int32 instance ids: each point inside a box gets that box's id, others ``background``.
 
     ``boxes`` are ``(instance id, label)`` pairs; a point in two overlapping boxes keeps

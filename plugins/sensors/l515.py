@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import logging
 import queue
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -36,22 +36,28 @@ from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
 from .realsense_recording import import_pyrealsense2, is_realsense_recording
 
-__all__ = ["L515Sensor", "L515Recording", "open_l515", "recording_frame_count", "T_LIDAR_CAMERA_AXES",
-           "open_l515_path"]
+__all__ = ["L515Sensor", "L515Recording", "open_l515", "recording_frame_count", "T_LIDAR_CAMERA_AXES", "open_l515_path"]
 
 log = logging.getLogger("dynfilter.sensors")
 
 #: Camera optical axes (x right, y down, z forward) -> LiDAR axes (x forward, y left, z up).
 T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
 
-_COLOR_CONVERSIONS = {"rgb8": None, "bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB,
-                      "bgra8": cv2.COLOR_BGRA2RGB, "yuyv": cv2.COLOR_YUV2RGB_YUYV, "y8": cv2.COLOR_GRAY2RGB}
+_COLOR_CONVERSIONS = {
+    "rgb8": None,
+    "bgr8": cv2.COLOR_BGR2RGB,
+    "rgba8": cv2.COLOR_RGBA2RGB,
+    "bgra8": cv2.COLOR_BGRA2RGB,
+    "yuyv": cv2.COLOR_YUV2RGB_YUYV,
+    "y8": cv2.COLOR_GRAY2RGB,
+}
 
 
 def _intrinsics(profile) -> CameraIntrinsics:
     value = profile.as_video_stream_profile().get_intrinsics()
-    return CameraIntrinsics(int(value.width), int(value.height), float(value.fx), float(value.fy),
-                            float(value.ppx), float(value.ppy))
+    return CameraIntrinsics(
+        int(value.width), int(value.height), float(value.fx), float(value.fy), float(value.ppx), float(value.ppy)
+    )
 
 
 class L515Sensor:
@@ -59,19 +65,34 @@ class L515Sensor:
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(self, *, path: Path | None = None, serial: str = "", depth_width: int = 640,
-                 depth_height: int = 480, color_width: int = 1280, color_height: int = 720, fps: int = 30,
-                 camera_name: str = "front", min_depth: float = 0.1, max_depth: float = 9.0,
-                 point_stride: int = 2, max_frames: int = 0, timeout: float = 5.0,
-                 pair_tolerance_ms: float = 0.0):
+    def __init__(
+        self,
+        *,
+        path: Path | None = None,
+        serial: str = "",
+        depth_width: int = 640,
+        depth_height: int = 480,
+        color_width: int = 1280,
+        color_height: int = 720,
+        fps: int = 30,
+        camera_name: str = "front",
+        min_depth: float = 0.1,
+        max_depth: float = 9.0,
+        point_stride: int = 2,
+        max_frames: int = 0,
+        timeout: float = 5.0,
+        pair_tolerance_ms: float = 0.0,
+    ):
         self.rs = import_pyrealsense2()
         self.path = Path(path) if path not in (None, "") else None
         if self.path is not None:
             if not self.path.is_file():
                 raise InputError(f"{self.path}: no such RealSense recording")
             if not is_realsense_recording(self.path):
-                raise InputError(f"{self.path}: not a RealSense recording (expected a librealsense .db3 or .bag "
-                                 f"with /file_version and /device_0/... topics)")
+                raise InputError(
+                    f"{self.path}: not a RealSense recording (expected a librealsense .db3 or .bag "
+                    f"with /file_version and /device_0/... topics)"
+                )
         self.serial = serial
         self.depth_size, self.color_size = (int(depth_width), int(depth_height)), (int(color_width), int(color_height))
         self.fps = int(fps)
@@ -128,8 +149,9 @@ class L515Sensor:
 
         streams = {}
         for sensor in device.query_sensors():
-            profiles = [p for p in sensor.get_stream_profiles()
-                        if p.stream_type() in (rs.stream.depth, rs.stream.color)]
+            profiles = [
+                p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.depth, rs.stream.color)
+            ]
             if profiles:
                 sensors.append((sensor, profiles))
                 for profile in profiles:
@@ -137,8 +159,10 @@ class L515Sensor:
                 if sensor.is_depth_sensor():
                     self.depth_scale = float(sensor.as_depth_sensor().get_depth_scale())
         if rs.stream.depth not in streams:
-            raise InputError(f"{self.path}: the recording has no depth stream "
-                             f"(streams: {', '.join(s.name for s in streams) or 'none'})")
+            raise InputError(
+                f"{self.path}: the recording has no depth stream "
+                f"(streams: {', '.join(s.name for s in streams) or 'none'})"
+            )
         # Starting a sensor starts the playback: hold it until every sensor listens.
         playback.pause()
         for sensor, profiles in sensors:
@@ -219,8 +243,10 @@ class L515Sensor:
         try:
             profile = pipeline.start(config)
         except RuntimeError as error:
-            raise UserError(f"l515: cannot start the RealSense camera{' ' + self.serial if self.serial else ''} "
-                            f"({error}); is it connected (USB 3) and are the stream sizes supported?") from error
+            raise UserError(
+                f"l515: cannot start the RealSense camera{' ' + self.serial if self.serial else ''} "
+                f"({error}); is it connected (USB 3) and are the stream sizes supported?"
+            ) from error
         self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
         try:
             while True:
@@ -251,12 +277,20 @@ class L515Sensor:
             image = image.copy() if _COLOR_CONVERSIONS[fmt] is None else cv2.cvtColor(image, _COLOR_CONVERSIONS[fmt])
             color_intrinsics = _intrinsics(color_frame.get_profile())
             if depth.shape != image.shape[:2]:
-                raise InputError(f"aligned depth is {depth.shape[1]}x{depth.shape[0]}, colour "
-                                 f"{image.shape[1]}x{image.shape[0]}")
+                raise InputError(
+                    f"aligned depth is {depth.shape[1]}x{depth.shape[0]}, colour {image.shape[1]}x{image.shape[0]}"
+                )
             intrinsics = color_intrinsics
-            cameras.append(CameraView(name=self.camera_name, image=image, intrinsics=intrinsics,
-                                      T_camera_lidar=self.T_camera_lidar.copy(),
-                                      timestamp=color_frame.get_timestamp() / 1000.0, depth=depth))
+            cameras.append(
+                CameraView(
+                    name=self.camera_name,
+                    image=image,
+                    intrinsics=intrinsics,
+                    T_camera_lidar=self.T_camera_lidar.copy(),
+                    timestamp=color_frame.get_timestamp() / 1000.0,
+                    depth=depth,
+                )
+            )
         self.intrinsics = intrinsics
         points = self.depth_points(depth, intrinsics)
         return Frame(index=index, timestamp=timestamp, points=points, cameras=cameras)
@@ -266,7 +300,7 @@ class L515Sensor:
         mask = None
         if self.point_stride > 1:
             mask = np.zeros(depth.shape, dtype=bool)
-            mask[::self.point_stride, ::self.point_stride] = True
+            mask[:: self.point_stride, :: self.point_stride] = True
         points_camera, _ = depth_to_points(depth, intrinsics, mask)
         return transform_points(T_LIDAR_CAMERA_AXES, points_camera)
 
@@ -292,7 +326,8 @@ def recording_frame_count(path: Path | None) -> int | None:
         with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as connection:
             rows = connection.execute(
                 "SELECT t.name, COUNT(*) FROM messages m JOIN topics t ON m.topic_id = t.id "
-                "WHERE t.name LIKE '/device_0/sensor_%/Depth_0/image/data%' GROUP BY t.name").fetchall()
+                "WHERE t.name LIKE '/device_0/sensor_%/Depth_0/image/data%' GROUP BY t.name"
+            ).fetchall()
     except sqlite3.Error:
         return None
     return int(rows[0][1]) if len(rows) == 1 else None
@@ -312,23 +347,41 @@ def open_l515_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "l515", open_l515,
-        "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; depth is the point cloud",
-        (Option("path", Path, None, "a RealSense recording (.db3, or an older .bag) to play back; unset = live",
-                must_exist=True),
-         Option("serial", str, "", "live: serial number of the camera to use (empty = the first one)"),
-         Option("depth_width", int, 640, "live: depth stream width", min=1),
-         Option("depth_height", int, 480, "live: depth stream height", min=1),
-         Option("color_width", int, 1280, "live: colour stream width", min=1),
-         Option("color_height", int, 720, "live: colour stream height", min=1),
-         Option("fps", int, 30, "live: frames per second", min=1),
-         Option("camera_name", str, "front", "name of the camera in frames and detections"),
-         Option("min_depth", float, 0.1, "depth below this is no return, m", min=0.0),
-         Option("max_depth", float, 9.0, "depth beyond this is no return, m", min=0.0),
-         Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
-         Option("max_frames", int, 0, "stop after this many frames (0 = all)", min=0),
-         Option("timeout", float, 5.0, "seconds without a frame before the sensor stops", min=0.1),
-         Option("pair_tolerance_ms", float, 0.0,
-                "playback: max depth/colour time difference, ms (0 = half a frame period)", min=0.0)),
-        open_path=open_l515_path)]
+    return [
+        Provider(
+            "sensor",
+            "l515",
+            open_l515,
+            "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; "
+            "depth is the point cloud",
+            (
+                Option(
+                    "path",
+                    Path,
+                    None,
+                    "a RealSense recording (.db3, or an older .bag) to play back; unset = live",
+                    must_exist=True,
+                ),
+                Option("serial", str, "", "live: serial number of the camera to use (empty = the first one)"),
+                Option("depth_width", int, 640, "live: depth stream width", min=1),
+                Option("depth_height", int, 480, "live: depth stream height", min=1),
+                Option("color_width", int, 1280, "live: colour stream width", min=1),
+                Option("color_height", int, 720, "live: colour stream height", min=1),
+                Option("fps", int, 30, "live: frames per second", min=1),
+                Option("camera_name", str, "front", "name of the camera in frames and detections"),
+                Option("min_depth", float, 0.1, "depth below this is no return, m", min=0.0),
+                Option("max_depth", float, 9.0, "depth beyond this is no return, m", min=0.0),
+                Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
+                Option("max_frames", int, 0, "stop after this many frames (0 = all)", min=0),
+                Option("timeout", float, 5.0, "seconds without a frame before the sensor stops", min=0.1),
+                Option(
+                    "pair_tolerance_ms",
+                    float,
+                    0.0,
+                    "playback: max depth/colour time difference, ms (0 = half a frame period)",
+                    min=0.0,
+                ),
+            ),
+            open_path=open_l515_path,
+        )
+    ]

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import struct
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -70,11 +70,19 @@ class LazyCameraView(CameraView):
     given (e.g. by ``dataclasses.replace``), it is an ordinary, already decoded view.
     """
 
-    def __init__(self, name: str, image: np.ndarray | None = None, intrinsics: CameraIntrinsics | None = None,
-                 T_camera_lidar: np.ndarray | None = None, timestamp: float = 0.0,
-                 depth: np.ndarray | None = None, gt_instance_ids: np.ndarray | None = None, *,
-                 decode: Callable[[], tuple[np.ndarray, np.ndarray | None]] | None = None,
-                 demand: DecodeDemand | None = None):
+    def __init__(
+        self,
+        name: str,
+        image: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+        T_camera_lidar: np.ndarray | None = None,
+        timestamp: float = 0.0,
+        depth: np.ndarray | None = None,
+        gt_instance_ids: np.ndarray | None = None,
+        *,
+        decode: Callable[[], tuple[np.ndarray, np.ndarray | None]] | None = None,
+        demand: DecodeDemand | None = None,
+    ):
         self.name, self.intrinsics, self.T_camera_lidar = name, intrinsics, T_camera_lidar
         self.timestamp, self.gt_instance_ids = timestamp, gt_instance_ids
         self._image, self._depth = image, depth

@@ -19,7 +19,7 @@ import functools
 import os
 import queue
 import threading
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 from dynfilter.errors import UserError
 
@@ -93,8 +93,10 @@ def read_ahead(method: Callable[..., Iterator]) -> Callable[..., Iterator]:
     def frames(self, *args, **kwargs):
         setting = os.environ.get(READ_AHEAD_ENV, "").strip()
         if setting and not setting.isdigit():
-            raise UserError(f"environment variable {READ_AHEAD_ENV}={setting!r}: expected a whole number of "
-                            f"frames to read ahead (0: read in the caller's thread)")
+            raise UserError(
+                f"environment variable {READ_AHEAD_ENV}={setting!r}: expected a whole number of "
+                f"frames to read ahead (0: read in the caller's thread)"
+            )
         depth = int(setting) if setting else READ_AHEAD_FRAMES
         return prefetched(method(self, *args, **kwargs), depth, name=f"dynfilter-read-{type(self).__name__}")
 

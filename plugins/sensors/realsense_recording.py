@@ -76,11 +76,20 @@ def _rs_intrinsics(rs, intrinsics: CameraIntrinsics):
     return result
 
 
-def record_software_device(path: Path, depth_frames: list[np.ndarray], color_frames: list[np.ndarray], *,
-                           depth_intrinsics: CameraIntrinsics, color_intrinsics: CameraIntrinsics,
-                           depth_scale: float = 0.00025, T_color_depth: np.ndarray | None = None,
-                           fps: int = 30, start_ms: float = 1000.0, compress: bool = False,
-                           device_name: str = "Intel RealSense L515") -> Path:
+def record_software_device(
+    path: Path,
+    depth_frames: list[np.ndarray],
+    color_frames: list[np.ndarray],
+    *,
+    depth_intrinsics: CameraIntrinsics,
+    color_intrinsics: CameraIntrinsics,
+    depth_scale: float = 0.00025,
+    T_color_depth: np.ndarray | None = None,
+    fps: int = 30,
+    start_ms: float = 1000.0,
+    compress: bool = False,
+    device_name: str = "Intel RealSense L515",
+) -> Path:
     """Record depth (H x W uint16, in ``depth_scale`` units) and colour (H x W x 3 uint8 RGB) frames.
 
     Frame ``k`` of both streams gets the timestamp ``start_ms + k * 1000 / fps``
@@ -108,9 +117,11 @@ def record_software_device(path: Path, depth_frames: list[np.ndarray], color_fra
         return description
 
     depth_profile = depth_sensor.add_video_stream(
-        stream(rs.stream.depth, 0, depth_intrinsics, 2, rs.format.z16)).as_video_stream_profile()
+        stream(rs.stream.depth, 0, depth_intrinsics, 2, rs.format.z16)
+    ).as_video_stream_profile()
     color_profile = color_sensor.add_video_stream(
-        stream(rs.stream.color, 1, color_intrinsics, 3, rs.format.rgb8)).as_video_stream_profile()
+        stream(rs.stream.color, 1, color_intrinsics, 3, rs.format.rgb8)
+    ).as_video_stream_profile()
     extrinsics = rs.extrinsics()
     extrinsics.rotation = [float(v) for v in T_color_depth[:3, :3].T.ravel()]  # librealsense: column-major
     extrinsics.translation = [float(v) for v in T_color_depth[:3, 3]]
@@ -126,8 +137,10 @@ def record_software_device(path: Path, depth_frames: list[np.ndarray], color_fra
     keep_alive = []  # librealsense reads the pixels after on_video_frame returns
     for index, (depth, color) in enumerate(zip(depth_frames, color_frames)):
         stamp = start_ms + index * 1000.0 / fps
-        for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, np.ascontiguousarray(depth, np.uint16), 2),
-                                             (color_sensor, color_profile, np.ascontiguousarray(color, np.uint8), 3)):
+        for sensor, profile, pixels, bpp in (
+            (depth_sensor, depth_profile, np.ascontiguousarray(depth, np.uint16), 2),
+            (color_sensor, color_profile, np.ascontiguousarray(color, np.uint8), 3),
+        ):
             keep_alive.append(pixels)
             frame = rs.software_video_frame()
             frame.pixels = pixels

@@ -35,9 +35,9 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -58,12 +58,22 @@ log = logging.getLogger("dynfilter.sensors")
 #: Keys of a sub-table that belong to the rig, not to the sub-sensor.
 _RIG_KEYS = ("name", "time_offset", "T_camera_lidar", "camera_xyz_rpy")
 _ODOMETRY_OPTIONS = (
-    Option("path", Path, None, "wheel odometry: a TUM trajectory file (t x y z qx qy qz qw) or a ROS bag",
-           required=True, must_exist=True),
+    Option(
+        "path",
+        Path,
+        None,
+        "wheel odometry: a TUM trajectory file (t x y z qx qy qz qw) or a ROS bag",
+        required=True,
+        must_exist=True,
+    ),
     Option("format", str, "tum", "the file's format", choices=("tum", "rosbag")),
     Option("topic", str, "/odom", "rosbag: the nav_msgs/Odometry topic"),
-    Option("lidar_in_base_xyz_rpy", list[float], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-           "the LiDAR in the odometry's base frame: x y z (m) roll pitch yaw (rad)"),
+    Option(
+        "lidar_in_base_xyz_rpy",
+        list[float],
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        "the LiDAR in the odometry's base frame: x y z (m) roll pitch yaw (rad)",
+    ),
     Option("max_gap", float, 0.2, "no odometry for a scan farther than this from any sample, s", min=0.0),
     Option("time_offset", float, 0.0, "added to the odometry's timestamps, s"),
 )
@@ -89,8 +99,15 @@ def build_sub_sensor(values: dict, *, table: str, base_dir: Path):
     except UserError as error:
         raise ConfigError(str(error), table=table, key="name") from None
     own = {key: value for key, value in values.items() if key not in _RIG_KEYS}
-    options = validate_options(entry.provider.options, own, source="rig", table=table, base_dir=base_dir,
-                               owner=f"sensor {name!r}", extra_keys=_RIG_KEYS)
+    options = validate_options(
+        entry.provider.options,
+        own,
+        source="rig",
+        table=table,
+        base_dir=base_dir,
+        owner=f"sensor {name!r}",
+        extra_keys=_RIG_KEYS,
+    )
     return entry.provider.factory(**options)
 
 
@@ -125,8 +142,16 @@ def _offset(values: dict, table: str) -> float:
 class WheelOdometry:
     """Wheel odometry ``T_odom_base`` samples, interpolated at any time and moved to the LiDAR."""
 
-    def __init__(self, *, path: Path, format: str = "tum", topic: str = "/odom",
-                 lidar_in_base_xyz_rpy=(0, 0, 0, 0, 0, 0), max_gap: float = 0.2, time_offset: float = 0.0):
+    def __init__(
+        self,
+        *,
+        path: Path,
+        format: str = "tum",
+        topic: str = "/odom",
+        lidar_in_base_xyz_rpy=(0, 0, 0, 0, 0, 0),
+        max_gap: float = 0.2,
+        time_offset: float = 0.0,
+    ):
         path = Path(path)
         if format == "tum":
             times, poses = read_trajectory(path)
@@ -146,8 +171,10 @@ class WheelOdometry:
 
         topics = bag_topics(path)
         if topic not in topics:
-            raise InputError(f"{path}: no topic {topic!r}; the bag has: "
-                             f"{', '.join(f'{t} ({k})' for t, (k, _) in sorted(topics.items()))}")
+            raise InputError(
+                f"{path}: no topic {topic!r}; the bag has: "
+                f"{', '.join(f'{t} ({k})' for t, (k, _) in sorted(topics.items()))}"
+            )
         times, poses = [], []
         with _open_reader(path) as reader:
             connections = [c for c in reader.connections if c.topic == topic]
@@ -195,10 +222,17 @@ class _CameraSource:
         stamp, views = found
         result = []
         for view in views:
-            result.append(CameraView(
-                name=view.name, image=view.image, intrinsics=view.intrinsics,
-                T_camera_lidar=(view.T_camera_lidar if self.T_camera_lidar is None else self.T_camera_lidar).copy(),
-                timestamp=view.timestamp + self.offset, depth=view.depth, gt_instance_ids=view.gt_instance_ids))
+            result.append(
+                CameraView(
+                    name=view.name,
+                    image=view.image,
+                    intrinsics=view.intrinsics,
+                    T_camera_lidar=(view.T_camera_lidar if self.T_camera_lidar is None else self.T_camera_lidar).copy(),
+                    timestamp=view.timestamp + self.offset,
+                    depth=view.depth,
+                    gt_instance_ids=view.gt_instance_ids,
+                )
+            )
         return result
 
 
@@ -221,8 +255,15 @@ class RigSensor:
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(self, *, lidar, cameras: list[RigCamera] = (), odometry: WheelOdometry | None = None,
-                 lidar_time_offset: float = 0.0, pair_tolerance: float = 0.05):
+    def __init__(
+        self,
+        *,
+        lidar,
+        cameras: list[RigCamera] = (),
+        odometry: WheelOdometry | None = None,
+        lidar_time_offset: float = 0.0,
+        pair_tolerance: float = 0.05,
+    ):
         self.lidar = lidar
         self.cameras = list(cameras)
         self.odometry = odometry
@@ -235,13 +276,24 @@ class RigSensor:
         return getattr(self.lidar, "skipped", [])
 
     def frames(self) -> Iterator[Frame]:
-        sources = [_CameraSource(camera.sensor, camera.label, camera.T_camera_lidar, camera.time_offset)
-                   for camera in self.cameras]
+        sources = [
+            _CameraSource(camera.sensor, camera.label, camera.T_camera_lidar, camera.time_offset)
+            for camera in self.cameras
+        ]
         for scan in self.lidar.frames():
             t = scan.timestamp + self.lidar_offset
-            frame = Frame(index=scan.index, timestamp=t, points=scan.points, cameras=list(scan.cameras),
-                          intensity=scan.intensity, ring=scan.ring, point_times=scan.point_times,
-                          odometry=scan.odometry, ground_truth=scan.ground_truth, warnings=list(scan.warnings))
+            frame = Frame(
+                index=scan.index,
+                timestamp=t,
+                points=scan.points,
+                cameras=list(scan.cameras),
+                intensity=scan.intensity,
+                ring=scan.ring,
+                point_times=scan.point_times,
+                odometry=scan.odometry,
+                ground_truth=scan.ground_truth,
+                warnings=list(scan.warnings),
+            )
             for source in sources:
                 found = source.nearest(t, self.pair_tolerance)
                 if found is None:
@@ -268,13 +320,20 @@ class CountedRigSensor(RigSensor):
         return len(self.lidar)
 
 
-def open_rig(*, lidar: dict, cameras: list[dict] = (), odometry: dict | None = None,
-             base_dir: Path | None = None, pair_tolerance: float = 0.05) -> RigSensor:
+def open_rig(
+    *,
+    lidar: dict,
+    cameras: list[dict] = (),
+    odometry: dict | None = None,
+    base_dir: Path | None = None,
+    pair_tolerance: float = 0.05,
+) -> RigSensor:
     """The provider's factory: build the parts from their sub-tables, validated like ``[sensor]`` tables."""
     base_dir = Path(base_dir) if base_dir not in (None, "") else Path.cwd()
     if not lidar:
-        raise ConfigError("missing table [sensor.lidar] (the sensor whose frames give the points)",
-                          table="sensor", key="lidar")
+        raise ConfigError(
+            "missing table [sensor.lidar] (the sensor whose frames give the points)", table="sensor", key="lidar"
+        )
     lidar_sensor = build_sub_sensor(lidar, table=_table("lidar"), base_dir=base_dir)
     rig_cameras = []
     for number, values in enumerate(cameras or ()):
@@ -282,34 +341,63 @@ def open_rig(*, lidar: dict, cameras: list[dict] = (), odometry: dict | None = N
         sensor = build_sub_sensor(values, table=table, base_dir=base_dir)
         T_camera_lidar = _extrinsics(values, table)
         if T_camera_lidar is None:
-            raise ConfigError("a rig camera needs its extrinsics to the LiDAR: camera_xyz_rpy = [x, y, z, "
-                              "roll, pitch, yaw] or T_camera_lidar = [16 numbers]", table=table,
-                              key="camera_xyz_rpy")
+            raise ConfigError(
+                "a rig camera needs its extrinsics to the LiDAR: camera_xyz_rpy = [x, y, z, "
+                "roll, pitch, yaw] or T_camera_lidar = [16 numbers]",
+                table=table,
+                key="camera_xyz_rpy",
+            )
         rig_cameras.append(RigCamera(sensor, T_camera_lidar, _offset(values, table), table))
     wheel_odometry = None
     if odometry:
         if not isinstance(odometry, dict):
             raise ConfigError("expected a table", table=_table("odometry"))
-        options = validate_options(_ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"),
-                                   base_dir=base_dir)
+        options = validate_options(
+            _ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"), base_dir=base_dir
+        )
         wheel_odometry = WheelOdometry(**options)
     kind = CountedRigSensor if hasattr(lidar_sensor, "__len__") else RigSensor
-    return kind(lidar=lidar_sensor, cameras=rig_cameras, odometry=wheel_odometry,
-                lidar_time_offset=_offset(lidar, _table("lidar")), pair_tolerance=pair_tolerance)
+    return kind(
+        lidar=lidar_sensor,
+        cameras=rig_cameras,
+        odometry=wheel_odometry,
+        lidar_time_offset=_offset(lidar, _table("lidar")),
+        pair_tolerance=pair_tolerance,
+    )
 
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "rig", open_rig,
-        "a LiDAR + cameras + wheel odometry from other sensors, with extrinsics and time pairing "
-        "(the paper's VLP-16 + L515 robot)",
-        (Option("lidar", dict, {}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True),
-         Option("cameras", list[dict], [], "[[sensor.cameras]]: name = a sensor, its options, "
-                "camera_xyz_rpy or T_camera_lidar, time_offset"),
-         Option("odometry", dict, {}, "[sensor.odometry]: path (TUM file or ROS bag), format, topic, "
-                "lidar_in_base_xyz_rpy, max_gap, time_offset"),
-         Option("base_dir", Path, None, "folder the sub-tables' relative paths start from (\".\" = the "
-                "config file's folder; default: the working directory)"),
-         Option("pair_tolerance", float, 0.05, "max time between a scan and a camera frame, s", min=0.0))),
+    return [
+        Provider(
+            "sensor",
+            "rig",
+            open_rig,
+            "a LiDAR + cameras + wheel odometry from other sensors, with extrinsics and time pairing "
+            "(the paper's VLP-16 + L515 robot)",
+            (
+                Option("lidar", dict, {}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True),
+                Option(
+                    "cameras",
+                    list[dict],
+                    [],
+                    "[[sensor.cameras]]: name = a sensor, its options, camera_xyz_rpy or T_camera_lidar, time_offset",
+                ),
+                Option(
+                    "odometry",
+                    dict,
+                    {},
+                    "[sensor.odometry]: path (TUM file or ROS bag), format, topic, "
+                    "lidar_in_base_xyz_rpy, max_gap, time_offset",
+                ),
+                Option(
+                    "base_dir",
+                    Path,
+                    None,
+                    'folder the sub-tables\' relative paths start from ("." = the '
+                    "config file's folder; default: the working directory)",
+                ),
+                Option("pair_tolerance", float, 0.05, "max time between a scan and a camera frame, s", min=0.0),
+            ),
+        ),
     ]

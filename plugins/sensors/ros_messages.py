@@ -100,8 +100,16 @@ def _first_field(cloud, names, valid, dtype):
 
 
 _ENCODINGS = {  # encoding -> (numpy dtype, channels)
-    "rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4), "mono8": ("u1", 1),
-    "8UC1": ("u1", 1), "8UC3": ("u1", 3), "mono16": ("u2", 1), "16UC1": ("u2", 1), "32FC1": ("f4", 1),
+    "rgb8": ("u1", 3),
+    "bgr8": ("u1", 3),
+    "rgba8": ("u1", 4),
+    "bgra8": ("u1", 4),
+    "mono8": ("u1", 1),
+    "8UC1": ("u1", 1),
+    "8UC3": ("u1", 3),
+    "mono16": ("u2", 1),
+    "16UC1": ("u2", 1),
+    "32FC1": ("f4", 1),
 }
 
 
@@ -157,15 +165,18 @@ def camera_info_intrinsics(message) -> CameraIntrinsics:
 def pose_matrix(pose) -> np.ndarray:
     """A geometry_msgs/Pose as a 4 x 4 transform."""
     q = pose.orientation
-    return make_transform(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(),
-                          [pose.position.x, pose.position.y, pose.position.z])
+    return make_transform(
+        Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [pose.position.x, pose.position.y, pose.position.z]
+    )
 
 
 def transform_matrix(transform) -> np.ndarray:
     """A geometry_msgs/Transform as a 4 x 4 transform."""
     q = transform.rotation
-    return make_transform(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(),
-                          [transform.translation.x, transform.translation.y, transform.translation.z])
+    return make_transform(
+        Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(),
+        [transform.translation.x, transform.translation.y, transform.translation.z],
+    )
 
 
 class StaticTransforms:
@@ -176,8 +187,10 @@ class StaticTransforms:
 
     def add_message(self, message) -> None:
         for stamped in message.transforms:
-            self.parent[stamped.child_frame_id.lstrip("/")] = (stamped.header.frame_id.lstrip("/"),
-                                                               transform_matrix(stamped.transform))
+            self.parent[stamped.child_frame_id.lstrip("/")] = (
+                stamped.header.frame_id.lstrip("/"),
+                transform_matrix(stamped.transform),
+            )
 
     def _to_root(self, frame: str) -> tuple[list[str], np.ndarray]:
         """The chain from ``frame`` up to its root and ``T_root_frame``."""
@@ -205,6 +218,7 @@ class StaticTransforms:
 
 # -- encoders ---------------------------------------------------------------------------------
 
+
 def _time(typestore, seconds: float):
     Time = typestore.types["builtin_interfaces/msg/Time"]
     sec = int(np.floor(seconds))
@@ -219,9 +233,15 @@ def make_header(typestore, seconds: float, frame_id: str, seq: int = 0):
     return Header(stamp=_time(typestore, seconds), frame_id=frame_id)
 
 
-def make_pointcloud2(typestore, seconds: float, frame_id: str, points: np.ndarray,
-                     intensity: np.ndarray | None = None, ring: np.ndarray | None = None,
-                     times: np.ndarray | None = None):
+def make_pointcloud2(
+    typestore,
+    seconds: float,
+    frame_id: str,
+    points: np.ndarray,
+    intensity: np.ndarray | None = None,
+    ring: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+):
     """A dense PointCloud2 with float32 x y z [intensity], uint16 [ring], float32 [time]."""
     PointField = typestore.types["sensor_msgs/msg/PointField"]
     columns = [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7)]
@@ -237,12 +257,18 @@ def make_pointcloud2(typestore, seconds: float, frame_id: str, points: np.ndarra
     for name, values in (("intensity", intensity), ("ring", ring), ("time", times)):
         if values is not None:
             cloud[name] = values
-    fields = [PointField(name=name, offset=dtype.fields[name][1], datatype=code, count=1)
-              for name, _, code in columns]
+    fields = [PointField(name=name, offset=dtype.fields[name][1], datatype=code, count=1) for name, _, code in columns]
     return typestore.types["sensor_msgs/msg/PointCloud2"](
-        header=make_header(typestore, seconds, frame_id), height=1, width=len(points), fields=fields,
-        is_bigendian=False, point_step=dtype.itemsize, row_step=dtype.itemsize * len(points),
-        data=np.frombuffer(cloud.tobytes(), dtype=np.uint8), is_dense=True)
+        header=make_header(typestore, seconds, frame_id),
+        height=1,
+        width=len(points),
+        fields=fields,
+        is_bigendian=False,
+        point_step=dtype.itemsize,
+        row_step=dtype.itemsize * len(points),
+        data=np.frombuffer(cloud.tobytes(), dtype=np.uint8),
+        is_dense=True,
+    )
 
 
 def make_image(typestore, seconds: float, frame_id: str, array: np.ndarray, encoding: str):
@@ -251,8 +277,14 @@ def make_image(typestore, seconds: float, frame_id: str, array: np.ndarray, enco
     height, width = array.shape[:2]
     step = array.strides[0]
     return typestore.types["sensor_msgs/msg/Image"](
-        header=make_header(typestore, seconds, frame_id), height=height, width=width, encoding=encoding,
-        is_bigendian=0, step=step, data=np.frombuffer(array.tobytes(), dtype=np.uint8))
+        header=make_header(typestore, seconds, frame_id),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=0,
+        step=step,
+        data=np.frombuffer(array.tobytes(), dtype=np.uint8),
+    )
 
 
 def make_compressed_image(typestore, seconds: float, frame_id: str, bgr: np.ndarray, fmt: str = "png"):
@@ -262,7 +294,8 @@ def make_compressed_image(typestore, seconds: float, frame_id: str, bgr: np.ndar
     ok, encoded = cv2.imencode(f".{fmt}", bgr)
     assert ok
     return typestore.types["sensor_msgs/msg/CompressedImage"](
-        header=make_header(typestore, seconds, frame_id), format=fmt, data=encoded.ravel())
+        header=make_header(typestore, seconds, frame_id), format=fmt, data=encoded.ravel()
+    )
 
 
 def make_camera_info(typestore, seconds: float, frame_id: str, intrinsics: CameraIntrinsics):
@@ -274,12 +307,18 @@ def make_camera_info(typestore, seconds: float, frame_id: str, intrinsics: Camer
     P = np.hstack([K, np.zeros((3, 1))])
     RegionOfInterest = typestore.types["sensor_msgs/msg/RegionOfInterest"]
     values = {
-        "header": make_header(typestore, seconds, frame_id), "height": intrinsics.height,
-        "width": intrinsics.width, "distortion_model": "plumb_bob",
-        ("D" if upper else "d"): np.zeros(5), ("K" if upper else "k"): K.ravel(),
-        ("R" if upper else "r"): np.eye(3).ravel(), ("P" if upper else "p"): P.ravel(),
-        "binning_x": 0, "binning_y": 0,
-        "roi": RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)}
+        "header": make_header(typestore, seconds, frame_id),
+        "height": intrinsics.height,
+        "width": intrinsics.width,
+        "distortion_model": "plumb_bob",
+        ("D" if upper else "d"): np.zeros(5),
+        ("K" if upper else "k"): K.ravel(),
+        ("R" if upper else "r"): np.eye(3).ravel(),
+        ("P" if upper else "p"): P.ravel(),
+        "binning_x": 0,
+        "binning_y": 0,
+        "roi": RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    }
     return CameraInfo(**values)
 
 
@@ -295,13 +334,20 @@ def make_odometry(typestore, seconds: float, frame_id: str, child_frame_id: str,
     translation, quaternion = _pose_parts(typestore, pose)
     Point, Vector3 = types["geometry_msgs/msg/Point"], types["geometry_msgs/msg/Vector3"]
     pose_message = types["geometry_msgs/msg/PoseWithCovariance"](
-        pose=types["geometry_msgs/msg/Pose"](position=Point(x=translation[0], y=translation[1], z=translation[2]),
-                                             orientation=quaternion), covariance=np.zeros(36))
+        pose=types["geometry_msgs/msg/Pose"](
+            position=Point(x=translation[0], y=translation[1], z=translation[2]), orientation=quaternion
+        ),
+        covariance=np.zeros(36),
+    )
     twist = types["geometry_msgs/msg/TwistWithCovariance"](
-        twist=types["geometry_msgs/msg/Twist"](linear=Vector3(x=0.0, y=0.0, z=0.0),
-                                               angular=Vector3(x=0.0, y=0.0, z=0.0)), covariance=np.zeros(36))
-    return types["nav_msgs/msg/Odometry"](header=make_header(typestore, seconds, frame_id),
-                                          child_frame_id=child_frame_id, pose=pose_message, twist=twist)
+        twist=types["geometry_msgs/msg/Twist"](
+            linear=Vector3(x=0.0, y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=0.0)
+        ),
+        covariance=np.zeros(36),
+    )
+    return types["nav_msgs/msg/Odometry"](
+        header=make_header(typestore, seconds, frame_id), child_frame_id=child_frame_id, pose=pose_message, twist=twist
+    )
 
 
 def make_tf_message(typestore, seconds: float, transforms: list[tuple[str, str, np.ndarray]]):
@@ -310,9 +356,16 @@ def make_tf_message(typestore, seconds: float, transforms: list[tuple[str, str, 
     stamped = []
     for parent, child, transform in transforms:
         translation, quaternion = _pose_parts(typestore, transform)
-        stamped.append(types["geometry_msgs/msg/TransformStamped"](
-            header=make_header(typestore, seconds, parent), child_frame_id=child,
-            transform=types["geometry_msgs/msg/Transform"](
-                translation=types["geometry_msgs/msg/Vector3"](x=translation[0], y=translation[1], z=translation[2]),
-                rotation=quaternion)))
+        stamped.append(
+            types["geometry_msgs/msg/TransformStamped"](
+                header=make_header(typestore, seconds, parent),
+                child_frame_id=child,
+                transform=types["geometry_msgs/msg/Transform"](
+                    translation=types["geometry_msgs/msg/Vector3"](
+                        x=translation[0], y=translation[1], z=translation[2]
+                    ),
+                    rotation=quaternion,
+                ),
+            )
+        )
     return types["tf2_msgs/msg/TFMessage"](transforms=stamped)

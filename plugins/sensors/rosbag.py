@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -100,6 +100,7 @@ def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
 
 def detect_topics(topics: dict[str, tuple[str, int]]) -> dict[str, str]:
     """Topic options guessed from a bag's topics (the one PointCloud2, the colour and depth images, ...)."""
+
     def only(candidates):
         return candidates[0] if len(candidates) == 1 else ""
 
@@ -110,9 +111,12 @@ def detect_topics(topics: dict[str, tuple[str, int]]) -> dict[str, str]:
     # Prefer raw over compressed when a camera publishes both.
     if len(colour) > 1:
         colour = [t for t in colour if topics[t][0] == IMAGE] or colour
-    chosen = {"lidar_topic": only(by_type(POINTCLOUD)), "image_topic": only(colour),
-              "depth_topic": only([t for t in depth if topics[t][0] == IMAGE] or depth),
-              "odometry_topic": only(by_type(ODOMETRY))}
+    chosen = {
+        "lidar_topic": only(by_type(POINTCLOUD)),
+        "image_topic": only(colour),
+        "depth_topic": only([t for t in depth if topics[t][0] == IMAGE] or depth),
+        "odometry_topic": only(by_type(ODOMETRY)),
+    }
     infos = by_type(CAMERA_INFO)
     if chosen["image_topic"]:
         namespace = chosen["image_topic"].rsplit("/", 2)[0]
@@ -133,8 +137,11 @@ def _extrinsics_option(name: str, values, count: int) -> np.ndarray | None:
     if len(values) != count:
         raise UserError(f"[sensor] {name}: expected {count} numbers, got {len(values)}")
     try:
-        return as_transform(np.asarray(values, dtype=np.float64).reshape(4, 4)) if count == 16 \
+        return (
+            as_transform(np.asarray(values, dtype=np.float64).reshape(4, 4))
+            if count == 16
             else transform_from_xyz_rpy(values)
+        )
     except ValueError as error:
         raise UserError(f"[sensor] {name}: {error}") from None
 
@@ -167,12 +174,25 @@ class _Stream:
 class RosbagSensor:
     """Frames from a ROS 1 or ROS 2 bag; ``skipped`` lists ``(index, reason)`` of corrupt scans."""
 
-    def __init__(self, *, path: Path, lidar_topic: str = "", image_topic: str = "", depth_topic: str = "",
-                 camera_info_topic: str = "", odometry_topic: str = "", camera_name: str = "front",
-                 pair_tolerance: float = 0.05, odometry_tolerance: float = 0.1,
-                 T_camera_lidar: list[float] = (), camera_xyz_rpy: list[float] = (),
-                 lidar_in_base_xyz_rpy: list[float] = (), intrinsics: list[float] = (),
-                 depth_scale: float = 0.001, on_corrupt_frame: str = "skip"):
+    def __init__(
+        self,
+        *,
+        path: Path,
+        lidar_topic: str = "",
+        image_topic: str = "",
+        depth_topic: str = "",
+        camera_info_topic: str = "",
+        odometry_topic: str = "",
+        camera_name: str = "front",
+        pair_tolerance: float = 0.05,
+        odometry_tolerance: float = 0.1,
+        T_camera_lidar: list[float] = (),
+        camera_xyz_rpy: list[float] = (),
+        lidar_in_base_xyz_rpy: list[float] = (),
+        intrinsics: list[float] = (),
+        depth_scale: float = 0.001,
+        on_corrupt_frame: str = "skip",
+    ):
         self.path = Path(path)
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag")
@@ -181,20 +201,28 @@ class RosbagSensor:
         if not lidar_topic:
             lidar_topic = detect_topics(self.topics)["lidar_topic"]
             if not lidar_topic:
-                raise InputError(f"{self.path}: set [sensor] lidar_topic: the bag has "
-                                 f"{'no' if not any(k == POINTCLOUD for k, _ in self.topics.values()) else 'several'} "
-                                 f"PointCloud2 topics; topics: {listing}")
-        wanted = {"lidar_topic": (lidar_topic, (POINTCLOUD,)), "image_topic": (image_topic, _IMAGE_TYPES),
-                  "depth_topic": (depth_topic, _IMAGE_TYPES), "camera_info_topic": (camera_info_topic, (CAMERA_INFO,)),
-                  "odometry_topic": (odometry_topic, (ODOMETRY,))}
+                raise InputError(
+                    f"{self.path}: set [sensor] lidar_topic: the bag has "
+                    f"{'no' if not any(k == POINTCLOUD for k, _ in self.topics.values()) else 'several'} "
+                    f"PointCloud2 topics; topics: {listing}"
+                )
+        wanted = {
+            "lidar_topic": (lidar_topic, (POINTCLOUD,)),
+            "image_topic": (image_topic, _IMAGE_TYPES),
+            "depth_topic": (depth_topic, _IMAGE_TYPES),
+            "camera_info_topic": (camera_info_topic, (CAMERA_INFO,)),
+            "odometry_topic": (odometry_topic, (ODOMETRY,)),
+        }
         for option, (topic, types) in wanted.items():
             if not topic:
                 continue
             if topic not in self.topics:
                 raise InputError(f"{self.path}: no topic {topic!r} ([sensor] {option}); the bag has: {listing}")
             if self.topics[topic][0] not in types:
-                raise InputError(f"{self.path}: topic {topic!r} ([sensor] {option}) is {self.topics[topic][0]}, "
-                                 f"expected {' or '.join(types)}")
+                raise InputError(
+                    f"{self.path}: topic {topic!r} ([sensor] {option}) is {self.topics[topic][0]}, "
+                    f"expected {' or '.join(types)}"
+                )
         self.lidar_topic, self.image_topic, self.depth_topic = lidar_topic, image_topic, depth_topic
         self.camera_info_topic, self.odometry_topic = camera_info_topic, odometry_topic
         self.camera_name = camera_name
@@ -210,9 +238,11 @@ class RosbagSensor:
         if self.configured_intrinsics and len(self.configured_intrinsics) != 4:
             raise UserError(f"[sensor] intrinsics: expected fx fy cx cy, got {len(self.configured_intrinsics)} numbers")
         if image_topic and not camera_info_topic and not self.configured_intrinsics:
-            raise UserError(f"[sensor] image_topic {image_topic!r} needs camera_info_topic or intrinsics "
-                            f"(fx fy cx cy); CameraInfo topics in the bag: "
-                            f"{', '.join(t for t, (k, _) in self.topics.items() if k == CAMERA_INFO) or 'none'}")
+            raise UserError(
+                f"[sensor] image_topic {image_topic!r} needs camera_info_topic or intrinsics "
+                f"(fx fy cx cy); CameraInfo topics in the bag: "
+                f"{', '.join(t for t, (k, _) in self.topics.items() if k == CAMERA_INFO) or 'none'}"
+            )
         self.skipped: list[tuple[int, str]] = []
         self.static_transforms = StaticTransforms()
         self._camera_info = None
@@ -228,10 +258,10 @@ class RosbagSensor:
         with _open_reader(self.path) as reader:
             tf = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static") and c.msgtype == TF]
             # (reader.messages with no connections would read every message)
-            for connection, _, raw in (reader.messages(connections=tf) if tf else ()):
+            for connection, _, raw in reader.messages(connections=tf) if tf else ():
                 self.static_transforms.add_message(reader.deserialize(raw, connection.msgtype))
             info = [c for c in reader.connections if c.topic == self.camera_info_topic]
-            for connection, _, raw in (reader.messages(connections=info) if info else ()):
+            for connection, _, raw in reader.messages(connections=info) if info else ():
                 self._camera_info = reader.deserialize(raw, connection.msgtype)
                 break
 
@@ -239,11 +269,16 @@ class RosbagSensor:
 
     @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
     def frames(self) -> Iterator[Frame]:
-        streams = {name: _Stream(topic) for name, topic in
-                   (("image", self.image_topic), ("depth", self.depth_topic), ("odometry", self.odometry_topic))
-                   if topic}
-        tolerance = {"image": self.pair_tolerance, "depth": self.pair_tolerance,
-                     "odometry": self.odometry_tolerance}
+        streams = {
+            name: _Stream(topic)
+            for name, topic in (
+                ("image", self.image_topic),
+                ("depth", self.depth_topic),
+                ("odometry", self.odometry_topic),
+            )
+            if topic
+        }
+        tolerance = {"image": self.pair_tolerance, "depth": self.pair_tolerance, "odometry": self.odometry_tolerance}
         pending: deque[tuple[int, float, object]] = deque()  # (index, stamp, PointCloud2)
         by_topic = {stream.topic: name for name, stream in streams.items()}
         index = 0
@@ -264,8 +299,10 @@ class RosbagSensor:
                 else:
                     streams[by_topic[connection.topic]].add(stamp, message)
                 bag_time = bag_ns * 1e-9
-                while pending and (all(s.latest > pending[0][1] + tolerance[n] for n, s in streams.items())
-                                   or bag_time > pending[0][1] + _LOOKAHEAD + max(tolerance.values())):
+                while pending and (
+                    all(s.latest > pending[0][1] + tolerance[n] for n, s in streams.items())
+                    or bag_time > pending[0][1] + _LOOKAHEAD + max(tolerance.values())
+                ):
                     completed = pending.popleft()
                     frame = self._complete(*completed, streams, tolerance)
                     if frame is not None:
@@ -294,8 +331,14 @@ class RosbagSensor:
 
     def _frame(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame:
         arrays = pointcloud2_arrays(cloud)
-        frame = Frame(index=index, timestamp=stamp, points=arrays["points"], intensity=arrays["intensity"],
-                      ring=arrays["ring"], point_times=arrays["point_times"])
+        frame = Frame(
+            index=index,
+            timestamp=stamp,
+            points=arrays["points"],
+            intensity=arrays["intensity"],
+            ring=arrays["ring"],
+            point_times=arrays["point_times"],
+        )
         if "image" in streams:
             found = streams["image"].nearest(stamp, tolerance["image"])
             if found is None:
@@ -305,12 +348,14 @@ class RosbagSensor:
         if "odometry" in streams:
             found = streams["odometry"].nearest(stamp, tolerance["odometry"])
             if found is None:
-                frame.warnings.append(f"no odometry on {self.odometry_topic} within "
-                                      f"{tolerance['odometry']:g} s of the scan")
+                frame.warnings.append(
+                    f"no odometry on {self.odometry_topic} within {tolerance['odometry']:g} s of the scan"
+                )
             else:
                 odometry = found[2]
                 frame.odometry = pose_matrix(odometry.pose.pose) @ self._base_lidar(
-                    odometry.child_frame_id, cloud.header.frame_id)
+                    odometry.child_frame_id, cloud.header.frame_id
+                )
         return frame
 
     def _camera_view(self, found, lidar_frame_id: str, streams, stamp, tolerance, frame) -> CameraView:
@@ -326,12 +371,19 @@ class RosbagSensor:
             else:
                 depth = self._depth(depth_found[2])
                 if depth.shape != (height, width):
-                    frame.warnings.append(f"depth {depth.shape[1]}x{depth.shape[0]} is not registered to the "
-                                          f"{width}x{height} image; depth dropped")
+                    frame.warnings.append(
+                        f"depth {depth.shape[1]}x{depth.shape[0]} is not registered to the "
+                        f"{width}x{height} image; depth dropped"
+                    )
                     depth = None
-        return CameraView(name=self.camera_name, image=image, intrinsics=intrinsics,
-                          T_camera_lidar=self._camera_lidar(message.header.frame_id, lidar_frame_id).copy(),
-                          timestamp=image_stamp, depth=depth)
+        return CameraView(
+            name=self.camera_name,
+            image=image,
+            intrinsics=intrinsics,
+            T_camera_lidar=self._camera_lidar(message.header.frame_id, lidar_frame_id).copy(),
+            timestamp=image_stamp,
+            depth=depth,
+        )
 
     # -- conversions ----------------------------------------------------------------------------
 
@@ -343,8 +395,15 @@ class RosbagSensor:
                 return cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2RGB)
             return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
         array, encoding = image_array(message)
-        conversions = {"rgb8": None, "8UC3": None, "bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB,
-                       "bgra8": cv2.COLOR_BGRA2RGB, "mono8": cv2.COLOR_GRAY2RGB, "8UC1": cv2.COLOR_GRAY2RGB}
+        conversions = {
+            "rgb8": None,
+            "8UC3": None,
+            "bgr8": cv2.COLOR_BGR2RGB,
+            "rgba8": cv2.COLOR_RGBA2RGB,
+            "bgra8": cv2.COLOR_BGRA2RGB,
+            "mono8": cv2.COLOR_GRAY2RGB,
+            "8UC1": cv2.COLOR_GRAY2RGB,
+        }
         if encoding not in conversions:
             raise InputError(f"colour image encoding {encoding!r} is not supported ({', '.join(conversions)})")
         code = conversions[encoding]
@@ -372,8 +431,10 @@ class RosbagSensor:
             raise InputError(f"{self.path}: no CameraInfo message on {self.camera_info_topic}")
         intrinsics = camera_info_intrinsics(self._camera_info)
         if (intrinsics.width, intrinsics.height) != (width, height) and intrinsics.width:
-            raise InputError(f"CameraInfo on {self.camera_info_topic} is for {intrinsics.width}x{intrinsics.height}, "
-                             f"the image is {width}x{height}")
+            raise InputError(
+                f"CameraInfo on {self.camera_info_topic} is for {intrinsics.width}x{intrinsics.height}, "
+                f"the image is {width}x{height}"
+            )
         return intrinsics
 
     def _camera_lidar(self, camera_frame: str, lidar_frame: str) -> np.ndarray:
@@ -383,9 +444,11 @@ class RosbagSensor:
             else:
                 found = self.static_transforms.lookup(camera_frame, lidar_frame)
                 if found is None:
-                    raise UserError(f"{self.path}: no extrinsics between the LiDAR frame {lidar_frame!r} and the "
-                                    f"camera frame {camera_frame!r}: /tf_static does not connect them; set "
-                                    f"[sensor] T_camera_lidar (16 numbers) or camera_xyz_rpy (6)")
+                    raise UserError(
+                        f"{self.path}: no extrinsics between the LiDAR frame {lidar_frame!r} and the "
+                        f"camera frame {camera_frame!r}: /tf_static does not connect them; set "
+                        f"[sensor] T_camera_lidar (16 numbers) or camera_xyz_rpy (6)"
+                    )
                 self._T_camera_lidar = found
         return self._T_camera_lidar
 
@@ -396,8 +459,11 @@ class RosbagSensor:
             else:
                 found = self.static_transforms.lookup(base_frame, lidar_frame) if base_frame else None
                 if found is None:
-                    log.info("rosbag: no transform %s -> %s; odometry taken as the LiDAR's own",
-                             lidar_frame, base_frame or "(odometry child frame)")
+                    log.info(
+                        "rosbag: no transform %s -> %s; odometry taken as the LiDAR's own",
+                        lidar_frame,
+                        base_frame or "(odometry child frame)",
+                    )
                     found = np.eye(4)
                 self._T_base_lidar = found
         return self._T_base_lidar
@@ -411,9 +477,11 @@ def open_rosbag_path(path: Path) -> dict | None:
     path = Path(path)
     if path.is_file() and is_realsense_recording(path):
         return None
-    is_bag = (path.is_file() and path.suffix.lower() == ".bag") or \
-        (path.is_dir() and (path / "metadata.yaml").is_file()) or \
-        (path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file())
+    is_bag = (
+        (path.is_file() and path.suffix.lower() == ".bag")
+        or (path.is_dir() and (path / "metadata.yaml").is_file())
+        or (path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file())
+    )
     if not is_bag:
         return None
     try:
@@ -430,27 +498,59 @@ def open_rosbag_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "rosbag", RosbagSensor,
-        "ROS 1 .bag and ROS 2 bags (sqlite3, mcap): PointCloud2 + Image/CompressedImage + CameraInfo + Odometry",
-        (Option("path", Path, None, "the .bag file, or the ROS 2 bag folder (or its .db3/.mcap)",
-                required=True, must_exist=True),
-         Option("lidar_topic", str, "", "sensor_msgs/PointCloud2 topic (empty = the bag's only one)"),
-         Option("image_topic", str, "", "colour Image or CompressedImage topic (empty = no camera)"),
-         Option("depth_topic", str, "", "depth image registered to the colour image (16UC1/mono16 or 32FC1)"),
-         Option("camera_info_topic", str, "", "CameraInfo of the colour camera"),
-         Option("odometry_topic", str, "", "nav_msgs/Odometry topic (wheel odometry)"),
-         Option("camera_name", str, "front", "name of the camera in frames and detections"),
-         Option("pair_tolerance", float, 0.05, "max time between a scan and its image, s", min=0.0),
-         Option("odometry_tolerance", float, 0.1, "max time between a scan and its odometry, s", min=0.0),
-         Option("T_camera_lidar", list[float], [], "LiDAR -> camera optical frame, 16 numbers row-major "
-                "(default: from /tf_static)"),
-         Option("camera_xyz_rpy", list[float], [], "camera optical frame in the LiDAR frame: x y z (m) "
-                "roll pitch yaw (rad); alternative to T_camera_lidar"),
-         Option("lidar_in_base_xyz_rpy", list[float], [], "LiDAR in the odometry's base frame: x y z roll "
-                "pitch yaw (default: from /tf_static, else identity)"),
-         Option("intrinsics", list[float], [], "fx fy cx cy when there is no CameraInfo topic"),
-         Option("depth_scale", float, 0.001, "metres per unit of 16-bit depth images", min=0.0),
-         Option("on_corrupt_frame", str, "skip", "a corrupt scan: skip it (logged) or stop",
-                choices=("skip", "error"))),
-        open_path=open_rosbag_path)]
+    return [
+        Provider(
+            "sensor",
+            "rosbag",
+            RosbagSensor,
+            "ROS 1 .bag and ROS 2 bags (sqlite3, mcap): PointCloud2 + Image/CompressedImage + CameraInfo + Odometry",
+            (
+                Option(
+                    "path",
+                    Path,
+                    None,
+                    "the .bag file, or the ROS 2 bag folder (or its .db3/.mcap)",
+                    required=True,
+                    must_exist=True,
+                ),
+                Option("lidar_topic", str, "", "sensor_msgs/PointCloud2 topic (empty = the bag's only one)"),
+                Option("image_topic", str, "", "colour Image or CompressedImage topic (empty = no camera)"),
+                Option("depth_topic", str, "", "depth image registered to the colour image (16UC1/mono16 or 32FC1)"),
+                Option("camera_info_topic", str, "", "CameraInfo of the colour camera"),
+                Option("odometry_topic", str, "", "nav_msgs/Odometry topic (wheel odometry)"),
+                Option("camera_name", str, "front", "name of the camera in frames and detections"),
+                Option("pair_tolerance", float, 0.05, "max time between a scan and its image, s", min=0.0),
+                Option("odometry_tolerance", float, 0.1, "max time between a scan and its odometry, s", min=0.0),
+                Option(
+                    "T_camera_lidar",
+                    list[float],
+                    [],
+                    "LiDAR -> camera optical frame, 16 numbers row-major (default: from /tf_static)",
+                ),
+                Option(
+                    "camera_xyz_rpy",
+                    list[float],
+                    [],
+                    "camera optical frame in the LiDAR frame: x y z (m) "
+                    "roll pitch yaw (rad); alternative to T_camera_lidar",
+                ),
+                Option(
+                    "lidar_in_base_xyz_rpy",
+                    list[float],
+                    [],
+                    "LiDAR in the odometry's base frame: x y z roll "
+                    "pitch yaw (default: from /tf_static, else identity)",
+                ),
+                Option("intrinsics", list[float], [], "fx fy cx cy when there is no CameraInfo topic"),
+                Option("depth_scale", float, 0.001, "metres per unit of 16-bit depth images", min=0.0),
+                Option(
+                    "on_corrupt_frame",
+                    str,
+                    "skip",
+                    "a corrupt scan: skip it (logged) or stop",
+                    choices=("skip", "error"),
+                ),
+            ),
+            open_path=open_rosbag_path,
+        )
+    ]

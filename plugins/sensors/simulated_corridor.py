@@ -11,7 +11,7 @@ frame 0), the instance id of every LiDAR point and of every camera pixel.
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -38,11 +38,19 @@ __all__ = ["SimulatedCorridor", "SimulatedWorld", "camera_mounts", "PROCEDURAL"]
 PROCEDURAL = "procedural"
 
 #: Rig cameras: name -> (yaw of the optical axis in the LiDAR frame, mount offset in the LiDAR frame).
-_RIG = {"front": (0.0, (0.10, 0.0, -0.18)), "left": (np.pi / 2, (0.0, 0.10, -0.18)),
-        "back": (np.pi, (-0.10, 0.0, -0.18)), "right": (-np.pi / 2, (0.0, -0.10, -0.18))}
+_RIG = {
+    "front": (0.0, (0.10, 0.0, -0.18)),
+    "left": (np.pi / 2, (0.0, 0.10, -0.18)),
+    "back": (np.pi, (-0.10, 0.0, -0.18)),
+    "right": (-np.pi / 2, (0.0, -0.10, -0.18)),
+}
 # A few tenths of a degree of mounting error, as a real calibration has.
-_MOUNT_ERROR_DEG = {"front": (0.3, -0.4, 0.2), "left": (-0.2, 0.3, 0.4),
-                    "back": (0.25, 0.2, -0.3), "right": (-0.3, -0.25, 0.15)}
+_MOUNT_ERROR_DEG = {
+    "front": (0.3, -0.4, 0.2),
+    "left": (-0.2, 0.3, 0.4),
+    "back": (0.25, 0.2, -0.3),
+    "right": (-0.3, -0.25, 0.15),
+}
 
 
 def camera_mounts(names) -> dict[str, np.ndarray]:
@@ -60,12 +68,27 @@ class SimulatedCorridor:
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(self, *, preset: str = "experiment-1", frames: int = 0, cameras: int = 1,
-                 camera_time_offset_ms: float = 0.0, carts: int = 0, seed: int = 0,
-                 lidar_noise_m: float = 0.015, depth_noise: float = 0.005, odometry_drift: float = 1.0,
-                 render_images: bool = True, scan_skew: bool = True, camera_fov_deg: float = 70.0,
-                 rig_fov_deg: float = 100.0, image_width: int = 640, image_height: int = 480,
-                 static_map_spacing: float = 0.03, people: bool = True):
+    def __init__(
+        self,
+        *,
+        preset: str = "experiment-1",
+        frames: int = 0,
+        cameras: int = 1,
+        camera_time_offset_ms: float = 0.0,
+        carts: int = 0,
+        seed: int = 0,
+        lidar_noise_m: float = 0.015,
+        depth_noise: float = 0.005,
+        odometry_drift: float = 1.0,
+        render_images: bool = True,
+        scan_skew: bool = True,
+        camera_fov_deg: float = 70.0,
+        rig_fov_deg: float = 100.0,
+        image_width: int = 640,
+        image_height: int = 480,
+        static_map_spacing: float = 0.03,
+        people: bool = True,
+    ):
         if preset != PROCEDURAL and preset not in PRESETS:
             raise UserError(f"simulated-corridor: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
         if cameras not in (1, 4):
@@ -74,8 +97,10 @@ class SimulatedCorridor:
         limit = self.preset.max_frames()
         count = int(frames) if frames else self.preset.default_frames
         if limit is not None and count > limit:
-            raise UserError(f"simulated-corridor: preset {preset!r} has {limit} frames (stop-and-go stops); "
-                            f"frames = {frames} asks for more")
+            raise UserError(
+                f"simulated-corridor: preset {preset!r} has {limit} frames (stop-and-go stops); "
+                f"frames = {frames} asks for more"
+            )
         self.frame_count = count
         self.seed = int(seed)
         self.camera_time_offset = float(camera_time_offset_ms) / 1000.0
@@ -93,13 +118,16 @@ class SimulatedCorridor:
         names = ["front"] if cameras == 1 else ["front", "left", "back", "right"]
         fov = camera_fov_deg if cameras == 1 else rig_fov_deg
         intrinsics = CameraIntrinsics.from_fov(int(image_width), int(image_height), float(fov))
-        self.cameras = [RgbdCamera(name, intrinsics, T, depth_noise=float(depth_noise), noise_seed=self.seed + i)
-                        for i, (name, T) in enumerate(camera_mounts(names).items())]
+        self.cameras = [
+            RgbdCamera(name, intrinsics, T, depth_noise=float(depth_noise), noise_seed=self.seed + i)
+            for i, (name, T) in enumerate(camera_mounts(names).items())
+        ]
         rng = np.random.default_rng([self.seed, 0xA11])
         self.actors: list[Actor] = []
-        for spec in (self.preset.people if people else ()):
-            self.actors.append(Person(len(self.actors) + 1, random_appearance(rng), path=spec.path,
-                                      pose=spec.pose or (0.0, 0.0, 0.0)))
+        for spec in self.preset.people if people else ():
+            self.actors.append(
+                Person(len(self.actors) + 1, random_appearance(rng), path=spec.path, pose=spec.pose or (0.0, 0.0, 0.0))
+            )
         for path in self.preset.cart_paths(int(carts)):
             self.actors.append(Cart(len(self.actors) + 1, path=path))
         self.instance_classes = {actor.instance_id: actor.class_name for actor in self.actors}
@@ -150,18 +178,41 @@ class SimulatedCorridor:
         scan = self.lidar.scan(self.scene, lidar_dynamic, column_poses, self.lidar_height, rng)
         views = []
         camera_time = time - self.camera_time_offset
-        camera_dynamic = lidar_dynamic if camera_time == time or not self.render_images else \
-            DynamicScene(snapshot(self.actors, camera_time))
+        camera_dynamic = (
+            lidar_dynamic
+            if camera_time == time or not self.render_images
+            else DynamicScene(snapshot(self.actors, camera_time))
+        )
         T_world_lidar_camera_time = self._world_lidar(camera_time)
-        for camera in (self.cameras if self.render_images else ()):
+        for camera in self.cameras if self.render_images else ():
             render = camera.render(self.scene, camera_dynamic, T_world_lidar_camera_time, rng)
-            views.append(CameraView(camera.name, render.image, camera.intrinsics, camera.T_camera_lidar.copy(),
-                                    camera_time, depth=render.depth, gt_instance_ids=render.instance))
-        truth = GroundTruth(pose=self.pose_at(time), point_instance_ids=scan.instance.astype(np.int32),
-                            instance_classes=dict(self.instance_classes))
-        return Frame(index=index, timestamp=float(time), points=scan.points, cameras=views,
-                     intensity=scan.intensity, ring=scan.ring, point_times=scan.point_times,
-                     odometry=odometry, ground_truth=truth)
+            views.append(
+                CameraView(
+                    camera.name,
+                    render.image,
+                    camera.intrinsics,
+                    camera.T_camera_lidar.copy(),
+                    camera_time,
+                    depth=render.depth,
+                    gt_instance_ids=render.instance,
+                )
+            )
+        truth = GroundTruth(
+            pose=self.pose_at(time),
+            point_instance_ids=scan.instance.astype(np.int32),
+            instance_classes=dict(self.instance_classes),
+        )
+        return Frame(
+            index=index,
+            timestamp=float(time),
+            points=scan.points,
+            cameras=views,
+            intensity=scan.intensity,
+            ring=scan.ring,
+            point_times=scan.point_times,
+            odometry=odometry,
+            ground_truth=truth,
+        )
 
 
 class SimulatedWorld(SimulatedCorridor):
@@ -172,41 +223,65 @@ class SimulatedWorld(SimulatedCorridor):
         self.world = self.preset.spec
 
 
-_PRESET_OPTION = Option("preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive",
-                        choices=tuple(PRESETS))
+_PRESET_OPTION = Option(
+    "preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive", choices=tuple(PRESETS)
+)
 # The options both simulated sensors share (simulated-world has no preset: its seed is the world).
 _SHARED_OPTIONS = (
     Option("frames", int, 0, "number of frames (0 = the preset's or world's length)", min=0),
-    Option("cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg",
-           choices=(1, 4)),
-    Option("camera_time_offset_ms", float, 0.0,
-           "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"),
-    Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor",
-           min=0),
-    Option("seed", int, 0, "random seed (people's looks, noise, odometry drift; for simulated-world also "
-           "the world itself)", min=0),
+    Option(
+        "cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg", choices=(1, 4)
+    ),
+    Option(
+        "camera_time_offset_ms", float, 0.0, "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"
+    ),
+    Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor", min=0),
+    Option(
+        "seed",
+        int,
+        0,
+        "random seed (people's looks, noise, odometry drift; for simulated-world also the world itself)",
+        min=0,
+    ),
     Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
     Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
     Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
     Option("render_images", bool, True, "render the camera views (false: LiDAR-only frames, no cameras; fast)"),
     Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
-    Option("camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg",
-           min=10.0, max=170.0),
-    Option("rig_fov_deg", float, 100.0, "horizontal field of view of each rig camera (cameras = 4), deg",
-           min=90.0, max=170.0),
+    Option(
+        "camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg", min=10.0, max=170.0
+    ),
+    Option(
+        "rig_fov_deg",
+        float,
+        100.0,
+        "horizontal field of view of each rig camera (cameras = 4), deg",
+        min=90.0,
+        max=170.0,
+    ),
     Option("image_width", int, 640, "camera image width, pixels", min=16),
     Option("image_height", int, 480, "camera image height, pixels", min=16),
-    Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m",
-           min=0.005),
+    Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m", min=0.005),
     Option("people", bool, True, "false: leave the people out (an empty scene; carts still come)"),
 )
 
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider("sensor", "simulated-corridor", SimulatedCorridor,
-                     "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",
-                     (_PRESET_OPTION,) + _SHARED_OPTIONS),
-            Provider("sensor", "simulated-world", SimulatedWorld,
-                     "seeded held-out indoor world (corridors, junctions, hall, glass): VLP-16 + RGB-D, "
-                     "people, odometry, ground truth", _SHARED_OPTIONS)]
+    return [
+        Provider(
+            "sensor",
+            "simulated-corridor",
+            SimulatedCorridor,
+            "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",
+            (_PRESET_OPTION,) + _SHARED_OPTIONS,
+        ),
+        Provider(
+            "sensor",
+            "simulated-world",
+            SimulatedWorld,
+            "seeded held-out indoor world (corridors, junctions, hall, glass): VLP-16 + RGB-D, "
+            "people, odometry, ground truth",
+            _SHARED_OPTIONS,
+        ),
+    ]

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -34,16 +34,28 @@ from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
 from .prefetch import read_ahead
 
-__all__ = ["TumRgbdSensor", "read_file_list", "associate", "read_trajectory", "interpolate_pose", "open_tum_path",
-           "T_LIDAR_CAMERA_AXES", "TUM_INTRINSICS"]
+__all__ = [
+    "TumRgbdSensor",
+    "read_file_list",
+    "associate",
+    "read_trajectory",
+    "interpolate_pose",
+    "open_tum_path",
+    "T_LIDAR_CAMERA_AXES",
+    "TUM_INTRINSICS",
+]
 
 log = logging.getLogger("dynfilter.sensors")
 
 #: Camera optical axes -> LiDAR axes (x forward, y left, z up).
 T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
 #: fx fy cx cy of the benchmark's cameras (its "intrinsic camera calibration" page).
-TUM_INTRINSICS = {"freiburg1": (517.3, 516.5, 318.6, 255.3), "freiburg2": (520.9, 521.0, 325.1, 249.7),
-                  "freiburg3": (535.4, 539.2, 320.1, 247.6), "default": (525.0, 525.0, 319.5, 239.5)}
+TUM_INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+    "default": (525.0, 525.0, 319.5, 239.5),
+}
 
 
 def read_file_list(path: Path) -> list[tuple[float, list[str]]]:
@@ -97,11 +109,13 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             numbers = np.array([float(v) for v in values])
         except ValueError:
-            raise InputError(f"{path}: at {stamp}: expected numbers 'tx ty tz qx qy qz qw', "
-                             f"got {' '.join(values)!r}") from None
+            raise InputError(
+                f"{path}: at {stamp}: expected numbers 'tx ty tz qx qy qz qw', got {' '.join(values)!r}"
+            ) from None
         if not np.isfinite(numbers).all() or not np.isfinite(stamp) or np.linalg.norm(numbers[3:7]) < 1e-9:
-            raise InputError(f"{path}: at {stamp}: expected finite numbers and a non-zero quaternion, "
-                             f"got {' '.join(values)!r}")
+            raise InputError(
+                f"{path}: at {stamp}: expected finite numbers and a non-zero quaternion, got {' '.join(values)!r}"
+            )
         times.append(stamp)
         poses.append(make_transform(Rotation.from_quat(numbers[3:7]).as_matrix(), numbers[:3]))
     return np.array(times), np.array(poses).reshape(-1, 4, 4)
@@ -122,7 +136,7 @@ def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float, max_gap: fl
     if t - t0 > max_gap or t1 - t > max_gap:
         return None
     share = (t - t0) / (t1 - t0)
-    rotation = Slerp([0.0, 1.0], Rotation.from_matrix(poses[after - 1:after + 1, :3, :3]))([share]).as_matrix()[0]
+    rotation = Slerp([0.0, 1.0], Rotation.from_matrix(poses[after - 1 : after + 1, :3, :3]))([share]).as_matrix()[0]
     translation = (1 - share) * poses[after - 1][:3, 3] + share * poses[after][:3, 3]
     return make_transform(rotation, translation)
 
@@ -130,21 +144,36 @@ def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float, max_gap: fl
 class TumRgbdSensor:
     """Frames of a TUM RGB-D sequence; ``skipped`` lists ``(index, reason)`` of corrupt frames."""
 
-    def __init__(self, *, path: Path, depth_factor: float = 5000.0, max_difference: float = 0.02,
-                 intrinsics: list[float] = (), camera_name: str = "front", point_stride: int = 2,
-                 max_depth: float = 0.0, ground_truth: bool = True, on_corrupt_frame: str = "skip"):
+    def __init__(
+        self,
+        *,
+        path: Path,
+        depth_factor: float = 5000.0,
+        max_difference: float = 0.02,
+        intrinsics: list[float] = (),
+        camera_name: str = "front",
+        point_stride: int = 2,
+        max_depth: float = 0.0,
+        ground_truth: bool = True,
+        on_corrupt_frame: str = "skip",
+    ):
         self.root = Path(path)
         for name in ("rgb.txt", "depth.txt"):
             if not (self.root / name).is_file():
-                raise InputError(f"{self.root}: not a TUM RGB-D sequence: {name} is missing "
-                                 f"(expected rgb.txt, depth.txt and optionally groundtruth.txt)")
+                raise InputError(
+                    f"{self.root}: not a TUM RGB-D sequence: {name} is missing "
+                    f"(expected rgb.txt, depth.txt and optionally groundtruth.txt)"
+                )
         rgb, depth = read_file_list(self.root / "rgb.txt"), read_file_list(self.root / "depth.txt")
         pairs = associate([t for t, _ in rgb], [t for t, _ in depth], float(max_difference))
         if not pairs:
-            raise InputError(f"{self.root}: no colour and depth images within {max_difference:g} s of each other "
-                             f"({len(rgb)} in rgb.txt, {len(depth)} in depth.txt)")
-        self.entries = [(depth[j][0], self.root / depth[j][1][0], rgb[i][0], self.root / rgb[i][1][0])
-                        for i, j in pairs]
+            raise InputError(
+                f"{self.root}: no colour and depth images within {max_difference:g} s of each other "
+                f"({len(rgb)} in rgb.txt, {len(depth)} in depth.txt)"
+            )
+        self.entries = [
+            (depth[j][0], self.root / depth[j][1][0], rgb[i][0], self.root / rgb[i][1][0]) for i, j in pairs
+        ]
         self.depth_factor = float(depth_factor)
         self.camera_name = camera_name
         self.point_stride = max(1, int(point_stride))
@@ -159,8 +188,10 @@ class TumRgbdSensor:
         self._map_from_world: np.ndarray | None = None
         truth_path = self.root / "groundtruth.txt"
         if ground_truth and os.path.lexists(truth_path) and not truth_path.is_file():
-            raise InputError(f"{truth_path}: exists but is not a readable file; expected the motion-capture "
-                             f"trajectory (timestamp tx ty tz qx qy qz qw per line), or nothing at that name")
+            raise InputError(
+                f"{truth_path}: exists but is not a readable file; expected the motion-capture "
+                f"trajectory (timestamp tx ty tz qx qy qz qw per line), or nothing at that name"
+            )
         if ground_truth and truth_path.is_file():
             self.trajectory_times, camera_poses = read_trajectory(self.root / "groundtruth.txt")
             # Poses of the "LiDAR" (the camera, in LiDAR axes) in the motion-capture frame.
@@ -211,8 +242,9 @@ class TumRgbdSensor:
         if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
             raise InputError(f"{depth_path}: expected a 16-bit single-channel depth PNG")
         if raw.shape != bgr.shape[:2]:
-            raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its colour image "
-                             f"{bgr.shape[1]}x{bgr.shape[0]}")
+            raise InputError(
+                f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, its colour image {bgr.shape[1]}x{bgr.shape[0]}"
+            )
         depth = raw.astype(np.float32) / np.float32(self.depth_factor)
         if self.max_depth > 0:
             depth[depth > self.max_depth] = 0.0
@@ -221,12 +253,22 @@ class TumRgbdSensor:
         mask = None
         if self.point_stride > 1:
             mask = np.zeros(depth.shape, dtype=bool)
-            mask[::self.point_stride, ::self.point_stride] = True
+            mask[:: self.point_stride, :: self.point_stride] = True
         points_camera, _ = depth_to_points(depth, intrinsics, mask)
-        view = CameraView(name=self.camera_name, image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), intrinsics=intrinsics,
-                          T_camera_lidar=self.T_camera_lidar.copy(), timestamp=rgb_time, depth=depth)
-        frame = Frame(index=index, timestamp=depth_time, points=transform_points(T_LIDAR_CAMERA_AXES, points_camera),
-                      cameras=[view])
+        view = CameraView(
+            name=self.camera_name,
+            image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+            intrinsics=intrinsics,
+            T_camera_lidar=self.T_camera_lidar.copy(),
+            timestamp=rgb_time,
+            depth=depth,
+        )
+        frame = Frame(
+            index=index,
+            timestamp=depth_time,
+            points=transform_points(T_LIDAR_CAMERA_AXES, points_camera),
+            cameras=[view],
+        )
         if self._map_from_world is not None:
             pose = interpolate_pose(self.trajectory_times, self.trajectory, depth_time, self.max_difference)
             if pose is None:
@@ -246,19 +288,42 @@ def open_tum_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "tum-rgbd", TumRgbdSensor,
-        "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation",
-        (Option("path", Path, None, "the sequence folder (with rgb.txt and depth.txt)", required=True,
-                must_exist=True),
-         Option("depth_factor", float, 5000.0, "depth PNG units per metre", min=0.0),
-         Option("max_difference", float, 0.02, "max time between associated colour, depth and ground truth, s",
-                min=0.0),
-         Option("intrinsics", list[float], [], "fx fy cx cy (default: by freiburg1/2/3 in the folder name)"),
-         Option("camera_name", str, "front", "name of the camera in frames and detections"),
-         Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
-         Option("max_depth", float, 0.0, "depth beyond this is dropped, m (0 = keep all)", min=0.0),
-         Option("ground_truth", bool, True, "read groundtruth.txt when present"),
-         Option("on_corrupt_frame", str, "skip", "a corrupt frame: skip it (logged) or stop",
-                choices=("skip", "error"))),
-        open_path=open_tum_path)]
+    return [
+        Provider(
+            "sensor",
+            "tum-rgbd",
+            TumRgbdSensor,
+            "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation",
+            (
+                Option(
+                    "path",
+                    Path,
+                    None,
+                    "the sequence folder (with rgb.txt and depth.txt)",
+                    required=True,
+                    must_exist=True,
+                ),
+                Option("depth_factor", float, 5000.0, "depth PNG units per metre", min=0.0),
+                Option(
+                    "max_difference",
+                    float,
+                    0.02,
+                    "max time between associated colour, depth and ground truth, s",
+                    min=0.0,
+                ),
+                Option("intrinsics", list[float], [], "fx fy cx cy (default: by freiburg1/2/3 in the folder name)"),
+                Option("camera_name", str, "front", "name of the camera in frames and detections"),
+                Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
+                Option("max_depth", float, 0.0, "depth beyond this is dropped, m (0 = keep all)", min=0.0),
+                Option("ground_truth", bool, True, "read groundtruth.txt when present"),
+                Option(
+                    "on_corrupt_frame",
+                    str,
+                    "skip",
+                    "a corrupt frame: skip it (logged) or stop",
+                    choices=("skip", "error"),
+                ),
+            ),
+            open_path=open_tum_path,
+        )
+    ]

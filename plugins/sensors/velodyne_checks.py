@@ -60,7 +60,7 @@ class PacketCheck:
             return "not 1206 bytes"
         if payload[-1] != PRODUCT_VLP16:
             return "not a VLP-16 product id"
-        if any(payload[k * _BLOCK_BYTES:k * _BLOCK_BYTES + 2] != BLOCK_FLAG for k in range(_BLOCKS)):
+        if any(payload[k * _BLOCK_BYTES : k * _BLOCK_BYTES + 2] != BLOCK_FLAG for k in range(_BLOCKS)):
             return "a data block without the 0xFFEE flag"
         azimuths = _AZIMUTHS.unpack_from(payload)
         if max(azimuths) >= 36000:

@@ -53,8 +53,9 @@ __all__ = [
 VLP16_ELEVATIONS_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], dtype=np.float64)
 #: Height of each laser's beam origin above the sensor origin (metres): the VLP-16's
 #: "vertical correction" (user manual, Table 9-1), which velodyne-decoder applies to z.
-VLP16_VERTICAL_OFFSETS_M = np.array([11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1,
-                                     5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2]) * 1e-3
+VLP16_VERTICAL_OFFSETS_M = (
+    np.array([11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1, 5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2]) * 1e-3
+)
 PACKET_SIZE = 1206
 BLOCKS_PER_PACKET = 12
 FIRINGS_PER_BLOCK = 2
@@ -87,8 +88,14 @@ class SimulatedFirings:
         return len(self.ranges)
 
 
-def room_ranges(origins: np.ndarray, directions: np.ndarray, half_size=(6.0, 4.0), floor: float = -0.8, ceiling: float = 1.7,
-                pillars: tuple[tuple[float, float, float], ...] = ((2.5, 1.5, 0.3), (-3.0, -2.0, 0.4))) -> np.ndarray:
+def room_ranges(
+    origins: np.ndarray,
+    directions: np.ndarray,
+    half_size=(6.0, 4.0),
+    floor: float = -0.8,
+    ceiling: float = 1.7,
+    pillars: tuple[tuple[float, float, float], ...] = ((2.5, 1.5, 0.3), (-3.0, -2.0, 0.4)),
+) -> np.ndarray:
     """Range (m) from ``origins`` along unit ``directions`` (N x 3 each) to a box room with round pillars.
 
     The room spans ``+-half_size`` in x and y around the sensor, ``floor`` to ``ceiling``
@@ -117,8 +124,13 @@ def room_ranges(origins: np.ndarray, directions: np.ndarray, half_size=(6.0, 4.0
     return ranges
 
 
-def simulate_rotation(start_azimuth_deg: float = 0.0, rpm: float = 600.0, firings: int | None = None,
-                      ranges_of=room_ranges, max_range: float = 100.0) -> SimulatedFirings:
+def simulate_rotation(
+    start_azimuth_deg: float = 0.0,
+    rpm: float = 600.0,
+    firings: int | None = None,
+    ranges_of=room_ranges,
+    max_range: float = 100.0,
+) -> SimulatedFirings:
     """One rotation (or ``firings`` firing sequences) of a VLP-16 in a simulated scene.
 
     ``ranges_of(origins, directions)`` maps beam origins and unit directions (N x 3 each,
@@ -129,7 +141,7 @@ def simulate_rotation(start_azimuth_deg: float = 0.0, rpm: float = 600.0, firing
         firings = int(round(360.0 / (degrees_per_us * FIRING_PERIOD_US)))
     # Whole packets only: the decoder needs full packets.
     firings = int(np.ceil(firings / FIRINGS_PER_PACKET) * FIRINGS_PER_PACKET)
-    times_us = (np.arange(firings)[:, None] * FIRING_PERIOD_US + np.arange(LASERS)[None, :] * LASER_PERIOD_US)
+    times_us = np.arange(firings)[:, None] * FIRING_PERIOD_US + np.arange(LASERS)[None, :] * LASER_PERIOD_US
     azimuth = (start_azimuth_deg + degrees_per_us * times_us) % 360.0
     origins = firing_points(azimuth, np.zeros_like(azimuth))
     directions = firing_points(azimuth, np.ones_like(azimuth)) - origins
@@ -144,8 +156,14 @@ def firing_points(azimuth_deg: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     azimuth = np.radians(azimuth_deg)
     elevation = np.radians(VLP16_ELEVATIONS_DEG)[None, :]
     horizontal = ranges * np.cos(elevation)
-    return np.stack([horizontal * np.cos(azimuth), -horizontal * np.sin(azimuth),
-                     ranges * np.sin(elevation) + VLP16_VERTICAL_OFFSETS_M[None, :]], axis=-1)
+    return np.stack(
+        [
+            horizontal * np.cos(azimuth),
+            -horizontal * np.sin(azimuth),
+            ranges * np.sin(elevation) + VLP16_VERTICAL_OFFSETS_M[None, :],
+        ],
+        axis=-1,
+    )
 
 
 def encode_packets(firings: SimulatedFirings, start_time_us: float = 0.0) -> list[tuple[float, bytes]]:
@@ -169,8 +187,8 @@ def encode_packets(firings: SimulatedFirings, start_time_us: float = 0.0) -> lis
             azimuth = int(round(firings.azimuth_deg[firing, 0] * 100)) % 36000
             payload += _BLOCK_FLAG + struct.pack("<H", azimuth)
             returns = np.zeros(LASERS * FIRINGS_PER_BLOCK, dtype=[("distance", "<u2"), ("reflectivity", "u1")])
-            returns["distance"] = distances[firing:firing + 2].ravel()
-            returns["reflectivity"] = firings.reflectivity[firing:firing + 2].ravel()
+            returns["distance"] = distances[firing : firing + 2].ravel()
+            returns["reflectivity"] = firings.reflectivity[firing : firing + 2].ravel()
             payload += returns.tobytes()
         packet_time_us = start_time_us + firings.times_us[first, 0]
         stamp = int(round(packet_time_us)) % 3_600_000_000
@@ -190,8 +208,19 @@ def _ipv4_checksum(header: bytes) -> int:
 def udp_frame(payload: bytes, source=("192.168.1.201", 2368), destination=("255.255.255.255", 2368)) -> bytes:
     """An Ethernet II + IPv4 + UDP frame carrying ``payload`` (as the sensor broadcasts it)."""
     udp = struct.pack("!HHHH", source[1], destination[1], 8 + len(payload), 0) + payload
-    ip_header = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 0, 0x4000, 64, 17, 0,
-                            socket.inet_aton(source[0]), socket.inet_aton(destination[0]))
+    ip_header = struct.pack(
+        "!BBHHHBBH4s4s",
+        0x45,
+        0,
+        20 + len(udp),
+        0,
+        0x4000,
+        64,
+        17,
+        0,
+        socket.inet_aton(source[0]),
+        socket.inet_aton(destination[0]),
+    )
     ip_header = ip_header[:10] + struct.pack("!H", _ipv4_checksum(ip_header)) + ip_header[12:]
     ethernet = b"\xff" * 6 + bytes.fromhex("60762088 1dc5") + b"\x08\x00"
     return ethernet + ip_header + udp
@@ -217,8 +246,13 @@ def write_pcap(path: Path, packets: list[tuple[float, bytes]], *, wrap_udp: bool
     return path
 
 
-def send_packets(packets: list[tuple[float, bytes]], port: int, address: str = "127.0.0.1",
-                 speed: float = 1.0, source: str | None = None) -> int:
+def send_packets(
+    packets: list[tuple[float, bytes]],
+    port: int,
+    address: str = "127.0.0.1",
+    speed: float = 1.0,
+    source: str | None = None,
+) -> int:
     """Send packets over UDP at their recorded pace (``speed`` x real time; 0 = as fast as possible).
 
     Only for the loopback: the address must be on this machine. ``source`` binds the
@@ -241,7 +275,9 @@ def send_packets(packets: list[tuple[float, bytes]], port: int, address: str = "
     return len(packets)
 
 
-def simulated_packets(rotations: int, rpm: float = 600.0, start_time_us: float = 1_000_000.0) -> list[tuple[float, bytes]]:
+def simulated_packets(
+    rotations: int, rpm: float = 600.0, start_time_us: float = 1_000_000.0
+) -> list[tuple[float, bytes]]:
     """Packets of ``rotations`` consecutive rotations in the simulated room."""
     degrees_per_us = rpm * 360.0 / 60e6
     firings_per_rotation = int(round(360.0 / (degrees_per_us * FIRING_PERIOD_US)))

@@ -28,8 +28,8 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -46,8 +46,7 @@ log = logging.getLogger("dynfilter.sensors")
 
 PACKET_SIZE = 1206
 PACKET_PERIOD_US = 24 * 55.296  # 24 firing sequences per data packet
-PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray",
-               0xA1: "VLS-128"}
+PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray", 0xA1: "VLS-128"}
 _HOUR_US = 3_600_000_000
 #: Live: how far (seconds of packets) the pipeline may fall behind before packets are dropped.
 _QUEUE_SECONDS = 30.0
@@ -95,24 +94,32 @@ def iter_pcap_payloads(path: Path, counts: dict | None = None) -> Iterator[tuple
     with path.open("rb") as handle:
         reader = _pcap_reader(path, handle)
         link = reader.datalink()
-        decode = {dpkt.pcap.DLT_EN10MB: dpkt.ethernet.Ethernet, dpkt.pcap.DLT_LINUX_SLL: dpkt.sll.SLL,
-                  dpkt.pcap.DLT_RAW: dpkt.ip.IP, 101: dpkt.ip.IP}.get(link)
+        decode = {
+            dpkt.pcap.DLT_EN10MB: dpkt.ethernet.Ethernet,
+            dpkt.pcap.DLT_LINUX_SLL: dpkt.sll.SLL,
+            dpkt.pcap.DLT_RAW: dpkt.ip.IP,
+            101: dpkt.ip.IP,
+        }.get(link)
         if decode is None:
-            raise InputError(f"{path}: unsupported pcap link type {link} (expected Ethernet, Linux cooked "
-                             f"capture or raw IP)")
+            raise InputError(
+                f"{path}: unsupported pcap link type {link} (expected Ethernet, Linux cooked capture or raw IP)"
+            )
         snap_length = max(int(getattr(reader, "snaplen", 0) or 0), 65535)
         try:
             for number, (stamp, buffer) in enumerate(reader, start=1):
                 if len(buffer) > snap_length:
-                    raise InputError(f"{path}: packet record {number} (ending at byte {handle.tell()}) is corrupt: "
-                                     f"{len(buffer)} bytes, more than the capture's snap length {snap_length}; "
-                                     f"the capture cannot be read past packet {number - 1}")
+                    raise InputError(
+                        f"{path}: packet record {number} (ending at byte {handle.tell()}) is corrupt: "
+                        f"{len(buffer)} bytes, more than the capture's snap length {snap_length}; "
+                        f"the capture cannot be read past packet {number - 1}"
+                    )
                 try:
                     layer = decode(buffer)
                 except (dpkt.dpkt.UnpackError, dpkt.dpkt.NeedData):
                     counts["undecodable"] += 1
-                    log.warning("vlp16: %s: packet record %d does not decode as %s; skipped", path, number,
-                                decode.__name__)
+                    log.warning(
+                        "vlp16: %s: packet record %d does not decode as %s; skipped", path, number, decode.__name__
+                    )
                     continue
                 # Innermost layer: [link ->] IP -> UDP -> Velodyne payload.
                 while not isinstance(layer, (bytes, bytearray)) and hasattr(layer, "data"):
@@ -147,10 +154,13 @@ def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
     if found == 0:
         if others:
             names = ", ".join(f"{PRODUCT_IDS.get(p, 'unknown')} (0x{p:02x}): {n}" for p, n in others.items())
-            raise InputError(f"{path}: Velodyne data packets of another model ({names}); expected a VLP-16 "
-                             f"(product id 0x22)")
-        raise InputError(f"{path}: no VLP-16 data packets (expected 1206-byte UDP payloads that start with "
-                         f"0xFFEE and end in product id 0x22)")
+            raise InputError(
+                f"{path}: Velodyne data packets of another model ({names}); expected a VLP-16 (product id 0x22)"
+            )
+        raise InputError(
+            f"{path}: no VLP-16 data packets (expected 1206-byte UDP payloads that start with "
+            f"0xFFEE and end in product id 0x22)"
+        )
     return found
 
 
@@ -159,10 +169,21 @@ class VLP16Sensor:
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(self, *, path: Path | None = None, address: str = "0.0.0.0", port: int = 2368,
-                 start_timeout: float = 10.0, idle_timeout: float = 2.0, max_scans: int = 0,
-                 cut_angle: float = 0.0, min_range: float = 0.3, max_range: float = 100.0,
-                 clock: str = "host", sensor_ip: str = ""):
+    def __init__(
+        self,
+        *,
+        path: Path | None = None,
+        address: str = "0.0.0.0",
+        port: int = 2368,
+        start_timeout: float = 10.0,
+        idle_timeout: float = 2.0,
+        max_scans: int = 0,
+        cut_angle: float = 0.0,
+        min_range: float = 0.3,
+        max_range: float = 100.0,
+        clock: str = "host",
+        sensor_ip: str = "",
+    ):
         self.vd = _velodyne_decoder()
         self.path = Path(path) if path not in (None, "") else None
         if self.path is not None:
@@ -183,8 +204,11 @@ class VLP16Sensor:
         self.skipped: list[tuple[int, str]] = []
         # Live, a silence longer than idle_timeout ends the run: a longer jump in the packets' own
         # clock is not the LiDAR's. A capture may pause for longer (PacketCheck's default).
-        self.check = PacketCheck() if self.path is not None else PacketCheck(
-            max_time_jump_us=max(self.idle_timeout, 1.0) * 1e6 + 1e5)
+        self.check = (
+            PacketCheck()
+            if self.path is not None
+            else PacketCheck(max_time_jump_us=max(self.idle_timeout, 1.0) * 1e6 + 1e5)
+        )
         self.packets_from_others = 0  # live: from another address than sensor_ip
         self.pcap_counts: dict = {}
         self.packets_received = 0
@@ -231,8 +255,9 @@ class VLP16Sensor:
                 raise UserError(f"vlp16: cannot listen on {self.address}:{self.port} ({error})") from error
             # Short receive timeouts so the idle limit is checked often; every wait is bounded.
             sock.settimeout(min(0.25, max(self.idle_timeout, 0.01)))
-            receiver = threading.Thread(target=self._receive, args=(sock, received, stop),
-                                        name="vlp16-receiver", daemon=True)
+            receiver = threading.Thread(
+                target=self._receive, args=(sock, received, stop), name="vlp16-receiver", daemon=True
+            )
             receiver.start()
             self.listening.set()
             while True:
@@ -275,11 +300,15 @@ class VLP16Sensor:
         while not stop.is_set():
             try:
                 payload, (sender, _) = sock.recvfrom(2048)
-            except socket.timeout:
+            except TimeoutError:
                 now = time.monotonic()
                 if not received_any and now - started > self.start_timeout:
-                    hand_over(InputError(f"vlp16: no packet on {self.address}:{self.port} within "
-                                         f"{self.start_timeout:g} s (is the LiDAR connected and sending there?)"))
+                    hand_over(
+                        InputError(
+                            f"vlp16: no packet on {self.address}:{self.port} within "
+                            f"{self.start_timeout:g} s (is the LiDAR connected and sending there?)"
+                        )
+                    )
                     return
                 if received_any and now - last > self.idle_timeout:
                     log.info("vlp16: no packet for %.1f s; stopping", self.idle_timeout)
@@ -340,21 +369,26 @@ class VLP16Sensor:
             self._note_rejections(frame, counted)
             yield frame
         elif self.check.rejected_total + self.packets_from_others > counted["rejected"] + counted["others"]:
-            log.warning("vlp16: %d packets rejected after the last scan (%s)",
-                        self.check.rejected_total - counted["rejected"], self._reasons())
+            log.warning(
+                "vlp16: %d packets rejected after the last scan (%s)",
+                self.check.rejected_total - counted["rejected"],
+                self._reasons(),
+            )
 
     def _reasons(self) -> str:
         return ", ".join(f"{count} {reason}" for reason, count in self.check.rejected.items())
 
     def _note_rejections(self, frame: Frame, counted: dict) -> None:
         """Packets rejected since the last scan: a warning on this one (so counted in the summary)."""
-        totals = {"rejected": self.check.rejected_total, "others": self.packets_from_others,
-                  "undecodable": self.pcap_counts.get("undecodable", 0)}
+        totals = {
+            "rejected": self.check.rejected_total,
+            "others": self.packets_from_others,
+            "undecodable": self.pcap_counts.get("undecodable", 0),
+        }
         rejected, others, undecodable = (totals[key] - counted[key] for key in ("rejected", "others", "undecodable"))
         counted.update(totals)
         if rejected:
-            frame.warnings.append(f"{rejected} VLP-16 packets rejected since the last scan (in all: "
-                                  f"{self._reasons()})")
+            frame.warnings.append(f"{rejected} VLP-16 packets rejected since the last scan (in all: {self._reasons()})")
         if others:
             frame.warnings.append(f"{others} packets from another address than sensor_ip {self.sensor_ip} ignored")
         if undecodable:
@@ -366,16 +400,20 @@ class VLP16Sensor:
         stamps, cloud = result
         fields = self.vd.PointField
         timestamp = float(stamps.host if self.clock == "host" else stamps.device)
-        frame = Frame(index=index, timestamp=timestamp,
-                      points=np.ascontiguousarray(cloud[:, [fields.x, fields.y, fields.z]], dtype=np.float32),
-                      intensity=np.ascontiguousarray(cloud[:, fields.intensity], dtype=np.float32),
-                      ring=cloud[:, fields.ring].astype(np.uint16),
-                      point_times=cloud[:, fields.time].astype(np.float64))
+        frame = Frame(
+            index=index,
+            timestamp=timestamp,
+            points=np.ascontiguousarray(cloud[:, [fields.x, fields.y, fields.z]], dtype=np.float32),
+            intensity=np.ascontiguousarray(cloud[:, fields.intensity], dtype=np.float32),
+            ring=cloud[:, fields.ring].astype(np.uint16),
+            point_times=cloud[:, fields.time].astype(np.float64),
+        )
         if lost:
             self.packets_lost += lost
             share = 100.0 * lost / (lost + received)
-            frame.warnings.append(f"packet loss: {lost} of {lost + received} VLP-16 packets missing "
-                                  f"({share:.1f} %) in this scan")
+            frame.warnings.append(
+                f"packet loss: {lost} of {lost + received} VLP-16 packets missing ({share:.1f} %) in this scan"
+            )
             log.warning("vlp16: scan %d: %d packets lost", index, lost)
         return frame
 
@@ -398,21 +436,44 @@ def open_vlp16_path(path: Path) -> dict | None:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider(
-        "sensor", "vlp16", VLP16Sensor,
-        "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder",
-        (Option("path", Path, None, "a .pcap to play back; leave unset for the live sensor", must_exist=True),
-         Option("address", str, "0.0.0.0", "live: local address to listen on"),
-         Option("port", int, 2368, "live: UDP port of the data packets", min=1, max=65535),
-         Option("start_timeout", float, 10.0, "live: seconds to wait for the first packet", min=0.0),
-         Option("idle_timeout", float, 2.0, "live: stop after this many seconds without a packet", min=0.0),
-         Option("max_scans", int, 0, "stop after this many scans (0 = no limit)", min=0),
-         Option("cut_angle", float, 0.0, "azimuth (degrees) where one scan ends and the next begins",
-                min=0.0, max=360.0),
-         Option("min_range", float, 0.3, "drop returns closer than this, m", min=0.0),
-         Option("max_range", float, 100.0, "drop returns farther than this, m", min=0.0),
-         Option("clock", str, "host", "frame timestamps from the receive/capture clock or the LiDAR's own "
-                "(microseconds past the hour)", choices=("host", "device")),
-         Option("sensor_ip", str, "", "live: accept packets only from this IPv4 address (the LiDAR's; factory "
-                "setting 192.168.1.201); empty: from any sender, as the ROS driver's device_ip default")),
-        open_path=open_vlp16_path)]
+    return [
+        Provider(
+            "sensor",
+            "vlp16",
+            VLP16Sensor,
+            "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder",
+            (
+                Option("path", Path, None, "a .pcap to play back; leave unset for the live sensor", must_exist=True),
+                Option("address", str, "0.0.0.0", "live: local address to listen on"),
+                Option("port", int, 2368, "live: UDP port of the data packets", min=1, max=65535),
+                Option("start_timeout", float, 10.0, "live: seconds to wait for the first packet", min=0.0),
+                Option("idle_timeout", float, 2.0, "live: stop after this many seconds without a packet", min=0.0),
+                Option("max_scans", int, 0, "stop after this many scans (0 = no limit)", min=0),
+                Option(
+                    "cut_angle",
+                    float,
+                    0.0,
+                    "azimuth (degrees) where one scan ends and the next begins",
+                    min=0.0,
+                    max=360.0,
+                ),
+                Option("min_range", float, 0.3, "drop returns closer than this, m", min=0.0),
+                Option("max_range", float, 100.0, "drop returns farther than this, m", min=0.0),
+                Option(
+                    "clock",
+                    str,
+                    "host",
+                    "frame timestamps from the receive/capture clock or the LiDAR's own (microseconds past the hour)",
+                    choices=("host", "device"),
+                ),
+                Option(
+                    "sensor_ip",
+                    str,
+                    "",
+                    "live: accept packets only from this IPv4 address (the LiDAR's; factory "
+                    "setting 192.168.1.201); empty: from any sender, as the ROS driver's device_ip default",
+                ),
+            ),
+            open_path=open_vlp16_path,
+        )
+    ]

@@ -50,8 +50,10 @@ def checked_odometry(frame: Frame, sensor: str) -> np.ndarray:
     try:
         return rigid_transform(frame.odometry)
     except ValueError as error:
-        raise InputError(f"frame {frame.index}: the odometry pose (T_odom_lidar) from {sensor} is {error}; "
-                         f"expected a rigid 4 x 4 transform (rotation and translation)") from None
+        raise InputError(
+            f"frame {frame.index}: the odometry pose (T_odom_lidar) from {sensor} is {error}; "
+            f"expected a rigid 4 x 4 transform (rotation and translation)"
+        ) from None
 
 
 def checked_motion_prior(previous: Frame | None, frame: Frame, sensor: str) -> np.ndarray | None:
@@ -74,8 +76,9 @@ class GuardedBackend:
         self.gate_rejections: list[int] = []
         self.gate_rejections_total = 0
 
-    def register(self, frame: Frame, points: np.ndarray, point_times, motion_prior
-                 ) -> tuple[np.ndarray, RegistrationReport | None]:
+    def register(
+        self, frame: Frame, points: np.ndarray, point_times, motion_prior
+    ) -> tuple[np.ndarray, RegistrationReport | None]:
         before = getattr(self.backend, "last_registration", None)
         given = motion_prior
         if self._missed is not None and motion_prior is not None:
@@ -112,5 +115,9 @@ class GuardedBackend:
 
     def summary(self) -> dict:
         """The counters for summary.json."""
-        return {"backend_fallbacks": self.fallbacks_total, "backend_fallback_frames": list(self.fallbacks),
-                "gate_rejections": self.gate_rejections_total, "gate_rejection_frames": list(self.gate_rejections)}
+        return {
+            "backend_fallbacks": self.fallbacks_total,
+            "backend_fallback_frames": list(self.fallbacks),
+            "gate_rejections": self.gate_rejections_total,
+            "gate_rejection_frames": list(self.gate_rejections),
+        }

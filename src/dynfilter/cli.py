@@ -57,8 +57,10 @@ class _Group(click.Group):
         except click.exceptions.Abort as abort:
             # click turns Ctrl-C (KeyboardInterrupt) into Abort before it gets here; dynfilter never prompts.
             terminated = isinstance(abort.__cause__, RunTerminated)
-            click.echo("terminated (SIGTERM): outputs cover the frames processed so far" if terminated
-                       else _INTERRUPTED, err=True)
+            click.echo(
+                "terminated (SIGTERM): outputs cover the frames processed so far" if terminated else _INTERRUPTED,
+                err=True,
+            )
             sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
         except RunTerminated:
             click.echo("terminated (SIGTERM): outputs cover the frames processed so far", err=True)
@@ -69,6 +71,7 @@ class _Group(click.Group):
         except UserError as error:
             if debug:
                 import traceback
+
                 traceback.print_exc()
             click.echo(f"error: {error}", err=True)
             sys.exit(EXIT_USER_ERROR)
@@ -79,27 +82,42 @@ class _Group(click.Group):
 @click.version_option(package_name="dynfilter")
 def main(debug: bool) -> None:
     """dynfilter: remove people (and other dynamic objects) from LiDAR scans before SLAM."""
-    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
 
-_set_option = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",
-                           help="Override a config value (TOML syntax), e.g. --set backend.voxel_size=0.2.")
+_set_option = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="TABLE.KEY=VALUE",
+    help="Override a config value (TOML syntax), e.g. --set backend.voxel_size=0.2.",
+)
 
 
 @main.command()
 @click.argument("config", required=False, type=click.Path(path_type=Path))
-@click.option("--input", "input_path", type=click.Path(path_type=Path),
-              help="Run the default pipeline on a recording; the sensor is guessed from what PATH is.")
+@click.option(
+    "--input",
+    "input_path",
+    type=click.Path(path_type=Path),
+    help="Run the default pipeline on a recording; the sensor is guessed from what PATH is.",
+)
 @_set_option
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
-@click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
+@click.option(
+    "--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/)."
+)
 @click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
-@click.option("--resume", "resume_dir", type=click.Path(path_type=Path),
-              help="Continue an interrupted run in RUN_DIR (recorded inputs) with its own config; "
-                   "--max-frames is a total over the whole run (default: the first part's).")
-@click.option("--overwrite", is_flag=True,
-              help="Replace another run's outputs in the output folder (only dynfilter's own files).")
+@click.option(
+    "--resume",
+    "resume_dir",
+    type=click.Path(path_type=Path),
+    help="Continue an interrupted run in RUN_DIR (recorded inputs) with its own config; "
+    "--max-frames is a total over the whole run (default: the first part's).",
+)
+@click.option(
+    "--overwrite", is_flag=True, help="Replace another run's outputs in the output folder (only dynfilter's own files)."
+)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
     """Run a pipeline: dynfilter run pipeline.toml.
@@ -118,33 +136,55 @@ def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir
 
 def _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
     from .evaluation import format_metrics
-    from .pipeline import run_pipeline, resume_run
+    from .pipeline import resume_run, run_pipeline
     from .sensor_guess import config_for_input
 
     if resume_dir is not None:
-        given = [name for name, value in (("a config argument", config), ("--input", input_path),
-                                          ("--set", overrides), ("--output", output_dir),
-                                          ("--overwrite", overwrite)) if value]
+        given = [
+            name
+            for name, value in (
+                ("a config argument", config),
+                ("--input", input_path),
+                ("--set", overrides),
+                ("--output", output_dir),
+                ("--overwrite", overwrite),
+            )
+            if value
+        ]
         if given:
-            raise UserError(f"--resume {resume_dir} continues that run with its own config and folder; "
-                            f"it takes no {', '.join(given)} (only --max-frames and --no-progress)")
+            raise UserError(
+                f"--resume {resume_dir} continues that run with its own config and folder; "
+                f"it takes no {', '.join(given)} (only --max-frames and --no-progress)"
+            )
         summary = resume_run(resume_dir, max_frames=max_frames, progress=not no_progress)
     else:
         if config is None and input_path is None:
-            raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH (a recording); "
-                            "to try dynfilter without either, run: dynfilter demo")
+            raise UserError(
+                "give a pipeline config (dynfilter run pipeline.toml) or --input PATH (a recording); "
+                "to try dynfilter without either, run: dynfilter demo"
+            )
         if (config is None) == (input_path is None):
             raise UserError("give a pipeline config (dynfilter run pipeline.toml) or --input PATH, not both or neither")
         source = config if config is not None else config_for_input(input_path)
-        summary = run_pipeline(source, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
-                               progress=not no_progress, spawn=spawn or None, overwrite=overwrite)
+        summary = run_pipeline(
+            source,
+            output_dir=output_dir,
+            max_frames=max_frames,
+            overrides=overrides,
+            progress=not no_progress,
+            spawn=spawn or None,
+            overwrite=overwrite,
+        )
     _print_run(summary)
     if "metrics" in summary:
         click.echo(format_metrics(summary["metrics"]))
     if summary.get("too_many_skipped"):
-        click.echo(f"error: {len(summary['skipped_frames'])} of "
-                   f"{len(summary['skipped_frames']) + summary['frames']} frames skipped, more than "
-                   f"[pipeline] max_skipped_share = {summary['config']['pipeline']['max_skipped_share']:g}", err=True)
+        click.echo(
+            f"error: {len(summary['skipped_frames'])} of "
+            f"{len(summary['skipped_frames']) + summary['frames']} frames skipped, more than "
+            f"[pipeline] max_skipped_share = {summary['config']['pipeline']['max_skipped_share']:g}",
+            err=True,
+        )
         sys.exit(EXIT_TOO_MANY_SKIPPED)
 
 
@@ -153,11 +193,15 @@ def _raise_terminated(signum, frame):
 
 
 def _print_run(summary: dict) -> None:
-    click.echo(f"{summary['frames']} frames, {summary['points_removed']} of {summary['points_in']} points removed"
-               f"{'' if summary['complete'] else ' (incomplete: ' + str(summary['interrupted']) + ')'}")
+    click.echo(
+        f"{summary['frames']} frames, {summary['points_removed']} of {summary['points_in']} points removed"
+        f"{'' if summary['complete'] else ' (incomplete: ' + str(summary['interrupted']) + ')'}"
+    )
     if summary["skipped_frames"]:
-        click.echo(f"skipped {len(summary['skipped_frames'])} frames: " + "; ".join(
-            f"{s['frame']}: {s['reason']}" for s in summary["skipped_frames"][:5]))
+        click.echo(
+            f"skipped {len(summary['skipped_frames'])} frames: "
+            + "; ".join(f"{s['frame']}: {s['reason']}" for s in summary["skipped_frames"][:5])
+        )
     click.echo(f"outputs in {summary['output_dir']}")
 
 
@@ -166,14 +210,21 @@ def _print_run(summary: dict) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @click.option("--distribution", help="Only the providers of this distribution (dynfilter: the built-in ones).")
 @click.option("--markdown", is_flag=True, help="A Markdown options reference (docs/options.md is this output).")
-@click.option("--write", "write_path", type=click.Path(path_type=Path, dir_okay=False),
-              help="With --markdown: write the reference, under its generated-file header, to this file.")
+@click.option(
+    "--write",
+    "write_path",
+    type=click.Path(path_type=Path, dir_okay=False),
+    help="With --markdown: write the reference, under its generated-file header, to this file.",
+)
 def plugins(kind, distribution, as_json, markdown, write_path):
     """List every provider: kind, name, distribution, version, description and options."""
     from .plugins import load_registry
 
-    entries = [e for e in load_registry().all()
-               if (kind is None or e.kind == kind) and (distribution is None or e.distribution == distribution)]
+    entries = [
+        e
+        for e in load_registry().all()
+        if (kind is None or e.kind == kind) and (distribution is None or e.distribution == distribution)
+    ]
     if write_path is not None and not markdown:
         raise UserError("--write PATH: only with --markdown (it writes the options reference)")
     if markdown:
@@ -184,11 +235,25 @@ def plugins(kind, distribution, as_json, markdown, write_path):
             write_path.write_text(OPTIONS_REFERENCE_HEADER + reference + "\n", encoding="utf-8")
         return
     if as_json:
-        click.echo(json.dumps([{
-            "kind": e.kind, "name": e.name, "distribution": e.distribution, "version": e.version,
-            "description": e.provider.description,
-            "options": [{"name": o.name, "type": o.type_name, "default": _plain(o.default), "help": o.help}
-                        for o in e.provider.options]} for e in entries], indent=2))
+        click.echo(
+            json.dumps(
+                [
+                    {
+                        "kind": e.kind,
+                        "name": e.name,
+                        "distribution": e.distribution,
+                        "version": e.version,
+                        "description": e.provider.description,
+                        "options": [
+                            {"name": o.name, "type": o.type_name, "default": _plain(o.default), "help": o.help}
+                            for o in e.provider.options
+                        ],
+                    }
+                    for e in entries
+                ],
+                indent=2,
+            )
+        )
         return
     for e in entries:
         click.echo(f"{e.kind:<9} {e.name:<20} {e.distribution} {e.version}  {e.provider.description}")
@@ -204,7 +269,8 @@ def _plain(value):
 OPTIONS_REFERENCE_HEADER = (
     "# Options reference\n\n"
     "<!-- Generated: `dynfilter plugins --markdown --distribution dynfilter --write docs/options.md`. "
-    "Do not edit; tests/test_docs.py fails when this file is stale. -->\n\n")
+    "Do not edit; tests/test_docs.py fails when this file is stale. -->\n\n"
+)
 
 
 def _markdown_reference(entries) -> str:
@@ -241,12 +307,19 @@ def eval_(run_dir):
 @main.command()
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--web", is_flag=True, help="Serve the web viewer even where a display is available.")
-@click.option("--bind", default="127.0.0.1", show_default=True,
-              help="Address the viewer listens on (0.0.0.0: every interface).")
-@click.option("--port", type=click.IntRange(1, 65535), default=9090, show_default=True,
-              help="HTTP port of the web viewer.")
-@click.option("--grpc-port", type=click.IntRange(1, 65535), default=9876, show_default=True,
-              help="Port of the viewer's gRPC server (the web viewer reads the recording from it).")
+@click.option(
+    "--bind", default="127.0.0.1", show_default=True, help="Address the viewer listens on (0.0.0.0: every interface)."
+)
+@click.option(
+    "--port", type=click.IntRange(1, 65535), default=9090, show_default=True, help="HTTP port of the web viewer."
+)
+@click.option(
+    "--grpc-port",
+    type=click.IntRange(1, 65535),
+    default=9876,
+    show_default=True,
+    help="Port of the viewer's gRPC server (the web viewer reads the recording from it).",
+)
 def view(run_dir, web, bind, port, grpc_port):
     """Open RUN_DIR's recording.rrd in the rerun viewer.
 
@@ -268,8 +341,9 @@ def view(run_dir, web, bind, port, grpc_port):
         click.echo("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", err=True)
     click.echo(f"open {web_viewer_url(bind, port, grpc_port)} in a browser (Ctrl-C stops the viewer)")
     try:
-        code = subprocess.call(web_viewer_command(recording, bind=bind, web_port=port, grpc_port=grpc_port),
-                               stdin=subprocess.DEVNULL)
+        code = subprocess.call(
+            web_viewer_command(recording, bind=bind, web_port=port, grpc_port=grpc_port), stdin=subprocess.DEVNULL
+        )
     except KeyboardInterrupt:
         code = 0
     raise SystemExit(code)
@@ -278,7 +352,9 @@ def view(run_dir, web, bind, port, grpc_port):
 @main.command()
 @_set_option
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
-@click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/).")
+@click.option(
+    "--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/)."
+)
 @click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream to it live.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--print-config", is_flag=True, help="Print the demo's pipeline.toml and exit (a start for your own).")
@@ -298,18 +374,25 @@ def demo(overrides, max_frames, output_dir, spawn, no_progress, print_config):
         click.echo(demo_config.read_text(encoding="utf-8"), nl=False)
         return
     with resources.as_file(demo_config) as config_path:
-        summary = run_pipeline(config_path, output_dir=output_dir, max_frames=max_frames, overrides=overrides,
-                               progress=not no_progress, spawn=spawn or None)
+        summary = run_pipeline(
+            config_path,
+            output_dir=output_dir,
+            max_frames=max_frames,
+            overrides=overrides,
+            progress=not no_progress,
+            spawn=spawn or None,
+        )
     _print_run(summary)
     if "metrics" in summary:
         click.echo(format_metrics(summary["metrics"]))
-    click.echo(f"look at it: {Path(summary['output_dir']) / 'overview.png'}, "
-               f"or dynfilter view {summary['output_dir']}")
+    click.echo(f"look at it: {Path(summary['output_dir']) / 'overview.png'}, or dynfilter view {summary['output_dir']}")
 
 
 @main.command()
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, dir_okay=False))
-@click.option("--config", "config_path", type=click.Path(path_type=Path), help="Use the [detector] of this pipeline.toml.")
+@click.option(
+    "--config", "config_path", type=click.Path(path_type=Path), help="Use the [detector] of this pipeline.toml."
+)
 @_set_option
 @click.option("--json", "json_out", type=click.Path(path_type=Path), help="Write the detections as JSON.")
 @click.option("--draw", "draw_dir", type=click.Path(path_type=Path), help="Save annotated images in DIR.")
@@ -340,8 +423,13 @@ def bench(config, overrides, max_frames, output_dir):
     if not any(o.startswith("rerun.") for o in overrides):
         overrides.append("rerun.enabled=false")  # timing the pipeline, not the logger, unless asked
     with tempfile.TemporaryDirectory() as scratch:
-        summary = run_pipeline(config, output_dir=output_dir or Path(scratch) / "bench", max_frames=max_frames,
-                               overrides=overrides, progress=True)
+        summary = run_pipeline(
+            config,
+            output_dir=output_dir or Path(scratch) / "bench",
+            max_frames=max_frames,
+            overrides=overrides,
+            progress=True,
+        )
     click.echo(format_timings(summary))
 
 
@@ -351,7 +439,9 @@ def format_timings(summary: dict) -> str:
     lines = [f"{'stage':<10}{'median ms':>11}{'p95 ms':>9}"]
     for stage, t in timings.items():
         lines.append(f"{stage:<10}{t['median']:>11.2f}{t['p95']:>9.2f}")
-    lines.append(f"{'sum':<10}{total:>11.2f}   ({1000.0 / total if total else float('inf'):.1f} frames/s at the median)")
+    lines.append(
+        f"{'sum':<10}{total:>11.2f}   ({1000.0 / total if total else float('inf'):.1f} frames/s at the median)"
+    )
     return "\n".join(lines)
 
 

@@ -52,11 +52,17 @@ PLUGIN_TABLES: dict[str, tuple[str, str | None]] = {
 
 OUTPUT_OPTIONS = (
     Option("dir", Path, None, "output folder (default: runs/<timestamp>/ in the working directory)"),
-    Option("flush_every", int, 10, "rewrite map, trajectory and removed indices every N frames (0: only at the end)", min=0),
+    Option(
+        "flush_every", int, 10, "rewrite map, trajectory and removed indices every N frames (0: only at the end)", min=0
+    ),
     Option("map_format", str, "ply", "file format of the map", choices=("ply", "pcd")),
     Option("evaluate", bool, True, "write metrics.json when the sensor has ground truth"),
-    Option("overview", bool, True, "draw overview.png (the map from above with the trajectories and the removed "
-           "points) in the output folder"),
+    Option(
+        "overview",
+        bool,
+        True,
+        "draw overview.png (the map from above with the trajectories and the removed points) in the output folder",
+    ),
 )
 RERUN_OPTIONS = (
     Option("enabled", bool, True, "log the run to recording.rrd in the output folder"),
@@ -64,18 +70,39 @@ RERUN_OPTIONS = (
     Option("viewer_bind", str, "127.0.0.1", "address the spawned viewer listens on (0.0.0.0: every interface)"),
     Option("viewer_port", int, 9876, "gRPC port of the spawned viewer", min=1, max=65535),
     Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
-    Option("map_mode", str, "delta", "log the map's new voxels only (delta: the recording holds the mapped area "
-           "once) or the whole map each time (full: shows points the backend dropped as gone)",
-           choices=("delta", "full")),
-    Option("map_voxel_size", float, 0.1, "thin the logged map (and true static map) to one point per voxel "
-           "of this size, m (0: every point)", min=0.0),
-    Option("scan_voxel_size", float, 0.05, "thin the logged kept points to one per voxel of this size, m "
-           "(0: every point; removed points are always all logged)", min=0.0),
+    Option(
+        "map_mode",
+        str,
+        "delta",
+        "log the map's new voxels only (delta: the recording holds the mapped area "
+        "once) or the whole map each time (full: shows points the backend dropped as gone)",
+        choices=("delta", "full"),
+    ),
+    Option(
+        "map_voxel_size",
+        float,
+        0.1,
+        "thin the logged map (and true static map) to one point per voxel of this size, m (0: every point)",
+        min=0.0,
+    ),
+    Option(
+        "scan_voxel_size",
+        float,
+        0.05,
+        "thin the logged kept points to one per voxel of this size, m "
+        "(0: every point; removed points are always all logged)",
+        min=0.0,
+    ),
     Option("images", bool, True, "log camera and depth images"),
     Option("image_format", str, "jpeg", "how colour images are logged", choices=("jpeg", "raw")),
     Option("jpeg_quality", int, 75, "JPEG quality of the logged colour images", min=1, max=100),
-    Option("depth", str, "png", "how depth images are logged: 16-bit PNG, raw float32, or not at all",
-           choices=("png", "raw", "off")),
+    Option(
+        "depth",
+        str,
+        "png",
+        "how depth images are logged: 16-bit PNG, raw float32, or not at all",
+        choices=("png", "raw", "off"),
+    ),
     Option("depth_stride", int, 2, "log every N-th depth pixel in each direction (1: full resolution)", min=1, max=16),
     Option("depth_step_mm", int, 10, "depth resolution of the PNG depth images, mm", min=1, max=1000),
 )
@@ -90,15 +117,32 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 PIPELINE_OPTIONS = (
-    Option("overlap", bool, True, "read and detect frame k+1 while the backend registers frame k when the machine "
-           "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
-           "leaves, unless its intra_op_threads is set); false: one stage after another"),
+    Option(
+        "overlap",
+        bool,
+        True,
+        "read and detect frame k+1 while the backend registers frame k when the machine "
+        "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
+        "leaves, unless its intra_op_threads is set); false: one stage after another",
+    ),
     # 0.5: a recording that loses more frames than it keeps is not a usable run, while a few
     # corrupt scans (a dropped USB frame, a truncated last file) are normal and only reported.
-    Option("max_skipped_share", float, 0.5, "a run that skipped more than this share of its frames ends with "
-           "exit code 3 (its outputs are written)", min=0.0, max=1.0),
-    Option("profile", str, "indoor-robot", "a group of defaults for the platform: indoor-robot or street "
-           "(street: the detector runs on 2x1 tiles); keys the config sets win", choices=tuple(PROFILES)),
+    Option(
+        "max_skipped_share",
+        float,
+        0.5,
+        "a run that skipped more than this share of its frames ends with exit code 3 (its outputs are written)",
+        min=0.0,
+        max=1.0,
+    ),
+    Option(
+        "profile",
+        str,
+        "indoor-robot",
+        "a group of defaults for the platform: indoor-robot or street "
+        "(street: the detector runs on 2x1 tiles); keys the config sets win",
+        choices=tuple(PROFILES),
+    ),
 )
 
 #: String options that name a file or a known name: a relative file path in them resolves from
@@ -156,8 +200,10 @@ class StageConfig:
         except UserError:
             raise
         except TypeError as error:
-            raise UserError(f"{self.entry.kind} {self.entry.name!r} (from {self.entry.distribution}) "
-                            f"could not be created with options {sorted(self.options)}: {error}") from error
+            raise UserError(
+                f"{self.entry.kind} {self.entry.name!r} (from {self.entry.distribution}) "
+                f"could not be created with options {sorted(self.options)}: {error}"
+            ) from error
 
 
 @dataclass
@@ -192,8 +238,9 @@ def _plain(value):
     return value
 
 
-def load_config(path: str | Path, overrides: typing.Sequence[str] = (), *,
-                registry: Registry | None = None) -> PipelineConfig:
+def load_config(
+    path: str | Path, overrides: typing.Sequence[str] = (), *, registry: Registry | None = None
+) -> PipelineConfig:
     """Read, override and validate a ``pipeline.toml``."""
     path = Path(path)
     if not path.is_file():
@@ -203,8 +250,7 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = (), *,
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"not valid TOML: {error}", file=path) from None
     raw = apply_overrides(raw, overrides, source=path)
-    return validate_config(raw, source=path, base_dir=path.absolute().parent, registry=registry,
-                           overrides=overrides)
+    return validate_config(raw, source=path, base_dir=path.absolute().parent, registry=registry, overrides=overrides)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -271,13 +317,20 @@ def _blame_overrides(errors: list[ConfigError], overrides: typing.Sequence[str])
     blamed = []
     for error in errors:
         text = sources.get((error.table, error.key))
-        blamed.append(error if text is None else
-                      ConfigError(error.detail, file=f"--set {text}", table=error.table, key=error.key))
+        blamed.append(
+            error if text is None else ConfigError(error.detail, file=f"--set {text}", table=error.table, key=error.key)
+        )
     return blamed
 
 
-def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path | None = None,
-                    registry: Registry | None = None, overrides: typing.Sequence[str] = ()) -> PipelineConfig:
+def validate_config(
+    raw: dict,
+    *,
+    source: str | Path = "<dict>",
+    base_dir: Path | None = None,
+    registry: Registry | None = None,
+    overrides: typing.Sequence[str] = (),
+) -> PipelineConfig:
     """Validate a config given as a dict of tables; every error found is reported at once.
 
     ``overrides`` are the ``--set`` texts already applied to ``raw``: an error in a value
@@ -294,6 +347,7 @@ def validate_config(raw: dict, *, source: str | Path = "<dict>", base_dir: Path 
 def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig:
     if registry is None:
         from .plugins import load_registry
+
         registry = load_registry()
     raw = apply_defaults(raw, registry)
     base_dir = Path.cwd() if base_dir is None else Path(base_dir).absolute()
@@ -303,37 +357,57 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
     for table in raw:
         with found.collect():
             if table not in known_tables:
-                raise ConfigError(f"unknown table [{table}]{did_you_mean(table, known_tables)}; "
-                                  f"allowed tables: {', '.join(f'[{t}]' for t in known_tables)}", file=source)
+                raise ConfigError(
+                    f"unknown table [{table}]{did_you_mean(table, known_tables)}; "
+                    f"allowed tables: {', '.join(f'[{t}]' for t in known_tables)}",
+                    file=source,
+                )
             if not isinstance(raw[table], dict):
-                raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}",
-                                  file=source)
+                raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}", file=source)
             usable.add(table)
 
     stages: dict[str, StageConfig] = {}
     for table, (kind, default_name) in PLUGIN_TABLES.items():
         with found.collect():
-            stages[table] = _stage(raw.get(table, {}) if table in usable else {}, table, kind, default_name,
-                                   registry=registry, source=source, base_dir=base_dir)
+            stages[table] = _stage(
+                raw.get(table, {}) if table in usable else {},
+                table,
+                kind,
+                default_name,
+                registry=registry,
+                source=source,
+                base_dir=base_dir,
+            )
     core = {}
     for table, options in CORE_TABLES.items():
         with found.collect():
-            core[table] = validate_options(options, dict(raw.get(table, {})) if table in usable else {},
-                                           source=source, table=table, base_dir=base_dir)
+            core[table] = validate_options(
+                options,
+                dict(raw.get(table, {})) if table in usable else {},
+                source=source,
+                table=table,
+                base_dir=base_dir,
+            )
     found.raise_any()
     return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
 
 
-def _stage(raw_table: dict, table: str, kind: str, default_name: str | None, *, registry, source,
-           base_dir: Path) -> StageConfig:
+def _stage(
+    raw_table: dict, table: str, kind: str, default_name: str | None, *, registry, source, base_dir: Path
+) -> StageConfig:
     values = dict(raw_table)
     name = values.pop("name", default_name)
     if name is None:
-        raise ConfigError(f"missing key 'name' (which {kind} to use); available: "
-                          f"{', '.join(registry.names(kind))}", file=source, table=table, key="name")
+        raise ConfigError(
+            f"missing key 'name' (which {kind} to use); available: {', '.join(registry.names(kind))}",
+            file=source,
+            table=table,
+            key="name",
+        )
     if not isinstance(name, str):
-        raise ConfigError(f"expected a string (the {kind}'s name), got {_describe(name)}",
-                          file=source, table=table, key="name")
+        raise ConfigError(
+            f"expected a string (the {kind}'s name), got {_describe(name)}", file=source, table=table, key="name"
+        )
     entry = _provider_entry(registry, kind, name, source=source, table=table)
     extra_tables = removal_stage_tables() if table == "removal" else {}
     found = _Collected()
@@ -342,14 +416,23 @@ def _stage(raw_table: dict, table: str, kind: str, default_name: str | None, *, 
         sub_values = values.pop(sub, {})
         with found.collect():
             if not isinstance(sub_values, dict):
-                raise ConfigError(f"expected a table [{table}.{sub}], got {_describe(sub_values)}",
-                                  file=source, table=table, key=sub)
-            subtables[sub] = validate_options(sub_options, sub_values, source=source,
-                                              table=f"{table}.{sub}", base_dir=base_dir)
+                raise ConfigError(
+                    f"expected a table [{table}.{sub}], got {_describe(sub_values)}", file=source, table=table, key=sub
+                )
+            subtables[sub] = validate_options(
+                sub_options, sub_values, source=source, table=f"{table}.{sub}", base_dir=base_dir
+            )
     allowed_extra = ["name", *extra_tables]
     with found.collect():
-        options = validate_options(entry.provider.options, values, source=source, table=table,
-                                   base_dir=base_dir, owner=f"{kind} {name!r}", extra_keys=allowed_extra)
+        options = validate_options(
+            entry.provider.options,
+            values,
+            source=source,
+            table=table,
+            base_dir=base_dir,
+            owner=f"{kind} {name!r}",
+            extra_keys=allowed_extra,
+        )
         for key in [k for t, k in _FILE_OR_NAME_OPTIONS if t == table and k in values]:
             options[key] = _file_or_name(options[key], base_dir)
     found.raise_any()
@@ -391,7 +474,9 @@ def apply_defaults(raw: dict, registry: Registry) -> dict:
         if not isinstance(current, dict):
             continue
         try:
-            declared = {option.name for option in registry.get(kind, current.get("name", default_name)).provider.options}
+            declared = {
+                option.name for option in registry.get(kind, current.get("name", default_name)).provider.options
+            }
         except (UserError, TypeError):
             continue
         for key, value in values.items():
@@ -408,9 +493,16 @@ def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: 
         raise ConfigError(str(error), file=source, table=table, key="name") from None
 
 
-def validate_options(declared: typing.Sequence[Option], values: dict, *, source: str | Path,
-                     table: str, base_dir: Path, owner: str | None = None,
-                     extra_keys: typing.Sequence[str] = ()) -> dict[str, Any]:
+def validate_options(
+    declared: typing.Sequence[Option],
+    values: dict,
+    *,
+    source: str | Path,
+    table: str,
+    base_dir: Path,
+    owner: str | None = None,
+    extra_keys: typing.Sequence[str] = (),
+) -> dict[str, Any]:
     """Check ``values`` against ``declared`` options; return every option with defaults filled in."""
     by_name = {option.name: option for option in declared}
     found = _Collected()
@@ -418,17 +510,28 @@ def validate_options(declared: typing.Sequence[Option], values: dict, *, source:
         if key not in by_name:
             allowed = [*extra_keys, *by_name]
             whose = f" for {owner}" if owner else ""
-            found.errors.append(ConfigError(f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: "
-                                            f"{', '.join(allowed) or '(none)'}", file=source, table=table, key=key))
+            found.errors.append(
+                ConfigError(
+                    f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: {', '.join(allowed) or '(none)'}",
+                    file=source,
+                    table=table,
+                    key=key,
+                )
+            )
     result: dict[str, Any] = {}
     for option in declared:
         with found.collect():
             if option.name in values:
-                result[option.name] = _check_value(option, values[option.name], source=source,
-                                                   table=table, base_dir=base_dir)
+                result[option.name] = _check_value(
+                    option, values[option.name], source=source, table=table, base_dir=base_dir
+                )
             elif option.required:
-                raise ConfigError(f"missing key (expected a {option.type_name}: {option.help})",
-                                  file=source, table=table, key=option.name)
+                raise ConfigError(
+                    f"missing key (expected a {option.type_name}: {option.help})",
+                    file=source,
+                    table=table,
+                    key=option.name,
+                )
             else:
                 result[option.name] = copy.deepcopy(option.default)
     found.raise_any()
@@ -436,8 +539,14 @@ def validate_options(declared: typing.Sequence[Option], values: dict, *, source:
 
 
 def _describe(value) -> str:
-    kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-            list: "a list", dict: "a table"}.get(type(value), type(value).__name__)
+    kind = {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        dict: "a table",
+    }.get(type(value), type(value).__name__)
     return f"{kind} ({value!r})" if not isinstance(value, (dict, list)) else kind
 
 
@@ -450,8 +559,16 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
         (inner,) = typing.get_args(option.type)
         if not isinstance(value, list):
             fail(f"a list of {Option('', inner, None, '').type_name}")
-        item_option = Option(option.name, inner, None, option.help, option.choices,
-                             must_exist=option.must_exist, min=option.min, max=option.max)
+        item_option = Option(
+            option.name,
+            inner,
+            None,
+            option.help,
+            option.choices,
+            must_exist=option.must_exist,
+            min=option.min,
+            max=option.max,
+        )
         items = [_check_value(item_option, item, source=source, table=table, base_dir=base_dir) for item in value]
         return _checked(option, items, source=source, table=table)
     if option.type is bool:
@@ -475,17 +592,22 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
         path = Path(value).expanduser()
         value = path if path.is_absolute() else (base_dir / path)
         if option.must_exist and not value.exists():
-            raise ConfigError(f"path does not exist: {value} (expected {option.help})",
-                              file=source, table=table, key=option.name)
+            raise ConfigError(
+                f"path does not exist: {value} (expected {option.help})", file=source, table=table, key=option.name
+            )
     elif option.type is dict:
         if not isinstance(value, dict):
             fail("a table")
     else:
         raise TypeError(f"option {option.name!r} has an unsupported type {option.type!r}")
     if option.choices is not None and value not in option.choices:
-        raise ConfigError(f"expected one of {', '.join(map(repr, option.choices))}, got {value!r}"
-                          f"{did_you_mean(str(value), map(str, option.choices))}",
-                          file=source, table=table, key=option.name)
+        raise ConfigError(
+            f"expected one of {', '.join(map(repr, option.choices))}, got {value!r}"
+            f"{did_you_mean(str(value), map(str, option.choices))}",
+            file=source,
+            table=table,
+            key=option.name,
+        )
     if option.min is not None and value < option.min:
         raise ConfigError(f"expected a value >= {option.min}, got {value!r}", file=source, table=table, key=option.name)
     if option.max is not None and value > option.max:
@@ -501,14 +623,16 @@ def _checked(option: Option, value, *, source, table: str):
     return value
 
 
-def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str] = (), *,
-                         registry: Registry | None = None) -> StageConfig:
+def load_detector_config(
+    path: str | Path | None, overrides: typing.Sequence[str] = (), *, registry: Registry | None = None
+) -> StageConfig:
     """The ``[detector]`` table alone (of a pipeline.toml, or ``yolo`` by default), validated.
 
     For tools that only detect (``dynfilter detect``); ``overrides`` are ``detector.key=value``.
     """
     if registry is None:
         from .plugins import load_registry
+
         registry = load_registry()
     source: str | Path = "<command line>"
     base_dir = Path.cwd()
@@ -529,8 +653,15 @@ def load_detector_config(path: str | Path | None, overrides: typing.Sequence[str
     raw = apply_overrides({"detector": table}, overrides, source=source)["detector"]
     name = raw.pop("name", "yolo")
     entry = _provider_entry(registry, "detector", name, source=source, table="detector")
-    options = validate_options(entry.provider.options, raw, source=source, table="detector",
-                               base_dir=base_dir, owner=f"detector {name!r}", extra_keys=["name"])
+    options = validate_options(
+        entry.provider.options,
+        raw,
+        source=source,
+        table="detector",
+        base_dir=base_dir,
+        owner=f"detector {name!r}",
+        extra_keys=["name"],
+    )
     if "model" in raw and path is not None:
         options["model"] = _file_or_name(options["model"], Path(path).absolute().parent)
     return StageConfig(entry, options, {})
@@ -561,8 +692,10 @@ def build_provider(kind: str, name: str, *, registry: Registry | None = None, **
     """
     if registry is None:
         from .plugins import load_registry
+
         registry = load_registry()
     entry = _provider_entry(registry, kind, name, source="<code>", table=kind)
-    values = validate_options(entry.provider.options, options, source="<code>", table=kind,
-                              base_dir=Path.cwd(), owner=f"{kind} {name!r}")
+    values = validate_options(
+        entry.provider.options, options, source="<code>", table=kind, base_dir=Path.cwd(), owner=f"{kind} {name!r}"
+    )
     return StageConfig(entry, values, {}).build()

@@ -15,8 +15,9 @@ class UserError(Exception):
 class ConfigError(UserError):
     """A pipeline config that does not validate. Names the file, the table and the key."""
 
-    def __init__(self, message: str, *, file: str | Path | None = None,
-                 table: str | None = None, key: str | None = None):
+    def __init__(
+        self, message: str, *, file: str | Path | None = None, table: str | None = None, key: str | None = None
+    ):
         where = []
         if file is not None:
             where.append(str(file))
@@ -38,8 +39,9 @@ class ConfigErrors(ConfigError):
             only = self.errors[0]
             super().__init__(only.detail, file=only.file, table=only.table, key=only.key)
             return
-        UserError.__init__(self, f"{len(self.errors)} errors in the config:\n" +
-                           "\n".join(f"  {error}" for error in self.errors))
+        UserError.__init__(
+            self, f"{len(self.errors)} errors in the config:\n" + "\n".join(f"  {error}" for error in self.errors)
+        )
         self.file, self.table, self.key, self.detail = self.errors[0].file, None, None, str(self)
 
 
@@ -53,7 +55,6 @@ class PluginError(UserError):
     Not a user's mistake, nor a bug of the core: the message names the plugin and its
     distribution, whose authors can fix it; the CLI exits with code 2 as for a user error.
     """
-
 
 
 def did_you_mean(word: str, choices) -> str:

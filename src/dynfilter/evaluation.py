@@ -27,7 +27,16 @@ from .outputs import METRICS_FILE, write_json
 from .projection import in_view_mask
 from .types import STATIC_ID, Frame
 
-__all__ = ["RemovalCounts", "MetricsObserver", "assemble_metrics", "evaluate_run", "format_metrics", "trajectory_errors", "map_errors", "MAP_OUTLIER_DISTANCE"]
+__all__ = [
+    "RemovalCounts",
+    "MetricsObserver",
+    "assemble_metrics",
+    "evaluate_run",
+    "format_metrics",
+    "trajectory_errors",
+    "map_errors",
+    "MAP_OUTLIER_DISTANCE",
+]
 
 MAP_OUTLIER_DISTANCE = 0.2
 
@@ -126,8 +135,8 @@ def trajectory_errors(estimated: list[np.ndarray], truth: list[np.ndarray]) -> d
         rpe_t.append(float(np.linalg.norm(error[:3, 3])))
         rpe_r.append(rotation_angle_deg(error))
     return {
-        "ate_rmse_m": float(np.sqrt(np.mean(translation_errors ** 2))),
-        "ate_xy_rmse_m": float(np.sqrt(np.mean(planar_errors ** 2))),
+        "ate_rmse_m": float(np.sqrt(np.mean(translation_errors**2))),
+        "ate_xy_rmse_m": float(np.sqrt(np.mean(planar_errors**2))),
         "ate_z_rmse_m": float(np.sqrt(np.mean((est[:, 2, 3] - gt[:, 2, 3]) ** 2))),
         "ate_max_m": float(translation_errors.max()),
         "ate_rotation_mean_deg": float(np.mean(rotation_errors)),
@@ -137,8 +146,7 @@ def trajectory_errors(estimated: list[np.ndarray], truth: list[np.ndarray]) -> d
     }
 
 
-def map_errors(map_points: np.ndarray, static_map: np.ndarray,
-               outlier_distance: float = MAP_OUTLIER_DISTANCE) -> dict:
+def map_errors(map_points: np.ndarray, static_map: np.ndarray, outlier_distance: float = MAP_OUTLIER_DISTANCE) -> dict:
     """The paper's map error: mean distance from each map point to the true static map."""
     if len(map_points) == 0 or len(static_map) == 0:
         return {"map_error_mean_m": None, "map_outlier_fraction": None, "map_points": int(len(map_points))}
@@ -169,15 +177,25 @@ class MetricsObserver:
 
     @hookimpl
     def dynfilter_run_finished(self, run, summary, interrupted) -> None:
-        metrics = assemble_metrics(self.removal, self.estimated, self.truth,
-                                   run.current_map() if run.static_map is not None else None, run.static_map)
+        metrics = assemble_metrics(
+            self.removal,
+            self.estimated,
+            self.truth,
+            run.current_map() if run.static_map is not None else None,
+            run.static_map,
+        )
         if metrics:
             metrics["frames"] = summary["frames"]
             write_json(run.output_dir / METRICS_FILE, metrics)
 
 
-def assemble_metrics(removal: RemovalCounts, estimated: list[np.ndarray], truth: list[np.ndarray],
-                     map_points: np.ndarray | None, static_map: np.ndarray | None) -> dict:
+def assemble_metrics(
+    removal: RemovalCounts,
+    estimated: list[np.ndarray],
+    truth: list[np.ndarray],
+    map_points: np.ndarray | None,
+    static_map: np.ndarray | None,
+) -> dict:
     """All metrics there is ground truth for (an empty dict when there is none)."""
     metrics: dict = {}
     if removal.has_data:
@@ -187,7 +205,6 @@ def assemble_metrics(removal: RemovalCounts, estimated: list[np.ndarray], truth:
     if static_map is not None and map_points is not None:
         metrics["map"] = map_errors(map_points, static_map)
     return metrics
-
 
 
 def evaluate_run(run_dir: Path) -> dict:
@@ -213,8 +230,9 @@ def evaluate_run(run_dir: Path) -> dict:
     removed = read_removed(run_dir / REMOVED_FILE)
     _, poses = read_trajectory(run_dir / TRAJECTORY_FILE)
     if len(poses) != len(removed):
-        raise InputError(f"{run_dir}: {TRAJECTORY_FILE} has {len(poses)} poses but {REMOVED_FILE} "
-                         f"has {len(removed)} frames")
+        raise InputError(
+            f"{run_dir}: {TRAJECTORY_FILE} has {len(poses)} poses but {REMOVED_FILE} has {len(removed)} frames"
+        )
     pose_of = dict(zip(sorted(removed), poses))
     counts, estimated, truth = RemovalCounts(), [], []
     last = max(removed) if removed else -1
@@ -239,6 +257,7 @@ def evaluate_run(run_dir: Path) -> dict:
 
 def format_metrics(metrics: dict) -> str:
     """The metrics as a small plain-text table."""
+
     def number(value, digits=3):
         return "-" if value is None else f"{value:.{digits}f}"
 
@@ -248,17 +267,23 @@ def format_metrics(metrics: dict) -> str:
         lines.append(f"{'removal':<14}{'recall':>9}{'precision':>11}{'static kept':>13}{'dyn. pts':>10}")
         for part in ("in_view", "out_of_view", "overall"):
             scores = removal[part]
-            lines.append(f"  {part:<12}{number(scores['recall']):>9}{number(scores['precision']):>11}"
-                         f"{number(scores['static_preservation'], 4):>13}{scores['dynamic_points']:>10}")
+            lines.append(
+                f"  {part:<12}{number(scores['recall']):>9}{number(scores['precision']):>11}"
+                f"{number(scores['static_preservation'], 4):>13}{scores['dynamic_points']:>10}"
+            )
     trajectory = metrics.get("trajectory")
     if trajectory:
-        lines.append(f"trajectory    ATE RMSE {number(trajectory['ate_rmse_m'])} m "
-                     f"(x-y {number(trajectory.get('ate_xy_rmse_m'))}, z {number(trajectory.get('ate_z_rmse_m'))}), "
-                     f"RPE {number(trajectory['rpe_translation_rmse_m'])} m / "
-                     f"{number(trajectory['rpe_rotation_mean_deg'], 2)} deg per frame")
+        lines.append(
+            f"trajectory    ATE RMSE {number(trajectory['ate_rmse_m'])} m "
+            f"(x-y {number(trajectory.get('ate_xy_rmse_m'))}, z {number(trajectory.get('ate_z_rmse_m'))}), "
+            f"RPE {number(trajectory['rpe_translation_rmse_m'])} m / "
+            f"{number(trajectory['rpe_rotation_mean_deg'], 2)} deg per frame"
+        )
     map_metrics = metrics.get("map")
     if map_metrics:
-        lines.append(f"map           error {number(map_metrics['map_error_mean_m'])} m (mean), "
-                     f"{number(map_metrics['map_outlier_fraction'])} of {map_metrics['map_points']} points "
-                     f"> {MAP_OUTLIER_DISTANCE} m from the static map")
+        lines.append(
+            f"map           error {number(map_metrics['map_error_mean_m'])} m (mean), "
+            f"{number(map_metrics['map_outlier_fraction'])} of {map_metrics['map_points']} points "
+            f"> {MAP_OUTLIER_DISTANCE} m from the static map"
+        )
     return "\n".join(lines) if lines else "no ground truth to evaluate against"

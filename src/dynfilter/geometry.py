@@ -87,9 +87,12 @@ def rigid_transform(matrix, tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
     bottom = np.abs(array[3] - [0.0, 0.0, 0.0, 1.0]).max()
     error = rigidity_error(array)
     if error > tolerance or bottom > tolerance:
-        what = (f"its bottom row is {array[3].tolist()}, expected [0, 0, 0, 1]" if bottom > tolerance else
-                f"its rotation part is {error:.3g} from a rotation (max |R^T R - I|, |det R - 1|; "
-                f"at most {tolerance:g} is rounding)")
+        what = (
+            f"its bottom row is {array[3].tolist()}, expected [0, 0, 0, 1]"
+            if bottom > tolerance
+            else f"its rotation part is {error:.3g} from a rotation (max |R^T R - I|, |det R - 1|; "
+            f"at most {tolerance:g} is rounding)"
+        )
         raise ValueError(f"not a rigid transform: {what}")
     u, _, vt = np.linalg.svd(array[:3, :3])
     rotation = u @ vt

@@ -9,9 +9,9 @@ works unchanged. Results are rows ``{file, camera, class, score, box: [x1, y1, x
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -19,9 +19,21 @@ from .errors import InputError
 from .providers import Detector
 from .types import CameraIntrinsics, CameraView, Detection, Frame
 
-__all__ = ["IMAGE_CAMERA", "NOMINAL_FOV_DEG", "IMAGE_SUFFIXES", "detect_images", "image_frame",
-           "load_image", "format_table", "draw_detections", "load_coco_boxes", "load_kitti_tracking_boxes",
-           "match_boxes", "BoxScores", "recall_at_precision"]
+__all__ = [
+    "IMAGE_CAMERA",
+    "NOMINAL_FOV_DEG",
+    "IMAGE_SUFFIXES",
+    "detect_images",
+    "image_frame",
+    "load_image",
+    "format_table",
+    "draw_detections",
+    "load_coco_boxes",
+    "load_kitti_tracking_boxes",
+    "match_boxes",
+    "BoxScores",
+    "recall_at_precision",
+]
 
 #: The camera name of a frame made from an image file.
 IMAGE_CAMERA = "image"
@@ -47,9 +59,13 @@ def load_image(path: str | Path) -> np.ndarray:
 def image_frame(image: np.ndarray, index: int = 0) -> Frame:
     """A one-camera frame around an RGB image: camera ``"image"``, no LiDAR points."""
     height, width = image.shape[:2]
-    view = CameraView(name=IMAGE_CAMERA, image=image,
-                      intrinsics=CameraIntrinsics.from_fov(width, height, NOMINAL_FOV_DEG),
-                      T_camera_lidar=np.eye(4), timestamp=0.0)
+    view = CameraView(
+        name=IMAGE_CAMERA,
+        image=image,
+        intrinsics=CameraIntrinsics.from_fov(width, height, NOMINAL_FOV_DEG),
+        T_camera_lidar=np.eye(4),
+        timestamp=0.0,
+    )
     return Frame(index=index, timestamp=0.0, points=np.empty((0, 3), dtype=np.float32), cameras=[view])
 
 
@@ -71,13 +87,21 @@ def _expand(image_paths: Iterable[str | Path]) -> list[Path]:
 
 
 def _row(path: Path, detection: Detection) -> dict:
-    return {"file": str(path), "camera": detection.camera, "class": detection.class_name,
-            "score": round(float(detection.score), 4),
-            "box": [round(float(v), 2) for v in detection.box]}
+    return {
+        "file": str(path),
+        "camera": detection.camera,
+        "class": detection.class_name,
+        "score": round(float(detection.score), 4),
+        "box": [round(float(v), 2) for v in detection.box],
+    }
 
 
-def detect_images(detector: Detector, image_paths: Iterable[str | Path], json_out: str | Path | None = None,
-                  draw_dir: str | Path | None = None) -> list[dict]:
+def detect_images(
+    detector: Detector,
+    image_paths: Iterable[str | Path],
+    json_out: str | Path | None = None,
+    draw_dir: str | Path | None = None,
+) -> list[dict]:
     """Run ``detector`` on image files; one row ``{file, camera, class, score, box}`` per detection.
 
     ``box`` is ``[x1, y1, x2, y2]`` in the image's pixels.
@@ -94,8 +118,14 @@ def detect_images(detector: Detector, image_paths: Iterable[str | Path], json_ou
         detections = detector.detect(image_frame(image, index))
         image_rows = [_row(path, d) for d in detections]
         rows.extend(image_rows)
-        images_info.append({"file": str(path), "width": int(image.shape[1]),
-                            "height": int(image.shape[0]), "detections": len(image_rows)})
+        images_info.append(
+            {
+                "file": str(path),
+                "width": int(image.shape[1]),
+                "height": int(image.shape[0]),
+                "detections": len(image_rows),
+            }
+        )
         if draw_dir is not None:
             name = _unique_name(path, used_names)
             draw_detections(image, detections, Path(draw_dir) / name)
@@ -124,8 +154,7 @@ def draw_detections(image: np.ndarray, detections: list[Detection], out_path: st
         x1, y1, x2, y2 = (int(round(v)) for v in detection.box)
         cv2.rectangle(canvas, (x1, y1), (x2, y2), (0, 0, 255), thickness)
         label = f"{detection.class_name} {detection.score:.2f}"
-        cv2.putText(canvas, label, (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (0, 0, 255), 1, cv2.LINE_AA)
+        cv2.putText(canvas, label, (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1, cv2.LINE_AA)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_path), canvas):
@@ -136,13 +165,12 @@ def draw_detections(image: np.ndarray, detections: list[Detection], out_path: st
 def format_table(rows: list[dict]) -> str:
     """The rows as an aligned text table (for the CLI to print)."""
     header = ("file", "class", "score", "x1", "y1", "x2", "y2")
-    lines = [[Path(r["file"]).name, r["class"], f"{r['score']:.3f}", *(f"{v:.1f}" for v in r["box"])]
-             for r in rows]
-    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h)
-              for i, h in enumerate(header)]
+    lines = [[Path(r["file"]).name, r["class"], f"{r['score']:.3f}", *(f"{v:.1f}" for v in r["box"])] for r in rows]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(header)]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]
-    out += ["  ".join(v.ljust(w) if i < 2 else v.rjust(w) for i, (v, w) in enumerate(zip(line, widths)))
-            for line in lines]
+    out += [
+        "  ".join(v.ljust(w) if i < 2 else v.rjust(w) for i, (v, w) in enumerate(zip(line, widths))) for line in lines
+    ]
     if not rows:
         out.append("(no detections)")
     return "\n".join(out)
@@ -166,8 +194,9 @@ def load_coco_boxes(annotation_file: str | Path, category: str = "person") -> di
     return {name: np.asarray(b, dtype=np.float64).reshape(-1, 4) for name, b in boxes.items()}
 
 
-def load_kitti_tracking_boxes(label_file: str | Path, frames: Iterable[int],
-                              types: tuple[str, ...] = ("Pedestrian", "Person_sitting")) -> dict[int, np.ndarray]:
+def load_kitti_tracking_boxes(
+    label_file: str | Path, frames: Iterable[int], types: tuple[str, ...] = ("Pedestrian", "Person_sitting")
+) -> dict[int, np.ndarray]:
     """KITTI tracking ``label_02`` rows -> ``{frame: K x 4 x1 y1 x2 y2}`` for the given frames and types."""
     wanted = {int(f): [] for f in frames}
     for line_number, line in enumerate(Path(label_file).read_text().splitlines(), 1):

@@ -20,8 +20,11 @@ def load_open3d():
     try:
         return importlib.import_module("open3d")
     except ImportError as error:
-        hint = ("install the system library: apt-get install libusb-1.0-0" if "libusb" in str(error)
-                else "install it: pip install open3d (and, on Debian/Ubuntu, apt-get install libusb-1.0-0)")
+        hint = (
+            "install the system library: apt-get install libusb-1.0-0"
+            if "libusb" in str(error)
+            else "install it: pip install open3d (and, on Debian/Ubuntu, apt-get install libusb-1.0-0)"
+        )
         raise UserError(f"Open3D could not be loaded ({error}); {hint}") from error
 
 
@@ -40,7 +43,7 @@ class _Lazy:
     def __getattr__(self, name: str):
         return getattr(self._target(), name)
 
-    def lazy(self, path: str) -> "_Lazy":
+    def lazy(self, path: str) -> _Lazy:
         """A lazy handle on ``o3d.<path>`` (for module-level aliases such as ``reg``)."""
         return _Lazy(f"{self._path}.{path}" if self._path else path)
 

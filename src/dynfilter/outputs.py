@@ -75,11 +75,23 @@ REMOVAL_STATE_FILE = "removal-state.pkl"
 OVERVIEW_FILE = "overview.png"
 GT_TRAJECTORY_FILE = "gt.tum"
 #: Every file a run writes into its folder (``--overwrite`` removes these and nothing else).
-OUTPUT_FILES = ("map.ply", "map.pcd", TRAJECTORY_FILE, REMOVED_FILE, SUMMARY_FILE, METRICS_FILE,
-                RECORDING_FILE, REMOVAL_STATE_FILE, OVERVIEW_FILE, GT_TRAJECTORY_FILE)
+OUTPUT_FILES = (
+    "map.ply",
+    "map.pcd",
+    TRAJECTORY_FILE,
+    REMOVED_FILE,
+    SUMMARY_FILE,
+    METRICS_FILE,
+    RECORDING_FILE,
+    REMOVAL_STATE_FILE,
+    OVERVIEW_FILE,
+    GT_TRAJECTORY_FILE,
+)
 #: atomic_path's temporary names (``.map.k3j2_x.ply``): left behind only by a killed run.
-_TEMPORARY = re.compile(r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state|overview|gt)"
-                        r"\.[A-Za-z0-9_]+\.(ply|pcd|tum|npz|json|rrd|pkl|png)$")
+_TEMPORARY = re.compile(
+    r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state|overview|gt)"
+    r"\.[A-Za-z0-9_]+\.(ply|pcd|tum|npz|json|rrd|pkl|png)$"
+)
 
 
 _UMASK = os.umask(0)
@@ -103,8 +115,9 @@ def open_no_follow(path: Path, flags: int = os.O_RDONLY):
 
 def _refuse_link(path: Path) -> None:
     if path.is_symlink():
-        raise UserError(f"could not write {path}: it is a symbolic link (dynfilter never writes through one; "
-                        f"remove it)")
+        raise UserError(
+            f"could not write {path}: it is a symbolic link (dynfilter never writes through one; remove it)"
+        )
 
 
 @contextmanager
@@ -178,8 +191,9 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
         except ValueError:
             raise InputError(f"{path}:{number}: expected numbers, got {line!r}") from None
         if not all(map(math.isfinite, row)) or math.hypot(*row[4:8]) < 1e-9:
-            raise InputError(f"{path}:{number}: expected finite numbers and a non-zero quaternion "
-                             f"(qx qy qz qw), got {line!r}")
+            raise InputError(
+                f"{path}:{number}: expected finite numbers and a non-zero quaternion (qx qy qz qw), got {line!r}"
+            )
         rows.append(row)
     array = np.array(rows, dtype=np.float64).reshape(-1, 8)
     return array[:, 0], [tum_to_pose(row[1:]) for row in array]
@@ -198,8 +212,10 @@ def write_map(path: Path, points: np.ndarray) -> None:
         # for a short write, not at all: the file must be as long as its header promises.
         problem = _cloud_file_problem(temporary, len(points))
         if problem:
-            raise UserError(f"could not write {path}: {problem} ({_short_write_cause(temporary)}); "
-                            f"the previous {Path(path).name} is kept")
+            raise UserError(
+                f"could not write {path}: {problem} ({_short_write_cause(temporary)}); "
+                f"the previous {Path(path).name} is kept"
+            )
 
     with atomic_path(path, check=whole) as temporary:
         if len(points) == 0:  # Open3D refuses to write an empty cloud; an empty map is still a valid file
@@ -207,8 +223,10 @@ def write_map(path: Path, points: np.ndarray) -> None:
             return
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         if not o3d.io.write_point_cloud(str(temporary), cloud, write_ascii=False):
-            raise UserError(f"could not write {path}: Open3D's writer failed (disk full or file size limit?); "
-                            f"the previous {Path(path).name} is kept")
+            raise UserError(
+                f"could not write {path}: Open3D's writer failed (disk full or file size limit?); "
+                f"the previous {Path(path).name} is kept"
+            )
 
 
 def _short_write_cause(path: Path) -> str:
@@ -224,8 +242,24 @@ def _short_write_cause(path: Path) -> str:
     return "a short write"
 
 
-_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-               "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_TYPE_BYTES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def _cloud_file_problem(path: Path, points: int) -> str | None:
@@ -258,9 +292,9 @@ def _cloud_file_problem(path: Path, points: int) -> str | None:
 
 _EMPTY_CLOUD = {
     ".ply": "ply\nformat ascii 1.0\nelement vertex 0\nproperty double x\nproperty double y\n"
-            "property double z\nend_header\n",
+    "property double z\nend_header\n",
     ".pcd": "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 0\nHEIGHT 1\n"
-            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n",
+    "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n",
 }
 
 
@@ -346,8 +380,10 @@ def _read_removed_archive(path: Path, arrays: bool = True) -> dict:
         reason = "it is a symbolic link (never followed)" if os.path.islink(path) else (error.strerror or error)
         raise InputError(f"{path}: cannot read it: {reason}") from None
     except (zipfile.BadZipFile, ValueError, EOFError, KeyError) as error:
-        raise InputError(f"{path}: not a readable removed.npz archive ({error}); expected frame keys "
-                         f"'NNNNNN' holding int64 index arrays") from None
+        raise InputError(
+            f"{path}: not a readable removed.npz archive ({error}); expected frame keys "
+            f"'NNNNNN' holding int64 index arrays"
+        ) from None
 
 
 class OutputWriter:
@@ -403,7 +439,6 @@ class OutputWriter:
     @hookimpl
     def dynfilter_run_finished(self, run, summary, interrupted) -> None:
         self.flush(run)
-
 
 
 def read_removal_state(path: Path, frames: int) -> bytes | None:

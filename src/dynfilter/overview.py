@@ -58,7 +58,7 @@ class OverviewObserver:
             self._add_removed(frame, result.removal.removed, pose)
 
     def _add_removed(self, frame, removed: np.ndarray, pose: np.ndarray) -> None:
-        removed = removed[::self._keep_every]
+        removed = removed[:: self._keep_every]
         if not len(removed):
             return
         points = frame.points[removed].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
@@ -84,24 +84,42 @@ class OverviewObserver:
         removed = np.concatenate(self._removed) if self._removed else np.empty((0, 3), np.float32)
         ids = np.concatenate(self._removed_ids) if self._removed_ids else np.empty(0, np.int64)
         truth = np.array([pose[:3, 3] for pose in self.truth_poses]).reshape(-1, 3)
-        draw_overview(self.output_dir / OVERVIEW_FILE, np.asarray(run.current_map()), np.array(self.positions),
-                      truth, removed, ids, title=_title(summary))
+        draw_overview(
+            self.output_dir / OVERVIEW_FILE,
+            np.asarray(run.current_map()),
+            np.array(self.positions),
+            truth,
+            removed,
+            ids,
+            title=_title(summary),
+        )
 
 
 def _title(summary: dict) -> str:
     sensor = summary.get("plugins", {}).get("sensor", {}).get("name", "")
-    return (f"{sensor}: {summary['frames']} frames, {summary['points_removed']} points removed"
-            f"{'' if summary.get('complete', True) else ' (interrupted)'}")
+    return (
+        f"{sensor}: {summary['frames']} frames, {summary['points_removed']} points removed"
+        f"{'' if summary.get('complete', True) else ' (interrupted)'}"
+    )
 
 
-def draw_overview(path: Path, map_points: np.ndarray, estimated: np.ndarray, truth: np.ndarray,
-                  removed: np.ndarray, removed_ids: np.ndarray, *, title: str = "") -> None:
+def draw_overview(
+    path: Path,
+    map_points: np.ndarray,
+    estimated: np.ndarray,
+    truth: np.ndarray,
+    removed: np.ndarray,
+    removed_ids: np.ndarray,
+    *,
+    title: str = "",
+) -> None:
     """The top view (x right, y up, metres, equal axes) as a PNG at ``path``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    shown_xy = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, 3)[:, :2]
-                               for a in (map_points, estimated, truth, removed)])
+    shown_xy = np.concatenate(
+        [np.asarray(a, dtype=np.float64).reshape(-1, 3)[:, :2] for a in (map_points, estimated, truth, removed)]
+    )
     shown_xy = shown_xy[np.isfinite(shown_xy).all(axis=1)]
     span = np.ptp(shown_xy, axis=0) if len(shown_xy) else np.ones(2)
     # The figure takes the map's shape (a corridor is long and thin), within sensible bounds.
@@ -117,13 +135,21 @@ def draw_overview(path: Path, map_points: np.ndarray, estimated: np.ndarray, tru
         if objects.any():
             # One colour per object, cycling through tab10 without its green, red and grey (taken above).
             colours = np.array(OBJECT_COLOURS)[removed_ids[objects] % len(OBJECT_COLOURS)]
-            axes.scatter(removed[objects, 0], removed[objects, 1], s=1.0, c=colours, linewidths=0,
-                         rasterized=True, label="removed, by true object")
+            axes.scatter(
+                removed[objects, 0],
+                removed[objects, 1],
+                s=1.0,
+                c=colours,
+                linewidths=0,
+                rasterized=True,
+                label="removed, by true object",
+            )
         others = ~objects
         if others.any():
             label = "removed, truly static" if (removed_ids[others] == 0).all() else "removed"
-            axes.scatter(removed[others, 0], removed[others, 1], s=1.0, c="tab:red", linewidths=0,
-                         rasterized=True, label=label)
+            axes.scatter(
+                removed[others, 0], removed[others, 1], s=1.0, c="tab:red", linewidths=0, rasterized=True, label=label
+            )
     if len(truth):
         axes.plot(truth[:, 0], truth[:, 1], "--", color="black", linewidth=1.2, label="ground truth")
     axes.plot(estimated[:, 0], estimated[:, 1], "-", color="tab:green", linewidth=1.6, label="estimated")

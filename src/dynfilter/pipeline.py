@@ -20,10 +20,10 @@ import queue
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -89,18 +89,29 @@ class RunStats:
         table = {}
         for stage, values in self.timings_ms.items():
             values = np.asarray(values)
-            table[stage] = {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
-                            "mean": float(values.mean())}
+            table[stage] = {
+                "median": float(np.median(values)),
+                "p95": float(np.percentile(values, 95)),
+                "mean": float(values.mean()),
+            }
         return table
 
 
 class Pipeline:
     """A configured pipeline, ready to run once."""
 
-    def __init__(self, config: PipelineConfig, output_dir: Path | None = None, *, progress: bool = False,
-                 max_frames: int | None = None, spawn: bool | None = None,
-                 replay: dict[int, np.ndarray] | None = None, overwrite: bool = False,
-                 resuming: bool = False):
+    def __init__(
+        self,
+        config: PipelineConfig,
+        output_dir: Path | None = None,
+        *,
+        progress: bool = False,
+        max_frames: int | None = None,
+        spawn: bool | None = None,
+        replay: dict[int, np.ndarray] | None = None,
+        overwrite: bool = False,
+        resuming: bool = False,
+    ):
         self.config = config
         # Frames already processed by an interrupted run: their removed indices are
         # taken from it (no detection, no removal) and re-registered to rebuild the backend.
@@ -116,8 +127,9 @@ class Pipeline:
         limit_blas_threads()
         detector_stage = config.stages["detector"]
         if self.threads.detector_threads is not None:
-            detector_stage = replace(detector_stage, options={**detector_stage.options,
-                                                              "intra_op_threads": self.threads.detector_threads})
+            detector_stage = replace(
+                detector_stage, options={**detector_stage.options, "intra_op_threads": self.threads.detector_threads}
+            )
         self.detector = detector_stage.build()
         self.removal = RemovalStage.from_config(config)
         self.planar = resolve_planar(config, getattr(self.sensor, "platform", None))
@@ -177,11 +189,13 @@ class Pipeline:
                     write_json(self.output_dir / SUMMARY_FILE, self._summary(None, running=True))
                 self._progress_update()
             if self.stats.frames == 0:
-                raise InputError(f"no frame could be read from {self._input_name()}"
-                                 f"{self._skips_text()}; nothing was processed")
+                raise InputError(
+                    f"no frame could be read from {self._input_name()}{self._skips_text()}; nothing was processed"
+                )
         except KeyboardInterrupt as error:
-            interrupted = ("terminated (SIGTERM)" if isinstance(error, RunTerminated)
-                           else "interrupted by the user (Ctrl-C)")
+            interrupted = (
+                "terminated (SIGTERM)" if isinstance(error, RunTerminated) else "interrupted by the user (Ctrl-C)"
+            )
             raise
         except BaseException as error:
             interrupted = f"stopped by an error: {error}"
@@ -213,12 +227,20 @@ class Pipeline:
                 finally:
                     getattr(self.sensor, "close", lambda: None)()
             if interrupted:
-                log.warning("run %s after %d frames; outputs in %s cover frames processed so far",
-                            interrupted, self.stats.frames, self.output_dir)
+                log.warning(
+                    "run %s after %d frames; outputs in %s cover frames processed so far",
+                    interrupted,
+                    self.stats.frames,
+                    self.output_dir,
+                )
             elif summary["too_many_skipped"]:
-                log.warning("%d of %d frames skipped (%.0f %%), more than [pipeline] max_skipped_share = %g",
-                            len(summary["skipped_frames"]), len(summary["skipped_frames"]) + summary["frames"],
-                            100 * summary["skipped_share"], self.config.pipeline["max_skipped_share"])
+                log.warning(
+                    "%d of %d frames skipped (%.0f %%), more than [pipeline] max_skipped_share = %g",
+                    len(summary["skipped_frames"]),
+                    len(summary["skipped_frames"]) + summary["frames"],
+                    100 * summary["skipped_share"],
+                    self.config.pipeline["max_skipped_share"],
+                )
         return summary
 
     def _process(self, prepared: _Prepared, previous: Frame | None) -> FrameResult:
@@ -322,6 +344,7 @@ class Pipeline:
             observers.append(MetricsObserver())
         if self.config.rerun["enabled"] or self.spawn:
             from .rerun_logger import RerunLogger
+
             observers.append(RerunLogger(self.output_dir, self.config.rerun, spawn=self.spawn))
         return observers
 
@@ -371,9 +394,13 @@ class Pipeline:
             "warnings": self.stats.warnings,
             "warnings_total": self.stats.warnings_total,
             "timings_ms": self.stats.timing_summary(),
-            "threads": {"overlap": self.threads.overlap, "detector_threads": self.threads.detector_threads,
-                        "cores": self.threads.cores},
-            "planar": self.planar, **self._guarded.summary(),
+            "threads": {
+                "overlap": self.threads.overlap,
+                "detector_threads": self.threads.detector_threads,
+                "cores": self.threads.cores,
+            },
+            "planar": self.planar,
+            **self._guarded.summary(),
             "plugins": {table: stage.entry.describe() for table, stage in self.config.stages.items()},
             "config": self.config.resolved(),
             "output_dir": str(self.output_dir),
@@ -384,6 +411,7 @@ class Pipeline:
             return
         if not hasattr(self, "_bar"):
             from tqdm import tqdm
+
             total = len(self.sensor) if hasattr(self.sensor, "__len__") else None
             if self.max_frames is not None:
                 total = self.max_frames if total is None else min(total, self.max_frames)
@@ -425,16 +453,20 @@ def _frame_problem(frame: Frame, previous: Frame | None) -> str | None:
     if not np.isfinite(points).all(axis=1).any():
         return "empty scan (no finite points)"
     if previous is not None and not frame.timestamp > previous.timestamp:
-        return (f"timestamp {frame.timestamp:.6f} s is not after the previous frame's "
-                f"({previous.timestamp:.6f} s, frame {previous.index})")
+        return (
+            f"timestamp {frame.timestamp:.6f} s is not after the previous frame's "
+            f"({previous.timestamp:.6f} s, frame {previous.index})"
+        )
     return None
 
 
 def _checked_indices(indices, count: int, frame_index: int) -> np.ndarray:
     indices = np.unique(np.asarray(indices, dtype=np.int64))
     if len(indices) and (indices[0] < 0 or indices[-1] >= count):
-        raise RuntimeError(f"frame {frame_index}: removal returned indices outside the scan "
-                           f"(0..{count - 1}): min {indices[0]}, max {indices[-1]}")
+        raise RuntimeError(
+            f"frame {frame_index}: removal returned indices outside the scan "
+            f"(0..{count - 1}): min {indices[0]}, max {indices[-1]}"
+        )
     return indices
 
 
@@ -446,6 +478,7 @@ def _freeze(array: np.ndarray) -> np.ndarray:
 
 def _read_only(frame: Frame) -> Frame:
     """A view of the frame whose arrays cannot be written (observers only read)."""
+
     def frozen(value):
         return _freeze(value) if isinstance(value, np.ndarray) else value
 
@@ -454,17 +487,26 @@ def _read_only(frame: Frame) -> Frame:
         # it would decode both PNGs of every frame for nothing.
         if not getattr(view, "decoded", True):
             return view
-        return replace(view, image=frozen(view.image), depth=frozen(view.depth),
-                       gt_instance_ids=frozen(view.gt_instance_ids))
+        return replace(
+            view, image=frozen(view.image), depth=frozen(view.depth), gt_instance_ids=frozen(view.gt_instance_ids)
+        )
 
     cameras = [frozen_view(view) for view in frame.cameras]
     truth = frame.ground_truth
     if truth is not None:
-        truth = GroundTruth(frozen(truth.pose), frozen(truth.point_instance_ids),
-                            dict(truth.instance_classes), truth.detections)
-    return replace(frame, points=frozen(frame.points), intensity=frozen(frame.intensity),
-                   ring=frozen(frame.ring), point_times=frozen(frame.point_times),
-                   odometry=frozen(frame.odometry), cameras=cameras, ground_truth=truth)
+        truth = GroundTruth(
+            frozen(truth.pose), frozen(truth.point_instance_ids), dict(truth.instance_classes), truth.detections
+        )
+    return replace(
+        frame,
+        points=frozen(frame.points),
+        intensity=frozen(frame.intensity),
+        ring=frozen(frame.ring),
+        point_times=frozen(frame.point_times),
+        odometry=frozen(frame.odometry),
+        cameras=cameras,
+        ground_truth=truth,
+    )
 
 
 def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: bool = False) -> dict:
@@ -474,9 +516,16 @@ def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: 
     return resume(run_dir, max_frames=max_frames, progress=progress)
 
 
-def run_pipeline(config, output_dir: Path | str | None = None, max_frames: int | None = None,
-                 overrides=(), progress: bool = False, spawn: bool | None = None, *,
-                 overwrite: bool = False) -> dict:
+def run_pipeline(
+    config,
+    output_dir: Path | str | None = None,
+    max_frames: int | None = None,
+    overrides=(),
+    progress: bool = False,
+    spawn: bool | None = None,
+    *,
+    overwrite: bool = False,
+) -> dict:
     """Run a pipeline from a config file path or a dict of tables; returns the summary.
 
     When the sensor has ground truth, ``summary["metrics"]`` holds the evaluation. An
@@ -489,6 +538,12 @@ def run_pipeline(config, output_dir: Path | str | None = None, max_frames: int |
         validated = validate_config(apply_overrides(config, overrides), overrides=overrides)
     else:
         validated = load_config(config, overrides)
-    pipeline = Pipeline(validated, None if output_dir is None else Path(output_dir),
-                        progress=progress, max_frames=max_frames, spawn=spawn, overwrite=overwrite)
+    pipeline = Pipeline(
+        validated,
+        None if output_dir is None else Path(output_dir),
+        progress=progress,
+        max_frames=max_frames,
+        spawn=spawn,
+        overwrite=overwrite,
+    )
     return pipeline.run()

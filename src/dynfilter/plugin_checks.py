@@ -1,8 +1,8 @@
 """What the core checks in every value a backend plugin returns, before anything sees it.
 
 A pose must be a finite 4 x 4 rigid transform (a rotation within
-:data:`dynfilter.geometry.RIGID_TOLERANCE`, determinant +1, last row 0 0 0 1); a map must be N x 3 finite points. A value that is
-not is a :class:`~dynfilter.errors.PluginError` naming the plugin and its
+:data:`dynfilter.geometry.RIGID_TOLERANCE`, determinant +1, last row 0 0 0 1); a map
+must be N x 3 finite points. A value that is not is a :class:`~dynfilter.errors.PluginError` naming the plugin and its
 distribution; it is never written to the outputs.
 """
 
@@ -32,11 +32,15 @@ def checked_pose(pose, entry, frame_index: int) -> np.ndarray:
     elif not np.allclose(array[3], (0.0, 0.0, 0.0, 1.0), atol=RIGID_TOLERANCE):
         problem = f"a pose whose last row is {array[3].tolist()}, expected [0, 0, 0, 1]"
     elif rigidity_error(array) > RIGID_TOLERANCE:
-        problem = (f"a pose that is not rigid (|R^T R - I|, |det R - 1| up to {rigidity_error(array):.3g}; "
-                   f"tolerance {RIGID_TOLERANCE:g})")
+        problem = (
+            f"a pose that is not rigid (|R^T R - I|, |det R - 1| up to {rigidity_error(array):.3g}; "
+            f"tolerance {RIGID_TOLERANCE:g})"
+        )
     if problem is not None:
-        raise PluginError(f"{_who(entry)} returned {problem} for frame {frame_index}; nothing of that frame is "
-                          f"written (the outputs cover the frames before it)")
+        raise PluginError(
+            f"{_who(entry)} returned {problem} for frame {frame_index}; nothing of that frame is "
+            f"written (the outputs cover the frames before it)"
+        )
     return rigid_transform(array)
 
 
@@ -47,6 +51,7 @@ def checked_map(points, entry) -> np.ndarray:
         raise PluginError(f"{_who(entry)} returned a map of shape {array.shape}, expected N x 3")
     if not np.isfinite(array).all():
         bad = int((~np.isfinite(array).all(axis=1)).sum())
-        raise PluginError(f"{_who(entry)} returned a map with {bad} non-finite points (of {len(array)}); "
-                          f"the map is not written")
+        raise PluginError(
+            f"{_who(entry)} returned a map with {bad} non-finite points (of {len(array)}); the map is not written"
+        )
     return array

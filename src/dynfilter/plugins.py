@@ -62,8 +62,10 @@ class Registry:
 
     def _add(self, entry: Registered) -> None:
         if entry.kind not in KINDS:
-            raise UserError(f"plugin {entry.plugin_name!r} from distribution {entry.distribution!r} "
-                            f"declares a provider of unknown kind {entry.kind!r} (kinds: {', '.join(KINDS)})")
+            raise UserError(
+                f"plugin {entry.plugin_name!r} from distribution {entry.distribution!r} "
+                f"declares a provider of unknown kind {entry.kind!r} (kinds: {', '.join(KINDS)})"
+            )
         key = (entry.kind, entry.name)
         if key in self._by_key:
             other = self._by_key[key]
@@ -71,7 +73,8 @@ class Registry:
                 f"two {entry.kind} providers are named {entry.name!r}: one from distribution "
                 f"{other.distribution!r} {other.version} (plugin {other.plugin_name!r}), one from "
                 f"distribution {entry.distribution!r} {entry.version} (plugin {entry.plugin_name!r}); "
-                f"uninstall one of them")
+                f"uninstall one of them"
+            )
         self._by_key[key] = entry
 
     def names(self, kind: str) -> list[str]:
@@ -85,8 +88,9 @@ class Registry:
             return self._by_key[(kind, name)]
         except KeyError:
             names = self.names(kind)
-            raise UserError(f"unknown {kind} {name!r}{did_you_mean(name, names)}; "
-                            f"available: {', '.join(names) or 'none'}") from None
+            raise UserError(
+                f"unknown {kind} {name!r}{did_you_mean(name, names)}; available: {', '.join(names) or 'none'}"
+            ) from None
 
 
 def plugin_manager() -> pluggy.PluginManager:

@@ -95,8 +95,9 @@ class VoxelMap:
         points_map = np.asarray(points_map, dtype=np.float32)
         keys, first = unique_keys_first(voxel_keys(points_map, self.voxel_size))
         new = ~(_occupied(self._keys, keys) | _occupied(self._recent_keys, keys))
-        self._recent_keys, self._recent_points = _merged(self._recent_keys, self._recent_points,
-                                                         keys[new], points_map[first[new]])
+        self._recent_keys, self._recent_points = _merged(
+            self._recent_keys, self._recent_points, keys[new], points_map[first[new]]
+        )
         if self.max_points is not None or len(self._recent_keys) > _MERGE_FRACTION * len(self._keys):
             self._merge_recent()
         if self.max_points is not None and len(self._keys) > self.max_points:

@@ -35,8 +35,9 @@ class Projection:
         return np.floor(self.uv).astype(np.int32)
 
 
-def project_points(points_lidar: np.ndarray, T_camera_lidar: np.ndarray,
-                   intrinsics: CameraIntrinsics, min_depth: float = 0.05) -> Projection:
+def project_points(
+    points_lidar: np.ndarray, T_camera_lidar: np.ndarray, intrinsics: CameraIntrinsics, min_depth: float = 0.05
+) -> Projection:
     """Project N x 3 LiDAR points into the image of a camera."""
     points_camera = transform_points(T_camera_lidar, points_lidar)
     depth = points_camera[:, 2]
@@ -60,8 +61,9 @@ def in_view_mask(points_lidar: np.ndarray, cameras: list[CameraView]) -> np.ndar
     return mask
 
 
-def depth_to_points(depth: np.ndarray, intrinsics: CameraIntrinsics,
-                    mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def depth_to_points(
+    depth: np.ndarray, intrinsics: CameraIntrinsics, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a depth image (metres along the optical axis) into camera-frame points.
 
     Returns ``(points, pixels)``: M x 3 float32 points of the valid (depth > 0,

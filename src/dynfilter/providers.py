@@ -17,9 +17,10 @@ arguments and returns an object with the interface of its kind:
 from __future__ import annotations
 
 import typing
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -139,7 +140,8 @@ class Backend(Protocol):
     ``map_points`` returns the map built so far (M x 3 float32, map frame).
     """
 
-    def register(self, points: np.ndarray, *, point_times: np.ndarray | None = None,
-                 motion_prior: np.ndarray | None = None) -> np.ndarray: ...
+    def register(
+        self, points: np.ndarray, *, point_times: np.ndarray | None = None, motion_prior: np.ndarray | None = None
+    ) -> np.ndarray: ...
 
     def map_points(self) -> np.ndarray: ...

@@ -27,22 +27,25 @@ class RemovalStage:
         self.verifier = verifier
 
     @classmethod
-    def from_config(cls, config: PipelineConfig) -> "RemovalStage":
+    def from_config(cls, config: PipelineConfig) -> RemovalStage:
         stage = config.stages["removal"]
         tracker = moving = None
         tracking = stage.subtables.get("tracking", {})
         if tracking.get("enabled"):
             from .removal.tracking import DetectionSeededTracker
+
             tracker = DetectionSeededTracker(**{k: v for k, v in tracking.items() if k != "enabled"})
         moving_options = stage.subtables.get("moving", {})
         if moving_options.get("enabled"):
             from .removal.moving_objects import MovingObjectFilter
+
             moving = MovingObjectFilter(**{k: v for k, v in moving_options.items() if k != "enabled"})
         strategy = stage.build()
         verifier = None
         verify = stage.subtables.get("verify", {})
         if verify.get("enabled"):
             from .removal.person_verification import PersonVerifier
+
             # The strategy's size priors when it has them: one table of sizes per run.
             verifier = PersonVerifier(**verify, sizes=getattr(strategy, "sizes", None))
         return cls(strategy, tracker, moving, verifier)
@@ -55,15 +58,22 @@ class RemovalStage:
         frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
         original = np.flatnonzero(finite)
         result = self._remove(_subset(frame, finite), detections)
-        return RemovalResult(original[result.removed],
-                             {k: original[v] for k, v in result.per_detection.items()}, result.extra,
-                             result.rejected)
+        return RemovalResult(
+            original[result.removed],
+            {k: original[v] for k, v in result.per_detection.items()},
+            result.extra,
+            result.rejected,
+        )
 
     def state(self) -> bytes:
         """The tracker's and the moving filter's state (what a resumed run needs to continue them)."""
-        return pickle.dumps({"tracker": None if self.tracker is None else self.tracker.get_state(),
-                             "moving": None if self.moving is None else self.moving.get_state()},
-                            protocol=pickle.HIGHEST_PROTOCOL)
+        return pickle.dumps(
+            {
+                "tracker": None if self.tracker is None else self.tracker.get_state(),
+                "moving": None if self.moving is None else self.moving.get_state(),
+            },
+            protocol=pickle.HIGHEST_PROTOCOL,
+        )
 
     def restore(self, state: bytes) -> None:
         saved = pickle.loads(state)
@@ -92,11 +102,18 @@ class RemovalStage:
 
 def _subset(frame: Frame, mask: np.ndarray) -> Frame:
     """The frame with only the points selected by ``mask`` (per-point arrays sliced alike)."""
+
     def pick(values):
         return None if values is None else values[mask]
 
     truth = frame.ground_truth
     if truth is not None:
         truth = replace(truth, point_instance_ids=pick(truth.point_instance_ids))
-    return replace(frame, points=frame.points[mask], intensity=pick(frame.intensity), ring=pick(frame.ring),
-                   point_times=pick(frame.point_times), ground_truth=truth)
+    return replace(
+        frame,
+        points=frame.points[mask],
+        intensity=pick(frame.intensity),
+        ring=pick(frame.ring),
+        point_times=pick(frame.point_times),
+        ground_truth=truth,
+    )

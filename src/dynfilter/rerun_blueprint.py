@@ -37,9 +37,25 @@ from __future__ import annotations
 
 import rerun.blueprint as rrb
 
-__all__ = ["WORLD", "MAP", "TRAJECTORY", "GT_TRAJECTORY", "GT_STATIC_MAP", "GATE", "LIDAR", "KEPT", "REMOVED",
-           "TRACKS", "MOVING", "TIMING", "COUNTS", "REGISTRATION", "camera_path", "debug_blueprint",
-           "ALWAYS_SHOWN"]
+__all__ = [
+    "WORLD",
+    "MAP",
+    "TRAJECTORY",
+    "GT_TRAJECTORY",
+    "GT_STATIC_MAP",
+    "GATE",
+    "LIDAR",
+    "KEPT",
+    "REMOVED",
+    "TRACKS",
+    "MOVING",
+    "TIMING",
+    "COUNTS",
+    "REGISTRATION",
+    "camera_path",
+    "debug_blueprint",
+    "ALWAYS_SHOWN",
+]
 
 WORLD = "world"
 MAP = "world/map"
@@ -65,38 +81,48 @@ def camera_path(camera: str) -> str:
 
 
 def _from_start_to_cursor() -> rrb.VisibleTimeRanges:
-    return rrb.VisibleTimeRanges(rrb.VisibleTimeRange(
-        "frame", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()))
+    return rrb.VisibleTimeRanges(
+        rrb.VisibleTimeRange(
+            "frame", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
+        )
+    )
 
 
-def debug_blueprint(cameras: list[str], depth_cameras: list[str], *, registration: bool = False,
-                    map_delta: bool = True) -> rrb.Blueprint:
+def debug_blueprint(
+    cameras: list[str], depth_cameras: list[str], *, registration: bool = False, map_delta: bool = True
+) -> rrb.Blueprint:
     """The layout for debugging removal: a large 3D view on the left; on the right each
     camera's image (boxes, rejected boxes, projected removed points) and depth, over the
     per-stage timings and the points removed per frame."""
     excluded = [f"- {camera_path(name)}/depth" for name in depth_cameras]
     world = rrb.Spatial3DView(
-        name="3D: map, scan (kept / removed), tracks, trajectory", origin=WORLD,
+        name="3D: map, scan (kept / removed), tracks, trajectory",
+        origin=WORLD,
         contents=[f"+ {WORLD}/**", *excluded],
-        overrides={**{path: _from_start_to_cursor() for path in ALWAYS_SHOWN + ((MAP,) if map_delta else ())},
-                   # the true static map is there to compare with, not to look through: one click shows it
-                   GT_STATIC_MAP: rrb.EntityBehavior(visible=False)})
+        overrides={
+            **{path: _from_start_to_cursor() for path in ALWAYS_SHOWN + ((MAP,) if map_delta else ())},
+            # the true static map is there to compare with, not to look through: one click shows it
+            GT_STATIC_MAP: rrb.EntityBehavior(visible=False),
+        },
+    )
     images = []
     for name in cameras:
-        images.append(rrb.Spatial2DView(name=f"{name}: detections, rejected, removed points",
-                                        origin=f"{camera_path(name)}/image"))
+        images.append(
+            rrb.Spatial2DView(name=f"{name}: detections, rejected, removed points", origin=f"{camera_path(name)}/image")
+        )
         if name in depth_cameras:
             images.append(rrb.Spatial2DView(name=f"{name}: depth", origin=f"{camera_path(name)}/depth"))
-    plots = [rrb.TimeSeriesView(name="ms per stage", origin=TIMING),
-             rrb.TimeSeriesView(name="points removed per frame", origin=COUNTS,
-                                contents=[f"+ {COUNTS}/removed_points"])]
+    plots = [
+        rrb.TimeSeriesView(name="ms per stage", origin=TIMING),
+        rrb.TimeSeriesView(name="points removed per frame", origin=COUNTS, contents=[f"+ {COUNTS}/removed_points"]),
+    ]
     if registration:
         plots.append(rrb.TimeSeriesView(name="registration", origin=REGISTRATION))
     right = []
     if images:
         right.append(rrb.Grid(*images) if len(images) > 2 else rrb.Vertical(*images))
     right.append(rrb.Horizontal(*plots))
-    layout = rrb.Horizontal(world, rrb.Vertical(*right, row_shares=[3, 2] if images else None),
-                            column_shares=[3, 2])
-    return rrb.Blueprint(layout, rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(timeline="frame"),
-                         auto_views=False)
+    layout = rrb.Horizontal(world, rrb.Vertical(*right, row_shares=[3, 2] if images else None), column_shares=[3, 2])
+    return rrb.Blueprint(
+        layout, rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(timeline="frame"), auto_views=False
+    )

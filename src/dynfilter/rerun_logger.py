@@ -133,16 +133,23 @@ class RerunLogger:
         pose = result.pose
         self._log(paths.LIDAR, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         kept, removed = result.kept, result.removal.removed
-        self._log(paths.KEPT, rr.Points3D(voxel_thin(frame.points[kept], self.options["scan_voxel_size"]),
-                                          colors=KEPT_COLOUR, radii=0.02))
+        self._log(
+            paths.KEPT,
+            rr.Points3D(
+                voxel_thin(frame.points[kept], self.options["scan_voxel_size"]), colors=KEPT_COLOUR, radii=0.02
+            ),
+        )
         self._log(paths.REMOVED, rr.Points3D(frame.points[removed], colors=REMOVED_COLOUR, radii=0.04))
         rejected = _rejected_detections(result)
         rejected_indices = {r.index for r in getattr(result.removal, "rejected", None) or []}
         used = [d for i, d in enumerate(result.detections) if i not in rejected_indices]
         for view in frame.cameras:
-            self._log_camera(view, [(d, None) for d in used if d.camera == view.name],
-                             [(d, why) for d, why in rejected if getattr(d, "camera", None) == view.name],
-                             frame.points[removed])
+            self._log_camera(
+                view,
+                [(d, None) for d in used if d.camera == view.name],
+                [(d, why) for d, why in rejected if getattr(d, "camera", None) == view.name],
+                frame.points[removed],
+            )
         self._log_tracks(result.removal.extra)
         self._log_trajectory(pose, frame.ground_truth)
         self._log_registration(pose, _registration_diagnostics(result))
@@ -163,8 +170,12 @@ class RerunLogger:
         depth = [view.name for view in result.frame.cameras if view.depth is not None and self._depth_on]
         if not self.options["images"]:
             cameras, depth = [], []
-        blueprint = debug_blueprint(cameras, depth, registration=bool(_registration_diagnostics(result)),
-                                    map_delta=self.options["map_mode"] == "delta" and self.options["map_voxel_size"] > 0)
+        blueprint = debug_blueprint(
+            cameras,
+            depth,
+            registration=bool(_registration_diagnostics(result)),
+            map_delta=self.options["map_mode"] == "delta" and self.options["map_voxel_size"] > 0,
+        )
         self.rr.send_blueprint(blueprint, recording=self.recording)
         self._blueprint_sent = True
 
@@ -191,8 +202,12 @@ class RerunLogger:
         if not self.options["images"]:
             return
         if self.options["image_format"] == "jpeg":
-            self._log(f"{base}/image", rr.EncodedImage(contents=encode_jpeg(view.image, self.options["jpeg_quality"]),
-                                                       media_type="image/jpeg"))
+            self._log(
+                f"{base}/image",
+                rr.EncodedImage(
+                    contents=encode_jpeg(view.image, self.options["jpeg_quality"]), media_type="image/jpeg"
+                ),
+            )
         else:
             self._log(f"{base}/image", rr.Image(view.image))
         if view.depth is not None and self._depth_on:
@@ -200,8 +215,10 @@ class RerunLogger:
         self._log_boxes(f"{base}/image/detections", detections, REMOVED_COLOUR)
         self._log_boxes(f"{base}/image/rejected", rejected, REJECTED_COLOUR)
         projection = project_points(removed_points, view.T_camera_lidar, view.intrinsics)
-        self._log(f"{base}/image/removed_points",
-                  rr.Points2D(projection.uv[projection.in_image], colors=REMOVED_COLOUR, radii=1.5))
+        self._log(
+            f"{base}/image/removed_points",
+            rr.Points2D(projection.uv[projection.in_image], colors=REMOVED_COLOUR, radii=1.5),
+        )
 
     def _log_camera_geometry(self, base: str, view) -> None:
         """Extrinsics on ``<camera>``, the pinholes of the image and of the (subsampled)
@@ -215,29 +232,44 @@ class RerunLogger:
         if logged is not None and np.array_equal(logged[0], calibration[0]) and logged[1:] == calibration[1:]:
             return
         T_lidar_camera = invert(view.T_camera_lidar)
-        self._log(base, rr.Transform3D(translation=T_lidar_camera[:3, 3], mat3x3=T_lidar_camera[:3, :3]),
-                  static=True)
-        self._log(f"{base}/image", rr.Pinhole(image_from_camera=intrinsics.matrix,
-                                              resolution=[intrinsics.width, intrinsics.height],
-                                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5),
-                  static=True)
+        self._log(base, rr.Transform3D(translation=T_lidar_camera[:3, 3], mat3x3=T_lidar_camera[:3, :3]), static=True)
+        self._log(
+            f"{base}/image",
+            rr.Pinhole(
+                image_from_camera=intrinsics.matrix,
+                resolution=[intrinsics.width, intrinsics.height],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=0.5,
+            ),
+            static=True,
+        )
         if with_depth:
             stride = self.options["depth_stride"]
             depth_from_image = np.diag([1.0 / stride, 1.0 / stride, 1.0])
             height, width = np.asarray(view.depth)[::stride, ::stride].shape
             # Depth pixel j is image pixel stride * j, in the same pixel convention as the image's.
-            self._log(f"{base}/depth", rr.Pinhole(image_from_camera=depth_from_image @ intrinsics.matrix,
-                                                  resolution=[width, height], camera_xyz=rr.ViewCoordinates.RDF,
-                                                  image_plane_distance=0.5), static=True)
+            self._log(
+                f"{base}/depth",
+                rr.Pinhole(
+                    image_from_camera=depth_from_image @ intrinsics.matrix,
+                    resolution=[width, height],
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=0.5,
+                ),
+                static=True,
+            )
         self._static_cameras[view.name] = calibration
 
     def _log_depth(self, base: str, view) -> None:
         rr = self.rr
-        depth = np.ascontiguousarray(np.asarray(view.depth)[::self.options["depth_stride"], ::self.options["depth_stride"]])
+        depth = np.ascontiguousarray(
+            np.asarray(view.depth)[:: self.options["depth_stride"], :: self.options["depth_stride"]]
+        )
         if self.options["depth"] == "png":
             step_mm = self.options["depth_step_mm"]
-            entity = rr.EncodedDepthImage(encode_depth_png(depth, step_mm), media_type="image/png",
-                                          meter=1000.0 / step_mm)
+            entity = rr.EncodedDepthImage(
+                encode_depth_png(depth, step_mm), media_type="image/png", meter=1000.0 / step_mm
+            )
         else:
             entity = rr.DepthImage(depth, meter=1.0)
         self._log(f"{base}/depth", entity)
@@ -246,8 +278,9 @@ class RerunLogger:
         """``detections``: (detection, reason or None) pairs."""
         boxes = np.array([d.box for d, _ in detections], dtype=np.float32).reshape(-1, 4)
         labels = [_box_label(d, why) for d, why in detections]
-        self._log(path, self.rr.Boxes2D(array=boxes, array_format=self.rr.Box2DFormat.XYXY, labels=labels,
-                                        colors=colour))
+        self._log(
+            path, self.rr.Boxes2D(array=boxes, array_format=self.rr.Box2DFormat.XYXY, labels=labels, colors=colour)
+        )
 
     def _log_tracks(self, extra: dict) -> None:
         rr = self.rr
@@ -263,8 +296,10 @@ class RerunLogger:
             centres = np.array([t["centroid"] for t in items], dtype=np.float32).reshape(-1, 3)
             sizes = np.array([t.get("extent", (0.5, 0.5, 1.8)) for t in items], dtype=np.float32).reshape(-1, 3)
             velocity = np.array([t.get("velocity", (0, 0, 0)) for t in items], dtype=np.float32).reshape(-1, 3)
-            labels = [f"{t.get('class_name', 'object')} #{t.get('id', '?')} {np.linalg.norm(v):.1f} m/s"
-                      for t, v in zip(items, velocity)]
+            labels = [
+                f"{t.get('class_name', 'object')} #{t.get('id', '?')} {np.linalg.norm(v):.1f} m/s"
+                for t, v in zip(items, velocity)
+            ]
             self._log(path, rr.Boxes3D(centers=centres, half_sizes=sizes / 2, labels=labels))
             self._log(f"{path}/velocity", rr.Arrows3D(origins=centres, vectors=velocity))
 
@@ -278,8 +313,9 @@ class RerunLogger:
         if truth is not None and truth.pose is not None:
             true_position = np.asarray(truth.pose[:3, 3], dtype=np.float32)
             previous = true_position if self._previous_truth is None else self._previous_truth
-            self._log(paths.GT_TRAJECTORY,
-                      self.rr.LineStrips3D([[previous, true_position]], colors=GT_TRAJECTORY_COLOUR))
+            self._log(
+                paths.GT_TRAJECTORY, self.rr.LineStrips3D([[previous, true_position]], colors=GT_TRAJECTORY_COLOUR)
+            )
             self._previous_truth = true_position
 
     def _log_registration(self, pose: np.ndarray, diagnostics: dict) -> None:
@@ -294,8 +330,9 @@ class RerunLogger:
             if isinstance(value, (int, float, np.number)) and np.isfinite(value):
                 self._log(f"{paths.REGISTRATION}/{name}", self.rr.Scalars(float(value)))
         if fired:
-            self._log(paths.GATE, self.rr.Points3D([pose[:3, 3]], colors=GATE_COLOUR, radii=0.12,
-                                                    labels=[", ".join(fired)]))
+            self._log(
+                paths.GATE, self.rr.Points3D([pose[:3, 3]], colors=GATE_COLOUR, radii=0.12, labels=[", ".join(fired)])
+            )
 
     def _log_map(self, run) -> None:
         points = voxel_thin(np.asarray(run.current_map()), self.options["map_voxel_size"])

@@ -19,8 +19,16 @@ from pathlib import Path
 
 from .config import validate_config
 from .errors import InputError, UserError
-from .outputs import (REMOVAL_STATE_FILE, REMOVED_FILE, SUMMARY_FILE, TRAJECTORY_FILE, open_no_follow,
-                      read_removal_state, read_removed, read_trajectory)
+from .outputs import (
+    REMOVAL_STATE_FILE,
+    REMOVED_FILE,
+    SUMMARY_FILE,
+    TRAJECTORY_FILE,
+    open_no_follow,
+    read_removal_state,
+    read_removed,
+    read_trajectory,
+)
 
 __all__ = ["resume_run", "read_summary"]
 
@@ -50,21 +58,31 @@ def resume_run(run_dir: Path | str, *, max_frames: int | None = None, progress: 
         raise InputError(f"--resume {run_dir}: not a dynfilter run folder (no {SUMMARY_FILE})")
     previous = read_summary(summary_path)
     if previous.get("complete"):
-        raise UserError(f"--resume {run_dir}: that run is complete ({previous.get('frames')} frames); "
-                        f"nothing to resume")
+        raise UserError(
+            f"--resume {run_dir}: that run is complete ({previous.get('frames')} frames); nothing to resume"
+        )
     removed = read_removed(run_dir / REMOVED_FILE) if (run_dir / REMOVED_FILE).exists() else {}
     poses = read_trajectory(run_dir / TRAJECTORY_FILE)[1] if (run_dir / TRAJECTORY_FILE).exists() else []
     done = sorted(removed)[: len(poses)]  # a flush writes the trajectory last: it may lag removed.npz
     config = validate_config(previous["config"], source=summary_path, base_dir=run_dir)
     if max_frames is None:
         max_frames = previous.get("max_frames")
-    pipeline = Pipeline(config, run_dir, progress=progress, max_frames=max_frames,
-                        replay={index: removed[index] for index in done}, resuming=True)
+    pipeline = Pipeline(
+        config,
+        run_dir,
+        progress=progress,
+        max_frames=max_frames,
+        replay={index: removed[index] for index in done},
+        resuming=True,
+    )
     if pipeline.removal.stateful and done:
         state = read_removal_state(run_dir / REMOVAL_STATE_FILE, len(done))
         if state is None:
-            log.warning("%s has no removal state after frame %d: tracks and moving clusters start afresh",
-                        run_dir / REMOVAL_STATE_FILE, done[-1])
+            log.warning(
+                "%s has no removal state after frame %d: tracks and moving clusters start afresh",
+                run_dir / REMOVAL_STATE_FILE,
+                done[-1],
+            )
         else:
             pipeline.removal.restore(state)
     return pipeline.run()

@@ -18,7 +18,7 @@ import logging
 import os
 import socket
 import tempfile
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from .errors import UserError
@@ -46,13 +46,17 @@ class RunFolder:
             existing = self.existing_outputs()
             links = [name for name in existing if (self.path / name).is_symlink()]
             if links and not overwrite:
-                raise UserError(f"output folder {self.path}: {', '.join(links)} is a symbolic link; dynfilter "
-                                f"never writes through one (remove it, or use --overwrite to remove it)")
+                raise UserError(
+                    f"output folder {self.path}: {', '.join(links)} is a symbolic link; dynfilter "
+                    f"never writes through one (remove it, or use --overwrite to remove it)"
+                )
             if existing and not resume:
                 if not overwrite:
-                    raise UserError(f"output folder {self.path} holds another run's outputs "
-                                    f"({', '.join(existing)}); use --overwrite to replace them, --resume "
-                                    f"{self.path} to continue that run, or another --output folder")
+                    raise UserError(
+                        f"output folder {self.path} holds another run's outputs "
+                        f"({', '.join(existing)}); use --overwrite to replace them, --resume "
+                        f"{self.path} to continue that run, or another --output folder"
+                    )
                 for name in existing:
                     (self.path / name).unlink()  # a link itself, never its target
                 log.info("--overwrite: removed %s from %s", ", ".join(existing), self.path)
@@ -85,17 +89,23 @@ class RunFolder:
             # remounted read-only (and the lock needs no write access).
             descriptor = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
         except OSError as error:
-            raise UserError(f"output folder {self.path}: cannot open the lock file {path}: "
-                            f"{error.strerror or error}") from None
+            raise UserError(
+                f"output folder {self.path}: cannot open the lock file {path}: {error.strerror or error}"
+            ) from None
         try:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _read_holder(descriptor)
             os.close(descriptor)
-            raise UserError(f"output folder {self.path} is in use by another dynfilter run ({holder}); "
-                            f"wait for it to end or choose another --output folder") from None
-        holder = {"pid": os.getpid(), "host": socket.gethostname(),
-                  "started": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+            raise UserError(
+                f"output folder {self.path} is in use by another dynfilter run ({holder}); "
+                f"wait for it to end or choose another --output folder"
+            ) from None
+        holder = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
         self._lock_fd = descriptor
         try:  # another descriptor: closing it does not release the flock of the first
             writer = os.open(path, os.O_WRONLY | os.O_TRUNC | os.O_NOFOLLOW | os.O_CLOEXEC)

@@ -8,9 +8,8 @@ detector and no removal: there is nothing to detect people in, and no model is n
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import logging
+from pathlib import Path
 
 from .errors import InputError
 from .plugins import load_registry
@@ -45,8 +44,10 @@ def config_for_input(path: Path) -> dict:
                 config["removal"] = {"name": "none"}
             return config
     known = [e.name for e in registry.all() if e.kind == "sensor" and e.provider.open_path is not None]
-    raise InputError(f"--input {path}: not a format any sensor recognises (tried: {', '.join(known) or 'none'}); "
-                     f"write a pipeline.toml with a [sensor] table instead")
+    raise InputError(
+        f"--input {path}: not a format any sensor recognises (tried: {', '.join(known) or 'none'}); "
+        f"write a pipeline.toml with a [sensor] table instead"
+    )
 
 
 def has_cameras(sensor_table: dict, registry=None) -> bool:

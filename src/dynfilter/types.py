@@ -5,9 +5,9 @@ Conventions (frames, transforms, dtypes) are in :mod:`dynfilter.geometry`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -45,17 +45,17 @@ class CameraIntrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @classmethod
-    def from_matrix(cls, matrix, width: int, height: int) -> "CameraIntrinsics":
+    def from_matrix(cls, matrix, width: int, height: int) -> CameraIntrinsics:
         matrix = np.asarray(matrix, dtype=np.float64)
-        return cls(int(width), int(height), float(matrix[0, 0]), float(matrix[1, 1]),
-                   float(matrix[0, 2]), float(matrix[1, 2]))
+        return cls(
+            int(width), int(height), float(matrix[0, 0]), float(matrix[1, 1]), float(matrix[0, 2]), float(matrix[1, 2])
+        )
 
     @classmethod
-    def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> "CameraIntrinsics":
+    def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> CameraIntrinsics:
         """Square pixels, principal point at the image centre."""
         focal = (width / 2.0) / np.tan(np.radians(horizontal_fov_deg) / 2.0)
-        return cls(int(width), int(height), float(focal), float(focal),
-                   (width - 1) / 2.0, (height - 1) / 2.0)
+        return cls(int(width), int(height), float(focal), float(focal), (width - 1) / 2.0, (height - 1) / 2.0)
 
 
 @dataclass
@@ -93,7 +93,7 @@ class GroundTruth:
     pose: np.ndarray | None = None
     point_instance_ids: np.ndarray | None = None
     instance_classes: dict[int, str] = field(default_factory=dict)
-    detections: list["Detection"] | None = None
+    detections: list[Detection] | None = None
 
 
 @dataclass
@@ -123,8 +123,7 @@ class Frame:
         for view in self.cameras:
             if view.name == name:
                 return view
-        raise KeyError(f"frame {self.index} has no camera {name!r} "
-                       f"(it has {[view.name for view in self.cameras]})")
+        raise KeyError(f"frame {self.index} has no camera {name!r} (it has {[view.name for view in self.cameras]})")
 
 
 @dataclass(frozen=True)
@@ -176,11 +175,11 @@ class RemovalResult:
     rejected: list[Rejection] = field(default_factory=list)
 
     @classmethod
-    def from_mask(cls, mask: np.ndarray, **kwargs) -> "RemovalResult":
+    def from_mask(cls, mask: np.ndarray, **kwargs) -> RemovalResult:
         return cls(np.flatnonzero(mask).astype(np.int64), **kwargs)
 
     @classmethod
-    def nothing(cls) -> "RemovalResult":
+    def nothing(cls) -> RemovalResult:
         return cls(np.empty(0, dtype=np.int64))
 
 

@@ -16,8 +16,15 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["has_display", "spawn_viewer", "web_viewer_command", "viewer_command", "LOCALHOST",
-           "DEFAULT_GRPC_PORT", "DEFAULT_WEB_PORT"]
+__all__ = [
+    "has_display",
+    "spawn_viewer",
+    "web_viewer_command",
+    "viewer_command",
+    "LOCALHOST",
+    "DEFAULT_GRPC_PORT",
+    "DEFAULT_WEB_PORT",
+]
 
 log = logging.getLogger("dynfilter.viewer")
 
@@ -44,11 +51,21 @@ def viewer_command(recording: Path, *, bind: str = LOCALHOST, port: int = DEFAUL
     return [*_rerun(), "--bind", bind, "--port", str(port), str(recording)]
 
 
-def web_viewer_command(recording: Path, *, bind: str = LOCALHOST, web_port: int = DEFAULT_WEB_PORT,
-                       grpc_port: int = DEFAULT_GRPC_PORT) -> list[str]:
+def web_viewer_command(
+    recording: Path, *, bind: str = LOCALHOST, web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT
+) -> list[str]:
     """rerun's web viewer serving ``recording`` over HTTP on ``bind:web_port``."""
-    return [*_rerun(), "--web-viewer", "--bind", bind, "--web-viewer-port", str(web_port),
-            "--port", str(grpc_port), str(recording)]
+    return [
+        *_rerun(),
+        "--web-viewer",
+        "--bind",
+        bind,
+        "--web-viewer-port",
+        str(web_port),
+        "--port",
+        str(grpc_port),
+        str(recording),
+    ]
 
 
 def web_viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
@@ -64,8 +81,9 @@ def _reachable(host: str, port: int) -> bool:
         return False
 
 
-def spawn_viewer(*, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s: float = 15.0,
-                 environ=None) -> str | None:
+def spawn_viewer(
+    *, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s: float = 15.0, environ=None
+) -> str | None:
     """Start a native viewer listening on ``bind:port`` (or use one already listening
     there) and return the gRPC URL to stream to; ``None``, with a warning saying why and
     what to do instead, when there is no display or the viewer does not come up."""
@@ -74,15 +92,18 @@ def spawn_viewer(*, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s
     if _reachable(host, port):
         return url
     if not has_display(environ):
-        log.warning("--spawn: no display (DISPLAY and WAYLAND_DISPLAY are unset), so no viewer is opened; "
-                    "the run goes on, and `dynfilter view RUN_DIR` serves its recording.rrd in a browser")
+        log.warning(
+            "--spawn: no display (DISPLAY and WAYLAND_DISPLAY are unset), so no viewer is opened; "
+            "the run goes on, and `dynfilter view RUN_DIR` serves its recording.rrd in a browser"
+        )
         return None
     command = [*_rerun(), "--bind", bind, "--port", str(port), "--expect-data-soon"]
     # Its log goes to a file, not a pipe: a long-lived viewer must never block on a full pipe.
     viewer_log = tempfile.TemporaryFile()
     try:
-        process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                   stderr=viewer_log, start_new_session=True)
+        process = subprocess.Popen(
+            command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=viewer_log, start_new_session=True
+        )
     except OSError as error:
         log.warning("--spawn: the rerun viewer could not be started (%s); the run goes on without it", error)
         return None
@@ -93,11 +114,18 @@ def spawn_viewer(*, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s
         if process.poll() is not None:
             viewer_log.seek(0)
             stderr = viewer_log.read().decode(errors="replace").strip().splitlines()
-            log.warning("--spawn: the rerun viewer exited (code %s%s); the run goes on without it",
-                        process.returncode, f": {stderr[-1]}" if stderr else "")
+            log.warning(
+                "--spawn: the rerun viewer exited (code %s%s); the run goes on without it",
+                process.returncode,
+                f": {stderr[-1]}" if stderr else "",
+            )
             return None
         time.sleep(0.2)
     process.terminate()  # ours, and of no use now
-    log.warning("--spawn: the rerun viewer did not listen on %s:%d within %.0f s; the run goes on without it",
-                host, port, wait_s)
+    log.warning(
+        "--spawn: the rerun viewer did not listen on %s:%d within %.0f s; the run goes on without it",
+        host,
+        port,
+        wait_s,
+    )
     return None

@@ -19,8 +19,13 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from removal_scenes import (SceneSpec, make_frame, registry_factory, simulated_frames,  # noqa: E402
-                            truth_detections)
+from removal_scenes import (  # noqa: E402 (the tests folder is put on the path first)
+    SceneSpec,
+    make_frame,
+    registry_factory,
+    simulated_frames,
+    truth_detections,
+)
 
 EIGHT_PEOPLE = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
 WALKERS_FRAMES = 30
@@ -49,10 +54,12 @@ def removal_outputs(sequence) -> dict[str, np.ndarray]:
             chosen = np.asarray(result.per_detection.get(index, np.empty(0, dtype=np.int64)), dtype=np.int64)
             per_detection.append(chosen)
             detection_offsets.append(detection_offsets[-1] + len(chosen))
-    return {"removed": np.concatenate(removed).astype(np.int32),
-            "removed_offsets": np.asarray(removed_offsets, dtype=np.int64),
-            "per_detection": np.concatenate(per_detection).astype(np.int32),
-            "detection_offsets": np.asarray(detection_offsets, dtype=np.int64)}
+    return {
+        "removed": np.concatenate(removed).astype(np.int32),
+        "removed_offsets": np.asarray(removed_offsets, dtype=np.int64),
+        "per_detection": np.concatenate(per_detection).astype(np.int32),
+        "detection_offsets": np.asarray(detection_offsets, dtype=np.int64),
+    }
 
 
 def main() -> None:

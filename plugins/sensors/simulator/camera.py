@@ -44,9 +44,16 @@ class CameraRender:
 class RgbdCamera:
     """A pinhole RGB-D camera rigidly mounted on the robot (``T_lidar_camera``)."""
 
-    def __init__(self, name: str, intrinsics: CameraIntrinsics, T_lidar_camera: np.ndarray,
-                 min_range: float = 0.25, max_range: float = 9.0, depth_noise: float = 0.005,
-                 noise_seed: int = 0):
+    def __init__(
+        self,
+        name: str,
+        intrinsics: CameraIntrinsics,
+        T_lidar_camera: np.ndarray,
+        min_range: float = 0.25,
+        max_range: float = 9.0,
+        depth_noise: float = 0.005,
+        noise_seed: int = 0,
+    ):
         self.name = name
         self.intrinsics = intrinsics
         self.T_lidar_camera = T_lidar_camera
@@ -57,8 +64,9 @@ class RgbdCamera:
         # Rays through pixel centres (OpenCV: centre of pixel c is at u = c), z = 1 so that the
         # hit distance is the depth along the optical axis; kept in the LiDAR frame, so that a
         # frame only turns them by the robot's yaw.
-        optical = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)],
-                           axis=-1).reshape(-1, 3)
+        optical = np.stack(
+            [(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(cols, dtype=float)], axis=-1
+        ).reshape(-1, 3)
         self._ray_length = np.linalg.norm(optical, axis=1).astype(np.float32)
         rays_lidar = (optical @ T_lidar_camera[:3, :3].T).astype(np.float32)
         # Kept as three contiguous arrays: strided columns of an N x 6 buffer are slow to work on.
@@ -70,8 +78,14 @@ class RgbdCamera:
         # and as random as a fresh draw for anything that looks at one frame).
         self._depth_noise_field = noise_rng.standard_normal((2 * k.height, 2 * k.width)).astype(np.float32)
 
-    def render(self, scene: StaticScene, dynamic: DynamicScene, T_world_lidar: np.ndarray,
-               rng: np.random.Generator, colour: bool = True) -> CameraRender:
+    def render(
+        self,
+        scene: StaticScene,
+        dynamic: DynamicScene,
+        T_world_lidar: np.ndarray,
+        rng: np.random.Generator,
+        colour: bool = True,
+    ) -> CameraRender:
         """Render the view of the camera when the LiDAR is at ``T_world_lidar``."""
         k = self.intrinsics
         T_world_camera = T_world_lidar @ self.T_lidar_camera
@@ -99,10 +113,11 @@ class RgbdCamera:
         measured = np.where(valid, depth, np.float32(0.0))
         # L515-like: the noise grows linearly with range (depth_noise is its std at 1 m).
         row, col = int(rng.integers(k.height)), int(rng.integers(k.width))
-        noise = self._depth_noise_field[row:row + k.height, col:col + k.width]
+        noise = self._depth_noise_field[row : row + k.height, col : col + k.width]
         depth_image = measured * (np.float32(1.0) + np.float32(self.depth_noise) * noise)
-        image = self._shade(hits, (dx, dy, dz), instance) if colour else \
-            np.zeros((k.height, k.width, 3), dtype=np.uint8)
+        image = (
+            self._shade(hits, (dx, dy, dz), instance) if colour else np.zeros((k.height, k.width, 3), dtype=np.uint8)
+        )
         return CameraRender(image, depth_image, instance)
 
     def _pixels_near(self, dynamic: DynamicScene, T_world_camera: np.ndarray) -> np.ndarray:
@@ -123,7 +138,7 @@ class RgbdCamera:
             u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 1, k.width - 1)
             v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 1, k.height - 1)
             if u1 >= u0 and v1 >= v0:
-                mask[v0:v1 + 1, u0:u1 + 1] = True
+                mask[v0 : v1 + 1, u0 : u1 + 1] = True
         return np.flatnonzero(mask)
 
     def _shade(self, hits, directions, instance: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dynfilter.open3d_loader import o3d
 
 from .lidar import LidarScan, Vlp16
@@ -65,8 +66,9 @@ def crosses_panes(origins: np.ndarray, ends: np.ndarray, panes: tuple[GlassPane,
         valid = (fraction > 0.0) & (fraction < 1.0)
         along = origins[:, other] + fraction * (ends[:, other] - origins[:, other])
         height = origins[:, 2] + fraction * (ends[:, 2] - origins[:, 2])
-        crossing |= valid & (along > pane.along[0]) & (along < pane.along[1]) \
-            & (height > pane.z[0]) & (height < pane.z[1])
+        crossing |= (
+            valid & (along > pane.along[0]) & (along < pane.along[1]) & (height > pane.z[0]) & (height < pane.z[1])
+        )
     return crossing
 
 
@@ -78,8 +80,9 @@ class GlassVlp16(Vlp16):
         self.panes = tuple(panes)
         self.dropout = float(dropout)
 
-    def scan(self, scene: StaticScene, dynamic, column_poses: np.ndarray, height: float,
-             rng: np.random.Generator) -> LidarScan:
+    def scan(
+        self, scene: StaticScene, dynamic, column_poses: np.ndarray, height: float, rng: np.random.Generator
+    ) -> LidarScan:
         scan = super().scan(scene, dynamic, column_poses, height, rng)
         if not self.panes or len(scan.points) == 0:
             return scan
@@ -89,9 +92,11 @@ class GlassVlp16(Vlp16):
         cos, sin = np.cos(pose[:, 2]), np.sin(pose[:, 2])
         local = scan.points.astype(np.float64)
         origins = np.stack([pose[:, 0], pose[:, 1], np.full(len(pose), height)], axis=1)
-        ends = origins + np.stack([cos * local[:, 0] - sin * local[:, 1],
-                                   sin * local[:, 0] + cos * local[:, 1], local[:, 2]], axis=1)
+        ends = origins + np.stack(
+            [cos * local[:, 0] - sin * local[:, 1], sin * local[:, 0] + cos * local[:, 1], local[:, 2]], axis=1
+        )
         through = crosses_panes(origins, ends, self.panes)
         keep = ~(through & (rng.random(len(through)) < self.dropout))
-        return LidarScan(scan.points[keep], scan.intensity[keep], scan.ring[keep],
-                         scan.point_times[keep], scan.instance[keep])
+        return LidarScan(
+            scan.points[keep], scan.intensity[keep], scan.ring[keep], scan.point_times[keep], scan.instance[keep]
+        )

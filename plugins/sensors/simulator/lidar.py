@@ -24,18 +24,24 @@ __all__ = ["Vlp16", "LidarScan"]
 class LidarScan:
     """One sweep in the LiDAR frame (at each point's own firing time), dropped rays removed."""
 
-    points: np.ndarray        # N x 3 float32
-    intensity: np.ndarray     # N float32
-    ring: np.ndarray          # N uint16 (0 = lowest laser, -15 degrees)
-    point_times: np.ndarray   # N float64, seconds relative to the scan timestamp
-    instance: np.ndarray      # N int32 (0 = static)
+    points: np.ndarray  # N x 3 float32
+    intensity: np.ndarray  # N float32
+    ring: np.ndarray  # N uint16 (0 = lowest laser, -15 degrees)
+    point_times: np.ndarray  # N float64, seconds relative to the scan timestamp
+    instance: np.ndarray  # N int32 (0 = static)
 
 
 class Vlp16:
     """The VLP-16 model: beam geometry, firing times, range limits and noise."""
 
-    def __init__(self, columns: int = 1800, rate_hz: float = 10.0, min_range: float = 0.4,
-                 max_range: float = 100.0, noise_m: float = 0.015):
+    def __init__(
+        self,
+        columns: int = 1800,
+        rate_hz: float = 10.0,
+        min_range: float = 0.4,
+        max_range: float = 100.0,
+        noise_m: float = 0.015,
+    ):
         self.elevations = np.radians(np.arange(-15.0, 15.1, 2.0))  # 16 rings
         self.columns = columns
         self.rate_hz = rate_hz
@@ -48,13 +54,20 @@ class Vlp16:
         self.column_times = (column / columns - 0.5) / rate_hz
         az = np.repeat(self.azimuths, 16)
         el = np.tile(self.elevations, columns)
-        self.directions = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)],
-                                   axis=1).astype(np.float32)  # column-major, like a driver's output
+        self.directions = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1).astype(
+            np.float32
+        )  # column-major, like a driver's output
         self.ring = np.tile(np.arange(16, dtype=np.uint16), columns)
         self.times = np.repeat(self.column_times, 16)
 
-    def scan(self, scene: StaticScene, dynamic: DynamicScene, column_poses: np.ndarray,
-             height: float, rng: np.random.Generator) -> LidarScan:
+    def scan(
+        self,
+        scene: StaticScene,
+        dynamic: DynamicScene,
+        column_poses: np.ndarray,
+        height: float,
+        rng: np.random.Generator,
+    ) -> LidarScan:
         """Cast one sweep. ``column_poses`` is columns x 3 (x, y, yaw) of the LiDAR in the world."""
         poses = np.repeat(column_poses, 16, axis=0)
         cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
@@ -72,9 +85,13 @@ class Vlp16:
         keep = np.isfinite(hits.distance) & (distance >= self.min_range) & (distance <= self.max_range)
         incidence = np.abs(np.sum(hits.normal * world, axis=1))
         intensity = 255.0 * hits.reflectivity * (0.25 + 0.75 * incidence) / (1.0 + 0.01 * hits.distance)
-        return LidarScan((local[keep] * distance[keep, None]).astype(np.float32),
-                         np.clip(intensity[keep], 0, 255).astype(np.float32), self.ring[keep],
-                         self.times[keep].astype(np.float64), hits.instance[keep])
+        return LidarScan(
+            (local[keep] * distance[keep, None]).astype(np.float32),
+            np.clip(intensity[keep], 0, 255).astype(np.float32),
+            self.ring[keep],
+            self.times[keep].astype(np.float64),
+            hits.instance[keep],
+        )
 
     @staticmethod
     def _rays_near(dynamic: DynamicScene, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:

@@ -30,8 +30,8 @@ MATERIAL_INDEX = {name: index for index, name in enumerate(MATERIALS)}
 REFLECTIVITY = np.array([value[1] for value in MATERIALS.values()], dtype=np.float32)
 _HORIZONTAL = np.array([name in ("floor", "ceiling") for name in MATERIALS])
 
-_TILE = 4.0       # m, the period of every texture
-_TEXELS = 400     # per tile side (1 cm)
+_TILE = 4.0  # m, the period of every texture
+_TEXELS = 400  # per tile side (1 cm)
 _K = 2 * np.pi / _TILE  # sines of k * _K repeat seamlessly on the tile
 
 
@@ -47,8 +47,9 @@ def _factor(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         grout = (np.abs((u / 0.5) % 1.0 - 0.5) > 0.47) | (np.abs((v / 0.5) % 1.0 - 0.5) > 0.47)
         return (0.92 + 0.12 * checker) * np.where(grout, 0.6, 1.0) * _light_pools(u + v)
     if name == "wall":
-        mottle = 1.0 + 0.04 * np.sin(2 * _K * u + 0.9 * v) + 0.03 * np.sin(5 * _K * u - 3.1 * v) \
-            + 0.02 * np.sin(13.0 * v)
+        mottle = (
+            1.0 + 0.04 * np.sin(2 * _K * u + 0.9 * v) + 0.03 * np.sin(5 * _K * u - 3.1 * v) + 0.02 * np.sin(13.0 * v)
+        )
         mottle = np.where(v < 0.12, 0.35, np.where((v > 0.95) & (v < 1.02), 0.7, mottle))
         return mottle * _light_pools(u)
     if name == "ceiling":
@@ -56,6 +57,7 @@ def _factor(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
         def near(value, offset, half):
             return np.abs((value - offset + 2.0) % 4.0 - 2.0) < half
+
         lamp = (near(u, 2.0, 0.3) & near(v, 0.0, 0.25)) | (near(u, 0.0, 0.25) & near(v, 2.0, 0.3))
         return np.where(lamp, 1.6, np.where(seams, 0.8, 1.0))
     if name == "door":

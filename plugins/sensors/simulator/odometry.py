@@ -62,8 +62,7 @@ class WheelOdometry:
             estimate = self._estimate
         return yaw_transform(*estimate)
 
-    def _integrate(self, estimate: np.ndarray, start: np.ndarray, truth: np.ndarray,
-                   noise: np.ndarray) -> np.ndarray:
+    def _integrate(self, estimate: np.ndarray, start: np.ndarray, truth: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Dead-reckon the true poses ``truth`` (M x 3, after ``start``) with the odometry errors."""
         previous = np.vstack([start, truth[:-1]])
         # The true motion of each step in the robot's own frame.
@@ -74,8 +73,11 @@ class WheelOdometry:
         turned = (truth[:, 2] - previous[:, 2] + np.pi) % (2 * np.pi) - np.pi
         distance = np.abs(forward)
         forward = forward * (1.0 + self.scale_error)
-        turned = (turned * (1.0 + self.turn_scale_error) + self.yaw_drift_per_m * distance
-                  + noise * self._walk_sigma * np.sqrt(distance))
+        turned = (
+            turned * (1.0 + self.turn_scale_error)
+            + self.yaw_drift_per_m * distance
+            + noise * self._walk_sigma * np.sqrt(distance)
+        )
         x, y, yaw = estimate
         for step in range(len(truth)):
             mid = yaw + turned[step] / 2

@@ -68,8 +68,7 @@ class PolylinePath:
             along, direction = (phase, 1.0) if phase <= length else (2 * length - phase, -1.0)
         else:  # loop
             along = walked % length
-        segment = int(np.clip(np.searchsorted(self._cumulative, along, side="right") - 1,
-                              0, len(self._points) - 2))
+        segment = int(np.clip(np.searchsorted(self._cumulative, along, side="right") - 1, 0, len(self._points) - 2))
         p0, p1 = self._points[segment], self._points[segment + 1]
         seg_len = self._cumulative[segment + 1] - self._cumulative[segment]
         fraction = 0.0 if seg_len == 0 else (along - self._cumulative[segment]) / seg_len

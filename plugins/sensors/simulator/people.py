@@ -13,18 +13,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dynfilter.open3d_loader import o3d
 
 from .paths import PolylinePath
 
 __all__ = ["Appearance", "Actor", "Person", "Cart", "random_appearance", "MeshSnapshot", "snapshot"]
 
-SKIN_TONES = [(0.93, 0.76, 0.64), (0.86, 0.66, 0.52), (0.72, 0.52, 0.38), (0.55, 0.38, 0.27),
-              (0.40, 0.27, 0.19)]
-SHIRTS = [(0.80, 0.12, 0.12), (0.15, 0.30, 0.75), (0.15, 0.55, 0.25), (0.95, 0.75, 0.10),
-          (0.95, 0.95, 0.95), (0.45, 0.20, 0.55), (0.95, 0.45, 0.10), (0.10, 0.55, 0.60)]
-TROUSERS = [(0.12, 0.14, 0.30), (0.10, 0.10, 0.10), (0.35, 0.30, 0.22), (0.30, 0.32, 0.35),
-            (0.18, 0.25, 0.45)]
+SKIN_TONES = [(0.93, 0.76, 0.64), (0.86, 0.66, 0.52), (0.72, 0.52, 0.38), (0.55, 0.38, 0.27), (0.40, 0.27, 0.19)]
+SHIRTS = [
+    (0.80, 0.12, 0.12),
+    (0.15, 0.30, 0.75),
+    (0.15, 0.55, 0.25),
+    (0.95, 0.75, 0.10),
+    (0.95, 0.95, 0.95),
+    (0.45, 0.20, 0.55),
+    (0.95, 0.45, 0.10),
+    (0.10, 0.55, 0.60),
+]
+TROUSERS = [(0.12, 0.14, 0.30), (0.10, 0.10, 0.10), (0.35, 0.30, 0.22), (0.30, 0.32, 0.35), (0.18, 0.25, 0.45)]
 HAIR = [(0.08, 0.06, 0.05), (0.30, 0.18, 0.08), (0.55, 0.40, 0.20), (0.20, 0.20, 0.20)]
 SHOES = [(0.05, 0.05, 0.05), (0.35, 0.20, 0.10), (0.85, 0.85, 0.85)]
 
@@ -45,18 +52,27 @@ class Appearance:
 def random_appearance(rng: np.random.Generator) -> Appearance:
     """A plausible random person (colours from palettes, height 1.55-1.90 m)."""
     pick = lambda palette: tuple(palette[int(rng.integers(len(palette)))])  # noqa: E731
-    return Appearance(pick(SKIN_TONES), pick(SHIRTS), pick(TROUSERS), pick(HAIR), pick(SHOES),
-                      float(rng.uniform(1.58, 1.88)), bool(rng.random() < 0.5))
+    return Appearance(
+        pick(SKIN_TONES),
+        pick(SHIRTS),
+        pick(TROUSERS),
+        pick(HAIR),
+        pick(SHOES),
+        float(rng.uniform(1.58, 1.88)),
+        bool(rng.random() < 0.5),
+    )
 
 
 # ---------------------------------------------------------------- primitives
+
 
 def _numpy(mesh: o3d.geometry.TriangleMesh) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)
 
 
-def _cylinder(radius: float, z0: float, z1: float, resolution: int = 14,
-              scale=(1.0, 1.0), taper=(1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+def _cylinder(
+    radius: float, z0: float, z1: float, resolution: int = 14, scale=(1.0, 1.0), taper=(1.0, 1.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """A closed cylinder along z from ``z0`` to ``z1``; ``taper`` scales its radius at the two ends."""
     vertices, triangles = _numpy(o3d.geometry.TriangleMesh.create_cylinder(radius, z1 - z0, resolution, 1))
     vertices[:, 2] += (z0 + z1) / 2
@@ -131,11 +147,13 @@ def _person_parts(long_sleeves: bool) -> list[_Part]:
 
 def _cart_parts() -> list[_Part]:
     """A hospital/delivery cart: a box body on four wheels with a push handle."""
-    parts = [_Part(*_box((-0.45, -0.28, 0.18), (0.45, 0.28, 0.85)), "body"),
-             _Part(*_box((-0.47, -0.30, 0.85), (0.47, 0.30, 0.88)), "trim"),
-             _Part(*_box((-0.56, -0.26, 0.98), (-0.53, 0.26, 1.01)), "trim"),
-             _Part(*_box((-0.56, -0.27, 0.80), (-0.53, -0.24, 1.01)), "trim"),
-             _Part(*_box((-0.56, 0.24, 0.80), (-0.53, 0.27, 1.01)), "trim")]
+    parts = [
+        _Part(*_box((-0.45, -0.28, 0.18), (0.45, 0.28, 0.85)), "body"),
+        _Part(*_box((-0.47, -0.30, 0.85), (0.47, 0.30, 0.88)), "trim"),
+        _Part(*_box((-0.56, -0.26, 0.98), (-0.53, 0.26, 1.01)), "trim"),
+        _Part(*_box((-0.56, -0.27, 0.80), (-0.53, -0.24, 1.01)), "trim"),
+        _Part(*_box((-0.56, 0.24, 0.80), (-0.53, 0.27, 1.01)), "trim"),
+    ]
     for x in (-0.35, 0.35):
         for y in (-0.22, 0.22):
             parts.append(_Part(*_box((x - 0.06, y - 0.03, 0.0), (x + 0.06, y + 0.03, 0.18)), "wheel"))
@@ -144,15 +162,16 @@ def _cart_parts() -> list[_Part]:
 
 # ---------------------------------------------------------------- actors
 
+
 @dataclass
 class MeshSnapshot:
     """The dynamic objects at one time, merged: world vertices, triangles and per-triangle data."""
 
-    vertices: np.ndarray       # V x 3 float32
-    triangles: np.ndarray      # T x 3 uint32
-    albedo: np.ndarray         # T x 3 uint8 (0..255)
-    reflectivity: np.ndarray   # T float32
-    instance: np.ndarray       # T int32
+    vertices: np.ndarray  # V x 3 float32
+    triangles: np.ndarray  # T x 3 uint32
+    albedo: np.ndarray  # T x 3 uint8 (0..255)
+    reflectivity: np.ndarray  # T float32
+    instance: np.ndarray  # T int32
     bounds: dict[int, tuple[np.ndarray, np.ndarray]]  # instance -> (lo, hi) world AABB
 
     @property
@@ -175,9 +194,16 @@ class Actor:
 
     class_name = "object"
 
-    def __init__(self, instance_id: int, parts: list[_Part], colours: dict[str, tuple],
-                 reflectivity: dict[str, float], path: PolylinePath | None = None,
-                 pose: tuple[float, float, float] = (0.0, 0.0, 0.0), scale: float = 1.0):
+    def __init__(
+        self,
+        instance_id: int,
+        parts: list[_Part],
+        colours: dict[str, tuple],
+        reflectivity: dict[str, float],
+        path: PolylinePath | None = None,
+        pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        scale: float = 1.0,
+    ):
         self.instance_id = int(instance_id)
         self.path = path
         self.pose = pose
@@ -186,8 +212,9 @@ class Actor:
         counts = [len(p.triangles) for p in parts]
         albedo = np.concatenate([np.tile(colours[p.colour], (n, 1)) for p, n in zip(parts, counts)])
         self._albedo = np.round(albedo * 255.0).astype(np.uint8)  # 0..255, as the static textures
-        self._reflectivity = np.concatenate([np.full(n, reflectivity[p.colour]) for p, n in zip(parts, counts)]
-                                            ).astype(np.float32)
+        self._reflectivity = np.concatenate([np.full(n, reflectivity[p.colour]) for p, n in zip(parts, counts)]).astype(
+            np.float32
+        )
         offsets = np.cumsum([0] + [len(p.vertices) for p in parts])[:-1]
         self._triangles = np.concatenate([p.triangles + o for p, o in zip(parts, offsets)]).astype(np.uint32)
 
@@ -224,14 +251,32 @@ class Person(Actor):
 
     class_name = "person"
 
-    def __init__(self, instance_id: int, appearance: Appearance, path: PolylinePath | None = None,
-                 pose: tuple[float, float, float] = (0.0, 0.0, 0.0)):
-        colours = {"skin": appearance.skin, "shirt": appearance.shirt, "trousers": appearance.trousers,
-                   "hair": appearance.hair, "shoes": appearance.shoes, "eyes": (0.08, 0.06, 0.05)}
+    def __init__(
+        self,
+        instance_id: int,
+        appearance: Appearance,
+        path: PolylinePath | None = None,
+        pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ):
+        colours = {
+            "skin": appearance.skin,
+            "shirt": appearance.shirt,
+            "trousers": appearance.trousers,
+            "hair": appearance.hair,
+            "shoes": appearance.shoes,
+            "eyes": (0.08, 0.06, 0.05),
+        }
         # Velodyne-like reflectivity: clothing and skin are moderately reflective.
         reflectivity = {"skin": 0.45, "shirt": 0.5, "trousers": 0.35, "hair": 0.2, "shoes": 0.3, "eyes": 0.2}
-        super().__init__(instance_id, _person_parts(appearance.long_sleeves), colours, reflectivity,
-                         path, pose, appearance.height / 1.72)
+        super().__init__(
+            instance_id,
+            _person_parts(appearance.long_sleeves),
+            colours,
+            reflectivity,
+            path,
+            pose,
+            appearance.height / 1.72,
+        )
         self.appearance = appearance
 
     def limb_transform(self, limb, walked, speed):
@@ -283,9 +328,13 @@ class Cart(Actor):
 
     class_name = "cart"
 
-    def __init__(self, instance_id: int, path: PolylinePath | None = None,
-                 pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 colour: tuple[float, float, float] = (0.85, 0.55, 0.15)):
+    def __init__(
+        self,
+        instance_id: int,
+        path: PolylinePath | None = None,
+        pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        colour: tuple[float, float, float] = (0.85, 0.55, 0.15),
+    ):
         colours = {"body": colour, "trim": (0.7, 0.7, 0.72), "wheel": (0.05, 0.05, 0.05)}
         reflectivity = {"body": 0.6, "trim": 0.8, "wheel": 0.1}
         super().__init__(instance_id, _cart_parts(), colours, reflectivity, path, pose)
@@ -305,7 +354,19 @@ def snapshot(actors: list[Actor], time: float) -> MeshSnapshot:
         bounds[actor.instance_id] = (v.min(axis=0), v.max(axis=0))
         offset += len(v)
     if not actors:
-        return MeshSnapshot(np.empty((0, 3), np.float32), np.empty((0, 3), np.uint32),
-                            np.empty((0, 3), np.uint8), np.empty(0, np.float32), np.empty(0, np.int32), {})
-    return MeshSnapshot(np.concatenate(vertices), np.concatenate(triangles), np.concatenate(albedo),
-                        np.concatenate(reflectivity), np.concatenate(instance), bounds)
+        return MeshSnapshot(
+            np.empty((0, 3), np.float32),
+            np.empty((0, 3), np.uint32),
+            np.empty((0, 3), np.uint8),
+            np.empty(0, np.float32),
+            np.empty(0, np.int32),
+            {},
+        )
+    return MeshSnapshot(
+        np.concatenate(vertices),
+        np.concatenate(triangles),
+        np.concatenate(albedo),
+        np.concatenate(reflectivity),
+        np.concatenate(instance),
+        bounds,
+    )

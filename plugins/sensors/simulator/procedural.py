@@ -35,7 +35,7 @@ __all__ = ["KINDS", "WorldSpec", "ProceduralPreset", "procedural_preset"]
 
 KINDS = ("straight", "l-junction", "t-junction", "hall")
 T = WALL_THICKNESS
-ROOM_DEPTH = (2.0, 3.5)   # m, the rooms behind glass fronts
+ROOM_DEPTH = (2.0, 3.5)  # m, the rooms behind glass fronts
 # Glass rooms stay this far from openings and wall ends, so that no two rooms (or a room
 # and a corridor) overlap.
 ROOM_MARGIN = T + ROOM_DEPTH[1] + 0.5
@@ -87,8 +87,7 @@ def _subtract(interval, holes) -> list[tuple[float, float]]:
     """``interval`` minus the ``holes`` (intervals), as sorted pieces."""
     pieces = [tuple(interval)]
     for h0, h1 in holes:
-        pieces = [p for lo, hi in pieces
-                  for p in ((lo, min(hi, h0)), (max(lo, h1), hi)) if p[1] - p[0] > 1e-9]
+        pieces = [p for lo, hi in pieces for p in ((lo, min(hi, h0)), (max(lo, h1), hi)) if p[1] - p[0] > 1e-9]
     return sorted(pieces)
 
 
@@ -107,7 +106,7 @@ class _Builder:
         self.solids: list[Box] = []
         self.interior: list[Box] = []
         self.panes: list[GlassPane] = []
-        self.door_pitch = rng.uniform(3.0, 6.0)     # one pitch per world: repetitive doors
+        self.door_pitch = rng.uniform(3.0, 6.0)  # one pitch per world: repetitive doors
         self.door_width = rng.uniform(0.9, 1.2)
         self.glass_chance = rng.choice([0.2, 0.5, 0.8])
         self.sill = 0.0 if rng.random() < 0.4 else rng.uniform(0.5, 0.9)
@@ -119,12 +118,14 @@ class _Builder:
         """A plain wall (a corridor's end)."""
         self.walls.append(WallRun(axis, lo, hi, face, outward))
 
-    def wall(self, axis: int, lo: float, hi: float, face: float, outward: int,
-             gaps=(), quiet=()) -> None:
+    def wall(self, axis: int, lo: float, hi: float, face: float, outward: int, gaps=(), quiet=()) -> None:
         """A corridor wall along ``axis`` from ``lo`` to ``hi`` with openings ``gaps`` and
         featureless stretches ``quiet``: doors, pillars, cabinets, perhaps a glass front."""
-        keepout = list(quiet) + [(g0 - ROOM_MARGIN, g1 + ROOM_MARGIN) for g0, g1 in gaps] \
+        keepout = (
+            list(quiet)
+            + [(g0 - ROOM_MARGIN, g1 + ROOM_MARGIN) for g0, g1 in gaps]
             + [(lo - 1.0, lo + ROOM_MARGIN), (hi - ROOM_MARGIN, hi + 1.0)]
+        )
         for p0, p1 in _subtract((lo, hi), gaps):
             glass = self._glass(axis, p0, p1, face, outward, keepout)
             features = self._features(p0, p1, list(quiet) + [(g0 - 0.3, g1 + 0.3) for g0, g1 in glass])
@@ -146,8 +147,9 @@ class _Builder:
             if rng.random() < 0.6:
                 feature = Feature("pillar", at, rng.uniform(0.3, 0.5), rng.uniform(0.12, min(0.3, self.max_depth)))
             else:
-                feature = Feature("cabinet", at, rng.uniform(0.8, 1.6), rng.uniform(0.25, self.max_depth),
-                                  rng.uniform(0.8, 1.9))
+                feature = Feature(
+                    "cabinet", at, rng.uniform(0.8, 1.6), rng.uniform(0.25, self.max_depth), rng.uniform(0.8, 1.9)
+                )
             span = (at - feature.width / 2 - 0.15, at + feature.width / 2 + 0.15)
             if span[0] > p0 + 0.1 and span[1] < p1 - 0.1 and not _overlaps(*span, taken):
                 features.append(feature)
@@ -195,8 +197,14 @@ class _Builder:
     def layout(self) -> CorridorLayout:
         lo = np.min([b.lo for b in self.interior], axis=0) - 1.5
         hi = np.max([b.hi for b in self.interior], axis=0) + 1.5
-        return CorridorLayout(self.walls, list(self.interior), self.height, np.zeros((0, 2)),
-                              (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+        return CorridorLayout(
+            self.walls,
+            list(self.interior),
+            self.height,
+            np.zeros((0, 2)),
+            (float(lo[0]), float(lo[1])),
+            (float(hi[0]), float(hi[1])),
+        )
 
 
 @dataclass
@@ -226,13 +234,13 @@ def _straight(b: _Builder, rng, half: float, speed: float) -> _Plan:
 
 
 def _l_junction(b: _Builder, rng, half: float, half_b: float, speed: float) -> _Plan:
-    side = float(rng.choice([-1.0, 1.0]))          # +1: the corner turns left
+    side = float(rng.choice([-1.0, 1.0]))  # +1: the corner turns left
     behind = rng.uniform(2.0, 12.0)
     corner = speed * rng.uniform(8.0, 16.0)
     second = speed * rng.uniform(20.0, 35.0) + 2.0
     beyond = rng.uniform(2.0, 10.0)
     start, y_end = -behind, side * (second + beyond)
-    quiet, quiet_m = b.featureless(half, second + beyond)   # on the second leg, if long enough
+    quiet, quiet_m = b.featureless(half, second + beyond)  # on the second leg, if long enough
     quiet = [tuple(sorted((side * q0, side * q1))) for q0, q1 in quiet]
     b.wall(0, start, corner - half_b, side * half, int(side))
     b.wall(0, start, corner + half_b + T, -side * half, int(-side))
@@ -246,7 +254,7 @@ def _l_junction(b: _Builder, rng, half: float, half_b: float, speed: float) -> _
 
 
 def _t_junction(b: _Builder, rng, half: float, half_b: float, speed: float) -> _Plan:
-    side = float(rng.choice([-1.0, 1.0]))          # the branch's side
+    side = float(rng.choice([-1.0, 1.0]))  # the branch's side
     behind = rng.uniform(2.0, 12.0)
     junction = speed * rng.uniform(8.0, 16.0)
     turn = rng.random() < 0.6
@@ -283,12 +291,12 @@ def _t_junction(b: _Builder, rng, half: float, half_b: float, speed: float) -> _
 
 def _hall(b: _Builder, rng, half: float, speed: float, lane: float) -> _Plan:
     behind = rng.uniform(2.0, 12.0)
-    entry = speed * rng.uniform(8.0, 14.0)            # the hall's near wall, x
+    entry = speed * rng.uniform(8.0, 14.0)  # the hall's near wall, x
     length = max(rng.uniform(12.0, 25.0), speed * 22.0)
     width = rng.uniform(10.0, 18.0)
-    centre = rng.uniform(-1.0, 1.0) * (width / 2 - half - 1.5)   # the corridor enters off-centre
+    centre = rng.uniform(-1.0, 1.0) * (width / 2 - half - 1.5)  # the corridor enters off-centre
     south, north, far = centre - width / 2, centre + width / 2, entry + length
-    side = 1.0 if north > -south else -1.0             # turn towards the roomier side
+    side = 1.0 if north > -south else -1.0  # turn towards the roomier side
     turn_x, y_target = far - 3.0, (north - 2.5) if side > 0 else (south + 2.5)
     start = -behind
     b.wall(0, start, entry, half, +1)
@@ -306,8 +314,9 @@ def _hall(b: _Builder, rng, half: float, speed: float, lane: float) -> _Plan:
     for x in np.arange(entry + rng.uniform(1.5, pitch), far - 1.0, pitch):
         for y in np.arange(south + rng.uniform(1.5, pitch), north - 1.0, pitch):
             if _distance_to_route(np.array([x, y]), route) > lane + 0.9 + size:
-                b.solids.append(Box((x - size / 2, y - size / 2, 0.0), (x + size / 2, y + size / 2, b.height),
-                                    "pillar"))
+                b.solids.append(
+                    Box((x - size / 2, y - size / 2, 0.0), (x + size / 2, y + size / 2, b.height), "pillar")
+                )
     quiet, quiet_m = b.featureless(start, entry)
     return _Plan(route, [half, 3.0], behind, 2.0, quiet_m)
 
@@ -338,10 +347,13 @@ def _robot(plan: _Plan, rng, speed: float) -> RobotPath:
         if leg > 0:
             actions.append(Turn(float((headings[leg] - headings[leg - 1] + np.pi) % (2 * np.pi) - np.pi), 0.5))
         distance = float(np.linalg.norm(b - a))
-        if leg == 0 and rng.random() < 0.3:             # a stop on the way (a door, a person)
+        if leg == 0 and rng.random() < 0.3:  # a stop on the way (a door, a person)
             split = rng.uniform(0.3, 0.7)
-            actions += [Drive(distance * split, speed), Stand(rng.uniform(2.0, 4.0)),
-                        Drive(distance * (1 - split), speed)]
+            actions += [
+                Drive(distance * split, speed),
+                Stand(rng.uniform(2.0, 4.0)),
+                Drive(distance * (1 - split), speed),
+            ]
         else:
             actions.append(Drive(distance, speed))
     actions.append(Stand(2.0))
@@ -355,16 +367,19 @@ def _walkers(plan: _Plan, rng, count: int, lane: float, side: float, speed: floa
     line = np.vstack([route[0] - first * (plan.behind - 0.6), route[1:-1], route[-1] + last * (plan.beyond - 0.6)])
     forward = tuple(map(tuple, _offset_polyline(line, side * lane)))
     length = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-    kinds = ["oncoming", "overtaking"] + list(rng.choice(["oncoming", "overtaking", "following", "pingpong"],
-                                                          count - 2))
+    kinds = ["oncoming", "overtaking"] + list(
+        rng.choice(["oncoming", "overtaking", "following", "pingpong"], count - 2)
+    )
     people = []
     for kind in kinds:
         if kind == "oncoming":
-            path = PolylinePath(forward[::-1], rng.uniform(0.8, 1.4), mode="pingpong",
-                                offset=rng.uniform(0.0, 0.3 * length))
+            path = PolylinePath(
+                forward[::-1], rng.uniform(0.8, 1.4), mode="pingpong", offset=rng.uniform(0.0, 0.3 * length)
+            )
         elif kind == "overtaking":
-            path = PolylinePath(forward, speed + rng.uniform(0.3, 0.7), start_time=rng.uniform(0.0, 5.0),
-                                mode="pingpong")
+            path = PolylinePath(
+                forward, speed + rng.uniform(0.3, 0.7), start_time=rng.uniform(0.0, 5.0), mode="pingpong"
+            )
         elif kind == "following":
             path = PolylinePath(forward, speed * rng.uniform(0.8, 1.0), start_time=rng.uniform(0.5, 3.0))
         else:
@@ -373,8 +388,9 @@ def _walkers(plan: _Plan, rng, count: int, lane: float, side: float, speed: floa
     return people
 
 
-def _standers(plan: _Plan, scene: ExtendedScene, rng, count: int, lane: float, side: float | None,
-              speed: float) -> list[PersonSpec]:
+def _standers(
+    plan: _Plan, scene: ExtendedScene, rng, count: int, lane: float, side: float | None, speed: float
+) -> list[PersonSpec]:
     """People standing beside the route (within the first ~30 s of driving), clear of obstacles."""
     route = np.asarray(plan.route)
     lengths = np.linalg.norm(np.diff(route, axis=0), axis=1)
@@ -389,9 +405,11 @@ def _standers(plan: _Plan, scene: ExtendedScene, rng, count: int, lane: float, s
         leg = int(min(np.searchsorted(np.cumsum(lengths), along), len(lengths) - 1))
         direction = (route[leg + 1] - route[leg]) / lengths[leg]
         point = route[leg] + direction * (along - np.cumsum(lengths)[leg] + lengths[leg])
-        if any(np.linalg.norm(point - c) < plan.halves[min(i + 1, len(plan.halves) - 1)] + 1.5
-               for i, c in enumerate(route[1:-1])):
-            continue                                     # not in a junction the robot turns in
+        if any(
+            np.linalg.norm(point - c) < plan.halves[min(i + 1, len(plan.halves) - 1)] + 1.5
+            for i, c in enumerate(route[1:-1])
+        ):
+            continue  # not in a junction the robot turns in
         half = plan.halves[leg]
         low, high = max(0.6, lane + 0.55 if side is None else 0.6), half - 0.35
         if high < low:
@@ -417,8 +435,8 @@ def procedural_preset(seed: int) -> ProceduralPreset:
     # A junction's second corridor has its own width half the time.
     half_b = half if kind in ("straight", "hall") or rng.random() < 0.5 else rng.uniform(1.1, 3.0)
     narrowest = min(half, half_b)
-    max_depth = 0.25 if narrowest < 1.4 else 0.5   # how far pillars and cabinets protrude
-    lane = float(np.clip(narrowest - max_depth - 0.3, 0.45, 1.5))   # walkers' offset from the centre line
+    max_depth = 0.25 if narrowest < 1.4 else 0.5  # how far pillars and cabinets protrude
+    lane = float(np.clip(narrowest - max_depth - 0.3, 0.45, 1.5))  # walkers' offset from the centre line
     builder = _Builder(rng, height, max_depth)
     if kind == "straight":
         plan = _straight(builder, rng, half, speed)
@@ -437,14 +455,37 @@ def procedural_preset(seed: int) -> ProceduralPreset:
     walkers = _walkers(plan, rng, int(rng.integers(2, 6)), lane, walker_side, speed)
     standers = _standers(plan, scene, rng, int(rng.integers(3, 8)), lane, -walker_side if narrow else None, speed)
     route_m = float(np.sum(np.linalg.norm(np.diff(np.asarray(plan.route), axis=0), axis=1)))
-    spec = WorldSpec(seed, kind, round(width, 3), round(height, 3), round(speed, 3), len(walkers), len(standers),
-                     len(builder.panes), round(float(rng.uniform(0.6, 0.95)), 3), round(plan.featureless, 3),
-                     round(route_m, 3))
+    spec = WorldSpec(
+        seed,
+        kind,
+        round(width, 3),
+        round(height, 3),
+        round(speed, 3),
+        len(walkers),
+        len(standers),
+        len(builder.panes),
+        round(float(rng.uniform(0.6, 0.95)), 3),
+        round(plan.featureless, 3),
+        round(route_m, 3),
+    )
     frames = int((robot.duration - 1.0) * 10.0)
     cart_lane = tuple(map(tuple, _offset_polyline(np.asarray(plan.route), -walker_side * lane)))
-    description = (f"held-out world {seed}: {kind}, {width:.1f} m wide, {height:.1f} m high, robot "
-                   f"{speed:.2f} m/s, {len(walkers)} walking and {len(standers)} standing, "
-                   f"{len(builder.panes)} glass fronts")
-    return ProceduralPreset(f"world-{seed}", description, lambda: layout, robot, "continuous", frames,
-                            tuple(walkers + standers), cart_lane=cart_lane, spec=spec,
-                            extra_solids=tuple(builder.solids), panes=tuple(builder.panes), built_scene=scene)
+    description = (
+        f"held-out world {seed}: {kind}, {width:.1f} m wide, {height:.1f} m high, robot "
+        f"{speed:.2f} m/s, {len(walkers)} walking and {len(standers)} standing, "
+        f"{len(builder.panes)} glass fronts"
+    )
+    return ProceduralPreset(
+        f"world-{seed}",
+        description,
+        lambda: layout,
+        robot,
+        "continuous",
+        frames,
+        tuple(walkers + standers),
+        cart_lane=cart_lane,
+        spec=spec,
+        extra_solids=tuple(builder.solids),
+        panes=tuple(builder.panes),
+        built_scene=scene,
+    )

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dynfilter.open3d_loader import o3d
 
 from .materials import REFLECTIVITY, static_albedo
@@ -25,12 +26,12 @@ class Hits:
     """First hits of N rays: distance (in ray-direction units; inf = none), unit normal,
     albedo (None when not asked for), reflectivity and instance id (0 = static)."""
 
-    distance: np.ndarray              # N float32
-    normal: np.ndarray                # N x 3 float32
-    albedo: np.ndarray | None         # N x 3 uint8 (0..255)
-    reflectivity: np.ndarray          # N float32
-    instance: np.ndarray              # N int32
-    all_hit: bool = False             # every ray hit something (indoors, the usual case)
+    distance: np.ndarray  # N float32
+    normal: np.ndarray  # N x 3 float32
+    albedo: np.ndarray | None  # N x 3 uint8 (0..255)
+    reflectivity: np.ndarray  # N float32
+    instance: np.ndarray  # N int32
+    all_hit: bool = False  # every ray hit something (indoors, the usual case)
 
 
 def make_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -41,8 +42,12 @@ def make_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return rays
 
 
-def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True,
-                components: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> Hits:
+def cast_static(
+    scene: StaticScene,
+    rays: np.ndarray,
+    albedo: bool = True,
+    components: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> Hits:
     """Cast N x 6 ``rays`` against the static corridor; albedo from the materials' textures.
 
     ``components`` (optional, for speed): ``(origin, dx, dy, dz)``, one origin and the
@@ -72,8 +77,7 @@ def cast_static(scene: StaticScene, rays: np.ndarray, albedo: bool = True,
             y += np.float32(origin[1])
             z += np.float32(origin[2])
         colour = static_albedo(material, x, y, z)
-    return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32),
-                everything)
+    return Hits(distance, normal, colour, REFLECTIVITY[material], np.zeros(len(distance), dtype=np.int32), everything)
 
 
 class DynamicScene:
@@ -93,11 +97,17 @@ class DynamicScene:
     def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(distance N, normal N x 3, primitive id N) of N x 6 rays against the dynamic objects."""
         if self._scene is None or len(rays) == 0:
-            return (np.full(len(rays), np.inf, dtype=np.float32), np.zeros((len(rays), 3), np.float32),
-                    np.zeros(len(rays), dtype=np.int64))
+            return (
+                np.full(len(rays), np.inf, dtype=np.float32),
+                np.zeros((len(rays), 3), np.float32),
+                np.zeros(len(rays), dtype=np.int64),
+            )
         result = self._scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
-        return (result["t_hit"].numpy(), result["primitive_normals"].numpy(),
-                result["primitive_ids"].numpy().astype(np.int64))
+        return (
+            result["t_hit"].numpy(),
+            result["primitive_normals"].numpy(),
+            result["primitive_ids"].numpy().astype(np.int64),
+        )
 
 
 def cast_dynamic(hits: Hits, dynamic: DynamicScene, rows: np.ndarray, rays: np.ndarray) -> None:

@@ -54,14 +54,19 @@ def _trapezoid(total: float, vmax: float, accel: float):
     return 2 * ramp, ramp, 0.0, accel * ramp
 
 
-def _progress(tau: np.ndarray, total: float, ramp: float, cruise: float, peak: float,
-              accel: float) -> np.ndarray:
+def _progress(tau: np.ndarray, total: float, ramp: float, cruise: float, peak: float, accel: float) -> np.ndarray:
     """Signed distance covered ``tau`` seconds into a trapezoidal move of ``total``."""
     duration = 2 * ramp + cruise
     tau = np.clip(tau, 0.0, duration)
-    covered = np.where(tau < ramp, 0.5 * accel * tau ** 2,
-                       np.where(tau < ramp + cruise, 0.5 * accel * ramp ** 2 + peak * (tau - ramp),
-                                abs(total) - 0.5 * accel * (duration - tau) ** 2))
+    covered = np.where(
+        tau < ramp,
+        0.5 * accel * tau**2,
+        np.where(
+            tau < ramp + cruise,
+            0.5 * accel * ramp**2 + peak * (tau - ramp),
+            abs(total) - 0.5 * accel * (duration - tau) ** 2,
+        ),
+    )
     return np.sign(total) * covered
 
 
@@ -95,14 +100,20 @@ class RobotPath:
         self._starts = np.array(starts)
         self._poses = np.array(poses)
         self._profiles = profiles
-        if repeat and (np.hypot(x - start[0], y - start[1]) > 1e-6
-                       or abs((yaw - start[2] + np.pi) % (2 * np.pi) - np.pi) > 1e-6):
+        if repeat and (
+            np.hypot(x - start[0], y - start[1]) > 1e-6 or abs((yaw - start[2] + np.pi) % (2 * np.pi) - np.pi) > 1e-6
+        ):
             raise ValueError("a repeating robot path must end where it starts")
 
     def stand_midpoints(self) -> np.ndarray:
         """The time in the middle of every Stand action (the stop-and-go measuring times)."""
-        return np.array([start + action.duration / 2 for start, action in zip(self._starts, self.actions)
-                         if isinstance(action, Stand)])
+        return np.array(
+            [
+                start + action.duration / 2
+                for start, action in zip(self._starts, self.actions)
+                if isinstance(action, Stand)
+            ]
+        )
 
     def pose(self, times) -> np.ndarray:
         """M x 3 (x, y, yaw) at ``times`` (scalar or M array, seconds)."""

@@ -15,15 +15,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dynfilter.open3d_loader import o3d
 
 from .materials import MATERIAL_INDEX
 
-__all__ = ["Box", "Feature", "WallRun", "CorridorLayout", "StaticScene",
-           "straight_corridor", "l_corridor"]
+__all__ = ["Box", "Feature", "WallRun", "CorridorLayout", "StaticScene", "straight_corridor", "l_corridor"]
 
-WALL_THICKNESS = 0.3   # m; also the depth of a door recess
-DOOR_HEIGHT = 2.1      # m
+WALL_THICKNESS = 0.3  # m; also the depth of a door recess
+DOOR_HEIGHT = 2.1  # m
 
 
 @dataclass(frozen=True)
@@ -72,15 +72,16 @@ class CorridorLayout:
     """A corridor: its wall runs, the free space inside (boxes) and the centre line."""
 
     walls: list[WallRun]
-    interior: list[Box]          # free space (corridor legs); recesses are added by the builder
+    interior: list[Box]  # free space (corridor legs); recesses are added by the builder
     height: float
-    centreline: np.ndarray       # K x 2 polyline along the corridor (for lights and paths)
+    centreline: np.ndarray  # K x 2 polyline along the corridor (for lights and paths)
     extent_lo: tuple[float, float]
     extent_hi: tuple[float, float]
 
 
-def _span_box(axis: int, along: tuple[float, float], across: tuple[float, float],
-              z: tuple[float, float], material: str) -> Box:
+def _span_box(
+    axis: int, along: tuple[float, float], across: tuple[float, float], z: tuple[float, float], material: str
+) -> Box:
     """A box given by its extent along a run's axis, across it and in z."""
     a0, a1 = sorted(along)
     c0, c1 = sorted(across)
@@ -101,8 +102,7 @@ def build_wall(run: WallRun, height: float) -> tuple[list[Box], list[Box]]:
         if d0 > cursor:
             solids.append(_span_box(run.axis, (cursor, d0), body, (0.0, height), "wall"))
         # The recess: the door leaf at the back, a lintel above the opening.
-        back = (run.face + run.outward * WALL_THICKNESS,
-                run.face + run.outward * (WALL_THICKNESS + 0.1))
+        back = (run.face + run.outward * WALL_THICKNESS, run.face + run.outward * (WALL_THICKNESS + 0.1))
         solids.append(_span_box(run.axis, (d0, d1), back, (0.0, height), "door"))
         solids.append(_span_box(run.axis, (d0, d1), body, (DOOR_HEIGHT, height), "wall"))
         recesses.append(_span_box(run.axis, (d0, d1), body, (0.0, DOOR_HEIGHT), "air"))
@@ -143,8 +143,7 @@ class StaticScene:
         self.interior = interior
         self.vertices, self.triangles, self.triangle_material = _boxes_to_mesh(solids)
         self.raycasting = o3d.t.geometry.RaycastingScene()
-        self.raycasting.add_triangles(o3d.core.Tensor(self.vertices),
-                                      o3d.core.Tensor(self.triangles))
+        self.raycasting.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles))
         self._lo = np.array([b.lo for b in solids])
         self._hi = np.array([b.hi for b in solids])
         self._interior_lo = np.array([b.lo for b in interior])
@@ -212,21 +211,31 @@ def _grid(lo: float, hi: float, spacing: float) -> np.ndarray:
 
 
 # The 12 triangles of a unit box, on the vertex order of _box_corners.
-_BOX_TRIANGLES = np.array([
-    [0, 2, 1], [0, 3, 2],  # z = lo
-    [4, 5, 6], [4, 6, 7],  # z = hi
-    [0, 1, 5], [0, 5, 4],  # y = lo
-    [3, 7, 6], [3, 6, 2],  # y = hi
-    [0, 4, 7], [0, 7, 3],  # x = lo
-    [1, 2, 6], [1, 6, 5],  # x = hi
-], dtype=np.uint32)
+_BOX_TRIANGLES = np.array(
+    [
+        [0, 2, 1],
+        [0, 3, 2],  # z = lo
+        [4, 5, 6],
+        [4, 6, 7],  # z = hi
+        [0, 1, 5],
+        [0, 5, 4],  # y = lo
+        [3, 7, 6],
+        [3, 6, 2],  # y = hi
+        [0, 4, 7],
+        [0, 7, 3],  # x = lo
+        [1, 2, 6],
+        [1, 6, 5],  # x = hi
+    ],
+    dtype=np.uint32,
+)
 
 
 def _box_corners(lo, hi) -> np.ndarray:
     x0, y0, z0 = lo
     x1, y1, z1 = hi
-    return np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-                     [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]])
+    return np.array(
+        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]]
+    )
 
 
 def _boxes_to_mesh(boxes: list[Box]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -237,23 +246,40 @@ def _boxes_to_mesh(boxes: list[Box]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return vertices, triangles, materials
 
 
-def straight_corridor(length: float = 38.0, width: float = 2.8, height: float = 2.6,
-                      start: float = -4.0) -> CorridorLayout:
+def straight_corridor(
+    length: float = 38.0, width: float = 2.8, height: float = 2.6, start: float = -4.0
+) -> CorridorLayout:
     """The paper's corridor: straight, doors, pillars and cabinets on both walls."""
     half = width / 2
     end = start + length
-    left = (Feature("door", 1.5, 1.0), Feature("pillar", 5.0, 0.4, 0.25),
-            Feature("door", 8.0, 1.0), Feature("pillar", 11.0, 0.4, 0.25),
-            Feature("cabinet", 12.6, 1.2, 0.45, 1.8), Feature("door", 15.5, 1.0),
-            Feature("pillar", 17.0, 0.4, 0.25), Feature("door", 23.0, 1.0),
-            Feature("pillar", 25.0, 0.4, 0.25), Feature("cabinet", 27.1, 1.2, 0.45, 1.8),
-            Feature("door", 30.0, 1.0), Feature("pillar", 32.0, 0.4, 0.25))
-    right = (Feature("pillar", 2.0, 0.4, 0.25), Feature("door", 4.0, 1.0),
-             Feature("cabinet", 6.0, 1.0, 0.45, 1.2), Feature("pillar", 8.0, 0.4, 0.25),
-             Feature("door", 12.0, 1.0), Feature("pillar", 14.0, 0.4, 0.25),
-             Feature("cabinet", 17.0, 1.5, 0.45, 0.9), Feature("door", 19.5, 1.0),
-             Feature("pillar", 21.0, 0.4, 0.25), Feature("cabinet", 24.5, 1.0, 0.45, 1.2),
-             Feature("door", 27.5, 1.0), Feature("pillar", 29.0, 0.4, 0.25))
+    left = (
+        Feature("door", 1.5, 1.0),
+        Feature("pillar", 5.0, 0.4, 0.25),
+        Feature("door", 8.0, 1.0),
+        Feature("pillar", 11.0, 0.4, 0.25),
+        Feature("cabinet", 12.6, 1.2, 0.45, 1.8),
+        Feature("door", 15.5, 1.0),
+        Feature("pillar", 17.0, 0.4, 0.25),
+        Feature("door", 23.0, 1.0),
+        Feature("pillar", 25.0, 0.4, 0.25),
+        Feature("cabinet", 27.1, 1.2, 0.45, 1.8),
+        Feature("door", 30.0, 1.0),
+        Feature("pillar", 32.0, 0.4, 0.25),
+    )
+    right = (
+        Feature("pillar", 2.0, 0.4, 0.25),
+        Feature("door", 4.0, 1.0),
+        Feature("cabinet", 6.0, 1.0, 0.45, 1.2),
+        Feature("pillar", 8.0, 0.4, 0.25),
+        Feature("door", 12.0, 1.0),
+        Feature("pillar", 14.0, 0.4, 0.25),
+        Feature("cabinet", 17.0, 1.5, 0.45, 0.9),
+        Feature("door", 19.5, 1.0),
+        Feature("pillar", 21.0, 0.4, 0.25),
+        Feature("cabinet", 24.5, 1.0, 0.45, 1.2),
+        Feature("door", 27.5, 1.0),
+        Feature("pillar", 29.0, 0.4, 0.25),
+    )
     t = WALL_THICKNESS
     walls = [
         WallRun(0, start, end, half, +1, left),
@@ -263,29 +289,47 @@ def straight_corridor(length: float = 38.0, width: float = 2.8, height: float = 
     ]
     interior = [Box((start, -half, 0.0), (end, half, height), "air")]
     centreline = np.array([[start, 0.0], [end, 0.0]])
-    return CorridorLayout(walls, interior, height, centreline,
-                          (start - 1.0, -half - 1.0), (end + 1.0, half + 1.0))
+    return CorridorLayout(walls, interior, height, centreline, (start - 1.0, -half - 1.0), (end + 1.0, half + 1.0))
 
 
-def l_corridor(first_leg: float = 24.0, second_leg: float = 20.0, width: float = 2.8,
-               height: float = 2.6, start: float = -4.0) -> CorridorLayout:
+def l_corridor(
+    first_leg: float = 24.0, second_leg: float = 20.0, width: float = 2.8, height: float = 2.6, start: float = -4.0
+) -> CorridorLayout:
     """An L-shaped corridor: along +x to a corner at x = ``first_leg``, then along +y."""
     half = width / 2
     t = WALL_THICKNESS
     cx = first_leg  # centre line of the second leg
     y_end = second_leg
-    a_left = (Feature("door", 1.5, 1.0), Feature("pillar", 5.0, 0.4, 0.25),
-              Feature("door", 9.0, 1.0), Feature("cabinet", 12.5, 1.2, 0.45, 1.8),
-              Feature("pillar", 16.0, 0.4, 0.25), Feature("door", 19.0, 1.0))
-    a_right = (Feature("door", 3.5, 1.0), Feature("pillar", 7.0, 0.4, 0.25),
-               Feature("cabinet", 10.0, 1.0, 0.45, 1.2), Feature("door", 14.0, 1.0),
-               Feature("pillar", 18.0, 0.4, 0.25), Feature("door", 22.0, 1.0))
+    a_left = (
+        Feature("door", 1.5, 1.0),
+        Feature("pillar", 5.0, 0.4, 0.25),
+        Feature("door", 9.0, 1.0),
+        Feature("cabinet", 12.5, 1.2, 0.45, 1.8),
+        Feature("pillar", 16.0, 0.4, 0.25),
+        Feature("door", 19.0, 1.0),
+    )
+    a_right = (
+        Feature("door", 3.5, 1.0),
+        Feature("pillar", 7.0, 0.4, 0.25),
+        Feature("cabinet", 10.0, 1.0, 0.45, 1.2),
+        Feature("door", 14.0, 1.0),
+        Feature("pillar", 18.0, 0.4, 0.25),
+        Feature("door", 22.0, 1.0),
+    )
     # Second leg, running along +y: its left wall (robot's left) is at x = cx - half.
-    b_left = (Feature("door", 5.0, 1.0), Feature("pillar", 9.0, 0.4, 0.25),
-              Feature("cabinet", 12.5, 1.2, 0.45, 1.8), Feature("door", 16.0, 1.0))
-    b_right = (Feature("pillar", 4.0, 0.4, 0.25), Feature("door", 7.5, 1.0),
-               Feature("cabinet", 11.0, 1.0, 0.45, 1.2), Feature("door", 14.5, 1.0),
-               Feature("pillar", 17.5, 0.4, 0.25))
+    b_left = (
+        Feature("door", 5.0, 1.0),
+        Feature("pillar", 9.0, 0.4, 0.25),
+        Feature("cabinet", 12.5, 1.2, 0.45, 1.8),
+        Feature("door", 16.0, 1.0),
+    )
+    b_right = (
+        Feature("pillar", 4.0, 0.4, 0.25),
+        Feature("door", 7.5, 1.0),
+        Feature("cabinet", 11.0, 1.0, 0.45, 1.2),
+        Feature("door", 14.5, 1.0),
+        Feature("pillar", 17.5, 0.4, 0.25),
+    )
     walls = [
         WallRun(0, start, cx - half, half, +1, a_left),
         WallRun(0, start, cx + half + t, -half, -1, a_right),
@@ -294,8 +338,11 @@ def l_corridor(first_leg: float = 24.0, second_leg: float = 20.0, width: float =
         WallRun(1, -half - t, y_end, cx + half, +1, b_right),
         WallRun(0, cx - half - t, cx + half + t, y_end, +1),
     ]
-    interior = [Box((start, -half, 0.0), (cx + half, half, height), "air"),
-                Box((cx - half, -half, 0.0), (cx + half, y_end, height), "air")]
+    interior = [
+        Box((start, -half, 0.0), (cx + half, half, height), "air"),
+        Box((cx - half, -half, 0.0), (cx + half, y_end, height), "air"),
+    ]
     centreline = np.array([[start, 0.0], [cx, 0.0], [cx, y_end]])
-    return CorridorLayout(walls, interior, height, centreline,
-                          (start - 1.0, -half - 1.0), (cx + half + 1.0, y_end + 1.0))
+    return CorridorLayout(
+        walls, interior, height, centreline, (start - 1.0, -half - 1.0), (cx + half + 1.0, y_end + 1.0)
+    )

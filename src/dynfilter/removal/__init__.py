@@ -40,11 +40,19 @@ class NoRemoval:
 def dynfilter_providers() -> list[Provider]:
     return [
         Provider("removal", "none", NoRemoval, "remove nothing (the baseline: SLAM on raw scans)"),
-        Provider("removal", "frustum", FrustumRemoval,
-                 "LiDAR points in each detection's box/mask and depth range (depth image or LiDAR-derived)",
-                 FRUSTUM_OPTIONS + COMMON_OPTIONS),
-        Provider("removal", "rgbd-cluster-nn", RgbdClusterRemoval,
-                 "the paper's method: cluster the RGB-D points in each box, match the object's cluster to "
-                 "the LiDAR by nearest-neighbour search",
-                 RGBD_OPTIONS + COMMON_OPTIONS),
+        Provider(
+            "removal",
+            "frustum",
+            FrustumRemoval,
+            "LiDAR points in each detection's box/mask and depth range (depth image or LiDAR-derived)",
+            FRUSTUM_OPTIONS + COMMON_OPTIONS,
+        ),
+        Provider(
+            "removal",
+            "rgbd-cluster-nn",
+            RgbdClusterRemoval,
+            "the paper's method: cluster the RGB-D points in each box, match the object's cluster to "
+            "the LiDAR by nearest-neighbour search",
+            RGBD_OPTIONS + COMMON_OPTIONS,
+        ),
     ]

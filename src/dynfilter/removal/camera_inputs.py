@@ -40,14 +40,15 @@ class PixelRegion:
     def height(self) -> int:
         return self.r1 - self.r0
 
-    def central(self, columns: tuple[float, float] = (0.3, 0.7),
-                rows: tuple[float, float] = (0.1, 0.55)) -> "PixelRegion":
+    def central(
+        self, columns: tuple[float, float] = (0.3, 0.7), rows: tuple[float, float] = (0.1, 0.55)
+    ) -> PixelRegion:
         """The sub-box where an upright object's torso is: free of floor and of most background."""
         c0 = self.c0 + int(np.floor(columns[0] * self.width))
         c1 = max(c0 + 1, self.c0 + int(np.ceil(columns[1] * self.width)))
         r0 = self.r0 + int(np.floor(rows[0] * self.height))
         r1 = max(r0 + 1, self.r0 + int(np.ceil(rows[1] * self.height)))
-        mask = None if self.mask is None else self.mask[r0 - self.r0:r1 - self.r0, c0 - self.c0:c1 - self.c0]
+        mask = None if self.mask is None else self.mask[r0 - self.r0 : r1 - self.r0, c0 - self.c0 : c1 - self.c0]
         return PixelRegion(c0, r0, c1, r1, mask)
 
     def contains(self, pixels: np.ndarray) -> np.ndarray:
@@ -59,7 +60,7 @@ class PixelRegion:
             inside[hit] = self.mask[rows[hit] - self.r0, cols[hit] - self.c0]
         return inside
 
-    def shifted(self, d_col: int, d_row: int, width: int, height: int) -> "PixelRegion | None":
+    def shifted(self, d_col: int, d_row: int, width: int, height: int) -> PixelRegion | None:
         """The region moved by whole pixels and clipped to the image (None when it leaves it)."""
         c0, c1 = max(self.c0 + d_col, 0), min(self.c1 + d_col, width)
         r0, r1 = max(self.r0 + d_row, 0), min(self.r1 + d_row, height)
@@ -67,7 +68,7 @@ class PixelRegion:
             return None
         mask = None
         if self.mask is not None:
-            mask = self.mask[r0 - d_row - self.r0:r1 - d_row - self.r0, c0 - d_col - self.c0:c1 - d_col - self.c0]
+            mask = self.mask[r0 - d_row - self.r0 : r1 - d_row - self.r0, c0 - d_col - self.c0 : c1 - d_col - self.c0]
         return PixelRegion(c0, r0, c1, r1, mask)
 
 
@@ -81,14 +82,15 @@ def detection_region(detection: Detection, view: CameraView, frame_index: int) -
     width, height = view.intrinsics.width, view.intrinsics.height
     x1, y1, x2, y2 = (float(v) for v in detection.box)
     if not np.all(np.isfinite([x1, y1, x2, y2])):
-        raise InputError(f"frame {frame_index}: detection on camera {view.name!r} has a non-finite box "
-                         f"{detection.box}")
+        raise InputError(f"frame {frame_index}: detection on camera {view.name!r} has a non-finite box {detection.box}")
     mask = detection.mask
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != (height, width):
-            raise InputError(f"frame {frame_index}: mask of a {detection.class_name!r} detection on camera "
-                             f"{view.name!r} has shape {mask.shape}, expected {(height, width)} (the image)")
+            raise InputError(
+                f"frame {frame_index}: mask of a {detection.class_name!r} detection on camera "
+                f"{view.name!r} has shape {mask.shape}, expected {(height, width)} (the image)"
+            )
         rows, cols = np.nonzero(mask)
         if len(rows) == 0:
             return None
@@ -115,21 +117,32 @@ def checked_view(frame: Frame, name: str) -> CameraView:
     try:
         view = frame.camera(name)
     except KeyError:
-        raise InputError(f"frame {frame.index}: a detection names camera {name!r}, but the frame has "
-                         f"cameras {[v.name for v in frame.cameras]}") from None
+        raise InputError(
+            f"frame {frame.index}: a detection names camera {name!r}, but the frame has "
+            f"cameras {[v.name for v in frame.cameras]}"
+        ) from None
     T = view.T_camera_lidar
     if T is None:
-        raise InputError(f"frame {frame.index}: camera {name!r} has no extrinsic T_camera_lidar; removal needs "
-                         f"it to relate the image to the LiDAR (check the sensor's calibration)")
+        raise InputError(
+            f"frame {frame.index}: camera {name!r} has no extrinsic T_camera_lidar; removal needs "
+            f"it to relate the image to the LiDAR (check the sensor's calibration)"
+        )
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or \
-            not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3):
-        raise InputError(f"frame {frame.index}: camera {name!r} has an unusable T_camera_lidar (shape "
-                         f"{T.shape}); expected a finite 4 x 4 rigid transform")
+    if (
+        T.shape != (4, 4)
+        or not np.all(np.isfinite(T))
+        or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3)
+    ):
+        raise InputError(
+            f"frame {frame.index}: camera {name!r} has an unusable T_camera_lidar (shape "
+            f"{T.shape}); expected a finite 4 x 4 rigid transform"
+        )
     expected = (view.intrinsics.height, view.intrinsics.width)
     if view.depth is not None and tuple(np.shape(view.depth)) != expected:
-        raise InputError(f"frame {frame.index}: camera {name!r} has a depth image of shape "
-                         f"{tuple(np.shape(view.depth))}, expected {expected} (height x width of its intrinsics)")
+        raise InputError(
+            f"frame {frame.index}: camera {name!r} has a depth image of shape "
+            f"{tuple(np.shape(view.depth))}, expected {expected} (height x width of its intrinsics)"
+        )
     return view
 
 
@@ -160,8 +173,7 @@ class CameraProjections:
 
     def projection(self, view: CameraView) -> Projection:
         if view.name not in self._projections:
-            self._projections[view.name] = project_points(self.frame.points, self.extrinsic(view),
-                                                          view.intrinsics)
+            self._projections[view.name] = project_points(self.frame.points, self.extrinsic(view), view.intrinsics)
         return self._projections[view.name]
 
     def points_in(self, view: CameraView, region: PixelRegion) -> np.ndarray:
@@ -169,8 +181,13 @@ class CameraProjections:
         projection = self.projection(view)
         # A coarse box test on all points first, the exact (mask) test only on the few inside.
         uv = projection.uv
-        near = np.flatnonzero(projection.in_image & (uv[:, 0] >= region.c0) & (uv[:, 0] < region.c1)
-                              & (uv[:, 1] >= region.r0) & (uv[:, 1] < region.r1))
+        near = np.flatnonzero(
+            projection.in_image
+            & (uv[:, 0] >= region.c0)
+            & (uv[:, 0] < region.c1)
+            & (uv[:, 1] >= region.r0)
+            & (uv[:, 1] < region.r1)
+        )
         if region.mask is None or len(near) == 0:
             return near
         return near[region.contains(projection.pixels[near])]

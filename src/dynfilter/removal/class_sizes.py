@@ -36,8 +36,9 @@ def parse_size(text: str, *, key: str = "class_sizes") -> ObjectSize:
     except ValueError:
         values = []
     if len(values) != 3 or min(values) <= 0:
-        raise ConfigError(f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres (e.g. 0.8x0.8x2.0)",
-                          table="removal", key=key)
+        raise ConfigError(
+            f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres (e.g. 0.8x0.8x2.0)", table="removal", key=key
+        )
     return ObjectSize(*values)
 
 
@@ -50,8 +51,11 @@ class ClassSizes:
         for entry in entries:
             name, sep, size = entry.partition("=")
             if not sep or not name.strip():
-                raise ConfigError(f"entry {entry!r} is not CLASS=WIDTHxLENGTHxHEIGHT (e.g. person=0.8x0.8x2.0)",
-                                  table="removal", key="class_sizes")
+                raise ConfigError(
+                    f"entry {entry!r} is not CLASS=WIDTHxLENGTHxHEIGHT (e.g. person=0.8x0.8x2.0)",
+                    table="removal",
+                    key="class_sizes",
+                )
             self._sizes[name.strip().lower()] = parse_size(size)
 
     def __getitem__(self, class_name: str) -> ObjectSize:

@@ -44,8 +44,10 @@ def depth_groups(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0) -
         return []
     cuts = np.flatnonzero(np.diff(values) > gap + relative_gap * values[:-1]) + 1
     bounds = np.concatenate([[0], cuts, [len(values)]])
-    return [DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), int(b - a))
-            for a, b in zip(bounds[:-1], bounds[1:])]
+    return [
+        DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), int(b - a))
+        for a, b in zip(bounds[:-1], bounds[1:])
+    ]
 
 
 def size_prior_weight(depth: float, expected: float) -> float:
@@ -56,9 +58,16 @@ def size_prior_weight(depth: float, expected: float) -> float:
     return float(np.exp(-0.5 * (ratio / sigma) ** 2))
 
 
-def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 0.0,
-                       min_fraction: float = 0.25, min_count: int = 1, max_depth: float | None = None,
-                       expected_depth: float | None = None) -> DepthGroup | None:
+def object_depth_group(
+    depths: np.ndarray,
+    *,
+    gap: float,
+    relative_gap: float = 0.0,
+    min_fraction: float = 0.25,
+    min_count: int = 1,
+    max_depth: float | None = None,
+    expected_depth: float | None = None,
+) -> DepthGroup | None:
     """The object's group of depths, or None when no group qualifies.
 
     Groups whose near end is beyond ``max_depth`` are background. Of the rest,
@@ -81,8 +90,10 @@ def object_depth_group(depths: np.ndarray, *, gap: float, relative_gap: float = 
     chosen = np.flatnonzero(counts >= max(min_count, min_fraction * total))
     if len(chosen) == 0:
         return None
-    candidates = [DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), int(b - a))
-                  for a, b in zip(starts[chosen].tolist(), ends[chosen].tolist())]
+    candidates = [
+        DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), int(b - a))
+        for a, b in zip(starts[chosen].tolist(), ends[chosen].tolist())
+    ]
     if expected_depth is None:
         return candidates[0]  # in depth order: the nearest dominant group
     scores = [g.count * size_prior_weight(g.median, expected_depth) for g in candidates]

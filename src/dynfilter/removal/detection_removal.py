@@ -41,23 +41,40 @@ __all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
 
 #: Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py).
 COMMON_OPTIONS: tuple[Option, ...] = (
-    Option("class_sizes", list[str], ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
-           "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) bounding what is removed per detected class"),
+    Option(
+        "class_sizes",
+        list[str],
+        ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
+        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) bounding what is removed per detected class",
+    ),
     Option("default_size", str, "1.0x1.0x2.0", "size prior (WxLxH, m) of classes not in class_sizes"),
     Option("grow", bool, True, "complete matched objects by region growing over their LiDAR cluster"),
-    Option("grow_radius", float, 0.15, "region growing links LiDAR points closer than this horizontally "
-           "(vertically: twice this, or the ring spacing at the object's range), m", min=0.01),
-    Option("grow_margin", float, 0.1, "growth stays within the class-sized cylinder widened by this, m",
-           min=0.0),
-    Option("ring_spacing_deg", float, 2.0, "vertical angle between the LiDAR's rings (VLP-16: 2); region "
-           "growing links rings this far apart", min=0.0, max=30.0),
-    Option("floor_clearance", float, 0.04, "points less than this above the local floor are never removed, m",
-           min=0.0),
-    Option("compensate_motion", bool, False,
-           "move camera evidence by the robot's and the object's motion over t_lidar - t_camera (off: region "
-           "growing recovers what the offset costs, see examples/bench_removal.py)"),
-    Option("track_gate", float, 1.0, "an object continues a track within this distance of its prediction, m",
-           min=0.05),
+    Option(
+        "grow_radius",
+        float,
+        0.15,
+        "region growing links LiDAR points closer than this horizontally "
+        "(vertically: twice this, or the ring spacing at the object's range), m",
+        min=0.01,
+    ),
+    Option("grow_margin", float, 0.1, "growth stays within the class-sized cylinder widened by this, m", min=0.0),
+    Option(
+        "ring_spacing_deg",
+        float,
+        2.0,
+        "vertical angle between the LiDAR's rings (VLP-16: 2); region growing links rings this far apart",
+        min=0.0,
+        max=30.0,
+    ),
+    Option("floor_clearance", float, 0.04, "points less than this above the local floor are never removed, m", min=0.0),
+    Option(
+        "compensate_motion",
+        bool,
+        False,
+        "move camera evidence by the robot's and the object's motion over t_lidar - t_camera (off: region "
+        "growing recovers what the offset costs, see examples/bench_removal.py)",
+    ),
+    Option("track_gate", float, 1.0, "an object continues a track within this distance of its prediction, m", min=0.05),
     Option("max_speed", float, 3.0, "object speeds are clipped to this, m/s", min=0.0),
 )
 
@@ -91,9 +108,20 @@ class DetectionItem:
 class DetectionRemoval:
     """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
 
-    def __init__(self, *, class_sizes: list[str], default_size: str, grow: bool, grow_radius: float,
-                 grow_margin: float, ring_spacing_deg: float, floor_clearance: float, compensate_motion: bool, track_gate: float,
-                 max_speed: float):
+    def __init__(
+        self,
+        *,
+        class_sizes: list[str],
+        default_size: str,
+        grow: bool,
+        grow_radius: float,
+        grow_margin: float,
+        ring_spacing_deg: float,
+        floor_clearance: float,
+        compensate_motion: bool,
+        track_gate: float,
+        max_speed: float,
+    ):
         self.sizes = ClassSizes(list(class_sizes), default_size)
         self.grow, self.grow_radius, self.grow_margin = bool(grow), float(grow_radius), float(grow_margin)
         self.floor_clearance, self.ring_spacing_deg = float(floor_clearance), float(ring_spacing_deg)
@@ -130,8 +158,7 @@ class DetectionRemoval:
         per_detection: dict[int, np.ndarray] = {}
         observations = []
         # Floor cut and growth bound per detection, then one connected-components pass for all of them.
-        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64))))
-                   for item in items]
+        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64)))) for item in items]
         for item, chosen in zip(items, grow_regions(growths)):
             chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
@@ -141,9 +168,15 @@ class DetectionRemoval:
             self.tracker.update(frame.timestamp, observations)
         parts = [v for v in per_detection.values() if len(v)]
         removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
-        return RemovalResult(removed, per_detection,
-                             {"tracks": [(t.track_id, t.class_name, t.position.tolist(), t.velocity.tolist())
-                                         for t in self.tracker.tracks]})
+        return RemovalResult(
+            removed,
+            per_detection,
+            {
+                "tracks": [
+                    (t.track_id, t.class_name, t.position.tolist(), t.velocity.tolist()) for t in self.tracker.tracks
+                ]
+            },
+        )
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
         """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which
@@ -218,12 +251,22 @@ class DetectionRemoval:
         Far away a spinning LiDAR's rings hit the ground metres apart: when the
         neighbourhood holds no floor, a ``FAR_FLOOR_RADIUS`` one is tried.
         """
-        floor = local_floor_height(self.frame.points[near], centre_xy, inner_radius=size.horizontal_radius,
-                                   outer_radius=NEIGHBOURHOOD_RADIUS, ceiling=ceiling)
+        floor = local_floor_height(
+            self.frame.points[near],
+            centre_xy,
+            inner_radius=size.horizontal_radius,
+            outer_radius=NEIGHBOURHOOD_RADIUS,
+            ceiling=ceiling,
+        )
         if floor is None:
             wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
-            floor = local_floor_height(self.frame.points[wide], centre_xy, inner_radius=size.horizontal_radius,
-                                       outer_radius=FAR_FLOOR_RADIUS, ceiling=ceiling)
+            floor = local_floor_height(
+                self.frame.points[wide],
+                centre_xy,
+                inner_radius=size.horizontal_radius,
+                outer_radius=FAR_FLOOR_RADIUS,
+                ceiling=ceiling,
+            )
         return floor
 
     def barrier(self, item: DetectionItem, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
@@ -263,10 +306,18 @@ class DetectionRemoval:
             seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
         if not (self.grow and len(seeds)):
             return Growth(seeds.astype(np.int64))
-        return growth_problem(points, seeds, size, radius=self.grow_radius, margin=self.grow_margin,
-                              floor_z=floor, floor_clearance=self.floor_clearance,
-                              ring_spacing_deg=self.ring_spacing_deg, candidates=near,
-                              barrier=self.barrier(item, seeds, near))
+        return growth_problem(
+            points,
+            seeds,
+            size,
+            radius=self.grow_radius,
+            margin=self.grow_margin,
+            floor_z=floor,
+            floor_clearance=self.floor_clearance,
+            ring_spacing_deg=self.ring_spacing_deg,
+            candidates=near,
+            barrier=self.barrier(item, seeds, near),
+        )
 
     # -- motion -------------------------------------------------------------------------------------------
     def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:

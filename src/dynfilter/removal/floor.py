@@ -18,8 +18,16 @@ from .small_stats import sorted_percentile
 __all__ = ["local_floor_height"]
 
 
-def local_floor_height(points: np.ndarray, centre_xy, *, inner_radius: float, outer_radius: float = 2.0,
-                       band: float = 0.08, min_points: int = 4, ceiling: float | None = None) -> float | None:
+def local_floor_height(
+    points: np.ndarray,
+    centre_xy,
+    *,
+    inner_radius: float,
+    outer_radius: float = 2.0,
+    band: float = 0.08,
+    min_points: int = 4,
+    ceiling: float | None = None,
+) -> float | None:
     """Floor height (LiDAR z) around ``centre_xy``, or None when no floor is seen there.
 
     Uses the points between ``inner_radius`` (the object's own footprint is left
@@ -31,7 +39,7 @@ def local_floor_height(points: np.ndarray, centre_xy, *, inner_radius: float, ou
     dx = points[:, 0] - np.float32(centre_xy[0])
     dy = points[:, 1] - np.float32(centre_xy[1])
     distance2 = dx * dx + dy * dy
-    ring = (distance2 >= inner_radius ** 2) & (distance2 <= outer_radius ** 2)
+    ring = (distance2 >= inner_radius**2) & (distance2 <= outer_radius**2)
     if ceiling is not None:
         ring &= points[:, 2] <= ceiling + band
     z = np.sort(points[ring, 2])
@@ -44,7 +52,7 @@ def local_floor_height(points: np.ndarray, centre_xy, *, inner_radius: float, ou
     first = dense[0]
     # The floor's top: on a rough or sloping street the ground band is a few cm thick, and a clearance
     # above its middle would leave its upper half to be removed with the object.
-    floor = sorted_percentile(z[first:first + within_band[first]], 75)
+    floor = sorted_percentile(z[first : first + within_band[first]], 75)
     if ceiling is not None and floor > ceiling:
         return None
     return floor

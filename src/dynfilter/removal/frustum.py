@@ -42,10 +42,19 @@ FRUSTUM_OPTIONS: tuple[Option, ...] = (
     Option("depth_margin", float, 0.25, "the object's depth range is widened by this on both sides, m", min=0.0),
     Option("use_depth_image", bool, True, "take the depth range from the depth image when a camera has one"),
     Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is read", min=1),
-    Option("lidar_gap", float, 0.3, "LiDAR depths farther apart than this (+2% of the depth) are separate "
-           "objects, m", min=0.01),
-    Option("size_prior", bool, True, "depths farther than an object of the class's height can be with "
-           "this box height are background"),
+    Option(
+        "lidar_gap",
+        float,
+        0.3,
+        "LiDAR depths farther apart than this (+2% of the depth) are separate objects, m",
+        min=0.01,
+    ),
+    Option(
+        "size_prior",
+        bool,
+        True,
+        "depths farther than an object of the class's height can be with this box height are background",
+    ),
 )
 
 #: Depth-image depths farther apart than this (+1% of the depth) belong to separate surfaces, m.
@@ -79,8 +88,16 @@ class FrustumParams:
 class FrustumRemoval(DetectionRemoval):
     """Removes the LiDAR points in each detection's box and depth range."""
 
-    def __init__(self, *, depth_margin: float, use_depth_image: bool, depth_stride: int, lidar_gap: float,
-                 size_prior: bool, **common):
+    def __init__(
+        self,
+        *,
+        depth_margin: float,
+        use_depth_image: bool,
+        depth_stride: int,
+        lidar_gap: float,
+        size_prior: bool,
+        **common,
+    ):
         super().__init__(**common)
         self.params = FrustumParams(depth_margin, use_depth_image, depth_stride, lidar_gap, size_prior)
 
@@ -100,8 +117,9 @@ def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: Frust
         return seeds
     cameras = strategy.cameras
     view = item.view
-    ends = project_points(np.stack([centre, centre + displacement]).astype(np.float32),
-                          cameras.extrinsic(view), view.intrinsics)
+    ends = project_points(
+        np.stack([centre, centre + displacement]).astype(np.float32), cameras.extrinsic(view), view.intrinsics
+    )
     if not ends.in_image.all():
         return seeds
     d_col, d_row = np.rint(ends.uv[1] - ends.uv[0]).astype(int)
@@ -111,8 +129,14 @@ def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: Frust
     return _match(strategy, item, region, image_group, float(ends.depth[1] - ends.depth[0]), params)
 
 
-def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group: DepthGroup | None,
-           depth_shift: float, params: FrustumParams) -> np.ndarray:
+def _match(
+    strategy: DetectionRemoval,
+    item: DetectionItem,
+    region,
+    image_group: DepthGroup | None,
+    depth_shift: float,
+    params: FrustumParams,
+) -> np.ndarray:
     cameras = strategy.cameras
     candidates = cameras.points_in(item.view, region)
     if len(candidates) == 0:
@@ -120,8 +144,7 @@ def _match(strategy: DetectionRemoval, item: DetectionItem, region, image_group:
     depth = cameras.projection(item.view).depth[candidates]
     group = image_group
     if group is None:
-        group = _lidar_group(item, region, candidates, depth, cameras.projection(item.view).pixels[candidates],
-                             params)
+        group = _lidar_group(item, region, candidates, depth, cameras.projection(item.view).pixels[candidates], params)
         depth_shift = 0.0  # the LiDAR already shows the object where it is now
     if group is None:
         return candidates[:0]
@@ -166,8 +189,9 @@ def size_prior(item: DetectionItem, enabled: bool = True) -> dict:
     return {"max_depth": farthest_depth(item), "expected_depth": expected_depth(item)}
 
 
-def image_object_group(depths: np.ndarray, pixels: np.ndarray, item: DetectionItem,
-                       use_prior: bool = True) -> DepthGroup | None:
+def image_object_group(
+    depths: np.ndarray, pixels: np.ndarray, item: DetectionItem, use_prior: bool = True
+) -> DepthGroup | None:
     """The object's group of depth-image depths sampled in the detection's box (``pixels``: column, row).
 
     First the torso: the nearest dominant group of the box's central region (free
@@ -180,11 +204,23 @@ def image_object_group(depths: np.ndarray, pixels: np.ndarray, item: DetectionIt
     region = item.region
     prior = size_prior(item, use_prior)
     central = region.central().contains(pixels)
-    torso = object_depth_group(depths[central], gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                               min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT, **prior)
+    torso = object_depth_group(
+        depths[central],
+        gap=DEPTH_IMAGE_GAP,
+        relative_gap=0.01,
+        min_fraction=MIN_IMAGE_GROUP_FRACTION,
+        min_count=MIN_IMAGE_GROUP_COUNT,
+        **prior,
+    )
     if torso is None:
-        return object_depth_group(depths, gap=DEPTH_IMAGE_GAP, relative_gap=0.01,
-                                  min_fraction=MIN_IMAGE_GROUP_FRACTION, min_count=MIN_IMAGE_GROUP_COUNT, **prior)
+        return object_depth_group(
+            depths,
+            gap=DEPTH_IMAGE_GAP,
+            relative_gap=0.01,
+            min_fraction=MIN_IMAGE_GROUP_FRACTION,
+            min_count=MIN_IMAGE_GROUP_COUNT,
+            **prior,
+        )
     top = pixels[:, 1] < region.r0 + 0.25 * region.height
     for group in depth_groups(depths, gap=DEPTH_IMAGE_GAP, relative_gap=0.01):
         if group.far >= torso.near:
@@ -200,8 +236,8 @@ def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup
     if depth_image is None:
         return None
     region, s = item.region, params.depth_stride
-    values = depth_image[region.r0:region.r1:s, region.c0:region.c1:s]
-    rows, cols = np.mgrid[region.r0:region.r1:s, region.c0:region.c1:s]
+    values = depth_image[region.r0 : region.r1 : s, region.c0 : region.c1 : s]
+    rows, cols = np.mgrid[region.r0 : region.r1 : s, region.c0 : region.c1 : s]
     valid = np.isfinite(values) & (values > 0)
     if region.mask is not None:
         valid &= region.mask[::s, ::s]
@@ -209,15 +245,21 @@ def _depth_image_group(item: DetectionItem, params: FrustumParams) -> DepthGroup
     return image_object_group(values[valid], pixels, item, params.size_prior)
 
 
-def _lidar_group(item: DetectionItem, region, candidates: np.ndarray, depth: np.ndarray, pixels: np.ndarray,
-                 params: FrustumParams) -> DepthGroup | None:
+def _lidar_group(
+    item: DetectionItem, region, candidates: np.ndarray, depth: np.ndarray, pixels: np.ndarray, params: FrustumParams
+) -> DepthGroup | None:
     central = region.central().contains(pixels)
     for values in (depth[central], depth):
         if len(values) < 3:
             continue
-        group = object_depth_group(values, gap=params.lidar_gap, relative_gap=0.02,
-                                   min_fraction=MIN_GROUP_FRACTION, min_count=2,
-                                   **size_prior(item, params.size_prior))
+        group = object_depth_group(
+            values,
+            gap=params.lidar_gap,
+            relative_gap=0.02,
+            min_fraction=MIN_GROUP_FRACTION,
+            min_count=2,
+            **size_prior(item, params.size_prior),
+        )
         if group is not None:
             return group
     return None

@@ -38,27 +38,24 @@ from scipy.spatial import cKDTree
 
 from ..providers import Option
 
-__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "clear_cache",
-           "fit_ground_plane"]
+__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "clear_cache", "fit_ground_plane"]
 
 #: Options of the clustering, declared by both the tracker and the moving-object filter.
 CLUSTER_OPTIONS: tuple[Option, ...] = (
-    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the scan is clustered on, m",
-           min=0.01),
-    Option("cluster_tolerance", float, 0.25,
-           "cells closer than this belong to one cluster (single linkage), m", min=0.01),
-    Option("min_range", float, 0.4, "points closer than this (x/y) to the sensor are ignored (robot body), m",
-           min=0.0),
+    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the scan is clustered on, m", min=0.01),
+    Option(
+        "cluster_tolerance", float, 0.25, "cells closer than this belong to one cluster (single linkage), m", min=0.01
+    ),
+    Option("min_range", float, 0.4, "points closer than this (x/y) to the sensor are ignored (robot body), m", min=0.0),
     Option("max_range", float, 25.0, "points farther than this (x/y) are not clustered, m", min=0.5),
     Option("fit_ground", bool, True, "fit the floor plane to every scan (false: a flat floor at ground_height)"),
     Option("ground_height", float, -0.5, "height of the floor in the LiDAR frame when fit_ground is false, m"),
-    Option("ground_radius", float, 10.0, "the floor plane is fitted to the points within this radius, m",
-           min=1.0),
+    Option("ground_radius", float, 10.0, "the floor plane is fitted to the points within this radius, m", min=1.0),
     Option("ground_tolerance", float, 0.15, "points less than this above the floor are ground, m", min=0.0),
-    Option("floor_clearance", float, 0.04,
-           "low points (feet) above this join the cluster right above them, m", min=0.0),
-    Option("max_height", float, 2.3, "points more than this above the floor (ceiling) are left out, m",
-           min=0.1),
+    Option(
+        "floor_clearance", float, 0.04, "low points (feet) above this join the cluster right above them, m", min=0.0
+    ),
+    Option("max_height", float, 2.3, "points more than this above the floor (ceiling) are left out, m", min=0.1),
 )
 
 
@@ -78,11 +75,16 @@ class ClusterParams:
     max_height: float = 2.3
 
     @classmethod
-    def from_options(cls, options: dict) -> "ClusterParams":
+    def from_options(cls, options: dict) -> ClusterParams:
         """The clustering parameters out of a stage's option dict (other keys are ignored)."""
         names = cls.__dataclass_fields__.keys()
-        return cls(**{name: (bool(options[name]) if name == "fit_ground" else float(options[name]))
-                      for name in names if name in options})
+        return cls(
+            **{
+                name: (bool(options[name]) if name == "fit_ground" else float(options[name]))
+                for name in names
+                if name in options
+            }
+        )
 
 
 @dataclass
@@ -148,7 +150,7 @@ class ScanClusters:
             self._order, self._starts = order.astype(np.int64), starts
         if self.counts[cluster] > SMALL_CLUSTER_POINTS:
             return np.flatnonzero(self.labels == cluster).astype(np.int64)
-        return self._order[self._starts[cluster]:self._starts[cluster + 1]]
+        return self._order[self._starts[cluster] : self._starts[cluster + 1]]
 
     def labelled_counts(self) -> np.ndarray:
         """K: points per cluster including the feet joined below it (``counts`` has the band only)."""
@@ -164,8 +166,9 @@ class ScanClusters:
         return np.sort(np.concatenate([self.members(k) for k in clusters]))
 
 
-def fit_ground_plane(points: np.ndarray, *, radius: float = 10.0, band: float = 0.3,
-                     tolerance: float = 0.06) -> tuple[float, float, float]:
+def fit_ground_plane(
+    points: np.ndarray, *, radius: float = 10.0, band: float = 0.3, tolerance: float = 0.06
+) -> tuple[float, float, float]:
     """Fit the floor ``z = a x + b y + c`` (LiDAR frame) to the lowest surface near the sensor.
 
     The floor is the lowest large surface: among the points within ``radius`` that
@@ -176,7 +179,7 @@ def fit_ground_plane(points: np.ndarray, *, radius: float = 10.0, band: float = 
     percentile when there are too few points.
     """
     r2 = points[:, 0] ** 2 + points[:, 1] ** 2
-    near = points[r2 < radius ** 2]
+    near = points[r2 < radius**2]
     if len(near) < 10:
         near = points
     if len(near) == 0:
@@ -216,7 +219,7 @@ EXACT_BOUNDS_BELOW = 3.0
 SMALL_CLUSTER_POINTS = 5000
 
 _CACHE_SIZE = 2
-_cache: list[tuple[np.ndarray, ClusterParams, "ScanClusters"]] = []
+_cache: list[tuple[np.ndarray, ClusterParams, ScanClusters]] = []
 
 
 def clear_cache() -> None:
@@ -254,14 +257,23 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
         ground = fit_ground_plane(points[::8], radius=min(p.ground_radius, p.max_range))
     a, b, c = ground
     height = (z - (a * x + b * y + c)).astype(np.float32)
-    crop = (r2 > p.min_range ** 2) & (r2 < p.max_range ** 2)  # NaN points fail both
+    crop = (r2 > p.min_range**2) & (r2 < p.max_range**2)  # NaN points fail both
     height[~crop] = np.nan
     labels = np.full(n, -1, dtype=np.int32)
     band_index = np.flatnonzero(crop & (height > p.ground_tolerance) & (height < p.max_height))
     if len(band_index) == 0:
-        return ScanClusters(labels, np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)),
-                            np.empty(0, dtype=np.int64), height, ground, np.full(n, -1, dtype=np.int32),
-                            np.empty((0, 2)), np.empty(0, dtype=np.int32))
+        return ScanClusters(
+            labels,
+            np.empty((0, 3)),
+            np.empty((0, 3)),
+            np.empty((0, 3)),
+            np.empty(0, dtype=np.int64),
+            height,
+            ground,
+            np.full(n, -1, dtype=np.int32),
+            np.empty((0, 2)),
+            np.empty(0, dtype=np.int32),
+        )
 
     # Ground-plane cells on a dense grid over the crop: a lookup table instead of a sort.
     inverse = 1.0 / p.voxel_size
@@ -281,8 +293,7 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     tree = cKDTree(cell_xy)
     pairs = tree.query_pairs(p.cluster_tolerance, output_type="ndarray")
     n_cells = len(cell_keys)
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
-                       shape=(n_cells, n_cells))
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n_cells, n_cells))
     n_clusters, cell_label = connected_components(graph, directed=False)
     point_label = cell_label[cell_of_point].astype(np.int32)
     labels[band_index] = point_label
@@ -292,8 +303,10 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
     # Per-cluster statistics of the band points (feet joined below do not move boxes).
     counts = np.bincount(point_label, minlength=n_clusters).astype(np.int64)
     columns = (bx, by, bz)
-    centroid = np.stack([np.bincount(point_label, column, minlength=n_clusters) for column in columns],
-                        axis=1) / np.maximum(counts, 1)[:, None]
+    centroid = (
+        np.stack([np.bincount(point_label, column, minlength=n_clusters) for column in columns], axis=1)
+        / np.maximum(counts, 1)[:, None]
+    )
     # Bounds: from the cells for every cluster (cheap: a few thousand cells), exact from
     # the points only for clusters small enough to be an object of interest -- walls
     # and floors-to-ceiling structures are most of the points and need no exact box.
@@ -324,5 +337,6 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
         distance, nearest = tree.query(points[low, :2], distance_upper_bound=p.voxel_size)
         near = np.isfinite(distance)
         labels[low[near]] = cell_label[nearest[near]]
-    return ScanClusters(labels, centroid, minimum, maximum, counts, height, ground,
-                        cell_of_all, cell_xy, cell_label.astype(np.int32))
+    return ScanClusters(
+        labels, centroid, minimum, maximum, counts, height, ground, cell_of_all, cell_xy, cell_label.astype(np.int32)
+    )

@@ -35,8 +35,7 @@ __all__ = ["EgoMotion", "Track", "ObjectTracker", "scaled_motion"]
 def scaled_motion(T_prev_curr: np.ndarray, fraction: float) -> np.ndarray:
     """The motion ``T_prev_curr`` scaled to ``fraction`` of it (constant twist; rotation-vector scaling)."""
     scaled = np.eye(4)
-    scaled[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(T_prev_curr[:3, :3]).as_rotvec() * fraction
-                                          ).as_matrix()
+    scaled[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(T_prev_curr[:3, :3]).as_rotvec() * fraction).as_matrix()
     scaled[:3, 3] = T_prev_curr[:3, 3] * fraction
     return scaled
 
@@ -98,8 +97,7 @@ class ObjectTracker:
     move on the floor).
     """
 
-    def __init__(self, *, gate: float = 1.0, max_speed: float = 3.0, max_age: float = 1.0,
-                 smoothing: float = 0.6):
+    def __init__(self, *, gate: float = 1.0, max_speed: float = 3.0, max_age: float = 1.0, smoothing: float = 0.6):
         self.gate, self.max_speed, self.max_age, self.smoothing = gate, max_speed, max_age, smoothing
         self.tracks: list[Track] = []
         self._next_id = 1
@@ -142,8 +140,9 @@ class ObjectTracker:
             track.hits += 1
         for o, (class_name, position) in enumerate(observations):
             if o not in used_obs:
-                self.tracks.append(Track(self._next_id, class_name, np.array(position[:2], dtype=np.float64),
-                                         time, np.zeros(2)))
+                self.tracks.append(
+                    Track(self._next_id, class_name, np.array(position[:2], dtype=np.float64), time, np.zeros(2))
+                )
                 self._next_id += 1
 
     def reset(self) -> None:

@@ -45,8 +45,7 @@ from ..geometry import invert, transform_points
 from ..providers import Option
 from ..types import Frame, RemovalResult
 from .lidar_clusters import CLUSTER_OPTIONS, ClusterParams, ScanClusters, cluster_scan
-from .tracking import (PERSON_SIZE_OPTIONS, ClusterTracker, EgoMotion, merge_removed, person_sized,
-                       track_record)
+from .tracking import PERSON_SIZE_OPTIONS, ClusterTracker, EgoMotion, merge_removed, person_sized, track_record
 
 __all__ = ["MOVING_OPTIONS", "MovingObjectFilter", "RangeImage"]
 
@@ -58,31 +57,53 @@ MOVING_OPTIONS: tuple[Option, ...] = (
     Option("max_speed", float, 3.0, "faster tracks are not people (association errors), m/s", min=0.0),
     Option("min_displacement", float, 0.5, "a track must have moved this far from where it started, m", min=0.0),
     Option("min_track_scans", int, 3, "a track must have been followed for this many scans", min=1),
-    Option("min_free_fraction", float, 0.08,
-           "fraction of a cluster's points in the previous scan's free space that counts as evidence",
-           min=0.0, max=1.0),
-    Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving",
-           min=0),
-    Option("sustained_scans", int, 10,
-           "without free-space evidence (a person following the robot), a track must have been followed "
-           "for this many scans ...", min=1),
+    Option(
+        "min_free_fraction",
+        float,
+        0.08,
+        "fraction of a cluster's points in the previous scan's free space that counts as evidence",
+        min=0.0,
+        max=1.0,
+    ),
+    Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving", min=0),
+    Option(
+        "sustained_scans",
+        int,
+        10,
+        "without free-space evidence (a person following the robot), a track must have been followed "
+        "for this many scans ...",
+        min=1,
+    ),
     Option("sustained_displacement", float, 0.8, "... and have moved this far, m", min=0.0),
     Option("sustained_points", int, 30, "... with at least this many points in its cluster", min=1),
-    Option("require_odometry", bool, True,
-           "without wheel odometry do nothing (true) or align scans instead (false: in a corridor the "
-           "alignment is weak along it, and walls start to look like walkers)"),
-    Option("free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m",
-           min=0.0),
+    Option(
+        "require_odometry",
+        bool,
+        True,
+        "without wheel odometry do nothing (true) or align scans instead (false: in a corridor the "
+        "alignment is weak along it, and walls start to look like walkers)",
+    ),
+    Option(
+        "free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m", min=0.0
+    ),
     Option("azimuth_resolution", float, 0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05),
-    Option("elevation_resolution", float, 1.0, "elevation bin of the previous scan's range image, degrees",
-           min=0.05),
-    Option("gate_distance", float, 0.8,
-           "a cluster farther than this from a track's predicted position is not its object, m", min=0.01),
-    Option("size_gate", float, 0.6,
-           "a cluster whose footprint differs from the track's by more than this is not its object, m", min=0.0),
+    Option("elevation_resolution", float, 1.0, "elevation bin of the previous scan's range image, degrees", min=0.05),
+    Option(
+        "gate_distance",
+        float,
+        0.8,
+        "a cluster farther than this from a track's predicted position is not its object, m",
+        min=0.01,
+    ),
+    Option(
+        "size_gate",
+        float,
+        0.6,
+        "a cluster whose footprint differs from the track's by more than this is not its object, m",
+        min=0.0,
+    ),
     Option("max_missed", int, 5, "a track is dropped after this many scans without a cluster", min=0),
-    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2",
-           min=0.0),
+    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2", min=0.0),
     Option("measurement_noise", float, 0.12, "noise of a cluster's centroid (std), m", min=0.001),
     *PERSON_SIZE_OPTIONS,
     *CLUSTER_OPTIONS,
@@ -100,8 +121,13 @@ class RangeImage:
     elevations the scan does not cover) are unknown, not free.
     """
 
-    def __init__(self, points: np.ndarray, azimuth_resolution: float, elevation_resolution: float,
-                 rings: np.ndarray | None = None):
+    def __init__(
+        self,
+        points: np.ndarray,
+        azimuth_resolution: float,
+        elevation_resolution: float,
+        rings: np.ndarray | None = None,
+    ):
         self.azimuth_step = np.float32(np.radians(azimuth_resolution))
         self.elevation_step = np.float32(np.radians(elevation_resolution))
         self.columns = int(np.ceil(2 * np.pi / self.azimuth_step))
@@ -172,15 +198,34 @@ class MovingObjectFilter:
     Options: :data:`MOVING_OPTIONS` (every one but ``enabled``).
     """
 
-    def __init__(self, *, min_speed: float = 0.3, max_speed: float = 3.0, min_displacement: float = 0.5,
-                 min_track_scans: int = 3, min_free_fraction: float = 0.08, min_free_scans: int = 2,
-                 sustained_scans: int = 10, sustained_displacement: float = 0.8, sustained_points: int = 30,
-                 require_odometry: bool = True, free_margin: float = 0.3, azimuth_resolution: float = 0.4,
-                 elevation_resolution: float = 1.0,
-                 gate_distance: float = 0.8, size_gate: float = 0.6, max_missed: int = 5,
-                 process_noise: float = 1.5, measurement_noise: float = 0.12, min_cluster_points: int = 8,
-                 max_cluster_points: int = 4000, max_footprint: float = 1.0, min_top: float = 0.5,
-                 min_thickness: float = 0.025, **cluster_options):
+    def __init__(
+        self,
+        *,
+        min_speed: float = 0.3,
+        max_speed: float = 3.0,
+        min_displacement: float = 0.5,
+        min_track_scans: int = 3,
+        min_free_fraction: float = 0.08,
+        min_free_scans: int = 2,
+        sustained_scans: int = 10,
+        sustained_displacement: float = 0.8,
+        sustained_points: int = 30,
+        require_odometry: bool = True,
+        free_margin: float = 0.3,
+        azimuth_resolution: float = 0.4,
+        elevation_resolution: float = 1.0,
+        gate_distance: float = 0.8,
+        size_gate: float = 0.6,
+        max_missed: int = 5,
+        process_noise: float = 1.5,
+        measurement_noise: float = 0.12,
+        min_cluster_points: int = 8,
+        max_cluster_points: int = 4000,
+        max_footprint: float = 1.0,
+        min_top: float = 0.5,
+        min_thickness: float = 0.025,
+        **cluster_options,
+    ):
         self.min_speed = min_speed
         self.max_speed = max_speed
         self.min_displacement = min_displacement
@@ -194,18 +239,30 @@ class MovingObjectFilter:
         self.free_margin = free_margin
         self.azimuth_resolution = azimuth_resolution
         self.elevation_resolution = elevation_resolution
-        self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
-                         max_footprint=max_footprint, min_top=min_top, min_thickness=min_thickness)
-        defaults = {option.name: option.default for option in MOVING_OPTIONS if option.name in
-                    {o.name for o in CLUSTER_OPTIONS}}
+        self.size = dict(
+            min_cluster_points=min_cluster_points,
+            max_cluster_points=max_cluster_points,
+            max_footprint=max_footprint,
+            min_top=min_top,
+            min_thickness=min_thickness,
+        )
+        defaults = {
+            option.name: option.default for option in MOVING_OPTIONS if option.name in {o.name for o in CLUSTER_OPTIONS}
+        }
         unknown = set(cluster_options) - set(defaults)
         if unknown:
             raise TypeError(f"unknown moving-object options: {sorted(unknown)}")
         self.params = ClusterParams.from_options({**defaults, **cluster_options})
         # Association must not clamp speeds: a fast "track" is an association error, not a walker.
-        self.tracker = ClusterTracker(gate_distance=gate_distance, size_gate=size_gate, max_missed=max_missed,
-                                      process_noise=process_noise, measurement_noise=measurement_noise,
-                                      max_speed=0.0, max_range=self.params.max_range)
+        self.tracker = ClusterTracker(
+            gate_distance=gate_distance,
+            size_gate=size_gate,
+            max_missed=max_missed,
+            process_noise=process_noise,
+            measurement_noise=measurement_noise,
+            max_speed=0.0,
+            max_range=self.params.max_range,
+        )
         self.ego_motion = EgoMotion()
         self._previous_image: RangeImage | None = None
         self._previous_pose: np.ndarray | None = None
@@ -226,8 +283,11 @@ class MovingObjectFilter:
         """Extend ``result`` with the points of every moving person-sized cluster."""
         if frame.odometry is None and self.require_odometry:
             # Telling a walker from a wall needs the robot's own motion to a few centimetres.
-            return RemovalResult(np.asarray(result.removed, dtype=np.int64).copy(), dict(result.per_detection),
-                                 {**result.extra, "moving_clusters": []})
+            return RemovalResult(
+                np.asarray(result.removed, dtype=np.int64).copy(),
+                dict(result.per_detection),
+                {**result.extra, "moving_clusters": []},
+            )
         clusters = cluster_scan(frame.points, self.params)
         T_odom_lidar = self.ego_motion.pose(frame, clusters)
         dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))
@@ -280,8 +340,7 @@ class MovingObjectFilter:
             record["free_fraction"] = track.flags.get("free_fraction", 0.0)
             records.append(record)
 
-        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution,
-                                          frame.ring)
+        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution, frame.ring)
         self._previous_pose = T_odom_lidar
         return RemovalResult(removed, dict(result.per_detection), {**result.extra, "moving_clusters": records})
 
@@ -290,17 +349,24 @@ class MovingObjectFilter:
         if not self.min_speed <= speed <= self.max_speed:
             return False
         net = float(np.linalg.norm(track.position - track.first_position))
-        if (track.hits >= self.min_track_scans and track.max_displacement >= self.min_displacement
-                and track.flags.get("free_scans", 0) >= self.min_free_scans):
+        if (
+            track.hits >= self.min_track_scans
+            and track.max_displacement >= self.min_displacement
+            and track.flags.get("free_scans", 0) >= self.min_free_scans
+        ):
             return True
         # A person following the robot never enters space the scan before saw free: only a long,
         # straight, solid track counts then (wall pieces sliding with the robot are small).
-        return (track.hits >= self.sustained_scans and net >= self.sustained_displacement
-                and net >= 0.8 * track.max_displacement
-                and track.flags.get("points", 0) >= self.sustained_points)
+        return (
+            track.hits >= self.sustained_scans
+            and net >= self.sustained_displacement
+            and net >= 0.8 * track.max_displacement
+            and track.flags.get("points", 0) >= self.sustained_points
+        )
 
-    def _free_fractions(self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray,
-                        T_odom_lidar: np.ndarray) -> np.ndarray:
+    def _free_fractions(
+        self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray, T_odom_lidar: np.ndarray
+    ) -> np.ndarray:
         """Per candidate cluster: the fraction of its points in the previous scan's free space."""
         fractions = np.zeros(len(candidates))
         if self._previous_image is None or len(candidates) == 0:

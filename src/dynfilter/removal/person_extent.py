@@ -30,8 +30,15 @@ HEIGHT_SLACK = 1.2
 FEET_REACH = 0.1
 
 
-def whole_object(points: np.ndarray, seeds: np.ndarray, cluster, size: ObjectSize, *,
-                 floor_clearance: float = 0.04, ground_band: float = 0.15) -> np.ndarray:
+def whole_object(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    cluster,
+    size: ObjectSize,
+    *,
+    floor_clearance: float = 0.04,
+    ground_band: float = 0.15,
+) -> np.ndarray:
     """Sorted int64 scan indices of the whole object (see the module docstring)."""
     near = cluster.neighbourhood
     near_points = points[near]
@@ -46,7 +53,6 @@ def whole_object(points: np.ndarray, seeds: np.ndarray, cluster, size: ObjectSiz
     chosen = np.concatenate([chosen, seeds[seed_height > floor_clearance]])
     low = inside & (height > floor_clearance) & ~member & (height <= ground_band)
     if low.any() and len(cluster.indices):
-        distance, _ = cKDTree(points[cluster.indices, :2]).query(near_points[low, :2],
-                                                                distance_upper_bound=FEET_REACH)
+        distance, _ = cKDTree(points[cluster.indices, :2]).query(near_points[low, :2], distance_upper_bound=FEET_REACH)
         chosen = np.concatenate([chosen, near[low][np.isfinite(distance)]])
     return np.unique(chosen).astype(np.int64)

@@ -26,7 +26,8 @@ A detection that fails is *rejected*: its points are not removed (unless another
 verified detection removes them) and it is recorded in ``RemovalResult.rejected``
 with the reason. One exception: an object wider than its class but no taller,
 under a detection scoring at least ``confident_score`` (a person stepping out of
-a car, the door in their cluster), keeps the strategy's points, ungrown. A verified detection hands its cluster to :mod:`.person_extent`.
+a car, the door in their cluster), keeps the strategy's points, ungrown. A verified
+detection hands its cluster to :mod:`.person_extent`.
 """
 
 from __future__ import annotations
@@ -41,33 +42,78 @@ from ..types import Detection, Frame, Rejection, RemovalResult
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 
-__all__ = ["VERIFY_OPTIONS", "VerifyParams", "ObjectCluster", "object_cluster", "shape_problem",
-           "PersonVerifier"]
+__all__ = ["VERIFY_OPTIONS", "VerifyParams", "ObjectCluster", "object_cluster", "shape_problem", "PersonVerifier"]
 
 VERIFY_OPTIONS: tuple[Option, ...] = (
-    Option("enabled", bool, True, "remove a detection's points only if its LiDAR cluster has the class's "
-           "shape (height above the floor, footprint, spread); rejected detections are recorded with the reason"),
-    Option("whole_object", bool, False, "grow each verified detection to its whole LiDAR cluster (feet to "
-           "head, arms beyond the box, points outside the image), bounded by the class's size"),
+    Option(
+        "enabled",
+        bool,
+        True,
+        "remove a detection's points only if its LiDAR cluster has the class's "
+        "shape (height above the floor, footprint, spread); rejected detections are recorded with the reason",
+    ),
+    Option(
+        "whole_object",
+        bool,
+        False,
+        "grow each verified detection to its whole LiDAR cluster (feet to "
+        "head, arms beyond the box, points outside the image), bounded by the class's size",
+    ),
     Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the object is clustered on, m", min=0.01),
     Option("cluster_tolerance", float, 0.25, "cells closer than this belong to one object, m", min=0.01),
     Option("split_tolerance", float, 0.12, "an object wider than its class is split again at this, m", min=0.01),
-    Option("ground_band", float, 0.15, "points less than this above the local floor are left out of the "
-           "object (the ground band of a street), m", min=0.0),
-    Option("floor_clearance", float, 0.04, "points of a verified object less than this above its local "
-           "floor are left in the scan, m", min=0.0),
-    Option("min_height_share", float, 0.25, "the object's top must be at least this share of the class's "
-           "height above the floor", min=0.0, max=1.0),
+    Option(
+        "ground_band",
+        float,
+        0.15,
+        "points less than this above the local floor are left out of the object (the ground band of a street), m",
+        min=0.0,
+    ),
+    Option(
+        "floor_clearance",
+        float,
+        0.04,
+        "points of a verified object less than this above its local floor are left in the scan, m",
+        min=0.0,
+    ),
+    Option(
+        "min_height_share",
+        float,
+        0.25,
+        "the object's top must be at least this share of the class's height above the floor",
+        min=0.0,
+        max=1.0,
+    ),
     Option("max_height_share", float, 1.2, "... and at most this share", min=0.5),
-    Option("footprint_tolerance", float, 1.75, "the object's footprint may be at most this many times the "
-           "class's larger horizontal side", min=0.5),
-    Option("spread_tolerance", float, 1.25, "the RMS horizontal distance of its points from its centre may be "
-           "at most this many times the class's radius", min=0.1),
-    Option("confident_score", float, 0.5, "a detection this confident whose object is wider than its class "
-           "but not taller (a person at a car door) keeps the strategy's points, without growth",
-           min=0.0, max=1.0),
-    Option("class_sizes", list[str], ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
-           "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)"),
+    Option(
+        "footprint_tolerance",
+        float,
+        1.75,
+        "the object's footprint may be at most this many times the class's larger horizontal side",
+        min=0.5,
+    ),
+    Option(
+        "spread_tolerance",
+        float,
+        1.25,
+        "the RMS horizontal distance of its points from its centre may be at most this many times the class's radius",
+        min=0.1,
+    ),
+    Option(
+        "confident_score",
+        float,
+        0.5,
+        "a detection this confident whose object is wider than its class "
+        "but not taller (a person at a car door) keeps the strategy's points, without growth",
+        min=0.0,
+        max=1.0,
+    ),
+    Option(
+        "class_sizes",
+        list[str],
+        ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
+        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)",
+    ),
     Option("default_size", str, "1.0x1.0x2.0", "size prior of classes not in class_sizes"),
 )
 
@@ -150,8 +196,13 @@ def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     return centre, float(np.ptp(along, axis=0).max()), spread
 
 
-def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, params: VerifyParams,
-                   columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> ObjectCluster | None:
+def object_cluster(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    size: ObjectSize,
+    params: VerifyParams,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> ObjectCluster | None:
     """The object (see the module docstring) holding most of ``seeds``; None when none is above the floor."""
     if len(seeds) == 0:
         return None
@@ -163,11 +214,13 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     dx, dy = x[band] - np.float32(centre[0]), y[band] - np.float32(centre[1])
     near = band[dx * dx + dy * dy <= np.float32(reach * reach)]
     ceiling = float(seed_points[:, 2].min()) + 0.1
-    floor = local_floor_height(points[near], centre, inner_radius=size.horizontal_radius,
-                               outer_radius=reach, ceiling=ceiling)
+    floor = local_floor_height(
+        points[near], centre, inner_radius=size.horizontal_radius, outer_radius=reach, ceiling=ceiling
+    )
     if floor is None:
-        floor = local_floor_height(points, centre, inner_radius=size.horizontal_radius,
-                                   outer_radius=FAR_FLOOR_RADIUS + reach, ceiling=ceiling)
+        floor = local_floor_height(
+            points, centre, inner_radius=size.horizontal_radius, outer_radius=FAR_FLOOR_RADIUS + reach, ceiling=ceiling
+        )
     if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
         floor = float(seed_points[:, 2].min()) - params.ground_band
     height = z[near] - np.float32(floor)
@@ -175,8 +228,9 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     seed_range = np.hypot(seed_points[:, 0], seed_points[:, 1])
     near_range = np.hypot(x[near], y[near])
-    at_range = ((near_range <= float(np.median(seed_range)) + size.horizontal_radius + BEHIND_GAP)
-                & (near_range >= seed_range.min() - FRONT_GAP))
+    at_range = (near_range <= float(np.median(seed_range)) + size.horizontal_radius + BEHIND_GAP) & (
+        near_range >= seed_range.min() - FRONT_GAP
+    )
     candidates = near[(height > params.ground_band) & (height < OBJECT_CEILING) & at_range]
     is_seed = np.isin(candidates, seeds)
     if not is_seed.any():
@@ -187,14 +241,22 @@ def object_cluster(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, para
     _, footprint, _ = _shape(points[members])
     too_tall = float(points[members, 2].max()) - floor > params.max_height_share * size.height
     if footprint > limit or too_tall:  # a wall or a car beside the person may be joined to them: split
-        split = _cluster_of_seeds(points[members, :2], np.isin(members, seeds), min(params.voxel_size, 0.05),
-                                  params.split_tolerance)
+        split = _cluster_of_seeds(
+            points[members, :2], np.isin(members, seeds), min(params.voxel_size, 0.05), params.split_tolerance
+        )
         members = members[split]
     members = _vertically_connected(members, points[members, 2], float(np.median(seed_points[:, 2])))
     member_points = points[members]
     middle, footprint, spread = _shape(member_points)
-    return ObjectCluster(np.sort(members).astype(np.int64), float(floor), middle,
-                         _column_top(member_points, centre, size) - floor, footprint, spread, near)
+    return ObjectCluster(
+        np.sort(members).astype(np.int64),
+        float(floor),
+        middle,
+        _column_top(member_points, centre, size) - floor,
+        footprint,
+        spread,
+        near,
+    )
 
 
 def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
@@ -216,7 +278,7 @@ def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float
     starts = np.concatenate([[0], breaks + 1])
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
-    return members[order[starts[run]:ends[run]]]
+    return members[order[starts[run] : ends[run]]]
 
 
 def _cluster_of_seeds(xy: np.ndarray, is_seed: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
@@ -226,32 +288,42 @@ def _cluster_of_seeds(xy: np.ndarray, is_seed: np.ndarray, voxel: float, toleran
     return labels == best
 
 
-def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: VerifyParams
-                  ) -> tuple[str, str] | None:
+def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: VerifyParams) -> tuple[str, str] | None:
     """Why ``cluster`` is not an object of ``size``: ``(kind, message)``, kind one of "empty", "tall",
     "low", "wide", "spread"; None when it has the class's shape."""
     if cluster is None:
         return "empty", "no LiDAR points above the floor"
     if cluster.top > params.max_height_share * size.height:
-        return "tall", (f"top {cluster.top:.2f} m above the floor, taller than "
-                        f"{params.max_height_share * size.height:.2f}")
+        return "tall", (
+            f"top {cluster.top:.2f} m above the floor, taller than {params.max_height_share * size.height:.2f}"
+        )
     if cluster.top < params.min_height_share * size.height:
-        return "low", (f"top {cluster.top:.2f} m above the floor, lower than "
-                       f"{params.min_height_share * size.height:.2f}")
+        return "low", (
+            f"top {cluster.top:.2f} m above the floor, lower than {params.min_height_share * size.height:.2f}"
+        )
     limit = params.footprint_tolerance * max(size.width, size.length)
     if cluster.footprint > limit:
         return "wide", f"footprint {cluster.footprint:.2f} m, wider than {limit:.2f}"
     if cluster.spread > params.spread_tolerance * size.horizontal_radius:
-        return "spread", (f"point spread {cluster.spread:.2f} m, more than "
-                          f"{params.spread_tolerance * size.horizontal_radius:.2f}")
+        return "spread", (
+            f"point spread {cluster.spread:.2f} m, more than {params.spread_tolerance * size.horizontal_radius:.2f}"
+        )
     return None
 
 
 class PersonVerifier:
     """The step after the strategy: verify every detection's LiDAR object, optionally grow it whole."""
 
-    def __init__(self, *, enabled: bool = True, whole_object: bool = False, class_sizes: list[str] | None = None,
-                 default_size: str = "1.0x1.0x2.0", sizes: ClassSizes | None = None, **params):
+    def __init__(
+        self,
+        *,
+        enabled: bool = True,
+        whole_object: bool = False,
+        class_sizes: list[str] | None = None,
+        default_size: str = "1.0x1.0x2.0",
+        sizes: ClassSizes | None = None,
+        **params,
+    ):
         self.enabled = bool(enabled)
         self.whole_object = bool(whole_object)
         self.sizes = sizes or ClassSizes(list(class_sizes or ["person=0.8x0.8x2.0"]), default_size)
@@ -285,8 +357,14 @@ class PersonVerifier:
                 kept[index] = np.empty(0, dtype=np.int64)
                 continue
             if self.whole_object:
-                kept[index] = whole_object(points, indices, cluster, size, floor_clearance=self.params.floor_clearance,
-                                           ground_band=self.params.ground_band)
+                kept[index] = whole_object(
+                    points,
+                    indices,
+                    cluster,
+                    size,
+                    floor_clearance=self.params.floor_clearance,
+                    ground_band=self.params.ground_band,
+                )
             else:
                 kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
         parts = [v for v in kept.values() if len(v)]

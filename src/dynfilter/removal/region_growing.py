@@ -28,9 +28,16 @@ MAX_SLAB_CELLS = 8_000_000
 __all__ = ["growth_bound", "grow_region", "growth_problem", "grow_regions", "Growth"]
 
 
-def growth_bound(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, margin: float,
-                 floor_z: float | None, floor_clearance: float,
-                 candidates: np.ndarray | None = None) -> np.ndarray:
+def growth_bound(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    size: ObjectSize,
+    *,
+    margin: float,
+    floor_z: float | None,
+    floor_clearance: float,
+    candidates: np.ndarray | None = None,
+) -> np.ndarray:
     """Indices of the scan's points inside the class-sized cylinder around the seeds.
 
     The cylinder is centred on the seeds' median x/y, has radius
@@ -70,8 +77,9 @@ def batched_grid_components(problems: list[tuple[np.ndarray, np.ndarray]]) -> li
     """
     if not problems:
         return []
-    return slab_components([np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
-                            for points, cell in problems])
+    return slab_components(
+        [np.floor((points - points.min(axis=0)) / cell).astype(np.int64) for points, cell in problems]
+    )
 
 
 def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
@@ -80,12 +88,13 @@ def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
     if not cells:
         return []
     shapes = np.array([c.max(axis=0) + 1 for c in cells])
-    if len(cells) > 1 and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) \
-            > MAX_SLAB_CELLS:  # one large set would pad every slab to its size: label them one by one
+    if (
+        len(cells) > 1
+        and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) > MAX_SLAB_CELLS
+    ):  # one large set would pad every slab to its size: label them one by one
         return [slab_components([c])[0] for c in cells]
     offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] + 1)[:-1]])
-    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())),
-                    dtype=bool)
+    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())), dtype=bool)
     for c, offset in zip(cells, offsets.tolist()):
         grid[c[:, 0] + offset, c[:, 1], c[:, 2]] = True
     components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
@@ -107,10 +116,20 @@ class Growth:
     min_seed_fraction: float = 0.2
 
 
-def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
-                floor_z: float | None, floor_clearance: float, ring_spacing_deg: float = 0.0,
-                min_seed_fraction: float = 0.2, candidates: np.ndarray | None = None,
-                barrier: np.ndarray | None = None) -> np.ndarray:
+def grow_region(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    size: ObjectSize,
+    *,
+    radius: float,
+    margin: float,
+    floor_z: float | None,
+    floor_clearance: float,
+    ring_spacing_deg: float = 0.0,
+    min_seed_fraction: float = 0.2,
+    candidates: np.ndarray | None = None,
+    barrier: np.ndarray | None = None,
+) -> np.ndarray:
     """Seeds plus the points connected to them within the growth bound (sorted int64 indices).
 
     Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
@@ -125,24 +144,45 @@ def grow_region(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radi
 
     Several objects of a frame: :func:`grow_regions` (one labelling pass for all).
     """
-    growth = growth_problem(points, seeds, size, radius=radius, margin=margin, floor_z=floor_z,
-                            floor_clearance=floor_clearance, ring_spacing_deg=ring_spacing_deg,
-                            min_seed_fraction=min_seed_fraction, candidates=candidates, barrier=barrier)
+    growth = growth_problem(
+        points,
+        seeds,
+        size,
+        radius=radius,
+        margin=margin,
+        floor_z=floor_z,
+        floor_clearance=floor_clearance,
+        ring_spacing_deg=ring_spacing_deg,
+        min_seed_fraction=min_seed_fraction,
+        candidates=candidates,
+        barrier=barrier,
+    )
     return grow_regions([growth])[0]
 
 
-def growth_problem(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, radius: float, margin: float,
-                   floor_z: float | None, floor_clearance: float, ring_spacing_deg: float = 0.0,
-                   min_seed_fraction: float = 0.2, candidates: np.ndarray | None = None,
-                   barrier: np.ndarray | None = None) -> Growth:
+def growth_problem(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    size: ObjectSize,
+    *,
+    radius: float,
+    margin: float,
+    floor_z: float | None,
+    floor_clearance: float,
+    ring_spacing_deg: float = 0.0,
+    min_seed_fraction: float = 0.2,
+    candidates: np.ndarray | None = None,
+    barrier: np.ndarray | None = None,
+) -> Growth:
     """The first half of :func:`grow_region` (same arguments): the points growth may link, and their cell."""
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) > 1 and not np.all(seeds[1:] > seeds[:-1]):  # the callers' seeds are sorted and unique
         seeds = np.unique(seeds)
     if len(seeds) == 0:
         return Growth(seeds)
-    bound = growth_bound(points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance,
-                         candidates=candidates)
+    bound = growth_bound(
+        points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance, candidates=candidates
+    )
     if barrier is not None and len(barrier):
         bound = bound[~sorted_member(bound, np.sort(barrier))]
     nodes = sorted_union(bound, seeds)
@@ -151,8 +191,7 @@ def growth_problem(points: np.ndarray, seeds: np.ndarray, size: ObjectSize, *, r
     node_points = points[nodes]
     distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
     vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
-    return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]),
-                  min_seed_fraction)
+    return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]), min_seed_fraction)
 
 
 def grow_regions(growths: list[Growth]) -> list[np.ndarray]:

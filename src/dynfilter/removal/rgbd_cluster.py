@@ -52,9 +52,9 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from dynfilter.open3d_loader import o3d
-from scipy import ndimage
 from scipy.spatial import cKDTree
+
+from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
 from ..pointcloud import voxel_downsample_indices, voxel_keys
@@ -62,9 +62,9 @@ from ..projection import depth_to_points
 from ..providers import Option
 from ..types import CameraIntrinsics
 from .detection_removal import DetectionItem, DetectionRemoval
+from .frustum import FrustumParams, frustum_seeds, image_object_group
 from .region_growing import slab_components
 from .small_stats import column_medians
-from .frustum import FrustumParams, frustum_seeds, image_object_group
 
 __all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
 
@@ -75,34 +75,68 @@ MIN_VALID_DEPTH_FRACTION = 0.05
 
 RGBD_OPTIONS: tuple[Option, ...] = (
     Option("camera_voxel_size", float, 0.05, "voxel size of the (dense) camera point cloud, m", min=0.0),
-    Option("lidar_voxel_size", float, 0.1, "voxel size of the (sparse) LiDAR cloud matched against, m",
-           min=0.0),
-    Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m",
-           min=0.0),
-    Option("depth_samples", int, 500, "about this many depth pixels of a box are back-projected (a pixel "
-           "stride, so small far boxes are read densely)", min=16),
+    Option("lidar_voxel_size", float, 0.1, "voxel size of the (sparse) LiDAR cloud matched against, m", min=0.0),
+    Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m", min=0.0),
+    Option(
+        "depth_samples",
+        int,
+        500,
+        "about this many depth pixels of a box are back-projected (a pixel "
+        "stride, so small far boxes are read densely)",
+        min=16,
+    ),
     Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
-    Option("max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m",
-           min=0.1),
-    Option("clustering", str, "voxel-grid", "clustering of the camera points: connected components of a "
-           "voxel grid (scipy.ndimage.label, fast) or Open3D's DBSCAN", choices=("voxel-grid", "dbscan")),
-    Option("cluster_eps", float, 0.12, "clustering distance (DBSCAN eps; the voxel grid uses eps / 2 voxels), m",
-           min=0.01),
-    Option("cluster_min_points", int, 4, "DBSCAN minimum neighbours of a core point; the voxel grid's smallest "
-           "cluster", min=1),
-    Option("min_cluster_fraction", float, 0.3, "clusters smaller than this fraction of the largest are "
-           "background crumbs; the nearest other cluster is the object",
-           min=0.0, max=1.0),
+    Option(
+        "max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m", min=0.1
+    ),
+    Option(
+        "clustering",
+        str,
+        "voxel-grid",
+        "clustering of the camera points: connected components of a "
+        "voxel grid (scipy.ndimage.label, fast) or Open3D's DBSCAN",
+        choices=("voxel-grid", "dbscan"),
+    ),
+    Option(
+        "cluster_eps", float, 0.12, "clustering distance (DBSCAN eps; the voxel grid uses eps / 2 voxels), m", min=0.01
+    ),
+    Option(
+        "cluster_min_points",
+        int,
+        4,
+        "DBSCAN minimum neighbours of a core point; the voxel grid's smallest cluster",
+        min=1,
+    ),
+    Option(
+        "min_cluster_fraction",
+        float,
+        0.3,
+        "clusters smaller than this fraction of the largest are "
+        "background crumbs; the nearest other cluster is the object",
+        min=0.0,
+        max=1.0,
+    ),
 )
 
 
 class RgbdClusterRemoval(DetectionRemoval):
     """Cluster the RGB-D points in each box, keep the object's cluster, match it to the LiDAR by NN search."""
 
-    def __init__(self, *, camera_voxel_size: float, lidar_voxel_size: float, match_radius: float,
-                 depth_samples: int, depth_stride: int, max_depth: float, clustering: str, cluster_eps: float,
-                 cluster_min_points: int,
-                 min_cluster_fraction: float, **common):
+    def __init__(
+        self,
+        *,
+        camera_voxel_size: float,
+        lidar_voxel_size: float,
+        match_radius: float,
+        depth_samples: int,
+        depth_stride: int,
+        max_depth: float,
+        clustering: str,
+        cluster_eps: float,
+        cluster_min_points: int,
+        min_cluster_fraction: float,
+        **common,
+    ):
         super().__init__(**common)
         self.camera_voxel_size, self.lidar_voxel_size = float(camera_voxel_size), float(lidar_voxel_size)
         self.match_radius, self.depth_stride, self.max_depth = float(match_radius), int(depth_stride), max_depth
@@ -122,8 +156,11 @@ class RgbdClusterRemoval(DetectionRemoval):
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
                     self._warned_no_depth.add(item.view.name)
-                    log.warning("camera %r has no depth image: its detections are removed by the frustum "
-                                "method (depth range from the LiDAR points in the box)", item.view.name)
+                    log.warning(
+                        "camera %r has no depth image: its detections are removed by the frustum "
+                        "method (depth range from the LiDAR points in the box)",
+                        item.view.name,
+                    )
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
             job = self.camera_points(item)
@@ -141,11 +178,19 @@ class RgbdClusterRemoval(DetectionRemoval):
         pad = self.match_radius + self.lidar_voxel_size
         boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
         candidates = np.unique(np.concatenate(boxes)) if boxes else None
-        seeds.update(match_clusters(self.frame.points, clusters, radius=self.match_radius,
-                                    voxel_size=self.lidar_voxel_size, candidates=candidates, bounded=True))
+        seeds.update(
+            match_clusters(
+                self.frame.points,
+                clusters,
+                radius=self.match_radius,
+                voxel_size=self.lidar_voxel_size,
+                candidates=candidates,
+                bounded=True,
+            )
+        )
         return seeds
 
-    def cluster_all(self, jobs: list["ClusterJob"]) -> list[np.ndarray]:
+    def cluster_all(self, jobs: list[ClusterJob]) -> list[np.ndarray]:
         """Cluster labels of every job's points: the voxel grids of all in one labelling pass."""
         if self.clustering == "dbscan":
             return [self.cluster(job.points, job.eps) for job in jobs]
@@ -183,7 +228,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             return None if job is None else np.empty((0, 3), dtype=np.float32)
         return self.object_cluster(job, self.cluster_all([job])[0])
 
-    def camera_points(self, item: DetectionItem) -> "ClusterJob | None":
+    def camera_points(self, item: DetectionItem) -> ClusterJob | None:
         """The first half of :meth:`camera_cluster`: the box's RGB-D points to cluster, and the eps.
 
         None: no depth in the box; a job without points: nothing left to cluster.
@@ -191,14 +236,20 @@ class RgbdClusterRemoval(DetectionRemoval):
         view, region = item.view, item.region
         s = self.stride_for(region)
         intrinsics = view.intrinsics
-        crop = np.asarray(view.depth)[region.r0:region.r1:s, region.c0:region.c1:s]
+        crop = np.asarray(view.depth)[region.r0 : region.r1 : s, region.c0 : region.c1 : s]
         mask = None if region.mask is None else region.mask[::s, ::s]
         crop_mask = crop <= self.max_depth
         if mask is not None:
             crop_mask &= mask
         # Intrinsics of the cropped, strided image: column c' is column c0 + s * c' of the full one.
-        strided = CameraIntrinsics(crop.shape[1], crop.shape[0], intrinsics.fx / s, intrinsics.fy / s,
-                                   (intrinsics.cx - region.c0) / s, (intrinsics.cy - region.r0) / s)
+        strided = CameraIntrinsics(
+            crop.shape[1],
+            crop.shape[0],
+            intrinsics.fx / s,
+            intrinsics.fy / s,
+            (intrinsics.cx - region.c0) / s,
+            (intrinsics.cy - region.r0) / s,
+        )
         points_camera, pixels = depth_to_points(crop, strided, crop_mask)
         if len(points_camera) < max(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * crop_mask.sum()):
             return None
@@ -237,7 +288,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
         return ClusterJob(item, points, points_camera, on_torso, eps)
 
-    def object_cluster(self, job: "ClusterJob", labels: np.ndarray) -> np.ndarray:
+    def object_cluster(self, job: ClusterJob, labels: np.ndarray) -> np.ndarray:
         """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
         points, points_camera, on_torso, view = job.points, job.points_camera, job.on_torso, job.item.view
         item = job.item
@@ -273,8 +324,9 @@ class ClusterJob:
     eps: float = 0.0
 
 
-def batched_voxel_grid_clusters(problems: list[tuple[np.ndarray, float]], min_points: int,
-                                max_cells: int = 4_000_000) -> list[np.ndarray]:
+def batched_voxel_grid_clusters(
+    problems: list[tuple[np.ndarray, float]], min_points: int, max_cells: int = 4_000_000
+) -> list[np.ndarray]:
     """:func:`voxel_grid_clusters` of several point sets (each with its voxel size), one labelling pass.
 
     Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
@@ -298,8 +350,9 @@ def batched_voxel_grid_clusters(problems: list[tuple[np.ndarray, float]], min_po
     return results
 
 
-def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
-                        max_cells: int = 4_000_000) -> np.ndarray:
+def voxel_grid_clusters(
+    points: np.ndarray, voxel_size: float, min_points: int, max_cells: int = 4_000_000
+) -> np.ndarray:
     """Connected components of the occupied voxels (26-neighbourhood, ``scipy.ndimage.label``).
 
     Points in touching voxels are linked, i.e. single-linkage clustering at about
@@ -312,8 +365,15 @@ def voxel_grid_clusters(points: np.ndarray, voxel_size: float, min_points: int,
     return batched_voxel_grid_clusters([(points, voxel_size)], min_points, max_cells)[0]
 
 
-def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radius: float, voxel_size: float,
-                   candidates: np.ndarray | None = None, bounded: bool = False) -> dict[int, np.ndarray]:
+def match_clusters(
+    points: np.ndarray,
+    clusters: dict[int, np.ndarray],
+    *,
+    radius: float,
+    voxel_size: float,
+    candidates: np.ndarray | None = None,
+    bounded: bool = False,
+) -> dict[int, np.ndarray]:
     """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
 
     The scan's points near some cluster (inside its bounding box widened by the
@@ -342,10 +402,13 @@ def match_clusters(points: np.ndarray, clusters: dict[int, np.ndarray], *, radiu
         return {key: candidates for key in clusters}
     candidate_points = points[candidates].astype(np.float64)
     if voxel_size > 0:
-        _, voxel_of, counts = np.unique(voxel_keys(candidate_points, voxel_size), return_inverse=True,
-                                        return_counts=True)
-        centroids = np.stack([np.bincount(voxel_of, weights=candidate_points[:, axis]) for axis in range(3)],
-                             axis=1) / counts[:, None]
+        _, voxel_of, counts = np.unique(
+            voxel_keys(candidate_points, voxel_size), return_inverse=True, return_counts=True
+        )
+        centroids = (
+            np.stack([np.bincount(voxel_of, weights=candidate_points[:, axis]) for axis in range(3)], axis=1)
+            / counts[:, None]
+        )
     else:
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
     matched: dict[int, np.ndarray] = {}

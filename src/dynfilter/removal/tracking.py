@@ -82,46 +82,81 @@ LOCAL_LOG_DENSITY_RATIO = float(np.log(2.5))
 PERSON_SIZE_OPTIONS: tuple[Option, ...] = (
     Option("min_cluster_points", int, 8, "clusters with fewer points are never tracked", min=1),
     Option("max_cluster_points", int, 4000, "clusters with more points are never tracked", min=1),
-    Option("max_footprint", float, 1.0, "clusters wider than this (larger horizontal side) are not people, m",
-           min=0.05),
-    Option("min_top", float, 0.5, "clusters whose top is lower than this above the floor are not people, m",
-           min=0.0),
-    Option("min_thickness", float, 0.025,
-           "clusters thinner than this across (std. dev. along their narrow horizontal axis) are wall "
-           "pieces, not people, m", min=0.0),
+    Option(
+        "max_footprint", float, 1.0, "clusters wider than this (larger horizontal side) are not people, m", min=0.05
+    ),
+    Option("min_top", float, 0.5, "clusters whose top is lower than this above the floor are not people, m", min=0.0),
+    Option(
+        "min_thickness",
+        float,
+        0.025,
+        "clusters thinner than this across (std. dev. along their narrow horizontal axis) are wall "
+        "pieces, not people, m",
+        min=0.0,
+    ),
 )
 
 #: Options of the Kalman filter and the association (shared with the moving-object filter).
 KALMAN_OPTIONS: tuple[Option, ...] = (
-    Option("gate_distance", float, 1.0,
-           "a cluster farther than this from a track's predicted position is never its person (the gate is "
-           "3 std. dev. of the prediction, at least 0.35 m, at most this), m", min=0.01),
-    Option("size_gate", float, 0.6,
-           "a cluster whose footprint differs from the track's by more than this is not its person, m",
-           min=0.0),
+    Option(
+        "gate_distance",
+        float,
+        1.0,
+        "a cluster farther than this from a track's predicted position is never its person (the gate is "
+        "3 std. dev. of the prediction, at least 0.35 m, at most this), m",
+        min=0.01,
+    ),
+    Option(
+        "size_gate",
+        float,
+        0.6,
+        "a cluster whose footprint differs from the track's by more than this is not its person, m",
+        min=0.0,
+    ),
     Option("max_missed", int, 10, "a track is dropped after this many scans without a cluster", min=0),
-    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2",
-           min=0.0),
+    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2", min=0.0),
     Option("measurement_noise", float, 0.12, "noise of a cluster's centroid (std), m", min=0.001),
-    Option("max_speed", float, 3.0, "speeds above this are clamped (people do not run through corridors), m/s",
-           min=0.0),
+    Option(
+        "max_speed", float, 3.0, "speeds above this are clamped (people do not run through corridors), m/s", min=0.0
+    ),
 )
 
 #: Options of :class:`DetectionSeededTracker` (config table ``[removal.tracking]``).
 TRACKING_OPTIONS: tuple[Option, ...] = (
     Option("enabled", bool, False, "follow people the camera removed with LiDAR tracks (also out of view)"),
-    Option("seed_min_overlap", float, 0.5,
-           "a person-sized cluster with at least this fraction of its points removed by the camera "
-           "strategy starts a track", min=0.0, max=1.0),
-    Option("local_radius", float, 0.25,
-           "a track whose person merged into a larger cluster takes that cluster's points within this "
-           "distance of its prediction, m", min=0.05),
-    Option("camera_veto_range", float, 15.0,
-           "a cluster a camera sees within this range and the camera strategy did not remove is never "
-           "taken by a track, m (0: off)", min=0.0),
-    Option("static_evidence_range", float, 8.0,
-           "cells the cameras saw within this range and the camera strategy kept are known static and "
-           "never removed by a track, m", min=0.0),
+    Option(
+        "seed_min_overlap",
+        float,
+        0.5,
+        "a person-sized cluster with at least this fraction of its points removed by the camera "
+        "strategy starts a track",
+        min=0.0,
+        max=1.0,
+    ),
+    Option(
+        "local_radius",
+        float,
+        0.25,
+        "a track whose person merged into a larger cluster takes that cluster's points within this "
+        "distance of its prediction, m",
+        min=0.05,
+    ),
+    Option(
+        "camera_veto_range",
+        float,
+        15.0,
+        "a cluster a camera sees within this range and the camera strategy did not remove is never "
+        "taken by a track, m (0: off)",
+        min=0.0,
+    ),
+    Option(
+        "static_evidence_range",
+        float,
+        8.0,
+        "cells the cameras saw within this range and the camera strategy kept are known static and "
+        "never removed by a track, m",
+        min=0.0,
+    ),
     *KALMAN_OPTIONS,
     *PERSON_SIZE_OPTIONS,
     *CLUSTER_OPTIONS,
@@ -134,9 +169,16 @@ def merge_removed(removed: np.ndarray, *more: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate(arrays)) if len(arrays) > 1 else arrays[0].copy()
 
 
-def person_sized(clusters: ScanClusters, points: np.ndarray, *, min_cluster_points: int,
-                 max_cluster_points: int, max_footprint: float, min_top: float,
-                 min_thickness: float) -> np.ndarray:
+def person_sized(
+    clusters: ScanClusters,
+    points: np.ndarray,
+    *,
+    min_cluster_points: int,
+    max_cluster_points: int,
+    max_footprint: float,
+    min_top: float,
+    min_thickness: float,
+) -> np.ndarray:
     """Indices of the clusters that can be a person (point count, footprint, height, thickness).
 
     Kept on the clusters object per set of limits: the tracker and the moving-object
@@ -148,8 +190,12 @@ def person_sized(clusters: ScanClusters, points: np.ndarray, *, min_cluster_poin
     if len(clusters) == 0:
         return np.empty(0, dtype=np.int64)
     with np.errstate(invalid="ignore"):
-        ok = ((clusters.counts >= min_cluster_points) & (clusters.counts <= max_cluster_points)
-              & (clusters.footprint <= max_footprint) & (clusters.top >= min_top))
+        ok = (
+            (clusters.counts >= min_cluster_points)
+            & (clusters.counts <= max_cluster_points)
+            & (clusters.footprint <= max_footprint)
+            & (clusters.top >= min_top)
+        )
     chosen = np.flatnonzero(ok)
     if min_thickness > 0 and len(chosen):
         chosen = chosen[cluster_thickness(clusters, points, chosen) >= min_thickness]
@@ -173,7 +219,7 @@ def cluster_thickness(clusters: ScanClusters, points: np.ndarray, chosen: np.nda
     xx = np.bincount(group, dx * dx, len(chosen)) / count
     yy = np.bincount(group, dy * dy, len(chosen)) / count
     xy = np.bincount(group, dx * dy, len(chosen)) / count
-    smallest = 0.5 * (xx + yy) - np.sqrt((0.5 * (xx - yy)) ** 2 + xy ** 2)
+    smallest = 0.5 * (xx + yy) - np.sqrt((0.5 * (xx - yy)) ** 2 + xy**2)
     return np.sqrt(np.maximum(smallest, 0.0))
 
 
@@ -216,8 +262,12 @@ def _off_planes(inside: np.ndarray, ring: np.ndarray, points: np.ndarray, planes
 def _clusters_near(clusters: ScanClusters, centre_xy: np.ndarray, radius: float) -> np.ndarray:
     """The clusters whose ground-plane box comes within ``radius`` of a point (box test)."""
     x, y = centre_xy[0], centre_xy[1]
-    return np.flatnonzero((clusters.minimum[:, 0] - radius <= x) & (x <= clusters.maximum[:, 0] + radius)
-                          & (clusters.minimum[:, 1] - radius <= y) & (y <= clusters.maximum[:, 1] + radius))
+    return np.flatnonzero(
+        (clusters.minimum[:, 0] - radius <= x)
+        & (x <= clusters.maximum[:, 0] + radius)
+        & (clusters.minimum[:, 1] - radius <= y)
+        & (y <= clusters.maximum[:, 1] + radius)
+    )
 
 
 def log_density(count, xy_lidar: np.ndarray) -> np.ndarray:
@@ -225,7 +275,7 @@ def log_density(count, xy_lidar: np.ndarray) -> np.ndarray:
     returns on an object fall off with the square of its range); ranges below 1.5 m
     count as 1.5 m, where the rings no longer cover a whole person."""
     ranges = np.maximum(np.hypot(xy_lidar[..., 0], xy_lidar[..., 1]), 1.5)
-    return np.log(np.maximum(np.asarray(count, dtype=np.float64), 1.0) * ranges ** 2)
+    return np.log(np.maximum(np.asarray(count, dtype=np.float64), 1.0) * ranges**2)
 
 
 def thickness(xy: np.ndarray) -> float:
@@ -238,6 +288,7 @@ def thickness(xy: np.ndarray) -> float:
 
 
 # ------------------------------------------------------------------ ego-motion
+
 
 class EgoMotion:
     """The LiDAR's pose in an odometry frame, ``T_odom_lidar``, for every scan.
@@ -316,6 +367,7 @@ def _rigid_2d(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ tracks
 
+
 @dataclass
 class Track:
     """One followed object: a constant-velocity Kalman filter on the odometry frame's ground plane.
@@ -363,8 +415,18 @@ class ClusterTracker:
     there (``centroids_odom``, K x 3) and their footprints.
     """
 
-    def __init__(self, *, gate_distance: float, size_gate: float, max_missed: int, process_noise: float,
-                 measurement_noise: float, max_speed: float, max_range: float, max_density_ratio: float = 4.0):
+    def __init__(
+        self,
+        *,
+        gate_distance: float,
+        size_gate: float,
+        max_missed: int,
+        process_noise: float,
+        measurement_noise: float,
+        max_speed: float,
+        max_range: float,
+        max_density_ratio: float = 4.0,
+    ):
         self.gate_distance = gate_distance
         self.size_gate = size_gate
         self.max_missed = max_missed
@@ -381,9 +443,9 @@ class ClusterTracker:
         """Move every track ``dt`` seconds ahead (constant velocity, white acceleration noise)."""
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        q = self.process_noise ** 2
+        q = self.process_noise**2
         # Discrete white-noise acceleration model, per axis.
-        q_block = q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+        q_block = q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
         noise = np.zeros((4, 4))
         noise[np.ix_([0, 2], [0, 2])] = q_block
         noise[np.ix_([1, 3], [1, 3])] = q_block
@@ -407,8 +469,9 @@ class ClusterTracker:
             track.state[2:] *= self.max_speed / speed
 
     # -- one scan ------------------------------------------------------------
-    def associate(self, centroids_odom: np.ndarray, footprints: np.ndarray,
-                  log_densities: np.ndarray | None = None) -> dict[int, int]:
+    def associate(
+        self, centroids_odom: np.ndarray, footprints: np.ndarray, log_densities: np.ndarray | None = None
+    ) -> dict[int, int]:
         """Hungarian assignment of clusters to tracks, gated by distance, size and point density.
 
         Returns {track index: cluster index}. ``log_densities`` (see :func:`log_density`)
@@ -423,7 +486,7 @@ class ClusterTracker:
         # centroid's noise), between MIN_GATE and gate_distance: a standing person cannot
         # jump to a pillar a metre away, a walker missed for a few scans can be far off.
         variance = np.array([max(track.covariance[0, 0], track.covariance[1, 1]) for track in self.tracks])
-        gate = np.clip(3.0 * np.sqrt(variance + self.measurement_noise ** 2), MIN_GATE, self.gate_distance)
+        gate = np.clip(3.0 * np.sqrt(variance + self.measurement_noise**2), MIN_GATE, self.gate_distance)
         track_footprints = np.array([track.footprint for track in self.tracks])
         size_difference = np.abs(track_footprints[:, None] - footprints[None, :])
         allowed = (distance <= gate[:, None]) & (size_difference <= self.size_gate)
@@ -437,8 +500,13 @@ class ClusterTracker:
         rows, cols = linear_sum_assignment(cost)
         return {int(r): int(c) for r, c in zip(rows, cols) if allowed[r, c]}
 
-    def apply(self, matches: dict[int, int], centroids_odom: np.ndarray, extents: np.ndarray,
-              log_densities: np.ndarray | None = None) -> None:
+    def apply(
+        self,
+        matches: dict[int, int],
+        centroids_odom: np.ndarray,
+        extents: np.ndarray,
+        log_densities: np.ndarray | None = None,
+    ) -> None:
         """Kalman-update the matched tracks, count misses for the others."""
         for index, track in enumerate(self.tracks):
             cluster = matches.get(index)
@@ -449,26 +517,41 @@ class ClusterTracker:
             self.correct(track, centroids_odom[cluster], extents[cluster], density)
             track.cluster = cluster
 
-    def correct(self, track: Track, centroid_odom: np.ndarray, extent: np.ndarray,
-                log_density_value: float | None = None, noise_scale: float = 1.0) -> None:
+    def correct(
+        self,
+        track: Track,
+        centroid_odom: np.ndarray,
+        extent: np.ndarray,
+        log_density_value: float | None = None,
+        noise_scale: float = 1.0,
+    ) -> None:
         """Kalman-update one track with a measured centroid (odometry frame), box size and density."""
         if log_density_value is not None:
-            track.log_density = (log_density_value if np.isnan(track.log_density)
-                                 else 0.8 * track.log_density + 0.2 * log_density_value)
+            track.log_density = (
+                log_density_value if np.isnan(track.log_density) else 0.8 * track.log_density + 0.2 * log_density_value
+            )
         self._update(track, np.asarray(centroid_odom[:2], dtype=np.float64), noise_scale)
         track.height = 0.7 * track.height + 0.3 * float(centroid_odom[2])
         track.extent = 0.7 * track.extent + 0.3 * np.asarray(extent, dtype=np.float64)
         track.missed = 0
         track.hits += 1
-        track.max_displacement = max(track.max_displacement,
-                                     float(np.linalg.norm(track.position - track.first_position)))
+        track.max_displacement = max(
+            track.max_displacement, float(np.linalg.norm(track.position - track.first_position))
+        )
 
     def start(self, centroid_odom: np.ndarray, extent: np.ndarray, cluster: int, **attributes) -> Track:
         """A new track at a cluster, at rest, with an uncertain velocity."""
-        covariance = np.diag([self.measurement_noise ** 2] * 2 + [1.0, 1.0])
-        track = Track(self._next_id, np.r_[centroid_odom[:2], 0.0, 0.0], covariance, float(centroid_odom[2]),
-                      np.asarray(extent, dtype=np.float64).copy(), cluster=cluster,
-                      first_position=np.asarray(centroid_odom[:2], dtype=np.float64).copy(), **attributes)
+        covariance = np.diag([self.measurement_noise**2] * 2 + [1.0, 1.0])
+        track = Track(
+            self._next_id,
+            np.r_[centroid_odom[:2], 0.0, 0.0],
+            covariance,
+            float(centroid_odom[2]),
+            np.asarray(extent, dtype=np.float64).copy(),
+            cluster=cluster,
+            first_position=np.asarray(centroid_odom[:2], dtype=np.float64).copy(),
+            **attributes,
+        )
         self._next_id += 1
         self.tracks.append(track)
         return track
@@ -486,8 +569,9 @@ class ClusterTracker:
         kept.sort(key=lambda t: t.id)
         unique: list[Track] = []
         for track in kept:
-            if track.cluster < 0 and any(np.linalg.norm(track.position - other.position)
-                                         < 0.5 * self.gate_distance for other in unique):
+            if track.cluster < 0 and any(
+                np.linalg.norm(track.position - other.position) < 0.5 * self.gate_distance for other in unique
+            ):
                 continue
             unique.append(track)
         self.tracks = unique
@@ -512,6 +596,7 @@ def track_record(track: Track, T_lidar_odom: np.ndarray) -> dict:
 
 # ------------------------------------------------------------------ camera evidence
 
+
 class StaticEvidence:
     """Ground-plane cells (odometry frame) the cameras saw as static, and as people.
 
@@ -533,7 +618,7 @@ class StaticEvidence:
         self.max_range = float(max_range)
         self.min_votes = int(min_votes)
         self.forget_radius = float(forget_radius)
-        self.keys = np.empty(0, dtype=np.int64)      # sorted
+        self.keys = np.empty(0, dtype=np.int64)  # sorted
         self.static = np.empty(0, dtype=np.int32)
         self.person = np.empty(0, dtype=np.int32)
         self._scans = 0
@@ -603,6 +688,7 @@ class StaticEvidence:
 
 # ------------------------------------------------------------------ the stage
 
+
 class DetectionSeededTracker:
     """Keep removing the people the camera strategy removed, after they left the camera's view.
 
@@ -622,26 +708,50 @@ class DetectionSeededTracker:
     removed by the camera strategy, or on the camera-removed part of a larger cluster.
     """
 
-    def __init__(self, *, seed_min_overlap: float = 0.5, local_radius: float = 0.25,
-                 camera_veto_range: float = 15.0, static_evidence_range: float = 8.0,
-                 gate_distance: float = 1.0, size_gate: float = 0.6,
-                 max_missed: int = 10, process_noise: float = 1.5, measurement_noise: float = 0.12,
-                 max_speed: float = 3.0, min_cluster_points: int = 8, max_cluster_points: int = 4000,
-                 max_footprint: float = 1.0, min_top: float = 0.5, min_thickness: float = 0.025,
-                 **cluster_options):
+    def __init__(
+        self,
+        *,
+        seed_min_overlap: float = 0.5,
+        local_radius: float = 0.25,
+        camera_veto_range: float = 15.0,
+        static_evidence_range: float = 8.0,
+        gate_distance: float = 1.0,
+        size_gate: float = 0.6,
+        max_missed: int = 10,
+        process_noise: float = 1.5,
+        measurement_noise: float = 0.12,
+        max_speed: float = 3.0,
+        min_cluster_points: int = 8,
+        max_cluster_points: int = 4000,
+        max_footprint: float = 1.0,
+        min_top: float = 0.5,
+        min_thickness: float = 0.025,
+        **cluster_options,
+    ):
         self.seed_min_overlap = seed_min_overlap
         self.local_radius = local_radius
         self.camera_veto_range = camera_veto_range
-        self.size = dict(min_cluster_points=min_cluster_points, max_cluster_points=max_cluster_points,
-                         max_footprint=max_footprint, min_top=min_top, min_thickness=min_thickness)
+        self.size = dict(
+            min_cluster_points=min_cluster_points,
+            max_cluster_points=max_cluster_points,
+            max_footprint=max_footprint,
+            min_top=min_top,
+            min_thickness=min_thickness,
+        )
         defaults = {option.name: option.default for option in CLUSTER_OPTIONS}
         unknown = set(cluster_options) - set(defaults)
         if unknown:
             raise TypeError(f"unknown tracking options: {sorted(unknown)}")
         self.params = ClusterParams.from_options({**defaults, **cluster_options})
-        self.tracker = ClusterTracker(gate_distance=gate_distance, size_gate=size_gate, max_missed=max_missed,
-                                      process_noise=process_noise, measurement_noise=measurement_noise,
-                                      max_speed=max_speed, max_range=self.params.max_range)
+        self.tracker = ClusterTracker(
+            gate_distance=gate_distance,
+            size_gate=size_gate,
+            max_missed=max_missed,
+            process_noise=process_noise,
+            measurement_noise=measurement_noise,
+            max_speed=max_speed,
+            max_range=self.params.max_range,
+        )
         self.evidence = StaticEvidence(0.05, max_range=static_evidence_range)
         self.ego_motion = EgoMotion()
         self._last_time: float | None = None
@@ -691,8 +801,7 @@ class DetectionSeededTracker:
                 self._measure_locally(track, clusters, points, T_odom_lidar, T_lidar_odom, claimed)
 
         # 3. New tracks where the camera strategy removed a person.
-        self._seed(clusters, candidates, centroids, extents, points, camera_removed, result, detections,
-                   T_odom_lidar)
+        self._seed(clusters, candidates, centroids, extents, points, camera_removed, result, detections, T_odom_lidar)
 
         self.tracker.drop_lost(T_odom_lidar[:2, 3])
         held = [track.points for track in self.tracker.tracks if len(track.points)]
@@ -706,8 +815,9 @@ class DetectionSeededTracker:
         return RemovalResult(removed, dict(result.per_detection), extra)
 
     # -- pieces --------------------------------------------------------------
-    def _not_vetoed(self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray,
-                    camera_removed: np.ndarray) -> np.ndarray:
+    def _not_vetoed(
+        self, frame: Frame, clusters: ScanClusters, candidates: np.ndarray, camera_removed: np.ndarray
+    ) -> np.ndarray:
         """Drop the candidates a camera sees (within ``camera_veto_range``) whose points it did not remove.
 
         The camera strategy is the authority on what is a person while it sees it: a
@@ -735,8 +845,9 @@ class DetectionSeededTracker:
         xy = transform_points(T_odom_lidar, points[indices])[:, :2]
         return indices[~self.evidence.is_static(xy)]
 
-    def _off_structure(self, indices: np.ndarray, centre_xy: np.ndarray, clusters: ScanClusters,
-                       points: np.ndarray) -> np.ndarray:
+    def _off_structure(
+        self, indices: np.ndarray, centre_xy: np.ndarray, clusters: ScanClusters, points: np.ndarray
+    ) -> np.ndarray:
         """A track's points without the flat structure it stands against.
 
         The wall, cabinet front or pillar face a person touches continues beyond
@@ -752,12 +863,19 @@ class DetectionSeededTracker:
         around = clusters.members_of(near)
         offset = points[around, :2] - centre_xy
         distance2 = np.einsum("ij,ij->i", offset, offset)
-        ring = around[(distance2 > self.local_radius ** 2) & (distance2 <= outer ** 2)]
+        ring = around[(distance2 > self.local_radius**2) & (distance2 <= outer**2)]
         ring = ring[~np.isin(ring, indices, assume_unique=True)]
         return _off_planes(indices, ring, points)
 
-    def _measure_locally(self, track: Track, clusters: ScanClusters, points: np.ndarray,
-                         T_odom_lidar: np.ndarray, T_lidar_odom: np.ndarray, claimed: set) -> None:
+    def _measure_locally(
+        self,
+        track: Track,
+        clusters: ScanClusters,
+        points: np.ndarray,
+        T_odom_lidar: np.ndarray,
+        T_lidar_odom: np.ndarray,
+        claimed: set,
+    ) -> None:
         """Find a missed track's person inside a larger cluster: non-static points near its prediction."""
         centre = transform_points(T_lidar_odom, np.array([[*track.position, track.height]]))[0]
         radius = self.local_radius
@@ -788,9 +906,18 @@ class DetectionSeededTracker:
         self.tracker.correct(track, centroid, track.extent, None, noise_scale=3.0)
         track.points = indices
 
-    def _seed(self, clusters: ScanClusters, candidates: np.ndarray, centroids: np.ndarray, extents: np.ndarray,
-              points: np.ndarray, camera_removed: np.ndarray, result: RemovalResult,
-              detections: list[Detection], T_odom_lidar: np.ndarray) -> None:
+    def _seed(
+        self,
+        clusters: ScanClusters,
+        candidates: np.ndarray,
+        centroids: np.ndarray,
+        extents: np.ndarray,
+        points: np.ndarray,
+        camera_removed: np.ndarray,
+        result: RemovalResult,
+        detections: list[Detection],
+        T_odom_lidar: np.ndarray,
+    ) -> None:
         """Start tracks on what the camera strategy removed and no track holds yet.
 
         Per detection (``result.per_detection``): the cluster holding most of its
@@ -825,8 +952,9 @@ class DetectionSeededTracker:
                 class_name = detections[index].class_name if 0 <= index < len(detections) else "person"
                 seeds.append((k, indices[labels == k], class_name))
         else:
-            seeds = [(int(k), clusters.members(int(k)), "person") for k in candidates
-                     if overlap[k] >= self.seed_min_overlap]
+            seeds = [
+                (int(k), clusters.members(int(k)), "person") for k in candidates if overlap[k] >= self.seed_min_overlap
+            ]
 
         held = {track.cluster for track in self.tracker.tracks if track.cluster >= 0}
         pending: list[np.ndarray] = []
@@ -855,14 +983,16 @@ class DetectionSeededTracker:
             # A person is removed scan after scan; a one-off removal (a wall behind a person at the
             # image border) is not. Seeds must repeat in consecutive scans.
             pending.append(centroid[:2])
-            if not any(np.linalg.norm(centroid[:2] - previous) < self.tracker.gate_distance
-                       for previous in self._pending):
+            if not any(
+                np.linalg.norm(centroid[:2] - previous) < self.tracker.gate_distance for previous in self._pending
+            ):
                 continue
             track = self.tracker.start(centroid, extent, k, class_name=class_name, seeded_by_camera=True)
             track.points = self._not_static(members, points, T_odom_lidar)
             lidar_xy = points[track.points, :2].mean(axis=0) if len(track.points) else np.zeros(2)
-            track.log_density = float(log_density(
-                np.count_nonzero(clusters.cell_of_point[track.points] >= 0), lidar_xy))
+            track.log_density = float(
+                log_density(np.count_nonzero(clusters.cell_of_point[track.points] >= 0), lidar_xy)
+            )
             held.add(k)
         self._pending = pending
 
@@ -880,5 +1010,7 @@ class DetectionSeededTracker:
 
     def _near_a_track(self, centroid_odom: np.ndarray) -> bool:
         """A piece of a person already tracked (their cluster split for a scan) starts nothing."""
-        return any(np.linalg.norm(track.position - centroid_odom[:2]) < 0.75 * self.tracker.gate_distance
-                   for track in self.tracker.tracks)
+        return any(
+            np.linalg.norm(track.position - centroid_odom[:2]) < 0.75 * self.tracker.gate_distance
+            for track in self.tracker.tracks
+        )

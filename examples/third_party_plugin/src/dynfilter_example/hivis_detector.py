@@ -45,10 +45,22 @@ class HiVisDetector:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider("detector", "hi-vis", HiVisDetector,
-                     "people in high-visibility vests, by colour (example third-party plugin)",
-                     (Option("hue_ranges", list[float], [20.0, 40.0, 5.0, 15.0],
-                             "pairs of OpenCV hue bounds (0-180): fluorescent yellow, orange"),
-                      Option("min_saturation", int, 150, "least saturation (0-255)", min=0, max=255),
-                      Option("min_value", int, 150, "least brightness (0-255)", min=0, max=255),
-                      Option("min_pixels", int, 80, "least blob area, pixels", min=1)))]
+    return [
+        Provider(
+            "detector",
+            "hi-vis",
+            HiVisDetector,
+            "people in high-visibility vests, by colour (example third-party plugin)",
+            (
+                Option(
+                    "hue_ranges",
+                    list[float],
+                    [20.0, 40.0, 5.0, 15.0],
+                    "pairs of OpenCV hue bounds (0-180): fluorescent yellow, orange",
+                ),
+                Option("min_saturation", int, 150, "least saturation (0-255)", min=0, max=255),
+                Option("min_value", int, 150, "least brightness (0-255)", min=0, max=255),
+                Option("min_pixels", int, 80, "least blob area, pixels", min=1),
+            ),
+        )
+    ]

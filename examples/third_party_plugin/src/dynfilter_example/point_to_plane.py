@@ -6,8 +6,8 @@ import numpy as np
 import open3d as o3d
 
 from dynfilter import Option, Provider, hookimpl
-from dynfilter.pointcloud import VoxelMap
 from dynfilter.geometry import transform_points
+from dynfilter.pointcloud import VoxelMap
 
 
 class PointToPlaneBackend:
@@ -29,8 +29,12 @@ class PointToPlaneBackend:
         if self.previous is not None:
             guess = np.eye(4) if motion_prior is None else motion_prior
             result = o3d.pipelines.registration.registration_icp(
-                cloud, self.previous, self.max_distance, guess,
-                o3d.pipelines.registration.TransformationEstimationPointToPlane())
+                cloud,
+                self.previous,
+                self.max_distance,
+                guess,
+                o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+            )
             self.pose = self.pose @ result.transformation
         self.previous = cloud
         self.map.insert(transform_points(self.pose, points), origin=self.pose[:3, 3])
@@ -42,8 +46,16 @@ class PointToPlaneBackend:
 
 @hookimpl
 def dynfilter_providers():
-    return [Provider("backend", "point-to-plane", PointToPlaneBackend,
-                     "Open3D point-to-plane ICP, scan to scan (example third-party plugin)",
-                     (Option("voxel_size", float, 0.1, "voxel size of the scans before ICP, m", min=0.01),
-                      Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m"),
-                      Option("map_voxel_size", float, 0.05, "voxel size of the map, m", min=0.005)))]
+    return [
+        Provider(
+            "backend",
+            "point-to-plane",
+            PointToPlaneBackend,
+            "Open3D point-to-plane ICP, scan to scan (example third-party plugin)",
+            (
+                Option("voxel_size", float, 0.1, "voxel size of the scans before ICP, m", min=0.01),
+                Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m"),
+                Option("map_voxel_size", float, 0.05, "voxel size of the map, m", min=0.005),
+            ),
+        )
+    ]
