@@ -48,11 +48,14 @@ def test_loop_closure_on_an_out_and_back_run():
     # A 10 m local map: the start has left it when the robot comes back, so revisiting
     # its keyframes closes loops.
     truth, open_loop, closed, backend = _out_and_back(local_map_radius=10.0)
-    assert len(backend.loops) >= 5  # measured 9
+    # How many revisits pass the loop test depends on Open3D's thread count (its parallel ICP
+    # differs in the last bits): measured 7 loops with two threads, 4 with OMP_NUM_THREADS=1;
+    # the end error and the ATE below hold with either.
+    assert len(backend.loops) >= 4
     end_open = np.linalg.norm(open_loop[-1][:3, 3] - truth[-1][:3, 3])
     end_closed = np.linalg.norm(closed[-1][:3, 3] - truth[-1][:3, 3])
-    assert end_closed < 0.4 * end_open  # measured 0.057 vs 0.364 m
-    assert ate_rmse(closed, truth) < ate_rmse(open_loop, truth)  # 0.135 vs 0.161 m
+    assert end_closed < 0.4 * end_open  # measured 0.065 (1 thread: 0.095) vs 0.404 m
+    assert ate_rmse(closed, truth) < ate_rmse(open_loop, truth)  # 0.160 vs 0.188 m
     # The map is rebuilt from the optimised keyframes: it is a bounded voxel map around the truth.
     map_points = backend.map_points()
     assert len(voxel_downsample_indices(map_points, 0.05)) == len(map_points)
