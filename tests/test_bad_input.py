@@ -4,7 +4,7 @@ Every case is either a clear error -- exit code 2 from ``dynfilter run``, no
 traceback, a message naming the file, the field and what was expected -- or a
 logged skip of the frame, listed in ``summary.json`` under ``skipped_frames``
 (bad points inside a usable scan: ignored, with a warning in ``warnings``).
-The README table (``bad_input_table.md``) has one row per test here.
+The table in ``docs/reliability-reference.md`` has one row per test here.
 
 Most cases run the real command line on a small KITTI-style folder written
 into ``tmp_path`` (see ``reliability_helpers``).

@@ -27,10 +27,6 @@ sys.path.insert(0, str(REPO / "examples"))
 import bench_io  # noqa: E402  (examples/ is not a package)
 import make_benchmarks_doc  # noqa: E402
 
-#: Pages that index.md links to and that are written on other branches of the same renovation;
-#: a link to one of them may dangle until they are merged (then this set can go).
-WRITTEN_ELSEWHERE = {"backends.md", "detectors.md", "reliability.md", "viewing.md", "speed.md", "benchmarks-heldout.md"}
-
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 
 
@@ -104,8 +100,6 @@ def test_every_relative_link_resolves(page):
         path, _, anchor = target.partition("#")
         resolved = (page.parent / path).resolve() if path else page
         if not resolved.exists():
-            if resolved.parent == DOCS and resolved.name in WRITTEN_ELSEWHERE:
-                continue
             broken.append(f"{target}: no such file")
         elif anchor and resolved.suffix == ".md" and anchor not in anchors(resolved):
             broken.append(f"{target}: no heading with anchor #{anchor}")
