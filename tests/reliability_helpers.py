@@ -116,6 +116,14 @@ def dynfilter(*args, env=None, timeout: float = 300, **kwargs) -> subprocess.Com
     )
 
 
+def start_dynfilter(*args, **kwargs) -> subprocess.Popen:
+    """``python -m dynfilter.cli ARGS`` started in the repository (to signal or race it); output discarded
+    unless ``stdout``/``stderr`` are given."""
+    kwargs.setdefault("stdout", subprocess.DEVNULL)
+    kwargs.setdefault("stderr", subprocess.DEVNULL)
+    return subprocess.Popen([sys.executable, "-m", "dynfilter.cli", *map(str, args)], cwd=REPO, **kwargs)
+
+
 def load_long_run():
     """``examples/long_run.py`` as a module (the long runs' code, run CI-sized by the tests)."""
     import importlib.util

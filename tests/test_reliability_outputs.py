@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
-from reliability_helpers import REPO, invoke, kitti_config, write_kitti_folder
+from reliability_helpers import REPO, invoke, kitti_config, start_dynfilter, write_kitti_folder
 from test_bad_input import assert_user_error, summary_of
 
 from dynfilter import Provider, hookimpl
@@ -114,32 +114,24 @@ def test_a_run_into_another_runs_folder_is_refused_unless_overwrite(tmp_path, ki
 
 def test_a_second_run_into_a_folder_in_use_exits_2_naming_the_holder(tmp_path):
     run = tmp_path / "run"
-    first = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dynfilter.cli",
-            "run",
-            "examples/corridor.toml",
-            "--output",
-            str(run),
-            "--no-progress",
-            "--set",
-            "sensor.preset=continuous",
-            "--set",
-            "sensor.frames=400",
-            "--set",
-            "sensor.render_images=false",
-            "--set",
-            "removal.name=none",
-            "--set",
-            "detector.name=none",
-            "--set",
-            "rerun.enabled=false",
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+    first = start_dynfilter(
+        "run",
+        "examples/corridor.toml",
+        "--output",
+        run,
+        "--no-progress",
+        "--set",
+        "sensor.preset=continuous",
+        "--set",
+        "sensor.frames=400",
+        "--set",
+        "sensor.render_images=false",
+        "--set",
+        "removal.name=none",
+        "--set",
+        "detector.name=none",
+        "--set",
+        "rerun.enabled=false",
     )
     try:
         deadline = time.monotonic() + 120

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from reliability_helpers import REPO, dynfilter, invoke, kitti_config, write_kitti_folder
+from reliability_helpers import REPO, dynfilter, invoke, kitti_config, start_dynfilter, write_kitti_folder
 from test_bad_input import assert_user_error, summary_of
 
 from dynfilter.outputs import read_removed, read_trajectory
@@ -107,22 +107,7 @@ TRACKING_RUN = [
 @pytest.mark.slow
 def test_resume_with_tracking_and_moving_clusters_is_bit_identical(tmp_path):
     run = tmp_path / "run"
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dynfilter.cli",
-            "run",
-            "examples/corridor.toml",
-            "--output",
-            str(run),
-            "--no-progress",
-            *TRACKING_RUN,
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    process = start_dynfilter("run", "examples/corridor.toml", "--output", run, "--no-progress", *TRACKING_RUN)
     try:
         _wait_for_flushed(run, 50, process)
     finally:
@@ -163,19 +148,13 @@ CORRIDOR_RUN = [
 
 def test_sigterm_flushes_the_outputs_and_exits_143(tmp_path):
     run = tmp_path / "run"
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dynfilter.cli",
-            "run",
-            "examples/corridor.toml",
-            "--output",
-            str(run),
-            "--no-progress",
-            *CORRIDOR_RUN,
-        ],
-        cwd=REPO,
+    process = start_dynfilter(
+        "run",
+        "examples/corridor.toml",
+        "--output",
+        run,
+        "--no-progress",
+        *CORRIDOR_RUN,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -37,6 +37,7 @@ import numpy as np
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError
 from dynfilter.geometry import as_transform
+from dynfilter.outputs import PLY_TYPE_BYTES
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
 from .prefetch import read_ahead
@@ -47,24 +48,6 @@ log = logging.getLogger("dynfilter.sensors")
 
 POINT_SUFFIXES = (".ply", ".pcd")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-_PLY_SIZES = {
-    "char": 1,
-    "uchar": 1,
-    "int8": 1,
-    "uint8": 1,
-    "short": 2,
-    "ushort": 2,
-    "int16": 2,
-    "uint16": 2,
-    "int": 4,
-    "uint": 4,
-    "int32": 4,
-    "uint32": 4,
-    "float": 4,
-    "float32": 4,
-    "double": 8,
-    "float64": 8,
-}
 
 
 def _header(path: Path, end: bytes, limit: int = 65536) -> tuple[list[str], int]:
@@ -98,7 +81,7 @@ def check_point_file(path: Path) -> None:
                     element_bytes = 0
                     element_count = 0
                     break
-                element_bytes += _PLY_SIZES.get(words[1], 0)
+                element_bytes += PLY_TYPE_BYTES.get(words[1], 0)
         expected += element_count * element_bytes
         if fmt.startswith("binary") and size < header_end + expected:
             raise InputError(f"{path}: truncated PLY: {size} bytes, the header needs {header_end + expected}")

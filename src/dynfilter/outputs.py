@@ -59,6 +59,7 @@ __all__ = [
     "OVERVIEW_FILE",
     "GT_TRAJECTORY_FILE",
     "OUTPUT_FILES",
+    "PLY_TYPE_BYTES",
     "open_no_follow",
     "is_output_temporary",
     "read_removal_state",
@@ -242,7 +243,8 @@ def _short_write_cause(path: Path) -> str:
     return "a short write"
 
 
-_TYPE_BYTES = {
+#: Bytes of each PLY property type (the header check of a written map, and a reader's truncation check).
+PLY_TYPE_BYTES = {
     "char": 1,
     "uchar": 1,
     "int8": 1,
@@ -277,7 +279,7 @@ def _cloud_file_problem(path: Path, points: int) -> str | None:
     if is_ply:
         count = next((int(line.split()[2]) for line in lines if line.startswith("element vertex ")), -1)
         binary = any(line.startswith("format binary") for line in lines)
-        record = sum(_TYPE_BYTES.get(line.split()[1], 0) for line in lines if line.startswith("property "))
+        record = sum(PLY_TYPE_BYTES.get(line.split()[1], 0) for line in lines if line.startswith("property "))
     else:
         fields = {line.split()[0]: line.split()[1:] for line in lines if line.split()}
         count = int(fields.get("POINTS", ["-1"])[0])
