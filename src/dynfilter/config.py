@@ -194,16 +194,13 @@ class StageConfig:
     subtables: dict[str, dict[str, Any]]
 
     def build(self):
-        """Instantiate the provider with its options."""
-        try:
-            return self.entry.provider.factory(**self.options)
-        except UserError:
-            raise
-        except TypeError as error:
-            raise UserError(
-                f"{self.entry.kind} {self.entry.name!r} (from {self.entry.distribution}) "
-                f"could not be created with options {sorted(self.options)}: {error}"
-            ) from error
+        """Instantiate the provider with its validated options.
+
+        The factory's signature was checked when the plugin registered
+        (:meth:`Provider.signature_problem`), so an error raised here is the
+        factory's own: a user error it raised, or a bug reported as one.
+        """
+        return self.entry.provider.create(self.options)
 
 
 @dataclass

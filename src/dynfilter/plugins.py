@@ -66,6 +66,12 @@ class Registry:
                 f"plugin {entry.plugin_name!r} from distribution {entry.distribution!r} "
                 f"declares a provider of unknown kind {entry.kind!r} (kinds: {', '.join(KINDS)})"
             )
+        problem = entry.provider.signature_problem()
+        if problem is not None:
+            raise UserError(
+                f"{entry.kind} {entry.name!r} of plugin {entry.plugin_name!r} from distribution "
+                f"{entry.distribution!r} {entry.version}: {problem}; fix or uninstall the plugin"
+            )
         key = (entry.kind, entry.name)
         if key in self._by_key:
             other = self._by_key[key]

@@ -1,8 +1,10 @@
 """What a plugin provides: a named, described factory with declared options.
 
 A plugin module's ``dynfilter_providers`` hook returns a list of
-:class:`Provider`. The factory is called with the validated options as keyword
-arguments and returns an object with the interface of its kind:
+:class:`Provider`. Options are declared once, as the fields of a frozen dataclass
+made with :func:`option` (type from the annotation, default, help, range); the
+provider names that class as its ``params``, and the factory is called with one
+validated instance of it. The factory returns an object with the interface of its kind:
 
 ``sensor``
     :class:`Sensor` -- yields :class:`~dynfilter.types.Frame` objects.
@@ -16,6 +18,9 @@ arguments and returns an object with the interface of its kind:
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+import types
 import typing
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -29,6 +34,8 @@ from .types import Detection, Frame, RemovalResult
 __all__ = [
     "KINDS",
     "Option",
+    "option",
+    "options_of",
     "Provider",
     "Sensor",
     "Detector",
@@ -80,26 +87,171 @@ class Option:
 
 _TYPE_NAMES = {bool: "boolean", int: "integer", float: "number", str: "string", Path: "path"}
 
+_OPTION_KEY = "dynfilter.option"
+
+
+@dataclass(frozen=True)
+class _OptionSpec:
+    """What :func:`option` records on a dataclass field; the rest comes from the field."""
+
+    help: str
+    type: Any
+    choices: tuple | None
+    required: bool
+    must_exist: bool
+    min: float | None
+    max: float | None
+    check: Callable[[Any], str | None] | None
+
+
+def option(
+    default: Any = None,
+    help: str = "",
+    *,
+    type: Any = None,
+    choices: tuple | None = None,
+    required: bool = False,
+    must_exist: bool = False,
+    min: float | None = None,
+    max: float | None = None,
+    check: Callable[[Any], str | None] | None = None,
+) -> Any:
+    """A dataclass field that is a provider option (the one place its default, range and help live).
+
+    The option's type is the field's annotation (``float``, ``Path | None``,
+    ``list[float]``, ``Literal["a", "b"]``: a ``Literal`` gives the choices);
+    ``type`` overrides it where the annotation cannot say. A list default is copied
+    for every instance::
+
+        @dataclass(frozen=True)
+        class MyParams:
+            voxel_size: float = option(0.25, "voxel size, m", min=0.01)
+            mode: Literal["fast", "exact"] = option("fast", "what to favour")
+    """
+    spec = _OptionSpec(help, type, choices, required, must_exist, min, max, check)
+    metadata = {_OPTION_KEY: spec}
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda: copy_default(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+def copy_default(value):
+    return list(value) if isinstance(value, list) else dict(value)
+
+
+def options_of(params: type) -> tuple[Option, ...]:
+    """The :class:`Option` of every :func:`option` field of a params dataclass, in field order."""
+    if not dataclasses.is_dataclass(params):
+        raise TypeError(f"{params!r} is not a dataclass; declare options with dynfilter.option() fields")
+    hints = typing.get_type_hints(params)
+    declared = []
+    for item in dataclasses.fields(params):
+        spec = item.metadata.get(_OPTION_KEY)
+        if spec is None:
+            continue
+        if item.default is not dataclasses.MISSING:
+            default = item.default
+        elif item.default_factory is not dataclasses.MISSING:
+            default = item.default_factory()
+        else:
+            default = None
+        value_type, choices = _option_type(hints[item.name])
+        declared.append(
+            Option(
+                item.name,
+                spec.type or value_type,
+                default,
+                spec.help,
+                choices=spec.choices or choices,
+                required=spec.required,
+                must_exist=spec.must_exist,
+                min=spec.min,
+                max=spec.max,
+                check=spec.check,
+            )
+        )
+    return tuple(declared)
+
+
+def _option_type(annotation) -> tuple[Any, tuple | None]:
+    """The option type and the choices an annotation gives (``X | None`` is ``X``)."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        inner = [arg for arg in typing.get_args(annotation) if arg is not type(None)]
+        if len(inner) == 1:
+            return _option_type(inner[0])
+    if origin is typing.Literal:
+        values = typing.get_args(annotation)
+        return type(values[0]), tuple(values)
+    return annotation, None
+
 
 @dataclass(frozen=True)
 class Provider:
-    """A named implementation of one kind, with its options and a one-line description."""
+    """A named implementation of one kind, with its options and a one-line description.
+
+    ``params`` is the frozen dataclass declaring the options (:func:`option` fields);
+    the factory is called as ``factory(params_instance)``. A provider without options
+    leaves it None and its factory is called without arguments. ``options`` is
+    derived from ``params``; it is not given by hand.
+    """
 
     kind: Kind
     name: str
     factory: Callable[..., Any]
     description: str
-    options: tuple[Option, ...] = field(default_factory=tuple)
+    params: type | None = None
     #: Sensors only: given a path, return the options that open it with this
     #: sensor (e.g. ``{"path": str(path)}``), or None when it is not this format.
     #: Used by ``dynfilter run --input PATH``.
     open_path: Callable[[Path], dict | None] | None = None
+    options: tuple[Option, ...] = field(init=False, default=())
+
+    def __post_init__(self):
+        # TRANSITION (removed when every built-in is converted): a tuple of Option is the old
+        # keyword-argument declaration.
+        if isinstance(self.params, tuple):
+            object.__setattr__(self, "options", self.params)
+            return
+        object.__setattr__(self, "options", () if self.params is None else options_of(self.params))
 
     def option(self, name: str) -> Option:
         for option in self.options:
             if option.name == name:
                 return option
         raise KeyError(name)
+
+    def signature_problem(self) -> str | None:
+        """Why the factory cannot be called as this provider calls it, or None (checked at registration).
+
+        As pluggy's ``_verify_hook`` checks a hookimpl's arguments against its spec,
+        a factory that cannot take its params (or that requires arguments nobody
+        passes) is refused when the plugin loads, not in the middle of a run.
+        """
+        try:
+            signature = inspect.signature(self.factory)
+        except (TypeError, ValueError):
+            return None  # a builtin or C extension: nothing to check
+        try:
+            if isinstance(self.params, tuple):  # TRANSITION
+                signature.bind(**{option.name: None for option in self.options})
+            elif self.params is None:
+                signature.bind()
+            else:
+                signature.bind(object())
+        except TypeError:
+            expected = "no arguments" if self.params is None else f"one {self.params.__name__} instance"
+            name = getattr(self.factory, "__qualname__", self.factory)
+            return f"its factory {name}{signature} cannot be called with {expected}"
+        return None
+
+    def create(self, values: dict[str, Any]):
+        """The provider's object, from validated option values (a dict keyed by option name)."""
+        if isinstance(self.params, tuple):  # TRANSITION
+            return self.factory(**values)
+        if self.params is None:
+            return self.factory()
+        return self.factory(self.params(**values))
 
 
 @runtime_checkable
