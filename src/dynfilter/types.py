@@ -16,6 +16,7 @@ __all__ = [
     "CameraView",
     "GroundTruth",
     "Frame",
+    "ScanSource",
     "Detection",
     "RemovalResult",
     "Rejection",
@@ -96,6 +97,30 @@ class GroundTruth:
     detections: list[Detection] | None = None
 
 
+@dataclass(frozen=True)
+class ScanSource:
+    """Where a frame's scan came from, for writers that copy a recording through with people removed.
+
+    Set by sensors that can say it (``None`` otherwise); the core never needs it to process a frame.
+
+    Bag recordings: ``path`` is the bag, ``topic`` the scan's topic and ``message_time_ns`` the record
+    time (ns) of the scan's message, so a bag writer can find and rewrite exactly that message.
+
+    Packet sensors (VLP-16): ``packets`` are the raw UDP payloads of the scan in arrival order,
+    ``packet_times`` (P float64, seconds, the frame's clock) when each arrived, and
+    ``point_offsets`` (N int64, one per point of ``Frame.points``) the byte offset of that
+    point's 2-byte distance field within ``b"".join(packets)``, so a relay can zero a removed
+    return in place (a zero distance is "no return" to every Velodyne driver).
+    """
+
+    path: Path | None = None
+    topic: str | None = None
+    message_time_ns: int | None = None
+    packets: tuple[bytes, ...] | None = None
+    packet_times: np.ndarray | None = None
+    point_offsets: np.ndarray | None = None
+
+
 @dataclass
 class Frame:
     """One LiDAR scan with what was captured around it.
@@ -118,6 +143,7 @@ class Frame:
     odometry: np.ndarray | None = None
     ground_truth: GroundTruth | None = None
     warnings: list[str] = field(default_factory=list)
+    source: ScanSource | None = None
 
     def camera(self, name: str) -> CameraView:
         for view in self.cameras:
