@@ -242,11 +242,9 @@ def map_error(map_points: np.ndarray, truth_cloud: np.ndarray) -> float:
 
 def make_backend(name: str, **options):
     """Build a backend through the plugin registry, defaults filled like the pipeline does."""
-    from dynfilter.plugins import load_registry
+    from dynfilter.config import build_provider
 
-    entry = load_registry().get("backend", name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return build_provider("backend", name, **options)
 
 
 @dataclass
@@ -288,11 +286,9 @@ def run_backend_on_sim(backend, frames: list[SimFrame], without_people: bool = F
 def simulator(preset: str, frames: int, **options):
     """The ``simulated-corridor`` sensor when it is installed and working, else None."""
     try:
-        from dynfilter.plugins import load_registry
+        from dynfilter.config import build_provider
 
-        entry = load_registry().get("sensor", "simulated-corridor")
-        defaults = {option.name: option.default for option in entry.provider.options}
-        return entry.provider.factory(**{**defaults, "preset": preset, "frames": frames, **options})
+        return build_provider("sensor", "simulated-corridor", preset=preset, frames=frames, **options)
     except Exception:  # not written yet, or not importable: the caller skips
         return None
 

@@ -471,10 +471,10 @@ def test_a_bug_exits_1_with_a_traceback(tmp_path, kitti):
     script = tmp_path / "buggy_dynfilter.py"
     script.write_text(
         "import sys\n"
-        "import dynfilter.pipeline as pipeline\n"
+        "import dynfilter.engine as engine\n"
         "def broken(frame, previous):\n"
         "    raise ZeroDivisionError('injected bug')\n"
-        "pipeline._frame_problem = broken\n"
+        "engine.frame_problem = broken\n"
         "from dynfilter.cli import main\n"
         "sys.argv = ['dynfilter', *sys.argv[1:]]\n"
         "main()\n"

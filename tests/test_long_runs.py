@@ -71,14 +71,10 @@ def test_live_vlp16_over_the_loopback_with_loss_and_a_pause(tmp_path):
 def test_a_slow_pipeline_loses_no_live_packets_and_keeps_arrival_times(tmp_path):
     """While the pipeline is busy with a scan the LiDAR keeps sending: nothing may be lost, and
     each scan keeps the time its packets arrived, not the time the pipeline got round to them."""
-    from dynfilter.plugins import load_registry
+    from dynfilter.config import build_provider
 
-    entry = load_registry().get("sensor", "vlp16")
-    options = {o.name: o.default for o in entry.provider.options}
     port = helpers.free_udp_port()
-    sensor = entry.provider.factory(
-        **{**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0, "idle_timeout": 1.0}
-    )
+    sensor = build_provider("sensor", "vlp16", address="127.0.0.1", port=port, start_timeout=30.0, idle_timeout=1.0)
     sender = helpers.LossyLoopbackSender(port, seconds=1.5, loss=0.0)
     sender.start()
     frames = []

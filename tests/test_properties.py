@@ -20,11 +20,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from dynfilter.config import parse_override, validate_options
+from dynfilter.config import build_provider, parse_override, validate_options
 from dynfilter.errors import ConfigError, InputError
 from dynfilter.geometry import make_transform
 from dynfilter.outputs import read_trajectory, write_trajectory
-from dynfilter.plugins import load_registry
 from dynfilter.providers import Option
 from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame
 from dynfilter_sensors import kitti_formats, tum_rgbd
@@ -379,8 +378,7 @@ def test_unknown_keys_are_config_errors(key):
 
 
 def frustum():
-    entry = load_registry().get("removal", "frustum")
-    return entry.provider.factory(**{o.name: o.default for o in entry.provider.options})
+    return build_provider("removal", "frustum")
 
 
 INTRINSICS = CameraIntrinsics(160, 120, 100.0, 100.0, 80.0, 60.0)

@@ -160,9 +160,14 @@ def map_errors(map_points: np.ndarray, static_map: np.ndarray, outlier_distance:
 
 
 class MetricsObserver:
-    """Observer scoring each frame against ground truth; writes ``metrics.json`` at the end."""
+    """Observer scoring each frame against ground truth; writes ``metrics.json`` at the end.
+
+    ``metrics`` holds the same dict once the run finished (the driver puts it into the
+    summary from memory; the file is for the user and ``dynfilter eval``).
+    """
 
     def __init__(self):
+        self.metrics: dict = {}
         self.removal = RemovalCounts()
         self.estimated: list[np.ndarray] = []
         self.truth: list[np.ndarray] = []
@@ -187,6 +192,7 @@ class MetricsObserver:
         if metrics:
             metrics["frames"] = summary["frames"]
             write_json(run.output_dir / METRICS_FILE, metrics)
+        self.metrics = metrics
 
 
 def assemble_metrics(

@@ -17,6 +17,8 @@ __all__ = ["checked_pose", "checked_map"]
 
 
 def _who(entry) -> str:
+    if entry is None:  # a backend given to the engine directly (tests, benchmarks)
+        return "the backend"
     return f"backend {entry.name!r} (from {entry.distribution} {entry.version})"
 
 

@@ -1,0 +1,234 @@
+"""The engine: one frame in, one :class:`~dynfilter.types.FrameResult` out.
+
+``Engine.step(frame, state)`` is everything dynfilter does to a frame, in order:
+
+1. **boundary**: a scan that is not N x 3, has no finite point, or is not later than
+   the previous frame is refused (:class:`UnusableFrame`, the driver skips and counts
+   it); non-finite points are found here, once, and nothing after this sees them;
+2. **detect**: the detector on the frame's images (or the detections a driver computed
+   ahead, in another thread);
+3. **remove**: the removal stage on the finite points; its indices are mapped back onto
+   the full input scan (removed indices always index the scan as the sensor gave it);
+4. **prior**: the motion since the previous frame from the wheel odometry, checked
+   rigid (:func:`~dynfilter.backend_guard.checked_motion_prior`);
+5. **register**: the kept points to the backend, whose failure on one frame stays that
+   frame's (:class:`~dynfilter.backend_guard.GuardedBackend`).
+
+The engine knows nothing of files, signals, threads, progress bars or Ray: drivers
+(``dynfilter run``, the relay, the batch, benchmarks and tests) own those and call
+``step`` once per frame. :class:`EngineState` is all that is carried between frames
+outside the plugins themselves.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .backend_guard import GuardedBackend, checked_motion_prior
+from .types import Detection, Frame, FrameResult, RemovalResult
+
+__all__ = ["Engine", "EngineState", "UnusableFrame", "frame_problem", "read_only"]
+
+
+class UnusableFrame(Exception):
+    """A frame the engine cannot use (the driver skips it and counts it); ``reason`` says why."""
+
+    def __init__(self, index: int, reason: str):
+        super().__init__(f"frame {index}: {reason}")
+        self.index, self.reason = index, reason
+
+
+@dataclass
+class EngineState:
+    """What one frame hands to the next: the last frame registered (its time and odometry)."""
+
+    previous: Frame | None = None
+    frames: int = 0
+
+
+class NoDetector:
+    """Used when a driver gives the engine no detector: nothing is detected."""
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        return []
+
+
+class NoRemoval:
+    """Used when a driver gives the engine no removal: nothing is removed."""
+
+    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        return RemovalResult.nothing()
+
+
+class Engine:
+    """detect -> remove -> prior -> register for one frame at a time.
+
+    ``backend`` is a backend plugin's object (wrapped in a :class:`GuardedBackend`;
+    ``backend_entry`` is its registry entry, for error messages); ``detector`` and
+    ``removal`` default to nothing detected and nothing removed. ``sensor_label``
+    names the sensor in errors about its odometry. ``replay`` maps frame indices to
+    removed indices already decided by an interrupted run: those frames are neither
+    detected nor removed again, only registered (``dynfilter run --resume``).
+    """
+
+    def __init__(
+        self,
+        backend,
+        *,
+        detector=None,
+        removal=None,
+        backend_entry=None,
+        sensor_label: str = "the sensor",
+        replay: dict[int, np.ndarray] | None = None,
+    ):
+        self.detector = detector or NoDetector()
+        self.removal = removal or NoRemoval()
+        self.backend = GuardedBackend(backend, backend_entry)
+        self.sensor_label = sensor_label
+        self.replay = replay or {}
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        """The frame's detections (none without cameras, or when its removal is replayed)."""
+        if not frame.cameras or frame.index in self.replay:
+            return []
+        return list(self.detector.detect(frame))
+
+    def step(self, frame: Frame, state: EngineState, detections: list[Detection] | None = None) -> FrameResult:
+        """Process one frame; ``detections`` when the driver already detected (else timed here).
+
+        Raises :class:`UnusableFrame` for a frame the boundary refuses (``state`` is
+        then unchanged). ``FrameResult.timings_ms`` has "detect" (when detected here),
+        "remove" and "register".
+        """
+        problem = frame_problem(frame, state.previous)
+        if problem is not None:
+            raise UnusableFrame(frame.index, problem)
+        timings: dict[str, float] = {}
+        if detections is None:
+            start = time.perf_counter()
+            detections = self.detect(frame)
+            timings["detect"] = _ms_since(start)
+
+        start = time.perf_counter()
+        finite = np.isfinite(frame.points).all(axis=1)
+        removed = self._removal(frame, detections, finite)
+        kept = finite.copy()
+        kept[removed.removed] = False
+        timings["remove"] = _ms_since(start)
+
+        start = time.perf_counter()
+        motion_prior = checked_motion_prior(state.previous, frame, self.sensor_label)
+        point_times = None if frame.point_times is None else frame.point_times[kept]
+        pose, report = self.backend.register(frame, frame.points[kept], point_times, motion_prior)
+        timings["register"] = _ms_since(start)
+
+        state.previous = frame
+        state.frames += 1
+        return FrameResult(read_only(frame), detections, removed, _freeze(kept), _freeze(pose), timings, report)
+
+    def _removal(self, frame: Frame, detections: list[Detection], finite: np.ndarray) -> RemovalResult:
+        """The removal stage's result, its indices into the full scan (checked and sorted)."""
+        if frame.index in self.replay:
+            replayed = _checked_indices(self.replay[frame.index], len(frame.points), frame.index)
+            return RemovalResult(replayed, extra={"replayed": True})
+        if finite.all():
+            result = self.removal.remove(frame, detections)
+        else:
+            # Strategies see only finite points; their indices are mapped back onto the full scan.
+            frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
+            original = np.flatnonzero(finite)
+            result = self.removal.remove(finite_subset(frame, finite), detections)
+            result.removed = original[_checked_indices(result.removed, len(original), frame.index)]
+            result.per_detection = {k: original[np.asarray(v, dtype=np.int64)] for k, v in result.per_detection.items()}
+        result.removed = _checked_indices(result.removed, len(frame.points), frame.index)
+        return result
+
+
+def frame_problem(frame: Frame, previous: Frame | None) -> str | None:
+    """Why a frame cannot be used (then it is skipped and reported), or None."""
+    points = frame.points
+    if points.ndim != 2 or points.shape[1] != 3:
+        return f"scan has shape {points.shape}, expected N x 3"
+    if not np.isfinite(points).all(axis=1).any():
+        return "empty scan (no finite points)"
+    if previous is not None and not frame.timestamp > previous.timestamp:
+        return (
+            f"timestamp {frame.timestamp:.6f} s is not after the previous frame's "
+            f"({previous.timestamp:.6f} s, frame {previous.index})"
+        )
+    return None
+
+
+def finite_subset(frame: Frame, mask: np.ndarray) -> Frame:
+    """The frame with only the points selected by ``mask`` (per-point arrays sliced alike)."""
+
+    def pick(values):
+        return None if values is None else values[mask]
+
+    truth = frame.ground_truth
+    if truth is not None:
+        truth = replace(truth, point_instance_ids=pick(truth.point_instance_ids))
+    return replace(
+        frame,
+        points=frame.points[mask],
+        intensity=pick(frame.intensity),
+        ring=pick(frame.ring),
+        point_times=pick(frame.point_times),
+        ground_truth=truth,
+    )
+
+
+def _checked_indices(indices, count: int, frame_index: int) -> np.ndarray:
+    indices = np.unique(np.asarray(indices, dtype=np.int64))
+    if len(indices) and (indices[0] < 0 or indices[-1] >= count):
+        raise RuntimeError(
+            f"frame {frame_index}: removal returned indices outside the scan "
+            f"(0..{count - 1}): min {indices[0]}, max {indices[-1]}"
+        )
+    return indices
+
+
+def _ms_since(start: float) -> float:
+    return (time.perf_counter() - start) * 1000.0
+
+
+def _freeze(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.setflags(write=False)
+    return view
+
+
+def read_only(frame: Frame) -> Frame:
+    """A view of the frame whose arrays cannot be written (observers only read)."""
+    from .types import GroundTruth
+
+    def frozen(value):
+        return _freeze(value) if isinstance(value, np.ndarray) else value
+
+    def frozen_view(view):
+        # A view whose images were never decoded (no stage needed them) stays undecoded: freezing
+        # it would decode both PNGs of every frame for nothing.
+        if not getattr(view, "decoded", True):
+            return view
+        return replace(
+            view, image=frozen(view.image), depth=frozen(view.depth), gt_instance_ids=frozen(view.gt_instance_ids)
+        )
+
+    truth = frame.ground_truth
+    if truth is not None:
+        truth = GroundTruth(
+            frozen(truth.pose), frozen(truth.point_instance_ids), dict(truth.instance_classes), truth.detections
+        )
+    return replace(
+        frame,
+        points=frozen(frame.points),
+        intensity=frozen(frame.intensity),
+        ring=frozen(frame.ring),
+        point_times=frozen(frame.point_times),
+        odometry=frozen(frame.odometry),
+        cameras=[frozen_view(view) for view in frame.cameras],
+        ground_truth=truth,
+    )
