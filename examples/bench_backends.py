@@ -73,11 +73,13 @@ from pathlib import Path
 import numpy as np
 
 from dynfilter.config import build_provider as build
+from dynfilter.engine import Engine, EngineState
 from dynfilter.evaluation import map_errors, trajectory_errors
-from dynfilter.geometry import invert, transform_points
+from dynfilter.geometry import transform_points
 from dynfilter.outputs import read_removed
 from dynfilter.pipeline import run_pipeline
 from dynfilter.pointcloud import voxel_keys
+from dynfilter.types import RemovalResult
 
 #: The simulated robot is a wheeled ground robot on one floor with wheel odometry (the paper's
 #: setting), so every scan-matching backend runs as its users would set it up: ``planar = true``.
@@ -133,27 +135,43 @@ def removal_pass(
     return read_removed(output / "removed.npz"), summary
 
 
-class Tracker:
-    """One backend in one mode: its poses, timings and the people points it was given."""
+class PerfectRemoval:
+    """Removes every point the simulator labels as a person (the upper bound of any removal)."""
 
-    def __init__(self, label: str, mode: str):
+    def remove(self, frame, detections) -> RemovalResult:
+        return RemovalResult.from_mask(frame.ground_truth.point_instance_ids != 0)
+
+
+class Tracker:
+    """One backend in one mode, driven by the engine: its poses, timings and the people points it was given.
+
+    ``removed`` (frame index -> removed indices, from the mode's pipeline pass) is replayed
+    by the engine; "perfect" removes the ground-truth people; "none" removes nothing.
+    """
+
+    def __init__(self, label: str, mode: str, removed: dict | None):
         name, options = BACKENDS[label]
         self.label, self.mode = label, mode
         self.backend = build("backend", name, **options)
+        removal = PerfectRemoval() if mode == "perfect" else None
+        self.engine = Engine(self.backend, removal=removal, replay=removed)
+        self.state = EngineState()
         self.poses: list[np.ndarray] = []
         self.times_ms: list[float] = []
         self.cpu_ms: list[float] = []
         self.people_keys: list[np.ndarray] = []
         self.gate_rejections = 0
 
-    def step(self, points, point_times, prior, people_points) -> None:
-        start, cpu_start = time.perf_counter(), time.process_time()
-        pose = np.asarray(self.backend.register(points, point_times=point_times, motion_prior=prior))
+    def step(self, frame, people) -> None:
+        cpu_start = time.process_time()
+        result = self.engine.step(frame, self.state, detections=[])
         self.cpu_ms.append((time.process_time() - cpu_start) * 1000.0)
-        self.times_ms.append((time.perf_counter() - start) * 1000.0)
+        self.times_ms.append(result.timings_ms["register"])
+        pose = np.array(result.pose)
         self.poses.append(pose)
-        report = getattr(self.backend, "last_registration", None)
+        report = result.registration
         self.gate_rejections += int(report is not None and report.status == "gate-rejected")
+        people_points = frame.points[result.kept & people]
         if len(people_points):
             self.people_keys.append(np.unique(voxel_keys(transform_points(pose, people_points), MAP_VOXEL)))
 
@@ -192,24 +210,13 @@ def lockstep_pass(
         "simulated-corridor",
         **{k: v for k, v in sensor_table(preset, frames, cameras, seed, render_images=False).items() if k != "name"},
     )
-    trackers = [Tracker(label, mode) for label in labels for mode in modes]
-    truth, previous = [], None
+    trackers = [Tracker(label, mode, removed.get(mode)) for label in labels for mode in modes]
+    truth = []
     for frame in sensor.frames():
-        finite = np.isfinite(frame.points).all(axis=1)
         people = frame.ground_truth.point_instance_ids != 0
-        kept_by_mode = {"none": finite, "perfect": finite & ~people}
-        for mode, removed_by_frame in removed.items():
-            kept_by_mode[mode] = finite.copy()
-            kept_by_mode[mode][removed_by_frame.get(frame.index, np.empty(0, np.int64))] = False
-        prior = None
-        if previous is not None and previous.odometry is not None and frame.odometry is not None:
-            prior = invert(previous.odometry) @ frame.odometry
         for tracker in trackers:
-            kept = kept_by_mode[tracker.mode]
-            times = None if frame.point_times is None else frame.point_times[kept]
-            tracker.step(frame.points[kept], times, prior, frame.points[kept & people])
+            tracker.step(frame, people)
         truth.append(frame.ground_truth.pose)
-        previous = frame
     static_map = sensor.static_map()
     return {
         "truth_xy": [pose[:2, 3].tolist() for pose in truth],

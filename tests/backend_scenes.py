@@ -15,7 +15,9 @@ from functools import lru_cache
 import numpy as np
 import open3d as o3d
 
+from dynfilter.engine import Engine, EngineState
 from dynfilter.geometry import invert, yaw_transform
+from dynfilter.types import Frame
 
 LIDAR_HEIGHT = 0.6  # m above the floor
 
@@ -217,13 +219,19 @@ def corridor_sequence(
     return Sequence(scans, poses, odometry, true_deltas)
 
 
+def run_engine(backend, frames: list[Frame]) -> list[np.ndarray]:
+    """Frames through the engine (no detector, no removal) into ``backend``: the poses it gave."""
+    engine, state = Engine(backend), EngineState()
+    return [np.array(engine.step(frame, state).pose) for frame in frames]
+
+
 def run_backend(backend, sequence: Sequence, use_prior: bool = True) -> list[np.ndarray]:
-    """Feed a sequence to a backend; returns its poses."""
-    estimated = []
+    """Feed a sequence to a backend through the engine (odometry as the prior); returns its poses."""
+    frames, odometry = [], np.eye(4)
     for k, scan in enumerate(sequence.scans):
-        prior = sequence.odometry_deltas[k] if (use_prior and k > 0) else None
-        estimated.append(backend.register(scan, motion_prior=prior))
-    return estimated
+        odometry = odometry @ sequence.odometry_deltas[k]
+        frames.append(Frame(k, 0.1 * k, scan, odometry=odometry.copy() if use_prior else None))
+    return run_engine(backend, frames)
 
 
 def ate_rmse(estimated: list[np.ndarray], truth: list[np.ndarray]) -> float:
@@ -269,18 +277,15 @@ def simulated_frames(preset: str = "continuous", frames: int = 30, seed: int = 0
 
 
 def run_backend_on_sim(backend, frames: list[SimFrame], without_people: bool = False) -> list[np.ndarray]:
-    """Feed simulated frames (all points, point times, odometry delta) to a backend; returns its poses.
+    """Feed simulated frames (all points, point times, odometry) to a backend through the engine; its poses.
 
     ``without_people`` drops every point the simulator labels as a person (perfect removal)."""
-    estimated = []
-    for k, frame in enumerate(frames):
-        prior = invert(frames[k - 1].odometry) @ frame.odometry if k else None
-        points, times = frame.points, frame.point_times
-        if without_people:
-            kept = frame.instance_ids == 0
-            points, times = points[kept], (None if times is None else times[kept])
-        estimated.append(backend.register(points, point_times=times, motion_prior=prior))
-    return estimated
+    replay = {k: np.flatnonzero(frame.instance_ids != 0) for k, frame in enumerate(frames)} if without_people else None
+    engine, state = Engine(backend, replay=replay), EngineState()
+    return [
+        np.array(engine.step(Frame(k, 0.1 * k, f.points, point_times=f.point_times, odometry=f.odometry), state).pose)
+        for k, f in enumerate(frames)
+    ]
 
 
 def simulator(preset: str, frames: int, **options):

@@ -62,7 +62,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from dynfilter import Option, Provider, hookimpl
-from dynfilter.geometry import invert
+from dynfilter.geometry import invert, rigid_transform
 from dynfilter.pointcloud import voxel_downsample_indices
 
 from ._common import (
@@ -309,6 +309,10 @@ class SimpleICP:
                     if self.planar:
                         registered = planar_pose(predicted, registered)
                     pose, self.last_registration = self._gate.judge(predicted, registered, prior, result.degenerate)
+            # Re-orthonormalised every frame: invert() transposes the rotation, so a rounding error left in
+            # the pose feeds back through invert(target) @ predicted and doubles every few frames (it
+            # passed 1e-3, a non-rigid pose, after 25 scan-to-scan point-to-point frames).
+            pose = rigid_transform(pose)
             self._last_motion = invert(self._pose) @ pose
             self._pose = pose
         # An empty scan (everything removed) keeps the previous target.
