@@ -83,7 +83,7 @@ def test_sweep_motion_refuses_steps_no_sweep_can_hold():
 @pytest.mark.parametrize("backend", ["kiss-icp", "simple-icp"])
 @pytest.mark.parametrize("band", [[1.0, 0.5], [0.0], [-1.0, 0.0, 1.0], [float("nan"), 1.0]])
 def test_a_malformed_height_band_names_the_option(backend, band):
-    with pytest.raises(UserError, match=r"registration_z_range.*expected \[low, high\]"):
+    with pytest.raises(UserError, match=r"registration_z_range.*expected (\[low, high\]|a finite number)"):
         make_backend(backend, registration_z_range=band)
 
 
