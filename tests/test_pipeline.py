@@ -171,3 +171,41 @@ def test_a_default_run_reports_its_thread_plan(tmp_path):
     summary = run_pipeline({**CONTINUOUS, "sensor": {**CONTINUOUS["sensor"], "frames": 3}}, output_dir=tmp_path)
     assert summary["threads"]["overlap"] == (available_cores() >= 2)
     assert summary["threads"]["cores"] == available_cores()
+
+
+def test_two_runs_at_once_in_one_process_see_only_their_own_observers(tmp_path):
+    """Observers live on a plugin manager per run: a batch worker or a notebook running two
+    pipelines at once gets two folders that each hold exactly their own run."""
+    import threading
+
+    lidar_only = {
+        **CONTINUOUS,
+        "sensor": {**CONTINUOUS["sensor"], "render_images": False},
+        "detector": {"name": "none"},
+        "removal": {"name": "none"},
+        "output": {"flush_every": 1},
+    }
+    frames = {"short": 6, "long": 12}
+    pipelines = {
+        name: Pipeline(validate_config(lidar_only), tmp_path / name, max_frames=count) for name, count in frames.items()
+    }
+    summaries, errors = {}, []
+    start = threading.Barrier(len(pipelines))
+
+    def run(name):
+        try:
+            start.wait(timeout=60)  # both runs are in their frame loops at the same time
+            summaries[name] = pipelines[name].run()
+        except Exception as error:  # reported by the assertion below
+            errors.append(error)
+
+    threads = [threading.Thread(target=run, args=(name,)) for name in frames]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=300)
+    assert not errors, errors
+    for name, count in frames.items():
+        assert summaries[name]["frames"] == count
+        assert sorted(read_removed(tmp_path / name / "removed.npz")) == list(range(count))
+        assert len(read_trajectory(tmp_path / name / "trajectory.tum")[1]) == count
