@@ -220,24 +220,20 @@ def evaluate_run(run_dir: Path) -> dict:
     replayed; the run's ``removed.npz``, ``trajectory.tum`` and map are scored with
     the same code the live :class:`MetricsObserver` uses. Writes ``metrics.json``.
     """
-    import json
-
     from .config import validate_config
     from .errors import InputError
-    from .outputs import REMOVED_FILE, SUMMARY_FILE, TRAJECTORY_FILE, read_map, read_removed, read_trajectory
+    from .outputs import REMOVED_FILE, TRAJECTORY_FILE
+    from .run_folder import RunFolder
 
-    run_dir = Path(run_dir)
-    summary_path = run_dir / SUMMARY_FILE
-    if not summary_path.is_file():
-        raise InputError(f"{run_dir} is not a dynfilter run folder (no {SUMMARY_FILE})")
-    summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    folder = RunFolder(Path(run_dir))
+    summary = folder.summary()
     config = summary["config"]
     sensor = validate_config({"sensor": config["sensor"]}).stages["sensor"].build()
-    removed = read_removed(run_dir / REMOVED_FILE)
-    _, poses = read_trajectory(run_dir / TRAJECTORY_FILE)
+    removed = folder.removed()
+    _, poses = folder.trajectory()
     if len(poses) != len(removed):
         raise InputError(
-            f"{run_dir}: {TRAJECTORY_FILE} has {len(poses)} poses but {REMOVED_FILE} has {len(removed)} frames"
+            f"{folder.path}: {TRAJECTORY_FILE} has {len(poses)} poses but {REMOVED_FILE} has {len(removed)} frames"
         )
     pose_of = dict(zip(sorted(removed), poses))
     counts, estimated, truth = RemovalCounts(), [], []
@@ -252,12 +248,12 @@ def evaluate_run(run_dir: Path) -> dict:
             estimated.append(pose_of[frame.index])
             truth.append(frame.ground_truth.pose)
     static_map = sensor.static_map() if hasattr(sensor, "static_map") else None
-    map_name = f"map.{config.get('output', {}).get('map_format', 'ply')}"
-    map_points = read_map(run_dir / map_name) if static_map is not None else None
+    map_format = config.get("output", {}).get("map_format", "ply")
+    map_points = folder.map_points(map_format) if static_map is not None else None
     metrics = assemble_metrics(counts, estimated, truth, map_points, static_map)
     if metrics:
         metrics["frames"] = len(removed)
-        write_json(run_dir / METRICS_FILE, metrics)
+        write_json(folder.path / METRICS_FILE, metrics)
     return metrics
 
 

@@ -1,4 +1,5 @@
-"""The run's output folder: made writable, locked for the run, never shared between runs.
+"""The run's output folder: made writable, locked for the run, never shared between runs;
+and read back, by ``--resume`` and ``dynfilter eval``, through the same type.
 
 - Writability is probed with a ``mkstemp`` file (``O_CREAT | O_EXCL``, so a symbolic
   link planted at any name is never followed, let alone truncated).
@@ -21,10 +22,22 @@ import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
-from .errors import UserError
-from .outputs import OUTPUT_FILES, is_output_temporary
+from .errors import InputError, UserError
+from .outputs import (
+    OUTPUT_FILES,
+    REMOVAL_STATE_FILE,
+    REMOVED_FILE,
+    SUMMARY_FILE,
+    TRAJECTORY_FILE,
+    is_output_temporary,
+    open_no_follow,
+    read_map,
+    read_removal_state,
+    read_removed,
+    read_trajectory,
+)
 
-__all__ = ["RunFolder", "LOCK_FILE"]
+__all__ = ["RunFolder", "LOCK_FILE", "read_summary"]
 
 log = logging.getLogger("dynfilter.pipeline")
 
@@ -71,6 +84,32 @@ class RunFolder:
         if self._lock_fd is not None:
             os.close(self._lock_fd)  # closing the descriptor releases the flock
             self._lock_fd = None
+
+    # -- reading a run back ----------------------------------------------------------------
+    def summary(self, purpose: str = "") -> dict:
+        """The run's ``summary.json``; an InputError naming the folder when it is not a run folder."""
+        path = self.path / SUMMARY_FILE
+        if not path.is_file():
+            raise InputError(f"{purpose}{self.path}: not a dynfilter run folder (no {SUMMARY_FILE})")
+        return read_summary(path)
+
+    def removed(self) -> dict:
+        """Frame index -> removed indices, from ``removed.npz`` (empty when there is none yet)."""
+        path = self.path / REMOVED_FILE
+        return read_removed(path) if path.exists() else {}
+
+    def trajectory(self) -> tuple[list[float], list]:
+        """``(timestamps, poses)`` from ``trajectory.tum`` (empty when there is none yet)."""
+        path = self.path / TRAJECTORY_FILE
+        return read_trajectory(path) if path.exists() else ([], [])
+
+    def removal_state(self, frames: int):
+        """The tracker's and moving filter's state saved after ``frames`` frames, or None."""
+        return read_removal_state(self.path / REMOVAL_STATE_FILE, frames)
+
+    def map_points(self, map_format: str):
+        """The written map (``map.ply`` or ``map.pcd``), N x 3."""
+        return read_map(self.path / f"map.{map_format}")
 
     # -- steps -------------------------------------------------------------------------------
     def _make_writable(self) -> None:
@@ -122,6 +161,20 @@ class RunFolder:
             if is_output_temporary(entry.name):
                 os.unlink(entry.path)
                 log.info("removed %s, left by an interrupted flush", entry.path)
+
+
+def read_summary(path: Path) -> dict:
+    """A run's ``summary.json``; an InputError naming the file when it is not one."""
+    try:
+        with open_no_follow(path) as stream:
+            summary = json.loads(stream.read().decode("utf-8"))
+    except OSError as error:
+        raise InputError(f"{path}: cannot read it: {error.strerror or error}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputError(f"{path}: not a readable run summary (invalid JSON: {error})") from None
+    if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
+        raise InputError(f"{path}: not a dynfilter run summary (expected a JSON object with the run's 'config')")
+    return summary
 
 
 def _read_holder(descriptor: int) -> str:
