@@ -431,9 +431,9 @@ def read_timings(root: Path, frames: int) -> dict:
     # Images unused (no detector, no rerun images): with decode_images = on-demand the PNGs are never
     # decoded; "eager" decodes them with each frame (what a run that uses the images pays).
     lazy = build_provider("sensor", "kitti", path=str(root))
-    unused = per_frame(_timed(lambda: [lazy.read_frame(k) for k in range(count)], 1))
+    unused = per_frame(_timed(lambda: [lazy.read(k) for k in range(count)], 1))
     sensor = build_provider("sensor", "kitti", path=str(root), decode_images="eager")
-    inline = per_frame(_timed(lambda: [sensor.read_frame(k) for k in range(count)], 1))
+    inline = per_frame(_timed(lambda: [sensor.read(k) for k in range(count)], 1))
     waits = []
     iterator = sensor.frames()
     while True:

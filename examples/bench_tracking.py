@@ -51,7 +51,7 @@ def make(kind: str, name: str, **options):
     """A provider's object from the registry, with its declared defaults filled in."""
     entry = load_registry().get(kind, name)
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 def stage_options(options) -> dict:

@@ -292,7 +292,7 @@ def simulator(preset: str, frames: int, **options):
 
         entry = load_registry().get("sensor", "simulated-corridor")
         defaults = {option.name: option.default for option in entry.provider.options}
-        return entry.provider.factory(**{**defaults, "preset": preset, "frames": frames, **options})
+        return entry.provider.create({**defaults, "preset": preset, "frames": frames, **options})
     except Exception:  # not written yet, or not importable: the caller skips
         return None
 

@@ -151,7 +151,7 @@ def registry_factory(kind: str, name: str, **options):
 
     entry = load_registry().get(kind, name)
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @lru_cache(maxsize=8)

@@ -76,8 +76,8 @@ def test_empty_frames_give_no_detections():
 def test_boxes_cover_every_instance_pixel_on_the_simulator():
     entry = load_registry().get("sensor", "simulated-corridor")
     defaults = {option.name: option.default for option in entry.provider.options}
-    sensor = entry.provider.factory(
-        **{**defaults, "preset": "experiment-2", "frames": 2, "cameras": 4, "image_width": 320, "image_height": 240}
+    sensor = entry.provider.create(
+        {**defaults, "preset": "experiment-2", "frames": 2, "cameras": 4, "image_width": 320, "image_height": 240}
     )
     detector = make_detector(min_pixels=1, masks=True)
     found = 0

@@ -9,6 +9,7 @@ import pytest
 from test_sensor_kitti import make_sensor, write_kitti_folder
 
 from dynfilter.errors import InputError
+from dynfilter.frame_source import FrameSource
 from dynfilter.types import CameraView
 
 
@@ -16,17 +17,17 @@ def test_images_decoded_on_first_use_then_with_each_frame(tmp_path):
     write_kitti_folder(tmp_path, 3, depth=True)
     eager = make_sensor(path=tmp_path, decode_images="eager")
     lazy = make_sensor(path=tmp_path)
-    first = lazy.read_frame(0).cameras[0]
+    first = lazy.read(0).cameras[0]
     assert isinstance(first, CameraView) and not first.decoded  # read without decoding
-    reference = eager.read_frame(0).cameras[0]
+    reference = eager.read(0).cameras[0]
     assert (first.intrinsics, first.timestamp) == (reference.intrinsics, reference.timestamp)
     assert not first.decoded  # intrinsics come from the PNG header
     assert np.array_equal(first.image, reference.image) and np.array_equal(first.depth, reference.depth)
     assert first.decoded and first.image[0, 0].tolist() == [0, 50, 200]
     # Something used an image: the next frames are decoded when read (in the read-ahead thread).
-    second = lazy.read_frame(1).cameras[0]
+    second = lazy.read(1).cameras[0]
     assert getattr(second, "decoded", True)
-    assert np.array_equal(second.image, eager.read_frame(1).cameras[0].image)
+    assert np.array_equal(second.image, eager.read(1).cameras[0].image)
 
 
 def test_unused_images_are_never_decoded_and_replace_keeps_them_lazy_until_read(tmp_path):
@@ -41,11 +42,11 @@ def test_corrupt_png_behind_a_valid_header_is_an_input_error_naming_it_when_used
     write_kitti_folder(tmp_path, 2)
     bad = tmp_path / "image_2" / "000001.png"
     bad.write_bytes(bad.read_bytes()[:40])  # the header survives, the image data does not
-    view = make_sensor(path=tmp_path).read_frame(1).cameras[0]
+    view = make_sensor(path=tmp_path).read(1).cameras[0]
     with pytest.raises(InputError, match="000001.png"):
         _ = view.image  # decoding on first use raises
     with pytest.raises(InputError, match="000001.png"):  # eagerly: when the frame is read
-        make_sensor(path=tmp_path, decode_images="eager").read_frame(1)
+        make_sensor(path=tmp_path, decode_images="eager").read(1)
 
 
 def test_a_depth_png_of_the_wrong_kind_is_found_when_the_frame_is_read(tmp_path):
@@ -53,6 +54,6 @@ def test_a_depth_png_of_the_wrong_kind_is_found_when_the_frame_is_read(tmp_path)
 
     write_kitti_folder(tmp_path, 3, depth=True)
     cv2.imwrite(str(tmp_path / "depth_2" / "000001.png"), np.full((480, 640), 40, dtype=np.uint8))
-    sensor = make_sensor(path=tmp_path)
-    assert [frame.index for frame in sensor.frames()] == [0, 2]  # skipped at reading, as when eager
-    assert "000001.png" in sensor.skipped[0][1] and "16-bit" in sensor.skipped[0][1]
+    source = FrameSource(make_sensor(path=tmp_path))
+    assert [frame.index for frame in source.frames()] == [0, 2]  # skipped at reading, as when eager
+    assert "000001.png" in source.skipped[0][1] and "16-bit" in source.skipped[0][1]

@@ -92,7 +92,7 @@ def test_on_argoverse_the_crops_find_people_the_full_image_pass_misses(shared_di
     from dynfilter.config import build_provider as build
 
     sensor = build("sensor", "kitti", path=shared_dir / "data" / "argoverse_kitti_peds")
-    frame = sensor.read_frame(1)
+    frame = sensor.read(1)
     plain = build("detector", "yolo").detect(frame)
     guided_detector = build("detector", "lidar-guided")
     guided = guided_detector.detect(frame)

@@ -76,8 +76,8 @@ def test_a_slow_pipeline_loses_no_live_packets_and_keeps_arrival_times(tmp_path)
     entry = load_registry().get("sensor", "vlp16")
     options = {o.name: o.default for o in entry.provider.options}
     port = helpers.free_udp_port()
-    sensor = entry.provider.factory(
-        **{**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0, "idle_timeout": 1.0}
+    sensor = entry.provider.create(
+        {**options, "address": "127.0.0.1", "port": port, "start_timeout": 30.0, "idle_timeout": 1.0}
     )
     sender = helpers.LossyLoopbackSender(port, seconds=1.5, loss=0.0)
     sender.start()

@@ -19,7 +19,7 @@ SEEDS = range(12)
 def make_world(**options):
     entry = load_registry().get("sensor", "simulated-world")
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @pytest.fixture(scope="module")

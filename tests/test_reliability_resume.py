@@ -1,7 +1,7 @@
 """Issue 15, items 10-16: interruption (SIGKILL, SIGTERM, Ctrl-C) and ``--resume``.
 
 Interrupted runs are made for real: a subprocess killed by a signal, or a KITTI run
-stopped by a corrupt scan (``on_corrupt_frame = "error"``), whose scan is then
+stopped by a corrupt scan (``[pipeline] on_corrupt_frame = "error"``), whose scan is then
 repaired and the run resumed.
 """
 
@@ -40,7 +40,7 @@ def interrupted_kitti_run(
     config = kitti_config(
         kitti,
         (cwd or tmp_path) / config_name,
-        sensor={"on_corrupt_frame": "error"},
+        pipeline={"on_corrupt_frame": "error"},
         output={"flush_every": 1},
         **tables,
     )

@@ -28,7 +28,7 @@ STANDING_NEAR = 1
 def make(kind: str, name: str, **options):
     entry = load_registry().get(kind, name)
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @dataclass

@@ -10,7 +10,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from dynfilter.errors import InputError
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import FrameSource
 from dynfilter.geometry import make_transform
 from dynfilter.plugins import load_registry
 
@@ -20,7 +21,7 @@ T = make_transform(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]
 def make_sensor(**options):
     entry = load_registry().get("sensor", "folder")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 def cloud(k: int):
@@ -92,15 +93,19 @@ def test_truncated_file_is_skipped(tmp_path, caplog):
     bad = root / "scans" / "000001.ply"
     bad.write_bytes(bad.read_bytes()[:-100])
     sensor = make_sensor(path=root)
-    with caplog.at_level(logging.WARNING, logger="dynfilter.sensors"):
-        assert [f.index for f in sensor.frames()] == [0, 2, 3]
-    assert "truncated PLY" in sensor.skipped[0][1] and "000001.ply" in caplog.text
+    with pytest.raises(CorruptFrame, match="000001.ply.*truncated PLY") as raised:
+        sensor.read(1)
+    assert raised.value.index == 1
+    source = FrameSource(sensor)
+    with caplog.at_level(logging.WARNING, logger="dynfilter.frames"):
+        assert [f.index for f in source.frames()] == [0, 2, 3]
+    assert "truncated PLY" in source.skipped[0][1] and "000001.ply" in caplog.text
     bad_pcd_root = write_folder(tmp_path / "pcd", images=False, calibration="none")
     bad = bad_pcd_root / "scans" / "000002.pcd"
     bad.write_bytes(bad.read_bytes()[:-10])
-    sensor = make_sensor(path=bad_pcd_root)
-    assert [f.index for f in sensor.frames()] == [0, 1, 3]
-    assert "truncated PCD" in sensor.skipped[0][1]
+    source = FrameSource(make_sensor(path=bad_pcd_root))
+    assert [f.index for f in source.frames()] == [0, 1, 3]
+    assert source.skipped[0][0] == 2 and "truncated PCD" in source.skipped[0][1]
 
 
 def test_bad_folders(tmp_path):

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dynfilter.errors import InputError
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import FrameSource
 from dynfilter.geometry import invert, make_transform, transform_points, yaw_transform
 from dynfilter.plugins import load_registry
 from dynfilter.projection import project_points
@@ -25,7 +26,7 @@ def shared_data(shared_dir) -> Path:
 def make_sensor(**options):
     entry = load_registry().get("sensor", "kitti")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 # -- real data -----------------------------------------------------------------------------------
@@ -228,15 +229,17 @@ def test_corrupt_frame_mid_sequence_is_skipped_and_logged(tmp_path, caplog):
     bad = tmp_path / "velodyne" / "000002.bin"
     bad.write_bytes(bad.read_bytes()[:-6])
     sensor = make_sensor(path=tmp_path)
-    with caplog.at_level(logging.WARNING, logger="dynfilter.sensors"):
-        indices = [frame.index for frame in sensor.frames()]
+    with pytest.raises(CorruptFrame, match="000002.bin.*truncated"):
+        sensor.read(2)
+    source = FrameSource(sensor)
+    with caplog.at_level(logging.WARNING, logger="dynfilter.frames"):
+        indices = [frame.index for frame in source.frames()]
     assert indices == [0, 1, 3]
-    assert len(sensor.skipped) == 1 and sensor.skipped[0][0] == 2
-    assert "000002.bin" in sensor.skipped[0][1] and "truncated" in sensor.skipped[0][1]
+    assert len(source.skipped) == 1 and source.skipped[0][0] == 2
+    assert "000002.bin" in source.skipped[0][1] and "truncated" in source.skipped[0][1]
     assert "000002.bin" in caplog.text
-    strict = make_sensor(path=tmp_path, on_corrupt_frame="error")
     with pytest.raises(InputError, match="truncated"):
-        list(strict.frames())
+        list(FrameSource(sensor, on_corrupt_frame="error").frames())
 
 
 def test_single_truncated_scan_is_an_error(tmp_path):
@@ -369,28 +372,15 @@ def test_all_boxes_at_once_on_rotated_overlapping_boxes():
     assert (fast == 31).sum() == 0 and (fast >= 0).sum() > 1000
 
 
-def test_read_ahead_gives_the_same_frames_and_raises_in_place(tmp_path, monkeypatch):
-    import threading
-
-    write_kitti_folder(tmp_path, 5, depth=True)
-    bad = tmp_path / "velodyne" / "000003.bin"
-    bad.write_bytes(bad.read_bytes()[:-6])
-    ahead = list(make_sensor(path=tmp_path).frames())
-    monkeypatch.setenv("DYNFILTER_READ_AHEAD", "0")
-    inline = list(make_sensor(path=tmp_path).frames())
-    assert [f.index for f in ahead] == [f.index for f in inline] == [0, 1, 2, 4]
-    for a, b in zip(ahead, inline):
-        assert np.array_equal(a.points, b.points) and np.array_equal(a.cameras[0].image, b.cameras[0].image)
-        assert np.array_equal(a.cameras[0].depth, b.cameras[0].depth)
-    monkeypatch.delenv("DYNFILTER_READ_AHEAD")
-    # on_corrupt_frame = "error": the frames before the corrupt one come out, then its error.
-    seen = []
-    with pytest.raises(InputError, match="000003.bin"):
-        for frame in make_sensor(path=tmp_path, on_corrupt_frame="error").frames():
-            seen.append(frame.index)
-    assert seen == [0, 1, 2]
-    # A consumer that stops early stops the reading thread.
-    frames = make_sensor(path=tmp_path).frames()
-    next(frames)
-    frames.close()
-    assert not [t for t in threading.enumerate() if t.name.startswith("dynfilter-read-")]
+@pytest.mark.parametrize("decode_images", ["on-demand", "eager"])
+def test_a_missing_depth_png_is_a_warning_on_its_frame(tmp_path, decode_images):
+    # depth_2/ has a PNG for every scan but one: that frame comes without depth and says so
+    # (counted in summary.json's warnings), never silently.
+    write_kitti_folder(tmp_path, 3, depth=True)
+    (tmp_path / "depth_2" / "000001.png").unlink()
+    frames = list(make_sensor(path=tmp_path, decode_images=decode_images).frames())
+    assert [frame.index for frame in frames] == [0, 1, 2]
+    assert frames[0].warnings == [] and frames[2].warnings == []
+    (warning,) = frames[1].warnings
+    assert "depth_2/000001.png" in warning and "no depth image" in warning
+    assert frames[1].cameras[0].depth is None and frames[2].cameras[0].depth is not None

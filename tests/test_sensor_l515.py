@@ -21,7 +21,7 @@ K = CameraIntrinsics(W, H, 80.0, 80.0, 47.5, 35.5)
 def make_sensor(**options):
     entry = load_registry().get("sensor", "l515")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 def scene(k: int):
@@ -115,3 +115,24 @@ def test_open_path_and_bad_input(recordings, tmp_path):
 def test_max_frames(recordings):
     sensor = make_sensor(path=recordings["same"], max_frames=4)
     assert len(sensor) == 4 and len(list(sensor.frames())) == 4
+
+
+def test_a_depth_frame_without_its_colour_frame_is_a_counted_warning(tmp_path):
+    # The colour frame of depth frame 3 was never recorded: depth frame 3 cannot be paired.
+    depths, colors = zip(*(scene(k) for k in range(FRAMES)))
+    path = record_software_device(
+        tmp_path / "gap.db3",
+        list(depths),
+        list(colors),
+        depth_intrinsics=K,
+        color_intrinsics=K,
+        depth_scale=DEPTH_SCALE,
+        missing_color=(3,),
+    )
+    frames = list(make_sensor(path=path).frames())
+    assert len(frames) == FRAMES - 1  # frame 3 dropped, not silently:
+    notes = [(f.index, w) for f in frames for w in f.warnings]
+    assert notes == [(3, "1 depth frames without a colour frame within the pair tolerance dropped")]
+    # The frame after the gap is depth frame 4 (the wall 4 x 5 cm farther), with its own colour image.
+    assert frames[3].camera("front").depth[H // 2, 10] == pytest.approx(1.0 + 0.05 * 4, abs=1e-3)
+    assert np.array_equal(frames[3].camera("front").image, colors[4])

@@ -148,3 +148,39 @@ def write_small_kitti(root: Path) -> Path:
     row = " ".join(["1", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1", "0"])
     (root / "calib.txt").write_text(f"P2: 100 0 50 0 0 100 50 0 0 0 1 0\nTr: {row}\n")
     return root
+
+
+def test_corrupt_camera_and_lidar_frames_are_reported_not_dropped(tmp_path):
+    from test_sensor_folder import write_folder
+
+    from dynfilter.frame_source import FrameSource
+
+    lidar = write_folder(tmp_path / "lidar", images=False, calibration="none")
+    camera = write_folder(tmp_path / "camera")
+    (camera / "images" / "000002.png").write_bytes(b"not a png")
+    config = {
+        "sensor": {
+            "name": "rig",
+            "pair_tolerance": 0.02,
+            "lidar": {"name": "folder", "path": str(lidar)},
+            "cameras": [{"name": "folder", "path": str(camera), "camera_xyz_rpy": CAMERA_XYZ_RPY}],
+        }
+    }
+    sensor = build(config)
+    assert len(sensor) == 4
+    frames = list(FrameSource(sensor).frames())
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    notes = [(f.index, w) for f in frames for w in f.warnings]
+    skipped = [(index, w) for index, w in notes if "skipped" in w]
+    assert len(skipped) == 1 and "frame 2 of sensor.cameras[0] skipped" in skipped[0][1]
+    assert "000002.png" in skipped[0][1]
+    assert (2, "no frame of sensor.cameras[0] within 0.02 s of the scan") in notes
+    assert [len(f.cameras) for f in frames] == [1, 1, 0, 1]
+    # Any order: an earlier scan reads the cameras again from their start.
+    assert sensor.read(3).cameras and sensor.read(0).cameras[0].timestamp == pytest.approx(10.0)
+    # A corrupt LiDAR scan is the LiDAR sensor's CorruptFrame: skipped and counted by the core.
+    scan = lidar / "scans" / "000001.pcd"
+    scan.write_bytes(scan.read_bytes()[:-10])
+    source = FrameSource(build(config))
+    assert [f.index for f in source.frames()] == [0, 2, 3]
+    assert source.skipped[0][0] == 1 and "000001.pcd" in source.skipped[0][1]

@@ -10,7 +10,8 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from dynfilter.errors import InputError, UserError
+from dynfilter.errors import CorruptFrame, InputError, UserError
+from dynfilter.frame_source import FrameSource
 from dynfilter.geometry import invert, make_transform, yaw_transform
 from dynfilter.plugins import load_registry
 from dynfilter.types import CameraIntrinsics
@@ -28,7 +29,7 @@ ODOMETRY_TIMES = 99.953 + 0.02 * np.arange(int(SCANS * 0.1 * 50) + 5)  # 50 Hz, 
 def make_sensor(**options):
     entry = load_registry().get("sensor", "rosbag")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 def scan(k: int):
@@ -54,8 +55,12 @@ def odometry_pose(t: float) -> np.ndarray:
     return yaw_transform(0.5 * t, 0.0, 0.1 * t)
 
 
-def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float = 0.01, tf: bool = True):
-    """SCANS scans at 10 Hz from t=100 s, images ``image_offset`` later, odometry at 50 Hz."""
+def write_bag(
+    path, kind: str, *, compressed: bool = False, image_offset: float = 0.01, tf: bool = True, cut_image: int = -1
+):
+    """SCANS scans at 10 Hz from t=100 s, images ``image_offset`` later, odometry at 50 Hz.
+
+    ``cut_image``: the colour image of that scan is written cut short (it does not deserialize)."""
     typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     if kind == "ros1":
         if "tf2_msgs/msg/TFMessage" not in typestore.fielddefs:  # not in rosbags' noetic store
@@ -124,8 +129,12 @@ def write_bag(path, kind: str, *, compressed: bool = False, image_offset: float 
         for j in range(len(ODOMETRY_TIMES)):
             t = ODOMETRY_TIMES[j]
             messages.append((t, "/odom", rm.make_odometry(typestore, t, "odom", "base_link", odometry_pose(t))))
+        cut_at = 100.0 + 0.1 * cut_image + image_offset
         for t, topic, message in sorted(messages, key=lambda m: m[0]):
-            writer.write(connections[topic], int(round(t * 1e9)), serialize(message, topics[topic]))
+            data = serialize(message, topics[topic])
+            if topic == "/camera/color/image_raw" and abs(t - cut_at) < 1e-9:
+                data = data[:40]
+            writer.write(connections[topic], int(round(t * 1e9)), data)
     return path
 
 
@@ -238,8 +247,27 @@ def test_corrupt_scan_is_skipped(tmp_path):
                 message.fields = message.fields[:2]
             writer.write(connection, int((1.0 + k) * 1e9), typestore.serialize_cdr(message, connection.msgtype))
     sensor = make_sensor(path=path)
-    assert [f.index for f in sensor.frames()] == [0, 2]
-    assert sensor.skipped[0][0] == 1 and "without field(s) z" in sensor.skipped[0][1]
+    assert len(sensor) == 3
+    with pytest.raises(CorruptFrame, match="scan 1: PointCloud2 without field") as raised:
+        sensor.read(1)
+    assert raised.value.index == 1
+    # Any order: an earlier scan reads the bag again from its start.
+    assert [sensor.read(k).index for k in (2, 0, 2)] == [2, 0, 2]
+    source = FrameSource(sensor)
+    assert [f.index for f in source.frames()] == [0, 2]
+    assert source.skipped[0][0] == 1 and "without field(s) z" in source.skipped[0][1]
+    with pytest.raises(CorruptFrame, match="without field"):
+        list(FrameSource(sensor, on_corrupt_frame="error").frames())
+
+
+def test_an_image_message_that_does_not_deserialize_is_a_warning(tmp_path):
+    """A corrupt colour image message is named in a scan's warnings, not silently dropped."""
+    bag = write_bag(tmp_path / "cut", "ros2", cut_image=2)
+    frames = list(make_sensor(path=bag, **TOPICS).frames())
+    assert [f.index for f in frames] == list(range(SCANS))
+    notes = [w for f in frames for w in f.warnings if "cannot be deserialized" in w]
+    assert notes == ["1 /camera/color/image_raw messages read with this scan cannot be deserialized; not used"]
+    assert not frames[2].cameras and frames[3].cameras  # scan 2 has no image, scan 3 has its own
 
 
 @pytest.mark.parametrize("store", [Stores.ROS1_NOETIC, Stores.ROS2_HUMBLE])

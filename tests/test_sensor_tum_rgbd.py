@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dynfilter.errors import InputError
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import FrameSource
 from dynfilter.geometry import invert, pose_to_tum, transform_points, yaw_transform
 from dynfilter.plugins import load_registry
 from dynfilter_sensors.tum_rgbd import T_LIDAR_CAMERA_AXES, associate
@@ -20,7 +21,7 @@ FX, FY, CX, CY = 60.0, 61.0, 31.5, 23.5
 def make_sensor(**options):
     entry = load_registry().get("sensor", "tum-rgbd")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, "intrinsics": [FX, FY, CX, CY], **options})
+    return entry.provider.create({**defaults, "intrinsics": [FX, FY, CX, CY], **options})
 
 
 def camera_pose(t: float) -> np.ndarray:
@@ -89,9 +90,12 @@ def test_corrupt_frame_is_skipped(tmp_path, caplog):
     broken = sorted((root / "depth").iterdir())[2]
     broken.write_bytes(b"not a png")
     sensor = make_sensor(path=root)
-    with caplog.at_level(logging.WARNING, logger="dynfilter.sensors"):
-        assert [f.index for f in sensor.frames()] == [0, 1, 3, 4, 5]
-    assert sensor.skipped[0][0] == 2 and broken.name in sensor.skipped[0][1]
+    with pytest.raises(CorruptFrame, match=broken.name):
+        sensor.read(2)
+    source = FrameSource(sensor)
+    with caplog.at_level(logging.WARNING, logger="dynfilter.frames"):
+        assert [f.index for f in source.frames()] == [0, 1, 3, 4, 5]
+    assert source.skipped[0][0] == 2 and broken.name in source.skipped[0][1]
     assert broken.name in caplog.text
 
 
@@ -112,5 +116,5 @@ def test_open_path(tmp_path):
     # The folder name picks the benchmark's freiburg1 intrinsics.
     entry = load_registry().get("sensor", "tum-rgbd")
     defaults = {o.name: o.default for o in entry.provider.options}
-    sensor = entry.provider.factory(**{**defaults, "path": root})
+    sensor = entry.provider.create({**defaults, "path": root})
     assert next(iter(sensor.frames())).cameras[0].intrinsics.fx == pytest.approx(517.3)

@@ -20,7 +20,7 @@ ROTATION_FIRINGS = 1800  # 10 Hz: 0.2 degrees per firing sequence
 def make_sensor(**options):
     entry = load_registry().get("sensor", "vlp16")
     defaults = {o.name: o.default for o in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @pytest.fixture(scope="module")
@@ -98,6 +98,32 @@ def test_live_udp_loopback(simulated):
     assert sensor.packets_received == len(packets)
     assert len(frames) >= 3 and sum(len(f.points) for f in frames) == len(source)
     check_against_source(frames, source)
+
+
+def test_pcap_playback_takes_only_the_sensor_ip_packets(tmp_path, simulated):
+    # Two VLP-16s on one network: ours (192.168.1.201) in the simulated room, another
+    # (192.168.1.202) in a larger room, their packets interleaved in one capture.
+    _, packets, source = simulated
+    bigger = vp.simulate_rotation(
+        0.0, 600.0, ROTATION_FIRINGS * 3, ranges_of=lambda o, d: vp.room_ranges(o, d, (9.0, 7.0))
+    )
+    other = vp.encode_packets(bigger, start_time_us=5_000_000.0)
+    frames_on_wire = []
+    for (stamp, payload), (other_stamp, other_payload) in zip(packets, other):
+        frames_on_wire.append((stamp, vp.udp_frame(payload, source=("192.168.1.201", 2368))))
+        frames_on_wire.append((other_stamp + 1e-5, vp.udp_frame(other_payload, source=("192.168.1.202", 2368))))
+    pcap = vp.write_pcap(tmp_path / "two.pcap", frames_on_wire, wrap_udp=False)
+    frames = list(make_sensor(path=pcap, sensor_ip="192.168.1.201").frames())
+    assert sum(len(f.points) for f in frames) == len(source)  # every return of ours, none of theirs
+    check_against_source(frames, source)
+    ignored = [w for f in frames for w in f.warnings if "from another address than sensor_ip 192.168.1.201" in w]
+    assert sum(int(w.split()[0]) for w in ignored) == len(other)
+    theirs = list(make_sensor(path=pcap, sensor_ip="192.168.1.202").frames())
+    their_source = vp.firing_points(bigger.azimuth_deg, bigger.ranges).reshape(-1, 3)[bigger.ranges.ravel() > 0]
+    assert len(theirs) >= 3 and sum(len(f.points) for f in theirs) == len(their_source)
+    check_against_source(theirs, their_source)
+    with pytest.raises(InputError, match=r"no data packets from sensor_ip 192\.168\.1\.9.*192\.168\.1\.201: "):
+        make_sensor(path=pcap, sensor_ip="192.168.1.9")
 
 
 def test_lost_packets_are_flagged_not_fatal(tmp_path, simulated):

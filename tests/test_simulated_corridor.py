@@ -15,7 +15,7 @@ from dynfilter.types import STATIC_ID
 def make_sensor(**options):
     entry = load_registry().get("sensor", "simulated-corridor")
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def test_same_options_give_identical_frames():
 
 def test_a_single_frame_equals_the_same_frame_of_the_sequence(experiment_1):
     sensor, frames = experiment_1
-    alone = sensor.frame(5)
+    alone = sensor.read(5)
     np.testing.assert_array_equal(alone.points, frames[5].points)
     np.testing.assert_array_equal(alone.odometry, frames[5].odometry)
     np.testing.assert_array_equal(alone.cameras[0].image, frames[5].cameras[0].image)
@@ -248,7 +248,7 @@ def test_camera_time_offset_renders_the_walker_at_the_camera_time():
     offset_ms = 500.0
     sensor = make_sensor(preset="walkers", frames=60, camera_time_offset_ms=offset_ms)
     walker = sensor.actors[3]  # overtakes the robot, then walks ahead in view
-    frame = sensor.frame(55)
+    frame = sensor.read(55)
     view = frame.cameras[0]
     assert view.timestamp == pytest.approx(frame.timestamp - offset_ms / 1000.0)
     pixels = view.gt_instance_ids == walker.instance_id
@@ -267,7 +267,7 @@ def test_walkers_puts_people_outside_the_front_view():
     # Intrinsics scale with the image: the field of view stays 70 degrees.
     person = in_view = 0
     for index in range(0, len(sensor), 10):
-        frame = sensor.frame(index)
+        frame = sensor.read(index)
         ids = frame.ground_truth.point_instance_ids
         mask = ids != STATIC_ID
         person += int(mask.sum())
@@ -311,7 +311,7 @@ def test_l_corridor_turns_the_robot_by_90_degrees():
 
 def test_long_runs_far_beyond_its_schedule():
     sensor = make_sensor(preset="long", frames=10000, render_images=False)
-    frame = sensor.frame(9999)
+    frame = sensor.read(9999)
     assert frame.index == 9999 and len(frame.points) > 10000 and frame.cameras == []
     assert frame.timestamp == pytest.approx(sensor.preset.frame_time(9999))
 

@@ -18,7 +18,8 @@ The calibration file::
     depth_scale = 0.001                  # optional, metres per depth unit
 
 Open3D does not fail on a truncated file (it warns and returns garbage), so each
-file's header is checked against its size first; a bad file mid-sequence is skipped.
+file's header is checked against its size first; ``read(i)`` of a bad file raises
+:class:`~dynfilter.errors.CorruptFrame` (the core skips it or stops, ``[pipeline] on_corrupt_frame``).
 """
 
 from __future__ import annotations
@@ -28,21 +29,28 @@ import logging
 import os
 import re
 import tomllib
-from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import as_transform
 from dynfilter.outputs import PLY_TYPE_BYTES
+from dynfilter.providers import option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
-from .prefetch import read_ahead
-
-__all__ = ["FolderSensor", "read_point_file", "check_point_file", "read_folder_calibration", "open_folder_path"]
+__all__ = [
+    "FolderSensor",
+    "FolderParams",
+    "read_point_file",
+    "check_point_file",
+    "read_folder_calibration",
+    "open_folder_path",
+]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -160,12 +168,20 @@ def _natural_key(path: Path):
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.stem)]
 
 
-class FolderSensor:
-    """Frames from a folder of PLY/PCD files; ``skipped`` lists ``(index, reason)`` of bad files."""
+@dataclass(frozen=True)
+class FolderParams:
+    path: Path = option(None, "the folder (point files in it or in scans/)", required=True, must_exist=True)
+    calibration: Path | None = option(
+        None, "calibration TOML/JSON (default: calibration.toml/.json in the folder)", must_exist=True
+    )
+    frame_period: float = option(0.1, "seconds between frames when there is no times.txt", min=0.0)
 
-    def __init__(
-        self, *, path: Path, calibration: Path | None = None, frame_period: float = 0.1, on_corrupt_frame: str = "skip"
-    ):
+
+class FolderSensor(RecordedFrames):
+    """Frames from a folder of PLY/PCD files (a :class:`~dynfilter.providers.RecordedSensor`)."""
+
+    def __init__(self, params: FolderParams):
+        path, calibration, frame_period = params.path, params.calibration, params.frame_period
         self.root = Path(path)
         folder = _scan_folder(self.root)
         if folder is None:
@@ -203,8 +219,6 @@ class FolderSensor:
                 raise InputError(f"{times_path}: {len(self.times)} timestamps for {len(self.scan_paths)} scans")
         else:
             self.times = np.arange(len(self.scan_paths)) * float(frame_period)
-        self.on_corrupt_frame = on_corrupt_frame
-        self.skipped: list[tuple[int, str]] = []
 
     def _matching(self, folder: Path, stems: list[str], what: str) -> list[Path] | None:
         if not folder.is_dir():
@@ -224,20 +238,14 @@ class FolderSensor:
     def __len__(self) -> int:
         return len(self.scan_paths)
 
-    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
-    def frames(self) -> Iterator[Frame]:
-        for index in range(len(self.scan_paths)):
-            try:
-                frame = self.read_frame(index)
-            except InputError as error:
-                if self.on_corrupt_frame == "error":
-                    raise
-                log.warning("folder: skipping frame %d: %s", index, error)
-                self.skipped.append((index, str(error)))
-                continue
-            yield frame
+    def read(self, index: int) -> Frame:
+        """Frame ``index``; CorruptFrame when its point file, image or depth image cannot be used."""
+        try:
+            return self._read(index)
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
 
-    def read_frame(self, index: int) -> Frame:
+    def _read(self, index: int) -> Frame:
         points, intensity = read_point_file(self.scan_paths[index])
         frame = Frame(index=index, timestamp=float(self.times[index]), points=points, intensity=intensity)
         if self.image_paths is not None:
@@ -279,26 +287,7 @@ def dynfilter_providers():
             "folder",
             FolderSensor,
             "a folder of PLY/PCD scans (Open3D), optional images/ and depth/, calibration.toml or .json",
-            (
-                Option(
-                    "path", Path, None, "the folder (point files in it or in scans/)", required=True, must_exist=True
-                ),
-                Option(
-                    "calibration",
-                    Path,
-                    None,
-                    "calibration TOML/JSON (default: calibration.toml/.json in the folder)",
-                    must_exist=True,
-                ),
-                Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
-                Option(
-                    "on_corrupt_frame",
-                    str,
-                    "skip",
-                    "a corrupt file: skip it (logged) or stop",
-                    choices=("skip", "error"),
-                ),
-            ),
+            FolderParams,
             open_path=open_folder_path,
         )
     ]

@@ -30,17 +30,18 @@ from __future__ import annotations
 import functools
 import logging
 import os
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import transform_points
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
 from .kitti_formats import (
@@ -59,9 +60,8 @@ from .kitti_formats import (
     read_velodyne_bin,
 )
 from .lazy_images import PNG_GREYSCALE, DecodeDemand, LazyCameraView, png_header, png_size
-from .prefetch import read_ahead
 
-__all__ = ["KittiSensor", "KittiLayout", "find_layout", "open_kitti_path"]
+__all__ = ["KittiSensor", "KittiParams", "KittiLayout", "find_layout", "open_kitti_path"]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -214,25 +214,36 @@ def _describe_difference(expected: list[str], found: list[str]) -> str:
     return "; ".join(parts)
 
 
-class KittiSensor:
-    """Frames from a KITTI-style folder, read lazily one frame at a time.
+@dataclass(frozen=True)
+class KittiParams:
+    path: Path = option(
+        None, "the KITTI folder (with velodyne/ or velodyne_points/data/)", required=True, must_exist=True
+    )
+    camera_name: str = option("front", "name given to the image_2 camera in frames and detections")
+    frame_period: float = option(0.1, "seconds between frames when there is no times.txt", min=0.0)
+    images: bool = option(True, "load image_2 (and depth_2) with each scan")
+    depth_scale: float = option(0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0)
+    person_classes: list[str] = option(list(PERSON_CLASSES), "label classes that are people (case-insensitive)")
+    sequence: str = option(
+        "", 'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/'
+    )
+    decode_images: Literal["on-demand", "eager"] = option(
+        "on-demand",
+        "PNGs: decoded when first used (on-demand; once any frame's "
+        "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
+    )
 
-    ``skipped`` lists ``(frame index, reason)`` of corrupt frames that were not yielded.
+
+class KittiSensor(RecordedFrames):
+    """Frames from a KITTI-style folder, read lazily one frame at a time (a recorded sensor).
+
+    A scan whose depth_2 PNG is missing while other scans have theirs is read without depth,
+    with a warning in ``frame.warnings`` (so counted in ``summary.json``): its colour image
+    and LiDAR scan are still usable, and a missing file is never silent.
     """
 
-    def __init__(
-        self,
-        *,
-        path: Path,
-        camera_name: str = "front",
-        frame_period: float = 0.1,
-        images: bool = True,
-        depth_scale: float = 0.001,
-        person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
-        on_corrupt_frame: str = "skip",
-        sequence: str = "",
-        decode_images: str = "on-demand",
-    ):
+    def __init__(self, params: KittiParams):
+        path, sequence, frame_period = params.path, params.sequence, params.frame_period
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
@@ -249,21 +260,19 @@ class KittiSensor:
                 f"{', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})"
             )
         self.layout = layout
-        self.camera_name = camera_name
-        self.depth_scale = float(depth_scale)
-        self.person_classes = tuple(person_classes)
-        self.on_corrupt_frame = on_corrupt_frame
-        self.decode_images = decode_images
+        self.camera_name = params.camera_name
+        self.depth_scale = float(params.depth_scale)
+        self.person_classes = tuple(params.person_classes)
+        self.decode_images = params.decode_images
         #: Set when any frame's image or depth has been used: from then on frames are decoded when read.
         self._decode_demand = DecodeDemand()
-        self.skipped: list[tuple[int, str]] = []
 
         self.stems = _stems(layout.scans, ".bin")
         if not self.stems:
             raise InputError(f"{layout.scans}: no .bin scans (expected float32 x y z intensity records)")
 
         self.image_paths: list[Path] | None = None
-        if images and layout.images is not None:
+        if params.images and layout.images is not None:
             self.image_paths = self._matching_files(layout.images, (".png", ".jpg"), "image")
         self.depth_paths: list[Path | None] | None = None
         if self.image_paths is not None and layout.depth is not None:
@@ -357,24 +366,14 @@ class KittiSensor:
     def __len__(self) -> int:
         return len(self.stems)
 
-    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
-    def frames(self) -> Iterator[Frame]:
-        for index in range(len(self.stems)):
-            try:
-                frame = self.read_frame(index)
-            except InputError as error:
-                if self.on_corrupt_frame == "error":
-                    raise
-                reason = str(error)
-                log.warning("kitti: skipping frame %d: %s", index, reason)
-                self.skipped.append((index, reason))
-                continue
-            yield frame
-        if self.skipped and len(self.skipped) == len(self.stems):
-            raise InputError(f"{self.layout.root}: every frame is corrupt; first: {self.skipped[0][1]}")
+    def read(self, index: int) -> Frame:
+        """Frame ``index`` (position in the sorted scan list); CorruptFrame when it cannot be read."""
+        try:
+            return self._read(index)
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
 
-    def read_frame(self, index: int) -> Frame:
-        """Frame ``index`` (position in the sorted scan list); raises InputError when it is corrupt."""
+    def _read(self, index: int) -> Frame:
         stem = self.stems[index]
         points, intensity = read_velodyne_bin(self.layout.scans / f"{stem}.bin")
         calibration = self.calibrations[index]
@@ -391,6 +390,11 @@ class KittiSensor:
             odometry=None if self.odometry is None else self.odometry[index].copy(),
         )
         frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
+        if self.depth_paths is not None and self.depth_paths[index] is None:
+            frame.warnings.append(
+                f"{self.layout.depth / (stem + '.png')}: no depth image for this scan (other scans have one); "
+                f"the frame has no depth"
+            )
         return frame
 
     def _camera_view(self, index: int, calibration: KittiCalibration, timestamp: float) -> CameraView:
@@ -544,47 +548,7 @@ def dynfilter_providers():
             "kitti",
             KittiSensor,
             "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
-            (
-                Option(
-                    "path",
-                    Path,
-                    None,
-                    "the KITTI folder (with velodyne/ or velodyne_points/data/)",
-                    required=True,
-                    must_exist=True,
-                ),
-                Option("camera_name", str, "front", "name given to the image_2 camera in frames and detections"),
-                Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
-                Option("images", bool, True, "load image_2 (and depth_2) with each scan"),
-                Option("depth_scale", float, 0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0),
-                Option(
-                    "person_classes",
-                    list[str],
-                    list(PERSON_CLASSES),
-                    "label classes that are people (case-insensitive)",
-                ),
-                Option(
-                    "on_corrupt_frame",
-                    str,
-                    "skip",
-                    "a corrupt frame mid-sequence: skip it (logged) or stop",
-                    choices=("skip", "error"),
-                ),
-                Option(
-                    "sequence",
-                    str,
-                    "",
-                    'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/',
-                ),
-                Option(
-                    "decode_images",
-                    str,
-                    "on-demand",
-                    "PNGs: decoded when first used (on-demand; once any frame's "
-                    "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
-                    choices=("on-demand", "eager"),
-                ),
-            ),
+            KittiParams,
             open_path=open_kitti_path,
         )
     ]

@@ -22,21 +22,30 @@ from __future__ import annotations
 import logging
 import queue
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError, UserError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError, UserError
 from dynfilter.geometry import invert, make_transform, transform_points
 from dynfilter.projection import depth_to_points
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
 from .realsense_recording import import_pyrealsense2, is_realsense_recording
 
-__all__ = ["L515Sensor", "L515Recording", "open_l515", "recording_frame_count", "T_LIDAR_CAMERA_AXES", "open_l515_path"]
+__all__ = [
+    "L515Sensor",
+    "L515Params",
+    "L515Recording",
+    "open_l515",
+    "recording_frame_count",
+    "T_LIDAR_CAMERA_AXES",
+    "open_l515_path",
+]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -60,29 +69,42 @@ def _intrinsics(profile) -> CameraIntrinsics:
     )
 
 
+@dataclass(frozen=True)
+class L515Params:
+    path: Path | None = option(
+        None, "a RealSense recording (.db3, or an older .bag) to play back; unset = live", must_exist=True
+    )
+    serial: str = option("", "live: serial number of the camera to use (empty = the first one)")
+    depth_width: int = option(640, "live: depth stream width", min=1)
+    depth_height: int = option(480, "live: depth stream height", min=1)
+    color_width: int = option(1280, "live: colour stream width", min=1)
+    color_height: int = option(720, "live: colour stream height", min=1)
+    fps: int = option(30, "live: frames per second", min=1)
+    camera_name: str = option("front", "name of the camera in frames and detections")
+    min_depth: float = option(0.1, "depth below this is no return, m", min=0.0)
+    max_depth: float = option(9.0, "depth beyond this is no return, m", min=0.0)
+    point_stride: int = option(2, "point cloud from every n-th row and column of the depth", min=1)
+    max_frames: int = option(0, "stop after this many frames (0 = all)", min=0)
+    timeout: float = option(5.0, "seconds without a frame before the sensor stops", min=0.1)
+    pair_tolerance_ms: float = option(
+        0.0, "playback: max depth/colour time difference, ms (0 = half a frame period)", min=0.0
+    )
+
+
 class L515Sensor:
-    """RGB-D frames from a RealSense camera (live) or a RealSense recording (``path``)."""
+    """RGB-D frames from a RealSense camera (live) or a RealSense recording (``path``).
+
+    A :class:`~dynfilter.providers.LiveSensor` in playback too: librealsense plays a
+    recording forwards only, and depth and colour frames are paired as they arrive
+    (an unpaired frame is dropped and counted in the next frame's warnings), so frame
+    ``i`` is only known once the frames before it have been played. A frameset that
+    cannot be used is yielded as a :class:`~dynfilter.errors.CorruptFrame`.
+    """
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(
-        self,
-        *,
-        path: Path | None = None,
-        serial: str = "",
-        depth_width: int = 640,
-        depth_height: int = 480,
-        color_width: int = 1280,
-        color_height: int = 720,
-        fps: int = 30,
-        camera_name: str = "front",
-        min_depth: float = 0.1,
-        max_depth: float = 9.0,
-        point_stride: int = 2,
-        max_frames: int = 0,
-        timeout: float = 5.0,
-        pair_tolerance_ms: float = 0.0,
-    ):
+    def __init__(self, params: L515Params):
+        path = params.path
         self.rs = import_pyrealsense2()
         self.path = Path(path) if path not in (None, "") else None
         if self.path is not None:
@@ -93,16 +115,17 @@ class L515Sensor:
                     f"{self.path}: not a RealSense recording (expected a librealsense .db3 or .bag "
                     f"with /file_version and /device_0/... topics)"
                 )
-        self.serial = serial
-        self.depth_size, self.color_size = (int(depth_width), int(depth_height)), (int(color_width), int(color_height))
-        self.fps = int(fps)
-        self.camera_name = camera_name
-        self.min_depth, self.max_depth = float(min_depth), float(max_depth)
-        self.point_stride = max(1, int(point_stride))
-        self.max_frames = int(max_frames)
-        self.timeout = float(timeout)
-        self.pair_tolerance_ms = float(pair_tolerance_ms)
-        self.skipped: list[tuple[int, str]] = []
+        self.serial = params.serial
+        self.depth_size = (int(params.depth_width), int(params.depth_height))
+        self.color_size = (int(params.color_width), int(params.color_height))
+        self.fps = int(params.fps)
+        self.camera_name = params.camera_name
+        self.min_depth, self.max_depth = float(params.min_depth), float(params.max_depth)
+        self.point_stride = max(1, int(params.point_stride))
+        self.max_frames = int(params.max_frames)
+        self.timeout = float(params.timeout)
+        self.pair_tolerance_ms = float(params.pair_tolerance_ms)
+        self._unpaired = {"depth": 0, "colour": 0}  # playback: frames dropped without a partner, not yet reported
         self.T_camera_lidar = invert(T_LIDAR_CAMERA_AXES)
         self.depth_scale: float | None = None
         self.intrinsics: CameraIntrinsics | None = None
@@ -115,10 +138,10 @@ class L515Sensor:
             try:
                 frame = self._frame(index, align.process(frameset) if frameset.get_color_frame() else frameset)
             except InputError as error:
-                log.warning("l515: skipping frame %d: %s", index, error)
-                self.skipped.append((index, str(error)))
+                yield CorruptFrame(f"{self.path or 'l515'}: frame {index}: {error}", index=index)
                 index += 1
                 continue
+            self._note_unpaired(frame)
             yield frame
             index += 1
             if self.max_frames and index >= self.max_frames:
@@ -219,11 +242,23 @@ class L515Sensor:
                 colors.pop(0)
                 yield self._join(joiner, joined, pair, [depth, color])
             elif gap > 0:  # the colour frame is older than any depth frame still to come
-                log.info("l515: colour frame at %.1f ms has no depth frame; dropped", color.get_timestamp())
+                log.warning("l515: colour frame at %.1f ms has no depth frame; dropped", color.get_timestamp())
+                self._unpaired["colour"] += 1
                 colors.pop(0)
             else:
-                log.info("l515: depth frame at %.1f ms has no colour frame; dropped", depth.get_timestamp())
+                log.warning("l515: depth frame at %.1f ms has no colour frame; dropped", depth.get_timestamp())
+                self._unpaired["depth"] += 1
                 depths.pop(0)
+
+    def _note_unpaired(self, frame: Frame) -> None:
+        """Frames dropped for want of a partner since the last frame: a warning on this one (counted)."""
+        for stream, count in self._unpaired.items():
+            if count:
+                partner = "colour" if stream == "depth" else "depth"
+                frame.warnings.append(
+                    f"{count} {stream} frames without a {partner} frame within the pair tolerance dropped"
+                )
+        self._unpaired = dict.fromkeys(self._unpaired, 0)
 
     @staticmethod
     def _join(joiner, joined, pair, frames):
@@ -308,8 +343,8 @@ class L515Sensor:
 class L515Recording(L515Sensor):
     """An L515 recording whose frame count is known (a ``.db3``): the same sensor with ``__len__``."""
 
-    def __init__(self, **options):
-        super().__init__(**options)
+    def __init__(self, params: L515Params):
+        super().__init__(params)
         self.frame_count = recording_frame_count(self.path)
 
     def __len__(self) -> int:
@@ -333,11 +368,11 @@ def recording_frame_count(path: Path | None) -> int | None:
     return int(rows[0][1]) if len(rows) == 1 else None
 
 
-def open_l515(**options) -> L515Sensor:
+def open_l515(params: L515Params) -> L515Sensor:
     """The provider's factory: an :class:`L515Recording` (with ``__len__``) when the count is known."""
-    if recording_frame_count(options.get("path")) is not None:
-        return L515Recording(**options)
-    return L515Sensor(**options)
+    if recording_frame_count(params.path) is not None:
+        return L515Recording(params)
+    return L515Sensor(params)
 
 
 def open_l515_path(path: Path) -> dict | None:
@@ -354,34 +389,7 @@ def dynfilter_providers():
             open_l515,
             "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; "
             "depth is the point cloud",
-            (
-                Option(
-                    "path",
-                    Path,
-                    None,
-                    "a RealSense recording (.db3, or an older .bag) to play back; unset = live",
-                    must_exist=True,
-                ),
-                Option("serial", str, "", "live: serial number of the camera to use (empty = the first one)"),
-                Option("depth_width", int, 640, "live: depth stream width", min=1),
-                Option("depth_height", int, 480, "live: depth stream height", min=1),
-                Option("color_width", int, 1280, "live: colour stream width", min=1),
-                Option("color_height", int, 720, "live: colour stream height", min=1),
-                Option("fps", int, 30, "live: frames per second", min=1),
-                Option("camera_name", str, "front", "name of the camera in frames and detections"),
-                Option("min_depth", float, 0.1, "depth below this is no return, m", min=0.0),
-                Option("max_depth", float, 9.0, "depth beyond this is no return, m", min=0.0),
-                Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
-                Option("max_frames", int, 0, "stop after this many frames (0 = all)", min=0),
-                Option("timeout", float, 5.0, "seconds without a frame before the sensor stops", min=0.1),
-                Option(
-                    "pair_tolerance_ms",
-                    float,
-                    0.0,
-                    "playback: max depth/colour time difference, ms (0 = half a frame period)",
-                    min=0.0,
-                ),
-            ),
+            L515Params,
             open_path=open_l515_path,
         )
     ]

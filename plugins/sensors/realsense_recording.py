@@ -89,12 +89,14 @@ def record_software_device(
     start_ms: float = 1000.0,
     compress: bool = False,
     device_name: str = "Intel RealSense L515",
+    missing_color: tuple[int, ...] = (),
 ) -> Path:
     """Record depth (H x W uint16, in ``depth_scale`` units) and colour (H x W x 3 uint8 RGB) frames.
 
     Frame ``k`` of both streams gets the timestamp ``start_ms + k * 1000 / fps``
     (milliseconds, hardware clock). ``T_color_depth`` (4 x 4, metres) is registered as
-    the depth-to-colour extrinsics. Writes a ``.db3`` with librealsense 2.59.
+    the depth-to-colour extrinsics. The colour frames numbered in ``missing_color`` are not
+    recorded (a camera that dropped them). Writes a ``.db3`` with librealsense 2.59.
     """
     rs = import_pyrealsense2()
     path = Path(path)
@@ -141,6 +143,8 @@ def record_software_device(
             (depth_sensor, depth_profile, np.ascontiguousarray(depth, np.uint16), 2),
             (color_sensor, color_profile, np.ascontiguousarray(color, np.uint8), 3),
         ):
+            if sensor is color_sensor and index in missing_color:
+                continue
             keep_alive.append(pixels)
             frame = rs.software_video_frame()
             frame.pixels = pixels

@@ -38,45 +38,55 @@ from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.config import validate_options
-from dynfilter.errors import ConfigError, InputError, UserError
+from dynfilter import Provider, hookimpl
+from dynfilter.config import MOVED_SENSOR_KEY, MOVED_SENSOR_MESSAGE, validate_options
+from dynfilter.errors import ConfigError, CorruptFrame, InputError, UserError
+from dynfilter.frame_source import FrameSource, RecordedFrames, is_recorded, sensor_items
 from dynfilter.geometry import as_transform, invert
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option, options_of
 from dynfilter.types import CameraView, Frame
 
 from .rosbag import transform_from_xyz_rpy
 from .tum_rgbd import interpolate_pose, read_trajectory
 
-__all__ = ["RigSensor", "CountedRigSensor", "RigCamera", "WheelOdometry", "open_rig", "build_sub_sensor"]
+__all__ = [
+    "RigSensor",
+    "RecordedRigSensor",
+    "RigParams",
+    "WheelOdometryParams",
+    "RigCamera",
+    "WheelOdometry",
+    "open_rig",
+    "build_sub_sensor",
+]
 
 log = logging.getLogger("dynfilter.sensors")
 
 #: Keys of a sub-table that belong to the rig, not to the sub-sensor.
 _RIG_KEYS = ("name", "time_offset", "T_camera_lidar", "camera_xyz_rpy")
-_ODOMETRY_OPTIONS = (
-    Option(
-        "path",
-        Path,
+
+
+@dataclass(frozen=True)
+class WheelOdometryParams:
+    """The ``[sensor.odometry]`` sub-table."""
+
+    path: Path = option(
         None,
         "wheel odometry: a TUM trajectory file (t x y z qx qy qz qw) or a ROS bag",
         required=True,
         must_exist=True,
-    ),
-    Option("format", str, "tum", "the file's format", choices=("tum", "rosbag")),
-    Option("topic", str, "/odom", "rosbag: the nav_msgs/Odometry topic"),
-    Option(
-        "lidar_in_base_xyz_rpy",
-        list[float],
-        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        "the LiDAR in the odometry's base frame: x y z (m) roll pitch yaw (rad)",
-    ),
-    Option("max_gap", float, 0.2, "no odometry for a scan farther than this from any sample, s", min=0.0),
-    Option("time_offset", float, 0.0, "added to the odometry's timestamps, s"),
-)
+    )
+    format: Literal["tum", "rosbag"] = option("tum", "the file's format")
+    topic: str = option("/odom", "rosbag: the nav_msgs/Odometry topic")
+    lidar_in_base_xyz_rpy: list[float] = option(
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "the LiDAR in the odometry's base frame: x y z (m) roll pitch yaw (rad)"
+    )
+    max_gap: float = option(0.2, "no odometry for a scan farther than this from any sample, s", min=0.0)
+    time_offset: float = option(0.0, "added to the odometry's timestamps, s")
 
 
 def _table(kind: str) -> str:
@@ -99,6 +109,8 @@ def build_sub_sensor(values: dict, *, table: str, base_dir: Path):
     except UserError as error:
         raise ConfigError(str(error), table=table, key="name") from None
     own = {key: value for key, value in values.items() if key not in _RIG_KEYS}
+    if MOVED_SENSOR_KEY in own and MOVED_SENSOR_KEY not in {option.name for option in entry.provider.options}:
+        raise ConfigError(MOVED_SENSOR_MESSAGE, table=table, key=MOVED_SENSOR_KEY)
     options = validate_options(
         entry.provider.options,
         own,
@@ -108,7 +120,7 @@ def build_sub_sensor(values: dict, *, table: str, base_dir: Path):
         owner=f"sensor {name!r}",
         extra_keys=_RIG_KEYS,
     )
-    return entry.provider.factory(**options)
+    return entry.provider.create(options)
 
 
 def _extrinsics(values: dict, table: str) -> np.ndarray | None:
@@ -142,27 +154,18 @@ def _offset(values: dict, table: str) -> float:
 class WheelOdometry:
     """Wheel odometry ``T_odom_base`` samples, interpolated at any time and moved to the LiDAR."""
 
-    def __init__(
-        self,
-        *,
-        path: Path,
-        format: str = "tum",
-        topic: str = "/odom",
-        lidar_in_base_xyz_rpy=(0, 0, 0, 0, 0, 0),
-        max_gap: float = 0.2,
-        time_offset: float = 0.0,
-    ):
-        path = Path(path)
+    def __init__(self, params: WheelOdometryParams):
+        path, format = Path(params.path), params.format
         if format == "tum":
             times, poses = read_trajectory(path)
         else:
-            times, poses = self._read_bag(path, topic)
+            times, poses = self._read_bag(path, params.topic)
         if not len(times):
             raise InputError(f"{path}: no odometry samples")
         order = np.argsort(times)
-        self.times, self.poses = times[order] + float(time_offset), poses[order]
-        self.T_base_lidar = transform_from_xyz_rpy(lidar_in_base_xyz_rpy)
-        self.max_gap = float(max_gap)
+        self.times, self.poses = times[order] + float(params.time_offset), poses[order]
+        self.T_base_lidar = transform_from_xyz_rpy(params.lidar_in_base_xyz_rpy)
+        self.max_gap = float(params.max_gap)
 
     @staticmethod
     def _read_bag(path: Path, topic: str):
@@ -196,9 +199,21 @@ class _CameraSource:
     def __init__(self, sensor, table: str, T_camera_lidar: np.ndarray | None, offset: float):
         self.sensor, self.table = sensor, table
         self.T_camera_lidar, self.offset = T_camera_lidar, offset
-        self.frames = iter(sensor.frames())
+        # The core's policy for the camera's corrupt frames: skipped, and reported on the next scan.
+        self.source = FrameSource(sensor, name=table)
+        self.frames = self.source.frames()
+        self.reported_skips = 0
         self.buffer: deque[tuple[float, list[CameraView]]] = deque()
         self.exhausted = False
+
+    def new_skips(self) -> list[tuple[int, str]]:
+        """Camera frames skipped as corrupt since the last call."""
+        skips = self.source.skipped[self.reported_skips :]
+        self.reported_skips = len(self.source.skipped)
+        return skips
+
+    def close(self) -> None:
+        self.frames.close()
 
     def _read(self) -> bool:
         for frame in self.frames:
@@ -250,85 +265,126 @@ class RigSensor:
     """A LiDAR, cameras and odometry in one frame stream (see the module docstring).
 
     Built from sensor objects (``open_rig`` builds them from a config); frames are the
-    LiDAR's, with each camera's nearest frame and the odometry at the scan's time.
+    LiDAR's, with each camera's nearest frame and the odometry at the scan's time. With a
+    live (or streamed) LiDAR the rig is a :class:`~dynfilter.providers.LiveSensor`: a
+    corrupt LiDAR frame is passed on as the LiDAR gave it (a CorruptFrame), for the core.
+    A camera frame that is corrupt is skipped and reported in the next scan's warnings.
     """
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
     def __init__(
         self,
-        *,
         lidar,
-        cameras: list[RigCamera] = (),
-        odometry: WheelOdometry | None = None,
-        lidar_time_offset: float = 0.0,
-        pair_tolerance: float = 0.05,
+        cameras: list[RigCamera],
+        odometry: WheelOdometry | None,
+        lidar_time_offset: float,
+        pair_tolerance: float,
     ):
         self.lidar = lidar
         self.cameras = list(cameras)
         self.odometry = odometry
         self.lidar_offset = float(lidar_time_offset)
         self.pair_tolerance = float(pair_tolerance)
+        self._sources: list[_CameraSource] | None = None
 
-    @property
-    def skipped(self) -> list[tuple[int, str]]:
-        """Corrupt LiDAR frames the LiDAR sensor skipped."""
-        return getattr(self.lidar, "skipped", [])
+    def frames(self) -> Iterator[Frame | CorruptFrame]:
+        self._restart_cameras()
+        for scan in sensor_items(self.lidar):
+            yield scan if isinstance(scan, CorruptFrame) else self._combined(scan)
 
-    def frames(self) -> Iterator[Frame]:
-        sources = [
+    def _restart_cameras(self) -> None:
+        """Read the cameras from their start (the first scan, or a scan before the last one)."""
+        self._close_cameras()
+        self._sources = [
             _CameraSource(camera.sensor, camera.label, camera.T_camera_lidar, camera.time_offset)
             for camera in self.cameras
         ]
-        for scan in self.lidar.frames():
-            t = scan.timestamp + self.lidar_offset
-            frame = Frame(
-                index=scan.index,
-                timestamp=t,
-                points=scan.points,
-                cameras=list(scan.cameras),
-                intensity=scan.intensity,
-                ring=scan.ring,
-                point_times=scan.point_times,
-                odometry=scan.odometry,
-                ground_truth=scan.ground_truth,
-                warnings=list(scan.warnings),
-            )
-            for source in sources:
-                found = source.nearest(t, self.pair_tolerance)
-                if found is None:
-                    frame.warnings.append(f"no frame of {source.table} within {self.pair_tolerance:g} s of the scan")
-                else:
-                    frame.cameras.extend(source.views(found))
-            if self.odometry is not None:
-                frame.odometry = self.odometry.at(t)
-                if frame.odometry is None:
-                    frame.warnings.append(f"no wheel odometry within {self.odometry.max_gap:g} s of the scan")
-            yield frame
+
+    def _combined(self, scan: Frame) -> Frame:
+        t = scan.timestamp + self.lidar_offset
+        frame = Frame(
+            index=scan.index,
+            timestamp=t,
+            points=scan.points,
+            cameras=list(scan.cameras),
+            intensity=scan.intensity,
+            ring=scan.ring,
+            point_times=scan.point_times,
+            odometry=scan.odometry,
+            ground_truth=scan.ground_truth,
+            warnings=list(scan.warnings),
+        )
+        for source in self._sources:
+            found = source.nearest(t, self.pair_tolerance)
+            for index, reason in source.new_skips():
+                frame.warnings.append(f"frame {index} of {source.table} skipped: {reason}")
+            if found is None:
+                frame.warnings.append(f"no frame of {source.table} within {self.pair_tolerance:g} s of the scan")
+            else:
+                frame.cameras.extend(source.views(found))
+        if self.odometry is not None:
+            frame.odometry = self.odometry.at(t)
+            if frame.odometry is None:
+                frame.warnings.append(f"no wheel odometry within {self.odometry.max_gap:g} s of the scan")
+        return frame
+
+    def _close_cameras(self) -> None:
+        for source in self._sources or ():
+            source.close()
+        self._sources = None
 
     def close(self) -> None:
+        self._close_cameras()
         for sensor in [self.lidar] + [camera.sensor for camera in self.cameras]:
             close = getattr(sensor, "close", None)
             if close is not None:
                 close()
 
 
-class CountedRigSensor(RigSensor):
-    """A rig whose LiDAR knows its frame count: the same sensor with ``__len__``."""
+class RecordedRigSensor(RecordedFrames, RigSensor):
+    """A rig whose LiDAR is a recorded sensor: a recorded sensor too, of the LiDAR's length.
+
+    ``read(i)`` is the LiDAR's ``read(i)`` (its CorruptFrame passes through) with the
+    cameras paired: they are read forwards with the scans, from their start again when a
+    scan before the last one is asked for.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._last_read = -1
 
     def __len__(self) -> int:
         return len(self.lidar)
 
+    def read(self, index: int) -> Frame:
+        if self._sources is None or index <= self._last_read:
+            self._restart_cameras()
+        self._last_read = index
+        return self._combined(self.lidar.read(index))
 
-def open_rig(
-    *,
-    lidar: dict,
-    cameras: list[dict] = (),
-    odometry: dict | None = None,
-    base_dir: Path | None = None,
-    pair_tolerance: float = 0.05,
-) -> RigSensor:
+
+@dataclass(frozen=True)
+class RigParams:
+    lidar: dict = option({}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True)
+    cameras: list[dict] = option(
+        [], "[[sensor.cameras]]: name = a sensor, its options, camera_xyz_rpy or T_camera_lidar, time_offset"
+    )
+    odometry: dict = option(
+        {},
+        "[sensor.odometry]: path (TUM file or ROS bag), format, topic, lidar_in_base_xyz_rpy, max_gap, time_offset",
+    )
+    base_dir: Path | None = option(
+        None,
+        'folder the sub-tables\' relative paths start from ("." = the '
+        "config file's folder; default: the working directory)",
+    )
+    pair_tolerance: float = option(0.05, "max time between a scan and a camera frame, s", min=0.0)
+
+
+def open_rig(params: RigParams) -> RigSensor:
     """The provider's factory: build the parts from their sub-tables, validated like ``[sensor]`` tables."""
+    lidar, cameras, odometry, base_dir = params.lidar, params.cameras, params.odometry, params.base_dir
     base_dir = Path(base_dir) if base_dir not in (None, "") else Path.cwd()
     if not lidar:
         raise ConfigError(
@@ -353,17 +409,11 @@ def open_rig(
         if not isinstance(odometry, dict):
             raise ConfigError("expected a table", table=_table("odometry"))
         options = validate_options(
-            _ODOMETRY_OPTIONS, odometry, source="rig", table=_table("odometry"), base_dir=base_dir
+            options_of(WheelOdometryParams), odometry, source="rig", table=_table("odometry"), base_dir=base_dir
         )
-        wheel_odometry = WheelOdometry(**options)
-    kind = CountedRigSensor if hasattr(lidar_sensor, "__len__") else RigSensor
-    return kind(
-        lidar=lidar_sensor,
-        cameras=rig_cameras,
-        odometry=wheel_odometry,
-        lidar_time_offset=_offset(lidar, _table("lidar")),
-        pair_tolerance=pair_tolerance,
-    )
+        wheel_odometry = WheelOdometry(WheelOdometryParams(**options))
+    kind = RecordedRigSensor if is_recorded(lidar_sensor) else RigSensor
+    return kind(lidar_sensor, rig_cameras, wheel_odometry, _offset(lidar, _table("lidar")), params.pair_tolerance)
 
 
 @hookimpl
@@ -375,29 +425,6 @@ def dynfilter_providers():
             open_rig,
             "a LiDAR + cameras + wheel odometry from other sensors, with extrinsics and time pairing "
             "(the paper's VLP-16 + L515 robot)",
-            (
-                Option("lidar", dict, {}, "[sensor.lidar]: name = a sensor, its options, time_offset", required=True),
-                Option(
-                    "cameras",
-                    list[dict],
-                    [],
-                    "[[sensor.cameras]]: name = a sensor, its options, camera_xyz_rpy or T_camera_lidar, time_offset",
-                ),
-                Option(
-                    "odometry",
-                    dict,
-                    {},
-                    "[sensor.odometry]: path (TUM file or ROS bag), format, topic, "
-                    "lidar_in_base_xyz_rpy, max_gap, time_offset",
-                ),
-                Option(
-                    "base_dir",
-                    Path,
-                    None,
-                    'folder the sub-tables\' relative paths start from ("." = the '
-                    "config file's folder; default: the working directory)",
-                ),
-                Option("pair_tolerance", float, 0.05, "max time between a scan and a camera frame, s", min=0.0),
-            ),
+            RigParams,
         ),
     ]

@@ -21,18 +21,20 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError, UserError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError, UserError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import as_transform, invert, make_transform
+from dynfilter.providers import option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
-from .prefetch import read_ahead
 from .realsense_recording import is_realsense_recording
 from .ros_messages import (
     StaticTransforms,
@@ -44,7 +46,7 @@ from .ros_messages import (
     stamp_seconds,
 )
 
-__all__ = ["RosbagSensor", "bag_topics", "detect_topics", "open_rosbag_path", "transform_from_xyz_rpy"]
+__all__ = ["RosbagSensor", "RosbagParams", "bag_topics", "detect_topics", "open_rosbag_path", "transform_from_xyz_rpy"]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -171,28 +173,50 @@ class _Stream:
             self.items.popleft()
 
 
-class RosbagSensor:
-    """Frames from a ROS 1 or ROS 2 bag; ``skipped`` lists ``(index, reason)`` of corrupt scans."""
+@dataclass(frozen=True)
+class RosbagParams:
+    path: Path = option(
+        None, "the .bag file, or the ROS 2 bag folder (or its .db3/.mcap)", required=True, must_exist=True
+    )
+    lidar_topic: str = option("", "sensor_msgs/PointCloud2 topic (empty = the bag's only one)")
+    image_topic: str = option("", "colour Image or CompressedImage topic (empty = no camera)")
+    depth_topic: str = option("", "depth image registered to the colour image (16UC1/mono16 or 32FC1)")
+    camera_info_topic: str = option("", "CameraInfo of the colour camera")
+    odometry_topic: str = option("", "nav_msgs/Odometry topic (wheel odometry)")
+    camera_name: str = option("front", "name of the camera in frames and detections")
+    pair_tolerance: float = option(0.05, "max time between a scan and its image, s", min=0.0)
+    odometry_tolerance: float = option(0.1, "max time between a scan and its odometry, s", min=0.0)
+    T_camera_lidar: list[float] = option(
+        [], "LiDAR -> camera optical frame, 16 numbers row-major (default: from /tf_static)"
+    )
+    camera_xyz_rpy: list[float] = option(
+        [],
+        "camera optical frame in the LiDAR frame: x y z (m) roll pitch yaw (rad); alternative to T_camera_lidar",
+    )
+    lidar_in_base_xyz_rpy: list[float] = option(
+        [],
+        "LiDAR in the odometry's base frame: x y z roll pitch yaw (default: from /tf_static, else identity)",
+    )
+    intrinsics: list[float] = option([], "fx fy cx cy when there is no CameraInfo topic")
+    depth_scale: float = option(0.001, "metres per unit of 16-bit depth images", min=0.0)
 
-    def __init__(
-        self,
-        *,
-        path: Path,
-        lidar_topic: str = "",
-        image_topic: str = "",
-        depth_topic: str = "",
-        camera_info_topic: str = "",
-        odometry_topic: str = "",
-        camera_name: str = "front",
-        pair_tolerance: float = 0.05,
-        odometry_tolerance: float = 0.1,
-        T_camera_lidar: list[float] = (),
-        camera_xyz_rpy: list[float] = (),
-        lidar_in_base_xyz_rpy: list[float] = (),
-        intrinsics: list[float] = (),
-        depth_scale: float = 0.001,
-        on_corrupt_frame: str = "skip",
-    ):
+
+class RosbagSensor(RecordedFrames):
+    """Frames from a ROS 1 or ROS 2 bag: scan ``i`` is the i-th message of the LiDAR topic.
+
+    A bag is read in time order (a scan is paired with the image, depth and odometry
+    messages around it), so ``read(i)`` goes on from the previous ``read`` (the core reads
+    in order) and reads the bag again from its start only when asked for an earlier scan.
+    A message of another topic that cannot be deserialized is a warning on the next scan.
+    """
+
+    def __init__(self, params: RosbagParams):
+        path, lidar_topic, image_topic = params.path, params.lidar_topic, params.image_topic
+        depth_topic, camera_info_topic, odometry_topic = (
+            params.depth_topic,
+            params.camera_info_topic,
+            params.odometry_topic,
+        )
         self.path = Path(path)
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag")
@@ -213,28 +237,29 @@ class RosbagSensor:
             "camera_info_topic": (camera_info_topic, (CAMERA_INFO,)),
             "odometry_topic": (odometry_topic, (ODOMETRY,)),
         }
-        for option, (topic, types) in wanted.items():
+        for key, (topic, types) in wanted.items():
             if not topic:
                 continue
             if topic not in self.topics:
-                raise InputError(f"{self.path}: no topic {topic!r} ([sensor] {option}); the bag has: {listing}")
+                raise InputError(f"{self.path}: no topic {topic!r} ([sensor] {key}); the bag has: {listing}")
             if self.topics[topic][0] not in types:
                 raise InputError(
-                    f"{self.path}: topic {topic!r} ([sensor] {option}) is {self.topics[topic][0]}, "
+                    f"{self.path}: topic {topic!r} ([sensor] {key}) is {self.topics[topic][0]}, "
                     f"expected {' or '.join(types)}"
                 )
         self.lidar_topic, self.image_topic, self.depth_topic = lidar_topic, image_topic, depth_topic
         self.camera_info_topic, self.odometry_topic = camera_info_topic, odometry_topic
-        self.camera_name = camera_name
-        self.pair_tolerance, self.odometry_tolerance = float(pair_tolerance), float(odometry_tolerance)
-        self.depth_scale = float(depth_scale)
-        self.on_corrupt_frame = on_corrupt_frame
-        self.configured_T_camera_lidar = _extrinsics_option("T_camera_lidar", list(T_camera_lidar), 16)
+        self.camera_name = params.camera_name
+        self.pair_tolerance, self.odometry_tolerance = float(params.pair_tolerance), float(params.odometry_tolerance)
+        self.depth_scale = float(params.depth_scale)
+        self.configured_T_camera_lidar = _extrinsics_option("T_camera_lidar", list(params.T_camera_lidar), 16)
         if self.configured_T_camera_lidar is None:
-            T_lidar_camera = _extrinsics_option("camera_xyz_rpy", list(camera_xyz_rpy), 6)
+            T_lidar_camera = _extrinsics_option("camera_xyz_rpy", list(params.camera_xyz_rpy), 6)
             self.configured_T_camera_lidar = None if T_lidar_camera is None else invert(T_lidar_camera)
-        self.configured_T_base_lidar = _extrinsics_option("lidar_in_base_xyz_rpy", list(lidar_in_base_xyz_rpy), 6)
-        self.configured_intrinsics = list(intrinsics)
+        self.configured_T_base_lidar = _extrinsics_option(
+            "lidar_in_base_xyz_rpy", list(params.lidar_in_base_xyz_rpy), 6
+        )
+        self.configured_intrinsics = list(params.intrinsics)
         if self.configured_intrinsics and len(self.configured_intrinsics) != 4:
             raise UserError(f"[sensor] intrinsics: expected fx fy cx cy, got {len(self.configured_intrinsics)} numbers")
         if image_topic and not camera_info_topic and not self.configured_intrinsics:
@@ -243,8 +268,10 @@ class RosbagSensor:
                 f"(fx fy cx cy); CameraInfo topics in the bag: "
                 f"{', '.join(t for t, (k, _) in self.topics.items() if k == CAMERA_INFO) or 'none'}"
             )
-        self.skipped: list[tuple[int, str]] = []
         self.static_transforms = StaticTransforms()
+        self._scans: Iterator | None = None  # the bag being read, from its start
+        self._read_ahead: dict[int, Frame | CorruptFrame] = {}  # scans the stream gave before they were asked for
+        self._last_read = -1
         self._camera_info = None
         self._T_camera_lidar: np.ndarray | None = None
         self._T_base_lidar: np.ndarray | None = None
@@ -267,8 +294,33 @@ class RosbagSensor:
 
     # -- frames ---------------------------------------------------------------------------------
 
-    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
-    def frames(self) -> Iterator[Frame]:
+    def read(self, index: int) -> Frame:
+        """Scan ``index`` with its image, depth and odometry; CorruptFrame when the scan cannot be used."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"{self.path}: scan {index} out of range (the bag has {len(self)} scans)")
+        if self._scans is None or index <= self._last_read:
+            self.close()
+            self._scans = self._scan_stream()
+        while index not in self._read_ahead:
+            found = next(self._scans, None)
+            if found is None:
+                raise CorruptFrame(f"{self.path}: scan {index}: the bag ended before it", index=index)
+            self._read_ahead[found[0]] = found[1]
+        item = self._read_ahead.pop(index)
+        self._last_read = index
+        for earlier in [key for key in self._read_ahead if key < index]:
+            del self._read_ahead[earlier]
+        if isinstance(item, CorruptFrame):
+            raise item
+        return item
+
+    def close(self) -> None:
+        if self._scans is not None:
+            self._scans.close()  # closes the bag reader
+        self._scans, self._read_ahead, self._last_read = None, {}, -1
+
+    def _scan_stream(self) -> Iterator[tuple[int, Frame | CorruptFrame]]:
+        """``(scan index, frame or CorruptFrame)`` of every LiDAR message, read through the bag once."""
         streams = {
             name: _Stream(topic)
             for name, topic in (
@@ -282,15 +334,21 @@ class RosbagSensor:
         pending: deque[tuple[int, float, object]] = deque()  # (index, stamp, PointCloud2)
         by_topic = {stream.topic: name for name, stream in streams.items()}
         index = 0
+        undecodable: dict[str, int] = {}  # topic -> messages that did not deserialize since the last scan
         with _open_reader(self.path) as reader:
             connections = [c for c in reader.connections if c.topic == self.lidar_topic or c.topic in by_topic]
             for connection, bag_ns, raw in reader.messages(connections=connections):
                 try:
                     message = reader.deserialize(raw, connection.msgtype)
-                except Exception as error:  # a corrupt message: a skipped scan or a missing image
+                except Exception as error:  # a corrupt message: a skipped scan, or a warning on the next scan
                     if connection.topic == self.lidar_topic:
-                        self._skip(index, f"cannot deserialize {connection.topic}: {error}")
+                        yield index, self._corrupt(index, f"cannot deserialize {connection.topic}: {error}")
                         index += 1
+                    else:
+                        log.warning(
+                            "rosbag: %s: a %s message cannot be deserialized: %s", self.path, connection.topic, error
+                        )
+                        undecodable[connection.topic] = undecodable.get(connection.topic, 0) + 1
                     continue
                 stamp = stamp_seconds(message.header.stamp)
                 if connection.topic == self.lidar_topic:
@@ -304,30 +362,27 @@ class RosbagSensor:
                     or bag_time > pending[0][1] + _LOOKAHEAD + max(tolerance.values())
                 ):
                     completed = pending.popleft()
-                    frame = self._complete(*completed, streams, tolerance)
-                    if frame is not None:
-                        yield frame
+                    yield completed[0], self._complete(*completed, streams, tolerance, undecodable)
                     # Older messages can pair with no scan still to come.
                     oldest = pending[0][1] if pending else completed[1]
                     for name, stream in streams.items():
                         stream.trim(oldest - tolerance[name] - 1e-6)
             while pending:
-                frame = self._complete(*pending.popleft(), streams, tolerance)
-                if frame is not None:
-                    yield frame
+                completed = pending.popleft()
+                yield completed[0], self._complete(*completed, streams, tolerance, undecodable)
 
-    def _skip(self, index: int, reason: str) -> None:
-        if self.on_corrupt_frame == "error":
-            raise InputError(f"{self.path}: scan {index}: {reason}")
-        log.warning("rosbag: skipping scan %d of %s: %s", index, self.path, reason)
-        self.skipped.append((index, reason))
+    def _corrupt(self, index: int, reason: str) -> CorruptFrame:
+        return CorruptFrame(f"{self.path}: scan {index}: {reason}", index=index)
 
-    def _complete(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame | None:
+    def _complete(self, index: int, stamp: float, cloud, streams, tolerance, undecodable) -> Frame | CorruptFrame:
         try:
-            return self._frame(index, stamp, cloud, streams, tolerance)
+            frame = self._frame(index, stamp, cloud, streams, tolerance)
         except (InputError, ValueError, cv2.error) as error:
-            self._skip(index, str(error))
-            return None
+            return self._corrupt(index, str(error))
+        for topic, count in undecodable.items():
+            frame.warnings.append(f"{count} {topic} messages read with this scan cannot be deserialized; not used")
+        undecodable.clear()
+        return frame
 
     def _frame(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame:
         arrays = pointcloud2_arrays(cloud)
@@ -504,53 +559,7 @@ def dynfilter_providers():
             "rosbag",
             RosbagSensor,
             "ROS 1 .bag and ROS 2 bags (sqlite3, mcap): PointCloud2 + Image/CompressedImage + CameraInfo + Odometry",
-            (
-                Option(
-                    "path",
-                    Path,
-                    None,
-                    "the .bag file, or the ROS 2 bag folder (or its .db3/.mcap)",
-                    required=True,
-                    must_exist=True,
-                ),
-                Option("lidar_topic", str, "", "sensor_msgs/PointCloud2 topic (empty = the bag's only one)"),
-                Option("image_topic", str, "", "colour Image or CompressedImage topic (empty = no camera)"),
-                Option("depth_topic", str, "", "depth image registered to the colour image (16UC1/mono16 or 32FC1)"),
-                Option("camera_info_topic", str, "", "CameraInfo of the colour camera"),
-                Option("odometry_topic", str, "", "nav_msgs/Odometry topic (wheel odometry)"),
-                Option("camera_name", str, "front", "name of the camera in frames and detections"),
-                Option("pair_tolerance", float, 0.05, "max time between a scan and its image, s", min=0.0),
-                Option("odometry_tolerance", float, 0.1, "max time between a scan and its odometry, s", min=0.0),
-                Option(
-                    "T_camera_lidar",
-                    list[float],
-                    [],
-                    "LiDAR -> camera optical frame, 16 numbers row-major (default: from /tf_static)",
-                ),
-                Option(
-                    "camera_xyz_rpy",
-                    list[float],
-                    [],
-                    "camera optical frame in the LiDAR frame: x y z (m) "
-                    "roll pitch yaw (rad); alternative to T_camera_lidar",
-                ),
-                Option(
-                    "lidar_in_base_xyz_rpy",
-                    list[float],
-                    [],
-                    "LiDAR in the odometry's base frame: x y z roll "
-                    "pitch yaw (default: from /tf_static, else identity)",
-                ),
-                Option("intrinsics", list[float], [], "fx fy cx cy when there is no CameraInfo topic"),
-                Option("depth_scale", float, 0.001, "metres per unit of 16-bit depth images", min=0.0),
-                Option(
-                    "on_corrupt_frame",
-                    str,
-                    "skip",
-                    "a corrupt scan: skip it (logged) or stop",
-                    choices=("skip", "error"),
-                ),
-            ),
+            RosbagParams,
             open_path=open_rosbag_path,
         )
     ]

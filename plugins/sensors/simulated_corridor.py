@@ -11,15 +11,17 @@ frame 0), the instance id of every LiDAR point and of every camera pixel.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import UserError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import invert, make_transform, yaw_transform
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
 from .simulator.camera import RgbdCamera, optical_rotation
@@ -32,7 +34,14 @@ from .simulator.procedural import ProceduralPreset, procedural_preset
 from .simulator.raycast import DynamicScene
 from .simulator.scene import StaticScene
 
-__all__ = ["SimulatedCorridor", "SimulatedWorld", "camera_mounts", "PROCEDURAL"]
+__all__ = [
+    "SimulatedCorridor",
+    "SimulatedWorld",
+    "SimulatedCorridorParams",
+    "SimulatedWorldParams",
+    "camera_mounts",
+    "PROCEDURAL",
+]
 
 #: The preset name of the seeded procedural worlds (sensor ``simulated-world``; ``seed`` picks the world).
 PROCEDURAL = "procedural"
@@ -63,32 +72,50 @@ def camera_mounts(names) -> dict[str, np.ndarray]:
     return mounts
 
 
-class SimulatedCorridor:
-    """The simulated corridor sensor. ``frames()`` yields lazily; ``static_map()`` is cached."""
+@dataclass(frozen=True)
+class SimulatedWorldParams:
+    """The options both simulated sensors share (simulated-world has no preset: its seed is the world)."""
+
+    frames: int = option(0, "number of frames (0 = the preset's or world's length)", min=0)
+    cameras: int = option(
+        1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg", choices=(1, 4)
+    )
+    camera_time_offset_ms: float = option(0.0, "camera images are taken this many ms BEFORE the LiDAR scan's timestamp")
+    carts: int = option(0, "number of extra dynamic objects of class 'cart' pushed along the corridor", min=0)
+    seed: int = option(
+        0, "random seed (people's looks, noise, odometry drift; for simulated-world also the world itself)", min=0
+    )
+    lidar_noise_m: float = option(0.015, "LiDAR range noise std, m", min=0.0)
+    depth_noise: float = option(0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0)
+    odometry_drift: float = option(1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0)
+    render_images: bool = option(True, "render the camera views (false: LiDAR-only frames, no cameras; fast)")
+    scan_skew: bool = option(True, "cast each LiDAR column from the pose at its firing time (motion skew)")
+    camera_fov_deg: float = option(
+        70.0, "horizontal field of view of the single front camera, deg", min=10.0, max=170.0
+    )
+    rig_fov_deg: float = option(
+        100.0, "horizontal field of view of each rig camera (cameras = 4), deg", min=90.0, max=170.0
+    )
+    image_width: int = option(640, "camera image width, pixels", min=16)
+    image_height: int = option(480, "camera image height, pixels", min=16)
+    static_map_spacing: float = option(0.03, "spacing of the ground-truth static map's samples, m", min=0.005)
+    people: bool = option(True, "false: leave the people out (an empty scene; carts still come)")
+
+
+@dataclass(frozen=True)
+class SimulatedCorridorParams(SimulatedWorldParams):
+    preset: str = option(
+        "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive", choices=tuple(PRESETS)
+    )
+
+
+class SimulatedCorridor(RecordedFrames):
+    """The simulated corridor sensor: ``read(i)`` renders frame i; ``static_map()`` is cached."""
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(
-        self,
-        *,
-        preset: str = "experiment-1",
-        frames: int = 0,
-        cameras: int = 1,
-        camera_time_offset_ms: float = 0.0,
-        carts: int = 0,
-        seed: int = 0,
-        lidar_noise_m: float = 0.015,
-        depth_noise: float = 0.005,
-        odometry_drift: float = 1.0,
-        render_images: bool = True,
-        scan_skew: bool = True,
-        camera_fov_deg: float = 70.0,
-        rig_fov_deg: float = 100.0,
-        image_width: int = 640,
-        image_height: int = 480,
-        static_map_spacing: float = 0.03,
-        people: bool = True,
-    ):
+    def __init__(self, params: SimulatedCorridorParams):
+        preset, frames, cameras, seed = params.preset, params.frames, params.cameras, params.seed
         if preset != PROCEDURAL and preset not in PRESETS:
             raise UserError(f"simulated-corridor: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
         if cameras not in (1, 4):
@@ -103,36 +130,38 @@ class SimulatedCorridor:
             )
         self.frame_count = count
         self.seed = int(seed)
-        self.camera_time_offset = float(camera_time_offset_ms) / 1000.0
-        self.render_images = bool(render_images)
-        self.scan_skew = bool(scan_skew)
-        self.odometry_drift = float(odometry_drift)
-        self.static_map_spacing = float(static_map_spacing)
+        self.camera_time_offset = float(params.camera_time_offset_ms) / 1000.0
+        self.render_images = bool(params.render_images)
+        self.scan_skew = bool(params.scan_skew)
+        self.odometry_drift = float(params.odometry_drift)
+        self.static_map_spacing = float(params.static_map_spacing)
         if isinstance(self.preset, ProceduralPreset):  # its own scene (glass rooms, hall pillars) and glass
             self.scene = self.preset.scene()
-            self.lidar = self.preset.lidar(float(lidar_noise_m))
+            self.lidar = self.preset.lidar(float(params.lidar_noise_m))
         else:
             self.scene = StaticScene(self.preset.layout())
-            self.lidar = Vlp16(noise_m=float(lidar_noise_m))
+            self.lidar = Vlp16(noise_m=float(params.lidar_noise_m))
         self.lidar_height = LIDAR_HEIGHT
         names = ["front"] if cameras == 1 else ["front", "left", "back", "right"]
-        fov = camera_fov_deg if cameras == 1 else rig_fov_deg
-        intrinsics = CameraIntrinsics.from_fov(int(image_width), int(image_height), float(fov))
+        fov = params.camera_fov_deg if cameras == 1 else params.rig_fov_deg
+        intrinsics = CameraIntrinsics.from_fov(int(params.image_width), int(params.image_height), float(fov))
         self.cameras = [
-            RgbdCamera(name, intrinsics, T, depth_noise=float(depth_noise), noise_seed=self.seed + i)
+            RgbdCamera(name, intrinsics, T, depth_noise=float(params.depth_noise), noise_seed=self.seed + i)
             for i, (name, T) in enumerate(camera_mounts(names).items())
         ]
         rng = np.random.default_rng([self.seed, 0xA11])
         self.actors: list[Actor] = []
-        for spec in self.preset.people if people else ():
+        for spec in self.preset.people if params.people else ():
             self.actors.append(
                 Person(len(self.actors) + 1, random_appearance(rng), path=spec.path, pose=spec.pose or (0.0, 0.0, 0.0))
             )
-        for path in self.preset.cart_paths(int(carts)):
+        for path in self.preset.cart_paths(int(params.carts)):
             self.actors.append(Cart(len(self.actors) + 1, path=path))
         self.instance_classes = {actor.instance_id: actor.class_name for actor in self.actors}
         self._T_map_world = invert(self._world_lidar(self.preset.frame_time(0)))
         self._static_map: np.ndarray | None = None
+        self._odometry: WheelOdometry | None = None  # integrated up to frame _odometry_index
+        self._odometry_index = 0
 
     def __len__(self) -> int:
         return self.frame_count
@@ -152,21 +181,16 @@ class SimulatedCorridor:
             self._static_map = transform(self._T_map_world, world)
         return self._static_map
 
-    def frames(self) -> Iterator[Frame]:
-        """Yield the frames in order, generating each one when asked for."""
-        first_time = self.preset.frame_time(0)
-        odometry = WheelOdometry(self.preset.robot, first_time, self.seed, self.odometry_drift)
-        for index in range(self.frame_count):
-            time = self.preset.frame_time(index)
-            yield self._frame(index, time, odometry.advance(time))
-
-    def frame(self, index: int) -> Frame:
-        """Frame ``index`` alone (its odometry integrated from frame 0); equal to the index-th of frames()."""
+    def read(self, index: int) -> Frame:
+        """Frame ``index``, rendered now. Read in order, the odometry integrates on from the previous
+        frame; read backwards, it integrates again from frame 0 (the same result: a fixed time grid)."""
         if not 0 <= index < self.frame_count:
             raise IndexError(f"frame {index} out of range (the sensor has {self.frame_count} frames)")
-        odometry = WheelOdometry(self.preset.robot, self.preset.frame_time(0), self.seed, self.odometry_drift)
+        if self._odometry is None or index < self._odometry_index:
+            self._odometry = WheelOdometry(self.preset.robot, self.preset.frame_time(0), self.seed, self.odometry_drift)
+        self._odometry_index = index
         time = self.preset.frame_time(index)
-        return self._frame(index, time, odometry.advance(time))
+        return self._frame(index, time, self._odometry.advance(time))
 
     def _frame(self, index: int, time: float, odometry: np.ndarray) -> Frame:
         rng = np.random.default_rng([self.seed, index, 0x5CA])
@@ -218,52 +242,9 @@ class SimulatedCorridor:
 class SimulatedWorld(SimulatedCorridor):
     """A held-out procedural world (``seed`` picks the layout, people, robot and noise)."""
 
-    def __init__(self, **options):
-        super().__init__(preset=PROCEDURAL, **options)
+    def __init__(self, params: SimulatedWorldParams):
+        super().__init__(SimulatedCorridorParams(**dataclasses.asdict(params), preset=PROCEDURAL))
         self.world = self.preset.spec
-
-
-_PRESET_OPTION = Option(
-    "preset", str, "experiment-1", "scenario: the paper's experiments or a longer 10 Hz drive", choices=tuple(PRESETS)
-)
-# The options both simulated sensors share (simulated-world has no preset: its seed is the world).
-_SHARED_OPTIONS = (
-    Option("frames", int, 0, "number of frames (0 = the preset's or world's length)", min=0),
-    Option(
-        "cameras", int, 1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg", choices=(1, 4)
-    ),
-    Option(
-        "camera_time_offset_ms", float, 0.0, "camera images are taken this many ms BEFORE the LiDAR scan's timestamp"
-    ),
-    Option("carts", int, 0, "number of extra dynamic objects of class 'cart' pushed along the corridor", min=0),
-    Option(
-        "seed",
-        int,
-        0,
-        "random seed (people's looks, noise, odometry drift; for simulated-world also the world itself)",
-        min=0,
-    ),
-    Option("lidar_noise_m", float, 0.015, "LiDAR range noise std, m", min=0.0),
-    Option("depth_noise", float, 0.005, "depth noise std at 1 m (grows linearly with range), m", min=0.0),
-    Option("odometry_drift", float, 1.0, "scale of the wheel-odometry drift (0 = perfect odometry)", min=0.0),
-    Option("render_images", bool, True, "render the camera views (false: LiDAR-only frames, no cameras; fast)"),
-    Option("scan_skew", bool, True, "cast each LiDAR column from the pose at its firing time (motion skew)"),
-    Option(
-        "camera_fov_deg", float, 70.0, "horizontal field of view of the single front camera, deg", min=10.0, max=170.0
-    ),
-    Option(
-        "rig_fov_deg",
-        float,
-        100.0,
-        "horizontal field of view of each rig camera (cameras = 4), deg",
-        min=90.0,
-        max=170.0,
-    ),
-    Option("image_width", int, 640, "camera image width, pixels", min=16),
-    Option("image_height", int, 480, "camera image height, pixels", min=16),
-    Option("static_map_spacing", float, 0.03, "spacing of the ground-truth static map's samples, m", min=0.005),
-    Option("people", bool, True, "false: leave the people out (an empty scene; carts still come)"),
-)
 
 
 @hookimpl
@@ -274,7 +255,7 @@ def dynfilter_providers():
             "simulated-corridor",
             SimulatedCorridor,
             "simulated corridor (paper §5): VLP-16 + RGB-D camera(s), people, odometry, ground truth",
-            (_PRESET_OPTION,) + _SHARED_OPTIONS,
+            SimulatedCorridorParams,
         ),
         Provider(
             "sensor",
@@ -282,6 +263,6 @@ def dynfilter_providers():
             SimulatedWorld,
             "seeded held-out indoor world (corridors, junctions, hall, glass): VLP-16 + RGB-D, "
             "people, odometry, ground truth",
-            _SHARED_OPTIONS,
+            SimulatedWorldParams,
         ),
     ]

@@ -19,20 +19,20 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError, UserError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError, UserError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import invert, make_transform, transform_points
 from dynfilter.projection import depth_to_points
+from dynfilter.providers import option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
-
-from .prefetch import read_ahead
 
 __all__ = [
     "TumRgbdSensor",
@@ -141,22 +141,23 @@ def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float, max_gap: fl
     return make_transform(rotation, translation)
 
 
-class TumRgbdSensor:
-    """Frames of a TUM RGB-D sequence; ``skipped`` lists ``(index, reason)`` of corrupt frames."""
+@dataclass(frozen=True)
+class TumRgbdParams:
+    path: Path = option(None, "the sequence folder (with rgb.txt and depth.txt)", required=True, must_exist=True)
+    depth_factor: float = option(5000.0, "depth PNG units per metre", min=0.0)
+    max_difference: float = option(0.02, "max time between associated colour, depth and ground truth, s", min=0.0)
+    intrinsics: list[float] = option([], "fx fy cx cy (default: by freiburg1/2/3 in the folder name)")
+    camera_name: str = option("front", "name of the camera in frames and detections")
+    point_stride: int = option(2, "point cloud from every n-th row and column of the depth", min=1)
+    max_depth: float = option(0.0, "depth beyond this is dropped, m (0 = keep all)", min=0.0)
+    ground_truth: bool = option(True, "read groundtruth.txt when present")
 
-    def __init__(
-        self,
-        *,
-        path: Path,
-        depth_factor: float = 5000.0,
-        max_difference: float = 0.02,
-        intrinsics: list[float] = (),
-        camera_name: str = "front",
-        point_stride: int = 2,
-        max_depth: float = 0.0,
-        ground_truth: bool = True,
-        on_corrupt_frame: str = "skip",
-    ):
+
+class TumRgbdSensor(RecordedFrames):
+    """Frames of a TUM RGB-D sequence (a recorded sensor)."""
+
+    def __init__(self, params: TumRgbdParams):
+        path, max_difference, ground_truth = params.path, params.max_difference, params.ground_truth
         self.root = Path(path)
         for name in ("rgb.txt", "depth.txt"):
             if not (self.root / name).is_file():
@@ -174,15 +175,13 @@ class TumRgbdSensor:
         self.entries = [
             (depth[j][0], self.root / depth[j][1][0], rgb[i][0], self.root / rgb[i][1][0]) for i, j in pairs
         ]
-        self.depth_factor = float(depth_factor)
-        self.camera_name = camera_name
-        self.point_stride = max(1, int(point_stride))
-        self.max_depth = float(max_depth)
-        self.on_corrupt_frame = on_corrupt_frame
+        self.depth_factor = float(params.depth_factor)
+        self.camera_name = params.camera_name
+        self.point_stride = max(1, int(params.point_stride))
+        self.max_depth = float(params.max_depth)
         self.max_difference = float(max_difference)
-        self.skipped: list[tuple[int, str]] = []
         self.T_camera_lidar = invert(T_LIDAR_CAMERA_AXES)
-        self.fx_fy_cx_cy = self._intrinsics(list(intrinsics))
+        self.fx_fy_cx_cy = self._intrinsics(list(params.intrinsics))
         self.trajectory_times = np.empty(0)
         self.trajectory = np.empty((0, 4, 4))
         self._map_from_world: np.ndarray | None = None
@@ -220,20 +219,14 @@ class TumRgbdSensor:
             return np.empty(0), np.empty((0, 4, 4))
         return self.trajectory_times.copy(), self._map_from_world @ self.trajectory
 
-    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
-    def frames(self) -> Iterator[Frame]:
-        for index in range(len(self.entries)):
-            try:
-                frame = self.read_frame(index)
-            except InputError as error:
-                if self.on_corrupt_frame == "error":
-                    raise
-                log.warning("tum-rgbd: skipping frame %d: %s", index, error)
-                self.skipped.append((index, str(error)))
-                continue
-            yield frame
+    def read(self, index: int) -> Frame:
+        """Frame ``index``; CorruptFrame when its colour or depth image cannot be used."""
+        try:
+            return self._read(index)
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
 
-    def read_frame(self, index: int) -> Frame:
+    def _read(self, index: int) -> Frame:
         depth_time, depth_path, rgb_time, rgb_path = self.entries[index]
         bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
         if bgr is None:
@@ -294,36 +287,7 @@ def dynfilter_providers():
             "tum-rgbd",
             TumRgbdSensor,
             "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation",
-            (
-                Option(
-                    "path",
-                    Path,
-                    None,
-                    "the sequence folder (with rgb.txt and depth.txt)",
-                    required=True,
-                    must_exist=True,
-                ),
-                Option("depth_factor", float, 5000.0, "depth PNG units per metre", min=0.0),
-                Option(
-                    "max_difference",
-                    float,
-                    0.02,
-                    "max time between associated colour, depth and ground truth, s",
-                    min=0.0,
-                ),
-                Option("intrinsics", list[float], [], "fx fy cx cy (default: by freiburg1/2/3 in the folder name)"),
-                Option("camera_name", str, "front", "name of the camera in frames and detections"),
-                Option("point_stride", int, 2, "point cloud from every n-th row and column of the depth", min=1),
-                Option("max_depth", float, 0.0, "depth beyond this is dropped, m (0 = keep all)", min=0.0),
-                Option("ground_truth", bool, True, "read groundtruth.txt when present"),
-                Option(
-                    "on_corrupt_frame",
-                    str,
-                    "skip",
-                    "a corrupt frame: skip it (logged) or stop",
-                    choices=("skip", "error"),
-                ),
-            ),
+            TumRgbdParams,
             open_path=open_tum_path,
         )
     ]

@@ -14,8 +14,8 @@ the port the sensor sends to, as the Velodyne ROS driver ``velodyne_driver`` bin
 its ``InputSocket``), waits at most ``start_timeout`` seconds for the first packet and
 stops on its own after ``idle_timeout`` seconds without one (or after ``max_scans``).
 With ``sensor_ip`` set (like the ROS driver's ``device_ip``) only packets from that
-address are taken; unset (the ROS driver's default too) any sender's are, so on a
-shared network set it. Every packet is also sanity-checked
+address are taken, live and from a capture; unset (the ROS driver's default too) any
+sender's are, so on a shared network set it. Every packet is also sanity-checked
 (:mod:`dynfilter_sensors.velodyne_checks`: block flags, azimuth order, timestamps);
 rejected packets (and packets from another sender) are counted in the scan's
 ``frame.warnings`` and so in ``summary.json``.
@@ -29,18 +29,27 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import InputError, UserError
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option
 from dynfilter.types import Frame
 
 from .velodyne_checks import PacketCheck
 
-__all__ = ["VLP16Sensor", "iter_pcap_payloads", "vlp16_packets_in_pcap", "open_vlp16_path", "PACKET_PERIOD_US"]
+__all__ = [
+    "VLP16Sensor",
+    "VLP16Params",
+    "iter_pcap_payloads",
+    "vlp16_packets_in_pcap",
+    "open_vlp16_path",
+    "PACKET_PERIOD_US",
+]
 
 log = logging.getLogger("dynfilter.sensors")
 
@@ -75,8 +84,8 @@ def _pcap_reader(path: Path, handle):
         raise InputError(f"{path}: not a pcap capture (neither pcap nor pcapng: {error})") from error
 
 
-def iter_pcap_payloads(path: Path, counts: dict | None = None) -> Iterator[tuple[float, bytes]]:
-    """``(capture time s, UDP payload)`` of every UDP packet in a pcap/pcapng, via dpkt.
+def iter_pcap_payloads(path: Path, counts: dict | None = None) -> Iterator[tuple[float, bytes, str]]:
+    """``(capture time s, UDP payload, sender IPv4 address)`` of every UDP packet in a pcap/pcapng, via dpkt.
 
     Link layers: Ethernet (what Wireshark on the LiDAR's interface writes), Linux cooked
     capture (``tcpdump -i any``) and raw IP. A record longer than the capture's snap
@@ -122,9 +131,12 @@ def iter_pcap_payloads(path: Path, counts: dict | None = None) -> Iterator[tuple
                     )
                     continue
                 # Innermost layer: [link ->] IP -> UDP -> Velodyne payload.
+                sender = ""
                 while not isinstance(layer, (bytes, bytearray)) and hasattr(layer, "data"):
+                    if isinstance(layer, dpkt.ip.IP):
+                        sender = socket.inet_ntoa(layer.src)
                     if isinstance(layer, dpkt.udp.UDP):
-                        yield float(stamp), bytes(layer.data)
+                        yield float(stamp), bytes(layer.data), sender
                         break
                     layer = layer.data
         except dpkt.dpkt.NeedData:
@@ -136,13 +148,16 @@ def _is_data_packet(payload: bytes) -> bool:
     return len(payload) == PACKET_SIZE and payload[0:2] == b"\xff\xee"
 
 
-def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
-    """How many of the first data packets of a pcap are VLP-16 ones (up to ``limit``); raises
-    InputError when the capture has Velodyne packets of another model or none at all."""
+def vlp16_packets_in_pcap(path: Path, limit: int = 50, sensor_ip: str = "") -> int:
+    """How many of the first data packets of a pcap are VLP-16 ones (from ``sensor_ip`` when set; up to
+    ``limit``); raises InputError when the capture has Velodyne packets of another model or none at all."""
     path = Path(path)
-    found, others = 0, {}
-    for _, payload in iter_pcap_payloads(path):
+    found, others, senders = 0, {}, {}
+    for _, payload, sender in iter_pcap_payloads(path):
         if not _is_data_packet(payload):
+            continue
+        if sensor_ip and sender != sensor_ip:
+            senders[sender] = senders.get(sender, 0) + 1
             continue
         product = payload[-1]
         if product == 0x22:
@@ -152,6 +167,12 @@ def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
         else:
             others[product] = others.get(product, 0) + 1
     if found == 0:
+        if senders and not others:
+            listing = ", ".join(f"{sender or 'no IP layer'}: {count}" for sender, count in senders.items())
+            raise InputError(
+                f"{path}: no data packets from sensor_ip {sensor_ip} (packets by sender: {listing}); "
+                f"expected the LiDAR's address"
+            )
         if others:
             names = ", ".join(f"{PRODUCT_IDS.get(p, 'unknown')} (0x{p:02x}): {n}" for p, n in others.items())
             raise InputError(
@@ -164,44 +185,59 @@ def vlp16_packets_in_pcap(path: Path, limit: int = 50) -> int:
     return found
 
 
+@dataclass(frozen=True)
+class VLP16Params:
+    path: Path | None = option(None, "a .pcap to play back; leave unset for the live sensor", must_exist=True)
+    address: str = option("0.0.0.0", "live: local address to listen on")
+    port: int = option(2368, "live: UDP port of the data packets", min=1, max=65535)
+    start_timeout: float = option(10.0, "live: seconds to wait for the first packet", min=0.0)
+    idle_timeout: float = option(2.0, "live: stop after this many seconds without a packet", min=0.0)
+    max_scans: int = option(0, "stop after this many scans (0 = no limit)", min=0)
+    cut_angle: float = option(0.0, "azimuth (degrees) where one scan ends and the next begins", min=0.0, max=360.0)
+    min_range: float = option(0.3, "drop returns closer than this, m", min=0.0)
+    max_range: float = option(100.0, "drop returns farther than this, m", min=0.0)
+    clock: Literal["host", "device"] = option(
+        "host",
+        "frame timestamps from the receive/capture clock or the LiDAR's own (microseconds past the hour)",
+    )
+    sensor_ip: str = option(
+        "",
+        "accept packets only from this IPv4 address (the LiDAR's; factory setting 192.168.1.201), live "
+        "and in a capture; empty: from any sender, as the ROS driver's device_ip default",
+    )
+
+
 class VLP16Sensor:
-    """VLP-16 scans from UDP (live) or from a pcap (``path``)."""
+    """VLP-16 scans from UDP (live) or from a pcap (``path``).
+
+    A :class:`~dynfilter.providers.LiveSensor` in playback too: scans are cut from the
+    packet stream by the decoder, so a capture's scan count (and where scan ``i`` starts)
+    is only known once every packet before it has been decoded. Bad packets are not
+    corrupt frames: they are counted in the next scan's warnings.
+    """
 
     platform = GROUND_ROBOT  # a wheeled robot on one floor: backends default to planar
 
-    def __init__(
-        self,
-        *,
-        path: Path | None = None,
-        address: str = "0.0.0.0",
-        port: int = 2368,
-        start_timeout: float = 10.0,
-        idle_timeout: float = 2.0,
-        max_scans: int = 0,
-        cut_angle: float = 0.0,
-        min_range: float = 0.3,
-        max_range: float = 100.0,
-        clock: str = "host",
-        sensor_ip: str = "",
-    ):
+    def __init__(self, params: VLP16Params):
+        path = params.path
         self.vd = _velodyne_decoder()
         self.path = Path(path) if path not in (None, "") else None
-        if self.path is not None:
-            if not self.path.is_file():
-                raise InputError(f"{self.path}: no such pcap file")
-            vlp16_packets_in_pcap(self.path)
-        self.address, self.port = address, int(port)
-        self.start_timeout, self.idle_timeout = float(start_timeout), float(idle_timeout)
-        self.max_scans = int(max_scans)
-        self.cut_angle, self.min_range, self.max_range = float(cut_angle), float(min_range), float(max_range)
-        self.clock = clock
-        self.sensor_ip = sensor_ip.strip()
+        self.sensor_ip = params.sensor_ip.strip()
         if self.sensor_ip:
             try:
                 socket.inet_aton(self.sensor_ip)
             except OSError:
                 raise UserError(f"vlp16: sensor_ip {self.sensor_ip!r} is not an IPv4 address") from None
-        self.skipped: list[tuple[int, str]] = []
+        if self.path is not None:
+            if not self.path.is_file():
+                raise InputError(f"{self.path}: no such pcap file")
+            vlp16_packets_in_pcap(self.path, sensor_ip=self.sensor_ip)
+        self.address, self.port = params.address, int(params.port)
+        self.start_timeout, self.idle_timeout = float(params.start_timeout), float(params.idle_timeout)
+        self.max_scans = int(params.max_scans)
+        self.cut_angle = float(params.cut_angle)
+        self.min_range, self.max_range = float(params.min_range), float(params.max_range)
+        self.clock = params.clock
         # Live, a silence longer than idle_timeout ends the run: a longer jump in the packets' own
         # clock is not the LiDAR's. A capture may pause for longer (PacketCheck's default).
         self.check = (
@@ -209,7 +245,7 @@ class VLP16Sensor:
             if self.path is not None
             else PacketCheck(max_time_jump_us=max(self.idle_timeout, 1.0) * 1e6 + 1e5)
         )
-        self.packets_from_others = 0  # live: from another address than sensor_ip
+        self.packets_from_others = 0  # from another address than sensor_ip
         self.pcap_counts: dict = {}
         self.packets_received = 0
         self.packets_lost = 0
@@ -227,9 +263,13 @@ class VLP16Sensor:
     # -- packet sources -------------------------------------------------------------------------
 
     def _pcap_packets(self) -> Iterator[tuple[float, bytes]]:
-        for stamp, payload in iter_pcap_payloads(self.path, self.pcap_counts):
-            if len(payload) == PACKET_SIZE:  # other UDP traffic in the capture is not the LiDAR's
-                yield stamp, payload
+        for stamp, payload, sender in iter_pcap_payloads(self.path, self.pcap_counts):
+            if len(payload) != PACKET_SIZE:  # other UDP traffic in the capture is not the LiDAR's
+                continue
+            if self.sensor_ip and sender != self.sensor_ip:
+                self.packets_from_others += 1  # counted in the next scan's warnings, as live
+                continue
+            yield stamp, payload
 
     def _udp_packets(self) -> Iterator[tuple[float, bytes]]:
         """Packets from the socket, received by a thread of their own.
@@ -442,38 +482,7 @@ def dynfilter_providers():
             "vlp16",
             VLP16Sensor,
             "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder",
-            (
-                Option("path", Path, None, "a .pcap to play back; leave unset for the live sensor", must_exist=True),
-                Option("address", str, "0.0.0.0", "live: local address to listen on"),
-                Option("port", int, 2368, "live: UDP port of the data packets", min=1, max=65535),
-                Option("start_timeout", float, 10.0, "live: seconds to wait for the first packet", min=0.0),
-                Option("idle_timeout", float, 2.0, "live: stop after this many seconds without a packet", min=0.0),
-                Option("max_scans", int, 0, "stop after this many scans (0 = no limit)", min=0),
-                Option(
-                    "cut_angle",
-                    float,
-                    0.0,
-                    "azimuth (degrees) where one scan ends and the next begins",
-                    min=0.0,
-                    max=360.0,
-                ),
-                Option("min_range", float, 0.3, "drop returns closer than this, m", min=0.0),
-                Option("max_range", float, 100.0, "drop returns farther than this, m", min=0.0),
-                Option(
-                    "clock",
-                    str,
-                    "host",
-                    "frame timestamps from the receive/capture clock or the LiDAR's own (microseconds past the hour)",
-                    choices=("host", "device"),
-                ),
-                Option(
-                    "sensor_ip",
-                    str,
-                    "",
-                    "live: accept packets only from this IPv4 address (the LiDAR's; factory "
-                    "setting 192.168.1.201); empty: from any sender, as the ROS driver's device_ip default",
-                ),
-            ),
+            VLP16Params,
             open_path=open_vlp16_path,
         )
     ]

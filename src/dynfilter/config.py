@@ -136,6 +136,14 @@ PIPELINE_OPTIONS = (
         max=1.0,
     ),
     Option(
+        "on_corrupt_frame",
+        str,
+        "skip",
+        "a recorded frame that exists but cannot be read (a truncated scan, an undecodable image): "
+        "skip it (logged, counted in summary.json) or stop the run with its error",
+        choices=("skip", "error"),
+    ),
+    Option(
         "profile",
         str,
         "indoor-robot",
@@ -389,6 +397,14 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
     return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
 
 
+#: A sensor option that moved: what a corrupt frame does is the core's policy, for every sensor.
+MOVED_SENSOR_KEY = "on_corrupt_frame"
+MOVED_SENSOR_MESSAGE = (
+    "on_corrupt_frame moved to the [pipeline] table (one policy for every sensor): "
+    'write [pipeline] on_corrupt_frame = "skip" or "error"'
+)
+
+
 def _stage(
     raw_table: dict, table: str, kind: str, default_name: str | None, *, registry, source, base_dir: Path
 ) -> StageConfig:
@@ -406,6 +422,9 @@ def _stage(
             f"expected a string (the {kind}'s name), got {_describe(name)}", file=source, table=table, key="name"
         )
     entry = _provider_entry(registry, kind, name, source=source, table=table)
+    declared = {option.name for option in entry.provider.options}
+    if kind == "sensor" and MOVED_SENSOR_KEY in values and MOVED_SENSOR_KEY not in declared:
+        raise ConfigError(MOVED_SENSOR_MESSAGE, file=source, table=table, key=MOVED_SENSOR_KEY)
     extra_tables = removal_stage_tables() if table == "removal" else {}
     found = _Collected()
     subtables: dict[str, dict[str, Any]] = {}

@@ -5,7 +5,16 @@ from __future__ import annotations
 import difflib
 from pathlib import Path
 
-__all__ = ["UserError", "ConfigError", "ConfigErrors", "InputError", "PluginError", "RunTerminated", "did_you_mean"]
+__all__ = [
+    "UserError",
+    "ConfigError",
+    "ConfigErrors",
+    "InputError",
+    "CorruptFrame",
+    "PluginError",
+    "RunTerminated",
+    "did_you_mean",
+]
 
 
 class UserError(Exception):
@@ -47,6 +56,20 @@ class ConfigErrors(ConfigError):
 
 class InputError(UserError):
     """An input file (scan, image, calibration, model, recording) that cannot be used."""
+
+
+class CorruptFrame(InputError):
+    """Frame ``index`` of a recording exists but cannot be read (a truncated scan, an undecodable image).
+
+    A recorded sensor's ``read(i)`` raises it; a sensor that streams its frames yields the
+    instance in the frame's place. The core's frame source then applies ``[pipeline]
+    on_corrupt_frame``: the frame is skipped and counted, or the run stops with this error.
+    The message names the file (or the message) and what was expected.
+    """
+
+    def __init__(self, message: str, *, index: int | None = None):
+        super().__init__(message)
+        self.index = index
 
 
 class PluginError(UserError):

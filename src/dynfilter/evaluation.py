@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .frame_source import FrameSource
 from .geometry import invert, rotation_angle_deg
 from .hookspecs import hookimpl
 from .outputs import METRICS_FILE, write_json
@@ -236,7 +237,7 @@ def evaluate_run(run_dir: Path) -> dict:
     pose_of = dict(zip(sorted(removed), poses))
     counts, estimated, truth = RemovalCounts(), [], []
     last = max(removed) if removed else -1
-    for frame in sensor.frames():
+    for frame in FrameSource(sensor).frames():
         if frame.index > last:
             break
         if frame.index not in removed:

@@ -32,6 +32,7 @@ from .backend_guard import GuardedBackend, checked_motion_prior, sensor_label
 from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .errors import InputError, PluginError, RunTerminated, UserError
 from .frame_map import FrameMap
+from .frame_source import FrameSource
 from .outputs import METRICS_FILE, SUMMARY_FILE, open_no_follow, write_json
 from .removal_stage import RemovalStage
 from .run_folder import RunFolder
@@ -123,6 +124,12 @@ class Pipeline:
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
+        self.frame_source = FrameSource(
+            self.sensor,
+            on_corrupt_frame=config.pipeline["on_corrupt_frame"],
+            max_frames=max_frames,
+            name=self._input_name(),
+        )
         self.threads = thread_plan(config)
         limit_blas_threads()
         detector_stage = config.stages["detector"]
@@ -275,7 +282,7 @@ class Pipeline:
 
     def _prepared_frames(self) -> Iterator[_Prepared]:
         """Frames read and detected, in order: in this thread, or one frame ahead in a worker."""
-        frames = self._limited(self.sensor.frames())
+        frames = iter(self.frame_source)
         detector = _ReplayAwareDetector(self.detector, self.replay)
         if not self.threads.overlap:
             yield from (_prepare(frame, detector, read_ms) for frame, read_ms in frames)
@@ -320,17 +327,6 @@ class Pipeline:
                 except queue.Empty:
                     break
 
-    def _limited(self, frames: Iterator[Frame]) -> Iterator[tuple[Frame, float]]:
-        count = 0
-        while self.max_frames is None or count < self.max_frames:
-            start = time.perf_counter()
-            try:
-                frame = next(frames)
-            except StopIteration:
-                return
-            count += 1
-            yield frame, (time.perf_counter() - start) * 1000.0
-
     # -- helpers ------------------------------------------------------------------
     def _observers(self) -> list:
         from .evaluation import MetricsObserver
@@ -362,7 +358,7 @@ class Pipeline:
 
     def _skipped(self) -> list[dict]:
         skipped = list(self.stats.skipped)
-        for index, reason in getattr(self.sensor, "skipped", []) or []:
+        for index, reason in self.frame_source.skipped:
             skipped.append({"frame": index, "reason": reason})
         return skipped
 
@@ -412,9 +408,7 @@ class Pipeline:
         if not hasattr(self, "_bar"):
             from tqdm import tqdm
 
-            total = len(self.sensor) if hasattr(self.sensor, "__len__") else None
-            if self.max_frames is not None:
-                total = self.max_frames if total is None else min(total, self.max_frames)
+            total = len(self.frame_source) if hasattr(self.sensor, "__len__") else self.max_frames
             self._bar = tqdm(total=total, unit="frame", desc="dynfilter run", dynamic_ncols=True)
         self._bar.update(1)
 

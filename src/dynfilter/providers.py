@@ -7,7 +7,7 @@ provider names that class as its ``params``, and the factory is called with one
 validated instance of it. The factory returns an object with the interface of its kind:
 
 ``sensor``
-    :class:`Sensor` -- yields :class:`~dynfilter.types.Frame` objects.
+    :class:`RecordedSensor` (``len()`` and ``read(i)``) or :class:`LiveSensor` (``frames()``).
 ``detector``
     :class:`Detector` -- turns a frame's camera images into detections.
 ``removal``
@@ -38,6 +38,8 @@ __all__ = [
     "options_of",
     "Provider",
     "Sensor",
+    "RecordedSensor",
+    "LiveSensor",
     "Detector",
     "RemovalStrategy",
     "Backend",
@@ -255,16 +257,41 @@ class Provider:
 
 
 @runtime_checkable
-class Sensor(Protocol):
-    """Yields frames in time order.
+class RecordedSensor(Protocol):
+    """A recording: it says how many frames it has and reads any one of them.
 
-    Optional: ``__len__`` (frames, for the progress bar and resume), ``static_map()``
-    (ground-truth static map, N x 3, map frame) for evaluation, ``close()``, and a
-    ``platform`` attribute: :data:`GROUND_ROBOT` for a wheeled robot on one floor
-    (backends default to ``planar`` then), None or absent when unknown.
+    ``read(i)`` returns frame ``i`` (0-based, in any order, ``Frame.index == i``) and raises
+    :class:`dynfilter.errors.CorruptFrame` when that frame exists but cannot be read. The
+    core (:mod:`dynfilter.frame_source`) iterates ``read(0) .. read(len - 1)`` a few frames
+    ahead in a thread, skips and counts corrupt frames or stops on them (``[pipeline]
+    on_corrupt_frame``), and uses ``len()`` for the progress bar and resume.
+
+    Optional: ``static_map()`` (ground-truth static map, N x 3, map frame) for evaluation,
+    ``close()``, and a ``platform`` attribute: :data:`GROUND_ROBOT` for a wheeled robot on
+    one floor (backends default to ``planar`` then), None or absent when unknown.
+    """
+
+    def __len__(self) -> int: ...
+
+    def read(self, index: int) -> Frame: ...
+
+
+@runtime_checkable
+class LiveSensor(Protocol):
+    """A sensor whose frames come as they come (a live LiDAR or camera, or a capture whose
+    frame count is unknown until it has been decoded to its end).
+
+    ``frames()`` yields frames in time order; in the place of a frame it could not read it
+    yields (does not raise) a :class:`dynfilter.errors.CorruptFrame` with its ``index``, so
+    that the core's one policy skips or stops on it. Optional attributes as for
+    :class:`RecordedSensor`; ``__len__`` when the number of frames is known.
     """
 
     def frames(self) -> Iterator[Frame]: ...
+
+
+#: What a sensor provider's factory returns.
+Sensor = RecordedSensor | LiveSensor
 
 
 @runtime_checkable

@@ -12,6 +12,7 @@ import logging
 from pathlib import Path
 
 from .errors import InputError
+from .frame_source import FrameSource
 from .plugins import load_registry
 
 __all__ = ["config_for_input", "DEFAULT_PIPELINE", "has_cameras"]
@@ -61,7 +62,7 @@ def has_cameras(sensor_table: dict, registry=None) -> bool:
     except Exception:  # noqa: BLE001 -- the run itself reports why the recording does not open
         return True
     try:
-        frame = next(iter(sensor.frames()), None)
+        frame = next(FrameSource(sensor, read_ahead=0).frames(), None)
     except Exception:  # noqa: BLE001
         return True
     finally:
