@@ -77,7 +77,6 @@ def test_read_ahead_gives_the_frames_of_inline_reading_in_order(tmp_path):
         assert np.array_equal(a.points, b.points) and np.array_equal(a.cameras[0].image, b.cameras[0].image)
         assert np.array_equal(a.cameras[0].depth, b.cameras[0].depth)
     # The reading runs in a thread of its own, a few frames ahead of the consumer.
-    names = []
     frames = FrameSource(sensor, read_ahead=2).frames()
     next(frames)
     names = reading_threads()

@@ -169,8 +169,8 @@ class WheelOdometry:
 
     @staticmethod
     def _read_bag(path: Path, topic: str):
+        from .bag_files import bag_topics, open_reader
         from .ros_messages import pose_matrix, stamp_seconds
-        from .rosbag import _open_reader, bag_topics
 
         topics = bag_topics(path)
         if topic not in topics:
@@ -179,7 +179,7 @@ class WheelOdometry:
                 f"{', '.join(f'{t} ({k})' for t, (k, _) in sorted(topics.items()))}"
             )
         times, poses = [], []
-        with _open_reader(path) as reader:
+        with open_reader(path) as reader:
             connections = [c for c in reader.connections if c.topic == topic]
             for connection, _, raw in reader.messages(connections=connections):
                 message = reader.deserialize(raw, connection.msgtype)

@@ -35,6 +35,18 @@ from dynfilter.geometry import as_transform, invert, make_transform
 from dynfilter.providers import option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
 
+from .bag_files import (
+    CAMERA_INFO,
+    IMAGE_TYPES,
+    ODOMETRY,
+    POINTCLOUD,
+    TF,
+    TopicStream,
+    bag_topics,
+    detect_topics,
+    open_reader,
+    reader_path,
+)
 from .realsense_recording import is_realsense_recording
 from .ros_messages import (
     StaticTransforms,
@@ -50,81 +62,9 @@ __all__ = ["RosbagSensor", "RosbagParams", "bag_topics", "detect_topics", "open_
 
 log = logging.getLogger("dynfilter.sensors")
 
-POINTCLOUD = "sensor_msgs/msg/PointCloud2"
-IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED = "sensor_msgs/msg/CompressedImage"
-CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
-ODOMETRY = "nav_msgs/msg/Odometry"
-TF = "tf2_msgs/msg/TFMessage"
-_IMAGE_TYPES = (IMAGE, COMPRESSED)
 # How far (bag time, s) the stream may run past a scan before it is completed without
 # waiting for a paired stream that has gone quiet.
 _LOOKAHEAD = 1.0
-_MAX_BUFFERED = 400
-
-
-def _rosbags():
-    try:
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-    except ImportError as error:
-        raise UserError("the rosbag sensor needs rosbags: pip install 'dynfilter[bags]'") from error
-    return AnyReader, Stores, get_typestore
-
-
-def _reader_path(path: Path) -> Path:
-    """What AnyReader opens: a ``.bag`` file or a ROS 2 bag folder (also from one of its files)."""
-    path = Path(path)
-    if path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
-        return path.parent
-    return path
-
-
-def _open_reader(path: Path):
-    AnyReader, Stores, get_typestore = _rosbags()
-    return AnyReader([_reader_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-
-
-def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
-    """``{topic: (message type, message count)}`` of a bag; InputError when it cannot be read."""
-    try:
-        with _open_reader(path) as reader:
-            topics: dict[str, tuple[str, int]] = {}
-            for connection in reader.connections:
-                _, count = topics.get(connection.topic, (connection.msgtype, 0))
-                topics[connection.topic] = (connection.msgtype, count + connection.msgcount)
-            return topics
-    except UserError:
-        raise
-    except Exception as error:  # rosbags raises its own reader errors per format
-        raise InputError(f"{path}: not a readable ROS bag ({type(error).__name__}: {error})") from error
-
-
-def detect_topics(topics: dict[str, tuple[str, int]]) -> dict[str, str]:
-    """Topic options guessed from a bag's topics (the one PointCloud2, the colour and depth images, ...)."""
-
-    def only(candidates):
-        return candidates[0] if len(candidates) == 1 else ""
-
-    by_type = lambda *types: sorted(t for t, (kind, _) in topics.items() if kind in types)  # noqa: E731
-    images = by_type(*_IMAGE_TYPES)
-    depth = [t for t in images if "depth" in t.lower()]
-    colour = [t for t in images if "depth" not in t.lower()]
-    # Prefer raw over compressed when a camera publishes both.
-    if len(colour) > 1:
-        colour = [t for t in colour if topics[t][0] == IMAGE] or colour
-    chosen = {
-        "lidar_topic": only(by_type(POINTCLOUD)),
-        "image_topic": only(colour),
-        "depth_topic": only([t for t in depth if topics[t][0] == IMAGE] or depth),
-        "odometry_topic": only(by_type(ODOMETRY)),
-    }
-    infos = by_type(CAMERA_INFO)
-    if chosen["image_topic"]:
-        namespace = chosen["image_topic"].rsplit("/", 2)[0]
-        infos = [t for t in infos if t.startswith(namespace)] or infos
-    chosen["camera_info_topic"] = only([t for t in infos if "depth" not in t.lower()] or infos)
-    return chosen
 
 
 def transform_from_xyz_rpy(values) -> np.ndarray:
@@ -146,31 +86,6 @@ def _extrinsics_option(name: str, values, count: int) -> np.ndarray | None:
         )
     except ValueError as error:
         raise UserError(f"[sensor] {name}: {error}") from None
-
-
-class _Stream:
-    """Recent messages of one paired topic, with their header stamps, for nearest-stamp lookup."""
-
-    def __init__(self, topic: str):
-        self.topic = topic
-        self.items: deque[tuple[float, object]] = deque(maxlen=_MAX_BUFFERED)
-        self.latest = -np.inf
-
-    def add(self, stamp: float, message) -> None:
-        self.items.append((stamp, message))
-        self.latest = max(self.latest, stamp)
-
-    def nearest(self, stamp: float, tolerance: float):
-        best = None
-        for item_stamp, message in self.items:
-            gap = abs(item_stamp - stamp)
-            if gap <= tolerance and (best is None or gap < best[0]):
-                best = (gap, item_stamp, message)
-        return best
-
-    def trim(self, before: float) -> None:
-        while self.items and self.items[0][0] < before:
-            self.items.popleft()
 
 
 @dataclass(frozen=True)
@@ -232,8 +147,8 @@ class RosbagSensor(RecordedFrames):
                 )
         wanted = {
             "lidar_topic": (lidar_topic, (POINTCLOUD,)),
-            "image_topic": (image_topic, _IMAGE_TYPES),
-            "depth_topic": (depth_topic, _IMAGE_TYPES),
+            "image_topic": (image_topic, IMAGE_TYPES),
+            "depth_topic": (depth_topic, IMAGE_TYPES),
             "camera_info_topic": (camera_info_topic, (CAMERA_INFO,)),
             "odometry_topic": (odometry_topic, (ODOMETRY,)),
         }
@@ -282,7 +197,7 @@ class RosbagSensor(RecordedFrames):
 
     def _read_static_parts(self) -> None:
         """/tf_static and the first CameraInfo: read once, before the frames."""
-        with _open_reader(self.path) as reader:
+        with open_reader(self.path) as reader:
             tf = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static") and c.msgtype == TF]
             # (reader.messages with no connections would read every message)
             for connection, _, raw in reader.messages(connections=tf) if tf else ():
@@ -322,7 +237,7 @@ class RosbagSensor(RecordedFrames):
     def _scan_stream(self) -> Iterator[tuple[int, Frame | CorruptFrame]]:
         """``(scan index, frame or CorruptFrame)`` of every LiDAR message, read through the bag once."""
         streams = {
-            name: _Stream(topic)
+            name: TopicStream(topic)
             for name, topic in (
                 ("image", self.image_topic),
                 ("depth", self.depth_topic),
@@ -335,7 +250,7 @@ class RosbagSensor(RecordedFrames):
         by_topic = {stream.topic: name for name, stream in streams.items()}
         index = 0
         undecodable: dict[str, int] = {}  # topic -> messages that did not deserialize since the last scan
-        with _open_reader(self.path) as reader:
+        with open_reader(self.path) as reader:
             connections = [c for c in reader.connections if c.topic == self.lidar_topic or c.topic in by_topic]
             for connection, bag_ns, raw in reader.messages(connections=connections):
                 try:
@@ -548,7 +463,7 @@ def open_rosbag_path(path: Path) -> dict | None:
         return None
     if chosen["image_topic"] and not chosen["camera_info_topic"]:
         chosen["image_topic"] = chosen["depth_topic"] = ""
-    return {"path": str(_reader_path(path)), **{k: v for k, v in chosen.items() if v}}
+    return {"path": str(reader_path(path)), **{k: v for k, v in chosen.items() if v}}
 
 
 @hookimpl

@@ -1,0 +1,126 @@
+"""ROS bag files through ``rosbags``: open one (ROS 1 ``.bag``, ROS 2 sqlite3 or mcap), list its topics,
+guess which topics a sensor should read, and hold a topic's recent messages for pairing by stamp."""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from dynfilter.errors import InputError, UserError
+
+__all__ = [
+    "open_reader",
+    "reader_path",
+    "bag_topics",
+    "detect_topics",
+    "POINTCLOUD",
+    "IMAGE",
+    "COMPRESSED",
+    "CAMERA_INFO",
+    "ODOMETRY",
+    "TF",
+    "IMAGE_TYPES",
+    "TopicStream",
+]
+
+#: Messages of one topic held while waiting for the scans they may pair with.
+MAX_BUFFERED = 400
+
+POINTCLOUD = "sensor_msgs/msg/PointCloud2"
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TF = "tf2_msgs/msg/TFMessage"
+IMAGE_TYPES = (IMAGE, COMPRESSED)
+
+
+def _rosbags():
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError as error:
+        raise UserError("the rosbag sensor needs rosbags: pip install 'dynfilter[bags]'") from error
+    return AnyReader, Stores, get_typestore
+
+
+def reader_path(path: Path) -> Path:
+    """What AnyReader opens: a ``.bag`` file or a ROS 2 bag folder (also from one of its files)."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
+        return path.parent
+    return path
+
+
+def open_reader(path: Path):
+    AnyReader, Stores, get_typestore = _rosbags()
+    return AnyReader([reader_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
+    """``{topic: (message type, message count)}`` of a bag; InputError when it cannot be read."""
+    try:
+        with open_reader(path) as reader:
+            topics: dict[str, tuple[str, int]] = {}
+            for connection in reader.connections:
+                _, count = topics.get(connection.topic, (connection.msgtype, 0))
+                topics[connection.topic] = (connection.msgtype, count + connection.msgcount)
+            return topics
+    except UserError:
+        raise
+    except Exception as error:  # rosbags raises its own reader errors per format
+        raise InputError(f"{path}: not a readable ROS bag ({type(error).__name__}: {error})") from error
+
+
+def detect_topics(topics: dict[str, tuple[str, int]]) -> dict[str, str]:
+    """Topic options guessed from a bag's topics (the one PointCloud2, the colour and depth images, ...)."""
+
+    def only(candidates):
+        return candidates[0] if len(candidates) == 1 else ""
+
+    by_type = lambda *types: sorted(t for t, (kind, _) in topics.items() if kind in types)  # noqa: E731
+    images = by_type(*IMAGE_TYPES)
+    depth = [t for t in images if "depth" in t.lower()]
+    colour = [t for t in images if "depth" not in t.lower()]
+    # Prefer raw over compressed when a camera publishes both.
+    if len(colour) > 1:
+        colour = [t for t in colour if topics[t][0] == IMAGE] or colour
+    chosen = {
+        "lidar_topic": only(by_type(POINTCLOUD)),
+        "image_topic": only(colour),
+        "depth_topic": only([t for t in depth if topics[t][0] == IMAGE] or depth),
+        "odometry_topic": only(by_type(ODOMETRY)),
+    }
+    infos = by_type(CAMERA_INFO)
+    if chosen["image_topic"]:
+        namespace = chosen["image_topic"].rsplit("/", 2)[0]
+        infos = [t for t in infos if t.startswith(namespace)] or infos
+    chosen["camera_info_topic"] = only([t for t in infos if "depth" not in t.lower()] or infos)
+    return chosen
+
+
+class TopicStream:
+    """Recent messages of one paired topic, with their header stamps, for nearest-stamp lookup."""
+
+    def __init__(self, topic: str):
+        self.topic = topic
+        self.items: deque[tuple[float, object]] = deque(maxlen=MAX_BUFFERED)
+        self.latest = -np.inf
+
+    def add(self, stamp: float, message) -> None:
+        self.items.append((stamp, message))
+        self.latest = max(self.latest, stamp)
+
+    def nearest(self, stamp: float, tolerance: float):
+        best = None
+        for item_stamp, message in self.items:
+            gap = abs(item_stamp - stamp)
+            if gap <= tolerance and (best is None or gap < best[0]):
+                best = (gap, item_stamp, message)
+        return best
+
+    def trim(self, before: float) -> None:
+        while self.items and self.items[0][0] < before:
+            self.items.popleft()
