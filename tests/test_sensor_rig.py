@@ -117,6 +117,10 @@ def test_sub_tables_are_validated_like_sensor_tables(run_folder):
     config["sensor"]["odometry"]["path"] = "missing.txt"
     with pytest.raises(ConfigError, match=r"\[sensor.odometry\] path: path does not exist"):
         build(config)
+    config = rig_config(run_folder)
+    config["sensor"]["cameras"][0]["on_corrupt_frame"] = "error"
+    with pytest.raises(ConfigError, match=r"\[sensor.cameras\[0\]\] on_corrupt_frame: .*moved to the \[pipeline\]"):
+        build(config)
 
 
 def test_example_robot_config_validates(run_folder, tmp_path):

@@ -185,8 +185,8 @@ class FrameSource:
             sensor_items(self.sensor), self.read_ahead, name=f"dynfilter-read-{type(self.sensor).__name__}"
         )
         try:
+            start = time.perf_counter()  # a skipped frame's reading counts in the next frame's read time
             while self.max_frames is None or self.frames_read < self.max_frames:
-                start = time.perf_counter()
                 try:
                     item = next(items)
                 except StopIteration:
@@ -196,6 +196,7 @@ class FrameSource:
                     continue
                 self.frames_read += 1
                 yield item, (time.perf_counter() - start) * 1000.0
+                start = time.perf_counter()
         finally:
             items.close()
         if self.frames_read == 0 and self.skipped:
