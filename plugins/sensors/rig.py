@@ -34,6 +34,7 @@ nearest in time within ``pair_tolerance``; a scan without one carries a warning.
 from __future__ import annotations
 
 import logging
+import threading
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -66,6 +67,8 @@ __all__ = [
 
 log = logging.getLogger("dynfilter.sensors")
 
+#: How long close() waits for a read in progress in another thread.
+_CLOSE_WAIT_S = 5.0
 #: Keys of a sub-table that belong to the rig, not to the sub-sensor.
 _RIG_KEYS = ("name", "time_offset", "T_camera_lidar", "camera_xyz_rpy")
 
@@ -353,15 +356,26 @@ class RecordedRigSensor(RecordedFrames, RigSensor):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._last_read = -1
+        self._reading = threading.Lock()  # read() runs in the core's reading thread, close() in the run's
 
     def __len__(self) -> int:
         return len(self.lidar)
 
     def read(self, index: int) -> Frame:
-        if self._sources is None or index <= self._last_read:
-            self._restart_cameras()
-        self._last_read = index
-        return self._combined(self.lidar.read(index))
+        with self._reading:
+            if self._sources is None or index <= self._last_read:
+                self._restart_cameras()
+            self._last_read = index
+            return self._combined(self.lidar.read(index))
+
+    def close(self) -> None:
+        # A read still running in the reading thread (a run stopped mid-frame) is given a few seconds;
+        # after that its camera readers are left to that daemon thread (closing a running generator raises).
+        if self._reading.acquire(timeout=_CLOSE_WAIT_S):
+            try:
+                super().close()
+            finally:
+                self._reading.release()
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ Images are taken as undistorted with the ``CameraInfo`` K (or ``intrinsics``).
 from __future__ import annotations
 
 import logging
+import threading
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -62,6 +63,8 @@ __all__ = ["RosbagSensor", "RosbagParams", "bag_topics", "detect_topics", "open_
 
 log = logging.getLogger("dynfilter.sensors")
 
+#: How long close() waits for a read in progress in another thread.
+_CLOSE_WAIT_S = 5.0
 # How far (bag time, s) the stream may run past a scan before it is completed without
 # waiting for a paired stream that has gone quiet.
 _LOOKAHEAD = 1.0
@@ -187,6 +190,7 @@ class RosbagSensor(RecordedFrames):
         self._scans: Iterator | None = None  # the bag being read, from its start
         self._read_ahead: dict[int, Frame | CorruptFrame] = {}  # scans the stream gave before they were asked for
         self._last_read = -1
+        self._reading = threading.Lock()  # read() runs in the core's reading thread, close() in the run's
         self._camera_info = None
         self._T_camera_lidar: np.ndarray | None = None
         self._T_base_lidar: np.ndarray | None = None
@@ -213,23 +217,34 @@ class RosbagSensor(RecordedFrames):
         """Scan ``index`` with its image, depth and odometry; CorruptFrame when the scan cannot be used."""
         if not 0 <= index < len(self):
             raise IndexError(f"{self.path}: scan {index} out of range (the bag has {len(self)} scans)")
-        if self._scans is None or index <= self._last_read:
-            self.close()
-            self._scans = self._scan_stream()
-        while index not in self._read_ahead:
-            found = next(self._scans, None)
-            if found is None:
-                raise CorruptFrame(f"{self.path}: scan {index}: the bag ended before it", index=index)
-            self._read_ahead[found[0]] = found[1]
-        item = self._read_ahead.pop(index)
-        self._last_read = index
-        for earlier in [key for key in self._read_ahead if key < index]:
-            del self._read_ahead[earlier]
+        with self._reading:
+            if self._scans is None or index <= self._last_read:
+                self._close_stream()
+                self._scans = self._scan_stream()
+            while index not in self._read_ahead:
+                found = next(self._scans, None)
+                if found is None:
+                    raise CorruptFrame(f"{self.path}: scan {index}: the bag ended before it", index=index)
+                self._read_ahead[found[0]] = found[1]
+            item = self._read_ahead.pop(index)
+            self._last_read = index
+            for earlier in [key for key in self._read_ahead if key < index]:
+                del self._read_ahead[earlier]
         if isinstance(item, CorruptFrame):
             raise item
         return item
 
     def close(self) -> None:
+        """Close the bag. A read still running in a reading thread (a run stopped mid-frame) is given
+        a few seconds; after that the bag is left to that daemon thread (closing a generator that is
+        running raises)."""
+        if self._reading.acquire(timeout=_CLOSE_WAIT_S):
+            try:
+                self._close_stream()
+            finally:
+                self._reading.release()
+
+    def _close_stream(self) -> None:
         if self._scans is not None:
             self._scans.close()  # closes the bag reader
         self._scans, self._read_ahead, self._last_read = None, {}, -1
