@@ -152,7 +152,7 @@ class FrameSource:
     ``path`` or ``root``). ``read_ahead`` is the number of frames a recorded sensor is read
     ahead in a thread (default :func:`read_ahead_depth`; live sensors are read in the
     caller's thread: their frames arrive in real time and they have receive threads of their
-    own). ``skipped`` holds ``(index, reason)`` of the frames skipped so far.
+    own). ``skipped`` holds ``(index, reason)`` of the frames skipped so far in the current pass.
     """
 
     def __init__(
@@ -181,6 +181,7 @@ class FrameSource:
         return total if self.max_frames is None else min(total, self.max_frames)
 
     def __iter__(self) -> Iterator[tuple[Frame, float]]:
+        self.skipped, self.frames_read = [], 0  # each pass reads the sensor from its start
         items = prefetched(
             sensor_items(self.sensor), self.read_ahead, name=f"dynfilter-read-{type(self.sensor).__name__}"
         )
