@@ -29,18 +29,18 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.errors import InputError
+from dynfilter import Provider, hookimpl
+from dynfilter.errors import CorruptFrame, InputError
+from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import transform_points
-from dynfilter.providers import GROUND_ROBOT
+from dynfilter.providers import GROUND_ROBOT, option
 from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
 
 from .kitti_formats import (
@@ -50,7 +50,6 @@ from .kitti_formats import (
     label_points_in_boxes,
     lidar_poses_from_camera_poses,
     read_calibration,
-    read_key_value_file,
     read_object_labels,
     read_poses,
     read_raw_timestamps,
@@ -58,145 +57,12 @@ from .kitti_formats import (
     read_tracking_labels,
     read_velodyne_bin,
 )
+from .kitti_layout import KittiLayout, find_layout, read_raw_calibration
 from .lazy_images import PNG_GREYSCALE, DecodeDemand, LazyCameraView, png_header, png_size
-from .prefetch import read_ahead
 
-__all__ = ["KittiSensor", "KittiLayout", "find_layout", "open_kitti_path"]
+__all__ = ["KittiSensor", "KittiParams", "KittiLayout", "find_layout", "open_kitti_path"]
 
 log = logging.getLogger("dynfilter.sensors")
-
-
-@dataclass(frozen=True)
-class KittiLayout:
-    """Where the parts of one KITTI folder are (None where a part is absent)."""
-
-    root: Path
-    scans: Path
-    images: Path | None
-    depth: Path | None
-    labels: Path | None
-    calib_file: Path | None
-    calib_folder: Path | None
-    times: Path | None
-    raw_timestamps: Path | None
-    poses: Path | None
-    odometry: Path | None
-    style: str  # "object", "raw" or "tracking"
-    tracking_labels: Path | None = None
-
-
-def _optional_dir(path: Path) -> Path | None:
-    """``path`` if it is a folder, None if nothing is there; an InputError if it is there but unusable."""
-    if path.is_dir():
-        return path
-    if os.path.lexists(path):  # a file of that name, a broken link: present, never silently ignored
-        raise InputError(
-            f"{path}: exists but is not a readable folder ({_what_is(path)}); expected a folder "
-            f"of one file per scan, or nothing at that name"
-        )
-    return None
-
-
-def _optional_file(path: Path) -> Path | None:
-    """``path`` if it is a file, None if nothing is there; an InputError if it is there but unusable."""
-    if path.is_file():
-        return path
-    if os.path.lexists(path):
-        raise InputError(
-            f"{path}: exists but is not a readable file ({_what_is(path)}); expected a text file, "
-            f"or nothing at that name"
-        )
-    return None
-
-
-def _what_is(path: Path) -> str:
-    if path.is_symlink() and not path.exists():
-        return f"a broken symbolic link to {os.readlink(path)}"
-    return "a folder" if path.is_dir() else "a file" if path.is_file() else "not a file or folder"
-
-
-def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:
-    """The layout of a KITTI folder, or None when ``root`` is not one (no scans folder).
-
-    With ``sequence`` (e.g. ``"0016"``), the tracking layout: ``velodyne/SSSS/``,
-    ``image_02/SSSS/``, ``calib/SSSS.txt``, ``label_02/SSSS.txt``.
-    """
-    root = Path(root)
-    if sequence:
-        if not (root / "velodyne" / sequence).is_dir():
-            return None
-        return KittiLayout(
-            root=root,
-            scans=root / "velodyne" / sequence,
-            images=_optional_dir(root / "image_02" / sequence),
-            depth=_optional_dir(root / "depth_02" / sequence),
-            labels=None,
-            calib_file=_optional_file(root / "calib" / f"{sequence}.txt"),
-            calib_folder=None,
-            times=_optional_file(root / "times" / f"{sequence}.txt"),
-            raw_timestamps=None,
-            poses=_optional_file(root / "poses" / f"{sequence}.txt"),
-            odometry=_optional_file(root / "odometry" / f"{sequence}.txt"),
-            style="tracking",
-            tracking_labels=_optional_file(root / "label_02" / f"{sequence}.txt"),
-        )
-    if (root / "velodyne").is_dir():
-        return KittiLayout(
-            root=root,
-            scans=root / "velodyne",
-            images=_optional_dir(root / "image_2"),
-            depth=_optional_dir(root / "depth_2"),
-            labels=_optional_dir(root / "label_2"),
-            calib_file=_optional_file(root / "calib.txt"),
-            calib_folder=_optional_dir(root / "calib"),
-            times=_optional_file(root / "times.txt"),
-            raw_timestamps=None,
-            poses=_optional_file(root / "poses.txt"),
-            odometry=_optional_file(root / "odometry.txt"),
-            style="object",
-        )
-    if (root / "velodyne_points" / "data").is_dir():
-        return KittiLayout(
-            root=root,
-            scans=root / "velodyne_points" / "data",
-            images=_optional_dir(root / "image_02" / "data"),
-            depth=_optional_dir(root / "depth_02" / "data"),
-            labels=None,
-            calib_file=_optional_file(root / "calib.txt"),
-            calib_folder=None,
-            times=_optional_file(root / "times.txt"),
-            raw_timestamps=_optional_file(root / "velodyne_points" / "timestamps.txt"),
-            poses=_optional_file(root / "poses.txt"),
-            odometry=_optional_file(root / "odometry.txt"),
-            style="raw",
-        )
-    return None
-
-
-def _read_raw_calibration(root: Path) -> KittiCalibration | None:
-    """The KITTI raw pair ``calib_cam_to_cam.txt`` + ``calib_velo_to_cam.txt`` (here or one up)."""
-    for folder in (root, root.parent):
-        cam, velo = folder / "calib_cam_to_cam.txt", folder / "calib_velo_to_cam.txt"
-        if cam.is_file() and velo.is_file():
-            cam_values, velo_values = read_key_value_file(cam), read_key_value_file(velo)
-            for key, values, size, source in (
-                ("P_rect_02", cam_values, 12, cam),
-                ("R_rect_00", cam_values, 9, cam),
-                ("R", velo_values, 9, velo),
-                ("T", velo_values, 3, velo),
-            ):
-                if key not in values or values[key].size != size:
-                    raise InputError(f"{source}: calibration {key!r} missing or without {size} values")
-            Tr = np.eye(4)
-            Tr[:3, :3] = velo_values["R"].reshape(3, 3)
-            Tr[:3, 3] = velo_values["T"]
-            return KittiCalibration(
-                cam_values["P_rect_02"].reshape(3, 4),
-                cam_values["R_rect_00"].reshape(3, 3),
-                Tr,
-                source=f"{cam} + {velo}",
-            )
-    return None
 
 
 def _stems(folder: Path, suffix: str) -> list[str]:
@@ -214,25 +80,36 @@ def _describe_difference(expected: list[str], found: list[str]) -> str:
     return "; ".join(parts)
 
 
-class KittiSensor:
-    """Frames from a KITTI-style folder, read lazily one frame at a time.
+@dataclass(frozen=True)
+class KittiParams:
+    path: Path = option(
+        None, "the KITTI folder (with velodyne/ or velodyne_points/data/)", required=True, must_exist=True
+    )
+    camera_name: str = option("front", "name given to the image_2 camera in frames and detections")
+    frame_period: float = option(0.1, "seconds between frames when there is no times.txt", min=0.0)
+    images: bool = option(True, "load image_2 (and depth_2) with each scan")
+    depth_scale: float = option(0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0)
+    person_classes: list[str] = option(list(PERSON_CLASSES), "label classes that are people (case-insensitive)")
+    sequence: str = option(
+        "", 'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/'
+    )
+    decode_images: Literal["on-demand", "eager"] = option(
+        "on-demand",
+        "PNGs: decoded when first used (on-demand; once any frame's "
+        "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
+    )
 
-    ``skipped`` lists ``(frame index, reason)`` of corrupt frames that were not yielded.
+
+class KittiSensor(RecordedFrames):
+    """Frames from a KITTI-style folder, read lazily one frame at a time (a recorded sensor).
+
+    A scan whose depth_2 PNG is missing while other scans have theirs is read without depth,
+    with a warning in ``frame.warnings`` (so counted in ``summary.json``): its colour image
+    and LiDAR scan are still usable, and a missing file is never silent.
     """
 
-    def __init__(
-        self,
-        *,
-        path: Path,
-        camera_name: str = "front",
-        frame_period: float = 0.1,
-        images: bool = True,
-        depth_scale: float = 0.001,
-        person_classes: list[str] | tuple[str, ...] = PERSON_CLASSES,
-        on_corrupt_frame: str = "skip",
-        sequence: str = "",
-        decode_images: str = "on-demand",
-    ):
+    def __init__(self, params: KittiParams):
+        path, sequence, frame_period = params.path, params.sequence, params.frame_period
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: expected a KITTI folder (with velodyne/ or velodyne_points/data/)")
@@ -249,21 +126,19 @@ class KittiSensor:
                 f"{', '.join(sorted(p.name for p in root.iterdir())) or 'nothing'})"
             )
         self.layout = layout
-        self.camera_name = camera_name
-        self.depth_scale = float(depth_scale)
-        self.person_classes = tuple(person_classes)
-        self.on_corrupt_frame = on_corrupt_frame
-        self.decode_images = decode_images
+        self.camera_name = params.camera_name
+        self.depth_scale = float(params.depth_scale)
+        self.person_classes = tuple(params.person_classes)
+        self.decode_images = params.decode_images
         #: Set when any frame's image or depth has been used: from then on frames are decoded when read.
         self._decode_demand = DecodeDemand()
-        self.skipped: list[tuple[int, str]] = []
 
         self.stems = _stems(layout.scans, ".bin")
         if not self.stems:
             raise InputError(f"{layout.scans}: no .bin scans (expected float32 x y z intensity records)")
 
         self.image_paths: list[Path] | None = None
-        if images and layout.images is not None:
+        if params.images and layout.images is not None:
             self.image_paths = self._matching_files(layout.images, (".png", ".jpg"), "image")
         self.depth_paths: list[Path | None] | None = None
         if self.image_paths is not None and layout.depth is not None:
@@ -311,7 +186,7 @@ class KittiSensor:
         if layout.calib_file is not None:
             calibration = read_calibration(layout.calib_file)
         else:
-            calibration = _read_raw_calibration(layout.root)
+            calibration = read_raw_calibration(layout.root)
             if calibration is None:
                 raise InputError(
                     f"{layout.root}: no calibration: expected calib.txt (P2 and Tr or "
@@ -357,24 +232,14 @@ class KittiSensor:
     def __len__(self) -> int:
         return len(self.stems)
 
-    @read_ahead  # decoded in a background thread, a frame or two ahead of the pipeline
-    def frames(self) -> Iterator[Frame]:
-        for index in range(len(self.stems)):
-            try:
-                frame = self.read_frame(index)
-            except InputError as error:
-                if self.on_corrupt_frame == "error":
-                    raise
-                reason = str(error)
-                log.warning("kitti: skipping frame %d: %s", index, reason)
-                self.skipped.append((index, reason))
-                continue
-            yield frame
-        if self.skipped and len(self.skipped) == len(self.stems):
-            raise InputError(f"{self.layout.root}: every frame is corrupt; first: {self.skipped[0][1]}")
+    def read(self, index: int) -> Frame:
+        """Frame ``index`` (position in the sorted scan list); CorruptFrame when it cannot be read."""
+        try:
+            return self._read(index)
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
 
-    def read_frame(self, index: int) -> Frame:
-        """Frame ``index`` (position in the sorted scan list); raises InputError when it is corrupt."""
+    def _read(self, index: int) -> Frame:
         stem = self.stems[index]
         points, intensity = read_velodyne_bin(self.layout.scans / f"{stem}.bin")
         calibration = self.calibrations[index]
@@ -391,6 +256,11 @@ class KittiSensor:
             odometry=None if self.odometry is None else self.odometry[index].copy(),
         )
         frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
+        if self.depth_paths is not None and self.depth_paths[index] is None:
+            frame.warnings.append(
+                f"{self.layout.depth / (stem + '.png')}: no depth image for this scan (other scans have one); "
+                f"the frame has no depth"
+            )
         return frame
 
     def _camera_view(self, index: int, calibration: KittiCalibration, timestamp: float) -> CameraView:
@@ -544,47 +414,7 @@ def dynfilter_providers():
             "kitti",
             KittiSensor,
             "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
-            (
-                Option(
-                    "path",
-                    Path,
-                    None,
-                    "the KITTI folder (with velodyne/ or velodyne_points/data/)",
-                    required=True,
-                    must_exist=True,
-                ),
-                Option("camera_name", str, "front", "name given to the image_2 camera in frames and detections"),
-                Option("frame_period", float, 0.1, "seconds between frames when there is no times.txt", min=0.0),
-                Option("images", bool, True, "load image_2 (and depth_2) with each scan"),
-                Option("depth_scale", float, 0.001, "metres per unit of the 16-bit depth_2 PNGs", min=0.0),
-                Option(
-                    "person_classes",
-                    list[str],
-                    list(PERSON_CLASSES),
-                    "label classes that are people (case-insensitive)",
-                ),
-                Option(
-                    "on_corrupt_frame",
-                    str,
-                    "skip",
-                    "a corrupt frame mid-sequence: skip it (logged) or stop",
-                    choices=("skip", "error"),
-                ),
-                Option(
-                    "sequence",
-                    str,
-                    "",
-                    'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/',
-                ),
-                Option(
-                    "decode_images",
-                    str,
-                    "on-demand",
-                    "PNGs: decoded when first used (on-demand; once any frame's "
-                    "image is used, decoded with each frame in the read-ahead thread) or always with each frame",
-                    choices=("on-demand", "eager"),
-                ),
-            ),
+            KittiParams,
             open_path=open_kitti_path,
         )
     ]

@@ -25,6 +25,7 @@ from .config import PipelineConfig, apply_overrides, load_config, resolve_planar
 from .engine import Engine, EngineState, UnusableFrame
 from .errors import InputError, PluginError, RunTerminated
 from .frame_map import FrameMap
+from .frame_source import FrameSource
 from .observers import RunObservers, log_follow_on
 from .outputs import SUMMARY_FILE, write_json
 from .overlap import Prepared, prepared_frames
@@ -32,7 +33,7 @@ from .removal_stage import RemovalStage
 from .run_folder import RunFolder
 from .run_summary import STAGES, RunStats
 from .thread_plan import limit_blas_threads, thread_plan
-from .types import Frame, RunContext
+from .types import RunContext
 
 __all__ = ["run_pipeline", "resume_run", "Pipeline", "default_output_dir", "STAGES"]
 
@@ -75,6 +76,12 @@ class Pipeline:
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
+        self.frame_source = FrameSource(
+            self.sensor,
+            on_corrupt_frame=config.pipeline["on_corrupt_frame"],
+            max_frames=max_frames,
+            name=self._input_name(),
+        )
         self.threads = thread_plan(config)
         limit_blas_threads()
         detector_stage = config.stages["detector"]
@@ -193,18 +200,7 @@ class Pipeline:
 
     # -- reading --------------------------------------------------------------------
     def _prepared_frames(self) -> Iterator[Prepared]:
-        return prepared_frames(self._limited(self.sensor.frames()), self.engine.detect, overlap=self.threads.overlap)
-
-    def _limited(self, frames: Iterator[Frame]) -> Iterator[tuple[Frame, float]]:
-        count = 0
-        while self.max_frames is None or count < self.max_frames:
-            start = time.perf_counter()
-            try:
-                frame = next(frames)
-            except StopIteration:
-                return
-            count += 1
-            yield frame, (time.perf_counter() - start) * 1000.0
+        return prepared_frames(iter(self.frame_source), self.engine.detect, overlap=self.threads.overlap)
 
     # -- helpers ------------------------------------------------------------------
     def _run_context(self) -> RunContext:
@@ -248,7 +244,7 @@ class Pipeline:
 
     def _skipped(self) -> list[dict]:
         skipped = list(self.stats.skipped)
-        for index, reason in getattr(self.sensor, "skipped", []) or []:
+        for index, reason in self.frame_source.skipped:
             skipped.append({"frame": index, "reason": reason})
         return skipped
 
@@ -295,9 +291,7 @@ class Pipeline:
         if not hasattr(self, "_bar"):
             from tqdm import tqdm
 
-            total = len(self.sensor) if hasattr(self.sensor, "__len__") else None
-            if self.max_frames is not None:
-                total = self.max_frames if total is None else min(total, self.max_frames)
+            total = len(self.frame_source) if hasattr(self.sensor, "__len__") else self.max_frames
             self._bar = tqdm(total=total, unit="frame", desc="dynfilter run", dynamic_ncols=True)
         self._bar.update(1)
 
