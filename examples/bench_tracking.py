@@ -2,7 +2,7 @@
 
 Runs the simulated corridor's continuous sequences through the removal stage --
 the ``ground-truth`` detector, a camera strategy (``frustum`` by default), then
-optionally the :class:`~dynfilter.removal.tracking.DetectionSeededTracker` and the
+optionally the :class:`~dynfilter.removal.detection_tracking.DetectionSeededTracker` and the
 :class:`~dynfilter.removal.moving_objects.MovingObjectFilter` -- and measures,
 against the simulator's per-point ground truth:
 
@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
+from dynfilter.config import build_provider as make
 from dynfilter.geometry import transform_points
-from dynfilter.plugins import load_registry
 from dynfilter.pointcloud import voxel_keys
 from dynfilter.projection import in_view_mask
+from dynfilter.removal.detection_tracking import DetectionSeededTracker
 from dynfilter.removal.lidar_clusters import clear_cache, fit_ground_plane
-from dynfilter.removal.moving_objects import MOVING_OPTIONS, MovingObjectFilter
-from dynfilter.removal.tracking import TRACKING_OPTIONS, DetectionSeededTracker
+from dynfilter.removal.moving_objects import MovingObjectFilter
 from dynfilter.types import STATIC_ID
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,17 +45,6 @@ from bench_io import write_summary  # noqa: E402  (beside this script: the one w
 VARIANTS = ("camera", "camera+tracking", "camera+moving", "camera+tracking+moving")
 MAP_VOXEL = 0.1
 FLOOR_BAND = 0.1
-
-
-def make(kind: str, name: str, **options):
-    """A provider's object from the registry, with its declared defaults filled in."""
-    entry = load_registry().get(kind, name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
-
-
-def stage_options(options) -> dict:
-    return {option.name: option.default for option in options if option.name != "enabled"}
 
 
 @dataclass
@@ -105,8 +94,9 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
     strategy = make("removal", strategy_name)
     stages = {}
     for variant in VARIANTS:
-        tracker = DetectionSeededTracker(**stage_options(TRACKING_OPTIONS)) if "tracking" in variant else None
-        moving = MovingObjectFilter(**stage_options(MOVING_OPTIONS)) if "moving" in variant else None
+        # Each stage with its declared defaults (the params' defaults; ``enabled`` is the stage's switch).
+        tracker = DetectionSeededTracker() if "tracking" in variant else None
+        moving = MovingObjectFilter() if "moving" in variant else None
         stages[variant] = (tracker, moving)
     tallies = {variant: Tally() for variant in VARIANTS}
     max_tracks = 0
@@ -139,7 +129,7 @@ def run_sequence(preset: str, cameras: int, frames: int, strategy_name: str, see
             if tracker is not None or moving is not None:
                 tallies[variant].ms.append(elapsed)
             if tracker is not None:
-                max_tracks = max(max_tracks, len(result.extra["tracks"]))
+                max_tracks = max(max_tracks, len(result.tracks))
             removed = np.zeros(len(frame.points), dtype=bool)
             removed[result.removed] = True
             tallies[variant].add(removed, person, static, out_of_view, person_keys, above_floor)

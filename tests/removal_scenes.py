@@ -149,9 +149,9 @@ def registry_factory(kind: str, name: str, **options):
     """Build a provider from the registry with its declared defaults and ``options`` on top."""
     from dynfilter.plugins import load_registry
 
-    entry = load_registry().get(kind, name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    provider = load_registry().get(kind, name).provider
+    defaults = {option.name: option.default for option in provider.options}
+    return provider.create({**defaults, **options})
 
 
 @lru_cache(maxsize=8)

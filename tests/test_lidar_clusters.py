@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dynfilter.plugins import load_registry
-from dynfilter.removal.lidar_clusters import CLUSTER_OPTIONS, ClusterParams, cluster_scan, fit_ground_plane
+from dynfilter.removal.lidar_clusters import ClusterParams, cluster_scan, fit_ground_plane
 
 FLOOR = -0.9  # LiDAR 0.9 m above the floor
 
@@ -42,11 +42,6 @@ def _scene(seed=0):
     labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts.values())])
     points = np.concatenate(list(parts.values())).astype(np.float32)
     return points, labels, list(parts)
-
-
-def test_options_match_params():
-    params = ClusterParams.from_options({option.name: option.default for option in CLUSTER_OPTIONS})
-    assert params == ClusterParams()
 
 
 def test_ground_plane_is_found_flat_and_tilted():

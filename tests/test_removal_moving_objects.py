@@ -12,8 +12,8 @@ import pytest
 from test_removal_tracking import removed_mask, simulated_steps
 
 from dynfilter.geometry import yaw_transform
-from dynfilter.removal.moving_objects import MOVING_OPTIONS, MovingObjectFilter, RangeImage
-from dynfilter.types import STATIC_ID, Frame, GroundTruth, RemovalResult
+from dynfilter.removal.moving_objects import MovingObjectFilter, MovingParams, RangeImage
+from dynfilter.types import STATIC_ID, Frame, GroundTruth, RemovalResult, TrackRecord
 
 #: Instances of the ``walkers`` preset: three standing, an overtaker (from behind, right),
 #: one meeting the robot (from ahead, left) and one following a few metres behind.
@@ -21,8 +21,8 @@ STANDING = (1, 2, 3)
 OVERTAKER, FOLLOWER = 4, 6
 
 
-def moving_options(**overrides) -> dict:
-    return {**{o.name: o.default for o in MOVING_OPTIONS if o.name != "enabled"}, **overrides}
+def moving_filter(**overrides) -> MovingObjectFilter:
+    return MovingObjectFilter(MovingParams(**overrides))
 
 
 @pytest.fixture(scope="module")
@@ -33,46 +33,24 @@ def steps():
 @pytest.fixture(scope="module")
 def lidar_only(steps):
     """The filter alone, without any camera removal: what it finds is what it found itself."""
-    moving = MovingObjectFilter(**moving_options())
+    moving = moving_filter()
     return [moving.update(step.frame, RemovalResult.nothing()) for step in steps]
 
 
-def test_options_are_the_constructor_keywords():
-    """The lead builds the stage from ``[removal.moving]`` with every option but ``enabled``."""
-    import inspect
-
-    names = [o.name for o in MOVING_OPTIONS]
-    assert names[0] == "enabled" and MOVING_OPTIONS[0].default is False and len(set(names)) == len(names)
-    signature = inspect.signature(MovingObjectFilter)
-    for option in MOVING_OPTIONS[1:]:
-        assert isinstance(option.default, option.type), option.name
-        if option.name in signature.parameters:
-            assert signature.parameters[option.name].default == option.default, option.name
-    MovingObjectFilter(**moving_options())
-    with pytest.raises(TypeError):
-        MovingObjectFilter(**moving_options(no_such_option=1))
-
-
 def test_result_contract(steps, lidar_only):
-    keys = {
-        "id",
-        "class_name",
-        "centroid",
-        "extent",
-        "velocity",
-        "points",
-        "age",
-        "missed",
-        "seeded_by_camera",
-        "free_fraction",
-    }
+    """Every moving cluster is a TrackRecord (LiDAR frame, float64 3-vectors) with its free-space share."""
     flagged = 0
     for _step, result in zip(steps, lidar_only):
         assert result.removed.dtype == np.int64 and np.all(np.diff(result.removed) > 0)
-        for cluster in result.extra["moving_clusters"]:
+        assert result.tracks == [] and result.camera_tracks == []
+        for cluster in result.moving_clusters:
             flagged += 1
-            assert keys <= set(cluster)
-            assert len(cluster["points"]) > 0 and np.all(np.isin(cluster["points"], result.removed))
+            assert isinstance(cluster, TrackRecord) and cluster.class_name == "moving"
+            assert not cluster.seeded_by_camera and 0.0 <= cluster.free_fraction <= 1.0
+            for vector in (cluster.centroid, cluster.extent, cluster.velocity):
+                assert vector.shape == (3,) and vector.dtype == np.float64
+            assert cluster.points.dtype == np.int64
+            assert len(cluster.points) > 0 and np.all(np.isin(cluster.points, result.removed))
     assert flagged > 0
 
 
@@ -111,11 +89,11 @@ def test_without_odometry_it_does_nothing_unless_asked(steps):
     """Scan alignment alone cannot tell walkers from walls in a corridor: no odometry, no removal."""
     from dataclasses import replace
 
-    moving = MovingObjectFilter(**moving_options())
+    moving = moving_filter()
     camera = RemovalResult(np.array([3, 5], dtype=np.int64))
     for step in steps[:15]:
         result = moving.update(replace(step.frame, odometry=None), camera)
-        assert result.removed.tolist() == [3, 5] and result.extra["moving_clusters"] == []
+        assert result.removed.tolist() == [3, 5] and result.moving_clusters == []
 
 
 def test_range_image_free_space():
@@ -134,7 +112,7 @@ def test_range_image_free_space():
 def test_a_box_moving_across_an_empty_room_is_removed_and_a_still_one_is_not():
     """Synthetic scans: one person-sized box walks at 1 m/s, another stands; the floor is flat."""
     rng = np.random.default_rng(0)
-    moving = MovingObjectFilter(**moving_options())
+    moving = moving_filter()
     floor = np.column_stack([rng.uniform(-10, 10, 6000), rng.uniform(-10, 10, 6000), np.full(6000, -0.95)])
 
     def box(x, y, n=300):

@@ -1,4 +1,4 @@
-"""LiDAR tracks seeded by the camera strategy's removals (dynfilter.removal.tracking).
+"""LiDAR tracks seeded by the camera strategy's removals (dynfilter.removal.detection_tracking).
 
 On the simulated corridor (preset ``walkers``, one forward camera, ground-truth
 detector, ``frustum`` strategy): a person the robot drives past keeps being
@@ -15,20 +15,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from dynfilter.config import build_provider as make
 from dynfilter.geometry import yaw_transform
-from dynfilter.plugins import load_registry
 from dynfilter.projection import in_view_mask
-from dynfilter.removal.tracking import TRACKING_OPTIONS, DetectionSeededTracker
-from dynfilter.types import STATIC_ID, Detection, Frame, GroundTruth, RemovalResult
+from dynfilter.removal.detection_tracking import DetectionSeededTracker, TrackingParams
+from dynfilter.types import STATIC_ID, CameraTrackRecord, Detection, Frame, GroundTruth, RemovalResult, TrackRecord
 
 #: People of the ``walkers`` preset (instance ids): standing at x = 4.0, 8.5 and 13.0 m.
 STANDING_NEAR = 1
-
-
-def make(kind: str, name: str, **options):
-    entry = load_registry().get(kind, name)
-    defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
 
 
 @dataclass
@@ -66,8 +60,8 @@ def simulated_steps(preset: str = "walkers", frames: int = 120, cameras: int = 1
     return tuple(steps)
 
 
-def tracker_options(**overrides) -> dict:
-    return {**{o.name: o.default for o in TRACKING_OPTIONS if o.name != "enabled"}, **overrides}
+def new_tracker(**overrides) -> DetectionSeededTracker:
+    return DetectionSeededTracker(TrackingParams(**overrides))
 
 
 def removed_mask(result: RemovalResult, n: int) -> np.ndarray:
@@ -76,9 +70,9 @@ def removed_mask(result: RemovalResult, n: int) -> np.ndarray:
     return mask
 
 
-def holds(result: RemovalResult, ids: np.ndarray, instance: int) -> list[dict]:
+def holds(result: RemovalResult, ids: np.ndarray, instance: int) -> list[TrackRecord]:
     """The tracks whose points are mostly this instance's."""
-    return [t for t in result.extra["tracks"] if len(t["points"]) and np.mean(ids[t["points"]] == instance) > 0.5]
+    return [t for t in result.tracks if len(t.points) and np.mean(ids[t.points] == instance) > 0.5]
 
 
 @pytest.fixture(scope="module")
@@ -89,31 +83,17 @@ def steps():
 @pytest.fixture(scope="module")
 def tracked(steps):
     """The tracker's results over the sequence."""
-    tracker = DetectionSeededTracker(**tracker_options())
+    tracker = new_tracker()
     return [tracker.update(step.frame, step.detections, step.camera) for step in steps]
 
 
-def test_options_are_the_constructor_keywords():
-    """The lead builds the stage from ``[removal.tracking]`` with every option but ``enabled``."""
-    import inspect
-
-    names = [o.name for o in TRACKING_OPTIONS]
-    assert names[0] == "enabled" and len(set(names)) == len(names)
-    enabled = TRACKING_OPTIONS[0]
-    assert enabled.type is bool and enabled.default is False
-    signature = inspect.signature(DetectionSeededTracker)
-    for option in TRACKING_OPTIONS[1:]:
-        assert isinstance(option.default, option.type), option.name
-        if option.name in signature.parameters:
-            assert signature.parameters[option.name].default == option.default, option.name
-    DetectionSeededTracker(**tracker_options())
-    with pytest.raises(TypeError):
-        DetectionSeededTracker(**tracker_options(no_such_option=1))
-
-
 def test_result_contract(steps, tracked):
-    """A new result, a sorted unique superset of the camera's, with the tracks for observers."""
-    keys = {"id", "class_name", "centroid", "extent", "velocity", "points", "age", "missed", "seeded_by_camera"}
+    """A new result, a sorted unique superset of the camera's, with the tracks for observers.
+
+    Every track is a TrackRecord as types.py documents it: centroid, extent and velocity 3-vectors
+    of float64 in the LiDAR frame, int64 points into the scan (all removed); the camera strategy's
+    motion-compensation tracks and its per-detection indices are carried over untouched.
+    """
     saw_tracks = False
     for step, result in zip(steps, tracked):
         assert result is not step.camera
@@ -121,11 +101,18 @@ def test_result_contract(steps, tracked):
         assert np.all(np.diff(result.removed) > 0)
         assert np.all(np.isin(step.camera.removed, result.removed))
         assert result.removed.max(initial=0) < len(step.frame.points)
-        for track in result.extra["tracks"]:
+        assert result.camera_tracks == step.camera.camera_tracks and not result.moving_clusters
+        assert result.per_detection.keys() == step.camera.per_detection.keys()
+        assert all(isinstance(track, CameraTrackRecord) for track in result.camera_tracks)
+        for track in result.tracks:
             saw_tracks = True
-            assert keys <= set(track)
-            assert np.shape(track["centroid"]) == (3,) and np.shape(track["velocity"]) == (3,)
-            assert np.all(np.isin(track["points"], result.removed))
+            assert isinstance(track, TrackRecord) and track.free_fraction is None
+            for vector in (track.centroid, track.extent, track.velocity):
+                assert vector.shape == (3,) and vector.dtype == np.float64
+            assert track.points.dtype == np.int64 and np.all(np.isin(track.points, result.removed))
+            assert track.age >= 1 and track.missed >= 0 and track.class_name == "person"
+            # The velocity is horizontal (people walk on the floor), in the LiDAR frame.
+            assert abs(track.velocity[2]) < 1e-9
     assert saw_tracks
 
 
@@ -201,7 +188,7 @@ def _without_instance(step: Step, instance: int) -> Step:
 def test_tracks_are_dropped_when_their_person_leaves_the_scan(steps):
     """Cut the passed person out of the scans from frame 90 on: their track goes within max_missed scans."""
     max_missed = 5
-    tracker = DetectionSeededTracker(**tracker_options(max_missed=max_missed))
+    tracker = new_tracker(max_missed=max_missed)
     vanish = 90
     person_track = None
     for step in steps:
@@ -212,15 +199,15 @@ def test_tracks_are_dropped_when_their_person_leaves_the_scan(steps):
         if step.frame.index == vanish - 1:
             holders = holds(result, ids, STANDING_NEAR)
             assert holders, "the person's track should be held right before they leave"
-            person_track = holders[0]["id"]
+            person_track = holders[0].id
         if step.frame.index >= vanish + max_missed + 1:
-            assert person_track not in [t["id"] for t in result.extra["tracks"]]
+            assert person_track not in [t.id for t in result.tracks]
     assert person_track is not None
 
 
 def test_without_odometry_tracks_still_follow_the_person(steps):
     """Without wheel odometry the scan-to-scan alignment stands in: the person stays removed."""
-    tracker = DetectionSeededTracker(**tracker_options())
+    tracker = new_tracker()
     removed = total = 0
     for step in steps:
         frame = replace(step.frame, odometry=None)
@@ -235,7 +222,7 @@ def test_without_odometry_tracks_still_follow_the_person(steps):
 
 def test_no_camera_removal_means_no_tracks():
     """Without camera removals nothing is ever seeded: a scan with a static pillar stays whole."""
-    tracker = DetectionSeededTracker(**tracker_options())
+    tracker = new_tracker()
     rng = np.random.default_rng(0)
     angle = rng.uniform(0, 2 * np.pi, 400)
     pillar = np.column_stack([3 + 0.2 * np.cos(angle), 0.2 * np.sin(angle), rng.uniform(-0.9, 0.8, 400)])
@@ -244,4 +231,51 @@ def test_no_camera_removal_means_no_tracks():
     for index in range(5):
         frame = Frame(index, 0.1 * index, points, odometry=yaw_transform(0.0, 0.0, 0.0), ground_truth=GroundTruth())
         result = tracker.update(frame, [], RemovalResult.nothing())
-        assert len(result.removed) == 0 and result.extra["tracks"] == []
+        assert len(result.removed) == 0 and result.tracks == []
+
+
+class _Replayed:
+    """A camera strategy that gives the results the frustum strategy gave these frames."""
+
+    def __init__(self, steps):
+        self.results = {step.frame.index: step.camera for step in steps}
+
+    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        return self.results[frame.index]
+
+
+def _with_non_finite_rows(frame: Frame, count: int) -> Frame:
+    """The frame with ``count`` NaN points put in front (every per-point array grown alike)."""
+
+    def grown(values):
+        return None if values is None else np.concatenate([np.repeat(values[:1], count, axis=0), values])
+
+    points = np.concatenate([np.full((count, 3), np.nan, dtype=np.float32), frame.points])
+    truth = replace(frame.ground_truth, point_instance_ids=grown(frame.ground_truth.point_instance_ids))
+    return replace(
+        frame,
+        points=points,
+        intensity=grown(frame.intensity),
+        ring=grown(frame.ring),
+        point_times=grown(frame.point_times),
+        ground_truth=truth,
+        warnings=[],
+    )
+
+
+def test_track_points_index_the_full_scan_when_the_scan_has_non_finite_points(steps):
+    """The stage runs on the finite points only; the tracks' points are mapped back like ``removed``."""
+    from dynfilter.removal import RemovalStage
+
+    clean = RemovalStage(_Replayed(steps), tracker=new_tracker())
+    dirty = RemovalStage(_Replayed(steps), tracker=new_tracker())
+    offset, compared = 7, 0
+    for step in steps[:80]:
+        expected = clean.remove(step.frame, step.detections)
+        got = dirty.remove(_with_non_finite_rows(step.frame, offset), step.detections)
+        assert got.removed.tolist() == (expected.removed + offset).tolist()
+        assert [t.id for t in got.tracks] == [t.id for t in expected.tracks]
+        for mine, theirs in zip(got.tracks, expected.tracks):
+            assert mine.points.tolist() == (theirs.points + offset).tolist()
+            compared += len(theirs.points)
+    assert compared > 100  # the tracks held points to compare

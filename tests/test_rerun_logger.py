@@ -31,6 +31,7 @@ from dynfilter.types import (
     Rejection,
     RemovalResult,
     RunContext,
+    TrackRecord,
 )
 
 WALKERS = {
@@ -186,6 +187,56 @@ def test_rejected_detections_and_registration_diagnostics_are_logged_where_repor
         read_chunks(tmp_path / RECORDING_FILE, "-vvv"), "/world/lidar/front/image/removed_points", "Points2D:positions"
     )
     assert projected and projected[0].text.count("], [") + 1 >= 2
+
+
+def _track(track_id: int, class_name: str, x: float, speed: float, free_fraction=None) -> TrackRecord:
+    return TrackRecord(
+        track_id,
+        class_name,
+        np.array([x, 1.0, 0.0]),
+        np.array([0.6, 0.5, 1.8]),
+        np.array([speed, 0.0, 0.0]),
+        np.array([0, 1], dtype=np.int64),
+        age=4,
+        missed=0,
+        seeded_by_camera=class_name == "person",
+        free_fraction=free_fraction,
+    )
+
+
+def test_tracks_and_moving_clusters_are_logged_as_boxes_and_cleared_when_gone(tmp_path):
+    """RemovalResult.tracks and .moving_clusters become 3-D boxes with labels and velocity arrows."""
+    points = np.array([[3.0, 1.0, 0.0], [3.1, 1.0, 0.5], [5.0, -4.0, 0.0]], np.float32)
+    run = RunContext(tmp_path, {}, {}, current_map=lambda: points)
+    logger = RerunLogger(tmp_path, _options())
+    logger.dynfilter_run_started(run=run)
+    removals = [
+        RemovalResult(
+            np.array([0, 1]),
+            tracks=[_track(3, "person", 3.0, 1.0), _track(5, "person", 6.0, 0.0)],
+            moving_clusters=[_track(9, "moving", 3.0, 1.0, free_fraction=0.2)],
+        ),
+        RemovalResult.nothing(),
+    ]
+    for index, removal in enumerate(removals):
+        frame = Frame(index, 0.1 * index, points)
+        keep = np.ones(len(points), dtype=bool)
+        keep[removal.removed] = False
+        logger.dynfilter_frame_done(run=run, result=FrameResult(frame, [], removal, keep, np.eye(4), {}))
+    logger.dynfilter_run_finished(run=run, summary={}, interrupted=False)
+    chunks = read_chunks(tmp_path / RECORDING_FILE)
+    assert sum(c.rows for c in chunks_of(chunks, "/world/lidar/tracks", "Boxes3D:centers")) == 1
+    assert sum(c.rows for c in chunks_of(chunks, "/world/lidar/moving_clusters", "Boxes3D:centers")) == 1
+    assert chunks_of(chunks, "/world/lidar/tracks/velocity", "Arrows3D:vectors")
+    printed = read_chunks(tmp_path / RECORDING_FILE, "-vvv")
+    (labels,) = chunks_of(printed, "/world/lidar/tracks", "Boxes3D:labels")
+    assert "person #3 1.0 m/s" in labels.text and "person #5 0.0 m/s" in labels.text
+    (moving,) = chunks_of(printed, "/world/lidar/moving_clusters", "Boxes3D:labels")
+    assert "moving #9 1.0 m/s" in moving.text
+    # The second frame has none: both paths are cleared, not left showing the first frame's boxes.
+    cleared = [c.entity for c in chunks if "Clear" in c.text]
+    assert any(e.endswith("/world/lidar/tracks") for e in cleared), cleared
+    assert any(e.endswith("/world/lidar/moving_clusters") for e in cleared), cleared
 
 
 def _cli(*args, env_changes: dict, cwd: Path) -> subprocess.CompletedProcess:

@@ -158,24 +158,11 @@ RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {"tracking": {"enabled":
 
 
 def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
-    """The removal stage's own sub-tables ([removal.verify], [removal.tracking], [removal.moving])."""
-    from .removal.moving_objects import MOVING_OPTIONS
-    from .removal.person_verification import VERIFY_OPTIONS
-    from .removal.tracking import TRACKING_OPTIONS
+    """The removal stage's own sub-tables ([removal.verify], [removal.tracking], [removal.moving]),
+    as the removal package declares them."""
+    from .removal import substage_options
 
-    return {
-        "verify": _with_enabled(VERIFY_OPTIONS, "verify every detection's LiDAR cluster"),
-        "tracking": _with_enabled(TRACKING_OPTIONS, "follow detected objects as LiDAR tracks out of the camera's view"),
-        "moving": _with_enabled(MOVING_OPTIONS, "remove moving LiDAR clusters that no camera saw"),
-    }
-
-
-def _with_enabled(options, help_text: str) -> tuple[Option, ...]:
-    """A sub-stage's options, led by the ``enabled`` switch (declared here unless the stage has one)."""
-    options = tuple(options)
-    if any(option.name == "enabled" for option in options):
-        return options
-    return (Option("enabled", bool, False, help_text),) + options
+    return substage_options()
 
 
 CORE_TABLES: dict[str, tuple[Option, ...]] = {

@@ -432,7 +432,7 @@ class OutputWriter:
         self.timestamps.append(float(result.frame.timestamp))
         self.poses.append(np.array(result.pose))
         self.removed.add(result.frame.index, result.removal.removed)
-        if result.removal.extra.get("replayed"):
+        if result.removal.replayed:
             return  # resuming: the files on disk already cover this frame; flush once past them
         self._since_flush += 1
         if self.flush_every and self._since_flush >= self.flush_every:

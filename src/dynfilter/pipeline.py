@@ -33,7 +33,7 @@ from .config import PipelineConfig, apply_overrides, load_config, resolve_planar
 from .errors import InputError, PluginError, RunTerminated, UserError
 from .frame_map import FrameMap
 from .outputs import METRICS_FILE, SUMMARY_FILE, open_no_follow, write_json
-from .removal_stage import RemovalStage
+from .removal.stage import RemovalStage
 from .run_folder import RunFolder
 from .thread_plan import limit_blas_threads, thread_plan
 from .types import Detection, Frame, FrameResult, GroundTruth, RemovalResult, RunContext
@@ -247,7 +247,7 @@ class Pipeline:
         frame, detections, timings = prepared.frame, prepared.detections, dict(prepared.timings_ms)
         start = time.perf_counter()
         if frame.index in self.replay:
-            removal = RemovalResult(self.replay[frame.index], extra={"replayed": True})
+            removal = RemovalResult(self.replay[frame.index], replayed=True)
         else:
             removal = self.removal.remove(frame, detections)
         removal.removed = _checked_indices(removal.removed, len(frame.points), frame.index)

@@ -150,7 +150,7 @@ class RerunLogger:
                 [(d, why) for d, why in rejected if getattr(d, "camera", None) == view.name],
                 frame.points[removed],
             )
-        self._log_tracks(result.removal.extra)
+        self._log_tracks(result.removal)
         self._log_trajectory(pose, frame.ground_truth)
         self._log_registration(pose, _registration_diagnostics(result))
         if self.frames % self.options["map_every"] == 0:
@@ -282,10 +282,11 @@ class RerunLogger:
             path, self.rr.Boxes2D(array=boxes, array_format=self.rr.Box2DFormat.XYXY, labels=labels, colors=colour)
         )
 
-    def _log_tracks(self, extra: dict) -> None:
+    def _log_tracks(self, removal) -> None:
+        """The LiDAR tracks and the moving clusters (:class:`~dynfilter.types.TrackRecord`) as boxes
+        with velocity arrows; a path whose last frame had boxes and this one none is cleared."""
         rr = self.rr
-        for key, path in (("tracks", paths.TRACKS), ("moving_clusters", paths.MOVING)):
-            items = [t for t in extra.get(key) or [] if isinstance(t, dict) and "centroid" in t]
+        for items, path in ((removal.tracks, paths.TRACKS), (removal.moving_clusters, paths.MOVING)):
             if not items:
                 if path in self._shown_tracks:  # last frame's boxes are gone now
                     self._log(path, rr.Clear(recursive=False))
@@ -293,13 +294,10 @@ class RerunLogger:
                     self._shown_tracks.discard(path)
                 continue
             self._shown_tracks.add(path)
-            centres = np.array([t["centroid"] for t in items], dtype=np.float32).reshape(-1, 3)
-            sizes = np.array([t.get("extent", (0.5, 0.5, 1.8)) for t in items], dtype=np.float32).reshape(-1, 3)
-            velocity = np.array([t.get("velocity", (0, 0, 0)) for t in items], dtype=np.float32).reshape(-1, 3)
-            labels = [
-                f"{t.get('class_name', 'object')} #{t.get('id', '?')} {np.linalg.norm(v):.1f} m/s"
-                for t, v in zip(items, velocity)
-            ]
+            centres = np.array([t.centroid for t in items], dtype=np.float32).reshape(-1, 3)
+            sizes = np.array([t.extent for t in items], dtype=np.float32).reshape(-1, 3)
+            velocity = np.array([t.velocity for t in items], dtype=np.float32).reshape(-1, 3)
+            labels = [f"{t.class_name} #{t.id} {np.linalg.norm(v):.1f} m/s" for t, v in zip(items, velocity)]
             self._log(path, rr.Boxes3D(centers=centres, half_sizes=sizes / 2, labels=labels))
             self._log(f"{path}/velocity", rr.Arrows3D(origins=centres, vectors=velocity))
 
@@ -368,12 +366,9 @@ def _box_label(detection, reason: str | None = None) -> str:
 def _rejected_detections(result) -> list[tuple]:
     """(detection, reason) for each detection whose points were left in the scan: the removal's
     ``RemovalResult.rejected`` (``Rejection``: ``index``, ``detection``, ``reason``), and, where a
-    stage reports them so, ``FrameResult.rejected_detections`` or ``removal.extra["rejected_detections"]``
-    (detections, optionally with a ``reason``)."""
+    stage reports them so, ``FrameResult.rejected_detections`` (detections, optionally with a ``reason``)."""
     found = [(r.detection, getattr(r, "reason", None)) for r in getattr(result.removal, "rejected", None) or []]
     reported = getattr(result, "rejected_detections", None)
-    if reported is None:
-        reported = result.removal.extra.get("rejected_detections")
     found += [(d, getattr(d, "reason", None)) for d in reported or []]
     return found
 

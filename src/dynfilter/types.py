@@ -20,6 +20,8 @@ __all__ = [
     "Detection",
     "RemovalResult",
     "Rejection",
+    "TrackRecord",
+    "CameraTrackRecord",
     "FrameResult",
     "RegistrationReport",
     "RunContext",
@@ -183,22 +185,70 @@ class Rejection:
     points: int = 0
 
 
+@dataclass(frozen=True)
+class TrackRecord:
+    """One LiDAR track of a frame, as the removal stage reports it to observers.
+
+    Filled by the LiDAR tracker (``[removal.tracking]``, :attr:`RemovalResult.tracks`) and the
+    moving-cluster filter (``[removal.moving]``, :attr:`RemovalResult.moving_clusters`).
+    ``centroid`` (3, float64, m) and ``velocity`` (3, float64, m/s, horizontal) are in the
+    frame's LiDAR frame; ``extent`` (3, float64, m) is the smoothed box size of its cluster
+    along the LiDAR axes; ``points`` (int64) are its removed points, indices into the frame's
+    full input scan (empty when it holds none this frame); ``age`` counts the scans since it
+    started, ``missed`` the scans since its last measurement. ``free_fraction`` (moving
+    clusters only, else None) is the share of its points in the previous scan's free space.
+    """
+
+    id: int
+    class_name: str
+    centroid: np.ndarray
+    extent: np.ndarray
+    velocity: np.ndarray
+    points: np.ndarray
+    age: int
+    missed: int
+    seeded_by_camera: bool
+    free_fraction: float | None = None
+
+
+@dataclass(frozen=True)
+class CameraTrackRecord:
+    """One track of the camera strategy's motion compensation (``compensate_motion``).
+
+    ``position`` (2, float64, m) is the object's last x/y and ``velocity`` (2, float64, m/s)
+    its smoothed horizontal velocity, both in the odometry frame (``frame.odometry``'s; the
+    LiDAR frame of that frame when the frame has no odometry).
+    """
+
+    id: int
+    class_name: str
+    position: np.ndarray
+    velocity: np.ndarray
+
+
 @dataclass
 class RemovalResult:
     """What removal decided for one frame.
 
     ``removed`` holds sorted, unique int64 indices into the frame's *full input*
     scan, whatever downsampling a strategy did inside. ``per_detection`` (optional)
-    maps the index of a detection in the detections list to the indices it removed;
-    ``extra`` carries strategy-specific data for observers (e.g. tracks);
+    maps the index of a detection in the detections list to the int64 indices it removed;
     ``rejected`` the detections whose points were left in the scan, with the reason
     (:class:`Rejection`; filled by the LiDAR verification, ``[removal.verify]``).
+    ``tracks``: the LiDAR tracks (:class:`TrackRecord`, ``[removal.tracking]``);
+    ``moving_clusters``: the moving clusters removed (:class:`TrackRecord` with
+    ``free_fraction``, ``[removal.moving]``); ``camera_tracks``: the camera strategy's
+    motion-compensation tracks (:class:`CameraTrackRecord`). ``replayed`` is True when the
+    removal was not computed but read back from an earlier run (``dynfilter run --resume``).
     """
 
     removed: np.ndarray
     per_detection: dict[int, np.ndarray] = field(default_factory=dict)
-    extra: dict = field(default_factory=dict)
     rejected: list[Rejection] = field(default_factory=list)
+    tracks: list[TrackRecord] = field(default_factory=list)
+    moving_clusters: list[TrackRecord] = field(default_factory=list)
+    camera_tracks: list[CameraTrackRecord] = field(default_factory=list)
+    replayed: bool = False
 
     @classmethod
     def from_mask(cls, mask: np.ndarray, **kwargs) -> RemovalResult:

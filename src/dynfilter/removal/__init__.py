@@ -15,6 +15,10 @@ built-in strategies, the same way a third party would add one.
 Both camera-driven strategies can complete partly matched objects by region
 growing and compensate the camera-to-LiDAR time offset (options ``grow``,
 ``compensate_motion``; see :mod:`.detection_removal`).
+
+The removal stage around the strategy (:mod:`.stage`: LiDAR verification, tracks, moving
+clusters, each a sub-table of ``[removal]``) is what the pipeline runs; ``config`` asks
+:func:`substage_options` for the sub-tables' options.
 """
 
 from __future__ import annotations
@@ -22,11 +26,11 @@ from __future__ import annotations
 from ..hookspecs import hookimpl
 from ..providers import Provider
 from ..types import Detection, Frame, RemovalResult
-from .detection_removal import COMMON_OPTIONS
-from .frustum import FRUSTUM_OPTIONS, FrustumRemoval
-from .rgbd_cluster import RGBD_OPTIONS, RgbdClusterRemoval
+from .frustum import FrustumRemoval, FrustumRemovalParams
+from .rgbd_cluster import RgbdClusterRemoval, RgbdClusterRemovalParams
+from .stage import SUBSTAGES, RemovalStage, substage_options
 
-__all__ = ["NoRemoval", "FrustumRemoval", "RgbdClusterRemoval"]
+__all__ = ["NoRemoval", "FrustumRemoval", "RgbdClusterRemoval", "RemovalStage", "SUBSTAGES", "substage_options"]
 
 
 class NoRemoval:
@@ -45,7 +49,7 @@ def dynfilter_providers() -> list[Provider]:
             "frustum",
             FrustumRemoval,
             "LiDAR points in each detection's box/mask and depth range (depth image or LiDAR-derived)",
-            FRUSTUM_OPTIONS + COMMON_OPTIONS,
+            FrustumRemovalParams,
         ),
         Provider(
             "removal",
@@ -53,6 +57,6 @@ def dynfilter_providers() -> list[Provider]:
             RgbdClusterRemoval,
             "the paper's method: cluster the RGB-D points in each box, match the object's cluster to "
             "the LiDAR by nearest-neighbour search",
-            RGBD_OPTIONS + COMMON_OPTIONS,
+            RgbdClusterRemovalParams,
         ),
     ]

@@ -28,55 +28,50 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import invert, transform_points
-from ..providers import Option
+from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
-from .motion_compensation import EgoMotion, ObjectTracker
+from .motion_compensation import ObjectTracker, OdometryEgoMotion
 from .region_growing import Growth, grow_regions, growth_problem
 from .small_stats import column_medians
 
-__all__ = ["COMMON_OPTIONS", "DetectionItem", "DetectionRemoval"]
+__all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
-#: Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py).
-COMMON_OPTIONS: tuple[Option, ...] = (
-    Option(
-        "class_sizes",
-        list[str],
+
+@dataclass(frozen=True)
+class DetectionRemovalParams:
+    """Options shared by the camera-driven strategies (defaults chosen by examples/bench_removal.py);
+    each strategy's params inherit them, after its own."""
+
+    class_sizes: list[str] = option(
         ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
         "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) bounding what is removed per detected class",
-    ),
-    Option("default_size", str, "1.0x1.0x2.0", "size prior (WxLxH, m) of classes not in class_sizes"),
-    Option("grow", bool, True, "complete matched objects by region growing over their LiDAR cluster"),
-    Option(
-        "grow_radius",
-        float,
+    )
+    default_size: str = option("1.0x1.0x2.0", "size prior (WxLxH, m) of classes not in class_sizes")
+    grow: bool = option(True, "complete matched objects by region growing over their LiDAR cluster")
+    grow_radius: float = option(
         0.15,
         "region growing links LiDAR points closer than this horizontally "
         "(vertically: twice this, or the ring spacing at the object's range), m",
         min=0.01,
-    ),
-    Option("grow_margin", float, 0.1, "growth stays within the class-sized cylinder widened by this, m", min=0.0),
-    Option(
-        "ring_spacing_deg",
-        float,
+    )
+    grow_margin: float = option(0.1, "growth stays within the class-sized cylinder widened by this, m", min=0.0)
+    ring_spacing_deg: float = option(
         2.0,
         "vertical angle between the LiDAR's rings (VLP-16: 2); region growing links rings this far apart",
         min=0.0,
         max=30.0,
-    ),
-    Option("floor_clearance", float, 0.04, "points less than this above the local floor are never removed, m", min=0.0),
-    Option(
-        "compensate_motion",
-        bool,
+    )
+    floor_clearance: float = option(0.04, "points less than this above the local floor are never removed, m", min=0.0)
+    compensate_motion: bool = option(
         False,
         "move camera evidence by the robot's and the object's motion over t_lidar - t_camera (off: region "
         "growing recovers what the offset costs, see examples/bench_removal.py)",
-    ),
-    Option("track_gate", float, 1.0, "an object continues a track within this distance of its prediction, m", min=0.05),
-    Option("max_speed", float, 3.0, "object speeds are clipped to this, m/s", min=0.0),
-)
+    )
+    track_gate: float = option(1.0, "an object continues a track within this distance of its prediction, m", min=0.05)
+    max_speed: float = option(3.0, "object speeds are clipped to this, m/s", min=0.0)
 
 
 #: Scan points in a box this far (m) behind or in front of the object's depth range are not the object.
@@ -108,26 +103,14 @@ class DetectionItem:
 class DetectionRemoval:
     """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
 
-    def __init__(
-        self,
-        *,
-        class_sizes: list[str],
-        default_size: str,
-        grow: bool,
-        grow_radius: float,
-        grow_margin: float,
-        ring_spacing_deg: float,
-        floor_clearance: float,
-        compensate_motion: bool,
-        track_gate: float,
-        max_speed: float,
-    ):
-        self.sizes = ClassSizes(list(class_sizes), default_size)
-        self.grow, self.grow_radius, self.grow_margin = bool(grow), float(grow_radius), float(grow_margin)
-        self.floor_clearance, self.ring_spacing_deg = float(floor_clearance), float(ring_spacing_deg)
-        self.compensate_motion = bool(compensate_motion)
-        self.ego = EgoMotion()
-        self.tracker = ObjectTracker(gate=track_gate, max_speed=max_speed)
+    def __init__(self, params: DetectionRemovalParams):
+        self.sizes = ClassSizes(list(params.class_sizes), params.default_size)
+        self.grow, self.grow_radius = bool(params.grow), float(params.grow_radius)
+        self.grow_margin, self.floor_clearance = float(params.grow_margin), float(params.floor_clearance)
+        self.ring_spacing_deg = float(params.ring_spacing_deg)
+        self.compensate_motion = bool(params.compensate_motion)
+        self.ego = OdometryEgoMotion()
+        self.tracker = ObjectTracker(gate=params.track_gate, max_speed=params.max_speed)
         self.frame: Frame | None = None
         self.cameras: CameraProjections | None = None
         #: Per detection index: (centre x/y, neighbourhood indices, floor height) a strategy already found.
@@ -168,15 +151,7 @@ class DetectionRemoval:
             self.tracker.update(frame.timestamp, observations)
         parts = [v for v in per_detection.values() if len(v)]
         removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
-        return RemovalResult(
-            removed,
-            per_detection,
-            {
-                "tracks": [
-                    (t.track_id, t.class_name, t.position.tolist(), t.velocity.tolist()) for t in self.tracker.tracks
-                ]
-            },
-        )
+        return RemovalResult(removed, per_detection, camera_tracks=self.tracker.records())
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
         """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which

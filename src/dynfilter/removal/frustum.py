@@ -32,30 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..projection import project_points
-from ..providers import Option
+from ..providers import option
 from .depth_range import DepthGroup, depth_groups, object_depth_group
-from .detection_removal import DetectionItem, DetectionRemoval
+from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 
-__all__ = ["FRUSTUM_OPTIONS", "FrustumParams", "FrustumRemoval", "frustum_seeds"]
-
-FRUSTUM_OPTIONS: tuple[Option, ...] = (
-    Option("depth_margin", float, 0.25, "the object's depth range is widened by this on both sides, m", min=0.0),
-    Option("use_depth_image", bool, True, "take the depth range from the depth image when a camera has one"),
-    Option("depth_stride", int, 4, "every n-th depth pixel (in rows and columns) is read", min=1),
-    Option(
-        "lidar_gap",
-        float,
-        0.3,
-        "LiDAR depths farther apart than this (+2% of the depth) are separate objects, m",
-        min=0.01,
-    ),
-    Option(
-        "size_prior",
-        bool,
-        True,
-        "depths farther than an object of the class's height can be with this box height are background",
-    ),
-)
+__all__ = ["FrustumParams", "FrustumRemovalParams", "FrustumRemoval", "frustum_seeds"]
 
 #: Depth-image depths farther apart than this (+1% of the depth) belong to separate surfaces, m.
 DEPTH_IMAGE_GAP = 0.1
@@ -78,28 +59,31 @@ BORDER_PIXELS = 2
 
 @dataclass(frozen=True)
 class FrustumParams:
-    depth_margin: float = 0.25
-    use_depth_image: bool = True
-    depth_stride: int = 4
-    lidar_gap: float = 0.3
-    size_prior: bool = True
+    """The frustum method's own options (also the LiDAR-only fallback of ``rgbd-cluster-nn``)."""
+
+    depth_margin: float = option(0.25, "the object's depth range is widened by this on both sides, m", min=0.0)
+    use_depth_image: bool = option(True, "take the depth range from the depth image when a camera has one")
+    depth_stride: int = option(4, "every n-th depth pixel (in rows and columns) is read", min=1)
+    lidar_gap: float = option(
+        0.3, "LiDAR depths farther apart than this (+2% of the depth) are separate objects, m", min=0.01
+    )
+    size_prior: bool = option(
+        True, "depths farther than an object of the class's height can be with this box height are background"
+    )
+
+
+@dataclass(frozen=True)
+class FrustumRemovalParams(DetectionRemovalParams, FrustumParams):
+    """Options of the ``frustum`` strategy: :class:`FrustumParams`, then the common ones."""
 
 
 class FrustumRemoval(DetectionRemoval):
     """Removes the LiDAR points in each detection's box and depth range."""
 
-    def __init__(
-        self,
-        *,
-        depth_margin: float,
-        use_depth_image: bool,
-        depth_stride: int,
-        lidar_gap: float,
-        size_prior: bool,
-        **common,
-    ):
-        super().__init__(**common)
-        self.params = FrustumParams(depth_margin, use_depth_image, depth_stride, lidar_gap, size_prior)
+    def __init__(self, params: FrustumRemovalParams | None = None):
+        params = params or FrustumRemovalParams()
+        super().__init__(params)
+        self.params = params
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         return {item.index: frustum_seeds(self, item, self.params) for item in items}

@@ -29,62 +29,41 @@ filter cluster each scan only once when they share parameters.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ..providers import Option
+from ..providers import option
 
-__all__ = ["ClusterParams", "ScanClusters", "CLUSTER_OPTIONS", "cluster_scan", "clear_cache", "fit_ground_plane"]
-
-#: Options of the clustering, declared by both the tracker and the moving-object filter.
-CLUSTER_OPTIONS: tuple[Option, ...] = (
-    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the scan is clustered on, m", min=0.01),
-    Option(
-        "cluster_tolerance", float, 0.25, "cells closer than this belong to one cluster (single linkage), m", min=0.01
-    ),
-    Option("min_range", float, 0.4, "points closer than this (x/y) to the sensor are ignored (robot body), m", min=0.0),
-    Option("max_range", float, 25.0, "points farther than this (x/y) are not clustered, m", min=0.5),
-    Option("fit_ground", bool, True, "fit the floor plane to every scan (false: a flat floor at ground_height)"),
-    Option("ground_height", float, -0.5, "height of the floor in the LiDAR frame when fit_ground is false, m"),
-    Option("ground_radius", float, 10.0, "the floor plane is fitted to the points within this radius, m", min=1.0),
-    Option("ground_tolerance", float, 0.15, "points less than this above the floor are ground, m", min=0.0),
-    Option(
-        "floor_clearance", float, 0.04, "low points (feet) above this join the cluster right above them, m", min=0.0
-    ),
-    Option("max_height", float, 2.3, "points more than this above the floor (ceiling) are left out, m", min=0.1),
-)
+__all__ = ["ClusterParams", "ScanClusters", "cluster_scan", "clear_cache", "fit_ground_plane"]
 
 
 @dataclass(frozen=True)
 class ClusterParams:
-    """Parameters of :func:`cluster_scan` (see :data:`CLUSTER_OPTIONS`)."""
+    """Parameters of :func:`cluster_scan`; options of the tracker and the moving-object filter,
+    whose params inherit them (:meth:`of` takes them back out)."""
 
-    voxel_size: float = 0.1
-    cluster_tolerance: float = 0.25
-    min_range: float = 0.4
-    max_range: float = 25.0
-    fit_ground: bool = True
-    ground_height: float = -0.5
-    ground_radius: float = 10.0
-    ground_tolerance: float = 0.15
-    floor_clearance: float = 0.04
-    max_height: float = 2.3
+    voxel_size: float = option(0.1, "cell size of the ground-plane grid the scan is clustered on, m", min=0.01)
+    cluster_tolerance: float = option(
+        0.25, "cells closer than this belong to one cluster (single linkage), m", min=0.01
+    )
+    min_range: float = option(0.4, "points closer than this (x/y) to the sensor are ignored (robot body), m", min=0.0)
+    max_range: float = option(25.0, "points farther than this (x/y) are not clustered, m", min=0.5)
+    fit_ground: bool = option(True, "fit the floor plane to every scan (false: a flat floor at ground_height)")
+    ground_height: float = option(-0.5, "height of the floor in the LiDAR frame when fit_ground is false, m")
+    ground_radius: float = option(10.0, "the floor plane is fitted to the points within this radius, m", min=1.0)
+    ground_tolerance: float = option(0.15, "points less than this above the floor are ground, m", min=0.0)
+    floor_clearance: float = option(0.04, "low points (feet) above this join the cluster right above them, m", min=0.0)
+    max_height: float = option(2.3, "points more than this above the floor (ceiling) are left out, m", min=0.1)
 
     @classmethod
-    def from_options(cls, options: dict) -> ClusterParams:
-        """The clustering parameters out of a stage's option dict (other keys are ignored)."""
-        names = cls.__dataclass_fields__.keys()
-        return cls(
-            **{
-                name: (bool(options[name]) if name == "fit_ground" else float(options[name]))
-                for name in names
-                if name in options
-            }
-        )
+    def of(cls, params: ClusterParams) -> ClusterParams:
+        """The clustering parameters alone, out of a params object that inherits them (a cache key
+        shared by the stages that cluster the same scan alike)."""
+        return cls(**{item.name: getattr(params, item.name) for item in fields(cls)})
 
 
 @dataclass

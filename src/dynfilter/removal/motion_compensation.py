@@ -5,7 +5,7 @@ t_camera`` the camera-derived object is where it *was*, the LiDAR shows where it
 *is*. Two motions happen in ``dt``:
 
 * **the robot's** (ego-motion): from wheel odometry of consecutive frames at
-  constant velocity, :class:`EgoMotion` gives the LiDAR's pose at the camera's
+  constant velocity, :class:`OdometryEgoMotion` gives the LiDAR's pose at the camera's
   time, so the camera is related to the scan through ``T_camera_lidar @
   T_lidar(t_cam)_lidar(t_lidar)`` instead of the bare extrinsic (exact for static
   points, whatever the robot does);
@@ -27,9 +27,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry import invert
-from ..types import Frame
+from ..types import CameraTrackRecord, Frame
 
-__all__ = ["EgoMotion", "Track", "ObjectTracker", "scaled_motion"]
+__all__ = ["OdometryEgoMotion", "CameraTrack", "ObjectTracker", "scaled_motion"]
 
 
 def scaled_motion(T_prev_curr: np.ndarray, fraction: float) -> np.ndarray:
@@ -40,7 +40,7 @@ def scaled_motion(T_prev_curr: np.ndarray, fraction: float) -> np.ndarray:
     return scaled
 
 
-class EgoMotion:
+class OdometryEgoMotion:
     """The robot's motion around the current frame, from the odometry of the previous one."""
 
     def __init__(self, max_gap: float = 1.0):
@@ -73,8 +73,10 @@ class EgoMotion:
 
 
 @dataclass
-class Track:
-    """One followed object: its last position (odometry frame, x/y), time and velocity."""
+class CameraTrack:
+    """One object the camera strategy removed, followed: its last position (odometry frame, x/y),
+    time and velocity (not a :class:`~.lidar_tracks.LidarTrack`: nearest-centroid, for motion
+    compensation only)."""
 
     track_id: int
     class_name: str
@@ -99,7 +101,7 @@ class ObjectTracker:
 
     def __init__(self, *, gate: float = 1.0, max_speed: float = 3.0, max_age: float = 1.0, smoothing: float = 0.6):
         self.gate, self.max_speed, self.max_age, self.smoothing = gate, max_speed, max_age, smoothing
-        self.tracks: list[Track] = []
+        self.tracks: list[CameraTrack] = []
         self._next_id = 1
 
     def velocity_near(self, class_name: str, position: np.ndarray, time: float) -> np.ndarray:
@@ -141,9 +143,13 @@ class ObjectTracker:
         for o, (class_name, position) in enumerate(observations):
             if o not in used_obs:
                 self.tracks.append(
-                    Track(self._next_id, class_name, np.array(position[:2], dtype=np.float64), time, np.zeros(2))
+                    CameraTrack(self._next_id, class_name, np.array(position[:2], dtype=np.float64), time, np.zeros(2))
                 )
                 self._next_id += 1
+
+    def records(self) -> list[CameraTrackRecord]:
+        """What observers see of the tracks (:class:`~dynfilter.types.CameraTrackRecord`)."""
+        return [CameraTrackRecord(t.track_id, t.class_name, t.position.copy(), t.velocity.copy()) for t in self.tracks]
 
     def reset(self) -> None:
         self.tracks = []

@@ -6,7 +6,7 @@ saw them. Two independent pieces of evidence must agree, so that parked, static
 things (a cabinet, a pillar, a person standing still) are never removed:
 
 * **Motion of the cluster.** Every person-sized cluster is tracked
-  (:class:`~.tracking.ClusterTracker`: constant-velocity Kalman filter in the
+  (:class:`~.lidar_tracks.ClusterTracker`: constant-velocity Kalman filter in the
   odometry frame, Hungarian association); a track counts as moving once it has
   been followed for ``min_track_scans`` scans, has moved at least
   ``min_displacement`` from where it started and its speed is between
@@ -31,83 +31,78 @@ fragments above are small.
 
 A moving track stays flagged while its speed is above half of ``min_speed``
 (hysteresis); a walker who stops is static in the scene again.
-``extra["moving_clusters"]`` lists the flagged tracks like the tracker's
-``extra["tracks"]`` (plus ``free_fraction``). Ego-motion is ``frame.odometry``; without it the filter does nothing
+``RemovalResult.moving_clusters`` lists the flagged tracks like the tracker's
+``RemovalResult.tracks`` (:class:`~dynfilter.types.TrackRecord`, with ``free_fraction``).
+Ego-motion is ``frame.odometry``; without it the filter does nothing
 (``require_odometry``), or -- if asked -- uses the tracker's scan-to-scan
-alignment (:class:`~.tracking.EgoMotion`), which in a corridor is weak along it.
+alignment (:class:`~.ego_motion.ScanEgoMotion`), which in a corridor is weak along it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 
 from ..geometry import invert, transform_points
-from ..providers import Option
+from ..providers import option
 from ..types import Frame, RemovalResult
-from .lidar_clusters import CLUSTER_OPTIONS, ClusterParams, ScanClusters, cluster_scan
-from .tracking import PERSON_SIZE_OPTIONS, ClusterTracker, EgoMotion, merge_removed, person_sized, track_record
+from .ego_motion import ScanEgoMotion
+from .lidar_clusters import ClusterParams, ScanClusters, cluster_scan
+from .lidar_tracks import ClusterTracker, merge_removed, track_record
+from .person_shape import PersonSizeParams, person_sized
 
-__all__ = ["MOVING_OPTIONS", "MovingObjectFilter", "RangeImage"]
+__all__ = ["MovingParams", "MovingObjectFilter", "RangeImage"]
 
 
-#: Options of :class:`MovingObjectFilter` (config table ``[removal.moving]``).
-MOVING_OPTIONS: tuple[Option, ...] = (
-    Option("enabled", bool, False, "remove person-sized clusters that move, also ones no camera saw"),
-    Option("min_speed", float, 0.3, "slower tracks are not moving, m/s", min=0.0),
-    Option("max_speed", float, 3.0, "faster tracks are not people (association errors), m/s", min=0.0),
-    Option("min_displacement", float, 0.5, "a track must have moved this far from where it started, m", min=0.0),
-    Option("min_track_scans", int, 3, "a track must have been followed for this many scans", min=1),
-    Option(
-        "min_free_fraction",
-        float,
+@dataclass(frozen=True)
+class _MovingOwnParams:
+    """The filter's own options (first in ``[removal.moving]``; see :class:`MovingParams`)."""
+
+    enabled: bool = option(False, "remove person-sized clusters that move, also ones no camera saw")
+    min_speed: float = option(0.3, "slower tracks are not moving, m/s", min=0.0)
+    max_speed: float = option(3.0, "faster tracks are not people (association errors), m/s", min=0.0)
+    min_displacement: float = option(0.5, "a track must have moved this far from where it started, m", min=0.0)
+    min_track_scans: int = option(3, "a track must have been followed for this many scans", min=1)
+    min_free_fraction: float = option(
         0.08,
         "fraction of a cluster's points in the previous scan's free space that counts as evidence",
         min=0.0,
         max=1.0,
-    ),
-    Option("min_free_scans", int, 2, "scans with free-space evidence a track needs before it counts as moving", min=0),
-    Option(
-        "sustained_scans",
-        int,
+    )
+    min_free_scans: int = option(2, "scans with free-space evidence a track needs before it counts as moving", min=0)
+    sustained_scans: int = option(
         10,
         "without free-space evidence (a person following the robot), a track must have been followed "
         "for this many scans ...",
         min=1,
-    ),
-    Option("sustained_displacement", float, 0.8, "... and have moved this far, m", min=0.0),
-    Option("sustained_points", int, 30, "... with at least this many points in its cluster", min=1),
-    Option(
-        "require_odometry",
-        bool,
+    )
+    sustained_displacement: float = option(0.8, "... and have moved this far, m", min=0.0)
+    sustained_points: int = option(30, "... with at least this many points in its cluster", min=1)
+    require_odometry: bool = option(
         True,
         "without wheel odometry do nothing (true) or align scans instead (false: in a corridor the "
         "alignment is weak along it, and walls start to look like walkers)",
-    ),
-    Option(
-        "free_margin", float, 0.3, "a point is in free space if the previous scan saw this much past it, m", min=0.0
-    ),
-    Option("azimuth_resolution", float, 0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05),
-    Option("elevation_resolution", float, 1.0, "elevation bin of the previous scan's range image, degrees", min=0.05),
-    Option(
-        "gate_distance",
-        float,
-        0.8,
-        "a cluster farther than this from a track's predicted position is not its object, m",
-        min=0.01,
-    ),
-    Option(
-        "size_gate",
-        float,
-        0.6,
-        "a cluster whose footprint differs from the track's by more than this is not its object, m",
-        min=0.0,
-    ),
-    Option("max_missed", int, 5, "a track is dropped after this many scans without a cluster", min=0),
-    Option("process_noise", float, 1.5, "acceleration noise of the constant-velocity model (std), m/s^2", min=0.0),
-    Option("measurement_noise", float, 0.12, "noise of a cluster's centroid (std), m", min=0.001),
-    *PERSON_SIZE_OPTIONS,
-    *CLUSTER_OPTIONS,
-)
+    )
+    free_margin: float = option(0.3, "a point is in free space if the previous scan saw this much past it, m", min=0.0)
+    azimuth_resolution: float = option(0.4, "azimuth bin of the previous scan's range image, degrees", min=0.05)
+    elevation_resolution: float = option(1.0, "elevation bin of the previous scan's range image, degrees", min=0.05)
+    gate_distance: float = option(
+        0.8, "a cluster farther than this from a track's predicted position is not its object, m", min=0.01
+    )
+    size_gate: float = option(
+        0.6, "a cluster whose footprint differs from the track's by more than this is not its object, m", min=0.0
+    )
+    max_missed: int = option(5, "a track is dropped after this many scans without a cluster", min=0)
+    process_noise: float = option(1.5, "acceleration noise of the constant-velocity model (std), m/s^2", min=0.0)
+    measurement_noise: float = option(0.12, "noise of a cluster's centroid (std), m", min=0.001)
+
+
+@dataclass(frozen=True)
+class MovingParams(ClusterParams, PersonSizeParams, _MovingOwnParams):
+    """Options of :class:`MovingObjectFilter` (config table ``[removal.moving]``): its own, then
+    which clusters can be a person (:class:`~.person_shape.PersonSizeParams`), then the
+    clustering (:class:`~.lidar_clusters.ClusterParams`), in that order."""
 
 
 class RangeImage:
@@ -192,78 +187,18 @@ class MovingObjectFilter:
     """Remove person-sized clusters that move (free-space evidence and consistent motion).
 
     ``update(frame, result)`` returns a new :class:`~dynfilter.types.RemovalResult`
-    whose ``removed`` adds the points of every moving cluster; ``extra["moving_clusters"]``
-    lists them (id, class_name "moving", centroid, extent, velocity -- current LiDAR
-    frame --, points, age, missed, seeded_by_camera False, free_fraction).
-    Options: :data:`MOVING_OPTIONS` (every one but ``enabled``).
+    whose ``removed`` adds the points of every moving cluster; its ``moving_clusters``
+    lists them (:class:`~dynfilter.types.TrackRecord`: class_name "moving", current LiDAR
+    frame, seeded_by_camera False, with free_fraction); the rest of ``result`` is carried over.
+    Options: :class:`MovingParams` (``enabled`` is the stage's switch).
     """
 
-    def __init__(
-        self,
-        *,
-        min_speed: float = 0.3,
-        max_speed: float = 3.0,
-        min_displacement: float = 0.5,
-        min_track_scans: int = 3,
-        min_free_fraction: float = 0.08,
-        min_free_scans: int = 2,
-        sustained_scans: int = 10,
-        sustained_displacement: float = 0.8,
-        sustained_points: int = 30,
-        require_odometry: bool = True,
-        free_margin: float = 0.3,
-        azimuth_resolution: float = 0.4,
-        elevation_resolution: float = 1.0,
-        gate_distance: float = 0.8,
-        size_gate: float = 0.6,
-        max_missed: int = 5,
-        process_noise: float = 1.5,
-        measurement_noise: float = 0.12,
-        min_cluster_points: int = 8,
-        max_cluster_points: int = 4000,
-        max_footprint: float = 1.0,
-        min_top: float = 0.5,
-        min_thickness: float = 0.025,
-        **cluster_options,
-    ):
-        self.min_speed = min_speed
-        self.max_speed = max_speed
-        self.min_displacement = min_displacement
-        self.min_track_scans = min_track_scans
-        self.min_free_fraction = min_free_fraction
-        self.min_free_scans = min_free_scans
-        self.sustained_scans = sustained_scans
-        self.sustained_displacement = sustained_displacement
-        self.sustained_points = sustained_points
-        self.require_odometry = require_odometry
-        self.free_margin = free_margin
-        self.azimuth_resolution = azimuth_resolution
-        self.elevation_resolution = elevation_resolution
-        self.size = dict(
-            min_cluster_points=min_cluster_points,
-            max_cluster_points=max_cluster_points,
-            max_footprint=max_footprint,
-            min_top=min_top,
-            min_thickness=min_thickness,
-        )
-        defaults = {
-            option.name: option.default for option in MOVING_OPTIONS if option.name in {o.name for o in CLUSTER_OPTIONS}
-        }
-        unknown = set(cluster_options) - set(defaults)
-        if unknown:
-            raise TypeError(f"unknown moving-object options: {sorted(unknown)}")
-        self.params = ClusterParams.from_options({**defaults, **cluster_options})
+    def __init__(self, params: MovingParams | None = None):
+        self.params = params = params or MovingParams()
+        self.clustering = ClusterParams.of(params)
         # Association must not clamp speeds: a fast "track" is an association error, not a walker.
-        self.tracker = ClusterTracker(
-            gate_distance=gate_distance,
-            size_gate=size_gate,
-            max_missed=max_missed,
-            process_noise=process_noise,
-            measurement_noise=measurement_noise,
-            max_speed=0.0,
-            max_range=self.params.max_range,
-        )
-        self.ego_motion = EgoMotion()
+        self.tracker = ClusterTracker.of(params, max_speed=0.0)
+        self.ego_motion = ScanEgoMotion()
         self._previous_image: RangeImage | None = None
         self._previous_pose: np.ndarray | None = None
         self._last_time: float | None = None
@@ -281,19 +216,20 @@ class MovingObjectFilter:
 
     def update(self, frame: Frame, result: RemovalResult) -> RemovalResult:
         """Extend ``result`` with the points of every moving person-sized cluster."""
-        if frame.odometry is None and self.require_odometry:
+        if frame.odometry is None and self.params.require_odometry:
             # Telling a walker from a wall needs the robot's own motion to a few centimetres.
-            return RemovalResult(
-                np.asarray(result.removed, dtype=np.int64).copy(),
-                dict(result.per_detection),
-                {**result.extra, "moving_clusters": []},
+            return replace(
+                result,
+                removed=np.asarray(result.removed, dtype=np.int64).copy(),
+                per_detection=dict(result.per_detection),
+                moving_clusters=[],
             )
-        clusters = cluster_scan(frame.points, self.params)
+        clusters = cluster_scan(frame.points, self.clustering)
         T_odom_lidar = self.ego_motion.pose(frame, clusters)
         dt = 0.1 if self._last_time is None else float(np.clip(frame.timestamp - self._last_time, 1e-3, 2.0))
         self._last_time = frame.timestamp
 
-        candidates = person_sized(clusters, frame.points, **self.size)
+        candidates = person_sized(clusters, frame.points, self.params)
         centroids = transform_points(T_odom_lidar, clusters.centroid[candidates]).astype(np.float64)
         extents = clusters.extent[candidates]
         free_fraction = self._free_fractions(frame, clusters, candidates, T_odom_lidar)
@@ -314,12 +250,12 @@ class MovingObjectFilter:
             fraction = float(free_fraction[track.cluster])
             track.flags["free_fraction"] = fraction
             track.flags["points"] = int(clusters.counts[candidates[track.cluster]])
-            if fraction >= self.min_free_fraction:
+            if fraction >= self.params.min_free_fraction:
                 track.flags["free_scans"] = track.flags.get("free_scans", 0) + 1
             speed = float(np.hypot(*track.velocity))
             if track.flags.get("moving"):
                 # Hysteresis: a walker slowing down stays flagged; one who stopped is static again.
-                track.flags["moving"] = speed >= 0.5 * self.min_speed
+                track.flags["moving"] = speed >= 0.5 * self.params.min_speed
             else:
                 track.flags["moving"] = self._is_moving(track, speed)
             if track.flags["moving"]:
@@ -334,34 +270,32 @@ class MovingObjectFilter:
             track.points = clusters.members(track.cluster)
         removed = merge_removed(result.removed, *(track.points for track in flagged))
         T_lidar_odom = invert(T_odom_lidar)
-        records = []
-        for track in flagged:
-            record = track_record(track, T_lidar_odom)
-            record["free_fraction"] = track.flags.get("free_fraction", 0.0)
-            records.append(record)
+        records = [track_record(track, T_lidar_odom, track.flags.get("free_fraction", 0.0)) for track in flagged]
 
-        self._previous_image = RangeImage(frame.points, self.azimuth_resolution, self.elevation_resolution, frame.ring)
+        self._previous_image = RangeImage(
+            frame.points, self.params.azimuth_resolution, self.params.elevation_resolution, frame.ring
+        )
         self._previous_pose = T_odom_lidar
-        return RemovalResult(removed, dict(result.per_detection), {**result.extra, "moving_clusters": records})
+        return replace(result, removed=removed, per_detection=dict(result.per_detection), moving_clusters=records)
 
     def _is_moving(self, track, speed: float) -> bool:
         """Moving at walking speed, consistently, with free-space evidence -- or for long without it."""
-        if not self.min_speed <= speed <= self.max_speed:
+        if not self.params.min_speed <= speed <= self.params.max_speed:
             return False
         net = float(np.linalg.norm(track.position - track.first_position))
         if (
-            track.hits >= self.min_track_scans
-            and track.max_displacement >= self.min_displacement
-            and track.flags.get("free_scans", 0) >= self.min_free_scans
+            track.hits >= self.params.min_track_scans
+            and track.max_displacement >= self.params.min_displacement
+            and track.flags.get("free_scans", 0) >= self.params.min_free_scans
         ):
             return True
         # A person following the robot never enters space the scan before saw free: only a long,
         # straight, solid track counts then (wall pieces sliding with the robot are small).
         return (
-            track.hits >= self.sustained_scans
-            and net >= self.sustained_displacement
+            track.hits >= self.params.sustained_scans
+            and net >= self.params.sustained_displacement
             and net >= 0.8 * track.max_displacement
-            and track.flags.get("points", 0) >= self.sustained_points
+            and track.flags.get("points", 0) >= self.params.sustained_points
         )
 
     def _free_fractions(
@@ -381,7 +315,7 @@ class MovingObjectFilter:
         T_previous_current = invert(self._previous_pose) @ T_odom_lidar
         moved = transform_points(T_previous_current, frame.points[members])
         rings = frame.ring[members] if self._previous_image.by_ring else None
-        free = self._previous_image.free(moved, self.free_margin, rings)
+        free = self._previous_image.free(moved, self.params.free_margin, rings)
         total = np.bincount(local[members], minlength=len(candidates))
         in_free_space = np.bincount(local[members], free.astype(np.float64), minlength=len(candidates))
         return in_free_space / np.maximum(total, 1)

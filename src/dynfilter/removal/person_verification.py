@@ -32,90 +32,17 @@ detection hands its cluster to :mod:`.person_extent`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
 
-from ..providers import Option
+from ..providers import option
 from ..types import Detection, Frame, Rejection, RemovalResult
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 
-__all__ = ["VERIFY_OPTIONS", "VerifyParams", "ObjectCluster", "object_cluster", "shape_problem", "PersonVerifier"]
-
-VERIFY_OPTIONS: tuple[Option, ...] = (
-    Option(
-        "enabled",
-        bool,
-        True,
-        "remove a detection's points only if its LiDAR cluster has the class's "
-        "shape (height above the floor, footprint, spread); rejected detections are recorded with the reason",
-    ),
-    Option(
-        "whole_object",
-        bool,
-        False,
-        "grow each verified detection to its whole LiDAR cluster (feet to "
-        "head, arms beyond the box, points outside the image), bounded by the class's size",
-    ),
-    Option("voxel_size", float, 0.1, "cell size of the ground-plane grid the object is clustered on, m", min=0.01),
-    Option("cluster_tolerance", float, 0.25, "cells closer than this belong to one object, m", min=0.01),
-    Option("split_tolerance", float, 0.12, "an object wider than its class is split again at this, m", min=0.01),
-    Option(
-        "ground_band",
-        float,
-        0.15,
-        "points less than this above the local floor are left out of the object (the ground band of a street), m",
-        min=0.0,
-    ),
-    Option(
-        "floor_clearance",
-        float,
-        0.04,
-        "points of a verified object less than this above its local floor are left in the scan, m",
-        min=0.0,
-    ),
-    Option(
-        "min_height_share",
-        float,
-        0.25,
-        "the object's top must be at least this share of the class's height above the floor",
-        min=0.0,
-        max=1.0,
-    ),
-    Option("max_height_share", float, 1.2, "... and at most this share", min=0.5),
-    Option(
-        "footprint_tolerance",
-        float,
-        1.75,
-        "the object's footprint may be at most this many times the class's larger horizontal side",
-        min=0.5,
-    ),
-    Option(
-        "spread_tolerance",
-        float,
-        1.25,
-        "the RMS horizontal distance of its points from its centre may be at most this many times the class's radius",
-        min=0.1,
-    ),
-    Option(
-        "confident_score",
-        float,
-        0.5,
-        "a detection this confident whose object is wider than its class "
-        "but not taller (a person at a car door) keeps the strategy's points, without growth",
-        min=0.0,
-        max=1.0,
-    ),
-    Option(
-        "class_sizes",
-        list[str],
-        ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
-        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)",
-    ),
-    Option("default_size", str, "1.0x1.0x2.0", "size prior of classes not in class_sizes"),
-)
+__all__ = ["VerifyParams", "ObjectCluster", "object_cluster", "shape_problem", "PersonVerifier"]
 
 #: Radius (x/y, m) around a detection's points where its object is looked for.
 NEIGHBOURHOOD_RADIUS = 2.5
@@ -134,16 +61,56 @@ OBJECT_CEILING = 4.0
 
 @dataclass(frozen=True)
 class VerifyParams:
-    voxel_size: float = 0.1
-    cluster_tolerance: float = 0.25
-    split_tolerance: float = 0.12
-    ground_band: float = 0.15
-    floor_clearance: float = 0.04
-    min_height_share: float = 0.25
-    max_height_share: float = 1.2
-    footprint_tolerance: float = 1.75
-    spread_tolerance: float = 1.25
-    confident_score: float = 0.5
+    """Options of the LiDAR verification (config table ``[removal.verify]``)."""
+
+    enabled: bool = option(
+        True,
+        "remove a detection's points only if its LiDAR cluster has the class's "
+        "shape (height above the floor, footprint, spread); rejected detections are recorded with the reason",
+    )
+    whole_object: bool = option(
+        False,
+        "grow each verified detection to its whole LiDAR cluster (feet to "
+        "head, arms beyond the box, points outside the image), bounded by the class's size",
+    )
+    voxel_size: float = option(0.1, "cell size of the ground-plane grid the object is clustered on, m", min=0.01)
+    cluster_tolerance: float = option(0.25, "cells closer than this belong to one object, m", min=0.01)
+    split_tolerance: float = option(0.12, "an object wider than its class is split again at this, m", min=0.01)
+    ground_band: float = option(
+        0.15,
+        "points less than this above the local floor are left out of the object (the ground band of a street), m",
+        min=0.0,
+    )
+    floor_clearance: float = option(
+        0.04, "points of a verified object less than this above its local floor are left in the scan, m", min=0.0
+    )
+    min_height_share: float = option(
+        0.25,
+        "the object's top must be at least this share of the class's height above the floor",
+        min=0.0,
+        max=1.0,
+    )
+    max_height_share: float = option(1.2, "... and at most this share", min=0.5)
+    footprint_tolerance: float = option(
+        1.75, "the object's footprint may be at most this many times the class's larger horizontal side", min=0.5
+    )
+    spread_tolerance: float = option(
+        1.25,
+        "the RMS horizontal distance of its points from its centre may be at most this many times the class's radius",
+        min=0.1,
+    )
+    confident_score: float = option(
+        0.5,
+        "a detection this confident whose object is wider than its class "
+        "but not taller (a person at a car door) keeps the strategy's points, without growth",
+        min=0.0,
+        max=1.0,
+    )
+    class_sizes: list[str] = option(
+        ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
+        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)",
+    )
+    default_size: str = option("1.0x1.0x2.0", "size prior of classes not in class_sizes")
 
 
 @dataclass
@@ -314,26 +281,17 @@ def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: Verif
 class PersonVerifier:
     """The step after the strategy: verify every detection's LiDAR object, optionally grow it whole."""
 
-    def __init__(
-        self,
-        *,
-        enabled: bool = True,
-        whole_object: bool = False,
-        class_sizes: list[str] | None = None,
-        default_size: str = "1.0x1.0x2.0",
-        sizes: ClassSizes | None = None,
-        **params,
-    ):
-        self.enabled = bool(enabled)
-        self.whole_object = bool(whole_object)
-        self.sizes = sizes or ClassSizes(list(class_sizes or ["person=0.8x0.8x2.0"]), default_size)
-        self.params = VerifyParams(**{k: float(v) for k, v in params.items()})
+    def __init__(self, params: VerifyParams | None = None, sizes: ClassSizes | None = None):
+        """``sizes``: the strategy's size priors when it has them (one table of sizes per run),
+        else the params' ``class_sizes`` and ``default_size``."""
+        self.params = params = params or VerifyParams()
+        self.sizes = sizes or ClassSizes(list(params.class_sizes), params.default_size)
 
     def apply(self, frame: Frame, detections: list[Detection], result: RemovalResult) -> RemovalResult:
         """``result`` with the rejected detections' points taken out (and verified ones grown whole)."""
         from .person_extent import whole_object
 
-        if not self.enabled or not result.per_detection:
+        if not self.params.enabled or not result.per_detection:
             return result
         points = frame.points
         columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
@@ -356,7 +314,7 @@ class PersonVerifier:
                 rejected.append(Rejection(index, detection, problem[1], len(indices)))
                 kept[index] = np.empty(0, dtype=np.int64)
                 continue
-            if self.whole_object:
+            if self.params.whole_object:
                 kept[index] = whole_object(
                     points,
                     indices,
@@ -372,4 +330,4 @@ class PersonVerifier:
         # Points the strategy removed without any detection (none today) are kept as they were.
         unattributed = np.setdiff1d(result.removed, np.concatenate(list(result.per_detection.values())))
         removed = np.union1d(removed, unattributed).astype(np.int64)
-        return RemovalResult(removed, kept, result.extra, rejected)
+        return replace(result, removed=removed, per_detection=kept, rejected=rejected)

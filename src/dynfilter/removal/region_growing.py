@@ -25,7 +25,7 @@ from .small_stats import column_medians
 #: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
 MAX_SLAB_CELLS = 8_000_000
 
-__all__ = ["growth_bound", "grow_region", "growth_problem", "grow_regions", "Growth"]
+__all__ = ["growth_bound", "growth_problem", "grow_regions", "Growth"]
 
 
 def growth_bound(
@@ -116,50 +116,6 @@ class Growth:
     min_seed_fraction: float = 0.2
 
 
-def grow_region(
-    points: np.ndarray,
-    seeds: np.ndarray,
-    size: ObjectSize,
-    *,
-    radius: float,
-    margin: float,
-    floor_z: float | None,
-    floor_clearance: float,
-    ring_spacing_deg: float = 0.0,
-    min_seed_fraction: float = 0.2,
-    candidates: np.ndarray | None = None,
-    barrier: np.ndarray | None = None,
-) -> np.ndarray:
-    """Seeds plus the points connected to them within the growth bound (sorted int64 indices).
-
-    Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
-    points: points in touching cells are linked. A spinning LiDAR's rings are
-    ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
-    the object: vertical links may be that long (times 1.25) so that a person at
-    10 m is not cut into one piece per ring. A component is taken when it holds at
-    least ``min_seed_fraction`` of the seeds of the best-seeded component: a few
-    stray seeds on a nearby wall do not pull that wall in. ``barrier`` points are
-    known not to be the object (the camera saw past them or in front of them, see
-    :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
-
-    Several objects of a frame: :func:`grow_regions` (one labelling pass for all).
-    """
-    growth = growth_problem(
-        points,
-        seeds,
-        size,
-        radius=radius,
-        margin=margin,
-        floor_z=floor_z,
-        floor_clearance=floor_clearance,
-        ring_spacing_deg=ring_spacing_deg,
-        min_seed_fraction=min_seed_fraction,
-        candidates=candidates,
-        barrier=barrier,
-    )
-    return grow_regions([growth])[0]
-
-
 def growth_problem(
     points: np.ndarray,
     seeds: np.ndarray,
@@ -174,7 +130,21 @@ def growth_problem(
     candidates: np.ndarray | None = None,
     barrier: np.ndarray | None = None,
 ) -> Growth:
-    """The first half of :func:`grow_region` (same arguments): the points growth may link, and their cell."""
+    """One object's region growing, set up: its seeds and the points growth may link, with their cells.
+
+    :func:`grow_regions` then labels every object of a frame in one pass and returns, per object, the
+    seeds plus the points connected to them within the growth bound (sorted int64 indices).
+
+    Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
+    points: points in touching cells are linked. A spinning LiDAR's rings are
+    ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
+    the object: vertical links may be that long (times 1.25) so that a person at
+    10 m is not cut into one piece per ring. A component is taken when it holds at
+    least ``min_seed_fraction`` of the seeds of the best-seeded component: a few
+    stray seeds on a nearby wall do not pull that wall in. ``barrier`` points are
+    known not to be the object (the camera saw past them or in front of them, see
+    :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
+    """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) > 1 and not np.all(seeds[1:] > seeds[:-1]):  # the callers' seeds are sorted and unique
         seeds = np.unique(seeds)

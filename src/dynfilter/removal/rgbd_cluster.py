@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -59,92 +60,77 @@ from dynfilter.open3d_loader import o3d
 from ..geometry import invert, transform_points
 from ..pointcloud import voxel_downsample_indices, voxel_keys
 from ..projection import depth_to_points
-from ..providers import Option
+from ..providers import option
 from ..types import CameraIntrinsics
-from .detection_removal import DetectionItem, DetectionRemoval
+from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 from .frustum import FrustumParams, frustum_seeds, image_object_group
 from .region_growing import slab_components
 from .small_stats import column_medians
 
-__all__ = ["RGBD_OPTIONS", "RgbdClusterRemoval", "match_clusters"]
+__all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
 log = logging.getLogger(__name__)
 
 #: Fewer valid depth pixels than this fraction of the box: no RGB-D evidence, use the LiDAR alone.
 MIN_VALID_DEPTH_FRACTION = 0.05
 
-RGBD_OPTIONS: tuple[Option, ...] = (
-    Option("camera_voxel_size", float, 0.05, "voxel size of the (dense) camera point cloud, m", min=0.0),
-    Option("lidar_voxel_size", float, 0.1, "voxel size of the (sparse) LiDAR cloud matched against, m", min=0.0),
-    Option("match_radius", float, 0.15, "LiDAR points within this of the camera cluster are matched, m", min=0.0),
-    Option(
-        "depth_samples",
-        int,
+
+@dataclass(frozen=True)
+class RgbdClusterParams:
+    """The paper's method's own options (see the module docstring)."""
+
+    camera_voxel_size: float = option(0.05, "voxel size of the (dense) camera point cloud, m", min=0.0)
+    lidar_voxel_size: float = option(0.1, "voxel size of the (sparse) LiDAR cloud matched against, m", min=0.0)
+    match_radius: float = option(0.15, "LiDAR points within this of the camera cluster are matched, m", min=0.0)
+    depth_samples: int = option(
         500,
         "about this many depth pixels of a box are back-projected (a pixel "
         "stride, so small far boxes are read densely)",
         min=16,
-    ),
-    Option("depth_stride", int, 6, "the pixel stride is at most this", min=1),
-    Option(
-        "max_depth", float, 10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m", min=0.1
-    ),
-    Option(
-        "clustering",
-        str,
+    )
+    depth_stride: int = option(6, "the pixel stride is at most this", min=1)
+    max_depth: float = option(
+        10.0, "depth pixels farther than this are ignored (beyond the sensor's range), m", min=0.1
+    )
+    clustering: Literal["voxel-grid", "dbscan"] = option(
         "voxel-grid",
         "clustering of the camera points: connected components of a "
         "voxel grid (scipy.ndimage.label, fast) or Open3D's DBSCAN",
-        choices=("voxel-grid", "dbscan"),
-    ),
-    Option(
-        "cluster_eps", float, 0.12, "clustering distance (DBSCAN eps; the voxel grid uses eps / 2 voxels), m", min=0.01
-    ),
-    Option(
-        "cluster_min_points",
-        int,
-        4,
-        "DBSCAN minimum neighbours of a core point; the voxel grid's smallest cluster",
-        min=1,
-    ),
-    Option(
-        "min_cluster_fraction",
-        float,
+    )
+    cluster_eps: float = option(
+        0.12, "clustering distance (DBSCAN eps; the voxel grid uses eps / 2 voxels), m", min=0.01
+    )
+    cluster_min_points: int = option(
+        4, "DBSCAN minimum neighbours of a core point; the voxel grid's smallest cluster", min=1
+    )
+    min_cluster_fraction: float = option(
         0.3,
         "clusters smaller than this fraction of the largest are "
         "background crumbs; the nearest other cluster is the object",
         min=0.0,
         max=1.0,
-    ),
-)
+    )
+
+
+@dataclass(frozen=True)
+class RgbdClusterRemovalParams(DetectionRemovalParams, RgbdClusterParams):
+    """Options of the ``rgbd-cluster-nn`` strategy: :class:`RgbdClusterParams`, then the common ones."""
 
 
 class RgbdClusterRemoval(DetectionRemoval):
     """Cluster the RGB-D points in each box, keep the object's cluster, match it to the LiDAR by NN search."""
 
-    def __init__(
-        self,
-        *,
-        camera_voxel_size: float,
-        lidar_voxel_size: float,
-        match_radius: float,
-        depth_samples: int,
-        depth_stride: int,
-        max_depth: float,
-        clustering: str,
-        cluster_eps: float,
-        cluster_min_points: int,
-        min_cluster_fraction: float,
-        **common,
-    ):
-        super().__init__(**common)
-        self.camera_voxel_size, self.lidar_voxel_size = float(camera_voxel_size), float(lidar_voxel_size)
-        self.match_radius, self.depth_stride, self.max_depth = float(match_radius), int(depth_stride), max_depth
-        self.cluster_eps, self.cluster_min_points = float(cluster_eps), int(cluster_min_points)
-        self.min_cluster_fraction = float(min_cluster_fraction)
-        self.depth_samples = int(depth_samples)
-        self.clustering = clustering
-        self.fallback = FrustumParams(depth_stride=depth_stride)
+    def __init__(self, params: RgbdClusterRemovalParams | None = None):
+        params = params or RgbdClusterRemovalParams()
+        super().__init__(params)
+        self.camera_voxel_size, self.lidar_voxel_size = float(params.camera_voxel_size), float(params.lidar_voxel_size)
+        self.match_radius, self.depth_stride = float(params.match_radius), int(params.depth_stride)
+        self.max_depth = params.max_depth
+        self.cluster_eps, self.cluster_min_points = float(params.cluster_eps), int(params.cluster_min_points)
+        self.min_cluster_fraction = float(params.min_cluster_fraction)
+        self.depth_samples = int(params.depth_samples)
+        self.clustering = params.clustering
+        self.fallback = FrustumParams(depth_stride=params.depth_stride)
         self._warned_no_depth: set[str] = set()
         self._inverted_for, self._inverted = None, {}  # per frame (its CameraProjections): inverted extrinsics
 

@@ -1,22 +1,40 @@
 """The removal stage: the camera strategy, LiDAR verification of its detections, then
 (optionally) LiDAR tracks and moving clusters.
 
-Strategies see only a scan's finite points; their indices are mapped back onto the
-full scan. The tracker's and moving filter's state can be saved and restored, so a
-resumed run continues them exactly.
+Its sub-stages are configured in sub-tables of ``[removal]`` (:data:`SUBSTAGES`: each a
+params dataclass, validated by :mod:`dynfilter.config` from :func:`substage_options`).
+Strategies see only a scan's finite points; their indices (also those of the tracks) are
+mapped back onto the full scan. The tracker's and moving filter's state can be saved and
+restored, so a resumed run continues them exactly.
 """
 
 from __future__ import annotations
 
 import pickle
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .config import PipelineConfig
-from .types import Detection, Frame, RemovalResult
+from ..providers import Option, options_of
+from ..types import Detection, Frame, RemovalResult
+from .detection_tracking import DetectionSeededTracker, TrackingParams
+from .moving_objects import MovingObjectFilter, MovingParams
+from .person_verification import PersonVerifier, VerifyParams
 
-__all__ = ["RemovalStage"]
+if TYPE_CHECKING:
+    from ..config import PipelineConfig
+
+__all__ = ["RemovalStage", "SUBSTAGES", "substage_options"]
+
+#: The removal stage's own sub-tables: ``[removal.<name>]`` -> the params dataclass declaring its
+#: options (each led by ``enabled``), in the order they run.
+SUBSTAGES: dict[str, type] = {"verify": VerifyParams, "tracking": TrackingParams, "moving": MovingParams}
+
+
+def substage_options() -> dict[str, tuple[Option, ...]]:
+    """The options of every sub-table of ``[removal]`` (for validation, ``dynfilter plugins`` and the docs)."""
+    return {name: options_of(params) for name, params in SUBSTAGES.items()}
 
 
 class RemovalStage:
@@ -29,25 +47,17 @@ class RemovalStage:
     @classmethod
     def from_config(cls, config: PipelineConfig) -> RemovalStage:
         stage = config.stages["removal"]
-        tracker = moving = None
-        tracking = stage.subtables.get("tracking", {})
-        if tracking.get("enabled"):
-            from .removal.tracking import DetectionSeededTracker
-
-            tracker = DetectionSeededTracker(**{k: v for k, v in tracking.items() if k != "enabled"})
-        moving_options = stage.subtables.get("moving", {})
-        if moving_options.get("enabled"):
-            from .removal.moving_objects import MovingObjectFilter
-
-            moving = MovingObjectFilter(**{k: v for k, v in moving_options.items() if k != "enabled"})
+        # A sub-stage runs when its (validated) table says so; a table not given at all is off.
+        on = {
+            name: SUBSTAGES[name](**values)
+            for name, values in stage.subtables.items()
+            if name in SUBSTAGES and values.get("enabled")
+        }
         strategy = stage.build()
-        verifier = None
-        verify = stage.subtables.get("verify", {})
-        if verify.get("enabled"):
-            from .removal.person_verification import PersonVerifier
-
-            # The strategy's size priors when it has them: one table of sizes per run.
-            verifier = PersonVerifier(**verify, sizes=getattr(strategy, "sizes", None))
+        tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
+        moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
+        # The strategy's size priors when it has them: one table of sizes per run.
+        verifier = PersonVerifier(on["verify"], getattr(strategy, "sizes", None)) if "verify" in on else None
         return cls(strategy, tracker, moving, verifier)
 
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
@@ -58,11 +68,12 @@ class RemovalStage:
         frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
         original = np.flatnonzero(finite)
         result = self._remove(_subset(frame, finite), detections)
-        return RemovalResult(
-            original[result.removed],
-            {k: original[v] for k, v in result.per_detection.items()},
-            result.extra,
-            result.rejected,
+        return replace(
+            result,
+            removed=original[result.removed],
+            per_detection={k: original[v] for k, v in result.per_detection.items()},
+            tracks=[replace(track, points=original[track.points]) for track in result.tracks],
+            moving_clusters=[replace(track, points=original[track.points]) for track in result.moving_clusters],
         )
 
     def state(self) -> bytes:
@@ -90,13 +101,10 @@ class RemovalStage:
         result = self.strategy.remove(frame, detections)
         if self.verifier is not None:  # LiDAR verification (and whole-object growth) before tracks start
             result = self.verifier.apply(frame, detections, result)
-        rejected = result.rejected
         if self.tracker is not None:
             result = self.tracker.update(frame, detections, result)
         if self.moving is not None:
             result = self.moving.update(frame, result)
-        if rejected and not result.rejected:  # the later stages build new results: keep the record
-            result.rejected = list(rejected)
         return result
 
 
