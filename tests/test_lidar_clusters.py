@@ -96,7 +96,7 @@ def test_empty_and_degenerate_scans():
 def simulated_frame():
     entry = load_registry().get("sensor", "simulated-corridor")
     options = {option.name: option.default for option in entry.provider.options}
-    sensor = entry.provider.factory(**{**options, "preset": "walkers", "frames": 60, "render_images": False})
+    sensor = entry.provider.create({**options, "preset": "walkers", "frames": 60, "render_images": False})
     return list(sensor.frames())[-1]
 
 

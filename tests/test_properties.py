@@ -380,7 +380,7 @@ def test_unknown_keys_are_config_errors(key):
 
 def frustum():
     entry = load_registry().get("removal", "frustum")
-    return entry.provider.factory(**{o.name: o.default for o in entry.provider.options})
+    return entry.provider.create({o.name: o.default for o in entry.provider.options})
 
 
 INTRINSICS = CameraIntrinsics(160, 120, 100.0, 100.0, 80.0, 60.0)
