@@ -99,7 +99,7 @@ class ObjectTracker:
     move on the floor).
     """
 
-    def __init__(self, *, gate: float = 1.0, max_speed: float = 3.0, max_age: float = 1.0, smoothing: float = 0.6):
+    def __init__(self, *, gate: float, max_speed: float, max_age: float = 1.0, smoothing: float = 0.6):
         self.gate, self.max_speed, self.max_age, self.smoothing = gate, max_speed, max_age, smoothing
         self.tracks: list[CameraTrack] = []
         self._next_id = 1

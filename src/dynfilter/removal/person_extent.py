@@ -36,10 +36,13 @@ def whole_object(
     cluster,
     size: ObjectSize,
     *,
-    floor_clearance: float = 0.04,
-    ground_band: float = 0.15,
+    floor_clearance: float,
+    ground_band: float,
 ) -> np.ndarray:
-    """Sorted int64 scan indices of the whole object (see the module docstring)."""
+    """Sorted int64 scan indices of the whole object (see the module docstring).
+
+    ``floor_clearance`` and ``ground_band`` (m) are the verification's (``[removal.verify]``,
+    :class:`~.person_verification.VerifyParams`)."""
     near = cluster.neighbourhood
     near_points = points[near]
     # Centred on the strategy's points (the camera saw the person there), not on the cluster.

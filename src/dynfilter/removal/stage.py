@@ -47,7 +47,7 @@ class RemovalStage:
     @classmethod
     def from_config(cls, config: PipelineConfig) -> RemovalStage:
         stage = config.stages["removal"]
-        # A sub-stage runs when its (validated) table says so; a table not given at all is off.
+        # A sub-stage runs when its table (validated, defaults filled in) enables it.
         on = {
             name: SUBSTAGES[name](**values)
             for name, values in stage.subtables.items()

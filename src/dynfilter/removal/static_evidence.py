@@ -28,7 +28,7 @@ class StaticEvidence:
 
     _OFFSET = 1 << 30
 
-    def __init__(self, cell: float, *, max_range: float = 8.0, min_votes: int = 2, forget_radius: float = 40.0):
+    def __init__(self, cell: float, *, max_range: float, min_votes: int = 2, forget_radius: float = 40.0):
         self.cell = float(cell)
         self.max_range = float(max_range)
         self.min_votes = int(min_votes)
