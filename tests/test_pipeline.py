@@ -125,22 +125,26 @@ def test_an_interrupted_run_keeps_valid_outputs(tmp_path, error):
 
 
 def test_non_finite_points_are_ignored_and_indices_stay_full_scan(tmp_path):
-    from dynfilter.pipeline import RemovalStage
-    from dynfilter.removal import NoRemoval
+    from dynfilter.engine import Engine, EngineState
+    from dynfilter.removal import NoRemoval, RemovalStage
 
     config = validate_config(EXPERIMENT_1)
     sensor = config.stages["sensor"].build()
     frame = next(iter(sensor.frames()))
     detections = config.stages["detector"].build().detect(frame)
-    stage = RemovalStage(config.stages["removal"].build())
-    clean = stage.remove(frame, detections).removed
+
+    def removed(frame, strategy):
+        engine = Engine(config.stages["backend"].build(), removal=RemovalStage(strategy))
+        return engine.step(frame, EngineState(), detections).removal.removed
+
+    clean = removed(frame, config.stages["removal"].build())
     frame.points = frame.points.copy()
     frame.points[::50] = np.nan  # every 50th point corrupt
-    dirty = stage.remove(frame, detections).removed
+    dirty = removed(frame, config.stages["removal"].build())
     assert not np.isin(np.arange(0, len(frame.points), 50), dirty).any()
     assert set(dirty) <= set(clean) and len(dirty) >= 0.9 * len(clean)
     assert "non-finite" in frame.warnings[-1]
-    assert len(RemovalStage(NoRemoval()).remove(frame, detections).removed) == 0
+    assert len(removed(frame, NoRemoval())) == 0
 
 
 def test_the_default_thread_plan_follows_the_cores():

@@ -133,7 +133,7 @@ class Engine:
         """The removal stage's result, its indices into the full scan (checked and sorted)."""
         if frame.index in self.replay:
             replayed = _checked_indices(self.replay[frame.index], len(frame.points), frame.index)
-            return RemovalResult(replayed, extra={"replayed": True})
+            return RemovalResult(replayed, replayed=True)
         if finite.all():
             result = self.removal.remove(frame, detections)
         else:
@@ -141,10 +141,10 @@ class Engine:
             frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
             original = np.flatnonzero(finite)
             result = self.removal.remove(finite_subset(frame, finite), detections)
-            result.removed = original[_checked_indices(result.removed, len(original), frame.index)]
-            result.per_detection = {k: original[np.asarray(v, dtype=np.int64)] for k, v in result.per_detection.items()}
-        result.removed = _checked_indices(result.removed, len(frame.points), frame.index)
-        return result
+            result = replace(result, removed=_checked_indices(result.removed, len(original), frame.index)).onto(
+                original
+            )
+        return replace(result, removed=_checked_indices(result.removed, len(frame.points), frame.index))
 
 
 def frame_problem(frame: Frame, previous: Frame | None) -> str | None:

@@ -29,7 +29,7 @@ from .frame_source import FrameSource
 from .observers import RunObservers, log_follow_on
 from .outputs import SUMMARY_FILE, write_json
 from .overlap import Prepared, prepared_frames
-from .removal_stage import RemovalStage
+from .removal.stage import RemovalStage
 from .run_folder import RunFolder
 from .run_summary import STAGES, RunStats
 from .thread_plan import limit_blas_threads, thread_plan

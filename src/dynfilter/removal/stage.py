@@ -1,0 +1,90 @@
+"""The removal stage: the camera strategy, LiDAR verification of its detections, then
+(optionally) LiDAR tracks and moving clusters.
+
+Its sub-stages are configured in sub-tables of ``[removal]`` (:data:`SUBSTAGES`: each a
+params dataclass, validated by :mod:`dynfilter.config` from :func:`substage_options`).
+Strategies see only a scan's finite points; their indices (also those of the tracks) are
+mapped back onto the full scan. The tracker's and moving filter's state can be saved and
+restored, so a resumed run continues them exactly.
+"""
+
+from __future__ import annotations
+
+import pickle
+from typing import TYPE_CHECKING
+
+from ..providers import Option, options_of
+from ..types import Detection, Frame, RemovalResult
+from .detection_tracking import DetectionSeededTracker, TrackingParams
+from .moving_objects import MovingObjectFilter, MovingParams
+from .person_verification import PersonVerifier, VerifyParams
+
+if TYPE_CHECKING:
+    from ..config import PipelineConfig
+
+__all__ = ["RemovalStage", "SUBSTAGES", "substage_options"]
+
+#: The removal stage's own sub-tables: ``[removal.<name>]`` -> the params dataclass declaring its
+#: options (each led by ``enabled``), in the order they run.
+SUBSTAGES: dict[str, type] = {"verify": VerifyParams, "tracking": TrackingParams, "moving": MovingParams}
+
+
+def substage_options() -> dict[str, tuple[Option, ...]]:
+    """The options of every sub-table of ``[removal]`` (for validation, ``dynfilter plugins`` and the docs)."""
+    return {name: options_of(params) for name, params in SUBSTAGES.items()}
+
+
+class RemovalStage:
+    """The camera strategy, its LiDAR verification, then (optionally) LiDAR tracks and moving-object removal."""
+
+    def __init__(self, strategy, tracker=None, moving=None, verifier=None):
+        self.strategy, self.tracker, self.moving = strategy, tracker, moving
+        self.verifier = verifier
+
+    @classmethod
+    def from_config(cls, config: PipelineConfig) -> RemovalStage:
+        stage = config.stages["removal"]
+        # A sub-stage runs when its table (validated, defaults filled in) enables it.
+        on = {
+            name: SUBSTAGES[name](**values)
+            for name, values in stage.subtables.items()
+            if name in SUBSTAGES and values.get("enabled")
+        }
+        strategy = stage.build()
+        tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
+        moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
+        # The strategy's size priors when it has them: one table of sizes per run.
+        verifier = PersonVerifier(on["verify"], getattr(strategy, "sizes", None)) if "verify" in on else None
+        return cls(strategy, tracker, moving, verifier)
+
+    def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
+        """The frame's removal; its points are all finite (the engine's boundary sees to that)."""
+        result = self.strategy.remove(frame, detections)
+        if self.verifier is not None:  # LiDAR verification (and whole-object growth) before tracks start
+            result = self.verifier.apply(frame, detections, result)
+        if self.tracker is not None:
+            result = self.tracker.update(frame, detections, result)
+        if self.moving is not None:
+            result = self.moving.update(frame, result)
+        return result
+
+    def state(self) -> bytes:
+        """The tracker's and the moving filter's state (what a resumed run needs to continue them)."""
+        return pickle.dumps(
+            {
+                "tracker": None if self.tracker is None else self.tracker.get_state(),
+                "moving": None if self.moving is None else self.moving.get_state(),
+            },
+            protocol=pickle.HIGHEST_PROTOCOL,
+        )
+
+    def restore(self, state: bytes) -> None:
+        saved = pickle.loads(state)
+        if self.tracker is not None and saved.get("tracker") is not None:
+            self.tracker.set_state(saved["tracker"])
+        if self.moving is not None and saved.get("moving") is not None:
+            self.moving.set_state(saved["moving"])
+
+    @property
+    def stateful(self) -> bool:
+        return self.tracker is not None or self.moving is not None
