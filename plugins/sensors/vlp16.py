@@ -39,6 +39,7 @@ from dynfilter.providers import GROUND_ROBOT
 from dynfilter.types import Frame
 
 from .velodyne_checks import PacketCheck
+from .velodyne_offsets import ScanPackets
 
 __all__ = ["VLP16Sensor", "iter_pcap_payloads", "vlp16_packets_in_pcap", "open_vlp16_path", "PACKET_PERIOD_US"]
 
@@ -334,6 +335,7 @@ class VLP16Sensor:
     def frames(self) -> Iterator[Frame]:
         packets = self._pcap_packets() if self.path is not None else self._udp_packets()
         decoder = self.vd.StreamDecoder(self._config())
+        scan_packets = ScanPackets()  # the packets of each scan, for Frame.source (the relay re-emits them)
         index = 0
         received = lost = 0  # since the last scan
         previous_device_us = None
@@ -349,14 +351,16 @@ class VLP16Sensor:
             previous_device_us = device_us
             received += 1
             self.packets_received += 1
+            scan_packets.pushed(host_stamp, payload)
             try:
                 result = decoder.decode(host_stamp, payload, False)
             except Exception as error:  # a malformed packet must not end a live run
                 log.warning("vlp16: cannot decode a packet (%s); dropped", error)
+                scan_packets.dropped_last()
                 lost += 1
                 continue
             if result is not None:
-                frame = self._frame(index, result, received, lost)
+                frame = self._frame(index, result, received, lost, scan_packets, on_decode=True)
                 self._note_rejections(frame, counted)
                 yield frame
                 index += 1
@@ -365,7 +369,7 @@ class VLP16Sensor:
                     return
         result = decoder.finish(False)
         if result is not None and (not self.max_scans or index < self.max_scans):
-            frame = self._frame(index, result, received, lost)
+            frame = self._frame(index, result, received, lost, scan_packets, on_decode=False)
             self._note_rejections(frame, counted)
             yield frame
         elif self.check.rejected_total + self.packets_from_others > counted["rejected"] + counted["others"]:
@@ -396,7 +400,7 @@ class VLP16Sensor:
         if rejected or others:
             log.warning("vlp16: scan %d: %d packets rejected, %d from other senders", frame.index, rejected, others)
 
-    def _frame(self, index: int, result, received: int, lost: int) -> Frame:
+    def _frame(self, index: int, result, received: int, lost: int, scan_packets, *, on_decode: bool) -> Frame:
         stamps, cloud = result
         fields = self.vd.PointField
         timestamp = float(stamps.host if self.clock == "host" else stamps.device)
@@ -408,6 +412,8 @@ class VLP16Sensor:
             ring=cloud[:, fields.ring].astype(np.uint16),
             point_times=cloud[:, fields.time].astype(np.float64),
         )
+        device_start = None if self.clock == "host" else timestamp
+        frame.source = scan_packets.scan_done(cloud, fields, on_decode=on_decode, device_start=device_start)
         if lost:
             self.packets_lost += lost
             share = 100.0 * lost / (lost + received)
