@@ -188,6 +188,28 @@ def _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_di
         sys.exit(EXIT_TOO_MANY_SKIPPED)
 
 
+@main.command()
+@click.argument("config", type=click.Path(path_type=Path))
+@_set_option
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N scans.")
+@click.option(
+    "--output", "output_dir", type=click.Path(path_type=Path), help="Output folder (default runs/<timestamp>/)."
+)
+@click.option("--overwrite", is_flag=True, help="Replace another run's outputs in the output folder.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def relay(config, overrides, max_frames, output_dir, overwrite, no_progress):
+    """Live relay: filtered VLP-16 packets out to [relay] address:port (docs/relay.md)."""
+    from .relay import format_relay, relay_command
+
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)  # stops, flushes, as for run
+    try:
+        summary = relay_command(config, overrides, output_dir, max_frames, overwrite, not no_progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    _print_run(summary)
+    click.echo(format_relay(summary["relay"]))
+
+
 def _raise_terminated(signum, frame):
     raise RunTerminated()
 

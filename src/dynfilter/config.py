@@ -2,7 +2,7 @@
 
 A config has one table per stage. The plugin tables (``[sensor]``, ``[detector]``,
 ``[removal]``, ``[backend]``) name their provider with ``name = "..."`` and hold
-that provider's declared options; ``[output]``, ``[rerun]`` and ``[pipeline]``
+that provider's declared options; ``[output]``, ``[rerun]``, ``[pipeline]`` and ``[relay]``
 hold the core's own options, declared below the same way. Every error names the
 file, the table, the key, what was expected and what is allowed.
 """
@@ -15,13 +15,14 @@ import os
 import tomllib
 import typing
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, ConfigErrors, UserError, did_you_mean
 from .plugins import Registered, Registry
 from .providers import Option
+from .relay import RELAY_OPTIONS
 
 __all__ = [
     "PLUGIN_TABLES",
@@ -182,6 +183,7 @@ CORE_TABLES: dict[str, tuple[Option, ...]] = {
     "output": OUTPUT_OPTIONS,
     "rerun": RERUN_OPTIONS,
     "pipeline": PIPELINE_OPTIONS,
+    "relay": RELAY_OPTIONS,  # the live relay's (dynfilter.relay)
 }
 
 
@@ -213,6 +215,7 @@ class PipelineConfig:
     rerun: dict[str, Any]
     pipeline: dict[str, Any]
     registry: Registry
+    relay: dict[str, Any] = field(default_factory=lambda: {option.name: option.default for option in RELAY_OPTIONS})
 
     def resolved(self) -> dict:
         """The complete config (every default filled in) as plain TOML-able data."""
@@ -222,6 +225,7 @@ class PipelineConfig:
         tables["output"] = dict(self.output)
         tables["rerun"] = dict(self.rerun)
         tables["pipeline"] = dict(self.pipeline)
+        tables["relay"] = dict(self.relay)
         return _plain(tables)
 
 
@@ -386,7 +390,9 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
                 base_dir=base_dir,
             )
     found.raise_any()
-    return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+    return PipelineConfig(
+        str(source), stages, core["output"], core["rerun"], core["pipeline"], registry, relay=core["relay"]
+    )
 
 
 def _stage(

@@ -346,6 +346,11 @@ class Pipeline:
             from .rerun_logger import RerunLogger
 
             observers.append(RerunLogger(self.output_dir, self.config.rerun, spawn=self.spawn))
+        if self.config.relay["enabled"]:
+            from .relay import RelayObserver
+
+            # Last registered, first called (pluggy): packets go out before any file is written.
+            observers.append(RelayObserver(self.output_dir, self.config.relay, self.config.stages["sensor"].options))
         return observers
 
     def _input_name(self) -> str:

@@ -1,0 +1,184 @@
+"""The live relay (dynfilter.relay): a simulated VLP-16 in on the loopback, filtered packets out.
+
+The relayed packets are decoded by velodyne-decoder (software we did not write) and must
+give exactly each scan's points minus the ones removed.npz lists.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+vd = pytest.importorskip("velodyne_decoder")
+
+from dynfilter import hookimpl  # noqa: E402
+from dynfilter.config import validate_config  # noqa: E402
+from dynfilter.errors import ConfigErrors, InputError, UserError  # noqa: E402
+from dynfilter.outputs import read_removed  # noqa: E402
+from dynfilter.plugins import Registry, plugin_manager  # noqa: E402
+from dynfilter.providers import Provider, option  # noqa: E402
+from dynfilter.relay import RelayObserver, relay_command, relay_loop_problem  # noqa: E402
+from dynfilter.types import FrameResult, RemovalResult  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load_bench():
+    if "dynfilter_bench_relay" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("dynfilter_bench_relay", REPO / "examples" / "bench_relay.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["dynfilter_bench_relay"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["dynfilter_bench_relay"]
+
+
+bench = _load_bench()
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    x: float = option(0.0, "centre x, m")
+    y: float = option(0.0, "centre y, m")
+    radius: float = option(0.5, "radius, m", min=0.0)
+
+
+class CylinderRemoval:
+    """Removes the points within ``radius`` (horizontally) of ``(x, y)``: where the simulated person stands."""
+
+    def __init__(self, params: CylinderParams):
+        self.params = params
+
+    def remove(self, frame, detections) -> RemovalResult:
+        p = self.params
+        return RemovalResult.from_mask(np.hypot(frame.points[:, 0] - p.x, frame.points[:, 1] - p.y) < p.radius)
+
+
+class FrameRecorder:
+    """Keeps each scan's points and packet count (an observer, as a driver downstream cannot see them)."""
+
+    def __init__(self):
+        self.scans: list[tuple[int, int, np.ndarray]] = []
+
+    @hookimpl
+    def dynfilter_frame_done(self, run, result: FrameResult) -> None:
+        frame = result.frame
+        self.scans.append((frame.index, len(frame.source.packets), np.array(frame.points)))
+
+
+class _TestPlugin:
+    @hookimpl
+    def dynfilter_providers(self):
+        return [Provider("removal", "cylinder-test", CylinderRemoval, "test only", CylinderParams)]
+
+
+def decode_scan(packets: list[bytes]) -> np.ndarray:
+    """The points velodyne-decoder makes of one scan's packets (configured as the vlp16 sensor)."""
+    config = vd.Config(model=vd.Model.VLP16, timestamp_first_packet=True)
+    config.cut_angle, config.min_range, config.max_range = 0.0, 0.3, 100.0
+    decoder = vd.StreamDecoder(config)
+    clouds = [r[1] for r in (decoder.decode(0.001 * k, p, False) for k, p in enumerate(packets)) if r is not None]
+    last = decoder.finish(False)
+    clouds += [] if last is None else [last[1]]
+    return np.concatenate(clouds)[:, :3] if clouds else np.empty((0, 3), np.float32)
+
+
+def test_relay_options_are_checked_with_the_table_and_key_named():
+    with pytest.raises(ConfigErrors, match=r"relay.*port"):
+        validate_config({"sensor": {"name": "vlp16"}, "relay": {"port": 70000}})
+    with pytest.raises(ConfigErrors, match=r"relay.*adress"):
+        validate_config({"sensor": {"name": "vlp16"}, "relay": {"adress": "127.0.0.1"}})
+
+
+def test_a_relay_that_would_feed_the_sensor_its_own_output_is_refused():
+    relay = {"address": "127.0.0.1", "port": 2368, "position_port": 8308, "position_out_port": 8309}
+    assert "come back in" in relay_loop_problem(relay, {"address": "0.0.0.0", "port": 2368})
+    assert relay_loop_problem(relay, {"address": "192.168.1.70", "port": 2368}) is None  # a NIC's, not loopback
+    assert relay_loop_problem({**relay, "address": "192.168.1.70"}, {"address": "0.0.0.0", "port": 2368}) is None
+    assert relay_loop_problem({**relay, "port": 2369}, {"address": "0.0.0.0", "port": 2368}) is None
+    assert "position" in relay_loop_problem({**relay, "port": 2369, "position_out_port": 8308}, {"port": 2368})
+    with pytest.raises(UserError, match="come back in"):
+        RelayObserver(Path("."), {**relay, "bind_address": ""}, {"address": "0.0.0.0", "port": 2368})
+
+
+def test_a_sensor_without_packets_is_a_clear_error(tmp_path):
+    from dynfilter.types import Frame
+
+    observer = RelayObserver(
+        tmp_path,
+        {
+            "address": "127.0.0.1",
+            "port": bench.free_udp_port(),
+            "position_port": 0,
+            "position_out_port": 1,
+            "bind_address": "",
+        },
+        {"port": 2368},
+    )
+    observer.dynfilter_run_started(None)
+    frame = Frame(index=0, timestamp=0.0, points=np.zeros((3, 3), np.float32))
+    result = FrameResult(frame, [], RemovalResult.nothing(), np.ones(3, bool), np.eye(4), {})
+    with pytest.raises(InputError, match="frame 0 carries no packets.*vlp16"):
+        observer.dynfilter_frame_done(None, result)
+    observer.dynfilter_run_finished(None, {}, True)
+
+
+def test_relay_on_the_loopback_with_loss_and_a_restarting_sender(tmp_path):
+    manager = plugin_manager()
+    manager.register(_TestPlugin(), name="relay-tests")
+    recorder = FrameRecorder()
+    ports = [bench.free_udp_port() for _ in range(4)]
+    x, y, radius = bench.PERSON
+    config = bench.relay_config(
+        *ports, removal={"name": "cylinder-test", "x": x, "y": y, "radius": radius + 0.3}, rerun={"enabled": False}
+    )
+    validated = validate_config(config, registry=Registry(manager))
+    manager.register(recorder, name="relay-test-recorder")
+    catcher, position_catcher = bench.PacketCatcher(ports[1]), bench.PacketCatcher(ports[3])
+    catcher.start()
+    position_catcher.start()
+    # 2 s, then the sender restarts (its packet clock from the start again) for 1.5 s; 3 % lost.
+    bursts = [bench.person_room_packets(20), bench.person_room_packets(15)]
+    sender = bench.LoopbackSender(ports[0], bursts, loss=0.03, pause=0.5, position_port=ports[2])
+    sender.start()
+    summary = relay_command(validated, [], tmp_path / "run", None, False, False)
+    sender.join(timeout=30)
+    caught = [payload for _, payload in catcher.stop()]
+    positions = [payload for _, payload in position_catcher.stop()]
+    assert sender.error is None
+
+    report = summary["relay"]
+    removed = read_removed(tmp_path / "run" / "removed.npz")
+    scans = recorder.scans
+    assert 30 <= len(scans) == summary["frames"] == report["scans"] == len(removed)
+    # Every relayed packet is one the sender sent (loss, the restart's rejected packets: not relayed).
+    assert len(caught) == sum(count for _, count, _ in scans) == report["data_packets_sent"]
+    assert 0.93 * len(sender.sent) < len(caught) <= len(sender.sent)
+    sent_headers = {payload[1200:] for payload in sender.sent}  # timestamps: unique within a burst
+    assert all(payload[1200:] in sent_headers for payload in caught)
+    assert {len(p) for p in caught} == {1206}
+    # velodyne-decoder on the relayed packets: each scan's points minus exactly the removed ones.
+    start = 0
+    for index, count, points in scans:
+        relayed = decode_scan(caught[start : start + count])
+        start += count
+        kept = np.setdiff1d(np.arange(len(points)), removed[index])
+        assert len(relayed) == len(kept), index
+        assert count < 70 or len(removed[index]) > 0  # a whole rotation sees the person (a restart's part may not)
+        np.testing.assert_array_equal(relayed, points[kept])
+        assert not (np.hypot(relayed[:, 0] - x, relayed[:, 1] - y) < radius).any()  # the person is gone
+    assert report["returns_zeroed"] == sum(len(v) for v in removed.values())
+    # Position packets: passed on untouched, every one.
+    assert positions == sender.position_sent and len(positions) >= 2
+    assert report["position_packets_forwarded"] == len(positions)
+    # The sensor noticed the loss and the restart, as it does without the relay.
+    assert summary["warnings_total"] > 0
+    latency = report["latency"]
+    assert latency["processing"]["count"] == len(scans)
+    # Waiting for the rotation dominates the packets' latency; what the pipeline adds is less.
+    assert latency["all"]["median_ms"] > latency["processing"]["median_ms"] > 0
+    assert latency["processing"]["median_ms"] < 100.0
