@@ -182,3 +182,31 @@ def test_relay_on_the_loopback_with_loss_and_a_restarting_sender(tmp_path):
     # Waiting for the rotation dominates the packets' latency; what the pipeline adds is less.
     assert latency["all"]["median_ms"] > latency["processing"]["median_ms"] > 0
     assert latency["processing"]["median_ms"] < 100.0
+
+
+def test_dynfilter_relay_command_passes_packets_through_unchanged_when_nothing_is_removed(tmp_path):
+    import subprocess
+
+    import tomli_w
+
+    ports = [bench.free_udp_port() for _ in range(4)]
+    config = bench.relay_config(*ports, backend={"name": "odometry"})
+    path = tmp_path / "pipeline.toml"
+    path.write_text(tomli_w.dumps(config))
+    catcher = bench.PacketCatcher(ports[1])
+    catcher.start()
+    sender = bench.LoopbackSender(ports[0], [bench.person_room_packets(12)])
+    sender.start()
+    command = [sys.executable, "-m", "dynfilter.cli", "relay", str(path), "--output", str(tmp_path / "run")]
+    done = subprocess.run([*command, "--no-progress"], capture_output=True, text=True, cwd=REPO, timeout=120)
+    sender.join(timeout=30)
+    caught = [payload for _, payload in catcher.stop()]
+    assert done.returncode == 0, done.stderr
+    assert sender.error is None and caught == sender.sent  # byte for byte, in order
+    # 12 rotations: 12 or 13 scans (the last, partial one; a sender stalled > 0.3 s by the load cuts one more).
+    scans = int(done.stdout.split(" frames, ")[0])
+    assert 12 <= scans <= 14
+    assert f"relay: {scans} scans, {len(caught)} packets to 127.0.0.1:{ports[1]}, 0 returns zeroed" in done.stdout
+    assert "added latency (scan complete -> sent): median" in done.stdout
+    assert (tmp_path / "run" / "relay.json").is_file() and (tmp_path / "run" / "removed.npz").is_file()
+    assert not (tmp_path / "run" / "recording.rrd").exists()  # rerun is off for the relay unless asked

@@ -203,6 +203,11 @@ class RelayObserver:
 
     @hookimpl
     def dynfilter_run_started(self, run: RunContext) -> None:
+        # The run's first output flush would import Open3D (the map writer's) mid-stream: seconds
+        # during which no scan goes out. Imported now, before the sensor listens.
+        from .open3d_loader import load_open3d
+
+        load_open3d()
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
         if self.bind_address:
