@@ -31,6 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_io import write_summary  # noqa: E402  (examples/ is not a package)
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench_results" / "relay.json"
 #: Where the simulated person stands in the room (x, y, radius, m): a pillar from floor to 1.7 m.
@@ -177,8 +180,6 @@ def relay_config(port: int, out_port: int, position_port: int, position_out_port
 
 def _image_plugin(image_path: Path):
     """A plugin with sensor ``vlp16-with-image``: the vlp16 sensor's frames, each with ``image_path`` as its camera."""
-    from dataclasses import dataclass
-
     from PIL import Image
 
     from dynfilter import hookimpl
@@ -206,7 +207,6 @@ def _image_plugin(image_path: Path):
         def close(self):
             self.lidar.close()
 
-    @dataclass
     class _Plugin:
         @hookimpl
         def dynfilter_providers(self):
@@ -269,7 +269,7 @@ def main(argv=None) -> None:
         image = sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))[0]
     args.work.mkdir(parents=True, exist_ok=True)
     result = bench(args.seconds, image, args.work)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_summary(args.out, result)
     json.dump(result, sys.stdout, indent=2)
     print()
 

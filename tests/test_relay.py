@@ -210,3 +210,29 @@ def test_dynfilter_relay_command_passes_packets_through_unchanged_when_nothing_i
     assert "added latency (scan complete -> sent): median" in done.stdout
     assert (tmp_path / "run" / "relay.json").is_file() and (tmp_path / "run" / "removed.npz").is_file()
     assert not (tmp_path / "run" / "recording.rrd").exists()  # rerun is off for the relay unless asked
+
+
+def test_position_packets_from_another_sender_than_the_sensor_are_not_forwarded():
+    import socket
+    import time
+
+    from dynfilter.relay import PositionForwarder
+
+    listen, out = bench.free_udp_port(), bench.free_udp_port()
+    catcher = bench.PacketCatcher(out)
+    catcher.start()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as send_socket:
+        forwarder = PositionForwarder(("127.0.0.1", listen), ("127.0.0.1", out), "127.0.0.1", send_socket)
+        try:
+            for number, source in enumerate(["127.0.0.1", "127.0.0.2", "127.0.0.1"]):
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+                    sender.bind((source, 0))
+                    sender.sendto(bench.position_packet(number), ("127.0.0.1", listen))
+            deadline = time.monotonic() + 5.0
+            while forwarder.forwarded + forwarder.from_others < 3 and time.monotonic() < deadline:
+                time.sleep(0.02)
+        finally:
+            forwarder.close()
+        caught = [payload for _, payload in catcher.stop()]
+    assert caught == [bench.position_packet(0), bench.position_packet(2)]
+    assert (forwarder.forwarded, forwarder.from_others) == (2, 1)
