@@ -181,7 +181,9 @@ def test_relay_on_the_loopback_with_loss_and_a_restarting_sender(tmp_path):
     assert latency["processing"]["count"] == len(scans)
     # Waiting for the rotation dominates the packets' latency; what the pipeline adds is less.
     assert latency["all"]["median_ms"] > latency["processing"]["median_ms"] > 0
-    assert latency["processing"]["median_ms"] < 100.0
+    # Unloaded, well under a rotation (bench_results/relay.json); the bound leaves room for a machine
+    # shared by several jobs, and still catches a stall such as a mid-stream Open3D import (~2 s).
+    assert latency["processing"]["median_ms"] < 400.0
 
 
 def test_dynfilter_relay_command_passes_packets_through_unchanged_when_nothing_is_removed(tmp_path):
