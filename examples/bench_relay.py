@@ -6,8 +6,9 @@ the sender (its packet clock starts again, as a power-cycled LiDAR's does); a ca
 thread listens where a Velodyne driver would and keeps every packet that comes out. The
 relay is ``dynfilter relay``'s run (:func:`dynfilter.relay.relay_command`), the same code.
 
-The benchmark (``python examples/bench_relay.py``) runs the relay with YOLO on: the LiDAR
-is live, and each scan gets a camera image so the ``yolo`` detector runs on every scan
+The benchmark (``DYNFILTER_MODEL_DIR=/work/shared/models python examples/bench_relay.py``) runs
+the relay with YOLO on, then with no detector (what YOLO adds): the LiDAR is live, and each
+scan gets a camera image so the ``yolo`` detector runs on every scan
 (``vlp16-with-image``: the vlp16 sensor's frames plus a fixed photo of people from
 ``/work/shared/data/coco_person``; frustum removal then zeroes the points in the
 detections' frusta). What is measured: per packet, arrival -> re-emission (``all``), and
@@ -215,7 +216,8 @@ def _image_plugin(image_path: Path):
     return _Plugin()
 
 
-def bench(seconds: float, image_path: Path, work: Path) -> dict:
+def run_once(seconds: float, image_path: Path, work: Path, detector: str) -> dict:
+    """One relay run of ``seconds`` of LiDAR with ``detector`` (``yolo`` + frustum removal, or ``none``)."""
     from dynfilter.config import validate_config
     from dynfilter.plugins import Registry, plugin_manager
     from dynfilter.relay import relay_command
@@ -226,33 +228,45 @@ def bench(seconds: float, image_path: Path, work: Path) -> dict:
     port, out_port, position_port, position_out_port = (free_udp_port() for _ in range(4))
     config = relay_config(port, out_port, position_port, position_out_port)
     config["sensor"]["name"] = "vlp16-with-image"
-    config["detector"] = {"name": "yolo"}
-    config["removal"] = {"name": "frustum"}
-    config["relay"]["enabled"] = True
+    config["detector"] = {"name": detector}
+    config["removal"] = {"name": "frustum" if detector != "none" else "none"}
     config["rerun"] = {"enabled": False}
     validated = validate_config(config, registry=registry)
     catcher = PacketCatcher(out_port)
     catcher.start()
     sender = LoopbackSender(port, [person_room_packets(int(round(seconds * 10)))], position_port=position_port)
     sender.start()
-    summary = relay_command(validated, [], work / "run", None, True, False)
+    summary = relay_command(validated, [], work / f"run-{detector}", None, True, False)
     sender.join(timeout=60)
     caught = catcher.stop()
-    report = summary["relay"]
     return {
-        "what": "dynfilter relay on the loopback: simulated VLP-16 at 10 Hz in, filtered packets out; "
-        "yolo (YOLOX-Nano) on a photo with every scan, frustum removal, kiss-icp",
-        "image": str(image_path),
-        "seconds": seconds,
+        "detector": detector,
+        "removal": config["removal"]["name"],
         "scans": summary["frames"],
         "packets_sent": len(sender.sent),
         "packets_caught": len(caught),
         "points_removed": summary["points_removed"],
-        "detect_ms": summary["timings_ms"].get("detect"),
-        "register_ms": summary["timings_ms"].get("register"),
-        "latency": report["latency"],
-        "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+        "timings_ms": summary["timings_ms"],
+        "latency": summary["relay"]["latency"],
+        "uptime_after": _uptime(),
+    }
+
+
+def _uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def bench(seconds: float, image_path: Path, work: Path) -> dict:
+    uptime_before = _uptime()
+    runs = [run_once(seconds, image_path, work, detector) for detector in ("yolo", "none")]
+    return {
+        "what": "dynfilter relay on the loopback: simulated VLP-16 at 10 Hz (600 rpm) in, filtered packets out; "
+        "every scan carries a photo (yolo: YOLOX-Nano on it, frustum removal; none: no detector), kiss-icp",
+        "image": str(image_path),
+        "seconds": seconds,
+        "uptime_before": uptime_before,
         "cpus": os.cpu_count(),
+        "runs": runs,
     }
 
 

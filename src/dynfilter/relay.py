@@ -19,7 +19,8 @@ Latency (``relay.json`` in the run folder, live with ``clock = "host"`` only): p
 its arrival (the receiver thread's stamp) to its re-emission. ``all`` includes waiting for
 the rotation to complete (up to one rotation, inherent to removing people from whole
 scans); ``processing`` is from the arrival of the scan's last packet to the emission of
-its last, the latency the pipeline adds (decode, detect, remove, register, send).
+its last, the latency the pipeline adds (decode, detect, remove, register, send);
+``processing_after_warmup`` is the same without the first ``WARMUP_SCANS`` scans.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ __all__ = [
 log = logging.getLogger("dynfilter.relay")
 
 RELAY_FILE = "relay.json"
+#: relay.json's ``processing_after_warmup`` leaves out this many first scans.
+WARMUP_SCANS = 10
 #: Velodyne data packets are 1206 bytes (12 blocks of 100 + timestamp + 2 factory bytes).
 DATA_PACKET_SIZE = 1206
 #: Latency of each scan's packets is kept for the summary; a day at 10 Hz is 0.9 M scans,
@@ -292,6 +295,9 @@ class RelayObserver:
             report["latency"] = {
                 "all": latency_summary(all_ms),
                 "processing": latency_summary(self.latency_processing_ms),
+                # Without the start-up (the detector's first inferences, first allocations): the steady state.
+                "processing_after_warmup": latency_summary(self.latency_processing_ms[WARMUP_SCANS:]),
+                "warmup_scans": WARMUP_SCANS,
             }
         else:
             report["latency"] = "not measured: only a live sensor with clock = 'host' stamps packets on arrival"
