@@ -16,9 +16,9 @@ position to 8309 (a driver on this machine set to those ports), never back into 
 sensor's own port.
 
 Latency (``relay.json`` in the run folder, live with ``clock = "host"`` only): per packet,
-its arrival (the receiver thread's stamp) to its re-emission. ``all`` includes waiting for
-the rotation to complete (up to one rotation, inherent to removing people from whole
-scans); ``processing`` is from the arrival of the scan's last packet to the emission of
+its arrival (the receiver thread's stamp) to its re-emission. ``all`` (the last hour's
+packets) includes waiting for the rotation to complete (up to one rotation, inherent to
+removing people from whole scans); ``processing`` is from the arrival of the scan's last packet to the emission of
 its last, the latency the pipeline adds (decode, detect, remove, register, send);
 ``processing_after_warmup`` is the same without the first ``WARMUP_SCANS`` scans.
 """
@@ -31,6 +31,7 @@ import logging
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,10 +58,8 @@ log = logging.getLogger("dynfilter.relay")
 RELAY_FILE = "relay.json"
 #: relay.json's ``processing_after_warmup`` leaves out this many first scans.
 WARMUP_SCANS = 10
-#: Velodyne data packets are 1206 bytes (12 blocks of 100 + timestamp + 2 factory bytes).
-DATA_PACKET_SIZE = 1206
-#: Latency of each scan's packets is kept for the summary; a day at 10 Hz is 0.9 M scans,
-#: so the per-packet values are kept for the most recent this many scans only.
+#: The per-packet latencies are kept for the most recent this many scans (an hour at 10 Hz: 100 MB
+#: of float64 for a day's 0.9 M scans would be too much); the per-scan ones for every scan.
 _LATENCY_SCANS_KEPT = 36_000
 
 RELAY_OPTIONS = (
@@ -199,7 +198,7 @@ class RelayObserver:
         # Arrival stamps are the host clock only for a live sensor on clock = "host".
         self.measures_latency = not sensor_options.get("path") and sensor_options.get("clock", "host") == "host"
         self.scans = self.packets = self.zeroed = self.send_errors = 0
-        self.latency_all_ms: list[np.ndarray] = []
+        self.latency_all_ms: deque[np.ndarray] = deque(maxlen=_LATENCY_SCANS_KEPT)
         self.latency_processing_ms: list[float] = []
         self._socket: socket.socket | None = None
         self._position: PositionForwarder | None = None
@@ -265,8 +264,6 @@ class RelayObserver:
         self.zeroed += len(offsets)
         if self.measures_latency and len(source.packets):
             arrivals = np.asarray(source.packet_times, dtype=np.float64)
-            if len(self.latency_all_ms) >= _LATENCY_SCANS_KEPT:
-                self.latency_all_ms.pop(0)
             self.latency_all_ms.append((sent_at - arrivals) * 1000.0)
             self.latency_processing_ms.append(float(sent_at[-1] - arrivals.max()) * 1000.0)
 
