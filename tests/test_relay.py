@@ -175,8 +175,11 @@ def test_relay_on_the_loopback_with_loss_and_a_restarting_sender(tmp_path):
     # Position packets: passed on untouched, every one.
     assert positions == sender.position_sent and len(positions) >= 2
     assert report["position_packets_forwarded"] == len(positions)
-    # The sensor noticed the loss and the restart, as it does without the relay.
+    # The sensor noticed the loss and the restart, as it does without the relay; the restart's jump
+    # of the device clock is not counted as packets lost (it once counted 2.7 million).
     assert summary["warnings_total"] > 0
+    losses = [int(w["warning"].split()[2]) for w in summary["warnings"] if w["warning"].startswith("packet loss")]
+    assert losses and max(losses) < 100, losses
     latency = report["latency"]
     assert latency["processing"]["count"] == len(scans)
     # Waiting for the rotation dominates the packets' latency; what the pipeline adds is less.

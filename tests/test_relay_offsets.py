@@ -11,9 +11,9 @@ import pytest
 
 vd = pytest.importorskip("velodyne_decoder")
 
+from dynfilter.config import build_provider  # noqa: E402
 from dynfilter_sensors import velodyne_packets as vp  # noqa: E402
 from dynfilter_sensors.velodyne_offsets import SCAN_DURATION_LIMIT_S, point_offsets  # noqa: E402
-from dynfilter_sensors.vlp16 import VLP16Sensor  # noqa: E402
 
 
 def decode_all(packets, stamps=None, min_range=0.3, max_range=100.0):
@@ -44,7 +44,7 @@ def capture(tmp_path_factory):
 
 def test_every_packet_is_in_exactly_one_scan_in_order(capture):
     path, sent = capture
-    frames = list(VLP16Sensor(path=path).frames())
+    frames = list(build_provider("sensor", "vlp16", path=path).frames())
     assert len(frames) == 4
     assert [p for frame in frames for p in frame.source.packets] == sent
     for frame in frames:
@@ -59,7 +59,7 @@ def test_every_packet_is_in_exactly_one_scan_in_order(capture):
 
 def test_zeroed_offsets_drop_exactly_those_points(capture):
     path, _ = capture
-    frame = list(VLP16Sensor(path=path).frames())[1]
+    frame = list(build_provider("sensor", "vlp16", path=path).frames())[1]
     points = frame.points
     rng = np.random.default_rng(4)
     # A person-like cylinder of points plus a random scatter over the whole scan.
@@ -92,7 +92,7 @@ def test_a_late_packet_starts_the_next_scan_as_in_velodyne_decoder(tmp_path):
     packets = vp.simulated_packets(2)
     stamps = [t + (SCAN_DURATION_LIMIT_S + 0.2 if number >= 30 else 0.0) for number, (t, _) in enumerate(packets)]
     path = vp.write_pcap(tmp_path / "gap.pcap", [(stamp, payload) for stamp, (_, payload) in zip(stamps, packets)])
-    frames = list(VLP16Sensor(path=path).frames())
+    frames = list(build_provider("sensor", "vlp16", path=path).frames())
     assert [len(frame.source.packets) for frame in frames][0] == 30
     assert [p for frame in frames for p in frame.source.packets] == [payload for _, payload in packets]
     for frame, decoded in zip(frames, decode_all([p for _, p in packets], stamps), strict=True):

@@ -317,6 +317,7 @@ class RigSensor:
             odometry=scan.odometry,
             ground_truth=scan.ground_truth,
             warnings=list(scan.warnings),
+            source=scan.source,  # the LiDAR's packets or bag message: the relay and the bag writer need them
         )
         for source in self._sources:
             found = source.nearest(t, self.pair_tolerance)

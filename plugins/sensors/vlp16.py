@@ -58,6 +58,9 @@ PACKET_SIZE = 1206
 PACKET_PERIOD_US = 24 * 55.296  # 24 firing sequences per data packet
 PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray", 0xA1: "VLS-128"}
 _HOUR_US = 3_600_000_000
+#: A jump of the device clock by more than this (or backwards) is a restarted sensor or a
+#: reset clock, not lost packets: 1 s of VLP-16 packets is 754 of them, far more than a link drops.
+CLOCK_JUMP_US = 1_000_000
 #: Live: how far (seconds of packets) the pipeline may fall behind before packets are dropped.
 _QUEUE_SECONDS = 30.0
 _END = object()  # the receiver's "no more packets"
@@ -250,6 +253,7 @@ class VLP16Sensor:
         self.pcap_counts: dict = {}
         self.packets_received = 0
         self.packets_lost = 0
+        self.clock_jumps = 0  # device-clock jumps (restarts), not counted as loss
         self.packets_overflowed = 0  # live: dropped because the pipeline fell too far behind
         self._socket: socket.socket | None = None
         #: Set once the live reader listens on its port (for senders that must not start earlier).
@@ -386,7 +390,11 @@ class VLP16Sensor:
             device_us = int.from_bytes(payload[1200:1204], "little")
             if previous_device_us is not None:
                 gap = (device_us - previous_device_us) % _HOUR_US
-                if gap > 1.5 * PACKET_PERIOD_US:
+                if gap > CLOCK_JUMP_US:
+                    # (A backwards jump is a gap of nearly an hour modulo the clock's hour.)
+                    self.clock_jumps += 1
+                    log.warning("vlp16: the device clock jumped by %.3f s (sensor restarted?)", gap / 1e6)
+                elif gap > 1.5 * PACKET_PERIOD_US:
                     lost += int(round(gap / PACKET_PERIOD_US)) - 1
             previous_device_us = device_us
             received += 1

@@ -76,6 +76,8 @@ REMOVAL_STATE_FILE = "removal-state.pkl"
 OVERVIEW_FILE = "overview.png"
 GT_TRAJECTORY_FILE = "gt.tum"
 #: Every file a run writes into its folder (``--overwrite`` removes these and nothing else).
+#: The relay's report (``dynfilter relay``, :mod:`dynfilter.relay`).
+RELAY_FILE = "relay.json"
 OUTPUT_FILES = (
     "map.ply",
     "map.pcd",
@@ -87,10 +89,11 @@ OUTPUT_FILES = (
     REMOVAL_STATE_FILE,
     OVERVIEW_FILE,
     GT_TRAJECTORY_FILE,
+    RELAY_FILE,
 )
 #: atomic_path's temporary names (``.map.k3j2_x.ply``): left behind only by a killed run.
 _TEMPORARY = re.compile(
-    r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state|overview|gt)"
+    r"^\.(map|trajectory|removed|summary|metrics|recording|removal-state|overview|gt|relay)"
     r"\.[A-Za-z0-9_]+\.(ply|pcd|tum|npz|json|rrd|pkl|png)$"
 )
 

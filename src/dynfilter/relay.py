@@ -39,7 +39,7 @@ import numpy as np
 
 from .errors import InputError, UserError
 from .hookspecs import hookimpl
-from .outputs import write_json
+from .outputs import RELAY_FILE, write_json
 from .providers import Option
 from .types import FrameResult, RunContext
 
@@ -55,7 +55,6 @@ __all__ = [
 
 log = logging.getLogger("dynfilter.relay")
 
-RELAY_FILE = "relay.json"
 #: relay.json's ``processing_after_warmup`` leaves out this many first scans.
 WARMUP_SCANS = 10
 #: The per-packet latencies are kept for the most recent this many scans (an hour at 10 Hz: 100 MB
