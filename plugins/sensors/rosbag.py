@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from dynfilter import Option, Provider, hookimpl
 from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_transform, invert, make_transform
-from dynfilter.types import CameraIntrinsics, CameraView, Frame
+from dynfilter.types import CameraIntrinsics, CameraView, Frame, ScanSource
 
 from .prefetch import read_ahead
 from .realsense_recording import is_realsense_recording
@@ -279,7 +279,7 @@ class RosbagSensor:
             if topic
         }
         tolerance = {"image": self.pair_tolerance, "depth": self.pair_tolerance, "odometry": self.odometry_tolerance}
-        pending: deque[tuple[int, float, object]] = deque()  # (index, stamp, PointCloud2)
+        pending: deque[tuple[int, float, object, int]] = deque()  # (index, stamp, PointCloud2, record time ns)
         by_topic = {stream.topic: name for name, stream in streams.items()}
         index = 0
         with _open_reader(self.path) as reader:
@@ -294,7 +294,7 @@ class RosbagSensor:
                     continue
                 stamp = stamp_seconds(message.header.stamp)
                 if connection.topic == self.lidar_topic:
-                    pending.append((index, stamp, message))
+                    pending.append((index, stamp, message, bag_ns))
                     index += 1
                 else:
                     streams[by_topic[connection.topic]].add(stamp, message)
@@ -322,14 +322,14 @@ class RosbagSensor:
         log.warning("rosbag: skipping scan %d of %s: %s", index, self.path, reason)
         self.skipped.append((index, reason))
 
-    def _complete(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame | None:
+    def _complete(self, index: int, stamp: float, cloud, message_time_ns: int, streams, tolerance) -> Frame | None:
         try:
-            return self._frame(index, stamp, cloud, streams, tolerance)
+            return self._frame(index, stamp, cloud, message_time_ns, streams, tolerance)
         except (InputError, ValueError, cv2.error) as error:
             self._skip(index, str(error))
             return None
 
-    def _frame(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame:
+    def _frame(self, index: int, stamp: float, cloud, message_time_ns: int, streams, tolerance) -> Frame:
         arrays = pointcloud2_arrays(cloud)
         frame = Frame(
             index=index,
@@ -338,6 +338,7 @@ class RosbagSensor:
             intensity=arrays["intensity"],
             ring=arrays["ring"],
             point_times=arrays["point_times"],
+            source=ScanSource(path=self.path, topic=self.lidar_topic, message_time_ns=int(message_time_ns)),
         )
         if "image" in streams:
             found = streams["image"].nearest(stamp, tolerance["image"])

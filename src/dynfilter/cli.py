@@ -285,7 +285,10 @@ def _markdown_reference(entries) -> str:
         return rows
 
     lines = []
-    for name, options in [*CORE_TABLES.items(), *((f"removal.{k}", v) for k, v in removal_stage_tables().items())]:
+    from .scans_out.options import SCANS_OPTIONS, SCANS_TABLE
+
+    sub_tables = [(SCANS_TABLE, SCANS_OPTIONS), *((f"removal.{k}", v) for k, v in removal_stage_tables().items())]
+    for name, options in [*CORE_TABLES.items(), *sub_tables]:
         lines += [f"## `[{name}]`", "", *table(options), ""]
     for e in entries:
         # The distribution without its version: a release must not make the committed reference stale.
@@ -444,6 +447,11 @@ def format_timings(summary: dict) -> str:
     )
     return "\n".join(lines)
 
+
+# Registered last: the command's module takes the shared options and helpers defined above.
+from .scans_out.filter_command import filter_command  # noqa: E402
+
+main.add_command(filter_command)
 
 if __name__ == "__main__":
     main()

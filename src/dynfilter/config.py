@@ -377,16 +377,35 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
             )
     core = {}
     for table, options in CORE_TABLES.items():
+        values = dict(raw.get(table, {})) if table in usable else {}
+        scans = values.pop("scans", None) if table == "output" else None
         with found.collect():
             core[table] = validate_options(
                 options,
-                dict(raw.get(table, {})) if table in usable else {},
+                values,
                 source=source,
                 table=table,
                 base_dir=base_dir,
+                extra_keys=["scans"] if table == "output" else (),
             )
+        if table == "output" and table in core:
+            with found.collect():
+                core[table]["scans"] = _scans_table(scans, source=source, base_dir=base_dir)
     found.raise_any()
     return PipelineConfig(str(source), stages, core["output"], core["rerun"], core["pipeline"], registry)
+
+
+def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
+    """``[output.scans]`` validated (None: no filtered scans are written)."""
+    from .scans_out.options import SCANS_OPTIONS, SCANS_TABLE
+
+    if values is None:
+        return None
+    if not isinstance(values, dict):
+        raise ConfigError(
+            f"expected a table [{SCANS_TABLE}], got {_describe(values)}", file=source, table="output", key="scans"
+        )
+    return validate_options(SCANS_OPTIONS, values, source=source, table=SCANS_TABLE, base_dir=base_dir)
 
 
 def _stage(

@@ -342,6 +342,18 @@ class Pipeline:
         observers.append(OverviewObserver(self.output_dir, self.config.output))  # overview.png, gt.tum
         if self.config.output["evaluate"]:
             observers.append(MetricsObserver())
+        if self.config.output.get("scans") is not None:  # [output.scans]: the filtered scans, for any SLAM
+            from .scans_out.observer import ScansWriter
+
+            observers.append(
+                ScansWriter(
+                    self.output_dir,
+                    self.config.output["scans"],
+                    flush_every=self.config.output["flush_every"],
+                    resuming=self.resuming,
+                    overwrite=self.overwrite,
+                )
+            )
         if self.config.rerun["enabled"] or self.spawn:
             from .rerun_logger import RerunLogger
 

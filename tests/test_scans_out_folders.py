@@ -1,0 +1,138 @@
+"""[output.scans] folders: KITTI (with SemanticKITTI labels), PLY and PCD, read back by software we did not write
+(dynfilter's kitti sensor, numpy, Open3D, KISS-ICP's own kiss_icp_pipeline)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from dynfilter.config import build_provider
+from dynfilter.errors import ConfigErrors
+from dynfilter.outputs import read_removed, read_trajectory
+from dynfilter.pipeline import run_pipeline
+from dynfilter.scans_out.labels import MOVING_PERSON, MOVING_SPEED, PERSON, STATIC, point_labels, read_label_file
+from dynfilter.types import RemovalResult
+
+FRAMES = 15
+
+
+def walkers_config(scans: dict, frames: int = FRAMES) -> dict:
+    """The simulated walkers drive, LiDAR only; the moving-cluster filter removes the walking people."""
+    return {
+        "sensor": {"name": "simulated-corridor", "preset": "walkers", "frames": frames, "render_images": False},
+        "removal": {"name": "none", "moving": {"enabled": True}},
+        "backend": {"name": "kiss-icp"},
+        "output": {"flush_every": 5, "overview": False, "scans": scans},
+        "rerun": {"enabled": False},
+    }
+
+
+@pytest.fixture(scope="module")
+def kitti_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("kitti") / "run"
+    summary = run_pipeline(walkers_config({"format": "kitti", "mode": "flag"}), output_dir=run_dir)
+    return run_dir, summary
+
+
+def test_kitti_labels_are_semantic_kitti_and_match_removed_npz(kitti_run):
+    run_dir, summary = kitti_run
+    removed = read_removed(run_dir / "removed.npz")
+    assert len(removed) == FRAMES and summary["points_removed"] > 1000  # the walkers were removed
+    moving_frames = 0
+    for index, indices in removed.items():
+        raw = np.fromfile(run_dir / "scans" / "labels" / f"{index:06d}.label", dtype=np.uint32)
+        scan = np.fromfile(run_dir / "scans" / "velodyne" / f"{index:06d}.bin", dtype=np.float32).reshape(-1, 4)
+        assert len(raw) == len(scan)  # flag mode: every point, one label each
+        labels = read_label_file(run_dir / "scans" / "labels" / f"{index:06d}.label")
+        np.testing.assert_array_equal(np.flatnonzero(labels != STATIC), indices)
+        # The moving filter only removes clusters it saw move: all of them are moving people.
+        assert set(np.unique(labels[indices]).tolist()) <= {MOVING_PERSON}
+        moving_frames += bool(len(indices))
+    assert moving_frames >= FRAMES // 2
+
+
+def test_kitti_folder_reads_back_through_the_kitti_sensor(kitti_run):
+    run_dir, _ = kitti_run
+    sensor = build_provider("sensor", "kitti", path=run_dir / "scans")
+    truth = build_provider("sensor", "simulated-corridor", preset="walkers", frames=FRAMES, render_images=False)
+    times, poses = read_trajectory(run_dir / "trajectory.tum")
+    read = list(sensor.frames())
+    assert len(read) == FRAMES
+    for frame, original, timestamp, pose in zip(read, truth.frames(), times, poses):
+        np.testing.assert_array_equal(frame.points, original.points)
+        np.testing.assert_array_equal(frame.intensity, original.intensity)
+        assert frame.timestamp == pytest.approx(timestamp, abs=1e-9)
+        # poses.txt holds dynfilter's poses; the kitti sensor reads them back as the LiDAR's (frame 0 = origin)
+        np.testing.assert_allclose(frame.ground_truth.pose, np.linalg.inv(poses[0]) @ pose, atol=1e-6)
+
+
+@pytest.mark.skipif(shutil.which("kiss_icp_pipeline") is None, reason="kiss-icp's command line is not installed")
+def test_kiss_icp_pipeline_reads_the_kitti_folder(kitti_run, tmp_path):
+    run_dir, _ = kitti_run
+    environment = {**os.environ, "kiss_icp_out_dir": str(tmp_path / "kiss")}
+    subprocess.run(
+        ["kiss_icp_pipeline", str(run_dir / "scans" / "velodyne")],
+        check=True,
+        env=environment,
+        capture_output=True,
+        timeout=300,
+    )
+    (poses_file,) = (tmp_path / "kiss" / "latest").glob("*_poses.npy")
+    poses = np.load(poses_file)
+    assert poses.shape == (FRAMES, 4, 4)
+    assert np.isfinite(poses).all()
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
+    # It registered the scans: the robot drives forward (+x) on the floor. (Not the distance: in the
+    # straight corridor, with 15 scans, KISS-ICP sees little of the motion along the corridor.)
+    assert poses[-1, 0, 3] > 0.02 and abs(poses[-1, 2, 3]) < 0.05
+
+
+@pytest.mark.parametrize(("suffix", "mode"), [("ply", "drop"), ("pcd", "flag")])
+def test_ply_pcd_folders_read_by_open3d_with_every_field(tmp_path, suffix, mode):
+    import open3d as o3d
+
+    frames = 6
+    run_dir = tmp_path / "run"
+    run_pipeline(walkers_config({"format": suffix, "mode": mode}, frames=frames), output_dir=run_dir)
+    removed = read_removed(run_dir / "removed.npz")
+    truth = build_provider("sensor", "simulated-corridor", preset="walkers", frames=frames, render_images=False)
+    times = np.loadtxt(run_dir / "scans" / "times.txt")
+    for frame, timestamp in zip(truth.frames(), times):
+        assert timestamp == pytest.approx(frame.timestamp)
+        cloud = o3d.t.io.read_point_cloud(str(run_dir / "scans" / f"{frame.index:06d}.{suffix}"))
+        kept = np.ones(len(frame.points), dtype=bool)
+        kept[removed[frame.index]] = False
+        rows = np.flatnonzero(kept) if mode == "drop" else np.arange(len(frame.points))
+        np.testing.assert_array_equal(cloud.point.positions.numpy(), frame.points[rows])
+        np.testing.assert_array_equal(cloud.point["intensity"].numpy().ravel(), frame.intensity[rows])
+        np.testing.assert_array_equal(cloud.point["time"].numpy().ravel(), frame.point_times[rows].astype(np.float32))
+        np.testing.assert_array_equal(cloud.point["ring"].numpy().ravel(), frame.ring[rows])
+        if mode == "flag":
+            np.testing.assert_array_equal(np.flatnonzero(cloud.point["dynamic"].numpy().ravel()), removed[frame.index])
+        else:
+            assert "dynamic" not in cloud.point
+
+
+def test_person_labels_moving_only_where_the_removal_measured_motion():
+    tracks = [
+        {"points": np.array([1, 2]), "velocity": np.array([1.1, 0.0, 0.0])},  # walking
+        {"points": np.array([5, 6]), "velocity": np.array([0.5 * MOVING_SPEED, 0.0, 0.0])},  # standing
+    ]
+    removal = RemovalResult(np.array([1, 2, 5, 6, 8]), extra={"tracks": tracks})
+    labels = point_labels(10, removal)
+    assert labels.dtype == np.uint32
+    np.testing.assert_array_equal(
+        labels, [STATIC, MOVING_PERSON, MOVING_PERSON, STATIC, STATIC, PERSON, PERSON, STATIC, PERSON, STATIC]
+    )
+
+
+def test_scans_table_errors_name_the_table_and_key():
+    with pytest.raises(ConfigErrors) as error:
+        run_pipeline(walkers_config({"format": "las", "mdoe": "flag"}))
+    text = str(error.value)
+    assert "[output.scans] format" in text and "'kitti'" in text
+    assert "[output.scans] mdoe" in text and "did you mean 'mode'" in text
