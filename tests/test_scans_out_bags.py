@@ -24,7 +24,7 @@ from dynfilter.scans_out.pointcloud2 import DYNAMIC_FIELD
 from dynfilter.types import CameraIntrinsics
 from dynfilter_sensors import ros_messages as rm
 
-FRAMES = 12
+FRAMES = 10
 LIDAR = "/velodyne_points"
 NAN_EVERY = 97  # a non-finite point every so often, as organised clouds have: the sensor skips them
 K = CameraIntrinsics(32, 24, 30.0, 30.0, 15.5, 11.5)

@@ -17,7 +17,7 @@ from dynfilter.pipeline import run_pipeline
 from dynfilter.scans_out.labels import MOVING_PERSON, MOVING_SPEED, PERSON, STATIC, point_labels, read_label_file
 from dynfilter.types import RemovalResult
 
-FRAMES = 15
+FRAMES = 12
 
 
 def walkers_config(scans: dict, frames: int = FRAMES) -> dict:

@@ -448,10 +448,10 @@ def format_timings(summary: dict) -> str:
     return "\n".join(lines)
 
 
-# Registered last: the command's module takes the shared options and helpers defined above.
-from .scans_out.filter_command import filter_command  # noqa: E402
+# Registered last: the command takes the shared --set option and run helpers defined above.
+from .scans_out.filter_command import make_filter_command  # noqa: E402
 
-main.add_command(filter_command)
+main.add_command(make_filter_command(_set_option, _print_run, _raise_terminated))
 
 if __name__ == "__main__":
     main()

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import click
 
-from ..cli import _print_run, _raise_terminated, _set_option
 from .options import FORMATS, MODES, STORAGES
 
-__all__ = ["filter_recording", "filter_config", "filter_command"]
+__all__ = ["filter_recording", "filter_config", "make_filter_command"]
 
 
 def filter_config(input_path: Path, output: Path, *, format_: str = "auto", mode: str = "drop", storage: str = "auto"):
@@ -60,51 +59,65 @@ def filter_recording(
     return run_pipeline(config, output_dir=run_dir, max_frames=max_frames, progress=progress, overwrite=overwrite)
 
 
-@click.command("filter")
-@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path, exists=True))
-@click.option("--output", "output", required=True, type=click.Path(path_type=Path), help="The filtered bag or folder.")
-@click.option(
-    "--format",
-    "format_",
-    type=click.Choice(FORMATS),
-    default="auto",
-    show_default=True,
-    help="auto: a bag from a bag input (or when OUT ends in .bag), a KITTI-style folder otherwise.",
-)
-@click.option(
-    "--mode",
-    type=click.Choice(MODES),
-    default="drop",
-    show_default=True,
-    help="Drop the removed points, or keep them flagged (a 'dynamic' field; SemanticKITTI labels).",
-)
-@click.option("--storage", type=click.Choice(STORAGES), default="auto", show_default=True, help="The bag's storage.")
-@_set_option
-@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
-@click.option("--run-dir", type=click.Path(path_type=Path), help="The run's own outputs (default runs/<timestamp>/).")
-@click.option("--overwrite", is_flag=True, help="Replace another run's outputs and scans there.")
-@click.option("--no-progress", is_flag=True, help="No progress bar.")
-def filter_command(input_path, output, format_, mode, storage, overrides, max_frames, run_dir, overwrite, no_progress):
-    """Write INPUT's scans with the people removed, for any SLAM: dynfilter filter in.bag --output out.bag.
+def make_filter_command(set_option, print_run, raise_terminated) -> click.Command:
+    """The ``filter`` command, given the command line's shared ``--set`` option and run helpers
+    (passed in: this module never imports :mod:`dynfilter.cli`, which may be running as ``__main__``)."""
 
-    Resume an interrupted one with dynfilter run --resume RUN_DIR (the run folder it printed).
-    """
-    # SIGTERM is handled as Ctrl-C (as by dynfilter run): the bag or folder is finished up to the last frame.
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        summary = filter_recording(
-            input_path,
-            output,
-            format_=format_,
-            mode=mode,
-            storage=storage,
-            overrides=overrides,
-            max_frames=max_frames,
-            run_dir=run_dir,
-            overwrite=overwrite,
-            progress=not no_progress,
-        )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    _print_run(summary)
-    click.echo(f"filtered scans in {Path(output).absolute()}")
+    @click.command("filter")
+    @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path, exists=True))
+    @click.option(
+        "--output", "output", required=True, type=click.Path(path_type=Path), help="The filtered bag or folder."
+    )
+    @click.option(
+        "--format",
+        "format_",
+        type=click.Choice(FORMATS),
+        default="auto",
+        show_default=True,
+        help="auto: a bag from a bag input (or when OUT ends in .bag), a KITTI-style folder otherwise.",
+    )
+    @click.option(
+        "--mode",
+        type=click.Choice(MODES),
+        default="drop",
+        show_default=True,
+        help="Drop the removed points, or keep them flagged (a 'dynamic' field; SemanticKITTI labels).",
+    )
+    @click.option(
+        "--storage", type=click.Choice(STORAGES), default="auto", show_default=True, help="The bag's storage."
+    )
+    @set_option
+    @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after N frames.")
+    @click.option(
+        "--run-dir", type=click.Path(path_type=Path), help="The run's own outputs (default runs/<timestamp>/)."
+    )
+    @click.option("--overwrite", is_flag=True, help="Replace another run's outputs and scans there.")
+    @click.option("--no-progress", is_flag=True, help="No progress bar.")
+    def filter_command(
+        input_path, output, format_, mode, storage, overrides, max_frames, run_dir, overwrite, no_progress
+    ):
+        """Write INPUT's scans with the people removed, for any SLAM: dynfilter filter in.bag --output out.bag.
+
+        Resume an interrupted one with dynfilter run --resume RUN_DIR (the run folder it printed).
+        """
+        # SIGTERM is handled as Ctrl-C (as by dynfilter run): the bag or folder is finished up to the last frame.
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
+        try:
+            summary = filter_recording(
+                input_path,
+                output,
+                format_=format_,
+                mode=mode,
+                storage=storage,
+                overrides=overrides,
+                max_frames=max_frames,
+                run_dir=run_dir,
+                overwrite=overwrite,
+                progress=not no_progress,
+            )
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        print_run(summary)
+        click.echo(f"filtered scans in {Path(output).absolute()}")
+
+    return filter_command
