@@ -18,6 +18,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from dynfilter.config import build_provider
+from dynfilter.errors import UserError
 from dynfilter.outputs import read_removed
 from dynfilter.pipeline import run_pipeline
 from dynfilter.scans_out.pointcloud2 import DYNAMIC_FIELD
@@ -241,3 +242,45 @@ def test_kiss_icp_pipeline_reads_the_filtered_ros2_bag(tmp_path, walker_frames):
     poses = np.load(poses_file)
     assert poses.shape == (FRAMES, 4, 4) and np.isfinite(poses).all()
     assert poses[-1, 0, 3] > 0.01 and abs(poses[-1, 2, 3]) < 0.05  # forward, on the floor
+
+
+def test_a_ros2_bag_is_not_written_as_ros1_and_the_error_names_the_key(tmp_path, walker_frames):
+    bag = write_input_bag(tmp_path / "in", "sqlite3", walker_frames[:2])
+    scans = {"format": "rosbag", "storage": "ros1", "path": str(tmp_path / "out.bag")}
+    with pytest.raises(UserError, match=r"\[output.scans\] storage = 'ros1'.*ROS 2 bag"):
+        run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "run")
+
+
+def test_another_runs_scans_are_refused_unless_overwritten(tmp_path, walker_frames):
+    bag = write_input_bag(tmp_path / "in", "sqlite3", walker_frames[:3])
+    scans = {"format": "kitti", "path": str(tmp_path / "kitti")}
+    run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "first")
+    (tmp_path / "kitti" / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="holds scans of another run"):
+        run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "second")
+    run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "third", overwrite=True)
+    assert (tmp_path / "kitti" / "notes.txt").read_text() == "mine"  # only the writer's own files go
+    assert len(list((tmp_path / "kitti" / "velodyne").glob("*.bin"))) == 3
+
+
+def test_an_organised_padded_cloud_keeps_its_shape_in_flag_mode():
+    from dynfilter.scans_out.pointcloud2 import rewrite_cloud
+    from dynfilter.types import Frame
+
+    typestore = typestore_for("sqlite3")
+    points = np.arange(24, dtype=np.float32).reshape(8, 3)
+    points[[1, 6]] = np.nan  # two rows of the 2 x 4 grid without a return
+    dense = rm.make_pointcloud2(typestore, 1.0, "lidar", points, np.arange(8, dtype=np.float32))
+    rows = np.frombuffer(bytes(dense.data), np.uint8).reshape(2, 4 * dense.point_step)
+    padded = np.hstack([rows, np.full((2, 5), 0xEE, np.uint8)]).ravel()  # 5 bytes of row padding
+    cloud = type(dense)(**{**dense.__dict__, "height": 2, "width": 4, "row_step": rows.shape[1] + 5, "data": padded})
+    frame = Frame(index=0, timestamp=1.0, points=points[np.isfinite(points[:, 0])])
+    flagged = rewrite_cloud(typestore, cloud, frame, np.array([0, 4]), "flag")  # frame points 0, 4: rows 0, 5
+    assert (flagged.height, flagged.width, flagged.row_step) == (2, 4, 4 * flagged.point_step)
+    out = np.asarray(flagged.data).reshape(8, flagged.point_step)
+    np.testing.assert_array_equal(out[:, dense.point_step], [1, 0, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(out[:, : dense.point_step], rows.reshape(8, dense.point_step))
+    dropped = rewrite_cloud(typestore, cloud, frame, np.array([0, 4]), "drop")
+    assert (dropped.height, dropped.width) == (1, 6)
+    kept = np.asarray(dropped.data).reshape(6, dense.point_step)
+    np.testing.assert_array_equal(kept, np.delete(rows.reshape(8, dense.point_step), [0, 5], axis=0))

@@ -2,9 +2,10 @@
 and new ones built from a frame (for inputs that are not bags). No file access here.
 
 A recorded message keeps its header (stamp, frame id, sequence number), ``point_step``,
-every field and every byte of each point it keeps; only ``height`` (1), ``width`` and
-``row_step`` change, and in flag mode a ``dynamic`` uint8 field (1 = removed) is added after
-the last one (``point_step`` grows by 4, keeping the points 4-byte aligned).
+every field and every byte of each point it keeps; in drop mode ``height`` (1), ``width``
+and ``row_step`` change; in flag mode a ``dynamic`` uint8 field (1 = removed) is added after
+the last one (``point_step`` grows by 4, keeping the points 4-byte aligned), and an organised
+cloud keeps its ``height`` and ``width`` (row padding dropped).
 The sensor dropped the points with a non-finite coordinate from the frame: a frame's point
 i is the message's i-th point with finite x, y and z. Those non-finite points are kept
 (drop mode: they were not removed, only never read).
@@ -67,11 +68,14 @@ def rewrite_cloud(typestore, message, frame: Frame, removed: np.ndarray, mode: s
     removed_rows = frame_rows[np.asarray(removed, dtype=np.int64)]
     step = int(message.point_step)
     fields = list(message.fields)
+    height, width = 1, len(rows)
     if mode == "drop":
         keep = np.ones(len(rows), dtype=bool)
         keep[removed_rows] = False
         rows = rows[keep]
-    else:
+        width = len(rows)
+    else:  # every point kept: an organised cloud stays organised
+        height, width = int(message.height), int(message.width)
         if any(field.name == DYNAMIC_FIELD for field in fields):
             raise InputError(f"frame {frame.index}: the PointCloud2 already has a {DYNAMIC_FIELD!r} field")
         flagged = np.zeros((len(rows), step + 4), dtype=np.uint8)
@@ -83,11 +87,11 @@ def rewrite_cloud(typestore, message, frame: Frame, removed: np.ndarray, mode: s
         step += 4
     return replace(
         message,
-        height=1,
-        width=len(rows),
+        height=height,
+        width=width,
         fields=fields,
         point_step=step,
-        row_step=len(rows) * step,
+        row_step=width * step,
         data=np.ascontiguousarray(rows).ravel(),
     )
 
