@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..errors import UserError
 
-__all__ = ["ConnectionSpec", "BagParts", "ROS1", "SQLITE3", "MCAP", "remove_bag"]
+__all__ = ["ConnectionSpec", "BagParts", "ROS1", "SQLITE3", "MCAP", "remove_bag", "open_bag_reader"]
 
 ROS1, SQLITE3, MCAP = "ros1", "sqlite3", "mcap"
 
@@ -96,7 +96,8 @@ def _add_connection(writer, storage: str, spec: ConnectionSpec, typestore):
     )
 
 
-def _open_reader(path: Path, storage: str):
+def open_bag_reader(path: Path, storage: str):
+    """rosbags' own reader of a ROS 1 bag file or a ROS 2 bag folder (not opened yet)."""
     if storage == ROS1:
         from rosbags.rosbag1 import Reader
     else:
@@ -162,7 +163,7 @@ class BagParts:
             connections = [_add_connection(writer, self.storage, spec, self.typestore) for spec in self.specs]
             by_key = {(spec.topic, spec.msgtype): connection for spec, connection in zip(self.specs, connections)}
             for part in self.parts():
-                with _open_reader(part, self.storage) as reader:
+                with open_bag_reader(part, self.storage) as reader:
                     for connection, timestamp, data in reader.messages():
                         writer.write(by_key[(connection.topic, connection.msgtype)], timestamp, data)
         except BaseException:

@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InputError, UserError
 from ..geometry import invert
 from ..types import FrameResult
-from .bag_parts import MCAP, ROS1, SQLITE3, BagParts, ConnectionSpec, remove_bag
+from .bag_parts import MCAP, ROS1, SQLITE3, BagParts, ConnectionSpec, open_bag_reader, remove_bag
 from .columns import scan_columns
 from .pointcloud2 import build_cloud, header, rewrite_cloud
 
@@ -92,16 +92,17 @@ class BagScansWriter:
             self._start_generated(result)
 
     def _start_copy(self, input_path: Path, topic: str) -> None:
-        from .bag_parts import _open_reader
-
         family = input_storage(input_path)
+        if family != ROS1 and input_path.is_file():  # a ROS 2 bag named by its .db3 / .mcap file
+            input_path = input_path.parent
         if (family == ROS1) != (self.storage == ROS1):
             raise UserError(
                 f"[output.scans] storage = {self.storage!r}: the input {input_path} is a "
                 f"{'ROS 1' if family == ROS1 else 'ROS 2'} bag; a bag is copied through within its family "
                 f"(storage = {'ros1' if family == ROS1 else 'sqlite3 or mcap'}, or auto)"
             )
-        self._reader = _open_reader(input_path, family)
+        self.input_path = input_path
+        self._reader = open_bag_reader(input_path, family)
         self._reader.open()
         connections = list(self._reader.connections)
         self.lidar_topic = topic
@@ -144,7 +145,7 @@ class BagScansWriter:
             item = self._next()
             if item is None or item[1] > wanted:
                 raise InputError(
-                    f"{self._reader.path}: no {self.lidar_topic} message recorded at {wanted} ns for frame "
+                    f"{self.input_path}: no {self.lidar_topic} message recorded at {wanted} ns for frame "
                     f"{result.frame.index} (the scans must come from this bag, in order)"
                 )
             connection, timestamp, data = item

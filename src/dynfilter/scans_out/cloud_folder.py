@@ -26,5 +26,8 @@ class CloudFolderWriter:
         write_cloud_file(self.path / f"{frame_key(frame.index)}{self.suffix}", scan_columns(result, self.mode).columns)
         self.times.add(f"{float(frame.timestamp):.9f}")
 
+    def flush(self) -> None:
+        """Nothing to do: each frame's file is on disk, whole, once it is written."""
+
     def close(self) -> None:
         self.times.close()

@@ -72,6 +72,9 @@ class KittiFolderWriter:
         with atomic_path(self.path / "calib.txt") as temporary:
             temporary.write_text("\n".join(rows) + "\n", encoding="ascii")
 
+    def flush(self) -> None:
+        """Nothing to do: each frame's files are on disk, whole, once it is written."""
+
     def close(self) -> None:
         self.times.close()
         if self.poses is not None:

@@ -63,7 +63,7 @@ class ScansWriter:
             self._open(result)
         self.writer.write(result)
         self._since_flush += 1
-        if self.flush_every and self._since_flush >= self.flush_every and hasattr(self.writer, "flush"):
+        if self.flush_every and self._since_flush >= self.flush_every:
             self.writer.flush()
             self._since_flush = 0
 
