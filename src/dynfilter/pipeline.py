@@ -345,14 +345,17 @@ class Pipeline:
         if self.config.output.get("scans") is not None:  # [output.scans]: the filtered scans, for any SLAM
             from .scans_out.observer import ScansWriter
 
-            observers.append(
+            # First in the list: pluggy calls the last registered first, so the run's own outputs are
+            # flushed at the end before the scans' bag is merged (a failed merge cannot hold them back).
+            observers.insert(
+                0,
                 ScansWriter(
                     self.output_dir,
                     self.config.output["scans"],
                     flush_every=self.config.output["flush_every"],
                     resuming=self.resuming,
                     overwrite=self.overwrite,
-                )
+                ),
             )
         if self.config.rerun["enabled"] or self.spawn:
             from .rerun_logger import RerunLogger
