@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from .options import FORMATS, MODES, STORAGES
+from .choices import FORMATS, MODES, STORAGES
 
 __all__ = ["filter_recording", "filter_config", "make_filter_command"]
 

@@ -8,15 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..providers import Option
+from .choices import FORMATS, MODES, STORAGES
 
-__all__ = ["SCANS_OPTIONS", "SCANS_TABLE", "FORMATS", "MODES", "STORAGES"]
+__all__ = ["SCANS_OPTIONS", "SCANS_TABLE"]
 
 SCANS_TABLE = "output.scans"
-#: ``auto``: ``rosbag`` when the input is a ROS bag, ``kitti`` otherwise.
-FORMATS = ("auto", "rosbag", "kitti", "ply", "pcd")
-MODES = ("drop", "flag")
-#: ``auto``: the input bag's own storage (ROS 1 ``.bag``, ROS 2 sqlite3 or mcap); ``sqlite3`` for non-bag inputs.
-STORAGES = ("auto", "ros1", "sqlite3", "mcap")
 
 SCANS_OPTIONS = (
     Option("format", str, "auto", "what to write: a ROS bag, a KITTI-style folder, or PLY/PCD files", choices=FORMATS),
