@@ -34,7 +34,7 @@ from dynfilter.errors import CorruptFrame, InputError, UserError
 from dynfilter.frame_source import RecordedFrames
 from dynfilter.geometry import as_transform, invert, make_transform
 from dynfilter.providers import option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame
+from dynfilter.types import CameraIntrinsics, CameraView, Frame, ScanSource
 
 from .bag_files import (
     CAMERA_INFO,
@@ -261,7 +261,7 @@ class RosbagSensor(RecordedFrames):
             if topic
         }
         tolerance = {"image": self.pair_tolerance, "depth": self.pair_tolerance, "odometry": self.odometry_tolerance}
-        pending: deque[tuple[int, float, object]] = deque()  # (index, stamp, PointCloud2)
+        pending: deque[tuple[int, float, object, int]] = deque()  # (index, stamp, PointCloud2, record time ns)
         by_topic = {stream.topic: name for name, stream in streams.items()}
         index = 0
         undecodable: dict[str, int] = {}  # topic -> messages that did not deserialize since the last scan
@@ -282,7 +282,7 @@ class RosbagSensor(RecordedFrames):
                     continue
                 stamp = stamp_seconds(message.header.stamp)
                 if connection.topic == self.lidar_topic:
-                    pending.append((index, stamp, message))
+                    pending.append((index, stamp, message, bag_ns))
                     index += 1
                 else:
                     streams[by_topic[connection.topic]].add(stamp, message)
@@ -304,9 +304,11 @@ class RosbagSensor(RecordedFrames):
     def _corrupt(self, index: int, reason: str) -> CorruptFrame:
         return CorruptFrame(f"{self.path}: scan {index}: {reason}", index=index)
 
-    def _complete(self, index: int, stamp: float, cloud, streams, tolerance, undecodable) -> Frame | CorruptFrame:
+    def _complete(
+        self, index: int, stamp: float, cloud, message_time_ns: int, streams, tolerance, undecodable
+    ) -> Frame | CorruptFrame:
         try:
-            frame = self._frame(index, stamp, cloud, streams, tolerance)
+            frame = self._frame(index, stamp, cloud, message_time_ns, streams, tolerance)
         except (InputError, ValueError, cv2.error) as error:
             return self._corrupt(index, str(error))
         for topic, count in undecodable.items():
@@ -314,7 +316,7 @@ class RosbagSensor(RecordedFrames):
         undecodable.clear()
         return frame
 
-    def _frame(self, index: int, stamp: float, cloud, streams, tolerance) -> Frame:
+    def _frame(self, index: int, stamp: float, cloud, message_time_ns: int, streams, tolerance) -> Frame:
         arrays = pointcloud2_arrays(cloud)
         frame = Frame(
             index=index,
@@ -323,6 +325,7 @@ class RosbagSensor(RecordedFrames):
             intensity=arrays["intensity"],
             ring=arrays["ring"],
             point_times=arrays["point_times"],
+            source=ScanSource(path=self.path, topic=self.lidar_topic, message_time_ns=int(message_time_ns)),
         )
         if "image" in streams:
             found = streams["image"].nearest(stamp, tolerance["image"])
