@@ -245,7 +245,8 @@ def test_input_on_scans_without_images_runs_offline_with_no_model(tmp_path):
 
 
 def test_input_with_cameras_gets_the_recommended_removal(tmp_path, shared_dir):
-    from dynfilter.config import RECOMMENDED_REMOVAL_STAGES, validate_config
+    from dynfilter.config import validate_config
+    from dynfilter.config_tables import RECOMMENDED_REMOVAL_STAGES
     from dynfilter.sensor_guess import config_for_input
 
     config = config_for_input(shared_dir / "data" / "argoverse_kitti_peds")

@@ -159,7 +159,7 @@ def test_build_provider_validates_options_like_a_table():
 
 
 def test_naming_a_detector_without_removal_gives_the_recommended_removal():
-    from dynfilter.config import RECOMMENDED_REMOVAL_STAGES
+    from dynfilter.config_tables import RECOMMENDED_REMOVAL_STAGES
 
     resolved = validate_config(
         {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}}

@@ -20,9 +20,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from dynfilter.config import build_provider, parse_override, validate_options
+from dynfilter.config import build_provider, parse_override
 from dynfilter.errors import ConfigError, InputError
 from dynfilter.geometry import make_transform
+from dynfilter.option_values import validate_options
 from dynfilter.outputs import read_trajectory, write_trajectory
 from dynfilter.providers import Option
 from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame

@@ -17,7 +17,7 @@ import rerun.blueprint as rrb
 from rrd_reading import chunks_of, read_chunks
 from viewer_helpers import free_port
 
-from dynfilter.config import RERUN_OPTIONS
+from dynfilter.config_tables import RERUN_OPTIONS
 from dynfilter.outputs import METRICS_FILE, RECORDING_FILE
 from dynfilter.pipeline import run_pipeline
 from dynfilter.rerun_blueprint import debug_blueprint

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.errors import InputError, UserError
+from dynfilter.api import InputError, UserError
 
 __all__ = [
     "open_reader",

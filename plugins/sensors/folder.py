@@ -35,13 +35,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import CorruptFrame, InputError
-from dynfilter.frame_source import RecordedFrames
-from dynfilter.geometry import as_transform
-from dynfilter.outputs import PLY_TYPE_BYTES
-from dynfilter.providers import option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame
+from dynfilter.api import (
+    PLY_TYPE_BYTES,
+    CameraIntrinsics,
+    CameraView,
+    CorruptFrame,
+    Frame,
+    InputError,
+    Provider,
+    RecordedFrames,
+    as_transform,
+    hookimpl,
+    option,
+)
 
 __all__ = [
     "FolderSensor",
@@ -108,7 +114,7 @@ def check_point_file(path: Path) -> None:
 
 def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(points N x 3 float32, intensity N float32 or None)`` of a PLY or PCD file, via Open3D."""
-    from dynfilter.open3d_loader import load_open3d
+    from dynfilter.api import load_open3d
 
     o3d = load_open3d()
 

@@ -36,12 +36,22 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import CorruptFrame, InputError
-from dynfilter.frame_source import RecordedFrames
-from dynfilter.geometry import transform_points
-from dynfilter.providers import GROUND_ROBOT, option
-from dynfilter.types import STATIC_ID, CameraIntrinsics, CameraView, Detection, Frame, GroundTruth
+from dynfilter.api import (
+    GROUND_ROBOT,
+    STATIC_ID,
+    CameraIntrinsics,
+    CameraView,
+    CorruptFrame,
+    Detection,
+    Frame,
+    GroundTruth,
+    InputError,
+    Provider,
+    RecordedFrames,
+    hookimpl,
+    option,
+    transform_points,
+)
 
 from .kitti_formats import (
     PERSON_CLASSES,

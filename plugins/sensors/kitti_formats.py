@@ -20,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.errors import InputError
-from dynfilter.geometry import invert
+from dynfilter.api import InputError, invert
 
 __all__ = [
     "read_velodyne_bin",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.errors import InputError
+from dynfilter.api import InputError
 
 from .kitti_formats import KittiCalibration, read_key_value_file
 

@@ -28,12 +28,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import CorruptFrame, InputError, UserError
-from dynfilter.geometry import invert, make_transform, transform_points
-from dynfilter.projection import depth_to_points
-from dynfilter.providers import GROUND_ROBOT, option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame
+from dynfilter.api import (
+    GROUND_ROBOT,
+    CameraIntrinsics,
+    CameraView,
+    CorruptFrame,
+    Frame,
+    InputError,
+    Provider,
+    UserError,
+    depth_to_points,
+    hookimpl,
+    invert,
+    make_transform,
+    option,
+    transform_points,
+)
 
 from .realsense_recording import import_pyrealsense2, is_realsense_recording
 

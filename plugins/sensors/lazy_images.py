@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.types import CameraIntrinsics, CameraView
+from dynfilter.api import CameraIntrinsics, CameraView
 
 __all__ = ["DecodeDemand", "LazyCameraView", "PNG_GREYSCALE", "png_header", "png_size"]
 

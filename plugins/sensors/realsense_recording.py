@@ -17,8 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.errors import UserError
-from dynfilter.types import CameraIntrinsics
+from dynfilter.api import CameraIntrinsics, UserError
 
 __all__ = ["is_realsense_recording", "record_software_device", "import_pyrealsense2"]
 

@@ -43,13 +43,28 @@ from typing import Literal
 
 import numpy as np
 
-from dynfilter import Provider, hookimpl
-from dynfilter.config import MOVED_SENSOR_KEY, MOVED_SENSOR_MESSAGE, validate_options
-from dynfilter.errors import ConfigError, CorruptFrame, InputError, UserError
-from dynfilter.frame_source import FrameSource, RecordedFrames, is_recorded, sensor_items
-from dynfilter.geometry import as_transform, invert
-from dynfilter.providers import GROUND_ROBOT, option, options_of
-from dynfilter.types import CameraView, Frame
+from dynfilter.api import (
+    GROUND_ROBOT,
+    MOVED_SENSOR_KEY,
+    MOVED_SENSOR_MESSAGE,
+    CameraView,
+    ConfigError,
+    CorruptFrame,
+    Frame,
+    FrameSource,
+    InputError,
+    Provider,
+    RecordedFrames,
+    UserError,
+    as_transform,
+    hookimpl,
+    invert,
+    is_recorded,
+    option,
+    options_of,
+    sensor_items,
+    validate_options,
+)
 
 from .rosbag import transform_from_xyz_rpy
 from .tum_rgbd import interpolate_pose, read_trajectory
@@ -98,7 +113,7 @@ def _table(kind: str) -> str:
 
 def build_sub_sensor(values: dict, *, table: str, base_dir: Path):
     """Build one sensor from its sub-table (``name`` + that sensor's options), validated."""
-    from dynfilter.plugins import load_registry
+    from dynfilter.api import load_registry
 
     if not isinstance(values, dict):
         raise ConfigError(f"expected a table, got {type(values).__name__}", table=table)

@@ -13,9 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter.errors import InputError
-from dynfilter.geometry import invert, make_transform
-from dynfilter.types import CameraIntrinsics
+from dynfilter.api import CameraIntrinsics, InputError, invert, make_transform
 
 __all__ = [
     "stamp_seconds",

@@ -29,12 +29,22 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import CorruptFrame, InputError, UserError
-from dynfilter.frame_source import RecordedFrames
-from dynfilter.geometry import as_transform, invert, make_transform
-from dynfilter.providers import option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame, ScanSource
+from dynfilter.api import (
+    CameraIntrinsics,
+    CameraView,
+    CorruptFrame,
+    Frame,
+    InputError,
+    Provider,
+    RecordedFrames,
+    ScanSource,
+    UserError,
+    as_transform,
+    hookimpl,
+    invert,
+    make_transform,
+    option,
+)
 
 from .bag_files import (
     CAMERA_INFO,

@@ -17,12 +17,21 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import UserError
-from dynfilter.frame_source import RecordedFrames
-from dynfilter.geometry import invert, make_transform, yaw_transform
-from dynfilter.providers import GROUND_ROBOT, option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+from dynfilter.api import (
+    GROUND_ROBOT,
+    CameraIntrinsics,
+    CameraView,
+    Frame,
+    GroundTruth,
+    Provider,
+    RecordedFrames,
+    UserError,
+    hookimpl,
+    invert,
+    make_transform,
+    option,
+    yaw_transform,
+)
 
 from .simulator.camera import RgbdCamera, optical_rotation
 from .simulator.fastmath import transform

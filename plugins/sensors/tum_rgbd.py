@@ -26,13 +26,23 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import CorruptFrame, InputError, UserError
-from dynfilter.frame_source import RecordedFrames
-from dynfilter.geometry import invert, make_transform, transform_points
-from dynfilter.projection import depth_to_points
-from dynfilter.providers import option
-from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
+from dynfilter.api import (
+    CameraIntrinsics,
+    CameraView,
+    CorruptFrame,
+    Frame,
+    GroundTruth,
+    InputError,
+    Provider,
+    RecordedFrames,
+    UserError,
+    depth_to_points,
+    hookimpl,
+    invert,
+    make_transform,
+    option,
+    transform_points,
+)
 
 __all__ = [
     "TumRgbdSensor",

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dynfilter.types import ScanSource
+from dynfilter.api import ScanSource
 
 from .velodyne_packets import (
     FIRINGS_PER_BLOCK,

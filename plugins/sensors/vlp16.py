@@ -35,10 +35,7 @@ from typing import Literal
 
 import numpy as np
 
-from dynfilter import Provider, hookimpl
-from dynfilter.errors import InputError, UserError
-from dynfilter.providers import GROUND_ROBOT, option
-from dynfilter.types import Frame
+from dynfilter.api import GROUND_ROBOT, Frame, InputError, Provider, UserError, hookimpl, option
 
 from .velodyne_checks import PacketCheck
 from .velodyne_offsets import ScanPackets

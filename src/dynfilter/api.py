@@ -40,10 +40,15 @@ What is here
         :data:`hookimpl`; :class:`Provider` (kind, name, factory, description, params);
         :func:`option` (one option as a dataclass field: default, help, range, choices);
         :func:`options_of` (the :class:`Option` list a params class declares);
-        :func:`build_provider` (build another installed provider, e.g. a rig's sensors).
+        :func:`build_provider` (build another installed provider, e.g. a rig's sensors);
+        :func:`load_registry` (the installed providers, to look one up).
     The provider interfaces
-        :class:`Sensor`, :class:`Detector`, :class:`RemovalStrategy`, :class:`Backend`;
-        :data:`GROUND_ROBOT` (a sensor's ``platform``).
+        :class:`Sensor` (a :class:`RecordedSensor`: ``len()`` and ``read(i)``, or a
+        :class:`LiveSensor`: ``frames()``), :class:`Detector`, :class:`RemovalStrategy`,
+        :class:`Backend`; :data:`GROUND_ROBOT` (a sensor's ``platform``);
+        :class:`RecordedFrames` (gives a recorded sensor a ``frames()`` through the core's
+        policy), :class:`FrameSource`, :func:`is_recorded`, :func:`sensor_items` (for sensors
+        that compose others, as the rig does).
     Data
         :class:`Frame`, :class:`CameraView`, :class:`CameraIntrinsics`, :class:`GroundTruth`,
         :class:`ScanSource`, :class:`Detection`, :class:`RemovalResult`, :class:`Rejection`,
@@ -52,13 +57,18 @@ What is here
     Errors
         :class:`UserError` (something the user can fix), :class:`ConfigError` (names file,
         table, key), :class:`InputError` (a recording that cannot be used),
-        :class:`PluginError` (a plugin returned garbage), :func:`did_you_mean`.
+        :class:`CorruptFrame` (one frame of a recording cannot be read: the core skips or
+        stops, ``[pipeline] on_corrupt_frame``), :class:`PluginError` (a plugin returned
+        garbage), :func:`did_you_mean`; :func:`validate_options` (check a sub-table against
+        declared options, as the config does), :data:`MOVED_SENSOR_KEY`.
     Geometry and point clouds
         :func:`as_points`, :func:`as_transform`, :func:`invert`, :func:`make_transform`,
         :func:`yaw_transform`, :func:`transform_points`, :func:`rigid_transform`,
         :func:`native_points` (arrays as a C++ library wants them), :func:`rotation_angle_deg`,
         :data:`RIGID_TOLERANCE`; :func:`project_points`, :func:`depth_to_points`;
-        :class:`VoxelMap`, :func:`voxel_downsample_indices`; :func:`load_open3d`.
+        :class:`VoxelMap`, :func:`voxel_downsample_indices`;
+        :func:`load_open3d` and ``o3d`` (Open3D, imported on first use);
+        :data:`PLY_TYPE_BYTES` (PLY property sizes).
     Driving the engine yourself
         :class:`Engine` and :class:`EngineState` (``step(frame, state) -> FrameResult``).
 """
@@ -66,8 +76,10 @@ What is here
 from __future__ import annotations
 
 from .config import build_provider
+from .config_tables import MOVED_SENSOR_KEY, MOVED_SENSOR_MESSAGE
 from .engine import Engine, EngineState, UnusableFrame
-from .errors import ConfigError, InputError, PluginError, UserError, did_you_mean
+from .errors import ConfigError, CorruptFrame, InputError, PluginError, UserError, did_you_mean
+from .frame_source import FrameSource, RecordedFrames, is_recorded, sensor_items
 from .geometry import (
     RIGID_TOLERANCE,
     as_points,
@@ -81,15 +93,20 @@ from .geometry import (
     yaw_transform,
 )
 from .hookspecs import hookimpl
-from .open3d_loader import load_open3d
+from .open3d_loader import load_open3d, o3d
+from .option_values import validate_options
+from .outputs import PLY_TYPE_BYTES
+from .plugins import load_registry
 from .pointcloud import VoxelMap, voxel_downsample_indices
 from .projection import depth_to_points, project_points
 from .providers import (
     GROUND_ROBOT,
     Backend,
     Detector,
+    LiveSensor,
     Option,
     Provider,
+    RecordedSensor,
     RemovalStrategy,
     Sensor,
     option,
@@ -118,8 +135,15 @@ __all__ = [
     "option",
     "options_of",
     "build_provider",
+    "load_registry",
     # provider interfaces
     "Sensor",
+    "RecordedSensor",
+    "LiveSensor",
+    "RecordedFrames",
+    "FrameSource",
+    "is_recorded",
+    "sensor_items",
     "Detector",
     "RemovalStrategy",
     "Backend",
@@ -141,8 +165,12 @@ __all__ = [
     "UserError",
     "ConfigError",
     "InputError",
+    "CorruptFrame",
     "PluginError",
     "did_you_mean",
+    "validate_options",
+    "MOVED_SENSOR_KEY",
+    "MOVED_SENSOR_MESSAGE",
     # geometry and point clouds
     "as_points",
     "as_transform",
@@ -159,6 +187,8 @@ __all__ = [
     "VoxelMap",
     "voxel_downsample_indices",
     "load_open3d",
+    "o3d",
+    "PLY_TYPE_BYTES",
     # the engine
     "Engine",
     "EngineState",

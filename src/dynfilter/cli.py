@@ -296,7 +296,7 @@ OPTIONS_REFERENCE_HEADER = (
 
 
 def _markdown_reference(entries) -> str:
-    from .config import CORE_TABLES, removal_stage_tables
+    from .config_tables import CORE_TABLES, removal_stage_tables
 
     def table(options) -> list[str]:
         rows = ["| key | type | default | meaning |", "|---|---|---|---|"]

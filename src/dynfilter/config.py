@@ -3,183 +3,49 @@
 A config has one table per stage. The plugin tables (``[sensor]``, ``[detector]``,
 ``[removal]``, ``[backend]``) name their provider with ``name = "..."`` and hold
 that provider's declared options; ``[output]``, ``[rerun]``, ``[pipeline]`` and ``[relay]``
-hold the core's own options, declared below the same way. Every error names the
+hold the core's own options (:mod:`.config_tables`), declared the same way; values are
+checked by :mod:`.option_values`. Every error names the
 file, the table, the key, what was expected and what is allowed.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 import os
 import tomllib
 import typing
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .config_tables import (
+    _FILE_OR_NAME_OPTIONS,
+    CORE_TABLES,
+    MOVED_SENSOR_KEY,
+    MOVED_SENSOR_MESSAGE,
+    PLUGIN_TABLES,
+    PROFILES,
+    RECOMMENDED_REMOVAL_STAGES,
+    RECOMMENDED_REMOVALS,
+    removal_stage_tables,
+)
 from .errors import ConfigError, ConfigErrors, UserError, did_you_mean
+from .option_values import CollectedErrors, describe_value, validate_options
 from .plugins import Registered, Registry
-from .providers import Option
 from .relay import RELAY_OPTIONS
 
 __all__ = [
-    "PLUGIN_TABLES",
-    "CORE_TABLES",
     "StageConfig",
     "PipelineConfig",
     "load_config",
     "parse_override",
     "apply_overrides",
     "validate_config",
-    "validate_options",
     "load_detector_config",
     "build_provider",
     "resolve_planar",
-    "removal_stage_tables",
     "apply_defaults",
-    "PROFILES",
-    "RECOMMENDED_REMOVALS",
 ]
-
-#: Plugin tables: table name -> (provider kind, default provider name or None if required).
-PLUGIN_TABLES: dict[str, tuple[str, str | None]] = {
-    "sensor": ("sensor", None),
-    "detector": ("detector", "none"),
-    "removal": ("removal", "none"),
-    "backend": ("backend", "simple-icp"),
-}
-
-OUTPUT_OPTIONS = (
-    Option("dir", Path, None, "output folder (default: runs/<timestamp>/ in the working directory)"),
-    Option(
-        "flush_every", int, 10, "rewrite map, trajectory and removed indices every N frames (0: only at the end)", min=0
-    ),
-    Option("map_format", str, "ply", "file format of the map", choices=("ply", "pcd")),
-    Option("evaluate", bool, True, "write metrics.json when the sensor has ground truth"),
-    Option(
-        "overview",
-        bool,
-        True,
-        "draw overview.png (the map from above with the trajectories and the removed points) in the output folder",
-    ),
-)
-RERUN_OPTIONS = (
-    Option("enabled", bool, True, "log the run to recording.rrd in the output folder"),
-    Option("spawn", bool, False, "also open the rerun viewer and stream to it live"),
-    Option("viewer_bind", str, "127.0.0.1", "address the spawned viewer listens on (0.0.0.0: every interface)"),
-    Option("viewer_port", int, 9876, "gRPC port of the spawned viewer", min=1, max=65535),
-    Option("map_every", int, 10, "log the growing map every N frames (it is the costliest entity)", min=1),
-    Option(
-        "map_mode",
-        str,
-        "delta",
-        "log the map's new voxels only (delta: the recording holds the mapped area "
-        "once) or the whole map each time (full: shows points the backend dropped as gone)",
-        choices=("delta", "full"),
-    ),
-    Option(
-        "map_voxel_size",
-        float,
-        0.1,
-        "thin the logged map (and true static map) to one point per voxel of this size, m (0: every point)",
-        min=0.0,
-    ),
-    Option(
-        "scan_voxel_size",
-        float,
-        0.05,
-        "thin the logged kept points to one per voxel of this size, m "
-        "(0: every point; removed points are always all logged)",
-        min=0.0,
-    ),
-    Option("images", bool, True, "log camera and depth images"),
-    Option("image_format", str, "jpeg", "how colour images are logged", choices=("jpeg", "raw")),
-    Option("jpeg_quality", int, 75, "JPEG quality of the logged colour images", min=1, max=100),
-    Option(
-        "depth",
-        str,
-        "png",
-        "how depth images are logged: 16-bit PNG, raw float32, or not at all",
-        choices=("png", "raw", "off"),
-    ),
-    Option("depth_stride", int, 2, "log every N-th depth pixel in each direction (1: full resolution)", min=1, max=16),
-    Option("depth_step_mm", int, 10, "depth resolution of the PNG depth images, mm", min=1, max=1000),
-)
-#: ``[pipeline] profile``: the defaults where one value cannot suit an indoor robot and a street
-#: car (table -> key -> value; only given to a provider that declares the key, never over a key
-#: the config sets). Street: YOLO on 2x1 tiles, which found 0.88 of KITTI tracking 0016's
-#: pedestrians against 0.50 untiled (bench_results/detector.json); indoors, people are near
-#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time.
-PROFILES: dict[str, dict[str, dict[str, Any]]] = {
-    "indoor-robot": {"detector": {"tiles": "none"}},
-    "street": {"detector": {"tiles": "2x1"}},
-}
-
-PIPELINE_OPTIONS = (
-    Option(
-        "overlap",
-        bool,
-        True,
-        "read and detect frame k+1 while the backend registers frame k when the machine "
-        "has 2 or more cores (same results, less wall time; the detector then gets the cores the backend "
-        "leaves, unless its intra_op_threads is set); false: one stage after another",
-    ),
-    # 0.5: a recording that loses more frames than it keeps is not a usable run, while a few
-    # corrupt scans (a dropped USB frame, a truncated last file) are normal and only reported.
-    Option(
-        "max_skipped_share",
-        float,
-        0.5,
-        "a run that skipped more than this share of its frames ends with exit code 3 (its outputs are written)",
-        min=0.0,
-        max=1.0,
-    ),
-    Option(
-        "on_corrupt_frame",
-        str,
-        "skip",
-        "a recorded frame that exists but cannot be read (a truncated scan, an undecodable image): "
-        "skip it (logged, counted in summary.json) or stop the run with its error",
-        choices=("skip", "error"),
-    ),
-    Option(
-        "profile",
-        str,
-        "indoor-robot",
-        "a group of defaults for the platform: indoor-robot or street "
-        "(street: the detector runs on 2x1 tiles); keys the config sets win",
-        choices=tuple(PROFILES),
-    ),
-)
-
-#: String options that name a file or a known name: a relative file path in them resolves from
-#: the config's folder like every Path option (the detector's model: "yolox-nano" or "models/x.onnx").
-_FILE_OR_NAME_OPTIONS = {("detector", "model")}
-
-#: What naming a detector without a ``[removal]`` table gives: the first registered of these
-#: strategies, with these sub-stages. Tracking and moving clusters on: on held-out tuning
-#: world 0 (odometry backend, ground-truth detections) they took the map error from 0.207 to
-#: 0.158 m and the in-view recall from 0.944 to 0.966 (docs/benchmarks-heldout.md).
-RECOMMENDED_REMOVALS = ("rgbd-cluster-nn", "frustum")
-RECOMMENDED_REMOVAL_STAGES: dict[str, dict[str, Any]] = {"tracking": {"enabled": True}, "moving": {"enabled": True}}
-
-
-def removal_stage_tables() -> dict[str, tuple[Option, ...]]:
-    """The removal stage's own sub-tables ([removal.verify], [removal.tracking], [removal.moving]),
-    as the removal package declares them."""
-    from .removal import substage_options
-
-    return substage_options()
-
-
-CORE_TABLES: dict[str, tuple[Option, ...]] = {
-    "output": OUTPUT_OPTIONS,
-    "rerun": RERUN_OPTIONS,
-    "pipeline": PIPELINE_OPTIONS,
-    "relay": RELAY_OPTIONS,  # the live relay's (dynfilter.relay)
-}
 
 
 @dataclass
@@ -278,26 +144,6 @@ def apply_overrides(raw: dict, overrides: typing.Sequence[str], *, source: str |
     return raw
 
 
-class _Collected:
-    """The ConfigErrors of one config, gathered so that all of them are reported at once."""
-
-    def __init__(self):
-        self.errors: list[ConfigError] = []
-
-    @contextmanager
-    def collect(self):
-        try:
-            yield
-        except ConfigErrors as error:
-            self.errors.extend(error.errors)
-        except ConfigError as error:
-            self.errors.append(error)
-
-    def raise_any(self) -> None:
-        if self.errors:
-            raise ConfigErrors(self.errors)
-
-
 def _override_sources(overrides: typing.Sequence[str]) -> dict[tuple[str, str], str]:
     """(table, key) -> the ``--set`` text that set it (``removal.tracking.x`` -> ("removal.tracking", "x"))."""
     sources = {}
@@ -348,7 +194,7 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
     raw = apply_defaults(raw, registry)
     base_dir = Path.cwd() if base_dir is None else Path(base_dir).absolute()
     known_tables = list(PLUGIN_TABLES) + list(CORE_TABLES)
-    found = _Collected()
+    found = CollectedErrors()
     usable: set[str] = set()
     for table in raw:
         with found.collect():
@@ -359,7 +205,9 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
                     file=source,
                 )
             if not isinstance(raw[table], dict):
-                raise ConfigError(f"{table!r} must be a table ([{table}]), got {_describe(raw[table])}", file=source)
+                raise ConfigError(
+                    f"{table!r} must be a table ([{table}]), got {describe_value(raw[table])}", file=source
+                )
             usable.add(table)
 
     stages: dict[str, StageConfig] = {}
@@ -397,13 +245,6 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
 
 
 #: A sensor option that moved: what a corrupt frame does is the core's policy, for every sensor.
-MOVED_SENSOR_KEY = "on_corrupt_frame"
-MOVED_SENSOR_MESSAGE = (
-    "on_corrupt_frame moved to the [pipeline] table (one policy for every sensor): "
-    'write [pipeline] on_corrupt_frame = "skip" or "error"'
-)
-
-
 def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
     """``[output.scans]`` validated (None: no filtered scans are written)."""
     from .scans_out.options import SCANS_OPTIONS, SCANS_TABLE
@@ -412,7 +253,7 @@ def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
         return None
     if not isinstance(values, dict):
         raise ConfigError(
-            f"expected a table [{SCANS_TABLE}], got {_describe(values)}", file=source, table="output", key="scans"
+            f"expected a table [{SCANS_TABLE}], got {describe_value(values)}", file=source, table="output", key="scans"
         )
     return validate_options(SCANS_OPTIONS, values, source=source, table=SCANS_TABLE, base_dir=base_dir)
 
@@ -431,21 +272,24 @@ def _stage(
         )
     if not isinstance(name, str):
         raise ConfigError(
-            f"expected a string (the {kind}'s name), got {_describe(name)}", file=source, table=table, key="name"
+            f"expected a string (the {kind}'s name), got {describe_value(name)}", file=source, table=table, key="name"
         )
     entry = _provider_entry(registry, kind, name, source=source, table=table)
     declared = {option.name for option in entry.provider.options}
     if kind == "sensor" and MOVED_SENSOR_KEY in values and MOVED_SENSOR_KEY not in declared:
         raise ConfigError(MOVED_SENSOR_MESSAGE, file=source, table=table, key=MOVED_SENSOR_KEY)
     extra_tables = removal_stage_tables() if table == "removal" else {}
-    found = _Collected()
+    found = CollectedErrors()
     subtables: dict[str, dict[str, Any]] = {}
     for sub, sub_options in extra_tables.items():
         sub_values = values.pop(sub, {})
         with found.collect():
             if not isinstance(sub_values, dict):
                 raise ConfigError(
-                    f"expected a table [{table}.{sub}], got {_describe(sub_values)}", file=source, table=table, key=sub
+                    f"expected a table [{table}.{sub}], got {describe_value(sub_values)}",
+                    file=source,
+                    table=table,
+                    key=sub,
                 )
             subtables[sub] = validate_options(
                 sub_options, sub_values, source=source, table=f"{table}.{sub}", base_dir=base_dir
@@ -519,136 +363,6 @@ def _provider_entry(registry: Registry, kind: str, name: str, *, source, table: 
         return registry.get(kind, name)
     except UserError as error:
         raise ConfigError(str(error), file=source, table=table, key="name") from None
-
-
-def validate_options(
-    declared: typing.Sequence[Option],
-    values: dict,
-    *,
-    source: str | Path,
-    table: str,
-    base_dir: Path,
-    owner: str | None = None,
-    extra_keys: typing.Sequence[str] = (),
-) -> dict[str, Any]:
-    """Check ``values`` against ``declared`` options; return every option with defaults filled in."""
-    by_name = {option.name: option for option in declared}
-    found = _Collected()
-    for key in values:
-        if key not in by_name:
-            allowed = [*extra_keys, *by_name]
-            whose = f" for {owner}" if owner else ""
-            found.errors.append(
-                ConfigError(
-                    f"unknown key{whose}{did_you_mean(key, allowed)}; allowed keys: {', '.join(allowed) or '(none)'}",
-                    file=source,
-                    table=table,
-                    key=key,
-                )
-            )
-    result: dict[str, Any] = {}
-    for option in declared:
-        with found.collect():
-            if option.name in values:
-                result[option.name] = _check_value(
-                    option, values[option.name], source=source, table=table, base_dir=base_dir
-                )
-            elif option.required:
-                raise ConfigError(
-                    f"missing key (expected a {option.type_name}: {option.help})",
-                    file=source,
-                    table=table,
-                    key=option.name,
-                )
-            else:
-                result[option.name] = copy.deepcopy(option.default)
-    found.raise_any()
-    return result
-
-
-def _describe(value) -> str:
-    kind = {
-        bool: "a boolean",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        list: "a list",
-        dict: "a table",
-    }.get(type(value), type(value).__name__)
-    return f"{kind} ({value!r})" if not isinstance(value, (dict, list)) else kind
-
-
-def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
-    def fail(expected: str):
-        raise ConfigError(f"expected {expected}, got {_describe(value)}", file=source, table=table, key=option.name)
-
-    origin = typing.get_origin(option.type)
-    if origin is list:
-        (inner,) = typing.get_args(option.type)
-        if not isinstance(value, list):
-            fail(f"a list of {Option('', inner, None, '').type_name}")
-        item_option = Option(
-            option.name,
-            inner,
-            None,
-            option.help,
-            option.choices,
-            must_exist=option.must_exist,
-            min=option.min,
-            max=option.max,
-        )
-        items = [_check_value(item_option, item, source=source, table=table, base_dir=base_dir) for item in value]
-        return _checked(option, items, source=source, table=table)
-    if option.type is bool:
-        if not isinstance(value, bool):
-            fail("a boolean (true or false)")
-    elif option.type is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            fail("an integer")
-    elif option.type is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            fail("a number")
-        value = float(value)
-        if not math.isfinite(value):
-            fail("a finite number")
-    elif option.type is str:
-        if not isinstance(value, str):
-            fail("a string")
-    elif option.type is Path:
-        if not isinstance(value, (str, os.PathLike)):
-            fail("a path (a string)")
-        path = Path(value).expanduser()
-        value = path if path.is_absolute() else (base_dir / path)
-        if option.must_exist and not value.exists():
-            raise ConfigError(
-                f"path does not exist: {value} (expected {option.help})", file=source, table=table, key=option.name
-            )
-    elif option.type is dict:
-        if not isinstance(value, dict):
-            fail("a table")
-    else:
-        raise TypeError(f"option {option.name!r} has an unsupported type {option.type!r}")
-    if option.choices is not None and value not in option.choices:
-        raise ConfigError(
-            f"expected one of {', '.join(map(repr, option.choices))}, got {value!r}"
-            f"{did_you_mean(str(value), map(str, option.choices))}",
-            file=source,
-            table=table,
-            key=option.name,
-        )
-    if option.min is not None and value < option.min:
-        raise ConfigError(f"expected a value >= {option.min}, got {value!r}", file=source, table=table, key=option.name)
-    if option.max is not None and value > option.max:
-        raise ConfigError(f"expected a value <= {option.max}, got {value!r}", file=source, table=table, key=option.name)
-    return _checked(option, value, source=source, table=table)
-
-
-def _checked(option: Option, value, *, source, table: str):
-    """``value`` once the option's own ``check`` (if any) accepts it."""
-    problem = option.check(value) if option.check is not None else None
-    if problem:
-        raise ConfigError(f"{problem}, got {value!r}", file=source, table=table, key=option.name)
-    return value
 
 
 def load_detector_config(

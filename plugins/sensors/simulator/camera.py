@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter.types import CameraIntrinsics
+from dynfilter.api import CameraIntrinsics
 
 from .fastmath import rotate
 from .raycast import DynamicScene, cast_dynamic, cast_static

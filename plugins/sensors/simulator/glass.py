@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter.open3d_loader import o3d
+from dynfilter.api import o3d
 
 from .lidar import LidarScan, Vlp16
 from .scene import Box, CorridorLayout, StaticScene, _boxes_to_mesh

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dynfilter.geometry import yaw_transform
+from dynfilter.api import yaw_transform
 
 from .robot import RobotPath
 

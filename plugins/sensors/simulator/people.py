@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter.open3d_loader import o3d
+from dynfilter.api import o3d
 
 from .paths import PolylinePath
 

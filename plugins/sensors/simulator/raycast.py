@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter.open3d_loader import o3d
+from dynfilter.api import o3d
 
 from .materials import REFLECTIVITY, static_albedo
 from .people import MeshSnapshot
