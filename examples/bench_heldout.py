@@ -52,15 +52,17 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import hookimpl
 from dynfilter.config import apply_overrides, build_provider, validate_config
 from dynfilter.outputs import read_removed
 from dynfilter.pipeline import Pipeline, run_pipeline
 from dynfilter.plugins import Registry, plugin_manager
+from dynfilter.providers import Provider, option
 from dynfilter.types import CameraIntrinsics, CameraView, Frame, GroundTruth
 
 SEED_SPLIT = {"tuning": tuple(range(0, 12)), "report": tuple(range(12, 24))}
@@ -164,17 +166,23 @@ def render(seed: int, frames: int, folder: Path) -> float:
     return elapsed
 
 
+@dataclass(frozen=True)
+class WorldReplayParams:
+    folder: str = option("", "the cached world's folder")
+    frames: int = option(0, "frames to replay (0: all)", min=0)
+
+
 class WorldReplay:
     """Sensor ``world-replay``: a rendered world's frames from the frame cache, as the simulator gave them."""
 
     platform = "ground-robot"  # as the simulator declares (dynfilter.providers.GROUND_ROBOT): a wheeled robot
 
-    def __init__(self, folder: str, frames: int = 0):
-        self.folder = Path(folder)
+    def __init__(self, params: WorldReplayParams):
+        self.folder = Path(params.folder)
         meta = json.loads((self.folder / "meta.json").read_text())
         self.world = meta["world"]
         self.instance_classes = {int(k): v for k, v in meta["instance_classes"].items()}
-        self.frame_count = min(frames, meta["frames"]) if frames else meta["frames"]
+        self.frame_count = min(params.frames, meta["frames"]) if params.frames else meta["frames"]
 
     def __len__(self) -> int:
         return self.frame_count
@@ -196,10 +204,7 @@ def dynfilter_providers():
             "world-replay",
             WorldReplay,
             "a held-out world replayed from the frame cache",
-            (
-                Option("folder", str, "", "the cached world's folder"),
-                Option("frames", int, 0, "frames to replay (0: all)", min=0),
-            ),
+            WorldReplayParams,
         )
     ]
 

@@ -246,7 +246,7 @@ def make_backend(name: str, **options):
 
     entry = load_registry().get("backend", name)
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 @dataclass

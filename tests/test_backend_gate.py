@@ -6,7 +6,7 @@ import pytest
 from backend_scenes import ate_rmse, corridor_sequence, make_backend
 
 from dynfilter.geometry import make_transform, transform_points
-from dynfilter_backends._gate import ConsistencyGate
+from dynfilter_backends._gate import ConsistencyGate, GateParams
 
 SCAN_MATCHERS = ("simple-icp", "kiss-icp", "open3d", "small-gicp", "genz-icp")
 BAD_FRAME = 8
@@ -45,11 +45,13 @@ def test_gate_rejects_a_registration_the_odometry_contradicts(name):
 
 def test_bounds_grow_with_the_step_and_over_consecutive_rejections():
     gate = ConsistencyGate(
-        gate_translation_m=0.1,
-        gate_translation_fraction=0.2,
-        gate_rotation_deg=1.0,
-        gate_rotation_fraction=0.1,
-        gate_rotation_deg_per_m=2.0,
+        GateParams(
+            gate_translation_m=0.1,
+            gate_translation_fraction=0.2,
+            gate_rotation_deg=1.0,
+            gate_rotation_fraction=0.1,
+            gate_rotation_deg_per_m=2.0,
+        )
     )
     step = make_transform(None, [2.0, 0.0, 0.0])
     assert gate.bounds(step) == pytest.approx((0.1 + 0.4, 1.0 + 4.0))

@@ -11,7 +11,7 @@ from dynfilter.types import CameraIntrinsics, CameraView, Detection, Frame, Grou
 def make_detector(**options):
     entry = load_registry().get("detector", "ground-truth")
     defaults = {option.name: option.default for option in entry.provider.options}
-    return entry.provider.factory(**{**defaults, **options})
+    return entry.provider.create({**defaults, **options})
 
 
 def frame_with(ids: np.ndarray, classes: dict[int, str], detections=None, cameras=("front",)) -> Frame:

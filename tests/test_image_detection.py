@@ -21,7 +21,7 @@ from dynfilter.image_detection import (
     recall_at_precision,
 )
 from dynfilter.types import Detection
-from dynfilter_detectors.yolo import YoloDetector
+from dynfilter_detectors.yolo import YoloDetector, YoloParams
 
 
 class CentreBox:
@@ -65,7 +65,10 @@ def test_yolo_rows_json_and_drawings(shared_dir, tmp_path):
     images = shared_dir / "data" / "coco_person" / "images"
     paths = [images / "000000000328.jpg", images / "000000000969.jpg"]
     rows = detect_images(
-        YoloDetector(score_threshold=0.3), paths, json_out=tmp_path / "out" / "d.json", draw_dir=tmp_path / "drawn"
+        YoloDetector(YoloParams(score_threshold=0.3)),
+        paths,
+        json_out=tmp_path / "out" / "d.json",
+        draw_dir=tmp_path / "drawn",
     )
     assert {r["file"] for r in rows} == {str(p) for p in paths}
     assert sum(r["file"].endswith("969.jpg") for r in rows) == 2

@@ -16,12 +16,15 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
 from dynfilter.errors import UserError
 from dynfilter.plugins import Registry, load_registry, plugin_manager
+from dynfilter.providers import Provider, option, options_of
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "third_party_plugin"
@@ -156,3 +159,79 @@ def test_two_providers_with_one_name_is_an_error_naming_both(example_installed, 
         assert "dynfilter-example-plugins" in message and "dynfilter-clash" in message
     finally:
         on_path.undo()
+
+
+def test_a_factory_that_cannot_take_its_params_is_refused_at_registration(tmp_path):
+    """A plugin whose factory still takes keyword options (the pre-params way) fails when it
+    loads, with an error naming the provider, the plugin and the distribution, not mid-run."""
+    package = tmp_path / "kwargs-plugin"
+    (package / "dynfilter_kwargs").mkdir(parents=True)
+    (package / "dynfilter_kwargs" / "__init__.py").write_text(
+        "from dataclasses import dataclass\n"
+        "from dynfilter import hookimpl\n"
+        "from dynfilter.providers import Provider, option\n"
+        "@dataclass(frozen=True)\n"
+        "class BlobParams:\n"
+        "    min_pixels: int = option(80, 'least blob area, pixels', min=1)\n"
+        "class BlobDetector:\n"
+        "    def __init__(self, *, min_pixels: int = 80):\n"
+        "        self.min_pixels = min_pixels\n"
+        "    def detect(self, frame):\n"
+        "        return []\n"
+        "@hookimpl\ndef dynfilter_providers():\n"
+        "    return [Provider('detector', 'blobs', BlobDetector, 'blobs', BlobParams)]\n"
+    )
+    (package / "pyproject.toml").write_text(
+        '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
+        '[project]\nname = "dynfilter-kwargs-plugin"\nversion = "0.3"\n'
+        '[project.entry-points.dynfilter]\nblobs = "dynfilter_kwargs"\n'
+    )
+    on_path = _OnPath(install_into(package, tmp_path / "install"))
+    try:
+        with pytest.raises(UserError) as error:
+            Registry(plugin_manager())
+        message = str(error.value)
+        assert "detector 'blobs'" in message and "plugin 'blobs'" in message
+        assert "distribution 'dynfilter-kwargs-plugin' 0.3" in message
+        assert "cannot be called with one BlobParams instance" in message
+    finally:
+        on_path.undo()
+
+
+def _odd_check(value) -> str | None:
+    return None if len(value) % 2 == 0 else "expected pairs"
+
+
+@dataclass(frozen=True)
+class _ExampleParams:
+    mode: Literal["fast", "exact"] = option("fast", "what to favour")
+    calibration: Path | None = option(None, "calibration file", must_exist=True)
+    band: list[float] = option([-0.5, 1.3], "height band, m", check=_odd_check)
+    voxel_size: float = option(0.25, "voxel size, m", min=0.01, max=2.0)
+    not_an_option: int = 7  # a plain field: no option() metadata, so not declared
+
+
+def test_options_of_derives_types_choices_and_defaults_from_the_dataclass():
+    mode, calibration, band, voxel = options_of(_ExampleParams)
+    assert (mode.name, mode.type, mode.default, mode.choices) == ("mode", str, "fast", ("fast", "exact"))
+    assert (calibration.type, calibration.default, calibration.must_exist) == (Path, None, True)
+    assert calibration.type_name == "path" and calibration.choices is None
+    assert (band.type, band.default, band.type_name) == (list[float], [-0.5, 1.3], "list of number")
+    assert band.check([1.0]) == "expected pairs" and band.check([1.0, 2.0]) is None
+    assert (voxel.type, voxel.default, voxel.min, voxel.max, voxel.help) == (float, 0.25, 0.01, 2.0, "voxel size, m")
+    # A list default is a fresh copy for every instance (a frozen dataclass's list is still mutable).
+    first, second = _ExampleParams(), _ExampleParams()
+    first.band.append(9.0)
+    assert second.band == [-0.5, 1.3] and options_of(_ExampleParams)[2].default == [-0.5, 1.3]
+
+
+def test_the_factory_gets_one_params_instance_built_from_the_validated_values():
+    made = []
+    provider = Provider("detector", "example", lambda params: made.append(params) or params, "x", _ExampleParams)
+    provider.create({"mode": "exact", "band": [0.0, 1.0]})
+    assert made == [_ExampleParams(mode="exact", band=[0.0, 1.0])]
+    assert provider.signature_problem() is None
+    assert (
+        "cannot be called with one _ExampleParams instance"
+        in Provider("detector", "example", lambda: None, "x", _ExampleParams).signature_problem()
+    )

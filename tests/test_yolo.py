@@ -13,7 +13,7 @@ from dynfilter.errors import InputError, UserError
 from dynfilter.image_detection import load_coco_boxes, load_image
 from dynfilter.plugins import load_registry
 from dynfilter.types import CameraIntrinsics, CameraView, Frame
-from dynfilter_detectors.yolo import YoloDetector
+from dynfilter_detectors.yolo import YoloDetector, YoloParams
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def coco(shared_dir):
 
 @pytest.fixture(scope="module")
 def yolox():
-    return YoloDetector(model="yolox-nano", score_threshold=0.3)
+    return YoloDetector(YoloParams(model="yolox-nano", score_threshold=0.3))
 
 
 def iou(a, b):
@@ -74,7 +74,7 @@ def test_every_camera_of_a_frame_is_detected(yolox, coco):
 
 def test_dynamic_batch_runs_all_cameras_in_one_call(tmp_path):
     path = make_constant_model(tmp_path / "v5.onnx", yolov5_output([(100, 150, 40, 80, 0.9, 0, 0.95)]))
-    detector = YoloDetector(model=str(path))
+    detector = YoloDetector(YoloParams(model=str(path)))
     assert detector.batch_size is None
     calls = []
     run = detector.session.run
@@ -87,7 +87,7 @@ def test_dynamic_batch_runs_all_cameras_in_one_call(tmp_path):
 
 def test_tiles_keep_a_person_cut_by_a_tile_edge_one_box(coco):
     images, truth = coco
-    tiled = YoloDetector(score_threshold=0.3, tiles="2x2")
+    tiled = YoloDetector(YoloParams(score_threshold=0.3, tiles="2x2"))
     # 000000000328: three people 357-426 px tall in a 640x491 image, all cut by the
     # 2x2 tiles' inner edges (x ~ 284-356, y ~ 218-273).
     image = load_image(images / "000000000328.jpg")
@@ -106,8 +106,8 @@ def test_tiles_find_small_people_the_whole_image_misses(coco):
     # 000000000531: eight people, six of them 21-36 px tall.
     image = load_image(images / "000000000531.jpg")
     boxes = truth["000000000531.jpg"]
-    plain = YoloDetector(score_threshold=0.3).detect(frame_of(image))
-    tiled = YoloDetector(score_threshold=0.3, tiles="2x2").detect(frame_of(image))
+    plain = YoloDetector(YoloParams(score_threshold=0.3)).detect(frame_of(image))
+    tiled = YoloDetector(YoloParams(score_threshold=0.3, tiles="2x2")).detect(frame_of(image))
 
     def hits(found):
         return sum(max((iou(box, d.box) for d in found), default=0.0) >= 0.5 for box in boxes)
@@ -120,39 +120,39 @@ def test_registry_builds_the_detector_with_defaults():
     entry = load_registry().get("detector", "yolo")
     defaults = {o.name: o.default for o in entry.provider.options}
     assert defaults["providers"] == ["CPUExecutionProvider"] and defaults["classes"] == ["person"]
-    detector = entry.provider.factory(**defaults)
+    detector = entry.provider.create(defaults)
     assert detector.model_path.name == "yolox_nano.onnx"
 
 
 def test_unavailable_provider_falls_back_to_cpu_with_a_warning():
     with pytest.warns(UserWarning, match="CUDAExecutionProvider is not available"):
-        detector = YoloDetector(providers=["CUDAExecutionProvider", "CPUExecutionProvider"])
+        detector = YoloDetector(YoloParams(providers=["CUDAExecutionProvider", "CPUExecutionProvider"]))
     assert detector.session.get_providers() == ["CPUExecutionProvider"]
     with pytest.raises(UserError, match="did you mean 'CPUExecutionProvider'"):
-        YoloDetector(providers=["CPUExecutionProvder"])
+        YoloDetector(YoloParams(providers=["CPUExecutionProvder"]))
 
 
 def test_threads_option_is_used():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        detector = YoloDetector(intra_op_threads=1)
+        detector = YoloDetector(YoloParams(intra_op_threads=1))
     assert detector.session.get_session_options().intra_op_num_threads == 1
 
 
 def test_unknown_class_says_did_you_mean():
     with pytest.raises(UserError, match=r"unknown class 'persn' \(did you mean 'person'\?\)"):
-        YoloDetector(classes=["persn"])
+        YoloDetector(YoloParams(classes=["persn"]))
 
 
 def test_bad_model_files(tmp_path):
     not_onnx = tmp_path / "weights.onnx"
     not_onnx.write_bytes(b"PK\x03\x04 this is a zip, not an ONNX model")
     with pytest.raises(InputError, match="weights.onnx: onnxruntime cannot load it"):
-        YoloDetector(model=str(not_onnx))
+        YoloDetector(YoloParams(model=str(not_onnx)))
     with pytest.raises(InputError, match="missing.onnx does not exist"):
-        YoloDetector(model=str(tmp_path / "missing.onnx"))
+        YoloDetector(YoloParams(model=str(tmp_path / "missing.onnx")))
     with pytest.raises(UserError, match="tiles must be 'none', 'band' or COLSxROWS"):
-        YoloDetector(tiles="four")
+        YoloDetector(YoloParams(tiles="four"))
 
 
 def test_bad_images_name_the_camera_and_what_was_found(yolox):
@@ -168,7 +168,7 @@ def test_yolox_nano_finds_the_simulated_corridor_people():
     """The simulator's rendered people are people to YOLOX-Nano (ground-truth boxes as reference)."""
     sensor = build_provider("sensor", "simulated-corridor", preset="experiment-1", frames=3)
     truth_detector = build_provider("detector", "ground-truth")
-    yolox = YoloDetector(score_threshold=0.3)
+    yolox = YoloDetector(YoloParams(score_threshold=0.3))
     hits = found_count = truth_count = 0
     for frame in sensor.frames():
         found = yolox.detect(frame)

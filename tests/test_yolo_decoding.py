@@ -8,7 +8,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from dynfilter.errors import InputError
-from dynfilter_detectors.yolo import YoloDetector, letterbox
+from dynfilter_detectors.yolo import YoloDetector, YoloParams, letterbox
 from dynfilter_detectors.yolo_decoding import (
     LayoutError,
     decode,
@@ -101,7 +101,7 @@ def test_yolov5_layout_decodes_known_boxes(tmp_path):
         (50, 60, 20, 30, 0.2, PERSON, 0.9),
     ]  # score 0.18, below the threshold
     path = make_constant_model(tmp_path / "v5.onnx", yolov5_output(rows))
-    detector = YoloDetector(model=str(path), score_threshold=0.3)
+    detector = YoloDetector(YoloParams(model=str(path), score_threshold=0.3))
     assert detector.layout.family == "yolov5" and not detector.layout.raw_grid
     found = run(detector)
     assert len(found) == 1
@@ -110,14 +110,14 @@ def test_yolov5_layout_decodes_known_boxes(tmp_path):
     assert found[0].class_name == "person"
     assert found[0].score == pytest.approx(0.855, abs=1e-4)
 
-    with_cars = YoloDetector(model=str(path), score_threshold=0.3, classes=["person", "car"])
+    with_cars = YoloDetector(YoloParams(model=str(path), score_threshold=0.3, classes=["person", "car"]))
     assert sorted(d.class_name for d in run(with_cars)) == ["car", "person"]
 
 
 def test_yolov8_layout_decodes_known_boxes(tmp_path):
     rows = [(160, 120, 50, 100, PERSON, 0.7), (40, 300, 30, 60, PERSON, 0.6), (200, 200, 80, 80, CAR, 0.9)]
     path = make_constant_model(tmp_path / "v8.onnx", yolov8_output(rows))
-    detector = YoloDetector(model=str(path), score_threshold=0.3)
+    detector = YoloDetector(YoloParams(model=str(path), score_threshold=0.3))
     assert detector.layout.family == "yolov8" and detector.layout.channels_first
     found = sorted(run(detector, 480, 640), key=lambda d: -d.score)
     assert [round(d.score, 3) for d in found] == [0.7, 0.6]
@@ -152,7 +152,7 @@ def test_yolox_raw_layout_is_grid_decoded(tmp_path):
     np.testing.assert_allclose(decoded[row, :4], [84.0, 46.0, 40.0, 90.0], rtol=1e-5)
 
     path = make_constant_model(tmp_path / "yolox.onnx", raw, batch=1)
-    detector = YoloDetector(model=str(path), score_threshold=0.3)
+    detector = YoloDetector(YoloParams(model=str(path), score_threshold=0.3))
     assert detector.layout.family == "yolox" and detector.layout.raw_grid
     assert detector.layout.bgr and not detector.layout.centred
     found = sorted(run(detector, 640, 400), key=lambda d: -d.score)
@@ -168,29 +168,29 @@ def test_auto_tells_decoded_yolox_from_raw_and_from_yolov5(tmp_path):
     decoded[0, :, 1] = np.linspace(0, SIZE, GRID)[::-1]
     decoded[0, 0, :2] = (100, 150)
     path = make_constant_model(tmp_path / "yolox_decoded.onnx", decoded)
-    layout = YoloDetector(model=str(path)).layout
+    layout = YoloDetector(YoloParams(model=str(path))).layout
     assert (layout.family, layout.raw_grid, layout.bgr) == ("yolox", False, True)
 
-    v5 = YoloDetector(model=str(make_constant_model(tmp_path / "v5.onnx", yolov5_output([])))).layout
+    v5 = YoloDetector(YoloParams(model=str(make_constant_model(tmp_path / "v5.onnx", yolov5_output([]))))).layout
     assert (v5.family, v5.raw_grid, v5.bgr) == ("yolov5", False, False)
 
-    raw = YoloDetector(model=str(make_constant_model(tmp_path / "raw.onnx", yolox_raw_output([])))).layout
+    raw = YoloDetector(YoloParams(model=str(make_constant_model(tmp_path / "raw.onnx", yolox_raw_output([]))))).layout
     assert (raw.family, raw.raw_grid) == ("yolox", True)
 
 
 def test_family_option_overrides_auto(tmp_path):
     path = make_constant_model(tmp_path / "v5.onnx", yolov5_output([(100, 150, 40, 80, 0.9, PERSON, 0.95)]))
-    assert YoloDetector(model=str(path), family="yolov5").layout.family == "yolov5"
+    assert YoloDetector(YoloParams(model=str(path), family="yolov5")).layout.family == "yolov5"
     with pytest.raises(InputError, match=r"yolox expects N = 2100 rows"):
-        YoloDetector(model=str(path), family="yolox")
+        YoloDetector(YoloParams(model=str(path), family="yolox"))
     with pytest.raises(InputError, match=r"yolov8 expects output 1x\(4\+C\)xN"):
-        YoloDetector(model=str(path), family="yolov8")
+        YoloDetector(YoloParams(model=str(path), family="yolov8"))
 
 
 def test_unknown_layout_names_the_shapes(tmp_path):
     path = make_constant_model(tmp_path / "nms_end2end.onnx", np.zeros((1, 300, 6), np.float32))
     with pytest.raises(InputError) as error:
-        YoloDetector(model=str(path))
+        YoloDetector(YoloParams(model=str(path)))
     message = str(error.value)
     assert "nms_end2end.onnx" in message and "output ['N', 300, 6]" in message
     assert "1x84xN" in message and "family" in message
@@ -238,7 +238,7 @@ def test_dynamic_input_takes_the_metadata_size_and_class_names(tmp_path):
         size="S",
         metadata={"imgsz": "[320, 320]", "names": "{0: 'forklift', 1: 'worker'}"},
     )
-    detector = YoloDetector(model=str(path), classes=["worker"])
+    detector = YoloDetector(YoloParams(model=str(path), classes=["worker"]))
     assert (detector.input_height, detector.layout.family, detector.class_names) == (
         320,
         "yolov8",
@@ -248,4 +248,4 @@ def test_dynamic_input_takes_the_metadata_size_and_class_names(tmp_path):
     assert found.class_name == "worker"
     np.testing.assert_allclose(found.box, to_image_box(160, 120, 50, 100, 640, 480, centred=True), atol=0.5)
     with pytest.raises(Exception, match="did you mean 'worker'"):
-        YoloDetector(model=str(path), classes=["workers"])
+        YoloDetector(YoloParams(model=str(path), classes=["workers"]))

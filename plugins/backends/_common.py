@@ -9,24 +9,29 @@ the mapped volume however long the run is.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Option
 from dynfilter.errors import InputError, UserError
 from dynfilter.geometry import as_points, invert, rigid_transform, rotation_angle_deg, transform_points
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
+from dynfilter.providers import option
+
+from ._gate import GateParams
 
 __all__ = [
-    "MAP_OPTIONS",
-    "DESKEW_OPTIONS",
-    "HEIGHT_BAND_OPTION",
-    "PLANAR_OPTION",
+    "MapParams",
+    "DeskewParams",
+    "ScanMatcherParams",
+    "height_band_option",
     "PLANAR_AUTO",
     "planar_enabled",
     "AccumulatedMap",
     "TargetUpdateGate",
-    "target_update_options",
+    "target_update_distance_option",
+    "target_update_angle_option",
     "check_scan",
     "check_prior",
     "check_times",
@@ -40,31 +45,28 @@ __all__ = [
     "deskewed_in_range",
 ]
 
-#: Options of the accumulated map, shared by every backend.
-MAP_OPTIONS = (
-    Option("map_voxel_size", float, 0.05, "voxel size of the accumulated map (one point per voxel), m", min=0.001),
-    Option(
-        "map_max_points",
-        int,
-        0,
-        "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)",
-        min=0,
-    ),
-)
+
+@dataclass(frozen=True)
+class MapParams:
+    """The accumulated map's options, shared by every backend."""
+
+    map_voxel_size: float = option(0.05, "voxel size of the accumulated map (one point per voxel), m", min=0.001)
+    map_max_points: int = option(
+        0, "cap on the map's points, dropping those farthest from the robot (0: bounded by the volume only)", min=0
+    )
 
 
-#: Options of the plausibility check of deskewing, shared by the backends that deskew.
-DESKEW_OPTIONS = (
-    Option(
-        "deskew_max_speed",
-        float,
+@dataclass(frozen=True)
+class DeskewParams:
+    """The plausibility check of deskewing, shared by the backends that deskew (:func:`sweep_motion`)."""
+
+    deskew_max_speed: float = option(
         3.0,
         "no deskewing when the motion since the previous scan, spread over one sweep, is faster "
         "than this (m/s): the scans are then not consecutive sweeps (stop-and-go, skipped frames)",
         min=0.0,
-    ),
-    Option("deskew_max_turn_rate_deg", float, 180.0, "... or turns faster than this (deg/s)", min=0.0),
-)
+    )
+    deskew_max_turn_rate_deg: float = option(180.0, "... or turns faster than this (deg/s)", min=0.0)
 
 
 def height_band_problem(z_range) -> str | None:
@@ -75,16 +77,16 @@ def height_band_problem(z_range) -> str | None:
     return "expected [low, high] with low < high (LiDAR-frame z, m), or [] for every point"
 
 
-#: The height band of the points a point-to-point backend registers (the map still gets all).
-HEIGHT_BAND_OPTION = Option(
-    "registration_z_range",
-    list[float],
-    [],
-    "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
-    "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
-    "zero motion along a corridor. [] = every point",
-    check=height_band_problem,
-)
+def height_band_option(default: list[float]):
+    """The ``registration_z_range`` field, with a backend's default band: the points a point-to-point
+    backend registers (the map still gets all)."""
+    return option(
+        default,
+        "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
+        "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
+        "zero motion along a corridor. [] = every point",
+        check=height_band_problem,
+    )
 
 
 def check_height_band(z_range, backend: str) -> tuple[float, float] | None:
@@ -108,17 +110,22 @@ def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.n
 #: (:func:`dynfilter.config.resolve_planar`): on for a ground robot, off otherwise.
 PLANAR_AUTO = "auto"
 
-#: The ground-robot constraint, shared by every scan-matching backend.
-PLANAR_OPTION = Option(
-    "planar",
-    bool,
-    PLANAR_AUTO,
-    "ground robot on one floor, LiDAR mounted level: scan matching corrects only x, y and yaw of the "
-    "prediction; z, roll and pitch stay the prediction's (wheel odometry measures none of them, and on "
-    'one floor they do not change). Unset: "auto", on when the sensor\'s platform is a ground robot '
-    "(rig, l515, vlp16, the simulator, KITTI-style folders with odometry.txt), off otherwise; "
-    "summary.json records the value used",
-)
+
+@dataclass(frozen=True)
+class ScanMatcherParams(MapParams, GateParams):
+    """What every scan-matching backend's params share: the map, the consistency gate and the
+    ground-robot constraint."""
+
+    # Declared bool, defaulting to "auto" (resolved by the pipeline from the sensor's platform).
+    planar: bool | str = option(
+        PLANAR_AUTO,
+        "ground robot on one floor, LiDAR mounted level: scan matching corrects only x, y and yaw of the "
+        "prediction; z, roll and pitch stay the prediction's (wheel odometry measures none of them, and on "
+        'one floor they do not change). Unset: "auto", on when the sensor\'s platform is a ground robot '
+        "(rig, l515, vlp16, the simulator, KITTI-style folders with odometry.txt), off otherwise; "
+        "summary.json records the value used",
+        type=bool,
+    )
 
 
 def planar_enabled(planar) -> bool:
@@ -145,26 +152,20 @@ def planar_pose(predicted: np.ndarray, estimated: np.ndarray) -> np.ndarray:
     return predicted @ flat
 
 
-def target_update_options(distance: float = 0.5, angle_deg: float = 10.0) -> tuple[Option, Option]:
-    """The options of :class:`TargetUpdateGate`, with a backend's defaults (0.5 m / 10 deg for the
-    backends whose targets pile up points)."""
-    return (
-        Option(
-            "target_update_distance",
-            float,
-            distance,
-            "the registration target (previous scan or local map) takes a scan only when it was taken at "
-            "least this far from the last scan it took, m (0: every scan)",
-            min=0.0,
-        ),
-        Option(
-            "target_update_angle_deg",
-            float,
-            angle_deg,
-            "... or turned at least this much since, deg (0: every scan)",
-            min=0.0,
-        ),
+def target_update_distance_option(default: float):
+    """The ``target_update_distance`` field of :class:`TargetUpdateGate`, with a backend's default
+    (0.5 m for the backends whose targets pile up points)."""
+    return option(
+        default,
+        "the registration target (previous scan or local map) takes a scan only when it was taken at "
+        "least this far from the last scan it took, m (0: every scan)",
+        min=0.0,
     )
+
+
+def target_update_angle_option(default: float):
+    """The ``target_update_angle_deg`` field of :class:`TargetUpdateGate`, with a backend's default."""
+    return option(default, "... or turned at least this much since, deg (0: every scan)", min=0.0)
 
 
 class TargetUpdateGate:

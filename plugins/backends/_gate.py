@@ -22,50 +22,42 @@ registration). A registration that was right all along, and was rejected for a
 moment of doubt, is so taken back within a few frames instead of being locked out.
 
 Without a prior (no odometry) there is nothing to compare with and the gate is open.
-Options are declared once here (:data:`GATE_OPTIONS`) and shared by every
-scan-matching backend.
+Options are declared once here (:class:`GateParams`), a base of every
+scan-matching backend's params.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from dynfilter import Option
 from dynfilter.geometry import invert, rotation_angle_deg
+from dynfilter.providers import option
 from dynfilter.types import RegistrationReport
 
-__all__ = ["GATE_OPTIONS", "ConsistencyGate", "predicted_report"]
+__all__ = ["GateParams", "ConsistencyGate", "predicted_report"]
 
-GATE_OPTIONS = (
-    Option(
-        "gate",
-        bool,
+
+@dataclass(frozen=True)
+class GateParams:
+    """The consistency gate's options, a base of every scan-matching backend's params."""
+
+    gate: bool = option(
         True,
         "reject a registration whose motion disagrees with the odometry prior by more than the odometry's "
         "plausible error over that step (bounds below): the frame keeps the prior's pose and the backend's "
         "map takes the scan there; counted in summary.json (gate_rejections)",
-    ),
-    Option(
-        "gate_translation_m",
-        float,
-        0.25,
-        "gate: plausible odometry translation error over one step: this (m) ...",
-        min=0.0,
-    ),
-    Option("gate_translation_fraction", float, 0.25, "... plus this fraction of the step's distance", min=0.0),
-    Option(
-        "gate_rotation_deg",
-        float,
-        2.5,
-        "gate: plausible odometry rotation error over one step: this (deg) ...",
-        min=0.0,
-    ),
-    Option("gate_rotation_fraction", float, 0.25, "... plus this fraction of the step's rotation ...", min=0.0),
-    Option("gate_rotation_deg_per_m", float, 2.0, "... plus this many degrees per metre of the step", min=0.0),
-)
-
-#: The names of the gate's options (what a backend's factory passes to :class:`ConsistencyGate`).
-GATE_OPTION_NAMES = tuple(option.name for option in GATE_OPTIONS)
+    )
+    gate_translation_m: float = option(
+        0.25, "gate: plausible odometry translation error over one step: this (m) ...", min=0.0
+    )
+    gate_translation_fraction: float = option(0.25, "... plus this fraction of the step's distance", min=0.0)
+    gate_rotation_deg: float = option(
+        2.5, "gate: plausible odometry rotation error over one step: this (deg) ...", min=0.0
+    )
+    gate_rotation_fraction: float = option(0.25, "... plus this fraction of the step's rotation ...", min=0.0)
+    gate_rotation_deg_per_m: float = option(2.0, "... plus this many degrees per metre of the step", min=0.0)
 
 
 def predicted_report() -> RegistrationReport:
@@ -76,19 +68,12 @@ def predicted_report() -> RegistrationReport:
 class ConsistencyGate:
     """Accepts or rejects one registration against the odometry prior (see the module)."""
 
-    def __init__(
-        self,
-        gate: bool = True,
-        gate_translation_m: float = 0.25,
-        gate_translation_fraction: float = 0.25,
-        gate_rotation_deg: float = 2.5,
-        gate_rotation_fraction: float = 0.25,
-        gate_rotation_deg_per_m: float = 2.0,
-    ):
-        self.enabled = bool(gate)
-        self.translation_m, self.translation_fraction = float(gate_translation_m), float(gate_translation_fraction)
-        self.rotation_deg, self.rotation_fraction = float(gate_rotation_deg), float(gate_rotation_fraction)
-        self.rotation_deg_per_m = float(gate_rotation_deg_per_m)
+    def __init__(self, params: GateParams | None = None):
+        params = params or GateParams()
+        self.enabled = bool(params.gate)
+        self.translation_m, self.translation_fraction = params.gate_translation_m, params.gate_translation_fraction
+        self.rotation_deg, self.rotation_fraction = params.gate_rotation_deg, params.gate_rotation_fraction
+        self.rotation_deg_per_m = params.gate_rotation_deg_per_m
         #: Frames the gate rejected so far (count).
         self.rejections = 0
         #: The summed bounds of the rejected steps since the last accepted registration.

@@ -70,19 +70,19 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
+from dynfilter.providers import option
 
 from ._common import (
-    DESKEW_OPTIONS,
-    MAP_OPTIONS,
-    PLANAR_AUTO,
-    PLANAR_OPTION,
     AccumulatedMap,
+    DeskewParams,
+    ScanMatcherParams,
     TargetUpdateGate,
     check_prior,
     check_scan,
@@ -91,11 +91,12 @@ from ._common import (
     planar_enabled,
     planar_pose,
     sweep_motion,
-    target_update_options,
+    target_update_angle_option,
+    target_update_distance_option,
 )
-from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
+from ._gate import ConsistencyGate, predicted_report
 
-__all__ = ["GenZICPBackend"]
+__all__ = ["GenZICPBackend", "GenZICPParams"]
 
 NAME = "genz-icp"
 
@@ -114,36 +115,44 @@ def _quiet_stdout():
         os.close(saved)
 
 
+@dataclass(frozen=True)
+class GenZICPParams(ScanMatcherParams, DeskewParams):
+    voxel_size: float = option(0.3, "initial voxel size (adapted to desired_num_voxelized_points), m", min=0.02)
+    desired_num_voxelized_points: int = option(2000, "points per scan the adaptive voxel size aims at", min=10)
+    planarity_threshold: float = option(0.2, "local-map planarity below which a match is point-to-plane", min=0.0)
+    max_points_per_voxel: int = option(1, "points per voxel of GenZ's local map", min=1)
+    map_cleanup_radius: float = option(30.0, "GenZ's local map drops voxels farther than this, m", min=1.0)
+    max_range: float = option(30.0, "points farther away are dropped, m", min=0.1)
+    min_range: float = option(0.3, "points closer are dropped, m", min=0.0)
+    deskew: bool = option(True, "motion-compensate each scan with its point times (needs point_times)")
+    fixed_threshold: float = option(
+        0.1,
+        "correspondence threshold sigma (matches up to 3 sigma), m; "
+        "0: GenZ's adaptive threshold (no odometry, fast vehicles)",
+        min=0.0,
+    )
+    initial_threshold: float = option(
+        2.0, "adaptive threshold before any motion was seen, m (fixed_threshold = 0 only)", min=0.0
+    )
+    min_motion_th: float = option(
+        0.1, "motions smaller than this do not update the adaptive threshold, m (fixed_threshold = 0 only)", min=0.0
+    )
+    max_num_iterations: int = option(
+        30, "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)", min=1
+    )
+    convergence_criterion: float = option(1e-4, "registration stops when an update is smaller", min=0.0)
+    num_threads: int = option(1, "threads (0: automatic)", min=0)
+    use_prior: bool = option(True, "use the odometry prior as the prediction (off: constant velocity)")
+    # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
+    target_update_distance: float = target_update_distance_option(0.0)
+    target_update_angle_deg: float = target_update_angle_option(0.0)
+
+
 class GenZICPBackend:
     """GenZ-ICP odometry with the wheel odometry as its prediction."""
 
-    def __init__(
-        self,
-        *,
-        voxel_size: float = 0.3,
-        desired_num_voxelized_points: int = 2000,
-        planarity_threshold: float = 0.2,
-        max_points_per_voxel: int = 1,
-        map_cleanup_radius: float = 30.0,
-        max_range: float = 30.0,
-        min_range: float = 0.3,
-        deskew: bool = True,
-        deskew_max_speed: float = 3.0,
-        deskew_max_turn_rate_deg: float = 180.0,
-        initial_threshold: float = 2.0,
-        min_motion_th: float = 0.1,
-        fixed_threshold: float = 0.1,
-        max_num_iterations: int = 30,
-        convergence_criterion: float = 1e-4,
-        num_threads: int = 1,
-        use_prior: bool = True,
-        planar: bool | str = PLANAR_AUTO,
-        target_update_distance: float = 0.0,
-        target_update_angle_deg: float = 0.0,
-        map_voxel_size: float = 0.05,
-        map_max_points: int = 0,
-        **gate,
-    ):
+    def __init__(self, params: GenZICPParams | None = None):
+        p = params or GenZICPParams()
         try:
             from genz_icp.config import GenZConfig
             from genz_icp.mapping import get_voxel_hash_map
@@ -157,33 +166,33 @@ class GenZICPBackend:
                 f"(or dynfilter[extra-backends]) ({error})"
             ) from error
         config = GenZConfig()
-        config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
-        config.mapping.voxel_size = voxel_size
-        config.mapping.desired_num_voxelized_points = desired_num_voxelized_points
-        config.mapping.planarity_threshold = planarity_threshold
-        config.mapping.max_points_per_voxel = max_points_per_voxel
-        config.mapping.map_cleanup_radius = map_cleanup_radius
-        config.registration.max_num_iterations = max_num_iterations
-        config.registration.convergence_criterion = convergence_criterion
-        config.registration.max_num_threads = num_threads
-        config.adaptive_threshold.initial_threshold = initial_threshold
-        config.adaptive_threshold.min_motion_th = min_motion_th
-        config.adaptive_threshold.fixed_threshold = fixed_threshold if fixed_threshold > 0 else None
+        config.data.max_range, config.data.min_range, config.data.deskew = p.max_range, p.min_range, p.deskew
+        config.mapping.voxel_size = p.voxel_size
+        config.mapping.desired_num_voxelized_points = p.desired_num_voxelized_points
+        config.mapping.planarity_threshold = p.planarity_threshold
+        config.mapping.max_points_per_voxel = p.max_points_per_voxel
+        config.mapping.map_cleanup_radius = p.map_cleanup_radius
+        config.registration.max_num_iterations = p.max_num_iterations
+        config.registration.convergence_criterion = p.convergence_criterion
+        config.registration.max_num_threads = p.num_threads
+        config.adaptive_threshold.initial_threshold = p.initial_threshold
+        config.adaptive_threshold.min_motion_th = p.min_motion_th
+        config.adaptive_threshold.fixed_threshold = p.fixed_threshold if p.fixed_threshold > 0 else None
         self.config = config
         self._voxel_down_sample = voxel_down_sample
         self._preprocessor = get_preprocessor(config)
         self._threshold = get_threshold_estimator(config)
         self._registration = get_registration(config)
         self.local_map = get_voxel_hash_map(config)
-        self._voxel_size = voxel_size  # adapted every scan
-        self._use_prior = use_prior
-        self._planar = planar_enabled(planar)
-        self._gate = ConsistencyGate(**gate)
+        self._voxel_size = p.voxel_size  # adapted every scan
+        self._use_prior = p.use_prior
+        self._planar = planar_enabled(p.planar)
+        self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
         self.last_registration = None
-        self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
-        self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._map_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
+        self._deskew_limits = (p.deskew_max_speed, p.deskew_max_turn_rate_deg)
+        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
         self._last_pose = np.eye(4)
         self._last_delta = np.eye(4)
         self._first = True
@@ -259,69 +268,6 @@ def dynfilter_providers():
             GenZICPBackend,
             "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
             "odometry as prediction",
-            (
-                Option(
-                    "voxel_size",
-                    float,
-                    0.3,
-                    "initial voxel size (adapted to desired_num_voxelized_points), m",
-                    min=0.02,
-                ),
-                Option(
-                    "desired_num_voxelized_points", int, 2000, "points per scan the adaptive voxel size aims at", min=10
-                ),
-                Option(
-                    "planarity_threshold",
-                    float,
-                    0.2,
-                    "local-map planarity below which a match is point-to-plane",
-                    min=0.0,
-                ),
-                Option("max_points_per_voxel", int, 1, "points per voxel of GenZ's local map", min=1),
-                Option(
-                    "map_cleanup_radius", float, 30.0, "GenZ's local map drops voxels farther than this, m", min=1.0
-                ),
-                Option("max_range", float, 30.0, "points farther away are dropped, m", min=0.1),
-                Option("min_range", float, 0.3, "points closer are dropped, m", min=0.0),
-                Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
-                Option(
-                    "fixed_threshold",
-                    float,
-                    0.1,
-                    "correspondence threshold sigma (matches up to 3 sigma), m; "
-                    "0: GenZ's adaptive threshold (no odometry, fast vehicles)",
-                    min=0.0,
-                ),
-                Option(
-                    "initial_threshold",
-                    float,
-                    2.0,
-                    "adaptive threshold before any motion was seen, m (fixed_threshold = 0 only)",
-                    min=0.0,
-                ),
-                Option(
-                    "min_motion_th",
-                    float,
-                    0.1,
-                    "motions smaller than this do not update the adaptive threshold, m (fixed_threshold = 0 only)",
-                    min=0.0,
-                ),
-                Option(
-                    "max_num_iterations",
-                    int,
-                    30,
-                    "registration iteration limit (GenZ's own default is 100; 30 measured as accurate here)",
-                    min=1,
-                ),
-                Option("convergence_criterion", float, 1e-4, "registration stops when an update is smaller", min=0.0),
-                Option("num_threads", int, 1, "threads (0: automatic)", min=0),
-                Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
-                PLANAR_OPTION,
-            )
-            # GenZ keeps one point per voxel, so every scan can go into its map without piling up.
-            + target_update_options(distance=0.0, angle_deg=0.0)
-            + DESKEW_OPTIONS
-            + GATE_OPTIONS
-            + MAP_OPTIONS,
+            GenZICPParams,
         )
     ]

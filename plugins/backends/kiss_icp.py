@@ -69,45 +69,41 @@ Map
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
+from dynfilter.providers import option
 
 from ._common import (
-    DESKEW_OPTIONS,
-    HEIGHT_BAND_OPTION,
-    MAP_OPTIONS,
-    PLANAR_AUTO,
-    PLANAR_OPTION,
     AccumulatedMap,
+    DeskewParams,
+    ScanMatcherParams,
     TargetUpdateGate,
     check_height_band,
     check_prior,
     check_scan,
     check_times,
+    height_band_option,
     in_height_band,
     native_pose,
     native_times,
     planar_enabled,
     planar_pose,
     sweep_motion,
-    target_update_options,
+    target_update_angle_option,
+    target_update_distance_option,
 )
-from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
+from ._gate import ConsistencyGate, predicted_report
 
-__all__ = ["KissICPBackend", "interpolate_motion"]
+__all__ = ["KissICPBackend", "KissICPParams", "interpolate_motion"]
 
 NAME = "kiss-icp"
-
-#: KISS-ICP registers the points from 0.5 m below to 1.3 m above the LiDAR by default:
-#: the floor's and ceiling's rings, which look the same wherever a robot is in a corridor,
-#: pulled it to zero motion (module docstring, "Height band").
-KISS_HEIGHT_BAND_OPTION = dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3])
 
 
 def interpolate_motion(delta: np.ndarray, fraction: float) -> np.ndarray:
@@ -122,35 +118,38 @@ def interpolate_motion(delta: np.ndarray, fraction: float) -> np.ndarray:
     return scaled
 
 
+@dataclass(frozen=True)
+class KissICPParams(ScanMatcherParams, DeskewParams):
+    voxel_size: float = option(0.25, "KISS-ICP voxel size (local map and downsampling), m", min=0.01)
+    max_range: float = option(30.0, "points farther away are dropped; also the local map's radius, m", min=0.1)
+    min_range: float = option(0.3, "points closer are dropped (the robot itself), m", min=0.0)
+    deskew: bool = option(True, "motion-compensate each scan with its point times (needs point_times)")
+    initial_threshold: float = option(2.0, "adaptive threshold before any motion was seen, m", min=0.0)
+    min_motion_th: float = option(0.1, "motions smaller than this do not update the adaptive threshold, m", min=0.0)
+    fixed_threshold: float = option(
+        0.0, "a fixed correspondence threshold instead of the adaptive one, m (0: adaptive)", min=0.0
+    )
+    max_points_per_voxel: int = option(20, "points per voxel of KISS-ICP's local map", min=1)
+    max_num_iterations: int = option(500, "ICP iteration limit", min=1)
+    convergence_criterion: float = option(1e-4, "ICP stops when an update is smaller than this", min=0.0)
+    num_threads: int = option(1, "threads for registration (0: automatic)", min=0)
+    use_prior: bool = option(True, "use the odometry prior as the prediction (off: constant velocity)")
+    map_source: Literal["accumulated", "local"] = option(
+        "accumulated", "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)"
+    )
+    #: KISS-ICP registers the points from 0.5 m below to 1.3 m above the LiDAR by default:
+    #: the floor's and ceiling's rings, which look the same wherever a robot is in a corridor,
+    #: pulled it to zero motion (module docstring, "Height band").
+    registration_z_range: list[float] = height_band_option([-0.5, 1.3])
+    target_update_distance: float = target_update_distance_option(0.5)
+    target_update_angle_deg: float = target_update_angle_option(10.0)
+
+
 class KissICPBackend:
     """KISS-ICP scan-to-local-map odometry, with the wheel odometry as its prediction."""
 
-    def __init__(
-        self,
-        *,
-        voxel_size: float = 0.25,
-        max_range: float = 30.0,
-        min_range: float = 0.3,
-        deskew: bool = True,
-        deskew_max_speed: float = 3.0,
-        deskew_max_turn_rate_deg: float = 180.0,
-        initial_threshold: float = 2.0,
-        min_motion_th: float = 0.1,
-        fixed_threshold: float = 0.0,
-        max_points_per_voxel: int = 20,
-        max_num_iterations: int = 500,
-        convergence_criterion: float = 1e-4,
-        num_threads: int = 1,
-        use_prior: bool = True,
-        map_source: str = "accumulated",
-        registration_z_range: list[float] = (-0.5, 1.3),
-        planar: bool | str = PLANAR_AUTO,
-        target_update_distance: float = 0.5,
-        target_update_angle_deg: float = 10.0,
-        map_voxel_size: float = 0.05,
-        map_max_points: int = 0,
-        **gate,
-    ):
+    def __init__(self, params: KissICPParams | None = None):
+        p = params or KissICPParams()
         try:
             from kiss_icp.config import KISSConfig
             from kiss_icp.mapping import get_voxel_hash_map
@@ -161,31 +160,31 @@ class KissICPBackend:
         except ImportError as error:  # pragma: no cover - kiss-icp is a dependency
             raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})") from error
         config = KISSConfig()
-        config.data.max_range, config.data.min_range, config.data.deskew = max_range, min_range, deskew
-        config.mapping.voxel_size = voxel_size
-        config.mapping.max_points_per_voxel = max_points_per_voxel
-        config.registration.max_num_iterations = max_num_iterations
-        config.registration.convergence_criterion = convergence_criterion
-        config.registration.max_num_threads = num_threads
-        config.adaptive_threshold.initial_threshold = initial_threshold
-        config.adaptive_threshold.min_motion_th = min_motion_th
-        config.adaptive_threshold.fixed_threshold = fixed_threshold if fixed_threshold > 0 else None
+        config.data.max_range, config.data.min_range, config.data.deskew = p.max_range, p.min_range, p.deskew
+        config.mapping.voxel_size = p.voxel_size
+        config.mapping.max_points_per_voxel = p.max_points_per_voxel
+        config.registration.max_num_iterations = p.max_num_iterations
+        config.registration.convergence_criterion = p.convergence_criterion
+        config.registration.max_num_threads = p.num_threads
+        config.adaptive_threshold.initial_threshold = p.initial_threshold
+        config.adaptive_threshold.min_motion_th = p.min_motion_th
+        config.adaptive_threshold.fixed_threshold = p.fixed_threshold if p.fixed_threshold > 0 else None
         self.config = config
         self._voxel_down_sample = voxel_down_sample
         self._preprocessor = get_preprocessor(config)
         self._threshold = get_threshold_estimator(config)
         self._registration = get_registration(config)
         self.local_map = get_voxel_hash_map(config)
-        self._use_prior = use_prior
-        self._band = check_height_band(registration_z_range, NAME)
-        self._planar = planar_enabled(planar)
-        self._gate = ConsistencyGate(**gate)
+        self._use_prior = p.use_prior
+        self._band = check_height_band(p.registration_z_range, NAME)
+        self._planar = planar_enabled(p.planar)
+        self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
         self.last_registration = None
-        self._map_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
-        self._deskew_limits = (deskew_max_speed, deskew_max_turn_rate_deg)
-        self._map_source = map_source
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._map_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
+        self._deskew_limits = (p.deskew_max_speed, p.deskew_max_turn_rate_deg)
+        self._map_source = p.map_source
+        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
         self._last_pose = np.eye(4)
         self._last_delta = np.eye(4)
         self._first = True
@@ -255,46 +254,6 @@ def dynfilter_providers():
             NAME,
             KissICPBackend,
             "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction",
-            (
-                Option("voxel_size", float, 0.25, "KISS-ICP voxel size (local map and downsampling), m", min=0.01),
-                Option(
-                    "max_range", float, 30.0, "points farther away are dropped; also the local map's radius, m", min=0.1
-                ),
-                Option("min_range", float, 0.3, "points closer are dropped (the robot itself), m", min=0.0),
-                Option("deskew", bool, True, "motion-compensate each scan with its point times (needs point_times)"),
-                Option("initial_threshold", float, 2.0, "adaptive threshold before any motion was seen, m", min=0.0),
-                Option(
-                    "min_motion_th",
-                    float,
-                    0.1,
-                    "motions smaller than this do not update the adaptive threshold, m",
-                    min=0.0,
-                ),
-                Option(
-                    "fixed_threshold",
-                    float,
-                    0.0,
-                    "a fixed correspondence threshold instead of the adaptive one, m (0: adaptive)",
-                    min=0.0,
-                ),
-                Option("max_points_per_voxel", int, 20, "points per voxel of KISS-ICP's local map", min=1),
-                Option("max_num_iterations", int, 500, "ICP iteration limit", min=1),
-                Option("convergence_criterion", float, 1e-4, "ICP stops when an update is smaller than this", min=0.0),
-                Option("num_threads", int, 1, "threads for registration (0: automatic)", min=0),
-                Option("use_prior", bool, True, "use the odometry prior as the prediction (off: constant velocity)"),
-                Option(
-                    "map_source",
-                    str,
-                    "accumulated",
-                    "map_points(): our map of the whole run, or KISS-ICP's local map (within max_range)",
-                    choices=("accumulated", "local"),
-                ),
-                KISS_HEIGHT_BAND_OPTION,
-                PLANAR_OPTION,
-            )
-            + target_update_options()
-            + DESKEW_OPTIONS
-            + GATE_OPTIONS
-            + MAP_OPTIONS,
+            KissICPParams,
         )
     ]

@@ -9,23 +9,32 @@ comes with it. The map is every scan placed at these poses.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
+from dynfilter.providers import option
 
-from ._common import MAP_OPTIONS, AccumulatedMap, check_prior, check_scan
+from ._common import AccumulatedMap, MapParams, check_prior, check_scan
 
-__all__ = ["OdometryBackend"]
+__all__ = ["OdometryBackend", "OdometryParams"]
 
 NAME = "odometry"
+
+
+@dataclass(frozen=True)
+class OdometryParams(MapParams):
+    build_map: bool = option(True, "accumulate the map (off: poses only)")
 
 
 class OdometryBackend:
     """Dead reckoning: poses from the motion priors alone."""
 
-    def __init__(self, *, map_voxel_size: float = 0.05, map_max_points: int = 0, build_map: bool = True):
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
-        self._build_map = build_map
+    def __init__(self, params: OdometryParams | None = None):
+        params = params or OdometryParams()
+        self._map = AccumulatedMap(params.map_voxel_size, params.map_max_points)
+        self._build_map = params.build_map
         self._pose: np.ndarray | None = None
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
@@ -51,6 +60,6 @@ def dynfilter_providers():
             NAME,
             OdometryBackend,
             "wheel odometry only: chains the motion priors, no registration (the paper's baseline)",
-            MAP_OPTIONS + (Option("build_map", bool, True, "accumulate the map (off: poses only)"),),
+            OdometryParams,
         )
     ]

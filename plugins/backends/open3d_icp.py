@@ -45,20 +45,23 @@ Without loop closure the map is every scan at its front-end pose
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Literal
+
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import UserError
-from dynfilter.geometry import invert, native_points, rotation_angle_deg, transform_points
+from dynfilter.geometry import invert, native_points, transform_points
 from dynfilter.open3d_loader import o3d
 from dynfilter.pointcloud import VoxelMap, voxel_downsample_indices
+from dynfilter.providers import option
 
 from ._common import (
-    DESKEW_OPTIONS,
-    MAP_OPTIONS,
-    PLANAR_AUTO,
-    PLANAR_OPTION,
     AccumulatedMap,
+    DeskewParams,
+    ScanMatcherParams,
+    TargetUpdateGate,
     check_prior,
     check_scan,
     check_times,
@@ -67,9 +70,9 @@ from ._common import (
     planar_enabled,
     planar_pose,
 )
-from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
+from ._gate import ConsistencyGate, predicted_report
 
-__all__ = ["Open3DBackend"]
+__all__ = ["Open3DBackend", "Open3DParams"]
 
 NAME = "open3d"
 reg = o3d.lazy("pipelines.registration")
@@ -99,60 +102,66 @@ class _Keyframe:
         return self._check_cloud
 
 
+def _positive_voxels(voxel_sizes) -> str | None:
+    return None if voxel_sizes and all(v > 0 for v in voxel_sizes) else "expected one or more positive voxel sizes, m"
+
+
+@dataclass(frozen=True)
+class Open3DParams(ScanMatcherParams, DeskewParams):
+    method: Literal["point-to-plane", "gicp"] = option("point-to-plane", "registration error")
+    voxel_sizes: list[float] = option(
+        [0.3, 0.1], "voxel sizes of the multi-scale registration, m (coarse to fine)", check=_positive_voxels
+    )
+    correspondence_factor: float = option(3.0, "max correspondence distance, in voxels of the level", min=0.1)
+    max_iterations: int = option(20, "ICP iterations per level", min=1)
+    local_map_voxel_size: float = option(0.1, "voxel size of the local map, m", min=0.01)
+    local_map_radius: float = option(25.0, "local map keeps points within this radius of the robot, m", min=1.0)
+    target_refresh_distance: float = option(
+        0.3,
+        "point-to-plane: the target is re-prepared from the local map after moving this far, m (gicp: every scan)",
+        min=0.0,
+    )
+    covariance_radius: float = option(1.0, "gicp: neighbourhood radius of the point covariances, m", min=0.01)
+    max_range: float = option(30.0, "points farther away are not used, m", min=0.1)
+    min_range: float = option(0.3, "points closer are not used, m", min=0.0)
+    loop_closure: bool = option(False, "keyframe pose graph with loop closure (SLAM, not only odometry)")
+    keyframe_distance: float = option(1.0, "a keyframe every this many metres", min=0.01)
+    keyframe_angle_deg: float = option(15.0, "... or every this many degrees of rotation", min=0.1)
+    loop_search_radius: float = option(3.0, "old keyframes within this distance are loop candidates, m", min=0.0)
+    loop_min_gap: int = option(10, "loop candidates are at least this many keyframes old", min=1)
+    loop_min_fitness: float = option(0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0)
+    loop_voxel_size: float = option(0.1, "voxel size of the clouds loops are verified with, m", min=0.01)
+    deskew: bool = option(True, "undo motion skew with point_times (odometry prior or constant velocity)")
+
+
 class Open3DBackend:
     """Scan-to-local-map ICP/GICP (multi-scale) with an optional pose graph."""
 
-    def __init__(
-        self,
-        *,
-        method: str = "point-to-plane",
-        voxel_sizes: list[float] | None = None,
-        correspondence_factor: float = 3.0,
-        max_iterations: int = 20,
-        local_map_voxel_size: float = 0.1,
-        local_map_radius: float = 25.0,
-        target_refresh_distance: float = 0.3,
-        covariance_radius: float = 1.0,
-        max_range: float = 30.0,
-        min_range: float = 0.3,
-        loop_closure: bool = False,
-        keyframe_distance: float = 1.0,
-        keyframe_angle_deg: float = 15.0,
-        loop_search_radius: float = 3.0,
-        loop_min_gap: int = 10,
-        loop_min_fitness: float = 0.6,
-        loop_voxel_size: float = 0.1,
-        deskew: bool = True,
-        deskew_max_speed: float = 3.0,
-        deskew_max_turn_rate_deg: float = 180.0,
-        planar: bool | str = PLANAR_AUTO,
-        map_voxel_size: float = 0.05,
-        map_max_points: int = 0,
-        **gate,
-    ):
-        self.method = method
-        self.voxel_sizes = sorted(voxel_sizes or [0.3, 0.1], reverse=True)  # coarse to fine
-        if any(v <= 0 for v in self.voxel_sizes):
+    def __init__(self, params: Open3DParams | None = None):
+        p = params or Open3DParams()
+        self.method = p.method
+        self.voxel_sizes = sorted(p.voxel_sizes, reverse=True)  # coarse to fine
+        if _positive_voxels(self.voxel_sizes):
             raise UserError(f"backend {NAME!r}: voxel_sizes must be positive, got {self.voxel_sizes}")
-        self.correspondence_factor = correspondence_factor
-        self.max_iterations = max_iterations
-        self.local_map_voxel_size = local_map_voxel_size
-        self.local_map_radius = local_map_radius
-        self.target_refresh_distance = target_refresh_distance
-        self.covariance_radius = covariance_radius
-        self.max_range, self.min_range = max_range, min_range
-        self.loop_closure = loop_closure
-        self.keyframe_distance, self.keyframe_angle_deg = keyframe_distance, keyframe_angle_deg
-        self.loop_search_radius, self.loop_min_gap = loop_search_radius, loop_min_gap
-        self.loop_min_fitness, self.loop_voxel_size = loop_min_fitness, loop_voxel_size
-        self.map_voxel_size = map_voxel_size
-        self.deskew = deskew
-        self.planar = planar_enabled(planar)
-        self._gate = ConsistencyGate(**gate)
+        self.correspondence_factor = p.correspondence_factor
+        self.max_iterations = p.max_iterations
+        self.local_map_voxel_size = p.local_map_voxel_size
+        self.local_map_radius = p.local_map_radius
+        self.target_refresh_distance = p.target_refresh_distance
+        self.covariance_radius = p.covariance_radius
+        self.max_range, self.min_range = p.max_range, p.min_range
+        self.loop_closure = p.loop_closure
+        self.loop_search_radius, self.loop_min_gap = p.loop_search_radius, p.loop_min_gap
+        self.loop_min_fitness, self.loop_voxel_size = p.loop_min_fitness, p.loop_voxel_size
+        self.map_voxel_size = p.map_voxel_size
+        self.deskew = p.deskew
+        self.planar = planar_enabled(p.planar)
+        self._keyframe_gate = TargetUpdateGate(p.keyframe_distance, p.keyframe_angle_deg)
+        self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
         self.last_registration = None
-        self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self.deskew_max_speed, self.deskew_max_turn_rate_deg = p.deskew_max_speed, p.deskew_max_turn_rate_deg
+        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
         self._map_stale = False
         self._local = np.empty((0, 3), dtype=np.float32)  # map frame
         self._local_stale = False  # loops moved the keyframes: rebuild _local from their submaps
@@ -235,19 +244,11 @@ class Open3DBackend:
 
     # ---- back end --------------------------------------------------------------------
 
-    def _needs_keyframe(self, pose: np.ndarray) -> bool:
-        if not self._keyframes:
-            return True
-        relative = invert(self._keyframes[-1].pose) @ pose
-        return (
-            np.linalg.norm(relative[:3, 3]) >= self.keyframe_distance
-            or rotation_angle_deg(relative) >= self.keyframe_angle_deg
-        )
-
     def _add_keyframe(self, pose: np.ndarray) -> None:
         for old in self._keyframes:
             if not old.left_local_map and np.linalg.norm(old.pose[:3, 3] - pose[:3, 3]) > self.local_map_radius:
                 old.left_local_map = True
+        self._keyframe_gate.take(pose)
         keyframe = _Keyframe(pose.copy(), self.map_voxel_size)
         self._graph.nodes.append(reg.PoseGraphNode(pose.copy()))
         if self._keyframes:
@@ -340,6 +341,7 @@ class Open3DBackend:
         correction = optimised_latest @ invert(latest.pose)  # moves the front end onto the graph
         for keyframe, node in zip(self._keyframes, self._graph.nodes):
             keyframe.pose = np.asarray(node.pose).copy()
+        self._keyframe_gate.take(self._keyframes[-1].pose)  # the next keyframe is measured from its optimised pose
         self._pose = correction @ self._pose
         self._local_stale = True  # rebuilt from the submaps once this scan is in its keyframe
         self._target_cache = []
@@ -394,7 +396,7 @@ class Open3DBackend:
         self._pose = pose
         self._update_local_map(points, pose)
         if self.loop_closure:
-            if self._needs_keyframe(pose):
+            if self._keyframe_gate.due(pose):
                 self._add_keyframe(pose)
                 self._close_loops()
             keyframe = self._keyframes[-1]
@@ -425,59 +427,6 @@ def dynfilter_providers():
             NAME,
             Open3DBackend,
             "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
-            (
-                Option("method", str, "point-to-plane", "registration error", choices=("point-to-plane", "gicp")),
-                Option(
-                    "voxel_sizes",
-                    list[float],
-                    [0.3, 0.1],
-                    "voxel sizes of the multi-scale registration, m (coarse to fine)",
-                ),
-                Option(
-                    "correspondence_factor", float, 3.0, "max correspondence distance, in voxels of the level", min=0.1
-                ),
-                Option("max_iterations", int, 20, "ICP iterations per level", min=1),
-                Option("local_map_voxel_size", float, 0.1, "voxel size of the local map, m", min=0.01),
-                Option(
-                    "local_map_radius",
-                    float,
-                    25.0,
-                    "local map keeps points within this radius of the robot, m",
-                    min=1.0,
-                ),
-                Option(
-                    "target_refresh_distance",
-                    float,
-                    0.3,
-                    "point-to-plane: the target is re-prepared from the local map after moving this far, m "
-                    "(gicp: every scan)",
-                    min=0.0,
-                ),
-                Option(
-                    "covariance_radius", float, 1.0, "gicp: neighbourhood radius of the point covariances, m", min=0.01
-                ),
-                Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
-                Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
-                Option("loop_closure", bool, False, "keyframe pose graph with loop closure (SLAM, not only odometry)"),
-                Option("keyframe_distance", float, 1.0, "a keyframe every this many metres", min=0.01),
-                Option("keyframe_angle_deg", float, 15.0, "... or every this many degrees of rotation", min=0.1),
-                Option(
-                    "loop_search_radius",
-                    float,
-                    3.0,
-                    "old keyframes within this distance are loop candidates, m",
-                    min=0.0,
-                ),
-                Option("loop_min_gap", int, 10, "loop candidates are at least this many keyframes old", min=1),
-                Option(
-                    "loop_min_fitness", float, 0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0
-                ),
-                Option("loop_voxel_size", float, 0.1, "voxel size of the clouds loops are verified with, m", min=0.01),
-                Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
-                PLANAR_OPTION,
-            )
-            + DESKEW_OPTIONS
-            + GATE_OPTIONS
-            + MAP_OPTIONS,
+            Open3DParams,
         )
     ]

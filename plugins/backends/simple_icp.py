@@ -55,34 +55,35 @@ degenerate solution.
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.geometry import invert
 from dynfilter.pointcloud import voxel_downsample_indices
+from dynfilter.providers import option
 
 from ._common import (
-    HEIGHT_BAND_OPTION,
-    MAP_OPTIONS,
-    PLANAR_AUTO,
-    PLANAR_OPTION,
     AccumulatedMap,
+    ScanMatcherParams,
     TargetUpdateGate,
     check_height_band,
     check_prior,
     check_scan,
+    height_band_option,
     in_height_band,
     planar_enabled,
     planar_pose,
-    target_update_options,
+    target_update_angle_option,
+    target_update_distance_option,
 )
-from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
+from ._gate import ConsistencyGate, predicted_report
 
-__all__ = ["SimpleICP", "kabsch", "icp", "estimate_normals", "IcpResult"]
+__all__ = ["SimpleICP", "SimpleICPParams", "kabsch", "icp", "estimate_normals", "IcpResult"]
 
 NAME = "simple-icp"
 
@@ -228,46 +229,60 @@ def icp(
     return IcpResult(transform, iteration, inliers, rmse, converged, degenerate)
 
 
+@dataclass(frozen=True)
+class SimpleICPParams(ScanMatcherParams):
+    voxel_size: float = option(0.15, "voxel size the scan (the source) is downsampled to before ICP, m", min=0.0)
+    target_voxel_size: float = option(
+        0.0, "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)", min=0.0
+    )
+    max_correspondence_distance: float = option(0.3, "pairs farther apart are ignored, m", min=0.0)
+    max_iterations: int = option(30, "ICP iteration limit", min=1)
+    convergence_threshold: float = option(
+        1e-3, "stop when an update moves less than this (translation m + rotation rad)", min=0.0
+    )
+    min_correspondences: int = option(50, "fewer pairs than this: keep the initial guess for the frame", min=3)
+    initial_guess: Literal["constant-velocity", "identity"] = option(
+        "constant-velocity", "initial guess when there is no odometry prior"
+    )
+    metric: Literal["point-to-point", "point-to-plane"] = option(
+        "point-to-plane",
+        "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
+        "update; pulled towards zero motion by the LiDAR rings along a corridor)",
+    )
+    degeneracy_ratio: float = option(
+        0.02,
+        "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
+        "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)",
+        min=0.0,
+        max=1.0,
+    )
+    registration_z_range: list[float] = height_band_option([-0.5, 1.3])
+    target_update_distance: float = target_update_distance_option(0.5)
+    target_update_angle_deg: float = target_update_angle_option(10.0)
+
+
 class SimpleICP:
     """Scan-to-(key)scan ICP with an odometry (or constant-velocity) initial guess."""
 
-    def __init__(
-        self,
-        *,
-        voxel_size: float = 0.15,
-        target_voxel_size: float = 0.0,
-        max_correspondence_distance: float = 0.3,
-        max_iterations: int = 30,
-        convergence_threshold: float = 1e-3,
-        min_correspondences: int = 50,
-        initial_guess: str = "constant-velocity",
-        metric: str = "point-to-plane",
-        registration_z_range: list[float] = (-0.5, 1.3),
-        planar: bool | str = PLANAR_AUTO,
-        target_update_distance: float = 0.5,
-        target_update_angle_deg: float = 10.0,
-        degeneracy_ratio: float = 0.02,
-        map_voxel_size: float = 0.05,
-        map_max_points: int = 0,
-        **gate,
-    ):
-        self.voxel_size = voxel_size
-        self.target_voxel_size = target_voxel_size if target_voxel_size > 0 else voxel_size
-        self.max_correspondence_distance = max_correspondence_distance
-        self.max_iterations = max_iterations
-        self.convergence_threshold = convergence_threshold
-        self.min_correspondences = min_correspondences
-        self.initial_guess = initial_guess
-        self.metric = metric
-        self.height_band = check_height_band(registration_z_range, NAME)
-        self.planar = planar_enabled(planar)
-        self.degeneracy_ratio = degeneracy_ratio
-        self._gate = ConsistencyGate(**gate)
+    def __init__(self, params: SimpleICPParams | None = None):
+        p = params or SimpleICPParams()
+        self.voxel_size = p.voxel_size
+        self.target_voxel_size = p.target_voxel_size if p.target_voxel_size > 0 else p.voxel_size
+        self.max_correspondence_distance = p.max_correspondence_distance
+        self.max_iterations = p.max_iterations
+        self.convergence_threshold = p.convergence_threshold
+        self.min_correspondences = p.min_correspondences
+        self.initial_guess = p.initial_guess
+        self.metric = p.metric
+        self.height_band = check_height_band(p.registration_z_range, NAME)
+        self.planar = planar_enabled(p.planar)
+        self.degeneracy_ratio = p.degeneracy_ratio
+        self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
         self.last_registration = None
-        self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
+        self._target_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
         self._target_normals: np.ndarray | None = None
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
         self._pose: np.ndarray | None = None
         self._last_motion = np.eye(4)
         self._target_tree: cKDTree | None = None
@@ -337,62 +352,6 @@ def dynfilter_providers():
             NAME,
             SimpleICP,
             "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)",
-            (
-                Option(
-                    "voxel_size",
-                    float,
-                    0.15,
-                    "voxel size the scan (the source) is downsampled to before ICP, m",
-                    min=0.0,
-                ),
-                Option(
-                    "target_voxel_size",
-                    float,
-                    0.0,
-                    "voxel size of the previous scan (the target), m; finer is more accurate (0: voxel_size)",
-                    min=0.0,
-                ),
-                Option("max_correspondence_distance", float, 0.3, "pairs farther apart are ignored, m", min=0.0),
-                Option("max_iterations", int, 30, "ICP iteration limit", min=1),
-                Option(
-                    "convergence_threshold",
-                    float,
-                    1e-3,
-                    "stop when an update moves less than this (translation m + rotation rad)",
-                    min=0.0,
-                ),
-                Option(
-                    "min_correspondences", int, 50, "fewer pairs than this: keep the initial guess for the frame", min=3
-                ),
-                Option(
-                    "initial_guess",
-                    str,
-                    "constant-velocity",
-                    "initial guess when there is no odometry prior",
-                    choices=("constant-velocity", "identity"),
-                ),
-                Option(
-                    "metric",
-                    str,
-                    "point-to-plane",
-                    "error minimised: point-to-plane (Gauss-Newton), or point-to-point (the paper's eq. 1, SVD "
-                    "update; pulled towards zero motion by the LiDAR rings along a corridor)",
-                    choices=("point-to-point", "point-to-plane"),
-                ),
-                Option(
-                    "degeneracy_ratio",
-                    float,
-                    0.02,
-                    "point to plane: translation directions whose Hessian eigenvalue is below this fraction of the "
-                    "largest are degenerate (a corridor's axis) and stay at the prediction (0: off)",
-                    min=0.0,
-                    max=1.0,
-                ),
-                dataclasses.replace(HEIGHT_BAND_OPTION, default=[-0.5, 1.3]),
-                PLANAR_OPTION,
-            )
-            + target_update_options()
-            + GATE_OPTIONS
-            + MAP_OPTIONS,
+            SimpleICPParams,
         )
     ]

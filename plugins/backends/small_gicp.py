@@ -38,18 +38,20 @@ map forgets what is out of sight, a whole-run map should not.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Literal
+
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import UserError
 from dynfilter.geometry import invert, native_points
+from dynfilter.providers import option
 
 from ._common import (
-    DESKEW_OPTIONS,
-    MAP_OPTIONS,
-    PLANAR_AUTO,
-    PLANAR_OPTION,
     AccumulatedMap,
+    DeskewParams,
+    ScanMatcherParams,
     TargetUpdateGate,
     check_prior,
     check_scan,
@@ -58,43 +60,49 @@ from ._common import (
     native_pose,
     planar_enabled,
     planar_pose,
-    target_update_options,
+    target_update_angle_option,
+    target_update_distance_option,
 )
-from ._gate import GATE_OPTIONS, ConsistencyGate, predicted_report
+from ._gate import ConsistencyGate, predicted_report
 
-__all__ = ["SmallGICPBackend"]
+__all__ = ["SmallGICPBackend", "SmallGICPParams"]
 
 NAME = "small-gicp"
+
+
+@dataclass(frozen=True)
+class SmallGICPParams(ScanMatcherParams, DeskewParams):
+    method: Literal["gicp", "vgicp"] = option(
+        "gicp",
+        "registration: GICP on a local map of points, or voxelized GICP on a "
+        "Gaussian voxel map (faster, less accurate)",
+    )
+    downsampling_resolution: float = option(0.1, "voxel size the scan is downsampled to, m", min=0.01)
+    voxel_resolution: float = option(0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01)
+    max_correspondence_distance: float = option(
+        0.5,
+        "pairs farther apart are ignored, m (1.0 let tuning world 2, a 5.5 m wide T junction, slide to "
+        "0.35 m ATE against the odometry's 0.15; 0.5: 0.017)",
+        min=0.0,
+    )
+    num_neighbors: int = option(10, "neighbours for the covariance of each point", min=3)
+    max_iterations: int = option(20, "optimisation iteration limit", min=1)
+    max_range: float = option(30.0, "points farther away are not used, m", min=0.1)
+    min_range: float = option(0.3, "points closer are not used, m", min=0.0)
+    lru_horizon: int = option(100, "local-map voxels unseen for this many scans are dropped", min=1)
+    lru_clear_cycle: int = option(10, "scans between two local-map clean-ups", min=1)
+    num_threads: int = option(1, "threads", min=1)
+    min_inliers: int = option(50, "fewer inliers than this: keep the initial guess", min=1)
+    deskew: bool = option(True, "undo motion skew with point_times (odometry prior or constant velocity)")
+    target_update_distance: float = target_update_distance_option(0.5)
+    target_update_angle_deg: float = target_update_angle_option(10.0)
 
 
 class SmallGICPBackend:
     """Scan-to-local-map (V)GICP odometry with the odometry prior as initial guess."""
 
-    def __init__(
-        self,
-        *,
-        method: str = "gicp",
-        downsampling_resolution: float = 0.1,
-        voxel_resolution: float = 0.5,
-        max_correspondence_distance: float = 0.5,
-        num_neighbors: int = 10,
-        max_iterations: int = 20,
-        max_range: float = 30.0,
-        min_range: float = 0.3,
-        lru_horizon: int = 100,
-        lru_clear_cycle: int = 10,
-        num_threads: int = 1,
-        min_inliers: int = 50,
-        deskew: bool = True,
-        deskew_max_speed: float = 3.0,
-        deskew_max_turn_rate_deg: float = 180.0,
-        planar: bool | str = PLANAR_AUTO,
-        target_update_distance: float = 0.5,
-        target_update_angle_deg: float = 10.0,
-        map_voxel_size: float = 0.05,
-        map_max_points: int = 0,
-        **gate,
-    ):
+    def __init__(self, params: SmallGICPParams | None = None):
+        p = params or SmallGICPParams()
         try:
             import small_gicp
         except ImportError as error:  # pragma: no cover - optional dependency
@@ -103,27 +111,27 @@ class SmallGICPBackend:
                 f"pip install small_gicp (or dynfilter[extra-backends]) ({error})"
             ) from error
         self._sg = small_gicp
-        self.method = method
-        self.downsampling_resolution = downsampling_resolution
-        self.max_correspondence_distance = max_correspondence_distance
-        self.num_neighbors = num_neighbors
-        self.max_iterations = max_iterations
-        self.max_range, self.min_range = max_range, min_range
-        self.num_threads = num_threads
-        self.min_inliers = min_inliers
-        self.deskew = deskew
-        self.deskew_max_speed, self.deskew_max_turn_rate_deg = deskew_max_speed, deskew_max_turn_rate_deg
-        if method == "vgicp":
-            self._target = small_gicp.GaussianVoxelMap(voxel_resolution)
+        self.method = p.method
+        self.downsampling_resolution = p.downsampling_resolution
+        self.max_correspondence_distance = p.max_correspondence_distance
+        self.num_neighbors = p.num_neighbors
+        self.max_iterations = p.max_iterations
+        self.max_range, self.min_range = p.max_range, p.min_range
+        self.num_threads = p.num_threads
+        self.min_inliers = p.min_inliers
+        self.deskew = p.deskew
+        self.deskew_max_speed, self.deskew_max_turn_rate_deg = p.deskew_max_speed, p.deskew_max_turn_rate_deg
+        if p.method == "vgicp":
+            self._target = small_gicp.GaussianVoxelMap(p.voxel_resolution)
         else:
-            self._target = small_gicp.IncrementalVoxelMap(downsampling_resolution)
-        self._target.set_lru(horizon=lru_horizon, clear_cycle=lru_clear_cycle)
-        self.planar = planar_enabled(planar)
-        self._gate = ConsistencyGate(**gate)
+            self._target = small_gicp.IncrementalVoxelMap(p.downsampling_resolution)
+        self._target.set_lru(horizon=p.lru_horizon, clear_cycle=p.lru_clear_cycle)
+        self.planar = planar_enabled(p.planar)
+        self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
         self.last_registration = None
-        self._target_gate = TargetUpdateGate(target_update_distance, target_update_angle_deg)
-        self._map = AccumulatedMap(map_voxel_size, map_max_points)
+        self._target_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
+        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
         self._pose: np.ndarray | None = None
         self._last_motion = np.eye(4)
         #: The last small_gicp.RegistrationResult (diagnostics).
@@ -207,39 +215,6 @@ def dynfilter_providers():
             NAME,
             SmallGICPBackend,
             "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess",
-            (
-                Option(
-                    "method",
-                    str,
-                    "gicp",
-                    "registration: GICP on a local map of points, or voxelized GICP on a "
-                    "Gaussian voxel map (faster, less accurate)",
-                    choices=("gicp", "vgicp"),
-                ),
-                Option("downsampling_resolution", float, 0.1, "voxel size the scan is downsampled to, m", min=0.01),
-                Option("voxel_resolution", float, 0.5, "VGICP: voxel size of the Gaussian local map, m", min=0.01),
-                Option(
-                    "max_correspondence_distance",
-                    float,
-                    0.5,
-                    "pairs farther apart are ignored, m (1.0 let tuning world 2, a 5.5 m wide T junction, slide to "
-                    "0.35 m ATE against the odometry's 0.15; 0.5: 0.017)",
-                    min=0.0,
-                ),
-                Option("num_neighbors", int, 10, "neighbours for the covariance of each point", min=3),
-                Option("max_iterations", int, 20, "optimisation iteration limit", min=1),
-                Option("max_range", float, 30.0, "points farther away are not used, m", min=0.1),
-                Option("min_range", float, 0.3, "points closer are not used, m", min=0.0),
-                Option("lru_horizon", int, 100, "local-map voxels unseen for this many scans are dropped", min=1),
-                Option("lru_clear_cycle", int, 10, "scans between two local-map clean-ups", min=1),
-                Option("num_threads", int, 1, "threads", min=1),
-                Option("min_inliers", int, 50, "fewer inliers than this: keep the initial guess", min=1),
-                Option("deskew", bool, True, "undo motion skew with point_times (odometry prior or constant velocity)"),
-                PLANAR_OPTION,
-            )
-            + target_update_options()
-            + DESKEW_OPTIONS
-            + GATE_OPTIONS
-            + MAP_OPTIONS,
+            SmallGICPParams,
         )
     ]

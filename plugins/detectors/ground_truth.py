@@ -8,12 +8,15 @@ dataset has them; otherwise one tight box per instance visible in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
+from dynfilter.providers import option
 from dynfilter.types import STATIC_ID, Detection, Frame
 
-__all__ = ["GroundTruthDetector", "boxes_from_instance_image"]
+__all__ = ["GroundTruthDetector", "GroundTruthParams", "boxes_from_instance_image"]
 
 
 Box = tuple[float, float, float, float]
@@ -42,13 +45,21 @@ def boxes_from_instance_image(ids: np.ndarray, min_pixels: int = 1) -> dict[int,
     return result
 
 
+@dataclass(frozen=True)
+class GroundTruthParams:
+    classes: list[str] = option(["person"], "class names to report")
+    min_pixels: int = option(50, "least visible pixels of an instance to report it", min=1)
+    masks: bool = option(False, "attach each instance's pixel mask to its detection")
+
+
 class GroundTruthDetector:
     """Detections from ground truth, for every camera of a frame."""
 
-    def __init__(self, *, classes: list[str] | None = None, min_pixels: int = 50, masks: bool = False):
-        self.classes = set(classes if classes is not None else ["person"])
-        self.min_pixels = int(min_pixels)
-        self.masks = bool(masks)
+    def __init__(self, params: GroundTruthParams | None = None):
+        params = params or GroundTruthParams()
+        self.classes = set(params.classes)
+        self.min_pixels = int(params.min_pixels)
+        self.masks = bool(params.masks)
 
     def detect(self, frame: Frame) -> list[Detection]:
         truth = frame.ground_truth
@@ -80,10 +91,6 @@ def dynfilter_providers():
             "ground-truth",
             GroundTruthDetector,
             "boxes (and masks) from the sensor's ground truth: removal measured apart from detection",
-            (
-                Option("classes", list[str], ["person"], "class names to report"),
-                Option("min_pixels", int, 50, "least visible pixels of an instance to report it", min=1),
-                Option("masks", bool, False, "attach each instance's pixel mask to its detection"),
-            ),
+            GroundTruthParams,
         )
     ]

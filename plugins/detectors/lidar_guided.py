@@ -22,36 +22,64 @@ mostly sky and road. The LiDAR says where people *can* be:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.projection import project_points
+from dynfilter.providers import option
 from dynfilter.removal.lidar_clusters import ClusterParams, cluster_scan
 from dynfilter.types import CameraView, Detection, Frame
 
 from .model_store import dynamic_model, resolve_model
-from .yolo import YoloDetector, _check_image, _View, letterbox
+from .yolo import InferenceParams, YoloDetector, YoloParams, _check_image, _View, letterbox
 
-__all__ = ["LidarGuidedDetector", "CropParams", "person_proposals", "crop_rects", "dynfilter_providers"]
+__all__ = [
+    "LidarGuidedDetector",
+    "LidarGuidedParams",
+    "CropParams",
+    "person_proposals",
+    "crop_rects",
+    "dynfilter_providers",
+]
 
 
 @dataclass(frozen=True)
 class CropParams:
-    person_height: float = 1.7
-    person_fill: float = 0.5
-    min_crop: int = 64
-    full_pass_pixels: float = 48.0
-    max_crops: int = 6
-    min_range: float = 3.0
-    max_range: float = 60.0
-    max_footprint: float = 1.2
+    """Where the LiDAR proposes crops and how large they are (options of ``lidar-guided``, except the
+    cluster's vertical extent and top, which are fixed)."""
+
+    person_height: float = option(1.7, "height of the person a crop is sized for, m", min=0.5)
+    person_fill: float = option(0.5, "share of the crop's side the person fills", min=0.1, max=1.0)
+    min_crop: int = option(64, "smallest crop side, image pixels (limits the magnification)", min=16)
+    full_pass_pixels: float = option(
+        48.0,
+        "proposals whose person is at least this tall in the "
+        "full-image model input get no crop (the full pass finds them), pixels",
+        min=0.0,
+    )
+    max_crops: int = option(6, "most crops per image (nearest proposals first)", min=0)
+    min_range: float = option(3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0)
+    max_range: float = option(60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0)
+    max_footprint: float = option(1.2, "largest horizontal extent of a proposal cluster, m", min=0.1)
     min_extent: float = 0.3
     max_extent: float = 2.2
     max_top: float = 2.5
-    min_points: int = 3
+    min_points: int = option(3, "fewest points of a proposal cluster", min=1)
+
+
+@dataclass(frozen=True)
+class LidarGuidedParams(InferenceParams, CropParams):
+    model: str = option(
+        "yolox-nano",
+        "a known model name or an .onnx path (given a dynamic batch and "
+        "input size once, cached; the file itself is never changed)",
+    )
+    input_size: int = option(416, "full-image model input size", min=32)
+    crop_input: int = option(192, "model input size of each crop (multiple of 32)", min=32)
 
 
 def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.ndarray:
@@ -135,40 +163,17 @@ def crop_rects(
 class LidarGuidedDetector(YoloDetector):
     """:class:`YoloDetector` on the whole image plus LiDAR-proposed crops, batched in one call."""
 
-    def __init__(
-        self,
-        *,
-        model: str = "yolox-nano",
-        crop_input: int = 192,
-        person_height: float = 1.7,
-        person_fill: float = 0.5,
-        min_crop: int = 64,
-        full_pass_pixels: float = 48.0,
-        max_crops: int = 6,
-        min_range: float = 3.0,
-        max_range: float = 60.0,
-        max_footprint: float = 1.2,
-        min_points: int = 3,
-        **yolo_options,
-    ):
-        source = resolve_model(model)
+    def __init__(self, params: LidarGuidedParams | None = None):
+        p = params or LidarGuidedParams()
+        source = resolve_model(p.model)
         self.source_model = source
         path = dynamic_model(source)
-        super().__init__(model=str(path), **yolo_options)
+        inference = {f.name: getattr(p, f.name) for f in dataclasses.fields(InferenceParams)}
+        super().__init__(YoloParams(model=str(path), input_size=p.input_size, **inference))
         if self.batch_size is not None:
             raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
-        self.crop_input = int(crop_input)
-        self.crops = CropParams(
-            person_height=float(person_height),
-            person_fill=float(person_fill),
-            min_crop=int(min_crop),
-            full_pass_pixels=float(full_pass_pixels),
-            max_crops=int(max_crops),
-            min_range=float(min_range),
-            max_range=float(max_range),
-            max_footprint=float(max_footprint),
-            min_points=int(min_points),
-        )
+        self.crop_input = int(p.crop_input)
+        self.crops = p  # a CropParams
         self.source_sha256 = self.session.get_modelmeta().custom_metadata_map.get("dynfilter.source_sha256")
         self.last_crops: dict[str, list[tuple[int, int, int, int]]] = {}
 
@@ -226,36 +231,6 @@ def dynfilter_providers() -> list[Provider]:
             "lidar-guided",
             LidarGuidedDetector,
             "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call",
-            (
-                Option(
-                    "model",
-                    str,
-                    "yolox-nano",
-                    "a known model name or an .onnx path (given a dynamic batch and "
-                    "input size once, cached; the file itself is never changed)",
-                ),
-                Option("score_threshold", float, 0.3, "least score of a kept box", min=0.0, max=1.0),
-                Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
-                Option("classes", list[str], ["person"], "COCO class names to keep"),
-                Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
-                Option("input_size", int, 416, "full-image model input size", min=32),
-                Option("crop_input", int, 192, "model input size of each crop (multiple of 32)", min=32),
-                Option("person_height", float, 1.7, "height of the person a crop is sized for, m", min=0.5),
-                Option("person_fill", float, 0.5, "share of the crop's side the person fills", min=0.1, max=1.0),
-                Option("min_crop", int, 64, "smallest crop side, image pixels (limits the magnification)", min=16),
-                Option(
-                    "full_pass_pixels",
-                    float,
-                    48.0,
-                    "proposals whose person is at least this tall in the "
-                    "full-image model input get no crop (the full pass finds them), pixels",
-                    min=0.0,
-                ),
-                Option("max_crops", int, 6, "most crops per image (nearest proposals first)", min=0),
-                Option("min_range", float, 3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0),
-                Option("max_range", float, 60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0),
-                Option("max_footprint", float, 1.2, "largest horizontal extent of a proposal cluster, m", min=0.1),
-                Option("min_points", int, 3, "fewest points of a proposal cluster", min=1),
-            ),
+            LidarGuidedParams,
         )
     ]

@@ -19,15 +19,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import Provider, hookimpl
 from dynfilter.errors import InputError, UserError, did_you_mean
+from dynfilter.providers import option
 from dynfilter.types import Detection, Frame
 
 from .model_store import dynamic_model, resolve_model
 from .tiling import TiledBoxes, band_tiles, merge_tiled, parse_tiles, tile_rects
 from .yolo_decoding import COCO_CLASSES, FAMILIES, Layout, LayoutError, decode, nms, resolve_layout
 
-__all__ = ["YoloDetector", "letterbox", "dynfilter_providers"]
+__all__ = ["YoloDetector", "YoloParams", "InferenceParams", "letterbox", "dynfilter_providers"]
 
 PAD_VALUE = 114
 #: Input size used for a model whose input height/width are dynamic (Ultralytics' default).
@@ -73,52 +74,87 @@ class _View:
     box: Letterbox
 
 
+@dataclass(frozen=True)
+class InferenceParams:
+    """What every YOLO detector here filters its boxes with and runs onnxruntime with
+    (a base of :class:`YoloParams` and of the ``lidar-guided`` detector's params)."""
+
+    intra_op_threads: int = option(0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0)
+    score_threshold: float = option(0.3, "least score (objectness x class) of a kept box", min=0.0, max=1.0)
+    nms_iou: float = option(0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0)
+    classes: list[str] = option(["person"], "COCO class names to keep")
+
+
+@dataclass(frozen=True)
+class YoloParams(InferenceParams):
+    model: str = option(
+        "yolox-nano", "a known model name (yolox-nano: cached, downloaded once) or the path of an .onnx file"
+    )
+    family: str = option(
+        "auto",
+        "output layout: auto (from the model's shapes and a probe), "
+        "yolox (raw grid), yolov5 (decoded, objectness), yolov8 (decoded, 1x(4+C)xN)",
+        choices=FAMILIES,
+    )
+    providers: list[str] = option(
+        ["CPUExecutionProvider"],
+        "onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider); "
+        "unavailable ones fall back to the CPU with a warning",
+    )
+    tiles: str = option(
+        "none",
+        "also run on overlapping tiles: none, band (square tiles along the "
+        "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2",
+    )
+    band_top: float = option(
+        0.25, "tiles = band: the band starts this share of the height from the top", min=0.0, max=1.0
+    )
+    band_bottom: float = option(0.85, "tiles = band: ... and ends at this share", min=0.0, max=1.0)
+    tile_budget: float = option(
+        1.5,
+        "tiles = band: the tiles cost at most this many full-image inferences (their input size follows)",
+        min=0.1,
+    )
+    tile_overlap: float = option(0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0, max=0.9)
+    input_size: int = option(
+        0,
+        f"model input size for models with a dynamic input (0: from the model; {DEFAULT_DYNAMIC_SIZE} if dynamic)",
+        min=0,
+    )
+    max_detections: int = option(100, "most detections kept per image", min=1)
+
+
 class YoloDetector:
     """YOLO detector on onnxruntime; ``detect(frame)`` runs on every camera of the frame."""
 
-    def __init__(
-        self,
-        *,
-        model: str = "yolox-nano",
-        family: str = "auto",
-        providers: list[str] | None = None,
-        intra_op_threads: int = 0,
-        score_threshold: float = 0.3,
-        nms_iou: float = 0.45,
-        classes: list[str] | None = None,
-        tiles: str = "none",
-        tile_overlap: float = 0.2,
-        input_size: int = 0,
-        max_detections: int = 100,
-        band_top: float = 0.25,
-        band_bottom: float = 0.85,
-        tile_budget: float = 1.5,
-    ):
+    def __init__(self, params: YoloParams | None = None):
+        p = params or YoloParams()
         import onnxruntime as ort
 
-        self.model_path = resolve_model(model)
+        self.model_path = resolve_model(p.model)
         self.source_model = self.model_path
-        self.score_threshold = float(score_threshold)
-        self.nms_iou = float(nms_iou)
-        self.max_detections = int(max_detections)
+        self.score_threshold = float(p.score_threshold)
+        self.nms_iou = float(p.nms_iou)
+        self.max_detections = int(p.max_detections)
         try:
-            grid = parse_tiles(tiles)
+            grid = parse_tiles(p.tiles)
         except ValueError as error:
             raise UserError(f"detector yolo: {error}") from None
         self.band = grid == "band"
-        self.tile_overlap, self.tile_budget = float(tile_overlap), float(tile_budget)
-        self.tile_band = (float(band_top), float(band_bottom))
+        self.tile_overlap, self.tile_budget = float(p.tile_overlap), float(p.tile_budget)
+        self.tile_band = (float(p.band_top), float(p.band_bottom))
         if self.band and not self.tile_band[0] < self.tile_band[1]:
-            raise UserError(f"detector yolo: band_top ({band_top}) must be above band_bottom ({band_bottom})")
-        self.tile_grid = None if grid is None or self.band else type(grid)(grid.cols, grid.rows, float(tile_overlap))
+            raise UserError(f"detector yolo: band_top ({p.band_top}) must be above band_bottom ({p.band_bottom})")
+        self.tile_grid = None if grid is None or self.band else type(grid)(grid.cols, grid.rows, self.tile_overlap)
+        input_size = p.input_size
         if self.band:  # band tiles run batched at their own size: a dynamic copy of the model (cached)
             self.model_path = dynamic_model(self.model_path)
             input_size = input_size or _fixed_size(self.source_model)
-        self.providers = _usable_providers(list(providers or ["CPUExecutionProvider"]), ort)
+        self.providers = _usable_providers(list(p.providers), ort)
 
         options = ort.SessionOptions()
-        if intra_op_threads:
-            options.intra_op_num_threads = int(intra_op_threads)
+        if p.intra_op_threads:
+            options.intra_op_num_threads = int(p.intra_op_threads)
         options.log_severity_level = 3
         try:
             self.session = ort.InferenceSession(str(self.model_path), options, providers=self.providers)
@@ -140,15 +176,14 @@ class YoloDetector:
             self.layout: Layout = resolve_layout(
                 (1, 3, self.input_height, self.input_width),
                 output.shape,
-                family,
+                p.family,
                 num_classes=len(names) if names else None,
                 probe=self._probe,
             )
         except LayoutError as error:
             raise InputError(f"model {self.model_path}: {error}") from None
         self.class_names = _class_names(names, self.layout.num_classes)
-        wanted = list(classes) if classes is not None else ["person"]
-        self.class_ids = _class_ids(wanted, self.class_names)
+        self.class_ids = _class_ids(list(p.classes), self.class_names)
         self.last_timings_ms: dict[str, float] = {}
 
     # -- public API ---------------------------------------------------------------
@@ -439,69 +474,6 @@ def dynfilter_providers() -> list[Provider]:
             "yolo",
             YoloDetector,
             "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people",
-            (
-                Option(
-                    "model",
-                    str,
-                    "yolox-nano",
-                    "a known model name (yolox-nano: cached, downloaded once) or the path of an .onnx file",
-                ),
-                Option(
-                    "family",
-                    str,
-                    "auto",
-                    "output layout: auto (from the model's shapes and a probe), "
-                    "yolox (raw grid), yolov5 (decoded, objectness), yolov8 (decoded, 1x(4+C)xN)",
-                    choices=FAMILIES,
-                ),
-                Option(
-                    "providers",
-                    list[str],
-                    ["CPUExecutionProvider"],
-                    "onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider); "
-                    "unavailable ones fall back to the CPU with a warning",
-                ),
-                Option("intra_op_threads", int, 0, "onnxruntime intra-op threads (0: onnxruntime decides)", min=0),
-                Option(
-                    "score_threshold", float, 0.3, "least score (objectness x class) of a kept box", min=0.0, max=1.0
-                ),
-                Option("nms_iou", float, 0.45, "IoU above which NMS drops the lower-scoring box", min=0.0, max=1.0),
-                Option("classes", list[str], ["person"], "COCO class names to keep"),
-                Option(
-                    "tiles",
-                    str,
-                    "none",
-                    "also run on overlapping tiles: none, band (square tiles along the "
-                    "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2",
-                ),
-                Option(
-                    "band_top",
-                    float,
-                    0.25,
-                    "tiles = band: the band starts this share of the height from the top",
-                    min=0.0,
-                    max=1.0,
-                ),
-                Option("band_bottom", float, 0.85, "tiles = band: ... and ends at this share", min=0.0, max=1.0),
-                Option(
-                    "tile_budget",
-                    float,
-                    1.5,
-                    "tiles = band: the tiles cost at most this many full-image inferences (their input size follows)",
-                    min=0.1,
-                ),
-                Option(
-                    "tile_overlap", float, 0.2, "overlap of neighbouring tiles, fraction of a tile", min=0.0, max=0.9
-                ),
-                Option(
-                    "input_size",
-                    int,
-                    0,
-                    "model input size for models with a dynamic input (0: from the "
-                    f"model; {DEFAULT_DYNAMIC_SIZE} if dynamic)",
-                    min=0,
-                ),
-                Option("max_detections", int, 100, "most detections kept per image", min=1),
-            ),
+            YoloParams,
         )
     ]

@@ -5,23 +5,47 @@ orange are rare elsewhere, so a colour threshold in HSV finds vests without a
 model. Each vest blob becomes a person box, extended to a person's proportions
 (a vest covers the torso: about 0.3 of a standing person's height, starting at
 about 0.2 of it below the top of the head).
+
+How a plugin declares its options: once, as the fields of a frozen dataclass made
+with ``option(default, help, min=..., max=..., check=...)``. dynfilter reads type,
+default, range and help from it (``dynfilter plugins``, config validation, the
+docs) and calls the factory with one validated instance of it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import hookimpl
+from dynfilter.providers import Provider, option
 from dynfilter.types import Detection, Frame
 
 
+def _hue_pairs(hue_ranges: list[float]) -> str | None:
+    """None when ``hue_ranges`` is fine, else what was expected (the config error names file and key)."""
+    if len(hue_ranges) % 2 or not all(0 <= hue <= 180 for hue in hue_ranges):
+        return "expected pairs of (low, high) OpenCV hues, each 0-180"
+    return None
+
+
+@dataclass(frozen=True)
+class HiVisParams:
+    hue_ranges: list[float] = option(
+        [20.0, 40.0, 5.0, 15.0], "pairs of OpenCV hue bounds (0-180): fluorescent yellow, orange", check=_hue_pairs
+    )
+    min_saturation: int = option(150, "least saturation (0-255)", min=0, max=255)
+    min_value: int = option(150, "least brightness (0-255)", min=0, max=255)
+    min_pixels: int = option(80, "least blob area, pixels", min=1)
+
+
 class HiVisDetector:
-    def __init__(self, *, hue_ranges: list[float], min_saturation: int, min_value: int, min_pixels: int):
-        if len(hue_ranges) % 2:
-            raise ValueError("hue_ranges needs pairs of (low, high) OpenCV hues (0-180)")
-        self.hue_ranges = list(zip(hue_ranges[::2], hue_ranges[1::2]))
-        self.min_saturation, self.min_value, self.min_pixels = min_saturation, min_value, min_pixels
+    def __init__(self, params: HiVisParams):
+        self.hue_ranges = list(zip(params.hue_ranges[::2], params.hue_ranges[1::2]))
+        self.min_saturation, self.min_value = params.min_saturation, params.min_value
+        self.min_pixels = params.min_pixels
 
     def detect(self, frame: Frame) -> list[Detection]:
         detections = []
@@ -51,16 +75,6 @@ def dynfilter_providers():
             "hi-vis",
             HiVisDetector,
             "people in high-visibility vests, by colour (example third-party plugin)",
-            (
-                Option(
-                    "hue_ranges",
-                    list[float],
-                    [20.0, 40.0, 5.0, 15.0],
-                    "pairs of OpenCV hue bounds (0-180): fluorescent yellow, orange",
-                ),
-                Option("min_saturation", int, 150, "least saturation (0-255)", min=0, max=255),
-                Option("min_value", int, 150, "least brightness (0-255)", min=0, max=255),
-                Option("min_pixels", int, 80, "least blob area, pixels", min=1),
-            ),
+            HiVisParams,  # the options: dynfilter builds one HiVisParams and calls HiVisDetector(it)
         )
     ]

@@ -2,19 +2,29 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import open3d as o3d
 
-from dynfilter import Option, Provider, hookimpl
+from dynfilter import hookimpl
 from dynfilter.geometry import transform_points
 from dynfilter.pointcloud import VoxelMap
+from dynfilter.providers import Provider, option
+
+
+@dataclass(frozen=True)
+class PointToPlaneParams:
+    voxel_size: float = option(0.1, "voxel size of the scans before ICP, m", min=0.01)
+    max_correspondence_distance: float = option(0.5, "pairs farther apart are ignored, m", min=0.0)
+    map_voxel_size: float = option(0.05, "voxel size of the map, m", min=0.005)
 
 
 class PointToPlaneBackend:
-    def __init__(self, *, voxel_size: float, max_correspondence_distance: float, map_voxel_size: float):
-        self.voxel_size = voxel_size
-        self.max_distance = max_correspondence_distance
-        self.map = VoxelMap(map_voxel_size)
+    def __init__(self, params: PointToPlaneParams):
+        self.voxel_size = params.voxel_size
+        self.max_distance = params.max_correspondence_distance
+        self.map = VoxelMap(params.map_voxel_size)
         self.pose = np.eye(4)
         self.previous: o3d.geometry.PointCloud | None = None
 
@@ -52,10 +62,6 @@ def dynfilter_providers():
             "point-to-plane",
             PointToPlaneBackend,
             "Open3D point-to-plane ICP, scan to scan (example third-party plugin)",
-            (
-                Option("voxel_size", float, 0.1, "voxel size of the scans before ICP, m", min=0.01),
-                Option("max_correspondence_distance", float, 0.5, "pairs farther apart are ignored, m"),
-                Option("map_voxel_size", float, 0.05, "voxel size of the map, m", min=0.005),
-            ),
+            PointToPlaneParams,
         )
     ]
