@@ -62,10 +62,13 @@ from ._common import (
     DeskewParams,
     ScanMatcherParams,
     TargetUpdateGate,
+    check_height_band,
     check_prior,
     check_scan,
     check_times,
     deskewed_in_range,
+    height_band_option,
+    in_height_band,
     native_pose,
     planar_enabled,
     planar_pose,
@@ -132,6 +135,14 @@ class Open3DParams(ScanMatcherParams, DeskewParams):
     loop_min_fitness: float = option(0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0)
     loop_voxel_size: float = option(0.1, "voxel size of the clouds loops are verified with, m", min=0.01)
     deskew: bool = option(True, "undo motion skew with point_times (odometry prior or constant velocity)")
+    registration_z_range: list[float] = height_band_option([])
+    degeneracy_ratio: float = option(
+        0.0,
+        "point to plane: translation directions whose eigenvalue of the matched normals' sum n n^T is below "
+        "this fraction of the largest are degenerate (a corridor's axis) and stay at the prediction (0: off)",
+        min=0.0,
+        max=1.0,
+    )
 
 
 class Open3DBackend:
@@ -155,6 +166,8 @@ class Open3DBackend:
         self.loop_min_fitness, self.loop_voxel_size = p.loop_min_fitness, p.loop_voxel_size
         self.map_voxel_size = p.map_voxel_size
         self.deskew = p.deskew
+        self.degeneracy_ratio = p.degeneracy_ratio
+        self.height_band = check_height_band(p.registration_z_range, NAME)
         self.planar = planar_enabled(p.planar)
         self._keyframe_gate = TargetUpdateGate(p.keyframe_distance, p.keyframe_angle_deg)
         self._gate = ConsistencyGate(p)
@@ -175,6 +188,8 @@ class Open3DBackend:
         self._target_origin: np.ndarray | None = None
         self._frames_since_target = 0
         self.last_fitness = float("nan")
+        #: Translation directions the last registration left at the prediction (degenerate).
+        self.last_degenerate = 0
 
     # ---- front end -------------------------------------------------------------------
 
@@ -220,6 +235,7 @@ class Open3DBackend:
         criteria = reg.ICPConvergenceCriteria(
             relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.max_iterations
         )
+        finest = None  # the last level's result and target
         for voxel, target in zip(self.voxel_sizes, self._targets(guess)):
             source = self._prepare(points, voxel, target=False)
             if len(source.points) < 10 or len(target.points) < 10:
@@ -233,7 +249,35 @@ class Open3DBackend:
                 result = reg.registration_icp(source, target, distance, transform, self._estimation(), criteria)
             if result.fitness > 0:
                 transform, self.last_fitness = native_pose(result.transformation), result.fitness
-        return np.asarray(transform, dtype=np.float64)
+                finest = (result, target)
+        transform = np.asarray(transform, dtype=np.float64)
+        self.last_degenerate = 0
+        if self.degeneracy_ratio > 0 and finest is not None:
+            axes = self._degenerate_axes(*finest)
+            self.last_degenerate = axes.shape[1]
+            if self.last_degenerate:  # along them the pose stays the prediction's (the odometry prior)
+                transform[:3, 3] -= axes @ (axes.T @ (transform[:3, 3] - guess[:3, 3]))
+        return transform
+
+    def _degenerate_axes(self, result, target: o3d.geometry.PointCloud) -> np.ndarray:
+        """The map-frame translation directions the last registration's correspondences leave
+        unconstrained (3 x k unit vectors; k = 0 when all three are constrained).
+
+        Point to plane constrains a translation along ``v`` through ``sum (n . v)^2`` over the
+        matched target normals ``n``: the translation block of its ``J^T J``, as simple-icp's
+        :func:`~.simple_icp.constrained_basis` tests it (after Zhang, Kaess and Singh, 2016).
+        Its eigenvectors whose eigenvalue is below ``degeneracy_ratio`` of the largest are
+        degenerate (a featureless corridor's axis). Open3D's own
+        ``get_information_matrix_from_point_clouds`` cannot say this: it is the point-to-point
+        information, whose translation block is the correspondence count times the identity.
+        GICP targets carry covariances, not normals: nothing is tested then.
+        """
+        pairs = np.asarray(result.correspondence_set)
+        if not target.has_normals() or len(pairs) < 10:
+            return np.empty((3, 0))
+        normals = np.asarray(target.normals)[pairs[:, 1]]
+        values, vectors = np.linalg.eigh(normals.T @ normals)
+        return vectors[:, values < self.degeneracy_ratio * values.max()]
 
     def _update_local_map(self, points: np.ndarray, pose: np.ndarray) -> None:
         new = transform_points(pose, points[voxel_downsample_indices(points, self.local_map_voxel_size)])
@@ -385,11 +429,12 @@ class Open3DBackend:
             pose = np.eye(4)
         else:
             guess = native_pose(self._pose @ (prior if prior is not None else self._last_motion))
-            if len(points) >= 10 and len(self._local) >= 10:
-                registered = self._register_to_local_map(points, guess)
+            banded = in_height_band(points, self.height_band)  # the local map and the map still get every point
+            if len(banded) >= 10 and len(self._local) >= 10:
+                registered = self._register_to_local_map(banded, guess)
                 if self.planar:
                     registered = planar_pose(guess, registered)
-                pose, self.last_registration = self._gate.judge(guess, registered, prior)
+                pose, self.last_registration = self._gate.judge(guess, registered, prior, self.last_degenerate)
             else:
                 pose, self.last_registration = guess, predicted_report()
             self._last_motion = invert(self._pose) @ pose
