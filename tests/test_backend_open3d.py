@@ -96,3 +96,63 @@ def test_simulated_corridor_trajectory():
     truth = [f.pose for f in frames]
     poses = run_backend_on_sim(make_backend("open3d"), frames)
     assert ate_rmse(poses, truth) < 0.03  # measured 0.009 m (people not removed)
+
+
+def _featureless_corridor(frames: int = 30, step: float = 0.1, odometry_scale: float = 1.05):
+    """VLP-16 scans down a corridor of bare floor, ceiling and walls (nothing fixes the position
+    along it), the truth and a wheel odometry that measures every step 5 % long."""
+    import open3d as o3d
+
+    half, floor, ceiling = 1.5, -0.6, 2.0
+    mesh = o3d.geometry.TriangleMesh()
+    for x0, y0, z0, x1, y1, z1 in (
+        (-100, -half - 0.2, floor - 0.2, 100, half + 0.2, floor),
+        (-100, -half - 0.2, ceiling, 100, half + 0.2, ceiling + 0.2),
+        (-100, half, floor, 100, half + 0.2, ceiling),
+        (-100, -half - 0.2, floor, 100, -half, ceiling),
+    ):
+        part = o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0)
+        mesh += part.translate((x0, y0, z0))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    elevation, azimuth = np.meshgrid(np.radians(np.arange(-15, 15.1, 2.0)), np.radians(np.arange(0, 360, 0.4)))
+    rays = np.stack(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], -1
+    ).reshape(-1, 3)
+    rng = np.random.default_rng(0)
+    scans, truth, priors = [], [], []
+    for k in range(frames):
+        pose = np.eye(4)
+        pose[:2, 3] = k * step, 0.05 * np.sin(k / 5)
+        cast = np.hstack([np.broadcast_to(pose[:3, 3], rays.shape), rays]).astype(np.float32)
+        distance = scene.cast_rays(o3d.core.Tensor(cast))["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(distance) & (distance < 30.0)
+        scans.append((rays[hit] * (distance[hit] + rng.normal(0.0, 0.01, hit.sum()))[:, None]).astype(np.float32))
+        if truth:
+            prior = invert(truth[-1]) @ pose
+            prior[0, 3] *= odometry_scale
+            priors.append(prior)
+        truth.append(pose)
+    return scans, truth, priors
+
+
+def test_a_featureless_corridor_keeps_the_odometry_along_its_axis():
+    """Point to plane has nothing along a bare corridor's axis; ICP then slides (here to zero
+    motion: the scans' rings on the floor and ceiling stay where they were). The degeneracy
+    test (degeneracy_ratio) keeps that direction at the odometry prior, so the default is no
+    worse than the odometry there, where the issue-14 held-out T junctions found open3d worse."""
+    scans, truth, priors = _featureless_corridor()
+    odometry_end = truth[0] @ np.linalg.multi_dot(priors)
+    odometry_error = abs(odometry_end[0, 3] - truth[-1][0, 3])  # 0.145 m: 5 % of 2.9 m
+    for options, slides in (({}, False), ({"degeneracy_ratio": 0.0, "registration_z_range": []}, True)):
+        backend = make_backend("open3d", planar=True, **options)
+        poses = [backend.register(scans[0])]
+        poses += [backend.register(scan, motion_prior=prior) for scan, prior in zip(scans[1:], priors)]
+        along = abs(poses[-1][0, 3] - truth[-1][0, 3])
+        across = max(abs(p[1, 3] - t[1, 3]) for p, t in zip(poses, truth))
+        if slides:  # measured: 2.9 m behind, the whole run (the old default)
+            assert along > 1.0, options
+        else:  # measured: 0.145 m, the odometry's own error; one degenerate direction reported
+            assert along <= odometry_error + 0.01, options
+            assert backend.last_registration.degenerate_directions >= 1
+        assert across < 0.02  # the walls fix the position across the corridor either way

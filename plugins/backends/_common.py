@@ -77,14 +77,14 @@ def height_band_problem(z_range) -> str | None:
     return "expected [low, high] with low < high (LiDAR-frame z, m), or [] for every point"
 
 
-def height_band_option(default: list[float]):
-    """The ``registration_z_range`` field, with a backend's default band: the points a point-to-point
-    backend registers (the map still gets all)."""
+def height_band_option(default: list[float], note: str = ""):
+    """The ``registration_z_range`` field, with a backend's default band (and what else its help
+    should say for that backend): the points a backend registers (the map still gets all)."""
     return option(
         default,
         "[low, high]: only points with LiDAR-frame z in this band are registered (the map still gets every "
-        "point); leaving out the floor's and ceiling's rings stops point-to-point ICP being pulled towards "
-        "zero motion along a corridor. [] = every point",
+        "point); leaving out the floor's and ceiling's rings stops ICP being pulled towards "
+        "zero motion along a corridor. [] = every point" + note,
         check=height_band_problem,
     )
 

@@ -9,6 +9,16 @@ Front end (odometry)
     initial guess is the previous pose times the odometry prior, or times the last
     estimated motion (constant velocity) without a prior.
 
+Height band and degenerate directions
+    Only the points with LiDAR-frame z in ``registration_z_range`` are registered (the
+    local map and the map get every point), and after the finest level the translation
+    directions the matched target normals leave unconstrained (``degeneracy_ratio``)
+    keep the prediction's value. In a bare corridor the floor's and ceiling's rings, which
+    look the same wherever the robot is, otherwise pull point to plane towards zero
+    motion (tests/test_backend_open3d.py: 2.9 m behind after 2.9 m), and nothing else
+    fixes the position along it. The figures that chose the defaults are in
+    ``bench_results/heldout.json`` and the commit that set them.
+
 Deskewing
     With ``point_times`` each scan is first moved to the LiDAR frame at the scan's
     timestamp (:func:`~._common.deskew`), the motion during the sweep being the
@@ -135,9 +145,14 @@ class Open3DParams(ScanMatcherParams, DeskewParams):
     loop_min_fitness: float = option(0.6, "ICP fitness (inlier fraction) a loop must reach", min=0.0, max=1.0)
     loop_voxel_size: float = option(0.1, "voxel size of the clouds loops are verified with, m", min=0.01)
     deskew: bool = option(True, "undo motion skew with point_times (odometry prior or constant velocity)")
-    registration_z_range: list[float] = height_band_option([])
+    # Only with planar: there the LiDAR is level, so its z is height, and z, roll and pitch stay the
+    # prediction's. Free in 6 DoF, point to plane on walls alone loses pitch (the synthetic corridor of
+    # tests/test_backend_open3d.py: ATE 0.004 -> 0.119 m with the band).
+    registration_z_range: list[float] = height_band_option(
+        [-0.5, 1.3], "; used with planar only (a level LiDAR; free in 6 DoF the walls alone leave pitch open)"
+    )
     degeneracy_ratio: float = option(
-        0.0,
+        0.02,
         "point to plane: translation directions whose eigenvalue of the matched normals' sum n n^T is below "
         "this fraction of the largest are degenerate (a corridor's axis) and stay at the prediction (0: off)",
         min=0.0,
@@ -167,8 +182,9 @@ class Open3DBackend:
         self.map_voxel_size = p.map_voxel_size
         self.deskew = p.deskew
         self.degeneracy_ratio = p.degeneracy_ratio
-        self.height_band = check_height_band(p.registration_z_range, NAME)
         self.planar = planar_enabled(p.planar)
+        band = check_height_band(p.registration_z_range, NAME)
+        self.height_band = band if self.planar else None
         self._keyframe_gate = TargetUpdateGate(p.keyframe_distance, p.keyframe_angle_deg)
         self._gate = ConsistencyGate(p)
         #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
