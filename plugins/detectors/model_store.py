@@ -18,7 +18,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-from dynfilter.errors import InputError, UserError, did_you_mean
+from dynfilter.api import InputError, UserError, did_you_mean
 
 __all__ = [
     "KnownModel",

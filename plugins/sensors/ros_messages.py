@@ -17,6 +17,7 @@ from dynfilter.api import CameraIntrinsics, InputError, invert, make_transform
 
 __all__ = [
     "stamp_seconds",
+    "colour_image_rgb",
     "pointcloud2_arrays",
     "image_array",
     "compressed_image_array",
@@ -367,3 +368,28 @@ def make_tf_message(typestore, seconds: float, transforms: list[tuple[str, str, 
             )
         )
     return types["tf2_msgs/msg/TFMessage"](transforms=stamped)
+
+
+def colour_image_rgb(message) -> np.ndarray:
+    """An ``Image`` or ``CompressedImage`` message as H x W x 3 uint8 RGB (InputError for other encodings)."""
+    import cv2
+
+    if hasattr(message, "format"):  # CompressedImage: OpenCV decodes to BGR
+        image = compressed_image_array(message)
+        if image.ndim == 2:
+            return cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2RGB)
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    array, encoding = image_array(message)
+    conversions = {
+        "rgb8": None,
+        "8UC3": None,
+        "bgr8": cv2.COLOR_BGR2RGB,
+        "rgba8": cv2.COLOR_RGBA2RGB,
+        "bgra8": cv2.COLOR_BGRA2RGB,
+        "mono8": cv2.COLOR_GRAY2RGB,
+        "8UC1": cv2.COLOR_GRAY2RGB,
+    }
+    if encoding not in conversions:
+        raise InputError(f"colour image encoding {encoding!r} is not supported ({', '.join(conversions)})")
+    code = conversions[encoding]
+    return array.copy() if code is None else cv2.cvtColor(array, code)

@@ -62,6 +62,7 @@ from .realsense_recording import is_realsense_recording
 from .ros_messages import (
     StaticTransforms,
     camera_info_intrinsics,
+    colour_image_rgb,
     compressed_image_array,
     image_array,
     pointcloud2_arrays,
@@ -358,7 +359,7 @@ class RosbagSensor(RecordedFrames):
 
     def _camera_view(self, found, lidar_frame_id: str, streams, stamp, tolerance, frame) -> CameraView:
         _, image_stamp, message = found
-        image = self._colour(message)
+        image = colour_image_rgb(message)
         height, width = image.shape[:2]
         intrinsics = self._intrinsics(width, height)
         depth = None
@@ -384,28 +385,6 @@ class RosbagSensor(RecordedFrames):
         )
 
     # -- conversions ----------------------------------------------------------------------------
-
-    @staticmethod
-    def _colour(message) -> np.ndarray:
-        if hasattr(message, "format"):  # CompressedImage: OpenCV decodes to BGR
-            image = compressed_image_array(message)
-            if image.ndim == 2:
-                return cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_GRAY2RGB)
-            return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-        array, encoding = image_array(message)
-        conversions = {
-            "rgb8": None,
-            "8UC3": None,
-            "bgr8": cv2.COLOR_BGR2RGB,
-            "rgba8": cv2.COLOR_RGBA2RGB,
-            "bgra8": cv2.COLOR_BGRA2RGB,
-            "mono8": cv2.COLOR_GRAY2RGB,
-            "8UC1": cv2.COLOR_GRAY2RGB,
-        }
-        if encoding not in conversions:
-            raise InputError(f"colour image encoding {encoding!r} is not supported ({', '.join(conversions)})")
-        code = conversions[encoding]
-        return array.copy() if code is None else cv2.cvtColor(array, code)
 
     def _depth(self, message) -> np.ndarray:
         if hasattr(message, "format"):

@@ -68,7 +68,9 @@ What is here
         :data:`RIGID_TOLERANCE`; :func:`project_points`, :func:`depth_to_points`;
         :class:`VoxelMap`, :func:`voxel_downsample_indices`;
         :func:`load_open3d` and ``o3d`` (Open3D, imported on first use);
-        :data:`PLY_TYPE_BYTES` (PLY property sizes).
+        :data:`PLY_TYPE_BYTES` (PLY property sizes); :func:`cluster_scan` and
+        :class:`ClusterParams` (a scan's object-sized LiDAR clusters above the floor, as the
+        removal stage finds them: what a LiDAR-guided detector proposes crops from).
     Driving the engine yourself
         :class:`Engine` and :class:`EngineState` (``step(frame, state) -> FrameResult``).
 """
@@ -112,6 +114,7 @@ from .providers import (
     option,
     options_of,
 )
+from .removal.lidar_clusters import ClusterParams, cluster_scan
 from .types import (
     STATIC_ID,
     CameraIntrinsics,
@@ -189,6 +192,8 @@ __all__ = [
     "load_open3d",
     "o3d",
     "PLY_TYPE_BYTES",
+    "ClusterParams",
+    "cluster_scan",
     # the engine
     "Engine",
     "EngineState",
