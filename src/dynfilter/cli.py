@@ -445,5 +445,10 @@ def format_timings(summary: dict) -> str:
     return "\n".join(lines)
 
 
+from .cli_batch import batch  # noqa: E402 -- its own module; Ray is imported only when a batch runs
+
+main.add_command(batch)
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,202 @@
+"""The batch driver: lock OUT, connect to Ray, submit one task per recording, gather the records.
+
+Recordings whose run is complete in OUT are not submitted (their record is read from their
+summary); the others are submitted as Ray tasks declaring their CPUs and memory, at most
+``workers`` at a time when asked. ``batch.json`` and ``batch.csv`` are rewritten as each record
+arrives, so a batch that is itself killed still says what it finished.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from ..errors import UserError
+from ..run_folder import RunFolder
+from ..thread_plan import available_cores
+from .plan import Recording, plan_batch
+from .report import BATCH_PLOT, plot_batch, write_results
+from .task import failed_record, record_from_summary, run_recording
+
+__all__ = ["BatchSettings", "run_batch", "connect_ray"]
+
+log = logging.getLogger("dynfilter.batch")
+
+#: How often the driver looks at the running recordings' summaries for the frame count (s).
+PROGRESS_POLL_S = 1.0
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    config: Path
+    inputs: tuple
+    output_dir: Path
+    overrides: tuple = ()
+    ray_address: str | None = None  # None: RAY_ADDRESS, else a local Ray sized to this machine's cores
+    workers: int | None = None  # at most this many recordings at once (None: as many as Ray fits)
+    retries: int = 2  # times a task whose worker died is run again
+    max_frames: int | None = None
+    progress: bool = True
+    extra: dict = field(default_factory=dict)  # written into batch.json's "batch" table (benchmarks)
+
+
+def connect_ray(address: str | None) -> bool:
+    """Join the cluster at ``address`` (or RAY_ADDRESS), else start a local Ray; True when started here.
+
+    A Ray already initialised in this process (a test's, a notebook's) is used as it is.
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    common = {"log_to_driver": False, "logging_level": logging.WARNING, "configure_logging": True}
+    if address:
+        ray.init(address=address, **common)
+    else:
+        ray.init(num_cpus=available_cores(), include_dashboard=False, **common)
+    return True
+
+
+def run_batch(settings: BatchSettings) -> dict:
+    """Run the batch; returns ``batch.json``'s content. The config is validated before any work."""
+    import ray
+
+    out = Path(settings.output_dir).absolute()
+    lock = RunFolder(out)  # one batch per OUT: the kernel releases the lock when the driver dies
+    lock.acquire(resume=True)
+    started_here = False
+    try:
+        started_here = connect_ray(settings.ray_address)
+        recordings = plan_batch(
+            settings.config, settings.inputs, overrides=settings.overrides,
+            cluster_cpus=ray.cluster_resources().get("CPU"),
+        )
+        return _Batch(settings, out, recordings).run()
+    finally:
+        if started_here:
+            ray.shutdown()
+        lock.release()
+
+
+class _Batch:
+    def __init__(self, settings: BatchSettings, out: Path, recordings: list[Recording]):
+        self.settings, self.out, self.recordings = settings, out, recordings
+        self.records: dict[str, dict] = {}
+        self.started = time.perf_counter()
+        self.started_at = datetime.now(UTC).isoformat(timespec="seconds")
+
+    def run(self) -> dict:
+        import ray
+
+        remote = ray.remote(run_recording)
+        todo = []
+        for recording in self.recordings:
+            previous = recording.previous_summary(self.out)
+            if previous is not None and previous.get("complete"):
+                self.records[recording.name] = record_from_summary(self._job(recording), previous, None, reused=True)
+            else:
+                todo.append(recording)
+        bar = self._bar(len(self.recordings), len(self.recordings) - len(todo))
+        pending: dict = {}  # ObjectRef -> recording
+        queue = list(todo)
+        limit = self.settings.workers or len(queue) or 1
+        try:
+            while queue or pending:
+                while queue and len(pending) < limit:
+                    recording = queue.pop(0)
+                    task = remote.options(
+                        num_cpus=recording.num_cpus,
+                        memory=recording.memory_mb * 1024 * 1024,
+                        max_retries=self.settings.retries,
+                        retry_exceptions=False,
+                        name=f"dynfilter-batch {recording.name}",
+                    )
+                    pending[task.remote(self._job(recording))] = recording
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_POLL_S)
+                for ref in done:
+                    recording = pending.pop(ref)
+                    self.records[recording.name] = self._result(ref, recording)
+                    self._write()
+                    if bar is not None:
+                        bar.update(1)
+                if bar is not None:
+                    bar.set_postfix(self._progress_counts(pending.values()), refresh=True)
+        finally:
+            if bar is not None:
+                bar.close()
+            for ref in pending:  # an interrupted batch: the next invocation resumes these
+                ray.cancel(ref, force=True)
+        results = self._write()
+        plot_batch(results, self.out / BATCH_PLOT)
+        return results
+
+    def _result(self, ref, recording: Recording) -> dict:
+        import ray
+
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayError as error:  # the worker died more often than --retries
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            return failed_record(
+                self._job(recording),
+                "worker",
+                f"{type(error).__name__} after {self.settings.retries + 1} attempts: {first_line}",
+                None,
+            )
+
+    def _job(self, recording: Recording) -> dict:
+        return {
+            "name": recording.name,
+            "input": str(recording.input),
+            "table": recording.table,
+            "source": str(recording.source),
+            "output_dir": str(recording.output_dir(self.out)),
+            "max_frames": self.settings.max_frames,
+        }
+
+    def _write(self) -> dict:
+        rows = [self.records[r.name] for r in self.recordings if r.name in self.records]
+        statuses = [row["status"] for row in rows]
+        header = {
+            "config": str(Path(self.settings.config).absolute()),
+            "output_dir": str(self.out),
+            "started": self.started_at,
+            "wall_s": round(time.perf_counter() - self.started, 3),
+            "ray_address": self.settings.ray_address or os.environ.get("RAY_ADDRESS") or "local",
+            "workers": self.settings.workers,
+            "retries": self.settings.retries,
+            "recordings": len(self.recordings),
+            "finished": len(rows),
+            "complete": statuses.count("complete"),
+            "failed": statuses.count("failed"),
+            "reused": sum(bool(row["reused"]) for row in rows),
+            "frames": sum(row["frames"] for row in rows),
+            **self.settings.extra,
+        }
+        results = {"batch": header, "recordings": rows}
+        write_results(self.out, results)
+        return results
+
+    def _bar(self, total: int, initial: int):
+        if not self.settings.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=total, initial=initial, unit="recording", desc="dynfilter batch", dynamic_ncols=True)
+
+    def _progress_counts(self, running) -> dict:
+        """Frames done (finished recordings, and running ones from their last flushed summary)."""
+        frames = sum(row["frames"] for row in self.records.values())
+        for recording in running:
+            try:
+                summary = recording.previous_summary(self.out)
+            except UserError:  # being replaced right now: counted at the next poll
+                summary = None
+            frames += (summary or {}).get("frames", 0)
+        failed = sum(row["status"] == "failed" for row in self.records.values())
+        return {"frames": frames, "failed": failed}

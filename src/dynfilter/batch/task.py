@@ -1,0 +1,105 @@
+"""The work of one Ray task: one recording's run, started afresh or resumed, reported as a record.
+
+A run's own failure (a corrupt recording, a bug) is caught here and returned as a failed record,
+so Ray never retries it: running it again would fail the same way. Ray retries only a task whose
+worker died (SIGKILL, out of memory); the retry finds the killed run's flushed outputs in its
+folder and resumes it (``dynfilter run --resume``), so the frames already done are not detected again.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from pathlib import Path
+
+from ..errors import UserError
+from ..outputs import SUMMARY_FILE
+from ..resume import read_summary
+
+__all__ = ["run_recording", "record_from_summary", "failed_record"]
+
+
+def run_recording(job: dict) -> dict:
+    """Run ``job`` (name, input, table, source, output_dir, max_frames) to the end; the recording's record.
+
+    Resumes when the folder holds an incomplete run (an earlier attempt that was killed or
+    interrupted), otherwise starts the run. Never raises for the run's own errors.
+    """
+    from ..config import validate_config
+    from ..pipeline import resume_run, run_pipeline
+
+    output_dir = Path(job["output_dir"])
+    start = time.perf_counter()
+    try:
+        summary_path = output_dir / SUMMARY_FILE
+        if summary_path.is_file() and not read_summary(summary_path).get("complete"):
+            summary = resume_run(output_dir, max_frames=job["max_frames"])
+        else:
+            source = Path(job["source"])  # validated again here: a config holds this process's plugin registry
+            config = validate_config(job["table"], source=source, base_dir=source.parent)
+            summary = run_pipeline(config, output_dir, max_frames=job["max_frames"])
+    except UserError as error:
+        return failed_record(job, "input", str(error), time.perf_counter() - start)
+    except Exception as error:  # noqa: BLE001 -- a bug in a stage: recorded, and the batch goes on
+        lines = traceback.format_exception(error)
+        return failed_record(job, "bug", f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip(),
+                             time.perf_counter() - start)
+    return record_from_summary(job, summary, time.perf_counter() - start, reused=False)
+
+
+def record_from_summary(job: dict, summary: dict, wall_s: float | None, *, reused: bool) -> dict:
+    """A recording's row in ``batch.json`` from its run's ``summary.json``."""
+    timings = summary.get("timings_ms") or {}
+    ms_per_frame = {stage: round(values["mean"], 3) for stage, values in timings.items()}
+    points_in = summary.get("points_in", 0)
+    return {
+        **_identity(job),
+        "status": "complete" if summary.get("complete") else "failed",
+        "reused": reused,
+        "frames": summary.get("frames", 0),
+        "resumed_frames": summary.get("resumed_frames", 0),
+        "skipped_frames": len(summary.get("skipped_frames") or []),
+        "too_many_skipped": bool(summary.get("too_many_skipped")),
+        "points_in": points_in,
+        "points_removed": summary.get("points_removed", 0),
+        "removed_share": summary.get("points_removed", 0) / points_in if points_in else 0.0,
+        "ms_per_frame": ms_per_frame,
+        "ms_per_frame_total": round(sum(ms_per_frame.values()), 3),
+        "wall_s": None if wall_s is None else round(wall_s, 3),
+        "metrics": summary.get("metrics"),
+        "error": None if summary.get("complete") else summary.get("interrupted"),
+        "error_kind": None if summary.get("complete") else "interrupted",
+    }
+
+
+def failed_record(job: dict, kind: str, error: str, wall_s: float | None) -> dict:
+    """A recording whose run failed: ``kind`` is ``input`` (a user error: corrupt or unreadable
+    recording), ``bug`` (an exception in dynfilter or a plugin) or ``worker`` (the worker died
+    more often than ``--retries``)."""
+    return {
+        **_identity(job),
+        "status": "failed",
+        "reused": False,
+        "frames": 0,
+        "resumed_frames": 0,
+        "skipped_frames": 0,
+        "too_many_skipped": False,
+        "points_in": 0,
+        "points_removed": 0,
+        "removed_share": 0.0,
+        "ms_per_frame": {},
+        "ms_per_frame_total": 0.0,
+        "wall_s": None if wall_s is None else round(wall_s, 3),
+        "metrics": None,
+        "error": error,
+        "error_kind": kind,
+    }
+
+
+def _identity(job: dict) -> dict:
+    return {
+        "name": job["name"],
+        "input": job["input"],
+        "sensor": job["table"]["sensor"]["name"],
+        "output_dir": job["output_dir"],
+    }
