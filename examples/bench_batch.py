@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +47,7 @@ def write_simulated_recording(root: Path, frames: int, seed: int) -> Path:
     from dynfilter.config import build_provider
     from dynfilter.geometry import invert
 
-    sensor = build_provider(
-        "sensor", "simulated-world", seed=seed, frames=frames, render_images=False, scan_skew=False
-    )
+    sensor = build_provider("sensor", "simulated-world", seed=seed, frames=frames, render_images=False, scan_skew=False)
     root = Path(root)
     (root / "velodyne").mkdir(parents=True)
     times, poses = [], []
@@ -76,7 +75,7 @@ def write_corrupt_recording(root: Path, frames: int = 4) -> Path:
     return root
 
 
-def write_pipeline(path: Path, backend: str = "simple-icp", flush_every: int = 5) -> Path:
+def write_pipeline(path: Path, backend: str = "kiss-icp", flush_every: int = 5) -> Path:
     """The pipeline every recording runs: no detection or removal (LiDAR only), ``backend``, no rerun."""
     path.write_text(
         f'[detector]\nname = "none"\n\n[removal]\nname = "none"\n\n[backend]\nname = "{backend}"\n\n'
@@ -96,7 +95,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recordings", type=int, default=16)
     parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--backend", default="simple-icp")
+    parser.add_argument("--backend", default="kiss-icp")
     parser.add_argument("--output", type=Path, default=REPO / "bench_results" / "batch.json")
     args = parser.parse_args(argv)
     if args.recordings < 16:
@@ -122,18 +121,17 @@ def main(argv=None) -> int:
         def run_loop():
             for recording in recordings:
                 subprocess.run(
-                    [sys.executable, "-m", "dynfilter.cli", "run", "--input", str(recording), "--set",
-                     f"backend.name={args.backend}", "--set", "rerun.enabled=false", "--no-progress",
+                    [sys.executable, "-m", "dynfilter.cli", "run", str(pipeline), "--set", "sensor.name='kitti'",
+                     "--set", f"sensor.path='{recording}'", "--no-progress",
                      "--output", str(scratch / "run-loop" / recording.name)],
                     check=True, capture_output=True,
                 )  # fmt: skip
 
+        tables = tomllib.loads(pipeline.read_text(encoding="utf-8"))
+
         def pipeline_loop():
             for recording in recordings:
-                config = {
-                    "sensor": {"name": "kitti", "path": str(recording)},
-                    **{t: v for t, v in __import__("tomllib").loads(pipeline.read_text()).items()},
-                }
+                config = {**tables, "sensor": {"name": "kitti", "path": str(recording)}}
                 run_pipeline(config, scratch / "pipeline-loop" / recording.name)
 
         print("dynfilter run in a loop (a subprocess each) ...", flush=True)
@@ -169,10 +167,10 @@ def main(argv=None) -> int:
         print(f"\n{'way':<26}{'wall s':>9}{'s/recording':>13}")
         for key, value in wall.items():
             print(f"{key:<26}{value:>9.1f}{value / n:>13.2f}")
+        ray_s, run_s = results["ray_overhead_s_per_task"], results["dynfilter_run_overhead_s_per_recording"]
         print(
-            f"2 workers over 1: x{results['speedup_2_workers_over_1']:.2f}; Ray overhead "
-            f"{results['ray_overhead_s_per_task']:.2f} s/task against {results['dynfilter_run_overhead_s_per_recording']:.2f} "
-            f"s/recording for dynfilter run (both over run_pipeline in one process); load {load_start}"
+            f"2 workers over 1: x{results['speedup_2_workers_over_1']:.2f}; Ray overhead {ray_s:.2f} s/task against "
+            f"{run_s:.2f} s/recording for dynfilter run (both over run_pipeline in one process); load {load_start}"
         )
         write_summary(args.output, results)
         print(f"wrote {args.output}")

@@ -22,11 +22,25 @@ EXIT_SOME_FAILED = 4
 @click.command()
 @click.argument("config", type=click.Path(path_type=Path))
 @click.argument("inputs", nargs=-1, required=True)
-@click.option("--output", "output_dir", type=click.Path(path_type=Path), help="Batch folder (default runs/batch-<timestamp>/).")
-@click.option("--ray", "ray_address", help="Join this Ray cluster (e.g. 10.0.0.1:6379; default RAY_ADDRESS, else a local Ray).")
-@click.option("--workers", type=click.IntRange(min=1), help="At most N recordings at once (default: as many as Ray fits).")
-@click.option("--retries", type=click.IntRange(min=0), default=2, show_default=True, help="Runs again a recording whose worker died (killed, out of memory) this many times.")
-@click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE", help="Override a config value for every recording.")
+@click.option(
+    "--output", "output_dir", type=click.Path(path_type=Path), help="Batch folder (default runs/batch-<timestamp>/)."
+)
+@click.option(
+    "--ray", "ray_address", help="Join this Ray cluster (e.g. 10.0.0.1:6379; default RAY_ADDRESS, else a local Ray)."
+)
+@click.option(
+    "--workers", type=click.IntRange(min=1), help="At most N recordings at once (default: as many as Ray fits)."
+)
+@click.option(
+    "--retries",
+    type=click.IntRange(min=0),
+    default=2,
+    show_default=True,
+    help="Runs again a recording whose worker died (killed, out of memory) this many times.",
+)
+@click.option(
+    "--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE", help="Override a config value for every recording."
+)
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop each run after N frames.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def batch(config, inputs, output_dir, ray_address, workers, retries, overrides, max_frames, no_progress):
@@ -39,7 +53,9 @@ def batch(config, inputs, output_dir, ray_address, workers, retries, overrides, 
     try:
         import ray  # noqa: F401
     except ImportError:
-        raise UserError('dynfilter batch runs on Ray, which is not installed: pip install "dynfilter[cluster]"') from None
+        raise UserError(
+            'dynfilter batch runs on Ray, which is not installed: pip install "dynfilter[cluster]"'
+        ) from None
     from .batch import BatchSettings, run_batch
     from .batch.report import BATCH_CSV, BATCH_JSON, BATCH_PLOT, format_table
 

@@ -73,7 +73,9 @@ def run_batch(settings: BatchSettings) -> dict:
     try:
         started_here = connect_ray(settings.ray_address)
         recordings = plan_batch(
-            settings.config, settings.inputs, overrides=settings.overrides,
+            settings.config,
+            settings.inputs,
+            overrides=settings.overrides,
             cluster_cpus=ray.cluster_resources().get("CPU"),
         )
         return _Batch(settings, out, recordings).run()

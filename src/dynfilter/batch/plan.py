@@ -115,9 +115,7 @@ def task_resources(config: dict, cluster_cpus: float | None = None) -> tuple[flo
     return cpus, memory
 
 
-def plan_batch(
-    config_path: Path, inputs, *, overrides=(), cluster_cpus: float | None = None
-) -> list[Recording]:
+def plan_batch(config_path: Path, inputs, *, overrides=(), cluster_cpus: float | None = None) -> list[Recording]:
     """The batch's recordings, every config validated before any work starts.
 
     The pipeline file's tables are used for every recording; its ``[sensor]`` table, if any,
@@ -151,8 +149,11 @@ def plan_batch(
             + "\n  ".join(unrecognised)
         )
     if sensor_defaults and not any(r.sensor == sensor_defaults.get("name") for r in recordings):
-        log.warning("%s: [sensor] %r matches none of the recordings; its options are unused", config_path,
-                    sensor_defaults.get("name"))
+        log.warning(
+            "%s: [sensor] %r matches none of the recordings; its options are unused",
+            config_path,
+            sensor_defaults.get("name"),
+        )
     return recordings
 
 

@@ -94,8 +94,14 @@ def plot_batch(results: dict, path: Path) -> Path:
     wall_axis.barh(y, walls, color=[("0.7" if row["reused"] else colours[row["status"]]) for row in rows])
     for index, row in enumerate(rows):
         if row["status"] == "failed":
-            wall_axis.text(0, index, f"  failed: {(row['error'] or '').splitlines()[0][:45]}", va="center",
-                           fontsize=7, color="tab:red")
+            wall_axis.text(
+                0,
+                index,
+                f"  failed: {(row['error'] or '').splitlines()[0][:45]}",
+                va="center",
+                fontsize=7,
+                color="tab:red",
+            )
     wall_axis.set_yticks(y, names, fontsize=7)
     wall_axis.invert_yaxis()
     wall_axis.set_xlabel("wall time of the run, s (grey: done by an earlier batch)")

@@ -42,8 +42,9 @@ def run_recording(job: dict) -> dict:
         return failed_record(job, "input", str(error), time.perf_counter() - start)
     except Exception as error:  # noqa: BLE001 -- a bug in a stage: recorded, and the batch goes on
         lines = traceback.format_exception(error)
-        return failed_record(job, "bug", f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip(),
-                             time.perf_counter() - start)
+        return failed_record(
+            job, "bug", f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip(), time.perf_counter() - start
+        )
     return record_from_summary(job, summary, time.perf_counter() - start, reused=False)
 
 
