@@ -216,3 +216,12 @@ def test_resources_declared_from_the_config():
     }
     assert task_resources(threaded) == (5.0, 1800)
     assert task_resources(threaded, cluster_cpus=2) == (2.0, 1800)  # never more than the cluster has
+
+
+def test_automatic_thread_counts_are_pinned_to_what_the_task_declares(recordings, tmp_path):
+    pipeline = tmp_path / "yolo.toml"
+    pipeline.write_text('[detector]\nname = "yolo"\n\n[backend]\nname = "kiss-icp"\n\n[rerun]\nenabled = false\n')
+    (recording,) = plan_batch(pipeline, [recordings / "recordings" / "world-0"])
+    assert recording.table["detector"]["intra_op_threads"] == 1  # 0 (automatic) would take every core of the node
+    assert (recording.num_cpus, recording.memory_mb) == (2.0, 1800)
+    assert recording.table["sensor"] == {"name": "kitti", "path": str(recordings / "recordings" / "world-0")}

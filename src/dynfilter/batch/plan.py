@@ -19,7 +19,15 @@ from ..outputs import SUMMARY_FILE
 from ..resume import read_summary
 from ..sensor_guess import config_for_input
 
-__all__ = ["Recording", "plan_batch", "expand_inputs", "unique_names", "task_resources", "BASE_MEMORY_MB"]
+__all__ = [
+    "Recording",
+    "plan_batch",
+    "expand_inputs",
+    "unique_names",
+    "task_resources",
+    "pinned_threads",
+    "BASE_MEMORY_MB",
+]
 
 log = logging.getLogger("dynfilter.batch")
 
@@ -95,10 +103,10 @@ def unique_names(paths: list[Path]) -> list[str]:
 
 
 def task_resources(config: dict, cluster_cpus: float | None = None) -> tuple[float, int]:
-    """CPUs and memory (MB) one run declares to Ray, from its resolved config.
+    """CPUs and memory (MB) one run declares to Ray, from its resolved config (threads pinned).
 
     CPUs: 1 for the loop (read, remove, register) + the detector's threads when it runs a model
-    (``intra_op_threads``, 1 when automatic) + the backend's threads beyond one (``num_threads``);
+    (``intra_op_threads``) + the backend's threads beyond one (``num_threads``);
     at most the cluster's CPUs, so a run is never unschedulable. Memory: see the constants above.
     """
     detector = config.get("detector", {})
@@ -113,6 +121,26 @@ def task_resources(config: dict, cluster_cpus: float | None = None) -> tuple[flo
     if cluster_cpus:
         cpus = min(cpus, float(cluster_cpus))
     return cpus, memory
+
+
+#: The thread-count options whose 0 means "as many as the machine has": (table, key).
+AUTOMATIC_THREADS = (("detector", "intra_op_threads"), ("backend", "num_threads"))
+
+
+def pinned_threads(table: dict, resolved: dict) -> dict:
+    """``table`` with every automatic thread count (0) set to 1, the count :func:`task_resources` declares.
+
+    On a node of many cores an automatic count would take them all while Ray packs other runs
+    beside it; a run that should have more threads says how many, and declares them.
+    """
+    pinned = None
+    for table_name, key in AUTOMATIC_THREADS:
+        if resolved.get(table_name, {}).get(key) == 0:
+            pinned = pinned or {
+                name: dict(values) if isinstance(values, dict) else values for name, values in table.items()
+            }
+            pinned.setdefault(table_name, {})[key] = 1
+    return table if pinned is None else pinned
 
 
 def plan_batch(config_path: Path, inputs, *, overrides=(), cluster_cpus: float | None = None) -> list[Recording]:
@@ -138,10 +166,13 @@ def plan_batch(config_path: Path, inputs, *, overrides=(), cluster_cpus: float |
         if sensor_defaults.get("name", sensor["name"]) == sensor["name"]:
             sensor = {**sensor_defaults, **sensor}
         table = {**raw, "sensor": sensor}
-        validated = validate_config(
-            table, source=config_path, base_dir=config_path.absolute().parent, overrides=overrides
-        )
-        cpus, memory = task_resources(validated.resolved(), cluster_cpus)
+        base_dir = config_path.absolute().parent
+        resolved = validate_config(table, source=config_path, base_dir=base_dir, overrides=overrides).resolved()
+        pinned = pinned_threads(table, resolved)
+        if pinned is not table:
+            table = pinned
+            resolved = validate_config(table, source=config_path, base_dir=base_dir, overrides=overrides).resolved()
+        cpus, memory = task_resources(resolved, cluster_cpus)
         recordings.append(Recording(name, path, table, config_path.absolute(), cpus, memory))
     if unrecognised:
         raise InputError(

@@ -22,8 +22,10 @@ __all__ = ["run_recording", "record_from_summary", "failed_record"]
 def run_recording(job: dict) -> dict:
     """Run ``job`` (name, input, table, source, output_dir, max_frames) to the end; the recording's record.
 
-    Resumes when the folder holds an incomplete run (an earlier attempt that was killed or
-    interrupted), otherwise starts the run. Never raises for the run's own errors.
+    Resumes when the folder holds an incomplete run that processed frames (an earlier attempt
+    killed or interrupted: its own config, as ``dynfilter run --resume``); a run that failed before
+    its first frame is started again from the batch's config (its files replaced); otherwise the
+    run starts. Never raises for the run's own errors.
     """
     from ..config import validate_config
     from ..pipeline import resume_run, run_pipeline
@@ -32,20 +34,32 @@ def run_recording(job: dict) -> dict:
     start = time.perf_counter()
     try:
         summary_path = output_dir / SUMMARY_FILE
-        if summary_path.is_file() and not read_summary(summary_path).get("complete"):
+        previous = read_summary(summary_path) if summary_path.is_file() else None
+        if previous is not None and previous.get("complete"):  # finished since the driver looked
+            return record_from_summary(job, previous, time.perf_counter() - start, reused=True)
+        if previous is not None and previous.get("frames", 0) > 0:
             summary = resume_run(output_dir, max_frames=job["max_frames"])
         else:
             source = Path(job["source"])  # validated again here: a config holds this process's plugin registry
             config = validate_config(job["table"], source=source, base_dir=source.parent)
-            summary = run_pipeline(config, output_dir, max_frames=job["max_frames"])
+            summary = run_pipeline(config, output_dir, max_frames=job["max_frames"], overwrite=previous is not None)
     except UserError as error:
-        return failed_record(job, "input", str(error), time.perf_counter() - start)
+        return _failed_run(job, "input", str(error), time.perf_counter() - start)
     except Exception as error:  # noqa: BLE001 -- a bug in a stage: recorded, and the batch goes on
         lines = traceback.format_exception(error)
-        return failed_record(
-            job, "bug", f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip(), time.perf_counter() - start
-        )
+        text = f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip()
+        return _failed_run(job, "bug", text, time.perf_counter() - start)
     return record_from_summary(job, summary, time.perf_counter() - start, reused=False)
+
+
+def _failed_run(job: dict, kind: str, error: str, wall_s: float) -> dict:
+    """A failed run's record: its figures so far from the summary it left, if it left one."""
+    try:
+        summary = read_summary(Path(job["output_dir"]) / SUMMARY_FILE)
+    except UserError:  # none (the run failed before its first write) or unreadable
+        return failed_record(job, kind, error, wall_s)
+    return {**record_from_summary(job, summary, wall_s, reused=False), "status": "failed", "error": error,
+            "error_kind": kind}  # fmt: skip
 
 
 def record_from_summary(job: dict, summary: dict, wall_s: float | None, *, reused: bool) -> dict:
