@@ -9,7 +9,8 @@ pipeline (no detection, no removal, the backend of ``--backend``) over them four
 - ``dynfilter batch --workers 1`` and ``--workers 2`` (the local Ray of this machine's cores).
 
 Ray's overhead per task is (batch with 1 worker - run_pipeline loop) / recordings, against
-``dynfilter run`` per recording: (run loop - run_pipeline loop) / recordings. The figures go to
+``dynfilter run`` per recording: (run loop - run_pipeline loop) / recordings. Starting and
+stopping the local Ray is timed apart (once per batch, not per recording). The figures go to
 ``bench_results/batch.json`` (``examples/bench_io.py``'s compact writer), with the load average:
 on a machine shared with other jobs they are upper bounds.
 
@@ -102,9 +103,11 @@ def main(argv=None) -> int:
         parser.error("--recordings: at least 16 (the issue's minimum)")
 
     sys.path.insert(0, str(REPO / "examples"))
+    import ray
     from bench_io import write_summary
 
     from dynfilter.batch import BatchSettings, run_batch
+    from dynfilter.batch.gather import connect_ray
     from dynfilter.pipeline import run_pipeline
 
     scratch = Path(tempfile.mkdtemp(prefix="bench-batch-"))
@@ -138,6 +141,7 @@ def main(argv=None) -> int:
         wall["dynfilter run loop"] = _timed(run_loop)
         print("run_pipeline in a loop (one process) ...", flush=True)
         wall["run_pipeline loop"] = _timed(pipeline_loop)
+        ray_start_stop_s = {}
         for workers in (1, 2):
             print(f"dynfilter batch --workers {workers} ...", flush=True)
             settings = BatchSettings(
@@ -147,8 +151,19 @@ def main(argv=None) -> int:
                 workers=workers,
                 progress=False,
             )
-            # Ray's start and stop are part of what a user waits for: inside the timing.
-            wall[f"batch, {workers} worker{'s' if workers > 1 else ''}"] = _timed(lambda: run_batch(settings))
+            # Ray started here as run_batch would start it, so its start and stop are timed apart
+            # from the tasks: a fixed cost per batch, not per recording.
+            start = time.perf_counter()
+            connect_ray(None)
+            started = time.perf_counter()
+            results_batch = run_batch(settings)
+            finished = time.perf_counter()
+            ray.shutdown()
+            stopped = time.perf_counter()
+            assert results_batch["batch"]["complete"] == args.recordings, results_batch["recordings"]
+            label = f"batch, {workers} worker{'s' if workers > 1 else ''}"
+            wall[label] = finished - started
+            ray_start_stop_s[label] = (started - start) + (stopped - finished)
         n = args.recordings
         floor = wall["run_pipeline loop"]
         results = {
@@ -160,17 +175,19 @@ def main(argv=None) -> int:
             "load_average_at_end": [round(v, 2) for v in os.getloadavg()],
             "wall_s": {key: round(value, 2) for key, value in wall.items()},
             "s_per_recording": {key: round(value / n, 3) for key, value in wall.items()},
+            "ray_start_and_stop_s": {key: round(value, 2) for key, value in ray_start_stop_s.items()},
             "speedup_2_workers_over_1": round(wall["batch, 1 worker"] / wall["batch, 2 workers"], 3),
             "ray_overhead_s_per_task": round((wall["batch, 1 worker"] - floor) / n, 3),
             "dynfilter_run_overhead_s_per_recording": round((wall["dynfilter run loop"] - floor) / n, 3),
         }
-        print(f"\n{'way':<26}{'wall s':>9}{'s/recording':>13}")
+        print(f"\n{'way':<26}{'wall s':>9}{'s/recording':>13}  (batch: Ray start + stop apart, below)")
         for key, value in wall.items():
             print(f"{key:<26}{value:>9.1f}{value / n:>13.2f}")
         ray_s, run_s = results["ray_overhead_s_per_task"], results["dynfilter_run_overhead_s_per_recording"]
         print(
             f"2 workers over 1: x{results['speedup_2_workers_over_1']:.2f}; Ray overhead {ray_s:.2f} s/task against "
-            f"{run_s:.2f} s/recording for dynfilter run (both over run_pipeline in one process); load {load_start}"
+            f"{run_s:.2f} s/recording for dynfilter run (both over run_pipeline in one process); "
+            f"Ray start + stop {ray_start_stop_s}; load {load_start}"
         )
         write_summary(args.output, results)
         print(f"wrote {args.output}")

@@ -65,7 +65,7 @@ def format_table(results: dict) -> str:
     for row in results["recordings"]:
         status = "done" if row["reused"] else row["status"]
         wall = "-" if row["wall_s"] is None else f"{row['wall_s']:.1f}"
-        error = (row["error"] or "").splitlines()[0][:70] if row["error"] else ""
+        error = _short_error(row)[:70]
         lines.append(
             f"{row['name'][:27]:<28}{status:<10}{row['frames']:>7}{100 * row['removed_share']:>10.2f}"
             f"{row['ms_per_frame_total']:>10.1f}{wall:>8}  {error}"
@@ -92,30 +92,26 @@ def plot_batch(results: dict, path: Path) -> Path:
     colours = {"complete": "tab:blue", "failed": "tab:red"}
     walls = [row["wall_s"] or 0.0 for row in rows]
     wall_axis.barh(y, walls, color=[("0.7" if row["reused"] else colours[row["status"]]) for row in rows])
-    for index, row in enumerate(rows):
-        if row["status"] == "failed":
-            wall_axis.text(
-                0,
-                index,
-                f"  failed: {(row['error'] or '').splitlines()[0][:45]}",
-                va="center",
-                fontsize=7,
-                color="tab:red",
-            )
     wall_axis.set_yticks(y, names, fontsize=7)
     wall_axis.invert_yaxis()
-    wall_axis.set_xlabel("wall time of the run, s (grey: done by an earlier batch)")
+    wall_axis.set_xlabel("wall time of the run, s (grey: done by an earlier batch, red: failed)")
     left = [0.0] * len(rows)
     stages = list(dict.fromkeys(stage for row in rows for stage in row["ms_per_frame"]))
-    for stage in stages:
+    palette = plt.get_cmap("viridis")
+    for number, stage in enumerate(stages):
         values = [row["ms_per_frame"].get(stage, 0.0) for row in rows]
-        stage_axis.barh(y, values, left=left, label=stage)
+        stage_axis.barh(y, values, left=left, label=stage, color=palette(number / max(1, len(stages) - 1)))
         left = [a + b for a, b in zip(left, values)]
     if stages:
         stage_axis.legend(fontsize=7, loc="lower right")
     stage_axis.set_xlabel("mean ms per frame, by stage")
-    share_axis.barh(y, [100 * row["removed_share"] for row in rows], color="tab:green")
-    share_axis.set_xlabel("points removed, % of the points read")
+    shares = [100 * row["removed_share"] for row in rows]
+    share_axis.barh(y, shares, color="tab:green")
+    share_axis.set_xlim(0, max(1.0, 1.15 * max(shares, default=0.0)))
+    share_axis.set_xlabel("points removed, % of the points read (failed: why)")
+    for index, row in enumerate(rows):
+        if row["status"] == "failed":
+            share_axis.text(0, index, " " + _short_error(row), va="center", fontsize=7, color="tab:red", clip_on=True)
     header = results["batch"]
     figure.suptitle(
         f"dynfilter batch: {header['recordings']} recordings, {header['complete']} complete, "
@@ -125,3 +121,11 @@ def plot_batch(results: dict, path: Path) -> Path:
     figure.savefig(path, dpi=110)
     plt.close(figure)
     return path
+
+
+def _short_error(row: dict) -> str:
+    """The first line of a record's error, without the recording's path it usually starts with."""
+    if not row["error"]:
+        return ""
+    first = row["error"].splitlines()[0]
+    return first.removeprefix(f"{row['input']}: ").replace(row["input"] + "/", "")
