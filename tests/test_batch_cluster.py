@@ -74,3 +74,14 @@ def test_batch_joins_a_ray_head_given_with_ray(ray_head, tmp_path):
     assert header["ray_address"] == ray_head and header["frames"] == 2 * FRAMES
     for seed in (0, 1):
         assert json.loads((out / f"world-{seed}" / "summary.json").read_text())["complete"]
+
+
+def test_an_address_nothing_listens_on_is_a_user_error_in_seconds(tmp_path):
+    pipeline = bench.write_pipeline(tmp_path / "pipeline.toml")
+    recording = bench.write_corrupt_recording(tmp_path / "recording")
+    address = f"127.0.0.1:{_free_port()}"
+    start = time.monotonic()
+    result = dynfilter("batch", pipeline, recording, "--ray", address, "--output", tmp_path / "out")
+    assert result.returncode == 2, result.stderr
+    assert f"--ray {address}: no Ray cluster reachable there" in result.stderr
+    assert time.monotonic() - start < 30  # Ray alone retries for minutes

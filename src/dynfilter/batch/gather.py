@@ -26,6 +26,8 @@ __all__ = ["BatchSettings", "run_batch", "connect_ray"]
 
 log = logging.getLogger("dynfilter.batch")
 
+#: How long the driver tries to open a TCP connection to ``--ray HOST:PORT`` before giving up (s).
+CONNECT_TIMEOUT_S = 5.0
 #: How often the driver looks at the running recordings' summaries for the frame count (s).
 PROGRESS_POLL_S = 1.0
 
@@ -56,10 +58,31 @@ def connect_ray(address: str | None) -> bool:
     address = address or os.environ.get("RAY_ADDRESS") or None
     common = {"log_to_driver": False, "logging_level": logging.WARNING, "configure_logging": True}
     if address:
-        ray.init(address=address, **common)
+        _check_reachable(address)
+        try:
+            ray.init(address=address, **common)
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            raise UserError(f"--ray {address}: no Ray cluster reachable there ({first})") from None
     else:
         ray.init(num_cpus=available_cores(), include_dashboard=False, **common)
     return True
+
+
+def _check_reachable(address: str) -> None:
+    """A clear error in seconds for a ``HOST:PORT`` nothing listens on (Ray itself retries for minutes)."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto", "local" and other forms Ray resolves itself
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as error:
+        raise UserError(
+            f"--ray {address}: no Ray cluster reachable there ({error.strerror or error}); start one with "
+            f"`ray start --head --port {port}` on {host}, or leave --ray out for a local Ray"
+        ) from None
 
 
 def run_batch(settings: BatchSettings) -> dict:
