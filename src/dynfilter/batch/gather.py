@@ -121,7 +121,10 @@ class _Batch:
         remote = ray.remote(run_recording)
         todo = []
         for recording in self.recordings:
-            previous = recording.previous_summary(self.out)
+            try:
+                previous = recording.previous_summary(self.out)
+            except UserError:  # unreadable: the task reports it as that recording's failure
+                previous = None
             if previous is not None and previous.get("complete"):
                 self.records[recording.name] = record_from_summary(self._job(recording), previous, None, reused=True)
             else:
