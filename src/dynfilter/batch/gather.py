@@ -28,6 +28,8 @@ log = logging.getLogger("dynfilter.batch")
 
 #: How long the driver tries to open a TCP connection to ``--ray HOST:PORT`` before giving up (s).
 CONNECT_TIMEOUT_S = 5.0
+#: How long an interrupted batch waits for its cancelled runs to flush their outputs (s).
+CANCEL_WAIT_S = 20.0
 #: How often the driver looks at the running recordings' summaries for the frame count (s).
 PROGRESS_POLL_S = 1.0
 
@@ -157,8 +159,10 @@ class _Batch:
         finally:
             if bar is not None:
                 bar.close()
-            for ref in pending:  # an interrupted batch: the next invocation resumes these
-                ray.cancel(ref, force=True)
+            if pending:  # an interrupted batch: each run flushes its outputs; the next invocation resumes them
+                for ref in pending:
+                    ray.cancel(ref)  # a KeyboardInterrupt in the task: the run stops as on Ctrl-C
+                ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
         results = self._write()
         plot_batch(results, self.out / BATCH_PLOT)
         return results
