@@ -12,7 +12,7 @@ import time
 import traceback
 from pathlib import Path
 
-from ..errors import UserError
+from ..errors import PluginError, UserError
 from ..outputs import SUMMARY_FILE
 from ..resume import read_summary
 
@@ -44,7 +44,8 @@ def run_recording(job: dict) -> dict:
             config = validate_config(job["table"], source=source, base_dir=source.parent)
             summary = run_pipeline(config, output_dir, max_frames=job["max_frames"], overwrite=previous is not None)
     except UserError as error:
-        return _failed_run(job, "input", str(error), time.perf_counter() - start)
+        kind = "plugin" if isinstance(error, PluginError) else "input"
+        return _failed_run(job, kind, str(error), time.perf_counter() - start)
     except Exception as error:  # noqa: BLE001 -- a bug in a stage: recorded, and the batch goes on
         lines = traceback.format_exception(error)
         text = f"{type(error).__name__}: {error}\n{''.join(lines[-4:])}".strip()
@@ -88,9 +89,10 @@ def record_from_summary(job: dict, summary: dict, wall_s: float | None, *, reuse
 
 
 def failed_record(job: dict, kind: str, error: str, wall_s: float | None) -> dict:
-    """A recording whose run failed: ``kind`` is ``input`` (a user error: corrupt or unreadable
-    recording), ``bug`` (an exception in dynfilter or a plugin) or ``worker`` (the worker died
-    more often than ``--retries``)."""
+    """A recording whose run failed: ``kind`` is ``input`` (a user error: a corrupt or unreadable
+    recording), ``plugin`` (a plugin returned unusable data, e.g. a backend's non-rigid pose),
+    ``bug`` (an exception in dynfilter or a plugin) or ``worker`` (the worker died more often
+    than ``--retries``)."""
     return {
         **_identity(job),
         "status": "failed",
