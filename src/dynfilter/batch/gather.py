@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -36,6 +36,8 @@ PROGRESS_POLL_S = 1.0
 
 @dataclass(frozen=True)
 class BatchSettings:
+    """What `dynfilter batch` was asked: the pipeline file, the INPUTs (paths or globs), OUT and how to run."""
+
     config: Path
     inputs: tuple
     output_dir: Path
@@ -45,7 +47,6 @@ class BatchSettings:
     retries: int = 2  # times a task whose worker died is run again
     max_frames: int | None = None
     progress: bool = True
-    extra: dict = field(default_factory=dict)  # written into batch.json's "batch" table (benchmarks)
 
 
 def connect_ray(address: str | None) -> bool:
@@ -208,7 +209,6 @@ class _Batch:
             "failed": statuses.count("failed"),
             "reused": sum(bool(row["reused"]) for row in rows),
             "frames": sum(row["frames"] for row in rows),
-            **self.settings.extra,
         }
         results = {"batch": header, "recordings": rows}
         write_results(self.out, results)
