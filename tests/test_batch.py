@@ -124,32 +124,41 @@ def test_batch_of_six_with_a_corrupt_one_then_a_second_invocation_does_no_work(l
     assert {p: p.stat().st_mtime_ns for p in out.glob("world-*/*") if p.is_file()} == stamps
 
 
-def test_worker_killed_mid_run_is_retried_and_the_recording_resumes(local_ray, recordings, tmp_path):
-    long_recording = bench.write_simulated_recording(tmp_path / "long" / "world-long", 60, 11)
-    out = tmp_path / "out"
-    settings = BatchSettings(
-        config=recordings / "pipeline.toml", inputs=(str(long_recording),), output_dir=out, progress=False, retries=2
-    )
+def _batch_with_its_worker_killed(settings: BatchSettings, folder: Path, after_frames: int = 6) -> dict:
+    """Run the batch in a thread; SIGKILL the worker running ``folder`` once it flushed ``after_frames``."""
     box: dict = {}
     runner = threading.Thread(target=lambda: box.setdefault("results", run_batch(settings)))
     runner.start()
-    summary_path = out / "world-long" / "summary.json"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
         try:
-            if json.loads(summary_path.read_text()).get("frames", 0) >= 6:
+            if json.loads((folder / "summary.json").read_text()).get("frames", 0) >= after_frames:
                 break
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
     else:
-        pytest.fail("the run never flushed 6 frames")
-    holder = json.loads((out / "world-long" / LOCK_FILE).read_text())  # the worker holds the run's lock
+        pytest.fail(f"the run never flushed {after_frames} frames")
+    holder = json.loads((folder / LOCK_FILE).read_text())  # the worker holds the run's lock
     assert holder["pid"] != os.getpid()
     os.kill(holder["pid"], signal.SIGKILL)
     runner.join(timeout=120)
     assert not runner.is_alive()
-    (row,) = box["results"]["recordings"]
+    return box["results"]
+
+
+@pytest.fixture(scope="module")
+def long_recording(tmp_path_factory) -> Path:
+    return bench.write_simulated_recording(tmp_path_factory.mktemp("long") / "world-long", 60, 11)
+
+
+def test_worker_killed_mid_run_is_retried_and_the_recording_resumes(local_ray, recordings, long_recording, tmp_path):
+    out = tmp_path / "out"
+    settings = BatchSettings(
+        config=recordings / "pipeline.toml", inputs=(str(long_recording),), output_dir=out, progress=False, retries=2
+    )
+    results = _batch_with_its_worker_killed(settings, out / "world-long")
+    (row,) = results["recordings"]
     assert row["status"] == "complete", row["error"]
     assert row["frames"] == 60 and row["resumed_frames"] >= 6  # resumed from the killed run's flush
     reference = tmp_path / "reference"
@@ -159,6 +168,17 @@ def test_worker_killed_mid_run_is_retried_and_the_recording_resumes(local_ray, r
     )  # fmt: skip
     assert ran.returncode == 0, ran.stderr
     _assert_same_outputs(out / "world-long", reference)
+
+
+def test_a_worker_killed_more_often_than_retries_is_a_failed_recording(local_ray, recordings, long_recording, tmp_path):
+    out = tmp_path / "out"
+    settings = BatchSettings(
+        config=recordings / "pipeline.toml", inputs=(str(long_recording),), output_dir=out, progress=False, retries=0
+    )
+    (row,) = _batch_with_its_worker_killed(settings, out / "world-long")["recordings"]
+    assert row["status"] == "failed" and row["error_kind"] == "worker"
+    assert row["error"].startswith("WorkerCrashedError after 1 attempt:"), row["error"]
+    assert json.loads((out / "batch.json").read_text())["batch"]["failed"] == 1
 
 
 def test_a_second_batch_on_the_same_folder_is_refused_naming_the_first(recordings, tmp_path):

@@ -175,10 +175,11 @@ class _Batch:
             return ray.get(ref)
         except ray.exceptions.RayError as error:  # the worker died more often than --retries
             first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            attempts = self.settings.retries + 1
             return failed_record(
                 self._job(recording),
                 "worker",
-                f"{type(error).__name__} after {self.settings.retries + 1} attempts: {first_line}",
+                f"{type(error).__name__} after {attempts} attempt{'s' if attempts > 1 else ''}: {first_line}",
                 None,
             )
 
