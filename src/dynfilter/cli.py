@@ -474,6 +474,10 @@ def format_timings(summary: dict) -> str:
 from .scans_out.filter_command import make_filter_command  # noqa: E402
 
 main.add_command(make_filter_command(_set_option, _print_run, _raise_terminated))
+from .cli_batch import batch  # noqa: E402 -- its own module; Ray is imported only when a batch runs
+
+main.add_command(batch)
+
 
 if __name__ == "__main__":
     main()
