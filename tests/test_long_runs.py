@@ -32,7 +32,8 @@ long_run = load_long_run()
 def test_simulated_run_memory_stays_bounded(tmp_path):
     report = long_run.run_simulated(100, tmp_path / "run", tmp_path / "report.json", backend="kiss-icp", every=20)
     assert report["status"] == "complete" and report["frames"] == 100 and report["skipped_frames"] == 0
-    by_frame = {s["frame"]: s["rss_mb"] for s in report["samples"]}
+    # During the run (the sample after it also holds the final evaluation's KD-tree of the map).
+    by_frame = {s["frame"]: s["rss_mb"] for s in report["samples"] if not s["after_run"]}
     # Imports and caches fill up in the first frames; after that only kiss-icp's local map grows
     # while the robot drives into new parts of the corridor (~0.2 MB per frame, bounded by its range).
     growth = max(by_frame[f] for f in (60, 80, 100)) - by_frame[40]

@@ -55,9 +55,10 @@ PACKET_SIZE = 1206
 PACKET_PERIOD_US = 24 * 55.296  # 24 firing sequences per data packet
 PRODUCT_IDS = {0x21: "HDL-32E", 0x22: "VLP-16", 0x24: "Puck Hi-Res", 0x28: "VLP-32C", 0x31: "Velarray", 0xA1: "VLS-128"}
 _HOUR_US = 3_600_000_000
-#: A jump of the device clock by more than this (or backwards) is a restarted sensor or a
-#: reset clock, not lost packets: 1 s of VLP-16 packets is 754 of them, far more than a link drops.
-CLOCK_JUMP_US = 1_000_000
+#: A gap in the device clock that the arrival clock does not show within this (seconds) is a
+#: restarted sensor or a reset clock (backwards: nearly an hour modulo the clock's hour), not
+#: lost packets; a gap both clocks show is packets that never arrived (loss, a pause of the link).
+CLOCK_JUMP_TOLERANCE_S = 0.5
 #: Live: how far (seconds of packets) the pipeline may fall behind before packets are dropped.
 _QUEUE_SECONDS = 30.0
 _END = object()  # the receiver's "no more packets"
@@ -379,7 +380,7 @@ class VLP16Sensor:
         scan_packets = ScanPackets()  # the packets of each scan, for Frame.source (the relay re-emits them)
         index = 0
         received = lost = 0  # since the last scan
-        previous_device_us = None
+        previous_device_us = previous_host = None
         counted = {"rejected": 0, "others": 0, "undecodable": 0}  # totals already reported in a scan
         for host_stamp, payload in packets:
             if not self.check.accept(payload):
@@ -387,13 +388,12 @@ class VLP16Sensor:
             device_us = int.from_bytes(payload[1200:1204], "little")
             if previous_device_us is not None:
                 gap = (device_us - previous_device_us) % _HOUR_US
-                if gap > CLOCK_JUMP_US:
-                    # (A backwards jump is a gap of nearly an hour modulo the clock's hour.)
+                if abs(gap * 1e-6 - (host_stamp - previous_host)) > CLOCK_JUMP_TOLERANCE_S + 0.1 * gap * 1e-6:
                     self.clock_jumps += 1
                     log.warning("vlp16: the device clock jumped by %.3f s (sensor restarted?)", gap / 1e6)
                 elif gap > 1.5 * PACKET_PERIOD_US:
                     lost += int(round(gap / PACKET_PERIOD_US)) - 1
-            previous_device_us = device_us
+            previous_device_us, previous_host = device_us, host_stamp
             received += 1
             self.packets_received += 1
             scan_packets.pushed(host_stamp, payload)

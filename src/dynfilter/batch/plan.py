@@ -16,7 +16,7 @@ from pathlib import Path
 from ..config import apply_overrides, validate_config
 from ..errors import ConfigError, InputError, UserError
 from ..outputs import SUMMARY_FILE
-from ..resume import read_summary
+from ..run_folder import read_summary
 from ..sensor_guess import config_for_input
 
 __all__ = [

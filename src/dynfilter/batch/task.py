@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..errors import PluginError, UserError
 from ..outputs import SUMMARY_FILE
-from ..resume import read_summary
+from ..run_folder import read_summary
 
 __all__ = ["run_recording", "record_from_summary", "failed_record"]
 
