@@ -2,19 +2,27 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from dynfilter import Option, Provider, hookimpl
-from dynfilter.config import build_provider
+from dynfilter.api import Provider, build_provider, hookimpl, option
 from dynfilter.plugins import Registry, plugin_manager
+
+
+@dataclass(frozen=True)
+class InterruptingParams:
+    fail_at: int = option(3, "frame index to fail at")
+    error: str = option("interrupt", "interrupt or exception")
+    preset: str = option("continuous", "simulator preset")
 
 
 class InterruptingSensor:
     """The simulated corridor, raising ``error`` when frame ``fail_at`` is requested."""
 
-    def __init__(self, *, fail_at: int, error: str, preset: str):
-        self.inner = build_provider("sensor", "simulated-corridor", preset=preset)
-        self.fail_at, self.error = fail_at, error
+    def __init__(self, params: InterruptingParams):
+        self.inner = build_provider("sensor", "simulated-corridor", preset=params.preset)
+        self.fail_at, self.error = params.fail_at, params.error
 
     def __len__(self):
         return len(self.inner)
@@ -47,19 +55,7 @@ class TamperingObserver:
 class _TestPlugin:
     @hookimpl
     def dynfilter_providers(self):
-        return [
-            Provider(
-                "sensor",
-                "interrupting-corridor",
-                InterruptingSensor,
-                "test only",
-                (
-                    Option("fail_at", int, 3, "frame index to fail at"),
-                    Option("error", str, "interrupt", "interrupt or exception"),
-                    Option("preset", str, "continuous", "simulator preset"),
-                ),
-            )
-        ]
+        return [Provider("sensor", "interrupting-corridor", InterruptingSensor, "test only", InterruptingParams)]
 
 
 def registry_with_test_plugins() -> Registry:

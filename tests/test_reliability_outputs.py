@@ -14,7 +14,9 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import open3d as o3d
@@ -22,7 +24,7 @@ import pytest
 from reliability_helpers import REPO, invoke, kitti_config, start_dynfilter, write_kitti_folder
 from test_bad_input import assert_user_error, summary_of
 
-from dynfilter import Provider, hookimpl
+from dynfilter.api import Provider, hookimpl, option
 from dynfilter.config import validate_config
 from dynfilter.errors import PluginError
 from dynfilter.outputs import read_removed, read_trajectory
@@ -169,14 +171,20 @@ def test_a_second_run_into_a_folder_in_use_exits_2_naming_the_holder(tmp_path):
 # -- 4. a backend's NaN or non-rigid pose ---------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class _BadPoseParams:
+    bad_pose: Literal["nan", "shear", "nan-map"] = option("nan", "nan, shear or nan-map")
+    bad_frame: int = option(3, "the frame whose pose is bad")
+
+
 class _BadPoseBackend:
     """simple-icp, whose pose for frame ``bad_frame`` is replaced by ``bad_pose``."""
 
-    def __init__(self, bad_pose: str = "nan", bad_frame: int = 3):
+    def __init__(self, params: _BadPoseParams):
         from dynfilter.config import build_provider
 
         self.inner = build_provider("backend", "simple-icp")
-        self.bad_pose, self.bad_frame, self.frames = bad_pose, bad_frame, 0
+        self.bad_pose, self.bad_frame, self.frames = params.bad_pose, params.bad_frame, 0
 
     def register(self, points, point_times=None, motion_prior=None):
         pose = np.array(self.inner.register(points, point_times=point_times, motion_prior=motion_prior))
@@ -198,20 +206,7 @@ class _BadPoseBackend:
 class _BadPosePlugin:
     @hookimpl
     def dynfilter_providers(self):
-        from dynfilter import Option
-
-        return [
-            Provider(
-                "backend",
-                "bad-pose",
-                _BadPoseBackend,
-                "simple-icp with one bad pose",
-                (
-                    Option("bad_pose", str, "nan", "nan, shear or nan-map", choices=("nan", "shear", "nan-map")),
-                    Option("bad_frame", int, 3, "the frame whose pose is bad"),
-                ),
-            )
-        ]
+        return [Provider("backend", "bad-pose", _BadPoseBackend, "simple-icp with one bad pose", _BadPoseParams)]
 
 
 @pytest.mark.parametrize("bad_pose, expected", [("nan", "non-finite values"), ("shear", "not rigid")])

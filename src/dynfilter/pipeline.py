@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
@@ -105,6 +106,7 @@ class Pipeline:
         self._frame_map = FrameMap(self.backend, backend_stage.entry)
         self._folder = RunFolder(self.output_dir)
         self._metrics = None
+        self._final_summary: dict = {}
 
     # -- the verbs ------------------------------------------------------------------
     def run(self) -> dict:
@@ -112,20 +114,27 @@ class Pipeline:
         self._folder.acquire(overwrite=self.overwrite, resume=self.resuming)
         try:
             run = self._run_context()
-            observers = RunObservers(self._observers(), self.registry)
             self._write_summary(None, running=True)  # a killed run can still be resumed and read
-            interrupted: str | None = None
-            try:
-                observers.started(run)
+            with self._observed(run) as observers:
                 self._process_frames(run, observers)
-            except BaseException as error:
-                interrupted = _interruption(error)
-                raise
-            finally:
-                summary = self._finish(run, observers, interrupted)
-            return summary
+            return self._final_summary
         finally:
             self._folder.release()
+
+    @contextmanager
+    def _observed(self, run: RunContext) -> Iterator[RunObservers]:
+        """The run's observers, started on entry and finished on exit, also when the run fails or is
+        interrupted (then with the reason); the final summary is ``self._final_summary``."""
+        observers = RunObservers(self._observers(), self.registry)
+        interrupted: str | None = None
+        try:
+            observers.started(run)
+            yield observers
+        except BaseException as error:
+            interrupted = _interruption(error)
+            raise
+        finally:
+            self._final_summary = self._finish(run, observers, interrupted)
 
     def _process_frames(self, run: RunContext, observers: RunObservers) -> None:
         state = EngineState()

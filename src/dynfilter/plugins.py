@@ -57,7 +57,14 @@ class Registry:
             dist = distributions.get(impl.plugin)
             dist_name = dist.project_name if dist is not None else "dynfilter"
             dist_version = dist.version if dist is not None else core_version
-            for provider in impl.function() or []:
+            try:
+                providers = impl.function() or []
+            except TypeError as error:  # e.g. a params class that is not an option() dataclass
+                raise UserError(
+                    f"plugin {impl.plugin_name!r} from distribution {dist_name!r} {dist_version}: "
+                    f"its dynfilter_providers() failed: {error}; fix or uninstall the plugin"
+                ) from error
+            for provider in providers:
                 self._add(Registered(provider, dist_name, dist_version, impl.plugin_name))
 
     def _add(self, entry: Registered) -> None:

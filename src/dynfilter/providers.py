@@ -210,11 +210,6 @@ class Provider:
     options: tuple[Option, ...] = field(init=False, default=())
 
     def __post_init__(self):
-        # TRANSITION (removed when every built-in is converted): a tuple of Option is the old
-        # keyword-argument declaration.
-        if isinstance(self.params, tuple):
-            object.__setattr__(self, "options", self.params)
-            return
         object.__setattr__(self, "options", () if self.params is None else options_of(self.params))
 
     def option(self, name: str) -> Option:
@@ -235,9 +230,7 @@ class Provider:
         except (TypeError, ValueError):
             return None  # a builtin or C extension: nothing to check
         try:
-            if isinstance(self.params, tuple):  # TRANSITION
-                signature.bind(**{option.name: None for option in self.options})
-            elif self.params is None:
+            if self.params is None:
                 signature.bind()
             else:
                 signature.bind(object())
@@ -249,8 +242,6 @@ class Provider:
 
     def create(self, values: dict[str, Any]):
         """The provider's object, from validated option values (a dict keyed by option name)."""
-        if isinstance(self.params, tuple):  # TRANSITION
-            return self.factory(**values)
         if self.params is None:
             return self.factory()
         return self.factory(self.params(**values))
