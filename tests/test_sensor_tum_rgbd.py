@@ -10,9 +10,9 @@ import pytest
 
 from dynfilter.errors import CorruptFrame, InputError
 from dynfilter.frame_source import FrameSource
-from dynfilter.geometry import invert, pose_to_tum, transform_points, yaw_transform
+from dynfilter.geometry import T_LIDAR_CAMERA_AXES, invert, pose_to_tum, transform_points, yaw_transform
 from dynfilter.plugins import load_registry
-from dynfilter_sensors.tum_rgbd import T_LIDAR_CAMERA_AXES, associate
+from dynfilter_sensors.tum_rgbd import associate
 
 W, H, FRAMES = 64, 48, 6
 FX, FY, CX, CY = 60.0, 61.0, 31.5, 23.5

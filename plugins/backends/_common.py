@@ -376,3 +376,27 @@ def deskewed_in_range(
         points = deskew(points, times, sweep)
     distance = np.linalg.norm(points, axis=1)
     return points[(distance >= min_range) & (distance <= max_range)]
+
+
+def checked_deskewed_scan(
+    backend, name: str, points, point_times, motion_prior
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(points, prior)`` for a scan-to-map backend: the scan and prior checked, the scan deskewed
+    with the motion since the previous scan (the prior, else the backend's last motion; none for
+    the first scan) and cut to the backend's range. ``backend`` has ``deskew``, ``_pose``,
+    ``_last_motion``, ``deskew_max_speed``, ``deskew_max_turn_rate_deg``, ``min_range``, ``max_range``."""
+    points = check_scan(points, name)
+    prior = check_prior(motion_prior, name)
+    times = check_times(point_times, len(points), name)
+    first = backend._pose is None
+    motion = None if not backend.deskew or first else (prior if prior is not None else backend._last_motion)
+    in_range = deskewed_in_range(
+        points,
+        times,
+        motion,
+        max_speed=backend.deskew_max_speed,
+        max_turn_rate_deg=backend.deskew_max_turn_rate_deg,
+        min_range=backend.min_range,
+        max_range=backend.max_range,
+    )
+    return in_range, prior

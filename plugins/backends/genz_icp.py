@@ -74,24 +74,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynfilter.api import Provider, UserError, hookimpl, invert, native_points, option
+from dynfilter.api import Provider, UserError, hookimpl, native_points, option
 
+from . import _kiss_family as family
 from ._common import (
-    AccumulatedMap,
     DeskewParams,
     ScanMatcherParams,
-    TargetUpdateGate,
-    check_prior,
-    check_scan,
-    check_times,
     native_pose,
-    planar_enabled,
-    planar_pose,
-    sweep_motion,
     target_update_angle_option,
     target_update_distance_option,
 )
-from ._gate import ConsistencyGate, predicted_report
+from ._gate import predicted_report
 
 __all__ = ["GenZICPBackend", "GenZICPParams"]
 
@@ -163,36 +156,17 @@ class GenZICPBackend:
                 f"(or dynfilter[extra-backends]) ({error})"
             ) from error
         config = GenZConfig()
-        config.data.max_range, config.data.min_range, config.data.deskew = p.max_range, p.min_range, p.deskew
-        config.mapping.voxel_size = p.voxel_size
+        family.configure(config, p)
         config.mapping.desired_num_voxelized_points = p.desired_num_voxelized_points
         config.mapping.planarity_threshold = p.planarity_threshold
-        config.mapping.max_points_per_voxel = p.max_points_per_voxel
         config.mapping.map_cleanup_radius = p.map_cleanup_radius
-        config.registration.max_num_iterations = p.max_num_iterations
-        config.registration.convergence_criterion = p.convergence_criterion
-        config.registration.max_num_threads = p.num_threads
-        config.adaptive_threshold.initial_threshold = p.initial_threshold
-        config.adaptive_threshold.min_motion_th = p.min_motion_th
-        config.adaptive_threshold.fixed_threshold = p.fixed_threshold if p.fixed_threshold > 0 else None
         self.config = config
         self._voxel_down_sample = voxel_down_sample
-        self._preprocessor = get_preprocessor(config)
-        self._threshold = get_threshold_estimator(config)
-        self._registration = get_registration(config)
-        self.local_map = get_voxel_hash_map(config)
+        self._preprocessor, self._threshold, self._registration, self.local_map = family.parts(
+            config, get_preprocessor, get_threshold_estimator, get_registration, get_voxel_hash_map
+        )
         self._voxel_size = p.voxel_size  # adapted every scan
-        self._use_prior = p.use_prior
-        self._planar = planar_enabled(p.planar)
-        self._gate = ConsistencyGate(p)
-        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
-        self.last_registration = None
-        self._map_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
-        self._deskew_limits = (p.deskew_max_speed, p.deskew_max_turn_rate_deg)
-        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
-        self._last_pose = np.eye(4)
-        self._last_delta = np.eye(4)
-        self._first = True
+        family.init_state(self, p)
 
     def _genz_times(self, times: np.ndarray | None) -> np.ndarray:
         if times is None or len(times) == 0 or times.max() <= times.min():
@@ -200,14 +174,7 @@ class GenZICPBackend:
         return np.ascontiguousarray(times / (times.max() - times.min()) + 0.5, dtype=np.float64)
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
-        points = check_scan(points, NAME)
-        times = check_times(point_times, len(points), NAME)
-        prior = check_prior(motion_prior, NAME) if self._use_prior else None
-        delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
-        # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
-        deskewed = (
-            self.config.data.deskew and not self._first and sweep_motion(delta, times, *self._deskew_limits) is not None
-        )
+        points, times, prior, delta, deskewed = family.prediction(self, points, point_times, motion_prior, NAME)
         frame = self._preprocessor.preprocess(
             native_points(points), self._genz_times(times if deskewed else None), delta
         )
@@ -238,17 +205,8 @@ class GenZICPBackend:
                             kernel=sigma / 3.0,
                         )
                     )
-                if self._planar:
-                    registered = planar_pose(initial_guess, registered)
-                new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
-                if self.last_registration.status == "registered":  # a rejected one teaches the threshold nothing
-                    self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-            if self._map_gate.due(new_pose) and len(frame_downsample):
-                self.local_map.update(frame_downsample, native_pose(new_pose))
-                self._map_gate.take(new_pose)
-        self._last_delta = invert(self._last_pose) @ new_pose
-        self._last_pose = np.asarray(new_pose, dtype=np.float64)
-        self._first = False
+                new_pose = family.accept(self, initial_guess, registered, prior)
+        family.advance(self, new_pose, frame_downsample)
         self._map.add(np.asarray(frame, dtype=np.float32).reshape(-1, 3), self._last_pose)
         return self._last_pose.copy()
 
@@ -256,15 +214,14 @@ class GenZICPBackend:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = (
+    "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
+    "odometry as prediction"
+)
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            GenZICPBackend,
-            "GenZ-ICP: adaptively weighted point-to-plane/point-to-point scan-to-map ICP (corridor-robust), "
-            "odometry as prediction",
-            GenZICPParams,
-        )
-    ]
+    """The backend ``genz-icp``: its factory, description and options."""
+    return [Provider("backend", NAME, GenZICPBackend, DESCRIPTION, GenZICPParams)]

@@ -75,28 +75,21 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynfilter.api import Provider, UserError, hookimpl, invert, native_points, option
+from dynfilter.api import Provider, UserError, hookimpl, native_points, option
 
+from . import _kiss_family as family
 from ._common import (
-    AccumulatedMap,
     DeskewParams,
     ScanMatcherParams,
-    TargetUpdateGate,
     check_height_band,
-    check_prior,
-    check_scan,
-    check_times,
     height_band_option,
     in_height_band,
     native_pose,
     native_times,
-    planar_enabled,
-    planar_pose,
-    sweep_motion,
     target_update_angle_option,
     target_update_distance_option,
 )
-from ._gate import ConsistencyGate, predicted_report
+from ._gate import predicted_report
 
 __all__ = ["KissICPBackend", "KissICPParams", "interpolate_motion"]
 
@@ -157,45 +150,18 @@ class KissICPBackend:
         except ImportError as error:  # pragma: no cover - kiss-icp is a dependency
             raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})") from error
         config = KISSConfig()
-        config.data.max_range, config.data.min_range, config.data.deskew = p.max_range, p.min_range, p.deskew
-        config.mapping.voxel_size = p.voxel_size
-        config.mapping.max_points_per_voxel = p.max_points_per_voxel
-        config.registration.max_num_iterations = p.max_num_iterations
-        config.registration.convergence_criterion = p.convergence_criterion
-        config.registration.max_num_threads = p.num_threads
-        config.adaptive_threshold.initial_threshold = p.initial_threshold
-        config.adaptive_threshold.min_motion_th = p.min_motion_th
-        config.adaptive_threshold.fixed_threshold = p.fixed_threshold if p.fixed_threshold > 0 else None
+        family.configure(config, p)
         self.config = config
         self._voxel_down_sample = voxel_down_sample
-        self._preprocessor = get_preprocessor(config)
-        self._threshold = get_threshold_estimator(config)
-        self._registration = get_registration(config)
-        self.local_map = get_voxel_hash_map(config)
-        self._use_prior = p.use_prior
+        self._preprocessor, self._threshold, self._registration, self.local_map = family.parts(
+            config, get_preprocessor, get_threshold_estimator, get_registration, get_voxel_hash_map
+        )
+        family.init_state(self, p)
         self._band = check_height_band(p.registration_z_range, NAME)
-        self._planar = planar_enabled(p.planar)
-        self._gate = ConsistencyGate(p)
-        #: What scan matching did with the last scan (:class:`dynfilter.types.RegistrationReport`).
-        self.last_registration = None
-        self._map_gate = TargetUpdateGate(p.target_update_distance, p.target_update_angle_deg)
-        self._deskew_limits = (p.deskew_max_speed, p.deskew_max_turn_rate_deg)
         self._map_source = p.map_source
-        self._map = AccumulatedMap(p.map_voxel_size, p.map_max_points)
-        self._last_pose = np.eye(4)
-        self._last_delta = np.eye(4)
-        self._first = True
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
-        points = check_scan(points, NAME)
-        times = check_times(point_times, len(points), NAME)
-        prior = check_prior(motion_prior, NAME) if self._use_prior else None
-        # The first scan defines the map frame: no motion since "before".
-        delta = np.eye(4) if self._first else (prior if prior is not None else native_pose(self._last_delta))
-        # Deskew only with a motion that fits in one sweep (see _common.sweep_motion).
-        deskewed = (
-            self.config.data.deskew and not self._first and sweep_motion(delta, times, *self._deskew_limits) is not None
-        )
+        points, times, prior, delta, deskewed = family.prediction(self, points, point_times, motion_prior, NAME)
         frame = self._preprocessor.preprocess(
             native_points(points), native_times(times) if deskewed else np.empty(0), delta
         )
@@ -218,17 +184,8 @@ class KissICPBackend:
                     kernel=sigma,
                 )
             )
-            if self._planar:
-                registered = planar_pose(initial_guess, registered)
-            new_pose, self.last_registration = self._gate.judge(initial_guess, registered, prior)
-            if self.last_registration.status == "registered":  # a rejected one teaches the threshold nothing
-                self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
-        if self._map_gate.due(new_pose) and len(frame_downsample):
-            self.local_map.update(native_points(frame_downsample), native_pose(new_pose))
-            self._map_gate.take(new_pose)
-        self._last_delta = invert(self._last_pose) @ new_pose
-        self._last_pose = np.asarray(new_pose, dtype=np.float64)
-        self._first = False
+            new_pose = family.accept(self, initial_guess, registered, prior)
+        family.advance(self, new_pose, frame_downsample)
         if self._map_source == "accumulated":
             self._map.add(frame.astype(np.float32), self._last_pose)
         if deskewed:
@@ -243,14 +200,11 @@ class KissICPBackend:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            KissICPBackend,
-            "KISS-ICP: point-to-point scan-to-local-map ICP with adaptive threshold, odometry as the prediction",
-            KissICPParams,
-        )
-    ]
+    """The backend ``kiss-icp``: its factory, description and options."""
+    return [Provider("backend", NAME, KissICPBackend, DESCRIPTION, KissICPParams)]

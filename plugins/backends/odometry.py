@@ -51,14 +51,11 @@ class OdometryBackend:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "wheel odometry only: chains the motion priors, no registration (the paper's baseline)"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            OdometryBackend,
-            "wheel odometry only: chains the motion priors, no registration (the paper's baseline)",
-            OdometryParams,
-        )
-    ]
+    """The backend ``odometry``: its factory, description and options."""
+    return [Provider("backend", NAME, OdometryBackend, DESCRIPTION, OdometryParams)]

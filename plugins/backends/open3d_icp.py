@@ -79,10 +79,7 @@ from ._common import (
     ScanMatcherParams,
     TargetUpdateGate,
     check_height_band,
-    check_prior,
-    check_scan,
-    check_times,
-    deskewed_in_range,
+    checked_deskewed_scan,
     height_band_option,
     in_height_band,
     native_pose,
@@ -433,20 +430,7 @@ class Open3DBackend:
     # ---- Backend interface -------------------------------------------------------------
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
-        points = check_scan(points, NAME)
-        prior = check_prior(motion_prior, NAME)
-        times = check_times(point_times, len(points), NAME)
-        # Deskew with the motion since the previous scan (none yet for the first one).
-        motion = None if not self.deskew or self._pose is None else (prior if prior is not None else self._last_motion)
-        points = deskewed_in_range(
-            points,
-            times,
-            motion,
-            max_speed=self.deskew_max_speed,
-            max_turn_rate_deg=self.deskew_max_turn_rate_deg,
-            min_range=self.min_range,
-            max_range=self.max_range,
-        )
+        points, prior = checked_deskewed_scan(self, NAME, points, point_times, motion_prior)
         if self._pose is None:
             pose = np.eye(4)
         else:
@@ -486,14 +470,11 @@ class Open3DBackend:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            Open3DBackend,
-            "Open3D: multi-scale point-to-plane ICP or GICP against a local map, optional pose-graph loop closure",
-            Open3DParams,
-        )
-    ]
+    """The backend ``open3d``: its factory, description and options."""
+    return [Provider("backend", NAME, Open3DBackend, DESCRIPTION, Open3DParams)]

@@ -345,14 +345,11 @@ class SimpleICP:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            SimpleICP,
-            "the paper's ICP, scan to (key)scan, odometry as initial guess: point-to-plane or point-to-point (eq. 1)",
-            SimpleICPParams,
-        )
-    ]
+    """The backend ``simple-icp``: its factory, description and options."""
+    return [Provider("backend", NAME, SimpleICP, DESCRIPTION, SimpleICPParams)]

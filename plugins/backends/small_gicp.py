@@ -50,10 +50,7 @@ from ._common import (
     DeskewParams,
     ScanMatcherParams,
     TargetUpdateGate,
-    check_prior,
-    check_scan,
-    check_times,
-    deskewed_in_range,
+    checked_deskewed_scan,
     native_pose,
     planar_enabled,
     planar_pose,
@@ -155,20 +152,7 @@ class SmallGICPBackend:
         return sg.align(target, source, tree, registration_type="GICP", **common)
 
     def register(self, points, *, point_times=None, motion_prior=None) -> np.ndarray:
-        points = check_scan(points, NAME)
-        prior = check_prior(motion_prior, NAME)
-        times = check_times(point_times, len(points), NAME)
-        # Deskew with the motion since the previous scan (none yet for the first one).
-        motion = None if not self.deskew or self._pose is None else (prior if prior is not None else self._last_motion)
-        in_range = deskewed_in_range(
-            points,
-            times,
-            motion,
-            max_speed=self.deskew_max_speed,
-            max_turn_rate_deg=self.deskew_max_turn_rate_deg,
-            min_range=self.min_range,
-            max_range=self.max_range,
-        )
+        in_range, prior = checked_deskewed_scan(self, NAME, points, point_times, motion_prior)
         source = None
         if len(in_range) >= self.num_neighbors:
             source, _ = self._sg.preprocess_points(
@@ -204,14 +188,11 @@ class SmallGICPBackend:
         return self._map.points()
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "backend",
-            NAME,
-            SmallGICPBackend,
-            "small_gicp: scan-to-local-map GICP (or VGICP), odometry as initial guess",
-            SmallGICPParams,
-        )
-    ]
+    """The backend ``small-gicp``: its factory, description and options."""
+    return [Provider("backend", NAME, SmallGICPBackend, DESCRIPTION, SmallGICPParams)]

@@ -81,14 +81,11 @@ class GroundTruthDetector:
         return detections
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "boxes (and masks) from the sensor's ground truth: removal measured apart from detection"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "detector",
-            "ground-truth",
-            GroundTruthDetector,
-            "boxes (and masks) from the sensor's ground truth: removal measured apart from detection",
-            GroundTruthParams,
-        )
-    ]
+    """The detector ``ground-truth``: its factory, description and options."""
+    return [Provider("detector", "ground-truth", GroundTruthDetector, DESCRIPTION, GroundTruthParams)]

@@ -229,14 +229,11 @@ class LidarGuidedDetector(YoloDetector):
         )
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call"
+
+
 @hookimpl
 def dynfilter_providers() -> list[Provider]:
-    return [
-        Provider(
-            "detector",
-            "lidar-guided",
-            LidarGuidedDetector,
-            "YOLO on the whole image plus crops around person-sized LiDAR clusters (far people), batched in one call",
-            LidarGuidedParams,
-        )
-    ]
+    """The detector ``lidar-guided``: its factory, description and options."""
+    return [Provider("detector", "lidar-guided", LidarGuidedDetector, DESCRIPTION, LidarGuidedParams)]

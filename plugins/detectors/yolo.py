@@ -463,14 +463,11 @@ def _check_image(image, name: str) -> None:
         raise InputError(f"camera {name!r}: image has dtype {image.dtype}, expected uint8 (RGB 0-255)")
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people"
+
+
 @hookimpl
 def dynfilter_providers() -> list[Provider]:
-    return [
-        Provider(
-            "detector",
-            "yolo",
-            YoloDetector,
-            "YOLOX / YOLOv5 / YOLOv8 (YOLO11) ONNX detector on onnxruntime, optional tiling for small people",
-            YoloParams,
-        )
-    ]
+    """The detector ``yolo``: its factory, description and options."""
+    return [Provider("detector", "yolo", YoloDetector, DESCRIPTION, YoloParams)]

@@ -39,12 +39,12 @@ from dynfilter.api import (
     PLY_TYPE_BYTES,
     CameraIntrinsics,
     CameraView,
-    CorruptFrame,
     Frame,
     InputError,
     Provider,
     RecordedFrames,
     as_transform,
+    frame_reader,
     hookimpl,
     option,
 )
@@ -244,14 +244,9 @@ class FolderSensor(RecordedFrames):
     def __len__(self) -> int:
         return len(self.scan_paths)
 
+    @frame_reader
     def read(self, index: int) -> Frame:
         """Frame ``index``; CorruptFrame when its point file, image or depth image cannot be used."""
-        try:
-            return self._read(index)
-        except InputError as error:
-            raise CorruptFrame(str(error), index=index) from error
-
-    def _read(self, index: int) -> Frame:
         points, intensity = read_point_file(self.scan_paths[index])
         frame = Frame(index=index, timestamp=float(self.times[index]), points=points, intensity=intensity)
         if self.image_paths is not None:
@@ -285,15 +280,11 @@ def open_folder_path(path: Path) -> dict | None:
     return {"path": str(path)} if path.is_dir() and _scan_folder(path) is not None else None
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "a folder of PLY/PCD scans (Open3D), optional images/ and depth/, calibration.toml or .json"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "folder",
-            FolderSensor,
-            "a folder of PLY/PCD scans (Open3D), optional images/ and depth/, calibration.toml or .json",
-            FolderParams,
-            open_path=open_folder_path,
-        )
-    ]
+    """The sensor ``folder``: its factory, description and options."""
+    return [Provider("sensor", "folder", FolderSensor, DESCRIPTION, FolderParams, open_path=open_folder_path)]

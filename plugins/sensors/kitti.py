@@ -41,13 +41,13 @@ from dynfilter.api import (
     STATIC_ID,
     CameraIntrinsics,
     CameraView,
-    CorruptFrame,
     Detection,
     Frame,
     GroundTruth,
     InputError,
     Provider,
     RecordedFrames,
+    frame_reader,
     hookimpl,
     option,
     transform_points,
@@ -242,14 +242,9 @@ class KittiSensor(RecordedFrames):
     def __len__(self) -> int:
         return len(self.stems)
 
+    @frame_reader
     def read(self, index: int) -> Frame:
         """Frame ``index`` (position in the sorted scan list); CorruptFrame when it cannot be read."""
-        try:
-            return self._read(index)
-        except InputError as error:
-            raise CorruptFrame(str(error), index=index) from error
-
-    def _read(self, index: int) -> Frame:
         stem = self.stems[index]
         points, intensity = read_velodyne_bin(self.layout.scans / f"{stem}.bin")
         calibration = self.calibrations[index]
@@ -416,15 +411,11 @@ def open_kitti_path(path: Path) -> dict | None:
     return None
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "kitti",
-            KittiSensor,
-            "KITTI-style folders: velodyne/*.bin + image_2 + calib (odometry, object, tracking calib, raw layout)",
-            KittiParams,
-            open_path=open_kitti_path,
-        )
-    ]
+    """The sensor ``kitti``: its factory, description and options."""
+    return [Provider("sensor", "kitti", KittiSensor, DESCRIPTION, KittiParams, open_path=open_kitti_path)]

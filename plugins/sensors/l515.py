@@ -30,6 +30,7 @@ import numpy as np
 
 from dynfilter.api import (
     GROUND_ROBOT,
+    T_LIDAR_CAMERA_AXES,
     CameraIntrinsics,
     CameraView,
     CorruptFrame,
@@ -40,7 +41,6 @@ from dynfilter.api import (
     depth_to_points,
     hookimpl,
     invert,
-    make_transform,
     option,
     transform_points,
 )
@@ -53,14 +53,11 @@ __all__ = [
     "L515Recording",
     "open_l515",
     "recording_frame_count",
-    "T_LIDAR_CAMERA_AXES",
     "open_l515_path",
 ]
 
 log = logging.getLogger("dynfilter.sensors")
 
-#: Camera optical axes (x right, y down, z forward) -> LiDAR axes (x forward, y left, z up).
-T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
 
 _COLOR_CONVERSIONS = {
     "rgb8": None,
@@ -390,16 +387,13 @@ def open_l515_path(path: Path) -> dict | None:
     return {"path": str(path)} if is_realsense_recording(Path(path)) else None
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = (
+    "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; depth is the point cloud"
+)
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "l515",
-            open_l515,
-            "Intel RealSense L515 RGB-D camera via pyrealsense2: live, or .db3/.bag recordings; "
-            "depth is the point cloud",
-            L515Params,
-            open_path=open_l515_path,
-        )
-    ]
+    """The sensor ``l515``: its factory, description and options."""
+    return [Provider("sensor", "l515", open_l515, DESCRIPTION, L515Params, open_path=open_l515_path)]

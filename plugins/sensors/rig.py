@@ -448,6 +448,7 @@ def open_rig(params: RigParams) -> RigSensor:
 
 @hookimpl
 def dynfilter_providers():
+    """The sensor ``rig``: its factory, description and options."""
     return [
         Provider(
             "sensor",

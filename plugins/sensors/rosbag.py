@@ -473,15 +473,11 @@ def open_rosbag_path(path: Path) -> dict | None:
     return {"path": str(reader_path(path)), **{k: v for k, v in chosen.items() if v}}
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "ROS 1 .bag and ROS 2 bags (sqlite3, mcap): PointCloud2 + Image/CompressedImage + CameraInfo + Odometry"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "rosbag",
-            RosbagSensor,
-            "ROS 1 .bag and ROS 2 bags (sqlite3, mcap): PointCloud2 + Image/CompressedImage + CameraInfo + Odometry",
-            RosbagParams,
-            open_path=open_rosbag_path,
-        )
-    ]
+    """The sensor ``rosbag``: its factory, description and options."""
+    return [Provider("sensor", "rosbag", RosbagSensor, DESCRIPTION, RosbagParams, open_path=open_rosbag_path)]

@@ -258,6 +258,7 @@ class SimulatedWorld(SimulatedCorridor):
 
 @hookimpl
 def dynfilter_providers():
+    """The sensor ``simulated-corridor``: its factory, description and options."""
     return [
         Provider(
             "sensor",

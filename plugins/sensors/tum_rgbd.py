@@ -27,9 +27,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from dynfilter.api import (
+    T_LIDAR_CAMERA_AXES,
     CameraIntrinsics,
     CameraView,
-    CorruptFrame,
     Frame,
     GroundTruth,
     InputError,
@@ -37,6 +37,7 @@ from dynfilter.api import (
     RecordedFrames,
     UserError,
     depth_to_points,
+    frame_reader,
     hookimpl,
     invert,
     make_transform,
@@ -51,14 +52,11 @@ __all__ = [
     "read_trajectory",
     "interpolate_pose",
     "open_tum_path",
-    "T_LIDAR_CAMERA_AXES",
     "TUM_INTRINSICS",
 ]
 
 log = logging.getLogger("dynfilter.sensors")
 
-#: Camera optical axes -> LiDAR axes (x forward, y left, z up).
-T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
 #: fx fy cx cy of the benchmark's cameras (its "intrinsic camera calibration" page).
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -229,14 +227,9 @@ class TumRgbdSensor(RecordedFrames):
             return np.empty(0), np.empty((0, 4, 4))
         return self.trajectory_times.copy(), self._map_from_world @ self.trajectory
 
+    @frame_reader
     def read(self, index: int) -> Frame:
         """Frame ``index``; CorruptFrame when its colour or depth image cannot be used."""
-        try:
-            return self._read(index)
-        except InputError as error:
-            raise CorruptFrame(str(error), index=index) from error
-
-    def _read(self, index: int) -> Frame:
         depth_time, depth_path, rgb_time, rgb_path = self.entries[index]
         bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
         if bgr is None:
@@ -289,15 +282,11 @@ def open_tum_path(path: Path) -> dict | None:
     return None
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "tum-rgbd",
-            TumRgbdSensor,
-            "TUM RGB-D sequences: depth images as the point cloud, ground-truth trajectory for evaluation",
-            TumRgbdParams,
-            open_path=open_tum_path,
-        )
-    ]
+    """The sensor ``tum-rgbd``: its factory, description and options."""
+    return [Provider("sensor", "tum-rgbd", TumRgbdSensor, DESCRIPTION, TumRgbdParams, open_path=open_tum_path)]

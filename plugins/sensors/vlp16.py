@@ -35,7 +35,7 @@ from typing import Literal
 
 import numpy as np
 
-from dynfilter.api import GROUND_ROBOT, Frame, InputError, Provider, UserError, hookimpl, option
+from dynfilter.api import GROUND_ROBOT, Frame, InputError, Provider, UserError, handed_over, hookimpl, option
 
 from .velodyne_checks import PacketCheck
 from .velodyne_offsets import ScanPackets
@@ -303,13 +303,7 @@ class VLP16Sensor:
             )
             receiver.start()
             self.listening.set()
-            while True:
-                item = received.get()
-                if item is _END:
-                    return
-                if isinstance(item, BaseException):
-                    raise item
-                yield item
+            yield from handed_over(received, _END)
         finally:
             stop.set()
             sock.close()
@@ -485,15 +479,11 @@ def open_vlp16_path(path: Path) -> dict | None:
     return None
 
 
+#: What ``dynfilter plugins`` says of this provider.
+DESCRIPTION = "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder"
+
+
 @hookimpl
 def dynfilter_providers():
-    return [
-        Provider(
-            "sensor",
-            "vlp16",
-            VLP16Sensor,
-            "Velodyne VLP-16: live UDP packets (port 2368) or .pcap playback, decoded by velodyne-decoder",
-            VLP16Params,
-            open_path=open_vlp16_path,
-        )
-    ]
+    """The sensor ``vlp16``: its factory, description and options."""
+    return [Provider("sensor", "vlp16", VLP16Sensor, DESCRIPTION, VLP16Params, open_path=open_vlp16_path)]

@@ -47,7 +47,8 @@ What is here
         :class:`LiveSensor`: ``frames()``), :class:`Detector`, :class:`RemovalStrategy`,
         :class:`Backend`; :data:`GROUND_ROBOT` (a sensor's ``platform``);
         :class:`RecordedFrames` (gives a recorded sensor a ``frames()`` through the core's
-        policy), :class:`FrameSource`, :func:`is_recorded`, :func:`sensor_items` (for sensors
+        policy), :func:`frame_reader` (decorates ``read(i)``: an InputError becomes that frame's
+        CorruptFrame), :class:`FrameSource`, :func:`is_recorded`, :func:`sensor_items` (for sensors
         that compose others, as the rig does).
     Data
         :class:`Frame`, :class:`CameraView`, :class:`CameraIntrinsics`, :class:`GroundTruth`,
@@ -65,10 +66,12 @@ What is here
         :func:`as_points`, :func:`as_transform`, :func:`invert`, :func:`make_transform`,
         :func:`yaw_transform`, :func:`transform_points`, :func:`rigid_transform`,
         :func:`native_points` (arrays as a C++ library wants them), :func:`rotation_angle_deg`,
-        :data:`RIGID_TOLERANCE`; :func:`project_points`, :func:`depth_to_points`;
+        :data:`RIGID_TOLERANCE`, :data:`T_LIDAR_CAMERA_AXES` (optical axes to LiDAR axes);
+        :func:`project_points`, :func:`depth_to_points`;
         :class:`VoxelMap`, :func:`voxel_downsample_indices`;
         :func:`load_open3d` and ``o3d`` (Open3D, imported on first use);
-        :data:`PLY_TYPE_BYTES` (PLY property sizes); :func:`cluster_scan` and
+        :data:`PLY_TYPE_BYTES` (PLY property sizes); :func:`handed_over` (a worker thread's
+        queue, read in order up to its end marker, its exceptions raised); :func:`cluster_scan` and
         :class:`ClusterParams` (a scan's object-sized LiDAR clusters above the floor, as the
         removal stage finds them: what a LiDAR-guided detector proposes crops from).
     Driving the engine yourself
@@ -81,9 +84,10 @@ from .config import build_provider
 from .config_tables import MOVED_SENSOR_KEY, MOVED_SENSOR_MESSAGE
 from .engine import Engine, EngineState, UnusableFrame
 from .errors import ConfigError, CorruptFrame, InputError, PluginError, UserError, did_you_mean
-from .frame_source import FrameSource, RecordedFrames, is_recorded, sensor_items
+from .frame_source import FrameSource, RecordedFrames, frame_reader, is_recorded, sensor_items
 from .geometry import (
     RIGID_TOLERANCE,
+    T_LIDAR_CAMERA_AXES,
     as_points,
     as_transform,
     invert,
@@ -98,6 +102,7 @@ from .hookspecs import hookimpl
 from .open3d_loader import load_open3d, o3d
 from .option_values import validate_options
 from .outputs import PLY_TYPE_BYTES
+from .overlap import handed_over
 from .plugins import load_registry
 from .pointcloud import VoxelMap, voxel_downsample_indices
 from .projection import depth_to_points, project_points
@@ -144,6 +149,7 @@ __all__ = [
     "RecordedSensor",
     "LiveSensor",
     "RecordedFrames",
+    "frame_reader",
     "FrameSource",
     "is_recorded",
     "sensor_items",
@@ -185,6 +191,7 @@ __all__ = [
     "native_points",
     "rotation_angle_deg",
     "RIGID_TOLERANCE",
+    "T_LIDAR_CAMERA_AXES",
     "project_points",
     "depth_to_points",
     "VoxelMap",
@@ -192,6 +199,7 @@ __all__ = [
     "load_open3d",
     "o3d",
     "PLY_TYPE_BYTES",
+    "handed_over",
     "ClusterParams",
     "cluster_scan",
     # the engine

@@ -18,6 +18,7 @@ length and reads frame ``i`` (raising :class:`~dynfilter.errors.CorruptFrame` wh
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import queue
@@ -36,6 +37,7 @@ __all__ = [
     "prefetched",
     "read_ahead_depth",
     "RecordedFrames",
+    "frame_reader",
     "CORRUPT_FRAME_POLICIES",
     "READ_AHEAD_FRAMES",
     "READ_AHEAD_ENV",
@@ -213,6 +215,23 @@ class FrameSource:
             raise error
         log.warning("frame %d skipped: %s", error.index, error)
         self.skipped.append((error.index, str(error)))
+
+
+def frame_reader(read):
+    """Decorator for a recorded sensor's ``read(i)``: an :class:`~dynfilter.errors.InputError` about
+    frame ``i`` (a damaged file of that frame) becomes a :class:`CorruptFrame` for it, which the
+    core skips or stops on by ``[pipeline] on_corrupt_frame``."""
+
+    @functools.wraps(read)
+    def checked_read(self, index: int) -> Frame:
+        try:
+            return read(self, index)
+        except CorruptFrame:
+            raise
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
+
+    return checked_read
 
 
 class RecordedFrames:

@@ -35,6 +35,7 @@ __all__ = [
     "tum_to_pose",
     "rotation_angle_deg",
     "yaw_transform",
+    "T_LIDAR_CAMERA_AXES",
 ]
 
 
@@ -159,3 +160,8 @@ def tum_to_pose(values) -> np.ndarray:
     """A TUM tuple ``tx ty tz qx qy qz qw`` as a 4 x 4 pose."""
     values = np.asarray(values, dtype=np.float64)
     return make_transform(Rotation.from_quat(values[3:7]).as_matrix(), values[:3])
+
+
+#: A camera's optical axes (x right, y down, z forward) to the LiDAR axis convention (x forward,
+#: y left, z up): what a depth camera used as the "LiDAR" (L515, TUM RGB-D) rotates its points by.
+T_LIDAR_CAMERA_AXES = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from .types import Detection, Frame
 
-__all__ = ["Prepared", "prepared_frames", "WORKER_STOP_WAIT_S"]
+__all__ = ["Prepared", "prepared_frames", "handed_over", "WORKER_STOP_WAIT_S"]
 
 #: How long an interrupted run waits for the read-and-detect worker to finish its frame (seconds);
 #: a slower detector is left to finish in its (daemon) thread while the run ends.
@@ -56,13 +56,7 @@ def prepared_frames(
     worker = threading.Thread(target=work, name="dynfilter-read-detect", daemon=True)
     worker.start()
     try:
-        while True:
-            item = ahead.get()
-            if item is done:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
+        yield from handed_over(ahead, done)
     finally:
         stop.set()
         # Unblock a worker waiting on a full queue, but never wait for a busy detector:
@@ -78,6 +72,18 @@ def prepared_frames(
                 ahead.get_nowait()
             except queue.Empty:
                 break
+
+
+def handed_over(items: queue.Queue, end) -> Iterator:
+    """What a worker thread puts on ``items``, in order, until it puts ``end``; an exception it
+    puts there is raised here, in the consumer's thread."""
+    while True:
+        item = items.get()
+        if item is end:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
 
 
 def _prepare(frame: Frame, detect, read_ms: float) -> Prepared:

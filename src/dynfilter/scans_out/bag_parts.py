@@ -73,27 +73,18 @@ def _open_writer(path: Path, storage: str):
 
 
 def _add_connection(writer, storage: str, spec: ConnectionSpec, typestore):
-    if storage == ROS1:
-        known = spec.msgdef is not None and spec.digest is not None
-        return writer.add_connection(
-            spec.topic,
-            spec.msgtype,
-            typestore=None if known else typestore,
-            msgdef=spec.msgdef if known else None,
-            md5sum=spec.digest if known else None,
-            callerid=spec.callerid,
-            latching=spec.latching,
-        )
     known = spec.msgdef is not None and spec.digest is not None
-    return writer.add_connection(
-        spec.topic,
-        spec.msgtype,
-        typestore=None if known else typestore,
-        msgdef=spec.msgdef if known else None,
-        rihs01=spec.digest if known else None,
-        serialization_format=spec.serialization_format,
-        offered_qos_profiles=spec.offered_qos_profiles,
-    )
+    # A known definition is declared as it was; otherwise the typestore's is used.
+    declared = {"typestore": None if known else typestore, "msgdef": spec.msgdef if known else None}
+    if storage == ROS1:
+        extra = {"md5sum": spec.digest if known else None, "callerid": spec.callerid, "latching": spec.latching}
+    else:
+        extra = {
+            "rihs01": spec.digest if known else None,
+            "serialization_format": spec.serialization_format,
+            "offered_qos_profiles": spec.offered_qos_profiles,
+        }
+    return writer.add_connection(spec.topic, spec.msgtype, **declared, **extra)
 
 
 def open_bag_reader(path: Path, storage: str):
