@@ -74,7 +74,7 @@ def prediction(backend, points, point_times, motion_prior, name: str) -> tuple:
         and not backend._first
         and sweep_motion(delta, times, *backend._deskew_limits) is not None
     )
-    return prior, delta, deskewed
+    return points, times, prior, delta, deskewed
 
 
 def accept(backend, initial_guess: np.ndarray, registered: np.ndarray, prior) -> np.ndarray:
