@@ -77,7 +77,7 @@ class FramesInMemory:
 class _BenchPlugin:
     @hookimpl
     def dynfilter_providers(self):
-        return [Provider("sensor", "frames-in-memory", FramesInMemory, "benchmark: frames rendered beforehand", ())]
+        return [Provider("sensor", "frames-in-memory", FramesInMemory, "benchmark: frames rendered beforehand")]
 
 
 def render_frames(preset: str, count: int) -> list:

@@ -34,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_io import write_summary  # noqa: E402  (examples/ is not a package)
+from long_run import wait_until_bound  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench_results" / "relay.json"
@@ -46,19 +47,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def wait_until_bound(port: int, timeout: float = 30.0) -> bool:
-    """Wait until someone listens on UDP ``127.0.0.1:port`` (our own bind attempt then fails)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                return True
-        time.sleep(0.02)
-    return False
 
 
 def person_room_packets(rotations: int, start_time_us: float = 1_000_000.0) -> list[tuple[float, bytes]]:
@@ -196,8 +184,8 @@ def _image_plugin(image_path: Path):
     T_camera_lidar = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 
     class WithImage:
-        def __init__(self, *params, **options):  # whichever way the vlp16 provider takes its options
-            self.lidar = vlp16.factory(*params, **options)
+        def __init__(self, params):  # the vlp16 provider's own params
+            self.lidar = vlp16.factory(params)
             self.platform = self.lidar.platform
 
         def frames(self):
