@@ -106,6 +106,9 @@ class Engine:
         problem = frame_problem(frame, state.previous)
         if problem is not None:
             raise UnusableFrame(frame.index, problem)
+        finite = np.isfinite(frame.points).all(axis=1)  # the one pass over the points: nothing after sees NaN
+        if not finite.any():
+            raise UnusableFrame(frame.index, "empty scan (no finite points)")
         timings: dict[str, float] = {}
         if detections is None:
             start = time.perf_counter()
@@ -113,7 +116,6 @@ class Engine:
             timings["detect"] = _ms_since(start)
 
         start = time.perf_counter()
-        finite = np.isfinite(frame.points).all(axis=1)
         removed = self._removal(frame, detections, finite)
         kept = finite.copy()
         kept[removed.removed] = False
@@ -148,12 +150,11 @@ class Engine:
 
 
 def frame_problem(frame: Frame, previous: Frame | None) -> str | None:
-    """Why a frame cannot be used (then it is skipped and reported), or None."""
+    """Why a frame's shape or time make it unusable (then it is skipped and reported), or None;
+    a scan with no finite point is refused by :meth:`Engine.step` itself."""
     points = frame.points
     if points.ndim != 2 or points.shape[1] != 3:
         return f"scan has shape {points.shape}, expected N x 3"
-    if not np.isfinite(points).all(axis=1).any():
-        return "empty scan (no finite points)"
     if previous is not None and not frame.timestamp > previous.timestamp:
         return (
             f"timestamp {frame.timestamp:.6f} s is not after the previous frame's "
