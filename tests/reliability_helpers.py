@@ -168,3 +168,20 @@ def invoke(*args) -> Invocation:
         stack = "".join(traceback.format_exception(result.exception))
         return Invocation(1, result.stdout, result.stderr + stack)
     return Invocation(result.exit_code, result.stdout, result.stderr)
+
+
+def lidar_only_corridor(frames: int, *, flush_every: int | None = None) -> list[str]:
+    """``--set`` arguments that make ``examples/corridor.toml`` a LiDAR-only run of ``frames``
+    frames (no images, detector, removal or rerun): quick frames for the tests that race, kill or
+    signal a run; ``flush_every`` makes it flush that often."""
+    tables = {
+        "sensor.preset": "continuous",
+        "sensor.frames": frames,
+        "sensor.render_images": "false",
+        "removal.name": "none",
+        "detector.name": "none",
+        "rerun.enabled": "false",
+    }
+    if flush_every is not None:
+        tables["output.flush_every"] = flush_every
+    return [argument for key, value in tables.items() for argument in ("--set", f"{key}={value}")]

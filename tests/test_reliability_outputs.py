@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 import pytest
-from reliability_helpers import REPO, invoke, kitti_config, start_dynfilter, write_kitti_folder
+from reliability_helpers import REPO, invoke, kitti_config, lidar_only_corridor, start_dynfilter, write_kitti_folder
 from test_bad_input import assert_user_error, summary_of
 
 from dynfilter.api import Provider, hookimpl, option
@@ -122,18 +122,7 @@ def test_a_second_run_into_a_folder_in_use_exits_2_naming_the_holder(tmp_path):
         "--output",
         run,
         "--no-progress",
-        "--set",
-        "sensor.preset=continuous",
-        "--set",
-        "sensor.frames=400",
-        "--set",
-        "sensor.render_images=false",
-        "--set",
-        "removal.name=none",
-        "--set",
-        "detector.name=none",
-        "--set",
-        "rerun.enabled=false",
+        *lidar_only_corridor(400),
     )
     try:
         deadline = time.monotonic() + 120

@@ -18,7 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from reliability_helpers import REPO, dynfilter, invoke, kitti_config, start_dynfilter, write_kitti_folder
+from reliability_helpers import (
+    REPO,
+    dynfilter,
+    invoke,
+    kitti_config,
+    lidar_only_corridor,
+    start_dynfilter,
+    write_kitti_folder,
+)
 from test_bad_input import assert_user_error, summary_of
 
 from dynfilter.outputs import read_removed, read_trajectory
@@ -128,22 +136,7 @@ def test_resume_with_tracking_and_moving_clusters_is_bit_identical(tmp_path):
 
 # -- 11. SIGTERM ----------------------------------------------------------------------------------
 
-CORRIDOR_RUN = [
-    "--set",
-    "sensor.preset=continuous",
-    "--set",
-    "sensor.frames=400",
-    "--set",
-    "sensor.render_images=false",
-    "--set",
-    "removal.name=none",
-    "--set",
-    "detector.name=none",
-    "--set",
-    "output.flush_every=2",
-    "--set",
-    "rerun.enabled=false",
-]
+CORRIDOR_RUN = lidar_only_corridor(400, flush_every=2)
 
 
 def test_sigterm_flushes_the_outputs_and_exits_143(tmp_path):
