@@ -138,15 +138,14 @@ class Engine:
             return RemovalResult(replayed, replayed=True)
         if finite.all():
             result = self.removal.remove(frame, detections)
-        else:
-            # Strategies see only finite points; their indices are mapped back onto the full scan.
-            frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
-            original = np.flatnonzero(finite)
-            result = self.removal.remove(finite_subset(frame, finite), detections)
-            result = replace(result, removed=_checked_indices(result.removed, len(original), frame.index)).onto(
-                original
-            )
-        return replace(result, removed=_checked_indices(result.removed, len(frame.points), frame.index))
+            return replace(result, removed=_checked_indices(result.removed, len(frame.points), frame.index))
+        # Strategies see only finite points; their indices are mapped back onto the full scan
+        # (``original`` is increasing, so checked subset indices stay sorted and unique).
+        frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
+        original = np.flatnonzero(finite)
+        result = self.removal.remove(finite_subset(frame, finite), detections)
+        checked = _checked_indices(result.removed, len(original), frame.index)
+        return replace(result, removed=checked).onto(original)
 
 
 def frame_problem(frame: Frame, previous: Frame | None) -> str | None:
