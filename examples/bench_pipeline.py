@@ -27,11 +27,16 @@ run interleaved (``--repeats`` rounds, medians over the rounds):
 * ``dynfilter kiss-icp, no detection``;
 * ``dynfilter full (defaults)`` -- YOLOX-Nano, ``rgbd-cluster-nn``, ``kiss-icp``, every
   option at its default (so overlapped where there are 2+ cores);
-* ``dynfilter full, overlap = false``.
+* ``dynfilter full, overlap = false``;
+* ``dynfilter full, verify off`` -- the defaults with ``[removal.verify] enabled = false``: what the
+  LiDAR verification of every detection costs.
 
-Wall and CPU (``time.process_time``) ms per frame, per-stage medians and p95 (the
-pipeline's own timings; ``read`` is the time the main loop waits for a frame), the
-ratio to the reference; writes ``bench_results/pipeline_recorded.json``.
+Wall and CPU (``time.process_time``) ms per frame of the whole run, per-stage medians and p95 (the
+pipeline's own timings; ``read`` is the time the main loop waits for a frame), the ratio to the
+reference; and the run split in two: the frame loop (``summary.json``'s ``throughput``: the mean
+wall time of one pass, frame in to observers done -- what a robot streaming for hours sees) and the
+one-off finish (final map, overview, trajectory files), each with its ratio. The reference has no
+finish. Writes ``bench_results/pipeline_recorded.json``.
 
     DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py --recorded [--frames 120] [--repeats 3]
 
@@ -251,6 +256,8 @@ def _recorded_result(frames: int, wall: float, cpu: float, timings: dict) -> dic
         "wall_ms_per_frame": 1000.0 * wall / frames,
         "cpu_ms_per_frame": 1000.0 * cpu / frames,
         "frames_per_s": frames / wall,
+        "loop_ms_per_frame": 1000.0 * wall / frames,  # replaced by the pipeline's own loop time for dynfilter
+        "finish_s": 0.0,
         "stages_ms": {
             stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
             for stage, v in timings.items()
@@ -272,6 +279,9 @@ def run_dynfilter(tables: dict, scratch: Path) -> dict:
     }
     result["threads"] = summary["threads"]
     result["points_removed"] = summary["points_removed"]
+    # The frame loop alone (a robot's steady state) and the one-off finish (final map, overview, files).
+    result["loop_ms_per_frame"] = summary["throughput"]["frame_wall_ms"]["mean"]
+    result["finish_s"] = summary["throughput"]["finish_s"]
     return result
 
 
@@ -285,6 +295,11 @@ def recorded_variants(sensor: dict, reference_scans, backend_options: dict) -> d
         "dynfilter full (defaults)": lambda scratch: run_dynfilter({"sensor": sensor, **FULL_TABLES}, scratch),
         "dynfilter full, overlap = false": lambda scratch: run_dynfilter(
             {"sensor": sensor, **FULL_TABLES, "pipeline": {"overlap": False}}, scratch
+        ),
+        # What the LiDAR verification of every detection (issue 16, on by default) costs indoors.
+        "dynfilter full, verify off": lambda scratch: run_dynfilter(
+            {"sensor": sensor, **FULL_TABLES, "removal": {**FULL_TABLES["removal"], "verify": {"enabled": False}}},
+            scratch,
         ),
     }
 
@@ -316,6 +331,8 @@ def interleaved(variants: dict, repeats: int, scratch: Path) -> dict:
             "wall_ms_per_frame": median("wall_ms_per_frame"),
             "cpu_ms_per_frame": median("cpu_ms_per_frame"),
             "frames_per_s": median("frames_per_s"),
+            "loop_ms_per_frame": median("loop_ms_per_frame"),
+            "finish_s": median("finish_s"),
             "wall_ms_per_frame_runs": [round(r["wall_ms_per_frame"], 2) for r in results],
             "stages_ms": stages,
             **({"threads": results[0]["threads"]} if "threads" in results[0] else {}),
@@ -323,6 +340,8 @@ def interleaved(variants: dict, repeats: int, scratch: Path) -> dict:
     reference = table["kiss-icp API"]["wall_ms_per_frame"]
     for row in table.values():
         row["ratio_to_kiss_icp_api"] = row["wall_ms_per_frame"] / reference
+        row["loop_ratio_to_kiss_icp_api"] = row["loop_ms_per_frame"] / reference
+        row["loop_frames_per_s"] = 1000.0 / row["loop_ms_per_frame"]
     return table
 
 
@@ -330,7 +349,7 @@ def print_recorded(title: str, table: dict) -> None:
     stages = list(STAGES)
     print(
         f"\n{title}\n{'variant':<34}{'wall ms':>9}{'CPU ms':>8}{'ratio':>7}{'Hz':>6}"
-        + "".join(f"{s + ' med/p95':>16}" for s in stages)
+        f"{'loop ms':>9}{'ratio':>7}{'Hz':>6}{'finish s':>9}" + "".join(f"{s + ' med/p95':>16}" for s in stages)
     )
     for name, r in table.items():
         cells = "".join(
@@ -341,7 +360,9 @@ def print_recorded(title: str, table: dict) -> None:
         )
         print(
             f"{name:<34}{r['wall_ms_per_frame']:>9.1f}{r['cpu_ms_per_frame']:>8.1f}"
-            f"{r['ratio_to_kiss_icp_api']:>7.2f}{r['frames_per_s']:>6.1f}{cells}"
+            f"{r['ratio_to_kiss_icp_api']:>7.2f}{r['frames_per_s']:>6.1f}"
+            f"{r['loop_ms_per_frame']:>9.1f}{r['loop_ratio_to_kiss_icp_api']:>7.2f}{r['loop_frames_per_s']:>6.1f}"
+            f"{r['finish_s']:>9.2f}{cells}"
         )
 
 
@@ -383,9 +404,10 @@ def main_recorded(args) -> None:
                 {"name": "kitti", "path": str(args.kitti_raw)},
                 lambda: kitti_scans(args.kitti_raw),
             )
-        for title, (sensor, reference) in datasets.items():
+        for index, (title, (sensor, reference)) in enumerate(datasets.items()):
             print(f"\n{title}", flush=True)
-            table = interleaved(recorded_variants(sensor, reference, backend_options), args.repeats, scratch / "runs")
+            runs = scratch / f"runs-{index}"  # each dataset's runs in folders of their own
+            table = interleaved(recorded_variants(sensor, reference, backend_options), args.repeats, runs)
             print_recorded(title, table)
             results["datasets"][title] = table
         results["load_average_at_end"] = os.getloadavg()

@@ -37,6 +37,14 @@ def test_experiment_1_removes_people_and_writes_outputs(tmp_path):
     removal = summary["metrics"]["removal"]["in_view"]
     assert removal["recall"] >= 0.95 and removal["static_preservation"] >= 0.99
     assert set(summary["timings_ms"]) >= {"read", "detect", "remove", "register", "map", "observe"}
+    # A pass of the frame loop holds at least the main thread's stages (detection may overlap), and the
+    # finish is counted apart.
+    throughput = summary["throughput"]
+    stage_sum = sum(summary["timings_ms"][stage]["mean"] for stage in ("remove", "register", "observe"))
+    assert throughput["frame_wall_ms"]["mean"] >= stage_sum
+    assert throughput["frames_per_s"] == pytest.approx(1000.0 / throughput["frame_wall_ms"]["mean"])
+    assert throughput["finish_s"] > 0
+    assert json.loads((tmp_path / "summary.json").read_text())["throughput"] == throughput
     removed = read_removed(tmp_path / "removed.npz")
     assert sorted(removed) == list(range(7))
     assert sum(len(v) for v in removed.values()) == summary["points_removed"]

@@ -23,6 +23,7 @@ written last at each flush, so the frames it lists are always covered by
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -151,7 +152,7 @@ def atomic_path(path: Path, check=None):
         os.replace(temporary, path)
     except OSError as error:
         temporary.unlink(missing_ok=True)
-        raise UserError(f"could not write {path}: {error.strerror or error}") from error
+        raise UserError(f"could not write {path}: {_write_error_cause(error, path)}") from error
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
@@ -204,16 +205,17 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
 
 
 def write_map(path: Path, points: np.ndarray) -> None:
-    """The map as PLY or PCD (by the file's suffix), written with Open3D."""
-    from .open3d_loader import load_open3d
+    """The map as a binary little-endian PLY or PCD (by the file's suffix), ``x y z``.
 
-    o3d = load_open3d()
+    Written by :func:`.scans_out.cloud_files.write_cloud_file` (the formats' standard layouts, which
+    Open3D, PCL and CloudCompare read): importing Open3D to write a file cost a run 0.7 s.
+    """
+    from .scans_out.cloud_files import write_cloud_file  # it writes through this module's atomic_path
 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
 
     def whole(temporary: Path) -> None:
-        # Open3D reports a failed write (disk full, file size limit) by returning False or,
-        # for a short write, not at all: the file must be as long as its header promises.
+        # A write cut short (disk full, file size limit) must not replace the last good map.
         problem = _cloud_file_problem(temporary, len(points))
         if problem:
             raise UserError(
@@ -221,16 +223,28 @@ def write_map(path: Path, points: np.ndarray) -> None:
                 f"the previous {Path(path).name} is kept"
             )
 
-    with atomic_path(path, check=whole) as temporary:
-        if len(points) == 0:  # Open3D refuses to write an empty cloud; an empty map is still a valid file
+    if len(points) == 0:  # an empty map is still a valid file, in the simplest form readers accept
+        with atomic_path(path) as temporary:
             temporary.write_text(_EMPTY_CLOUD[Path(path).suffix.lower()], encoding="ascii")
-            return
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        if not o3d.io.write_point_cloud(str(temporary), cloud, write_ascii=False):
-            raise UserError(
-                f"could not write {path}: Open3D's writer failed (disk full or file size limit?); "
-                f"the previous {Path(path).name} is kept"
-            )
+        return
+    # Doubles in PLY; float32 in PCD, as Open3D writes them (its PCD reader reads 8-byte floats as zeros).
+    columns = points if Path(path).suffix.lower() == ".ply" else points.astype(np.float32)
+    write_cloud_file(path, {"x": columns[:, 0], "y": columns[:, 1], "z": columns[:, 2]}, check=whole)
+
+
+def _write_error_cause(error: OSError, path: Path) -> str:
+    """The OS's reason, with the limit hit (free bytes, ``ulimit -f``) and that the last good file stays."""
+    import resource
+
+    cause = error.strerror or str(error)
+    if error.errno == errno.ENOSPC:
+        free = os.statvfs(path.parent)
+        cause += f": {free.f_bavail * free.f_frsize} bytes free"
+    elif error.errno == errno.EFBIG and resource.getrlimit(resource.RLIMIT_FSIZE)[0] != resource.RLIM_INFINITY:
+        cause += f": the file size limit (ulimit -f) is {resource.getrlimit(resource.RLIMIT_FSIZE)[0]} bytes"
+    if error.errno in (errno.ENOSPC, errno.EFBIG) and path.exists():
+        cause += f"; the previous {path.name} is kept"
+    return cause
 
 
 def _short_write_cause(path: Path) -> str:

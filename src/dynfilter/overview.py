@@ -158,7 +158,8 @@ def draw_overview(
     axes.set_xlabel("x (m, map frame)")
     axes.set_ylabel("y (m)")
     axes.set_title(title, fontsize=10)
-    axes.legend(loc="best", fontsize=8, markerscale=6)
+    # Beside the axes, never over the map: loc="best" tests every scattered point (0.35 s on 120 frames).
+    axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, markerscale=6)
     axes.grid(True, linewidth=0.3)
     figure.tight_layout()
     with atomic_path(Path(path)) as temporary:

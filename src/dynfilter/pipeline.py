@@ -139,6 +139,7 @@ class Pipeline:
     def _process_frames(self, run: RunContext, observers: RunObservers) -> None:
         state = EngineState()
         flush_every = self.config.output["flush_every"]
+        passed = time.perf_counter()
         for prepared in self._prepared_frames():
             try:
                 result = self.engine.step(prepared.frame, state, prepared.detections)
@@ -159,6 +160,9 @@ class Pipeline:
             if flush_every and self.stats.frames % flush_every == 0:
                 self._write_summary(None, running=True)
             self._progress_update()
+            now = time.perf_counter()
+            self.stats.frame_wall_ms.append((now - passed) * 1000.0)
+            passed = now
         if self.stats.frames == 0:
             raise InputError(
                 f"no frame could be read from {self._input_name()}{self._skips_text()}; nothing was processed"
@@ -171,8 +175,11 @@ class Pipeline:
         """
         self._progress_close()
         summary = self._summary(interrupted)
+        started = time.perf_counter()
         try:
             observers.finished(run, summary, interrupted is not None)
+            self.stats.finish_s = time.perf_counter() - started
+            summary["throughput"] = self.stats.throughput()
         except Exception as error:
             if interrupted is None:
                 raise

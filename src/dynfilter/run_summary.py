@@ -32,6 +32,11 @@ class RunStats:
     warnings: list = field(default_factory=list)
     warnings_total: int = 0
     timings_ms: dict = field(default_factory=lambda: defaultdict(list))
+    #: Wall time of each pass of the frame loop (one frame in, its observers done): the run's throughput,
+    #: which the stage times do not give when reading and detection overlap the rest.
+    frame_wall_ms: list = field(default_factory=list)
+    #: Wall time the observers took to finish (final map, overview, trajectory files), s.
+    finish_s: float | None = None
 
     def count(self, result: FrameResult, timings_ms: dict[str, float]) -> None:
         """One processed frame: its points, removals, warnings and stage timings."""
@@ -57,6 +62,21 @@ class RunStats:
             }
         return table
 
+    def throughput(self) -> dict:
+        """Frames per second of the frame loop (its mean pass), its passes' quantiles, and the finishing time."""
+        walls = np.asarray(self.frame_wall_ms, dtype=np.float64)
+        loop = {}
+        if len(walls):
+            loop = {
+                "frame_wall_ms": {
+                    "median": float(np.median(walls)),
+                    "p95": float(np.percentile(walls, 95)),
+                    "mean": float(walls.mean()),
+                },
+                "frames_per_s": float(1000.0 / walls.mean()) if walls.mean() > 0 else None,
+            }
+        return {**loop, "finish_s": self.finish_s}
+
     def summary(self, *, skipped: list[dict], status: str, interrupted: str | None, max_skipped_share: float) -> dict:
         """The counted part of summary.json (the driver adds config, plugins, threads ...)."""
         seen = len(skipped) + self.frames
@@ -75,4 +95,5 @@ class RunStats:
             "warnings": self.warnings,
             "warnings_total": self.warnings_total,
             "timings_ms": self.timing_summary(),
+            "throughput": self.throughput(),
         }

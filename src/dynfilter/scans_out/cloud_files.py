@@ -57,8 +57,9 @@ def _pcd_header(records: np.ndarray) -> bytes:
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
-def write_cloud_file(path: Path, columns: dict[str, np.ndarray]) -> None:
-    """``columns`` (name -> N array, ``x y z`` first) as a binary PLY or PCD, by ``path``'s suffix."""
+def write_cloud_file(path: Path, columns: dict[str, np.ndarray], check=None) -> None:
+    """``columns`` (name -> N array, ``x y z`` first) as a binary PLY or PCD, by ``path``'s suffix;
+    ``check(temporary)`` as :func:`~dynfilter.outputs.atomic_path` takes it."""
     path = Path(path)
     if path.suffix.lower() == ".ply":
         columns = {
@@ -66,7 +67,7 @@ def write_cloud_file(path: Path, columns: dict[str, np.ndarray]) -> None:
         }
     records = _records(columns)
     header = _ply_header(records) if path.suffix.lower() == ".ply" else _pcd_header(records)
-    with atomic_path(path) as temporary:
+    with atomic_path(path, check=check) as temporary:
         with open(temporary, "wb") as stream:
             stream.write(header)
             stream.write(records.tobytes())
