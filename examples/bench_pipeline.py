@@ -44,9 +44,10 @@ finish. Writes ``bench_results/pipeline_recorded.json``.
 reader on a VLP-16 + 640x480 RGB-D folder (decoding in the caller, and the wait of a
 consumer busy 30 ms per frame with reading ahead), ground-truth labelling of the
 Argoverse frame's pedestrian boxes (all at once, box by box), and the default removal
-of 0..8 people (ground-truth boxes, ``tests/removal_scenes.py``).
+of 0..8 people (ground-truth boxes, ``tests/removal_scenes.py``), and one bare YOLOX-Nano
+inference on 1 and 2 threads (the least a detecting pipeline can cost per frame here).
 
-    python examples/bench_pipeline.py --components
+    DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py --components
 """
 
 from __future__ import annotations
@@ -527,6 +528,24 @@ def removal_timings(repeats: int) -> dict:
     }
 
 
+def inference_timings(repeats: int) -> dict:
+    """One bare YOLOX-Nano inference (onnxruntime ``session.run`` on a 416x416 input, nothing around it)
+    on 1 and on 2 threads: the floor under any detecting pipeline's cost per frame on this machine."""
+    import numpy as np
+
+    from dynfilter.config import build_provider
+
+    table = {}
+    for threads in (1, 2):
+        detector = build_provider("detector", "yolo", intra_op_threads=threads)
+        tensor = np.full((1, 3, detector.input_height, detector.input_width), 114.0, dtype=np.float32)
+        run = lambda: detector.session.run(None, {detector.input_name: tensor})  # noqa: E731
+        for _ in range(5):  # warm-up: onnxruntime allocates on the first runs
+            run()
+        table[f"{threads}_threads"] = _timed(run, repeats)
+    return table
+
+
 def main_components(args) -> None:
     import os
 
@@ -542,6 +561,7 @@ def main_components(args) -> None:
         components["read_vlp16_rgbd"] = read_timings(root, 30)
     components["gt_labelling_argoverse"] = labelling_timings(shared / "argoverse_kitti_peds", 20)
     components["removal_8_people"] = removal_timings(15)
+    components["yolox_nano_bare_inference"] = inference_timings(40)
     components["load_average_at_end"] = os.getloadavg()
     print(json.dumps(components, indent=1))
     existing = json.loads(args.out.read_text()) if args.out.is_file() else {}
