@@ -278,19 +278,120 @@ def street_config(sensor_path: Path, detector: dict, removal: dict, output_dir: 
     return config
 
 
-def argoverse_bands(detector: dict, removal: dict, data: Path | None = None, pipeline=None) -> dict:
+def argoverse_bands(
+    detector: dict,
+    removal: dict,
+    data: Path | None = None,
+    pipeline=None,
+    *,
+    label_origin: str = "bottom",
+    frames: tuple[int, ...] | None = None,
+) -> dict:
     """Per distance band: person-point recall/precision and the people with >= 50 % / >= 90 % removed.
 
     Only points projecting into the camera count. A person's points count in the
     band of the person's median range; a removed point counts (for precision) in
-    the band of its own range.
+    the band of its own range. ``label_origin`` and ``frames``: see :func:`score_argoverse`.
     """
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
+    removed_by_frame = argoverse_removed(detector, removal, data, pipeline)
+    return score_argoverse(removed_by_frame, data, label_origin=label_origin, frames=frames)
+
+
+def argoverse_removed(detector: dict, removal: dict, data: Path | None = None, pipeline=None) -> dict:
+    """The pipeline's removed indices per Argoverse frame."""
     _ensure_model_dir()
     data = data or shared_dir() / "data" / "argoverse_kitti_peds"
     with tempfile.TemporaryDirectory() as scratch:
-        removed_by_frame = run_removed(
+        return run_removed(
             street_config(data, detector, removal, Path(scratch) / "run", pipeline), Path(scratch) / "run"
         )
+
+
+#: How the 3D boxes' ``location`` of the Argoverse labels is read (see :func:`argoverse_label_check`):
+#: "bottom" the KITTI convention (what the kitti sensor does), "centre" the box's centre.
+LABEL_ORIGINS = ("bottom", "centre")
+#: The frame sets scored apart: 000000 is what the geometry was tuned on; 1-2 are held out (same scene).
+FRAME_SETS = {"all": None, "tuning 000000": (0,), "held-out 000001-000002": (1, 2)}
+
+
+def argoverse_person_ids(frame, data: Path, label_origin: str = "bottom") -> np.ndarray:
+    """Per-point instance ids of the frame's pedestrians: the sensor's own (``bottom``), or with each
+    3D box's ``location`` read as its centre (``centre``: the box moved down by half its height)."""
+    if label_origin == "bottom":
+        return np.asarray(frame.ground_truth.point_instance_ids)
+    if label_origin != "centre":
+        raise ValueError(f"label_origin {label_origin!r}: expected one of {LABEL_ORIGINS}")
+    import dataclasses
+
+    from dynfilter.geometry import transform_points
+    from dynfilter_sensors.kitti_formats import label_points_in_boxes, read_calibration, read_object_labels
+
+    stem = f"{frame.index:06d}"
+    calibration = read_calibration(data / "calib" / f"{stem}.txt")
+    people = [label for label in read_object_labels(data / "label_2" / f"{stem}.txt") if label.is_person()]
+    boxes = []
+    for rank, label in enumerate(people, start=1):  # the sensor's instance ids: the label's rank
+        if label.has_valid_box_3d:
+            x, y, z = label.location  # rectified camera: y points down
+            boxes.append((rank, dataclasses.replace(label, location=(x, y + label.dimensions[0] / 2, z))))
+    points_rect = transform_points(calibration.T_cam0_velo, frame.points[:, :3])
+    return label_points_in_boxes(points_rect, boxes, STATIC_ID)
+
+
+def argoverse_label_check(data: Path | None = None) -> dict:
+    """Where the labels' 2D boxes sit against their 3D boxes projected through the calibration.
+
+    Per unclipped label (every class): the vertical shift of the 2D box from the projected 3D box
+    (its bottom-centre reading), in metres at the box's depth, against half the box's height.
+    The 2D boxes were written by the dataset's converter; a shift of exactly h/2 means it took
+    ``location`` as the box's centre.
+    """
+    from dynfilter.geometry import invert, transform_points
+    from dynfilter_sensors.kitti_formats import box_corners_rect, read_calibration, read_object_labels
+
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
+    sensor = build("sensor", "kitti", path=data)
+    shift, half_height = [], []
+    for frame in sensor.frames():
+        stem = f"{frame.index:06d}"
+        calibration = read_calibration(data / "calib" / f"{stem}.txt")
+        view = frame.cameras[0]
+        width, height = view.intrinsics.width, view.intrinsics.height
+        for label in read_object_labels(data / "label_2" / f"{stem}.txt"):
+            if not (label.has_valid_box_2d and label.has_valid_box_3d):
+                continue
+            corners = transform_points(invert(calibration.T_cam0_velo), box_corners_rect(label))
+            projected = project_points(corners, view.T_camera_lidar, view.intrinsics)
+            u, v = projected.uv[:, 0], projected.uv[:, 1]
+            if (
+                (projected.depth <= 0.5).any()
+                or u.min() < 1
+                or v.min() < 1
+                or u.max() > width - 1
+                or v.max() > height - 1
+            ):
+                continue  # clipped by the image: its 2D box is too
+            _, y1, _, y2 = label.box_2d
+            rows = 0.5 * ((y1 - v.min()) + (y2 - v.max()))
+            shift.append(rows * float(np.mean(projected.depth)) / view.intrinsics.fy)
+            half_height.append(label.dimensions[0] / 2)
+    shift, half_height = np.array(shift), np.array(half_height)
+    return {
+        "labels": len(shift),
+        "shift_down_m_median": float(np.median(shift)),
+        "half_height_m_median": float(np.median(half_height)),
+        "shift_minus_half_height_m_median_abs": float(np.median(np.abs(shift - half_height))),
+        "shift_minus_half_height_m_max_abs": float(np.max(np.abs(shift - half_height))),
+    }
+
+
+def score_argoverse(
+    removed_by_frame: dict, data: Path | None = None, *, label_origin: str = "bottom", frames=None
+) -> dict:
+    """The per-band scores of one run's removals: truth per ``label_origin`` (:func:`argoverse_person_ids`),
+    over the frames in ``frames`` (None: all)."""
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
     sensor = build("sensor", "kitti", path=data)
     tally = {
         band_name(b): {
@@ -308,9 +409,11 @@ def argoverse_bands(detector: dict, removal: dict, data: Path | None = None, pip
     }
     residual = []
     for frame in sensor.frames():
+        if frames is not None and frame.index not in frames:
+            continue
         removed = np.zeros(len(frame.points), dtype=bool)
         removed[removed_by_frame.get(frame.index, np.empty(0, np.int64))] = True
-        ids = np.asarray(frame.ground_truth.point_instance_ids)
+        ids = argoverse_person_ids(frame, data, label_origin)
         view = frame.cameras[0]
         in_view = project_points(frame.points, view.T_camera_lidar, view.intrinsics).in_image
         ranges = np.linalg.norm(frame.points[:, :2], axis=1)
@@ -439,20 +542,40 @@ def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) ->
     }
 
 
+def argoverse_table(removed_by_frame: dict, data: Path | None = None) -> dict:
+    """``{label_origin: {frame set: scores}}`` of one run (see :data:`LABEL_ORIGINS`, :data:`FRAME_SETS`)."""
+    return {
+        origin: {
+            name: score_argoverse(removed_by_frame, data, label_origin=origin, frames=frames)
+            for name, frames in FRAME_SETS.items()
+        }
+        for origin in LABEL_ORIGINS
+    }
+
+
 def benchmark_setting(
     label: str, detector: dict, removal: dict, *, gt_removal: dict | None = None, pipeline=None
 ) -> dict:
-    """Every figure of the issue-16 table for one (detector, removal) setting."""
+    """Every figure of the issue-16 table for one (detector, removal) setting.
+
+    ``argoverse`` and ``argoverse_ground_truth_boxes`` are scored as the kitti sensor reads the labels
+    (all frames); ``argoverse_scores`` / ``argoverse_ground_truth_scores`` hold both label readings and
+    the tuning / held-out frame sets."""
     result = {"setting": label, "detector": detector, "removal": removal}
-    result["argoverse"] = argoverse_bands(detector, removal, pipeline=pipeline)
-    result["argoverse_ground_truth_boxes"] = argoverse_bands(
-        {"name": "ground-truth"}, gt_removal or removal, pipeline=pipeline
-    )
+    detected = argoverse_removed(detector, removal, pipeline=pipeline)
+    boxes = argoverse_removed({"name": "ground-truth"}, gt_removal or removal, pipeline=pipeline)
+    result["argoverse_scores"] = argoverse_table(detected)
+    result["argoverse_ground_truth_scores"] = argoverse_table(boxes)
+    result["argoverse"] = result["argoverse_scores"]["bottom"]["all"]
+    result["argoverse_ground_truth_boxes"] = result["argoverse_ground_truth_scores"]["bottom"]["all"]
     result["kitti_raw"] = kitti_raw_false_points(detector, removal, pipeline=pipeline)
     result["kitti_tracking_0016"] = tracking_boxes_found(detector)
     result["kitti_tracking_0001"] = tracking_boxes_found(detector, "0001")
     result["timing"] = detector_time(detector)
     return result
+
+
+WITHIN_COLUMNS = ["recall", "precision", "people_5_points", "half_removed_5_points"]
 
 
 def print_setting(result: dict) -> None:
@@ -478,6 +601,14 @@ def print_setting(result: dict) -> None:
                 ],
             ).replace("\n", "\n    ")
         )
+    for key in ("argoverse_scores", "argoverse_ground_truth_scores"):
+        rows = [
+            {"labels": origin, "frames": name, **scores["within_40m"]}
+            for origin, sets in result[key].items()
+            for name, scores in sets.items()
+        ]
+        print(f"  {key} (<= 40 m):")
+        print("    " + format_rows(rows, ["labels", "frames", *WITHIN_COLUMNS]).replace("\n", "\n    "))
     print(f"  kitti raw: {result['kitti_raw']}")
     print(f"  kitti tracking 0016: {result['kitti_tracking_0016']}  0001: {result['kitti_tracking_0001']}")
     print(f"  timing: {result['timing']}")
