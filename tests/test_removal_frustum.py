@@ -99,3 +99,24 @@ def test_local_floor_is_the_top_of_the_lowest_dense_band():
     assert -0.96 < height < -0.93
     # No floor in view around the object: no estimate (rather than the object's own lowest points).
     assert local_floor_height(person.astype(np.float32), (0.0, 0.0), inner_radius=0.4) is None
+
+
+def test_local_floor_is_not_the_bottom_of_legs_behind_an_occluder():
+    """People on a sidewalk behind parked cars: the LiDAR sees them only from 0.7 m up, the floor only
+    farther away. The lowest dense band near them is their legs -- points with more points right above
+    them -- not the floor."""
+    rng = np.random.default_rng(3)
+    # Three neighbours' legs in the annulus, seen from 0.7 m above the sidewalk (z = -0.3) up.
+    legs = np.concatenate(
+        [
+            np.c_[rng.normal(x, 0.05, (60, 1)), rng.normal(y, 0.05, (60, 1)), rng.uniform(0.4, 1.3, (60, 1))]
+            for x, y in ((0.8, 0.3), (-0.7, 0.6), (0.2, -0.9))
+        ]
+    )
+    # The sidewalk, seen only in the outer part of the annulus.
+    sidewalk = np.c_[rng.uniform(1.4, 2.0, (80, 1)), rng.uniform(-2.0, 2.0, (80, 1)), rng.normal(-0.3, 0.01, 80)]
+    points = np.concatenate([legs, sidewalk]).astype(np.float32)
+    height = local_floor_height(points, (0.0, 0.0), inner_radius=0.4, ceiling=0.5)
+    assert height is not None and -0.32 < height < -0.27
+    # Without the sidewalk in view, no floor at all (not the legs' bottom at 0.4 m).
+    assert local_floor_height(legs.astype(np.float32), (0.0, 0.0), inner_radius=0.4, ceiling=0.5) is None

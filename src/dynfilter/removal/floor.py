@@ -7,6 +7,15 @@ a robot's LiDAR is not level) as the lowest *dense* height in a horizontal
 annulus around the object: the lowest z with at least ``min_points`` points
 within ``band`` above it (its upper quartile: the top of the ground band).
 Isolated points below the floor (noise, multipath) are thereby skipped.
+
+Where the floor itself is hidden (people on a sidewalk behind parked cars), the
+lowest dense height is the bottom of what stands there -- legs, a pole, a car's
+side, cut off by the occluder's line of sight. Such a band is on *upright*
+things: most of its points have another point right above them (in the same or a
+neighbouring ``UPRIGHT_REACH`` x/y cell, ``UPRIGHT_RISE`` above the band). Those points are left
+out and the next dense height is tried; a floor lies flat. Only sparse bands (at most
+``UPRIGHT_MAX_BAND`` points) are tested: a hidden floor's stand-in is a few points per
+ring, and a dense band is a floor.
 """
 
 from __future__ import annotations
@@ -16,6 +25,17 @@ import numpy as np
 from .small_stats import sorted_percentile
 
 __all__ = ["local_floor_height"]
+
+#: A point with another one in its UPRIGHT_REACH (m) x/y cell or a neighbouring one, UPRIGHT_RISE (m) above
+#: the band, is on an upright thing.
+UPRIGHT_REACH, UPRIGHT_RISE = 0.05, (0.1, 0.5)
+#: A dense band most of whose points are on upright things is not the floor.
+UPRIGHT_SHARE = 0.5
+#: A band of more points than this is a floor: the bottom of legs cut off by an occluder's line of sight
+#: is a few points per ring (and the test is skipped where floors are dense, indoors).
+UPRIGHT_MAX_BAND = 32
+#: Bands tried before giving up (each one found upright is left out).
+MAX_BANDS = 4
 
 
 def local_floor_height(
@@ -40,19 +60,53 @@ def local_floor_height(
     dy = points[:, 1] - np.float32(centre_xy[1])
     distance2 = dx * dx + dy * dy
     ring = (distance2 >= inner_radius**2) & (distance2 <= outer_radius**2)
-    if ceiling is not None:
-        ring &= points[:, 2] <= ceiling + band
-    z = np.sort(points[ring, 2])
-    if len(z) < min_points:
-        return None
-    within_band = np.searchsorted(z, z + band, side="right") - np.arange(len(z))
-    dense = np.flatnonzero(within_band >= min_points)
-    if len(dense) == 0:
-        return None
-    first = dense[0]
-    # The floor's top: on a rough or sloping street the ground band is a few cm thick, and a clearance
-    # above its middle would leave its upper half to be removed with the object.
-    floor = sorted_percentile(z[first : first + within_band[first]], 75)
-    if ceiling is not None and floor > ceiling:
-        return None
-    return floor
+    annulus = points[ring]
+    low = annulus if ceiling is None else annulus[annulus[:, 2] <= ceiling + band]
+    low_z = low[:, 2]
+    excluded = None  # points of bands found upright
+    for _ in range(MAX_BANDS):
+        z = np.sort(low_z if excluded is None else low_z[~excluded])
+        if len(z) < min_points:
+            return None
+        within_band = np.searchsorted(z, z + band, side="right") - np.arange(len(z))
+        dense = np.flatnonzero(within_band >= min_points)
+        if len(dense) == 0:
+            return None
+        first = dense[0]
+        # The floor's top: on a rough or sloping street the ground band is a few cm thick, and a clearance
+        # above its middle would leave its upper half to be removed with the object.
+        floor = sorted_percentile(z[first : first + within_band[first]], 75)
+        if ceiling is not None and floor > ceiling:
+            return None
+        if within_band[first] > UPRIGHT_MAX_BAND:
+            return floor
+        in_band = (low_z >= z[first]) & (low_z <= z[first + within_band[first] - 1])
+        if excluded is not None:
+            in_band &= ~excluded
+        members = np.flatnonzero(in_band)
+        upright = _on_upright(low[members], annulus)
+        if upright.mean() <= UPRIGHT_SHARE:
+            return floor
+        excluded = np.zeros(len(low), dtype=bool) if excluded is None else excluded
+        excluded[members[upright]] = True
+    return None
+
+
+def _on_upright(band: np.ndarray, annulus: np.ndarray) -> np.ndarray:
+    """Bool per band point: some annulus point lies ``UPRIGHT_RISE`` above the band, in the point's
+    ``UPRIGHT_REACH`` x/y cell or one of its 8 neighbours (sorted cell keys: no tree to build)."""
+    z = annulus[:, 2]
+    above = annulus[(z > band[:, 2].min() + UPRIGHT_RISE[0]) & (z < band[:, 2].max() + UPRIGHT_RISE[1])]
+    if len(above) == 0:
+        return np.zeros(len(band), dtype=bool)
+    cells = np.floor(above[:, :2] * np.float32(1.0 / UPRIGHT_REACH)).astype(np.int64)
+    occupied = np.sort(cells[:, 0] * _CELL_KEY + cells[:, 1])
+    own = np.floor(band[:, :2] * np.float32(1.0 / UPRIGHT_REACH)).astype(np.int64)
+    keys = ((own[:, 0, None] + _NEIGHBOURS[:, 0]) * _CELL_KEY + (own[:, 1, None] + _NEIGHBOURS[:, 1])).ravel()
+    found = occupied[np.minimum(np.searchsorted(occupied, keys), len(occupied) - 1)] == keys
+    return found.reshape(len(band), len(_NEIGHBOURS)).any(axis=1)
+
+
+#: Cell keys: column * _CELL_KEY + row (scans span far fewer UPRIGHT_REACH cells than this).
+_CELL_KEY = 1 << 24
+_NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
