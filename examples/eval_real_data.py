@@ -740,6 +740,8 @@ def main(argv=None) -> int:
         results = run_all()
         print_results(results)
         stored["legacy"] = results
+    stored["argoverse_label_check"] = argoverse_label_check()
+    print(f"Argoverse labels, 2D box against 3D box: {stored['argoverse_label_check']}")
     measured = stored.setdefault("issue16", {})
     for name in filter(None, args.settings.split(";")):
         detector, removal, pipeline = ISSUE16_SETTINGS[name]
