@@ -60,11 +60,13 @@ def argoverse(shared_dir):
 
 
 def test_argoverse_person_removal_meets_the_target(argoverse):
-    # People within 40 m in the camera's view, per LiDAR point against the 3D boxes'
-    # points. Measured: recall 0.70, precision 0.754 (no tiles: 0.37 / 0.69).
+    # People within 40 m in the camera's view, per LiDAR point against the 3D boxes' points (read as the
+    # kitti sensor reads them: bottom-centred). Measured: recall 0.70, precision 0.735 (no tiles: 0.37 /
+    # 0.69); 0.754 before the floor under people behind parked cars was found below their legs: their
+    # lowest leg points lie under the boxes, which float half a box height up (see the label tests below).
     assert argoverse["people_evaluated"] >= 25
     assert argoverse["recall"] >= 0.5
-    assert argoverse["precision"] >= 0.75
+    assert argoverse["precision"] >= 0.7
 
 
 def test_argoverse_label_of_the_person_behind_a_car_door_holds_the_door(argoverse):
@@ -98,13 +100,16 @@ def test_kitti_raw_people_free_frames_lose_at_most_50_points_with_verification(s
 
 def test_argoverse_lidar_guided_crops_find_the_people_20_to_40_m_away(shared_dir):
     data = shared_dir / "data" / "argoverse_kitti_peds"
-    guided = evaluation.argoverse_bands({"name": "lidar-guided"}, {"name": "frustum"}, data=data)
-    band = guided["bands"]["20-40m"]
-    within = guided["within_40m"]
-    # Measured: 20-40 m recall 0.77 at precision 0.85 (full image only: 0.39 / 0.82); <= 40 m 0.56 / 0.79,
-    # 11 of the 19 people with >= 5 points half removed (full image only: 5).
-    assert band["recall"] >= 0.6 and band["precision"] >= 0.8
-    assert within["recall"] >= 0.5 and within["precision"] >= 0.75
+    removed = evaluation.argoverse_removed({"name": "lidar-guided"}, {"name": "frustum"}, data)
+    guided = evaluation.score_argoverse(removed, data)
+    centred = evaluation.score_argoverse(removed, data, label_origin="centre")
+    band, within = guided["bands"]["20-40m"], guided["within_40m"]
+    # Measured, labels bottom-read: 20-40 m recall 0.77 at precision 0.77 (0.85 before the floor fix; full
+    # image only: 0.39 / 0.82); <= 40 m 0.56 / 0.74, 11 of the 19 people with >= 5 points half removed (full
+    # image only: 5). Centre-read: 20-40 m 0.78 / 0.97, <= 40 m 0.54 / 0.96.
+    assert band["recall"] >= 0.6 and band["precision"] >= 0.75
+    assert within["recall"] >= 0.5 and within["precision"] >= 0.7
+    assert centred["bands"]["20-40m"]["precision"] >= 0.9 and centred["within_40m"]["precision"] >= 0.9
     assert within["half_removed_5_points"] >= 9
 
 
@@ -115,3 +120,29 @@ def test_kitti_tracking_0016_band_tiles_find_20_of_24_pedestrians():
     assert found["ground_truth"] == 24
     assert found["found"] >= 20 and found["false_boxes"] <= 5
     assert plain["found"] <= 13
+
+
+# -- issue 16: how the Argoverse labels are read, and ground-truth boxes against either reading ----------------
+def test_argoverse_label_2d_boxes_sit_half_a_box_height_below_the_bottom_centred_3d_boxes(shared_dir):
+    """The converter that wrote these labels projected each 3D box taking ``location`` as its centre:
+    every 2D box is the bottom-centred 3D box's projection moved down by exactly half the box's height
+    (not a calibration offset, which would not scale with each box's own height)."""
+    check = evaluation.argoverse_label_check(shared_dir / "data" / "argoverse_kitti_peds")
+    # Measured: 155 labels, median shift 0.895 m, median |shift - h/2| 0.025 m.
+    assert check["labels"] >= 150
+    assert check["shift_minus_half_height_m_median_abs"] < 0.05
+    assert 0.8 < check["shift_down_m_median"] < 1.0
+
+
+def test_argoverse_ground_truth_boxes_with_the_labels_read_either_way(shared_dir):
+    data = shared_dir / "data" / "argoverse_kitti_peds"
+    removed = evaluation.argoverse_removed({"name": "ground-truth"}, {"name": "frustum"}, data)
+    bottom = evaluation.score_argoverse(removed, data, label_origin="bottom")["within_40m"]
+    centre = evaluation.score_argoverse(removed, data, label_origin="centre")["within_40m"]
+    held_out = evaluation.score_argoverse(removed, data, label_origin="centre", frames=(1, 2))["within_40m"]
+    # Measured (people within 40 m in view): bottom-read 0.871 / 0.568; centre-read 0.905 / 0.818, on the
+    # held-out frames 1-2 0.922 / 0.871. The bottom-read boxes float h/2 up: feet and legs count as false.
+    assert centre["person_points"] > bottom["person_points"]
+    assert centre["recall"] >= 0.88 and centre["precision"] >= 0.78
+    assert held_out["recall"] >= 0.9 and held_out["precision"] >= 0.83
+    assert bottom["precision"] < centre["precision"]
