@@ -748,8 +748,10 @@ def main(argv=None) -> int:
         result = benchmark_setting(name, detector, removal, pipeline=pipeline)
         print_setting(result)
         measured[f"{args.label}:{name}" if args.label else name] = result
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(stored, indent=1, default=float))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_io import write_summary
+
+    write_summary(args.out, stored)  # compact: one leaf row a line
     print(f"\nwritten: {args.out}")
     return 0
 

@@ -18,9 +18,12 @@ the strategy, looks at the LiDAR object the strategy's points belong to:
 2. **its shape** against the class's size prior (:mod:`.class_sizes`): the
    height of its top above the floor (right above the strategy's points) (``min_height_share``..``max_height_share``
    of the class's height), its footprint (largest horizontal extent along its
-   principal axis, at most ``footprint_tolerance`` x the class's larger side) and
-   its point spread (RMS horizontal distance from its centre, at most the class's
-   radius).
+   principal axis, at most ``footprint_tolerance`` x the class's larger side), its
+   point spread (RMS horizontal distance from its centre, at most the class's
+   radius) and its thickness (spread across its narrow horizontal axis, at most
+   ``thickness_tolerance`` x the class's radius: the LiDAR sees one side of a
+   person, a thin arc; a car's corner seen through the box of a person hidden
+   behind the car is thicker).
 
 A detection that fails is *rejected*: its points are not removed (unless another,
 verified detection removes them) and it is recorded in ``RemovalResult.rejected``
@@ -41,6 +44,7 @@ from ..providers import option
 from ..types import Detection, Frame, Rejection, RemovalResult
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
+from .person_shape import thickness
 
 __all__ = ["VerifyParams", "ObjectCluster", "object_cluster", "shape_problem", "PersonVerifier"]
 
@@ -99,6 +103,12 @@ class VerifyParams:
         "the RMS horizontal distance of its points from its centre may be at most this many times the class's radius",
         min=0.1,
     )
+    thickness_tolerance: float = option(
+        0.3,
+        "its thickness (std. dev. of its points across its narrow horizontal axis) may be at most this many "
+        "times the class's radius (0: not tested)",
+        min=0.0,
+    )
     confident_score: float = option(
         0.5,
         "a detection this confident whose object is wider than its class "
@@ -120,7 +130,8 @@ class ObjectCluster:
     ``indices``: sorted int64 scan indices of its points (above the ground band);
     ``floor``: local floor height (LiDAR z); ``top``: its highest point above the
     floor; ``footprint``: its extent along its principal horizontal axis;
-    ``spread``: RMS horizontal distance of its points from its centre (all m).
+    ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
+    their narrow horizontal axis (all m).
     ``neighbourhood``: the scan indices it was cut from.
     """
 
@@ -131,6 +142,7 @@ class ObjectCluster:
     footprint: float
     spread: float
     neighbourhood: np.ndarray
+    thickness: float = 0.0
 
 
 def _components(xy: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
@@ -223,6 +235,7 @@ def object_cluster(
         footprint,
         spread,
         near,
+        thickness(member_points[:, :2]),
     )
 
 
@@ -257,7 +270,7 @@ def _cluster_of_seeds(xy: np.ndarray, is_seed: np.ndarray, voxel: float, toleran
 
 def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: VerifyParams) -> tuple[str, str] | None:
     """Why ``cluster`` is not an object of ``size``: ``(kind, message)``, kind one of "empty", "tall",
-    "low", "wide", "spread"; None when it has the class's shape."""
+    "low", "wide", "spread", "thick"; None when it has the class's shape."""
     if cluster is None:
         return "empty", "no LiDAR points above the floor"
     if cluster.top > params.max_height_share * size.height:
@@ -275,6 +288,9 @@ def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: Verif
         return "spread", (
             f"point spread {cluster.spread:.2f} m, more than {params.spread_tolerance * size.horizontal_radius:.2f}"
         )
+    thickest = params.thickness_tolerance * size.horizontal_radius
+    if thickest > 0 and cluster.thickness > thickest:
+        return "thick", f"{cluster.thickness:.2f} m thick across, more than {thickest:.2f}"
     return None
 
 
