@@ -124,10 +124,7 @@ def diagnose_frame(frame, detections, strategy, verifier, ids, max_range):
             }
         )
     evaluated = in_view & (ranges <= max_range)
-    unattributed = int((evaluated & removed & (ids <= 0)).sum()) - sum(
-        sum(r[f"false {k}"] for k in FALSE) for r in rows
-    )
-    return rows, unattributed
+    return rows, int((evaluated & removed & (ids <= 0)).sum())
 
 
 def _boxes_by_share(detections, people, ids, projection) -> dict[int, int]:
@@ -161,7 +158,7 @@ def main(argv=None) -> int:
     frames = {int(f) for f in args.frames.split(",")}
     verify = json.loads(args.verify)
     detector = build("detector", args.detector)
-    rows, unattributed = [], 0
+    rows, false_points = [], 0
     for frame in build("sensor", "kitti", path=data).frames():
         if frame.index not in frames:
             continue
@@ -170,13 +167,12 @@ def main(argv=None) -> int:
         ids = evaluation.argoverse_person_ids(frame, data, args.labels)
         frame_rows, other = diagnose_frame(frame, detector.detect(frame), strategy, verifier, ids, args.max_range)
         rows += frame_rows
-        unattributed += other
+        false_points += other
     rows.sort(key=lambda r: (r["frame"], r["distance_m"]))
     columns = list(rows[0]) if rows else []
     print(evaluation.format_rows(rows, columns))
     total = {k: sum(r[k] for r in rows) for k in columns if k not in ("frame", "id", "distance_m", "verification says")}
-    false_points = sum(total[f"false {k}"] for k in FALSE) + unattributed
-    print(f"\ntotal: {total}; false points of other detections: {unattributed}")
+    print(f"\ntotal: {total} (a false point two people's detections removed counts for both)")
     removed_person = total["removed"]
     print(
         f"recall {removed_person / max(total['points'], 1):.3f}; points removed in view within {args.max_range:g} m "
