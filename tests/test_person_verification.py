@@ -76,8 +76,8 @@ def test_object_cluster_measures_a_person_cylinder_on_a_sloping_floor():
     assert len(cluster.indices) >= 0.85 * len(person)
 
 
-def _cluster(top=1.7, footprint=0.5, spread=0.2):
-    return ObjectCluster(np.arange(10), 0.0, np.zeros(2), top, footprint, spread, np.arange(10))
+def _cluster(top=1.7, footprint=0.5, spread=0.2, thickness=0.05):
+    return ObjectCluster(np.arange(10), 0.0, np.zeros(2), top, footprint, spread, np.arange(10), thickness)
 
 
 @pytest.mark.parametrize(
@@ -87,12 +87,14 @@ def _cluster(top=1.7, footprint=0.5, spread=0.2):
         (_cluster(top=0.3), "low"),
         (_cluster(footprint=2.5), "wide"),
         (_cluster(spread=0.8), "spread"),
+        (_cluster(footprint=1.2, thickness=0.2), "thick"),
         (None, "empty"),
     ],
 )
 def test_each_shape_problem_is_named(cluster, kind):
     assert shape_problem(cluster, PERSON, VerifyParams())[0] == kind
     assert shape_problem(_cluster(), PERSON, VerifyParams()) is None
+    assert shape_problem(_cluster(thickness=0.2), PERSON, VerifyParams()) is None  # one person seen all round
 
 
 def test_verify_table_is_on_by_default_and_can_be_switched_off():
@@ -121,3 +123,30 @@ def test_a_detection_without_points_comes_first_and_nothing_breaks():
     assert len(result.per_detection[0]) == 0 and result.rejected == []
     recall, _ = scores(frame, result.removed)
     assert recall >= 0.9
+
+
+def test_the_corner_of_a_car_seen_through_the_box_of_a_hidden_person_is_too_thick():
+    """A person hidden behind a parked car (Argoverse frames 1-2): the box's LiDAR points are the car's
+    rear corner -- person-sized in height, footprint and spread, but an L, not the thin arc of one side
+    of a person (0.13-0.18 m across against 0.04-0.08 m for the people there)."""
+    rng = np.random.default_rng(4)
+    floor_xy = rng.uniform(-3.0, 3.0, (3000, 2))
+    floor = np.column_stack([floor_xy + [20.0, 0.0], np.full(len(floor_xy), -0.45)])
+    rear = np.column_stack([np.full(250, 20.0), rng.uniform(-0.5, 0.5, 250), rng.uniform(-0.2, 1.2, 250)])
+    side = np.column_stack([rng.uniform(20.0, 20.5, 250), np.full(250, 0.5), rng.uniform(-0.2, 1.2, 250)])
+    car = np.vstack([rear, side])
+    points = np.vstack([floor, car]).astype(np.float32)
+    seeds = np.arange(len(floor), len(points))[(np.abs(car[:, 1]) < 0.2) & (car[:, 2] > 0.3)]
+    cluster = object_cluster(points, seeds, PERSON, VerifyParams())
+    assert cluster.thickness > 0.12
+    assert shape_problem(cluster, PERSON, VerifyParams())[0] == "thick"
+    assert shape_problem(cluster, PERSON, VerifyParams(thickness_tolerance=0.0)) is None
+    # Three people side by side, one side of each seen (arcs of 0.2 m radius): as wide, but a thin row.
+    angle = rng.uniform(-np.pi / 2, np.pi / 2, 600)
+    centre = np.repeat([-0.45, 0.0, 0.45], 200)
+    people = np.column_stack([20.0 - 0.2 * np.cos(angle), centre + 0.2 * np.sin(angle), rng.uniform(-0.4, 1.3, 600)])
+    points = np.vstack([floor, people]).astype(np.float32)
+    seeds = np.arange(len(floor), len(points))[np.abs(people[:, 1]) < 0.2]
+    cluster = object_cluster(points, seeds, PERSON, VerifyParams())
+    assert cluster.footprint > 0.8 and cluster.thickness < 0.12
+    assert shape_problem(cluster, PERSON, VerifyParams()) is None

@@ -20,10 +20,10 @@ the strategy, looks at the LiDAR object the strategy's points belong to:
    of the class's height), its footprint (largest horizontal extent along its
    principal axis, at most ``footprint_tolerance`` x the class's larger side), its
    point spread (RMS horizontal distance from its centre, at most the class's
-   radius) and its thickness (spread across its narrow horizontal axis, at most
-   ``thickness_tolerance`` x the class's radius: the LiDAR sees one side of a
-   person, a thin arc; a car's corner seen through the box of a person hidden
-   behind the car is thicker).
+   radius) and, when it is wider than the class, its thickness (spread across its
+   narrow horizontal axis, at most ``thickness_tolerance`` x the class's radius:
+   people side by side are a thin row, as the LiDAR sees one side of each; a car's
+   corner seen through the box of a person hidden behind the car is thicker).
 
 A detection that fails is *rejected*: its points are not removed (unless another,
 verified detection removes them) and it is recorded in ``RemovalResult.rejected``
@@ -105,8 +105,8 @@ class VerifyParams:
     )
     thickness_tolerance: float = option(
         0.3,
-        "its thickness (std. dev. of its points across its narrow horizontal axis) may be at most this many "
-        "times the class's radius (0: not tested)",
+        "an object wider than the class may be at most this many times the class's radius thick (std. dev. "
+        "of its points across its narrow horizontal axis; 0: not tested)",
         min=0.0,
     )
     confident_score: float = option(
@@ -288,9 +288,14 @@ def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: Verif
         return "spread", (
             f"point spread {cluster.spread:.2f} m, more than {params.spread_tolerance * size.horizontal_radius:.2f}"
         )
+    # Wider than one of the class, an object of the class is several side by side -- a thin row, as
+    # the LiDAR sees one side of each -- not a car's corner (one person seen all round is not wide).
     thickest = params.thickness_tolerance * size.horizontal_radius
-    if thickest > 0 and cluster.thickness > thickest:
-        return "thick", f"{cluster.thickness:.2f} m thick across, more than {thickest:.2f}"
+    if thickest > 0 and cluster.footprint > max(size.width, size.length) and cluster.thickness > thickest:
+        return (
+            "thick",
+            f"{cluster.thickness:.2f} m thick across at {cluster.footprint:.2f} m wide, more than {thickest:.2f}",
+        )
     return None
 
 
