@@ -316,27 +316,14 @@ FRAME_SETS = {"all": None, "tuning 000000": (0,), "held-out 000001-000002": (1, 
 
 
 def argoverse_person_ids(frame, data: Path, label_origin: str = "bottom") -> np.ndarray:
-    """Per-point instance ids of the frame's pedestrians: the sensor's own (``bottom``), or with each
-    3D box's ``location`` read as its centre (``centre``: the box moved down by half its height)."""
+    """Per-point instance ids of the frame's pedestrians: the sensor's own (``bottom``), or read again by
+    the kitti sensor with ``box_origin = "centre"`` (each 3D box's ``location`` is its centre)."""
     if label_origin == "bottom":
         return np.asarray(frame.ground_truth.point_instance_ids)
     if label_origin != "centre":
         raise ValueError(f"label_origin {label_origin!r}: expected one of {LABEL_ORIGINS}")
-    import dataclasses
-
-    from dynfilter.geometry import transform_points
-    from dynfilter_sensors.kitti_formats import label_points_in_boxes, read_calibration, read_object_labels
-
-    stem = f"{frame.index:06d}"
-    calibration = read_calibration(data / "calib" / f"{stem}.txt")
-    people = [label for label in read_object_labels(data / "label_2" / f"{stem}.txt") if label.is_person()]
-    boxes = []
-    for rank, label in enumerate(people, start=1):  # the sensor's instance ids: the label's rank
-        if label.has_valid_box_3d:
-            x, y, z = label.location  # rectified camera: y points down
-            boxes.append((rank, dataclasses.replace(label, location=(x, y + label.dimensions[0] / 2, z))))
-    points_rect = transform_points(calibration.T_cam0_velo, frame.points[:, :3])
-    return label_points_in_boxes(points_rect, boxes, STATIC_ID)
+    sensor = build("sensor", "kitti", path=data, images=False, box_origin="centre")
+    return np.asarray(sensor.read(frame.index).ground_truth.point_instance_ids)
 
 
 def argoverse_label_check(data: Path | None = None) -> dict:

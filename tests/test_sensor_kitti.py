@@ -224,6 +224,19 @@ def test_synthetic_labels_points_in_box_and_detections(tmp_path):
     assert [(d.instance_id, d.box) for d in truth.detections] == [(1, (300.0, 200.0, 340.0, 300.0))]
 
 
+def test_labels_whose_location_is_the_box_centre(tmp_path):
+    """``box_origin = "centre"``: the same 1.8 m pedestrian box, its location read as the centre (from
+    z = -1.9 to -0.1): the point 0.5 m up leaves it, the one at -0.5 m stays; the cyclist's box moves too."""
+    write_kitti_folder(tmp_path, 1, style="tracking", labels=True)
+    points = np.array([[10.0, 0.0, -0.5], [10.0, 0.2, 0.5], [10.0, 0.0, -1.5], [10.0, -3.5, -0.5]], dtype=np.float32)
+    np.c_[points, np.zeros(len(points))].astype(np.float32).tofile(tmp_path / "velodyne" / "000000.bin")
+    bottom = next(iter(make_sensor(path=tmp_path).frames())).ground_truth
+    centre = next(iter(make_sensor(path=tmp_path, box_origin="centre").frames())).ground_truth
+    assert bottom.point_instance_ids.tolist() == [1, 1, 0, 2]
+    assert centre.point_instance_ids.tolist() == [1, 0, 1, 2]
+    assert [d.box for d in centre.detections] == [d.box for d in bottom.detections]  # 2D boxes as written
+
+
 def test_corrupt_frame_mid_sequence_is_skipped_and_logged(tmp_path, caplog):
     write_kitti_folder(tmp_path, 4)
     bad = tmp_path / "velodyne" / "000002.bin"

@@ -103,6 +103,11 @@ class KittiParams:
     sequence: str = option(
         "", 'tracking layout: the sequence (e.g. "0016") under velodyne/, image_02/, calib/, label_02/'
     )
+    box_origin: Literal["bottom", "centre"] = option(
+        "bottom",
+        "where a label's 3D location sits on its box: KITTI's bottom centre, or the box's centre (what "
+        "some converters write, e.g. the Argoverse frames in KITTI layout: docs/detectors.md)",
+    )
     decode_images: Literal["on-demand", "eager"] = option(
         "on-demand",
         "PNGs: decoded when first used (on-demand; once any frame's "
@@ -139,6 +144,7 @@ class KittiSensor(RecordedFrames):
         self.camera_name = params.camera_name
         self.depth_scale = float(params.depth_scale)
         self.person_classes = tuple(params.person_classes)
+        self.box_origin = params.box_origin
         self.decode_images = params.decode_images
         #: Set when any frame's image or depth has been used: from then on frames are decoded when read.
         self._decode_demand = DecodeDemand()
@@ -361,7 +367,7 @@ class KittiSensor(RecordedFrames):
             if cameras and label.has_valid_box_2d:
                 detections.append(_clipped_detection(cameras[0], label, instance_id))
         # All boxes at once; a point in two overlapping boxes keeps the first box's id.
-        boxes = [(instance_id, label) for instance_id, label in numbered if label.has_valid_box_3d]
+        boxes = [(i, label.bottom_centred(self.box_origin)) for i, label in numbered if label.has_valid_box_3d]
         points_rect = transform_points(calibration.T_cam0_velo, points) if boxes else points[:0]
         truth.point_instance_ids = (
             label_points_in_boxes(points_rect, boxes, STATIC_ID)

@@ -15,7 +15,7 @@ Coordinate frames (KITTI's own names, mapped onto dynfilter's conventions):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -296,6 +296,14 @@ class ObjectLabel:
     score: float | None = None
     frame: int | None = None
     track_id: int | None = None
+
+    def bottom_centred(self, origin: str) -> ObjectLabel:
+        """The label with ``location`` at its box's bottom centre, read as ``origin`` ("bottom", KITTI's
+        convention, or "centre": a converter that wrote the box's centre; camera y points down)."""
+        if origin == "bottom":
+            return self
+        x, y, z = self.location
+        return replace(self, location=(x, y + self.dimensions[0] / 2.0, z))
 
     def is_person(self, classes=PERSON_CLASSES) -> bool:
         return self.type.lower() in {c.lower() for c in classes}
