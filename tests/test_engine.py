@@ -57,6 +57,20 @@ def test_step_removes_then_registers_the_kept_points_with_the_odometry_prior():
     assert set(second.timings_ms) == {"detect", "remove", "register"}
 
 
+def test_on_removed_sees_the_removal_before_the_backend_registers_the_frame():
+    backend, seen = Recording(), []
+
+    def on_removed(frame, removal):
+        seen.append((frame.index, removal.removed.tolist(), len(backend.calls), frame.points.flags.writeable))
+
+    engine, state = Engine(backend, removal=RemoveFirst()), EngineState()
+    for index in range(2):
+        result = engine.step(Frame(index, 0.1 * index, scan()), state, on_removed=on_removed)
+        assert result.removal.removed.tolist() == [0, 1]
+    # Each frame's callback came before its own registration (and after the previous frame's); read-only.
+    assert seen == [(0, [0, 1], 0, False), (1, [0, 1], 1, False)]
+
+
 def test_non_finite_points_are_found_once_and_removal_indices_index_the_full_scan():
     points = scan(8)
     points[[0, 3]] = np.nan

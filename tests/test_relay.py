@@ -121,9 +121,8 @@ def test_a_sensor_without_packets_is_a_clear_error(tmp_path):
     )
     observer.dynfilter_run_started(None)
     frame = Frame(index=0, timestamp=0.0, points=np.zeros((3, 3), np.float32))
-    result = FrameResult(frame, [], RemovalResult.nothing(), np.ones(3, bool), np.eye(4), {})
     with pytest.raises(InputError, match="frame 0 carries no packets.*vlp16"):
-        observer.dynfilter_frame_done(None, result)
+        observer.dynfilter_frame_removed(None, frame, RemovalResult.nothing())
     observer.dynfilter_run_finished(None, {}, True)
 
 

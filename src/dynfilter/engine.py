@@ -23,6 +23,7 @@ outside the plugins themselves.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -96,9 +97,17 @@ class Engine:
             return []
         return list(self.detector.detect(frame))
 
-    def step(self, frame: Frame, state: EngineState, detections: list[Detection] | None = None) -> FrameResult:
+    def step(
+        self,
+        frame: Frame,
+        state: EngineState,
+        detections: list[Detection] | None = None,
+        on_removed: Callable[[Frame, RemovalResult], None] | None = None,
+    ) -> FrameResult:
         """Process one frame; ``detections`` when the driver already detected (else timed here).
 
+        ``on_removed(frame, removal)`` (optional) is called between removal and registration,
+        with a read-only view of the frame (the driver's ``dynfilter_frame_removed``).
         Raises :class:`UnusableFrame` for a frame the boundary refuses (``state`` is
         then unchanged). ``FrameResult.timings_ms`` has "detect" (when detected here),
         "remove" and "register".
@@ -120,6 +129,8 @@ class Engine:
         kept = finite.copy()
         kept[removed.removed] = False
         timings["remove"] = _ms_since(start)
+        if on_removed is not None:
+            on_removed(read_only(frame), removed)
 
         start = time.perf_counter()
         motion_prior = checked_motion_prior(state.previous, frame, self.sensor_label)

@@ -15,8 +15,8 @@ Two families:
 * **Providers** (``dynfilter_providers``): what a plugin adds to the registry, the
   sensors, detectors, removal strategies and backends a config names. Called once per
   process, when the registry is built.
-* **Observers** (``dynfilter_run_started``, ``dynfilter_frame_done``,
-  ``dynfilter_run_finished``): what a plugin watches. Every run has its own plugin
+* **Observers** (``dynfilter_run_started``, ``dynfilter_frame_removed``,
+  ``dynfilter_frame_done``, ``dynfilter_run_finished``): what a plugin watches. Every run has its own plugin
   manager for them (:mod:`dynfilter.observers`): an installed observer plugin is
   registered on each run's manager, so two runs in one process never mix their
   events. Observers receive read-only data and must not change it: a run computes the
@@ -29,7 +29,7 @@ from __future__ import annotations
 import pluggy
 
 from .providers import Provider
-from .types import FrameResult, RunContext
+from .types import Frame, FrameResult, RemovalResult, RunContext
 
 PROJECT_NAME = "dynfilter"
 
@@ -60,6 +60,23 @@ def dynfilter_run_started(run: RunContext) -> None:
         resolved config, the plugins of each stage, ``current_map()`` and the sensor's
         ground-truth static map (or None). The same object is passed to the other two
         hooks of this run.
+    """
+
+
+@hookspec
+def dynfilter_frame_removed(run: RunContext, frame: Frame, removal: RemovalResult) -> None:
+    """Called for each frame right after its removal, before the backend registers it, in frame order.
+
+    For an observer that needs what was removed but not the pose (the live relay re-emits the
+    scan's packets from here): it acts one registration earlier than in ``dynfilter_frame_done``,
+    which follows for the same frame once the backend is done.
+
+    :param run: the run's context (as in ``dynfilter_run_started``).
+    :param frame: the frame (read-only views of its arrays).
+    :param removal: its :class:`~dynfilter.api.RemovalResult` (indices into the full scan).
+
+    A frame the engine refuses at its boundary never gets here; a run that stops in the
+    backend (an error) has called this hook for that last frame but not ``dynfilter_frame_done``.
     """
 
 

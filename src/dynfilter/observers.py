@@ -15,18 +15,18 @@ import pluggy
 
 from . import hookspecs
 from .errors import UserError
-from .types import FrameResult, RunContext
+from .types import Frame, FrameResult, RemovalResult, RunContext
 
 __all__ = ["RunObservers", "OBSERVER_HOOKS", "log_follow_on"]
 
 log = logging.getLogger("dynfilter.pipeline")
 
 #: The hooks an observer may implement (see :mod:`dynfilter.hookspecs`).
-OBSERVER_HOOKS = ("dynfilter_run_started", "dynfilter_frame_done", "dynfilter_run_finished")
+OBSERVER_HOOKS = ("dynfilter_run_started", "dynfilter_frame_removed", "dynfilter_frame_done", "dynfilter_run_finished")
 
 
 class RunObservers:
-    """``started`` once, ``frame_done`` per frame, ``finished`` once (also after a failure).
+    """``started`` once, ``frame_removed`` and ``frame_done`` per frame, ``finished`` once (also after a failure).
 
     ``observers`` are objects with ``@hookimpl`` methods; ``registry`` (optional) adds
     every installed plugin that implements an observer hook, as an entry point registered it.
@@ -42,6 +42,14 @@ class RunObservers:
 
     def started(self, run: RunContext) -> None:
         self.manager.hook.dynfilter_run_started(run=run)
+
+    @property
+    def watch_removal(self) -> bool:
+        """Whether an observer implements ``dynfilter_frame_removed`` (else the driver need not call it)."""
+        return bool(self.manager.hook.dynfilter_frame_removed.get_hookimpls())
+
+    def frame_removed(self, run: RunContext, frame: Frame, removal: RemovalResult) -> None:
+        self.manager.hook.dynfilter_frame_removed(run=run, frame=frame, removal=removal)
 
     def frame_done(self, run: RunContext, result: FrameResult) -> None:
         self.manager.hook.dynfilter_frame_done(run=run, result=result)

@@ -2,11 +2,11 @@
 
 :class:`Pipeline.run` reads as its verbs: lock the folder, start the observers, then
 for every frame read (and detect, one frame ahead in a worker thread with ``[pipeline]
-overlap``, :mod:`.overlap`), ``step`` the engine (:mod:`.engine`: remove, prior,
-register), tell the observers; finish the observers and write the summary, also when
-the run was interrupted. The engine computes; this driver owns files, threads, signals,
-progress and the summary. Observers see read-only data, so a run computes the same
-result whoever watches it.
+overlap``, :mod:`.overlap`), ``step`` the engine (:mod:`.engine`: remove, tell the
+observers of ``dynfilter_frame_removed``, prior, register), tell the observers; finish
+the observers and write the summary, also when the run was interrupted. The engine
+computes; this driver owns files, threads, signals, progress and the summary. Observers
+see read-only data, so a run computes the same result whoever watches it.
 """
 
 from __future__ import annotations
@@ -139,10 +139,19 @@ class Pipeline:
     def _process_frames(self, run: RunContext, observers: RunObservers) -> None:
         state = EngineState()
         flush_every = self.config.output["flush_every"]
+        removal_observed_ms = [0.0]  # this frame's time in dynfilter_frame_removed, counted as "observe"
+
+        def frame_removed(frame, removal) -> None:
+            start = time.perf_counter()
+            observers.frame_removed(run, frame, removal)
+            removal_observed_ms[0] = (time.perf_counter() - start) * 1000.0
+
+        on_removed = frame_removed if observers.watch_removal else None
         passed = time.perf_counter()
         for prepared in self._prepared_frames():
+            removal_observed_ms[0] = 0.0
             try:
-                result = self.engine.step(prepared.frame, state, prepared.detections)
+                result = self.engine.step(prepared.frame, state, prepared.detections, on_removed)
             except UnusableFrame as unusable:
                 self._skip(unusable.index, unusable.reason)
                 continue
@@ -156,7 +165,7 @@ class Pipeline:
             observers.frame_done(run, result)
             observed_ms = (time.perf_counter() - start) * 1000.0
             self.stats.timings_ms["map"].append(self._frame_map.fetch_ms)
-            self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms)
+            self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms + removal_observed_ms[0])
             if flush_every and self.stats.frames % flush_every == 0:
                 self._write_summary(None, running=True)
             self._progress_update()

@@ -41,7 +41,7 @@ from .errors import InputError, UserError
 from .hookspecs import hookimpl
 from .outputs import RELAY_FILE, write_json
 from .providers import Option
-from .types import FrameResult, RunContext
+from .types import Frame, RemovalResult, RunContext
 
 __all__ = [
     "RELAY_OPTIONS",
@@ -226,8 +226,8 @@ class RelayObserver:
         log.info("relay: filtered packets to %s:%d", *self.destination)
 
     @hookimpl
-    def dynfilter_frame_done(self, run: RunContext, result: FrameResult) -> None:
-        frame = result.frame
+    def dynfilter_frame_removed(self, run: RunContext, frame: Frame, removal: RemovalResult) -> None:
+        # Right after removal, before the backend registers the scan: the packets need only the removal.
         source = frame.source
         if source is None or source.packets is None:
             raise InputError(
@@ -240,7 +240,7 @@ class RelayObserver:
                 f"(dual return); set the LiDAR to strongest or last return"
             )
         data = bytearray(b"".join(source.packets))
-        offsets = source.point_offsets[result.removal.removed]
+        offsets = source.point_offsets[removal.removed]
         view = np.frombuffer(data, dtype=np.uint8)  # writable: a view of the copy, not of the frame
         view[offsets] = 0
         view[offsets + 1] = 0
