@@ -13,8 +13,9 @@ scan gets a camera image so the ``yolo`` detector runs on every scan
 ``/work/shared/data/coco_person``; frustum removal then zeroes the points in the
 detections' frusta). What is measured: per packet, arrival -> re-emission (``all``), and
 per scan, the arrival of its last packet -> the emission of its last (``processing``: the
-pipeline's added latency: decode, YOLO, removal, registration, sending). The image is not
-the room the LiDAR sees, so which points go is not the point here; the tests check that.
+pipeline's added latency: decode, YOLO, removal, sending; the relay sends before the
+registration). The image is not the room the LiDAR sees, so which points go is not the
+point here; the tests check that.
 Figures go to ``bench_results/relay.json`` with the machine's load (``uptime``).
 """
 

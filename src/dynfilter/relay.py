@@ -6,8 +6,10 @@ detects and removes people, and :class:`RelayObserver` re-emits each scan's own 
 (``Frame.source.packets``: same bytes, azimuths, timestamps) with the 2-byte distance
 field of every removed return zeroed (``Frame.source.point_offsets``): a zero distance
 is "no return" to every Velodyne driver, so an unmodified driver or SLAM system listening
-on ``[relay] address:port`` gets people-free scans. Position packets (GPS/PPS, port 8308)
-are forwarded untouched by a thread of their own as they arrive.
+on ``[relay] address:port`` gets people-free scans. The packets go out as soon as the
+scan's removal is known (``dynfilter_frame_removed``), before the backend registers it.
+Position packets (GPS/PPS, port 8308) are forwarded untouched by a thread of their own as
+they arrive.
 
 The sender accepted is the sensor's (``[sensor] sensor_ip``; the position forwarder takes
 the same one); the relay listens where the sensor does (``[sensor] address``) and sends
@@ -19,7 +21,7 @@ Latency (``relay.json`` in the run folder, live with ``clock = "host"`` only): p
 its arrival (the receiver thread's stamp) to its re-emission. ``all`` (the last hour's
 packets) includes waiting for the rotation to complete (up to one rotation, inherent to
 removing people from whole scans); ``processing`` is from the arrival of the scan's last packet to the emission of
-its last, the latency the pipeline adds (decode, detect, remove, register, send);
+its last, the latency the pipeline adds (decode, detect, remove, send; not the registration);
 ``processing_after_warmup`` is the same without the first ``WARMUP_SCANS`` scans.
 """
 
