@@ -37,6 +37,9 @@ are also run once more, as a diagnostic (rows ``kitti-band``, not the acceptance
 same ``indoor`` config on a copy of each folder keeping only the points in that height band,
 the band of dynfilter's backend defaults, to show what the ATE does once KISS-ICP tracks.
 
+For scale, rows ``ground-truth`` (KITTI only): perfect removal, the unfiltered folder's scans
+minus exactly their ground-truth person points, through the same configs (and the band).
+
     python examples/bench_scans_out.py --frames 300 --out bench_results/scans_out.json
 """
 
@@ -65,6 +68,8 @@ from bench_io import write_summary  # noqa: E402
 PERSON_RADIUS_M = 0.1
 MAP_VOXEL_M = 0.05
 VARIANTS = ("removal", "none")
+#: The rows' variants: the two pipelines' and "ground-truth", perfect removal for scale (module docstring).
+ROW_VARIANTS = ("removal", "ground-truth", "none")
 IMAGE_SIZE = {"image_width": 320, "image_height": 240}
 EXPORTS = ("kitti", "ros2-bag")
 KISS_CONFIGS = ("default", "indoor")
@@ -107,17 +112,18 @@ def pipeline_config(variant: str, export: str, frames: int, path: Path) -> dict:
     return config
 
 
-def ground_truth(frames: int) -> tuple[np.ndarray, list[np.ndarray], int]:
-    """GT poses (N x 4 x 4), each frame's GT person points (LiDAR frame), points per run."""
+def ground_truth(frames: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], int]:
+    """GT poses (N x 4 x 4), each frame's GT person points (LiDAR frame) and person mask, points per run."""
     sensor = build_provider("sensor", "simulated-corridor", preset="walkers", frames=frames, render_images=False)
-    poses, people, points = [], [], 0
+    poses, people, masks, points = [], [], [], 0
     for frame in sensor.frames():
         truth = frame.ground_truth
         persons = [i for i, name in truth.instance_classes.items() if name == "person"]
-        people.append(frame.points[np.isin(truth.point_instance_ids, persons)])
+        masks.append(np.isin(truth.point_instance_ids, persons))
+        people.append(frame.points[masks[-1]])
         poses.append(truth.pose)
         points += len(frame.points)
-    return np.stack(poses), people, points
+    return np.stack(poses), people, masks, points
 
 
 def exported_scans(export: str, path: Path) -> list[np.ndarray]:
@@ -139,14 +145,21 @@ def exported_scans(export: str, path: Path) -> list[np.ndarray]:
         ]
 
 
-def height_band_copy(path: Path, out: Path, band: tuple[float, float] = HEIGHT_BAND_M) -> Path:
-    """A copy of the KITTI folder ``path`` at ``out`` whose scans keep only the points with z in ``band``."""
+def filtered_copy(path: Path, out: Path, keep) -> Path:
+    """A copy of the KITTI folder ``path``'s scans at ``out``, each (N x 4) cut to the mask ``keep(index, scan)``."""
     shutil.rmtree(out, ignore_errors=True)
     (out / "velodyne").mkdir(parents=True)
-    for scan_file in sorted((path / "velodyne").glob("*.bin")):
+    for index, scan_file in enumerate(sorted((path / "velodyne").glob("*.bin"))):
         scan = np.fromfile(scan_file, dtype=np.float32).reshape(-1, 4)
-        scan[(scan[:, 2] >= band[0]) & (scan[:, 2] <= band[1])].tofile(out / "velodyne" / scan_file.name)
+        mask = keep(index, scan)
+        assert mask.shape == (len(scan),)
+        scan[mask].tofile(out / "velodyne" / scan_file.name)
     return out
+
+
+def height_band_copy(path: Path, out: Path, band: tuple[float, float] = HEIGHT_BAND_M) -> Path:
+    """A copy of the KITTI folder ``path`` at ``out`` whose scans keep only the points with z in ``band``."""
+    return filtered_copy(path, out, lambda _, scan: (scan[:, 2] >= band[0]) & (scan[:, 2] <= band[1]))
 
 
 def kiss_config_file(kiss_config: str, work: Path) -> Path | None:
@@ -219,15 +232,15 @@ def measure(kiss_config: str, variant: str, export: str, path: Path, work: Path,
 def row_order(row: dict) -> tuple:
     """Rows by KISS-ICP config, export (the diagnostic kitti-band last), then with removal before without."""
     exports = (*EXPORTS, "kitti-band")
-    return KISS_CONFIGS.index(row["kiss_config"]), exports.index(row["export"]), VARIANTS.index(row["variant"])
+    return KISS_CONFIGS.index(row["kiss_config"]), exports.index(row["export"]), ROW_VARIANTS.index(row["variant"])
 
 
 def compare(rows: list[dict]) -> None:
-    """Add to each removal row its person-voxel reduction and ATE change against the same unfiltered run."""
+    """Add to each filtered row its person-voxel reduction and ATE change against the same unfiltered run."""
     by = {(row["kiss_config"], row["variant"], row["export"]): row for row in rows}
     for (kiss_config, variant, export), filtered in by.items():
         unfiltered = by.get((kiss_config, "none", export))
-        if variant == "removal" and unfiltered:
+        if variant != "none" and unfiltered:
             filtered["person_reduction"] = 1.0 - filtered["person_map_voxels"] / max(unfiltered["person_map_voxels"], 1)
             filtered["ate_change_m"] = filtered["ate_rmse_m"] - unfiltered["ate_rmse_m"]
 
@@ -260,7 +273,7 @@ def main(argv=None) -> int:
         parser.error("kiss_icp_pipeline (pip install kiss-icp) is not on PATH")
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_scans_out."))
     work.mkdir(parents=True, exist_ok=True)
-    gt_poses, people, points = ground_truth(args.frames)
+    gt_poses, people, person_masks, points = ground_truth(args.frames)
     truth = (gt_poses, people)
     rows, runs = [], []
     for variant in VARIANTS:
@@ -286,6 +299,13 @@ def main(argv=None) -> int:
             if export == "kitti" and not args.no_band:
                 band_copy = height_band_copy(path, work / f"{variant}-kitti-band")
                 rows.append(measure("indoor", variant, "kitti-band", band_copy, work, truth))
+    # Perfect removal, for scale: the unfiltered KITTI scans (every point, in the sensor's order) minus
+    # exactly the ground-truth person points.
+    perfect = filtered_copy(work / "none-kitti", work / "ground-truth-kitti", lambda k, _: ~person_masks[k])
+    rows += [measure(kiss_config, "ground-truth", "kitti", perfect, work, truth) for kiss_config in args.kiss_config]
+    if not args.no_band:
+        band_copy = height_band_copy(perfect, work / "ground-truth-kitti-band")
+        rows.append(measure("indoor", "ground-truth", "kitti-band", band_copy, work, truth))
     rows.sort(key=row_order)
     compare(rows)
     print_table(rows)
