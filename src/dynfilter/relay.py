@@ -6,8 +6,10 @@ detects and removes people, and :class:`RelayObserver` re-emits each scan's own 
 (``Frame.source.packets``: same bytes, azimuths, timestamps) with the 2-byte distance
 field of every removed return zeroed (``Frame.source.point_offsets``): a zero distance
 is "no return" to every Velodyne driver, so an unmodified driver or SLAM system listening
-on ``[relay] address:port`` gets people-free scans. Position packets (GPS/PPS, port 8308)
-are forwarded untouched by a thread of their own as they arrive.
+on ``[relay] address:port`` gets people-free scans. The packets go out as soon as the
+scan's removal is known (``dynfilter_frame_removed``), before the backend registers it.
+Position packets (GPS/PPS, port 8308) are forwarded untouched by a thread of their own as
+they arrive.
 
 The sender accepted is the sensor's (``[sensor] sensor_ip``; the position forwarder takes
 the same one); the relay listens where the sensor does (``[sensor] address``) and sends
@@ -19,7 +21,7 @@ Latency (``relay.json`` in the run folder, live with ``clock = "host"`` only): p
 its arrival (the receiver thread's stamp) to its re-emission. ``all`` (the last hour's
 packets) includes waiting for the rotation to complete (up to one rotation, inherent to
 removing people from whole scans); ``processing`` is from the arrival of the scan's last packet to the emission of
-its last, the latency the pipeline adds (decode, detect, remove, register, send);
+its last, the latency the pipeline adds (decode, detect, remove, send; not the registration);
 ``processing_after_warmup`` is the same without the first ``WARMUP_SCANS`` scans.
 """
 
@@ -41,7 +43,7 @@ from .errors import InputError, UserError
 from .hookspecs import hookimpl
 from .outputs import RELAY_FILE, write_json
 from .providers import Option
-from .types import FrameResult, RunContext
+from .types import Frame, RemovalResult, RunContext
 
 __all__ = [
     "RELAY_OPTIONS",
@@ -226,8 +228,8 @@ class RelayObserver:
         log.info("relay: filtered packets to %s:%d", *self.destination)
 
     @hookimpl
-    def dynfilter_frame_done(self, run: RunContext, result: FrameResult) -> None:
-        frame = result.frame
+    def dynfilter_frame_removed(self, run: RunContext, frame: Frame, removal: RemovalResult) -> None:
+        # Right after removal, before the backend registers the scan: the packets need only the removal.
         source = frame.source
         if source is None or source.packets is None:
             raise InputError(
@@ -240,7 +242,7 @@ class RelayObserver:
                 f"(dual return); set the LiDAR to strongest or last return"
             )
         data = bytearray(b"".join(source.packets))
-        offsets = source.point_offsets[result.removal.removed]
+        offsets = source.point_offsets[removal.removed]
         view = np.frombuffer(data, dtype=np.uint8)  # writable: a view of the copy, not of the frame
         view[offsets] = 0
         view[offsets + 1] = 0
