@@ -204,6 +204,14 @@ def test_profile_sets_its_group_and_explicit_keys_win():
     assert indoor["pipeline"]["profile"] == "indoor-robot" and indoor["detector"]["tiles"] == "none"
     street = validate_config({**yolo, "pipeline": {"profile": "street"}}).resolved()
     assert street["pipeline"]["profile"] == "street" and street["detector"]["tiles"] == "2x1"
+    # A removal sub-table's keys too, beside what the config sets in it; indoors the option keeps its default.
+    assert street["removal"]["verify"]["thickness_tolerance"] == 0.3
+    assert indoor["removal"]["verify"]["thickness_tolerance"] == 0.0
+    mixed = {**yolo, "pipeline": {"profile": "street"}, "removal": {"name": "frustum", "verify": {"ground_band": 0.2}}}
+    verify = validate_config(mixed).resolved()["removal"]["verify"]
+    assert verify["thickness_tolerance"] == 0.3 and verify["ground_band"] == 0.2
+    mixed["removal"]["verify"]["thickness_tolerance"] = 0.5
+    assert validate_config(mixed).resolved()["removal"]["verify"]["thickness_tolerance"] == 0.5
     explicit = validate_config(
         {
             "sensor": {"name": "simulated-corridor"},

@@ -92,9 +92,11 @@ def _cluster(top=1.7, footprint=0.5, spread=0.2, thickness=0.05):
     ],
 )
 def test_each_shape_problem_is_named(cluster, kind):
-    assert shape_problem(cluster, PERSON, VerifyParams())[0] == kind
-    assert shape_problem(_cluster(), PERSON, VerifyParams()) is None
-    assert shape_problem(_cluster(thickness=0.2), PERSON, VerifyParams()) is None  # one person seen all round
+    street = VerifyParams(thickness_tolerance=0.3)  # the street profile's: the thickness test is off by default
+    assert shape_problem(cluster, PERSON, street)[0] == kind
+    assert shape_problem(_cluster(), PERSON, street) is None
+    assert shape_problem(_cluster(thickness=0.2), PERSON, street) is None  # one person seen all round
+    assert shape_problem(_cluster(footprint=1.2, thickness=0.2), PERSON, VerifyParams()) is None
 
 
 def test_verify_table_is_on_by_default_and_can_be_switched_off():
@@ -137,16 +139,17 @@ def test_the_corner_of_a_car_seen_through_the_box_of_a_hidden_person_is_too_thic
     car = np.vstack([rear, side])
     points = np.vstack([floor, car]).astype(np.float32)
     seeds = np.arange(len(floor), len(points))[(np.abs(car[:, 1]) < 0.2) & (car[:, 2] > 0.3)]
-    cluster = object_cluster(points, seeds, PERSON, VerifyParams())
+    street = VerifyParams(thickness_tolerance=0.3)  # the street profile's (off by default)
+    cluster = object_cluster(points, seeds, PERSON, street)
     assert cluster.thickness > 0.12
-    assert shape_problem(cluster, PERSON, VerifyParams())[0] == "thick"
-    assert shape_problem(cluster, PERSON, VerifyParams(thickness_tolerance=0.0)) is None
+    assert shape_problem(cluster, PERSON, street)[0] == "thick"
+    assert shape_problem(cluster, PERSON, VerifyParams()) is None
     # Three people side by side, one side of each seen (arcs of 0.2 m radius): as wide, but a thin row.
     angle = rng.uniform(-np.pi / 2, np.pi / 2, 600)
     centre = np.repeat([-0.45, 0.0, 0.45], 200)
     people = np.column_stack([20.0 - 0.2 * np.cos(angle), centre + 0.2 * np.sin(angle), rng.uniform(-0.4, 1.3, 600)])
     points = np.vstack([floor, people]).astype(np.float32)
     seeds = np.arange(len(floor), len(points))[np.abs(people[:, 1]) < 0.2]
-    cluster = object_cluster(points, seeds, PERSON, VerifyParams())
+    cluster = object_cluster(points, seeds, PERSON, street)
     assert cluster.footprint > 0.8 and cluster.thickness < 0.12
-    assert shape_problem(cluster, PERSON, VerifyParams()) is None
+    assert shape_problem(cluster, PERSON, street) is None

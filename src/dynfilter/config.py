@@ -351,8 +351,11 @@ def apply_defaults(raw: dict, registry: Registry) -> dict:
             }
         except (UserError, TypeError):
             continue
+        subtables = removal_stage_tables() if table == "removal" else {}
         for key, value in values.items():
-            if key in declared and key not in current:
+            if key in subtables and isinstance(current.get(key, {}), dict):  # e.g. [removal.verify]
+                raw.setdefault(table, {})[key] = {**value, **current.get(key, {})}
+            elif key in declared and key not in current:
                 raw.setdefault(table, {})[key] = value
     return raw
 

@@ -78,12 +78,15 @@ RERUN_OPTIONS = (
 )
 #: ``[pipeline] profile``: the defaults where one value cannot suit an indoor robot and a street
 #: car (table -> key -> value; only given to a provider that declares the key, never over a key
-#: the config sets). Street: YOLO on 2x1 tiles, which found 0.88 of KITTI tracking 0016's
-#: pedestrians against 0.50 untiled (bench_results/detector.json); indoors, people are near
-#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time.
+#: the config sets; a removal sub-table's keys likewise). Street: YOLO on 2x1 tiles, which found
+#: 0.88 of KITTI tracking 0016's pedestrians against 0.50 untiled (bench_results/detector.json);
+#: indoors, people are near and large in a 640 x 480 camera, and tiling would cost 2.2x the
+#: detector's time. Street: the verification's thickness test (a parked car's corner in the box
+#: of a person behind it; docs/detectors.md); indoors it rejected people standing by a wall or
+#: cabinet in the simulated corridor (experiment-1 in-view recall 0.99 -> 0.84).
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "indoor-robot": {"detector": {"tiles": "none"}},
-    "street": {"detector": {"tiles": "2x1"}},
+    "street": {"detector": {"tiles": "2x1"}, "removal": {"verify": {"thickness_tolerance": 0.3}}},
 }
 
 PIPELINE_OPTIONS = (
@@ -118,7 +121,7 @@ PIPELINE_OPTIONS = (
         str,
         "indoor-robot",
         "a group of defaults for the platform: indoor-robot or street "
-        "(street: the detector runs on 2x1 tiles); keys the config sets win",
+        "(street: the detector runs on 2x1 tiles, the verification tests thickness); keys the config sets win",
         choices=tuple(PROFILES),
     ),
 )

@@ -104,9 +104,9 @@ class VerifyParams:
         min=0.1,
     )
     thickness_tolerance: float = option(
-        0.3,
+        0.0,
         "an object wider than the class may be at most this many times the class's radius thick (std. dev. "
-        "of its points across its narrow horizontal axis; 0: not tested)",
+        "of its points across its narrow horizontal axis; 0: not tested; the street profile sets 0.3)",
         min=0.0,
     )
     confident_score: float = option(
