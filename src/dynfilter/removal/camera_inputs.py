@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..projection import Projection, project_points
 from ..types import CameraView, Detection, Frame
 
-__all__ = ["PixelRegion", "detection_region", "checked_view", "CameraProjections"]
+__all__ = ["PixelRegion", "detection_region", "checked_view", "CameraProjections", "BoxSamples", "sample_box_depths"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,73 @@ class PixelRegion:
         if self.mask is not None:
             mask = self.mask[r0 - d_row - self.r0 : r1 - d_row - self.r0, c0 - d_col - self.c0 : c1 - d_col - self.c0]
         return PixelRegion(c0, r0, c1, r1, mask)
+
+
+@dataclass
+class BoxSamples:
+    """Strided depth samples of several boxes of one image, box after box (row-major within a box).
+
+    ``points`` M x 3 float32 camera-frame points of the valid samples (finite, > 0, not beyond the
+    maximum depth, inside the mask), ``pixels`` their M x 2 int32 (column, row), ``box`` their box's
+    position in the batch; box b's samples are ``offsets[b]:offsets[b + 1]``. ``readable``: per box,
+    the samples not beyond the maximum depth (inside the mask; zeros count, NaNs do not).
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    box: np.ndarray
+    offsets: np.ndarray
+    readable: np.ndarray
+
+
+def sample_box_depths(
+    depth: np.ndarray, intrinsics, regions: list[PixelRegion], strides: list[int], max_depth: float
+) -> BoxSamples:
+    """Every box's strided depth pixels back-projected in one pass over all boxes.
+
+    Box by box this is ``depth_to_points`` of the strided crop ``depth[r0:r1:s, c0:c1:s]`` (mask
+    ``[::s, ::s]``) with the crop's intrinsics: the same float operations on the same values, so the
+    same points in the same order.
+    """
+    count = len(regions)
+    r0 = np.array([r.r0 for r in regions], dtype=np.int64)
+    c0 = np.array([r.c0 for r in regions], dtype=np.int64)
+    stride = np.array(strides, dtype=np.int64)
+    rows_per_box = -(-(np.array([r.r1 for r in regions], dtype=np.int64) - r0) // stride)
+    cols_per_box = -(-(np.array([r.c1 for r in regions], dtype=np.int64) - c0) // stride)
+    sizes = rows_per_box * cols_per_box
+    box = np.repeat(np.arange(count), sizes)
+    local = np.arange(len(box)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    width = cols_per_box[box]
+    crop_rows = local // width
+    crop_cols = local - crop_rows * width
+    rows = r0[box] + stride[box] * crop_rows
+    cols = c0[box] + stride[box] * crop_cols
+    values = np.asarray(depth)[rows, cols]
+    readable = values <= max_depth
+    if any(r.mask is not None for r in regions):
+        readable &= np.concatenate(
+            [
+                np.ones(n, dtype=bool) if r.mask is None else r.mask[::s, ::s].ravel()
+                for r, s, n in zip(regions, strides, sizes.tolist())
+            ]
+        )
+    valid = np.flatnonzero(np.isfinite(values) & (values > 0) & readable)
+    box, crop_rows, crop_cols = box[valid], crop_rows[valid], crop_cols[valid]
+    z = values[valid].astype(np.float32)
+    # Per box, the crop's intrinsics: fx / s, (cx - c0) / s (as the single crop's CameraIntrinsics holds them).
+    fx, fy = intrinsics.fx / stride.astype(np.float64), intrinsics.fy / stride.astype(np.float64)
+    cx, cy = (intrinsics.cx - c0) / stride, (intrinsics.cy - r0) / stride
+    points = np.empty((len(z), 3), dtype=np.float32)
+    points[:, 0] = (crop_cols - cx[box]) * z / fx[box]
+    points[:, 1] = (crop_rows - cy[box]) * z / fy[box]
+    points[:, 2] = z
+    pixels = np.empty((len(z), 2), dtype=np.int32)
+    pixels[:, 0], pixels[:, 1] = cols[valid], rows[valid]
+    offsets = np.concatenate(([0], np.cumsum(np.bincount(box, minlength=count))))
+    return BoxSamples(
+        points, pixels, box, offsets, np.bincount(np.repeat(np.arange(count), sizes), weights=readable, minlength=count)
+    )
 
 
 def detection_region(detection: Detection, view: CameraView, frame_index: int) -> PixelRegion | None:

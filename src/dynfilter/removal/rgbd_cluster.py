@@ -58,14 +58,14 @@ from scipy.spatial import cKDTree
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import voxel_downsample_indices, voxel_keys
-from ..projection import depth_to_points
+from ..pointcloud import voxel_keys
 from ..providers import option
-from ..types import CameraIntrinsics
+from .box_groups import box_object_groups
+from .camera_inputs import sample_box_depths
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
-from .frustum import FrustumParams, frustum_seeds, image_object_group
+from .frustum import FrustumParams, frustum_seeds
 from .region_growing import slab_components
-from .small_stats import column_medians
+from .small_stats import column_medians, segment_column_medians
 
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
@@ -138,6 +138,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
         jobs: list[ClusterJob] = []
+        with_depth: list[DetectionItem] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -149,7 +150,8 @@ class RgbdClusterRemoval(DetectionRemoval):
                     )
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
-            job = self.camera_points(item)
+            with_depth.append(item)
+        for item, job in zip(with_depth, self.camera_points_all(with_depth)):
             if job is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
             elif job.points is not None:
@@ -219,60 +221,75 @@ class RgbdClusterRemoval(DetectionRemoval):
 
         None: no depth in the box; a job without points: nothing left to cluster.
         """
-        view, region = item.view, item.region
-        s = self.stride_for(region)
-        intrinsics = view.intrinsics
-        crop = np.asarray(view.depth)[region.r0 : region.r1 : s, region.c0 : region.c1 : s]
-        mask = None if region.mask is None else region.mask[::s, ::s]
-        crop_mask = crop <= self.max_depth
-        if mask is not None:
-            crop_mask &= mask
-        # Intrinsics of the cropped, strided image: column c' is column c0 + s * c' of the full one.
-        strided = CameraIntrinsics(
-            crop.shape[1],
-            crop.shape[0],
-            intrinsics.fx / s,
-            intrinsics.fy / s,
-            (intrinsics.cx - region.c0) / s,
-            (intrinsics.cy - region.r0) / s,
-        )
-        points_camera, pixels = depth_to_points(crop, strided, crop_mask)
-        if len(points_camera) < max(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * crop_mask.sum()):
-            return None
-        pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
+        return self.camera_points_all([item])[0]
+
+    def camera_points_all(self, items: list[DetectionItem]) -> list[ClusterJob | None]:
+        """:meth:`camera_points` of every box (with a depth image), the boxes of one camera at once."""
+        jobs: list[ClusterJob | None] = [None] * len(items)
+        by_view: dict[str, list[int]] = {}
+        for position, item in enumerate(items):
+            by_view.setdefault(item.view.name, []).append(position)
+        for positions in by_view.values():
+            batch = [items[k] for k in positions]
+            for k, job in zip(positions, self._camera_points_of_view(batch)):
+                jobs[k] = job
+        return jobs
+
+    def _camera_points_of_view(self, items: list[DetectionItem]) -> list[ClusterJob | None]:
+        view, count = items[0].view, len(items)
+        strides = [self.stride_for(item.region) for item in items]
+        samples = sample_box_depths(view.depth, view.intrinsics, [i.region for i in items], strides, self.max_depth)
+        found = np.diff(samples.offsets)
+        enough = found >= np.maximum(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * samples.readable)
         # The torso's depth group is found on every sample (a close person would shrink to a few
         # voxels), the cloud is voxel-downsampled afterwards.
-        torso = image_object_group(points_camera[:, 2], pixels, item)
+        torsos = box_object_groups(samples, items)
         T_lidar_camera = self.lidar_from_camera(view)
-        rough = None
-        if torso is not None:
-            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            rough = column_medians(transform_points(T_lidar_camera, points_camera[on_torso]))
-        keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
-        points_camera = points_camera[keep]
+        box, points_camera = samples.box, samples.points
         points = transform_points(T_lidar_camera, points_camera)
+        no_torso = (np.nan, np.nan)
+        near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
+        depth = points_camera[:, 2]
+        on_torso = (depth >= near[box]) & (depth <= far[box])
+        rough = segment_column_medians(points[on_torso], box[on_torso], count)
+        keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
+        points, points_camera, box, on_torso = points[keep], points_camera[keep], box[keep], on_torso[keep]
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
         # (it links the feet to the wall behind), and nothing beyond the class's extent from it can be it.
-        spacing = 0.0
-        on_torso = np.zeros(len(points), dtype=bool)
-        if torso is not None:
-            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            near = self.neighbourhood(rough[:2])
-            floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
-            self.floor_hints[item.index] = (np.asarray(rough[:2], dtype=np.float64), near, floor)
+        low = np.full(count, -np.inf, dtype=np.float32)
+        high = np.full(count, np.inf, dtype=np.float32)
+        above = np.full(count, -np.inf, dtype=np.float32)
+        for b, (item, torso) in enumerate(zip(items, torsos)):
+            if torso is None or not enough[b]:
+                continue
+            centre = rough[b, :2]
+            neighbours = self.neighbourhood(centre)
+            floor = self.floor_under(neighbours, centre, item.size, ceiling=float(rough[b, 2]))
+            self.floor_hints[item.index] = (np.asarray(centre, dtype=np.float64), neighbours, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
-            keep = (points_camera[:, 2] >= torso.near - reach) & (points_camera[:, 2] <= torso.far + reach)
+            low[b], high[b] = torso.near - reach, torso.far + reach
             if floor is not None:
-                keep &= points[:, 2] >= floor + self.floor_clearance
-            points, points_camera, on_torso = points[keep], points_camera[keep], on_torso[keep]
-            spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
-        if len(points) < self.cluster_min_points:
-            return ClusterJob(item)
-
-        # Far objects are sampled sparsely: the neighbourhood must span a few samples.
-        eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
-        return ClusterJob(item, points, points_camera, on_torso, eps)
+                above[b] = floor + self.floor_clearance
+        depth = points_camera[:, 2]
+        kept = np.flatnonzero((depth >= low[box]) & (depth <= high[box]) & (points[:, 2] >= above[box]))
+        points, points_camera, on_torso = points[kept], points_camera[kept], on_torso[kept]
+        offsets = np.concatenate(([0], np.cumsum(np.bincount(box[kept], minlength=count)))).tolist()
+        jobs: list[ClusterJob | None] = []
+        for b, (item, torso, s) in enumerate(zip(items, torsos, strides)):
+            if not enough[b]:
+                jobs.append(None)
+                continue
+            at = slice(offsets[b], offsets[b + 1])
+            if offsets[b + 1] - offsets[b] < self.cluster_min_points:
+                jobs.append(ClusterJob(item))
+                continue
+            # distance of neighbouring samples on the object
+            spacing = 0.0 if torso is None else s * torso.median / view.intrinsics.fx
+            # Far objects are sampled sparsely: the neighbourhood must span a few samples.
+            eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
+            jobs.append(ClusterJob(item, points[at], points_camera[at], on_torso[at], eps))
+        return jobs
 
     def object_cluster(self, job: ClusterJob, labels: np.ndarray) -> np.ndarray:
         """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
@@ -308,6 +325,18 @@ class ClusterJob:
     points_camera: np.ndarray | None = None
     on_torso: np.ndarray | None = None
     eps: float = 0.0
+
+
+def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_size: float) -> np.ndarray:
+    """:func:`voxel_downsample_indices` of each segment's points (``segments`` ascending), all at once:
+    the sorted indices of the first point of every (segment, voxel)."""
+    if len(points) == 0 or voxel_size <= 0:
+        return np.arange(len(points), dtype=np.int64)
+    keys = voxel_keys(points, voxel_size)
+    order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
+    keys, segments = keys[order], segments[order]
+    starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
+    return np.sort(order[starts])
 
 
 def batched_voxel_grid_clusters(

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["column_medians", "sorted_percentile"]
+__all__ = ["column_medians", "sorted_percentile", "sortable_keys", "key_values", "segment_column_medians"]
 
 
 def column_medians(values: np.ndarray) -> np.ndarray:
@@ -40,3 +40,42 @@ def sorted_percentile(ascending: np.ndarray, q: float) -> float:
     if gamma >= 0.5:
         return float(b - difference * ascending.dtype.type(1.0 - gamma))
     return float(a + difference * ascending.dtype.type(gamma))
+
+
+def sortable_keys(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """int64 keys ordering float32 ``values`` by (segment, value): the segment in the high 32 bits, the
+    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment."""
+    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
+    monotone = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))
+    return (segments.astype(np.int64) << 32) | monotone.astype(np.int64)
+
+
+def key_values(keys: np.ndarray) -> np.ndarray:
+    """The float32 values of :func:`sortable_keys`' keys."""
+    monotone = (keys & 0xFFFFFFFF).astype(np.uint32)
+    return np.where(monotone >> np.uint32(31), monotone & np.uint32(0x7FFFFFFF), ~monotone).view(np.float32)
+
+
+def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`column_medians` of the rows of each segment (``segments``: N ids in [0, count)), count x D.
+
+    One integer sort per column for all segments; the same values as the median of each segment alone
+    (the middle order statistics; an even count's two middle values summed in float32 and halved).
+    Rows of empty segments are NaN.
+    """
+    values = np.asarray(values, dtype=np.float32)
+    sizes = np.bincount(segments, minlength=count)
+    starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    half = sizes // 2
+    odd = (sizes % 2) == 1
+    upper = np.minimum(starts + half, max(len(values) - 1, 0))
+    lower = np.maximum(upper - 1, 0)
+    medians = np.full((count, values.shape[1]), np.nan, dtype=np.float32)
+    if len(values) == 0:
+        return medians
+    present = sizes > 0
+    for axis in range(values.shape[1]):
+        ordered = key_values(np.sort(sortable_keys(values[:, axis], segments)))
+        middle = np.where(odd, ordered[upper], (ordered[lower] + ordered[upper]) / np.float32(2))
+        medians[present, axis] = middle[present]
+    return medians
