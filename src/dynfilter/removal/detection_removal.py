@@ -100,6 +100,14 @@ class DetectionItem:
     size: ObjectSize
 
 
+def sorted_unique(indices: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an index array, which the strategies' seeds already are (sorted, unique) as a rule."""
+    indices = np.asarray(indices)
+    if len(indices) < 2 or bool((indices[1:] > indices[:-1]).all()):
+        return indices
+    return np.unique(indices)
+
+
 class DetectionRemoval:
     """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
 
@@ -141,7 +149,9 @@ class DetectionRemoval:
         per_detection: dict[int, np.ndarray] = {}
         observations = []
         # Floor cut and growth bound per detection, then one connected-components pass for all of them.
-        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64)))) for item in items]
+        growths = [
+            self._growth(item, sorted_unique(seeds.get(item.index, np.empty(0, dtype=np.int64)))) for item in items
+        ]
         for item, chosen in zip(items, grow_regions(growths)):
             chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
@@ -150,7 +160,12 @@ class DetectionRemoval:
         if self.compensate_motion:
             self.tracker.update(frame.timestamp, observations)
         parts = [v for v in per_detection.values() if len(v)]
-        removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
+        removed = np.empty(0, dtype=np.int64)
+        if parts:  # the union, sorted: a mask over the scan (cheaper than np.unique's sort)
+            taken = np.zeros(len(frame.points), dtype=bool)
+            for part in parts:
+                taken[part] = True
+            removed = np.flatnonzero(taken).astype(np.int64)
         return RemovalResult(removed, per_detection, camera_tracks=self.tracker.records())
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
@@ -219,6 +234,25 @@ class DetectionRemoval:
         inside = inside[(x[inside] >= low[0]) & (x[inside] <= high[0])]
         inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
         return np.sort(inside[(z[inside] >= low[2]) & (z[inside] <= high[2])])
+
+    def points_in_boxes(self, lows: np.ndarray, highs: np.ndarray) -> np.ndarray:
+        """Indices (ascending) of the scan's points inside any of the boxes (``lows``, ``highs``: B x 3):
+        the union of :meth:`points_in_box` of each, with one test of all boxes on the points near them."""
+        x, y, z = self.columns()
+        if len(x) < GRID_MIN_POINTS:
+            pool = np.flatnonzero((x >= lows[:, 0].min()) & (x <= highs[:, 0].max()))
+        else:
+            found = np.zeros(len(x), dtype=bool)
+            for low, high in zip(lows, highs):
+                found[self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))] = True
+            pool = np.flatnonzero(found)
+        inside = np.zeros(len(pool), dtype=bool)
+        columns = (x[pool], y[pool], z[pool])
+        for low, high in zip(lows, highs):
+            box = (columns[0] >= low[0]) & (columns[0] <= high[0])
+            box &= (columns[1] >= low[1]) & (columns[1] <= high[1])
+            inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
+        return pool[inside]
 
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points.

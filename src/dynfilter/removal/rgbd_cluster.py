@@ -164,8 +164,11 @@ class RgbdClusterRemoval(DetectionRemoval):
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
         # voxel, so that whole voxels are seen).
         pad = self.match_radius + self.lidar_voxel_size
-        boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
-        candidates = np.unique(np.concatenate(boxes)) if boxes else None
+        candidates = None
+        if clusters:
+            lows = np.array([c.min(axis=0) - pad for c in clusters.values()])
+            highs = np.array([c.max(axis=0) + pad for c in clusters.values()])
+            candidates = self.points_in_boxes(lows, highs)
         seeds.update(
             match_clusters(
                 self.frame.points,
@@ -417,27 +420,53 @@ def match_clusters(
         return {key: candidates for key in clusters}
     candidate_points = points[candidates].astype(np.float64)
     if voxel_size > 0:
-        _, voxel_of, counts = np.unique(
-            voxel_keys(candidate_points, voxel_size), return_inverse=True, return_counts=True
-        )
-        centroids = (
-            np.stack([np.bincount(voxel_of, weights=candidate_points[:, axis]) for axis in range(3)], axis=1)
-            / counts[:, None]
-        )
+        voxel_of, counts = _voxel_numbers(voxel_keys(candidate_points, voxel_size))
+        centroids = np.empty((len(counts), 3))
+        for axis in range(3):  # a bin's sum runs over its points in input order, however the bins are numbered
+            centroids[:, axis] = np.bincount(voxel_of, weights=candidate_points[:, axis], minlength=len(counts))
+        centroids /= counts[:, None]
     else:
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
-    matched: dict[int, np.ndarray] = {}
-    for key, cluster in clusters.items():
-        # The radius search runs from the LiDAR voxels near this cluster into a KD-tree of the cluster
-        # (a few hundred points): the same pairs as searching the scan's tree from every cluster point,
-        # without a Python list per query point.
-        low, high = cluster.min(axis=0) - radius, cluster.max(axis=0) + radius
-        near_cluster = np.flatnonzero(np.all((centroids >= low) & (centroids <= high), axis=1))
-        if len(near_cluster) == 0:
-            matched[key] = candidates[:0]
-            continue
-        distance, _ = cKDTree(cluster).query(centroids[near_cluster], k=1, distance_upper_bound=radius)
-        hit = np.zeros(len(centroids), dtype=bool)
-        hit[near_cluster[np.isfinite(distance)]] = True
-        matched[key] = candidates[hit[voxel_of]]
-    return matched
+    keys = list(clusters)
+    hit = _matched_voxels([clusters[key] for key in keys], centroids, radius)
+    return {key: candidates[hit[k][voxel_of]] for k, key in enumerate(keys)}
+
+
+def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each key's voxel number (0..V-1, in key order) and each voxel's count: ``np.unique``'s inverse and
+    counts, by one unstable sort."""
+    order = np.argsort(keys)
+    ordered = keys[order]
+    first = np.empty(len(keys), dtype=bool)
+    first[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    numbers = np.empty(len(keys), dtype=np.int64)
+    numbers[order] = np.cumsum(first) - 1
+    return numbers, np.diff(np.append(np.flatnonzero(first), len(keys)))
+
+
+def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: float) -> np.ndarray:
+    """Per cluster, per LiDAR voxel: its nearest cluster point is within ``radius`` (cKDTree's test).
+
+    A voxel can only match a cluster whose bounding box widened by the radius holds it. Voxels in exactly
+    one such box are searched in one KD-tree of all clusters' points (nearer points than the radius can
+    only be that cluster's); only voxels in several boxes are searched in the trees of those clusters.
+    """
+    lows = np.array([c.min(axis=0) - radius for c in clusters])
+    highs = np.array([c.max(axis=0) + radius for c in clusters])
+    near = np.all((centroids[None] >= lows[:, None]) & (centroids[None] <= highs[:, None]), axis=2)
+    hit = np.zeros_like(near)
+    boxes_per_voxel = near.sum(axis=0)
+    single = np.flatnonzero(boxes_per_voxel == 1)
+    if len(single):
+        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0])
+        distance, _ = tree.query(centroids[single], k=1, distance_upper_bound=radius)
+        found = single[np.isfinite(distance)]
+        hit[np.argmax(near[:, found], axis=0), found] = True
+    shared = boxes_per_voxel > 1
+    if shared.any():
+        for k in np.flatnonzero(near[:, shared].any(axis=1)).tolist():
+            queried = np.flatnonzero(shared & near[k])
+            distance, _ = cKDTree(clusters[k]).query(centroids[queried], k=1, distance_upper_bound=radius)
+            hit[k, queried[np.isfinite(distance)]] = True
+    return hit
