@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera_inputs import BoxSamples
+from .camera_inputs import BoxSamples, inside_regions
 from .depth_range import DepthGroup, size_prior_weight
 from .frustum import (
     CLOSE_OBJECT_FRACTION,
@@ -39,7 +39,7 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
     depths, pixels, box = samples.points[:, 2], samples.pixels, samples.box
     regions = [item.region for item in items]
     centrals = [region.central() for region in regions]
-    central = _inside(pixels, box, centrals)
+    central = inside_regions(pixels, box, centrals)
     max_depth = np.array([farthest_depth(item) for item in items], dtype=np.float64)
     expected = [expected_depth(item) for item in items]
 
@@ -88,18 +88,6 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
             at = slice(samples.offsets[g], samples.offsets[g + 1])
             torso[g] = image_object_group(depths[at], pixels[at], items[g])
     return torso
-
-
-def _inside(pixels: np.ndarray, box: np.ndarray, regions: list) -> np.ndarray:
-    """Per sample, inside its box's region (:meth:`.camera_inputs.PixelRegion.contains`)."""
-    bounds = np.array([(r.c0, r.c1, r.r0, r.r1) for r in regions], dtype=np.int64).reshape(-1, 4)[box]
-    cols, rows = pixels[:, 0], pixels[:, 1]
-    inside = (cols >= bounds[:, 0]) & (cols < bounds[:, 1]) & (rows >= bounds[:, 2]) & (rows < bounds[:, 3])
-    for b, region in enumerate(regions):
-        if region.mask is not None:
-            at = np.flatnonzero(box == b)
-            inside[at] = region.contains(pixels[at])
-    return inside
 
 
 def _groups(depths: np.ndarray, box: np.ndarray):

@@ -15,7 +15,15 @@ from ..errors import InputError
 from ..projection import Projection, project_points
 from ..types import CameraView, Detection, Frame
 
-__all__ = ["PixelRegion", "detection_region", "checked_view", "CameraProjections", "BoxSamples", "sample_box_depths"]
+__all__ = [
+    "PixelRegion",
+    "detection_region",
+    "checked_view",
+    "CameraProjections",
+    "BoxSamples",
+    "sample_box_depths",
+    "inside_regions",
+]
 
 
 @dataclass(frozen=True)
@@ -139,6 +147,19 @@ def sample_box_depths(
     )
 
 
+def inside_regions(pixels: np.ndarray, owner: np.ndarray, regions: list[PixelRegion]) -> np.ndarray:
+    """Per (column, row) pixel, inside the region ``regions[owner]``: :meth:`PixelRegion.contains` of
+    every pixel at once (the masks, where there are any, region by region)."""
+    bounds = np.array([(r.c0, r.c1, r.r0, r.r1) for r in regions], dtype=np.int64).reshape(-1, 4)[owner]
+    cols, rows = pixels[:, 0], pixels[:, 1]
+    inside = (cols >= bounds[:, 0]) & (cols < bounds[:, 1]) & (rows >= bounds[:, 2]) & (rows < bounds[:, 3])
+    for k, region in enumerate(regions):
+        if region.mask is not None:
+            at = np.flatnonzero(owner == k)
+            inside[at] = region.contains(pixels[at])
+    return inside
+
+
 def detection_region(detection: Detection, view: CameraView, frame_index: int) -> PixelRegion | None:
     """The detection's pixels in its image: the box clipped to the image (None if nothing is left).
 
@@ -242,6 +263,18 @@ class CameraProjections:
         if view.name not in self._projections:
             self._projections[view.name] = project_points(self.frame.points, self.extrinsic(view), view.intrinsics)
         return self._projections[view.name]
+
+    def project(self, view: CameraView, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``uv``, ``depth`` and ``in_image`` of the scan points ``indices`` only: the rows of
+        :meth:`projection` (taken from it when the frame's projection exists), without projecting the scan."""
+        if view.name in self._projections:
+            projection = self._projections[view.name]
+            return projection.uv[indices], projection.depth[indices], projection.in_image[indices]
+        # One point would be transformed by another BLAS path (a matrix-vector product): never project one alone.
+        rows = indices if len(indices) != 1 else np.repeat(indices, 2)
+        projection = project_points(self.frame.points[rows], self.extrinsic(view), view.intrinsics)
+        count = len(indices)
+        return projection.uv[:count], projection.depth[:count], projection.in_image[:count]
 
     def points_in(self, view: CameraView, region: PixelRegion) -> np.ndarray:
         """Indices (into the full scan) of the points that project into the region."""

@@ -24,18 +24,19 @@ grid through which neighbourhoods and boxes are found without a pass over the sc
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from ..geometry import invert, transform_points
 from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
-from .camera_inputs import CameraProjections, PixelRegion, detection_region
+from .camera_inputs import CameraProjections, PixelRegion, detection_region, inside_regions
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
-from .region_growing import Growth, grow_regions, growth_problem
-from .small_stats import column_medians
+from .region_growing import Growth, grow_regions, growth_problem, growth_problems
+from .small_stats import column_medians, segment_column_medians
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -149,9 +150,7 @@ class DetectionRemoval:
         per_detection: dict[int, np.ndarray] = {}
         observations = []
         # Floor cut and growth bound per detection, then one connected-components pass for all of them.
-        growths = [
-            self._growth(item, sorted_unique(seeds.get(item.index, np.empty(0, dtype=np.int64)))) for item in items
-        ]
+        growths = self._growths(items, seeds)
         for item, chosen in zip(items, grow_regions(growths)):
             chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
@@ -327,6 +326,98 @@ class DetectionRemoval:
             candidates=near,
             barrier=self.barrier(item, seeds, near),
         )
+
+    def _growths(self, items: list[DetectionItem], seeds: dict[int, np.ndarray]) -> list[Growth]:
+        """:meth:`_growth` of every detection (the same problems), the array work for all at once."""
+        chosen = [sorted_unique(seeds.get(item.index, np.empty(0, dtype=np.int64))).astype(np.int64) for item in items]
+        growths = [Growth(c) for c in chosen]
+        present = [k for k, c in enumerate(chosen) if len(c)]
+        if not present:
+            return growths
+        points = self.frame.points
+        count = len(present)
+        sizes = np.array([len(chosen[k]) for k in present])
+        seed_all = np.concatenate([chosen[k] for k in present])
+        seed_of = np.repeat(np.arange(count), sizes)
+        seed_points = points[seed_all]
+        centres = segment_column_medians(seed_points[:, :2], seed_of, count)
+        lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(sizes) - sizes).tolist()
+        above = np.full(count, -np.inf, dtype=points.dtype)
+        floors, nears = [], []
+        for j, k in enumerate(present):
+            item, centre, ceiling = items[k], centres[j], float(lowest[j]) + 0.1
+            hint = self.floor_hints.get(item.index)
+            if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
+                _, near, floor = hint  # the strategy looked at this neighbourhood already
+            else:
+                near = self.neighbourhood(centre)
+                floor = self.floor_under(near, centre, item.size, ceiling=ceiling)
+            if floor is not None:
+                above[j] = floor + self.floor_clearance
+            floors.append(floor)
+            nears.append(near)
+        cut = seed_points[:, 2] >= above[seed_of]
+        ends = np.cumsum(np.bincount(seed_of[cut], minlength=count)).tolist()
+        seed_all = seed_all[cut]
+        kept = [seed_all[(ends[j - 1] if j else 0) : ends[j]] for j in range(count)]
+        for j, k in enumerate(present):
+            growths[k] = Growth(kept[j])
+        growing = [j for j in range(count) if len(kept[j])] if self.grow else []
+        if not growing:
+            return growths
+        grown = growth_problems(
+            points,
+            [kept[j] for j in growing],
+            [items[present[j]].size for j in growing],
+            [floors[j] for j in growing],
+            [nears[j] for j in growing],
+            partial(self.barriers, [items[present[j]] for j in growing], [kept[j] for j in growing]),
+            radius=self.grow_radius,
+            margin=self.grow_margin,
+            floor_clearance=self.floor_clearance,
+            ring_spacing_deg=self.ring_spacing_deg,
+        )
+        for j, growth in zip(growing, grown):
+            growths[present[j]] = growth
+        return growths
+
+    def barriers(
+        self, items: list[DetectionItem], seeds: list[np.ndarray], indices: np.ndarray, owner: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`barrier` of several detections at once: per index, a barrier point of ``items[owner]``.
+
+        Only the points asked about are projected (:meth:`.camera_inputs.CameraProjections.project`).
+        """
+        barrier = np.zeros(len(indices), dtype=bool)
+        by_view: dict[str, list[int]] = {}
+        for k, item in enumerate(items):
+            by_view.setdefault(item.view.name, []).append(k)
+        for group in by_view.values():
+            view = items[group[0]].view
+            seed_sizes = np.array([len(seeds[k]) for k in group])
+            seed_all = np.concatenate([seeds[k] for k in group])
+            asked = np.flatnonzero(np.isin(owner, group)) if len(by_view) > 1 else np.arange(len(indices))
+            uv, depth, in_image = self.cameras.project(view, np.concatenate((seed_all, indices[asked])))
+            seed_depth, depth, in_image, uv = (
+                depth[: len(seed_all)],
+                depth[len(seed_all) :],
+                in_image[len(seed_all) :],
+                uv[len(seed_all) :],
+            )
+            starts = np.cumsum(seed_sizes) - seed_sizes
+            # As barrier(): the bounds in Python floats, compared in the projection's dtype.
+            near = [v - BARRIER_GAP for v in np.minimum.reduceat(seed_depth, starts).tolist()]
+            far = [v + BARRIER_GAP for v in np.maximum.reduceat(seed_depth, starts).tolist()]
+            position = np.zeros(len(items), dtype=np.int64)
+            position[group] = np.arange(len(group))
+            local = position[owner[asked]]
+            near = np.array(near).astype(depth.dtype)[local]
+            far = np.array(far).astype(depth.dtype)[local]
+            hit = np.flatnonzero(in_image)
+            pixels = np.floor(uv[hit]).astype(np.int32)
+            in_image[hit] = inside_regions(pixels, local[hit], [items[k].region for k in group])
+            barrier[asked] = in_image & ((depth < near) | (depth > far))
+        return barrier
 
     # -- motion -------------------------------------------------------------------------------------------
     def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:

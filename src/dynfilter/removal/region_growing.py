@@ -20,12 +20,12 @@ import numpy as np
 from scipy import ndimage
 
 from .class_sizes import ObjectSize
-from .small_stats import column_medians
+from .small_stats import column_medians, segment_column_medians
 
 #: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
 MAX_SLAB_CELLS = 8_000_000
 
-__all__ = ["growth_bound", "growth_problem", "grow_regions", "Growth"]
+__all__ = ["growth_bound", "growth_problem", "growth_problems", "grow_regions", "Growth"]
 
 
 def growth_bound(
@@ -162,6 +162,78 @@ def growth_problem(
     distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
     vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
     return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]), min_seed_fraction)
+
+
+def growth_problems(
+    points: np.ndarray,
+    seeds: list[np.ndarray],
+    sizes: list[ObjectSize],
+    floors: list[float | None],
+    candidates: list[np.ndarray],
+    barrier=None,
+    *,
+    radius: float,
+    margin: float,
+    floor_clearance: float,
+    ring_spacing_deg: float = 0.0,
+    min_seed_fraction: float = 0.2,
+) -> list[Growth]:
+    """:func:`growth_problem` of several objects at once (the same problems, bit for bit).
+
+    Per object: its seeds (sorted, unique, not empty), size, floor and ``candidates`` (its neighbourhood:
+    unique indices). ``barrier(indices, objects)``: per index, a barrier point of that object (asked only
+    for the points inside the growth bounds). Medians, the growth bound and the union of bound and seeds
+    run once over all objects.
+    """
+    count = len(seeds)
+    seed_sizes = np.array([len(s) for s in seeds])
+    seed_all = np.concatenate(seeds)
+    seed_of = np.repeat(np.arange(count), seed_sizes)
+    seed_points = points[seed_all]
+    centre = segment_column_medians(seed_points[:, :2], seed_of, count)
+    lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
+    base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
+    for k, (size, floor_z) in enumerate(zip(sizes, floors)):
+        # As growth_bound: in Python floats, compared in float32 (the points' dtype).
+        bottom = floor_z + floor_clearance if floor_z is not None else float(lowest[k])
+        base[k] = bottom
+        top[k] = (floor_z if floor_z is not None else bottom) + size.height + margin
+        horizontal = size.horizontal_radius + margin
+        reach[k] = horizontal * horizontal
+    pool = np.concatenate(candidates)
+    pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
+    subset = points[pool]
+    dx = subset[:, 0] - centre[pool_of, 0]
+    dy = subset[:, 1] - centre[pool_of, 1]
+    inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
+    pool, pool_of = pool[inside], pool_of[inside]
+    if barrier is not None and len(pool):
+        free = ~barrier(pool, pool_of)
+        pool, pool_of = pool[free], pool_of[free]
+    # Per object, the union of its bound and its seeds (sorted): one sort of (object, index) keys.
+    span = np.int64(len(points))
+    keys = np.concatenate((pool_of * span + pool, seed_of * span + seed_all))
+    keys.sort()
+    first = np.empty(len(keys), dtype=bool)
+    first[:1] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    keys = keys[first]
+    nodes, node_of = keys % span, keys // span
+    node_sizes = np.bincount(node_of, minlength=count)
+    node_points = points[nodes]
+    middle = segment_column_medians(node_points[:, :2], node_of, count)
+    ends = np.cumsum(node_sizes).tolist()
+    growths = []
+    for k in range(count):
+        if node_sizes[k] == seed_sizes[k]:
+            growths.append(Growth(seeds[k]))
+            continue
+        at = slice(ends[k] - int(node_sizes[k]), ends[k])
+        distance = float(np.linalg.norm(middle[k]))
+        vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
+        cell = np.array([radius / 2.0, radius / 2.0, vertical / 2.0])
+        growths.append(Growth(seeds[k], nodes[at], node_points[at], cell, min_seed_fraction))
+    return growths
 
 
 def grow_regions(growths: list[Growth]) -> list[np.ndarray]:

@@ -71,6 +71,10 @@ __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval"
 
 log = logging.getLogger(__name__)
 
+#: KD-trees of the clusters built by the sliding midpoint rule, without shrinking nodes to their points: half
+#: the building time; a nearest-neighbour query is exact whatever the tree's shape.
+FAST_TREE = {"balanced_tree": False, "compact_nodes": False}
+
 #: Fewer valid depth pixels than this fraction of the box: no RGB-D evidence, use the LiDAR alone.
 MIN_VALID_DEPTH_FRACTION = 0.05
 
@@ -459,7 +463,7 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     boxes_per_voxel = near.sum(axis=0)
     single = np.flatnonzero(boxes_per_voxel == 1)
     if len(single):
-        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0])
+        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
         distance, _ = tree.query(centroids[single], k=1, distance_upper_bound=radius)
         found = single[np.isfinite(distance)]
         hit[np.argmax(near[:, found], axis=0), found] = True
@@ -467,6 +471,6 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     if shared.any():
         for k in np.flatnonzero(near[:, shared].any(axis=1)).tolist():
             queried = np.flatnonzero(shared & near[k])
-            distance, _ = cKDTree(clusters[k]).query(centroids[queried], k=1, distance_upper_bound=radius)
+            distance, _ = cKDTree(clusters[k], **FAST_TREE).query(centroids[queried], k=1, distance_upper_bound=radius)
             hit[k, queried[np.isfinite(distance)]] = True
     return hit

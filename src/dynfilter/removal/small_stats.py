@@ -57,25 +57,14 @@ def key_values(keys: np.ndarray) -> np.ndarray:
 
 
 def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
-    """:func:`column_medians` of the rows of each segment (``segments``: N ids in [0, count)), count x D.
-
-    One integer sort per column for all segments; the same values as the median of each segment alone
-    (the middle order statistics; an even count's two middle values summed in float32 and halved).
-    Rows of empty segments are NaN.
-    """
-    values = np.asarray(values, dtype=np.float32)
-    sizes = np.bincount(segments, minlength=count)
-    starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-    half = sizes // 2
-    odd = (sizes % 2) == 1
-    upper = np.minimum(starts + half, max(len(values) - 1, 0))
-    lower = np.maximum(upper - 1, 0)
-    medians = np.full((count, values.shape[1]), np.nan, dtype=np.float32)
-    if len(values) == 0:
-        return medians
-    present = sizes > 0
-    for axis in range(values.shape[1]):
-        ordered = key_values(np.sort(sortable_keys(values[:, axis], segments)))
-        middle = np.where(odd, ordered[upper], (ordered[lower] + ordered[upper]) / np.float32(2))
-        medians[present, axis] = middle[present]
+    """:func:`column_medians` of the rows of each segment (``segments``: N ascending ids in [0, count)),
+    count x D; rows of empty segments are NaN. (A partition per segment: on a few hundred rows each that
+    costs less than one sort of all of them.)"""
+    medians = np.full((count, values.shape[1]), np.nan, dtype=values.dtype)
+    ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
+    start = 0
+    for segment, end in enumerate(ends):
+        if end > start:
+            medians[segment] = column_medians(values[start:end])
+        start = end
     return medians
