@@ -105,6 +105,27 @@ def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
     return labels
 
 
+def stacked_components(cells: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`slab_components` of sets given concatenated (``cells`` N x 3 int64 >= 0, set k the next
+    ``sizes[k]`` rows, none empty), without a call per set: each cell's label in the stacked grid and
+    each set's first label (a set's labels are consecutive from it: slabs are stacked along the raster's
+    slowest axis). None when the slabs would exceed ``MAX_SLAB_CELLS`` (label the sets one by one)."""
+    starts = np.cumsum(sizes) - sizes
+    shapes = np.maximum.reduceat(cells, starts, axis=0) + 1
+    if (
+        len(sizes) > 1
+        and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) > MAX_SLAB_CELLS
+    ):
+        return None
+    offsets = np.cumsum(shapes[:, 0] + 1) - (shapes[:, 0] + 1)
+    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())), dtype=bool)
+    rows = cells[:, 0] + np.repeat(offsets, sizes)
+    grid[rows, cells[:, 1], cells[:, 2]] = True
+    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    found = components[rows, cells[:, 1], cells[:, 2]]
+    return found, np.minimum.reduceat(found, starts)
+
+
 @dataclass
 class Growth:
     """One object's region growing, between :func:`growth_problem` and :func:`finish_growth`."""
@@ -239,8 +260,47 @@ def growth_problems(
 def grow_regions(growths: list[Growth]) -> list[np.ndarray]:
     """Finish several :func:`growth_problem` results: one connected-components pass for all of them."""
     pending = [g for g in growths if g.nodes is not None]
+    if not pending:
+        return [g.seeds for g in growths]
+    finished = _grow_stacked(pending)
+    if finished is not None:
+        done = dict(zip(map(id, pending), finished))
+        return [g.seeds if g.nodes is None else done[id(g)] for g in growths]
     labels = dict(zip(map(id, pending), batched_grid_components([(g.node_points, g.cell) for g in pending])))
     return [g.seeds if g.nodes is None else finish_growth(g, labels[id(g)]) for g in growths]
+
+
+def _grow_stacked(growths: list[Growth]) -> list[np.ndarray] | None:
+    """:func:`finish_growth` of every growth from one :func:`stacked_components` pass, with the same
+    per-growth arithmetic done for all at once (None: too large to stack)."""
+    sizes = np.array([len(g.nodes) for g in growths])
+    points = np.concatenate([g.node_points for g in growths])
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(growths)), sizes)
+    cell = np.array([g.cell for g in growths])
+    cells = np.floor((points - np.minimum.reduceat(points, starts, axis=0)[owner]) / cell[owner]).astype(np.int64)
+    stacked = stacked_components(cells, sizes)
+    if stacked is None:
+        return None
+    labels, first = stacked
+    # The seeds among the nodes: (growth, index) keys, ascending over all growths.
+    span = np.int64(max(int(g.nodes[-1]) for g in growths) + 1)
+    node_keys = owner * span + np.concatenate([g.nodes for g in growths])
+    seed_sizes = [len(g.seeds) for g in growths]
+    seed_keys = np.repeat(np.arange(len(growths)), seed_sizes) * span + np.concatenate([g.seeds for g in growths])
+    is_seed = np.zeros(len(node_keys), dtype=bool)
+    is_seed[np.searchsorted(node_keys, seed_keys)] = True
+    seeds_per_component = np.bincount(labels[is_seed], minlength=int(labels.max()) + 1)
+    # A set's labels run from its first to the next set's first: the most seeds of any of its components.
+    most = np.maximum.reduceat(seeds_per_component, first)
+    fraction = np.array([g.min_seed_fraction for g in growths])
+    label_owner = np.zeros(len(seeds_per_component), dtype=np.int64)
+    label_owner[first[0] :] = np.repeat(np.arange(len(growths)), np.diff(np.append(first, len(seeds_per_component))))
+    taken = seeds_per_component >= np.maximum(1.0, fraction * most)[label_owner]
+    chosen = np.flatnonzero(taken[labels] | is_seed)
+    ends = np.cumsum(np.bincount(owner[chosen], minlength=len(growths))).tolist()
+    nodes = np.concatenate([g.nodes for g in growths])[chosen]
+    return [nodes[(ends[k - 1] if k else 0) : ends[k]] for k in range(len(growths))]
 
 
 def finish_growth(growth: Growth, labels: np.ndarray) -> np.ndarray:

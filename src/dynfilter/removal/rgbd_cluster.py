@@ -64,7 +64,7 @@ from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 from .frustum import FrustumParams, frustum_seeds
-from .region_growing import slab_components
+from .region_growing import slab_components, stacked_components
 from .small_stats import column_medians, segment_column_medians
 
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
@@ -351,25 +351,47 @@ def batched_voxel_grid_clusters(
 ) -> list[np.ndarray]:
     """:func:`voxel_grid_clusters` of several point sets (each with its voxel size), one labelling pass.
 
-    Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
-    set's labels are exactly those of clustering it alone.
+    Each set's grid is a slab of one grid (see :func:`.region_growing.stacked_components`); a set's
+    labels are exactly those of clustering it alone. The sets are handled as one concatenated array.
     """
-    cells = []
-    for points, voxel_size in problems:
-        low = points.min(axis=0)
-        extent = points.max(axis=0) - low
-        while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
-            voxel_size *= 1.5
-        cells.append(np.floor((points - low) / voxel_size).astype(np.int64))
-    results = []
-    for raw in slab_components(cells):
-        labels = raw.astype(np.int64)
-        counts = np.bincount(labels)
-        # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
-        kept = counts >= min_points
-        renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
-        results.append(renumbered[labels])
-    return results
+    if not problems:
+        return []
+    sizes = np.array([len(points) for points, _ in problems])
+    if not sizes.all():
+        return [voxel_grid_clusters(points, voxel, min_points, max_cells) for points, voxel in problems]
+    points = np.concatenate([points for points, _ in problems])
+    starts = np.cumsum(sizes) - sizes
+    low = np.minimum.reduceat(points, starts, axis=0)
+    extent = np.maximum.reduceat(points, starts, axis=0) - low
+    voxel = np.array([v for _, v in problems], dtype=np.float64)
+    # The grid is coarsened while it would exceed max_cells (in the points' float32, as set by set).
+    fits = np.prod(np.floor(extent / voxel.astype(points.dtype)[:, None]) + 1, axis=1) <= max_cells
+    for k in np.flatnonzero(~fits).tolist():
+        size = float(voxel[k])
+        while np.prod(np.floor(extent[k] / size) + 1) > max_cells:
+            size *= 1.5
+        voxel[k] = size
+    owner = np.repeat(np.arange(len(problems)), sizes)
+    cells = np.floor((points - low[owner]) / voxel.astype(points.dtype)[owner, None]).astype(np.int64)
+    stacked = stacked_components(cells, sizes)
+    if stacked is None:
+        ends = np.cumsum(sizes).tolist()
+        raw = slab_components([cells[a:b] for a, b in zip(starts.tolist(), ends)])
+        return [_kept_labels(labels, min_points) for labels in raw]
+    labels, first = stacked
+    # Renumber each set's components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
+    kept = np.bincount(labels) >= min_points
+    kept_before = np.cumsum(kept)
+    base = kept_before[first] - kept[first]  # the kept components of the sets before
+    renumbered = np.where(kept[labels], kept_before[labels] - 1 - base[owner], -1)
+    ends = np.cumsum(sizes).tolist()
+    return [renumbered[a:b] for a, b in zip(starts.tolist(), ends)]
+
+
+def _kept_labels(labels: np.ndarray, min_points: int) -> np.ndarray:
+    counts = np.bincount(labels.astype(np.int64))
+    kept = counts >= min_points
+    return np.where(kept, np.cumsum(kept) - 1, -1)[labels]
 
 
 def voxel_grid_clusters(
