@@ -33,7 +33,7 @@ from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region, inside_regions
 from .class_sizes import ClassSizes, ObjectSize
-from .floor import local_floor_height
+from .floor import local_floor_height, local_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
 from .region_growing import Growth, grow_regions, growth_problem, growth_problems
 from .small_stats import column_medians, segment_column_medians
@@ -253,6 +253,28 @@ class DetectionRemoval:
             inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
         return pool[inside]
 
+    def floors_under(
+        self, nears: list[np.ndarray], centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
+    ) -> list[float | None]:
+        """:meth:`floor_under` of several objects (their neighbourhoods, centres K x 2, sizes, ceilings):
+        the first estimate of all at once (:func:`.floor.local_floor_heights`), the far one per object."""
+        if not nears:
+            return []
+        points = self.frame.points
+        owner = np.repeat(np.arange(len(nears)), [len(near) for near in nears])
+        floors = local_floor_heights(
+            points[np.concatenate(nears)],
+            owner,
+            centres,
+            [size.horizontal_radius for size in sizes],
+            ceilings,
+            outer_radius=NEIGHBOURHOOD_RADIUS,
+        )
+        for k, floor in enumerate(floors):
+            if floor is None:
+                floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])
+        return floors
+
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points.
 
@@ -266,16 +288,17 @@ class DetectionRemoval:
             outer_radius=NEIGHBOURHOOD_RADIUS,
             ceiling=ceiling,
         )
-        if floor is None:
-            wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
-            floor = local_floor_height(
-                self.frame.points[wide],
-                centre_xy,
-                inner_radius=size.horizontal_radius,
-                outer_radius=FAR_FLOOR_RADIUS,
-                ceiling=ceiling,
-            )
-        return floor
+        return self._far_floor(centre_xy, size, ceiling) if floor is None else floor
+
+    def _far_floor(self, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
+        wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
+        return local_floor_height(
+            self.frame.points[wide],
+            centre_xy,
+            inner_radius=size.horizontal_radius,
+            outer_radius=FAR_FLOOR_RADIUS,
+            ceiling=ceiling,
+        )
 
     def barrier(self, item: DetectionItem, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """Of ``candidates``, the scan points the camera saw *past* or *in front of* the object.

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .small_stats import sorted_percentile
+from .small_stats import key_values, sortable_keys, sorted_percentile
 
-__all__ = ["local_floor_height"]
+__all__ = ["local_floor_height", "local_floor_heights"]
 
 
 def local_floor_height(
@@ -56,3 +56,50 @@ def local_floor_height(
     if ceiling is not None and floor > ceiling:
         return None
     return floor
+
+
+def local_floor_heights(
+    points: np.ndarray,
+    owner: np.ndarray,
+    centres: np.ndarray,
+    inner_radii: list[float],
+    ceilings: list[float | None],
+    *,
+    outer_radius: float = 2.0,
+    band: float = 0.08,
+    min_points: int = 4,
+) -> list[float | None]:
+    """:func:`local_floor_height` of several objects at once: ``points`` are the objects' neighbourhoods
+    concatenated (``owner``: ascending object numbers, one per point), ``centres`` K x 2.
+
+    The same floors: the same float32 tests and sums; the heights of all objects are sorted in one
+    integer sort keyed by (object, height), and each height's count within the band is one binary
+    search in it.
+    """
+    count = len(centres)
+    dtype = points.dtype.type
+    centres = np.asarray(centres).astype(points.dtype)  # as np.float32(centre_xy[k]) of each
+    inner = np.array([r**2 for r in inner_radii]).astype(points.dtype)
+    no_ceiling = np.inf
+    top = np.array([no_ceiling if c is None else c + band for c in ceilings]).astype(points.dtype)
+    dx = points[:, 0] - centres[owner, 0]
+    dy = points[:, 1] - centres[owner, 1]
+    distance2 = dx * dx + dy * dy
+    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2)) & (points[:, 2] <= top[owner])
+    keys = sortable_keys(points[ring, 2], owner[ring])
+    keys.sort()
+    z = key_values(keys)
+    of = keys >> 32
+    within_band = np.searchsorted(keys, sortable_keys(z + dtype(band), of), side="right") - np.arange(len(z))
+    dense = np.flatnonzero(within_band >= min_points)
+    floors: list[float | None] = [None] * count
+    if len(dense) == 0:
+        return floors
+    dense_of = of[dense]
+    firsts = dense[np.concatenate(([True], dense_of[1:] != dense_of[:-1]))]
+    for first in firsts.tolist():
+        k = int(of[first])
+        floor = sorted_percentile(z[first : first + within_band[first]], 75)
+        if ceilings[k] is None or floor <= ceilings[k]:
+            floors[k] = floor
+    return floors

@@ -267,13 +267,14 @@ class RgbdClusterRemoval(DetectionRemoval):
         low = np.full(count, -np.inf, dtype=np.float32)
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
-        for b, (item, torso) in enumerate(zip(items, torsos)):
-            if torso is None or not enough[b]:
-                continue
-            centre = rough[b, :2]
-            neighbours = self.neighbourhood(centre)
-            floor = self.floor_under(neighbours, centre, item.size, ceiling=float(rough[b, 2]))
-            self.floor_hints[item.index] = (np.asarray(centre, dtype=np.float64), neighbours, floor)
+        placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
+        neighbours = [self.neighbourhood(rough[b, :2]) for b in placed]
+        floors = self.floors_under(
+            neighbours, rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
+        )
+        for b, near, floor in zip(placed, neighbours, floors):
+            item, torso = items[b], torsos[b]
+            self.floor_hints[item.index] = (np.asarray(rough[b, :2], dtype=np.float64), near, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
             low[b], high[b] = torso.near - reach, torso.far + reach
             if floor is not None:
