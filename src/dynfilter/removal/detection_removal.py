@@ -263,12 +263,13 @@ class DetectionRemoval:
         points = self.frame.points
         owner = np.repeat(np.arange(len(nears)), [len(near) for near in nears])
         floors = local_floor_heights(
-            points[np.concatenate(nears)],
+            points,
             owner,
             centres,
             [size.horizontal_radius for size in sizes],
             ceilings,
             outer_radius=NEIGHBOURHOOD_RADIUS,
+            rows=np.concatenate(nears),
         )
         for k, floor in enumerate(floors):
             if floor is None:

@@ -68,9 +68,11 @@ def local_floor_heights(
     outer_radius: float = 2.0,
     band: float = 0.08,
     min_points: int = 4,
+    rows: np.ndarray | None = None,
 ) -> list[float | None]:
     """:func:`local_floor_height` of several objects at once: ``points`` are the objects' neighbourhoods
-    concatenated (``owner``: ascending object numbers, one per point), ``centres`` K x 2.
+    concatenated (``owner``: ascending object numbers, one per point; or ``points[rows]`` are, so that
+    only the points low enough are gathered), ``centres`` K x 2.
 
     The same floors: the same float32 tests and sums; the heights of all objects are sorted in one
     integer sort keyed by (object, height), and each height's count within the band is one binary
@@ -82,11 +84,16 @@ def local_floor_heights(
     inner = np.array([r**2 for r in inner_radii]).astype(points.dtype)
     no_ceiling = np.inf
     top = np.array([no_ceiling if c is None else c + band for c in ceilings]).astype(points.dtype)
+    # The height test first (most of a neighbourhood is above the floor), the ring test on the rest.
+    if rows is None:
+        rows = np.arange(len(points))
+    low = np.flatnonzero(points[rows, 2] <= top[owner])
+    points, owner = points[rows[low]], owner[low]
     dx = points[:, 0] - centres[owner, 0]
     dy = points[:, 1] - centres[owner, 1]
     distance2 = dx * dx + dy * dy
-    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2)) & (points[:, 2] <= top[owner])
-    keys = sortable_keys(points[ring, 2], owner[ring])
+    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
+    keys = sortable_keys(points[:, 2][ring], owner[ring])
     keys.sort()
     z = key_values(keys)
     of = keys >> 32

@@ -223,8 +223,12 @@ def growth_problems(
         reach[k] = horizontal * horizontal
     pool = np.concatenate(candidates)
     pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
+    # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
+    # non-negative terms do not decrease), so the full test runs on the points passing it only.
+    dx = points[pool, 0] - centre[pool_of, 0]
+    near = np.flatnonzero(dx * dx <= reach[pool_of])
+    pool, pool_of, dx = pool[near], pool_of[near], dx[near]
     subset = points[pool]
-    dx = subset[:, 0] - centre[pool_of, 0]
     dy = subset[:, 1] - centre[pool_of, 1]
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
     pool, pool_of = pool[inside], pool_of[inside]

@@ -46,14 +46,16 @@ def sortable_keys(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """int64 keys ordering float32 ``values`` by (segment, value): the segment in the high 32 bits, the
     value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment."""
     bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
-    monotone = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))
-    return (segments.astype(np.int64) << 32) | monotone.astype(np.int64)
+    # Negative values: all bits flipped; others: the sign bit set (an XOR with a per-value mask).
+    flip = (np.uint32(0) - (bits >> np.uint32(31))) | np.uint32(0x80000000)
+    return (segments.astype(np.int64) << 32) | (bits ^ flip).astype(np.int64)
 
 
 def key_values(keys: np.ndarray) -> np.ndarray:
     """The float32 values of :func:`sortable_keys`' keys."""
     monotone = (keys & 0xFFFFFFFF).astype(np.uint32)
-    return np.where(monotone >> np.uint32(31), monotone & np.uint32(0x7FFFFFFF), ~monotone).view(np.float32)
+    flip = ((monotone >> np.uint32(31)) - np.uint32(1)) | np.uint32(0x80000000)
+    return (monotone ^ flip).view(np.float32)
 
 
 def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
