@@ -269,10 +269,10 @@ class CameraProjections:
         :meth:`projection` (taken from it when the frame's projection exists), without projecting the scan."""
         if view.name in self._projections:
             projection = self._projections[view.name]
-            return projection.uv[indices], projection.depth[indices], projection.in_image[indices]
+            return projection.uv.take(indices, axis=0), projection.depth[indices], projection.in_image[indices]
         # One point would be transformed by another BLAS path (a matrix-vector product): never project one alone.
         rows = indices if len(indices) != 1 else np.repeat(indices, 2)
-        projection = project_points(self.frame.points[rows], self.extrinsic(view), view.intrinsics)
+        projection = project_points(self.frame.points.take(rows, axis=0), self.extrinsic(view), view.intrinsics)
         count = len(indices)
         return projection.uv[:count], projection.depth[:count], projection.in_image[:count]
 

@@ -363,7 +363,7 @@ class DetectionRemoval:
         sizes = np.array([len(chosen[k]) for k in present])
         seed_all = np.concatenate([chosen[k] for k in present])
         seed_of = np.repeat(np.arange(count), sizes)
-        seed_points = points[seed_all]
+        seed_points = points.take(seed_all, axis=0)
         centres = segment_column_medians(seed_points[:, :2], seed_of, count)
         lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(sizes) - sizes).tolist()
         above = np.full(count, -np.inf, dtype=points.dtype)
@@ -438,7 +438,7 @@ class DetectionRemoval:
             near = np.array(near).astype(depth.dtype)[local]
             far = np.array(far).astype(depth.dtype)[local]
             hit = np.flatnonzero(in_image)
-            pixels = np.floor(uv[hit]).astype(np.int32)
+            pixels = np.floor(uv.take(hit, axis=0)).astype(np.int32)
             in_image[hit] = inside_regions(pixels, local[hit], [items[k].region for k in group])
             barrier[asked] = in_image & ((depth < near) | (depth > far))
         return barrier

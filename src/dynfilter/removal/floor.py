@@ -88,7 +88,7 @@ def local_floor_heights(
     if rows is None:
         rows = np.arange(len(points))
     low = np.flatnonzero(points[rows, 2] <= top[owner])
-    points, owner = points[rows[low]], owner[low]
+    points, owner = points.take(rows[low], axis=0), owner[low]
     dx = points[:, 0] - centres[owner, 0]
     dy = points[:, 1] - centres[owner, 1]
     distance2 = dx * dx + dy * dy

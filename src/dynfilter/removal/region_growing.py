@@ -210,7 +210,7 @@ def growth_problems(
     seed_sizes = np.array([len(s) for s in seeds])
     seed_all = np.concatenate(seeds)
     seed_of = np.repeat(np.arange(count), seed_sizes)
-    seed_points = points[seed_all]
+    seed_points = points.take(seed_all, axis=0)
     centre = segment_column_medians(seed_points[:, :2], seed_of, count)
     lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
     base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
@@ -225,10 +225,10 @@ def growth_problems(
     pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
     # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
     # non-negative terms do not decrease), so the full test runs on the points passing it only.
-    dx = points[pool, 0] - centre[pool_of, 0]
+    dx = points[:, 0].take(pool) - centre[pool_of, 0]
     near = np.flatnonzero(dx * dx <= reach[pool_of])
     pool, pool_of, dx = pool[near], pool_of[near], dx[near]
-    subset = points[pool]
+    subset = points.take(pool, axis=0)
     dy = subset[:, 1] - centre[pool_of, 1]
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
     pool, pool_of = pool[inside], pool_of[inside]
@@ -245,7 +245,7 @@ def growth_problems(
     keys = keys[first]
     nodes, node_of = keys % span, keys // span
     node_sizes = np.bincount(node_of, minlength=count)
-    node_points = points[nodes]
+    node_points = points.take(nodes, axis=0)
     middle = segment_column_medians(node_points[:, :2], node_of, count)
     ends = np.cumsum(node_sizes).tolist()
     growths = []

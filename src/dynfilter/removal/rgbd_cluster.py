@@ -258,9 +258,10 @@ class RgbdClusterRemoval(DetectionRemoval):
         near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
         depth = points_camera[:, 2]
         on_torso = (depth >= near[box]) & (depth <= far[box])
-        rough = segment_column_medians(points[on_torso], box[on_torso], count)
+        rough = segment_column_medians(points.take(np.flatnonzero(on_torso), axis=0), box[on_torso], count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
-        points, points_camera, box, on_torso = points[keep], points_camera[keep], box[keep], on_torso[keep]
+        points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
+        box, on_torso = box[keep], on_torso[keep]
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
         # (it links the feet to the wall behind), and nothing beyond the class's extent from it can be it.
@@ -281,7 +282,8 @@ class RgbdClusterRemoval(DetectionRemoval):
                 above[b] = floor + self.floor_clearance
         depth = points_camera[:, 2]
         kept = np.flatnonzero((depth >= low[box]) & (depth <= high[box]) & (points[:, 2] >= above[box]))
-        points, points_camera, on_torso = points[kept], points_camera[kept], on_torso[kept]
+        points, points_camera = points.take(kept, axis=0), points_camera.take(kept, axis=0)
+        on_torso = on_torso[kept]
         offsets = np.concatenate(([0], np.cumsum(np.bincount(box[kept], minlength=count)))).tolist()
         jobs: list[ClusterJob | None] = []
         for b, (item, torso, s) in enumerate(zip(items, torsos, strides)):
@@ -317,7 +319,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             # Otherwise the nearest cluster that is not a crumb (background is behind the object).
             mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
             best = int(np.argmin(mean_depth))
-        cluster = points[labels == best]
+        cluster = points.take(np.flatnonzero(labels == best), axis=0)
         if not self.compensate_motion:
             return cluster
         displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
@@ -445,7 +447,7 @@ def match_clusters(
         candidates = pool[near]
     if len(candidates) == 0:
         return {key: candidates for key in clusters}
-    candidate_points = points[candidates].astype(np.float64)
+    candidate_points = points.take(candidates, axis=0).astype(np.float64)
     if voxel_size > 0:
         voxel_of, counts = _voxel_numbers(voxel_keys(candidate_points, voxel_size))
         centroids = np.empty((len(counts), 3))
@@ -487,7 +489,7 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     single = np.flatnonzero(boxes_per_voxel == 1)
     if len(single):
         tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
-        distance, _ = tree.query(centroids[single], k=1, distance_upper_bound=radius)
+        distance, _ = tree.query(centroids.take(single, axis=0), k=1, distance_upper_bound=radius)
         found = single[np.isfinite(distance)]
         hit[np.argmax(near[:, found], axis=0), found] = True
     shared = boxes_per_voxel > 1
