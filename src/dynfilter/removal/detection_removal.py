@@ -178,8 +178,8 @@ class DetectionRemoval:
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
         if len(x) < GRID_MIN_POINTS:  # a small scan: one pass over it costs less than the grid's gathering
             band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
-            dx, dy = x[band] - cx, y[band] - cy
-            return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+            dx, dy = x.take(band) - cx, y.take(band) - cy
+            return band.take(np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius)))
         slack = radius + BAND_SLACK  # a little wider than the radius (float32 rounding of x - cx)
         band = self._in_square(float(cx) - slack, float(cx) + slack, float(cy) - slack, float(cy) + slack)
         dx = x[band] - cx

@@ -93,7 +93,8 @@ def local_floor_heights(
     dy = points[:, 1] - centres[owner, 1]
     distance2 = dx * dx + dy * dy
     ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
-    keys = sortable_keys(points[:, 2][ring], owner[ring])
+    ring = np.flatnonzero(ring)
+    keys = sortable_keys(points[:, 2].take(ring), owner.take(ring))
     keys.sort()
     z = key_values(keys)
     of = keys >> 32

@@ -231,10 +231,12 @@ def growth_problems(
     subset = points.take(pool, axis=0)
     dy = subset[:, 1] - centre[pool_of, 1]
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
-    pool, pool_of = pool[inside], pool_of[inside]
+    inside = np.flatnonzero(inside)  # (indices: NumPy's boolean indexing costs several times more)
+    pool, pool_of = pool.take(inside), pool_of.take(inside)
     if barrier is not None and len(pool):
         free = ~barrier(pool, pool_of)
-        pool, pool_of = pool[free], pool_of[free]
+        free = np.flatnonzero(free)
+        pool, pool_of = pool.take(free), pool_of.take(free)
     # Per object, the union of its bound and its seeds (sorted): one sort of (object, index) keys.
     span = np.int64(len(points))
     keys = np.concatenate((pool_of * span + pool, seed_of * span + seed_all))

@@ -258,7 +258,8 @@ class RgbdClusterRemoval(DetectionRemoval):
         near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
         depth = points_camera[:, 2]
         on_torso = (depth >= near[box]) & (depth <= far[box])
-        rough = segment_column_medians(points.take(np.flatnonzero(on_torso), axis=0), box[on_torso], count)
+        torso_rows = np.flatnonzero(on_torso)
+        rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
         points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
         box, on_torso = box[keep], on_torso[keep]
@@ -458,7 +459,7 @@ def match_clusters(
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
     keys = list(clusters)
     hit = _matched_voxels([clusters[key] for key in keys], centroids, radius)
-    return {key: candidates[hit[k][voxel_of]] for k, key in enumerate(keys)}
+    return {key: candidates.take(np.flatnonzero(hit[k][voxel_of])) for k, key in enumerate(keys)}
 
 
 def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
