@@ -400,6 +400,8 @@ class DetectionRemoval:
             margin=self.grow_margin,
             floor_clearance=self.floor_clearance,
             ring_spacing_deg=self.ring_spacing_deg,
+            # the seeds' medians found above, where the floor cut took none of them
+            centres=[centres[j] if len(kept[j]) == sizes[j] else None for j in growing],
         )
         for j, growth in zip(growing, grown):
             growths[present[j]] = growth

@@ -198,8 +198,11 @@ def growth_problems(
     floor_clearance: float,
     ring_spacing_deg: float = 0.0,
     min_seed_fraction: float = 0.2,
+    centres: list[np.ndarray | None] | None = None,
 ) -> list[Growth]:
     """:func:`growth_problem` of several objects at once (the same problems, bit for bit).
+
+    ``centres``: per object, the x/y median of its seeds when the caller has it (None: found here).
 
     Per object: its seeds (sorted, unique, not empty), size, floor and ``candidates`` (its neighbourhood:
     unique indices). ``barrier(indices, objects)``: per index, a barrier point of that object (asked only
@@ -211,7 +214,14 @@ def growth_problems(
     seed_all = np.concatenate(seeds)
     seed_of = np.repeat(np.arange(count), seed_sizes)
     seed_points = points.take(seed_all, axis=0)
-    centre = segment_column_medians(seed_points[:, :2], seed_of, count)
+    missing = [k for k in range(count) if centres is None or centres[k] is None]
+    if len(missing) == count:
+        centre = segment_column_medians(seed_points[:, :2], seed_of, count)
+    else:
+        centre = np.empty((count, 2), dtype=points.dtype)
+        for k in range(count):
+            known = centres[k]
+            centre[k] = column_medians(points.take(seeds[k], axis=0)[:, :2]) if known is None else known
     lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
     base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
     for k, (size, floor_z) in enumerate(zip(sizes, floors)):

@@ -170,9 +170,8 @@ class RgbdClusterRemoval(DetectionRemoval):
         pad = self.match_radius + self.lidar_voxel_size
         candidates = None
         if clusters:
-            lows = np.array([c.min(axis=0) - pad for c in clusters.values()])
-            highs = np.array([c.max(axis=0) + pad for c in clusters.values()])
-            candidates = self.points_in_boxes(lows, highs)
+            low, high = bounding_boxes(list(clusters.values()))
+            candidates = self.points_in_boxes(low - pad, high + pad)
         seeds.update(
             match_clusters(
                 self.frame.points,
@@ -475,6 +474,15 @@ def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return numbers, np.diff(np.append(np.flatnonzero(first), len(keys)))
 
 
+def bounding_boxes(clusters: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each (non-empty) cluster's lowest and highest coordinates, K x 3 each (one reduction for all)."""
+    if len(clusters) == 1:
+        return clusters[0].min(axis=0, keepdims=True), clusters[0].max(axis=0, keepdims=True)
+    sizes = np.array([len(c) for c in clusters])
+    stacked, starts = np.concatenate(clusters), np.cumsum(sizes) - sizes
+    return np.minimum.reduceat(stacked, starts, axis=0), np.maximum.reduceat(stacked, starts, axis=0)
+
+
 def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: float) -> np.ndarray:
     """Per cluster, per LiDAR voxel: its nearest cluster point is within ``radius`` (cKDTree's test).
 
@@ -482,8 +490,8 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     one such box are searched in one KD-tree of all clusters' points (nearer points than the radius can
     only be that cluster's); only voxels in several boxes are searched in the trees of those clusters.
     """
-    lows = np.array([c.min(axis=0) - radius for c in clusters])
-    highs = np.array([c.max(axis=0) + radius for c in clusters])
+    lows, highs = bounding_boxes(clusters)
+    lows, highs = lows - radius, highs + radius
     near = np.all((centroids[None] >= lows[:, None]) & (centroids[None] <= highs[:, None]), axis=2)
     hit = np.zeros_like(near)
     boxes_per_voxel = near.sum(axis=0)
