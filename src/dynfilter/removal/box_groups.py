@@ -45,7 +45,7 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
 
     # The torso: the object's group of each box's central samples.
     picked = np.flatnonzero(central)
-    values, starts, ends, group_box, _ = _groups(depths[picked], box[picked])
+    values, starts, ends, group_box = _groups(depths.take(picked), box.take(picked))
     near_enough = values[starts] <= max_depth[group_box]
     starts, ends, group_box = starts[near_enough], ends[near_enough], group_box[near_enough]
     counts = ends - starts
@@ -66,12 +66,15 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
             torso[g], best_score[g] = group, score
 
     # A group wholly in front of the torso's that fills much of the box up to its top is the object.
-    values, starts, ends, group_box, order = _groups(depths, box)
-    torso_near = np.array([np.inf if t is None else t.near for t in torso], dtype=np.float64)
+    values, starts, ends, group_box = _groups(depths, box)
+    # (boxes without a torso group are left to image_object_group below: NaN compares false)
+    torso_near = np.array([np.nan if t is None else t.near for t in torso], dtype=np.float64)
     in_front = np.flatnonzero(values[ends - 1] < torso_near[group_box])
     if len(in_front):
         top_row = np.array([r.r0 + 0.25 * r.height for r in regions], dtype=np.float64)
-        top = (pixels[:, 1] < top_row[box])[order]
+        # the samples in the top quarter, in sorted order (a group's count does not depend on the order of
+        # equal depths: they are all in the same group)
+        top = (pixels[:, 1] < top_row[box])[np.argsort(sortable_keys(depths, box))]
         top_before = np.concatenate(([0], np.cumsum(top)))
         sizes = np.diff(samples.offsets)
         close = in_front[
@@ -84,26 +87,23 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
                 taken.add(g)
                 torso[g] = DepthGroup(float(values[a]), float(values[b - 1]), float(values[(a + b - 1) // 2]), b - a)
     for g in range(count):
-        if torso_near[g] == np.inf:  # no dominant central group: the box's own rules, box alone
+        if np.isnan(torso_near[g]):  # no dominant central group: the box's own rules, box alone
             at = slice(samples.offsets[g], samples.offsets[g + 1])
             torso[g] = image_object_group(depths[at], pixels[at], items[g])
     return torso
 
 
 def _groups(depths: np.ndarray, box: np.ndarray):
-    """Sorted depths (float64) grouped per box: the values, each group's start and end, its box, and the
-    order (sorted position -> sample)."""
-    keys = sortable_keys(depths, box)
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
+    """Sorted depths (float64) grouped per box: the values, each group's start and end, and its box."""
+    keys = np.sort(sortable_keys(depths, box))
     values = key_values(keys).astype(np.float64)
     group_of = keys >> 32
     if len(values) == 0:
         empty = np.empty(0, dtype=np.int64)
-        return values, empty, empty, empty, order
+        return values, empty, empty, empty
     cuts = np.flatnonzero(
         (np.diff(values) > DEPTH_IMAGE_GAP + RELATIVE_GAP * values[:-1]) | (group_of[1:] != group_of[:-1])
     )
     starts = np.concatenate(([0], cuts + 1))
     ends = np.concatenate((cuts + 1, [len(values)]))
-    return values, starts, ends, group_of[starts], order
+    return values, starts, ends, group_of[starts]
