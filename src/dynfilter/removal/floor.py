@@ -89,8 +89,8 @@ def local_floor_heights(
         rows = np.arange(len(points))
     low = np.flatnonzero(points[rows, 2] <= top[owner])
     points, owner = points.take(rows[low], axis=0), owner[low]
-    dx = points[:, 0] - centres[owner, 0]
-    dy = points[:, 1] - centres[owner, 1]
+    dx = points[:, 0] - centres[:, 0].take(owner)
+    dy = points[:, 1] - centres[:, 1].take(owner)
     distance2 = dx * dx + dy * dy
     ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
     ring = np.flatnonzero(ring)

@@ -235,11 +235,11 @@ def growth_problems(
     pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
     # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
     # non-negative terms do not decrease), so the full test runs on the points passing it only.
-    dx = points[:, 0].take(pool) - centre[pool_of, 0]
+    dx = points[:, 0].take(pool) - centre[:, 0].take(pool_of)
     near = np.flatnonzero(dx * dx <= reach[pool_of])
     pool, pool_of, dx = pool[near], pool_of[near], dx[near]
     subset = points.take(pool, axis=0)
-    dy = subset[:, 1] - centre[pool_of, 1]
+    dy = subset[:, 1] - centre[:, 1].take(pool_of)
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
     inside = np.flatnonzero(inside)  # (indices: NumPy's boolean indexing costs several times more)
     pool, pool_of = pool.take(inside), pool_of.take(inside)
@@ -294,7 +294,8 @@ def _grow_stacked(growths: list[Growth]) -> list[np.ndarray] | None:
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(len(growths)), sizes)
     cell = np.array([g.cell for g in growths])
-    cells = np.floor((points - np.minimum.reduceat(points, starts, axis=0)[owner]) / cell[owner]).astype(np.int64)
+    low = np.minimum.reduceat(points, starts, axis=0)
+    cells = np.floor((points - low.take(owner, axis=0)) / cell.take(owner, axis=0)).astype(np.int64)
     stacked = stacked_components(cells, sizes)
     if stacked is None:
         return None

@@ -384,7 +384,8 @@ def batched_voxel_grid_clusters(
             size *= 1.5
         voxel[k] = size
     owner = np.repeat(np.arange(len(problems)), sizes)
-    cells = np.floor((points - low[owner]) / voxel.astype(points.dtype)[owner, None]).astype(np.int64)
+    scale = voxel.astype(points.dtype).take(owner)[:, None]
+    cells = np.floor((points - low.take(owner, axis=0)) / scale).astype(np.int64)
     stacked = stacked_components(cells, sizes)
     if stacked is None:
         ends = np.cumsum(sizes).tolist()
