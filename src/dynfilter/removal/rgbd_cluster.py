@@ -53,7 +53,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from dynfilter.open3d_loader import o3d
 
@@ -62,6 +61,7 @@ from ..pointcloud import unique_keys_first, voxel_keys
 from ..providers import option
 from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
+from .cluster_matching import bounding_boxes, match_clusters
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 from .frustum import FrustumParams, frustum_seeds
 from .region_growing import slab_components, stacked_components
@@ -70,10 +70,6 @@ from .small_stats import column_medians, segment_column_medians
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
 log = logging.getLogger(__name__)
-
-#: KD-trees of the clusters built by the sliding midpoint rule, without shrinking nodes to their points: half
-#: the building time; a nearest-neighbour query is exact whatever the tree's shape.
-FAST_TREE = {"balanced_tree": False, "compact_nodes": False}
 
 #: Fewer valid depth pixels than this fraction of the box: no RGB-D evidence, use the LiDAR alone.
 MIN_VALID_DEPTH_FRACTION = 0.05
@@ -420,101 +416,3 @@ def voxel_grid_clusters(
     if len(points) == 0:
         return np.empty(0, dtype=np.int64)
     return batched_voxel_grid_clusters([(points, voxel_size)], min_points, max_cells)[0]
-
-
-def match_clusters(
-    points: np.ndarray,
-    clusters: dict[int, np.ndarray],
-    *,
-    radius: float,
-    voxel_size: float,
-    candidates: np.ndarray | None = None,
-    bounded: bool = False,
-) -> dict[int, np.ndarray]:
-    """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
-
-    The scan's points near some cluster (inside its bounding box widened by the
-    radius and a voxel; ``candidates``, when given, are the only points looked at)
-    are voxel-downsampled once per frame: with ``voxel_size > 0`` they are
-    represented by their voxels' centroids and every point of a matched voxel is
-    reported; with 0, by themselves. Each LiDAR voxel is matched when its nearest
-    cluster point (cKDTree) is within ``radius``. ``bounded``: the candidates are
-    already exactly the points in some cluster's widened bounding box (the caller
-    found them per frame), so that test is not repeated.
-    """
-    if not clusters:
-        return {}
-    pool = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
-    if bounded:
-        candidates = pool
-    else:
-        pool_points = points[pool]
-        near = np.zeros(len(pool), dtype=bool)
-        pad = radius + voxel_size
-        for cluster in clusters.values():
-            low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
-            near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
-        candidates = pool[near]
-    if len(candidates) == 0:
-        return {key: candidates for key in clusters}
-    candidate_points = points.take(candidates, axis=0).astype(np.float64)
-    if voxel_size > 0:
-        voxel_of, counts = _voxel_numbers(voxel_keys(candidate_points, voxel_size))
-        centroids = np.empty((len(counts), 3))
-        for axis in range(3):  # a bin's sum runs over its points in input order, however the bins are numbered
-            centroids[:, axis] = np.bincount(voxel_of, weights=candidate_points[:, axis], minlength=len(counts))
-        centroids /= counts[:, None]
-    else:
-        voxel_of, centroids = np.arange(len(candidates)), candidate_points
-    keys = list(clusters)
-    hit = _matched_voxels([clusters[key] for key in keys], centroids, radius)
-    return {key: candidates.take(np.flatnonzero(hit[k][voxel_of])) for k, key in enumerate(keys)}
-
-
-def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each key's voxel number (0..V-1, in key order) and each voxel's count: ``np.unique``'s inverse and
-    counts, by one unstable sort."""
-    order = np.argsort(keys)
-    ordered = keys[order]
-    first = np.empty(len(keys), dtype=bool)
-    first[:1] = True
-    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
-    numbers = np.empty(len(keys), dtype=np.int64)
-    numbers[order] = np.cumsum(first) - 1
-    return numbers, np.diff(np.append(np.flatnonzero(first), len(keys)))
-
-
-def bounding_boxes(clusters: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Each (non-empty) cluster's lowest and highest coordinates, K x 3 each (one reduction for all)."""
-    if len(clusters) == 1:
-        return clusters[0].min(axis=0, keepdims=True), clusters[0].max(axis=0, keepdims=True)
-    sizes = np.array([len(c) for c in clusters])
-    stacked, starts = np.concatenate(clusters), np.cumsum(sizes) - sizes
-    return np.minimum.reduceat(stacked, starts, axis=0), np.maximum.reduceat(stacked, starts, axis=0)
-
-
-def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: float) -> np.ndarray:
-    """Per cluster, per LiDAR voxel: its nearest cluster point is within ``radius`` (cKDTree's test).
-
-    A voxel can only match a cluster whose bounding box widened by the radius holds it. Voxels in exactly
-    one such box are searched in one KD-tree of all clusters' points (nearer points than the radius can
-    only be that cluster's); only voxels in several boxes are searched in the trees of those clusters.
-    """
-    lows, highs = bounding_boxes(clusters)
-    lows, highs = lows - radius, highs + radius
-    near = np.all((centroids[None] >= lows[:, None]) & (centroids[None] <= highs[:, None]), axis=2)
-    hit = np.zeros_like(near)
-    boxes_per_voxel = near.sum(axis=0)
-    single = np.flatnonzero(boxes_per_voxel == 1)
-    if len(single):
-        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
-        distance, _ = tree.query(centroids.take(single, axis=0), k=1, distance_upper_bound=radius)
-        found = single[np.isfinite(distance)]
-        hit[np.argmax(near[:, found], axis=0), found] = True
-    shared = boxes_per_voxel > 1
-    if shared.any():
-        for k in np.flatnonzero(near[:, shared].any(axis=1)).tolist():
-            queried = np.flatnonzero(shared & near[k])
-            distance, _ = cKDTree(clusters[k], **FAST_TREE).query(centroids[queried], k=1, distance_upper_bound=radius)
-            hit[k, queried[np.isfinite(distance)]] = True
-    return hit
