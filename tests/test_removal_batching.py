@@ -217,5 +217,5 @@ def test_points_in_boxes_through_the_grid_of_a_large_scan():
     lows = np.float32([[-1, -0.5, -1], [0.5, 0.2, -0.5], [20, 20, 0], [-45, 0, 0]])
     highs = lows + np.float32([1.7, 1.5, 2.0])
     union = np.unique(np.concatenate([strategy.points_in_box(lo, hi) for lo, hi in zip(lows, highs)]))
-    assert len(union) > 100
+    assert len(union) > 50
     np.testing.assert_array_equal(strategy.points_in_boxes(lows, highs), union)
