@@ -34,11 +34,16 @@ For each detection:
    therefore always into the full input scan, and a voxel size below the point
    spacing gives exactly the undownsampled result.
 
-Per frame, not per box: steps 1-2 run box by box (:meth:`RgbdClusterRemoval.camera_points`), the
-clustering of step 3 runs for all boxes of the frame in one labelling pass
+Per frame, not per box: steps 1-2 run for all boxes of a camera at once
+(:meth:`RgbdClusterRemoval.camera_points_all`: one back-projection of every box's strided depth
+pixels, the torso groups of all boxes from one sort keyed by box (:mod:`.box_groups`), one
+downsampling keyed by (box, voxel), one transform, the floors of all neighbourhoods in one pass);
+the clustering of step 3 runs for all boxes in one labelling pass
 (:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
 alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
-matching of step 5 looks at one union of candidate points for all clusters.
+matching of step 5 (:mod:`.cluster_matching`) looks at one union of candidate points and one
+KD-tree of all clusters. Every batched step computes what the per-box one did, with the same
+float operations (tests/test_removal_batching.py, tests/test_removal_batched.py).
 
 A camera without a depth image (a colour-only camera) cannot give RGB-D points:
 its detections fall back to the ``frustum`` method with its LiDAR-derived depth
@@ -265,7 +270,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
         placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
-        neighbours = [self.neighbourhood(rough[b, :2]) for b in placed]
+        neighbours = self.neighbourhoods(rough[placed, :2])
         floors = self.floors_under(
             neighbours, rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
         )

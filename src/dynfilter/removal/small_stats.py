@@ -19,11 +19,15 @@ def column_medians(values: np.ndarray) -> np.ndarray:
     """``np.median(values, axis=0)`` of an N x D array (N >= 1, finite)."""
     n = len(values)
     half = n // 2
+    # Each column contiguous (a transposed copy) is partitioned in place: the same order statistics as
+    # partitioning along axis 0, at half the cost.
+    columns = values.T.copy()
     if n % 2:
-        return np.partition(values, half, axis=0)[half]
-    parted = np.partition(values, (half - 1, half), axis=0)
+        columns.partition(half, axis=1)
+        return columns[:, half]
+    columns.partition((half - 1, half), axis=1)
     # np.mean of the two middle rows: their sum in the array's dtype, divided by 2.
-    return (parted[half - 1] + parted[half]) / 2
+    return (columns[:, half - 1] + columns[:, half]) / 2
 
 
 def sorted_percentile(ascending: np.ndarray, q: float) -> float:
