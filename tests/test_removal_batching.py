@@ -219,13 +219,3 @@ def test_points_in_boxes_through_the_grid_of_a_large_scan():
     union = np.unique(np.concatenate([strategy.points_in_box(lo, hi) for lo, hi in zip(lows, highs)]))
     assert len(union) > 50
     np.testing.assert_array_equal(strategy.points_in_boxes(lows, highs), union)
-
-
-def test_neighbourhoods_of_several_centres_equal_each_one(eight):
-    strategy = registry_factory("removal", "rgbd-cluster-nn")
-    strategy.remove(eight, truth_detections(eight))
-    rng = np.random.default_rng(2)
-    centres = np.concatenate([rng.uniform([1, -3], [9, 3], (6, 2)), np.round(rng.uniform([1, -3], [9, 3], (3, 2)))])
-    for radius in (2.0, 5.0, 0.3):
-        for got, centre in zip(strategy.neighbourhoods(centres.astype(np.float32), radius), centres.astype(np.float32)):
-            np.testing.assert_array_equal(got, strategy.neighbourhood(centre, radius))

@@ -190,20 +190,6 @@ class DetectionRemoval:
         dx, dy = x[band] - cx, y[band] - cy
         return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
 
-    def neighbourhoods(self, centres: np.ndarray, radius: float = NEIGHBOURHOOD_RADIUS) -> list[np.ndarray]:
-        """:meth:`neighbourhood` of each of the K x 2 ``centres``; on a small scan one pass for all of them
-        (the same float32 tests, the rows of one K x N band)."""
-        x, y, _ = self.columns()
-        if len(x) >= GRID_MIN_POINTS or len(centres) < 2:
-            return [self.neighbourhood(centre, radius) for centre in centres]
-        centres = np.asarray(centres).astype(np.float32)  # as np.float32(centre_xy[k]) of each
-        owner, band = np.nonzero(np.abs(x[None, :] - centres[:, :1]) <= np.float32(radius))
-        dx, dy = x.take(band) - centres[:, 0].take(owner), y.take(band) - centres[:, 1].take(owner)
-        inside = np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius))
-        band, owner = band.take(inside), owner.take(inside)
-        ends = np.cumsum(np.bincount(owner, minlength=len(centres))).tolist()
-        return [band[(ends[k - 1] if k else 0) : ends[k]] for k in range(len(centres))]
-
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
         if self._columns is None:
