@@ -62,7 +62,7 @@ import numpy as np
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import unique_keys_first, voxel_keys
+from ..pointcloud import voxel_keys
 from ..providers import option
 from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
@@ -343,15 +343,6 @@ def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_siz
     the sorted indices of the first point of every (segment, voxel)."""
     if len(points) == 0 or voxel_size <= 0:
         return np.arange(len(points), dtype=np.int64)
-    # The voxels' integer coordinates as voxel_keys finds them; keys pack them modulo 2**21 per axis, so
-    # over a smaller span equal keys are equal coordinates, which pack with the segment into one int64.
-    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    span = cells.max(axis=0) + 1
-    segment_count = int(segments[-1]) + 1
-    if span.max() < (1 << 21) and segment_count * int(np.prod(span)) < (1 << 62):
-        keys = ((segments * span[0] + cells[:, 0]) * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-        return np.sort(unique_keys_first(keys)[1])
     keys = voxel_keys(points, voxel_size)
     order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
     keys, segments = keys[order], segments[order]
