@@ -15,7 +15,15 @@ from ..errors import InputError
 from ..projection import Projection, project_points
 from ..types import CameraView, Detection, Frame
 
-__all__ = ["PixelRegion", "detection_region", "checked_view", "CameraProjections"]
+__all__ = [
+    "PixelRegion",
+    "detection_region",
+    "checked_view",
+    "CameraProjections",
+    "BoxSamples",
+    "sample_box_depths",
+    "inside_regions",
+]
 
 
 @dataclass(frozen=True)
@@ -70,6 +78,86 @@ class PixelRegion:
         if self.mask is not None:
             mask = self.mask[r0 - d_row - self.r0 : r1 - d_row - self.r0, c0 - d_col - self.c0 : c1 - d_col - self.c0]
         return PixelRegion(c0, r0, c1, r1, mask)
+
+
+@dataclass
+class BoxSamples:
+    """Strided depth samples of several boxes of one image, box after box (row-major within a box).
+
+    ``points`` M x 3 float32 camera-frame points of the valid samples (finite, > 0, not beyond the
+    maximum depth, inside the mask), ``pixels`` their M x 2 int32 (column, row), ``box`` their box's
+    position in the batch; box b's samples are ``offsets[b]:offsets[b + 1]``. ``readable``: per box,
+    the samples not beyond the maximum depth (inside the mask; zeros count, NaNs do not).
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    box: np.ndarray
+    offsets: np.ndarray
+    readable: np.ndarray
+
+
+def sample_box_depths(
+    depth: np.ndarray, intrinsics, regions: list[PixelRegion], strides: list[int], max_depth: float
+) -> BoxSamples:
+    """Every box's strided depth pixels back-projected in one pass over all boxes.
+
+    Box by box this is ``depth_to_points`` of the strided crop ``depth[r0:r1:s, c0:c1:s]`` (mask
+    ``[::s, ::s]``) with the crop's intrinsics: the same float operations on the same values, so the
+    same points in the same order.
+    """
+    count = len(regions)
+    r0 = np.array([r.r0 for r in regions], dtype=np.int64)
+    c0 = np.array([r.c0 for r in regions], dtype=np.int64)
+    stride = np.array(strides, dtype=np.int64)
+    rows_per_box = -(-(np.array([r.r1 for r in regions], dtype=np.int64) - r0) // stride)
+    cols_per_box = -(-(np.array([r.c1 for r in regions], dtype=np.int64) - c0) // stride)
+    sizes = rows_per_box * cols_per_box
+    box = np.repeat(np.arange(count), sizes)
+    local = np.arange(len(box)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    width = cols_per_box[box]
+    crop_rows = local // width
+    crop_cols = local - crop_rows * width
+    rows = r0[box] + stride[box] * crop_rows
+    cols = c0[box] + stride[box] * crop_cols
+    values = np.asarray(depth)[rows, cols]
+    readable = values <= max_depth
+    if any(r.mask is not None for r in regions):
+        readable &= np.concatenate(
+            [
+                np.ones(n, dtype=bool) if r.mask is None else r.mask[::s, ::s].ravel()
+                for r, s, n in zip(regions, strides, sizes.tolist())
+            ]
+        )
+    valid = np.flatnonzero(np.isfinite(values) & (values > 0) & readable)
+    box, crop_rows, crop_cols = box[valid], crop_rows[valid], crop_cols[valid]
+    z = values[valid].astype(np.float32)
+    # Per box, the crop's intrinsics: fx / s, (cx - c0) / s (as the single crop's CameraIntrinsics holds them).
+    fx, fy = intrinsics.fx / stride.astype(np.float64), intrinsics.fy / stride.astype(np.float64)
+    cx, cy = (intrinsics.cx - c0) / stride, (intrinsics.cy - r0) / stride
+    points = np.empty((len(z), 3), dtype=np.float32)
+    points[:, 0] = (crop_cols - cx[box]) * z / fx[box]
+    points[:, 1] = (crop_rows - cy[box]) * z / fy[box]
+    points[:, 2] = z
+    pixels = np.empty((len(z), 2), dtype=np.int32)
+    pixels[:, 0], pixels[:, 1] = cols[valid], rows[valid]
+    offsets = np.concatenate(([0], np.cumsum(np.bincount(box, minlength=count))))
+    return BoxSamples(
+        points, pixels, box, offsets, np.bincount(np.repeat(np.arange(count), sizes), weights=readable, minlength=count)
+    )
+
+
+def inside_regions(pixels: np.ndarray, owner: np.ndarray, regions: list[PixelRegion]) -> np.ndarray:
+    """Per (column, row) pixel, inside the region ``regions[owner]``: :meth:`PixelRegion.contains` of
+    every pixel at once (the masks, where there are any, region by region)."""
+    bounds = np.array([(r.c0, r.c1, r.r0, r.r1) for r in regions], dtype=np.int64).reshape(-1, 4)[owner]
+    cols, rows = pixels[:, 0], pixels[:, 1]
+    inside = (cols >= bounds[:, 0]) & (cols < bounds[:, 1]) & (rows >= bounds[:, 2]) & (rows < bounds[:, 3])
+    for k, region in enumerate(regions):
+        if region.mask is not None:
+            at = np.flatnonzero(owner == k)
+            inside[at] = region.contains(pixels[at])
+    return inside
 
 
 def detection_region(detection: Detection, view: CameraView, frame_index: int) -> PixelRegion | None:
@@ -175,6 +263,18 @@ class CameraProjections:
         if view.name not in self._projections:
             self._projections[view.name] = project_points(self.frame.points, self.extrinsic(view), view.intrinsics)
         return self._projections[view.name]
+
+    def project(self, view: CameraView, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``uv``, ``depth`` and ``in_image`` of the scan points ``indices`` only: the rows of
+        :meth:`projection` (taken from it when the frame's projection exists), without projecting the scan."""
+        if view.name in self._projections:
+            projection = self._projections[view.name]
+            return projection.uv.take(indices, axis=0), projection.depth[indices], projection.in_image[indices]
+        # One point would be transformed by another BLAS path (a matrix-vector product): never project one alone.
+        rows = indices if len(indices) != 1 else np.repeat(indices, 2)
+        projection = project_points(self.frame.points.take(rows, axis=0), self.extrinsic(view), view.intrinsics)
+        count = len(indices)
+        return projection.uv[:count], projection.depth[:count], projection.in_image[:count]
 
     def points_in(self, view: CameraView, region: PixelRegion) -> np.ndarray:
         """Indices (into the full scan) of the points that project into the region."""

@@ -18,24 +18,28 @@ same way for every strategy:
 What every detection needs of the scan is made once per frame and shared: the scan's
 projection into each camera (:class:`.camera_inputs.CameraProjections`, also for the
 growth barrier), its x/y columns and, for scans of ``GRID_MIN_POINTS`` or more, an x/y
-grid through which neighbourhoods and boxes are found without a pass over the scan.
+grid through which neighbourhoods and boxes are found without a pass over the scan. The floor cuts
+and growth problems of all detections are set up together (:meth:`DetectionRemoval._growths`:
+medians, growth bounds, barriers and unions over concatenated arrays, the same numbers as
+:meth:`DetectionRemoval._growth` per detection).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from ..geometry import invert, transform_points
 from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
-from .camera_inputs import CameraProjections, PixelRegion, detection_region
+from .camera_inputs import CameraProjections, PixelRegion, detection_region, inside_regions
 from .class_sizes import ClassSizes, ObjectSize
-from .floor import local_floor_height
+from .floor import local_floor_height, local_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
-from .region_growing import Growth, grow_regions, growth_problem
-from .small_stats import column_medians
+from .region_growing import Growth, grow_regions, growth_problem, growth_problems
+from .small_stats import column_medians, segment_column_medians
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -100,6 +104,14 @@ class DetectionItem:
     size: ObjectSize
 
 
+def sorted_unique(indices: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an index array, which the strategies' seeds already are (sorted, unique) as a rule."""
+    indices = np.asarray(indices)
+    if len(indices) < 2 or bool((indices[1:] > indices[:-1]).all()):
+        return indices
+    return np.unique(indices)
+
+
 class DetectionRemoval:
     """Base of the camera-driven strategies; subclasses implement :meth:`seeds`."""
 
@@ -141,7 +153,7 @@ class DetectionRemoval:
         per_detection: dict[int, np.ndarray] = {}
         observations = []
         # Floor cut and growth bound per detection, then one connected-components pass for all of them.
-        growths = [self._growth(item, np.unique(seeds.get(item.index, np.empty(0, dtype=np.int64)))) for item in items]
+        growths = self._growths(items, seeds)
         for item, chosen in zip(items, grow_regions(growths)):
             chosen = chosen.astype(np.int64)
             per_detection[item.index] = chosen
@@ -150,7 +162,12 @@ class DetectionRemoval:
         if self.compensate_motion:
             self.tracker.update(frame.timestamp, observations)
         parts = [v for v in per_detection.values() if len(v)]
-        removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
+        removed = np.empty(0, dtype=np.int64)
+        if parts:  # the union, sorted: a mask over the scan (cheaper than np.unique's sort)
+            taken = np.zeros(len(frame.points), dtype=bool)
+            for part in parts:
+                taken[part] = True
+            removed = np.flatnonzero(taken).astype(np.int64)
         return RemovalResult(removed, per_detection, camera_tracks=self.tracker.records())
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
@@ -164,8 +181,8 @@ class DetectionRemoval:
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
         if len(x) < GRID_MIN_POINTS:  # a small scan: one pass over it costs less than the grid's gathering
             band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
-            dx, dy = x[band] - cx, y[band] - cy
-            return band[dx * dx + dy * dy <= np.float32(radius * radius)]
+            dx, dy = x.take(band) - cx, y.take(band) - cy
+            return band.take(np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius)))
         slack = radius + BAND_SLACK  # a little wider than the radius (float32 rounding of x - cx)
         band = self._in_square(float(cx) - slack, float(cx) + slack, float(cy) - slack, float(cy) + slack)
         dx = x[band] - cx
@@ -220,6 +237,48 @@ class DetectionRemoval:
         inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
         return np.sort(inside[(z[inside] >= low[2]) & (z[inside] <= high[2])])
 
+    def points_in_boxes(self, lows: np.ndarray, highs: np.ndarray) -> np.ndarray:
+        """Indices (ascending) of the scan's points inside any of the boxes (``lows``, ``highs``: B x 3):
+        the union of :meth:`points_in_box` of each, with one test of all boxes on the points near them."""
+        x, y, z = self.columns()
+        if len(x) < GRID_MIN_POINTS:
+            pool = np.flatnonzero((x >= lows[:, 0].min()) & (x <= highs[:, 0].max()))
+        else:
+            found = np.zeros(len(x), dtype=bool)
+            for low, high in zip(lows, highs):
+                found[self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))] = True
+            pool = np.flatnonzero(found)
+        inside = np.zeros(len(pool), dtype=bool)
+        columns = (x[pool], y[pool], z[pool])
+        for low, high in zip(lows, highs):
+            box = (columns[0] >= low[0]) & (columns[0] <= high[0])
+            box &= (columns[1] >= low[1]) & (columns[1] <= high[1])
+            inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
+        return pool[inside]
+
+    def floors_under(
+        self, nears: list[np.ndarray], centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
+    ) -> list[float | None]:
+        """:meth:`floor_under` of several objects (their neighbourhoods, centres K x 2, sizes, ceilings):
+        the first estimate of all at once (:func:`.floor.local_floor_heights`), the far one per object."""
+        if not nears:
+            return []
+        points = self.frame.points
+        owner = np.repeat(np.arange(len(nears)), [len(near) for near in nears])
+        floors = local_floor_heights(
+            points,
+            owner,
+            centres,
+            [size.horizontal_radius for size in sizes],
+            ceilings,
+            outer_radius=NEIGHBOURHOOD_RADIUS,
+            rows=np.concatenate(nears),
+        )
+        for k, floor in enumerate(floors):
+            if floor is None:
+                floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])
+        return floors
+
     def floor_under(self, near: np.ndarray, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
         """The local floor height around an object, from its neighbourhood's points.
 
@@ -233,16 +292,17 @@ class DetectionRemoval:
             outer_radius=NEIGHBOURHOOD_RADIUS,
             ceiling=ceiling,
         )
-        if floor is None:
-            wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
-            floor = local_floor_height(
-                self.frame.points[wide],
-                centre_xy,
-                inner_radius=size.horizontal_radius,
-                outer_radius=FAR_FLOOR_RADIUS,
-                ceiling=ceiling,
-            )
-        return floor
+        return self._far_floor(centre_xy, size, ceiling) if floor is None else floor
+
+    def _far_floor(self, centre_xy, size: ObjectSize, ceiling: float) -> float | None:
+        wide = self.neighbourhood(centre_xy, FAR_FLOOR_RADIUS)
+        return local_floor_height(
+            self.frame.points[wide],
+            centre_xy,
+            inner_radius=size.horizontal_radius,
+            outer_radius=FAR_FLOOR_RADIUS,
+            ceiling=ceiling,
+        )
 
     def barrier(self, item: DetectionItem, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """Of ``candidates``, the scan points the camera saw *past* or *in front of* the object.
@@ -293,6 +353,100 @@ class DetectionRemoval:
             candidates=near,
             barrier=self.barrier(item, seeds, near),
         )
+
+    def _growths(self, items: list[DetectionItem], seeds: dict[int, np.ndarray]) -> list[Growth]:
+        """:meth:`_growth` of every detection (the same problems), the array work for all at once."""
+        chosen = [sorted_unique(seeds.get(item.index, np.empty(0, dtype=np.int64))).astype(np.int64) for item in items]
+        growths = [Growth(c) for c in chosen]
+        present = [k for k, c in enumerate(chosen) if len(c)]
+        if not present:
+            return growths
+        points = self.frame.points
+        count = len(present)
+        sizes = np.array([len(chosen[k]) for k in present])
+        seed_all = np.concatenate([chosen[k] for k in present])
+        seed_of = np.repeat(np.arange(count), sizes)
+        seed_points = points.take(seed_all, axis=0)
+        centres = segment_column_medians(seed_points[:, :2], seed_of, count)
+        lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(sizes) - sizes).tolist()
+        above = np.full(count, -np.inf, dtype=points.dtype)
+        floors, nears = [], []
+        for j, k in enumerate(present):
+            item, centre, ceiling = items[k], centres[j], float(lowest[j]) + 0.1
+            hint = self.floor_hints.get(item.index)
+            if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
+                _, near, floor = hint  # the strategy looked at this neighbourhood already
+            else:
+                near = self.neighbourhood(centre)
+                floor = self.floor_under(near, centre, item.size, ceiling=ceiling)
+            if floor is not None:
+                above[j] = floor + self.floor_clearance
+            floors.append(floor)
+            nears.append(near)
+        cut = seed_points[:, 2] >= above[seed_of]
+        ends = np.cumsum(np.bincount(seed_of[cut], minlength=count)).tolist()
+        seed_all = seed_all[cut]
+        kept = [seed_all[(ends[j - 1] if j else 0) : ends[j]] for j in range(count)]
+        for j, k in enumerate(present):
+            growths[k] = Growth(kept[j])
+        growing = [j for j in range(count) if len(kept[j])] if self.grow else []
+        if not growing:
+            return growths
+        grown = growth_problems(
+            points,
+            [kept[j] for j in growing],
+            [items[present[j]].size for j in growing],
+            [floors[j] for j in growing],
+            [nears[j] for j in growing],
+            partial(self.barriers, [items[present[j]] for j in growing], [kept[j] for j in growing]),
+            radius=self.grow_radius,
+            margin=self.grow_margin,
+            floor_clearance=self.floor_clearance,
+            ring_spacing_deg=self.ring_spacing_deg,
+            # the seeds' medians found above, where the floor cut took none of them
+            centres=[centres[j] if len(kept[j]) == sizes[j] else None for j in growing],
+        )
+        for j, growth in zip(growing, grown):
+            growths[present[j]] = growth
+        return growths
+
+    def barriers(
+        self, items: list[DetectionItem], seeds: list[np.ndarray], indices: np.ndarray, owner: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`barrier` of several detections at once: per index, a barrier point of ``items[owner]``.
+
+        Only the points asked about are projected (:meth:`.camera_inputs.CameraProjections.project`).
+        """
+        barrier = np.zeros(len(indices), dtype=bool)
+        by_view: dict[str, list[int]] = {}
+        for k, item in enumerate(items):
+            by_view.setdefault(item.view.name, []).append(k)
+        for group in by_view.values():
+            view = items[group[0]].view
+            seed_sizes = np.array([len(seeds[k]) for k in group])
+            seed_all = np.concatenate([seeds[k] for k in group])
+            asked = np.flatnonzero(np.isin(owner, group)) if len(by_view) > 1 else np.arange(len(indices))
+            uv, depth, in_image = self.cameras.project(view, np.concatenate((seed_all, indices[asked])))
+            seed_depth, depth, in_image, uv = (
+                depth[: len(seed_all)],
+                depth[len(seed_all) :],
+                in_image[len(seed_all) :],
+                uv[len(seed_all) :],
+            )
+            starts = np.cumsum(seed_sizes) - seed_sizes
+            # As barrier(): the bounds in Python floats, compared in the projection's dtype.
+            near = [v - BARRIER_GAP for v in np.minimum.reduceat(seed_depth, starts).tolist()]
+            far = [v + BARRIER_GAP for v in np.maximum.reduceat(seed_depth, starts).tolist()]
+            position = np.zeros(len(items), dtype=np.int64)
+            position[group] = np.arange(len(group))
+            local = position[owner[asked]]
+            near = np.array(near).astype(depth.dtype)[local]
+            far = np.array(far).astype(depth.dtype)[local]
+            hit = np.flatnonzero(in_image)
+            pixels = np.floor(uv.take(hit, axis=0)).astype(np.int32)
+            in_image[hit] = inside_regions(pixels, local[hit], [items[k].region for k in group])
+            barrier[asked] = in_image & ((depth < near) | (depth > far))
+        return barrier
 
     # -- motion -------------------------------------------------------------------------------------------
     def _compensated_extrinsic(self, view: CameraView, T_camera_lidar: np.ndarray) -> np.ndarray:

@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .small_stats import sorted_percentile
+from .small_stats import key_values, sortable_keys, sorted_percentile
 
-__all__ = ["local_floor_height"]
+__all__ = ["local_floor_height", "local_floor_heights"]
 
 #: A point with another one in its UPRIGHT_REACH (m) x/y cell or a neighbouring one, UPRIGHT_RISE (m) above
 #: the band, is on an upright thing.
@@ -110,3 +110,75 @@ def _on_upright(band: np.ndarray, annulus: np.ndarray) -> np.ndarray:
 #: Cell keys: column * _CELL_KEY + row (scans span far fewer UPRIGHT_REACH cells than this).
 _CELL_KEY = 1 << 24
 _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
+
+
+def local_floor_heights(
+    points: np.ndarray,
+    owner: np.ndarray,
+    centres: np.ndarray,
+    inner_radii: list[float],
+    ceilings: list[float | None],
+    *,
+    outer_radius: float = 2.0,
+    band: float = 0.08,
+    min_points: int = 4,
+    rows: np.ndarray | None = None,
+) -> list[float | None]:
+    """:func:`local_floor_height` of several objects at once: ``points`` are the objects' neighbourhoods
+    concatenated (``owner``: ascending object numbers, one per point; or ``points[rows]`` are, so that
+    only the points low enough are gathered), ``centres`` K x 2.
+
+    The same floors: the same float32 tests and sums; the heights of all objects are sorted in one
+    integer sort keyed by (object, height), and each height's count within the band is one binary
+    search in it. An object whose lowest dense band is sparse (at most ``UPRIGHT_MAX_BAND`` points:
+    perhaps the bottom of upright things) is decided by :func:`local_floor_height` on its own.
+    """
+    count = len(centres)
+    dtype = points.dtype.type
+    all_points, all_owner = points, owner  # each object's whole neighbourhood, for the upright test
+    centres_xy = np.asarray(centres)
+    centres = centres_xy.astype(points.dtype)  # as np.float32(centre_xy[k]) of each
+    inner = np.array([r**2 for r in inner_radii]).astype(points.dtype)
+    no_ceiling = np.inf
+    top = np.array([no_ceiling if c is None else c + band for c in ceilings]).astype(points.dtype)
+    # The height test first (most of a neighbourhood is above the floor), the ring test on the rest.
+    if rows is None:
+        rows = np.arange(len(points))
+    low = np.flatnonzero(points[rows, 2] <= top[owner])
+    points, owner = points.take(rows[low], axis=0), owner[low]
+    dx = points[:, 0] - centres[:, 0].take(owner)
+    dy = points[:, 1] - centres[:, 1].take(owner)
+    distance2 = dx * dx + dy * dy
+    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
+    ring = np.flatnonzero(ring)
+    keys = sortable_keys(points[:, 2].take(ring), owner.take(ring))
+    keys.sort()
+    z = key_values(keys)
+    of = keys >> 32
+    within_band = np.searchsorted(keys, sortable_keys(z + dtype(band), of), side="right") - np.arange(len(z))
+    dense = np.flatnonzero(within_band >= min_points)
+    floors: list[float | None] = [None] * count
+    if len(dense) == 0:
+        return floors
+    dense_of = of[dense]
+    firsts = dense[np.concatenate(([True], dense_of[1:] != dense_of[:-1]))]
+    for first in firsts.tolist():
+        k = int(of[first])
+        floor = sorted_percentile(z[first : first + within_band[first]], 75)
+        if ceilings[k] is not None and floor > ceilings[k]:
+            continue
+        if within_band[first] > UPRIGHT_MAX_BAND:  # a dense band is a floor (every indoor floor)
+            floors[k] = floor
+            continue
+        # A sparse lowest band may be the bottom of upright things: the per-object rule decides.
+        mine = rows.take(np.flatnonzero(all_owner == k))
+        floors[k] = local_floor_height(
+            all_points.take(mine, axis=0),
+            centres_xy[k],
+            inner_radius=inner_radii[k],
+            outer_radius=outer_radius,
+            band=band,
+            min_points=min_points,
+            ceiling=ceilings[k],
+        )
+    return floors

@@ -20,12 +20,12 @@ import numpy as np
 from scipy import ndimage
 
 from .class_sizes import ObjectSize
-from .small_stats import column_medians
+from .small_stats import column_medians, segment_column_medians
 
 #: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
 MAX_SLAB_CELLS = 8_000_000
 
-__all__ = ["growth_bound", "growth_problem", "grow_regions", "Growth"]
+__all__ = ["growth_bound", "growth_problem", "growth_problems", "grow_regions", "Growth"]
 
 
 def growth_bound(
@@ -105,6 +105,27 @@ def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
     return labels
 
 
+def stacked_components(cells: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`slab_components` of sets given concatenated (``cells`` N x 3 int64 >= 0, set k the next
+    ``sizes[k]`` rows, none empty), without a call per set: each cell's label in the stacked grid and
+    each set's first label (a set's labels are consecutive from it: slabs are stacked along the raster's
+    slowest axis). None when the slabs would exceed ``MAX_SLAB_CELLS`` (label the sets one by one)."""
+    starts = np.cumsum(sizes) - sizes
+    shapes = np.maximum.reduceat(cells, starts, axis=0) + 1
+    if (
+        len(sizes) > 1
+        and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) > MAX_SLAB_CELLS
+    ):
+        return None
+    offsets = np.cumsum(shapes[:, 0] + 1) - (shapes[:, 0] + 1)
+    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())), dtype=bool)
+    rows = cells[:, 0] + np.repeat(offsets, sizes)
+    grid[rows, cells[:, 1], cells[:, 2]] = True
+    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    found = components[rows, cells[:, 1], cells[:, 2]]
+    return found, np.minimum.reduceat(found, starts)
+
+
 @dataclass
 class Growth:
     """One object's region growing, between :func:`growth_problem` and :func:`finish_growth`."""
@@ -164,11 +185,139 @@ def growth_problem(
     return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]), min_seed_fraction)
 
 
+def growth_problems(
+    points: np.ndarray,
+    seeds: list[np.ndarray],
+    sizes: list[ObjectSize],
+    floors: list[float | None],
+    candidates: list[np.ndarray],
+    barrier=None,
+    *,
+    radius: float,
+    margin: float,
+    floor_clearance: float,
+    ring_spacing_deg: float = 0.0,
+    min_seed_fraction: float = 0.2,
+    centres: list[np.ndarray | None] | None = None,
+) -> list[Growth]:
+    """:func:`growth_problem` of several objects at once (the same problems, bit for bit).
+
+    ``centres``: per object, the x/y median of its seeds when the caller has it (None: found here).
+
+    Per object: its seeds (sorted, unique, not empty), size, floor and ``candidates`` (its neighbourhood:
+    unique indices). ``barrier(indices, objects)``: per index, a barrier point of that object (asked only
+    for the points inside the growth bounds). Medians, the growth bound and the union of bound and seeds
+    run once over all objects.
+    """
+    count = len(seeds)
+    seed_sizes = np.array([len(s) for s in seeds])
+    seed_all = np.concatenate(seeds)
+    seed_of = np.repeat(np.arange(count), seed_sizes)
+    seed_points = points.take(seed_all, axis=0)
+    missing = [k for k in range(count) if centres is None or centres[k] is None]
+    if len(missing) == count:
+        centre = segment_column_medians(seed_points[:, :2], seed_of, count)
+    else:
+        centre = np.empty((count, 2), dtype=points.dtype)
+        for k in range(count):
+            known = centres[k]
+            centre[k] = column_medians(points.take(seeds[k], axis=0)[:, :2]) if known is None else known
+    lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
+    base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
+    for k, (size, floor_z) in enumerate(zip(sizes, floors)):
+        # As growth_bound: in Python floats, compared in float32 (the points' dtype).
+        bottom = floor_z + floor_clearance if floor_z is not None else float(lowest[k])
+        base[k] = bottom
+        top[k] = (floor_z if floor_z is not None else bottom) + size.height + margin
+        horizontal = size.horizontal_radius + margin
+        reach[k] = horizontal * horizontal
+    pool = np.concatenate(candidates)
+    pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
+    # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
+    # non-negative terms do not decrease), so the full test runs on the points passing it only.
+    dx = points[:, 0].take(pool) - centre[:, 0].take(pool_of)
+    near = np.flatnonzero(dx * dx <= reach[pool_of])
+    pool, pool_of, dx = pool[near], pool_of[near], dx[near]
+    subset = points.take(pool, axis=0)
+    dy = subset[:, 1] - centre[:, 1].take(pool_of)
+    inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
+    inside = np.flatnonzero(inside)  # (indices: NumPy's boolean indexing costs several times more)
+    pool, pool_of = pool.take(inside), pool_of.take(inside)
+    if barrier is not None and len(pool):
+        free = ~barrier(pool, pool_of)
+        free = np.flatnonzero(free)
+        pool, pool_of = pool.take(free), pool_of.take(free)
+    # Per object, the union of its bound and its seeds (sorted): one sort of (object, index) keys.
+    span = np.int64(len(points))
+    keys = np.concatenate((pool_of * span + pool, seed_of * span + seed_all))
+    keys.sort()
+    first = np.empty(len(keys), dtype=bool)
+    first[:1] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    keys = keys[first]
+    nodes, node_of = keys % span, keys // span
+    node_sizes = np.bincount(node_of, minlength=count)
+    node_points = points.take(nodes, axis=0)
+    middle = segment_column_medians(node_points[:, :2], node_of, count)
+    ends = np.cumsum(node_sizes).tolist()
+    growths = []
+    for k in range(count):
+        if node_sizes[k] == seed_sizes[k]:
+            growths.append(Growth(seeds[k]))
+            continue
+        at = slice(ends[k] - int(node_sizes[k]), ends[k])
+        distance = float(np.linalg.norm(middle[k]))
+        vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
+        cell = np.array([radius / 2.0, radius / 2.0, vertical / 2.0])
+        growths.append(Growth(seeds[k], nodes[at], node_points[at], cell, min_seed_fraction))
+    return growths
+
+
 def grow_regions(growths: list[Growth]) -> list[np.ndarray]:
     """Finish several :func:`growth_problem` results: one connected-components pass for all of them."""
     pending = [g for g in growths if g.nodes is not None]
+    if not pending:
+        return [g.seeds for g in growths]
+    finished = _grow_stacked(pending)
+    if finished is not None:
+        done = dict(zip(map(id, pending), finished))
+        return [g.seeds if g.nodes is None else done[id(g)] for g in growths]
     labels = dict(zip(map(id, pending), batched_grid_components([(g.node_points, g.cell) for g in pending])))
     return [g.seeds if g.nodes is None else finish_growth(g, labels[id(g)]) for g in growths]
+
+
+def _grow_stacked(growths: list[Growth]) -> list[np.ndarray] | None:
+    """:func:`finish_growth` of every growth from one :func:`stacked_components` pass, with the same
+    per-growth arithmetic done for all at once (None: too large to stack)."""
+    sizes = np.array([len(g.nodes) for g in growths])
+    points = np.concatenate([g.node_points for g in growths])
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(growths)), sizes)
+    cell = np.array([g.cell for g in growths])
+    low = np.minimum.reduceat(points, starts, axis=0)
+    cells = np.floor((points - low.take(owner, axis=0)) / cell.take(owner, axis=0)).astype(np.int64)
+    stacked = stacked_components(cells, sizes)
+    if stacked is None:
+        return None
+    labels, first = stacked
+    # The seeds among the nodes: (growth, index) keys, ascending over all growths.
+    span = np.int64(max(int(g.nodes[-1]) for g in growths) + 1)
+    node_keys = owner * span + np.concatenate([g.nodes for g in growths])
+    seed_sizes = [len(g.seeds) for g in growths]
+    seed_keys = np.repeat(np.arange(len(growths)), seed_sizes) * span + np.concatenate([g.seeds for g in growths])
+    is_seed = np.zeros(len(node_keys), dtype=bool)
+    is_seed[np.searchsorted(node_keys, seed_keys)] = True
+    seeds_per_component = np.bincount(labels[is_seed], minlength=int(labels.max()) + 1)
+    # A set's labels run from its first to the next set's first: the most seeds of any of its components.
+    most = np.maximum.reduceat(seeds_per_component, first)
+    fraction = np.array([g.min_seed_fraction for g in growths])
+    label_owner = np.zeros(len(seeds_per_component), dtype=np.int64)
+    label_owner[first[0] :] = np.repeat(np.arange(len(growths)), np.diff(np.append(first, len(seeds_per_component))))
+    taken = seeds_per_component >= np.maximum(1.0, fraction * most)[label_owner]
+    chosen = np.flatnonzero(taken[labels] | is_seed)
+    ends = np.cumsum(np.bincount(owner[chosen], minlength=len(growths))).tolist()
+    nodes = np.concatenate([g.nodes for g in growths])[chosen]
+    return [nodes[(ends[k - 1] if k else 0) : ends[k]] for k in range(len(growths))]
 
 
 def finish_growth(growth: Growth, labels: np.ndarray) -> np.ndarray:

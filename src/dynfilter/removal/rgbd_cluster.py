@@ -34,11 +34,16 @@ For each detection:
    therefore always into the full input scan, and a voxel size below the point
    spacing gives exactly the undownsampled result.
 
-Per frame, not per box: steps 1-2 run box by box (:meth:`RgbdClusterRemoval.camera_points`), the
-clustering of step 3 runs for all boxes of the frame in one labelling pass
+Per frame, not per box: steps 1-2 run for all boxes of a camera at once
+(:meth:`RgbdClusterRemoval.camera_points_all`: one back-projection of every box's strided depth
+pixels, the torso groups of all boxes from one sort keyed by box (:mod:`.box_groups`), one
+downsampling keyed by (box, voxel), one transform, the floors of all neighbourhoods in one pass);
+the clustering of step 3 runs for all boxes in one labelling pass
 (:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
 alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
-matching of step 5 looks at one union of candidate points for all clusters.
+matching of step 5 (:mod:`.cluster_matching`) looks at one union of candidate points and one
+KD-tree of all clusters. Every batched step computes what the per-box one did, with the same
+float operations (tests/test_removal_batching.py, tests/test_removal_batched.py).
 
 A camera without a depth image (a colour-only camera) cannot give RGB-D points:
 its detections fall back to the ``frustum`` method with its LiDAR-derived depth
@@ -53,19 +58,19 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import voxel_downsample_indices, voxel_keys
-from ..projection import depth_to_points
+from ..pointcloud import voxel_keys
 from ..providers import option
-from ..types import CameraIntrinsics
+from .box_groups import box_object_groups
+from .camera_inputs import sample_box_depths
+from .cluster_matching import bounding_boxes, match_clusters
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
-from .frustum import FrustumParams, frustum_seeds, image_object_group
-from .region_growing import slab_components
-from .small_stats import column_medians
+from .frustum import FrustumParams, frustum_seeds
+from .region_growing import slab_components, stacked_components
+from .small_stats import column_medians, segment_column_medians
 
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
@@ -138,6 +143,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         seeds: dict[int, np.ndarray] = {}
         clusters: dict[int, np.ndarray] = {}
         jobs: list[ClusterJob] = []
+        with_depth: list[DetectionItem] = []
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -149,7 +155,8 @@ class RgbdClusterRemoval(DetectionRemoval):
                     )
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
                 continue
-            job = self.camera_points(item)
+            with_depth.append(item)
+        for item, job in zip(with_depth, self.camera_points_all(with_depth)):
             if job is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
             elif job.points is not None:
@@ -162,8 +169,10 @@ class RgbdClusterRemoval(DetectionRemoval):
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
         # voxel, so that whole voxels are seen).
         pad = self.match_radius + self.lidar_voxel_size
-        boxes = [self.points_in_box(c.min(axis=0) - pad, c.max(axis=0) + pad) for c in clusters.values()]
-        candidates = np.unique(np.concatenate(boxes)) if boxes else None
+        candidates = None
+        if clusters:
+            low, high = bounding_boxes(list(clusters.values()))
+            candidates = self.points_in_boxes(low - pad, high + pad)
         seeds.update(
             match_clusters(
                 self.frame.points,
@@ -219,60 +228,79 @@ class RgbdClusterRemoval(DetectionRemoval):
 
         None: no depth in the box; a job without points: nothing left to cluster.
         """
-        view, region = item.view, item.region
-        s = self.stride_for(region)
-        intrinsics = view.intrinsics
-        crop = np.asarray(view.depth)[region.r0 : region.r1 : s, region.c0 : region.c1 : s]
-        mask = None if region.mask is None else region.mask[::s, ::s]
-        crop_mask = crop <= self.max_depth
-        if mask is not None:
-            crop_mask &= mask
-        # Intrinsics of the cropped, strided image: column c' is column c0 + s * c' of the full one.
-        strided = CameraIntrinsics(
-            crop.shape[1],
-            crop.shape[0],
-            intrinsics.fx / s,
-            intrinsics.fy / s,
-            (intrinsics.cx - region.c0) / s,
-            (intrinsics.cy - region.r0) / s,
-        )
-        points_camera, pixels = depth_to_points(crop, strided, crop_mask)
-        if len(points_camera) < max(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * crop_mask.sum()):
-            return None
-        pixels = pixels * s + np.array([region.c0, region.r0], dtype=np.int32)
+        return self.camera_points_all([item])[0]
+
+    def camera_points_all(self, items: list[DetectionItem]) -> list[ClusterJob | None]:
+        """:meth:`camera_points` of every box (with a depth image), the boxes of one camera at once."""
+        jobs: list[ClusterJob | None] = [None] * len(items)
+        by_view: dict[str, list[int]] = {}
+        for position, item in enumerate(items):
+            by_view.setdefault(item.view.name, []).append(position)
+        for positions in by_view.values():
+            batch = [items[k] for k in positions]
+            for k, job in zip(positions, self._camera_points_of_view(batch)):
+                jobs[k] = job
+        return jobs
+
+    def _camera_points_of_view(self, items: list[DetectionItem]) -> list[ClusterJob | None]:
+        view, count = items[0].view, len(items)
+        strides = [self.stride_for(item.region) for item in items]
+        samples = sample_box_depths(view.depth, view.intrinsics, [i.region for i in items], strides, self.max_depth)
+        found = np.diff(samples.offsets)
+        enough = found >= np.maximum(self.cluster_min_points, MIN_VALID_DEPTH_FRACTION * samples.readable)
         # The torso's depth group is found on every sample (a close person would shrink to a few
         # voxels), the cloud is voxel-downsampled afterwards.
-        torso = image_object_group(points_camera[:, 2], pixels, item)
+        torsos = box_object_groups(samples, items)
         T_lidar_camera = self.lidar_from_camera(view)
-        rough = None
-        if torso is not None:
-            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            rough = column_medians(transform_points(T_lidar_camera, points_camera[on_torso]))
-        keep = voxel_downsample_indices(points_camera, self.camera_voxel_size)
-        points_camera = points_camera[keep]
+        box, points_camera = samples.box, samples.points
         points = transform_points(T_lidar_camera, points_camera)
+        no_torso = (np.nan, np.nan)
+        near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
+        depth = points_camera[:, 2]
+        on_torso = (depth >= near[box]) & (depth <= far[box])
+        torso_rows = np.flatnonzero(on_torso)
+        rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
+        keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
+        points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
+        box, on_torso = box[keep], on_torso[keep]
 
         # The torso's depth group says where the object is: the floor under it must go before clustering
         # (it links the feet to the wall behind), and nothing beyond the class's extent from it can be it.
-        spacing = 0.0
-        on_torso = np.zeros(len(points), dtype=bool)
-        if torso is not None:
-            on_torso = (points_camera[:, 2] >= torso.near) & (points_camera[:, 2] <= torso.far)
-            near = self.neighbourhood(rough[:2])
-            floor = self.floor_under(near, rough[:2], item.size, ceiling=float(rough[2]))
-            self.floor_hints[item.index] = (np.asarray(rough[:2], dtype=np.float64), near, floor)
+        low = np.full(count, -np.inf, dtype=np.float32)
+        high = np.full(count, np.inf, dtype=np.float32)
+        above = np.full(count, -np.inf, dtype=np.float32)
+        placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
+        neighbours = [self.neighbourhood(rough[b, :2]) for b in placed]
+        floors = self.floors_under(
+            neighbours, rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
+        )
+        for b, near, floor in zip(placed, neighbours, floors):
+            item, torso = items[b], torsos[b]
+            self.floor_hints[item.index] = (np.asarray(rough[b, :2], dtype=np.float64), near, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
-            keep = (points_camera[:, 2] >= torso.near - reach) & (points_camera[:, 2] <= torso.far + reach)
+            low[b], high[b] = torso.near - reach, torso.far + reach
             if floor is not None:
-                keep &= points[:, 2] >= floor + self.floor_clearance
-            points, points_camera, on_torso = points[keep], points_camera[keep], on_torso[keep]
-            spacing = s * torso.median / intrinsics.fx  # distance of neighbouring samples on the object
-        if len(points) < self.cluster_min_points:
-            return ClusterJob(item)
-
-        # Far objects are sampled sparsely: the neighbourhood must span a few samples.
-        eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
-        return ClusterJob(item, points, points_camera, on_torso, eps)
+                above[b] = floor + self.floor_clearance
+        depth = points_camera[:, 2]
+        kept = np.flatnonzero((depth >= low[box]) & (depth <= high[box]) & (points[:, 2] >= above[box]))
+        points, points_camera = points.take(kept, axis=0), points_camera.take(kept, axis=0)
+        on_torso = on_torso[kept]
+        offsets = np.concatenate(([0], np.cumsum(np.bincount(box[kept], minlength=count)))).tolist()
+        jobs: list[ClusterJob | None] = []
+        for b, (item, torso, s) in enumerate(zip(items, torsos, strides)):
+            if not enough[b]:
+                jobs.append(None)
+                continue
+            at = slice(offsets[b], offsets[b + 1])
+            if offsets[b + 1] - offsets[b] < self.cluster_min_points:
+                jobs.append(ClusterJob(item))
+                continue
+            # distance of neighbouring samples on the object
+            spacing = 0.0 if torso is None else s * torso.median / view.intrinsics.fx
+            # Far objects are sampled sparsely: the neighbourhood must span a few samples.
+            eps = max(self.cluster_eps, 2.5 * spacing, 1.5 * self.camera_voxel_size)
+            jobs.append(ClusterJob(item, points[at], points_camera[at], on_torso[at], eps))
+        return jobs
 
     def object_cluster(self, job: ClusterJob, labels: np.ndarray) -> np.ndarray:
         """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
@@ -292,7 +320,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             # Otherwise the nearest cluster that is not a crumb (background is behind the object).
             mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
             best = int(np.argmin(mean_depth))
-        cluster = points[labels == best]
+        cluster = points.take(np.flatnonzero(labels == best), axis=0)
         if not self.compensate_motion:
             return cluster
         displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
@@ -310,30 +338,65 @@ class ClusterJob:
     eps: float = 0.0
 
 
+def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_size: float) -> np.ndarray:
+    """:func:`voxel_downsample_indices` of each segment's points (``segments`` ascending), all at once:
+    the sorted indices of the first point of every (segment, voxel)."""
+    if len(points) == 0 or voxel_size <= 0:
+        return np.arange(len(points), dtype=np.int64)
+    keys = voxel_keys(points, voxel_size)
+    order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
+    keys, segments = keys[order], segments[order]
+    starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
+    return np.sort(order[starts])
+
+
 def batched_voxel_grid_clusters(
     problems: list[tuple[np.ndarray, float]], min_points: int, max_cells: int = 4_000_000
 ) -> list[np.ndarray]:
     """:func:`voxel_grid_clusters` of several point sets (each with its voxel size), one labelling pass.
 
-    Each set's grid is a slab of one grid (see :func:`.region_growing.batched_grid_components`); a
-    set's labels are exactly those of clustering it alone.
+    Each set's grid is a slab of one grid (see :func:`.region_growing.stacked_components`); a set's
+    labels are exactly those of clustering it alone. The sets are handled as one concatenated array.
     """
-    cells = []
-    for points, voxel_size in problems:
-        low = points.min(axis=0)
-        extent = points.max(axis=0) - low
-        while np.prod(np.floor(extent / voxel_size) + 1) > max_cells:
-            voxel_size *= 1.5
-        cells.append(np.floor((points - low) / voxel_size).astype(np.int64))
-    results = []
-    for raw in slab_components(cells):
-        labels = raw.astype(np.int64)
-        counts = np.bincount(labels)
-        # Renumber the components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
-        kept = counts >= min_points
-        renumbered = np.where(kept, np.cumsum(kept) - 1, -1)
-        results.append(renumbered[labels])
-    return results
+    if not problems:
+        return []
+    sizes = np.array([len(points) for points, _ in problems])
+    if not sizes.all():
+        return [voxel_grid_clusters(points, voxel, min_points, max_cells) for points, voxel in problems]
+    points = np.concatenate([points for points, _ in problems])
+    starts = np.cumsum(sizes) - sizes
+    low = np.minimum.reduceat(points, starts, axis=0)
+    extent = np.maximum.reduceat(points, starts, axis=0) - low
+    voxel = np.array([v for _, v in problems], dtype=np.float64)
+    # The grid is coarsened while it would exceed max_cells (in the points' float32, as set by set).
+    fits = np.prod(np.floor(extent / voxel.astype(points.dtype)[:, None]) + 1, axis=1) <= max_cells
+    for k in np.flatnonzero(~fits).tolist():
+        size = float(voxel[k])
+        while np.prod(np.floor(extent[k] / size) + 1) > max_cells:
+            size *= 1.5
+        voxel[k] = size
+    owner = np.repeat(np.arange(len(problems)), sizes)
+    scale = voxel.astype(points.dtype).take(owner)[:, None]
+    cells = np.floor((points - low.take(owner, axis=0)) / scale).astype(np.int64)
+    stacked = stacked_components(cells, sizes)
+    if stacked is None:
+        ends = np.cumsum(sizes).tolist()
+        raw = slab_components([cells[a:b] for a, b in zip(starts.tolist(), ends)])
+        return [_kept_labels(labels, min_points) for labels in raw]
+    labels, first = stacked
+    # Renumber each set's components kept 0..k-1 in their order (so that bincounts stay short), noise -1.
+    kept = np.bincount(labels) >= min_points
+    kept_before = np.cumsum(kept)
+    base = kept_before[first] - kept[first]  # the kept components of the sets before
+    renumbered = np.where(kept[labels], kept_before[labels] - 1 - base[owner], -1)
+    ends = np.cumsum(sizes).tolist()
+    return [renumbered[a:b] for a, b in zip(starts.tolist(), ends)]
+
+
+def _kept_labels(labels: np.ndarray, min_points: int) -> np.ndarray:
+    counts = np.bincount(labels.astype(np.int64))
+    kept = counts >= min_points
+    return np.where(kept, np.cumsum(kept) - 1, -1)[labels]
 
 
 def voxel_grid_clusters(
@@ -349,66 +412,3 @@ def voxel_grid_clusters(
     if len(points) == 0:
         return np.empty(0, dtype=np.int64)
     return batched_voxel_grid_clusters([(points, voxel_size)], min_points, max_cells)[0]
-
-
-def match_clusters(
-    points: np.ndarray,
-    clusters: dict[int, np.ndarray],
-    *,
-    radius: float,
-    voxel_size: float,
-    candidates: np.ndarray | None = None,
-    bounded: bool = False,
-) -> dict[int, np.ndarray]:
-    """Scan indices within ``radius`` of each cluster (by key): nearest-neighbour radius search.
-
-    The scan's points near some cluster (inside its bounding box widened by the
-    radius and a voxel; ``candidates``, when given, are the only points looked at)
-    are voxel-downsampled once per frame: with ``voxel_size > 0`` they are
-    represented by their voxels' centroids and every point of a matched voxel is
-    reported; with 0, by themselves. Each LiDAR voxel is matched when its nearest
-    cluster point (cKDTree) is within ``radius``. ``bounded``: the candidates are
-    already exactly the points in some cluster's widened bounding box (the caller
-    found them per frame), so that test is not repeated.
-    """
-    if not clusters:
-        return {}
-    pool = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
-    if bounded:
-        candidates = pool
-    else:
-        pool_points = points[pool]
-        near = np.zeros(len(pool), dtype=bool)
-        pad = radius + voxel_size
-        for cluster in clusters.values():
-            low, high = cluster.min(axis=0) - pad, cluster.max(axis=0) + pad
-            near |= np.all((pool_points >= low) & (pool_points <= high), axis=1)
-        candidates = pool[near]
-    if len(candidates) == 0:
-        return {key: candidates for key in clusters}
-    candidate_points = points[candidates].astype(np.float64)
-    if voxel_size > 0:
-        _, voxel_of, counts = np.unique(
-            voxel_keys(candidate_points, voxel_size), return_inverse=True, return_counts=True
-        )
-        centroids = (
-            np.stack([np.bincount(voxel_of, weights=candidate_points[:, axis]) for axis in range(3)], axis=1)
-            / counts[:, None]
-        )
-    else:
-        voxel_of, centroids = np.arange(len(candidates)), candidate_points
-    matched: dict[int, np.ndarray] = {}
-    for key, cluster in clusters.items():
-        # The radius search runs from the LiDAR voxels near this cluster into a KD-tree of the cluster
-        # (a few hundred points): the same pairs as searching the scan's tree from every cluster point,
-        # without a Python list per query point.
-        low, high = cluster.min(axis=0) - radius, cluster.max(axis=0) + radius
-        near_cluster = np.flatnonzero(np.all((centroids >= low) & (centroids <= high), axis=1))
-        if len(near_cluster) == 0:
-            matched[key] = candidates[:0]
-            continue
-        distance, _ = cKDTree(cluster).query(centroids[near_cluster], k=1, distance_upper_bound=radius)
-        hit = np.zeros(len(centroids), dtype=bool)
-        hit[near_cluster[np.isfinite(distance)]] = True
-        matched[key] = candidates[hit[voxel_of]]
-    return matched

@@ -12,18 +12,22 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["column_medians", "sorted_percentile"]
+__all__ = ["column_medians", "sorted_percentile", "sortable_keys", "key_values", "segment_column_medians"]
 
 
 def column_medians(values: np.ndarray) -> np.ndarray:
     """``np.median(values, axis=0)`` of an N x D array (N >= 1, finite)."""
     n = len(values)
     half = n // 2
+    # Each column contiguous (a transposed copy) is partitioned in place: the same order statistics as
+    # partitioning along axis 0, at half the cost.
+    columns = values.T.copy()
     if n % 2:
-        return np.partition(values, half, axis=0)[half]
-    parted = np.partition(values, (half - 1, half), axis=0)
+        columns.partition(half, axis=1)
+        return columns[:, half]
+    columns.partition((half - 1, half), axis=1)
     # np.mean of the two middle rows: their sum in the array's dtype, divided by 2.
-    return (parted[half - 1] + parted[half]) / 2
+    return (columns[:, half - 1] + columns[:, half]) / 2
 
 
 def sorted_percentile(ascending: np.ndarray, q: float) -> float:
@@ -40,3 +44,33 @@ def sorted_percentile(ascending: np.ndarray, q: float) -> float:
     if gamma >= 0.5:
         return float(b - difference * ascending.dtype.type(1.0 - gamma))
     return float(a + difference * ascending.dtype.type(gamma))
+
+
+def sortable_keys(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """int64 keys ordering float32 ``values`` by (segment, value): the segment in the high 32 bits, the
+    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment."""
+    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
+    # Negative values: all bits flipped; others: the sign bit set (an XOR with a per-value mask).
+    flip = (np.uint32(0) - (bits >> np.uint32(31))) | np.uint32(0x80000000)
+    return (segments.astype(np.int64) << 32) | (bits ^ flip).astype(np.int64)
+
+
+def key_values(keys: np.ndarray) -> np.ndarray:
+    """The float32 values of :func:`sortable_keys`' keys."""
+    monotone = (keys & 0xFFFFFFFF).astype(np.uint32)
+    flip = ((monotone >> np.uint32(31)) - np.uint32(1)) | np.uint32(0x80000000)
+    return (monotone ^ flip).view(np.float32)
+
+
+def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`column_medians` of the rows of each segment (``segments``: N ascending ids in [0, count)),
+    count x D; rows of empty segments are NaN. (A partition per segment: on a few hundred rows each that
+    costs less than one sort of all of them.)"""
+    medians = np.full((count, values.shape[1]), np.nan, dtype=values.dtype)
+    ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
+    start = 0
+    for segment, end in enumerate(ends):
+        if end > start:
+            medians[segment] = column_medians(values[start:end])
+        start = end
+    return medians
