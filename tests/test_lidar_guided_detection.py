@@ -99,3 +99,74 @@ def test_on_argoverse_the_crops_find_people_the_full_image_pass_misses(shared_di
     assert guided_detector.last_timings_ms["crops"] >= 3
     # Measured: 2 people without crops, 5 with them (the group 30 m away on the right-hand sidewalk).
     assert len(plain) <= 2 and len(guided) >= 5
+
+
+FLOOR_Z = -1.65
+
+
+def _road() -> np.ndarray:
+    """A flat road 1.65 m below the sensor, 4-40 m ahead."""
+    x, y = np.meshgrid(np.arange(4.0, 40.0, 0.25), np.arange(-8.0, 8.0, 0.25))
+    return np.column_stack([x.ravel(), y.ravel(), np.full(x.size, FLOOR_Z)]).astype(np.float32)
+
+
+def _people(offsets: list[float], distance: float = 30.0, seed: int = 0) -> np.ndarray:
+    """Person-sized columns (0.4 m across, 1.75 m tall, the side facing the sensor) at ``distance``
+    and the given lateral offsets."""
+    rng = np.random.default_rng(seed)
+    z = np.arange(FLOOR_Z + 0.05, FLOOR_Z + 1.75, 0.05)
+    columns = []
+    for offset in offsets:
+        angles = rng.uniform(-np.pi / 2, np.pi / 2, len(z))
+        columns.append(np.column_stack([distance - 0.2 * np.cos(angles), offset + 0.2 * np.sin(angles), z]))
+    return np.concatenate(columns).astype(np.float32)
+
+
+def _street_scan(offsets: list[float], distance: float = 30.0) -> np.ndarray:
+    return np.concatenate([_road(), _people(offsets, distance)])
+
+
+def _frame(points):
+    from dynfilter.types import Frame
+
+    return Frame(index=0, timestamp=0.0, points=points, cameras=[_view()])
+
+
+def test_people_side_by_side_merge_into_one_cluster_and_still_get_proposals():
+    from dynfilter_detectors.lidar_guided import person_proposals
+
+    # Three people 0.55 m apart: their columns merge into one 1.5 m wide cluster, wider than a person.
+    frame = _frame(_street_scan([2.0, 2.55, 3.1]))
+    groups = CropParams(max_group_footprint=3.0)
+    grouped = person_proposals(frame, frame.cameras[0], groups)
+    alone = person_proposals(frame, frame.cameras[0], CropParams())  # groups are off by default
+    assert len(alone) == 0
+    assert len(grouped) == 1  # 1.5 m: one piece of at most group_spacing (2 m)
+    assert grouped[0, 0] == pytest.approx(30.0, abs=0.5) and 2.0 <= grouped[0, 1] <= 3.1
+    rects = crop_rects(frame.cameras[0], grouped, groups, 416 / 1242)
+    # The crop holds all three (u of y = 2.0 .. 3.1 m at 30 m).
+    u = [609.6 - 721.5 * y / 30.0 for y in (2.0, 3.1)]
+    assert len(rects) == 1 and rects[0][0] <= min(u) and max(u) <= rects[0][2]
+    # A wider row is cut into pieces, one proposal each; one person alone stays a person proposal, first.
+    row = _frame(np.concatenate([_street_scan([-3.0, -2.45, -1.9, -1.35, -0.8]), _people([4.5], 35.0)]))
+    proposals = person_proposals(row, row.cameras[0], groups)
+    assert len(proposals) == 3  # 2.6 m wide: two pieces
+    assert proposals[0, 1] == pytest.approx(4.5, abs=0.3)  # the person before the group's pieces
+    pieces = np.sort(proposals[1:, 1])
+    assert -3.2 < pieces[0] < -1.9 < pieces[1] < -0.6 and pieces[1] - pieces[0] > 1.0
+
+
+def test_without_a_scan_the_full_image_pass_runs_the_scanless_tiles(shared_dir):
+    from dynfilter.config import build_provider as build
+    from dynfilter.image_detection import image_frame
+
+    detector = build("detector", "lidar-guided", tiles_without_scan="2x1")
+    image = np.zeros((375, 1242, 3), np.uint8)
+    detector.detect(image_frame(image))
+    assert detector.last_timings_ms["views"] == 3 and detector.last_timings_ms["crops"] == 0
+    frame = _frame(_street_scan([2.0]))
+    frame.cameras[0] = CameraView("front", image, frame.cameras[0].intrinsics, frame.cameras[0].T_camera_lidar, 0.0)
+    detector.detect(frame)
+    assert detector.last_timings_ms["views"] == 2 and detector.last_timings_ms["crops"] == 1  # untiled + 1 crop
+    with pytest.raises(Exception, match="tiles_without_scan"):
+        build("detector", "lidar-guided", tiles_without_scan="3 by 2")

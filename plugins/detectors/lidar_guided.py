@@ -13,11 +13,21 @@ mostly sky and road. The LiDAR says where people *can* be:
    pass; every other one gets a square crop around its projection, sized so that the
    person fills ``person_fill`` of it (never smaller than ``min_crop`` image pixels);
    proposals inside an earlier crop share it; nearest first, at most ``max_crops``;
+   clusters wider than a person but of a person's height, up to ``max_group_footprint``
+   (people side by side merge into one cluster), can propose one crop per piece of at most
+   ``group_spacing`` along their long axis, after the person-sized ones (off by default: on
+   the Argoverse frames it changed no removal and cost proposal time, docs/detectors.md);
 3. all crops go to the model in **one** inference call at ``crop_input`` x
    ``crop_input`` (the model is given a dynamic batch and input size once, cached:
-   :func:`.model_store.dynamic_model`; the source file stays untouched);
+   :func:`.model_store.dynamic_model`; the source file stays untouched); a box found in a
+   crop is kept from ``crop_score_threshold`` up, lower than the full image's
+   ``score_threshold``: the LiDAR saw a person-sized object there, and the removal's LiDAR
+   verification checks the shape of what the box holds;
 4. crop and full-image detections are merged as tiles are (:func:`.tiling.merge_tiled`:
    fragments cut by a crop's inner edge are joined or dropped, then NMS across).
+
+A frame without a scan (a camera-only recording) gets no crops; its full-image pass runs
+the ``tiles_without_scan`` tiles instead (the ``street`` profile: 2x1).
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from dynfilter.api import (
     Detection,
     Frame,
     Provider,
+    UserError,
     cluster_scan,
     hookimpl,
     option,
@@ -71,6 +82,19 @@ class CropParams:
     min_range: float = option(3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0)
     max_range: float = option(60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0)
     max_footprint: float = option(1.2, "largest horizontal extent of a proposal cluster, m", min=0.1)
+    max_group_footprint: float = option(
+        0.0,
+        "clusters wider than max_footprint up to this, of a person's height, are a group (people side by side "
+        "merge into one cluster): one proposal per piece of at most group_spacing along their long axis, m "
+        "(0: no groups)",
+        min=0.0,
+    )
+    group_spacing: float = option(
+        2.0,
+        "longest piece of a group one proposal stands for (a crop is person_height / person_fill wide "
+        "at the group's range), m",
+        min=0.1,
+    )
     min_extent: float = 0.3
     max_extent: float = 2.2
     max_top: float = 2.5
@@ -86,6 +110,18 @@ class LidarGuidedParams(InferenceParams, CropParams):
     )
     input_size: int = option(416, "full-image model input size", min=32)
     crop_input: int = option(192, "model input size of each crop (multiple of 32)", min=32)
+    crop_score_threshold: float = option(
+        0.15,
+        "least score of a box found in a crop (the LiDAR proposed a person-sized object there; "
+        "the removal's LiDAR verification checks its shape)",
+        min=0.0,
+        max=1.0,
+    )
+    tiles_without_scan: str = option(
+        "none",
+        "tiles of the full-image pass for a frame without a LiDAR scan (a camera-only recording: no crops "
+        "can be proposed): none, band or COLSxROWS as the yolo detector's tiles",
+    )
 
 
 def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.ndarray:
@@ -106,16 +142,45 @@ def person_proposals(frame: Frame, view: CameraView, params: CropParams) -> np.n
     if len(clusters) == 0:
         return np.empty((0, 3))
     extent = clusters.extent
-    person = (
-        (clusters.counts >= params.min_points)
-        & (clusters.footprint <= params.max_footprint)
-        & (extent[:, 2] >= params.min_extent)
-        & (extent[:, 2] <= params.max_extent)
-        & (clusters.top <= params.max_top)
-    )
+    with np.errstate(invalid="ignore"):  # clusters wider than 3 m have no z bounds (nan): never people
+        upright = (
+            (clusters.counts >= params.min_points)
+            & (extent[:, 2] >= params.min_extent)
+            & (extent[:, 2] <= params.max_extent)
+            & (clusters.top <= params.max_top)
+        )
+    footprint = clusters.footprint
+    person = upright & (footprint <= params.max_footprint)
     centres = clusters.centroid[person].copy()
     centres[:, 2] = 0.5 * (clusters.minimum[person, 2] + clusters.maximum[person, 2])
-    return centres[np.argsort(np.linalg.norm(centres[:, :2], axis=1))]
+    group = np.flatnonzero(upright & (footprint > params.max_footprint) & (footprint <= params.max_group_footprint))
+    along = [_along_group(subset, clusters, k, params.group_spacing) for k in group]
+    groups = np.concatenate(along) if along else np.empty((0, 3))
+    # People first, then groups (a car seen from behind is as wide and as tall as two people), each nearest first.
+    return np.concatenate([_nearest_first(centres), _nearest_first(groups)])
+
+
+def _nearest_first(centres: np.ndarray) -> np.ndarray:
+    return centres[np.argsort(np.linalg.norm(centres[:, :2], axis=1), kind="stable")]
+
+
+def _along_group(points: np.ndarray, clusters, k: int, spacing: float) -> np.ndarray:
+    """Proposals at the middles of pieces at most ``spacing`` long along cluster ``k``'s long horizontal
+    (principal) axis, at the middle of its vertical extent. People side by side merge into one cluster
+    wider than a person (the sidewalk groups at 30 m on Argoverse); a crop sized for one person
+    (3.4 m wide at the defaults) holds a piece of 2 m with margins."""
+    xy = points[clusters.members(k), :2].astype(np.float64)
+    middle = 0.5 * (clusters.minimum[k, 2] + clusters.maximum[k, 2])
+    if len(xy) < 2:
+        return np.array([[*clusters.centroid[k, :2], middle]])
+    mean = xy.mean(axis=0)
+    axis = np.linalg.svd(xy - mean, full_matrices=False)[2][0]
+    along = (xy - mean) @ axis
+    low, high = float(along.min()), float(along.max())
+    count = max(1, int(np.ceil((high - low) / spacing)))  # pieces at most `spacing` long, one proposal each
+    offsets = low + (np.arange(count) + 0.5) * (high - low) / count
+    at = mean + offsets[:, None] * axis
+    return np.column_stack([at, np.full(count, middle)])
 
 
 def _in_view(points: np.ndarray, view: CameraView, max_range: float) -> np.ndarray:
@@ -175,10 +240,19 @@ class LidarGuidedDetector(YoloDetector):
         self.source_model = source
         path = dynamic_model(source)
         inference = {f.name: getattr(p, f.name) for f in dataclasses.fields(InferenceParams)}
-        super().__init__(YoloParams(model=str(path), input_size=p.input_size, **inference))
+        try:
+            super().__init__(
+                YoloParams(model=str(path), input_size=p.input_size, tiles=p.tiles_without_scan, **inference)
+            )
+        except UserError as error:
+            message = str(error).replace("detector yolo: tiles", "detector lidar-guided: tiles_without_scan")
+            raise UserError(message) from None
         if self.batch_size is not None:
             raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
+        # The full-image pass's tiles, used only for frames without a scan (see detect()).
+        self.scanless_tiles = (self.tile_grid, self.band)
         self.crop_input = int(p.crop_input)
+        self.crop_score_threshold = float(p.crop_score_threshold)
         self.crops = p  # a CropParams
         self.source_sha256 = self.session.get_modelmeta().custom_metadata_map.get("dynfilter.source_sha256")
         self.last_crops: dict[str, list[tuple[int, int, int, int]]] = {}
@@ -186,6 +260,10 @@ class LidarGuidedDetector(YoloDetector):
     def detect(self, frame: Frame) -> list[Detection]:
         started = time.perf_counter()
         full_views, crop_views, crops = [], [], {}
+        # Without a scan no crop can be proposed: the full-image pass runs the tiles_without_scan tiles
+        # (a camera-only recording); with one, it runs untiled and the crops go where the LiDAR says.
+        scanless = frame.points is None or len(frame.points) == 0
+        self.tile_grid, self.band = self.scanless_tiles if scanless else (None, False)
         for index, view in enumerate(frame.cameras):
             _check_image(view.image, view.name)
             full_views.extend(self._views(index, view.image))
@@ -195,12 +273,14 @@ class LidarGuidedDetector(YoloDetector):
             crops[view.name] = rects
             crop_views.extend(self._crop_view(index, view.image, rect) for rect in rects)
         proposed = time.perf_counter()
-        outputs = self._infer(np.stack([v.tensor for v in full_views]) if full_views else None)
+        outputs = self._infer_views(full_views)  # one call per input size (band tiles run smaller)
         crop_outputs = self._infer(np.stack([v.tensor for v in crop_views]) if crop_views else None)
         inferred = time.perf_counter()
         found: list[list] = [[] for _ in frame.cameras]
-        for view, output in zip(full_views + crop_views, outputs + crop_outputs):
+        for view, output in zip(full_views, outputs):
             found[view.camera_index].append((view, *self._candidates(output, view)))
+        for view, output in zip(crop_views, crop_outputs):
+            found[view.camera_index].append((view, *self._candidates(output, view, self.crop_score_threshold)))
         results = [d for i, view in enumerate(frame.cameras) for d in self._finish(view.image, view.name, found[i])]
         self.last_crops = crops
         self.last_timings_ms = {

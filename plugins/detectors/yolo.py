@@ -278,13 +278,15 @@ class YoloDetector:
             outputs.extend(result[:count])
         return outputs
 
-    def _candidates(self, output: np.ndarray, view: _View):
-        """Boxes (image pixels, clipped to the view), scores and class ids above threshold."""
+    def _candidates(self, output: np.ndarray, view: _View, threshold: float | None = None):
+        """Boxes (image pixels, clipped to the view), scores and class ids above ``threshold``
+        (None: the detector's ``score_threshold``)."""
         # The view's own input size: crops may run smaller than the full image (dynamic-size models).
         boxes, class_scores = decode(output, self.layout, view.tensor.shape[1], view.tensor.shape[2])
         class_ids = np.argmax(class_scores, axis=1)
         scores = class_scores[np.arange(len(class_ids)), class_ids]
-        keep = (scores >= self.score_threshold) & np.isin(class_ids, self.class_ids)
+        threshold = self.score_threshold if threshold is None else threshold
+        keep = (scores >= threshold) & np.isin(class_ids, self.class_ids)
         boxes, scores, class_ids = boxes[keep], scores[keep], class_ids[keep]
         box = view.box
         boxes = (boxes - np.array([box.dx, box.dy, box.dx, box.dy], dtype=np.float32)) / np.array(
