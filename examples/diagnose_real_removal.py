@@ -22,7 +22,8 @@ And the points the person's detection removed that are no person's (``false``), 
 height below the 3D boxes read as bottom-centred).
 
 Run: ``python examples/diagnose_real_removal.py [--frames 0,1,2] [--labels centre]
-[--removal '{"floor_clearance": 0.2}'] [--verify '{"enabled": false}'] [--detector yolo]``.
+[--removal '{"floor_clearance": 0.2}'] [--verify '{"enabled": false}'] [--detector yolo]
+[--detector-options '{"tiles": "2x1"}']``.
 """
 
 from __future__ import annotations
@@ -148,6 +149,7 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", default="0,1,2")
     parser.add_argument("--labels", choices=evaluation.LABEL_ORIGINS, default="bottom")
     parser.add_argument("--detector", default="ground-truth")
+    parser.add_argument("--detector-options", default="{}", help="the detector's options (JSON)")
     parser.add_argument("--strategy", default="frustum")
     parser.add_argument("--removal", default="{}", help="the strategy's options (JSON)")
     parser.add_argument("--verify", default="{}", help="[removal.verify] options (JSON)")
@@ -157,7 +159,7 @@ def main(argv=None) -> int:
     data = evaluation.shared_dir() / "data" / "argoverse_kitti_peds"
     frames = {int(f) for f in args.frames.split(",")}
     verify = json.loads(args.verify)
-    detector = build("detector", args.detector)
+    detector = build("detector", args.detector, **json.loads(args.detector_options))
     rows, false_points = [], 0
     for frame in build("sensor", "kitti", path=data).frames():
         if frame.index not in frames:

@@ -704,13 +704,47 @@ ISSUE16_SETTINGS = {
     "uniform tiles 2x1": ({"name": "yolo", "tiles": "2x1"}, {"name": "frustum"}, None),
     "band tiles": ({"name": "yolo", "tiles": "band"}, {"name": "frustum"}, None),
     "lidar-guided": ({"name": "lidar-guided"}, {"name": "frustum"}, None),
-    # The street profile's values: LiDAR-guided crops, nothing within 0.2 m of the street's floor removed.
+    # Ablations of the lidar-guided defaults: crop boxes kept from the full image's 0.3 (the default is
+    # 0.15), and proposals for groups of people merged into one cluster (off by default).
+    "lidar-guided, crop threshold 0.3": (
+        {"name": "lidar-guided", "crop_score_threshold": 0.3},
+        {"name": "frustum"},
+        None,
+    ),
+    "lidar-guided with groups": ({"name": "lidar-guided", "max_group_footprint": 3.0}, {"name": "frustum"}, None),
+    # `[detector] name = "lidar-guided"` with `[pipeline] profile = "street"` (config_tables.PROFILES): crops
+    # where the scan proposes them, 2x1 tiles for images without a scan (KITTI tracking has none). The
+    # detector's options are spelled out too: tracking_boxes_found builds the detector without a config.
+    "street profile": (
+        {"name": "lidar-guided", "tiles_without_scan": "2x1"},
+        {"name": "frustum"},
+        {"profile": "street"},
+    ),
+    # An earlier street candidate: LiDAR-guided crops, nothing within 0.2 m of the street's floor removed.
     "street": (
         {"name": "lidar-guided"},
         {"name": "frustum", "floor_clearance": 0.2, "verify": {"floor_clearance": 0.2}},
         None,
     ),
 }
+
+
+def lidar_guided_sweep(variants: list[dict]) -> list[dict]:
+    """Cheaper rows for ``lidar-guided`` option variants: Argoverse (centre-read labels) per frame set,
+    KITTI raw false points and the detector-time ratio; no ground-truth-box or KITTI tracking run."""
+    rows = []
+    for options in variants:
+        detector = {"name": "lidar-guided", **options}
+        removed = argoverse_removed(detector, {"name": "frustum"})
+        row = {"options": options}
+        for name, frames in FRAME_SETS.items():
+            within = score_argoverse(removed, label_origin="centre", frames=frames)["within_40m"]
+            row[name] = {k: within[k] for k in ("recall", "precision", "half_removed_5_points", "people_5_points")}
+        row["kitti_raw_false_points"] = kitti_raw_false_points(detector, {"name": "frustum"})["false_points"]
+        row["timing_ratio"] = detector_time(detector)["ratio"]
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -721,6 +755,12 @@ def main(argv=None) -> int:
         "--settings", default=";".join(ISSUE16_SETTINGS), help="semicolon-separated issue-16 settings to measure"
     )
     parser.add_argument("--label", default="", help="store the results under this label (e.g. before)")
+    parser.add_argument(
+        "--sweep",
+        default="",
+        help="semicolon-separated JSON option tables of lidar-guided to score cheaply (stored as "
+        "'<label>:sweep'; the settings are then skipped unless --settings is given)",
+    )
     args = parser.parse_args(argv)
     stored = json.loads(args.out.read_text()) if args.out.is_file() else {}
     if args.legacy:
@@ -730,6 +770,11 @@ def main(argv=None) -> int:
     stored["argoverse_label_check"] = argoverse_label_check()
     print(f"Argoverse labels, 2D box against 3D box: {stored['argoverse_label_check']}")
     measured = stored.setdefault("issue16", {})
+    if args.sweep:
+        variants = [json.loads(text) for text in filter(None, args.sweep.split(";"))]
+        measured[f"{args.label}:sweep" if args.label else "sweep"] = lidar_guided_sweep(variants)
+        if "--settings" not in (argv if argv is not None else sys.argv[1:]):
+            args.settings = ""
     for name in filter(None, args.settings.split(";")):
         detector, removal, pipeline = ISSUE16_SETTINGS[name]
         result = benchmark_setting(name, detector, removal, pipeline=pipeline)

@@ -106,11 +106,30 @@ def test_argoverse_lidar_guided_crops_find_the_people_20_to_40_m_away(shared_dir
     band, within = guided["bands"]["20-40m"], guided["within_40m"]
     # Measured, labels bottom-read: 20-40 m recall 0.77 at precision 0.77 (0.85 before the floor fix; full
     # image only: 0.39 / 0.82); <= 40 m 0.56 / 0.74, 11 of the 19 people with >= 5 points half removed (full
-    # image only: 5). Centre-read: 20-40 m 0.78 / 0.97, <= 40 m 0.54 / 0.96.
+    # image only: 5). Centre-read, crop boxes kept from score 0.15: 20-40 m 0.81 / 0.97, <= 40 m 0.55 / 0.96,
+    # 12 of 19 half removed (11 with crop boxes from 0.3, the full image's threshold).
     assert band["recall"] >= 0.6 and band["precision"] >= 0.75
     assert within["recall"] >= 0.5 and within["precision"] >= 0.7
     assert centred["bands"]["20-40m"]["precision"] >= 0.9 and centred["within_40m"]["precision"] >= 0.9
-    assert within["half_removed_5_points"] >= 9
+    assert centred["bands"]["20-40m"]["recall"] >= 0.75
+    assert within["half_removed_5_points"] >= 9 and centred["within_40m"]["half_removed_5_points"] >= 12
+
+
+def test_the_street_profile_gives_lidar_guided_tiles_where_there_is_no_scan(shared_dir):
+    """``[detector] name = "lidar-guided"`` with ``[pipeline] profile = "street"``: crops where a scan proposes
+    them, 2x1 tiles for camera-only images (KITTI tracking 0016 has no LiDAR)."""
+    from dynfilter.config import validate_config
+
+    config = {
+        "sensor": {"name": "kitti", "path": str(shared_dir / "data" / "kitti_raw_traffic")},
+        "detector": {"name": "lidar-guided"},
+        "pipeline": {"profile": "street"},
+    }
+    detector = validate_config(config).resolved()["detector"]
+    assert detector["tiles_without_scan"] == "2x1"
+    found = evaluation.tracking_boxes_found({"name": "lidar-guided", "tiles_without_scan": "2x1"})
+    # Measured: 21 of 24 at IoU 0.5, 2 false boxes (as yolo on 2x1 tiles; lidar-guided untiled: 12).
+    assert found["found"] >= 21 and found["false_boxes"] <= 4
 
 
 def test_kitti_tracking_0016_band_tiles_find_20_of_24_pedestrians():

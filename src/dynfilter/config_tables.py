@@ -80,10 +80,13 @@ RERUN_OPTIONS = (
 #: car (table -> key -> value; only given to a provider that declares the key, never over a key
 #: the config sets). Street: YOLO on 2x1 tiles, which found 0.88 of KITTI tracking 0016's
 #: pedestrians against 0.50 untiled (bench_results/detector.json); indoors, people are near
-#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time.
+#: and large in a 640 x 480 camera, and tiling would cost 2.2x the detector's time. With
+#: ``lidar-guided`` (the street detector where there is a LiDAR: Argoverse recall 0.55 against
+#: 0.49 for 2x1 tiles, within the 3x detector-time budget, docs/detectors.md) the tiles are
+#: for camera-only frames, where no crop can be proposed: 0016 21 of 24 as with yolo on 2x1.
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "indoor-robot": {"detector": {"tiles": "none"}},
-    "street": {"detector": {"tiles": "2x1"}},
+    "street": {"detector": {"tiles": "2x1", "tiles_without_scan": "2x1"}},
 }
 
 PIPELINE_OPTIONS = (
@@ -118,7 +121,8 @@ PIPELINE_OPTIONS = (
         str,
         "indoor-robot",
         "a group of defaults for the platform: indoor-robot or street "
-        "(street: the detector runs on 2x1 tiles); keys the config sets win",
+        "(street: yolo runs on 2x1 tiles; lidar-guided runs its LiDAR-proposed crops, and 2x1 tiles on frames "
+        "without a scan); keys the config sets win",
         choices=tuple(PROFILES),
     ),
 )
