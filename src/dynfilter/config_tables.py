@@ -81,12 +81,18 @@ RERUN_OPTIONS = (
 #: the config sets; a removal sub-table's keys likewise). Street: YOLO on 2x1 tiles, which found
 #: 0.88 of KITTI tracking 0016's pedestrians against 0.50 untiled (bench_results/detector.json);
 #: indoors, people are near and large in a 640 x 480 camera, and tiling would cost 2.2x the
-#: detector's time. Street: the verification's thickness test (a parked car's corner in the box
-#: of a person behind it; docs/detectors.md); indoors it rejected people standing by a wall or
-#: cabinet in the simulated corridor (experiment-1 in-view recall 0.99 -> 0.84).
+#: detector's time. With ``lidar-guided`` (the street detector where there is a LiDAR: Argoverse
+#: recall 0.55 against 0.49 for 2x1 tiles, within the 3x detector-time budget, docs/detectors.md)
+#: the tiles are for camera-only frames, where no crop can be proposed: 0016 21 of 24 as with yolo
+#: on 2x1. Street: the verification's thickness test (a parked car's corner in the box of a person
+#: behind it; docs/detectors.md); indoors it rejected people standing by a wall or cabinet in the
+#: simulated corridor (experiment-1 in-view recall 0.99 -> 0.84).
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "indoor-robot": {"detector": {"tiles": "none"}},
-    "street": {"detector": {"tiles": "2x1"}, "removal": {"verify": {"thickness_tolerance": 0.3}}},
+    "street": {
+        "detector": {"tiles": "2x1", "tiles_without_scan": "2x1"},
+        "removal": {"verify": {"thickness_tolerance": 0.3}},
+    },
 }
 
 PIPELINE_OPTIONS = (
@@ -121,7 +127,8 @@ PIPELINE_OPTIONS = (
         str,
         "indoor-robot",
         "a group of defaults for the platform: indoor-robot or street "
-        "(street: the detector runs on 2x1 tiles, the verification tests thickness); keys the config sets win",
+        "(street: yolo runs on 2x1 tiles; lidar-guided runs its LiDAR-proposed crops, and 2x1 tiles on frames "
+        "without a scan; the verification tests thickness); keys the config sets win",
         choices=tuple(PROFILES),
     ),
 )
