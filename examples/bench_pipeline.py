@@ -43,8 +43,9 @@ finish. Writes ``bench_results/pipeline_recorded.json``.
 ``--components``: the parts alone, added to that JSON under ``components``: the kitti
 reader on a VLP-16 + 640x480 RGB-D folder (decoding in the caller, and the wait of a
 consumer busy 30 ms per frame with reading ahead), ground-truth labelling of the
-Argoverse frame's pedestrian boxes (all at once, box by box), and the default removal
-of 0..8 people (ground-truth boxes, ``tests/removal_scenes.py``), and one bare YOLOX-Nano
+Argoverse frame's pedestrian boxes (all at once, box by box), the default removal of 0..8
+people (ground-truth boxes, ``tests/removal_scenes.py``; the strategy alone and followed by the
+LiDAR verification, as the remove stage runs them), and one bare YOLOX-Nano
 inference on 1 and 2 threads (the least a detecting pipeline can cost per frame here).
 
     DYNFILTER_MODEL_DIR=../shared/models python examples/bench_pipeline.py --components
@@ -505,26 +506,40 @@ def labelling_timings(argoverse: Path, repeats: int) -> dict:
 
 
 def removal_timings(repeats: int) -> dict:
-    """Default removal (``rgbd-cluster-nn``) of 0..8 people, ground-truth boxes, on one synthetic frame
-    (tests/removal_scenes.py: eight people in two rows in front of a wall, VLP-16-like scan, 640x480 RGB-D)."""
+    """Default removal of 0..8 people, ground-truth boxes, on one synthetic frame (tests/removal_scenes.py:
+    eight people in two rows in front of a wall, VLP-16-like scan, 640x480 RGB-D): the strategy
+    (``rgbd-cluster-nn``) alone, and followed by the LiDAR verification of every detection (on by
+    default: what the pipeline's remove stage runs)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from removal_scenes import SceneSpec, make_frame, registry_factory, truth_detections
 
+    from dynfilter.removal.person_verification import PersonVerifier
+
     people = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
     frame = make_frame(SceneSpec(people=people, wall_x=9.0))
     detections = truth_detections(frame)
     strategy = registry_factory("removal", "rgbd-cluster-nn")
-    table = {}
+    verifier = PersonVerifier()
+    table, verified = {}, {}
     for count in (0, 1, 2, 4, 8):
-        table[str(count)] = _timed(lambda: strategy.remove(frame, detections[:count]), repeats)
-    eight, one, none = (table[k]["cpu_ms_median"] for k in ("8", "1", "0"))
+        chosen = detections[:count]
+        table[str(count)] = _timed(lambda: strategy.remove(frame, chosen), repeats)
+        verified[str(count)] = _timed(lambda: verifier.apply(frame, chosen, strategy.remove(frame, chosen)), repeats)
+
+    def per_person(by_people: dict) -> dict:
+        eight, one, none = (by_people[k]["cpu_ms_median"] for k in ("8", "1", "0"))
+        return {
+            "cpu_ms_per_additional_person": (eight - none) / 8,
+            "cpu_ms_per_additional_person_1_to_8": (eight - one) / 7,
+        }
+
     return {
         "scan_points": len(frame.points),
         "by_people": table,
-        "cpu_ms_per_additional_person": (eight - none) / 8,
-        "cpu_ms_per_additional_person_1_to_8": (eight - one) / 7,
+        **per_person(table),
+        "with_verification": {"by_people": verified, **per_person(verified)},
     }
 
 
