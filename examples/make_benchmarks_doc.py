@@ -159,6 +159,47 @@ def pipeline_sentences(pipeline: dict) -> tuple[str, str]:
     return speed, map_stage
 
 
+def recorded_table(recorded: dict) -> str:
+    """Issue 17 (``bench_pipeline.py --recorded`` and ``--components``): the pipeline on files read from
+    disk against KISS-ICP's own API on the same scans, whole run and frame loop; the parts alone."""
+    lines = [
+        _row("input", "variant", "wall ms", "ratio", "loop ms", "loop ratio", "Hz (loop)", "finish s", "remove ms"),
+        _row(*["---"] * 2, *["---:"] * 7),
+    ]
+    for title, table in recorded["datasets"].items():
+        for index, (name, row) in enumerate(table.items()):
+            remove = row["stages_ms"].get("remove", {}).get("median")
+            lines.append(
+                _row(
+                    title if index == 0 else "",
+                    name,
+                    f"{row['wall_ms_per_frame']:.1f}",
+                    f"{row['ratio_to_kiss_icp_api']:.2f}",
+                    f"{row['loop_ms_per_frame']:.1f}",
+                    f"{row['loop_ratio_to_kiss_icp_api']:.2f}",
+                    f"{row['loop_frames_per_s']:.1f}",
+                    f"{row['finish_s']:.2f}",
+                    "-" if remove is None else f"{remove:.1f}",
+                )
+            )
+    parts = recorded.get("components")
+    if parts:
+        removal = parts["removal_8_people"]
+        verified = removal.get("with_verification", {}).get("by_people", {}).get("8")
+        inference = parts["yolox_nano_bare_inference"]["1_threads"]["cpu_ms_median"]
+        lines += [
+            "",
+            f"Alone (`--components`): removal of 8 people (ground-truth boxes) "
+            f"{removal['by_people']['8']['cpu_ms_median']:.1f} ms CPU for the strategy"
+            + (f", {verified['cpu_ms_median']:.1f} with the verification that follows it" if verified else "")
+            + f"; ground-truth labelling of {parts['gt_labelling_argoverse']['boxes']} boxes "
+            f"{parts['gt_labelling_argoverse']['all_at_once']['wall_ms_median']:.1f} ms; decoding a frame's two PNGs "
+            f"{parts['read_vlp16_rgbd']['decode_in_caller_ms_per_frame']['cpu_ms_median']:.1f} ms CPU (off the "
+            f"critical path: `read` above); one bare YOLOX-Nano inference {inference:.1f} ms CPU on one thread.",
+        ]
+    return "\n".join(lines)
+
+
 def _backend_cell(none: float, removal: float, perfect: float | None) -> str:
     return f"{none:.3f} → **{removal:.3f}**" + ("" if perfect is None else f" ({perfect:.3f})")
 
@@ -315,6 +356,7 @@ def render(results_dir: Path = RESULTS) -> str:
                 strict=True,
             )
         ),
+        "recorded_table": recorded_table(read_summary(results_dir / "pipeline_recorded.json")),
         "backends_table": backends_table(backends),
         "backend_speed": backend_speed_list(backends),
         "long_map_fall": long_map_fall(backends[1]),
@@ -409,6 +451,16 @@ same machine measured 28.6 / 48.0 / 33.7 ms (1.18×); one on the previous machin
 `kiss-icp`'s local map was keyframed, measured 31.4 / 51.6 / 39.9 ms. On two cores,
 set `[detector] intra_op_threads = 1` with `[pipeline] overlap = true`. The `map` stage (the map
 {{pipeline_map}}
+
+**On recorded data** (`bench_pipeline.py --recorded --frames 120 --repeats 3`, a quiet machine; the files
+read from disk; KISS-ICP's own `KissICP` on the same scans with dynfilter's voxel, range and threads
+is the reference, interleaved, medians of 3). *Loop* is `summary.json`'s `throughput`, the mean
+pass of the frame loop (a robot streaming for hours); *finish* is the one-off end (map, overview,
+files). The default pipeline cannot reach 1.3x the reference on this CPU: one bare inference,
+decoding two PNGs and KISS-ICP's registration alone are 46 ms of CPU per frame, at least 23 ms on two
+cores ([speed.md](speed.md)).
+
+{{recorded_table}}
 
 **Backends** (`bench_backends.py`; JSON and plots in `bench_results/backends_experiments`,
 `backends_long`, `backends_l_corridor`). Every scan-matching backend runs with
