@@ -180,7 +180,12 @@ def test_without_libusb_the_cli_works_and_says_what_to_install(tmp_path, kitti):
     assert listed.returncode == 0, listed.stderr
     for name in ("kitti", "simulated-corridor", "open3d", "rgbd-cluster-nn", "simple-icp"):
         assert name in listed.stdout
+    # A pipeline that needs no Open3D runs (its map is written by dynfilter's own PLY writer) ...
     run = dynfilter(
         "run", kitti_config(kitti, tmp_path / "pipeline.toml"), "--output", tmp_path / "run", "--no-progress", env=env
     )
+    assert run.returncode == 0 and (tmp_path / "run" / "map.ply").is_file(), run.stderr
+    # ... and one that does (an Open3D backend) says what to install.
+    needs_open3d = kitti_config(kitti, tmp_path / "open3d.toml", backend={"name": "open3d"})
+    run = dynfilter("run", needs_open3d, "--output", tmp_path / "run-open3d", "--no-progress", env=env)
     assert_user_error(run, "Open3D could not be loaded", "libusb-1.0.so.0", "apt-get install libusb-1.0-0")
