@@ -38,29 +38,18 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import ndimage
 
 from ..providers import option
 from ..types import Detection, Frame, Rejection, RemovalResult
 from .class_sizes import ClassSizes, ObjectSize
-from .floor import local_floor_height
-from .person_shape import thickness
+from .verification_clusters import (  # noqa: F401 (NEIGHBOURHOOD_RADIUS, FAR_FLOOR_RADIUS: public here too)
+    FAR_FLOOR_RADIUS,
+    NEIGHBOURHOOD_RADIUS,
+    ObjectCluster,
+    object_clusters,
+)
 
 __all__ = ["VerifyParams", "ObjectCluster", "object_cluster", "shape_problem", "PersonVerifier"]
-
-#: Radius (x/y, m) around a detection's points where its object is looked for.
-NEIGHBOURHOOD_RADIUS = 2.5
-#: Radius (x/y, m) searched for the floor when the neighbourhood holds none (far, sparse rings).
-FAR_FLOOR_RADIUS = 5.0
-#: Points of one object are never more than this apart in height (LiDAR rings at 40 m: ~0.3 m), m.
-VERTICAL_GAP = 0.6
-#: Points farther from the sensor than the seeds' median range plus the class's radius and this are
-#: behind the object; points nearer than its nearest seed by this are in front of it, m.
-BEHIND_GAP, FRONT_GAP = 0.1, 0.3
-#: The object's top is measured within this share of the class's radius around the seeds' centre.
-TOP_RADIUS_SHARE = 0.5
-#: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
-OBJECT_CEILING = 4.0
 
 
 @dataclass(frozen=True)
@@ -123,58 +112,6 @@ class VerifyParams:
     default_size: str = option("1.0x1.0x2.0", "size prior of classes not in class_sizes")
 
 
-@dataclass
-class ObjectCluster:
-    """The LiDAR object a detection's points belong to.
-
-    ``indices``: sorted int64 scan indices of its points (above the ground band);
-    ``floor``: local floor height (LiDAR z); ``top``: its highest point above the
-    floor; ``footprint``: its extent along its principal horizontal axis;
-    ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
-    their narrow horizontal axis (all m).
-    ``neighbourhood``: the scan indices it was cut from.
-    """
-
-    indices: np.ndarray
-    floor: float
-    centre: np.ndarray
-    top: float
-    footprint: float
-    spread: float
-    neighbourhood: np.ndarray
-    thickness: float = 0.0
-
-
-def _components(xy: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
-    """Single-linkage clusters of points in the ground plane; a label per point.
-
-    On an occupancy grid of ``voxel`` cells dilated by half the tolerance (cells up
-    to ``tolerance`` apart then touch), labelled by ``scipy.ndimage.label``: for the
-    few thousand points around one object far cheaper than KD-tree pairs.
-    """
-    cells = np.floor((xy - xy.min(axis=0)) / voxel).astype(np.int64)
-    shape = tuple(cells.max(axis=0) + 3)
-    grid = np.zeros(shape, dtype=bool)
-    grid[cells[:, 0] + 1, cells[:, 1] + 1] = True
-    reach = max(1, int(round(0.5 * tolerance / voxel)))
-    structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
-    labels, _ = ndimage.label(ndimage.binary_dilation(grid, structure), structure=np.ones((3, 3), dtype=bool))
-    return labels[cells[:, 0] + 1, cells[:, 1] + 1]
-
-
-def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Centre (x/y), footprint along the principal axis, RMS horizontal spread of N x 3 points."""
-    xy = points[:, :2].astype(np.float64)
-    centre = xy.mean(axis=0)
-    offset = xy - centre
-    spread = float(np.sqrt(np.mean(np.einsum("ij,ij->i", offset, offset))))
-    if len(xy) < 3:
-        return centre, float(np.ptp(xy, axis=0).max()), spread
-    _, vectors = np.linalg.eigh(offset.T @ offset)
-    along = offset @ vectors
-    return centre, float(np.ptp(along, axis=0).max()), spread
-
-
 def object_cluster(
     points: np.ndarray,
     seeds: np.ndarray,
@@ -185,87 +122,7 @@ def object_cluster(
     """The object (see the module docstring) holding most of ``seeds``; None when none is above the floor."""
     if len(seeds) == 0:
         return None
-    x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
-    seed_points = points[seeds]
-    centre = np.median(seed_points[:, :2], axis=0)
-    reach = NEIGHBOURHOOD_RADIUS + float(np.max(np.linalg.norm(seed_points[:, :2] - centre, axis=1)))
-    band = np.flatnonzero(np.abs(x - np.float32(centre[0])) <= reach)
-    dx, dy = x[band] - np.float32(centre[0]), y[band] - np.float32(centre[1])
-    near = band[dx * dx + dy * dy <= np.float32(reach * reach)]
-    ceiling = float(seed_points[:, 2].min()) + 0.1
-    floor = local_floor_height(
-        points[near], centre, inner_radius=size.horizontal_radius, outer_radius=reach, ceiling=ceiling
-    )
-    if floor is None:
-        floor = local_floor_height(
-            points, centre, inner_radius=size.horizontal_radius, outer_radius=FAR_FLOOR_RADIUS + reach, ceiling=ceiling
-        )
-    if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
-        floor = float(seed_points[:, 2].min()) - params.ground_band
-    height = z[near] - np.float32(floor)
-    # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
-    # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
-    seed_range = np.hypot(seed_points[:, 0], seed_points[:, 1])
-    near_range = np.hypot(x[near], y[near])
-    at_range = (near_range <= float(np.median(seed_range)) + size.horizontal_radius + BEHIND_GAP) & (
-        near_range >= seed_range.min() - FRONT_GAP
-    )
-    candidates = near[(height > params.ground_band) & (height < OBJECT_CEILING) & at_range]
-    is_seed = np.isin(candidates, seeds)
-    if not is_seed.any():
-        return None
-    chosen = _cluster_of_seeds(points[candidates, :2], is_seed, params.voxel_size, params.cluster_tolerance)
-    limit = params.footprint_tolerance * max(size.width, size.length)
-    members = candidates[chosen]
-    _, footprint, _ = _shape(points[members])
-    too_tall = float(points[members, 2].max()) - floor > params.max_height_share * size.height
-    if footprint > limit or too_tall:  # a wall or a car beside the person may be joined to them: split
-        split = _cluster_of_seeds(
-            points[members, :2], np.isin(members, seeds), min(params.voxel_size, 0.05), params.split_tolerance
-        )
-        members = members[split]
-    members = _vertically_connected(members, points[members, 2], float(np.median(seed_points[:, 2])))
-    member_points = points[members]
-    middle, footprint, spread = _shape(member_points)
-    return ObjectCluster(
-        np.sort(members).astype(np.int64),
-        float(floor),
-        middle,
-        _column_top(member_points, centre, size) - floor,
-        footprint,
-        spread,
-        near,
-        thickness(member_points[:, :2]),
-    )
-
-
-def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
-    """The highest point right above the seeds' centre (within ``TOP_RADIUS_SHARE`` of the class's radius):
-    a truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
-    them. The whole object's top when nothing is that close."""
-    offset = points[:, :2] - np.asarray(centre_xy, dtype=np.float32)
-    radius = TOP_RADIUS_SHARE * size.horizontal_radius
-    above = np.einsum("ij,ij->i", offset, offset) <= radius * radius
-    return float(points[above, 2].max() if above.any() else points[:, 2].max())
-
-
-def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
-    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
-    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
-    order = np.argsort(z)
-    heights = z[order]
-    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
-    starts = np.concatenate([[0], breaks + 1])
-    ends = np.concatenate([breaks + 1, [len(heights)]])
-    run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
-    return members[order[starts[run] : ends[run]]]
-
-
-def _cluster_of_seeds(xy: np.ndarray, is_seed: np.ndarray, voxel: float, tolerance: float) -> np.ndarray:
-    """Bool mask of the points in the cluster holding most of the seed points."""
-    labels = _components(xy, voxel, tolerance)
-    best = int(np.argmax(np.bincount(labels[is_seed])))
-    return labels == best
+    return object_clusters(points, [seeds], [size], params, columns)[0]
 
 
 def shape_problem(cluster: ObjectCluster | None, size: ObjectSize, params: VerifyParams) -> tuple[str, str] | None:
@@ -318,13 +175,18 @@ class PersonVerifier:
         columns = tuple(np.ascontiguousarray(points[:, k]) for k in range(3))
         kept: dict[int, np.ndarray] = {}
         rejected: list[Rejection] = list(result.rejected)
+        # Every detection's object at once (one labelling pass); then each one's shape decides.
+        verified = [index for index, indices in result.per_detection.items() if len(indices)]
+        sizes = [self.sizes[detections[index].class_name] for index in verified]
+        seed_sets = [result.per_detection[index] for index in verified]
+        clusters = dict(zip(verified, object_clusters(points, seed_sets, sizes, self.params, columns)))
         for index, indices in result.per_detection.items():
             if len(indices) == 0:
                 kept[index] = indices
                 continue
             detection = detections[index]
             size = self.sizes[detection.class_name]
-            cluster = object_cluster(points, indices, size, self.params, columns)
+            cluster = clusters[index]
             problem = shape_problem(cluster, size, self.params)
             if problem is not None and problem[0] == "wide" and detection.score >= self.params.confident_score:
                 # Wider than the class yet no taller: a confident detection against a lower object (a
@@ -346,9 +208,14 @@ class PersonVerifier:
                 )
             else:
                 kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
-        parts = [v for v in kept.values() if len(v)]
-        removed = np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, dtype=np.int64)
-        # Points the strategy removed without any detection (none today) are kept as they were.
-        unattributed = np.setdiff1d(result.removed, np.concatenate(list(result.per_detection.values())))
-        removed = np.union1d(removed, unattributed).astype(np.int64)
+        # The union of what is kept, and the points the strategy removed without any detection (none
+        # today) as they were: flags over the scan (np.unique / np.union1d sort; these are sorted already).
+        removed_flags = np.zeros(len(points), dtype=bool)
+        attributed = np.zeros(len(points), dtype=bool)
+        for chosen in kept.values():
+            removed_flags[chosen] = True
+        for indices in result.per_detection.values():
+            attributed[indices] = True
+        removed_flags[result.removed[~attributed[result.removed]]] = True
+        removed = np.flatnonzero(removed_flags).astype(np.int64)
         return replace(result, removed=removed, per_detection=kept, rejected=rejected)

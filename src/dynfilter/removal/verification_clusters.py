@@ -1,0 +1,276 @@
+"""The LiDAR objects of all of a frame's detections at once (:mod:`.person_verification`, step 1).
+
+The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the
+neighbourhoods' floors are found together (:func:`.floor.local_floor_heights`), the range and height
+tests run on the neighbourhoods concatenated, and the ground-plane grids of all detections are dilated
+and labelled in one pass (stacked along the grid's first axis, far enough apart that no two touch).
+Medians, means and spreads of the few hundred points of an object are computed without NumPy's
+generic reductions (:mod:`.small_stats`; sums divided by counts, as ``np.mean`` does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .class_sizes import ObjectSize
+from .floor import local_floor_height, local_floor_heights
+from .small_stats import column_medians
+
+__all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
+
+#: Radius (x/y, m) around a detection's points where its object is looked for.
+NEIGHBOURHOOD_RADIUS = 2.5
+#: Radius (x/y, m) searched for the floor when the neighbourhood holds none (far, sparse rings).
+FAR_FLOOR_RADIUS = 5.0
+#: Points of one object are never more than this apart in height (LiDAR rings at 40 m: ~0.3 m), m.
+VERTICAL_GAP = 0.6
+#: Points farther from the sensor than the seeds' median range plus the class's radius and this are
+#: behind the object; points nearer than its nearest seed by this are in front of it, m.
+BEHIND_GAP, FRONT_GAP = 0.1, 0.3
+#: The object's top is measured within this share of the class's radius around the seeds' centre.
+TOP_RADIUS_SHARE = 0.5
+#: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
+OBJECT_CEILING = 4.0
+#: Stacked ground-plane grids larger than this are labelled one detection at a time (cells).
+MAX_STACKED_CELLS = 4_000_000
+
+
+@dataclass
+class ObjectCluster:
+    """The LiDAR object a detection's points belong to.
+
+    ``indices``: sorted int64 scan indices of its points (above the ground band);
+    ``floor``: local floor height (LiDAR z); ``top``: its highest point above the
+    floor; ``footprint``: its extent along its principal horizontal axis;
+    ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
+    their narrow horizontal axis (all m).
+    ``neighbourhood``: the scan indices it was cut from.
+    """
+
+    indices: np.ndarray
+    floor: float
+    centre: np.ndarray
+    top: float
+    footprint: float
+    spread: float
+    neighbourhood: np.ndarray
+    thickness: float = 0.0
+
+
+def _grid_cells(xy: np.ndarray, voxel: float) -> np.ndarray:
+    """Ground-plane cells (int64, from 0) of one set of float32 x/y points."""
+    return np.floor((xy - xy.min(axis=0)) / voxel).astype(np.int64)
+
+
+def _labels(cells: list[np.ndarray], voxel: float, tolerance: float) -> list[np.ndarray]:
+    """Single-linkage cluster labels of each set of cells: an occupancy grid (one empty cell around the
+    set) dilated by half the tolerance (cells up to ``tolerance`` apart then touch), labelled by
+    ``scipy.ndimage.label``. The sets' grids are stacked along the first axis with ``2 x reach + 1``
+    empty rows between them, so their dilations never touch: each set's labels are its own (numbered
+    in the same order as on its own grid: the first axis is the raster's slowest)."""
+    reach = max(1, int(round(0.5 * tolerance / voxel)))
+    structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
+    shapes = np.array([c.max(axis=0) + 3 for c in cells], dtype=np.int64)
+    heights = shapes[:, 0] + 2 * reach + 1
+    offsets = np.cumsum(heights) - heights
+    width = int(shapes[:, 1].max())
+    if len(cells) > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
+        return [_labels([c], voxel, tolerance)[0] for c in cells]
+    sizes = [len(c) for c in cells]
+    stacked = np.concatenate(cells)
+    rows = stacked[:, 0] + 1 + np.repeat(offsets, sizes)
+    columns = stacked[:, 1] + 1
+    grid = np.zeros((int(heights.sum()), width), dtype=bool)
+    grid[rows, columns] = True
+    dilated = ndimage.binary_dilation(grid, structure)
+    if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
+        inside = np.zeros_like(dilated)
+        for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
+            inside[offset : offset + height, :set_width] = True
+        dilated &= inside
+    labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
+    found = labels[rows, columns]
+    return np.split(found, np.cumsum(sizes)[:-1])
+
+
+def cluster_of_seeds(sets: list[tuple[np.ndarray, np.ndarray]], voxel: float, tolerance: float) -> list[np.ndarray]:
+    """Per set ``(xy, is_seed)``: bool mask of its points in the cluster holding most of its seeds."""
+    labels = _labels([_grid_cells(xy, voxel) for xy, _ in sets], voxel, tolerance)
+    chosen = []
+    for found, (_, is_seed) in zip(labels, sets):
+        seed_labels = found[is_seed]
+        first = int(seed_labels.min())
+        # The smallest label of most seeds (np.argmax of the bincount: the first of the largest counts).
+        best = first + int(np.argmax(np.bincount(seed_labels - first)))
+        chosen.append(found == best)
+    return chosen
+
+
+def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Centre (x/y), footprint along the principal axis, RMS horizontal spread of N x 3 points."""
+    xy = points[:, :2].astype(np.float64)
+    n = len(xy)
+    centre = xy.sum(axis=0) / n
+    offset = xy - centre
+    spread = float(np.sqrt(np.einsum("ij,ij->i", offset, offset).sum() / n))
+    if n < 3:
+        return centre, float((xy.max(axis=0) - xy.min(axis=0)).max()), spread
+    _, vectors = np.linalg.eigh(offset.T @ offset)
+    along = offset @ vectors
+    return centre, float((along.max(axis=0) - along.min(axis=0)).max()), spread
+
+
+def _thickness(xy: np.ndarray) -> float:
+    """:func:`.person_shape.thickness` of float32 x/y points (its centre is their float32 mean, as
+    ``np.mean`` gives it: a float32 sum divided by the count in float64)."""
+    n = len(xy)
+    if n < 3:
+        return 0.0
+    centre = (xy.sum(axis=0).astype(np.float64) / n).astype(np.float32)
+    centred = xy.astype(np.float64) - centre
+    return float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / n)[0], 0.0)))
+
+
+def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
+    """The highest point right above the seeds' centre (within ``TOP_RADIUS_SHARE`` of the class's radius):
+    a truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
+    them. The whole object's top when nothing is that close."""
+    offset = points[:, :2] - np.asarray(centre_xy, dtype=np.float32)
+    radius = TOP_RADIUS_SHARE * size.horizontal_radius
+    above = np.einsum("ij,ij->i", offset, offset) <= radius * radius
+    return float(points[above, 2].max() if above.any() else points[:, 2].max())
+
+
+def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
+    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
+    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
+    order = np.argsort(z)
+    heights = z[order]
+    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
+    if len(breaks) == 0:
+        return members[order]
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks + 1, [len(heights)]])
+    run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
+    return members[order[starts[run] : ends[run]]]
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-D array."""
+    return column_medians(values[:, None])[0]
+
+
+def object_clusters(
+    points: np.ndarray,
+    seed_sets: list[np.ndarray],
+    sizes: list[ObjectSize],
+    params,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> list[ObjectCluster | None]:
+    """The object (see :mod:`.person_verification`) holding most of each set of seeds (non-empty sorted
+    scan indices), with that detection's class size; None where none is above the floor."""
+    x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    count = len(seed_sets)
+    seed_points = [points.take(seeds, axis=0) for seeds in seed_sets]
+    centres = np.empty((count, 2), dtype=points.dtype)
+    nears, ceilings, reaches = [], [], []
+    for k, seed in enumerate(seed_points):
+        centre = centres[k] = column_medians(seed[:, :2])
+        offset = seed[:, :2] - centre
+        reach = NEIGHBOURHOOD_RADIUS + float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
+        band = np.flatnonzero(np.abs(x - centre[0]) <= reach)
+        dx, dy = x.take(band) - centre[0], y.take(band) - centre[1]
+        nears.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        ceilings.append(float(seed[:, 2].min()) + 0.1)
+        reaches.append(reach)
+    near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
+    all_near = np.concatenate(nears)
+    owner = np.repeat(np.arange(count), near_sizes)
+    # Every neighbourhood point is within its reach: the outer radius tests nothing more.
+    floors = local_floor_heights(
+        points,
+        owner,
+        centres,
+        [size.horizontal_radius for size in sizes],
+        ceilings,
+        outer_radius=np.inf,
+        rows=all_near,
+    )
+    for k, floor in enumerate(floors):
+        if floor is None:
+            floor = local_floor_height(
+                points,
+                centres[k],
+                inner_radius=sizes[k].horizontal_radius,
+                outer_radius=FAR_FLOOR_RADIUS + reaches[k],
+                ceiling=ceilings[k],
+            )
+        if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
+            floor = float(seed_points[k][:, 2].min()) - params.ground_band
+        floors[k] = floor
+    floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
+    height = z.take(all_near) - floor32[owner]
+    # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
+    # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
+    behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
+    for k, seed in enumerate(seed_points):
+        seed_range = np.hypot(seed[:, 0], seed[:, 1])
+        behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
+        front[k] = seed_range.min() - np.float32(FRONT_GAP)
+    near_range = np.hypot(x.take(all_near), y.take(all_near))
+    keep = (
+        (height > np.float32(params.ground_band))
+        & (height < np.float32(OBJECT_CEILING))
+        & (near_range <= behind[owner])
+        & (near_range >= front[owner])
+    )
+    is_seed_point = np.zeros(len(points), dtype=bool)
+    candidate_sets, sets, found = [], [], []
+    ends = np.cumsum(near_sizes).tolist()
+    for k, seeds in enumerate(seed_sets):
+        start = ends[k] - near_sizes[k]
+        candidates = nears[k][keep[start : ends[k]]]
+        is_seed_point[seeds] = True
+        is_seed = is_seed_point.take(candidates)
+        is_seed_point[seeds] = False
+        if is_seed.any():
+            candidate_sets.append(candidates)
+            sets.append((points.take(candidates, axis=0)[:, :2], is_seed))
+            found.append(k)
+    results: list[ObjectCluster | None] = [None] * count
+    if not found:
+        return results
+    chosen = cluster_of_seeds(sets, params.voxel_size, params.cluster_tolerance)
+    for k, candidates, mask in zip(found, candidate_sets, chosen):
+        size, floor, seeds, seed = sizes[k], floors[k], seed_sets[k], seed_points[k]
+        limit = params.footprint_tolerance * max(size.width, size.length)
+        members = candidates[mask]
+        member_points = points.take(members, axis=0)
+        _, footprint, _ = _shape(member_points)
+        too_tall = float(member_points[:, 2].max()) - floor > params.max_height_share * size.height
+        if footprint > limit or too_tall:  # a wall or a car beside the person may be joined to them: split
+            is_seed_point[seeds] = True
+            split = cluster_of_seeds(
+                [(member_points[:, :2], is_seed_point.take(members))],
+                min(params.voxel_size, 0.05),
+                params.split_tolerance,
+            )[0]
+            is_seed_point[seeds] = False
+            members = members[split]
+        members = _vertically_connected(members, points[members, 2], _median(seed[:, 2]))
+        member_points = points.take(members, axis=0)
+        middle, footprint, spread = _shape(member_points)
+        results[k] = ObjectCluster(
+            np.sort(members).astype(np.int64),
+            float(floor),
+            middle,
+            _column_top(member_points, centres[k], size) - floor,
+            footprint,
+            spread,
+            nears[k],
+            _thickness(member_points[:, :2]),
+        )
+    return results
