@@ -60,9 +60,26 @@ class ObjectCluster:
     thickness: float = 0.0
 
 
+def _column_min(values: np.ndarray) -> np.ndarray:
+    """``values.min(axis=0)`` of an N x 2 array: NumPy reduces the rows of an N x 2 array one by one, ten
+    times slower than the columns of its transposed copy."""
+    return values.T.copy().min(axis=1)
+
+
+def _column_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=0)`` of an N x 2 array (see :func:`_column_min`)."""
+    return values.T.copy().max(axis=1)
+
+
+def _column_sums(values: np.ndarray) -> np.ndarray:
+    """``values.sum(axis=0)`` of an N x 2 array, bit for bit: NumPy adds its rows one after the other (no
+    pairwise summation across rows), which is what an accumulation along each column does, faster."""
+    return np.add.accumulate(values.T, axis=1)[:, -1]
+
+
 def _grid_cells(xy: np.ndarray, voxel: float) -> np.ndarray:
     """Ground-plane cells (int64, from 0) of one set of float32 x/y points."""
-    return np.floor((xy - xy.min(axis=0)) / voxel).astype(np.int64)
+    return np.floor((xy - _column_min(xy)) / voxel).astype(np.int64)
 
 
 def _labels(cells: list[np.ndarray], voxel: float, tolerance: float) -> list[np.ndarray]:
@@ -73,7 +90,7 @@ def _labels(cells: list[np.ndarray], voxel: float, tolerance: float) -> list[np.
     in the same order as on its own grid: the first axis is the raster's slowest)."""
     reach = max(1, int(round(0.5 * tolerance / voxel)))
     structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
-    shapes = np.array([c.max(axis=0) + 3 for c in cells], dtype=np.int64)
+    shapes = np.array([_column_max(c) + 3 for c in cells], dtype=np.int64)
     heights = shapes[:, 0] + 2 * reach + 1
     offsets = np.cumsum(heights) - heights
     width = int(shapes[:, 1].max())
@@ -113,14 +130,14 @@ def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Centre (x/y), footprint along the principal axis, RMS horizontal spread of N x 3 points."""
     xy = points[:, :2].astype(np.float64)
     n = len(xy)
-    centre = xy.sum(axis=0) / n
+    centre = _column_sums(xy) / n
     offset = xy - centre
     spread = float(np.sqrt(np.einsum("ij,ij->i", offset, offset).sum() / n))
     if n < 3:
-        return centre, float((xy.max(axis=0) - xy.min(axis=0)).max()), spread
+        return centre, float((_column_max(xy) - _column_min(xy)).max()), spread
     _, vectors = np.linalg.eigh(offset.T @ offset)
     along = offset @ vectors
-    return centre, float((along.max(axis=0) - along.min(axis=0)).max()), spread
+    return centre, float((_column_max(along) - _column_min(along)).max()), spread
 
 
 def _thickness(xy: np.ndarray) -> float:
@@ -129,7 +146,7 @@ def _thickness(xy: np.ndarray) -> float:
     n = len(xy)
     if n < 3:
         return 0.0
-    centre = (xy.sum(axis=0).astype(np.float64) / n).astype(np.float32)
+    centre = (_column_sums(xy).astype(np.float64) / n).astype(np.float32)
     centred = xy.astype(np.float64) - centre
     return float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / n)[0], 0.0)))
 
