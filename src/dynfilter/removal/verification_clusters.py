@@ -82,27 +82,40 @@ def _grid_cells(xy: np.ndarray, voxel: float) -> np.ndarray:
     return np.floor((xy - _column_min(xy)) / voxel).astype(np.int64)
 
 
-def _labels(cells: list[np.ndarray], voxel: float, tolerance: float) -> list[np.ndarray]:
-    """Single-linkage cluster labels of each set of cells: an occupancy grid (one empty cell around the
-    set) dilated by half the tolerance (cells up to ``tolerance`` apart then touch), labelled by
-    ``scipy.ndimage.label``. The sets' grids are stacked along the first axis with ``2 x reach + 1``
-    empty rows between them, so their dilations never touch: each set's labels are its own (numbered
-    in the same order as on its own grid: the first axis is the raster's slowest)."""
+def cluster_of_seeds(
+    xy: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
+) -> np.ndarray:
+    """Bool mask of the points in the cluster holding most of the seeds, of each set of points (``xy``:
+    float32 x/y of the sets concatenated, set k the next ``sizes[k]`` rows, each with a seed).
+
+    Single linkage in the ground plane: each set's occupancy grid of ``voxel`` cells (one empty cell
+    around it) is dilated by half the tolerance (cells up to ``tolerance`` apart then touch) and labelled
+    by ``scipy.ndimage.label``. The sets' grids are stacked along the first axis with ``2 x reach + 1``
+    empty rows between them, so their dilations never touch: each set's labels are its own, numbered in
+    the same order as on its own grid (the first axis is the raster's slowest).
+    """
+    count = len(sizes)
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(count), sizes)
+    low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
+    cells = np.floor((xy - low[owner]) / voxel).astype(np.int64)
+    shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
-    structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
-    shapes = np.array([_column_max(c) + 3 for c in cells], dtype=np.int64)
     heights = shapes[:, 0] + 2 * reach + 1
-    offsets = np.cumsum(heights) - heights
     width = int(shapes[:, 1].max())
-    if len(cells) > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
-        return [_labels([c], voxel, tolerance)[0] for c in cells]
-    sizes = [len(c) for c in cells]
-    stacked = np.concatenate(cells)
-    rows = stacked[:, 0] + 1 + np.repeat(offsets, sizes)
-    columns = stacked[:, 1] + 1
+    if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
+        return np.concatenate(
+            [
+                cluster_of_seeds(xy[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
+                for k, (s, n) in enumerate(zip(starts.tolist(), sizes.tolist()))
+            ]
+        )
+    offsets = np.cumsum(heights) - heights
+    rows = cells[:, 0] + 1 + offsets[owner]
+    columns = cells[:, 1] + 1
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid[rows, columns] = True
-    dilated = ndimage.binary_dilation(grid, structure)
+    dilated = ndimage.binary_dilation(grid, np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool))
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
         for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
@@ -110,45 +123,71 @@ def _labels(cells: list[np.ndarray], voxel: float, tolerance: float) -> list[np.
         dilated &= inside
     labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
     found = labels[rows, columns]
-    return np.split(found, np.cumsum(sizes)[:-1])
+    seed_labels = found[is_seed]
+    seed_counts = np.bincount(seed_labels)
+    seed_starts = np.concatenate(([0], np.cumsum(np.bincount(owner[is_seed], minlength=count))[:-1]))
+    first = np.minimum.reduceat(seed_labels, seed_starts).tolist()
+    last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
+    # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
+    best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
+    return found == best[owner]
 
 
-def cluster_of_seeds(sets: list[tuple[np.ndarray, np.ndarray]], voxel: float, tolerance: float) -> list[np.ndarray]:
-    """Per set ``(xy, is_seed)``: bool mask of its points in the cluster holding most of its seeds."""
-    labels = _labels([_grid_cells(xy, voxel) for xy, _ in sets], voxel, tolerance)
-    chosen = []
-    for found, (_, is_seed) in zip(labels, sets):
-        seed_labels = found[is_seed]
-        first = int(seed_labels.min())
-        # The smallest label of most seeds (np.argmax of the bincount: the first of the largest counts).
-        best = first + int(np.argmax(np.bincount(seed_labels - first)))
-        chosen.append(found == best)
-    return chosen
+def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
+    """Largest extent of float64 x/y offsets along the principal axes ``vectors`` (None: along x and y)."""
+    along = offset if vectors is None else offset @ vectors
+    return float((_column_max(along) - _column_min(along)).max())
 
 
-def _shape(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Centre (x/y), footprint along the principal axis, RMS horizontal spread of N x 3 points."""
+def _offsets(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (x/y, float64 mean) of N x 3 points and their float64 x/y offsets from it."""
     xy = points[:, :2].astype(np.float64)
-    n = len(xy)
-    centre = _column_sums(xy) / n
-    offset = xy - centre
-    spread = float(np.sqrt(np.einsum("ij,ij->i", offset, offset).sum() / n))
-    if n < 3:
-        return centre, float((_column_max(xy) - _column_min(xy)).max()), spread
-    _, vectors = np.linalg.eigh(offset.T @ offset)
-    along = offset @ vectors
-    return centre, float((_column_max(along) - _column_min(along)).max()), spread
+    centre = _column_sums(xy) / len(xy)
+    return centre, xy - centre
 
 
-def _thickness(xy: np.ndarray) -> float:
-    """:func:`.person_shape.thickness` of float32 x/y points (its centre is their float32 mean, as
-    ``np.mean`` gives it: a float32 sum divided by the count in float64)."""
-    n = len(xy)
-    if n < 3:
-        return 0.0
-    centre = (_column_sums(xy).astype(np.float64) / n).astype(np.float32)
-    centred = xy.astype(np.float64) - centre
-    return float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / n)[0], 0.0)))
+def _wider_than(points: np.ndarray, limit: float) -> bool:
+    """Whether the footprint of N x 3 points (along their principal axis) exceeds ``limit``. No
+    extent along any axis exceeds the diagonal of the points' x/y box: the axes are needed only when
+    that diagonal does."""
+    xy = points[:, :2].astype(np.float64)
+    extent = _column_max(xy) - _column_min(xy)
+    if float(np.sqrt(extent @ extent)) <= limit - 1e-9:
+        return False
+    _, offset = _offsets(points)
+    vectors = np.linalg.eigh(offset.T @ offset)[1] if len(offset) >= 3 else None
+    return _footprint(offset, vectors) > limit
+
+
+def _shapes(member_points: list[np.ndarray]) -> list[tuple[np.ndarray, float, float, float]]:
+    """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
+    (:func:`.person_shape.thickness`) of each set of N x 3 points; the 2 x 2 eigenproblems of all sets
+    solved in one call each (the same LAPACK routine per matrix: the same numbers)."""
+    offsets, moments, covariances, spreads, centres = [], [], [], [], []
+    for points in member_points:
+        n = len(points)
+        centre, offset = _offsets(points)
+        centres.append(centre)
+        offsets.append(offset)
+        spreads.append(float(np.sqrt(np.einsum("ij,ij->i", offset, offset).sum() / n)))
+        if n >= 3:
+            moments.append(offset.T @ offset)
+            # person_shape.thickness centres on the float32 mean (np.mean: a float32 sum over the count)
+            xy = points[:, :2]
+            middle = (_column_sums(xy).astype(np.float64) / n).astype(np.float32)
+            centred = xy.astype(np.float64) - middle
+            covariances.append(centred.T @ centred / n)
+    if moments:
+        vectors = iter(np.linalg.eigh(np.stack(moments))[1])
+        smallest = iter(np.linalg.eigvalsh(np.stack(covariances))[:, 0].tolist())
+    shapes = []
+    for centre, offset, spread in zip(centres, offsets, spreads):
+        if len(offset) < 3:
+            shapes.append((centre, _footprint(offset, None), spread, 0.0))
+        else:
+            thick = float(np.sqrt(max(next(smallest), 0.0)))
+            shapes.append((centre, _footprint(offset, next(vectors)), spread, thick))
+    return shapes
 
 
 def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
@@ -233,11 +272,12 @@ def object_clusters(
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
-    for k, seed in enumerate(seed_points):
-        seed_range = np.hypot(seed[:, 0], seed[:, 1])
+    ranges = np.hypot(x, y)
+    for k, seeds in enumerate(seed_sets):
+        seed_range = ranges.take(seeds)
         behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
         front[k] = seed_range.min() - np.float32(FRONT_GAP)
-    near_range = np.hypot(x.take(all_near), y.take(all_near))
+    near_range = ranges.take(all_near)
     keep = (
         (height > np.float32(params.ground_band))
         & (height < np.float32(OBJECT_CEILING))
@@ -245,7 +285,7 @@ def object_clusters(
         & (near_range >= front[owner])
     )
     is_seed_point = np.zeros(len(points), dtype=bool)
-    candidate_sets, sets, found = [], [], []
+    candidate_sets, is_seeds, found = [], [], []
     ends = np.cumsum(near_sizes).tolist()
     for k, seeds in enumerate(seed_sets):
         start = ends[k] - near_sizes[k]
@@ -255,39 +295,51 @@ def object_clusters(
         is_seed_point[seeds] = False
         if is_seed.any():
             candidate_sets.append(candidates)
-            sets.append((points.take(candidates, axis=0)[:, :2], is_seed))
+            is_seeds.append(is_seed)
             found.append(k)
     results: list[ObjectCluster | None] = [None] * count
     if not found:
         return results
-    chosen = cluster_of_seeds(sets, params.voxel_size, params.cluster_tolerance)
-    for k, candidates, mask in zip(found, candidate_sets, chosen):
-        size, floor, seeds, seed = sizes[k], floors[k], seed_sets[k], seed_points[k]
-        limit = params.footprint_tolerance * max(size.width, size.length)
-        members = candidates[mask]
+    all_candidates = np.concatenate(candidate_sets)
+    candidate_sizes = np.array([len(c) for c in candidate_sets], dtype=np.int64)
+    chosen = cluster_of_seeds(
+        points.take(all_candidates, axis=0)[:, :2],
+        np.concatenate(is_seeds),
+        candidate_sizes,
+        params.voxel_size,
+        params.cluster_tolerance,
+    )
+    member_owner = np.repeat(np.arange(len(found)), candidate_sizes)[chosen]
+    member_sets = np.split(all_candidates[chosen], np.cumsum(np.bincount(member_owner, minlength=len(found)))[:-1])
+    for j, (k, members) in enumerate(zip(found, member_sets)):
+        size, floor, seeds = sizes[k], floors[k], seed_sets[k]
         member_points = points.take(members, axis=0)
-        _, footprint, _ = _shape(member_points)
+        limit = params.footprint_tolerance * max(size.width, size.length)
         too_tall = float(member_points[:, 2].max()) - floor > params.max_height_share * size.height
-        if footprint > limit or too_tall:  # a wall or a car beside the person may be joined to them: split
+        if too_tall or _wider_than(member_points, limit):  # a wall or a car beside the person may be joined
             is_seed_point[seeds] = True
             split = cluster_of_seeds(
-                [(member_points[:, :2], is_seed_point.take(members))],
+                member_points[:, :2],
+                is_seed_point.take(members),
+                np.array([len(members)]),
                 min(params.voxel_size, 0.05),
                 params.split_tolerance,
-            )[0]
+            )
             is_seed_point[seeds] = False
             members = members[split]
-        members = _vertically_connected(members, points[members, 2], _median(seed[:, 2]))
-        member_points = points.take(members, axis=0)
-        middle, footprint, spread = _shape(member_points)
+        member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
+    member_points = [points.take(members, axis=0) for members in member_sets]
+    for k, members, chosen_points, (middle, footprint, spread, thick) in zip(
+        found, member_sets, member_points, _shapes(member_points)
+    ):
         results[k] = ObjectCluster(
             np.sort(members).astype(np.int64),
-            float(floor),
+            float(floors[k]),
             middle,
-            _column_top(member_points, centres[k], size) - floor,
+            _column_top(chosen_points, centres[k], sizes[k]) - floors[k],
             footprint,
             spread,
             nears[k],
-            _thickness(member_points[:, :2]),
+            thick,
         )
     return results
