@@ -159,45 +159,61 @@ def _wider_than(points: np.ndarray, limit: float) -> bool:
     return _footprint(offset, vectors) > limit
 
 
-def _shapes(member_points: list[np.ndarray]) -> list[tuple[np.ndarray, float, float, float]]:
+def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
     """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
-    (:func:`.person_shape.thickness`) of each set of N x 3 points; the 2 x 2 eigenproblems of all sets
-    solved in one call each (the same LAPACK routine per matrix: the same numbers)."""
-    offsets, moments, covariances, spreads, centres = [], [], [], [], []
-    for points in member_points:
-        n = len(points)
-        centre, offset = _offsets(points)
-        centres.append(centre)
-        offsets.append(offset)
-        spreads.append(float(np.sqrt(np.einsum("ij,ij->i", offset, offset).sum() / n)))
+    (:func:`.person_shape.thickness`) of each set of N x 3 points (concatenated: set k the next
+    ``sizes[k]`` rows). Sums over the rows of each set by ``np.add.reduceat`` (row by row, as
+    ``sum(axis=0)`` adds them), the 2 x 2 eigenproblems of all sets in one call each (the same LAPACK
+    routine per matrix: the same numbers)."""
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    xy32 = points[:, :2]
+    xy = xy32.astype(np.float64)
+    centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
+    offset = xy - centres[owner]
+    distance2 = np.einsum("ij,ij->i", offset, offset)
+    # person_shape.thickness centres on the float32 mean (np.mean: a float32 sum over the count)
+    middles = (np.add.reduceat(xy32, starts, axis=0).astype(np.float64) / sizes[:, None]).astype(np.float32)
+    centred = xy32.astype(np.float64) - middles[owner]
+    spreads, moments, covariances, wide = [], [], [], []
+    for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
+        spreads.append(float(np.sqrt(distance2[start : start + n].sum() / n)))
         if n >= 3:
-            moments.append(offset.T @ offset)
-            # person_shape.thickness centres on the float32 mean (np.mean: a float32 sum over the count)
-            xy = points[:, :2]
-            middle = (_column_sums(xy).astype(np.float64) / n).astype(np.float32)
-            centred = xy.astype(np.float64) - middle
-            covariances.append(centred.T @ centred / n)
-    if moments:
-        vectors = iter(np.linalg.eigh(np.stack(moments))[1])
-        smallest = iter(np.linalg.eigvalsh(np.stack(covariances))[:, 0].tolist())
-    shapes = []
-    for centre, offset, spread in zip(centres, offsets, spreads):
-        if len(offset) < 3:
-            shapes.append((centre, _footprint(offset, None), spread, 0.0))
-        else:
-            thick = float(np.sqrt(max(next(smallest), 0.0)))
-            shapes.append((centre, _footprint(offset, next(vectors)), spread, thick))
-    return shapes
+            mine = offset[start : start + n].copy()
+            moments.append(mine.T @ mine)
+            mine = centred[start : start + n].copy()
+            covariances.append(mine.T @ mine / n)
+            wide.append(k)
+    footprints, thicknesses = [0.0] * len(sizes), [0.0] * len(sizes)
+    if wide:
+        vectors = np.linalg.eigh(np.stack(moments))[1]
+        smallest = np.linalg.eigvalsh(np.stack(covariances))[:, 0].tolist()
+        for k, axes, low in zip(wide, vectors, smallest):
+            start, n = int(starts[k]), int(sizes[k])
+            footprints[k] = _footprint(offset[start : start + n].copy(), axes)
+            thicknesses[k] = float(np.sqrt(max(low, 0.0)))
+    for k, n in enumerate(sizes.tolist()):
+        if n < 3:
+            start = int(starts[k])
+            footprints[k] = _footprint(offset[start : start + n], None)
+    return centres, footprints, spreads, thicknesses
 
 
-def _column_top(points: np.ndarray, centre_xy, size: ObjectSize) -> float:
-    """The highest point right above the seeds' centre (within ``TOP_RADIUS_SHARE`` of the class's radius):
-    a truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
+def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, radii: list[float]) -> np.ndarray:
+    """The highest point right above the seeds' centre of each set of N x 3 points (concatenated as in
+    :func:`_shapes`; ``centres``: float32, K x 2), within ``TOP_RADIUS_SHARE`` of its class's radius: a
+    truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
     them. The whole object's top when nothing is that close."""
-    offset = points[:, :2] - np.asarray(centre_xy, dtype=np.float32)
-    radius = TOP_RADIUS_SHARE * size.horizontal_radius
-    above = np.einsum("ij,ij->i", offset, offset) <= radius * radius
-    return float(points[above, 2].max() if above.any() else points[:, 2].max())
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    offset = points[:, :2] - centres[owner]
+    limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
+    z = points[:, 2]
+    above = np.einsum("ij,ij->i", offset, offset) <= limit[owner]
+    tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
+    everything = np.maximum.reduceat(z, starts)
+    has_above = np.logical_or.reduceat(above, starts)
+    return np.where(has_above, tops, everything)
 
 
 def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
@@ -328,18 +344,23 @@ def object_clusters(
             is_seed_point[seeds] = False
             members = members[split]
         member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
-    member_points = [points.take(members, axis=0) for members in member_sets]
-    for k, members, chosen_points, (middle, footprint, spread, thick) in zip(
-        found, member_sets, member_points, _shapes(member_points)
-    ):
+    member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
+    all_members = np.concatenate(member_sets)
+    member_points = points.take(all_members, axis=0)
+    middles, footprints, spreads, thicknesses = _shapes(member_points, member_sizes)
+    tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
+    owner = np.repeat(np.arange(len(found)), member_sizes)
+    ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
+    ends = np.cumsum(member_sizes).tolist()
+    for j, k in enumerate(found):
         results[k] = ObjectCluster(
-            np.sort(members).astype(np.int64),
+            ordered[ends[j] - member_sizes[j] : ends[j]],
             float(floors[k]),
-            middle,
-            _column_top(chosen_points, centres[k], sizes[k]) - floors[k],
-            footprint,
-            spread,
+            middles[j],
+            float(tops[j]) - floors[k],
+            footprints[j],
+            spreads[j],
             nears[k],
-            thick,
+            thicknesses[j],
         )
     return results
