@@ -98,7 +98,7 @@ def cluster_of_seeds(
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(count), sizes)
     low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
-    cells = np.floor((xy - low[owner]) / voxel).astype(np.int64)
+    cells = np.floor((xy - low.take(owner, axis=0)) / voxel).astype(np.int64)
     shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
     heights = shapes[:, 0] + 2 * reach + 1
@@ -111,10 +111,10 @@ def cluster_of_seeds(
             ]
         )
     offsets = np.cumsum(heights) - heights
-    rows = cells[:, 0] + 1 + offsets[owner]
-    columns = cells[:, 1] + 1
+    # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
+    flat = (cells[:, 0] + 1 + offsets.take(owner)) * width + (cells[:, 1] + 1)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
-    grid[rows, columns] = True
+    grid.reshape(-1)[flat] = True
     dilated = ndimage.binary_dilation(grid, np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool))
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
@@ -122,7 +122,7 @@ def cluster_of_seeds(
             inside[offset : offset + height, :set_width] = True
         dilated &= inside
     labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
-    found = labels[rows, columns]
+    found = labels.reshape(-1).take(flat)
     seed_labels = found[is_seed]
     seed_counts = np.bincount(seed_labels)
     seed_starts = np.concatenate(([0], np.cumsum(np.bincount(owner[is_seed], minlength=count))[:-1]))
@@ -130,7 +130,7 @@ def cluster_of_seeds(
     last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
     # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
     best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
-    return found == best[owner]
+    return found == best.take(owner)
 
 
 def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
