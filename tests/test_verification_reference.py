@@ -43,3 +43,44 @@ def test_same_points_kept_and_same_rejections_as_per_detection_code(reference, n
         expected = reference[case]
         for key in KEYS:
             np.testing.assert_array_equal(case_outputs[key], expected[key], err_msg=f"{case}: {key}")
+
+
+def _cluster_of_seeds_alone(xy, is_seed, voxel, tolerance):
+    """The per-detection clustering the batched one replaced (one grid per set, as it was)."""
+    from scipy import ndimage
+
+    cells = np.floor((xy - xy.min(axis=0)) / voxel).astype(np.int64)
+    grid = np.zeros(tuple(cells.max(axis=0) + 3), dtype=bool)
+    grid[cells[:, 0] + 1, cells[:, 1] + 1] = True
+    reach = max(1, int(round(0.5 * tolerance / voxel)))
+    structure = np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool)
+    labels, _ = ndimage.label(ndimage.binary_dilation(grid, structure), structure=np.ones((3, 3), dtype=bool))
+    labels = labels[cells[:, 0] + 1, cells[:, 1] + 1]
+    return labels == int(np.argmax(np.bincount(labels[is_seed])))
+
+
+@pytest.mark.parametrize("tolerance", [0.25, 0.5, 0.9])  # dilation reach 1, 2 (cut at each grid), 4
+@pytest.mark.parametrize("max_cells", [None, 10])  # stacked; too large to stack: one by one
+def test_one_labelling_pass_chooses_each_sets_own_cluster(monkeypatch, tolerance, max_cells):
+    from dynfilter.removal import verification_clusters
+
+    if max_cells is not None:
+        monkeypatch.setattr(verification_clusters, "MAX_STACKED_CELLS", max_cells)
+    rng = np.random.default_rng(3)
+    sets = []
+    for n, scale in [(400, 1.5), (1, 1.0), (2, 0.3), (60, 3.0), (900, 0.6), (30, 0.05)]:
+        # clumps, so that sets have several clusters and seeds in more than one (ties included)
+        centres = rng.uniform(-scale, scale, (4, 2))
+        xy = centres[rng.integers(0, 4, n)] + rng.normal(0, 0.1 * scale, (n, 2)) + rng.uniform(-20, 20, 2)
+        is_seed = rng.random(n) < 0.3
+        is_seed[rng.integers(0, n)] = True
+        sets.append((xy.astype(np.float32), is_seed))
+    chosen = verification_clusters.cluster_of_seeds(
+        np.concatenate([xy for xy, _ in sets]),
+        np.concatenate([s for _, s in sets]),
+        np.array([len(xy) for xy, _ in sets]),
+        0.1,
+        tolerance,
+    )
+    expected = np.concatenate([_cluster_of_seeds_alone(xy, s, 0.1, tolerance) for xy, s in sets])
+    np.testing.assert_array_equal(chosen, expected)

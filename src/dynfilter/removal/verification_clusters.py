@@ -4,8 +4,10 @@ The same objects, bit for bit, as clustering each detection's neighbourhood on i
 neighbourhoods' floors are found together (:func:`.floor.local_floor_heights`), the range and height
 tests run on the neighbourhoods concatenated, and the ground-plane grids of all detections are dilated
 and labelled in one pass (stacked along the grid's first axis, far enough apart that no two touch).
-Medians, means and spreads of the few hundred points of an object are computed without NumPy's
-generic reductions (:mod:`.small_stats`; sums divided by counts, as ``np.mean`` does).
+The objects' shapes are segment reductions over all objects' points (sums by ``np.add.reduceat``,
+which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima in any order), their
+2 x 2 eigenproblems solved in one call each; medians by :mod:`.small_stats`, no ``np.unique`` or
+``np.isin`` (flags over the scan).
 """
 
 from __future__ import annotations
@@ -77,11 +79,6 @@ def _column_sums(values: np.ndarray) -> np.ndarray:
     return np.add.accumulate(values.T, axis=1)[:, -1]
 
 
-def _grid_cells(xy: np.ndarray, voxel: float) -> np.ndarray:
-    """Ground-plane cells (int64, from 0) of one set of float32 x/y points."""
-    return np.floor((xy - _column_min(xy)) / voxel).astype(np.int64)
-
-
 def cluster_of_seeds(
     xy: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
 ) -> np.ndarray:
@@ -134,7 +131,8 @@ def cluster_of_seeds(
 
 
 def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
-    """Largest extent of float64 x/y offsets along the principal axes ``vectors`` (None: along x and y)."""
+    """Largest extent of float64 x/y offsets along the principal axes ``vectors`` (None: of x/y points
+    along x and y: fewer than 3 points have no principal axes)."""
     along = offset if vectors is None else offset @ vectors
     return float((_column_max(along) - _column_min(along)).max())
 
@@ -154,9 +152,10 @@ def _wider_than(points: np.ndarray, limit: float) -> bool:
     extent = _column_max(xy) - _column_min(xy)
     if float(np.sqrt(extent @ extent)) <= limit - 1e-9:
         return False
+    if len(xy) < 3:
+        return _footprint(xy, None) > limit
     _, offset = _offsets(points)
-    vectors = np.linalg.eigh(offset.T @ offset)[1] if len(offset) >= 3 else None
-    return _footprint(offset, vectors) > limit
+    return _footprint(offset, np.linalg.eigh(offset.T @ offset)[1]) > limit
 
 
 def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
@@ -195,7 +194,7 @@ def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, li
     for k, n in enumerate(sizes.tolist()):
         if n < 3:
             start = int(starts[k])
-            footprints[k] = _footprint(offset[start : start + n], None)
+            footprints[k] = _footprint(xy[start : start + n], None)
     return centres, footprints, spreads, thicknesses
 
 
