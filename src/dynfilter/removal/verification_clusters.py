@@ -145,13 +145,8 @@ def _offsets(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _wider_than(points: np.ndarray, limit: float) -> bool:
-    """Whether the footprint of N x 3 points (along their principal axis) exceeds ``limit``. No
-    extent along any axis exceeds the diagonal of the points' x/y box: the axes are needed only when
-    that diagonal does."""
+    """Whether the footprint of N x 3 points (along their principal axis) exceeds ``limit``."""
     xy = points[:, :2].astype(np.float64)
-    extent = _column_max(xy) - _column_min(xy)
-    if float(np.sqrt(extent @ extent)) <= limit - 1e-9:
-        return False
     if len(xy) < 3:
         return _footprint(xy, None) > limit
     _, offset = _offsets(points)
@@ -325,13 +320,24 @@ def object_clusters(
         params.cluster_tolerance,
     )
     member_owner = np.repeat(np.arange(len(found)), candidate_sizes)[chosen]
-    member_sets = np.split(all_candidates[chosen], np.cumsum(np.bincount(member_owner, minlength=len(found)))[:-1])
+    member_counts = np.bincount(member_owner, minlength=len(found))
+    first_members = all_candidates[chosen]
+    member_sets = np.split(first_members, np.cumsum(member_counts)[:-1])
+    # Which objects may be joined to something beside them (taller than the class, or an x/y box whose
+    # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
+    member_points = points.take(first_members, axis=0)
+    member_starts = np.cumsum(member_counts) - member_counts
+    highest = np.maximum.reduceat(member_points[:, 2], member_starts).tolist()
+    xy = member_points[:, :2].astype(np.float64).T.copy()
+    extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
+    diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
     for j, (k, members) in enumerate(zip(found, member_sets)):
         size, floor, seeds = sizes[k], floors[k], seed_sets[k]
-        member_points = points.take(members, axis=0)
         limit = params.footprint_tolerance * max(size.width, size.length)
-        too_tall = float(member_points[:, 2].max()) - floor > params.max_height_share * size.height
-        if too_tall or _wider_than(member_points, limit):  # a wall or a car beside the person may be joined
+        too_tall = float(highest[j]) - floor > params.max_height_share * size.height
+        wide = diagonals[j] > limit - 1e-9 and _wider_than(points.take(members, axis=0), limit)
+        if too_tall or wide:  # a wall or a car beside the person may be joined to them: split
+            member_points = points.take(members, axis=0)
             is_seed_point[seeds] = True
             split = cluster_of_seeds(
                 member_points[:, :2],
