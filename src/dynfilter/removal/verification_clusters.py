@@ -267,11 +267,16 @@ def object_clusters(
     )
     for k, floor in enumerate(floors):
         if floor is None:
+            # Only the points of the x/y square around the wider ring are handed over (the floor is found
+            # among the points in the ring, in scan order: the same floor, without a pass over N x 3).
+            outer = FAR_FLOOR_RADIUS + reaches[k]
+            band = np.flatnonzero(np.abs(x - centres[k, 0]) <= outer + 0.01)
+            band = band[np.abs(y.take(band) - centres[k, 1]) <= outer + 0.01]
             floor = local_floor_height(
-                points,
+                points.take(band, axis=0),
                 centres[k],
                 inner_radius=sizes[k].horizontal_radius,
-                outer_radius=FAR_FLOOR_RADIUS + reaches[k],
+                outer_radius=outer,
                 ceiling=ceilings[k],
             )
         if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
