@@ -336,23 +336,33 @@ def object_clusters(
     xy = member_points[:, :2].astype(np.float64).T.copy()
     extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
     diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
+    splits = []  # the objects to split, in one labelling pass at the finer tolerance
     for j, (k, members) in enumerate(zip(found, member_sets)):
-        size, floor, seeds = sizes[k], floors[k], seed_sets[k]
+        size, floor = sizes[k], floors[k]
         limit = params.footprint_tolerance * max(size.width, size.length)
         too_tall = float(highest[j]) - floor > params.max_height_share * size.height
-        wide = diagonals[j] > limit - 1e-9 and _wider_than(points.take(members, axis=0), limit)
-        if too_tall or wide:  # a wall or a car beside the person may be joined to them: split
-            member_points = points.take(members, axis=0)
-            is_seed_point[seeds] = True
-            split = cluster_of_seeds(
-                member_points[:, :2],
-                is_seed_point.take(members),
-                np.array([len(members)]),
-                min(params.voxel_size, 0.05),
-                params.split_tolerance,
-            )
-            is_seed_point[seeds] = False
-            members = members[split]
+        # a wall or a car beside the person may be joined to them: split
+        if too_tall or (diagonals[j] > limit - 1e-9 and _wider_than(points.take(members, axis=0), limit)):
+            splits.append(j)
+    if splits:
+        split_members = [member_sets[j] for j in splits]
+        split_seeds = []
+        for j in splits:
+            is_seed_point[seed_sets[found[j]]] = True
+            split_seeds.append(is_seed_point.take(member_sets[j]))
+            is_seed_point[seed_sets[found[j]]] = False
+        split = cluster_of_seeds(
+            points.take(np.concatenate(split_members), axis=0)[:, :2],
+            np.concatenate(split_seeds),
+            np.array([len(members) for members in split_members]),
+            min(params.voxel_size, 0.05),
+            params.split_tolerance,
+        )
+        kept = np.split(split, np.cumsum([len(members) for members in split_members])[:-1])
+        for j, members, mask in zip(splits, split_members, kept):
+            member_sets[j] = members[mask]
+    for j, k in enumerate(found):
+        members = member_sets[j]
         member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
     member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     all_members = np.concatenate(member_sets)
