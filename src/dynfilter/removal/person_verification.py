@@ -25,6 +25,9 @@ the strategy, looks at the LiDAR object the strategy's points belong to:
    people side by side are a thin row, as the LiDAR sees one side of each; a car's
    corner seen through the box of a person hidden behind the car is thicker).
 
+The objects of all of a frame's detections are found at once, with the same arithmetic as one by
+one (:mod:`.verification_clusters`); their shapes are then judged one by one.
+
 A detection that fails is *rejected*: its points are not removed (unless another,
 verified detection removes them) and it is recorded in ``RemovalResult.rejected``
 with the reason. One exception: an object wider than its class but no taller,
