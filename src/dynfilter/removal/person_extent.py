@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .class_sizes import ObjectSize
+from .small_stats import column_medians
 
 __all__ = ["whole_object", "MARGIN", "FEET_REACH"]
 
@@ -44,18 +45,24 @@ def whole_object(
     ``floor_clearance`` and ``ground_band`` (m) are the verification's (``[removal.verify]``,
     :class:`~.person_verification.VerifyParams`)."""
     near = cluster.neighbourhood
-    near_points = points[near]
+    near_points = points.take(near, axis=0)
     # Centred on the strategy's points (the camera saw the person there), not on the cluster.
-    offset = near_points[:, :2] - np.median(points[seeds, :2], axis=0).astype(np.float32)
+    offset = near_points[:, :2] - column_medians(points.take(seeds, axis=0)[:, :2]).astype(np.float32)
     radius = size.horizontal_radius + MARGIN
     height = near_points[:, 2] - np.float32(cluster.floor)
     inside = (np.einsum("ij,ij->i", offset, offset) <= radius * radius) & (height <= HEIGHT_SLACK * size.height)
-    member = np.isin(near, cluster.indices) | np.isin(near, seeds)
+    # Flags over the scan rather than np.isin / np.unique (a few hundred values each: their overhead).
+    flags = np.zeros(len(points), dtype=bool)
+    flags[cluster.indices] = True
+    flags[seeds] = True
+    member = flags.take(near)
     chosen = near[inside & member & (height > floor_clearance)]
     seed_height = points[seeds, 2] - np.float32(cluster.floor)
-    chosen = np.concatenate([chosen, seeds[seed_height > floor_clearance]])
+    flags[:] = False
+    flags[chosen] = True
+    flags[seeds[seed_height > floor_clearance]] = True
     low = inside & (height > floor_clearance) & ~member & (height <= ground_band)
     if low.any() and len(cluster.indices):
         distance, _ = cKDTree(points[cluster.indices, :2]).query(near_points[low, :2], distance_upper_bound=FEET_REACH)
-        chosen = np.concatenate([chosen, near[low][np.isfinite(distance)]])
-    return np.unique(chosen).astype(np.int64)
+        flags[near[low][np.isfinite(distance)]] = True
+    return np.flatnonzero(flags).astype(np.int64)
