@@ -84,3 +84,42 @@ def test_one_labelling_pass_chooses_each_sets_own_cluster(monkeypatch, tolerance
     )
     expected = np.concatenate([_cluster_of_seeds_alone(xy, s, 0.1, tolerance) for xy, s in sets])
     np.testing.assert_array_equal(chosen, expected)
+
+
+def _shape_alone(points):
+    """The per-object shape the segment reductions replaced: centre, footprint, spread."""
+    xy = points[:, :2].astype(np.float64)
+    centre = xy.mean(axis=0)
+    offset = xy - centre
+    spread = float(np.sqrt(np.mean(np.einsum("ij,ij->i", offset, offset))))
+    if len(xy) < 3:
+        return centre, float(np.ptp(xy, axis=0).max()), spread
+    _, vectors = np.linalg.eigh(offset.T @ offset)
+    return centre, float(np.ptp(offset @ vectors, axis=0).max()), spread
+
+
+def test_segment_shapes_are_the_per_object_numbers_bit_for_bit():
+    from dynfilter.removal import verification_clusters as vc
+    from dynfilter.removal.person_shape import thickness
+
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        sizes = rng.integers(1, 900, size=int(rng.integers(1, 9)))
+        sets = [
+            (rng.normal(size=(n, 3)) * rng.uniform(0.05, 2, 3) + rng.uniform(-30, 30, 3)).astype(np.float32)
+            for n in sizes
+        ]
+        stacked = np.concatenate(sets)
+        centres, footprints, spreads, thicknesses = vc._shapes(stacked, sizes)
+        seeds_centres = np.array([np.median(p[:, :2], axis=0) for p in sets], dtype=np.float32)
+        radii = rng.uniform(0.3, 0.8, len(sets)).tolist()
+        tops = vc._column_tops(stacked, sizes, seeds_centres, radii)
+        for k, points in enumerate(sets):
+            centre, footprint, spread = _shape_alone(points)
+            np.testing.assert_array_equal(centres[k], centre)
+            assert (footprints[k], spreads[k], thicknesses[k]) == (footprint, spread, thickness(points[:, :2]))
+            offset = points[:, :2] - seeds_centres[k]
+            above = np.einsum("ij,ij->i", offset, offset) <= (0.5 * radii[k]) * (0.5 * radii[k])
+            assert float(tops[k]) == float(points[above, 2].max() if above.any() else points[:, 2].max())
+            for limit in (0.5 * footprint, footprint, footprint + 1e-12, 2 * footprint + 0.01):
+                assert vc._wider_than(points, limit) == (footprint > limit)

@@ -19,6 +19,7 @@ from scipy import ndimage
 
 from .class_sizes import ObjectSize
 from .floor import local_floor_height, local_floor_heights
+from .person_shape import thickness
 from .small_stats import column_medians
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
@@ -156,40 +157,35 @@ def _wider_than(points: np.ndarray, limit: float) -> bool:
 def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
     """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
     (:func:`.person_shape.thickness`) of each set of N x 3 points (concatenated: set k the next
-    ``sizes[k]`` rows). Sums over the rows of each set by ``np.add.reduceat`` (row by row, as
-    ``sum(axis=0)`` adds them), the 2 x 2 eigenproblems of all sets in one call each (the same LAPACK
-    routine per matrix: the same numbers)."""
+    ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by ``np.add.reduceat`` (row by
+    row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of all sets in one ``eigh``
+    call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(len(sizes)), sizes)
-    xy32 = points[:, :2]
-    xy = xy32.astype(np.float64)
+    xy = points[:, :2].astype(np.float64)
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
     offset = xy - centres[owner]
     distance2 = np.einsum("ij,ij->i", offset, offset)
-    # person_shape.thickness centres on the float32 mean (np.mean: a float32 sum over the count)
-    middles = (np.add.reduceat(xy32, starts, axis=0).astype(np.float64) / sizes[:, None]).astype(np.float32)
-    centred = xy32.astype(np.float64) - middles[owner]
-    spreads, moments, covariances, wide = [], [], [], []
+    spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
         spreads.append(float(np.sqrt(distance2[start : start + n].sum() / n)))
         if n >= 3:
             mine = offset[start : start + n].copy()
             moments.append(mine.T @ mine)
-            mine = centred[start : start + n].copy()
-            covariances.append(mine.T @ mine / n)
             wide.append(k)
-    footprints, thicknesses = [0.0] * len(sizes), [0.0] * len(sizes)
+    footprints = [0.0] * len(sizes)
     if wide:
         vectors = np.linalg.eigh(np.stack(moments))[1]
-        smallest = np.linalg.eigvalsh(np.stack(covariances))[:, 0].tolist()
-        for k, axes, low in zip(wide, vectors, smallest):
+        for k, axes in zip(wide, vectors):
             start, n = int(starts[k]), int(sizes[k])
             footprints[k] = _footprint(offset[start : start + n].copy(), axes)
-            thicknesses[k] = float(np.sqrt(max(low, 0.0)))
     for k, n in enumerate(sizes.tolist()):
         if n < 3:
             start = int(starts[k])
             footprints[k] = _footprint(xy[start : start + n], None)
+    # On the x/y view of each set's N x 3 points, as before: NumPy sums the columns of that strided view
+    # pairwise, and those of a contiguous N x 2 array row by row (different bits).
+    thicknesses = [thickness(points[start : start + n, :2]) for start, n in zip(starts.tolist(), sizes.tolist())]
     return centres, footprints, spreads, thicknesses
 
 
