@@ -1,0 +1,382 @@
+"""The LiDAR objects of all of a frame's detections at once (:mod:`.person_verification`, step 1).
+
+The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the
+neighbourhoods' floors are found together (:func:`.floor.local_floor_heights`), the range and height
+tests run on the neighbourhoods concatenated, and the ground-plane grids of all detections are dilated
+and labelled in one pass (stacked along the grid's first axis, far enough apart that no two touch).
+The objects' shapes are segment reductions over all objects' points (sums by ``np.add.reduceat``,
+which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima in any order), their
+2 x 2 eigenproblems solved in one call each; medians by :mod:`.small_stats`, no ``np.unique`` or
+``np.isin`` (flags over the scan).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .class_sizes import ObjectSize
+from .floor import local_floor_height, local_floor_heights
+from .person_shape import thickness
+from .small_stats import column_medians
+
+__all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
+
+#: Radius (x/y, m) around a detection's points where its object is looked for.
+NEIGHBOURHOOD_RADIUS = 2.5
+#: Radius (x/y, m) searched for the floor when the neighbourhood holds none (far, sparse rings).
+FAR_FLOOR_RADIUS = 5.0
+#: Points of one object are never more than this apart in height (LiDAR rings at 40 m: ~0.3 m), m.
+VERTICAL_GAP = 0.6
+#: Points farther from the sensor than the seeds' median range plus the class's radius and this are
+#: behind the object; points nearer than its nearest seed by this are in front of it, m.
+BEHIND_GAP, FRONT_GAP = 0.1, 0.3
+#: The object's top is measured within this share of the class's radius around the seeds' centre.
+TOP_RADIUS_SHARE = 0.5
+#: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
+OBJECT_CEILING = 4.0
+#: Stacked ground-plane grids larger than this are labelled one detection at a time (cells).
+MAX_STACKED_CELLS = 4_000_000
+
+
+@dataclass
+class ObjectCluster:
+    """The LiDAR object a detection's points belong to.
+
+    ``indices``: sorted int64 scan indices of its points (above the ground band);
+    ``floor``: local floor height (LiDAR z); ``top``: its highest point above the
+    floor; ``footprint``: its extent along its principal horizontal axis;
+    ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
+    their narrow horizontal axis (all m).
+    ``neighbourhood``: the scan indices it was cut from.
+    """
+
+    indices: np.ndarray
+    floor: float
+    centre: np.ndarray
+    top: float
+    footprint: float
+    spread: float
+    neighbourhood: np.ndarray
+    thickness: float = 0.0
+
+
+def _column_min(values: np.ndarray) -> np.ndarray:
+    """``values.min(axis=0)`` of an N x 2 array: NumPy reduces the rows of an N x 2 array one by one, ten
+    times slower than the columns of its transposed copy."""
+    return values.T.copy().min(axis=1)
+
+
+def _column_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=0)`` of an N x 2 array (see :func:`_column_min`)."""
+    return values.T.copy().max(axis=1)
+
+
+def _column_sums(values: np.ndarray) -> np.ndarray:
+    """``values.sum(axis=0)`` of an N x 2 array, bit for bit: NumPy adds its rows one after the other (no
+    pairwise summation across rows), which is what an accumulation along each column does, faster."""
+    return np.add.accumulate(values.T, axis=1)[:, -1]
+
+
+def cluster_of_seeds(
+    xy: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
+) -> np.ndarray:
+    """Bool mask of the points in the cluster holding most of the seeds, of each set of points (``xy``:
+    float32 x/y of the sets concatenated, set k the next ``sizes[k]`` rows, each with a seed).
+
+    Single linkage in the ground plane: each set's occupancy grid of ``voxel`` cells (one empty cell
+    around it) is dilated by half the tolerance (cells up to ``tolerance`` apart then touch) and labelled
+    by ``scipy.ndimage.label``. The sets' grids are stacked along the first axis with ``2 x reach + 1``
+    empty rows between them, so their dilations never touch: each set's labels are its own, numbered in
+    the same order as on its own grid (the first axis is the raster's slowest).
+    """
+    count = len(sizes)
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(count), sizes)
+    low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
+    cells = np.floor((xy - low.take(owner, axis=0)) / voxel).astype(np.int64)
+    shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
+    reach = max(1, int(round(0.5 * tolerance / voxel)))
+    heights = shapes[:, 0] + 2 * reach + 1
+    width = int(shapes[:, 1].max())
+    if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
+        return np.concatenate(
+            [
+                cluster_of_seeds(xy[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
+                for k, (s, n) in enumerate(zip(starts.tolist(), sizes.tolist()))
+            ]
+        )
+    offsets = np.cumsum(heights) - heights
+    # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
+    flat = (cells[:, 0] + 1 + offsets.take(owner)) * width + (cells[:, 1] + 1)
+    grid = np.zeros((int(heights.sum()), width), dtype=bool)
+    grid.reshape(-1)[flat] = True
+    dilated = ndimage.binary_dilation(grid, np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool))
+    if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
+        inside = np.zeros_like(dilated)
+        for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
+            inside[offset : offset + height, :set_width] = True
+        dilated &= inside
+    labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
+    found = labels.reshape(-1).take(flat)
+    seed_labels = found[is_seed]
+    seed_counts = np.bincount(seed_labels)
+    seed_starts = np.concatenate(([0], np.cumsum(np.bincount(owner[is_seed], minlength=count))[:-1]))
+    first = np.minimum.reduceat(seed_labels, seed_starts).tolist()
+    last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
+    # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
+    best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
+    return found == best.take(owner)
+
+
+def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
+    """Largest extent of float64 x/y offsets along the principal axes ``vectors`` (None: of x/y points
+    along x and y: fewer than 3 points have no principal axes)."""
+    along = offset if vectors is None else offset @ vectors
+    return float((_column_max(along) - _column_min(along)).max())
+
+
+def _offsets(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (x/y, float64 mean) of N x 3 points and their float64 x/y offsets from it."""
+    xy = points[:, :2].astype(np.float64)
+    centre = _column_sums(xy) / len(xy)
+    return centre, xy - centre
+
+
+def _wider_than(points: np.ndarray, limit: float) -> bool:
+    """Whether the footprint of N x 3 points (along their principal axis) exceeds ``limit``."""
+    xy = points[:, :2].astype(np.float64)
+    if len(xy) < 3:
+        return _footprint(xy, None) > limit
+    _, offset = _offsets(points)
+    return _footprint(offset, np.linalg.eigh(offset.T @ offset)[1]) > limit
+
+
+def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
+    """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
+    (:func:`.person_shape.thickness`) of each set of N x 3 points (concatenated: set k the next
+    ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by ``np.add.reduceat`` (row by
+    row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of all sets in one ``eigh``
+    call (the same LAPACK routine per matrix: the same numbers)."""
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    xy = points[:, :2].astype(np.float64)
+    centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
+    offset = xy - centres[owner]
+    distance2 = np.einsum("ij,ij->i", offset, offset)
+    spreads, moments, wide = [], [], []
+    for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
+        spreads.append(float(np.sqrt(distance2[start : start + n].sum() / n)))
+        if n >= 3:
+            mine = offset[start : start + n].copy()
+            moments.append(mine.T @ mine)
+            wide.append(k)
+    footprints = [0.0] * len(sizes)
+    if wide:
+        vectors = np.linalg.eigh(np.stack(moments))[1]
+        for k, axes in zip(wide, vectors):
+            start, n = int(starts[k]), int(sizes[k])
+            footprints[k] = _footprint(offset[start : start + n].copy(), axes)
+    for k, n in enumerate(sizes.tolist()):
+        if n < 3:
+            start = int(starts[k])
+            footprints[k] = _footprint(xy[start : start + n], None)
+    # On the x/y view of each set's N x 3 points, as before: NumPy sums the columns of that strided view
+    # pairwise, and those of a contiguous N x 2 array row by row (different bits).
+    thicknesses = [thickness(points[start : start + n, :2]) for start, n in zip(starts.tolist(), sizes.tolist())]
+    return centres, footprints, spreads, thicknesses
+
+
+def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, radii: list[float]) -> np.ndarray:
+    """The highest point right above the seeds' centre of each set of N x 3 points (concatenated as in
+    :func:`_shapes`; ``centres``: float32, K x 2), within ``TOP_RADIUS_SHARE`` of its class's radius: a
+    truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
+    them. The whole object's top when nothing is that close."""
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    offset = points[:, :2] - centres[owner]
+    limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
+    z = points[:, 2]
+    above = np.einsum("ij,ij->i", offset, offset) <= limit[owner]
+    tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
+    everything = np.maximum.reduceat(z, starts)
+    has_above = np.logical_or.reduceat(above, starts)
+    return np.where(has_above, tops, everything)
+
+
+def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
+    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
+    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
+    order = np.argsort(z)
+    heights = z[order]
+    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
+    if len(breaks) == 0:
+        return members[order]
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks + 1, [len(heights)]])
+    run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
+    return members[order[starts[run] : ends[run]]]
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-D array."""
+    return column_medians(values[:, None])[0]
+
+
+def object_clusters(
+    points: np.ndarray,
+    seed_sets: list[np.ndarray],
+    sizes: list[ObjectSize],
+    params,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> list[ObjectCluster | None]:
+    """The object (see :mod:`.person_verification`) holding most of each set of seeds (non-empty sorted
+    scan indices), with that detection's class size; None where none is above the floor."""
+    x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    count = len(seed_sets)
+    seed_points = [points.take(seeds, axis=0) for seeds in seed_sets]
+    centres = np.empty((count, 2), dtype=points.dtype)
+    nears, ceilings, reaches = [], [], []
+    for k, seed in enumerate(seed_points):
+        centre = centres[k] = column_medians(seed[:, :2])
+        offset = seed[:, :2] - centre
+        reach = NEIGHBOURHOOD_RADIUS + float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
+        band = np.flatnonzero(np.abs(x - centre[0]) <= reach)
+        dx, dy = x.take(band) - centre[0], y.take(band) - centre[1]
+        nears.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        ceilings.append(float(seed[:, 2].min()) + 0.1)
+        reaches.append(reach)
+    near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
+    all_near = np.concatenate(nears)
+    owner = np.repeat(np.arange(count), near_sizes)
+    # Every neighbourhood point is within its reach: the outer radius tests nothing more.
+    floors = local_floor_heights(
+        points,
+        owner,
+        centres,
+        [size.horizontal_radius for size in sizes],
+        ceilings,
+        outer_radius=np.inf,
+        rows=all_near,
+    )
+    for k, floor in enumerate(floors):
+        if floor is None:
+            # Only the points of the x/y square around the wider ring are handed over (the floor is found
+            # among the points in the ring, in scan order: the same floor, without a pass over N x 3).
+            outer = FAR_FLOOR_RADIUS + reaches[k]
+            band = np.flatnonzero(np.abs(x - centres[k, 0]) <= outer + 0.01)
+            band = band[np.abs(y.take(band) - centres[k, 1]) <= outer + 0.01]
+            floor = local_floor_height(
+                points.take(band, axis=0),
+                centres[k],
+                inner_radius=sizes[k].horizontal_radius,
+                outer_radius=outer,
+                ceiling=ceilings[k],
+            )
+        if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
+            floor = float(seed_points[k][:, 2].min()) - params.ground_band
+        floors[k] = floor
+    floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
+    height = z.take(all_near) - floor32[owner]
+    # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
+    # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
+    behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
+    ranges = np.hypot(x, y)
+    for k, seeds in enumerate(seed_sets):
+        seed_range = ranges.take(seeds)
+        behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
+        front[k] = seed_range.min() - np.float32(FRONT_GAP)
+    near_range = ranges.take(all_near)
+    keep = (
+        (height > np.float32(params.ground_band))
+        & (height < np.float32(OBJECT_CEILING))
+        & (near_range <= behind[owner])
+        & (near_range >= front[owner])
+    )
+    is_seed_point = np.zeros(len(points), dtype=bool)
+    candidate_sets, is_seeds, found = [], [], []
+    ends = np.cumsum(near_sizes).tolist()
+    for k, seeds in enumerate(seed_sets):
+        start = ends[k] - near_sizes[k]
+        candidates = nears[k][keep[start : ends[k]]]
+        is_seed_point[seeds] = True
+        is_seed = is_seed_point.take(candidates)
+        is_seed_point[seeds] = False
+        if is_seed.any():
+            candidate_sets.append(candidates)
+            is_seeds.append(is_seed)
+            found.append(k)
+    results: list[ObjectCluster | None] = [None] * count
+    if not found:
+        return results
+    all_candidates = np.concatenate(candidate_sets)
+    candidate_sizes = np.array([len(c) for c in candidate_sets], dtype=np.int64)
+    chosen = cluster_of_seeds(
+        points.take(all_candidates, axis=0)[:, :2],
+        np.concatenate(is_seeds),
+        candidate_sizes,
+        params.voxel_size,
+        params.cluster_tolerance,
+    )
+    member_owner = np.repeat(np.arange(len(found)), candidate_sizes)[chosen]
+    member_counts = np.bincount(member_owner, minlength=len(found))
+    first_members = all_candidates[chosen]
+    member_sets = np.split(first_members, np.cumsum(member_counts)[:-1])
+    # Which objects may be joined to something beside them (taller than the class, or an x/y box whose
+    # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
+    member_points = points.take(first_members, axis=0)
+    member_starts = np.cumsum(member_counts) - member_counts
+    highest = np.maximum.reduceat(member_points[:, 2], member_starts).tolist()
+    xy = member_points[:, :2].astype(np.float64).T.copy()
+    extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
+    diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
+    splits = []  # the objects to split, in one labelling pass at the finer tolerance
+    for j, (k, members) in enumerate(zip(found, member_sets)):
+        size, floor = sizes[k], floors[k]
+        limit = params.footprint_tolerance * max(size.width, size.length)
+        too_tall = float(highest[j]) - floor > params.max_height_share * size.height
+        # a wall or a car beside the person may be joined to them: split
+        if too_tall or (diagonals[j] > limit - 1e-9 and _wider_than(points.take(members, axis=0), limit)):
+            splits.append(j)
+    if splits:
+        split_members = [member_sets[j] for j in splits]
+        split_seeds = []
+        for j in splits:
+            is_seed_point[seed_sets[found[j]]] = True
+            split_seeds.append(is_seed_point.take(member_sets[j]))
+            is_seed_point[seed_sets[found[j]]] = False
+        split = cluster_of_seeds(
+            points.take(np.concatenate(split_members), axis=0)[:, :2],
+            np.concatenate(split_seeds),
+            np.array([len(members) for members in split_members]),
+            min(params.voxel_size, 0.05),
+            params.split_tolerance,
+        )
+        kept = np.split(split, np.cumsum([len(members) for members in split_members])[:-1])
+        for j, members, mask in zip(splits, split_members, kept):
+            member_sets[j] = members[mask]
+    for j, k in enumerate(found):
+        members = member_sets[j]
+        member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
+    member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
+    all_members = np.concatenate(member_sets)
+    member_points = points.take(all_members, axis=0)
+    middles, footprints, spreads, thicknesses = _shapes(member_points, member_sizes)
+    tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
+    owner = np.repeat(np.arange(len(found)), member_sizes)
+    ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
+    ends = np.cumsum(member_sizes).tolist()
+    for j, k in enumerate(found):
+        results[k] = ObjectCluster(
+            ordered[ends[j] - member_sizes[j] : ends[j]],
+            float(floors[k]),
+            middles[j],
+            float(tops[j]) - floors[k],
+            footprints[j],
+            spreads[j],
+            nears[k],
+            thicknesses[j],
+        )
+    return results
