@@ -457,8 +457,8 @@ read from disk; KISS-ICP's own `KissICP` on the same scans with dynfilter's voxe
 is the reference, interleaved, medians of 3). *Loop* is `summary.json`'s `throughput`, the mean
 pass of the frame loop (a robot streaming for hours); *finish* is the one-off end (map, overview,
 files). The default pipeline cannot reach 1.3x the reference on this CPU: one bare inference,
-decoding two PNGs and KISS-ICP's registration alone are 46 ms of CPU per frame, at least 23 ms on two
-cores ([speed.md](speed.md)).
+decoding two PNGs and KISS-ICP's registration alone are about 48 ms of CPU per frame, at least 24 ms
+on two cores, 1.38x the reference before any removal ([speed.md](speed.md)).
 
 {{recorded_table}}
 
