@@ -81,6 +81,21 @@ def _reachable(host: str, port: int) -> bool:
         return False
 
 
+#: A viewer that cannot open its window (a display without a server) binds its port first and exits
+#: right after: it must stay up this long once listening to count as started, s.
+VIEWER_SETTLE_S = 1.0
+
+
+def _stays_up(process: subprocess.Popen, seconds: float) -> bool:
+    """Whether ``process`` is still running ``seconds`` from now."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return process.poll() is None
+
+
 def spawn_viewer(
     *, bind: str = LOCALHOST, port: int = DEFAULT_GRPC_PORT, wait_s: float = 15.0, environ=None
 ) -> str | None:
@@ -109,7 +124,7 @@ def spawn_viewer(
         return None
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
-        if _reachable(host, port):
+        if _reachable(host, port) and _stays_up(process, VIEWER_SETTLE_S):
             return url
         if process.poll() is not None:
             viewer_log.seek(0)
