@@ -84,25 +84,17 @@ def batched_grid_components(problems: list[tuple[np.ndarray, np.ndarray]]) -> li
 
 def slab_components(cells: list[np.ndarray]) -> list[np.ndarray]:
     """0-based connected components (26-neighbourhood) of several sets of occupied integer cells
-    (each N x 3, >= 0), each labelled as if alone, in one ``scipy.ndimage.label`` pass over slabs."""
+    (each N x 3, >= 0, none empty), each labelled as if alone, in one ``scipy.ndimage.label`` pass over
+    slabs (:func:`stacked_components`)."""
     if not cells:
         return []
-    shapes = np.array([c.max(axis=0) + 1 for c in cells])
-    if (
-        len(cells) > 1
-        and int((shapes[:, 0] + 1).sum()) * int(shapes[:, 1].max()) * int(shapes[:, 2].max()) > MAX_SLAB_CELLS
-    ):  # one large set would pad every slab to its size: label them one by one
+    sizes = np.array([len(c) for c in cells])
+    stacked = stacked_components(np.concatenate(cells), sizes)
+    if stacked is None:  # one large set would pad every slab to its size: label them one by one
         return [slab_components([c])[0] for c in cells]
-    offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] + 1)[:-1]])
-    grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())), dtype=bool)
-    for c, offset in zip(cells, offsets.tolist()):
-        grid[c[:, 0] + offset, c[:, 1], c[:, 2]] = True
-    components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    labels = []
-    for c, offset in zip(cells, offsets.tolist()):
-        found = components[c[:, 0] + offset, c[:, 1], c[:, 2]]
-        labels.append(found - found.min())
-    return labels
+    found, first = stacked
+    ends = np.cumsum(sizes).tolist()
+    return [found[end - size : end] - start for end, size, start in zip(ends, sizes.tolist(), first.tolist())]
 
 
 def stacked_components(cells: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
