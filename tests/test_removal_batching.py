@@ -22,9 +22,10 @@ from dynfilter.removal.camera_inputs import PixelRegion, detection_region, sampl
 from dynfilter.removal.class_sizes import ClassSizes
 from dynfilter.removal.cluster_matching import match_clusters
 from dynfilter.removal.depth_range import object_depth_group
-from dynfilter.removal.detection_removal import DetectionItem
+from dynfilter.removal.detection_removal import BARRIER_GAP, DetectionItem
 from dynfilter.removal.floor import local_floor_height, local_floor_heights
 from dynfilter.removal.frustum import DEPTH_IMAGE_GAP, image_object_group, size_prior
+from dynfilter.removal.region_growing import Growth
 from dynfilter.removal.rgbd_cluster import segment_voxel_downsample
 from dynfilter.removal.small_stats import column_medians, segment_column_medians
 from dynfilter.types import CameraIntrinsics
@@ -177,22 +178,84 @@ def reference_match(scan, cluster, radius, voxel):
     return candidates[hit[voxel_of]]
 
 
+# -- the per-detection growth set-up _growths replaced, kept here as its reference ------------------------
+def _barrier(strategy, item, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Of ``candidates``, the points the camera saw past or in front of the object (one detection)."""
+    projection = strategy.cameras.projection(item.view)
+    seed_depth = projection.depth[seeds]
+    depth = projection.depth[candidates]
+    inside = projection.in_image[candidates]
+    hit = np.flatnonzero(inside)
+    inside[hit] = item.region.contains(np.floor(projection.uv[candidates[hit]]).astype(np.int32))
+    near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
+    return candidates[inside & ((depth < near) | (depth > far))]
+
+
+def _growth_problem(points, seeds, size, *, radius, margin, floor_z, floor_clearance, ring_spacing_deg, near, barrier):
+    """One object's growth bound (the class-sized cylinder), minus the barrier, and its grid cells."""
+    seed_points = points[seeds]
+    centre = column_medians(seed_points[:, :2])
+    base = floor_z + floor_clearance if floor_z is not None else float(seed_points[:, 2].min())
+    top = (floor_z if floor_z is not None else base) + size.height + margin
+    reach = size.horizontal_radius + margin
+    subset = points[near]
+    dx = subset[:, 0] - np.float32(centre[0])
+    dy = subset[:, 1] - np.float32(centre[1])
+    bound = near[np.flatnonzero((dx * dx + dy * dy <= reach * reach) & (subset[:, 2] >= base) & (subset[:, 2] <= top))]
+    if len(barrier):
+        bound = bound[~np.isin(bound, barrier)]
+    nodes = np.union1d(bound, seeds)
+    if len(nodes) == len(seeds):
+        return Growth(seeds)
+    node_points = points[nodes]
+    distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
+    vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
+    return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]))
+
+
+def _growth(strategy, item, seeds: np.ndarray) -> Growth:
+    """Floor cut of one detection's seeds and (with grow) its region growing problem, on its own."""
+    if len(seeds) == 0:
+        return Growth(seeds.astype(np.int64))
+    points = strategy.frame.points
+    seed_points = points[seeds]
+    centre = column_medians(seed_points[:, :2])
+    ceiling = float(seed_points[:, 2].min()) + 0.1
+    hint = strategy.floor_hints.get(item.index)
+    if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
+        _, near, floor = hint
+    else:
+        near = strategy.neighbourhood(centre)
+        floor = strategy.floor_under(near, centre, item.size, ceiling=ceiling)
+    if floor is not None:
+        seeds = seeds[seed_points[:, 2] >= floor + strategy.floor_clearance]
+    if not (strategy.grow and len(seeds)):
+        return Growth(seeds.astype(np.int64))
+    return _growth_problem(
+        points,
+        seeds,
+        item.size,
+        radius=strategy.grow_radius,
+        margin=strategy.grow_margin,
+        floor_z=floor,
+        floor_clearance=strategy.floor_clearance,
+        ring_spacing_deg=strategy.ring_spacing_deg,
+        near=near,
+        barrier=_barrier(strategy, item, seeds, near),
+    )
+
+
 def test_boxes_and_growth_problems_of_a_frame_equal_the_per_detection_ones():
     """points_in_boxes is the union of points_in_box; _growths sets up each detection's region growing
-    exactly as _growth does (the walkers run: people walking, floor cuts, barriers)."""
+    exactly as the per-detection code above does (the walkers run: people walking, floor cuts, barriers)."""
     strategy = registry_factory("removal", "rgbd-cluster-nn")
     for frame, detections in list(simulated_frames("walkers", frames=12))[::3]:
         result = strategy.remove(frame, detections)  # sets the frame, its projections and floor hints
         assert len(result.removed)
-        items = []
-        for index, detection in enumerate(detections):
-            view = strategy.cameras.view(detection.camera)
-            region = detection_region(detection, view, frame.index)
-            if region is not None:
-                items.append(DetectionItem(index, detection, view, region, strategy.sizes[detection.class_name]))
+        items = strategy.items(detections)
         seeds = {i.index: result.per_detection[i.index] for i in items if len(result.per_detection[i.index])}
         for growth, item in zip(strategy._growths(items, seeds), items):
-            alone = strategy._growth(item, seeds.get(item.index, np.empty(0, dtype=np.int64)))
+            alone = _growth(strategy, item, seeds.get(item.index, np.empty(0, dtype=np.int64)))
             np.testing.assert_array_equal(growth.seeds, alone.seeds)
             assert (growth.nodes is None) == (alone.nodes is None)
             if alone.nodes is not None:

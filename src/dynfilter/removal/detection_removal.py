@@ -20,8 +20,8 @@ projection into each camera (:class:`.camera_inputs.CameraProjections`, also for
 growth barrier), its x/y columns and, for scans of ``GRID_MIN_POINTS`` or more, an x/y
 grid through which neighbourhoods and boxes are found without a pass over the scan. The floor cuts
 and growth problems of all detections are set up together (:meth:`DetectionRemoval._growths`:
-medians, growth bounds, barriers and unions over concatenated arrays, the same numbers as
-:meth:`DetectionRemoval._growth` per detection).
+medians, growth bounds, barriers and unions over concatenated arrays, the same numbers as setting
+them up per detection, which tests/test_removal_batching.py keeps as its reference).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from .camera_inputs import CameraProjections, PixelRegion, detection_region, ins
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height, local_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
-from .region_growing import Growth, grow_regions, growth_problem, growth_problems
-from .small_stats import column_medians, segment_column_medians
+from .region_growing import Growth, grow_regions, growth_problems
+from .small_stats import segment_column_medians
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -143,12 +143,7 @@ class DetectionRemoval:
         self.floor_hints: dict[int, tuple[np.ndarray, np.ndarray, float | None]] = {}
         self.ego.update(frame)
         self.cameras = CameraProjections(frame, self._compensated_extrinsic if self.compensate_motion else None)
-        items = []
-        for index, detection in enumerate(detections):
-            view = self.cameras.view(detection.camera)
-            region = detection_region(detection, view, frame.index)
-            if region is not None:
-                items.append(DetectionItem(index, detection, view, region, self.sizes[detection.class_name]))
+        items = self.items(detections)
         seeds = self.seeds(items) if items else {}
         per_detection: dict[int, np.ndarray] = {}
         observations = []
@@ -169,6 +164,16 @@ class DetectionRemoval:
                 taken[part] = True
             removed = np.flatnonzero(taken).astype(np.int64)
         return RemovalResult(removed, per_detection, camera_tracks=self.tracker.records())
+
+    def items(self, detections: list[Detection]) -> list[DetectionItem]:
+        """The detections of this frame whose box (clipped to its camera's image) is usable."""
+        items = []
+        for index, detection in enumerate(detections):
+            view = self.cameras.view(detection.camera)
+            region = detection_region(detection, view, self.frame.index)
+            if region is not None:
+                items.append(DetectionItem(index, detection, view, region, self.sizes[detection.class_name]))
+        return items
 
     def neighbourhood(self, centre_xy, radius: float = NEIGHBOURHOOD_RADIUS) -> np.ndarray:
         """Indices of the scan's points within ``radius`` (x/y) of ``centre_xy`` (ascending): after which
@@ -304,58 +309,9 @@ class DetectionRemoval:
             ceiling=ceiling,
         )
 
-    def barrier(self, item: DetectionItem, seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-        """Of ``candidates``, the scan points the camera saw *past* or *in front of* the object.
-
-        They project into the detection's box but lie more than ``BARRIER_GAP``
-        behind the seeds' farthest or before their nearest depth: background (the
-        wall behind) or occluders. Region growing must not take them or pass through
-        them. Only the candidates (the object's neighbourhood) are projected.
-        """
-        # The frame's projection into this camera (made once per frame and camera), indexed.
-        projection = self.cameras.projection(item.view)
-        seed_depth = projection.depth[seeds]
-        depth = projection.depth[candidates]
-        inside = projection.in_image[candidates]
-        hit = np.flatnonzero(inside)
-        inside[hit] = item.region.contains(np.floor(projection.uv[candidates[hit]]).astype(np.int32))
-        near, far = float(seed_depth.min()) - BARRIER_GAP, float(seed_depth.max()) + BARRIER_GAP
-        return candidates[inside & ((depth < near) | (depth > far))]
-
-    def _growth(self, item: DetectionItem, seeds: np.ndarray) -> Growth:
-        """Floor cut of one detection's seeds and (optionally) its region growing problem."""
-        size = item.size
-        if len(seeds) == 0:
-            return Growth(seeds.astype(np.int64))
-        points = self.frame.points
-        seed_points = points[seeds]
-        centre = column_medians(seed_points[:, :2])
-        ceiling = float(seed_points[:, 2].min()) + 0.1
-        hint = self.floor_hints.get(item.index)
-        if hint is not None and np.hypot(*(hint[0] - centre)) < 0.5 and (hint[2] is None or hint[2] <= ceiling):
-            _, near, floor = hint  # the strategy looked at this neighbourhood already
-        else:
-            near = self.neighbourhood(centre)
-            floor = self.floor_under(near, centre, size, ceiling=ceiling)
-        if floor is not None:
-            seeds = seeds[seed_points[:, 2] >= floor + self.floor_clearance]
-        if not (self.grow and len(seeds)):
-            return Growth(seeds.astype(np.int64))
-        return growth_problem(
-            points,
-            seeds,
-            size,
-            radius=self.grow_radius,
-            margin=self.grow_margin,
-            floor_z=floor,
-            floor_clearance=self.floor_clearance,
-            ring_spacing_deg=self.ring_spacing_deg,
-            candidates=near,
-            barrier=self.barrier(item, seeds, near),
-        )
-
     def _growths(self, items: list[DetectionItem], seeds: dict[int, np.ndarray]) -> list[Growth]:
-        """:meth:`_growth` of every detection (the same problems), the array work for all at once."""
+        """Per detection: its seeds cut at the local floor and, with ``grow``, its region growing problem
+        (:func:`.region_growing.growth_problems`), the array work for all detections at once."""
         chosen = [sorted_unique(seeds.get(item.index, np.empty(0, dtype=np.int64))).astype(np.int64) for item in items]
         growths = [Growth(c) for c in chosen]
         present = [k for k, c in enumerate(chosen) if len(c)]
@@ -413,9 +369,13 @@ class DetectionRemoval:
     def barriers(
         self, items: list[DetectionItem], seeds: list[np.ndarray], indices: np.ndarray, owner: np.ndarray
     ) -> np.ndarray:
-        """:meth:`barrier` of several detections at once: per index, a barrier point of ``items[owner]``.
+        """Per index, whether it is a barrier point of ``items[owner]``: a scan point the camera saw
+        *past* or *in front of* that object.
 
-        Only the points asked about are projected (:meth:`.camera_inputs.CameraProjections.project`).
+        Barrier points project into the detection's box but lie more than ``BARRIER_GAP`` behind the
+        seeds' farthest or before their nearest depth: background (the wall behind) or occluders.
+        Region growing must not take them or pass through them. Only the points asked about are
+        projected (:meth:`.camera_inputs.CameraProjections.project`).
         """
         barrier = np.zeros(len(indices), dtype=bool)
         by_view: dict[str, list[int]] = {}

@@ -25,36 +25,7 @@ from .small_stats import column_medians, segment_column_medians
 #: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
 MAX_SLAB_CELLS = 8_000_000
 
-__all__ = ["growth_bound", "growth_problem", "growth_problems", "grow_regions", "Growth"]
-
-
-def growth_bound(
-    points: np.ndarray,
-    seeds: np.ndarray,
-    size: ObjectSize,
-    *,
-    margin: float,
-    floor_z: float | None,
-    floor_clearance: float,
-    candidates: np.ndarray | None = None,
-) -> np.ndarray:
-    """Indices of the scan's points inside the class-sized cylinder around the seeds.
-
-    The cylinder is centred on the seeds' median x/y, has radius
-    ``size.horizontal_radius + margin`` and spans from ``floor_clearance`` above
-    the floor (or the lowest seed when no floor is known) to ``size.height +
-    margin`` above it.
-    """
-    seed_points = points[seeds]
-    centre = column_medians(seed_points[:, :2])
-    base = floor_z + floor_clearance if floor_z is not None else float(seed_points[:, 2].min())
-    top = (floor_z if floor_z is not None else base) + size.height + margin
-    radius = size.horizontal_radius + margin
-    subset = points if candidates is None else points[candidates]
-    dx = subset[:, 0] - np.float32(centre[0])
-    dy = subset[:, 1] - np.float32(centre[1])
-    inside = np.flatnonzero((dx * dx + dy * dy <= radius * radius) & (subset[:, 2] >= base) & (subset[:, 2] <= top))
-    return inside if candidates is None else candidates[inside]
+__all__ = ["growth_problems", "grow_regions", "Growth"]
 
 
 def grid_components(points: np.ndarray, cell: np.ndarray) -> np.ndarray:
@@ -120,61 +91,13 @@ def stacked_components(cells: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray
 
 @dataclass
 class Growth:
-    """One object's region growing, between :func:`growth_problem` and :func:`finish_growth`."""
+    """One object's region growing, between :func:`growth_problems` and :func:`grow_regions`."""
 
     seeds: np.ndarray
     nodes: np.ndarray | None = None  # None: nothing to grow into, the result is the seeds
     node_points: np.ndarray | None = None
     cell: np.ndarray | None = None
     min_seed_fraction: float = 0.2
-
-
-def growth_problem(
-    points: np.ndarray,
-    seeds: np.ndarray,
-    size: ObjectSize,
-    *,
-    radius: float,
-    margin: float,
-    floor_z: float | None,
-    floor_clearance: float,
-    ring_spacing_deg: float = 0.0,
-    min_seed_fraction: float = 0.2,
-    candidates: np.ndarray | None = None,
-    barrier: np.ndarray | None = None,
-) -> Growth:
-    """One object's region growing, set up: its seeds and the points growth may link, with their cells.
-
-    :func:`grow_regions` then labels every object of a frame in one pass and returns, per object, the
-    seeds plus the points connected to them within the growth bound (sorted int64 indices).
-
-    Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
-    points: points in touching cells are linked. A spinning LiDAR's rings are
-    ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
-    the object: vertical links may be that long (times 1.25) so that a person at
-    10 m is not cut into one piece per ring. A component is taken when it holds at
-    least ``min_seed_fraction`` of the seeds of the best-seeded component: a few
-    stray seeds on a nearby wall do not pull that wall in. ``barrier`` points are
-    known not to be the object (the camera saw past them or in front of them, see
-    :meth:`DetectionRemoval.barrier`): growth neither takes nor crosses them.
-    """
-    seeds = np.asarray(seeds, dtype=np.int64)
-    if len(seeds) > 1 and not np.all(seeds[1:] > seeds[:-1]):  # the callers' seeds are sorted and unique
-        seeds = np.unique(seeds)
-    if len(seeds) == 0:
-        return Growth(seeds)
-    bound = growth_bound(
-        points, seeds, size, margin=margin, floor_z=floor_z, floor_clearance=floor_clearance, candidates=candidates
-    )
-    if barrier is not None and len(barrier):
-        bound = bound[~sorted_member(bound, np.sort(barrier))]
-    nodes = sorted_union(bound, seeds)
-    if len(nodes) == len(seeds):
-        return Growth(seeds)
-    node_points = points[nodes]
-    distance = float(np.linalg.norm(column_medians(node_points[:, :2])))
-    vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
-    return Growth(seeds, nodes, node_points, np.array([radius / 2.0, radius / 2.0, vertical / 2.0]), min_seed_fraction)
 
 
 def growth_problems(
@@ -192,7 +115,24 @@ def growth_problems(
     min_seed_fraction: float = 0.2,
     centres: list[np.ndarray | None] | None = None,
 ) -> list[Growth]:
-    """:func:`growth_problem` of several objects at once (the same problems, bit for bit).
+    """Several objects' region growing, set up: per object its seeds and the points growth may link,
+    with their cells.
+
+    :func:`grow_regions` then labels every object of a frame in one pass and returns, per object, the
+    seeds plus the points connected to them within the growth bound (sorted int64 indices). The growth
+    bound is the class-sized cylinder around the seeds: centred on their median x/y, of radius
+    ``size.horizontal_radius + margin``, from ``floor_clearance`` above the floor (or the lowest seed
+    when no floor is known) to ``size.height + margin`` above it.
+
+    Linking runs on a grid of ``radius / 2`` cells (horizontally) over the bounded
+    points: points in touching cells are linked. A spinning LiDAR's rings are
+    ``ring_spacing_deg`` apart, i.e. ``range * tan(spacing)`` metres vertically on
+    the object: vertical links may be that long (times 1.25) so that a person at
+    10 m is not cut into one piece per ring. A component is taken when it holds at
+    least ``min_seed_fraction`` of the seeds of the best-seeded component: a few
+    stray seeds on a nearby wall do not pull that wall in. Barrier points are
+    known not to be the object (the camera saw past them or in front of them, see
+    :meth:`.detection_removal.DetectionRemoval.barriers`): growth neither takes nor crosses them.
 
     ``centres``: per object, the x/y median of its seeds when the caller has it (None: found here).
 
@@ -217,7 +157,7 @@ def growth_problems(
     lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
     base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
     for k, (size, floor_z) in enumerate(zip(sizes, floors)):
-        # As growth_bound: in Python floats, compared in float32 (the points' dtype).
+        # The bound in Python floats, compared in float32 (the points' dtype).
         bottom = floor_z + floor_clearance if floor_z is not None else float(lowest[k])
         base[k] = bottom
         top[k] = (floor_z if floor_z is not None else bottom) + size.height + margin
@@ -266,7 +206,7 @@ def growth_problems(
 
 
 def grow_regions(growths: list[Growth]) -> list[np.ndarray]:
-    """Finish several :func:`growth_problem` results: one connected-components pass for all of them."""
+    """Finish several :func:`growth_problems` results: one connected-components pass for all of them."""
     pending = [g for g in growths if g.nodes is not None]
     if not pending:
         return [g.seeds for g in growths]
@@ -320,14 +260,6 @@ def finish_growth(growth: Growth, labels: np.ndarray) -> np.ndarray:
     seeds_per_component = np.bincount(labels[is_seed], minlength=labels.max() + 1)
     taken = seeds_per_component >= max(1.0, growth.min_seed_fraction * seeds_per_component.max())
     return sorted_union(seeds, nodes[taken[labels]])
-
-
-def sorted_member(values: np.ndarray, ascending: np.ndarray) -> np.ndarray:
-    """``np.isin(values, ascending)`` for a sorted ``ascending``: a binary search per value."""
-    if len(ascending) == 0:
-        return np.zeros(len(values), dtype=bool)
-    at = np.minimum(np.searchsorted(ascending, values), len(ascending) - 1)
-    return ascending[at] == values
 
 
 def sorted_union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
