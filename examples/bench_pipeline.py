@@ -513,12 +513,11 @@ def removal_timings(repeats: int) -> dict:
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from removal_scenes import SceneSpec, make_frame, registry_factory, truth_detections
+    from removal_scenes import eight_people_frame, registry_factory, truth_detections
 
     from dynfilter.removal.person_verification import PersonVerifier
 
-    people = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
-    frame = make_frame(SceneSpec(people=people, wall_x=9.0))
+    frame = eight_people_frame()
     detections = truth_detections(frame)
     strategy = registry_factory("removal", "rgbd-cluster-nn")
     verifier = PersonVerifier()

@@ -113,6 +113,16 @@ def make_frame(
     return Frame(index, 0.0, points, [view], ground_truth=GroundTruth(np.eye(4), point_ids, classes))
 
 
+#: The 8-person scene (two rows of four in front of a wall at 9 m) that the removal's speed and
+#: reference outputs are measured on (examples/bench_pipeline.py --components, tests/data/*_reference.py).
+EIGHT_PEOPLE = tuple((3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8))
+
+
+def eight_people_frame(**options) -> Frame:
+    """The frame of :data:`EIGHT_PEOPLE` (``options``: :func:`make_frame`'s)."""
+    return make_frame(SceneSpec(people=list(EIGHT_PEOPLE), wall_x=9.0), **options)
+
+
 def truth_detections(frame: Frame, *, masks: bool = False, class_name: str = "person") -> list[Detection]:
     """Tight boxes (and optionally masks) of every instance in every camera."""
     detections = []

@@ -12,7 +12,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from removal_scenes import SceneSpec, make_frame, registry_factory, simulated_frames, truth_detections
+from removal_scenes import (
+    eight_people_frame,
+    registry_factory,
+    simulated_frames,
+    truth_detections,
+)
 from scipy.spatial import cKDTree
 
 from dynfilter.pointcloud import voxel_downsample_indices
@@ -30,12 +35,10 @@ from dynfilter.removal.rgbd_cluster import segment_voxel_downsample
 from dynfilter.removal.small_stats import column_medians, segment_column_medians
 from dynfilter.types import CameraIntrinsics
 
-EIGHT_PEOPLE = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
-
 
 @pytest.fixture(scope="module")
 def eight():
-    return make_frame(SceneSpec(people=EIGHT_PEOPLE, wall_x=9.0))
+    return eight_people_frame()
 
 
 def perturbed_boxes(frame, rng, trial: int):

@@ -20,14 +20,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from removal_scenes import (  # noqa: E402 (the tests folder is put on the path first)
-    SceneSpec,
-    make_frame,
+    eight_people_frame,
     registry_factory,
     simulated_frames,
     truth_detections,
 )
 
-EIGHT_PEOPLE = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
 WALKERS_FRAMES = 30
 
 
@@ -38,7 +36,7 @@ def case(name: str) -> list:
     """The sequence ``name`` of the reference: [(frame, detections), ...]."""
     if name == "walkers":
         return list(simulated_frames("walkers", frames=WALKERS_FRAMES))
-    frame = make_frame(SceneSpec(people=EIGHT_PEOPLE, wall_x=9.0))
+    frame = eight_people_frame()
     return [(frame, truth_detections(frame, masks=name == "eight_masks"))]
 
 

@@ -29,14 +29,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from removal_scenes import (  # noqa: E402 (the tests folder is put on the path first)
-    SceneSpec,
-    make_frame,
+    eight_people_frame,
     registry_factory,
     simulated_frames,
     truth_detections,
 )
 
-EIGHT_PEOPLE = [(3.0 + 1.8 * (k // 4), -1.5 + 1.0 * (k % 4)) for k in range(8)]
 WALKERS_FRAMES = 30
 #: The options of each variant (``[removal.verify]``), by the suffix of its cases' names.
 VARIANTS = {"": {}, "@thick": {"thickness_tolerance": 0.3}, "@whole": {"whole_object": True}}
@@ -63,7 +61,7 @@ def scene(name: str) -> tuple[str, list] | None:
         detector = registry_factory("detector", "ground-truth")
         return "frustum", [(frame, detector.detect(frame)) for frame in sensor.frames()]
     count = int(name.rsplit("_", 1)[1])
-    frame = make_frame(SceneSpec(people=EIGHT_PEOPLE, wall_x=9.0))
+    frame = eight_people_frame()
     return "rgbd-cluster-nn", [(frame, truth_detections(frame)[:count])]
 
 
