@@ -234,14 +234,7 @@ def write_map(path: Path, points: np.ndarray) -> None:
 
 def _write_error_cause(error: OSError, path: Path) -> str:
     """The OS's reason, with the limit hit (free bytes, ``ulimit -f``) and that the last good file stays."""
-    import resource
-
-    cause = error.strerror or str(error)
-    if error.errno == errno.ENOSPC:
-        free = os.statvfs(path.parent)
-        cause += f": {free.f_bavail * free.f_frsize} bytes free"
-    elif error.errno == errno.EFBIG and resource.getrlimit(resource.RLIMIT_FSIZE)[0] != resource.RLIM_INFINITY:
-        cause += f": the file size limit (ulimit -f) is {resource.getrlimit(resource.RLIMIT_FSIZE)[0]} bytes"
+    cause = _limit_hit(error.errno, path.parent) or error.strerror or str(error)
     if error.errno in (errno.ENOSPC, errno.EFBIG) and path.exists():
         cause += f"; the previous {path.name} is kept"
     return cause
@@ -249,15 +242,24 @@ def _write_error_cause(error: OSError, path: Path) -> str:
 
 def _short_write_cause(path: Path) -> str:
     """Why a writer that reported no error may have written a short file: the disk or the size limit."""
-    import resource
-
     free = os.statvfs(path.parent)
     if free.f_bavail * free.f_frsize < 1 << 20:
-        return f"No space left on device: {free.f_bavail * free.f_frsize} bytes free"
+        return _limit_hit(errno.ENOSPC, path.parent)
+    return _limit_hit(errno.EFBIG, path.parent) or "a short write"
+
+
+def _limit_hit(code: int | None, folder: Path) -> str | None:
+    """For a full disk (ENOSPC) the bytes free in ``folder``; for a file too large (EFBIG) the process's
+    file size limit, when it has one; else None."""
+    import resource
+
+    if code == errno.ENOSPC:
+        free = os.statvfs(folder)
+        return f"{os.strerror(code)}: {free.f_bavail * free.f_frsize} bytes free"
     limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    if limit != resource.RLIM_INFINITY:
-        return f"File too large: the file size limit (ulimit -f) is {limit} bytes"
-    return "a short write"
+    if code == errno.EFBIG and limit != resource.RLIM_INFINITY:
+        return f"{os.strerror(code)}: the file size limit (ulimit -f) is {limit} bytes"
+    return None
 
 
 #: Bytes of each PLY property type (the header check of a written map, and a reader's truncation check).
