@@ -44,7 +44,6 @@ from dynfilter.api import (
     Detection,
     Frame,
     Provider,
-    UserError,
     cluster_scan,
     hookimpl,
     option,
@@ -52,6 +51,7 @@ from dynfilter.api import (
 )
 
 from .model_store import dynamic_model, resolve_model
+from .tiling import tiles_problem
 from .yolo import InferenceParams, YoloDetector, YoloParams, _check_image, _View, letterbox
 
 __all__ = [
@@ -121,6 +121,7 @@ class LidarGuidedParams(InferenceParams, CropParams):
         "none",
         "tiles of the full-image pass for a frame without a LiDAR scan (a camera-only recording: no crops "
         "can be proposed): none, band or COLSxROWS as the yolo detector's tiles",
+        check=tiles_problem,
     )
 
 
@@ -240,13 +241,7 @@ class LidarGuidedDetector(YoloDetector):
         self.source_model = source
         path = dynamic_model(source)
         inference = {f.name: getattr(p, f.name) for f in dataclasses.fields(InferenceParams)}
-        try:
-            super().__init__(
-                YoloParams(model=str(path), input_size=p.input_size, tiles=p.tiles_without_scan, **inference)
-            )
-        except UserError as error:
-            message = str(error).replace("detector yolo: tiles", "detector lidar-guided: tiles_without_scan")
-            raise UserError(message) from None
+        super().__init__(YoloParams(model=str(path), input_size=p.input_size, tiles=p.tiles_without_scan, **inference))
         if self.batch_size is not None:
             raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
         # The full-image pass's tiles, used only for frames without a scan (see detect()).

@@ -23,7 +23,16 @@ import numpy as np
 
 from .yolo_decoding import nms
 
-__all__ = ["TileGrid", "parse_tiles", "tile_rects", "BandTiles", "band_tiles", "TiledBoxes", "merge_tiled"]
+__all__ = [
+    "TileGrid",
+    "parse_tiles",
+    "tiles_problem",
+    "tile_rects",
+    "BandTiles",
+    "band_tiles",
+    "TiledBoxes",
+    "merge_tiled",
+]
 
 #: A box side within this many pixels of a tile's inner edge counts as cut by it...
 EDGE_TOLERANCE_PX = 4.0
@@ -56,6 +65,16 @@ def parse_tiles(spec: str) -> TileGrid | str | None:
     if not match or int(match.group(1)) < 1 or int(match.group(2)) < 1:
         raise ValueError(f"tiles must be 'none', 'band' or COLSxROWS such as '2x2' or '3x2', got {spec!r}")
     return TileGrid(int(match.group(1)), int(match.group(2)))
+
+
+def tiles_problem(spec: str) -> str | None:
+    """What is wrong with a tiles option's value, or None (the options' ``check``: a config error names
+    the table and the key)."""
+    try:
+        parse_tiles(spec)
+    except ValueError:
+        return "expected 'none', 'band' or COLSxROWS such as '2x2' or '3x2'"
+    return None
 
 
 def tile_rects(width: int, height: int, grid: TileGrid) -> list[tuple[int, int, int, int]]:

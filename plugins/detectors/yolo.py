@@ -22,7 +22,7 @@ import numpy as np
 from dynfilter.api import Detection, Frame, InputError, Provider, UserError, did_you_mean, hookimpl, option
 
 from .model_store import dynamic_model, resolve_model
-from .tiling import TiledBoxes, band_tiles, merge_tiled, parse_tiles, tile_rects
+from .tiling import TiledBoxes, band_tiles, merge_tiled, parse_tiles, tile_rects, tiles_problem
 from .yolo_decoding import COCO_CLASSES, FAMILIES, Layout, LayoutError, decode, nms, resolve_layout
 
 __all__ = ["YoloDetector", "YoloParams", "InferenceParams", "letterbox", "dynfilter_providers"]
@@ -102,6 +102,7 @@ class YoloParams(InferenceParams):
         "none",
         "also run on overlapping tiles: none, band (square tiles along the "
         "horizon band, batched, sized by tile_budget), or COLSxROWS such as 2x2, 3x2",
+        check=tiles_problem,
     )
     band_top: float = option(
         0.25, "tiles = band: the band starts this share of the height from the top", min=0.0, max=1.0
