@@ -244,8 +244,6 @@ class LidarGuidedDetector(YoloDetector):
         super().__init__(YoloParams(model=str(path), input_size=p.input_size, tiles=p.tiles_without_scan, **inference))
         if self.batch_size is not None:
             raise RuntimeError(f"model {path}: the batch dimension is still fixed")  # dynamic_model's contract
-        # The full-image pass's tiles, used only for frames without a scan (see detect()).
-        self.scanless_tiles = (self.tile_grid, self.band)
         self.crop_input = int(p.crop_input)
         self.crop_score_threshold = float(p.crop_score_threshold)
         self.crops = p  # a CropParams
@@ -258,10 +256,9 @@ class LidarGuidedDetector(YoloDetector):
         # Without a scan no crop can be proposed: the full-image pass runs the tiles_without_scan tiles
         # (a camera-only recording); with one, it runs untiled and the crops go where the LiDAR says.
         scanless = frame.points is None or len(frame.points) == 0
-        self.tile_grid, self.band = self.scanless_tiles if scanless else (None, False)
         for index, view in enumerate(frame.cameras):
             _check_image(view.image, view.name)
-            full_views.extend(self._views(index, view.image))
+            full_views.extend(self._views(index, view.image, tiled=scanless))
             height, width = view.image.shape[:2]
             scale = min(self.input_height / height, self.input_width / width)
             rects = crop_rects(view, person_proposals(frame, view, self.crops), self.crops, scale)
@@ -299,7 +296,8 @@ class LidarGuidedDetector(YoloDetector):
 
     def describe(self) -> str:
         return (
-            f"{super().describe()}; LiDAR-proposed crops at {self.crop_input}x{self.crop_input}, at most "
+            f"{super().describe()} (frames without a scan only); LiDAR-proposed crops at "
+            f"{self.crop_input}x{self.crop_input}, at most "
             f"{self.crops.max_crops}; source {self.source_model} (SHA-256 {self.source_sha256})"
         )
 

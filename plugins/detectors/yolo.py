@@ -223,14 +223,15 @@ class YoloDetector:
         )
 
     # -- steps ----------------------------------------------------------------------
-    def _views(self, camera_index: int, image: np.ndarray) -> list[_View]:
+    def _views(self, camera_index: int, image: np.ndarray, tiled: bool = True) -> list[_View]:
+        """The model inputs of one image: the whole of it and, when ``tiled``, the configured tiles."""
         height, width = image.shape[:2]
         rects = [(0, 0, width, height)]
         sizes = [(self.input_height, self.input_width)]
-        if self.tile_grid is not None:
+        if tiled and self.tile_grid is not None:
             rects += tile_rects(width, height, self.tile_grid)
             sizes += [sizes[0]] * (len(rects) - 1)
-        elif self.band:
+        elif tiled and self.band:
             tiles = band_tiles(
                 width,
                 height,
