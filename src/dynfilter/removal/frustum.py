@@ -18,9 +18,10 @@ Both use the size prior (``size_prior``): groups farther than an object of the
 class's size can be with this box are background, and the groups' sample counts
 are weighted by how well the class's typical height fits the box at their depth.
 
-The range never exceeds the class's horizontal extent, and sideways the points
-are kept within the class's radius of their median (a car door beside a person
-stepping out of the car stays). With motion compensation
+The range never exceeds the class's horizontal extent (from the LiDAR's nearest
+return in the group, the object's front, without a margin behind), and sideways --
+across the camera's ray -- the points are kept within the class's radius of their
+median (a car door beside a person stepping out of the car stays). With motion compensation
 a tracked object's box is moved in the image by the projection of its
 displacement ``v * (t_lidar - t_camera)`` (and the depth range along with it).
 """
@@ -126,24 +127,33 @@ def _match(
     if len(candidates) == 0:
         return candidates
     depth = cameras.projection(item.view).depth[candidates]
+    extent = 2.0 * item.size.horizontal_radius
     group = image_group
     if group is None:
         group = _lidar_group(item, region, candidates, depth, cameras.projection(item.view).pixels[candidates], params)
-        depth_shift = 0.0  # the LiDAR already shows the object where it is now
-    if group is None:
-        return candidates[:0]
-    extent = 2.0 * item.size.horizontal_radius
-    near = group.near + depth_shift - params.depth_margin
-    far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
+        if group is None:
+            return candidates[:0]
+        # The LiDAR's own nearest return is the object's front: it is no deeper than its class behind it.
+        near = group.near - params.depth_margin
+        far = min(group.far + params.depth_margin, group.near + extent)
+    else:
+        near = group.near + depth_shift - params.depth_margin
+        far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
     seeds = candidates[(depth >= near) & (depth <= far)]
     if len(seeds) < 3:
         return seeds
     # Sideways, too, the object is no wider than its class: a car door beside a person at the same
-    # depth stays (the box of a person stepping out of a car holds both).
-    points = strategy.frame.points[seeds]
-    offset = points[:, :2] - np.median(points[:, :2], axis=0)
+    # depth stays (the box of a person stepping out of a car holds both). Only across the camera's
+    # ray: along it the depth range bounds the object, and the median lies on the person's front,
+    # which their points (turned side-on, reaching back) may recede from by more than the radius.
+    points = strategy.frame.points[seeds, :2]
+    centre = np.median(points, axis=0)
+    T = cameras.extrinsic(item.view)
+    ray = centre - (-T[:3, :3].T @ T[:3, 3])[:2]  # from the camera's centre, in the scan's frame
+    ray /= max(float(np.linalg.norm(ray)), 1e-6)
+    across = (points - centre) @ np.array([-ray[1], ray[0]])
     reach = item.size.horizontal_radius + strategy.grow_margin
-    return seeds[np.einsum("ij,ij->i", offset, offset) <= reach * reach]
+    return seeds[np.abs(across) <= reach]
 
 
 def farthest_depth(item: DetectionItem) -> float:
