@@ -87,13 +87,52 @@ class FrustumRemoval(DetectionRemoval):
         self.params = params
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
-        return {item.index: frustum_seeds(self, item, self.params) for item in items}
+        seeds = {item.index: frustum_seeds(self, item, self.params) for item in items}
+        return separate_crowds(self, items, seeds, self.params)
 
 
-def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: FrustumParams) -> np.ndarray:
-    """The scan indices in the detection's frustum and depth range (motion-compensated when tracked)."""
+def separate_crowds(
+    strategy: DetectionRemoval, items: list[DetectionItem], seeds: dict[int, np.ndarray], params: FrustumParams
+) -> dict[int, np.ndarray]:
+    """Two boxes that chose one LiDAR object (without depth images): people in a crowd, one partly
+    hidden behind the other, whose box holds more of the front one's points than of its own.
+
+    The box centred on the object (all the points both chose) keeps it; the other chooses again without them, and takes
+    the new choice only if it lies behind the shared points (the hidden person) -- a second box on the
+    same person finds nothing behind it but background, which the size prior and the class's extent
+    leave out or the LiDAR verification rejects.
+    """
+    lidar_only = [i for i in items if i.view.depth is None or not params.use_depth_image]
+    for k, a in enumerate(lidar_only):
+        for b in lidar_only[k + 1 :]:
+            first, second = seeds[a.index], seeds[b.index]
+            if a.view.name != b.view.name or min(len(first), len(second)) < 3 or not _overlap(a.region, b.region):
+                continue
+            shared = np.intersect1d(first, second, assume_unique=True)
+            if len(shared) < 0.5 * min(len(first), len(second)):
+                continue
+            projection = strategy.cameras.projection(a.view)
+            column = float(projection.uv[np.union1d(first, second), 0].mean())  # the object's, as a whole
+            keeper, other = sorted(
+                (a, b), key=lambda i: abs(column - 0.5 * (i.region.c0 + i.region.c1)) / i.region.width
+            )
+            again = frustum_seeds(strategy, other, params, excluded=seeds[keeper.index])
+            if len(again) >= 3 and np.median(projection.depth[again]) > np.median(projection.depth[shared]):
+                seeds[other.index] = again
+    return seeds
+
+
+def _overlap(a, b) -> bool:
+    return a.c0 < b.c1 and b.c0 < a.c1 and a.r0 < b.r1 and b.r0 < a.r1
+
+
+def frustum_seeds(
+    strategy: DetectionRemoval, item: DetectionItem, params: FrustumParams, excluded: np.ndarray | None = None
+) -> np.ndarray:
+    """The scan indices in the detection's frustum and depth range (motion-compensated when tracked);
+    ``excluded``: scan indices that are another object's, left out of the candidates."""
     image_group = _depth_image_group(item, params) if params.use_depth_image else None
-    seeds = _match(strategy, item, item.region, image_group, 0.0, params)
+    seeds = _match(strategy, item, item.region, image_group, 0.0, params, excluded)
     if len(seeds) == 0 or not strategy.compensate_motion:
         return seeds
     centre = np.median(strategy.frame.points[seeds], axis=0)
@@ -111,7 +150,7 @@ def frustum_seeds(strategy: DetectionRemoval, item: DetectionItem, params: Frust
     region = item.region.shifted(int(d_col), int(d_row), view.intrinsics.width, view.intrinsics.height)
     if region is None:
         return seeds
-    return _match(strategy, item, region, image_group, float(ends.depth[1] - ends.depth[0]), params)
+    return _match(strategy, item, region, image_group, float(ends.depth[1] - ends.depth[0]), params, excluded)
 
 
 def _match(
@@ -121,9 +160,12 @@ def _match(
     image_group: DepthGroup | None,
     depth_shift: float,
     params: FrustumParams,
+    excluded: np.ndarray | None = None,
 ) -> np.ndarray:
     cameras = strategy.cameras
     candidates = cameras.points_in(item.view, region)
+    if excluded is not None:
+        candidates = candidates[~np.isin(candidates, excluded)]
     if len(candidates) == 0:
         return candidates
     depth = cameras.projection(item.view).depth[candidates]
