@@ -373,6 +373,71 @@ def argoverse_label_check(data: Path | None = None) -> dict:
     }
 
 
+def argoverse_door_label_check(data: Path | None = None) -> dict:
+    """How far each label within 20 m moves between consecutive frames: the cars (most parked, the car
+    the door person sits in among them) against the door person (the one pedestrian label 0.94 m wide).
+
+    The three frames are 0.1 s apart with the ego vehicle standing: a parked car's box moving is the
+    labels' noise (one car within 20 m drives by). The door person's box moving more than that while their LiDAR points stay is a
+    label that lost the person -- what frame 000000's precision with ground-truth boxes measures.
+    """
+    from dynfilter.geometry import transform_points
+    from dynfilter_sensors.kitti_formats import points_in_box_mask, read_calibration, read_object_labels
+
+    data = data or shared_dir() / "data" / "argoverse_kitti_peds"
+    stems = sorted(path.stem for path in (data / "label_2").glob("*.txt"))
+    frames = [read_object_labels(data / "label_2" / f"{stem}.txt") for stem in stems]
+    scans = [
+        transform_points(
+            read_calibration(data / "calib" / f"{stem}.txt").T_cam0_velo,
+            np.fromfile(data / "velodyne" / f"{stem}.bin", dtype=np.float32).reshape(-1, 4)[:, :3],
+        )
+        for stem in stems
+    ]
+    # The door person's box of each later frame (read centred, as the labels are): how many points of
+    # the earlier scan and of its own scan lie in it -- equal when the person stayed where they were.
+    points_in_later_box = []
+    for k in range(1, len(frames)):
+        door = [label.bottom_centred("centre") for label in frames[k] if _is_door_person(label)]
+        if len(door) == 1:
+            points_in_later_box.append(
+                {
+                    "frames": [k - 1, k],
+                    "earlier_scan": int(points_in_box_mask(scans[k - 1], door[0]).sum()),
+                    "its_own_scan": int(points_in_box_mask(scans[k], door[0]).sum()),
+                }
+            )
+
+    def key(label):  # the same object from frame to frame: its class and size (these labels keep both)
+        return (label.type, *np.round(label.dimensions, 2))
+
+    moves: dict[str, list[float]] = {"car": [], "door person": []}
+    for before, after in zip(frames[:-1], frames[1:]):
+        for label in before:
+            same = [other for other in after if key(other) == key(label)]
+            if len(same) != 1 or np.hypot(label.location[0], label.location[2]) > 20.0:
+                continue  # ambiguous, or too far for the 0.1 s motion of a labelled box to matter
+            move = float(np.linalg.norm(np.subtract(same[0].location, label.location)))
+            if label.type.lower() == "car":
+                moves["car"].append(move)
+            elif _is_door_person(label):
+                moves["door person"].append(move)
+    cars = np.array(moves["car"])
+    return {
+        "car_labels": len(cars),
+        "car_move_m_median": float(np.median(cars)) if len(cars) else None,
+        "cars_moving_under_0_1_m": int((cars < 0.1).sum()),
+        "door_person_move_m": [round(m, 3) for m in moves["door person"]],
+        "door_person_points_in_the_later_box": points_in_later_box,
+    }
+
+
+def _is_door_person(label) -> bool:
+    """The pedestrian label 0.94 m wide 7.6-8.1 m ahead (the others that wide are beyond 50 m)."""
+    near = np.hypot(label.location[0], label.location[2]) < 20.0
+    return label.type.lower() == "pedestrian" and label.dimensions[1] > 0.9 and near
+
+
 def score_argoverse(
     removed_by_frame: dict, data: Path | None = None, *, label_origin: str = "bottom", frames=None
 ) -> dict:

@@ -167,3 +167,18 @@ def test_argoverse_ground_truth_boxes_with_the_labels_read_either_way(shared_dir
     assert centre["recall"] >= 0.95 and centre["precision"] >= 0.78
     assert held_out["recall"] >= 0.95 and held_out["precision"] >= 0.84
     assert bottom["precision"] < centre["precision"]
+
+
+def test_argoverse_door_person_label_moves_half_a_metre_while_its_points_stay(shared_dir):
+    """Frame 000000's precision with ground-truth boxes is lost on one label: the door person's box lies
+    0.5 m nearer than in frames 1-2 (0.1 s later, the ego vehicle and the parked cars standing), while
+    the scan holds as many points in frame 1's box in frame 0 as in frame 1: the label moved, not the
+    person, and the points it left behind count as false removals."""
+    check = evaluation.argoverse_door_label_check(shared_dir / "data" / "argoverse_kitti_peds")
+    # Measured: 16 car labels, median move 0.016 m (13 under 0.1 m: one car drives by); the door person
+    # 0.508 then 0.110 m; frame 0's scan has 161 points in frame 1's box, frame 1's scan 161.
+    assert check["car_labels"] >= 10 and check["car_move_m_median"] < 0.05
+    assert check["door_person_move_m"][0] > 0.4
+    first = check["door_person_points_in_the_later_box"][0]
+    assert first["frames"] == [0, 1] and first["its_own_scan"] >= 100
+    assert abs(first["earlier_scan"] - first["its_own_scan"]) <= 0.05 * first["its_own_scan"]
