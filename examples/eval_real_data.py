@@ -378,8 +378,9 @@ def argoverse_door_label_check(data: Path | None = None) -> dict:
     the door person sits in among them) against the door person (the one pedestrian label 0.94 m wide).
 
     The three frames are 0.1 s apart with the ego vehicle standing: a parked car's box moving is the
-    labels' noise (one car within 20 m drives by). The door person's box moving more than that while their LiDAR points stay is a
-    label that lost the person -- what frame 000000's precision with ground-truth boxes measures.
+    labels' noise (one car within 20 m drives by). The door person's box moving more than that while
+    their LiDAR points stay is a label that lost the person -- what frame 000000's precision with
+    ground-truth boxes measures.
     """
     from dynfilter.geometry import transform_points
     from dynfilter_sensors.kitti_formats import points_in_box_mask, read_calibration, read_object_labels
