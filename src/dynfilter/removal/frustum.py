@@ -56,6 +56,8 @@ WIDTH_TOLERANCE = 1.5
 TYPICAL_HEIGHT = 0.85
 #: A box edge this close to the image border is cut off: its height says nothing about distance.
 BORDER_PIXELS = 2
+#: Boxes overlapping more than this are one object boxed twice (a detector's duplicates), not a crowd.
+SAME_OBJECT_IOU = 0.7
 
 
 @dataclass(frozen=True)
@@ -97,16 +99,19 @@ def separate_crowds(
     """Two boxes that chose one LiDAR object (without depth images): people in a crowd, one partly
     hidden behind the other, whose box holds more of the front one's points than of its own.
 
-    The box centred on the object (all the points both chose) keeps it; the other chooses again without them, and takes
-    the new choice only if it lies behind the shared points (the hidden person) -- a second box on the
-    same person finds nothing behind it but background, which the size prior and the class's extent
-    leave out or the LiDAR verification rejects.
+    The box centred on the object (all the points both chose) keeps it; the other chooses again
+    without them, and takes the new choice only if it lies behind the shared points (the hidden
+    person). Boxes overlapping more than ``SAME_OBJECT_IOU`` are one object boxed twice, not a crowd,
+    and each box chooses again at most once, so a frame costs at most one re-choice per box.
     """
     lidar_only = [i for i in items if i.view.depth is None or not params.use_depth_image]
+    chosen_again: set[int] = set()
     for k, a in enumerate(lidar_only):
         for b in lidar_only[k + 1 :]:
             first, second = seeds[a.index], seeds[b.index]
-            if a.view.name != b.view.name or min(len(first), len(second)) < 3 or not _overlap(a.region, b.region):
+            if a.view.name != b.view.name or min(len(first), len(second)) < 3:
+                continue
+            if not 0.0 < _box_iou(a.region, b.region) <= SAME_OBJECT_IOU:
                 continue
             shared = np.intersect1d(first, second, assume_unique=True)
             if len(shared) < 0.5 * min(len(first), len(second)):
@@ -116,14 +121,22 @@ def separate_crowds(
             keeper, other = sorted(
                 (a, b), key=lambda i: abs(column - 0.5 * (i.region.c0 + i.region.c1)) / i.region.width
             )
+            if other.index in chosen_again:
+                continue
+            chosen_again.add(other.index)
             again = frustum_seeds(strategy, other, params, excluded=seeds[keeper.index])
             if len(again) >= 3 and np.median(projection.depth[again]) > np.median(projection.depth[shared]):
                 seeds[other.index] = again
     return seeds
 
 
-def _overlap(a, b) -> bool:
-    return a.c0 < b.c1 and b.c0 < a.c1 and a.r0 < b.r1 and b.r0 < a.r1
+def _box_iou(a, b) -> float:
+    width = min(a.c1, b.c1) - max(a.c0, b.c0)
+    height = min(a.r1, b.r1) - max(a.r0, b.r0)
+    if width <= 0 or height <= 0:
+        return 0.0
+    inter = width * height
+    return inter / (a.width * a.height + b.width * b.height - inter)
 
 
 def frustum_seeds(
