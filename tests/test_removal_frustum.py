@@ -169,24 +169,22 @@ def test_lidar_only_a_person_mostly_hidden_behind_another_gets_their_own_points(
 
 def test_crowd_separation_costs_at_most_one_choice_more_per_box(monkeypatch):
     """A detector plugin returning hundreds of overlapping boxes must not make a frame quadratic in
-    re-choices: each box chooses again at most once, and near-duplicates (IoU > 0.7) not at all."""
+    re-choices: each box chooses again at most once, and the person is still removed."""
     from dynfilter.removal import frustum as module
 
     frame = make_frame(SceneSpec(people=[(4.0, 0.0), (5.0, 0.2)]), with_depth=False)
     person = truth_detections(frame)[0]
     rng = np.random.default_rng(5)
-    boxes = [
+    shifted = [
         dataclasses.replace(person, box=tuple(np.add(person.box, np.repeat(rng.integers(-30, 30, 2), 2))))
         for _ in range(120)
     ]
-    calls = []
+    duplicates = [dataclasses.replace(person, box=tuple(np.add(person.box, (k % 3, 0, k % 3, 0)))) for k in range(120)]
     real = module.frustum_seeds
-    monkeypatch.setattr(module, "frustum_seeds", lambda *a, **k: calls.append(1) or real(*a, **k))
-    removed = frustum().remove(frame, boxes).removed
-    assert len(calls) <= 2 * len(boxes)
     ids = frame.ground_truth.point_instance_ids
-    assert np.isin(np.flatnonzero(ids == 1), removed).mean() >= 0.9
-    duplicates = [dataclasses.replace(person, box=tuple(np.add(person.box, (k % 3, 0, k % 3, 0)))) for k in range(60)]
-    calls.clear()
-    frustum().remove(frame, duplicates)
-    assert len(calls) == len(duplicates)
+    for boxes in (shifted, duplicates):
+        calls = []
+        monkeypatch.setattr(module, "frustum_seeds", lambda *a, **k: calls.append(1) or real(*a, **k))
+        removed = frustum().remove(frame, boxes).removed
+        assert len(boxes) < len(calls) <= 2 * len(boxes)
+        assert np.isin(np.flatnonzero(ids == 1), removed).mean() >= 0.9

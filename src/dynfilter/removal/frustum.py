@@ -56,8 +56,6 @@ WIDTH_TOLERANCE = 1.5
 TYPICAL_HEIGHT = 0.85
 #: A box edge this close to the image border is cut off: its height says nothing about distance.
 BORDER_PIXELS = 2
-#: Boxes overlapping more than this are one object boxed twice (a detector's duplicates), not a crowd.
-SAME_OBJECT_IOU = 0.7
 
 
 @dataclass(frozen=True)
@@ -96,47 +94,49 @@ class FrustumRemoval(DetectionRemoval):
 def separate_crowds(
     strategy: DetectionRemoval, items: list[DetectionItem], seeds: dict[int, np.ndarray], params: FrustumParams
 ) -> dict[int, np.ndarray]:
-    """Two boxes that chose one LiDAR object (without depth images): people in a crowd, one partly
-    hidden behind the other, whose box holds more of the front one's points than of its own.
+    """Boxes whose first choices share one LiDAR object (without depth images): people in a crowd,
+    one partly hidden behind another, whose box holds more of the front one's points than of its own.
 
-    The box centred on the object (all the points both chose) keeps it; the other chooses again
-    without them, and takes the new choice only if it lies behind the shared points (the hidden
-    person). Boxes overlapping more than ``SAME_OBJECT_IOU`` are one object boxed twice, not a crowd,
-    and each box chooses again at most once, so a frame costs at most one re-choice per box.
+    Of two boxes sharing half the smaller one's points, the box centred on the object (all the points
+    both chose) keeps it; the other chooses again, once, without the points of every box it lost to,
+    and takes the new choice only if it lies behind the shared points (the hidden person). The
+    sharing is counted for all pairs at once (a sparse product), so a detector returning hundreds of
+    overlapping boxes costs one re-choice per box at most.
     """
-    lidar_only = [i for i in items if i.view.depth is None or not params.use_depth_image]
-    chosen_again: set[int] = set()
-    for k, a in enumerate(lidar_only):
-        for b in lidar_only[k + 1 :]:
-            first, second = seeds[a.index], seeds[b.index]
-            if a.view.name != b.view.name or min(len(first), len(second)) < 3:
-                continue
-            if not 0.0 < _box_iou(a.region, b.region) <= SAME_OBJECT_IOU:
-                continue
-            shared = np.intersect1d(first, second, assume_unique=True)
-            if len(shared) < 0.5 * min(len(first), len(second)):
-                continue
-            projection = strategy.cameras.projection(a.view)
-            column = float(projection.uv[np.union1d(first, second), 0].mean())  # the object's, as a whole
-            keeper, other = sorted(
-                (a, b), key=lambda i: abs(column - 0.5 * (i.region.c0 + i.region.c1)) / i.region.width
-            )
-            if other.index in chosen_again:
-                continue
-            chosen_again.add(other.index)
-            again = frustum_seeds(strategy, other, params, excluded=seeds[keeper.index])
-            if len(again) >= 3 and np.median(projection.depth[again]) > np.median(projection.depth[shared]):
-                seeds[other.index] = again
+    from scipy import sparse
+
+    lidar_only = [i for i in items if (i.view.depth is None or not params.use_depth_image) and len(seeds[i.index]) >= 3]
+    for name in dict.fromkeys(i.view.name for i in lidar_only):
+        boxes = [i for i in lidar_only if i.view.name == name]
+        if len(boxes) < 2:
+            continue
+        projection = strategy.cameras.projection(boxes[0].view)
+        first = [seeds[box.index] for box in boxes]
+        sizes = np.array([len(chosen) for chosen in first])
+        points = np.concatenate(first)
+        owner = np.repeat(np.arange(len(boxes)), sizes)
+        columns = projection.uv[points, 0].astype(np.float64)
+        shape = (len(boxes), len(projection.depth))
+        incidence = sparse.csr_matrix((np.ones(len(points)), (owner, points)), shape=shape)
+        shared = (incidence @ incidence.T).toarray()
+        shared_columns = (sparse.csr_matrix((columns, (owner, points)), shape=shape) @ incidence.T).toarray()
+        i, j = np.nonzero(np.triu(shared >= 0.5 * np.minimum.outer(sizes, sizes), 1))
+        if len(i) == 0:
+            continue
+        column_sums = np.bincount(owner, columns, len(boxes))
+        column = (column_sums[i] + column_sums[j] - shared_columns[i, j]) / (sizes[i] + sizes[j] - shared[i, j])
+        centres = np.array([0.5 * (box.region.c0 + box.region.c1) for box in boxes])
+        widths = np.array([box.region.width for box in boxes], dtype=np.float64)
+        second_loses = np.abs(column - centres[j]) / widths[j] >= np.abs(column - centres[i]) / widths[i]
+        losers, keepers = np.where(second_loses, j, i), np.where(second_loses, i, j)
+        for k in np.unique(losers):
+            won = keepers[losers == k]
+            excluded = np.concatenate([first[m] for m in won])
+            lost = np.intersect1d(first[k], excluded)
+            again = frustum_seeds(strategy, boxes[k], params, excluded=excluded)
+            if len(again) >= 3 and np.median(projection.depth[again]) > np.median(projection.depth[lost]):
+                seeds[boxes[k].index] = again
     return seeds
-
-
-def _box_iou(a, b) -> float:
-    width = min(a.c1, b.c1) - max(a.c0, b.c0)
-    height = min(a.r1, b.r1) - max(a.r0, b.r0)
-    if width <= 0 or height <= 0:
-        return 0.0
-    inter = width * height
-    return inter / (a.width * a.height + b.width * b.height - inter)
 
 
 def frustum_seeds(
