@@ -12,7 +12,7 @@ which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -37,6 +37,8 @@ BEHIND_GAP, FRONT_GAP = 0.1, 0.3
 TOP_RADIUS_SHARE = 0.5
 #: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
 OBJECT_CEILING = 4.0
+#: The box searched for the neighbourhoods is this much (m) wider than their reach; the exact test follows.
+SQUARE_SLACK = 0.01
 #: Stacked ground-plane grids larger than this are labelled one detection at a time (cells).
 MAX_STACKED_CELLS = 4_000_000
 
@@ -51,6 +53,9 @@ class ObjectCluster:
     ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
     their narrow horizontal axis (all m).
     ``neighbourhood``: the scan indices it was cut from.
+
+    The thickness is measured when first asked for (only the street profile's thickness test asks):
+    ``measured_thickness`` None means it is still to be measured on ``thickness_xy`` (its points' x/y).
     """
 
     indices: np.ndarray
@@ -60,7 +65,15 @@ class ObjectCluster:
     footprint: float
     spread: float
     neighbourhood: np.ndarray
-    thickness: float = 0.0
+    measured_thickness: float | None = 0.0
+    thickness_xy: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def thickness(self) -> float:
+        """Spread of its points across their narrow horizontal axis (:func:`.person_shape.thickness`), m."""
+        if self.measured_thickness is None:
+            self.measured_thickness, self.thickness_xy = thickness(self.thickness_xy), None
+        return self.measured_thickness
 
 
 def _column_min(values: np.ndarray) -> np.ndarray:
@@ -154,12 +167,14 @@ def _wider_than(points: np.ndarray, limit: float) -> bool:
     return _footprint(offset, np.linalg.eigh(offset.T @ offset)[1]) > limit
 
 
-def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
+def _shapes(
+    points: np.ndarray, sizes: np.ndarray, with_thickness: bool = True
+) -> tuple[np.ndarray, list, list, list | None]:
     """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
-    (:func:`.person_shape.thickness`) of each set of N x 3 points (concatenated: set k the next
-    ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by ``np.add.reduceat`` (row by
-    row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of all sets in one ``eigh``
-    call (the same LAPACK routine per matrix: the same numbers)."""
+    (:func:`.person_shape.thickness`; None without ``with_thickness``) of each set of N x 3 points
+    (concatenated: set k the next ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by
+    ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
+    all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(len(sizes)), sizes)
     xy = points[:, :2].astype(np.float64)
@@ -183,6 +198,8 @@ def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, li
         if n < 3:
             start = int(starts[k])
             footprints[k] = _footprint(xy[start : start + n], None)
+    if not with_thickness:
+        return centres, footprints, spreads, None
     # On the x/y view of each set's N x 3 points, as before: NumPy sums the columns of that strided view
     # pairwise, and those of a contiguous N x 2 array row by row (different bits).
     thicknesses = [thickness(points[start : start + n, :2]) for start, n in zip(starts.tolist(), sizes.tolist())]
@@ -220,6 +237,16 @@ def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float
     return members[order[starts[run] : ends[run]]]
 
 
+def _points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]) -> np.ndarray:
+    """Indices (ascending) of the points within the x/y box around every ``centres[k]`` +- ``reaches[k]``
+    (widened by ``SQUARE_SLACK``): a superset of every neighbourhood."""
+    reach = np.array(reaches) + SQUARE_SLACK
+    low, high = (centres - reach[:, None]).min(axis=0), (centres + reach[:, None]).max(axis=0)
+    inside = (x >= low[0]) & (x <= high[0])
+    inside &= (y >= low[1]) & (y <= high[1])
+    return np.flatnonzero(inside)
+
+
 def _median(values: np.ndarray) -> float:
     """``np.median`` of a 1-D array."""
     return column_medians(values[:, None])[0]
@@ -242,12 +269,18 @@ def object_clusters(
     for k, seed in enumerate(seed_points):
         centre = centres[k] = column_medians(seed[:, :2])
         offset = seed[:, :2] - centre
-        reach = NEIGHBOURHOOD_RADIUS + float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
-        band = np.flatnonzero(np.abs(x - centre[0]) <= reach)
-        dx, dy = x.take(band) - centre[0], y.take(band) - centre[1]
-        nears.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        farthest = float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
+        reaches.append(NEIGHBOURHOOD_RADIUS + farthest)
         ceilings.append(float(seed[:, 2].min()) + 0.1)
-        reaches.append(reach)
+    # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
+    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
+    pool = _points_in_square(x, y, centres, reaches)
+    pool_x, pool_y = x.take(pool), y.take(pool)
+    for k, reach in enumerate(reaches):
+        centre = centres[k]
+        band = np.flatnonzero(np.abs(pool_x - centre[0]) <= reach)
+        dx, dy = pool_x.take(band) - centre[0], pool_y.take(band) - centre[1]
+        nears.append(pool.take(band[dx * dx + dy * dy <= np.float32(reach * reach)]))
     near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
     all_near = np.concatenate(nears)
     owner = np.repeat(np.arange(count), near_sizes)
@@ -283,12 +316,11 @@ def object_clusters(
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
-    ranges = np.hypot(x, y)
     for k, seeds in enumerate(seed_sets):
-        seed_range = ranges.take(seeds)
+        seed_range = np.hypot(x.take(seeds), y.take(seeds))
         behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
         front[k] = seed_range.min() - np.float32(FRONT_GAP)
-    near_range = ranges.take(all_near)
+    near_range = np.hypot(x.take(all_near), y.take(all_near))
     keep = (
         (height > np.float32(params.ground_band))
         & (height < np.float32(OBJECT_CEILING))
@@ -363,7 +395,7 @@ def object_clusters(
     member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     all_members = np.concatenate(member_sets)
     member_points = points.take(all_members, axis=0)
-    middles, footprints, spreads, thicknesses = _shapes(member_points, member_sizes)
+    middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
     owner = np.repeat(np.arange(len(found)), member_sizes)
     ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
@@ -377,6 +409,7 @@ def object_clusters(
             footprints[j],
             spreads[j],
             nears[k],
-            thicknesses[j],
+            None,  # the thickness, measured on first use on the x/y view of the object's points:
+            member_points[ends[j] - member_sizes[j] : ends[j], :2],
         )
     return results
