@@ -144,7 +144,7 @@ def local_floor_heights(
     # The height test first (most of a neighbourhood is above the floor), the ring test on the rest.
     if rows is None:
         rows = np.arange(len(points))
-    low = np.flatnonzero(points[rows, 2] <= top[owner])
+    low = np.flatnonzero(points[:, 2].take(rows) <= top.take(owner))
     points, owner = points.take(rows[low], axis=0), owner[low]
     dx = points[:, 0] - centres[:, 0].take(owner)
     dy = points[:, 1] - centres[:, 1].take(owner)
@@ -155,19 +155,24 @@ def local_floor_heights(
     keys.sort()
     z = key_values(keys)
     of = keys >> 32
-    within_band = np.searchsorted(keys, sortable_keys(z + dtype(band), of), side="right") - np.arange(len(z))
-    dense = np.flatnonzero(within_band >= min_points)
+    # Height i is dense when its object's height min_points - 1 places on is within the band above it (the
+    # sorted keys: as many as min_points heights in [z, z + band]); the count in the band is found for
+    # each object's first dense height only. (z + band is never -0: the float test is the keys' test.)
+    upper = z + dtype(band)
+    reach, starts = min_points - 1, max(len(z) - min_points + 1, 0)
+    dense = np.flatnonzero((z[reach:] <= upper[:starts]) & (of[reach:] == of[:starts]))
     floors: list[float | None] = [None] * count
     if len(dense) == 0:
         return floors
     dense_of = of[dense]
     firsts = dense[np.concatenate(([True], dense_of[1:] != dense_of[:-1]))]
-    for first in firsts.tolist():
+    counts = np.searchsorted(keys, sortable_keys(upper.take(firsts), of.take(firsts)), side="right") - firsts
+    for first, within_band in zip(firsts.tolist(), counts.tolist()):
         k = int(of[first])
-        floor = sorted_percentile(z[first : first + within_band[first]], 75)
+        floor = sorted_percentile(z[first : first + within_band], 75)
         if ceilings[k] is not None and floor > ceilings[k]:
             continue
-        if within_band[first] > UPRIGHT_MAX_BAND:  # a dense band is a floor (every indoor floor)
+        if within_band > UPRIGHT_MAX_BAND:  # a dense band is a floor (every indoor floor)
             floors[k] = floor
             continue
         # A sparse lowest band may be the bottom of upright things: the per-object rule decides.
