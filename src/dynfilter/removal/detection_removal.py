@@ -195,27 +195,6 @@ class DetectionRemoval:
         dx, dy = x[band] - cx, y[band] - cy
         return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
 
-    def neighbourhoods(self, centres: np.ndarray, radius: float = NEIGHBOURHOOD_RADIUS) -> list[np.ndarray]:
-        """:meth:`neighbourhood` of each of ``centres`` (K x 2). On a small scan, one pass over it finds
-        the points of the x/y box around all of them (``BAND_SLACK`` wider); each one's exact tests
-        run on those only (the same indices)."""
-        x, y, _ = self.columns()
-        if len(x) >= GRID_MIN_POINTS or len(centres) < 2:
-            return [self.neighbourhood(centre, radius) for centre in centres]
-        centres = np.asarray(centres).astype(np.float32)
-        reach = radius + BAND_SLACK
-        low, high = centres.min(axis=0).astype(np.float64) - reach, centres.max(axis=0).astype(np.float64) + reach
-        inside = (x >= low[0]) & (x <= high[0])
-        inside &= (y >= low[1]) & (y <= high[1])
-        pool = np.flatnonzero(inside)
-        pool_x, pool_y = x.take(pool), y.take(pool)
-        found = []
-        for cx, cy in centres:
-            band = np.flatnonzero(np.abs(pool_x - cx) <= np.float32(radius))
-            dx, dy = pool_x.take(band) - cx, pool_y.take(band) - cy
-            found.append(pool.take(band.take(np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius)))))
-        return found
-
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
         if self._columns is None:

@@ -126,7 +126,7 @@ def cluster_of_seeds(
     flat = (cells[:, 0] + 1 + offsets.take(owner)) * width + (cells[:, 1] + 1)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid.reshape(-1)[flat] = True
-    dilated = ndimage.binary_dilation(grid, np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool))
+    dilated = _square_dilation(grid, reach)
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
         for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
@@ -142,6 +142,21 @@ def cluster_of_seeds(
     # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
     best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
     return found == best.take(owner)
+
+
+def _square_dilation(grid: np.ndarray, reach: int) -> np.ndarray:
+    """``ndimage.binary_dilation(grid, np.ones((2 * reach + 1,) * 2))`` of a 2-D bool grid (outside it:
+    empty), as two passes of shifted ORs (a square is a row of cells swept along a column): a fraction of
+    the generic dilation's cost."""
+    rows = grid.copy()
+    for shift in range(1, reach + 1):
+        rows[shift:] |= grid[:-shift]
+        rows[:-shift] |= grid[shift:]
+    dilated = rows.copy()
+    for shift in range(1, reach + 1):
+        dilated[:, shift:] |= rows[:, :-shift]
+        dilated[:, :-shift] |= rows[:, shift:]
+    return dilated
 
 
 def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
@@ -223,14 +238,16 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     return np.where(has_above, tops, everything)
 
 
-def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
-    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
-    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
+def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_z: np.ndarray) -> np.ndarray:
+    """The members (ordered by height) in the run of heights (no gap over ``VERTICAL_GAP``) around the
+    median of the seeds' heights ``seed_z``: an awning or a branch above a person, a car bonnet below an
+    arm, joins them in the ground plane only."""
     order = np.argsort(z)
-    heights = z[order]
-    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
+    heights = z.take(order)
+    breaks = np.flatnonzero(heights[1:] - heights[:-1] > VERTICAL_GAP)
     if len(breaks) == 0:
-        return members[order]
+        return members.take(order)
+    seed_height = _median(seed_z)  # (only where there is a gap)
     starts = np.concatenate([[0], breaks + 1])
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
@@ -276,13 +293,15 @@ def object_clusters(
     # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
     pool = _points_in_square(x, y, centres, reaches)
     pool_x, pool_y = x.take(pool), y.take(pool)
+    near_at = []  # each neighbourhood's positions in the pool
     for k, reach in enumerate(reaches):
         centre = centres[k]
         band = np.flatnonzero(np.abs(pool_x - centre[0]) <= reach)
         dx, dy = pool_x.take(band) - centre[0], pool_y.take(band) - centre[1]
-        nears.append(pool.take(band[dx * dx + dy * dy <= np.float32(reach * reach)]))
+        near_at.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        nears.append(pool.take(near_at[-1]))
     near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
-    all_near = np.concatenate(nears)
+    all_near, all_at = np.concatenate(nears), np.concatenate(near_at)
     owner = np.repeat(np.arange(count), near_sizes)
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
     floors = local_floor_heights(
@@ -312,7 +331,8 @@ def object_clusters(
             floor = float(seed_points[k][:, 2].min()) - params.ground_band
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
-    height = z.take(all_near) - floor32[owner]
+    # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
+    height = z.take(pool).take(all_at) - floor32[owner]
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
@@ -320,7 +340,7 @@ def object_clusters(
         seed_range = np.hypot(x.take(seeds), y.take(seeds))
         behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
         front[k] = seed_range.min() - np.float32(FRONT_GAP)
-    near_range = np.hypot(x.take(all_near), y.take(all_near))
+    near_range = np.hypot(pool_x, pool_y).take(all_at)
     keep = (
         (height > np.float32(params.ground_band))
         & (height < np.float32(OBJECT_CEILING))
@@ -391,7 +411,7 @@ def object_clusters(
             member_sets[j] = members[mask]
     for j, k in enumerate(found):
         members = member_sets[j]
-        member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
+        member_sets[j] = _vertically_connected(members, z.take(members), seed_points[k][:, 2])
     member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     all_members = np.concatenate(member_sets)
     member_points = points.take(all_members, axis=0)
