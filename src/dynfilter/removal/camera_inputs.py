@@ -113,14 +113,17 @@ def sample_box_depths(
     rows_per_box = -(-(np.array([r.r1 for r in regions], dtype=np.int64) - r0) // stride)
     cols_per_box = -(-(np.array([r.c1 for r in regions], dtype=np.int64) - c0) // stride)
     sizes = rows_per_box * cols_per_box
+    # Per-box values per pixel by np.repeat (the pixels are in box order): the same as indexing by box.
     box = np.repeat(np.arange(count), sizes)
     local = np.arange(len(box)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    width = cols_per_box[box]
+    width = np.repeat(cols_per_box, sizes)
     crop_rows = local // width
     crop_cols = local - crop_rows * width
-    rows = r0[box] + stride[box] * crop_rows
-    cols = c0[box] + stride[box] * crop_cols
-    values = np.asarray(depth)[rows, cols]
+    pixel_stride = np.repeat(stride, sizes)
+    rows = np.repeat(r0, sizes) + pixel_stride * crop_rows
+    cols = np.repeat(c0, sizes) + pixel_stride * crop_cols
+    depth = np.asarray(depth)
+    values = depth.take(rows * depth.shape[1] + cols) if depth.flags.c_contiguous else depth[rows, cols]
     readable = values <= max_depth
     if any(r.mask is not None for r in regions):
         readable &= np.concatenate(
@@ -131,17 +134,18 @@ def sample_box_depths(
         )
     valid = np.flatnonzero(np.isfinite(values) & (values > 0) & readable)
     box, crop_rows, crop_cols = box[valid], crop_rows[valid], crop_cols[valid]
+    found = np.bincount(box, minlength=count)
     z = values[valid].astype(np.float32)
     # Per box, the crop's intrinsics: fx / s, (cx - c0) / s (as the single crop's CameraIntrinsics holds them).
     fx, fy = intrinsics.fx / stride.astype(np.float64), intrinsics.fy / stride.astype(np.float64)
     cx, cy = (intrinsics.cx - c0) / stride, (intrinsics.cy - r0) / stride
     points = np.empty((len(z), 3), dtype=np.float32)
-    points[:, 0] = (crop_cols - cx[box]) * z / fx[box]
-    points[:, 1] = (crop_rows - cy[box]) * z / fy[box]
+    points[:, 0] = (crop_cols - np.repeat(cx, found)) * z / np.repeat(fx, found)
+    points[:, 1] = (crop_rows - np.repeat(cy, found)) * z / np.repeat(fy, found)
     points[:, 2] = z
     pixels = np.empty((len(z), 2), dtype=np.int32)
     pixels[:, 0], pixels[:, 1] = cols[valid], rows[valid]
-    offsets = np.concatenate(([0], np.cumsum(np.bincount(box, minlength=count))))
+    offsets = np.concatenate(([0], np.cumsum(found)))
     return BoxSamples(
         points, pixels, box, offsets, np.bincount(np.repeat(np.arange(count), sizes), weights=readable, minlength=count)
     )
@@ -150,9 +154,12 @@ def sample_box_depths(
 def inside_regions(pixels: np.ndarray, owner: np.ndarray, regions: list[PixelRegion]) -> np.ndarray:
     """Per (column, row) pixel, inside the region ``regions[owner]``: :meth:`PixelRegion.contains` of
     every pixel at once (the masks, where there are any, region by region)."""
-    bounds = np.array([(r.c0, r.c1, r.r0, r.r1) for r in regions], dtype=np.int64).reshape(-1, 4)[owner]
+    # Each bound per pixel by a take of its column, in the pixels' dtype (image coordinates fit it): a
+    # fancy index of a K x 4 int64 array by owner costs twice as much.
+    bounds = np.array([(r.c0, r.c1, r.r0, r.r1) for r in regions], dtype=pixels.dtype).reshape(-1, 4).T
+    c0, c1, r0, r1 = (column.take(owner) for column in bounds)
     cols, rows = pixels[:, 0], pixels[:, 1]
-    inside = (cols >= bounds[:, 0]) & (cols < bounds[:, 1]) & (rows >= bounds[:, 2]) & (rows < bounds[:, 3])
+    inside = (cols >= c0) & (cols < c1) & (rows >= r0) & (rows < r1)
     for k, region in enumerate(regions):
         if region.mask is not None:
             at = np.flatnonzero(owner == k)

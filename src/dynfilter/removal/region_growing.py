@@ -164,11 +164,13 @@ def growth_problems(
         horizontal = size.horizontal_radius + margin
         reach[k] = horizontal * horizontal
     pool = np.concatenate(candidates)
-    pool_of = np.repeat(np.arange(count), [len(c) for c in candidates])
+    pool_sizes = [len(c) for c in candidates]
+    pool_of = np.repeat(np.arange(count), pool_sizes)
     # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
     # non-negative terms do not decrease), so the full test runs on the points passing it only.
-    dx = points[:, 0].take(pool) - centre[:, 0].take(pool_of)
-    near = np.flatnonzero(dx * dx <= reach[pool_of])
+    # (np.repeat of per-object values: the pool is in object order, the same as taking them by pool_of)
+    dx = points[:, 0].take(pool) - np.repeat(centre[:, 0], pool_sizes)
+    near = np.flatnonzero(dx * dx <= np.repeat(reach, pool_sizes))
     pool, pool_of, dx = pool[near], pool_of[near], dx[near]
     subset = points.take(pool, axis=0)
     dy = subset[:, 1] - centre[:, 1].take(pool_of)
@@ -227,7 +229,7 @@ def _grow_stacked(growths: list[Growth]) -> list[np.ndarray] | None:
     owner = np.repeat(np.arange(len(growths)), sizes)
     cell = np.array([g.cell for g in growths])
     low = np.minimum.reduceat(points, starts, axis=0)
-    cells = np.floor((points - low.take(owner, axis=0)) / cell.take(owner, axis=0)).astype(np.int64)
+    cells = np.floor((points - np.repeat(low, sizes, axis=0)) / np.repeat(cell, sizes, axis=0)).astype(np.int64)
     stacked = stacked_components(cells, sizes)
     if stacked is None:
         return None

@@ -257,7 +257,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         no_torso = (np.nan, np.nan)
         near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
         depth = points_camera[:, 2]
-        on_torso = (depth >= near[box]) & (depth <= far[box])
+        on_torso = (depth >= np.repeat(near, found)) & (depth <= np.repeat(far, found))  # (samples in box order)
         torso_rows = np.flatnonzero(on_torso)
         rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
@@ -376,8 +376,8 @@ def batched_voxel_grid_clusters(
             size *= 1.5
         voxel[k] = size
     owner = np.repeat(np.arange(len(problems)), sizes)
-    scale = voxel.astype(points.dtype).take(owner)[:, None]
-    cells = np.floor((points - low.take(owner, axis=0)) / scale).astype(np.int64)
+    scale = np.repeat(voxel.astype(points.dtype), sizes)[:, None]
+    cells = np.floor((points - np.repeat(low, sizes, axis=0)) / scale).astype(np.int64)
     stacked = stacked_components(cells, sizes)
     if stacked is None:
         ends = np.cumsum(sizes).tolist()

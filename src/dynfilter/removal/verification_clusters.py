@@ -109,7 +109,8 @@ def cluster_of_seeds(
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(count), sizes)
     low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
-    cells = np.floor((xy - low.take(owner, axis=0)) / voxel).astype(np.int64)
+    # (np.repeat of per-set values: the rows are in set order; the same as taking them by owner)
+    cells = np.floor((xy - np.repeat(low, sizes, axis=0)) / voxel).astype(np.int64)
     shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
     heights = shapes[:, 0] + 2 * reach + 1
@@ -123,7 +124,7 @@ def cluster_of_seeds(
         )
     offsets = np.cumsum(heights) - heights
     # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
-    flat = (cells[:, 0] + 1 + offsets.take(owner)) * width + (cells[:, 1] + 1)
+    flat = (cells[:, 0] + 1 + np.repeat(offsets, sizes)) * width + (cells[:, 1] + 1)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid.reshape(-1)[flat] = True
     dilated = _square_dilation(grid, reach)
@@ -141,7 +142,7 @@ def cluster_of_seeds(
     last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
     # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
     best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
-    return found == best.take(owner)
+    return found == np.repeat(best, sizes)
 
 
 def _square_dilation(grid: np.ndarray, reach: int) -> np.ndarray:
@@ -191,10 +192,9 @@ def _shapes(
     ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
     all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(len(sizes)), sizes)
     xy = points[:, :2].astype(np.float64)
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
-    offset = xy - centres[owner]
+    offset = xy - np.repeat(centres, sizes, axis=0)
     distance2 = np.einsum("ij,ij->i", offset, offset)
     spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
@@ -227,11 +227,10 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
     them. The whole object's top when nothing is that close."""
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(len(sizes)), sizes)
-    offset = points[:, :2] - centres[owner]
+    offset = points[:, :2] - np.repeat(centres, sizes, axis=0)
     limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
     z = points[:, 2]
-    above = np.einsum("ij,ij->i", offset, offset) <= limit[owner]
+    above = np.einsum("ij,ij->i", offset, offset) <= np.repeat(limit, sizes)
     tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
     everything = np.maximum.reduceat(z, starts)
     has_above = np.logical_or.reduceat(above, starts)
@@ -332,7 +331,7 @@ def object_clusters(
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
     # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
-    height = z.take(pool).take(all_at) - floor32[owner]
+    height = z.take(pool).take(all_at) - np.repeat(floor32, near_sizes)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
@@ -344,8 +343,8 @@ def object_clusters(
     keep = (
         (height > np.float32(params.ground_band))
         & (height < np.float32(OBJECT_CEILING))
-        & (near_range <= behind[owner])
-        & (near_range >= front[owner])
+        & (near_range <= np.repeat(behind, near_sizes))
+        & (near_range >= np.repeat(front, near_sizes))
     )
     is_seed_point = np.zeros(len(points), dtype=bool)
     candidate_sets, is_seeds, found = [], [], []
