@@ -83,9 +83,11 @@ def stacked_components(cells: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray
     offsets = np.cumsum(shapes[:, 0] + 1) - (shapes[:, 0] + 1)
     grid = np.zeros((int(offsets[-1] + shapes[-1, 0]), int(shapes[:, 1].max()), int(shapes[:, 2].max())), dtype=bool)
     rows = cells[:, 0] + np.repeat(offsets, sizes)
-    grid[rows, cells[:, 1], cells[:, 2]] = True
+    # Flat cell numbers: one 1-D assignment and one take instead of indexing by three arrays.
+    flat = (rows * grid.shape[1] + cells[:, 1]) * grid.shape[2] + cells[:, 2]
+    grid.reshape(-1)[flat] = True
     components, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    found = components[rows, cells[:, 1], cells[:, 2]]
+    found = components.reshape(-1).take(flat)
     return found, np.minimum.reduceat(found, starts)
 
 

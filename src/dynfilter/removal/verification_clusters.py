@@ -371,9 +371,10 @@ def object_clusters(
         params.voxel_size,
         params.cluster_tolerance,
     )
-    member_owner = np.repeat(np.arange(len(found)), candidate_sizes)[chosen]
+    chosen = np.flatnonzero(chosen)
+    member_owner = np.repeat(np.arange(len(found)), candidate_sizes).take(chosen)
     member_counts = np.bincount(member_owner, minlength=len(found))
-    first_members = all_candidates[chosen]
+    first_members = all_candidates.take(chosen)
     member_sets = np.split(first_members, np.cumsum(member_counts)[:-1])
     # Which objects may be joined to something beside them (taller than the class, or an x/y box whose
     # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
