@@ -194,7 +194,7 @@ class PersonVerifier:
             if problem is not None and problem[0] == "wide" and detection.score >= self.params.confident_score:
                 # Wider than the class yet no taller: a confident detection against a lower object (a
                 # person at a car door) keeps what the strategy matched; growing would take the car.
-                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+                kept[index] = indices[columns[2].take(indices) > cluster.floor + self.params.floor_clearance]
                 continue
             if problem is not None:
                 rejected.append(Rejection(index, detection, problem[1], len(indices)))
@@ -210,7 +210,7 @@ class PersonVerifier:
                     ground_band=self.params.ground_band,
                 )
             else:
-                kept[index] = indices[points[indices, 2] > cluster.floor + self.params.floor_clearance]
+                kept[index] = indices[columns[2].take(indices) > cluster.floor + self.params.floor_clearance]
         # The union of what is kept, and the points the strategy removed without any detection (none
         # today) as they were: flags over the scan (np.unique / np.union1d sort; these are sorted already).
         removed_flags = np.zeros(len(points), dtype=bool)
