@@ -278,6 +278,7 @@ class DetectionRemoval:
             ceilings,
             outer_radius=NEIGHBOURHOOD_RADIUS,
             rows=np.concatenate(nears),
+            columns=self.columns(),
         )
         for k, floor in enumerate(floors):
             if floor is None:

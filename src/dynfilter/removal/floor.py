@@ -123,10 +123,12 @@ def local_floor_heights(
     band: float = 0.08,
     min_points: int = 4,
     rows: np.ndarray | None = None,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> list[float | None]:
     """:func:`local_floor_height` of several objects at once: ``points`` are the objects' neighbourhoods
     concatenated (``owner``: ascending object numbers, one per point; or ``points[rows]`` are, so that
-    only the points low enough are gathered), ``centres`` K x 2.
+    only the points low enough are gathered), ``centres`` K x 2. ``columns``: ``points``' x, y, z as
+    contiguous arrays, when the caller has them (the tests then gather from those: the same values).
 
     The same floors: the same float32 tests and sums; the heights of all objects are sorted in one
     integer sort keyed by (object, height), and each height's count within the band is one binary
@@ -144,14 +146,15 @@ def local_floor_heights(
     # The height test first (most of a neighbourhood is above the floor), the ring test on the rest.
     if rows is None:
         rows = np.arange(len(points))
-    low = np.flatnonzero(points[:, 2].take(rows) <= top.take(owner))
-    points, owner = points.take(rows[low], axis=0), owner[low]
-    dx = points[:, 0] - centres[:, 0].take(owner)
-    dy = points[:, 1] - centres[:, 1].take(owner)
+    xs, ys, zs = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    low = np.flatnonzero(zs.take(rows) <= top.take(owner))
+    chosen, owner = rows.take(low), owner.take(low)
+    dx = xs.take(chosen) - centres[:, 0].take(owner)
+    dy = ys.take(chosen) - centres[:, 1].take(owner)
     distance2 = dx * dx + dy * dy
-    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
+    ring = (distance2 >= inner.take(owner)) & (distance2 <= dtype(outer_radius**2))
     ring = np.flatnonzero(ring)
-    keys = sortable_keys(points[:, 2].take(ring), owner.take(ring))
+    keys = sortable_keys(zs.take(chosen.take(ring)), owner.take(ring))
     keys.sort()
     z = key_values(keys)
     of = keys >> 32

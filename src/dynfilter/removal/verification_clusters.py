@@ -311,6 +311,7 @@ def object_clusters(
         ceilings,
         outer_radius=np.inf,
         rows=all_near,
+        columns=(x, y, z),
     )
     for k, floor in enumerate(floors):
         if floor is None:
