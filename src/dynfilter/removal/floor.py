@@ -123,10 +123,12 @@ def local_floor_heights(
     band: float = 0.08,
     min_points: int = 4,
     rows: np.ndarray | None = None,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> list[float | None]:
     """:func:`local_floor_height` of several objects at once: ``points`` are the objects' neighbourhoods
     concatenated (``owner``: ascending object numbers, one per point; or ``points[rows]`` are, so that
-    only the points low enough are gathered), ``centres`` K x 2.
+    only the points low enough are gathered), ``centres`` K x 2. ``columns``: ``points``' x, y, z as
+    contiguous arrays, when the caller has them (the tests then gather from those: the same values).
 
     The same floors: the same float32 tests and sums; the heights of all objects are sorted in one
     integer sort keyed by (object, height), and each height's count within the band is one binary
@@ -144,30 +146,36 @@ def local_floor_heights(
     # The height test first (most of a neighbourhood is above the floor), the ring test on the rest.
     if rows is None:
         rows = np.arange(len(points))
-    low = np.flatnonzero(points[rows, 2] <= top[owner])
-    points, owner = points.take(rows[low], axis=0), owner[low]
-    dx = points[:, 0] - centres[:, 0].take(owner)
-    dy = points[:, 1] - centres[:, 1].take(owner)
+    xs, ys, zs = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    low = np.flatnonzero(zs.take(rows) <= top.take(owner))
+    chosen, owner = rows.take(low), owner.take(low)
+    dx = xs.take(chosen) - centres[:, 0].take(owner)
+    dy = ys.take(chosen) - centres[:, 1].take(owner)
     distance2 = dx * dx + dy * dy
-    ring = (distance2 >= inner[owner]) & (distance2 <= dtype(outer_radius**2))
+    ring = (distance2 >= inner.take(owner)) & (distance2 <= dtype(outer_radius**2))
     ring = np.flatnonzero(ring)
-    keys = sortable_keys(points[:, 2].take(ring), owner.take(ring))
+    keys = sortable_keys(zs.take(chosen.take(ring)), owner.take(ring))
     keys.sort()
     z = key_values(keys)
     of = keys >> 32
-    within_band = np.searchsorted(keys, sortable_keys(z + dtype(band), of), side="right") - np.arange(len(z))
-    dense = np.flatnonzero(within_band >= min_points)
+    # Height i is dense when its object's height min_points - 1 places on is within the band above it (the
+    # sorted keys: as many as min_points heights in [z, z + band]); the count in the band is found for
+    # each object's first dense height only. (z + band is never -0: the float test is the keys' test.)
+    upper = z + dtype(band)
+    reach, starts = min_points - 1, max(len(z) - min_points + 1, 0)
+    dense = np.flatnonzero((z[reach:] <= upper[:starts]) & (of[reach:] == of[:starts]))
     floors: list[float | None] = [None] * count
     if len(dense) == 0:
         return floors
     dense_of = of[dense]
     firsts = dense[np.concatenate(([True], dense_of[1:] != dense_of[:-1]))]
-    for first in firsts.tolist():
+    counts = np.searchsorted(keys, sortable_keys(upper.take(firsts), of.take(firsts)), side="right") - firsts
+    for first, within_band in zip(firsts.tolist(), counts.tolist()):
         k = int(of[first])
-        floor = sorted_percentile(z[first : first + within_band[first]], 75)
+        floor = sorted_percentile(z[first : first + within_band], 75)
         if ceilings[k] is not None and floor > ceilings[k]:
             continue
-        if within_band[first] > UPRIGHT_MAX_BAND:  # a dense band is a floor (every indoor floor)
+        if within_band > UPRIGHT_MAX_BAND:  # a dense band is a floor (every indoor floor)
             floors[k] = floor
             continue
         # A sparse lowest band may be the bottom of upright things: the per-object rule decides.

@@ -12,7 +12,7 @@ which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -37,6 +37,8 @@ BEHIND_GAP, FRONT_GAP = 0.1, 0.3
 TOP_RADIUS_SHARE = 0.5
 #: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
 OBJECT_CEILING = 4.0
+#: The box searched for the neighbourhoods is this much (m) wider than their reach; the exact test follows.
+SQUARE_SLACK = 0.01
 #: Stacked ground-plane grids larger than this are labelled one detection at a time (cells).
 MAX_STACKED_CELLS = 4_000_000
 
@@ -51,6 +53,9 @@ class ObjectCluster:
     ``spread``: RMS horizontal distance of its points from its centre; ``thickness``: their spread across
     their narrow horizontal axis (all m).
     ``neighbourhood``: the scan indices it was cut from.
+
+    The thickness is measured when first asked for (only the street profile's thickness test asks):
+    ``measured_thickness`` None means it is still to be measured on ``thickness_xy`` (its points' x/y).
     """
 
     indices: np.ndarray
@@ -60,7 +65,15 @@ class ObjectCluster:
     footprint: float
     spread: float
     neighbourhood: np.ndarray
-    thickness: float = 0.0
+    measured_thickness: float | None = 0.0
+    thickness_xy: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def thickness(self) -> float:
+        """Spread of its points across their narrow horizontal axis (:func:`.person_shape.thickness`), m."""
+        if self.measured_thickness is None:
+            self.measured_thickness, self.thickness_xy = thickness(self.thickness_xy), None
+        return self.measured_thickness
 
 
 def _column_min(values: np.ndarray) -> np.ndarray:
@@ -96,7 +109,8 @@ def cluster_of_seeds(
     starts = np.cumsum(sizes) - sizes
     owner = np.repeat(np.arange(count), sizes)
     low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
-    cells = np.floor((xy - low.take(owner, axis=0)) / voxel).astype(np.int64)
+    # (np.repeat of per-set values: the rows are in set order; the same as taking them by owner)
+    cells = np.floor((xy - np.repeat(low, sizes, axis=0)) / voxel).astype(np.int64)
     shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
     heights = shapes[:, 0] + 2 * reach + 1
@@ -110,10 +124,10 @@ def cluster_of_seeds(
         )
     offsets = np.cumsum(heights) - heights
     # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
-    flat = (cells[:, 0] + 1 + offsets.take(owner)) * width + (cells[:, 1] + 1)
+    flat = (cells[:, 0] + 1 + np.repeat(offsets, sizes)) * width + (cells[:, 1] + 1)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid.reshape(-1)[flat] = True
-    dilated = ndimage.binary_dilation(grid, np.ones((2 * reach + 1, 2 * reach + 1), dtype=bool))
+    dilated = _square_dilation(grid, reach)
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
         for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
@@ -128,7 +142,22 @@ def cluster_of_seeds(
     last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
     # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
     best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
-    return found == best.take(owner)
+    return found == np.repeat(best, sizes)
+
+
+def _square_dilation(grid: np.ndarray, reach: int) -> np.ndarray:
+    """``ndimage.binary_dilation(grid, np.ones((2 * reach + 1,) * 2))`` of a 2-D bool grid (outside it:
+    empty), as two passes of shifted ORs (a square is a row of cells swept along a column): a fraction of
+    the generic dilation's cost."""
+    rows = grid.copy()
+    for shift in range(1, reach + 1):
+        rows[shift:] |= grid[:-shift]
+        rows[:-shift] |= grid[shift:]
+    dilated = rows.copy()
+    for shift in range(1, reach + 1):
+        dilated[:, shift:] |= rows[:, :-shift]
+        dilated[:, :-shift] |= rows[:, shift:]
+    return dilated
 
 
 def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
@@ -154,17 +183,18 @@ def _wider_than(points: np.ndarray, limit: float) -> bool:
     return _footprint(offset, np.linalg.eigh(offset.T @ offset)[1]) > limit
 
 
-def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, list, list]:
+def _shapes(
+    points: np.ndarray, sizes: np.ndarray, with_thickness: bool = True
+) -> tuple[np.ndarray, list, list, list | None]:
     """Centre (x/y), footprint along the principal axis, RMS horizontal spread and thickness
-    (:func:`.person_shape.thickness`) of each set of N x 3 points (concatenated: set k the next
-    ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by ``np.add.reduceat`` (row by
-    row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of all sets in one ``eigh``
-    call (the same LAPACK routine per matrix: the same numbers)."""
+    (:func:`.person_shape.thickness`; None without ``with_thickness``) of each set of N x 3 points
+    (concatenated: set k the next ``sizes[k]`` rows). Sums over the rows of each set's float64 x/y by
+    ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
+    all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(len(sizes)), sizes)
     xy = points[:, :2].astype(np.float64)
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
-    offset = xy - centres[owner]
+    offset = xy - np.repeat(centres, sizes, axis=0)
     distance2 = np.einsum("ij,ij->i", offset, offset)
     spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
@@ -183,6 +213,8 @@ def _shapes(points: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, list, li
         if n < 3:
             start = int(starts[k])
             footprints[k] = _footprint(xy[start : start + n], None)
+    if not with_thickness:
+        return centres, footprints, spreads, None
     # On the x/y view of each set's N x 3 points, as before: NumPy sums the columns of that strided view
     # pairwise, and those of a contiguous N x 2 array row by row (different bits).
     thicknesses = [thickness(points[start : start + n, :2]) for start, n in zip(starts.tolist(), sizes.tolist())]
@@ -195,29 +227,40 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
     them. The whole object's top when nothing is that close."""
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(len(sizes)), sizes)
-    offset = points[:, :2] - centres[owner]
+    offset = points[:, :2] - np.repeat(centres, sizes, axis=0)
     limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
     z = points[:, 2]
-    above = np.einsum("ij,ij->i", offset, offset) <= limit[owner]
+    above = np.einsum("ij,ij->i", offset, offset) <= np.repeat(limit, sizes)
     tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
     everything = np.maximum.reduceat(z, starts)
     has_above = np.logical_or.reduceat(above, starts)
     return np.where(has_above, tops, everything)
 
 
-def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_height: float) -> np.ndarray:
-    """The members in the run of heights (no gap over ``VERTICAL_GAP``) around the seeds' median height:
-    an awning or a branch above a person, a car bonnet below an arm, joins them in the ground plane only."""
+def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_z: np.ndarray) -> np.ndarray:
+    """The members (ordered by height) in the run of heights (no gap over ``VERTICAL_GAP``) around the
+    median of the seeds' heights ``seed_z``: an awning or a branch above a person, a car bonnet below an
+    arm, joins them in the ground plane only."""
     order = np.argsort(z)
-    heights = z[order]
-    breaks = np.flatnonzero(np.diff(heights) > VERTICAL_GAP)
+    heights = z.take(order)
+    breaks = np.flatnonzero(heights[1:] - heights[:-1] > VERTICAL_GAP)
     if len(breaks) == 0:
-        return members[order]
+        return members.take(order)
+    seed_height = _median(seed_z)  # (only where there is a gap)
     starts = np.concatenate([[0], breaks + 1])
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
     return members[order[starts[run] : ends[run]]]
+
+
+def _points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]) -> np.ndarray:
+    """Indices (ascending) of the points within the x/y box around every ``centres[k]`` +- ``reaches[k]``
+    (widened by ``SQUARE_SLACK``): a superset of every neighbourhood."""
+    reach = np.array(reaches) + SQUARE_SLACK
+    low, high = (centres - reach[:, None]).min(axis=0), (centres + reach[:, None]).max(axis=0)
+    inside = (x >= low[0]) & (x <= high[0])
+    inside &= (y >= low[1]) & (y <= high[1])
+    return np.flatnonzero(inside)
 
 
 def _median(values: np.ndarray) -> float:
@@ -242,14 +285,22 @@ def object_clusters(
     for k, seed in enumerate(seed_points):
         centre = centres[k] = column_medians(seed[:, :2])
         offset = seed[:, :2] - centre
-        reach = NEIGHBOURHOOD_RADIUS + float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
-        band = np.flatnonzero(np.abs(x - centre[0]) <= reach)
-        dx, dy = x.take(band) - centre[0], y.take(band) - centre[1]
-        nears.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        farthest = float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
+        reaches.append(NEIGHBOURHOOD_RADIUS + farthest)
         ceilings.append(float(seed[:, 2].min()) + 0.1)
-        reaches.append(reach)
+    # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
+    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
+    pool = _points_in_square(x, y, centres, reaches)
+    pool_x, pool_y = x.take(pool), y.take(pool)
+    near_at = []  # each neighbourhood's positions in the pool
+    for k, reach in enumerate(reaches):
+        centre = centres[k]
+        band = np.flatnonzero(np.abs(pool_x - centre[0]) <= reach)
+        dx, dy = pool_x.take(band) - centre[0], pool_y.take(band) - centre[1]
+        near_at.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
+        nears.append(pool.take(near_at[-1]))
     near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
-    all_near = np.concatenate(nears)
+    all_near, all_at = np.concatenate(nears), np.concatenate(near_at)
     owner = np.repeat(np.arange(count), near_sizes)
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
     floors = local_floor_heights(
@@ -260,6 +311,7 @@ def object_clusters(
         ceilings,
         outer_radius=np.inf,
         rows=all_near,
+        columns=(x, y, z),
     )
     for k, floor in enumerate(floors):
         if floor is None:
@@ -279,21 +331,21 @@ def object_clusters(
             floor = float(seed_points[k][:, 2].min()) - params.ground_band
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
-    height = z.take(all_near) - floor32[owner]
+    # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
+    height = z.take(pool).take(all_at) - np.repeat(floor32, near_sizes)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
-    ranges = np.hypot(x, y)
     for k, seeds in enumerate(seed_sets):
-        seed_range = ranges.take(seeds)
+        seed_range = np.hypot(x.take(seeds), y.take(seeds))
         behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
         front[k] = seed_range.min() - np.float32(FRONT_GAP)
-    near_range = ranges.take(all_near)
+    near_range = np.hypot(pool_x, pool_y).take(all_at)
     keep = (
         (height > np.float32(params.ground_band))
         & (height < np.float32(OBJECT_CEILING))
-        & (near_range <= behind[owner])
-        & (near_range >= front[owner])
+        & (near_range <= np.repeat(behind, near_sizes))
+        & (near_range >= np.repeat(front, near_sizes))
     )
     is_seed_point = np.zeros(len(points), dtype=bool)
     candidate_sets, is_seeds, found = [], [], []
@@ -320,9 +372,10 @@ def object_clusters(
         params.voxel_size,
         params.cluster_tolerance,
     )
-    member_owner = np.repeat(np.arange(len(found)), candidate_sizes)[chosen]
+    chosen = np.flatnonzero(chosen)
+    member_owner = np.repeat(np.arange(len(found)), candidate_sizes).take(chosen)
     member_counts = np.bincount(member_owner, minlength=len(found))
-    first_members = all_candidates[chosen]
+    first_members = all_candidates.take(chosen)
     member_sets = np.split(first_members, np.cumsum(member_counts)[:-1])
     # Which objects may be joined to something beside them (taller than the class, or an x/y box whose
     # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
@@ -359,11 +412,11 @@ def object_clusters(
             member_sets[j] = members[mask]
     for j, k in enumerate(found):
         members = member_sets[j]
-        member_sets[j] = _vertically_connected(members, z.take(members), _median(seed_points[k][:, 2]))
+        member_sets[j] = _vertically_connected(members, z.take(members), seed_points[k][:, 2])
     member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     all_members = np.concatenate(member_sets)
     member_points = points.take(all_members, axis=0)
-    middles, footprints, spreads, thicknesses = _shapes(member_points, member_sizes)
+    middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
     owner = np.repeat(np.arange(len(found)), member_sizes)
     ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
@@ -377,6 +430,7 @@ def object_clusters(
             footprints[j],
             spreads[j],
             nears[k],
-            thicknesses[j],
+            None,  # the thickness, measured on first use on the x/y view of the object's points:
+            member_points[ends[j] - member_sizes[j] : ends[j], :2],
         )
     return results
