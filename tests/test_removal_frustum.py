@@ -149,7 +149,8 @@ def test_lidar_only_keeps_the_points_of_a_person_turned_along_the_ray_behind_the
     assert recall >= 0.9 and kept >= 0.999
 
 
-def test_lidar_only_a_person_mostly_hidden_behind_another_gets_their_own_points():
+@pytest.mark.parametrize("strategy", ["frustum", "rgbd-cluster-nn"])  # the latter's frustum fallback
+def test_lidar_only_a_person_mostly_hidden_behind_another_gets_their_own_points(strategy):
     """A crowd: the rear person's box (their whole body, as a 3D label or a detector sees it) holds more
     of the front person's points than of their own; both boxes choose the front person first, then the
     rear one, not centred on those points, chooses again behind them."""
@@ -159,7 +160,7 @@ def test_lidar_only_a_person_mostly_hidden_behind_another_gets_their_own_points(
     unhidden = truth_detections(make_frame(SceneSpec(people=people[1:]), with_depth=False))[0]
     rear = dataclasses.replace(unhidden, instance_id=2)
     ids = frame.ground_truth.point_instance_ids
-    removed = frustum(grow=False).remove(frame, [front, rear]).removed
+    removed = registry_factory("removal", strategy, grow=False).remove(frame, [front, rear]).removed
     rear_points = np.flatnonzero(ids == 2)
     assert len(rear_points) >= 20
     assert np.isin(rear_points, removed).mean() >= 0.9

@@ -37,7 +37,7 @@ from ..providers import option
 from .depth_range import DepthGroup, depth_groups, object_depth_group
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 
-__all__ = ["FrustumParams", "FrustumRemovalParams", "FrustumRemoval", "frustum_seeds"]
+__all__ = ["FrustumParams", "FrustumRemovalParams", "FrustumRemoval", "frustum_seeds", "separate_crowds"]
 
 #: Depth-image depths farther apart than this (+1% of the depth) belong to separate surfaces, m.
 DEPTH_IMAGE_GAP = 0.1
@@ -88,13 +88,15 @@ class FrustumRemoval(DetectionRemoval):
 
     def seeds(self, items: list[DetectionItem]) -> dict[int, np.ndarray]:
         seeds = {item.index: frustum_seeds(self, item, self.params) for item in items}
-        return separate_crowds(self, items, seeds, self.params)
+        lidar_only = [i for i in items if i.view.depth is None or not self.params.use_depth_image]
+        return separate_crowds(self, lidar_only, seeds, self.params)
 
 
 def separate_crowds(
     strategy: DetectionRemoval, items: list[DetectionItem], seeds: dict[int, np.ndarray], params: FrustumParams
 ) -> dict[int, np.ndarray]:
-    """Boxes whose first choices share one LiDAR object (without depth images): people in a crowd,
+    """Boxes whose first choices share one LiDAR object (``items``: boxes whose depth range came from
+    the LiDAR, without a depth image): people in a crowd,
     one partly hidden behind another, whose box holds more of the front one's points than of its own.
 
     Of two boxes sharing half the smaller one's points, the box centred on the object (all the points
@@ -105,7 +107,7 @@ def separate_crowds(
     """
     from scipy import sparse
 
-    lidar_only = [i for i in items if (i.view.depth is None or not params.use_depth_image) and len(seeds[i.index]) >= 3]
+    lidar_only = [i for i in items if len(seeds[i.index]) >= 3]
     for name in dict.fromkeys(i.view.name for i in lidar_only):
         boxes = [i for i in lidar_only if i.view.name == name]
         if len(boxes) < 2:

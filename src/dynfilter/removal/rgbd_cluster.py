@@ -68,7 +68,7 @@ from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
 from .cluster_matching import bounding_boxes, match_clusters
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
-from .frustum import FrustumParams, frustum_seeds
+from .frustum import FrustumParams, frustum_seeds, separate_crowds
 from .region_growing import slab_components, stacked_components
 from .small_stats import column_medians, segment_column_medians
 
@@ -144,6 +144,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         clusters: dict[int, np.ndarray] = {}
         jobs: list[ClusterJob] = []
         with_depth: list[DetectionItem] = []
+        lidar_only: list[DetectionItem] = []  # removed by the frustum method: its crowds are separated as there
         for item in items:
             if item.view.depth is None:
                 if item.view.name not in self._warned_no_depth:
@@ -154,13 +155,16 @@ class RgbdClusterRemoval(DetectionRemoval):
                         item.view.name,
                     )
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
+                lidar_only.append(item)
                 continue
             with_depth.append(item)
         for item, job in zip(with_depth, self.camera_points_all(with_depth)):
             if job is None:  # no depth in the box (beyond the depth camera's range): LiDAR only
                 seeds[item.index] = frustum_seeds(self, item, self.fallback)
+                lidar_only.append(item)
             elif job.points is not None:
                 jobs.append(job)
+        separate_crowds(self, lidar_only, seeds, self.fallback)
         # The clustering of every box of the frame in one labelling pass (voxel grid), then each box's object.
         for job, labels in zip(jobs, self.cluster_all(jobs)):
             cluster = self.object_cluster(job, labels)
