@@ -438,8 +438,8 @@ median (p95 4.2), `frustum` 2.1 (2.8), `rgbd-cluster-nn` + grow 4.7–5.1 (6.5).
 within 40 m in view): recall 0.373 / precision 0.694 without tiles, **0.695 / 0.755
 with `tiles = "2x2"`** (the Argoverse labels read as the kitti sensor reads them, bottom-centred; their
 `location` is the box's centre, see [detectors.md](detectors.md): centre-read, ground-truth boxes reach
-0.962 / 0.860 and the street setup -- `lidar-guided` with `profile = "street"` -- 0.547 / 0.971 within 40 m,
-12 of 19 people half removed, 0016 21 of 24, 2.7 full-image inferences). COCO person images, recall at precision ≥ 0.8: 0.741 (no
+0.922 / 0.867 and the street setup -- `lidar-guided` with `profile = "street"` -- 0.559 / 0.958 within 40 m,
+13 of 19 people half removed, 0016 21 of 24, 2.7-2.8 full-image inferences). COCO person images, recall at precision ≥ 0.8: 0.741 (no
 tiles), 0.815 (2×1). Detector: 16.4 ms median per 416×416 image with one thread
 (13.3 ms inference).
 

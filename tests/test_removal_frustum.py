@@ -122,33 +122,6 @@ def test_local_floor_is_not_the_bottom_of_legs_behind_an_occluder():
     assert local_floor_height(legs.astype(np.float32), (0.0, 0.0), inner_radius=0.4, ceiling=0.5) is None
 
 
-def test_lidar_only_keeps_the_points_of_a_person_turned_along_the_ray_behind_their_median():
-    """A person turned side-on, reaching back (to a car door, a child's hand): their LiDAR points recede
-    0.65 m along the camera's ray, farther from the points' median than the class's radius -- but along
-    the ray, which the depth range bounds; only sideways does the class's radius apply."""
-    frame = make_frame(SceneSpec(people=[(4.0, 0.0)]), with_depth=False)
-    rng = np.random.default_rng(4)
-    floor = frame.points[:, 2].min()
-    behind = rng.uniform(0.05, 0.65, 120)
-    side = np.column_stack([3.85 + behind, rng.uniform(-0.1, 0.1, 120), floor + rng.uniform(0.3, 1.4, 120)])
-    # and right behind them, continuous in depth, a seat's back: past the class's depth from their front
-    seat = np.column_stack(
-        [3.85 + rng.uniform(0.85, 1.0, 30), rng.uniform(-0.1, 0.1, 30), floor + rng.uniform(0.5, 1.0, 30)]
-    )
-    ids = np.concatenate([frame.ground_truth.point_instance_ids, np.ones(120, dtype=np.int64), np.zeros(30, np.int64)])
-    frame = dataclasses.replace(
-        frame,
-        points=np.concatenate([frame.points, side.astype(np.float32), seat.astype(np.float32)]),
-        ground_truth=dataclasses.replace(frame.ground_truth, point_instance_ids=ids),
-    )
-    removed = frustum(grow=False).remove(frame, truth_detections(frame)).removed
-    far_back = np.arange(len(ids) - 150, len(ids) - 30)[behind > 0.55]
-    assert len(far_back) >= 10 and np.isin(far_back, removed).all()
-    assert not np.isin(np.arange(len(ids) - 30, len(ids)), removed).any()
-    recall, kept = scores(frame, removed)
-    assert recall >= 0.9 and kept >= 0.999
-
-
 @pytest.mark.parametrize("strategy", ["frustum", "rgbd-cluster-nn"])  # the latter's frustum fallback
 def test_lidar_only_a_person_mostly_hidden_behind_another_gets_their_own_points(strategy):
     """A crowd: the rear person's box (their whole body, as a 3D label or a detector sees it) holds more

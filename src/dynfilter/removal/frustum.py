@@ -18,10 +18,9 @@ Both use the size prior (``size_prior``): groups farther than an object of the
 class's size can be with this box are background, and the groups' sample counts
 are weighted by how well the class's typical height fits the box at their depth.
 
-The range never exceeds the class's horizontal extent (from the LiDAR's nearest
-return in the group, the object's front, without a margin behind), and sideways --
-across the camera's ray -- the points are kept within the class's radius of their
-median (a car door beside a person stepping out of the car stays). With motion compensation
+The range never exceeds the class's horizontal extent, and sideways the points
+are kept within the class's radius of their median (a car door beside a person
+stepping out of the car stays). With motion compensation
 a tracked object's box is moved in the image by the projection of its
 displacement ``v * (t_lidar - t_camera)`` (and the depth range along with it).
 """
@@ -95,9 +94,9 @@ class FrustumRemoval(DetectionRemoval):
 def separate_crowds(
     strategy: DetectionRemoval, items: list[DetectionItem], seeds: dict[int, np.ndarray], params: FrustumParams
 ) -> dict[int, np.ndarray]:
-    """Boxes whose first choices share one LiDAR object (``items``: boxes whose depth range came from
-    the LiDAR, without a depth image): people in a crowd,
-    one partly hidden behind another, whose box holds more of the front one's points than of its own.
+    """Boxes whose first choices share one LiDAR object: people in a crowd, one partly hidden behind
+    another, whose box holds more of the front one's points than of its own (``items``: the boxes
+    whose depth range comes from the LiDAR, without a depth image).
 
     Of two boxes sharing half the smaller one's points, the box centred on the object (all the points
     both chose) keeps it; the other chooses again, once, without the points of every box it lost to,
@@ -107,14 +106,14 @@ def separate_crowds(
     """
     from scipy import sparse
 
-    lidar_only = [i for i in items if len(seeds[i.index]) >= 3]
-    for name in dict.fromkeys(i.view.name for i in lidar_only):
-        boxes = [i for i in lidar_only if i.view.name == name]
+    chosen = [i for i in items if len(seeds[i.index]) >= 3]
+    for name in dict.fromkeys(i.view.name for i in chosen):
+        boxes = [i for i in chosen if i.view.name == name]
         if len(boxes) < 2:
             continue
         projection = strategy.cameras.projection(boxes[0].view)
         first = [seeds[box.index] for box in boxes]
-        sizes = np.array([len(chosen) for chosen in first])
+        sizes = np.array([len(points) for points in first])
         points = np.concatenate(first)
         owner = np.repeat(np.arange(len(boxes)), sizes)
         columns = projection.uv[points, 0].astype(np.float64)
@@ -184,33 +183,24 @@ def _match(
     if len(candidates) == 0:
         return candidates
     depth = cameras.projection(item.view).depth[candidates]
-    extent = 2.0 * item.size.horizontal_radius
     group = image_group
     if group is None:
         group = _lidar_group(item, region, candidates, depth, cameras.projection(item.view).pixels[candidates], params)
-        if group is None:
-            return candidates[:0]
-        # The LiDAR's own nearest return is the object's front: it is no deeper than its class behind it.
-        near = group.near - params.depth_margin
-        far = min(group.far + params.depth_margin, group.near + extent)
-    else:
-        near = group.near + depth_shift - params.depth_margin
-        far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
+        depth_shift = 0.0  # the LiDAR already shows the object where it is now
+    if group is None:
+        return candidates[:0]
+    extent = 2.0 * item.size.horizontal_radius
+    near = group.near + depth_shift - params.depth_margin
+    far = min(group.far, group.near + extent) + depth_shift + params.depth_margin
     seeds = candidates[(depth >= near) & (depth <= far)]
     if len(seeds) < 3:
         return seeds
     # Sideways, too, the object is no wider than its class: a car door beside a person at the same
-    # depth stays (the box of a person stepping out of a car holds both). Only across the camera's
-    # ray: along it the depth range bounds the object, and the median lies on the person's front,
-    # which their points (turned side-on, reaching back) may recede from by more than the radius.
-    points = strategy.frame.points[seeds, :2]
-    centre = np.median(points, axis=0)
-    T = cameras.extrinsic(item.view)
-    ray = centre - (-T[:3, :3].T @ T[:3, 3])[:2]  # from the camera's centre, in the scan's frame
-    ray /= max(float(np.linalg.norm(ray)), 1e-6)
-    across = (points - centre) @ np.array([-ray[1], ray[0]])
+    # depth stays (the box of a person stepping out of a car holds both).
+    points = strategy.frame.points[seeds]
+    offset = points[:, :2] - np.median(points[:, :2], axis=0)
     reach = item.size.horizontal_radius + strategy.grow_margin
-    return seeds[np.abs(across) <= reach]
+    return seeds[np.einsum("ij,ij->i", offset, offset) <= reach * reach]
 
 
 def farthest_depth(item: DetectionItem) -> float:
