@@ -13,7 +13,8 @@ each with the default options, with ``thickness_tolerance = 0.3`` (suffix ``@thi
 
 Generated once from the per-detection code (commit 9b06dd5, main) so that the batched verification can
 be compared against it; the ``argoverse`` cases were re-recorded when their input changed (the
-``frustum`` strategy's separation of crowds; the other cases came out identical). Re-run only to deliberately change the reference:
+``frustum`` strategy's separation of crowds; the other cases came out identical). Re-run only to
+deliberately change the reference:
 
     cd tests && python data/make_verification_reference.py
 """
