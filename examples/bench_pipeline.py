@@ -26,7 +26,9 @@ run interleaved (``--repeats`` rounds, medians over the rounds):
   and threads of dynfilter's ``kiss-icp`` defaults: the reference;
 * ``dynfilter kiss-icp, no detection``;
 * ``dynfilter full (defaults)`` -- YOLOX-Nano, ``rgbd-cluster-nn``, ``kiss-icp``, every
-  option at its default (so overlapped where there are 2+ cores);
+  option at its default (so overlapped where there are 2+ cores) except the observers, as in
+  every dynfilter variant: ``[rerun] enabled = false``, ``[output] flush_every = 0``
+  (``QUIET_TABLES``: the reference logs and writes nothing);
 * ``dynfilter full, overlap = false``;
 * ``dynfilter full, verify off`` -- the defaults with ``[removal.verify] enabled = false``: what the
   LiDAR verification of every detection costs.
