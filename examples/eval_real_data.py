@@ -383,7 +383,12 @@ def argoverse_door_label_check(data: Path | None = None) -> dict:
     ground-truth boxes measures.
     """
     from dynfilter.geometry import transform_points
-    from dynfilter_sensors.kitti_formats import points_in_box_mask, read_calibration, read_object_labels
+    from dynfilter_sensors.kitti_formats import (
+        points_in_box_mask,
+        read_calibration,
+        read_object_labels,
+        read_velodyne_bin,
+    )
 
     data = data or shared_dir() / "data" / "argoverse_kitti_peds"
     stems = sorted(path.stem for path in (data / "label_2").glob("*.txt"))
@@ -391,7 +396,7 @@ def argoverse_door_label_check(data: Path | None = None) -> dict:
     scans = [
         transform_points(
             read_calibration(data / "calib" / f"{stem}.txt").T_cam0_velo,
-            np.fromfile(data / "velodyne" / f"{stem}.bin", dtype=np.float32).reshape(-1, 4)[:, :3],
+            read_velodyne_bin(data / "velodyne" / f"{stem}.bin")[0],
         )
         for stem in stems
     ]
