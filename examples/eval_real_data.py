@@ -421,7 +421,7 @@ def argoverse_door_label_check(data: Path | None = None) -> dict:
     for before, after in zip(frames[:-1], frames[1:]):
         for label in before:
             same = [other for other in after if key(other) == key(label)]
-            if len(same) != 1 or np.hypot(label.location[0], label.location[2]) > 20.0:
+            if len(same) != 1 or not _near(label):
                 continue  # ambiguous, or too far for the 0.1 s motion of a labelled box to matter
             move = float(np.linalg.norm(np.subtract(same[0].location, label.location)))
             if label.type.lower() == "car":
@@ -438,10 +438,17 @@ def argoverse_door_label_check(data: Path | None = None) -> dict:
     }
 
 
+#: Labels within this (m, on the ground plane of camera 0) are compared from frame to frame.
+NEAR_LABEL_M = 20.0
+
+
+def _near(label) -> bool:
+    return bool(np.hypot(label.location[0], label.location[2]) < NEAR_LABEL_M)
+
+
 def _is_door_person(label) -> bool:
     """The pedestrian label 0.94 m wide 7.6-8.1 m ahead (the others that wide are beyond 50 m)."""
-    near = np.hypot(label.location[0], label.location[2]) < 20.0
-    return label.type.lower() == "pedestrian" and label.dimensions[1] > 0.9 and near
+    return label.type.lower() == "pedestrian" and label.dimensions[1] > 0.9 and _near(label)
 
 
 def score_argoverse(
