@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 from ..projection import project_points
 from ..providers import option
@@ -104,8 +105,6 @@ def separate_crowds(
     sharing is counted for all pairs at once (a sparse product), so a detector returning hundreds of
     overlapping boxes costs one re-choice per box at most.
     """
-    from scipy import sparse
-
     chosen = [i for i in items if len(seeds[i.index]) >= 3]
     for name in dict.fromkeys(i.view.name for i in chosen):
         boxes = [i for i in chosen if i.view.name == name]
