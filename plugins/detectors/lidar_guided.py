@@ -52,7 +52,7 @@ from dynfilter.api import (
 
 from .model_store import dynamic_model, resolve_model
 from .tiling import tiles_problem
-from .yolo import InferenceParams, YoloDetector, YoloParams, _check_image, _View, letterbox
+from .yolo import InferenceParams, YoloDetector, YoloParams, _check_image, _View, letterbox, model_tensor
 
 __all__ = [
     "LidarGuidedDetector",
@@ -287,12 +287,7 @@ class LidarGuidedDetector(YoloDetector):
     def _crop_view(self, camera_index: int, image: np.ndarray, rect) -> _View:
         x0, y0, x1, y1 = rect
         canvas, box = letterbox(image[y0:y1, x0:x1], self.crop_input, self.crop_input, centred=self.layout.centred)
-        if self.layout.bgr:
-            canvas = canvas[:, :, ::-1]
-        tensor = canvas.transpose(2, 0, 1).astype(np.float32)
-        if self.layout.scale != 1.0:
-            tensor *= np.float32(self.layout.scale)
-        return _View(camera_index, rect, tensor, box)
+        return _View(camera_index, rect, model_tensor(canvas, self.layout), box)
 
     def describe(self) -> str:
         return (

@@ -61,6 +61,18 @@ def letterbox(
     return canvas, Letterbox(new_w / w, new_h / h, dx, dy)
 
 
+def model_tensor(canvas: np.ndarray, layout: Layout) -> np.ndarray:
+    """The 3 x H x W float32 model input of a letterboxed H x W x 3 uint8 RGB ``canvas``: channels in the
+    layout's order, scaled. The channel swap is OpenCV's (a contiguous copy): NumPy's reversed-channel
+    view makes the float conversion ~10x slower (1.7 ms on a 416 x 416 canvas)."""
+    if layout.bgr:
+        canvas = cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR)
+    tensor = canvas.transpose(2, 0, 1).astype(np.float32)
+    if layout.scale != 1.0:
+        tensor *= np.float32(layout.scale)
+    return tensor
+
+
 @dataclass
 class _View:
     """One model input: a camera image or a tile of it, and where its boxes go."""
@@ -246,12 +258,7 @@ class YoloDetector:
         for rect, (input_height, input_width) in zip(rects, sizes):
             x0, y0, x1, y1 = rect
             canvas, box = letterbox(image[y0:y1, x0:x1], input_height, input_width, centred=self.layout.centred)
-            if self.layout.bgr:
-                canvas = canvas[:, :, ::-1]
-            tensor = canvas.transpose(2, 0, 1).astype(np.float32)
-            if self.layout.scale != 1.0:
-                tensor *= np.float32(self.layout.scale)
-            views.append(_View(camera_index, rect, tensor, box))
+            views.append(_View(camera_index, rect, model_tensor(canvas, self.layout), box))
         return views
 
     def _infer_views(self, views: list[_View]) -> list[np.ndarray]:
