@@ -88,6 +88,25 @@ def test_crops_are_sized_so_the_person_fills_them_and_near_people_are_left_to_th
     assert capped == rects[:1]
 
 
+def test_a_crop_is_shared_only_by_proposals_whose_whole_person_it_holds():
+    from dynfilter_detectors.lidar_guided import CROP_MARGIN, PERSON_WIDTH_SHARE
+
+    view, params = _view(), CropParams()
+    full_scale = 416 / 1242
+    person_px = 721.5 * params.person_height / 30.0  # 40.9 px tall at 30 m, crops of 81.8 px
+    # 0.6 m beside the first person: wholly inside its crop. 1.4 m beside it (33.7 px): the proposal's
+    # centre is inside the first crop, its person is not (cut at the crop's edge): a crop of its own.
+    near = crop_rects(view, np.array([[30.0, 2.0, -0.8], [30.0, 2.6, -0.8]]), params, full_scale)
+    edge = crop_rects(view, np.array([[30.0, 2.0, -0.8], [30.0, 3.4, -0.8]]), params, full_scale)
+    assert len(near) == 1 and len(edge) == 2
+    u = 609.6 - 721.5 * 3.4 / 30.0
+    x0, _, x1, _ = edge[0]
+    assert x0 <= u < x1  # the old rule (the centre inside an earlier crop) would have shared it
+    x0, y0, x1, y1 = edge[1]
+    half = 0.5 * PERSON_WIDTH_SHARE * person_px
+    assert x0 + CROP_MARGIN * (x1 - x0) <= u - half and u + half <= x1 - CROP_MARGIN * (x1 - x0)
+
+
 def test_on_argoverse_the_crops_find_people_the_full_image_pass_misses(shared_dir):
     from dynfilter.config import build_provider as build
 

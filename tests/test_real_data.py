@@ -107,12 +107,15 @@ def test_argoverse_lidar_guided_crops_find_the_people_20_to_40_m_away(shared_dir
     # Measured, labels bottom-read: 20-40 m recall 0.77 at precision 0.77 (0.85 before the floor fix; full
     # image only: 0.39 / 0.82); <= 40 m 0.56 / 0.74, 11 of the 19 people with >= 5 points half removed (full
     # image only: 5). Centre-read, crop boxes kept from score 0.15: 20-40 m 0.81 / 0.97, <= 40 m 0.55 / 0.96,
-    # 12 of 19 half removed (11 with crop boxes from 0.3, the full image's threshold).
+    # 12 of 19 half removed (11 with crop boxes from 0.3, the full image's threshold); 15 of 19 (<= 40 m 0.605 /
+    # 0.955) since a crop is shared only by the proposals whose whole person it holds (13 before: the issue's
+    # 70 % is 14).
     assert band["recall"] >= 0.6 and band["precision"] >= 0.75
     assert within["recall"] >= 0.5 and within["precision"] >= 0.7
     assert centred["bands"]["20-40m"]["precision"] >= 0.9 and centred["within_40m"]["precision"] >= 0.9
     assert centred["bands"]["20-40m"]["recall"] >= 0.75
-    assert within["half_removed_5_points"] >= 9 and centred["within_40m"]["half_removed_5_points"] >= 12
+    assert within["half_removed_5_points"] >= 9
+    assert centred["within_40m"]["half_removed_5_points"] >= 0.7 * centred["within_40m"]["people_5_points"]
 
 
 def test_the_street_profile_gives_lidar_guided_tiles_where_there_is_no_scan(shared_dir):

@@ -12,7 +12,8 @@ mostly sky and road. The LiDAR says where people *can* be:
    ``full_pass_pixels`` tall in the full-image model input is left to the full-image
    pass; every other one gets a square crop around its projection, sized so that the
    person fills ``person_fill`` of it (never smaller than ``min_crop`` image pixels);
-   proposals inside an earlier crop share it; nearest first, at most ``max_crops``;
+   a proposal whose whole person (``PERSON_WIDTH_SHARE`` of its height wide) lies inside an earlier
+   crop shares it; nearest first, at most ``max_crops``;
    clusters wider than a person but of a person's height, up to ``max_group_footprint``
    (people side by side merge into one cluster), can propose one crop per piece of at most
    ``group_spacing`` along their long axis, after the person-sized ones (off by default: on
@@ -62,6 +63,14 @@ __all__ = [
     "crop_rects",
     "dynfilter_providers",
 ]
+
+
+#: A proposal's person box (for the test "an earlier crop holds it"): ``person_px`` tall, this share of
+#: it wide (arms and stride included), around the proposal's projection.
+PERSON_WIDTH_SHARE = 0.5
+#: ... held only if it lies this share of the crop's side inside its edges (the merge counts a box within
+#: 3 % of a crop's edge as cut by it).
+CROP_MARGIN = 0.05
 
 
 @dataclass(frozen=True)
@@ -221,8 +230,17 @@ def crop_rects(
         if person_px * full_scale >= params.full_pass_pixels:
             continue
         u, v = projection.uv[k]
-        if any(x0 <= u < x1 and y0 <= v < y1 for x0, y0, x1, y1 in rects):
-            continue  # an earlier crop already holds this proposal
+        # An earlier crop holds this proposal only if it holds the person whole: a person it cuts at an
+        # edge is missed or dropped as a fragment (a sidewalk group's crop ends at the next person's arm).
+        half_width, half_height = 0.5 * PERSON_WIDTH_SHARE * person_px, 0.5 * person_px
+        if any(
+            x0 + CROP_MARGIN * (x1 - x0) <= u - half_width
+            and u + half_width <= x1 - CROP_MARGIN * (x1 - x0)
+            and y0 + CROP_MARGIN * (y1 - y0) <= v - half_height
+            and v + half_height <= y1 - CROP_MARGIN * (y1 - y0)
+            for x0, y0, x1, y1 in rects
+        ):
+            continue
         side = int(min(max(params.min_crop, person_px / params.person_fill), width, height))
         x0 = int(np.clip(round(u - side / 2), 0, width - side))
         y0 = int(np.clip(round(v - side / 2), 0, height - side))
