@@ -158,7 +158,7 @@ def fit_ground_plane(
     percentile when there are too few points.
     """
     r2 = points[:, 0] ** 2 + points[:, 1] ** 2
-    near = points[r2 < radius**2]
+    near = points.take(np.flatnonzero(r2 < radius**2), axis=0)  # (take: a fraction of boolean indexing's cost)
     if len(near) < 10:
         near = points
     if len(near) == 0:
@@ -175,7 +175,7 @@ def fit_ground_plane(
     plane = np.array([0.0, 0.0, 0.5 * (edges[peak] + edges[peak + 1])])
     for _ in range(2):
         residual = np.abs(near[:, 0] * plane[0] + near[:, 1] * plane[1] + plane[2] - z)
-        inliers = near[residual < tolerance]
+        inliers = near.take(np.flatnonzero(residual < tolerance), axis=0)
         if len(inliers) < 10:
             break
         plane = _lstsq_plane(inliers)
@@ -306,14 +306,14 @@ def _cluster(points: np.ndarray, p: ClusterParams) -> ScanClusters:
         chosen = np.flatnonzero(point_local >= 0)
         order = chosen[np.argsort(point_local[chosen], kind="stable")]
         starts = np.searchsorted(point_local[order], np.arange(len(small)))
-        ordered = points[band_index[order]]
+        ordered = points.take(band_index[order], axis=0)
         minimum[small] = np.minimum.reduceat(ordered, starts, axis=0)
         maximum[small] = np.maximum.reduceat(ordered, starts, axis=0)
 
     # Feet and shoes: low points right below a cluster's cells join it.
     low = np.flatnonzero(crop & (height > p.floor_clearance) & (height <= p.ground_tolerance))
     if len(low):
-        distance, nearest = tree.query(points[low, :2], distance_upper_bound=p.voxel_size)
+        distance, nearest = tree.query(points.take(low, axis=0)[:, :2], distance_upper_bound=p.voxel_size)
         near = np.isfinite(distance)
         labels[low[near]] = cell_label[nearest[near]]
     return ScanClusters(
