@@ -585,16 +585,17 @@ def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) ->
     data = data or shared_dir() / "data" / "kitti_raw_traffic"
     options = {k: v for k, v in detector.items() if k != "name"}
     detect = build("detector", detector["name"], **options)
-    reference = build("detector", "yolo")
     frames = list(build("sensor", "kitti", path=data).frames())
-    one = np.stack([v.tensor for v in reference._views(0, frames[0].cameras[0].image)])
-    reference._infer(one)
+    # The reference runs on the detector's own onnxruntime session: a second session's idle threads spin
+    # after each run and slow the other session's (both times rose 30-80 %, the ratio varied 2.6-3.5).
+    one = np.stack([v.tensor for v in detect._views(0, frames[0].cameras[0].image, tiled=False)])
+    detect._infer(one)
     detect.detect(frames[0])  # warm-up
     stage, single = [], []
     for _ in range(repeats):
         for frame in frames:
             started = time.perf_counter()
-            reference._infer(one)
+            detect._infer(one)
             single.append((time.perf_counter() - started) * 1e3)
             started = time.perf_counter()
             detect.detect(frame)

@@ -87,7 +87,7 @@ class CropParams:
         "full-image model input get no crop (the full pass finds them), pixels",
         min=0.0,
     )
-    max_crops: int = option(6, "most crops per image (nearest proposals first)", min=0)
+    max_crops: int = option(4, "most crops per image (nearest proposals first)", min=0)
     min_range: float = option(3.0, "LiDAR clusters nearer than this are not proposals, m", min=0.0)
     max_range: float = option(60.0, "LiDAR clusters farther than this are not proposals, m", min=1.0)
     max_footprint: float = option(1.2, "largest horizontal extent of a proposal cluster, m", min=0.1)
