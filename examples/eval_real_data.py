@@ -637,7 +637,7 @@ def benchmark_setting(
     result["kitti_raw"] = kitti_raw_false_points(detector, removal, pipeline=pipeline)
     result["kitti_tracking_0016"] = tracking_boxes_found(detector)
     result["kitti_tracking_0001"] = tracking_boxes_found(detector, "0001")
-    result["timing"] = detector_time(detector)
+    result["timing"] = detector_time(detector, repeats=3)
     return result
 
 
