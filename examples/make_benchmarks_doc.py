@@ -342,6 +342,22 @@ def long_runs_list(simulated: dict, loopback: dict) -> str:
     )
 
 
+def street_setup(real_data: dict) -> str:
+    """Issue 16 (``eval_real_data.py``): the latest run's ground-truth boxes and street setup, centre-read
+    labels, people within 40 m in view."""
+    runs = real_data["issue16"]
+    street = runs[[key for key in runs if key.endswith(":street profile")][-1]]
+    truth = street["argoverse_ground_truth_scores"]["centre"]["all"]["within_40m"]
+    found = street["argoverse_scores"]["centre"]["all"]["within_40m"]
+    return (
+        f"{truth['recall']:.3f} / {truth['precision']:.3f} and the street setup -- `lidar-guided` with "
+        f'`profile = "street"` -- {found["recall"]:.3f} / {found["precision"]:.3f} within 40 m,\n'
+        f"{found['half_removed_5_points']} of {found['people_5_points']} people half removed, 0016 "
+        f"{street['kitti_tracking_0016']['found']} of {street['kitti_tracking_0016']['ground_truth']}, KITTI raw "
+        f"{street['kitti_raw']['false_points']} false points, {street['timing']['ratio']:.1f} full-image inferences"
+    )
+
+
 def render(results_dir: Path = RESULTS) -> str:
     """The whole of ``docs/benchmarks.md``: the prose below with its tables filled in from ``results_dir``."""
     backends = [read_summary(results_dir / name) for name in BACKEND_FILES]
@@ -357,6 +373,7 @@ def render(results_dir: Path = RESULTS) -> str:
             )
         ),
         "recorded_table": recorded_table(read_summary(results_dir / "pipeline_recorded.json")),
+        "street_setup": street_setup(read_summary(results_dir / "real_data.json")),
         "backends_table": backends_table(backends),
         "backend_speed": backend_speed_list(backends),
         "long_map_fall": long_map_fall(backends[1]),
@@ -438,8 +455,7 @@ median (p95 4.2), `frustum` 2.1 (2.8), `rgbd-cluster-nn` + grow 4.7–5.1 (6.5).
 within 40 m in view): recall 0.373 / precision 0.694 without tiles, **0.695 / 0.755
 with `tiles = "2x2"`** (the Argoverse labels read as the kitti sensor reads them, bottom-centred; their
 `location` is the box's centre, see [detectors.md](detectors.md): centre-read, ground-truth boxes reach
-0.922 / 0.867 and the street setup -- `lidar-guided` with `profile = "street"` -- 0.559 / 0.958 within 40 m,
-13 of 19 people half removed, 0016 21 of 24, 2.7-2.8 full-image inferences). COCO person images, recall at precision ≥ 0.8: 0.741 (no
+{{street_setup}}). COCO person images, recall at precision ≥ 0.8: 0.741 (no
 tiles), 0.815 (2×1). Detector: 16.4 ms median per 416×416 image with one thread
 (13.3 ms inference).
 
