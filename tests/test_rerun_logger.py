@@ -142,6 +142,18 @@ def test_images_are_jpeg_and_depth_png_that_decode_to_the_frame(tmp_path):
     assert decoded.dtype == np.uint16 and decoded[0, 0] == 0 and decoded[10, 10] == 234  # centimetres
 
 
+def test_voxel_thin_keeps_the_first_point_of_each_voxel_in_scan_order():
+    rng = np.random.default_rng(3)
+    points = (rng.normal(size=(5000, 3)) * [8.0, 8.0, 1.0]).astype(np.float32)
+    points[7] = np.nan
+    for far in (None, 1e5, 1e13):  # the last: too many voxels for one int64 key each
+        cloud = points if far is None else np.vstack([points, [[far, far, far]]]).astype(np.float64)
+        finite = cloud[np.isfinite(cloud).all(axis=1)]
+        cells = np.floor(finite / 0.1).astype(np.int64)
+        first = np.sort(np.unique(cells, axis=0, return_index=True)[1])  # the reference: row-wise unique
+        assert np.array_equal(voxel_thin(cloud, 0.1), finite[first])
+
+
 def test_voxel_thin_keeps_one_point_per_voxel():
     points = np.array([[0.01, 0.01, 0.01], [0.02, 0.03, 0.04], [0.5, 0.5, 0.5], [np.nan, 0, 0]], np.float32)
     assert voxel_thin(points, 0.1).tolist() == points[[0, 2]].tolist()

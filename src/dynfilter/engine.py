@@ -135,7 +135,10 @@ class Engine:
         start = time.perf_counter()
         motion_prior = checked_motion_prior(state.previous, frame, self.sensor_label)
         point_times = None if frame.point_times is None else frame.point_times[kept]
-        pose, report = self.backend.register(frame, frame.points[kept], point_times, motion_prior)
+        # (take: boolean indexing of an N x 3 scan costs ~2x; 2.5 ms on a 114k-point HDL-64 scan)
+        pose, report = self.backend.register(
+            frame, frame.points.take(np.flatnonzero(kept), axis=0), point_times, motion_prior
+        )
         timings["register"] = _ms_since(start)
 
         state.previous = frame
@@ -184,7 +187,7 @@ def finite_subset(frame: Frame, mask: np.ndarray) -> Frame:
         truth = replace(truth, point_instance_ids=pick(truth.point_instance_ids))
     return replace(
         frame,
-        points=frame.points[mask],
+        points=frame.points.take(np.flatnonzero(mask), axis=0),
         intensity=pick(frame.intensity),
         ring=pick(frame.ring),
         point_times=pick(frame.point_times),

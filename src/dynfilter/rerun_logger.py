@@ -42,7 +42,9 @@ def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
     """An H x W x 3 uint8 RGB image as JPEG bytes."""
     import cv2
 
-    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    # (OpenCV's channel swap: a copy of NumPy's reversed-channel view costs ~3x as much)
+    bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
+    ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError(f"OpenCV could not encode a {rgb.shape} image as JPEG")
     return data.tobytes()
@@ -64,17 +66,33 @@ def encode_depth_png(depth_m: np.ndarray, step_mm: int) -> bytes:
 def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """One point per occupied voxel (the first), for display; all points when ``voxel_size`` is 0."""
     points = np.asarray(points)
-    finite = np.isfinite(points).all(axis=1)
-    if voxel_size <= 0 or not finite.any():
+    if voxel_size <= 0:
         return points
-    points = points[finite]
+    finite = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+    if not finite.any():
+        return points
+    if not finite.all():
+        points = points.take(np.flatnonzero(finite), axis=0)
     cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    extent = cells.max(axis=0) + 1
+    cells -= np.minimum.reduceat(cells, [0], axis=0)[0]  # (an N x 3 min(axis=0) reduces row by row: slow)
+    extent = np.maximum.reduceat(cells, [0], axis=0)[0] + 1
+    voxels = int(extent[0]) * int(extent[1]) * int(extent[2])  # (Python ints: no int64 overflow)
+    if voxels >= 1 << 62:  # a box too large for one integer per voxel (far-off points at a fine voxel)
+        return points.take(np.sort(np.unique(cells, axis=0, return_index=True)[1]), axis=0)
     # One integer per voxel (row-major over the occupied box): a 1-D unique is ~10x a row-wise one.
     keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-    _, first = np.unique(keys, return_index=True)
-    return points[np.sort(first)]
+    bits = int(len(points) - 1).bit_length()
+    if voxels < 1 << (62 - bits):
+        # Each key with its row number in the low bits, sorted once: the first row of each voxel starts its
+        # run. The same rows as np.unique(return_index=True), whose stable argsort costs ~4x this sort.
+        packed = np.sort((keys << bits) | np.arange(len(keys), dtype=np.int64))
+        starts = np.empty(len(packed), dtype=bool)
+        starts[0] = True
+        np.not_equal(packed[1:] >> bits, packed[:-1] >> bits, out=starts[1:])
+        first = packed[starts] & ((1 << bits) - 1)
+    else:  # too many voxels to pack a row number beside each
+        first = np.unique(keys, return_index=True)[1]
+    return points.take(np.sort(first), axis=0)
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -133,13 +151,14 @@ class RerunLogger:
         pose = result.pose
         self._log(paths.LIDAR, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         kept, removed = result.kept, result.removal.removed
+        kept_rows = np.flatnonzero(kept)
+        # (rows by take: boolean and fancy indexing of an N x 3 scan cost ~4x as much)
+        kept_points, removed_points = frame.points.take(kept_rows, axis=0), frame.points.take(removed, axis=0)
         self._log(
             paths.KEPT,
-            rr.Points3D(
-                voxel_thin(frame.points[kept], self.options["scan_voxel_size"]), colors=KEPT_COLOUR, radii=0.02
-            ),
+            rr.Points3D(voxel_thin(kept_points, self.options["scan_voxel_size"]), colors=KEPT_COLOUR, radii=0.02),
         )
-        self._log(paths.REMOVED, rr.Points3D(frame.points[removed], colors=REMOVED_COLOUR, radii=0.04))
+        self._log(paths.REMOVED, rr.Points3D(removed_points, colors=REMOVED_COLOUR, radii=0.04))
         rejected = _rejected_detections(result)
         rejected_indices = {r.index for r in getattr(result.removal, "rejected", None) or []}
         used = [d for i, d in enumerate(result.detections) if i not in rejected_indices]
@@ -148,7 +167,7 @@ class RerunLogger:
                 view,
                 [(d, None) for d in used if d.camera == view.name],
                 [(d, why) for d, why in rejected if getattr(d, "camera", None) == view.name],
-                frame.points[removed],
+                removed_points,
             )
         self._log_tracks(result.removal)
         self._log_trajectory(pose, frame.ground_truth)
@@ -158,7 +177,7 @@ class RerunLogger:
         for stage, milliseconds in result.timings_ms.items():
             self._log(f"{paths.TIMING}/{stage}", rr.Scalars(milliseconds))
         self._log(f"{paths.COUNTS}/removed_points", rr.Scalars(len(removed)))
-        self._log(f"{paths.COUNTS}/kept_points", rr.Scalars(int(np.count_nonzero(kept))))
+        self._log(f"{paths.COUNTS}/kept_points", rr.Scalars(len(kept_rows)))
         self._previous_index = frame.index
         self.frames += 1
 
