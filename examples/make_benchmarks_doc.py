@@ -468,13 +468,14 @@ same machine measured 28.6 / 48.0 / 33.7 ms (1.18×); one on the previous machin
 set `[detector] intra_op_threads = 1` with `[pipeline] overlap = true`. The `map` stage (the map
 {{pipeline_map}}
 
-**On recorded data** (`bench_pipeline.py --recorded --frames 120 --repeats 3`, a quiet machine; the files
-read from disk; KISS-ICP's own `KissICP` on the same scans with dynfilter's voxel, range and threads
-is the reference, interleaved, medians of 3). *Loop* is `summary.json`'s `throughput`, the mean
-pass of the frame loop (a robot streaming for hours); *finish* is the one-off end (map, overview,
-files). The default pipeline cannot reach 1.3x the reference on this CPU: one bare inference,
-decoding two PNGs and KISS-ICP's registration alone are about 48 ms of CPU per frame, at least 24 ms
-on two cores, 1.38x the reference before any removal ([speed.md](speed.md)).
+**On recorded data** (`bench_pipeline.py --recorded --frames 120 --repeats 3`, no other job on the
+machine; the files read from disk; KISS-ICP's own `KissICP` on the same scans with dynfilter's voxel,
+range and threads is the reference, interleaved, medians of 3). *Loop* is `summary.json`'s
+`throughput`, the mean pass of the frame loop (a robot streaming for hours); *finish* is the one-off
+end (map, overview, files). The shared machine's speed varies from day to day (the reference's own
+time is in the table: compare ratios, not milliseconds). The default pipeline cannot reach 1.3x the
+reference on this CPU: one bare inference, decoding two PNGs and KISS-ICP's registration alone need
+about 1.4-1.5x the reference on two cores before any removal ([speed.md](speed.md)).
 
 {{recorded_table}}
 
