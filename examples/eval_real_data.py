@@ -587,7 +587,7 @@ def detector_time(detector: dict, data: Path | None = None, repeats: int = 1) ->
     detect = build("detector", detector["name"], **options)
     frames = list(build("sensor", "kitti", path=data).frames())
     # The reference runs on the detector's own onnxruntime session: a second session's idle threads spin
-    # after each run and slow the other session's (both times rose 30-80 %, the ratio varied 2.6-3.5).
+    # after each run and slow the other session's, unevenly (docs/detectors.md, round 10).
     one = np.stack([v.tensor for v in detect._views(0, frames[0].cameras[0].image, tiled=False)])
     detect._infer(one)
     detect.detect(frames[0])  # warm-up

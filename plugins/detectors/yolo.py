@@ -64,7 +64,7 @@ def letterbox(
 def model_tensor(canvas: np.ndarray, layout: Layout) -> np.ndarray:
     """The 3 x H x W float32 model input of a letterboxed H x W x 3 uint8 RGB ``canvas``: channels in the
     layout's order, scaled. The channel swap is OpenCV's (a contiguous copy): NumPy's reversed-channel
-    view makes the float conversion ~10x slower (1.7 ms on a 416 x 416 canvas)."""
+    view makes the float conversion ~10x slower (docs/speed.md)."""
     if layout.bgr:
         canvas = cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR)
     tensor = canvas.transpose(2, 0, 1).astype(np.float32)

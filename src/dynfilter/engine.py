@@ -135,7 +135,7 @@ class Engine:
         start = time.perf_counter()
         motion_prior = checked_motion_prior(state.previous, frame, self.sensor_label)
         point_times = None if frame.point_times is None else frame.point_times[kept]
-        # (take: boolean indexing of an N x 3 scan costs ~2x; 2.5 ms on a 114k-point HDL-64 scan)
+        # (take: boolean indexing of an N x 3 scan costs ~2x as much, on the critical path of every frame)
         pose, report = self.backend.register(
             frame, frame.points.take(np.flatnonzero(kept), axis=0), point_times, motion_prior
         )
