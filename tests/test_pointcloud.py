@@ -47,3 +47,9 @@ def test_the_voxel_map_in_runs_equals_one_sorted_insertion():
     assert all(
         np.array_equal(a, b) for a, b in zip(unique_keys_first(repeated), np.unique(repeated, return_index=True))
     )
+    # ... and with the key bound given (the index packed beside each key), and with one too large to pack.
+    for bound in (50, 1 << 60):
+        assert all(
+            np.array_equal(a, b)
+            for a, b in zip(unique_keys_first(repeated, bound=bound), np.unique(repeated, return_index=True))
+        )

@@ -31,12 +31,22 @@ def voxel_downsample_indices(points: np.ndarray, voxel_size: float) -> np.ndarra
     return np.sort(first)
 
 
-def unique_keys_first(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def unique_keys_first(keys: np.ndarray, bound: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The sorted distinct keys and, for each, the index of its first occurrence (``np.unique``'s
     ``return_index``): the same result, with NumPy's fast unstable sort instead of a stable one
-    (the first occurrence is the smallest index of each run of equal keys)."""
+    (the first occurrence is the smallest index of each run of equal keys).
+
+    ``bound``: every key lies in ``[0, bound)``, when the caller knows it. If the index then fits in the
+    int64 beside the key, each key is sorted with its index in the low bits (one sort of values instead
+    of an argsort and a gather: about half the time)."""
     if len(keys) == 0:
         return keys[:0], np.empty(0, dtype=np.int64)
+    bits = int(len(keys) - 1).bit_length()
+    if bound is not None and bound <= 1 << (62 - bits):
+        packed = np.sort((keys.astype(np.int64) << bits) | np.arange(len(keys), dtype=np.int64))
+        sorted_keys = packed >> bits
+        starts = np.flatnonzero(np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1])))
+        return sorted_keys[starts], packed[starts] & ((1 << bits) - 1)
     order = np.argsort(keys)
     sorted_keys = keys[order]
     starts = np.flatnonzero(np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1])))

@@ -23,6 +23,7 @@ from . import rerun_blueprint as paths
 from .geometry import invert
 from .hookspecs import hookimpl
 from .outputs import RECORDING_FILE
+from .pointcloud import unique_keys_first
 from .projection import project_points
 
 __all__ = ["RerunLogger", "encode_jpeg", "encode_depth_png", "voxel_thin"]
@@ -81,18 +82,7 @@ def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
         return points.take(np.sort(np.unique(cells, axis=0, return_index=True)[1]), axis=0)
     # One integer per voxel (row-major over the occupied box): a 1-D unique is ~10x a row-wise one.
     keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-    bits = int(len(points) - 1).bit_length()
-    if voxels < 1 << (62 - bits):
-        # Each key with its row number in the low bits, sorted once: the first row of each voxel starts its
-        # run. The same rows as np.unique(return_index=True), whose stable argsort costs ~4x this sort.
-        packed = np.sort((keys << bits) | np.arange(len(keys), dtype=np.int64))
-        starts = np.empty(len(packed), dtype=bool)
-        starts[0] = True
-        np.not_equal(packed[1:] >> bits, packed[:-1] >> bits, out=starts[1:])
-        first = packed[starts] & ((1 << bits) - 1)
-    else:  # too many voxels to pack a row number beside each
-        first = np.unique(keys, return_index=True)[1]
-    return points.take(np.sort(first), axis=0)
+    return points.take(np.sort(unique_keys_first(keys, bound=voxels)[1]), axis=0)
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
