@@ -534,3 +534,47 @@ def test_ctrl_c_exits_130_and_keeps_the_outputs(tmp_path):
     assert 2 <= summary["frames"] < 200
     assert len(read_trajectory(run / "trajectory.tum")[1]) == summary["frames"]
     assert sorted(read_removed(run / "removed.npz")) == list(range(summary["frames"]))
+
+
+def _interrupted_in_frame_done(kitti: Path, output: Path, signals: int, after=lambda: None) -> list[str]:
+    """Run on ``kitti`` with ``signals`` Ctrl-Cs sent from inside the first observer of frame 3;
+    returns what ran of ``after`` (called once the signals are sent)."""
+    import signal
+
+    ran: list[str] = []
+
+    def interrupt() -> None:
+        for _ in range(signals):
+            signal.raise_signal(signal.SIGINT)
+        ran.append("after")
+        after()
+
+    validated = validate_config(_kitti_dict(kitti))
+    observer = _AfterFrame(3, interrupt)
+    validated.registry.manager.register(observer)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            Pipeline(validated, output).run()
+    finally:
+        validated.registry.manager.unregister(observer)
+    return ran
+
+
+def test_ctrl_c_while_observers_take_a_frame_waits_for_all_of_them(kitti, tmp_path):
+    # The signal lands while the first observer has frame 3 and the output writer not yet:
+    # the frame is handed to every observer before the run stops, so the counts agree.
+    output = tmp_path / "run"
+    assert _interrupted_in_frame_done(kitti, output, signals=1) == ["after"]
+    summary = summary_of(output)
+    assert summary["status"] == "interrupted" and summary["frames"] == 4
+    assert len(read_trajectory(output / "trajectory.tum")[1]) == 4
+    assert sorted(read_removed(output / "removed.npz")) == [0, 1, 2, 3]
+
+
+def test_a_second_ctrl_c_stops_a_hanging_observer_at_once(kitti, tmp_path):
+    import signal
+
+    # The second Ctrl-C is not held: it interrupts the observer itself.
+    assert _interrupted_in_frame_done(kitti, tmp_path / "run", signals=2) == []
+    # And the run's handlers are the ones from before it.
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -27,6 +27,7 @@ from .engine import Engine, EngineState, UnusableFrame
 from .errors import InputError, PluginError, RunTerminated
 from .frame_map import FrameMap
 from .frame_source import FrameSource
+from .held_signals import held_signals
 from .observers import RunObservers, log_follow_on
 from .outputs import SUMMARY_FILE, write_json
 from .overlap import Prepared, prepared_frames
@@ -159,11 +160,13 @@ class Pipeline:
                 self._frame_map.poison(str(error))
                 raise
             result = replace(result, timings_ms={**prepared.timings_ms, **result.timings_ms})
-            self.stats.count(result, result.timings_ms)
-            self._frame_map.new_frame()
-            start = time.perf_counter()
-            observers.frame_done(run, result)
-            observed_ms = (time.perf_counter() - start) * 1000.0
+            # Counted and handed to every observer, or neither: a Ctrl-C waits for the hand-over.
+            with held_signals():
+                self.stats.count(result, result.timings_ms)
+                self._frame_map.new_frame()
+                start = time.perf_counter()
+                observers.frame_done(run, result)
+                observed_ms = (time.perf_counter() - start) * 1000.0
             self.stats.timings_ms["map"].append(self._frame_map.fetch_ms)
             self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms + removal_observed_ms[0])
             if flush_every and self.stats.frames % flush_every == 0:
