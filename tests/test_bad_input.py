@@ -578,3 +578,19 @@ def test_a_second_ctrl_c_stops_a_hanging_observer_at_once(kitti, tmp_path):
     assert _interrupted_in_frame_done(kitti, tmp_path / "run", signals=2) == []
     # And the run's handlers are the ones from before it.
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_held_signals_deliver_sigterm_to_the_handler_installed_before():
+    import signal
+
+    from dynfilter.held_signals import held_signals
+
+    seen: list[str] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append("handler"))
+    try:
+        with held_signals():
+            signal.raise_signal(signal.SIGTERM)
+            seen.append("body finished")
+        assert seen == ["body finished", "handler"]
+    finally:
+        signal.signal(signal.SIGTERM, previous)

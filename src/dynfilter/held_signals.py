@@ -42,13 +42,13 @@ def held_signals() -> Iterator[None]:
             return
         pending.append(signum)
 
-    for signum in HELD_SIGNALS:
-        handler = signal.getsignal(signum)
-        if handler is signal.SIG_IGN or handler is None:
-            continue  # ignored (nohup) or installed outside Python: leave it alone
-        previous[signum] = handler
-        signal.signal(signum, hold)
-    try:
+    try:  # (a signal between two installs still finds every handler restored)
+        for signum in HELD_SIGNALS:
+            handler = signal.getsignal(signum)
+            if handler is signal.SIG_IGN or handler is None:
+                continue  # ignored (nohup) or installed outside Python: leave it alone
+            previous[signum] = handler
+            signal.signal(signum, hold)
         yield
     finally:
         _restore(previous)

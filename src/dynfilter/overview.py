@@ -161,6 +161,8 @@ def draw_overview(
     # Beside the axes, never over the map: loc="best" tests every scattered point (0.35 s on 120 frames).
     axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, markerscale=6)
     axes.grid(True, linewidth=0.3)
-    figure.tight_layout()
+    # Fixed margins in inches (tick labels and title; the legend on the right) instead of
+    # tight_layout, which draws the whole figure once more to measure them.
+    figure.subplots_adjust(left=0.8 / 10, right=1.0 - 1.9 / 10, bottom=0.55 / height, top=1.0 - 0.4 / height)
     with atomic_path(Path(path)) as temporary:
         figure.savefig(temporary, format="png")
