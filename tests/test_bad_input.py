@@ -583,7 +583,7 @@ def test_a_second_ctrl_c_stops_a_hanging_observer_at_once(kitti, tmp_path):
 def test_held_signals_deliver_sigterm_to_the_handler_installed_before():
     import signal
 
-    from dynfilter.held_signals import held_signals
+    from dynfilter.run_signals import held_signals
 
     seen: list[str] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append("handler"))

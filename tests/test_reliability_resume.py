@@ -167,6 +167,40 @@ def test_sigterm_flushes_the_outputs_and_exits_143(tmp_path):
     assert sorted(read_removed(run / "removed.npz")) == list(range(summary["frames"]))
 
 
+@pytest.mark.parametrize(("signum", "code", "said"), [(signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
+def test_a_flood_of_signals_still_gives_whole_outputs_and_the_exit_code(tmp_path, signum, code, said):
+    # A user hammering Ctrl-C (or a supervisor repeating SIGTERM): the first stops the run, the rest
+    # land in the flush, the generator's clean-up and the exit; before, they gave tracebacks, a
+    # process killed by the signal (exit -2 / -15) and a summary left "running".
+    run = tmp_path / "run"
+    process = start_dynfilter(
+        "run",
+        "examples/corridor.toml",
+        "--output",
+        run,
+        "--no-progress",
+        *lidar_only_corridor(400, flush_every=1),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        _wait_for_flushed(run, 2, process)
+        for _ in range(20):
+            process.send_signal(signum)
+            time.sleep(0.003)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == code, stderr
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr
+    assert "already stopping" in stderr
+    summary = summary_of(run)
+    assert summary["status"] == "interrupted" and said in summary["interrupted"]
+    assert len(read_trajectory(run / "trajectory.tum")[1]) == summary["frames"]
+    assert sorted(read_removed(run / "removed.npz")) == list(range(summary["frames"]))
+
+
 # -- 12. Ctrl-C with overlap and a slow detector --------------------------------------------------
 
 SLOW_DETECTOR = textwrap.dedent('''

@@ -22,7 +22,6 @@ import sys
 try:  # a Ctrl-C while the command line itself is being imported ends cleanly too
     import json
     import logging
-    import signal
     from pathlib import Path
 
     import click
@@ -39,6 +38,8 @@ EXIT_TERMINATED = 128 + 15
 # A bug is not caught: Python prints its traceback and exits with 1.
 
 _INTERRUPTED = "interrupted: outputs cover the frames processed so far"
+#: Whether the command runs as this process's command line (True) or for an in-process caller.
+_WHOLE_PROCESS = [False]
 
 
 class _Group(click.Group):
@@ -47,6 +48,7 @@ class _Group(click.Group):
         # The arguments given (in-process callers, click's CliRunner), else the command line.
         argv = kwargs.get("args", args[0] if args else None)
         debug = "--debug" in (sys.argv[1:] if argv is None else list(argv))
+        _WHOLE_PROCESS[0] = argv is None  # the command line of this process, which exits when it ends
         try:
             return super().main(*args, **kwargs)
         except click.exceptions.Exit as exit_:
@@ -127,11 +129,8 @@ def run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir
     143 SIGTERM; 1 a bug.
     """
     # SIGTERM is handled as Ctrl-C: the run stops, flushes its outputs and says "interrupted".
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
+    with _stop_signals():
         _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _run(config, input_path, overrides, max_frames, output_dir, spawn, resume_dir, overwrite, no_progress):
@@ -201,17 +200,18 @@ def relay(config, overrides, max_frames, output_dir, overwrite, no_progress):
     """Live relay: filtered VLP-16 packets out to [relay] address:port (docs/relay.md)."""
     from .relay import format_relay, relay_command
 
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)  # stops, flushes, as for run
-    try:
+    with _stop_signals():  # stops, flushes, as for run
         summary = relay_command(config, overrides, output_dir, max_frames, overwrite, not no_progress)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     _print_run(summary)
     click.echo(format_relay(summary["relay"]))
 
 
-def _raise_terminated(signum, frame):
-    raise RunTerminated()
+def _stop_signals():
+    """The run commands' Ctrl-C and SIGTERM (:func:`.run_signals.stop_signals`); ignored after the first
+    when this process exits next (run from the command line, not by an in-process caller)."""
+    from .run_signals import stop_signals
+
+    return stop_signals(leave_ignored=_WHOLE_PROCESS[0])
 
 
 def _print_run(summary: dict) -> None:
@@ -473,7 +473,7 @@ def format_timings(summary: dict) -> str:
 # Registered last: the command takes the shared --set option and run helpers defined above.
 from .scans_out.filter_command import make_filter_command  # noqa: E402
 
-main.add_command(make_filter_command(_set_option, _print_run, _raise_terminated))
+main.add_command(make_filter_command(_set_option, _print_run, _stop_signals))
 from .cli_batch import batch  # noqa: E402 -- its own module; Ray is imported only when a batch runs
 
 main.add_command(batch)

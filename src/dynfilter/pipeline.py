@@ -27,12 +27,12 @@ from .engine import Engine, EngineState, UnusableFrame
 from .errors import InputError, PluginError, RunTerminated
 from .frame_map import FrameMap
 from .frame_source import FrameSource
-from .held_signals import held_signals
 from .observers import RunObservers, log_follow_on
 from .outputs import SUMMARY_FILE, write_json
 from .overlap import Prepared, prepared_frames
 from .removal.stage import RemovalStage
 from .run_folder import RunFolder
+from .run_signals import held_signals
 from .run_summary import STAGES, RunStats
 from .thread_plan import limit_blas_threads, thread_plan
 from .types import RunContext
@@ -135,7 +135,8 @@ class Pipeline:
             interrupted = _interruption(error)
             raise
         finally:
-            self._final_summary = self._finish(run, observers, interrupted)
+            with held_signals(stopping=True):  # the outputs are written whole, whatever else arrives
+                self._final_summary = self._finish(run, observers, interrupted)
 
     def _process_frames(self, run: RunContext, observers: RunObservers) -> None:
         state = EngineState()
@@ -149,32 +150,39 @@ class Pipeline:
 
         on_removed = frame_removed if observers.watch_removal else None
         passed = time.perf_counter()
-        for prepared in self._prepared_frames():
-            removal_observed_ms[0] = 0.0
-            try:
-                result = self.engine.step(prepared.frame, state, prepared.detections, on_removed)
-            except UnusableFrame as unusable:
-                self._skip(unusable.index, unusable.reason)
-                continue
-            except PluginError as error:  # a backend's garbage pose: its map is not fetched again
-                self._frame_map.poison(str(error))
-                raise
-            result = replace(result, timings_ms={**prepared.timings_ms, **result.timings_ms})
-            # Counted and handed to every observer, or neither: a Ctrl-C waits for the hand-over.
-            with held_signals():
-                self.stats.count(result, result.timings_ms)
-                self._frame_map.new_frame()
-                start = time.perf_counter()
-                observers.frame_done(run, result)
-                observed_ms = (time.perf_counter() - start) * 1000.0
-            self.stats.timings_ms["map"].append(self._frame_map.fetch_ms)
-            self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms + removal_observed_ms[0])
-            if flush_every and self.stats.frames % flush_every == 0:
-                self._write_summary(None, running=True)
-            self._progress_update()
-            now = time.perf_counter()
-            self.stats.frame_wall_ms.append((now - passed) * 1000.0)
-            passed = now
+        prepared_frames = self._prepared_frames()
+        try:
+            for prepared in prepared_frames:
+                removal_observed_ms[0] = 0.0
+                try:
+                    result = self.engine.step(prepared.frame, state, prepared.detections, on_removed)
+                except UnusableFrame as unusable:
+                    self._skip(unusable.index, unusable.reason)
+                    continue
+                except PluginError as error:  # a backend's garbage pose: its map is not fetched again
+                    self._frame_map.poison(str(error))
+                    raise
+                result = replace(result, timings_ms={**prepared.timings_ms, **result.timings_ms})
+                # Counted and handed to every observer, or neither: a Ctrl-C waits for the hand-over.
+                with held_signals():
+                    self.stats.count(result, result.timings_ms)
+                    self._frame_map.new_frame()
+                    start = time.perf_counter()
+                    observers.frame_done(run, result)
+                    observed_ms = (time.perf_counter() - start) * 1000.0
+                self.stats.timings_ms["map"].append(self._frame_map.fetch_ms)
+                self.stats.timings_ms["observe"].append(observed_ms - self._frame_map.fetch_ms + removal_observed_ms[0])
+                if flush_every and self.stats.frames % flush_every == 0:
+                    self._write_summary(None, running=True)
+                self._progress_update()
+                now = time.perf_counter()
+                self.stats.frame_wall_ms.append((now - passed) * 1000.0)
+                passed = now
+        finally:
+            # The reading worker stopped here, not whenever the garbage collector closes the generator
+            # (where a further Ctrl-C would print "Exception ignored in ...").
+            with held_signals(stopping=True):
+                prepared_frames.close()
         if self.stats.frames == 0:
             raise InputError(
                 f"no frame could be read from {self._input_name()}{self._skips_text()}; nothing was processed"

@@ -9,7 +9,6 @@ trajectory, removed.npz, summary.json) go to ``--run-dir`` (default ``runs/<time
 
 from __future__ import annotations
 
-import signal
 from pathlib import Path
 
 import click
@@ -59,7 +58,7 @@ def filter_recording(
     return run_pipeline(config, output_dir=run_dir, max_frames=max_frames, progress=progress, overwrite=overwrite)
 
 
-def make_filter_command(set_option, print_run, raise_terminated) -> click.Command:
+def make_filter_command(set_option, print_run, stop_signals) -> click.Command:
     """The ``filter`` command, given the command line's shared ``--set`` option and run helpers
     (passed in: this module never imports :mod:`dynfilter.cli`, which may be running as ``__main__``)."""
 
@@ -101,8 +100,7 @@ def make_filter_command(set_option, print_run, raise_terminated) -> click.Comman
         Resume an interrupted one with dynfilter run --resume RUN_DIR (the run folder it printed).
         """
         # SIGTERM is handled as Ctrl-C (as by dynfilter run): the bag or folder is finished up to the last frame.
-        previous = signal.signal(signal.SIGTERM, raise_terminated)
-        try:
+        with stop_signals():
             summary = filter_recording(
                 input_path,
                 output,
@@ -115,8 +113,6 @@ def make_filter_command(set_option, print_run, raise_terminated) -> click.Comman
                 overwrite=overwrite,
                 progress=not no_progress,
             )
-        finally:
-            signal.signal(signal.SIGTERM, previous)
         print_run(summary)
         click.echo(f"filtered scans in {Path(output).absolute()}")
 

@@ -1,0 +1,121 @@
+"""How a run takes Ctrl-C (SIGINT) and SIGTERM: the first stops it, its outputs are always written whole.
+
+* :func:`stop_signals` (the commands ``run``, ``relay``, ``filter``): the first signal stops the
+  run (``KeyboardInterrupt``, or :class:`.errors.RunTerminated` for SIGTERM, so that systemd and
+  ``docker stop`` get the same orderly stop); later ones are ignored while it writes its outputs.
+  A user pressing Ctrl-C five times gets exit 130 and whole outputs, not a traceback from the
+  middle of a flush or a process killed by the default action.
+* :func:`held_signals` (the driver, :mod:`.pipeline`): a frame counts as processed once every
+  observer has seen it, so the summary's frame count, the trajectory, ``removed.npz``, the scans
+  and the metrics cover the same frames. A signal arriving in the middle of that hand-over (one
+  observer has the frame, the next not yet) is held until it ends, then delivered to the handler
+  installed before; a second one during the same hand-over is delivered at once (Ctrl-C twice
+  leaves an observer that hangs). With ``stopping`` (the final write of the outputs), signals
+  are dropped: the run is ending anyway.
+
+Python only lets the main thread install signal handlers, and delivers signals to the main thread
+only; elsewhere (a run in a worker thread) these are no-ops.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from .errors import RunTerminated
+
+__all__ = ["held_signals", "stop_signals", "STOP_SIGNALS"]
+
+log = logging.getLogger("dynfilter.pipeline")
+
+#: The signals a run stops on.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+ALREADY_STOPPING = "already stopping: the outputs are being written (kill -9 abandons them)"
+_LAST_TOLD = [-float("inf")]  # when ALREADY_STOPPING was last logged (time.monotonic)
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextmanager
+def stop_signals(*, leave_ignored: bool = False) -> Iterator[None]:
+    """The first of :data:`STOP_SIGNALS` in the body raises (``KeyboardInterrupt`` / ``RunTerminated``),
+    later ones are ignored. On leaving, the handlers from before are put back; with ``leave_ignored``
+    (the command line, whose process exits next) they stay ignored once a signal has stopped the run,
+    so that one more landing on the way out cannot kill the process before it reports."""
+    if not _in_main_thread():
+        yield
+        return
+    fired: list[int] = []
+
+    def stop(signum, frame) -> None:
+        fired.append(signum)
+        if len(fired) > 1:
+            _tell_already_stopping()
+            return
+        raise RunTerminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    previous = {}
+    try:
+        for signum in STOP_SIGNALS:
+            previous[signum] = signal.signal(signum, stop)
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, signal.SIG_IGN if fired and leave_ignored else handler)
+
+
+@contextmanager
+def held_signals(*, stopping: bool = False) -> Iterator[None]:
+    """Hold :data:`STOP_SIGNALS` for the ``with`` body; deliver a held one on leaving it (``stopping``:
+    drop them)."""
+    if not _in_main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {}
+
+    def hold(signum, frame) -> None:
+        if stopping:  # the run is ending and writing its outputs
+            _tell_already_stopping()
+            return
+        if pending:  # the second one: give up holding and deliver it now
+            pending.clear()
+            _restore(previous)
+            signal.raise_signal(signum)
+            return
+        pending.append(signum)
+
+    try:  # (a signal between two installs still finds every handler restored)
+        for signum in STOP_SIGNALS:
+            handler = signal.getsignal(signum)
+            if handler is signal.SIG_IGN or handler is None:
+                continue  # ignored (nohup) or installed outside Python: leave it alone
+            previous[signum] = handler
+            signal.signal(signum, hold)
+        yield
+    finally:
+        _restore(previous)
+        if pending:
+            # Raised again against the restored handler: KeyboardInterrupt for Ctrl-C, the
+            # command line's RunTerminated for SIGTERM, the default action otherwise.
+            signal.raise_signal(pending[0])
+
+
+def _tell_already_stopping() -> None:
+    """Say that further signals are ignored, once for a flood of them (not again within 5 s of one)."""
+    now = time.monotonic()
+    if now - _LAST_TOLD[0] > 5.0:
+        log.warning(ALREADY_STOPPING)
+    _LAST_TOLD[0] = now
+
+
+def _restore(previous: dict) -> None:
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
+    previous.clear()
