@@ -571,11 +571,16 @@ def test_ctrl_c_while_observers_take_a_frame_waits_for_all_of_them(kitti, tmp_pa
     assert sorted(read_removed(output / "removed.npz")) == [0, 1, 2, 3]
 
 
-def test_a_second_ctrl_c_stops_a_hanging_observer_at_once(kitti, tmp_path):
+def test_more_ctrl_c_during_the_hand_over_are_held_too(kitti, tmp_path, caplog):
     import signal
 
-    # The second Ctrl-C is not held: it interrupts the observer itself.
-    assert _interrupted_in_frame_done(kitti, tmp_path / "run", signals=2) == []
+    # Five Ctrl-C in the first observer: the frame still reaches every observer (one let through at once
+    # once interrupted a bag part's sqlite set-up, and the bag was lost), then the run stops, once.
+    output = tmp_path / "run"
+    assert _interrupted_in_frame_done(kitti, output, signals=5) == ["after"]
+    assert summary_of(output)["frames"] == 4
+    assert len(read_trajectory(output / "trajectory.tum")[1]) == 4
+    assert "already stopping" in caplog.text
     # And the run's handlers are the ones from before it.
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 

@@ -284,3 +284,44 @@ def test_an_organised_padded_cloud_keeps_its_shape_in_flag_mode():
     assert (dropped.height, dropped.width) == (1, 6)
     kept = np.asarray(dropped.data).reshape(6, dense.point_step)
     np.testing.assert_array_equal(kept, np.delete(rows.reshape(8, dense.point_step), [0, 5], axis=0))
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "ros1"])
+def test_a_part_whose_set_up_fails_leaves_the_earlier_parts_to_the_merge(tmp_path, monkeypatch, storage):
+    # A Ctrl-C inside a new part's sqlite set-up (or a full disk there) left a half-open writer as the
+    # current part; rosbags cannot close it, so the merge at the end failed and the whole bag was lost.
+    from rosbags.typesys import Stores, get_typestore
+
+    from dynfilter.scans_out import bag_parts
+    from dynfilter.scans_out.bag_parts import BagParts, ConnectionSpec, open_bag_reader
+
+    store = get_typestore(Stores.ROS1_NOETIC if storage == "ros1" else Stores.ROS2_HUMBLE)
+    message = store.types["std_msgs/msg/String"](data="kept")
+    data = (
+        store.serialize_ros1(message, "std_msgs/msg/String")
+        if storage == "ros1"
+        else store.serialize_cdr(message, "std_msgs/msg/String")
+    )
+    path = tmp_path / ("out.bag" if storage == "ros1" else "out")
+    parts = BagParts(path, storage, [ConnectionSpec("/chatter", "std_msgs/msg/String")], store)
+    parts.write(0, 1_000, data)
+    parts.flush()  # part 0: one whole bag
+    real = bag_parts._open_writer
+
+    def interrupted_in_open(*args):
+        writer = real(*args)
+
+        def open_():  # as a Ctrl-C in the middle of rosbags' Writer.open: nothing usable set up
+            raise KeyboardInterrupt
+
+        writer.open = open_
+        return writer
+
+    monkeypatch.setattr(bag_parts, "_open_writer", interrupted_in_open)
+    with pytest.raises(KeyboardInterrupt):
+        parts.write(0, 2_000, data)
+    monkeypatch.setattr(bag_parts, "_open_writer", real)
+    parts.merge()
+    with open_bag_reader(path, storage) as reader:
+        assert [timestamp for _, timestamp, _ in reader.messages()] == [1_000]
+    assert not path.with_name(path.name + ".parts").exists()

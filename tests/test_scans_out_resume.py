@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import time
 
 import numpy as np
 import pytest
 from reliability_helpers import dynfilter, start_dynfilter
 from rosbags.highlevel import AnyReader
+from test_bad_input import summary_of
 from test_scans_out_bags import LIDAR, bag_messages, write_input_bag
 
 from dynfilter.config import build_provider
@@ -103,3 +105,33 @@ def test_killed_kitti_folder_lists_only_whole_scans_and_resume_finishes_it(tmp_p
         labels = np.fromfile(out / "labels" / f"{frame.index:06d}.label", np.uint32)
         assert len(labels) == len(frame.points)
         np.testing.assert_array_equal(np.flatnonzero(labels != STATIC), removed[frame.index])
+
+
+def test_a_flood_of_ctrl_c_leaves_the_filtered_bag_whole(tmp_path):
+    # Found by hammering Ctrl-C: a signal let through during a frame's hand-over broke a new bag part's
+    # sqlite set-up, the merge at the end failed and no bag was left at all.
+    from reliability_helpers import write_kitti_folder
+
+    kitti = write_kitti_folder(tmp_path / "kitti", 300, images=False)
+    out, run = tmp_path / "out", tmp_path / "run"
+    process = start_dynfilter(
+        "filter", kitti, "--output", out, "--format", "rosbag", "--run-dir", run, "--no-progress",
+        "--set", "output.flush_every=1", "--set", "rerun.enabled=false",
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while len(_parts(out)) < 3:
+            assert process.poll() is None and time.monotonic() < deadline, "the run did not get far enough"
+            time.sleep(0.01)
+        for _ in range(20):
+            process.send_signal(signal.SIGINT)
+            time.sleep(0.003)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    frames = summary_of(run)["frames"]
+    with AnyReader([out]) as reader:
+        scans = [t for c, t, _ in reader.messages() if c.topic == "/points"]
+    assert 3 <= len(scans) == frames

@@ -9,9 +9,10 @@
   observer has seen it, so the summary's frame count, the trajectory, ``removed.npz``, the scans
   and the metrics cover the same frames. A signal arriving in the middle of that hand-over (one
   observer has the frame, the next not yet) is held until it ends, then delivered to the handler
-  installed before; a second one during the same hand-over is delivered at once (Ctrl-C twice
-  leaves an observer that hangs). With ``stopping`` (the final write of the outputs), signals
-  are dropped: the run is ending anyway.
+  installed before; more during the same hand-over are held too (an interrupt in the middle of
+  a bag part's sqlite set-up lost the whole bag). With ``stopping`` (the final write of the
+  outputs), signals are dropped: the run is ending anyway. An observer that hangs is left with
+  ``kill -9``, which the warning names; the files then stay at their last flush, whole.
 
 Python only lets the main thread install signal handlers, and delivers signals to the main thread
 only; elsewhere (a run in a worker thread) these are no-ops.
@@ -61,6 +62,7 @@ def stop_signals(*, leave_ignored: bool = False) -> Iterator[None]:
         raise RunTerminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
     previous = {}
+    _LAST_TOLD[0] = -float("inf")  # a new command: its first flood is told of
     try:
         for signum in STOP_SIGNALS:
             previous[signum] = signal.signal(signum, stop)
@@ -81,15 +83,13 @@ def held_signals(*, stopping: bool = False) -> Iterator[None]:
     previous = {}
 
     def hold(signum, frame) -> None:
-        if stopping:  # the run is ending and writing its outputs
+        # While stopping the run is ending and writing its outputs; otherwise only the first is
+        # delivered, once the frame is handed over.
+        if stopping or pending:
             _tell_already_stopping()
             return
-        if pending:  # the second one: give up holding and deliver it now
-            pending.clear()
-            _restore(previous)
-            signal.raise_signal(signum)
-            return
         pending.append(signum)
+        _LAST_TOLD[0] = -float("inf")  # a new stop: say it once for the signals that follow
 
     try:  # (a signal between two installs still finds every handler restored)
         for signum in STOP_SIGNALS:

@@ -123,13 +123,20 @@ class BagParts:
         scratch = self.parts_dir / ".writing"
         remove_bag(scratch)
         scratch.mkdir()
-        self._writing = scratch / f"{self._number:04d}{suffix}"
-        self._writer = _open_writer(self._writing, self.storage)
-        self._writer.open()
-        self._connections = {
-            index: _add_connection(self._writer, self.storage, spec, self.typestore)
-            for index, spec in enumerate(self.specs)
-        }
+        writing = scratch / f"{self._number:04d}{suffix}"
+        writer = _open_writer(writing, self.storage)
+        try:
+            writer.open()
+            connections = {
+                index: _add_connection(writer, self.storage, spec, self.typestore)
+                for index, spec in enumerate(self.specs)
+            }
+        except BaseException:
+            # Half open (a full disk, an interrupt inside sqlite): never kept as the current part, so the
+            # merge at the end still finds the parts flushed before (rosbags cannot close such a writer).
+            remove_bag(scratch)
+            raise
+        self._writer, self._writing, self._connections = writer, writing, connections
 
     def flush(self) -> None:
         """Close the current part (a whole bag from now on), if any message went into it."""
