@@ -168,6 +168,10 @@ class PersonVerifier:
         self.params = params = params or VerifyParams()
         self.sizes = sizes or ClassSizes(list(params.class_sizes), params.default_size)
 
+    def _above_floor(self, indices: np.ndarray, z: np.ndarray, cluster: ObjectCluster) -> np.ndarray:
+        """The strategy's points of a detection clear of its object's floor (the road under the feet stays)."""
+        return indices[z.take(indices) > cluster.floor + self.params.floor_clearance]
+
     def apply(self, frame: Frame, detections: list[Detection], result: RemovalResult) -> RemovalResult:
         """``result`` with the rejected detections' points taken out (and verified ones grown whole)."""
         from .person_extent import whole_object
@@ -194,7 +198,7 @@ class PersonVerifier:
             if problem is not None and problem[0] == "wide" and detection.score >= self.params.confident_score:
                 # Wider than the class yet no taller: a confident detection against a lower object (a
                 # person at a car door) keeps what the strategy matched; growing would take the car.
-                kept[index] = indices[columns[2].take(indices) > cluster.floor + self.params.floor_clearance]
+                kept[index] = self._above_floor(indices, columns[2], cluster)
                 continue
             if problem is not None:
                 rejected.append(Rejection(index, detection, problem[1], len(indices)))
@@ -210,7 +214,7 @@ class PersonVerifier:
                     ground_band=self.params.ground_band,
                 )
             else:
-                kept[index] = indices[columns[2].take(indices) > cluster.floor + self.params.floor_clearance]
+                kept[index] = self._above_floor(indices, columns[2], cluster)
         # The union of what is kept, and the points the strategy removed without any detection (none
         # today) as they were: flags over the scan (np.unique / np.union1d sort; these are sorted already).
         removed_flags = np.zeros(len(points), dtype=bool)
