@@ -8,6 +8,7 @@ import importlib.util
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -245,3 +246,55 @@ def test_automatic_thread_counts_are_pinned_to_what_the_task_declares(recordings
     assert recording.table["detector"]["intra_op_threads"] == 1  # 0 (automatic) would take every core of the node
     assert (recording.num_cpus, recording.memory_mb) == (2.0, 1800)
     assert recording.table["sensor"] == {"name": "kitti", "path": str(recordings / "recordings" / "world-0")}
+
+
+def test_ctrl_c_on_the_driver_records_the_stopped_runs_and_the_next_batch_resumes_them(recordings, tmp_path):
+    # Before, an interrupted batch wrote no batch.json at all (the write came after the cancel, which the
+    # KeyboardInterrupt skipped), and a second Ctrl-C during the cancel's wait cut that short too.
+    from reliability_helpers import start_dynfilter
+
+    inputs = tmp_path / "recordings"
+    for seed in (0, 1):
+        bench.write_simulated_recording(inputs / f"world-{seed}", 150, seed)
+    out = tmp_path / "out"
+    arguments = [
+        "batch",
+        recordings / "pipeline.toml",
+        inputs / "*",
+        "--output",
+        out,
+        "--no-progress",
+        "--workers",
+        "2",
+    ]
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    process = start_dynfilter(*arguments, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not all(_flushed(out / f"world-{seed}") >= 4 for seed in (0, 1)):
+            assert process.poll() is None and time.monotonic() < deadline, "the batch did not get far enough"
+            time.sleep(0.05)
+        for _ in range(5):  # the later ones land in the cancel's wait
+            process.send_signal(signal.SIGINT)
+            time.sleep(0.01)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    results = json.loads((out / "batch.json").read_text())
+    rows = {row["name"]: row for row in results["recordings"]}
+    assert sorted(rows) == ["world-0", "world-1"] and (out / "batch.png").is_file()
+    for name, row in rows.items():
+        summary = json.loads((out / name / "summary.json").read_text())
+        assert summary["status"] == "interrupted" and row["error_kind"] == "interrupted"
+        assert row["frames"] == summary["frames"] < 150
+    again = dynfilter(*arguments, env=env, timeout=300)
+    assert again.returncode == 0, again.stderr
+    rows = json.loads((out / "batch.json").read_text())["recordings"]
+    assert [(row["status"], row["frames"]) for row in rows] == [("complete", 150)] * 2
+    assert all(row["resumed_frames"] > 0 for row in rows)
+
+
+def _flushed(run: Path) -> int:
+    trajectory = run / "trajectory.tum"
+    return len(trajectory.read_text().splitlines()) if trajectory.is_file() else 0

@@ -100,11 +100,23 @@ def held_signals(*, stopping: bool = False) -> Iterator[None]:
             signal.signal(signum, hold)
         yield
     finally:
+        handlers = dict(previous)
         _restore(previous)
         if pending:
-            # Raised again against the restored handler: KeyboardInterrupt for Ctrl-C, the
-            # command line's RunTerminated for SIGTERM, the default action otherwise.
-            signal.raise_signal(pending[0])
+            _deliver(pending[0], handlers.get(pending[0]))
+
+
+def _deliver(signum: int, handler) -> None:
+    """Hand a held signal to the handler that was installed before: KeyboardInterrupt for Ctrl-C, the
+    command line's RunTerminated for SIGTERM, the default action for SIG_DFL.
+
+    The handler is called, not the signal raised again: a Ray worker blocks SIGINT in its threads (it
+    cancels a task with ``_thread.interrupt_main``, which runs the handler), so a raised SIGINT would
+    stay pending and the cancelled task ran to its end."""
+    if callable(handler):
+        handler(signum, None)
+    else:
+        signal.raise_signal(signum)
 
 
 def _tell_already_stopping() -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..run_folder import RunFolder
+from ..run_signals import held_signals
 from ..thread_plan import available_cores
 from .plan import Recording, plan_batch
 from .report import BATCH_PLOT, plot_batch, write_results
@@ -161,12 +162,37 @@ class _Batch:
             if bar is not None:
                 bar.close()
             if pending:  # an interrupted batch: each run flushes its outputs; the next invocation resumes them
-                for ref in pending:
-                    ray.cancel(ref)  # a KeyboardInterrupt in the task: the run stops as on Ctrl-C
-                ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
+                # Further Ctrl-C are dropped meanwhile: the wait is bounded, and batch.json is still written.
+                with held_signals(stopping=True):
+                    self._stop(pending)
         results = self._write()
         plot_batch(results, self.out / BATCH_PLOT)
         return results
+
+    def _stop(self, pending: dict) -> None:
+        """Cancel the running recordings, wait for their runs to flush, and record them as they stopped."""
+        import ray
+
+        for ref in pending:
+            ray.cancel(ref)  # a KeyboardInterrupt in the task: the run stops as on Ctrl-C
+        ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
+        for recording in pending.values():
+            self.records[recording.name] = self._stopped_record(recording)
+        plot_batch(self._write(), self.out / BATCH_PLOT)
+
+    def _stopped_record(self, recording: Recording) -> dict:
+        """A cancelled recording's record, from the summary its run left (the next batch resumes it)."""
+        job, reason = self._job(recording), "interrupted with the batch (Ctrl-C); the next run of the batch resumes it"
+        try:
+            summary = recording.previous_summary(self.out)
+        except UserError as error:
+            return failed_record(job, "interrupted", f"{reason}; its summary: {error}", None)
+        if summary is None:
+            return failed_record(job, "interrupted", f"{reason} (before its first frame)", None)
+        record = record_from_summary(job, summary, None, reused=False)
+        if record["status"] == "complete":
+            return record
+        return {**record, "error": summary.get("interrupted") or reason, "error_kind": "interrupted"}
 
     def _result(self, ref, recording: Recording) -> dict:
         import ray
