@@ -8,8 +8,10 @@ loopback sender with packet loss and pauses.
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -122,6 +124,38 @@ def start_dynfilter(*args, **kwargs) -> subprocess.Popen:
     kwargs.setdefault("stdout", subprocess.DEVNULL)
     kwargs.setdefault("stderr", subprocess.DEVNULL)
     return subprocess.Popen([sys.executable, "-m", "dynfilter.cli", *map(str, args)], cwd=REPO, **kwargs)
+
+
+def flushed_poses(run: Path) -> int:
+    """The poses in a run folder's ``trajectory.tum`` (0 before its first flush)."""
+    trajectory = Path(run) / "trajectory.tum"
+    return len(trajectory.read_text().splitlines()) if trajectory.is_file() else 0
+
+
+def signal_when_ready(
+    process: subprocess.Popen,
+    ready,
+    signum: int = signal.SIGINT,
+    *,
+    count: int = 1,
+    gap: float = 0.003,
+    timeout: float = 180,
+) -> str:
+    """Once ``ready()`` holds (the process still running), send it ``count`` signals ``gap`` s apart;
+    its stderr once it has ended (it is killed if it outlives the test)."""
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            assert process.poll() is None, f"it ended (exit {process.returncode}) before it was ready to signal"
+            assert time.monotonic() < deadline, "it did not get far enough in time"
+            time.sleep(0.01)
+        for _ in range(count):
+            process.send_signal(signum)
+            time.sleep(gap)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    return stderr
 
 
 def load_long_run():

@@ -251,7 +251,7 @@ def test_automatic_thread_counts_are_pinned_to_what_the_task_declares(recordings
 def test_ctrl_c_on_the_driver_records_the_stopped_runs_and_the_next_batch_resumes_them(recordings, tmp_path):
     # Before, an interrupted batch wrote no batch.json at all (the write came after the cancel, which the
     # KeyboardInterrupt skipped), and a second Ctrl-C during the cancel's wait cut that short too.
-    from reliability_helpers import start_dynfilter
+    from reliability_helpers import flushed_poses, signal_when_ready, start_dynfilter
 
     inputs = tmp_path / "recordings"
     for seed in (0, 1):
@@ -269,17 +269,8 @@ def test_ctrl_c_on_the_driver_records_the_stopped_runs_and_the_next_batch_resume
     ]
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
     process = start_dynfilter(*arguments, env=env, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 180
-        while not all(_flushed(out / f"world-{seed}") >= 4 for seed in (0, 1)):
-            assert process.poll() is None and time.monotonic() < deadline, "the batch did not get far enough"
-            time.sleep(0.05)
-        for _ in range(5):  # the later ones land in the cancel's wait
-            process.send_signal(signal.SIGINT)
-            time.sleep(0.01)
-        _, stderr = process.communicate(timeout=120)
-    finally:
-        process.kill()
+    ready = lambda: all(flushed_poses(out / f"world-{seed}") >= 4 for seed in (0, 1))  # noqa: E731
+    stderr = signal_when_ready(process, ready, count=5, gap=0.01)  # the later ones land in the cancel's wait
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     results = json.loads((out / "batch.json").read_text())
     rows = {row["name"]: row for row in results["recordings"]}
@@ -293,8 +284,3 @@ def test_ctrl_c_on_the_driver_records_the_stopped_runs_and_the_next_batch_resume
     rows = json.loads((out / "batch.json").read_text())["recordings"]
     assert [(row["status"], row["frames"]) for row in rows] == [("complete", 150)] * 2
     assert all(row["resumed_frames"] > 0 for row in rows)
-
-
-def _flushed(run: Path) -> int:
-    trajectory = run / "trajectory.tum"
-    return len(trajectory.read_text().splitlines()) if trajectory.is_file() else 0

@@ -21,9 +21,11 @@ import pytest
 from reliability_helpers import (
     REPO,
     dynfilter,
+    flushed_poses,
     invoke,
     kitti_config,
     lidar_only_corridor,
+    signal_when_ready,
     start_dynfilter,
     write_kitti_folder,
 )
@@ -139,25 +141,17 @@ def test_resume_with_tracking_and_moving_clusters_is_bit_identical(tmp_path):
 CORRIDOR_RUN = lidar_only_corridor(400, flush_every=2)
 
 
+def _start_corridor(run: Path, settings: list[str]) -> subprocess.Popen:
+    return start_dynfilter(
+        "run", "examples/corridor.toml", "--output", run, "--no-progress", *settings,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
 def test_sigterm_flushes_the_outputs_and_exits_143(tmp_path):
     run = tmp_path / "run"
-    process = start_dynfilter(
-        "run",
-        "examples/corridor.toml",
-        "--output",
-        run,
-        "--no-progress",
-        *CORRIDOR_RUN,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        _wait_for_flushed(run, 2, process)
-        process.send_signal(signal.SIGTERM)
-        _, stderr = process.communicate(timeout=60)
-    finally:
-        process.kill()
+    process = _start_corridor(run, CORRIDOR_RUN)
+    stderr = signal_when_ready(process, lambda: flushed_poses(run) >= 2, signal.SIGTERM)
     assert process.returncode == 143, stderr
     assert "Traceback" not in stderr and "terminated (SIGTERM)" in stderr
     summary = summary_of(run)
@@ -173,25 +167,8 @@ def test_a_flood_of_signals_still_gives_whole_outputs_and_the_exit_code(tmp_path
     # land in the flush, the generator's clean-up and the exit; before, they gave tracebacks, a
     # process killed by the signal (exit -2 / -15) and a summary left "running".
     run = tmp_path / "run"
-    process = start_dynfilter(
-        "run",
-        "examples/corridor.toml",
-        "--output",
-        run,
-        "--no-progress",
-        *lidar_only_corridor(400, flush_every=1),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        _wait_for_flushed(run, 2, process)
-        for _ in range(20):
-            process.send_signal(signum)
-            time.sleep(0.003)
-        _, stderr = process.communicate(timeout=60)
-    finally:
-        process.kill()
+    process = _start_corridor(run, lidar_only_corridor(400, flush_every=1))
+    stderr = signal_when_ready(process, lambda: flushed_poses(run) >= 2, signum, count=20)
     assert process.returncode == code, stderr
     assert "Traceback" not in stderr and "Exception ignored" not in stderr
     assert "already stopping" in stderr

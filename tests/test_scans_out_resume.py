@@ -110,7 +110,7 @@ def test_killed_kitti_folder_lists_only_whole_scans_and_resume_finishes_it(tmp_p
 def test_a_flood_of_ctrl_c_leaves_the_filtered_bag_whole(tmp_path):
     # Found by hammering Ctrl-C: a signal let through during a frame's hand-over broke a new bag part's
     # sqlite set-up, the merge at the end failed and no bag was left at all.
-    from reliability_helpers import write_kitti_folder
+    from reliability_helpers import signal_when_ready, write_kitti_folder
 
     kitti = write_kitti_folder(tmp_path / "kitti", 300, images=False)
     out, run = tmp_path / "out", tmp_path / "run"
@@ -119,17 +119,7 @@ def test_a_flood_of_ctrl_c_leaves_the_filtered_bag_whole(tmp_path):
         "--set", "output.flush_every=1", "--set", "rerun.enabled=false",
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 120
-        while len(_parts(out)) < 3:
-            assert process.poll() is None and time.monotonic() < deadline, "the run did not get far enough"
-            time.sleep(0.01)
-        for _ in range(20):
-            process.send_signal(signal.SIGINT)
-            time.sleep(0.003)
-        _, stderr = process.communicate(timeout=120)
-    finally:
-        process.kill()
+    stderr = signal_when_ready(process, lambda: len(_parts(out)) >= 3, count=20)
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     frames = summary_of(run)["frames"]
     with AnyReader([out]) as reader:
