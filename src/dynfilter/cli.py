@@ -398,7 +398,7 @@ def demo(overrides, max_frames, output_dir, spawn, no_progress, print_config):
     if print_config:
         click.echo(demo_config.read_text(encoding="utf-8"), nl=False)
         return
-    with resources.as_file(demo_config) as config_path:
+    with _stop_signals(), resources.as_file(demo_config) as config_path:  # Ctrl-C and SIGTERM as for run
         summary = run_pipeline(
             config_path,
             output_dir=output_dir,
