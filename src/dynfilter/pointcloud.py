@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["voxel_keys", "voxel_downsample_indices", "unique_keys_first", "VoxelMap"]
+__all__ = ["voxel_keys", "voxel_downsample_indices", "unique_keys_first", "column_min", "column_max", "VoxelMap"]
 
 # Voxel coordinates are packed into one int64: 21 bits per axis, offset to be positive.
 _BITS = 21
@@ -17,6 +17,17 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64) + _OFFSET
     cells &= _MASK
     return (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
+
+
+def column_min(values: np.ndarray) -> np.ndarray:
+    """``values.min(axis=0)`` of a non-empty N x D array (few columns), the same numbers: NumPy reduces
+    such an array along axis 0 row by row, 5-20x slower than one ``reduceat`` segment (docs/speed.md)."""
+    return np.minimum.reduceat(values, [0], axis=0)[0]
+
+
+def column_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=0)`` of a non-empty N x D array (see :func:`column_min`)."""
+    return np.maximum.reduceat(values, [0], axis=0)[0]
 
 
 def voxel_downsample_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:

@@ -23,7 +23,7 @@ from . import rerun_blueprint as paths
 from .geometry import invert
 from .hookspecs import hookimpl
 from .outputs import RECORDING_FILE
-from .pointcloud import unique_keys_first
+from .pointcloud import column_max, column_min, unique_keys_first
 from .projection import project_points
 
 __all__ = ["RerunLogger", "encode_jpeg", "encode_depth_png", "voxel_thin"]
@@ -75,8 +75,8 @@ def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
     if not finite.all():
         points = points.take(np.flatnonzero(finite), axis=0)
     cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= np.minimum.reduceat(cells, [0], axis=0)[0]  # (an N x 3 min(axis=0) reduces row by row: slow)
-    extent = np.maximum.reduceat(cells, [0], axis=0)[0] + 1
+    cells -= column_min(cells)
+    extent = column_max(cells) + 1
     voxels = int(extent[0]) * int(extent[1]) * int(extent[2])  # (Python ints: no int64 overflow)
     if voxels >= 1 << 62:  # a box too large for one integer per voxel (far-off points at a fine voxel)
         return points.take(np.sort(np.unique(cells, axis=0, return_index=True)[1]), axis=0)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ..pointcloud import column_max, column_min
 from .class_sizes import ObjectSize
 from .floor import local_floor_height, local_floor_heights
 from .person_shape import thickness
@@ -74,17 +75,6 @@ class ObjectCluster:
         if self.measured_thickness is None:
             self.measured_thickness, self.thickness_xy = thickness(self.thickness_xy), None
         return self.measured_thickness
-
-
-def _column_min(values: np.ndarray) -> np.ndarray:
-    """``values.min(axis=0)`` of an N x 2 array: NumPy reduces the rows of an N x 2 array one by one, ten
-    times slower than the columns of its transposed copy."""
-    return values.T.copy().min(axis=1)
-
-
-def _column_max(values: np.ndarray) -> np.ndarray:
-    """``values.max(axis=0)`` of an N x 2 array (see :func:`_column_min`)."""
-    return values.T.copy().max(axis=1)
 
 
 def _column_sums(values: np.ndarray) -> np.ndarray:
@@ -164,7 +154,7 @@ def _footprint(offset: np.ndarray, vectors: np.ndarray | None) -> float:
     """Largest extent of float64 x/y offsets along the principal axes ``vectors`` (None: of x/y points
     along x and y: fewer than 3 points have no principal axes)."""
     along = offset if vectors is None else offset @ vectors
-    return float((_column_max(along) - _column_min(along)).max())
+    return float((column_max(along) - column_min(along)).max())
 
 
 def _offsets(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
