@@ -178,6 +178,21 @@ def test_a_flood_of_signals_still_gives_whole_outputs_and_the_exit_code(tmp_path
     assert sorted(read_removed(run / "removed.npz")) == list(range(summary["frames"]))
 
 
+def test_a_run_started_with_ctrl_c_ignored_keeps_ignoring_it(tmp_path):
+    # A script's background job (or nohup) starts with SIGINT ignored: the run keeps it so, as Python
+    # itself does, and goes to its end; it once installed its own handler over the ignore.
+    run = tmp_path / "run"
+    process = start_dynfilter(
+        "run", "examples/corridor.toml", "--output", run, "--no-progress", *lidar_only_corridor(40, flush_every=2),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )  # fmt: skip
+    stderr = signal_when_ready(process, lambda: flushed_poses(run) >= 2, count=3, gap=0.05)
+    assert process.returncode == 0, stderr
+    summary = summary_of(run)
+    assert summary["status"] == "complete" and summary["frames"] == 40
+
+
 # -- 12. Ctrl-C with overlap and a slow detector --------------------------------------------------
 
 SLOW_DETECTOR = textwrap.dedent('''

@@ -1,6 +1,6 @@
 """How a run takes Ctrl-C (SIGINT) and SIGTERM: the first stops it, its outputs are always written whole.
 
-* :func:`stop_signals` (the commands ``run``, ``relay``, ``filter``): the first signal stops the
+* :func:`stop_signals` (the commands ``run``, ``demo``, ``relay``, ``filter``): the first signal stops the
   run (``KeyboardInterrupt``, or :class:`.errors.RunTerminated` for SIGTERM, so that systemd and
   ``docker stop`` get the same orderly stop); later ones are ignored while it writes its outputs.
   A user pressing Ctrl-C five times gets exit 130 and whole outputs, not a traceback from the
@@ -61,11 +61,10 @@ def stop_signals(*, leave_ignored: bool = False) -> Iterator[None]:
             return
         raise RunTerminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
-    previous = {}
+    previous: dict = {}
     _LAST_TOLD[0] = -float("inf")  # a new command: its first flood is told of
     try:
-        for signum in STOP_SIGNALS:
-            previous[signum] = signal.signal(signum, stop)
+        _take(stop, previous)
         yield
     finally:
         for signum, handler in previous.items():
@@ -80,7 +79,7 @@ def held_signals(*, stopping: bool = False) -> Iterator[None]:
         yield
         return
     pending: list[int] = []
-    previous = {}
+    previous: dict = {}
 
     def hold(signum, frame) -> None:
         # While stopping the run is ending and writing its outputs; otherwise only the first is
@@ -91,19 +90,27 @@ def held_signals(*, stopping: bool = False) -> Iterator[None]:
         pending.append(signum)
         _LAST_TOLD[0] = -float("inf")  # a new stop: say it once for the signals that follow
 
-    try:  # (a signal between two installs still finds every handler restored)
-        for signum in STOP_SIGNALS:
-            handler = signal.getsignal(signum)
-            if handler is signal.SIG_IGN or handler is None:
-                continue  # ignored (nohup) or installed outside Python: leave it alone
-            previous[signum] = handler
-            signal.signal(signum, hold)
+    try:
+        _take(hold, previous)
         yield
     finally:
-        handlers = dict(previous)
-        _restore(previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         if pending:
-            _deliver(pending[0], handlers.get(pending[0]))
+            _deliver(pending[0], previous[pending[0]])
+
+
+def _take(handler, previous: dict) -> None:
+    """Install ``handler`` for each of :data:`STOP_SIGNALS` that Python handles, recording the one it
+    replaces in ``previous`` as it goes (a signal landing between two installs still finds ``previous``
+    complete for the caller to put back). An ignored signal (``nohup``, a script's background job) or
+    one handled outside Python is left as it is."""
+    for signum in STOP_SIGNALS:
+        before = signal.getsignal(signum)
+        if before is signal.SIG_IGN or before is None:
+            continue
+        previous[signum] = before
+        signal.signal(signum, handler)
 
 
 def _deliver(signum: int, handler) -> None:
@@ -125,9 +132,3 @@ def _tell_already_stopping() -> None:
     if now - _LAST_TOLD[0] > 5.0:
         log.warning(ALREADY_STOPPING)
     _LAST_TOLD[0] = now
-
-
-def _restore(previous: dict) -> None:
-    for signum, handler in previous.items():
-        signal.signal(signum, handler)
-    previous.clear()
