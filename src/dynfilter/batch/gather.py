@@ -165,6 +165,11 @@ class _Batch:
                 # Further Ctrl-C are dropped meanwhile: the wait is bounded, and batch.json is still written.
                 with held_signals(stopping=True):
                     self._stop(pending)
+                    self._report()
+        return self._report()
+
+    def _report(self) -> dict:
+        """``batch.json`` and ``batch.csv`` as they stand, and ``batch.png``; returns the results."""
         results = self._write()
         plot_batch(results, self.out / BATCH_PLOT)
         return results
@@ -178,7 +183,6 @@ class _Batch:
         ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
         for recording in pending.values():
             self.records[recording.name] = self._stopped_record(recording)
-        plot_batch(self._write(), self.out / BATCH_PLOT)
 
     def _stopped_record(self, recording: Recording) -> dict:
         """A cancelled recording's record, from the summary its run left (the next batch resumes it)."""
