@@ -79,8 +79,7 @@ def _same_outputs(run: Path, reference: Path) -> None:
 def _wait_for_flushed(run: Path, frames: int, process: subprocess.Popen, timeout: float = 300) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        trajectory = run / "trajectory.tum"
-        if trajectory.is_file() and len(trajectory.read_text().splitlines()) >= frames:
+        if flushed_poses(run) >= frames:
             return
         if process.poll() is not None:
             pytest.fail(f"the run ended (exit {process.returncode}) before flushing {frames} frames")
