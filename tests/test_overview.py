@@ -85,3 +85,28 @@ def test_no_gt_tum_without_ground_truth(tmp_path, shared_dir):
     run_pipeline(config, output_dir=tmp_path, max_frames=2)
     assert (tmp_path / OVERVIEW_FILE).is_file()
     assert not (tmp_path / GT_TRAJECTORY_FILE).exists()
+
+
+@pytest.mark.parametrize(
+    "map_points",
+    [
+        np.empty((0, 3)),
+        np.array([[1.0, 2.0, 0.0]]),
+        np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 0.0], [0.0, 0.0, 0.0], [3.0, 1.0, 0.0]]),
+        np.array([[-1e30, 0.0, 0.0], [1e30, 5.0, 0.0]], dtype=np.float32),
+    ],
+    ids=["empty", "one point", "not finite", "far apart"],
+)
+def test_overview_of_a_garbage_map_is_still_a_picture(tmp_path, map_points):
+    """A backend's map may hold anything: the overview stays a bounded picture of what is finite."""
+    from matplotlib.image import imread
+
+    from dynfilter.overview import draw_overview
+
+    path = tmp_path / OVERVIEW_FILE
+    estimated = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.0]])
+    draw_overview(path, map_points, estimated, np.empty((0, 3)), np.empty((0, 3)), np.empty(0, np.int64))
+    image = imread(path)
+    assert 300 < image.shape[0] <= 1200 and image.shape[1] == 1200
+    green = (image[..., 1] > 0.5) & (image[..., 0] < 0.3) & (image[..., 2] < 0.3)  # the estimated trajectory
+    assert green.sum() > 20

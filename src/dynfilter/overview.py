@@ -29,6 +29,12 @@ __all__ = ["OverviewObserver", "OVERVIEW_FILE", "GT_TRAJECTORY_FILE", "draw_over
 MAX_REMOVED_POINTS = 200_000
 #: Map points drawn (thinned evenly beyond).
 MAX_MAP_POINTS = 400_000
+#: The figure's resolution (dots per inch), width and fixed margins (inches: tick labels and title;
+#: the legend on the right).
+DPI = 120
+FIGURE_WIDTH_IN = 10.0
+LEFT_IN, RIGHT_IN, BOTTOM_IN, TOP_IN = 0.8, 1.9, 0.55, 0.4
+MAP_GREY = (0.6, 0.6, 0.6, 1.0)
 OBJECT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
 
 
@@ -117,19 +123,20 @@ def draw_overview(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    shown_xy = np.concatenate(
-        [np.asarray(a, dtype=np.float64).reshape(-1, 3)[:, :2] for a in (map_points, estimated, truth, removed)]
-    )
-    shown_xy = shown_xy[np.isfinite(shown_xy).all(axis=1)]
-    span = np.ptp(shown_xy, axis=0) if len(shown_xy) else np.ones(2)
+    map_xy = _finite_xy(map_points, MAX_MAP_POINTS)
+    others_xy = [_finite_xy(points) for points in (estimated, truth, removed)]
+    shown = [xy for xy in (map_xy, *others_xy) if len(xy[0])]
+    low = np.array([min(xy[axis].min() for xy in shown) if shown else 0.0 for axis in (0, 1)], dtype=np.float64)
+    high = np.array([max(xy[axis].max() for xy in shown) if shown else 1.0 for axis in (0, 1)], dtype=np.float64)
+    span = high - low
     # The figure takes the map's shape (a corridor is long and thin), within sensible bounds.
     height = float(np.clip(9.0 * (span[1] + 1.0) / (span[0] + 1.0) + 1.5, 3.5, 10.0))
-    figure = Figure(figsize=(10, height), dpi=120)
+    figure = Figure(figsize=(FIGURE_WIDTH_IN, height), dpi=DPI)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
-    if len(map_points):
-        shown = map_points[:: max(1, len(map_points) // MAX_MAP_POINTS)]
-        axes.scatter(shown[:, 0], shown[:, 1], s=0.2, c="0.6", linewidths=0, rasterized=True, label="map")
+    if len(map_xy[0]):
+        axes_inches = (FIGURE_WIDTH_IN - LEFT_IN - RIGHT_IN, height - BOTTOM_IN - TOP_IN)
+        _draw_occupancy(axes, map_xy, (axes_inches[0] * DPI, axes_inches[1] * DPI))
     if len(removed):
         objects = removed_ids > 0  # a ground-truth dynamic object (STATIC_ID is 0; -1: not known)
         if objects.any():
@@ -161,8 +168,49 @@ def draw_overview(
     # Beside the axes, never over the map: loc="best" tests every scattered point (0.35 s on 120 frames).
     axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, markerscale=6)
     axes.grid(True, linewidth=0.3)
-    # Fixed margins in inches (tick labels and title; the legend on the right) instead of
-    # tight_layout, which draws the whole figure once more to measure them.
-    figure.subplots_adjust(left=0.8 / 10, right=1.0 - 1.9 / 10, bottom=0.55 / height, top=1.0 - 0.4 / height)
+    # Fixed margins instead of tight_layout, which draws the whole figure once more to measure them.
+    figure.subplots_adjust(
+        left=LEFT_IN / FIGURE_WIDTH_IN,
+        right=1.0 - RIGHT_IN / FIGURE_WIDTH_IN,
+        bottom=BOTTOM_IN / height,
+        top=1.0 - TOP_IN / height,
+    )
     with atomic_path(Path(path)) as temporary:
-        figure.savefig(temporary, format="png")
+        # zlib level 1: a third of the default level's time, for a file about a quarter larger
+        figure.savefig(temporary, format="png", pil_kwargs={"compress_level": 1})
+
+
+def _finite_xy(points: np.ndarray, most: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y columns (contiguous: numpy reduces an N x 2 view along its rows 50 times slower)
+    of the finite points, thinned evenly to at most about ``most``."""
+    points = np.asarray(points).reshape(-1, 3)
+    if most is not None:
+        points = points[:: max(1, len(points) // most)]
+    x, y = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        finite = np.isfinite(x) & np.isfinite(y)
+        x, y = x[finite], y[finite]
+    return x, y
+
+
+def _draw_occupancy(axes, map_xy: tuple[np.ndarray, np.ndarray], axes_pixels: tuple[float, float]) -> None:
+    """The map as an occupancy image (grey where a point falls, about one cell per screen pixel).
+
+    One image instead of one marker per point: the same picture at this size, for a fraction of
+    the time matplotlib takes to draw hundreds of thousands of markers.
+    """
+    x, y = map_xy
+    low = np.array([x.min(), y.min()], dtype=np.float64)
+    span = np.maximum(np.array([x.max(), y.max()], dtype=np.float64) - low, 1e-3)
+    # The axes keep equal scales: the side with fewer pixels per metre sets the cell.
+    cell = float(max(span[0] / axes_pixels[0], span[1] / axes_pixels[1]))
+    rows, columns = (np.floor(span / cell).astype(np.int64) + 1)[::-1].tolist()
+    column = np.minimum(((x - low[0]) / cell).astype(np.int64), columns - 1)
+    row = np.minimum(((y - low[1]) / cell).astype(np.int64), rows - 1)
+    occupied = np.zeros(rows * columns, dtype=bool)
+    occupied[row * columns + column] = True
+    image = np.zeros((rows, columns, 4), dtype=np.uint8)  # transparent where empty
+    image[occupied.reshape(rows, columns)] = np.round(np.array(MAP_GREY) * 255).astype(np.uint8)
+    extent = (low[0], low[0] + columns * cell, low[1], low[1] + rows * cell)
+    axes.imshow(image, origin="lower", extent=extent, interpolation="nearest", zorder=0)
+    axes.plot([], [], "s", color=MAP_GREY[:3], markersize=1, label="map")  # the legend's entry (x markerscale)
