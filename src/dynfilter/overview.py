@@ -22,6 +22,7 @@ import numpy as np
 
 from .hookspecs import hookimpl
 from .outputs import GT_TRAJECTORY_FILE, OVERVIEW_FILE, atomic_path, write_trajectory
+from .pointcloud import column_max, column_min
 
 __all__ = ["OverviewObserver", "OVERVIEW_FILE", "GT_TRAJECTORY_FILE", "draw_overview"]
 
@@ -124,17 +125,16 @@ def draw_overview(
     from matplotlib.figure import Figure
 
     map_xy = _finite_xy(map_points, MAX_MAP_POINTS)
-    others_xy = [_finite_xy(points) for points in (estimated, truth, removed)]
-    shown = [xy for xy in (map_xy, *others_xy) if len(xy[0])]
-    low = np.array([min(xy[axis].min() for xy in shown) if shown else 0.0 for axis in (0, 1)], dtype=np.float64)
-    high = np.array([max(xy[axis].max() for xy in shown) if shown else 1.0 for axis in (0, 1)], dtype=np.float64)
+    shown = [xy for xy in (map_xy, *(_finite_xy(points) for points in (estimated, truth, removed))) if len(xy)]
+    low = np.min([column_min(xy) for xy in shown], axis=0) if shown else np.zeros(2)
+    high = np.max([column_max(xy) for xy in shown], axis=0) if shown else np.ones(2)
     span = high - low
     # The figure takes the map's shape (a corridor is long and thin), within sensible bounds.
     height = float(np.clip(9.0 * (span[1] + 1.0) / (span[0] + 1.0) + 1.5, 3.5, 10.0))
     figure = Figure(figsize=(FIGURE_WIDTH_IN, height), dpi=DPI)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
-    if len(map_xy[0]):
+    if len(map_xy):
         axes_inches = (FIGURE_WIDTH_IN - LEFT_IN - RIGHT_IN, height - BOTTOM_IN - TOP_IN)
         _draw_occupancy(axes, map_xy, (axes_inches[0] * DPI, axes_inches[1] * DPI))
     if len(removed):
@@ -180,33 +180,30 @@ def draw_overview(
         figure.savefig(temporary, format="png", pil_kwargs={"compress_level": 1})
 
 
-def _finite_xy(points: np.ndarray, most: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The x and y columns (contiguous: numpy reduces an N x 2 view along its rows 50 times slower)
-    of the finite points, thinned evenly to at most about ``most``."""
+def _finite_xy(points: np.ndarray, most: int | None = None) -> np.ndarray:
+    """The x/y columns (float64) of the finite points, thinned evenly to at most about ``most``."""
     points = np.asarray(points).reshape(-1, 3)
     if most is not None:
         points = points[:: max(1, len(points) // most)]
-    x, y = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
-    if not (np.isfinite(x).all() and np.isfinite(y).all()):
-        finite = np.isfinite(x) & np.isfinite(y)
-        x, y = x[finite], y[finite]
-    return x, y
+    xy = points[:, :2].astype(np.float64)
+    if not np.isfinite(xy).all():  # (a row-wise test costs 17 ms on 0.5 M points: only when needed)
+        xy = xy[np.isfinite(xy).all(axis=1)]
+    return xy
 
 
-def _draw_occupancy(axes, map_xy: tuple[np.ndarray, np.ndarray], axes_pixels: tuple[float, float]) -> None:
+def _draw_occupancy(axes, map_xy: np.ndarray, axes_pixels: tuple[float, float]) -> None:
     """The map as an occupancy image (grey where a point falls, about one cell per screen pixel).
 
     One image instead of one marker per point: the same picture at this size, for a fraction of
     the time matplotlib takes to draw hundreds of thousands of markers.
     """
-    x, y = map_xy
-    low = np.array([x.min(), y.min()], dtype=np.float64)
-    span = np.maximum(np.array([x.max(), y.max()], dtype=np.float64) - low, 1e-3)
+    low = column_min(map_xy)
+    span = np.maximum(column_max(map_xy) - low, 1e-3)
     # The axes keep equal scales: the side with fewer pixels per metre sets the cell.
     cell = float(max(span[0] / axes_pixels[0], span[1] / axes_pixels[1]))
     rows, columns = (np.floor(span / cell).astype(np.int64) + 1)[::-1].tolist()
-    column = np.minimum(((x - low[0]) / cell).astype(np.int64), columns - 1)
-    row = np.minimum(((y - low[1]) / cell).astype(np.int64), rows - 1)
+    column = np.minimum(((map_xy[:, 0] - low[0]) / cell).astype(np.int64), columns - 1)
+    row = np.minimum(((map_xy[:, 1] - low[1]) / cell).astype(np.int64), rows - 1)
     occupied = np.zeros(rows * columns, dtype=bool)
     occupied[row * columns + column] = True
     image = np.zeros((rows, columns, 4), dtype=np.uint8)  # transparent where empty

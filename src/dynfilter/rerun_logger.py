@@ -23,7 +23,7 @@ from . import rerun_blueprint as paths
 from .geometry import invert
 from .hookspecs import hookimpl
 from .outputs import RECORDING_FILE
-from .pointcloud import column_max, column_min, unique_keys_first
+from .pointcloud import column_max, column_min, unique_keys_first, voxel_keys
 from .projection import project_points
 
 __all__ = ["RerunLogger", "encode_jpeg", "encode_depth_png", "voxel_thin"]
@@ -83,13 +83,6 @@ def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
     # One integer per voxel (row-major over the occupied box): a 1-D unique is ~10x a row-wise one.
     keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
     return points.take(np.sort(unique_keys_first(keys, bound=voxels)[1]), axis=0)
-
-
-def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 per voxel on a fixed grid (21 bits per axis: +-1,048,576 voxels from the origin)."""
-    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64) + (1 << 20)
-    cells = np.clip(cells, 0, (1 << 21) - 1)
-    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
 
 
 class RerunLogger:
@@ -346,7 +339,7 @@ class RerunLogger:
         if self.options["map_mode"] == "delta" and self.options["map_voxel_size"] > 0:
             # Only voxels not logged before: the layout shows every delta up to the cursor, so the
             # recording holds the mapped area once, however often it is logged.
-            keys = _voxel_keys(points, self.options["map_voxel_size"])
+            keys = voxel_keys(points, self.options["map_voxel_size"])
             new = ~np.isin(keys, self._logged_voxels)
             points = points[new]
             self._logged_voxels = np.union1d(self._logged_voxels, keys[new])
