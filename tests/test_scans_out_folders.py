@@ -137,3 +137,22 @@ def test_scans_table_errors_name_the_table_and_key():
     text = str(error.value)
     assert "[output.scans] format" in text and "'kitti'" in text
     assert "[output.scans] mdoe" in text and "did you mean 'mode'" in text
+
+
+@pytest.mark.parametrize("where", ["the input", "its parent", "inside it"])
+def test_filtered_scans_never_go_where_the_recording_is_read(kitti_run, tmp_path, where):
+    """``dynfilter filter rec --output rec --overwrite`` replaced the recording's own scans (or a bag's
+    folder): refused before anything is read or written, the recording byte for byte as it was."""
+    from dynfilter.errors import ConfigError
+    from dynfilter.scans_out.filter_command import filter_recording
+
+    recording = tmp_path / "parent" / "recording"
+    shutil.copytree(kitti_run[0] / "scans", recording)
+    before = {p.relative_to(recording): p.read_bytes() for p in recording.rglob("*") if p.is_file()}
+    output = {"the input": recording, "its parent": recording.parent, "inside it": recording / "filtered"}[where]
+    with pytest.raises(ConfigError, match=r"the recording read by \[sensor\] path") as raised:
+        filter_recording(recording, output, overwrite=True, run_dir=tmp_path / "run", progress=False)
+    assert "[output.scans] path" in str(raised.value)
+    after = {p.relative_to(recording): p.read_bytes() for p in recording.rglob("*") if p.is_file()}
+    assert after == before
+    assert not (tmp_path / "run").exists()

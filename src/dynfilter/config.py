@@ -238,13 +238,15 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
         if table == "output" and table in core:
             with found.collect():
                 core[table]["scans"] = _scans_table(scans, source=source, base_dir=base_dir)
+    if "sensor" in stages and core.get("output", {}).get("scans"):
+        with found.collect():
+            _check_scans_apart_from_input(core["output"]["scans"], stages["sensor"], source)
     found.raise_any()
     return PipelineConfig(
         str(source), stages, core["output"], core["rerun"], core["pipeline"], registry, relay=core["relay"]
     )
 
 
-#: A sensor option that moved: what a corrupt frame does is the core's policy, for every sensor.
 def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
     """``[output.scans]`` validated (None: no filtered scans are written)."""
     from .scans_out.options import SCANS_OPTIONS, SCANS_TABLE
@@ -256,6 +258,31 @@ def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
             f"expected a table [{SCANS_TABLE}], got {describe_value(values)}", file=source, table="output", key="scans"
         )
     return validate_options(SCANS_OPTIONS, values, source=source, table=SCANS_TABLE, base_dir=base_dir)
+
+
+def _check_scans_apart_from_input(scans: dict, sensor: StageConfig, source) -> None:
+    """The filtered scans never go where the recording is read from: ``--overwrite`` would replace the
+    recording itself (a bag, or a folder's scans), and an output inside it is read back as input."""
+    from .scans_out.options import SCANS_TABLE
+
+    output = scans.get("path")
+    if output is None:
+        return
+    output = Path(output).absolute().resolve()
+    for key, value in sensor.options.items():
+        for path in value if isinstance(value, (list, tuple)) else [value]:
+            if not isinstance(path, Path):
+                continue
+            read = path.absolute().resolve()
+            if output == read or read.is_relative_to(output) or output.is_relative_to(read):
+                where = "is" if output == read else ("holds" if read.is_relative_to(output) else "is inside")
+                raise ConfigError(
+                    f"{output} {where} the recording read by [sensor] {key} = {str(path)!r}: the filtered scans "
+                    "must go elsewhere (the input would be replaced or read back); choose another path",
+                    file=source,
+                    table=SCANS_TABLE,
+                    key="path",
+                )
 
 
 def _stage(

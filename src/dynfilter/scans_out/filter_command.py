@@ -51,10 +51,13 @@ def filter_recording(
     progress: bool = True,
 ) -> dict:
     """Run ``dynfilter filter``; returns the run's summary."""
-    from ..config import apply_overrides
+    from ..config import apply_overrides, validate_config
     from ..pipeline import run_pipeline
 
-    config = apply_overrides(filter_config(input_path, output, format_=format_, mode=mode, storage=storage), overrides)
+    # The tables come from the command line: errors name the command, not a file.
+    source = "dynfilter filter"
+    raw = filter_config(input_path, output, format_=format_, mode=mode, storage=storage)
+    config = validate_config(apply_overrides(raw, overrides, source=source), source=source, overrides=overrides)
     return run_pipeline(config, output_dir=run_dir, max_frames=max_frames, progress=progress, overwrite=overwrite)
 
 
