@@ -81,6 +81,37 @@ def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_
     assert not [p.name for p in run.iterdir() if p.name.startswith(".map.")], "a partial map left behind"
 
 
+def test_a_full_disk_at_the_last_write_leaves_a_summary_that_is_not_complete(tmp_path, kitti):
+    """No flush before the end: the final map does not fit. summary.json (smaller) must say the run
+    was stopped, so that --resume continues it instead of answering that it is complete."""
+    config = kitti_config(kitti, tmp_path / "pipeline.toml", output={"flush_every": 100})
+    reference = invoke("run", config, "--output", tmp_path / "reference", "--no-progress")
+    assert reference.returncode == 0, reference.stderr
+    limit = (tmp_path / "reference" / "map.ply").stat().st_size // 2
+    assert (tmp_path / "reference" / "summary.json").stat().st_size < limit
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    run = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run), "--no-progress"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limited,
+    )
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert f"could not write {run / 'map.ply'}" in result.stderr and "Traceback" not in result.stderr
+    summary = summary_of(run)
+    assert summary["status"] == "interrupted" and not summary["complete"]
+    assert "while writing the outputs" in summary["interrupted"]
+    resumed = invoke("run", "--resume", run, "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert summary_of(run)["complete"] and ply_is_whole(run / "map.ply")[0] > 1000
+
+
 # -- 2. another run's outputs in the folder -------------------------------------------------------
 
 

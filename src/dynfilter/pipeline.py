@@ -202,6 +202,9 @@ class Pipeline:
             summary["throughput"] = self.stats.throughput()
         except Exception as error:
             if interrupted is None:
+                # The outputs' last write failed (a full disk): the summary written below must not say
+                # complete, or --resume and batch would take the run as done.
+                summary = self._summary(f"stopped by an error while writing the outputs: {error}")
                 raise
             # The run already failed: report that error, not this follow-on one.
             log_follow_on("while finishing the outputs of the failed run", error)
