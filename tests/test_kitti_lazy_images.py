@@ -57,3 +57,31 @@ def test_a_depth_png_of_the_wrong_kind_is_found_when_the_frame_is_read(tmp_path)
     source = FrameSource(make_sensor(path=tmp_path))
     assert [frame.index for frame in source.frames()] == [0, 2]  # skipped at reading, as when eager
     assert "000001.png" in source.skipped[0][1] and "16-bit" in source.skipped[0][1]
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_a_run_skips_a_frame_whose_png_is_found_corrupt_on_first_use(tmp_path, overlap):
+    """Frames read before anything used an image (those read ahead with the first) stay lazy: the
+    detector decodes them. A PNG damaged behind its header is then that frame's corrupt frame (the
+    default policy skips it), as when the reader decodes it, not an error that stops the run; with
+    "error" it stops the run."""
+    from dynfilter.pipeline import run_pipeline
+
+    write_kitti_folder(tmp_path / "kitti", 4)
+    bad = tmp_path / "kitti" / "image_2" / "000001.png"
+    bad.write_bytes(bad.read_bytes()[:40])
+    config = {
+        "sensor": {"name": "kitti", "path": str(tmp_path / "kitti")},
+        "detector": {"name": "yolo"},
+        "removal": {"name": "frustum"},
+        "backend": {"name": "simple-icp"},
+        "pipeline": {"overlap": overlap},
+        "rerun": {"enabled": False},
+        "output": {"overview": False},
+    }
+    summary = run_pipeline(config, output_dir=tmp_path / "run")
+    assert summary["complete"] and summary["frames"] == 3
+    assert [(s["frame"], "000001.png" in s["reason"]) for s in summary["skipped_frames"]] == [(1, True)]
+    config["pipeline"]["on_corrupt_frame"] = "error"
+    with pytest.raises(InputError, match="000001.png"):
+        run_pipeline(config, output_dir=tmp_path / "stopped")

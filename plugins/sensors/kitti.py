@@ -41,6 +41,7 @@ from dynfilter.api import (
     STATIC_ID,
     CameraIntrinsics,
     CameraView,
+    CorruptFrame,
     Detection,
     Frame,
     GroundTruth,
@@ -309,10 +310,18 @@ class KittiSensor(RecordedFrames):
         if image is None:  # nothing has used an image yet: decode when something does
             return LazyCameraView(
                 **fields,
-                decode=functools.partial(self._decode_camera, index, (width, height)),
+                decode=functools.partial(self._decode_later, index, (width, height)),
                 demand=self._decode_demand,
             )
         return CameraView(image=image, depth=depth, **fields)
+
+    def _decode_later(self, index: int, expected_size: tuple[int, int]):
+        """A lazy view's decode, when the run first uses its images: a damaged file makes the frame
+        corrupt (skipped or fatal by ``[pipeline] on_corrupt_frame``), as when decoded with the read."""
+        try:
+            return self._decode_camera(index, expected_size)
+        except InputError as error:
+            raise CorruptFrame(str(error), index=index) from error
 
     def _decode_camera(self, index: int, expected_size: tuple[int, int] | None = None):
         """(RGB image, depth in metres or None) of frame ``index``; InputError naming a bad file."""

@@ -11,8 +11,9 @@ the reader goes back to decoding them itself (in its read-ahead thread, off the
 critical path).
 
 The image size needed for the intrinsics comes from the PNG header (``IHDR``)
-without decoding; a PNG whose data is corrupt behind a valid header is reported
-(``InputError`` naming the file) when its image is first used.
+without decoding; a PNG whose data is corrupt behind a valid header is reported when
+its image is first used (the reader's decode raises ``CorruptFrame`` naming the file,
+and the run skips or stops on that frame by ``[pipeline] on_corrupt_frame``).
 """
 
 from __future__ import annotations

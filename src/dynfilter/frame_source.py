@@ -195,7 +195,7 @@ class FrameSource:
                 except StopIteration:
                     break
                 if isinstance(item, CorruptFrame):
-                    self._corrupt(item)
+                    self.corrupt(item)
                     continue
                 self.frames_read += 1
                 yield item, (time.perf_counter() - start) * 1000.0
@@ -210,7 +210,9 @@ class FrameSource:
         for frame, _ in self:
             yield frame
 
-    def _corrupt(self, error: CorruptFrame) -> None:
+    def corrupt(self, error: CorruptFrame) -> None:
+        """Skip (and log) or raise a corrupt frame, by the policy; the driver also hands over the frames
+        found corrupt after they were read (an image decoded on first use)."""
         if self.on_corrupt_frame == "error":
             raise error
         log.warning("frame %d skipped: %s", error.index, error)

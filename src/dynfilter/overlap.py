@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+from .errors import CorruptFrame
 from .types import Detection, Frame
 
 __all__ = ["Prepared", "prepared_frames", "handed_over", "WORKER_STOP_WAIT_S"]
@@ -30,6 +31,8 @@ class Prepared:
     frame: Frame
     detections: list[Detection]
     timings_ms: dict[str, float]
+    #: The frame turned out corrupt when detected (an image decoded on first use was damaged).
+    corrupt: CorruptFrame | None = None
 
 
 def prepared_frames(
@@ -88,5 +91,8 @@ def handed_over(items: queue.Queue, end) -> Iterator:
 
 def _prepare(frame: Frame, detect, read_ms: float) -> Prepared:
     start = time.perf_counter()
-    detections = detect(frame)
-    return Prepared(frame, detections, {"read": read_ms, "detect": (time.perf_counter() - start) * 1000.0})
+    try:
+        detections, corrupt = detect(frame), None
+    except CorruptFrame as error:  # handed over in order, for the driver's corrupt-frame policy
+        detections, corrupt = [], error
+    return Prepared(frame, detections, {"read": read_ms, "detect": (time.perf_counter() - start) * 1000.0}, corrupt)

@@ -24,7 +24,7 @@ import numpy as np
 from .backend_guard import sensor_label
 from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .engine import Engine, EngineState, UnusableFrame
-from .errors import InputError, PluginError, RunTerminated
+from .errors import CorruptFrame, InputError, PluginError, RunTerminated
 from .frame_map import FrameMap
 from .frame_source import FrameSource
 from .observers import RunObservers, log_follow_on
@@ -155,9 +155,14 @@ class Pipeline:
             for prepared in prepared_frames:
                 removal_observed_ms[0] = 0.0
                 try:
+                    if prepared.corrupt is not None:
+                        raise prepared.corrupt
                     result = self.engine.step(prepared.frame, state, prepared.detections, on_removed)
                 except UnusableFrame as unusable:
                     self._skip(unusable.index, unusable.reason)
+                    continue
+                except CorruptFrame as corrupt:  # an image decoded on first use (detection, removal) was damaged
+                    self.frame_source.corrupt(corrupt)
                     continue
                 except PluginError as error:  # a backend's garbage pose: its map is not fetched again
                     self._frame_map.poison(str(error))
