@@ -128,6 +128,27 @@ def test_nan_and_infinite_points_are_ignored(tmp_path, kitti):
     assert np.isfinite(read_map(run / "map.ply")).all()
 
 
+def test_points_no_lidar_measures_are_ignored_like_non_finite_ones(tmp_path, shared_dir):
+    """One point at 1e20 m overflowed the removal's int64 grid (an OverflowError, exit 1): such points
+    are ignored like NaN, the rest of the frame removed and registered as without it."""
+    folder = tmp_path / "recording"
+    shutil.copytree(shared_dir / "data" / "argoverse_kitti_peds", folder)
+    path = folder / "velodyne" / "000000.bin"
+    path.chmod(0o644)
+    records = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    records[7, :3] = 1e20
+    records[8, 1] = -3e38
+    records.tofile(path)
+    result, run = run_kitti(
+        tmp_path, folder, "--max-frames", "1", detector={"name": "ground-truth"}, removal={"name": "frustum"}
+    )
+    assert result.returncode == 0, result.stderr
+    summary = summary_of(run)
+    assert summary["frames"] == 1 and summary["points_removed"] > 100
+    assert {"frame": 0, "warning": "2 points farther than 1e+06 m along an axis ignored"} in summary["warnings"]
+    assert np.abs(read_map(run / "map.ply")).max() < 1e3
+
+
 def test_truncated_bin_mid_sequence_is_skipped(tmp_path, kitti):
     path = kitti / "velodyne" / "000003.bin"
     path.write_bytes(path.read_bytes()[:-6])

@@ -34,6 +34,11 @@ from .types import Detection, Frame, FrameResult, RemovalResult
 __all__ = ["Engine", "EngineState", "UnusableFrame", "frame_problem", "read_only"]
 
 
+#: Points with a coordinate beyond this (metres, in the LiDAR frame) are ignored like NaN: no LiDAR
+#: measures that far, and float32 still resolves 6 cm there.
+MAX_COORDINATE_M = 1e6
+
+
 class UnusableFrame(Exception):
     """A frame the engine cannot use (the driver skips it and counts it); ``reason`` says why."""
 
@@ -115,7 +120,9 @@ class Engine:
         problem = frame_problem(frame, state.previous)
         if problem is not None:
             raise UnusableFrame(frame.index, problem)
-        finite = np.isfinite(frame.points).all(axis=1)  # the one pass over the points: nothing after sees NaN
+        # The one pass over the points: nothing after sees NaN, inf, or a coordinate no LiDAR measures
+        # (1e20 m overflows the int64 grids and voxel keys of the removal and the map).
+        finite = (np.abs(frame.points) <= MAX_COORDINATE_M).all(axis=1)
         if not finite.any():
             raise UnusableFrame(frame.index, "empty scan (no finite points)")
         timings: dict[str, float] = {}
@@ -155,7 +162,13 @@ class Engine:
             return replace(result, removed=_checked_indices(result.removed, len(frame.points), frame.index))
         # Strategies see only finite points; their indices are mapped back onto the full scan
         # (``original`` is increasing, so checked subset indices stay sorted and unique).
-        frame.warnings.append(f"{int((~finite).sum())} non-finite points ignored")
+        not_finite = int((~np.isfinite(frame.points).all(axis=1)).sum())
+        if not_finite:
+            frame.warnings.append(f"{not_finite} non-finite points ignored")
+        if int((~finite).sum()) > not_finite:
+            frame.warnings.append(
+                f"{int((~finite).sum()) - not_finite} points farther than {MAX_COORDINATE_M:g} m along an axis ignored"
+            )
         original = np.flatnonzero(finite)
         result = self.removal.remove(finite_subset(frame, finite), detections)
         checked = _checked_indices(result.removed, len(original), frame.index)

@@ -43,8 +43,9 @@ def project_points(
     depth = points_camera[:, 2]
     in_front = depth > min_depth
     safe_depth = np.where(in_front, depth, 1.0)
-    u = intrinsics.fx * points_camera[:, 0] / safe_depth + intrinsics.cx
-    v = intrinsics.fy * points_camera[:, 1] / safe_depth + intrinsics.cy
+    with np.errstate(over="ignore", invalid="ignore"):  # a point at 1e38 m is simply not in the image
+        u = intrinsics.fx * points_camera[:, 0] / safe_depth + intrinsics.cx
+        v = intrinsics.fy * points_camera[:, 1] / safe_depth + intrinsics.cy
     # OpenCV puts the centre of pixel c at u = c; boxes (x1, y1, x2, y2) use pixel edges,
     # where pixel c spans [c, c + 1). Shift by half a pixel into edge coordinates.
     u = u + 0.5
