@@ -153,3 +153,35 @@ def test_the_corner_of_a_car_seen_through_the_box_of_a_hidden_person_is_too_thic
     cluster = object_cluster(points, seeds, PERSON, street)
     assert cluster.footprint > 0.8 and cluster.thickness < 0.12
     assert shape_problem(cluster, PERSON, street) is None
+
+
+@pytest.mark.parametrize(
+    "verify, message",
+    [
+        ({"class_sizes": ["person=axb"]}, r"\[removal.verify\] class_sizes: size 'axb' is not WIDTHxLENGTHxHEIGHT"),
+        ({"default_size": "garbage"}, r"\[removal.verify\] default_size: size 'garbage'"),
+        ({"class_sizes": ["person=0.7x0.7x1.9"]}, r"\[removal.verify\] class_sizes: not used: removal 'frustum'"),
+        (
+            {"default_size": "2x2x2"},
+            r"\[removal.verify\] default_size: not used: .* set \[removal\] default_size instead",
+        ),
+    ],
+)
+def test_verify_size_priors_are_checked_and_never_silently_ignored(verify, message):
+    """With a strategy that has size priors (all built-in ones) the verification uses those: its own
+    table's were parsed by nobody, so garbage or a changed value did nothing without a word."""
+    from dynfilter.config import validate_config
+    from dynfilter.errors import ConfigError
+    from dynfilter.removal.stage import RemovalStage
+
+    config = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": verify}},
+        source="pipeline.toml",
+    )
+    with pytest.raises(ConfigError, match=r"^pipeline.toml: " + message):
+        RemovalStage.from_config(config)
+    defaults = {"class_sizes": ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"], "default_size": "1.0x1.0x2.0"}
+    stage = RemovalStage.from_config(
+        validate_config({"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": defaults}})
+    )
+    assert stage.verifier.sizes is stage.strategy.sizes

@@ -28,7 +28,7 @@ class ObjectSize:
         return 0.5 * max(self.width, self.length)
 
 
-def parse_size(text: str, *, key: str = "class_sizes") -> ObjectSize:
+def parse_size(text: str, *, key: str = "class_sizes", table: str = "removal") -> ObjectSize:
     """Parse ``"0.8x0.8x2.0"`` (width x length x height, metres)."""
     parts = text.lower().replace(" ", "").split("x")
     try:
@@ -37,7 +37,7 @@ def parse_size(text: str, *, key: str = "class_sizes") -> ObjectSize:
         values = []
     if len(values) != 3 or min(values) <= 0:
         raise ConfigError(
-            f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres (e.g. 0.8x0.8x2.0)", table="removal", key=key
+            f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres (e.g. 0.8x0.8x2.0)", table=table, key=key
         )
     return ObjectSize(*values)
 
@@ -45,18 +45,19 @@ def parse_size(text: str, *, key: str = "class_sizes") -> ObjectSize:
 class ClassSizes:
     """Looks up a class's size; class names compare case-insensitively (``Pedestrian`` = ``pedestrian``)."""
 
-    def __init__(self, entries: list[str], default: str):
-        self.default = parse_size(default, key="default_size")
+    def __init__(self, entries: list[str], default: str, *, table: str = "removal"):
+        """``table``: where the entries were configured, for the errors."""
+        self.default = parse_size(default, key="default_size", table=table)
         self._sizes: dict[str, ObjectSize] = {}
         for entry in entries:
             name, sep, size = entry.partition("=")
             if not sep or not name.strip():
                 raise ConfigError(
                     f"entry {entry!r} is not CLASS=WIDTHxLENGTHxHEIGHT (e.g. person=0.8x0.8x2.0)",
-                    table="removal",
+                    table=table,
                     key="class_sizes",
                 )
-            self._sizes[name.strip().lower()] = parse_size(size)
+            self._sizes[name.strip().lower()] = parse_size(size, table=table)
 
     def __getitem__(self, class_name: str) -> ObjectSize:
         return self._sizes.get(class_name.lower(), self.default)

@@ -110,9 +110,12 @@ class VerifyParams:
     )
     class_sizes: list[str] = option(
         ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"],
-        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes (the strategy's when it has them)",
+        "size priors CLASS=WIDTHxLENGTHxHEIGHT (m) of the verified classes, for a strategy without its own; "
+        "every built-in strategy has them ([removal] class_sizes, used here too: a change here is an error)",
     )
-    default_size: str = option("1.0x1.0x2.0", "size prior of classes not in class_sizes")
+    default_size: str = option(
+        "1.0x1.0x2.0", "size prior of classes not in class_sizes (as class_sizes: for a strategy without its own)"
+    )
 
 
 def object_cluster(

@@ -13,8 +13,10 @@ from __future__ import annotations
 import pickle
 from typing import TYPE_CHECKING
 
+from ..errors import ConfigError
 from ..providers import Option, options_of
 from ..types import Detection, Frame, RemovalResult
+from .class_sizes import ClassSizes
 from .detection_tracking import DetectionSeededTracker, TrackingParams
 from .moving_objects import MovingObjectFilter, MovingParams
 from .person_verification import PersonVerifier, VerifyParams
@@ -32,6 +34,29 @@ SUBSTAGES: dict[str, type] = {"verify": VerifyParams, "tracking": TrackingParams
 def substage_options() -> dict[str, tuple[Option, ...]]:
     """The options of every sub-table of ``[removal]`` (for validation, ``dynfilter plugins`` and the docs)."""
     return {name: options_of(params) for name, params in SUBSTAGES.items()}
+
+
+def _verifier(params: VerifyParams, strategy, stage, source: str) -> PersonVerifier:
+    """The verification with the strategy's size priors when it has them (one table of sizes per run);
+    ``[removal.verify]``'s own are then refused unless left at their defaults, where they would do nothing."""
+    try:  # checked always
+        own = ClassSizes(list(params.class_sizes), params.default_size, table="removal.verify")
+    except ConfigError as error:
+        raise ConfigError(error.detail, file=source, table=error.table, key=error.key) from None
+    sizes = getattr(strategy, "sizes", None)
+    if sizes is None:
+        return PersonVerifier(params, own)
+    defaults = VerifyParams()
+    for key in ("class_sizes", "default_size"):
+        if getattr(params, key) != getattr(defaults, key):
+            raise ConfigError(
+                f"not used: removal {stage.entry.name!r} has its own size priors, which the verification "
+                f"uses too (one table of sizes per run); set [removal] {key} instead",
+                file=source,
+                table="removal.verify",
+                key=key,
+            )
+    return PersonVerifier(params, sizes)
 
 
 class RemovalStage:
@@ -53,8 +78,7 @@ class RemovalStage:
         strategy = stage.build()
         tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
         moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
-        # The strategy's size priors when it has them: one table of sizes per run.
-        verifier = PersonVerifier(on["verify"], getattr(strategy, "sizes", None)) if "verify" in on else None
+        verifier = _verifier(on["verify"], strategy, stage, config.source) if "verify" in on else None
         return cls(strategy, tracker, moving, verifier)
 
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
