@@ -94,8 +94,10 @@ def test_no_gt_tum_without_ground_truth(tmp_path, shared_dir):
         np.array([[1.0, 2.0, 0.0]]),
         np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 0.0], [0.0, 0.0, 0.0], [3.0, 1.0, 0.0]]),
         np.array([[-1e30, 0.0, 0.0], [1e30, 5.0, 0.0]], dtype=np.float32),
+        np.array([[-1e308, 0.0, 0.0], [1e308, 1.0, 0.0], [2.0, 2.0, 0.0]]),
+        np.array([[1.0, 2.0, 0.0, 100.0], [2.0, 1.0, 0.0, 100.0]]),  # x y z intensity
     ],
-    ids=["empty", "one point", "not finite", "far apart"],
+    ids=["empty", "one point", "not finite", "far apart", "at the float64 limit", "with intensity"],
 )
 def test_overview_of_a_garbage_map_is_still_a_picture(tmp_path, map_points):
     """A backend's map may hold anything: the overview stays a bounded picture of what is finite."""
@@ -110,3 +112,28 @@ def test_overview_of_a_garbage_map_is_still_a_picture(tmp_path, map_points):
     assert 300 < image.shape[0] <= 1200 and image.shape[1] == 1200
     green = (image[..., 1] > 0.5) & (image[..., 0] < 0.3) & (image[..., 2] < 0.3)  # the estimated trajectory
     assert green.sum() > 20
+
+
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        ({"map_points": np.zeros((10, 2))}, r"map_points: expected N x 3 points .* shape \(10, 2\)"),
+        ({"estimated": np.zeros(3)}, r"estimated: expected N x 3 points .* shape \(3,\)"),
+        ({"removed": np.zeros((3, 3)), "removed_ids": np.zeros(2, np.int64)}, "removed_ids: 2 ids for 3 removed"),
+    ],
+)
+def test_overview_of_arrays_of_the_wrong_shape_is_an_error_naming_them(tmp_path, arguments, message):
+    """An N x 2 map was reshaped into rows of three (a picture of nothing real), without a word."""
+    from dynfilter.overview import draw_overview
+
+    given = {
+        "map_points": np.zeros((10, 3)),
+        "estimated": np.zeros((2, 3)),
+        "truth": np.empty((0, 3)),
+        "removed": np.empty((0, 3)),
+        "removed_ids": np.empty(0, np.int64),
+        **arguments,
+    }
+    with pytest.raises(ValueError, match=message):
+        draw_overview(tmp_path / OVERVIEW_FILE, **given)
+    assert not (tmp_path / OVERVIEW_FILE).exists()

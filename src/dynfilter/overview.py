@@ -36,6 +36,8 @@ DPI = 120
 FIGURE_WIDTH_IN = 10.0
 LEFT_IN, RIGHT_IN, BOTTOM_IN, TOP_IN = 0.8, 1.9, 0.55, 0.4
 MAP_GREY = (0.6, 0.6, 0.6, 1.0)
+#: Points farther from the origin than this (m, along an axis) are not drawn.
+DRAWN_LIMIT_M = 1e15
 OBJECT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
 
 
@@ -124,8 +126,12 @@ def draw_overview(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    map_xy = _finite_xy(map_points, MAX_MAP_POINTS)
-    shown = [xy for xy in (map_xy, *(_finite_xy(points) for points in (estimated, truth, removed))) if len(xy)]
+    removed, removed_ids = np.asarray(removed), np.asarray(removed_ids)
+    if len(removed_ids) != len(removed):
+        raise ValueError(f"removed_ids: {len(removed_ids)} ids for {len(removed)} removed points")
+    map_xy = _finite_xy(map_points, "map_points", MAX_MAP_POINTS)
+    others = {"estimated": estimated, "truth": truth, "removed": removed}
+    shown = [xy for xy in (map_xy, *(_finite_xy(points, name) for name, points in others.items())) if len(xy)]
     low = np.min([column_min(xy) for xy in shown], axis=0) if shown else np.zeros(2)
     high = np.max([column_max(xy) for xy in shown], axis=0) if shown else np.ones(2)
     span = high - low
@@ -181,14 +187,21 @@ def draw_overview(
         figure.savefig(temporary, format="png", pil_kwargs={"compress_level": 1})
 
 
-def _finite_xy(points: np.ndarray, most: int | None = None) -> np.ndarray:
-    """The x/y columns (float64) of the finite points, thinned evenly to at most about ``most``."""
-    points = np.asarray(points).reshape(-1, 3)
+def _finite_xy(points: np.ndarray, name: str, most: int | None = None) -> np.ndarray:
+    """The x/y columns (float64) of the drawable N x 3 (or wider: x y z first) points, thinned evenly to
+    at most about ``most``; ValueError naming ``name`` for another shape."""
+    points = np.asarray(points)
+    if points.size == 0:
+        return np.empty((0, 2))
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"{name}: expected N x 3 points (x y z first), got an array of shape {points.shape}")
     if most is not None:
         points = points[:: max(1, len(points) // most)]
     xy = points[:, :2].astype(np.float64)
-    if not np.isfinite(xy).all():  # (a row-wise test costs 17 ms on 0.5 M points: only when needed)
-        xy = xy[np.isfinite(xy).all(axis=1)]
+    # Finite and within 1e15 m (a point at 1e308 would overflow the picture's arithmetic); the row-wise
+    # test costs 17 ms on 0.5 M points, so only when some value fails.
+    if not (np.abs(xy) <= DRAWN_LIMIT_M).all():
+        xy = xy[(np.abs(xy) <= DRAWN_LIMIT_M).all(axis=1)]
     return xy
 
 
