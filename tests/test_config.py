@@ -105,6 +105,20 @@ def test_paths_resolve_against_the_config_folder(tmp_path):
     assert config.output["dir"] == tmp_path / "out" / "run1"
 
 
+@pytest.mark.parametrize("table", ['[output]\ndir = ""\n', '[sensor]\nname = "kitti"\npath = " "\n'])
+def test_an_empty_path_is_refused_not_taken_as_the_config_folder(tmp_path, table):
+    """``dir = ""`` wrote a run's outputs among the config's own files; ``path = ""`` read that folder."""
+    with pytest.raises(ConfigError, match=r"(dir|path): expected a path \(a non-empty string\)"):
+        load_config(write(tmp_path, (BASE if "output" in table else "") + table))
+
+
+def test_a_config_saved_with_a_byte_order_mark_reads(tmp_path):
+    """Windows editors save UTF-8 with a BOM, which TOML parsers refuse at line 1, column 1."""
+    path = write(tmp_path, BASE + "[rerun]\nmap_every = 3\n")
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert load_config(path).rerun["map_every"] == 3
+
+
 def test_missing_input_path_is_named(tmp_path):
     path = write(tmp_path, '[sensor]\nname = "kitti"\npath = "no/such/folder"\n')
     message = config_error(path)

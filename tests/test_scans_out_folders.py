@@ -156,3 +156,14 @@ def test_filtered_scans_never_go_where_the_recording_is_read(kitti_run, tmp_path
     after = {p.relative_to(recording): p.read_bytes() for p in recording.rglob("*") if p.is_file()}
     assert after == before
     assert not (tmp_path / "run").exists()
+
+
+def test_a_bag_storage_with_a_folder_format_is_refused_and_alone_asks_for_a_bag(kitti_run, tmp_path):
+    """``--storage mcap --format kitti`` wrote a KITTI folder, the flag ignored without a word."""
+    from dynfilter.errors import UserError
+    from dynfilter.scans_out.filter_command import filter_config
+
+    recording = kitti_run[0] / "scans"
+    with pytest.raises(UserError, match="--storage mcap is a bag's storage: it needs --format rosbag"):
+        filter_config(recording, tmp_path / "out", format_="kitti", storage="mcap")
+    assert filter_config(recording, tmp_path / "out", storage="mcap")["output"]["scans"]["format"] == "rosbag"

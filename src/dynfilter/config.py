@@ -108,7 +108,7 @@ def load_config(
     if not path.is_file():
         raise ConfigError(f"config file not found (expected a pipeline TOML file at {path.resolve()})", file=path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        raw = tomllib.loads(path.read_text(encoding="utf-8-sig"))  # (a BOM: Windows editors)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"not valid TOML: {error}", file=path) from None
     raw = apply_overrides(raw, overrides, source=path)
@@ -414,7 +414,7 @@ def load_detector_config(
         if not path.is_file():
             raise ConfigError(f"config file not found (expected a pipeline TOML file at {path.resolve()})", file=path)
         try:
-            table = tomllib.loads(path.read_text(encoding="utf-8")).get("detector", table)
+            table = tomllib.loads(path.read_text(encoding="utf-8-sig")).get("detector", table)
         except tomllib.TOMLDecodeError as error:
             raise ConfigError(f"not valid TOML: {error}", file=path) from None
         source, base_dir = path, path.parent

@@ -137,6 +137,8 @@ def _check_value(option: Option, value, *, source, table: str, base_dir: Path):
     elif option.type is Path:
         if not isinstance(value, (str, os.PathLike)):
             fail("a path (a string)")
+        if not str(value).strip():  # "" would be the config's own folder
+            fail("a path (a non-empty string)")
         path = Path(value).expanduser()
         value = path if path.is_absolute() else (base_dir / path)
         if option.must_exist and not value.exists():

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from ..errors import UserError
 from .choices import FORMATS, MODES, STORAGES
 
 __all__ = ["filter_recording", "filter_config", "make_filter_command"]
@@ -22,8 +23,12 @@ def filter_config(input_path: Path, output: Path, *, format_: str = "auto", mode
     """The pipeline config (a dict of tables) ``dynfilter filter`` runs."""
     from ..sensor_guess import config_for_input
 
+    if storage != "auto" and format_ not in ("auto", "rosbag"):
+        raise UserError(f"--storage {storage} is a bag's storage: it needs --format rosbag, not --format {format_}")
     config = config_for_input(Path(input_path))
     output = Path(output).absolute()
+    if format_ == "auto" and storage != "auto":  # a storage asks for a bag
+        format_ = "rosbag"
     if format_ == "auto" and output.suffix.lower() == ".bag":
         format_ = "rosbag"
         storage = "ros1" if storage == "auto" else storage
