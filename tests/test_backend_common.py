@@ -149,3 +149,13 @@ def test_planar_backends_stay_on_the_floor(backend):
     # And x, y, yaw are still scan matched: the planar ATE is no worse than 1.5 x the free one
     # (measured: lower for every backend; genz-icp 0.012 -> 0.008 m).
     assert ate_rmse(planar, truth) < 1.5 * ate_rmse(free, truth) + 0.005
+
+
+@pytest.mark.parametrize("name", ["kiss-icp", "genz-icp", "open3d", "small-gicp"])
+def test_a_minimum_range_beyond_the_maximum_is_refused(name):
+    """min_range 50 with max_range 10 dropped every point: an empty map, exit 0, no word."""
+    from dynfilter.config import build_provider
+
+    with pytest.raises(UserError, match=rf"backend '{name}': min_range = 50 m is not below max_range = 10 m"):
+        build_provider("backend", name, min_range=50.0, max_range=10.0)
+    build_provider("backend", name, min_range=0.5, max_range=10.0)

@@ -106,6 +106,16 @@ def check_height_band(z_range, backend: str) -> tuple[float, float] | None:
     return (float(values[0]), float(values[1])) if values else None
 
 
+def check_ranges(min_range: float, max_range: float, backend: str) -> None:
+    """UserError unless ``min_range`` < ``max_range``: otherwise no point is registered, and the run
+    gives an empty map without a word."""
+    if not min_range < max_range:
+        raise UserError(
+            f"backend {backend!r}: min_range = {min_range:g} m is not below max_range = {max_range:g} m: "
+            "every point would be dropped"
+        )
+
+
 def in_height_band(points: np.ndarray, band: tuple[float, float] | None) -> np.ndarray:
     """The points inside the height band (all of them when ``band`` is None)."""
     if band is None:

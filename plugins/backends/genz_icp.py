@@ -80,6 +80,7 @@ from . import _kiss_family as family
 from ._common import (
     DeskewParams,
     ScanMatcherParams,
+    check_ranges,
     native_pose,
     target_update_angle_option,
     target_update_distance_option,
@@ -156,6 +157,7 @@ class GenZICPBackend:
                 f"(or dynfilter[extra-backends]) ({error})"
             ) from error
         config = GenZConfig()
+        check_ranges(p.min_range, p.max_range, NAME)
         family.configure(config, p)
         config.mapping.desired_num_voxelized_points = p.desired_num_voxelized_points
         config.mapping.planarity_threshold = p.planarity_threshold

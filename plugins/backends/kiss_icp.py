@@ -82,6 +82,7 @@ from ._common import (
     DeskewParams,
     ScanMatcherParams,
     check_height_band,
+    check_ranges,
     height_band_option,
     in_height_band,
     native_pose,
@@ -150,6 +151,7 @@ class KissICPBackend:
         except ImportError as error:  # pragma: no cover - kiss-icp is a dependency
             raise UserError(f"backend {NAME!r} needs the kiss-icp package: pip install kiss-icp ({error})") from error
         config = KISSConfig()
+        check_ranges(p.min_range, p.max_range, NAME)
         family.configure(config, p)
         self.config = config
         self._voxel_down_sample = voxel_down_sample

@@ -79,6 +79,7 @@ from ._common import (
     ScanMatcherParams,
     TargetUpdateGate,
     check_height_band,
+    check_ranges,
     checked_deskewed_scan,
     height_band_option,
     in_height_band,
@@ -178,6 +179,7 @@ class Open3DBackend:
         self.local_map_radius = p.local_map_radius
         self.target_refresh_distance = p.target_refresh_distance
         self.covariance_radius = p.covariance_radius
+        check_ranges(p.min_range, p.max_range, NAME)
         self.max_range, self.min_range = p.max_range, p.min_range
         self.loop_closure = p.loop_closure
         self.loop_search_radius, self.loop_min_gap = p.loop_search_radius, p.loop_min_gap

@@ -50,6 +50,7 @@ from ._common import (
     DeskewParams,
     ScanMatcherParams,
     TargetUpdateGate,
+    check_ranges,
     checked_deskewed_scan,
     native_pose,
     planar_enabled,
@@ -110,6 +111,7 @@ class SmallGICPBackend:
         self.max_correspondence_distance = p.max_correspondence_distance
         self.num_neighbors = p.num_neighbors
         self.max_iterations = p.max_iterations
+        check_ranges(p.min_range, p.max_range, NAME)
         self.max_range, self.min_range = p.max_range, p.min_range
         self.num_threads = p.num_threads
         self.min_inliers = p.min_inliers
