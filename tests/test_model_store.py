@@ -123,3 +123,7 @@ def test_paths_and_unknown_names(tmp_path):
         resolve_model(str(tmp_path / "missing.onnx"))
     with pytest.raises(UserError, match="did you mean 'yolox-nano'"):
         resolve_model("yolox-nan")
+    with pytest.raises(UserError, match=r"model = '': expected a known model name \(yolox-nano"):
+        resolve_model("")  # was "model file . does not exist"
+    with pytest.raises(InputError, match=r"model = '.*': .* is a folder, expected an .onnx file"):
+        resolve_model(str(tmp_path))

@@ -98,8 +98,12 @@ def resolve_model(model: str | Path) -> Path:
     text = str(model)
     if text in KNOWN_MODELS:
         return _cached(KNOWN_MODELS[text])
+    if not text.strip():
+        raise UserError(f"model = {text!r}: expected a known model name ({', '.join(KNOWN_MODELS)}) or an .onnx path")
     path = Path(text).expanduser()
     if path.suffix.lower() == ".onnx" or path.exists() or os.sep in text or "/" in text:
+        if path.is_dir():
+            raise InputError(f"model = {text!r}: {path.absolute()} is a folder, expected an .onnx file")
         if not path.is_file():
             raise InputError(f"model file {path} does not exist (or is not a file)")
         return path
