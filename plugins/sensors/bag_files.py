@@ -14,6 +14,9 @@ __all__ = [
     "open_reader",
     "reader_path",
     "bag_topics",
+    "storage_counts",
+    "scan_count",
+    "read_messages",
     "detect_topics",
     "POINTCLOUD",
     "IMAGE",
@@ -55,8 +58,12 @@ def reader_path(path: Path) -> Path:
 
 
 def open_reader(path: Path):
+    return _any_reader([reader_path(path)])
+
+
+def _any_reader(paths: list[Path]):
     AnyReader, Stores, get_typestore = _rosbags()
-    return AnyReader([reader_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    return AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
 def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
@@ -72,6 +79,57 @@ def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
         raise
     except Exception as error:  # rosbags raises its own reader errors per format
         raise InputError(f"{path}: not a readable ROS bag ({type(error).__name__}: {error})") from error
+
+
+def storage_counts(path: Path) -> dict[str, int] | None:
+    """``{topic: message count}`` of a ROS 2 bag as its storage files count them (sqlite3's tables, the
+    mcap's summary); its metadata.yaml only announces them, and a cut or edited one announces others.
+    None for a ROS 1 bag (its counts are its own index) or storage files that do not open alone
+    (a compressed bag's ``.db3.zstd``): then the metadata's counts are all there is."""
+    folder = reader_path(path)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".db3", ".mcap")) if folder.is_dir() else []
+    if not files:
+        return None
+    counts: dict[str, int] = {}
+    try:
+        with _any_reader(files) as reader:
+            for connection in reader.connections:
+                counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
+    except Exception:  # the bag itself opened: reading goes on by its metadata
+        return None
+    return counts
+
+
+def scan_count(path: Path, topic: str, announced: int) -> tuple[int, str | None]:
+    """The messages on ``topic`` the bag's storage holds, and a warning when its metadata announced
+    ``announced`` (a ROS 2 bag's metadata.yaml only announces them: a bag cut short, an edited file)."""
+    counted = storage_counts(path)
+    count = announced if counted is None else counted.get(topic, 0)
+    if count == announced:
+        return count, None
+    return count, f"{path}: the bag ended after {count} scans on {topic} although its metadata announces {announced}"
+
+
+def read_messages(reader, connections, path: Path):
+    """``reader.messages(connections=connections)``, with a read error (a bag damaged past its index:
+    rosbags' ReaderError, sqlite's CorruptError, a garbage record length) as an InputError naming the
+    bag where it happens: the frames read so far keep their outputs, as for any stopped run."""
+    messages = reader.messages(connections=connections)
+    last = None
+    while True:
+        try:
+            connection, bag_ns, raw = next(messages)
+        except StopIteration:
+            return
+        except Exception as error:  # rosbags raises its own reader errors per format, and others on garbage
+            where = "from its start" if last is None else f"after bag time {last * 1e-9:.3f} s"
+            detail = " ".join(str(error).split())
+            detail = detail if len(detail) <= 160 else detail[:157] + "..."
+            raise InputError(
+                f"{path}: damaged bag: its messages cannot be read {where} ({type(error).__name__}: {detail})"
+            ) from error
+        last = bag_ns
+        yield connection, bag_ns, raw
 
 
 def detect_topics(topics: dict[str, tuple[str, int]]) -> dict[str, str]:

@@ -47,6 +47,7 @@ from dynfilter.api import (
     frame_reader,
     hookimpl,
     option,
+    read_text,
 )
 
 __all__ = [
@@ -138,7 +139,8 @@ def read_folder_calibration(path: Path) -> dict:
     """The ``[camera]`` table of a calibration TOML or JSON file, checked."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text()) if path.suffix.lower() == ".toml" else json.loads(path.read_text())
+        text = read_text(path, "calibration file", "a [camera] table (TOML or JSON)")
+        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
         raise InputError(f"{path}: cannot parse the calibration ({error})") from error
     camera = data.get("camera", data)

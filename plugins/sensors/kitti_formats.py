@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.api import InputError, invert
+from dynfilter.api import InputError, invert, read_text_lines
 
 __all__ = [
     "read_velodyne_bin",
@@ -218,7 +218,7 @@ def read_poses(path: Path) -> np.ndarray:
     """A KITTI pose file: one row-major 3 x 4 matrix (12 numbers) per line -> K x 4 x 4."""
     path = Path(path)
     poses = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path, "pose file", "one 3 x 4 pose per line"), start=1):
         if not line.strip():
             continue
         try:
@@ -257,7 +257,8 @@ def read_raw_timestamps(path: Path) -> np.ndarray:
 
     path = Path(path)
     seconds = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    lines = read_text_lines(path, "timestamps file", "one 'YYYY-MM-DD HH:MM:SS.fraction' per line")
+    for number, line in enumerate(lines, start=1):
         line = line.strip()
         if not line:
             continue
@@ -365,7 +366,7 @@ def read_object_labels(path: Path) -> list[ObjectLabel]:
     """A KITTI object ``label_2/NNNNNN.txt``: one label per line."""
     path = Path(path)
     labels = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path, "label file", "one KITTI object label per line"), start=1):
         fields = line.split()
         if fields:
             labels.append(parse_label_line(fields, f"{path}:{number}"))
@@ -376,7 +377,8 @@ def read_tracking_labels(path: Path) -> dict[int, list[ObjectLabel]]:
     """A KITTI tracking ``label_02/SSSS.txt``: labels of every frame, by frame number."""
     path = Path(path)
     by_frame: dict[int, list[ObjectLabel]] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    lines = read_text_lines(path, "label file", "one KITTI tracking label per line")
+    for number, line in enumerate(lines, start=1):
         fields = line.split()
         if fields:
             label = parse_label_line(fields, f"{path}:{number}", tracking=True)

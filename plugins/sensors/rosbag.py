@@ -56,7 +56,9 @@ from .bag_files import (
     bag_topics,
     detect_topics,
     open_reader,
+    read_messages,
     reader_path,
+    scan_count,
 )
 from .realsense_recording import is_realsense_recording
 from .ros_messages import (
@@ -177,6 +179,8 @@ class RosbagSensor(RecordedFrames):
                     f"expected {' or '.join(types)}"
                 )
         self.lidar_topic, self.image_topic, self.depth_topic = lidar_topic, image_topic, depth_topic
+        # The frames read (and the progress bar's total) are the scans the bag's storage holds.
+        self.scan_count, self._count_warning = scan_count(self.path, lidar_topic, self.topics[lidar_topic][1])
         self.camera_info_topic, self.odometry_topic = camera_info_topic, odometry_topic
         self.camera_name = params.camera_name
         self.pair_tolerance, self.odometry_tolerance = float(params.pair_tolerance), float(params.odometry_tolerance)
@@ -208,24 +212,25 @@ class RosbagSensor(RecordedFrames):
         self._read_static_parts()
 
     def __len__(self) -> int:
-        return self.topics[self.lidar_topic][1]
+        return self.scan_count
 
     def _read_static_parts(self) -> None:
         """/tf_static and the first CameraInfo: read once, before the frames."""
         with open_reader(self.path) as reader:
             tf = [c for c in reader.connections if c.topic in ("/tf_static", "tf_static") and c.msgtype == TF]
             # (reader.messages with no connections would read every message)
-            for connection, _, raw in reader.messages(connections=tf) if tf else ():
+            for connection, _, raw in read_messages(reader, tf, self.path) if tf else ():
                 self.static_transforms.add_message(reader.deserialize(raw, connection.msgtype))
             info = [c for c in reader.connections if c.topic == self.camera_info_topic]
-            for connection, _, raw in reader.messages(connections=info) if info else ():
+            for connection, _, raw in read_messages(reader, info, self.path) if info else ():
                 self._camera_info = reader.deserialize(raw, connection.msgtype)
                 break
 
     # -- frames ---------------------------------------------------------------------------------
 
     def read(self, index: int) -> Frame:
-        """Scan ``index`` with its image, depth and odometry; CorruptFrame when the scan cannot be used."""
+        """Scan ``index`` with its image, depth and odometry; CorruptFrame when the scan cannot be used,
+        InputError when the bag cannot be read on from there (damaged)."""
         if not 0 <= index < len(self):
             raise IndexError(f"{self.path}: scan {index} out of range (the bag has {len(self)} scans)")
         with self._reading:
@@ -234,13 +239,18 @@ class RosbagSensor(RecordedFrames):
                 self._scans = self._scan_stream()
             while index not in self._read_ahead:
                 found = next(self._scans, None)
-                if found is None:
-                    raise CorruptFrame(f"{self.path}: scan {index}: the bag ended before it", index=index)
+                if found is None:  # scans its own count lists are missing (a damaged mcap chunk reads as empty)
+                    raise InputError(
+                        f"{self.path}: damaged bag: its messages end before scan {index} of the {len(self)} "
+                        f"it counts on {self.lidar_topic}"
+                    )
                 self._read_ahead[found[0]] = found[1]
             item = self._read_ahead.pop(index)
             self._last_read = index
             for earlier in [key for key in self._read_ahead if key < index]:
                 del self._read_ahead[earlier]
+        if index == self.scan_count - 1 and self._count_warning:  # logged once, where the recording ends
+            log.warning("rosbag: %s", self._count_warning)
         if isinstance(item, CorruptFrame):
             raise item
         return item
@@ -278,7 +288,7 @@ class RosbagSensor(RecordedFrames):
         undecodable: dict[str, int] = {}  # topic -> messages that did not deserialize since the last scan
         with open_reader(self.path) as reader:
             connections = [c for c in reader.connections if c.topic == self.lidar_topic or c.topic in by_topic]
-            for connection, bag_ns, raw in reader.messages(connections=connections):
+            for connection, bag_ns, raw in read_messages(reader, connections, self.path):
                 try:
                     message = reader.deserialize(raw, connection.msgtype)
                 except Exception as error:  # a corrupt message: a skipped scan, or a warning on the next scan
@@ -325,6 +335,8 @@ class RosbagSensor(RecordedFrames):
         for topic, count in undecodable.items():
             frame.warnings.append(f"{count} {topic} messages read with this scan cannot be deserialized; not used")
         undecodable.clear()
+        if index == 0 and self._count_warning:  # in summary.json, however far the run reads
+            frame.warnings.append(self._count_warning)
         return frame
 
     def _frame(self, index: int, stamp: float, cloud, message_time_ns: int, streams, tolerance) -> Frame:

@@ -54,6 +54,9 @@ __all__ = [
 
 #: The preset name of the seeded procedural worlds (sensor ``simulated-world``; ``seed`` picks the world).
 PROCEDURAL = "procedural"
+#: The largest simulated image side, pixels: beyond every real RGB-D camera (the renderer's per-pixel
+#: arrays of a 200000 px square would take hundreds of GiB).
+MAX_IMAGE_SIDE = 8192
 
 #: Rig cameras: name -> (yaw of the optical axis in the LiDAR frame, mount offset in the LiDAR frame).
 _RIG = {
@@ -89,7 +92,9 @@ class SimulatedWorldParams:
     cameras: int = option(
         1, "1 = front RGB-D camera only, 4 = rig front/left/back/right covering 360 deg", choices=(1, 4)
     )
-    camera_time_offset_ms: float = option(0.0, "camera images are taken this many ms BEFORE the LiDAR scan's timestamp")
+    camera_time_offset_ms: float = option(
+        0.0, "camera images are taken this many ms BEFORE the LiDAR scan's timestamp", min=-10_000.0, max=10_000.0
+    )
     carts: int = option(0, "number of extra dynamic objects of class 'cart' pushed along the corridor", min=0)
     seed: int = option(
         0, "random seed (people's looks, noise, odometry drift; for simulated-world also the world itself)", min=0
@@ -105,8 +110,8 @@ class SimulatedWorldParams:
     rig_fov_deg: float = option(
         100.0, "horizontal field of view of each rig camera (cameras = 4), deg", min=90.0, max=170.0
     )
-    image_width: int = option(640, "camera image width, pixels", min=16)
-    image_height: int = option(480, "camera image height, pixels", min=16)
+    image_width: int = option(640, "camera image width, pixels", min=16, max=MAX_IMAGE_SIDE)
+    image_height: int = option(480, "camera image height, pixels", min=16, max=MAX_IMAGE_SIDE)
     static_map_spacing: float = option(0.03, "spacing of the ground-truth static map's samples, m", min=0.005)
     people: bool = option(True, "false: leave the people out (an empty scene; carts still come)")
 

@@ -42,6 +42,7 @@ from dynfilter.api import (
     invert,
     make_transform,
     option,
+    read_text_lines,
     transform_points,
 )
 
@@ -70,7 +71,7 @@ def read_file_list(path: Path) -> list[tuple[float, list[str]]]:
     """A TUM list file: ``timestamp value...`` per line, ``#`` comments; sorted by time."""
     path = Path(path)
     entries = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path, "list file", "timestamp value... per line"), start=1):
         line = line.replace(",", " ").strip()
         if not line or line.startswith("#"):
             continue

@@ -60,7 +60,8 @@ What is here
         table, key), :class:`InputError` (a recording that cannot be used),
         :class:`CorruptFrame` (one frame of a recording cannot be read: the core skips or
         stops, ``[pipeline] on_corrupt_frame``), :class:`PluginError` (a plugin returned
-        garbage), :func:`did_you_mean`; :func:`validate_options` (check a sub-table against
+        garbage), :func:`did_you_mean`; :func:`read_text` and :func:`read_text_lines` (an input's
+        text file, InputError naming it when it is not text); :func:`validate_options` (check a sub-table against
         declared options, as the config does), :data:`MOVED_SENSOR_KEY`.
     Geometry and point clouds
         :func:`as_points`, :func:`as_transform`, :func:`invert`, :func:`make_transform`,
@@ -120,6 +121,7 @@ from .providers import (
     options_of,
 )
 from .removal.lidar_clusters import ClusterParams, cluster_scan
+from .text_files import read_text, read_text_lines
 from .types import (
     STATIC_ID,
     CameraIntrinsics,
@@ -177,6 +179,8 @@ __all__ = [
     "CorruptFrame",
     "PluginError",
     "did_you_mean",
+    "read_text",
+    "read_text_lines",
     "validate_options",
     "MOVED_SENSOR_KEY",
     "MOVED_SENSOR_MESSAGE",

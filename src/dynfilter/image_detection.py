@@ -17,6 +17,7 @@ import numpy as np
 
 from .errors import InputError
 from .providers import Detector
+from .text_files import read_text_lines
 from .types import CameraIntrinsics, CameraView, Detection, Frame
 
 __all__ = [
@@ -199,7 +200,8 @@ def load_kitti_tracking_boxes(
 ) -> dict[int, np.ndarray]:
     """KITTI tracking ``label_02`` rows -> ``{frame: K x 4 x1 y1 x2 y2}`` for the given frames and types."""
     wanted = {int(f): [] for f in frames}
-    for line_number, line in enumerate(Path(label_file).read_text().splitlines(), 1):
+    lines = read_text_lines(Path(label_file), "label file", "one KITTI tracking label per line")
+    for line_number, line in enumerate(lines, 1):
         fields = line.split()
         if len(fields) < 10:
             continue
