@@ -202,3 +202,14 @@ def test_a_simulated_camera_offset_beyond_seconds_is_rejected_by_the_config():
     with pytest.raises(ConfigError, match=r"\[sensor\] camera_time_offset_ms: expected a value <= 10000"):
         validate_config({"sensor": {"name": "simulated-corridor", "camera_time_offset_ms": 1e300}})
     validate_config({"sensor": {"name": "simulated-corridor", "camera_time_offset_ms": -250.0}})
+
+
+def test_input_that_is_a_damaged_bag_says_what_is_wrong_with_it(tmp_path):
+    """``--input`` on a damaged bag said only "not a format any sensor recognises"."""
+    bag = write_bag(tmp_path / "bag", "sqlite3", 3, 500)
+    (bag / "metadata.yaml").write_bytes(NOT_TEXT)
+    result = invoke("run", "--input", bag, "--output", tmp_path / "run", "--no-progress")
+    assert_user_error(result, str(bag), "not a readable ROS bag")
+    (bag / "metadata.yaml").unlink()
+    result = invoke("run", "--input", bag, "--output", tmp_path / "run", "--no-progress")
+    assert_user_error(result, str(bag), "holds ROS 2 storage files", "but no metadata.yaml")

@@ -230,7 +230,8 @@ def test_open_path_guesses_topics(tmp_path):
     assert provider.open_path(tmp_path) is None
     not_a_bag = tmp_path / "x.bag"
     not_a_bag.write_text("nope")
-    assert provider.open_path(not_a_bag) is None
+    with pytest.raises(InputError, match="x.bag: not a readable ROS bag"):  # said, not passed over
+        provider.open_path(not_a_bag)
     with pytest.raises(InputError, match="not a readable ROS bag"):
         make_sensor(path=not_a_bag)
 

@@ -10,11 +10,14 @@ import numpy as np
 
 from dynfilter.api import InputError, UserError
 
+from .realsense_recording import is_realsense_recording
+
 __all__ = [
     "open_reader",
     "reader_path",
     "bag_topics",
     "storage_counts",
+    "open_rosbag_path",
     "scan_count",
     "read_messages",
     "detect_topics",
@@ -182,3 +185,37 @@ class TopicStream:
     def trim(self, before: float) -> None:
         while self.items and self.items[0][0] < before:
             self.items.popleft()
+
+
+def open_rosbag_path(path: Path) -> dict | None:
+    """Options for a ROS bag (``.bag``, a ROS 2 bag folder, or its ``.db3``/``.mcap``), else None.
+
+    RealSense recordings are left to the ``l515`` sensor. The topics are guessed.
+    """
+    path = Path(path)
+    if path.is_file() and is_realsense_recording(path):
+        return None
+    is_bag = (
+        (path.is_file() and path.suffix.lower() == ".bag")
+        or (path.is_dir() and (path / "metadata.yaml").is_file())
+        or (path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file())
+    )
+    if not is_bag:
+        storage = (
+            sorted(p.name for p in path.glob("*") if p.suffix.lower() in (".db3", ".mcap")) if path.is_dir() else []
+        )
+        if storage:
+            raise InputError(
+                f"{path}: holds ROS 2 storage files ({', '.join(storage[:3])}) but no metadata.yaml: not a whole "
+                "ROS 2 bag (ros2 bag reindex rebuilds the metadata)"
+            )
+        return None
+    topics = bag_topics(path)  # a damaged bag: its own error, not "not a format any sensor recognises"
+    chosen = detect_topics(topics)
+    if not chosen["lidar_topic"]:
+        raise InputError(
+            f"{path}: a ROS bag without a sensor_msgs/PointCloud2 topic (its topics: {', '.join(sorted(topics))})"
+        )
+    if chosen["image_topic"] and not chosen["camera_info_topic"]:
+        chosen["image_topic"] = chosen["depth_topic"] = ""
+    return {"path": str(reader_path(path)), **{k: v for k, v in chosen.items() if v}}

@@ -56,11 +56,10 @@ from .bag_files import (
     bag_topics,
     detect_topics,
     open_reader,
+    open_rosbag_path,
     read_messages,
-    reader_path,
     scan_count,
 )
-from .realsense_recording import is_realsense_recording
 from .ros_messages import (
     StaticTransforms,
     camera_info_intrinsics,
@@ -456,33 +455,6 @@ class RosbagSensor(RecordedFrames):
                     found = np.eye(4)
                 self._T_base_lidar = found
         return self._T_base_lidar
-
-
-def open_rosbag_path(path: Path) -> dict | None:
-    """Options for a ROS bag (``.bag``, a ROS 2 bag folder, or its ``.db3``/``.mcap``), else None.
-
-    RealSense recordings are left to the ``l515`` sensor. The topics are guessed.
-    """
-    path = Path(path)
-    if path.is_file() and is_realsense_recording(path):
-        return None
-    is_bag = (
-        (path.is_file() and path.suffix.lower() == ".bag")
-        or (path.is_dir() and (path / "metadata.yaml").is_file())
-        or (path.is_file() and path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file())
-    )
-    if not is_bag:
-        return None
-    try:
-        topics = bag_topics(path)
-    except (InputError, UserError):
-        return None
-    chosen = detect_topics(topics)
-    if not chosen["lidar_topic"]:
-        return None
-    if chosen["image_topic"] and not chosen["camera_info_topic"]:
-        chosen["image_topic"] = chosen["depth_topic"] = ""
-    return {"path": str(reader_path(path)), **{k: v for k, v in chosen.items() if v}}
 
 
 #: What ``dynfilter plugins`` says of this provider.
