@@ -176,6 +176,7 @@ def test_truncated_bin_everywhere_is_an_error(tmp_path):
         (f"P2: {row(np.eye(3, 4))}\n", ["calib.txt", "missing 'Tr_velo_to_cam' / 'Tr_velo_cam' / 'Tr'"]),
         (f"P2: 1 2 3 4 5\nTr: {row(np.eye(3, 4))}\n", ["calib.txt", "'P2' has 5 values, expected 12", "3 x 4"]),
         (f"P2: {row(np.eye(3, 4))}\nTr: 1 0 0 0 0 1 0 0 0 0 1\n", ["calib.txt", "'Tr' has 11 values, expected 12"]),
+        (f"P2: abc {row(np.eye(3, 4))}\nTr: {row(np.eye(3, 4))}\n", ["calib.txt", "'P2' is not 12 numbers: 'abc 1"]),
     ],
 )
 def test_calibration_missing_a_matrix_or_with_the_wrong_number_of_values(tmp_path, kitti, calib, expected):

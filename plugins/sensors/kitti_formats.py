@@ -84,18 +84,22 @@ def read_key_value_file(path: Path) -> dict[str, np.ndarray]:
         raise InputError(f"{path}: cannot read the calibration ({error})") from error
     values: dict[str, np.ndarray] = {}
     for line in text.splitlines():
-        line = line.strip()
-        if not line:
+        if not line.strip():
             continue
-        if ":" in line.split()[0]:
-            key, _, rest = line.partition(":")
-        else:  # the KITTI tracking devkit writes "R_rect 1 0 0 ..." without the colon
-            key, _, rest = line.partition(" ")
+        key, rest = _key_and_text(line)
         try:
-            values[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            values[key] = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
             continue
     return values
+
+
+def _key_and_text(line: str) -> tuple[str, str]:
+    """``KEY: v1 v2 ...`` (or ``KEY v1 v2 ...``: the KITTI tracking devkit writes "R_rect 1 0 0 ..."
+    without the colon) -> the key and the values' text."""
+    line = line.strip()
+    key, _, rest = line.partition(":") if ":" in line.split()[0] else line.partition(" ")
+    return key.strip(), rest.strip()
 
 
 # Names different KITTI releases use for the same matrix.
@@ -183,11 +187,19 @@ def _matrix(
                 )
             return found.reshape(shape)
     if required:
+        for key, text in _unreadable_values(path, keys):
+            raise InputError(f"{path}: calibration {key!r} is not {size} numbers: {text[:60]!r}")
         raise InputError(
             f"{path}: calibration is missing {' / '.join(repr(k) for k in keys)} "
             f"(found: {', '.join(sorted(values)) or 'nothing'})"
         )
     return None
+
+
+def _unreadable_values(path: Path, keys: tuple[str, ...]) -> list[tuple[str, str]]:
+    """The lines of ``keys`` that :func:`read_key_value_file` skipped as not numbers (for the error)."""
+    lines = (_key_and_text(line) for line in path.read_text(errors="replace").splitlines() if line.strip())
+    return [(key, text) for key, text in lines if key in keys]
 
 
 def read_calibration(path: Path) -> KittiCalibration:

@@ -120,9 +120,13 @@ class Engine:
         problem = frame_problem(frame, state.previous)
         if problem is not None:
             raise UnusableFrame(frame.index, problem)
-        # The one pass over the points: nothing after sees NaN, inf, or a coordinate no LiDAR measures
+        # The points' check: nothing after sees NaN, inf, or a coordinate no LiDAR measures
         # (1e20 m overflows the int64 grids and voxel keys of the removal and the map).
-        finite = (np.abs(frame.points) <= MAX_COORDINATE_M).all(axis=1)
+        points = frame.points
+        if points.size and points.min() >= -MAX_COORDINATE_M and points.max() <= MAX_COORDINATE_M:
+            finite = np.ones(len(points), dtype=bool)  # (NaN fails both tests) two flat passes: 0.08 ms
+        else:  # the row-wise test: 2.2 ms for a 113k-point scan
+            finite = (np.abs(points) <= MAX_COORDINATE_M).all(axis=1)
         if not finite.any():
             raise UnusableFrame(frame.index, "empty scan (no finite points)")
         timings: dict[str, float] = {}
