@@ -49,18 +49,13 @@ def ply_is_whole(path: Path) -> tuple[int, int]:
 # -- 1. a full disk (file size limit) during a flush ----------------------------------------------
 
 
-def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_path, kitti):
-    config = kitti_config(kitti, tmp_path / "pipeline.toml", output={"flush_every": 1})
-    reference = invoke("run", config, "--output", tmp_path / "reference", "--no-progress")
-    assert reference.returncode == 0, reference.stderr
-    full_size = (tmp_path / "reference" / "map.ply").stat().st_size
-    limit = full_size - 1000  # the last flushes' maps do not fit; the first ones do
+def run_with_file_size_limit(config: Path, run: Path, limit: int) -> subprocess.CompletedProcess:
+    """``dynfilter run config --output run`` in a process that cannot write a file beyond ``limit`` bytes."""
 
     def limited():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    run = tmp_path / "run"
-    result = subprocess.run(
+    return subprocess.run(
         [sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run), "--no-progress"],
         cwd=REPO,
         capture_output=True,
@@ -68,6 +63,17 @@ def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_
         timeout=300,
         preexec_fn=limited,
     )
+
+
+def test_file_size_limit_ends_the_run_non_zero_and_keeps_the_last_whole_map(tmp_path, kitti):
+    config = kitti_config(kitti, tmp_path / "pipeline.toml", output={"flush_every": 1})
+    reference = invoke("run", config, "--output", tmp_path / "reference", "--no-progress")
+    assert reference.returncode == 0, reference.stderr
+    full_size = (tmp_path / "reference" / "map.ply").stat().st_size
+    limit = full_size - 1000  # the last flushes' maps do not fit; the first ones do
+
+    run = tmp_path / "run"
+    result = run_with_file_size_limit(config, run, limit)
     assert result.returncode == 2, (result.returncode, result.stderr)
     assert f"could not write {run / 'map.ply'}" in result.stderr and "file size limit" in result.stderr
     assert "Traceback" not in result.stderr
@@ -90,18 +96,8 @@ def test_a_full_disk_at_the_last_write_leaves_a_summary_that_is_not_complete(tmp
     limit = (tmp_path / "reference" / "map.ply").stat().st_size // 2
     assert (tmp_path / "reference" / "summary.json").stat().st_size < limit
 
-    def limited():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
     run = tmp_path / "run"
-    result = subprocess.run(
-        [sys.executable, "-m", "dynfilter.cli", "run", str(config), "--output", str(run), "--no-progress"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        preexec_fn=limited,
-    )
+    result = run_with_file_size_limit(config, run, limit)
     assert result.returncode == 2, (result.returncode, result.stderr)
     assert f"could not write {run / 'map.ply'}" in result.stderr and "Traceback" not in result.stderr
     summary = summary_of(run)
