@@ -184,6 +184,19 @@ def test_naming_a_detector_without_removal_gives_the_recommended_removal():
         assert resolved["removal"][stage]["enabled"] is expected
 
 
+@pytest.mark.parametrize("removal", [{"verify": {"confident_score": 0.6}}, {"tracking": {"enabled": False}}])
+def test_a_removal_table_that_only_tunes_keeps_the_recommended_removal(removal):
+    """``--set removal.verify.confident_score=0.6`` made a [removal] table without a name: the run
+    took removal 'none' and removed nothing, exit 0."""
+    resolved = validate_config(
+        {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}, "removal": removal}
+    ).resolved()
+    assert resolved["removal"]["name"] == "rgbd-cluster-nn"
+    ((table, values),) = removal.items()
+    assert all(resolved["removal"][table][key] == value for key, value in values.items())
+    assert resolved["removal"]["moving"]["enabled"] is True  # the recommended stages, where not tuned
+
+
 def test_explicit_removal_none_stays_the_baseline_and_no_detector_removes_nothing():
     explicit = validate_config(
         {"sensor": {"name": "simulated-corridor"}, "detector": {"name": "ground-truth"}, "removal": {"name": "none"}}

@@ -240,7 +240,9 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
                 core[table]["scans"] = _scans_table(scans, source=source, base_dir=base_dir)
     if "sensor" in stages and core.get("output", {}).get("scans"):
         with found.collect():
-            _check_scans_apart_from_input(core["output"]["scans"], stages["sensor"], source)
+            from .scans_out.options import check_scans_apart_from_input
+
+            check_scans_apart_from_input(core["output"]["scans"], stages["sensor"], source)
     found.raise_any()
     return PipelineConfig(
         str(source), stages, core["output"], core["rerun"], core["pipeline"], registry, relay=core["relay"]
@@ -249,40 +251,9 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
 
 def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
     """``[output.scans]`` validated (None: no filtered scans are written)."""
-    from .scans_out.options import SCANS_OPTIONS, SCANS_TABLE
+    from .scans_out.options import validate_scans_table
 
-    if values is None:
-        return None
-    if not isinstance(values, dict):
-        raise ConfigError(
-            f"expected a table [{SCANS_TABLE}], got {describe_value(values)}", file=source, table="output", key="scans"
-        )
-    return validate_options(SCANS_OPTIONS, values, source=source, table=SCANS_TABLE, base_dir=base_dir)
-
-
-def _check_scans_apart_from_input(scans: dict, sensor: StageConfig, source) -> None:
-    """The filtered scans never go where the recording is read from: ``--overwrite`` would replace the
-    recording itself (a bag, or a folder's scans), and an output inside it is read back as input."""
-    from .scans_out.options import SCANS_TABLE
-
-    output = scans.get("path")
-    if output is None:
-        return
-    output = Path(output).absolute().resolve()
-    for key, value in sensor.options.items():
-        for path in value if isinstance(value, (list, tuple)) else [value]:
-            if not isinstance(path, Path):
-                continue
-            read = path.absolute().resolve()
-            if output == read or read.is_relative_to(output) or output.is_relative_to(read):
-                where = "is" if output == read else ("holds" if read.is_relative_to(output) else "is inside")
-                raise ConfigError(
-                    f"{output} {where} the recording read by [sensor] {key} = {str(path)!r}: the filtered scans "
-                    "must go elsewhere (the input would be replaced or read back); choose another path",
-                    file=source,
-                    table=SCANS_TABLE,
-                    key="path",
-                )
+    return validate_scans_table(values, source=source, base_dir=base_dir)
 
 
 def _stage(
@@ -351,20 +322,27 @@ def _file_or_name(value, base_dir: Path):
 def apply_defaults(raw: dict, registry: Registry) -> dict:
     """``raw`` with the defaults that depend on other tables filled in (a new dict; keys it sets win).
 
-    * a ``[detector]`` other than ``none`` without a ``[removal]`` table gets the recommended
+    * a ``[detector]`` other than ``none`` without a ``[removal]`` name gets the recommended
       removal (:data:`RECOMMENDED_REMOVALS`): naming a detector means "remove what it finds";
-      ``[removal] name = "none"`` stays the explicit baseline;
+      the table's other keys still apply; ``[removal] name = "none"`` stays the explicit baseline;
     * ``[pipeline] profile`` (:data:`PROFILES`) fills its group of option defaults.
 
     Anything malformed is left as it is, for validation to report.
     """
     raw = copy.deepcopy(raw)
     detector = raw.get("detector")
-    if isinstance(detector, dict) and detector.get("name", "none") != "none" and "removal" not in raw:
+    # A [removal] table that only tunes (``--set removal.verify.x=...``, no name) keeps the
+    # recommended removal too: without it, the run silently removed nothing.
+    removal = raw.get("removal", {})
+    unnamed = isinstance(removal, dict) and "name" not in removal
+    if isinstance(detector, dict) and detector.get("name", "none") != "none" and unnamed:
         available = registry.names("removal")
         name = next((n for n in RECOMMENDED_REMOVALS if n in available), None)
         if name is not None:
-            raw["removal"] = {"name": name, **copy.deepcopy(RECOMMENDED_REMOVAL_STAGES)}
+            stages = copy.deepcopy(RECOMMENDED_REMOVAL_STAGES)
+            for key, value in removal.items():
+                stages[key] = {**stages[key], **value} if key in stages and isinstance(value, dict) else value
+            raw["removal"] = {"name": name, **stages}
     pipeline = raw.get("pipeline", {})
     profile = pipeline.get("profile", "indoor-robot") if isinstance(pipeline, dict) else None
     for table, values in PROFILES.get(profile, {}).items():
