@@ -221,3 +221,31 @@ def test_two_runs_at_once_in_one_process_see_only_their_own_observers(tmp_path):
         assert summaries[name]["frames"] == count
         assert sorted(read_removed(tmp_path / name / "removed.npz")) == list(range(count))
         assert len(read_trajectory(tmp_path / name / "trajectory.tum")[1]) == count
+
+
+def test_every_observer_finishes_when_one_fails_and_the_first_error_is_raised():
+    """A bad backend map stopped the overview first, and the observers after it (the output writer,
+    the scans) never flushed."""
+    from dynfilter.hookspecs import hookimpl
+    from dynfilter.observers import RunObservers
+
+    finished = []
+
+    class Failing:
+        def __init__(self, name):
+            self.name = name
+
+        @hookimpl
+        def dynfilter_run_finished(self, run, summary, interrupted):
+            finished.append(self.name)
+            raise RuntimeError(f"{self.name} failed")
+
+    class Writer:
+        @hookimpl
+        def dynfilter_run_finished(self, run, summary, interrupted):
+            finished.append("writer")
+
+    observers = RunObservers([Writer(), Failing("first"), Failing("second")])  # pluggy: last registered first
+    with pytest.raises(RuntimeError, match="second failed"):
+        observers.finished(None, {}, False)
+    assert finished == ["second", "first", "writer"]

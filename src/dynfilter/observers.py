@@ -55,7 +55,19 @@ class RunObservers:
         self.manager.hook.dynfilter_frame_done(run=run, result=result)
 
     def finished(self, run: RunContext, summary: dict, interrupted: bool) -> None:
-        self.manager.hook.dynfilter_run_finished(run=run, summary=summary, interrupted=interrupted)
+        """Every observer finishes, in pluggy's order, even after one failed (a bad map stopping the
+        overview must not cost the trajectory and ``removed.npz``); the first error is raised after."""
+        first: Exception | None = None
+        for impl in reversed(self.manager.hook.dynfilter_run_finished.get_hookimpls()):
+            try:
+                impl.function(run=run, summary=summary, interrupted=interrupted)
+            except Exception as error:
+                if first is None:
+                    first = error
+                else:
+                    log_follow_on(f"while finishing {type(impl.plugin).__name__} as well", error)
+        if first is not None:
+            raise first
 
 
 def _installed_observers(registry) -> list:

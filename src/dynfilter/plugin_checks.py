@@ -51,6 +51,8 @@ def checked_map(points, entry) -> np.ndarray:
     array = np.asarray(points)
     if array.ndim != 2 or array.shape[1] != 3:
         raise PluginError(f"{_who(entry)} returned a map of shape {array.shape}, expected N x 3")
+    if array.dtype.kind not in "fiu":
+        raise PluginError(f"{_who(entry)} returned a map of {array.dtype} values, expected numbers (float)")
     if not np.isfinite(array).all():
         bad = int((~np.isfinite(array).all(axis=1)).sum())
         raise PluginError(
