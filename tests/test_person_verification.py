@@ -17,7 +17,7 @@ from dynfilter.removal.person_verification import (
     object_cluster,
     shape_problem,
 )
-from dynfilter.types import Detection, Rejection
+from dynfilter.types import Detection, Rejection, RemovalResult
 
 PERSON = ObjectSize(0.8, 0.8, 2.0)
 
@@ -46,6 +46,16 @@ def test_a_person_is_verified_and_a_box_on_the_wall_is_rejected_with_the_reason(
     recall, _ = scores(frame, result.removed)
     recall_plain, _ = scores(frame, np.setdiff1d(plain.removed, plain.per_detection[1]))
     assert recall == pytest.approx(recall_plain)  # the person loses nothing
+
+
+def test_detections_that_matched_no_lidar_point_pass_the_verification_empty():
+    """Every box over empty space (random scans, images of elsewhere): the verification raised
+    "zero-size array to reduction operation minimum", exit 1."""
+    frame = make_frame(SceneSpec(people=[(3.0, 0.0)], wall_x=6.0), with_depth=False)
+    detections = [Detection("front", "person", 0.9, (0.0, 0.0, 8.0, 8.0))]  # a corner of the sky
+    empty = RemovalResult(np.empty(0, np.int64), {0: np.empty(0, np.int64)})
+    result = PersonVerifier(sizes=_frustum().sizes).apply(frame, detections, empty)
+    assert len(result.removed) == 0 and len(result.per_detection[0]) == 0
 
 
 def test_two_people_side_by_side_are_split_and_both_verified():

@@ -267,6 +267,8 @@ def object_clusters(
 ) -> list[ObjectCluster | None]:
     """The object (see :mod:`.person_verification`) holding most of each set of seeds (non-empty sorted
     scan indices), with that detection's class size; None where none is above the floor."""
+    if not seed_sets:  # every detection matched no LiDAR point (min() of nothing below)
+        return []
     x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
     count = len(seed_sets)
     seed_points = [points.take(seeds, axis=0) for seeds in seed_sets]
