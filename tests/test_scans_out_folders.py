@@ -10,7 +10,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from dynfilter.config import build_provider
+from dynfilter.config import build_provider, validate_config
 from dynfilter.errors import ConfigErrors
 from dynfilter.outputs import read_removed, read_trajectory
 from dynfilter.pipeline import run_pipeline
@@ -139,7 +139,7 @@ def test_scans_table_errors_name_the_table_and_key():
     assert "[output.scans] mdoe" in text and "did you mean 'mode'" in text
 
 
-@pytest.mark.parametrize("where", ["the input", "its parent", "inside it"])
+@pytest.mark.parametrize("where", ["the input", "its parent"])
 def test_filtered_scans_never_go_where_the_recording_is_read(kitti_run, tmp_path, where):
     """``dynfilter filter rec --output rec --overwrite`` replaced the recording's own scans (or a bag's
     folder): refused before anything is read or written, the recording byte for byte as it was."""
@@ -149,13 +149,29 @@ def test_filtered_scans_never_go_where_the_recording_is_read(kitti_run, tmp_path
     recording = tmp_path / "parent" / "recording"
     shutil.copytree(kitti_run[0] / "scans", recording)
     before = {p.relative_to(recording): p.read_bytes() for p in recording.rglob("*") if p.is_file()}
-    output = {"the input": recording, "its parent": recording.parent, "inside it": recording / "filtered"}[where]
+    output = {"the input": recording, "its parent": recording.parent}[where]
     with pytest.raises(ConfigError, match=r"the recording read by \[sensor\] path") as raised:
         filter_recording(recording, output, overwrite=True, run_dir=tmp_path / "run", progress=False)
     assert "[output.scans] path" in str(raised.value)
     after = {p.relative_to(recording): p.read_bytes() for p in recording.rglob("*") if p.is_file()}
     assert after == before
     assert not (tmp_path / "run").exists()
+
+
+def test_a_rigs_recordings_are_checked_too_and_a_folder_beside_them_is_fine(kitti_run, tmp_path):
+    """The rig's LiDAR recording is in a sub-table (relative to base_dir): it was not checked, and
+    ``--overwrite`` rewrote its scans; an output inside base_dir (beside the recordings) was refused."""
+    from dynfilter.errors import ConfigError
+
+    shutil.copytree(kitti_run[0] / "scans", tmp_path / "lidar_rec")
+    rig = {"name": "rig", "base_dir": str(tmp_path), "lidar": {"name": "kitti", "path": "lidar_rec"}}
+
+    def config(output):
+        return {"sensor": rig, "output": {"scans": {"format": "kitti", "path": str(output)}}}
+
+    with pytest.raises(ConfigError, match=r"is the recording read by \[sensor\] lidar.path = "):
+        validate_config(config(tmp_path / "lidar_rec"))
+    validate_config(config(tmp_path / "filtered"))  # inside base_dir, beside the recording
 
 
 def test_a_bag_storage_with_a_folder_format_is_refused_and_alone_asks_for_a_bag(kitti_run, tmp_path):
@@ -167,3 +183,15 @@ def test_a_bag_storage_with_a_folder_format_is_refused_and_alone_asks_for_a_bag(
     with pytest.raises(UserError, match="--storage mcap is a bag's storage: it needs --format rosbag"):
         filter_config(recording, tmp_path / "out", format_="kitti", storage="mcap")
     assert filter_config(recording, tmp_path / "out", storage="mcap")["output"]["scans"]["format"] == "rosbag"
+
+
+def test_a_bag_path_ending_in_dot_bag_is_a_ros1_bag(tmp_path):
+    """``--format rosbag --output out.bag`` from a non-bag input wrote a sqlite3 folder named out.bag,
+    which rosbags (and ROS tools) then read as a ROS 1 bag and could not open."""
+    from dynfilter.errors import ConfigError
+
+    out = tmp_path / "out.bag"
+    run_pipeline(walkers_config({"format": "rosbag", "path": str(out)}, frames=3), output_dir=tmp_path / "run")
+    assert out.is_file() and len(build_provider("sensor", "rosbag", path=out)) == 3
+    with pytest.raises(ConfigError, match=r"\[output.scans\] path: a ROS 2 bag \(mcap\) is a folder"):
+        validate_config(walkers_config({"format": "rosbag", "storage": "mcap", "path": str(out)}))

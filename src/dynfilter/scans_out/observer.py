@@ -46,7 +46,10 @@ class ScansWriter:
         common = {"mode": options["mode"], "resuming": self.resuming, "overwrite": self.overwrite}
         if format_ == "rosbag":
             storage = options["storage"]
-            if storage == "auto":
+            named = options.get("path")
+            if storage == "auto" and named is not None and Path(named).suffix.lower() == ".bag":
+                storage = ROS1  # a path ending in .bag is read as a ROS 1 bag by rosbags and ROS tools
+            elif storage == "auto":
                 storage = input_storage(Path(source.path)) if from_bag else SQLITE3
             self.path = scans_path(options, self.run_dir, format_, storage)
             self.writer = BagScansWriter(self.path, storage=storage, options=options, **common)
