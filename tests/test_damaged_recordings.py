@@ -38,7 +38,9 @@ def summary_of(run) -> dict:
 # -- 1. KITTI text files that are not text -------------------------------------------------------
 
 
-def test_a_label_file_of_random_bytes_skips_its_frame(tmp_path, shared_dir):
+def test_a_label_file_of_random_bytes_leaves_its_frame_without_labels(tmp_path, shared_dir):
+    """Labels are for evaluation: a damaged one is a warning, and the scan is still filtered (a
+    ``dynfilter filter`` output must not lose it)."""
     folder = shutil.copytree(shared_dir / "data" / "argoverse_kitti_peds", tmp_path / "argoverse")
     label = folder / "label_2" / "000001.txt"
     label.write_bytes(NOT_TEXT)
@@ -46,10 +48,11 @@ def test_a_label_file_of_random_bytes_skips_its_frame(tmp_path, shared_dir):
     assert result.returncode == 0, (result.returncode, result.stderr)
     assert "Traceback" not in result.stderr
     summary = summary_of(tmp_path / "run")
-    assert summary["frames"] == 2
-    [skipped] = summary["skipped_frames"]
-    assert skipped["frame"] == 1
-    assert str(label) in skipped["reason"] and "not a text label file" in skipped["reason"]
+    assert summary["frames"] == 3 and not summary["skipped_frames"]
+    [warning] = [w for w in summary["warnings"] if w["frame"] == 1 and str(label) in w["warning"]]
+    assert (
+        "not a UTF-8 text label file" in warning["warning"] and "without its ground-truth labels" in warning["warning"]
+    )
 
 
 def _raw_layout(root):
@@ -82,7 +85,7 @@ def _tracking_layout(root):
 def test_a_sequence_file_of_random_bytes_is_an_error_naming_it(tmp_path, layout, what):
     options, damaged = layout(write_kitti_folder(tmp_path / "kitti", 3, images=False))
     damaged.write_bytes(NOT_TEXT)
-    with pytest.raises(InputError, match=f"not a text {what}") as raised:
+    with pytest.raises(InputError, match=f"not a UTF-8 text {what}") as raised:
         build_provider("sensor", "kitti", **options)
     assert str(damaged) in str(raised.value)
 
@@ -131,7 +134,7 @@ def test_other_text_files_of_random_bytes_are_errors_naming_them(tmp_path, reade
         "folder calibration": read_folder_calibration,
         "tracking boxes": lambda p: load_kitti_tracking_boxes(p, [0]),
     }[reader]
-    with pytest.raises(InputError, match=rf"{path.name}: not a text .* \(byte 0 cannot be decoded\); expected"):
+    with pytest.raises(InputError, match=rf"{path.name}: not a UTF-8 text .* \(byte 0 cannot be decoded\); expected"):
         read(path)
 
 
@@ -180,8 +183,19 @@ def test_a_metadata_message_count_larger_than_the_bag_is_not_trusted(tmp_path, k
     assert summary["complete"] and summary["frames"] == 8 and summary["skipped_frames"] == []
     said = [r.getMessage() for r in caplog.records if "although its metadata announces" in r.getMessage()]
     assert len(said) == 1, said
-    assert f"{bag}: the bag ended after 8 scans on /points although its metadata announces 99999" in said[0]
+    assert f"{bag}: the bag holds 8 scans on /points although its metadata announces 99999" in said[0]
     assert [w["warning"] for w in summary["warnings"]] == [said[0].removeprefix("rosbag: ")]
+
+
+def test_a_stray_storage_file_beside_a_bag_is_not_counted_as_its(tmp_path):
+    """Another bag's .db3 copied into a bag's folder: counted with the bag's (5 scans for 3), then
+    "damaged bag: its messages end before scan 3"; rosbags reads only the files metadata.yaml lists."""
+    bag = write_bag(tmp_path / "run", "sqlite3", scans=3, points=500)
+    other = write_bag(tmp_path / "other", "sqlite3", scans=2, points=500)
+    shutil.copy(next(other.glob("*.db3")), bag / "stray.db3")
+    sensor = build_provider("sensor", "rosbag", path=bag)
+    assert len(sensor) == 3 and [frame.index for frame in sensor.frames()] == [0, 1, 2]
+    sensor.close()
 
 
 # -- 4. simulated images ------------------------------------------------------------------------------

@@ -90,7 +90,16 @@ def storage_counts(path: Path) -> dict[str, int] | None:
     None for a ROS 1 bag (its counts are its own index) or storage files that do not open alone
     (a compressed bag's ``.db3.zstd``): then the metadata's counts are all there is."""
     folder = reader_path(path)
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".db3", ".mcap")) if folder.is_dir() else []
+    if not folder.is_dir():
+        return None
+    try:  # the files the bag is made of (a stray .db3 beside them is not the bag's)
+        from ruamel.yaml import YAML
+
+        listed = YAML(typ="safe").load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        files = [folder / name for name in listed["relative_file_paths"]]
+    except Exception:  # the reader opened the bag: reading goes on by its metadata
+        return None
+    files = [file for file in files if file.suffix.lower() in (".db3", ".mcap") and file.is_file()]
     if not files:
         return None
     counts: dict[str, int] = {}
@@ -110,7 +119,7 @@ def scan_count(path: Path, topic: str, announced: int) -> tuple[int, str | None]
     count = announced if counted is None else counted.get(topic, 0)
     if count == announced:
         return count, None
-    return count, f"{path}: the bag ended after {count} scans on {topic} although its metadata announces {announced}"
+    return count, f"{path}: the bag holds {count} scans on {topic} although its metadata announces {announced}"
 
 
 def read_messages(reader, connections, path: Path):

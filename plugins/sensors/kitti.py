@@ -267,7 +267,11 @@ class KittiSensor(RecordedFrames):
             intensity=intensity,
             odometry=None if self.odometry is None else self.odometry[index].copy(),
         )
-        frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
+        try:
+            frame.ground_truth = self._ground_truth(index, stem, points, calibration, cameras)
+        except InputError as error:  # labels are for evaluation: a damaged file must not cost the scan
+            frame.ground_truth = None if self.poses is None else GroundTruth(pose=self.poses[index].copy())
+            frame.warnings.append(f"{error}; the frame is read without its ground-truth labels")
         if self.depth_paths is not None and self.depth_paths[index] is None:
             frame.warnings.append(
                 f"{self.layout.depth / (stem + '.png')}: no depth image for this scan (other scans have one); "

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.api import InputError, invert, read_text_lines
+from dynfilter.api import InputError, invert, read_text, read_text_lines
 
 __all__ = [
     "read_velodyne_bin",
@@ -258,7 +258,8 @@ def read_times(path: Path) -> np.ndarray:
     """``times.txt``: one timestamp in seconds per line."""
     path = Path(path)
     try:
-        return np.array([float(line) for line in path.read_text().split()], dtype=np.float64)
+        text = read_text(path, "times file", "one number (seconds) per line")
+        return np.array([float(line) for line in text.split()], dtype=np.float64)
     except ValueError as error:
         raise InputError(f"{path}: expected one number (seconds) per line ({error})") from None
 

@@ -128,7 +128,7 @@ class Engine:
         else:  # the row-wise test: 2.2 ms for a 113k-point scan
             finite = (np.abs(points) <= MAX_COORDINATE_M).all(axis=1)
         if not finite.any():
-            raise UnusableFrame(frame.index, "empty scan (no finite points)")
+            raise UnusableFrame(frame.index, f"empty scan (no finite points within {MAX_COORDINATE_M:g} m)")
         timings: dict[str, float] = {}
         if detections is None:
             start = time.perf_counter()

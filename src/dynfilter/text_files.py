@@ -16,14 +16,14 @@ __all__ = ["read_text", "read_text_lines"]
 
 
 def read_text(path: Path, what: str, expected: str) -> str:
-    """The text of ``path`` (UTF-8), a ``what`` file holding ``expected``; InputError when it cannot
-    be read or is not text."""
+    """The text of ``path`` (UTF-8, a byte-order mark dropped), a ``what`` file holding ``expected``;
+    InputError when it cannot be read or is not UTF-8 text."""
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")  # (a byte-order mark: Windows editors)
     except UnicodeDecodeError as error:
         raise InputError(
-            f"{path}: not a text {what} (byte {error.start} cannot be decoded); expected {expected}"
+            f"{path}: not a UTF-8 text {what} (byte {error.start} cannot be decoded); expected {expected}"
         ) from None
     except OSError as error:
         raise InputError(f"{path}: cannot read the {what} ({error})") from error
