@@ -184,12 +184,11 @@ def test_verify_size_priors_are_checked_and_never_silently_ignored(verify, messa
     from dynfilter.errors import ConfigError
     from dynfilter.removal.stage import RemovalStage
 
-    config = validate_config(
-        {"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": verify}},
-        source="pipeline.toml",
-    )
-    with pytest.raises(ConfigError, match=r"^pipeline.toml: " + message):
-        RemovalStage.from_config(config)
+    with pytest.raises(ConfigError, match=r"^pipeline.toml: " + message):  # at validation: before a batch starts
+        validate_config(
+            {"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": verify}},
+            source="pipeline.toml",
+        )
     defaults = {"class_sizes": ["person=0.8x0.8x2.0", "cart=1.2x0.8x1.2"], "default_size": "1.0x1.0x2.0"}
     stage = RemovalStage.from_config(
         validate_config({"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": defaults}})

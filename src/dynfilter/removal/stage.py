@@ -24,7 +24,7 @@ from .person_verification import PersonVerifier, VerifyParams
 if TYPE_CHECKING:
     from ..config import PipelineConfig
 
-__all__ = ["RemovalStage", "SUBSTAGES", "substage_options"]
+__all__ = ["RemovalStage", "SUBSTAGES", "substage_options", "check_verify_sizes"]
 
 #: The removal stage's own sub-tables: ``[removal.<name>]`` -> the params dataclass declaring its
 #: options (each led by ``enabled``), in the order they run.
@@ -36,27 +36,26 @@ def substage_options() -> dict[str, tuple[Option, ...]]:
     return {name: options_of(params) for name, params in SUBSTAGES.items()}
 
 
-def _verifier(params: VerifyParams, strategy, stage, source: str) -> PersonVerifier:
-    """The verification with the strategy's size priors when it has them (one table of sizes per run);
-    ``[removal.verify]``'s own are then refused unless left at their defaults, where they would do nothing."""
-    try:  # checked always
-        own = ClassSizes(list(params.class_sizes), params.default_size, table="removal.verify")
+def check_verify_sizes(strategy_name: str, strategy_options: set[str], verify: dict, source) -> None:
+    """``[removal.verify]``'s size priors, at validation (before any run or batch starts): parsed always,
+    and refused when changed under a strategy that declares its own (every built-in one), which the
+    verification uses instead (one table of sizes per run) -- where they would do nothing."""
+    try:
+        ClassSizes(list(verify["class_sizes"]), verify["default_size"], table="removal.verify")
     except ConfigError as error:
         raise ConfigError(error.detail, file=source, table=error.table, key=error.key) from None
-    sizes = getattr(strategy, "sizes", None)
-    if sizes is None:
-        return PersonVerifier(params, own)
+    if "class_sizes" not in strategy_options:
+        return
     defaults = VerifyParams()
     for key in ("class_sizes", "default_size"):
-        if getattr(params, key) != getattr(defaults, key):
+        if verify[key] != getattr(defaults, key):
             raise ConfigError(
-                f"not used: removal {stage.entry.name!r} has its own size priors, which the verification "
+                f"not used: removal {strategy_name!r} has its own size priors, which the verification "
                 f"uses too (one table of sizes per run); set [removal] {key} instead",
                 file=source,
                 table="removal.verify",
                 key=key,
             )
-    return PersonVerifier(params, sizes)
 
 
 class RemovalStage:
@@ -78,7 +77,10 @@ class RemovalStage:
         strategy = stage.build()
         tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
         moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
-        verifier = _verifier(on["verify"], strategy, stage, config.source) if "verify" in on else None
+        # The strategy's size priors when it has them (check_verify_sizes refused others), else the table's.
+        verify = on.get("verify")
+        own = None if verify is None else ClassSizes(list(verify.class_sizes), verify.default_size)
+        verifier = None if verify is None else PersonVerifier(verify, getattr(strategy, "sizes", None) or own)
         return cls(strategy, tracker, moving, verifier)
 
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
