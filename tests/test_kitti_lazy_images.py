@@ -85,3 +85,14 @@ def test_a_run_skips_a_frame_whose_png_is_found_corrupt_on_first_use(tmp_path, o
     config["pipeline"]["on_corrupt_frame"] = "error"
     with pytest.raises(InputError, match="000001.png"):
         run_pipeline(config, output_dir=tmp_path / "stopped")
+
+
+def test_a_first_png_damaged_behind_its_header_is_that_frames_corrupt_frame(tmp_path):
+    """The reader decoded the first image whole for the sequence's image size: damage behind its
+    header refused the whole recording; the size is in the header."""
+    write_kitti_folder(tmp_path, 3)
+    bad = tmp_path / "image_2" / "000000.png"
+    bad.write_bytes(bad.read_bytes()[:40])
+    source = FrameSource(make_sensor(path=tmp_path, decode_images="eager"))
+    assert [frame.index for frame in source.frames()] == [1, 2]
+    assert "000000.png" in source.skipped[0][1]

@@ -163,10 +163,11 @@ class KittiSensor(RecordedFrames):
             self.depth_paths = [p if p.is_file() else None for p in self.depth_paths]
 
         self.calibrations = self._read_calibrations()
-        # One calibration for the whole sequence is for one image size: that of the first image.
+        # One calibration for the whole sequence is for one image size: that of the first image (from
+        # its PNG header: a first image damaged behind it is that frame's corrupt frame, not the recording's).
         self.image_size: tuple[int, int] | None = None
         if self.image_paths is not None:
-            self.image_size = _image_size(self.image_paths[0])
+            self.image_size = png_size(self.image_paths[0]) or _image_size(self.image_paths[0])
             self._check_principal_point(self.calibrations[0], self.image_size, self.image_paths[0])
         self.timestamps = self._read_timestamps(frame_period)
         T_cam0_velo = self.calibrations[0].T_cam0_velo
