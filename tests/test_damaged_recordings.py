@@ -227,3 +227,14 @@ def test_input_that_is_a_damaged_bag_says_what_is_wrong_with_it(tmp_path):
     (bag / "metadata.yaml").unlink()
     result = invoke("run", "--input", bag, "--output", tmp_path / "run", "--no-progress")
     assert_user_error(result, str(bag), "holds ROS 2 storage files", "but no metadata.yaml")
+
+
+def test_text_files_saved_with_a_byte_order_mark_read(tmp_path):
+    """Windows editors write a BOM: a calibration.toml or times.txt with one was refused."""
+    from dynfilter.api import read_text_lines
+    from dynfilter_sensors.kitti_formats import read_times
+
+    times = tmp_path / "times.txt"
+    times.write_bytes(b"\xef\xbb\xbf0.0\n0.1\n")
+    assert read_times(times).tolist() == [0.0, 0.1]
+    assert read_text_lines(times, "times file", "seconds") == ["0.0", "0.1"]
