@@ -89,7 +89,7 @@ def test_the_boundary_refuses_a_frame_and_leaves_the_state_unchanged():
     engine.step(Frame(0, 1.0, scan()), state)
     for frame, reason in (
         (Frame(1, 1.0, scan()), "not after the previous frame"),
-        (Frame(2, 2.0, np.full((4, 3), 2e6, np.float32)), "no finite points within 1e+06 m"),
+        (Frame(2, 2.0, np.full((4, 3), 2e6, np.float32)), r"no finite points within 1e\+06 m"),
         (Frame(2, 2.0, np.full((4, 3), np.nan, np.float32)), "no finite points"),
         (Frame(3, 3.0, np.zeros((4, 2), np.float32)), "expected N x 3"),
     ):
