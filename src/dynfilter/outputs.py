@@ -235,6 +235,8 @@ def write_map(path: Path, points: np.ndarray) -> None:
 def _write_error_cause(error: OSError, path: Path) -> str:
     """The OS's reason, with the limit hit (free bytes, ``ulimit -f``) and that the last good file stays."""
     cause = _limit_hit(error.errno, path.parent) or error.strerror or str(error)
+    if error.errno is None:  # NumPy's tofile says only "N requested and M written": say why
+        cause += f" ({_short_write_cause(path)})"
     if error.errno in (errno.ENOSPC, errno.EFBIG) and path.exists():
         cause += f"; the previous {path.name} is kept"
     return cause
