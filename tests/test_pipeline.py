@@ -249,3 +249,26 @@ def test_every_observer_finishes_when_one_fails_and_the_first_error_is_raised():
     with pytest.raises(RuntimeError, match="second failed"):
         observers.finished(None, {}, False)
     assert finished == ["second", "first", "writer"]
+
+
+def test_a_third_party_wrapper_of_the_finish_hook_still_wraps_it():
+    """A plugin's ``hookwrapper`` is a generator only pluggy can drive: with one, pluggy runs the hook."""
+    from dynfilter.hookspecs import hookimpl
+    from dynfilter.observers import RunObservers
+
+    seen = []
+
+    class Wrapper:
+        @hookimpl(hookwrapper=True)
+        def dynfilter_run_finished(self, run, summary, interrupted):
+            seen.append("before")
+            yield
+            seen.append("after")
+
+    class Writer:
+        @hookimpl
+        def dynfilter_run_finished(self, run, summary, interrupted):
+            seen.append("writer")
+
+    RunObservers([Writer(), Wrapper()]).finished(None, {}, False)
+    assert seen == ["before", "writer", "after"]

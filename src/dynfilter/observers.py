@@ -57,8 +57,12 @@ class RunObservers:
     def finished(self, run: RunContext, summary: dict, interrupted: bool) -> None:
         """Every observer finishes, in pluggy's order, even after one failed (a bad map stopping the
         overview must not cost the trajectory and ``removed.npz``); the first error is raised after."""
+        impls = self.manager.hook.dynfilter_run_finished.get_hookimpls()
+        if any(impl.hookwrapper or getattr(impl, "wrapper", False) for impl in impls):  # only pluggy runs those
+            self.manager.hook.dynfilter_run_finished(run=run, summary=summary, interrupted=interrupted)
+            return
         first: Exception | None = None
-        for impl in reversed(self.manager.hook.dynfilter_run_finished.get_hookimpls()):
+        for impl in reversed(impls):
             try:
                 impl.function(run=run, summary=summary, interrupted=interrupted)
             except Exception as error:
