@@ -45,9 +45,20 @@ POSITION_PACKET_SIZE = 512
 
 
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    return free_udp_ports(1)[0]
+
+
+def free_udp_ports(count: int) -> list[int]:
+    """``count`` distinct free loopback UDP ports (held open together while picked: one at a time,
+    the OS may hand out the same port twice)."""
+    probes = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
+    try:
+        for probe in probes:
+            probe.bind(("127.0.0.1", 0))
+        return [probe.getsockname()[1] for probe in probes]
+    finally:
+        for probe in probes:
+            probe.close()
 
 
 def person_room_packets(rotations: int, start_time_us: float = 1_000_000.0) -> list[tuple[float, bytes]]:
@@ -214,7 +225,7 @@ def run_once(seconds: float, image_path: Path, work: Path, detector: str) -> dic
     manager = plugin_manager()
     manager.register(_image_plugin(image_path), name="bench-relay-image")
     registry = Registry(manager)
-    port, out_port, position_port, position_out_port = (free_udp_port() for _ in range(4))
+    port, out_port, position_port, position_out_port = free_udp_ports(4)
     config = relay_config(port, out_port, position_port, position_out_port)
     config["sensor"]["name"] = "vlp16-with-image"
     config["detector"] = {"name": detector}

@@ -130,7 +130,7 @@ def test_relay_on_the_loopback_with_loss_and_a_restarting_sender(tmp_path):
     manager = plugin_manager()
     manager.register(_TestPlugin(), name="relay-tests")
     recorder = FrameRecorder()
-    ports = [bench.free_udp_port() for _ in range(4)]
+    ports = bench.free_udp_ports(4)
     x, y, radius = bench.PERSON
     config = bench.relay_config(
         *ports, removal={"name": "cylinder-test", "x": x, "y": y, "radius": radius + 0.3}, rerun={"enabled": False}
@@ -193,7 +193,7 @@ def test_dynfilter_relay_command_passes_packets_through_unchanged_when_nothing_i
 
     import tomli_w
 
-    ports = [bench.free_udp_port() for _ in range(4)]
+    ports = bench.free_udp_ports(4)
     config = bench.relay_config(*ports, backend={"name": "odometry"})
     path = tmp_path / "pipeline.toml"
     path.write_text(tomli_w.dumps(config))
@@ -222,7 +222,7 @@ def test_position_packets_from_another_sender_than_the_sensor_are_not_forwarded(
 
     from dynfilter.relay import PositionForwarder
 
-    listen, out = bench.free_udp_port(), bench.free_udp_port()
+    listen, out = bench.free_udp_ports(2)
     catcher = bench.PacketCatcher(out)
     catcher.start()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as send_socket:
