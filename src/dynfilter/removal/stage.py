@@ -77,10 +77,9 @@ class RemovalStage:
         strategy = stage.build()
         tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
         moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
-        # The strategy's size priors when it has them (check_verify_sizes refused others), else the table's.
-        verify = on.get("verify")
-        own = None if verify is None else ClassSizes(list(verify.class_sizes), verify.default_size)
-        verifier = None if verify is None else PersonVerifier(verify, getattr(strategy, "sizes", None) or own)
+        # The strategy's size priors when it has them (check_verify_sizes refused others), else the
+        # verification's own table (PersonVerifier reads it).
+        verifier = PersonVerifier(on["verify"], getattr(strategy, "sizes", None)) if "verify" in on else None
         return cls(strategy, tracker, moving, verifier)
 
     def remove(self, frame: Frame, detections: list[Detection]) -> RemovalResult:
