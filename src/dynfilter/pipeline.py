@@ -201,7 +201,6 @@ class Pipeline:
         self._progress_close()
         summary = self._summary(interrupted)
         started = time.perf_counter()
-        finishing_failed = False
         try:
             observers.finished(run, summary, interrupted is not None)
             self.stats.finish_s = time.perf_counter() - started
@@ -211,7 +210,6 @@ class Pipeline:
                 # The outputs' last write failed (a full disk): the summary written below must not say
                 # complete, or --resume and batch would take the run as done.
                 summary = self._summary(f"stopped by an error while writing the outputs: {error}")
-                finishing_failed = True
                 raise
             # The run already failed: report that error, not this follow-on one.
             log_follow_on("while finishing the outputs of the failed run", error)
@@ -221,7 +219,7 @@ class Pipeline:
                     summary["metrics"] = self._metrics.metrics
                 self._write_summary_dict(summary)
             except Exception as error:
-                if interrupted is None and not finishing_failed:
+                if summary["complete"]:  # (not after a failure of the run or of its outputs' last write)
                     raise
                 # E.g. the disk that stopped the run (or its outputs) is still full: the earlier summary
                 # stays, and the first error is the one raised.
