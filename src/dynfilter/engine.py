@@ -167,12 +167,11 @@ class Engine:
         # Strategies see only finite points; their indices are mapped back onto the full scan
         # (``original`` is increasing, so checked subset indices stay sorted and unique).
         not_finite = int((~np.isfinite(frame.points).all(axis=1)).sum())
+        far = int((~finite).sum()) - not_finite
         if not_finite:
             frame.warnings.append(f"{not_finite} non-finite points ignored")
-        if int((~finite).sum()) > not_finite:
-            frame.warnings.append(
-                f"{int((~finite).sum()) - not_finite} points farther than {MAX_COORDINATE_M:g} m along an axis ignored"
-            )
+        if far:
+            frame.warnings.append(f"{far} points farther than {MAX_COORDINATE_M:g} m along an axis ignored")
         original = np.flatnonzero(finite)
         result = self.removal.remove(finite_subset(frame, finite), detections)
         checked = _checked_indices(result.removed, len(original), frame.index)
