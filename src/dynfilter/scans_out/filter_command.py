@@ -29,9 +29,8 @@ def filter_config(input_path: Path, output: Path, *, format_: str = "auto", mode
     output = Path(output).absolute()
     if format_ == "auto" and storage != "auto":  # a storage asks for a bag
         format_ = "rosbag"
-    if format_ == "auto" and output.suffix.lower() == ".bag":
+    if format_ == "auto" and output.suffix.lower() == ".bag":  # (its storage: ROS 1, the scans writer's rule)
         format_ = "rosbag"
-        storage = "ros1" if storage == "auto" else storage
     config.setdefault("output", {})["scans"] = {
         "format": format_,
         "path": str(output),
