@@ -59,6 +59,21 @@ def test_folder_sensor_images_that_cannot_be_read_are_an_error(tmp_path):
     assert_user_error(result, str(folder / "images"), "exists but is not a readable folder")
 
 
+def test_folder_sensor_calibration_that_is_not_a_file_is_named_not_called_missing(tmp_path):
+    folder = tmp_path / "scans"
+    (folder / "images").mkdir(parents=True)
+    (folder / "000000.pcd").write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+        "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n"
+    )
+    (folder / "images" / "000000.png").write_bytes(b"")
+    (folder / "calibration.toml").mkdir()
+    config = tmp_path / "pipeline.toml"
+    config.write_text(f'[sensor]\nname = "folder"\npath = "{folder}"\n[rerun]\nenabled = false\n')
+    result = invoke("run", config, "--output", tmp_path / "run", "--no-progress")
+    assert_user_error(result, str(folder / "calibration.toml"), "exists but is not a readable file (a folder)")
+
+
 def test_a_pcap_corrupt_from_some_packet_on_is_an_error(tmp_path):
     from dynfilter_sensors import velodyne_packets as vp
 

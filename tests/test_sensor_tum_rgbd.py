@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 
 import cv2
 import numpy as np
@@ -105,6 +106,19 @@ def test_bad_sequences(tmp_path):
     root = write_sequence(tmp_path / "seq")
     (root / "depth.txt").write_text("# nothing near\n1.0 depth/x.png\n")
     with pytest.raises(InputError, match="no colour and depth images within"):
+        make_sensor(path=root)
+
+
+def test_list_or_trajectory_that_is_not_a_file_is_named_not_called_missing(tmp_path):
+    root = write_sequence(tmp_path / "seq")
+    (root / "depth.txt").unlink()
+    os.mkfifo(root / "depth.txt")  # (a FIFO would block a reader forever)
+    with pytest.raises(InputError, match=r"depth.txt: exists but is not a readable file \(a named pipe \(FIFO\)\)"):
+        make_sensor(path=root)
+    root = write_sequence(tmp_path / "seq2")
+    (root / "groundtruth.txt").unlink()
+    (root / "groundtruth.txt").mkdir()
+    with pytest.raises(InputError, match=r"groundtruth.txt: exists but is not a readable file \(a folder\)"):
         make_sensor(path=root)
 
 

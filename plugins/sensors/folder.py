@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import tomllib
 from dataclasses import dataclass
@@ -47,6 +46,8 @@ from dynfilter.api import (
     frame_reader,
     hookimpl,
     option,
+    present_file,
+    present_folder,
     read_text,
 )
 
@@ -63,6 +64,9 @@ log = logging.getLogger("dynfilter.sensors")
 
 POINT_SUFFIXES = (".ply", ".pcd")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+#: What the calibration and times.txt files hold (their error messages).
+CALIBRATION_EXPECTED = "a [camera] table (TOML or JSON)"
+TIMES_EXPECTED = "one number (seconds) per line"
 
 
 def _header(path: Path, end: bytes, limit: int = 65536) -> tuple[list[str], int]:
@@ -139,7 +143,7 @@ def read_folder_calibration(path: Path) -> dict:
     """The ``[camera]`` table of a calibration TOML or JSON file, checked."""
     path = Path(path)
     try:
-        text = read_text(path, "calibration file", "a [camera] table (TOML or JSON)")
+        text = read_text(path, "calibration file", CALIBRATION_EXPECTED)
         data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
         raise InputError(f"{path}: cannot parse the calibration ({error})") from error
@@ -206,7 +210,12 @@ class FolderSensor(RecordedFrames):
                 Path(calibration)
                 if calibration not in (None, "")
                 else next(
-                    (p for p in (self.root / "calibration.toml", self.root / "calibration.json") if p.is_file()), None
+                    (
+                        p
+                        for p in (self.root / "calibration.toml", self.root / "calibration.json")
+                        if present_file(p, CALIBRATION_EXPECTED)
+                    ),
+                    None,
                 )
             )
             if calibration is None:
@@ -216,22 +225,18 @@ class FolderSensor(RecordedFrames):
                 )
             self.camera = read_folder_calibration(calibration)
         times_path = self.root / "times.txt"
-        if os.path.lexists(times_path) and not times_path.is_file():
-            raise InputError(f"{times_path}: exists but is not a readable file; expected one number (seconds) per line")
-        if times_path.is_file():
+        if present_file(times_path, TIMES_EXPECTED):
             try:
-                self.times = np.array([float(v) for v in times_path.read_text().split()])
+                self.times = np.array([float(v) for v in read_text(times_path, "times file", TIMES_EXPECTED).split()])
             except ValueError:
-                raise InputError(f"{times_path}: expected one number (seconds) per line") from None
+                raise InputError(f"{times_path}: expected {TIMES_EXPECTED}") from None
             if len(self.times) != len(self.scan_paths):
                 raise InputError(f"{times_path}: {len(self.times)} timestamps for {len(self.scan_paths)} scans")
         else:
             self.times = np.arange(len(self.scan_paths)) * float(frame_period)
 
     def _matching(self, folder: Path, stems: list[str], what: str) -> list[Path] | None:
-        if not folder.is_dir():
-            if os.path.lexists(folder):  # present but unusable: never silently without images
-                raise InputError(f"{folder}: exists but is not a readable folder; expected one {what} per scan")
+        if present_folder(folder, f"one {what} per scan") is None:  # (present but unusable: an error)
             return None
         files = {p.stem: p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
         missing = [stem for stem in stems if stem not in files]

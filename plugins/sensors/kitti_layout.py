@@ -7,13 +7,12 @@ timestamps of one of them; :func:`read_raw_calibration` reads the raw layout's
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dynfilter.api import InputError
+from dynfilter.api import InputError, present_file, present_folder
 
 from .kitti_formats import KittiCalibration, read_key_value_file
 
@@ -39,34 +38,8 @@ class KittiLayout:
     tracking_labels: Path | None = None
 
 
-def _optional_dir(path: Path) -> Path | None:
-    """``path`` if it is a folder, None if nothing is there; an InputError if it is there but unusable."""
-    if path.is_dir():
-        return path
-    if os.path.lexists(path):  # a file of that name, a broken link: present, never silently ignored
-        raise InputError(
-            f"{path}: exists but is not a readable folder ({_what_is(path)}); expected a folder "
-            f"of one file per scan, or nothing at that name"
-        )
-    return None
-
-
-def _optional_file(path: Path) -> Path | None:
-    """``path`` if it is a file, None if nothing is there; an InputError if it is there but unusable."""
-    if path.is_file():
-        return path
-    if os.path.lexists(path):
-        raise InputError(
-            f"{path}: exists but is not a readable file ({_what_is(path)}); expected a text file, "
-            f"or nothing at that name"
-        )
-    return None
-
-
-def _what_is(path: Path) -> str:
-    if path.is_symlink() and not path.exists():
-        return f"a broken symbolic link to {os.readlink(path)}"
-    return "a folder" if path.is_dir() else "a file" if path.is_file() else "not a file or folder"
+#: What an optional KITTI folder holds (its error message when something else is at its name).
+PER_SCAN_FOLDER = "a folder of one file per scan"
 
 
 def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:
@@ -82,46 +55,46 @@ def find_layout(root: Path, sequence: str = "") -> KittiLayout | None:
         return KittiLayout(
             root=root,
             scans=root / "velodyne" / sequence,
-            images=_optional_dir(root / "image_02" / sequence),
-            depth=_optional_dir(root / "depth_02" / sequence),
+            images=present_folder(root / "image_02" / sequence, PER_SCAN_FOLDER),
+            depth=present_folder(root / "depth_02" / sequence, PER_SCAN_FOLDER),
             labels=None,
-            calib_file=_optional_file(root / "calib" / f"{sequence}.txt"),
+            calib_file=present_file(root / "calib" / f"{sequence}.txt"),
             calib_folder=None,
-            times=_optional_file(root / "times" / f"{sequence}.txt"),
+            times=present_file(root / "times" / f"{sequence}.txt"),
             raw_timestamps=None,
-            poses=_optional_file(root / "poses" / f"{sequence}.txt"),
-            odometry=_optional_file(root / "odometry" / f"{sequence}.txt"),
+            poses=present_file(root / "poses" / f"{sequence}.txt"),
+            odometry=present_file(root / "odometry" / f"{sequence}.txt"),
             style="tracking",
-            tracking_labels=_optional_file(root / "label_02" / f"{sequence}.txt"),
+            tracking_labels=present_file(root / "label_02" / f"{sequence}.txt"),
         )
     if (root / "velodyne").is_dir():
         return KittiLayout(
             root=root,
             scans=root / "velodyne",
-            images=_optional_dir(root / "image_2"),
-            depth=_optional_dir(root / "depth_2"),
-            labels=_optional_dir(root / "label_2"),
-            calib_file=_optional_file(root / "calib.txt"),
-            calib_folder=_optional_dir(root / "calib"),
-            times=_optional_file(root / "times.txt"),
+            images=present_folder(root / "image_2", PER_SCAN_FOLDER),
+            depth=present_folder(root / "depth_2", PER_SCAN_FOLDER),
+            labels=present_folder(root / "label_2", PER_SCAN_FOLDER),
+            calib_file=present_file(root / "calib.txt"),
+            calib_folder=present_folder(root / "calib", PER_SCAN_FOLDER),
+            times=present_file(root / "times.txt"),
             raw_timestamps=None,
-            poses=_optional_file(root / "poses.txt"),
-            odometry=_optional_file(root / "odometry.txt"),
+            poses=present_file(root / "poses.txt"),
+            odometry=present_file(root / "odometry.txt"),
             style="object",
         )
     if (root / "velodyne_points" / "data").is_dir():
         return KittiLayout(
             root=root,
             scans=root / "velodyne_points" / "data",
-            images=_optional_dir(root / "image_02" / "data"),
-            depth=_optional_dir(root / "depth_02" / "data"),
+            images=present_folder(root / "image_02" / "data", PER_SCAN_FOLDER),
+            depth=present_folder(root / "depth_02" / "data", PER_SCAN_FOLDER),
             labels=None,
-            calib_file=_optional_file(root / "calib.txt"),
+            calib_file=present_file(root / "calib.txt"),
             calib_folder=None,
-            times=_optional_file(root / "times.txt"),
-            raw_timestamps=_optional_file(root / "velodyne_points" / "timestamps.txt"),
-            poses=_optional_file(root / "poses.txt"),
-            odometry=_optional_file(root / "odometry.txt"),
+            times=present_file(root / "times.txt"),
+            raw_timestamps=present_file(root / "velodyne_points" / "timestamps.txt"),
+            poses=present_file(root / "poses.txt"),
+            odometry=present_file(root / "odometry.txt"),
             style="raw",
         )
     return None

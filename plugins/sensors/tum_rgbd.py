@@ -18,7 +18,6 @@ freiburg1/2/3 when the folder name says which, else the ROS default (525, 525, 3
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from dynfilter.api import (
     invert,
     make_transform,
     option,
+    present_file,
     read_text_lines,
     transform_points,
 )
@@ -169,7 +169,7 @@ class TumRgbdSensor(RecordedFrames):
         path, max_difference, ground_truth = params.path, params.max_difference, params.ground_truth
         self.root = Path(path)
         for name in ("rgb.txt", "depth.txt"):
-            if not (self.root / name).is_file():
+            if not present_file(self.root / name, f"the {name} list (timestamp filename per line)"):
                 raise InputError(
                     f"{self.root}: not a TUM RGB-D sequence: {name} is missing "
                     f"(expected rgb.txt, depth.txt and optionally groundtruth.txt)"
@@ -195,12 +195,9 @@ class TumRgbdSensor(RecordedFrames):
         self.trajectory = np.empty((0, 4, 4))
         self._map_from_world: np.ndarray | None = None
         truth_path = self.root / "groundtruth.txt"
-        if ground_truth and os.path.lexists(truth_path) and not truth_path.is_file():
-            raise InputError(
-                f"{truth_path}: exists but is not a readable file; expected the motion-capture "
-                f"trajectory (timestamp tx ty tz qx qy qz qw per line), or nothing at that name"
-            )
-        if ground_truth and truth_path.is_file():
+        if ground_truth and present_file(
+            truth_path, "the motion-capture trajectory (timestamp tx ty tz qx qy qz qw per line)"
+        ):
             self.trajectory_times, camera_poses = read_trajectory(self.root / "groundtruth.txt")
             # Poses of the "LiDAR" (the camera, in LiDAR axes) in the motion-capture frame.
             self.trajectory = camera_poses @ self.T_camera_lidar

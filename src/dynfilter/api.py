@@ -61,7 +61,9 @@ What is here
         :class:`CorruptFrame` (one frame of a recording cannot be read: the core skips or
         stops, ``[pipeline] on_corrupt_frame``), :class:`PluginError` (a plugin returned
         garbage), :func:`did_you_mean`; :func:`read_text` and :func:`read_text_lines` (an input's
-        text file, InputError naming it when it is not text); :func:`validate_options` (check a sub-table against
+        text file, InputError naming it when it is not text), :func:`present_file` and
+        :func:`present_folder` (an optional input path: None when absent, InputError when something
+        unusable is at its name); :func:`validate_options` (check a sub-table against
         declared options, as the config does), :data:`MOVED_SENSOR_KEY`.
     Geometry and point clouds
         :func:`as_points`, :func:`as_transform`, :func:`invert`, :func:`make_transform`,
@@ -121,7 +123,7 @@ from .providers import (
     options_of,
 )
 from .removal.lidar_clusters import ClusterParams, cluster_scan
-from .text_files import read_text, read_text_lines
+from .text_files import present_file, present_folder, read_text, read_text_lines
 from .types import (
     STATIC_ID,
     CameraIntrinsics,
@@ -181,6 +183,8 @@ __all__ = [
     "did_you_mean",
     "read_text",
     "read_text_lines",
+    "present_file",
+    "present_folder",
     "validate_options",
     "MOVED_SENSOR_KEY",
     "MOVED_SENSOR_MESSAGE",

@@ -8,11 +8,49 @@ never a ``UnicodeDecodeError`` that ends the run with a traceback.
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["read_text", "read_text_lines"]
+__all__ = ["read_text", "read_text_lines", "present_file", "present_folder"]
+
+
+def present_file(path: Path, expected: str = "a text file") -> Path | None:
+    """``path`` if it is a file, None if nothing is at that name; an InputError if something else is
+    there (a folder, a FIFO, a broken link): present but unusable is never the same as missing."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if os.path.lexists(path):
+        raise InputError(
+            f"{path}: exists but is not a readable file ({_what_is(path)}); expected {expected}, "
+            f"or nothing at that name"
+        )
+    return None
+
+
+def present_folder(path: Path, expected: str) -> Path | None:
+    """:func:`present_file` for a folder."""
+    path = Path(path)
+    if path.is_dir():
+        return path
+    if os.path.lexists(path):
+        raise InputError(
+            f"{path}: exists but is not a readable folder ({_what_is(path)}); expected {expected}, "
+            f"or nothing at that name"
+        )
+    return None
+
+
+def _what_is(path: Path) -> str:
+    if path.is_symlink() and not path.exists():
+        return f"a broken symbolic link to {os.readlink(path)}"
+    if path.is_dir():
+        return "a folder"
+    mode = path.stat().st_mode
+    return "a named pipe (FIFO)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
 
 
 def read_text(path: Path, what: str, expected: str) -> str:
