@@ -249,6 +249,7 @@ def test_a_ros2_bag_is_not_written_as_ros1_and_the_error_names_the_key(tmp_path,
     scans = {"format": "rosbag", "storage": "ros1", "path": str(tmp_path / "out.bag")}
     with pytest.raises(UserError, match=r"\[output.scans\] storage = 'ros1'.*ROS 2 bag"):
         run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # refused before the run started, not at its first frame
 
 
 def test_another_runs_scans_are_refused_unless_overwritten(tmp_path, walker_frames):
@@ -258,9 +259,20 @@ def test_another_runs_scans_are_refused_unless_overwritten(tmp_path, walker_fram
     (tmp_path / "kitti" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="holds scans of another run"):
         run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "second")
+    assert not (tmp_path / "second").exists()  # refused before the run started: no run folder
     run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "third", overwrite=True)
     assert (tmp_path / "kitti" / "notes.txt").read_text() == "mine"  # only the writer's own files go
     assert len(list((tmp_path / "kitti" / "velodyne").glob("*.bin"))) == 3
+
+
+def test_another_runs_bag_is_refused_before_the_run_starts(tmp_path, walker_frames):
+    bag = write_input_bag(tmp_path / "in", "sqlite3", walker_frames[:2])
+    scans = {"path": str(tmp_path / "filtered")}  # format auto: a bag, from a bag
+    run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "first")
+    assert (tmp_path / "filtered" / "metadata.yaml").is_file()
+    with pytest.raises(UserError, match="holds another run's bag"):
+        run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "second")
+    assert not (tmp_path / "second").exists()
 
 
 def test_an_organised_padded_cloud_keeps_its_shape_in_flag_mode():

@@ -306,6 +306,11 @@ class RigSensor:
         self.pair_tolerance = float(pair_tolerance)
         self._sources: list[_CameraSource] | None = None
 
+    @property
+    def recording_bag(self):
+        """The LiDAR's bag, when it is read from one (its Frame.source passes through the rig)."""
+        return getattr(self.lidar, "recording_bag", None)
+
     def frames(self) -> Iterator[Frame | CorruptFrame]:
         self._restart_cameras()
         for scan in sensor_items(self.lidar):

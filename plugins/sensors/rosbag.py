@@ -150,6 +150,7 @@ class RosbagSensor(RecordedFrames):
         self.path = Path(path)
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag")
+        self.recording_bag = self.path  # the bag every Frame.source names (the scans writer copies it through)
         self.topics = bag_topics(self.path)
         listing = ", ".join(f"{t} ({kind}, {count})" for t, (kind, count) in sorted(self.topics.items())) or "none"
         if not lidar_topic:

@@ -78,6 +78,17 @@ class Pipeline:
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
+        if config.output.get("scans") is not None:  # refused now, not at the first frame, models loaded
+            from .scans_out.observer import check_scans_target
+
+            bag = getattr(self.sensor, "recording_bag", None)
+            check_scans_target(
+                config.output["scans"],
+                self.output_dir,
+                None if bag is None else Path(bag),
+                resuming=resuming,
+                overwrite=overwrite,
+            )
         self.frame_source = FrameSource(
             self.sensor,
             on_corrupt_frame=config.pipeline["on_corrupt_frame"],

@@ -258,8 +258,11 @@ class RecordedSensor(Protocol):
     on_corrupt_frame``), and uses ``len()`` for the progress bar and resume.
 
     Optional: ``static_map()`` (ground-truth static map, N x 3, map frame) for evaluation,
-    ``close()``, and a ``platform`` attribute: :data:`GROUND_ROBOT` for a wheeled robot on
-    one floor (backends default to ``planar`` then), None or absent when unknown.
+    ``close()``, a ``platform`` attribute: :data:`GROUND_ROBOT` for a wheeled robot on
+    one floor (backends default to ``planar`` then), None or absent when unknown, and a
+    ``recording_bag`` attribute: the bag (file or folder) its frames' ``Frame.source`` names,
+    so that ``[output.scans]`` picks and checks its bag before the first frame (None or absent:
+    the frames are not from a bag).
     """
 
     def __len__(self) -> int: ...

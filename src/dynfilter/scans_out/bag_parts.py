@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..errors import UserError
 
-__all__ = ["ConnectionSpec", "BagParts", "ROS1", "SQLITE3", "MCAP", "remove_bag", "open_bag_reader"]
+__all__ = ["ConnectionSpec", "BagParts", "ROS1", "SQLITE3", "MCAP", "parts_folder", "remove_bag", "open_bag_reader"]
 
 ROS1, SQLITE3, MCAP = "ros1", "sqlite3", "mcap"
 
@@ -52,6 +52,11 @@ class ConnectionSpec:
             getattr(ext, "serialization_format", "cdr"),
             tuple(getattr(ext, "offered_qos_profiles", ()) or ()),
         )
+
+
+def parts_folder(path: Path) -> Path:
+    """Where the parts of the bag at ``path`` are written before they are merged."""
+    return path.with_name(path.name + ".parts")
 
 
 def remove_bag(path: Path) -> None:
@@ -101,7 +106,7 @@ class BagParts:
 
     def __init__(self, path: Path, storage: str, specs: list[ConnectionSpec], typestore):
         self.path, self.storage, self.specs, self.typestore = Path(path), storage, specs, typestore
-        self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.parts_dir = parts_folder(self.path)
         self.parts_dir.mkdir(parents=True, exist_ok=True)
         self._writer = None
         self._connections: dict[int, object] = {}

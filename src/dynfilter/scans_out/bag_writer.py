@@ -22,6 +22,7 @@ Written in parts, merged at the end (:mod:`.bag_parts`).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +30,11 @@ import numpy as np
 from ..errors import InputError, UserError
 from ..geometry import invert
 from ..types import FrameResult
-from .bag_parts import MCAP, ROS1, SQLITE3, BagParts, ConnectionSpec, open_bag_reader, remove_bag
+from .bag_parts import MCAP, ROS1, SQLITE3, BagParts, ConnectionSpec, open_bag_reader, parts_folder, remove_bag
 from .columns import scan_columns
 from .pointcloud2 import build_cloud, header, rewrite_cloud
 
-__all__ = ["BagScansWriter", "input_storage", "POINTCLOUD2"]
+__all__ = ["BagScansWriter", "input_storage", "present_bag", "check_bag_family", "POINTCLOUD2"]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
@@ -59,19 +60,35 @@ def _typestore(storage: str):
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
+def present_bag(path: Path, *, resuming: bool, overwrite: bool) -> list[Path]:
+    """The bag and parts at ``path`` that a run replaces (with ``overwrite``); a UserError when another
+    run's are there and neither ``resuming`` nor ``overwrite``."""
+    present = [p for p in (path, parts_folder(path)) if os.path.lexists(p)]
+    if present and not resuming and not overwrite:
+        raise UserError(
+            f"[output.scans] path {path} holds another run's bag; use --overwrite to replace it, "
+            f"--resume to continue that run, or another path"
+        )
+    return [] if resuming else present
+
+
+def check_bag_family(storage: str, input_path: Path) -> None:
+    """A bag is copied through within its family: a UserError when ``storage`` is not the input's."""
+    family = input_storage(input_path)
+    if (family == ROS1) != (storage == ROS1):
+        raise UserError(
+            f"[output.scans] storage = {storage!r}: the input {input_path} is a "
+            f"{'ROS 1' if family == ROS1 else 'ROS 2'} bag; a bag is copied through within its family "
+            f"(storage = {'ros1' if family == ROS1 else 'sqlite3 or mcap'}, or auto)"
+        )
+
+
 class BagScansWriter:
     def __init__(self, path: Path, *, storage: str, mode: str, options: dict, resuming: bool, overwrite: bool):
         self.path, self.storage, self.mode, self.options = Path(path), storage, mode, options
-        self.parts_dir = self.path.with_name(self.path.name + ".parts")
-        present = [p for p in (self.path, self.parts_dir) if p.exists() or p.is_symlink()]
-        if present and not resuming:
-            if not overwrite:
-                raise UserError(
-                    f"[output.scans] path {self.path} holds another run's bag; use --overwrite to replace it, "
-                    f"--resume to continue that run, or another path"
-                )
-            for existing in present:
-                remove_bag(existing)
+        self.parts_dir = parts_folder(self.path)
+        for existing in present_bag(self.path, resuming=resuming, overwrite=overwrite):
+            remove_bag(existing)
         if resuming:  # rebuilt from the run's first frame: the replayed frames, then the new ones
             remove_bag(self.parts_dir)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,12 +112,7 @@ class BagScansWriter:
         family = input_storage(input_path)
         if family != ROS1 and input_path.is_file():  # a ROS 2 bag named by its .db3 / .mcap file
             input_path = input_path.parent
-        if (family == ROS1) != (self.storage == ROS1):
-            raise UserError(
-                f"[output.scans] storage = {self.storage!r}: the input {input_path} is a "
-                f"{'ROS 1' if family == ROS1 else 'ROS 2'} bag; a bag is copied through within its family "
-                f"(storage = {'ros1' if family == ROS1 else 'sqlite3 or mcap'}, or auto)"
-            )
+        check_bag_family(self.storage, input_path)
         self.input_path = input_path
         self._reader = open_bag_reader(input_path, family)
         self._reader.open()

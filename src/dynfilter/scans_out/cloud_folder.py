@@ -11,14 +11,19 @@ from .cloud_files import write_cloud_file
 from .columns import scan_columns
 from .folders import AppendedLines, claim_folder
 
-__all__ = ["CloudFolderWriter"]
+__all__ = ["CloudFolderWriter", "cloud_folder_names"]
+
+
+def cloud_folder_names(path: Path, suffix: str) -> list[str]:
+    """What a writer of ``suffix`` files writes in the folder at ``path``: its scans there now, and times.txt."""
+    path = Path(path)
+    return [*(sorted(p.name for p in path.glob(f"[0-9]*{suffix}")) if path.is_dir() else []), "times.txt"]
 
 
 class CloudFolderWriter:
     def __init__(self, path: Path, *, suffix: str, mode: str, resuming: bool, overwrite: bool):
         self.path, self.suffix, self.mode = Path(path), suffix, mode
-        existing = sorted(p.name for p in self.path.glob(f"[0-9]*{suffix}")) if self.path.is_dir() else []
-        claim_folder(self.path, [*existing, "times.txt"], resuming=resuming, overwrite=overwrite)
+        claim_folder(self.path, cloud_folder_names(self.path, suffix), resuming=resuming, overwrite=overwrite)
         self.times = AppendedLines(self.path / "times.txt")
 
     def write(self, result: FrameResult) -> None:

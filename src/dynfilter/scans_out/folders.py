@@ -16,10 +16,22 @@ from pathlib import Path
 
 from ..errors import UserError
 
-__all__ = ["claim_folder", "AppendedLines"]
+__all__ = ["claim_folder", "present_scans", "AppendedLines"]
 
 #: atomic_path's temporaries of per-frame files (``.000012.k3j2_x.bin``) and list files.
 _TEMPORARY = re.compile(r"^\.(\d{6}|times|poses|calib)\.[A-Za-z0-9_]+\.(bin|label|ply|pcd|txt)$")
+
+
+def present_scans(path: Path, own: list[str], *, resuming: bool, overwrite: bool) -> list[str]:
+    """The names of ``own`` at ``path`` that a run replaces (with ``overwrite``); a UserError when another
+    run's are there and neither ``resuming`` nor ``overwrite``."""
+    present = [name for name in own if os.path.lexists(Path(path) / name)]
+    if present and not resuming and not overwrite:
+        raise UserError(
+            f"[output.scans] path {path} holds scans of another run ({', '.join(present)}); use --overwrite "
+            f"to replace them, --resume to continue that run, or another path"
+        )
+    return [] if resuming else present
 
 
 def claim_folder(path: Path, own: list[str], *, resuming: bool, overwrite: bool) -> None:
@@ -39,15 +51,7 @@ def claim_folder(path: Path, own: list[str], *, resuming: bool, overwrite: bool)
         for entry in os.scandir(folder):
             if _TEMPORARY.match(entry.name):
                 os.unlink(entry.path)
-    present = [name for name in own if os.path.lexists(path / name)]
-    if not present or resuming:
-        return
-    if not overwrite:
-        raise UserError(
-            f"[output.scans] path {path} holds scans of another run ({', '.join(present)}); use --overwrite "
-            f"to replace them, --resume to continue that run, or another path"
-        )
-    for name in present:
+    for name in present_scans(path, own, resuming=resuming, overwrite=overwrite):
         target = path / name
         if target.is_dir() and not target.is_symlink():
             for entry in os.scandir(target):

@@ -23,16 +23,17 @@ from .columns import FLAG, scan_columns
 from .folders import AppendedLines, claim_folder
 from .labels import point_labels
 
-__all__ = ["KittiFolderWriter"]
+__all__ = ["KittiFolderWriter", "KITTI_NAMES"]
 
 SCANS, LABELS = "velodyne", "labels"
+#: Everything the writer writes in its folder (the rest of the folder is never touched).
+KITTI_NAMES = [SCANS, LABELS, "times.txt", "poses.txt", "calib.txt"]
 
 
 class KittiFolderWriter:
     def __init__(self, path: Path, *, mode: str, poses: bool, resuming: bool, overwrite: bool):
         self.path, self.mode = Path(path), mode
-        own = [SCANS, LABELS, "times.txt", "poses.txt", "calib.txt"]
-        claim_folder(self.path, own, resuming=resuming, overwrite=overwrite)
+        claim_folder(self.path, KITTI_NAMES, resuming=resuming, overwrite=overwrite)
         (self.path / SCANS).mkdir(exist_ok=True)
         if mode == FLAG:
             (self.path / LABELS).mkdir(exist_ok=True)
