@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from removal_scenes import SceneSpec, make_frame, registry_factory, scores, truth_detections
@@ -194,3 +196,27 @@ def test_verify_size_priors_are_checked_and_never_silently_ignored(verify, messa
         validate_config({"sensor": {"name": "simulated-corridor"}, "removal": {"name": "frustum", "verify": defaults}})
     )
     assert stage.verifier.sizes is stage.strategy.sizes
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ('removal.class_sizes=["person=bad"]', r"\[removal\] class_sizes: size 'bad' is not WIDTHxLENGTHxHEIGHT"),
+        ('removal.class_sizes=["nothing"]', r"\[removal\] class_sizes: entry 'nothing' is not CLASS="),
+        ('removal.default_size="1x2"', r"\[removal\] default_size: size '1x2'"),
+    ],
+)
+def test_strategy_size_priors_are_checked_at_validation_naming_their_origin(tmp_path, override, message):
+    """The strategy's sizes were parsed only when it was built: the error named neither the file nor the
+    ``--set`` that gave the value, and came after the run had been set up."""
+    from dynfilter.config import load_config
+    from dynfilter.errors import ConfigError
+
+    config = tmp_path / "pipeline.toml"
+    config.write_text('[sensor]\nname = "simulated-corridor"\n[removal]\nname = "rgbd-cluster-nn"\n')
+    with pytest.raises(ConfigError, match=r"^--set " + re.escape(override) + ": " + message):
+        load_config(config, [override])
+    key, value = override.removeprefix("removal.").split("=", 1)
+    config.write_text(f'[sensor]\nname = "simulated-corridor"\n[removal]\nname = "rgbd-cluster-nn"\n{key} = {value}\n')
+    with pytest.raises(ConfigError, match=r"^" + re.escape(str(config)) + ": " + message):
+        load_config(config)

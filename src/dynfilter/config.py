@@ -305,12 +305,11 @@ def _stage(
         )
         for key in [k for t, k in _FILE_OR_NAME_OPTIONS if t == table and k in values]:
             options[key] = _file_or_name(options[key], base_dir)
-    if "verify" in subtables:
-        from .removal.stage import check_verify_sizes
+    if table == "removal" and not found.errors:
+        from .removal.stage import check_size_priors
 
         with found.collect():
-            declared = {option.name for option in entry.provider.options}
-            check_verify_sizes(entry.name, declared, subtables["verify"], source)
+            check_size_priors(entry.name, options, subtables.get("verify"), source)
     found.raise_any()
     return StageConfig(entry, options, subtables)
 

@@ -24,7 +24,7 @@ from .person_verification import PersonVerifier, VerifyParams
 if TYPE_CHECKING:
     from ..config import PipelineConfig
 
-__all__ = ["RemovalStage", "SUBSTAGES", "substage_options", "check_verify_sizes"]
+__all__ = ["RemovalStage", "SUBSTAGES", "substage_options", "check_size_priors"]
 
 #: The removal stage's own sub-tables: ``[removal.<name>]`` -> the params dataclass declaring its
 #: options (each led by ``enabled``), in the order they run.
@@ -36,15 +36,23 @@ def substage_options() -> dict[str, tuple[Option, ...]]:
     return {name: options_of(params) for name, params in SUBSTAGES.items()}
 
 
-def check_verify_sizes(strategy_name: str, strategy_options: set[str], verify: dict, source) -> None:
-    """``[removal.verify]``'s size priors, at validation (before any run or batch starts): parsed always,
-    and refused when changed under a strategy that declares its own (every built-in one), which the
-    verification uses instead (one table of sizes per run) -- where they would do nothing."""
-    try:
-        ClassSizes(list(verify["class_sizes"]), verify["default_size"], table="removal.verify")
-    except ConfigError as error:
-        raise ConfigError(error.detail, file=source, table=error.table, key=error.key) from None
-    if "class_sizes" not in strategy_options:
+def check_size_priors(strategy_name: str, strategy_options: dict, verify: dict | None, source) -> None:
+    """The size priors of ``[removal]`` (when its strategy declares them) and ``[removal.verify]``, at
+    validation (before any run or batch starts, so that an error names the file or ``--set``): parsed
+    always; the verification's refused when changed under a strategy that declares its own (every
+    built-in one), which the verification uses instead (one table of sizes per run) -- where they would
+    do nothing."""
+    tables = []
+    if "class_sizes" in strategy_options and "default_size" in strategy_options:
+        tables.append(("removal", strategy_options))
+    if verify is not None:
+        tables.append(("removal.verify", verify))
+    for table, values in tables:
+        try:
+            ClassSizes(list(values["class_sizes"]), values["default_size"], table=table)
+        except ConfigError as error:
+            raise ConfigError(error.detail, file=source, table=error.table, key=error.key) from None
+    if verify is None or "class_sizes" not in strategy_options:
         return
     defaults = VerifyParams()
     for key in ("class_sizes", "default_size"):
@@ -77,7 +85,7 @@ class RemovalStage:
         strategy = stage.build()
         tracker = DetectionSeededTracker(on["tracking"]) if "tracking" in on else None
         moving = MovingObjectFilter(on["moving"]) if "moving" in on else None
-        # The strategy's size priors when it has them (check_verify_sizes refused others), else the
+        # The strategy's size priors when it has them (check_size_priors refused others), else the
         # verification's own table (PersonVerifier reads it).
         verifier = PersonVerifier(on["verify"], getattr(strategy, "sizes", None)) if "verify" in on else None
         return cls(strategy, tracker, moving, verifier)
