@@ -96,13 +96,38 @@ def test_relay_options_are_checked_with_the_table_and_key_named():
 
 def test_a_relay_that_would_feed_the_sensor_its_own_output_is_refused():
     relay = {"address": "127.0.0.1", "port": 2368, "position_port": 8308, "position_out_port": 8309}
-    assert "come back in" in relay_loop_problem(relay, {"address": "0.0.0.0", "port": 2368})
+    key, message = relay_loop_problem(relay, {"address": "0.0.0.0", "port": 2368})
+    assert key == "port" and "come back in" in message
     assert relay_loop_problem(relay, {"address": "192.168.1.70", "port": 2368}) is None  # a NIC's, not loopback
     assert relay_loop_problem({**relay, "address": "192.168.1.70"}, {"address": "0.0.0.0", "port": 2368}) is None
     assert relay_loop_problem({**relay, "port": 2369}, {"address": "0.0.0.0", "port": 2368}) is None
-    assert "position" in relay_loop_problem({**relay, "port": 2369, "position_out_port": 8308}, {"port": 2368})
-    with pytest.raises(UserError, match="come back in"):
+    assert relay_loop_problem({**relay, "port": 2369, "position_out_port": 8308}, {"port": 2368})[0] == (
+        "position_out_port"
+    )
+    with pytest.raises(UserError, match=r"\[relay\] port: sends data packets .* come back in"):
         RelayObserver(Path("."), {**relay, "bind_address": ""}, {"address": "0.0.0.0", "port": 2368})
+
+
+@pytest.mark.parametrize(
+    "relay, match",
+    [
+        ({"enabled": True, "port": 2368}, r"^pipeline.toml: \[relay\] port: sends data packets .* come back in"),
+        ({"address": "10.1"}, r"^pipeline.toml: \[relay\] address: '10.1' is not an IPv4 address"),
+        ({"bind_address": "eth0"}, r"^pipeline.toml: \[relay\] bind_address: 'eth0' is not an IPv4 address"),
+    ],
+)
+def test_relay_addresses_and_loops_are_refused_at_validation_naming_the_file(relay, match):
+    with pytest.raises(ConfigErrors, match=match):
+        validate_config({"sensor": {"name": "vlp16", "port": 2368}, "relay": relay}, source="pipeline.toml")
+
+
+def test_a_relay_error_from_set_names_the_set(tmp_path):
+    from dynfilter.config import load_config
+
+    config = tmp_path / "pipeline.toml"
+    config.write_text('[sensor]\nname = "vlp16"\nport = 2368\n')
+    with pytest.raises(ConfigErrors, match=r"^--set relay.port=2368: \[relay\] port: sends data packets"):
+        load_config(config, ["relay.enabled=true", "relay.port=2368"])
 
 
 def test_a_sensor_without_packets_is_a_clear_error(tmp_path):

@@ -243,6 +243,11 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
             from .scans_out.options import check_scans_apart_from_input
 
             check_scans_apart_from_input(core["output"]["scans"], stages["sensor"], source)
+    if "sensor" in stages and "relay" in core:
+        from .relay import relay_problems
+
+        for problem in relay_problems(core["relay"], stages["sensor"].options):
+            found.errors.append(ConfigError(problem.detail, file=source, table=problem.table, key=problem.key))
     found.raise_any()
     return PipelineConfig(
         str(source), stages, core["output"], core["rerun"], core["pipeline"], registry, relay=core["relay"]

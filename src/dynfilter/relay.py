@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, UserError
+from .errors import ConfigError, InputError, UserError
 from .hookspecs import hookimpl
 from .outputs import RELAY_FILE, write_json
 from .providers import Option
@@ -52,6 +52,7 @@ __all__ = [
     "PositionForwarder",
     "latency_summary",
     "relay_loop_problem",
+    "relay_problems",
     "relay_command",
 ]
 
@@ -94,29 +95,45 @@ def _is_local(address: str) -> bool:
     return parsed.is_loopback or parsed.is_unspecified
 
 
-def relay_loop_problem(relay: dict, sensor: dict) -> str | None:
-    """Why the relay would feed its own output back into the sensor (``None`` when it cannot)."""
+def relay_loop_problem(relay: dict, sensor: dict) -> tuple[str, str] | None:
+    """Why the relay would feed its own output back into the sensor: ``(key, message)`` of the
+    ``[relay]`` key to change (``None`` when it cannot)."""
     listen = sensor.get("address", "0.0.0.0")
-    for out_port, in_port, what in (
-        (relay["port"], sensor.get("port"), "data"),
-        (relay["position_out_port"], relay["position_port"] or None, "position"),
+    for out_port, in_port, what, key in (
+        (relay["port"], sensor.get("port"), "data", "port"),
+        (relay["position_out_port"], relay["position_port"] or None, "position", "position_out_port"),
     ):
         if in_port is None or out_port != in_port:
             continue
         if relay["address"] == listen or (_is_local(relay["address"]) and (_is_local(listen) or listen == "")):
-            return (
-                f"[relay] sends {what} packets to {relay['address']}:{out_port}, where the sensor listens "
-                f"({listen}:{in_port}): they would come back in; choose another [relay] port or address"
+            return key, (
+                f"sends {what} packets to {relay['address']}:{out_port}, where the sensor listens "
+                f"({listen}:{in_port}): they would come back in; choose another [relay] {key} or address"
             )
     return None
 
 
-def _checked_address(value: str, key: str) -> str:
+def relay_problems(relay: dict, sensor: dict) -> list[ConfigError]:
+    """What is wrong with a ``[relay]`` table for this ``[sensor]`` (table and key named; no file): an
+    address that is not a dotted IPv4 address, and with the relay enabled, a loop back into the sensor.
+    Checked at validation, and again by the relay (for configs built in code)."""
+    problems = [
+        ConfigError(f"{relay[key]!r} is not an IPv4 address (four numbers, e.g. 192.168.1.77)", table="relay", key=key)
+        for key in ("address", "bind_address")
+        if (key == "address" or relay[key]) and not _is_ipv4(relay[key])
+    ]
+    loop = relay_loop_problem(relay, sensor) if relay["enabled"] and not problems else None
+    if loop is not None:
+        problems.append(ConfigError(loop[1], table="relay", key=loop[0]))
+    return problems
+
+
+def _is_ipv4(value: str) -> bool:
     try:
-        socket.inet_aton(value)
-    except OSError:
-        raise UserError(f"[relay] {key} {value!r} is not an IPv4 address") from None
-    return value
+        ipaddress.IPv4Address(value)  # (not inet_aton, which takes "10.1" for 10.0.0.1)
+    except ValueError:
+        return False
+    return True
 
 
 def latency_summary(values_ms) -> dict:
@@ -187,13 +204,11 @@ class RelayObserver:
     def __init__(self, output_dir: Path, options: dict, sensor_options: dict):
         self.output_dir = Path(output_dir)
         self.options = dict(options)
-        problem = relay_loop_problem(self.options, sensor_options)
-        if problem is not None:
-            raise UserError(problem)
-        self.destination = (_checked_address(self.options["address"], "address"), int(self.options["port"]))
+        problems = relay_problems({**self.options, "enabled": True}, sensor_options)
+        if problems:
+            raise problems[0]
+        self.destination = (self.options["address"], int(self.options["port"]))
         self.bind_address = self.options["bind_address"]
-        if self.bind_address:
-            _checked_address(self.bind_address, "bind_address")
         self.sensor_listen = sensor_options.get("address") or "0.0.0.0"
         self.sensor_ip = (sensor_options.get("sensor_ip") or "").strip()
         # Arrival stamps are the host clock only for a live sensor on clock = "host".
