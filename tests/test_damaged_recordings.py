@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from reliability_helpers import invoke, write_kitti_folder
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 from test_bad_input import assert_user_error
@@ -98,13 +98,16 @@ def scan_points(k: int, count: int) -> np.ndarray:
 
 
 def write_bag(path, kind: str, scans: int, points: int):
-    """``scans`` PointCloud2 messages on /points at 10 Hz: a ROS 1 .bag, or a ROS 2 sqlite3 or mcap bag."""
+    """``scans`` PointCloud2 messages on /points at 10 Hz: a ROS 1 .bag, or a ROS 2 sqlite3 or mcap bag
+    (``kind`` + ``"+zstd"``: its storage file zstd-compressed whole, ``x.db3.zstd``)."""
     typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     if kind == "ros1":
         writer, serialize = Writer1(path), typestore.serialize_ros1
     else:
-        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        plugin = StoragePlugin.MCAP if kind.startswith("mcap") else StoragePlugin.SQLITE3
         writer, serialize = Writer2(path, version=9, storage_plugin=plugin), typestore.serialize_cdr
+        if kind.endswith("+zstd"):
+            writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
     with writer:
         connection = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=typestore)
         for k in range(scans):
@@ -164,8 +167,9 @@ def test_garbage_in_the_middle_of_a_bag_stops_the_run_there(tmp_path, kind):
     assert len((run / "trajectory.tum").read_text().splitlines()) == summary["frames"]
 
 
-@pytest.mark.parametrize("kind", ["sqlite3", "mcap"])
+@pytest.mark.parametrize("kind", ["sqlite3", "mcap", "sqlite3+zstd", "mcap+zstd"])
 def test_a_metadata_message_count_larger_than_the_bag_is_not_trusted(tmp_path, kind, caplog):
+    """Also for a compressed bag: its storage is decompressed to count it (it stopped with "damaged bag")."""
     bag = write_bag(tmp_path / "run", kind, scans=8, points=2000)
     metadata = bag / "metadata.yaml"
     text = metadata.read_text()

@@ -3,6 +3,8 @@ guess which topics a sensor should read, and hold a topic's recent messages for 
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections import deque
 from pathlib import Path
 
@@ -87,8 +89,9 @@ def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
 def storage_counts(path: Path) -> dict[str, int] | None:
     """``{topic: message count}`` of a ROS 2 bag as its storage files count them (sqlite3's tables, the
     mcap's summary); its metadata.yaml only announces them, and a cut or edited one announces others.
-    None for a ROS 1 bag (its counts are its own index) or storage files that do not open alone
-    (a compressed bag's ``.db3.zstd``): then the metadata's counts are all there is."""
+    A file-compressed bag's files (``.db3.zstd``, ``.mcap.zstd``) are decompressed to count them, as
+    rosbags' reader does to read them. None for a ROS 1 bag (its counts are its own index) or storage
+    files that do not open alone: then the metadata's counts are all there is."""
     folder = reader_path(path)
     if not folder.is_dir():
         return None
@@ -99,17 +102,38 @@ def storage_counts(path: Path) -> dict[str, int] | None:
         files = [folder / name for name in listed["relative_file_paths"]]
     except Exception:  # the reader opened the bag: reading goes on by its metadata
         return None
-    files = [file for file in files if file.suffix.lower() in (".db3", ".mcap") and file.is_file()]
+    files = [file for file in files if _storage_suffix(file) and file.is_file()]
     if not files:
         return None
     counts: dict[str, int] = {}
     try:
-        with _any_reader(files) as reader:
-            for connection in reader.connections:
-                counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
+        with tempfile.TemporaryDirectory(prefix="dynfilter-count-") as scratch:
+            with _any_reader([_decompressed(file, Path(scratch)) for file in files]) as reader:
+                for connection in reader.connections:
+                    counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
     except Exception:  # the bag itself opened: reading goes on by its metadata
         return None
     return counts
+
+
+def _storage_suffix(file: Path) -> str | None:
+    """``.db3`` or ``.mcap`` for a ROS 2 storage file, also zstd-compressed (``x.db3.zstd``); else None."""
+    name = file.name.lower().removesuffix(".zstd")
+    return next((suffix for suffix in (".db3", ".mcap") if name.endswith(suffix)), None)
+
+
+def _decompressed(file: Path, scratch: Path) -> Path:
+    """``file`` itself, or for a ``.zstd`` one its decompressed copy in ``scratch``."""
+    if file.suffix.lower() != ".zstd":
+        return file
+    try:
+        from compression import zstd  # Python 3.14
+    except ImportError:
+        from backports import zstd  # what rosbags itself reads compressed bags with before 3.14
+    target = scratch / file.name[: -len(".zstd")]
+    with file.open("rb") as packed, zstd.open(packed, "rb") as source, target.open("wb") as out:
+        shutil.copyfileobj(source, out)
+    return target
 
 
 def scan_count(path: Path, topic: str, announced: int) -> tuple[int, str | None]:

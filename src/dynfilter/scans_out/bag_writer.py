@@ -46,7 +46,7 @@ def input_storage(path: Path) -> str:
     if path.is_file() and path.suffix.lower() == ".bag":
         return ROS1
     folder = path if path.is_dir() else path.parent
-    return MCAP if any(folder.glob("*.mcap")) else SQLITE3
+    return MCAP if any(folder.glob("*.mcap")) or any(folder.glob("*.mcap.zstd")) else SQLITE3
 
 
 def _typestore(storage: str):
