@@ -1,17 +1,20 @@
 """The LiDAR objects of all of a frame's detections at once (:mod:`.person_verification`, step 1).
 
-The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the
-neighbourhoods' floors are found together (:func:`.floor.local_floor_heights`), the range and height
-tests run on the neighbourhoods concatenated, and the ground-plane grids of all detections are dilated
-and labelled in one pass (stacked along the grid's first axis, far enough apart that no two touch).
-The objects' shapes are segment reductions over all objects' points (sums by ``np.add.reduceat``,
-which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima in any order), their
-2 x 2 eigenproblems solved in one call each; medians by :mod:`.small_stats`, no ``np.unique`` or
-``np.isin`` (flags over the scan).
+The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the seeds'
+medians, reaches and ranges are segment reductions over all detections' seeds, the neighbourhoods'
+floors are found together (:func:`.floor.local_floor_heights`), the range and height tests run on the
+neighbourhoods concatenated, each neighbourhood's seeds are found by one binary search of (detection,
+index) keys, and the ground-plane grids of all detections are dilated and labelled in one pass (stacked
+along the grid's first axis, far enough apart that no two touch). The objects' vertical runs come from
+one sort keyed by (object, height); their shapes are segment reductions over all objects' points (sums
+by ``np.add.reduceat``, which adds rows one after the other as ``sum(axis=0)`` does; minima and maxima
+in any order), their 2 x 2 eigenproblems solved in one call each; medians by :mod:`.small_stats`, no
+``np.unique`` or ``np.isin``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +24,7 @@ from ..pointcloud import column_max, column_min
 from .class_sizes import ObjectSize
 from .floor import local_floor_height, local_floor_heights
 from .person_shape import thickness
-from .small_stats import column_medians
+from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
 
@@ -188,7 +191,8 @@ def _shapes(
     distance2 = np.einsum("ij,ij->i", offset, offset)
     spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
-        spreads.append(float(np.sqrt(distance2[start : start + n].sum() / n)))
+        # (a 1-D sum: NumPy's pairwise summation, as ufunc.reduceat does not; then math.sqrt, exact as np.sqrt)
+        spreads.append(math.sqrt(float(distance2[start : start + n].sum()) / n))
         if n >= 3:
             mine = offset[start : start + n].copy()
             moments.append(mine.T @ mine)
@@ -196,9 +200,15 @@ def _shapes(
     footprints = [0.0] * len(sizes)
     if wide:
         vectors = np.linalg.eigh(np.stack(moments))[1]
-        for k, axes in zip(wide, vectors):
-            start, n = int(starts[k]), int(sizes[k])
-            footprints[k] = _footprint(offset[start : start + n].copy(), axes)
+        # Each set's offsets along its axes (one product per set, as alone); the extents of all in one reduction.
+        bounds = [(int(starts[k]), int(starts[k]) + int(sizes[k])) for k in wide]
+        along = [offset[a:b].copy() @ axes for (a, b), axes in zip(bounds, vectors)]
+        along_sizes = sizes.take(wide)
+        along_starts = np.cumsum(along_sizes) - along_sizes
+        along = np.concatenate(along) if len(along) > 1 else along[0]
+        extents = np.maximum.reduceat(along, along_starts, axis=0) - np.minimum.reduceat(along, along_starts, axis=0)
+        for k, extent in zip(wide, extents.max(axis=1).tolist()):
+            footprints[k] = extent
     for k, n in enumerate(sizes.tolist()):
         if n < 3:
             start = int(starts[k])
@@ -227,10 +237,39 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     return np.where(has_above, tops, everything)
 
 
-def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_z: np.ndarray) -> np.ndarray:
-    """The members (ordered by height) in the run of heights (no gap over ``VERTICAL_GAP``) around the
-    median of the seeds' heights ``seed_z``: an awning or a branch above a person, a car bonnet below an
-    arm, joins them in the ground plane only."""
+def _vertically_connected(
+    member_sets: list[np.ndarray], z: np.ndarray, seed_z: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per object, its members (ordered by height) in the run of heights (no gap over ``VERTICAL_GAP``)
+    around the median of its seeds' heights ``seed_z[j]``: an awning or a branch above a person, a car
+    bonnet below an arm, joins them in the ground plane only. The kept members of all objects
+    concatenated, and their counts.
+
+    The heights of all objects are sorted in one integer sort keyed by (object, height); an object with
+    a gap, or with equal heights (whose order ``np.argsort`` decides: the shapes' sums follow it), is
+    handled alone."""
+    sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
+    members = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
+    owner = np.repeat(np.arange(len(member_sets)), sizes)
+    keys = sortable_keys(z.take(members), owner)
+    order = keys.argsort()
+    keys = keys.take(order)
+    heights, of = key_values(keys), keys >> 32
+    # (-0 and +0 are neighbours in the keys' order and equal as heights: a tie)
+    gap_or_tie = (heights[1:] - heights[:-1] > VERTICAL_GAP) | (heights[1:] == heights[:-1])
+    alone = set(of[1:].take((gap_or_tie & (of[1:] == of[:-1])).nonzero()[0]).tolist())
+    members = members.take(order)
+    if not alone:
+        return members, sizes
+    ends = np.cumsum(sizes).tolist()
+    parts = [members[end - size : end] for end, size in zip(ends, sizes.tolist())]
+    for j in alone:
+        parts[j] = _vertically_connected_one(member_sets[j], z.take(member_sets[j]), seed_z[j])
+    return np.concatenate(parts), np.array([len(part) for part in parts], dtype=np.int64)
+
+
+def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.ndarray) -> np.ndarray:
+    """:func:`_vertically_connected` of one object (``z``: its members' heights)."""
     order = np.argsort(z)
     heights = z.take(order)
     breaks = np.flatnonzero(heights[1:] - heights[:-1] > VERTICAL_GAP)
@@ -241,6 +280,11 @@ def _vertically_connected(members: np.ndarray, z: np.ndarray, seed_z: np.ndarray
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
     return members[order[starts[run] : ends[run]]]
+
+
+def _span(bounds: tuple[int, int]) -> tuple[int, int]:
+    """(start, end) of a (start, count) segment."""
+    return bounds[0], bounds[0] + bounds[1]
 
 
 def _points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]) -> np.ndarray:
@@ -271,15 +315,22 @@ def object_clusters(
         return []
     x, y, z = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
     count = len(seed_sets)
-    seed_points = [points.take(seeds, axis=0) for seeds in seed_sets]
-    centres = np.empty((count, 2), dtype=points.dtype)
-    nears, ceilings, reaches = [], [], []
-    for k, seed in enumerate(seed_points):
-        centre = centres[k] = column_medians(seed[:, :2])
-        offset = seed[:, :2] - centre
-        farthest = float(np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max())
-        reaches.append(NEIGHBOURHOOD_RADIUS + farthest)
-        ceilings.append(float(seed[:, 2].min()) + 0.1)
+    # The seeds of all detections concatenated (set k the next seed_sizes[k] rows): their medians, reaches
+    # and lowest points by segment reductions (minima and maxima do not depend on the order).
+    seed_sizes = np.array([len(seeds) for seeds in seed_sets], dtype=np.int64)
+    seed_starts = np.cumsum(seed_sizes) - seed_sizes
+    seed_of = np.repeat(np.arange(count), seed_sizes)
+    seed_all = np.concatenate(seed_sets) if count > 1 else seed_sets[0]
+    seed_points = points.take(seed_all, axis=0)
+    seed_x, seed_y, seed_z = x.take(seed_all), y.take(seed_all), z.take(seed_all)
+    centres = segment_column_medians(seed_points[:, :2], seed_of, count)
+    offset_x, offset_y = seed_x - centres[:, 0].take(seed_of), seed_y - centres[:, 1].take(seed_of)
+    farthest = np.maximum.reduceat(np.sqrt(offset_x * offset_x + offset_y * offset_y), seed_starts).tolist()
+    reaches = [NEIGHBOURHOOD_RADIUS + float(f) for f in farthest]
+    lowest = np.minimum.reduceat(seed_z, seed_starts).tolist()
+    ceilings = [float(low) + 0.1 for low in lowest]
+    radii = [size.horizontal_radius for size in sizes]
+    nears = []
     # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
     # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
     pool = _points_in_square(x, y, centres, reaches)
@@ -299,7 +350,7 @@ def object_clusters(
         points,
         owner,
         centres,
-        [size.horizontal_radius for size in sizes],
+        radii,
         ceilings,
         outer_radius=np.inf,
         rows=all_near,
@@ -315,23 +366,23 @@ def object_clusters(
             floor = local_floor_height(
                 points.take(band, axis=0),
                 centres[k],
-                inner_radius=sizes[k].horizontal_radius,
+                inner_radius=radii[k],
                 outer_radius=outer,
                 ceiling=ceilings[k],
             )
         if floor is None:  # no floor seen at all: the lowest of the object's own points stands on it
-            floor = float(seed_points[k][:, 2].min()) - params.ground_band
+            floor = float(lowest[k]) - params.ground_band
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
     # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
     height = z.take(pool).take(all_at) - np.repeat(floor32, near_sizes)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
-    behind, front = np.empty(count, dtype=np.float32), np.empty(count, dtype=np.float32)
-    for k, seeds in enumerate(seed_sets):
-        seed_range = np.hypot(x.take(seeds), y.take(seeds))
-        behind[k] = float(_median(seed_range)) + sizes[k].horizontal_radius + BEHIND_GAP
-        front[k] = seed_range.min() - np.float32(FRONT_GAP)
+    seed_range = np.hypot(seed_x, seed_y)
+    # (Python floats: the median, plus the radius, plus the gap, each rounded to float64, then float32)
+    behind = (segment_column_medians(seed_range[:, None], seed_of, count)[:, 0].astype(np.float64) + radii) + BEHIND_GAP
+    behind = behind.astype(np.float32)
+    front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
     near_range = np.hypot(pool_x, pool_y).take(all_at)
     keep = (
         (height > np.float32(params.ground_band))
@@ -339,62 +390,58 @@ def object_clusters(
         & (near_range <= np.repeat(behind, near_sizes))
         & (near_range >= np.repeat(front, near_sizes))
     )
-    is_seed_point = np.zeros(len(points), dtype=bool)
-    candidate_sets, is_seeds, found = [], [], []
-    ends = np.cumsum(near_sizes).tolist()
-    for k, seeds in enumerate(seed_sets):
-        start = ends[k] - near_sizes[k]
-        candidates = nears[k][keep[start : ends[k]]]
-        is_seed_point[seeds] = True
-        is_seed = is_seed_point.take(candidates)
-        is_seed_point[seeds] = False
-        if is_seed.any():
-            candidate_sets.append(candidates)
-            is_seeds.append(is_seed)
-            found.append(k)
+    # Each neighbourhood's candidates and which of them are its seeds: (object, index) keys of both are
+    # ascending (the neighbourhoods and the seeds are sorted), a binary search of one in the other.
+    kept = keep.nonzero()[0]
+    all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
+    span = np.int64(len(points))
+    seed_keys = seed_of * span + seed_all
+    candidate_keys = candidate_owner * span + all_candidates
+    at = np.minimum(np.searchsorted(seed_keys, candidate_keys), len(seed_keys) - 1)
+    is_seed = seed_keys.take(at) == candidate_keys
+    with_seed = np.bincount(candidate_owner.take(is_seed.nonzero()[0]), minlength=count) > 0
     results: list[ObjectCluster | None] = [None] * count
+    found = with_seed.nonzero()[0].tolist()
     if not found:
         return results
-    all_candidates = np.concatenate(candidate_sets)
-    candidate_sizes = np.array([len(c) for c in candidate_sets], dtype=np.int64)
+    if len(found) < count:  # only the neighbourhoods holding a seed have an object
+        chosen = with_seed.take(candidate_owner).nonzero()[0]
+        all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
+    candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
     chosen = cluster_of_seeds(
         points.take(all_candidates, axis=0)[:, :2],
-        np.concatenate(is_seeds),
+        is_seed,
         candidate_sizes,
         params.voxel_size,
         params.cluster_tolerance,
     )
-    chosen = np.flatnonzero(chosen)
+    chosen = chosen.nonzero()[0]
     member_owner = np.repeat(np.arange(len(found)), candidate_sizes).take(chosen)
     member_counts = np.bincount(member_owner, minlength=len(found))
-    first_members = all_candidates.take(chosen)
-    member_sets = np.split(first_members, np.cumsum(member_counts)[:-1])
+    first_members, member_is_seed = all_candidates.take(chosen), is_seed.take(chosen)
+    member_starts = np.cumsum(member_counts) - member_counts
     # Which objects may be joined to something beside them (taller than the class, or an x/y box whose
     # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
     member_points = points.take(first_members, axis=0)
-    member_starts = np.cumsum(member_counts) - member_counts
     highest = np.maximum.reduceat(member_points[:, 2], member_starts).tolist()
     xy = member_points[:, :2].astype(np.float64).T.copy()
     extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
     diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
+    bounds = list(zip(member_starts.tolist(), member_counts.tolist()))
     splits = []  # the objects to split, in one labelling pass at the finer tolerance
-    for j, (k, members) in enumerate(zip(found, member_sets)):
+    for j, k in enumerate(found):
         size, floor = sizes[k], floors[k]
         limit = params.footprint_tolerance * max(size.width, size.length)
         too_tall = float(highest[j]) - floor > params.max_height_share * size.height
         # a wall or a car beside the person may be joined to them: split
-        if too_tall or (diagonals[j] > limit - 1e-9 and _wider_than(points.take(members, axis=0), limit)):
+        if too_tall or (diagonals[j] > limit - 1e-9 and _wider_than(member_points[slice(*_span(bounds[j]))], limit)):
             splits.append(j)
+    member_sets = [first_members[slice(*_span(b))] for b in bounds]
     if splits:
         split_members = [member_sets[j] for j in splits]
-        split_seeds = []
-        for j in splits:
-            is_seed_point[seed_sets[found[j]]] = True
-            split_seeds.append(is_seed_point.take(member_sets[j]))
-            is_seed_point[seed_sets[found[j]]] = False
         split = cluster_of_seeds(
             points.take(np.concatenate(split_members), axis=0)[:, :2],
-            np.concatenate(split_seeds),
+            np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
             np.array([len(members) for members in split_members]),
             min(params.voxel_size, 0.05),
             params.split_tolerance,
@@ -402,11 +449,8 @@ def object_clusters(
         kept = np.split(split, np.cumsum([len(members) for members in split_members])[:-1])
         for j, members, mask in zip(splits, split_members, kept):
             member_sets[j] = members[mask]
-    for j, k in enumerate(found):
-        members = member_sets[j]
-        member_sets[j] = _vertically_connected(members, z.take(members), seed_points[k][:, 2])
-    member_sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
-    all_members = np.concatenate(member_sets)
+    seed_bounds = zip(seed_starts.take(found).tolist(), seed_sizes.take(found).tolist())
+    all_members, member_sizes = _vertically_connected(member_sets, z, [seed_z[slice(*_span(b))] for b in seed_bounds])
     member_points = points.take(all_members, axis=0)
     middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
