@@ -44,14 +44,14 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
     expected = [expected_depth(item) for item in items]
 
     # The torso: the object's group of each box's central samples.
-    picked = np.flatnonzero(central)
+    picked = central.nonzero()[0]
     values, starts, ends, group_box = _groups(depths.take(picked), box.take(picked))
     near_enough = values[starts] <= max_depth[group_box]
     starts, ends, group_box = starts[near_enough], ends[near_enough], group_box[near_enough]
     counts = ends - starts
     total = np.bincount(group_box, weights=counts, minlength=count)
     threshold = np.maximum(MIN_IMAGE_GROUP_COUNT, MIN_IMAGE_GROUP_FRACTION * total)
-    chosen = np.flatnonzero(counts >= threshold[group_box])
+    chosen = (counts >= threshold[group_box]).nonzero()[0]
     torso: list[DepthGroup | None] = [None] * count
     best_score = [0.0] * count
     for g, a, b in zip(group_box[chosen].tolist(), starts[chosen].tolist(), ends[chosen].tolist()):
@@ -69,7 +69,7 @@ def box_object_groups(samples: BoxSamples, items: list) -> list[DepthGroup | Non
     values, starts, ends, group_box = _groups(depths, box)
     # (boxes without a torso group are left to image_object_group below: NaN compares false)
     torso_near = np.array([np.nan if t is None else t.near for t in torso], dtype=np.float64)
-    in_front = np.flatnonzero(values[ends - 1] < torso_near[group_box])
+    in_front = (values[ends - 1] < torso_near[group_box]).nonzero()[0]
     if len(in_front):
         top_row = np.array([r.r0 + 0.25 * r.height for r in regions], dtype=np.float64)
         # the samples in the top quarter, in sorted order (a group's count does not depend on the order of
@@ -101,9 +101,9 @@ def _groups(depths: np.ndarray, box: np.ndarray):
     if len(values) == 0:
         empty = np.empty(0, dtype=np.int64)
         return values, empty, empty, empty
-    cuts = np.flatnonzero(
+    cuts = (
         (np.diff(values) > DEPTH_IMAGE_GAP + RELATIVE_GAP * values[:-1]) | (group_of[1:] != group_of[:-1])
-    )
+    ).nonzero()[0]
     starts = np.concatenate(([0], cuts + 1))
     ends = np.concatenate((cuts + 1, [len(values)]))
     return values, starts, ends, group_of[starts]

@@ -7,6 +7,7 @@ and camera (one projection of the scan per camera, however many detections).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,10 +53,10 @@ class PixelRegion:
         self, columns: tuple[float, float] = (0.3, 0.7), rows: tuple[float, float] = (0.1, 0.55)
     ) -> PixelRegion:
         """The sub-box where an upright object's torso is: free of floor and of most background."""
-        c0 = self.c0 + int(np.floor(columns[0] * self.width))
-        c1 = max(c0 + 1, self.c0 + int(np.ceil(columns[1] * self.width)))
-        r0 = self.r0 + int(np.floor(rows[0] * self.height))
-        r1 = max(r0 + 1, self.r0 + int(np.ceil(rows[1] * self.height)))
+        c0 = self.c0 + math.floor(columns[0] * self.width)
+        c1 = max(c0 + 1, self.c0 + math.ceil(columns[1] * self.width))
+        r0 = self.r0 + math.floor(rows[0] * self.height)
+        r1 = max(r0 + 1, self.r0 + math.ceil(rows[1] * self.height))
         mask = None if self.mask is None else self.mask[r0 - self.r0 : r1 - self.r0, c0 - self.c0 : c1 - self.c0]
         return PixelRegion(c0, r0, c1, r1, mask)
 
@@ -64,7 +65,7 @@ class PixelRegion:
         cols, rows = pixels[:, 0], pixels[:, 1]
         inside = (cols >= self.c0) & (cols < self.c1) & (rows >= self.r0) & (rows < self.r1)
         if self.mask is not None and inside.any():
-            hit = np.flatnonzero(inside)
+            hit = inside.nonzero()[0]
             inside[hit] = self.mask[rows[hit] - self.r0, cols[hit] - self.c0]
         return inside
 
@@ -132,7 +133,7 @@ def sample_box_depths(
                 for r, s, n in zip(regions, strides, sizes.tolist())
             ]
         )
-    valid = np.flatnonzero(np.isfinite(values) & (values > 0) & readable)
+    valid = (np.isfinite(values) & (values > 0) & readable).nonzero()[0]
     box, crop_rows, crop_cols = box[valid], crop_rows[valid], crop_cols[valid]
     found = np.bincount(box, minlength=count)
     z = values[valid].astype(np.float32)
@@ -162,7 +163,7 @@ def inside_regions(pixels: np.ndarray, owner: np.ndarray, regions: list[PixelReg
     inside = (cols >= c0) & (cols < c1) & (rows >= r0) & (rows < r1)
     for k, region in enumerate(regions):
         if region.mask is not None:
-            at = np.flatnonzero(owner == k)
+            at = (owner == k).nonzero()[0]
             inside[at] = region.contains(pixels[at])
     return inside
 
@@ -176,7 +177,7 @@ def detection_region(detection: Detection, view: CameraView, frame_index: int) -
     """
     width, height = view.intrinsics.width, view.intrinsics.height
     x1, y1, x2, y2 = (float(v) for v in detection.box)
-    if not np.all(np.isfinite([x1, y1, x2, y2])):
+    if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
         raise InputError(f"frame {frame_index}: detection on camera {view.name!r} has a non-finite box {detection.box}")
     mask = detection.mask
     if mask is not None:
@@ -192,14 +193,18 @@ def detection_region(detection: Detection, view: CameraView, frame_index: int) -
         # The mask decides; the box only narrows it (a detector's box and mask agree anyway).
         x1, y1 = max(x1, cols.min()), max(y1, rows.min())
         x2, y2 = min(x2, cols.max() + 1.0), min(y2, rows.max() + 1.0)
-    c0, r0 = max(int(np.floor(min(x1, x2))), 0), max(int(np.floor(min(y1, y2))), 0)
-    c1, r1 = min(int(np.ceil(max(x1, x2))), width), min(int(np.ceil(max(y1, y2))), height)
+    # (math.floor / math.ceil of the box's floats: np.floor's / np.ceil's values, as ints)
+    c0, r0 = max(math.floor(min(x1, x2)), 0), max(math.floor(min(y1, y2)), 0)
+    c1, r1 = min(math.ceil(max(x1, x2)), width), min(math.ceil(max(y1, y2)), height)
     if c1 <= c0 or r1 <= r0:
         return None
     crop = None if mask is None else mask[r0:r1, c0:c1]
     if crop is not None and not crop.any():
         return None
     return PixelRegion(c0, r0, c1, r1, crop)
+
+
+_EYE3 = np.eye(3)
 
 
 def checked_view(frame: Frame, name: str) -> CameraView:
@@ -223,10 +228,11 @@ def checked_view(frame: Frame, name: str) -> CameraView:
             f"it to relate the image to the LiDAR (check the sensor's calibration)"
         )
     T = np.asarray(T, dtype=np.float64)
+    # (np.allclose's test, |a - b| <= atol + rtol * |b|, written out: the matrix is finite by then)
     if (
         T.shape != (4, 4)
-        or not np.all(np.isfinite(T))
-        or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3)
+        or not np.isfinite(T).all()
+        or not (np.abs(T[:3, :3] @ T[:3, :3].T - _EYE3) <= 1e-3 + 1e-5 * _EYE3).all()
     ):
         raise InputError(
             f"frame {frame.index}: camera {name!r} has an unusable T_camera_lidar (shape "
@@ -288,13 +294,13 @@ class CameraProjections:
         projection = self.projection(view)
         # A coarse box test on all points first, the exact (mask) test only on the few inside.
         uv = projection.uv
-        near = np.flatnonzero(
+        near = (
             projection.in_image
             & (uv[:, 0] >= region.c0)
             & (uv[:, 0] < region.c1)
             & (uv[:, 1] >= region.r0)
             & (uv[:, 1] < region.r1)
-        )
+        ).nonzero()[0]
         if region.mask is None or len(near) == 0:
             return near
         return near[region.contains(projection.pixels[near])]

@@ -8,6 +8,7 @@ reported, and this table only says how big such an object is (``person`` about
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 from ..errors import ConfigError
 
@@ -22,7 +23,7 @@ class ObjectSize:
     length: float
     height: float
 
-    @property
+    @cached_property  # (asked for several times per detection and frame; frozen: it never changes)
     def horizontal_radius(self) -> float:
         """Half of the larger horizontal extent: the radius of a cylinder around the object's axis."""
         return 0.5 * max(self.width, self.length)

@@ -67,7 +67,7 @@ def match_clusters(
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
     keys = list(clusters)
     hit = _matched_voxels([clusters[key] for key in keys], centroids, radius)
-    return {key: candidates.take(np.flatnonzero(hit[k][voxel_of])) for k, key in enumerate(keys)}
+    return {key: candidates.take(hit[k][voxel_of].nonzero()[0]) for k, key in enumerate(keys)}
 
 
 def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +80,7 @@ def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
     numbers = np.empty(len(keys), dtype=np.int64)
     numbers[order] = np.cumsum(first) - 1
-    return numbers, np.diff(np.append(np.flatnonzero(first), len(keys)))
+    return numbers, np.diff(np.append(first.nonzero()[0], len(keys)))
 
 
 def bounding_boxes(clusters: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +107,7 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
         near &= (centroids[:, axis] >= lows[:, axis : axis + 1]) & (centroids[:, axis] <= highs[:, axis : axis + 1])
     hit = np.zeros_like(near)
     boxes_per_voxel = near.sum(axis=0)
-    single = np.flatnonzero(boxes_per_voxel == 1)
+    single = (boxes_per_voxel == 1).nonzero()[0]
     if len(single):
         tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
         distance, _ = tree.query(centroids.take(single, axis=0), k=1, distance_upper_bound=radius)
@@ -115,8 +115,8 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
         hit[np.argmax(near[:, found], axis=0), found] = True
     shared = boxes_per_voxel > 1
     if shared.any():
-        for k in np.flatnonzero(near[:, shared].any(axis=1)).tolist():
-            queried = np.flatnonzero(shared & near[k])
+        for k in near[:, shared].any(axis=1).nonzero()[0].tolist():
+            queried = (shared & near[k]).nonzero()[0]
             distance, _ = cKDTree(clusters[k], **FAST_TREE).query(centroids[queried], k=1, distance_upper_bound=radius)
             hit[k, queried[np.isfinite(distance)]] = True
     return hit

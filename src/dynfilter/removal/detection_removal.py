@@ -162,7 +162,7 @@ class DetectionRemoval:
             taken = np.zeros(len(frame.points), dtype=bool)
             for part in parts:
                 taken[part] = True
-            removed = np.flatnonzero(taken).astype(np.int64)
+            removed = taken.nonzero()[0].astype(np.int64)
         return RemovalResult(removed, per_detection, camera_tracks=self.tracker.records())
 
     def items(self, detections: list[Detection]) -> list[DetectionItem]:
@@ -185,9 +185,9 @@ class DetectionRemoval:
         x, y, _ = self.columns()
         cx, cy = np.float32(centre_xy[0]), np.float32(centre_xy[1])
         if len(x) < GRID_MIN_POINTS:  # a small scan: one pass over it costs less than the grid's gathering
-            band = np.flatnonzero(np.abs(x - cx) <= np.float32(radius))
+            band = (np.abs(x - cx) <= np.float32(radius)).nonzero()[0]
             dx, dy = x.take(band) - cx, y.take(band) - cy
-            return band.take(np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius)))
+            return band.take((dx * dx + dy * dy <= np.float32(radius * radius)).nonzero()[0])
         slack = radius + BAND_SLACK  # a little wider than the radius (float32 rounding of x - cx)
         band = self._in_square(float(cx) - slack, float(cx) + slack, float(cy) - slack, float(cy) + slack)
         dx = x[band] - cx
@@ -234,7 +234,7 @@ class DetectionRemoval:
         """Indices (ascending) of the scan's points inside an axis-aligned box (LiDAR frame)."""
         x, y, z = self.columns()
         if len(x) < GRID_MIN_POINTS:
-            inside = np.flatnonzero((x >= low[0]) & (x <= high[0]))
+            inside = ((x >= low[0]) & (x <= high[0])).nonzero()[0]
             inside = inside[(y[inside] >= low[1]) & (y[inside] <= high[1])]
             return inside[(z[inside] >= low[2]) & (z[inside] <= high[2])]
         inside = self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))
@@ -247,12 +247,12 @@ class DetectionRemoval:
         the union of :meth:`points_in_box` of each, with one test of all boxes on the points near them."""
         x, y, z = self.columns()
         if len(x) < GRID_MIN_POINTS:
-            pool = np.flatnonzero((x >= lows[:, 0].min()) & (x <= highs[:, 0].max()))
+            pool = ((x >= lows[:, 0].min()) & (x <= highs[:, 0].max())).nonzero()[0]
         else:
             found = np.zeros(len(x), dtype=bool)
             for low, high in zip(lows, highs):
                 found[self._in_square(float(low[0]), float(high[0]), float(low[1]), float(high[1]))] = True
-            pool = np.flatnonzero(found)
+            pool = found.nonzero()[0]
         inside = np.zeros(len(pool), dtype=bool)
         columns = (x[pool], y[pool], z[pool])
         for low, high in zip(lows, highs):
@@ -386,7 +386,7 @@ class DetectionRemoval:
             view = items[group[0]].view
             seed_sizes = np.array([len(seeds[k]) for k in group])
             seed_all = np.concatenate([seeds[k] for k in group])
-            asked = np.flatnonzero(np.isin(owner, group)) if len(by_view) > 1 else np.arange(len(indices))
+            asked = np.isin(owner, group).nonzero()[0] if len(by_view) > 1 else np.arange(len(indices))
             uv, depth, in_image = self.cameras.project(view, np.concatenate((seed_all, indices[asked])))
             seed_depth, depth, in_image, uv = (
                 depth[: len(seed_all)],
@@ -403,7 +403,7 @@ class DetectionRemoval:
             local = position[owner[asked]]
             near = np.array(near).astype(depth.dtype)[local]
             far = np.array(far).astype(depth.dtype)[local]
-            hit = np.flatnonzero(in_image)
+            hit = in_image.nonzero()[0]
             pixels = np.floor(uv.take(hit, axis=0)).astype(np.int32)
             in_image[hit] = inside_regions(pixels, local[hit], [items[k].region for k in group])
             barrier[asked] = in_image & ((depth < near) | (depth > far))

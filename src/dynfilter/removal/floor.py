@@ -69,7 +69,7 @@ def local_floor_height(
         if len(z) < min_points:
             return None
         within_band = np.searchsorted(z, z + band, side="right") - np.arange(len(z))
-        dense = np.flatnonzero(within_band >= min_points)
+        dense = (within_band >= min_points).nonzero()[0]
         if len(dense) == 0:
             return None
         first = dense[0]
@@ -83,7 +83,7 @@ def local_floor_height(
         in_band = (low_z >= z[first]) & (low_z <= z[first + within_band[first] - 1])
         if excluded is not None:
             in_band &= ~excluded
-        members = np.flatnonzero(in_band)
+        members = in_band.nonzero()[0]
         upright = _on_upright(low[members], annulus)
         if upright.mean() <= UPRIGHT_SHARE:
             return floor
@@ -147,13 +147,13 @@ def local_floor_heights(
     if rows is None:
         rows = np.arange(len(points))
     xs, ys, zs = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
-    low = np.flatnonzero(zs.take(rows) <= top.take(owner))
+    low = (zs.take(rows) <= top.take(owner)).nonzero()[0]
     chosen, owner = rows.take(low), owner.take(low)
     dx = xs.take(chosen) - centres[:, 0].take(owner)
     dy = ys.take(chosen) - centres[:, 1].take(owner)
     distance2 = dx * dx + dy * dy
     ring = (distance2 >= inner.take(owner)) & (distance2 <= dtype(outer_radius**2))
-    ring = np.flatnonzero(ring)
+    ring = ring.nonzero()[0]
     keys = sortable_keys(zs.take(chosen.take(ring)), owner.take(ring))
     keys.sort()
     z = key_values(keys)
@@ -163,7 +163,7 @@ def local_floor_heights(
     # each object's first dense height only. (z + band is never -0: the float test is the keys' test.)
     upper = z + dtype(band)
     reach, starts = min_points - 1, max(len(z) - min_points + 1, 0)
-    dense = np.flatnonzero((z[reach:] <= upper[:starts]) & (of[reach:] == of[:starts]))
+    dense = ((z[reach:] <= upper[:starts]) & (of[reach:] == of[:starts])).nonzero()[0]
     floors: list[float | None] = [None] * count
     if len(dense) == 0:
         return floors
@@ -179,7 +179,7 @@ def local_floor_heights(
             floors[k] = floor
             continue
         # A sparse lowest band may be the bottom of upright things: the per-object rule decides.
-        mine = rows.take(np.flatnonzero(all_owner == k))
+        mine = rows.take((all_owner == k).nonzero()[0])
         floors[k] = local_floor_height(
             all_points.take(mine, axis=0),
             centres_xy[k],

@@ -227,5 +227,5 @@ class PersonVerifier:
         for indices in result.per_detection.values():
             attributed[indices] = True
         removed_flags[result.removed[~attributed[result.removed]]] = True
-        removed = np.flatnonzero(removed_flags).astype(np.int64)
+        removed = removed_flags.nonzero()[0].astype(np.int64)
         return replace(result, removed=removed, per_detection=kept, rejected=rejected)

@@ -172,16 +172,16 @@ def growth_problems(
     # non-negative terms do not decrease), so the full test runs on the points passing it only.
     # (np.repeat of per-object values: the pool is in object order, the same as taking them by pool_of)
     dx = points[:, 0].take(pool) - np.repeat(centre[:, 0], pool_sizes)
-    near = np.flatnonzero(dx * dx <= np.repeat(reach, pool_sizes))
+    near = (dx * dx <= np.repeat(reach, pool_sizes)).nonzero()[0]
     pool, pool_of, dx = pool[near], pool_of[near], dx[near]
     subset = points.take(pool, axis=0)
     dy = subset[:, 1] - centre[:, 1].take(pool_of)
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
-    inside = np.flatnonzero(inside)  # (indices: NumPy's boolean indexing costs several times more)
+    inside = inside.nonzero()[0]  # (indices: NumPy's boolean indexing costs several times more)
     pool, pool_of = pool.take(inside), pool_of.take(inside)
     if barrier is not None and len(pool):
         free = ~barrier(pool, pool_of)
-        free = np.flatnonzero(free)
+        free = free.nonzero()[0]
         pool, pool_of = pool.take(free), pool_of.take(free)
     # Per object, the union of its bound and its seeds (sorted): one sort of (object, index) keys.
     span = np.int64(len(points))
@@ -250,7 +250,7 @@ def _grow_stacked(growths: list[Growth]) -> list[np.ndarray] | None:
     label_owner = np.zeros(len(seeds_per_component), dtype=np.int64)
     label_owner[first[0] :] = np.repeat(np.arange(len(growths)), np.diff(np.append(first, len(seeds_per_component))))
     taken = seeds_per_component >= np.maximum(1.0, fraction * most)[label_owner]
-    chosen = np.flatnonzero(taken[labels] | is_seed)
+    chosen = (taken[labels] | is_seed).nonzero()[0]
     ends = np.cumsum(np.bincount(owner[chosen], minlength=len(growths))).tolist()
     nodes = np.concatenate([g.nodes for g in growths])[chosen]
     return [nodes[(ends[k - 1] if k else 0) : ends[k]] for k in range(len(growths))]

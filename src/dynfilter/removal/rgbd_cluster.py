@@ -54,6 +54,7 @@ person beyond the depth camera's range (``max_depth``; the L515 sees ~9 m).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -213,7 +214,7 @@ class RgbdClusterRemoval(DetectionRemoval):
     def stride_for(self, region) -> int:
         """Pixel stride reading about ``depth_samples`` pixels of the box (between 1 and ``depth_stride``)."""
         area = region.width * region.height
-        return int(max(1, min(self.depth_stride, np.floor(np.sqrt(area / self.depth_samples)))))
+        return max(1, min(self.depth_stride, math.floor(math.sqrt(area / self.depth_samples))))
 
     def camera_cluster(self, item: DetectionItem) -> np.ndarray | None:
         """The object's RGB-D points in the LiDAR frame (motion-compensated), M x 3 float32.
@@ -262,7 +263,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         near, far = np.array([no_torso if t is None else (t.near, t.far) for t in torsos], dtype=np.float32).T
         depth = points_camera[:, 2]
         on_torso = (depth >= np.repeat(near, found)) & (depth <= np.repeat(far, found))  # (samples in box order)
-        torso_rows = np.flatnonzero(on_torso)
+        torso_rows = on_torso.nonzero()[0]
         rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
         points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
@@ -286,7 +287,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             if floor is not None:
                 above[b] = floor + self.floor_clearance
         depth = points_camera[:, 2]
-        kept = np.flatnonzero((depth >= low[box]) & (depth <= high[box]) & (points[:, 2] >= above[box]))
+        kept = ((depth >= low[box]) & (depth <= high[box]) & (points[:, 2] >= above[box])).nonzero()[0]
         points, points_camera = points.take(kept, axis=0), points_camera.take(kept, axis=0)
         on_torso = on_torso[kept]
         offsets = np.concatenate(([0], np.cumsum(np.bincount(box[kept], minlength=count)))).tolist()
@@ -324,7 +325,7 @@ class RgbdClusterRemoval(DetectionRemoval):
             # Otherwise the nearest cluster that is not a crumb (background is behind the object).
             mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
             best = int(np.argmin(mean_depth))
-        cluster = points.take(np.flatnonzero(labels == best), axis=0)
+        cluster = points.take((labels == best).nonzero()[0], axis=0)
         if not self.compensate_motion:
             return cluster
         displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
@@ -374,7 +375,7 @@ def batched_voxel_grid_clusters(
     voxel = np.array([v for _, v in problems], dtype=np.float64)
     # The grid is coarsened while it would exceed max_cells (in the points' float32, as set by set).
     fits = np.prod(np.floor(extent / voxel.astype(points.dtype)[:, None]) + 1, axis=1) <= max_cells
-    for k in np.flatnonzero(~fits).tolist():
+    for k in (~fits).nonzero()[0].tolist():
         size = float(voxel[k])
         while np.prod(np.floor(extent[k] / size) + 1) > max_cells:
             size *= 1.5

@@ -10,6 +10,8 @@ filtered to finite values before they get here).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["column_medians", "sorted_percentile", "sortable_keys", "key_values", "segment_column_medians"]
@@ -34,10 +36,10 @@ def sorted_percentile(ascending: np.ndarray, q: float) -> float:
     """``float(np.percentile(ascending, q))`` of an already sorted 1-D array (linear method, finite)."""
     n = len(ascending)
     virtual = n * (q / 100.0) + (1.0 + (q / 100.0) * -1.0) - 1.0  # NumPy's virtual index, alpha = beta = 1
-    previous = int(np.floor(virtual))
-    previous = min(max(previous, 0), n - 1)
+    # (math.floor of a Python float: np.floor's value, as an int)
+    previous = min(max(math.floor(virtual), 0), n - 1)
     following = min(previous + 1, n - 1)
-    gamma = virtual - np.floor(virtual) if 0 <= virtual <= n - 1 else 0.0
+    gamma = virtual - math.floor(virtual) if 0 <= virtual <= n - 1 else 0.0
     a, b = ascending[previous], ascending[following]
     # NumPy's _lerp, in the array's dtype (gamma is cast to it): from the nearer end.
     difference = b - a

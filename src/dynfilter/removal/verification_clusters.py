@@ -272,7 +272,7 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
     """:func:`_vertically_connected` of one object (``z``: its members' heights)."""
     order = np.argsort(z)
     heights = z.take(order)
-    breaks = np.flatnonzero(heights[1:] - heights[:-1] > VERTICAL_GAP)
+    breaks = (heights[1:] - heights[:-1] > VERTICAL_GAP).nonzero()[0]
     if len(breaks) == 0:
         return members.take(order)
     seed_height = _median(seed_z)  # (only where there is a gap)
@@ -294,7 +294,7 @@ def _points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches
     low, high = (centres - reach[:, None]).min(axis=0), (centres + reach[:, None]).max(axis=0)
     inside = (x >= low[0]) & (x <= high[0])
     inside &= (y >= low[1]) & (y <= high[1])
-    return np.flatnonzero(inside)
+    return inside.nonzero()[0]
 
 
 def _median(values: np.ndarray) -> float:
@@ -338,7 +338,7 @@ def object_clusters(
     near_at = []  # each neighbourhood's positions in the pool
     for k, reach in enumerate(reaches):
         centre = centres[k]
-        band = np.flatnonzero(np.abs(pool_x - centre[0]) <= reach)
+        band = (np.abs(pool_x - centre[0]) <= reach).nonzero()[0]
         dx, dy = pool_x.take(band) - centre[0], pool_y.take(band) - centre[1]
         near_at.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
         nears.append(pool.take(near_at[-1]))
@@ -361,7 +361,7 @@ def object_clusters(
             # Only the points of the x/y square around the wider ring are handed over (the floor is found
             # among the points in the ring, in scan order: the same floor, without a pass over N x 3).
             outer = FAR_FLOOR_RADIUS + reaches[k]
-            band = np.flatnonzero(np.abs(x - centres[k, 0]) <= outer + 0.01)
+            band = (np.abs(x - centres[k, 0]) <= outer + 0.01).nonzero()[0]
             band = band[np.abs(y.take(band) - centres[k, 1]) <= outer + 0.01]
             floor = local_floor_height(
                 points.take(band, axis=0),
