@@ -38,6 +38,7 @@ from .camera_inputs import CameraProjections, PixelRegion, detection_region, ins
 from .class_sizes import ClassSizes, ObjectSize
 from .floor import local_floor_height, local_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
+from .neighbourhoods import disc_neighbourhoods
 from .region_growing import Growth, grow_regions, growth_problems
 from .small_stats import segment_column_medians
 
@@ -194,6 +195,16 @@ class DetectionRemoval:
         band = band[np.abs(dx) <= np.float32(radius)]
         dx, dy = x[band] - cx, y[band] - cy
         return np.sort(band[dx * dx + dy * dy <= np.float32(radius * radius)])
+
+    def neighbourhoods(self, centres: np.ndarray, radius: float = NEIGHBOURHOOD_RADIUS) -> list[np.ndarray]:
+        """:meth:`neighbourhood` of each of the K x 2 float32 ``centres``: on a small scan the discs of all
+        tested together on the points of the square around them (:func:`.neighbourhoods.disc_neighbourhoods`,
+        the same float32 tests), on a large one through the grid, one by one."""
+        x, y, _ = self.columns()
+        if len(x) >= GRID_MIN_POINTS or len(centres) < 2 or not np.isfinite(centres).all():
+            return [self.neighbourhood(centre, radius) for centre in centres]
+        indices, owner, _, _ = disc_neighbourhoods(x, y, centres, [radius] * len(centres))
+        return np.split(indices, np.cumsum(np.bincount(owner, minlength=len(centres)))[:-1].tolist())
 
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""

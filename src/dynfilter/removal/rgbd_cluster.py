@@ -275,7 +275,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
         placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
-        neighbours = [self.neighbourhood(rough[b, :2]) for b in placed]
+        neighbours = self.neighbourhoods(rough[placed, :2])
         floors = self.floors_under(
             neighbours, rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
         )

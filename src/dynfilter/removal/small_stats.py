@@ -5,7 +5,8 @@ values, nearly all of it argument handling; removal calls them several times per
 detection. These give the same numbers (bit for bit: the same partition and the
 same arithmetic, in the array's dtype, as NumPy's ``median`` and ``linear`` percentile)
 for finite input, which is what removal has (scans and depth images are
-filtered to finite values before they get here).
+filtered to finite values before they get here). Also the integer keys that sort many segments'
+values in one sort, and a membership test of such keys.
 """
 
 from __future__ import annotations
@@ -14,7 +15,14 @@ import math
 
 import numpy as np
 
-__all__ = ["column_medians", "sorted_percentile", "sortable_keys", "key_values", "segment_column_medians"]
+__all__ = [
+    "column_medians",
+    "sorted_percentile",
+    "sortable_keys",
+    "key_values",
+    "segment_column_medians",
+    "sorted_members",
+]
 
 
 def column_medians(values: np.ndarray) -> np.ndarray:
@@ -76,3 +84,17 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
             medians[segment] = column_medians(values[start:end])
         start = end
     return medians
+
+
+#: Key spaces up to this size are searched through flags (a zeroed array is cheap), larger ones by bisection.
+MAX_FLAG_KEYS = 4_000_000
+
+
+def sorted_members(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Bool per query: it is one of ``keys`` (sorted, non-negative int64)."""
+    space = int(max(int(keys[-1]), int(queries.max(initial=0)))) + 1
+    if space <= MAX_FLAG_KEYS:
+        flags = np.zeros(space, dtype=bool)
+        flags[keys] = True
+        return flags.take(queries)
+    return keys.take(np.minimum(np.searchsorted(keys, queries), len(keys) - 1)) == queries

@@ -23,8 +23,9 @@ from scipy import ndimage
 from ..pointcloud import column_max, column_min
 from .class_sizes import ObjectSize
 from .floor import local_floor_height, local_floor_heights
+from .neighbourhoods import disc_neighbourhoods
 from .person_shape import thickness
-from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys
+from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys, sorted_members
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
 
@@ -41,8 +42,6 @@ BEHIND_GAP, FRONT_GAP = 0.1, 0.3
 TOP_RADIUS_SHARE = 0.5
 #: Nothing this far above the floor is part of an object anyone removes (canopies, ceilings), m.
 OBJECT_CEILING = 4.0
-#: The box searched for the neighbourhoods is this much (m) wider than their reach; the exact test follows.
-SQUARE_SLACK = 0.01
 #: Stacked ground-plane grids larger than this are labelled one detection at a time (cells).
 MAX_STACKED_CELLS = 4_000_000
 
@@ -287,16 +286,6 @@ def _span(bounds: tuple[int, int]) -> tuple[int, int]:
     return bounds[0], bounds[0] + bounds[1]
 
 
-def _points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]) -> np.ndarray:
-    """Indices (ascending) of the points within the x/y box around every ``centres[k]`` +- ``reaches[k]``
-    (widened by ``SQUARE_SLACK``): a superset of every neighbourhood."""
-    reach = np.array(reaches) + SQUARE_SLACK
-    low, high = (centres - reach[:, None]).min(axis=0), (centres + reach[:, None]).max(axis=0)
-    inside = (x >= low[0]) & (x <= high[0])
-    inside &= (y >= low[1]) & (y <= high[1])
-    return inside.nonzero()[0]
-
-
 def _median(values: np.ndarray) -> float:
     """``np.median`` of a 1-D array."""
     return column_medians(values[:, None])[0]
@@ -330,21 +319,12 @@ def object_clusters(
     lowest = np.minimum.reduceat(seed_z, seed_starts).tolist()
     ceilings = [float(low) + 0.1 for low in lowest]
     radii = [size.horizontal_radius for size in sizes]
-    nears = []
     # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
     # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
-    pool = _points_in_square(x, y, centres, reaches)
+    all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
     pool_x, pool_y = x.take(pool), y.take(pool)
-    near_at = []  # each neighbourhood's positions in the pool
-    for k, reach in enumerate(reaches):
-        centre = centres[k]
-        band = (np.abs(pool_x - centre[0]) <= reach).nonzero()[0]
-        dx, dy = pool_x.take(band) - centre[0], pool_y.take(band) - centre[1]
-        near_at.append(band[dx * dx + dy * dy <= np.float32(reach * reach)])
-        nears.append(pool.take(near_at[-1]))
-    near_sizes = np.array([len(near) for near in nears], dtype=np.int64)
-    all_near, all_at = np.concatenate(nears), np.concatenate(near_at)
-    owner = np.repeat(np.arange(count), near_sizes)
+    near_sizes = np.bincount(owner, minlength=count)
+    nears = np.split(all_near, np.cumsum(near_sizes)[:-1].tolist())
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
     floors = local_floor_heights(
         points,
@@ -390,15 +370,11 @@ def object_clusters(
         & (near_range <= np.repeat(behind, near_sizes))
         & (near_range >= np.repeat(front, near_sizes))
     )
-    # Each neighbourhood's candidates and which of them are its seeds: (object, index) keys of both are
-    # ascending (the neighbourhoods and the seeds are sorted), a binary search of one in the other.
+    # Each neighbourhood's candidates and which of them are its seeds, by (object, index) keys.
     kept = keep.nonzero()[0]
     all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
     span = np.int64(len(points))
-    seed_keys = seed_of * span + seed_all
-    candidate_keys = candidate_owner * span + all_candidates
-    at = np.minimum(np.searchsorted(seed_keys, candidate_keys), len(seed_keys) - 1)
-    is_seed = seed_keys.take(at) == candidate_keys
+    is_seed = sorted_members(seed_of * span + seed_all, candidate_owner * span + all_candidates)
     with_seed = np.bincount(candidate_owner.take(is_seed.nonzero()[0]), minlength=count) > 0
     results: list[ObjectCluster | None] = [None] * count
     found = with_seed.nonzero()[0].tolist()
