@@ -41,9 +41,12 @@ def in_discs(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[fl
     for start in range(0, len(centres), group):
         at = slice(start, start + group)
         dx, dy = x - centres[at, :1], y - centres[at, 1:2]
-        owner, point = ((np.abs(dx) <= reach[at]) & (dx * dx + dy * dy <= reach2[at])).nonzero()
+        inside = (np.abs(dx) <= reach[at]) & (dx * dx + dy * dy <= reach2[at])
+        # (the flat positions, row-major: a 1-D nonzero costs a fraction of a 2-D one)
+        flat = inside.reshape(-1).nonzero()[0]
+        owner = flat // x.shape[1]
         owners.append(owner + start if start else owner)
-        found.append(point)
+        found.append(flat - owner * x.shape[1])
     if len(owners) == 1:
         return owners[0], found[0]
     return np.concatenate(owners), np.concatenate(found)
