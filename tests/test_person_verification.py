@@ -204,6 +204,9 @@ def test_verify_size_priors_are_checked_and_never_silently_ignored(verify, messa
         ('removal.class_sizes=["person=bad"]', r"\[removal\] class_sizes: size 'bad' is not WIDTHxLENGTHxHEIGHT"),
         ('removal.class_sizes=["nothing"]', r"\[removal\] class_sizes: entry 'nothing' is not CLASS="),
         ('removal.default_size="1x2"', r"\[removal\] default_size: size '1x2'"),
+        # NaN passed "min(values) <= 0" and removed nothing; inf divided by zero
+        ('removal.class_sizes=["person=nanxnanxnan"]', r"\[removal\] class_sizes: size 'nanxnanxnan' .* finite"),
+        ('removal.default_size="infx1x1"', r"\[removal\] default_size: size 'infx1x1' .* finite"),
     ],
 )
 def test_strategy_size_priors_are_checked_at_validation_naming_their_origin(tmp_path, override, message):

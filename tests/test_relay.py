@@ -112,13 +112,27 @@ def test_a_relay_that_would_feed_the_sensor_its_own_output_is_refused():
     "relay, match",
     [
         ({"enabled": True, "port": 2368}, r"^pipeline.toml: \[relay\] port: sends data packets .* come back in"),
-        ({"address": "10.1"}, r"^pipeline.toml: \[relay\] address: '10.1' is not an IPv4 address"),
-        ({"bind_address": "eth0"}, r"^pipeline.toml: \[relay\] bind_address: 'eth0' is not an IPv4 address"),
+        ({"enabled": True, "address": "10.1"}, r"^pipeline.toml: \[relay\] address: '10.1' is not an IPv4"),
+        ({"enabled": True, "bind_address": "eth0"}, r"^pipeline.toml: \[relay\] bind_address: 'eth0' is not an"),
+        # the data sent into the position listener, the position packets into the sensor's data port
+        (
+            {"enabled": True, "port": 8308},
+            r"\[relay\] port: sends data packets to 127.0.0.1:8308, \[relay\] position_port",
+        ),
+        ({"enabled": True, "position_out_port": 2368}, r"\[relay\] position_out_port: sends position packets .*:2368"),
     ],
 )
 def test_relay_addresses_and_loops_are_refused_at_validation_naming_the_file(relay, match):
     with pytest.raises(ConfigErrors, match=match):
         validate_config({"sensor": {"name": "vlp16", "port": 2368}, "relay": relay}, source="pipeline.toml")
+
+
+def test_the_loop_check_reads_a_rigs_lidar_and_skips_a_disabled_relay():
+    rig = {"name": "rig", "lidar": {"name": "vlp16"}}  # its port left at the VLP-16's default, 2368
+    with pytest.raises(ConfigErrors, match=r"\[relay\] port: sends data packets to 127.0.0.1:2368"):
+        validate_config({"sensor": rig, "relay": {"enabled": True, "port": 2368}}, source="rig.toml")
+    # Off, nothing reads the table: a host name there does not stop a run that never relays.
+    validate_config({"sensor": {"name": "vlp16"}, "relay": {"address": "localhost", "port": 2368}})
 
 
 def test_a_relay_error_from_set_names_the_set(tmp_path):

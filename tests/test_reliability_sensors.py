@@ -56,7 +56,7 @@ def test_folder_sensor_images_that_cannot_be_read_are_an_error(tmp_path):
     config = tmp_path / "pipeline.toml"
     config.write_text(f'[sensor]\nname = "folder"\npath = "{folder}"\n[rerun]\nenabled = false\n')
     result = invoke("run", config, "--output", tmp_path / "run", "--no-progress")
-    assert_user_error(result, str(folder / "images"), "exists but is not a readable folder")
+    assert_user_error(result, str(folder / "images"), "exists but is not a readable folder (a file)")
 
 
 def test_folder_sensor_calibration_that_is_not_a_file_is_named_not_called_missing(tmp_path):

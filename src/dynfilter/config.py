@@ -244,9 +244,9 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
 
             check_scans_apart_from_input(core["output"]["scans"], stages["sensor"], source)
     if "sensor" in stages and "relay" in core:
-        from .relay import relay_problems
+        from .relay import relay_problems, relay_sensor_options
 
-        for problem in relay_problems(core["relay"], stages["sensor"].options):
+        for problem in relay_problems(core["relay"], relay_sensor_options(stages["sensor"], registry)):
             found.errors.append(ConfigError(problem.detail, file=source, table=problem.table, key=problem.key))
     found.raise_any()
     return PipelineConfig(

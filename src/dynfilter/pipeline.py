@@ -300,10 +300,11 @@ class Pipeline:
 
             observers.append(RerunLogger(self.output_dir, self.config.rerun, spawn=self.spawn))
         if self.config.relay["enabled"]:
-            from .relay import RelayObserver
+            from .relay import RelayObserver, relay_sensor_options
 
             # Last registered, first called (pluggy): packets go out before any file is written.
-            observers.append(RelayObserver(self.output_dir, self.config.relay, self.config.stages["sensor"].options))
+            sensor = relay_sensor_options(self.config.stages["sensor"], self.registry)
+            observers.append(RelayObserver(self.output_dir, self.config.relay, sensor))
         return observers
 
     def _input_name(self) -> str:

@@ -53,6 +53,7 @@ __all__ = [
     "latency_summary",
     "relay_loop_problem",
     "relay_problems",
+    "relay_sensor_options",
     "relay_command",
 ]
 
@@ -95,34 +96,53 @@ def _is_local(address: str) -> bool:
     return parsed.is_loopback or parsed.is_unspecified
 
 
+def relay_sensor_options(sensor_stage, registry) -> dict:
+    """The options of the sensor whose packets are relayed: ``[sensor]``'s, or for a sensor that takes its
+    LiDAR from a ``lidar`` sub-table (the rig), that table's, its sensor's defaults filled in."""
+    lidar = sensor_stage.options.get("lidar")
+    if not isinstance(lidar, dict) or "name" not in lidar:
+        return dict(sensor_stage.options)
+    try:
+        declared = registry.get("sensor", lidar["name"]).provider.options
+    except UserError:  # an unknown sensor there: the rig's own validation says so
+        return dict(lidar)
+    return {**{option.name: option.default for option in declared}, **lidar}
+
+
 def relay_loop_problem(relay: dict, sensor: dict) -> tuple[str, str] | None:
-    """Why the relay would feed its own output back into the sensor: ``(key, message)`` of the
-    ``[relay]`` key to change (``None`` when it cannot)."""
-    listen = sensor.get("address", "0.0.0.0")
-    for out_port, in_port, what, key in (
-        (relay["port"], sensor.get("port"), "data", "port"),
-        (relay["position_out_port"], relay["position_port"] or None, "position", "position_out_port"),
-    ):
-        if in_port is None or out_port != in_port:
-            continue
-        if relay["address"] == listen or (_is_local(relay["address"]) and (_is_local(listen) or listen == "")):
-            return key, (
-                f"sends {what} packets to {relay['address']}:{out_port}, where the sensor listens "
-                f"({listen}:{in_port}): they would come back in; choose another [relay] {key} or address"
-            )
+    """Why the relay would feed its own output back into the process: ``(key, message)`` of the
+    ``[relay]`` key to change (``None`` when it cannot). Any port it sends to (data, and position
+    packets when forwarded) that is one it listens on (the sensor's data port, the position port), at an
+    address that reaches that listener."""
+    listen = sensor.get("address") or "0.0.0.0"
+    listened = {"the sensor's data port": sensor.get("port"), "[relay] position_port": relay["position_port"] or None}
+    sent = [("data", "port", relay["port"])]
+    if relay["position_port"]:
+        sent.append(("position", "position_out_port", relay["position_out_port"]))
+    reaches = relay["address"] == listen or (_is_local(relay["address"]) and _is_local(listen))
+    for what, key, out_port in sent if reaches else ():
+        for where, in_port in listened.items():
+            if in_port is not None and out_port == in_port:
+                return key, (
+                    f"sends {what} packets to {relay['address']}:{out_port}, {where}, on which dynfilter listens "
+                    f"({listen}:{in_port}): they would come back in; choose another [relay] {key} or address"
+                )
     return None
 
 
 def relay_problems(relay: dict, sensor: dict) -> list[ConfigError]:
-    """What is wrong with a ``[relay]`` table for this ``[sensor]`` (table and key named; no file): an
-    address that is not a dotted IPv4 address, and with the relay enabled, a loop back into the sensor.
-    Checked at validation, and again by the relay (for configs built in code)."""
+    """What is wrong with an enabled ``[relay]`` table for this sensor (:func:`relay_sensor_options`;
+    table and key named, no file): an address that is not a dotted IPv4 address, a loop back into the
+    process. Checked at validation, and again by the relay (for configs built in code). A disabled
+    table is not checked: nothing reads it."""
+    if not relay["enabled"]:
+        return []
     problems = [
         ConfigError(f"{relay[key]!r} is not an IPv4 address (four numbers, e.g. 192.168.1.77)", table="relay", key=key)
         for key in ("address", "bind_address")
         if (key == "address" or relay[key]) and not _is_ipv4(relay[key])
     ]
-    loop = relay_loop_problem(relay, sensor) if relay["enabled"] and not problems else None
+    loop = relay_loop_problem(relay, sensor) if not problems else None
     if loop is not None:
         problems.append(ConfigError(loop[1], table="relay", key=loop[0]))
     return problems

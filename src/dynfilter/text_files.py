@@ -47,10 +47,10 @@ def present_folder(path: Path, expected: str) -> Path | None:
 def _what_is(path: Path) -> str:
     if path.is_symlink() and not path.exists():
         return f"a broken symbolic link to {os.readlink(path)}"
-    if path.is_dir():
-        return "a folder"
     mode = path.stat().st_mode
-    return "a named pipe (FIFO)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+    kinds = ((stat.S_ISDIR, "a folder"), (stat.S_ISREG, "a file"), (stat.S_ISFIFO, "a named pipe (FIFO)"))
+    kinds += ((stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
+    return next((name for test, name in kinds if test(mode)), "not a file or folder")
 
 
 def read_text(path: Path, what: str, expected: str) -> str:

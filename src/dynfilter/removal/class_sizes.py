@@ -7,6 +7,7 @@ reported, and this table only says how big such an object is (``person`` about
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -36,9 +37,11 @@ def parse_size(text: str, *, key: str = "class_sizes", table: str = "removal") -
         values = [float(part) for part in parts]
     except ValueError:
         values = []
-    if len(values) != 3 or min(values) <= 0:
+    if len(values) != 3 or not all(math.isfinite(value) and value > 0 for value in values):  # (NaN > 0 is False)
         raise ConfigError(
-            f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres (e.g. 0.8x0.8x2.0)", table=table, key=key
+            f"size {text!r} is not WIDTHxLENGTHxHEIGHT in metres, each finite and positive (e.g. 0.8x0.8x2.0)",
+            table=table,
+            key=key,
         )
     return ObjectSize(*values)
 
