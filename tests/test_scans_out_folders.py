@@ -195,3 +195,55 @@ def test_a_bag_path_ending_in_dot_bag_is_a_ros1_bag(tmp_path):
     assert out.is_file() and len(build_provider("sensor", "rosbag", path=out)) == 3
     with pytest.raises(ConfigError, match=r"\[output.scans\] path: a ROS 2 bag \(mcap\) is a folder"):
         validate_config(walkers_config({"format": "rosbag", "storage": "mcap", "path": str(out)}))
+
+
+def test_a_scans_path_that_is_a_file_or_holds_the_run_is_refused_before_the_run(tmp_path):
+    from dynfilter.errors import UserError
+
+    afile = tmp_path / "afile"
+    afile.write_text("a user's file")
+    for path, message in (
+        (afile, r"path .*afile is a file; expected a folder"),
+        (afile / "sub", r"cannot create it: .*afile is a file, not a folder"),
+    ):
+        with pytest.raises(UserError, match=message):
+            run_pipeline(walkers_config({"format": "kitti", "path": str(path)}, frames=2), output_dir=tmp_path / "r")
+        assert not (tmp_path / "r").exists()
+    # The scans around the run folder: --overwrite would have deleted the run's folder with the user's files.
+    nest = tmp_path / "nest"
+    nest.mkdir()
+    (nest / "keep.txt").write_text("mine")
+    for scans in ({"format": "rosbag", "path": str(nest)}, {"format": "kitti", "path": str(nest)}):
+        with pytest.raises(UserError, match=r"holds the run folder .*nest/run: the scans and the run's outputs"):
+            run_pipeline(walkers_config(scans, frames=2), output_dir=nest / "run", overwrite=True)
+    assert [p.name for p in nest.iterdir()] == ["keep.txt"]
+
+
+def test_overwrite_replaces_only_what_the_writer_writes(tmp_path):
+    from dynfilter.errors import UserError
+
+    # A folder (or file) that is no bag is never deleted for a bag, even with --overwrite.
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "keep.txt").write_text("mine")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for path, what in ((mine, "a folder without metadata.yaml"), (notes, "a file without the #ROSBAG V2.0 header")):
+        scans = {"format": "rosbag", "storage": "ros1" if path == notes else "sqlite3", "path": str(path)}
+        with pytest.raises(UserError, match=rf"holds something that is not a ROS bag \({what}\)"):
+            run_pipeline(walkers_config(scans, frames=2), output_dir=tmp_path / "r", overwrite=True)
+    assert (mine / "keep.txt").read_text() == "mine" and notes.read_text() == "mine"
+    # An empty folder is no one's bag: the bag is written there.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    run_pipeline(walkers_config({"format": "rosbag", "path": str(empty)}, frames=2), output_dir=tmp_path / "r1")
+    assert (empty / "metadata.yaml").is_file()
+    # A PLY folder: the six-digit scans are the writer's; 2024_site_map.ply is the user's.
+    plys = tmp_path / "plys"
+    plys.mkdir()
+    (plys / "2024_site_map.ply").write_text("mine")
+    run_pipeline(walkers_config({"format": "ply", "path": str(plys)}, frames=2), output_dir=tmp_path / "r2")
+    run_pipeline(
+        walkers_config({"format": "ply", "path": str(plys)}, frames=2), output_dir=tmp_path / "r3", overwrite=True
+    )
+    assert sorted(p.name for p in plys.iterdir()) == ["000000.ply", "000001.ply", "2024_site_map.ply", "times.txt"]

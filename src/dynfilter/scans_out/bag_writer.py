@@ -62,8 +62,17 @@ def _typestore(storage: str):
 
 def present_bag(path: Path, *, resuming: bool, overwrite: bool) -> list[Path]:
     """The bag and parts at ``path`` that a run replaces (with ``overwrite``); a UserError when another
-    run's are there and neither ``resuming`` nor ``overwrite``."""
+    run's are there and neither ``resuming`` nor ``overwrite``, or when what is there is not a bag (a
+    user's folder or file is never deleted, whatever the flags). An empty folder is no bag: it goes."""
     present = [p for p in (path, parts_folder(path)) if os.path.lexists(p)]
+    if path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+        return present  # (rosbags writes a new folder: an empty one is removed, and nothing is lost)
+    if path in present and not _is_bag(path):
+        raise UserError(
+            f"[output.scans] path {path}: holds something that is not a ROS bag "
+            f"({_what_is_there(path)}); "
+            f"dynfilter replaces only a bag there, even with --overwrite: choose another path"
+        )
     if present and not resuming and not overwrite:
         raise UserError(
             f"[output.scans] path {path} holds another run's bag; use --overwrite to replace it, "
@@ -72,12 +81,33 @@ def present_bag(path: Path, *, resuming: bool, overwrite: bool) -> list[Path]:
     return [] if resuming else present
 
 
-def check_bag_family(storage: str, input_path: Path) -> None:
-    """A bag is copied through within its family: a UserError when ``storage`` is not the input's."""
+def _what_is_there(path: Path) -> str:
+    if path.is_symlink():
+        return "a symbolic link"
+    return "a folder without metadata.yaml" if path.is_dir() else "a file without the #ROSBAG V2.0 header"
+
+
+def _is_bag(path: Path) -> bool:
+    """A ROS 2 bag folder (its metadata.yaml) or a ROS 1 bag file (its header), not a link to one."""
+    if path.is_symlink():
+        return False
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    try:
+        with path.open("rb") as handle:
+            return handle.read(13) == b"#ROSBAG V2.0\n"
+    except OSError:
+        return False
+
+
+def check_bag_family(storage: str, input_path: Path, output_path: Path | None = None) -> None:
+    """A bag is copied through within its family: a UserError when ``storage`` is not the input's
+    (``output_path``: the bag's path, when it ends in ``.bag``, which is what made auto choose ROS 1)."""
     family = input_storage(input_path)
     if (family == ROS1) != (storage == ROS1):
+        why = f" (auto: the path {output_path} ends in .bag)" if output_path is not None else ""
         raise UserError(
-            f"[output.scans] storage = {storage!r}: the input {input_path} is a "
+            f"[output.scans] storage = {storage!r}{why}: the input {input_path} is a "
             f"{'ROS 1' if family == ROS1 else 'ROS 2'} bag; a bag is copied through within its family "
             f"(storage = {'ros1' if family == ROS1 else 'sqlite3 or mcap'}, or auto)"
         )

@@ -3,6 +3,8 @@ with ``times.txt`` (each file's frame timestamp, s, one line a file, in order). 
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 
 from ..outputs import frame_key
@@ -15,9 +17,12 @@ __all__ = ["CloudFolderWriter", "cloud_folder_names"]
 
 
 def cloud_folder_names(path: Path, suffix: str) -> list[str]:
-    """What a writer of ``suffix`` files writes in the folder at ``path``: its scans there now, and times.txt."""
+    """What a writer of ``suffix`` files writes in the folder at ``path``: its scans there now (named by
+    their frame's index, six digits or more: ``2024_site_map.ply`` is a user's), and times.txt."""
     path = Path(path)
-    return [*(sorted(p.name for p in path.glob(f"[0-9]*{suffix}")) if path.is_dir() else []), "times.txt"]
+    own = re.compile(r"^\d{6,}" + re.escape(suffix) + "$")
+    scans = sorted(entry.name for entry in os.scandir(path) if own.match(entry.name)) if path.is_dir() else []
+    return [*scans, "times.txt"]
 
 
 class CloudFolderWriter:

@@ -25,7 +25,10 @@ _TEMPORARY = re.compile(r"^\.(\d{6}|times|poses|calib)\.[A-Za-z0-9_]+\.(bin|labe
 def present_scans(path: Path, own: list[str], *, resuming: bool, overwrite: bool) -> list[str]:
     """The names of ``own`` at ``path`` that a run replaces (with ``overwrite``); a UserError when another
     run's are there and neither ``resuming`` nor ``overwrite``."""
-    present = [name for name in own if os.path.lexists(Path(path) / name)]
+    path = Path(path)
+    if os.path.lexists(path) and not path.is_dir():
+        raise UserError(f"[output.scans] path {path} is a file; expected a folder (or nothing at that name)")
+    present = [name for name in own if os.path.lexists(path / name)]
     if present and not resuming and not overwrite:
         raise UserError(
             f"[output.scans] path {path} holds scans of another run ({', '.join(present)}); use --overwrite "

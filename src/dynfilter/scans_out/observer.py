@@ -12,8 +12,10 @@ first frame: the frames replayed from removed.npz come through here like new one
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
+from ..errors import UserError
 from ..hookspecs import hookimpl
 from .bag_parts import ROS1, SQLITE3
 from .bag_writer import BagScansWriter, check_bag_family, input_storage, present_bag
@@ -54,10 +56,20 @@ def check_scans_target(
     """Before the run starts, the refusals the writer would make at the first frame: another run's scans
     at the path (unless resumed or overwritten), a bag copied out of its family. Nothing is written."""
     format_, storage, path = planned_scans(options, run_dir, input_bag)
+    run, target = Path(run_dir).resolve(), path.resolve()
+    if target == run or target in run.parents:  # --overwrite would delete the run's own folder with the scans
+        raise UserError(
+            f"[output.scans] path {path} holds the run folder {run_dir}: the scans and the run's outputs must be "
+            f"apart (leave path unset for scans/ in the run folder, or choose another --output/--run-dir)"
+        )
+    above = next((parent for parent in path.absolute().parents if os.path.lexists(parent)), None)
+    if above is not None and not above.is_dir():
+        raise UserError(f"[output.scans] path {path}: cannot create it: {above} is a file, not a folder")
     if format_ == "rosbag":
         present_bag(path, resuming=resuming, overwrite=overwrite)
         if input_bag is not None:
-            check_bag_family(storage, input_bag)
+            by_suffix = options["storage"] == "auto" and path.suffix.lower() == ".bag"
+            check_bag_family(storage, input_bag, path if by_suffix else None)
     else:
         own = KITTI_NAMES if format_ == "kitti" else cloud_folder_names(path, f".{format_}")
         present_scans(path, own, resuming=resuming, overwrite=overwrite)
