@@ -9,8 +9,11 @@ packets alone.
 
 from __future__ import annotations
 
+import json
+import os
 import threading
 
+import cv2
 import numpy as np
 from reliability_helpers import free_udp_port, invoke, kitti_config, wait_until_bound, write_kitti_folder
 from test_bad_input import assert_user_error
@@ -72,6 +75,42 @@ def test_folder_sensor_calibration_that_is_not_a_file_is_named_not_called_missin
     config.write_text(f'[sensor]\nname = "folder"\npath = "{folder}"\n[rerun]\nenabled = false\n')
     result = invoke("run", config, "--output", tmp_path / "run", "--no-progress")
     assert_user_error(result, str(folder / "calibration.toml"), "exists but is not a readable file (a folder)")
+
+
+def _pcd_folder(folder, frames: int = 3):
+    folder.mkdir(parents=True, exist_ok=True)
+    for index in range(frames):
+        (folder / f"{index:06d}.pcd").write_text(
+            "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\n"
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n1 2 3\n2 3 4\n"
+        )
+    return folder
+
+
+def test_a_fifo_among_the_inputs_is_an_error_not_a_run_that_hangs(tmp_path):
+    """Opening a FIFO blocks until someone writes to it: a scan that is one hung the run for ever."""
+    folder = _pcd_folder(tmp_path / "scans")
+    (folder / "000001.pcd").unlink()
+    os.mkfifo(folder / "000001.pcd")
+    result = invoke("run", "--input", folder, "--output", tmp_path / "run", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    [(index, reason)] = [(s["frame"], s["reason"]) for s in summary["skipped_frames"]]
+    assert index == 1 and reason.endswith("000001.pcd: the point file is a named pipe (FIFO), not a regular file")
+    # A configured calibration file that is a FIFO: an error naming it.
+    (folder / "000001.pcd").unlink()
+    _pcd_folder(folder)
+    (folder / "images").mkdir()
+    for index in range(3):
+        cv2.imwrite(str(folder / "images" / f"{index:06d}.png"), np.zeros((8, 8, 3), np.uint8))
+    os.mkfifo(tmp_path / "calibration.toml")
+    config = tmp_path / "pipeline.toml"
+    config.write_text(
+        f'[sensor]\nname = "folder"\npath = "{folder}"\ncalibration = "{tmp_path / "calibration.toml"}"\n'
+        "[rerun]\nenabled = false\n"
+    )
+    result = invoke("run", config, "--output", tmp_path / "run2", "--no-progress")
+    assert_user_error(result, "calibration.toml: the calibration file is a named pipe (FIFO), not a regular file")
 
 
 def test_a_pcap_corrupt_from_some_packet_on_is_an_error(tmp_path):

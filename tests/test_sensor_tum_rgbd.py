@@ -98,6 +98,10 @@ def test_corrupt_frame_is_skipped(tmp_path, caplog):
         assert [f.index for f in source.frames()] == [0, 1, 3, 4, 5]
     assert source.skipped[0][0] == 2 and broken.name in source.skipped[0][1]
     assert broken.name in caplog.text
+    broken.unlink()
+    os.mkfifo(broken)  # it blocked the reader for ever
+    with pytest.raises(CorruptFrame, match=broken.name + ": the depth image is a named pipe"):
+        make_sensor(path=root).read(2)
 
 
 def test_bad_sequences(tmp_path):

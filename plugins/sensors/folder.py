@@ -49,6 +49,7 @@ from dynfilter.api import (
     present_file,
     present_folder,
     read_text,
+    readable_file,
 )
 
 __all__ = [
@@ -123,7 +124,7 @@ def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
     o3d = load_open3d()
 
-    path = Path(path)
+    path = readable_file(path, "point file")
     check_point_file(path)
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point:
@@ -257,13 +258,13 @@ class FolderSensor(RecordedFrames):
         points, intensity = read_point_file(self.scan_paths[index])
         frame = Frame(index=index, timestamp=float(self.times[index]), points=points, intensity=intensity)
         if self.image_paths is not None:
-            bgr = cv2.imread(str(self.image_paths[index]), cv2.IMREAD_COLOR)
+            bgr = cv2.imread(str(readable_file(self.image_paths[index], "image")), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise InputError(f"{self.image_paths[index]}: cannot read the image")
             height, width = bgr.shape[:2]
             depth = None
             if self.depth_paths is not None:
-                raw = cv2.imread(str(self.depth_paths[index]), cv2.IMREAD_UNCHANGED)
+                raw = cv2.imread(str(readable_file(self.depth_paths[index], "depth image")), cv2.IMREAD_UNCHANGED)
                 if raw is None or raw.dtype != np.uint16 or raw.shape != (height, width):
                     raise InputError(f"{self.depth_paths[index]}: expected a 16-bit PNG of {width}x{height}")
                 depth = raw.astype(np.float32) * np.float32(self.camera["depth_scale"])

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynfilter.api import InputError, invert, read_text, read_text_lines
+from dynfilter.api import InputError, invert, read_text, read_text_lines, readable_file
 
 __all__ = [
     "read_velodyne_bin",
@@ -53,7 +53,7 @@ def read_velodyne_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     Records with NaN or infinite coordinates are returned as they are (see above).
     """
-    path = Path(path)
+    path = readable_file(path, "scan")
     try:
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as error:
@@ -77,7 +77,7 @@ def read_key_value_file(path: Path) -> dict[str, np.ndarray]:
 
     Lines whose values are not numbers (e.g. ``calib_time: 09-Jan-2012``) are ignored.
     """
-    path = Path(path)
+    path = readable_file(path, "calibration file")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as error:

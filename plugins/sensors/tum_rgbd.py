@@ -43,6 +43,7 @@ from dynfilter.api import (
     option,
     present_file,
     read_text_lines,
+    readable_file,
     transform_points,
 )
 
@@ -229,10 +230,10 @@ class TumRgbdSensor(RecordedFrames):
     def read(self, index: int) -> Frame:
         """Frame ``index``; CorruptFrame when its colour or depth image cannot be used."""
         depth_time, depth_path, rgb_time, rgb_path = self.entries[index]
-        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(readable_file(rgb_path, "colour image")), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(f"{rgb_path}: cannot read the colour image")
-        raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+        raw = cv2.imread(str(readable_file(depth_path, "depth image")), cv2.IMREAD_UNCHANGED)
         if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
             raise InputError(f"{depth_path}: expected a 16-bit single-channel depth PNG")
         if raw.shape != bgr.shape[:2]:

@@ -63,7 +63,8 @@ What is here
         garbage), :func:`did_you_mean`; :func:`read_text` and :func:`read_text_lines` (an input's
         text file, InputError naming it when it is not text), :func:`present_file` and
         :func:`present_folder` (an optional input path: None when absent, InputError when something
-        unusable is at its name); :func:`validate_options` (check a sub-table against
+        unusable is at its name), :func:`readable_file` (a file checked before it is opened: a FIFO
+        would block); :func:`validate_options` (check a sub-table against
         declared options, as the config does), :data:`MOVED_SENSOR_KEY`.
     Geometry and point clouds
         :func:`as_points`, :func:`as_transform`, :func:`invert`, :func:`make_transform`,
@@ -123,7 +124,7 @@ from .providers import (
     options_of,
 )
 from .removal.lidar_clusters import ClusterParams, cluster_scan
-from .text_files import present_file, present_folder, read_text, read_text_lines
+from .text_files import present_file, present_folder, read_text, read_text_lines, readable_file
 from .types import (
     STATIC_ID,
     CameraIntrinsics,
@@ -185,6 +186,7 @@ __all__ = [
     "read_text_lines",
     "present_file",
     "present_folder",
+    "readable_file",
     "validate_options",
     "MOVED_SENSOR_KEY",
     "MOVED_SENSOR_MESSAGE",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["read_text", "read_text_lines", "present_file", "present_folder"]
+__all__ = ["read_text", "read_text_lines", "present_file", "present_folder", "readable_file"]
 
 
 def present_file(path: Path, expected: str = "a text file") -> Path | None:
@@ -44,6 +44,16 @@ def present_folder(path: Path, expected: str) -> Path | None:
     return None
 
 
+def readable_file(path: Path, what: str) -> Path:
+    """``path``, checked before it is opened: an InputError when something other than a regular file is
+    there (opening a FIFO blocks until someone writes to it: a run would hang). A missing file passes:
+    the reader's own error says what it expected."""
+    path = Path(path)
+    if os.path.lexists(path) and not path.is_file():
+        raise InputError(f"{path}: the {what} is {_what_is(path)}, not a regular file")
+    return path
+
+
 def _what_is(path: Path) -> str:
     if path.is_symlink() and not path.exists():
         return f"a broken symbolic link to {os.readlink(path)}"
@@ -56,7 +66,7 @@ def _what_is(path: Path) -> str:
 def read_text(path: Path, what: str, expected: str) -> str:
     """The text of ``path`` (UTF-8, a byte-order mark dropped), a ``what`` file holding ``expected``;
     InputError when it cannot be read or is not UTF-8 text."""
-    path = Path(path)
+    path = readable_file(path, what)
     try:
         return path.read_text(encoding="utf-8-sig")  # (a byte-order mark: Windows editors)
     except UnicodeDecodeError as error:
