@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import subprocess
+import tempfile
 
 import numpy as np
 import pytest
@@ -242,3 +244,22 @@ def test_text_files_saved_with_a_byte_order_mark_read(tmp_path):
     times.write_bytes(b"\xef\xbb\xbf0.0\n0.1\n")
     assert read_times(times).tolist() == [0.0, 0.1]
     assert read_text_lines(times, "times file", "seconds") == ["0.0", "0.1"]
+
+
+def test_a_full_temporary_folder_while_a_compressed_bag_is_copied_is_an_error_naming_it(tmp_path, monkeypatch):
+    """rosbags decompresses a file-compressed bag into the temporary folder for each reader: the sensor's
+    copy fits, the scans writer's second one does not (a traceback, exit 1, before)."""
+    from test_bad_input import _mount_tmpfs
+
+    bag = write_bag(tmp_path / "run", "sqlite3+zstd", scans=4, points=60_000)
+    unpacked = sum(f.stat().st_size for f in bag.iterdir()) * 1.05  # (random points hardly compress)
+    scratch = tmp_path / "tmp"
+    if not _mount_tmpfs(scratch, f"size={int(unpacked * 1.5)}"):
+        pytest.skip("needs root and mount -t tmpfs")
+    try:
+        monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+        result = invoke("filter", bag, "--output", tmp_path / "filtered", "--run-dir", tmp_path / "r", "--no-progress")
+        assert_user_error(result, f"{bag}: cannot open the bag to copy it through (No space left on device")
+        assert "Traceback" not in result.stderr
+    finally:
+        subprocess.run(["umount", "-l", str(scratch)], capture_output=True)

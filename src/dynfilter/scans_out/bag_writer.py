@@ -23,6 +23,7 @@ Written in parts, merged at the end (:mod:`.bag_parts`).
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -145,7 +146,13 @@ class BagScansWriter:
         check_bag_family(self.storage, input_path)
         self.input_path = input_path
         self._reader = open_bag_reader(input_path, family)
-        self._reader.open()
+        try:
+            self._reader.open()
+        except OSError as error:  # e.g. a full disk: rosbags decompresses a compressed bag to a temporary file
+            raise InputError(
+                f"{input_path}: cannot open the bag to copy it through ({error.strerror or error}; a compressed "
+                f"bag is decompressed into {tempfile.gettempdir()}, TMPDIR chooses another folder)"
+            ) from error
         connections = list(self._reader.connections)
         self.lidar_topic = topic
         self._spec_of = {connection.id: index for index, connection in enumerate(connections)}
