@@ -117,7 +117,7 @@ def test_list_or_trajectory_that_is_not_a_file_is_named_not_called_missing(tmp_p
     root = write_sequence(tmp_path / "seq")
     (root / "depth.txt").unlink()
     os.mkfifo(root / "depth.txt")  # (a FIFO would block a reader forever)
-    with pytest.raises(InputError, match=r"depth.txt: exists but is not a readable file \(a named pipe \(FIFO\)\)"):
+    with pytest.raises(InputError, match=r"depth.txt: the depth.txt list is a named pipe \(FIFO\), not a regular file"):
         make_sensor(path=root)
     root = write_sequence(tmp_path / "seq2")
     (root / "groundtruth.txt").unlink()

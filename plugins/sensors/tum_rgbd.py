@@ -18,6 +18,7 @@ freiburg1/2/3 when the folder name says which, else the ROS default (525, 525, 3
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -170,7 +171,7 @@ class TumRgbdSensor(RecordedFrames):
         path, max_difference, ground_truth = params.path, params.max_difference, params.ground_truth
         self.root = Path(path)
         for name in ("rgb.txt", "depth.txt"):
-            if not present_file(self.root / name, f"the {name} list (timestamp filename per line)"):
+            if not readable_file(self.root / name, f"{name} list").is_file():  # (a FIFO: named, not "missing")
                 raise InputError(
                     f"{self.root}: not a TUM RGB-D sequence: {name} is missing "
                     f"(expected rgb.txt, depth.txt and optionally groundtruth.txt)"
@@ -276,7 +277,8 @@ class TumRgbdSensor(RecordedFrames):
 def open_tum_path(path: Path) -> dict | None:
     """``{"path": ...}`` for a folder with ``rgb.txt`` and ``depth.txt``, otherwise None."""
     path = Path(path)
-    if path.is_dir() and (path / "rgb.txt").is_file() and (path / "depth.txt").is_file():
+    # (lexists: a list that is a FIFO or a broken link is still this sensor's, to be named by it)
+    if path.is_dir() and os.path.lexists(path / "rgb.txt") and os.path.lexists(path / "depth.txt"):
         return {"path": str(path)}
     return None
 
