@@ -20,25 +20,20 @@ __all__ = ["read_text", "read_text_lines", "present_file", "present_folder", "re
 def present_file(path: Path, expected: str = "a text file") -> Path | None:
     """``path`` if it is a file, None if nothing is at that name; an InputError if something else is
     there (a folder, a FIFO, a broken link): present but unusable is never the same as missing."""
-    path = Path(path)
-    if path.is_file():
-        return path
-    if os.path.lexists(path):
-        raise InputError(
-            f"{path}: exists but is not a readable file ({_what_is(path)}); expected {expected}, "
-            f"or nothing at that name"
-        )
-    return None
+    return _present(Path(path), Path.is_file, "file", expected)
 
 
 def present_folder(path: Path, expected: str) -> Path | None:
     """:func:`present_file` for a folder."""
-    path = Path(path)
-    if path.is_dir():
+    return _present(Path(path), Path.is_dir, "folder", expected)
+
+
+def _present(path: Path, is_kind, noun: str, expected: str) -> Path | None:
+    if is_kind(path):
         return path
     if os.path.lexists(path):
         raise InputError(
-            f"{path}: exists but is not a readable folder ({_what_is(path)}); expected {expected}, "
+            f"{path}: exists but is not a readable {noun} ({_what_is(path)}); expected {expected}, "
             f"or nothing at that name"
         )
     return None
