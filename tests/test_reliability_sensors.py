@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import threading
 
 import cv2
@@ -111,6 +112,22 @@ def test_a_fifo_among_the_inputs_is_an_error_not_a_run_that_hangs(tmp_path):
     )
     result = invoke("run", config, "--output", tmp_path / "run2", "--no-progress")
     assert_user_error(result, "calibration.toml: the calibration file is a named pipe (FIFO), not a regular file")
+
+
+def test_a_kitti_calibration_or_image_that_is_a_fifo_is_named_not_called_missing(tmp_path, shared_dir):
+    folder = shutil.copytree(shared_dir / "data" / "argoverse_kitti_peds", tmp_path / "argoverse")
+    calibration = folder / "calib" / "000000.txt"
+    calibration.unlink()
+    os.mkfifo(calibration)
+    result = invoke("run", "--input", folder, "--output", tmp_path / "run", "--no-progress")
+    assert_user_error(result, f"{calibration}: exists but is not a readable file (a named pipe (FIFO))")
+    calibration.unlink()
+    shutil.copy(shared_dir / "data" / "argoverse_kitti_peds" / "calib" / "000000.txt", calibration)
+    image = sorted((folder / "image_2").iterdir())[1]
+    image.unlink()
+    os.mkfifo(image)
+    result = invoke("run", "--input", folder, "--output", tmp_path / "run2", "--no-progress")
+    assert_user_error(result, f"{image}: the image is a named pipe (FIFO), not a regular file")
 
 
 def test_a_pcap_corrupt_from_some_packet_on_is_an_error(tmp_path):

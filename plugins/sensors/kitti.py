@@ -51,6 +51,8 @@ from dynfilter.api import (
     frame_reader,
     hookimpl,
     option,
+    present_file,
+    readable_file,
     transform_points,
 )
 
@@ -180,7 +182,8 @@ class KittiSensor(RecordedFrames):
     # -- construction-time checks: everything that would fail for every frame fails here ------
 
     def _matching_files(self, folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
-        files = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes and p.is_file()}
+        # (a FIFO, a socket or a folder with a scan's name: named here, not counted as missing)
+        files = {p.stem: readable_file(p, what) for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes}
         if sorted(files) != self.stems:
             raise InputError(
                 f"{folder}: {len(files)} {what} files for {len(self.stems)} scans in "
@@ -193,7 +196,7 @@ class KittiSensor(RecordedFrames):
         layout = self.layout
         if layout.calib_folder is not None and layout.calib_file is None:
             paths = [layout.calib_folder / f"{stem}.txt" for stem in self.stems]
-            missing = [p.name for p in paths if not p.is_file()]
+            missing = [p.name for p in paths if not present_file(p, "a KITTI calibration (P0-P3, Tr)")]
             if missing:
                 raise InputError(
                     f"{layout.calib_folder}: no calibration for {len(missing)} scans "
