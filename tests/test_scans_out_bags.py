@@ -10,6 +10,7 @@ import subprocess
 
 import numpy as np
 import pytest
+import tomli_w
 from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Reader as Reader2
@@ -250,6 +251,10 @@ def test_a_ros2_bag_is_not_written_as_ros1_and_the_error_names_the_key(tmp_path,
     with pytest.raises(UserError, match=r"\[output.scans\] storage = 'ros1'.*ROS 2 bag"):
         run_pipeline(filter_config(bag, scans), output_dir=tmp_path / "run")
     assert not (tmp_path / "run").exists()  # refused before the run started, not at its first frame
+    config = tmp_path / "rig.toml"  # from a config file, the error names it
+    config.write_text(tomli_w.dumps(filter_config(bag, scans)))
+    with pytest.raises(UserError, match=rf"^{config}: \[output.scans\] storage = 'ros1'"):
+        run_pipeline(config, output_dir=tmp_path / "run")
 
 
 def test_another_runs_scans_are_refused_unless_overwritten(tmp_path, walker_frames):

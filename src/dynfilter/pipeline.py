@@ -24,7 +24,7 @@ import numpy as np
 from .backend_guard import sensor_label
 from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .engine import Engine, EngineState, UnusableFrame
-from .errors import CorruptFrame, InputError, PluginError, RunTerminated
+from .errors import CorruptFrame, InputError, PluginError, RunTerminated, UserError
 from .frame_map import FrameMap
 from .frame_source import FrameSource
 from .observers import RunObservers, log_follow_on
@@ -82,13 +82,16 @@ class Pipeline:
             from .scans_out.observer import check_scans_target
 
             bag = getattr(self.sensor, "recording_bag", None)
-            check_scans_target(
-                config.output["scans"],
-                self.output_dir,
-                None if bag is None else Path(bag),
-                resuming=resuming,
-                overwrite=overwrite,
-            )
+            try:
+                check_scans_target(
+                    config.output["scans"],
+                    self.output_dir,
+                    None if bag is None else Path(bag),
+                    resuming=resuming,
+                    overwrite=overwrite,
+                )
+            except UserError as error:  # named by the config it came from (its [output.scans] table)
+                raise UserError(str(error) if config.source == "<dict>" else f"{config.source}: {error}") from None
         self.frame_source = FrameSource(
             self.sensor,
             on_corrupt_frame=config.pipeline["on_corrupt_frame"],
