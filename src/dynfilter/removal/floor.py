@@ -135,7 +135,6 @@ def local_floor_heights(
     search in it. An object whose lowest dense band is sparse (at most ``UPRIGHT_MAX_BAND`` points:
     perhaps the bottom of upright things) is decided by :func:`local_floor_height` on its own.
     """
-    count = len(centres)
     dtype = points.dtype.type
     all_points, all_owner = points, owner  # each object's whole neighbourhood, for the upright test
     centres_xy = np.asarray(centres)
@@ -156,6 +155,73 @@ def local_floor_heights(
     ring = ring.nonzero()[0]
     keys = sortable_keys(zs.take(chosen.take(ring)), owner.take(ring))
     keys.sort()
+
+    def neighbourhood(k: int) -> np.ndarray:
+        return all_points.take(rows.take((all_owner == k).nonzero()[0]), axis=0)
+
+    return _floors_of_keys(
+        keys, centres_xy, inner_radii, ceilings, neighbourhood, outer_radius, band, min_points, dtype
+    )
+
+
+def pool_floor_heights(
+    points: np.ndarray,
+    pool: np.ndarray,
+    inside: np.ndarray,
+    distance2: np.ndarray,
+    centres: np.ndarray,
+    inner_radii: list[float],
+    ceilings: list[float | None],
+    *,
+    outer_radius: float = 2.0,
+    band: float = 0.08,
+    min_points: int = 4,
+    pool_z: np.ndarray | None = None,
+) -> list[float | None]:
+    """:func:`local_floor_heights` of neighbourhoods given as K x P matrices over one pool of points
+    (:func:`.neighbourhoods.disc_matrix`: ``inside[k, p]``: point ``pool[p]`` is in neighbourhood k;
+    ``distance2``: its squared x/y distance from ``centres[k]`` (float32, K x 2), as the per-row test
+    computes it). ``pool_z``: the pool's heights, when the caller has them.
+
+    The same floors: the same float32 tests, on the matrices; the pool's heights are ordered once (in the
+    keys' order) and the (object, height) keys are read off the ring matrix in that column order, sorted
+    already -- the neighbourhoods overlap, and gathering and sorting their rows costs several times more.
+    """
+    dtype = points.dtype.type
+    inner = np.array([r**2 for r in inner_radii]).astype(points.dtype)
+    top = np.array([np.inf if c is None else c + band for c in ceilings]).astype(points.dtype)
+    if pool_z is None:
+        pool_z = points[:, 2].take(pool)
+    ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None]) & (distance2 <= dtype(outer_radius**2))
+    used = ring.any(axis=0).nonzero()[0]
+    # (equal keys are equal heights: their order among themselves changes nothing)
+    height_keys = sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64))
+    order = height_keys.argsort()
+    flat = ring.take(used.take(order), axis=1).reshape(-1).nonzero()[0]
+    of = flat // max(len(used), 1)
+    keys = (of << 32) | height_keys.take(order).take(flat - of * len(used))
+
+    def neighbourhood(k: int) -> np.ndarray:
+        return points.take(pool.take(inside[k].nonzero()[0]), axis=0)
+
+    return _floors_of_keys(keys, centres, inner_radii, ceilings, neighbourhood, outer_radius, band, min_points, dtype)
+
+
+def _floors_of_keys(
+    keys: np.ndarray,
+    centres_xy: np.ndarray,
+    inner_radii: list[float],
+    ceilings: list[float | None],
+    neighbourhood,
+    outer_radius: float,
+    band: float,
+    min_points: int,
+    dtype,
+) -> list[float | None]:
+    """The floors of :func:`local_floor_heights` from the sorted (object, height) keys of the ring's
+    points (:func:`.small_stats.sortable_keys`); ``neighbourhood(k)``: object k's neighbourhood points
+    (N x 3), for the per-object rule; ``dtype``: the points' scalar type."""
+    count = len(centres_xy)
     z = key_values(keys)
     of = keys >> 32
     # Height i is dense when its object's height min_points - 1 places on is within the band above it (the
@@ -179,9 +245,8 @@ def local_floor_heights(
             floors[k] = floor
             continue
         # A sparse lowest band may be the bottom of upright things: the per-object rule decides.
-        mine = rows.take((all_owner == k).nonzero()[0])
         floors[k] = local_floor_height(
-            all_points.take(mine, axis=0),
+            neighbourhood(k),
             centres_xy[k],
             inner_radius=inner_radii[k],
             outer_radius=outer_radius,

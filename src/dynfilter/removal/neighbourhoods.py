@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SQUARE_SLACK", "points_in_square", "in_discs", "disc_neighbourhoods"]
+__all__ = ["SQUARE_SLACK", "points_in_square", "in_discs", "disc_tests", "disc_neighbourhoods", "disc_matrix"]
 
 #: The square searched for the neighbourhoods is this much (m) wider than their reach (float32 rounding of
 #: x - centre may take a point just outside the radius in); the exact test follows.
@@ -30,23 +30,31 @@ def points_in_square(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches:
     return inside.nonzero()[0]
 
 
+def disc_tests(
+    x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """K x N: whether each float32 x/y point is within ``reaches[k]`` of ``centres[k]`` (float32, K x 2),
+    and its squared x/y distance from it (float32, ``dx * dx + dy * dy``)."""
+    reach = np.array(reaches, dtype=np.float32)[:, None]
+    reach2 = np.array([r * r for r in reaches], dtype=np.float32)[:, None]
+    dx, dy = x[None, :] - centres[:, :1], y[None, :] - centres[:, 1:2]
+    distance2 = dx * dx + dy * dy
+    return (np.abs(dx) <= reach) & (distance2 <= reach2), distance2
+
+
 def in_discs(x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]) -> tuple[np.ndarray, np.ndarray]:
     """(centre, point) pairs of the float32 x/y points within ``reaches[k]`` of ``centres[k]`` (float32,
     K x 2), by centre, then point (each centre's points ascending)."""
-    x, y = x[None, :], y[None, :]
-    reach = np.array(reaches, dtype=np.float32)[:, None]
-    reach2 = np.array([r * r for r in reaches], dtype=np.float32)[:, None]
     owners, found = [], []
-    group = max(1, MAX_DISC_TESTS // max(x.shape[1], 1))
+    group = max(1, MAX_DISC_TESTS // max(len(x), 1))
     for start in range(0, len(centres), group):
         at = slice(start, start + group)
-        dx, dy = x - centres[at, :1], y - centres[at, 1:2]
-        inside = (np.abs(dx) <= reach[at]) & (dx * dx + dy * dy <= reach2[at])
+        inside, _ = disc_tests(x, y, centres[at], reaches[at])
         # (the flat positions, row-major: a 1-D nonzero costs a fraction of a 2-D one)
         flat = inside.reshape(-1).nonzero()[0]
-        owner = flat // x.shape[1]
+        owner = flat // len(x)
         owners.append(owner + start if start else owner)
-        found.append(flat - owner * x.shape[1])
+        found.append(flat - owner * len(x))
     if len(owners) == 1:
         return owners[0], found[0]
     return np.concatenate(owners), np.concatenate(found)
@@ -61,3 +69,18 @@ def disc_neighbourhoods(
     pool = points_in_square(x, y, centres, reaches)
     owner, positions = in_discs(x.take(pool), y.take(pool), centres, reaches)
     return pool.take(positions), owner, pool, positions
+
+
+def disc_matrix(
+    x: np.ndarray, y: np.ndarray, centres: np.ndarray, reaches: list[float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The tests of :func:`disc_neighbourhoods` as K x P matrices over the square's points (``pool``, P
+    ascending indices): ``(pool, inside, distance2)`` (:func:`disc_tests`). The neighbourhoods overlap
+    (people a metre apart share most of their discs): what is computed per point of the pool and tested
+    per centre on these matrices costs less than gathering it for every neighbourhood row. None when the
+    matrices would exceed ``MAX_DISC_TESTS`` cells."""
+    pool = points_in_square(x, y, centres, reaches)
+    if len(centres) * len(pool) > MAX_DISC_TESTS:
+        return None
+    inside, distance2 = disc_tests(x.take(pool), y.take(pool), centres, reaches)
+    return pool, inside, distance2

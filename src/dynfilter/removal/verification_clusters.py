@@ -1,9 +1,12 @@
 """The LiDAR objects of all of a frame's detections at once (:mod:`.person_verification`, step 1).
 
 The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the seeds'
-medians, reaches and ranges are segment reductions over all detections' seeds, the neighbourhoods'
-floors are found together (:func:`.floor.local_floor_heights`), the range and height tests run on the
-neighbourhoods concatenated, each neighbourhood's seeds are found by one binary search of (detection,
+medians, reaches and ranges are segment reductions over all detections' seeds; the neighbourhoods (which
+overlap: people a metre apart share most of theirs) are K x P matrices over the points of the square
+around all of them (:func:`.neighbourhoods.disc_matrix`), on which their floors are found together
+(:func:`.floor.pool_floor_heights`) and the range and height tests run, each point's height and range
+computed once (the neighbourhoods' rows concatenated where the matrices would be too large); each
+neighbourhood's seeds are found by one binary search of (detection,
 index) keys, and the ground-plane grids of all detections are dilated and labelled in one pass (stacked
 along the grid's first axis, far enough apart that no two touch). The objects' vertical runs come from
 one sort keyed by (object, height); their shapes are segment reductions over all objects' points (sums
@@ -22,8 +25,8 @@ from scipy import ndimage
 
 from ..pointcloud import column_max, column_min
 from .class_sizes import ObjectSize
-from .floor import local_floor_height, local_floor_heights
-from .neighbourhoods import disc_neighbourhoods
+from .floor import local_floor_height, local_floor_heights, pool_floor_heights
+from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .person_shape import thickness
 from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys, sorted_members
 
@@ -320,22 +323,30 @@ def object_clusters(
     ceilings = [float(low) + 0.1 for low in lowest]
     radii = [size.horizontal_radius for size in sizes]
     # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
-    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
-    all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
-    pool_x, pool_y = x.take(pool), y.take(pool)
+    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only, as
+    # K x P matrices over them where these are small enough (the neighbourhoods overlap: people a metre
+    # apart share most of their discs), else on the neighbourhoods' rows.
+    matrix = disc_matrix(x, y, centres, reaches)
+    if matrix is not None:
+        pool, inside, distance2 = matrix
+        flat = inside.reshape(-1).nonzero()[0]
+        owner = flat // len(pool)
+        all_at = flat - owner * len(pool)
+        all_near = pool.take(all_at)
+    else:
+        all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
+    pool_x, pool_y, pool_z = x.take(pool), y.take(pool), z.take(pool)
     near_sizes = np.bincount(owner, minlength=count)
     nears = np.split(all_near, np.cumsum(near_sizes)[:-1].tolist())
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
-    floors = local_floor_heights(
-        points,
-        owner,
-        centres,
-        radii,
-        ceilings,
-        outer_radius=np.inf,
-        rows=all_near,
-        columns=(x, y, z),
-    )
+    if matrix is not None:
+        floors = pool_floor_heights(
+            points, pool, inside, distance2, centres, radii, ceilings, outer_radius=np.inf, pool_z=pool_z
+        )
+    else:
+        floors = local_floor_heights(
+            points, owner, centres, radii, ceilings, outer_radius=np.inf, rows=all_near, columns=(x, y, z)
+        )
     for k, floor in enumerate(floors):
         if floor is None:
             # Only the points of the x/y square around the wider ring are handed over (the floor is found
@@ -354,8 +365,6 @@ def object_clusters(
             floor = float(lowest[k]) - params.ground_band
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
-    # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
-    height = z.take(pool).take(all_at) - np.repeat(floor32, near_sizes)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     seed_range = np.hypot(seed_x, seed_y)
@@ -363,16 +372,28 @@ def object_clusters(
     behind = (segment_column_medians(seed_range[:, None], seed_of, count)[:, 0].astype(np.float64) + radii) + BEHIND_GAP
     behind = behind.astype(np.float32)
     front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
-    near_range = np.hypot(pool_x, pool_y).take(all_at)
-    keep = (
-        (height > np.float32(params.ground_band))
-        & (height < np.float32(OBJECT_CEILING))
-        & (near_range <= np.repeat(behind, near_sizes))
-        & (near_range >= np.repeat(front, near_sizes))
-    )
-    # Each neighbourhood's candidates and which of them are its seeds, by (object, index) keys.
-    kept = keep.nonzero()[0]
-    all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
+    # (the pool's heights and ranges, computed once: the neighbourhoods overlap)
+    pool_range = np.hypot(pool_x, pool_y)
+    if matrix is not None:
+        height = pool_z - floor32[:, None]
+        keep = inside & (height > np.float32(params.ground_band)) & (height < np.float32(OBJECT_CEILING))
+        keep &= (pool_range <= behind[:, None]) & (pool_range >= front[:, None])
+        # Each neighbourhood's candidates (ascending: the pool is) and which of them are its seeds.
+        flat = keep.reshape(-1).nonzero()[0]
+        candidate_owner = flat // len(pool)
+        all_candidates = pool.take(flat - candidate_owner * len(pool))
+    else:
+        height = pool_z.take(all_at) - np.repeat(floor32, near_sizes)
+        near_range = pool_range.take(all_at)
+        keep = (
+            (height > np.float32(params.ground_band))
+            & (height < np.float32(OBJECT_CEILING))
+            & (near_range <= np.repeat(behind, near_sizes))
+            & (near_range >= np.repeat(front, near_sizes))
+        )
+        # Each neighbourhood's candidates and which of them are its seeds, by (object, index) keys.
+        kept = keep.nonzero()[0]
+        all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
     span = np.int64(len(points))
     is_seed = sorted_members(seed_of * span + seed_all, candidate_owner * span + all_candidates)
     with_seed = np.bincount(candidate_owner.take(is_seed.nonzero()[0]), minlength=count) > 0
