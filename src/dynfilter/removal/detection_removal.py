@@ -36,9 +36,9 @@ from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region, inside_regions
 from .class_sizes import ClassSizes, ObjectSize
-from .floor import local_floor_height, local_floor_heights
+from .floor import local_floor_height, local_floor_heights, pool_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
-from .neighbourhoods import disc_neighbourhoods
+from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .region_growing import Growth, grow_regions, growth_problems
 from .small_stats import segment_column_medians
 
@@ -271,6 +271,41 @@ class DetectionRemoval:
             box &= (columns[1] >= low[1]) & (columns[1] <= high[1])
             inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
         return pool[inside]
+
+    def neighbourhoods_and_floors(
+        self, centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
+    ) -> tuple[list[np.ndarray], list[float | None]]:
+        """:meth:`neighbourhoods` of the K x 2 float32 ``centres`` and :meth:`floors_under` them. On a
+        small scan the discs' tests are K x P matrices over the points of the square around them
+        (:func:`.neighbourhoods.disc_matrix`), on which the floors are found too
+        (:func:`.floor.pool_floor_heights`): the neighbourhoods overlap, and gathering their rows costs
+        more. The same neighbourhoods and floors."""
+        x, y, z = self.columns()
+        matrix = None
+        if len(x) < GRID_MIN_POINTS and len(centres) >= 2 and np.isfinite(centres).all():
+            matrix = disc_matrix(x, y, centres, [NEIGHBOURHOOD_RADIUS] * len(centres))
+        if matrix is None:
+            nears = self.neighbourhoods(centres)
+            return nears, self.floors_under(nears, centres, sizes, ceilings)
+        pool, inside, distance2 = matrix
+        flat = inside.reshape(-1).nonzero()[0]
+        owner = flat // len(pool)
+        nears = np.split(pool.take(flat - owner * len(pool)), np.cumsum(inside.sum(axis=1))[:-1].tolist())
+        floors = pool_floor_heights(
+            self.frame.points,
+            pool,
+            inside,
+            distance2,
+            centres,
+            [size.horizontal_radius for size in sizes],
+            ceilings,
+            outer_radius=NEIGHBOURHOOD_RADIUS,
+            pool_z=z.take(pool),
+        )
+        for k, floor in enumerate(floors):
+            if floor is None:
+                floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])
+        return nears, floors
 
     def floors_under(
         self, nears: list[np.ndarray], centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]

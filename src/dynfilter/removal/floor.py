@@ -194,12 +194,15 @@ def pool_floor_heights(
         pool_z = points[:, 2].take(pool)
     ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None]) & (distance2 <= dtype(outer_radius**2))
     used = ring.any(axis=0).nonzero()[0]
-    # (equal keys are equal heights: their order among themselves changes nothing)
-    height_keys = sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64))
-    order = height_keys.argsort()
-    flat = ring.take(used.take(order), axis=1).reshape(-1).nonzero()[0]
+    # The used columns ordered by height: (height key, column) packed in one int64 and sorted (a third of
+    # an argsort's cost); equal keys are equal heights, whose order among themselves changes nothing.
+    # (the 32-bit height keys shifted down by 2**31 first: the packed keys' sign then orders them too)
+    packed = ((sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64)) - (1 << 31)) << 32) | used
+    packed.sort()
+    heights = (packed >> 32) + (1 << 31)
+    flat = ring.take(packed & 0xFFFFFFFF, axis=1).reshape(-1).nonzero()[0]
     of = flat // max(len(used), 1)
-    keys = (of << 32) | height_keys.take(order).take(flat - of * len(used))
+    keys = (of << 32) | heights.take(flat - of * len(used))
 
     def neighbourhood(k: int) -> np.ndarray:
         return points.take(pool.take(inside[k].nonzero()[0]), axis=0)

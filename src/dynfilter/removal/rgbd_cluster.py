@@ -275,9 +275,8 @@ class RgbdClusterRemoval(DetectionRemoval):
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
         placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
-        neighbours = self.neighbourhoods(rough[placed, :2])
-        floors = self.floors_under(
-            neighbours, rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
+        neighbours, floors = self.neighbourhoods_and_floors(
+            rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
         )
         for b, near, floor in zip(placed, neighbours, floors):
             item, torso = items[b], torsos[b]
