@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..pointcloud import voxel_keys
+from .small_stats import sorted_with_order
 
 __all__ = ["match_clusters", "bounding_boxes"]
 
@@ -72,9 +73,8 @@ def match_clusters(
 
 def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each key's voxel number (0..V-1, in key order) and each voxel's count: ``np.unique``'s inverse and
-    counts, by one unstable sort."""
-    order = np.argsort(keys)
-    ordered = keys[order]
+    counts, by one sort (the order among equal keys changes no number)."""
+    ordered, order = sorted_with_order(keys)
     first = np.empty(len(keys), dtype=bool)
     first[:1] = True
     np.not_equal(ordered[1:], ordered[:-1], out=first[1:])

@@ -63,7 +63,7 @@ import numpy as np
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import voxel_keys
+from ..pointcloud import _BITS, _MASK, voxel_keys  # (the layout of voxel_keys' keys)
 from ..providers import option
 from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
@@ -348,10 +348,33 @@ def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_siz
     if len(points) == 0 or voxel_size <= 0:
         return np.arange(len(points), dtype=np.int64)
     keys = voxel_keys(points, voxel_size)
-    order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
-    keys, segments = keys[order], segments[order]
-    starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
-    return np.sort(order[starts])
+    packed = _packed_groups(keys, segments)
+    if packed is None:
+        order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
+        keys, segments = keys[order], segments[order]
+        starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
+        return np.sort(order[starts])
+    packed.sort()  # each run of one (segment, voxel) starts at its first point: positions are the low bits
+    shift = len(points).bit_length()
+    groups = packed >> shift
+    starts = np.concatenate(([True], groups[1:] != groups[:-1]))
+    return np.sort(packed[starts] & ((1 << shift) - 1))
+
+
+def _packed_groups(keys: np.ndarray, segments: np.ndarray) -> np.ndarray | None:
+    """Per point, its (segment, voxel) group's code above its position, in one int64: codes are equal
+    exactly where (segment, key) pairs are, so one int64 sort (SIMD; a lexsort of the two costs 3-4x)
+    groups them, each group's points in input order. None when the codes would not fit."""
+    # The key's three cell fields (voxel_keys': _BITS each), each less its smallest: a dense code.
+    fields = [segments, keys >> (2 * _BITS), (keys >> _BITS) & _MASK, keys & _MASK]
+    lows = [int(field.min()) for field in fields]
+    ranges = [int(field.max()) - low + 1 for field, low in zip(fields, lows)]
+    if math.prod(ranges).bit_length() + len(keys).bit_length() > 62:
+        return None
+    code = fields[0] - lows[0]
+    for field, low, size in zip(fields[1:], lows[1:], ranges[1:]):
+        code = code * size + (field - low)
+    return (code << len(keys).bit_length()) | np.arange(len(keys))
 
 
 def batched_voxel_grid_clusters(

@@ -22,6 +22,7 @@ __all__ = [
     "key_values",
     "segment_column_medians",
     "sorted_members",
+    "sorted_with_order",
 ]
 
 
@@ -98,3 +99,23 @@ def sorted_members(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
         flags[keys] = True
         return flags.take(queries)
     return keys.take(np.minimum(np.searchsorted(keys, queries), len(keys) - 1)) == queries
+
+
+def sorted_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``keys[order], order`` of 1-D int64 ``keys`` with ``order`` an ordering permutation, for callers to
+    whom the order of equal keys makes no difference (here: by position; ``argsort``'s is unspecified).
+
+    Each key, less the smallest, is packed with its position into one int64 and those are sorted: NumPy
+    sorts int64 values (SIMD) about three times faster than it argsorts them. Keys spanning too many
+    bits for that are argsorted."""
+    count = len(keys)
+    if count == 0:
+        return keys, np.arange(0)
+    low = int(keys.min())
+    shift = count.bit_length()
+    if (int(keys.max()) - low).bit_length() + shift > 62:
+        order = keys.argsort()
+        return keys.take(order), order
+    packed = ((keys - low) << shift) | np.arange(count)
+    packed.sort()
+    return (packed >> shift) + low, packed & ((1 << shift) - 1)

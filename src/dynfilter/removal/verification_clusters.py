@@ -28,7 +28,14 @@ from .class_sizes import ObjectSize
 from .floor import local_floor_height, local_floor_heights, pool_floor_heights
 from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .person_shape import thickness
-from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys, sorted_members
+from .small_stats import (
+    column_medians,
+    key_values,
+    segment_column_medians,
+    sortable_keys,
+    sorted_members,
+    sorted_with_order,
+)
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
 
@@ -253,9 +260,8 @@ def _vertically_connected(
     sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     members = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
     owner = np.repeat(np.arange(len(member_sets)), sizes)
-    keys = sortable_keys(z.take(members), owner)
-    order = keys.argsort()
-    keys = keys.take(order)
+    # (an object with equal heights is handled alone: the order among equal keys changes nothing here)
+    keys, order = sorted_with_order(sortable_keys(z.take(members), owner))
     heights, of = key_values(keys), keys >> 32
     # (-0 and +0 are neighbours in the keys' order and equal as heights: a tie)
     gap_or_tie = (heights[1:] - heights[:-1] > VERTICAL_GAP) | (heights[1:] == heights[:-1])
