@@ -40,7 +40,7 @@ from .floor import local_floor_height, local_floor_heights, pool_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
 from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .region_growing import Growth, grow_regions, growth_problems
-from .small_stats import segment_column_medians
+from .small_stats import segment_medians
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -369,9 +369,10 @@ class DetectionRemoval:
         sizes = np.array([len(chosen[k]) for k in present])
         seed_all = np.concatenate([chosen[k] for k in present])
         seed_of = np.repeat(np.arange(count), sizes)
-        seed_points = points.take(seed_all, axis=0)
-        centres = segment_column_medians(seed_points[:, :2], seed_of, count)
-        lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(sizes) - sizes).tolist()
+        x, y, z = self.columns()  # (the columns needed only, gathered from contiguous ones)
+        seed_z = z.take(seed_all)
+        centres = segment_medians((x.take(seed_all), y.take(seed_all)), seed_of, count)
+        lowest = np.minimum.reduceat(seed_z, np.cumsum(sizes) - sizes).tolist()
         above = np.full(count, -np.inf, dtype=points.dtype)
         floors, nears = [], []
         for j, k in enumerate(present):
@@ -386,7 +387,7 @@ class DetectionRemoval:
                 above[j] = floor + self.floor_clearance
             floors.append(floor)
             nears.append(near)
-        cut = seed_points[:, 2] >= above[seed_of]
+        cut = seed_z >= above[seed_of]
         ends = np.cumsum(np.bincount(seed_of[cut], minlength=count)).tolist()
         seed_all = seed_all[cut]
         kept = [seed_all[(ends[j - 1] if j else 0) : ends[j]] for j in range(count)]
@@ -408,6 +409,7 @@ class DetectionRemoval:
             ring_spacing_deg=self.ring_spacing_deg,
             # the seeds' medians found above, where the floor cut took none of them
             centres=[centres[j] if len(kept[j]) == sizes[j] else None for j in growing],
+            columns=self.columns(),
         )
         for j, growth in zip(growing, grown):
             growths[present[j]] = growth

@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 
 from .class_sizes import ObjectSize
-from .small_stats import column_medians, segment_column_medians
+from .small_stats import column_medians, segment_column_medians, segment_medians
 
 #: Batched labelling stacks slabs padded to the largest; beyond this many cells the sets are labelled alone.
 MAX_SLAB_CELLS = 8_000_000
@@ -116,6 +116,7 @@ def growth_problems(
     ring_spacing_deg: float = 0.0,
     min_seed_fraction: float = 0.2,
     centres: list[np.ndarray | None] | None = None,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> list[Growth]:
     """Several objects' region growing, set up: per object its seeds and the points growth may link,
     with their cells.
@@ -137,6 +138,7 @@ def growth_problems(
     :meth:`.detection_removal.DetectionRemoval.barriers`): growth neither takes nor crosses them.
 
     ``centres``: per object, the x/y median of its seeds when the caller has it (None: found here).
+    ``columns``: ``points``' x, y, z as contiguous arrays, when the caller has them.
 
     Per object: its seeds (sorted, unique, not empty), size, floor and ``candidates`` (its neighbourhood:
     unique indices). ``barrier(indices, objects)``: per index, a barrier point of that object (asked only
@@ -147,16 +149,18 @@ def growth_problems(
     seed_sizes = np.array([len(s) for s in seeds])
     seed_all = np.concatenate(seeds)
     seed_of = np.repeat(np.arange(count), seed_sizes)
-    seed_points = points.take(seed_all, axis=0)
+    # (only the columns needed, from contiguous ones: a fraction of the cost of gathering N x 3 rows)
+    xs, ys, zs = columns if columns is not None else (points[:, 0], points[:, 1], points[:, 2])
+    seed_z = zs.take(seed_all)
     missing = [k for k in range(count) if centres is None or centres[k] is None]
     if len(missing) == count:
-        centre = segment_column_medians(seed_points[:, :2], seed_of, count)
+        centre = segment_medians((xs.take(seed_all), ys.take(seed_all)), seed_of, count)
     else:
         centre = np.empty((count, 2), dtype=points.dtype)
         for k in range(count):
             known = centres[k]
             centre[k] = column_medians(points.take(seeds[k], axis=0)[:, :2]) if known is None else known
-    lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(seed_sizes) - seed_sizes).tolist()
+    lowest = np.minimum.reduceat(seed_z, np.cumsum(seed_sizes) - seed_sizes).tolist()
     base, top, reach = (np.empty(count, dtype=points.dtype) for _ in range(3))
     for k, (size, floor_z) in enumerate(zip(sizes, floors)):
         # The bound in Python floats, compared in float32 (the points' dtype).
@@ -171,12 +175,11 @@ def growth_problems(
     # x first: dx * dx <= reach holds wherever dx * dx + dy * dy <= reach does (float32 sums of
     # non-negative terms do not decrease), so the full test runs on the points passing it only.
     # (np.repeat of per-object values: the pool is in object order, the same as taking them by pool_of)
-    dx = points[:, 0].take(pool) - np.repeat(centre[:, 0], pool_sizes)
+    dx = xs.take(pool) - np.repeat(centre[:, 0], pool_sizes)
     near = (dx * dx <= np.repeat(reach, pool_sizes)).nonzero()[0]
     pool, pool_of, dx = pool[near], pool_of[near], dx[near]
-    subset = points.take(pool, axis=0)
-    dy = subset[:, 1] - centre[:, 1].take(pool_of)
-    inside = (dx * dx + dy * dy <= reach[pool_of]) & (subset[:, 2] >= base[pool_of]) & (subset[:, 2] <= top[pool_of])
+    dy, z = ys.take(pool) - centre[:, 1].take(pool_of), zs.take(pool)
+    inside = (dx * dx + dy * dy <= reach[pool_of]) & (z >= base[pool_of]) & (z <= top[pool_of])
     inside = inside.nonzero()[0]  # (indices: NumPy's boolean indexing costs several times more)
     pool, pool_of = pool.take(inside), pool_of.take(inside)
     if barrier is not None and len(pool):

@@ -21,6 +21,7 @@ __all__ = [
     "sortable_keys",
     "key_values",
     "segment_column_medians",
+    "segment_medians",
     "sorted_members",
     "sorted_with_order",
 ]
@@ -28,11 +29,15 @@ __all__ = [
 
 def column_medians(values: np.ndarray) -> np.ndarray:
     """``np.median(values, axis=0)`` of an N x D array (N >= 1, finite)."""
-    n = len(values)
-    half = n // 2
     # Each column contiguous (a transposed copy) is partitioned in place: the same order statistics as
     # partitioning along axis 0, at half the cost.
-    columns = values.T.copy()
+    return _row_medians(values.T.copy())
+
+
+def _row_medians(columns: np.ndarray) -> np.ndarray:
+    """The median of each row of a D x N array (N >= 1), which is partitioned in place."""
+    n = columns.shape[1]
+    half = n // 2
     if n % 2:
         columns.partition(half, axis=1)
         return columns[:, half]
@@ -83,6 +88,22 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
     for segment, end in enumerate(ends):
         if end > start:
             medians[segment] = column_medians(values[start:end])
+        start = end
+    return medians
+
+
+def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`segment_column_medians` of the N x D array whose columns are the D 1-D arrays ``columns``
+    (one dtype), without that array: the callers gather the columns they need from the scan's contiguous
+    x/y/z (a fraction of the cost of gathering N x 3 rows); each segment's rows are partitioned as
+    :func:`column_medians` partitions them (the same D x n array), so the same medians."""
+    rows = np.stack(columns)
+    medians = np.full((count, len(rows)), np.nan, dtype=rows.dtype)
+    ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
+    start = 0
+    for segment, end in enumerate(ends):
+        if end > start:
+            medians[segment] = _row_medians(rows[:, start:end].copy())
         start = end
     return medians
 

@@ -32,6 +32,7 @@ from .small_stats import (
     column_medians,
     key_values,
     segment_column_medians,
+    segment_medians,
     sortable_keys,
     sorted_members,
     sorted_with_order,
@@ -290,6 +291,12 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
     return members[order[starts[run] : ends[run]]]
 
 
+def _xy(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """N x 2 x/y of the scan's points at ``indices``, from its x and y columns (two column gathers cost
+    half of one N x 3 gather)."""
+    return np.stack((x.take(indices), y.take(indices)), axis=1)
+
+
 def _span(bounds: tuple[int, int]) -> tuple[int, int]:
     """(start, end) of a (start, count) segment."""
     return bounds[0], bounds[0] + bounds[1]
@@ -319,9 +326,8 @@ def object_clusters(
     seed_starts = np.cumsum(seed_sizes) - seed_sizes
     seed_of = np.repeat(np.arange(count), seed_sizes)
     seed_all = np.concatenate(seed_sets) if count > 1 else seed_sets[0]
-    seed_points = points.take(seed_all, axis=0)
     seed_x, seed_y, seed_z = x.take(seed_all), y.take(seed_all), z.take(seed_all)
-    centres = segment_column_medians(seed_points[:, :2], seed_of, count)
+    centres = segment_medians((seed_x, seed_y), seed_of, count)
     offset_x, offset_y = seed_x - centres[:, 0].take(seed_of), seed_y - centres[:, 1].take(seed_of)
     farthest = np.maximum.reduceat(np.sqrt(offset_x * offset_x + offset_y * offset_y), seed_starts).tolist()
     reaches = [NEIGHBOURHOOD_RADIUS + float(f) for f in farthest]
@@ -412,7 +418,7 @@ def object_clusters(
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
     chosen = cluster_of_seeds(
-        points.take(all_candidates, axis=0)[:, :2],
+        _xy(x, y, all_candidates),
         is_seed,
         candidate_sizes,
         params.voxel_size,
@@ -443,7 +449,7 @@ def object_clusters(
     if splits:
         split_members = [member_sets[j] for j in splits]
         split = cluster_of_seeds(
-            points.take(np.concatenate(split_members), axis=0)[:, :2],
+            _xy(x, y, np.concatenate(split_members)),
             np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
             np.array([len(members) for members in split_members]),
             min(params.voxel_size, 0.05),
