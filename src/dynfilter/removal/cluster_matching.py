@@ -9,6 +9,8 @@ boxes are searched cluster by cluster.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -110,7 +112,14 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     boxes_per_voxel = near.sum(axis=0)
     single = (boxes_per_voxel == 1).nonzero()[0]
     if len(single):
-        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
+        stacked = np.concatenate(clusters) if len(clusters) > 1 else clusters[0]
+        # Voxels sharing a small cell with a cluster point match without a search (their nearest point is
+        # nearer still); the tree is searched for the others only.
+        sure = _surely_within(stacked, centroids.take(single, axis=0), radius)
+        hit[np.argmax(near[:, single[sure]], axis=0), single[sure]] = True
+        single = single[~sure]
+    if len(single):
+        tree = cKDTree(stacked, **FAST_TREE)
         distance, _ = tree.query(centroids.take(single, axis=0), k=1, distance_upper_bound=radius)
         found = single[np.isfinite(distance)]
         hit[np.argmax(near[:, found], axis=0), found] = True
@@ -121,3 +130,40 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
             distance, _ = cKDTree(clusters[k], **FAST_TREE).query(centroids[queried], k=1, distance_upper_bound=radius)
             hit[k, queried[np.isfinite(distance)]] = True
     return hit
+
+
+#: Offsets (in cells) of the grids :func:`_surely_within` looks at: two, half a cell apart, find most matched
+#: voxels (one grid: about half of them).
+SURE_GRID_SHIFTS = (0.0, 0.5)
+#: Cells (a flag each) of the grid over the points and queries beyond which :func:`_surely_within` gives up.
+MAX_SURE_CELLS = 4_000_000
+
+
+def _surely_within(points: np.ndarray, queries: np.ndarray, radius: float) -> np.ndarray:
+    """Bool per query (float64 M x 3): some point (N x 3) shares its cell of side ``radius / 2`` in one of
+    the grids ``SURE_GRID_SHIFTS``. Such a point is at most the cell's diagonal, ``0.87 * radius``, away (a
+    margin far beyond any rounding): cKDTree's nearest-point test within ``radius`` holds for the query.
+    (False: not known; the tree decides.)"""
+    sure = np.zeros(len(queries), dtype=bool)
+    if not radius > 0 or len(points) == 0:
+        return sure
+    # In cells from the lowest corner, one row per axis (contiguous rows: the cheapest arithmetic here);
+    # the points, then the queries. (Rounding here moves a cell's bounds by far less than the margin.)
+    scaled = np.empty((3, len(points) + len(queries)))
+    scaled[:, : len(points)], scaled[:, len(points) :] = points.T, queries.T
+    scaled -= scaled.min(axis=1)[:, None]
+    scaled *= 2.0 / radius
+    extent = scaled.max(axis=1).tolist()
+    for shift in SURE_GRID_SHIFTS:
+        # (numbered from 1 in grids of one more cell than needed: the same float sum as below, but no cell
+        # can ever fall outside)
+        sizes = [math.floor(e + (shift + 1.0)) + 2 for e in extent] if all(map(math.isfinite, extent)) else [0]
+        if not 0 < math.prod(sizes) <= MAX_SURE_CELLS:  # no shortcut
+            return np.zeros(len(queries), dtype=bool)
+        rows = np.floor(scaled + (shift + 1.0))
+        # Cell numbers: small integers, exact in float64.
+        cells = ((rows[0] * sizes[1] + rows[1]) * sizes[2] + rows[2]).astype(np.int64)
+        occupied = np.zeros(math.prod(sizes), dtype=bool)
+        occupied[cells[: len(points)]] = True
+        sure |= occupied.take(cells[len(points) :])
+    return sure
