@@ -2,9 +2,9 @@
 
 The candidate LiDAR points (those in some cluster's widened bounding box) are voxel-downsampled once per
 frame; each LiDAR voxel is matched to a cluster when its centroid's nearest cluster point (cKDTree) is
-within the radius. Voxels inside exactly one cluster's widened box are searched in one KD-tree of all
-clusters' points (nearer points than the radius can only be that cluster's); only voxels in several
-boxes are searched cluster by cluster.
+within the radius. Voxels inside exactly one cluster's widened box match when a cluster point shares a
+small cell with them, else are searched in one KD-tree of all clusters' points (nearer points than the
+radius can only be that cluster's); only voxels in several boxes are searched cluster by cluster.
 """
 
 from __future__ import annotations
@@ -98,8 +98,9 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     """Per cluster, per LiDAR voxel: its nearest cluster point is within ``radius`` (cKDTree's test).
 
     A voxel can only match a cluster whose bounding box widened by the radius holds it. Voxels in exactly
-    one such box are searched in one KD-tree of all clusters' points (nearer points than the radius can
-    only be that cluster's); only voxels in several boxes are searched in the trees of those clusters.
+    one such box match it when they share a small cell with a cluster point (:func:`_surely_within`), else
+    are searched in one KD-tree of all clusters' points (nearer points than the radius can only be that
+    cluster's); only voxels in several boxes are searched in the trees of those clusters.
     """
     lows, highs = bounding_boxes(clusters)
     lows, highs = lows - radius, highs + radius

@@ -40,7 +40,7 @@ from .floor import local_floor_height, local_floor_heights, pool_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
 from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .region_growing import Growth, grow_regions, growth_problems
-from .small_stats import segment_medians
+from .small_stats import segment_medians, split_by_counts
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -204,7 +204,7 @@ class DetectionRemoval:
         if len(x) >= GRID_MIN_POINTS or len(centres) < 2 or not np.isfinite(centres).all():
             return [self.neighbourhood(centre, radius) for centre in centres]
         indices, owner, _, _ = disc_neighbourhoods(x, y, centres, [radius] * len(centres))
-        return np.split(indices, np.cumsum(np.bincount(owner, minlength=len(centres)))[:-1].tolist())
+        return split_by_counts(indices, np.bincount(owner, minlength=len(centres)))
 
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
@@ -290,7 +290,7 @@ class DetectionRemoval:
         pool, inside, distance2 = matrix
         flat = inside.reshape(-1).nonzero()[0]
         owner = flat // len(pool)
-        nears = np.split(pool.take(flat - owner * len(pool)), np.cumsum(inside.sum(axis=1))[:-1].tolist())
+        nears = split_by_counts(pool.take(flat - owner * len(pool)), inside.sum(axis=1))
         floors = pool_floor_heights(
             self.frame.points,
             pool,

@@ -24,6 +24,7 @@ __all__ = [
     "segment_medians",
     "sorted_members",
     "sorted_with_order",
+    "split_by_counts",
 ]
 
 
@@ -140,3 +141,13 @@ def sorted_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     packed = ((keys - low) << shift) | np.arange(count)
     packed.sort()
     return (packed >> shift) + low, packed & ((1 << shift) - 1)
+
+
+def split_by_counts(values: np.ndarray, counts) -> list[np.ndarray]:
+    """``np.split(values, np.cumsum(counts)[:-1])``: consecutive views of ``counts[k]`` elements each, by
+    slicing (np.split's generic machinery costs several microseconds per part)."""
+    parts, start = [], 0
+    for count in np.asarray(counts).tolist():
+        parts.append(values[start : start + count])
+        start += count
+    return parts

@@ -36,6 +36,7 @@ from .small_stats import (
     sortable_keys,
     sorted_members,
     sorted_with_order,
+    split_by_counts,
 )
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
@@ -349,7 +350,7 @@ def object_clusters(
         all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
     pool_x, pool_y, pool_z = x.take(pool), y.take(pool), z.take(pool)
     near_sizes = np.bincount(owner, minlength=count)
-    nears = np.split(all_near, np.cumsum(near_sizes)[:-1].tolist())
+    nears = split_by_counts(all_near, near_sizes)
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
     if matrix is not None:
         floors = pool_floor_heights(
@@ -455,7 +456,7 @@ def object_clusters(
             min(params.voxel_size, 0.05),
             params.split_tolerance,
         )
-        kept = np.split(split, np.cumsum([len(members) for members in split_members])[:-1])
+        kept = split_by_counts(split, [len(members) for members in split_members])
         for j, members, mask in zip(splits, split_members, kept):
             member_sets[j] = members[mask]
     seed_bounds = zip(seed_starts.take(found).tolist(), seed_sizes.take(found).tolist())
