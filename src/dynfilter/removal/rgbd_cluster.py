@@ -342,13 +342,18 @@ class ClusterJob:
     eps: float = 0.0
 
 
+#: From this many points the camera voxels are grouped by one sort of packed keys, below by a lexsort (its
+#: fixed cost is lower; measured: equal at ~3,200 points).
+PACKED_MIN_POINTS = 3_500
+
+
 def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_size: float) -> np.ndarray:
     """:func:`voxel_downsample_indices` of each segment's points (``segments`` ascending), all at once:
     the sorted indices of the first point of every (segment, voxel)."""
     if len(points) == 0 or voxel_size <= 0:
         return np.arange(len(points), dtype=np.int64)
     keys = voxel_keys(points, voxel_size)
-    packed = _packed_groups(keys, segments)
+    packed = _packed_groups(keys, segments) if len(points) >= PACKED_MIN_POINTS else None
     if packed is None:
         order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
         keys, segments = keys[order], segments[order]
