@@ -2,23 +2,27 @@
 
 The candidate LiDAR points (those in some cluster's widened bounding box) are voxel-downsampled once per
 frame; each LiDAR voxel is matched to a cluster when its centroid's nearest cluster point (cKDTree) is
-within the radius. Voxels inside exactly one cluster's widened box are searched in one KD-tree of all
-clusters' points (nearer points than the radius can only be that cluster's); only voxels in several
-boxes are searched cluster by cluster.
+within the radius. Voxels inside exactly one cluster's widened box match when a cluster point shares a
+small cell with them, else are searched in one KD-tree of all clusters' points (nearer points than the
+radius can only be that cluster's); only voxels in several boxes are searched cluster by cluster.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..pointcloud import voxel_keys
+from .small_stats import sorted_with_order
 
 __all__ = ["match_clusters", "bounding_boxes"]
 
 #: KD-trees of the clusters built by the sliding midpoint rule, without shrinking nodes to their points: half
-#: the building time; a nearest-neighbour query is exact whatever the tree's shape.
-FAST_TREE = {"balanced_tree": False, "compact_nodes": False}
+#: the building time; leaves of 32 points (not 16): ~5% less building and querying on a frame's clusters
+#: (a few thousand points); a nearest-neighbour query is exact whatever the tree's shape.
+FAST_TREE = {"balanced_tree": False, "compact_nodes": False, "leafsize": 32}
 
 
 def match_clusters(
@@ -72,9 +76,8 @@ def match_clusters(
 
 def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each key's voxel number (0..V-1, in key order) and each voxel's count: ``np.unique``'s inverse and
-    counts, by one unstable sort."""
-    order = np.argsort(keys)
-    ordered = keys[order]
+    counts, by one sort (the order among equal keys changes no number)."""
+    ordered, order = sorted_with_order(keys)
     first = np.empty(len(keys), dtype=bool)
     first[:1] = True
     np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
@@ -95,8 +98,9 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     """Per cluster, per LiDAR voxel: its nearest cluster point is within ``radius`` (cKDTree's test).
 
     A voxel can only match a cluster whose bounding box widened by the radius holds it. Voxels in exactly
-    one such box are searched in one KD-tree of all clusters' points (nearer points than the radius can
-    only be that cluster's); only voxels in several boxes are searched in the trees of those clusters.
+    one such box match it when they share a small cell with a cluster point (:func:`_surely_within`), else
+    are searched in one KD-tree of all clusters' points (nearer points than the radius can only be that
+    cluster's); only voxels in several boxes are searched in the trees of those clusters.
     """
     lows, highs = bounding_boxes(clusters)
     lows, highs = lows - radius, highs + radius
@@ -109,7 +113,14 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
     boxes_per_voxel = near.sum(axis=0)
     single = (boxes_per_voxel == 1).nonzero()[0]
     if len(single):
-        tree = cKDTree(np.concatenate(clusters) if len(clusters) > 1 else clusters[0], **FAST_TREE)
+        stacked = np.concatenate(clusters) if len(clusters) > 1 else clusters[0]
+        # Voxels sharing a small cell with a cluster point match without a search (their nearest point is
+        # nearer still); the tree is searched for the others only.
+        sure = _surely_within(stacked, centroids.take(single, axis=0), radius)
+        hit[np.argmax(near[:, single[sure]], axis=0), single[sure]] = True
+        single = single[~sure]
+    if len(single):
+        tree = cKDTree(stacked, **FAST_TREE)
         distance, _ = tree.query(centroids.take(single, axis=0), k=1, distance_upper_bound=radius)
         found = single[np.isfinite(distance)]
         hit[np.argmax(near[:, found], axis=0), found] = True
@@ -120,3 +131,40 @@ def _matched_voxels(clusters: list[np.ndarray], centroids: np.ndarray, radius: f
             distance, _ = cKDTree(clusters[k], **FAST_TREE).query(centroids[queried], k=1, distance_upper_bound=radius)
             hit[k, queried[np.isfinite(distance)]] = True
     return hit
+
+
+#: Offsets (in cells) of the grids :func:`_surely_within` looks at: two, half a cell apart, find most matched
+#: voxels (one grid: about half of them).
+SURE_GRID_SHIFTS = (0.0, 0.5)
+#: Cells (a flag each) of the grid over the points and queries beyond which :func:`_surely_within` gives up.
+MAX_SURE_CELLS = 4_000_000
+
+
+def _surely_within(points: np.ndarray, queries: np.ndarray, radius: float) -> np.ndarray:
+    """Bool per query (float64 M x 3): some point (N x 3) shares its cell of side ``radius / 2`` in one of
+    the grids ``SURE_GRID_SHIFTS``. Such a point is at most the cell's diagonal, ``0.87 * radius``, away (a
+    margin far beyond any rounding): cKDTree's nearest-point test within ``radius`` holds for the query.
+    (False: not known; the tree decides.)"""
+    sure = np.zeros(len(queries), dtype=bool)
+    if not radius > 0 or len(points) == 0:
+        return sure
+    # In cells from the lowest corner, one row per axis (contiguous rows: the cheapest arithmetic here);
+    # the points, then the queries. (Rounding here moves a cell's bounds by far less than the margin.)
+    scaled = np.empty((3, len(points) + len(queries)))
+    scaled[:, : len(points)], scaled[:, len(points) :] = points.T, queries.T
+    scaled -= scaled.min(axis=1)[:, None]
+    scaled *= 2.0 / radius
+    extent = scaled.max(axis=1).tolist()
+    for shift in SURE_GRID_SHIFTS:
+        # (numbered from 1 in grids of one more cell than needed: the same float sum as below, but no cell
+        # can ever fall outside)
+        sizes = [math.floor(e + (shift + 1.0)) + 2 for e in extent] if all(map(math.isfinite, extent)) else [0]
+        if not 0 < math.prod(sizes) <= MAX_SURE_CELLS:  # no shortcut
+            return np.zeros(len(queries), dtype=bool)
+        rows = np.floor(scaled + (shift + 1.0))
+        # Cell numbers: small integers, exact in float64.
+        cells = ((rows[0] * sizes[1] + rows[1]) * sizes[2] + rows[2]).astype(np.int64)
+        occupied = np.zeros(math.prod(sizes), dtype=bool)
+        occupied[cells[: len(points)]] = True
+        sure |= occupied.take(cells[len(points) :])
+    return sure

@@ -36,11 +36,11 @@ from ..providers import option
 from ..types import CameraView, Detection, Frame, RemovalResult
 from .camera_inputs import CameraProjections, PixelRegion, detection_region, inside_regions
 from .class_sizes import ClassSizes, ObjectSize
-from .floor import local_floor_height, local_floor_heights
+from .floor import local_floor_height, local_floor_heights, pool_floor_heights
 from .motion_compensation import ObjectTracker, OdometryEgoMotion
-from .neighbourhoods import disc_neighbourhoods
+from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .region_growing import Growth, grow_regions, growth_problems
-from .small_stats import segment_column_medians
+from .small_stats import segment_medians, split_by_counts
 
 __all__ = ["DetectionRemovalParams", "DetectionItem", "DetectionRemoval"]
 
@@ -204,7 +204,7 @@ class DetectionRemoval:
         if len(x) >= GRID_MIN_POINTS or len(centres) < 2 or not np.isfinite(centres).all():
             return [self.neighbourhood(centre, radius) for centre in centres]
         indices, owner, _, _ = disc_neighbourhoods(x, y, centres, [radius] * len(centres))
-        return np.split(indices, np.cumsum(np.bincount(owner, minlength=len(centres)))[:-1].tolist())
+        return split_by_counts(indices, np.bincount(owner, minlength=len(centres)))
 
     def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The scan's x, y, z as contiguous arrays (made once per frame): fast masks over the scan."""
@@ -272,6 +272,41 @@ class DetectionRemoval:
             inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
         return pool[inside]
 
+    def neighbourhoods_and_floors(
+        self, centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
+    ) -> tuple[list[np.ndarray], list[float | None]]:
+        """:meth:`neighbourhoods` of the K x 2 float32 ``centres`` and :meth:`floors_under` them. On a
+        small scan the discs' tests are K x P matrices over the points of the square around them
+        (:func:`.neighbourhoods.disc_matrix`), on which the floors are found too
+        (:func:`.floor.pool_floor_heights`): the neighbourhoods overlap, and gathering their rows costs
+        more. The same neighbourhoods and floors."""
+        x, y, z = self.columns()
+        matrix = None
+        if len(x) < GRID_MIN_POINTS and len(centres) >= 2 and np.isfinite(centres).all():
+            matrix = disc_matrix(x, y, centres, [NEIGHBOURHOOD_RADIUS] * len(centres))
+        if matrix is None:
+            nears = self.neighbourhoods(centres)
+            return nears, self.floors_under(nears, centres, sizes, ceilings)
+        pool, inside, distance2 = matrix
+        flat = inside.reshape(-1).nonzero()[0]
+        owner = flat // len(pool)
+        nears = split_by_counts(pool.take(flat - owner * len(pool)), inside.sum(axis=1))
+        floors = pool_floor_heights(
+            self.frame.points,
+            pool,
+            inside,
+            distance2,
+            centres,
+            [size.horizontal_radius for size in sizes],
+            ceilings,
+            outer_radius=NEIGHBOURHOOD_RADIUS,
+            pool_z=z.take(pool),
+        )
+        for k, floor in enumerate(floors):
+            if floor is None:
+                floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])
+        return nears, floors
+
     def floors_under(
         self, nears: list[np.ndarray], centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
     ) -> list[float | None]:
@@ -334,9 +369,10 @@ class DetectionRemoval:
         sizes = np.array([len(chosen[k]) for k in present])
         seed_all = np.concatenate([chosen[k] for k in present])
         seed_of = np.repeat(np.arange(count), sizes)
-        seed_points = points.take(seed_all, axis=0)
-        centres = segment_column_medians(seed_points[:, :2], seed_of, count)
-        lowest = np.minimum.reduceat(seed_points[:, 2], np.cumsum(sizes) - sizes).tolist()
+        x, y, z = self.columns()  # (the columns needed only, gathered from contiguous ones)
+        seed_z = z.take(seed_all)
+        centres = segment_medians((x.take(seed_all), y.take(seed_all)), seed_of, count)
+        lowest = np.minimum.reduceat(seed_z, np.cumsum(sizes) - sizes).tolist()
         above = np.full(count, -np.inf, dtype=points.dtype)
         floors, nears = [], []
         for j, k in enumerate(present):
@@ -351,7 +387,7 @@ class DetectionRemoval:
                 above[j] = floor + self.floor_clearance
             floors.append(floor)
             nears.append(near)
-        cut = seed_points[:, 2] >= above[seed_of]
+        cut = seed_z >= above[seed_of]
         ends = np.cumsum(np.bincount(seed_of[cut], minlength=count)).tolist()
         seed_all = seed_all[cut]
         kept = [seed_all[(ends[j - 1] if j else 0) : ends[j]] for j in range(count)]
@@ -373,6 +409,7 @@ class DetectionRemoval:
             ring_spacing_deg=self.ring_spacing_deg,
             # the seeds' medians found above, where the floor cut took none of them
             centres=[centres[j] if len(kept[j]) == sizes[j] else None for j in growing],
+            columns=self.columns(),
         )
         for j, growth in zip(growing, grown):
             growths[present[j]] = growth

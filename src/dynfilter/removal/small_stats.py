@@ -21,17 +21,24 @@ __all__ = [
     "sortable_keys",
     "key_values",
     "segment_column_medians",
+    "segment_medians",
     "sorted_members",
+    "sorted_with_order",
+    "split_by_counts",
 ]
 
 
 def column_medians(values: np.ndarray) -> np.ndarray:
     """``np.median(values, axis=0)`` of an N x D array (N >= 1, finite)."""
-    n = len(values)
-    half = n // 2
     # Each column contiguous (a transposed copy) is partitioned in place: the same order statistics as
     # partitioning along axis 0, at half the cost.
-    columns = values.T.copy()
+    return _row_medians(values.T.copy())
+
+
+def _row_medians(columns: np.ndarray) -> np.ndarray:
+    """The median of each row of a D x N array (N >= 1), which is partitioned in place."""
+    n = columns.shape[1]
+    half = n // 2
     if n % 2:
         columns.partition(half, axis=1)
         return columns[:, half]
@@ -86,6 +93,22 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
     return medians
 
 
+def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`segment_column_medians` of the N x D array whose columns are the D 1-D arrays ``columns``
+    (one dtype), without that array: the callers gather the columns they need from the scan's contiguous
+    x/y/z (a fraction of the cost of gathering N x 3 rows); each segment's rows are partitioned as
+    :func:`column_medians` partitions them (the same D x n array), so the same medians."""
+    rows = np.stack(columns)
+    medians = np.full((count, len(rows)), np.nan, dtype=rows.dtype)
+    ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
+    start = 0
+    for segment, end in enumerate(ends):
+        if end > start:
+            medians[segment] = _row_medians(rows[:, start:end].copy())
+        start = end
+    return medians
+
+
 #: Key spaces up to this size are searched through flags (a zeroed array is cheap), larger ones by bisection.
 MAX_FLAG_KEYS = 4_000_000
 
@@ -98,3 +121,33 @@ def sorted_members(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
         flags[keys] = True
         return flags.take(queries)
     return keys.take(np.minimum(np.searchsorted(keys, queries), len(keys) - 1)) == queries
+
+
+def sorted_with_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``keys[order], order`` of 1-D int64 ``keys`` with ``order`` an ordering permutation, for callers to
+    whom the order of equal keys makes no difference (here: by position; ``argsort``'s is unspecified).
+
+    Each key, less the smallest, is packed with its position into one int64 and those are sorted: NumPy
+    sorts int64 values (SIMD) about three times faster than it argsorts them. Keys spanning too many
+    bits for that are argsorted."""
+    count = len(keys)
+    if count == 0:
+        return keys, np.arange(0)
+    low = int(keys.min())
+    shift = count.bit_length()
+    if (int(keys.max()) - low).bit_length() + shift > 62:
+        order = keys.argsort()
+        return keys.take(order), order
+    packed = ((keys - low) << shift) | np.arange(count)
+    packed.sort()
+    return (packed >> shift) + low, packed & ((1 << shift) - 1)
+
+
+def split_by_counts(values: np.ndarray, counts) -> list[np.ndarray]:
+    """``np.split(values, np.cumsum(counts)[:-1])``: consecutive views of ``counts[k]`` elements each, by
+    slicing (np.split's generic machinery costs several microseconds per part)."""
+    parts, start = [], 0
+    for count in np.asarray(counts).tolist():
+        parts.append(values[start : start + count])
+        start += count
+    return parts

@@ -1,9 +1,12 @@
 """The LiDAR objects of all of a frame's detections at once (:mod:`.person_verification`, step 1).
 
 The same objects, bit for bit, as clustering each detection's neighbourhood on its own: the seeds'
-medians, reaches and ranges are segment reductions over all detections' seeds, the neighbourhoods'
-floors are found together (:func:`.floor.local_floor_heights`), the range and height tests run on the
-neighbourhoods concatenated, each neighbourhood's seeds are found by one binary search of (detection,
+medians, reaches and ranges are segment reductions over all detections' seeds; the neighbourhoods (which
+overlap: people a metre apart share most of theirs) are K x P matrices over the points of the square
+around all of them (:func:`.neighbourhoods.disc_matrix`), on which their floors are found together
+(:func:`.floor.pool_floor_heights`) and the range and height tests run, each point's height and range
+computed once (the neighbourhoods' rows concatenated where the matrices would be too large); each
+neighbourhood's seeds are found by one binary search of (detection,
 index) keys, and the ground-plane grids of all detections are dilated and labelled in one pass (stacked
 along the grid's first axis, far enough apart that no two touch). The objects' vertical runs come from
 one sort keyed by (object, height); their shapes are segment reductions over all objects' points (sums
@@ -22,10 +25,19 @@ from scipy import ndimage
 
 from ..pointcloud import column_max, column_min
 from .class_sizes import ObjectSize
-from .floor import local_floor_height, local_floor_heights
-from .neighbourhoods import disc_neighbourhoods
+from .floor import local_floor_height, local_floor_heights, pool_floor_heights
+from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .person_shape import thickness
-from .small_stats import column_medians, key_values, segment_column_medians, sortable_keys, sorted_members
+from .small_stats import (
+    column_medians,
+    key_values,
+    segment_column_medians,
+    segment_medians,
+    sortable_keys,
+    sorted_members,
+    sorted_with_order,
+    split_by_counts,
+)
 
 __all__ = ["ObjectCluster", "object_clusters", "cluster_of_seeds", "NEIGHBOURHOOD_RADIUS", "FAR_FLOOR_RADIUS"]
 
@@ -250,9 +262,8 @@ def _vertically_connected(
     sizes = np.array([len(members) for members in member_sets], dtype=np.int64)
     members = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
     owner = np.repeat(np.arange(len(member_sets)), sizes)
-    keys = sortable_keys(z.take(members), owner)
-    order = keys.argsort()
-    keys = keys.take(order)
+    # (an object with equal heights is handled alone: the order among equal keys changes nothing here)
+    keys, order = sorted_with_order(sortable_keys(z.take(members), owner))
     heights, of = key_values(keys), keys >> 32
     # (-0 and +0 are neighbours in the keys' order and equal as heights: a tie)
     gap_or_tie = (heights[1:] - heights[:-1] > VERTICAL_GAP) | (heights[1:] == heights[:-1])
@@ -279,6 +290,12 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
     return members[order[starts[run] : ends[run]]]
+
+
+def _xy(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """N x 2 x/y of the scan's points at ``indices``, from its x and y columns (two column gathers cost
+    half of one N x 3 gather)."""
+    return np.stack((x.take(indices), y.take(indices)), axis=1)
 
 
 def _span(bounds: tuple[int, int]) -> tuple[int, int]:
@@ -310,9 +327,8 @@ def object_clusters(
     seed_starts = np.cumsum(seed_sizes) - seed_sizes
     seed_of = np.repeat(np.arange(count), seed_sizes)
     seed_all = np.concatenate(seed_sets) if count > 1 else seed_sets[0]
-    seed_points = points.take(seed_all, axis=0)
     seed_x, seed_y, seed_z = x.take(seed_all), y.take(seed_all), z.take(seed_all)
-    centres = segment_column_medians(seed_points[:, :2], seed_of, count)
+    centres = segment_medians((seed_x, seed_y), seed_of, count)
     offset_x, offset_y = seed_x - centres[:, 0].take(seed_of), seed_y - centres[:, 1].take(seed_of)
     farthest = np.maximum.reduceat(np.sqrt(offset_x * offset_x + offset_y * offset_y), seed_starts).tolist()
     reaches = [NEIGHBOURHOOD_RADIUS + float(f) for f in farthest]
@@ -320,22 +336,30 @@ def object_clusters(
     ceilings = [float(low) + 0.1 for low in lowest]
     radii = [size.horizontal_radius for size in sizes]
     # One pass over the scan for all neighbourhoods: the points of the x/y box around all of them (a
-    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only.
-    all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
-    pool_x, pool_y = x.take(pool), y.take(pool)
+    # little wider: float32 rounding of x - centre); each neighbourhood's tests then run on those only, as
+    # K x P matrices over them where these are small enough (the neighbourhoods overlap: people a metre
+    # apart share most of their discs), else on the neighbourhoods' rows.
+    matrix = disc_matrix(x, y, centres, reaches)
+    if matrix is not None:
+        pool, inside, distance2 = matrix
+        flat = inside.reshape(-1).nonzero()[0]
+        owner = flat // len(pool)
+        all_at = flat - owner * len(pool)
+        all_near = pool.take(all_at)
+    else:
+        all_near, owner, pool, all_at = disc_neighbourhoods(x, y, centres, reaches)
+    pool_x, pool_y, pool_z = x.take(pool), y.take(pool), z.take(pool)
     near_sizes = np.bincount(owner, minlength=count)
-    nears = np.split(all_near, np.cumsum(near_sizes)[:-1].tolist())
+    nears = split_by_counts(all_near, near_sizes)
     # Every neighbourhood point is within its reach: the outer radius tests nothing more.
-    floors = local_floor_heights(
-        points,
-        owner,
-        centres,
-        radii,
-        ceilings,
-        outer_radius=np.inf,
-        rows=all_near,
-        columns=(x, y, z),
-    )
+    if matrix is not None:
+        floors = pool_floor_heights(
+            points, pool, inside, distance2, centres, radii, ceilings, outer_radius=np.inf, pool_z=pool_z
+        )
+    else:
+        floors = local_floor_heights(
+            points, owner, centres, radii, ceilings, outer_radius=np.inf, rows=all_near, columns=(x, y, z)
+        )
     for k, floor in enumerate(floors):
         if floor is None:
             # Only the points of the x/y square around the wider ring are handed over (the floor is found
@@ -354,8 +378,6 @@ def object_clusters(
             floor = float(lowest[k]) - params.ground_band
         floors[k] = floor
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
-    # (the neighbourhoods overlap: the pool's heights and ranges are gathered, not each neighbourhood's)
-    height = z.take(pool).take(all_at) - np.repeat(floor32, near_sizes)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     seed_range = np.hypot(seed_x, seed_y)
@@ -363,16 +385,28 @@ def object_clusters(
     behind = (segment_column_medians(seed_range[:, None], seed_of, count)[:, 0].astype(np.float64) + radii) + BEHIND_GAP
     behind = behind.astype(np.float32)
     front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
-    near_range = np.hypot(pool_x, pool_y).take(all_at)
-    keep = (
-        (height > np.float32(params.ground_band))
-        & (height < np.float32(OBJECT_CEILING))
-        & (near_range <= np.repeat(behind, near_sizes))
-        & (near_range >= np.repeat(front, near_sizes))
-    )
-    # Each neighbourhood's candidates and which of them are its seeds, by (object, index) keys.
-    kept = keep.nonzero()[0]
-    all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
+    # (the pool's heights and ranges, computed once: the neighbourhoods overlap)
+    pool_range = np.hypot(pool_x, pool_y)
+    if matrix is not None:
+        height = pool_z - floor32[:, None]
+        keep = inside & (height > np.float32(params.ground_band)) & (height < np.float32(OBJECT_CEILING))
+        keep &= (pool_range <= behind[:, None]) & (pool_range >= front[:, None])
+        # Each neighbourhood's candidates (ascending: the pool is) and which of them are its seeds.
+        flat = keep.reshape(-1).nonzero()[0]
+        candidate_owner = flat // len(pool)
+        all_candidates = pool.take(flat - candidate_owner * len(pool))
+    else:
+        height = pool_z.take(all_at) - np.repeat(floor32, near_sizes)
+        near_range = pool_range.take(all_at)
+        keep = (
+            (height > np.float32(params.ground_band))
+            & (height < np.float32(OBJECT_CEILING))
+            & (near_range <= np.repeat(behind, near_sizes))
+            & (near_range >= np.repeat(front, near_sizes))
+        )
+        # Each neighbourhood's candidates and which of them are its seeds, by (object, index) keys.
+        kept = keep.nonzero()[0]
+        all_candidates, candidate_owner = all_near.take(kept), owner.take(kept)
     span = np.int64(len(points))
     is_seed = sorted_members(seed_of * span + seed_all, candidate_owner * span + all_candidates)
     with_seed = np.bincount(candidate_owner.take(is_seed.nonzero()[0]), minlength=count) > 0
@@ -385,7 +419,7 @@ def object_clusters(
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
     chosen = cluster_of_seeds(
-        points.take(all_candidates, axis=0)[:, :2],
+        _xy(x, y, all_candidates),
         is_seed,
         candidate_sizes,
         params.voxel_size,
@@ -416,13 +450,13 @@ def object_clusters(
     if splits:
         split_members = [member_sets[j] for j in splits]
         split = cluster_of_seeds(
-            points.take(np.concatenate(split_members), axis=0)[:, :2],
+            _xy(x, y, np.concatenate(split_members)),
             np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
             np.array([len(members) for members in split_members]),
             min(params.voxel_size, 0.05),
             params.split_tolerance,
         )
-        kept = np.split(split, np.cumsum([len(members) for members in split_members])[:-1])
+        kept = split_by_counts(split, [len(members) for members in split_members])
         for j, members, mask in zip(splits, split_members, kept):
             member_sets[j] = members[mask]
     seed_bounds = zip(seed_starts.take(found).tolist(), seed_sizes.take(found).tolist())
