@@ -302,10 +302,7 @@ class DetectionRemoval:
             outer_radius=NEIGHBOURHOOD_RADIUS,
             pool_z=z.take(pool),
         )
-        for k, floor in enumerate(floors):
-            if floor is None:
-                floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])
-        return nears, floors
+        return nears, self._far_floors(floors, centres, sizes, ceilings)
 
     def floors_under(
         self, nears: list[np.ndarray], centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]
@@ -326,6 +323,10 @@ class DetectionRemoval:
             rows=np.concatenate(nears),
             columns=self.columns(),
         )
+        return self._far_floors(floors, centres, sizes, ceilings)
+
+    def _far_floors(self, floors: list, centres: np.ndarray, sizes: list[ObjectSize], ceilings: list[float]) -> list:
+        """``floors`` with the far estimate where the neighbourhood held none."""
         for k, floor in enumerate(floors):
             if floor is None:
                 floors[k] = self._far_floor(centres[k], sizes[k], ceilings[k])

@@ -38,14 +38,18 @@ UPRIGHT_MAX_BAND = 32
 MAX_BANDS = 4
 
 
+#: The floor's band (m) and the fewest points in it that make a floor (the default of every estimate).
+FLOOR_BAND, FLOOR_MIN_POINTS = 0.08, 4
+
+
 def local_floor_height(
     points: np.ndarray,
     centre_xy,
     *,
     inner_radius: float,
     outer_radius: float = 2.0,
-    band: float = 0.08,
-    min_points: int = 4,
+    band: float = FLOOR_BAND,
+    min_points: int = FLOOR_MIN_POINTS,
     ceiling: float | None = None,
 ) -> float | None:
     """Floor height (LiDAR z) around ``centre_xy``, or None when no floor is seen there.
@@ -120,8 +124,8 @@ def local_floor_heights(
     ceilings: list[float | None],
     *,
     outer_radius: float = 2.0,
-    band: float = 0.08,
-    min_points: int = 4,
+    band: float = FLOOR_BAND,
+    min_points: int = FLOOR_MIN_POINTS,
     rows: np.ndarray | None = None,
     columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> list[float | None]:
@@ -173,13 +177,12 @@ def pool_floor_heights(
     inner_radii: list[float],
     ceilings: list[float | None],
     *,
-    outer_radius: float = 2.0,
-    band: float = 0.08,
-    min_points: int = 4,
+    outer_radius: float,
     pool_z: np.ndarray | None = None,
 ) -> list[float | None]:
     """:func:`local_floor_heights` of neighbourhoods given as K x P matrices over one pool of points
-    (:func:`.neighbourhoods.disc_matrix`: ``inside[k, p]``: point ``pool[p]`` is in neighbourhood k;
+    (:func:`.neighbourhoods.disc_matrix`, with :func:`local_floor_heights`' default band and minimum
+    count: ``inside[k, p]``: point ``pool[p]`` is in neighbourhood k;
     ``distance2``: its squared x/y distance from ``centres[k]`` (float32, K x 2), as the per-row test
     computes it). ``pool_z``: the pool's heights, when the caller has them.
 
@@ -187,7 +190,7 @@ def pool_floor_heights(
     keys' order) and the (object, height) keys are read off the ring matrix in that column order, sorted
     already -- the neighbourhoods overlap, and gathering and sorting their rows costs several times more.
     """
-    dtype = points.dtype.type
+    dtype, band, min_points = points.dtype.type, FLOOR_BAND, FLOOR_MIN_POINTS
     inner = np.array([r**2 for r in inner_radii]).astype(points.dtype)
     top = np.array([np.inf if c is None else c + band for c in ceilings]).astype(points.dtype)
     if pool_z is None:
