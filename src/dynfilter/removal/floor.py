@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .small_stats import key_values, sortable_keys, sorted_percentile
+from .small_stats import key_values, sortable_keys, sorted_percentile, sorted_with_order
 
 __all__ = ["local_floor_height", "local_floor_heights"]
 
@@ -197,13 +197,10 @@ def pool_floor_heights(
         pool_z = points[:, 2].take(pool)
     ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None]) & (distance2 <= dtype(outer_radius**2))
     used = ring.any(axis=0).nonzero()[0]
-    # The used columns ordered by height: (height key, column) packed in one int64 and sorted (a third of
-    # an argsort's cost); equal keys are equal heights, whose order among themselves changes nothing.
-    # (the 32-bit height keys shifted down by 2**31 first: the packed keys' sign then orders them too)
-    packed = ((sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64)) - (1 << 31)) << 32) | used
-    packed.sort()
-    heights = (packed >> 32) + (1 << 31)
-    flat = ring.take(packed & 0xFFFFFFFF, axis=1).reshape(-1).nonzero()[0]
+    # The used columns ordered by height (equal keys are equal heights, whose order among themselves
+    # changes nothing).
+    heights, order = sorted_with_order(sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64)))
+    flat = ring.take(used.take(order), axis=1).reshape(-1).nonzero()[0]
     of = flat // max(len(used), 1)
     keys = (of << 32) | heights.take(flat - of * len(used))
 

@@ -83,14 +83,7 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
     """:func:`column_medians` of the rows of each segment (``segments``: N ascending ids in [0, count)),
     count x D; rows of empty segments are NaN. (A partition per segment: on a few hundred rows each that
     costs less than one sort of all of them.)"""
-    medians = np.full((count, values.shape[1]), np.nan, dtype=values.dtype)
-    ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
-    start = 0
-    for segment, end in enumerate(ends):
-        if end > start:
-            medians[segment] = column_medians(values[start:end])
-        start = end
-    return medians
+    return segment_medians(tuple(values.T), segments, count)
 
 
 def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count: int) -> np.ndarray:
