@@ -272,6 +272,10 @@ def test_ctrl_c_on_the_driver_records_the_stopped_runs_and_the_next_batch_resume
     ready = lambda: all(flushed_poses(out / f"world-{seed}") >= 4 for seed in (0, 1))  # noqa: E731
     stderr = signal_when_ready(process, ready, count=5, gap=0.01)  # the later ones land in the cancel's wait
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1] == (
+        f"interrupted while running the recordings; batch.json in {out.absolute()} records how each one stopped, "
+        "and running the batch again resumes them"
+    )
     results = json.loads((out / "batch.json").read_text())
     rows = {row["name"]: row for row in results["recordings"]}
     assert sorted(rows) == ["world-0", "world-1"] and (out / "batch.png").is_file()

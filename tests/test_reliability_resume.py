@@ -317,7 +317,11 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path, module):
         timeout=120,
     )
     assert result.returncode == 130, (result.returncode, result.stderr)
-    assert "Traceback" not in result.stderr and "interrupted" in result.stderr
+    assert "Traceback" not in result.stderr
+    # No run had started its outputs: the last line does not claim any.
+    last = result.stderr.strip().splitlines()[-1]
+    assert last == "interrupted during start-up, before any frame: no run's outputs were started", last
+    assert not (tmp_path / "run" / "summary.json").exists()
 
 
 # -- 14. --resume and the other options -----------------------------------------------------------

@@ -10,7 +10,7 @@ Exit codes:
        file / plugin named; ``--debug`` adds the traceback and still exits with 2
 3      the run is complete but skipped more than ``[pipeline] max_skipped_share``
        of its frames
-130    Ctrl-C (SIGINT), also during start-up: outputs cover the frames processed so far
+130    Ctrl-C (SIGINT), also during start-up; the last line says what the outputs cover
 143    SIGTERM (systemd, docker stop): handled as Ctrl-C, outputs flushed
 =====  ======================================================================
 """
@@ -26,7 +26,7 @@ try:  # a Ctrl-C while the command line itself is being imported ends cleanly to
 
     import click
 
-    from .errors import RunTerminated, UserError
+    from .errors import RunTerminated, UserError, stopped_outputs
 except KeyboardInterrupt:
     sys.stderr.write("interrupted during start-up\n")
     raise SystemExit(130) from None
@@ -37,9 +37,16 @@ EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 128 + 15
 # A bug is not caught: Python prints its traceback and exits with 1.
 
-_INTERRUPTED = "interrupted: outputs cover the frames processed so far"
 #: Whether the command runs as this process's command line (True) or for an in-process caller.
 _WHOLE_PROCESS = [False]
+
+
+def _stopped(stop: BaseException | None) -> None:
+    """Say how far the run got when Ctrl-C or SIGTERM stopped it, and exit with the signal's code."""
+    terminated = isinstance(stop, RunTerminated)
+    outputs = stopped_outputs(stop) or "during start-up, before any frame: no run's outputs were started"
+    click.echo(f"{'terminated (SIGTERM)' if terminated else 'interrupted'} {outputs}", err=True)
+    sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
 
 
 class _Group(click.Group):
@@ -58,18 +65,9 @@ class _Group(click.Group):
             sys.exit(EXIT_USER_ERROR)
         except click.exceptions.Abort as abort:
             # click turns Ctrl-C (KeyboardInterrupt) into Abort before it gets here; dynfilter never prompts.
-            terminated = isinstance(abort.__cause__, RunTerminated)
-            click.echo(
-                "terminated (SIGTERM): outputs cover the frames processed so far" if terminated else _INTERRUPTED,
-                err=True,
-            )
-            sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
-        except RunTerminated:
-            click.echo("terminated (SIGTERM): outputs cover the frames processed so far", err=True)
-            sys.exit(EXIT_TERMINATED)
-        except KeyboardInterrupt:
-            click.echo(_INTERRUPTED, err=True)
-            sys.exit(EXIT_INTERRUPTED)
+            _stopped(abort.__cause__)
+        except KeyboardInterrupt as stop:  # (RunTerminated too)
+            _stopped(stop)
         except UserError as error:
             if debug:
                 import traceback

@@ -236,8 +236,10 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
                 extra_keys=["scans"] if table == "output" else (),
             )
         if table == "output" and table in core:
+            from .scans_out.options import validate_scans_table
+
             with found.collect():
-                core[table]["scans"] = _scans_table(scans, source=source, base_dir=base_dir)
+                core[table]["scans"] = validate_scans_table(scans, source=source, base_dir=base_dir)
     if "sensor" in stages and core.get("output", {}).get("scans"):
         with found.collect():
             from .scans_out.options import check_scans_apart_from_input
@@ -252,13 +254,6 @@ def _validate_config(raw: dict, *, source, base_dir, registry) -> PipelineConfig
     return PipelineConfig(
         str(source), stages, core["output"], core["rerun"], core["pipeline"], registry, relay=core["relay"]
     )
-
-
-def _scans_table(values, *, source, base_dir: Path) -> dict[str, Any] | None:
-    """``[output.scans]`` validated (None: no filtered scans are written)."""
-    from .scans_out.options import validate_scans_table
-
-    return validate_scans_table(values, source=source, base_dir=base_dir)
 
 
 def _stage(

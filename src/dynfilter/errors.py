@@ -14,6 +14,8 @@ __all__ = [
     "PluginError",
     "RunTerminated",
     "did_you_mean",
+    "note_stopped",
+    "stopped_outputs",
 ]
 
 
@@ -88,3 +90,15 @@ def did_you_mean(word: str, choices) -> str:
 
 class RunTerminated(KeyboardInterrupt):
     """SIGTERM (systemd, docker stop, kill): the run stops as after Ctrl-C, flushing its outputs."""
+
+
+def note_stopped(stop: KeyboardInterrupt, outputs: str) -> None:
+    """Say on a stopping signal's exception what its run (or batch) had written when it stopped, as
+    the end of the command line's last words: ``"after 12 frames; the outputs in runs/x cover them"``."""
+    stop.stopped_outputs = outputs
+
+
+def stopped_outputs(stop: BaseException | None) -> str | None:
+    """What :func:`note_stopped` said of the outputs; None when the signal came before any run had
+    started its outputs (at start-up: loading the config, setting up the sensor or the models)."""
+    return getattr(stop, "stopped_outputs", None)

@@ -24,7 +24,7 @@ import numpy as np
 from .backend_guard import sensor_label
 from .config import PipelineConfig, apply_overrides, load_config, resolve_planar, validate_config
 from .engine import Engine, EngineState, UnusableFrame
-from .errors import CorruptFrame, InputError, PluginError, RunTerminated, UserError
+from .errors import CorruptFrame, InputError, PluginError, RunTerminated, UserError, note_stopped
 from .frame_map import FrameMap
 from .frame_source import FrameSource
 from .observers import RunObservers, log_follow_on
@@ -147,6 +147,9 @@ class Pipeline:
             yield observers
         except BaseException as error:
             interrupted = _interruption(error)
+            if isinstance(error, KeyboardInterrupt):
+                frames = self.stats.frames
+                note_stopped(error, f"after {frames} frame{'' if frames == 1 else 's'}; the outputs in {self.output_dir} cover them")
             raise
         finally:
             with held_signals(stopping=True):  # the outputs are written whole, whatever else arrives

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from ..errors import UserError
+from ..errors import UserError, note_stopped
 from ..run_folder import RunFolder
 from ..run_signals import held_signals
 from ..thread_plan import available_cores
 from .plan import Recording, plan_batch
-from .report import BATCH_PLOT, plot_batch, write_results
+from .report import BATCH_JSON, BATCH_PLOT, plot_batch, write_results
 from .task import failed_record, record_from_summary, run_recording
 
 __all__ = ["BatchSettings", "run_batch", "connect_ray"]
@@ -158,6 +158,10 @@ class _Batch:
                         bar.update(1)
                 if bar is not None:
                     bar.set_postfix(self._progress_counts(pending.values()), refresh=True)
+        except KeyboardInterrupt as stop:
+            note_stopped(stop, f"while running the recordings; {BATCH_JSON} in {self.out} records how each one "
+                               "stopped, and running the batch again resumes them")  # fmt: skip
+            raise
         finally:
             if bar is not None:
                 bar.close()
