@@ -246,6 +246,48 @@ def test_text_files_saved_with_a_byte_order_mark_read(tmp_path):
     assert read_text_lines(times, "times file", "seconds") == ["0.0", "0.1"]
 
 
+@pytest.mark.parametrize("kind", ["sqlite3+zstd", "mcap+zstd"])
+def test_a_compressed_bag_is_decompressed_once_per_process(tmp_path, monkeypatch, kind):
+    """rosbags decompresses a file-compressed bag into the temporary folder at each open: run --input
+    did it nine times (the format guess; the topics, counts, /tf_static and scans of the sensor built to
+    look for cameras, then of the run's). Now once, and the run is the uncompressed bag's."""
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    trajectories = {}
+    for name in (kind, kind.removesuffix("+zstd")):
+        bag = write_bag(tmp_path / name, name, scans=5, points=3000)
+        run = tmp_path / f"out-{name}"
+        result = invoke("run", "--input", bag, "--output", run, "--no-progress", "--set", "rerun.enabled=false")
+        assert result.returncode == 0, (result.returncode, result.stderr)
+        trajectories[name] = (run / "trajectory.tum").read_text()
+    assert len(trajectories[kind].splitlines()) == 5 and len(set(trajectories.values())) == 1
+    assert [path.name.startswith("dynfilter-bag-") for path in scratch.iterdir()] == [True]  # (nothing else left)
+    # The same bag written again with other scans is not read from the old copy.
+    shutil.rmtree(tmp_path / kind)
+    sensor = build_provider("sensor", "rosbag", path=write_bag(tmp_path / kind, kind, scans=7, points=500))
+    assert len(sensor) == 7 and len(list(FrameSource(sensor).frames())) == 7
+    sensor.close()
+    assert len(list(scratch.glob("dynfilter-bag-*"))) == 2
+
+
+def test_a_full_temporary_folder_while_a_compressed_bag_is_read_is_an_error_naming_it(tmp_path, monkeypatch):
+    from test_bad_input import _mount_tmpfs
+
+    bag = write_bag(tmp_path / "run", "sqlite3+zstd", scans=4, points=60_000)
+    scratch = tmp_path / "tmp"
+    if not _mount_tmpfs(scratch, "size=256k"):
+        pytest.skip("needs root and mount -t tmpfs")
+    try:
+        monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+        result = invoke("run", "--input", bag, "--output", tmp_path / "out", "--no-progress")
+        assert_user_error(result, f"{bag}: cannot decompress the bag to read it (No space left on device")
+        assert "TMPDIR" in result.stderr and "Traceback" not in result.stderr
+        assert list(scratch.iterdir()) == []  # the partial copy is not left behind
+    finally:
+        subprocess.run(["umount", "-l", str(scratch)], capture_output=True)
+
+
 def test_a_full_temporary_folder_while_a_compressed_bag_is_copied_is_an_error_naming_it(tmp_path, monkeypatch):
     """rosbags decompresses a file-compressed bag into the temporary folder for each reader: the sensor's
     copy fits, the scans writer's second one does not (a traceback, exit 1, before)."""

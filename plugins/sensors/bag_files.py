@@ -3,8 +3,10 @@ guess which topics a sensor should read, and hold a topic's recent messages for 
 
 from __future__ import annotations
 
+import atexit
 import shutil
 import tempfile
+import threading
 from collections import deque
 from pathlib import Path
 
@@ -63,7 +65,89 @@ def reader_path(path: Path) -> Path:
 
 
 def open_reader(path: Path):
-    return _any_reader([reader_path(path)])
+    return _any_reader([unpacked_bag(reader_path(path))])
+
+
+#: The decompressed copies of file-compressed ROS 2 bags made in this process: {(bag, its files' state): copy}.
+_UNPACKED: dict[tuple, Path] = {}
+_UNPACKING = threading.Lock()
+
+
+def unpacked_bag(path: Path) -> Path:
+    """What rosbags opens for ``path`` (a ``.bag`` file or a ROS 2 bag folder): the bag itself, or for a
+    file-compressed ROS 2 bag (``x.db3.zstd``, ``x.mcap.zstd``) its decompressed copy in the temporary
+    folder, made once per process and removed at exit. rosbags' reader decompresses the whole bag into
+    the temporary folder at each open, and a run opens its bag four to nine times (topics, counts,
+    /tf_static, the scans; the format guess of ``--input`` and ``filter`` once more). A bag whose files
+    change gets a new copy."""
+    listing = _compressed_listing(path)
+    if listing is None:
+        return path
+    metadata, files = listing
+    key = (str(path.resolve()),) + tuple(_file_state(file) for file in [path / "metadata.yaml", *files])
+    with _UNPACKING:
+        copy = _UNPACKED.get(key)
+        if copy is None or not copy.is_dir():
+            copy = _unpack(path, metadata, files)
+            _UNPACKED[key] = copy
+    return copy
+
+
+def _compressed_listing(path: Path) -> tuple[dict, list[Path]] | None:
+    """A file-compressed ROS 2 bag's metadata (its ``rosbag2_bagfile_information``) and storage files;
+    None for any other bag (or a metadata.yaml that does not parse: rosbags reports that itself)."""
+    metadata_file = path / "metadata.yaml"
+    if not metadata_file.is_file():
+        return None
+    try:
+        from ruamel.yaml import YAML
+
+        metadata = YAML(typ="safe").load(metadata_file.read_text())["rosbag2_bagfile_information"]
+        mode = str(metadata.get("compression_mode") or "").lower()
+        files = [path / name for name in metadata["relative_file_paths"]]
+    except Exception:  # noqa: BLE001 -- not for this function to judge: the reader says what is wrong
+        return None
+    if mode != "file" or str(metadata.get("compression_format") or "").lower() != "zstd":
+        return None
+    if not all(file.name.lower().endswith(".zstd") and file.is_file() for file in files):
+        return None  # (a listed file missing or not compressed: rosbags' own error names it)
+    return metadata, files
+
+
+def _file_state(file: Path) -> tuple:
+    state = file.stat()
+    return file.name, state.st_size, state.st_mtime_ns
+
+
+def _unpack(path: Path, metadata: dict, files: list[Path]) -> Path:
+    """The decompressed copy of a file-compressed bag: its storage files decompressed, its metadata
+    saying so (no compression, the files' names without ``.zstd``)."""
+    from ruamel.yaml import YAML
+
+    copy = Path(tempfile.mkdtemp(prefix="dynfilter-bag-"))
+    atexit.register(shutil.rmtree, copy, True)
+    try:
+        for file in files:
+            _decompressed(file, copy)
+        unpacked = dict(metadata, compression_format="", compression_mode="")
+        unpacked["relative_file_paths"] = [_without_zstd(name) for name in metadata["relative_file_paths"]]
+        if isinstance(metadata.get("files"), list):
+            unpacked["files"] = [
+                dict(entry, path=_without_zstd(str(entry.get("path", "")))) for entry in metadata["files"]
+            ]
+        with (copy / "metadata.yaml").open("w") as out:
+            YAML(typ="safe").dump({"rosbag2_bagfile_information": unpacked}, out)
+    except OSError as error:  # e.g. a full temporary folder
+        shutil.rmtree(copy, ignore_errors=True)
+        raise InputError(
+            f"{path}: cannot decompress the bag to read it ({error.strerror or error}; a compressed bag is "
+            f"decompressed into {tempfile.gettempdir()}, TMPDIR chooses another folder)"
+        ) from error
+    return copy
+
+
+def _without_zstd(name: str) -> str:
+    return name[: -len(".zstd")] if name.lower().endswith(".zstd") else name
 
 
 def _any_reader(paths: list[Path]):
@@ -89,12 +173,13 @@ def bag_topics(path: Path) -> dict[str, tuple[str, int]]:
 def storage_counts(path: Path) -> dict[str, int] | None:
     """``{topic: message count}`` of a ROS 2 bag as its storage files count them (sqlite3's tables, the
     mcap's summary); its metadata.yaml only announces them, and a cut or edited one announces others.
-    A file-compressed bag's files (``.db3.zstd``, ``.mcap.zstd``) are decompressed to count them, as
-    rosbags' reader does to read them. None for a ROS 1 bag (its counts are its own index) or storage
-    files that do not open alone: then the metadata's counts are all there is."""
+    A file-compressed bag's files (``.db3.zstd``, ``.mcap.zstd``) are counted in its decompressed copy
+    (:func:`unpacked_bag`). None for a ROS 1 bag (its counts are its own index) or storage files that
+    do not open alone: then the metadata's counts are all there is."""
     folder = reader_path(path)
     if not folder.is_dir():
         return None
+    folder = unpacked_bag(folder)
     try:  # the files the bag is made of (a stray .db3 beside them is not the bag's)
         from ruamel.yaml import YAML
 
@@ -102,38 +187,31 @@ def storage_counts(path: Path) -> dict[str, int] | None:
         files = [folder / name for name in listed["relative_file_paths"]]
     except Exception:  # the reader opened the bag: reading goes on by its metadata
         return None
-    files = [file for file in files if _storage_suffix(file) and file.is_file()]
+    files = [file for file in files if file.suffix.lower() in (".db3", ".mcap") and file.is_file()]
     if not files:
         return None
     counts: dict[str, int] = {}
     try:
-        with tempfile.TemporaryDirectory(prefix="dynfilter-count-") as scratch:
-            with _any_reader([_decompressed(file, Path(scratch)) for file in files]) as reader:
-                for connection in reader.connections:
-                    counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
+        with _any_reader(files) as reader:
+            for connection in reader.connections:
+                counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
     except Exception:  # the bag itself opened: reading goes on by its metadata
         return None
     return counts
 
 
-def _storage_suffix(file: Path) -> str | None:
-    """``.db3`` or ``.mcap`` for a ROS 2 storage file, also zstd-compressed (``x.db3.zstd``); else None."""
-    name = file.name.lower().removesuffix(".zstd")
-    return next((suffix for suffix in (".db3", ".mcap") if name.endswith(suffix)), None)
-
-
-def _decompressed(file: Path, scratch: Path) -> Path:
-    """``file`` itself, or for a ``.zstd`` one its decompressed copy in ``scratch``."""
-    if file.suffix.lower() != ".zstd":
-        return file
+def _decompressed(file: Path, scratch: Path) -> None:
+    """A ``x.zstd`` storage file decompressed into ``scratch`` as ``x``."""
     try:
         from compression import zstd  # Python 3.14
     except ImportError:
         from backports import zstd  # what rosbags itself reads compressed bags with before 3.14
-    target = scratch / file.name[: -len(".zstd")]
-    with file.open("rb") as packed, zstd.open(packed, "rb") as source, target.open("wb") as out:
+    with (
+        file.open("rb") as packed,
+        zstd.open(packed, "rb") as source,
+        (scratch / _without_zstd(file.name)).open("wb") as out,
+    ):
         shutil.copyfileobj(source, out)
-    return target
 
 
 def scan_count(path: Path, topic: str, announced: int) -> tuple[int, str | None]:
