@@ -263,12 +263,12 @@ def test_a_compressed_bag_is_decompressed_once_per_process(tmp_path, monkeypatch
         trajectories[name] = (run / "trajectory.tum").read_text()
     assert len(trajectories[kind].splitlines()) == 5 and len(set(trajectories.values())) == 1
     assert [path.name.startswith("dynfilter-bag-") for path in scratch.iterdir()] == [True]  # (nothing else left)
-    # The same bag written again with other scans is not read from the old copy.
+    # The same bag written again with other scans is not read from the old copy, which is removed.
     shutil.rmtree(tmp_path / kind)
     sensor = build_provider("sensor", "rosbag", path=write_bag(tmp_path / kind, kind, scans=7, points=500))
     assert len(sensor) == 7 and len(list(FrameSource(sensor).frames())) == 7
     sensor.close()
-    assert len(list(scratch.glob("dynfilter-bag-*"))) == 2
+    assert len(list(scratch.glob("dynfilter-bag-*"))) == 1  # (the old copy removed)
 
 
 def test_a_full_temporary_folder_while_a_compressed_bag_is_read_is_an_error_naming_it(tmp_path, monkeypatch):

@@ -84,10 +84,15 @@ def unpacked_bag(path: Path) -> Path:
     if listing is None:
         return path
     metadata, files = listing
-    key = (str(path.resolve()),) + tuple(_file_state(file) for file in [path / "metadata.yaml", *files])
+    try:
+        key = (str(path.resolve()),) + tuple(_file_state(file) for file in [path / "metadata.yaml", *files])
+    except OSError:  # a file gone meanwhile: rosbags' own error names it
+        return path
     with _UNPACKING:
         copy = _UNPACKED.get(key)
         if copy is None or not copy.is_dir():
+            for older in [known for known in _UNPACKED if known[0] == key[0]]:  # the bag as it was before
+                shutil.rmtree(_UNPACKED.pop(older), ignore_errors=True)
             copy = _unpack(path, metadata, files)
             _UNPACKED[key] = copy
     return copy
@@ -108,6 +113,9 @@ def _compressed_listing(path: Path) -> tuple[dict, list[Path]] | None:
     except Exception:  # noqa: BLE001 -- not for this function to judge: the reader says what is wrong
         return None
     if mode != "file" or str(metadata.get("compression_format") or "").lower() != "zstd":
+        return None
+    names = [str(name) for name in metadata["relative_file_paths"]]
+    if any(Path(name).name != name for name in names):  # (the copy is flat: no "../" out of it)
         return None
     if not all(file.name.lower().endswith(".zstd") and file.is_file() for file in files):
         return None  # (a listed file missing or not compressed: rosbags' own error names it)
