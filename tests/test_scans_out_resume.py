@@ -122,6 +122,11 @@ def test_a_flood_of_ctrl_c_leaves_the_filtered_bag_whole(tmp_path):
     stderr = signal_when_ready(process, lambda: len(_parts(out)) >= 3, count=20)
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     frames = summary_of(run)["frames"]
+    last = stderr.strip().splitlines()[-1]  # says where both the run's outputs and the scans are
+    assert (
+        last == f"interrupted after {frames} frames; the outputs in {run.absolute()} and the filtered scans in "
+        f"{out.absolute()} cover them"
+    ), last
     with AnyReader([out]) as reader:
         scans = [t for c, t, _ in reader.messages() if c.topic == "/points"]
     assert 3 <= len(scans) == frames

@@ -78,12 +78,13 @@ class Pipeline:
         self.spawn = config.rerun["spawn"] if spawn is None else spawn
         self.registry = config.registry
         self.sensor = config.stages["sensor"].build()
+        self._scans_path: Path | None = None  # the filtered scans written for other SLAM systems
         if config.output.get("scans") is not None:  # refused now, not at the first frame, models loaded
             from .scans_out.observer import check_scans_target
 
             bag = getattr(self.sensor, "recording_bag", None)
             try:
-                check_scans_target(
+                self._scans_path = check_scans_target(
                     config.output["scans"],
                     self.output_dir,
                     None if bag is None else Path(bag),
@@ -148,12 +149,19 @@ class Pipeline:
         except BaseException as error:
             interrupted = _interruption(error)
             if isinstance(error, KeyboardInterrupt):
-                frames = self.stats.frames
-                note_stopped(error, f"after {frames} frame{'' if frames == 1 else 's'}; the outputs in {self.output_dir} cover them")
+                note_stopped(error, self._stopped_outputs())
             raise
         finally:
             with held_signals(stopping=True):  # the outputs are written whole, whatever else arrives
                 self._final_summary = self._finish(run, observers, interrupted)
+
+    def _stopped_outputs(self) -> str:
+        """What the outputs of a run stopped by a signal cover, in the command line's last line."""
+        frames = self.stats.frames
+        outputs = f"the outputs in {self.output_dir}"
+        if self._scans_path is not None:
+            outputs += f" and the filtered scans in {self._scans_path}"
+        return f"after {frames} frame{'' if frames == 1 else 's'}; {outputs} cover them"
 
     def _process_frames(self, run: RunContext, observers: RunObservers) -> None:
         state = EngineState()

@@ -52,9 +52,10 @@ def planned_scans(options: dict, run_dir: Path, input_bag: Path | None) -> tuple
 
 def check_scans_target(
     options: dict, run_dir: Path, input_bag: Path | None, *, resuming: bool, overwrite: bool
-) -> None:
+) -> Path:
     """Before the run starts, the refusals the writer would make at the first frame: another run's scans
-    at the path (unless resumed or overwritten), a bag copied out of its family. Nothing is written."""
+    at the path (unless resumed or overwritten), a bag copied out of its family. Nothing is written.
+    Returns the scans' path."""
     format_, storage, path = planned_scans(options, run_dir, input_bag)
     run, target = Path(run_dir).resolve(), path.resolve()
     if target == run or target in run.parents:  # --overwrite would delete the run's own folder with the scans
@@ -73,6 +74,7 @@ def check_scans_target(
     else:
         own = KITTI_NAMES if format_ == "kitti" else cloud_folder_names(path, f".{format_}")
         present_scans(path, own, resuming=resuming, overwrite=overwrite)
+    return path
 
 
 class ScansWriter:
