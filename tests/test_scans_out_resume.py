@@ -36,7 +36,7 @@ def _kill_when(process, done, timeout: float = 240.0) -> None:
         while not done():
             assert process.poll() is None, "the run ended before it could be killed"
             assert time.monotonic() < deadline, "the run did not get far enough in time"
-            time.sleep(0.05)
+            time.sleep(0.005)  # (at 0.05 s a quiet machine could finish the last 8 frames between two looks)
     finally:
         os.kill(process.pid, signal.SIGKILL)
         process.wait()
