@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["voxel_keys", "voxel_downsample_indices", "unique_keys_first", "column_min", "column_max", "VoxelMap"]
+__all__ = [
+    "voxel_cells",
+    "cell_keys",
+    "voxel_keys",
+    "voxel_downsample_indices",
+    "unique_keys_first",
+    "column_min",
+    "column_max",
+    "VoxelMap",
+]
 
 # Voxel coordinates are packed into one int64: 21 bits per axis, offset to be positive.
 _BITS = 21
@@ -12,11 +21,21 @@ _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 
 
-def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 key per point naming its voxel (a cube of ``voxel_size`` metres)."""
-    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64) + _OFFSET
+def voxel_cells(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Each point's voxel (a cube of ``voxel_size`` metres) as N x 3 int64 cell coordinates."""
+    return np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64)
+
+
+def cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 key per row of :func:`voxel_cells`' cells naming that voxel."""
+    cells = cells + _OFFSET
     cells &= _MASK
     return (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One int64 key per point naming its voxel (a cube of ``voxel_size`` metres)."""
+    return cell_keys(voxel_cells(points, voxel_size))
 
 
 def column_min(values: np.ndarray) -> np.ndarray:

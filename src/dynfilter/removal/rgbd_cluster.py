@@ -63,7 +63,7 @@ import numpy as np
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import _BITS, _MASK, voxel_keys  # (the layout of voxel_keys' keys)
+from ..pointcloud import _BITS, cell_keys, column_max, column_min, voxel_cells  # (_BITS: a key's field)
 from ..providers import option
 from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
@@ -352,34 +352,41 @@ def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_siz
     the sorted indices of the first point of every (segment, voxel)."""
     if len(points) == 0 or voxel_size <= 0:
         return np.arange(len(points), dtype=np.int64)
-    keys = voxel_keys(points, voxel_size)
-    packed = _packed_groups(keys, segments) if len(points) >= PACKED_MIN_POINTS else None
+    cells = voxel_cells(points, voxel_size)
+    packed = _packed_groups(cells, segments) if len(points) >= PACKED_MIN_POINTS else None
     if packed is None:
+        keys = cell_keys(cells)
         order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
         keys, segments = keys[order], segments[order]
         starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
-        return np.sort(order[starts])
-    packed.sort()  # each run of one (segment, voxel) starts at its first point: positions are the low bits
-    shift = len(points).bit_length()
-    groups = packed >> shift
-    starts = np.concatenate(([True], groups[1:] != groups[:-1]))
-    return np.sort(packed[starts] & ((1 << shift) - 1))
+        firsts = order[starts]
+    else:
+        packed.sort()  # each run of one (segment, voxel) starts at its first point: positions are the low bits
+        shift = len(points).bit_length()
+        groups = packed >> shift
+        starts = np.concatenate(([True], groups[1:] != groups[:-1]))
+        firsts = packed[starts] & ((1 << shift) - 1)
+    # (sorted by flags over the points: a fraction of the cost of a sort)
+    first = np.zeros(len(points), dtype=bool)
+    first[firsts] = True
+    return first.nonzero()[0]
 
 
-def _packed_groups(keys: np.ndarray, segments: np.ndarray) -> np.ndarray | None:
+def _packed_groups(cells: np.ndarray, segments: np.ndarray) -> np.ndarray | None:
     """Per point, its (segment, voxel) group's code above its position, in one int64: codes are equal
-    exactly where (segment, key) pairs are, so one int64 sort (SIMD; a lexsort of the two costs 3-4x)
-    groups them, each group's points in input order. None when the codes would not fit."""
-    # The key's three cell fields (voxel_keys': _BITS each), each less its smallest: a dense code.
-    fields = [segments, keys >> (2 * _BITS), (keys >> _BITS) & _MASK, keys & _MASK]
-    lows = [int(field.min()) for field in fields]
-    ranges = [int(field.max()) - low + 1 for field, low in zip(fields, lows)]
-    if math.prod(ranges).bit_length() + len(keys).bit_length() > 62:
+    exactly where (segment, cell) pairs are, so one int64 sort (SIMD; a lexsort of the two costs 3-4x)
+    groups them, each group's points in input order. None when the codes would not fit, or when the cells
+    span more than a key's field on some axis (cells that far apart may share a key: grouped by keys, as
+    :func:`voxel_keys` names them)."""
+    # The segment and the three cell coordinates, each less its smallest: a dense code.
+    low, high = column_min(cells), column_max(cells)
+    ranges = [int(segments[-1]) - int(segments[0]) + 1] + (high - low + 1).tolist()
+    if max(ranges[1:]) > 1 << _BITS or math.prod(ranges).bit_length() + len(cells).bit_length() > 62:
         return None
-    code = fields[0] - lows[0]
-    for field, low, size in zip(fields[1:], lows[1:], ranges[1:]):
-        code = code * size + (field - low)
-    return (code << len(keys).bit_length()) | np.arange(len(keys))
+    code = segments - segments[0]
+    for axis, size in enumerate(ranges[1:]):  # (column by column: an N x 3 array less a row costs several times more)
+        code = code * size + (cells[:, axis] - int(low[axis]))
+    return (code << len(cells).bit_length()) | np.arange(len(cells))
 
 
 def batched_voxel_grid_clusters(
