@@ -140,7 +140,9 @@ def invert(transform: np.ndarray) -> np.ndarray:
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply ``T_a_b`` to N x 3 points in frame b; returns float32 points in frame a."""
     points = np.asarray(points)
-    rotated = points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    rotated = points.astype(np.float64) @ transform[:3, :3].T
+    for axis in range(3):  # (the translation column by column: adding a row to N x 3 rows costs twice as much)
+        rotated[:, axis] += transform[axis, 3]
     return rotated.astype(np.float32)
 
 
