@@ -196,16 +196,19 @@ def _shapes(
     ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
     all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
-    xy = points[:, :2].astype(np.float64)
+    # (x and y copied column by column: N x 2 arithmetic on the x/y view of N x 3 rows, or on N x 2 rows,
+    # runs a loop of two per row)
+    xy = np.empty((len(points), 2))
+    xy[:, 0], xy[:, 1] = points[:, 0], points[:, 1]
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
     offset = xy - np.repeat(centres, sizes, axis=0)
-    distance2 = np.einsum("ij,ij->i", offset, offset)
+    distance2 = offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]  # (np.einsum's numbers)
     spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
         # (a 1-D sum: NumPy's pairwise summation, as ufunc.reduceat does not; then math.sqrt, exact as np.sqrt)
         spreads.append(math.sqrt(float(distance2[start : start + n].sum()) / n))
         if n >= 3:
-            mine = offset[start : start + n].copy()
+            mine = offset[start : start + n]  # (contiguous rows: the product of a copy)
             moments.append(mine.T @ mine)
             wide.append(k)
     footprints = [0.0] * len(sizes)
@@ -213,7 +216,7 @@ def _shapes(
         vectors = np.linalg.eigh(np.stack(moments))[1]
         # Each set's offsets along its axes (one product per set, as alone); the extents of all in one reduction.
         bounds = [(int(starts[k]), int(starts[k]) + int(sizes[k])) for k in wide]
-        along = [offset[a:b].copy() @ axes for (a, b), axes in zip(bounds, vectors)]
+        along = [offset[a:b] @ axes for (a, b), axes in zip(bounds, vectors)]
         along_sizes = sizes.take(wide)
         along_starts = np.cumsum(along_sizes) - along_sizes
         along = np.concatenate(along) if len(along) > 1 else along[0]
@@ -238,10 +241,12 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
     them. The whole object's top when nothing is that close."""
     starts = np.cumsum(sizes) - sizes
-    offset = points[:, :2] - np.repeat(centres, sizes, axis=0)
+    # (column by column: N x 2 arithmetic on the x/y view of N x 3 rows runs a loop of two per row)
+    dx = points[:, 0] - np.repeat(centres[:, 0], sizes)
+    dy = points[:, 1] - np.repeat(centres[:, 1], sizes)
     limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
     z = points[:, 2]
-    above = np.einsum("ij,ij->i", offset, offset) <= np.repeat(limit, sizes)
+    above = dx * dx + dy * dy <= np.repeat(limit, sizes)
     tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
     everything = np.maximum.reduceat(z, starts)
     has_above = np.logical_or.reduceat(above, starts)
