@@ -36,7 +36,7 @@ def column_medians(values: np.ndarray) -> np.ndarray:
 
 
 def _row_medians(columns: np.ndarray) -> np.ndarray:
-    """The median of each row of a D x N array (N >= 1), which is partitioned in place."""
+    """The median of each row of a D x N array (N >= 1; each row contiguous), which is partitioned in place."""
     n = columns.shape[1]
     half = n // 2
     if n % 2:
@@ -91,13 +91,13 @@ def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count
     (one dtype), without that array: the callers gather the columns they need from the scan's contiguous
     x/y/z (a fraction of the cost of gathering N x 3 rows); each segment's rows are partitioned as
     :func:`column_medians` partitions them (the same D x n array), so the same medians."""
-    rows = np.stack(columns)
+    rows = np.stack(columns)  # (a new array: its segments are partitioned in place)
     medians = np.full((count, len(rows)), np.nan, dtype=rows.dtype)
     ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
     start = 0
     for segment, end in enumerate(ends):
         if end > start:
-            medians[segment] = _row_medians(rows[:, start:end].copy())
+            medians[segment] = _row_medians(rows[:, start:end])
         start = end
     return medians
 
