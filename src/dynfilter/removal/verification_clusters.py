@@ -31,7 +31,6 @@ from .person_shape import thickness
 from .small_stats import (
     column_medians,
     key_values,
-    segment_column_medians,
     segment_medians,
     sortable_keys,
     sorted_members,
@@ -333,7 +332,10 @@ def object_clusters(
     seed_of = np.repeat(np.arange(count), seed_sizes)
     seed_all = np.concatenate(seed_sets) if count > 1 else seed_sets[0]
     seed_x, seed_y, seed_z = x.take(seed_all), y.take(seed_all), z.take(seed_all)
-    centres = segment_medians((seed_x, seed_y), seed_of, count)
+    seed_range = np.hypot(seed_x, seed_y)
+    # (the medians of the seeds' x, y and range from the sensor, each segment's three rows partitioned at once)
+    medians = segment_medians((seed_x, seed_y, seed_range), seed_of, count)
+    centres = medians[:, :2]
     offset_x, offset_y = seed_x - centres[:, 0].take(seed_of), seed_y - centres[:, 1].take(seed_of)
     farthest = np.maximum.reduceat(np.sqrt(offset_x * offset_x + offset_y * offset_y), seed_starts).tolist()
     reaches = [NEIGHBOURHOOD_RADIUS + float(f) for f in farthest]
@@ -385,9 +387,8 @@ def object_clusters(
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
-    seed_range = np.hypot(seed_x, seed_y)
     # (Python floats: the median, plus the radius, plus the gap, each rounded to float64, then float32)
-    behind = (segment_column_medians(seed_range[:, None], seed_of, count)[:, 0].astype(np.float64) + radii) + BEHIND_GAP
+    behind = (medians[:, 2].astype(np.float64) + radii) + BEHIND_GAP
     behind = behind.astype(np.float32)
     front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
     # (the pool's heights and ranges, computed once: the neighbourhoods overlap)
