@@ -110,14 +110,16 @@ def cluster_of_seeds(
     """
     count = len(sizes)
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(count), sizes)
-    low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
-    # (np.repeat of per-set values: the rows are in set order; the same as taking them by owner)
-    cells = np.floor((xy - np.repeat(low, sizes, axis=0)) / voxel).astype(np.int64)
-    shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
+    # (x and y column by column: N x 2 arithmetic runs a loop of two per row; np.repeat of per-set values:
+    # the rows are in set order)
+    x_cells, y_cells = (
+        np.floor((xy[:, axis] - np.repeat(np.minimum.reduceat(xy[:, axis], starts), sizes)) / voxel).astype(np.int64)
+        for axis in (0, 1)
+    )
+    rows, columns = np.maximum.reduceat(x_cells, starts) + 3, np.maximum.reduceat(y_cells, starts) + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
-    heights = shapes[:, 0] + 2 * reach + 1
-    width = int(shapes[:, 1].max())
+    heights = rows + 2 * reach + 1
+    width = int(columns.max())
     if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
         return np.concatenate(
             [
@@ -126,26 +128,32 @@ def cluster_of_seeds(
             ]
         )
     offsets = np.cumsum(heights) - heights
-    # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
-    flat = (cells[:, 0] + 1 + np.repeat(offsets, sizes)) * width + (cells[:, 1] + 1)
+    # Flat cell numbers (the grid's rows are x_cells + 1 after each set's offset, its columns y_cells + 1).
+    flat = x_cells * width + y_cells + np.repeat((offsets + 1) * width + 1, sizes)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid.reshape(-1)[flat] = True
     dilated = _square_dilation(grid, reach)
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
-        for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
+        for offset, height, set_width in zip(offsets.tolist(), rows.tolist(), columns.tolist()):
             inside[offset : offset + height, :set_width] = True
         dilated &= inside
-    labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
+    labels, label_count = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
     found = labels.reshape(-1).take(flat)
     seed_labels = found[is_seed]
     seed_counts = np.bincount(seed_labels)
-    seed_starts = np.concatenate(([0], np.cumsum(np.bincount(owner[is_seed], minlength=count))[:-1]))
-    first = np.minimum.reduceat(seed_labels, seed_starts).tolist()
-    last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
-    # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
-    best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
-    return found == np.repeat(best, sizes)
+    # Per set the smallest label of most seeds (np.argmax of its labels' seed counts: the first of the largest).
+    # A set's labels run from its first seed's label to the next set's (the grids are stacked along the
+    # raster's slowest axis); each set has a seed.
+    seeds_per_set = np.add.reduceat(is_seed, starts, dtype=np.int64)
+    seed_starts = np.cumsum(seeds_per_set) - seeds_per_set
+    first = np.minimum.reduceat(seed_labels, seed_starts)
+    bounds = np.concatenate(([0], first[1:]))  # (the labels before the first set's: none has a seed)
+    most = np.maximum.reduceat(seed_counts, bounds)
+    ties = (seed_counts == np.repeat(most, np.diff(bounds, append=len(seed_counts)))).nonzero()[0]
+    best = np.zeros(label_count + 1, dtype=bool)
+    best[ties.take(np.searchsorted(ties, first))] = True
+    return best.take(found)
 
 
 def _square_dilation(grid: np.ndarray, reach: int) -> np.ndarray:
@@ -299,7 +307,9 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
 def _xy(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """N x 2 x/y of the scan's points at ``indices``, from its x and y columns (two column gathers cost
     half of one N x 3 gather)."""
-    return np.stack((x.take(indices), y.take(indices)), axis=1)
+    xy = np.empty((len(indices), 2), dtype=x.dtype)
+    xy[:, 0], xy[:, 1] = x.take(indices), y.take(indices)
+    return xy
 
 
 def _span(bounds: tuple[int, int]) -> tuple[int, int]:
