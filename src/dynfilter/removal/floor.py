@@ -195,7 +195,9 @@ def pool_floor_heights(
     top = np.array([np.inf if c is None else c + band for c in ceilings]).astype(points.dtype)
     if pool_z is None:
         pool_z = points[:, 2].take(pool)
-    ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None]) & (distance2 <= dtype(outer_radius**2))
+    ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None])
+    if outer_radius < np.inf:  # (an infinite radius tests nothing: the distances are finite)
+        ring &= distance2 <= dtype(outer_radius**2)
     used = ring.any(axis=0).nonzero()[0]
     # The used columns ordered by height (equal keys are equal heights, whose order among themselves
     # changes nothing).

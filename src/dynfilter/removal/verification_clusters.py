@@ -450,7 +450,8 @@ def object_clusters(
     # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
     member_points = points.take(first_members, axis=0)
     highest = np.maximum.reduceat(member_points[:, 2], member_starts).tolist()
-    xy = member_points[:, :2].astype(np.float64).T.copy()
+    xy = np.empty((2, len(member_points)))  # (float64 x and y rows, copied column by column)
+    xy[0], xy[1] = member_points[:, 0], member_points[:, 1]
     extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
     diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
     bounds = list(zip(member_starts.tolist(), member_counts.tolist()))
