@@ -116,7 +116,8 @@ def sample_box_depths(
     sizes = rows_per_box * cols_per_box
     # Per-box values per pixel by np.repeat (the pixels are in box order): the same as indexing by box.
     box = np.repeat(np.arange(count), sizes)
-    local = np.arange(len(box)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    starts = np.cumsum(sizes) - sizes
+    local = np.arange(len(box)) - np.repeat(starts, sizes)
     width = np.repeat(cols_per_box, sizes)
     crop_rows = local // width
     crop_cols = local - crop_rows * width
@@ -134,9 +135,9 @@ def sample_box_depths(
             ]
         )
     valid = (np.isfinite(values) & (values > 0) & readable).nonzero()[0]
-    box, crop_rows, crop_cols = box[valid], crop_rows[valid], crop_cols[valid]
+    box, crop_rows, crop_cols = box.take(valid), crop_rows.take(valid), crop_cols.take(valid)
     found = np.bincount(box, minlength=count)
-    z = values[valid].astype(np.float32)
+    z = values.take(valid).astype(np.float32)
     # Per box, the crop's intrinsics: fx / s, (cx - c0) / s (as the single crop's CameraIntrinsics holds them).
     fx, fy = intrinsics.fx / stride.astype(np.float64), intrinsics.fy / stride.astype(np.float64)
     cx, cy = (intrinsics.cx - c0) / stride, (intrinsics.cy - r0) / stride
@@ -145,11 +146,10 @@ def sample_box_depths(
     points[:, 1] = (crop_rows - np.repeat(cy, found)) * z / np.repeat(fy, found)
     points[:, 2] = z
     pixels = np.empty((len(z), 2), dtype=np.int32)
-    pixels[:, 0], pixels[:, 1] = cols[valid], rows[valid]
+    pixels[:, 0], pixels[:, 1] = cols.take(valid), rows.take(valid)
     offsets = np.concatenate(([0], np.cumsum(found)))
-    return BoxSamples(
-        points, pixels, box, offsets, np.bincount(np.repeat(np.arange(count), sizes), weights=readable, minlength=count)
-    )
+    # (each box's readable samples counted in float64, as a bincount weighted by them counts them: exactly)
+    return BoxSamples(points, pixels, box, offsets, np.add.reduceat(readable, starts, dtype=np.float64))
 
 
 def inside_regions(pixels: np.ndarray, owner: np.ndarray, regions: list[PixelRegion]) -> np.ndarray:
