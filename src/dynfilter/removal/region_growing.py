@@ -177,7 +177,7 @@ def growth_problems(
     # (np.repeat of per-object values: the pool is in object order, the same as taking them by pool_of)
     dx = xs.take(pool) - np.repeat(centre[:, 0], pool_sizes)
     near = (dx * dx <= np.repeat(reach, pool_sizes)).nonzero()[0]
-    pool, pool_of, dx = pool[near], pool_of[near], dx[near]
+    pool, pool_of, dx = pool.take(near), pool_of.take(near), dx.take(near)
     dy, z = ys.take(pool) - centre[:, 1].take(pool_of), zs.take(pool)
     inside = (dx * dx + dy * dy <= reach[pool_of]) & (z >= base[pool_of]) & (z <= top[pool_of])
     inside = inside.nonzero()[0]  # (indices: NumPy's boolean indexing costs several times more)
@@ -194,19 +194,21 @@ def growth_problems(
     first[:1] = True
     np.not_equal(keys[1:], keys[:-1], out=first[1:])
     keys = keys[first]
-    nodes, node_of = keys % span, keys // span
-    node_sizes = np.bincount(node_of, minlength=count)
+    node_of = keys // span
+    nodes = keys - node_of * span
+    node_sizes = np.bincount(node_of, minlength=count).tolist()
     node_points = points.take(nodes, axis=0)
     middle = segment_column_medians(node_points[:, :2], node_of, count)
     ends = np.cumsum(node_sizes).tolist()
+    ring_slope = np.tan(np.radians(ring_spacing_deg))  # (once, not per object: the same number)
     growths = []
     for k in range(count):
-        if node_sizes[k] == seed_sizes[k]:
+        if node_sizes[k] == len(seeds[k]):
             growths.append(Growth(seeds[k]))
             continue
-        at = slice(ends[k] - int(node_sizes[k]), ends[k])
+        at = slice(ends[k] - node_sizes[k], ends[k])
         distance = float(np.linalg.norm(middle[k]))
-        vertical = max(2.0 * radius, 1.25 * distance * np.tan(np.radians(ring_spacing_deg)))
+        vertical = max(2.0 * radius, 1.25 * distance * ring_slope)
         cell = np.array([radius / 2.0, radius / 2.0, vertical / 2.0])
         growths.append(Growth(seeds[k], nodes[at], node_points[at], cell, min_seed_fraction))
     return growths
