@@ -51,7 +51,9 @@ def project_points(
     u = u + 0.5
     v = v + 0.5
     in_image = in_front & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
-    return Projection(np.stack([u, v], axis=1).astype(np.float32), depth.astype(np.float32), in_image)
+    uv = np.empty((len(u), 2), dtype=np.float32)  # (column by column: cheaper than stacking, then casting)
+    uv[:, 0], uv[:, 1] = u, v
+    return Projection(uv, depth.astype(np.float32), in_image)
 
 
 def in_view_mask(points_lidar: np.ndarray, cameras: list[CameraView]) -> np.ndarray:

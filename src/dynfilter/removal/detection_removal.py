@@ -435,8 +435,12 @@ class DetectionRemoval:
             view = items[group[0]].view
             seed_sizes = np.array([len(seeds[k]) for k in group])
             seed_all = np.concatenate([seeds[k] for k in group])
-            asked = np.isin(owner, group).nonzero()[0] if len(by_view) > 1 else np.arange(len(indices))
-            uv, depth, in_image = self.cameras.project(view, np.concatenate((seed_all, indices[asked])))
+            if len(by_view) > 1:
+                asked = np.isin(owner, group).nonzero()[0]
+                asked_indices = indices.take(asked)
+            else:
+                asked, asked_indices = np.arange(len(indices)), indices
+            uv, depth, in_image = self.cameras.project(view, np.concatenate((seed_all, asked_indices)))
             seed_depth, depth, in_image, uv = (
                 depth[: len(seed_all)],
                 depth[len(seed_all) :],
