@@ -92,6 +92,8 @@ GRID_CELL = 1.0
 #: Scans with fewer points are searched by one pass (measured: 0.04 vs 0.08 ms per neighbourhood on a
 #: 14k-point scan, 0.18 vs 0.04 ms on 120k points).
 GRID_MIN_POINTS = 30_000
+#: Boxes x points tested at once by :meth:`DetectionRemoval.points_in_boxes` (more: the boxes in groups).
+MAX_BOX_TESTS = 1_000_000
 
 
 @dataclass
@@ -266,10 +268,14 @@ class DetectionRemoval:
             pool = found.nonzero()[0]
         inside = np.zeros(len(pool), dtype=bool)
         columns = (x[pool], y[pool], z[pool])
-        for low, high in zip(lows, highs):
-            box = (columns[0] >= low[0]) & (columns[0] <= high[0])
-            box &= (columns[1] >= low[1]) & (columns[1] <= high[1])
-            inside |= box & (columns[2] >= low[2]) & (columns[2] <= high[2])
+        # Every box tested at once, axis by axis, on boxes x points matrices (boxes in groups when large).
+        group = max(1, MAX_BOX_TESTS // max(len(pool), 1))
+        for start in range(0, len(lows), group):
+            low, high = lows[start : start + group], highs[start : start + group]
+            box = (columns[0] >= low[:, :1]) & (columns[0] <= high[:, :1])
+            for axis in (1, 2):
+                box &= (columns[axis] >= low[:, axis : axis + 1]) & (columns[axis] <= high[:, axis : axis + 1])
+            inside |= box.any(axis=0)
         return pool[inside]
 
     def neighbourhoods_and_floors(
