@@ -312,13 +312,13 @@ class RgbdClusterRemoval(DetectionRemoval):
         item = job.item
         if labels.max(initial=-1) < 0:
             return points[:0]
-        clustered = labels >= 0
-        sizes = np.bincount(labels[clustered])
-        torso_hits = np.bincount(labels[clustered & on_torso], minlength=len(sizes))
+        torso_hits = np.bincount(labels[on_torso] + 1)[1:]  # (noise, -1, counted in the bin left out)
         if torso_hits.max(initial=0) > 0:
             # The cluster holding most of the torso's depth group is the object.
             best = int(np.argmax(torso_hits))
         else:
+            clustered = labels >= 0
+            sizes = np.bincount(labels[clustered])
             depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
             mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
             # Otherwise the nearest cluster that is not a crumb (background is behind the object).
