@@ -65,13 +65,14 @@ def match_clusters(
         voxel_of, counts = _voxel_numbers(voxel_keys(candidate_points, voxel_size))
         centroids = np.empty((len(counts), 3))
         for axis in range(3):  # a bin's sum runs over its points in input order, however the bins are numbered
-            centroids[:, axis] = np.bincount(voxel_of, weights=candidate_points[:, axis], minlength=len(counts))
-        centroids /= counts[:, None]
+            centroids[:, axis] = (
+                np.bincount(voxel_of, weights=candidate_points[:, axis], minlength=len(counts)) / counts
+            )
     else:
         voxel_of, centroids = np.arange(len(candidates)), candidate_points
     keys = list(clusters)
-    hit = _matched_voxels([clusters[key] for key in keys], centroids, radius)
-    return {key: candidates.take(hit[k][voxel_of].nonzero()[0]) for k, key in enumerate(keys)}
+    hit = _matched_voxels([clusters[key] for key in keys], centroids, radius).take(voxel_of, axis=1)  # per point
+    return {key: candidates.take(hit[k].nonzero()[0]) for k, key in enumerate(keys)}
 
 
 def _voxel_numbers(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
