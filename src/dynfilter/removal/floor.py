@@ -201,7 +201,7 @@ def pool_floor_heights(
     used = ring.any(axis=0).nonzero()[0]
     # The used columns ordered by height (equal keys are equal heights, whose order among themselves
     # changes nothing).
-    heights, order = sorted_with_order(sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64)))
+    heights, order = sorted_with_order(sortable_keys(pool_z.take(used)))
     flat = ring.take(used.take(order), axis=1).reshape(-1).nonzero()[0]
     of = flat // max(len(used), 1)
     keys = (of << 32) | heights.take(flat - of * len(used))

@@ -63,13 +63,17 @@ def sorted_percentile(ascending: np.ndarray, q: float) -> float:
     return float(a + difference * ascending.dtype.type(gamma))
 
 
-def sortable_keys(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+def sortable_keys(values: np.ndarray, segments: np.ndarray | None = None) -> np.ndarray:
     """int64 keys ordering float32 ``values`` by (segment, value): the segment in the high 32 bits, the
-    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment."""
+    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment.
+    Without ``segments``: all in segment 0."""
     bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
     # Negative values: all bits flipped; others: the sign bit set (an XOR with a per-value mask).
     flip = (np.uint32(0) - (bits >> np.uint32(31))) | np.uint32(0x80000000)
-    return (segments.astype(np.int64) << 32) | (bits ^ flip).astype(np.int64)
+    monotone = (bits ^ flip).astype(np.int64)
+    if segments is None:
+        return monotone
+    return (segments.astype(np.int64) << 32) | monotone
 
 
 def key_values(keys: np.ndarray) -> np.ndarray:
