@@ -40,7 +40,7 @@ pixels, the torso groups of all boxes from one sort keyed by box (:mod:`.box_gro
 downsampling keyed by (box, voxel), one transform, the floors of all neighbourhoods in one pass);
 the clustering of step 3 runs for all boxes in one labelling pass
 (:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
-alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
+alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_clusters`); the
 matching of step 5 (:mod:`.cluster_matching`) looks at one union of candidate points and one
 KD-tree of all clusters. Every batched step computes what the per-box one did, with the same
 float operations (tests/test_removal_batching.py, tests/test_removal_batched.py).
@@ -167,8 +167,7 @@ class RgbdClusterRemoval(DetectionRemoval):
                 jobs.append(job)
         separate_crowds(self, lidar_only, seeds, self.fallback)
         # The clustering of every box of the frame in one labelling pass (voxel grid), then each box's object.
-        for job, labels in zip(jobs, self.cluster_all(jobs)):
-            cluster = self.object_cluster(job, labels)
+        for job, cluster in zip(jobs, self.object_clusters(jobs, self.cluster_all(jobs))):
             if len(cluster):
                 clusters[job.item.index] = cluster
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
@@ -226,7 +225,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         job = self.camera_points(item)
         if job is None or job.points is None:
             return None if job is None else np.empty((0, 3), dtype=np.float32)
-        return self.object_cluster(job, self.cluster_all([job])[0])
+        return self.object_clusters([job], self.cluster_all([job]))[0]
 
     def camera_points(self, item: DetectionItem) -> ClusterJob | None:
         """The first half of :meth:`camera_cluster`: the box's RGB-D points to cluster, and the eps.
@@ -306,29 +305,50 @@ class RgbdClusterRemoval(DetectionRemoval):
             jobs.append(ClusterJob(item, points[at], points_camera[at], on_torso[at], eps))
         return jobs
 
-    def object_cluster(self, job: ClusterJob, labels: np.ndarray) -> np.ndarray:
-        """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
-        points, points_camera, on_torso, view = job.points, job.points_camera, job.on_torso, job.item.view
-        item = job.item
+    def object_clusters(self, jobs: list[ClusterJob], labels: list[np.ndarray]) -> list[np.ndarray]:
+        """The second half of :meth:`camera_cluster` for several boxes: each job's object cluster among its
+        points, labelled ``labels[j]``. The torso's hits of every job's clusters are counted together."""
+        if not jobs:
+            return []
+        sizes = [len(job_labels) for job_labels in labels]
+        starts = np.cumsum(sizes) - sizes
+        every = np.concatenate(labels) if len(labels) > 1 else labels[0]
+        # Each job's bins: its noise (-1), then its clusters; the cluster holding most of the torso's depth
+        # group is the object (the first of equal counts: np.argmax's), none when no cluster holds any.
+        widths = np.maximum.reduceat(every, starts) + 2
+        bins = np.cumsum(widths) - widths
+        binned = every + np.repeat(bins + 1, sizes)
+        on_torso = np.concatenate([job.on_torso for job in jobs]) if len(jobs) > 1 else jobs[0].on_torso
+        hits = np.bincount(binned[on_torso], minlength=int(bins[-1] + widths[-1]))
+        hits[bins] = 0
+        most = np.maximum.reduceat(hits, bins)
+        ties = (hits == np.repeat(most, widths)).nonzero()[0]
+        best = ties.take(np.searchsorted(ties, bins)) - bins - 1
+        clusters = []
+        for job, job_labels, label, held in zip(jobs, labels, best.tolist(), (most > 0).tolist()):
+            label = label if held else self._nearest_cluster(job, job_labels)
+            if label is None:
+                clusters.append(job.points[:0])
+                continue
+            cluster = job.points.take((job_labels == label).nonzero()[0], axis=0)
+            if self.compensate_motion:
+                view, class_name = job.item.view, job.item.detection.class_name
+                displacement = self.object_displacement(view, class_name, column_medians(cluster))
+                cluster = (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+            clusters.append(cluster)
+        return clusters
+
+    def _nearest_cluster(self, job: ClusterJob, labels: np.ndarray) -> int | None:
+        """The label of the nearest cluster that is not a crumb (background is behind the object), for a
+        box whose torso no cluster holds; None when every point is noise."""
         if labels.max(initial=-1) < 0:
-            return points[:0]
-        torso_hits = np.bincount(labels[on_torso] + 1)[1:]  # (noise, -1, counted in the bin left out)
-        if torso_hits.max(initial=0) > 0:
-            # The cluster holding most of the torso's depth group is the object.
-            best = int(np.argmax(torso_hits))
-        else:
-            clustered = labels >= 0
-            sizes = np.bincount(labels[clustered])
-            depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
-            mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
-            # Otherwise the nearest cluster that is not a crumb (background is behind the object).
-            mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
-            best = int(np.argmin(mean_depth))
-        cluster = points.take((labels == best).nonzero()[0], axis=0)
-        if not self.compensate_motion:
-            return cluster
-        displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
-        return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+            return None
+        clustered = labels >= 0
+        sizes = np.bincount(labels[clustered])
+        depth_sum = np.bincount(labels[clustered], weights=job.points_camera[clustered, 2], minlength=len(sizes))
+        mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
+        mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
+        return int(np.argmin(mean_depth))
 
 
 @dataclass
