@@ -274,12 +274,13 @@ class RgbdClusterRemoval(DetectionRemoval):
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
         placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
+        rough_xy, rough_z = rough[:, :2].astype(np.float64), rough[:, 2].tolist()  # (all boxes' at once)
         neighbours, floors = self.neighbourhoods_and_floors(
-            rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
+            rough[placed, :2], [items[b].size for b in placed], [rough_z[b] for b in placed]
         )
         for b, near, floor in zip(placed, neighbours, floors):
             item, torso = items[b], torsos[b]
-            self.floor_hints[item.index] = (np.asarray(rough[b, :2], dtype=np.float64), near, floor)
+            self.floor_hints[item.index] = (rough_xy[b], near, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
             low[b], high[b] = torso.near - reach, torso.far + reach
             if floor is not None:
