@@ -481,8 +481,12 @@ def object_clusters(
     member_points = points.take(all_members, axis=0)
     middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
-    owner = np.repeat(np.arange(len(found)), member_sizes)
-    ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
+    if member_sizes.tolist() == [len(members) for members in member_sets]:
+        # every object kept whole: its members as they came (each set of them sorted, as the pool is)
+        ordered = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
+    else:
+        owner = np.repeat(np.arange(len(found)), member_sizes)
+        ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
     ends = np.cumsum(member_sizes).tolist()
     for j, k in enumerate(found):
         results[k] = ObjectCluster(
