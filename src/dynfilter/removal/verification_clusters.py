@@ -30,7 +30,6 @@ from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .person_shape import thickness
 from .small_stats import (
     column_medians,
-    key_values,
     segment_medians,
     sortable_keys,
     sorted_members,
@@ -275,8 +274,9 @@ def _vertically_connected(
     members = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
     owner = np.repeat(np.arange(len(member_sets)), sizes)
     # (an object with equal heights is handled alone: the order among equal keys changes nothing here)
-    keys, order = sorted_with_order(sortable_keys(z.take(members), owner))
-    heights, of = key_values(keys), keys >> 32
+    member_z = z.take(members)
+    keys, order = sorted_with_order(sortable_keys(member_z, owner))
+    heights, of = member_z.take(order), keys >> 32  # (the keys' values, as key_values gives them back)
     # (-0 and +0 are neighbours in the keys' order and equal as heights: a tie)
     gap_or_tie = (heights[1:] - heights[:-1] > VERTICAL_GAP) | (heights[1:] == heights[:-1])
     alone = set(of[1:].take((gap_or_tie & (of[1:] == of[:-1])).nonzero()[0]).tolist())
