@@ -107,13 +107,20 @@ def cluster_of_seeds(
     empty rows between them, so their dilations never touch: each set's labels are its own, numbered in
     the same order as on its own grid (the first axis is the raster's slowest).
     """
+    return _cluster_of_seeds(xy[:, 0].copy(), xy[:, 1].copy(), is_seed, sizes, voxel, tolerance)
+
+
+def _cluster_of_seeds(
+    x: np.ndarray, y: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
+) -> np.ndarray:
+    """:func:`cluster_of_seeds` of the points' float32 x and y, each contiguous (the arithmetic runs along
+    them: N x 2 arithmetic runs a loop of two per row)."""
     count = len(sizes)
     starts = np.cumsum(sizes) - sizes
-    # (x and y column by column: N x 2 arithmetic runs a loop of two per row; np.repeat of per-set values:
-    # the rows are in set order)
+    # (np.repeat of per-set values: the rows are in set order)
     x_cells, y_cells = (
-        np.floor((xy[:, axis] - np.repeat(np.minimum.reduceat(xy[:, axis], starts), sizes)) / voxel).astype(np.int64)
-        for axis in (0, 1)
+        np.floor((values - np.repeat(np.minimum.reduceat(values, starts), sizes)) / voxel).astype(np.int64)
+        for values in (x, y)
     )
     rows, columns = np.maximum.reduceat(x_cells, starts) + 3, np.maximum.reduceat(y_cells, starts) + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
@@ -122,7 +129,7 @@ def cluster_of_seeds(
     if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
         return np.concatenate(
             [
-                cluster_of_seeds(xy[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
+                _cluster_of_seeds(x[s : s + n], y[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
                 for k, (s, n) in enumerate(zip(starts.tolist(), sizes.tolist()))
             ]
         )
@@ -304,14 +311,6 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
     return members[order[starts[run] : ends[run]]]
 
 
-def _xy(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """N x 2 x/y of the scan's points at ``indices``, from its x and y columns (two column gathers cost
-    half of one N x 3 gather)."""
-    xy = np.empty((len(indices), 2), dtype=x.dtype)
-    xy[:, 0], xy[:, 1] = x.take(indices), y.take(indices)
-    return xy
-
-
 def _span(bounds: tuple[int, int]) -> tuple[int, int]:
     """(start, end) of a (start, count) segment."""
     return bounds[0], bounds[0] + bounds[1]
@@ -434,8 +433,9 @@ def object_clusters(
         chosen = with_seed.take(candidate_owner).nonzero()[0]
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
-    chosen = cluster_of_seeds(
-        _xy(x, y, all_candidates),
+    chosen = _cluster_of_seeds(
+        x.take(all_candidates),
+        y.take(all_candidates),
         is_seed,
         candidate_sizes,
         params.voxel_size,
@@ -466,8 +466,10 @@ def object_clusters(
     member_sets = [first_members[slice(*_span(b))] for b in bounds]
     if splits:
         split_members = [member_sets[j] for j in splits]
-        split = cluster_of_seeds(
-            _xy(x, y, np.concatenate(split_members)),
+        split_all = np.concatenate(split_members)
+        split = _cluster_of_seeds(
+            x.take(split_all),
+            y.take(split_all),
             np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
             np.array([len(members) for members in split_members]),
             min(params.voxel_size, 0.05),
