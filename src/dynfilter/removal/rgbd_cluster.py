@@ -71,7 +71,7 @@ from .cluster_matching import bounding_boxes, match_clusters
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 from .frustum import FrustumParams, frustum_seeds, separate_crowds
 from .region_growing import slab_components, stacked_components
-from .small_stats import column_medians, segment_column_medians
+from .small_stats import column_medians, segment_row_medians
 
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
@@ -263,7 +263,8 @@ class RgbdClusterRemoval(DetectionRemoval):
         depth = points_camera[:, 2]
         on_torso = (depth >= np.repeat(near, found)) & (depth <= np.repeat(far, found))  # (samples in box order)
         torso_rows = on_torso.nonzero()[0]
-        rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
+        # (the torso samples' x, y and z rows gathered at once: a D x N take of the transposed points)
+        rough = segment_row_medians(points.T.take(torso_rows, axis=1), box.take(torso_rows), count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
         points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
         box, on_torso = box[keep], on_torso[keep]

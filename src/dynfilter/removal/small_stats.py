@@ -22,6 +22,7 @@ __all__ = [
     "key_values",
     "segment_column_medians",
     "segment_medians",
+    "segment_row_medians",
     "sorted_members",
     "sorted_with_order",
     "split_by_counts",
@@ -87,15 +88,20 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
     """:func:`column_medians` of the rows of each segment (``segments``: N ascending ids in [0, count)),
     count x D; rows of empty segments are NaN. (A partition per segment: on a few hundred rows each that
     costs less than one sort of all of them.)"""
-    return segment_medians(tuple(values.T), segments, count)
+    return segment_row_medians(values.T.copy(), segments, count)
 
 
 def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count: int) -> np.ndarray:
     """:func:`segment_column_medians` of the N x D array whose columns are the D 1-D arrays ``columns``
     (one dtype), without that array: the callers gather the columns they need from the scan's contiguous
-    x/y/z (a fraction of the cost of gathering N x 3 rows); each segment's rows are partitioned as
-    :func:`column_medians` partitions them (the same D x n array), so the same medians."""
-    rows = np.stack(columns)  # (a new array: its segments are partitioned in place)
+    x/y/z (a fraction of the cost of gathering N x 3 rows)."""
+    return segment_row_medians(np.stack(columns), segments, count)
+
+
+def segment_row_medians(rows: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`segment_column_medians` of the N x D array whose transpose is ``rows`` (D x N, C-contiguous;
+    partitioned in place): each segment's rows are partitioned as :func:`column_medians` partitions them
+    (the same D x n array), so the same medians."""
     medians = np.full((count, len(rows)), np.nan, dtype=rows.dtype)
     ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
     start = 0
