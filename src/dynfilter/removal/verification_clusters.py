@@ -114,10 +114,9 @@ def _cluster_of_seeds(
     x: np.ndarray, y: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
 ) -> np.ndarray:
     """:func:`cluster_of_seeds` of the points' float32 x and y, each contiguous (the arithmetic runs along
-    them: N x 2 arithmetic runs a loop of two per row)."""
+    them; per-set values are repeated over the rows, which are in set order)."""
     count = len(sizes)
     starts = np.cumsum(sizes) - sizes
-    # (np.repeat of per-set values: the rows are in set order)
     x_cells, y_cells = (
         np.floor((values - np.repeat(np.minimum.reduceat(values, starts), sizes)) / voxel).astype(np.int64)
         for values in (x, y)
@@ -148,11 +147,9 @@ def _cluster_of_seeds(
     found = labels.reshape(-1).take(flat)
     seed_labels = found[is_seed]
     seed_counts = np.bincount(seed_labels)
-    # Per set the smallest label of most seeds (np.argmax of its labels' seed counts: the first of the largest).
-    # A set's labels run from its first seed's label to the next set's (the grids are stacked along the
-    # raster's slowest axis); each set has a seed.
-    seeds_per_set = np.add.reduceat(is_seed, starts, dtype=np.int64)
-    seed_starts = np.cumsum(seeds_per_set) - seeds_per_set
+    # Per set the smallest label of most seeds (np.argmax's: the first of the largest). A set's labels run from
+    # its first seed's label to the next set's (grids stacked along the raster's slowest axis; each has a seed).
+    seed_starts = np.concatenate(([0], np.cumsum(np.add.reduceat(is_seed, starts, dtype=np.int64))[:-1]))
     first = np.minimum.reduceat(seed_labels, seed_starts)
     bounds = np.concatenate(([0], first[1:]))  # (the labels before the first set's: none has a seed)
     most = np.maximum.reduceat(seed_counts, bounds)
@@ -209,8 +206,7 @@ def _shapes(
     ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
     all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
-    # (x and y copied column by column: N x 2 arithmetic on the x/y view of N x 3 rows, or on N x 2 rows,
-    # runs a loop of two per row)
+    # (x and y copied column by column: arithmetic on N x 2 rows runs a loop of two per row)
     xy = np.empty((len(points), 2))
     xy[:, 0], xy[:, 1] = points[:, 0], points[:, 1]
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
@@ -397,8 +393,7 @@ def object_clusters(
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
     # (Python floats: the median, plus the radius, plus the gap, each rounded to float64, then float32)
-    behind = (medians[:, 2].astype(np.float64) + radii) + BEHIND_GAP
-    behind = behind.astype(np.float32)
+    behind = ((medians[:, 2].astype(np.float64) + radii) + BEHIND_GAP).astype(np.float32)
     front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
     # (the pool's heights and ranges, computed once: the neighbourhoods overlap)
     pool_range = np.hypot(pool_x, pool_y)
@@ -433,13 +428,9 @@ def object_clusters(
         chosen = with_seed.take(candidate_owner).nonzero()[0]
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
+    candidate_x, candidate_y = x.take(all_candidates), y.take(all_candidates)
     chosen = _cluster_of_seeds(
-        x.take(all_candidates),
-        y.take(all_candidates),
-        is_seed,
-        candidate_sizes,
-        params.voxel_size,
-        params.cluster_tolerance,
+        candidate_x, candidate_y, is_seed, candidate_sizes, params.voxel_size, params.cluster_tolerance
     )
     chosen = chosen.nonzero()[0]
     member_owner = np.repeat(np.arange(len(found)), candidate_sizes).take(chosen)
@@ -483,12 +474,13 @@ def object_clusters(
     member_points = points.take(all_members, axis=0)
     middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
+    # Each object's members sorted: as they came when every object is kept whole (each set came sorted, as
+    # the pool is), else by one sort of (object, index) keys.
     if member_sizes.tolist() == [len(members) for members in member_sets]:
-        # every object kept whole: its members as they came (each set of them sorted, as the pool is)
         ordered = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
     else:
         owner = np.repeat(np.arange(len(found)), member_sizes)
-        ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
+        ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF
     ends = np.cumsum(member_sizes).tolist()
     for j, k in enumerate(found):
         results[k] = ObjectCluster(
