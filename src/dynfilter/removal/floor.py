@@ -195,11 +195,13 @@ def pool_floor_heights(
     top = np.array([np.inf if c is None else c + band for c in ceilings]).astype(points.dtype)
     if pool_z is None:
         pool_z = points[:, 2].take(pool)
-    ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None]) & (distance2 <= dtype(outer_radius**2))
+    ring = inside & (pool_z <= top[:, None]) & (distance2 >= inner[:, None])
+    if outer_radius < np.inf:  # (an infinite radius tests nothing: the distances are finite)
+        ring &= distance2 <= dtype(outer_radius**2)
     used = ring.any(axis=0).nonzero()[0]
     # The used columns ordered by height (equal keys are equal heights, whose order among themselves
     # changes nothing).
-    heights, order = sorted_with_order(sortable_keys(pool_z.take(used), np.zeros(len(used), dtype=np.int64)))
+    heights, order = sorted_with_order(sortable_keys(pool_z.take(used)))
     flat = ring.take(used.take(order), axis=1).reshape(-1).nonzero()[0]
     of = flat // max(len(used), 1)
     keys = (of << 32) | heights.take(flat - of * len(used))

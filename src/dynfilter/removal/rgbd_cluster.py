@@ -40,7 +40,7 @@ pixels, the torso groups of all boxes from one sort keyed by box (:mod:`.box_gro
 downsampling keyed by (box, voxel), one transform, the floors of all neighbourhoods in one pass);
 the clustering of step 3 runs for all boxes in one labelling pass
 (:func:`batched_voxel_grid_clusters`; each box's labels are exactly those of clustering it
-alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_cluster`); the
+alone), then each box's object is chosen (:meth:`RgbdClusterRemoval.object_clusters`); the
 matching of step 5 (:mod:`.cluster_matching`) looks at one union of candidate points and one
 KD-tree of all clusters. Every batched step computes what the per-box one did, with the same
 float operations (tests/test_removal_batching.py, tests/test_removal_batched.py).
@@ -63,7 +63,7 @@ import numpy as np
 from dynfilter.open3d_loader import o3d
 
 from ..geometry import invert, transform_points
-from ..pointcloud import _BITS, _MASK, voxel_keys  # (the layout of voxel_keys' keys)
+from ..pointcloud import _BITS, cell_keys, column_max, column_min, voxel_cells  # (_BITS: a key's field)
 from ..providers import option
 from .box_groups import box_object_groups
 from .camera_inputs import sample_box_depths
@@ -71,7 +71,7 @@ from .cluster_matching import bounding_boxes, match_clusters
 from .detection_removal import DetectionItem, DetectionRemoval, DetectionRemovalParams
 from .frustum import FrustumParams, frustum_seeds, separate_crowds
 from .region_growing import slab_components, stacked_components
-from .small_stats import column_medians, segment_column_medians
+from .small_stats import column_medians, segment_row_medians
 
 __all__ = ["RgbdClusterParams", "RgbdClusterRemovalParams", "RgbdClusterRemoval", "match_clusters"]
 
@@ -167,8 +167,7 @@ class RgbdClusterRemoval(DetectionRemoval):
                 jobs.append(job)
         separate_crowds(self, lidar_only, seeds, self.fallback)
         # The clustering of every box of the frame in one labelling pass (voxel grid), then each box's object.
-        for job, labels in zip(jobs, self.cluster_all(jobs)):
-            cluster = self.object_cluster(job, labels)
+        for job, cluster in zip(jobs, self.object_clusters(jobs, self.cluster_all(jobs))):
             if len(cluster):
                 clusters[job.item.index] = cluster
         # Every LiDAR point a cluster can match is inside its bounding box widened by the radius (and a
@@ -226,7 +225,7 @@ class RgbdClusterRemoval(DetectionRemoval):
         job = self.camera_points(item)
         if job is None or job.points is None:
             return None if job is None else np.empty((0, 3), dtype=np.float32)
-        return self.object_cluster(job, self.cluster_all([job])[0])
+        return self.object_clusters([job], self.cluster_all([job]))[0]
 
     def camera_points(self, item: DetectionItem) -> ClusterJob | None:
         """The first half of :meth:`camera_cluster`: the box's RGB-D points to cluster, and the eps.
@@ -264,7 +263,8 @@ class RgbdClusterRemoval(DetectionRemoval):
         depth = points_camera[:, 2]
         on_torso = (depth >= np.repeat(near, found)) & (depth <= np.repeat(far, found))  # (samples in box order)
         torso_rows = on_torso.nonzero()[0]
-        rough = segment_column_medians(points.take(torso_rows, axis=0), box.take(torso_rows), count)
+        # (the torso samples' x, y and z rows gathered at once: a D x N take of the transposed points)
+        rough = segment_row_medians(points.T.take(torso_rows, axis=1), box.take(torso_rows), count)
         keep = segment_voxel_downsample(points_camera, box, self.camera_voxel_size)
         points, points_camera = points.take(keep, axis=0), points_camera.take(keep, axis=0)
         box, on_torso = box[keep], on_torso[keep]
@@ -275,12 +275,13 @@ class RgbdClusterRemoval(DetectionRemoval):
         high = np.full(count, np.inf, dtype=np.float32)
         above = np.full(count, -np.inf, dtype=np.float32)
         placed = [b for b, torso in enumerate(torsos) if torso is not None and enough[b]]
+        rough_xy, rough_z = rough[:, :2].astype(np.float64), rough[:, 2].tolist()  # (all boxes' at once)
         neighbours, floors = self.neighbourhoods_and_floors(
-            rough[placed, :2], [items[b].size for b in placed], [float(rough[b, 2]) for b in placed]
+            rough[placed, :2], [items[b].size for b in placed], [rough_z[b] for b in placed]
         )
         for b, near, floor in zip(placed, neighbours, floors):
             item, torso = items[b], torsos[b]
-            self.floor_hints[item.index] = (np.asarray(rough[b, :2], dtype=np.float64), near, floor)
+            self.floor_hints[item.index] = (rough_xy[b], near, floor)
             reach = 2.0 * item.size.horizontal_radius + 2.0 * self.cluster_eps
             low[b], high[b] = torso.near - reach, torso.far + reach
             if floor is not None:
@@ -306,29 +307,50 @@ class RgbdClusterRemoval(DetectionRemoval):
             jobs.append(ClusterJob(item, points[at], points_camera[at], on_torso[at], eps))
         return jobs
 
-    def object_cluster(self, job: ClusterJob, labels: np.ndarray) -> np.ndarray:
-        """The second half of :meth:`camera_cluster`: the object's cluster among the labelled points."""
-        points, points_camera, on_torso, view = job.points, job.points_camera, job.on_torso, job.item.view
-        item = job.item
+    def object_clusters(self, jobs: list[ClusterJob], labels: list[np.ndarray]) -> list[np.ndarray]:
+        """The second half of :meth:`camera_cluster` for several boxes: each job's object cluster among its
+        points, labelled ``labels[j]``. The torso's hits of every job's clusters are counted together."""
+        if not jobs:
+            return []
+        sizes = [len(job_labels) for job_labels in labels]
+        starts = np.cumsum(sizes) - sizes
+        every = np.concatenate(labels) if len(labels) > 1 else labels[0]
+        # Each job's bins: its noise (-1), then its clusters; the cluster holding most of the torso's depth
+        # group is the object (the first of equal counts: np.argmax's), none when no cluster holds any.
+        widths = np.maximum.reduceat(every, starts) + 2
+        bins = np.cumsum(widths) - widths
+        binned = every + np.repeat(bins + 1, sizes)
+        on_torso = np.concatenate([job.on_torso for job in jobs]) if len(jobs) > 1 else jobs[0].on_torso
+        hits = np.bincount(binned[on_torso], minlength=int(bins[-1] + widths[-1]))
+        hits[bins] = 0
+        most = np.maximum.reduceat(hits, bins)
+        ties = (hits == np.repeat(most, widths)).nonzero()[0]
+        best = ties.take(np.searchsorted(ties, bins)) - bins - 1
+        clusters = []
+        for job, job_labels, label, held in zip(jobs, labels, best.tolist(), (most > 0).tolist()):
+            label = label if held else self._nearest_cluster(job, job_labels)
+            if label is None:
+                clusters.append(job.points[:0])
+                continue
+            cluster = job.points.take((job_labels == label).nonzero()[0], axis=0)
+            if self.compensate_motion:
+                view, class_name = job.item.view, job.item.detection.class_name
+                displacement = self.object_displacement(view, class_name, column_medians(cluster))
+                cluster = (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+            clusters.append(cluster)
+        return clusters
+
+    def _nearest_cluster(self, job: ClusterJob, labels: np.ndarray) -> int | None:
+        """The label of the nearest cluster that is not a crumb (background is behind the object), for a
+        box whose torso no cluster holds; None when every point is noise."""
         if labels.max(initial=-1) < 0:
-            return points[:0]
+            return None
         clustered = labels >= 0
         sizes = np.bincount(labels[clustered])
-        torso_hits = np.bincount(labels[clustered & on_torso], minlength=len(sizes))
-        if torso_hits.max(initial=0) > 0:
-            # The cluster holding most of the torso's depth group is the object.
-            best = int(np.argmax(torso_hits))
-        else:
-            depth_sum = np.bincount(labels[clustered], weights=points_camera[clustered, 2], minlength=len(sizes))
-            mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
-            # Otherwise the nearest cluster that is not a crumb (background is behind the object).
-            mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
-            best = int(np.argmin(mean_depth))
-        cluster = points.take((labels == best).nonzero()[0], axis=0)
-        if not self.compensate_motion:
-            return cluster
-        displacement = self.object_displacement(view, item.detection.class_name, column_medians(cluster))
-        return (cluster + displacement.astype(np.float32)) if np.any(displacement) else cluster
+        depth_sum = np.bincount(labels[clustered], weights=job.points_camera[clustered, 2], minlength=len(sizes))
+        mean_depth = np.where(sizes > 0, depth_sum / np.maximum(sizes, 1), np.inf)
+        mean_depth[sizes < self.min_cluster_fraction * sizes.max()] = np.inf
+        return int(np.argmin(mean_depth))
 
 
 @dataclass
@@ -352,34 +374,41 @@ def segment_voxel_downsample(points: np.ndarray, segments: np.ndarray, voxel_siz
     the sorted indices of the first point of every (segment, voxel)."""
     if len(points) == 0 or voxel_size <= 0:
         return np.arange(len(points), dtype=np.int64)
-    keys = voxel_keys(points, voxel_size)
-    packed = _packed_groups(keys, segments) if len(points) >= PACKED_MIN_POINTS else None
+    cells = voxel_cells(points, voxel_size)
+    packed = _packed_groups(cells, segments) if len(points) >= PACKED_MIN_POINTS else None
     if packed is None:
+        keys = cell_keys(cells)
         order = np.lexsort((keys, segments))  # stable: each run of equal (segment, key) starts at its first point
         keys, segments = keys[order], segments[order]
         starts = np.concatenate(([True], (keys[1:] != keys[:-1]) | (segments[1:] != segments[:-1])))
-        return np.sort(order[starts])
-    packed.sort()  # each run of one (segment, voxel) starts at its first point: positions are the low bits
-    shift = len(points).bit_length()
-    groups = packed >> shift
-    starts = np.concatenate(([True], groups[1:] != groups[:-1]))
-    return np.sort(packed[starts] & ((1 << shift) - 1))
+        firsts = order[starts]
+    else:
+        packed.sort()  # each run of one (segment, voxel) starts at its first point: positions are the low bits
+        shift = len(points).bit_length()
+        groups = packed >> shift
+        starts = np.concatenate(([True], groups[1:] != groups[:-1]))
+        firsts = packed[starts] & ((1 << shift) - 1)
+    # (sorted by flags over the points: a fraction of the cost of a sort)
+    first = np.zeros(len(points), dtype=bool)
+    first[firsts] = True
+    return first.nonzero()[0]
 
 
-def _packed_groups(keys: np.ndarray, segments: np.ndarray) -> np.ndarray | None:
+def _packed_groups(cells: np.ndarray, segments: np.ndarray) -> np.ndarray | None:
     """Per point, its (segment, voxel) group's code above its position, in one int64: codes are equal
-    exactly where (segment, key) pairs are, so one int64 sort (SIMD; a lexsort of the two costs 3-4x)
-    groups them, each group's points in input order. None when the codes would not fit."""
-    # The key's three cell fields (voxel_keys': _BITS each), each less its smallest: a dense code.
-    fields = [segments, keys >> (2 * _BITS), (keys >> _BITS) & _MASK, keys & _MASK]
-    lows = [int(field.min()) for field in fields]
-    ranges = [int(field.max()) - low + 1 for field, low in zip(fields, lows)]
-    if math.prod(ranges).bit_length() + len(keys).bit_length() > 62:
+    exactly where (segment, cell) pairs are, so one int64 sort (SIMD; a lexsort of the two costs 3-4x)
+    groups them, each group's points in input order. None when the codes would not fit, or when the cells
+    span more than a key's field on some axis (cells that far apart may share a key: grouped by keys, as
+    :func:`voxel_keys` names them)."""
+    # The segment and the three cell coordinates, each less its smallest: a dense code.
+    low, high = column_min(cells), column_max(cells)
+    ranges = [int(segments[-1]) - int(segments[0]) + 1] + (high - low + 1).tolist()
+    if max(ranges[1:]) > 1 << _BITS or math.prod(ranges).bit_length() + len(cells).bit_length() > 62:
         return None
-    code = fields[0] - lows[0]
-    for field, low, size in zip(fields[1:], lows[1:], ranges[1:]):
-        code = code * size + (field - low)
-    return (code << len(keys).bit_length()) | np.arange(len(keys))
+    code = segments - segments[0]
+    for axis, size in enumerate(ranges[1:]):  # (column by column: an N x 3 array less a row costs several times more)
+        code = code * size + (cells[:, axis] - int(low[axis]))
+    return (code << len(cells).bit_length()) | np.arange(len(cells))
 
 
 def batched_voxel_grid_clusters(

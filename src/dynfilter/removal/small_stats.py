@@ -22,6 +22,7 @@ __all__ = [
     "key_values",
     "segment_column_medians",
     "segment_medians",
+    "segment_row_medians",
     "sorted_members",
     "sorted_with_order",
     "split_by_counts",
@@ -36,7 +37,7 @@ def column_medians(values: np.ndarray) -> np.ndarray:
 
 
 def _row_medians(columns: np.ndarray) -> np.ndarray:
-    """The median of each row of a D x N array (N >= 1), which is partitioned in place."""
+    """The median of each row of a D x N array (N >= 1; each row contiguous), which is partitioned in place."""
     n = columns.shape[1]
     half = n // 2
     if n % 2:
@@ -63,13 +64,17 @@ def sorted_percentile(ascending: np.ndarray, q: float) -> float:
     return float(a + difference * ascending.dtype.type(gamma))
 
 
-def sortable_keys(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+def sortable_keys(values: np.ndarray, segments: np.ndarray | None = None) -> np.ndarray:
     """int64 keys ordering float32 ``values`` by (segment, value): the segment in the high 32 bits, the
-    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment."""
+    value's bits made monotone (IEEE order) in the low ones -- one integer sort sorts every segment.
+    Without ``segments``: all in segment 0."""
     bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
     # Negative values: all bits flipped; others: the sign bit set (an XOR with a per-value mask).
     flip = (np.uint32(0) - (bits >> np.uint32(31))) | np.uint32(0x80000000)
-    return (segments.astype(np.int64) << 32) | (bits ^ flip).astype(np.int64)
+    monotone = (bits ^ flip).astype(np.int64)
+    if segments is None:
+        return monotone
+    return (segments.astype(np.int64) << 32) | monotone
 
 
 def key_values(keys: np.ndarray) -> np.ndarray:
@@ -83,21 +88,26 @@ def segment_column_medians(values: np.ndarray, segments: np.ndarray, count: int)
     """:func:`column_medians` of the rows of each segment (``segments``: N ascending ids in [0, count)),
     count x D; rows of empty segments are NaN. (A partition per segment: on a few hundred rows each that
     costs less than one sort of all of them.)"""
-    return segment_medians(tuple(values.T), segments, count)
+    return segment_row_medians(values.T.copy(), segments, count)
 
 
 def segment_medians(columns: tuple[np.ndarray, ...], segments: np.ndarray, count: int) -> np.ndarray:
     """:func:`segment_column_medians` of the N x D array whose columns are the D 1-D arrays ``columns``
     (one dtype), without that array: the callers gather the columns they need from the scan's contiguous
-    x/y/z (a fraction of the cost of gathering N x 3 rows); each segment's rows are partitioned as
-    :func:`column_medians` partitions them (the same D x n array), so the same medians."""
-    rows = np.stack(columns)
+    x/y/z (a fraction of the cost of gathering N x 3 rows)."""
+    return segment_row_medians(np.stack(columns), segments, count)
+
+
+def segment_row_medians(rows: np.ndarray, segments: np.ndarray, count: int) -> np.ndarray:
+    """:func:`segment_column_medians` of the N x D array whose transpose is ``rows`` (D x N, C-contiguous;
+    partitioned in place): each segment's rows are partitioned as :func:`column_medians` partitions them
+    (the same D x n array), so the same medians."""
     medians = np.full((count, len(rows)), np.nan, dtype=rows.dtype)
     ends = np.cumsum(np.bincount(segments, minlength=count)).tolist()
     start = 0
     for segment, end in enumerate(ends):
         if end > start:
-            medians[segment] = _row_medians(rows[:, start:end].copy())
+            medians[segment] = _row_medians(rows[:, start:end])
         start = end
     return medians
 

@@ -30,8 +30,6 @@ from .neighbourhoods import disc_matrix, disc_neighbourhoods
 from .person_shape import thickness
 from .small_stats import (
     column_medians,
-    key_values,
-    segment_column_medians,
     segment_medians,
     sortable_keys,
     sorted_members,
@@ -109,44 +107,56 @@ def cluster_of_seeds(
     empty rows between them, so their dilations never touch: each set's labels are its own, numbered in
     the same order as on its own grid (the first axis is the raster's slowest).
     """
+    return _cluster_of_seeds(xy[:, 0].copy(), xy[:, 1].copy(), is_seed, sizes, voxel, tolerance)
+
+
+def _cluster_of_seeds(
+    x: np.ndarray, y: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
+) -> np.ndarray:
+    """:func:`cluster_of_seeds` of the points' float32 x and y, each contiguous (the arithmetic runs along
+    them; per-set values are repeated over the rows, which are in set order)."""
     count = len(sizes)
     starts = np.cumsum(sizes) - sizes
-    owner = np.repeat(np.arange(count), sizes)
-    low = np.minimum.reduceat(xy.T.copy(), starts, axis=1).T  # each set's min(axis=0)
-    # (np.repeat of per-set values: the rows are in set order; the same as taking them by owner)
-    cells = np.floor((xy - np.repeat(low, sizes, axis=0)) / voxel).astype(np.int64)
-    shapes = np.maximum.reduceat(cells.T.copy(), starts, axis=1).T + 3
+    x_cells, y_cells = (
+        np.floor((values - np.repeat(np.minimum.reduceat(values, starts), sizes)) / voxel).astype(np.int64)
+        for values in (x, y)
+    )
+    rows, columns = np.maximum.reduceat(x_cells, starts) + 3, np.maximum.reduceat(y_cells, starts) + 3
     reach = max(1, int(round(0.5 * tolerance / voxel)))
-    heights = shapes[:, 0] + 2 * reach + 1
-    width = int(shapes[:, 1].max())
+    heights = rows + 2 * reach + 1
+    width = int(columns.max())
     if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
         return np.concatenate(
             [
-                cluster_of_seeds(xy[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
+                _cluster_of_seeds(x[s : s + n], y[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
                 for k, (s, n) in enumerate(zip(starts.tolist(), sizes.tolist()))
             ]
         )
     offsets = np.cumsum(heights) - heights
-    # Flat cell numbers (the grid's rows are cells[:, 0] + 1 after each set's offset, its columns cells[:, 1] + 1).
-    flat = (cells[:, 0] + 1 + np.repeat(offsets, sizes)) * width + (cells[:, 1] + 1)
+    # Flat cell numbers (the grid's rows are x_cells + 1 after each set's offset, its columns y_cells + 1).
+    flat = x_cells * width + y_cells + np.repeat((offsets + 1) * width + 1, sizes)
     grid = np.zeros((int(heights.sum()), width), dtype=bool)
     grid.reshape(-1)[flat] = True
     dilated = _square_dilation(grid, reach)
     if reach > 1:  # a set's dilation reaches past its own grid: cut at it, as on its own
         inside = np.zeros_like(dilated)
-        for offset, (height, set_width) in zip(offsets.tolist(), shapes.tolist()):
+        for offset, height, set_width in zip(offsets.tolist(), rows.tolist(), columns.tolist()):
             inside[offset : offset + height, :set_width] = True
         dilated &= inside
-    labels, _ = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
+    labels, label_count = ndimage.label(dilated, structure=np.ones((3, 3), dtype=bool))
     found = labels.reshape(-1).take(flat)
     seed_labels = found[is_seed]
     seed_counts = np.bincount(seed_labels)
-    seed_starts = np.concatenate(([0], np.cumsum(np.bincount(owner[is_seed], minlength=count))[:-1]))
-    first = np.minimum.reduceat(seed_labels, seed_starts).tolist()
-    last = np.maximum.reduceat(seed_labels, seed_starts).tolist()
-    # Per set the smallest label of most seeds (np.argmax of its bincount: the first of the largest).
-    best = np.array([lo + int(np.argmax(seed_counts[lo : hi + 1])) for lo, hi in zip(first, last)])
-    return found == np.repeat(best, sizes)
+    # Per set the smallest label of most seeds (np.argmax's: the first of the largest). A set's labels run from
+    # its first seed's label to the next set's (grids stacked along the raster's slowest axis; each has a seed).
+    seed_starts = np.concatenate(([0], np.cumsum(np.add.reduceat(is_seed, starts, dtype=np.int64))[:-1]))
+    first = np.minimum.reduceat(seed_labels, seed_starts)
+    bounds = np.concatenate(([0], first[1:]))  # (the labels before the first set's: none has a seed)
+    most = np.maximum.reduceat(seed_counts, bounds)
+    ties = (seed_counts == np.repeat(most, np.diff(bounds, append=len(seed_counts)))).nonzero()[0]
+    best = np.zeros(label_count + 1, dtype=bool)
+    best[ties.take(np.searchsorted(ties, first))] = True
+    return best.take(found)
 
 
 def _square_dilation(grid: np.ndarray, reach: int) -> np.ndarray:
@@ -196,16 +206,18 @@ def _shapes(
     ``np.add.reduceat`` (row by row, as ``sum(axis=0)`` adds an N x 2 array's), the principal axes of
     all sets in one ``eigh`` call (the same LAPACK routine per matrix: the same numbers)."""
     starts = np.cumsum(sizes) - sizes
-    xy = points[:, :2].astype(np.float64)
+    # (x and y copied column by column: arithmetic on N x 2 rows runs a loop of two per row)
+    xy = np.empty((len(points), 2))
+    xy[:, 0], xy[:, 1] = points[:, 0], points[:, 1]
     centres = np.add.reduceat(xy, starts, axis=0) / sizes[:, None]
     offset = xy - np.repeat(centres, sizes, axis=0)
-    distance2 = np.einsum("ij,ij->i", offset, offset)
+    distance2 = offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]  # (np.einsum's numbers)
     spreads, moments, wide = [], [], []
     for k, (start, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
         # (a 1-D sum: NumPy's pairwise summation, as ufunc.reduceat does not; then math.sqrt, exact as np.sqrt)
         spreads.append(math.sqrt(float(distance2[start : start + n].sum()) / n))
         if n >= 3:
-            mine = offset[start : start + n].copy()
+            mine = offset[start : start + n]  # (contiguous rows: the product of a copy)
             moments.append(mine.T @ mine)
             wide.append(k)
     footprints = [0.0] * len(sizes)
@@ -213,7 +225,7 @@ def _shapes(
         vectors = np.linalg.eigh(np.stack(moments))[1]
         # Each set's offsets along its axes (one product per set, as alone); the extents of all in one reduction.
         bounds = [(int(starts[k]), int(starts[k]) + int(sizes[k])) for k in wide]
-        along = [offset[a:b].copy() @ axes for (a, b), axes in zip(bounds, vectors)]
+        along = [offset[a:b] @ axes for (a, b), axes in zip(bounds, vectors)]
         along_sizes = sizes.take(wide)
         along_starts = np.cumsum(along_sizes) - along_sizes
         along = np.concatenate(along) if len(along) > 1 else along[0]
@@ -238,10 +250,12 @@ def _column_tops(points: np.ndarray, sizes: np.ndarray, centres: np.ndarray, rad
     truck's side rises above the box it was mistaken in; a pillar beside a person does not rise *over*
     them. The whole object's top when nothing is that close."""
     starts = np.cumsum(sizes) - sizes
-    offset = points[:, :2] - np.repeat(centres, sizes, axis=0)
+    # (column by column: N x 2 arithmetic on the x/y view of N x 3 rows runs a loop of two per row)
+    dx = points[:, 0] - np.repeat(centres[:, 0], sizes)
+    dy = points[:, 1] - np.repeat(centres[:, 1], sizes)
     limit = np.array([(TOP_RADIUS_SHARE * r) * (TOP_RADIUS_SHARE * r) for r in radii]).astype(np.float32)
     z = points[:, 2]
-    above = np.einsum("ij,ij->i", offset, offset) <= np.repeat(limit, sizes)
+    above = dx * dx + dy * dy <= np.repeat(limit, sizes)
     tops = np.maximum.reduceat(np.where(above, z, -np.inf).astype(z.dtype), starts)
     everything = np.maximum.reduceat(z, starts)
     has_above = np.logical_or.reduceat(above, starts)
@@ -263,8 +277,9 @@ def _vertically_connected(
     members = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
     owner = np.repeat(np.arange(len(member_sets)), sizes)
     # (an object with equal heights is handled alone: the order among equal keys changes nothing here)
-    keys, order = sorted_with_order(sortable_keys(z.take(members), owner))
-    heights, of = key_values(keys), keys >> 32
+    member_z = z.take(members)
+    keys, order = sorted_with_order(sortable_keys(member_z, owner))
+    heights, of = member_z.take(order), keys >> 32  # (the keys' values, as key_values gives them back)
     # (-0 and +0 are neighbours in the keys' order and equal as heights: a tie)
     gap_or_tie = (heights[1:] - heights[:-1] > VERTICAL_GAP) | (heights[1:] == heights[:-1])
     alone = set(of[1:].take((gap_or_tie & (of[1:] == of[:-1])).nonzero()[0]).tolist())
@@ -290,12 +305,6 @@ def _vertically_connected_one(members: np.ndarray, z: np.ndarray, seed_z: np.nda
     ends = np.concatenate([breaks + 1, [len(heights)]])
     run = int(np.clip(np.searchsorted(heights[starts], seed_height, side="right") - 1, 0, len(starts) - 1))
     return members[order[starts[run] : ends[run]]]
-
-
-def _xy(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """N x 2 x/y of the scan's points at ``indices``, from its x and y columns (two column gathers cost
-    half of one N x 3 gather)."""
-    return np.stack((x.take(indices), y.take(indices)), axis=1)
 
 
 def _span(bounds: tuple[int, int]) -> tuple[int, int]:
@@ -328,7 +337,10 @@ def object_clusters(
     seed_of = np.repeat(np.arange(count), seed_sizes)
     seed_all = np.concatenate(seed_sets) if count > 1 else seed_sets[0]
     seed_x, seed_y, seed_z = x.take(seed_all), y.take(seed_all), z.take(seed_all)
-    centres = segment_medians((seed_x, seed_y), seed_of, count)
+    seed_range = np.hypot(seed_x, seed_y)
+    # (the medians of the seeds' x, y and range from the sensor, each segment's three rows partitioned at once)
+    medians = segment_medians((seed_x, seed_y, seed_range), seed_of, count)
+    centres = medians[:, :2]
     offset_x, offset_y = seed_x - centres[:, 0].take(seed_of), seed_y - centres[:, 1].take(seed_of)
     farthest = np.maximum.reduceat(np.sqrt(offset_x * offset_x + offset_y * offset_y), seed_starts).tolist()
     reaches = [NEIGHBOURHOOD_RADIUS + float(f) for f in farthest]
@@ -380,10 +392,8 @@ def object_clusters(
     floor32 = np.array(floors, dtype=np.float64).astype(np.float32)
     # Only what lies at the object's range from the sensor: a wall behind a person or a car in front of
     # one joins them in the ground plane but not in range (a truck's side, at the seeds' range, stays).
-    seed_range = np.hypot(seed_x, seed_y)
     # (Python floats: the median, plus the radius, plus the gap, each rounded to float64, then float32)
-    behind = (segment_column_medians(seed_range[:, None], seed_of, count)[:, 0].astype(np.float64) + radii) + BEHIND_GAP
-    behind = behind.astype(np.float32)
+    behind = ((medians[:, 2].astype(np.float64) + radii) + BEHIND_GAP).astype(np.float32)
     front = np.minimum.reduceat(seed_range, seed_starts) - np.float32(FRONT_GAP)
     # (the pool's heights and ranges, computed once: the neighbourhoods overlap)
     pool_range = np.hypot(pool_x, pool_y)
@@ -418,12 +428,9 @@ def object_clusters(
         chosen = with_seed.take(candidate_owner).nonzero()[0]
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
-    chosen = cluster_of_seeds(
-        _xy(x, y, all_candidates),
-        is_seed,
-        candidate_sizes,
-        params.voxel_size,
-        params.cluster_tolerance,
+    candidate_x, candidate_y = x.take(all_candidates), y.take(all_candidates)
+    chosen = _cluster_of_seeds(
+        candidate_x, candidate_y, is_seed, candidate_sizes, params.voxel_size, params.cluster_tolerance
     )
     chosen = chosen.nonzero()[0]
     member_owner = np.repeat(np.arange(len(found)), candidate_sizes).take(chosen)
@@ -434,7 +441,8 @@ def object_clusters(
     # diagonal -- no extent along any axis exceeds it -- wider than the class): all at once.
     member_points = points.take(first_members, axis=0)
     highest = np.maximum.reduceat(member_points[:, 2], member_starts).tolist()
-    xy = member_points[:, :2].astype(np.float64).T.copy()
+    xy = np.empty((2, len(member_points)))  # (float64 x and y rows, copied column by column)
+    xy[0], xy[1] = member_points[:, 0], member_points[:, 1]
     extent = np.maximum.reduceat(xy, member_starts, axis=1) - np.minimum.reduceat(xy, member_starts, axis=1)
     diagonals = np.sqrt(extent[0] * extent[0] + extent[1] * extent[1]).tolist()
     bounds = list(zip(member_starts.tolist(), member_counts.tolist()))
@@ -449,8 +457,10 @@ def object_clusters(
     member_sets = [first_members[slice(*_span(b))] for b in bounds]
     if splits:
         split_members = [member_sets[j] for j in splits]
-        split = cluster_of_seeds(
-            _xy(x, y, np.concatenate(split_members)),
+        split_all = np.concatenate(split_members)
+        split = _cluster_of_seeds(
+            x.take(split_all),
+            y.take(split_all),
             np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
             np.array([len(members) for members in split_members]),
             min(params.voxel_size, 0.05),
@@ -464,8 +474,13 @@ def object_clusters(
     member_points = points.take(all_members, axis=0)
     middles, footprints, spreads, _ = _shapes(member_points, member_sizes, with_thickness=False)
     tops = _column_tops(member_points, member_sizes, centres[found], [sizes[k].horizontal_radius for k in found])
-    owner = np.repeat(np.arange(len(found)), member_sizes)
-    ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF  # each set's members sorted, in one sort
+    # Each object's members sorted: as they came when every object is kept whole (each set came sorted, as
+    # the pool is), else by one sort of (object, index) keys.
+    if member_sizes.tolist() == [len(members) for members in member_sets]:
+        ordered = np.concatenate(member_sets) if len(member_sets) > 1 else member_sets[0]
+    else:
+        owner = np.repeat(np.arange(len(found)), member_sizes)
+        ordered = np.sort((owner << 32) | all_members) & 0xFFFFFFFF
     ends = np.cumsum(member_sizes).tolist()
     for j, k in enumerate(found):
         results[k] = ObjectCluster(
