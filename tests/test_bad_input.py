@@ -553,7 +553,10 @@ def test_ctrl_c_exits_130_and_keeps_the_outputs(tmp_path):
     summary = summary_of(run)
     # The last line says how far the run got, in the folder's own words (summary.json's frame count).
     frames = summary["frames"]
-    assert stderr.strip().splitlines()[-1] == f"interrupted after {frames} frames; the outputs in {run.absolute()} cover them"
+    assert (
+        stderr.strip().splitlines()[-1]
+        == f"interrupted after {frames} frames; the outputs in {run.absolute()} cover them"
+    )
     assert summary["status"] == "interrupted" and "Ctrl-C" in summary["interrupted"]
     assert 2 <= summary["frames"] < 200
     assert len(read_trajectory(run / "trajectory.tum")[1]) == summary["frames"]
