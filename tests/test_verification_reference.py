@@ -75,8 +75,10 @@ def test_one_labelling_pass_chooses_each_sets_own_cluster(monkeypatch, tolerance
         is_seed = rng.random(n) < 0.3
         is_seed[rng.integers(0, n)] = True
         sets.append((xy.astype(np.float32), is_seed))
+    every = np.concatenate([xy for xy, _ in sets])
     chosen = verification_clusters.cluster_of_seeds(
-        np.concatenate([xy for xy, _ in sets]),
+        every[:, 0].copy(),
+        every[:, 1].copy(),
         np.concatenate([s for _, s in sets]),
         np.array([len(xy) for xy, _ in sets]),
         0.1,

@@ -98,25 +98,34 @@ def unpacked_bag(path: Path) -> Path:
     return copy
 
 
-def _compressed_listing(path: Path) -> tuple[dict, list[Path]] | None:
-    """A file-compressed ROS 2 bag's metadata (its ``rosbag2_bagfile_information``) and storage files;
-    None for any other bag (or a metadata.yaml that does not parse: rosbags reports that itself)."""
-    metadata_file = path / "metadata.yaml"
+def _bag_metadata(folder: Path) -> tuple[dict, list[str]] | None:
+    """A ROS 2 bag folder's metadata (its ``rosbag2_bagfile_information``) and the storage files it
+    lists; None without a metadata.yaml that parses (the reader says what is wrong with it)."""
+    metadata_file = folder / "metadata.yaml"
     if not metadata_file.is_file():
         return None
     try:
         from ruamel.yaml import YAML
 
         metadata = YAML(typ="safe").load(metadata_file.read_text())["rosbag2_bagfile_information"]
-        mode = str(metadata.get("compression_mode") or "").lower()
-        files = [path / name for name in metadata["relative_file_paths"]]
-    except Exception:  # noqa: BLE001 -- not for this function to judge: the reader says what is wrong
+        return metadata, [str(name) for name in metadata["relative_file_paths"]]
+    except Exception:  # noqa: BLE001 -- not for this function to judge
         return None
-    if mode != "file" or str(metadata.get("compression_format") or "").lower() != "zstd":
+
+
+def _compressed_listing(path: Path) -> tuple[dict, list[Path]] | None:
+    """A file-compressed ROS 2 bag's metadata and storage files; None for any other bag."""
+    listing = _bag_metadata(path)
+    if listing is None:
         return None
-    names = [str(name) for name in metadata["relative_file_paths"]]
+    metadata, names = listing
+    if str(metadata.get("compression_mode") or "").lower() != "file":
+        return None
+    if str(metadata.get("compression_format") or "").lower() != "zstd":
+        return None
     if any(Path(name).name != name for name in names):  # (the copy is flat: no "../" out of it)
         return None
+    files = [path / name for name in names]
     if not all(file.name.lower().endswith(".zstd") and file.is_file() for file in files):
         return None  # (a listed file missing or not compressed: rosbags' own error names it)
     return metadata, files
@@ -138,7 +147,7 @@ def _unpack(path: Path, metadata: dict, files: list[Path]) -> Path:
         for file in files:
             _decompressed(file, copy)
         unpacked = dict(metadata, compression_format="", compression_mode="")
-        unpacked["relative_file_paths"] = [_without_zstd(name) for name in metadata["relative_file_paths"]]
+        unpacked["relative_file_paths"] = [_without_zstd(file.name) for file in files]
         if isinstance(metadata.get("files"), list):
             unpacked["files"] = [
                 dict(entry, path=_without_zstd(str(entry.get("path", "")))) for entry in metadata["files"]
@@ -188,13 +197,10 @@ def storage_counts(path: Path) -> dict[str, int] | None:
     if not folder.is_dir():
         return None
     folder = unpacked_bag(folder)
-    try:  # the files the bag is made of (a stray .db3 beside them is not the bag's)
-        from ruamel.yaml import YAML
-
-        listed = YAML(typ="safe").load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        files = [folder / name for name in listed["relative_file_paths"]]
-    except Exception:  # the reader opened the bag: reading goes on by its metadata
+    listing = _bag_metadata(folder)  # the files the bag is made of (a stray .db3 beside them is not the bag's)
+    if listing is None:  # the reader opened the bag: reading goes on by its metadata
         return None
+    files = [folder / name for name in listing[1]]
     files = [file for file in files if file.suffix.lower() in (".db3", ".mcap") and file.is_file()]
     if not files:
         return None

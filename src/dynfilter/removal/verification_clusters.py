@@ -96,10 +96,11 @@ def _column_sums(values: np.ndarray) -> np.ndarray:
 
 
 def cluster_of_seeds(
-    xy: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
+    x: np.ndarray, y: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
 ) -> np.ndarray:
-    """Bool mask of the points in the cluster holding most of the seeds, of each set of points (``xy``:
-    float32 x/y of the sets concatenated, set k the next ``sizes[k]`` rows, each with a seed).
+    """Bool mask of the points in the cluster holding most of the seeds, of each set of points (``x``,
+    ``y``: contiguous float32 columns of the sets concatenated, set k the next ``sizes[k]`` rows, each
+    with a seed; the arithmetic runs along the columns, per-set values repeated over the rows).
 
     Single linkage in the ground plane: each set's occupancy grid of ``voxel`` cells (one empty cell
     around it) is dilated by half the tolerance (cells up to ``tolerance`` apart then touch) and labelled
@@ -107,14 +108,6 @@ def cluster_of_seeds(
     empty rows between them, so their dilations never touch: each set's labels are its own, numbered in
     the same order as on its own grid (the first axis is the raster's slowest).
     """
-    return _cluster_of_seeds(xy[:, 0].copy(), xy[:, 1].copy(), is_seed, sizes, voxel, tolerance)
-
-
-def _cluster_of_seeds(
-    x: np.ndarray, y: np.ndarray, is_seed: np.ndarray, sizes: np.ndarray, voxel: float, tolerance: float
-) -> np.ndarray:
-    """:func:`cluster_of_seeds` of the points' float32 x and y, each contiguous (the arithmetic runs along
-    them; per-set values are repeated over the rows, which are in set order)."""
     count = len(sizes)
     starts = np.cumsum(sizes) - sizes
     x_cells, y_cells = (
@@ -128,7 +121,7 @@ def _cluster_of_seeds(
     if count > 1 and int(heights.sum()) * width > MAX_STACKED_CELLS:
         return np.concatenate(
             [
-                _cluster_of_seeds(x[s : s + n], y[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
+                cluster_of_seeds(x[s : s + n], y[s : s + n], is_seed[s : s + n], sizes[k : k + 1], voxel, tolerance)
                 for k, (s, n) in enumerate(zip(starts.tolist(), sizes.tolist()))
             ]
         )
@@ -429,7 +422,7 @@ def object_clusters(
         all_candidates, candidate_owner, is_seed = (a.take(chosen) for a in (all_candidates, candidate_owner, is_seed))
     candidate_sizes = np.bincount(candidate_owner, minlength=count).take(found)
     candidate_x, candidate_y = x.take(all_candidates), y.take(all_candidates)
-    chosen = _cluster_of_seeds(
+    chosen = cluster_of_seeds(
         candidate_x, candidate_y, is_seed, candidate_sizes, params.voxel_size, params.cluster_tolerance
     )
     chosen = chosen.nonzero()[0]
@@ -458,7 +451,7 @@ def object_clusters(
     if splits:
         split_members = [member_sets[j] for j in splits]
         split_all = np.concatenate(split_members)
-        split = _cluster_of_seeds(
+        split = cluster_of_seeds(
             x.take(split_all),
             y.take(split_all),
             np.concatenate([member_is_seed[slice(*_span(bounds[j]))] for j in splits]),
